@@ -119,7 +119,33 @@ CONTROL = _topic(
     ("lss_angle_ref_rad", "rad", "LSS angle reference dtheta_LSS* (position scheme)"),
 )
 
-TOPICS: tuple[Topic, ...] = (BODY, WHEEL, SUSPENSION, ROAD, SHAFT, DRIVE, CONTROL)
+# CANopen state and network-management fields of the bus (shared/spec/can-schema.md) that are
+# not physical quantities: dimensionless, decoded by the DBC, logged by the gateway.
+DRIVE_STATE = _topic(
+    "/can/drive_state",
+    "CiA 402 drive state words (node 1), raw bit fields and codes.",
+    ("controlword", "1", "controlword 0x6040 (RPDO1), CiA 402 state-machine commands"),
+    ("statusword", "1", "statusword 0x6041 (TPDO1), CiA 402 state bits"),
+    ("mode_of_operation_display", "1", "modes of operation display 0x6061 (TPDO2)"),
+    ("drive_tpdo2_reserved", "1", "reserved byte 7 of drive TPDO2 (0)"),
+)
+
+NETWORK = _topic(
+    "/can/network",
+    "CiA 301 network management: NMT, SYNC, EMCY, heartbeats, sample counters.",
+    ("nmt_command", "1", "NMT command specifier (0x01 start, 0x02 stop, 0x80, 0x81, 0x82)"),
+    ("nmt_node_id", "1", "node-ID an NMT command addresses (0 = all)"),
+    ("sync_counter", "1", "SYNC counter 1..240 (0: SYNC without counter byte)"),
+    ("heartbeat_nmt_state", "1", "NMT state in a heartbeat (0 boot-up, 4, 5 operational, 0x7F)"),
+    ("emcy_error_code", "1", "EMCY error code"),
+    ("emcy_error_register", "1", "EMCY error register (0x1001)"),
+    ("emcy_vendor_data", "1", "EMCY manufacturer-specific 5 bytes as one little-endian integer"),
+    ("rig_io_sample_counter", "1", "rig I/O TPDO1 sample counter (wraps at 256)"),
+)
+
+TOPICS: tuple[Topic, ...] = (
+    BODY, WHEEL, SUSPENSION, ROAD, SHAFT, DRIVE, CONTROL, DRIVE_STATE, NETWORK,
+)
 TOPICS_BY_NAME: dict[str, Topic] = {t.name: t for t in TOPICS}
 SIGNALS: dict[str, Signal] = {s.name: s for t in TOPICS for s in t.signals}
 
