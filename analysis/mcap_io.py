@@ -1,0 +1,757 @@
+"""MCAP logs of the PALS rig: a writer for ``pals simulate`` / the gateway logger, and a stream reader.
+
+Layout of a pals MCAP file (profile ``"pals"``):
+
+* one channel per schema topic (:mod:`analysis.schema`), named like the topic (``/rig/body``),
+  JSON message encoding, with a JSON schema Foxglove can plot: an object with ``time_s`` and one
+  number per signal. Every message is one sample of the whole topic (or of the subset of signals
+  the channel was registered with).
+* raw CAN frames on ``/can/raw`` (fields ``time_s``, ``arbitration_id``, ``dlc``, ``data`` as a hex
+  string, ``is_extended``, ``is_error``, ``channel``).
+* metadata records (``name`` -> str:str dict), e.g. scheme, road, parameters, package version.
+* ``log_time`` = ``publish_time`` = ``round(time_s * 1e9)`` integer nanoseconds.
+
+Non-finite values (NaN, +-inf) are written as JSON ``null`` (JSON has no NaN) and read back as NaN.
+
+The writer imports no pandas (the gateway logger runs on small boards); the reader imports pandas
+lazily inside :func:`read_mcap`. The reader frames the file's records itself, sequentially, and
+never needs the summary section, so a file cut short (power loss, SIGKILL of a logger writing
+with ``atomic=False``) still yields every complete chunk; what was lost is named in
+``McapLog.warnings``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import struct
+import time
+import zlib
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, Mapping, Sequence
+
+from analysis.errors import LogFormatError
+from analysis.schema import TIME, Topic
+
+if TYPE_CHECKING:  # pragma: no cover
+    import numpy as np
+    import pandas as pd
+
+log = logging.getLogger(__name__)
+
+PROFILE = "pals"
+RAW_CAN_TOPIC = "/can/raw"
+_MAGIC = b"\x89MCAP0\r\n"
+
+# Record opcodes of the MCAP spec (https://mcap.dev/spec).
+_OP_HEADER, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
+_OP_METADATA, _OP_DATA_END = 0x0C, 0x0F
+
+_RAW_CAN_FIELDS = ("time_s", "arbitration_id", "dlc", "data", "is_extended", "is_error", "channel")
+_RAW_CAN_SCHEMA = {
+    "type": "object",
+    "title": "pals.can.RawFrame",
+    "description": "One raw CAN frame as seen on the bus.",
+    "properties": {
+        "time_s": {"type": "number", "description": "frame timestamp [s]"},
+        "arbitration_id": {"type": "integer", "description": "CAN identifier"},
+        "dlc": {"type": "integer", "description": "data length code [bytes]"},
+        "data": {"type": "string", "description": "payload, hex, 2 characters per byte"},
+        "is_extended": {"type": "boolean", "description": "29-bit identifier"},
+        "is_error": {"type": "boolean", "description": "error frame"},
+        "channel": {"type": "string", "description": "bus/interface name"},
+    },
+}
+
+
+def topic_json_schema(topic: Topic, signals: Sequence[str] | None = None) -> dict[str, Any]:
+    """Foxglove-plottable JSON schema of one topic: ``time_s`` plus one number per signal."""
+    chosen = _select_signals(topic, signals)
+    by_name = {s.name: s for s in topic.signals}
+    props: dict[str, Any] = {TIME: {"type": "number", "description": "sample time [s]"}}
+    for name in chosen:
+        sig = by_name[name]
+        props[name] = {"type": ["number", "null"], "description": f"{sig.description} [{sig.unit}]"}
+    return {
+        "type": "object",
+        "title": "pals" + topic.name.replace("/", "."),
+        "description": topic.description,
+        "properties": props,
+    }
+
+
+def _select_signals(topic: Topic, signals: Sequence[str] | None) -> tuple[str, ...]:
+    if signals is None:
+        return topic.signal_names
+    unknown = [s for s in signals if s not in topic.signal_names]
+    if unknown:
+        raise ValueError(f"signals {unknown} are not in topic {topic.name}")
+    return tuple(signals)
+
+
+def _ns(time_s: float) -> int:
+    """Seconds -> integer nanoseconds (MCAP log_time); negative times are not representable."""
+    ns = round(time_s * 1e9)
+    if ns < 0:
+        raise ValueError(f"MCAP timestamps must be >= 0 s, got {time_s!r}")
+    return ns
+
+
+def _num(x: float) -> str:
+    """One JSON number; non-finite -> null."""
+    x = float(x)
+    return repr(x) if math.isfinite(x) else "null"
+
+
+class _UnbufferedFile:
+    """A write-through file for ``atomic=False``.
+
+    ``mcap.writer.Writer`` wraps any ``RawIOBase`` in a ``BufferedWriter``, whose buffer a SIGKILL
+    loses. This thin object is not a ``RawIOBase``, so every finished chunk goes straight to the OS.
+    """
+
+    def __init__(self, path: str):
+        self._f = open(path, "wb", buffering=0)
+
+    def write(self, data) -> int:
+        view = memoryview(data)
+        total = 0
+        while total < len(view):
+            total += self._f.write(view[total:])
+        return total
+
+    def tell(self) -> int:
+        return self._f.tell()
+
+    def flush(self) -> None:
+        pass
+
+    def close(self) -> None:
+        self._f.close()
+
+
+class McapLogWriter:
+    """Write a pals MCAP log (context manager).
+
+    :param path: output file.
+    :param chunk_size: uncompressed chunk size [bytes]; a chunk is the unit a cut-short file loses.
+        Default 1 MiB (atomic) or 64 KiB (``atomic=False``).
+    :param atomic: write to ``<path>.partial`` and rename to ``path`` on a clean close, so an
+        interrupted run never leaves a half-written ``path`` (the ``.partial`` file is removed when
+        the ``with`` block raises). ``atomic=False`` writes ``path`` in place, unbuffered, so the
+        file is readable after a SIGKILL up to its last complete chunk (for the CAN logger).
+    :param profile: MCAP header profile.
+    :param flush_interval_s: finish the open chunk when this much wall-clock time [s] has passed
+        since the last one (bounds what a crash of a slow logger loses). Default: 1 s when
+        ``atomic=False``, never otherwise.
+    :param compression: ``"zstd"`` (default), ``"lz4"`` or ``"none"``.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        *,
+        chunk_size: int | None = None,
+        atomic: bool = True,
+        profile: str = PROFILE,
+        flush_interval_s: float | None = None,
+        compression: str = "zstd",
+    ):
+        from mcap.writer import CompressionType, Writer
+
+        self.path = os.fspath(path)
+        self.atomic = atomic
+        self._target = self.path + ".partial" if atomic else self.path
+        if chunk_size is None:
+            chunk_size = 1024 * 1024 if atomic else 64 * 1024
+        if flush_interval_s is None and not atomic:
+            flush_interval_s = 1.0
+        self._flush_interval_s = flush_interval_s
+        try:
+            comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
+                    "none": CompressionType.NONE}[compression]
+        except KeyError:
+            raise ValueError(f"unknown compression {compression!r} (zstd, lz4, none)") from None
+        if atomic:
+            self._file: Any = open(self._target, "wb")
+        else:
+            self._file = _UnbufferedFile(self._target)
+        self._writer = Writer(self._file, chunk_size=chunk_size, compression=comp)
+        self._writer.start(profile=profile, library="pals-rig analysis.mcap_io")
+        self._channels: dict[str, tuple[int, tuple[str, ...]]] = {}
+        self._raw_can_id: int | None = None
+        self._last_flush = time.monotonic()
+        self._closed = False
+        self.message_count = 0
+
+    # -- registration ------------------------------------------------------------------------
+    def add_topic(self, topic: Topic, signals: Sequence[str] | None = None) -> None:
+        """Register a channel named ``topic.name`` carrying ``signals`` (default: all of the topic's)."""
+        if topic.name in self._channels:
+            raise ValueError(f"topic {topic.name} already registered")
+        chosen = _select_signals(topic, signals)
+        schema = topic_json_schema(topic, chosen)
+        schema_id = self._writer.register_schema(
+            name=schema["title"], encoding="jsonschema", data=json.dumps(schema).encode())
+        channel_id = self._writer.register_channel(
+            topic=topic.name, message_encoding="json", schema_id=schema_id)
+        self._channels[topic.name] = (channel_id, chosen)
+
+    def signals_of(self, topic_name: str) -> tuple[str, ...]:
+        """The signal names, in order, a registered channel carries."""
+        return self._channel(topic_name)[1]
+
+    def _channel(self, topic_name: str) -> tuple[int, tuple[str, ...]]:
+        try:
+            return self._channels[topic_name]
+        except KeyError:
+            raise ValueError(f"topic {topic_name} is not registered (add_topic first)") from None
+
+    # -- samples -----------------------------------------------------------------------------
+    def write(self, topic_name: str, time_s: float,
+              values: Mapping[str, float] | Sequence[float]) -> None:
+        """One sample of a topic at ``time_s`` [s]: a mapping by signal name or a sequence in order."""
+        channel_id, names = self._channel(topic_name)
+        if isinstance(values, Mapping):
+            try:
+                row = [values[n] for n in names]
+            except KeyError as exc:
+                raise ValueError(f"sample for {topic_name} lacks signal {exc.args[0]}") from None
+        else:
+            row = list(values)
+            if len(row) != len(names):
+                raise ValueError(f"{topic_name} carries {len(names)} signals, got {len(row)} values")
+        body = ",".join(f'"{n}":{_num(v)}' for n, v in zip(names, row))
+        data = f'{{"{TIME}":{_num(time_s)},{body}}}'.encode()
+        ns = _ns(time_s)
+        self._writer.add_message(channel_id, ns, data, ns)
+        self._after_write(1)
+
+    def write_block(self, topic_name: str, time_s: "np.ndarray", values: "np.ndarray") -> None:
+        """Many samples at once: ``time_s`` shape (N,) [s], ``values`` shape (N, n_signals)."""
+        import numpy as np
+
+        channel_id, names = self._channel(topic_name)
+        t = np.asarray(time_s, dtype=float).reshape(-1)
+        v = np.asarray(values, dtype=float)
+        if v.ndim == 1 and len(names) == 1:
+            v = v.reshape(-1, 1)
+        if v.shape != (t.size, len(names)):
+            raise ValueError(f"{topic_name}: values shape {v.shape} != ({t.size}, {len(names)})")
+        if t.size == 0:
+            return
+        if not np.all(np.isfinite(t)) or t.min() < 0:
+            raise ValueError(f"{topic_name}: sample times must be finite and >= 0 s")
+        ns = np.rint(t * 1e9).astype(np.int64).tolist()
+        # %r of a Python float is its shortest round-trip repr, i.e. valid JSON for finite values.
+        template = '{"' + TIME + '":%r,' + ",".join(f'"{n}":%r' for n in names) + "}"
+        rows = np.column_stack([t, v])
+        add = self._writer.add_message
+        if np.all(np.isfinite(v)):
+            for row, stamp in zip(rows.tolist(), ns):
+                add(channel_id, stamp, (template % tuple(row)).encode(), stamp)
+        else:
+            template = template.replace("%r", "%s")
+            for row, stamp in zip(rows.tolist(), ns):
+                data = template % tuple(_num(x) for x in row)
+                add(channel_id, stamp, data.encode(), stamp)
+        self._after_write(t.size)
+
+    # -- raw CAN -----------------------------------------------------------------------------
+    def _raw_channel(self) -> int:
+        if self._raw_can_id is None:
+            schema_id = self._writer.register_schema(
+                name=_RAW_CAN_SCHEMA["title"], encoding="jsonschema",
+                data=json.dumps(_RAW_CAN_SCHEMA).encode())
+            self._raw_can_id = self._writer.register_channel(
+                topic=RAW_CAN_TOPIC, message_encoding="json", schema_id=schema_id)
+        return self._raw_can_id
+
+    def write_raw_can(self, time_s: float, arbitration_id: int, data: bytes, *,
+                      is_extended: bool = False, is_error: bool = False, channel: str = "can0") -> None:
+        """One raw CAN frame on ``/can/raw``."""
+        channel_id = self._raw_channel()
+        payload = bytes(data)
+        msg = (f'{{"time_s":{_num(time_s)},"arbitration_id":{int(arbitration_id)},'
+               f'"dlc":{len(payload)},"data":"{payload.hex()}",'
+               f'"is_extended":{"true" if is_extended else "false"},'
+               f'"is_error":{"true" if is_error else "false"},"channel":{json.dumps(str(channel))}}}')
+        ns = _ns(time_s)
+        self._writer.add_message(channel_id, ns, msg.encode(), ns)
+        self._after_write(1)
+
+    def write_raw_can_block(self, time_s: "np.ndarray", arbitration_id: "np.ndarray",
+                            data: "np.ndarray", dlc: "np.ndarray", *,
+                            is_extended: "np.ndarray | bool" = False, channel: str = "can0") -> None:
+        """Many raw CAN frames: ``data`` shape (N, 8) uint8, only the first ``dlc[i]`` bytes used."""
+        import numpy as np
+
+        channel_id = self._raw_channel()
+        t = np.asarray(time_s, dtype=float).reshape(-1)
+        ids = np.asarray(arbitration_id, dtype=np.int64).reshape(-1).tolist()
+        lens = np.asarray(dlc, dtype=np.int64).reshape(-1).tolist()
+        payload = np.ascontiguousarray(np.asarray(data, dtype=np.uint8).reshape(t.size, -1))
+        ext = np.broadcast_to(np.asarray(is_extended, dtype=bool), t.shape).tolist()
+        ns = np.rint(t * 1e9).astype(np.int64).tolist()
+        chan = json.dumps(str(channel))
+        add = self._writer.add_message
+        for i, (stamp, ts) in enumerate(zip(ns, t.tolist())):
+            n = lens[i]
+            msg = (f'{{"time_s":{ts!r},"arbitration_id":{ids[i]},"dlc":{n},'
+                   f'"data":"{payload[i, :n].tobytes().hex()}",'
+                   f'"is_extended":{"true" if ext[i] else "false"},"is_error":false,"channel":{chan}}}')
+            add(channel_id, stamp, msg.encode(), stamp)
+        self._after_write(t.size)
+
+    # -- metadata / lifecycle ----------------------------------------------------------------
+    def add_metadata(self, name: str, data: Mapping[str, Any]) -> None:
+        """A metadata record; values that are not ``str`` are stored as ``str(value)``."""
+        self._writer.add_metadata(str(name), {str(k): v if isinstance(v, str) else str(v)
+                                              for k, v in data.items()})
+
+    def _after_write(self, n: int) -> None:
+        self.message_count += n
+        if self._flush_interval_s is not None:
+            now = time.monotonic()
+            if now - self._last_flush >= self._flush_interval_s:
+                self.flush()
+
+    def flush(self) -> None:
+        """Finish the open chunk and hand everything written so far to the OS."""
+        self._writer.flush()
+        self._file.flush()
+        self._last_flush = time.monotonic()
+
+    def close(self) -> None:
+        """Write the summary and footer; with ``atomic=True`` rename ``<path>.partial`` to ``path``."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._writer.finish()
+        finally:
+            self._file.close()
+        if self.atomic:
+            os.replace(self._target, self.path)
+
+    def abort(self) -> None:
+        """Close without finishing: an atomic writer removes its ``.partial`` file."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._file.close()
+        finally:
+            if self.atomic:
+                try:
+                    os.remove(self._target)
+                except FileNotFoundError:
+                    pass
+
+    def __enter__(self) -> "McapLogWriter":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close()
+        elif self.atomic:
+            self.abort()
+        else:
+            # In-place logger: keep what was recorded, properly finished, even on an error.
+            self.close()
+
+
+# ======================================================================================
+# Reader
+# ======================================================================================
+
+@dataclass
+class McapLog:
+    """What :func:`read_mcap` recovered from one file.
+
+    ``topics``: channel topic -> DataFrame with ``time_s`` [s, as recorded] and one column per
+    signal; ``metadata``: record name -> dict; ``raw_can``: DataFrame of ``/can/raw`` frames
+    (columns ``time_s``, ``arbitration_id``, ``dlc``, ``data`` (bytes), ``is_extended``,
+    ``is_error``, ``channel``) or None; ``warnings``: one line per problem (what was lost).
+    """
+
+    topics: dict[str, "pd.DataFrame"]
+    metadata: dict[str, dict[str, str]]
+    raw_can: "pd.DataFrame | None"
+    warnings: list[str] = field(default_factory=list)
+    profile: str = ""
+    message_count: int = 0
+    complete: bool = True  #: True when the footer was reached (file not cut short)
+
+
+_U64 = struct.Struct("<Q")
+_U32 = struct.Struct("<I")
+_REC = struct.Struct("<BQ")
+_MSG_HEAD = struct.Struct("<HIQQ")  # channel_id, sequence, log_time, publish_time
+
+
+class _Buf:
+    """Bounds-checked little-endian reader over one bytes object (a record body)."""
+
+    __slots__ = ("b", "i")
+
+    def __init__(self, b: bytes | memoryview, i: int = 0):
+        self.b, self.i = b, i
+
+    def take(self, n: int) -> memoryview:
+        if n < 0 or self.i + n > len(self.b):
+            raise _Short()
+        v = memoryview(self.b)[self.i:self.i + n]
+        self.i += n
+        return v
+
+    def u16(self) -> int:
+        return struct.unpack_from("<H", self.take(2))[0]
+
+    def u32(self) -> int:
+        return _U32.unpack_from(self.take(4))[0]
+
+    def u64(self) -> int:
+        return _U64.unpack_from(self.take(8))[0]
+
+    def string(self) -> str:
+        return bytes(self.take(self.u32())).decode("utf-8")
+
+    def string_map(self) -> dict[str, str]:
+        end = self.u32() + self.i
+        out: dict[str, str] = {}
+        while self.i < end:
+            k = self.string()
+            out[k] = self.string()
+        return out
+
+
+class _Short(Exception):
+    """A record body shorter than its fields."""
+
+
+class _Channel:
+    __slots__ = ("topic", "encoding", "schema_id", "payloads", "log_times")
+
+    def __init__(self, topic: str, encoding: str, schema_id: int):
+        self.topic, self.encoding, self.schema_id = topic, encoding, schema_id
+        self.payloads: list[bytes] = []
+        self.log_times: list[int] = []
+
+
+def _decompress(compression: str, data: memoryview, size: int) -> bytes:
+    if compression == "":
+        return bytes(data)
+    if compression == "zstd":
+        import zstandard
+
+        return zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
+    if compression == "lz4":
+        import lz4.frame
+
+        return lz4.frame.decompress(data)
+    raise ValueError(f"unsupported chunk compression {compression!r}")
+
+
+def read_mcap(path: str | os.PathLike) -> McapLog:
+    """Read a pals (or any JSON-encoded) MCAP file sequentially into DataFrames.
+
+    The file is framed record by record from the start (the summary is never needed), so a file
+    cut short keeps every complete chunk; a corrupt chunk (bad CRC, undecodable) is skipped when
+    the record framing around it is intact. Every loss is one line in ``warnings``.
+
+    Raises :class:`LogFormatError` when the file is not MCAP, or when nothing usable remains.
+    Channels with other message encodings than JSON are skipped with a warning.
+    """
+    path = os.fspath(path)
+    with open(path, "rb") as f:
+        buf = f.read()
+    if len(buf) < len(_MAGIC) or buf[:len(_MAGIC)] != _MAGIC:
+        raise LogFormatError(f"{path}: not an MCAP file (bad magic)")
+
+    schemas: dict[int, tuple[str, str]] = {}
+    channels: dict[int, _Channel] = {}
+    metadata: dict[str, dict[str, str]] = {}
+    warnings: list[str] = []
+    profile = ""
+    complete = False
+    last_time_ns: int | None = None
+    n_messages = 0
+    pos = len(_MAGIC)
+    size = len(buf)
+    view = memoryview(buf)
+
+    def on_schema(b: _Buf) -> None:
+        sid = b.u16()
+        name = b.string()
+        enc = b.string()
+        b.take(b.u32())
+        schemas[sid] = (name, enc)
+
+    def on_channel(b: _Buf) -> None:
+        cid = b.u16()
+        sid = b.u16()
+        topic = b.string()
+        enc = b.string()
+        if cid not in channels:
+            channels[cid] = _Channel(topic, enc, sid)
+
+    def on_message(body: memoryview) -> None:
+        nonlocal n_messages, last_time_ns
+        if len(body) < _MSG_HEAD.size:
+            raise _Short()
+        cid, _seq, log_time, _pub = _MSG_HEAD.unpack_from(body)
+        ch = channels.get(cid)
+        if ch is None:
+            return
+        ch.payloads.append(bytes(body[_MSG_HEAD.size:]))
+        ch.log_times.append(log_time)
+        n_messages += 1
+        last_time_ns = log_time if last_time_ns is None else max(last_time_ns, log_time)
+
+    def lost_at(where: int, what: str) -> str:
+        tail = ("no complete message before it" if last_time_ns is None
+                else f"last complete message at t={last_time_ns * 1e-9:.6f} s")
+        return f"{path}: {what} at byte {where} of {size}: {tail}"
+
+    while True:
+        if pos == size:
+            warnings.append(lost_at(pos, "truncated (no footer)"))
+            break
+        if pos + _REC.size > size:
+            warnings.append(lost_at(pos, "truncated inside a record header"))
+            break
+        op, length = _REC.unpack_from(view, pos)
+        start = pos + _REC.size
+        if length > size - start:
+            warnings.append(lost_at(pos, f"truncated inside a record (opcode 0x{op:02x}, "
+                                         f"{length} bytes declared, {size - start} present)"))
+            break
+        body = view[start:start + length]
+        next_pos = start + length
+        try:
+            if op == _OP_CHUNK:
+                b = _Buf(body)
+                b.u64(), b.u64()
+                usize = b.u64()
+                crc = b.u32()
+                compression = b.string()
+                data = b.take(b.u64())
+                try:
+                    raw = _decompress(compression, data, usize)
+                    if crc and zlib.crc32(raw) != crc:
+                        raise ValueError("CRC mismatch")
+                    if len(raw) != usize:
+                        raise ValueError("size mismatch")
+                except Exception as exc:  # zstd/lz4 errors have no common base class
+                    warnings.append(lost_at(pos, f"corrupt chunk skipped ({exc})"))
+                    pos = next_pos
+                    continue
+                try:
+                    n_messages, last_time_ns = _read_chunk(
+                        raw, channels, on_schema, on_channel, n_messages, last_time_ns)
+                except _Short:
+                    warnings.append(lost_at(pos, "corrupt chunk skipped (records overrun the chunk)"))
+                    pos = next_pos
+                    continue
+            elif op == _OP_MESSAGE:
+                on_message(body)
+            elif op == _OP_SCHEMA:
+                on_schema(_Buf(body))
+            elif op == _OP_CHANNEL:
+                on_channel(_Buf(body))
+            elif op == _OP_METADATA:
+                b = _Buf(body)
+                name = b.string()
+                metadata[name] = b.string_map()
+            elif op == _OP_HEADER:
+                b = _Buf(body)
+                profile = b.string()
+            elif op == _OP_DATA_END:
+                pass
+            elif op == _OP_FOOTER:
+                complete = True
+                break
+            elif op == 0:
+                raise ValueError("invalid opcode 0x00")
+            # other opcodes (indexes, statistics, attachments, summary) are not needed
+        except (_Short, UnicodeDecodeError, ValueError, struct.error) as exc:
+            what = "corrupt record" if not isinstance(exc, _Short) else "record shorter than its fields"
+            warnings.append(lost_at(pos, f"{what} (opcode 0x{op:02x}); reading stopped"))
+            break
+        pos = next_pos
+
+    if not complete and n_messages == 0 and not metadata:
+        raise LogFormatError(warnings[-1] if warnings else f"{path}: empty MCAP file")
+    return _build_log(path, channels, metadata, warnings, profile, n_messages, complete)
+
+
+def _read_chunk(raw: bytes, channels: dict[int, _Channel], on_schema, on_channel,
+                n_messages: int, last_time_ns: int | None) -> tuple[int, int | None]:
+    """Dispatch the records of one decompressed chunk (the hot loop: one iteration per message).
+
+    The chunk is framed completely before any message is kept, so a chunk whose records overrun
+    it (``_Short``) contributes nothing.
+    """
+    n = len(raw)
+    rec = _REC.unpack_from
+    head = _MSG_HEAD.unpack_from
+    messages: list[tuple[int, int, int]] = []  # (channel id, body start, body end)
+    others: list[tuple[int, int, int]] = []
+    i = 0
+    while i < n:
+        if i + 9 > n:
+            raise _Short()
+        op, length = rec(raw, i)
+        start = i + 9
+        i = start + length
+        if i > n or (op == _OP_MESSAGE and length < _MSG_HEAD.size):
+            raise _Short()
+        if op == _OP_MESSAGE:
+            messages.append((start, i))
+        elif op in (_OP_CHANNEL, _OP_SCHEMA):
+            others.append((op, start, i))
+    view = memoryview(raw)
+    for op, start, end in others:
+        (on_channel if op == _OP_CHANNEL else on_schema)(_Buf(view[start:end]))
+    if not messages:
+        return n_messages, last_time_ns
+    cur_id, cur = -1, None
+    latest = -1
+    for start, end in messages:
+        cid, _seq, log_time, _pub = head(raw, start)
+        if cid != cur_id:
+            cur_id, cur = cid, channels.get(cid)
+        if cur is None:
+            continue
+        cur.payloads.append(raw[start + 22:end])
+        cur.log_times.append(log_time)
+        n_messages += 1
+        if log_time > latest:
+            latest = log_time
+    if latest >= 0:
+        last_time_ns = latest if last_time_ns is None else max(last_time_ns, latest)
+    return n_messages, last_time_ns
+
+
+def _build_log(path, channels, metadata, warnings, profile, n_messages, complete) -> McapLog:
+    import numpy as np
+    import pandas as pd
+
+    topics: dict[str, pd.DataFrame] = {}
+    raw_can = None
+    for ch in channels.values():
+        if not ch.payloads:
+            continue
+        if ch.encoding != "json":
+            warnings.append(f"{path}: channel {ch.topic} has encoding {ch.encoding!r}, skipped")
+            continue
+        log_times = np.asarray(ch.log_times, dtype=np.int64)
+        if ch.topic == RAW_CAN_TOPIC:
+            records = _json_records(path, ch, warnings)
+            if records:
+                raw_can = _raw_can_frame(records, log_times)
+            continue
+        cols = _json_columns_arrow(ch.payloads)
+        if cols is None:
+            cols = _json_columns_py(path, ch, warnings)
+        if not cols:
+            continue
+        if TIME not in cols:
+            cols = {TIME: log_times * 1e-9, **cols}
+        else:
+            cols = {TIME: cols.pop(TIME), **cols}
+        df = pd.DataFrame(cols)
+        if len(df) > 1 and not df[TIME].is_monotonic_increasing:
+            df = df.sort_values(TIME, kind="stable").reset_index(drop=True)
+        topics[ch.topic] = df
+    return McapLog(topics=topics, metadata=metadata, raw_can=raw_can, warnings=warnings,
+                   profile=profile, message_count=n_messages, complete=complete)
+
+
+def _json_columns_arrow(payloads: list[bytes]) -> "dict[str, np.ndarray] | None":
+    """Numeric columns of JSON-object messages via pyarrow's C++ JSON reader (the fast path)."""
+    import numpy as np
+    import pyarrow as pa
+    import pyarrow.json as pj
+
+    try:
+        table = pj.read_json(pa.BufferReader(b"\n".join(payloads)),
+                             read_options=pj.ReadOptions(block_size=1 << 22))
+    except (pa.ArrowException, ValueError):
+        return None
+    if table.num_rows != len(payloads):
+        return None
+    cols: dict[str, np.ndarray] = {}
+    for name, column in zip(table.column_names, table.columns):
+        if pa.types.is_null(column.type):
+            cols[name] = np.full(table.num_rows, np.nan)
+        elif pa.types.is_integer(column.type) or pa.types.is_floating(column.type):
+            cols[name] = column.to_numpy().astype(float, copy=False)
+        else:
+            return None  # a non-numeric field: let the careful path report it
+    return cols
+
+
+def _json_records(path: str, ch: _Channel, warnings: list[str]) -> list[dict]:
+    try:
+        records = json.loads(b"[" + b",".join(ch.payloads) + b"]")
+    except ValueError:
+        records = []
+        bad = 0
+        for p in ch.payloads:
+            try:
+                records.append(json.loads(p))
+            except ValueError:
+                bad += 1
+        warnings.append(f"{path}: {bad} undecodable JSON messages on {ch.topic} skipped")
+    return [r for r in records if isinstance(r, dict)]
+
+
+def _json_columns_py(path: str, ch: _Channel, warnings: list[str]) -> "dict[str, np.ndarray]":
+    """The careful path: per-message json, union of keys, non-numeric fields reported."""
+    import numpy as np
+
+    records = _json_records(path, ch, warnings)
+    if not records:
+        return {}
+    keys = list(records[0].keys())
+    seen = set(keys)
+    for r in records:
+        if r.keys() != seen:
+            for k in r:
+                if k not in seen:
+                    seen.add(k)
+                    keys.append(k)
+    cols: dict[str, np.ndarray] = {}
+    for k in keys:
+        try:
+            cols[k] = np.array([r.get(k) for r in records], dtype=float)
+        except (TypeError, ValueError):
+            warnings.append(f"{path}: field {k} of {ch.topic} is not numeric, skipped")
+    return cols
+
+
+def _raw_can_frame(records: list[dict], log_times) -> "pd.DataFrame":
+    import numpy as np
+    import pandas as pd
+
+    def col(name, default):
+        return [r.get(name, default) for r in records]
+
+    t = np.array(col("time_s", None), dtype=float)
+    missing = np.isnan(t)
+    if missing.any():
+        t[missing] = log_times[missing] * 1e-9
+    data = [bytes.fromhex(h) if isinstance(h, str) else b"" for h in col("data", "")]
+    return pd.DataFrame({
+        "time_s": t,
+        "arbitration_id": np.array(col("arbitration_id", 0), dtype=np.int64),
+        "dlc": np.array(col("dlc", 0), dtype=np.int64),
+        "data": data,
+        "is_extended": np.array(col("is_extended", False), dtype=bool),
+        "is_error": np.array(col("is_error", False), dtype=bool),
+        "channel": col("channel", ""),
+    })

@@ -1,0 +1,214 @@
+"""MCAP writer/reader of analysis.mcap_io: round trips, atomic writes, truncated and corrupt files."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import numpy as np
+import pytest
+
+from analysis.errors import LogFormatError
+from analysis.mcap_io import RAW_CAN_TOPIC, McapLogWriter, read_mcap, topic_json_schema
+from analysis.schema import BODY, DRIVE, SUSPENSION, TIME
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _signals(n: int, k: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return np.arange(n) * 1e-3, rng.standard_normal((n, k)) * 10.0 ** rng.integers(-6, 4, size=k)
+
+
+def test_round_trip_is_bit_exact_for_every_topic_metadata_and_raw_can(tmp_path):
+    path = tmp_path / "run.mcap"
+    t, v = _signals(500, len(DRIVE.signals))
+    with McapLogWriter(path) as w:
+        w.add_topic(DRIVE)
+        w.add_topic(BODY)
+        w.write_block(DRIVE.name, t, v)
+        w.write(BODY.name, 0.25, {"sprung_position_m": 0.01, "sprung_velocity_m_s": -0.2,
+                                  "sprung_acceleration_m_s2": 1.5})
+        w.write(BODY.name, 0.5, [0.02, float("nan"), float("inf")])
+        w.add_metadata("run", {"scheme": "passive", "duration_s": 0.5})
+        w.write_raw_can(0.001, 0x181, bytes([1, 2, 3]), channel="vcan0")
+        w.write_raw_can(0.002, 0x1ABCDEF, b"", is_extended=True, is_error=False)
+    assert not (tmp_path / "run.mcap.partial").exists()
+    log = read_mcap(path)
+    assert log.warnings == [] and log.complete and log.profile == "pals"
+    drive = log.topics[DRIVE.name]
+    assert list(drive.columns) == [TIME, *DRIVE.signal_names]
+    # repr() of a float is its shortest round-trip form: JSON loses no bits.
+    np.testing.assert_array_equal(drive[TIME].to_numpy(), t)
+    np.testing.assert_array_equal(drive[list(DRIVE.signal_names)].to_numpy(), v)
+    body = log.topics[BODY.name]
+    assert body[TIME].tolist() == [0.25, 0.5]
+    assert body["sprung_acceleration_m_s2"].iloc[0] == 1.5
+    # JSON has no NaN/inf: both are written as null and read back as NaN.
+    assert np.isnan(body["sprung_velocity_m_s"].iloc[1]) and np.isnan(body["sprung_acceleration_m_s2"].iloc[1])
+    assert log.metadata == {"run": {"scheme": "passive", "duration_s": "0.5"}}
+    raw = log.raw_can
+    assert raw["arbitration_id"].tolist() == [0x181, 0x1ABCDEF]
+    assert raw["data"].tolist() == [b"\x01\x02\x03", b""]
+    assert raw["dlc"].tolist() == [3, 0]
+    assert raw["is_extended"].tolist() == [False, True]
+    assert raw["channel"].tolist() == ["vcan0", "can0"]
+    assert log.message_count == 500 + 2 + 2
+
+
+def test_channel_with_a_subset_of_signals_and_its_schema(tmp_path):
+    path = tmp_path / "sub.mcap"
+    with McapLogWriter(path) as w:
+        w.add_topic(DRIVE, signals=["hss_speed_rad_s", "iq_A"])
+        assert w.signals_of(DRIVE.name) == ("hss_speed_rad_s", "iq_A")
+        w.write(DRIVE.name, 1.0, [2.0, 3.0])
+        with pytest.raises(ValueError):
+            w.write(DRIVE.name, 1.0, [2.0])
+        with pytest.raises(ValueError):
+            w.write("/not/registered", 1.0, [2.0])
+    df = read_mcap(path).topics[DRIVE.name]
+    assert list(df.columns) == [TIME, "hss_speed_rad_s", "iq_A"]
+    schema = topic_json_schema(DRIVE, ["iq_A"])
+    assert schema["type"] == "object" and set(schema["properties"]) == {TIME, "iq_A"}
+    assert "[A]" in schema["properties"]["iq_A"]["description"]
+
+
+def test_timestamps_are_integer_nanoseconds(tmp_path):
+    from mcap.reader import make_reader
+
+    path = tmp_path / "ns.mcap"
+    with McapLogWriter(path) as w:
+        w.add_topic(SUSPENSION)
+        w.write_block(SUSPENSION.name, [0.0, 1.5e-3, 2.0], np.zeros((3, len(SUSPENSION.signals))))
+    with open(path, "rb") as f:
+        stamps = [(m.log_time, m.publish_time) for _s, _c, m in make_reader(f).iter_messages()]
+    assert stamps == [(0, 0), (1_500_000, 1_500_000), (2_000_000_000, 2_000_000_000)]
+
+
+def test_atomic_writer_leaves_nothing_when_the_run_fails(tmp_path):
+    path = tmp_path / "fail.mcap"
+    with pytest.raises(RuntimeError):
+        with McapLogWriter(path) as w:
+            w.add_topic(BODY)
+            w.write(BODY.name, 0.0, [0.0, 0.0, 0.0])
+            assert (tmp_path / "fail.mcap.partial").exists() and not path.exists()
+            raise RuntimeError("simulated crash")
+    assert not path.exists() and not (tmp_path / "fail.mcap.partial").exists()
+
+
+def test_in_place_writer_is_readable_after_sigkill_up_to_the_last_chunk(tmp_path):
+    path = tmp_path / "live.mcap"
+    script = textwrap.dedent(f"""
+        import sys, time
+        sys.path.insert(0, {REPO!r})
+        from analysis.mcap_io import McapLogWriter
+        from analysis.schema import BODY
+        w = McapLogWriter({str(path)!r}, atomic=False, chunk_size=2048)
+        w.add_topic(BODY)
+        w.add_metadata("run", {{"source": "logger"}})
+        for i in range(3000):
+            w.write(BODY.name, i * 1e-3, [i, 0.0, 0.0])
+        w.flush()
+        print("ready", flush=True)
+        time.sleep(60)
+    """)
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+    log = read_mcap(path)
+    assert not log.complete and any("truncated" in w for w in log.warnings)
+    body = log.topics[BODY.name]
+    # flush() finished the open chunk before the kill: every sample survived.
+    assert body["sprung_position_m"].tolist() == list(map(float, range(3000)))
+    assert log.metadata == {"run": {"source": "logger"}}
+
+
+def _chunky_file(tmp_path, n=1500):
+    path = tmp_path / "chunky.mcap"
+    t, v = _signals(n, len(BODY.signals), seed=3)
+    with McapLogWriter(path, chunk_size=4096) as w:
+        w.add_topic(BODY)
+        w.add_metadata("run", {"scheme": "passive"})
+        w.write_block(BODY.name, t, v)
+    return path, t, v
+
+
+def test_a_file_cut_short_anywhere_keeps_its_complete_chunks(tmp_path):
+    path, t, v = _chunky_file(tmp_path)
+    data = path.read_bytes()
+    cut_path = tmp_path / "cut.mcap"
+    rng = np.random.default_rng(7)
+    offsets = sorted(set([0, 1, 8, 9, 20, 100] + rng.integers(0, len(data), 60).tolist()))
+    kept_any = 0
+    for cut in offsets:
+        cut_path.write_bytes(data[:cut])
+        try:
+            log = read_mcap(cut_path)
+        except LogFormatError as exc:
+            assert str(exc)  # one clear line
+            continue
+        assert log.warnings and not log.complete
+        assert "truncated" in log.warnings[0] and f"of {cut}" in log.warnings[0]
+        if BODY.name in log.topics:
+            df = log.topics[BODY.name]
+            k = len(df)
+            assert 0 < k <= len(t)
+            # the good part is an exact prefix of what was written
+            np.testing.assert_array_equal(df[TIME].to_numpy(), t[:k])
+            np.testing.assert_array_equal(df[list(BODY.signal_names)].to_numpy(), v[:k])
+            assert f"t={t[k - 1]:.6f}" in log.warnings[0]
+            kept_any += 1
+    assert kept_any > 10
+    # a cut at the very end loses nothing
+    assert read_mcap(path).complete
+
+
+def test_corrupt_bytes_give_log_format_error_or_warnings_never_a_crash(tmp_path):
+    path, t, v = _chunky_file(tmp_path)
+    data = bytearray(path.read_bytes())
+    bad_path = tmp_path / "bad.mcap"
+    rng = np.random.default_rng(11)
+    skipped_chunk = 0
+    for pos in rng.integers(8, len(data) - 8, 80).tolist():
+        damaged = bytearray(data)
+        damaged[pos] ^= 0xFF
+        bad_path.write_bytes(bytes(damaged))
+        try:
+            log = read_mcap(bad_path)
+        except LogFormatError:
+            continue
+        if BODY.name in log.topics:
+            df = log.topics[BODY.name]
+            # whatever survived is data that was written (checked by time -> value)
+            idx = np.searchsorted(t, df[TIME].to_numpy())
+            ok = (idx < len(t)) & (t[np.minimum(idx, len(t) - 1)] == df[TIME].to_numpy())
+            if ok.all():
+                np.testing.assert_array_equal(df[list(BODY.signal_names)].to_numpy(), v[idx])
+            else:
+                assert log.warnings
+        if any("corrupt chunk skipped" in w for w in log.warnings):
+            skipped_chunk += 1
+    assert skipped_chunk > 0
+
+
+def test_not_an_mcap_file_is_one_clear_error(tmp_path):
+    p = tmp_path / "x.mcap"
+    p.write_text("(1797000000.000000) vcan0 080#\n")
+    with pytest.raises(LogFormatError, match="not an MCAP file"):
+        read_mcap(p)
+    p.write_bytes(b"")
+    with pytest.raises(LogFormatError):
+        read_mcap(p)
+
+
+def test_writer_module_imports_without_pandas():
+    code = ("import sys; import analysis.mcap_io; "
+            "assert 'pandas' not in sys.modules and 'matplotlib' not in sys.modules, sorted(sys.modules)")
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=REPO)
