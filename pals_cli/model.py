@@ -1,0 +1,91 @@
+"""``pals model``: every parameter, the geometry's equivalents and the natural frequencies.
+
+JSON document (``--json``), keys kept stable for scripts and the golden test
+(``tests/files/model.json``):
+
+* ``parameters``: name -> {"value", "unit", "source" ("paper" | "chosen"), "description"};
+* ``equivalent``: ``beta1_rad_per_rad``, ``beta2_m_per_rad``, ``beta3_m_per_rad``,
+  ``beta1_over_beta2_rad_per_m``, ``beta3_over_beta2``, ``k_sd_eq_N_per_m`` (eq. 14),
+  ``c_sd_eq_Ns_per_m`` (eq. 15), ``k_lss_eq_N_per_m`` (eq. 20), strut preload and free length;
+* ``natural_frequencies_hz``: ``sprung_hz``, ``unsprung_hz``, ``shaft_motor_hz``, damping ratios,
+  and the 3-DOF backlash-closed set (see :mod:`drake_systems.model_summary`).
+"""
+
+from __future__ import annotations
+
+import json
+
+import click
+
+from analysis.errors import ConfigError
+from pals_cli.errors import clean_errors
+
+
+def parse_set(items) -> dict[str, float]:
+    """``--set NAME=VALUE`` items -> overrides; a bad name or value is a one-line ConfigError."""
+    from drake_systems.parameters import parse_overrides
+
+    try:
+        return parse_overrides(list(items))
+    except KeyError as exc:
+        raise ConfigError(f"--set: {exc.args[0]} (see `pals model` for the names)") from None
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+
+
+def model_document(overrides: dict[str, float] | None = None) -> dict:
+    """The ``pals model --json`` document for the default parameters with ``overrides``."""
+    from drake_systems.model_summary import model_summary
+    from drake_systems.parameters import Parameters
+
+    return model_summary(Parameters().with_overrides(overrides or {}))
+
+
+def render_text(doc: dict) -> str:
+    """Human-readable form of :func:`model_document`."""
+    lines = ["Parameters (source: paper = Tables I/II and Section II, chosen = ours)"]
+    rows = doc["parameters"]
+    width = max(len(n) for n in rows)
+    for name, row in rows.items():
+        lines.append(f"  {name:<{width}}  {row['value']:>14.6g} {row['unit']:<12} {row['source']}")
+    eq = doc["equivalent"]
+    lines += [
+        "",
+        "Geometry at static equilibrium (eq. 12, 14, 15, 20)",
+        f"  beta1 = d theta_RC / d theta_LW   {eq['beta1_rad_per_rad']:10.4f} rad/rad",
+        f"  beta2 = d l_s / d theta_LW        {eq['beta2_m_per_rad']:10.4f} m/rad",
+        f"  beta3 = d l_SD / d theta_LW       {eq['beta3_m_per_rad']:10.4f} m/rad",
+        f"  beta1 / beta2                     {eq['beta1_over_beta2_rad_per_m']:10.4f} rad/m",
+        f"  beta3 / beta2                     {eq['beta3_over_beta2']:10.4f}",
+        f"  k_SD^eq (eq. 14)                  {eq['k_sd_eq_N_per_m']:10.1f} N/m   (paper 57986)",
+        f"  c_SD^eq (eq. 15)                  {eq['c_sd_eq_Ns_per_m']:10.1f} N*s/m (paper 2029)",
+        f"  k_LSS^eq (eq. 20)                 {eq['k_lss_eq_N_per_m']:10.1f} N/m   (paper 211200)",
+        f"  strut preload                     {eq['strut_preload_N']:10.1f} N",
+    ]
+    nf = doc["natural_frequencies_hz"]
+    closed = ", ".join(f"{f:.3f}" for f in nf["backlash_closed_hz"])
+    lines += [
+        "",
+        "Natural frequencies of the linearised passive quarter car",
+        f"  sprung (body)                     {nf['sprung_hz']:10.3f} Hz  (zeta {nf['sprung_damping_ratio']:.3f})",
+        f"  unsprung (wheel hop)              {nf['unsprung_hz']:10.3f} Hz  (zeta {nf['unsprung_damping_ratio']:.3f})",
+        f"  shaft-motor sqrt(k_LSS/J_m)       {nf['shaft_motor_hz']:10.3f} Hz",
+        f"  3-DOF with backlash closed        {closed} Hz",
+    ]
+    return "\n".join(lines)
+
+
+def run_model(set_items, as_json: bool) -> str:
+    """Command body (kept apart from click so other options can extend it): the text to print."""
+    doc = model_document(parse_set(set_items))
+    return json.dumps(doc, indent=2) if as_json else render_text(doc)
+
+
+@click.command()
+@click.option("--json", "as_json", is_flag=True, help="Print the JSON document instead of tables.")
+@click.option("--set", "set_items", multiple=True, metavar="NAME=VALUE",
+              help="Override a parameter (repeatable), e.g. --set backlash_half_gap_rad=0.02.")
+@clean_errors
+def model(as_json: bool, set_items: tuple[str, ...]) -> None:
+    """Every model parameter, the geometry's derived equivalents and the natural frequencies."""
+    click.echo(run_model(set_items, as_json))
