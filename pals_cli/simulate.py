@@ -1,0 +1,131 @@
+"""``pals simulate``: run the rig Diagram on one road case and write one MCAP file.
+
+Everything the user typed is checked before the simulation starts (road, scheme, --set names
+and values, the parameter file, the output path), so a typo costs no simulation time and ends
+with one ``error:`` line and exit code 2.
+
+The module imports no pydrake at import time (``pals --help`` lists commands without Drake);
+the scheme names come from ``drake_systems.diagram.SCHEMES`` when the command runs.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import click
+
+from analysis.errors import ConfigError
+from pals_cli.errors import clean_errors
+from pals_cli.model import parse_set
+
+DEFAULT_OUT_DIR = Path("out")
+
+
+def default_out_path(scheme: str, road_kind: str) -> Path:
+    return DEFAULT_OUT_DIR / f"simulate-{scheme}-{road_kind}.mcap"
+
+
+def available_schemes() -> tuple[str, ...]:
+    try:
+        import pydrake  # noqa: F401
+    except ImportError:
+        raise ConfigError("pals simulate needs pydrake (pip install drake); it is not importable here") from None
+    from drake_systems import diagram
+
+    return tuple(diagram.SCHEMES)
+
+
+def make_config(scheme: str, road: str, duration_s: float | None, set_items, seed: int,
+                model_file: str | None, out: str | None):
+    """Validate every option and return ``(SimulationConfig, output path)`` (ConfigError if bad)."""
+    from drake_systems.road import parse_road
+    from drake_systems.simulate import SimulationConfig, check_output_path
+
+    spec = parse_road(road, seed=seed)
+    if duration_s is None:
+        # The sweep needs its whole 50 s; the other cases settle well within 5 s.
+        duration_s = spec.sweep_duration_s if spec.kind == "sweep" else 5.0
+    overrides = parse_set(set_items)
+    schemes = available_schemes()
+    if scheme not in schemes:
+        raise ConfigError(f"unknown scheme {scheme!r} (choose {', '.join(schemes)})")
+    if model_file is not None and not Path(model_file).is_file():
+        raise ConfigError(f"--model {model_file}: no such file")
+    config = SimulationConfig(scheme=scheme, road=spec, duration_s=float(duration_s),
+                              overrides=tuple(sorted(overrides.items())), seed=int(seed),
+                              model_file=model_file)
+    config.parameters()  # the parameter file and overrides, validated now
+    out_path = Path(out) if out is not None else default_out_path(scheme, spec.kind)
+    if out is None:
+        DEFAULT_OUT_DIR.mkdir(exist_ok=True)
+    check_output_path(out_path)
+    return config, out_path
+
+
+class _Progress:
+    """A rich progress bar on stderr, shown only when stderr is a terminal."""
+
+    def __init__(self, duration_s: float, enabled: bool):
+        self._bar = None
+        if enabled:
+            from rich.console import Console
+            from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+            self._bar = Progress(TextColumn("simulating"), BarColumn(),
+                                 TextColumn("{task.completed:.1f}/{task.total:.1f} s"),
+                                 TimeRemainingColumn(), console=Console(stderr=True), transient=True)
+            self._task = self._bar.add_task("sim", total=duration_s)
+
+    def __enter__(self):
+        if self._bar is not None:
+            self._bar.start()
+        return self
+
+    def __call__(self, t_s: float, duration_s: float) -> None:
+        if self._bar is not None:
+            self._bar.update(self._task, completed=min(t_s, duration_s))
+
+    def __exit__(self, *exc):
+        if self._bar is not None:
+            self._bar.stop()
+
+
+def run(config, out_path: Path, show_progress: bool):
+    """Simulate ``config``, write ``out_path``; returns the SimulationResult."""
+    from drake_systems.simulate import run_simulation, write_mcap
+
+    with _Progress(config.duration_s, show_progress) as progress:
+        result = run_simulation(config, progress=progress)
+    write_mcap(result, out_path)
+    return result
+
+
+def summary_line(config, result, out_path: Path) -> str:
+    n = sum(t.size for t, _ in result.topics.values())
+    return (f"wrote {out_path}: {config.duration_s:g} s of {config.scheme} on {config.road.label()}, "
+            f"{len(result.topics)} channels, {n} messages; simulated in {result.wall_time_s:.2f} s "
+            f"({result.real_time_factor:.1f}x real time, build {result.build_time_s:.2f} s)")
+
+
+@click.command()
+@click.option("--scheme", default="passive", show_default=True,
+              help="Control scheme: passive, or one registered in drake_systems.diagram.SCHEMES.")
+@click.option("--road", default="harmonic", show_default=True, metavar="ROAD",
+              help="harmonic | bump | sweep | iso8608:CLASS (A..H), options as :name=value, "
+                   "e.g. iso8608:C:speed=20.")
+@click.option("--duration", "duration_s", type=float, default=None, metavar="S",
+              help="Simulated time [s] (default 50 for the sweep, else 5).")
+@click.option("--set", "set_items", multiple=True, metavar="NAME=VALUE",
+              help="Override a parameter (repeatable); names as in `pals model`.")
+@click.option("--out", default=None, metavar="FILE.mcap",
+              help="Output MCAP file (default out/simulate-SCHEME-ROAD.mcap).")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of random (ISO 8608) roads.")
+@click.option("--model", "model_file", default=None, metavar="FILE",
+              help="JSON parameter file (e.g. edited `pals model --json`); --set applies on top.")
+@clean_errors
+def simulate(scheme, road, duration_s, set_items, out, seed, model_file) -> None:
+    """Simulate the PALS quarter-car rig and write one MCAP file."""
+    config, out_path = make_config(scheme, road, duration_s, set_items, seed, model_file, out)
+    result = run(config, out_path, show_progress=sys.stderr.isatty())
+    click.echo(summary_line(config, result, out_path))
