@@ -80,6 +80,9 @@ class Parameters:
     acceleration_limit_rad_s2: float = _p(20000.0, "rad/s^2", "chosen", "HSS speed-reference slew limit (Section IV.B names one, no value)")
     iq_filter_hz: float = _p(500.0, "Hz", "chosen", "first-order low-pass on i_q* against torque ripple (Section IV.B)")
     position_kp_rad_s_per_rad: float = _p(40000.0 * RPM, "(rad/s)/rad", "paper", "position P 40000 rpm per rad of LSS error, output HSS speed (Table II)")
+    peak_current_time_s: float = _p(2.0, "s", "chosen", "I^2t budget: the peak current may be held this long from cold before the clamp folds back to the continuous limit (typical servo-drive rating)")
+    speed_reference_tracking_s: float = _p(0.5e-3, "s", "chosen", "time constant with which the slew-limited speed reference follows its command (continuous stand-in for the 8 kHz per-sample slew limiter)")
+    power_flow_smoothing_W: float = _p(2.0, "W", "chosen", "P0 of the smoothed power-flow mode M = tanh(T_HSS*omega_HSS/P0) in eq. (3)-(4)")
 
     # --- Control (Section IV) -------------------------------------------------------------
     control_rate_hz: float = _p(200.0, "Hz", "paper", "microcontroller / SYNC rate (Section IV.C)")

@@ -1,0 +1,311 @@
+"""The rig Diagram: road -> rig <-> shaft <-> drive <- scheme, one VectorLogSink per schema topic.
+
+:func:`build_diagram` wires C++-evaluated systems only (SymbolicVectorSystems, primitives);
+Python runs only in a scheme's discrete controller (at 200 Hz) and between ``AdvanceTo`` slices.
+
+Loop structure (no algebraic loops): the rig and drive outputs are state functions; the shaft's
+torque T_s has direct feedthrough from both. Signals that depend on inputs (sprung acceleration,
+tyre force) come from the stateless ``rig_signals`` system, which only loggers and schemes read.
+
+Every logged/measured signal is one element of a named "bus" vector (a Multiplexer of all system
+outputs); each topic logger reads a ``MatrixGain`` row selection of it, so each logger's vector is
+exactly that topic's ``signal_names`` in schema order. Schemes get measured signals the same way
+(:meth:`SchemeHandles.signal_port`) and command the drive through :meth:`SchemeHandles.connect_drive_command`,
+which inserts the CiA 301 one-SYNC latency (a DiscreteTimeDelay at the control period): a
+command a controller computes from the samples at SYNC k-1 takes effect at SYNC k.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from analysis.schema import TOPICS, TOPICS_BY_NAME
+from drake_systems.drive import DRIVE_COMMAND_NAMES, DRIVE_OUTPUTS, DRIVE_STATE_NAMES, MODE_TORQUE, make_drive_system
+from drake_systems.parameters import Parameters
+from drake_systems.rig import RIG_SIGNAL_NAMES, RIG_STATE_OUTPUTS, RigModel, make_rig_signals_system, make_rig_system
+from drake_systems.shaft import SHAFT_OUTPUTS, make_shaft_system
+
+log = logging.getLogger(__name__)
+
+ROAD_NAMES = ("road_position_m", "road_velocity_m_s")
+#: Topics the simulation logs (the CAN-only topics are the bridge's; /control only if the scheme
+#: provides it).
+SIMULATED_TOPICS = ("/rig/body", "/rig/wheel", "/rig/suspension", "/rig/road", "/actuator/shaft", "/actuator/drive")
+
+#: Integrator names accepted by :func:`simulate` (Drake's ResetIntegratorFromFlags names).
+INTEGRATORS = (
+    "runge_kutta3", "bogacki_shampine3", "runge_kutta5", "runge_kutta2", "radau3", "implicit_euler",
+)
+ERROR_CONTROLLED = frozenset(INTEGRATORS) - {"runge_kutta2"}
+DEFAULT_INTEGRATOR = "runge_kutta3"
+DEFAULT_ACCURACY = 1e-4
+DEFAULT_MAX_STEP_S = 2e-3
+
+
+@dataclass
+class SchemeHandles:
+    """What a scheme needs to wire itself in (passed to each ``SCHEMES`` entry)."""
+
+    builder: Any
+    params: Parameters
+    #: InputPort (size 3: ``DRIVE_COMMAND_NAMES`` = mode, target torque [N*m at the motor shaft],
+    #: target LSS angle [rad from equilibrium]); connect via :meth:`connect_drive_command`.
+    drive_command_input: Any
+    bus_port: Any
+    bus_names: tuple[str, ...]
+    control_period_s: float
+    #: Set by the scheme: an OutputPort with the /control topic's signals (schema order), if any.
+    control_port: Any = None
+    systems: dict[str, Any] = field(default_factory=dict)
+
+    def signal_port(self, names: Sequence[str]):
+        """OutputPort carrying ``names`` (schema signal names on the bus) in that order.
+
+        Adds a C++ MatrixGain row selection of the bus. Available: every signal of the simulated
+        topics (e.g. ``analysis.schema.CAN_MEASURED``).
+        """
+        from pydrake.systems.primitives import MatrixGain
+
+        sel = _selection(self.bus_names, names)
+        gain = self.builder.AddSystem(MatrixGain(sel))
+        self.builder.Connect(self.bus_port, gain.get_input_port())
+        return gain.get_output_port()
+
+    def connect_drive_command(self, port, latency_periods: int = 1) -> None:
+        """Drive the drive's command input from ``port`` (size 3) through ``latency_periods`` SYNCs.
+
+        With a controller whose output is updated at each SYNC from the samples of that SYNC,
+        ``latency_periods=1`` (CiA 301: an RPDO received between SYNC k-1 and k takes effect at
+        SYNC k) delays it by one control period; the delay's initial output is zeros, which the
+        drive reads as "no mode": torque mode with zero target (passive) until the first command.
+        """
+        from pydrake.systems.primitives import DiscreteTimeDelay
+
+        if latency_periods <= 0:
+            self.builder.Connect(port, self.drive_command_input)
+            return
+        delay = self.builder.AddNamedSystem(
+            "command_latency", DiscreteTimeDelay(self.control_period_s, int(latency_periods), len(DRIVE_COMMAND_NAMES)))
+        self.builder.Connect(port, delay.get_input_port())
+        self.builder.Connect(delay.get_output_port(), self.drive_command_input)
+
+
+def _selection(bus_names: Sequence[str], names: Sequence[str]) -> np.ndarray:
+    index = {n: i for i, n in enumerate(bus_names)}
+    missing = [n for n in names if n not in index]
+    if missing:
+        raise KeyError(f"signals not on the bus: {missing}")
+    sel = np.zeros((len(names), len(bus_names)))
+    for row, n in enumerate(names):
+        sel[row, index[n]] = 1.0
+    return sel
+
+
+def _passive_scheme(builder, handles: SchemeHandles, params: Parameters) -> None:
+    """The paper's "passive": drive in torque mode with zero target torque."""
+    from pydrake.systems.primitives import ConstantVectorSource
+
+    source = builder.AddNamedSystem("scheme", ConstantVectorSource([MODE_TORQUE, 0.0, 0.0]))
+    handles.connect_drive_command(source.get_output_port(), latency_periods=0)
+
+
+SchemeFn = Callable[[Any, SchemeHandles, Parameters], None]
+#: name -> callable(builder, handles, params); drake_systems.controllers registers "torque", "position".
+SCHEMES: dict[str, SchemeFn] = {"passive": _passive_scheme}
+
+
+def _register_optional_schemes() -> None:
+    try:  # H4's controllers register themselves into SCHEMES on import
+        import drake_systems.controllers  # noqa: F401
+    except ImportError as exc:  # not written yet
+        log.debug("no controllers module: %s", exc)
+
+
+@dataclass
+class BuiltDiagram:
+    diagram: Any
+    loggers: dict[str, Any]  #: topic name -> VectorLogSink (vector = topic.signal_names)
+    systems: dict[str, Any]  #: "rig", "rig_signals", "shaft", "drive", "road", "scheme", ...
+    params: Parameters
+    scheme: str
+    bus_names: tuple[str, ...]
+    duration_s: float
+
+    def initial_state(self, context) -> None:
+        """Static equilibrium (rig), key centred in the gap (shaft), drive at rest."""
+        set_equilibrium(self.diagram, self.systems, self.params, context)
+
+
+def set_equilibrium(diagram, systems, params: Parameters, context) -> None:
+    rig_ctx = diagram.GetMutableSubsystemContext(systems["rig"], context)
+    rig_ctx.SetContinuousState(RigModel(params).equilibrium_state())
+    diagram.GetMutableSubsystemContext(systems["shaft"], context).SetContinuousState([0.0])
+    diagram.GetMutableSubsystemContext(systems["drive"], context).SetContinuousState(np.zeros(len(DRIVE_STATE_NAMES)))
+
+
+def add_plant(builder, params: Parameters, road_port):
+    """Add rig, rig_signals, shaft, drive and the bus; return (systems, command_input, bus_port, bus_names).
+
+    ``command_input`` is the drive command InputPort (``DRIVE_COMMAND_NAMES``) of a PassThrough
+    named "drive_command", whose output is also on the bus.
+    """
+    from pydrake.systems.primitives import Multiplexer, PassThrough
+
+    rig = builder.AddNamedSystem("rig", make_rig_system(params))
+    rig_signals = builder.AddNamedSystem("rig_signals", make_rig_signals_system(params))
+    shaft = builder.AddNamedSystem("shaft", make_shaft_system(params))
+    drive = builder.AddNamedSystem("drive", make_drive_system(params))
+    command = builder.AddNamedSystem("drive_command", PassThrough(len(DRIVE_COMMAND_NAMES)))
+
+    # rig input [z_r, zdot_r, T_s]
+    rig_in = builder.AddNamedSystem("rig_inputs", Multiplexer([2, 1]))
+    builder.Connect(road_port, rig_in.get_input_port(0))
+    _element(builder, shaft.get_output_port(), SHAFT_OUTPUTS, ["rocker_torque_Nm"], rig_in.get_input_port(1))
+    builder.Connect(rig_in.get_output_port(0), rig.get_input_port())
+
+    # shaft input [theta_LSS, omega_LSS, theta_RC, omega_RC]
+    shaft_in = builder.AddNamedSystem("shaft_inputs", Multiplexer([2, 2]))
+    _element(builder, drive.get_output_port(), DRIVE_OUTPUTS, ["lss_angle_rad", "lss_speed_rad_s"], shaft_in.get_input_port(0))
+    _element(builder, rig.get_output_port(), RIG_STATE_OUTPUTS, ["rocker_angle_rad", "rocker_speed_rad_s"], shaft_in.get_input_port(1))
+    builder.Connect(shaft_in.get_output_port(0), shaft.get_input_port())
+
+    # drive input [mode, target torque, target angle, T_s]
+    drive_in = builder.AddNamedSystem("drive_inputs", Multiplexer([3, 1]))
+    builder.Connect(command.get_output_port(), drive_in.get_input_port(0))
+    _element(builder, shaft.get_output_port(), SHAFT_OUTPUTS, ["rocker_torque_Nm"], drive_in.get_input_port(1))
+    builder.Connect(drive_in.get_output_port(0), drive.get_input_port())
+
+    # rig_signals input [rig state (4), z_r, zdot_r, T_s]
+    sig_in = builder.AddNamedSystem("rig_signals_inputs", Multiplexer([4, 3]))
+    _element(builder, rig.get_output_port(), RIG_STATE_OUTPUTS, RIG_STATE_OUTPUTS[:4], sig_in.get_input_port(0))
+    builder.Connect(rig_in.get_output_port(0), sig_in.get_input_port(1))
+    builder.Connect(sig_in.get_output_port(0), rig_signals.get_input_port())
+
+    # The bus: every named signal once.
+    parts = [
+        (rig_signals.get_output_port(), RIG_SIGNAL_NAMES),
+        (road_port, ROAD_NAMES),
+        (drive.get_output_port(), DRIVE_OUTPUTS),
+        (shaft.get_output_port(), SHAFT_OUTPUTS),
+        (rig.get_output_port(), RIG_STATE_OUTPUTS),
+        (command.get_output_port(), DRIVE_COMMAND_NAMES),
+    ]
+    bus = builder.AddNamedSystem("bus", Multiplexer([len(n) for _, n in parts]))
+    for i, (port, _) in enumerate(parts):
+        builder.Connect(port, bus.get_input_port(i))
+    bus_names = tuple(n for _, names in parts for n in names)
+    assert len(set(bus_names)) == len(bus_names), "bus signal names must be unique"
+    systems = {"rig": rig, "rig_signals": rig_signals, "shaft": shaft, "drive": drive, "drive_command": command, "bus": bus}
+    return systems, command.get_input_port(), bus.get_output_port(0), bus_names
+
+
+def _element(builder, port, names: Sequence[str], pick: Sequence[str], dest):
+    """Connect the ``pick`` elements of ``port`` (element names ``names``) to ``dest`` via MatrixGain."""
+    from pydrake.systems.primitives import MatrixGain
+
+    gain = builder.AddSystem(MatrixGain(_selection(names, pick)))
+    builder.Connect(port, gain.get_input_port())
+    builder.Connect(gain.get_output_port(), dest)
+    return None
+
+
+def build_diagram(
+    params: Parameters,
+    road_spec,
+    scheme: str = "passive",
+    duration_s: float = 10.0,
+    log_period_s: float = 1e-3,
+    scheme_factory: SchemeFn | None = None,
+    road_port_factory: Callable[[Any], Any] | None = None,
+) -> BuiltDiagram:
+    """Build the full rig Diagram.
+
+    ``road_spec`` is a :class:`drake_systems.road.RoadSpec` (its source is built for
+    ``duration_s``); ``road_port_factory(builder) -> OutputPort [z_r, zdot_r]`` replaces it (tests).
+    ``scheme_factory`` overrides ``SCHEMES[scheme]``. Loggers publish every ``log_period_s``.
+    """
+    from pydrake.systems.framework import DiagramBuilder
+    from pydrake.systems.primitives import MatrixGain, VectorLogSink
+
+    if scheme_factory is None:
+        if scheme not in SCHEMES:
+            _register_optional_schemes()
+        if scheme not in SCHEMES:
+            raise KeyError(f"unknown scheme {scheme!r} (choose {', '.join(SCHEMES)})")
+        scheme_factory = SCHEMES[scheme]
+
+    builder = DiagramBuilder()
+    if road_port_factory is not None:
+        road_port = road_port_factory(builder)
+    else:
+        from drake_systems.road import add_road_source
+
+        road_port = add_road_source(builder, road_spec, duration_s)
+    systems, command_input, bus_port, bus_names = add_plant(builder, params, road_port)
+    handles = SchemeHandles(
+        builder=builder, params=params, drive_command_input=command_input, bus_port=bus_port,
+        bus_names=bus_names, control_period_s=1.0 / params.control_rate_hz, systems=systems,
+    )
+    scheme_factory(builder, handles, params)
+
+    loggers = {}
+    for name in SIMULATED_TOPICS:
+        topic = TOPICS_BY_NAME[name]
+        gain = builder.AddNamedSystem(f"select {name}", MatrixGain(_selection(bus_names, topic.signal_names)))
+        builder.Connect(bus_port, gain.get_input_port())
+        sink = builder.AddNamedSystem(f"log {name}", VectorLogSink(len(topic.signals), log_period_s))
+        builder.Connect(gain.get_output_port(), sink.get_input_port())
+        loggers[name] = sink
+    if handles.control_port is not None:
+        topic = TOPICS_BY_NAME["/control"]
+        sink = builder.AddNamedSystem("log /control", VectorLogSink(len(topic.signals), log_period_s))
+        builder.Connect(handles.control_port, sink.get_input_port())
+        loggers["/control"] = sink
+
+    diagram = builder.Build()
+    diagram.set_name(f"pals rig ({scheme})")
+    named = dict(systems)
+    for sub in diagram.GetSystems():
+        named.setdefault(sub.get_name(), sub)
+    return BuiltDiagram(diagram, loggers, named, params, scheme, bus_names, duration_s)
+
+
+def make_simulator(built: BuiltDiagram, integrator: str = DEFAULT_INTEGRATOR, accuracy: float = DEFAULT_ACCURACY,
+                   max_step_s: float = DEFAULT_MAX_STEP_S):
+    """A Simulator at the equilibrium initial state with the chosen (error-controlled) integrator."""
+    from pydrake.systems.analysis import ResetIntegratorFromFlags, Simulator
+
+    if integrator not in INTEGRATORS:
+        raise ValueError(f"unknown integrator {integrator!r} (choose {', '.join(INTEGRATORS)})")
+    sim = Simulator(built.diagram)
+    built.initial_state(sim.get_mutable_context())
+    integ = ResetIntegratorFromFlags(sim, integrator, max_step_s)
+    if integrator in ERROR_CONTROLLED:
+        integ.set_target_accuracy(accuracy)
+    sim.Initialize()
+    return sim
+
+
+def simulate(built: BuiltDiagram, duration_s: float, integrator: str = DEFAULT_INTEGRATOR,
+             progress: Callable[[float, float], None] | None = None, accuracy: float = DEFAULT_ACCURACY,
+             max_step_s: float = DEFAULT_MAX_STEP_S) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Run from equilibrium to ``duration_s``; topic -> (t_s [N], values [N, n_signals]).
+
+    ``progress(t_s, duration_s)`` is called after each of ~100 ``AdvanceTo`` slices.
+    """
+    sim = make_simulator(built, integrator, accuracy, max_step_s)
+    n_slices = 100 if progress is not None else 1
+    for k in range(1, n_slices + 1):
+        sim.AdvanceTo(duration_s * k / n_slices)
+        if progress is not None:
+            progress(sim.get_context().get_time(), duration_s)
+    context = sim.get_context()
+    out = {}
+    for name, sink in built.loggers.items():
+        data = sink.FindLog(context)
+        out[name] = (np.array(data.sample_times()), np.array(data.data()).T)
+    return out

@@ -1,0 +1,156 @@
+"""PMSM servo drive (CiA 402-like cascade) + gearbox + motor-side LSS inertia, eqs. (1)-(5), Table II.
+
+Why continuous: a servo drive runs its current / velocity / position loops at ~16 / 8 / 4 kHz,
+while the loops' bandwidths are ~780 Hz (current: Kp/L_q = 12.3 / 2.5e-3 = 4920 rad/s), ~50 Hz
+(velocity) and ~17 Hz (position). The sample-and-hold delays (31-125 us) are far below the
+model's resolution of those loops, so the cascade is modelled in continuous time. The part of
+the command path that IS discrete (CAN SYNC at 200 Hz, one period of RPDO latency) is modelled
+outside, in the scheme (``diagram.py``).
+
+Electrical (d-axis held at i_d = 0 by its own PI, so only the q-axis is modelled):
+
+  L_q di_q/dt = v_q - R_s i_q - k_emf omega_HSS,   k_emf = ``back_emf_V_per_rad_s``,
+  v_q = clamp(Kp_i e_i + I_i, +-V_lim), e_i = i_q* - i_q, dI_i/dt = Kp_i/Ti_i e_i + (v_q - v_unsat)/Ti_i
+  (back-calculation anti-windup with tracking time Ti_i: continuous, no switching).
+
+Current reference i_q* (the ``iq_ref_A`` signal) = first-order low-pass (``iq_filter_hz``) of the
+clamped command i_cmd. Clamp: |i_cmd| <= I_lim where I_lim folds back from the peak (7.5 A) to the
+continuous (5.62 A) limit with an I^2t budget E [A^2 s]:
+dE/dt = i_q^2 - I_cont^2 (not below E = 0), I_lim = I_peak - (I_peak - I_cont) clip(E / E_max, 0, 1),
+E_max = (I_peak^2 - I_cont^2) * ``peak_current_time_s``: the peak is available for that long from
+cold and the clamp settles at the continuous rating if it is exceeded on average (a sweep whose
+RMS current stays below 5.62 A keeps the full 7.5 A, as in the paper's Fig. 17).
+
+Modes (input ``mode_of_operation`` as a number; 8 selects position, anything else torque):
+
+* 10, cyclic synchronous torque: i_cmd = clamp(target_torque / K_e) (target at the motor shaft);
+  the velocity-loop states track (speed reference -> omega_HSS, integral -> i_cmd: bumpless);
+* 8, cyclic synchronous position: omega* = clamp(Kp_pos (theta_LSS* - theta_LSS), +-speed limit),
+  speed reference slew-limited: domega_ref/dt = clip((omega* - omega_ref)/tau_ref, +-a_lim);
+  velocity PI on omega_HSS: i_unsat = Kp_v (omega_ref - omega_HSS) + I_v,
+  dI_v/dt = Kp_v/Ti_v e_v + (i_cmd - i_unsat)/Ti_v (back-calculation).
+  No speed limit is applied in torque mode (the drive's limit acts on the reference only).
+
+Mechanical: T_em = K_e i_q (1); T_M = c_r omega_HSS + T_rf tanh(omega_HSS / w0) (2), tanh for
+sign(); T_HSS = T_em - T_M; T_LSS = G T_HSS eta^M (3) with the power-flow mode (4) smoothed,
+M = tanh(T_HSS omega_HSS / P0), and eta^M realised as the blend (1+M)/2 eta + (1-M)/2 / eta, which
+equals eta^M at M = +-1 (motoring: the gearbox loses (1-eta) of the input; generating: the LSS must
+supply 1/eta of what reaches the HSS); J_m domega_LSS/dt = T_LSS - T_s (5), omega_HSS = G omega_LSS.
+
+State ``DRIVE_STATE_NAMES``; input ``DRIVE_INPUT_NAMES``; output ``DRIVE_OUTPUTS`` (state
+functions only: no direct feedthrough, so the drive -> shaft -> drive loop is not algebraic).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Sequence
+
+from drake_systems.geometry import NUMPY_OPS
+from drake_systems.parameters import Parameters
+
+DRIVE_STATE_NAMES = (
+    "iq", "current_integral_V", "velocity_integral_A", "iq_ref", "speed_ref_rad_s",
+    "theta_lss", "omega_lss", "i2t_A2s",
+)
+DRIVE_INPUT_NAMES = ("mode_of_operation", "target_torque_Nm", "target_lss_angle_rad", "rocker_torque_Nm")
+#: The drive's command inputs (the first three of ``DRIVE_INPUT_NAMES``), as a scheme sets them.
+DRIVE_COMMAND_NAMES = DRIVE_INPUT_NAMES[:3]
+DRIVE_OUTPUTS = (
+    "lss_angle_rad", "lss_speed_rad_s", "hss_speed_rad_s", "iq_A", "iq_ref_A",
+    "electromagnetic_torque_Nm", "vq_V", "pmsm_power_W", "lss_torque_Nm", "current_limit_A",
+)
+MODE_TORQUE = 10.0  #: CiA 402 cyclic synchronous torque
+MODE_POSITION = 8.0  #: CiA 402 cyclic synchronous position
+
+
+def _clip(x, lo, hi, ops):
+    return ops.minimum(ops.maximum(x, lo), hi)
+
+
+def gearbox_output_torque(t_hss, omega_hss, p: Parameters, ops=NUMPY_OPS):
+    """T_LSS [N*m] of eq. (3)-(4) with the smoothed power-flow mode (module docstring)."""
+    eta = p.gearbox_efficiency
+    m = ops.tanh(t_hss * omega_hss / p.power_flow_smoothing_W)
+    eff = 0.5 * (1.0 + m) * eta + 0.5 * (1.0 - m) / eta
+    return p.gearbox_ratio * t_hss * eff
+
+
+def drive_evaluate(x: Sequence, u: Sequence, p: Parameters, ops=NUMPY_OPS) -> dict[str, Any]:
+    """Derivatives and outputs of the drive at state x, input u (``DRIVE_INPUT_NAMES``)."""
+    iq, i_int, v_int, iq_ref, w_ref, th_lss, w_lss, i2t = x
+    mode, target_torque, target_angle, t_s = u
+    g_ratio, k_e = p.gearbox_ratio, p.torque_constant_Nm_per_A
+    w_hss = g_ratio * w_lss
+
+    # Current clamp with I^2t fold-back.
+    i_cont, i_peak = p.current_limit_continuous_A, p.current_limit_peak_A
+    e_max = (i_peak**2 - i_cont**2) * p.peak_current_time_s
+    i_lim = i_peak - (i_peak - i_cont) * _clip(i2t / e_max, 0.0, 1.0, ops)
+    excess = iq * iq - i_cont**2
+    i2t_dot = ops.where(i2t > 0.0, excess, ops.maximum(0.0, excess))
+
+    # Position P -> slew-limited speed reference -> velocity PI (mode 8).
+    position_mode = ops.abs(mode - MODE_POSITION) < 0.5  # any other value (also 0): torque mode
+    w_cmd = _clip(p.position_kp_rad_s_per_rad * (target_angle - th_lss), -p.speed_limit_rad_s, p.speed_limit_rad_s, ops)
+    w_cmd = ops.where(position_mode, w_cmd, w_hss)  # torque mode: reference follows the motor
+    a_lim = p.acceleration_limit_rad_s2
+    w_ref_dot = _clip((w_cmd - w_ref) / p.speed_reference_tracking_s, -a_lim, a_lim, ops)
+    e_v = w_ref - w_hss
+    i_vel_unsat = p.velocity_kp_A_per_rad_s * e_v + v_int
+    i_vel = _clip(i_vel_unsat, -i_lim, i_lim, ops)
+    i_torque = _clip(target_torque / k_e, -i_lim, i_lim, ops)
+    i_cmd = ops.where(position_mode, i_vel, i_torque)
+    ti_v = p.velocity_ti_s
+    v_int_dot = ops.where(
+        position_mode,
+        p.velocity_kp_A_per_rad_s / ti_v * e_v + (i_vel - i_vel_unsat) / ti_v,
+        (i_torque - v_int) / ti_v,
+    )
+    iq_ref_dot = 2.0 * math.pi * p.iq_filter_hz * (i_cmd - iq_ref)
+
+    # Current PI with back-calculation anti-windup -> q-axis voltage -> q-axis current.
+    e_i = iq_ref - iq
+    kp_i, ti_i, v_lim = p.current_kp_V_per_A, p.current_ti_s, p.voltage_limit_V
+    vq_unsat = kp_i * e_i + i_int
+    vq = _clip(vq_unsat, -v_lim, v_lim, ops)
+    i_int_dot = kp_i / ti_i * e_i + (vq - vq_unsat) / ti_i
+    iq_dot = (vq - p.stator_resistance_ohm * iq - p.back_emf_V_per_rad_s * w_hss) / p.q_inductance_H
+
+    # Torque flow, eqs. (1)-(5).
+    t_em = k_e * iq
+    t_loss = p.hss_viscous_Nms_per_rad * w_hss + p.hss_friction_Nm * ops.tanh(w_hss / p.hss_friction_speed_rad_s)
+    t_lss = gearbox_output_torque(t_em - t_loss, w_hss, p, ops)
+    w_lss_dot = (t_lss - t_s) / p.motor_side_inertia_kgm2
+
+    return {
+        "derivatives": [iq_dot, i_int_dot, v_int_dot, iq_ref_dot, w_ref_dot, w_lss, w_lss_dot, i2t_dot],
+        "lss_angle_rad": th_lss,
+        "lss_speed_rad_s": w_lss,
+        "hss_speed_rad_s": w_hss,
+        "iq_A": iq,
+        "iq_ref_A": iq_ref,
+        "electromagnetic_torque_Nm": t_em,
+        "vq_V": vq,
+        "pmsm_power_W": t_em * w_hss + 1.5 * p.stator_resistance_ohm * iq * iq,
+        "lss_torque_Nm": t_lss,
+        "current_limit_A": i_lim,
+    }
+
+
+def make_drive_system(p: Parameters):
+    """SymbolicVectorSystem: state ``DRIVE_STATE_NAMES``, input ``DRIVE_INPUT_NAMES``, output ``DRIVE_OUTPUTS``."""
+    import numpy as np
+    import pydrake.symbolic as sym
+    from pydrake.systems.primitives import SymbolicVectorSystem
+
+    from drake_systems.symbolic_ops import SYMBOLIC_OPS, expression_vector
+
+    x = [sym.Variable(n) for n in DRIVE_STATE_NAMES]
+    u = [sym.Variable(n) for n in DRIVE_INPUT_NAMES]
+    ev = drive_evaluate(x, u, p, SYMBOLIC_OPS)
+    return SymbolicVectorSystem(
+        state=np.array(x), input=np.array(u),
+        dynamics=expression_vector(ev["derivatives"]),
+        output=expression_vector([ev[n] for n in DRIVE_OUTPUTS]),
+    )

@@ -1,0 +1,300 @@
+"""Quarter-car rig: sprung mass on its rail, double-wishbone corner, rocker tied to the wishbone.
+
+Generalized coordinates q = [z_s, theta_LW]:
+
+* z_s [m]: sprung-mass vertical position from static equilibrium (the carriage on its rail);
+* theta_LW [rad]: lower-wishbone angle (absolute, see ``geometry.py``).
+
+Bodies (Lagrange, d/dt(dT/dqdot) - dT/dq = Q):
+
+* m_s moves with z_s only (vertical rail);
+* m_u is a point mass at the wheel centre W: z_u = z_s + (z_W(th) - z_W0), y_W = y_W(th), so it
+  moves vertically AND laterally (scrub) with theta_LW; both velocity components enter T;
+* the rocker inertia J_l turns with theta_RC(theta_LW) (the four-bar, beta1 = dtheta_RC/dtheta_LW).
+
+  T = 1/2 m_s zdot^2 + 1/2 m_u [(zdot + beta2 thdot)^2 + (s thdot)^2] + 1/2 J_l (beta1 thdot)^2,
+
+with beta2 = dz_W/dth and s = dy_W/dth (scrub rate), so the mass matrix is
+
+  M = [[m_s + m_u, m_u beta2], [m_u beta2, m22]],   m22 = m_u (beta2^2 + s^2) + J_l beta1^2,
+
+and the velocity-product terms are h = [m_u beta2' thdot^2, 1/2 m22' thdot^2] (from d(M qdot)/dt -
+dT/dq: in row 2 the m_u beta2' zdot thdot parts of both cancel). The generalized forces (virtual
+work, Q_th per unit dtheta_LW):
+
+* gravity: Q_z -= (m_s + m_u) g, Q_th -= m_u g beta2 (the rocker's weight is neglected);
+* strut spring-damper along G-E, tension F = k_SD (l_SD - l_SD0) + c_SD beta3 thdot:
+  Q_th -= F beta3 (l_SD0 = ``Geometry.strut_free_length_m()`` makes theta_LW0 the equilibrium);
+* tyre vertical force F_tz = max(0, k_t d + c_t d') for d > 0, else 0, where d = z_r - z_u + d0
+  is the tyre compression (d0 = (m_s + m_u) g / k_t at rest): no tension, the wheel can lift off.
+  It acts at W upwards: Q_z += F_tz, Q_th += F_tz beta2;
+* lateral plate friction F_ty = -mu F_tz tanh(ydot_W / v0) at W through the scrub: Q_th += F_ty s;
+* rail friction on the carriage: Q_z -= f_rail tanh(zdot_s / v0);
+* shaft torque on the rocker T_s (``shaft.py``): Q_th += T_s beta1 (eq. 16, virtual work).
+
+The four-bar derivatives beta1 and beta1' are exact: implicit differentiation of the closure
+F(phi, th) = |K + l_RC u(phi) - E(th)|^2 - l_PR^2 = 0 (no finite differences), so the same code
+gives exact numpy values and exact symbolic Expressions.
+
+State x = [z_s, theta_LW, zdot_s, thetadot_LW]; input u = [z_r, zdot_r, T_s].
+The Drake system (:func:`make_rig_system`) outputs state functions only (``RIG_STATE_OUTPUTS``),
+so the rig -> shaft -> rig loop has no algebraic loop; the schema signals that depend on the
+inputs (sprung acceleration, tyre force) come from the stateless :func:`make_rig_signals_system`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+from analysis.schema import BODY, SUSPENSION, WHEEL
+from drake_systems.geometry import NUMPY_OPS, Geometry
+from drake_systems.parameters import Parameters
+
+RIG_STATE_NAMES = ("z_s", "theta_lw", "zdot_s", "thetadot_lw")
+RIG_INPUT_NAMES = ("road_position_m", "road_velocity_m_s", "rocker_torque_Nm")
+#: Feedthrough-free outputs of the rig system (state functions): the four states, then the rocker
+#: angle from equilibrium [rad] and speed [rad/s] that the shaft needs.
+RIG_STATE_OUTPUTS = RIG_STATE_NAMES + ("rocker_angle_rad", "rocker_speed_rad_s")
+#: Outputs of the rig-signals system, in schema order of /rig/body, /rig/wheel, /rig/suspension.
+RIG_SIGNAL_NAMES = BODY.signal_names + WHEEL.signal_names + SUSPENSION.signal_names
+
+
+@dataclass(frozen=True)
+class Linkage:
+    """Corner kinematics at one theta_LW with the derivatives the dynamics need."""
+
+    rocker_angle: Any  #: rad, theta_RC (absolute)
+    beta1: Any  #: rad/rad, dtheta_RC/dtheta_LW
+    dbeta1: Any  #: rad/rad^2
+    wheel_y: Any  #: m
+    wheel_z: Any  #: m
+    beta2: Any  #: m/rad, dz_W/dtheta_LW = dl_s/dtheta_LW
+    dbeta2: Any  #: m/rad^2
+    scrub_rate: Any  #: m/rad, dy_W/dtheta_LW
+    dscrub_rate: Any  #: m/rad^2
+    strut_length: Any  #: m, l_SD
+    beta3: Any  #: m/rad, dl_SD/dtheta_LW
+
+
+def linkage(theta, p: Parameters, ops=NUMPY_OPS) -> Linkage:
+    """Kinematics + exact first/second derivatives of the four-bar (see module docstring)."""
+    k = Geometry(p).kinematics(theta, ops)
+    c, s = ops.cos(theta), ops.sin(theta)
+    r_e, l_rc, l_w = p.strut_mount_radius_m, p.rocker_length_m, p.wishbone_length_m
+    ey, ez = r_e * c, r_e * s
+    dey, dez = -r_e * s, r_e * c  # dE/dth; d2E/dth2 = -E (E on a circle about A = origin)
+    uy = (k.joint_y - p.rocker_pivot_y_m) / l_rc  # u = (cos phi, sin phi), unit K->J
+    uz = (k.joint_z - p.rocker_pivot_z_m) / l_rc
+    upy, upz = -uz, uy  # du/dphi
+    dy, dz = k.joint_y - ey, k.joint_z - ez  # D = J - E, |D| = l_PR
+    # Partial derivatives of F(phi, th) = D.D - l_PR^2.
+    f_phi = 2.0 * l_rc * (dy * upy + dz * upz)
+    f_th = -2.0 * (dy * dey + dz * dez)
+    f_phiphi = 2.0 * l_rc * l_rc - 2.0 * l_rc * (dy * uy + dz * uz)
+    f_thth = 2.0 * r_e * r_e + 2.0 * (dy * ey + dz * ez)
+    f_thphi = -2.0 * l_rc * (upy * dey + upz * dez)
+    beta1 = -f_th / f_phi
+    dbeta1 = -(f_thth + 2.0 * f_thphi * beta1 + f_phiphi * beta1 * beta1) / f_phi
+    sy, sz = ey - p.strut_top_y_m, ez - p.strut_top_z_m
+    l_sd = k.strut_length
+    return Linkage(
+        rocker_angle=k.rocker_angle, beta1=beta1, dbeta1=dbeta1,
+        wheel_y=k.wheel_y, wheel_z=k.wheel_z, beta2=l_w * c, dbeta2=-l_w * s,
+        scrub_rate=-l_w * s, dscrub_rate=-l_w * c,
+        strut_length=l_sd, beta3=(sy * dey + sz * dez) / l_sd,
+    )
+
+
+#: theta_LW range [rad] of the polynomial kinematics (deflection about -60 mm .. +99 mm; the
+#: four-bar reaches its toggle near -0.31 rad in rebound, where beta1 diverges).
+KINEMATICS_RANGE_RAD = (-0.15, 0.25)
+ROCKER_POLY_DEGREE = 14  #: theta_RC error < 1e-10 rad, beta1 < 1e-7 relative over the range
+STRUT_POLY_DEGREE = 10  #: l_SD error < 1e-12 m
+
+
+class Poly1D:
+    """Polynomial in x = (theta - centre)/half_width, evaluated by Horner with any ops/scalars.
+
+    The four-bar's closed form (atan2 of nested square roots) expands into a ~7000-node
+    Expression tree once differentiated and substituted into the mass matrix, which Drake's
+    SymbolicVectorSystem re-walks at every evaluation (~130 us). A Chebyshev fit of
+    theta_RC(theta_LW) and l_SD(theta_LW) on Chebyshev nodes, converted to a power series,
+    is exact to the figures above and ~30 nodes each; beta1, beta1' and beta3 are its exact
+    derivatives, so the dynamics stay self-consistent (beta1 = d theta_RC / d theta_LW).
+    """
+
+    def __init__(self, f, lo: float, hi: float, degree: int, n_nodes: int = 200):
+        import numpy as np
+        from numpy.polynomial import chebyshev, polynomial
+
+        self.centre, self.half_width = 0.5 * (lo + hi), 0.5 * (hi - lo)
+        xs = np.cos(np.pi * (np.arange(n_nodes) + 0.5) / n_nodes)
+        coef = chebyshev.cheb2poly(chebyshev.chebfit(xs, f(self.centre + self.half_width * xs), degree))
+        self.coef = [float(c) for c in coef]
+        self.d1 = [float(c) / self.half_width for c in polynomial.polyder(coef)]
+        self.d2 = [float(c) / self.half_width**2 for c in polynomial.polyder(coef, 2)]
+
+    def _x(self, theta):
+        return (theta - self.centre) * (1.0 / self.half_width)
+
+    @staticmethod
+    def _horner(coef, x):
+        acc = coef[-1]
+        for c in reversed(coef[:-1]):
+            acc = acc * x + c
+        return acc
+
+    def value(self, theta):
+        return self._horner(self.coef, self._x(theta))
+
+    def derivative(self, theta, order: int = 1):
+        return self._horner(self.d1 if order == 1 else self.d2, self._x(theta))
+
+
+class RigModel:
+    """The rig equations, generic over ``ops`` (numpy floats or pydrake Expressions)."""
+
+    def __init__(self, p: Parameters):
+        self.p = p
+        g = Geometry(p)
+        th0 = p.wishbone_angle_eq_rad
+        lk0 = linkage(th0, p)
+        self.theta0_rad = th0
+        self.strut_free_length_m = g.strut_free_length_m()
+        self.wheel_y0_m = float(lk0.wheel_y)
+        self.wheel_z0_m = float(lk0.wheel_z)
+        self.rocker_angle0_rad = float(lk0.rocker_angle)
+        #: tyre compression at rest [m]: carries (m_s + m_u) g
+        self.tyre_precompression_m = (p.sprung_mass_kg + p.unsprung_mass_kg) * p.gravity_m_s2 / p.tyre_stiffness_N_per_m
+        lo, hi = KINEMATICS_RANGE_RAD
+        self.rocker_poly = Poly1D(lambda t: linkage(t, p).rocker_angle, th0 + lo, th0 + hi, ROCKER_POLY_DEGREE)
+        self.strut_poly = Poly1D(lambda t: linkage(t, p).strut_length, th0 + lo, th0 + hi, STRUT_POLY_DEGREE)
+
+    def kinematics(self, theta, ops=NUMPY_OPS) -> Linkage:
+        """The :class:`Linkage` the dynamics use: polynomial four-bar/strut, exact wheel."""
+        l_w = self.p.wishbone_length_m
+        c, s = ops.cos(theta), ops.sin(theta)
+        return Linkage(
+            rocker_angle=self.rocker_poly.value(theta),
+            beta1=self.rocker_poly.derivative(theta, 1),
+            dbeta1=self.rocker_poly.derivative(theta, 2),
+            wheel_y=l_w * c, wheel_z=l_w * s, beta2=l_w * c, dbeta2=-l_w * s,
+            scrub_rate=-l_w * s, dscrub_rate=-l_w * c,
+            strut_length=self.strut_poly.value(theta),
+            beta3=self.strut_poly.derivative(theta, 1),
+        )
+
+    def equilibrium_state(self) -> list[float]:
+        return [0.0, self.theta0_rad, 0.0, 0.0]
+
+    def evaluate(self, x: Sequence, u: Sequence, ops=NUMPY_OPS) -> dict[str, Any]:
+        """Derivatives and every signal at state x, input u = [z_r, zdot_r, T_s].
+
+        Keys: ``derivatives`` (4 entries) and the names of ``RIG_STATE_OUTPUTS`` and
+        ``RIG_SIGNAL_NAMES``, plus ``thetaddot_lw_rad_s2``.
+        """
+        p = self.p
+        z_s, th, zd_s, thd = x
+        z_r, zd_r, t_s = u
+        lk = self.kinematics(th, ops)
+        m_s, m_u, j_l, grav = p.sprung_mass_kg, p.unsprung_mass_kg, p.rocker_inertia_kgm2, p.gravity_m_s2
+
+        # Mass matrix and velocity-product terms (module docstring).
+        m11 = m_s + m_u
+        m12 = m_u * lk.beta2
+        m22 = m_u * (lk.beta2 * lk.beta2 + lk.scrub_rate * lk.scrub_rate) + j_l * lk.beta1 * lk.beta1
+        dm22 = 2.0 * m_u * (lk.beta2 * lk.dbeta2 + lk.scrub_rate * lk.dscrub_rate) + 2.0 * j_l * lk.beta1 * lk.dbeta1
+        h1 = m_u * lk.dbeta2 * thd * thd
+        h2 = 0.5 * dm22 * thd * thd
+
+        # Strut along G-E (tension positive here; the schema logs compression positive).
+        l_sd_rate = lk.beta3 * thd
+        strut_tension = p.strut_stiffness_N_per_m * (lk.strut_length - self.strut_free_length_m) + p.strut_damping_Ns_per_m * l_sd_rate
+
+        # Tyre: unilateral spring-damper, no tension.
+        z_u = z_s + (lk.wheel_z - self.wheel_z0_m)
+        zd_u = zd_s + lk.beta2 * thd
+        compression = z_r - z_u + self.tyre_precompression_m
+        compression_rate = zd_r - zd_u
+        f_tz = ops.where(
+            compression > 0.0,
+            ops.maximum(0.0, p.tyre_stiffness_N_per_m * compression + p.tyre_damping_Ns_per_m * compression_rate),
+            0.0,
+        )
+        yd_w = lk.scrub_rate * thd
+        f_ty = -p.plate_friction_coefficient * f_tz * ops.tanh(yd_w / p.plate_friction_speed_m_s)
+        f_rail = -p.rail_friction_N * ops.tanh(zd_s / p.rail_friction_speed_m_s)
+
+        q_z = f_tz + f_rail - m11 * grav
+        q_th = (f_tz - m_u * grav) * lk.beta2 - strut_tension * lk.beta3 + f_ty * lk.scrub_rate + t_s * lk.beta1
+        r1, r2 = q_z - h1, q_th - h2
+        det = m11 * m22 - m12 * m12
+        zdd_s = (m22 * r1 - m12 * r2) / det
+        thdd = (m11 * r2 - m12 * r1) / det
+
+        return {
+            "derivatives": [zd_s, thd, zdd_s, thdd],
+            "thetaddot_lw_rad_s2": thdd,
+            "z_s": z_s, "theta_lw": th, "zdot_s": zd_s, "thetadot_lw": thd,
+            "rocker_angle_rad": lk.rocker_angle - self.rocker_angle0_rad,
+            "rocker_speed_rad_s": lk.beta1 * thd,
+            # /rig/body
+            "sprung_position_m": z_s,
+            "sprung_velocity_m_s": zd_s,
+            "sprung_acceleration_m_s2": zdd_s,  # gravity removed: the accelerometer reads zdd + g - g
+            # /rig/wheel
+            "unsprung_position_m": z_u,
+            "unsprung_velocity_m_s": zd_u,
+            "wheel_scrub_m": lk.wheel_y - self.wheel_y0_m,
+            "tyre_deflection_m": z_r - z_u,
+            "tyre_force_N": f_tz,
+            "tyre_lateral_force_N": f_ty,
+            # /rig/suspension
+            "suspension_deflection_m": lk.wheel_z - self.wheel_z0_m,
+            "suspension_velocity_m_s": lk.beta2 * thd,
+            "lower_wishbone_angle_rad": th,
+            "strut_force_N": -strut_tension,
+        }
+
+    def derivatives(self, x, u, ops=NUMPY_OPS) -> list:
+        return self.evaluate(x, u, ops)["derivatives"]
+
+
+def make_rig_system(p: Parameters):
+    """SymbolicVectorSystem: state ``RIG_STATE_NAMES``, input ``RIG_INPUT_NAMES``, output
+    ``RIG_STATE_OUTPUTS`` (no direct feedthrough)."""
+    import numpy as np
+    import pydrake.symbolic as sym
+    from pydrake.systems.primitives import SymbolicVectorSystem
+
+    from drake_systems.symbolic_ops import SYMBOLIC_OPS, expression_vector
+
+    model = RigModel(p)
+    x = [sym.Variable(n) for n in RIG_STATE_NAMES]
+    u = [sym.Variable(n) for n in RIG_INPUT_NAMES]
+    ev = model.evaluate(x, u, SYMBOLIC_OPS)
+    return SymbolicVectorSystem(
+        state=np.array(x), input=np.array(u),
+        dynamics=expression_vector(ev["derivatives"]),
+        output=expression_vector([ev[n] for n in RIG_STATE_OUTPUTS]),
+    )
+
+
+RIG_SIGNALS_INPUT_NAMES = RIG_STATE_NAMES + RIG_INPUT_NAMES
+
+
+def make_rig_signals_system(p: Parameters):
+    """Stateless SymbolicVectorSystem: input [rig state (4), z_r, zdot_r, T_s] -> ``RIG_SIGNAL_NAMES``.
+
+    Separate from the rig so that the rig's own output has no feedthrough (the sprung
+    acceleration depends on T_s, which depends on the rocker angle through the shaft).
+    """
+    import pydrake.symbolic as sym
+
+    from drake_systems.symbolic_ops import SYMBOLIC_OPS, stateless_system
+
+    model = RigModel(p)
+    v = [sym.Variable(n) for n in RIG_SIGNALS_INPUT_NAMES]
+    ev = model.evaluate(v[:4], v[4:], SYMBOLIC_OPS)
+    return stateless_system(v, [ev[n] for n in RIG_SIGNAL_NAMES])

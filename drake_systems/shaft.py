@@ -1,0 +1,83 @@
+"""Elastic low-speed shaft (LSS) with backlash at the LSS-rocker key: eqs. (5)-(10), consistent signs.
+
+The paper's (5), (8), (9) mix sign conventions (theta_s = theta_LSS2 - theta_LSS would make a
+motor leading the rocker produce a negative twist while (6) still calls k theta_s the torque
+on the rocker). Ours, with every angle from static equilibrium and positive in the same sense:
+
+* theta_s = theta_LSS - theta_LSS2: shaft twist, positive when the motor end leads;
+* theta_b = theta_LSS2 - theta_RC in [-alpha, +alpha]: position of the key in its gap;
+* theta_d = theta_LSS - theta_RC = theta_s + theta_b;
+* T_s = k_LSS theta_s + c_LSS thetadot_s: torque the shaft applies to the rocker (+ drives the
+  rocker forward); the motor side feels -T_s (eq. 5: J_m thetaddot_LSS = T_LSS - T_s).
+
+The massless key end LSS2 can only carry torque in contact, so eq. (10) becomes, with
+g = thetadot_d + (k/c) (theta_d - theta_b) (the thetadot_b for which T_s = 0):
+
+* |theta_b| < alpha (gap): thetadot_b = g, T_s = 0;
+* theta_b = +alpha: thetadot_b = min(0, g), T_s = c max(0, g) >= 0 (pushes the rocker forward);
+* theta_b = -alpha: thetadot_b = max(0, g), T_s = c min(0, g) <= 0.
+
+In every case T_s = c (g - thetadot_b) with thetadot_s = thetadot_d - thetadot_b, so the shaft
+power balance T_s thetadot_LSS = T_s thetadot_RC + c thetadot_s^2 + d/dt(k theta_s^2 / 2) holds
+exactly (T_s thetadot_b = 0 in all three cases).
+
+Robustness for an error-controlled integrator: a trial step may carry theta_b a little past
++-alpha. The contact tests use theta_b >= alpha / <= -alpha (so an overshoot is "in contact" and
+only moves back in when g changes sign) and the force law uses theta_b clamped into
+[-alpha, alpha], so the twist and T_s never see an angle outside the gap.
+
+State [theta_b]; input [theta_LSS, omega_LSS, theta_RC, omega_RC] (rad, rad/s from equilibrium);
+output ``SHAFT_OUTPUTS`` = [T_s, theta_b (clamped), contact flag -1/0/+1]. T_s has direct
+feedthrough from the angles (it is a spring force), so the rig and drive outputs feeding it are
+state functions.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+from drake_systems.geometry import NUMPY_OPS
+from drake_systems.parameters import Parameters
+
+SHAFT_STATE_NAMES = ("backlash_angle",)
+SHAFT_INPUT_NAMES = ("lss_angle_rad", "lss_speed_rad_s", "rocker_angle_rad", "rocker_speed_rad_s")
+SHAFT_OUTPUTS = ("rocker_torque_Nm", "backlash_angle_rad", "backlash_contact")
+
+
+def shaft_evaluate(theta_b, u: Sequence, p: Parameters, ops=NUMPY_OPS) -> dict[str, Any]:
+    """thetadot_b [rad/s], T_s [N*m], clamped theta_b [rad], contact flag, twist rate [rad/s]."""
+    th_lss, w_lss, th_rc, w_rc = u
+    alpha = p.backlash_half_gap_rad
+    k, c = p.lss_stiffness_Nm_per_rad, p.lss_damping_Nms_per_rad
+    th_b = ops.minimum(ops.maximum(theta_b, -alpha), alpha)
+    th_d, w_d = th_lss - th_rc, w_lss - w_rc
+    g = w_d + (k / c) * (th_d - th_b)
+    upper, lower = theta_b >= alpha, theta_b <= -alpha
+    th_b_dot = ops.where(upper, ops.minimum(0.0, g), ops.where(lower, ops.maximum(0.0, g), g))
+    t_s = c * ops.where(upper, ops.maximum(0.0, g), ops.where(lower, ops.minimum(0.0, g), 0.0))
+    return {
+        "derivatives": [th_b_dot],
+        "rocker_torque_Nm": t_s,
+        "backlash_angle_rad": th_b,
+        "backlash_contact": ops.where(upper, 1.0, ops.where(lower, -1.0, 0.0)),
+        "twist_angle_rad": th_d - th_b,
+        "twist_rate_rad_s": w_d - th_b_dot,
+    }
+
+
+def make_shaft_system(p: Parameters):
+    """SymbolicVectorSystem: state [theta_b], input ``SHAFT_INPUT_NAMES``, output ``SHAFT_OUTPUTS``."""
+    import numpy as np
+    import pydrake.symbolic as sym
+    from pydrake.systems.primitives import SymbolicVectorSystem
+
+    from drake_systems.symbolic_ops import SYMBOLIC_OPS, expression_vector
+
+    x = [sym.Variable(n) for n in SHAFT_STATE_NAMES]
+    u = [sym.Variable(n) for n in SHAFT_INPUT_NAMES]
+    ev = shaft_evaluate(x[0], u, p, SYMBOLIC_OPS)
+    return SymbolicVectorSystem(
+        state=np.array(x), input=np.array(u),
+        dynamics=expression_vector(ev["derivatives"]),
+        output=expression_vector([ev[n] for n in SHAFT_OUTPUTS]),
+    )
