@@ -1,0 +1,157 @@
+"""H-inf synthesis (Section IV.A): our gamma iteration, its verification, the PALS controllers."""
+
+import math
+
+import control
+import numpy as np
+import pytest
+import scipy.optimize
+
+from drake_systems import hinf
+from drake_systems.parameters import Parameters
+
+
+def scalar_problem(a):
+    """x' = a x + w1 + u, z = [x; u], y = x + w2: both Riccatis are -k X^2 + 2 a X + 1 = 0
+    (k = 1 - 1/gamma^2), X = (a + sqrt(a^2 + k))/k, and gamma_opt solves X = gamma."""
+    P = control.ss([[a]], [[1.0, 0.0, 1.0]], [[1.0], [0.0], [1.0]], [[0, 0, 0], [0, 0, 1], [0, 1, 0]])
+    f = lambda g: (a + math.sqrt(a * a + 1 - g**-2)) / (1 - g**-2) - g  # noqa: E731
+    return P, scipy.optimize.brentq(f, 1.0 + 1e-9, 100.0)
+
+
+@pytest.mark.parametrize("a, known", [(0.0, math.sqrt(2.0)), (1.0, 1.0 + math.sqrt(3.0))])
+def test_gamma_iteration_finds_the_textbook_optimum(a, known):
+    P, gopt = scalar_problem(a)
+    assert gopt == pytest.approx(known, rel=1e-9)
+    K, g = hinf.riccati_gamma_iteration(P, 1, 1)
+    assert g == pytest.approx(known, rel=5e-3)
+    cl = hinf.lft(P, K, 1, 1)
+    assert hinf.is_stable(cl)
+    norm, _ = hinf.hinf_norm(cl)
+    assert known * (1 - 1e-6) <= norm <= g * (1 + 1e-6)  # no controller beats the optimum
+
+
+def test_below_the_optimum_no_controller_exists():
+    P, gopt = scalar_problem(1.0)
+    with pytest.raises(hinf.RiccatiFailure):
+        hinf.central_controller(P, 1, 1, 0.95 * gopt)
+
+
+def test_slycot_agrees_on_the_textbook_problem():
+    P, gopt = scalar_problem(0.0)
+    K, g, rcond = hinf.slycot_hinfsyn(P, 1, 1, gamma0=10.0, timeout_s=60.0)
+    assert g == pytest.approx(gopt, rel=1e-2)
+    assert hinf.hinf_norm(hinf.lft(P, K, 1, 1))[0] == pytest.approx(gopt, rel=2e-2)
+
+
+def test_timeout_guard():
+    P, _ = scalar_problem(0.0)
+    with pytest.raises(TimeoutError):
+        hinf.slycot_hinfsyn(P, 1, 1, gamma0=10.0, timeout_s=1e-3)
+
+
+def test_noise_floor_makes_d21_regular():
+    P, _ = hinf.generalized_plant("torque")
+    D21 = np.asarray(P.D)[3:, :3]
+    assert np.linalg.matrix_rank(D21) == 2
+    assert np.linalg.matrix_rank(np.asarray(P.D)[:3, 3:]) == 1  # D12 from the biproper W_eff
+    no_floor = hinf.Weights(noise_floor_hz=1e12)  # floor pushed out of reach: D21 ~ 0
+    P0, _ = hinf.generalized_plant("torque", weights=no_floor)
+    assert np.max(np.abs(np.asarray(P0.D)[3:, :3])) < 1e-8
+
+
+@pytest.fixture(scope="module")
+def designs(tmp_path_factory):
+    import os
+    os.environ["PALS_CACHE_DIR"] = str(tmp_path_factory.mktemp("cache"))
+    return {s: hinf.design(s) for s in ("torque", "position")}
+
+
+def test_controllers_are_verified_by_our_own_closed_loop(designs):
+    for d in designs.values():
+        assert d.closed_loop_stable and d.consistent
+        assert d.gamma_verified == pytest.approx(d.gamma_reported, rel=0.01)
+        assert 1.0 < d.gamma_verified < 2.0
+
+
+def test_both_schemes_are_the_same_design_through_the_shaft(designs):
+    t, p = designs["torque"].controller, designs["position"].controller
+    factor = hinf.effort_unit_factor("position", Parameters())  # N*m of T_RC per m of dl_TOR
+    f = 2 * np.pi * np.array([0.1, 1.0, 2.0, 10.0])
+    assert np.allclose(np.abs(t(1j * f)), factor * np.abs(p(1j * f)), rtol=1e-3)
+
+
+def test_controller_is_a_band_pass_for_both_inputs(designs):
+    for d in designs.values():
+        g = hinf.band_gains(d.controller)
+        for key in ("from_suspension_deflection", "from_sprung_acceleration"):
+            lo, mid_a, mid_b, hi = g[key][0], g[key][1], g[key][2], g[key][4]
+            assert lo < mid_a and lo < 0.8 * max(mid_a, mid_b)
+            assert hi < 0.5 * max(mid_a, mid_b)
+
+
+def test_closed_loop_attenuates_the_2hz_body_resonance(designs):
+    P, _ = hinf.generalized_plant("torque")
+    d = designs["torque"]
+    K = hinf._rescale_to_plant(d.controller, hinf.PlantScaling(u_per_unit=100.0))
+    w = 2 * np.pi * 2.0
+    closed = abs(hinf.lft(P, K, 1, 2)(1j * w)[0, 0])
+    opened = abs(hinf.lft(P, control.ss([], [], [], np.zeros((1, 2))), 1, 2)(1j * w)[0, 0])
+    assert closed < 0.5 * opened
+
+
+def test_rocker_torque_stays_within_the_drive_at_the_2hz_road(designs):
+    """2.75 cm p-p at 2 Hz: |T_RC| from the linear closed loop below K_e*i_peak*G_gbx = 153 N*m."""
+    d = designs["torque"]
+    from drake_systems import linear_model as lm
+    g = lm.torque_model()
+    K = d.controller
+    s = 1j * 2 * np.pi * 2.0
+    Gs = g(s)  # outputs [v, dl_s, dl_t, acc], inputs [road v, T]
+    Ks = K(s)
+    y_idx = [1, 3]
+    Gyr, Gyu = Gs[y_idx, 0], Gs[y_idx, 1]
+    road_v = 0.01375 * 2 * np.pi * 2.0
+    T = (Ks @ Gyr) / (1 - Ks @ Gyu) * road_v
+    p = Parameters()
+    assert abs(T) < p.torque_constant_Nm_per_A * p.current_limit_peak_A * p.gearbox_ratio
+
+
+def test_discretization_keeps_the_frequency_response(designs):
+    K = designs["torque"].controller
+    Kd = designs["torque"].discrete(200.0)
+    f = np.array([0.1, 0.5, 2.0, 5.0, 20.0])
+    z = np.exp(1j * 2 * np.pi * f * Kd.dt)
+    hd = np.array([Kd.C @ np.linalg.solve(zz * np.eye(Kd.nstates) - Kd.A, Kd.B) + Kd.D for zz in z])
+    hc = np.moveaxis(np.asarray(K(1j * 2 * np.pi * f)).reshape(1, 2, -1), -1, 0)
+    assert np.allclose(np.abs(hd[:4]), np.abs(hc[:4]), rtol=0.01)  # the 0.1-5 Hz band
+    assert np.allclose(np.abs(hd[4]), np.abs(hc[4]), rtol=0.10)  # warping near 20 Hz
+    assert np.max(np.abs(np.linalg.eigvals(Kd.A))) < 1.0
+
+
+def test_discrete_controller_steps_like_the_difference_equation(designs):
+    Kd = designs["position"].discrete(200.0)
+    rng = np.random.default_rng(0)
+    ys = rng.normal(size=(50, 2)) * [0.005, 1.0]
+    x = np.zeros(Kd.nstates)
+    for y in ys:
+        expect = Kd.C @ x + Kd.D @ y
+        x = Kd.A @ x + Kd.B @ y
+        assert np.allclose(Kd.step(y), expect)
+    Kd.reset()
+    assert not Kd.x.any()
+
+
+def test_cache_is_keyed_by_the_inputs(designs, tmp_path, monkeypatch):
+    monkeypatch.setenv("PALS_CACHE_DIR", str(tmp_path))
+    d1 = hinf.design("torque")
+    files = list(tmp_path.glob("hinf-torque-*.pkl"))
+    assert len(files) == 1
+    d2 = hinf.design("torque")
+    assert np.allclose(d1.controller.A, d2.controller.A) and d2.gamma_verified == d1.gamma_verified
+    hinf.design("torque", weights=hinf.Weights(effort_gain_scale=2.0))
+    hinf.design("torque", Parameters().with_overrides({"sprung_mass_kg": 300.0}))
+    hinf.design("torque", Parameters().with_overrides({"epsilon": 0.7}))  # not a plant parameter: same key
+    assert len(list(tmp_path.glob("hinf-torque-*.pkl"))) == 3
+    files[0].write_bytes(b"garbage")  # a corrupt entry is recomputed, not fatal
+    assert hinf.design("torque").consistent

@@ -1,0 +1,69 @@
+"""The elastic linear equivalent model (Section III) obeys the physics it was derived from."""
+
+import numpy as np
+import pytest
+
+from drake_systems import linear_model as lm
+from drake_systems.parameters import Parameters
+
+
+@pytest.fixture(scope="module")
+def eq():
+    return lm.Equivalents.from_parameters(Parameters())
+
+
+def test_road_velocity_passes_to_the_body_at_dc():
+    # a constant road velocity lifts the whole car: zdot_s = zdot_u = zdot_r, no deflection
+    g = lm.position_model()
+    dc = np.asarray(g.C @ np.linalg.solve(-g.A, g.B) + g.D)
+    assert dc[0, 0] == pytest.approx(1.0, abs=1e-9)
+    assert dc[1, 0] == pytest.approx(0.0, abs=1e-9) and dc[2, 0] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_static_twist_compresses_the_strut(eq):
+    # dl_TOR > 0 pulls the masses together with k_LSS^eq dl_TOR: static dl_s = k_LSS^eq/k_SD^eq * dl_TOR
+    g = lm.position_model()
+    dc = np.asarray(g.C @ np.linalg.solve(-g.A, g.B) + g.D)
+    assert dc[1, 1] == pytest.approx(eq.k_lss_eq_N_per_m / eq.k_sd_eq_N_per_m, rel=1e-9)
+    assert dc[2, 1] == pytest.approx(0.0, abs=1e-12)  # internal force: the tyre load is unchanged
+
+
+def test_newton_third_law_in_the_unsprung_equation(eq):
+    """Suspension forces on m_s and m_u are equal and opposite (the corrected eq. 21)."""
+    g = lm.position_model()
+    x = np.array([0.1, -0.2, 0.004, 0.0])  # no tyre deflection, so only suspension forces act
+    u = np.array([0.0, 0.003])
+    xdot = g.A @ x + g.B @ u
+    force_on_sprung = eq.m_s_kg * xdot[0]
+    tyre = eq.k_t_N_per_m * x[3] + eq.c_t_Ns_per_m * (u[0] - x[1])
+    force_on_unsprung = eq.m_u_kg * xdot[1] - tyre
+    assert force_on_unsprung == pytest.approx(-force_on_sprung, rel=1e-12)
+    # and the sprung equation is eq. (21) as printed, with dl_LSS = dl_s + dl_TOR
+    dls, dl_lss = x[2], x[2] + u[1]
+    paper = (eq.k_lss_eq_N_per_m + eq.k_sd_eq_N_per_m) * dls + eq.c_sd_eq_Ns_per_m * (x[1] - x[0]) - eq.k_lss_eq_N_per_m * dl_lss
+    assert force_on_sprung == pytest.approx(paper, rel=1e-12)
+
+
+def test_torque_model_is_the_position_model_through_the_shaft(eq):
+    # T_RC = k_LSS (beta1/beta2) dl_TOR: the two inputs differ by that static factor
+    gt, gp = lm.torque_model(), lm.position_model()
+    assert np.allclose(gp.B[:, 1], gt.B[:, 1] * eq.torque_per_dl_tor_Nm_per_m)
+    assert eq.torque_per_dl_tor_Nm_per_m == pytest.approx(3300.0 * 8.0, rel=0.02)
+
+
+def test_acceleration_output_is_the_derivative_of_velocity():
+    g = lm.torque_model()
+    rng = np.random.default_rng(1)
+    x, u = rng.normal(size=4), rng.normal(size=2)
+    assert (g.C @ x + g.D @ u)[3] == pytest.approx((g.A @ x + g.B @ u)[0])
+
+
+def test_passive_body_mode_near_2_hz():
+    body, wheel = lm.passive_modes_hz()
+    assert 1.8 < body < 2.2  # the GT car's 2 Hz chassis resonance (Section V.A)
+    assert 10.0 < wheel < 15.0
+
+
+def test_unknown_scheme():
+    with pytest.raises(ValueError, match="torque|position"):
+        lm.model("hybrid")
