@@ -1,0 +1,331 @@
+"""Logs -> tidy DataFrames: one per schema topic, ``time_s`` from the log's first sample.
+
+Two kinds of logs become the same tables:
+
+* **MCAP** (``pals simulate``, the gateway logger, ``pals convert``): read with
+  :func:`analysis.mcap_io.read_mcap`; one DataFrame per channel topic.
+* **CAN logs** (candump ``-L``, ``.asc``, ``.blf``, ``.trc``): parsed and decoded by
+  ``can_bridge.logs.read_can_log`` (python-can and the DBC stay in ``can_bridge``); this module
+  maps each decoded signal to its schema topic (:func:`analysis.schema.topic_of`) and aligns the
+  messages of a topic onto common sample instants.
+
+Alignment of CAN messages (they arrive at different instants of each SYNC period): per topic the
+*base* message is the one carrying the most measured signals (``schema.CAN_MEASURED``), then the
+most samples; its timestamps are the topic's sample instants. Every other message of the topic
+that is periodic at no less than half the base rate is matched to the *nearest* base instant
+within half the base period (the frames of one SYNC cycle pair up; a base sample with no partner
+in that window gets NaN). Slower, event-driven messages (mode changes, ...) are *held*: each base
+sample takes the last value received at or before it (NaN before the first).
+
+Derived signals (``shared/spec/can-schema.md``, "Derived quantities"):
+
+* ``electromagnetic_torque_Nm = K_e * iq_A`` when the log lacks it;
+* ``pmsm_power_W = T_em * omega_HSS + 1.5 * R_s * iq_A^2`` [W] (motoring > 0) when the log lacks
+  it, or whenever ``R_s`` or ``K_e`` is overridden (``--set``), so the override takes effect.
+
+``R_s``/``K_e`` come from :class:`drake_systems.parameters.Parameters` (standard library only),
+updated from an MCAP ``parameters`` metadata record when the log has one, then by overrides.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import numpy as np
+import pandas as pd
+
+from analysis import schema
+from analysis.errors import ConfigError, LogFormatError
+from analysis.mcap_io import _MAGIC as MCAP_MAGIC
+from analysis.mcap_io import read_mcap
+from analysis.schema import TIME
+from drake_systems.parameters import Parameters
+
+log = logging.getLogger(__name__)
+
+#: File suffixes read as CAN logs (python-can's readers, in ``can_bridge``).
+CAN_SUFFIXES = (".log", ".asc", ".blf", ".trc", ".csv", ".mf4", ".txt")
+
+#: Parameters the derived signals use; an override of either recomputes pmsm_power_W.
+POWER_PARAMETERS = ("stator_resistance_ohm", "torque_constant_Nm_per_A")
+
+
+@dataclass
+class LoadedLog:
+    """One log as tidy tables.
+
+    ``topics``: topic name -> DataFrame (``time_s`` [s from the log's first sample] + signal
+    columns in SI units, names from :mod:`analysis.schema`). ``frames``: CAN frame counts
+    (``decoded``, ``unknown_id``, ``bad_length``, ...) for CAN logs, else None.
+    ``start_time_s``: the first sample's time as recorded (epoch seconds for a rig log).
+    """
+
+    path: str
+    source: str  # "mcap" | "can"
+    topics: dict[str, pd.DataFrame]
+    frames: dict[str, int] | None
+    warnings: list[str] = field(default_factory=list)
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    start_time_s: float = 0.0
+    parameters: Parameters = field(default_factory=Parameters)
+
+    def signal(self, name: str) -> pd.DataFrame | None:
+        """``time_s`` and one signal's column from its schema topic, or None if not logged."""
+        df = self.topics.get(schema.topic_of(name)) if name in schema.SIGNALS else None
+        if df is None or name not in df.columns:
+            return None
+        return df[[TIME, name]]
+
+
+def detect_format(path: str) -> str:
+    """``"mcap"`` (by the file's magic bytes) or ``"can"`` (by suffix); LogFormatError otherwise."""
+    with open(path, "rb") as f:
+        head = f.read(len(MCAP_MAGIC))
+    if head == MCAP_MAGIC:
+        return "mcap"
+    suffix = os.path.splitext(path)[1].lower()
+    if suffix == ".mcap":
+        raise LogFormatError(f"{path}: not an MCAP file (bad magic)")
+    if suffix in CAN_SUFFIXES:
+        return "can"
+    raise LogFormatError(
+        f"{path}: unknown log format {suffix or '(no suffix)'!r} "
+        f"(expected .mcap or a CAN log: {', '.join(CAN_SUFFIXES)})")
+
+
+def load_log(path: str | os.PathLike, *, overrides: Mapping[str, float] | None = None) -> LoadedLog:
+    """Read one MCAP or CAN log into per-topic DataFrames (see the module docstring).
+
+    ``overrides``: parameter name -> value (SI), e.g. ``{"stator_resistance_ohm": 0.8}``.
+    Raises :class:`LogFormatError` (one line, naming the file) when nothing usable is in it;
+    losses that leave usable data are returned in ``warnings``.
+    """
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        raise LogFormatError(f"{path}: no such file")
+    if os.path.isdir(path):
+        raise LogFormatError(f"{path}: is a directory, not a log")
+    overrides = dict(overrides or {})
+    fmt = detect_format(path)
+    if fmt == "mcap":
+        loaded = _load_mcap(path)
+    else:
+        loaded = _load_can(path)
+    params = Parameters()
+    meta_params = _parameters_from_metadata(loaded.metadata)
+    if meta_params:
+        params = params.with_overrides(meta_params)
+    if overrides:
+        try:
+            params = params.with_overrides(overrides)
+        except (KeyError, ValueError) as exc:
+            raise ConfigError(f"--set: {exc.args[0] if exc.args else exc}") from None
+    loaded.parameters = params
+    add_derived_signals(loaded.topics, params,
+                        recompute_power=any(k in overrides for k in POWER_PARAMETERS))
+    if not any(len(df) for df in loaded.topics.values()):
+        raise LogFormatError(f"{path}: no rig samples in the log")
+    return loaded
+
+
+def _parameters_from_metadata(metadata: dict[str, dict[str, str]]) -> dict[str, float]:
+    """Parameter values a simulate log recorded, as floats.
+
+    ``pals simulate`` writes them as JSON under key ``parameters`` of its ``pals`` record; a
+    record named ``parameters`` with one key per parameter is read as well. Unknown names and
+    non-numbers are ignored (a log from a newer model must still load).
+    """
+    names = set(Parameters.__dataclass_fields__)
+    found: dict[str, object] = {}
+    for rec_name, rec in metadata.items():
+        if rec_name == "parameters":
+            found.update(rec)
+        elif "parameters" in rec:
+            try:
+                values = json.loads(rec["parameters"])
+            except ValueError:
+                continue
+            if isinstance(values, dict):
+                found.update(values)
+    out: dict[str, float] = {}
+    for k, v in found.items():
+        if k in names:
+            try:
+                x = float(v)  # type: ignore[arg-type]
+            except (TypeError, ValueError):
+                continue
+            if np.isfinite(x):
+                out[k] = x
+    return out
+
+
+def _load_mcap(path: str) -> LoadedLog:
+    mlog = read_mcap(path)
+    topics = {name: df for name, df in mlog.topics.items() if len(df)}
+    starts = [float(df[TIME].iloc[0]) for df in topics.values()]
+    if mlog.raw_can is not None and len(mlog.raw_can):
+        starts.append(float(mlog.raw_can["time_s"].min()))
+    t0 = min(starts) if starts else 0.0
+    for df in topics.values():
+        df[TIME] = df[TIME] - t0
+    if not topics:
+        if mlog.raw_can is not None and len(mlog.raw_can):
+            raise LogFormatError(f"{path}: MCAP has raw CAN frames only; decode them with "
+                                 f"`pals convert` first")
+        raise LogFormatError(f"{path}: MCAP has no signal channels"
+                             + (f" ({mlog.warnings[-1]})" if mlog.warnings else ""))
+    return LoadedLog(path=path, source="mcap", topics=topics, frames=None,
+                     warnings=list(mlog.warnings), metadata=mlog.metadata, start_time_s=t0)
+
+
+def _load_can(path: str) -> LoadedLog:
+    try:
+        from can_bridge.logs import read_can_log
+    except ImportError as exc:
+        raise LogFormatError(f"{path}: CAN log support is not available ({exc})") from None
+    decoded = read_can_log(path)
+    counts = {k: int(v) for k, v in dict(decoded.counts).items()}
+    frames = {"decoded": counts.get("decoded", 0), "unknown_id": counts.get("unknown_id", 0),
+              "bad_length": counts.get("bad_length", 0)}
+    frames.update({k: v for k, v in counts.items() if k not in frames})
+    warnings = [str(p) for p in getattr(decoded, "problems", [])]
+    t0 = getattr(decoded, "start_time_s", None)
+    topics = can_messages_to_topics(decoded.messages, start_time_s=t0)
+    measured = [s for s in schema.CAN_MEASURED
+                if s in topics.get(schema.topic_of(s), pd.DataFrame()).columns]
+    if not measured:
+        total = counts.get("total", sum(counts.values()))
+        raise LogFormatError(
+            f"{path}: no rig frames (no drive TPDO or rig I/O TPDO1 among {total} frames; "
+            f"{frames['unknown_id']} with unknown identifiers, {frames['bad_length']} of wrong length)")
+    if t0 is None:
+        t0 = _first_time(decoded.messages)
+    return LoadedLog(path=path, source="can", topics=topics, frames=frames, warnings=warnings,
+                     start_time_s=float(t0))
+
+
+def _first_time(messages: Mapping[str, Mapping[str, np.ndarray]]) -> float:
+    firsts = [float(np.min(m[TIME])) for m in messages.values() if len(m.get(TIME, ())) > 0]
+    return min(firsts) if firsts else 0.0
+
+
+def can_messages_to_topics(messages: Mapping[str, Mapping[str, np.ndarray]],
+                           start_time_s: float | None = None) -> dict[str, pd.DataFrame]:
+    """Decoded CAN messages -> per-topic DataFrames aligned as the module docstring describes.
+
+    ``messages``: message name -> {"time_s": times [s], signal name: values}. Signals outside
+    the schema are skipped (logged at debug level); a signal two messages carry (e.g. the
+    heartbeat state of two nodes) is taken from the message with more samples.
+    """
+    t0 = _first_time(messages) if start_time_s is None else float(start_time_s)
+    # topic -> list of (message name, times, {signal: values})
+    by_topic: dict[str, list[tuple[str, np.ndarray, dict[str, np.ndarray]]]] = {}
+    owner: dict[str, tuple[str, int]] = {}  # signal -> (message, n samples) chosen
+    for msg_name, sigs in messages.items():
+        t = np.asarray(sigs.get(TIME, ()), dtype=float)
+        if t.size == 0:
+            continue
+        for sig, values in sigs.items():
+            if sig == TIME:
+                continue
+            if sig not in schema.SIGNALS:
+                log.debug("CAN signal %s of %s is not in the schema, skipped", sig, msg_name)
+                continue
+            if sig not in owner or owner[sig][1] < t.size:
+                owner[sig] = (msg_name, t.size)
+    for msg_name, sigs in messages.items():
+        t = np.asarray(sigs.get(TIME, ()), dtype=float)
+        if t.size == 0:
+            continue
+        order = np.argsort(t, kind="stable") if np.any(np.diff(t) < 0) else None
+        per_topic: dict[str, dict[str, np.ndarray]] = {}
+        for sig, values in sigs.items():
+            if sig == TIME or owner.get(sig, ("",))[0] != msg_name:
+                continue
+            v = np.asarray(values, dtype=float)
+            per_topic.setdefault(schema.topic_of(sig), {})[sig] = v if order is None else v[order]
+        ts = t if order is None else t[order]
+        for topic, cols in per_topic.items():
+            by_topic.setdefault(topic, []).append((msg_name, ts - t0, cols))
+
+    measured = set(schema.CAN_MEASURED)
+    out: dict[str, pd.DataFrame] = {}
+    for topic, parts in by_topic.items():
+        parts.sort(key=lambda p: (-sum(s in measured for s in p[2]), -p[1].size, -len(p[2]), p[0]))
+        _base_name, base_t, base_cols = parts[0]
+        columns: dict[str, np.ndarray] = {TIME: base_t, **base_cols}
+        period = _median_period(base_t)
+        for _name, t, cols in parts[1:]:
+            other_period = _median_period(t)
+            periodic = (np.isfinite(period) and np.isfinite(other_period)
+                        and other_period <= 2.0 * period)
+            idx = (_nearest_within(base_t, t, 0.5 * period) if periodic
+                   else _last_at_or_before(base_t, t))
+            valid = idx >= 0
+            for sig, v in cols.items():
+                col = np.full(base_t.size, np.nan)
+                col[valid] = v[idx[valid]]
+                columns[sig] = col
+        topic_signals = schema.TOPICS_BY_NAME[topic].signal_names
+        ordered = [TIME] + [s for s in topic_signals if s in columns]
+        out[topic] = pd.DataFrame({k: columns[k] for k in ordered})
+    return out
+
+
+def _median_period(t: np.ndarray) -> float:
+    if t.size < 2:
+        return float("nan")
+    d = np.diff(t)
+    d = d[d > 0]
+    return float(np.median(d)) if d.size else float("nan")
+
+
+def _nearest_within(base_t: np.ndarray, t: np.ndarray, tolerance_s: float) -> np.ndarray:
+    """Index into ``t`` of the sample nearest each ``base_t`` within ``tolerance_s``, else -1."""
+    j = np.searchsorted(t, base_t)
+    lo = np.clip(j - 1, 0, t.size - 1)
+    hi = np.clip(j, 0, t.size - 1)
+    pick = np.where(np.abs(t[hi] - base_t) < np.abs(t[lo] - base_t), hi, lo)
+    return np.where(np.abs(t[pick] - base_t) <= tolerance_s, pick, -1)
+
+
+def _last_at_or_before(base_t: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Index into ``t`` of the last sample at or before each ``base_t``, else -1."""
+    return np.searchsorted(t, base_t, side="right") - 1
+
+
+def add_derived_signals(topics: dict[str, pd.DataFrame], params: Parameters, *,
+                        recompute_power: bool = False) -> list[str]:
+    """Add T_em and PMSM power to the drive topic where the log lacks them (in place).
+
+    Returns the names of the signals added. Equations: ``T_em = K_e * i_q`` (eq. 1) and
+    ``P = T_em * omega_HSS + 1.5 * R_s * i_q^2`` (shaft power plus q-axis copper loss, d-axis
+    current held at zero by the drive).
+    """
+    drive = topics.get(schema.DRIVE.name)
+    added: list[str] = []
+    if drive is None:
+        return added
+    if "electromagnetic_torque_Nm" not in drive.columns and "iq_A" in drive.columns:
+        drive["electromagnetic_torque_Nm"] = params.torque_constant_Nm_per_A * drive["iq_A"]
+        added.append("electromagnetic_torque_Nm")
+    have = {"electromagnetic_torque_Nm", "hss_speed_rad_s", "iq_A"} <= set(drive.columns)
+    if have and (recompute_power or "pmsm_power_W" not in drive.columns):
+        drive["pmsm_power_W"] = (drive["electromagnetic_torque_Nm"] * drive["hss_speed_rad_s"]
+                                 + 1.5 * params.stator_resistance_ohm * drive["iq_A"] ** 2)
+        added.append("pmsm_power_W")
+    return added
+
+
+def describe(loaded: LoadedLog) -> dict[str, Any]:
+    """Small summary (topics, rows, duration) for log output and tests."""
+    return {
+        "path": loaded.path, "source": loaded.source,
+        "topics": {k: len(v) for k, v in loaded.topics.items()},
+        "duration_s": max((float(df[TIME].iloc[-1]) for df in loaded.topics.values() if len(df)),
+                          default=0.0),
+    }

@@ -1,0 +1,283 @@
+"""Table III metrics and more, as pure functions of arrays / per-topic DataFrames.
+
+Definitions (all over the samples inside the chosen window; NaN samples are ignored; a metric
+whose signal is not in the log, or that has no qualifying samples, is NaN -> JSON ``null``):
+
+``sprung_acceleration_rms_m_s2``
+    RMS about the mean of the sprung-mass vertical acceleration a_s [m/s^2]:
+    ``sqrt(mean((a - mean(a))^2))`` (the mean is accelerometer bias / gravity-removal residue,
+    not vibration; for the paper's periodic cases it is ~0, so this equals the plain RMS).
+``suspension_deflection_rms_mm``
+    "Suspension deflection variation": RMS about the mean of the deflection increment
+    ``l_s - l_s0`` [mm].
+``power_motoring_mean_W`` / ``power_generating_mean_W`` / ``power_total_mean_W``
+    The paper's "PMSM power in motoring/generating/total mode (average)": the mean of the PMSM
+    power ``P = T_em*omega_HSS + 1.5*R_s*i_q^2`` [W] over the *motoring samples*
+    (``T_em*omega_HSS > 0``), over the *generating samples* (``T_em*omega_HSS < 0``), and over
+    *all samples*. (So total = f_m*motoring + f_g*generating with the sample fractions f_m, f_g;
+    Table III's +28.7/-18.1/+8.3 W is consistent with f_m = 0.56.) The mode follows the
+    mechanical power sign (shared/spec/can-schema.md); near standstill a generating sample can
+    have P > 0 (copper loss above the recovered power).
+``power_motoring_peak_W``
+    Maximum of P over the motoring samples [W] (Table III "PMSM power in motoring mode (peak)").
+``motoring_fraction``
+    Share of samples in motoring mode (1).
+``iso2631_wk_rms_m_s2``
+    ISO 2631-1 W_k-weighted RMS of a_s [m/s^2] (:mod:`analysis.iso2631`), record resampled onto
+    its median sample period when the timestamps jitter.
+``tyre_load_rms_N`` / ``tyre_load_relative_rms``
+    RMS about the mean of the vertical tyre force F_tz [N], and that divided by the mean F_tz
+    (the dynamic load coefficient, 1). Only where the log has ``tyre_force_N`` (simulation).
+``hss_speed_peak_rad_s`` / ``hss_speed_overshoot_percent``
+    Peak ``|omega_HSS|`` [rad/s], and the overshoot of the speed variation: how far the peak
+    rises above the bulk of the motion, ``100*(peak|omega| / P95(|omega|) - 1)`` [%], P95 the 95th
+    percentile of ``|omega_HSS|``. A sinusoid gives 0.3 %; the backlash-induced spikes the paper
+    shows (Figs. 14, 16, 17) give tens of percent. (The schema logs no speed reference to
+    compare with.)
+``iq_peak_A``
+    Peak ``|i_q|`` [A].
+``time_at_current_limit_s`` / ``current_limit_fraction``
+    Time [s] (sum of the sample intervals) and share of samples with
+    ``|i_q| >= 0.98 * current_limit_peak_A`` (the drive's clamp, 7.5 A by default).
+
+``reduction_percent`` against a baseline log: ``100 * (baseline - value) / |baseline|`` for each
+metric (positive = smaller than the baseline, the paper's "reduction over the passive case");
+NaN when either is NaN or the baseline is 0.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Mapping
+
+import numpy as np
+import pandas as pd
+
+from analysis import schema
+from analysis.errors import ConfigError
+from analysis.iso2631 import wk_weighted_rms
+from analysis.schema import TIME
+
+#: Fraction of the current limit from which a sample counts as "at the limit".
+CURRENT_LIMIT_FRACTION = 0.98
+
+#: metric key -> (unit, short description) in report order. The JSON ``metrics`` object holds
+#: exactly these keys.
+METRICS: dict[str, tuple[str, str]] = {
+    "sprung_acceleration_rms_m_s2": ("m/s^2", "sprung-mass acceleration RMS"),
+    "suspension_deflection_rms_mm": ("mm", "suspension deflection variation RMS"),
+    "power_motoring_mean_W": ("W", "PMSM power, mean over motoring samples"),
+    "power_generating_mean_W": ("W", "PMSM power, mean over generating samples"),
+    "power_total_mean_W": ("W", "PMSM power, mean over all samples"),
+    "power_motoring_peak_W": ("W", "PMSM power, peak in motoring"),
+    "motoring_fraction": ("1", "share of samples in motoring mode"),
+    "iso2631_wk_rms_m_s2": ("m/s^2", "ISO 2631-1 Wk-weighted acceleration RMS"),
+    "tyre_load_rms_N": ("N", "tyre load variation RMS"),
+    "tyre_load_relative_rms": ("1", "tyre load variation RMS / mean load"),
+    "hss_speed_peak_rad_s": ("rad/s", "peak |omega_HSS|"),
+    "hss_speed_overshoot_percent": ("%", "speed overshoot, peak over P95 of |omega_HSS|"),
+    "iq_peak_A": ("A", "peak |i_q|"),
+    "time_at_current_limit_s": ("s", "time with |i_q| >= 98 % of the peak current limit"),
+    "current_limit_fraction": ("1", "share of samples at the current limit"),
+}
+
+NAN = float("nan")
+
+
+def _finite(x) -> np.ndarray:
+    a = np.asarray(x, dtype=float).reshape(-1)
+    return a[np.isfinite(a)]
+
+
+def rms_about_mean(x) -> float:
+    """sqrt(mean((x - mean x)^2)) of the finite samples (NaN when there are none)."""
+    a = _finite(x)
+    if a.size == 0:
+        return NAN
+    return float(np.sqrt(np.mean((a - a.mean()) ** 2)))
+
+
+def sprung_acceleration_rms(acceleration_m_s2) -> float:
+    """Sprung-mass acceleration RMS about the mean [m/s^2]."""
+    return rms_about_mean(acceleration_m_s2)
+
+
+def suspension_deflection_rms_mm(deflection_m) -> float:
+    """Suspension deflection variation: RMS about the mean of l_s - l_s0, in [mm]."""
+    return 1000.0 * rms_about_mean(deflection_m)
+
+
+def power_metrics(power_W, torque_Nm, speed_rad_s) -> dict[str, float]:
+    """Motoring/generating/total mean and motoring peak of the PMSM power [W] (module docstring)."""
+    p = np.asarray(power_W, dtype=float).reshape(-1)
+    mech = np.asarray(torque_Nm, dtype=float).reshape(-1) * np.asarray(speed_rad_s, dtype=float).reshape(-1)
+    ok = np.isfinite(p) & np.isfinite(mech)
+    p, mech = p[ok], mech[ok]
+    motoring, generating = mech > 0, mech < 0
+    return {
+        "power_motoring_mean_W": float(p[motoring].mean()) if motoring.any() else NAN,
+        "power_generating_mean_W": float(p[generating].mean()) if generating.any() else NAN,
+        "power_total_mean_W": float(p.mean()) if p.size else NAN,
+        "power_motoring_peak_W": float(p[motoring].max()) if motoring.any() else NAN,
+        "motoring_fraction": float(motoring.mean()) if p.size else NAN,
+    }
+
+
+def uniform_samples(time_s, values) -> tuple[np.ndarray, float]:
+    """Finite samples on a uniform grid at the median sample period: (values, fs [Hz]).
+
+    Jittered timestamps (CAN logs) are linearly interpolated onto the grid; a record already
+    uniform to 1e-6 of its period is returned as it is.
+    """
+    t = np.asarray(time_s, dtype=float).reshape(-1)
+    v = np.asarray(values, dtype=float).reshape(-1)
+    ok = np.isfinite(t) & np.isfinite(v)
+    t, v = t[ok], v[ok]
+    if t.size < 2:
+        return v, NAN
+    d = np.diff(t)
+    dt = float(np.median(d[d > 0])) if np.any(d > 0) else NAN
+    if not math.isfinite(dt):
+        return v, NAN
+    if np.all(np.abs(d - dt) <= 1e-6 * dt):
+        return v, 1.0 / dt
+    grid = t[0] + dt * np.arange(int(math.floor((t[-1] - t[0]) / dt)) + 1)
+    return np.interp(grid, t, v), 1.0 / dt
+
+
+def iso2631_wk_rms(time_s, acceleration_m_s2) -> float:
+    """ISO 2631-1 W_k-weighted RMS acceleration [m/s^2]."""
+    v, fs = uniform_samples(time_s, acceleration_m_s2)
+    if v.size < 2 or not math.isfinite(fs):
+        return NAN
+    return wk_weighted_rms(v, fs)
+
+
+def tyre_load_metrics(tyre_force_N) -> dict[str, float]:
+    """Tyre load variation RMS [N] and relative to the mean load (1)."""
+    f = _finite(tyre_force_N)
+    if f.size == 0:
+        return {"tyre_load_rms_N": NAN, "tyre_load_relative_rms": NAN}
+    rms = rms_about_mean(f)
+    mean = float(f.mean())
+    return {"tyre_load_rms_N": rms, "tyre_load_relative_rms": rms / mean if mean > 0 else NAN}
+
+
+def speed_metrics(speed_rad_s) -> dict[str, float]:
+    """Peak |omega_HSS| [rad/s] and overshoot 100*(peak / P95 - 1) [%]."""
+    w = np.abs(_finite(speed_rad_s))
+    if w.size == 0:
+        return {"hss_speed_peak_rad_s": NAN, "hss_speed_overshoot_percent": NAN}
+    peak = float(w.max())
+    p95 = float(np.percentile(w, 95.0))
+    return {"hss_speed_peak_rad_s": peak,
+            "hss_speed_overshoot_percent": 100.0 * (peak / p95 - 1.0) if p95 > 0 else NAN}
+
+
+def current_metrics(time_s, iq_A, current_limit_A: float,
+                    fraction: float = CURRENT_LIMIT_FRACTION) -> dict[str, float]:
+    """Peak |i_q| [A]; time [s] and share of samples with |i_q| >= fraction * limit.
+
+    Each sample stands for the interval to the next one (the last: the median interval);
+    intervals longer than twice the median (gaps in the log) count as one median interval.
+    """
+    t = np.asarray(time_s, dtype=float).reshape(-1)
+    i = np.asarray(iq_A, dtype=float).reshape(-1)
+    ok = np.isfinite(t) & np.isfinite(i)
+    t, i = t[ok], np.abs(i[ok])
+    if i.size == 0:
+        return {"iq_peak_A": NAN, "time_at_current_limit_s": NAN, "current_limit_fraction": NAN}
+    at = i >= fraction * current_limit_A
+    if t.size > 1:
+        d = np.diff(t)
+        med = float(np.median(d))
+        dt = np.append(np.where(d > 2.0 * med, med, d), med)
+    else:
+        dt = np.zeros(1)
+    return {"iq_peak_A": float(i.max()), "time_at_current_limit_s": float(dt[at].sum()),
+            "current_limit_fraction": float(at.mean())}
+
+
+# --------------------------------------------------------------------------------------
+# Windows and whole logs
+# --------------------------------------------------------------------------------------
+
+def parse_window(text: str | None) -> tuple[float, float | None] | None:
+    """``"T0:T1"`` (either side may be empty) -> (t0, t1 or None) [s]; ConfigError if malformed."""
+    if text is None or text == "":
+        return None
+    start, sep, end = text.partition(":")
+    if not sep:
+        raise ConfigError(f"--window expects T0:T1 in seconds, got {text!r}")
+    try:
+        t0 = float(start) if start.strip() else 0.0
+        t1 = float(end) if end.strip() else None
+    except ValueError:
+        raise ConfigError(f"--window expects T0:T1 in seconds, got {text!r}") from None
+    if not math.isfinite(t0) or t0 < 0 or (t1 is not None and (not math.isfinite(t1) or t1 <= t0)):
+        raise ConfigError(f"--window {text!r}: need 0 <= T0 < T1")
+    return t0, t1
+
+
+def log_end_s(topics: Mapping[str, pd.DataFrame]) -> float:
+    return max((float(df[TIME].iloc[-1]) for df in topics.values() if len(df)), default=0.0)
+
+
+def select_window(topics: Mapping[str, pd.DataFrame],
+                  window: tuple[float, float | None] | None) -> tuple[dict[str, pd.DataFrame], tuple[float, float]]:
+    """Rows with t0 <= time_s <= t1 of every topic, and the window clipped to the log [s]."""
+    end = log_end_s(topics)
+    t0, t1 = (0.0, None) if window is None else window
+    t1 = end if t1 is None else min(t1, end)
+    out = {}
+    for name, df in topics.items():
+        tt = df[TIME].to_numpy()
+        mask = (tt >= t0) & (tt <= t1)
+        out[name] = df.loc[mask].reset_index(drop=True) if not mask.all() else df
+    return out, (float(t0), float(max(t1, t0)))
+
+
+def _col(topics: Mapping[str, pd.DataFrame], signal: str) -> pd.DataFrame | None:
+    df = topics.get(schema.topic_of(signal))
+    if df is None or signal not in df.columns or len(df) == 0:
+        return None
+    return df
+
+
+def compute_metrics(topics: Mapping[str, pd.DataFrame], *, current_limit_A: float,
+                    window: tuple[float, float | None] | None = None
+                    ) -> tuple[dict[str, float], tuple[float, float]]:
+    """Every metric of :data:`METRICS` for one log's topics, and the window used [s]."""
+    win, window_s = select_window(topics, window)
+    m: dict[str, float] = {k: NAN for k in METRICS}
+    body = _col(win, "sprung_acceleration_m_s2")
+    if body is not None:
+        m["sprung_acceleration_rms_m_s2"] = sprung_acceleration_rms(body["sprung_acceleration_m_s2"])
+        m["iso2631_wk_rms_m_s2"] = iso2631_wk_rms(body[TIME], body["sprung_acceleration_m_s2"])
+    susp = _col(win, "suspension_deflection_m")
+    if susp is not None:
+        m["suspension_deflection_rms_mm"] = suspension_deflection_rms_mm(susp["suspension_deflection_m"])
+    drive = _col(win, "pmsm_power_W")
+    if drive is not None and {"electromagnetic_torque_Nm", "hss_speed_rad_s"} <= set(drive.columns):
+        m.update(power_metrics(drive["pmsm_power_W"], drive["electromagnetic_torque_Nm"],
+                               drive["hss_speed_rad_s"]))
+    wheel = _col(win, "tyre_force_N")
+    if wheel is not None:
+        m.update(tyre_load_metrics(wheel["tyre_force_N"]))
+    speed = _col(win, "hss_speed_rad_s")
+    if speed is not None:
+        m.update(speed_metrics(speed["hss_speed_rad_s"]))
+    iq = _col(win, "iq_A")
+    if iq is not None:
+        m.update(current_metrics(iq[TIME], iq["iq_A"], current_limit_A))
+    return m, window_s
+
+
+def reduction_percent(metrics: Mapping[str, float], baseline: Mapping[str, float]) -> dict[str, float]:
+    """100*(baseline - value)/|baseline| per metric; NaN where undefined."""
+    out = {}
+    for k in METRICS:
+        v, b = metrics.get(k, NAN), baseline.get(k, NAN)
+        ok = v is not None and b is not None and math.isfinite(v) and math.isfinite(b) and b != 0
+        out[k] = 100.0 * (b - v) / abs(b) if ok else NAN
+    return out
