@@ -1,0 +1,666 @@
+"""CAN log files: readers and writers by suffix, and :func:`read_can_log` (frames + decoded signals).
+
+* candump ``-L`` text (``.log``), the bulk format of the gateway: parsed here with numpy over the
+  raw bytes (one row of bytes per line, fields at fixed columns of the line's layout), about
+  ten times faster than a per-line parser; lines of another layout are re-detected, and lines
+  that still do not fit go through a per-line parser; lines that do not parse at all are
+  counted and reported with their line numbers, never fatal while good frames remain.
+* Vector ``.asc``, ``.blf``, PEAK ``.trc`` and ASAM ``.mf4`` (needs asammdf) through
+  python-can's readers and writers. A truncated BLF yields every complete object container.
+
+Timestamps are seconds as the log has them (absolute Unix time for the gateway's logs).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import struct
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterable
+
+import numpy as np
+
+from analysis.errors import LogFormatError
+from can_bridge.decode import (
+    FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE, FLAG_TX, MAX_DLC, Frames, decode_frames,
+)
+from can_bridge.dbc import load_dbc
+
+log = logging.getLogger(__name__)
+
+#: How many unparsed lines are quoted in ``problems`` (all are counted).
+MAX_QUOTED_LINES = 10
+#: Bytes of candump text parsed per numpy pass (bounds memory on multi-GB logs).
+CHUNK_BYTES = 1 << 20
+
+CAN_ERR_FLAG = 0x20000000  # linux/can/error.h, as candump writes error frames
+CAN_ERR_BUSERROR = 0x00000080
+
+_HEX = np.full(256, 255, dtype=np.uint8)
+for _i, _c in enumerate(b"0123456789ABCDEF"):
+    _HEX[_c] = _i
+for _i, _c in enumerate(b"abcdef"):
+    _HEX[_c] = 10 + _i
+# two hex characters (as one little-endian uint16) -> byte value; 0xFFFF where not hex
+_HEX_PAIR = np.where((_HEX[np.arange(65536) & 0xFF] < 16) & (_HEX[np.arange(65536) >> 8] < 16),
+                     _HEX[np.arange(65536) & 0xFF].astype(np.uint16) * 16
+                     + _HEX[np.arange(65536) >> 8], 0xFFFF).astype(np.uint16)
+
+
+@dataclass
+class ParsedLog:
+    """Frames of a log file and the lines that did not parse."""
+
+    frames: Frames
+    unparsed_lines: int = 0
+    problems: list[str] = field(default_factory=list)
+
+
+# --------------------------------------------------------------------------- candump -L text
+
+@dataclass(frozen=True)
+class _Layout:
+    """Columns of one candump ``-L`` line shape: ``(SSSS.FFFFFF) chan III#DDDD[ R]``."""
+
+    dot: int  # column of the timestamp's '.'
+    close: int  # column of ')'
+    chan: bytes  # channel name
+    id_len: int  # 3 (11-bit) or 8 (29-bit / error frame)
+
+    @property
+    def hash(self) -> int:
+        return self.close + 2 + len(self.chan) + 1 + self.id_len
+
+    @property
+    def width(self) -> int:
+        # '#' + up to 16 hex digits + " R"
+        return self.hash + 1 + 2 * MAX_DLC + 2
+
+    @classmethod
+    def of(cls, line: bytes) -> "_Layout | None":
+        try:
+            close = line.index(b")")
+            dot = line.index(b".", 0, close)
+            sp2 = line.index(b" ", close + 2)
+            hsh = line.index(b"#", sp2)
+        except ValueError:
+            return None
+        if line[:1] != b"(" or line[close + 1: close + 2] != b" " or hsh - sp2 - 1 not in (3, 8):
+            return None
+        return cls(dot, close, line[close + 2: sp2], hsh - sp2 - 1)
+
+
+def _row_any(mask: np.ndarray) -> np.ndarray:
+    """``mask.any(axis=1)`` for a bool [n, k] array, eight columns at a time as uint64 words
+    (numpy's axis-1 reduction over short rows is ~20x slower)."""
+    mask = np.ascontiguousarray(mask)
+    n, k = mask.shape
+    full = k - k % 8
+    acc = np.zeros(n, np.uint64)
+    if full:
+        words = mask[:, :full].copy().view(np.uint64) if full != k else mask.view(np.uint64)
+        for j in range(words.shape[1]):
+            acc |= words[:, j]
+    out = acc != 0
+    for j in range(full, k):
+        out |= mask[:, j]
+    return out
+
+
+_LO8 = np.uint64(0x00FF00FF00FF00FF)
+_LO16 = np.uint64(0x0000FFFF0000FFFF)
+_LO32 = np.uint64(0x00000000FFFFFFFF)
+
+
+def _decimal_value(block: np.ndarray) -> np.ndarray:
+    """Integer value (int64) of rows of digit values ``block`` (uint8 [n, k], k <= 18).
+
+    Eight digits at a time as one little-endian uint64 word, combined pairwise in SWAR style
+    (digit pairs, then 4-digit, then 8-digit lanes): about 10 integer operations per word.
+    """
+    n, k = block.shape
+    words = -(-k // 8)
+    padded = np.zeros((n, 8 * words), np.uint8)
+    padded[:, 8 * words - k:] = block  # leading zeros do not change the value
+    value = np.zeros(n, np.uint64)
+    for w in padded.view("<u8").T:
+        v = (w & _LO8) * np.uint64(10) + ((w >> np.uint64(8)) & _LO8)
+        v = (v & _LO16) * np.uint64(100) + ((v >> np.uint64(16)) & _LO16)
+        v = (v & _LO32) * np.uint64(10000) + (v >> np.uint64(32))
+        value = value * np.uint64(100_000_000) + v
+    return value.view(np.int64)
+
+
+def _parse_layout(rows: np.ndarray, lengths: np.ndarray, lay: _Layout):
+    """Vectorized parse of ``rows`` (uint8 [n, >= lay.width], one line per row; bytes past the
+    line's end belong to the next line) assuming layout ``lay``.
+
+    Every column up to '#' is checked against a fixed character (class) and a newline never
+    matches one, so a line shorter than the layout fails; data columns past the end are masked
+    by the line length. Returns (ok mask, timestamp, id, dlc, data, flags).
+    """
+    n = len(rows)
+    sp2 = lay.close + 2 + len(lay.chan)
+    # fixed characters: '(' and ') chan ' and '#'
+    template = np.frombuffer(b") " + lay.chan + b" ", np.uint8)
+    bad = rows[:, lay.close: sp2 + 1] != template
+    ok = ~_row_any(bad)
+    ok &= rows[:, 0] == ord("(")
+    ok &= rows[:, lay.hash] == ord("#")
+    # timestamp: whole and fraction digits as integers, combined exactly in int64 and divided
+    # once, so the result is the correctly rounded float of the text (while < 2**53 ticks)
+    digits = rows[:, 1: lay.close] - np.uint8(48)  # wraps below '0': one compare checks range
+    dot = lay.dot - 1
+    ok &= digits[:, dot] == np.uint8((ord(".") - 48) % 256)
+    digits[:, dot] = 0
+    ok &= ~_row_any(digits >= 10)
+    n_frac = lay.close - lay.dot - 1
+    if dot > 18 or n_frac > 18:
+        ok[:] = False  # beyond int64: leave such lines to the per-line parser
+        return ok, *(np.zeros(n, t) for t in (np.float64, np.uint32, np.uint8)), \
+            np.zeros((n, MAX_DLC), np.uint8), np.zeros(n, np.uint8)
+    ticks = _decimal_value(digits[:, :dot]) * 10 ** n_frac + _decimal_value(digits[:, dot + 1:])
+    timestamp = ticks / 10.0 ** n_frac
+    # identifier
+    idh = _HEX.take(rows[:, sp2 + 1: lay.hash])
+    ok &= ~_row_any(idh > 15)
+    ident = np.zeros(n, np.uint32)
+    for j in range(lay.id_len):
+        ident = (ident << np.uint32(4)) | idh[:, j]
+    flags = np.zeros(n, np.uint8)
+    if lay.id_len == 8:
+        err = (ident & CAN_ERR_FLAG) != 0
+        flags[:] = FLAG_EXTENDED
+        flags[err] = FLAG_ERROR
+        ident &= np.uint32(0x1FFFFFFF)
+        ident[err] = 0
+    else:
+        ok &= ident <= 0x7FF
+    # data: from '#'+1 to the end of the line, minus an optional " R"/" T" direction suffix
+    start = lay.hash + 1
+    safe_len = np.clip(lengths, 2, rows.shape[1])
+    idx = np.arange(n)
+    suffix = rows[idx, safe_len - 2] == ord(" ")
+    if suffix.any():
+        direction = rows[idx, safe_len - 1]
+        ok &= ~suffix | (direction == ord("R")) | (direction == ord("T"))
+        flags[suffix & (direction == ord("T"))] |= FLAG_TX
+    ndig = lengths - start - 2 * suffix
+    ok &= (ndig >= 0) & (ndig <= 2 * MAX_DLC) & (ndig % 2 == 0)
+    pairs = np.ascontiguousarray(rows[:, start: start + 2 * MAX_DLC]).view(np.uint16)
+    value = _HEX_PAIR.take(pairs)  # byte value, or > 255 for a non-hex pair
+    inside = np.arange(MAX_DLC)[None, :] < (ndig // 2)[:, None]
+    ok &= ~_row_any((value > 255) & inside)
+    data = value.astype(np.uint8)
+    data *= inside  # zero the bytes beyond the DLC
+    dlc = (np.clip(ndig, 0, 2 * MAX_DLC) // 2).astype(np.uint8)
+    return ok, timestamp, ident, dlc, data, flags
+
+
+def _parse_line_slow(line: bytes):
+    """One candump ``-L`` line the way python-can's CanutilsLogReader reads it.
+
+    Returns (timestamp, id, dlc, data bytes, flags, channel) or raises ValueError with a reason.
+    """
+    text = line.decode("ascii", errors="strict").strip()
+    parts = text.split()
+    direction = None
+    if len(parts) == 4 and parts[3] in ("R", "T", "r", "t"):
+        direction = parts.pop().upper()
+    if len(parts) != 3:
+        raise ValueError("expected '(timestamp) channel id#data'")
+    ts_text, channel, frame = parts
+    if not (ts_text.startswith("(") and ts_text.endswith(")")):
+        raise ValueError("timestamp not in parentheses")
+    timestamp = float(ts_text[1:-1])
+    if not np.isfinite(timestamp):
+        raise ValueError("timestamp not finite")
+    id_text, sep, payload = frame.partition("#")
+    if not sep or not id_text:
+        raise ValueError("no 'id#data'")
+    ident = int(id_text, 16)
+    flags = FLAG_TX if direction == "T" else 0
+    if len(id_text) > 3:
+        flags |= FLAG_EXTENDED
+    if payload.startswith("#"):
+        raise ValueError("CAN FD frame (the rig bus is classic CAN)")
+    if payload[:1] in ("R", "r"):
+        flags |= FLAG_REMOTE
+        dlc = int(payload[1:]) if len(payload) > 1 else 0
+        if not 0 <= dlc <= MAX_DLC:
+            raise ValueError("remote frame DLC out of range")
+        data = b""
+    else:
+        if len(payload) % 2 or len(payload) > 2 * MAX_DLC:
+            raise ValueError("payload is not 0..8 hex bytes")
+        data = bytes.fromhex(payload)
+        dlc = len(data)
+    if ident & CAN_ERR_FLAG and ident & CAN_ERR_BUSERROR:
+        flags = (flags & ~FLAG_EXTENDED) | FLAG_ERROR
+        ident = 0
+    if ident > 0x1FFFFFFF or (not flags & FLAG_EXTENDED and ident > 0x7FF):
+        raise ValueError("identifier out of range")
+    return timestamp, ident, dlc, data, flags, channel
+
+
+class CandumpParser:
+    """Incremental candump ``-L`` parser: feed byte chunks that end at line boundaries."""
+
+    def __init__(self) -> None:
+        self.layouts: list[_Layout] = []
+        self.lines_seen = 0
+        self.unparsed = 0
+        self.problems: list[str] = []
+        self.channel: str | None = None
+        self._parts: list[Frames] = []
+
+    def _reject(self, line_no: int, line: bytes, reason: str) -> None:
+        self.unparsed += 1
+        if len(self.problems) < MAX_QUOTED_LINES:
+            shown = line[:60].decode("ascii", errors="replace")
+            self.problems.append(f"line {line_no}: cannot parse {shown!r} ({reason})")
+
+    def feed(self, chunk: bytes) -> None:
+        """Parse ``chunk`` (whole lines; a last line without newline is accepted)."""
+        if not chunk:
+            return
+        if not chunk.endswith(b"\n"):
+            chunk += b"\n"
+        a = np.frombuffer(chunk, np.uint8)
+        ends = np.flatnonzero(a == 10)
+        starts = np.empty_like(ends)
+        starts[0] = 0
+        starts[1:] = ends[:-1] + 1
+        first_line = self.lines_seen + 1
+        self.lines_seen += len(ends)
+        cr = (ends > starts) & (a[np.maximum(ends - 1, 0)] == 13)
+        ends = ends - cr
+        lengths = ends - starts
+        line_no = np.arange(first_line, first_line + len(ends))
+        keep = lengths > 0  # python-can skips empty lines too
+        starts, lengths, line_no = starts[keep], lengths[keep], line_no[keep]
+        n = len(starts)
+        if n == 0:
+            return
+        ts = np.zeros(n)
+        ids = np.zeros(n, np.uint32)
+        dlc = np.zeros(n, np.uint8)
+        data = np.zeros((n, MAX_DLC), np.uint8)
+        flags = np.zeros(n, np.uint8)
+        done = np.zeros(n, bool)
+        pending = np.arange(n)
+        # numpy passes, one per line layout; a new layout is learned from the first line left
+        for attempt in range(8):
+            if pending.size == 0:
+                break
+            if attempt >= len(self.layouts):
+                if pending.size < 64 and attempt > 0:
+                    break  # a handful of odd lines: per-line parser
+                s = int(starts[pending[0]])
+                lay = _Layout.of(bytes(a[s: s + int(lengths[pending[0]])]))
+                if lay is None or lay in self.layouts:
+                    break
+                self.layouts.append(lay)
+            lay = self.layouts[attempt]
+            width = lay.width
+            padded = np.concatenate([a, np.zeros(width, np.uint8)])
+            # Bytes past a line's end belong to the next line: every column up to '#' is
+            # checked against a fixed character, and the newline never matches one, so a short
+            # line fails; data columns past the end are masked by the line length.
+            rows = np.lib.stride_tricks.sliding_window_view(padded, width)[starts[pending]]
+            ok, t, i, d, dd, f = _parse_layout(rows, lengths[pending], lay)
+            if attempt == 0 and ok.all():  # the usual case: one layout for the whole chunk
+                ts, ids, dlc, data, flags = t, i, d, dd, f
+                done[:] = True
+                pending = pending[:0]
+                if self.channel is None:
+                    self.channel = lay.chan.decode("ascii", errors="replace")
+                break
+            sel = pending[ok]
+            ts[sel], ids[sel], dlc[sel], data[sel], flags[sel] = t[ok], i[ok], d[ok], dd[ok], f[ok]
+            done[sel] = True
+            if self.channel is None and sel.size:
+                self.channel = lay.chan.decode("ascii", errors="replace")
+            pending = pending[~ok]
+        for k in pending.tolist():
+            s = int(starts[k])
+            line = bytes(a[s: s + int(lengths[k])])
+            if not line.strip():
+                continue
+            try:
+                t, i, d, payload, f, chan = _parse_line_slow(line)
+            except (ValueError, UnicodeDecodeError) as exc:
+                self._reject(int(line_no[k]), line, str(exc).split("\n")[0])
+                continue
+            ts[k], ids[k], dlc[k], flags[k] = t, i, d, f
+            data[k, : len(payload)] = np.frombuffer(payload, np.uint8)
+            done[k] = True
+            if self.channel is None:
+                self.channel = chan
+        if not done.all():
+            ts, ids, dlc, data, flags = ts[done], ids[done], dlc[done], data[done], flags[done]
+        self._parts.append(Frames(ts, ids, dlc, data, flags, self.channel or "can0"))
+
+    def result(self) -> ParsedLog:
+        frames = Frames.concatenate(self._parts, self.channel or "can0")
+        return ParsedLog(frames, self.unparsed, list(self.problems))
+
+
+def parse_candump_bytes(text: bytes) -> ParsedLog:
+    """Parse candump ``-L`` text held in memory."""
+    parser = CandumpParser()
+    parser.feed(text)
+    return parser.result()
+
+
+def read_candump(path: str | Path, chunk_bytes: int = CHUNK_BYTES) -> ParsedLog:
+    """Parse a candump ``-L`` file chunk by chunk (memory stays ~ a few times ``chunk_bytes``
+    plus the frame arrays)."""
+    parser = CandumpParser()
+    tail = b""
+    with open(path, "rb") as fh:
+        while True:
+            block = fh.read(chunk_bytes)
+            if not block:
+                break
+            block = tail + block
+            cut = block.rfind(b"\n") + 1
+            if cut == 0:
+                tail = block
+                continue
+            tail = block[cut:]
+            parser.feed(block[:cut])
+    parser.feed(tail)
+    return parser.result()
+
+
+def write_candump(frames: Frames, path: str | Path, *, direction: bool = False) -> None:
+    """Write candump ``-L`` text as python-can's CanutilsLogWriter does (``(%f)`` microsecond
+    timestamps, 3/8 hex digit identifiers, upper-case payload, ``R`` for remote frames).
+
+    Vectorized: every line is laid out in fixed slots of a byte matrix and the unused slots
+    are dropped in one boolean compaction. ``direction`` appends python-can's `` R``/`` T``.
+    """
+    path = Path(path)
+    with open(path, "wb") as fh:
+        for lo in range(0, len(frames), 1 << 20):
+            fh.write(_candump_bytes(frames.take(slice(lo, lo + (1 << 20))), direction))
+
+
+def _candump_bytes(frames: Frames, direction: bool) -> bytes:
+    n = len(frames)
+    if n == 0:
+        return b""
+    hexd = np.frombuffer(b"0123456789ABCDEF", np.uint8)
+    chan = np.frombuffer(frames.channel.encode("ascii"), np.uint8)
+    # '%f' of the timestamp: microseconds as an integer, then decimal digits
+    us = np.round(frames.timestamp * 1e6).astype(np.int64)
+    neg = us < 0
+    us = np.abs(us)
+    whole, frac = us // 1_000_000, us % 1_000_000
+    int_digits = 19  # 10**18 is the largest power of ten in int64
+    pow10 = 10 ** np.arange(int_digits - 1, -1, -1, dtype=np.int64)
+    idig = (whole[:, None] // pow10[None, :]) % 10
+    n_int = 1 + (whole[:, None] >= pow10[None, :-1]).sum(axis=1)
+    fdig = (frac[:, None] // (10 ** np.arange(5, -1, -1, dtype=np.int64))[None, :]) % 10
+    err = (frames.flags & FLAG_ERROR) != 0
+    wide = ((frames.flags & FLAG_EXTENDED) != 0) | err
+    rtr = (frames.flags & FLAG_REMOTE) != 0
+    ids = np.where(err, CAN_ERR_FLAG | CAN_ERR_BUSERROR, frames.arbitration_id).astype(np.int64)
+    id_nib = (ids[:, None] >> np.arange(28, -4, -4, dtype=np.int64)[None, :]) & 15
+    data_nib = np.empty((n, 16), np.int64)
+    data_nib[:, 0::2] = frames.data >> 4
+    data_nib[:, 1::2] = frames.data & 15
+    tx = (frames.flags & FLAG_TX) != 0
+
+    cols: list[np.ndarray] = []
+    keep: list[np.ndarray] = []
+
+    def put(values, mask=True):
+        values = np.asarray(values, np.uint8)
+        if values.ndim == 0:
+            values = np.full((n, 1), values, np.uint8)
+        elif values.ndim == 1:
+            values = np.broadcast_to(values[None, :], (n, len(values)))
+        cols.append(values)
+        keep.append(np.broadcast_to(np.asarray(mask).reshape(n if np.ndim(mask) else 1, -1),
+                                    values.shape))
+
+    put(ord("("))
+    put(ord("-"), neg)
+    put((idig + 48).astype(np.uint8), np.arange(int_digits)[None, :] >= (int_digits - n_int)[:, None])
+    put(ord("."))
+    put((fdig + 48).astype(np.uint8))
+    put(np.frombuffer(b") ", np.uint8))
+    if chan.size:
+        put(chan)
+    put(ord(" "))
+    put(hexd[id_nib], np.where(wide[:, None], True, np.arange(8)[None, :] >= 5))
+    put(ord("#"))
+    put(ord("R"), rtr)
+    put(hexd[data_nib], ~rtr[:, None] & (np.arange(16)[None, :] < 2 * frames.dlc[:, None]))
+    if direction:
+        put(ord(" "), ~err)
+        put(np.where(tx, ord("T"), ord("R")).astype(np.uint8)[:, None], ~err)
+    put(ord("\n"))
+    matrix = np.concatenate(cols, axis=1)
+    mask = np.concatenate([np.broadcast_to(k, c.shape) for k, c in zip(keep, cols)], axis=1)
+    return matrix[mask].tobytes()
+
+
+# --------------------------------------------------------------------------- python-can formats
+
+def _blf_complete_length(path: Path) -> tuple[int, int]:
+    """(bytes up to the end of the last complete BLF object, file size)."""
+    size = path.stat().st_size
+    with open(path, "rb") as fh:
+        head = fh.read(8)
+        if len(head) < 8 or head[:4] != b"LOGG":
+            raise LogFormatError(f"{path}: not a BLF file (no LOGG signature)")
+        (header_size,) = struct.unpack_from("<I", head, 4)
+        pos = header_size
+        while pos + 16 <= size:
+            fh.seek(pos)
+            obj = fh.read(16)
+            if obj[:4] != b"LOBJ":
+                break
+            (obj_size,) = struct.unpack_from("<I", obj, 8)
+            if obj_size < 16:
+                break
+            end = pos + obj_size + obj_size % 4
+            if end > size + obj_size % 4 or pos + obj_size > size:
+                break
+            pos = min(end, size)
+    return pos, size
+
+
+def _read_blf(path: Path) -> tuple[Iterable, list[str]]:
+    import io
+
+    import can
+
+    complete, size = _blf_complete_length(path)
+    problems = []
+    if complete < size:
+        problems.append(f"{path}: truncated BLF, {size - complete} bytes after the last "
+                        f"complete object container ignored")
+        with open(path, "rb") as fh:
+            buf = io.BytesIO(fh.read(complete))
+        return can.BLFReader(buf), problems
+    return can.BLFReader(str(path)), problems
+
+
+def _read_python_can(path: Path) -> ParsedLog:
+    import can
+
+    suffix = path.suffix.lower()
+    problems: list[str] = []
+    try:
+        if suffix == ".blf":
+            reader, problems = _read_blf(path)
+        elif suffix == ".asc":
+            reader = can.ASCReader(str(path), relative_timestamp=False)
+        elif suffix == ".trc":
+            reader = can.TRCReader(str(path))
+        elif suffix == ".mf4":
+            if can.io.mf4.asammdf is None:
+                raise LogFormatError(f"{path}: reading MF4 needs asammdf (pip install asammdf)")
+            reader = can.MF4Reader(str(path))
+        else:  # pragma: no cover - registry guards this
+            raise LogFormatError(f"{path}: no reader for {suffix}")
+    except LogFormatError:
+        raise
+    except Exception as exc:  # python-can raises assorted errors on foreign files
+        raise LogFormatError(f"{path}: cannot open as {suffix} log: {exc}") from None
+    messages = []
+    skipped_fd = 0
+    try:
+        for msg in reader:
+            if msg.is_fd or len(msg.data or b"") > MAX_DLC:
+                skipped_fd += 1
+                continue
+            messages.append(msg)
+    except Exception as exc:  # a corrupt object mid-file: keep what came before it
+        problems.append(f"{path}: read stopped after {len(messages)} frames: "
+                        f"{type(exc).__name__}: {exc}")
+    finally:
+        try:
+            reader.stop()
+        except Exception:  # noqa: BLE001 - closing a half-read file must not hide the data
+            pass
+    unparsed = 0
+    if skipped_fd:
+        unparsed = skipped_fd
+        problems.append(f"{skipped_fd} CAN FD frames skipped (the rig bus is classic CAN)")
+    return ParsedLog(Frames.from_messages(messages), unparsed, problems)
+
+
+def _write_python_can(frames: Frames, path: Path) -> None:
+    import can
+
+    suffix = path.suffix.lower()
+    first = float(frames.timestamp[0]) if len(frames) else 0.0
+    if suffix == ".asc":
+        writer = can.ASCWriter(str(path), channel=1)
+        # The ASC header holds the start time to the millisecond: anchor the (microsecond)
+        # relative timestamps on a whole millisecond so absolute times survive the round trip.
+        writer.log_event("pals convert", timestamp=np.floor(first * 1000) / 1000)
+    elif suffix == ".blf":
+        writer = can.BLFWriter(str(path), channel=1)
+    elif suffix == ".trc":
+        writer = can.TRCWriter(str(path), channel=1)
+    elif suffix == ".mf4":
+        if can.io.mf4.asammdf is None:
+            raise LogFormatError(f"{path}: writing MF4 needs asammdf (pip install asammdf)")
+        writer = can.MF4Writer(str(path))
+    else:  # pragma: no cover
+        raise LogFormatError(f"{path}: no writer for {suffix}")
+    try:
+        for msg in frames.to_messages():
+            msg.channel = None if suffix != ".mf4" else msg.channel
+            writer.on_message_received(msg)
+    finally:
+        writer.stop()
+
+
+#: suffix -> (reader, writer, description)
+FORMATS: dict[str, tuple[Callable[[Path], ParsedLog], Callable[[Frames, Path], None], str]] = {
+    ".log": (lambda p: read_candump(p), lambda f, p: write_candump(f, p), "candump -L text"),
+    ".asc": (_read_python_can, _write_python_can, "Vector ASCII"),
+    ".blf": (_read_python_can, _write_python_can, "Vector binary logging format"),
+    ".trc": (_read_python_can, _write_python_can, "PEAK trace"),
+    ".mf4": (_read_python_can, _write_python_can, "ASAM MDF 4 bus logging (needs asammdf)"),
+}
+
+
+def _check_input(path: Path) -> str:
+    if not path.exists():
+        raise LogFormatError(f"{path}: no such file")
+    if path.is_dir():
+        raise LogFormatError(f"{path}: is a directory, not a CAN log")
+    suffix = path.suffix.lower()
+    if suffix not in FORMATS:
+        raise LogFormatError(f"{path}: unknown CAN log format {suffix or '(no suffix)'!r}; "
+                             f"known: {', '.join(FORMATS)}")
+    return suffix
+
+
+def read_frames(path: str | Path) -> ParsedLog:
+    """Every classic CAN frame of the log at ``path`` (format by suffix)."""
+    path = Path(path)
+    suffix = _check_input(path)
+    try:
+        parsed = FORMATS[suffix][0](path)
+    except PermissionError:
+        raise LogFormatError(f"{path}: permission denied") from None
+    for p in parsed.problems:
+        log.warning(p)
+    if parsed.unparsed_lines > len(parsed.problems) and suffix == ".log":
+        log.warning("%s: %d lines did not parse in all", path, parsed.unparsed_lines)
+    return parsed
+
+
+def write_frames(frames: Frames, path: str | Path) -> None:
+    """Write ``frames`` to ``path`` in the format of its suffix."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix not in FORMATS:
+        raise LogFormatError(f"{path}: unknown CAN log format {suffix or '(no suffix)'!r}; "
+                             f"known: {', '.join(FORMATS)}")
+    if path.is_dir():
+        raise LogFormatError(f"{path}: is a directory")
+    FORMATS[suffix][1](frames, path)
+
+
+@dataclass
+class DecodedCanLog:
+    """A CAN log decoded through the DBC.
+
+    ``messages``: message name -> {"time_s": absolute timestamps [s] as in the log, signal:
+    values in the DBC's SI units}. ``counts``: "total" frames read, of which "decoded",
+    "unknown_id" (identifier not in the DBC), "bad_length" (wrong data length for the
+    identifier), "non_data" (remote/error frames); and "unparsed_lines" (text lines or file
+    records that are no frame at all, not part of "total"). ``problems``: one human-readable
+    line per problem. ``start_time_s``: first frame's timestamp [s]. ``raw``: the frames.
+    """
+
+    messages: dict[str, dict[str, np.ndarray]]
+    counts: dict[str, int]
+    problems: list[str]
+    start_time_s: float
+    raw: Frames
+
+
+def read_can_log(path: str | Path, *, dbc=None) -> DecodedCanLog:
+    """Read and decode a rig CAN log (``.log``, ``.asc``, ``.blf``, ``.trc``, ``.mf4``).
+
+    ``dbc``: a cantools Database or DBC path (default: the project's ``pals_rig.dbc``).
+    Raises LogFormatError for a missing file, a directory, an unknown suffix, a log without
+    frames or without a single frame of the DBC.
+    """
+    path = Path(path)
+    db = dbc if (dbc is None or hasattr(dbc, "messages")) else load_dbc(dbc)
+    parsed = read_frames(path)
+    frames = parsed.frames
+    if len(frames) == 0:
+        why = f" ({parsed.unparsed_lines} lines did not parse)" if parsed.unparsed_lines else ""
+        first = f": {parsed.problems[0]}" if parsed.problems else ""
+        raise LogFormatError(f"{path}: no CAN frames in the log{why}{first}")
+    result = decode_frames(frames, db)
+    if result.counts["decoded"] == 0:
+        raise LogFormatError(f"{path}: no rig frames: none of its {len(frames)} frames has an "
+                             f"identifier and length of the rig CAN schema")
+    counts = dict(result.counts)
+    counts["unparsed_lines"] = parsed.unparsed_lines
+    problems = list(parsed.problems)
+    if parsed.unparsed_lines > MAX_QUOTED_LINES:
+        problems.append(f"{parsed.unparsed_lines} lines did not parse in all "
+                        f"(first {MAX_QUOTED_LINES} shown)")
+    problems += result.problems
+    return DecodedCanLog(result.messages, counts, problems, float(frames.timestamp[0]), frames)
+
+
+def file_size_bytes(path: str | Path) -> int:
+    return os.stat(path).st_size
