@@ -1,0 +1,84 @@
+"""The schemes as Drake systems: the discrete update is the numpy law, commands land one SYNC late."""
+
+import numpy as np
+import pytest
+
+pytest.importorskip("pydrake")
+
+from drake_systems import hinf  # noqa: E402
+from drake_systems.parameters import Parameters  # noqa: E402
+
+
+@pytest.fixture(scope="module", autouse=True)
+def cache(tmp_path_factory):
+    mp = pytest.MonkeyPatch()
+    mp.setenv("PALS_CACHE_DIR", str(tmp_path_factory.mktemp("cache")))
+    yield
+    mp.undo()
+
+
+@pytest.fixture(scope="module")
+def controllers():
+    from drake_systems import controllers
+    return controllers
+
+
+@pytest.mark.parametrize("scheme", ["torque", "position"])
+def test_discrete_update_is_the_numpy_controller(controllers, scheme):
+    law = hinf.SchemeLaw(scheme, Parameters())
+    system = controllers.HinfSchemeSystem(law)
+    context = system.CreateDefaultContext()
+    reference = hinf.SchemeController(scheme, Parameters(), law.design)
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        y = rng.normal(size=2) * [0.005, 1.0]
+        system.measurements_port.FixValue(context, y)
+        update = system.EvalUniquePeriodicDiscreteUpdate(context)
+        for i in range(update.num_groups()):
+            context.SetDiscreteState(i, update.get_vector(i).CopyToVector())
+        command, control = reference.step(y)
+        assert np.allclose(system.drive_command_port.Eval(context), command)
+        assert np.allclose(system.control_port.Eval(context), control)
+
+
+def test_torque_scheme_commands_the_motor_torque_through_the_gearbox():
+    p = Parameters()
+    c = hinf.SchemeController("torque", p)
+    command, control = c.step([0.004, -0.5])
+    assert command[0] == 10.0  # cyclic synchronous torque
+    assert command[1] == pytest.approx(control[1] / p.gearbox_ratio)  # T_em* = T_RC*/G_gbx
+    assert control[0] == control[1] != 0.0
+
+
+def test_position_scheme_twists_the_shaft_by_the_compensated_equivalent_deformation():
+    p = Parameters().with_overrides({"epsilon": 0.5})
+    c = hinf.SchemeController("position", p)
+    law = c.law
+    y = [0.008, 0.3]
+    u = float((law.controller.C @ c.x + law.controller.D @ np.asarray(y))[0])  # dl_TOR* at x = 0
+    command, control = c.step(y)
+    assert command[0] == 8.0  # cyclic synchronous position
+    beta = law.geometry.beta_lss(0.008)
+    expected = law.rocker_angle_rad(0.008) + u / (0.5 * beta)
+    assert command[2] == pytest.approx(expected)
+    # first-order form of Fig. 12: (dl_s + dl_TOR/eps)/beta, within 1 mrad at 8 mm
+    assert command[2] == pytest.approx((0.008 + u / 0.5) / beta, abs=1e-3)
+    assert control[1] == pytest.approx(p.lss_stiffness_Nm_per_rad * u / beta)
+
+
+def test_rocker_angle_follows_the_geometry():
+    law = hinf.SchemeLaw("position", Parameters())
+    assert law.rocker_angle_rad(0.0) == 0.0
+    # small deflection: dtheta_RC = (beta1/beta2) dl_s = dl_s / beta
+    assert law.rocker_angle_rad(1e-5) == pytest.approx(1e-5 / law.geometry.beta_lss(0.0), rel=1e-3)
+
+
+def test_schemes_are_registered_and_wired_with_one_sync_of_latency(controllers):
+    from drake_systems import diagram
+    from drake_systems.road import RoadSpec
+
+    assert {"passive", "torque", "position"} <= set(diagram.SCHEMES)
+    built = diagram.build_diagram(Parameters(), RoadSpec(), scheme="torque", duration_s=0.1)
+    names = {s.get_name() for s in built.diagram.GetSystems()}
+    assert {"scheme", "command_latency"} <= names
+    assert "/control" in built.loggers
