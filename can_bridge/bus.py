@@ -1,0 +1,238 @@
+"""Bus construction, the DBC frame codec the nodes share, and a fault-injecting bus for tests.
+
+* :func:`make_bus` opens a python-can bus from the names python-can uses (``--interface``,
+  ``--channel``, ``--bitrate``), turning every failure into one :class:`ConfigError` line.
+* :class:`RigCodec` encodes and decodes the rig's frames through the project DBC
+  (:mod:`can_bridge.dbc`), saturating physical values to the field's range instead of raising,
+  and checks lengths with the DBC's accepted lengths (SYNC: 0 or 1 byte).
+* :class:`FaultyBus` wraps a bus and injects transmit errors and bus-off the way a SocketCAN
+  controller shows them: ``send`` raising, error frames on receive (``CAN_ERR_BUSOFF``,
+  ``CAN_ERR_RESTARTED``) and a transmit queue that still holds the frames queued during bus-off
+  when the controller restarts, unless the node flushes it.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import threading
+import time
+from typing import Any, Mapping
+
+import can
+
+from analysis.errors import ConfigError
+from can_bridge.dbc import accepted_lengths, load_dbc
+
+log = logging.getLogger(__name__)
+
+DEFAULT_INTERFACE = "socketcan"
+DEFAULT_CHANNEL = "vcan0"
+DEFAULT_BITRATE = 1_000_000
+#: channel used when ``--channel`` is not given, per interface (python-can names)
+DEFAULT_CHANNELS = {
+    "socketcan": "vcan0",
+    "virtual": "pals",
+    # IPv4 group of python-can's udp_multicast; only ever used inside a network namespace in the
+    # tests (route 224.0.0.0/4 via lo), never on a real network from this project's tests.
+    "udp_multicast": "239.74.163.2",
+}
+#: interfaces whose bitrate is a property of the (virtual) link, not an open() argument
+_NO_BITRATE = {"virtual", "udp_multicast", "socketcan"}
+
+#: linux/can/error.h error classes carried in an error frame's arbitration id
+CAN_ERR_BUSOFF = 0x00000040
+CAN_ERR_RESTARTED = 0x00000100
+
+
+def resolve_channel(interface: str, channel: str | None) -> str:
+    if channel:
+        return channel
+    return DEFAULT_CHANNELS.get(interface, DEFAULT_CHANNEL)
+
+
+def make_bus(interface: str = DEFAULT_INTERFACE, channel: str | None = None,
+             bitrate: int | None = None, **kwargs: Any) -> can.BusABC:
+    """Open a python-can bus; ConfigError (one line) if the interface/channel cannot be opened.
+
+    ``bitrate`` [bit/s] is passed to interfaces that set it at open time (e.g. ``pcan``,
+    ``kvaser``); SocketCAN takes it from ``ip link`` and the virtual buses have none.
+    """
+    if interface not in can.VALID_INTERFACES:
+        raise ConfigError(f"unknown CAN interface {interface!r}; python-can knows: "
+                          f"{', '.join(sorted(can.VALID_INTERFACES))}")
+    channel = resolve_channel(interface, channel)
+    if bitrate is not None and interface not in _NO_BITRATE:
+        kwargs["bitrate"] = int(bitrate)
+    if interface == "virtual":
+        kwargs.setdefault("receive_own_messages", False)
+    try:
+        return can.Bus(interface=interface, channel=channel, **kwargs)
+    except (can.CanError, OSError, ValueError, ImportError, TypeError) as exc:
+        raise ConfigError(f"cannot open CAN bus {interface}/{channel}: {exc}") from None
+
+
+def socketcan_available(channel: str = "vcan0") -> tuple[bool, str]:
+    """(usable, reason): whether this kernel has SocketCAN and ``channel`` exists."""
+    import os
+    import socket
+
+    if not hasattr(socket, "AF_CAN"):
+        return False, "Python was built without AF_CAN"
+    try:
+        s = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
+    except OSError as exc:
+        return False, f"kernel has no SocketCAN (socket(AF_CAN): {exc.strerror})"
+    s.close()
+    if not os.path.exists(f"/sys/class/net/{channel}"):
+        return False, f"no CAN interface {channel} (ip link add dev {channel} type vcan)"
+    return True, ""
+
+
+class RigCodec:
+    """Encode/decode rig frames by COB-ID through the DBC (one cantools Message per identifier)."""
+
+    def __init__(self, db=None):
+        self.db = db if db is not None else load_dbc()
+        self._by_id = {m.frame_id: m for m in self.db.messages}
+        self._lengths = {fid: accepted_lengths(m) for fid, m in self._by_id.items()}
+
+    def knows(self, frame_id: int) -> bool:
+        return frame_id in self._by_id
+
+    def lengths(self, frame_id: int) -> tuple[int, ...]:
+        return self._lengths[frame_id]
+
+    def length_ok(self, frame_id: int, length: int) -> bool:
+        return length in self._lengths.get(frame_id, ())
+
+    def message(self, frame_id: int):
+        return self._by_id[frame_id]
+
+    def encode(self, frame_id: int, values: Mapping[str, float]) -> bytes:
+        """Payload for ``values`` (SI units), each saturated to its signal's DBC range.
+
+        Saturation is what the real node does: a sensor value beyond its field's range is sent
+        as the field's extreme, never wrapped.
+        """
+        msg = self._by_id[frame_id]
+        data = {}
+        for sig in msg.signals:
+            v = float(values.get(sig.name, 0.0))
+            if v != v:  # NaN: no meaningful field value; send 0 (decoders see a flat sample)
+                v = 0.0
+            lo, hi = sig.minimum, sig.maximum
+            if lo is not None and v < lo:
+                v = lo
+            if hi is not None and v > hi:
+                v = hi
+            data[sig.name] = v
+        return bytes(msg.encode(data, scaling=True, strict=False))
+
+    def frame(self, frame_id: int, values: Mapping[str, float]) -> can.Message:
+        return can.Message(arbitration_id=frame_id, data=self.encode(frame_id, values),
+                           is_extended_id=False)
+
+    def decode(self, frame_id: int, data: bytes) -> dict[str, float]:
+        """SI values of a frame whose length :meth:`length_ok` accepted (shorter SYNC: counter 0)."""
+        msg = self._by_id[frame_id]
+        payload = bytes(data)
+        if len(payload) < msg.length:
+            payload = payload + bytes(msg.length - len(payload))
+        return msg.decode(payload, decode_choices=False, scaling=True)
+
+
+class FaultyBus:
+    """A bus wrapper that injects transmit errors and bus-off (for the fault tests).
+
+    * :meth:`inject_errors` ``(n)``: the next ``n`` sends raise ``can.CanOperationError``, as a
+      SocketCAN write does on a transient error (the frame is not sent).
+    * :meth:`bus_off`: the controller leaves the bus. One error frame with ``CAN_ERR_BUSOFF`` is
+      received; frames sent meanwhile go to a bounded transmit queue (a kernel qdisc) and raise
+      ``CanOperationError`` once it is full; frames other nodes send are lost.
+    * :meth:`recover`: the controller restarts: a ``CAN_ERR_RESTARTED`` error frame is received
+      and whatever is still queued is transmitted - stale frames, unless the node called
+      :meth:`flush_tx_buffer` in between. ``stale_sent`` counts those.
+    """
+
+    def __init__(self, inner: can.BusABC, tx_queue_len: int = 10):
+        self.inner = inner
+        self.tx_queue_len = int(tx_queue_len)
+        self._lock = threading.Lock()
+        self._errors_left = 0
+        self._off = False
+        self._queue: collections.deque[can.Message] = collections.deque()
+        self._rx_events: collections.deque[can.Message] = collections.deque()
+        self.sent = 0
+        self.send_errors = 0
+        self.stale_sent = 0
+        self.flushed = 0
+        self.lost_rx = 0
+        self.channel_info = f"faulty({getattr(inner, 'channel_info', '?')})"
+
+    # -- fault control ---------------------------------------------------------------------
+    def inject_errors(self, n: int) -> None:
+        with self._lock:
+            self._errors_left += int(n)
+
+    def bus_off(self) -> None:
+        with self._lock:
+            self._off = True
+            self._rx_events.append(can.Message(arbitration_id=CAN_ERR_BUSOFF, is_error_frame=True,
+                                               timestamp=time.time()))
+
+    def recover(self) -> None:
+        with self._lock:
+            self._off = False
+            stale = list(self._queue)
+            self._queue.clear()
+            self._rx_events.append(can.Message(arbitration_id=CAN_ERR_RESTARTED,
+                                               is_error_frame=True, timestamp=time.time()))
+        for msg in stale:
+            self.inner.send(msg)
+            self.stale_sent += 1
+            self.sent += 1
+
+    @property
+    def is_off(self) -> bool:
+        return self._off
+
+    # -- BusABC surface the nodes use ------------------------------------------------------
+    @property
+    def state(self) -> can.BusState:
+        return can.BusState.ERROR if self._off else can.BusState.ACTIVE
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        with self._lock:
+            if self._errors_left > 0:
+                self._errors_left -= 1
+                self.send_errors += 1
+                raise can.CanOperationError("injected transmit error")
+            if self._off:
+                if len(self._queue) >= self.tx_queue_len:
+                    self.send_errors += 1
+                    raise can.CanOperationError("No buffer space available (bus-off)")
+                self._queue.append(msg)
+                return
+        self.inner.send(msg, timeout=timeout)
+        self.sent += 1
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        with self._lock:
+            if self._rx_events:
+                return self._rx_events.popleft()
+            off = self._off
+        if off:
+            msg = self.inner.recv(timeout=timeout)
+            if msg is not None:
+                self.lost_rx += 1  # a bus-off controller receives nothing
+            return None
+        return self.inner.recv(timeout=timeout)
+
+    def flush_tx_buffer(self) -> None:
+        with self._lock:
+            self.flushed += len(self._queue)
+            self._queue.clear()
+
+    def shutdown(self) -> None:
+        self.inner.shutdown()

@@ -1,0 +1,475 @@
+"""The controller node: SYNC producer, NMT master, CiA 402 enabling sequence, the control law.
+
+One cycle per SYNC period: send SYNC, collect the TPDOs the drive (node 1: TPDO1, TPDO2) and rig
+I/O (node 2: TPDO1) send right after it, run the control law on them and send RPDO1 (controlword
++ target) at once, so it is latched at the next SYNC (CiA 301: one period of command latency).
+
+Timing modes:
+
+* ``realtime``: SYNC k at t0 + k * period on ``time.perf_counter``. A SYNC sent later than half a
+  period after its slot counts as an overrun; slots lost entirely are skipped (re-anchored), never
+  sent in a burst.
+* ``lockstep``: SYNC k+1 goes out as soon as cycle k's TPDOs have arrived and RPDO1 is sent:
+  deterministic (the plant's time base is the SYNC count) and as fast as the machine allows.
+
+Safety: a heartbeat consumer watches nodes 1 and 2; TPDOs missing for ``tpdo_timeout_periods``
+consecutive cycles, a lost heartbeat, or the drive leaving OPERATION ENABLED on its own make the
+controller command quick stop with zero targets, log why, and return a non-zero exit code. A
+bus-off (error frames from the controller's CAN controller) flushes the transmit queue, so no
+command computed before the outage is sent after it; the drive's own watchdog has quick-stopped it
+meanwhile, and the controller runs the enabling sequence again.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Mapping, Protocol
+
+import can
+
+from can_bridge.bus import CAN_ERR_BUSOFF, CAN_ERR_RESTARTED, RigCodec
+from can_bridge.cia402 import (
+    CW_DISABLE_VOLTAGE, CW_ENABLE_OPERATION, CW_FAULT_RESET, CW_QUICK_STOP, CW_SHUTDOWN,
+    CW_SWITCH_ON, State, state_of_statusword,
+)
+from can_bridge.dbc import DRIVE_NODE_ID, RIG_IO_NODE_ID
+from can_bridge.drive_node import (
+    MODE_POSITION, MODE_TORQUE, RIG_TPDO1, RPDO1, RPDO2, TPDO1, TPDO2,
+)
+from can_bridge.nmt import (
+    HEARTBEAT_BASE, NMT_COB_ID, SYNC_COB_ID, HeartbeatConsumer, NmtCommand, NmtState,
+)
+
+log = logging.getLogger(__name__)
+
+CYCLE_TPDOS = (TPDO1, TPDO2, RIG_TPDO1)
+
+EXIT_OK = 0
+EXIT_CONFIG = 2      # a node never appeared, bad setup
+EXIT_SAFETY = 3      # lost node, missing TPDOs, drive left operation enabled
+
+
+class ControlLaw(Protocol):
+    """What the controller node runs once per cycle on the decoded TPDO values (SI units)."""
+
+    mode: int  #: CiA 402 mode the law commands: 10 torque, 8 position
+
+    def reset(self) -> None: ...
+
+    def step(self, y: Mapping[str, float]) -> tuple[float, float]:
+        """(target_torque_Nm at the motor shaft, target_lss_angle_rad) for the next period."""
+
+
+class DeflectionRateLaw:
+    """A protocol-test law (not the paper's controller): damping on the suspension deflection rate.
+
+    torque mode: T_em* = -gain * d(l_s)/dt [N*m per m/s], the deflection rate by backward
+    difference over one period; position mode: theta_LSS* = gain_pos * l_s [rad per m]. Enough
+    to make commands move and to test clamps; the H-inf scheme is :class:`HinfLaw`.
+    """
+
+    def __init__(self, mode: int = MODE_TORQUE, period_s: float = 0.005, gain: float = 5.0,
+                 gain_pos: float = 2.0):
+        self.mode = mode
+        self.period_s = period_s
+        self.gain = gain
+        self.gain_pos = gain_pos
+        self._last: float | None = None
+
+    def reset(self) -> None:
+        self._last = None
+
+    def step(self, y):
+        dl = float(y["suspension_deflection_m"])
+        rate = 0.0 if self._last is None else (dl - self._last) / self.period_s
+        self._last = dl
+        if self.mode == MODE_TORQUE:
+            return -self.gain * rate, 0.0
+        return 0.0, self.gain_pos * dl
+
+
+@dataclass
+class ControllerConfig:
+    """Timing and safety settings of the controller node (times in s)."""
+
+    rate_hz: float = 200.0
+    timing: str = "realtime"               # "realtime" | "lockstep"
+    duration_s: float | None = 10.0        # controlled time from the first enabled cycle
+    sync_counter: bool = False             # 1-byte SYNC counter 1..240
+    heartbeat_timeout_s: float = 0.35      # > 3 heartbeat periods of 100 ms (0x1016)
+    tpdo_timeout_periods: int = 3          # consecutive cycles without the TPDOs -> stop
+    lockstep_wait_s: float = 0.5           # lockstep: how long to wait for a cycle's TPDOs
+    boot_timeout_s: float = 3.0            # wait for both nodes' heartbeats before NMT start
+    enable_timeout_s: float = 2.0          # CiA 402 enabling sequence must finish within this
+    stop_cycles: int = 3                   # cycles of "shutdown" at the end of a clean run
+
+    def __post_init__(self):
+        if not (math.isfinite(self.rate_hz) and 1.0 <= self.rate_hz <= 1000.0):
+            raise ValueError(f"control rate must be 1..1000 Hz, got {self.rate_hz!r}")
+        if self.timing not in ("realtime", "lockstep"):
+            raise ValueError(f"timing must be realtime or lockstep, got {self.timing!r}")
+
+    @property
+    def period_s(self) -> float:
+        return 1.0 / self.rate_hz
+
+
+CONTROLLER_COUNTERS = (
+    "cycles", "enabled_cycles", "overruns", "skipped_slots", "missing_tpdo_cycles",
+    "duplicate_tpdo", "late_tpdo", "rig_counter_gap", "unknown_id", "bad_length", "non_data",
+    "error_frames", "bus_off", "bus_off_cycles", "tx_errors", "reenables", "emcy_received",
+    "node_reboots", "frames",
+)
+
+
+@dataclass
+class ControllerResult:
+    exit_code: int
+    reason: str
+    counts: dict[str, int]
+    latencies_s: list[float] = field(default_factory=list)   # SYNC sent -> RPDO1 sent
+    sync_lateness_s: list[float] = field(default_factory=list)  # realtime: SYNC vs its slot
+    wall_time_s: float = 0.0
+    cycles_per_s: float = 0.0
+
+    def summary(self) -> dict:
+        def pct(xs, q):
+            if not xs:
+                return None
+            s = sorted(xs)
+            return s[min(len(s) - 1, int(round(q / 100 * (len(s) - 1))))]
+        return {
+            "node": "controller", "exit_code": self.exit_code, "reason": self.reason,
+            "counts": dict(self.counts), "wall_time_s": self.wall_time_s,
+            "cycles_per_s": self.cycles_per_s,
+            "sync_to_rpdo_s": {"p50": pct(self.latencies_s, 50), "p99": pct(self.latencies_s, 99),
+                               "max": max(self.latencies_s) if self.latencies_s else None},
+            "sync_lateness_s": {"p99": pct(self.sync_lateness_s, 99),
+                                "max": max(self.sync_lateness_s) if self.sync_lateness_s else None},
+        }
+
+
+class _Stop(Exception):
+    def __init__(self, code: int, reason: str):
+        super().__init__(reason)
+        self.code, self.reason = code, reason
+
+
+class ControllerNode:
+    """Runs the controller side of the bus. ``run(stop)`` returns a :class:`ControllerResult`.
+
+    ``trace``: if a list is given, one dict per enabled cycle is appended (cycle, y, command),
+    for tests and the equivalence check.
+    """
+
+    def __init__(self, bus, law: ControlLaw, config: ControllerConfig | None = None,
+                 codec: RigCodec | None = None, clock: Callable[[], float] = time.perf_counter,
+                 trace: list | None = None):
+        self.bus = bus
+        self.law = law
+        self.cfg = config or ControllerConfig()
+        self.codec = codec or RigCodec()
+        self.clock = clock
+        self.trace = trace
+        self.counts = {k: 0 for k in CONTROLLER_COUNTERS}
+        self.hb = HeartbeatConsumer()
+        self.hb.watch(DRIVE_NODE_ID, self.cfg.heartbeat_timeout_s)
+        self.hb.watch(RIG_IO_NODE_ID, self.cfg.heartbeat_timeout_s)
+        self._cycle: dict[int, dict[str, float]] = {}
+        self._rig_counter: int | None = None
+        self._sync_counter = 0
+        self._bus_off = False
+        self._last_bus_problem_s: float | None = None
+        self.command = (0.0, 0.0)
+        self.drive_state: State | None = None
+        self.latencies: list[float] = []
+        self.lateness: list[float] = []
+        self.emcy: list[tuple[float, int]] = []
+
+    # -- transmit --------------------------------------------------------------------------
+    def _send(self, frame_id: int, values: Mapping[str, float] | None = None,
+              data: bytes = b"") -> bool:
+        if self._bus_off:
+            return False
+        msg = (self.codec.frame(frame_id, values) if values is not None
+               else can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))
+        try:
+            self.bus.send(msg)
+            return True
+        except can.CanError as exc:
+            self.counts["tx_errors"] += 1
+            self._last_bus_problem_s = self.clock()
+            log.debug("controller: send 0x%03X failed: %s", frame_id, exc)
+            return False
+
+    def _nmt(self, command: NmtCommand, node: int = 0) -> None:
+        self._send(NMT_COB_ID, {"nmt_command": int(command), "nmt_node_id": node})
+
+    def _sync(self) -> bool:
+        if self.cfg.sync_counter:
+            self._sync_counter = self._sync_counter % 240 + 1
+            return self._send(SYNC_COB_ID, {"sync_counter": self._sync_counter})
+        return self._send(SYNC_COB_ID, data=b"")
+
+    def _rpdo1(self, controlword: int, torque: float, angle: float) -> bool:
+        return self._send(RPDO1, {"controlword": controlword, "target_torque_Nm": torque,
+                                  "target_lss_angle_rad": angle})
+
+    # -- receive ---------------------------------------------------------------------------
+    def _handle(self, msg: can.Message, now: float) -> None:
+        self.counts["frames"] += 1
+        if msg.is_error_frame:
+            self.counts["error_frames"] += 1
+            if msg.arbitration_id & CAN_ERR_BUSOFF:
+                self.counts["bus_off"] += 1
+                self._bus_off = True
+                self._last_bus_problem_s = now
+                self._flush()
+            if msg.arbitration_id & CAN_ERR_RESTARTED:
+                # Back on the bus: drop anything queued during the outage; commands are computed
+                # fresh from the next cycle's TPDOs.
+                self._flush()
+                self._bus_off = False
+                self._last_bus_problem_s = now
+            return
+        if msg.is_remote_frame or msg.is_extended_id:
+            self.counts["non_data"] += 1
+            return
+        fid = msg.arbitration_id
+        n = len(msg.data)
+        if not self.codec.knows(fid):
+            self.counts["unknown_id"] += 1
+            return
+        if not self.codec.length_ok(fid, n):
+            self.counts["bad_length"] += 1
+            return
+        if fid in CYCLE_TPDOS:
+            if fid in self._cycle:
+                # A second copy within one cycle: a spoofing node or a replay. The first one (the
+                # real node answers right after SYNC) is kept.
+                self.counts["duplicate_tpdo"] += 1
+                return
+            v = self.codec.decode(fid, msg.data)
+            if fid == RIG_TPDO1:
+                c = int(v["rig_io_sample_counter"])
+                if self._rig_counter is not None and c != (self._rig_counter + 1) % 256:
+                    self.counts["rig_counter_gap"] += 1
+                self._rig_counter = c
+            self._cycle[fid] = v
+        elif HEARTBEAT_BASE < fid <= HEARTBEAT_BASE + 0x7F:
+            node = fid - HEARTBEAT_BASE
+            state = self.codec.decode(fid, msg.data)["heartbeat_nmt_state"]
+            if self.hb.on_heartbeat(node, int(state), now):
+                self.counts["node_reboots"] += 1
+                log.warning("controller: node %d sent boot-up mid-run (rebooted)", node)
+                self._rebooted = node
+        elif 0x081 <= fid <= 0x0FF:
+            v = self.codec.decode(fid, msg.data)
+            self.counts["emcy_received"] += 1
+            self.emcy.append((now, int(v["emcy_error_code"])))
+            log.info("controller: EMCY from node %d: 0x%04X", fid - 0x80,
+                     int(v["emcy_error_code"]))
+
+    def _flush(self) -> None:
+        flush = getattr(self.bus, "flush_tx_buffer", None)
+        if flush is not None:
+            try:
+                flush()
+            except (can.CanError, NotImplementedError):
+                pass
+
+    def _receive_until(self, deadline: float, until_cycle_complete: bool) -> bool:
+        """Process frames until ``deadline`` (or the cycle's TPDOs are all in). True if complete."""
+        while True:
+            if until_cycle_complete and len(self._cycle) == len(CYCLE_TPDOS):
+                return True
+            now = self.clock()
+            remaining = deadline - now
+            if remaining <= 0:
+                return len(self._cycle) == len(CYCLE_TPDOS)
+            msg = self.bus.recv(timeout=remaining)
+            if msg is not None:
+                self._handle(msg, self.clock())
+
+    # -- phases ----------------------------------------------------------------------------
+    def _boot(self, stop: threading.Event) -> None:
+        t0 = self.clock()
+        self.hb.start(t0)
+        while not stop.is_set():
+            if all(w.state is not None for w in self.hb.nodes.values()):
+                break
+            if self.clock() - t0 > self.cfg.boot_timeout_s:
+                missing = [n for n, w in self.hb.nodes.items() if w.state is None]
+                raise _Stop(EXIT_CONFIG, f"no heartbeat from node(s) {missing} within "
+                                         f"{self.cfg.boot_timeout_s} s")
+            self._receive_until(self.clock() + 0.02, False)
+        self._nmt(NmtCommand.START, 0)
+        self._send(RPDO2, {"mode_of_operation": self.law.mode})
+
+    def _controlword_for(self, state: State | None, cycle_in_state: int) -> int:
+        if state == State.SWITCH_ON_DISABLED:
+            return CW_SHUTDOWN
+        if state == State.READY_TO_SWITCH_ON:
+            return CW_SWITCH_ON
+        if state in (State.SWITCHED_ON, State.OPERATION_ENABLED):
+            return CW_ENABLE_OPERATION
+        if state == State.FAULT:
+            # fault reset is the rising edge of bit 7: alternate 0 / bit 7
+            return CW_FAULT_RESET if cycle_in_state % 2 else CW_DISABLE_VOLTAGE
+        if state == State.QUICK_STOP_ACTIVE:
+            return CW_DISABLE_VOLTAGE   # transition 12, then the sequence again
+        return CW_DISABLE_VOLTAGE
+
+    def run(self, stop: threading.Event | None = None) -> ControllerResult:
+        stop = stop or threading.Event()
+        t_start = self.clock()
+        code, reason = EXIT_OK, "duration reached"
+        try:
+            self._boot(stop)
+            self._loop(stop)
+            if stop.is_set():
+                reason = "stopped"
+            self._shutdown_drive(clean=True)
+        except _Stop as s:
+            code, reason = s.code, s.reason
+            log.error("controller: %s", reason)
+            self._shutdown_drive(clean=False)
+        wall = self.clock() - t_start
+        return ControllerResult(code, reason, dict(self.counts), self.latencies, self.lateness,
+                                wall, self.counts["cycles"] / wall if wall > 0 else 0.0)
+
+    def _shutdown_drive(self, clean: bool) -> None:
+        """Clean: shutdown (torque off) for a few cycles, then NMT pre-operational.
+
+        Safety stop: quick stop + zero targets, sent twice (a lone frame may be lost), then NMT
+        pre-operational so that no PDO is processed any more.
+        """
+        cw = CW_SHUTDOWN if clean else CW_QUICK_STOP
+        self.command = (0.0, 0.0)
+        wait = min(self.cfg.period_s, 0.01)
+        # the cycle's RPDO1 was already sent: each stop cycle is SYNC (latches the previous
+        # RPDO1), TPDOs, then the stop command; a final SYNC latches the last one.
+        for _ in range(self.cfg.stop_cycles if clean else 2):
+            self._cycle = {}
+            self._sync()
+            self._receive_until(self.clock() + wait, True)
+            self._rpdo1(cw, 0.0, 0.0)
+        self._cycle = {}
+        self._sync()
+        self._receive_until(self.clock() + wait, True)
+        self._nmt(NmtCommand.ENTER_PRE_OPERATIONAL, 0)
+
+    def _loop(self, stop: threading.Event) -> None:
+        cfg = self.cfg
+        period = cfg.period_s
+        lockstep = cfg.timing == "lockstep"
+        n_run = None if cfg.duration_s is None else int(round(cfg.duration_s / period))
+        t0 = self.clock()
+        slot = 0
+        missing_run = 0
+        state_cycles = 0
+        enabled = False
+        enable_started = t0
+        self._rebooted = None
+        while not stop.is_set():
+            # ---- SYNC -------------------------------------------------------------------
+            if not lockstep:
+                target = t0 + slot * period
+                now = self.clock()
+                if now < target:
+                    self._receive_until(target, False)
+                    now = self.clock()
+                late = now - target
+                if late >= period:
+                    skipped = int(late // period)
+                    self.counts["skipped_slots"] += skipped
+                    self.counts["overruns"] += 1
+                    slot += skipped
+                    late -= skipped * period
+                elif late > 0.5 * period:
+                    self.counts["overruns"] += 1
+                self.lateness.append(late)
+            self._cycle = {}
+            t_sync = self.clock()
+            sent = self._sync()
+            self.counts["cycles"] += 1
+            slot += 1
+            # ---- collect this cycle's TPDOs --------------------------------------------------
+            deadline = t_sync + (cfg.lockstep_wait_s if lockstep else 0.9 * period)
+            complete = self._receive_until(deadline, True) if sent else False
+            now = self.clock()
+            self._check_heartbeats(now)
+            if self._rebooted is not None:
+                node, self._rebooted = self._rebooted, None
+                raise _Stop(EXIT_SAFETY, f"node {node} rebooted mid-run (boot-up message)")
+            if self._bus_off or not sent:
+                self.counts["bus_off_cycles"] += 1
+                if self._last_bus_problem_s is not None and \
+                        now - self._last_bus_problem_s > cfg.heartbeat_timeout_s and self._bus_off:
+                    raise _Stop(EXIT_SAFETY, f"bus-off for more than {cfg.heartbeat_timeout_s} s")
+                continue
+            if not complete:
+                self.counts["missing_tpdo_cycles"] += 1
+                missing_run += 1
+                if missing_run >= cfg.tpdo_timeout_periods:
+                    have = sorted(f"0x{f:03X}" for f in self._cycle)
+                    raise _Stop(EXIT_SAFETY, f"TPDOs missing for {missing_run} consecutive cycles "
+                                             f"(got {have or 'none'})")
+                # hold the last command for this cycle; a fresh one needs fresh measurements
+                if enabled:
+                    self._rpdo1(CW_ENABLE_OPERATION, *self.command)
+                continue
+            missing_run = 0
+            y = {**self._cycle[TPDO1], **self._cycle[TPDO2], **self._cycle[RIG_TPDO1]}
+            state = state_of_statusword(int(y["statusword"]))
+            state_cycles = state_cycles + 1 if state == self.drive_state else 0
+            self.drive_state = state
+            # ---- CiA 402 --------------------------------------------------------------
+            if enabled and state != State.OPERATION_ENABLED:
+                recent_bus_problem = (self._last_bus_problem_s is not None and
+                                      now - self._last_bus_problem_s < 2 * cfg.heartbeat_timeout_s)
+                if not recent_bus_problem:
+                    raise _Stop(EXIT_SAFETY, f"drive left operation enabled: "
+                                             f"{state.value if state else 'unknown statusword'} "
+                                             f"(statusword 0x{int(y['statusword']):04X})")
+                # our own bus outage made the drive quick-stop: enable again from scratch
+                self.counts["reenables"] += 1
+                log.warning("controller: re-enabling the drive after a bus outage")
+                enabled = False
+                enable_started = now
+            if not enabled:
+                if state == State.OPERATION_ENABLED:
+                    enabled = True
+                    self.law.reset()
+                else:
+                    if now - enable_started > cfg.enable_timeout_s and not lockstep:
+                        raise _Stop(EXIT_SAFETY, f"drive not enabled within {cfg.enable_timeout_s}"
+                                                 f" s (state {state.value if state else '?'})")
+                    self.command = (0.0, 0.0)
+                    self._rpdo1(self._controlword_for(state, state_cycles), 0.0, 0.0)
+                    self.latencies.append(self.clock() - t_sync)
+                    continue
+            # ---- control --------------------------------------------------------------
+            torque, angle = self.law.step(y)
+            self.command = (float(torque), float(angle))
+            self._rpdo1(CW_ENABLE_OPERATION, *self.command)
+            self.latencies.append(self.clock() - t_sync)
+            if self.trace is not None:
+                self.trace.append({"cycle": self.counts["enabled_cycles"], "y": y,
+                                   "target_torque_Nm": self.command[0],
+                                   "target_lss_angle_rad": self.command[1]})
+            self.counts["enabled_cycles"] += 1
+            if n_run is not None and self.counts["enabled_cycles"] >= n_run:
+                return
+
+    def _check_heartbeats(self, now: float) -> None:
+        if self._bus_off:
+            return  # we hear nobody while off the bus; the bus-off deadline covers it
+        lost = self.hb.expired(now)
+        if lost:
+            raise _Stop(EXIT_SAFETY, f"heartbeat of node(s) {lost} lost "
+                                     f"(> {self.cfg.heartbeat_timeout_s} s)")

@@ -1,0 +1,423 @@
+"""Node 1 (CiA 402 servo drive) and node 2 (rig I/O) of the rig bus, around an injected plant.
+
+One :class:`DriveNode` answers for both node-IDs on one bus: NMT and heartbeats for each, the
+CiA 402 state machine of node 1, and the synchronous PDOs of both. CiA 301 timing, exactly:
+
+* an RPDO (controlword + targets on RPDO1, mode on RPDO2) received between SYNC k-1 and SYNC k is
+  latched at SYNC k;
+* at SYNC k the node samples the plant - its state at SYNC k - and sends drive TPDO1, TPDO2 and
+  rig I/O TPDO1 right away, then steps the plant by one SYNC period with the command latched at
+  SYNC k. A command computed from the TPDOs of SYNC k therefore acts from SYNC k+1 on: one period
+  of command latency, as ``pals simulate`` models it (``drake_systems.hinf.DiscreteController``
+  leaves that delay to its caller).
+
+The plant is anything with ``step(dt_s, mode, target_torque_Nm, target_lss_angle_rad) -> {schema
+signal: value}`` (the Drake rig model ``drake_systems.stepper.RigStepper`` for ``pals bridge
+drive``; :class:`InertiaPlant` for protocol tests). Its time base is the SYNC count, not the wall
+clock: SYNC k is plant time k * period, which is what makes ``--lockstep`` deterministic.
+
+Safety (fault reaction): with operation enabled, no valid RPDO1 for ``rpdo_timeout_periods`` SYNC
+periods, or for ``sync_timeout_s`` of wall-clock time (the controller - the SYNC producer - is
+gone), makes the drive quick-stop (zero torque, statusword "quick stop active") and send EMCY.
+Every latched target passes :class:`can_bridge.cia402.CommandGuard` (range + slew clamps).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Mapping, Protocol
+
+import can
+
+from can_bridge import cia402
+from can_bridge.bus import CAN_ERR_BUSOFF, CAN_ERR_RESTARTED, RigCodec
+from can_bridge.cia402 import (
+    Cia402StateMachine, CommandGuard, CommandLimits, EmcyCode, RpdoWatchdog, State,
+)
+from can_bridge.dbc import DRIVE_NODE_ID, RIG_IO_NODE_ID
+from can_bridge.nmt import HEARTBEAT_BASE, NMT_COB_ID, SYNC_COB_ID, NmtCommand, NmtSlave
+
+log = logging.getLogger(__name__)
+
+RPDO1 = 0x200 + DRIVE_NODE_ID
+RPDO2 = 0x300 + DRIVE_NODE_ID
+TPDO1 = 0x180 + DRIVE_NODE_ID
+TPDO2 = 0x280 + DRIVE_NODE_ID
+RIG_TPDO1 = 0x180 + RIG_IO_NODE_ID
+DRIVE_EMCY = 0x080 + DRIVE_NODE_ID
+
+MODE_POSITION = 8
+MODE_TORQUE = 10
+VALID_MODES = (MODE_POSITION, MODE_TORQUE)
+
+#: the schema signals a plant must return (what the TPDOs carry)
+PLANT_SIGNALS = ("lss_angle_rad", "electromagnetic_torque_Nm", "hss_speed_rad_s", "iq_A",
+                 "sprung_acceleration_m_s2", "suspension_deflection_m", "road_position_m")
+
+
+class Plant(Protocol):
+    def step(self, dt_s: float, mode: int, target_torque_Nm: float,
+             target_lss_angle_rad: float) -> Mapping[str, float]:
+        """Advance by ``dt_s`` [s] under the command; schema signals at the end of the step."""
+
+
+class InertiaPlant:
+    """A protocol-test plant: motor + LSS as one inertia, a sinusoidal road, no suspension.
+
+    Not the rig model: it exists so the CAN state machines and timing can be tested without
+    Drake. LSS inertia ``inertia_kgm2`` [kg*m^2] driven by G * T_em through the 40:1 gearbox with
+    viscous loss ``damping_Nms_per_rad``; mode 8 closes a PD loop on the LSS angle; torque follows
+    the target without lag (T_em = K_e i_q). The "rig I/O" signals are a 2 Hz, 13.75 mm road and
+    a deflection proportional to the LSS angle (rocker lever 74.2 mm) so that every TPDO field
+    moves.
+    """
+
+    def __init__(self, inertia_kgm2: float = 0.2, damping_Nms_per_rad: float = 2.0,
+                 torque_constant_Nm_per_A: float = 0.51, gear_ratio: float = 40.0,
+                 position_kp_Nm_per_rad: float = 40.0, position_kd_Nms_per_rad: float = 1.0,
+                 max_torque_Nm: float = 3.825):
+        self.J = inertia_kgm2
+        self.c = damping_Nms_per_rad
+        self.ke = torque_constant_Nm_per_A
+        self.G = gear_ratio
+        self.kp = position_kp_Nm_per_rad
+        self.kd = position_kd_Nms_per_rad
+        self.max_torque = max_torque_Nm
+        self.t = 0.0
+        self.theta = 0.0
+        self.omega = 0.0
+        self.torque = 0.0
+        self.steps = 0
+
+    def outputs(self) -> dict[str, float]:
+        road = 0.01375 * math.sin(2 * math.pi * 2.0 * self.t)
+        return {
+            "lss_angle_rad": self.theta,
+            "electromagnetic_torque_Nm": self.torque,
+            "hss_speed_rad_s": self.G * self.omega,
+            "iq_A": self.torque / self.ke,
+            "sprung_acceleration_m_s2": -0.5 * (2 * math.pi * 2.0) ** 2 * road,
+            "suspension_deflection_m": 0.0742 * self.theta,
+            "road_position_m": road,
+        }
+
+    def step(self, dt_s, mode, target_torque_Nm, target_lss_angle_rad):
+        if mode == MODE_POSITION:
+            tq = (self.kp * (target_lss_angle_rad - self.theta) - self.kd * self.omega) / self.G
+        else:
+            tq = target_torque_Nm
+        self.torque = max(-self.max_torque, min(self.max_torque, tq))
+        # semi-implicit Euler: exact enough for a protocol-test plant at 200 Hz - 1 kHz
+        self.omega += dt_s * (self.G * self.torque - self.c * self.omega) / self.J
+        self.theta += dt_s * self.omega
+        self.t += dt_s
+        self.steps += 1
+        return self.outputs()
+
+
+@dataclass
+class DriveConfig:
+    """Timing and safety settings of the drive node (times in s)."""
+
+    period_s: float = 0.005               # communication cycle period 0x1006 = plant step
+    rpdo_timeout_periods: int = 3         # SYNC periods without valid RPDO1 -> quick stop
+    sync_timeout_s: float | None = None   # wall clock without valid RPDO1 (None: N periods)
+    limits: CommandLimits = field(default_factory=CommandLimits)
+    #: "enabled": the plant (and its road) starts at the first SYNC in OPERATION ENABLED, so plant
+    #: time 0 is the first controlled period, as in ``pals simulate``; before that the rig rests at
+    #: equilibrium. "first_sync": the plant runs from the first SYNC.
+    road_start: str = "enabled"
+    emcy_inhibit_s: float = 0.1           # 0x1015 inhibit time for repeated non-safety EMCY
+    heartbeat_period_s: float = 0.1
+
+    @property
+    def effective_sync_timeout_s(self) -> float:
+        if self.sync_timeout_s is not None:
+            return self.sync_timeout_s
+        return self.rpdo_timeout_periods * self.period_s
+
+
+#: reject / event counters of the drive node (all start at 0, all reported)
+DRIVE_COUNTERS = (
+    "frames", "syncs", "tpdos_sent", "rpdo1", "rpdo2", "rpdo1_extra_in_period", "unknown_id",
+    "bad_length", "non_data", "extended_id", "error_frames", "bad_mode", "sync_counter_gap",
+    "rpdo_not_operational", "nmt_commands", "tx_errors", "quick_stops", "emcy_sent",
+    "rpdo_timeouts", "sync_timeouts", "bus_off", "tx_flushed", "plant_steps",
+)
+
+
+class DriveNode:
+    """Nodes 1 and 2 on one bus. Call :meth:`run` (a loop) or feed :meth:`handle`/:meth:`poll`."""
+
+    def __init__(self, bus, plant: Plant, config: DriveConfig | None = None,
+                 codec: RigCodec | None = None, clock: Callable[[], float] = time.monotonic):
+        self.bus = bus
+        self.plant = plant
+        self.cfg = config or DriveConfig()
+        self.codec = codec or RigCodec()
+        self.clock = clock
+        self.nmt_drive = NmtSlave(DRIVE_NODE_ID, self.cfg.heartbeat_period_s)
+        self.nmt_rig = NmtSlave(RIG_IO_NODE_ID, self.cfg.heartbeat_period_s)
+        self.counts = {k: 0 for k in DRIVE_COUNTERS}
+        self._reset_application()
+        initial = getattr(plant, "outputs", None)
+        self.y: dict[str, float] = dict(initial()) if callable(initial) else {
+            s: 0.0 for s in PLANT_SIGNALS}
+        self.plant_started = False
+        self.plant_time_s = 0.0
+        self.rig_counter = 0
+        self._last_sync_counter: int | None = None
+        self._last_emcy_s: dict[int, float] = {}
+        self._bus_off = False
+        self.events: list[tuple[float, str]] = []   # (time, what): for logs and tests
+        #: applied command of the last SYNC: (mode, torque N*m, LSS angle rad)
+        self.applied = (MODE_TORQUE, 0.0, 0.0)
+
+    def _reset_application(self) -> None:
+        self.sm = Cia402StateMachine()
+        self.guard = CommandGuard(self.cfg.limits)
+        self.watchdog = RpdoWatchdog(self.cfg.rpdo_timeout_periods)
+        self.mode = MODE_TORQUE
+        self._pending_mode: int | None = None
+        self._pending_rpdo1: tuple[int, float, float] | None = None
+        self._rpdo1_in_period = 0
+        self.latched = (0, 0.0, 0.0)  # controlword, torque N*m, LSS angle rad
+        self._last_valid_rpdo_s: float | None = None
+        self.sm.initialise()
+
+    # -- transmit ------------------------------------------------------------------------
+    def _send(self, frame_id: int, values: Mapping[str, float] | None = None,
+              data: bytes | None = None) -> bool:
+        if self._bus_off:
+            return False  # nothing is queued while off the bus: no stale frames on recovery
+        msg = (self.codec.frame(frame_id, values) if values is not None else
+               can.Message(arbitration_id=frame_id, data=data or b"", is_extended_id=False))
+        try:
+            self.bus.send(msg)
+            return True
+        except can.CanError as exc:
+            self.counts["tx_errors"] += 1
+            log.debug("drive: send 0x%03X failed: %s", frame_id, exc)
+            return False
+
+    def _emcy(self, code: EmcyCode, register: int, vendor: int, now: float,
+              inhibit: bool = False) -> None:
+        if inhibit:
+            last = self._last_emcy_s.get(int(code))
+            if last is not None and now - last < self.cfg.emcy_inhibit_s:
+                return
+        self._last_emcy_s[int(code)] = now
+        if self._send(DRIVE_EMCY, {"emcy_error_code": int(code), "emcy_error_register": register,
+                                   "emcy_vendor_data": vendor}):
+            self.counts["emcy_sent"] += 1
+        self.events.append((now, f"emcy 0x{int(code):04X}"))
+
+    def _quick_stop(self, reason: str, code: EmcyCode, now: float) -> None:
+        if self.sm.quick_stop_fault(reason):
+            self.counts["quick_stops"] += 1
+            self.guard.reset(0.0, self.y.get("lss_angle_rad", 0.0))
+            log.warning("drive: quick stop (%s)", reason)
+            self.events.append((now, f"quick_stop {reason}"))
+            self._emcy(code, cia402.ERR_GENERIC | cia402.ERR_COMMUNICATION,
+                       self.watchdog.missed, now)
+
+    # -- receive -------------------------------------------------------------------------
+    def handle(self, msg: can.Message, now: float | None = None) -> None:
+        now = self.clock() if now is None else now
+        self.counts["frames"] += 1
+        if msg.is_error_frame:
+            self._on_error_frame(msg, now)
+            return
+        if msg.is_remote_frame:
+            self.counts["non_data"] += 1
+            return
+        if msg.is_extended_id:
+            self.counts["extended_id"] += 1
+            return
+        fid = msg.arbitration_id
+        n = len(msg.data) if msg.data is not None else 0
+        if not self.codec.knows(fid):
+            self.counts["unknown_id"] += 1
+            return
+        if not self.codec.length_ok(fid, n):
+            self.counts["bad_length"] += 1
+            if fid in (RPDO1, RPDO2):
+                self._emcy(EmcyCode.PDO_LENGTH, cia402.ERR_COMMUNICATION, fid, now, inhibit=True)
+            return
+        if fid == NMT_COB_ID:
+            self._on_nmt(msg.data, now)
+        elif fid == SYNC_COB_ID:
+            self._on_sync(msg.data, now)
+        elif fid == RPDO1:
+            if not self.nmt_drive.pdo_allowed:
+                self.counts["rpdo_not_operational"] += 1
+                return
+            v = self.codec.decode(fid, msg.data)
+            self.counts["rpdo1"] += 1
+            self._rpdo1_in_period += 1
+            if self._rpdo1_in_period > 1:
+                # A second RPDO1 in one period: a spoofing node or a duplicate. The last one wins
+                # (CiA 301: the object holds the last written value), but it is still clamped.
+                self.counts["rpdo1_extra_in_period"] += 1
+            self._pending_rpdo1 = (int(v["controlword"]), float(v["target_torque_Nm"]),
+                                   float(v["target_lss_angle_rad"]))
+            self.watchdog.on_valid_rpdo()
+            self._last_valid_rpdo_s = now
+        elif fid == RPDO2:
+            if not self.nmt_drive.pdo_allowed:
+                self.counts["rpdo_not_operational"] += 1
+                return
+            mode = int(self.codec.decode(fid, msg.data)["mode_of_operation"])
+            self.counts["rpdo2"] += 1
+            if mode not in VALID_MODES:
+                self.counts["bad_mode"] += 1
+                return
+            self._pending_mode = mode
+        # other rig frames (heartbeats, other EMCYs, TPDOs of a second drive) are not for us
+
+    def _on_error_frame(self, msg: can.Message, now: float) -> None:
+        self.counts["error_frames"] += 1
+        if msg.arbitration_id & CAN_ERR_BUSOFF:
+            self._bus_off = True
+            self.counts["bus_off"] += 1
+            self._flush()
+            self.events.append((now, "bus_off"))
+        if msg.arbitration_id & CAN_ERR_RESTARTED:
+            self._bus_off = False
+            self._flush()
+            self.events.append((now, "bus_restarted"))
+
+    def _flush(self) -> None:
+        flush = getattr(self.bus, "flush_tx_buffer", None)
+        if flush is not None:
+            try:
+                flush()
+                self.counts["tx_flushed"] += 1
+            except (can.CanError, NotImplementedError):
+                pass
+
+    def _on_nmt(self, data: bytes, now: float) -> None:
+        v = self.codec.decode(NMT_COB_ID, data)
+        cmd, node = int(v["nmt_command"]), int(v["nmt_node_id"])
+        self.counts["nmt_commands"] += 1
+        if self.nmt_drive.on_command(cmd, node) and cmd in (NmtCommand.RESET_NODE,
+                                                              NmtCommand.RESET_COMMUNICATION):
+            if cmd == NmtCommand.RESET_NODE:
+                self._reset_application()  # the drive disables: torque off, state machine anew
+        self.nmt_rig.on_command(cmd, node)
+        if not self.nmt_drive.pdo_allowed and self.sm.torque_enabled:
+            # NMT stop / pre-operational with torque on: CiA 402 "abort connection" -> quick stop
+            self._quick_stop("nmt_left_operational", EmcyCode.HEARTBEAT_OR_LIFEGUARD, now)
+        self.events.append((now, f"nmt 0x{cmd:02X} node {node}"))
+
+    def _on_sync(self, data: bytes, now: float) -> None:
+        self.counts["syncs"] += 1
+        if len(data) == 1:
+            c = data[0]
+            if self._last_sync_counter is not None and c != self._last_sync_counter % 240 + 1:
+                self.counts["sync_counter_gap"] += 1
+            self._last_sync_counter = c
+        if not (self.nmt_drive.pdo_allowed or self.nmt_rig.pdo_allowed):
+            return
+        dt = self.cfg.period_s
+        # 1. close the period that just ended: RPDO watchdog, latch what arrived during it
+        if self.nmt_drive.pdo_allowed:
+            fresh = self._pending_rpdo1
+            self._pending_rpdo1 = None
+            self._rpdo1_in_period = 0
+            if self.sm.torque_enabled and self.watchdog.on_sync():
+                self.counts["rpdo_timeouts"] += 1
+                self._quick_stop("rpdo_timeout", EmcyCode.RPDO_TIMEOUT, now)
+            if self._pending_mode is not None:
+                self.mode = self._pending_mode
+                self._pending_mode = None
+            if fresh is not None:
+                self.latched = fresh
+                was_qs_comm = (self.sm.state == State.QUICK_STOP_ACTIVE
+                               and self.sm.quick_stop_reason not in (None, "controlword"))
+                taken = self.sm.apply_controlword(fresh[0])
+                if 4 in taken or 16 in taken:
+                    # (re-)enabled: slew starts from rest at the actual position
+                    self.guard.reset(0.0, self.y.get("lss_angle_rad", 0.0))
+                    self.watchdog.reset()
+                    self._last_valid_rpdo_s = now
+                if 12 in taken and was_qs_comm:
+                    self._emcy(EmcyCode.NO_ERROR, 0, 0, now)  # error reset: the fault cleared
+            self.sm.step()
+        # 2. the command that acts during [SYNC k, SYNC k+1)
+        clamped = False
+        if self.sm.torque_enabled:
+            _, tq, ang = self.latched
+            tq, ang, why = self.guard.apply(tq, ang, dt, self.mode)
+            clamped = bool(why)
+            self.applied = (self.mode, tq, ang)
+        else:
+            self.applied = (MODE_TORQUE, 0.0, 0.0)  # no torque outside OPERATION ENABLED
+        if not self.plant_started and (self.cfg.road_start == "first_sync" or self.sm.torque_enabled):
+            self.plant_started = True
+        # 3. TPDOs: the state sampled at this SYNC, sent right away
+        y = self.y
+        if self.nmt_drive.pdo_allowed:
+            sw = self.sm.statusword(internal_limit=clamped)
+            self._send(TPDO1, {"statusword": sw, "lss_angle_rad": y["lss_angle_rad"],
+                               "electromagnetic_torque_Nm": y["electromagnetic_torque_Nm"]})
+            self._send(TPDO2, {"hss_speed_rad_s": y["hss_speed_rad_s"], "iq_A": y["iq_A"],
+                               "mode_of_operation_display": self.mode,
+                               "drive_tpdo2_reserved": 0})
+            self.counts["tpdos_sent"] += 2
+        if self.nmt_rig.pdo_allowed:
+            self._send(RIG_TPDO1, {"sprung_acceleration_m_s2": y["sprung_acceleration_m_s2"],
+                                   "suspension_deflection_m": y["suspension_deflection_m"],
+                                   "road_position_m": y["road_position_m"],
+                                   "rig_io_sample_counter": self.rig_counter})
+            self.rig_counter = (self.rig_counter + 1) % 256
+            self.counts["tpdos_sent"] += 1
+        # 4. step the plant over the coming period with the command latched at this SYNC
+        if self.plant_started:
+            mode, tq, ang = self.applied
+            self.y = dict(self.plant.step(dt, mode, tq, ang))
+            self.plant_time_s += dt
+            self.counts["plant_steps"] += 1
+
+    # -- time-driven duties ----------------------------------------------------------------
+    def poll(self, now: float | None = None) -> None:
+        now = self.clock() if now is None else now
+        for nmt in (self.nmt_drive, self.nmt_rig):
+            for state in nmt.poll(now):
+                self._send(HEARTBEAT_BASE + nmt.node_id, {"heartbeat_nmt_state": int(state)})
+        if self.sm.torque_enabled and self._last_valid_rpdo_s is not None:
+            if now - self._last_valid_rpdo_s > self.cfg.effective_sync_timeout_s:
+                self.counts["sync_timeouts"] += 1
+                self._quick_stop("controller_lost", EmcyCode.HEARTBEAT_OR_LIFEGUARD, now)
+
+    def run(self, stop: threading.Event, duration_s: float | None = None) -> dict:
+        """Serve the bus until ``stop`` is set (or ``duration_s`` [s] of wall time has passed)."""
+        t0 = self.clock()
+        # poll often enough that the wall-clock watchdog resolves a fraction of a period
+        tick = max(2e-4, min(2e-3, self.cfg.period_s / 4))
+        self.poll(t0)
+        while not stop.is_set():
+            msg = self.bus.recv(timeout=tick)
+            now = self.clock()
+            if msg is not None:
+                self.handle(msg, now)
+            self.poll(now)
+            if duration_s is not None and now - t0 >= duration_s:
+                break
+        return self.summary()
+
+    def summary(self) -> dict:
+        return {
+            "node": "drive",
+            "cia402_state": self.sm.state.value,
+            "nmt_state_drive": self.nmt_drive.state.name.lower(),
+            "nmt_state_rig_io": self.nmt_rig.state.name.lower(),
+            "plant_time_s": self.plant_time_s,
+            "counts": dict(self.counts),
+            "clamped": dict(self.guard.counts),
+            "quick_stop_reason": self.sm.quick_stop_reason,
+        }

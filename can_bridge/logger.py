@@ -1,0 +1,380 @@
+"""The gateway logger: every frame of the rig bus to candump/ASC/BLF/TRC files and/or MCAP.
+
+No Drake anywhere on this path (``pals bridge log`` runs on boards without pydrake): python-can,
+cantools (through :mod:`can_bridge.bus`) and the pandas-free MCAP writer only.
+
+MCAP content (``analysis.mcap_io``, written in place with ``atomic=False`` and small chunks so a
+SIGKILL loses at most the open chunk):
+
+* ``/can/raw``: every frame, as received (error frames included);
+* one row per SYNC cycle on each schema topic the bus carries (``/rig/body``, ``/rig/suspension``,
+  ``/rig/road``, ``/actuator/shaft``, ``/actuator/drive``, ``/can/drive_state``): the TPDOs sent
+  after SYNC k (the samples at SYNC k) and the RPDO1 received during period k (the command
+  computed from them, which acts from SYNC k+1). A signal whose frame is missing in a cycle is
+  NaN; the mode of operation (RPDO2, event-driven) is held;
+* ``/can/network``: one row per NMT, heartbeat and EMCY frame (fields a frame lacks are NaN).
+
+Counters: frames per identifier, rejects by reason (``unknown_id``, ``bad_length``,
+``error_frames``, ``non_data``, ``extended_id``, ``duplicate_in_cycle``) and the bus load per
+1-s window (bits of each frame without stuffing, 47 + 8 * DLC for an 11-bit data frame,
+including the 3-bit interframe space; stuffing adds up to ~20 %, so this is a lower bound).
+
+Time base: ``wall`` keeps the receive timestamps (files) and uses seconds from the first frame
+(MCAP); ``sync`` puts SYNC k at k * period [s] (for ``--lockstep`` runs, whose wall clock means
+nothing) and every other frame at its SYNC's time plus its wall-clock offset within the period.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import can
+
+from analysis import schema
+from analysis.errors import ConfigError
+from can_bridge.bus import DEFAULT_BITRATE, RigCodec
+from can_bridge.drive_node import RIG_TPDO1, RPDO1, RPDO2, TPDO1, TPDO2
+from can_bridge.nmt import HEARTBEAT_BASE, NMT_COB_ID, SYNC_COB_ID
+
+log = logging.getLogger(__name__)
+
+#: frame file formats written with python-can's writers, by suffix
+FILE_SUFFIXES = (".log", ".asc", ".blf", ".trc")
+MCAP_SUFFIX = ".mcap"
+#: uncompressed BLF container / MCAP chunk [bytes]: at the rig's ~60 kB/s (BLF) and ~300 kB/s
+#: (MCAP JSON) these close every ~0.2-0.3 s, so a SIGKILL loses well under 1 s.
+BLF_CONTAINER_BYTES = 16 * 1024
+MCAP_CHUNK_BYTES = 64 * 1024
+FLUSH_INTERVAL_S = 0.25
+
+#: per-cycle PDOs and the event-driven frames that go to /can/network
+CYCLE_IDS = (TPDO1, TPDO2, RIG_TPDO1, RPDO1)
+NETWORK_TOPIC = schema.NETWORK.name
+
+
+def frame_bits(dlc: int, extended: bool = False) -> int:
+    """Bits a classic data frame occupies on the bus, stuffing excluded (incl. 3-bit IFS)."""
+    return (67 if extended else 47) + 8 * dlc
+
+
+@dataclass
+class LoggerStats:
+    frames: int = 0
+    per_id: Counter = field(default_factory=Counter)
+    rejects: Counter = field(default_factory=Counter)
+    cycles: int = 0
+    first_s: float | None = None
+    last_s: float | None = None
+    load_windows: list[float] = field(default_factory=list)  # bus load per completed 1-s window
+    _window_start: float | None = None
+    _window_bits: int = 0
+
+
+class GatewayLogger:
+    """Write every frame to ``outputs`` (suffix picks the format); :meth:`close` -> summary dict."""
+
+    def __init__(self, outputs: list[str | os.PathLike], *, codec: RigCodec | None = None,
+                 bitrate: int = DEFAULT_BITRATE, time_base: str = "wall",
+                 period_s: float | None = None, channel: str = "can0",
+                 metadata: dict[str, Any] | None = None,
+                 flush_interval_s: float = FLUSH_INTERVAL_S,
+                 mcap_chunk_bytes: int = MCAP_CHUNK_BYTES,
+                 blf_container_bytes: int = BLF_CONTAINER_BYTES):
+        if not outputs:
+            raise ConfigError("give at least one --out file (.log, .asc, .blf, .trc or .mcap)")
+        if time_base not in ("wall", "sync"):
+            raise ConfigError(f"time base must be wall or sync, got {time_base!r}")
+        if time_base == "sync" and not (period_s and period_s > 0):
+            raise ConfigError("time base 'sync' needs the SYNC period (--rate)")
+        self.codec = codec or RigCodec()
+        self.bitrate = int(bitrate)
+        self.time_base = time_base
+        self.period_s = period_s
+        self.channel = channel
+        self.flush_interval_s = flush_interval_s
+        self.stats = LoggerStats()
+        self.paths = [Path(p) for p in outputs]
+        for p in self.paths:
+            s = p.suffix.lower()
+            if s not in FILE_SUFFIXES + (MCAP_SUFFIX,):
+                raise ConfigError(f"{p}: unknown log format {s or '(no suffix)'!r}; "
+                                  f"use .log, .asc, .blf, .trc or .mcap")
+            if p.is_dir():
+                raise ConfigError(f"{p}: is a directory")
+            if not p.parent.exists():
+                raise ConfigError(f"{p}: directory {p.parent} does not exist")
+        self._writers: list[tuple[str, Any]] = []
+        self.mcap = None
+        try:
+            for p in self.paths:
+                s = p.suffix.lower()
+                if s == MCAP_SUFFIX:
+                    self._open_mcap(p, mcap_chunk_bytes, metadata or {})
+                elif s == ".blf":
+                    self._writers.append((s, can.BLFWriter(str(p), channel=1,
+                                                           max_container_size=blf_container_bytes)))
+                elif s == ".asc":
+                    self._writers.append((s, can.ASCWriter(str(p), channel=1)))
+                elif s == ".trc":
+                    self._writers.append((s, can.TRCWriter(str(p), channel=1)))
+                else:
+                    self._writers.append((s, can.CanutilsLogWriter(str(p), channel=channel)))
+        except BaseException:
+            self._close_writers()
+            raise
+        self._last_flush = time.monotonic()
+        self._t0_wall: float | None = None
+        self._sync_index = -1
+        self._sync_wall: float | None = None
+        self._cycle: dict[int, dict[str, float]] = {}
+        self._cycle_time: float | None = None
+        self._mode = math.nan
+        self._net_last = {s: math.nan for s in schema.NETWORK.signal_names}
+        self._closed = False
+        self.summary: dict | None = None
+
+    # -- setup -----------------------------------------------------------------------------
+    def _open_mcap(self, path: Path, chunk: int, metadata: dict[str, Any]) -> None:
+        from analysis.mcap_io import McapLogWriter
+
+        self.mcap = McapLogWriter(path, atomic=False, chunk_size=chunk,
+                                  flush_interval_s=self.flush_interval_s)
+        on_bus = {s.name for m in self.codec.db.messages for s in m.signals}
+        self._topics: dict[str, tuple[str, ...]] = {}
+        for topic in schema.TOPICS:
+            sigs = tuple(s for s in topic.signal_names if s in on_bus)
+            if not sigs:
+                continue
+            if topic.name == NETWORK_TOPIC:
+                sigs = topic.signal_names
+            self.mcap.add_topic(topic, sigs)
+            self._topics[topic.name] = sigs
+        meta = {"source": "pals bridge log", "time_base": self.time_base,
+                "bitrate_bit_s": self.bitrate}
+        if self.period_s:
+            meta["sync_period_s"] = self.period_s
+        meta.update(metadata)
+        self.mcap.add_metadata("gateway_logger", meta)
+
+    # -- per frame -------------------------------------------------------------------------
+    def _time(self, wall: float, is_sync: bool) -> float:
+        if self._t0_wall is None:
+            self._t0_wall = wall
+        if self.time_base == "wall":
+            return max(0.0, wall - self._t0_wall)
+        if is_sync or self._sync_wall is None:
+            base = max(self._sync_index, 0) * self.period_s
+            return base
+        offset = min(max(wall - self._sync_wall, 0.0), 0.999 * self.period_s)
+        return max(self._sync_index, 0) * self.period_s + offset
+
+    def on_message(self, msg: can.Message) -> None:
+        wall = msg.timestamp if msg.timestamp else time.time()
+        st = self.stats
+        st.frames += 1
+        fid = msg.arbitration_id
+        is_sync = (not msg.is_error_frame and fid == SYNC_COB_ID and not msg.is_extended_id)
+        if is_sync:
+            self._end_cycle()
+            self._sync_index += 1
+            self._sync_wall = wall
+        t = self._time(wall, is_sync)
+        if st.first_s is None:
+            st.first_s = t
+        st.last_s = t
+        self._bus_load(t, msg)
+        data = bytes(msg.data or b"")
+        # files: every frame, as received (timestamp in the chosen time base)
+        file_msg = msg
+        if self.time_base == "sync":
+            file_msg = can.Message(timestamp=t, arbitration_id=fid, data=data,
+                                   is_extended_id=msg.is_extended_id,
+                                   is_remote_frame=msg.is_remote_frame,
+                                   is_error_frame=msg.is_error_frame, dlc=msg.dlc)
+        for _, w in self._writers:
+            w.on_message_received(file_msg)
+        if self.mcap is not None:
+            self.mcap.write_raw_can(t, fid, data, is_extended=msg.is_extended_id,
+                                    is_error=msg.is_error_frame, channel=self.channel)
+        # decode and count
+        if msg.is_error_frame:
+            st.rejects["error_frames"] += 1
+        elif msg.is_remote_frame:
+            st.rejects["non_data"] += 1
+        elif msg.is_extended_id:
+            st.rejects["extended_id"] += 1
+        elif not self.codec.knows(fid):
+            st.rejects["unknown_id"] += 1
+        elif not self.codec.length_ok(fid, len(data)):
+            st.rejects["bad_length"] += 1
+        else:
+            st.per_id[fid] += 1
+            if self.mcap is not None:
+                self._decode(fid, data, t)
+        self._maybe_flush()
+
+    def _decode(self, fid: int, data: bytes, t: float) -> None:
+        if fid in CYCLE_IDS:
+            if fid in self._cycle:
+                self.stats.rejects["duplicate_in_cycle"] += 1
+                return
+            self._cycle[fid] = self.codec.decode(fid, data)
+            if self._cycle_time is None:
+                self._cycle_time = t
+        elif fid == RPDO2:
+            self._mode = float(self.codec.decode(fid, data)["mode_of_operation"])
+        elif fid == SYNC_COB_ID:
+            self._cycle_time = t
+            if data:
+                self._net_last["sync_counter"] = float(data[0])
+        elif fid == NMT_COB_ID or 0x081 <= fid <= 0x0FF or HEARTBEAT_BASE < fid <= 0x77F:
+            v = self.codec.decode(fid, data)
+            row = dict(self._net_last)
+            for k in self._net_last:
+                row[k] = math.nan
+            row["sync_counter"] = self._net_last["sync_counter"]
+            row["rig_io_sample_counter"] = self._net_last["rig_io_sample_counter"]
+            row.update({k: float(x) for k, x in v.items() if k in row})
+            if HEARTBEAT_BASE < fid:
+                # node-ID in the node field: the topic has no node column otherwise
+                row["nmt_node_id"] = float(fid - HEARTBEAT_BASE)
+            elif 0x081 <= fid <= 0x0FF:
+                row["nmt_node_id"] = float(fid - 0x080)
+            self.mcap.write(NETWORK_TOPIC, t, row)
+
+    def _end_cycle(self) -> None:
+        """Write the finished SYNC cycle's row on every per-cycle topic."""
+        if self.mcap is None or self._cycle_time is None:
+            self._cycle = {}
+            return
+        c = self._cycle
+        vals: dict[str, float] = {}
+        for fid in CYCLE_IDS:
+            msg = self.codec.message(fid)
+            got = c.get(fid)
+            for s in msg.signals:
+                vals[s.name] = float(got[s.name]) if got is not None else math.nan
+        vals["mode_of_operation"] = self._mode
+        rig = c.get(RIG_TPDO1)
+        if rig is not None:
+            self._net_last["rig_io_sample_counter"] = float(rig["rig_io_sample_counter"])
+        if c:
+            t = self._cycle_time
+            for topic, sigs in self._topics.items():
+                if topic == NETWORK_TOPIC:
+                    continue
+                self.mcap.write(topic, t, {s: vals.get(s, math.nan) for s in sigs})
+            self.stats.cycles += 1
+        self._cycle = {}
+        self._cycle_time = None
+
+    def _bus_load(self, t: float, msg: can.Message) -> None:
+        st = self.stats
+        if st._window_start is None:
+            st._window_start = t
+        while t - st._window_start >= 1.0:
+            st.load_windows.append(st._window_bits / self.bitrate)
+            st._window_bits = 0
+            st._window_start += 1.0
+        if not msg.is_error_frame:
+            st._window_bits += frame_bits(len(msg.data or b""), msg.is_extended_id)
+
+    def _maybe_flush(self) -> None:
+        now = time.monotonic()
+        if now - self._last_flush < self.flush_interval_s:
+            return
+        self.flush()
+
+    def flush(self) -> None:
+        """Hand everything to the OS: a closed BLF container, flushed text, a closed MCAP chunk."""
+        self._last_flush = time.monotonic()
+        for suffix, w in self._writers:
+            if suffix == ".blf":
+                w._flush()  # python-can's BLFWriter closes its open container here
+            w.file.flush()
+        if self.mcap is not None:
+            self.mcap.flush()
+
+    # -- end -------------------------------------------------------------------------------
+    def _close_writers(self) -> list[str]:
+        errors = []
+        for _, w in self._writers:
+            try:
+                w.stop()
+            except Exception as exc:  # noqa: BLE001 - finish the other files regardless
+                errors.append(f"{getattr(w, 'file', None)}: {exc}")
+        self._writers = []
+        if self.mcap is not None:
+            try:
+                self.mcap.close()
+            except Exception as exc:  # noqa: BLE001
+                errors.append(f"MCAP: {exc}")
+        return errors
+
+    def close(self) -> dict:
+        """Finish the last cycle, finalise every file, return the summary (idempotent)."""
+        if self._closed:
+            return self.summary
+        self._closed = True
+        if self.mcap is not None:
+            try:
+                self._end_cycle()
+                self.mcap.add_metadata("gateway_logger_summary", self._summary_fields())
+            except Exception as exc:  # noqa: BLE001 - still close the files
+                log.error("logger: could not write the last cycle: %s", exc)
+        errors = self._close_writers()
+        self.summary = self._summary_fields()
+        self.summary["files"] = [str(p) for p in self.paths]
+        self.summary["close_errors"] = errors
+        return self.summary
+
+    def _summary_fields(self) -> dict:
+        st = self.stats
+        duration = (st.last_s - st.first_s) if st.first_s is not None else 0.0
+        windows = list(st.load_windows)
+        if st._window_start is not None and st.last_s is not None:
+            span = st.last_s - st._window_start
+            if span > 0.05:
+                windows.append(st._window_bits / self.bitrate / max(span, 1e-9) * 1.0)
+        return {
+            "frames": st.frames,
+            "duration_s": round(duration, 6),
+            "sync_cycles": st.cycles,
+            "per_id": {f"0x{k:03X}": v for k, v in sorted(st.per_id.items())},
+            "rejects": {k: st.rejects.get(k, 0) for k in ("unknown_id", "bad_length",
+                        "error_frames", "non_data", "extended_id", "duplicate_in_cycle")},
+            "bus_load": {"mean": round(sum(windows) / len(windows), 6) if windows else 0.0,
+                         "max": round(max(windows), 6) if windows else 0.0,
+                         "windows_s": 1.0, "bitrate_bit_s": self.bitrate,
+                         "note": "without bit stuffing (lower bound)"},
+        }
+
+
+def log_bus(bus, logger: GatewayLogger, stop, duration_s: float | None = None,
+            idle_exit_s: float | None = None) -> dict:
+    """Receive from ``bus`` into ``logger`` until ``stop`` is set (or duration / idle timeout)."""
+    t0 = time.monotonic()
+    last_frame = t0
+    try:
+        while not stop.is_set():
+            msg = bus.recv(timeout=0.05)
+            now = time.monotonic()
+            if msg is not None:
+                logger.on_message(msg)
+                last_frame = now
+            else:
+                logger._maybe_flush()
+            if duration_s is not None and now - t0 >= duration_s:
+                break
+            if idle_exit_s is not None and now - last_frame >= idle_exit_s:
+                break
+    finally:
+        summary = logger.close()
+    return summary
