@@ -48,7 +48,7 @@ from drake_systems.parameters import Parameters
 log = logging.getLogger(__name__)
 
 #: File suffixes read as CAN logs (python-can's readers, in ``can_bridge``).
-CAN_SUFFIXES = (".log", ".asc", ".blf", ".trc", ".csv", ".mf4", ".txt")
+CAN_SUFFIXES = (".log", ".asc", ".blf", ".trc", ".mf4")
 
 #: Parameters the derived signals use; an override of either recomputes pmsm_power_W.
 POWER_PARAMETERS = ("stator_resistance_ohm", "torque_constant_Nm_per_A")
@@ -192,7 +192,8 @@ def _load_can(path: str) -> LoadedLog:
     frames = {"decoded": counts.get("decoded", 0), "unknown_id": counts.get("unknown_id", 0),
               "bad_length": counts.get("bad_length", 0)}
     frames.update({k: v for k, v in counts.items() if k not in frames})
-    warnings = [str(p) for p in getattr(decoded, "problems", [])]
+    warnings = [str(p) if str(p).startswith(path) else f"{path}: {p}"
+                for p in getattr(decoded, "problems", [])]
     t0 = getattr(decoded, "start_time_s", None)
     topics = can_messages_to_topics(decoded.messages, start_time_s=t0)
     measured = [s for s in schema.CAN_MEASURED

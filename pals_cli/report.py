@@ -1,0 +1,107 @@
+"""``pals report``: Table III metrics (and more) of MCAP and CAN logs, with figures.
+
+Never imports pydrake (``drake_systems.parameters`` is standard library only).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+
+import click
+
+from pals_cli.errors import clean_errors
+
+
+@click.command("report")
+@click.argument("logs", nargs=-1, required=True, type=click.Path(dir_okay=True))
+@click.option("--window", metavar="T0:T1",
+              help="Time window in seconds from each log's first sample (default: whole log).")
+@click.option("--baseline", metavar="LOG", type=click.Path(),
+              help="Log the reductions are taken against (e.g. the passive run).")
+@click.option("--json", "as_json", is_flag=True, help="Print JSON to stdout instead of a table.")
+@click.option("--markdown", metavar="FILE", type=click.Path(dir_okay=False),
+              help="Also write the table as Markdown to FILE.")
+@click.option("--figures", metavar="DIR", type=click.Path(file_okay=False),
+              help="Write PNG figures (time series, operating points) into DIR.")
+@click.option("--set", "overrides", multiple=True, metavar="NAME=VALUE",
+              help="Override a model parameter, e.g. stator_resistance_ohm=0.8 (repeatable).")
+@clean_errors
+def report(logs, window, baseline, as_json, markdown, figures, overrides):
+    """Metrics of each LOG (.mcap, or a CAN log: .log/.asc/.blf/.trc).
+
+    Sprung-mass acceleration RMS, suspension deflection variation RMS, PMSM power
+    (motoring/generating/total means, motoring peak), ISO 2631-1 Wk RMS, tyre-load variation,
+    speed overshoot, peak i_q and time at the current limit. RMS values are about the mean.
+    """
+    from analysis.errors import ConfigError
+    from analysis.metrics import parse_window
+    from analysis.report import build_report
+    from drake_systems.parameters import Parameters, parse_overrides
+
+    try:
+        params_over = parse_overrides(list(overrides))
+    except (KeyError, ValueError) as exc:
+        raise ConfigError(str(exc.args[0] if exc.args else exc)) from None
+    win = parse_window(window)
+
+    if logging.getLogger().getEffectiveLevel() >= logging.WARNING:
+        # can_bridge logs each problem of a CAN log as it reads it; they come back in
+        # result.warnings and are printed once below, with the file name.
+        logging.getLogger("can_bridge").setLevel(logging.ERROR)
+    result = build_report(list(logs), window=win, baseline=baseline, overrides=params_over)
+    for p in result.problems:
+        click.echo(f"error: {p}", err=True)
+    for w in result.warnings:
+        click.echo(f"warning: {w}", err=True)
+    if not result.logs:
+        raise SystemExit(2)
+
+    if as_json:
+        click.echo(json.dumps(result.to_json(), indent=2))
+    else:
+        _print_table(result)
+    if markdown:
+        with open(markdown, "w", encoding="utf-8") as f:
+            f.write(result.to_markdown())
+        if not as_json:
+            click.echo(f"markdown: {markdown}", err=True)
+    if figures:
+        from analysis.figures import write_figures
+
+        p = result.logs[0].loaded.parameters if result.logs[0].loaded else Parameters()
+        rated = p.torque_constant_Nm_per_A * p.current_limit_continuous_A
+        peak = p.torque_constant_Nm_per_A * p.current_limit_peak_A
+        shown = ([result.baseline] if result.baseline and result.baseline.path not in
+                 {r.path for r in result.logs} else []) + result.logs
+        written = write_figures(shown, figures, rated_torque_Nm=rated, peak_torque_Nm=peak)
+        for path in written:
+            click.echo(f"figure: {path}", err=True)
+        if not written:
+            click.echo("warning: no figure: the logs have none of the plotted signals", err=True)
+
+
+def _print_table(result) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    from analysis.report import metric_rows
+
+    # Piped output (files, CI logs) gets a wide table rather than rich's 80-column default.
+    width = None if sys.stdout.isatty() else 60 + 28 * len(result.logs)
+    console = Console(file=sys.stdout, soft_wrap=False, width=width)
+    title = "pals report" + (f" (reduction vs {result.baseline.label})" if result.baseline else "")
+    table = Table(title=title, show_lines=False)
+    table.add_column("metric")
+    table.add_column("unit")
+    for i, r in enumerate(result.logs, 1):
+        table.add_column(f"{i}. {r.label}\n{r.source}, {r.window_s[0]:g}-{r.window_s[1]:g} s",
+                         justify="right")
+    for desc, unit, cells in metric_rows(result):
+        table.add_row(desc, unit, *cells)
+    if any(r.frames is not None for r in result.logs):
+        for key in ("decoded", "unknown_id", "bad_length"):
+            table.add_row(f"CAN frames {key}", "1",
+                          *[str(r.frames.get(key, 0)) if r.frames else "-" for r in result.logs])
+    console.print(table)

@@ -1,0 +1,221 @@
+"""`pals report`: golden JSON, hand-checked metrics, figures, and bad input (one line, no traceback).
+
+The golden file ``tests/files/report_golden.json`` holds ``pals report A.mcap --baseline B.mcap
+--json`` for the synthetic logs below (paths replaced by their file names). Regenerate it after
+a deliberate change of a metric definition with ``PALS_REGEN_GOLDEN=1 pytest
+tests/test_report_cli.py`` (and say why in the commit).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from analysis.mcap_io import McapLogWriter
+from analysis.schema import BODY, DRIVE, SUSPENSION
+from pals_cli.main import cli
+
+GOLDEN = Path(__file__).parent / "files" / "report_golden.json"
+SAMPLE = "/work/shared/samples/rig-2hz-sample.log"
+K_E, R_S = 0.51, 0.6  # Parameters defaults: torque constant [N*m/A], stator resistance [ohm]
+
+
+def _run(*args):
+    return CliRunner().invoke(cli, ["report", *map(str, args)])
+
+
+def _write_log(path, acc_amp, defl_amp_m, iq_amp, t_end=2.0):
+    """2 Hz harmonic response at 1 kHz: acc, deflection, and a drive whose iq leads omega by 45 deg."""
+    t = np.arange(0.0, t_end, 1e-3)
+    ph = 2 * np.pi * 2.0 * t
+    with McapLogWriter(path) as w:
+        w.add_metadata("pals", {"scheme": "active" if iq_amp else "passive", "road": "harmonic"})
+        w.add_topic(BODY, ["sprung_acceleration_m_s2"])
+        w.write_block(BODY.name, t, acc_amp * np.sin(ph))
+        w.add_topic(SUSPENSION, ["suspension_deflection_m"])
+        w.write_block(SUSPENSION.name, t, defl_amp_m * np.sin(ph))
+        w.add_topic(DRIVE, ["hss_speed_rad_s", "iq_A", "iq_ref_A"])
+        w.write_block(DRIVE.name, t, np.column_stack([
+            50.0 * np.sin(ph), iq_amp * np.sin(ph + np.pi / 4), iq_amp * np.sin(ph + np.pi / 4)]))
+    return path
+
+
+@pytest.fixture(scope="module")
+def logs(tmp_path_factory):
+    d = tmp_path_factory.mktemp("logs")
+    return (_write_log(d / "active.mcap", 1.4, 0.004, 2.0),
+            _write_log(d / "passive.mcap", 2.0, 0.008, 0.0))
+
+
+def _names_only(doc):
+    for entry in doc["logs"]:
+        entry["path"] = os.path.basename(entry["path"])
+    return doc
+
+
+def _close(a, b, where="doc"):
+    if isinstance(b, dict):
+        assert isinstance(a, dict) and set(a) == set(b), f"{where}: keys {sorted(set(a) ^ set(b))}"
+        for k in b:
+            _close(a[k], b[k], f"{where}.{k}")
+    elif isinstance(b, list):
+        assert isinstance(a, list) and len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b)):
+            _close(x, y, f"{where}[{i}]")
+    elif isinstance(b, float):
+        assert a == pytest.approx(b, rel=1e-9, abs=1e-12), where
+    else:
+        assert a == b, where
+
+
+def test_json_report_matches_golden_and_hand_derived_values(logs):
+    active, passive = logs
+    result = _run(active, "--baseline", passive, "--json")
+    assert result.exit_code == 0, result.output
+    doc = _names_only(json.loads(result.stdout))
+    if os.environ.get("PALS_REGEN_GOLDEN"):
+        GOLDEN.write_text(json.dumps(doc, indent=2, sort_keys=True) + "\n")
+    _close(doc, json.loads(GOLDEN.read_text()))
+
+    (entry,) = doc["logs"]
+    assert set(entry) == {"path", "source", "window_s", "metrics", "reduction_percent"}
+    assert entry["source"] == "mcap" and entry["window_s"] == [0.0, 1.999]
+    m = entry["metrics"]
+    for key in ("sprung_acceleration_rms_m_s2", "suspension_deflection_rms_mm", "power_motoring_mean_W",
+                "power_generating_mean_W", "power_total_mean_W", "power_motoring_peak_W",
+                "iso2631_wk_rms_m_s2"):
+        assert key in m
+    # whole periods of sines: RMS = amplitude / sqrt(2)
+    assert m["sprung_acceleration_rms_m_s2"] == pytest.approx(1.4 / math.sqrt(2), rel=1e-6)
+    assert m["suspension_deflection_rms_mm"] == pytest.approx(4.0 / math.sqrt(2), rel=1e-6)
+    # P = K_e*iq*w + 1.5*R_s*iq^2 with iq = 2 sin(x + pi/4), w = 50 sin(x): the mean over all
+    # samples is K_e*2*50*cos(pi/4)/2 + 1.5*R_s*2^2/2
+    assert m["power_total_mean_W"] == pytest.approx(K_E * 100 * math.cos(math.pi / 4) / 2 + 1.5 * R_S * 2, rel=1e-3)
+    # motoring when sin(x)*sin(x + pi/4) > 0: 3/4 of the period
+    assert m["motoring_fraction"] == pytest.approx(0.75, abs=5e-3)  # zero crossings: neither mode
+    assert m["iq_peak_A"] == pytest.approx(2.0, rel=1e-4)
+    assert m["tyre_load_rms_N"] is None  # the log has no tyre force
+    red = entry["reduction_percent"]
+    assert red["sprung_acceleration_rms_m_s2"] == pytest.approx(30.0, rel=1e-6)   # 2.0 -> 1.4
+    assert red["suspension_deflection_rms_mm"] == pytest.approx(50.0, rel=1e-6)   # 8 -> 4 mm
+    assert red["power_total_mean_W"] is None  # the passive baseline has no power to compare
+
+
+def test_table_markdown_and_figures(logs, tmp_path):
+    active, passive = logs
+    md = tmp_path / "r.md"
+    figs = tmp_path / "figs"
+    result = _run(active, passive, "--window", "0.5:1.5", "--markdown", md, "--figures", figs)
+    assert result.exit_code == 0, result.output
+    assert "sprung-mass acceleration RMS" in result.stdout and "active (active, harmonic)" in result.stdout
+    text = md.read_text()
+    assert "| sprung-mass acceleration RMS | m/s^2 |" in text and "window 0.5-1.5 s" in text
+    pngs = sorted(p.name for p in figs.iterdir())
+    assert pngs == ["inner_loop.png", "operating_points.png", "time_series.png"]
+    for p in figs.iterdir():
+        assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and p.stat().st_size > 10_000
+
+
+def _candump(path, lines):
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def _rig_cycle(k, t0=1797000000.0):
+    """One 5 ms SYNC cycle: drive TPDO1/TPDO2 and rig I/O TPDO1 (encoded by hand from the spec)."""
+    t = t0 + 5e-3 * k
+    acc = (1000 * (k % 3 - 1)) & 0xFFFF          # -1, 0, +1 m/s^2 in 0.001 m/s^2
+    defl = (100 * k) & 0xFFFF                     # k mm in 0.01 mm
+    cur = (500 if k % 2 else -500) & 0xFFFF       # +-500 per mille of 5.62 A = 2.81 A
+    vel = 100000 & 0xFFFFFFFF                     # 1000 rpm in 0.01 rpm
+    torque = (490 if k % 2 else -490) & 0xFFFF    # per mille of 2.866 N*m
+    le = lambda v, n: v.to_bytes(n, "little").hex().upper()
+    return [f"({t:.6f}) vcan0 080#",
+            f"({t + 120e-6:.6f}) vcan0 181#2700{le(0, 4)}{le(torque, 2)}",
+            f"({t + 250e-6:.6f}) vcan0 281#{le(vel, 4)}{le(cur, 2)}0A00",
+            f"({t + 380e-6:.6f}) vcan0 182#{le(acc, 2)}{le(defl, 2)}0000{k:02X}"]
+
+
+def test_can_log_report_counts_frames_and_reports_bad_lines(tmp_path):
+    lines = [line for k in range(6) for line in _rig_cycle(k)]
+    lines.insert(5, "(1797000000.004000) vcan0 123#DEADBEEF")   # unknown identifier
+    lines.insert(7, "(1797000000.004500) vcan0 182#0102")       # rig I/O TPDO1 of wrong length
+    lines.insert(9, "this is not a candump line")
+    log = _candump(tmp_path / "rig.log", lines)
+    result = _run(log, "--json")
+    assert result.exit_code == 0, result.output
+    (entry,) = json.loads(result.stdout)["logs"]
+    assert entry["source"] == "can"
+    assert entry["frames"] == {"decoded": 24, "unknown_id": 1, "bad_length": 1}
+    m = entry["metrics"]
+    # acc cycles -1, 0, +1 m/s^2: RMS about the mean sqrt(2/3)
+    assert m["sprung_acceleration_rms_m_s2"] == pytest.approx(math.sqrt(2 / 3), rel=1e-9)
+    # deflection 0..5 mm: population std of 0..5 = sqrt(35/12) mm
+    assert m["suspension_deflection_rms_mm"] == pytest.approx(math.sqrt(35 / 12), rel=1e-9)
+    assert m["iq_peak_A"] == pytest.approx(2.81)
+    assert "not a candump line" in result.stderr or "line" in result.stderr
+    assert "Traceback" not in result.output
+
+
+def test_bad_inputs_one_line_each_nonzero_only_when_nothing_usable(logs, tmp_path):
+    active, _ = logs
+    missing = tmp_path / "missing.mcap"
+    result = _run(missing, active, "--json")
+    assert result.exit_code == 0
+    assert result.stderr.strip() == f"error: {missing}: no such file"
+    assert len(json.loads(result.stdout)["logs"]) == 1
+
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"\x89MCAP0\r\n" + os.urandom(64))
+    unknown = tmp_path / "x.xyz"
+    unknown.write_text("1 2 3\n")
+    no_rig = _candump(tmp_path / "norig.log", ["(1.000000) vcan0 123#00", "(1.001000) vcan0 456#0102"])
+    garbage = _candump(tmp_path / "garbage.log", ["hello", "world"])
+    result = _run(missing, junk, unknown, no_rig, garbage)
+    assert result.exit_code == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 5 and all(line.startswith("error: ") for line in lines), lines
+    assert "no rig frames" in lines[3]
+    assert "Traceback" not in result.output
+
+    for args, needle in (((active, "--set", "no_such=1"), "no_such"),
+                         ((active, "--set", "stator_resistance_ohm=abc"), "not a number"),
+                         ((active, "--window", "3:1"), "--window"),
+                         ((active, "--window", "50:60"), "after the log's end")):
+        result = _run(*args)
+        assert result.exit_code == 2 and needle in result.stderr and "Traceback" not in result.output, args
+
+
+def test_truncated_mcap_reports_what_was_lost_and_the_rest(tmp_path):
+    path = tmp_path / "long.mcap"
+    t = np.arange(0, 20.0, 1e-3)
+    with McapLogWriter(path, chunk_size=32 * 1024) as w:
+        w.add_topic(BODY, ["sprung_acceleration_m_s2"])
+        w.write_block(BODY.name, t, np.sin(2 * np.pi * 2 * t))
+    data = path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])
+    result = _run(cut, "--json")
+    assert result.exit_code == 0, result.output
+    assert result.stderr.startswith("warning: ") and "truncated" in result.stderr and "last complete message at t=" in result.stderr
+    (entry,) = json.loads(result.stdout)["logs"]
+    assert 3.0 < entry["window_s"][1] < 17.0
+    assert entry["metrics"]["sprung_acceleration_rms_m_s2"] == pytest.approx(1 / math.sqrt(2), rel=0.01)
+
+
+@pytest.mark.skipif(not os.path.exists(SAMPLE), reason="shared sample log not present")
+def test_shared_sample_log_report():
+    result = _run(SAMPLE, "--json")
+    assert result.exit_code == 0, result.output
+    (entry,) = json.loads(result.stdout)["logs"]
+    assert entry["frames"] == {"decoded": 5100, "unknown_id": 0, "bad_length": 0}
+    # independent decoder's figures, shared/samples/README.md
+    assert entry["metrics"]["sprung_acceleration_rms_m_s2"] == pytest.approx(1.9981, abs=1e-4)
+    assert entry["metrics"]["suspension_deflection_rms_mm"] == pytest.approx(10.7652, abs=1e-4)
+    assert entry["metrics"]["iq_peak_A"] == pytest.approx(2.355, abs=1e-3)
