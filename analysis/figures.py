@@ -150,7 +150,7 @@ def inner_loop_figure(reports: Sequence[LogReport], path: str) -> str | None:
         ax.set_ylabel("q-axis current [A]")
         ax.set_title(r.label, fontsize=10)
         ax.grid(True, alpha=0.3)
-        ax.legend(loc="upper right")
+        ax.legend(loc="best")
     axes[-1, 0].set_xlabel("time from first sample [s]")
     fig.tight_layout()
     fig.savefig(path, dpi=120)

@@ -219,3 +219,27 @@ def test_shared_sample_log_report():
     assert entry["metrics"]["sprung_acceleration_rms_m_s2"] == pytest.approx(1.9981, abs=1e-4)
     assert entry["metrics"]["suspension_deflection_rms_mm"] == pytest.approx(10.7652, abs=1e-4)
     assert entry["metrics"]["iq_peak_A"] == pytest.approx(2.355, abs=1e-3)
+
+
+def test_foxglove_layout_plots_only_signals_our_mcap_files_have():
+    from analysis.mcap_io import RAW_CAN_TOPIC
+    from analysis.schema import TOPICS_BY_NAME
+
+    layout = json.loads((Path(__file__).parent.parent / "docs" / "foxglove-layout.json").read_text())
+    panels = layout["configById"]
+
+    def leaves(node):
+        if isinstance(node, str):
+            return [node]
+        return leaves(node["first"]) + leaves(node["second"])
+
+    assert sorted(leaves(layout["layout"])) == sorted(panels)  # every panel placed, none dangling
+    paths = [p["value"] for cfg in panels.values() for p in cfg.get("paths", [])]
+    paths += [cfg["xAxisPath"]["value"] for cfg in panels.values() if "xAxisPath" in cfg]
+    for path in paths:
+        topic, _, fieldname = path.rpartition(".")
+        assert topic in TOPICS_BY_NAME and fieldname in TOPICS_BY_NAME[topic].signal_names, path
+    for needed in ("sprung_acceleration_m_s2", "suspension_deflection_m", "hss_speed_rad_s", "iq_A",
+                   "electromagnetic_torque_Nm", "pmsm_power_W"):
+        assert any(p.endswith("." + needed) for p in paths), needed
+    assert any(cfg.get("topicPath") == RAW_CAN_TOPIC for cfg in panels.values())
