@@ -92,6 +92,39 @@ class DeflectionRateLaw:
         return 0.0, self.gain_pos * dl
 
 
+class HinfLaw:
+    """The paper's H-inf scheme (``drake_systems.hinf.SchemeController``, numpy only).
+
+    The same law object ``pals simulate`` runs at each SYNC: y = [suspension_deflection_m,
+    sprung_acceleration_m_s2] from rig I/O TPDO1, command = target torque at the motor shaft
+    (torque scheme, mode 10) or target LSS angle (position scheme, mode 8). ``last_control``
+    keeps the /control topic values [control_effort, rocker_torque_ref_Nm, lss_angle_ref_rad].
+    """
+
+    def __init__(self, scheme: str, params=None):
+        from drake_systems.hinf import SchemeController  # numpy/scipy/control, no pydrake
+
+        if scheme not in ("torque", "position"):
+            raise ValueError(f"scheme must be torque or position, got {scheme!r}")
+        self.scheme = scheme
+        self.ctl = SchemeController(scheme, params)
+        self.mode = MODE_TORQUE if scheme == "torque" else MODE_POSITION
+        self.last_control = (0.0, 0.0, 0.0)
+
+    @property
+    def period_s(self) -> float:
+        return self.ctl.law.period_s
+
+    def reset(self) -> None:
+        self.ctl.reset()
+
+    def step(self, y):
+        command, control = self.ctl.step([float(y["suspension_deflection_m"]),
+                                          float(y["sprung_acceleration_m_s2"])])
+        self.last_control = tuple(float(c) for c in control)
+        return float(command[1]), float(command[2])
+
+
 @dataclass
 class ControllerConfig:
     """Timing and safety settings of the controller node (times in s)."""

@@ -1,0 +1,284 @@
+"""``pals bridge run``: drive, controller and gateway logger on one bus, started and stopped cleanly.
+
+With a real inter-process bus (``socketcan``, ``udp_multicast``, any python-can interface) the
+three run as separate processes (``python -m pals_cli.main bridge drive|controller|log``), each
+writing a JSON summary; the logger starts first, then the drive, then the controller, and when
+the controller exits the drive and the logger get SIGINT and finalise their files. With
+``virtual`` (python-can's in-process bus) they run as threads of this process: same code, same
+frames, no second process.
+
+Output directory: ``bus.mcap`` (raw frames + decoded signals: ``pals report DIR/bus.mcap``),
+``bus.log`` (candump -L), ``drive.json``, ``controller.json``, ``logger.json``, ``run.json``.
+
+This module also builds what the node commands need from their options: :func:`make_plant`
+(the Drake rig stepper, imported only when asked for) and :func:`make_law`.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from analysis.errors import ConfigError
+
+log = logging.getLogger(__name__)
+
+PLANTS = ("rig", "inertia")
+LAWS = ("hinf", "test")
+
+
+def make_plant(kind: str, road: str = "harmonic", overrides: dict | None = None, seed: int = 0):
+    """The plant behind the drive node: ``rig`` (Drake model, needs pydrake) or ``inertia``."""
+    from can_bridge.drive_node import InertiaPlant
+
+    if kind == "inertia":
+        return InertiaPlant()
+    if kind != "rig":
+        raise ConfigError(f"unknown plant {kind!r} (choose {', '.join(PLANTS)})")
+    from drake_systems.parameters import Parameters
+    from drake_systems.road import parse_road
+
+    spec = parse_road(road, seed=seed)
+    try:
+        params = Parameters().with_overrides(overrides or {})
+    except (KeyError, ValueError) as exc:
+        raise ConfigError(str(exc.args[0] if exc.args else exc)) from None
+    try:
+        from drake_systems.stepper import RigStepper
+    except ImportError as exc:
+        raise ConfigError(f"--plant rig needs the Drake rig stepper (drake_systems.stepper): "
+                          f"{exc}") from None
+    return RigStepper(params, spec)
+
+
+def make_law(scheme: str, kind: str = "hinf", rate_hz: float = 200.0,
+             overrides: dict | None = None):
+    """The control law of the controller node for ``scheme`` (torque | position)."""
+    from can_bridge.controller_node import DeflectionRateLaw, HinfLaw
+    from can_bridge.drive_node import MODE_POSITION, MODE_TORQUE
+
+    if scheme not in ("torque", "position"):
+        raise ConfigError(f"unknown scheme {scheme!r} (choose torque or position)")
+    if kind == "test":
+        return DeflectionRateLaw(MODE_TORQUE if scheme == "torque" else MODE_POSITION,
+                                 period_s=1.0 / rate_hz)
+    if kind != "hinf":
+        raise ConfigError(f"unknown law {kind!r} (choose {', '.join(LAWS)})")
+    from drake_systems.parameters import Parameters
+
+    values = dict(overrides or {})
+    values["control_rate_hz"] = float(rate_hz)
+    try:
+        params = Parameters().with_overrides(values)
+    except (KeyError, ValueError) as exc:
+        raise ConfigError(str(exc.args[0] if exc.args else exc)) from None
+    return HinfLaw(scheme, params)
+
+
+@dataclass
+class RunConfig:
+    scheme: str = "torque"
+    road: str = "harmonic"
+    duration_s: float = 5.0
+    out_dir: str = "out/bridge"
+    timing: str = "lockstep"
+    rate_hz: float = 200.0
+    interface: str = "virtual"
+    channel: str | None = None
+    bitrate: int | None = None
+    plant: str = "rig"
+    law: str = "hinf"
+    set_items: tuple[str, ...] = ()
+    seed: int = 0
+    formats: tuple[str, ...] = (".mcap", ".log")
+    sync_counter: bool = False
+    extra_env: dict = field(default_factory=dict)
+
+
+def _bus_args(cfg: RunConfig) -> list[str]:
+    args = ["--interface", cfg.interface]
+    if cfg.channel:
+        args += ["--channel", cfg.channel]
+    if cfg.bitrate:
+        args += ["--bitrate", str(cfg.bitrate)]
+    return args
+
+
+def _outputs(cfg: RunConfig) -> list[Path]:
+    return [Path(cfg.out_dir) / f"bus{s}" for s in cfg.formats]
+
+
+def run_bridge(cfg: RunConfig) -> dict:
+    """Run the three nodes for ``cfg.duration_s`` of controlled time; returns the run summary."""
+    out = Path(cfg.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if cfg.timing not in ("lockstep", "realtime"):
+        raise ConfigError(f"timing must be lockstep or realtime, got {cfg.timing!r}")
+    t0 = time.monotonic()
+    if cfg.interface == "virtual":
+        summary = _run_threads(cfg)
+    else:
+        summary = _run_processes(cfg)
+    summary["wall_time_s"] = round(time.monotonic() - t0, 3)
+    summary["config"] = {k: v for k, v in asdict(cfg).items() if k != "extra_env"}
+    summary["files"] = [str(p) for p in _outputs(cfg)]
+    (out / "run.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
+    return summary
+
+
+def _run_threads(cfg: RunConfig) -> dict:
+    from can_bridge.bus import make_bus
+    from can_bridge.controller_node import ControllerConfig, ControllerNode
+    from can_bridge.drive_node import DriveConfig, DriveNode
+    from can_bridge.logger import GatewayLogger, log_bus
+    from drake_systems.parameters import parse_overrides
+
+    try:
+        overrides = parse_overrides(list(cfg.set_items)) if cfg.set_items else {}
+    except (KeyError, ValueError) as exc:
+        raise ConfigError(f"--set: {exc.args[0] if exc.args else exc}") from None
+    channel = cfg.channel or f"pals-run-{os.getpid()}-{id(cfg)}"
+    period = 1.0 / cfg.rate_hz
+    law = make_law(cfg.scheme, cfg.law, cfg.rate_hz, overrides)
+    plant = make_plant(cfg.plant, cfg.road, overrides, cfg.seed)
+    buses = [make_bus("virtual", channel) for _ in range(3)]
+    lock = cfg.timing == "lockstep"
+    drive = DriveNode(buses[0], plant, DriveConfig(period_s=period,
+                                                   sync_timeout_s=1.0 if lock else None))
+    logger = GatewayLogger(_outputs(cfg), time_base="sync" if lock else "wall", period_s=period,
+                           metadata=_metadata(cfg))
+    ctl = ControllerNode(buses[1], law, ControllerConfig(
+        rate_hz=cfg.rate_hz, timing=cfg.timing, duration_s=cfg.duration_s,
+        sync_counter=cfg.sync_counter))
+    stop_drive, stop_log = threading.Event(), threading.Event()
+    results: dict = {}
+    t_log = threading.Thread(target=lambda: results.update(logger=log_bus(buses[2], logger, stop_log)),
+                             name="pals-logger", daemon=True)
+    t_drive = threading.Thread(target=lambda: results.update(drive=drive.run(stop_drive)),
+                               name="pals-drive", daemon=True)
+    t_log.start()
+    t_drive.start()
+    try:
+        res = ctl.run()
+    finally:
+        time.sleep(0.05)
+        stop_drive.set()
+        t_drive.join(5)
+        time.sleep(0.05)
+        stop_log.set()
+        t_log.join(10)
+        for b in buses:
+            b.shutdown()
+    results["controller"] = res.summary()
+    return _combine(cfg, results)
+
+
+def _metadata(cfg: RunConfig) -> dict:
+    return {"scheme": cfg.scheme, "road": cfg.road, "timing": cfg.timing,
+            "rate_hz": cfg.rate_hz, "plant": cfg.plant, "law": cfg.law,
+            "set": ";".join(cfg.set_items)}
+
+
+def _combine(cfg: RunConfig, results: dict) -> dict:
+    ctl = results.get("controller") or {}
+    code = ctl.get("exit_code", 1)
+    problems = []
+    for node in ("drive", "logger"):
+        if node not in results:
+            problems.append(f"{node} did not report")
+    return {"exit_code": code if code else (1 if problems else 0), "problems": problems,
+            "controller": ctl, "drive": results.get("drive"), "logger": results.get("logger")}
+
+
+def _spawn(args: list[str], cfg: RunConfig, name: str, out: Path) -> subprocess.Popen:
+    env = dict(os.environ)
+    env.update(cfg.extra_env)
+    err = open(out / f"{name}.stderr", "wb")
+    cmd = [sys.executable, "-m", "pals_cli.main", "bridge"] + args
+    log.info("starting %s: %s", name, " ".join(cmd))
+    return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err, env=env)
+
+
+def _wait_file(path: Path, proc: subprocess.Popen, timeout_s: float, name: str) -> None:
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        if path.exists():
+            return
+        if proc.poll() is not None:
+            raise ConfigError(f"{name} exited with code {proc.returncode} before it was ready "
+                              f"(see {path.parent / (name + '.stderr')})")
+        time.sleep(0.02)
+    raise ConfigError(f"{name} not ready within {timeout_s} s")
+
+
+def _stop(proc: subprocess.Popen, timeout_s: float = 10.0) -> int:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    return proc.returncode
+
+
+def _run_processes(cfg: RunConfig) -> dict:
+    out = Path(cfg.out_dir)
+    bus = _bus_args(cfg)
+    lock = ["--lockstep"] if cfg.timing == "lockstep" else ["--realtime"]
+    rate = ["--rate", repr(cfg.rate_hz)]
+    sets = [a for item in cfg.set_items for a in ("--set", item)]
+    for name in ("logger", "drive"):
+        (out / f"{name}.ready").unlink(missing_ok=True)
+    log_args = (["log"] + bus + [a for p in _outputs(cfg) for a in ("--out", str(p))]
+                + ["--time-base", "sync" if cfg.timing == "lockstep" else "wall"] + rate
+                + ["--summary", str(out / "logger.json"), "--ready-file", str(out / "logger.ready")]
+                + [a for k, v in _metadata(cfg).items() for a in ("--meta", f"{k}={v}")])
+    drive_args = (["drive"] + bus + rate + lock + ["--plant", cfg.plant, "--road", cfg.road,
+                                                   "--seed", str(cfg.seed)] + sets
+                  + ["--summary", str(out / "drive.json"), "--ready-file", str(out / "drive.ready")])
+    ctl_args = (["controller"] + bus + rate + lock + ["--scheme", cfg.scheme, "--law", cfg.law,
+                                                      "--duration", repr(cfg.duration_s)] + sets
+                + ["--summary", str(out / "controller.json")]
+                + (["--sync-counter"] if cfg.sync_counter else []))
+    procs: dict[str, subprocess.Popen] = {}
+    try:
+        procs["logger"] = _spawn(log_args, cfg, "logger", out)
+        _wait_file(out / "logger.ready", procs["logger"], 30, "logger")
+        procs["drive"] = _spawn(drive_args, cfg, "drive", out)
+        _wait_file(out / "drive.ready", procs["drive"], 60, "drive")
+        procs["controller"] = _spawn(ctl_args, cfg, "controller", out)
+        budget = 120 + cfg.duration_s * (20 if cfg.timing == "realtime" else 10)
+        try:
+            procs["controller"].wait(budget)
+        except subprocess.TimeoutExpired:
+            procs["controller"].kill()
+            procs["controller"].wait()
+        time.sleep(0.1)
+        _stop(procs["drive"])
+        time.sleep(0.1)
+        _stop(procs["logger"])
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    results: dict = {}
+    for name in ("controller", "drive", "logger"):
+        f = out / f"{name}.json"
+        if f.exists():
+            try:
+                results[name] = json.loads(f.read_text())
+            except ValueError:
+                pass
+    summary = _combine(cfg, results)
+    summary["return_codes"] = {n: p.returncode for n, p in procs.items()}
+    return summary

@@ -1,0 +1,274 @@
+"""``pals bridge``: the rig on a CAN bus - simulated drive, controller node, gateway logger, run.
+
+Each node is its own command and its own process, usable alone against real hardware; every one
+takes ``--interface`` / ``--channel`` / ``--bitrate`` as python-can names them (default
+``socketcan`` / ``vcan0``). On exit each prints its JSON summary on stdout (and writes it to
+``--summary FILE``). SIGINT / SIGTERM stop a node cleanly: files finalised, exit 0.
+
+``pals bridge log`` imports no Drake: it runs on a gateway board without pydrake.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import threading
+from pathlib import Path
+
+import click
+
+from analysis.errors import ConfigError
+from pals_cli.errors import clean_errors
+
+
+def _bus_options(fn):
+    fn = click.option("--bitrate", type=int, default=1_000_000, show_default=True,
+                      help="Bit rate [bit/s] where the interface sets it at open time "
+                           "(SocketCAN takes it from `ip link`).")(fn)
+    fn = click.option("--channel", default=None, metavar="NAME",
+                      help="python-can channel (default vcan0 for socketcan, 239.74.163.2 for "
+                           "udp_multicast).")(fn)
+    fn = click.option("--interface", default="socketcan", show_default=True,
+                      help="python-can interface name (socketcan, udp_multicast, virtual, pcan, ...).")(fn)
+    return fn
+
+
+def _timing_options(fn):
+    fn = click.option("--lockstep", "timing", flag_value="lockstep",
+                      help="Next SYNC only after the previous cycle's TPDOs arrived (tests).")(fn)
+    fn = click.option("--realtime", "timing", flag_value="realtime", default=True,
+                      help="Wall-clock SYNC at the control rate (default).")(fn)
+    return fn
+
+
+def _rate_option(fn):
+    return click.option("--rate", "rate_hz", type=float, default=200.0, show_default=True,
+                        metavar="HZ", help="SYNC / control rate [Hz] (1..1000).")(fn)
+
+
+def _check_rate(rate_hz: float) -> None:
+    if not (1.0 <= rate_hz <= 1000.0):
+        raise ConfigError(f"--rate must be 1..1000 Hz, got {rate_hz:g}")
+
+
+def _stop_event() -> threading.Event:
+    """SIGINT and SIGTERM set the event (the node then finishes its cycle and its files)."""
+    stop = threading.Event()
+
+    def handler(signum, frame):
+        stop.set()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+    return stop
+
+
+def _emit(summary: dict, path: str | None) -> None:
+    text = json.dumps(summary, indent=2, sort_keys=True, default=str)
+    if path:
+        tmp = Path(path).with_name(Path(path).name + ".partial")
+        tmp.write_text(text + "\n")
+        tmp.replace(path)
+    click.echo(text)
+
+
+def _touch(path: str | None) -> None:
+    if path:
+        Path(path).write_text("ready\n")
+
+
+def _overrides(set_items) -> dict:
+    if not set_items:
+        return {}
+    from pals_cli.model import parse_set
+
+    return parse_set(set_items)
+
+
+@click.group()
+def bridge() -> None:
+    """The rig on a CAN bus: simulated drive (drive), controller node, gateway logger (log), run."""
+
+
+@bridge.command()
+@_bus_options
+@_rate_option
+@_timing_options
+@click.option("--plant", type=click.Choice(["rig", "inertia"]), default="rig", show_default=True,
+              help="rig: the Drake rig + drive model; inertia: a protocol-test plant (no Drake).")
+@click.option("--road", default="harmonic", show_default=True, metavar="ROAD",
+              help="Road of the rig plant, as `pals simulate --road`.")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--set", "set_items", multiple=True, metavar="NAME=VALUE",
+              help="Parameter override (repeatable), names as in `pals model`.")
+@click.option("--rpdo-timeout-periods", type=int, default=3, show_default=True,
+              help="SYNC periods without a valid RPDO1 before the drive quick-stops.")
+@click.option("--sync-timeout", "sync_timeout_s", type=float, default=None, metavar="S",
+              help="Wall-clock time without a valid RPDO1 before the drive quick-stops "
+                   "(default: the RPDO timeout in periods; 1 s with --lockstep).")
+@click.option("--duration", "duration_s", type=float, default=None, metavar="S",
+              help="Serve this long [s wall clock] (default: until SIGINT/SIGTERM).")
+@click.option("--summary", "summary_path", default=None, metavar="FILE.json")
+@click.option("--ready-file", default=None, hidden=True)
+@clean_errors
+def drive(interface, channel, bitrate, rate_hz, timing, plant, road, seed, set_items,
+          rpdo_timeout_periods, sync_timeout_s, duration_s, summary_path, ready_file):
+    """Nodes 1 (CiA 402 drive) and 2 (rig I/O) around the rig model."""
+    from can_bridge.bus import make_bus
+    from can_bridge.drive_node import DriveConfig, DriveNode
+    from can_bridge.run import make_plant
+
+    _check_rate(rate_hz)
+    if rpdo_timeout_periods < 1:
+        raise ConfigError("--rpdo-timeout-periods must be >= 1")
+    if sync_timeout_s is None and timing == "lockstep":
+        sync_timeout_s = 1.0
+    stop = _stop_event()
+    the_plant = make_plant(plant, road, _overrides(set_items), seed)
+    bus = make_bus(interface, channel, bitrate)
+    try:
+        node = DriveNode(bus, the_plant, DriveConfig(period_s=1.0 / rate_hz,
+                                                     rpdo_timeout_periods=rpdo_timeout_periods,
+                                                     sync_timeout_s=sync_timeout_s))
+        _touch(ready_file)
+        summary = node.run(stop, duration_s)
+    finally:
+        bus.shutdown()
+    _emit(summary, summary_path)
+
+
+@bridge.command()
+@_bus_options
+@_rate_option
+@_timing_options
+@click.option("--scheme", type=click.Choice(["torque", "position"]), required=True,
+              help="H-inf scheme of the paper (Section IV): torque (mode 10) or position (mode 8).")
+@click.option("--law", type=click.Choice(["hinf", "test"]), default="hinf", show_default=True,
+              help="hinf: the paper's scheme; test: a deflection-rate damper for protocol tests.")
+@click.option("--duration", "duration_s", type=float, default=10.0, show_default=True, metavar="S",
+              help="Controlled time [s] from the first cycle with operation enabled.")
+@click.option("--set", "set_items", multiple=True, metavar="NAME=VALUE")
+@click.option("--sync-counter", is_flag=True, help="Send the 1-byte SYNC counter (1..240).")
+@click.option("--heartbeat-timeout", "heartbeat_timeout_s", type=float, default=0.35,
+              show_default=True, metavar="S", help="Heartbeat consumer time for nodes 1 and 2.")
+@click.option("--tpdo-timeout-periods", type=int, default=3, show_default=True,
+              help="Consecutive cycles without the TPDOs before the controller stops.")
+@click.option("--summary", "summary_path", default=None, metavar="FILE.json")
+@clean_errors
+def controller(interface, channel, bitrate, rate_hz, timing, scheme, law, duration_s, set_items,
+               sync_counter, heartbeat_timeout_s, tpdo_timeout_periods, summary_path):
+    """SYNC producer, NMT master and H-inf controller; exits 3 on a safety stop."""
+    from can_bridge.bus import make_bus
+    from can_bridge.controller_node import ControllerConfig, ControllerNode
+    from can_bridge.run import make_law
+
+    _check_rate(rate_hz)
+    if not duration_s > 0:
+        raise ConfigError(f"--duration must be positive, got {duration_s:g}")
+    stop = _stop_event()
+    the_law = make_law(scheme, law, rate_hz, _overrides(set_items))
+    cfg = ControllerConfig(rate_hz=rate_hz, timing=timing, duration_s=duration_s,
+                           sync_counter=sync_counter, heartbeat_timeout_s=heartbeat_timeout_s,
+                           tpdo_timeout_periods=tpdo_timeout_periods)
+    bus = make_bus(interface, channel, bitrate)
+    try:
+        result = ControllerNode(bus, the_law, cfg).run(stop)
+    finally:
+        bus.shutdown()
+    _emit(result.summary(), summary_path)
+    if result.exit_code:
+        click.echo(f"error: {result.reason}", err=True)
+        raise SystemExit(result.exit_code)
+
+
+@bridge.command(name="log")
+@_bus_options
+@click.option("--out", "outputs", multiple=True, required=True, metavar="FILE",
+              help="Output file, format by suffix: .log (candump -L), .asc, .blf, .trc, .mcap "
+                   "(raw + decoded). Repeatable.")
+@click.option("--time-base", type=click.Choice(["wall", "sync"]), default="wall", show_default=True,
+              help="sync: SYNC k at k/rate s (for --lockstep runs).")
+@click.option("--rate", "rate_hz", type=float, default=200.0, show_default=True, metavar="HZ",
+              help="SYNC rate for --time-base sync.")
+@click.option("--duration", "duration_s", type=float, default=None, metavar="S",
+              help="Stop after this long [s] (default: until SIGINT/SIGTERM).")
+@click.option("--meta", "meta_items", multiple=True, metavar="KEY=VALUE",
+              help="Metadata stored in the MCAP 'gateway_logger' record.")
+@click.option("--summary", "summary_path", default=None, metavar="FILE.json")
+@click.option("--ready-file", default=None, hidden=True)
+@clean_errors
+def log_cmd(interface, channel, bitrate, outputs, time_base, rate_hz, duration_s, meta_items,
+            summary_path, ready_file):
+    """Gateway logger: every frame to candump/ASC/BLF/TRC and/or MCAP, with counters and bus load."""
+    from can_bridge.bus import make_bus
+    from can_bridge.logger import GatewayLogger, log_bus
+
+    _check_rate(rate_hz)
+    meta = {}
+    for item in meta_items:
+        k, sep, v = item.partition("=")
+        if not sep or not k:
+            raise ConfigError(f"--meta expects KEY=VALUE, got {item!r}")
+        meta[k] = v
+    stop = _stop_event()
+    logger = GatewayLogger(list(outputs), bitrate=bitrate, time_base=time_base,
+                           period_s=1.0 / rate_hz, metadata=meta,
+                           channel=channel or interface)
+    try:
+        bus = make_bus(interface, channel, bitrate)
+    except BaseException:
+        logger.close()
+        raise
+    try:
+        _touch(ready_file)
+        summary = log_bus(bus, logger, stop, duration_s)
+    finally:
+        logger.close()
+        bus.shutdown()
+    _emit(summary, summary_path)
+
+
+@bridge.command()
+@click.option("--scheme", type=click.Choice(["torque", "position"]), required=True)
+@click.option("--road", default="harmonic", show_default=True, metavar="ROAD")
+@click.option("--duration", "duration_s", type=float, default=5.0, show_default=True, metavar="S",
+              help="Controlled time [s].")
+@click.option("--out", "out_dir", required=True, metavar="DIR",
+              help="Output directory: bus.mcap, bus.log, per-node JSON summaries.")
+@click.option("--lockstep", "timing", flag_value="lockstep", default=True,
+              help="Deterministic, as fast as possible (default).")
+@click.option("--realtime", "timing", flag_value="realtime", help="Wall-clock SYNC.")
+@_rate_option
+@click.option("--interface", default="virtual", show_default=True,
+              help="virtual: the three nodes as threads of this process; any other python-can "
+                   "interface (socketcan, udp_multicast, ...): three processes on that bus.")
+@click.option("--channel", default=None, metavar="NAME")
+@click.option("--bitrate", type=int, default=None)
+@click.option("--plant", type=click.Choice(["rig", "inertia"]), default="rig", show_default=True)
+@click.option("--law", type=click.Choice(["hinf", "test"]), default="hinf", show_default=True)
+@click.option("--set", "set_items", multiple=True, metavar="NAME=VALUE")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--format", "formats", multiple=True, default=(".mcap", ".log"), show_default=True,
+              type=click.Choice([".mcap", ".log", ".asc", ".blf", ".trc"]),
+              help="Logger output formats (repeatable).")
+@clean_errors
+def run(scheme, road, duration_s, out_dir, timing, rate_hz, interface, channel, bitrate, plant,
+        law, set_items, seed, formats):
+    """Drive, controller and logger on one bus; logs go straight into `pals report`."""
+    from can_bridge.run import RunConfig, run_bridge
+
+    _check_rate(rate_hz)
+    if not duration_s > 0:
+        raise ConfigError(f"--duration must be positive, got {duration_s:g}")
+    _overrides(set_items)  # validate before starting anything
+    summary = run_bridge(RunConfig(scheme=scheme, road=road, duration_s=duration_s,
+                                   out_dir=out_dir, timing=timing, rate_hz=rate_hz,
+                                   interface=interface, channel=channel, bitrate=bitrate,
+                                   plant=plant, law=law, set_items=tuple(set_items), seed=seed,
+                                   formats=tuple(formats)))
+    ctl = summary.get("controller") or {}
+    click.echo(f"bridge run: {ctl.get('counts', {}).get('enabled_cycles', 0)} controlled cycles, "
+               f"controller: {ctl.get('reason', 'no report')}; logs in {out_dir} "
+               f"(pals report {Path(out_dir) / 'bus.mcap'})")
+    if summary["exit_code"]:
+        raise SystemExit(summary["exit_code"])
