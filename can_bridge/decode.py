@@ -108,7 +108,7 @@ class Frames:
             if msg.is_remote_frame:
                 f |= FLAG_REMOTE
             if msg.is_error_frame:
-                f |= FLAG_ERROR
+                f = FLAG_ERROR  # an error frame has no identifier space (ASC marks it extended)
             if not msg.is_rx:
                 f |= FLAG_TX
             flags.append(f)
@@ -185,7 +185,8 @@ def _signal_values(word: np.ndarray, signal: Signal, word_be: np.ndarray | None)
         raw &= np.uint64((1 << length) - 1)
     if signal.is_float:
         raw = raw.astype(np.uint32).view(np.float32) if length == 32 else raw.view(np.float64)
-        return raw.astype(np.float64) * signal.scale + signal.offset
+        with np.errstate(invalid="ignore", over="ignore"):  # NaN/inf payloads stay NaN/inf
+            return raw.astype(np.float64) * signal.scale + signal.offset
     if signal.is_signed:
         if length < 64:
             sign = np.uint64(1 << (length - 1))

@@ -171,7 +171,7 @@ def _parse_layout(rows: np.ndarray, lengths: np.ndarray, lay: _Layout):
         ident = (ident << np.uint32(4)) | idh[:, j]
     flags = np.zeros(n, np.uint8)
     if lay.id_len == 8:
-        err = (ident & CAN_ERR_FLAG) != 0
+        err = ((ident & CAN_ERR_FLAG) != 0) & ((ident & CAN_ERR_BUSERROR) != 0)
         flags[:] = FLAG_EXTENDED
         flags[err] = FLAG_ERROR
         ident &= np.uint32(0x1FFFFFFF)
@@ -196,6 +196,9 @@ def _parse_layout(rows: np.ndarray, lengths: np.ndarray, lay: _Layout):
     data = value.astype(np.uint8)
     data *= inside  # zero the bytes beyond the DLC
     dlc = (np.clip(ndig, 0, 2 * MAX_DLC) // 2).astype(np.uint8)
+    if lay.id_len == 8 and err.any():  # python-can keeps no payload of an error frame
+        dlc[err] = 0
+        data[err] = 0
     return ok, timestamp, ident, dlc, data, flags
 
 
@@ -239,7 +242,7 @@ def _parse_line_slow(line: bytes):
         dlc = len(data)
     if ident & CAN_ERR_FLAG and ident & CAN_ERR_BUSERROR:
         flags = (flags & ~FLAG_EXTENDED) | FLAG_ERROR
-        ident = 0
+        ident, dlc, data = 0, 0, b""  # as python-can: an error frame without payload
     if ident > 0x1FFFFFFF or (not flags & FLAG_EXTENDED and ident > 0x7FF):
         raise ValueError("identifier out of range")
     return timestamp, ident, dlc, data, flags, channel
@@ -440,6 +443,7 @@ def _candump_bytes(frames: Frames, direction: bool) -> bytes:
     put(hexd[id_nib], np.where(wide[:, None], True, np.arange(8)[None, :] >= 5))
     put(ord("#"))
     put(ord("R"), rtr)
+    put(frames.dlc[:, None] + np.uint8(48), rtr & (frames.dlc > 0))  # "R3": remote, DLC 3
     put(hexd[data_nib], ~rtr[:, None] & (np.arange(16)[None, :] < 2 * frames.dlc[:, None]))
     if direction:
         put(ord(" "), ~err)

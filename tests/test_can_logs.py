@@ -1,0 +1,252 @@
+"""CAN log readers and writers: candump -L parsing, round trips of every format, bad input."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from analysis.errors import LogFormatError
+from can_bridge import logs
+from can_bridge.decode import FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE, FLAG_TX, Frames
+from can_bridge.logs import (
+    FORMATS, parse_candump_bytes, read_can_log, read_frames, write_candump, write_frames,
+)
+
+SAMPLE = Path(__file__).resolve().parents[1] / ".." / "shared" / "samples" / "rig-2hz-sample.log"
+
+
+def _rms(x: np.ndarray) -> float:
+    return float(np.sqrt(np.mean((x - x.mean()) ** 2)))
+
+
+def rig_frames(n_cycles: int = 50, t0: float = 1797000000.0, period_s: float = 0.005) -> Frames:
+    """A small rig bus: per SYNC period SYNC, drive TPDO1/2, rig I/O TPDO1, RPDO1."""
+    rng = np.random.default_rng(3)
+    rows = []
+    for k in range(n_cycles):
+        t = t0 + k * period_s
+        rows.append((t, 0x080, b""))
+        rows.append((t + 0.00012, 0x181, bytes([0x27, 0]) + rng.bytes(6)))
+        rows.append((t + 0.00025, 0x281, rng.bytes(6) + bytes([10, 0])))
+        rows.append((t + 0.00038, 0x182, rng.bytes(6) + bytes([k % 256])))
+        rows.append((t + 0.00072, 0x201, bytes([0x0F, 0]) + rng.bytes(6)))
+        if k % 20 == 0:
+            rows.append((t + 0.00092, 0x701, b"\x05"))
+    data = np.zeros((len(rows), 8), np.uint8)
+    for i, r in enumerate(rows):
+        data[i, : len(r[2])] = list(r[2])
+    return Frames(np.array([r[0] for r in rows]), np.array([r[1] for r in rows]),
+                  np.array([len(r[2]) for r in rows]), data, np.zeros(len(rows)), "vcan0")
+
+
+def odd_frames() -> Frames:
+    """Frames beyond the rig schema: 29-bit, remote (with and without DLC), error, sent (TX)."""
+    data = np.zeros((4, 8), np.uint8)
+    data[0, :3] = [1, 2, 3]
+    return Frames(np.array([1797000001.0, 1797000001.1, 1797000001.2, 1797000001.3]),
+                  np.array([0x1ABCDEF, 0x123, 0x124, 0]), np.array([3, 2, 0, 0]), data,
+                  np.array([FLAG_EXTENDED, FLAG_REMOTE | FLAG_TX, FLAG_REMOTE, FLAG_ERROR]),
+                  "vcan0")
+
+
+def _assert_same(a: Frames, b: Frames, *, ignore_flags: int = 0, atol_s: float = 0.0):
+    assert len(a) == len(b)
+    np.testing.assert_array_equal(a.arbitration_id, b.arbitration_id)
+    np.testing.assert_array_equal(a.dlc, b.dlc)
+    np.testing.assert_array_equal(a.data, b.data)
+    np.testing.assert_array_equal(a.flags & ~np.uint8(ignore_flags), b.flags & ~np.uint8(ignore_flags))
+    np.testing.assert_allclose(a.timestamp, b.timestamp, rtol=0, atol=atol_s)
+
+
+# ------------------------------------------------------------------ the sample log
+
+def test_sample_log_decodes_to_the_readme_figures():
+    if not SAMPLE.exists():
+        pytest.skip(f"sample log not found at {SAMPLE}")
+    log = read_can_log(SAMPLE)
+    assert log.counts == {"decoded": 5100, "unknown_id": 0, "bad_length": 0, "non_data": 0,
+                          "total": 5100, "unparsed_lines": 0}
+    assert log.start_time_s == 1797000000.0
+    rig = log.messages["RIG_IO_TPDO1"]
+    assert rig["sprung_acceleration_m_s2"].size == 1000
+    assert _rms(rig["sprung_acceleration_m_s2"]) == pytest.approx(1.9981, abs=5e-5)
+    assert _rms(rig["suspension_deflection_m"]) * 1000 == pytest.approx(10.7652, abs=5e-5)
+    iq = log.messages["DRIVE_TPDO2"]["iq_A"]
+    assert _rms(iq) == pytest.approx(1.6004, abs=5e-5)
+    assert np.abs(iq).max() == pytest.approx(2.355, abs=5e-4)
+    assert set(np.unique(log.messages["DRIVE_TPDO2"]["mode_of_operation_display"])) == {10}
+
+
+def test_sample_log_parses_like_python_can():
+    if not SAMPLE.exists():
+        pytest.skip(f"sample log not found at {SAMPLE}")
+    import can
+
+    ours = read_frames(SAMPLE).frames
+    theirs = Frames.from_messages(can.CanutilsLogReader(str(SAMPLE)), channel="vcan0")
+    _assert_same(ours, theirs)  # timestamps identical: both are the correctly rounded float
+
+
+def test_candump_writer_reproduces_the_sample_byte_for_byte(tmp_path):
+    if not SAMPLE.exists():
+        pytest.skip(f"sample log not found at {SAMPLE}")
+    out = tmp_path / "again.log"
+    write_candump(read_frames(SAMPLE).frames, out)
+    assert out.read_bytes() == SAMPLE.read_bytes()
+
+
+# ------------------------------------------------------------------ candump parsing
+
+def test_candump_irregular_lines_match_python_can(tmp_path):
+    """Every line shape python-can's reader accepts, mixed into regular lines."""
+    import can
+
+    text = (
+        b"(1797000000.000000) vcan0 080#\n"
+        b"(1797000000.000120) vcan0 181#2700000000000200\n"
+        b"(1797000000.000130) vcan0 181#2700000000000200 R\n"  # python-can direction column
+        b"(1797000000.000140) vcan0 181#27000000000002ff T\n"  # lower-case hex, sent
+        b"(1797000000.000150) can1 182#ECFFFEFF000000\n"  # another channel name
+        b"(1797000000.000160) vcan0 1ABCDEF0#0102\n"  # 29-bit
+        b"(1797000000.000170) vcan0 123#R\n"  # remote
+        b"(1797000000.000180) vcan0 123#R4\n"  # remote with DLC
+        b"(1797000000.000190) vcan0 200000A0#0000000000000000\n"  # error frame
+        b"\n"  # blank lines are skipped, as python-can does
+        b"(1797000000.000200) vcan0 701#05\r\n"  # CRLF
+        b"(17.5) vcan0 080#01\n"  # another timestamp width
+        b"(1797000000.000210) vcan0 080#"  # last line without newline
+    )
+    path = tmp_path / "odd.log"
+    path.write_bytes(text)
+    parsed = read_frames(path)
+    assert parsed.unparsed_lines == 0, parsed.problems
+    theirs = Frames.from_messages(can.CanutilsLogReader(str(path)), channel="vcan0")
+    _assert_same(parsed.frames, theirs)
+    assert parsed.frames.flags[3] == FLAG_TX
+    assert parsed.frames.flags[8] == FLAG_ERROR
+
+
+def test_bad_lines_are_counted_with_line_numbers_not_fatal(tmp_path):
+    good = b"(1797000000.000000) vcan0 701#05\n"
+    lines = [good] * 3 + [b"garbage here\n", b"(1797000000.1) vcan0 7G1#05\n",
+                          b"(1797000000.2) vcan0 701#050\n", b"(1797000000.3) vcan0 701##105\n",
+                          b"(abc) vcan0 701#05\n"] + [good] * 2
+    path = tmp_path / "bad.log"
+    path.write_bytes(b"".join(lines))
+    log = read_can_log(path)
+    assert log.counts["unparsed_lines"] == 5
+    assert log.counts["decoded"] == 5 and log.counts["total"] == 5
+    assert log.problems[0].startswith("line 4: cannot parse 'garbage here'")
+    assert [p.split(":")[0] for p in log.problems[:5]] == ["line 4", "line 5", "line 6",
+                                                           "line 7", "line 8"]
+    assert "CAN FD" in log.problems[3]
+
+
+def test_many_bad_lines_are_all_counted_few_quoted():
+    text = b"".join(b"(1.000000) vcan0 701#05\n" if i % 2 else b"nonsense\n" for i in range(100))
+    parsed = parse_candump_bytes(text)
+    assert parsed.unparsed_lines == 50
+    assert len(parsed.problems) == logs.MAX_QUOTED_LINES
+    assert len(parsed.frames) == 50
+
+
+def test_chunked_reading_equals_whole_file(tmp_path):
+    frames = Frames.concatenate([rig_frames(200), odd_frames()])
+    path = tmp_path / "chunks.log"
+    write_candump(frames, path)
+    whole = read_frames(path).frames
+    small = logs.read_candump(path, chunk_bytes=997)  # chunks end mid-line
+    _assert_same(whole, small.frames)
+    _assert_same(whole, frames, ignore_flags=FLAG_TX, atol_s=5e-7)  # text keeps microseconds
+
+
+def test_layout_change_mid_file_is_learned(tmp_path):
+    """Relative timestamps crossing 9.999999 -> 10.000000 change the line layout."""
+    ts = np.arange(9.99, 10.01, 0.001)
+    frames = Frames(ts, np.full(ts.size, 0x701), np.ones(ts.size), np.full((ts.size, 8), 0),
+                    np.zeros(ts.size), "can0")
+    frames.data[:, 0] = 5
+    path = tmp_path / "rel.log"
+    write_candump(frames, path)
+    _assert_same(read_frames(path).frames, frames, atol_s=1e-9)
+
+
+# ------------------------------------------------------------------ round trips
+
+ROUND_TRIP_SUFFIXES = [".log", ".asc", ".blf", ".trc", ".mf4"]
+
+
+@pytest.mark.parametrize("suffix", ROUND_TRIP_SUFFIXES)
+def test_round_trip_every_format(tmp_path, suffix):
+    if suffix == ".mf4":
+        pytest.importorskip("asammdf", reason="MF4 needs asammdf")
+    frames = rig_frames(40)
+    if suffix != ".trc":  # python-can's TRC writer has no remote/error frames
+        frames = Frames.concatenate([frames, odd_frames()])
+    path = tmp_path / f"rt{suffix}"
+    write_frames(frames, path)
+    back = read_frames(path)
+    assert back.unparsed_lines == 0 and back.problems == []
+    # candump -L has no direction column; the others keep Rx/Tx. Timestamps come back to
+    # the microsecond (ASC, TRC) or nanosecond (BLF, MF4) the formats store, as float64.
+    _assert_same(back.frames, frames, ignore_flags=FLAG_TX if suffix == ".log" else 0,
+                 atol_s=1e-6)
+    decoded = read_can_log(path)
+    assert decoded.counts["decoded"] == 40 * 5 + 2
+
+
+def test_truncated_blf_keeps_every_complete_container(tmp_path):
+    import can
+
+    frames = rig_frames(400)
+    path = tmp_path / "full.blf"
+    writer = can.BLFWriter(str(path), max_container_size=2048)  # many small containers
+    for msg in frames.to_messages():
+        writer.on_message_received(msg)
+    writer.stop()
+    data = path.read_bytes()
+    cut = tmp_path / "cut.blf"
+    cut.write_bytes(data[: len(data) * 2 // 3])
+    back = read_frames(cut)
+    assert 0 < len(back.frames) < len(frames)
+    assert any("truncated BLF" in p for p in back.problems)
+    n = len(back.frames)
+    _assert_same(back.frames, frames.take(slice(0, n)), atol_s=1e-6)
+    # a cut inside the file header leaves nothing usable: one clear error
+    head = tmp_path / "head.blf"
+    head.write_bytes(data[:40])
+    with pytest.raises(LogFormatError):
+        read_can_log(head)
+
+
+# ------------------------------------------------------------------ bad input
+
+def test_bad_inputs_raise_one_clear_error(tmp_path):
+    with pytest.raises(LogFormatError, match="no such file"):
+        read_can_log(tmp_path / "missing.log")
+    with pytest.raises(LogFormatError, match="is a directory"):
+        read_can_log(tmp_path)
+    (tmp_path / "x.csvx").write_text("1,2\n")
+    with pytest.raises(LogFormatError, match="unknown CAN log format '.csvx'"):
+        read_can_log(tmp_path / "x.csvx")
+    (tmp_path / "empty.log").write_bytes(b"")
+    with pytest.raises(LogFormatError, match="no CAN frames"):
+        read_can_log(tmp_path / "empty.log")
+    (tmp_path / "junk.log").write_bytes(b"hello\nworld\n")
+    with pytest.raises(LogFormatError, match="no CAN frames.*2 lines did not parse"):
+        read_can_log(tmp_path / "junk.log")
+    (tmp_path / "other.log").write_bytes(b"(1.000000) can0 123#01\n(1.1) can0 7FF#\n")
+    with pytest.raises(LogFormatError, match="no rig frames"):
+        read_can_log(tmp_path / "other.log")
+    (tmp_path / "notblf.blf").write_bytes(b"not a blf file at all")
+    with pytest.raises(LogFormatError, match="not a BLF"):
+        read_can_log(tmp_path / "notblf.blf")
+    (tmp_path / "bad.asc").write_bytes(b"\xff\xfe garbage")
+    with pytest.raises(LogFormatError):
+        read_can_log(tmp_path / "bad.asc")
+
+
+def test_registry_covers_the_issue_formats():
+    assert {".log", ".asc", ".blf", ".trc"} <= set(FORMATS)
