@@ -118,6 +118,7 @@ class SimulationResult:
     config: SimulationConfig | None = None
     wall_time_s: float = float("nan")
     build_time_s: float = float("nan")
+    cpu_time_s: float = float("nan")  #: process CPU time of the simulation (robust on a shared machine)
 
     @property
     def real_time_factor(self) -> float:
@@ -174,8 +175,21 @@ def check_output_path(path: str | os.PathLike) -> Path:
     parent = out.parent if str(out.parent) else Path(".")
     if not parent.is_dir():
         raise ConfigError(f"--out {out}: directory {parent} does not exist")
-    if not os.access(parent, os.W_OK | os.X_OK) or (out.exists() and not os.access(out, os.W_OK)):
+    if out.exists() and not os.access(out, os.W_OK):
         raise ConfigError(f"--out {out}: not writable")
+    # Probe by creating the writer's own temporary file: permission bits alone do not tell
+    # (root, read-only mounts, pseudo file systems).
+    probe = Path(str(out) + ".partial")
+    try:
+        with open(probe, "xb"):
+            pass
+    except FileExistsError:
+        if not os.access(probe, os.W_OK):
+            raise ConfigError(f"--out {out}: not writable ({probe} exists)") from None
+        return out
+    except OSError as exc:
+        raise ConfigError(f"--out {out}: not writable ({exc.strerror or exc})") from None
+    probe.unlink()
     return out
 
 
@@ -203,7 +217,9 @@ def run_simulation(config: SimulationConfig, progress: ProgressFn | None = None)
     from drake_systems import diagram as diagram_module
 
     params = config.parameters()
-    schemes = tuple(getattr(diagram_module, "SCHEMES", ("passive",)))
+    # control schemes register themselves into SCHEMES when drake_systems.controllers imports
+    getattr(diagram_module, "_register_optional_schemes", lambda: None)()
+    schemes = tuple(diagram_module.SCHEMES)
     if config.scheme not in schemes:
         raise ConfigError(f"unknown scheme {config.scheme!r} (choose {', '.join(schemes)})")
 
@@ -213,13 +229,14 @@ def run_simulation(config: SimulationConfig, progress: ProgressFn | None = None)
         log_period_s=config.log_period_s,
     )
     build_time = time.perf_counter() - t0
-    t1 = time.perf_counter()
+    t1, c1 = time.perf_counter(), time.process_time()
     topics = diagram_module.simulate(built, config.duration_s, progress=progress)
-    wall = time.perf_counter() - t1
+    wall, cpu = time.perf_counter() - t1, time.process_time() - c1
     log.info("simulated %.3f s in %.3f s wall (build %.3f s)", config.duration_s, wall, build_time)
     topics = {name: (np.asarray(t, float), np.asarray(v, float)) for name, (t, v) in topics.items()}
     for name, (t, v) in topics.items():
         if name not in TOPICS_BY_NAME or v.shape != (t.size, len(TOPICS_BY_NAME[name].signals)):
             raise RuntimeError(f"diagram logged {name} with shape {v.shape}: not the schema's")
     md = build_metadata(config, params, {"real_time_factor": f"{config.duration_s / wall:.3f}" if wall > 0 else "nan"})
-    return SimulationResult(topics=topics, metadata=md, config=config, wall_time_s=wall, build_time_s=build_time)
+    return SimulationResult(topics=topics, metadata=md, config=config, wall_time_s=wall, build_time_s=build_time,
+                            cpu_time_s=cpu)

@@ -19,37 +19,16 @@ DEMO_DURATION_S = 4.0  #: 0.5 s ramp + settling + 2 s of steady state
 METRIC_WINDOW_S = (2.0, 4.0)
 
 
-def metrics_from_log(path: Path, window_s=METRIC_WINDOW_S) -> list[tuple[str, float, str]]:
-    """(label, value, unit) rows computed from the MCAP file as written.
+def demo_report(path: Path):
+    """The report library's metrics of the demo file over :data:`METRIC_WINDOW_S`."""
+    from analysis.report import build_report
 
-    Uses the report library (``analysis.metrics``) when it is there, else RMS of the sprung
-    acceleration and of the suspension deflection increment by numpy.
-    """
-    from analysis.mcap_io import read_mcap
+    report = build_report([str(path)], window=METRIC_WINDOW_S)
+    if report.problems:
+        from analysis.errors import PalsError
 
-    log = read_mcap(path)
-    body, susp = log.topics["/rig/body"], log.topics["/rig/suspension"]
-    lo, hi = window_s
-    rows = []
-    b = body[(body.time_s >= lo) & (body.time_s <= hi)]
-    s = susp[(susp.time_s >= lo) & (susp.time_s <= hi)]
-    acc = b["sprung_acceleration_m_s2"].to_numpy()
-    dl = s["suspension_deflection_m"].to_numpy()
-    rows.append(("sprung mass vertical acceleration (RMS)", float((acc**2).mean() ** 0.5), "m/s^2"))
-    rows.append(("suspension deflection variation (RMS)", float(((dl - dl.mean()) ** 2).mean() ** 0.5) * 1e3, "mm"))
-    return rows
-
-
-def _metrics_text(path: Path) -> str | None:
-    """The report library's text for the demo file, or None when it is not available."""
-    try:
-        from analysis import report  # noqa: F401  (H3's report library, when present)
-    except ImportError:
-        return None
-    fn = getattr(report, "metrics_text", None)
-    if fn is None:
-        return None
-    return fn(path)
+        raise PalsError("; ".join(report.problems))
+    return report
 
 
 @click.command()
@@ -68,12 +47,11 @@ def demo(out: str) -> None:
     config = SimulationConfig(scheme="passive", road=parse_road("harmonic"), duration_s=DEMO_DURATION_S)
     result = run(config, out_path, show_progress=sys.stderr.isatty())
     click.echo(summary_line(config, result, out_path))
-    text = _metrics_text(out_path)
-    if text is None:
-        lo, hi = METRIC_WINDOW_S
-        click.echo(f"passive, 2 Hz harmonic road, 2.75 cm peak-to-peak, metrics over {lo:g}-{hi:g} s:")
-        for label, value, unit in metrics_from_log(out_path):
-            click.echo(f"  {label:<42} {value:8.3f} {unit}")
-        click.echo("  (paper, Table III passive: 2.70 m/s^2 and 8.6 mm)")
-    else:
-        click.echo(text)
+    from analysis.report import metric_rows
+
+    report = demo_report(out_path)
+    lo, hi = report.logs[0].window_s
+    click.echo(f"passive, 2 Hz harmonic road, 2.75 cm peak-to-peak; metrics of {out_path} over {lo:g}-{hi:g} s:")
+    for desc, unit, cells in metric_rows(report):
+        click.echo(f"  {desc:<52} {cells[0]:>10} {unit}")
+    click.echo("  (paper, Table III, passive: acceleration RMS 2.70 m/s^2, deflection variation RMS 8.6 mm)")

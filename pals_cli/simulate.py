@@ -33,6 +33,8 @@ def available_schemes() -> tuple[str, ...]:
         raise ConfigError("pals simulate needs pydrake (pip install drake); it is not importable here") from None
     from drake_systems import diagram
 
+    # Control schemes register themselves into SCHEMES when drake_systems.controllers imports.
+    getattr(diagram, "_register_optional_schemes", lambda: None)()
     return tuple(diagram.SCHEMES)
 
 
@@ -47,9 +49,6 @@ def make_config(scheme: str, road: str, duration_s: float | None, set_items, see
         # The sweep needs its whole 50 s; the other cases settle well within 5 s.
         duration_s = spec.sweep_duration_s if spec.kind == "sweep" else 5.0
     overrides = parse_set(set_items)
-    schemes = available_schemes()
-    if scheme not in schemes:
-        raise ConfigError(f"unknown scheme {scheme!r} (choose {', '.join(schemes)})")
     if model_file is not None and not Path(model_file).is_file():
         raise ConfigError(f"--model {model_file}: no such file")
     config = SimulationConfig(scheme=scheme, road=spec, duration_s=float(duration_s),
@@ -60,6 +59,9 @@ def make_config(scheme: str, road: str, duration_s: float | None, set_items, see
     if out is None:
         DEFAULT_OUT_DIR.mkdir(exist_ok=True)
     check_output_path(out_path)
+    schemes = available_schemes()  # last: the only check that imports the Diagram (and pydrake)
+    if scheme not in schemes:
+        raise ConfigError(f"unknown scheme {scheme!r} (choose {', '.join(schemes)})")
     return config, out_path
 
 

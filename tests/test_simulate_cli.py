@@ -1,0 +1,184 @@
+"""`pals simulate`: MCAP layout (channels, ns timestamps, metadata), end-to-end run, bad input."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from analysis.errors import ConfigError
+from analysis.mcap_io import read_mcap
+from analysis.schema import BODY, ROAD, TOPICS_BY_NAME
+from drake_systems import simulate as sim
+from drake_systems.parameters import Parameters
+from drake_systems.road import parse_road
+from pals_cli.main import cli
+
+
+def _fake_result(duration=0.2, dt=1e-3):
+    cfg = sim.SimulationConfig(road=parse_road("bump"), duration_s=duration, overrides={"sprung_mass_kg": 330.0})
+    t = np.round(np.arange(0.0, duration + dt / 2, dt), 9)
+    topics = {BODY.name: (t, np.column_stack([t, 2 * t, np.sin(t)])),
+              ROAD.name: (t, np.column_stack([np.cos(t), -np.sin(t)]))}
+    return sim.SimulationResult(topics=topics, metadata=sim.build_metadata(cfg, cfg.parameters()), config=cfg)
+
+
+def test_write_mcap_channels_timestamps_and_metadata(tmp_path):
+    from mcap.reader import make_reader
+
+    res = _fake_result()
+    path = sim.write_mcap(res, tmp_path / "fake.mcap")
+    assert sorted(os.listdir(tmp_path)) == ["fake.mcap"]  # written atomically, no .partial left
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        topics = {c.topic for c in summary.channels.values()}
+        assert topics == {BODY.name, ROAD.name}
+        for schema in summary.schemas.values():
+            assert schema.encoding == "jsonschema"
+            props = json.loads(schema.data)["properties"]
+            assert "time_s" in props
+        stamps = [m.log_time for _, c, m in reader.iter_messages(topics=[BODY.name])]
+    expected = np.rint(res.topics[BODY.name][0] * 1e9).astype(np.int64)
+    assert stamps == expected.tolist()  # integer nanoseconds
+    log = read_mcap(path)
+    assert list(log.topics[BODY.name].columns) == ["time_s", *BODY.signal_names]
+    assert log.topics[BODY.name]["sprung_velocity_m_s"].to_numpy() == pytest.approx(res.topics[BODY.name][1][:, 1])
+    md = log.metadata["pals"]
+    assert md["scheme"] == "passive" and md["road"] == "bump" and float(md["duration_s"]) == 0.2
+    assert json.loads(md["parameters"])["sprung_mass_kg"] == 330.0
+    assert set(json.loads(md["parameters"])) == set(Parameters().as_dict())
+    assert json.loads(md["road_spec"])["speed_m_s"] == pytest.approx(10 / 3.6)
+    assert md["package_version"] not in ("",)
+
+
+def test_parameter_file_round_trips_pals_model_json(tmp_path):
+    doc = CliRunner().invoke(cli, ["model", "--json", "--set", "backlash_half_gap_rad=0.02"]).output
+    path = tmp_path / "m.json"
+    path.write_text(doc)
+    cfg = sim.SimulationConfig(model_file=str(path), overrides={"sprung_mass_kg": 300.0})
+    p = cfg.parameters()
+    assert p.backlash_half_gap_rad == 0.02 and p.sprung_mass_kg == 300.0
+    (tmp_path / "flat.json").write_text('{"tyre_stiffness_N_per_m": 250000}')
+    assert sim.SimulationConfig(model_file=str(tmp_path / "flat.json")).parameters().tyre_stiffness_N_per_m == 250000
+    for bad in ('{"nope": 1}', '{"sprung_mass_kg": "heavy"}', "[1, 2]", "{oops"):
+        (tmp_path / "bad.json").write_text(bad)
+        with pytest.raises(ConfigError):
+            sim.SimulationConfig(model_file=str(tmp_path / "bad.json")).parameters()
+
+
+@pytest.fixture
+def no_simulation(monkeypatch):
+    """Bad input must be rejected before any simulation starts."""
+
+    def boom(*a, **k):
+        raise AssertionError("simulation started despite bad input")
+
+    monkeypatch.setattr(sim, "run_simulation", boom)
+
+
+@pytest.mark.parametrize("args", [
+    ["--road", "gravel"],
+    ["--road", "iso8608:Q"],
+    ["--road", "bump:speed=fast"],
+    ["--set", "nope=1"],
+    ["--set", "sprung_mass_kg=heavy"],
+    ["--set", "sprung_mass_kg"],
+    ["--duration", "-1"],
+    ["--duration", "nan"],
+    ["--out", "/nonexistent-dir/x.mcap"],
+    ["--out", "OUTDIR"],
+    ["--out", "x.csv"],
+    ["--model", "/nonexistent.json"],
+    ["--model", "BADJSON"],
+    ["--scheme", "levitation"],
+])
+def test_bad_input_is_one_line_exit_2_before_simulating(args, tmp_path, no_simulation, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "bad.json").write_text("{")
+    args = [str(tmp_path) if a == "OUTDIR" else str(tmp_path / "bad.json") if a == "BADJSON" else a for a in args]
+    if "--out" not in args:
+        args += ["--out", str(tmp_path / "x.mcap")]
+    result = CliRunner().invoke(cli, ["simulate", *args])
+    assert result.exit_code == 2, result.output
+    lines = result.output.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), result.output
+    assert "Traceback" not in result.output
+
+
+def test_unwritable_output_directory(tmp_path, no_simulation):
+    targets = ["/proc/pals-test.mcap"]  # no file can be created in /proc, even by root
+    if os.geteuid() != 0:
+        d = tmp_path / "ro"
+        d.mkdir()
+        d.chmod(0o500)
+        targets.append(str(d / "x.mcap"))
+    for target in targets:
+        result = CliRunner().invoke(cli, ["simulate", "--out", target])
+        assert result.exit_code == 2 and "not writable" in result.output, result.output
+        assert len(result.output.strip().splitlines()) == 1
+
+
+@pytest.mark.slow
+def test_simulate_end_to_end_writes_a_readable_mcap(tmp_path):
+    out = tmp_path / "x.mcap"
+    result = CliRunner().invoke(cli, ["simulate", "--road", "harmonic", "--duration", "0.5", "--out", str(out),
+                                      "--set", "backlash_half_gap_rad=0.02"])
+    assert result.exit_code == 0, result.output
+    assert str(out) in result.output and "real time" in result.output
+    log = read_mcap(out)
+    assert log.complete and not log.warnings
+    for name in ("/rig/body", "/rig/wheel", "/rig/suspension", "/rig/road", "/actuator/shaft", "/actuator/drive"):
+        df = log.topics[name]
+        assert list(df.columns) == ["time_s", *TOPICS_BY_NAME[name].signal_names], name
+        t = df["time_s"].to_numpy()
+        assert t[0] == pytest.approx(0.0) and t[-1] == pytest.approx(0.5, abs=1e-3), name
+        assert np.all(np.diff(t) > 0) and np.all(np.isfinite(df.to_numpy())), name
+    road = log.topics["/rig/road"]
+    ref = parse_road("harmonic")
+    from drake_systems.road import road_at
+
+    assert road["road_position_m"].to_numpy() == pytest.approx(road_at(ref, road["time_s"].to_numpy())[0], abs=1e-6)
+    md = log.metadata["pals"]
+    assert md["scheme"] == "passive" and md["road"] == "harmonic" and float(md["duration_s"]) == 0.5
+    assert json.loads(md["parameters"])["backlash_half_gap_rad"] == 0.02
+    # the rig starts at static equilibrium and the road moves it: the body responds
+    body = log.topics["/rig/body"]
+    assert abs(body["sprung_position_m"].iloc[0]) < 1e-9
+    assert np.ptp(body["sprung_acceleration_m_s2"].to_numpy()) > 0.1
+
+
+def test_diagram_derivatives_equal_the_reference_model_at_a_moving_state():
+    """Two evaluations of the same equations: the Drake Diagram and drake_systems.reference.
+
+    At a state with the rig moving, the key in contact and the drive running, every continuous
+    derivative of the rig, shaft and drive subsystems agrees with the plain-Python right-hand
+    side (which bench/bench_simulate.py races against the Diagram).
+    """
+    pytest.importorskip("pydrake")
+    from drake_systems import diagram as dg
+    from drake_systems.reference import N_RIG, N_SHAFT, ReferenceModel
+
+    p = Parameters()
+    road = parse_road("harmonic")
+    built = dg.build_diagram(p, road, duration_s=1.0)
+    ref = ReferenceModel(p, road, 1.0)
+    x = ref.initial_state()
+    # rig: z_s, theta_LW, zdot_s, thetadot_LW; shaft: theta_b at +alpha (contact); drive states
+    x[:N_RIG] += [0.004, 0.02, -0.05, 0.3]
+    x[N_RIG] = p.backlash_half_gap_rad
+    x[N_RIG + N_SHAFT:] = [0.8, 1.5, 0.3, 0.7, 20.0, 0.05, 1.2, 0.0]
+    t = 0.7
+    ctx = built.diagram.CreateDefaultContext()
+    ctx.SetTime(t)
+    parts = {"rig": x[:N_RIG], "shaft": x[N_RIG:N_RIG + N_SHAFT], "drive": x[N_RIG + N_SHAFT:]}
+    for name, xs in parts.items():
+        built.diagram.GetMutableSubsystemContext(built.systems[name], ctx).SetContinuousState(xs)
+    drake = np.concatenate([
+        built.systems[name].EvalTimeDerivatives(built.diagram.GetSubsystemContext(built.systems[name], ctx)).CopyToVector()
+        for name in parts
+    ])
+    expected = np.array(ref.rhs(t, x))
+    assert np.any(np.abs(expected[N_RIG + N_SHAFT:]) > 1.0)  # the drive is really driven
+    assert drake == pytest.approx(expected, rel=1e-6, abs=1e-6)
