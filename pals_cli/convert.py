@@ -1,0 +1,53 @@
+"""``pals convert IN OUT``: CAN logs between python-can formats, and CAN log -> MCAP.
+
+Never imports pydrake.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+
+import click
+
+from pals_cli.errors import clean_errors
+
+
+@click.command("convert")
+@click.argument("source", metavar="IN", type=click.Path(dir_okay=True))
+@click.argument("output", metavar="OUT", type=click.Path(dir_okay=True))
+@click.option("--dbc", type=click.Path(dir_okay=False),
+              help="DBC to decode with for MCAP output (default: the rig schema's pals_rig.dbc).")
+@click.option("--json", "as_json", is_flag=True, help="Print a JSON summary to stdout.")
+@clean_errors
+def convert(source, output, dbc, as_json):
+    """Convert the CAN log IN to OUT, formats by suffix.
+
+    Between candump -L .log, Vector .asc/.blf, PEAK .trc (and .mf4 with asammdf): every frame.
+    To .mcap: decoded signals on the schema topics plus every raw frame on /can/raw.
+    From .mcap: its raw frames (/can/raw) to a CAN log.
+    """
+    from can_bridge.convert import convert_log
+
+    if logging.getLogger().getEffectiveLevel() >= logging.WARNING:
+        # problems come back in the result and are printed once below
+        logging.getLogger("can_bridge").setLevel(logging.ERROR)
+    result = convert_log(source, output, dbc=dbc)
+    for p in result.problems:
+        click.echo(f"warning: {p}", err=True)
+    if as_json:
+        click.echo(json.dumps({
+            "input": result.source, "output": result.output, "frames": result.frames,
+            "samples": result.samples, "counts": result.counts, "topics": result.topics,
+            "problems": result.problems,
+        }, indent=2))
+        return
+    c = result.counts
+    detail = ""
+    if "decoded" in c:
+        detail = (f" ({c['decoded']} decoded, {c['unknown_id']} unknown id, "
+                  f"{c['bad_length']} bad length, {c.get('unparsed_lines', 0)} unparsed lines)")
+    elif c.get("unparsed_lines"):
+        detail = f" ({c['unparsed_lines']} unparsed lines skipped)"
+    samples = f", {result.samples} samples on {len(result.topics)} topics" if result.topics else ""
+    click.echo(f"wrote {result.output}: {result.frames} frames{detail}{samples}")

@@ -1,0 +1,123 @@
+"""`pals convert`: between python-can formats and to/from MCAP, golden CLI output, bad input."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from can_bridge.convert import convert_log
+from can_bridge.logs import read_can_log, read_frames
+from pals_cli.main import cli
+
+FILES = Path(__file__).with_name("files")
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(Path(__file__).parent))
+import make_files  # noqa: E402
+
+
+def test_committed_files_are_what_make_files_makes():
+    for name, data in make_files.make().items():
+        assert (FILES / name).read_bytes() == data, f"re-run python tests/make_files.py ({name})"
+
+
+@pytest.mark.parametrize("suffix", [".asc", ".blf", ".trc", ".log"])
+def test_convert_between_formats_keeps_every_frame(tmp_path, suffix):
+    src = FILES / "rig_small.log"
+    out = tmp_path / f"out{suffix}"
+    result = convert_log(src, out)
+    assert result.frames == 102 and out.exists()
+    assert not list(tmp_path.glob("*.partial*"))
+    a, b = read_frames(src).frames, read_frames(out).frames
+    np.testing.assert_array_equal(a.arbitration_id, b.arbitration_id)
+    np.testing.assert_array_equal(a.data, b.data)
+    np.testing.assert_array_equal(a.dlc, b.dlc)
+    np.testing.assert_allclose(a.timestamp, b.timestamp, rtol=0, atol=1e-6)
+    if suffix == ".log":
+        assert out.read_bytes() == src.read_bytes()
+
+
+def test_convert_to_mcap_and_back(tmp_path):
+    from analysis.frames import load_log
+    from analysis.mcap_io import read_mcap
+
+    src = FILES / "rig_small_bad.log"
+    mcap = tmp_path / "out.mcap"
+    result = convert_log(src, mcap)
+    assert result.counts == {"decoded": 102, "unknown_id": 1, "bad_length": 1, "non_data": 0,
+                             "total": 104, "unparsed_lines": 1}
+    mlog = read_mcap(mcap)
+    assert mlog.complete and mlog.warnings == []
+    assert len(mlog.raw_can) == 104  # every frame, also the skipped ones
+    assert mlog.metadata["pals_convert"]["frames_unknown_id"] == "1"
+    body = mlog.topics["/rig/body"]
+    decoded = read_can_log(src)
+    np.testing.assert_array_equal(body["sprung_acceleration_m_s2"].to_numpy(),
+                                  decoded.messages["RIG_IO_TPDO1"]["sprung_acceleration_m_s2"])
+    np.testing.assert_array_equal(body["time_s"].to_numpy(),
+                                  decoded.messages["RIG_IO_TPDO1"]["time_s"])
+    # the report sees the same tables from the MCAP as from the CAN log
+    from_can, from_mcap = load_log(src), load_log(mcap)
+    for topic, df in from_can.topics.items():
+        np.testing.assert_allclose(from_mcap.topics[topic][df.columns].to_numpy(), df.to_numpy(),
+                                   rtol=0, atol=1e-9, equal_nan=True)
+    # MCAP raw frames back to candump: the frames of the original file
+    back = tmp_path / "back.log"
+    convert_log(mcap, back)
+    good = [ln for ln in src.read_bytes().splitlines(keepends=True) if ln.startswith(b"(")]
+    assert back.read_bytes() == b"".join(good)
+
+
+def test_cli_golden_output(tmp_path):
+    runner = CliRunner()
+    with runner.isolated_filesystem(temp_dir=tmp_path):
+        Path("in.log").write_bytes((FILES / "rig_small_bad.log").read_bytes())
+        result = runner.invoke(cli, ["convert", "in.log", "out.mcap"])
+        assert result.exit_code == 0, result.output
+        assert result.stdout == (FILES / "convert_rig_small_bad.golden").read_text()
+        assert result.stderr == (FILES / "convert_rig_small_bad.stderr.golden").read_text()
+        result = runner.invoke(cli, ["convert", "in.log", "out.blf", "--json"])
+        summary = json.loads(result.stdout)
+        assert summary["frames"] == 104 and summary["counts"]["unparsed_lines"] == 1
+
+
+@pytest.mark.parametrize("args,message", [
+    (["missing.log", "out.blf"], "error: missing.log: no such file"),
+    (["in.log", "out.csv"], "error: out.csv: unknown output format '.csv'"),
+    ([".", "out.blf"], "error: .: is a directory"),
+    (["in.log", "in.log"], "error: in.log: output is the input file"),
+    (["in.log", "nodir/out.blf"], "error: nodir: output directory does not exist"),
+    (["junk.log", "out.mcap"], "error: junk.log: no CAN frames in the log"),
+    (["junk.log", "out.blf"], "error: junk.log: no CAN frames to convert"),
+    (["other.log", "out.mcap"], "error: other.log: no rig frames"),
+])
+def test_cli_bad_input_is_one_line_and_exit_2(tmp_path, args, message):
+    runner = CliRunner()
+    with runner.isolated_filesystem(temp_dir=tmp_path):
+        Path("in.log").write_bytes((FILES / "rig_small.log").read_bytes())
+        Path("junk.log").write_bytes(b"not a log\n")
+        Path("other.log").write_bytes(b"(1.000000) can0 123#01\n")
+        result = runner.invoke(cli, ["convert", *args])
+        assert result.exit_code == 2
+        assert result.stderr.splitlines()[-1].startswith(message), result.stderr
+        assert "Traceback" not in result.output
+        assert not Path("out.mcap").exists() and not Path("out.blf").exists()
+
+
+def test_convert_runs_with_pydrake_blocked(tmp_path):
+    """`pals convert` never imports pydrake (gateway boards have no wheel for it)."""
+    code = ("import sys; sys.modules['pydrake'] = None\n"
+            "from pals_cli.main import cli\n"
+            "cli(['convert', sys.argv[1], sys.argv[2]])\n")
+    out = tmp_path / "x.mcap"
+    proc = subprocess.run([sys.executable, "-c", code, str(FILES / "rig_small.log"), str(out)],
+                          capture_output=True, text=True, cwd=REPO, timeout=120,
+                          env={**os.environ, "PYTHONPATH": str(REPO)})
+    assert proc.returncode == 0, proc.stderr
+    assert out.exists() and "wrote" in proc.stdout
