@@ -154,7 +154,7 @@ class ControllerConfig:
 CONTROLLER_COUNTERS = (
     "cycles", "enabled_cycles", "overruns", "skipped_slots", "missing_tpdo_cycles",
     "duplicate_tpdo", "late_tpdo", "rig_counter_gap", "unknown_id", "bad_length", "non_data",
-    "error_frames", "bus_off", "bus_off_cycles", "tx_errors", "reenables", "emcy_received",
+    "error_frames", "bus_off", "bus_off_cycles", "unsent_sync_cycles", "tx_errors", "reenables", "emcy_received",
     "node_reboots", "frames",
 )
 
@@ -433,14 +433,20 @@ class ControllerNode:
             slot += 1
             # ---- collect this cycle's TPDOs --------------------------------------------------
             deadline = t_sync + (cfg.lockstep_wait_s if lockstep else 0.9 * period)
-            complete = self._receive_until(deadline, True) if sent else False
+            if sent:
+                complete = self._receive_until(deadline, True)
+            else:
+                # off the bus (or the SYNC failed): keep receiving - the controller's error
+                # frames (restart) arrive here - but send nothing until the next slot
+                self._receive_until(t_sync + period, False)
+                complete = False
             now = self.clock()
             self._check_heartbeats(now)
             if self._rebooted is not None:
                 node, self._rebooted = self._rebooted, None
                 raise _Stop(EXIT_SAFETY, f"node {node} rebooted mid-run (boot-up message)")
             if self._bus_off or not sent:
-                self.counts["bus_off_cycles"] += 1
+                self.counts["bus_off_cycles" if self._bus_off else "unsent_sync_cycles"] += 1
                 if self._last_bus_problem_s is not None and \
                         now - self._last_bus_problem_s > cfg.heartbeat_timeout_s and self._bus_off:
                     raise _Stop(EXIT_SAFETY, f"bus-off for more than {cfg.heartbeat_timeout_s} s")
