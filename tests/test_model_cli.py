@@ -100,3 +100,17 @@ def test_bad_set_is_one_line_exit_2(item):
     assert result.exit_code == 2
     lines = result.output.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and "Traceback" not in result.output
+
+
+def test_model_runs_without_pydrake():
+    """`pals model` is numpy-only: it works on a gateway where pydrake cannot be imported."""
+    import subprocess
+    import sys
+
+    code = ("import sys; sys.modules['pydrake'] = None\n"
+            "from pals_cli.main import cli\n"
+            "cli(['model', '--json'])\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                          cwd=Path(__file__).parent.parent)
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout)["equivalent"]["k_lss_eq_N_per_m"] > 0

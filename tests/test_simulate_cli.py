@@ -182,3 +182,35 @@ def test_diagram_derivatives_equal_the_reference_model_at_a_moving_state():
     expected = np.array(ref.rhs(t, x))
     assert np.any(np.abs(expected[N_RIG + N_SHAFT:]) > 1.0)  # the drive is really driven
     assert drake == pytest.approx(expected, rel=1e-6, abs=1e-6)
+
+
+def test_simulate_without_pydrake_is_one_clear_line():
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = ("import sys; sys.modules['pydrake'] = None\n"
+            "from pals_cli.main import cli\n"
+            "cli(sys.argv[1:])\n")
+    root = Path(__file__).parent.parent
+    for args, needle in ((["--road", "gravel"], "unknown road"), (["--out", "/tmp/pals-nodrake.mcap"], "needs pydrake")):
+        proc = subprocess.run([sys.executable, "-c", code, "simulate", *args], capture_output=True, text=True,
+                              timeout=60, cwd=root)
+        assert proc.returncode == 2, proc.stderr
+        lines = proc.stderr.strip().splitlines()
+        assert len(lines) == 1 and needle in lines[0], proc.stderr
+
+
+@pytest.mark.slow
+def test_demo_prints_the_metrics_of_the_file_it_wrote(tmp_path):
+    import re
+
+    out = tmp_path / "demo.mcap"
+    result = CliRunner().invoke(cli, ["demo", "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    match = re.search(r"sprung-mass acceleration RMS\s+([0-9.]+) m/s\^2", result.output)
+    assert match, result.output
+    body = read_mcap(out).topics["/rig/body"]
+    win = body[(body.time_s >= 2.0) & (body.time_s <= 4.0)]["sprung_acceleration_m_s2"].to_numpy()
+    assert float(match.group(1)) == pytest.approx(np.sqrt(np.mean((win - win.mean()) ** 2)), rel=0.01)
+    assert "suspension deflection variation RMS" in result.output
