@@ -278,15 +278,20 @@ def can_messages_to_topics(messages: Mapping[str, Mapping[str, np.ndarray]],
 
 
 def _median_period(t: np.ndarray) -> float:
+    """Median sample interval [s] (of the first 100 000 intervals: enough, and O(1) in log size)."""
     if t.size < 2:
         return float("nan")
-    d = np.diff(t)
+    d = np.diff(t[:100_001])
     d = d[d > 0]
     return float(np.median(d)) if d.size else float("nan")
 
 
 def _nearest_within(base_t: np.ndarray, t: np.ndarray, tolerance_s: float) -> np.ndarray:
     """Index into ``t`` of the sample nearest each ``base_t`` within ``tolerance_s``, else -1."""
+    if t.size == base_t.size and t.size and np.max(np.abs(t - base_t)) <= tolerance_s:
+        # One frame per SYNC cycle in both messages, none lost (the usual log): pair them cycle
+        # by cycle, which is the match "nearest within half a period" is meant to find.
+        return np.arange(t.size)
     j = np.searchsorted(t, base_t)
     lo = np.clip(j - 1, 0, t.size - 1)
     hi = np.clip(j, 0, t.size - 1)
