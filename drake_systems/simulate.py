@@ -45,18 +45,23 @@ class SimulationConfig:
     """One simulation run. Times in s; ``overrides`` are ``(name, value)`` pairs in SI units.
 
     ``model_file`` is a JSON parameter file (the ``pals model --json`` document, or a flat
-    ``{name: value}`` object); ``overrides`` are applied on top of it.
+    ``{name: value}`` object); ``overrides`` are applied on top of it. ``seed`` (when given)
+    replaces the road's seed (the only random element of a run); the metadata records
+    ``road.seed``.
     """
 
     scheme: str = "passive"
     road: RoadSpec = field(default_factory=RoadSpec)
     duration_s: float = 5.0
     overrides: tuple[tuple[str, float], ...] = ()
-    seed: int = 0
+    seed: int | None = None
     log_period_s: float = DEFAULT_LOG_PERIOD_S
     model_file: str | None = None
 
     def __post_init__(self):
+        if self.seed is not None and int(self.seed) != self.road.seed:
+            object.__setattr__(self, "road", dataclasses.replace(self.road, seed=int(self.seed)))
+        object.__setattr__(self, "seed", self.road.seed)
         if isinstance(self.overrides, Mapping):
             object.__setattr__(self, "overrides", tuple(sorted(self.overrides.items())))
         if not (math.isfinite(self.duration_s) and self.duration_s > 0):

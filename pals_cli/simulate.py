@@ -52,7 +52,7 @@ def make_config(scheme: str, road: str, duration_s: float | None, set_items, see
     if model_file is not None and not Path(model_file).is_file():
         raise ConfigError(f"--model {model_file}: no such file")
     config = SimulationConfig(scheme=scheme, road=spec, duration_s=float(duration_s),
-                              overrides=tuple(sorted(overrides.items())), seed=int(seed),
+                              overrides=tuple(sorted(overrides.items())),
                               model_file=model_file)
     config.parameters()  # the parameter file and overrides, validated now
     out_path = Path(out) if out is not None else default_out_path(scheme, spec.kind)

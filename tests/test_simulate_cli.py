@@ -214,3 +214,12 @@ def test_demo_prints_the_metrics_of_the_file_it_wrote(tmp_path):
     win = body[(body.time_s >= 2.0) & (body.time_s <= 4.0)]["sprung_acceleration_m_s2"].to_numpy()
     assert float(match.group(1)) == pytest.approx(np.sqrt(np.mean((win - win.mean()) ** 2)), rel=0.01)
     assert "suspension deflection variation RMS" in result.output
+
+
+def test_config_seed_is_the_road_seed_and_is_recorded():
+    cfg = sim.SimulationConfig(road=parse_road("iso8608:C"), seed=5)
+    assert cfg.road.seed == 5 and cfg.seed == 5
+    assert sim.SimulationConfig(road=parse_road("iso8608:C:seed=3")).seed == 3
+    md = sim.build_metadata(cfg, cfg.parameters())
+    assert md["seed"] == "5" and json.loads(md["road_spec"])["seed"] == 5 and md["road"] == "iso8608:C:seed=5"
+    assert parse_road(md["road"]) == cfg.road  # the record gives back the exact road
