@@ -11,7 +11,7 @@ Every logged/measured signal is one element of a named "bus" vector (a Multiplex
 outputs); each topic logger reads a ``MatrixGain`` row selection of it, so each logger's vector is
 exactly that topic's ``signal_names`` in schema order. Schemes get measured signals the same way
 (:meth:`SchemeHandles.signal_port`) and command the drive through :meth:`SchemeHandles.connect_drive_command`,
-which inserts the CiA 301 one-SYNC latency (a DiscreteTimeDelay at the control period): a
+which inserts the CiA 301 one-SYNC latency (a ZeroOrderHold at the control period): a
 command a controller computes from the samples at SYNC k-1 takes effect at SYNC k.
 """
 
@@ -26,8 +26,11 @@ import numpy as np
 from analysis.schema import TOPICS, TOPICS_BY_NAME
 from drake_systems.drive import DRIVE_COMMAND_NAMES, DRIVE_OUTPUTS, DRIVE_STATE_NAMES, MODE_TORQUE, make_drive_system
 from drake_systems.parameters import Parameters
-from drake_systems.rig import RIG_SIGNAL_NAMES, RIG_STATE_OUTPUTS, RigModel, make_rig_signals_system, make_rig_system
-from drake_systems.shaft import SHAFT_OUTPUTS, make_shaft_system
+from drake_systems.rig import (
+    KINEMATICS_OUTPUTS, RIG_INPUT_NAMES, RIG_SIGNALS_OUTPUTS, RIG_STATE_NAMES, RigModel, make_kinematics_systems,
+    make_rig_signals_system, make_rig_system,
+)
+from drake_systems.shaft import SHAFT_OUTPUTS, SHAFT_SYSTEM_INPUT_NAMES, make_shaft_system
 
 log = logging.getLogger(__name__)
 
@@ -80,18 +83,29 @@ class SchemeHandles:
 
         With a controller whose output is updated at each SYNC from the samples of that SYNC,
         ``latency_periods=1`` (CiA 301: an RPDO received between SYNC k-1 and k takes effect at
-        SYNC k) delays it by one control period; the delay's initial output is zeros, which the
+        SYNC k) delays it by one control period; the hold's initial output is zeros, which the
         drive reads as "no mode": torque mode with zero target (passive) until the first command.
+        ``latency_periods=0`` connects directly (a continuous or constant command).
         """
-        from pydrake.systems.primitives import DiscreteTimeDelay
+        from pydrake.systems.primitives import DiscreteTimeDelay, ZeroOrderHold
 
         if latency_periods <= 0:
             self.builder.Connect(port, self.drive_command_input)
             return
-        delay = self.builder.AddNamedSystem(
-            "command_latency", DiscreteTimeDelay(self.control_period_s, int(latency_periods), len(DRIVE_COMMAND_NAMES)))
-        self.builder.Connect(port, delay.get_input_port())
-        self.builder.Connect(delay.get_output_port(), self.drive_command_input)
+        # A ZeroOrderHold at the SYNC instants samples the controller's output *before* that
+        # SYNC's own update (simultaneous discrete updates read pre-update values): the command
+        # computed at SYNC k-1 is applied during [SYNC k, SYNC k+1): one period. Each further
+        # period is one DiscreteTimeDelay step.
+        n = len(DRIVE_COMMAND_NAMES)
+        hold = self.builder.AddNamedSystem("command_latency", ZeroOrderHold(self.control_period_s, n))
+        self.builder.Connect(port, hold.get_input_port())
+        out = hold.get_output_port()
+        if latency_periods > 1:
+            delay = self.builder.AddNamedSystem(
+                "command_latency_extra", DiscreteTimeDelay(self.control_period_s, int(latency_periods) - 1, n))
+            self.builder.Connect(out, delay.get_input_port())
+            out = delay.get_output_port()
+        self.builder.Connect(out, self.drive_command_input)
 
 
 def _selection(bus_names: Sequence[str], names: Sequence[str]) -> np.ndarray:
@@ -148,69 +162,72 @@ def set_equilibrium(diagram, systems, params: Parameters, context) -> None:
 
 
 def add_plant(builder, params: Parameters, road_port):
-    """Add rig, rig_signals, shaft, drive and the bus; return (systems, command_input, bus_port, bus_names).
+    """Add rig, kinematics, rig_signals, shaft, drive and the bus.
 
-    ``command_input`` is the drive command InputPort (``DRIVE_COMMAND_NAMES``) of a PassThrough
-    named "drive_command", whose output is also on the bus.
+    Returns (systems, command_input, bus_port, bus_names); ``command_input`` is the drive's
+    command InputPort (``DRIVE_COMMAND_NAMES``: input 0 of the "drive_inputs" Multiplexer).
+    Glue is Multiplexer/Demultiplexer only (no gains between the continuous systems): each
+    costs well under a microsecond per derivative evaluation.
     """
-    from pydrake.systems.primitives import Multiplexer, PassThrough
+    from pydrake.systems.primitives import Demultiplexer, Multiplexer
 
     rig = builder.AddNamedSystem("rig", make_rig_system(params))
+    powers_sys, poly_sys = make_kinematics_systems(params)
+    powers = builder.AddNamedSystem("kinematics_powers", powers_sys)
+    kin = builder.AddNamedSystem("kinematics", poly_sys)
     rig_signals = builder.AddNamedSystem("rig_signals", make_rig_signals_system(params))
     shaft = builder.AddNamedSystem("shaft", make_shaft_system(params))
     drive = builder.AddNamedSystem("drive", make_drive_system(params))
-    command = builder.AddNamedSystem("drive_command", PassThrough(len(DRIVE_COMMAND_NAMES)))
+    assert SHAFT_OUTPUTS[0] == "rocker_torque_Nm" and DRIVE_OUTPUTS[:2] == ("lss_angle_rad", "lss_speed_rad_s")
+    assert SHAFT_SYSTEM_INPUT_NAMES == DRIVE_OUTPUTS[:2] + KINEMATICS_OUTPUTS + RIG_STATE_NAMES
+    shaft_split = builder.AddNamedSystem("shaft_outputs", Demultiplexer([1, len(SHAFT_OUTPUTS) - 1]))
+    drive_split = builder.AddNamedSystem("drive_outputs", Demultiplexer([2, len(DRIVE_OUTPUTS) - 2]))
+    builder.Connect(shaft.get_output_port(), shaft_split.get_input_port())
+    builder.Connect(drive.get_output_port(), drive_split.get_input_port())
+    builder.Connect(rig.get_output_port(), powers.get_input_port())
+    builder.Connect(powers.get_output_port(), kin.get_input_port())
 
-    # rig input [z_r, zdot_r, T_s]
-    rig_in = builder.AddNamedSystem("rig_inputs", Multiplexer([2, 1]))
+    # rig input [z_r, zdot_r, T_s, kinematics]
+    rig_in = builder.AddNamedSystem("rig_inputs", Multiplexer([2, 1, len(KINEMATICS_OUTPUTS)]))
     builder.Connect(road_port, rig_in.get_input_port(0))
-    _element(builder, shaft.get_output_port(), SHAFT_OUTPUTS, ["rocker_torque_Nm"], rig_in.get_input_port(1))
+    builder.Connect(shaft_split.get_output_port(0), rig_in.get_input_port(1))
+    builder.Connect(kin.get_output_port(), rig_in.get_input_port(2))
     builder.Connect(rig_in.get_output_port(0), rig.get_input_port())
 
-    # shaft input [theta_LSS, omega_LSS, theta_RC, omega_RC]
-    shaft_in = builder.AddNamedSystem("shaft_inputs", Multiplexer([2, 2]))
-    _element(builder, drive.get_output_port(), DRIVE_OUTPUTS, ["lss_angle_rad", "lss_speed_rad_s"], shaft_in.get_input_port(0))
-    _element(builder, rig.get_output_port(), RIG_STATE_OUTPUTS, ["rocker_angle_rad", "rocker_speed_rad_s"], shaft_in.get_input_port(1))
+    # shaft input [theta_LSS, omega_LSS, kinematics, rig state]
+    shaft_in = builder.AddNamedSystem("shaft_inputs", Multiplexer([2, len(KINEMATICS_OUTPUTS), len(RIG_STATE_NAMES)]))
+    builder.Connect(drive_split.get_output_port(0), shaft_in.get_input_port(0))
+    builder.Connect(kin.get_output_port(), shaft_in.get_input_port(1))
+    builder.Connect(rig.get_output_port(), shaft_in.get_input_port(2))
     builder.Connect(shaft_in.get_output_port(0), shaft.get_input_port())
 
     # drive input [mode, target torque, target angle, T_s]
-    drive_in = builder.AddNamedSystem("drive_inputs", Multiplexer([3, 1]))
-    builder.Connect(command.get_output_port(), drive_in.get_input_port(0))
-    _element(builder, shaft.get_output_port(), SHAFT_OUTPUTS, ["rocker_torque_Nm"], drive_in.get_input_port(1))
+    drive_in = builder.AddNamedSystem("drive_inputs", Multiplexer([len(DRIVE_COMMAND_NAMES), 1]))
+    builder.Connect(shaft_split.get_output_port(0), drive_in.get_input_port(1))
     builder.Connect(drive_in.get_output_port(0), drive.get_input_port())
 
-    # rig_signals input [rig state (4), z_r, zdot_r, T_s]
-    sig_in = builder.AddNamedSystem("rig_signals_inputs", Multiplexer([4, 3]))
-    _element(builder, rig.get_output_port(), RIG_STATE_OUTPUTS, RIG_STATE_OUTPUTS[:4], sig_in.get_input_port(0))
+    # rig_signals input [rig state, rig input]
+    sig_in = builder.AddNamedSystem("rig_signals_inputs", Multiplexer([len(RIG_STATE_NAMES), len(RIG_INPUT_NAMES)]))
+    builder.Connect(rig.get_output_port(), sig_in.get_input_port(0))
     builder.Connect(rig_in.get_output_port(0), sig_in.get_input_port(1))
     builder.Connect(sig_in.get_output_port(0), rig_signals.get_input_port())
 
-    # The bus: every named signal once.
+    # The bus: every named signal once (evaluated only when a logger publishes or a scheme samples).
     parts = [
-        (rig_signals.get_output_port(), RIG_SIGNAL_NAMES),
+        (rig_signals.get_output_port(), RIG_SIGNALS_OUTPUTS),
         (road_port, ROAD_NAMES),
         (drive.get_output_port(), DRIVE_OUTPUTS),
         (shaft.get_output_port(), SHAFT_OUTPUTS),
-        (rig.get_output_port(), RIG_STATE_OUTPUTS),
-        (command.get_output_port(), DRIVE_COMMAND_NAMES),
+        (kin.get_output_port(), KINEMATICS_OUTPUTS),
+        (drive_in.get_output_port(0), DRIVE_COMMAND_NAMES + ("drive_rocker_torque_input_Nm",)),
     ]
     bus = builder.AddNamedSystem("bus", Multiplexer([len(n) for _, n in parts]))
     for i, (port, _) in enumerate(parts):
         builder.Connect(port, bus.get_input_port(i))
     bus_names = tuple(n for _, names in parts for n in names)
     assert len(set(bus_names)) == len(bus_names), "bus signal names must be unique"
-    systems = {"rig": rig, "rig_signals": rig_signals, "shaft": shaft, "drive": drive, "drive_command": command, "bus": bus}
-    return systems, command.get_input_port(), bus.get_output_port(0), bus_names
-
-
-def _element(builder, port, names: Sequence[str], pick: Sequence[str], dest):
-    """Connect the ``pick`` elements of ``port`` (element names ``names``) to ``dest`` via MatrixGain."""
-    from pydrake.systems.primitives import MatrixGain
-
-    gain = builder.AddSystem(MatrixGain(_selection(names, pick)))
-    builder.Connect(port, gain.get_input_port())
-    builder.Connect(gain.get_output_port(), dest)
-    return None
+    systems = {"rig": rig, "kinematics_powers": powers, "kinematics": kin, "rig_signals": rig_signals, "shaft": shaft, "drive": drive, "bus": bus}
+    return systems, drive_in.get_input_port(0), bus.get_output_port(0), bus_names
 
 
 def build_diagram(

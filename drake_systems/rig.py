@@ -37,9 +37,10 @@ F(phi, th) = |K + l_RC u(phi) - E(th)|^2 - l_PR^2 = 0 (no finite differences), s
 gives exact numpy values and exact symbolic Expressions.
 
 State x = [z_s, theta_LW, zdot_s, thetadot_LW]; input u = [z_r, zdot_r, T_s].
-The Drake system (:func:`make_rig_system`) outputs state functions only (``RIG_STATE_OUTPUTS``),
-so the rig -> shaft -> rig loop has no algebraic loop; the schema signals that depend on the
-inputs (sprung acceleration, tyre force) come from the stateless :func:`make_rig_signals_system`.
+Drake systems: :func:`make_rig_system` outputs its state only, so the rig -> shaft -> rig loop
+is not algebraic; :func:`make_kinematics_system` (stateless) evaluates the four-bar polynomials
+once per step for the rig and the shaft; the schema signals that depend on the inputs (sprung
+acceleration, tyre force) come from the stateless :func:`make_rig_signals_system`.
 """
 
 from __future__ import annotations
@@ -52,12 +53,17 @@ from drake_systems.geometry import NUMPY_OPS, Geometry
 from drake_systems.parameters import Parameters
 
 RIG_STATE_NAMES = ("z_s", "theta_lw", "zdot_s", "thetadot_lw")
-RIG_INPUT_NAMES = ("road_position_m", "road_velocity_m_s", "rocker_torque_Nm")
-#: Feedthrough-free outputs of the rig system (state functions): the four states, then the rocker
-#: angle from equilibrium [rad] and speed [rad/s] that the shaft needs.
-RIG_STATE_OUTPUTS = RIG_STATE_NAMES + ("rocker_angle_rad", "rocker_speed_rad_s")
-#: Outputs of the rig-signals system, in schema order of /rig/body, /rig/wheel, /rig/suspension.
+#: Outputs of the kinematics (powers system + AffineSystem, input: the rig state): rocker angle
+#: from equilibrium [rad], beta1 [rad/rad], beta1' [rad/rad^2], l_SD [m], beta3 [m/rad].
+KINEMATICS_OUTPUTS = (
+    "rocker_angle_rad", "beta1_rad_per_rad", "dbeta1_rad_per_rad2", "strut_length_m", "beta3_m_per_rad",
+)
+#: Rig input: road [z_r, zdot_r], shaft torque T_s, and the kinematics outputs.
+RIG_INPUT_NAMES = ("road_position_m", "road_velocity_m_s", "rocker_torque_Nm") + KINEMATICS_OUTPUTS
+#: Schema signals of the rig, in schema order of /rig/body, /rig/wheel, /rig/suspension.
 RIG_SIGNAL_NAMES = BODY.signal_names + WHEEL.signal_names + SUSPENSION.signal_names
+#: Outputs of the rig-signals system: ``RIG_SIGNAL_NAMES`` and the rocker speed [rad/s].
+RIG_SIGNALS_OUTPUTS = RIG_SIGNAL_NAMES + ("rocker_speed_rad_s",)
 
 
 @dataclass(frozen=True)
@@ -114,14 +120,16 @@ STRUT_POLY_DEGREE = 10  #: l_SD error < 1e-12 m
 
 
 class Poly1D:
-    """Polynomial in x = (theta - centre)/half_width, evaluated by Horner with any ops/scalars.
+    """Polynomial in x = (theta - centre)/half_width (power basis), with exact derivative polys.
 
     The four-bar's closed form (atan2 of nested square roots) expands into a ~7000-node
     Expression tree once differentiated and substituted into the mass matrix, which Drake's
     SymbolicVectorSystem re-walks at every evaluation (~130 us). A Chebyshev fit of
     theta_RC(theta_LW) and l_SD(theta_LW) on Chebyshev nodes, converted to a power series,
-    is exact to the figures above and ~30 nodes each; beta1, beta1' and beta3 are its exact
-    derivatives, so the dynamics stay self-consistent (beta1 = d theta_RC / d theta_LW).
+    is exact to the figures above; beta1, beta1' and beta3 are its exact derivatives, so the
+    dynamics stay self-consistent (beta1 = d theta_RC / d theta_LW). In the Diagram the powers
+    x^1..x^n come from one small SymbolicVectorSystem and the polynomials from a C++
+    AffineSystem (a Horner chain costs two pow() calls per step in Drake's Expression::Evaluate).
     """
 
     def __init__(self, f, lo: float, hi: float, degree: int, n_nodes: int = 200):
@@ -135,21 +143,25 @@ class Poly1D:
         self.d1 = [float(c) / self.half_width for c in polynomial.polyder(coef)]
         self.d2 = [float(c) / self.half_width**2 for c in polynomial.polyder(coef, 2)]
 
-    def _x(self, theta):
+    def x(self, theta):
         return (theta - self.centre) * (1.0 / self.half_width)
 
     @staticmethod
-    def _horner(coef, x):
-        acc = coef[-1]
-        for c in reversed(coef[:-1]):
-            acc = acc * x + c
+    def combine(coef, powers):
+        """sum_k coef[k] x^k with ``powers`` = [x^1, x^2, ...] (linear: no products)."""
+        acc = coef[0]
+        for c, xk in zip(coef[1:], powers):
+            acc = acc + c * xk
         return acc
 
     def value(self, theta):
-        return self._horner(self.coef, self._x(theta))
+        x = self.x(theta)
+        return self.combine(self.coef, [x**k for k in range(1, len(self.coef))])
 
     def derivative(self, theta, order: int = 1):
-        return self._horner(self.d1 if order == 1 else self.d2, self._x(theta))
+        x = self.x(theta)
+        coef = self.d1 if order == 1 else self.d2
+        return self.combine(coef, [x**k for k in range(1, len(coef))])
 
 
 class RigModel:
@@ -171,33 +183,72 @@ class RigModel:
         self.rocker_poly = Poly1D(lambda t: linkage(t, p).rocker_angle, th0 + lo, th0 + hi, ROCKER_POLY_DEGREE)
         self.strut_poly = Poly1D(lambda t: linkage(t, p).strut_length, th0 + lo, th0 + hi, STRUT_POLY_DEGREE)
 
-    def kinematics(self, theta, ops=NUMPY_OPS) -> Linkage:
-        """The :class:`Linkage` the dynamics use: polynomial four-bar/strut, exact wheel."""
+    def equilibrium_state(self) -> list[float]:
+        """[z_s, theta_LW, zdot_s, thetadot_LW] at static equilibrium."""
+        return [0.0, self.theta0_rad, 0.0, 0.0]
+
+    @property
+    def n_powers(self) -> int:
+        """Number of powers x^1..x^n of the kinematics polynomials."""
+        return ROCKER_POLY_DEGREE
+
+    def powers(self, theta, ops=NUMPY_OPS) -> list:
+        """[x^1, ..., x^n], x = (theta_LW - centre)/half_width (same x for both polynomials)."""
+        assert self.rocker_poly.centre == self.strut_poly.centre
+        x = self.rocker_poly.x(theta)
+        return [x**k for k in range(1, self.n_powers + 1)]
+
+    def kinematics_matrix(self):
+        """(D [5 x n], y0 [5]) with ``KINEMATICS_OUTPUTS`` = D @ powers + y0 (an AffineSystem)."""
+        import numpy as np
+
+        rows = [
+            (self.rocker_poly.coef, -self.rocker_angle0_rad), (self.rocker_poly.d1, 0.0),
+            (self.rocker_poly.d2, 0.0), (self.strut_poly.coef, 0.0), (self.strut_poly.d1, 0.0),
+        ]
+        d = np.zeros((len(rows), self.n_powers))
+        y0 = np.zeros(len(rows))
+        for i, (coef, offset) in enumerate(rows):
+            y0[i] = coef[0] + offset
+            d[i, : len(coef) - 1] = coef[1:]
+        return d, y0
+
+    def kinematics_outputs(self, theta, ops=NUMPY_OPS) -> list:
+        """The ``KINEMATICS_OUTPUTS`` values at theta_LW [rad] (same sums as the AffineSystem)."""
+        pw = self.powers(theta, ops)
+        r, sd = self.rocker_poly, self.strut_poly
+        return [
+            Poly1D.combine(r.coef, pw) - self.rocker_angle0_rad, Poly1D.combine(r.d1, pw),
+            Poly1D.combine(r.d2, pw), Poly1D.combine(sd.coef, pw), Poly1D.combine(sd.d1, pw),
+        ]
+
+    def linkage_from_outputs(self, theta, kin: Sequence, ops=NUMPY_OPS) -> Linkage:
+        """A :class:`Linkage` from ``KINEMATICS_OUTPUTS`` values (four-bar) and exact wheel trig."""
         l_w = self.p.wishbone_length_m
         c, s = ops.cos(theta), ops.sin(theta)
         return Linkage(
-            rocker_angle=self.rocker_poly.value(theta),
-            beta1=self.rocker_poly.derivative(theta, 1),
-            dbeta1=self.rocker_poly.derivative(theta, 2),
+            rocker_angle=kin[0] + self.rocker_angle0_rad, beta1=kin[1], dbeta1=kin[2],
             wheel_y=l_w * c, wheel_z=l_w * s, beta2=l_w * c, dbeta2=-l_w * s,
-            scrub_rate=-l_w * s, dscrub_rate=-l_w * c,
-            strut_length=self.strut_poly.value(theta),
-            beta3=self.strut_poly.derivative(theta, 1),
+            scrub_rate=-l_w * s, dscrub_rate=-l_w * c, strut_length=kin[3], beta3=kin[4],
         )
 
-    def equilibrium_state(self) -> list[float]:
-        return [0.0, self.theta0_rad, 0.0, 0.0]
+    def kinematics(self, theta, ops=NUMPY_OPS) -> Linkage:
+        """The :class:`Linkage` the dynamics use: polynomial four-bar/strut, exact wheel trig."""
+        return self.linkage_from_outputs(theta, self.kinematics_outputs(theta, ops), ops)
 
-    def evaluate(self, x: Sequence, u: Sequence, ops=NUMPY_OPS) -> dict[str, Any]:
+    def evaluate(self, x: Sequence, u: Sequence, ops=NUMPY_OPS, lk: Linkage | None = None) -> dict[str, Any]:
         """Derivatives and every signal at state x, input u = [z_r, zdot_r, T_s].
 
-        Keys: ``derivatives`` (4 entries) and the names of ``RIG_STATE_OUTPUTS`` and
-        ``RIG_SIGNAL_NAMES``, plus ``thetaddot_lw_rad_s2``.
+        ``lk`` (default: :meth:`kinematics` at x's theta) lets the Drake systems pass the four-bar
+        values in as inputs from the separate kinematics system. Keys: ``derivatives`` (4
+        entries), the names of ``RIG_STATE_NAMES``, ``RIG_SIGNAL_NAMES``, the rocker angle/speed, plus
+        ``thetaddot_lw_rad_s2``.
         """
         p = self.p
         z_s, th, zd_s, thd = x
         z_r, zd_r, t_s = u
-        lk = self.kinematics(th, ops)
+        if lk is None:
+            lk = self.kinematics(th, ops)
         m_s, m_u, j_l, grav = p.sprung_mass_kg, p.unsprung_mass_kg, p.rocker_inertia_kgm2, p.gravity_m_s2
 
         # Mass matrix and velocity-product terms (module docstring).
@@ -261,40 +312,59 @@ class RigModel:
         return self.evaluate(x, u, ops)["derivatives"]
 
 
-def make_rig_system(p: Parameters):
-    """SymbolicVectorSystem: state ``RIG_STATE_NAMES``, input ``RIG_INPUT_NAMES``, output
-    ``RIG_STATE_OUTPUTS`` (no direct feedthrough)."""
-    import numpy as np
+def _symbolic_rig(p: Parameters, x_names: Sequence[str], u_names: Sequence[str]):
     import pydrake.symbolic as sym
-    from pydrake.systems.primitives import SymbolicVectorSystem
 
-    from drake_systems.symbolic_ops import SYMBOLIC_OPS, expression_vector
+    from drake_systems.symbolic_ops import SYMBOLIC_OPS
 
     model = RigModel(p)
-    x = [sym.Variable(n) for n in RIG_STATE_NAMES]
-    u = [sym.Variable(n) for n in RIG_INPUT_NAMES]
-    ev = model.evaluate(x, u, SYMBOLIC_OPS)
+    x = [sym.Variable(n) for n in x_names]
+    u = [sym.Variable(n) for n in u_names]
+    lk = model.linkage_from_outputs(x[1], u[3:], SYMBOLIC_OPS)
+    return x, u, model.evaluate(x, u[:3], SYMBOLIC_OPS, lk=lk)
+
+
+def make_rig_system(p: Parameters):
+    """SymbolicVectorSystem: state ``RIG_STATE_NAMES``, input ``RIG_INPUT_NAMES``, output = the
+    state (no direct feedthrough). The four-bar values come in from :func:`make_kinematics_system`
+    (so their polynomials are evaluated once per derivative evaluation, not once per use)."""
+    import numpy as np
+    from pydrake.systems.primitives import SymbolicVectorSystem
+
+    from drake_systems.symbolic_ops import expression_vector
+
+    x, u, ev = _symbolic_rig(p, RIG_STATE_NAMES, RIG_INPUT_NAMES)
     return SymbolicVectorSystem(
         state=np.array(x), input=np.array(u),
-        dynamics=expression_vector(ev["derivatives"]),
-        output=expression_vector([ev[n] for n in RIG_STATE_OUTPUTS]),
+        dynamics=expression_vector(ev["derivatives"]), output=expression_vector(x),
     )
+
+
+def make_kinematics_systems(p: Parameters):
+    """(powers, poly): stateless SymbolicVectorSystem rig state -> [x^1..x^n], and the
+    AffineSystem powers -> ``KINEMATICS_OUTPUTS``."""
+    import pydrake.symbolic as sym
+    from pydrake.systems.primitives import AffineSystem
+
+    from drake_systems.symbolic_ops import SYMBOLIC_OPS, stateless_system
+
+    model = RigModel(p)
+    v = [sym.Variable(n) for n in RIG_STATE_NAMES]
+    powers = stateless_system(v, model.powers(v[1], SYMBOLIC_OPS))
+    d, y0 = model.kinematics_matrix()
+    return powers, AffineSystem(D=d, y0=y0)
 
 
 RIG_SIGNALS_INPUT_NAMES = RIG_STATE_NAMES + RIG_INPUT_NAMES
 
 
 def make_rig_signals_system(p: Parameters):
-    """Stateless SymbolicVectorSystem: input [rig state (4), z_r, zdot_r, T_s] -> ``RIG_SIGNAL_NAMES``.
+    """Stateless SymbolicVectorSystem: input [rig state, rig input] -> ``RIG_SIGNALS_OUTPUTS``.
 
     Separate from the rig so that the rig's own output has no feedthrough (the sprung
     acceleration depends on T_s, which depends on the rocker angle through the shaft).
     """
-    import pydrake.symbolic as sym
+    from drake_systems.symbolic_ops import stateless_system
 
-    from drake_systems.symbolic_ops import SYMBOLIC_OPS, stateless_system
-
-    model = RigModel(p)
-    v = [sym.Variable(n) for n in RIG_SIGNALS_INPUT_NAMES]
-    ev = model.evaluate(v[:4], v[4:], SYMBOLIC_OPS)
-    return stateless_system(v, [ev[n] for n in RIG_SIGNAL_NAMES])
+    x, u, ev = _symbolic_rig(p, RIG_STATE_NAMES, RIG_INPUT_NAMES)
+    return stateless_system(x + u, [ev[n] for n in RIG_SIGNALS_OUTPUTS])

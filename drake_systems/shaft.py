@@ -26,7 +26,8 @@ Robustness for an error-controlled integrator: a trial step may carry theta_b a 
 only moves back in when g changes sign) and the force law uses theta_b clamped into
 [-alpha, alpha], so the twist and T_s never see an angle outside the gap.
 
-State [theta_b]; input [theta_LSS, omega_LSS, theta_RC, omega_RC] (rad, rad/s from equilibrium);
+State [theta_b]; input [theta_LSS, omega_LSS, theta_RC, omega_RC] (rad, rad/s from equilibrium;
+the Drake system takes ``SHAFT_SYSTEM_INPUT_NAMES`` and forms omega_RC itself);
 output ``SHAFT_OUTPUTS`` = [T_s, theta_b (clamped), contact flag -1/0/+1]. T_s has direct
 feedthrough from the angles (it is a spring force), so the rig and drive outputs feeding it are
 state functions.
@@ -41,6 +42,14 @@ from drake_systems.parameters import Parameters
 
 SHAFT_STATE_NAMES = ("backlash_angle",)
 SHAFT_INPUT_NAMES = ("lss_angle_rad", "lss_speed_rad_s", "rocker_angle_rad", "rocker_speed_rad_s")
+#: Input of the Drake shaft system: drive [theta_LSS, omega_LSS], the rig kinematics outputs
+#: (``rig.KINEMATICS_OUTPUTS``: theta_RC, beta1, ...) and the rig state (``rig.RIG_STATE_NAMES``);
+#: omega_RC = beta1 * thetadot_LW is formed inside.
+SHAFT_SYSTEM_INPUT_NAMES = (
+    "lss_angle_rad", "lss_speed_rad_s",
+    "rocker_angle_rad", "beta1_rad_per_rad", "dbeta1_rad_per_rad2", "strut_length_m", "beta3_m_per_rad",
+    "z_s", "theta_lw", "zdot_s", "thetadot_lw",
+)
 SHAFT_OUTPUTS = ("rocker_torque_Nm", "backlash_angle_rad", "backlash_contact")
 
 
@@ -66,7 +75,7 @@ def shaft_evaluate(theta_b, u: Sequence, p: Parameters, ops=NUMPY_OPS) -> dict[s
 
 
 def make_shaft_system(p: Parameters):
-    """SymbolicVectorSystem: state [theta_b], input ``SHAFT_INPUT_NAMES``, output ``SHAFT_OUTPUTS``."""
+    """SymbolicVectorSystem: state [theta_b], input ``SHAFT_SYSTEM_INPUT_NAMES``, output ``SHAFT_OUTPUTS``."""
     import numpy as np
     import pydrake.symbolic as sym
     from pydrake.systems.primitives import SymbolicVectorSystem
@@ -74,10 +83,11 @@ def make_shaft_system(p: Parameters):
     from drake_systems.symbolic_ops import SYMBOLIC_OPS, expression_vector
 
     x = [sym.Variable(n) for n in SHAFT_STATE_NAMES]
-    u = [sym.Variable(n) for n in SHAFT_INPUT_NAMES]
+    v = {n: sym.Variable(n) for n in SHAFT_SYSTEM_INPUT_NAMES}
+    u = [v["lss_angle_rad"], v["lss_speed_rad_s"], v["rocker_angle_rad"], v["beta1_rad_per_rad"] * v["thetadot_lw"]]
     ev = shaft_evaluate(x[0], u, p, SYMBOLIC_OPS)
     return SymbolicVectorSystem(
-        state=np.array(x), input=np.array(u),
+        state=np.array(x), input=np.array(list(v.values())),
         dynamics=expression_vector(ev["derivatives"]),
         output=expression_vector([ev[n] for n in SHAFT_OUTPUTS]),
     )

@@ -1,0 +1,109 @@
+"""The wired Diagram: loggers carry exactly the schema topics; short Simulator runs."""
+
+import numpy as np
+import pytest
+
+from analysis.schema import CAN_MEASURED, TOPICS_BY_NAME
+from drake_systems.diagram import SCHEMES, SIMULATED_TOPICS, build_diagram, simulate
+from drake_systems.parameters import Parameters
+from drake_systems.stepper import RigStepper
+
+P = Parameters()
+
+
+def flat_road(builder):
+    from pydrake.systems.primitives import ConstantVectorSource
+
+    return builder.AddNamedSystem("road", ConstantVectorSource([0.0, 0.0])).get_output_port()
+
+
+def bump_then_flat(builder):
+    """One 2 Hz cosine bump of 2 cm (0.5 s), then flat road."""
+    from pydrake.systems.primitives import TrajectorySource
+    from pydrake.trajectories import PiecewisePolynomial
+
+    t = np.linspace(0.0, 0.5, 501)
+    z = 0.01 * (1.0 - np.cos(2 * np.pi * 2.0 * t))
+    zd = 0.01 * 2 * np.pi * 2.0 * np.sin(2 * np.pi * 2.0 * t)
+    traj = PiecewisePolynomial.CubicHermite(t, z.reshape(1, -1), zd.reshape(1, -1))
+    return builder.AddNamedSystem("road", TrajectorySource(traj, output_derivative_order=1)).get_output_port()
+
+
+def test_loggers_carry_exactly_the_schema_topics():
+    built = build_diagram(P, None, duration_s=0.01, road_port_factory=flat_road)
+    assert set(built.loggers) == set(SIMULATED_TOPICS)
+    for name, sink in built.loggers.items():
+        assert sink.get_input_port().size() == len(TOPICS_BY_NAME[name].signals)
+    for name in ("rig", "shaft", "drive", "road", "scheme"):
+        assert name in built.systems
+    assert set(CAN_MEASURED) <= set(built.bus_names)
+
+
+def test_no_road_stays_at_static_equilibrium():
+    built = build_diagram(P, None, duration_s=0.3, road_port_factory=flat_road)
+    out = simulate(built, 0.3)
+    for name, (t, v) in out.items():
+        assert v.shape == (t.size, len(TOPICS_BY_NAME[name].signals))
+    body, susp = out["/rig/body"][1], out["/rig/suspension"][1]
+    assert np.max(np.abs(body[:, 2])) < 1e-4  # sprung acceleration, m/s^2
+    assert np.max(np.abs(susp[:, 0])) < 1e-7  # deflection, m
+    wheel = out["/rig/wheel"][1]
+    assert wheel[:, 4] == pytest.approx((P.sprung_mass_kg + P.unsprung_mass_kg) * P.gravity_m_s2, rel=1e-6)
+
+
+def test_passive_run_over_a_bump_settles_back_to_equilibrium():
+    built = build_diagram(P, None, duration_s=3.0, road_port_factory=bump_then_flat)
+    out = simulate(built, 3.0)
+    t, susp = out["/rig/suspension"]
+    defl = susp[:, 0]
+    peak = np.max(np.abs(defl[t < 1.0]))
+    assert peak > 2e-3  # the bump moved the suspension
+    assert np.max(np.abs(defl[t > 2.5])) < 0.05 * peak  # and it settled (passive damping)
+    shaft = out["/actuator/shaft"][1]
+    assert np.all(np.abs(shaft[:, 4]) <= P.backlash_half_gap_rad + 1e-12)
+    drive = out["/actuator/drive"][1]
+    assert np.all(drive[:, 6] == 10.0) and np.all(drive[:, 7] == 0.0)  # passive: torque mode, zero target
+
+
+def test_scheme_commands_take_effect_one_sync_later():
+    """CiA 301: a command computed from the samples of SYNC k-1 takes effect at SYNC k."""
+    period = 1.0 / P.control_rate_hz
+
+    def constant_scheme(builder, handles, params):
+        from pydrake.systems.primitives import ConstantVectorSource, ZeroOrderHold
+
+        zoh = builder.AddNamedSystem("scheme", ZeroOrderHold(period, 3))  # a controller's held output
+        src = builder.AddSystem(ConstantVectorSource([10.0, 0.5, 0.0]))
+        builder.Connect(src.get_output_port(), zoh.get_input_port())
+        handles.connect_drive_command(zoh.get_output_port(), latency_periods=1)
+        handles.signal_port(CAN_MEASURED)  # measured signals are available to controllers
+
+    built = build_diagram(P, None, duration_s=0.03, road_port_factory=flat_road, scheme_factory=constant_scheme)
+    t, drive = simulate(built, 0.03)["/actuator/drive"]
+    target = drive[:, 7]
+    assert np.all(target[t < period - 1e-9] == 0.0)
+    assert np.all(target[t > period + 1e-9] == 0.5)
+
+
+def test_harmonic_road_from_road_module_runs():
+    from drake_systems.road import parse_road
+
+    built = build_diagram(P, parse_road("harmonic"), duration_s=0.2)
+    t, road = simulate(built, 0.2)["/rig/road"]
+    assert t[-1] == pytest.approx(0.2)
+    assert np.max(np.abs(road[:, 0])) > 0.0
+    assert "passive" in SCHEMES
+
+
+def test_stepper_steps_and_resets():
+    stepper = RigStepper(P, None, road_port_factory=flat_road)
+    s0 = stepper.step(0.005, 10, 0.0, 0.0)
+    assert stepper.time_s == pytest.approx(0.005)
+    assert abs(s0["suspension_deflection_m"]) < 1e-9
+    for _ in range(10):
+        s = stepper.step(0.005, 10, 1.0, 0.0)  # 1 N*m at the motor: i_q -> 1/K_e
+    assert s["iq_A"] == pytest.approx(1.0 / P.torque_constant_Nm_per_A, rel=0.05)
+    assert s["rocker_torque_Nm"] != 0.0  # the torque reaches the rocker through the shaft
+    stepper.reset()
+    assert stepper.time_s == 0.0
+    assert stepper.signals()["iq_A"] == 0.0
