@@ -198,8 +198,10 @@ class GatewayLogger:
                                    is_extended_id=msg.is_extended_id,
                                    is_remote_frame=msg.is_remote_frame,
                                    is_error_frame=msg.is_error_frame, dlc=msg.dlc)
-        for _, w in self._writers:
+        for suffix, w in self._writers:
             w.on_message_received(file_msg)
+            if suffix == ".blf" and st.frames == 1:
+                _rewrite_blf_header(w)
         if self.mcap is not None:
             self.mcap.write_raw_can(t, fid, data, is_extended=msg.is_extended_id,
                                     is_error=msg.is_error_frame, channel=self.channel)
@@ -298,6 +300,7 @@ class GatewayLogger:
         for suffix, w in self._writers:
             if suffix == ".blf":
                 w._flush()  # python-can's BLFWriter closes its open container here
+                _rewrite_blf_header(w)
             w.file.flush()
         if self.mcap is not None:
             self.mcap.flush()
@@ -355,6 +358,21 @@ class GatewayLogger:
                          "windows_s": 1.0, "bitrate_bit_s": self.bitrate,
                          "note": "without bit stuffing (lower bound)"},
         }
+
+
+def _rewrite_blf_header(w) -> None:
+    """Write the BLF file header now (python-can writes it only in ``stop()``).
+
+    The header holds the start time every object's timestamp is relative to: without it a file
+    cut short by SIGKILL reads back with timestamps from 0. Rewritten at every flush, it also
+    carries the size and object count of what is on disk so far.
+    """
+    if w.start_timestamp is None or not w.file.seekable():
+        return
+    pos = w.file.tell()
+    w.file.seek(0)
+    w._write_header(pos)
+    w.file.seek(pos)
 
 
 def log_bus(bus, logger: GatewayLogger, stop, duration_s: float | None = None,

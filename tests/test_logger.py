@@ -1,0 +1,234 @@
+"""The gateway logger: every format written and read back, counters, bus load, SIGINT, SIGKILL.
+
+The SIGINT/SIGKILL tests run the real ``pals bridge log`` command in a fresh interpreter with
+pydrake blocked; a thread of that interpreter replays the shared 5-s sample rig log on python-can's
+in-process ``virtual`` bus at its recorded pace (no network traffic at all).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from can_bridge.logger import GatewayLogger, frame_bits
+from can_bridge.logs import read_frames
+
+REPO = Path(__file__).resolve().parents[1]
+SAMPLE = Path("/work/shared/samples/rig-2hz-sample.log")
+SMALL = REPO / "tests" / "files" / "rig_small.log"
+FORMATS = (".log", ".asc", ".blf", ".trc", ".mcap")
+
+
+def sample_messages(path: Path = SAMPLE) -> list[can.Message]:
+    if not path.exists():
+        pytest.skip(f"{path} not present")
+    return list(read_frames(path).frames.to_messages())
+
+
+def write_all(tmp_path: Path, msgs, **kw) -> dict:
+    outs = [tmp_path / f"bus{s}" for s in FORMATS]
+    lg = GatewayLogger(outs, **kw)
+    for m in msgs:
+        lg.on_message(m)
+    return lg.close()
+
+
+def test_every_format_round_trips_every_frame(tmp_path):
+    msgs = sample_messages(SMALL)
+    summary = write_all(tmp_path, msgs)
+    assert summary["frames"] == len(msgs) and summary["close_errors"] == []
+    for suffix in FORMATS[:-1]:
+        back = list(read_frames(tmp_path / f"bus{suffix}").frames.to_messages())
+        assert [(m.arbitration_id, bytes(m.data)) for m in back] == \
+               [(m.arbitration_id, bytes(m.data)) for m in msgs], suffix
+        # timestamps survive to the format's resolution (ASC: 1 us relative to a ms anchor)
+        assert np.allclose([m.timestamp for m in back], [m.timestamp for m in msgs], atol=2e-6)
+    from analysis.mcap_io import read_mcap
+
+    mlog = read_mcap(tmp_path / "bus.mcap")
+    assert len(mlog.raw_can) == len(msgs) and not mlog.warnings
+
+
+def test_mcap_decoded_signals_match_the_independent_figures(tmp_path):
+    """The sample's README: accel RMS 1.9981 m/s^2, deflection RMS 10.7652 mm, i_q RMS 1.6004 A."""
+    msgs = sample_messages()
+    lg = GatewayLogger([tmp_path / "bus.mcap"])
+    for m in msgs:
+        lg.on_message(m)
+    summary = lg.close()
+    from analysis.mcap_io import read_mcap
+
+    topics = read_mcap(tmp_path / "bus.mcap").topics
+    acc = topics["/rig/body"]["sprung_acceleration_m_s2"].to_numpy()
+    dfl = topics["/rig/suspension"]["suspension_deflection_m"].to_numpy()
+    iq = topics["/actuator/drive"]["iq_A"].to_numpy()
+    rms = lambda x: float(np.sqrt(np.nanmean((x - np.nanmean(x)) ** 2)))  # noqa: E731
+    assert len(acc) == 1000 == summary["sync_cycles"]
+    assert rms(acc) == pytest.approx(1.9981, abs=1e-4)
+    assert rms(dfl) * 1e3 == pytest.approx(10.7652, abs=1e-4)
+    assert rms(iq) == pytest.approx(1.6004, abs=1e-4)
+    assert float(np.nanmax(np.abs(iq))) == pytest.approx(2.355, abs=1e-3)
+    # 1000 SYNC periods: SYNC, 3 TPDOs, RPDO1 each; 50 heartbeats of each node
+    assert summary["per_id"]["0x080"] == 1000 and summary["per_id"]["0x701"] == 50
+
+
+def test_rejects_counted_by_reason_and_bus_load(tmp_path):
+    t = 1000.0
+    frames = [
+        can.Message(timestamp=t, arbitration_id=0x080, data=b"", is_extended_id=False),
+        can.Message(timestamp=t + 0.1, arbitration_id=0x123, data=b"\x00" * 8, is_extended_id=False),
+        can.Message(timestamp=t + 0.2, arbitration_id=0x181, data=b"\x00" * 3, is_extended_id=False),
+        can.Message(timestamp=t + 0.3, arbitration_id=0x1ABCDE, data=b"\x00", is_extended_id=True),
+        can.Message(timestamp=t + 0.4, arbitration_id=0x201, is_remote_frame=True, is_extended_id=False),
+        can.Message(timestamp=t + 0.5, arbitration_id=0x20000080, is_error_frame=True),
+        can.Message(timestamp=t + 2.5, arbitration_id=0x080, data=b"", is_extended_id=False),
+    ]
+    lg = GatewayLogger([tmp_path / "x.mcap", tmp_path / "x.log"], bitrate=500_000)
+    for m in frames:
+        lg.on_message(m)
+    s = lg.close()
+    assert s["rejects"] == {"unknown_id": 1, "bad_length": 1, "error_frames": 1, "non_data": 1,
+                            "extended_id": 1, "duplicate_in_cycle": 0}
+    assert s["per_id"] == {"0x080": 2}
+    # first 1-s window: SYNC 47 + 111 + 71 + 75 (29-bit id) + remote 47 bits, error frame excluded
+    assert s["bus_load"]["max"] == pytest.approx((47 + 111 + 71 + 75 + 47) / 500_000)
+    assert frame_bits(8) == 111 and frame_bits(0) == 47
+
+
+def test_sync_time_base_puts_sync_k_at_k_periods(tmp_path):
+    msgs = sample_messages(SMALL)
+    lg = GatewayLogger([tmp_path / "s.mcap", tmp_path / "s.log"], time_base="sync", period_s=0.01)
+    for m in msgs:
+        lg.on_message(m)
+    lg.close()
+    back = list(read_frames(tmp_path / "s.log").frames.to_messages())
+    syncs = [m.timestamp for m in back if m.arbitration_id == 0x080]
+    assert syncs == pytest.approx([0.01 * k for k in range(len(syncs))])
+
+
+def test_bad_outputs_are_config_errors(tmp_path):
+    from analysis.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="unknown log format"):
+        GatewayLogger([tmp_path / "x.csv"])
+    with pytest.raises(ConfigError, match="does not exist"):
+        GatewayLogger([tmp_path / "nodir" / "x.log"])
+    with pytest.raises(ConfigError, match="needs the SYNC period"):
+        GatewayLogger([tmp_path / "x.log"], time_base="sync")
+
+
+# -- the real command in a fresh interpreter (pydrake blocked) -----------------------------------
+
+FEEDER = textwrap.dedent("""
+    import importlib.abc, sys, threading, time
+    class BlockPydrake(importlib.abc.MetaPathFinder):
+        def find_spec(self, name, path=None, target=None):
+            if name == "pydrake" or name.startswith("pydrake."):
+                raise ImportError("pydrake blocked")
+    sys.meta_path.insert(0, BlockPydrake())
+    import can
+    from can_bridge.logs import read_frames
+    sample, progress, channel = sys.argv[1], sys.argv[2], sys.argv[3]
+    outs = sys.argv[4:]
+    msgs = list(read_frames(sample).frames.to_messages())
+    def feed():
+        bus = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
+        time.sleep(1.0)  # let the logger open its bus
+        t0, ts0 = time.time(), msgs[0].timestamp
+        for i, m in enumerate(msgs):
+            delay = t0 + (m.timestamp - ts0) - time.time()
+            if delay > 0:
+                time.sleep(delay)
+            bus.send(m)
+            if i % 20 == 0 or i == len(msgs) - 1:
+                with open(progress, "w") as fh:
+                    fh.write(f"{i} {m.timestamp!r}")
+    threading.Thread(target=feed, daemon=True).start()
+    from pals_cli.main import cli
+    args = ["bridge", "log", "--interface", "virtual", "--channel", channel]
+    for o in outs:
+        args += ["--out", o]
+    cli(args + ["--summary", outs[0] + ".json"])
+""")
+
+
+def start_logger(tmp_path: Path, outs: list[Path]) -> tuple[subprocess.Popen, Path]:
+    if not SAMPLE.exists():
+        pytest.skip(f"{SAMPLE} not present")
+    progress = tmp_path / "progress"
+    proc = subprocess.Popen([sys.executable, "-c", FEEDER, str(SAMPLE), str(progress),
+                             f"feed-{os.getpid()}", *map(str, outs)],
+                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    return proc, progress
+
+
+def wait_progress(progress: Path, frames: int, timeout_s: float = 30.0) -> tuple[int, float]:
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        try:
+            i, ts = progress.read_text().split()
+            if int(i) >= frames:
+                return int(i), float(ts)
+        except (FileNotFoundError, ValueError):
+            pass
+        time.sleep(0.02)
+    raise AssertionError("feeder made no progress")
+
+
+def test_sigint_finalises_every_file_and_exits_0(tmp_path):
+    outs = [tmp_path / f"g{s}" for s in (".mcap", ".blf", ".log", ".asc")]
+    proc, progress = start_logger(tmp_path, outs)
+    n, _ = wait_progress(progress, 1500)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 0, err.decode()[-2000:]
+    summary = json.loads(out)
+    assert summary["frames"] >= n and summary["close_errors"] == []
+    assert json.loads((tmp_path / "g.mcap.json").read_text())["frames"] == summary["frames"]
+    from analysis.mcap_io import read_mcap
+
+    mlog = read_mcap(outs[0])
+    assert mlog.warnings == [] and len(mlog.raw_can) == summary["frames"]
+    for o in outs[1:]:
+        parsed = read_frames(o)
+        assert len(parsed.frames) == summary["frames"] and parsed.problems == [], o
+
+
+def test_sigkill_leaves_files_readable_up_to_the_last_chunk(tmp_path, capsys):
+    """Measures what a SIGKILL loses per format (seconds of bus time); the target is < 1 s."""
+    outs = [tmp_path / f"k{s}" for s in (".mcap", ".blf", ".log")]
+    proc, progress = start_logger(tmp_path, outs)
+    wait_progress(progress, 2500)
+    i_sent, ts_sent = wait_progress(progress, 2500)
+    proc.kill()
+    proc.communicate(timeout=30)
+    i_sent, ts_sent = (int(x) if k == 0 else float(x)
+                       for k, x in enumerate(progress.read_text().split()))
+    msgs = sample_messages()
+    from analysis.mcap_io import read_mcap
+
+    lost = {}
+    mlog = read_mcap(outs[0])
+    assert len(mlog.raw_can) > 0
+    last_mcap = float(mlog.raw_can["time_s"].max())  # seconds from the first frame
+    lost[".mcap"] = (ts_sent - msgs[0].timestamp) - last_mcap
+    for o in outs[1:]:
+        parsed = read_frames(o)
+        assert len(parsed.frames) > 0, o
+        lost[o.suffix] = ts_sent - float(parsed.frames.timestamp.max())
+    with capsys.disabled():
+        print(f"\n  SIGKILL after {i_sent} frames: bus time lost per format [s]: "
+              + ", ".join(f"{k} {v:.3f}" for k, v in lost.items()))
+    for suffix, seconds in lost.items():
+        assert seconds < 1.0, (suffix, seconds)
