@@ -107,3 +107,30 @@ def test_stepper_steps_and_resets():
     stepper.reset()
     assert stepper.time_s == 0.0
     assert stepper.signals()["iq_A"] == 0.0
+
+
+def test_numpy_plant_rhs_matches_the_diagram_derivatives():
+    """The scipy reference integrates the same equations: rhs_numpy == Diagram derivatives."""
+    from pydrake.systems.primitives import ConstantVectorSource
+
+    from drake_systems.dynamics import PLANT_STATE_NAMES, plant_model, rhs_numpy
+
+    road = [0.004, -0.03]
+
+    def const_road(builder):
+        return builder.AddNamedSystem("road", ConstantVectorSource(road)).get_output_port()
+
+    built = build_diagram(P, None, duration_s=0.01, road_port_factory=const_road)
+    d = built.diagram
+    ctx = d.CreateDefaultContext()
+    rng = np.random.default_rng(11)
+    x = plant_model(P).equilibrium_state() + rng.normal(0, 1e-3, len(PLANT_STATE_NAMES))
+    x[4] = P.backlash_half_gap_rad  # key on its flank: torque flows
+    parts = {"rig": x[:4], "shaft": x[4:5], "drive": x[5:]}
+    for name, xs in parts.items():
+        d.GetMutableSubsystemContext(built.systems[name], ctx).SetContinuousState(xs)
+    got = np.concatenate([
+        built.systems[name].EvalTimeDerivatives(d.GetSubsystemContext(built.systems[name], ctx)).CopyToVector()
+        for name in parts
+    ])
+    np.testing.assert_allclose(got, rhs_numpy(0.0, x, road + [10.0, 0.0, 0.0], P), rtol=1e-9, atol=1e-9)
