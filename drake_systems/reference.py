@@ -30,7 +30,7 @@ import numpy as np
 
 from drake_systems.drive import DRIVE_OUTPUTS, DRIVE_STATE_NAMES, MODE_TORQUE, drive_evaluate
 from drake_systems.parameters import Parameters
-from drake_systems.rig import RIG_SIGNAL_NAMES, RIG_STATE_NAMES, RigModel, linkage
+from drake_systems.rig import RIG_SIGNAL_NAMES, RIG_STATE_NAMES, RigModel
 from drake_systems.road import RoadSpec, road_profile
 from drake_systems.shaft import SHAFT_OUTPUTS, SHAFT_STATE_NAMES, shaft_evaluate
 
@@ -79,14 +79,14 @@ class ReferenceModel:
         xr, xb, xd = list(x[:N_RIG]), x[N_RIG], list(x[N_RIG + N_SHAFT:])
         z_r, zd_r = self._road(t) if road is None else road
         th, thd = xr[1], xr[3]
-        lk = linkage(th, p, MATH_OPS)
+        lk = self.rig.kinematics(th, MATH_OPS)  # the Diagram's polynomial four-bar, exact wheel trig
         rocker_angle = lk.rocker_angle - self.rig.rocker_angle0_rad
         rocker_speed = lk.beta1 * thd
         # drive outputs are state functions: theta_LSS and omega_LSS are drive states
         th_lss, w_lss = xd[DRIVE_STATE_NAMES.index("theta_lss")], xd[DRIVE_STATE_NAMES.index("omega_lss")]
         sh = shaft_evaluate(xb, [th_lss, w_lss, rocker_angle, rocker_speed], p, MATH_OPS)
         t_s = sh["rocker_torque_Nm"]
-        rg = self.rig.evaluate(xr, [z_r, zd_r, t_s], MATH_OPS)
+        rg = self.rig.evaluate(xr, [z_r, zd_r, t_s], MATH_OPS, lk=lk)
         dr = drive_evaluate(xd, [*self.command, t_s], p, MATH_OPS)
         self.n_evaluations += 1
         out = {**dr, **sh, **rg}

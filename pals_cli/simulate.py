@@ -112,7 +112,7 @@ def summary_line(config, result, out_path: Path) -> str:
 
 @click.command()
 @click.option("--scheme", default="passive", show_default=True,
-              help="Control scheme: passive, or one registered in drake_systems.diagram.SCHEMES.")
+              help="Control scheme: passive, torque, position (the names in drake_systems.diagram.SCHEMES).")
 @click.option("--road", default="harmonic", show_default=True, metavar="ROAD",
               help="harmonic | bump | sweep | iso8608:CLASS (A..H), options as :name=value, "
                    "e.g. iso8608:C:speed=20.")

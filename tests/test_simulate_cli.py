@@ -181,7 +181,7 @@ def test_diagram_derivatives_equal_the_reference_model_at_a_moving_state():
     ])
     expected = np.array(ref.rhs(t, x))
     assert np.any(np.abs(expected[N_RIG + N_SHAFT:]) > 1.0)  # the drive is really driven
-    assert drake == pytest.approx(expected, rel=1e-6, abs=1e-6)
+    assert drake == pytest.approx(expected, rel=1e-9, abs=1e-9)
 
 
 def test_simulate_without_pydrake_is_one_clear_line():
