@@ -248,15 +248,12 @@ class McapLogWriter:
         # %r of a Python float is its shortest round-trip repr, i.e. valid JSON for finite values.
         template = '{"' + TIME + '":%r,' + ",".join(f'"{n}":%r' for n in names) + "}"
         rows = np.column_stack([t, v])
-        add = self._writer.add_message
         if np.all(np.isfinite(v)):
-            for row, stamp in zip(rows.tolist(), ns):
-                add(channel_id, stamp, (template % tuple(row)).encode(), stamp)
+            payloads = [(template % tuple(row)).encode() for row in rows.tolist()]
         else:
             template = template.replace("%r", "%s")
-            for row, stamp in zip(rows.tolist(), ns):
-                data = template % tuple(_num(x) for x in row)
-                add(channel_id, stamp, data.encode(), stamp)
+            payloads = [(template % tuple(_num(x) for x in row)).encode() for row in rows.tolist()]
+        self._add_messages(channel_id, ns, payloads)
         self._after_write(t.size)
 
     # -- raw CAN -----------------------------------------------------------------------------
@@ -296,14 +293,75 @@ class McapLogWriter:
         ext = np.broadcast_to(np.asarray(is_extended, dtype=bool), t.shape).tolist()
         ns = np.rint(t * 1e9).astype(np.int64).tolist()
         chan = json.dumps(str(channel))
-        add = self._writer.add_message
-        for i, (stamp, ts) in enumerate(zip(ns, t.tolist())):
+        payloads = []
+        for i, ts in enumerate(t.tolist()):
             n = lens[i]
-            msg = (f'{{"time_s":{ts!r},"arbitration_id":{ids[i]},"dlc":{n},'
-                   f'"data":"{payload[i, :n].tobytes().hex()}",'
-                   f'"is_extended":{"true" if ext[i] else "false"},"is_error":false,"channel":{chan}}}')
-            add(channel_id, stamp, msg.encode(), stamp)
+            payloads.append(
+                (f'{{"time_s":{ts!r},"arbitration_id":{ids[i]},"dlc":{n},'
+                 f'"data":"{payload[i, :n].tobytes().hex()}",'
+                 f'"is_extended":{"true" if ext[i] else "false"},"is_error":false,"channel":{chan}}}').encode())
+        self._add_messages(channel_id, ns, payloads)
         self._after_write(t.size)
+
+    def _add_messages(self, channel_id: int, stamps: list[int], payloads: list[bytes]) -> None:
+        """Append many messages (log_time = publish_time = stamp [ns]) to the open chunk.
+
+        ``mcap.writer.Writer.add_message`` costs ~10 us per message in Python, which would
+        dominate ``pals simulate`` (6 topics x 1 kHz). This does the same bookkeeping once per
+        block: the same message records, message indexes, chunk boundaries (a chunk is finished
+        once it exceeds ``chunk_size``, as the Writer does) and statistics. It uses the Writer's
+        private state (mcap 1.x); if that is not there, it falls back to ``add_message``.
+        ``tests/test_mcap_io.py`` reads the result back with the mcap library's indexed reader.
+        """
+        if not payloads:
+            return
+        w = self._writer
+        try:
+            cb = w._Writer__chunk_builder
+            stats = w._Writer__statistics
+            chunk_size = w._Writer__chunk_size
+            finalize = w._Writer__finalize_chunk
+            cb.record_writer._buffer  # noqa: B018 - probe the private layout once
+            from mcap.records import MessageIndex
+        except AttributeError:  # pragma: no cover - other mcap versions
+            cb = None
+        if cb is None:  # pragma: no cover
+            for stamp, data in zip(stamps, payloads):
+                w.add_message(channel_id, stamp, data, stamp)
+            return
+        lo, hi = min(stamps), max(stamps)
+        stats.message_start_time = lo if stats.message_count == 0 else min(lo, stats.message_start_time)
+        stats.message_end_time = max(hi, stats.message_end_time)
+        stats.channel_message_counts[channel_id] += len(payloads)
+        stats.message_count += len(payloads)
+        pack = _MSG_RECORD_HEAD.pack
+        i, n = 0, len(payloads)
+        while i < n:
+            index = cb.message_indices.get(channel_id)
+            if index is None:
+                index = cb.message_indices[channel_id] = MessageIndex(channel_id=channel_id, records=[])
+            records = index.records
+            buf = cb.record_writer._buffer  # a new BytesIO after every finished chunk
+            offset = buf.tell()
+            parts = []
+            j = i
+            while j < n and offset <= chunk_size:
+                data = payloads[j]
+                stamp = stamps[j]
+                rec = pack(_OP_MESSAGE, 22 + len(data), channel_id, 0, stamp, stamp)
+                records.append((stamp, offset))
+                parts.append(rec)
+                parts.append(data)
+                offset += 31 + len(data)
+                j += 1
+            buf.write(b"".join(parts))
+            lo, hi = min(stamps[i:j]), max(stamps[i:j])
+            cb.message_start_time = lo if cb.num_messages == 0 else min(lo, cb.message_start_time)
+            cb.message_end_time = max(hi, cb.message_end_time)
+            cb.num_messages += j - i
+            if offset > chunk_size:
+                finalize()
+            i = j
 
     # -- metadata / lifecycle ----------------------------------------------------------------
     def add_metadata(self, name: str, data: Mapping[str, Any]) -> None:
@@ -390,6 +448,7 @@ _U64 = struct.Struct("<Q")
 _U32 = struct.Struct("<I")
 _REC = struct.Struct("<BQ")
 _MSG_HEAD = struct.Struct("<HIQQ")  # channel_id, sequence, log_time, publish_time
+_MSG_RECORD_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, then _MSG_HEAD
 
 
 class _Buf:

@@ -212,3 +212,39 @@ def test_writer_module_imports_without_pandas():
     code = ("import sys; import analysis.mcap_io; "
             "assert 'pandas' not in sys.modules and 'matplotlib' not in sys.modules, sorted(sys.modules)")
     subprocess.run([sys.executable, "-c", code], check=True, cwd=REPO)
+
+
+def test_bulk_block_writes_are_a_valid_indexed_mcap_for_the_mcap_library(tmp_path):
+    """write_block's bulk path keeps chunks, message indexes and statistics right."""
+    from mcap.reader import make_reader
+
+    path = tmp_path / "bulk.mcap"
+    t, v = _signals(3000, len(BODY.signals), seed=5)
+    with McapLogWriter(path, chunk_size=8192) as w:
+        w.add_topic(BODY)
+        w.add_topic(DRIVE, ["iq_A"])
+        w.write(DRIVE.name, 0.0, [1.0])                  # per-message path, then bulk, interleaved
+        w.write_block(BODY.name, t[:1000], v[:1000])
+        w.write_block(DRIVE.name, t[1:2000], np.arange(1.0, 2000.0))
+        w.write_block(BODY.name, t[1000:], v[1000:])
+        w.write_raw_can_block(t[:50], np.full(50, 0x182), np.zeros((50, 8), np.uint8), np.full(50, 7))
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary.statistics.message_count == 3000 + 2000 + 50
+        assert summary.statistics.message_start_time == 0
+        assert summary.statistics.message_end_time == round(t[-1] * 1e9)
+        assert len(summary.chunk_indexes) > 10
+        by_topic: dict[str, list[int]] = {}
+        for _schema, channel, message in reader.iter_messages(log_time_order=True):
+            by_topic.setdefault(channel.topic, []).append(message.log_time)
+    assert len(by_topic[BODY.name]) == 3000 and len(by_topic[DRIVE.name]) == 2000
+    assert by_topic[BODY.name] == sorted(by_topic[BODY.name])
+    with open(path, "rb") as f:  # time-range queries go through the chunk and message indexes
+        window = [m.log_time for _s, _c, m in make_reader(f).iter_messages(
+            topics=[BODY.name], starting_at=round(t[500] * 1e9), ending_before=round(t[700] * 1e9))]
+    assert window == [round(x * 1e9) for x in t[500:700]]
+    log = read_mcap(path)
+    np.testing.assert_array_equal(log.topics[BODY.name][list(BODY.signal_names)].to_numpy(), v)
+    assert log.topics[DRIVE.name]["iq_A"].tolist() == [1.0] + np.arange(1.0, 2000.0).tolist()
+    assert len(log.raw_can) == 50 and set(log.raw_can["dlc"]) == {7}
