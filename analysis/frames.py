@@ -195,6 +195,8 @@ def _load_can(path: str) -> LoadedLog:
     warnings = [str(p) if str(p).startswith(path) else f"{path}: {p}"
                 for p in getattr(decoded, "problems", [])]
     t0 = getattr(decoded, "start_time_s", None)
+    if hasattr(decoded, "raw"):
+        decoded.raw = None  # the frames themselves are not needed any more: free them early
     topics = can_messages_to_topics(decoded.messages, start_time_s=t0)
     measured = [s for s in schema.CAN_MEASURED
                 if s in topics.get(schema.topic_of(s), pd.DataFrame()).columns]
@@ -249,9 +251,11 @@ def can_messages_to_topics(messages: Mapping[str, Mapping[str, np.ndarray]],
                 continue
             v = np.asarray(values, dtype=float)
             per_topic.setdefault(schema.topic_of(sig), {})[sig] = v if order is None else v[order]
-        ts = t if order is None else t[order]
+        if not per_topic:
+            continue
+        rel = (t if order is None else t[order]) - t0  # one copy per message, shared by its topics
         for topic, cols in per_topic.items():
-            by_topic.setdefault(topic, []).append((msg_name, ts - t0, cols))
+            by_topic.setdefault(topic, []).append((msg_name, rel, cols))
 
     measured = set(schema.CAN_MEASURED)
     out: dict[str, pd.DataFrame] = {}
