@@ -114,16 +114,21 @@ _LO16 = np.uint64(0x0000FFFF0000FFFF)
 _LO32 = np.uint64(0x00000000FFFFFFFF)
 
 
-def _decimal_value(block: np.ndarray) -> np.ndarray:
-    """Integer value (int64) of rows of digit values ``block`` (uint8 [n, k], k <= 18).
+def _decimal_value(*blocks: np.ndarray) -> np.ndarray:
+    """Integer value (int64) of the rows of digit values ``blocks`` (uint8 [n, k_i]) written one
+    after the other (at most 18 digits in all).
 
     Eight digits at a time as one little-endian uint64 word, combined pairwise in SWAR style
     (digit pairs, then 4-digit, then 8-digit lanes): about 10 integer operations per word.
     """
-    n, k = block.shape
+    n = len(blocks[0])
+    k = sum(b.shape[1] for b in blocks)
     words = -(-k // 8)
     padded = np.zeros((n, 8 * words), np.uint8)
-    padded[:, 8 * words - k:] = block  # leading zeros do not change the value
+    col = 8 * words - k  # leading zeros do not change the value
+    for b in blocks:
+        padded[:, col: col + b.shape[1]] = b
+        col += b.shape[1]
     value = np.zeros(n, np.uint64)
     for w in padded.view("<u8").T:
         v = (w & _LO8) * np.uint64(10) + ((w >> np.uint64(8)) & _LO8)
@@ -157,18 +162,21 @@ def _parse_layout(rows: np.ndarray, lengths: np.ndarray, lay: _Layout):
     digits[:, dot] = 0
     ok &= ~_row_any(digits >= 10)
     n_frac = lay.close - lay.dot - 1
-    if dot > 18 or n_frac > 18:
+    if dot + n_frac > 18:
         ok[:] = False  # beyond int64: leave such lines to the per-line parser
         return ok, *(np.zeros(n, t) for t in (np.float64, np.uint32, np.uint8)), \
             np.zeros((n, MAX_DLC), np.uint8), np.zeros(n, np.uint8)
-    ticks = _decimal_value(digits[:, :dot]) * 10 ** n_frac + _decimal_value(digits[:, dot + 1:])
+    # the digits without the dot are the timestamp in units of 10**-n_frac s
+    ticks = _decimal_value(digits[:, :dot], digits[:, dot + 1:])
     timestamp = ticks / 10.0 ** n_frac
     # identifier
     idh = _HEX.take(rows[:, sp2 + 1: lay.hash])
-    ok &= ~_row_any(idh > 15)
     ident = np.zeros(n, np.uint32)
+    seen = np.zeros(n, np.uint8)  # OR of the nibbles: > 15 iff one is not hex (255)
     for j in range(lay.id_len):
-        ident = (ident << np.uint32(4)) | idh[:, j]
+        ident = (ident << np.uint32(4)) | (idh[:, j] & np.uint8(15))
+        seen |= idh[:, j]
+    ok &= seen < 16
     flags = np.zeros(n, np.uint8)
     if lay.id_len == 8:
         err = ((ident & CAN_ERR_FLAG) != 0) & ((ident & CAN_ERR_BUSERROR) != 0)
@@ -257,7 +265,37 @@ class CandumpParser:
         self.unparsed = 0
         self.problems: list[str] = []
         self.channel: str | None = None
-        self._parts: list[Frames] = []
+        # Frames accumulate in arrays that grow geometrically (no list of chunks to
+        # concatenate at the end: that would hold every frame twice at the peak).
+        self._n = 0
+        self._cap = 0
+        self._cols: dict[str, np.ndarray] = {}
+
+    def reserve(self, n_frames: int) -> None:
+        """Make room for ``n_frames`` frames in all (e.g. estimated from the file size)."""
+        if n_frames <= self._cap:
+            return
+        new = {"timestamp": np.empty(n_frames, np.float64),
+               "arbitration_id": np.empty(n_frames, np.uint32),
+               "dlc": np.empty(n_frames, np.uint8),
+               "data": np.empty((n_frames, MAX_DLC), np.uint8),
+               "flags": np.empty(n_frames, np.uint8)}
+        for k, v in self._cols.items():
+            new[k][: self._n] = v[: self._n]
+        self._cols, self._cap = new, n_frames
+
+    def _append(self, ts, ids, dlc, data, flags) -> None:
+        m = len(ts)
+        if self._n + m > self._cap:
+            self.reserve(max(self._n + m, int(self._cap * 1.5) + 1024))
+        lo, hi = self._n, self._n + m
+        c = self._cols
+        c["timestamp"][lo:hi] = ts
+        c["arbitration_id"][lo:hi] = ids
+        c["dlc"][lo:hi] = dlc
+        c["data"][lo:hi] = data
+        c["flags"][lo:hi] = flags
+        self._n = hi
 
     def _reject(self, line_no: int, line: bytes, reason: str) -> None:
         self.unparsed += 1
@@ -278,32 +316,36 @@ class CandumpParser:
         starts[1:] = ends[:-1] + 1
         first_line = self.lines_seen + 1
         self.lines_seen += len(ends)
-        cr = (ends > starts) & (a[np.maximum(ends - 1, 0)] == 13)
-        ends = ends - cr
+        cr = a[np.maximum(ends - 1, 0)] == 13
+        if cr.any():
+            ends = ends - (cr & (ends > starts))
         lengths = ends - starts
-        line_no = np.arange(first_line, first_line + len(ends))
         keep = lengths > 0  # python-can skips empty lines too
-        starts, lengths, line_no = starts[keep], lengths[keep], line_no[keep]
+        line_index = None  # line number - first_line of each kept line, when lines were dropped
+        if not keep.all():
+            line_index = np.flatnonzero(keep)
+            starts, lengths = starts[keep], lengths[keep]
         n = len(starts)
         if n == 0:
             return
-        ts = np.zeros(n)
-        ids = np.zeros(n, np.uint32)
-        dlc = np.zeros(n, np.uint8)
-        data = np.zeros((n, MAX_DLC), np.uint8)
-        flags = np.zeros(n, np.uint8)
-        done = np.zeros(n, bool)
+        out = None  # (ts, ids, dlc, data, flags, done), allocated once a chunk needs merging
         pending = np.arange(n)
-        # numpy passes, one per line layout; a new layout is learned from the first line left
+        # numpy passes, one per line layout; a new layout is learned from the first pending line
+        # that has a recognisable, not yet known layout
         for attempt in range(8):
             if pending.size == 0:
                 break
             if attempt >= len(self.layouts):
                 if pending.size < 64 and attempt > 0:
                     break  # a handful of odd lines: per-line parser
-                s = int(starts[pending[0]])
-                lay = _Layout.of(bytes(a[s: s + int(lengths[pending[0]])]))
-                if lay is None or lay in self.layouts:
+                lay = None
+                for k in pending[:16].tolist():
+                    s = int(starts[k])
+                    cand = _Layout.of(bytes(a[s: s + int(lengths[k])]))
+                    if cand is not None and cand not in self.layouts:
+                        lay = cand
+                        break
+                if lay is None:
                     break
                 self.layouts.append(lay)
             lay = self.layouts[attempt]
@@ -314,28 +356,36 @@ class CandumpParser:
             # line fails; data columns past the end are masked by the line length.
             rows = np.lib.stride_tricks.sliding_window_view(padded, width)[starts[pending]]
             ok, t, i, d, dd, f = _parse_layout(rows, lengths[pending], lay)
-            if attempt == 0 and ok.all():  # the usual case: one layout for the whole chunk
-                ts, ids, dlc, data, flags = t, i, d, dd, f
-                done[:] = True
-                pending = pending[:0]
+            if out is None and attempt == 0 and ok.all():
+                # the usual case: one layout for the whole chunk, no merging
                 if self.channel is None:
                     self.channel = lay.chan.decode("ascii", errors="replace")
-                break
+                self._append(t, i, d, dd, f)
+                return
+            if out is None:
+                out = (np.zeros(n), np.zeros(n, np.uint32), np.zeros(n, np.uint8),
+                       np.zeros((n, MAX_DLC), np.uint8), np.zeros(n, np.uint8), np.zeros(n, bool))
             sel = pending[ok]
-            ts[sel], ids[sel], dlc[sel], data[sel], flags[sel] = t[ok], i[ok], d[ok], dd[ok], f[ok]
-            done[sel] = True
+            for dst, src in zip(out, (t, i, d, dd, f)):
+                dst[sel] = src[ok]
+            out[5][sel] = True
             if self.channel is None and sel.size:
                 self.channel = lay.chan.decode("ascii", errors="replace")
             pending = pending[~ok]
+        if out is None:
+            out = (np.zeros(n), np.zeros(n, np.uint32), np.zeros(n, np.uint8),
+                   np.zeros((n, MAX_DLC), np.uint8), np.zeros(n, np.uint8), np.zeros(n, bool))
+        ts, ids, dlc, data, flags, done = out
         for k in pending.tolist():
             s = int(starts[k])
             line = bytes(a[s: s + int(lengths[k])])
             if not line.strip():
                 continue
+            line_no = first_line + (k if line_index is None else int(line_index[k]))
             try:
                 t, i, d, payload, f, chan = _parse_line_slow(line)
             except (ValueError, UnicodeDecodeError) as exc:
-                self._reject(int(line_no[k]), line, str(exc).split("\n")[0])
+                self._reject(line_no, line, str(exc).split("\n")[0])
                 continue
             ts[k], ids[k], dlc[k], flags[k] = t, i, d, f
             data[k, : len(payload)] = np.frombuffer(payload, np.uint8)
@@ -344,10 +394,19 @@ class CandumpParser:
                 self.channel = chan
         if not done.all():
             ts, ids, dlc, data, flags = ts[done], ids[done], dlc[done], data[done], flags[done]
-        self._parts.append(Frames(ts, ids, dlc, data, flags, self.channel or "can0"))
+        self._append(ts, ids, dlc, data, flags)
 
     def result(self) -> ParsedLog:
-        frames = Frames.concatenate(self._parts, self.channel or "can0")
+        if self._n == 0:
+            frames = Frames.empty(self.channel or "can0")
+        else:
+            c = self._cols
+            if self._n < self._cap:  # give back the unused tail (a copy only if > 10 % spare)
+                keep = (lambda a: a[: self._n].copy()) if self._cap > 1.1 * self._n else \
+                    (lambda a: a[: self._n])
+                c = {k: keep(v) for k, v in c.items()}
+            frames = Frames(c["timestamp"], c["arbitration_id"], c["dlc"], c["data"], c["flags"],
+                            self.channel or "can0")
         return ParsedLog(frames, self.unparsed, list(self.problems))
 
 
@@ -364,10 +423,16 @@ def read_candump(path: str | Path, chunk_bytes: int = CHUNK_BYTES) -> ParsedLog:
     parser = CandumpParser()
     tail = b""
     with open(path, "rb") as fh:
+        first = True
         while True:
             block = fh.read(chunk_bytes)
             if not block:
                 break
+            if first:  # frames ~ file size / line length of the first block, +2 %
+                first = False
+                lines = block.count(b"\n") or 1
+                size = os.fstat(fh.fileno()).st_size
+                parser.reserve(int(size / (len(block) / lines) * 1.02) + 16)
             block = tail + block
             cut = block.rfind(b"\n") + 1
             if cut == 0:

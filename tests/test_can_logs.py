@@ -162,15 +162,25 @@ def test_chunked_reading_equals_whole_file(tmp_path):
     _assert_same(whole, frames, ignore_flags=FLAG_TX, atol_s=5e-7)  # text keeps microseconds
 
 
-def test_layout_change_mid_file_is_learned(tmp_path):
-    """Relative timestamps crossing 9.999999 -> 10.000000 change the line layout."""
-    ts = np.arange(9.99, 10.01, 0.001)
+def test_layout_change_mid_file_is_learned(tmp_path, monkeypatch):
+    """Relative timestamps crossing 9.999999 -> 10.000000 change the line layout; a garbage
+    line right at the change must not hide the new layout from the numpy pass."""
+    ts = np.round(np.arange(9.9, 10.2, 0.001), 6)
     frames = Frames(ts, np.full(ts.size, 0x701), np.ones(ts.size), np.full((ts.size, 8), 0),
                     np.zeros(ts.size), "can0")
     frames.data[:, 0] = 5
     path = tmp_path / "rel.log"
     write_candump(frames, path)
-    _assert_same(read_frames(path).frames, frames, atol_s=1e-9)
+    lines = path.read_bytes().splitlines(keepends=True)
+    cut = int(np.argmax(ts >= 10.0))
+    path.write_bytes(b"".join(lines[:cut] + [b"garbage\n"] + lines[cut:]))
+    slow_lines = []
+    real = logs._parse_line_slow
+    monkeypatch.setattr(logs, "_parse_line_slow", lambda line: slow_lines.append(line) or real(line))
+    parsed = read_frames(path)
+    _assert_same(parsed.frames, frames, atol_s=1e-9)
+    assert parsed.unparsed_lines == 1 and parsed.problems[0].startswith(f"line {cut + 1}:")
+    assert slow_lines == [b"garbage"]  # every good line went through the numpy pass
 
 
 # ------------------------------------------------------------------ round trips
