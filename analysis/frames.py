@@ -164,16 +164,17 @@ def _parameters_from_metadata(metadata: dict[str, dict[str, str]]) -> dict[str, 
 
 
 def _load_mcap(path: str) -> LoadedLog:
-    mlog = read_mcap(path)
+    # Raw CAN frames (``pals convert`` output) are not needed for the tables: only counted.
+    mlog = read_mcap(path, include_raw_can=False)
     topics = {name: df for name, df in mlog.topics.items() if len(df)}
     starts = [float(df[TIME].iloc[0]) for df in topics.values()]
-    if mlog.raw_can is not None and len(mlog.raw_can):
-        starts.append(float(mlog.raw_can["time_s"].min()))
+    if mlog.raw_can_start_time_s is not None:
+        starts.append(mlog.raw_can_start_time_s)
     t0 = min(starts) if starts else 0.0
     for df in topics.values():
         df[TIME] = df[TIME] - t0
     if not topics:
-        if mlog.raw_can is not None and len(mlog.raw_can):
+        if mlog.raw_can_count:
             raise LogFormatError(f"{path}: MCAP has raw CAN frames only; decode them with "
                                  f"`pals convert` first")
         raise LogFormatError(f"{path}: MCAP has no signal channels"

@@ -442,6 +442,8 @@ class McapLog:
     profile: str = ""
     message_count: int = 0
     complete: bool = True  #: True when the footer was reached (file not cut short)
+    raw_can_count: int = 0  #: frames on ``/can/raw`` (decoded into ``raw_can`` or not)
+    raw_can_start_time_s: float | None = None  #: first ``/can/raw`` log_time [s]
 
 
 _U64 = struct.Struct("<Q")
@@ -492,12 +494,21 @@ class _Short(Exception):
 
 
 class _Channel:
-    __slots__ = ("topic", "encoding", "schema_id", "payloads", "log_times")
+    __slots__ = ("topic", "encoding", "schema_id", "payloads", "log_times", "keep", "skipped",
+                 "skipped_first_ns")
 
-    def __init__(self, topic: str, encoding: str, schema_id: int):
+    def __init__(self, topic: str, encoding: str, schema_id: int, keep: bool = True):
         self.topic, self.encoding, self.schema_id = topic, encoding, schema_id
         self.payloads: list[bytes] = []
         self.log_times: list[int] = []
+        self.keep = keep  #: False: count the messages, keep nothing (raw CAN not wanted)
+        self.skipped = 0
+        self.skipped_first_ns: int | None = None
+
+    def skip(self, log_time: int) -> None:
+        self.skipped += 1
+        if self.skipped_first_ns is None or log_time < self.skipped_first_ns:
+            self.skipped_first_ns = log_time
 
 
 def _decompress(compression: str, data: memoryview, size: int) -> bytes:
@@ -514,7 +525,7 @@ def _decompress(compression: str, data: memoryview, size: int) -> bytes:
     raise ValueError(f"unsupported chunk compression {compression!r}")
 
 
-def read_mcap(path: str | os.PathLike) -> McapLog:
+def read_mcap(path: str | os.PathLike, *, include_raw_can: bool = True) -> McapLog:
     """Read a pals (or any JSON-encoded) MCAP file sequentially into DataFrames.
 
     The file is framed record by record from the start (the summary is never needed), so a file
@@ -523,6 +534,9 @@ def read_mcap(path: str | os.PathLike) -> McapLog:
 
     Raises :class:`LogFormatError` when the file is not MCAP, or when nothing usable remains.
     Channels with other message encodings than JSON are skipped with a warning.
+    ``include_raw_can=False`` counts the ``/can/raw`` frames (``McapLog.raw_can_count``,
+    ``raw_can_start_time_s``) without decoding them (``raw_can`` is None): what the report
+    needs from a converted CAN log, at a fraction of the time and memory.
     """
     path = os.fspath(path)
     with open(path, "rb") as f:
@@ -555,7 +569,7 @@ def read_mcap(path: str | os.PathLike) -> McapLog:
         topic = b.string()
         enc = b.string()
         if cid not in channels:
-            channels[cid] = _Channel(topic, enc, sid)
+            channels[cid] = _Channel(topic, enc, sid, keep=include_raw_can or topic != RAW_CAN_TOPIC)
 
     def on_message(body: memoryview) -> None:
         nonlocal n_messages, last_time_ns
@@ -564,6 +578,9 @@ def read_mcap(path: str | os.PathLike) -> McapLog:
         cid, _seq, log_time, _pub = _MSG_HEAD.unpack_from(body)
         ch = channels.get(cid)
         if ch is None:
+            return
+        if not ch.keep:
+            ch.skip(log_time)
             return
         ch.payloads.append(bytes(body[_MSG_HEAD.size:]))
         ch.log_times.append(log_time)
@@ -685,6 +702,9 @@ def _read_chunk(raw: bytes, channels: dict[int, _Channel], on_schema, on_channel
             cur_id, cur = cid, channels.get(cid)
         if cur is None:
             continue
+        if not cur.keep:
+            cur.skip(log_time)
+            continue
         cur.payloads.append(raw[start + 22:end])
         cur.log_times.append(log_time)
         n_messages += 1
@@ -726,8 +746,17 @@ def _build_log(path, channels, metadata, warnings, profile, n_messages, complete
         if len(df) > 1 and not df[TIME].is_monotonic_increasing:
             df = df.sort_values(TIME, kind="stable").reset_index(drop=True)
         topics[ch.topic] = df
+    raw_count, raw_first = 0, None
+    for ch in channels.values():
+        if ch.topic == RAW_CAN_TOPIC:
+            raw_count += len(ch.payloads) + ch.skipped
+            firsts = [x for x in (min(ch.log_times, default=None), ch.skipped_first_ns) if x is not None]
+            if firsts:
+                raw_first = min(firsts) if raw_first is None else min(raw_first, *firsts)
     return McapLog(topics=topics, metadata=metadata, raw_can=raw_can, warnings=warnings,
-                   profile=profile, message_count=n_messages, complete=complete)
+                   profile=profile, message_count=n_messages, complete=complete,
+                   raw_can_count=raw_count,
+                   raw_can_start_time_s=None if raw_first is None else raw_first * 1e-9)
 
 
 def _json_columns_arrow(payloads: list[bytes]) -> "dict[str, np.ndarray] | None":

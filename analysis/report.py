@@ -102,21 +102,44 @@ def _one(path: str, window, overrides) -> LogReport:
                      warnings=list(loaded.warnings), loaded=loaded)
 
 
+def _guarded(path: str, window, overrides) -> tuple[LogReport | None, str | None]:
+    """One log's report, or the one line saying why there is none.
+
+    Besides the domain errors, any other failure while reading one log (an OS error, or a bug
+    tripped by a strange file) becomes that log's problem line, so the other logs are still
+    reported; the traceback goes to the debug log (``pals -vv report``).
+    """
+    from analysis.errors import ConfigError
+
+    try:
+        return _one(path, window, overrides), None
+    except ConfigError:
+        raise  # a bad option is not one log's problem
+    except PalsError as exc:
+        return None, str(exc)
+    except OSError as exc:
+        return None, f"{path}: {exc.strerror or exc}"
+    except Exception as exc:  # noqa: BLE001 - one line per unusable log, never a traceback
+        log.debug("reading %s failed", path, exc_info=True)
+        return None, f"{path}: cannot be read ({type(exc).__name__}: {exc})"
+
+
 def build_report(paths: Sequence[str], *, window: tuple[float, float | None] | None = None,
                  baseline: str | None = None,
                  overrides: Mapping[str, float] | None = None) -> Report:
     """Metrics of every usable log in ``paths`` (and reductions against ``baseline``)."""
     report = Report(logs=[])
     if baseline is not None:
-        try:
-            report.baseline = _one(os.fspath(baseline), window, overrides)
-        except PalsError as exc:
-            report.problems.append(f"baseline {exc}")
+        entry, problem = _guarded(os.fspath(baseline), window, overrides)
+        report.baseline = entry
+        if problem:
+            report.problems.append(f"baseline {problem}")
     for p in paths:
-        try:
-            report.logs.append(_one(os.fspath(p), window, overrides))
-        except PalsError as exc:
-            report.problems.append(str(exc))
+        entry, problem = _guarded(os.fspath(p), window, overrides)
+        if entry is not None:
+            report.logs.append(entry)
+        else:
+            report.problems.append(problem)
     if report.baseline is not None:
         for r in report.logs:
             r.reduction_percent = reduction_percent(r.metrics, report.baseline.metrics)

@@ -248,3 +248,16 @@ def test_bulk_block_writes_are_a_valid_indexed_mcap_for_the_mcap_library(tmp_pat
     np.testing.assert_array_equal(log.topics[BODY.name][list(BODY.signal_names)].to_numpy(), v)
     assert log.topics[DRIVE.name]["iq_A"].tolist() == [1.0] + np.arange(1.0, 2000.0).tolist()
     assert len(log.raw_can) == 50 and set(log.raw_can["dlc"]) == {7}
+
+
+def test_raw_can_can_be_counted_without_decoding(tmp_path):
+    path = tmp_path / "conv.mcap"
+    with McapLogWriter(path) as w:
+        w.add_topic(BODY, ["sprung_acceleration_m_s2"])
+        w.write(BODY.name, 5.0, [1.0])
+        w.write_raw_can_block([4.5, 4.6, 4.7], [0x181] * 3, np.zeros((3, 8), np.uint8), [8, 8, 8])
+    full = read_mcap(path)
+    lean = read_mcap(path, include_raw_can=False)
+    assert len(full.raw_can) == 3 and full.raw_can_count == 3
+    assert lean.raw_can is None and lean.raw_can_count == 3 and lean.raw_can_start_time_s == pytest.approx(4.5)
+    assert lean.topics[BODY.name].equals(full.topics[BODY.name])

@@ -243,3 +243,21 @@ def test_foxglove_layout_plots_only_signals_our_mcap_files_have():
                    "electromagnetic_torque_Nm", "pmsm_power_W"):
         assert any(p.endswith("." + needed) for p in paths), needed
     assert any(cfg.get("topicPath") == RAW_CAN_TOPIC for cfg in panels.values())
+
+
+def test_an_unexpected_failure_on_one_log_is_one_line_and_the_rest_is_reported(logs, monkeypatch):
+    import analysis.report as report_lib
+
+    active, passive = logs
+    real = report_lib.load_log
+
+    def flaky(path, **kw):
+        if str(path).endswith("passive.mcap"):
+            raise RuntimeError("decoder bug")
+        return real(path, **kw)
+
+    monkeypatch.setattr(report_lib, "load_log", flaky)
+    result = _run(passive, active, "--json")
+    assert result.exit_code == 0, result.output
+    assert result.stderr.strip() == f"error: {passive}: cannot be read (RuntimeError: decoder bug)"
+    assert [os.path.basename(e["path"]) for e in json.loads(result.stdout)["logs"]] == ["active.mcap"]
