@@ -191,6 +191,7 @@ class SweepCase:
     seed: int = 0
     sample: int | None = None
     columns: tuple[tuple[str, float], ...] = field(default=(), compare=False)  #: varied values by column
+    window_s: tuple[float, float | None] | None = None  #: metrics window [s] (None: the whole run)
 
     @property
     def key(self) -> str:
@@ -205,6 +206,8 @@ class SweepCase:
             "seed": int(self.seed),
             "overrides": {k: float(v) for k, v in sorted(self.overrides)},
         }
+        if self.window_s is not None:  # absent for the whole run, so those keys never change
+            doc["window_s"] = [float(self.window_s[0]), None if self.window_s[1] is None else float(self.window_s[1])]
         return json.dumps(doc, sort_keys=True, separators=(",", ":"))
 
     @property
@@ -237,6 +240,7 @@ class SweepSpec:
     duration_s: float = 10.0
     samples: int | None = None
     seed: int = 0
+    window_s: tuple[float, float | None] | None = None  #: metrics window [s]
 
     def __post_init__(self):
         if not self.schemes:
@@ -278,6 +282,7 @@ class SweepSpec:
             "duration_s": self.duration_s,
             "samples": self.samples,
             "seed": self.seed,
+            **({"window_s": list(self.window_s)} if self.window_s is not None else {}),
         }
 
 
@@ -289,6 +294,7 @@ def make_spec(
     duration_s: float = 10.0,
     samples: int | None = None,
     seed: int = 0,
+    window_s: tuple[float, float | None] | None = None,
 ) -> SweepSpec:
     """Build a :class:`SweepSpec` from option texts (``--vary`` strings, ``--set`` dict).
 
@@ -312,6 +318,7 @@ def make_spec(
         duration_s=float(duration_s),
         samples=samples,
         seed=int(seed),
+        window_s=window_s,
     )
 
 
@@ -324,7 +331,7 @@ def _check_road(text: str) -> None:
 
 
 def expand(spec: SweepSpec) -> list[SweepCase]:
-    """Every case of ``spec``, in a deterministic order (scheme, road, grid..., sample)."""
+    """Every case of ``spec``, in a deterministic order (scheme, grid..., sample, road)."""
     defaults = parameter_defaults()
     base = dict(spec.base)
     grid = [v for v in spec.vary if not v.random]
@@ -342,29 +349,33 @@ def expand(spec: SweepSpec) -> list[SweepCase]:
     by_name = {v.name: v for v in spec.vary}
     cases: list[SweepCase] = []
     seen: set[str] = set()
-    for scheme, road in itertools.product(spec.schemes, spec.roads):
+    # roads innermost: consecutive cases then share their parameters, so a worker can reuse its
+    # Diagram and only swap the road (drake_systems.sweep_worker)
+    for scheme in spec.schemes:
         for point in itertools.product(*(v.values for v in grid)):
             for i, draw in enumerate(draws):
-                values = {**dict(zip((v.name for v in grid), point)), **draw}
-                params = dict(base)
-                road_opts = []
-                for name, value in values.items():
-                    if by_name[name].target == "param":
-                        params[name] = value
-                    else:
-                        road_opts.append(f"{name}={value!r}")
-                case = SweepCase(
-                    scheme=scheme,
-                    road=":".join([road, *road_opts]),
-                    duration_s=spec.duration_s,
-                    overrides=tuple(sorted(params.items())),
-                    seed=spec.seed,
-                    sample=i if rand else None,
-                    columns=tuple(sorted(values.items())),
-                )
-                if case.key not in seen:
-                    seen.add(case.key)
-                    cases.append(case)
+                for road in spec.roads:
+                    values = {**dict(zip((v.name for v in grid), point)), **draw}
+                    params = dict(base)
+                    road_opts = []
+                    for name, value in values.items():
+                        if by_name[name].target == "param":
+                            params[name] = value
+                        else:
+                            road_opts.append(f"{name}={value!r}")
+                    case = SweepCase(
+                        scheme=scheme,
+                        road=":".join([road, *road_opts]),
+                        duration_s=spec.duration_s,
+                        overrides=tuple(sorted(params.items())),
+                        seed=spec.seed,
+                        sample=i if rand else None,
+                        columns=tuple(sorted(values.items())),
+                        window_s=spec.window_s,
+                    )
+                    if case.key not in seen:
+                        seen.add(case.key)
+                        cases.append(case)
     return cases
 
 
@@ -389,6 +400,7 @@ def case_from_dict(d: dict[str, Any]) -> SweepCase:
         seed=int(d.get("seed", 0)),
         sample=d.get("sample"),
         columns=tuple((k, float(v)) for k, v in d.get("columns", ())),
+        window_s=tuple(d["window_s"]) if d.get("window_s") is not None else None,
     )
 
 

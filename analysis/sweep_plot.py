@@ -23,6 +23,8 @@ log = logging.getLogger(__name__)
 
 #: Columns that describe a case rather than measure it.
 CASE_COLUMNS = ("case_key", "scheme", "road", "duration_s", "seed", "sample")
+#: Run statistics the default runner adds to each row (not plotted as metrics).
+RUN_COLUMNS = ("sim_wall_s", "build_s")
 SCHEME_COLORS = {"passive": "0.35", "torque": "tab:blue", "position": "tab:red"}
 ROAD_STYLES = ("-", "--", ":", "-.")
 
@@ -60,7 +62,7 @@ def metric_columns(df, varied: Iterable[str]) -> list[str]:
     """Numeric columns that are measurements (not case description, bookkeeping or parameters)."""
     import pandas as pd
 
-    skip = set(CASE_COLUMNS) | set(BOOKKEEPING) | set(varied)
+    skip = set(CASE_COLUMNS) | set(RUN_COLUMNS) | set(BOOKKEEPING) | set(varied)
     try:
         from drake_systems.parameters import Parameters
 

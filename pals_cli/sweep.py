@@ -119,6 +119,8 @@ class _Progress:
               help="Seed of the random draws and of the ISO 8608 road (one road for all cases).")
 @click.option("--duration", "duration_s", type=float, default=10.0, show_default=True,
               help="Simulated time per case [s].")
+@click.option("--window", "window", default=None, metavar="T0:T1",
+              help="Metrics window, seconds from the start (as for `pals report`; default: the whole run).")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), default=None,
               help="Sweep directory (created; rerun the same command on it to resume).")
 @click.option("--scheduler", default=None, metavar="ADDRESS",
@@ -133,7 +135,7 @@ class _Progress:
               help="Advanced: the function case -> {metric: value} the workers run (must be importable there).")
 @click.pass_context
 @clean_errors
-def sweep(ctx, schemes, roads, vary, set_items, samples, seed, duration_s, out_dir, scheduler, n_workers,
+def sweep(ctx, schemes, roads, vary, set_items, samples, seed, duration_s, window, out_dir, scheduler, n_workers,
           serial, csv, retry_failed, dry_run, runner):
     """Run a parameter sweep (simulate + metrics per case) as Dask tasks; results in --out DIR.
 
@@ -163,7 +165,13 @@ def sweep(ctx, schemes, roads, vary, set_items, samples, seed, duration_s, out_d
         sets = _parse_sets(set_items)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
-    spec = make_spec(_split(schemes), _split(roads), vary, sets, duration_s=duration_s, samples=samples, seed=seed)
+    window_s = None
+    if window is not None:
+        from analysis.metrics import parse_window
+
+        window_s = parse_window(window)
+    spec = make_spec(_split(schemes), _split(roads), vary, sets, duration_s=duration_s, samples=samples, seed=seed,
+                     window_s=window_s)
     cases = expand(spec)
     if dry_run:
         click.echo(f"{len(cases)} cases")

@@ -360,3 +360,111 @@ def test_a_case_that_kills_every_worker_is_recorded_as_failed(tmp_path):
     assert "also when it ran alone" in df.loc[bad, "error"]
     runs = [k for k, _ in executions(log_path)]
     assert runs.count(bad) == 2  # once among the others, once alone
+
+
+# ------------------------------------------------------------------------------------------
+# the real runner: Drake diagram per worker, report metrics
+
+
+def test_worker_reuses_its_diagram_and_equals_a_fresh_simulation_bit_for_bit():
+    pytest.importorskip("pydrake")
+    from drake_systems import sweep_worker as W
+    from drake_systems.simulate import run_simulation
+
+    W.clear_cache()
+    before = dict(W.STATS)
+    # same parameters, two roads: one build, the second case swaps the road trajectory; then the
+    # torque scheme (Python LeafSystem with discrete controller state) twice on one Diagram
+    spec = make_spec(["passive"], ["harmonic", "iso8608:C"], ["alpha=0.015"], duration_s=0.4)
+    torque = make_spec(["torque"], ["harmonic"], ["alpha=0.015"], duration_s=0.4)
+    cases = expand(spec) + expand(torque) * 2
+    results = [W.simulate_case(c) for c in cases]
+    assert W.STATS["builds"] - before["builds"] == 2
+    assert W.STATS["reuses"] - before["reuses"] == 2
+    assert W.STATS["road_updates"] - before["road_updates"] == 1
+    for case, got in zip(cases[1:3], results[1:3]):  # the reused ones
+        fresh = run_simulation(W.config_of(case))
+        assert set(got.topics) == set(fresh.topics)
+        for name, (t, v) in fresh.topics.items():
+            assert np.array_equal(got.topics[name][0], t) and np.array_equal(got.topics[name][1], v), name
+    # two different roads really gave two different runs
+    assert not np.array_equal(results[0].topics["/rig/road"][1], results[1].topics["/rig/road"][1])
+
+
+def test_sweep_cli_end_to_end_with_the_real_runner(tmp_path):
+    pytest.importorskip("pydrake")
+    from click.testing import CliRunner
+
+    from analysis.metrics import METRICS
+    from drake_systems import sweep_worker as W
+    from pals_cli.main import cli
+
+    out = tmp_path / "wear"
+    args = ["sweep", "--scheme", "passive,torque", "--road", "harmonic", "--vary", "alpha=0.01,0.02",
+            "--duration", "0.5", "--workers", "2", "--out", str(out), "--csv"]
+    res = CliRunner().invoke(cli, args)
+    assert res.exit_code == 0, res.output
+    assert "sweep: 4 cases, 0 already done, 4 to run on a local Dask cluster (2 workers" in res.stderr
+    assert "dask dashboard: http://" in res.stderr
+    assert "progress: 4/4 done (4 this run), 0 failed, 0 remaining" in res.stderr
+    assert "4 cases: 4 ok, 0 failed this run, 0 already done" in res.stdout
+    store = ResultStore(out)
+    df = store.dataframe()
+    assert len(df) == 4 and (df["status"] == "ok").all() and (out / "results.csv").exists()
+    assert set(METRICS) <= set(df.columns)
+    assert df["sprung_acceleration_rms_m_s2"].notna().all() and df["power_total_mean_W"].notna().all()
+    # a row from the cluster equals the same case run here, to the last digit
+    case = next(c for c in expand(make_spec(["torque"], ["harmonic"], ["alpha=0.02"], duration_s=0.5)))
+    here = W.run_case(case)
+    row = df.set_index("case_key").loc[case.key]
+    for k in METRICS:
+        assert (math.isnan(here[k]) and math.isnan(row[k])) or here[k] == row[k], k
+    # the same command again: nothing left to run
+    again = CliRunner().invoke(cli, args)
+    assert again.exit_code == 0 and "4 cases: 0 ok, 0 failed this run, 4 already done" in again.stdout
+    # figures: each metric against alpha, one line per scheme
+    figs = CliRunner().invoke(cli, ["sweep", "plot", str(out), "--metric", "sprung_acceleration_rms_m_s2",
+                                    "--metric", "power_motoring_peak_W"])
+    assert figs.exit_code == 0, figs.output
+    paths = [Path(p) for p in figs.stdout.split()]
+    assert [p.name for p in paths] == ["sprung_acceleration_rms_m_s2__vs__backlash_half_gap_rad.png",
+                                       "power_motoring_peak_W__vs__backlash_half_gap_rad.png"]
+    assert all(p.stat().st_size > 10_000 for p in paths)
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--scheme", "torque", "--road", "iso8608:B", "--vary", "alpha=1:2", "--out", "X"], "START:STOP:COUNT"),
+    (["--scheme", "torque", "--road", "iso8608:B", "--vary", "m_s=~10%", "--out", "X"], "needs --samples"),
+    (["--scheme", "torque", "--road", "iso8608:B"], "give --out DIR"),
+    (["--road", "iso8608:B", "--out", "X"], "give --scheme"),
+    (["--scheme", "torque", "--road", "iso8608:B", "--out", "X", "--runner", "nope"], "MODULE:FUNCTION"),
+    (["--scheme", "torque", "--road", "iso8608:B", "--out", "X", "--window", "2:1"], "T0 < T1"),
+])
+def test_sweep_cli_bad_input_is_one_line_exit_2(tmp_path, args, message):
+    from click.testing import CliRunner
+
+    from pals_cli.main import cli
+
+    args = [str(tmp_path / a) if a == "X" else a for a in args]
+    res = CliRunner().invoke(cli, ["sweep", *args])
+    assert res.exit_code == 2, res.output
+    assert message in res.stderr and res.stderr.count("\n") == 1 and "Traceback" not in res.output
+
+
+def test_sweep_cli_serial_with_a_custom_runner_and_a_different_sweep_refused(tmp_path, monkeypatch):
+    from click.testing import CliRunner
+
+    from pals_cli.main import cli
+
+    monkeypatch.syspath_prepend(str(Path(__file__).parent))
+    out = str(tmp_path / "s")
+    base = ["sweep", "--scheme", "torque", "--road", "iso8608:B", "--vary", "alpha=0.01,0.02",
+            "--vary", "eps=0.5,0.7", "--duration", "0.2", "--out", out, "--serial",
+            "--runner", "test_sweep:failing_runner"]
+    res = CliRunner().invoke(cli, base)
+    assert res.exit_code == 0, res.output
+    assert "4 cases: 2 ok, 2 failed this run" in res.stdout
+    assert "ValueError: diverged at epsilon 0.7" in res.stderr
+    longer = [("0.3" if a == "0.2" else a) for a in base]
+    res = CliRunner().invoke(cli, longer)
+    assert res.exit_code == 2 and "holds a different sweep (differs in duration_s)" in res.stderr
