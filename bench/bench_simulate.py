@@ -3,7 +3,8 @@
 Prints, measured in this one run on this machine:
 
 * the Drake real-time factor (simulated s per wall-clock s, Diagram build excluded, MCAP
-  writing excluded) of ``drake_systems.simulate.run_simulation`` with its default integrator;
+  writing excluded) of what ``drake_systems.simulate.run_simulation`` runs (the Diagram's
+  default integrator, 1 kHz logging), with the integrator's step statistics;
 * the ``solve_ivp`` real-time factor of the same equations (``drake_systems.reference``: H1a's
   rig/shaft/drive functions evaluated with scalar math, wired as the Diagram wires them);
 * their ratio, against the targets (>= 20x real time, >= 5x solve_ivp);
@@ -28,7 +29,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 from drake_systems.reference import ReferenceModel, solve  # noqa: E402
 from drake_systems.road import parse_road  # noqa: E402
-from drake_systems.simulate import SimulationConfig, run_simulation  # noqa: E402
+from drake_systems.simulate import SimulationConfig  # noqa: E402
 
 COMPARED = (
     "sprung_acceleration_m_s2", "suspension_deflection_m", "tyre_force_N", "hss_speed_rad_s", "iq_A",
@@ -39,6 +40,37 @@ COMPARED = (
 def rms(x: np.ndarray) -> float:
     """RMS about the mean (the variation the paper's Table III reports)."""
     return float(np.sqrt(np.mean((x - np.mean(x)) ** 2)))
+
+
+def run_drake(config: SimulationConfig):
+    """What ``run_simulation`` does (build, simulate, collect the logs), plus integrator statistics."""
+    from drake_systems import diagram as dg
+    from drake_systems.simulate import SimulationResult, build_metadata
+
+    params = config.parameters()
+    t0 = time.perf_counter()
+    built = dg.build_diagram(params, config.road, scheme=config.scheme, duration_s=config.duration_s,
+                             log_period_s=config.log_period_s)
+    build = time.perf_counter() - t0
+    t1, c1 = time.perf_counter(), time.process_time()
+    sim = dg.make_simulator(built)
+    sim.AdvanceTo(config.duration_s)
+    context = sim.get_context()
+    topics = {}
+    for name, sink in built.loggers.items():
+        data = sink.FindLog(context)
+        topics[name] = (np.array(data.sample_times()), np.array(data.data()).T)
+    wall, cpu = time.perf_counter() - t1, time.process_time() - c1
+    integ = sim.get_integrator()
+    stats = {
+        "integrator": dg.DEFAULT_INTEGRATOR,
+        "steps": integ.get_num_steps_taken(),
+        "derivative_evaluations": integ.get_num_derivative_evaluations(),
+        "smallest_step_s": integ.get_smallest_adapted_step_size_taken(),
+    }
+    result = SimulationResult(topics=topics, metadata=build_metadata(config, params), config=config,
+                              wall_time_s=wall, build_time_s=build, cpu_time_s=cpu)
+    return result, stats
 
 
 def main(argv=None) -> int:
@@ -52,11 +84,15 @@ def main(argv=None) -> int:
     config = SimulationConfig(road=parse_road(args.road), duration_s=args.duration)
     params = config.parameters()
 
-    result = run_simulation(config)
+    result, stats = run_drake(config)
     drake_rtf = result.real_time_factor
     drake_cpu_rtf = args.duration / result.cpu_time_s
     print(f"Drake:     {args.duration:g} s of {config.road.label()} in {result.wall_time_s:.2f} s wall, "
           f"{result.cpu_time_s:.2f} s CPU (build {result.build_time_s:.2f} s): {drake_rtf:.2f}x real time")
+    n_deriv = stats["derivative_evaluations"]
+    print(f"           {stats['integrator']}, {stats['steps']} steps, {n_deriv} derivative evaluations "
+          f"({result.cpu_time_s / max(n_deriv, 1) * 1e6:.1f} us CPU each, logging included), "
+          f"smallest step {stats['smallest_step_s']:.2g} s")
     sys.stdout.flush()
 
     model = ReferenceModel(params, config.road, args.duration)
@@ -69,7 +105,7 @@ def main(argv=None) -> int:
         return 1
     scipy_rtf, scipy_cpu_rtf = args.duration / wall, args.duration / cpu
     print(f"solve_ivp: {args.method} rtol {args.rtol:g}, {sol.nfev} right-hand-side evaluations in {wall:.2f} s wall, "
-          f"{cpu:.2f} s CPU: {scipy_rtf:.2f}x real time")
+          f"{cpu:.2f} s CPU: {scipy_rtf:.2f}x real time ({cpu / max(sol.nfev, 1) * 1e6:.1f} us CPU each)")
 
     ref = model.signals(sol.t, sol.y.T, COMPARED)
     print("\nRMS outputs (about the mean), Drake vs solve_ivp:")
