@@ -8,8 +8,8 @@ torque T_s has direct feedthrough from both. Signals that depend on inputs (spru
 tyre force) come from the stateless ``rig_signals`` system, which only loggers and schemes read.
 
 Every logged/measured signal is one element of a named "bus" vector (a Multiplexer of all system
-outputs); each topic logger reads a ``MatrixGain`` row selection of it, so each logger's vector is
-exactly that topic's ``signal_names`` in schema order. Schemes get measured signals the same way
+outputs); one VectorLogSink logs the bus and ``BuiltDiagram.loggers[topic]`` is a
+:class:`TopicLog` view whose rows are exactly that topic's ``signal_names`` in schema order. Schemes get measured signals the same way
 (:meth:`SchemeHandles.signal_port`) and command the drive through :meth:`SchemeHandles.connect_drive_command`,
 which inserts the CiA 301 one-SYNC latency (a ZeroOrderHold at the control period): a
 command a controller computes from the samples at SYNC k-1 takes effect at SYNC k.
@@ -139,10 +139,45 @@ def _register_optional_schemes() -> None:
         log.debug("no controllers module: %s", exc)
 
 
+class _RowsLog:
+    """Rows of a VectorLog (same read API: sample_times(), data() [n x N], num_samples())."""
+
+    def __init__(self, log, rows):
+        self._log, self._rows = log, rows
+
+    def sample_times(self):
+        return self._log.sample_times()
+
+    def data(self):
+        return self._log.data()[self._rows, :]
+
+    def num_samples(self):
+        return self._log.num_samples()
+
+
+class TopicLog:
+    """One topic's view of the bus logger, used like a VectorLogSink: ``FindLog(context)``
+    returns a log whose ``data()`` rows are exactly the topic's ``signal_names`` (schema order);
+    ``FindMutableLog(context)`` is the shared bus log (``Clear()`` clears every topic)."""
+
+    def __init__(self, sink, rows: Sequence[int], topic: str):
+        self.sink, self.rows, self.topic = sink, list(rows), topic
+
+    @property
+    def size(self) -> int:
+        return len(self.rows)
+
+    def FindLog(self, context):  # noqa: N802 (Drake's spelling)
+        return _RowsLog(self.sink.FindLog(context), self.rows)
+
+    def FindMutableLog(self, context):  # noqa: N802
+        return self.sink.FindMutableLog(context)
+
+
 @dataclass
 class BuiltDiagram:
     diagram: Any
-    loggers: dict[str, Any]  #: topic name -> VectorLogSink (vector = topic.signal_names)
+    loggers: dict[str, Any]  #: topic name -> TopicLog (or VectorLogSink for /control): rows = topic.signal_names
     systems: dict[str, Any]  #: "rig", "rig_signals", "shaft", "drive", "road", "scheme", ...
     params: Parameters
     scheme: str
@@ -246,7 +281,7 @@ def build_diagram(
     ``scheme_factory`` overrides ``SCHEMES[scheme]``. Loggers publish every ``log_period_s``.
     """
     from pydrake.systems.framework import DiagramBuilder
-    from pydrake.systems.primitives import MatrixGain, VectorLogSink
+    from pydrake.systems.primitives import VectorLogSink
 
     if scheme_factory is None:
         if scheme not in SCHEMES:
@@ -269,14 +304,15 @@ def build_diagram(
     )
     scheme_factory(builder, handles, params)
 
-    loggers = {}
+    # One VectorLogSink of the whole bus, viewed per topic: six sinks with a selection gain each
+    # cost 6 publish events per sample and made the 1 kHz logging ~40 % of the run time; one
+    # sink is ~20 % faster overall (measured on the 2 Hz harmonic, RK3).
+    bus_sink = builder.AddNamedSystem("log bus", VectorLogSink(len(bus_names), log_period_s))
+    builder.Connect(bus_port, bus_sink.get_input_port())
+    loggers: dict[str, Any] = {}
     for name in SIMULATED_TOPICS:
         topic = TOPICS_BY_NAME[name]
-        gain = builder.AddNamedSystem(f"select {name}", MatrixGain(_selection(bus_names, topic.signal_names)))
-        builder.Connect(bus_port, gain.get_input_port())
-        sink = builder.AddNamedSystem(f"log {name}", VectorLogSink(len(topic.signals), log_period_s))
-        builder.Connect(gain.get_output_port(), sink.get_input_port())
-        loggers[name] = sink
+        loggers[name] = TopicLog(bus_sink, [bus_names.index(n) for n in topic.signal_names], name)
     if handles.control_port is not None:
         topic = TOPICS_BY_NAME["/control"]
         sink = builder.AddNamedSystem("log /control", VectorLogSink(len(topic.signals), log_period_s))

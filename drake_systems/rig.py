@@ -254,8 +254,10 @@ class RigModel:
         # Mass matrix and velocity-product terms (module docstring).
         m11 = m_s + m_u
         m12 = m_u * lk.beta2
-        m22 = m_u * (lk.beta2 * lk.beta2 + lk.scrub_rate * lk.scrub_rate) + j_l * lk.beta1 * lk.beta1
-        dm22 = 2.0 * m_u * (lk.beta2 * lk.dbeta2 + lk.scrub_rate * lk.dscrub_rate) + 2.0 * j_l * lk.beta1 * lk.dbeta1
+        # W moves on a circle of radius L_w about A: beta2^2 + s^2 = L_w^2 (and its theta-derivative
+        # is 0), so m_u's share of m22 is constant; written out, the identity saves Expression nodes.
+        m22 = m_u * p.wishbone_length_m**2 + j_l * lk.beta1 * lk.beta1
+        dm22 = 2.0 * j_l * lk.beta1 * lk.dbeta1
         h1 = m_u * lk.dbeta2 * thd * thd
         h2 = 0.5 * dm22 * thd * thd
 

@@ -32,8 +32,9 @@ def bump_then_flat(builder):
 def test_loggers_carry_exactly_the_schema_topics():
     built = build_diagram(P, None, duration_s=0.01, road_port_factory=flat_road)
     assert set(built.loggers) == set(SIMULATED_TOPICS)
-    for name, sink in built.loggers.items():
-        assert sink.get_input_port().size() == len(TOPICS_BY_NAME[name].signals)
+    for name, log in built.loggers.items():
+        assert log.size == len(TOPICS_BY_NAME[name].signals)
+        assert [built.bus_names[i] for i in log.rows] == list(TOPICS_BY_NAME[name].signal_names)
     for name in ("rig", "shaft", "drive", "road", "scheme"):
         assert name in built.systems
     assert set(CAN_MEASURED) <= set(built.bus_names)
