@@ -113,21 +113,31 @@ class _Clock:
         self.cpu = time.process_time() - self.c
 
 
-def stage_ours(path: str) -> dict:
+def stage_ours(path: str, repeats: int = 3) -> dict:
+    """read_can_log ``repeats`` times (best and median: the machine may be shared), then parse
+    and decode separately once. The peak RSS is that of one read_can_log (results are freed
+    between runs)."""
     from can_bridge.decode import decode_frames
     from can_bridge.logs import read_can_log, read_frames
 
+    walls, cpus = [], []
+    for _ in range(repeats):
+        with _Clock() as total:
+            log = read_can_log(path)
+        walls.append(total.wall)
+        cpus.append(total.cpu)
+        counts = dict(log.counts)
+        del log
+    peak = _peak_mb()
     with _Clock() as parse:
         parsed = read_frames(path)
     with _Clock() as decode:
         decode_frames(parsed.frames)
-    del parsed
-    with _Clock() as total:
-        log = read_can_log(path)
-    return {"frames": log.counts["total"], "decoded": log.counts["decoded"],
+    return {"frames": counts["total"], "decoded": counts["decoded"],
             "parse_s": parse.wall, "parse_cpu_s": parse.cpu, "decode_s": decode.wall,
-            "decode_cpu_s": decode.cpu, "read_can_log_s": total.wall,
-            "read_can_log_cpu_s": total.cpu, "peak_mb": _peak_mb()}
+            "decode_cpu_s": decode.cpu, "read_can_log_s": min(walls),
+            "read_can_log_median_s": float(np.median(walls)), "read_can_log_cpu_s": min(cpus),
+            "peak_mb": peak}
 
 
 def stage_report(path: str) -> dict:
@@ -238,7 +248,9 @@ def main() -> None:
     def rates(frames, wall, cpu):
         return f"{frames / wall / 1e6:.2f} M frames/s wall, {frames / cpu / 1e6:.2f} M/s CPU"
 
-    print(f"(a) ours read_can_log: {rates(n, ours['read_can_log_s'], ours['read_can_log_cpu_s'])}"
+    print(f"(a) ours read_can_log (best of 3; median wall "
+          f"{n / ours['read_can_log_median_s'] / 1e6:.2f} M/s): "
+          f"{rates(n, ours['read_can_log_s'], ours['read_can_log_cpu_s'])}"
           f"  [parse {rates(n, ours['parse_s'], ours['parse_cpu_s'])}; decode "
           f"{rates(n, ours['decode_s'], ours['decode_cpu_s'])}]  {n:,} frames, "
           f"peak RSS {ours['peak_mb']:.0f} MB")
