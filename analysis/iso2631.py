@@ -26,6 +26,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from scipy import fft as sp_fft
 from scipy import signal
 
 # Annex A parameters of W_k [Hz] and quality factors.
@@ -85,8 +86,8 @@ def wk_filter(acceleration_m_s2: np.ndarray, fs_hz: float) -> np.ndarray:
 def wk_weighted_rms(acceleration_m_s2: np.ndarray, fs_hz: float) -> float:
     """ISO 2631-1 W_k-weighted r.m.s. acceleration a_w [m/s^2] of a uniformly sampled record.
 
-    a_w = sqrt(sum_k |W_k(f_k)|^2 |X_k|^2) / N over the one-sided spectrum of the mean-removed
-    record (Parseval), i.e. the r.m.s. of the record filtered by the exact analog W_k.
+    a_w = sqrt(sum_k |W_k(f_k)|^2 |X_k|^2 / (N_fft * N)) over the one-sided spectrum of the
+    mean-removed record (Parseval), i.e. the r.m.s. of the record filtered by the exact analog W_k.
     The mean is removed first (W_k has zero gain at 0 Hz).
     """
     x = np.asarray(acceleration_m_s2, dtype=float)
@@ -95,13 +96,18 @@ def wk_weighted_rms(acceleration_m_s2: np.ndarray, fs_hz: float) -> float:
     if n < 2:
         return float("nan")
     x = x - x.mean()
-    spectrum = np.fft.rfft(x)
-    f = np.fft.rfftfreq(n, d=1.0 / fs_hz)
+    # Zero-pad to a length with small prime factors: an FFT of a length with a large prime
+    # factor (a resampled CAN record can have one) is 20x slower. Padding keeps Parseval
+    # (sum x^2 = sum |X_k|^2 / n_fft) and only interpolates the spectrum, which the smooth
+    # |W_k|^2 does not notice.
+    n_fft = sp_fft.next_fast_len(n, real=True)
+    spectrum = sp_fft.rfft(x, n_fft)
+    f = np.fft.rfftfreq(n_fft, d=1.0 / fs_hz)
     weight = wk_magnitude(f)
     power = np.abs(spectrum * weight) ** 2
-    # one-sided: bins other than DC and (even n) Nyquist stand for two of the two-sided bins
+    # one-sided: bins other than DC and (even n_fft) Nyquist stand for two of the two-sided bins
     factor = np.full(power.shape, 2.0)
     factor[0] = 1.0
-    if n % 2 == 0:
+    if n_fft % 2 == 0:
         factor[-1] = 1.0
-    return float(math.sqrt(np.sum(factor * power)) / n)
+    return float(math.sqrt(np.sum(factor * power) / (n_fft * n)))

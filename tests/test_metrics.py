@@ -264,3 +264,12 @@ def test_shared_sample_log_matches_the_independent_decoder():
     assert m["iq_peak_A"] == pytest.approx(2.355, abs=1e-3)
     iq = log.topics[DRIVE.name]["iq_A"]
     assert metrics.rms_about_mean(iq) == pytest.approx(1.6004, abs=1e-4)
+
+
+def test_wk_rms_of_an_awkward_record_length_is_unchanged_by_fft_padding():
+    fs = 200.0
+    n = 2 * 49999  # 49999 is prime: the FFT is zero-padded to a fast length
+    t = np.arange(n) / fs
+    a = np.sin(2 * np.pi * 3.0 * t) + 0.5 * np.sin(2 * np.pi * 0.9 * t)
+    expected = math.sqrt((iso2631.wk_magnitude(3.0)[0] ** 2 + 0.25 * iso2631.wk_magnitude(0.9)[0] ** 2) / 2)
+    assert iso2631.wk_weighted_rms(a, fs) == pytest.approx(expected, rel=1e-3)
