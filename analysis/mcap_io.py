@@ -25,6 +25,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import mmap
 import os
 import struct
 import time
@@ -540,7 +541,20 @@ def read_mcap(path: str | os.PathLike, *, include_raw_can: bool = True) -> McapL
     """
     path = os.fspath(path)
     with open(path, "rb") as f:
-        buf = f.read()
+        size = os.fstat(f.fileno()).st_size
+        # A memory map reads the file through the page cache instead of a private copy.
+        buf: Any = f.read() if size < 4096 else mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+    try:
+        return _read_buffer(path, buf, include_raw_can)
+    finally:
+        if isinstance(buf, mmap.mmap):
+            try:
+                buf.close()
+            except BufferError:  # a view still exported: the map goes with the garbage collector
+                pass
+
+
+def _read_buffer(path: str, buf: Any, include_raw_can: bool) -> McapLog:
     if len(buf) < len(_MAGIC) or buf[:len(_MAGIC)] != _MAGIC:
         raise LogFormatError(f"{path}: not an MCAP file (bad magic)")
 
