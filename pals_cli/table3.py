@@ -1,0 +1,272 @@
+"""``pals table3``: the paper's Table III in simulation, beside the measured one.
+
+Runs the 9 road x scheme cases (harmonic, bump, sweep x passive, torque, position) with
+``drake_systems.simulate.run_simulation``, writes each to MCAP and takes its metrics with the
+report library (``analysis.report.build_report``: the same definitions as ``pals report``).
+
+Windows (the paper's RMS values are over 1 s of the harmonic and bump records and 50 s of the
+sweep): harmonic 1 s of steady state, [3, 4] s of a 4 s run (the road ramps in over 0.5 s);
+bump [0, 1] s, the second that contains the bump (it starts at 0.2 s and lasts 0.5 s); sweep
+the whole 50 s. ``--quick`` shortens every case (harmonic [1, 2] s, bump [0, 1] s, a 5 s sweep)
+for tests and smoke runs: its numbers are not the paper's cases, and the output says so.
+
+JSON (``--json``): exactly ``{"rows": [{"road", "scheme", "metric", "simulated", "paper"}]}``,
+``metric`` a report metric key, NaN/missing -> null, ``paper`` null where Table III has "-".
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import tempfile
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import click
+
+from pals_cli.errors import clean_errors
+
+ROADS = ("harmonic", "bump", "sweep")
+SCHEMES = ("passive", "torque", "position")
+SCHEME_LABELS = {"passive": "passive", "torque": "active-t", "position": "active-p"}
+
+#: Table III of the paper (measured on the rig). None = "-" in the table.
+PAPER: dict[str, dict[str, dict[str, float | None]]] = {
+    "harmonic": {
+        "sprung_acceleration_rms_m_s2": {"passive": 2.70, "torque": 1.89, "position": 1.93},
+        "suspension_deflection_rms_mm": {"passive": 8.6, "torque": 4.0, "position": 3.6},
+        "power_motoring_mean_W": {"passive": None, "torque": 28.7, "position": 9.8},
+        "power_generating_mean_W": {"passive": None, "torque": -18.1, "position": -25.1},
+        "power_total_mean_W": {"passive": None, "torque": 8.3, "position": -3.2},
+    },
+    "bump": {
+        "sprung_acceleration_rms_m_s2": {"passive": 1.65, "torque": 1.24, "position": 1.37},
+        "suspension_deflection_rms_mm": {"passive": 4.2, "torque": 3.3, "position": 2.7},
+        "power_motoring_peak_W": {"passive": None, "torque": 61.2, "position": 35.1},
+    },
+    "sweep": {
+        "sprung_acceleration_rms_m_s2": {"passive": 1.81, "torque": 1.39, "position": 1.42},
+        "suspension_deflection_rms_mm": {"passive": 6.0, "torque": 3.2, "position": 2.5},
+        "power_motoring_peak_W": {"passive": None, "torque": 75.1, "position": 44.0},
+    },
+}
+
+#: Metrics whose reduction over passive Table III states (not the power figures: passive draws ~0 W).
+RELATIVE_METRICS = ("sprung_acceleration_rms_m_s2", "suspension_deflection_rms_mm")
+
+#: Metrics beyond Table III printed for the paper's qualitative claims (speed overshoots,
+#: i_q saturation near 2.5 Hz).
+EXTRA_METRICS = ("hss_speed_overshoot_percent", "iq_peak_A", "time_at_current_limit_s")
+
+
+@dataclass(frozen=True)
+class Case:
+    road: str
+    scheme: str
+    duration_s: float
+    window_s: tuple[float, float]
+    sweep_duration_s: float = 50.0
+
+
+def parse_cases(text: str | None) -> set[tuple[str, str]] | None:
+    """``"harmonic:passive,bump:torque"`` -> {(road, scheme)}; None = all 9 (ConfigError if bad)."""
+    from analysis.errors import ConfigError
+
+    if not text:
+        return None
+    out = set()
+    for item in text.split(","):
+        road, _, scheme = item.strip().partition(":")
+        if road not in ROADS or scheme not in SCHEMES:
+            raise ConfigError(f"--cases: {item.strip()!r} is not ROAD:SCHEME with ROAD in {'|'.join(ROADS)} "
+                              f"and SCHEME in {'|'.join(SCHEMES)}")
+        out.add((road, scheme))
+    return out
+
+
+def cases(quick: bool = False, only: set[tuple[str, str]] | None = None) -> list[Case]:
+    if quick:
+        plan = {"harmonic": (2.0, (1.0, 2.0)), "bump": (1.0, (0.0, 1.0)), "sweep": (5.0, (0.0, 5.0))}
+    else:
+        plan = {"harmonic": (4.0, (3.0, 4.0)), "bump": (1.5, (0.0, 1.0)), "sweep": (50.0, (0.0, 50.0))}
+    return [Case(road, scheme, plan[road][0], plan[road][1], sweep_duration_s=plan["sweep"][0])
+            for road in ROADS for scheme in SCHEMES if only is None or (road, scheme) in only]
+
+
+def run_case(case: Case, overrides: dict[str, float], out_dir: Path) -> dict:
+    """Simulate one case, write its MCAP into ``out_dir``; its metrics over the case window."""
+    import drake_systems.controllers  # noqa: F401 - registers "torque" and "position"
+    from analysis.errors import PalsError
+    from analysis.report import build_report
+    from drake_systems.road import RoadSpec
+    from drake_systems.simulate import SimulationConfig, run_simulation, write_mcap
+
+    road = RoadSpec(kind=case.road)
+    if case.road == "sweep":
+        road = replace(road, sweep_duration_s=case.sweep_duration_s)
+    config = SimulationConfig(scheme=case.scheme, road=road, duration_s=case.duration_s,
+                              overrides=tuple(sorted(overrides.items())))
+    t0 = time.perf_counter()
+    result = run_simulation(config)
+    path = out_dir / f"table3-{case.road}-{case.scheme}.mcap"
+    write_mcap(result, path)
+    report = build_report([str(path)], window=case.window_s)
+    if report.problems:
+        raise PalsError("; ".join(report.problems))
+    out = {"case": case, "path": str(path), "metrics": dict(report.logs[0].metrics),
+           "window_s": tuple(report.logs[0].window_s), "wall_s": time.perf_counter() - t0}
+    if case.road == "sweep":  # i_q saturation near 2.5 Hz: the last fifth of the sweep
+        tail = (0.8 * case.sweep_duration_s, case.sweep_duration_s)
+        r2 = build_report([str(path)], window=tail)
+        out["sweep_tail"] = {"window_s": tail, "metrics": dict(r2.logs[0].metrics)} if not r2.problems else None
+    return out
+
+
+def run_table3(overrides: dict[str, float] | None = None, quick: bool = False, out_dir: Path | None = None,
+               progress=None, only: set[tuple[str, str]] | None = None) -> list[dict]:
+    """Every case's result dict (see :func:`run_case`), in ROADS x SCHEMES order."""
+    overrides = dict(overrides or {})
+    results = []
+    with tempfile.TemporaryDirectory(prefix="pals-table3-") as tmp:
+        target = Path(out_dir) if out_dir is not None else Path(tmp)
+        target.mkdir(parents=True, exist_ok=True)
+        for case in cases(quick, only):
+            results.append(run_case(case, overrides, target))
+            if progress is not None:
+                progress(results[-1])
+    return results
+
+
+def _num(x):
+    if x is None:
+        return None
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def json_rows(results: list[dict]) -> dict:
+    by = {(r["case"].road, r["case"].scheme): r for r in results}
+    rows = []
+    for road in ROADS:
+        for metric, paper in PAPER[road].items():
+            for scheme in SCHEMES:
+                r = by.get((road, scheme))
+                rows.append({"road": road, "scheme": scheme, "metric": metric,
+                             "simulated": _num(r["metrics"].get(metric)) if r else None,
+                             "paper": paper[scheme]})
+    return {"rows": rows}
+
+
+def _pct(value, base):
+    value, base = _num(value), _num(base)
+    if value is None or base is None or base == 0:
+        return ""
+    return f" ({100.0 * (base - value) / abs(base):.1f} %)"
+
+
+def _fmt(x, digits=2):
+    x = _num(x)
+    return "-" if x is None else f"{x:.{digits}f}"
+
+
+def text_table(results: list[dict], quick: bool) -> str:
+    from analysis.metrics import METRICS
+
+    by = {(r["case"].road, r["case"].scheme): r for r in results}
+    lines = ["Table III, simulated (sim) beside the paper's measurements (paper); (x %) = reduction over passive.",
+             "Model: uncalibrated declared model (no rail/plate friction): expect passive far above the rig's."]
+    if quick:
+        lines.append("QUICK RUN: shortened cases (5 s sweep); these are not the paper's cases.")
+    head = f"{'road':<9} {'metric':<30} " + " ".join(f"{SCHEME_LABELS[s] + ' sim/paper':>26}" for s in SCHEMES)
+    lines += [head, "-" * len(head)]
+    for road in ROADS:
+        for metric, paper in PAPER[road].items():
+            unit = METRICS.get(metric, ("", ""))[0]
+            cells = []
+            for scheme in SCHEMES:
+                r = by.get((road, scheme))
+                sim = r["metrics"].get(metric) if r else None
+                base_sim = by[(road, "passive")]["metrics"].get(metric) if (road, "passive") in by else None
+                psv = paper["passive"]
+                relative = scheme != "passive" and metric in RELATIVE_METRICS
+                s = _fmt(sim) + (_pct(sim, base_sim) if relative else "")
+                p = _fmt(paper[scheme]) + (_pct(paper[scheme], psv) if relative else "")
+                cells.append(f"{s + ' / ' + p:>26}")
+            lines.append(f"{road:<9} {metric + ' [' + unit + ']':<30} " + " ".join(cells))
+    lines.append("")
+    lines.append("Beyond the table (simulated): " + ", ".join(EXTRA_METRICS))
+    for road in ROADS:
+        for metric in EXTRA_METRICS:
+            if not any((road, s) in by for s in SCHEMES):
+                continue
+            cells = [f"{_fmt(by[(road, s)]['metrics'].get(metric)) if (road, s) in by else '-':>12}" for s in SCHEMES]
+            lines.append(f"{road:<9} {metric:<30} " + " ".join(cells))
+    for scheme in SCHEMES:
+        r = by.get(("sweep", scheme))
+        tail = r.get("sweep_tail") if r else None
+        if tail:
+            m = tail["metrics"]
+            lines.append(f"sweep {SCHEME_LABELS[scheme]}: last {tail['window_s'][1] - tail['window_s'][0]:g} s "
+                         f"(2.0-2.5 Hz): peak i_q {_fmt(m.get('iq_peak_A'))} A, "
+                         f"{_fmt(m.get('time_at_current_limit_s'), 3)} s at the current limit")
+    lines.append("")
+    lines.append("Windows: " + "; ".join(
+        f"{r['case'].road} {r['window_s'][0]:g}-{r['window_s'][1]:g} s"
+        for r in {r['case'].road: r for r in results}.values())
+        + " (harmonic: 1 s of steady state; bump: the 1 s containing it; sweep: the whole record).")
+    lines.append("Wall time: " + ", ".join(f"{r['case'].road}/{r['case'].scheme} {r['wall_s']:.1f} s" for r in results)
+                 + f"; total {sum(r['wall_s'] for r in results):.1f} s")
+    return "\n".join(lines)
+
+
+def write_figures(results: list[dict], directory: Path) -> list[str]:
+    """Per road, the report library's figures with passive / active-t / active-p overlaid."""
+    from analysis.figures import write_figures as report_figures
+    from analysis.report import build_report
+    from drake_systems.parameters import Parameters
+
+    p = Parameters()
+    k = p.torque_constant_Nm_per_A
+    written = []
+    for road in ROADS:
+        rs = [r for r in results if r["case"].road == road]
+        if not rs:
+            continue
+        rep = build_report([r["path"] for r in rs], window=rs[0]["window_s"])
+        written += report_figures(rep.logs, str(directory / road), rated_torque_Nm=k * p.current_limit_continuous_A,
+                                  peak_torque_Nm=k * p.current_limit_peak_A)
+    return written
+
+
+@click.command()
+@click.option("--json", "as_json", is_flag=True, help="Print {\"rows\": [...]} as JSON.")
+@click.option("--figures", "figures_dir", default=None, metavar="DIR",
+              help="Write the 9 MCAP files and per-road figures (time series, operating points) into DIR.")
+@click.option("--set", "set_items", multiple=True, metavar="NAME=VALUE",
+              help="Override a parameter (repeatable), e.g. --set epsilon=0.67.")
+@click.option("--quick", is_flag=True, help="Shortened cases (tests, smoke runs); not the paper's windows.")
+@click.option("--cases", "case_list", default=None, metavar="ROAD:SCHEME,...",
+              help="Run only these cases (e.g. harmonic:passive,harmonic:torque); default all 9.")
+@clean_errors
+def table3(as_json: bool, figures_dir: str | None, set_items, quick: bool, case_list: str | None) -> None:
+    """Simulate the 9 road x scheme cases and print Table III beside the paper's."""
+    from pals_cli.model import parse_set
+
+    overrides = parse_set(set_items)
+    only = parse_cases(case_list)
+    out_dir = Path(figures_dir) if figures_dir else None
+
+    def progress(r):
+        c = r["case"]
+        click.echo(f"  {c.road}/{c.scheme}: {c.duration_s:g} s simulated in {r['wall_s']:.1f} s", err=True)
+
+    results = run_table3(overrides, quick=quick, out_dir=out_dir, progress=None if as_json else progress,
+                         only=only)
+    if out_dir is not None:
+        for path in write_figures(results, out_dir):
+            click.echo(f"wrote {path}", err=True)
+    if as_json:
+        click.echo(json.dumps(json_rows(results), indent=1))
+    else:
+        click.echo(text_table(results, quick))

@@ -1,0 +1,56 @@
+"""`pals table3`: JSON contract, paper figures, one real end-to-end run of a reduced case list."""
+
+import json
+import math
+
+import pytest
+from click.testing import CliRunner
+
+from pals_cli import table3 as t3
+from pals_cli.main import cli
+
+
+def test_paper_table_is_the_issue_table():
+    assert t3.PAPER["harmonic"]["sprung_acceleration_rms_m_s2"] == {"passive": 2.70, "torque": 1.89, "position": 1.93}
+    assert t3.PAPER["harmonic"]["power_total_mean_W"] == {"passive": None, "torque": 8.3, "position": -3.2}
+    assert t3.PAPER["sweep"]["power_motoring_peak_W"]["position"] == 44.0
+    # the paper's percentages follow from its numbers: 30.0 % and 53.5 % at 2 Hz (active-t)
+    assert 100 * (2.70 - 1.89) / 2.70 == pytest.approx(30.0, abs=0.05)
+    assert 100 * (8.6 - 4.0) / 8.6 == pytest.approx(53.5, abs=0.05)
+
+
+def test_full_plan_has_the_paper_windows():
+    plan = {(c.road, c.scheme): c for c in t3.cases()}
+    assert len(plan) == 9
+    assert plan[("harmonic", "torque")].window_s == (3.0, 4.0)  # 1 s of steady state
+    assert plan[("bump", "passive")].window_s == (0.0, 1.0)
+    assert plan[("sweep", "position")].window_s == (0.0, 50.0) and plan[("sweep", "position")].duration_s == 50.0
+
+
+def test_bad_case_list_is_one_clean_error():
+    res = CliRunner().invoke(cli, ["table3", "--cases", "harmonic:hybrid"])
+    assert res.exit_code == 2
+    assert res.output.strip().startswith("error: --cases") and "Traceback" not in res.output
+    res = CliRunner().invoke(cli, ["table3", "--set", "no_such_parameter=1"])
+    assert res.exit_code == 2 and "error:" in res.output
+
+
+@pytest.mark.slow
+def test_reduced_run_end_to_end(tmp_path, monkeypatch):
+    pytest.importorskip("pydrake")
+    monkeypatch.setenv("PALS_CACHE_DIR", str(tmp_path / "cache"))
+    res = CliRunner().invoke(cli, ["table3", "--quick", "--json", "--cases", "bump:passive,bump:torque"])
+    assert res.exit_code == 0, res.output
+    doc = json.loads(res.output)
+    assert list(doc) == ["rows"]
+    rows = doc["rows"]
+    assert len(rows) == 3 * (5 + 3 + 3)
+    assert all(list(r) == ["road", "scheme", "metric", "simulated", "paper"] for r in rows)
+    by = {(r["road"], r["scheme"], r["metric"]): r for r in rows}
+    acc_p = by[("bump", "passive", "sprung_acceleration_rms_m_s2")]["simulated"]
+    acc_t = by[("bump", "torque", "sprung_acceleration_rms_m_s2")]["simulated"]
+    assert math.isfinite(acc_p) and math.isfinite(acc_t)
+    assert acc_t < acc_p  # the H-inf torque scheme improves ride comfort over the bump
+    assert by[("bump", "torque", "power_motoring_peak_W")]["simulated"] > 1.0  # it draws power
+    assert by[("harmonic", "torque", "sprung_acceleration_rms_m_s2")]["simulated"] is None  # not run
+    assert by[("harmonic", "torque", "sprung_acceleration_rms_m_s2")]["paper"] == 1.89
