@@ -42,7 +42,7 @@ whose signal is not in the log, or that has no qualifying samples, is NaN -> JSO
 
 ``reduction_percent`` against a baseline log: ``100 * (baseline - value) / |baseline|`` for each
 metric (positive = smaller than the baseline, the paper's "reduction over the passive case");
-NaN when either is NaN or the baseline is 0.
+NaN when either is NaN, the baseline is 0, or the two have opposite signs.
 """
 
 from __future__ import annotations
@@ -274,10 +274,15 @@ def compute_metrics(topics: Mapping[str, pd.DataFrame], *, current_limit_A: floa
 
 
 def reduction_percent(metrics: Mapping[str, float], baseline: Mapping[str, float]) -> dict[str, float]:
-    """100*(baseline - value)/|baseline| per metric; NaN where undefined."""
+    """100*(baseline - value)/|baseline| per metric; NaN where undefined.
+
+    Undefined: either value NaN, a zero baseline, or value and baseline of opposite sign (a
+    "reduction" of a mean power from -0.01 W to +9 W says nothing).
+    """
     out = {}
     for k in METRICS:
         v, b = metrics.get(k, NAN), baseline.get(k, NAN)
-        ok = v is not None and b is not None and math.isfinite(v) and math.isfinite(b) and b != 0
+        ok = (v is not None and b is not None and math.isfinite(v) and math.isfinite(b) and b != 0
+              and (v == 0 or (v > 0) == (b > 0)))
         out[k] = 100.0 * (b - v) / abs(b) if ok else NAN
     return out

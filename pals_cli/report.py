@@ -89,7 +89,7 @@ def _print_table(result) -> None:
     from analysis.report import metric_rows
 
     # Piped output (files, CI logs) gets a wide table rather than rich's 80-column default.
-    width = None if sys.stdout.isatty() else 60 + 28 * len(result.logs)
+    width = None if sys.stdout.isatty() else 72 + 38 * len(result.logs)
     console = Console(file=sys.stdout, soft_wrap=False, width=width)
     title = "pals report" + (f" (reduction vs {result.baseline.label})" if result.baseline else "")
     table = Table(title=title, show_lines=False)

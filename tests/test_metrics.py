@@ -146,6 +146,10 @@ def test_reduction_percent():
     assert red["sprung_acceleration_rms_m_s2"] == pytest.approx(30.0)
     assert red["suspension_deflection_rms_mm"] == pytest.approx(53.49, abs=0.01)
     assert math.isnan(red["power_total_mean_W"])
+    signs = metrics.reduction_percent(dict(base, power_total_mean_W=8.3, power_generating_mean_W=-25.1),
+                                      dict(base, power_total_mean_W=-0.01, power_generating_mean_W=-18.1))
+    assert math.isnan(signs["power_total_mean_W"])  # opposite signs: no reduction
+    assert signs["power_generating_mean_W"] == pytest.approx(100 * (-18.1 + 25.1) / 18.1)
 
 
 # ---------------------------------------------------------------- CAN alignment ------------
