@@ -128,15 +128,50 @@ def _passive_scheme(builder, handles: SchemeHandles, params: Parameters) -> None
 
 
 SchemeFn = Callable[[Any, SchemeHandles, Parameters], None]
+
+
+class _SchemeRegistry(dict):
+    """name -> scheme; reading it (``in``, iteration, lookup) first imports
+    ``drake_systems.controllers``, which registers "torque" and "position" (its import pulls in
+    python-control, ~2 s, so it is not done when this module is imported)."""
+
+    _loaded = False
+
+    def _load(self) -> None:
+        if not _SchemeRegistry._loaded:
+            _SchemeRegistry._loaded = True
+            try:
+                import drake_systems.controllers  # noqa: F401  (registers itself via setdefault)
+            except ImportError as exc:
+                log.debug("no controllers module: %s", exc)
+
+    def __contains__(self, key):
+        self._load()
+        return super().__contains__(key)
+
+    def __iter__(self):
+        self._load()
+        return super().__iter__()
+
+    def __getitem__(self, key):
+        self._load()
+        return super().__getitem__(key)
+
+    def keys(self):
+        self._load()
+        return super().keys()
+
+    def items(self):
+        self._load()
+        return super().items()
+
+    def __len__(self):
+        self._load()
+        return super().__len__()
+
+
 #: name -> callable(builder, handles, params); drake_systems.controllers registers "torque", "position".
-SCHEMES: dict[str, SchemeFn] = {"passive": _passive_scheme}
-
-
-def _register_optional_schemes() -> None:
-    try:  # H4's controllers register themselves into SCHEMES on import
-        import drake_systems.controllers  # noqa: F401
-    except ImportError as exc:  # not written yet
-        log.debug("no controllers module: %s", exc)
+SCHEMES: dict[str, SchemeFn] = _SchemeRegistry(passive=_passive_scheme)
 
 
 class _RowsLog:
@@ -284,8 +319,6 @@ def build_diagram(
     from pydrake.systems.primitives import VectorLogSink
 
     if scheme_factory is None:
-        if scheme not in SCHEMES:
-            _register_optional_schemes()
         if scheme not in SCHEMES:
             raise KeyError(f"unknown scheme {scheme!r} (choose {', '.join(SCHEMES)})")
         scheme_factory = SCHEMES[scheme]
