@@ -1,4 +1,4 @@
-"""The rig Diagram: road -> rig <-> shaft <-> drive <- scheme, one VectorLogSink per schema topic.
+"""The rig Diagram: road -> rig <-> shaft <-> drive <- scheme, logged per schema topic.
 
 :func:`build_diagram` wires C++-evaluated systems only (SymbolicVectorSystems, primitives);
 Python runs only in a scheme's discrete controller (at 200 Hz) and between ``AdvanceTo`` slices.
@@ -9,9 +9,9 @@ tyre force) come from the stateless ``rig_signals`` system, which only loggers a
 
 Every logged/measured signal is one element of a named "bus" vector (a Multiplexer of all system
 outputs); one VectorLogSink logs the bus and ``BuiltDiagram.loggers[topic]`` is a
-:class:`TopicLog` view whose rows are exactly that topic's ``signal_names`` in schema order. Schemes get measured signals the same way
-(:meth:`SchemeHandles.signal_port`) and command the drive through :meth:`SchemeHandles.connect_drive_command`,
-which inserts the CiA 301 one-SYNC latency (a ZeroOrderHold at the control period): a
+:class:`TopicLog` view whose rows are exactly that topic's ``signal_names`` in schema order.
+Schemes get measured signals from the bus (:meth:`SchemeHandles.signal_port`) and command the
+drive through :meth:`SchemeHandles.connect_drive_command`, which inserts the CiA 301 one-SYNC latency (a ZeroOrderHold at the control period): a
 command a controller computes from the samples at SYNC k-1 takes effect at SYNC k.
 """
 
@@ -44,6 +44,12 @@ INTEGRATORS = (
     "runge_kutta3", "bogacki_shampine3", "runge_kutta5", "runge_kutta2", "radau3", "implicit_euler",
 )
 ERROR_CONTROLLED = frozenset(INTEGRATORS) - {"runge_kutta2"}
+# Chosen by measurement (2 Hz harmonic, 4 s, RMS of every logged signal vs a 1e-7 run): RK3 at
+# 1e-3 keeps continuous signals within 1.3e-4 relative; Bogacki-Shampine 3 and RK5 at the same
+# tolerance are slower and less accurate here, fixed-step RK2 at 0.5 ms is ~45 % faster but
+# 1.6e-3 off on the rocker torque (backlash impacts), implicit Radau3 is ~100x slower (the
+# backlash/clamp switches defeat its Newton iterations). The drive's fast poles (-3142 1/s
+# i_q* filter, -2588 +- 870j 1/s current loop) keep explicit steps below ~0.8 ms.
 DEFAULT_INTEGRATOR = "runge_kutta3"
 DEFAULT_ACCURACY = 1e-3
 DEFAULT_MAX_STEP_S = 2e-3
