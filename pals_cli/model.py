@@ -85,7 +85,20 @@ def run_model(set_items, as_json: bool) -> str:
 @click.option("--json", "as_json", is_flag=True, help="Print the JSON document instead of tables.")
 @click.option("--set", "set_items", multiple=True, metavar="NAME=VALUE",
               help="Override a parameter (repeatable), e.g. --set backlash_half_gap_rad=0.02.")
+@click.option("--controller", is_flag=True,
+              help="Print the H-inf controllers' gains at 0.1/0.5/2/5/20 Hz and the backlash epsilon instead.")
+@click.option("--figures", "figures_dir", default=None, metavar="DIR",
+              help="With --controller: write DIR/controller_bode.png and DIR/epsilon.png.")
 @clean_errors
-def model(as_json: bool, set_items: tuple[str, ...]) -> None:
+def model(as_json: bool, set_items: tuple[str, ...], controller: bool = False, figures_dir: str | None = None) -> None:
     """Every model parameter, the geometry's derived equivalents and the natural frequencies."""
+    if controller:  # drake_systems.hinf / pals_cli.controller_info (numpy + python-control, no pydrake)
+        from pals_cli import controller_info
+
+        overrides = parse_set(set_items)
+        doc = controller_info.controller_document(overrides)
+        click.echo(json.dumps(doc, indent=2) if as_json else controller_info.render_text(doc))
+        for path in controller_info.write_figures(overrides, figures_dir) if figures_dir else ():
+            click.echo(f"wrote {path}", err=True)
+        return
     click.echo(run_model(set_items, as_json))

@@ -155,3 +155,27 @@ def test_cache_is_keyed_by_the_inputs(designs, tmp_path, monkeypatch):
     assert len(list(tmp_path.glob("hinf-torque-*.pkl"))) == 3
     files[0].write_bytes(b"garbage")  # a corrupt entry is recomputed, not fatal
     assert hinf.design("torque").consistent
+
+
+def test_model_controller_cli_without_pydrake(tmp_path):
+    """`pals model --controller` (and hinf/linear_model/backlash_df) run with pydrake blocked."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    code = ("import sys; sys.modules['pydrake'] = None\n"
+            "from pals_cli.main import cli\n"
+            "cli(['model', '--controller', '--json', '--figures', sys.argv[1]])\n")
+    env = {**os.environ, "PALS_CACHE_DIR": str(tmp_path / "cache"), "MPLBACKEND": "Agg"}
+    proc = subprocess.run([sys.executable, "-c", code, str(tmp_path / "figs")], capture_output=True, text=True,
+                          env=env, cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))), timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    doc = json.loads(proc.stdout)
+    g = doc["schemes"]["torque"]["gains"]
+    assert g["frequency_hz"] == [0.1, 0.5, 2.0, 5.0, 20.0]
+    assert doc["schemes"]["torque"]["gamma_verified"] == pytest.approx(doc["schemes"]["torque"]["gamma_reported"], rel=0.01)
+    assert doc["epsilon"]["applied"] == 0.5
+    assert (tmp_path / "figs" / "controller_bode.png").stat().st_size > 10_000
+    assert (tmp_path / "figs" / "epsilon.png").stat().st_size > 5_000
+    assert "pydrake" not in proc.stderr
