@@ -54,6 +54,14 @@ class Parameters:
     plate_friction_speed_m_s: float = _p(0.005, "m/s", "chosen", "tanh smoothing speed of F_ty")
     rocker_inertia_kgm2: float = _p(2.0e-3, "kg*m^2", "chosen", "J_l, rocker inertia about K (steel rocker, 74 mm)")
 
+    # --- Candidate effects of `pals residual` (drake_systems/effects.py); the defaults leave the
+    # declared model unchanged, a fitted value adds the effect --------------------------------
+    suspension_friction_N: float = _p(0.0, "N", "chosen", "f_susp, Coulomb friction on the suspension deflection (strut, joints, tyre scrub), -f tanh(dl_s_dot/v0) along l_s (0: declared model)")
+    suspension_friction_speed_m_s: float = _p(0.005, "m/s", "chosen", "tanh smoothing speed of f_susp")
+    strut_damping_asymmetry: float = _p(0.0, "1", "chosen", "a: strut damping c_SD (1 + a) in rebound (strut extending), c_SD (1 - a) in compression, blended by tanh(v/v0) (0: declared model)")
+    strut_damping_asymmetry_speed_m_s: float = _p(0.01, "m/s", "chosen", "v0 of the rebound/compression blend tanh(dl_SD/dt / v0)")
+    strut_progressive_stiffness_N_per_m3: float = _p(0.0, "N/m^3", "chosen", "k3, progressive strut spring / bump stop: tension + k3 (l_SD - l_SD,eq)^3 about the static length (0: declared model)")
+
     # --- Actuator chain, eqs. (1)-(10), Table II ----------------------------------------
     torque_constant_Nm_per_A: float = _p(0.51, "N*m/A", "paper", "K_e, PMSM torque constant (Table II)")
     gearbox_ratio: float = _p(40.0, "1", "paper", "G_gbx, HSS:LSS (Section II.B)")

@@ -30,6 +30,10 @@ work, Q_th per unit dtheta_LW):
   It acts at W upwards: Q_z += F_tz, Q_th += F_tz beta2;
 * lateral plate friction F_ty = -mu F_tz tanh(ydot_W / v0) at W through the scrub: Q_th += F_ty s;
 * rail friction on the carriage: Q_z -= f_rail tanh(zdot_s / v0);
+* candidate effects of ``pals residual`` (``drake_systems/effects.py``; each 0 by default, and
+  then left out of the expressions): strut damping c_SD (1 + a tanh(ldot_SD / v0)) (rebound !=
+  compression), a progressive strut term k3 (l_SD - l_SD,eq)^3 about the static length, and
+  Coulomb friction on the deflection, -f_susp tanh(ldot_s / v0) along l_s: Q_th += F beta2;
 * shaft torque on the rocker T_s (``shaft.py``): Q_th += T_s beta1 (eq. 16, virtual work).
 
 The four-bar derivatives beta1 and beta1' are exact: implicit differentiation of the closure
@@ -182,6 +186,7 @@ class RigModel:
         lo, hi = KINEMATICS_RANGE_RAD
         self.rocker_poly = Poly1D(lambda t: linkage(t, p).rocker_angle, th0 + lo, th0 + hi, ROCKER_POLY_DEGREE)
         self.strut_poly = Poly1D(lambda t: linkage(t, p).strut_length, th0 + lo, th0 + hi, STRUT_POLY_DEGREE)
+        self.strut_length_eq_m = float(self.strut_poly.value(th0))  #: l_SD,eq of the progressive term
 
     def equilibrium_state(self) -> list[float]:
         """[z_s, theta_LW, zdot_s, thetadot_LW] at static equilibrium."""
@@ -264,6 +269,12 @@ class RigModel:
         # Strut along G-E (tension positive here; the schema logs compression positive).
         l_sd_rate = lk.beta3 * thd
         strut_tension = p.strut_stiffness_N_per_m * (lk.strut_length - self.strut_free_length_m) + p.strut_damping_Ns_per_m * l_sd_rate
+        if p.strut_damping_asymmetry:  # candidate effects (module docstring); absent at their defaults
+            strut_tension = strut_tension + p.strut_damping_asymmetry * p.strut_damping_Ns_per_m * l_sd_rate * ops.tanh(
+                l_sd_rate / p.strut_damping_asymmetry_speed_m_s)
+        if p.strut_progressive_stiffness_N_per_m3:
+            stretch = lk.strut_length - self.strut_length_eq_m
+            strut_tension = strut_tension + p.strut_progressive_stiffness_N_per_m3 * stretch * stretch * stretch
 
         # Tyre: unilateral spring-damper, no tension.
         z_u = z_s + (lk.wheel_z - self.wheel_z0_m)
@@ -281,6 +292,8 @@ class RigModel:
 
         q_z = f_tz + f_rail - m11 * grav
         q_th = (f_tz - m_u * grav) * lk.beta2 - strut_tension * lk.beta3 + f_ty * lk.scrub_rate + t_s * lk.beta1
+        if p.suspension_friction_N:
+            q_th = q_th - p.suspension_friction_N * ops.tanh(lk.beta2 * thd / p.suspension_friction_speed_m_s) * lk.beta2
         r1, r2 = q_z - h1, q_th - h2
         det = m11 * m22 - m12 * m12
         zdd_s = (m22 * r1 - m12 * r2) / det

@@ -1,0 +1,154 @@
+"""The candidate-effect library of ``pals residual``: physical effects the declared model may miss.
+
+Each :class:`Effect` is a parametrised change of the model: plant effects set fields of
+:class:`~drake_systems.parameters.Parameters` (the Drake Diagram and the replay both read them;
+each default leaves the declared model unchanged), sensor effects act on one predicted output
+channel (what a sensor reports is not what the plant does: they never enter the Diagram). Every
+effect states its physical signature: what it does to the residual, which is what tells it apart
+from the others.
+
+Bounds are physical ranges (a fit outside them is not the effect); ``scale`` is a typical size
+used to condition the least-squares problem (scipy's ``x_scale``).
+
+Sensor effects are per channel: ``sensor_delay`` expands to one candidate per measured output
+(``sensor_delay:sprung_acceleration_m_s2`` ...); their parameter names are
+``sensor.<signal>.delay_s`` / ``.gain`` / ``.offset`` (offset in the signal's SI unit). A saved
+model file keeps them under ``"sensors"``, beside the ``"parameters"`` that ``pals simulate
+--model`` reads.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+PLANT, SENSOR = "plant", "sensor"
+
+
+@dataclass(frozen=True)
+class EffectParameter:
+    """One fitted quantity: ``name`` (Parameters field or ``sensor.<signal>.<kind>``), SI bounds."""
+
+    name: str
+    lower: float
+    upper: float
+    scale: float
+    initial: float | None = None  #: None: start from the model's current value
+
+
+@dataclass(frozen=True)
+class Effect:
+    name: str
+    kind: str  #: PLANT or SENSOR
+    parameters: tuple[EffectParameter, ...]
+    signature: str
+    #: sensor effects: the output channel (schema name) it applies to
+    channel: str | None = None
+
+    @property
+    def label(self) -> str:
+        return self.name if self.channel is None else f"{self.name}:{self.channel}"
+
+
+def _plant(name, field, lower, upper, scale, signature, initial=None):
+    return Effect(name, PLANT, (EffectParameter(field, lower, upper, scale, initial),), signature)
+
+
+#: Plant effects, by name (issue 6's list).
+PLANT_EFFECTS: dict[str, Effect] = {e.name: e for e in (
+    _plant("rail_friction", "rail_friction_N", 0.0, 400.0, 20.0,
+           "Coulomb force on the carriage: flattened sprung acceleration at velocity reversals, "
+           "odd harmonics, less body motion near the 1-2 Hz body mode", initial=0.0),
+    _plant("suspension_friction", "suspension_friction_N", 0.0, 400.0, 20.0,
+           "Coulomb force on the deflection: stick at deflection-rate reversals (flat tops of l_s), "
+           "odd harmonics in l_s, stiffer-looking suspension at small amplitude", initial=0.0),
+    _plant("damper_asymmetry", "strut_damping_asymmetry", -0.9, 0.9, 0.1,
+           "rebound != compression damping: even harmonics, a mean shift of the deflection "
+           "(damper jacking), asymmetric acceleration peaks", initial=0.0),
+    _plant("spring_nonlinearity", "strut_progressive_stiffness_N_per_m3", 0.0, 1.0e11, 1.0e8,
+           "progressive spring / bump stop: residual grows with the deflection amplitude as its "
+           "cube (3rd harmonic), resonance frequency rising with amplitude", initial=0.0),
+    _plant("backlash_gap", "backlash_half_gap_rad", 0.0005, 0.05, 0.002,
+           "dead zone between motor and rocker: LSS-angle residual steps at torque reversals, "
+           "spikes in sprung acceleration at the impacts"),
+    _plant("gearbox_efficiency", "gearbox_efficiency", 0.3, 1.0, 0.05,
+           "power-flow dependent torque loss: the actuator residual differs between motoring and "
+           "generating half-cycles"),
+    _plant("shaft_stiffness", "lss_stiffness_Nm_per_rad", 300.0, 30000.0, 300.0,
+           "LSS twist: motor/rocker phase lag growing with frequency, LSS-angle residual in phase "
+           "with the rocker torque"),
+    _plant("sprung_mass", "sprung_mass_kg", 200.0, 500.0, 10.0,
+           "body-mode frequency and sprung acceleration amplitude scale as 1/sqrt(m_s), 1/m_s"),
+    _plant("unsprung_mass", "unsprung_mass_kg", 20.0, 120.0, 2.0,
+           "wheel-hop frequency (~12 Hz) shifts: residual concentrated near wheel hop"),
+    _plant("tyre_stiffness", "tyre_stiffness_N_per_m", 1.0e5, 8.0e5, 1.0e4,
+           "wheel-hop frequency and the road-to-deflection gain above the body mode"),
+    _plant("torque_constant", "torque_constant_Nm_per_A", 0.2, 1.2, 0.02,
+           "actuator force proportional to the measured current: residual proportional to i_q in "
+           "every channel"),
+)}
+
+SENSOR_KINDS = ("sensor_delay", "sensor_gain", "sensor_offset")
+_SENSOR_SIGNATURE = {
+    "sensor_delay": "a pure time shift of one channel: residual ~ delay x derivative of the signal, "
+                    "cross-correlation with the signal peaking at the lag",
+    "sensor_gain": "a scaled channel: residual proportional to the channel itself",
+    "sensor_offset": "a constant residual in one channel (non-zero residual mean)",
+}
+
+
+def sensor_effect(kind: str, channel: str, channel_rms: float = 1.0) -> Effect:
+    """A sensor effect on ``channel``; the offset's bounds/scale follow the channel's RMS."""
+    if kind == "sensor_delay":
+        par = EffectParameter(f"sensor.{channel}.delay_s", 0.0, 0.05, 0.002, 0.0)
+    elif kind == "sensor_gain":
+        par = EffectParameter(f"sensor.{channel}.gain", 0.5, 2.0, 0.02, 1.0)
+    elif kind == "sensor_offset":
+        r = max(float(channel_rms), 1e-12)
+        par = EffectParameter(f"sensor.{channel}.offset", -2.0 * r, 2.0 * r, 0.05 * r, 0.0)
+    else:
+        raise KeyError(f"unknown sensor effect {kind!r}")
+    return Effect(kind, SENSOR, (par,), _SENSOR_SIGNATURE[kind], channel)
+
+
+#: Every candidate name ``--candidates`` accepts (a sensor kind means: every measured channel;
+#: ``kind:signal`` selects one).
+CANDIDATE_NAMES = tuple(PLANT_EFFECTS) + SENSOR_KINDS
+
+#: Declared-model refinement fitted with every candidate: the paper's linearised strut
+#: (k_SD, c_SD of Table I) are the least certain of its figures, and a few % of either must not
+#: be mistaken for an effect. Never reported as a finding; written into the saved model.
+REFINEMENT = (
+    EffectParameter("strut_stiffness_N_per_m", 0.7 * 157614.0, 1.3 * 157614.0, 2000.0),
+    EffectParameter("strut_damping_Ns_per_m", 0.5 * 5792.0, 1.5 * 5792.0, 100.0),
+)
+
+
+def resolve_candidates(names: Sequence[str] | None, channels: Sequence[str],
+                       channel_rms: dict[str, float] | None = None) -> list[Effect]:
+    """Effects for ``--candidates`` (None: all), sensor kinds expanded over ``channels``.
+
+    ``KeyError`` names an unknown candidate or channel.
+    """
+    channel_rms = channel_rms or {}
+    selected = list(CANDIDATE_NAMES) if not names else [n.strip() for n in names if n.strip()]
+    out: list[Effect] = []
+    for item in selected:
+        kind, _, channel = item.partition(":")
+        if kind in PLANT_EFFECTS and not channel:
+            out.append(PLANT_EFFECTS[kind])
+        elif kind in SENSOR_KINDS:
+            chans = [channel] if channel else list(channels)
+            for c in chans:
+                if c not in channels:
+                    raise KeyError(f"candidate {item!r}: {c!r} is not a measured channel "
+                                   f"(measured: {', '.join(channels)})")
+                out.append(sensor_effect(kind, c, channel_rms.get(c, 1.0)))
+        else:
+            raise KeyError(f"unknown candidate effect {item!r} (choose from {', '.join(CANDIDATE_NAMES)})")
+    seen, unique = set(), []
+    for e in out:
+        if e.label not in seen:
+            seen.add(e.label)
+            unique.append(e)
+    return unique

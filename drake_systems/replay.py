@@ -1,0 +1,378 @@
+"""Replay: drive the rig model with a log's own inputs, fast enough to fit parameters on it.
+
+Inputs (sampled at the log's rate, e.g. the rig's 200 Hz SYNC):
+
+* the road displacement z_r [m] from the cam encoder (linear between samples, so zdot_r is the
+  slope of each sample interval);
+* the measured q-axis current i_q [A] (linear between samples): T_em = K_e i_q, so the whole
+  electrical loop of ``drive.py`` drops out. A log with commands but no current gets i_q from
+  the torque-mode command path instead (:func:`current_from_torque_commands`).
+
+What is integrated: the rig (``rig.RigModel``: z_s, theta_LW and rates), the backlash key
+(``shaft.shaft_evaluate``: theta_b) and the motor-side mechanics of ``drive.drive_evaluate``
+(theta_LSS, omega_LSS: eq. (1)-(5) with the smoothed power-flow efficiency), 7 states, plus
+the candidate effects (``parameters.py``: suspension friction, strut damping asymmetry,
+progressive strut spring) that ``rig.py`` also carries.
+
+Why not the Drake Diagram: its SymbolicVectorSystems bake the parameter values into their
+Expressions, so a least-squares fit would rebuild the Diagram (~1 s) and run Drake's
+error-controlled integrator (~1-3 s per 50 s of log) per residual evaluation, several hundred
+of them per ``pals residual``. The same equations here, compiled with numba and integrated with
+a fixed-step RK4 at ``substeps`` x the log rate, replay 50 s of a 200 Hz log in ~0.1 s
+(``bench/bench_residual.py``). The equations are held against ``RigModel.evaluate`` /
+``shaft_evaluate`` / ``drive_evaluate`` (numpy) at random states in ``tests/test_residual_replay.py``,
+and the final model of a fit is checked against the Drake Diagram by the same test.
+
+Parameters enter as a float vector (:func:`parameter_vector`), so a fit never recompiles.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from drake_systems.geometry import Geometry
+from drake_systems.parameters import Parameters
+from drake_systems.rig import RigModel
+
+log = logging.getLogger(__name__)
+
+#: Predicted signals, in this order (schema names): what the rig's sensors measure besides the
+#: two inputs (accelerometer, deflection potentiometer, motor speed and position of the drive).
+OUTPUT_NAMES = ("sprung_acceleration_m_s2", "suspension_deflection_m", "hss_speed_rad_s", "lss_angle_rad")
+STATE_NAMES = ("z_s", "theta_lw", "zdot_s", "thetadot_lw", "backlash_angle", "theta_lss", "omega_lss")
+#: Default RK4 substeps per log sample: 1 kHz at a 200 Hz log (the backlash gap relaxes at
+#: k_LSS/c_LSS = 330 1/s, the tyre mode is ~12 Hz; RK4's error at 1 ms is < 1e-3 of the
+#: signals, see the test against solve_ivp).
+DEFAULT_SUBSTEPS = 5
+
+# Layout of the parameter vector: plain Parameters fields, then derived constants.
+_FIELDS = (
+    "sprung_mass_kg", "unsprung_mass_kg", "strut_stiffness_N_per_m", "strut_damping_Ns_per_m",
+    "tyre_stiffness_N_per_m", "tyre_damping_Ns_per_m", "gravity_m_s2", "wishbone_length_m",
+    "rail_friction_N", "rail_friction_speed_m_s", "plate_friction_coefficient", "plate_friction_speed_m_s",
+    "rocker_inertia_kgm2", "suspension_friction_N", "suspension_friction_speed_m_s",
+    "strut_damping_asymmetry", "strut_damping_asymmetry_speed_m_s", "strut_progressive_stiffness_N_per_m3",
+    "torque_constant_Nm_per_A", "gearbox_ratio", "gearbox_efficiency", "motor_side_inertia_kgm2",
+    "hss_viscous_Nms_per_rad", "hss_friction_Nm", "hss_friction_speed_rad_s", "lss_stiffness_Nm_per_rad",
+    "lss_damping_Nms_per_rad", "backlash_half_gap_rad", "power_flow_smoothing_W",
+)
+_DERIVED = ("strut_free_length_m", "strut_length_eq_m", "tyre_precompression_m", "wheel_z0_m", "rocker_angle0_rad")
+_IDX = {n: i for i, n in enumerate(_FIELDS + _DERIVED)}
+(MS, MU, KSD, CSD, KT, CT, GRAV, LW, FRAIL, VRAIL, MUPL, VPL, JL, FSUS, VSUS, ASYM, VASYM, K3,
+ KE, GR, ETA, JM, CR, TRF, WRF, KLSS, CLSS, ALPHA, P0, L0, LEQ, D0, ZW0, RC0) = range(len(_IDX))
+
+
+@dataclass(frozen=True)
+class Kinematics:
+    """Polynomial four-bar and strut of ``RigModel`` (geometry only: fixed during a fit)."""
+
+    centre: float
+    inv_half_width: float
+    rocker: np.ndarray  #: theta_RC(x) power series, x = (theta - centre) / half_width
+    rocker_d1: np.ndarray  #: d theta_RC / d theta [rad/rad] as a power series in x
+    rocker_d2: np.ndarray
+    strut: np.ndarray  #: l_SD(x)
+    strut_d1: np.ndarray
+
+    @classmethod
+    def of(cls, model: RigModel) -> "Kinematics":
+        rp, sp = model.rocker_poly, model.strut_poly
+        return cls(rp.centre, 1.0 / rp.half_width, np.array(rp.coef), np.array(rp.d1), np.array(rp.d2),
+                   np.array(sp.coef), np.array(sp.d1))
+
+
+_GEOMETRY_FIELDS = (
+    "wishbone_length_m", "wishbone_angle_eq_rad", "strut_mount_radius_m", "strut_top_y_m", "strut_top_z_m",
+    "rocker_pivot_y_m", "rocker_pivot_z_m", "rocker_length_m", "pushrod_length_m",
+)
+
+
+def geometry_key(p: Parameters) -> tuple:
+    return tuple(getattr(p, n) for n in _GEOMETRY_FIELDS)
+
+
+def parameter_vector(p: Parameters, model: RigModel | None = None) -> np.ndarray:
+    """The kernel's parameter vector for ``p`` (derived constants as ``RigModel`` computes them)."""
+    model = model if model is not None and geometry_key(model.p) == geometry_key(p) else RigModel(p)
+    g = Geometry(p)
+    th0 = p.wishbone_angle_eq_rad
+    vec = [float(getattr(p, n)) for n in _FIELDS]
+    vec += [
+        g.strut_free_length_m(),  # depends on m_s and k_SD: keeps theta_LW0 the equilibrium
+        float(model.strut_poly.value(th0)),
+        (p.sprung_mass_kg + p.unsprung_mass_kg) * p.gravity_m_s2 / p.tyre_stiffness_N_per_m,
+        model.wheel_z0_m,
+        model.rocker_angle0_rad,
+    ]
+    return np.array(vec, dtype=np.float64)
+
+
+def _jit():
+    """Compile the kernel (numba; cached on disk next to this module after the first run)."""
+    import numba
+
+    @numba.njit(cache=True, inline="always")
+    def horner(c, x):
+        acc = c[c.shape[0] - 1]
+        for i in range(c.shape[0] - 2, -1, -1):
+            acc = acc * x + c[i]
+        return acc
+
+    @numba.njit(cache=True)
+    def rhs(x, z_r, zd_r, iq, P, kc, kih, rp, rp1, rp2, sp, sp1, dx):
+        """dx/dt into ``dx``; returns the sprung acceleration [m/s^2] (the rig's zddot_s)."""
+        z_s, th, zd_s, thd, th_b_raw, th_lss, w_lss = x[0], x[1], x[2], x[3], x[4], x[5], x[6]
+        xx = (th - kc) * kih
+        rc = horner(rp, xx)
+        beta1 = horner(rp1, xx)  # Poly1D's derivative series are per rad already
+        dbeta1 = horner(rp2, xx)
+        l_sd = horner(sp, xx)
+        beta3 = horner(sp1, xx)
+        lw = P[LW]
+        c, s = math.cos(th), math.sin(th)
+        beta2, dbeta2 = lw * c, -lw * s
+        scrub, dscrub = -lw * s, -lw * c
+        m_s, m_u, j_l, grav = P[MS], P[MU], P[JL], P[GRAV]
+        m11 = m_s + m_u
+        m12 = m_u * beta2
+        m22 = m_u * (beta2 * beta2 + scrub * scrub) + j_l * beta1 * beta1
+        dm22 = 2.0 * m_u * (beta2 * dbeta2 + scrub * dscrub) + 2.0 * j_l * beta1 * dbeta1
+        h1 = m_u * dbeta2 * thd * thd
+        h2 = 0.5 * dm22 * thd * thd
+        # strut (tension +): linear spring, progressive term about the static length, damping
+        # c_SD (1 + a tanh(v/v0)): rebound (extension, v > 0) c(1+a), compression c(1-a)
+        v_sd = beta3 * thd
+        dl = l_sd - P[LEQ]
+        damping = P[CSD] * (1.0 + P[ASYM] * math.tanh(v_sd / P[VASYM]))
+        tension = P[KSD] * (l_sd - P[L0]) + P[K3] * dl * dl * dl + damping * v_sd
+        # tyre: unilateral spring-damper
+        z_u = z_s + (lw * s - P[ZW0])
+        zd_u = zd_s + beta2 * thd
+        comp = z_r - z_u + P[D0]
+        f_tz = 0.0
+        if comp > 0.0:
+            f_tz = max(0.0, P[KT] * comp + P[CT] * (zd_r - zd_u))
+        f_ty = -P[MUPL] * f_tz * math.tanh(scrub * thd / P[VPL])
+        f_rail = -P[FRAIL] * math.tanh(zd_s / P[VRAIL])
+        f_susp = -P[FSUS] * math.tanh(beta2 * thd / P[VSUS])  # along l_s, dl_s/dtheta = beta2
+        # shaft and backlash key (shaft.py)
+        alpha, k, cl = P[ALPHA], P[KLSS], P[CLSS]
+        th_b = min(max(th_b_raw, -alpha), alpha)
+        th_d = th_lss - (rc - P[RC0])
+        w_d = w_lss - beta1 * thd
+        g = w_d + (k / cl) * (th_d - th_b)
+        if th_b_raw >= alpha:
+            th_b_dot = min(0.0, g)
+            t_s = cl * max(0.0, g)
+        elif th_b_raw <= -alpha:
+            th_b_dot = max(0.0, g)
+            t_s = cl * min(0.0, g)
+        else:
+            th_b_dot = g
+            t_s = 0.0
+        # rig generalized forces and accelerations
+        q_z = f_tz + f_rail - m11 * grav
+        q_th = (f_tz - m_u * grav) * beta2 - tension * beta3 + f_ty * scrub + f_susp * beta2 + t_s * beta1
+        r1, r2 = q_z - h1, q_th - h2
+        det = m11 * m22 - m12 * m12
+        zdd_s = (m22 * r1 - m12 * r2) / det
+        thdd = (m11 * r2 - m12 * r1) / det
+        # motor side, eq. (1)-(5), measured current in
+        w_hss = P[GR] * w_lss
+        t_hss = P[KE] * iq - (P[CR] * w_hss + P[TRF] * math.tanh(w_hss / P[WRF]))
+        mflow = math.tanh(t_hss * w_hss / P[P0])
+        eta = P[ETA]
+        t_lss = P[GR] * t_hss * (0.5 * (1.0 + mflow) * eta + 0.5 * (1.0 - mflow) / eta)
+        dx[0] = zd_s
+        dx[1] = thd
+        dx[2] = zdd_s
+        dx[3] = thdd
+        dx[4] = th_b_dot
+        dx[5] = w_lss
+        dx[6] = (t_lss - t_s) / P[JM]
+        return zdd_s
+
+    @numba.njit(cache=True)
+    def replay(dt, n_sub, z_r, iq, x0, P, kc, kih, rp, rp1, rp2, sp, sp1, out, states):
+        """RK4, ``n_sub`` steps per sample interval; inputs linear within each interval."""
+        n = z_r.shape[0]
+        x = x0.copy()
+        k1 = np.empty(7)
+        k2 = np.empty(7)
+        k3 = np.empty(7)
+        k4 = np.empty(7)
+        xt = np.empty(7)
+        h = dt / n_sub
+        for i in range(n):
+            j = i if i < n - 1 else n - 2
+            zd = (z_r[j + 1] - z_r[j]) / dt
+            di = (iq[j + 1] - iq[j]) / dt
+            # outputs at the sample instant (the accelerometer reads zddot_s there)
+            acc = rhs(x, z_r[i], zd, iq[i], P, kc, kih, rp, rp1, rp2, sp, sp1, k1)
+            out[i, 0] = acc
+            out[i, 1] = P[LW] * math.sin(x[1]) - P[ZW0]
+            out[i, 2] = P[GR] * x[6]
+            out[i, 3] = x[5]
+            for m in range(7):
+                states[i, m] = x[m]
+            if i == n - 1:
+                break
+            if not (abs(x[1]) < 1.0 and abs(x[2]) < 100.0):  # diverged: leave the rest NaN
+                for r in range(i + 1, n):
+                    for m in range(4):
+                        out[r, m] = np.nan
+                break
+            for sub in range(n_sub):
+                tau = sub * h
+                za, ia = z_r[i] + zd * tau, iq[i] + di * tau
+                zm, im = za + zd * 0.5 * h, ia + di * 0.5 * h
+                ze, ie = za + zd * h, ia + di * h
+                if sub > 0:
+                    rhs(x, za, zd, ia, P, kc, kih, rp, rp1, rp2, sp, sp1, k1)
+                for m in range(7):
+                    xt[m] = x[m] + 0.5 * h * k1[m]
+                rhs(xt, zm, zd, im, P, kc, kih, rp, rp1, rp2, sp, sp1, k2)
+                for m in range(7):
+                    xt[m] = x[m] + 0.5 * h * k2[m]
+                rhs(xt, zm, zd, im, P, kc, kih, rp, rp1, rp2, sp, sp1, k3)
+                for m in range(7):
+                    xt[m] = x[m] + h * k3[m]
+                rhs(xt, ze, zd, ie, P, kc, kih, rp, rp1, rp2, sp, sp1, k4)
+                for m in range(7):
+                    x[m] += h / 6.0 * (k1[m] + 2.0 * k2[m] + 2.0 * k3[m] + k4[m])
+        return out
+
+    return rhs, replay
+
+
+_KERNELS = None
+
+
+def kernels():
+    global _KERNELS
+    if _KERNELS is None:
+        _KERNELS = _jit()
+    return _KERNELS
+
+
+@dataclass(frozen=True)
+class ReplayInputs:
+    """A log's inputs on a uniform grid: ``dt_s`` [s], road z_r [m], current i_q [A] (length N)."""
+
+    dt_s: float
+    road_position_m: np.ndarray
+    iq_A: np.ndarray
+    #: initial state (``STATE_NAMES``); None: from the first measured samples (:func:`initial_state`)
+    x0: np.ndarray | None = None
+
+
+class Replayer:
+    """Replays one log's inputs for many parameter sets (geometry fixed by ``base``)."""
+
+    def __init__(self, base: Parameters, inputs: ReplayInputs, substeps: int = DEFAULT_SUBSTEPS):
+        self.base = base
+        self.inputs = inputs
+        self.substeps = int(substeps)
+        self.model = RigModel(base)
+        self.kin = Kinematics.of(self.model)
+        self._x0 = None if inputs.x0 is None else np.asarray(inputs.x0, float)
+        self.n_replays = 0
+
+    def params(self, overrides: dict[str, float] | None = None) -> Parameters:
+        p = self.base.with_overrides(overrides) if overrides else self.base
+        if geometry_key(p) != geometry_key(self.base):
+            raise ValueError("a replay keeps the geometry of its base parameters")
+        return p
+
+    def set_initial_state(self, x0) -> None:
+        self._x0 = np.asarray(x0, float)
+
+    def run(self, overrides: dict[str, float] | None = None, *, with_states: bool = False):
+        """Predicted ``OUTPUT_NAMES`` [N, 4] (and states [N, 7] with ``with_states``)."""
+        _, replay = kernels()
+        p = self.params(overrides)
+        vec = parameter_vector(p, self.model)
+        n = self.inputs.road_position_m.size
+        out = np.full((n, len(OUTPUT_NAMES)), np.nan)
+        states = np.full((n, len(STATE_NAMES)), np.nan)
+        x0 = self._x0 if self._x0 is not None else equilibrium_state(p, self.model)
+        x0 = x0.copy()
+        x0[4] = min(max(x0[4], -p.backlash_half_gap_rad), p.backlash_half_gap_rad)
+        k = self.kin
+        replay(float(self.inputs.dt_s), self.substeps, np.ascontiguousarray(self.inputs.road_position_m, float),
+               np.ascontiguousarray(self.inputs.iq_A, float), x0, vec, k.centre, k.inv_half_width,
+               k.rocker, k.rocker_d1, k.rocker_d2, k.strut, k.strut_d1, out, states)
+        self.n_replays += 1
+        return (out, states) if with_states else out
+
+
+def equilibrium_state(p: Parameters, model: RigModel | None = None) -> np.ndarray:
+    model = model or RigModel(p)
+    return np.array(model.equilibrium_state() + [0.0, 0.0, 0.0])
+
+
+def initial_state(p: Parameters, road_position_m: np.ndarray, deflection_m: np.ndarray | None,
+                  lss_angle_rad: np.ndarray | None, dt_s: float, model: RigModel | None = None) -> np.ndarray:
+    """A state consistent with the first measured samples (no metadata needed).
+
+    theta_LW from the measured deflection (inverting l_s = L sin theta), its rate from the first
+    difference; the tyre at its static compression (z_s = z_r - l_s, the wheel on the road);
+    theta_LSS from the measured LSS angle with the key centred where the shaft is untwisted;
+    everything else at rest. The fit discards a warm-up window, so errors here decay out.
+    """
+    model = model or RigModel(p)
+    x0 = equilibrium_state(p, model)
+    g = Geometry(p)
+    zr = np.asarray(road_position_m, float)
+    if deflection_m is not None and np.isfinite(deflection_m[:2]).all():
+        th = g.theta_from_deflection(deflection_m[:2])
+        x0[1] = float(th[0])
+        x0[3] = float((th[1] - th[0]) / dt_s)
+        x0[0] = float(zr[0] - deflection_m[0])
+        x0[2] = float((zr[1] - zr[0] - deflection_m[1] + deflection_m[0]) / dt_s)
+    if lss_angle_rad is not None and np.isfinite(lss_angle_rad[:2]).all():
+        x0[5] = float(lss_angle_rad[0])
+        x0[6] = float((lss_angle_rad[1] - lss_angle_rad[0]) / dt_s)
+        rc = float(model.rocker_poly.value(x0[1])) - model.rocker_angle0_rad
+        x0[4] = x0[5] - rc  # theta_b = theta_d when the shaft is untwisted (clamped to the gap)
+    return x0
+
+
+def current_from_torque_commands(target_torque_Nm: np.ndarray, dt_s: float, p: Parameters) -> np.ndarray:
+    """i_q [A] at the samples from cyclic-synchronous-torque commands (mode 10), no current logged.
+
+    The drive's torque-mode path of ``drive.py``: i_cmd = clamp(T*/K_e, +-I_peak), one SYNC of
+    RPDO latency (a command sent in period k acts from SYNC k+1), the i_q* low-pass at
+    ``iq_filter_hz`` and the current loop as a first-order lag at Kp_i/L_q (~780 Hz; its PI
+    zero cancels the R_s/L_q pole). Both lags are discretized exactly for the zero-order-held
+    command. Not modelled here: the I^2t fold-back (a replay of a log that stays under the
+    continuous rating is unaffected) and the back-EMF disturbance the PI rejects.
+    """
+    cmd = np.clip(np.asarray(target_torque_Nm, float) / p.torque_constant_Nm_per_A,
+                  -p.current_limit_peak_A, p.current_limit_peak_A)
+    cmd = np.concatenate([[0.0], cmd[:-1]])  # one SYNC of latency
+    a1 = 2.0 * math.pi * p.iq_filter_hz
+    a2 = p.current_kp_V_per_A / p.q_inductance_H
+    # two cascaded first-order lags under ZOH, exact per interval (distinct poles a1 != a2)
+    e1, e2 = math.exp(-a1 * dt_s), math.exp(-a2 * dt_s)
+    x1 = x2 = 0.0
+    out = np.empty_like(cmd)
+    for k, u in enumerate(cmd):
+        out[k] = x2
+        # x2' = a2 (x1 - x2), x1' = a1 (u - x1); closed-form over one interval
+        c = a2 / (a2 - a1)
+        x2_new = u + (x2 - u) * e2 + (x1 - u) * c * (e1 - e2)
+        x1 = u + (x1 - u) * e1
+        x2 = x2_new
+    return out
+
+
+def with_params(p: Parameters, values: dict[str, float]) -> Parameters:
+    """``p`` with the Parameters fields among ``values`` replaced (other keys ignored)."""
+    names = {f.name for f in dataclasses.fields(Parameters)}
+    return p.with_overrides({k: v for k, v in values.items() if k in names})

@@ -1,0 +1,103 @@
+"""``pals residual``: replay a measured log, name the effect the model misses, error before/after.
+
+Never imports pydrake: the replay is ``drake_systems.replay`` (numba), the fitting
+``analysis.calibrate``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+
+import click
+
+from pals_cli.errors import clean_errors
+
+
+def _num(x: float) -> str:
+    return "nan" if not math.isfinite(x) else f"{x:.4f}"
+
+
+@click.command("residual")
+@click.argument("log_path", metavar="LOG", type=click.Path(dir_okay=True))
+@click.option("--json", "as_json", is_flag=True, help="Print the result as JSON to stdout.")
+@click.option("--figures", metavar="DIR", type=click.Path(file_okay=False),
+              help="Write residual diagnostics (overlay, PSD, whiteness, cross-correlation) per signal into DIR.")
+@click.option("--save-model", metavar="FILE", type=click.Path(dir_okay=False),
+              help="Write the model with the findings added (`pals simulate --model FILE` reads it).")
+@click.option("--candidates", metavar="A,B,...",
+              help="Candidate effects to try (default: all; `pals residual --list` names them). "
+                   "A sensor effect may name its channel: sensor_delay:hss_speed_rad_s.")
+@click.option("--model", "model_file", metavar="FILE", type=click.Path(dir_okay=False),
+              help="Start from this parameter file instead of the declared model.")
+@click.option("--substeps", type=click.IntRange(1, 50), default=5, show_default=True,
+              help="RK4 steps per log sample in the replay.")
+@click.option("--list", "list_only", is_flag=True, help="List the candidate effects and exit.")
+@clean_errors
+def residual(log_path, as_json, figures, save_model, candidates, model_file, substeps, list_only):
+    """Replay LOG (.mcap or a CAN log in the rig schema) through the model and trace its residual.
+
+    The road from the cam encoder and the measured current drive the model; each candidate
+    effect is fitted by least squares and judged on a held-out window; significant ones are
+    added greedily (up to two). Errors are the residual RMS normalised by the measured RMS,
+    averaged over the measured signals.
+    """
+    from analysis.calibrate import residual_log
+    from analysis.errors import ConfigError
+    from drake_systems.effects import CANDIDATE_NAMES, PLANT_EFFECTS, sensor_effect
+
+    if list_only:
+        for name in CANDIDATE_NAMES:
+            eff = PLANT_EFFECTS.get(name) or sensor_effect(name, "<signal>")
+            pars = ", ".join(f"{p.name} [{p.lower:g}, {p.upper:g}]" for p in eff.parameters)
+            click.echo(f"{name:<22s} {pars}\n    {eff.signature}")
+        return
+    names = [c for c in candidates.split(",")] if candidates else None
+    if names is not None and not any(n.strip() for n in names):
+        raise ConfigError("--candidates: give at least one effect name")
+    if logging.getLogger().getEffectiveLevel() >= logging.WARNING:
+        logging.getLogger("can_bridge").setLevel(logging.ERROR)
+    progress = None if as_json else (lambda msg: click.echo(msg, err=True))
+    try:
+        result = residual_log(log_path, model_file=model_file, candidates=names, substeps=substeps,
+                              progress=progress)
+    except KeyError as exc:
+        raise ConfigError(str(exc.args[0] if exc.args else exc)) from None
+    for w in result.data.warnings:
+        click.echo(f"warning: {w}", err=True)
+    if as_json:
+        click.echo(json.dumps(result.as_json(), indent=2))
+    else:
+        _print(result)
+    if save_model:
+        from analysis.calibrate import save_model_file
+
+        click.echo(f"model: {save_model_file(result, save_model)}", err=True)
+    if figures:
+        from analysis.residual import write_figures
+
+        for path in write_figures(figures, result.diagnostics_before, result.diagnostics_after,
+                                  title=str(log_path)):
+            click.echo(f"figure: {path}", err=True)
+
+
+def _print(result) -> None:
+    d = result.data
+    click.echo(f"replayed {d.time_s[-1]:.2f} s at {1.0 / d.dt_s:.0f} Hz (current: {d.current_source}), "
+               f"{result.n_replays} replays in {result.wall_time_s:.1f} s")
+    click.echo(f"strut refinement (declared-model calibration): "
+               + ", ".join(f"{k} = {v:.6g}" for k, v in result.refinement.items()))
+    if result.findings:
+        click.echo("findings (in the order added):")
+        for f in result.findings:
+            pars = ", ".join(f"{k} = {v:.6g}" for k, v in f["parameters"].items())
+            click.echo(f"  {f['effect']:<22s} {pars}  error after {_num(f['error_after'])}  score {f['score']:.3f}")
+    else:
+        click.echo("findings: none significant (the declared model, strut refined, explains the log)")
+    click.echo(f"{'signal':<28s} {'error before':>12s} {'error after':>12s} {'whiteness out (after)':>22s}")
+    for name, s in result.signals.items():
+        w = result.diagnostics_after.get(name)
+        white = f"{w.whiteness_fraction_outside:.0%}" if w else "-"
+        click.echo(f"{name:<28s} {_num(s['error_before']):>12s} {_num(s['error_after']):>12s} {white:>22s}")
+    click.echo(f"{'total (mean)':<28s} {_num(result.error_before):>12s} {_num(result.error_after):>12s}")

@@ -1,0 +1,185 @@
+"""Synthetic rig logs with an undeclared effect in them, for the ``pals residual`` tests and bench.
+
+The "truth" is the model's own equations (``drake_systems.replay``, verified against rig.py /
+shaft.py / drive.py and the Diagram in tests/test_residual_replay.py) integrated at 1 kHz input
+resolution with 4 RK4 substeps (4 kHz), with:
+
+* the effect under test switched on (plant: a Parameters field; sensor: delay/gain/offset of one
+  channel applied to what the sensor reports);
+* a nominal mismatch the fit must absorb: strut stiffness +4 %, strut damping -5 %;
+* measurement noise (white, a few quantization steps) and the schema's quantization: the CAN
+  form goes through the project's DBC encoder (``can_bridge.bus.RigCodec``) and the candump
+  writer; the MCAP form carries the values decoded from those same frames.
+
+Inputs: a 2 Hz harmonic cam (2.75 cm peak-to-peak, as the paper's Table III case) plus a smaller
+5.3 Hz component, and a multi-sine current (what a rig engineer would inject to excite the
+actuator chain), each sampled by the log at 200 Hz.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from drake_systems.parameters import Parameters
+from drake_systems.replay import OUTPUT_NAMES, Replayer, ReplayInputs
+
+RATE_HZ = 200.0
+MISMATCH = {"strut_stiffness_N_per_m": 157614.0 * 1.04, "strut_damping_Ns_per_m": 5792.0 * 0.95}
+
+#: effect name -> (plant overrides, sensor corrections) that the test logs carry.
+EFFECT_CASES = {
+    "rail_friction": ({"rail_friction_N": 120.0}, {}),
+    "suspension_friction": ({"suspension_friction_N": 120.0}, {}),
+    "damper_asymmetry": ({"strut_damping_asymmetry": 0.5}, {}),
+    "spring_nonlinearity": ({"strut_progressive_stiffness_N_per_m3": 4.0e9}, {}),
+    "backlash_gap": ({"backlash_half_gap_rad": 0.03}, {}),
+    "gearbox_efficiency": ({"gearbox_efficiency": 0.45}, {}),
+    "shaft_stiffness": ({"lss_stiffness_Nm_per_rad": 900.0}, {}),
+    "sprung_mass": ({"sprung_mass_kg": 380.0}, {}),
+    "unsprung_mass": ({"unsprung_mass_kg": 70.0}, {}),
+    "tyre_stiffness": ({"tyre_stiffness_N_per_m": 180000.0}, {}),
+    "torque_constant": ({"torque_constant_Nm_per_A": 0.70}, {}),
+    "sensor_delay": ({}, {"sensor.sprung_acceleration_m_s2.delay_s": 0.015}),
+    "sensor_gain": ({}, {"sensor.suspension_deflection_m.gain": 1.25}),
+    "sensor_offset": ({}, {"sensor.sprung_acceleration_m_s2.offset": 0.6}),
+}
+
+NOISE = {  # white measurement noise, standard deviation in SI
+    "sprung_acceleration_m_s2": 0.02, "suspension_deflection_m": 2e-5, "hss_speed_rad_s": 0.02,
+    "lss_angle_rad": 2e-6, "road_position_m": 1e-5, "iq_A": 0.01,
+}
+
+
+def inputs(t: np.ndarray, current_amplitude_A: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Road z_r [m] and current i_q [A] at times t [s]."""
+    ramp = np.clip(t / 0.5, 0.0, 1.0)
+    z = ramp * (0.01375 * np.sin(2 * np.pi * 2.0 * t) + 0.003 * np.sin(2 * np.pi * 5.3 * t + 0.7))
+    iq = current_amplitude_A * ramp * (1.5 * np.sin(2 * np.pi * 1.3 * t) + 1.0 * np.sin(2 * np.pi * 3.7 * t + 1.0)
+                                       + 0.6 * np.sin(2 * np.pi * 7.9 * t + 2.0))
+    return z, iq
+
+
+def truth(duration_s: float, plant: dict | None = None, sensors: dict | None = None, seed: int = 0,
+          mismatch: bool = True) -> dict[str, np.ndarray]:
+    """Signals a rig would log at 200 Hz (noise added, not yet quantized)."""
+    overrides = dict(MISMATCH) if mismatch else {}
+    overrides.update(plant or {})
+    p = Parameters().with_overrides(overrides)
+    fine = 1e-3
+    n = int(round(duration_s / fine)) + 1
+    tf = fine * np.arange(n)
+    z, iq = inputs(tf)
+    out = Replayer(p, ReplayInputs(fine, z, iq), substeps=4).run()
+    step = int(round(1.0 / RATE_HZ / fine))
+    t = tf[::step]
+    sig = {"time_s": t, "road_position_m": z[::step], "iq_A": iq[::step]}
+    for k, name in enumerate(OUTPUT_NAMES):
+        sig[name] = out[::step, k]
+    for key, value in (sensors or {}).items():
+        _, name, kind = key.split(".")
+        if kind == "delay_s":
+            sig[name] = np.interp(t - value, t, sig[name])
+        elif kind == "gain":
+            sig[name] = sig[name] * value
+        elif kind == "offset":
+            sig[name] = sig[name] + value
+    rng = np.random.default_rng(seed)
+    for name, sd in NOISE.items():
+        sig[name] = sig[name] + rng.normal(0.0, sd, t.size)
+    sig["electromagnetic_torque_Nm"] = Parameters().torque_constant_Nm_per_A * sig["iq_A"]
+    return sig
+
+
+def _encode(message, columns: dict[str, np.ndarray], n: int) -> np.ndarray:
+    """Payloads [n, 8] of ``message`` for column-wise SI values: the DBC's little-endian,
+    byte-aligned fields, scaled, rounded and saturated to each field's range (as RigCodec)."""
+    data = np.zeros((n, 8), dtype=np.uint8)
+    for sig in message.signals:
+        v = np.broadcast_to(np.asarray(columns.get(sig.name, 0.0), float), (n,))
+        v = np.nan_to_num(v, nan=0.0)
+        if sig.minimum is not None:
+            v = np.maximum(v, sig.minimum)
+        if sig.maximum is not None:
+            v = np.minimum(v, sig.maximum)
+        raw = np.round((v - sig.offset) / sig.scale).astype(np.int64)
+        assert sig.byte_order == "little_endian" and sig.start % 8 == 0 and sig.length % 8 == 0
+        raw &= (1 << sig.length) - 1  # two's complement of signed fields
+        for b in range(sig.length // 8):
+            data[:, sig.start // 8 + b] = (raw >> (8 * b)) & 0xFF
+    return data
+
+
+def to_frames(sig: dict[str, np.ndarray], t0: float = 1.7e9):
+    """CAN frames of the schema at 200 Hz: SYNC, drive TPDO1/TPDO2, rig I/O TPDO1 (DBC layout)."""
+    from can_bridge.dbc import load_dbc
+    from can_bridge.decode import Frames
+
+    db = load_dbc()
+    t = np.asarray(sig["time_s"], float)
+    n = t.size
+    k = np.arange(n)
+    rows = (
+        (0x080, 0.0, {"sync_counter": (k % 240) + 1}),
+        (0x181, 1.2e-4, {"statusword": 0x27, "lss_angle_rad": sig["lss_angle_rad"],
+                         "electromagnetic_torque_Nm": sig["electromagnetic_torque_Nm"]}),
+        (0x281, 2.5e-4, {"hss_speed_rad_s": sig["hss_speed_rad_s"], "iq_A": sig["iq_A"],
+                         "mode_of_operation_display": 10}),
+        (0x182, 3.8e-4, {"sprung_acceleration_m_s2": sig["sprung_acceleration_m_s2"],
+                         "suspension_deflection_m": sig["suspension_deflection_m"],
+                         "road_position_m": sig["road_position_m"], "rig_io_sample_counter": k % 256}),
+    )
+    ts, ids, dlc, data = [], [], [], []
+    for fid, dt, values in rows:
+        msg = db.get_message_by_frame_id(fid)
+        ts.append(t0 + t + dt)
+        ids.append(np.full(n, fid))
+        dlc.append(np.full(n, msg.length))
+        data.append(_encode(msg, values, n))
+    order = np.argsort(np.concatenate(ts), kind="stable")
+    cat = lambda parts: np.concatenate(parts)[order]
+    return Frames(cat(ts), cat(ids), cat(dlc), np.concatenate(data)[order], np.zeros(4 * n, dtype=np.uint8))
+
+
+def write_can(sig, path: Path) -> Path:
+    from can_bridge.logs import write_frames
+
+    write_frames(to_frames(sig), path)
+    return path
+
+
+def write_mcap(sig, path: Path) -> Path:
+    """MCAP with the rig's measured signals, quantized as the CAN schema quantizes them."""
+    from analysis.mcap_io import McapLogWriter
+    from analysis.schema import TOPICS_BY_NAME
+    from can_bridge.decode import decode_frames
+    from can_bridge.dbc import load_dbc
+
+    dec = decode_frames(to_frames(sig), load_dbc()).messages
+    q = {}
+    for msg in dec.values():
+        q.update({k: v for k, v in msg.items() if k != "time_s"})
+    t = sig["time_s"]
+    layout = {
+        "/rig/body": ["sprung_acceleration_m_s2"], "/rig/suspension": ["suspension_deflection_m"],
+        "/rig/road": ["road_position_m"], "/actuator/shaft": ["lss_angle_rad"],
+        "/actuator/drive": ["hss_speed_rad_s", "iq_A", "electromagnetic_torque_Nm"],
+    }
+    with McapLogWriter(path, atomic=True) as w:
+        for topic, names in layout.items():
+            w.add_topic(TOPICS_BY_NAME[topic], names)
+            w.write_block(topic, t, np.column_stack([np.asarray(q[n], float) for n in names]))
+    return path
+
+
+def effect_log(effect: str, directory: Path, fmt: str = "can", duration_s: float = 4.0, seed: int = 1) -> Path:
+    plant, sensors = EFFECT_CASES[effect] if effect != "clean" else ({}, {})
+    sig = truth(duration_s, plant, sensors, seed=seed)
+    path = Path(directory) / f"{effect}.{'log' if fmt == 'can' else 'mcap'}"
+    return write_can(sig, path) if fmt == "can" else write_mcap(sig, path)
+
+
+def amplitude(x) -> float:
+    return float(math.sqrt(np.mean(np.square(x))))

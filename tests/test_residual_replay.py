@@ -1,0 +1,162 @@
+"""The replay of ``pals residual``: its compiled equations are the model's, its integration is
+converged, it agrees with the Drake Diagram, and the residual diagnostics measure what they say."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from analysis import residual as rd
+from drake_systems import replay as R
+from drake_systems.drive import DRIVE_STATE_NAMES, drive_evaluate
+from drake_systems.parameters import Parameters
+from drake_systems.rig import RigModel
+from drake_systems.shaft import shaft_evaluate
+
+EFFECTS_ON = {
+    "rail_friction_N": 40.0, "suspension_friction_N": 30.0, "strut_damping_asymmetry": 0.4,
+    "strut_progressive_stiffness_N_per_m3": 2e9, "plate_friction_coefficient": 0.3,
+    "backlash_half_gap_rad": 0.02, "gearbox_efficiency": 0.6,
+}
+
+
+def _numpy_derivatives(p: Parameters, x, z_r, zd_r, iq):
+    """rig.py + shaft.py + the motor side of drive.py (numpy), as the Diagram wires them."""
+    m = RigModel(p)
+    lk = m.kinematics(x[1])
+    rc = lk.rocker_angle - m.rocker_angle0_rad
+    sh = shaft_evaluate(x[4], [x[5], x[6], rc, lk.beta1 * x[3]], p)
+    rg = m.evaluate(x[:4], [z_r, zd_r, sh["rocker_torque_Nm"]])
+    xd = np.zeros(len(DRIVE_STATE_NAMES))
+    xd[DRIVE_STATE_NAMES.index("iq")] = iq
+    xd[DRIVE_STATE_NAMES.index("theta_lss")] = x[5]
+    xd[DRIVE_STATE_NAMES.index("omega_lss")] = x[6]
+    dr = drive_evaluate(xd, [10.0, 0.0, 0.0, sh["rocker_torque_Nm"]], p)["derivatives"]
+    return np.array([*rg["derivatives"], *sh["derivatives"], dr[5], dr[6]], float)
+
+
+@pytest.mark.parametrize("overrides", [{}, EFFECTS_ON], ids=["declared", "effects_on"])
+def test_compiled_derivatives_are_the_model_equations(overrides):
+    """At random states (in the gap and in contact at either side) the kernel's dx/dt equals
+    RigModel.evaluate + shaft_evaluate + drive_evaluate to rounding."""
+    p = Parameters().with_overrides(overrides)
+    m = RigModel(p)
+    k = R.Kinematics.of(m)
+    vec = R.parameter_vector(p, m)
+    rhs, _ = R.kernels()
+    rng = np.random.default_rng(3)
+    alpha = p.backlash_half_gap_rad
+    for th_b in (-alpha, 0.3 * alpha, alpha):
+        for _ in range(4):
+            x = np.array([0.01, 0.03, 0.2, 0.6, 0.0, 0.02, 0.5]) * rng.normal(size=7)
+            x[4] = th_b
+            z_r, zd_r, iq = 0.01 * rng.normal(), 0.1 * rng.normal(), 2.0 * rng.normal()
+            dx = np.empty(7)
+            acc = rhs(x, z_r, zd_r, iq, vec, k.centre, k.inv_half_width, k.rocker, k.rocker_d1, k.rocker_d2,
+                      k.strut, k.strut_d1, dx)
+            ref = _numpy_derivatives(p, x, z_r, zd_r, iq)
+            np.testing.assert_allclose(dx, ref, rtol=1e-9, atol=1e-9)
+            assert acc == pytest.approx(ref[2], rel=1e-12)
+
+
+def test_effect_parameters_at_default_leave_the_model_unchanged():
+    """The candidate-effect parameters are 0 by default: the declared rig equations hold."""
+    p = Parameters()
+    assert p.suspension_friction_N == p.strut_damping_asymmetry == p.strut_progressive_stiffness_N_per_m3 == 0.0
+    m = RigModel(p)
+    x, u = [0.001, 0.02, 0.1, 0.4], [0.002, 0.05, 3.0]
+    on = RigModel(p.with_overrides({"suspension_friction_N": 50.0})).evaluate(x, u)["derivatives"]
+    assert m.evaluate(x, u)["derivatives"] != on  # the parameter reaches the equations
+
+
+def test_equilibrium_is_at_rest_with_every_effect_on():
+    """Friction, asymmetric damping and the progressive term vanish at the static equilibrium."""
+    p = Parameters().with_overrides(EFFECTS_ON)
+    n = 400
+    rp = R.Replayer(p, R.ReplayInputs(0.005, np.zeros(n), np.zeros(n)))
+    out = rp.run()
+    # (the strut free length comes from finite-difference betas: equilibrium to ~1e-10 m/s^2)
+    assert np.max(np.abs(out[:, 0])) < 1e-8 and np.max(np.abs(out[:, 1])) < 1e-10
+
+
+def test_rk4_at_five_substeps_is_converged():
+    """1 kHz RK4 (5 substeps of a 200 Hz log) against 40 substeps, backlash and frictions on:
+    normalised difference < 1 % in every output."""
+    p = Parameters().with_overrides(EFFECTS_ON)
+    t = 0.005 * np.arange(600)
+    z = 0.0137 * np.sin(2 * np.pi * 2 * t)
+    iq = 2.0 * np.sin(2 * np.pi * 3.1 * t)
+    coarse = R.Replayer(p, R.ReplayInputs(0.005, z, iq), 5).run()
+    fine = R.Replayer(p, R.ReplayInputs(0.005, z, iq), 40).run()
+    for k, name in enumerate(R.OUTPUT_NAMES):
+        assert rd.normalised_rms(fine[100:, k], coarse[100:, k]) < 0.01, name
+
+
+def test_torque_commands_become_current_through_the_drive_path():
+    """A torque step: zero for one SYNC (RPDO latency), then two lags (500 Hz filter, Kp/L loop)
+    that settle at T*/K_e; an over-range command is clamped at the peak current."""
+    p = Parameters()
+    dt = 0.005
+    cmd = np.full(40, 1.02)  # N*m at the motor shaft -> 2 A
+    iq = R.current_from_torque_commands(cmd, dt, p)
+    assert iq[0] == 0.0 and iq[1] == 0.0  # latency: the first command acts from SYNC 1
+    a1, a2 = 2 * math.pi * p.iq_filter_hz, p.current_kp_V_per_A / p.q_inductance_H
+    step = 1 - (a2 * math.exp(-a1 * dt) - a1 * math.exp(-a2 * dt)) / (a2 - a1)  # hand-derived 2nd-order step
+    assert iq[2] == pytest.approx(2.0 * step, rel=1e-9)
+    assert iq[-1] == pytest.approx(2.0, rel=1e-9)
+    assert R.current_from_torque_commands(np.full(40, 100.0), dt, p)[-1] == pytest.approx(p.current_limit_peak_A)
+
+
+@pytest.mark.slow
+def test_replay_agrees_with_the_drake_diagram():
+    """The Drake Diagram (full drive, Drake's integrator) with rail and suspension friction and a
+    progressive spring: replaying its road and current through the kernel gives the same
+    sprung acceleration, deflection, motor speed and LSS angle within 3 %."""
+    from drake_systems.road import RoadSpec
+    from drake_systems.simulate import SimulationConfig, run_simulation
+
+    over = {"rail_friction_N": 60.0, "suspension_friction_N": 40.0, "strut_progressive_stiffness_N_per_m3": 3e9,
+            "strut_damping_asymmetry": 0.3}
+    cfg = SimulationConfig(scheme="passive", road=RoadSpec(kind="harmonic"), duration_s=2.5,
+                           overrides=tuple(sorted(over.items())), log_period_s=0.005)
+    res = run_simulation(cfg)
+    t, z = res.signal("road_position_m")
+    _, iq = res.signal("iq_A")
+    p = cfg.parameters()
+    out = R.Replayer(p, R.ReplayInputs(float(t[1] - t[0]), z, iq)).run()
+    for k, name in enumerate(R.OUTPUT_NAMES):
+        _, y = res.signal(name)
+        err = rd.normalised_rms(y[100:], out[100:, k])
+        assert err < 0.03, (name, err)
+
+
+# --- diagnostics --------------------------------------------------------------------------
+def test_normalised_rms_of_a_scaled_signal():
+    t = np.linspace(0, 10, 2001)
+    y = np.sin(2 * np.pi * t)
+    assert rd.normalised_rms(y, 0.9 * y) == pytest.approx(0.1, rel=1e-3)
+    assert rd.normalised_rms(y, y) == 0.0
+
+
+def test_whiteness_bounds_hold_for_white_noise_and_not_for_a_sine():
+    rng = np.random.default_rng(0)
+    t = 0.005 * np.arange(4000)
+    white = rd.diagnose(t, {"y": rng.normal(size=t.size)}, {"y": np.zeros(t.size)})["y"]
+    assert white.whiteness_fraction_outside < 0.05  # ~1 % expected at 99 % bounds
+    coloured = rd.diagnose(t, {"y": np.sin(2 * np.pi * 2 * t) + 0.1 * rng.normal(size=t.size)},
+                           {"y": np.zeros(t.size)})["y"]
+    assert coloured.whiteness_fraction_outside > 0.8
+    assert coloured.peak_frequency_hz == pytest.approx(2.0, abs=0.2)
+
+
+def test_cross_correlation_finds_the_lag_of_an_unmodelled_input():
+    """A residual that is an input delayed by 50 ms peaks at +0.05 s, outside the bounds."""
+    rng = np.random.default_rng(1)
+    t = 0.005 * np.arange(3000)
+    u = rng.normal(size=t.size)
+    r = np.concatenate([np.zeros(10), u[:-10]]) + 0.1 * rng.normal(size=t.size)
+    d = rd.diagnose(t, {"y": r}, {"y": np.zeros(t.size)}, {"u": u})["y"]
+    assert d.cross["u"]["lag_s"] == pytest.approx(0.05)
+    assert d.cross["u"]["outside_99"]
