@@ -67,3 +67,46 @@ def test_passive_body_mode_near_2_hz():
 def test_unknown_scheme():
     with pytest.raises(ValueError, match="torque|position"):
         lm.model("hybrid")
+
+
+def test_matches_the_drake_rig_linearized_at_equilibrium():
+    """Section III's model equals the multi-body rig (Drake, frictions off, torque T_s as input,
+    no actuator: the shaft/drive are not part of eq. 21) linearized at static equilibrium:
+    responses from road velocity and rocker torque to [zdot_s, dl_s, dl_t] within 2 % over
+    0.1-20 Hz (measured: < 0.8 %, the rest is the rocker inertia J_l and the eq. 14 constants)."""
+    pytest.importorskip("pydrake")
+    from pydrake.systems.framework import DiagramBuilder
+    from pydrake.systems.primitives import Linearize, Multiplexer
+
+    from drake_systems.rig import KINEMATICS_OUTPUTS, RigModel, make_kinematics_systems, make_rig_system
+
+    p = Parameters().with_overrides({"rail_friction_N": 0.0, "plate_friction_coefficient": 0.0})
+    b = DiagramBuilder()
+    rig = b.AddSystem(make_rig_system(p))
+    powers, kin = (b.AddSystem(s) for s in make_kinematics_systems(p))
+    b.Connect(rig.get_output_port(), powers.get_input_port())
+    b.Connect(powers.get_output_port(), kin.get_input_port())
+    mux = b.AddSystem(Multiplexer([3, len(KINEMATICS_OUTPUTS)]))  # [z_r, zdot_r, T_s] + kinematics
+    b.ExportInput(mux.get_input_port(0), "u")
+    b.Connect(kin.get_output_port(), mux.get_input_port(1))
+    b.Connect(mux.get_output_port(0), rig.get_input_port())
+    b.ExportOutput(rig.get_output_port(), "state")  # [z_s, theta_LW, zdot_s, thetadot_LW]
+    d = b.Build()
+    ctx = d.CreateDefaultContext()
+    d.GetMutableSubsystemContext(rig, ctx).SetContinuousState(RigModel(p).equilibrium_state())
+    d.get_input_port(0).FixValue(ctx, [0.0, 0.0, 0.0])
+    assert np.max(np.abs(d.EvalTimeDerivatives(ctx).CopyToVector())) < 1e-6  # it is the equilibrium
+    lin = Linearize(d, ctx)
+    A, B, C, D = lin.A(), lin.B(), lin.C(), lin.D()
+    beta2 = p.wishbone_length_m * np.cos(p.wishbone_angle_eq_rad)  # dl_s = beta2 dtheta_LW
+    g = lm.torque_model(p)
+    for f in np.geomspace(0.1, 20.0, 25):
+        s = 2j * np.pi * f
+        H = C @ np.linalg.solve(s * np.eye(A.shape[0]) - A, B) + D
+        cols = []
+        for h, road in ((H[:, 0] / s + H[:, 1], 1.0 / s), (H[:, 2], 0.0)):  # road velocity: z_r = v/s
+            dls = beta2 * h[1]
+            cols.append([h[2], dls, road - h[0] - dls])
+        drake = np.array(cols).T
+        linear = np.asarray(g(s))[:3, :]
+        assert np.allclose(drake, linear, rtol=0.02, atol=0), f"at {f:.2f} Hz"
