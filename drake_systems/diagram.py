@@ -400,4 +400,19 @@ def simulate(built: BuiltDiagram, duration_s: float, integrator: str = DEFAULT_I
     for name, sink in built.loggers.items():
         data = sink.FindLog(context)
         out[name] = (np.array(data.sample_times()), np.array(data.data()).T)
+    _check_kinematics_range(built, out)
     return out
+
+
+def _check_kinematics_range(built: BuiltDiagram, out) -> None:
+    """Warn when theta_LW left the range the four-bar polynomials were fitted on."""
+    from drake_systems.rig import KINEMATICS_RANGE_RAD
+
+    topic = TOPICS_BY_NAME["/rig/suspension"]
+    if "/rig/suspension" not in out or not len(out["/rig/suspension"][0]):
+        return
+    theta = out["/rig/suspension"][1][:, topic.signal_names.index("lower_wishbone_angle_rad")]
+    lo, hi = (built.params.wishbone_angle_eq_rad + r for r in KINEMATICS_RANGE_RAD)
+    if theta.min() < lo or theta.max() > hi:
+        log.warning("theta_LW reached [%.3f, %.3f] rad, outside the kinematics fit [%.3f, %.3f] rad: "
+                    "the four-bar polynomials extrapolate there", theta.min(), theta.max(), lo, hi)

@@ -135,3 +135,20 @@ def test_numpy_plant_rhs_matches_the_diagram_derivatives():
         for name in parts
     ])
     np.testing.assert_allclose(got, rhs_numpy(0.0, x, road + [10.0, 0.0, 0.0], P), rtol=1e-9, atol=1e-9)
+
+
+def test_leaving_the_kinematics_fit_range_is_reported(caplog):
+    import logging
+
+    from drake_systems import diagram as D
+
+    built = build_diagram(P, None, duration_s=0.01, road_port_factory=flat_road)
+    n = len(TOPICS_BY_NAME["/rig/suspension"].signals)
+    inside = np.zeros((3, n))
+    with caplog.at_level(logging.WARNING, logger="drake_systems.diagram"):
+        D._check_kinematics_range(built, {"/rig/suspension": (np.arange(3.0), inside)})
+        assert not caplog.records
+        outside = inside.copy()
+        outside[1, TOPICS_BY_NAME["/rig/suspension"].signal_names.index("lower_wishbone_angle_rad")] = 0.4
+        D._check_kinematics_range(built, {"/rig/suspension": (np.arange(3.0), outside)})
+    assert "outside the kinematics fit" in caplog.text
