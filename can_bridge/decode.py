@@ -168,7 +168,8 @@ class DecodeResult:
 
 def _signal_values(word: np.ndarray, signal: Signal, word_be: np.ndarray | None) -> np.ndarray:
     """Values of ``signal`` from the 64-bit payload words (little-endian view ``word``; a
-    big-endian view ``word_be`` for Motorola signals), scaled exactly as cantools does."""
+    big-endian view ``word_be`` for Motorola signals), scaled exactly as cantools does
+    (``raw * scale + offset``, in that order). In-place steps: two arrays per signal."""
     length = signal.length
     if signal.byte_order == "little_endian":
         shift = signal.start  # DBC start bit of an Intel signal is its LSB
@@ -180,7 +181,7 @@ def _signal_values(word: np.ndarray, signal: Signal, word_be: np.ndarray | None)
         msb = 8 * (7 - k) + b
         shift = msb - length + 1
         source = word_be
-    raw = source >> np.uint64(shift) if shift else source.copy()
+    raw = np.right_shift(source, np.uint64(shift)) if shift else source.copy()
     if length < 64:
         raw &= np.uint64((1 << length) - 1)
     if signal.is_float:
@@ -190,7 +191,8 @@ def _signal_values(word: np.ndarray, signal: Signal, word_be: np.ndarray | None)
     if signal.is_signed:
         if length < 64:
             sign = np.uint64(1 << (length - 1))
-            raw = (raw ^ sign) - sign  # two's-complement sign extension, wraps in uint64
+            raw ^= sign
+            raw -= sign  # two's-complement sign extension, wraps in uint64
         raw = raw.view(np.int64)
     elif length < 64:
         raw = raw.view(np.int64)  # fits: value < 2**63
@@ -200,7 +202,11 @@ def _signal_values(word: np.ndarray, signal: Signal, word_be: np.ndarray | None)
         if scale == 1 and offset == 0:
             return raw
         return raw * scale + offset
-    return raw * float(scale) + float(offset)
+    out = raw.astype(np.float64)
+    out *= float(scale)
+    if offset:
+        out += float(offset)
+    return out
 
 
 def decode_message_frames(message: Message, data: np.ndarray) -> dict[str, np.ndarray]:
@@ -208,10 +214,14 @@ def decode_message_frames(message: Message, data: np.ndarray) -> dict[str, np.nd
     if message.is_multiplexed():
         raise NotImplementedError(f"multiplexed message {message.name} is not supported")
     data = np.ascontiguousarray(data, dtype=np.uint8).reshape(-1, MAX_DLC)
-    word = data.view("<u8").reshape(-1)
+    return _decode_words(message, data.view("<u8").reshape(-1))
+
+
+def _decode_words(message: Message, word: np.ndarray) -> dict[str, np.ndarray]:
+    """Every signal of ``message`` from its payloads as little-endian uint64 words."""
     word_be = None
     if any(s.byte_order != "little_endian" for s in message.signals):
-        word_be = data.view(">u8").reshape(-1).astype(np.uint64)
+        word_be = word.byteswap()
     return {s.name: _signal_values(word, s, word_be) for s in message.signals}
 
 
@@ -229,19 +239,20 @@ def decode_frames(frames: Frames, db: Database | None = None) -> DecodeResult:
     # One lookup table per identifier space maps identifier -> message index (-1: unknown).
     std_messages = [m for m in db.messages if not m.is_extended_frame]
     ext_messages = [m for m in db.messages if m.is_extended_frame]
-    slot = np.full(n, -1, dtype=np.int16)
+    messages_list = std_messages + ext_messages
+    if len(messages_list) > 127:
+        raise ValueError("more than 127 messages in the DBC")
     ids = frames.arbitration_id
-    if std_messages:
-        lut = np.full(0x800, -1, dtype=np.int16)
-        for i, m in enumerate(std_messages):
-            lut[m.frame_id] = i
-        std = ~extended & (ids < 0x800)
-        slot[std] = lut[ids[std]]
-    messages_list = list(std_messages)
-    for m in ext_messages:
-        slot[extended & (ids == m.frame_id)] = len(messages_list)
-        messages_list.append(m)
-    slot[non_data] = -1
+    lut = np.full(0x801, -1, dtype=np.int8)  # index 0x800: every non-11-bit / non-data frame
+    for i, m in enumerate(std_messages):
+        lut[m.frame_id] = i
+    other = non_data | extended
+    key = np.minimum(ids, 0x800)
+    if other.any():
+        key[other] = 0x800
+    slot = lut.take(key)
+    for i, m in enumerate(ext_messages, start=len(std_messages)):
+        slot[extended & ~non_data & (ids == m.frame_id)] = i
 
     unknown = (slot < 0) & ~non_data
     counts = {"decoded": 0, "unknown_id": int(np.count_nonzero(unknown)), "bad_length": 0,
@@ -257,14 +268,19 @@ def decode_frames(frames: Frames, db: Database | None = None) -> DecodeResult:
     if counts["non_data"]:
         problems.append(f"{counts['non_data']} remote/error frames skipped")
 
+    # Group frames by message: a stable sort of the int8 slots (numpy radix-sorts 8-bit keys)
+    # keeps each message's frames in log order.
+    order = np.argsort(slot, kind="stable")
+    bounds = np.searchsorted(slot[order], np.arange(-1, len(messages_list) + 1))
+    words = frames.data.view("<u8").reshape(-1)
     out: dict[str, dict[str, np.ndarray]] = {}
     for i, m in enumerate(messages_list):
-        rows = np.flatnonzero(slot == i)
+        rows = order[bounds[i + 1]: bounds[i + 2]]
         if rows.size == 0:
             continue
         dlc = frames.dlc[rows]
         lengths = accepted_lengths(m)
-        ok = np.isin(dlc, lengths)
+        ok = dlc == lengths[0] if len(lengths) == 1 else np.isin(dlc, lengths)
         n_bad = int(rows.size - np.count_nonzero(ok))
         if n_bad:
             counts["bad_length"] += n_bad
@@ -276,7 +292,9 @@ def decode_frames(frames: Frames, db: Database | None = None) -> DecodeResult:
             continue
         counts["decoded"] += int(rows.size)
         signals = {"time_s": frames.timestamp[rows]}
-        signals.update(decode_message_frames(m, frames.data[rows]))
+        if m.is_multiplexed():
+            raise NotImplementedError(f"multiplexed message {m.name} is not supported")
+        signals.update(_decode_words(m, words[rows]))
         out[m.name] = signals
     for p in problems:
         log.info(p)
