@@ -82,3 +82,31 @@ def test_schemes_are_registered_and_wired_with_one_sync_of_latency(controllers):
     names = {s.get_name() for s in built.diagram.GetSystems()}
     assert {"scheme", "command_latency"} <= names
     assert "/control" in built.loggers
+
+
+def test_command_takes_effect_one_sync_after_its_samples(controllers):
+    """In the Diagram, the drive's target torque during [SYNC k+1, SYNC k+2) is the T_RC*/G_gbx the
+    controller computed at SYNC k (CiA 301), and before the first command the drive is passive."""
+    from drake_systems import diagram
+    from drake_systems.road import RoadSpec
+
+    p = Parameters()
+    built = diagram.build_diagram(p, RoadSpec(kind="bump", start_s=0.0), scheme="torque", duration_s=0.1,
+                                  log_period_s=1e-3)
+    out = diagram.simulate(built, 0.1)
+    t_c, control = out["/control"]
+    t_d, drive = out["/actuator/drive"]
+    from analysis.schema import CONTROL, DRIVE
+
+    ref = control[:, CONTROL.signal_names.index("rocker_torque_ref_Nm")]
+    target = drive[:, DRIVE.signal_names.index("target_torque_Nm")]
+    period = 1.0 / p.control_rate_hz
+    assert np.all(target[t_d < period - 1e-9] == 0.0)  # nothing before the first applied command
+    checked = 0
+    for k in range(2, 18):
+        t_k = k * period
+        computed = ref[np.argmin(np.abs(t_c - (t_k + 2e-3)))]  # held during [t_k, t_k+1)
+        applied = target[np.argmin(np.abs(t_d - (t_k + period + 2e-3)))]  # during [t_k+1, t_k+2)
+        assert applied == pytest.approx(computed / p.gearbox_ratio, rel=1e-9, abs=1e-12)
+        checked += computed != 0.0
+    assert checked > 10  # the bump makes the controller act
