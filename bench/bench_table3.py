@@ -1,0 +1,42 @@
+"""Wall time of the full 9-case `pals table3` (issue 4 goal: <= 60 s on this machine).
+
+Prints each case's simulated duration, wall time and real-time factor, the total, and the ratio
+to the 60 s goal. Also the H-inf synthesis time without and with the cache. No assertions.
+
+    python bench/bench_table3.py [--quick]
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import tempfile
+import time
+
+from pals_cli.table3 import run_table3
+
+
+def main() -> None:
+    quick = "--quick" in sys.argv
+    with tempfile.TemporaryDirectory() as cache:
+        os.environ["PALS_CACHE_DIR"] = cache
+        from drake_systems import hinf
+
+        t0 = time.perf_counter()
+        hinf.design("torque"), hinf.design("position")
+        t1 = time.perf_counter()
+        hinf.design("torque"), hinf.design("position")
+        t2 = time.perf_counter()
+        print(f"H-inf synthesis + verification, both schemes: {t1 - t0:.2f} s; from the cache: {t2 - t1:.3f} s")
+        t0 = time.perf_counter()
+        results = run_table3(quick=quick)
+        total = time.perf_counter() - t0
+    for r in results:
+        c = r["case"]
+        print(f"{c.road:<9} {c.scheme:<9} {c.duration_s:6.1f} s simulated in {r['wall_s']:7.2f} s "
+              f"({c.duration_s / r['wall_s']:6.2f}x real time)")
+    print(f"total {total:.1f} s for {'quick' if quick else 'full'} table3; ratio to the 60 s goal: {total / 60.0:.2f}")
+
+
+if __name__ == "__main__":
+    main()
