@@ -1,0 +1,131 @@
+"""`pals residual` end to end: logs with an undeclared effect (plus noise, the schema's
+quantization and a few-% strut mismatch), in CAN and MCAP form; the effect must come out first
+and the error drop by >= 60 %; a clean log must come back with no effect."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+
+from drake_systems.effects import CANDIDATE_NAMES
+from pals_cli.main import cli
+
+sys.path.insert(0, str(Path(__file__).parent))
+import residual_logs as RL  # noqa: E402
+
+pytestmark = pytest.mark.slow
+
+SAMPLE = Path(__file__).resolve().parents[2] / "shared" / "samples" / "rig-2hz-sample.log"
+
+#: The effect and the candidates it is most easily confused with (keeps each run short); the
+#: full candidate list runs on the clean logs and on one effect log below.
+CONFUSABLE = {
+    "rail_friction": ["suspension_friction", "damper_asymmetry", "sprung_mass"],
+    "suspension_friction": ["rail_friction", "damper_asymmetry"],
+    "damper_asymmetry": ["suspension_friction", "spring_nonlinearity", "sensor_offset"],
+    "spring_nonlinearity": ["tyre_stiffness", "damper_asymmetry"],
+    "backlash_gap": ["shaft_stiffness", "gearbox_efficiency"],
+    "gearbox_efficiency": ["torque_constant", "backlash_gap"],
+    "shaft_stiffness": ["backlash_gap", "torque_constant"],
+    "sprung_mass": ["unsprung_mass", "sensor_gain"],
+    "unsprung_mass": ["tyre_stiffness", "sprung_mass"],
+    "tyre_stiffness": ["unsprung_mass", "spring_nonlinearity"],
+    "torque_constant": ["gearbox_efficiency", "sensor_gain"],
+    "sensor_delay": ["sensor_gain", "shaft_stiffness"],
+    "sensor_gain": ["sprung_mass", "sensor_offset"],
+    "sensor_offset": ["sensor_gain", "damper_asymmetry"],
+}
+assert set(CONFUSABLE) == set(CANDIDATE_NAMES) == set(RL.EFFECT_CASES)
+
+
+def _run(*args):
+    res = CliRunner().invoke(cli, ["residual", *map(str, args)], catch_exceptions=False)
+    return res
+
+
+def _json(*args) -> dict:
+    res = _run(*args, "--json")
+    assert res.exit_code == 0, res.output
+    return json.loads(res.stdout)
+
+
+def _check_found(doc: dict, effect: str):
+    assert set(doc) == {"error_before", "error_after", "findings", "signals"}
+    assert doc["findings"], f"{effect}: nothing found"
+    assert doc["findings"][0]["effect"] == effect, doc["findings"]
+    assert doc["error_after"] <= 0.4 * doc["error_before"], (doc["error_before"], doc["error_after"])
+    assert set(doc["findings"][0]) == {"effect", "parameters", "error_after", "score"}
+
+
+@pytest.mark.parametrize("effect", sorted(CONFUSABLE))
+def test_each_effect_is_named_first_and_cuts_the_error(effect, tmp_path):
+    """Each candidate effect in one log format (alternating CAN / MCAP)."""
+    fmt = "can" if sorted(CONFUSABLE).index(effect) % 2 == 0 else "mcap"
+    log = RL.effect_log(effect, tmp_path, fmt)
+    doc = _json(log, "--candidates", ",".join([effect] + CONFUSABLE[effect]))
+    _check_found(doc, effect)
+    plant, sensors = RL.EFFECT_CASES[effect]
+    truth = {**plant, **sensors}
+    for name, value in doc["findings"][0]["parameters"].items():  # and the value is the true one
+        assert value == pytest.approx(truth[name], rel=0.1), name
+
+
+@pytest.mark.parametrize("fmt", ["can", "mcap"])
+def test_clean_log_has_no_effect(fmt, tmp_path):
+    """No undeclared effect (but noise, quantization, strut mismatch): every candidate, none found."""
+    doc = _json(RL.effect_log("clean", tmp_path, fmt))
+    assert doc["findings"] == []
+    assert doc["error_after"] <= doc["error_before"]
+    assert set(doc["signals"]) == {"sprung_acceleration_m_s2", "suspension_deflection_m", "hss_speed_rad_s", "lss_angle_rad"}
+
+
+def test_all_candidates_on_an_mcap_log_with_save_model_and_figures(tmp_path):
+    """Every candidate on a log with suspension friction; the saved model is a `pals simulate
+    --model` file with the friction in it, and `pals residual --model` of it finds nothing more."""
+    log = RL.effect_log("suspension_friction", tmp_path, "mcap")
+    model = tmp_path / "model.json"
+    figs = tmp_path / "figs"
+    doc = _json(log, "--save-model", model, "--figures", figs)
+    _check_found(doc, "suspension_friction")
+    from drake_systems.simulate import load_parameter_file
+
+    saved = load_parameter_file(model)
+    assert saved["suspension_friction_N"] == pytest.approx(120.0, rel=0.1)
+    assert len(list(figs.glob("residual_*.png"))) == 4
+    again = _json(log, "--model", model, "--candidates", "suspension_friction,rail_friction,damper_asymmetry")
+    assert again["findings"] == []
+    assert again["error_before"] == pytest.approx(doc["error_after"], rel=0.2)
+
+
+def test_saved_model_runs_in_pals_simulate(tmp_path):
+    log = RL.effect_log("damper_asymmetry", tmp_path, "can")
+    model = tmp_path / "model.json"
+    _json(log, "--candidates", "damper_asymmetry", "--save-model", model)
+    out = tmp_path / "sim.mcap"
+    res = CliRunner().invoke(cli, ["simulate", "--model", str(model), "--duration", "0.2", "--out", str(out)],
+                             catch_exceptions=False)
+    assert res.exit_code == 0, res.output
+    assert out.stat().st_size > 0
+
+
+def test_shared_sample_log_runs_through():
+    """The shared 5 s rig sample (velocity-feedback torque control, no metadata) is replayed."""
+    if not SAMPLE.exists():
+        pytest.skip("shared sample not present")
+    res = _run(SAMPLE)
+    assert res.exit_code == 0, res.output
+    assert "total (mean)" in res.stdout
+
+
+def test_bad_input_is_one_line_exit_2(tmp_path):
+    res = _run(tmp_path / "missing.log")
+    assert res.exit_code == 2 and res.output.startswith("error:") and "Traceback" not in res.output
+    log = RL.effect_log("clean", tmp_path, "can", duration_s=1.0)
+    res = _run(log, "--candidates", "warp_drive")
+    assert res.exit_code == 2 and "unknown candidate effect 'warp_drive'" in res.output
+    res = _run(log, "--candidates", "sensor_delay:not_a_signal")
+    assert res.exit_code == 2 and "not a measured channel" in res.output
