@@ -495,21 +495,43 @@ class _Short(Exception):
 
 
 class _Channel:
-    __slots__ = ("topic", "encoding", "schema_id", "payloads", "log_times", "keep", "skipped",
+    """Messages of one channel as NDJSON fragments (one payload per line) plus their log times."""
+
+    __slots__ = ("topic", "encoding", "schema_id", "pieces", "count", "times", "keep", "skipped",
                  "skipped_first_ns")
 
     def __init__(self, topic: str, encoding: str, schema_id: int, keep: bool = True):
         self.topic, self.encoding, self.schema_id = topic, encoding, schema_id
-        self.payloads: list[bytes] = []
-        self.log_times: list[int] = []
+        self.pieces: list[bytes] = []  #: NDJSON fragments, joined with b"\n" at the end
+        self.count = 0  #: messages in ``pieces``
+        self.times: list[Any] = []  #: log_time [ns] arrays/lists, in the order of ``pieces``
         self.keep = keep  #: False: count the messages, keep nothing (raw CAN not wanted)
         self.skipped = 0
         self.skipped_first_ns: int | None = None
 
-    def skip(self, log_time: int) -> None:
-        self.skipped += 1
-        if self.skipped_first_ns is None or log_time < self.skipped_first_ns:
-            self.skipped_first_ns = log_time
+    def add(self, payloads: list[bytes], log_times: list[int]) -> None:
+        # JSON allows newlines only as whitespace (raw newlines in strings are invalid), so
+        # replacing them by spaces keeps each payload on its one NDJSON line.
+        self.pieces.append(b"\n".join(p.replace(b"\n", b" ") if b"\n" in p else p for p in payloads))
+        self.count += len(payloads)
+        self.times.append(log_times)
+
+    def skip_many(self, log_times) -> None:
+        if len(log_times):
+            first = int(min(log_times))
+            self.skipped += len(log_times)
+            if self.skipped_first_ns is None or first < self.skipped_first_ns:
+                self.skipped_first_ns = first
+
+    def lines(self) -> list[bytes]:
+        """Every payload (whitespace-padded), in order: the careful paths' input."""
+        return [line for line in b"\n".join(self.pieces).split(b"\n") if line.strip()]
+
+    def log_times(self):
+        import numpy as np
+
+        parts = [np.asarray(t, dtype=np.int64) for t in self.times]
+        return np.concatenate(parts) if parts else np.zeros(0, np.int64)
 
 
 def _decompress(compression: str, data: memoryview, size: int) -> bytes:
@@ -594,10 +616,9 @@ def _read_buffer(path: str, buf: Any, include_raw_can: bool) -> McapLog:
         if ch is None:
             return
         if not ch.keep:
-            ch.skip(log_time)
+            ch.skip_many([log_time])
             return
-        ch.payloads.append(bytes(body[_MSG_HEAD.size:]))
-        ch.log_times.append(log_time)
+        ch.add([bytes(body[_MSG_HEAD.size:])], [log_time])
         n_messages += 1
         last_time_ns = log_time if last_time_ns is None else max(last_time_ns, log_time)
 
@@ -680,15 +701,29 @@ def _read_buffer(path: str, buf: Any, include_raw_can: bool) -> McapLog:
 
 def _read_chunk(raw: bytes, channels: dict[int, _Channel], on_schema, on_channel,
                 n_messages: int, last_time_ns: int | None) -> tuple[int, int | None]:
-    """Dispatch the records of one decompressed chunk (the hot loop: one iteration per message).
+    """Dispatch the records of one decompressed chunk.
 
     The chunk is framed completely before any message is kept, so a chunk whose records overrun
-    it (``_Short``) contributes nothing.
+    it (``_Short``) contributes nothing. Chunks of JSON-object messages only (what pals writes)
+    take the vectorized path; anything else the per-record loop.
     """
+    fast = _vector_chunk(raw, channels)
+    if fast is not None:
+        count, latest = fast
+    else:
+        count, latest = _loop_chunk(raw, channels, on_schema, on_channel)
+    n_messages += count
+    if latest is not None:
+        last_time_ns = latest if last_time_ns is None else max(last_time_ns, latest)
+    return n_messages, last_time_ns
+
+
+def _loop_chunk(raw: bytes, channels: dict[int, _Channel], on_schema, on_channel):
+    """Per-record framing of one chunk (channels/schemas inside, foreign payloads)."""
     n = len(raw)
     rec = _REC.unpack_from
     head = _MSG_HEAD.unpack_from
-    messages: list[tuple[int, int, int]] = []  # (channel id, body start, body end)
+    messages: list[tuple[int, int]] = []  # (body start, body end)
     others: list[tuple[int, int, int]] = []
     i = 0
     while i < n:
@@ -706,27 +741,91 @@ def _read_chunk(raw: bytes, channels: dict[int, _Channel], on_schema, on_channel
     view = memoryview(raw)
     for op, start, end in others:
         (on_channel if op == _OP_CHANNEL else on_schema)(_Buf(view[start:end]))
-    if not messages:
-        return n_messages, last_time_ns
-    cur_id, cur = -1, None
-    latest = -1
+    per: dict[int, tuple[list[bytes], list[int]]] = {}
+    latest = None
+    count = 0
     for start, end in messages:
         cid, _seq, log_time, _pub = head(raw, start)
-        if cid != cur_id:
-            cur_id, cur = cid, channels.get(cid)
-        if cur is None:
+        if cid not in channels:
             continue
-        if not cur.keep:
-            cur.skip(log_time)
+        payloads, times = per.setdefault(cid, ([], []))
+        payloads.append(raw[start + 22:end])
+        times.append(log_time)
+    for cid, (payloads, times) in per.items():
+        ch = channels[cid]
+        if ch.keep:
+            ch.add(payloads, times)
+            count += len(times)
+        else:
+            ch.skip_many(times)
+        top = max(times)
+        latest = top if latest is None else max(latest, top)
+    return count, latest
+
+
+_HEAD_LEN = 9 + _MSG_HEAD.size  # opcode + record length + message header = 31 bytes
+
+
+def _vector_chunk(raw: bytes, channels: dict[int, _Channel]):
+    """numpy framing of a chunk whose records are all messages with a JSON-object payload.
+
+    Candidate record starts are bytes 0x05 followed, 31 bytes on, by ``{"``. The candidates are
+    accepted only if they chain exactly from byte 0 to the chunk's end (each start + 9 + its
+    length is the next start), which is then the chunk's one true framing; otherwise None and
+    the caller frames record by record. Each channel's payloads become one NDJSON fragment: the
+    chunk's bytes with every 31-byte message header replaced by a newline and spaces, and the
+    other channels' messages by spaces (JSON whitespace).
+    """
+    import numpy as np
+
+    n = len(raw)
+    if n < _HEAD_LEN + 2:
+        return None
+    arr = np.frombuffer(raw, dtype=np.uint8)
+    cand = np.flatnonzero(arr[: n - _HEAD_LEN - 1] == _OP_MESSAGE)
+    cand = cand[(arr[cand + _HEAD_LEN] == 0x7B) & (arr[cand + _HEAD_LEN + 1] == 0x22)]  # '{"'
+    if cand.size == 0 or cand[0] != 0:
+        return None
+
+    def u64_at(offsets):
+        idx = offsets[:, None] + np.arange(8)
+        return np.ascontiguousarray(arr[idx]).view("<u8").reshape(-1)
+
+    lengths = u64_at(cand + 1)
+    if np.any(lengths > n):
+        return None
+    ends = cand + 9 + lengths.astype(np.int64)
+    if ends[-1] != n or np.any(ends[:-1] != cand[1:]) or np.any(lengths < _MSG_HEAD.size + 2):
+        return None
+    cids = arr[cand + 9].astype(np.int64) | (arr[cand + 10].astype(np.int64) << 8)
+    log_times = u64_at(cand + 15).astype(np.int64)
+    count = 0
+    for cid in np.unique(cids).tolist():
+        ch = channels.get(cid)
+        mine = cids == cid
+        if ch is None:
             continue
-        cur.payloads.append(raw[start + 22:end])
-        cur.log_times.append(log_time)
-        n_messages += 1
-        if log_time > latest:
-            latest = log_time
-    if latest >= 0:
-        last_time_ns = latest if last_time_ns is None else max(last_time_ns, latest)
-    return n_messages, last_time_ns
+        if not ch.keep:
+            ch.skip_many(log_times[mine])
+            continue
+        text = arr.copy()
+        text[text == 0x0A] = 0x20  # newlines inside payloads are JSON whitespace
+        others = ~mine
+        if others.any():
+            # blank the other channels' records entirely: +1 at their start, -1 at their end
+            marks = np.zeros(n + 1, np.int64)
+            np.add.at(marks, cand[others], 1)
+            np.add.at(marks, ends[others], -1)
+            text[np.cumsum(marks[:n]) > 0] = 0x20
+        heads = (cand[mine][:, None] + np.arange(_HEAD_LEN)).reshape(-1)
+        text[heads] = 0x20
+        text[cand[mine]] = 0x0A
+        first = int(cand[mine][0]) + 1
+        ch.pieces.append(text[first:].tobytes())
+        ch.count += int(mine.sum())
+        ch.times.append(log_times[mine])
+        count += int(mine.sum())
+    return count, int(log_times.max())
 
 
 def _build_log(path, channels, metadata, warnings, profile, n_messages, complete) -> McapLog:
@@ -736,23 +835,27 @@ def _build_log(path, channels, metadata, warnings, profile, n_messages, complete
     topics: dict[str, pd.DataFrame] = {}
     raw_can = None
     for ch in channels.values():
-        if not ch.payloads:
+        if not ch.count:
             continue
         if ch.encoding != "json":
             warnings.append(f"{path}: channel {ch.topic} has encoding {ch.encoding!r}, skipped")
             continue
-        log_times = np.asarray(ch.log_times, dtype=np.int64)
+        log_times = ch.log_times()
         if ch.topic == RAW_CAN_TOPIC:
             records = _json_records(path, ch, warnings)
             if records:
                 raw_can = _raw_can_frame(records, log_times)
             continue
-        cols = _json_columns_arrow(ch.payloads)
+        cols = _json_columns_arrow(b"\n".join(ch.pieces), ch.count)
         if cols is None:
             cols = _json_columns_py(path, ch, warnings)
         if not cols:
             continue
         if TIME not in cols:
+            if any(len(c) != len(log_times) for c in cols.values()):
+                warnings.append(f"{path}: channel {ch.topic} has no time_s field and undecodable "
+                                f"messages: skipped")
+                continue
             cols = {TIME: log_times * 1e-9, **cols}
         else:
             cols = {TIME: cols.pop(TIME), **cols}
@@ -763,8 +866,9 @@ def _build_log(path, channels, metadata, warnings, profile, n_messages, complete
     raw_count, raw_first = 0, None
     for ch in channels.values():
         if ch.topic == RAW_CAN_TOPIC:
-            raw_count += len(ch.payloads) + ch.skipped
-            firsts = [x for x in (min(ch.log_times, default=None), ch.skipped_first_ns) if x is not None]
+            raw_count += ch.count + ch.skipped
+            t = ch.log_times()
+            firsts = [x for x in (int(t.min()) if t.size else None, ch.skipped_first_ns) if x is not None]
             if firsts:
                 raw_first = min(firsts) if raw_first is None else min(raw_first, *firsts)
     return McapLog(topics=topics, metadata=metadata, raw_can=raw_can, warnings=warnings,
@@ -773,18 +877,18 @@ def _build_log(path, channels, metadata, warnings, profile, n_messages, complete
                    raw_can_start_time_s=None if raw_first is None else raw_first * 1e-9)
 
 
-def _json_columns_arrow(payloads: list[bytes]) -> "dict[str, np.ndarray] | None":
-    """Numeric columns of JSON-object messages via pyarrow's C++ JSON reader (the fast path)."""
+def _json_columns_arrow(ndjson: bytes, count: int) -> "dict[str, np.ndarray] | None":
+    """Numeric columns of ``count`` JSON-object lines via pyarrow's C++ JSON reader."""
     import numpy as np
     import pyarrow as pa
     import pyarrow.json as pj
 
     try:
-        table = pj.read_json(pa.BufferReader(b"\n".join(payloads)),
+        table = pj.read_json(pa.BufferReader(ndjson),
                              read_options=pj.ReadOptions(block_size=1 << 22))
     except (pa.ArrowException, ValueError):
         return None
-    if table.num_rows != len(payloads):
+    if table.num_rows != count:
         return None
     cols: dict[str, np.ndarray] = {}
     for name, column in zip(table.column_names, table.columns):
@@ -798,12 +902,13 @@ def _json_columns_arrow(payloads: list[bytes]) -> "dict[str, np.ndarray] | None"
 
 
 def _json_records(path: str, ch: _Channel, warnings: list[str]) -> list[dict]:
+    lines = ch.lines()
     try:
-        records = json.loads(b"[" + b",".join(ch.payloads) + b"]")
+        records = json.loads(b"[" + b",".join(lines) + b"]")
     except ValueError:
         records = []
         bad = 0
-        for p in ch.payloads:
+        for p in lines:
             try:
                 records.append(json.loads(p))
             except ValueError:
@@ -845,7 +950,7 @@ def _raw_can_frame(records: list[dict], log_times) -> "pd.DataFrame":
 
     t = np.array(col("time_s", None), dtype=float)
     missing = np.isnan(t)
-    if missing.any():
+    if missing.any() and len(log_times) == len(t):
         t[missing] = log_times[missing] * 1e-9
     data = [bytes.fromhex(h) if isinstance(h, str) else b"" for h in col("data", "")]
     return pd.DataFrame({

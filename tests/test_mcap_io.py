@@ -261,3 +261,56 @@ def test_raw_can_can_be_counted_without_decoding(tmp_path):
     assert len(full.raw_can) == 3 and full.raw_can_count == 3
     assert lean.raw_can is None and lean.raw_can_count == 3 and lean.raw_can_start_time_s == pytest.approx(4.5)
     assert lean.topics[BODY.name].equals(full.topics[BODY.name])
+
+
+def test_vectorized_chunk_path_equals_the_record_loop(tmp_path, monkeypatch):
+    import analysis.mcap_io as mio
+
+    path = tmp_path / "mixed.mcap"
+    rng = np.random.default_rng(2)
+    with McapLogWriter(path, chunk_size=4096) as w:
+        w.add_topic(BODY)
+        w.add_topic(DRIVE, ["iq_A", "hss_speed_rad_s"])
+        w.add_topic(SUSPENSION, ["suspension_deflection_m"])
+        for i in range(600):  # three channels interleaved inside every chunk
+            w.write(BODY.name, i * 1e-3, rng.standard_normal(3).tolist())
+            if i % 2:
+                w.write(DRIVE.name, i * 1e-3, [float("nan"), i * 0.5])
+            if i % 3 == 0:
+                w.write(SUSPENSION.name, i * 1e-3, [i * 1e-5])
+        w.write_raw_can(0.3, 0x182, b"\x01\x02")
+    fast = read_mcap(path)
+    monkeypatch.setattr(mio, "_vector_chunk", lambda raw, channels: None)
+    slow = read_mcap(path)
+    assert set(fast.topics) == set(slow.topics) == {BODY.name, DRIVE.name, SUSPENSION.name}
+    for name in fast.topics:
+        assert fast.topics[name].equals(slow.topics[name]), name
+    assert len(fast.topics[DRIVE.name]) == 300 and fast.topics[DRIVE.name]["iq_A"].isna().all()
+    assert fast.raw_can["data"].tolist() == slow.raw_can["data"].tolist() == [b"\x01\x02"]
+
+
+def test_foreign_json_mcap_with_newlines_and_key_order_changes(tmp_path):
+    """A JSON MCAP from another writer: pretty-printed payloads, keys in varying order."""
+    import json as _json
+
+    from mcap.writer import Writer
+
+    path = tmp_path / "foreign.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f, chunk_size=512)
+        w.start(profile="", library="other")
+        sid = w.register_schema("x", "jsonschema", b"{}")
+        cid = w.register_channel("/rig/body", "json", sid)
+        for i in range(200):
+            msg = {"sprung_acceleration_m_s2": i * 0.25, "time_s": i * 0.01}
+            if i % 2:
+                msg = dict(reversed(list(msg.items())))
+            # '{"' first with a newline inside (the vectorized path), or fully pretty-printed
+            # (the record loop), and compact
+            text = (_json.dumps(msg, indent=2) if i % 50 == 0 else
+                    _json.dumps(msg).replace(", ", ",\n ") if i % 3 == 0 else _json.dumps(msg))
+            w.add_message(cid, i * 10_000_000, text.encode(), i * 10_000_000)
+        w.finish()
+    df = read_mcap(path).topics["/rig/body"]
+    assert df[TIME].tolist() == pytest.approx([i * 0.01 for i in range(200)])
+    assert df["sprung_acceleration_m_s2"].tolist() == [i * 0.25 for i in range(200)]
