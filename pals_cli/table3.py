@@ -94,7 +94,7 @@ def cases(quick: bool = False, only: set[tuple[str, str]] | None = None) -> list
             for road in ROADS for scheme in SCHEMES if only is None or (road, scheme) in only]
 
 
-def run_case(case: Case, overrides: dict[str, float], out_dir: Path) -> dict:
+def run_case(case: Case, overrides: dict[str, float], out_dir: Path, model_file: str | None = None) -> dict:
     """Simulate one case, write its MCAP into ``out_dir``; its metrics over the case window."""
     import drake_systems.controllers  # noqa: F401 - registers "torque" and "position"
     from analysis.errors import PalsError
@@ -106,7 +106,7 @@ def run_case(case: Case, overrides: dict[str, float], out_dir: Path) -> dict:
     if case.road == "sweep":
         road = replace(road, sweep_duration_s=case.sweep_duration_s)
     config = SimulationConfig(scheme=case.scheme, road=road, duration_s=case.duration_s,
-                              overrides=tuple(sorted(overrides.items())))
+                              overrides=tuple(sorted(overrides.items())), model_file=model_file)
     t0 = time.perf_counter()
     result = run_simulation(config)
     path = out_dir / f"table3-{case.road}-{case.scheme}.mcap"
@@ -124,15 +124,20 @@ def run_case(case: Case, overrides: dict[str, float], out_dir: Path) -> dict:
 
 
 def run_table3(overrides: dict[str, float] | None = None, quick: bool = False, out_dir: Path | None = None,
-               progress=None, only: set[tuple[str, str]] | None = None) -> list[dict]:
-    """Every case's result dict (see :func:`run_case`), in ROADS x SCHEMES order."""
+               progress=None, only: set[tuple[str, str]] | None = None,
+               model_file: str | None = None) -> list[dict]:
+    """Every case's result dict (see :func:`run_case`), in ROADS x SCHEMES order.
+
+    ``model_file``: a JSON parameter file (``pals residual --save-model``, ``pals model --json``)
+    applied under ``overrides``: the calibrated model. The H-inf controllers are synthesized for
+    the plant parameters the simulation uses (cached per parameter set)."""
     overrides = dict(overrides or {})
     results = []
     with tempfile.TemporaryDirectory(prefix="pals-table3-") as tmp:
         target = Path(out_dir) if out_dir is not None else Path(tmp)
         target.mkdir(parents=True, exist_ok=True)
         for case in cases(quick, only):
-            results.append(run_case(case, overrides, target))
+            results.append(run_case(case, overrides, target, model_file))
             if progress is not None:
                 progress(results[-1])
     return results
@@ -170,12 +175,13 @@ def _fmt(x, digits=2):
     return "-" if x is None else f"{x:.{digits}f}"
 
 
-def text_table(results: list[dict], quick: bool) -> str:
+def text_table(results: list[dict], quick: bool, model_file: str | None = None) -> str:
     from analysis.metrics import METRICS
 
     by = {(r["case"].road, r["case"].scheme): r for r in results}
     lines = ["Table III, simulated (sim) beside the paper's measurements (paper); (x %) = reduction over passive.",
-             "Model: uncalibrated declared model (no rail/plate friction): expect passive far above the rig's."]
+             (f"Model: calibrated parameter file {model_file}." if model_file else
+              "Model: uncalibrated declared model (no rail/plate friction): expect passive far above the rig's.")]
     if quick:
         lines.append("QUICK RUN: shortened cases (5 s sweep); these are not the paper's cases.")
     head = f"{'road':<9} {'metric':<30} " + " ".join(f"{SCHEME_LABELS[s] + ' sim/paper':>26}" for s in SCHEMES)
@@ -248,13 +254,24 @@ def write_figures(results: list[dict], directory: Path) -> list[str]:
 @click.option("--quick", is_flag=True, help="Shortened cases (tests, smoke runs); not the paper's windows.")
 @click.option("--cases", "case_list", default=None, metavar="ROAD:SCHEME,...",
               help="Run only these cases (e.g. harmonic:passive,harmonic:torque); default all 9.")
+@click.option("--calibrated", "model_file", default=None, metavar="FILE.json",
+              help="Simulate a calibrated model: a parameter file from `pals residual --save-model` "
+                   "(or `pals model --json`); --set applies on top.")
 @clean_errors
-def table3(as_json: bool, figures_dir: str | None, set_items, quick: bool, case_list: str | None) -> None:
+def table3(as_json: bool, figures_dir: str | None, set_items, quick: bool, case_list: str | None,
+           model_file: str | None) -> None:
     """Simulate the 9 road x scheme cases and print Table III beside the paper's."""
     from pals_cli.model import parse_set
 
     overrides = parse_set(set_items)
     only = parse_cases(case_list)
+    if model_file is not None:
+        from analysis.errors import ConfigError
+        from drake_systems.simulate import load_parameter_file
+
+        if not Path(model_file).is_file():
+            raise ConfigError(f"--calibrated {model_file}: no such file")
+        load_parameter_file(model_file)  # validated before any simulation
     out_dir = Path(figures_dir) if figures_dir else None
 
     def progress(r):
@@ -262,11 +279,11 @@ def table3(as_json: bool, figures_dir: str | None, set_items, quick: bool, case_
         click.echo(f"  {c.road}/{c.scheme}: {c.duration_s:g} s simulated in {r['wall_s']:.1f} s", err=True)
 
     results = run_table3(overrides, quick=quick, out_dir=out_dir, progress=None if as_json else progress,
-                         only=only)
+                         only=only, model_file=model_file)
     if out_dir is not None:
         for path in write_figures(results, out_dir):
             click.echo(f"wrote {path}", err=True)
     if as_json:
         click.echo(json.dumps(json_rows(results), indent=1))
     else:
-        click.echo(text_table(results, quick))
+        click.echo(text_table(results, quick, model_file))

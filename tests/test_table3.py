@@ -54,3 +54,25 @@ def test_reduced_run_end_to_end(tmp_path, monkeypatch):
     assert by[("bump", "torque", "power_motoring_peak_W")]["simulated"] > 1.0  # it draws power
     assert by[("harmonic", "torque", "sprung_acceleration_rms_m_s2")]["simulated"] is None  # not run
     assert by[("harmonic", "torque", "sprung_acceleration_rms_m_s2")]["paper"] == 1.89
+
+
+def test_calibrated_model_file_is_checked_before_simulating(tmp_path):
+    res = CliRunner().invoke(cli, ["table3", "--calibrated", str(tmp_path / "missing.json")])
+    assert res.exit_code == 2 and "no such file" in res.output
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"parameters": {"no_such_parameter": 1.0}}')
+    res = CliRunner().invoke(cli, ["table3", "--calibrated", str(bad)])
+    assert res.exit_code == 2 and "no_such_parameter" in res.output and "Traceback" not in res.output
+
+
+@pytest.mark.slow
+def test_calibrated_model_changes_the_simulation(tmp_path):
+    pytest.importorskip("pydrake")
+    model = tmp_path / "calibrated.json"
+    model.write_text('{"parameters": {"rail_friction_N": 150.0}}')  # a dissipative rig
+    args = ["table3", "--quick", "--json", "--cases", "bump:passive"]
+    plain = json.loads(CliRunner().invoke(cli, args).output)["rows"]
+    calib = json.loads(CliRunner().invoke(cli, args + ["--calibrated", str(model)]).output)["rows"]
+    pick = lambda rows: next(r["simulated"] for r in rows if r["road"] == "bump" and r["scheme"] == "passive"  # noqa: E731
+                             and r["metric"] == "suspension_deflection_rms_mm")
+    assert pick(calib) != pytest.approx(pick(plain), rel=0.01)
