@@ -278,7 +278,9 @@ def can_messages_to_topics(messages: Mapping[str, Mapping[str, np.ndarray]],
                 columns[sig] = col
         topic_signals = schema.TOPICS_BY_NAME[topic].signal_names
         ordered = [TIME] + [s for s in topic_signals if s in columns]
-        out[topic] = pd.DataFrame({k: columns[k] for k in ordered})
+        # copy=False: no consolidation copy of a 1-hour log's columns (pandas copy-on-write
+        # keeps the arrays safe from later edits of the frame)
+        out[topic] = pd.DataFrame({k: columns[k] for k in ordered}, copy=False)
     return out
 
 

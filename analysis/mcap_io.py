@@ -859,7 +859,7 @@ def _build_log(path, channels, metadata, warnings, profile, n_messages, complete
             cols = {TIME: log_times * 1e-9, **cols}
         else:
             cols = {TIME: cols.pop(TIME), **cols}
-        df = pd.DataFrame(cols)
+        df = pd.DataFrame(cols, copy=False)  # no consolidation copy of every column
         if len(df) > 1 and not df[TIME].is_monotonic_increasing:
             df = df.sort_values(TIME, kind="stable").reset_index(drop=True)
         topics[ch.topic] = df
