@@ -62,9 +62,9 @@ def test_noise_floor_makes_d21_regular():
 
 @pytest.fixture(scope="module")
 def designs(tmp_path_factory):
-    import os
-    os.environ["PALS_CACHE_DIR"] = str(tmp_path_factory.mktemp("cache"))
-    return {s: hinf.design(s) for s in ("torque", "position")}
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("PALS_CACHE_DIR", str(tmp_path_factory.mktemp("cache")))
+        yield {s: hinf.design(s) for s in ("torque", "position")}
 
 
 def test_controllers_are_verified_by_our_own_closed_loop(designs):

@@ -10,6 +10,11 @@ from pals_cli import table3 as t3
 from pals_cli.main import cli
 
 
+@pytest.fixture(autouse=True)
+def cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("PALS_CACHE_DIR", str(tmp_path / "cache"))  # never the user's ~/.cache
+
+
 def test_paper_table_is_the_issue_table():
     assert t3.PAPER["harmonic"]["sprung_acceleration_rms_m_s2"] == {"passive": 2.70, "torque": 1.89, "position": 1.93}
     assert t3.PAPER["harmonic"]["power_total_mean_W"] == {"passive": None, "torque": 8.3, "position": -3.2}
@@ -36,9 +41,8 @@ def test_bad_case_list_is_one_clean_error():
 
 
 @pytest.mark.slow
-def test_reduced_run_end_to_end(tmp_path, monkeypatch):
+def test_reduced_run_end_to_end():
     pytest.importorskip("pydrake")
-    monkeypatch.setenv("PALS_CACHE_DIR", str(tmp_path / "cache"))
     res = CliRunner().invoke(cli, ["table3", "--quick", "--json", "--cases", "bump:passive,bump:torque"])
     assert res.exit_code == 0, res.output
     doc = json.loads(res.output)
