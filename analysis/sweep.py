@@ -28,6 +28,7 @@ names every task by its case.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import os
@@ -217,39 +218,81 @@ def run_sweep(
     return summary
 
 
+@contextlib.contextmanager
+def dask_client(scheduler: str | None = None, client: Any = None, n_workers: int | None = None):
+    """A ``distributed.Client``: ``client`` as given (left open), one connected to ``scheduler``,
+    or one on a new LocalCluster of ``n_workers`` single-threaded processes (default: one per
+    core). Whatever this opens it closes on exit."""
+    try:
+        from distributed import Client, LocalCluster
+    except ImportError:  # pragma: no cover - dask[distributed] is a dependency
+        raise ConfigError("the parallel engine needs dask[distributed] (pip install 'dask[distributed]')") from None
+    if client is not None:
+        yield client
+        return
+    if scheduler:
+        try:
+            own = Client(scheduler, timeout="10s")
+        except (OSError, TimeoutError, ValueError) as exc:
+            raise ConfigError(f"cannot reach the Dask scheduler at {scheduler}: {exc}") from None
+        with own:
+            yield own
+        return
+    workers = n_workers or os.cpu_count() or 1
+    if workers < 1:
+        raise ConfigError(f"--workers must be >= 1, got {workers}")
+    with LocalCluster(
+        n_workers=workers,
+        threads_per_worker=1,
+        processes=True,
+        dashboard_address=":0",  # any free port: several sweeps may run at once
+        silence_logs=logging.ERROR,
+    ) as cluster, Client(cluster) as own:
+        yield own
+
+
+def _dashboard(client) -> str | None:
+    services = client.scheduler_info().get("services", {})
+    return client.dashboard_link if "dashboard" in services else None
+
+
+def parallel_map(fn: Callable[[Any], Any], items: Iterable[Any], *, scheduler: str | None = None,
+                 client: Any = None, n_workers: int | None = None,
+                 on_start: Callable[[SweepInfo], None] | None = None,
+                 on_done: Callable[[int, int], None] | None = None) -> list[Any]:
+    """``[fn(x) for x in items]`` as Dask tasks (same cluster choice as :func:`run_sweep`).
+
+    Results come back in the order of ``items``; an exception of ``fn`` propagates (wrap ``fn``
+    to turn failures into values). ``on_done(done, total)`` is called as tasks finish.
+    """
+    from distributed import as_completed
+
+    items = list(items)
+    with dask_client(scheduler, client, n_workers) as c:
+        nthreads = c.nthreads()
+        if on_start:
+            on_start(SweepInfo(len(items), 0, len(items), scheduler or "local", workers=len(nthreads),
+                               threads=sum(nthreads.values()), dashboard=_dashboard(c)))
+        futures = [c.submit(fn, x, pure=False) for x in items]
+        index = {f.key: i for i, f in enumerate(futures)}
+        out: list[Any] = [None] * len(items)
+        for n, future in enumerate(as_completed(futures), 1):
+            out[index[future.key]] = future.result()
+            future.release()
+            if on_done:
+                on_done(n, len(items))
+    return out
+
+
 def _run_dask(todo, runner, record, scheduler, given_client, n_workers, window, summary, on_start, total,
               skipped) -> None:
-    try:
-        from distributed import Client, LocalCluster, as_completed
-        from distributed.scheduler import KilledWorker
-    except ImportError:  # pragma: no cover - dask[distributed] is a dependency
-        raise ConfigError("the sweep engine needs dask[distributed] (pip install 'dask[distributed]')") from None
+    from distributed import as_completed
+    from distributed.scheduler import KilledWorker
 
-    cluster = None
-    client = given_client
-    own_client = given_client is None
-    try:
-        if client is not None:
-            scheduler = client.scheduler.address
-        elif scheduler:
-            try:
-                client = Client(scheduler, timeout="10s")
-            except (OSError, TimeoutError) as exc:
-                raise ConfigError(f"cannot reach the Dask scheduler at {scheduler}: {exc}") from None
-        else:
-            workers = n_workers or os.cpu_count() or 1
-            if workers < 1:
-                raise ConfigError(f"--workers must be >= 1, got {workers}")
-            cluster = LocalCluster(
-                n_workers=workers,
-                threads_per_worker=1,
-                processes=True,
-                dashboard_address=":0",  # any free port: several sweeps may run at once
-                silence_logs=logging.ERROR,
-            )
-            client = Client(cluster)
+    if given_client is not None:
+        scheduler = given_client.scheduler.address
+    with dask_client(scheduler, given_client, n_workers) as client:
         nthreads = client.nthreads()
-        services = client.scheduler_info().get("services", {})
         info = SweepInfo(
             total,
             skipped,
@@ -257,7 +300,7 @@ def _run_dask(todo, runner, record, scheduler, given_client, n_workers, window, 
             scheduler or "local",
             workers=len(nthreads),
             threads=sum(nthreads.values()),
-            dashboard=client.dashboard_link if "dashboard" in services else None,
+            dashboard=_dashboard(client),
         )
         summary.info = info
         if on_start:
@@ -330,8 +373,3 @@ def _run_dask(todo, runner, record, scheduler, given_client, n_workers, window, 
                 row = outcome(future, case, isolated=True)
                 future.release()
             record(row)
-    finally:
-        if client is not None and own_client:
-            client.close()
-        if cluster is not None:
-            cluster.close()

@@ -27,8 +27,10 @@ from pals_cli.errors import clean_errors
               help="Write PNG figures (time series, operating points) into DIR.")
 @click.option("--set", "overrides", multiple=True, metavar="NAME=VALUE",
               help="Override a model parameter, e.g. stator_resistance_ohm=0.8 (repeatable).")
+@click.option("--parallel", is_flag=True, help="One Dask task per log (a local cluster, or --scheduler).")
+@click.option("--scheduler", metavar="ADDRESS", help="Dask scheduler for --parallel, e.g. tcp://host:8786.")
 @clean_errors
-def report(logs, window, baseline, as_json, markdown, figures, overrides):
+def report(logs, window, baseline, as_json, markdown, figures, overrides, parallel, scheduler):
     """Metrics of each LOG (.mcap, or a CAN log: .log/.asc/.blf/.trc).
 
     Sprung-mass acceleration RMS, suspension deflection variation RMS, PMSM power
@@ -50,7 +52,13 @@ def report(logs, window, baseline, as_json, markdown, figures, overrides):
         # can_bridge logs each problem of a CAN log as it reads it; they come back in
         # result.warnings and are printed once below, with the file name.
         logging.getLogger("can_bridge").setLevel(logging.ERROR)
-    result = build_report(list(logs), window=win, baseline=baseline, overrides=params_over)
+    if parallel or scheduler:
+        from pals_cli.sweep import parallel_report
+
+        result = parallel_report(logs, window=win, baseline=baseline, overrides=params_over,
+                                 keep_frames=bool(figures), scheduler=scheduler)
+    else:
+        result = build_report(list(logs), window=win, baseline=baseline, overrides=params_over)
     for p in result.problems:
         click.echo(f"error: {p}", err=True)
     for w in result.warnings:

@@ -42,6 +42,24 @@ def _load_runner(target: str):
     return fn
 
 
+def _quiet_dask() -> None:
+    """Dask logs every cluster start/stop at INFO to our root handler; keep its warnings only
+    (a restarted worker, a lost task), unless ``pals -v`` asked for more."""
+    import logging
+
+    import distributed  # noqa: F401 - its import sets its loggers' levels: override after
+
+    if logging.getLogger().getEffectiveLevel() >= logging.WARNING:
+        for name in ("distributed", "dask"):
+            logging.getLogger(name).setLevel(logging.WARNING)
+
+
+def _bokeh_note() -> str:
+    import importlib.util
+
+    return "" if importlib.util.find_spec("bokeh") else " (its pages need bokeh: pip install bokeh)"
+
+
 def _fmt_s(seconds: float | None) -> str:
     if seconds is None:
         return "?"
@@ -72,7 +90,7 @@ class _Progress:
             err=True,
         )
         if info.dashboard:
-            click.echo(f"dask dashboard: {info.dashboard}", err=True)
+            click.echo(f"dask dashboard: {info.dashboard}{_bokeh_note()}", err=True)
         if self._use_bar and info.to_run:
             from rich.console import Console
             from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
@@ -181,6 +199,7 @@ def sweep(ctx, schemes, roads, vary, set_items, samples, seed, duration_s, windo
             click.echo(f"  ... and {len(cases) - 10} more")
         return
     fn = _load_runner(runner)
+    _quiet_dask()
     store = ResultStore(out_dir)
     store.create_or_check(spec.describe(), len(cases), version=_version())
     progress = _Progress(enabled_bar=sys.stderr.isatty())
@@ -240,3 +259,19 @@ def plot(directory, fig_dir, metrics):
     paths = plot_sweep(directory, fig_dir, metrics=metrics or None)
     for p in paths:
         click.echo(str(p))
+
+
+def parallel_report(logs, *, window, baseline, overrides, keep_frames: bool, scheduler: str | None):
+    """``pals report --parallel``: one Dask task per log; where it runs is printed on stderr."""
+    from analysis.sweep_report import build_report_parallel
+
+    _quiet_dask()
+
+    def on_start(info) -> None:
+        where = "a local Dask cluster" if info.scheduler == "local" else info.scheduler
+        click.echo(f"report: {info.total} logs on {where} ({info.workers} workers)", err=True)
+        if info.dashboard:
+            click.echo(f"dask dashboard: {info.dashboard}{_bokeh_note()}", err=True)
+
+    return build_report_parallel(list(logs), window=window, baseline=baseline, overrides=overrides,
+                                 keep_frames=keep_frames, scheduler=scheduler, on_start=on_start)

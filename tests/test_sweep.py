@@ -468,3 +468,29 @@ def test_sweep_cli_serial_with_a_custom_runner_and_a_different_sweep_refused(tmp
     longer = [("0.3" if a == "0.2" else a) for a in base]
     res = CliRunner().invoke(cli, longer)
     assert res.exit_code == 2 and "holds a different sweep (differs in duration_s)" in res.stderr
+
+
+def test_report_parallel_gives_the_serial_report(cluster, tmp_path):
+    lc, _ = cluster
+    from click.testing import CliRunner
+
+    from pals_cli.main import cli
+
+    sample = Path(__file__).resolve().parents[2] / "shared" / "samples" / "rig-2hz-sample.log"
+    if not sample.exists():
+        sample = Path("/work/shared/samples/rig-2hz-sample.log")
+    logs = []
+    for name in ("day1.log", "day2.log"):
+        (tmp_path / name).write_bytes(sample.read_bytes())
+        logs.append(str(tmp_path / name))
+    (tmp_path / "broken.log").write_text("this is not candump\n")
+    args = ["report", *logs, str(tmp_path / "broken.log"), "--baseline", logs[0], "--json", "--window", "1:4"]
+    serial = CliRunner().invoke(cli, args)
+    par = CliRunner().invoke(cli, args + ["--parallel", "--scheduler", lc.scheduler_address])
+    assert serial.exit_code == par.exit_code == 0, par.output
+    assert json.loads(par.stdout) == json.loads(serial.stdout)
+    assert len(json.loads(par.stdout)["logs"]) == 2
+    assert f"report: 4 logs on {lc.scheduler_address} (2 workers)" in par.stderr
+    # the bad log is one error line in both
+    err = lambda r: sorted(l for l in r.stderr.splitlines() if l.startswith("error:"))  # noqa: E731
+    assert err(par) == err(serial) and len(err(par)) == 1 and "broken.log" in err(par)[0]

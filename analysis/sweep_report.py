@@ -1,0 +1,61 @@
+"""``pals report --parallel``: many logs through the sweep's Dask engine, one table for all.
+
+Each log is one task: the worker loads and measures it with :func:`analysis.report.build_report`
+(the serial path's own code, on a one-log list) and sends back only the :class:`LogReport`, not
+the log's DataFrames, unless figures need them. The client puts the rows back in the order of
+the paths and takes the reductions against the baseline, exactly as the serial report does, so
+both give the same :class:`~analysis.report.Report` (tests hold it).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from typing import Any, Callable, Mapping, Sequence
+
+from analysis.metrics import reduction_percent
+from analysis.report import Report, build_report
+from analysis.sweep import SweepInfo, parallel_map
+
+
+def _measure(job: tuple[str, Any, Any, bool]) -> tuple[Any, list[str]]:
+    """Worker side: ``(LogReport or None, problems)`` of one log."""
+    path, window, overrides, keep_frames = job
+    # each problem of a CAN log is logged as it is read and also returned in the report's
+    # warnings, which the client prints once; keep the worker's stderr for real trouble
+    logging.getLogger("can_bridge").setLevel(logging.ERROR)
+    one = build_report([path], window=window, overrides=overrides)
+    log = one.logs[0] if one.logs else None
+    if log is not None and not keep_frames:
+        log.loaded = None  # the DataFrames stay on the worker
+    return log, list(one.problems)
+
+
+def build_report_parallel(paths: Sequence[str], *, window=None, baseline: str | None = None,
+                          overrides: Mapping[str, float] | None = None, keep_frames: bool = False,
+                          scheduler: str | None = None, n_workers: int | None = None, client: Any = None,
+                          on_start: Callable[[SweepInfo], None] | None = None,
+                          on_done: Callable[[int, int], None] | None = None) -> Report:
+    """:func:`analysis.report.build_report` with one Dask task per log (and one for the baseline).
+
+    ``keep_frames``: return each log's loaded DataFrames too (``--figures`` needs them).
+    """
+    items = [os.fspath(p) for p in paths]
+    jobs = [(p, window, dict(overrides or {}), keep_frames) for p in items]
+    if baseline is not None:
+        jobs.append((os.fspath(baseline), window, dict(overrides or {}), keep_frames))
+    results = parallel_map(_measure, jobs, scheduler=scheduler, client=client, n_workers=n_workers,
+                           on_start=on_start, on_done=on_done)
+    report = Report(logs=[])
+    if baseline is not None:
+        base, problems = results.pop()
+        report.baseline = base
+        report.problems += [f"baseline {p}" for p in problems]
+    for log, problems in results:
+        report.problems += problems
+        if log is not None:
+            report.logs.append(log)
+    if report.baseline is not None:
+        for r in report.logs:
+            r.reduction_percent = reduction_percent(r.metrics, report.baseline.metrics)
+    return report
