@@ -366,8 +366,9 @@ def test_a_case_that_kills_every_worker_is_recorded_as_failed(tmp_path):
 # the real runner: Drake diagram per worker, report metrics
 
 
-def test_worker_reuses_its_diagram_and_equals_a_fresh_simulation_bit_for_bit():
+def test_worker_reuses_its_diagram_and_equals_a_fresh_simulation_bit_for_bit(tmp_path, monkeypatch):
     pytest.importorskip("pydrake")
+    monkeypatch.setenv("PALS_CACHE_DIR", str(tmp_path / "cache"))  # H-inf designs of this test
     from drake_systems import sweep_worker as W
     from drake_systems.simulate import run_simulation
 
@@ -391,8 +392,9 @@ def test_worker_reuses_its_diagram_and_equals_a_fresh_simulation_bit_for_bit():
     assert not np.array_equal(results[0].topics["/rig/road"][1], results[1].topics["/rig/road"][1])
 
 
-def test_sweep_cli_end_to_end_with_the_real_runner(tmp_path):
+def test_sweep_cli_end_to_end_with_the_real_runner(tmp_path, monkeypatch):
     pytest.importorskip("pydrake")
+    monkeypatch.setenv("PALS_CACHE_DIR", str(tmp_path / "cache"))  # the workers inherit it
     from click.testing import CliRunner
 
     from analysis.metrics import METRICS
