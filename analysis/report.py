@@ -184,6 +184,7 @@ def to_markdown(report: Report) -> str:
     lines += ["", "| metric | unit | " + " | ".join(f"{i}. {r.label}" for i, r in enumerate(report.logs, 1)) + " |",
               "|---|---|" + "---|" * len(report.logs)]
     for desc, unit, cells in metric_rows(report):
+        desc = desc.replace("|", "\\|")  # |omega| would end the cell
         lines.append(f"| {desc} | {unit} | " + " | ".join(cells) + " |")
     lines += ["", "Definitions: RMS values are about the mean over the window. PMSM power "
               "P = T_em*omega_HSS + 1.5*R_s*i_q^2; motoring samples have T_em*omega_HSS > 0, generating "

@@ -116,6 +116,9 @@ def test_table_markdown_and_figures(logs, tmp_path):
     assert "sprung-mass acceleration RMS" in result.stdout and "active (active, harmonic)" in result.stdout
     text = md.read_text()
     assert "| sprung-mass acceleration RMS | m/s^2 |" in text and "window 0.5-1.5 s" in text
+    rows = [line for line in text.splitlines() if line.startswith("| ")]
+    # every table row has the same number of cells (a bare | in a cell would add one)
+    assert len({len(line.replace("\\|", "").split("|")) for line in rows}) == 1
     pngs = sorted(p.name for p in figs.iterdir())
     assert pngs == ["inner_loop.png", "operating_points.png", "time_series.png"]
     for p in figs.iterdir():
