@@ -28,6 +28,8 @@ from can_bridge.logs import FORMATS, read_can_log, read_frames, write_frames
 log = logging.getLogger(__name__)
 
 MCAP_SUFFIX = ".mcap"
+#: Rows per MCAP write call (the writer formats each block as Python objects).
+BLOCK_ROWS = 65536
 
 
 @dataclass
@@ -106,6 +108,7 @@ def _can_to_mcap(src: Path, out: Path, dbc) -> ConvertResult:
     if t0 < 0:
         raise LogFormatError(f"{src}: negative timestamps cannot be written to MCAP")
     topics = can_messages_to_topics(decoded.messages, start_time_s=t0)
+    decoded.messages = {}  # the topic tables hold the signals now: free the arrays
     raw = decoded.raw
     samples = 0
     with McapLogWriter(out, atomic=False) as writer:
@@ -114,8 +117,10 @@ def _can_to_mcap(src: Path, out: Path, dbc) -> ConvertResult:
             signals = [c for c in df.columns if c != schema.TIME]
             writer.add_topic(topic, signals)
             # back to the log's absolute time: raw frames and signals share one clock
-            writer.write_block(name, df[schema.TIME].to_numpy() + t0,
-                               df[signals].to_numpy(dtype=float))
+            t = df[schema.TIME].to_numpy() + t0
+            values = df[signals].to_numpy(dtype=float)
+            for lo in range(0, len(t), BLOCK_ROWS):  # bounded memory of the JSON encoding
+                writer.write_block(name, t[lo: lo + BLOCK_ROWS], values[lo: lo + BLOCK_ROWS])
             samples += len(df)
         # raw frames in log order, one block per run of the same kind (11-bit, 29-bit, error)
         kind = np.where((raw.flags & FLAG_ERROR) != 0, 2,
@@ -128,9 +133,11 @@ def _can_to_mcap(src: Path, out: Path, dbc) -> ConvertResult:
                 for t in raw.timestamp[lo:hi].tolist():
                     writer.write_raw_can(t, 0, b"", is_error=True, channel=raw.channel)
                 continue
-            writer.write_raw_can_block(raw.timestamp[lo:hi], raw.arbitration_id[lo:hi],
-                                       raw.data[lo:hi], raw.dlc[lo:hi],
-                                       is_extended=bool(kind[lo] == 1), channel=raw.channel)
+            for a in range(lo, hi, BLOCK_ROWS):
+                b = min(a + BLOCK_ROWS, hi)
+                writer.write_raw_can_block(raw.timestamp[a:b], raw.arbitration_id[a:b],
+                                           raw.data[a:b], raw.dlc[a:b],
+                                           is_extended=bool(kind[lo] == 1), channel=raw.channel)
         writer.add_metadata("pals_convert", {
             "source": str(src), "start_time_s": repr(t0),
             **{f"frames_{k}": v for k, v in decoded.counts.items()},
