@@ -517,6 +517,9 @@ def design(scheme: str, p: Parameters | None = None, weights: Weights = DEFAULT_
     return d
 
 
+_cached_design = design  # SchemeLaw's ``design`` argument shadows the function's name
+
+
 def band_gains(K: control.StateSpace, freqs_hz=BAND_FREQUENCIES_HZ) -> dict[str, list[float]]:
     """|K(j 2 pi f)| from each measurement, in physical units per unit input."""
     H = np.asarray(K(1j * TWO_PI * np.asarray(freqs_hz, dtype=float))).reshape(1, 2, -1)
@@ -601,7 +604,7 @@ class SchemeLaw:
 
         self.p = p or Parameters()
         self.scheme = scheme
-        self.design = design or globals()["design"](scheme, self.p)
+        self.design = design or _cached_design(scheme, self.p)
         self.controller = self.design.discrete(self.p.control_rate_hz)
         self.geometry = Geometry(self.p)
         self.epsilon = backlash_df.epsilon(self.p) if scheme == "position" else 1.0
