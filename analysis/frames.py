@@ -50,6 +50,9 @@ log = logging.getLogger(__name__)
 #: File suffixes read as CAN logs (python-can's readers, in ``can_bridge``).
 CAN_SUFFIXES = (".log", ".asc", ".blf", ".trc", ".mf4")
 
+#: Signals of which a log must have at least one to be a rig log (the measured ones + tyre force).
+RIG_SIGNALS = (*schema.CAN_MEASURED, "tyre_force_N")
+
 #: Parameters the derived signals use; an override of either recomputes pmsm_power_W.
 POWER_PARAMETERS = ("stator_resistance_ohm", "torque_constant_Nm_per_A")
 
@@ -109,6 +112,8 @@ def load_log(path: str | os.PathLike, *, overrides: Mapping[str, float] | None =
         raise LogFormatError(f"{path}: no such file")
     if os.path.isdir(path):
         raise LogFormatError(f"{path}: is a directory, not a log")
+    if not os.path.isfile(path):  # a FIFO would block detect_format's open() forever (bench/fuzz)
+        raise LogFormatError(f"{path}: not a regular file (FIFO, socket or device), not a log")
     overrides = dict(overrides or {})
     fmt = detect_format(path)
     if fmt == "mcap":
@@ -129,6 +134,10 @@ def load_log(path: str | os.PathLike, *, overrides: Mapping[str, float] | None =
                         recompute_power=any(k in overrides for k in POWER_PARAMETERS))
     if not any(len(df) for df in loaded.topics.values()):
         raise LogFormatError(f"{path}: no rig samples in the log")
+    rig = [s for s in RIG_SIGNALS if loaded.signal(s) is not None]
+    if not rig:
+        raise LogFormatError(f"{path}: no rig signals (none of {', '.join(RIG_SIGNALS)}) in "
+                             f"its channels {', '.join(sorted(loaded.topics))}")
     return loaded
 
 

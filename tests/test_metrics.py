@@ -232,6 +232,13 @@ def test_bad_inputs_are_one_line_log_format_errors(tmp_path):
         w.write_raw_can(0.0, 0x181, b"\0" * 8)
     with pytest.raises(LogFormatError, match="raw CAN frames only"):
         load_log(raw_only)
+    network_only = tmp_path / "net.mcap"
+    from analysis.schema import NETWORK
+    with McapLogWriter(network_only) as w:
+        w.add_topic(NETWORK, ["sync_counter"])
+        w.write(NETWORK.name, 0.0, [1.0])
+    with pytest.raises(LogFormatError, match="no rig signals"):
+        load_log(network_only)
 
 
 def test_metrics_of_a_synthetic_log(tmp_path):
