@@ -112,6 +112,9 @@ def load_log(path: str | os.PathLike, *, overrides: Mapping[str, float] | None =
         raise LogFormatError(f"{path}: no such file")
     if os.path.isdir(path):
         raise LogFormatError(f"{path}: is a directory, not a log")
+    if not os.path.isfile(path):
+        # opening a FIFO would block forever: never a hang
+        raise LogFormatError(f"{path}: not a regular file (FIFO, socket or device), not a log")
     if not os.path.isfile(path):  # a FIFO would block detect_format's open() forever (bench/fuzz)
         raise LogFormatError(f"{path}: not a regular file (FIFO, socket or device), not a log")
     overrides = dict(overrides or {})

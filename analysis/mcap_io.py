@@ -27,6 +27,7 @@ import logging
 import math
 import mmap
 import os
+import stat
 import struct
 import time
 import zlib
@@ -562,6 +563,14 @@ def read_mcap(path: str | os.PathLike, *, include_raw_can: bool = True) -> McapL
     needs from a converted CAN log, at a fraction of the time and memory.
     """
     path = os.fspath(path)
+    try:
+        mode = os.stat(path).st_mode
+    except FileNotFoundError:
+        raise LogFormatError(f"{path}: no such file") from None
+    if not stat.S_ISREG(mode):
+        # a directory fails open() with a traceback, a FIFO blocks it forever (bench/fuzz)
+        kind = "a directory" if stat.S_ISDIR(mode) else "not a regular file (FIFO, socket or device)"
+        raise LogFormatError(f"{path}: {kind}, not an MCAP file")
     with open(path, "rb") as f:
         size = os.fstat(f.fileno()).st_size
         # A memory map reads the file through the page cache instead of a private copy.

@@ -264,3 +264,10 @@ def test_an_unexpected_failure_on_one_log_is_one_line_and_the_rest_is_reported(l
     assert result.exit_code == 0, result.output
     assert result.stderr.strip() == f"error: {passive}: cannot be read (RuntimeError: decoder bug)"
     assert [os.path.basename(e["path"]) for e in json.loads(result.stdout)["logs"]] == ["active.mcap"]
+
+
+def test_a_fifo_is_refused_not_waited_on(tmp_path):
+    fifo = tmp_path / "pipe.mcap"
+    os.mkfifo(fifo)
+    result = _run(fifo)
+    assert result.exit_code == 2 and "not a regular file" in result.stderr
