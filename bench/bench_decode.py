@@ -13,7 +13,7 @@ period SYNC, drive TPDO1/TPDO2, rig I/O TPDO1, RPDO1 (5 frames), heartbeats of b
     (``analysis.report.build_report``: parse + decode + DataFrames + metrics).
 (b) python-can ``CanutilsLogReader`` + cantools ``decode_message`` per frame (on the first
     ``--reference-frames`` frames: it is ~100x slower; the rate is per frame either way).
-(c) asammdf ``MDF.extract_bus_logging`` on an MF4 of the first ``--reference-frames`` frames
+(c) asammdf ``MDF.extract_bus_logging`` on an MF4 of the first ``--mf4-frames`` frames
     (written by python-can's MF4Writer), if asammdf is installed; ours on the same frames from
     the MF4 is not comparable (python-can's MF4 reader is per frame), so (c) is compared with (a).
 """
@@ -203,6 +203,8 @@ def main() -> None:
     ap.add_argument("--minutes", type=float, default=10.0, help="log length at 1 kHz [min]")
     ap.add_argument("--reference-frames", type=int, default=300_000,
                     help="frames for the slow references (cantools, asammdf)")
+    ap.add_argument("--mf4-frames", type=int, default=300_000,
+                    help="frames of the MF4 for asammdf (written by python-can, ~10 us/frame)")
     ap.add_argument("--keep", metavar="DIR", help="keep the generated logs in DIR")
     ap.add_argument("--stage", help=argparse.SUPPRESS)
     ap.add_argument("args", nargs="*", help=argparse.SUPPRESS)
@@ -228,10 +230,14 @@ def main() -> None:
     ref_n = min(opts.reference_frames, len(frames))
     mf4_path = workdir / "rig-ref.mf4"
     mf4_ok = True
+    mf4_n = 0
     try:
         import asammdf  # noqa: F401
 
-        write_frames(frames.take(slice(0, ref_n)), mf4_path)
+        mf4_n = min(opts.mf4_frames, len(frames))
+        t = time.perf_counter()
+        write_frames(frames.take(slice(0, mf4_n)), mf4_path)
+        print(f"wrote the MF4 of {mf4_n:,} frames for asammdf in {time.perf_counter() - t:.1f} s")
     except ImportError:
         mf4_ok = False
     del frames
@@ -269,9 +275,9 @@ def main() -> None:
     else:
         print(f"(b) cantools: {ref}")
     if "seconds" in mdf:
-        mdf_rate, mdf_cpu = ref_n / mdf["seconds"], ref_n / mdf["cpu_s"]
-        print(f"(c) asammdf MDF + extract_bus_logging (MF4 of {ref_n:,} frames): "
-              f"{rates(ref_n, mdf['seconds'], mdf['cpu_s'])}, peak RSS {mdf['peak_mb']:.0f} MB"
+        mdf_rate, mdf_cpu = mf4_n / mdf["seconds"], mf4_n / mdf["cpu_s"]
+        print(f"(c) asammdf MDF + extract_bus_logging (MF4 of {mf4_n:,} frames): "
+              f"{rates(mf4_n, mdf['seconds'], mdf['cpu_s'])}, peak RSS {mdf['peak_mb']:.0f} MB"
               f" -> ours {ours_rate / mdf_rate:.1f}x wall, {ours_cpu / mdf_cpu:.1f}x CPU")
     else:
         print(f"(c) asammdf: {mdf}")

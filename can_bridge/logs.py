@@ -1,10 +1,11 @@
 """CAN log files: readers and writers by suffix, and :func:`read_can_log` (frames + decoded signals).
 
 * candump ``-L`` text (``.log``), the bulk format of the gateway: parsed here with numpy over the
-  raw bytes (one row of bytes per line, fields at fixed columns of the line's layout), about
-  ten times faster than a per-line parser; lines of another layout are re-detected, and lines
-  that still do not fit go through a per-line parser; lines that do not parse at all are
-  counted and reported with their line numbers, never fatal while good frames remain.
+  raw bytes, 1 MiB at a time (one row of bytes per line, fields at the fixed columns of the
+  line's layout; ``bench/bench_decode.py`` measures it against python-can's reader + cantools);
+  a line of another layout teaches the parser that layout, lines that fit none go through a
+  per-line parser with python-can's rules, and lines that do not parse at all are counted and
+  reported with their line numbers, never fatal while good frames remain.
 * Vector ``.asc``, ``.blf``, PEAK ``.trc`` and ASAM ``.mf4`` (needs asammdf) through
   python-can's readers and writers. A truncated BLF yields every complete object container.
 
@@ -15,6 +16,7 @@ from __future__ import annotations
 
 import logging
 import os
+import stat
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -585,10 +587,16 @@ def _read_python_can(path: Path) -> ParsedLog:
         raise LogFormatError(f"{path}: cannot open as {suffix} log: {exc}") from None
     messages = []
     skipped_fd = 0
+    bad_dlc = 0
     try:
         for msg in reader:
             if msg.is_fd or len(msg.data or b"") > MAX_DLC:
                 skipped_fd += 1
+                continue
+            if not (msg.is_remote_frame or msg.is_error_frame) and msg.dlc != len(msg.data or b""):
+                # a corrupt line/object: its DLC and its data disagree (python-can keeps both;
+                # found by bench/fuzz: TRC "3" with 8 data bytes decoded as an 8-byte frame)
+                bad_dlc += 1
                 continue
             messages.append(msg)
     except Exception as exc:  # a corrupt object mid-file: keep what came before it
@@ -603,6 +611,10 @@ def _read_python_can(path: Path) -> ParsedLog:
     if skipped_fd:
         unparsed = skipped_fd
         problems.append(f"{skipped_fd} CAN FD frames skipped (the rig bus is classic CAN)")
+    if bad_dlc:
+        unparsed += bad_dlc
+        problems.append(f"{bad_dlc} frames whose DLC disagrees with their number of data bytes "
+                        f"skipped")
     return ParsedLog(Frames.from_messages(messages), unparsed, problems)
 
 
@@ -649,6 +661,9 @@ def _check_input(path: Path) -> str:
         raise LogFormatError(f"{path}: no such file")
     if path.is_dir():
         raise LogFormatError(f"{path}: is a directory, not a CAN log")
+    if not stat.S_ISREG(path.stat().st_mode):
+        # a FIFO or device would block open()/read() forever (found by bench/fuzz)
+        raise LogFormatError(f"{path}: not a regular file (FIFO, socket or device), not a CAN log")
     suffix = path.suffix.lower()
     if suffix not in FORMATS:
         raise LogFormatError(f"{path}: unknown CAN log format {suffix or '(no suffix)'!r}; "
@@ -728,7 +743,31 @@ def read_can_log(path: str | Path, *, dbc=None) -> DecodedCanLog:
         problems.append(f"{parsed.unparsed_lines} lines did not parse in all "
                         f"(first {MAX_QUOTED_LINES} shown)")
     problems += result.problems
+    problems += _order_problems(path, frames)
     return DecodedCanLog(result.messages, counts, problems, float(frames.timestamp[0]), frames)
+
+
+def _order_problems(path: Path, frames: Frames) -> list[str]:
+    """Frames out of time order and exact repeats: kept (a merged multi-bus log can be out of
+    order by a few microseconds), but named, so a log edited, spliced or replayed into itself
+    does not pass silently (found by bench/fuzz: reordered/duplicated records read clean)."""
+    out = []
+    t = frames.timestamp
+    back = np.flatnonzero(np.diff(t) < 0)
+    if back.size:
+        k = int(back[0]) + 1
+        out.append(f"{path}: {back.size} frames have a timestamp earlier than the frame before "
+                   f"them (first: frame {k + 1} at {t[k]:.6f} s after {t[k - 1]:.6f} s)")
+    if len(t) > 1:
+        order = np.lexsort((frames.arbitration_id, t))
+        same = ((np.diff(t[order]) == 0) & (np.diff(frames.arbitration_id[order]) == 0)
+                & (np.diff(frames.dlc[order]) == 0)
+                & np.all(frames.data[order][1:] == frames.data[order][:-1], axis=1))
+        n_dup = int(np.count_nonzero(same))
+        if n_dup:
+            out.append(f"{path}: {n_dup} frames repeat an earlier frame exactly (same time, "
+                       f"identifier and data)")
+    return out
 
 
 def file_size_bytes(path: str | Path) -> int:
