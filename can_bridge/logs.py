@@ -465,11 +465,23 @@ def _candump_bytes(frames: Frames, direction: bool) -> bytes:
         return b""
     hexd = np.frombuffer(b"0123456789ABCDEF", np.uint8)
     chan = np.frombuffer(frames.channel.encode("ascii"), np.uint8)
-    # '%f' of the timestamp: microseconds as an integer, then decimal digits
-    us = np.round(frames.timestamp * 1e6).astype(np.int64)
-    neg = us < 0
-    us = np.abs(us)
-    whole, frac = us // 1_000_000, us % 1_000_000
+    # '%f' of the timestamp: whole seconds and microseconds as integers. ts - floor(ts) is
+    # exact; its scaling by 1e6 is not, so values within 1e-6 us of a rounding boundary are
+    # formatted by Python's '%f' itself (correct rounding of the exact binary value).
+    ts = frames.timestamp
+    neg = ts < 0
+    mag = np.abs(ts)
+    whole_f = np.floor(mag)
+    scaled = (mag - whole_f) * 1e6
+    frac = np.floor(scaled + 0.5)
+    whole = whole_f.astype(np.int64)
+    carry = frac >= 1_000_000
+    whole[carry] += 1
+    frac[carry] = 0
+    frac = frac.astype(np.int64)
+    for k in np.flatnonzero(np.abs(scaled - np.floor(scaled) - 0.5) < 1e-6).tolist():
+        w, f = (f"{mag[k]:f}").split(".")
+        whole[k], frac[k] = int(w), int(f)
     int_digits = 19  # 10**18 is the largest power of ten in int64
     pow10 = 10 ** np.arange(int_digits - 1, -1, -1, dtype=np.int64)
     idig = (whole[:, None] // pow10[None, :]) % 10
@@ -554,6 +566,13 @@ def _read_blf(path: Path) -> tuple[Iterable, list[str]]:
 
     complete, size = _blf_complete_length(path)
     problems = []
+    with open(path, "rb") as fh:
+        head = fh.read(32)
+    declared = struct.unpack_from("<Q", head, 16)[0] if len(head) >= 24 else 0  # file size
+    if complete == size and declared > size:
+        # cut exactly at a container boundary: only the header's file size tells (bench/fuzz)
+        problems.append(f"{path}: truncated BLF, the header gives {declared} bytes, the file has "
+                        f"{size}: the containers after byte {size} are lost")
     if complete < size:
         problems.append(f"{path}: truncated BLF, {size - complete} bytes after the last "
                         f"complete object container ignored")

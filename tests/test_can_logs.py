@@ -6,6 +6,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from analysis.errors import LogFormatError
 from can_bridge import logs
@@ -260,3 +262,68 @@ def test_bad_inputs_raise_one_clear_error(tmp_path):
 
 def test_registry_covers_the_issue_formats():
     assert {".log", ".asc", ".blf", ".trc"} <= set(FORMATS)
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.lists(st.tuples(
+    st.floats(0, 2e9, allow_nan=False),  # timestamp [s], any width of '%f'
+    st.booleans(),  # 29-bit
+    st.integers(0, 0x1FFFFFFF),
+    st.binary(max_size=8),
+    st.sampled_from(["data", "remote", "error"]),
+    st.booleans(),  # sent (T) / received (R)
+    # lines python-can's reader raises on (ours counts and skips them), or none
+    st.sampled_from(["", "garbage", "(1.0) can0 12G#00", "(x) a b#", "(1.0) can0 123#0G"]),
+), min_size=1, max_size=60))
+def test_candump_parser_matches_python_can_on_random_lines(rows):
+    """python-can writes the lines (its own format, with the direction column); we parse them
+    as its reader does, and count the garbage lines mixed in."""
+    import io
+
+    import can
+
+    good, mixed = io.StringIO(), io.StringIO()
+    writers = [can.CanutilsLogWriter(f, channel="vcan0") for f in (good, mixed)]
+    junk = 0
+    for t, ext, ident, data, kind, tx, garbage in rows:
+        msg = can.Message(timestamp=t, arbitration_id=ident if ext else ident & 0x7FF,
+                          is_extended_id=ext, data=data if kind == "data" else None,
+                          is_remote_frame=kind == "remote", is_error_frame=kind == "error",
+                          dlc=len(data), is_rx=not tx, channel="vcan0")
+        for w in writers:
+            w.on_message_received(msg)
+        if garbage:
+            mixed.write(garbage + "\n")
+            junk += 1
+    parsed = parse_candump_bytes(mixed.getvalue().encode())
+    assert parsed.unparsed_lines == junk
+    theirs = Frames.from_messages(can.CanutilsLogReader(io.StringIO(good.getvalue())),
+                                  channel="vcan0")
+    _assert_same(parsed.frames, theirs)
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.lists(st.tuples(
+    st.floats(0, 2e9, allow_nan=False), st.booleans(), st.integers(0, 0x1FFFFFFF),
+    st.binary(max_size=8), st.sampled_from(["data", "remote", "error"]), st.booleans(),
+), min_size=1, max_size=40))
+def test_candump_writer_matches_python_can_byte_for_byte(tmp_path_factory, rows):
+    import can
+
+    rows = sorted(rows)  # python-can's writer clamps timestamps that go backwards
+    # remote frames with DLC 0: for DLC > 0 we write candump's "R<dlc>" where python-can
+    # writes "R" and loses the DLC (its reader does read "R<dlc>")
+    messages = [can.Message(timestamp=t, arbitration_id=ident if ext else ident & 0x7FF,
+                            is_extended_id=ext, data=data if kind == "data" else None,
+                            is_remote_frame=kind == "remote", is_error_frame=kind == "error",
+                            dlc=len(data) if kind == "data" else 0, is_rx=not tx,
+                            channel="vcan0")
+                for t, ext, ident, data, kind, tx in rows]
+    folder = tmp_path_factory.mktemp("w")
+    theirs, ours = folder / "theirs.log", folder / "ours.log"
+    writer = can.CanutilsLogWriter(str(theirs), channel="vcan0")
+    for m in messages:
+        writer.on_message_received(m)
+    writer.stop()
+    write_candump(Frames.from_messages(messages), ours, direction=True)
+    assert ours.read_bytes() == theirs.read_bytes()
