@@ -1,0 +1,204 @@
+"""Property tests of every log reader against mutated real files (hypothesis + fuzzlib).
+
+Each reader, fed a mutant of a file the project's own writers made, must end in one of three
+ways: the file read clean, the good part read with every loss named, or one clear
+``LogFormatError`` line. Never another exception, never a hang, never garbage taken in
+silently: truncation must give a prefix of the original's samples, and special files (empty,
+a directory, a FIFO nobody writes to) must be refused at once.
+"""
+
+from __future__ import annotations
+
+import random
+import struct
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+import fuzzlib as fl
+
+READER_FORMATS = ("mcap", "log", "asc", "blf", "trc")
+_SEEDS: dict[str, list[bytes]] = {}
+
+
+def seeds(fmt: str) -> list[bytes]:
+    if fmt not in _SEEDS:
+        _SEEDS[fmt] = fl.seeds(fmt)
+    return _SEEDS[fmt]
+
+
+def outcome_of(fmt: str, data: bytes, tmp: Path, timeout_s: float = 20.0) -> fl.Outcome:
+    """classify_bytes in a thread, so a hang fails the test instead of stopping the suite."""
+    box: list = []
+    th = threading.Thread(target=lambda: box.append(fl.classify_bytes(fmt, data, tmp)), daemon=True)
+    th.start()
+    th.join(timeout_s)
+    if not box:
+        return fl.Outcome("hang", f"no result within {timeout_s} s")
+    return box[0]
+
+
+@pytest.mark.parametrize("fmt", READER_FORMATS)
+def test_seed_files_read_clean(fmt, tmp_path):
+    for data in seeds(fmt):
+        assert outcome_of(fmt, data, tmp_path).kind == "clean"
+
+
+@pytest.mark.parametrize("fmt", READER_FORMATS + ("dbc",))
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(kind=st.sampled_from(fl.MUTATIONS), seed=st.integers(0, 2 ** 32 - 1), which=st.integers(0, 7))
+def test_any_mutant_is_read_partly_or_rejected_never_a_crash(fmt, kind, seed, which, tmp_path):
+    files = seeds(fmt)
+    _, data = fl.mutate(fmt, files[which % len(files)], random.Random(seed), kind)
+    out = outcome_of(fmt, data, tmp_path)
+    assert out.kind in ("clean", "partial", "rejected"), (kind, seed, out)
+
+
+@pytest.mark.parametrize("fmt", READER_FORMATS)
+def test_empty_directory_and_fifo_are_refused_at_once_with_one_line(fmt, tmp_path):
+    for name, path in fl.special_paths(tmp_path, fmt).items():
+        box: list = []
+        th = threading.Thread(target=lambda: box.append(fl.classify(fmt, path)), daemon=True)
+        th.start()
+        th.join(20)
+        assert box, f"{name}: the reader hangs"
+        assert box[0].kind == "rejected", (name, box[0])
+        assert str(path) in box[0].detail
+
+
+def _decoded(path: Path) -> dict[str, dict[str, np.ndarray]]:
+    from can_bridge.logs import read_can_log
+
+    return read_can_log(path).messages
+
+
+@pytest.mark.parametrize("fmt", ("log", "asc", "trc"))
+def test_text_log_cut_anywhere_decodes_a_prefix_of_the_whole(fmt, tmp_path):
+    """Cut at every line end, and at 40 random offsets: each message's samples are a prefix of
+    the whole file's (a half line is skipped or counted as bad length, never a new value)."""
+    from analysis.errors import LogFormatError
+
+    data = seeds(fmt)[0]
+    whole_path = tmp_path / f"whole.{fmt}"
+    whole_path.write_bytes(data)
+    whole = _decoded(whole_path)
+    rng = random.Random(3)
+    cuts = fl.boundaries(fmt, data) + [rng.randrange(len(data)) for _ in range(40)]
+    for at in cuts:
+        p = tmp_path / f"cut.{fmt}"
+        p.write_bytes(data[:at])
+        try:
+            part = _decoded(p)
+        except LogFormatError:
+            continue
+        for name, sig in part.items():
+            for key, values in sig.items():
+                ref = whole[name][key][: len(values)]
+                assert np.array_equal(values, ref, equal_nan=True), (at, name, key)
+
+
+def test_blf_cut_at_every_container_and_inside_keeps_a_prefix(tmp_path):
+    from analysis.errors import LogFormatError
+    from can_bridge.logs import read_frames
+
+    for data in seeds("blf"):
+        (tmp_path / "w.blf").write_bytes(data)
+        whole = read_frames(tmp_path / "w.blf").frames
+        for end in fl.boundaries("blf", data):
+            for at in (end, end - 1, end + 7):
+                (tmp_path / "c.blf").write_bytes(data[:at])
+                try:
+                    part = read_frames(tmp_path / "c.blf")
+                except LogFormatError:
+                    continue
+                n = len(part.frames)
+                assert np.array_equal(part.frames.data, whole.data[:n])
+                assert np.array_equal(part.frames.timestamp, whole.timestamp[:n])
+                if n < len(whole):  # frames lost: the reader must say so
+                    assert part.problems, at
+
+
+def test_mcap_cut_at_every_record_keeps_each_complete_chunk(tmp_path):
+    """Samples kept grow with the cut offset and are a prefix of each topic; every cut
+    before the footer is named in the warnings."""
+    from analysis.errors import LogFormatError
+    from analysis.mcap_io import read_mcap
+
+    for data in seeds("mcap")[:2]:
+        (tmp_path / "w.mcap").write_bytes(data)
+        whole = read_mcap(tmp_path / "w.mcap")
+        last = -1
+        for end in fl.boundaries("mcap", data)[:-1]:
+            for at in (end, end + 5):
+                (tmp_path / "c.mcap").write_bytes(data[:at])
+                try:
+                    part = read_mcap(tmp_path / "c.mcap")
+                except LogFormatError:
+                    continue
+                assert part.warnings and not part.complete
+                n = sum(len(df) for df in part.topics.values())
+                assert n >= last
+                last = n
+                for topic, df in part.topics.items():
+                    ref = whole.topics[topic].iloc[: len(df)]
+                    assert np.array_equal(df.to_numpy(float), ref.to_numpy(float), equal_nan=True)
+
+
+def test_reordered_and_duplicated_frames_are_named(tmp_path):
+    from can_bridge.logs import read_can_log
+
+    lines = seeds("log")[0].splitlines(keepends=True)
+    swapped = lines[:5] + [lines[6], lines[5]] + lines[7:]
+    (tmp_path / "s.log").write_bytes(b"".join(swapped))
+    assert any("earlier than the frame before" in p for p in read_can_log(tmp_path / "s.log").problems)
+    dup = lines[:5] + [lines[5]] + lines[5:]
+    (tmp_path / "d.log").write_bytes(b"".join(dup))
+    assert any("repeat an earlier frame" in p for p in read_can_log(tmp_path / "d.log").problems)
+
+
+def test_trc_frame_whose_dlc_disagrees_with_its_data_is_skipped_and_counted(tmp_path):
+    from can_bridge.logs import read_can_log
+
+    data = seeds("trc")[0]
+    whole_path = tmp_path / "w.trc"
+    whole_path.write_bytes(data)
+    n_whole = read_can_log(whole_path).counts["total"]
+    bad = data.replace(b"Rx -  8    27", b"Rx -  3    27", 1)
+    assert bad != data
+    (tmp_path / "b.trc").write_bytes(bad)
+    got = read_can_log(tmp_path / "b.trc")
+    assert got.counts["total"] == n_whole - 1 and got.counts["unparsed_lines"] == 1
+    assert any("DLC disagrees" in p for p in got.problems)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.sampled_from([0x080, 0x181, 0x281, 0x182, 0x201, 0x301, 0x701,
+                                           0x081, 0x000, 0x7FF, 0x123]) | st.integers(0, 0xFFFF),
+                          st.integers(0, 8), st.integers(0, 15), st.binary(min_size=8, max_size=8)),
+                min_size=1, max_size=60))
+def test_decoder_counts_every_frame_once_whatever_the_frames(rows):
+    from can_bridge.dbc import accepted_lengths, load_dbc
+    from can_bridge.decode import FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE, decode_frames
+
+    data = b"".join(struct.pack("<HBB", i, d, f) + p + b"\0" for i, d, f, p in rows)
+    frames = fl.records_to_frames(data)
+    res = decode_frames(frames)
+    c = res.counts
+    assert c["decoded"] + c["unknown_id"] + c["bad_length"] + c["non_data"] == c["total"] == len(rows)
+    db = load_dbc()
+    expect = 0
+    for i, d, f, _ in rows:
+        f &= 0x0F
+        if f & (FLAG_REMOTE | FLAG_ERROR) or f & FLAG_EXTENDED:
+            continue
+        try:
+            m = db.get_message_by_frame_id(i)
+        except KeyError:
+            continue
+        expect += d in accepted_lengths(m)
+    assert c["decoded"] == expect
+    assert sum(len(s["time_s"]) for s in res.messages.values()) == expect
