@@ -48,17 +48,22 @@ def report(logs, window, baseline, as_json, markdown, figures, overrides, parall
         raise ConfigError(str(exc.args[0] if exc.args else exc)) from None
     win = parse_window(window)
 
+    bridge_log = logging.getLogger("can_bridge")
+    saved_level = bridge_log.level
     if logging.getLogger().getEffectiveLevel() >= logging.WARNING:
         # can_bridge logs each problem of a CAN log as it reads it; they come back in
         # result.warnings and are printed once below, with the file name.
-        logging.getLogger("can_bridge").setLevel(logging.ERROR)
-    if parallel or scheduler:
-        from pals_cli.sweep import parallel_report
+        bridge_log.setLevel(logging.ERROR)
+    try:
+        if parallel or scheduler:
+            from pals_cli.sweep import parallel_report
 
-        result = parallel_report(logs, window=win, baseline=baseline, overrides=params_over,
-                                 keep_frames=bool(figures), scheduler=scheduler)
-    else:
-        result = build_report(list(logs), window=win, baseline=baseline, overrides=params_over)
+            result = parallel_report(logs, window=win, baseline=baseline, overrides=params_over,
+                                     keep_frames=bool(figures), scheduler=scheduler)
+        else:
+            result = build_report(list(logs), window=win, baseline=baseline, overrides=params_over)
+    finally:
+        bridge_log.setLevel(saved_level)  # in-process callers (tests) keep their logging
     for p in result.problems:
         click.echo(f"error: {p}", err=True)
     for w in result.warnings:

@@ -271,3 +271,14 @@ def test_a_fifo_is_refused_not_waited_on(tmp_path):
     os.mkfifo(fifo)
     result = _run(fifo)
     assert result.exit_code == 2 and "not a regular file" in result.stderr
+
+
+def test_report_leaves_the_can_bridge_logger_as_it_found_it(tmp_path):
+    import logging
+
+    lines = [line for k in range(3) for line in _rig_cycle(k)] + ["garbage line"]
+    before = logging.getLogger("can_bridge").level
+    result = _run(_candump(tmp_path / "g.log", lines), "--json")
+    assert result.exit_code == 0
+    assert result.stderr.count("garbage line") == 1  # once, not once per logger
+    assert logging.getLogger("can_bridge").level == before
