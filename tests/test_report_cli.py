@@ -282,3 +282,24 @@ def test_report_leaves_the_can_bridge_logger_as_it_found_it(tmp_path):
     assert result.exit_code == 0
     assert result.stderr.count("garbage line") == 1  # once, not once per logger
     assert logging.getLogger("can_bridge").level == before
+
+
+@pytest.mark.skipif(not os.path.exists(SAMPLE), reason="shared sample log not present")
+def test_a_can_log_and_its_mcap_conversion_give_the_same_metrics(tmp_path):
+    import importlib.util
+
+    if importlib.util.find_spec("pals_cli.convert") is None:
+        pytest.skip("pals convert not written yet")
+    out = tmp_path / "sample.mcap"
+    conv = CliRunner().invoke(cli, ["convert", SAMPLE, str(out)])
+    assert conv.exit_code == 0, conv.output
+    result = _run(SAMPLE, out, "--json")
+    assert result.exit_code == 0, result.output
+    can, mcap = json.loads(result.stdout)["logs"]
+    assert (can["source"], mcap["source"]) == ("can", "mcap")
+    assert mcap["window_s"] == pytest.approx(can["window_s"], abs=1e-6)
+    for key, value in can["metrics"].items():
+        if value is None:
+            assert mcap["metrics"][key] is None, key
+        else:
+            assert mcap["metrics"][key] == pytest.approx(value, rel=1e-6, abs=1e-9), key
