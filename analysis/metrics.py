@@ -54,7 +54,7 @@ import numpy as np
 import pandas as pd
 
 from analysis import schema
-from analysis.errors import ConfigError
+from analysis.errors import ConfigError, LogFormatError
 from analysis.iso2631 import wk_weighted_rms
 from analysis.schema import TIME
 
@@ -141,7 +141,15 @@ def uniform_samples(time_s, values) -> tuple[np.ndarray, float]:
         return v, NAN
     if np.all(np.abs(d - dt) <= 1e-6 * dt):
         return v, 1.0 / dt
-    grid = t[0] + dt * np.arange(int(math.floor((t[-1] - t[0]) / dt)) + 1)
+    n_grid = math.floor((t[-1] - t[0]) / dt) + 1
+    if n_grid > 100 * t.size + 1000:
+        # One corrupt timestamp (a flipped digit: 1797000000.1 -> 179700000000000.1) made the
+        # span ~1e14 s: the grid would need petabytes (found by bench/fuzz). Gaps of >99 % of
+        # the record leave nothing to weight either.
+        raise LogFormatError(f"sample times span {t[-1] - t[0]:.6g} s at a {dt:.3g} s period "
+                             f"for only {t.size} samples: a corrupt timestamp or a gap of over "
+                             f"99 % of the record")
+    grid = t[0] + dt * np.arange(n_grid)
     return np.interp(grid, t, v), 1.0 / dt
 
 

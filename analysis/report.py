@@ -14,7 +14,7 @@ import os
 from dataclasses import dataclass, field
 from typing import Any, Mapping, Sequence
 
-from analysis.errors import PalsError
+from analysis.errors import LogFormatError, PalsError
 from analysis.frames import LoadedLog, load_log
 from analysis.metrics import METRICS, compute_metrics, log_end_s, reduction_percent
 
@@ -96,7 +96,10 @@ def _one(path: str, window, overrides) -> LogReport:
     if window is not None and window[0] >= end:
         raise PalsError(f"{path}: window starts at {window[0]:g} s, at or after the log's end "
                         f"({end:g} s)")
-    values, window_s = compute_metrics(loaded.topics, current_limit_A=limit, window=window)
+    try:
+        values, window_s = compute_metrics(loaded.topics, current_limit_A=limit, window=window)
+    except LogFormatError as exc:  # the metrics cannot know which file the samples came from
+        raise LogFormatError(f"{path}: {exc}") from None
     return LogReport(path=path, source=loaded.source, window_s=window_s, metrics=values,
                      label=label_of(loaded), frames=loaded.frames,
                      warnings=list(loaded.warnings), loaded=loaded)

@@ -202,3 +202,19 @@ def test_decoder_counts_every_frame_once_whatever_the_frames(rows):
         expect += d in accepted_lengths(m)
     assert c["decoded"] == expect
     assert sum(len(s["time_s"]) for s in res.messages.values()) == expect
+
+
+def test_one_corrupt_timestamp_digit_is_one_error_line_not_a_petabyte_grid(tmp_path):
+    """atheris found it: '(1797000000.100380)' with its '.' flipped to a digit is a valid
+    candump timestamp 1e14 s later; the ISO 2631 resampling then asked for 255 PiB."""
+    from analysis.errors import LogFormatError
+    from analysis.report import _one
+
+    lines = seeds("log")[0].splitlines(keepends=True)
+    k = next(i for i, l in enumerate(lines) if b" 182#" in l and i > 40)
+    lines[k] = lines[k].replace(b"1797000000.", b"17970000000000", 1)
+    p = tmp_path / "corrupt.log"
+    p.write_bytes(b"".join(lines))
+    with pytest.raises(LogFormatError, match=r"corrupt\.log: sample times span .* corrupt timestamp"):
+        _one(str(p), None, {})
+    assert fl.classify("log", p).kind == "rejected"
