@@ -778,16 +778,26 @@ def _order_problems(path: Path, frames: Frames) -> list[str]:
         out.append(f"{path}: {back.size} frames have a timestamp earlier than the frame before "
                    f"them (first: frame {k + 1} at {t[k]:.6f} s after {t[k - 1]:.6f} s)")
     if len(t) > 1:
-        order = np.lexsort((frames.arbitration_id, t))
-        same = ((np.diff(t[order]) == 0) & (np.diff(frames.arbitration_id[order]) == 0)
-                & (np.diff(frames.dlc[order]) == 0)
-                & np.all(frames.data[order][1:] == frames.data[order][:-1], axis=1))
-        n_dup = int(np.count_nonzero(same))
+        # Exact repeats share a timestamp. In a time-ordered log those are runs of equal
+        # timestamps, usually none: only their frames are sorted and compared (a full lexsort
+        # of an 18 M-frame log would cost as much as parsing it).
+        words = frames.data.view("<u8").reshape(-1)
+        if back.size:
+            cand = np.arange(len(t))
+        else:
+            eq = np.flatnonzero(np.diff(t) == 0)
+            cand = np.unique(np.concatenate([eq, eq + 1])) if eq.size else eq
+        n_dup = 0
+        if cand.size > 1:
+            ct, cid, cdlc, cw = (t[cand], frames.arbitration_id[cand], frames.dlc[cand],
+                                 words[cand])
+            order = np.lexsort((cw, cdlc, cid, ct))
+            ct, cid, cdlc, cw = ct[order], cid[order], cdlc[order], cw[order]
+            same = ((np.diff(ct) == 0) & (np.diff(cid) == 0) & (np.diff(cdlc) == 0)
+                    & (np.diff(cw) == 0))
+            n_dup = int(np.count_nonzero(same))
         if n_dup:
             out.append(f"{path}: {n_dup} frames repeat an earlier frame exactly (same time, "
                        f"identifier and data)")
     return out
 
-
-def file_size_bytes(path: str | Path) -> int:
-    return os.stat(path).st_size
