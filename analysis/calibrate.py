@@ -57,7 +57,14 @@ MIN_SCORE = 0.10  #: minimum relative reduction of the held-out squared error fo
 #: backlash the true parameters leave 0.7 % and a 7 N "rail friction" trims 0.75 % of it).
 MIN_RMS_REDUCTION = 0.01
 MAX_EFFECTS = 2
+#: Candidates are fitted and scored on at most this much log after the warm-up [s] (70 % fit,
+#: 30 % held out): 20 s at 200 Hz hold many periods of every rig mode, and a 50 s log then
+#: fits in the benchmark's 2 minutes. The errors reported are over the whole log.
+SEARCH_MAX_S = 20.0
 MAX_NFEV = 40
+#: relative tolerances of the fits: 1e-5 of the cost or the scaled parameters is far below what
+#: the held-out score can resolve (scipy's 1e-8 default costs twice the replays)
+FIT_TOL = 1e-5
 
 
 # --------------------------------------------------------------------------------------------
@@ -263,7 +270,8 @@ def fit(ev: Evaluator, start: Model, free: Sequence[EffectParameter], effect: Ef
     z0[x_start <= lo] = np.minimum(0.5, 0.5 * (hi - lo)[x_start <= lo] / scale[x_start <= lo])
     z0[x_start >= hi] = -np.minimum(0.5, 0.5 * (hi - lo)[x_start >= hi] / scale[x_start >= hi])
     res = least_squares(fun, z0, bounds=((lo - x_start) / scale, (hi - x_start) / scale),
-                        method="trf", diff_step=1e-3, x_scale=1.0, max_nfev=MAX_NFEV * len(free))
+                        method="trf", diff_step=1e-3, x_scale=1.0, max_nfev=MAX_NFEV * len(free),
+                        ftol=FIT_TOL, xtol=FIT_TOL, gtol=FIT_TOL)
     model = model_of(res.x)
     values = {n: model.value(n) for n in (f.name for f in (effect.parameters if effect else ()))}
     return Fit(effect, model, values, float(2 * res.cost), ev.sse(model, ev.held_slice), len(free), int(res.nfev))
@@ -354,14 +362,22 @@ def find_effects(data: ReplayData, declared: Model | None = None, candidates: Se
     """The whole workflow on prepared data (see the module docstring)."""
     t_start = time.perf_counter()
     declared = declared or Model(Parameters())
-    ev = Evaluator(data, declared.params, substeps)
+    full = Evaluator(data, declared.params, substeps)
+    ev = full
+    n_search = int(round((min(WARMUP_S, WARMUP_FRACTION * data.time_s[-1]) + SEARCH_MAX_S) / data.dt_s)) + 1
+    if n_search < data.time_s.size:
+        ev = Evaluator(_head(data, n_search), declared.params, substeps)
+        say_window = f"candidates fitted on the first {data.time_s[n_search - 1]:.1f} s"
+    else:
+        say_window = "candidates fitted on the whole log"
     effects = resolve_candidates(candidates, ev.channels, ev.scale)
     say = progress or (lambda msg: None)
+    say(say_window)
 
-    err_before = ev.errors(declared)
+    err_before = full.errors(declared)
     base = fit(ev, declared, list(REFINEMENT))
     refinement = {p.name: base.model.value(p.name) for p in REFINEMENT}
-    say(f"declared error {rd.mean_error(err_before):.4f}; strut refined -> {rd.mean_error(ev.errors(base.model)):.4f}")
+    say(f"declared error {rd.mean_error(err_before):.4f}; strut refined -> {rd.mean_error(full.errors(base.model)):.4f}")
     pred = ev.predict(base.model)
     r_base = ev.residual_vector(pred, ev.fit_slice)
     n_eff = sum(rd.effective_samples(r_base[i * (ev.fit_slice.stop - ev.fit_slice.start):(i + 1) * (ev.fit_slice.stop - ev.fit_slice.start)])
@@ -397,7 +413,7 @@ def find_effects(data: ReplayData, declared: Model | None = None, candidates: Se
         polished = fit(ev, current.model, _joint(accepted), best.fit.effect)
         if polished.sse_fit <= current.sse_fit:
             current = polished
-        err = rd.mean_error(ev.errors(current.model))
+        err = rd.mean_error(full.errors(current.model))
         findings.append({"effect": best.fit.effect.name, "parameters": dict(best.fit.values),
                          "error_after": err, "score": best.score})
         say(f"accepted {best.fit.effect.label}: error {err:.4f}")
@@ -407,22 +423,29 @@ def find_effects(data: ReplayData, declared: Model | None = None, candidates: Se
         fnd["parameters"] = {p.name: final.value(p.name) for p in eff.parameters}
     if not findings:
         final = base.model
-    err_after = ev.errors(final)
-    signals = {c: {"error_before": err_before[c], "error_after": err_after[c]} for c in ev.channels}
+    err_after = full.errors(final)
+    signals = {c: {"error_before": err_before[c], "error_after": err_after[c]} for c in full.channels}
 
-    regs_before = _regressors(ev, declared)
-    regs_after = _regressors(ev, final)
-    sl = ev.eval_slice
+    regs_before = _regressors(full, declared)
+    regs_after = _regressors(full, final)
+    sl = full.eval_slice
     t = data.time_s[sl]
-    meas = {c: data.measured[c][sl] for c in ev.channels}
-    diag_before = rd.diagnose(t, meas, {c: v[sl] for c, v in ev.predict(declared).items()}, regs_before)
-    diag_after = rd.diagnose(t, meas, {c: v[sl] for c, v in ev.predict(final).items()}, regs_after)
+    meas = {c: data.measured[c][sl] for c in full.channels}
+    diag_before = rd.diagnose(t, meas, {c: v[sl] for c, v in full.predict(declared).items()}, regs_before)
+    diag_after = rd.diagnose(t, meas, {c: v[sl] for c, v in full.predict(final).items()}, regs_after)
     return ResidualResult(
         error_before=rd.mean_error(err_before), error_after=rd.mean_error(err_after), findings=findings,
         signals=signals, declared=declared, final=final, refinement=refinement, candidates=rows,
         diagnostics_before=diag_before, diagnostics_after=diag_after, data=data,
-        wall_time_s=time.perf_counter() - t_start, n_replays=ev.replayer.n_replays,
+        wall_time_s=time.perf_counter() - t_start,
+        n_replays=ev.replayer.n_replays + (full.replayer.n_replays if full is not ev else 0),
     )
+
+
+def _head(data: ReplayData, n: int) -> ReplayData:
+    """The first ``n`` samples of ``data``."""
+    return dataclasses.replace(data, time_s=data.time_s[:n], road_position_m=data.road_position_m[:n],
+                               iq_A=data.iq_A[:n], measured={k: v[:n] for k, v in data.measured.items()})
 
 
 def _regressors(ev: Evaluator, model: Model) -> dict[str, np.ndarray]:
@@ -447,3 +470,148 @@ def residual_log(path: str | os.PathLike, *, model_file: str | None = None, cand
     result = find_effects(data, declared, candidates, substeps=substeps, progress=progress)
     result.log_path = os.fspath(path)
     return result
+
+
+# --------------------------------------------------------------------------------------------
+# Aggregate targets: the passive column of the paper's Table III (``pals table3 --calibrated``)
+#: Measured passive figures of Table III: road -> (sprung acceleration RMS [m/s^2], deflection RMS [mm]).
+TABLE3_PASSIVE = {"harmonic": (2.70, 8.6), "bump": (1.65, 4.2), "sweep": (1.81, 6.0)}
+#: Simulated windows as ``pals table3`` takes them: road -> (run duration, window) [s].
+TABLE3_WINDOWS = {"harmonic": (4.0, (3.0, 4.0)), "bump": (1.5, (0.0, 1.0)), "sweep": (50.0, (0.0, 50.0))}
+#: Plant candidates for the aggregate fit: the dissipation the rig has and the model lacks, and
+#: the declared figures most likely off (Section II.A names rail and plate friction).
+TABLE3_CANDIDATES = ("rail_friction", "suspension_friction", "damper_asymmetry", "spring_nonlinearity",
+                     "sprung_mass", "unsprung_mass", "tyre_stiffness")
+TABLE3_EXTRA = {
+    "strut_damping": EffectParameter("strut_damping_Ns_per_m", 1000.0, 30000.0, 500.0),
+    "plate_friction": EffectParameter("plate_friction_coefficient", 0.0, 1.0, 0.05, 0.0),
+}
+TABLE3_DT_S = 0.005  #: replay grid of the passive cases (200 Hz, 5 RK4 substeps)
+
+
+def passive_table3_figures(params: Parameters) -> dict[str, tuple[float, float]]:
+    """Passive Table III figures of the model by replay (drive in torque mode at zero target: i_q = 0).
+
+    road -> (sprung acceleration RMS about the mean [m/s^2], deflection RMS about the mean [mm])
+    over the windows of ``pals table3``.
+    """
+    from drake_systems.road import RoadSpec, road_profile
+
+    out = {}
+    for road, (duration, (w0, w1)) in TABLE3_WINDOWS.items():
+        t, z, _ = road_profile(RoadSpec(kind=road), duration, TABLE3_DT_S)
+        o = Replayer(params, ReplayInputs(TABLE3_DT_S, z, np.zeros_like(z))).run()
+        m = (t >= w0 - 1e-9) & (t <= w1 + 1e-9)
+        out[road] = (rd.rms_about_mean(o[m, 0]), 1e3 * rd.rms_about_mean(o[m, 1]))
+    return out
+
+
+def _t3_residual(fig: Mapping[str, tuple[float, float]]) -> np.ndarray:
+    """log(simulated / paper) of the six passive figures (relative errors, scale-free)."""
+    r = []
+    for road, (acc, dfl) in TABLE3_PASSIVE.items():
+        a, d = fig[road]
+        r += [math.log(max(a, 1e-9) / acc), math.log(max(d, 1e-9) / dfl)]
+    return np.array(r)
+
+
+def calibrate_to_table3(params: Parameters | None = None, candidates: Sequence[str] | None = None,
+                        max_effects: int = 2, progress: Callable[[str], None] | None = None):
+    """Which effect closes the gap between the simulated and measured PASSIVE Table III figures.
+
+    Starting from ``params`` (default: declared), every candidate's parameters are fitted by
+    least squares on log(simulated/paper) of the six passive figures (accel and deflection RMS of
+    harmonic, bump, sweep); the best is added when it cuts the sum of squares by >= 10 %, then a
+    second is searched on top of it (greedy). Only the passive column is used: the active
+    columns stay the honest test (``pals table3 --calibrated``).
+
+    Returns ``(calibrated_params, report)``; report: ``{"before": {road: {...}}, "after": ...,
+    "paper": ..., "findings": [{"effect", "parameters", "cost"}], "candidates": [...], "cost_before"}``.
+    """
+    from scipy.optimize import least_squares
+
+    say = progress or (lambda msg: None)
+    start = params or Parameters()
+    pool: dict[str, tuple[EffectParameter, ...]] = {}
+    from drake_systems.effects import PLANT_EFFECTS
+
+    for name in (candidates or TABLE3_CANDIDATES + tuple(TABLE3_EXTRA)):
+        if name in PLANT_EFFECTS:
+            pool[name] = PLANT_EFFECTS[name].parameters
+        elif name in TABLE3_EXTRA:
+            pool[name] = (TABLE3_EXTRA[name],)
+        else:
+            raise KeyError(f"unknown table3 candidate {name!r}")
+
+    def cost_of(p: Parameters) -> tuple[float, np.ndarray, dict]:
+        fig = passive_table3_figures(p)
+        r = _t3_residual(fig)
+        return float(r @ r), r, fig
+
+    def fit_free(p0: Parameters, free: Sequence[EffectParameter]):
+        names = [f.name for f in free]
+        x0 = np.array([f.initial if f.initial is not None else getattr(p0, f.name) for f in free], float)
+        lo, hi = np.array([f.lower for f in free]), np.array([f.upper for f in free])
+        sc = np.array([f.scale for f in free])
+        x0 = np.clip(x0, lo, hi)
+        z0 = np.where(x0 <= lo, 0.5, 0.0)
+
+        def p_of(z):
+            return p0.with_overrides(dict(zip(names, np.clip(x0 + z * sc, lo, hi).tolist())))
+
+        res = least_squares(lambda z: _t3_residual(passive_table3_figures(p_of(z))), z0,
+                            bounds=((lo - x0) / sc, (hi - x0) / sc), diff_step=1e-2, max_nfev=25 * len(free))
+        p = p_of(res.x)
+        return p, float(2 * res.cost)
+
+    c0, _, fig0 = cost_of(start)
+    say(f"passive Table III, declared: cost {c0:.3f}")
+    current, c_cur = start, c0
+    accepted: list[str] = []
+    findings, rows = [], []
+    for round_no in range(1, max_effects + 1):
+        best = None
+        for name, pars in pool.items():
+            if name in accepted:
+                continue
+            free = list(pars) + [dataclasses.replace(q, initial=None) for a in accepted for q in pool[a]]
+            p, c = fit_free(current, free)
+            vals = {q.name: float(getattr(p, q.name)) for q in pars}
+            rows.append({"round": round_no, "effect": name, "parameters": vals, "cost": c})
+            say(f"round {round_no}: {name:<22s} cost {c:.4f}  {vals}")
+            if best is None or c < best[2]:
+                best = (name, p, c)
+        if best is None or best[2] > (1.0 - MIN_SCORE) * c_cur:
+            break
+        accepted.append(best[0])
+        current, c_cur = best[1], best[2]
+        findings.append({"effect": best[0], "cost": c_cur,
+                         "parameters": {q.name: float(getattr(current, q.name)) for q in pool[best[0]]}})
+    for f in findings:  # values of the final joint fit
+        f["parameters"] = {k: float(getattr(current, k)) for k in f["parameters"]}
+    fig1 = passive_table3_figures(current)
+
+    def table(fig):
+        return {road: {"sprung_acceleration_rms_m_s2": a, "suspension_deflection_rms_mm": d} for road, (a, d) in fig.items()}
+
+    report = {"before": table(fig0), "after": table(fig1),
+              "paper": {road: {"sprung_acceleration_rms_m_s2": a, "suspension_deflection_rms_mm": d}
+                        for road, (a, d) in TABLE3_PASSIVE.items()},
+              "cost_before": c0, "cost_after": c_cur, "findings": findings, "candidates": rows,
+              "note": "fitted on the passive column only, by replay with i_q = 0 (torque mode, zero target)"}
+    return current, report
+
+
+def write_table3_model(path: str | os.PathLike, params: Parameters, report: Mapping) -> Path:
+    """The calibrated model as a parameter file for ``pals table3 --calibrated FILE`` /
+    ``pals simulate --model FILE`` (values that differ from the declared defaults), with the
+    calibration report beside it."""
+    default = Parameters().as_dict()
+    doc = {"source": "analysis.calibrate.calibrate_to_table3 (passive column of Table III)",
+           "parameters": {k: v for k, v in params.as_dict().items() if v != default[k]},
+           "report": report}
+    out = Path(path)
+    tmp = out.with_name(out.name + ".partial")
+    tmp.write_text(json.dumps(doc, indent=2, sort_keys=True) + "\n")
+    os.replace(tmp, out)
+    return out

@@ -7,8 +7,9 @@ channel (what a sensor reports is not what the plant does: they never enter the 
 effect states its physical signature: what it does to the residual, which is what tells it apart
 from the others.
 
-Bounds are physical ranges (a fit outside them is not the effect); ``scale`` is a typical size
-used to condition the least-squares problem (scipy's ``x_scale``).
+Bounds are physical ranges (a fit outside them is not the effect; the frictions go up to
+1000 N, 0.3 g of the 320 kg body: the passive Table III figures ask for several hundred N);
+``scale`` is a typical size used to condition the least-squares problem.
 
 Sensor effects are per channel: ``sensor_delay`` expands to one candidate per measured output
 (``sensor_delay:sprung_acceleration_m_s2`` ...); their parameter names are
@@ -56,10 +57,10 @@ def _plant(name, field, lower, upper, scale, signature, initial=None):
 
 #: Plant effects, by name (issue 6's list).
 PLANT_EFFECTS: dict[str, Effect] = {e.name: e for e in (
-    _plant("rail_friction", "rail_friction_N", 0.0, 400.0, 20.0,
+    _plant("rail_friction", "rail_friction_N", 0.0, 1000.0, 20.0,
            "Coulomb force on the carriage: flattened sprung acceleration at velocity reversals, "
            "odd harmonics, less body motion near the 1-2 Hz body mode", initial=0.0),
-    _plant("suspension_friction", "suspension_friction_N", 0.0, 400.0, 20.0,
+    _plant("suspension_friction", "suspension_friction_N", 0.0, 1000.0, 20.0,
            "Coulomb force on the deflection: stick at deflection-rate reversals (flat tops of l_s), "
            "odd harmonics in l_s, stiffer-looking suspension at small amplitude", initial=0.0),
     _plant("damper_asymmetry", "strut_damping_asymmetry", -0.9, 0.9, 0.1,

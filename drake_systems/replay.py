@@ -271,6 +271,20 @@ class ReplayInputs:
     x0: np.ndarray | None = None
 
 
+_MODELS: dict[tuple, RigModel] = {}
+
+
+def rig_model(p: Parameters) -> RigModel:
+    """A RigModel with ``p``'s geometry (cached: its kinematics polynomials depend on nothing else;
+    the derived constants that depend on masses and stiffnesses come from :func:`parameter_vector`)."""
+    key = geometry_key(p)
+    if key not in _MODELS:
+        if len(_MODELS) > 16:
+            _MODELS.clear()
+        _MODELS[key] = RigModel(p)
+    return _MODELS[key]
+
+
 class Replayer:
     """Replays one log's inputs for many parameter sets (geometry fixed by ``base``)."""
 
@@ -278,7 +292,7 @@ class Replayer:
         self.base = base
         self.inputs = inputs
         self.substeps = int(substeps)
-        self.model = RigModel(base)
+        self.model = rig_model(base)
         self.kin = Kinematics.of(self.model)
         self._x0 = None if inputs.x0 is None else np.asarray(inputs.x0, float)
         self.n_replays = 0
