@@ -45,8 +45,9 @@ and bisection, which can run for minutes; we call SB10AD directly with a sensibl
 a subprocess with a timeout. Its returned gamma is not trusted: every controller is closed around
 the *unweighted-input* generalized plant by our own interconnection (:func:`lft`), checked for
 stability, and its H-inf norm is measured by a frequency sweep (:func:`hinf_norm`). Measured: with
-eq. (24) as printed (no low-frequency effort factor) SB10AD returned gamma 1.2726 for a closed
-loop whose verified norm is 1.325 (at DC), with X-Riccati rcond 8e-17 -- inconsistent. With the
+eq. (24) as printed (``Weights(effort_lowfreq_hz=0)``) SB10AD returned gamma 1.2715 for a closed
+loop whose verified norm is 1.333 (peak at DC), with X-Riccati rcond 4.5e-17 -- inconsistent,
+and below the optimum 1.2978 our gamma iteration brackets (its controller verifies at 1.2976). With the
 weights used here it agrees (1.3734 reported, 1.3734 verified, rcond 2e-5) and our iteration
 gives 1.3773 (0.3 % above, by its final back-off). The fallback
 and default is :func:`riccati_gamma_iteration`, the two-Riccati (Doyle-Glover-Khargonekar-Francis)
