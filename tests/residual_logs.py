@@ -183,3 +183,43 @@ def effect_log(effect: str, directory: Path, fmt: str = "can", duration_s: float
 
 def amplitude(x) -> float:
     return float(math.sqrt(np.mean(np.square(x))))
+
+
+def command_log(directory: Path, plant: dict | None = None, duration_s: float = 4.0, seed: int = 2) -> Path:
+    """MCAP log with torque commands (mode 10) but no current: the drive's torque path
+    (``replay.current_from_torque_commands`` on the 1 kHz truth grid) makes the current."""
+    from analysis.mcap_io import McapLogWriter
+    from analysis.schema import TOPICS_BY_NAME
+    from drake_systems.replay import current_from_torque_commands
+
+    overrides = dict(MISMATCH)
+    overrides.update(plant or {})
+    p = Parameters().with_overrides(overrides)
+    fine = 1e-3
+    n = int(round(duration_s / fine)) + 1
+    tf = fine * np.arange(n)
+    z, iq_wanted = inputs(tf)
+    step = int(round(1.0 / RATE_HZ / fine))
+    cmd = Parameters().torque_constant_Nm_per_A * iq_wanted[::step]  # commands at 200 Hz
+    held = np.repeat(cmd, step)[:n]
+    # the drive's lags on the fine grid (its latency is one SYNC = `step` fine samples); the drive
+    # converts torque to current with its configured (declared) K_e, the motor has the true one
+    iq = current_from_torque_commands(np.concatenate([np.zeros(step - 1), held])[:n], fine, Parameters())
+    out = Replayer(p, ReplayInputs(fine, z, iq), substeps=4).run()
+    t = tf[::step]
+    rng = np.random.default_rng(seed)
+    cols = {name: out[::step, k] + rng.normal(0.0, NOISE[name], t.size) for k, name in enumerate(OUTPUT_NAMES)}
+    cols["road_position_m"] = z[::step] + rng.normal(0.0, NOISE["road_position_m"], t.size)
+    layout = {
+        "/rig/body": ["sprung_acceleration_m_s2"], "/rig/suspension": ["suspension_deflection_m"],
+        "/rig/road": ["road_position_m"], "/actuator/shaft": ["lss_angle_rad"],
+        "/actuator/drive": ["hss_speed_rad_s", "mode_of_operation", "target_torque_Nm"],
+    }
+    cols["mode_of_operation"] = np.full(t.size, 10.0)
+    cols["target_torque_Nm"] = cmd
+    path = Path(directory) / "commands.mcap"
+    with McapLogWriter(path, atomic=True) as w:
+        for topic, names in layout.items():
+            w.add_topic(TOPICS_BY_NAME[topic], names)
+            w.write_block(topic, t, np.column_stack([np.asarray(cols[k], float) for k in names]))
+    return path

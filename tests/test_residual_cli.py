@@ -129,3 +129,14 @@ def test_bad_input_is_one_line_exit_2(tmp_path):
     assert res.exit_code == 2 and "unknown candidate effect 'warp_drive'" in res.output
     res = _run(log, "--candidates", "sensor_delay:not_a_signal")
     assert res.exit_code == 2 and "not a measured channel" in res.output
+
+
+def test_log_with_commands_but_no_current_goes_through_the_drive_path(tmp_path):
+    """No i_q in the log, only torque commands: the replay makes the current with the drive's
+    torque path and still finds a wrong torque constant."""
+    log = RL.command_log(tmp_path, {"torque_constant_Nm_per_A": 0.70})
+    res = _run(log, "--candidates", "torque_constant,gearbox_efficiency")
+    assert res.exit_code == 0, res.output
+    assert "current: torque commands" in res.output
+    doc = _json(log, "--candidates", "torque_constant,gearbox_efficiency")
+    _check_found(doc, "torque_constant")
