@@ -67,9 +67,34 @@ def make_bus(interface: str = DEFAULT_INTERFACE, channel: str | None = None,
     if interface == "virtual":
         kwargs.setdefault("receive_own_messages", False)
     try:
-        return can.Bus(interface=interface, channel=channel, **kwargs)
+        bus = can.Bus(interface=interface, channel=channel, **kwargs)
     except (can.CanError, OSError, ValueError, ImportError, TypeError) as exc:
         raise ConfigError(f"cannot open CAN bus {interface}/{channel}: {exc}") from None
+    if interface == "udp_multicast":
+        _enlarge_receive_buffer(bus)
+    return bus
+
+
+#: receive buffer asked for on datagram buses [bytes]: a --lockstep run bursts ~10 k frames/s
+#: and each datagram costs ~1 kB of buffer, so the default ~200 kB overflows in 20 ms of a slow
+#: reader (the logger): frames lost that a real CAN controller's FIFO plus the bus pace would keep.
+UDP_RCVBUF_BYTES = 8 * 1024 * 1024
+
+
+def _enlarge_receive_buffer(bus) -> None:
+    import socket
+
+    sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
+    if sock is None:
+        return
+    for opt in (getattr(socket, "SO_RCVBUFFORCE", None), socket.SO_RCVBUF):
+        if opt is None:
+            continue
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, opt, UDP_RCVBUF_BYTES)
+            return
+        except OSError:  # SO_RCVBUFFORCE needs CAP_NET_ADMIN; SO_RCVBUF is capped by rmem_max
+            continue
 
 
 def socketcan_available(channel: str = "vcan0") -> tuple[bool, str]:

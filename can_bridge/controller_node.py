@@ -22,6 +22,7 @@ meanwhile, and the controller runs the enabling sequence again.
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import threading
@@ -45,6 +46,14 @@ from can_bridge.nmt import (
 )
 
 log = logging.getLogger(__name__)
+
+#: plausibility bounds (Table II): peak current 7.5 A, K_e 0.51 N*m/A, 3000 rpm, gearbox 40:1
+PEAK_CURRENT_A = 7.5
+PEAK_TORQUE_NM = 7.5 * 0.51
+HSS_SPEED_LIMIT_RAD_S = 3000.0 * 2.0 * math.pi / 60.0
+LSS_SPEED_LIMIT_RAD_S = HSS_SPEED_LIMIT_RAD_S / 40.0
+#: the drive's LSS position window (cia402.CommandLimits.max_lss_angle_rad)
+MAX_LSS_ANGLE_RAD = 0.6
 
 CYCLE_TPDOS = (TPDO1, TPDO2, RIG_TPDO1)
 
@@ -153,9 +162,10 @@ class ControllerConfig:
 
 CONTROLLER_COUNTERS = (
     "cycles", "enabled_cycles", "overruns", "skipped_slots", "missing_tpdo_cycles",
-    "duplicate_tpdo", "late_tpdo", "rig_counter_gap", "unknown_id", "bad_length", "non_data",
+    "duplicate_tpdo", "unknown_id", "bad_length", "non_data",
     "error_frames", "bus_off", "bus_off_cycles", "unsent_sync_cycles", "tx_errors", "reenables", "emcy_received",
-    "node_reboots", "frames",
+    "node_reboots", "frames", "implausible_tpdo", "state_unconfirmed",
+    "command_saturated", "bad_heartbeats",
 )
 
 
@@ -168,6 +178,7 @@ class ControllerResult:
     sync_lateness_s: list[float] = field(default_factory=list)  # realtime: SYNC vs its slot
     wall_time_s: float = 0.0
     cycles_per_s: float = 0.0
+    implausible: dict[str, int] = field(default_factory=dict)  # rejected TPDOs by reason
 
     def summary(self) -> dict:
         def pct(xs, q):
@@ -177,7 +188,8 @@ class ControllerResult:
             return s[min(len(s) - 1, int(round(q / 100 * (len(s) - 1))))]
         return {
             "node": "controller", "exit_code": self.exit_code, "reason": self.reason,
-            "counts": dict(self.counts), "wall_time_s": self.wall_time_s,
+            "counts": dict(self.counts), "implausible_tpdo_by_reason": dict(self.implausible),
+            "wall_time_s": self.wall_time_s,
             "cycles_per_s": self.cycles_per_s,
             "sync_to_rpdo_s": {"p50": pct(self.latencies_s, 50), "p99": pct(self.latencies_s, 99),
                                "max": max(self.latencies_s) if self.latencies_s else None},
@@ -213,7 +225,6 @@ class ControllerNode:
         self.hb.watch(DRIVE_NODE_ID, self.cfg.heartbeat_timeout_s)
         self.hb.watch(RIG_IO_NODE_ID, self.cfg.heartbeat_timeout_s)
         self._cycle: dict[int, dict[str, float]] = {}
-        self._rig_counter: int | None = None
         self._sync_counter = 0
         self._bus_off = False
         self._last_bus_problem_s: float | None = None
@@ -222,6 +233,9 @@ class ControllerNode:
         self.latencies: list[float] = []
         self.lateness: list[float] = []
         self.emcy: list[tuple[float, int]] = []
+        self.rejected: dict[str, int] = {}     # implausible TPDOs by reason
+        self._accepted: dict[int, dict[str, float]] = {}
+        self._accepted_cycle: dict[int, int] = {}
 
     # -- transmit --------------------------------------------------------------------------
     def _send(self, frame_id: int, values: Mapping[str, float] | None = None,
@@ -281,17 +295,17 @@ class ControllerNode:
             self.counts["bad_length"] += 1
             return
         if fid in CYCLE_TPDOS:
+            v = self.codec.decode(fid, msg.data)
+            why = self._implausible(fid, v)
+            if why:
+                self.counts["implausible_tpdo"] += 1
+                self.rejected[why] = self.rejected.get(why, 0) + 1
+                return
             if fid in self._cycle:
-                # A second copy within one cycle: a spoofing node or a replay. The first one (the
-                # real node answers right after SYNC) is kept.
+                # A second plausible copy within one cycle: a spoofing node or a replay. The
+                # first one (the real node answers right after SYNC) is kept.
                 self.counts["duplicate_tpdo"] += 1
                 return
-            v = self.codec.decode(fid, msg.data)
-            if fid == RIG_TPDO1:
-                c = int(v["rig_io_sample_counter"])
-                if self._rig_counter is not None and c != (self._rig_counter + 1) % 256:
-                    self.counts["rig_counter_gap"] += 1
-                self._rig_counter = c
             self._cycle[fid] = v
         elif HEARTBEAT_BASE < fid <= HEARTBEAT_BASE + 0x7F:
             node = fid - HEARTBEAT_BASE
@@ -306,6 +320,45 @@ class ControllerNode:
             self.emcy.append((now, int(v["emcy_error_code"])))
             log.info("controller: EMCY from node %d: 0x%04X", fid - 0x80,
                      int(v["emcy_error_code"]))
+
+    def _implausible(self, fid: int, v: dict[str, float]) -> str | None:
+        """Why a TPDO cannot be a real sample (None if it can): range, rate of change, counter.
+
+        Bounds: the drive's peak torque and current (Table II: 7.5 A, x K_e) with 5 % margin,
+        1.5x the 3000 rpm speed limit, an LSS angle that moves at most 1.5x the speed limit per
+        period since the last accepted sample, a valid CiA 402 state and mode, and a rig I/O
+        counter 1..3 ahead of the last accepted one (up to two samples lost; resynchronised
+        after ``tpdo_timeout_periods`` cycles without an accepted one).
+        """
+        last = self._accepted.get(fid)
+        gap = self.counts["cycles"] - self._accepted_cycle.get(fid, -10**9)
+        if fid == TPDO1:
+            if state_of_statusword(int(v["statusword"])) is None:
+                return "statusword"
+            if abs(v["electromagnetic_torque_Nm"]) > 1.05 * PEAK_TORQUE_NM:
+                return "torque_range"
+            if last is not None and gap <= self.cfg.tpdo_timeout_periods:
+                step = 1.5 * LSS_SPEED_LIMIT_RAD_S * self.cfg.period_s * max(gap, 1) + 2e-3
+                if abs(v["lss_angle_rad"] - last["lss_angle_rad"]) > step:
+                    return "lss_angle_rate"
+        elif fid == TPDO2:
+            if int(v["mode_of_operation_display"]) not in (MODE_TORQUE, MODE_POSITION):
+                return "mode"
+            if abs(v["hss_speed_rad_s"]) > 1.5 * HSS_SPEED_LIMIT_RAD_S:
+                return "speed_range"
+            if abs(v["iq_A"]) > 1.05 * PEAK_CURRENT_A:
+                return "current_range"
+        elif fid == RIG_TPDO1:
+            if last is not None and gap <= self.cfg.tpdo_timeout_periods:
+                ahead = (int(v["rig_io_sample_counter"]) - int(last["rig_io_sample_counter"])) % 256
+                if not 1 <= ahead <= 3:
+                    return "rig_counter"
+        return None
+
+    def _accept_cycle(self) -> None:
+        for fid, v in self._cycle.items():
+            self._accepted[fid] = v
+            self._accepted_cycle[fid] = self.counts["cycles"]
 
     def _flush(self) -> None:
         flush = getattr(self.bus, "flush_tx_buffer", None)
@@ -358,6 +411,10 @@ class ControllerNode:
         return CW_DISABLE_VOLTAGE
 
     def run(self, stop: threading.Event | None = None) -> ControllerResult:
+        # A full collection of everything imported so far, then freeze it: the first gen-2
+        # collection otherwise comes mid-run and stalls the loop for tens of ms.
+        gc.collect()
+        gc.freeze()
         stop = stop or threading.Event()
         t_start = self.clock()
         code, reason = EXIT_OK, "duration reached"
@@ -372,8 +429,10 @@ class ControllerNode:
             log.error("controller: %s", reason)
             self._shutdown_drive(clean=False)
         wall = self.clock() - t_start
+        self.counts["bad_heartbeats"] = self.hb.bad_heartbeats
         return ControllerResult(code, reason, dict(self.counts), self.latencies, self.lateness,
-                                wall, self.counts["cycles"] / wall if wall > 0 else 0.0)
+                                wall, self.counts["cycles"] / wall if wall > 0 else 0.0,
+                                dict(self.rejected))
 
     def _shutdown_drive(self, clean: bool) -> None:
         """Clean: shutdown (torque off) for a few cycles, then NMT pre-operational.
@@ -463,11 +522,18 @@ class ControllerNode:
                     self._rpdo1(CW_ENABLE_OPERATION, *self.command)
                 continue
             missing_run = 0
+            self._accept_cycle()
             y = {**self._cycle[TPDO1], **self._cycle[TPDO2], **self._cycle[RIG_TPDO1]}
             state = state_of_statusword(int(y["statusword"]))
             state_cycles = state_cycles + 1 if state == self.drive_state else 0
             self.drive_state = state
             # ---- CiA 402 --------------------------------------------------------------
+            if enabled and state != State.OPERATION_ENABLED and state_cycles == 0:
+                # a state change seen once may be a spoofed frame: act when the next cycle
+                # confirms it (a real quick stop or fault persists); hold the command meanwhile
+                self.counts["state_unconfirmed"] += 1
+                self._rpdo1(CW_ENABLE_OPERATION, *self.command)
+                continue
             if enabled and state != State.OPERATION_ENABLED:
                 recent_bus_problem = (self._last_bus_problem_s is not None and
                                       now - self._last_bus_problem_s < 2 * cfg.heartbeat_timeout_s)
@@ -494,7 +560,12 @@ class ControllerNode:
                     continue
             # ---- control --------------------------------------------------------------
             torque, angle = self.law.step(y)
-            self.command = (float(torque), float(angle))
+            # saturate to what the drive accepts (it clamps there too, and rejects far beyond)
+            sat_t = max(-PEAK_TORQUE_NM, min(PEAK_TORQUE_NM, float(torque)))
+            sat_a = max(-MAX_LSS_ANGLE_RAD, min(MAX_LSS_ANGLE_RAD, float(angle)))
+            if (sat_t, sat_a) != (torque, angle):
+                self.counts["command_saturated"] += 1
+            self.command = (sat_t, sat_a)
             self._rpdo1(CW_ENABLE_OPERATION, *self.command)
             self.latencies.append(self.clock() - t_sync)
             if self.trace is not None:

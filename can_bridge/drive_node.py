@@ -19,11 +19,13 @@ clock: SYNC k is plant time k * period, which is what makes ``--lockstep`` deter
 Safety (fault reaction): with operation enabled, no valid RPDO1 for ``rpdo_timeout_periods`` SYNC
 periods, or for ``sync_timeout_s`` of wall-clock time (the controller - the SYNC producer - is
 gone), makes the drive quick-stop (zero torque, statusword "quick stop active") and send EMCY.
-Every latched target passes :class:`can_bridge.cia402.CommandGuard` (range + slew clamps).
+Every latched target passes :class:`can_bridge.cia402.CommandGuard` (range + slew clamps); an
+RPDO1 with a target beyond 1.5x the limits (``REJECT_FACTOR``) is rejected whole and counted.
 """
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import threading
@@ -53,6 +55,8 @@ DRIVE_EMCY = 0x080 + DRIVE_NODE_ID
 MODE_POSITION = 8
 MODE_TORQUE = 10
 VALID_MODES = (MODE_POSITION, MODE_TORQUE)
+#: an RPDO1 target beyond this multiple of the drive's limit is rejected, not clamped
+REJECT_FACTOR = 1.5
 
 #: the schema signals a plant must return (what the TPDOs carry)
 PLANT_SIGNALS = ("lss_angle_rad", "electromagnetic_torque_Nm", "hss_speed_rad_s", "iq_A",
@@ -70,18 +74,22 @@ class InertiaPlant:
 
     Not the rig model: it exists so the CAN state machines and timing can be tested without
     Drake. LSS inertia ``inertia_kgm2`` [kg*m^2] driven by G * T_em through the 40:1 gearbox with
-    viscous loss ``damping_Nms_per_rad``; mode 8 closes a PD loop on the LSS angle; torque follows
+    viscous loss ``damping_Nms_per_rad``, held to equilibrium by ``stiffness_Nm_per_rad`` (the
+    LSS stiffness k_LSS = 3300 N*m/rad, as if the rocker were fixed: the peak 153 N*m twists it
+    by 0.046 rad at most); mode 8 closes a PD loop on the LSS angle; torque follows
     the target without lag (T_em = K_e i_q). The "rig I/O" signals are a 2 Hz, 13.75 mm road and
     a deflection proportional to the LSS angle (rocker lever 74.2 mm) so that every TPDO field
     moves.
     """
 
-    def __init__(self, inertia_kgm2: float = 0.2, damping_Nms_per_rad: float = 2.0,
+    def __init__(self, inertia_kgm2: float = 0.2, damping_Nms_per_rad: float = 20.0,
+                 stiffness_Nm_per_rad: float = 3300.0,
                  torque_constant_Nm_per_A: float = 0.51, gear_ratio: float = 40.0,
                  position_kp_Nm_per_rad: float = 40.0, position_kd_Nms_per_rad: float = 1.0,
                  max_torque_Nm: float = 3.825):
         self.J = inertia_kgm2
         self.c = damping_Nms_per_rad
+        self.k = stiffness_Nm_per_rad
         self.ke = torque_constant_Nm_per_A
         self.G = gear_ratio
         self.kp = position_kp_Nm_per_rad
@@ -111,9 +119,13 @@ class InertiaPlant:
         else:
             tq = target_torque_Nm
         self.torque = max(-self.max_torque, min(self.max_torque, tq))
-        # semi-implicit Euler: exact enough for a protocol-test plant at 200 Hz - 1 kHz
-        self.omega += dt_s * (self.G * self.torque - self.c * self.omega) / self.J
-        self.theta += dt_s * self.omega
+        # semi-implicit Euler on substeps: enough for a protocol-test plant
+        n = max(1, int(math.ceil(dt_s / 2.5e-4)))   # 0.25 ms substeps: omega_n * h = 0.03
+        h = dt_s / n
+        for _ in range(n):
+            accel = (self.G * self.torque - self.c * self.omega - self.k * self.theta) / self.J
+            self.omega += h * accel
+            self.theta += h * self.omega
         self.t += dt_s
         self.steps += 1
         return self.outputs()
@@ -125,7 +137,7 @@ class DriveConfig:
 
     period_s: float = 0.005               # communication cycle period 0x1006 = plant step
     rpdo_timeout_periods: int = 3         # SYNC periods without valid RPDO1 -> quick stop
-    sync_timeout_s: float | None = None   # wall clock without valid RPDO1 (None: N periods)
+    sync_timeout_s: float | None = None   # wall clock without valid RPDO1 (None: N - 1/2 periods)
     limits: CommandLimits = field(default_factory=CommandLimits)
     #: "enabled": the plant (and its road) starts at the first SYNC in OPERATION ENABLED, so plant
     #: time 0 is the first controlled period, as in ``pals simulate``; before that the rig rests at
@@ -136,14 +148,18 @@ class DriveConfig:
 
     @property
     def effective_sync_timeout_s(self) -> float:
+        """Default (N - 1/2) periods after the last valid RPDO1: the RPDO arrives early in its
+        period, so the quick stop (and its EMCY) is on the bus within N periods of it, while
+        N - 1 missing commands in a row are still tolerated."""
         if self.sync_timeout_s is not None:
             return self.sync_timeout_s
-        return self.rpdo_timeout_periods * self.period_s
+        return (self.rpdo_timeout_periods - 0.5) * self.period_s
 
 
 #: reject / event counters of the drive node (all start at 0, all reported)
 DRIVE_COUNTERS = (
-    "frames", "syncs", "tpdos_sent", "rpdo1", "rpdo2", "rpdo1_extra_in_period", "unknown_id",
+    "frames", "syncs", "tpdos_sent", "rpdo1", "rpdo2", "rpdo1_extra_in_period",
+    "rpdo1_out_of_range", "unknown_id",
     "bad_length", "non_data", "extended_id", "error_frames", "bad_mode", "sync_counter_gap",
     "rpdo_not_operational", "nmt_commands", "tx_errors", "quick_stops", "emcy_sent",
     "rpdo_timeouts", "sync_timeouts", "bus_off", "tx_flushed", "plant_steps",
@@ -176,6 +192,8 @@ class DriveNode:
         self.events: list[tuple[float, str]] = []   # (time, what): for logs and tests
         #: applied command of the last SYNC: (mode, torque N*m, LSS angle rad)
         self.applied = (MODE_TORQUE, 0.0, 0.0)
+        self.max_applied_torque_Nm = 0.0
+        self.max_applied_lss_angle_rad = 0.0
 
     def _reset_application(self) -> None:
         self.sm = Cia402StateMachine()
@@ -258,6 +276,14 @@ class DriveNode:
                 return
             v = self.codec.decode(fid, msg.data)
             self.counts["rpdo1"] += 1
+            lim = self.cfg.limits
+            if (abs(v["target_torque_Nm"]) > REJECT_FACTOR * lim.max_torque_Nm
+                    or abs(v["target_lss_angle_rad"]) > REJECT_FACTOR * lim.max_lss_angle_rad):
+                # Far beyond what the drive can do: no saturated controller output (the
+                # controller node saturates to the limits) but a corrupt or spoofed frame. The
+                # whole frame, controlword included, is dropped; it does not feed the watchdog.
+                self.counts["rpdo1_out_of_range"] += 1
+                return
             self._rpdo1_in_period += 1
             if self._rpdo1_in_period > 1:
                 # A second RPDO1 in one period: a spoofing node or a duplicate. The last one wins
@@ -355,6 +381,8 @@ class DriveNode:
             tq, ang, why = self.guard.apply(tq, ang, dt, self.mode)
             clamped = bool(why)
             self.applied = (self.mode, tq, ang)
+            self.max_applied_torque_Nm = max(self.max_applied_torque_Nm, abs(tq))
+            self.max_applied_lss_angle_rad = max(self.max_applied_lss_angle_rad, abs(ang))
         else:
             self.applied = (MODE_TORQUE, 0.0, 0.0)  # no torque outside OPERATION ENABLED
         if not self.plant_started and (self.cfg.road_start == "first_sync" or self.sm.torque_enabled):
@@ -396,6 +424,10 @@ class DriveNode:
 
     def run(self, stop: threading.Event, duration_s: float | None = None) -> dict:
         """Serve the bus until ``stop`` is set (or ``duration_s`` [s] of wall time has passed)."""
+        # A full collection of everything imported so far, then freeze it: the first gen-2
+        # collection otherwise comes mid-run and stalls the loop for tens of ms.
+        gc.collect()
+        gc.freeze()
         t0 = self.clock()
         # poll often enough that the wall-clock watchdog resolves a fraction of a period
         tick = max(2e-4, min(2e-3, self.cfg.period_s / 4))
@@ -411,6 +443,7 @@ class DriveNode:
         return self.summary()
 
     def summary(self) -> dict:
+        self.counts["nmt_unknown_command"] = self.nmt_drive.unknown_commands
         return {
             "node": "drive",
             "cia402_state": self.sm.state.value,
@@ -420,4 +453,6 @@ class DriveNode:
             "counts": dict(self.counts),
             "clamped": dict(self.guard.counts),
             "quick_stop_reason": self.sm.quick_stop_reason,
+            "max_applied_torque_Nm": self.max_applied_torque_Nm,
+            "max_applied_lss_angle_rad": self.max_applied_lss_angle_rad,
         }

@@ -21,7 +21,8 @@ including the 3-bit interframe space; stuffing adds up to ~20 %, so this is a lo
 
 Time base: ``wall`` keeps the receive timestamps (files) and uses seconds from the first frame
 (MCAP); ``sync`` puts SYNC k at k * period [s] (for ``--lockstep`` runs, whose wall clock means
-nothing) and every other frame at its SYNC's time plus its wall-clock offset within the period.
+nothing; SYNC 0 at its wall-clock offset from the first frame) and every other frame at its
+SYNC's time plus its wall-clock offset within the period (at most 0.999 period).
 """
 
 from __future__ import annotations
@@ -133,6 +134,8 @@ class GatewayLogger:
         self._t0_wall: float | None = None
         self._sync_index = -1
         self._sync_wall: float | None = None
+        self._first_sync_s = 0.0
+        self._last_t = -1.0
         self._cycle: dict[int, dict[str, float]] = {}
         self._cycle_time: float | None = None
         self._mode = math.nan
@@ -167,13 +170,24 @@ class GatewayLogger:
     def _time(self, wall: float, is_sync: bool) -> float:
         if self._t0_wall is None:
             self._t0_wall = wall
-        if self.time_base == "wall":
+        if self.time_base == "wall" or self._sync_wall is None:
+            # (before the first SYNC the sync time base runs on the wall clock too)
             return max(0.0, wall - self._t0_wall)
-        if is_sync or self._sync_wall is None:
-            base = max(self._sync_index, 0) * self.period_s
-            return base
-        offset = min(max(wall - self._sync_wall, 0.0), 0.999 * self.period_s)
-        return max(self._sync_index, 0) * self.period_s + offset
+        base = self._first_sync_s + self._sync_index * self.period_s
+        if is_sync:
+            t = base
+        else:
+            offset = max(wall - self._sync_wall, 0.0)
+            # within a cycle: its wall-clock offset, at most 0.999 period; once the SYNC stream
+            # has stopped for over a second (end of run), the wall clock goes on from the last
+            # SYNC, so heartbeats after it do not pile up at one instant
+            t = base + (offset if offset > 1.0 else min(offset, 0.999 * self.period_s))
+        # strictly increasing (1 us steps where frames pile up at a cycle's end): two identical
+        # heartbeats must not look like one frame logged twice
+        if t <= self._last_t:
+            t = self._last_t + 1e-6
+        self._last_t = t
+        return t
 
     def on_message(self, msg: can.Message) -> None:
         wall = msg.timestamp if msg.timestamp else time.time()
@@ -184,6 +198,10 @@ class GatewayLogger:
         if is_sync:
             self._end_cycle()
             self._sync_index += 1
+            if self._sync_wall is None:
+                # SYNC 0 keeps its wall-clock offset from the first frame: frames before it
+                # (boot-up, heartbeats) stay in order and apart
+                self._first_sync_s = self._time(wall, False)
             self._sync_wall = wall
         t = self._time(wall, is_sync)
         if st.first_s is None:

@@ -58,6 +58,7 @@ class NmtSlave:
         self.heartbeat_period_s = float(heartbeat_period_s)
         self.state = NmtState.BOOT_UP
         self.reset_count = 0
+        self.unknown_commands = 0
         self._next_heartbeat_s: float | None = None
         self._boot_pending = True
 
@@ -81,7 +82,9 @@ class NmtSlave:
         try:
             cmd = NmtCommand(command)
         except ValueError:
-            log.warning("node %d: unknown NMT command 0x%02X ignored", self.node_id, command)
+            # debug, not warning: a flood of bad frames must not become a flood of log lines
+            log.debug("node %d: unknown NMT command 0x%02X ignored", self.node_id, command)
+            self.unknown_commands += 1
             return False
         before = self.state
         if cmd in (NmtCommand.RESET_NODE, NmtCommand.RESET_COMMUNICATION):
@@ -141,6 +144,7 @@ class HeartbeatConsumer:
 
     nodes: dict[int, _Watched] = field(default_factory=dict)
     started_s: float | None = None
+    bad_heartbeats: int = 0   # heartbeat frames with a state byte no NMT state has
 
     def watch(self, node_id: int, timeout_s: float) -> None:
         self.nodes[node_id] = _Watched(timeout_s=float(timeout_s))
@@ -158,7 +162,8 @@ class HeartbeatConsumer:
         try:
             state = NmtState(state_byte)
         except ValueError:
-            log.warning("node %d: heartbeat with unknown state 0x%02X", node_id, state_byte)
+            log.debug("node %d: heartbeat with unknown state 0x%02X", node_id, state_byte)
+            self.bad_heartbeats += 1
             return False
         rebooted = state == NmtState.BOOT_UP and w.state is not None
         if state == NmtState.BOOT_UP:

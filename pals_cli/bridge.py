@@ -46,6 +46,24 @@ def _rate_option(fn):
                         metavar="HZ", help="SYNC / control rate [Hz] (1..1000).")(fn)
 
 
+def _rt_option(fn):
+    return click.option("--rt-priority", type=click.IntRange(0, 99), default=0, show_default=True,
+                        help="Run under SCHED_FIFO with this priority (0: normal scheduling); "
+                             "needs root or CAP_SYS_NICE. What a real-time gateway does so that "
+                             "other load cannot delay a SYNC or a quick stop.")(fn)
+
+
+def _set_rt_priority(priority: int) -> None:
+    if not priority:
+        return
+    import os
+
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (PermissionError, AttributeError, OSError) as exc:
+        raise ConfigError(f"--rt-priority {priority}: cannot set SCHED_FIFO ({exc})") from None
+
+
 def _check_rate(rate_hz: float) -> None:
     if not (1.0 <= rate_hz <= 1000.0):
         raise ConfigError(f"--rate must be 1..1000 Hz, got {rate_hz:g}")
@@ -105,14 +123,18 @@ def bridge() -> None:
               help="SYNC periods without a valid RPDO1 before the drive quick-stops.")
 @click.option("--sync-timeout", "sync_timeout_s", type=float, default=None, metavar="S",
               help="Wall-clock time without a valid RPDO1 before the drive quick-stops "
-                   "(default: the RPDO timeout in periods; 1 s with --lockstep).")
+                   "(default: RPDO timeout - 1/2 period; 1 s with --lockstep).")
+@click.option("--torque-slew", "torque_slew", type=float, default=1000.0, show_default=True,
+              metavar="NM_PER_S", help="Slew limit of the target torque [N*m/s, motor shaft].")
 @click.option("--duration", "duration_s", type=float, default=None, metavar="S",
               help="Serve this long [s wall clock] (default: until SIGINT/SIGTERM).")
 @click.option("--summary", "summary_path", default=None, metavar="FILE.json")
 @click.option("--ready-file", default=None, hidden=True)
+@_rt_option
 @clean_errors
 def drive(interface, channel, bitrate, rate_hz, timing, plant, road, seed, set_items,
-          rpdo_timeout_periods, sync_timeout_s, duration_s, summary_path, ready_file):
+          rpdo_timeout_periods, sync_timeout_s, torque_slew, duration_s, summary_path, ready_file,
+          rt_priority):
     """Nodes 1 (CiA 402 drive) and 2 (rig I/O) around the rig model."""
     from can_bridge.bus import make_bus
     from can_bridge.drive_node import DriveConfig, DriveNode
@@ -125,11 +147,19 @@ def drive(interface, channel, bitrate, rate_hz, timing, plant, road, seed, set_i
         sync_timeout_s = 1.0
     stop = _stop_event()
     the_plant = make_plant(plant, road, _overrides(set_items), seed)
+    _set_rt_priority(rt_priority)
     bus = make_bus(interface, channel, bitrate)
     try:
+        import dataclasses
+
+        from can_bridge.cia402 import CommandLimits
+
+        if not torque_slew > 0:
+            raise ConfigError(f"--torque-slew must be positive, got {torque_slew:g}")
+        limits = dataclasses.replace(CommandLimits(), torque_slew_Nm_per_s=torque_slew)
         node = DriveNode(bus, the_plant, DriveConfig(period_s=1.0 / rate_hz,
                                                      rpdo_timeout_periods=rpdo_timeout_periods,
-                                                     sync_timeout_s=sync_timeout_s))
+                                                     sync_timeout_s=sync_timeout_s, limits=limits))
         _touch(ready_file)
         summary = node.run(stop, duration_s)
     finally:
@@ -154,9 +184,10 @@ def drive(interface, channel, bitrate, rate_hz, timing, plant, road, seed, set_i
 @click.option("--tpdo-timeout-periods", type=int, default=3, show_default=True,
               help="Consecutive cycles without the TPDOs before the controller stops.")
 @click.option("--summary", "summary_path", default=None, metavar="FILE.json")
+@_rt_option
 @clean_errors
 def controller(interface, channel, bitrate, rate_hz, timing, scheme, law, duration_s, set_items,
-               sync_counter, heartbeat_timeout_s, tpdo_timeout_periods, summary_path):
+               sync_counter, heartbeat_timeout_s, tpdo_timeout_periods, summary_path, rt_priority):
     """SYNC producer, NMT master and H-inf controller; exits 3 on a safety stop."""
     from can_bridge.bus import make_bus
     from can_bridge.controller_node import ControllerConfig, ControllerNode
@@ -170,6 +201,7 @@ def controller(interface, channel, bitrate, rate_hz, timing, scheme, law, durati
     cfg = ControllerConfig(rate_hz=rate_hz, timing=timing, duration_s=duration_s,
                            sync_counter=sync_counter, heartbeat_timeout_s=heartbeat_timeout_s,
                            tpdo_timeout_periods=tpdo_timeout_periods)
+    _set_rt_priority(rt_priority)
     bus = make_bus(interface, channel, bitrate)
     try:
         result = ControllerNode(bus, the_law, cfg).run(stop)

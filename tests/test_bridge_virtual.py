@@ -160,8 +160,9 @@ def test_node_reboot_mid_run_stops_controller():
 
 def test_hostile_traffic_rejected_clamped_counted_and_loop_continues():
     plant = RecordingPlant()
-    limits = CommandLimits()
-    with Rig(DriveConfig(period_s=0.01), plant) as rig:
+    limits = CommandLimits(torque_slew_Nm_per_s=200.0)   # 2 N*m per 10-ms period
+    # (threads share the GIL with the flood: the wall-clock quick stop is not under test here)
+    with Rig(DriveConfig(period_s=0.01, limits=limits, sync_timeout_s=0.2), plant) as rig:
         hostile = rig.bus()
         stop = threading.Event()
         sent = {"n": 0}
@@ -176,6 +177,11 @@ def test_hostile_traffic_rejected_clamped_counted_and_loop_continues():
                 # spoofed RPDO1: enable operation, 93 N*m target (24x the drive's peak torque)
                 CODEC.frame(RPDO1, {"controlword": 0x0F, "target_torque_Nm": 93.0,
                                     "target_lss_angle_rad": 100.0}),
+                # spoofed RPDO1s in range but alternating: over-slew, beyond the peak torque
+                CODEC.frame(RPDO1, {"controlword": 0x0F, "target_torque_Nm": 5.0,
+                                    "target_lss_angle_rad": 0.0}),
+                CODEC.frame(RPDO1, {"controlword": 0x0F, "target_torque_Nm": -5.0,
+                                    "target_lss_angle_rad": 0.0}),
                 CODEC.frame(RPDO2, {"mode_of_operation": 3}),  # no such mode
             ]
             i = 0
@@ -185,7 +191,14 @@ def test_hostile_traffic_rejected_clamped_counted_and_loop_continues():
                 i += 1
                 time.sleep(0.0003)
 
-        t = threading.Thread(target=attack, daemon=True)
+        def attack_once_enabled():
+            # in-range spoofs carry "enable operation": started before enabling, they would
+            # (legitimately: CAN has no authentication) keep the drive from being enabled
+            while not rig.drive.sm.torque_enabled and not stop.is_set():
+                time.sleep(0.001)
+            attack()
+
+        t = threading.Thread(target=attack_once_enabled, daemon=True)
         t.start()
         try:
             # realtime: the spoofed RPDO1s arriving after the controller's own in a period are
@@ -199,7 +212,8 @@ def test_hostile_traffic_rejected_clamped_counted_and_loop_continues():
     c = rig.drive.counts
     assert c["bad_length"] > 0 and c["unknown_id"] > 0 and c["extended_id"] > 0
     assert c["non_data"] > 0 and c["bad_mode"] > 0 and c["rpdo1_extra_in_period"] > 0
-    assert rig.drive.guard.counts["torque_range"] > 0
+    assert c["rpdo1_out_of_range"] > 0
+    assert rig.drive.guard.counts["torque_range"] > 0 and rig.drive.guard.counts["torque_slew"] > 0
     # the drive never applied an out-of-range or over-slew torque
     dt = rig.drive.cfg.period_s
     prev = 0.0
@@ -311,11 +325,11 @@ def test_rpdo_timeout_after_three_sync_periods_quick_stop_and_emcy():
     assert d.sm.state == State.SWITCH_ON_DISABLED and sent_emcy(bus)[-1] == EmcyCode.NO_ERROR
 
 
-def test_no_sync_at_all_quick_stop_after_three_periods_of_wall_clock():
+def test_no_sync_at_all_quick_stop_within_three_periods_of_wall_clock():
     d, bus, t = enabled_drive(period=0.005)
-    d.poll(t + 0.0149)
+    d.poll(t + 0.0124)   # 2.5 periods after the last valid RPDO1: still running
     assert d.sm.state == State.OPERATION_ENABLED
-    d.poll(t + 0.0151)
+    d.poll(t + 0.0126)
     assert d.sm.state == State.QUICK_STOP_ACTIVE
     assert sent_emcy(bus) == [EmcyCode.HEARTBEAT_OR_LIFEGUARD]
 

@@ -114,7 +114,9 @@ def test_sync_time_base_puts_sync_k_at_k_periods(tmp_path):
     lg.close()
     back = list(read_frames(tmp_path / "s.log").frames.to_messages())
     syncs = [m.timestamp for m in back if m.arbitration_id == 0x080]
-    assert syncs == pytest.approx([0.01 * k for k in range(len(syncs))])
+    first = msgs[[m.arbitration_id for m in msgs].index(0x080)].timestamp - msgs[0].timestamp
+    assert syncs == pytest.approx([first + 0.01 * k for k in range(len(syncs))])
+    assert all(b.timestamp >= a.timestamp for a, b in zip(back, back[1:]))
 
 
 def test_bad_outputs_are_config_errors(tmp_path):

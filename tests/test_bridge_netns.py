@@ -1,0 +1,322 @@
+"""The bridge as real processes on ``udp_multicast``, inside a network namespace the test creates.
+
+Multicast never leaves the namespace: each test makes ``pals-test-<pid>-<n>`` with only ``lo``
+up and the 224.0.0.0/4 route on it, runs every node with ``ip netns exec``, and deletes the
+namespace (killing what is left in it) in teardown. Skipped without root or ``ip netns``.
+
+Faults measured on the bus (the candump capture of a logger in the namespace):
+kill -9 the controller -> drive EMCY + quick stop; kill -9 the drive -> controller quick-stop
+command and exit 3; hostile traffic from a fourth process during a real-time run.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+
+from can_bridge.bus import RigCodec
+from can_bridge.cia402 import State, state_of_statusword
+from can_bridge.logs import read_frames
+
+pytestmark = pytest.mark.netns
+
+REPO = Path(__file__).resolve().parents[1]
+CODEC = RigCodec()
+_n = itertools.count()
+
+
+def _netns_reason() -> str | None:
+    if os.geteuid() != 0:
+        return "needs root for `ip netns add`"
+    if shutil.which("ip") is None:
+        return "no `ip` command (iproute2)"
+    name = f"pals-probe-{os.getpid()}"
+    r = subprocess.run(["ip", "netns", "add", name], capture_output=True, text=True)
+    if r.returncode != 0:
+        return f"`ip netns add` failed: {r.stderr.strip()}"
+    subprocess.run(["ip", "netns", "del", name], capture_output=True)
+    return None
+
+
+_REASON = _netns_reason()
+if _REASON:
+    pytestmark = [pytest.mark.netns, pytest.mark.skip(reason=_REASON)]
+
+
+class Netns:
+    def __init__(self):
+        self.name = f"pals-test-{os.getpid()}-{next(_n)}"
+        for cmd in (["ip", "netns", "add", self.name],
+                    ["ip", "netns", "exec", self.name, "ip", "link", "set", "lo", "up"],
+                    ["ip", "netns", "exec", self.name, "ip", "route", "add", "224.0.0.0/4",
+                     "dev", "lo"]):
+            subprocess.run(cmd, check=True, capture_output=True)
+        self.procs: list[subprocess.Popen] = []
+
+    def pals(self, *args, stdout=subprocess.PIPE, stderr=None) -> subprocess.Popen:
+        # stderr to a file, never an unread pipe: a node blocked on a full pipe is a stalled node
+        if stderr is None:
+            stderr = tempfile.TemporaryFile()
+        p = subprocess.Popen(["ip", "netns", "exec", self.name, sys.executable, "-m",
+                              "pals_cli.main", *args], cwd=REPO, stdout=stdout, stderr=stderr)
+        self.procs.append(p)
+        return p
+
+    def python(self, code: str, *args) -> subprocess.Popen:
+        p = subprocess.Popen(["ip", "netns", "exec", self.name, sys.executable, "-c", code,
+                              *args], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        self.procs.append(p)
+        return p
+
+    def close(self):
+        for p in self.procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+        pids = subprocess.run(["ip", "netns", "pids", self.name], capture_output=True,
+                              text=True).stdout.split()
+        for pid in pids:  # only processes inside our own namespace
+            try:
+                os.kill(int(pid), signal.SIGKILL)
+            except (ProcessLookupError, ValueError):
+                pass
+        subprocess.run(["ip", "netns", "del", self.name], capture_output=True)
+
+
+@pytest.fixture
+def ns():
+    n = Netns()
+    try:
+        yield n
+    finally:
+        n.close()
+
+
+BUS = ("--interface", "udp_multicast")
+
+
+def wait_for(path: Path, timeout_s: float = 30.0) -> None:
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        if path.exists():
+            return
+        time.sleep(0.02)
+    raise AssertionError(f"{path} did not appear")
+
+
+RT = ("--rt-priority", "50")  # SCHED_FIFO: other load on the machine must not delay the nodes
+
+
+def start_nodes(ns: Netns, tmp: Path, rate: int, duration: float, law: str = "test",
+                drive_args: tuple = ()):
+    """Logger (candump capture), drive, controller, all real time; returns the processes."""
+    cap = tmp / "cap.log"
+    logger = ns.pals("bridge", "log", *BUS, "--out", str(cap), "--summary", str(tmp / "log.json"),
+                     "--ready-file", str(tmp / "log.ready"))
+    wait_for(tmp / "log.ready")
+    drive = ns.pals("bridge", "drive", *BUS, *RT, *drive_args, "--rate", str(rate), "--plant", "inertia",
+                    "--summary", str(tmp / "drive.json"), "--ready-file", str(tmp / "drive.ready"))
+    wait_for(tmp / "drive.ready")
+    ctl = ns.pals("bridge", "controller", *BUS, *RT, "--rate", str(rate), "--scheme", "torque",
+                  "--law", law, "--duration", str(duration), "--summary", str(tmp / "ctl.json"))
+    return cap, logger, drive, ctl
+
+
+def wait_enabled(cap: Path, frames: int = 40, timeout_s: float = 30.0, ctl=None) -> None:
+    """Until the capture shows ``frames`` TPDO1s with operation enabled (logger flushes 4x/s)."""
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        if ctl is not None and ctl.poll() is not None:
+            out, _ = ctl.communicate()
+            raise AssertionError(f"controller exited {ctl.returncode}: {out.decode()[-1500:]}")
+        if cap.exists():
+            n = sum(1 for line in cap.read_text().splitlines() if " 181#" in line
+                    and state_of_statusword(int.from_bytes(bytes.fromhex(
+                        line.split("#")[1][:4]), "little")) == State.OPERATION_ENABLED)
+            if n >= frames:
+                return
+        time.sleep(0.05)
+    raise AssertionError("drive never reported operation enabled")
+
+
+def frames_of(cap: Path):
+    f = read_frames(cap).frames
+    return list(f.to_messages())
+
+
+def stop_all(*procs):
+    for p in procs:
+        if p.poll() is None:
+            p.send_signal(signal.SIGINT)
+    for p in procs:
+        try:
+            p.communicate(timeout=20)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.communicate()
+
+
+def test_bridge_run_lockstep_three_processes_then_report(ns, tmp_path):
+    out = tmp_path / "run"
+    p = ns.pals("bridge", "run", "--scheme", "torque", "--plant", "inertia", "--law", "test",
+                "--duration", "1", "--out", str(out), *BUS, "--format", ".mcap",
+                "--format", ".blf", stderr=subprocess.PIPE)
+    stdout, stderr = p.communicate(timeout=120)
+    assert p.returncode == 0, stderr.decode()[-3000:]
+    run = json.loads((out / "run.json").read_text())
+    # the logger and the drive were stopped by SIGINT and exited 0 with their files finalised
+    assert run["return_codes"] == {"logger": 0, "drive": 0, "controller": 0}
+    assert run["controller"]["counts"]["enabled_cycles"] == 200
+    assert run["controller"]["counts"]["missing_tpdo_cycles"] == 0
+    from analysis.frames import load_log
+
+    for name in ("bus.mcap", "bus.blf"):
+        loaded = load_log(str(out / name))
+        assert not loaded.warnings, loaded.warnings
+        assert len(loaded.topics["/rig/road"]) >= 200
+    assert run["logger"]["rejects"]["unknown_id"] == 0
+
+
+def test_kill9_controller_drive_quick_stops_within_3_periods_and_says_so(ns, tmp_path, capsys):
+    rate = 50
+    period = 1.0 / rate
+    cap, logger, drive, ctl = start_nodes(ns, tmp_path, rate, 60.0)
+    wait_enabled(cap, ctl=ctl)
+    ctl.kill()  # SIGKILL: no shutdown sequence, no last frame
+    ctl.wait()
+    time.sleep(0.5)
+    stop_all(drive, logger)
+    msgs = frames_of(cap)
+    t_last_cmd = max(m.timestamp for m in msgs if m.arbitration_id == 0x201)
+    emcy = [m for m in msgs if m.arbitration_id == 0x081 and m.timestamp > t_last_cmd]
+    assert emcy, "no EMCY after the controller died"
+    code = CODEC.decode(0x081, emcy[0].data)["emcy_error_code"]
+    assert code in (0x8130, 0x8250)
+    delay = emcy[0].timestamp - t_last_cmd
+    with capsys.disabled():
+        print(f"\n  kill -9 controller at {rate} Hz: EMCY 0x{int(code):04X} "
+              f"{delay * 1e3:.1f} ms = {delay / period:.2f} periods after the last RPDO1")
+    assert delay <= 3 * period, delay
+    # the drive's summary (it was stopped with SIGINT) says quick stop, zero torque since
+    drive_summary = json.loads((tmp_path / "drive.json").read_text())
+    assert drive_summary["cia402_state"] == "quick_stop_active"
+    assert drive_summary["quick_stop_reason"] == "controller_lost"
+
+
+def test_kill9_drive_controller_stops_within_heartbeat_timeout(ns, tmp_path, capsys):
+    # the drive's own quick stop is not under test here: a generous SYNC timeout
+    cap, logger, drive, ctl = start_nodes(ns, tmp_path, 50, 60.0, drive_args=("--sync-timeout", "1"))
+    wait_enabled(cap, ctl=ctl)
+    t_kill = time.time()
+    drive.kill()
+    drive.wait()
+    ctl.communicate(timeout=20)
+    time.sleep(0.3)
+    stop_all(logger)
+    assert ctl.returncode == 3
+    summary = json.loads((tmp_path / "ctl.json").read_text())
+    assert "TPDOs missing" in summary["reason"] or "heartbeat" in summary["reason"]
+    msgs = frames_of(cap)
+    stops = [m for m in msgs if m.arbitration_id == 0x201 and m.timestamp >= t_kill
+             and CODEC.decode(0x201, m.data)["controlword"] == 0x02]
+    assert stops, "controller sent no quick stop"
+    delay = stops[0].timestamp - t_kill
+    with capsys.disabled():
+        print(f"\n  kill -9 drive: controller quick stop {delay * 1e3:.1f} ms after the kill "
+              f"(heartbeat timeout 350 ms): {summary['reason']}")
+    assert delay < 0.35
+
+
+ATTACKER = textwrap.dedent("""
+    import random, sys, time, can
+    from can_bridge.bus import RigCodec
+    codec = RigCodec()
+    bus = can.Bus(interface="udp_multicast", channel="239.74.163.2")
+    t_end = time.monotonic() + float(sys.argv[1])
+    open(sys.argv[2], "w").write("ready")
+    rnd = random.Random(1)
+    # a second node spoofing RPDO1 with out-of-range targets (in-range over-slew spoofs, which
+    # CAN cannot tell from the controller's, are clamped: tests/test_bridge_virtual.py)
+    spoofs = [codec.frame(0x201, {"controlword": 0x0F, "target_torque_Nm": tq,
+                                  "target_lss_angle_rad": ang})
+              for tq, ang in ((90.0, 50.0), (-90.0, 0.0), (0.0, -50.0))]
+    flood = can.Message(arbitration_id=0x000, data=bytes(8), is_extended_id=False)
+    n = 0
+    t = time.monotonic()
+    next_rand = next_spoof = t
+    import signal
+    stop = []
+    signal.signal(signal.SIGINT, lambda *a: stop.append(1))
+    while not stop:
+        t = time.monotonic()
+        if t > t_end:
+            break
+        bus.send(flood); n += 1                      # highest priority id, every ~0.3 ms
+        if t >= next_rand:                           # random id and payload every 0.5 ms
+            # random ids, and the TPDO ids the controller consumes; not the drive's RPDOs or NMT:
+            # CAN has no authentication, so a random valid controlword or NMT stop really does
+            # disable the drive (safe, but it would end the run this test measures)
+            fid = rnd.choice([rnd.randrange(0x001, 0x800), 0x181, 0x182, 0x281])
+            if fid in (0x201, 0x301):
+                fid = 0x7FF
+            data = bytes(rnd.randrange(256) for _ in range(rnd.randrange(9)))
+            bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False)); n += 1
+            next_rand += 0.0005
+        if t >= next_spoof:                          # spoofed RPDO1 every 1 ms
+            bus.send(spoofs[n % 3]); n += 1
+            next_spoof += 0.001
+        time.sleep(0.0003)
+    print(n)
+""")
+
+
+def test_hostile_traffic_during_realtime_run(ns, tmp_path, capsys):
+    cap = tmp_path / "cap.log"
+    logger = ns.pals("bridge", "log", *BUS, "--out", str(cap), "--summary", str(tmp_path / "log.json"),
+                     "--ready-file", str(tmp_path / "log.ready"))
+    wait_for(tmp_path / "log.ready")
+    drive = ns.pals("bridge", "drive", *BUS, *RT, "--rate", "50", "--plant", "inertia",
+                    "--summary", str(tmp_path / "drive.json"),
+                    "--ready-file", str(tmp_path / "drive.ready"))
+    wait_for(tmp_path / "drive.ready")
+    # the attack runs through the whole controlled run, enabling sequence included
+    attacker = ns.python(ATTACKER, "60", str(tmp_path / "attack.ready"))
+    wait_for(tmp_path / "attack.ready")
+    ctl = ns.pals("bridge", "controller", *BUS, *RT, "--rate", "50", "--scheme", "torque",
+                  "--law", "test", "--duration", "3", "--summary", str(tmp_path / "ctl.json"))
+    ctl.communicate(timeout=60)
+    attacker.send_signal(signal.SIGINT)
+    out, err = attacker.communicate(timeout=30)
+    time.sleep(0.2)
+    stop_all(drive, logger)
+    c = json.loads((tmp_path / "ctl.json").read_text())
+    d = json.loads((tmp_path / "drive.json").read_text())
+    lg = json.loads((tmp_path / "log.json").read_text())
+    with capsys.disabled():
+        print(f"\n  hostile: {int(out)} attack frames; controller exit {c['exit_code']} "
+              f"({c['reason']}), overruns {c['counts']['overruns']}, skipped slots "
+              f"{c['counts']['skipped_slots']}, SYNC lateness p99 "
+              f"{(c['sync_lateness_s']['p99'] or 0) * 1e3:.2f} ms; drive rejects "
+              f"bad_length {d['counts']['bad_length']} unknown_id {d['counts']['unknown_id']}, "
+              f"clamped {d['clamped']}; logger rejects {lg['rejects']}; controller implausible "
+              f"{c['implausible_tpdo_by_reason']}, duplicates {c['counts']['duplicate_tpdo']}")
+        print("  drive:", json.dumps(d["counts"]), d["quick_stop_reason"])
+    assert c["exit_code"] == 0, json.dumps([c["reason"], c["counts"], d], default=str)
+    assert c["counts"]["implausible_tpdo"] > 0   # spoofed TPDOs were not acted upon
+    assert d["counts"]["bad_length"] > 0 and d["counts"]["unknown_id"] > 0
+    assert d["counts"]["rpdo1_out_of_range"] > 0 and d["counts"]["rpdo1_extra_in_period"] == 0
+    assert lg["rejects"]["bad_length"] > 0
+    # the drive never applied more than its peak torque, whatever was spoofed (the capture
+    # cannot tell: the attacker also spoofs drive TPDOs)
+    assert d["max_applied_torque_Nm"] <= 7.5 * 0.51 + 1e-9
