@@ -12,6 +12,19 @@ y = [suspension_deflection_m, sprung_acceleration_m_s2] and stores the command c
 in discrete state; the state output port holds it from t_k on. The scheme wiring connects that
 port to the drive through ``SchemeHandles.connect_drive_command(port, latency_periods=1)`` (a
 DiscreteTimeDelay of one period), so the command computed at SYNC k takes effect at SYNC k+1.
+
+Position target interpolation (position scheme, ``interpolate_position=True``): a CiA 402 drive
+in cyclic synchronous position mode does not apply the 200 Hz target as a staircase; it
+interpolates linearly between the last two targets over each SYNC period (its own loops run at
+kHz rates). Fed the staircase, the modelled drive's position P (40 000 rpm/rad) turns every 5 ms
+step into a speed-reference jump and i_q pulses to ~7 A at every SYNC (measured: 2.6 A RMS of
+i_q in 150-500 Hz at the 2 Hz road; 107 W mean motoring power against 60 W with a 5 ms
+smoothing). So during [SYNC k+1, SYNC k+2) the drive target ramps from the command computed at
+SYNC k-1 to the one computed at SYNC k (reaching it at SYNC k+2: half a period more delay than
+the hold). Built from C++ primitives without drift: target = c_{k-1} + s(t) - s(t_{k+1}), s the
+integral of the held rate (c_k - c_{k-1})/T, re-anchored at every SYNC by a ZeroOrderHold.
+This belongs to the drive model; it lives here until the drive (and the CAN bridge's virtual
+drive) interpolate CSP targets themselves.
 """
 
 from __future__ import annotations
@@ -40,9 +53,12 @@ class HinfSchemeSystem(LeafSystem):
         # before the first SYNC the drive sees "no mode" -> torque mode, zero target (passive)
         self._command_index = self.DeclareDiscreteState(len(DRIVE_COMMAND_NAMES))
         self._control_index = self.DeclareDiscreteState(len(CONTROL.signals))
+        # [previous target angle c_{k-1} (rad), rate (c_k - c_{k-1})/T (rad/s)] for the CSP ramp
+        self._ramp_index = self.DeclareDiscreteState(2)
         self.DeclarePeriodicDiscreteUpdateEvent(period_sec=law.period_s, offset_sec=0.0, update=self._update)
         self.drive_command_port = self.DeclareStateOutputPort("drive_command", self._command_index)
         self.control_port = self.DeclareStateOutputPort("control", self._control_index)
+        self.target_ramp_port = self.DeclareStateOutputPort("target_ramp", self._ramp_index)
 
     @property
     def measurements_port(self):
@@ -56,17 +72,51 @@ class HinfSchemeSystem(LeafSystem):
         y = self._measurements.Eval(context)
         x = context.get_discrete_state(self._x_index).get_value()
         x_next, command, control = self._law.compute(x, y)
+        previous = context.get_discrete_state(self._command_index).get_value()[2]
+        discrete_state.set_value(self._ramp_index, [previous, (command[2] - previous) / self._law.period_s])
         discrete_state.set_value(self._x_index, x_next)
         discrete_state.set_value(self._command_index, command)
         discrete_state.set_value(self._control_index, control)
 
 
-def _make_scheme(name: str):
+def connect_interpolated_command(builder, handles: diagram.SchemeHandles, system: HinfSchemeSystem) -> None:
+    """One SYNC of latency (ZeroOrderHold "command_latency", as ``connect_drive_command``) and the
+    CSP linear interpolation of the target angle (module docstring)."""
+    from pydrake.systems.primitives import Integrator, MatrixGain, Multiplexer, ZeroOrderHold
+
+    period = handles.control_period_s
+    hold = builder.AddNamedSystem("command_latency", ZeroOrderHold(period, 3))
+    builder.Connect(system.drive_command_port, hold.get_input_port())
+    ramp_hold = builder.AddNamedSystem("target_ramp_latency", ZeroOrderHold(period, 2))
+    builder.Connect(system.target_ramp_port, ramp_hold.get_input_port())
+    ramp = builder.AddNamedSystem("target_ramp", Integrator(1))  # s' = held rate
+    rate = builder.AddSystem(MatrixGain(np.array([[0.0, 1.0]])))
+    builder.Connect(ramp_hold.get_output_port(), rate.get_input_port())
+    builder.Connect(rate.get_output_port(), ramp.get_input_port())
+    anchor = builder.AddNamedSystem("target_ramp_anchor", ZeroOrderHold(period, 1))  # s(t_SYNC)
+    builder.Connect(ramp.get_output_port(), anchor.get_input_port())
+    mux = builder.AddSystem(Multiplexer([3, 2, 1, 1]))
+    for i, port in enumerate((hold.get_output_port(), ramp_hold.get_output_port(), ramp.get_output_port(),
+                              anchor.get_output_port())):
+        builder.Connect(port, mux.get_input_port(i))
+    # [mode, torque, angle, c_prev, rate, s, s_anchor] -> [mode, torque, c_prev + s - s_anchor]
+    select = np.zeros((3, 7))
+    select[0, 0] = select[1, 1] = 1.0
+    select[2, 3], select[2, 5], select[2, 6] = 1.0, 1.0, -1.0
+    command = builder.AddNamedSystem("csp_interpolation", MatrixGain(select))
+    builder.Connect(mux.get_output_port(0), command.get_input_port())
+    handles.connect_drive_command(command.get_output_port(), latency_periods=0)
+
+
+def _make_scheme(name: str, interpolate_position: bool = True):
     def wire(builder, handles: diagram.SchemeHandles, params: Parameters) -> None:
         law = hinf.SchemeLaw(name, params)
         system = builder.AddNamedSystem("scheme", HinfSchemeSystem(law))
         builder.Connect(handles.signal_port(MEASUREMENT_NAMES), system.measurements_port)
-        handles.connect_drive_command(system.drive_command_port, latency_periods=1)
+        if name == "position" and interpolate_position:
+            connect_interpolated_command(builder, handles, system)
+        else:
+            handles.connect_drive_command(system.drive_command_port, latency_periods=1)
         handles.control_port = system.control_port
         handles.systems["scheme"] = system
 

@@ -110,3 +110,29 @@ def test_command_takes_effect_one_sync_after_its_samples(controllers):
         assert applied == pytest.approx(computed / p.gearbox_ratio, rel=1e-9, abs=1e-12)
         checked += computed != 0.0
     assert checked > 10  # the bump makes the controller act
+
+
+def test_position_target_is_interpolated_between_syncs(controllers):
+    """CSP mode: during [SYNC k+1, SYNC k+2) the drive's target ramps linearly from the command
+    computed at SYNC k-1 to the one computed at SYNC k, reaching it at SYNC k+2."""
+    from analysis.schema import CONTROL, DRIVE
+    from drake_systems import diagram
+    from drake_systems.road import RoadSpec
+
+    p = Parameters()
+    built = diagram.build_diagram(p, RoadSpec(kind="bump", start_s=0.0), scheme="position", duration_s=0.08,
+                                  log_period_s=1e-3)
+    out = diagram.simulate(built, 0.08)
+    t_c, control = out["/control"]
+    t_d, drive = out["/actuator/drive"]
+    ref = control[:, CONTROL.signal_names.index("lss_angle_ref_rad")]
+    target = drive[:, DRIVE.signal_names.index("target_lss_angle_rad")]
+    assert np.all(drive[t_d > 0.011, DRIVE.signal_names.index("mode_of_operation")] == 8.0)
+    period = 1.0 / p.control_rate_hz
+    cmd = lambda k: ref[np.argmin(np.abs(t_c - (k * period + 2e-3)))]  # noqa: E731 - computed at SYNC k
+    for k in range(2, 12):
+        c_prev, c_k = cmd(k - 1), cmd(k)
+        for frac in (0.2, 0.6):
+            t = (k + 1 + frac) * period
+            got = target[np.argmin(np.abs(t_d - t))]
+            assert got == pytest.approx(c_prev + frac * (c_k - c_prev), rel=1e-6, abs=1e-9)
