@@ -237,3 +237,31 @@ def write_figures(directory: str | os.PathLike, before: Mapping[str, SignalDiagn
         plt.close(fig)
         paths.append(path)
     return paths
+
+
+def write_candidate_figure(directory: str | os.PathLike, rows: list[dict], min_score: float) -> str:
+    """Bar chart of every candidate's held-out score per greedy round (accepted ones marked)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    os.makedirs(directory, exist_ok=True)
+    rounds = sorted({r["round"] for r in rows}) or [1]
+    fig, axes = plt.subplots(1, len(rounds), figsize=(6 * len(rounds), 0.28 * max(len(rows), 8) + 1.5), squeeze=False)
+    for ax, rnd in zip(axes[0], rounds):
+        sel = [r for r in rows if r["round"] == rnd]
+        y = np.arange(len(sel))
+        scores = [max(r["score"], -0.5) for r in sel]
+        colours = ["C3" if r["accepted"] else "C0" for r in sel]
+        ax.barh(y, scores, color=colours)
+        ax.set_yticks(y, [f"{r['effect']} (dRMS {r.get('rms_reduction', float('nan')):.3f})" for r in sel], fontsize=7)
+        ax.axvline(min_score, color="k", ls="--", lw=0.7)
+        ax.set_xlabel("held-out score (relative reduction of squared error)")
+        ax.set_title(f"round {rnd} (red: accepted; also needs dRMS >= 0.01, dBIC < 0)")
+        ax.invert_yaxis()
+    fig.tight_layout()
+    path = os.path.join(os.fspath(directory), "residual_candidates.png")
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path

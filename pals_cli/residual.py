@@ -77,8 +77,12 @@ def residual(log_path, as_json, figures, save_model, candidates, model_file, sub
     if figures:
         from analysis.residual import write_figures
 
-        for path in write_figures(figures, result.diagnostics_before, result.diagnostics_after,
-                                  title=str(log_path)):
+        from analysis.calibrate import MIN_SCORE
+        from analysis.residual import write_candidate_figure
+
+        paths = write_figures(figures, result.diagnostics_before, result.diagnostics_after, title=str(log_path))
+        paths.append(write_candidate_figure(figures, result.candidates, MIN_SCORE))
+        for path in paths:
             click.echo(f"figure: {path}", err=True)
 
 

@@ -95,7 +95,7 @@ def test_all_candidates_on_an_mcap_log_with_save_model_and_figures(tmp_path):
 
     saved = load_parameter_file(model)
     assert saved["suspension_friction_N"] == pytest.approx(120.0, rel=0.1)
-    assert len(list(figs.glob("residual_*.png"))) == 4
+    assert len(list(figs.glob("residual_*.png"))) == 5  # 4 signals + the candidate scores
     again = _json(log, "--model", model, "--candidates", "suspension_friction,rail_friction,damper_asymmetry")
     assert again["findings"] == []
     assert again["error_before"] == pytest.approx(doc["error_after"], rel=0.2)
