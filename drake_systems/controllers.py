@@ -11,7 +11,7 @@ Timing (CiA 301): at SYNC k (t = k/200 s, offset 0) the update samples
 y = [suspension_deflection_m, sprung_acceleration_m_s2] and stores the command computed from it
 in discrete state; the state output port holds it from t_k on. The scheme wiring connects that
 port to the drive through ``SchemeHandles.connect_drive_command(port, latency_periods=1)`` (a
-DiscreteTimeDelay of one period), so the command computed at SYNC k takes effect at SYNC k+1.
+ZeroOrderHold at the SYNC instants), so the command computed at SYNC k takes effect at SYNC k+1.
 
 Position target interpolation (position scheme, ``interpolate_position=True``): a CiA 402 drive
 in cyclic synchronous position mode does not apply the 200 Hz target as a staircase; it
