@@ -24,7 +24,9 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from analysis.schema import TOPICS, TOPICS_BY_NAME
-from drake_systems.drive import DRIVE_COMMAND_NAMES, DRIVE_OUTPUTS, DRIVE_STATE_NAMES, MODE_TORQUE, make_drive_system
+from drake_systems.drive import (
+    DRIVE_COMMAND_NAMES, DRIVE_OUTPUTS, DRIVE_STATE_NAMES, MODE_TORQUE, make_drive_signals_system, make_drive_system,
+)
 from drake_systems.parameters import Parameters
 from drake_systems.rig import (
     KINEMATICS_OUTPUTS, RIG_INPUT_NAMES, RIG_SIGNALS_OUTPUTS, RIG_STATE_NAMES, RigModel, make_kinematics_systems,
@@ -253,11 +255,17 @@ def add_plant(builder, params: Parameters, road_port):
     kin = builder.AddNamedSystem("kinematics", poly_sys)
     rig_signals = builder.AddNamedSystem("rig_signals", make_rig_signals_system(params))
     shaft = builder.AddNamedSystem("shaft", make_shaft_system(params))
-    drive = builder.AddNamedSystem("drive", make_drive_system(params))
+    # The drive outputs its state; "drive_signals" computes DRIVE_OUTPUTS from it for the bus
+    # only (see make_drive_system: the shaft needs theta_LSS, omega_LSS at every evaluation).
+    drive = builder.AddNamedSystem("drive", make_drive_system(params, state_output=True))
+    drive_signals = builder.AddNamedSystem("drive_signals", make_drive_signals_system(params))
+    builder.Connect(drive.get_output_port(), drive_signals.get_input_port())
     assert SHAFT_OUTPUTS[0] == "rocker_torque_Nm" and DRIVE_OUTPUTS[:2] == ("lss_angle_rad", "lss_speed_rad_s")
     assert SHAFT_SYSTEM_INPUT_NAMES == DRIVE_OUTPUTS[:2] + KINEMATICS_OUTPUTS + RIG_STATE_NAMES
+    i_lss = DRIVE_STATE_NAMES.index("theta_lss")
+    assert DRIVE_STATE_NAMES[i_lss:i_lss + 2] == ("theta_lss", "omega_lss")
     shaft_split = builder.AddNamedSystem("shaft_outputs", Demultiplexer([1, len(SHAFT_OUTPUTS) - 1]))
-    drive_split = builder.AddNamedSystem("drive_outputs", Demultiplexer([2, len(DRIVE_OUTPUTS) - 2]))
+    drive_split = builder.AddNamedSystem("drive_outputs", Demultiplexer([i_lss, 2, len(DRIVE_STATE_NAMES) - i_lss - 2]))
     builder.Connect(shaft.get_output_port(), shaft_split.get_input_port())
     builder.Connect(drive.get_output_port(), drive_split.get_input_port())
     builder.Connect(rig.get_output_port(), powers.get_input_port())
@@ -272,7 +280,7 @@ def add_plant(builder, params: Parameters, road_port):
 
     # shaft input [theta_LSS, omega_LSS, kinematics, rig state]
     shaft_in = builder.AddNamedSystem("shaft_inputs", Multiplexer([2, len(KINEMATICS_OUTPUTS), len(RIG_STATE_NAMES)]))
-    builder.Connect(drive_split.get_output_port(0), shaft_in.get_input_port(0))
+    builder.Connect(drive_split.get_output_port(1), shaft_in.get_input_port(0))
     builder.Connect(kin.get_output_port(), shaft_in.get_input_port(1))
     builder.Connect(rig.get_output_port(), shaft_in.get_input_port(2))
     builder.Connect(shaft_in.get_output_port(0), shaft.get_input_port())
@@ -292,7 +300,7 @@ def add_plant(builder, params: Parameters, road_port):
     parts = [
         (rig_signals.get_output_port(), RIG_SIGNALS_OUTPUTS),
         (road_port, ROAD_NAMES),
-        (drive.get_output_port(), DRIVE_OUTPUTS),
+        (drive_signals.get_output_port(), DRIVE_OUTPUTS),
         (shaft.get_output_port(), SHAFT_OUTPUTS),
         (kin.get_output_port(), KINEMATICS_OUTPUTS),
         (drive_in.get_output_port(0), DRIVE_COMMAND_NAMES + ("drive_rocker_torque_input_Nm",)),
@@ -302,7 +310,8 @@ def add_plant(builder, params: Parameters, road_port):
         builder.Connect(port, bus.get_input_port(i))
     bus_names = tuple(n for _, names in parts for n in names)
     assert len(set(bus_names)) == len(bus_names), "bus signal names must be unique"
-    systems = {"rig": rig, "kinematics_powers": powers, "kinematics": kin, "rig_signals": rig_signals, "shaft": shaft, "drive": drive, "bus": bus}
+    systems = {"rig": rig, "kinematics_powers": powers, "kinematics": kin, "rig_signals": rig_signals, "shaft": shaft, "drive": drive,
+               "drive_signals": drive_signals, "bus": bus}
     return systems, drive_in.get_input_port(0), bus.get_output_port(0), bus_names
 
 

@@ -138,8 +138,16 @@ def drive_evaluate(x: Sequence, u: Sequence, p: Parameters, ops=NUMPY_OPS) -> di
     }
 
 
-def make_drive_system(p: Parameters):
-    """SymbolicVectorSystem: state ``DRIVE_STATE_NAMES``, input ``DRIVE_INPUT_NAMES``, output ``DRIVE_OUTPUTS``."""
+def make_drive_system(p: Parameters, state_output: bool = False):
+    """SymbolicVectorSystem: state ``DRIVE_STATE_NAMES``, input ``DRIVE_INPUT_NAMES``, output ``DRIVE_OUTPUTS``.
+
+    ``state_output=True`` (what the Diagram uses): the output is the state itself
+    (``DRIVE_STATE_NAMES``) and :func:`make_drive_signals_system` computes ``DRIVE_OUTPUTS`` from it
+    for the loggers. The shaft needs only theta_LSS and omega_LSS at every derivative evaluation,
+    and Drake evaluates a SymbolicVectorSystem's whole output vector whenever one element is
+    read: the ten signal expressions (voltage clamp, gearbox power flow, I^2t fold-back) cost
+    ~2.5 us per evaluation, ~12 % of the plant's, where the state output is a copy.
+    """
     import numpy as np
     import pydrake.symbolic as sym
     from pydrake.systems.primitives import SymbolicVectorSystem
@@ -152,5 +160,28 @@ def make_drive_system(p: Parameters):
     return SymbolicVectorSystem(
         state=np.array(x), input=np.array(u),
         dynamics=expression_vector(ev["derivatives"]),
-        output=expression_vector([ev[n] for n in DRIVE_OUTPUTS]),
+        output=expression_vector(x if state_output else [ev[n] for n in DRIVE_OUTPUTS]),
     )
+
+
+def make_drive_signals_system(p: Parameters):
+    """Stateless SymbolicVectorSystem: drive state (``DRIVE_STATE_NAMES``) -> ``DRIVE_OUTPUTS``.
+
+    Every drive output is a function of the drive state alone (no input feedthrough), so this
+    system reads only the state output of ``make_drive_system(p, state_output=True)``; in the
+    Diagram only the loggers and schemes evaluate it (once per sample, not per derivative).
+    """
+    import pydrake.symbolic as sym
+
+    from drake_systems.symbolic_ops import SYMBOLIC_OPS, stateless_system
+
+    from drake_systems.symbolic_ops import as_expression
+
+    x = [sym.Variable(n) for n in DRIVE_STATE_NAMES]
+    u = [sym.Variable(n) for n in DRIVE_INPUT_NAMES]
+    outputs = [as_expression(drive_evaluate(x, u, p, SYMBOLIC_OPS)[n]) for n in DRIVE_OUTPUTS]
+    state_ids = {v.get_id() for v in x}
+    free = [str(v) for e in outputs for v in e.GetVariables() if v.get_id() not in state_ids]
+    if free:  # a drive output that read an input would need the input here
+        raise AssertionError(f"drive outputs depend on {sorted(set(free))}")
+    return stateless_system(x, outputs)

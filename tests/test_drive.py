@@ -128,3 +128,24 @@ def test_drake_system_matches_the_numpy_equations():
         np.testing.assert_allclose(system.EvalTimeDerivatives(ctx).CopyToVector(), [float(v) for v in out["derivatives"]], rtol=1e-10, atol=1e-9)
         np.testing.assert_allclose(system.get_output_port().Eval(ctx), [float(out[n]) for n in DRIVE_OUTPUTS], rtol=1e-10, atol=1e-10)
     assert system.get_input_port().size() == len(DRIVE_INPUT_NAMES)
+
+
+def test_diagram_drive_outputs_its_state_and_drive_signals_the_outputs():
+    """The Diagram's split: ``state_output=True`` outputs the state; the stateless signals system
+    computes every ``DRIVE_OUTPUTS`` value from it (the same numbers as the full-output system)."""
+    from drake_systems.drive import make_drive_signals_system
+
+    system, signals = make_drive_system(P, state_output=True), make_drive_signals_system(P)
+    rng = np.random.default_rng(6)
+    for mode in (MODE_TORQUE, MODE_POSITION):
+        x = list(rng.normal(0, 1, len(DRIVE_STATE_NAMES)))
+        u = [mode, rng.normal(), rng.normal(0, 0.01), rng.normal(0, 20)]
+        ctx = system.CreateDefaultContext()
+        ctx.SetContinuousState(x)
+        system.get_input_port().FixValue(ctx, u)
+        np.testing.assert_array_equal(system.get_output_port().Eval(ctx), x)
+        sctx = signals.CreateDefaultContext()
+        signals.get_input_port().FixValue(sctx, x)
+        out = drive_evaluate(x, u, P)
+        np.testing.assert_allclose(signals.get_output_port().Eval(sctx), [float(out[n]) for n in DRIVE_OUTPUTS],
+                                   rtol=1e-10, atol=1e-10)
