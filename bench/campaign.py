@@ -1,0 +1,907 @@
+"""Reliability campaign: fuzzed logs, killed and interrupted processes, hostile bus traffic, soak.
+
+    python bench/campaign.py                    # every part at modest sizes, rewrites docs/reliability.md
+    python bench/campaign.py --parts kill9 signals --kill-runs 30
+    python bench/campaign.py --minutes 10 --fuzz-inputs 10000 --kill-runs 100   # the full campaign
+
+Parts (``--parts``; default all):
+
+* ``fuzz``: ``bench/fuzz/run.py`` on every reader (MCAP, candump, ASC, BLF, TRC, DBC decoder);
+* ``kill9``: ``pals bridge log`` (pydrake blocked) writing .mcap/.blf/.log while the 5-s shared
+  rig sample is replayed at its recorded pace on python-can's in-process ``virtual`` bus,
+  SIGKILLed at a random moment, ``--kill-runs`` times: every file must stay readable; lost bus
+  time per kill and format (sent - last readable frame) as a distribution;
+* ``signals``: SIGINT and SIGTERM of the same logger: exit 0, every file finalised, summary written;
+* ``diskfull``: the logger writing into a tmpfs of a few hundred kB (mounted here, as root):
+  one clear error line, non-zero exit, what was written stays readable;
+* ``interrupt``: Ctrl-C (SIGINT) of ``pals simulate`` and ``pals sweep`` at random moments:
+  no output file that is not complete;
+* ``attacks``: real-time bridge (logger, drive, controller as processes) over ``udp_multicast``
+  inside a network namespace made here (``pals-rel-<pid>-<n>``, only ``lo``, deleted after):
+  flood of identifier 0x000 every 0.3 ms, random identifiers/payloads every 0.5 ms, spoofed
+  RPDO1 / TPDOs every 1 ms, replay of a recorded rig log, a second SYNC producer;
+* ``faults``: a controller that stops (SIGSTOP), one that sends late (SIGSTOP for 1.5 periods,
+  repeatedly), a drive that reboots mid-run (boot-up message), bus-off (the virtual-bus tests
+  of the FaultyBus wrapper);
+* ``soak``: 1 kHz real time with 2x the rig's bus load plus background attack, ``--minutes``
+  (default 1): frames lost, SYNC->RPDO latency, overruns, RSS growth of every node.
+
+Every figure printed is measured in this run; ``docs/reliability.md`` is rewritten from them
+(``--no-docs`` keeps it). The machine's load is printed with them: real-time figures on a
+shared 2-core machine are upper bounds of what a quiet gateway does.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import itertools
+import json
+import os
+import random
+import shutil
+import signal
+import statistics
+import subprocess
+import sys
+import tempfile
+import textwrap
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+SAMPLE = Path("/work/shared/samples/rig-2hz-sample.log")
+DOC = REPO / "docs" / "reliability.md"
+PY = sys.executable
+MCAST = "239.74.163.2"  # python-can's default udp_multicast group (IPv4), only ever in our netns
+PEAK_TORQUE_NM = 7.5 * 0.51  # drive clamp: peak current x K_e (Table II)
+TORQUE_SLEW_NM_S = 1000.0  # can_bridge.cia402.Limits default
+
+ROWS: list[dict] = []
+
+
+def row(part: str, test: str, injects: str, measured: str, target: str, ok: bool | None) -> None:
+    ROWS.append({"part": part, "test": test, "injects": injects, "measured": measured,
+                 "target": target, "ok": ok})
+    mark = {True: "ok  ", False: "FAIL", None: "----"}[ok]
+    print(f"  [{mark}] {test}: {measured}   (target: {target})", flush=True)
+
+
+def pct(xs, q):
+    if not xs:
+        return float("nan")
+    s = sorted(xs)
+    return s[min(len(s) - 1, int(round(q / 100 * (len(s) - 1))))]
+
+
+# =============================================================================== fuzz
+
+def part_fuzz(args) -> None:
+    print(f"fuzz: {args.fuzz_inputs} mutants per format", flush=True)
+    out = Path(tempfile.mkdtemp(prefix="pals-rel-fuzz-")) / "fuzz.json"
+    cmd = [PY, str(REPO / "bench" / "fuzz" / "run.py"), "--inputs", str(args.fuzz_inputs),
+           "--json", str(out)]
+    subprocess.run(cmd, cwd=REPO)
+    for r in json.loads(out.read_text()):
+        c = r["counts"]
+        row("fuzz", f"fuzz {r['format']}",
+            f"{r['inputs']} inputs: {r['requested'] - 3} mutants (truncation at boundaries/random, "
+            f"bit flips, wrong/huge lengths, duplicate/reorder, time backwards) + empty, dir, FIFO",
+            f"clean {c['clean']}, partial {c['partial']}, rejected {c['rejected']}, "
+            f"crash {c['crash']}, hang {c['hang']}; p50 {r['per_input_ms']['p50']} ms/input",
+            "crash 0, hang 0 (limits 5 s, 1 GB per input)", c["crash"] == 0 and c["hang"] == 0)
+
+
+# =============================================================================== logger processes
+
+FEEDER = textwrap.dedent("""
+    import importlib.abc, sys, threading, time
+    class BlockPydrake(importlib.abc.MetaPathFinder):
+        def find_spec(self, name, path=None, target=None):
+            if name == "pydrake" or name.startswith("pydrake."):
+                raise ImportError("pydrake blocked")
+    sys.meta_path.insert(0, BlockPydrake())
+    import can
+    from can_bridge.logs import read_frames
+    sample, progress, channel, loops = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4])
+    outs = sys.argv[5:]
+    msgs = list(read_frames(sample).frames.to_messages())
+    span = msgs[-1].timestamp - msgs[0].timestamp + 0.005
+    def feed():
+        bus = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
+        time.sleep(1.0)  # let the logger open its bus
+        t0, ts0 = time.time(), msgs[0].timestamp
+        i = 0
+        for loop in range(loops):
+            for m in msgs:
+                ts = m.timestamp + loop * span
+                delay = t0 + (ts - ts0) - time.time()
+                if delay > 0:
+                    time.sleep(delay)
+                bus.send(can.Message(timestamp=ts, arbitration_id=m.arbitration_id,
+                                     data=m.data, is_extended_id=m.is_extended_id))
+                i += 1
+                if i % 10 == 0:
+                    with open(progress + ".tmp", "w") as fh:
+                        fh.write(f"{i} {ts!r}")
+                    import os; os.replace(progress + ".tmp", progress)
+        with open(progress + ".tmp", "w") as fh:
+            fh.write(f"{i} {ts!r} done")
+        import os; os.replace(progress + ".tmp", progress)
+    threading.Thread(target=feed, daemon=True).start()
+    from pals_cli.main import cli
+    args = ["bridge", "log", "--interface", "virtual", "--channel", channel]
+    for o in outs:
+        args += ["--out", o]
+    cli(args + ["--summary", outs[0] + ".json"])
+""")
+
+_feed_n = itertools.count()
+
+
+def start_logger(tmp: Path, outs: list[Path], loops: int = 1) -> tuple[subprocess.Popen, Path]:
+    progress = tmp / "progress"
+    proc = subprocess.Popen([PY, "-c", FEEDER, str(SAMPLE), str(progress),
+                             f"rel-{os.getpid()}-{next(_feed_n)}", str(loops), *map(str, outs)],
+                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    return proc, progress
+
+
+def read_progress(progress: Path) -> tuple[int, float, bool]:
+    try:
+        parts = progress.read_text().split()
+        return int(parts[0]), float(parts[1]), len(parts) > 2
+    except (FileNotFoundError, ValueError, IndexError):
+        return 0, float("nan"), False
+
+
+def wait_frames(progress: Path, frames: int, timeout_s: float = 60.0) -> tuple[int, float]:
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        i, ts, done = read_progress(progress)
+        if i >= frames or done:
+            return i, ts
+        time.sleep(0.005)
+    raise RuntimeError("feeder made no progress")
+
+
+def last_readable(path: Path) -> tuple[float | None, str]:
+    """Last frame timestamp [s, as sent] a reader recovers from ``path``, and the problems."""
+    from analysis.errors import PalsError
+
+    try:
+        if path.suffix == ".mcap":
+            from analysis.mcap_io import read_mcap
+
+            m = read_mcap(path)
+            if m.raw_can is None or not len(m.raw_can):
+                return None, "; ".join(m.warnings) or "no frames"
+            return float(m.raw_can["time_s"].max()), "; ".join(m.warnings)
+        from can_bridge.logs import read_frames
+
+        p = read_frames(path)
+        if not len(p.frames):
+            return None, "; ".join(p.problems) or "no frames"
+        return float(p.frames.timestamp.max()), "; ".join(p.problems)
+    except PalsError as exc:
+        return None, str(exc)
+
+
+def part_kill9(args) -> None:
+    from can_bridge.logs import read_frames
+
+    print(f"kill9: {args.kill_runs} runs of `pals bridge log` killed at random moments", flush=True)
+    if not SAMPLE.exists():
+        row("kill9", "kill -9 logger", "-", f"skipped: {SAMPLE} missing", "-", None)
+        return
+    t_first = float(read_frames(SAMPLE).frames.timestamp[0])
+    n_total = len(read_frames(SAMPLE).frames)
+    rng = random.Random(args.seed)
+    lost: dict[str, list[float]] = {".mcap": [], ".blf": [], ".log": []}
+    unreadable: dict[str, int] = {k: 0 for k in lost}
+    for run in range(args.kill_runs):
+        tmp = Path(tempfile.mkdtemp(prefix="pals-rel-kill-"))
+        outs = [tmp / f"k{s}" for s in lost]
+        proc, progress = start_logger(tmp, outs)
+        at = rng.randrange(int(0.1 * n_total), int(0.95 * n_total))
+        try:
+            wait_frames(progress, at)
+        except RuntimeError:
+            proc.kill()
+            print("    feeder stalled:", proc.communicate()[1].decode()[-500:])
+            continue
+        proc.kill()
+        proc.communicate(timeout=30)
+        _, ts_sent, _ = read_progress(progress)
+        for o in outs:
+            last, _why = last_readable(o)
+            if last is None:
+                unreadable[o.suffix] += 1
+                continue
+            if o.suffix == ".mcap":  # MCAP raw frames: seconds from the first frame
+                last += t_first
+            lost[o.suffix].append(max(0.0, ts_sent - last))
+        shutil.rmtree(tmp, ignore_errors=True)
+        print(f"    run {run + 1}: killed after frame {at}: lost "
+              + ", ".join(f"{k} {v[-1]:.3f} s" for k, v in lost.items() if v), flush=True)
+    for suffix, xs in lost.items():
+        ok = bool(xs) and unreadable[suffix] == 0 and max(xs) <= 1.0
+        row("kill9", f"kill -9 logger, {suffix}",
+            f"SIGKILL at a random frame of the 5-s rig sample, {args.kill_runs} runs",
+            (f"readable {len(xs)}/{len(xs) + unreadable[suffix]}; lost bus time p50 "
+             f"{pct(xs, 50):.3f} s, p90 {pct(xs, 90):.3f} s, max {max(xs):.3f} s") if xs else
+            f"unreadable {unreadable[suffix]}",
+            "every file readable; lost <= one chunk, <= 1 s", ok)
+
+
+def part_signals(args) -> None:
+    print("signals: SIGINT / SIGTERM of `pals bridge log`", flush=True)
+    if not SAMPLE.exists():
+        return
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        tmp = Path(tempfile.mkdtemp(prefix="pals-rel-sig-"))
+        outs = [tmp / f"g{s}" for s in (".mcap", ".blf", ".log", ".asc", ".trc")]
+        proc, progress = start_logger(tmp, outs)
+        n, _ = wait_frames(progress, 3000)
+        proc.send_signal(sig)
+        out, err = proc.communicate(timeout=60)
+        problems = []
+        try:
+            summary = json.loads(out)
+            side = json.loads((tmp / "g.mcap.json").read_text())
+        except (ValueError, FileNotFoundError) as exc:
+            summary, side = {}, {}
+            problems.append(f"no summary ({exc})")
+        frames = summary.get("frames", -1)
+        if side.get("frames") != frames:
+            problems.append("summary file differs")
+        for o in outs:
+            if o.suffix == ".mcap":
+                from analysis.mcap_io import read_mcap
+
+                m = read_mcap(o)
+                got, why = len(m.raw_can) if m.raw_can is not None else 0, m.warnings
+                if not m.complete:
+                    why = why + ["no footer"]
+            else:
+                from can_bridge.logs import read_frames
+
+                p = read_frames(o)
+                got, why = len(p.frames), p.problems
+            if got != frames or why:
+                problems.append(f"{o.suffix}: {got} frames {why}")
+        ok = proc.returncode == 0 and not problems and frames >= n
+        row("signals", f"{signal.Signals(sig).name} logger",
+            f"{signal.Signals(sig).name} after {n} frames, writing .mcap .blf .log .asc .trc",
+            f"exit {proc.returncode}; {frames} frames in the summary; "
+            + ("every file finalised and complete" if not problems else "; ".join(problems)),
+            "exit 0, every file finalised, summary written", ok)
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def part_diskfull(args) -> None:
+    print("diskfull: the logger on a small tmpfs", flush=True)
+    mnt = Path(tempfile.mkdtemp(prefix="pals-rel-full-"))
+    size_kb = 256
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size_kb}k", "tmpfs", str(mnt)],
+                       capture_output=True, text=True)
+    if r.returncode != 0:
+        row("diskfull", "disk full while logging", f"{size_kb} kB tmpfs",
+            f"skipped: cannot mount a tmpfs ({r.stderr.strip()})", "-", None)
+        return
+    try:
+        outs = [mnt / "f.mcap", mnt / "f.blf", mnt / "f.log"]
+        tmp = Path(tempfile.mkdtemp(prefix="pals-rel-fullp-"))
+        proc, progress = start_logger(tmp, outs, loops=3)
+        try:
+            out, err = proc.communicate(timeout=60)
+            hung = False
+        except subprocess.TimeoutExpired:
+            proc.send_signal(signal.SIGINT)
+            out, err = proc.communicate(timeout=30)
+            hung = True
+        err_lines = [ln for ln in err.decode(errors="replace").splitlines() if ln.strip()]
+        traceback = any("Traceback" in ln for ln in err_lines)
+        readable = {}
+        for o in outs:
+            last, why = last_readable(o)
+            readable[o.suffix] = last is not None
+        sent, _, _ = read_progress(progress)
+        ok = (proc.returncode not in (0, None) and not traceback and not hung
+              and any("error" in ln.lower() for ln in err_lines) and all(readable.values()))
+        first_err = next((ln for ln in err_lines if ln.startswith("error:")),
+                         next((ln for ln in err_lines if "error" in ln.lower()), "(no error line)"))
+        row("diskfull", "disk full while logging",
+            f"{size_kb} kB tmpfs, .mcap .blf .log, 15 s of rig traffic ({sent} frames sent)",
+            f"exit {proc.returncode}{' after SIGINT (kept running)' if hung else ''}; "
+            f"{'traceback; ' if traceback else ''}stderr: {first_err[:120]!r}; readable: "
+            + ", ".join(f"{k} {'yes' if v else 'NO'}" for k, v in readable.items()),
+            "one clear error line, exit != 0, written part readable", ok)
+    finally:
+        subprocess.run(["umount", str(mnt)], capture_output=True)
+        shutil.rmtree(mnt, ignore_errors=True)
+
+
+def part_interrupt(args) -> None:
+    print("interrupt: Ctrl-C of pals simulate / pals sweep", flush=True)
+    rng = random.Random(args.seed + 1)
+    from analysis.errors import PalsError
+    from analysis.mcap_io import read_mcap
+
+    results = []
+    for k in range(args.interrupt_runs):
+        tmp = Path(tempfile.mkdtemp(prefix="pals-rel-int-"))
+        out = tmp / "sim.mcap"
+        proc = subprocess.Popen([PY, "-m", "pals_cli.main", "simulate", "--scheme", "torque",
+                                 "--duration", "20", "--out", str(out)], cwd=REPO,
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        delay = rng.uniform(2.0, 14.0)
+        time.sleep(delay)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+        err = err.decode(errors="replace")
+        leftovers = sorted(p.name for p in tmp.iterdir() if p.name != "sim.mcap")
+        state = "absent"
+        if out.exists():
+            try:
+                m = read_mcap(out)
+                state = "complete" if m.complete and not m.warnings else "CORRUPT"
+            except PalsError:
+                state = "CORRUPT"
+        ok = state != "CORRUPT" and "Traceback" not in err and not leftovers
+        results.append(ok)
+        print(f"    simulate SIGINT at {delay:.1f} s: exit {proc.returncode}, output {state}, "
+              f"leftovers {leftovers}, stderr {err.strip().splitlines()[-1:]}", flush=True)
+        shutil.rmtree(tmp, ignore_errors=True)
+    row("interrupt", "Ctrl-C of pals simulate",
+        f"SIGINT at a random moment (2-14 s) of a 20-s simulation, {args.interrupt_runs} runs",
+        f"{sum(results)}/{len(results)} left no corrupt or partial file and no traceback",
+        "no corrupt output (temporary name, renamed when complete)", all(results))
+    # sweep: interrupted, then resumed: the store must be consistent
+    tmp = Path(tempfile.mkdtemp(prefix="pals-rel-sweep-"))
+    cmd = [PY, "-m", "pals_cli.main", "sweep", "--scheme", "passive", "--road", "harmonic",
+           "--vary", "alpha=0.005:0.03:8", "--duration", "5", "--out", str(tmp / "sw")]
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    time.sleep(rng.uniform(6.0, 12.0))
+    proc.send_signal(signal.SIGINT)
+    try:
+        _, err1 = proc.communicate(timeout=120)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        _, err1 = proc.communicate()
+    r2 = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=600)
+    tb = "Traceback" in err1.decode(errors="replace") or "Traceback" in r2.stderr
+    partial = [p.name for p in (tmp / "sw").rglob("*") if ".tmp" in p.name or ".partial" in p.name]
+    interrupted = proc.returncode != 0
+    ok = r2.returncode == 0 and not tb and not partial and interrupted
+    row("interrupt", "Ctrl-C of pals sweep, then resume",
+        "SIGINT 6-12 s into an 8-case sweep, then the same command again",
+        f"interrupted exit {proc.returncode}"
+        f"{'' if interrupted else ' (finished before the SIGINT: nothing tested)'}; resumed exit {r2.returncode}; "
+        f"temporary files left {partial}; traceback {'yes' if tb else 'no'}",
+        "no corrupt output; the rerun completes", ok)
+    shutil.rmtree(tmp, ignore_errors=True)
+
+
+# =============================================================================== network namespace
+
+_ns_n = itertools.count()
+
+
+class Netns:
+    """A private network namespace with only ``lo`` (multicast routed on it); deleted on close."""
+
+    def __init__(self):
+        self.name = f"pals-rel-{os.getpid()}-{next(_ns_n)}"
+        for cmd in (["ip", "netns", "add", self.name],
+                    ["ip", "netns", "exec", self.name, "ip", "link", "set", "lo", "up"],
+                    ["ip", "netns", "exec", self.name, "ip", "route", "add", "224.0.0.0/4",
+                     "dev", "lo"]):
+            subprocess.run(cmd, check=True, capture_output=True)
+        self.procs: list[subprocess.Popen] = []
+
+    def popen(self, argv: list[str]) -> subprocess.Popen:
+        p = subprocess.Popen(["ip", "netns", "exec", self.name, *argv], cwd=REPO,
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        self.procs.append(p)
+        return p
+
+    def pals(self, *args) -> subprocess.Popen:
+        return self.popen([PY, "-m", "pals_cli.main", *args])
+
+    def python(self, code: str, *args) -> subprocess.Popen:
+        return self.popen([PY, "-c", code, *args])
+
+    def close(self):
+        for p in self.procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+        pids = subprocess.run(["ip", "netns", "pids", self.name], capture_output=True,
+                              text=True).stdout.split()
+        for pid in pids:  # only processes inside our own namespace
+            try:
+                os.kill(int(pid), signal.SIGKILL)
+            except (ProcessLookupError, ValueError):
+                pass
+        subprocess.run(["ip", "netns", "del", self.name], capture_output=True)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def netns_reason() -> str | None:
+    if os.geteuid() != 0:
+        return "needs root for `ip netns add`"
+    if shutil.which("ip") is None:
+        return "no `ip` command"
+    try:
+        Netns().close()
+    except subprocess.CalledProcessError as exc:
+        return f"`ip netns add` failed: {exc.stderr}"
+    return None
+
+
+BUS = ("--interface", "udp_multicast")
+
+
+def wait_for(path: Path, timeout_s: float = 60.0) -> None:
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        if path.exists():
+            return
+        time.sleep(0.02)
+    raise RuntimeError(f"{path} did not appear")
+
+
+def enabled_tpdos(cap: Path) -> int:
+    from can_bridge.cia402 import State, state_of_statusword
+
+    if not cap.exists():
+        return 0
+    n = 0
+    for line in cap.read_text(errors="replace").splitlines():
+        if " 181#" in line:
+            try:
+                sw = int.from_bytes(bytes.fromhex(line.split("#")[1][:4]), "little")
+            except ValueError:
+                continue
+            n += state_of_statusword(sw) == State.OPERATION_ENABLED
+    return n
+
+
+class Rig:
+    """Logger (candump capture), drive and controller as real-time processes in ``ns``."""
+
+    def __init__(self, ns: Netns, tmp: Path, rate: int, duration_s: float, law: str = "test"):
+        self.ns, self.tmp, self.rate = ns, tmp, rate
+        self.cap = tmp / "cap.log"
+        self.logger = ns.pals("bridge", "log", *BUS, "--out", str(self.cap), "--summary",
+                              str(tmp / "log.json"), "--ready-file", str(tmp / "log.ready"))
+        wait_for(tmp / "log.ready")
+        self.start_drive()
+        self.ctl = ns.pals("bridge", "controller", *BUS, "--rate", str(rate), "--scheme", "torque",
+                           "--law", law, "--duration", str(duration_s), "--summary",
+                           str(tmp / "ctl.json"))
+
+    def start_drive(self, tag: str = ""):
+        ready = self.tmp / f"drive{tag}.ready"
+        self.drive = self.ns.pals("bridge", "drive", *BUS, "--rate", str(self.rate), "--plant",
+                                  "inertia", "--summary", str(self.tmp / f"drive{tag}.json"),
+                                  "--ready-file", str(ready))
+        wait_for(ready)
+
+    def wait_enabled(self, frames: int = 20, timeout_s: float = 60.0) -> None:
+        t_end = time.monotonic() + timeout_s
+        while time.monotonic() < t_end:
+            if enabled_tpdos(self.cap) >= frames:
+                return
+            if self.ctl.poll() is not None:
+                raise RuntimeError(f"controller exited {self.ctl.returncode}: "
+                                   f"{self.ctl.stderr.read().decode()[-500:]}")
+            time.sleep(0.05)
+        raise RuntimeError("drive never reported operation enabled")
+
+    def finish(self, timeout_s: float = 120.0) -> dict:
+        try:
+            self.ctl.communicate(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            self.ctl.send_signal(signal.SIGINT)
+            self.ctl.communicate(timeout=30)
+        time.sleep(0.3)
+        for p in (self.drive, self.logger):
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        for p in (self.drive, self.logger):
+            try:
+                p.communicate(timeout=30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.communicate()
+        out = {}
+        for name in ("ctl", "drive", "log"):
+            try:
+                out[name] = json.loads((self.tmp / f"{name}.json").read_text())
+            except (FileNotFoundError, ValueError):
+                out[name] = {}
+        return out
+
+
+def capture_checks(cap: Path, period_s: float) -> dict:
+    """From the logger's capture: the drive's reported torque (range, slew), SYNC periods."""
+    from can_bridge.bus import RigCodec
+    from can_bridge.logs import read_frames
+
+    codec = RigCodec()
+    f = read_frames(cap).frames
+    msgs = list(f.to_messages())
+    tq = [(m.timestamp, codec.decode(0x181, m.data)["electromagnetic_torque_Nm"])
+          for m in msgs if m.arbitration_id == 0x181 and len(m.data) == 8]
+    max_t = max((abs(v) for _, v in tq), default=0.0)
+    # torque change per SYNC period reported by the drive (applied torque is rate limited)
+    slew = max((abs(b[1] - a[1]) / max(b[0] - a[0], period_s) for a, b in zip(tq, tq[1:])),
+               default=0.0)
+    return {"frames": len(f), "max_torque_Nm": max_t, "max_slew_Nm_s": slew}
+
+
+ATTACK = textwrap.dedent("""
+    import random, sys, time, can
+    from can_bridge.bus import RigCodec
+    kind, duration = sys.argv[1], float(sys.argv[2])
+    codec = RigCodec()
+    bus = can.Bus(interface="udp_multicast", channel="%s")
+    rnd = random.Random(1)
+    n = 0
+    t0 = time.monotonic(); t_end = t0 + duration
+    if kind == "replay":
+        from can_bridge.logs import read_frames
+        msgs = list(read_frames(sys.argv[3]).frames.to_messages())
+        ts0 = msgs[0].timestamp
+        while time.monotonic() < t_end:
+            base = time.monotonic()
+            for m in msgs:
+                delay = base + (m.timestamp - ts0) - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+                if time.monotonic() > t_end:
+                    break
+                bus.send(can.Message(arbitration_id=m.arbitration_id, data=m.data,
+                                     is_extended_id=False)); n += 1
+        print(n); sys.exit(0)
+    period = {"flood": 0.0003, "random": 0.0005, "spoof": 0.001, "sync": 0.005, "load": 0.0002}[kind]
+    spoof_rpdo = codec.frame(0x201, {"controlword": 0x0F, "target_torque_Nm": 90.0,
+                                     "target_lss_angle_rad": 50.0})
+    spoof_tpdo = [
+        codec.frame(0x182, {"sprung_acceleration_m_s2": 30.0, "suspension_deflection_m": 0.014,
+                            "road_displacement_m": 0.0, "rig_counter": 7}),
+        can.Message(arbitration_id=0x281, data=bytes([0xFF] * 4) + bytes(4), is_extended_id=False),
+    ]
+    flood = can.Message(arbitration_id=0x000, data=bytes(8), is_extended_id=False)
+    sync = can.Message(arbitration_id=0x080, data=b"", is_extended_id=False)
+    nxt = t0
+    k = 0
+    while True:
+        t = time.monotonic()
+        if t > t_end:
+            break
+        if t < nxt:
+            time.sleep(min(nxt - t, 0.0002))
+            continue
+        nxt += period
+        if nxt < t - 0.05:
+            nxt = t  # fell behind: do not burst
+        k += 1
+        if kind == "flood":
+            bus.send(flood)
+        elif kind == "random":
+            fid = rnd.choice([rnd.randrange(0x001, 0x800), 0x181, 0x182, 0x281])
+            if fid in (0x201, 0x301):
+                continue
+            data = bytes(rnd.randrange(256) for _ in range(rnd.randrange(9)))
+            bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
+        elif kind == "spoof":
+            bus.send(spoof_rpdo)
+            bus.send(spoof_tpdo[k %% 2]); n += 1
+        elif kind == "sync":
+            if k == 1:
+                time.sleep(0.0025)  # half a period out of phase with the real producer
+            bus.send(sync)
+        elif kind == "load":  # rig-like frames with identifiers outside the schema
+            bus.send(can.Message(arbitration_id=0x480 + k %% 4, data=bytes(8), is_extended_id=False))
+        n += 1
+    print(n)
+""" % MCAST)
+
+
+def part_attacks(args) -> None:
+    reason = netns_reason()
+    print("attacks: hostile traffic on udp_multicast in a private namespace", flush=True)
+    if reason:
+        row("attacks", "bus attacks", "-", f"skipped: {reason}", "-", None)
+        return
+    rate = 200
+    attacks = [
+        ("flood", "id 0x000 (highest priority), 8 bytes, every 0.3 ms"),
+        ("random", "random ids (incl. the TPDO ids) and 0..8 random bytes every 0.5 ms"),
+        ("spoof", "RPDO1 torque 90 N*m / angle 50 rad + implausible TPDOs, every 1 ms"),
+        ("replay", "the recorded 5-s rig log replayed at its pace (SYNC, TPDOs, RPDO1)"),
+        ("sync", "a second SYNC producer at 200 Hz, half a period out of phase"),
+    ]
+    for kind, what in attacks:
+        tmp = Path(tempfile.mkdtemp(prefix=f"pals-rel-{kind}-"))
+        with Netns() as ns:
+            try:
+                rig = Rig(ns, tmp, rate, args.attack_s + 3.0)
+                rig.wait_enabled()
+                extra = [str(SAMPLE)] if kind == "replay" else []
+                att = ns.python(ATTACK, kind, str(args.attack_s), *extra)
+                a_out, a_err = att.communicate(timeout=args.attack_s + 60)
+                s = rig.finish()
+                chk = capture_checks(rig.cap, 1.0 / rate)
+            except (RuntimeError, subprocess.TimeoutExpired) as exc:
+                row("attacks", f"attack: {kind}", what, f"could not run: {exc}", "-", False)
+                continue
+        c, d, lg = s["ctl"], s["drive"], s["log"]
+        cc = c.get("counts", {})
+        dc = d.get("counts", {})
+        sent = int(a_out.decode().split()[-1]) if a_out.strip() else 0
+        late = c.get("sync_lateness_s", {}).get("p99")
+        ok = (chk["max_torque_Nm"] <= PEAK_TORQUE_NM + 0.01
+              and chk["max_slew_Nm_s"] <= TORQUE_SLEW_NM_S * 1.05 + 1e-9
+              and float(d.get("max_applied_torque_Nm", 0.0)) <= PEAK_TORQUE_NM + 1e-9)
+        rejected = {k: v for k, v in {**{f"drive.{k}": dc.get(k, 0) for k in (
+            "unknown_id", "bad_length", "rpdo1_out_of_range", "rpdo1_extra_in_period",
+            "sync_counter_gap")}, **{f"drive.clamped.{k}": v for k, v in d.get("clamped", {}).items()},
+            **{f"controller.implausible.{k}": v for k, v in c.get("implausible_tpdo_by_reason", {}).items()},
+            "controller.duplicate_tpdo": cc.get("duplicate_tpdo", 0)}.items() if v}
+        row("attacks", f"attack: {kind}", what,
+            f"{sent} attack frames; drive |T| max {chk['max_torque_Nm']:.3f} N*m, slew max "
+            f"{chk['max_slew_Nm_s']:.0f} N*m/s; controller exit {c.get('exit_code')} "
+            f"({c.get('reason')}), overruns {cc.get('overruns')}, SYNC lateness p99 "
+            f"{(late or 0) * 1e3:.2f} ms; rejected {rejected}; logger {lg.get('frames')} frames, "
+            f"rejects {dict((k, v) for k, v in lg.get('rejects', {}).items() if v)}",
+            f"|T| <= {PEAK_TORQUE_NM:.3f} N*m, slew <= {TORQUE_SLEW_NM_S:.0f} N*m/s, rejects "
+            f"counted by reason", ok)
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def part_faults(args) -> None:
+    reason = netns_reason()
+    print("faults: node stops, sends late, reboots; bus-off", flush=True)
+    rate = 200
+    period = 1.0 / rate
+    if reason:
+        row("faults", "node faults", "-", f"skipped: {reason}", "-", None)
+    else:
+        from can_bridge.bus import RigCodec
+
+        codec = RigCodec()
+        # 1. the controller stops sending (SIGSTOP): drive quick stop + EMCY within 3 periods
+        tmp = Path(tempfile.mkdtemp(prefix="pals-rel-stop-"))
+        with Netns() as ns:
+            rig = Rig(ns, tmp, rate, 30.0)
+            rig.wait_enabled()
+            os.kill(rig.ctl.pid, signal.SIGSTOP)
+            time.sleep(0.5)
+            os.kill(rig.ctl.pid, signal.SIGCONT)
+            time.sleep(1.0)
+            rig.ctl.send_signal(signal.SIGINT)
+            s = rig.finish()
+            from can_bridge.logs import read_frames
+
+            msgs = list(read_frames(rig.cap).frames.to_messages())
+        rp = [m.timestamp for m in msgs if m.arbitration_id == 0x201]
+        gaps = [(b - a, a) for a, b in zip(rp, rp[1:])]
+        gap, t_last = max(gaps) if gaps else (0.0, 0.0)
+        emcy = [m for m in msgs if m.arbitration_id == 0x081 and m.timestamp > t_last]
+        delay = (emcy[0].timestamp - t_last) if emcy else float("inf")
+        code = codec.decode(0x081, emcy[0].data)["emcy_error_code"] if emcy else None
+        row("faults", "controller stops sending (SIGSTOP 0.5 s)",
+            "no SYNC, no RPDO1 from the controller for 0.5 s, then SIGCONT",
+            f"drive EMCY {f'0x{int(code):04X}' if code is not None else 'none'} "
+            f"{delay * 1e3:.1f} ms = {delay / period:.2f} periods after the last RPDO1; drive "
+            f"state {s['drive'].get('cia402_state')} ({s['drive'].get('quick_stop_reason')}); "
+            f"controller after SIGCONT: exit {s['ctl'].get('exit_code')} ({s['ctl'].get('reason')})",
+            "quick stop within 3 SYNC periods of the last valid command", delay <= 3 * period + 1e-3)
+        # 2. the controller sends late: SIGSTOP for 1.5 periods, 20 times
+        tmp = Path(tempfile.mkdtemp(prefix="pals-rel-late-"))
+        with Netns() as ns:
+            rig = Rig(ns, tmp, rate, 8.0)
+            rig.wait_enabled()
+            for _ in range(20):
+                os.kill(rig.ctl.pid, signal.SIGSTOP)
+                time.sleep(1.5 * period)
+                os.kill(rig.ctl.pid, signal.SIGCONT)
+                time.sleep(0.2)
+            s = rig.finish()
+        d, c = s["drive"], s["ctl"]
+        row("faults", "controller sends late (SIGSTOP 1.5 periods x 20)",
+            "SYNC and RPDO1 delayed by 7.5 ms, 20 times in 4 s",
+            f"drive quick stops {d.get('counts', {}).get('quick_stops')}, rpdo timeouts "
+            f"{d.get('counts', {}).get('rpdo_timeouts')}, state {d.get('cia402_state')}; controller "
+            f"exit {c.get('exit_code')} ({c.get('reason')}), overruns "
+            f"{c.get('counts', {}).get('overruns')}, skipped slots {c.get('counts', {}).get('skipped_slots')}",
+            "late < 3 periods: no quick stop; lateness counted as overruns",
+            d.get("counts", {}).get("rpdo_timeouts", 1) == 0 and c.get("exit_code") == 0)
+        # 3. the drive reboots mid-run (killed and restarted: boot-up message)
+        tmp = Path(tempfile.mkdtemp(prefix="pals-rel-boot-"))
+        with Netns() as ns:
+            rig = Rig(ns, tmp, rate, 30.0)
+            rig.wait_enabled()
+            rig.drive.kill()
+            rig.drive.wait()
+            t_boot = time.time()
+            rig.start_drive("2")
+            try:
+                rig.ctl.communicate(timeout=20)
+            except subprocess.TimeoutExpired:
+                pass
+            s = rig.finish()
+            try:
+                s["drive2"] = json.loads((tmp / "drive2.json").read_text())
+            except (FileNotFoundError, ValueError):
+                s["drive2"] = {}
+        c, d2 = s["ctl"], s["drive2"]
+        row("faults", "drive reboots mid-run",
+            "drive process killed and restarted: boot-up 0x701#00 mid-run",
+            f"controller exit {c.get('exit_code')} ({c.get('reason')}), node_reboots "
+            f"{c.get('counts', {}).get('node_reboots')}; rebooted drive max applied torque "
+            f"{d2.get('max_applied_torque_Nm')} N*m, state {d2.get('cia402_state')}",
+            "controller stops or re-enables; rebooted drive applies no stale command",
+            c.get("exit_code") not in (0, None) or c.get("counts", {}).get("reenables", 0) > 0)
+    # 4. bus errors / bus-off: the FaultyBus wrapper tests on the virtual bus
+    r = subprocess.run([PY, "-m", "pytest", "-q", "-p", "no:cacheprovider",
+                        "tests/test_bridge_virtual.py", "-k", "bus_off or stale or rpdo_timeout"],
+                       cwd=REPO, capture_output=True, text=True, timeout=600)
+    last = (r.stdout.strip().splitlines() or ["?"])[-1]
+    row("faults", "bus errors / bus-off (FaultyBus)",
+        "error frames, bus-off, recovery with queued stale frames (virtual bus)",
+        f"tests/test_bridge_virtual.py bus-off/stale/timeout tests: {last}",
+        "recovery sends no stale command; quick stop on timeout", r.returncode == 0)
+
+
+def rss_kb(pid: int) -> int | None:
+    try:
+        with open(f"/proc/{pid}/status") as fh:
+            for line in fh:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1])
+    except OSError:
+        return None
+    return None
+
+
+def part_soak(args) -> None:
+    reason = netns_reason()
+    duration = 60.0 * args.minutes
+    print(f"soak: {duration:g} s at 1 kHz, 2x bus load + background attack", flush=True)
+    if reason:
+        row("soak", "soak", "-", f"skipped: {reason}", "-", None)
+        return
+    rate = 1000
+    tmp = Path(tempfile.mkdtemp(prefix="pals-rel-soak-"))
+    with Netns() as ns:
+        rig = Rig(ns, tmp, rate, duration + 2.0)
+        rig.wait_enabled(frames=200)
+        # 2x the rig's load: the rig is SYNC + 3 TPDOs + RPDO1 per ms; another 5 frames per ms
+        load = ns.python(ATTACK, "load", str(duration))
+        attack = ns.python(ATTACK, "random", str(duration))
+        procs = {"logger": rig.logger, "drive": rig.drive, "controller": rig.ctl}
+        rss: dict[str, list[int]] = {k: [] for k in procs}
+        t_end = time.monotonic() + duration
+        time.sleep(min(5.0, duration / 4))
+        while time.monotonic() < t_end and rig.ctl.poll() is None:
+            for k, p in procs.items():
+                v = rss_kb(p.pid)
+                if v:
+                    rss[k].append(v)
+            time.sleep(1.0)
+        for p in (load, attack):
+            try:
+                p.communicate(timeout=60)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        s = rig.finish(timeout_s=60)
+    c, d, lg = s["ctl"], s["drive"], s["log"]
+    cc = c.get("counts", {})
+    lat = c.get("sync_to_rpdo_s", {})
+    per_id = lg.get("per_id", {})
+    # valid traffic lost: every SYNC the controller sent and every TPDO the drive sent must be
+    # in the logger's capture
+    syncs_sent = d.get("counts", {}).get("syncs")
+    tpdos_sent = d.get("counts", {}).get("tpdos_sent")
+    logged_tpdo = sum(per_id.get(k, 0) for k in ("0x181", "0x281", "0x182"))
+    lost_tpdo = (tpdos_sent - logged_tpdo) if tpdos_sent is not None else None
+    growth = {k: (v[-1] - v[0]) / 1024 for k, v in rss.items() if len(v) >= 2}
+    fmt = lambda x: "n/a" if x is None else f"{x * 1e3:.2f} ms"  # noqa: E731
+    row("soak", f"soak {duration:g} s at 1 kHz",
+        f"2x bus load (5 extra frames/ms) + random ids every 0.5 ms, {duration:g} s",
+        f"cycles {cc.get('cycles')}, enabled {cc.get('enabled_cycles')}; TPDOs sent by the drive "
+        f"{tpdos_sent}, in the logger {logged_tpdo} (lost {lost_tpdo}); SYNCs seen by the drive "
+        f"{syncs_sent}, logged {per_id.get('0x080')}; SYNC->RPDO p50 {fmt(lat.get('p50'))}, p99 "
+        f"{fmt(lat.get('p99'))}, max {fmt(lat.get('max'))}; overruns {cc.get('overruns')}, "
+        f"skipped slots {cc.get('skipped_slots')}, missing TPDO cycles "
+        f"{cc.get('missing_tpdo_cycles')}; controller exit {c.get('exit_code')} ({c.get('reason')}); "
+        f"RSS growth " + ", ".join(f"{k} {v:+.1f} MB" for k, v in growth.items()),
+        "0 valid frames lost, p99 <= 1 ms, overruns counted, RSS flat",
+        lost_tpdo == 0 and (lat.get("p99") or 1) <= 1e-3
+        and all(abs(v) < 10 for v in growth.values()))
+    shutil.rmtree(tmp, ignore_errors=True)
+
+
+# =============================================================================== report
+
+def write_doc(args, started: float) -> None:
+    load = os.getloadavg()
+    lines = [
+        "# Reliability campaign",
+        "",
+        "Written by `bench/campaign.py` from the figures it measured (do not edit by hand; rerun "
+        "it). Run: `python bench/campaign.py " + " ".join(sys.argv[1:]) + "` on "
+        f"{_dt.datetime.now(_dt.timezone.utc):%Y-%m-%d %H:%M} UTC, {os.cpu_count()} cores, load "
+        f"average {load[0]:.1f} at the end (a shared machine: real-time figures are upper bounds "
+        f"of a quiet gateway), {time.monotonic() - started:.0f} s in all.",
+        "",
+        "| part | test | injects | measured | target | met |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in ROWS:
+        met = {True: "yes", False: "**no**", None: "skipped"}[r["ok"]]
+        cells = [r["part"], r["test"], r["injects"], r["measured"], r["target"], met]
+        lines.append("| " + " | ".join(str(c).replace("|", "/") for c in cells) + " |")
+    lines += [
+        "",
+        "Outcome classes of the fuzzer (`tests/fuzz/fuzzlib.py`): *clean* = read without a "
+        "problem; *partial* = the good part read, every loss named; *rejected* = one "
+        "`LogFormatError` line (exit 2 at the CLI); *crash* = any other exception or a result "
+        "that breaks an invariant (counts not adding up, non-finite or decreasing sample times); "
+        "*hang* = over the per-input time limit. Text formats (candump, ASC, TRC) carry no "
+        "checksum: a bit flip inside a hex digit is a valid, different frame and reads *clean*.",
+        "",
+    ]
+    DOC.parent.mkdir(exist_ok=True)
+    DOC.write_text("\n".join(lines))
+    print(f"wrote {DOC}")
+
+
+PARTS = {"fuzz": part_fuzz, "kill9": part_kill9, "signals": part_signals,
+         "diskfull": part_diskfull, "interrupt": part_interrupt, "attacks": part_attacks,
+         "faults": part_faults, "soak": part_soak}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--parts", nargs="+", default=list(PARTS), choices=list(PARTS))
+    ap.add_argument("--fuzz-inputs", type=int, default=1000)
+    ap.add_argument("--kill-runs", type=int, default=10)
+    ap.add_argument("--interrupt-runs", type=int, default=3)
+    ap.add_argument("--attack-s", type=float, default=3.0, help="duration of each attack [s]")
+    ap.add_argument("--minutes", type=float, default=1.0, help="soak duration [min]")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", dest="json_path", default=None)
+    ap.add_argument("--no-docs", action="store_true", help="do not rewrite docs/reliability.md")
+    args = ap.parse_args(argv)
+    started = time.monotonic()
+    import logging
+
+    logging.disable(logging.WARNING)  # readers name every problem; the rows carry the figures
+    for name in args.parts:
+        try:
+            PARTS[name](args)
+        except Exception as exc:  # noqa: BLE001 - one failed part must not lose the others' rows
+            row(name, f"{name} (did not complete)", "-", f"{type(exc).__name__}: {exc}", "-", False)
+    print(f"\n{sum(r['ok'] is True for r in ROWS)} met, {sum(r['ok'] is False for r in ROWS)} not "
+          f"met, {sum(r['ok'] is None for r in ROWS)} skipped")
+    if args.json_path:
+        Path(args.json_path).write_text(json.dumps(ROWS, indent=2) + "\n")
+    if not args.no_docs:
+        write_doc(args, started)
+    return 0 if all(r["ok"] is not False for r in ROWS) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
