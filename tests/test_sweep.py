@@ -496,3 +496,34 @@ def test_report_parallel_gives_the_serial_report(cluster, tmp_path):
     # the bad log is one error line in both
     err = lambda r: sorted(l for l in r.stderr.splitlines() if l.startswith("error:"))  # noqa: E731
     assert err(par) == err(serial) and len(err(par)) == 1 and "broken.log" in err(par)[0]
+
+
+def make_recycling_runner(log_path: str, every: int):
+    """Counts as a Diagram build per case and recycles its worker every ``every`` cases."""
+
+    def runner(case: SweepCase) -> dict:
+        from drake_systems import sweep_worker as W
+
+        with open(log_path, "a") as f:
+            f.write(f"{case.key} {os.getpid()}\n")
+        W.STATS["builds"] += 1
+        out = oscillator_runner(case)
+        W.recycle_if_due(every)
+        return out
+
+    return runner
+
+
+def test_workers_restart_themselves_between_cases_without_losing_or_failing_any(cluster, tmp_path):
+    lc, client = cluster
+    client.wait_for_workers(2, timeout=60)
+    pids_before = set(client.run(os.getpid).values())
+    spec = make_spec(["torque"], ["iso8608:B"], ["alpha=0.005:0.03:8"], duration_s=0.2)
+    store, cases = new_store(tmp_path, spec)
+    log_path = tmp_path / "runs.log"
+    summary = run_sweep(cases, store, make_recycling_runner(str(log_path), every=3), client=client)
+    assert (summary.ok, summary.failed) == (len(cases), 0)
+    assert set(store.finished()) == {c.key for c in cases}
+    runs = executions(log_path)
+    assert len({p for _, p in runs} - pids_before) >= 1  # cases ran on restarted processes
+    client.wait_for_workers(2, timeout=60)
