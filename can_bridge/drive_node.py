@@ -180,7 +180,8 @@ class DriveNode:
         self.nmt_rig = NmtSlave(RIG_IO_NODE_ID, self.cfg.heartbeat_period_s)
         self.counts = {k: 0 for k in DRIVE_COUNTERS}
         self._reset_application()
-        initial = getattr(plant, "outputs", None)
+        # the plant's signals at rest (RigStepper: signals(); InertiaPlant: outputs())
+        initial = getattr(plant, "outputs", None) or getattr(plant, "signals", None)
         self.y: dict[str, float] = dict(initial()) if callable(initial) else {
             s: 0.0 for s in PLANT_SIGNALS}
         self.plant_started = False
@@ -389,6 +390,7 @@ class DriveNode:
             self.plant_started = True
         # 3. TPDOs: the state sampled at this SYNC, sent right away
         y = self.y
+        self.y_sampled = y  # exact (unquantized) values of this SYNC's TPDOs, for diagnostics
         if self.nmt_drive.pdo_allowed:
             sw = self.sm.statusword(internal_limit=clamped)
             self._send(TPDO1, {"statusword": sw, "lss_angle_rad": y["lss_angle_rad"],

@@ -282,3 +282,73 @@ def _run_processes(cfg: RunConfig) -> dict:
     summary = _combine(cfg, results)
     summary["return_codes"] = {n: p.returncode for n, p in procs.items()}
     return summary
+
+
+# --------------------------------------------------------------------------------------------
+# equivalence with `pals simulate`
+# --------------------------------------------------------------------------------------------
+def controlled_topics(bridge_log: str | os.PathLike, period_s: float, duration_s: float) -> dict:
+    """The bridge log's decoded topics over the controlled run only, on plant time.
+
+    Rows from the first SYNC cycle whose drive TPDO1 says OPERATION ENABLED (plant time 0 with the
+    drive's ``road_start="enabled"``) for ``duration_s`` / ``period_s`` cycles, time re-based to
+    k * period: what ``pals simulate`` samples at its SYNC instants.
+    """
+    import numpy as np
+
+    from analysis.frames import load_log
+    from analysis.schema import TIME
+
+    topics = load_log(str(bridge_log)).topics
+    state = topics["/can/drive_state"]
+    sw = np.nan_to_num(state["statusword"].to_numpy(), nan=0.0).astype(int)
+    enabled = (sw & 0x6F) == 0x27
+    if not enabled.any():
+        raise ConfigError(f"{bridge_log}: the drive never reported operation enabled")
+    t_en = float(state[TIME].to_numpy()[enabled.argmax()])
+    n = int(round(duration_s / period_s))
+    out = {}
+    for name, df in topics.items():
+        if name == "/can/network":
+            continue
+        t = df[TIME].to_numpy()
+        rows = df[(t >= t_en - 1e-9)].head(n).copy()
+        rows[TIME] = [k * period_s for k in range(len(rows))]
+        out[name] = rows.reset_index(drop=True)
+    return out
+
+
+def sync_sampled_topics(sim_log: str | os.PathLike, period_s: float, duration_s: float) -> dict:
+    """A ``pals simulate`` log's topics at the SYNC instants k * period, k < duration / period."""
+    import numpy as np
+
+    from analysis.frames import load_log
+    from analysis.schema import TIME
+
+    topics = load_log(str(sim_log)).topics
+    out = {}
+    n = int(round(duration_s / period_s))
+    for name, df in topics.items():
+        t = df[TIME].to_numpy()
+        k = np.rint(t / period_s)
+        keep = (np.abs(t - k * period_s) < 1e-7) & (k < n)
+        out[name] = df[keep].reset_index(drop=True)
+    return out
+
+
+def compare_metrics(sim_topics: dict, bridge_topics: dict, current_limit_A: float = 7.5) -> dict:
+    """Table III metrics of both and their relative difference [%] (metrics both logs have)."""
+    import math
+
+    from analysis.metrics import compute_metrics
+
+    a, _ = compute_metrics(sim_topics, current_limit_A=current_limit_A)
+    b, _ = compute_metrics(bridge_topics, current_limit_A=current_limit_A)
+    rows = {}
+    for k in a:
+        x, y = a[k], b.get(k, float("nan"))
+        if not (math.isfinite(x) and math.isfinite(y)):
+            continue
+        rel = 0.0 if x == y else 100.0 * abs(y - x) / max(abs(x), 1e-12)
+        rows[k] = {"simulate": x, "bridge": y, "diff_percent": rel}
+    return rows
