@@ -405,3 +405,35 @@ def test_cli_bad_input_is_one_error_line(args, needle, tmp_path, monkeypatch):
     r = CliRunner().invoke(cli, args)
     assert r.exit_code == 2, r.output
     assert needle in r.output and "Traceback" not in r.output
+
+
+# -- equivalence with `pals simulate` ------------------------------------------------------------
+
+@pytest.mark.slow
+def test_lockstep_bridge_matches_simulate_within_2_percent_torque_scheme(tmp_path):
+    """Same scheme, road and parameters: Table III metrics of the bridge within 2 % of simulate.
+
+    The bridge's samples are the TPDOs (quantized by the schema's scalings); the simulation is
+    read at the same SYNC instants.
+    """
+    pytest.importorskip("pydrake")
+    from can_bridge.run import (
+        RunConfig, compare_metrics, controlled_topics, run_bridge, sync_sampled_topics,
+    )
+    from drake_systems.road import parse_road
+    from drake_systems.simulate import SimulationConfig, run_simulation, write_mcap
+
+    duration = 3.0
+    sim = run_simulation(SimulationConfig(scheme="torque", road=parse_road("harmonic"),
+                                          duration_s=duration + 0.01))
+    write_mcap(sim, tmp_path / "sim.mcap")
+    summary = run_bridge(RunConfig(scheme="torque", road="harmonic", duration_s=duration,
+                                   out_dir=str(tmp_path / "br"), formats=(".mcap",)))
+    assert summary["exit_code"] == 0, summary["controller"]["reason"]
+    rows = compare_metrics(sync_sampled_topics(tmp_path / "sim.mcap", 0.005, duration),
+                           controlled_topics(tmp_path / "br" / "bus.mcap", 0.005, duration))
+    for name in ("sprung_acceleration_rms_m_s2", "suspension_deflection_rms_mm",
+                 "iso2631_wk_rms_m_s2", "power_total_mean_W", "iq_peak_A", "hss_speed_peak_rad_s"):
+        assert name in rows
+    bad = {k: v for k, v in rows.items() if v["diff_percent"] > 2.0}
+    assert not bad, bad
