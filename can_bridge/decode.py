@@ -225,6 +225,27 @@ def _decode_words(message: Message, word: np.ndarray) -> dict[str, np.ndarray]:
     return {s.name: _signal_values(word, s, word_be) for s in message.signals}
 
 
+#: Frames decoded per block: the temporaries of a block stay in the CPU caches, so on a log of
+#: millions of frames each signal costs one pass over memory instead of about eight.
+DECODE_BLOCK = 1 << 16
+
+
+def _decode_rows(message: Message, rows: np.ndarray, words: np.ndarray,
+                 timestamp: np.ndarray) -> dict[str, np.ndarray]:
+    """{"time_s", signal: values} of the frames at ``rows`` (payload ``words``), by blocks."""
+    n = rows.size
+    if n <= DECODE_BLOCK:
+        return {"time_s": timestamp[rows], **_decode_words(message, words[rows])}
+    out: dict[str, np.ndarray] = {"time_s": timestamp[rows]}
+    for lo in range(0, n, DECODE_BLOCK):
+        block = _decode_words(message, words[rows[lo: lo + DECODE_BLOCK]])
+        for name, values in block.items():
+            if name not in out:  # dtype as the first block decodes it (the same every block)
+                out[name] = np.empty(n, values.dtype)
+            out[name][lo: lo + values.size] = values
+    return out
+
+
 def decode_frames(frames: Frames, db: Database | None = None) -> DecodeResult:
     """Decode every frame of ``frames`` whose identifier is in ``db`` (default: the project DBC).
 
@@ -291,11 +312,9 @@ def decode_frames(frames: Frames, db: Database | None = None) -> DecodeResult:
         if rows.size == 0:
             continue
         counts["decoded"] += int(rows.size)
-        signals = {"time_s": frames.timestamp[rows]}
         if m.is_multiplexed():
             raise NotImplementedError(f"multiplexed message {m.name} is not supported")
-        signals.update(_decode_words(m, words[rows]))
-        out[m.name] = signals
+        out[m.name] = _decode_rows(m, rows, words, frames.timestamp)
     for p in problems:
         log.info(p)
     return DecodeResult(out, counts, problems)

@@ -158,3 +158,24 @@ def test_decoded_signal_names_are_schema_names():
     for m in DB.messages:
         for s in m.signals:
             assert s.name in schema.SIGNALS
+
+
+def test_block_decoding_equals_one_pass(monkeypatch):
+    """Decoding by cache-sized blocks gives the same arrays (values and dtypes) as one pass."""
+    import can_bridge.decode as decode
+
+    rng = np.random.default_rng(5)
+    n = 5000
+    ids = rng.choice([m.frame_id for m in DB.messages], size=n)
+    dlc = np.array([DB.get_message_by_frame_id(int(i)).length for i in ids])
+    data = rng.integers(0, 256, size=(n, 8), dtype=np.uint8)
+    data[np.arange(8)[None, :] >= dlc[:, None]] = 0
+    frames = Frames(np.arange(n) * 1e-3, ids, dlc, data, np.zeros(n), "can0")
+    whole = decode_frames(frames, DB)
+    monkeypatch.setattr(decode, "DECODE_BLOCK", 97)
+    blocked = decode_frames(frames, DB)
+    assert whole.counts == blocked.counts
+    for name, signals in whole.messages.items():
+        for sig, values in signals.items():
+            got = blocked.messages[name][sig]
+            assert got.dtype == values.dtype and np.array_equal(got, values), (name, sig)
