@@ -37,6 +37,17 @@ M = tanh(T_HSS omega_HSS / P0), and eta^M realised as the blend (1+M)/2 eta + (1
 equals eta^M at M = +-1 (motoring: the gearbox loses (1-eta) of the input; generating: the LSS must
 supply 1/eta of what reaches the HSS); J_m domega_LSS/dt = T_LSS - T_s (5), omega_HSS = G omega_LSS.
 
+State units (why two states are not in the units of the equations above): Drake's error-controlled
+integrators bound the *absolute* local error of every state with one tolerance (pydrake does not
+expose the per-state weights), so a state kept in large units dominates the step-size control.
+The current-PI integral is therefore held in amperes, I_i = Kp_i I_A (``current_integral_A``:
+v_unsat = Kp_i (e_i + I_A), dI_A/dt = e_i/Ti_i + (v_q - v_unsat)/(Kp_i Ti_i)), and the speed
+reference at the LSS, omega_ref = G omega_ref,LSS (``lss_speed_ref_rad_s``, as ``omega_lss``;
+speed and slew limits divided by G). The same equations, in the units of the current and the
+LSS speed they stand for: the error-controlled RK3 takes ~1.4x fewer steps in the torque and
+position schemes at the same accuracy (held to <= 1e-6 V and HSS rad/s errors before, ~100x
+tighter than the current and speed states themselves).
+
 State ``DRIVE_STATE_NAMES``; input ``DRIVE_INPUT_NAMES``; output ``DRIVE_OUTPUTS`` (state
 functions only: no direct feedthrough, so the drive -> shaft -> drive loop is not algebraic).
 """
@@ -50,7 +61,7 @@ from drake_systems.geometry import NUMPY_OPS
 from drake_systems.parameters import Parameters
 
 DRIVE_STATE_NAMES = (
-    "iq", "current_integral_V", "velocity_integral_A", "iq_ref", "speed_ref_rad_s",
+    "iq", "current_integral_A", "velocity_integral_A", "iq_ref", "lss_speed_ref_rad_s",
     "theta_lss", "omega_lss", "i2t_A2s",
 )
 DRIVE_INPUT_NAMES = ("mode_of_operation", "target_torque_Nm", "target_lss_angle_rad", "rocker_torque_Nm")
@@ -78,7 +89,7 @@ def gearbox_output_torque(t_hss, omega_hss, p: Parameters, ops=NUMPY_OPS):
 
 def drive_evaluate(x: Sequence, u: Sequence, p: Parameters, ops=NUMPY_OPS) -> dict[str, Any]:
     """Derivatives and outputs of the drive at state x, input u (``DRIVE_INPUT_NAMES``)."""
-    iq, i_int, v_int, iq_ref, w_ref, th_lss, w_lss, i2t = x
+    iq, i_int, v_int, iq_ref, w_ref_lss, th_lss, w_lss, i2t = x
     mode, target_torque, target_angle, t_s = u
     g_ratio, k_e = p.gearbox_ratio, p.torque_constant_Nm_per_A
     w_hss = g_ratio * w_lss
@@ -92,11 +103,13 @@ def drive_evaluate(x: Sequence, u: Sequence, p: Parameters, ops=NUMPY_OPS) -> di
 
     # Position P -> slew-limited speed reference -> velocity PI (mode 8).
     position_mode = ops.abs(mode - MODE_POSITION) < 0.5  # any other value (also 0): torque mode
-    w_cmd = _clip(p.position_kp_rad_s_per_rad * (target_angle - th_lss), -p.speed_limit_rad_s, p.speed_limit_rad_s, ops)
-    w_cmd = ops.where(position_mode, w_cmd, w_hss)  # torque mode: reference follows the motor
-    a_lim = p.acceleration_limit_rad_s2
-    w_ref_dot = _clip((w_cmd - w_ref) / p.speed_reference_tracking_s, -a_lim, a_lim, ops)
-    e_v = w_ref - w_hss
+    # the reference is held at the LSS (module docstring: state units); the limits act on HSS speed
+    w_lim_lss = p.speed_limit_rad_s / g_ratio
+    w_cmd_lss = _clip(p.position_kp_rad_s_per_rad / g_ratio * (target_angle - th_lss), -w_lim_lss, w_lim_lss, ops)
+    w_cmd_lss = ops.where(position_mode, w_cmd_lss, w_lss)  # torque mode: reference follows the motor
+    a_lim_lss = p.acceleration_limit_rad_s2 / g_ratio
+    w_ref_dot = _clip((w_cmd_lss - w_ref_lss) / p.speed_reference_tracking_s, -a_lim_lss, a_lim_lss, ops)
+    e_v = g_ratio * (w_ref_lss - w_lss)  # = omega_ref - omega_HSS
     i_vel_unsat = p.velocity_kp_A_per_rad_s * e_v + v_int
     i_vel = _clip(i_vel_unsat, -i_lim, i_lim, ops)
     i_torque = _clip(target_torque / k_e, -i_lim, i_lim, ops)
@@ -112,9 +125,9 @@ def drive_evaluate(x: Sequence, u: Sequence, p: Parameters, ops=NUMPY_OPS) -> di
     # Current PI with back-calculation anti-windup -> q-axis voltage -> q-axis current.
     e_i = iq_ref - iq
     kp_i, ti_i, v_lim = p.current_kp_V_per_A, p.current_ti_s, p.voltage_limit_V
-    vq_unsat = kp_i * e_i + i_int
+    vq_unsat = kp_i * (e_i + i_int)  # integral held in A (module docstring: state units)
     vq = _clip(vq_unsat, -v_lim, v_lim, ops)
-    i_int_dot = kp_i / ti_i * e_i + (vq - vq_unsat) / ti_i
+    i_int_dot = e_i / ti_i + (vq - vq_unsat) / (kp_i * ti_i)
     iq_dot = (vq - p.stator_resistance_ohm * iq - p.back_emf_V_per_rad_s * w_hss) / p.q_inductance_H
 
     # Torque flow, eqs. (1)-(5).

@@ -54,12 +54,12 @@ def test_the_same_quadrants_through_the_drive_mechanics():
 
 
 def test_current_pi_and_q_axis_by_hand():
-    x = state(iq=1.0, iq_ref=2.0, current_integral_V=0.5, omega_lss=3.0)
+    x = state(iq=1.0, iq_ref=2.0, current_integral_A=0.5 / P.current_kp_V_per_A, omega_lss=3.0)  # 0.5 V
     d, out = ev(x)
     e = 2.0 - 1.0
     vq = P.current_kp_V_per_A * e + 0.5
     assert out["vq_V"] == pytest.approx(vq)
-    assert d["current_integral_V"] == pytest.approx(P.current_kp_V_per_A / P.current_ti_s * e)
+    assert P.current_kp_V_per_A * d["current_integral_A"] == pytest.approx(P.current_kp_V_per_A / P.current_ti_s * e)
     w_hss = G * 3.0
     assert d["iq"] == pytest.approx((vq - P.stator_resistance_ohm * 1.0 - P.back_emf_V_per_rad_s * w_hss) / P.q_inductance_H)
     assert out["electromagnetic_torque_Nm"] == pytest.approx(KE * 1.0)
@@ -67,12 +67,12 @@ def test_current_pi_and_q_axis_by_hand():
 
 
 def test_voltage_clamp_with_back_calculation_anti_windup():
-    x = state(iq=0.0, iq_ref=7.0, current_integral_V=150.0)
+    x = state(iq=0.0, iq_ref=7.0, current_integral_A=150.0 / P.current_kp_V_per_A)  # 150 V
     d, out = ev(x)
     v_unsat = P.current_kp_V_per_A * 7.0 + 150.0
     assert v_unsat > P.voltage_limit_V
     assert out["vq_V"] == pytest.approx(P.voltage_limit_V)
-    assert d["current_integral_V"] == pytest.approx(
+    assert P.current_kp_V_per_A * d["current_integral_A"] == pytest.approx(
         P.current_kp_V_per_A / P.current_ti_s * 7.0 + (P.voltage_limit_V - v_unsat) / P.current_ti_s)
 
 
@@ -99,11 +99,11 @@ def test_i2t_budget_folds_the_clamp_back_to_the_continuous_rating():
 
 def test_position_mode_cascade_by_hand():
     """Position P -> clamped speed command -> slew-limited reference -> velocity PI -> i_q*."""
-    x = state(speed_ref_rad_s=10.0, omega_lss=0.1, velocity_integral_A=0.2, theta_lss=0.001)
+    x = state(lss_speed_ref_rad_s=10.0 / G, omega_lss=0.1, velocity_integral_A=0.2, theta_lss=0.001)  # 10 rad/s at the HSS
     d, _ = ev(x, mode=MODE_POSITION, angle=0.0015)
     w_cmd = P.position_kp_rad_s_per_rad * 0.0005
     assert abs(w_cmd) < P.speed_limit_rad_s
-    assert d["speed_ref_rad_s"] == pytest.approx(
+    assert G * d["lss_speed_ref_rad_s"] == pytest.approx(
         float(np.clip((w_cmd - 10.0) / P.speed_reference_tracking_s, -P.acceleration_limit_rad_s2, P.acceleration_limit_rad_s2)))
     e_v = 10.0 - G * 0.1
     i_unsat = P.velocity_kp_A_per_rad_s * e_v + 0.2
@@ -112,7 +112,7 @@ def test_position_mode_cascade_by_hand():
     assert d["velocity_integral_A"] == pytest.approx(P.velocity_kp_A_per_rad_s / P.velocity_ti_s * e_v)
     # a large position error saturates the speed command at 3000 rpm; the slew limit caps its rate
     d, _ = ev(state(), mode=MODE_POSITION, angle=1.0)
-    assert d["speed_ref_rad_s"] == pytest.approx(P.acceleration_limit_rad_s2)
+    assert G * d["lss_speed_ref_rad_s"] == pytest.approx(P.acceleration_limit_rad_s2)
 
 
 def test_drake_system_matches_the_numpy_equations():
