@@ -175,7 +175,13 @@ def run_sweep(
     ``distributed.Client`` to use (and leave open) instead. ``serial``: no Dask.
     ``retry_failed``: run again the cases recorded with status "error".
     """
-    cases = list(cases)
+    with store.lock():
+        return _run_locked(list(cases), store, runner, scheduler, client, n_workers, serial, retry_failed, csv,
+                           on_start, on_progress, window)
+
+
+def _run_locked(cases, store, runner, scheduler, client, n_workers, serial, retry_failed, csv, on_start,
+                on_progress, window) -> SweepSummary:
     done_before = store.finished()
     skip = {k for k, s in done_before.items() if s == "ok" or not retry_failed}
     todo = [c for c in cases if c.key not in skip]

@@ -18,6 +18,7 @@ keeping the newest ``finished_at`` (so a retried case that now succeeds replaces
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -99,6 +100,28 @@ class ResultStore:
         _atomic_write(self.dir / MANIFEST, lambda p: p.write_text(json.dumps(doc, indent=2) + "\n"))
         return doc
 
+    @contextlib.contextmanager
+    def lock(self):
+        """Exclusive use of the directory by one sweep process (``DIR/.lock``, flock)."""
+        import fcntl
+
+        self.dir.mkdir(parents=True, exist_ok=True)
+        with open(self.dir / ".lock", "a+") as f:
+            try:
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                f.seek(0)
+                holder = f.read().strip() or "?"
+                raise ConfigError(f"{self.dir} is in use by another pals sweep (pid {holder})") from None
+            f.seek(0)
+            f.truncate()
+            f.write(str(os.getpid()))
+            f.flush()
+            try:
+                yield self
+            finally:
+                fcntl.flock(f, fcntl.LOCK_UN)
+
     # -- rows -------------------------------------------------------------------------------
     def finished(self) -> dict[str, str]:
         """``{case_key: status}`` of every recorded case (newest record wins)."""
@@ -157,7 +180,19 @@ class ResultStore:
                 log.warning("skipping unreadable part %s: %s", path, exc)
         if not tables:
             return None
-        table = pa.concat_tables(tables, promote_options="permissive")
+        try:
+            table = pa.concat_tables(tables, promote_options="permissive")
+        except (pa.ArrowInvalid, pa.ArrowTypeError):
+            # a column with different types in different rows (a runner that returned a number
+            # in one case and text in another): keep every row, as text where they disagree
+            import pandas as pd
+
+            df = pd.concat([t.to_pandas() for t in tables], ignore_index=True)
+            for c in df.columns:
+                kinds = {type(v) for v in df[c] if v is not None and v == v}
+                if len(kinds) > 1:
+                    df[c] = df[c].map(lambda v: None if v is None or v != v else str(v))
+            table = pa.Table.from_pandas(df, preserve_index=False)
         return _dedupe(table)
 
     def dataframe(self):

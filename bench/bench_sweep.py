@@ -12,7 +12,7 @@
       own time, per case (what the client-worker pipeline fails to hide).
     Both as % of the wall time of one 10 s simulation (target <= 5 %).
 
-    python bench/bench_sweep.py                      # ~2-3 min on 2 cores
+    python bench/bench_sweep.py                      # ~2 min on 2 cores
     python bench/bench_sweep.py --cases 12 --duration 3 --scheme torque
 
 The machine's load average is printed: other processes on a 2-core machine lower the ratio.
@@ -82,7 +82,7 @@ def timed_sweep(cases, runner, n_workers: int, label: str, tmp: Path) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--cases", type=int, default=8, help="cases in the throughput sweep")
+    ap.add_argument("--cases", type=int, default=16, help="cases in the throughput sweep")
     ap.add_argument("--duration", type=float, default=2.0, help="simulated s per throughput case")
     ap.add_argument("--scheme", default="passive,torque", help="schemes of the throughput sweep")
     ap.add_argument("--noop-cases", type=int, default=200, help="cases of the engine-only overhead run")

@@ -177,6 +177,8 @@ def sweep(ctx, schemes, roads, vary, set_items, samples, seed, duration_s, windo
         raise ConfigError("give --out DIR (the sweep directory)")
     if serial and scheduler:
         raise ConfigError("--serial and --scheduler exclude each other")
+    if n_workers is not None and (scheduler or serial):
+        raise ConfigError("--workers sizes the local cluster: not with --scheduler or --serial")
     if n_workers is not None and n_workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {n_workers}")
     try:

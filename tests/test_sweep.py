@@ -241,6 +241,18 @@ def test_store_refuses_a_different_sweep(tmp_path):
     store.create_or_check(small_spec().describe(), 12)  # the same sweep: resume is fine
 
 
+def test_store_keeps_rows_whose_metric_changes_type_and_locks_its_directory(tmp_path):
+    store, cases = new_store(tmp_path, small_spec())
+    store.write(dict(cases[0].row(), status="ok", error=None, note=1.5, finished_at="a"))
+    store.write(dict(cases[1].row(), status="ok", error=None, note="n/a", finished_at="b"))
+    df = store.dataframe().set_index("case_key")
+    assert df.loc[cases[0].key, "note"] == "1.5" and df.loc[cases[1].key, "note"] == "n/a"
+    with store.lock():
+        with pytest.raises(ConfigError, match=f"in use by another pals sweep \\(pid {os.getpid()}\\)"):
+            run_sweep(cases, ResultStore(store.dir), oscillator_runner, serial=True)
+    assert run_sweep(cases[:3], store, oscillator_runner, serial=True).ok == 1  # 2 were recorded
+
+
 # ------------------------------------------------------------------------------------------
 # engine on a real LocalCluster (2 worker processes)
 
