@@ -42,8 +42,8 @@ from analysis.schema import TIME
 from drake_systems.effects import PLANT, REFINEMENT, SENSOR, Effect, EffectParameter, resolve_candidates
 from drake_systems.parameters import Parameters
 from drake_systems.replay import (
-    DEFAULT_SUBSTEPS, OUTPUT_NAMES, STATE_NAMES, Replayer, ReplayInputs, current_from_torque_commands,
-    initial_state,
+    OUTPUT_NAMES, STATE_NAMES, Replayer, ReplayInputs, current_from_torque_commands, initial_state,
+    substeps_for,
 )
 
 log = logging.getLogger(__name__)
@@ -173,13 +173,14 @@ def apply_sensors(model: Model, time_s: np.ndarray, predicted: dict[str, np.ndar
 class Evaluator:
     """Replays + residuals of one log for many models (the cost functions of the fits)."""
 
-    def __init__(self, data: ReplayData, base: Parameters, substeps: int = DEFAULT_SUBSTEPS):
+    def __init__(self, data: ReplayData, base: Parameters, substeps: int | None = None):
         self.data = data
         self.channels = tuple(data.measured)
         dt = data.dt_s
         x0 = initial_state(base, data.road_position_m, data.measured.get("suspension_deflection_m"),
                            data.measured.get("lss_angle_rad"), dt)
-        self.replayer = Replayer(base, ReplayInputs(dt, data.road_position_m, data.iq_A, x0), substeps)
+        self.replayer = Replayer(base, ReplayInputs(dt, data.road_position_m, data.iq_A, x0),
+                                 substeps or substeps_for(dt))
         n = data.time_s.size
         i0 = int(min(round(WARMUP_S / dt), round(WARMUP_FRACTION * n)))
         i1 = i0 + int(round(FIT_FRACTION * (n - i0)))
@@ -357,7 +358,7 @@ def save_model_file(result: ResidualResult, path: str | os.PathLike) -> Path:
 
 
 def find_effects(data: ReplayData, declared: Model | None = None, candidates: Sequence[str] | None = None,
-                 substeps: int = DEFAULT_SUBSTEPS, max_effects: int = MAX_EFFECTS,
+                 substeps: int | None = None, max_effects: int = MAX_EFFECTS,
                  progress: Callable[[str], None] | None = None) -> ResidualResult:
     """The whole workflow on prepared data (see the module docstring)."""
     t_start = time.perf_counter()
@@ -459,7 +460,7 @@ def _regressors(ev: Evaluator, model: Model) -> dict[str, np.ndarray]:
 
 
 def residual_log(path: str | os.PathLike, *, model_file: str | None = None, candidates: Sequence[str] | None = None,
-                 substeps: int = DEFAULT_SUBSTEPS, progress: Callable[[str], None] | None = None) -> ResidualResult:
+                 substeps: int | None = None, progress: Callable[[str], None] | None = None) -> ResidualResult:
     """Load a log (MCAP or CAN), run :func:`find_effects` from the declared (or ``model_file``) model."""
     from analysis.frames import load_log
 

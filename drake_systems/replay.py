@@ -49,6 +49,12 @@ STATE_NAMES = ("z_s", "theta_lw", "zdot_s", "thetadot_lw", "backlash_angle", "th
 #: k_LSS/c_LSS = 330 1/s, the tyre mode is ~12 Hz; RK4's error at 1 ms is < 1e-3 of the
 #: signals, see the test against solve_ivp).
 DEFAULT_SUBSTEPS = 5
+MAX_STEP_S = 1e-3  #: the RK4 step :func:`substeps_for` keeps to (a 1 kHz log: 1 substep)
+
+
+def substeps_for(dt_s: float) -> int:
+    """RK4 substeps per sample interval of ``dt_s`` [s] that keep the step <= 1 ms."""
+    return max(1, int(math.ceil(dt_s / MAX_STEP_S - 1e-9)))
 
 # Layout of the parameter vector: plain Parameters fields, then derived constants.
 _FIELDS = (

@@ -31,8 +31,9 @@ def _num(x: float) -> str:
                    "A sensor effect may name its channel: sensor_delay:hss_speed_rad_s.")
 @click.option("--model", "model_file", metavar="FILE", type=click.Path(dir_okay=False),
               help="Start from this parameter file instead of the declared model.")
-@click.option("--substeps", type=click.IntRange(1, 50), default=5, show_default=True,
-              help="RK4 steps per log sample in the replay.")
+@click.option("--substeps", type=click.IntRange(1, 50), default=None,
+              help="RK4 steps per log sample in the replay (default: a step of at most 1 ms, "
+                   "5 at the rig's 200 Hz).")
 @click.option("--list", "list_only", is_flag=True, help="List the candidate effects and exit.")
 @clean_errors
 def residual(log_path, as_json, figures, save_model, candidates, model_file, substeps, list_only):

@@ -140,3 +140,16 @@ def test_log_with_commands_but_no_current_goes_through_the_drive_path(tmp_path):
     assert "current: torque commands" in res.output
     doc = _json(log, "--candidates", "torque_constant,gearbox_efficiency")
     _check_found(doc, "torque_constant")
+
+
+def test_log_of_the_drake_diagram_under_hinf_torque_control(tmp_path):
+    """Truth from `pals simulate` (the Diagram: full PMSM drive, H-inf torque scheme at 200 Hz,
+    Drake's integrator, 1 kHz log) with suspension friction: the replay of its road and current
+    names the friction and its value."""
+    log = tmp_path / "drake.mcap"
+    res = CliRunner().invoke(cli, ["simulate", "--scheme", "torque", "--duration", "3", "--set",
+                                   "suspension_friction_N=80", "--out", str(log)], catch_exceptions=False)
+    assert res.exit_code == 0, res.output
+    doc = _json(log, "--candidates", "suspension_friction,rail_friction,damper_asymmetry")
+    _check_found(doc, "suspension_friction")
+    assert doc["findings"][0]["parameters"]["suspension_friction_N"] == pytest.approx(80.0, rel=0.05)
