@@ -177,7 +177,7 @@ class ControllerResult:
     latencies_s: list[float] = field(default_factory=list)   # SYNC sent -> RPDO1 sent
     sync_lateness_s: list[float] = field(default_factory=list)  # realtime: SYNC vs its slot
     wall_time_s: float = 0.0
-    cycles_per_s: float = 0.0
+    cycles_per_s: float = 0.0    # SYNC cycles per second of the control loop (boot excluded)
     implausible: dict[str, int] = field(default_factory=dict)  # rejected TPDOs by reason
 
     def summary(self) -> dict:
@@ -234,6 +234,8 @@ class ControllerNode:
         self.lateness: list[float] = []
         self.emcy: list[tuple[float, int]] = []
         self.rejected: dict[str, int] = {}     # implausible TPDOs by reason
+        self._loop_start: float | None = None
+        self._loop_end: float | None = None
         self._accepted: dict[int, dict[str, float]] = {}
         self._accepted_cycle: dict[int, int] = {}
 
@@ -429,9 +431,10 @@ class ControllerNode:
             log.error("controller: %s", reason)
             self._shutdown_drive(clean=False)
         wall = self.clock() - t_start
+        loop = (self._loop_end or self.clock()) - (self._loop_start or t_start)
         self.counts["bad_heartbeats"] = self.hb.bad_heartbeats
         return ControllerResult(code, reason, dict(self.counts), self.latencies, self.lateness,
-                                wall, self.counts["cycles"] / wall if wall > 0 else 0.0,
+                                wall, self.counts["cycles"] / loop if loop > 0 else 0.0,
                                 dict(self.rejected))
 
     def _shutdown_drive(self, clean: bool) -> None:
@@ -461,6 +464,7 @@ class ControllerNode:
         lockstep = cfg.timing == "lockstep"
         n_run = None if cfg.duration_s is None else int(round(cfg.duration_s / period))
         t0 = self.clock()
+        self._loop_start = t0
         slot = 0
         missing_run = 0
         state_cycles = 0
@@ -574,6 +578,7 @@ class ControllerNode:
                                    "target_lss_angle_rad": self.command[1]})
             self.counts["enabled_cycles"] += 1
             if n_run is not None and self.counts["enabled_cycles"] >= n_run:
+                self._loop_end = self.clock()
                 return
 
     def _check_heartbeats(self, now: float) -> None:

@@ -54,6 +54,8 @@ MCAP_SUFFIX = ".mcap"
 BLF_CONTAINER_BYTES = 16 * 1024
 MCAP_CHUNK_BYTES = 64 * 1024
 FLUSH_INTERVAL_S = 0.25
+#: raw frames buffered before one block write to MCAP (the per-message path costs ~4x more)
+BATCH_FRAMES = 512
 
 #: per-cycle PDOs and the event-driven frames that go to /can/network
 CYCLE_IDS = (TPDO1, TPDO2, RIG_TPDO1, RPDO1)
@@ -142,6 +144,8 @@ class GatewayLogger:
         self._net_last = {s: math.nan for s in schema.NETWORK.signal_names}
         self._closed = False
         self.summary: dict | None = None
+        self._raw: list[tuple[float, int, bytes, bool]] = []   # MCAP batches, written at least
+        self._rows: dict[str, list] = {}                        # every flush interval
 
     # -- setup -----------------------------------------------------------------------------
     def _open_mcap(self, path: Path, chunk: int, metadata: dict[str, Any]) -> None:
@@ -221,8 +225,14 @@ class GatewayLogger:
             if suffix == ".blf" and st.frames == 1:
                 _rewrite_blf_header(w)
         if self.mcap is not None:
-            self.mcap.write_raw_can(t, fid, data, is_extended=msg.is_extended_id,
-                                    is_error=msg.is_error_frame, channel=self.channel)
+            if msg.is_error_frame or len(data) > 8:
+                self._flush_batches()  # keep /can/raw in time order
+                self.mcap.write_raw_can(t, fid, data, is_extended=msg.is_extended_id,
+                                        is_error=msg.is_error_frame, channel=self.channel)
+            else:
+                self._raw.append((t, fid, data, msg.is_extended_id))
+                if len(self._raw) >= BATCH_FRAMES:
+                    self._flush_batches()
         # decode and count
         if msg.is_error_frame:
             st.rejects["error_frames"] += 1
@@ -290,10 +300,32 @@ class GatewayLogger:
             for topic, sigs in self._topics.items():
                 if topic == NETWORK_TOPIC:
                     continue
-                self.mcap.write(topic, t, {s: vals.get(s, math.nan) for s in sigs})
+                self._rows.setdefault(topic, []).append((t, [vals.get(s, math.nan) for s in sigs]))
             self.stats.cycles += 1
         self._cycle = {}
         self._cycle_time = None
+
+    def _flush_batches(self) -> None:
+        """Write the buffered raw frames and cycle rows through the MCAP writer's block path."""
+        if self.mcap is None:
+            return
+        import numpy as np
+
+        if self._raw:
+            n = len(self._raw)
+            data = np.zeros((n, 8), dtype=np.uint8)
+            for i, (_, _, d, _) in enumerate(self._raw):
+                data[i, :len(d)] = np.frombuffer(d, dtype=np.uint8)
+            self.mcap.write_raw_can_block(
+                np.array([r[0] for r in self._raw]), np.array([r[1] for r in self._raw]), data,
+                np.array([len(r[2]) for r in self._raw]),
+                is_extended=np.array([r[3] for r in self._raw]), channel=self.channel)
+            self._raw = []
+        for topic, rows in self._rows.items():
+            if rows:
+                self.mcap.write_block(topic, np.array([r[0] for r in rows]),
+                                      np.array([r[1] for r in rows], dtype=float))
+        self._rows = {}
 
     def _bus_load(self, t: float, msg: can.Message) -> None:
         st = self.stats
@@ -321,6 +353,7 @@ class GatewayLogger:
                 _rewrite_blf_header(w)
             w.file.flush()
         if self.mcap is not None:
+            self._flush_batches()
             self.mcap.flush()
 
     # -- end -------------------------------------------------------------------------------
@@ -347,6 +380,7 @@ class GatewayLogger:
         if self.mcap is not None:
             try:
                 self._end_cycle()
+                self._flush_batches()
                 self.mcap.add_metadata("gateway_logger_summary", self._summary_fields())
             except Exception as exc:  # noqa: BLE001 - still close the files
                 log.error("logger: could not write the last cycle: %s", exc)

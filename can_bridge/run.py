@@ -100,6 +100,7 @@ class RunConfig:
     seed: int = 0
     formats: tuple[str, ...] = (".mcap", ".log")
     sync_counter: bool = False
+    rt_priority: int = 0          # SCHED_FIFO priority of drive and controller processes (0: off)
     extra_env: dict = field(default_factory=dict)
 
 
@@ -242,10 +243,11 @@ def _run_processes(cfg: RunConfig) -> dict:
                 + ["--time-base", "sync" if cfg.timing == "lockstep" else "wall"] + rate
                 + ["--summary", str(out / "logger.json"), "--ready-file", str(out / "logger.ready")]
                 + [a for k, v in _metadata(cfg).items() for a in ("--meta", f"{k}={v}")])
-    drive_args = (["drive"] + bus + rate + lock + ["--plant", cfg.plant, "--road", cfg.road,
+    rt = ["--rt-priority", str(cfg.rt_priority)] if cfg.rt_priority else []
+    drive_args = (["drive"] + bus + rate + lock + rt + ["--plant", cfg.plant, "--road", cfg.road,
                                                    "--seed", str(cfg.seed)] + sets
                   + ["--summary", str(out / "drive.json"), "--ready-file", str(out / "drive.ready")])
-    ctl_args = (["controller"] + bus + rate + lock + ["--scheme", cfg.scheme, "--law", cfg.law,
+    ctl_args = (["controller"] + bus + rate + lock + rt + ["--scheme", cfg.scheme, "--law", cfg.law,
                                                       "--duration", repr(cfg.duration_s)] + sets
                 + ["--summary", str(out / "controller.json")]
                 + (["--sync-counter"] if cfg.sync_counter else []))

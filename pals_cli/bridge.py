@@ -283,9 +283,10 @@ def log_cmd(interface, channel, bitrate, outputs, time_base, rate_hz, duration_s
 @click.option("--format", "formats", multiple=True, default=(".mcap", ".log"), show_default=True,
               type=click.Choice([".mcap", ".log", ".asc", ".blf", ".trc"]),
               help="Logger output formats (repeatable).")
+@_rt_option
 @clean_errors
 def run(scheme, road, duration_s, out_dir, timing, rate_hz, interface, channel, bitrate, plant,
-        law, set_items, seed, formats):
+        law, set_items, seed, formats, rt_priority):
     """Drive, controller and logger on one bus; logs go straight into `pals report`."""
     from can_bridge.run import RunConfig, run_bridge
 
@@ -297,7 +298,7 @@ def run(scheme, road, duration_s, out_dir, timing, rate_hz, interface, channel, 
                                    out_dir=out_dir, timing=timing, rate_hz=rate_hz,
                                    interface=interface, channel=channel, bitrate=bitrate,
                                    plant=plant, law=law, set_items=tuple(set_items), seed=seed,
-                                   formats=tuple(formats)))
+                                   formats=tuple(formats), rt_priority=rt_priority))
     ctl = summary.get("controller") or {}
     click.echo(f"bridge run: {ctl.get('counts', {}).get('enabled_cycles', 0)} controlled cycles, "
                f"controller: {ctl.get('reason', 'no report')}; logs in {out_dir} "

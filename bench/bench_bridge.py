@@ -1,0 +1,236 @@
+"""Bridge benchmark over udp_multicast inside a private network namespace (needs root).
+
+Measures and prints (never asserts):
+
+1. 1 kHz real-time soak (``--seconds``, default 20): drive + controller (SCHED_FIFO) + gateway
+   logger + a background sender that doubles the rig's bus load. SYNC -> RPDO1 latency p50/p99/max
+   as the logger receives them (one receiver's clock for both frames) and as the controller
+   measures it (SYNC sent -> RPDO1 sent), SYNC lateness and overruns, frames lost (what each
+   sender sent vs what the logger received, by identifier).
+2. Lockstep throughput at 200 Hz: controlled cycles per second with the protocol-test plant and
+   with the Drake rig plant, as a multiple of real time.
+3. ``--equivalence``: ``pals bridge run --lockstep`` vs ``pals simulate``, Table III metrics.
+
+Usage: ``python bench/bench_bridge.py [--seconds 20] [--rate 1000] [--skip-soak] [--equivalence]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import textwrap
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+BUS = ["--interface", "udp_multicast"]
+RT = ["--rt-priority", "50"]
+
+BACKGROUND = textwrap.dedent("""
+    import sys, time, json, can
+    rate, seconds, out, ready = float(sys.argv[1]), float(sys.argv[2]), sys.argv[3], sys.argv[4]
+    bus = can.Bus(interface="udp_multicast", channel="239.74.163.2")
+    msg = can.Message(arbitration_id=0x7F0, data=bytes(8), is_extended_id=False)
+    open(ready, "w").write("ready")
+    n, t0 = 0, time.perf_counter()
+    period = 1.0 / rate
+    while True:
+        t = time.perf_counter()
+        if t - t0 >= seconds:
+            break
+        target = t0 + n * period
+        if t < target:
+            time.sleep(max(0.0, target - t - 2e-4))
+            continue
+        bus.send(msg)
+        n += 1
+    json.dump({"sent": n}, open(out, "w"))
+""")
+
+
+class Netns:
+    def __init__(self):
+        self.name = f"pals-bench-{os.getpid()}"
+        for cmd in (["ip", "netns", "add", self.name],
+                    ["ip", "netns", "exec", self.name, "ip", "link", "set", "lo", "up"],
+                    ["ip", "netns", "exec", self.name, "ip", "route", "add", "224.0.0.0/4",
+                     "dev", "lo"]):
+            subprocess.run(cmd, check=True, capture_output=True)
+
+    def popen(self, args, **kw):
+        return subprocess.Popen(["ip", "netns", "exec", self.name, *args], cwd=REPO, **kw)
+
+    def pals(self, *args, **kw):
+        kw.setdefault("stdout", subprocess.DEVNULL)
+        kw.setdefault("stderr", tempfile.TemporaryFile())
+        return self.popen([sys.executable, "-m", "pals_cli.main", "bridge", *args], **kw)
+
+    def close(self):
+        for pid in subprocess.run(["ip", "netns", "pids", self.name], capture_output=True,
+                                  text=True).stdout.split():
+            try:
+                os.kill(int(pid), signal.SIGKILL)
+            except (ProcessLookupError, ValueError):
+                pass
+        subprocess.run(["ip", "netns", "del", self.name], capture_output=True)
+
+
+def wait_for(path: Path, timeout_s: float = 60.0) -> None:
+    t_end = time.monotonic() + timeout_s
+    while not path.exists():
+        if time.monotonic() > t_end:
+            raise SystemExit(f"timeout waiting for {path}")
+        time.sleep(0.02)
+
+
+def pct(xs, q):
+    s = sorted(xs)
+    return s[min(len(s) - 1, int(round(q / 100 * (len(s) - 1))))] if s else float("nan")
+
+
+def soak(ns: Netns, tmp: Path, rate: float, seconds: float) -> dict:
+    cap = tmp / "soak.log"
+    logger = ns.pals("log", *BUS, "--out", str(cap), "--out", str(tmp / "soak.mcap"),
+                     "--summary", str(tmp / "log.json"), "--ready-file", str(tmp / "log.ready"))
+    wait_for(tmp / "log.ready")
+    drive = ns.pals("drive", *BUS, *RT, "--rate", str(rate), "--plant", "inertia",
+                    "--summary", str(tmp / "drive.json"), "--ready-file", str(tmp / "drive.ready"))
+    wait_for(tmp / "drive.ready")
+    # the rig's bus load at this rate is ~5 frames per period (SYNC, 3 TPDOs, RPDO1): the
+    # background sender adds as many 8-byte frames again -> 2x the rig's load
+    bg = ns.popen([sys.executable, "-c", BACKGROUND, str(5 * rate), str(seconds + 6),
+                   str(tmp / "bg.json"), str(tmp / "bg.ready")])
+    wait_for(tmp / "bg.ready")
+    ctl = ns.pals("controller", *BUS, *RT, "--rate", str(rate), "--scheme", "torque", "--law",
+                  "test", "--duration", str(seconds), "--summary", str(tmp / "ctl.json"))
+    ctl.wait(seconds * 3 + 60)
+    bg.wait(60)
+    time.sleep(0.3)
+    for p in (drive, logger):
+        p.send_signal(signal.SIGINT)
+    for p in (drive, logger):
+        p.wait(60)
+    c = json.loads((tmp / "ctl.json").read_text())
+    d = json.loads((tmp / "drive.json").read_text())
+    lg = json.loads((tmp / "log.json").read_text())
+    sent_bg = json.loads((tmp / "bg.json").read_text())["sent"]
+    from can_bridge.logs import read_frames
+
+    frames = read_frames(cap).frames
+    ids = frames.arbitration_id.tolist()
+    ts = frames.timestamp.tolist()
+    lat, last_sync = [], None
+    for fid, t in zip(ids, ts):
+        if fid == 0x080:
+            last_sync = t
+        elif fid == 0x201 and last_sync is not None:
+            lat.append(t - last_sync)
+            last_sync = None
+    got = {k: ids.count(k) for k in (0x080, 0x181, 0x281, 0x182, 0x201, 0x7F0)}
+    syncs_sent = c["counts"]["cycles"] + 4  # + the shutdown SYNCs (3 stop cycles + 1 final)
+    return {
+        "rate_hz": rate, "seconds": seconds, "controller_exit": c["exit_code"],
+        "controller_reason": c["reason"],
+        "latency_bus_s": {"p50": pct(lat, 50), "p99": pct(lat, 99), "max": max(lat) if lat else None,
+                          "n": len(lat)},
+        "latency_controller_s": c["sync_to_rpdo_s"],
+        "sync_lateness_s": c["sync_lateness_s"],
+        "overruns": c["counts"]["overruns"], "skipped_slots": c["counts"]["skipped_slots"],
+        "cycles": c["counts"]["cycles"],
+        "lost": {"sync": syncs_sent - got[0x080],
+                 "drive_tpdo": d["counts"]["tpdos_sent"] - got[0x181] - got[0x281] - got[0x182],
+                 "background": sent_bg - got[0x7F0]},
+        "background_sent": sent_bg, "bus_load": lg["bus_load"],
+        "drive_quick_stops": d["counts"]["quick_stops"],
+    }
+
+
+def lockstep(ns: Netns, tmp: Path, plant: str, seconds: float) -> dict:
+    out = tmp / f"lock-{plant}"
+    p = ns.popen([sys.executable, "-m", "pals_cli.main", "bridge", "run", "--scheme", "torque",
+                  "--plant", plant, "--law", "hinf" if plant == "rig" else "test",
+                  "--duration", str(seconds), "--out", str(out), *BUS, *RT, "--format", ".mcap"],
+                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    p.wait(600)
+    run = json.loads((out / "run.json").read_text())
+    c = run["controller"]
+    # controlled cycles per second of the controller's own loop (boot excluded: its wall time
+    # starts at the first heartbeat); real time at 200 Hz = 200 cycles/s
+    return {"plant": plant, "exit": run["exit_code"], "cycles": c["counts"]["cycles"],
+            "cycles_per_s": c["cycles_per_s"], "x_real_time": c["cycles_per_s"] / 200.0}
+
+
+def equivalence(tmp: Path, scheme: str, seconds: float) -> dict:
+    from can_bridge.run import (
+        RunConfig, compare_metrics, controlled_topics, run_bridge, sync_sampled_topics,
+    )
+    from drake_systems.road import parse_road
+    from drake_systems.simulate import SimulationConfig, run_simulation, write_mcap
+
+    sim = run_simulation(SimulationConfig(scheme=scheme, road=parse_road("harmonic"),
+                                          duration_s=seconds + 0.01))
+    write_mcap(sim, tmp / f"sim-{scheme}.mcap")
+    run_bridge(RunConfig(scheme=scheme, duration_s=seconds, out_dir=str(tmp / f"br-{scheme}"),
+                         formats=(".mcap",)))
+    return compare_metrics(sync_sampled_topics(tmp / f"sim-{scheme}.mcap", 0.005, seconds),
+                           controlled_topics(tmp / f"br-{scheme}" / "bus.mcap", 0.005, seconds))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--seconds", type=float, default=20.0, help="soak length [s]")
+    ap.add_argument("--rate", type=float, default=1000.0, help="soak SYNC rate [Hz]")
+    ap.add_argument("--lockstep-seconds", type=float, default=10.0)
+    ap.add_argument("--skip-soak", action="store_true")
+    ap.add_argument("--equivalence", action="store_true")
+    args = ap.parse_args()
+    if os.geteuid() != 0:
+        raise SystemExit("needs root (ip netns)")
+    ns = Netns()
+    try:
+        with tempfile.TemporaryDirectory() as d:
+            tmp = Path(d)
+            if not args.skip_soak:
+                r = soak(ns, tmp, args.rate, args.seconds)
+                lb, lc = r["latency_bus_s"], r["latency_controller_s"]
+                print(f"soak {r['seconds']:g} s at {r['rate_hz']:g} Hz (2x bus load, "
+                      f"load {r['bus_load']['mean'] * 100:.1f} % of 1 Mbit/s without stuffing): "
+                      f"controller exit {r['controller_exit']} ({r['controller_reason']})")
+                print(f"  SYNC->RPDO1 on the bus: p50 {lb['p50'] * 1e3:.3f} ms, p99 "
+                      f"{lb['p99'] * 1e3:.3f} ms, max {lb['max'] * 1e3:.3f} ms over {lb['n']} cycles")
+                print(f"  SYNC->RPDO1 in the controller: p50 {lc['p50'] * 1e3:.3f} ms, p99 "
+                      f"{lc['p99'] * 1e3:.3f} ms, max {lc['max'] * 1e3:.3f} ms")
+                print(f"  SYNC lateness p99 {r['sync_lateness_s']['p99'] * 1e3:.3f} ms, max "
+                      f"{r['sync_lateness_s']['max'] * 1e3:.3f} ms; overruns {r['overruns']}, "
+                      f"skipped slots {r['skipped_slots']} of {r['cycles']} cycles; drive quick "
+                      f"stops {r['drive_quick_stops']}")
+                print(f"  frames lost: SYNC {r['lost']['sync']}, drive/rig TPDOs "
+                      f"{r['lost']['drive_tpdo']}, background {r['lost']['background']} of "
+                      f"{r['background_sent']}")
+            for plant in ("inertia", "rig"):
+                r = lockstep(ns, tmp, plant, args.lockstep_seconds)
+                print(f"lockstep 200 Hz, {plant} plant: {r['cycles']} cycles, "
+                      f"{r['cycles_per_s']:.0f} cycles/s = {r['x_real_time']:.1f}x real time "
+                      f"(exit {r['exit']})")
+            if args.equivalence:
+                for scheme in ("torque", "position"):
+                    rows = equivalence(tmp, scheme, 5.0)
+                    worst = max(rows.items(), key=lambda kv: kv[1]["diff_percent"])
+                    print(f"equivalence {scheme}, harmonic 5 s: worst {worst[0]} "
+                          f"{worst[1]['diff_percent']:.2f} %")
+                    for k, v in rows.items():
+                        print(f"  {k:38s} simulate {v['simulate']:10.4f}  bridge "
+                              f"{v['bridge']:10.4f}  {v['diff_percent']:7.2f} %")
+    finally:
+        ns.close()
+
+
+if __name__ == "__main__":
+    main()
