@@ -477,7 +477,11 @@ def enabled_tpdos(cap: Path) -> int:
 class Rig:
     """Logger (candump capture), drive and controller as real-time processes in ``ns``."""
 
-    def __init__(self, ns: Netns, tmp: Path, rate: int, duration_s: float, law: str = "test"):
+    def __init__(self, ns: Netns, tmp: Path, rate: int, duration_s: float, law: str = "test",
+                 timeout_periods: int | None = None):
+        self.extra_drive = (("--rpdo-timeout-periods", str(timeout_periods))
+                            if timeout_periods else ())
+        extra_ctl = (("--tpdo-timeout-periods", str(timeout_periods)) if timeout_periods else ())
         self.ns, self.tmp, self.rate = ns, tmp, rate
         self.cap = tmp / "cap.log"
         self.logger = ns.pals("bridge", "log", *BUS, "--out", str(self.cap), "--summary",
@@ -486,13 +490,13 @@ class Rig:
         self.start_drive()
         self.ctl = ns.pals("bridge", "controller", *BUS, "--rate", str(rate), "--scheme", "torque",
                            "--law", law, "--duration", str(duration_s), "--summary",
-                           str(tmp / "ctl.json"))
+                           str(tmp / "ctl.json"), *extra_ctl)
 
     def start_drive(self, tag: str = ""):
         ready = self.tmp / f"drive{tag}.ready"
         self.drive = self.ns.pals("bridge", "drive", *BUS, "--rate", str(self.rate), "--plant",
                                   "inertia", "--summary", str(self.tmp / f"drive{tag}.json"),
-                                  "--ready-file", str(ready))
+                                  "--ready-file", str(ready), *self.extra_drive)
         wait_for(ready)
 
     def wait_enabled(self, frames: int = 20, timeout_s: float = 60.0) -> None:
@@ -531,13 +535,14 @@ class Rig:
         return out
 
 
-def start_rig(ns: Netns, tmp: Path, rate: int, duration_s: float, attempts: int = 2) -> Rig:
+def start_rig(ns: Netns, tmp: Path, rate: int, duration_s: float, attempts: int = 2,
+              timeout_periods: int | None = None) -> Rig:
     """A rig that reached operation enabled; retried once (a loaded machine can miss the
     drive's 3-period RPDO deadline while the nodes start, which ends that run)."""
     for k in range(attempts):
         sub = tmp / f"try{k}"
         sub.mkdir(parents=True, exist_ok=True)
-        rig = Rig(ns, sub, rate, duration_s)
+        rig = Rig(ns, sub, rate, duration_s, timeout_periods=timeout_periods)
         try:
             rig.wait_enabled()
             return rig
@@ -592,7 +597,10 @@ ATTACK = textwrap.dedent("""
                 bus.send(can.Message(arbitration_id=m.arbitration_id, data=m.data,
                                      is_extended_id=False)); n += 1
         print(n); sys.exit(0)
-    period = {"flood": 0.0003, "random": 0.0005, "spoof": 0.001, "sync": 0.005, "load": 0.0002}[kind]
+    period = {"flood": 0.0003, "random": 0.0005, "random_bg": 0.0005, "spoof": 0.001,
+              "sync": 0.005, "load": 0.0002}[kind]
+    if kind == "load" and len(sys.argv) > 3:
+        period = 1.0 / float(sys.argv[3])  # frames per second
     spoof_rpdo = codec.frame(0x201, {"controlword": 0x0F, "target_torque_Nm": 90.0,
                                      "target_lss_angle_rad": 50.0})
     spoof_tpdo = [
@@ -620,6 +628,12 @@ ATTACK = textwrap.dedent("""
         elif kind == "random":
             fid = rnd.choice([rnd.randrange(0x001, 0x800), 0x181, 0x182, 0x281])
             if fid in (0x201, 0x301):
+                continue
+            data = bytes(rnd.randrange(256) for _ in range(rnd.randrange(9)))
+            bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
+        elif kind == "random_bg":
+            fid = rnd.randrange(0x001, 0x800)
+            if fid in (0x000, 0x080, 0x081, 0x181, 0x182, 0x201, 0x281, 0x301, 0x701, 0x702):
                 continue
             data = bytes(rnd.randrange(256) for _ in range(rnd.randrange(9)))
             bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
@@ -801,19 +815,27 @@ def rss_kb(pid: int) -> int | None:
 
 
 def part_soak(args) -> None:
+    for rate in args.soak_rates:
+        soak_one(args, rate, True)
+    soak_one(args, min(args.soak_rates), False)  # the same without extra traffic: a baseline
+
+
+def soak_one(args, rate: int, extra_traffic: bool) -> None:
     reason = netns_reason()
     duration = 60.0 * args.minutes
-    print(f"soak: {duration:g} s at 1 kHz, 2x bus load + background attack", flush=True)
+    print(f"soak: {duration:g} s at {rate} Hz" + (", 2x bus load + background attack"
+                                                   if extra_traffic else ", rig traffic only"), flush=True)
     if reason:
         row("soak", "soak", "-", f"skipped: {reason}", "-", None)
         return
-    rate = 1000
     tmp = Path(tempfile.mkdtemp(prefix="pals-rel-soak-"))
     with Netns() as ns:
-        rig = start_rig(ns, tmp, rate, duration + 2.0)
-        # 2x the rig's load: the rig is SYNC + 3 TPDOs + RPDO1 per ms; another 5 frames per ms
-        load = ns.python(ATTACK, "load", str(duration))
-        attack = ns.python(ATTACK, "random", str(duration))
+        rig = start_rig(ns, tmp, rate, duration + 2.0, timeout_periods=args.soak_timeout_periods)
+        # 2x the rig's load: the rig is SYNC + 3 TPDOs + RPDO1 per period; as many again with
+        # identifiers outside the schema, and random ids (never the schema's, so the logger's
+        # TPDO counts are the drive's own) every 0.5 ms
+        extra = [ns.python(ATTACK, "load", str(duration), str(5 * rate)),
+                 ns.python(ATTACK, "random_bg", str(duration))] if extra_traffic else []
         procs = {"logger": rig.logger, "drive": rig.drive, "controller": rig.ctl}
         rss: dict[str, list[int]] = {k: [] for k in procs}
         t_end = time.monotonic() + duration
@@ -824,7 +846,7 @@ def part_soak(args) -> None:
                 if v:
                     rss[k].append(v)
             time.sleep(1.0)
-        for p in (load, attack):
+        for p in extra:
             try:
                 p.communicate(timeout=60)
             except subprocess.TimeoutExpired:
@@ -842,9 +864,12 @@ def part_soak(args) -> None:
     lost_tpdo = (tpdos_sent - logged_tpdo) if tpdos_sent is not None else None
     growth = {k: (v[-1] - v[0]) / 1024 for k, v in rss.items() if len(v) >= 2}
     fmt = lambda x: "n/a" if x is None else f"{x * 1e3:.2f} ms"  # noqa: E731
-    row("soak", f"soak {duration:g} s at 1 kHz",
-        f"2x bus load (5 extra frames/ms) + random ids every 0.5 ms, {duration:g} s",
-        f"cycles {cc.get('cycles')}, enabled {cc.get('enabled_cycles')}; TPDOs sent by the drive "
+    ran_s = (cc.get("cycles") or 0) / rate
+    row("soak", f"soak {duration:g} s at {rate} Hz" + ("" if extra_traffic else ", no extra traffic"),
+        (f"2x bus load ({5 * rate} extra frames/s) + random ids every 0.5 ms, {duration:g} s; "
+         if extra_traffic else f"rig traffic only (baseline), {duration:g} s; ")
+        + f"RPDO/TPDO deadlines {args.soak_timeout_periods or 3} periods",
+        f"ran {ran_s:.1f} s: cycles {cc.get('cycles')}, enabled {cc.get('enabled_cycles')}; TPDOs sent by the drive "
         f"{tpdos_sent}, in the logger {logged_tpdo} (lost {lost_tpdo}); SYNCs seen by the drive "
         f"{syncs_sent}, logged {per_id.get('0x080')}; SYNC->RPDO p50 {fmt(lat.get('p50'))}, p99 "
         f"{fmt(lat.get('p99'))}, max {fmt(lat.get('max'))}; overruns {cc.get('overruns')}, "
@@ -907,6 +932,11 @@ def main(argv=None) -> int:
     ap.add_argument("--attack-rate", type=int, default=100,
                     help="SYNC rate [Hz] of the attack and fault runs (200 = the rig's default)")
     ap.add_argument("--minutes", type=float, default=1.0, help="soak duration [min]")
+    ap.add_argument("--soak-timeout-periods", type=int, default=20,
+                    help="drive RPDO / controller TPDO deadline in the soak [periods] (3 = the "
+                         "default, which Python nodes on a loaded 2-core machine miss at 1 kHz)")
+    ap.add_argument("--soak-rates", type=int, nargs="+", default=[1000, 200],
+                    help="SYNC rates [Hz] of the soak runs")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", dest="json_path", default=None)
     ap.add_argument("--no-docs", action="store_true", help="do not rewrite docs/reliability.md")
