@@ -324,10 +324,22 @@ class ResidualResult:
     data: ReplayData
     wall_time_s: float
     n_replays: int
+    log_path: str = ""
 
     def as_json(self) -> dict:
-        return {"error_before": self.error_before, "error_after": self.error_after,
-                "findings": self.findings, "signals": self.signals}
+        """The ``--json`` document (exactly these four keys; NaN -> null)."""
+        return _finite({"error_before": self.error_before, "error_after": self.error_after,
+                        "findings": self.findings, "signals": self.signals})
+
+
+def _finite(obj):
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    return obj
 
 
 def load_model_file(path: str | os.PathLike) -> Model:
@@ -347,9 +359,9 @@ def save_model_file(result: ResidualResult, path: str | os.PathLike) -> Path:
     only the values that differ from the declared defaults) and ``"sensors"`` (``pals residual --model``)."""
     default = Parameters().as_dict()
     params = {k: v for k, v in result.final.params.as_dict().items() if v != default[k]}
-    doc = {"source": "pals residual", "log": result.data and os.fspath(getattr(result, "log_path", "")),
-           "parameters": params, "sensors": dict(result.final.sensors), "findings": result.findings,
-           "error_before": result.error_before, "error_after": result.error_after}
+    doc = _finite({"source": "pals residual", "log": result.log_path,
+                   "parameters": params, "sensors": dict(result.final.sensors), "findings": result.findings,
+                   "error_before": result.error_before, "error_after": result.error_after})
     out = Path(path)
     tmp = out.with_name(out.name + ".partial")
     tmp.write_text(json.dumps(doc, indent=2, sort_keys=True) + "\n")

@@ -15,11 +15,12 @@ the candidate effects (``parameters.py``: suspension friction, strut damping asy
 progressive strut spring) that ``rig.py`` also carries.
 
 Why not the Drake Diagram: its SymbolicVectorSystems bake the parameter values into their
-Expressions, so a least-squares fit would rebuild the Diagram (~1 s) and run Drake's
-error-controlled integrator (~1-3 s per 50 s of log) per residual evaluation, several hundred
-of them per ``pals residual``. The same equations here, compiled with numba and integrated with
-a fixed-step RK4 at ``substeps`` x the log rate, replay 50 s of a 200 Hz log in ~0.1 s
-(``bench/bench_residual.py``). The equations are held against ``RigModel.evaluate`` /
+Expressions (no numeric parameters), so every residual evaluation of a fit would rebuild the
+Diagram (measured 0.16 s) and run Drake's error-controlled integrator with the full drive
+(measured: 5 s of the torque scheme in 3.4 s; the 50 s passive sweep in tens of seconds on this
+shared machine), and ``pals residual`` needs several hundred evaluations. The same equations
+here, compiled with numba and integrated with a fixed-step RK4 (step <= 1 ms), replay 50 s of a
+200 Hz log in 33 ms of CPU (``bench/bench_residual.py``): ~100x less than one Diagram run. The equations are held against ``RigModel.evaluate`` /
 ``shaft_evaluate`` / ``drive_evaluate`` (numpy) at random states in ``tests/test_residual_replay.py``,
 and the final model of a fit is checked against the Drake Diagram by the same test.
 
