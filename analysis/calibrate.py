@@ -628,3 +628,32 @@ def write_table3_model(path: str | os.PathLike, params: Parameters, report: Mapp
     tmp.write_text(json.dumps(doc, indent=2, sort_keys=True) + "\n")
     os.replace(tmp, out)
     return out
+
+
+def cached_table3_model(params: Parameters | None = None, cache_dir: str | os.PathLike | None = None,
+                        progress: Callable[[str], None] | None = None) -> tuple[Path, dict]:
+    """The Table III calibration as a model file, computed once per starting model.
+
+    Cached in ``$PALS_CACHE_DIR`` (or ``~/.cache/pals``, as the H-inf synthesis) under a hash of
+    the starting parameters, the candidate list and this module's thresholds; returns
+    ``(path, report)``. For ``pals table3 --calibrated`` without a file of its own.
+    """
+    import hashlib
+
+    start = params or Parameters()
+    key = json.dumps({"params": start.as_dict(), "candidates": TABLE3_CANDIDATES + tuple(TABLE3_EXTRA),
+                      "extra": {k: dataclasses.astuple(v) for k, v in TABLE3_EXTRA.items()},
+                      "min_score": MIN_SCORE, "windows": TABLE3_WINDOWS, "dt": TABLE3_DT_S, "version": 1},
+                     sort_keys=True, default=str)
+    digest = hashlib.sha256(key.encode()).hexdigest()[:16]
+    root = Path(cache_dir or os.environ.get("PALS_CACHE_DIR") or Path.home() / ".cache" / "pals")
+    path = root / f"table3-calibrated-{digest}.json"
+    if path.is_file():
+        try:
+            return path, json.loads(path.read_text())["report"]
+        except (ValueError, KeyError):
+            log.warning("%s: unreadable cache entry, recomputing", path)
+    root.mkdir(parents=True, exist_ok=True)
+    calibrated, report = calibrate_to_table3(start, progress=progress)
+    write_table3_model(path, calibrated, report)
+    return path, report

@@ -33,3 +33,19 @@ def test_calibration_adds_dissipation_and_closes_the_passive_gap(tmp_path):
     path = C.write_table3_model(tmp_path / "t3.json", p, rep)
     assert load_parameter_file(path) == {name: value}
     json.loads(path.read_text())  # the report is plain JSON
+
+
+def test_cached_table3_model_is_computed_once(tmp_path, monkeypatch):
+    """The second call reads the cache (no calibration run)."""
+    calls = []
+    real = C.calibrate_to_table3
+
+    def counting(params=None, **kw):
+        calls.append(1)
+        return real(params, candidates=("suspension_friction",), max_effects=1)
+
+    monkeypatch.setattr(C, "calibrate_to_table3", counting)
+    path, rep = C.cached_table3_model(cache_dir=tmp_path)
+    path2, rep2 = C.cached_table3_model(cache_dir=tmp_path)
+    assert calls == [1] and path == path2 and rep2 == json.loads(path.read_text())["report"]
+    assert "suspension_friction_N" in load_parameter_file(path)
