@@ -245,6 +245,24 @@ def write_figures(results: list[dict], directory: Path) -> list[str]:
     return written
 
 
+def _calibrate_on_passive_column(overrides: dict, quiet: bool) -> str:
+    """``--calibrated`` alone: ``analysis.calibrate.cached_table3_model`` from the declared model
+    (+ ``--set``); prints what it found and the passive figures before/after to stderr."""
+    from analysis.calibrate import cached_table3_model
+    from drake_systems.parameters import Parameters
+
+    path, rep = cached_table3_model(Parameters().with_overrides(overrides))
+    if not quiet:
+        found = ", ".join(f"{f['effect']} (" + ", ".join(f"{k} = {v:.4g}" for k, v in f["parameters"].items()) + ")"
+                          for f in rep["findings"]) or "nothing"
+        click.echo(f"calibration on the passive column of Table III (replay, i_q = 0): {found}; model {path}", err=True)
+        for road, figs in rep["paper"].items():
+            for metric, paper in figs.items():
+                click.echo(f"  {road:<9s} {metric:<30s} before {rep['before'][road][metric]:6.2f}  "
+                           f"after {rep['after'][road][metric]:6.2f}  paper {paper:6.2f}", err=True)
+    return str(path)
+
+
 @click.command()
 @click.option("--json", "as_json", is_flag=True, help="Print {\"rows\": [...]} as JSON.")
 @click.option("--figures", "figures_dir", default=None, metavar="DIR",
@@ -254,9 +272,10 @@ def write_figures(results: list[dict], directory: Path) -> list[str]:
 @click.option("--quick", is_flag=True, help="Shortened cases (tests, smoke runs); not the paper's windows.")
 @click.option("--cases", "case_list", default=None, metavar="ROAD:SCHEME,...",
               help="Run only these cases (e.g. harmonic:passive,harmonic:torque); default all 9.")
-@click.option("--calibrated", "model_file", default=None, metavar="FILE.json",
+@click.option("--calibrated", "model_file", default=None, metavar="FILE.json", is_flag=False, flag_value="auto",
               help="Simulate a calibrated model: a parameter file from `pals residual --save-model` "
-                   "(or `pals model --json`); --set applies on top.")
+                   "(or `pals model --json`); --set applies on top. `--calibrated` without a file: "
+                   "first fit the candidate effects to the paper's passive column (cached).")
 @clean_errors
 def table3(as_json: bool, figures_dir: str | None, set_items, quick: bool, case_list: str | None,
            model_file: str | None) -> None:
@@ -265,6 +284,8 @@ def table3(as_json: bool, figures_dir: str | None, set_items, quick: bool, case_
 
     overrides = parse_set(set_items)
     only = parse_cases(case_list)
+    if model_file == "auto" and not Path("auto").is_file():
+        model_file = _calibrate_on_passive_column(overrides, quiet=as_json)
     if model_file is not None:
         from analysis.errors import ConfigError
         from drake_systems.simulate import load_parameter_file

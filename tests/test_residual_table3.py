@@ -49,3 +49,26 @@ def test_cached_table3_model_is_computed_once(tmp_path, monkeypatch):
     path2, rep2 = C.cached_table3_model(cache_dir=tmp_path)
     assert calls == [1] and path == path2 and rep2 == json.loads(path.read_text())["report"]
     assert "suspension_friction_N" in load_parameter_file(path)
+
+
+def test_table3_calibrated_without_a_file_uses_the_passive_calibration(tmp_path, monkeypatch):
+    """`pals table3 --calibrated` (no FILE) simulates the model cached_table3_model returns."""
+    from click.testing import CliRunner
+
+    from pals_cli.main import cli
+
+    model = C.write_table3_model(tmp_path / "m.json", Parameters(rail_friction_N=150.0),
+                                 {"findings": [{"effect": "rail_friction", "parameters": {"rail_friction_N": 150.0}}],
+                                  "paper": {}, "before": {}, "after": {}})
+    seen = []
+
+    def fake(params=None, **kw):
+        seen.append(params)
+        return model, json.loads(model.read_text())["report"]
+
+    monkeypatch.setattr(C, "cached_table3_model", fake)
+    res = CliRunner().invoke(cli, ["table3", "--calibrated", "--quick", "--cases", "bump:passive"],
+                             catch_exceptions=False)
+    assert res.exit_code == 0, res.output
+    assert len(seen) == 1 and f"calibrated parameter file {model}" in res.output
+    assert "rail_friction (rail_friction_N = 150)" in res.output
