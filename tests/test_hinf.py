@@ -68,10 +68,22 @@ def designs(tmp_path_factory):
 
 
 def test_controllers_are_verified_by_our_own_closed_loop(designs):
+    """The gamma the iteration reports is the norm of our own closed loop F_l(P, K): stable, within
+    1 % (measured 3.6450 reported, 3.6430 verified for the default weights)."""
     for d in designs.values():
-        assert d.closed_loop_stable and d.consistent
+        assert d.method == "riccati" and d.closed_loop_stable and d.consistent
         assert d.gamma_verified == pytest.approx(d.gamma_reported, rel=0.01)
-        assert 1.0 < d.gamma_verified < 2.0
+        assert d.gamma_verified <= d.gamma_reported * (1 + 1e-6)  # ||F_l(P, K)|| < gamma for a central controller at gamma
+        assert 1.0 < d.gamma_verified < 10.0
+
+
+def test_an_inconsistent_synthesis_claim_is_flagged(monkeypatch):
+    """A routine that claims a gamma its controller does not reach is reported, not trusted."""
+    real = hinf.riccati_gamma_iteration
+    monkeypatch.setattr(hinf, "riccati_gamma_iteration", lambda P, nu, ny: (real(P, nu, ny)[0], 0.5))
+    d = hinf.synthesize("torque")
+    assert not d.consistent and d.gamma_verified > 1.0
+    assert any("reported gamma 0.5" in n for n in d.notes)
 
 
 def test_both_schemes_are_the_same_design_through_the_shaft(designs):
@@ -81,23 +93,43 @@ def test_both_schemes_are_the_same_design_through_the_shaft(designs):
     assert np.allclose(np.abs(t(1j * f)), factor * np.abs(p(1j * f)), rtol=1e-3)
 
 
+def _is_band_pass(gains) -> bool:
+    """|K| at 0.1 Hz and at 20 Hz below half of the lowest |K| at 0.5, 2 and 5 Hz."""
+    lo, band, hi = gains[0], gains[1:4], gains[4]
+    return max(lo, hi) < 0.5 * min(band)
+
+
 def test_controller_is_a_band_pass_for_both_inputs(designs):
+    """Section IV.A: the H-inf controller is a 0.5-5 Hz band-pass from y1 and from y2."""
     for d in designs.values():
         g = hinf.band_gains(d.controller)
+        assert g["frequency_hz"] == [0.1, 0.5, 2.0, 5.0, 20.0]
         for key in ("from_suspension_deflection", "from_sprung_acceleration"):
-            lo, mid_a, mid_b, hi = g[key][0], g[key][1], g[key][2], g[key][4]
-            assert lo < mid_a and lo < 0.8 * max(mid_a, mid_b)
-            assert hi < 0.5 * max(mid_a, mid_b)
+            assert _is_band_pass(g[key]), (d.scheme, key, g[key])
+
+
+def test_the_printed_weights_give_no_band_pass(tmp_path, monkeypatch):
+    """Why W_eff was changed: with eq. (24) as printed the controller keeps (or raises) its gain
+    towards DC from both inputs (a constant torque costs only the flat 1/350)."""
+    monkeypatch.setenv("PALS_CACHE_DIR", str(tmp_path))
+    d = hinf.design("torque", weights=hinf.Weights.paper())
+    assert d.consistent
+    g = hinf.band_gains(d.controller)
+    for key in ("from_suspension_deflection", "from_sprung_acceleration"):
+        assert not _is_band_pass(g[key])
+        assert g[key][0] > 0.5 * g[key][2]  # 0.1 Hz gain not below half the 2 Hz gain
 
 
 def test_closed_loop_attenuates_the_2hz_body_resonance(designs):
+    """Linear closed loop at 2 Hz: acceleration cut by a paper-like amount (measured ratio 0.57),
+    not the ~75 % of eq. (24)'s 1/350 effort gain (ratio 0.24)."""
     P, _ = hinf.generalized_plant("torque")
     d = designs["torque"]
     K = hinf._rescale_to_plant(d.controller, hinf.PlantScaling(u_per_unit=100.0))
     w = 2 * np.pi * 2.0
     closed = abs(hinf.lft(P, K, 1, 2)(1j * w)[0, 0])
     opened = abs(hinf.lft(P, control.ss([], [], [], np.zeros((1, 2))), 1, 2)(1j * w)[0, 0])
-    assert closed < 0.5 * opened
+    assert 0.4 * opened < closed < 0.75 * opened
 
 
 def test_rocker_torque_stays_within_the_drive_at_the_2hz_road(designs):
@@ -149,10 +181,11 @@ def test_cache_is_keyed_by_the_inputs(designs, tmp_path, monkeypatch):
     assert len(files) == 1
     d2 = hinf.design("torque")
     assert np.allclose(d1.controller.A, d2.controller.A) and d2.gamma_verified == d1.gamma_verified
-    hinf.design("torque", weights=hinf.Weights(effort_gain_scale=2.0))
+    hinf.design("torque", weights=hinf.Weights(effort_gain_scale=2.0))  # a weight change: new key
+    hinf.design("torque", weights=hinf.Weights(effort_lowfreq_order=1))
     hinf.design("torque", Parameters().with_overrides({"sprung_mass_kg": 300.0}))
     hinf.design("torque", Parameters().with_overrides({"epsilon": 0.7}))  # not a plant parameter: same key
-    assert len(list(tmp_path.glob("hinf-torque-*.pkl"))) == 3
+    assert len(list(tmp_path.glob("hinf-torque-*.pkl"))) == 4
     files[0].write_bytes(b"garbage")  # a corrupt entry is recomputed, not fatal
     assert hinf.design("torque").consistent
 
