@@ -39,18 +39,20 @@ BACKGROUND = textwrap.dedent("""
     bus = can.Bus(interface="udp_multicast", channel="239.74.163.2")
     msg = can.Message(arbitration_id=0x7F0, data=bytes(8), is_extended_id=False)
     open(ready, "w").write("ready")
+    import signal
+    stop = []
+    signal.signal(signal.SIGINT, lambda *a: stop.append(1))
+    # bursts once per millisecond (a Python sleep cannot pace single frames at 5 kHz)
     n, t0 = 0, time.perf_counter()
-    period = 1.0 / rate
-    while True:
+    while not stop:
         t = time.perf_counter()
         if t - t0 >= seconds:
             break
-        target = t0 + n * period
-        if t < target:
-            time.sleep(max(0.0, target - t - 2e-4))
-            continue
-        bus.send(msg)
-        n += 1
+        due = int((t - t0) * rate)
+        while n < due:
+            bus.send(msg)
+            n += 1
+        time.sleep(0.001)
     json.dump({"sent": n}, open(out, "w"))
 """)
 
@@ -95,22 +97,29 @@ def pct(xs, q):
     return s[min(len(s) - 1, int(round(q / 100 * (len(s) - 1))))] if s else float("nan")
 
 
-def soak(ns: Netns, tmp: Path, rate: float, seconds: float) -> dict:
+def soak(ns: Netns, tmp: Path, rate: float, seconds: float, sync_timeout: float = 0.05) -> dict:
     cap = tmp / "soak.log"
-    logger = ns.pals("log", *BUS, "--out", str(cap), "--out", str(tmp / "soak.mcap"),
+    logger = ns.pals("log", *BUS, "--rt-priority", "40", "--out", str(cap), "--out", str(tmp / "soak.mcap"),
                      "--summary", str(tmp / "log.json"), "--ready-file", str(tmp / "log.ready"))
     wait_for(tmp / "log.ready")
+    # SYNC timeout 50 ms: a stall of the Python loop must show up as overruns in the figures,
+    # not end the soak with a quick stop (the default 2.5 periods = 2.5 ms at 1 kHz)
     drive = ns.pals("drive", *BUS, *RT, "--rate", str(rate), "--plant", "inertia",
+                    "--sync-timeout", str(sync_timeout),
                     "--summary", str(tmp / "drive.json"), "--ready-file", str(tmp / "drive.ready"))
     wait_for(tmp / "drive.ready")
     # the rig's bus load at this rate is ~5 frames per period (SYNC, 3 TPDOs, RPDO1): the
     # background sender adds as many 8-byte frames again -> 2x the rig's load
-    bg = ns.popen([sys.executable, "-c", BACKGROUND, str(5 * rate), str(seconds + 6),
+    bg = ns.popen([sys.executable, "-c", BACKGROUND, str(5 * rate), str(seconds + 60),
                    str(tmp / "bg.json"), str(tmp / "bg.ready")])
     wait_for(tmp / "bg.ready")
+    # TPDO timeout 20 cycles: likewise, a missed cycle is counted (missing_tpdo_cycles), the
+    # soak goes on
     ctl = ns.pals("controller", *BUS, *RT, "--rate", str(rate), "--scheme", "torque", "--law",
-                  "test", "--duration", str(seconds), "--summary", str(tmp / "ctl.json"))
+                  "test", "--duration", str(seconds), "--tpdo-timeout-periods", "20",
+                  "--summary", str(tmp / "ctl.json"))
     ctl.wait(seconds * 3 + 60)
+    bg.send_signal(signal.SIGINT)
     bg.wait(60)
     time.sleep(0.3)
     for p in (drive, logger):
@@ -134,7 +143,7 @@ def soak(ns: Netns, tmp: Path, rate: float, seconds: float) -> dict:
             lat.append(t - last_sync)
             last_sync = None
     got = {k: ids.count(k) for k in (0x080, 0x181, 0x281, 0x182, 0x201, 0x7F0)}
-    syncs_sent = c["counts"]["cycles"] + 4  # + the shutdown SYNCs (3 stop cycles + 1 final)
+    syncs_sent = c["counts"]["syncs_sent"]
     return {
         "rate_hz": rate, "seconds": seconds, "controller_exit": c["exit_code"],
         "controller_reason": c["reason"],
@@ -143,6 +152,7 @@ def soak(ns: Netns, tmp: Path, rate: float, seconds: float) -> dict:
         "latency_controller_s": c["sync_to_rpdo_s"],
         "sync_lateness_s": c["sync_lateness_s"],
         "overruns": c["counts"]["overruns"], "skipped_slots": c["counts"]["skipped_slots"],
+        "missing_tpdo_cycles": c["counts"]["missing_tpdo_cycles"],
         "cycles": c["counts"]["cycles"],
         "lost": {"sync": syncs_sent - got[0x080],
                  "drive_tpdo": d["counts"]["tpdos_sent"] - got[0x181] - got[0x281] - got[0x182],
@@ -209,7 +219,8 @@ def main() -> None:
                       f"{lc['p99'] * 1e3:.3f} ms, max {lc['max'] * 1e3:.3f} ms")
                 print(f"  SYNC lateness p99 {r['sync_lateness_s']['p99'] * 1e3:.3f} ms, max "
                       f"{r['sync_lateness_s']['max'] * 1e3:.3f} ms; overruns {r['overruns']}, "
-                      f"skipped slots {r['skipped_slots']} of {r['cycles']} cycles; drive quick "
+                      f"skipped slots {r['skipped_slots']} of {r['cycles']} cycles, cycles with "
+                      f"TPDOs missing {r['missing_tpdo_cycles']}; drive quick "
                       f"stops {r['drive_quick_stops']}")
                 print(f"  frames lost: SYNC {r['lost']['sync']}, drive/rig TPDOs "
                       f"{r['lost']['drive_tpdo']}, background {r['lost']['background']} of "

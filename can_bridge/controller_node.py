@@ -165,7 +165,7 @@ CONTROLLER_COUNTERS = (
     "duplicate_tpdo", "unknown_id", "bad_length", "non_data",
     "error_frames", "bus_off", "bus_off_cycles", "unsent_sync_cycles", "tx_errors", "reenables", "emcy_received",
     "node_reboots", "frames", "implausible_tpdo", "state_unconfirmed",
-    "command_saturated", "bad_heartbeats",
+    "command_saturated", "bad_heartbeats", "syncs_sent",
 )
 
 
@@ -225,6 +225,7 @@ class ControllerNode:
         self.hb.watch(DRIVE_NODE_ID, self.cfg.heartbeat_timeout_s)
         self.hb.watch(RIG_IO_NODE_ID, self.cfg.heartbeat_timeout_s)
         self._cycle: dict[int, dict[str, float]] = {}
+        self._copies: dict[int, list[dict[str, float]]] = {}
         self._sync_counter = 0
         self._bus_off = False
         self._last_bus_problem_s: float | None = None
@@ -261,8 +262,11 @@ class ControllerNode:
     def _sync(self) -> bool:
         if self.cfg.sync_counter:
             self._sync_counter = self._sync_counter % 240 + 1
-            return self._send(SYNC_COB_ID, {"sync_counter": self._sync_counter})
-        return self._send(SYNC_COB_ID, data=b"")
+            ok = self._send(SYNC_COB_ID, {"sync_counter": self._sync_counter})
+        else:
+            ok = self._send(SYNC_COB_ID, data=b"")
+        self.counts["syncs_sent"] += ok
+        return ok
 
     def _rpdo1(self, controlword: int, torque: float, angle: float) -> bool:
         return self._send(RPDO1, {"controlword": controlword, "target_torque_Nm": torque,
@@ -303,9 +307,11 @@ class ControllerNode:
                 self.counts["implausible_tpdo"] += 1
                 self.rejected[why] = self.rejected.get(why, 0) + 1
                 return
+            copies = self._copies.setdefault(fid, [])
+            copies.append(v)
             if fid in self._cycle:
                 # A second plausible copy within one cycle: a spoofing node or a replay. The
-                # first one (the real node answers right after SYNC) is kept.
+                # cycle uses the copy closest to the last unambiguous sample (_resolve).
                 self.counts["duplicate_tpdo"] += 1
                 return
             self._cycle[fid] = v
@@ -330,7 +336,8 @@ class ControllerNode:
         1.5x the 3000 rpm speed limit, an LSS angle that moves at most 1.5x the speed limit per
         period since the last accepted sample, a valid CiA 402 state and mode, and a rig I/O
         counter 1..3 ahead of the last accepted one (up to two samples lost; resynchronised
-        after ``tpdo_timeout_periods`` cycles without an accepted one).
+        after 3 cycles without an accepted one). The angle check is skipped after
+        ``tpdo_timeout_periods`` cycles without an accepted TPDO1.
         """
         last = self._accepted.get(fid)
         gap = self.counts["cycles"] - self._accepted_cycle.get(fid, -10**9)
@@ -351,16 +358,30 @@ class ControllerNode:
             if abs(v["iq_A"]) > 1.05 * PEAK_CURRENT_A:
                 return "current_range"
         elif fid == RIG_TPDO1:
-            if last is not None and gap <= self.cfg.tpdo_timeout_periods:
+            if last is not None and gap <= 3:
                 ahead = (int(v["rig_io_sample_counter"]) - int(last["rig_io_sample_counter"])) % 256
                 if not 1 <= ahead <= 3:
                     return "rig_counter"
         return None
 
-    def _accept_cycle(self) -> None:
-        for fid, v in self._cycle.items():
-            self._accepted[fid] = v
-            self._accepted_cycle[fid] = self.counts["cycles"]
+    def _resolve(self) -> None:
+        """Pick one copy per TPDO for this cycle; unambiguous ones become the new reference.
+
+        Where a cycle brought several plausible copies of one TPDO (spoofing), the one closest
+        to the last unambiguous sample is used and the reference is left alone, so a spoofed
+        copy can never become the yardstick for the real node's next frame.
+        """
+        key = {TPDO1: "lss_angle_rad", TPDO2: "hss_speed_rad_s",
+               RIG_TPDO1: "suspension_deflection_m"}
+        for fid, copies in self._copies.items():
+            if len(copies) == 1:
+                self._accepted[fid] = copies[0]
+                self._accepted_cycle[fid] = self.counts["cycles"]
+                continue
+            ref = self._accepted.get(fid)
+            if ref is not None:
+                k = key[fid]
+                self._cycle[fid] = min(copies, key=lambda v: abs(v[k] - ref[k]))
 
     def _flush(self) -> None:
         flush = getattr(self.bus, "flush_tx_buffer", None)
@@ -449,11 +470,11 @@ class ControllerNode:
         # the cycle's RPDO1 was already sent: each stop cycle is SYNC (latches the previous
         # RPDO1), TPDOs, then the stop command; a final SYNC latches the last one.
         for _ in range(self.cfg.stop_cycles if clean else 2):
-            self._cycle = {}
+            self._cycle, self._copies = {}, {}
             self._sync()
             self._receive_until(self.clock() + wait, True)
             self._rpdo1(cw, 0.0, 0.0)
-        self._cycle = {}
+        self._cycle, self._copies = {}, {}
         self._sync()
         self._receive_until(self.clock() + wait, True)
         self._nmt(NmtCommand.ENTER_PRE_OPERATIONAL, 0)
@@ -490,6 +511,7 @@ class ControllerNode:
                     self.counts["overruns"] += 1
                 self.lateness.append(late)
             self._cycle = {}
+            self._copies = {}
             t_sync = self.clock()
             sent = self._sync()
             self.counts["cycles"] += 1
@@ -526,7 +548,7 @@ class ControllerNode:
                     self._rpdo1(CW_ENABLE_OPERATION, *self.command)
                 continue
             missing_run = 0
-            self._accept_cycle()
+            self._resolve()
             y = {**self._cycle[TPDO1], **self._cycle[TPDO2], **self._cycle[RIG_TPDO1]}
             state = state_of_statusword(int(y["statusword"]))
             state_cycles = state_cycles + 1 if state == self.drive_state else 0

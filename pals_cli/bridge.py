@@ -228,9 +228,10 @@ def controller(interface, channel, bitrate, rate_hz, timing, scheme, law, durati
               help="Metadata stored in the MCAP 'gateway_logger' record.")
 @click.option("--summary", "summary_path", default=None, metavar="FILE.json")
 @click.option("--ready-file", default=None, hidden=True)
+@_rt_option
 @clean_errors
 def log_cmd(interface, channel, bitrate, outputs, time_base, rate_hz, duration_s, meta_items,
-            summary_path, ready_file):
+            summary_path, ready_file, rt_priority):
     """Gateway logger: every frame to candump/ASC/BLF/TRC and/or MCAP, with counters and bus load."""
     from can_bridge.bus import make_bus
     from can_bridge.logger import GatewayLogger, log_bus
@@ -247,6 +248,7 @@ def log_cmd(interface, channel, bitrate, outputs, time_base, rate_hz, duration_s
                            period_s=1.0 / rate_hz, metadata=meta,
                            channel=channel or interface)
     try:
+        _set_rt_priority(rt_priority)
         bus = make_bus(interface, channel, bitrate)
     except BaseException:
         logger.close()
