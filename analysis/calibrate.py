@@ -14,8 +14,9 @@ Workflow (:func:`find_effects`):
    least_squares`` (trf, physical bounds) on the *fit window* (the first ``FIT_FRACTION`` after
    the warm-up) and judged on the *held-out window* (the rest): its score is the relative
    reduction of the held-out sum of squared normalised residuals. An effect is accepted when its
-   score is at least ``MIN_SCORE`` and its BIC improves (n_eff ln(SSE ratio) + k ln n_eff < 0,
-   n_eff the effective number of independent residual samples). Greedy: after the best effect
+   score is at least ``MIN_SCORE``, the held-out RMS drops by ``MIN_RMS_REDUCTION``, its BIC
+   improves (n_eff ln(SSE ratio) + k ln n_eff < 0) and the nested F-test gives p < ``MAX_P_VALUE``,
+   n_eff being the effective number of independent residual samples (``residual.effective_samples``). Greedy: after the best effect
    is accepted, every remaining candidate is fitted again on top of it for a second one.
 
 Sensor candidates act on the predicted outputs only: they are fitted with the plant held, which
@@ -56,6 +57,9 @@ MIN_SCORE = 0.10  #: minimum relative reduction of the held-out squared error fo
 #: (measurement noise, quantization, and inputs known only at the 200 Hz samples: with a 0.03 rad
 #: backlash the true parameters leave 0.7 % and a 7 N "rail friction" trims 0.75 % of it).
 MIN_RMS_REDUCTION = 0.01
+#: Significance of the added parameters (nested-model F-test on the fit window with the effective
+#: number of independent residual samples, so a coloured residual does not count every sample).
+MAX_P_VALUE = 0.01
 MAX_EFFECTS = 2
 #: Candidates are fitted and scored on at most this much log after the warm-up [s] (70 % fit,
 #: 30 % held out): 20 s at 200 Hz hold many periods of every rig mode, and a 50 s log then
@@ -284,10 +288,12 @@ class Candidate:
     score: float  #: relative reduction of the held-out squared error
     delta_bic: float
     rms_reduction: float  #: reduction of the held-out RMS normalised residual [1]
+    p_value: float  #: F-test of the added parameters on the fit window, n_eff samples
 
     @property
     def accepted(self) -> bool:
-        return self.score >= MIN_SCORE and self.delta_bic < 0 and self.rms_reduction >= MIN_RMS_REDUCTION
+        return (self.score >= MIN_SCORE and self.delta_bic < 0 and self.rms_reduction >= MIN_RMS_REDUCTION
+                and self.p_value < MAX_P_VALUE)
 
 
 def _try(ev: Evaluator, base: Fit, effect: Effect, accepted: Sequence[Effect], n_eff: float) -> Candidate:
@@ -301,7 +307,19 @@ def _try(ev: Evaluator, base: Fit, effect: Effect, accepted: Sequence[Effect], n
     dbic = n_eff * math.log(ratio) + len(effect.parameters) * math.log(n_eff)
     n_held = (ev.held_slice.stop - ev.held_slice.start) * len(ev.channels)
     rms_red = math.sqrt(base.sse_held / n_held) - math.sqrt(f.sse_held / n_held)
-    return Candidate(f, float(score), float(dbic), float(rms_red))
+    return Candidate(f, float(score), float(dbic), float(rms_red), f_test(base.sse_fit, f.sse_fit,
+                                                                          len(effect.parameters), f.n_free, n_eff))
+
+
+def f_test(sse_base: float, sse_new: float, added: int, n_free: int, n_eff: float) -> float:
+    """p-value of F = ((SSE0 - SSE1)/k) / (SSE1/(n_eff - n_free)) (1 when nothing improved)."""
+    from scipy.stats import f as f_dist
+
+    dof = n_eff - n_free
+    if sse_new >= sse_base or dof <= 0 or sse_new <= 0:
+        return 1.0 if sse_new >= sse_base else 0.0
+    stat = ((sse_base - sse_new) / added) / (sse_new / dof)
+    return float(f_dist.sf(stat, added, dof))
 
 
 def _joint(accepted: Sequence[Effect]) -> list[EffectParameter]:
@@ -410,8 +428,10 @@ def find_effects(data: ReplayData, declared: Model | None = None, candidates: Se
             cand = _try(ev, current, eff, accepted, n_eff)
             tried.append(cand)
             rows.append({"round": round_no, "effect": eff.label, "score": cand.score, "delta_bic": cand.delta_bic,
-                         "rms_reduction": cand.rms_reduction, "parameters": cand.fit.values, "accepted": False})
-            say(f"round {round_no}: {eff.label:<45s} score {cand.score:+.3f}  dBIC {cand.delta_bic:+.1f}")
+                         "rms_reduction": cand.rms_reduction, "p_value": cand.p_value,
+                         "parameters": cand.fit.values, "accepted": False})
+            say(f"round {round_no}: {eff.label:<45s} score {cand.score:+.3f}  dBIC {cand.delta_bic:+.1f}  "
+                f"dRMS {cand.rms_reduction:+.4f}  p {cand.p_value:.2g}")
         good = [c for c in tried if c.accepted]
         if not good:
             break
