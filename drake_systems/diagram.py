@@ -5,12 +5,15 @@ Python runs only in a scheme's discrete controller (at 200 Hz) and between ``Adv
 
 Loop structure (no algebraic loops): the rig and drive outputs are state functions; the shaft's
 torque T_s has direct feedthrough from both. Signals that depend on inputs (sprung acceleration,
-tyre force) come from the stateless ``rig_signals`` system, which only loggers and schemes read.
+tyre force) come from the stateless ``rig_signals`` system (on the bus), which only schemes read.
 
-Every logged/measured signal is one element of a named "bus" vector (a Multiplexer of all system
-outputs); one VectorLogSink logs the bus and ``BuiltDiagram.loggers[topic]`` is a
-:class:`TopicLog` view whose rows are exactly that topic's ``signal_names`` in schema order.
-Schemes get measured signals from the bus (:meth:`SchemeHandles.signal_port`) and command the
+Every logged/measured signal is one element of a named "bus" vector (``bus_names()``). One
+VectorLogSink logs the raw states and inputs (``RAW_NAMES``) at the log period and
+``BuiltDiagram.loggers[topic]`` is a :class:`TopicLog` view whose rows are exactly that topic's
+``signal_names`` in schema order, computed from the raw log after the run by the same equations in
+numpy (:func:`raw_to_bus`; a test checks them against the C++ bus at every sample). Schemes get
+measured signals from the C++ bus (:meth:`SchemeHandles.signal_port`, which adds the bus systems
+on first use) and command the
 drive through :meth:`SchemeHandles.connect_drive_command`, which inserts the CiA 301 one-SYNC latency (a ZeroOrderHold at the control period): a
 command a controller computes from the samples at SYNC k-1 takes effect at SYNC k.
 """
@@ -32,7 +35,7 @@ from drake_systems.rig import (
     KINEMATICS_OUTPUTS, RIG_INPUT_NAMES, RIG_SIGNALS_OUTPUTS, RIG_STATE_NAMES, RigModel, make_kinematics_systems,
     make_rig_signals_system, make_rig_system,
 )
-from drake_systems.shaft import SHAFT_OUTPUTS, SHAFT_SYSTEM_INPUT_NAMES, make_shaft_system
+from drake_systems.shaft import SHAFT_OUTPUTS, SHAFT_STATE_NAMES, SHAFT_SYSTEM_INPUT_NAMES, make_shaft_system
 
 log = logging.getLogger(__name__)
 
@@ -66,12 +69,16 @@ class SchemeHandles:
     #: InputPort (size 3: ``DRIVE_COMMAND_NAMES`` = mode, target torque [N*m at the motor shaft],
     #: target LSS angle [rad from equilibrium]); connect via :meth:`connect_drive_command`.
     drive_command_input: Any
+    #: The bus OutputPort (``bus_names``); None until :meth:`signal_port` first needs it (a
+    #: Diagram whose scheme reads no signal gets no bus systems: see :func:`add_bus`).
     bus_port: Any
     bus_names: tuple[str, ...]
     control_period_s: float
     #: Set by the scheme: an OutputPort with the /control topic's signals (schema order), if any.
     control_port: Any = None
     systems: dict[str, Any] = field(default_factory=dict)
+    #: Adds the bus and returns its port (used when ``bus_port`` is None).
+    bus_factory: Callable[[], Any] | None = None
 
     def signal_port(self, names: Sequence[str]):
         """OutputPort carrying ``names`` (schema signal names on the bus) in that order.
@@ -82,6 +89,8 @@ class SchemeHandles:
         from pydrake.systems.primitives import MatrixGain
 
         sel = _selection(self.bus_names, names)
+        if self.bus_port is None:
+            self.bus_port = self.bus_factory()
         gain = self.builder.AddSystem(MatrixGain(sel))
         self.builder.Connect(self.bus_port, gain.get_input_port())
         return gain.get_output_port()
@@ -185,33 +194,72 @@ SCHEMES: dict[str, SchemeFn] = _SchemeRegistry(passive=_passive_scheme)
 class _RowsLog:
     """Rows of a VectorLog (same read API: sample_times(), data() [n x N], num_samples())."""
 
-    def __init__(self, log, rows):
-        self._log, self._rows = log, rows
+    def __init__(self, log, rows, bus_of=None):
+        self._log, self._rows, self._bus_of = log, rows, bus_of
 
     def sample_times(self):
         return self._log.sample_times()
 
     def data(self):
-        return self._log.data()[self._rows, :]
+        data = self._log.data() if self._bus_of is None else self._bus_of(self._log)
+        return data[self._rows, :]
 
     def num_samples(self):
         return self._log.num_samples()
 
 
-class TopicLog:
-    """One topic's view of the bus logger, used like a VectorLogSink: ``FindLog(context)``
-    returns a log whose ``data()`` rows are exactly the topic's ``signal_names`` (schema order);
-    ``FindMutableLog(context)`` is the shared bus log (``Clear()`` clears every topic)."""
+class _SelectedLog:
+    """Rows ``select`` of a VectorLog (sample_times(), data())."""
 
-    def __init__(self, sink, rows: Sequence[int], topic: str):
-        self.sink, self.rows, self.topic = sink, list(rows), topic
+    def __init__(self, log, select):
+        self._log, self._select = log, select
+
+    def sample_times(self):
+        return self._log.sample_times()
+
+    def data(self):
+        return np.asarray(self._log.data())[self._select, :]
+
+
+class _RawBus:
+    """The bus signals of a raw log (``RAW_NAMES`` rows), computed once per log content (the six
+    topic views share it; a cleared and re-run log is recomputed: the key hashes the data)."""
+
+    def __init__(self, params: Parameters):
+        self.params = params
+        self._key, self._bus = None, None
+
+    def __call__(self, log) -> np.ndarray:
+        import hashlib
+
+        raw = np.ascontiguousarray(log.data(), dtype=float)
+        key = (raw.shape, hashlib.blake2b(raw.tobytes(), digest_size=16).digest())
+        if key != self._key:
+            self._bus = raw_to_bus(self.params, raw) if raw.shape[1] else np.zeros((len(bus_names()), 0))
+            self._key = key
+        return self._bus
+
+
+class TopicLog:
+    """One topic's view of the logger, used like a VectorLogSink: ``FindLog(context)``
+    returns a log whose ``data()`` rows are exactly the topic's ``signal_names`` (schema order);
+    ``FindMutableLog(context)`` is the shared log (``Clear()`` clears every topic).
+
+    ``rows`` index ``bus_names``. The sink logs either the bus itself or (``bus_of``, what
+    :func:`build_diagram` does) the raw states and inputs, from which ``bus_of`` computes the bus
+    rows after the run with the same equations in numpy: per 1 ms sample that saves the C++
+    evaluation of every derived signal (~10 us, ~15 % of a passive run).
+    """
+
+    def __init__(self, sink, rows: Sequence[int], topic: str, bus_of: Callable | None = None):
+        self.sink, self.rows, self.topic, self._bus_of = sink, list(rows), topic, bus_of
 
     @property
     def size(self) -> int:
         return len(self.rows)
 
     def FindLog(self, context):  # noqa: N802 (Drake's spelling)
-        return _RowsLog(self.sink.FindLog(context), self.rows)
+        return _RowsLog(self.sink.FindLog(context), self.rows, self._bus_of)
 
     def FindMutableLog(self, context):  # noqa: N802
         return self.sink.FindMutableLog(context)
@@ -239,13 +287,28 @@ def set_equilibrium(diagram, systems, params: Parameters, context) -> None:
     diagram.GetMutableSubsystemContext(systems["drive"], context).SetContinuousState(np.zeros(len(DRIVE_STATE_NAMES)))
 
 
-def add_plant(builder, params: Parameters, road_port):
-    """Add rig, kinematics, rig_signals, shaft, drive and the bus.
+def bus_names() -> tuple[str, ...]:
+    """Names of the bus elements, in order (every schema signal of the plant once, plus extras)."""
+    names = (RIG_SIGNALS_OUTPUTS + ROAD_NAMES + DRIVE_OUTPUTS + SHAFT_OUTPUTS + KINEMATICS_OUTPUTS
+             + DRIVE_COMMAND_NAMES + ("drive_rocker_torque_input_Nm",))
+    assert len(set(names)) == len(names), "bus signal names must be unique"
+    return names
 
-    Returns (systems, command_input, bus_port, bus_names); ``command_input`` is the drive's
-    command InputPort (``DRIVE_COMMAND_NAMES``: input 0 of the "drive_inputs" Multiplexer).
-    Glue is Multiplexer/Demultiplexer only (no gains between the continuous systems): each
-    costs well under a microsecond per derivative evaluation.
+
+#: The raw vector the Diagram logs (states and the inputs that are not states): every bus signal
+#: is a function of it (:func:`raw_to_bus`). State functions only, so logging it evaluates
+#: nothing but copies.
+RAW_NAMES = RIG_STATE_NAMES + SHAFT_STATE_NAMES + DRIVE_STATE_NAMES + ROAD_NAMES + DRIVE_COMMAND_NAMES
+
+
+def add_plant_core(builder, params: Parameters, road_port) -> dict[str, Any]:
+    """Add rig, kinematics, shaft and drive, wired (what every derivative evaluation needs).
+
+    Returns the systems and ports :func:`add_bus` and the raw logger connect to: "systems",
+    "command_input" (the drive's command InputPort, ``DRIVE_COMMAND_NAMES``: input 0 of the
+    "drive_inputs" Multiplexer), "road", "drive_input" (its output), "rig_input" (the
+    "rig_inputs" output). Glue is Multiplexer/Demultiplexer only (no gains between the
+    continuous systems).
     """
     from pydrake.systems.primitives import Demultiplexer, Multiplexer
 
@@ -253,13 +316,10 @@ def add_plant(builder, params: Parameters, road_port):
     powers_sys, poly_sys = make_kinematics_systems(params)
     powers = builder.AddNamedSystem("kinematics_powers", powers_sys)
     kin = builder.AddNamedSystem("kinematics", poly_sys)
-    rig_signals = builder.AddNamedSystem("rig_signals", make_rig_signals_system(params))
     shaft = builder.AddNamedSystem("shaft", make_shaft_system(params))
-    # The drive outputs its state; "drive_signals" computes DRIVE_OUTPUTS from it for the bus
-    # only (see make_drive_system: the shaft needs theta_LSS, omega_LSS at every evaluation).
+    # The drive outputs its state; "drive_signals" (add_bus) computes DRIVE_OUTPUTS from it for the
+    # bus only (see make_drive_system: the shaft needs theta_LSS, omega_LSS at every evaluation).
     drive = builder.AddNamedSystem("drive", make_drive_system(params, state_output=True))
-    drive_signals = builder.AddNamedSystem("drive_signals", make_drive_signals_system(params))
-    builder.Connect(drive.get_output_port(), drive_signals.get_input_port())
     assert SHAFT_OUTPUTS[0] == "rocker_torque_Nm" and DRIVE_OUTPUTS[:2] == ("lss_angle_rad", "lss_speed_rad_s")
     assert SHAFT_SYSTEM_INPUT_NAMES == DRIVE_OUTPUTS[:2] + KINEMATICS_OUTPUTS + RIG_STATE_NAMES
     i_lss = DRIVE_STATE_NAMES.index("theta_lss")
@@ -289,30 +349,79 @@ def add_plant(builder, params: Parameters, road_port):
     drive_in = builder.AddNamedSystem("drive_inputs", Multiplexer([len(DRIVE_COMMAND_NAMES), 1]))
     builder.Connect(shaft_split.get_output_port(0), drive_in.get_input_port(1))
     builder.Connect(drive_in.get_output_port(0), drive.get_input_port())
+    systems = {"rig": rig, "kinematics_powers": powers, "kinematics": kin, "shaft": shaft, "drive": drive}
+    return {"systems": systems, "command_input": drive_in.get_input_port(0), "road": road_port,
+            "drive_input": drive_in.get_output_port(0), "rig_input": rig_in.get_output_port(0)}
 
+
+def add_bus(builder, params: Parameters, core: dict[str, Any]):
+    """Add rig_signals, drive_signals and the bus Multiplexer (``bus_names()``) to a core plant;
+    returns the bus OutputPort (adds the systems to ``core["systems"]``).
+
+    The bus is evaluated only when something reads it (a scheme's 200 Hz sample, the stepper),
+    but its two stateless SymbolicVectorSystems carry a dummy continuous state
+    (``symbolic_ops.stateless_system``) whose derivative Drake evaluates with every step stage
+    (~0.5 us each), so a Diagram that reads no bus signal (passive) does not get one.
+    """
+    from pydrake.systems.primitives import Multiplexer
+
+    systems = core["systems"]
+    rig_signals = builder.AddNamedSystem("rig_signals", make_rig_signals_system(params))
+    drive_signals = builder.AddNamedSystem("drive_signals", make_drive_signals_system(params))
+    builder.Connect(systems["drive"].get_output_port(), drive_signals.get_input_port())
     # rig_signals input [rig state, rig input]
     sig_in = builder.AddNamedSystem("rig_signals_inputs", Multiplexer([len(RIG_STATE_NAMES), len(RIG_INPUT_NAMES)]))
-    builder.Connect(rig.get_output_port(), sig_in.get_input_port(0))
-    builder.Connect(rig_in.get_output_port(0), sig_in.get_input_port(1))
+    builder.Connect(systems["rig"].get_output_port(), sig_in.get_input_port(0))
+    builder.Connect(core["rig_input"], sig_in.get_input_port(1))
     builder.Connect(sig_in.get_output_port(0), rig_signals.get_input_port())
 
-    # The bus: every named signal once (evaluated only when a logger publishes or a scheme samples).
     parts = [
         (rig_signals.get_output_port(), RIG_SIGNALS_OUTPUTS),
-        (road_port, ROAD_NAMES),
+        (core["road"], ROAD_NAMES),
         (drive_signals.get_output_port(), DRIVE_OUTPUTS),
-        (shaft.get_output_port(), SHAFT_OUTPUTS),
-        (kin.get_output_port(), KINEMATICS_OUTPUTS),
-        (drive_in.get_output_port(0), DRIVE_COMMAND_NAMES + ("drive_rocker_torque_input_Nm",)),
+        (systems["shaft"].get_output_port(), SHAFT_OUTPUTS),
+        (systems["kinematics"].get_output_port(), KINEMATICS_OUTPUTS),
+        (core["drive_input"], DRIVE_COMMAND_NAMES + ("drive_rocker_torque_input_Nm",)),
     ]
+    assert tuple(n for _, names in parts for n in names) == bus_names()
     bus = builder.AddNamedSystem("bus", Multiplexer([len(n) for _, n in parts]))
     for i, (port, _) in enumerate(parts):
         builder.Connect(port, bus.get_input_port(i))
-    bus_names = tuple(n for _, names in parts for n in names)
-    assert len(set(bus_names)) == len(bus_names), "bus signal names must be unique"
-    systems = {"rig": rig, "kinematics_powers": powers, "kinematics": kin, "rig_signals": rig_signals, "shaft": shaft, "drive": drive,
-               "drive_signals": drive_signals, "bus": bus}
-    return systems, drive_in.get_input_port(0), bus.get_output_port(0), bus_names
+    systems.update(rig_signals=rig_signals, drive_signals=drive_signals, bus=bus)
+    return bus.get_output_port(0)
+
+
+def add_plant(builder, params: Parameters, road_port):
+    """Add rig, kinematics, shaft, drive, rig_signals, drive_signals and the bus.
+
+    Returns (systems, command_input, bus_port, bus_names); ``command_input`` is the drive's
+    command InputPort (``DRIVE_COMMAND_NAMES``: input 0 of the "drive_inputs" Multiplexer).
+    """
+    core = add_plant_core(builder, params, road_port)
+    bus_port = add_bus(builder, params, core)
+    return core["systems"], core["command_input"], bus_port, bus_names()
+
+
+def raw_to_bus(params: Parameters, raw: np.ndarray) -> np.ndarray:
+    """Every bus signal (``bus_names()`` order, rows) from raw samples (``RAW_NAMES`` rows, N columns).
+
+    The plant's own equations with numpy, vectorized over the samples
+    (:class:`drake_systems.dynamics.PlantModel`: the same functions as the Drake systems, the same
+    polynomial kinematics; tests check that they agree with the Drake bus to 1e-9).
+    """
+    from drake_systems.dynamics import plant_model
+
+    raw = np.asarray(raw, dtype=float)
+    n_x = len(RIG_STATE_NAMES) + len(SHAFT_STATE_NAMES) + len(DRIVE_STATE_NAMES)
+    x, inputs = raw[:n_x], raw[n_x:]
+    model = plant_model(params)
+    with np.errstate(all="ignore"):  # where() evaluates both branches
+        ev = model.evaluate(list(x), list(inputs))
+        kin = model.rig.kinematics_outputs(x[1])
+    ev.update(zip(KINEMATICS_OUTPUTS, kin))
+    ev["drive_rocker_torque_input_Nm"] = ev["rocker_torque_Nm"]
+    n = raw.shape[1] if raw.ndim == 2 else 1
+    return np.vstack([np.broadcast_to(np.asarray(ev[name], dtype=float), (n,)) for name in bus_names()])
 
 
 def build_diagram(
@@ -345,22 +454,48 @@ def build_diagram(
         from drake_systems.road import add_road_source
 
         road_port = add_road_source(builder, road_spec, duration_s)
-    systems, command_input, bus_port, bus_names = add_plant(builder, params, road_port)
+    core = add_plant_core(builder, params, road_port)
+    systems, names = core["systems"], bus_names()
     handles = SchemeHandles(
-        builder=builder, params=params, drive_command_input=command_input, bus_port=bus_port,
-        bus_names=bus_names, control_period_s=1.0 / params.control_rate_hz, systems=systems,
+        builder=builder, params=params, drive_command_input=core["command_input"], bus_port=None,
+        bus_names=names, control_period_s=1.0 / params.control_rate_hz, systems=systems,
+        bus_factory=lambda: add_bus(builder, params, core),
     )
     scheme_factory(builder, handles, params)
 
-    # One VectorLogSink of the whole bus, viewed per topic: six sinks with a selection gain each
-    # cost 6 publish events per sample and made the 1 kHz logging ~40 % of the run time; one
-    # sink is ~20 % faster overall (measured on the 2 Hz harmonic, RK3).
-    bus_sink = builder.AddNamedSystem("log bus", VectorLogSink(len(bus_names), log_period_s))
-    builder.Connect(bus_port, bus_sink.get_input_port())
+    # One VectorLogSink of the raw states and inputs (RAW_NAMES), viewed per topic; the views
+    # compute the bus signals from it after the run (TopicLog). Six sinks with a selection gain
+    # each cost 6 publish events per sample (one sink was ~20 % faster overall); logging the raw
+    # vector instead of the C++-evaluated bus is ~15 % faster again (passive sweep, RK3), and a
+    # passive Diagram then has no bus systems at all (add_bus).
+    from pydrake.systems.primitives import Multiplexer
+
+    # The shaft's state is not an output: its output [T_s, theta_b clamped, contact] is logged and
+    # theta_b (clamped into the gap, which is what the force law uses) selected; the drive input
+    # is [command, T_s].
+    raw_parts = [systems["rig"].get_output_port(), systems["shaft"].get_output_port(),
+                 systems["drive"].get_output_port(), core["road"], core["drive_input"]]
+    raw = builder.AddNamedSystem("raw", Multiplexer([port.size() for port in raw_parts]))
+    for i, port in enumerate(raw_parts):
+        builder.Connect(port, raw.get_input_port(i))
+    # raw mux order -> RAW_NAMES: rig state, shaft output 1 (theta_b), drive state, road, command
+    n_rig, n_drive = len(RIG_STATE_NAMES), len(DRIVE_STATE_NAMES)
+    o_shaft, o_drive = n_rig, n_rig + len(SHAFT_OUTPUTS)
+    o_road = o_drive + n_drive
+    select = list(range(n_rig)) + [o_shaft + 1] + list(range(o_drive, o_drive + n_drive)) + list(
+        range(o_road, o_road + len(ROAD_NAMES) + len(DRIVE_COMMAND_NAMES)))
+    assert len(select) == len(RAW_NAMES)
+    raw_sink = builder.AddNamedSystem("log raw", VectorLogSink(raw.get_output_port(0).size(), log_period_s))
+    builder.Connect(raw.get_output_port(0), raw_sink.get_input_port())
+    raw_bus = _RawBus(params)
+
+    def bus_of(log):
+        return raw_bus(_SelectedLog(log, select))
+
     loggers: dict[str, Any] = {}
     for name in SIMULATED_TOPICS:
         topic = TOPICS_BY_NAME[name]
-        loggers[name] = TopicLog(bus_sink, [bus_names.index(n) for n in topic.signal_names], name)
+        loggers[name] = TopicLog(raw_sink, [names.index(n) for n in topic.signal_names], name, bus_of)
     if handles.control_port is not None:
         topic = TOPICS_BY_NAME["/control"]
         sink = builder.AddNamedSystem("log /control", VectorLogSink(len(topic.signals), log_period_s))
@@ -372,7 +507,7 @@ def build_diagram(
     named = dict(systems)
     for sub in diagram.GetSystems():
         named.setdefault(sub.get_name(), sub)
-    return BuiltDiagram(diagram, loggers, named, params, scheme, bus_names, duration_s)
+    return BuiltDiagram(diagram, loggers, named, params, scheme, names, duration_s)
 
 
 def make_simulator(built: BuiltDiagram, integrator: str = DEFAULT_INTEGRATOR, accuracy: float = DEFAULT_ACCURACY,

@@ -152,3 +152,37 @@ def test_leaving_the_kinematics_fit_range_is_reported(caplog):
         outside[1, TOPICS_BY_NAME["/rig/suspension"].signal_names.index("lower_wishbone_angle_rad")] = 0.4
         D._check_kinematics_range(built, {"/rig/suspension": (np.arange(3.0), outside)})
     assert "outside the kinematics fit" in caplog.text
+
+
+def test_logged_topics_equal_the_cpp_bus_and_passive_has_no_bus_systems():
+    """The loggers compute the bus signals from the raw states in numpy (TopicLog); they equal the
+    C++-evaluated bus at every sample, for a run through backlash contact and a torque command."""
+    from pydrake.systems.primitives import ConstantVectorSource, VectorLogSink
+
+    from drake_systems.diagram import MODE_TORQUE, bus_names
+
+    passive = build_diagram(P, None, duration_s=0.01, road_port_factory=flat_road)
+    assert not {"bus", "rig_signals", "drive_signals"} & set(passive.systems)
+    sinks = {}
+
+    def torque_and_bus(builder, handles, params):
+        src = builder.AddNamedSystem("scheme", ConstantVectorSource([MODE_TORQUE, 0.3, 0.0]))
+        handles.connect_drive_command(src.get_output_port(), latency_periods=0)
+        sink = builder.AddNamedSystem("cpp bus", VectorLogSink(len(handles.bus_names), 1e-3))
+        builder.Connect(handles.signal_port(handles.bus_names), sink.get_input_port())
+        sinks["bus"] = sink
+
+    built = build_diagram(P, None, duration_s=0.6, road_port_factory=bump_then_flat, scheme_factory=torque_and_bus)
+    assert built.bus_names == bus_names()
+    from drake_systems.diagram import make_simulator
+
+    sim = make_simulator(built)
+    sim.AdvanceTo(0.6)
+    ctx = sim.get_context()
+    cpp = np.array(sinks["bus"].FindLog(ctx).data())
+    contact = cpp[built.bus_names.index("backlash_contact")]
+    assert np.any(contact != 0.0) and np.any(contact == 0.0)  # through the gap and in contact
+    for name, view in built.loggers.items():
+        log = view.FindLog(ctx)
+        np.testing.assert_array_equal(log.sample_times(), sinks["bus"].FindLog(ctx).sample_times())
+        np.testing.assert_allclose(log.data(), cpp[view.rows], rtol=1e-9, atol=1e-9, err_msg=name)
