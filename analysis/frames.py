@@ -33,7 +33,7 @@ import json
 import logging
 import os
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any, Iterable, Mapping
 
 import numpy as np
 import pandas as pd
@@ -52,6 +52,11 @@ CAN_SUFFIXES = (".log", ".asc", ".blf", ".trc", ".mf4")
 
 #: Signals of which a log must have at least one to be a rig log (the measured ones + tyre force).
 RIG_SIGNALS = (*schema.CAN_MEASURED, "tyre_force_N")
+
+#: Signals ``pals report``'s metrics read (:func:`analysis.metrics.compute_metrics`), to
+#: pass as ``load_log(signals=...)``; the derived torque and power come from them.
+REPORT_SIGNALS = ("sprung_acceleration_m_s2", "suspension_deflection_m", "iq_A",
+                  "hss_speed_rad_s", "electromagnetic_torque_Nm", "pmsm_power_W", "tyre_force_N")
 
 #: Parameters the derived signals use; an override of either recomputes pmsm_power_W.
 POWER_PARAMETERS = ("stator_resistance_ohm", "torque_constant_Nm_per_A")
@@ -75,6 +80,9 @@ class LoadedLog:
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     start_time_s: float = 0.0
     parameters: Parameters = field(default_factory=Parameters)
+    #: end of the log [s from its first sample] when only some signals were loaded (the end
+    #: every signal would give: :func:`topic_ends`); None: the end of ``topics``
+    end_s: float | None = None
 
     def signal(self, name: str) -> pd.DataFrame | None:
         """``time_s`` and one signal's column from its schema topic, or None if not logged."""
@@ -100,10 +108,15 @@ def detect_format(path: str) -> str:
         f"(expected .mcap or a CAN log: {', '.join(CAN_SUFFIXES)})")
 
 
-def load_log(path: str | os.PathLike, *, overrides: Mapping[str, float] | None = None) -> LoadedLog:
+def load_log(path: str | os.PathLike, *, overrides: Mapping[str, float] | None = None,
+             signals: Iterable[str] | None = None) -> LoadedLog:
     """Read one MCAP or CAN log into per-topic DataFrames (see the module docstring).
 
     ``overrides``: parameter name -> value (SI), e.g. ``{"stator_resistance_ohm": 0.8}``.
+    ``signals``: for a CAN log, decode only these signals plus every measured one
+    (``schema.CAN_MEASURED``: they decide which message times a topic, so the tables of the
+    signals kept are the same as with all) -- e.g. :data:`REPORT_SIGNALS`; None: all. An MCAP
+    log is always read whole.
     Raises :class:`LogFormatError` (one line, naming the file) when nothing usable is in it;
     losses that leave usable data are returned in ``warnings``.
     """
@@ -122,7 +135,7 @@ def load_log(path: str | os.PathLike, *, overrides: Mapping[str, float] | None =
     if fmt == "mcap":
         loaded = _load_mcap(path)
     else:
-        loaded = _load_can(path)
+        loaded = _load_can(path, signals)
     params = Parameters()
     meta_params = _parameters_from_metadata(loaded.metadata)
     if meta_params:
@@ -195,12 +208,14 @@ def _load_mcap(path: str) -> LoadedLog:
                      warnings=list(mlog.warnings), metadata=mlog.metadata, start_time_s=t0)
 
 
-def _load_can(path: str) -> LoadedLog:
+def _load_can(path: str, signals: Iterable[str] | None = None) -> LoadedLog:
     try:
         from can_bridge.logs import read_can_log
     except ImportError as exc:
         raise LogFormatError(f"{path}: CAN log support is not available ({exc})") from None
-    decoded = read_can_log(path)
+    wanted = None if signals is None else set(signals) | set(schema.CAN_MEASURED)
+    # keep_raw=False: a candump log is decoded chunk by chunk, its frames never held at once
+    decoded = read_can_log(path, keep_raw=False, signals=wanted)
     counts = {k: int(v) for k, v in dict(decoded.counts).items()}
     frames = {"decoded": counts.get("decoded", 0), "unknown_id": counts.get("unknown_id", 0),
               "bad_length": counts.get("bad_length", 0)}
@@ -208,9 +223,12 @@ def _load_can(path: str) -> LoadedLog:
     warnings = [str(p) if str(p).startswith(path) else f"{path}: {p}"
                 for p in getattr(decoded, "problems", [])]
     t0 = getattr(decoded, "start_time_s", None)
+    if t0 is None:  # before the times become relative in place
+        t0 = _first_time(decoded.messages)
     if hasattr(decoded, "raw"):
         decoded.raw = None  # the frames themselves are not needed any more: free them early
-    topics = can_messages_to_topics(decoded.messages, start_time_s=t0)
+    # the decoded arrays are ours: their times become relative in place (no copy per message)
+    topics = can_messages_to_topics(decoded.messages, start_time_s=t0, in_place=True)
     measured = [s for s in schema.CAN_MEASURED
                 if s in topics.get(schema.topic_of(s), pd.DataFrame()).columns]
     if not measured:
@@ -220,8 +238,44 @@ def _load_can(path: str) -> LoadedLog:
             f"{frames['unknown_id']} with unknown identifiers, {frames['bad_length']} of wrong length)")
     if t0 is None:
         t0 = _first_time(decoded.messages)
+    end_s = None
+    spans = getattr(decoded, "spans", None)
+    if wanted is not None and spans:
+        end_s = max(topic_ends(spans, float(t0)).values(), default=None)
     return LoadedLog(path=path, source="can", topics=topics, frames=frames, warnings=warnings,
-                     start_time_s=float(t0))
+                     start_time_s=float(t0), end_s=end_s)
+
+
+def topic_ends(spans: Mapping[str, tuple[int, float, tuple[str, ...]]],
+               start_time_s: float) -> dict[str, float]:
+    """Last sample time [s from ``start_time_s``] of each topic :func:`can_messages_to_topics`
+    builds from messages with ``spans`` (name -> (samples, latest time [s], signal names)),
+    by the same rules: a signal's owner is the message with the most samples, a topic's base
+    message the one with the most measured signals, then samples, then signals, then name.
+    Lets a log read with only some signals report the end all signals would give."""
+    owner: dict[str, tuple[str, int]] = {}
+    for name, (n, _t, sigs) in spans.items():
+        if n == 0:
+            continue
+        for sig in sigs:
+            if sig in schema.SIGNALS and (sig not in owner or owner[sig][1] < n):
+                owner[sig] = (name, n)
+    by_topic: dict[str, list[tuple[str, int, float, list[str]]]] = {}
+    for name, (n, t_max, sigs) in spans.items():
+        if n == 0:
+            continue
+        per_topic: dict[str, list[str]] = {}
+        for sig in sigs:
+            if owner.get(sig, ("",))[0] == name:
+                per_topic.setdefault(schema.topic_of(sig), []).append(sig)
+        for topic, cols in per_topic.items():
+            by_topic.setdefault(topic, []).append((name, n, t_max, cols))
+    measured = set(schema.CAN_MEASURED)
+    ends = {}
+    for topic, parts in by_topic.items():
+        parts.sort(key=lambda p: (-sum(s in measured for s in p[3]), -p[1], -len(p[3]), p[0]))
+        ends[topic] = parts[0][2] - start_time_s  # as rel[-1] = t_sorted[-1] - t0
+    return ends
 
 
 def _first_time(messages: Mapping[str, Mapping[str, np.ndarray]]) -> float:
@@ -230,12 +284,15 @@ def _first_time(messages: Mapping[str, Mapping[str, np.ndarray]]) -> float:
 
 
 def can_messages_to_topics(messages: Mapping[str, Mapping[str, np.ndarray]],
-                           start_time_s: float | None = None) -> dict[str, pd.DataFrame]:
+                           start_time_s: float | None = None, *,
+                           in_place: bool = False) -> dict[str, pd.DataFrame]:
     """Decoded CAN messages -> per-topic DataFrames aligned as the module docstring describes.
 
     ``messages``: message name -> {"time_s": times [s], signal name: values}. Signals outside
     the schema are skipped (logged at debug level); a signal two messages carry (e.g. the
     heartbeat state of two nodes) is taken from the message with more samples.
+    ``in_place``: the caller gives the arrays away: float64 ``time_s`` arrays become the
+    relative times in place (no copy of a 1-hour log's timestamps).
     """
     t0 = _first_time(messages) if start_time_s is None else float(start_time_s)
     # topic -> list of (message name, times, {signal: values})
@@ -266,7 +323,12 @@ def can_messages_to_topics(messages: Mapping[str, Mapping[str, np.ndarray]],
             per_topic.setdefault(schema.topic_of(sig), {})[sig] = v if order is None else v[order]
         if not per_topic:
             continue
-        rel = (t if order is None else t[order]) - t0  # one copy per message, shared by its topics
+        if order is None and in_place and isinstance(sigs[TIME], np.ndarray) \
+                and sigs[TIME].dtype == np.float64 and sigs[TIME].flags.writeable:
+            rel = t
+            rel -= t0  # the same float64 subtraction as below, without the copy
+        else:
+            rel = (t if order is None else t[order]) - t0  # one copy per message, shared by its topics
         for topic, cols in per_topic.items():
             by_topic.setdefault(topic, []).append((msg_name, rel, cols))
 

@@ -232,9 +232,11 @@ def log_end_s(topics: Mapping[str, pd.DataFrame]) -> float:
 
 
 def select_window(topics: Mapping[str, pd.DataFrame],
-                  window: tuple[float, float | None] | None) -> tuple[dict[str, pd.DataFrame], tuple[float, float]]:
-    """Rows with t0 <= time_s <= t1 of every topic, and the window clipped to the log [s]."""
-    end = log_end_s(topics)
+                  window: tuple[float, float | None] | None, *, end_s: float | None = None
+                  ) -> tuple[dict[str, pd.DataFrame], tuple[float, float]]:
+    """Rows with t0 <= time_s <= t1 of every topic, and the window clipped to the log [s]
+    (its end ``end_s``, default that of ``topics``)."""
+    end = log_end_s(topics) if end_s is None else end_s
     t0, t1 = (0.0, None) if window is None else window
     t1 = end if t1 is None else min(t1, end)
     out = {}
@@ -253,10 +255,12 @@ def _col(topics: Mapping[str, pd.DataFrame], signal: str) -> pd.DataFrame | None
 
 
 def compute_metrics(topics: Mapping[str, pd.DataFrame], *, current_limit_A: float,
-                    window: tuple[float, float | None] | None = None
+                    window: tuple[float, float | None] | None = None,
+                    end_s: float | None = None
                     ) -> tuple[dict[str, float], tuple[float, float]]:
-    """Every metric of :data:`METRICS` for one log's topics, and the window used [s]."""
-    win, window_s = select_window(topics, window)
+    """Every metric of :data:`METRICS` for one log's topics, and the window used [s]
+    (``end_s``: the log's end when ``topics`` hold only some of its signals)."""
+    win, window_s = select_window(topics, window, end_s=end_s)
     m: dict[str, float] = {k: NAN for k in METRICS}
     body = _col(win, "sprung_acceleration_m_s2")
     if body is not None:

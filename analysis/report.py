@@ -89,15 +89,16 @@ def label_of(loaded: LoadedLog) -> str:
     return f"{stem} ({', '.join(bits)})" if bits else stem
 
 
-def _one(path: str, window, overrides) -> LogReport:
-    loaded = load_log(path, overrides=overrides)
+def _one(path: str, window, overrides, signals=None) -> LogReport:
+    loaded = load_log(path, overrides=overrides, signals=signals)
     limit = loaded.parameters.current_limit_peak_A
-    end = log_end_s(loaded.topics)
+    end = log_end_s(loaded.topics) if loaded.end_s is None else loaded.end_s
     if window is not None and window[0] >= end:
         raise PalsError(f"{path}: window starts at {window[0]:g} s, at or after the log's end "
                         f"({end:g} s)")
     try:
-        values, window_s = compute_metrics(loaded.topics, current_limit_A=limit, window=window)
+        values, window_s = compute_metrics(loaded.topics, current_limit_A=limit, window=window,
+                                           end_s=loaded.end_s)
     except LogFormatError as exc:  # the metrics cannot know which file the samples came from
         raise LogFormatError(f"{path}: {exc}") from None
     return LogReport(path=path, source=loaded.source, window_s=window_s, metrics=values,
@@ -105,7 +106,7 @@ def _one(path: str, window, overrides) -> LogReport:
                      warnings=list(loaded.warnings), loaded=loaded)
 
 
-def _guarded(path: str, window, overrides) -> tuple[LogReport | None, str | None]:
+def _guarded(path: str, window, overrides, signals=None) -> tuple[LogReport | None, str | None]:
     """One log's report, or the one line saying why there is none.
 
     Besides the domain errors, any other failure while reading one log (an OS error, or a bug
@@ -115,7 +116,7 @@ def _guarded(path: str, window, overrides) -> tuple[LogReport | None, str | None
     from analysis.errors import ConfigError
 
     try:
-        return _one(path, window, overrides), None
+        return _one(path, window, overrides, signals), None
     except ConfigError:
         raise  # a bad option is not one log's problem
     except PalsError as exc:
@@ -129,16 +130,20 @@ def _guarded(path: str, window, overrides) -> tuple[LogReport | None, str | None
 
 def build_report(paths: Sequence[str], *, window: tuple[float, float | None] | None = None,
                  baseline: str | None = None,
-                 overrides: Mapping[str, float] | None = None) -> Report:
-    """Metrics of every usable log in ``paths`` (and reductions against ``baseline``)."""
+                 overrides: Mapping[str, float] | None = None,
+                 signals: Sequence[str] | None = None) -> Report:
+    """Metrics of every usable log in ``paths`` (and reductions against ``baseline``).
+
+    ``signals``: load only these from CAN logs (``analysis.frames.REPORT_SIGNALS``: what the
+    metrics need; faster, less memory, the same metrics); None: every signal (figures)."""
     report = Report(logs=[])
     if baseline is not None:
-        entry, problem = _guarded(os.fspath(baseline), window, overrides)
+        entry, problem = _guarded(os.fspath(baseline), window, overrides, signals)
         report.baseline = entry
         if problem:
             report.problems.append(f"baseline {problem}")
     for p in paths:
-        entry, problem = _guarded(os.fspath(p), window, overrides)
+        entry, problem = _guarded(os.fspath(p), window, overrides, signals)
         if entry is not None:
             report.logs.append(entry)
         else:

@@ -217,12 +217,15 @@ def decode_message_frames(message: Message, data: np.ndarray) -> dict[str, np.nd
     return _decode_words(message, data.view("<u8").reshape(-1))
 
 
-def _decode_words(message: Message, word: np.ndarray) -> dict[str, np.ndarray]:
-    """Every signal of ``message`` from its payloads as little-endian uint64 words."""
+def _decode_words(message: Message, word: np.ndarray,
+                  signals: "set[str] | None" = None) -> dict[str, np.ndarray]:
+    """Every signal of ``message`` (or those in ``signals``) from its payloads as little-endian
+    uint64 words."""
+    wanted = [s for s in message.signals if signals is None or s.name in signals]
     word_be = None
-    if any(s.byte_order != "little_endian" for s in message.signals):
+    if any(s.byte_order != "little_endian" for s in wanted):
         word_be = word.byteswap()
-    return {s.name: _signal_values(word, s, word_be) for s in message.signals}
+    return {s.name: _signal_values(word, s, word_be) for s in wanted}
 
 
 #: Frames decoded per block: the temporaries of a block stay in the CPU caches, so on a log of
@@ -231,19 +234,70 @@ DECODE_BLOCK = 1 << 16
 
 
 def _decode_rows(message: Message, rows: np.ndarray, words: np.ndarray,
-                 timestamp: np.ndarray) -> dict[str, np.ndarray]:
+                 timestamp: np.ndarray, signals: "set[str] | None" = None
+                 ) -> dict[str, np.ndarray]:
     """{"time_s", signal: values} of the frames at ``rows`` (payload ``words``), by blocks."""
     n = rows.size
     if n <= DECODE_BLOCK:
-        return {"time_s": timestamp[rows], **_decode_words(message, words[rows])}
+        return {"time_s": timestamp[rows], **_decode_words(message, words[rows], signals)}
     out: dict[str, np.ndarray] = {"time_s": timestamp[rows]}
     for lo in range(0, n, DECODE_BLOCK):
-        block = _decode_words(message, words[rows[lo: lo + DECODE_BLOCK]])
+        block = _decode_words(message, words[rows[lo: lo + DECODE_BLOCK]], signals)
         for name, values in block.items():
             if name not in out:  # dtype as the first block decodes it (the same every block)
                 out[name] = np.empty(n, values.dtype)
             out[name][lo: lo + values.size] = values
     return out
+
+
+@dataclass
+class DecodeStats:
+    """What a decode skipped, mergeable over the chunks of a streamed log.
+
+    ``unknown``: identifier key (29-bit ones with bit 31 set) -> frames; ``bad_length``:
+    message index -> [frames, set of data lengths seen]; the lengths each message accepts.
+    """
+
+    counts: dict[str, int] = field(default_factory=lambda: {
+        "decoded": 0, "unknown_id": 0, "bad_length": 0, "non_data": 0, "total": 0})
+    unknown: dict[int, int] = field(default_factory=dict)
+    bad_length: dict[int, list] = field(default_factory=dict)
+
+    def merge(self, other: "DecodeStats") -> None:
+        for k, v in other.counts.items():
+            self.counts[k] = self.counts.get(k, 0) + v
+        for k, v in other.unknown.items():
+            self.unknown[k] = self.unknown.get(k, 0) + v
+        for k, (n, dlcs) in other.bad_length.items():
+            entry = self.bad_length.setdefault(k, [0, set()])
+            entry[0] += n
+            entry[1] |= dlcs
+
+    def problems(self, db: Database) -> list[str]:
+        """One line per kind of skipped frame (the same text for one pass or many chunks)."""
+        messages_list = message_order(db)
+        problems: list[str] = []
+        if self.counts["unknown_id"]:
+            uid = sorted(self.unknown)
+            shown = ", ".join(_id_text(int(i)) + f" ({int(self.unknown[i])})" for i in uid[:8])
+            more = f" and {len(uid) - 8} more" if len(uid) > 8 else ""
+            problems.append(f"{self.counts['unknown_id']} frames with identifiers outside the DBC "
+                            f"skipped: {shown}{more}")
+        if self.counts["non_data"]:
+            problems.append(f"{self.counts['non_data']} remote/error frames skipped")
+        for i in sorted(self.bad_length):
+            n_bad, dlcs = self.bad_length[i]
+            m = messages_list[i]
+            lengths = accepted_lengths(m)
+            problems.append(f"{n_bad} {m.name} (0x{m.frame_id:03X}) frames with {sorted(dlcs)} data "
+                            f"bytes skipped (expected {' or '.join(map(str, lengths))})")
+        return problems
+
+
+def message_order(db: Database) -> list[Message]:
+    """The DBC's messages, 11-bit ones first (the index :class:`DecodeStats` keys by)."""
+    return ([m for m in db.messages if not m.is_extended_frame]
+            + [m for m in db.messages if m.is_extended_frame])
 
 
 def decode_frames(frames: Frames, db: Database | None = None) -> DecodeResult:
@@ -254,13 +308,26 @@ def decode_frames(frames: Frames, db: Database | None = None) -> DecodeResult:
     (:func:`can_bridge.dbc.accepted_lengths`) as ``bad_length``; both are skipped.
     """
     db = db if db is not None else load_dbc()
+    out, stats = decode_frames_stats(frames, db)
+    problems = stats.problems(db)
+    for p in problems:
+        log.info(p)
+    return DecodeResult(out, dict(stats.counts), problems)
+
+
+def decode_frames_stats(frames: Frames, db: Database,
+                        signals: "set[str] | None" = None
+                        ) -> tuple[dict[str, dict[str, np.ndarray]], DecodeStats]:
+    """:func:`decode_frames` without the problem texts: (messages, :class:`DecodeStats`), for
+    decoding a log chunk by chunk. ``signals``: decode only these (every signal if None; a
+    message none of whose signals is wanted still gets its ``time_s``)."""
     n = len(frames)
     non_data = (frames.flags & (FLAG_REMOTE | FLAG_ERROR)) != 0
     extended = (frames.flags & FLAG_EXTENDED) != 0
     # One lookup table per identifier space maps identifier -> message index (-1: unknown).
-    std_messages = [m for m in db.messages if not m.is_extended_frame]
-    ext_messages = [m for m in db.messages if m.is_extended_frame]
-    messages_list = std_messages + ext_messages
+    messages_list = message_order(db)
+    std_messages = [m for m in messages_list if not m.is_extended_frame]
+    ext_messages = messages_list[len(std_messages):]
     if len(messages_list) > 127:
         raise ValueError("more than 127 messages in the DBC")
     ids = frames.arbitration_id
@@ -276,18 +343,13 @@ def decode_frames(frames: Frames, db: Database | None = None) -> DecodeResult:
         slot[extended & ~non_data & (ids == m.frame_id)] = i
 
     unknown = (slot < 0) & ~non_data
-    counts = {"decoded": 0, "unknown_id": int(np.count_nonzero(unknown)), "bad_length": 0,
-              "non_data": int(np.count_nonzero(non_data)), "total": n}
-    problems: list[str] = []
-    if counts["unknown_id"]:
+    stats = DecodeStats()
+    stats.counts.update({"unknown_id": int(np.count_nonzero(unknown)),
+                         "non_data": int(np.count_nonzero(non_data)), "total": n})
+    if stats.counts["unknown_id"]:
         uid, ucount = np.unique(ids[unknown] | (extended[unknown].astype(np.uint32) << 31),
                                 return_counts=True)
-        shown = ", ".join(_id_text(int(i)) + f" ({int(c)})" for i, c in zip(uid[:8], ucount[:8]))
-        more = f" and {len(uid) - 8} more" if len(uid) > 8 else ""
-        problems.append(f"{counts['unknown_id']} frames with identifiers outside the DBC skipped: "
-                        f"{shown}{more}")
-    if counts["non_data"]:
-        problems.append(f"{counts['non_data']} remote/error frames skipped")
+        stats.unknown = dict(zip(uid.tolist(), ucount.tolist()))
 
     # Group frames by message: a stable sort of the int8 slots (numpy radix-sorts 8-bit keys)
     # keeps each message's frames in log order.
@@ -304,20 +366,16 @@ def decode_frames(frames: Frames, db: Database | None = None) -> DecodeResult:
         ok = dlc == lengths[0] if len(lengths) == 1 else np.isin(dlc, lengths)
         n_bad = int(rows.size - np.count_nonzero(ok))
         if n_bad:
-            counts["bad_length"] += n_bad
-            bad_dlcs = sorted(set(np.unique(dlc[~ok]).tolist()))
-            problems.append(f"{n_bad} {m.name} (0x{m.frame_id:03X}) frames with {bad_dlcs} data "
-                            f"bytes skipped (expected {' or '.join(map(str, lengths))})")
+            stats.counts["bad_length"] += n_bad
+            stats.bad_length[i] = [n_bad, set(np.unique(dlc[~ok]).tolist())]
             rows = rows[ok]
         if rows.size == 0:
             continue
-        counts["decoded"] += int(rows.size)
+        stats.counts["decoded"] += int(rows.size)
         if m.is_multiplexed():
             raise NotImplementedError(f"multiplexed message {m.name} is not supported")
-        out[m.name] = _decode_rows(m, rows, words, frames.timestamp)
-    for p in problems:
-        log.info(p)
-    return DecodeResult(out, counts, problems)
+        out[m.name] = _decode_rows(m, rows, words, frames.timestamp, signals)
+    return out, stats
 
 
 def _id_text(key: int) -> str:

@@ -26,7 +26,8 @@ import numpy as np
 
 from analysis.errors import LogFormatError
 from can_bridge.decode import (
-    FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE, FLAG_TX, MAX_DLC, Frames, decode_frames,
+    FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE, FLAG_TX, MAX_DLC, DecodeResult, DecodeStats, Frames,
+    decode_frames, decode_frames_stats, message_order,
 )
 from can_bridge.dbc import load_dbc
 
@@ -261,7 +262,10 @@ def _parse_line_slow(line: bytes):
 class CandumpParser:
     """Incremental candump ``-L`` parser: feed byte chunks that end at line boundaries."""
 
-    def __init__(self) -> None:
+    def __init__(self, stream: bool = False) -> None:
+        #: stream: frames are not accumulated; :meth:`take` hands out each fed chunk's frames
+        self.stream = stream
+        self._pending: list[tuple] = []
         self.layouts: list[_Layout] = []
         self.lines_seen = 0
         self.unparsed = 0
@@ -288,6 +292,10 @@ class CandumpParser:
 
     def _append(self, ts, ids, dlc, data, flags) -> None:
         m = len(ts)
+        if self.stream:
+            if m:
+                self._pending.append((ts, ids, dlc, data, flags))
+            return
         if self._n + m > self._cap:
             self.reserve(max(self._n + m, int(self._cap * 1.5) + 1024))
         lo, hi = self._n, self._n + m
@@ -397,6 +405,16 @@ class CandumpParser:
         if not done.all():
             ts, ids, dlc, data, flags = ts[done], ids[done], dlc[done], data[done], flags[done]
         self._append(ts, ids, dlc, data, flags)
+
+    def take(self) -> Frames:
+        """The frames fed since the last call (stream mode), in order."""
+        parts, self._pending = self._pending, []
+        chan = self.channel or "can0"
+        if not parts:
+            return Frames.empty(chan)
+        if len(parts) == 1:
+            return Frames(*parts[0], chan)
+        return Frames(*(np.concatenate([p[k] for p in parts]) for k in range(5)), chan)
 
     def result(self) -> ParsedLog:
         if self._n == 0:
@@ -726,32 +744,54 @@ class DecodedCanLog:
     "unknown_id" (identifier not in the DBC), "bad_length" (wrong data length for the
     identifier), "non_data" (remote/error frames); and "unparsed_lines" (text lines or file
     records that are no frame at all, not part of "total"). ``problems``: one human-readable
-    line per problem. ``start_time_s``: first frame's timestamp [s]. ``raw``: the frames.
+    line per problem. ``start_time_s``: first frame's timestamp [s]. ``raw``: the frames
+    (None when read with ``keep_raw=False``). ``spans``: see the field.
     """
 
     messages: dict[str, dict[str, np.ndarray]]
     counts: dict[str, int]
     problems: list[str]
     start_time_s: float
-    raw: Frames
+    raw: Frames | None
+    #: message name -> (frames decoded, latest timestamp [s], the message's signal names in
+    #: the DBC), for every decoded message, also those left out of ``messages`` when only
+    #: some ``signals`` were asked for (the log's end is computed as if all were decoded)
+    spans: dict[str, tuple[int, float, tuple[str, ...]]] = field(default_factory=dict)
 
 
-def read_can_log(path: str | Path, *, dbc=None) -> DecodedCanLog:
+def read_can_log(path: str | Path, *, dbc=None, keep_raw: bool = True,
+                 signals: Iterable[str] | None = None) -> DecodedCanLog:
     """Read and decode a rig CAN log (``.log``, ``.asc``, ``.blf``, ``.trc``, ``.mf4``).
 
     ``dbc``: a cantools Database or DBC path (default: the project's ``pals_rig.dbc``).
+    ``keep_raw=False``: the frames are not needed (``raw`` is None); a candump log is then
+    parsed and decoded chunk by chunk into per-message arrays, so the frames of the whole log
+    are never held at once (peak memory ~ the decoded signals; same result, see
+    :func:`_read_candump_streamed`). ``signals``: decode only these signal names (every
+    message still gets ``time_s``); None: all.
     Raises LogFormatError for a missing file, a directory, an unknown suffix, a log without
     frames or without a single frame of the DBC.
     """
     path = Path(path)
     db = dbc if (dbc is None or hasattr(dbc, "messages")) else load_dbc(dbc)
+    wanted = None if signals is None else set(signals)
+    if not keep_raw and _check_input(path) == ".log":
+        streamed = _read_candump_streamed(path, db if db is not None else load_dbc(), wanted)
+        if streamed is not None:
+            return streamed
+    if wanted is not None:
+        db_full = db if db is not None else load_dbc()
     parsed = read_frames(path)
     frames = parsed.frames
     if len(frames) == 0:
         why = f" ({parsed.unparsed_lines} lines did not parse)" if parsed.unparsed_lines else ""
         first = f": {parsed.problems[0]}" if parsed.problems else ""
         raise LogFormatError(f"{path}: no CAN frames in the log{why}{first}")
-    result = decode_frames(frames, db)
+    if wanted is None:
+        result = decode_frames(frames, db)
+    else:
+        msgs, stats = decode_frames_stats(frames, db_full, wanted)
+        result = DecodeResult(msgs, dict(stats.counts), stats.problems(db_full))
     if result.counts["decoded"] == 0:
         raise LogFormatError(f"{path}: no rig frames: none of its {len(frames)} frames has an "
                              f"identifier and length of the rig CAN schema")
@@ -763,7 +803,12 @@ def read_can_log(path: str | Path, *, dbc=None) -> DecodedCanLog:
                         f"(first {MAX_QUOTED_LINES} shown)")
     problems += result.problems
     problems += _order_problems(path, frames)
-    return DecodedCanLog(result.messages, counts, problems, float(frames.timestamp[0]), frames)
+    dbm = {m.name: m for m in (db if db is not None else load_dbc()).messages}
+    spans = {name: (int(sigs["time_s"].size), float(np.max(sigs["time_s"])),
+                    tuple(sg.name for sg in dbm[name].signals) if name in dbm else tuple(sigs))
+             for name, sigs in result.messages.items() if sigs["time_s"].size}
+    return DecodedCanLog(result.messages, counts, problems, float(frames.timestamp[0]),
+                         frames if keep_raw else None, spans)
 
 
 def _order_problems(path: Path, frames: Frames) -> list[str]:
@@ -801,3 +846,198 @@ def _order_problems(path: Path, frames: Frames) -> list[str]:
                        f"identifier and data)")
     return out
 
+
+
+def _count_repeats(t, ids, dlc, words) -> int:
+    """Frames equal (time, identifier, length, payload) to another frame of the arrays."""
+    if t.size < 2:
+        return 0
+    order = np.lexsort((words, dlc, ids, t))
+    t, ids, dlc, words = t[order], ids[order], dlc[order], words[order]
+    same = ((np.diff(t) == 0) & (np.diff(ids) == 0) & (np.diff(dlc) == 0)
+            & (np.diff(words) == 0))
+    return int(np.count_nonzero(same))
+
+
+class _StreamOrder:
+    """:func:`_order_problems` over a log fed chunk by chunk.
+
+    Repeats are counted within each run of equal timestamps; a run that spans chunks is
+    carried over (``carry``: the frames at the last timestamp of the chunks so far). A frame
+    earlier than the one before it sets ``back``: the caller then reads the log in one piece
+    (out-of-order logs compare every frame, which a stream cannot).
+    """
+
+    def __init__(self) -> None:
+        self.back = False
+        self.n_dup = 0
+        self.carry: tuple | None = None
+
+    def update(self, frames: Frames) -> None:
+        t = frames.timestamp
+        if t.size == 0 or self.back:
+            return
+        if (self.carry is not None and t[0] < self.carry[0][0]) or (np.diff(t) < 0).any():
+            self.back = True
+            return
+        ids, dlc = frames.arbitration_id, frames.dlc
+        words = frames.data.view("<u8").reshape(-1)
+        eq = np.flatnonzero(np.diff(t) == 0)
+        cand = np.unique(np.concatenate([eq, eq + 1])) if eq.size else eq
+        carry = self.carry
+        joined = carry is not None and t[0] == carry[0][0]
+        if joined:
+            k = int(np.searchsorted(t, t[0], side="right"))  # leading frames of the carried run
+            group = tuple(np.concatenate([c, a[:k]]) for c, a in zip(carry, (t, ids, dlc, words)))
+            self.n_dup += _count_repeats(*group) - _count_repeats(*carry)
+            cand = cand[cand >= k]
+        if cand.size > 1:
+            self.n_dup += _count_repeats(t[cand], ids[cand], dlc[cand], words[cand])
+        j = int(np.searchsorted(t, t[-1], side="left"))
+        tail = (t[j:].copy(), ids[j:].copy(), dlc[j:].copy(), words[j:].copy())
+        if joined and j == 0:
+            tail = tuple(np.concatenate([c, a]) for c, a in zip(carry, tail))
+        self.carry = tail
+
+    def problems(self, path: Path) -> list[str]:
+        if not self.n_dup:
+            return []
+        return [f"{path}: {self.n_dup} frames repeat an earlier frame exactly (same time, "
+                f"identifier and data)"]
+
+
+class _Columns:
+    """Per-message signal arrays growing chunk by chunk, preallocated from an estimate."""
+
+    def __init__(self) -> None:
+        self.n: dict[str, int] = {}
+        self.t_max: dict[str, float] = {}
+        self.cols: dict[str, dict[str, np.ndarray]] = {}
+
+    def add(self, messages: dict[str, dict[str, np.ndarray]], estimate: Callable[[int], int]):
+        for name, sigs in messages.items():
+            m = len(sigs["time_s"])
+            t_max = float(np.max(sigs["time_s"]))
+            self.t_max[name] = max(self.t_max.get(name, t_max), t_max)
+            if len(sigs) == 1:  # no wanted signal: only counted (spans)
+                self.n[name] = self.n.get(name, 0) + m
+                continue
+            lo = self.n.get(name, 0)
+            cols = self.cols.setdefault(name, {})
+            cap = len(next(iter(cols.values()))) if cols else 0
+            if lo + m > cap:
+                new_cap = max(lo + m, estimate(m) if not cols else int(cap * 1.25) + 4096)
+                for sig, v in sigs.items():
+                    grown = np.empty(new_cap, v.dtype)
+                    if sig in cols:
+                        grown[:lo] = cols[sig][:lo]
+                    cols[sig] = grown
+            for sig, v in sigs.items():
+                cols[sig][lo: lo + m] = v
+            self.n[name] = lo + m
+
+    def result(self, names: list[str]) -> dict[str, dict[str, np.ndarray]]:
+        """The arrays, messages in the order of ``names`` (the DBC's, as one pass gives)."""
+        out = {}
+        for name in sorted(self.cols, key=names.index):
+            cols = self.cols[name]
+            n = self.n[name]
+            # give back the unused tail; a copy (one column at a time) only if > 10 % spare
+            out[name] = {sig: (v[:n].copy() if len(v) > 1.1 * n else v[:n])
+                         for sig, v in cols.items()}
+            cols.clear()
+        return out
+
+
+def _read_candump_streamed(path: Path, db, signals: set[str] | None,
+                           chunk_bytes: int = CHUNK_BYTES) -> DecodedCanLog | None:
+    """:func:`read_can_log` of a candump file without holding its frames: each chunk of text is
+    parsed, checked for order and repeats, and decoded into the growing per-message arrays.
+
+    Returns the same counts, problems (in the same order) and messages as the one-piece path;
+    None when the log has frames out of time order (the caller reads it in one piece).
+    """
+    parser = CandumpParser(stream=True)
+    order = _StreamOrder()
+    stats = DecodeStats()
+    columns = _Columns()
+    first_ts: float | None = None
+    size = os.path.getsize(path)
+    per_line = [0.0]  # mean line length [bytes] of the first block, for the estimates
+    chunk_frames = [0]  # frames of the chunk being decoded
+
+    def estimate(m_in_chunk: int) -> int:
+        # the message's share of the chunk's frames, over the whole file, +2 %
+        frames_total = size / max(per_line[0], 1.0)
+        share = m_in_chunk / max(chunk_frames[0], 1)
+        return int(share * frames_total * 1.02) + 4096
+
+    def process() -> None:
+        nonlocal first_ts
+        frames = parser.take()
+        if len(frames) == 0:
+            return
+        if first_ts is None:
+            first_ts = float(frames.timestamp[0])
+        order.update(frames)
+        if order.back:
+            return
+        chunk_frames[0] = len(frames)
+        messages, chunk_stats = decode_frames_stats(frames, db, signals)
+        stats.merge(chunk_stats)
+        columns.add(messages, estimate)
+
+    tail = b""
+    with open(path, "rb") as fh:
+        while not order.back:
+            block = fh.read(chunk_bytes)
+            if not block:
+                break
+            if not per_line[0]:
+                per_line[0] = len(block) / (block.count(b"\n") or 1)
+            block = tail + block
+            cut = block.rfind(b"\n") + 1
+            if cut == 0:
+                tail = block
+                continue
+            tail = block[cut:]
+            parser.feed(block[:cut])
+            process()
+    if order.back:
+        log.debug("%s: frames out of time order: read in one piece", path)
+        return None
+    parser.feed(tail)
+    process()
+    if order.back:
+        return None
+
+    # as read_frames: the parse problems are logged as they are found
+    for p in parser.problems:
+        log.warning(p)
+    if parser.unparsed > len(parser.problems):
+        log.warning("%s: %d lines did not parse in all", path, parser.unparsed)
+    total = stats.counts["total"]
+    if total == 0:
+        why = f" ({parser.unparsed} lines did not parse)" if parser.unparsed else ""
+        first = f": {parser.problems[0]}" if parser.problems else ""
+        raise LogFormatError(f"{path}: no CAN frames in the log{why}{first}")
+    if stats.counts["decoded"] == 0:
+        raise LogFormatError(f"{path}: no rig frames: none of its {total} frames has an "
+                             f"identifier and length of the rig CAN schema")
+    counts = dict(stats.counts)
+    counts["unparsed_lines"] = parser.unparsed
+    problems = list(parser.problems)
+    if parser.unparsed > MAX_QUOTED_LINES:
+        problems.append(f"{parser.unparsed} lines did not parse in all "
+                        f"(first {MAX_QUOTED_LINES} shown)")
+    decode_problems = stats.problems(db)
+    for p in decode_problems:
+        log.info(p)
+    problems += decode_problems
+    problems += order.problems(path)
+    names = [m.name for m in message_order(db)]
+    dbm = {m.name: m for m in db.messages}
+    spans = {name: (columns.n[name], columns.t_max[name],
+                    tuple(sg.name for sg in dbm[name].signals))
+             for name in sorted(columns.n, key=names.index)}
+    return DecodedCanLog(columns.result(names), counts, problems, float(first_ts), None, spans)

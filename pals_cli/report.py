@@ -61,7 +61,11 @@ def report(logs, window, baseline, as_json, markdown, figures, overrides, parall
             result = parallel_report(logs, window=win, baseline=baseline, overrides=params_over,
                                      keep_frames=bool(figures), scheduler=scheduler)
         else:
-            result = build_report(list(logs), window=win, baseline=baseline, overrides=params_over)
+            from analysis.frames import REPORT_SIGNALS
+
+            # without figures only the metrics' signals are decoded (same metrics, less work)
+            result = build_report(list(logs), window=win, baseline=baseline, overrides=params_over,
+                                  signals=None if figures else REPORT_SIGNALS)
     finally:
         bridge_log.setLevel(saved_level)  # in-process callers (tests) keep their logging
     for p in result.problems:

@@ -1,0 +1,128 @@
+"""The fast `pals report` paths give the reference results (issue 3, "Speed").
+
+* ``read_can_log(keep_raw=False)`` parses and decodes a candump log chunk by chunk; its
+  messages, counts, problems and start time must equal the one-piece read (with ``keep_raw``),
+  also on a log full of problems whose runs of equal timestamps and repeats straddle chunks.
+* ``build_report(signals=REPORT_SIGNALS)`` decodes only the metrics' signals: the JSON (metrics,
+  window, frame counts) must equal the report over every signal.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from analysis.frames import REPORT_SIGNALS, load_log, topic_ends
+from analysis.metrics import log_end_s
+from analysis.report import build_report
+from can_bridge.decode import Frames
+from can_bridge.logs import _read_candump_streamed, read_can_log, write_candump
+from can_bridge.dbc import load_dbc
+
+SAMPLE = Path("/work/shared/samples/rig-2hz-sample.log")
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _rig_log(path: Path, seconds: float = 2.0) -> None:
+    import sys
+
+    sys.path.insert(0, str(REPO / "bench"))
+    from bench_report import rig_frames
+
+    write_candump(rig_frames(seconds), path)
+
+
+def _messy_log(path: Path) -> None:
+    """A rig log with every kind of trouble, lines duplicated in runs of equal timestamps."""
+    rng = np.random.default_rng(3)
+    n = 3000
+    t = 1797000000.0 + np.repeat(np.arange(n // 3), 3) * 1e-3  # runs of 3 equal timestamps
+    ids = rng.choice([0x080, 0x181, 0x281, 0x182, 0x201, 0x701, 0x123, 0x18FF0001], n)
+    dlc = np.array([{0x080: 0, 0x181: 8, 0x281: 8, 0x182: 7, 0x201: 8, 0x701: 1}.get(int(i), 8)
+                    for i in ids], np.uint8)
+    dlc[rng.random(n) < 0.02] = 3  # wrong lengths
+    flags = np.where(ids > 0x7FF, 1, 0).astype(np.uint8)
+    flags[rng.random(n) < 0.01] |= 2  # remote frames
+    data = rng.integers(0, 256, (n, 8), dtype=np.uint8)
+    data[np.arange(8)[None, :] >= dlc[:, None]] = 0
+    data[flags & 2 != 0] = 0
+    frames = Frames(t, ids.astype(np.uint32), dlc, data, flags, "can0")
+    rep = rng.random(n) < 0.1  # exact repeats (same time, id, data) next to their original
+    frames = frames.take(np.sort(np.concatenate([np.arange(n), np.flatnonzero(rep)])))
+    write_candump(frames, path)
+    lines = path.read_bytes().splitlines(keepends=True)
+    for k in (5, 700, 1500, 2900):  # lines that do not parse
+        lines.insert(k, b"(1797000000.5) can0 XYZ#00\n")
+    lines.insert(10, b"(1797000000.002000) can0 20000080#0000000000000000\n")  # error frame
+    path.write_bytes(b"".join(lines))
+
+
+def _same_decoded(a, b) -> None:
+    assert a.counts == b.counts
+    assert a.problems == b.problems
+    assert a.start_time_s == b.start_time_s
+    assert list(a.messages) == list(b.messages)
+    for name in a.messages:
+        assert list(a.messages[name]) == list(b.messages[name])
+        for sig, x in a.messages[name].items():
+            y = b.messages[name][sig]
+            assert x.dtype == y.dtype and np.array_equal(x, y), (name, sig)
+
+
+@pytest.mark.parametrize("chunk_bytes", [97, 1000, 1 << 20])
+def test_streamed_read_equals_one_piece(tmp_path, chunk_bytes):
+    path = tmp_path / "messy.log"
+    _messy_log(path)
+    ref = read_can_log(path)
+    assert ref.counts["bad_length"] and ref.counts["unknown_id"] and ref.counts["non_data"]
+    assert any("repeat an earlier frame" in p for p in ref.problems)
+    assert ref.counts["unparsed_lines"] == 4
+    fast = _read_candump_streamed(path, load_dbc(), None, chunk_bytes=chunk_bytes)
+    assert fast is not None and fast.raw is None
+    _same_decoded(ref, fast)
+    assert read_can_log(path, keep_raw=False).raw is None
+
+
+def test_out_of_order_log_falls_back_to_one_piece(tmp_path):
+    path = tmp_path / "messy.log"
+    _messy_log(path)
+    lines = path.read_bytes().splitlines(keepends=True)
+    lines[1500], lines[1600] = lines[1600], lines[1500]
+    path.write_bytes(b"".join(lines))
+    assert _read_candump_streamed(path, load_dbc(), None, chunk_bytes=1000) is None
+    ref = read_can_log(path)
+    assert any("earlier than the frame before" in p for p in ref.problems)
+    _same_decoded(ref, read_can_log(path, keep_raw=False))
+
+
+@pytest.mark.parametrize("which", ["sample", "generated", "messy"])
+def test_report_of_metric_signals_equals_full_report(tmp_path, which):
+    if which == "sample":
+        path = SAMPLE
+    else:
+        path = tmp_path / f"{which}.log"
+        (_rig_log if which == "generated" else _messy_log)(path)
+    full = build_report([str(path)])
+    fast = build_report([str(path)], signals=REPORT_SIGNALS)
+    assert full.logs, full.problems
+    assert json.dumps(full.to_json()) == json.dumps(fast.to_json())
+    assert full.warnings == fast.warnings
+    # the end a partial load reports is the end of every signal's table
+    loaded = load_log(path)
+    decoded = read_can_log(path, keep_raw=False)
+    assert max(topic_ends(decoded.spans, decoded.start_time_s).values()) == log_end_s(loaded.topics)
+    part = load_log(path, signals=REPORT_SIGNALS)
+    assert part.end_s == log_end_s(loaded.topics)
+    assert set(part.topics) < set(loaded.topics)
+
+
+def test_report_with_window_equal(tmp_path):
+    path = tmp_path / "gen.log"
+    _rig_log(path, 3.0)
+    for window in [(0.5, 2.0), (1.0, None)]:
+        full = build_report([str(path)], window=window)
+        fast = build_report([str(path)], window=window, signals=REPORT_SIGNALS)
+        assert full.to_json() == fast.to_json()
