@@ -86,8 +86,10 @@ def part_fuzz(args) -> None:
     for r in json.loads(out.read_text()):
         c = r["counts"]
         row("fuzz", f"fuzz {r['format']}",
-            f"{r['inputs']} inputs: {r['requested'] - 3} mutants (truncation at boundaries/random, "
-            f"bit flips, wrong/huge lengths, duplicate/reorder, time backwards) + empty, dir, FIFO",
+            f"{r['inputs']} inputs: mutants (truncation at boundaries/random, bit flips, "
+            f"wrong/huge lengths, duplicate/reorder, time backwards, garbage lines)"
+            + (" of frames fed to the decoder" if r["format"] == "dbc" else
+               " + an empty file, a directory, a FIFO"),
             f"clean {c['clean']}, partial {c['partial']}, rejected {c['rejected']}, "
             f"crash {c['crash']}, hang {c['hang']}; p50 {r['per_input_ms']['p50']} ms/input",
             "crash 0, hang 0 (limits 5 s, 1 GB per input)", c["crash"] == 0 and c["hang"] == 0)
@@ -886,6 +888,7 @@ def soak_one(args, rate: int, extra_traffic: bool) -> None:
 
 def write_doc(args, started: float) -> None:
     load = os.getloadavg()
+    stamp = f"{_dt.datetime.now(_dt.timezone.utc):%Y-%m-%d %H:%M} UTC"
     lines = [
         "# Reliability campaign",
         "",
@@ -898,10 +901,24 @@ def write_doc(args, started: float) -> None:
         "| part | test | injects | measured | target | met |",
         "|---|---|---|---|---|---|",
     ]
-    for r in ROWS:
-        met = {True: "yes", False: "**no**", None: "skipped"}[r["ok"]]
-        cells = [r["part"], r["test"], r["injects"], r["measured"], r["target"], met]
-        lines.append("| " + " | ".join(str(c).replace("|", "/") for c in cells) + " |")
+    # rows of the parts not run this time are kept from the previous document (so a rerun of
+    # one part updates its rows only); those lines say when they were measured
+    kept = []
+    if DOC.exists():
+        for line in DOC.read_text().splitlines():
+            cells = [c.strip() for c in line.strip().strip("|").split("|")]
+            if (line.startswith("| ") and len(cells) == 6 and cells[0] in PARTS
+                    and cells[0] not in args.parts):
+                kept.append(line)
+    for name in PARTS:
+        for r in ROWS:
+            if r["part"] != name:
+                continue
+            met = {True: "yes", False: "**no**", None: "skipped"}[r["ok"]]
+            cells = [r["part"], r["test"], r["injects"], r["measured"] + f" ({stamp})",
+                     r["target"], met]
+            lines.append("| " + " | ".join(str(c).replace("|", "/") for c in cells) + " |")
+        lines += [k for k in kept if k.startswith(f"| {name} |")]
     lines += [
         "",
         "Outcome classes of the fuzzer (`tests/fuzz/fuzzlib.py`): *clean* = read without a "

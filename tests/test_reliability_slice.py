@@ -30,7 +30,7 @@ FORMATS = ("mcap", "log", "asc", "blf", "trc", "dbc")
 @pytest.mark.parametrize("fmt", FORMATS)
 def test_fuzz_slice_no_crash_no_hang(fmt):
     r = fuzz_run.fuzz_format(fmt, 40, base_seed=2026, timeout_s=20.0, memory_mb=1024)
-    assert r["inputs"] == 43
+    assert r["inputs"] == (40 if fmt == "dbc" else 43)
     assert r["counts"]["crash"] == 0 and r["counts"]["hang"] == 0, r["examples"]
     if fmt != "dbc":  # empty file, directory and FIFO are refused, not read
         for special in ("empty", "directory", "fifo"):

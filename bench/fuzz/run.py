@@ -136,7 +136,8 @@ def fuzz_format(fmt: str, n_inputs: int, *, base_seed: int = 0, timeout_s: float
     w = Worker(fmt, base_seed, memory_mb)
     t_start = time.monotonic()
     done = 0
-    indices = list(SPECIAL) + list(range(n_inputs))
+    # the decoder target reads no file: no empty file, directory or FIFO for it
+    indices = ([] if fmt == "dbc" else list(SPECIAL)) + list(range(n_inputs))
     try:
         for i in indices:
             if budget_s is not None and time.monotonic() - t_start > budget_s:
