@@ -354,3 +354,34 @@ def compare_metrics(sim_topics: dict, bridge_topics: dict, current_limit_A: floa
         rel = 0.0 if x == y else 100.0 * abs(y - x) / max(abs(x), 1e-12)
         rows[k] = {"simulate": x, "bridge": y, "diff_percent": rel}
     return rows
+
+
+def quantize_to_bus(topics: dict, stator_resistance_ohm: float = 0.6,
+                    torque_constant_Nm_per_A: float = 0.51) -> dict:
+    """A copy of ``topics`` with every signal the bus carries rounded to its DBC resolution.
+
+    Then ``pmsm_power_W`` is recomputed from the rounded T_em, omega_HSS and i_q exactly as the
+    analysis derives it from a CAN log (P = T_em omega + 1.5 R_s i_q^2). Comparing a bridge log
+    with a simulation passed through this separates the schema's quantization from everything
+    else (timing, latency, control law).
+    """
+    import numpy as np
+
+    from can_bridge.bus import RigCodec
+
+    scale = {s.name: float(s.scale) for m in RigCodec().db.messages for s in m.signals
+             if s.scale not in (None, 1, 1.0)}
+    out = {}
+    for name, df in topics.items():
+        df = df.copy()
+        for col in df.columns:
+            if col in scale:
+                df[col] = np.round(df[col].to_numpy() / scale[col]) * scale[col]
+        out[name] = df
+    drive = out.get("/actuator/drive")
+    if drive is not None and {"iq_A", "hss_speed_rad_s", "electromagnetic_torque_Nm"} <= set(drive.columns):
+        T = drive["electromagnetic_torque_Nm"].to_numpy()
+        w = drive["hss_speed_rad_s"].to_numpy()
+        i = drive["iq_A"].to_numpy()
+        drive["pmsm_power_W"] = T * w + 1.5 * stator_resistance_ohm * i ** 2
+    return out

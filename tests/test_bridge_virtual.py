@@ -418,7 +418,8 @@ def test_lockstep_bridge_matches_simulate_within_2_percent_torque_scheme(tmp_pat
     """
     pytest.importorskip("pydrake")
     from can_bridge.run import (
-        RunConfig, compare_metrics, controlled_topics, run_bridge, sync_sampled_topics,
+        RunConfig, compare_metrics, controlled_topics, quantize_to_bus, run_bridge,
+        sync_sampled_topics,
     )
     from drake_systems.road import parse_road
     from drake_systems.simulate import SimulationConfig, run_simulation, write_mcap
@@ -430,10 +431,17 @@ def test_lockstep_bridge_matches_simulate_within_2_percent_torque_scheme(tmp_pat
     summary = run_bridge(RunConfig(scheme="torque", road="harmonic", duration_s=duration,
                                    out_dir=str(tmp_path / "br"), formats=(".mcap",)))
     assert summary["exit_code"] == 0, summary["controller"]["reason"]
-    rows = compare_metrics(sync_sampled_topics(tmp_path / "sim.mcap", 0.005, duration),
-                           controlled_topics(tmp_path / "br" / "bus.mcap", 0.005, duration))
-    for name in ("sprung_acceleration_rms_m_s2", "suspension_deflection_rms_mm",
-                 "iso2631_wk_rms_m_s2", "power_total_mean_W", "iq_peak_A", "hss_speed_peak_rad_s"):
-        assert name in rows
-    bad = {k: v for k, v in rows.items() if v["diff_percent"] > 2.0}
+    sim_topics = sync_sampled_topics(tmp_path / "sim.mcap", 0.005, duration)
+    bridge_topics = controlled_topics(tmp_path / "br" / "bus.mcap", 0.005, duration)
+    physical = ("sprung_acceleration_rms_m_s2", "suspension_deflection_rms_mm",
+                "iso2631_wk_rms_m_s2", "power_total_mean_W", "power_motoring_peak_W",
+                "iq_peak_A", "hss_speed_peak_rad_s")
+    raw = compare_metrics(sim_topics, bridge_topics)
+    bad = {k: raw[k] for k in physical if raw[k]["diff_percent"] > 2.0}
+    assert not bad, bad
+    # every metric, the motoring/generating split included (the sign of T_em * omega near zero
+    # is where the 2.866 mN*m / 5.62 mA resolution shows), once the simulation is quantized
+    quantized = compare_metrics(quantize_to_bus(sim_topics), bridge_topics)
+    assert set(quantized) >= set(physical) | {"power_motoring_mean_W", "motoring_fraction"}
+    bad = {k: v for k, v in quantized.items() if v["diff_percent"] > 2.0}
     assert not bad, bad
