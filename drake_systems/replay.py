@@ -34,6 +34,7 @@ import logging
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from drake_systems.geometry import Geometry
@@ -119,152 +120,145 @@ def parameter_vector(p: Parameters, model: RigModel | None = None) -> np.ndarray
     return np.array(vec, dtype=np.float64)
 
 
-def _jit():
-    """Compile the kernel (numba; cached on disk next to this module after the first run)."""
-    import numba
+# The kernels are module-level functions (numba's on-disk cache does not work for closures:
+# each process would compile them again, ~4 s).
+@numba.njit(cache=True, inline="always")
+def horner(c, x):
+    acc = c[c.shape[0] - 1]
+    for i in range(c.shape[0] - 2, -1, -1):
+        acc = acc * x + c[i]
+    return acc
 
-    @numba.njit(cache=True, inline="always")
-    def horner(c, x):
-        acc = c[c.shape[0] - 1]
-        for i in range(c.shape[0] - 2, -1, -1):
-            acc = acc * x + c[i]
-        return acc
 
-    @numba.njit(cache=True)
-    def rhs(x, z_r, zd_r, iq, P, kc, kih, rp, rp1, rp2, sp, sp1, dx):
-        """dx/dt into ``dx``; returns the sprung acceleration [m/s^2] (the rig's zddot_s)."""
-        z_s, th, zd_s, thd, th_b_raw, th_lss, w_lss = x[0], x[1], x[2], x[3], x[4], x[5], x[6]
-        xx = (th - kc) * kih
-        rc = horner(rp, xx)
-        beta1 = horner(rp1, xx)  # Poly1D's derivative series are per rad already
-        dbeta1 = horner(rp2, xx)
-        l_sd = horner(sp, xx)
-        beta3 = horner(sp1, xx)
-        lw = P[LW]
-        c, s = math.cos(th), math.sin(th)
-        beta2, dbeta2 = lw * c, -lw * s
-        scrub, dscrub = -lw * s, -lw * c
-        m_s, m_u, j_l, grav = P[MS], P[MU], P[JL], P[GRAV]
-        m11 = m_s + m_u
-        m12 = m_u * beta2
-        m22 = m_u * (beta2 * beta2 + scrub * scrub) + j_l * beta1 * beta1
-        dm22 = 2.0 * m_u * (beta2 * dbeta2 + scrub * dscrub) + 2.0 * j_l * beta1 * dbeta1
-        h1 = m_u * dbeta2 * thd * thd
-        h2 = 0.5 * dm22 * thd * thd
-        # strut (tension +): linear spring, progressive term about the static length, damping
-        # c_SD (1 + a tanh(v/v0)): rebound (extension, v > 0) c(1+a), compression c(1-a)
-        v_sd = beta3 * thd
-        dl = l_sd - P[LEQ]
-        damping = P[CSD] * (1.0 + P[ASYM] * math.tanh(v_sd / P[VASYM]))
-        tension = P[KSD] * (l_sd - P[L0]) + P[K3] * dl * dl * dl + damping * v_sd
-        # tyre: unilateral spring-damper
-        z_u = z_s + (lw * s - P[ZW0])
-        zd_u = zd_s + beta2 * thd
-        comp = z_r - z_u + P[D0]
-        f_tz = 0.0
-        if comp > 0.0:
-            f_tz = max(0.0, P[KT] * comp + P[CT] * (zd_r - zd_u))
-        f_ty = -P[MUPL] * f_tz * math.tanh(scrub * thd / P[VPL])
-        f_rail = -P[FRAIL] * math.tanh(zd_s / P[VRAIL])
-        f_susp = -P[FSUS] * math.tanh(beta2 * thd / P[VSUS])  # along l_s, dl_s/dtheta = beta2
-        # shaft and backlash key (shaft.py)
-        alpha, k, cl = P[ALPHA], P[KLSS], P[CLSS]
-        th_b = min(max(th_b_raw, -alpha), alpha)
-        th_d = th_lss - (rc - P[RC0])
-        w_d = w_lss - beta1 * thd
-        g = w_d + (k / cl) * (th_d - th_b)
-        if th_b_raw >= alpha:
-            th_b_dot = min(0.0, g)
-            t_s = cl * max(0.0, g)
-        elif th_b_raw <= -alpha:
-            th_b_dot = max(0.0, g)
-            t_s = cl * min(0.0, g)
-        else:
-            th_b_dot = g
-            t_s = 0.0
-        # rig generalized forces and accelerations
-        q_z = f_tz + f_rail - m11 * grav
-        q_th = (f_tz - m_u * grav) * beta2 - tension * beta3 + f_ty * scrub + f_susp * beta2 + t_s * beta1
-        r1, r2 = q_z - h1, q_th - h2
-        det = m11 * m22 - m12 * m12
-        zdd_s = (m22 * r1 - m12 * r2) / det
-        thdd = (m11 * r2 - m12 * r1) / det
-        # motor side, eq. (1)-(5), measured current in
-        w_hss = P[GR] * w_lss
-        t_hss = P[KE] * iq - (P[CR] * w_hss + P[TRF] * math.tanh(w_hss / P[WRF]))
-        mflow = math.tanh(t_hss * w_hss / P[P0])
-        eta = P[ETA]
-        t_lss = P[GR] * t_hss * (0.5 * (1.0 + mflow) * eta + 0.5 * (1.0 - mflow) / eta)
-        dx[0] = zd_s
-        dx[1] = thd
-        dx[2] = zdd_s
-        dx[3] = thdd
-        dx[4] = th_b_dot
-        dx[5] = w_lss
-        dx[6] = (t_lss - t_s) / P[JM]
-        return zdd_s
+@numba.njit(cache=True)
+def rhs(x, z_r, zd_r, iq, P, kc, kih, rp, rp1, rp2, sp, sp1, dx):
+    """dx/dt into ``dx``; returns the sprung acceleration [m/s^2] (the rig's zddot_s)."""
+    z_s, th, zd_s, thd, th_b_raw, th_lss, w_lss = x[0], x[1], x[2], x[3], x[4], x[5], x[6]
+    xx = (th - kc) * kih
+    rc = horner(rp, xx)
+    beta1 = horner(rp1, xx)  # Poly1D's derivative series are per rad already
+    dbeta1 = horner(rp2, xx)
+    l_sd = horner(sp, xx)
+    beta3 = horner(sp1, xx)
+    lw = P[LW]
+    c, s = math.cos(th), math.sin(th)
+    beta2, dbeta2 = lw * c, -lw * s
+    scrub, dscrub = -lw * s, -lw * c
+    m_s, m_u, j_l, grav = P[MS], P[MU], P[JL], P[GRAV]
+    m11 = m_s + m_u
+    m12 = m_u * beta2
+    m22 = m_u * (beta2 * beta2 + scrub * scrub) + j_l * beta1 * beta1
+    dm22 = 2.0 * m_u * (beta2 * dbeta2 + scrub * dscrub) + 2.0 * j_l * beta1 * dbeta1
+    h1 = m_u * dbeta2 * thd * thd
+    h2 = 0.5 * dm22 * thd * thd
+    # strut (tension +): linear spring, progressive term about the static length, damping
+    # c_SD (1 + a tanh(v/v0)): rebound (extension, v > 0) c(1+a), compression c(1-a)
+    v_sd = beta3 * thd
+    dl = l_sd - P[LEQ]
+    damping = P[CSD] * (1.0 + P[ASYM] * math.tanh(v_sd / P[VASYM]))
+    tension = P[KSD] * (l_sd - P[L0]) + P[K3] * dl * dl * dl + damping * v_sd
+    # tyre: unilateral spring-damper
+    z_u = z_s + (lw * s - P[ZW0])
+    zd_u = zd_s + beta2 * thd
+    comp = z_r - z_u + P[D0]
+    f_tz = 0.0
+    if comp > 0.0:
+        f_tz = max(0.0, P[KT] * comp + P[CT] * (zd_r - zd_u))
+    f_ty = -P[MUPL] * f_tz * math.tanh(scrub * thd / P[VPL])
+    f_rail = -P[FRAIL] * math.tanh(zd_s / P[VRAIL])
+    f_susp = -P[FSUS] * math.tanh(beta2 * thd / P[VSUS])  # along l_s, dl_s/dtheta = beta2
+    # shaft and backlash key (shaft.py)
+    alpha, k, cl = P[ALPHA], P[KLSS], P[CLSS]
+    th_b = min(max(th_b_raw, -alpha), alpha)
+    th_d = th_lss - (rc - P[RC0])
+    w_d = w_lss - beta1 * thd
+    g = w_d + (k / cl) * (th_d - th_b)
+    if th_b_raw >= alpha:
+        th_b_dot = min(0.0, g)
+        t_s = cl * max(0.0, g)
+    elif th_b_raw <= -alpha:
+        th_b_dot = max(0.0, g)
+        t_s = cl * min(0.0, g)
+    else:
+        th_b_dot = g
+        t_s = 0.0
+    # rig generalized forces and accelerations
+    q_z = f_tz + f_rail - m11 * grav
+    q_th = (f_tz - m_u * grav) * beta2 - tension * beta3 + f_ty * scrub + f_susp * beta2 + t_s * beta1
+    r1, r2 = q_z - h1, q_th - h2
+    det = m11 * m22 - m12 * m12
+    zdd_s = (m22 * r1 - m12 * r2) / det
+    thdd = (m11 * r2 - m12 * r1) / det
+    # motor side, eq. (1)-(5), measured current in
+    w_hss = P[GR] * w_lss
+    t_hss = P[KE] * iq - (P[CR] * w_hss + P[TRF] * math.tanh(w_hss / P[WRF]))
+    mflow = math.tanh(t_hss * w_hss / P[P0])
+    eta = P[ETA]
+    t_lss = P[GR] * t_hss * (0.5 * (1.0 + mflow) * eta + 0.5 * (1.0 - mflow) / eta)
+    dx[0] = zd_s
+    dx[1] = thd
+    dx[2] = zdd_s
+    dx[3] = thdd
+    dx[4] = th_b_dot
+    dx[5] = w_lss
+    dx[6] = (t_lss - t_s) / P[JM]
+    return zdd_s
 
-    @numba.njit(cache=True)
-    def replay(dt, n_sub, z_r, iq, x0, P, kc, kih, rp, rp1, rp2, sp, sp1, out, states):
-        """RK4, ``n_sub`` steps per sample interval; inputs linear within each interval."""
-        n = z_r.shape[0]
-        x = x0.copy()
-        k1 = np.empty(7)
-        k2 = np.empty(7)
-        k3 = np.empty(7)
-        k4 = np.empty(7)
-        xt = np.empty(7)
-        h = dt / n_sub
-        for i in range(n):
-            j = i if i < n - 1 else n - 2
-            zd = (z_r[j + 1] - z_r[j]) / dt
-            di = (iq[j + 1] - iq[j]) / dt
-            # outputs at the sample instant (the accelerometer reads zddot_s there)
-            acc = rhs(x, z_r[i], zd, iq[i], P, kc, kih, rp, rp1, rp2, sp, sp1, k1)
-            out[i, 0] = acc
-            out[i, 1] = P[LW] * math.sin(x[1]) - P[ZW0]
-            out[i, 2] = P[GR] * x[6]
-            out[i, 3] = x[5]
+
+@numba.njit(cache=True)
+def replay(dt, n_sub, z_r, iq, x0, P, kc, kih, rp, rp1, rp2, sp, sp1, out, states):
+    """RK4, ``n_sub`` steps per sample interval; inputs linear within each interval."""
+    n = z_r.shape[0]
+    x = x0.copy()
+    k1 = np.empty(7)
+    k2 = np.empty(7)
+    k3 = np.empty(7)
+    k4 = np.empty(7)
+    xt = np.empty(7)
+    h = dt / n_sub
+    for i in range(n):
+        j = i if i < n - 1 else n - 2
+        zd = (z_r[j + 1] - z_r[j]) / dt
+        di = (iq[j + 1] - iq[j]) / dt
+        # outputs at the sample instant (the accelerometer reads zddot_s there)
+        acc = rhs(x, z_r[i], zd, iq[i], P, kc, kih, rp, rp1, rp2, sp, sp1, k1)
+        out[i, 0] = acc
+        out[i, 1] = P[LW] * math.sin(x[1]) - P[ZW0]
+        out[i, 2] = P[GR] * x[6]
+        out[i, 3] = x[5]
+        for m in range(7):
+            states[i, m] = x[m]
+        if i == n - 1:
+            break
+        if not (abs(x[1]) < 1.0 and abs(x[2]) < 100.0):  # diverged: leave the rest NaN
+            for r in range(i + 1, n):
+                for m in range(4):
+                    out[r, m] = np.nan
+            break
+        for sub in range(n_sub):
+            tau = sub * h
+            za, ia = z_r[i] + zd * tau, iq[i] + di * tau
+            zm, im = za + zd * 0.5 * h, ia + di * 0.5 * h
+            ze, ie = za + zd * h, ia + di * h
+            if sub > 0:
+                rhs(x, za, zd, ia, P, kc, kih, rp, rp1, rp2, sp, sp1, k1)
             for m in range(7):
-                states[i, m] = x[m]
-            if i == n - 1:
-                break
-            if not (abs(x[1]) < 1.0 and abs(x[2]) < 100.0):  # diverged: leave the rest NaN
-                for r in range(i + 1, n):
-                    for m in range(4):
-                        out[r, m] = np.nan
-                break
-            for sub in range(n_sub):
-                tau = sub * h
-                za, ia = z_r[i] + zd * tau, iq[i] + di * tau
-                zm, im = za + zd * 0.5 * h, ia + di * 0.5 * h
-                ze, ie = za + zd * h, ia + di * h
-                if sub > 0:
-                    rhs(x, za, zd, ia, P, kc, kih, rp, rp1, rp2, sp, sp1, k1)
-                for m in range(7):
-                    xt[m] = x[m] + 0.5 * h * k1[m]
-                rhs(xt, zm, zd, im, P, kc, kih, rp, rp1, rp2, sp, sp1, k2)
-                for m in range(7):
-                    xt[m] = x[m] + 0.5 * h * k2[m]
-                rhs(xt, zm, zd, im, P, kc, kih, rp, rp1, rp2, sp, sp1, k3)
-                for m in range(7):
-                    xt[m] = x[m] + h * k3[m]
-                rhs(xt, ze, zd, ie, P, kc, kih, rp, rp1, rp2, sp, sp1, k4)
-                for m in range(7):
-                    x[m] += h / 6.0 * (k1[m] + 2.0 * k2[m] + 2.0 * k3[m] + k4[m])
-        return out
-
-    return rhs, replay
-
-
-_KERNELS = None
+                xt[m] = x[m] + 0.5 * h * k1[m]
+            rhs(xt, zm, zd, im, P, kc, kih, rp, rp1, rp2, sp, sp1, k2)
+            for m in range(7):
+                xt[m] = x[m] + 0.5 * h * k2[m]
+            rhs(xt, zm, zd, im, P, kc, kih, rp, rp1, rp2, sp, sp1, k3)
+            for m in range(7):
+                xt[m] = x[m] + h * k3[m]
+            rhs(xt, ze, zd, ie, P, kc, kih, rp, rp1, rp2, sp, sp1, k4)
+            for m in range(7):
+                x[m] += h / 6.0 * (k1[m] + 2.0 * k2[m] + 2.0 * k3[m] + k4[m])
+    return out
 
 
 def kernels():
-    global _KERNELS
-    if _KERNELS is None:
-        _KERNELS = _jit()
-    return _KERNELS
+    """(rhs, replay): the compiled derivative and integration kernels."""
+    return rhs, replay
 
 
 @dataclass(frozen=True)
