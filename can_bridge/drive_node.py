@@ -144,6 +144,8 @@ class DriveConfig:
     #: equilibrium. "first_sync": the plant runs from the first SYNC.
     road_start: str = "enabled"
     emcy_inhibit_s: float = 0.1           # 0x1015 inhibit time for repeated non-safety EMCY
+    #: mode 8: sub-steps of the linear target interpolation over one period (1: staircase)
+    csp_substeps: int = 5
     heartbeat_period_s: float = 0.1
 
     @property
@@ -195,6 +197,7 @@ class DriveNode:
         self.applied = (MODE_TORQUE, 0.0, 0.0)
         self.max_applied_torque_Nm = 0.0
         self.max_applied_lss_angle_rad = 0.0
+        self._prev_target = 0.0  # CSP target of the previous period [rad]
 
     def _reset_application(self) -> None:
         self.sm = Cia402StateMachine()
@@ -409,7 +412,19 @@ class DriveNode:
         # 4. step the plant over the coming period with the command latched at this SYNC
         if self.plant_started:
             mode, tq, ang = self.applied
-            self.y = dict(self.plant.step(dt, mode, tq, ang))
+            n = self.cfg.csp_substeps
+            if mode == MODE_POSITION and n > 1:
+                # CSP interpolation: a CiA 402 drive ramps linearly from the previous target to
+                # the new one over the SYNC period instead of stepping (as drake_systems.
+                # controllers models it); here as n held sub-steps at the sub-interval midpoints
+                prev = self._prev_target
+                for i in range(n):
+                    a = prev + (ang - prev) * (i + 0.5) / n
+                    y = self.plant.step(dt / n, mode, tq, a)
+                self.y = dict(y)
+            else:
+                self.y = dict(self.plant.step(dt, mode, tq, ang))
+            self._prev_target = ang if mode == MODE_POSITION else self.y.get("lss_angle_rad", 0.0)
             self.plant_time_s += dt
             self.counts["plant_steps"] += 1
 
