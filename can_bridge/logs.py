@@ -46,10 +46,6 @@ for _i, _c in enumerate(b"0123456789ABCDEF"):
     _HEX[_c] = _i
 for _i, _c in enumerate(b"abcdef"):
     _HEX[_c] = 10 + _i
-# two hex characters (as one little-endian uint16) -> byte value; 0xFFFF where not hex
-_HEX_PAIR = np.where((_HEX[np.arange(65536) & 0xFF] < 16) & (_HEX[np.arange(65536) >> 8] < 16),
-                     _HEX[np.arange(65536) & 0xFF].astype(np.uint16) * 16
-                     + _HEX[np.arange(65536) >> 8], 0xFFFF).astype(np.uint16)
 
 
 @dataclass
@@ -117,28 +113,71 @@ _LO16 = np.uint64(0x0000FFFF0000FFFF)
 _LO32 = np.uint64(0x00000000FFFFFFFF)
 
 
-def _decimal_value(*blocks: np.ndarray) -> np.ndarray:
-    """Integer value (int64) of the rows of digit values ``blocks`` (uint8 [n, k_i]) written one
-    after the other (at most 18 digits in all).
+def _u64(byte: int) -> np.uint64:
+    """``byte`` repeated in the eight bytes of a uint64 (SWAR constants)."""
+    return np.uint64(int.from_bytes(bytes([byte]) * 8, "little"))
 
-    Eight digits at a time as one little-endian uint64 word, combined pairwise in SWAR style
-    (digit pairs, then 4-digit, then 8-digit lanes): about 10 integer operations per word.
-    """
+
+_B80 = _u64(0x80)
+_N0F = np.uint64(0x000F000F000F000F)
+
+
+def _decimal_ascii(*blocks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(value int64, all-digits bool) of the rows of ASCII digits ``blocks`` (uint8 [n, k_i])
+    written one after the other (at most 18 digits in all): the digit check and the value
+    eight characters at a time as uint64 words (SWAR), no per-character arrays."""
     n = len(blocks[0])
     k = sum(b.shape[1] for b in blocks)
     words = -(-k // 8)
-    padded = np.zeros((n, 8 * words), np.uint8)
-    col = 8 * words - k  # leading zeros do not change the value
+    padded = np.full((n, 8 * words), ord("0"), np.uint8)  # leading '0's keep the value
+    col = 8 * words - k
     for b in blocks:
         padded[:, col: col + b.shape[1]] = b
         col += b.shape[1]
     value = np.zeros(n, np.uint64)
+    good = np.ones(n, bool)
     for w in padded.view("<u8").T:
+        # digit values; a byte that is no digit leaves a value >= 10 (or, below '0', a borrow
+        # whose byte has its top bit set): 0x76 added sets the top bit of exactly those
+        w = w - _u64(0x30)
+        good &= (((w + _u64(0x76)) | w) & _B80) == 0
         v = (w & _LO8) * np.uint64(10) + ((w >> np.uint64(8)) & _LO8)
         v = (v & _LO16) * np.uint64(100) + ((v >> np.uint64(16)) & _LO16)
         v = (v & _LO32) * np.uint64(10000) + (v >> np.uint64(32))
         value = value * np.uint64(100_000_000) + v
-    return value.view(np.int64)
+    return value.view(np.int64), good
+
+
+#: uint64 with 0x80 in the bytes of the first k characters / 0xFF in the first k bytes
+_CHAR_HI = np.array([[int.from_bytes(bytes([0x80] * min(max(k - 8 * j, 0), 8)).ljust(8, b"\0"),
+                                     "little") for j in range(2)] for k in range(17)], np.uint64)
+_BYTE_MASK = np.array([int.from_bytes(bytes([0xFF] * k).ljust(8, b"\0"), "little")
+                       for k in range(MAX_DLC + 1)], np.uint64)
+
+
+def _hex_payload(chars: np.ndarray, ndig: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(payload uint8 [n, 8] zero beyond the DLC, all-hex bool) of ``chars`` (uint8 [n, 16], the
+    hex text after '#', characters past ``ndig`` ignored): nibbles by one table lookup per
+    character, then checked and paired into bytes eight at a time as uint64 words (SWAR)."""
+    k = np.clip(ndig, 0, 2 * MAX_DLC)
+    nib = _HEX.take(np.ascontiguousarray(chars)).view("<u8").reshape(-1)  # 255: not hex
+    inside = _CHAR_HI.take(k, axis=0).reshape(-1)  # 0x80 in the characters of the payload
+    bad = (nib & ((inside >> np.uint64(7)) * np.uint64(0xF0))).reshape(-1, 2)
+    good = (bad[:, 0] | bad[:, 1]) == 0
+    # a byte of the payload from its two characters (first = high nibble) in each 16-bit lane
+    b = (nib & _N0F) << np.uint64(4)
+    nib >>= np.uint64(8)
+    nib &= _N0F
+    b |= nib
+    b |= b >> np.uint64(8)
+    b &= _LO16
+    b |= b >> np.uint64(16)
+    b &= _LO32
+    b = b.reshape(-1, 2)
+    word = b[:, 1] << np.uint64(32)
+    word |= b[:, 0]
+    word &= _BYTE_MASK.take(k // 2)
+    return word.view(np.uint8).reshape(-1, MAX_DLC), good
 
 
 def _parse_layout(rows: np.ndarray, lengths: np.ndarray, lay: _Layout):
@@ -152,25 +191,28 @@ def _parse_layout(rows: np.ndarray, lengths: np.ndarray, lay: _Layout):
     n = len(rows)
     sp2 = lay.close + 2 + len(lay.chan)
     # fixed characters: '(' and ') chan ' and '#'
-    template = np.frombuffer(b") " + lay.chan + b" ", np.uint8)
-    bad = rows[:, lay.close: sp2 + 1] != template
-    ok = ~_row_any(bad)
+    template = b") " + lay.chan + b" "
+    width = -(-len(template) // 8) * 8  # compared as uint64 words, zero-padded
+    fixed = np.zeros((n, width), np.uint8)
+    fixed[:, : len(template)] = rows[:, lay.close: sp2 + 1]
+    want = np.frombuffer(template.ljust(width, b"\0"), "<u8")
+    words = fixed.view("<u8")
+    ok = words[:, 0] == want[0]
+    for j in range(1, len(want)):
+        ok &= words[:, j] == want[j]
     ok &= rows[:, 0] == ord("(")
     ok &= rows[:, lay.hash] == ord("#")
     # timestamp: whole and fraction digits as integers, combined exactly in int64 and divided
     # once, so the result is the correctly rounded float of the text (while < 2**53 ticks)
-    digits = rows[:, 1: lay.close] - np.uint8(48)  # wraps below '0': one compare checks range
-    dot = lay.dot - 1
-    ok &= digits[:, dot] == np.uint8((ord(".") - 48) % 256)
-    digits[:, dot] = 0
-    ok &= ~_row_any(digits >= 10)
+    ok &= rows[:, lay.dot] == ord(".")
     n_frac = lay.close - lay.dot - 1
-    if dot + n_frac > 18:
+    if lay.dot - 1 + n_frac > 18:
         ok[:] = False  # beyond int64: leave such lines to the per-line parser
         return ok, *(np.zeros(n, t) for t in (np.float64, np.uint32, np.uint8)), \
             np.zeros((n, MAX_DLC), np.uint8), np.zeros(n, np.uint8)
     # the digits without the dot are the timestamp in units of 10**-n_frac s
-    ticks = _decimal_value(digits[:, :dot], digits[:, dot + 1:])
+    ticks, digits_ok = _decimal_ascii(rows[:, 1: lay.dot], rows[:, lay.dot + 1: lay.close])
+    ok &= digits_ok
     timestamp = ticks / 10.0 ** n_frac
     # identifier
     idh = _HEX.take(rows[:, sp2 + 1: lay.hash])
@@ -200,12 +242,8 @@ def _parse_layout(rows: np.ndarray, lengths: np.ndarray, lay: _Layout):
         flags[suffix & (direction == ord("T"))] |= FLAG_TX
     ndig = lengths - start - 2 * suffix
     ok &= (ndig >= 0) & (ndig <= 2 * MAX_DLC) & (ndig % 2 == 0)
-    pairs = np.ascontiguousarray(rows[:, start: start + 2 * MAX_DLC]).view(np.uint16)
-    value = _HEX_PAIR.take(pairs)  # byte value, or > 255 for a non-hex pair
-    inside = np.arange(MAX_DLC)[None, :] < (ndig // 2)[:, None]
-    ok &= ~_row_any((value > 255) & inside)
-    data = value.astype(np.uint8)
-    data *= inside  # zero the bytes beyond the DLC
+    data, hex_ok = _hex_payload(rows[:, start: start + 2 * MAX_DLC], ndig)
+    ok &= hex_ok
     dlc = (np.clip(ndig, 0, 2 * MAX_DLC) // 2).astype(np.uint8)
     if lay.id_len == 8 and err.any():  # python-can keeps no payload of an error frame
         dlc[err] = 0

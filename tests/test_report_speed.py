@@ -126,3 +126,33 @@ def test_report_with_window_equal(tmp_path):
         full = build_report([str(path)], window=window)
         fast = build_report([str(path)], window=window, signals=REPORT_SIGNALS)
         assert full.to_json() == fast.to_json()
+
+
+def test_vector_parser_agrees_with_line_parser_on_every_one_character_corruption():
+    """The SWAR digit and hex checks of the numpy candump parser accept exactly the lines the
+    per-line parser (python-can's rules) accepts, with the same values."""
+    from can_bridge.logs import _parse_line_slow, parse_candump_bytes
+
+    good = [b"(1797000000.000120) can0 181#2700E8030000D2FF", b"(1797000000.000250) can0 182#0A0BFC0D0E0F10",
+            b"(1797000000.000380) can0 080#", b"(1797000000.000400) can0 12345678#00112233"]
+    pad = b"\n".join(good * 30) + b"\n"  # enough lines of each layout for the vector path
+    for base in good:
+        for pos in range(len(base)):
+            for ch in b"0 9:/@AFGafg.#x(\xff":
+                line = base[:pos] + bytes([ch]) + base[pos + 1:]
+                try:
+                    want = _parse_line_slow(line)
+                except (ValueError, UnicodeDecodeError):
+                    want = None
+                parsed = parse_candump_bytes(pad + line + b"\n" + pad)
+                n_pad = 2 * len(good) * 30
+                if want is None:
+                    assert len(parsed.frames) == n_pad and parsed.unparsed_lines == 1, line
+                    continue
+                assert len(parsed.frames) == n_pad + 1, line
+                k = len(good) * 30
+                f = parsed.frames
+                t, ident, dlc, data, flags, _chan = want
+                assert (f.timestamp[k], f.arbitration_id[k], f.dlc[k], f.flags[k]) == \
+                    (t, ident, dlc, flags), line
+                assert bytes(f.data[k, :dlc]) == data and not f.data[k, dlc:].any(), line
