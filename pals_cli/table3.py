@@ -116,11 +116,32 @@ def run_case(case: Case, overrides: dict[str, float], out_dir: Path, model_file:
         raise PalsError("; ".join(report.problems))
     out = {"case": case, "path": str(path), "metrics": dict(report.logs[0].metrics),
            "window_s": tuple(report.logs[0].window_s), "wall_s": time.perf_counter() - t0}
+    if case.road == "sweep":
+        out["sweep_local_overshoot_percent"] = local_overshoot_percent(result, case.sweep_duration_s)
     if case.road == "sweep":  # i_q saturation near 2.5 Hz: the last fifth of the sweep
         tail = (0.8 * case.sweep_duration_s, case.sweep_duration_s)
         r2 = build_report([str(path)], window=tail)
         out["sweep_tail"] = {"window_s": tail, "metrics": dict(r2.logs[0].metrics)} if not r2.problems else None
     return out
+
+
+def local_overshoot_percent(result, sweep_duration_s: float, n_windows: int = 8) -> float:
+    """Mean over ``n_windows`` equal windows of the last 80 % of the sweep of the omega_HSS
+    overshoot (``analysis.metrics.speed_metrics``: peak over P95 of |omega_HSS|, in %).
+
+    Over the whole sweep record that metric compares the final, largest amplitude with the
+    record's P95, i.e. it measures the amplitude growth of the sweep, not the overshoots of the
+    speed variation; per window (5 s of a 50 s sweep) the amplitude is nearly constant. The first
+    20 % (below 0.5 Hz, speeds of a few rad/s) is left out: there the ratio is noise."""
+    import numpy as np
+
+    from analysis.metrics import speed_metrics
+
+    t, w = result.signal("hss_speed_rad_s")
+    edges = np.linspace(0.2 * sweep_duration_s, sweep_duration_s, n_windows + 1)
+    values = [speed_metrics(w[(t >= a) & (t < b)])["hss_speed_overshoot_percent"] for a, b in zip(edges, edges[1:])]
+    values = [v for v in values if math.isfinite(v)]
+    return float(np.mean(values)) if values else float("nan")
 
 
 def run_table3(overrides: dict[str, float] | None = None, quick: bool = False, out_dir: Path | None = None,
@@ -208,6 +229,12 @@ def text_table(results: list[dict], quick: bool, model_file: str | None = None) 
                 continue
             cells = [f"{_fmt(by[(road, s)]['metrics'].get(metric)) if (road, s) in by else '-':>12}" for s in SCHEMES]
             lines.append(f"{road:<9} {metric:<30} " + " ".join(cells))
+    local = {s: by[("sweep", s)].get("sweep_local_overshoot_percent") for s in SCHEMES if ("sweep", s) in by}
+    if local:
+        cells = [f"{_fmt(local.get(s)):>12}" for s in SCHEMES]
+        lines.append(f"{'sweep':<9} {'hss_speed_overshoot, windows':<30} " + " ".join(cells)
+                     + "   (mean of 8 windows over the last 80 %; the whole-record figure measures the"
+                       " sweep's amplitude growth)")
     for scheme in SCHEMES:
         r = by.get(("sweep", scheme))
         tail = r.get("sweep_tail") if r else None

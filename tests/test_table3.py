@@ -24,6 +24,33 @@ def test_paper_table_is_the_issue_table():
     assert 100 * (8.6 - 4.0) / 8.6 == pytest.approx(53.5, abs=0.05)
 
 
+def test_sweep_overshoot_is_taken_per_window_not_over_the_growing_record():
+    """A clean sine whose amplitude grows along the sweep has no overshoot: per window ~0 %, while
+    peak/P95 over the whole record reports the growth; one spike per window is seen locally."""
+    import numpy as np
+
+    class Result:
+        def __init__(self, w):
+            self.w = w
+
+        def signal(self, name):
+            assert name == "hss_speed_rad_s"
+            return t, self.w
+
+    t = np.arange(0.0, 50.0, 1e-3)
+    clean = (1.0 + 2.0 * t) * np.sin(2 * np.pi * (0.05 * t) * t)  # 0 -> 5 Hz chirp, amplitude x100
+    from analysis.metrics import speed_metrics
+
+    whole = speed_metrics(clean)["hss_speed_overshoot_percent"]  # 22 %: the amplitude growth
+    assert whole > 15.0
+    assert t3.local_overshoot_percent(Result(clean), 50.0) < 0.5 * whole  # 6 %: growth within 5 s
+    spiky = clean.copy()
+    for a in np.arange(10.0, 50.0, 5.0) + 2.5:  # one 50 % spike in each 5 s window
+        i = int(a / 1e-3)
+        spiky[i] = 1.5 * (1.0 + 2.0 * t[i])
+    assert t3.local_overshoot_percent(Result(spiky), 50.0) == pytest.approx(50.0, abs=8.0)
+
+
 def test_full_plan_has_the_paper_windows():
     plan = {(c.road, c.scheme): c for c in t3.cases()}
     assert len(plan) == 9

@@ -1,0 +1,111 @@
+"""Why does one scheme draw more motoring power than the other? (issue 4, Table III power rows)
+
+Runs the 2 Hz harmonic road (window [3, 4] s, as `pals table3`) for the torque scheme and the
+position scheme at several epsilon, with the default H-inf weights and with the first
+band-pass attempt (eq. (24) + a first-order low-frequency effort factor, 1/350: the controller
+of the first `pals table3`, whose position scheme drew more motoring power than torque), and
+prints per run:
+
+* acc: sprung-acceleration RMS [m/s^2];
+* P+ / P-: mean of max(P, 0) / min(P, 0) [W] (motoring / generating energy per second),
+  mot %: share of motoring samples, mot-mean: the Table III figure (mean over motoring samples);
+* mech / Cu: mean of T_em*omega_HSS and of the copper loss 1.5 R_s i_q^2 [W];
+* T1, w1, phase: 2 Hz fundamentals of T_em [N*m] and omega_HSS [rad/s] and the phase of the
+  torque against the speed (-90 deg: the actuator acts as a spring, no net power; -180 deg: a
+  damper, generating), net = 0.5 Re(T1 conj(w1)) [W];
+* loss: motor mechanical power minus rocker power (T_RC*omega_RC) [W], the gearbox/bearing loss;
+* iq off-2Hz: share of the i_q variance outside 1.5-2.5 Hz; gap E+: motoring energy [J] spent
+  while the backlash is inside its gap (|theta_b| < 0.98 alpha) -- the "velocity loop fighting
+  backlash" hypothesis.
+
+    python bench/power_schemes.py
+
+Research script: it swaps the weights the schemes are built with by patching
+``hinf._cached_design`` for the duration of one run (the library has no global weights switch).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+
+import numpy as np
+
+from drake_systems import hinf
+from drake_systems.parameters import Parameters
+
+FIRST_ATTEMPT = hinf.Weights(effort_zero_hz=3.0, effort_order=2, effort_lowfreq_hz=1.0,
+                             effort_lowfreq_order=1, effort_gain_scale=1.0)
+
+
+@contextlib.contextmanager
+def weights_used(w: hinf.Weights):
+    original = hinf._cached_design
+    hinf._cached_design = lambda scheme, p, **_: original(scheme, p, weights=w)
+    try:
+        yield
+    finally:
+        hinf._cached_design = original
+
+
+def measure(w: hinf.Weights, scheme: str, epsilon: float | None = None) -> dict:
+    import drake_systems.controllers  # noqa: F401 - registers the schemes
+    from drake_systems.road import RoadSpec
+    from drake_systems.simulate import SimulationConfig, run_simulation
+
+    p = Parameters()
+    overrides = {} if epsilon is None else {"epsilon": epsilon}
+    with weights_used(w):
+        r = run_simulation(SimulationConfig(scheme=scheme, road=RoadSpec(kind="harmonic"), duration_s=4.0,
+                                            overrides=tuple(overrides.items())))
+
+    def sig(name):
+        t, v = r.signal(name)
+        m = (t >= 3.0) & (t < 4.0)
+        return t[m], v[m]
+
+    t, P = sig("pmsm_power_W")
+    dt = float(t[1] - t[0])
+    T = sig("electromagnetic_torque_Nm")[1]
+    om = sig("hss_speed_rad_s")[1]
+    iq = sig("iq_A")[1]
+    acc = sig("sprung_acceleration_m_s2")[1]
+    p_rocker = sig("rocker_torque_Nm")[1] * sig("rocker_speed_rad_s")[1]
+    theta_b = sig("backlash_angle_rad")[1]
+    mech = T * om
+
+    def fundamental(x, f=2.0):
+        return 2.0 * np.mean(x * np.exp(-2j * np.pi * f * t))
+
+    T1, W1 = fundamental(T), fundamental(om)
+    spec = np.abs(np.fft.rfft(iq - iq.mean())) ** 2
+    f = np.fft.rfftfreq(len(iq), dt)
+    gap = np.abs(theta_b) < 0.98 * p.backlash_half_gap_rad
+    mot = P > 0
+    return {
+        "acc": float(np.sqrt(np.mean(acc ** 2))),
+        "P+": float(np.mean(np.maximum(P, 0))), "P-": float(np.mean(np.minimum(P, 0))),
+        "mot %": 100.0 * float(mot.mean()), "mot-mean": float(P[mot].mean()) if mot.any() else float("nan"),
+        "total": float(P.mean()), "mech": float(mech.mean()), "Cu": float((P - mech).mean()),
+        "T1": float(abs(T1)), "w1": float(abs(W1)), "phase": float(np.degrees(np.angle(T1 / W1))),
+        "net": float(0.5 * np.real(T1 * np.conj(W1))), "loss": float(mech.mean() - p_rocker.mean()),
+        "iq off-2Hz": float(spec[(f < 1.5) | (f >= 2.5)].sum() / spec.sum()),
+        "gap E+": float(P[mot & gap].sum() * dt), "E+": float(P[mot].sum() * dt),
+    }
+
+
+def main() -> None:
+    os.environ.setdefault("PALS_CACHE_DIR", tempfile.mkdtemp(prefix="pals-power-"))
+    cols = ["acc", "P+", "P-", "mot %", "mot-mean", "total", "mech", "Cu", "T1", "w1", "phase", "net", "loss",
+            "iq off-2Hz", "gap E+", "E+"]
+    print(f"{'weights / scheme':<30}" + "".join(f"{c:>11}" for c in cols))
+    for name, w in (("first attempt (1/350)", FIRST_ATTEMPT), ("default", hinf.Weights())):
+        for scheme, eps in (("torque", None), ("position", 0.5), ("position", 0.67), ("position", 1.0)):
+            m = measure(w, scheme, eps)
+            label = f"{name} {scheme}" + ("" if eps is None else f" e={eps:g}")
+            print(f"{label:<30}" + "".join(f"{m[c]:>11.3g}" for c in cols))
+
+
+if __name__ == "__main__":
+    main()
