@@ -573,8 +573,9 @@ class DiscreteController:
     """x[k+1] = A x[k] + B y[k],  u[k] = C x[k] + D y[k];  ``dt`` in s.
 
     Discretized with Tustin (bilinear): it maps the stable continuous controller to a stable
-    discrete one and keeps its frequency response within 0.2 % over 0.1-5 Hz at 200 Hz (measured;
-    6 % at 20 Hz, where the warping tan(w dt/2)/(dt/2) moves the controller's features). The command latency of one SYNC
+    discrete one and keeps its frequency response within 0.4 % over 0.1-5 Hz at 200 Hz (measured
+    with the default weights; 8 % at 20 Hz, where the warping tan(w dt/2)/(dt/2) moves the
+    controller's features). The command latency of one SYNC
     period (CiA 301: u computed at SYNC k acts at SYNC k+1) is applied by the caller, not here.
     """
 
