@@ -218,3 +218,33 @@ def test_one_corrupt_timestamp_digit_is_one_error_line_not_a_petabyte_grid(tmp_p
     with pytest.raises(LogFormatError, match=r"corrupt\.log: sample times span .* corrupt timestamp"):
         _one(str(p), None, {})
     assert fl.classify("log", p).kind == "rejected"
+
+
+@pytest.mark.parametrize("size", [0, 8, 15])
+def test_blf_inner_object_smaller_than_its_header_stops_reading_not_loops(size, tmp_path):
+    """atheris found it: python-can's BLF loop never advances past an inner object of size 0
+    (it yields the same frame forever). The container holding it and all after are dropped
+    and named; the frames before it are kept."""
+    from can_bridge.logs import read_frames
+
+    data = bytearray(seeds("blf")[0])  # uncompressed containers of 1 KiB
+    (first, _), (second, _) = fl.blf_objects(bytes(data))[:2]
+    inner = data.index(b"LOBJ", second + 32)  # an object inside the second container
+    struct.pack_into("<I", data, inner + 8, size)
+    p = tmp_path / "bad.blf"
+    p.write_bytes(bytes(data))
+    box: list = []
+    th = threading.Thread(target=lambda: box.append(read_frames(p)), daemon=True)
+    th.start()
+    th.join(20)
+    assert box, "the BLF reader loops"
+    parsed = box[0]
+    (tmp_path / "w.blf").write_bytes(seeds("blf")[0])
+    whole = read_frames(tmp_path / "w.blf").frames
+    n = len(parsed.frames)
+    assert 0 < n < len(whole)
+    assert np.array_equal(parsed.frames.data, whole.data[:n])
+    if size == 0:
+        assert any(f"corrupt BLF object container at byte {second}" in q for q in parsed.problems)
+    else:
+        assert parsed.problems
