@@ -144,7 +144,9 @@ class DriveConfig:
     #: equilibrium. "first_sync": the plant runs from the first SYNC.
     road_start: str = "enabled"
     emcy_inhibit_s: float = 0.1           # 0x1015 inhibit time for repeated non-safety EMCY
-    #: mode 8: sub-steps of the linear target interpolation over one period (1: staircase)
+    #: mode 8: sub-steps of the linear target interpolation over one period (1: staircase); the
+    #: position-scheme metrics match ``pals simulate`` within ~1 % at 20 (lockstep default),
+    #: within ~4 % of total power at 5 (real-time default: each sub-step is a plant step)
     csp_substeps: int = 5
     heartbeat_period_s: float = 0.1
 

@@ -153,7 +153,8 @@ def _run_threads(cfg: RunConfig) -> dict:
     buses = [make_bus("virtual", channel) for _ in range(3)]
     lock = cfg.timing == "lockstep"
     drive = DriveNode(buses[0], plant, DriveConfig(period_s=period,
-                                                   sync_timeout_s=1.0 if lock else None))
+                                                   sync_timeout_s=1.0 if lock else None,
+                                                   csp_substeps=20 if lock else 5))
     logger = GatewayLogger(_outputs(cfg), time_base="sync" if lock else "wall", period_s=period,
                            metadata=_metadata(cfg))
     ctl = ControllerNode(buses[1], law, ControllerConfig(

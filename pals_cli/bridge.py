@@ -124,6 +124,9 @@ def bridge() -> None:
 @click.option("--sync-timeout", "sync_timeout_s", type=float, default=None, metavar="S",
               help="Wall-clock time without a valid RPDO1 before the drive quick-stops "
                    "(default: RPDO timeout - 1/2 period; 1 s with --lockstep).")
+@click.option("--csp-substeps", type=click.IntRange(1, 100), default=None,
+              help="Mode 8: sub-steps of the target ramp over one SYNC period (default 20 with "
+                   "--lockstep, 5 with --realtime, where each costs a plant step).")
 @click.option("--torque-slew", "torque_slew", type=float, default=1000.0, show_default=True,
               metavar="NM_PER_S", help="Slew limit of the target torque [N*m/s, motor shaft].")
 @click.option("--duration", "duration_s", type=float, default=None, metavar="S",
@@ -133,8 +136,8 @@ def bridge() -> None:
 @_rt_option
 @clean_errors
 def drive(interface, channel, bitrate, rate_hz, timing, plant, road, seed, set_items,
-          rpdo_timeout_periods, sync_timeout_s, torque_slew, duration_s, summary_path, ready_file,
-          rt_priority):
+          rpdo_timeout_periods, sync_timeout_s, csp_substeps, torque_slew, duration_s, summary_path,
+          ready_file, rt_priority):
     """Nodes 1 (CiA 402 drive) and 2 (rig I/O) around the rig model."""
     from can_bridge.bus import make_bus
     from can_bridge.drive_node import DriveConfig, DriveNode
@@ -159,7 +162,9 @@ def drive(interface, channel, bitrate, rate_hz, timing, plant, road, seed, set_i
         limits = dataclasses.replace(CommandLimits(), torque_slew_Nm_per_s=torque_slew)
         node = DriveNode(bus, the_plant, DriveConfig(period_s=1.0 / rate_hz,
                                                      rpdo_timeout_periods=rpdo_timeout_periods,
-                                                     sync_timeout_s=sync_timeout_s, limits=limits))
+                                                     sync_timeout_s=sync_timeout_s, limits=limits,
+                                                     csp_substeps=csp_substeps or (
+                                                         20 if timing == "lockstep" else 5)))
         _touch(ready_file)
         summary = node.run(stop, duration_s)
     finally:
