@@ -7,7 +7,8 @@ Layout of a pals MCAP file (profile ``"pals"``):
   number per signal. Every message is one sample of the whole topic (or of the subset of signals
   the channel was registered with).
 * raw CAN frames on ``/can/raw`` (fields ``time_s``, ``arbitration_id``, ``dlc``, ``data`` as a hex
-  string, ``is_extended``, ``is_error``, ``channel``).
+  string, ``is_extended``, ``is_error``, ``is_remote``, ``channel``; a remote frame has no data,
+  its ``dlc`` is the requested length; a file without ``is_remote`` reads as data frames).
 * metadata records (``name`` -> str:str dict), e.g. scheme, road, parameters, package version.
 * ``log_time`` = ``publish_time`` = ``round(time_s * 1e9)`` integer nanoseconds.
 
@@ -51,7 +52,8 @@ _MAGIC = b"\x89MCAP0\r\n"
 _OP_HEADER, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
 _OP_METADATA, _OP_DATA_END = 0x0C, 0x0F
 
-_RAW_CAN_FIELDS = ("time_s", "arbitration_id", "dlc", "data", "is_extended", "is_error", "channel")
+_RAW_CAN_FIELDS = ("time_s", "arbitration_id", "dlc", "data", "is_extended", "is_error", "is_remote",
+                   "channel")
 _RAW_CAN_SCHEMA = {
     "type": "object",
     "title": "pals.can.RawFrame",
@@ -63,6 +65,8 @@ _RAW_CAN_SCHEMA = {
         "data": {"type": "string", "description": "payload, hex, 2 characters per byte"},
         "is_extended": {"type": "boolean", "description": "29-bit identifier"},
         "is_error": {"type": "boolean", "description": "error frame"},
+        "is_remote": {"type": "boolean",
+                      "description": "remote transmission request: no data, dlc = length requested"},
         "channel": {"type": "string", "description": "bus/interface name"},
     },
 }
@@ -269,22 +273,28 @@ class McapLogWriter:
         return self._raw_can_id
 
     def write_raw_can(self, time_s: float, arbitration_id: int, data: bytes, *,
-                      is_extended: bool = False, is_error: bool = False, channel: str = "can0") -> None:
-        """One raw CAN frame on ``/can/raw``."""
+                      is_extended: bool = False, is_error: bool = False, is_remote: bool = False,
+                      dlc: int | None = None, channel: str = "can0") -> None:
+        """One raw CAN frame on ``/can/raw`` (``dlc``: default the payload's length; a remote
+        frame's requested length, its ``data`` being ignored)."""
         channel_id = self._raw_channel()
-        payload = bytes(data)
+        payload = b"" if is_remote else bytes(data)
+        length = len(payload) if dlc is None else int(dlc)
         msg = (f'{{"time_s":{_num(time_s)},"arbitration_id":{int(arbitration_id)},'
-               f'"dlc":{len(payload)},"data":"{payload.hex()}",'
+               f'"dlc":{length},"data":"{payload.hex()}",'
                f'"is_extended":{"true" if is_extended else "false"},'
-               f'"is_error":{"true" if is_error else "false"},"channel":{json.dumps(str(channel))}}}')
+               f'"is_error":{"true" if is_error else "false"},'
+               f'"is_remote":{"true" if is_remote else "false"},"channel":{json.dumps(str(channel))}}}')
         ns = _ns(time_s)
         self._writer.add_message(channel_id, ns, msg.encode(), ns)
         self._after_write(1)
 
     def write_raw_can_block(self, time_s: "np.ndarray", arbitration_id: "np.ndarray",
                             data: "np.ndarray", dlc: "np.ndarray", *,
-                            is_extended: "np.ndarray | bool" = False, channel: str = "can0") -> None:
-        """Many raw CAN frames: ``data`` shape (N, 8) uint8, only the first ``dlc[i]`` bytes used."""
+                            is_extended: "np.ndarray | bool" = False,
+                            is_remote: "np.ndarray | bool" = False, channel: str = "can0") -> None:
+        """Many raw CAN frames: ``data`` shape (N, 8) uint8, only the first ``dlc[i]`` bytes used
+        (none of a remote frame's: its ``dlc`` is the length requested)."""
         import numpy as np
 
         channel_id = self._raw_channel()
@@ -293,6 +303,7 @@ class McapLogWriter:
         lens = np.asarray(dlc, dtype=np.int64).reshape(-1).tolist()
         payload = np.ascontiguousarray(np.asarray(data, dtype=np.uint8).reshape(t.size, -1))
         ext = np.broadcast_to(np.asarray(is_extended, dtype=bool), t.shape).tolist()
+        rtr = np.broadcast_to(np.asarray(is_remote, dtype=bool), t.shape).tolist()
         ns = np.rint(t * 1e9).astype(np.int64).tolist()
         chan = json.dumps(str(channel))
         payloads = []
@@ -300,8 +311,9 @@ class McapLogWriter:
             n = lens[i]
             payloads.append(
                 (f'{{"time_s":{ts!r},"arbitration_id":{ids[i]},"dlc":{n},'
-                 f'"data":"{payload[i, :n].tobytes().hex()}",'
-                 f'"is_extended":{"true" if ext[i] else "false"},"is_error":false,"channel":{chan}}}').encode())
+                 f'"data":"{"" if rtr[i] else payload[i, :n].tobytes().hex()}",'
+                 f'"is_extended":{"true" if ext[i] else "false"},"is_error":false,'
+                 f'"is_remote":{"true" if rtr[i] else "false"},"channel":{chan}}}').encode())
         self._add_messages(channel_id, ns, payloads)
         self._after_write(t.size)
 
@@ -434,7 +446,7 @@ class McapLog:
     ``topics``: channel topic -> DataFrame with ``time_s`` [s, as recorded] and one column per
     signal; ``metadata``: record name -> dict; ``raw_can``: DataFrame of ``/can/raw`` frames
     (columns ``time_s``, ``arbitration_id``, ``dlc``, ``data`` (bytes), ``is_extended``,
-    ``is_error``, ``channel``) or None; ``warnings``: one line per problem (what was lost).
+    ``is_error``, ``is_remote``, ``channel``) or None; ``warnings``: one line per problem (what was lost).
     """
 
     topics: dict[str, "pd.DataFrame"]
@@ -969,5 +981,6 @@ def _raw_can_frame(records: list[dict], log_times) -> "pd.DataFrame":
         "data": data,
         "is_extended": np.array(col("is_extended", False), dtype=bool),
         "is_error": np.array(col("is_error", False), dtype=bool),
+        "is_remote": np.array(col("is_remote", False), dtype=bool),  # older files: data frames
         "channel": col("channel", ""),
     })

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from analysis.errors import LogFormatError
-from can_bridge.decode import FLAG_ERROR, FLAG_EXTENDED, MAX_DLC, Frames
+from can_bridge.decode import FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE, MAX_DLC, Frames
 from can_bridge.logs import FORMATS, read_can_log, read_frames, write_frames
 
 log = logging.getLogger(__name__)
@@ -137,7 +137,9 @@ def _can_to_mcap(src: Path, out: Path, dbc) -> ConvertResult:
                 b = min(a + BLOCK_ROWS, hi)
                 writer.write_raw_can_block(raw.timestamp[a:b], raw.arbitration_id[a:b],
                                            raw.data[a:b], raw.dlc[a:b],
-                                           is_extended=bool(kind[lo] == 1), channel=raw.channel)
+                                           is_extended=bool(kind[lo] == 1),
+                                           is_remote=(raw.flags[a:b] & FLAG_REMOTE) != 0,
+                                           channel=raw.channel)
         writer.add_metadata("pals_convert", {
             "source": str(src), "start_time_s": repr(t0),
             **{f"frames_{k}": v for k, v in decoded.counts.items()},
@@ -156,7 +158,8 @@ def _mcap_raw_frames(src: Path) -> tuple[Frames, list[str], dict[str, int]]:
         raise LogFormatError(f"{src}: MCAP has no raw CAN frames (/can/raw) to convert")
     t = raw["time_s"].to_numpy(dtype=float)
     order = np.argsort(t, kind="stable")
-    payloads = [raw["data"].tolist()[k] for k in order.tolist()]
+    data_list = raw["data"].tolist()  # once (per frame it made the conversion quadratic)
+    payloads = [data_list[k] for k in order.tolist()]
     n = len(order)
     data = np.zeros((n, MAX_DLC), np.uint8)
     for i, payload in enumerate(payloads):
@@ -164,6 +167,8 @@ def _mcap_raw_frames(src: Path) -> tuple[Frames, list[str], dict[str, int]]:
         data[i, : len(payload)] = np.frombuffer(payload, np.uint8)
     dlc = np.minimum(raw["dlc"].to_numpy(dtype=np.int64)[order], MAX_DLC)
     flags = np.where(raw["is_extended"].to_numpy(dtype=bool)[order], FLAG_EXTENDED, 0)
+    if "is_remote" in raw.columns:  # absent in files written before the field existed
+        flags = np.where(raw["is_remote"].to_numpy(dtype=bool)[order], flags | FLAG_REMOTE, flags)
     flags = np.where(raw["is_error"].to_numpy(dtype=bool)[order], FLAG_ERROR, flags)
     channels = raw["channel"].tolist()
     channel = str(channels[0]) if channels and channels[0] else "can0"
