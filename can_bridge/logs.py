@@ -732,6 +732,7 @@ def _read_python_can(path: Path) -> ParsedLog:
     messages = []
     skipped_fd = 0
     bad_dlc = 0
+    bad_field = 0
     try:
         for msg in reader:
             if msg.is_fd or len(msg.data or b"") > MAX_DLC:
@@ -741,6 +742,12 @@ def _read_python_can(path: Path) -> ParsedLog:
                 # a corrupt line/object: its DLC and its data disagree (python-can keeps both;
                 # found by bench/fuzz: TRC "3" with 8 data bytes decoded as an 8-byte frame)
                 bad_dlc += 1
+                continue
+            if not (0 <= msg.arbitration_id <= (0x1FFFFFFF if msg.is_extended_id else 0x7FF)) \
+                    or not np.isfinite(msg.timestamp):
+                # python-can's text readers take any hex number as identifier (atheris: a
+                # 180-bit TRC identifier overflowed the uint32 column) and any float as time
+                bad_field += 1
                 continue
             messages.append(msg)
     except Exception as exc:  # a corrupt object mid-file: keep what came before it
@@ -759,6 +766,10 @@ def _read_python_can(path: Path) -> ParsedLog:
         unparsed += bad_dlc
         problems.append(f"{bad_dlc} frames whose DLC disagrees with their number of data bytes "
                         f"skipped")
+    if bad_field:
+        unparsed += bad_field
+        problems.append(f"{bad_field} frames with an identifier out of range or a timestamp "
+                        f"that is not a finite number skipped")
     return ParsedLog(Frames.from_messages(messages), unparsed, problems)
 
 

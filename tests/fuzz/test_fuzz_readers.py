@@ -248,3 +248,23 @@ def test_blf_inner_object_smaller_than_its_header_stops_reading_not_loops(size, 
         assert any(f"corrupt BLF object container at byte {second}" in q for q in parsed.problems)
     else:
         assert parsed.problems
+
+
+@pytest.mark.parametrize("fmt", ["trc", "asc"])
+def test_identifier_beyond_29_bits_is_skipped_and_counted_not_an_overflow(fmt, tmp_path):
+    """atheris found it: python-can's TRC reader takes any hex number as the identifier; a
+    180-bit one overflowed the uint32 frame column (OverflowError traceback)."""
+    from can_bridge.logs import read_can_log
+
+    data = seeds(fmt)[0]
+    whole_path = tmp_path / f"w.{fmt}"
+    whole_path.write_bytes(data)
+    n_whole = read_can_log(whole_path).counts["total"]
+    old = b" 0181 Rx" if fmt == "trc" else b"  181             Rx"
+    assert old in data
+    huge = b" " + b"F" * 45 + b"x Rx" if fmt == "asc" else b" " + b"2F" * 22 + b" Rx"
+    bad = data.replace(old, huge, 1)
+    (tmp_path / f"b.{fmt}").write_bytes(bad)
+    got = read_can_log(tmp_path / f"b.{fmt}")
+    assert got.counts["total"] == n_whole - 1
+    assert any("identifier out of range" in p for p in got.problems), got.problems
