@@ -247,7 +247,12 @@ def dask_client(scheduler: str | None = None, client: Any = None, n_workers: int
     workers = n_workers or os.cpu_count() or 1
     if workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {workers}")
-    with LocalCluster(
+    import dask
+
+    # No memory pausing: a worker whose memory is held by Diagrams that never free (see
+    # drake_systems.sweep_worker) would pause for good; at the terminate threshold its nanny
+    # restarts it instead and its case runs again elsewhere.
+    with dask.config.set({"distributed.worker.memory.pause": False}), LocalCluster(
         n_workers=workers,
         threads_per_worker=1,
         processes=True,

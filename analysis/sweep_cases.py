@@ -18,6 +18,11 @@ a full set of the random parameters, and the *same* N draws are combined with ev
 scheme and road, so schemes are compared on paired samples. So the sweep has
 ``schemes x roads x prod(grid sizes) x N`` cases (N = 1 without random parameters).
 
+With ``--samples N`` and only grid options, the sweep is a random design instead of the
+product: N cases, each option drawn (``START:STOP:COUNT`` uniformly in [START, STOP], a list by
+choice), times every scheme and road. (In the result table and figures such an option is
+treated as random: points, not lines.)
+
 The nominal value of ``~`` draws is the default parameter value, or the ``--set`` value.
 The road seed of every case is ``seed`` (one road realisation for the whole study, so cases
 differ only by what is varied); the Monte-Carlo draws use the same seed.
@@ -109,6 +114,7 @@ class VarySpec:
     high: float = 0.0  #: uniform upper bound
     half_width: float = 0.0  #: around: +- half width (relative fraction if relative)
     relative: bool = False
+    continuous: bool = False  #: grid from START:STOP:COUNT (a range), not a list of values
     text: str = ""  #: the option as typed
 
     @property
@@ -116,6 +122,10 @@ class VarySpec:
         return self.kind != "grid"
 
     def draw(self, rng: np.random.Generator, nominal: float) -> float:
+        if self.kind == "grid":  # random design over a grid: the range uniformly, a list by choice
+            if self.continuous:
+                return _norm(rng.uniform(min(self.values), max(self.values)))
+            return self.values[int(rng.integers(len(self.values)))]
         if self.kind == "uniform":
             return _norm(rng.uniform(self.low, self.high))
         width = self.half_width * abs(nominal) if self.relative else self.half_width
@@ -159,7 +169,7 @@ def parse_vary(text: str) -> VarySpec:
         if count < 1:
             raise ConfigError(f"--vary {text!r}: COUNT must be >= 1")
         values = np.linspace(start, stop, count) if count > 1 else np.array([start])
-        return VarySpec(kind="grid", values=_unique(_norm(v) for v in values), **base)
+        return VarySpec(kind="grid", values=_unique(_norm(v) for v in values), continuous=count > 1, **base)
     items = [s for s in spec.split(",")]
     try:
         values = tuple(_norm(float(s)) for s in items)
@@ -264,8 +274,11 @@ class SweepSpec:
             raise ConfigError("random --vary (~P%, ~D or LO~HI) needs --samples N")
         if self.samples is not None and self.samples < 1:
             raise ConfigError(f"--samples must be >= 1, got {self.samples}")
-        if self.samples and not has_random:
-            raise ConfigError("--samples needs at least one random --vary (NAME=~P%, ~D or LO~HI)")
+
+    @property
+    def random_design(self) -> bool:
+        """``--samples`` with grid options only: N random cases instead of the product."""
+        return bool(self.samples) and not any(v.random for v in self.vary)
 
     @property
     def varied_columns(self) -> tuple[str, ...]:
@@ -334,8 +347,11 @@ def expand(spec: SweepSpec) -> list[SweepCase]:
     """Every case of ``spec``, in a deterministic order (scheme, grid..., sample, road)."""
     defaults = parameter_defaults()
     base = dict(spec.base)
-    grid = [v for v in spec.vary if not v.random]
-    rand = sorted((v for v in spec.vary if v.random), key=lambda v: v.name)
+    if spec.random_design:  # every option drawn: START:STOP:COUNT uniformly, V1,V2,... by choice
+        grid, rand = [], sorted(spec.vary, key=lambda v: v.name)
+    else:
+        grid = [v for v in spec.vary if not v.random]
+        rand = sorted((v for v in spec.vary if v.random), key=lambda v: v.name)
     draws: list[dict[str, float]] = [{}]
     if rand:
         rng = np.random.default_rng(spec.seed)

@@ -102,7 +102,8 @@ def plot_sweep(directory, fig_dir=None, metrics: Iterable[str] | None = None, dp
         raise ConfigError(f"{directory}: every case failed ({n_failed}); see the error column of results.parquet")
     vary = manifest["spec"].get("vary", [])
     varied = [v["name"] for v in vary]
-    random = {v["name"] for v in vary if v["kind"] != "grid"}
+    random_design = bool(manifest["spec"].get("samples")) and all(v["kind"] == "grid" for v in vary)
+    random = {v["name"] for v in vary if v["kind"] != "grid" or random_design}
     names = metric_columns(df, varied)
     if metrics:
         unknown = [m for m in metrics if m not in names]

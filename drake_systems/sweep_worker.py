@@ -25,12 +25,13 @@ speeds or seeds rebuild only when the parameters change; Python LeafSystems (the
 created once per parameter set, not once per case, and an evicted Diagram is dropped for good.
 
 The scheme's Python LeafSystem keeps its Diagram alive after the cache lets go of it (pybind
-reference cycles): measured here ~1.7 MB per torque-scheme build, none for passive. So a worker
-that has built :data:`MAX_BUILDS` Diagrams (env ``PALS_SWEEP_MAX_BUILDS``, default 200, i.e.
-~350 MB; staggered up to x1.5 per process) restarts itself after its current case: it asks its nanny for a graceful restart
-(``Worker.close_gracefully(restart=True)``), the scheduler moves its finished results to other
-workers and reschedules its queued cases without counting a failure, and the fresh process
-starts with an empty cache. A worker without a nanny just logs a warning and goes on.
+reference cycles): measured here ~1.7 MB per torque-scheme build, none for passive, i.e. ~600
+parameter sets per GB per worker. The local cluster of ``pals sweep`` therefore runs its workers
+with memory *pausing* off (``analysis.sweep.dask_client``): a worker whose held memory reaches
+the nanny's limit (95 % of its share of RAM) is restarted with an empty cache, and its case is
+rescheduled, rather than paused forever on memory that never frees. (A worker restarting
+itself between cases was tried: with Dask keeping results on the worker until the client
+gathers them it lost results and could hang, so it is not done.)
 
 Metrics are the report's (:func:`analysis.metrics.compute_metrics` through
 :func:`analysis.sweep_metrics.metrics_from_topics`), computed from the in-memory result over the
@@ -40,7 +41,6 @@ case's window (default: the whole run): no MCAP file is written per case.
 from __future__ import annotations
 
 import logging
-import os
 import time
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -52,8 +52,6 @@ log = logging.getLogger(__name__)
 
 #: Built Diagrams kept per worker process (each a few MB; LRU).
 CACHE_SIZE = 2
-#: Diagram builds after which a Dask worker process restarts itself (see the module docstring).
-MAX_BUILDS = int(os.environ.get("PALS_SWEEP_MAX_BUILDS", "200"))
 
 _CACHE: "OrderedDict[tuple, _Entry]" = OrderedDict()
 STATS = {"builds": 0, "reuses": 0, "road_updates": 0}
@@ -160,45 +158,11 @@ def simulate_case(case):
 
 def run_case(case) -> dict[str, Any]:
     """The default sweep runner: simulate ``case`` and return the report's metrics (flat dict)."""
-    try:
-        result = simulate_case(case)
-        metrics = _metrics(result, getattr(case, "window_s", None))
-        metrics["sim_wall_s"] = float(result.wall_time_s)
-        metrics["build_s"] = float(result.build_time_s)
-        return metrics
-    finally:
-        recycle_if_due()
-
-
-def recycle_if_due(max_builds: int | None = None) -> bool:
-    """Ask this Dask worker's nanny for a graceful restart once it has built ``max_builds``
-    Diagrams; True when a restart was requested. Outside a Dask worker: nothing (False)."""
-    if max_builds is None:
-        # staggered per process (x1 to x1.5), so the workers of a sweep do not all restart at once
-        import random
-
-        max_builds = int(MAX_BUILDS * random.Random(os.getpid()).uniform(1.0, 1.5))
-    limit = max_builds
-    if STATS["builds"] < limit:
-        return False
-    try:
-        from distributed import get_worker
-
-        worker = get_worker()
-    except (ImportError, ValueError):
-        return False
-    if getattr(worker, "_pals_recycling", False):
-        return False
-    if not worker.nanny:
-        if not getattr(worker, "_pals_recycle_warned", False):
-            worker._pals_recycle_warned = True
-            log.warning("worker %s has built %d Diagrams (~%.0f MB held by Python systems) and has no "
-                        "nanny to restart it", worker.address, STATS["builds"], 1.7 * STATS["builds"])
-        return False
-    worker._pals_recycling = True
-    log.info("worker %s built %d Diagrams: restarting gracefully", worker.address, STATS["builds"])
-    worker.loop.add_callback(worker.close_gracefully, restart=True, reason="pals-sweep-recycle")
-    return True
+    result = simulate_case(case)
+    metrics = _metrics(result, getattr(case, "window_s", None))
+    metrics["sim_wall_s"] = float(result.wall_time_s)
+    metrics["build_s"] = float(result.build_time_s)
+    return metrics
 
 
 def _metrics(result, window=None) -> dict[str, Any]:

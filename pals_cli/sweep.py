@@ -132,7 +132,9 @@ class _Progress:
                    "`pals model`, an alias (alpha, eps, m_s, m_u, k_t, k_lss, ...) or the road's speed.")
 @click.option("--set", "set_items", multiple=True, metavar="NAME=VALUE",
               help="Parameter value for every case (repeatable).")
-@click.option("--samples", type=int, default=None, help="Number of random draws of the ~ / LO~HI parameters.")
+@click.option("--samples", type=int, default=None,
+              help="N seeded random draws of the ~ / LO~HI parameters, per grid point; with grid "
+                   "options only: N random cases drawn from their ranges instead of the product.")
 @click.option("--seed", type=int, default=0, show_default=True,
               help="Seed of the random draws and of the ISO 8608 road (one road for all cases).")
 @click.option("--duration", "duration_s", type=float, default=10.0, show_default=True,

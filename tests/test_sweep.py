@@ -185,6 +185,16 @@ def test_monte_carlo_draws_are_seeded_paired_and_within_bounds():
     assert {c.key for c in other}.isdisjoint({c.key for c in cases})
 
 
+def test_samples_with_grid_options_only_is_a_random_design():
+    spec = make_spec(["torque"], ["iso8608:B", "iso8608:C"], ["alpha=0.005:0.03:6", "eps=0.4,0.5,0.7"],
+                     samples=7, seed=1, duration_s=1)
+    cases = expand(spec)
+    assert len(cases) == 7 * 2  # not 6 x 3 x 2
+    alphas = [c.overrides_dict["backlash_half_gap_rad"] for c in cases]
+    assert all(0.005 <= a <= 0.03 for a in alphas) and len(set(alphas)) == 7  # drawn in the range
+    assert {c.overrides_dict["epsilon"] for c in cases} <= {0.4, 0.5, 0.7}  # drawn from the list
+
+
 def test_spec_errors():
     with pytest.raises(ConfigError, match="needs --samples"):
         make_spec(["torque"], ["iso8608:B"], ["m_s=~10%"])
@@ -508,34 +518,3 @@ def test_report_parallel_gives_the_serial_report(cluster, tmp_path):
     # the bad log is one error line in both
     err = lambda r: sorted(l for l in r.stderr.splitlines() if l.startswith("error:"))  # noqa: E731
     assert err(par) == err(serial) and len(err(par)) == 1 and "broken.log" in err(par)[0]
-
-
-def make_recycling_runner(log_path: str, every: int):
-    """Counts as a Diagram build per case and recycles its worker every ``every`` cases."""
-
-    def runner(case: SweepCase) -> dict:
-        from drake_systems import sweep_worker as W
-
-        with open(log_path, "a") as f:
-            f.write(f"{case.key} {os.getpid()}\n")
-        W.STATS["builds"] += 1
-        out = oscillator_runner(case)
-        W.recycle_if_due(every)
-        return out
-
-    return runner
-
-
-def test_workers_restart_themselves_between_cases_without_losing_or_failing_any(cluster, tmp_path):
-    lc, client = cluster
-    client.wait_for_workers(2, timeout=60)
-    pids_before = set(client.run(os.getpid).values())
-    spec = make_spec(["torque"], ["iso8608:B"], ["alpha=0.005:0.03:8"], duration_s=0.2)
-    store, cases = new_store(tmp_path, spec)
-    log_path = tmp_path / "runs.log"
-    summary = run_sweep(cases, store, make_recycling_runner(str(log_path), every=3), client=client)
-    assert (summary.ok, summary.failed) == (len(cases), 0)
-    assert set(store.finished()) == {c.key for c in cases}
-    runs = executions(log_path)
-    assert len({p for _, p in runs} - pids_before) >= 1  # cases ran on restarted processes
-    client.wait_for_workers(2, timeout=60)
