@@ -26,8 +26,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy import fft as sp_fft
-from scipy import signal
+
+# scipy (~1-2 s to import) only for the digital filter (plots): `pals report` needs only the
+# analog magnitude (numpy Horner, as scipy.signal.freqs evaluates it) and numpy's FFT.
 
 # Annex A parameters of W_k [Hz] and quality factors.
 F1_HZ, F2_HZ, Q12 = 0.4, 100.0, 1.0 / math.sqrt(2.0)
@@ -61,8 +62,8 @@ def wk_magnitude(frequency_hz: np.ndarray | float) -> np.ndarray:
     """|W_k(j*2*pi*f)| (dimensionless) at ``frequency_hz`` [Hz]."""
     b, a = wk_analog()
     f = np.atleast_1d(np.asarray(frequency_hz, dtype=float))
-    _, h = signal.freqs(b, a, worN=2.0 * math.pi * f)
-    return np.abs(h)
+    s = 1j * (2.0 * math.pi * f)
+    return np.abs(np.polyval(b, s) / np.polyval(a, s))  # = scipy.signal.freqs(b, a, 2*pi*f)
 
 
 def wk_sos(fs_hz: float) -> np.ndarray:
@@ -72,6 +73,8 @@ def wk_sos(fs_hz: float) -> np.ndarray:
     that slowly has no content near f2, and the bilinear map would fold the pole pair onto the
     Nyquist frequency.
     """
+    from scipy import signal
+
     b, a = wk_analog(band_limiting_lowpass=F2_HZ < 0.4 * fs_hz)
     z, p, k = signal.tf2zpk(b, a)
     zd, pd_, kd = signal.bilinear_zpk(z, p, k, fs_hz)
@@ -80,6 +83,8 @@ def wk_sos(fs_hz: float) -> np.ndarray:
 
 def wk_filter(acceleration_m_s2: np.ndarray, fs_hz: float) -> np.ndarray:
     """Causal W_k-weighted acceleration [m/s^2] of a uniformly sampled record."""
+    from scipy import signal
+
     return signal.sosfilt(wk_sos(fs_hz), np.asarray(acceleration_m_s2, dtype=float))
 
 
@@ -100,8 +105,8 @@ def wk_weighted_rms(acceleration_m_s2: np.ndarray, fs_hz: float) -> float:
     # factor (a resampled CAN record can have one) is 20x slower. Padding keeps Parseval
     # (sum x^2 = sum |X_k|^2 / n_fft) and only interpolates the spectrum, which the smooth
     # |W_k|^2 does not notice.
-    n_fft = sp_fft.next_fast_len(n, real=True)
-    spectrum = sp_fft.rfft(x, n_fft)
+    n_fft = next_fast_len(n)
+    spectrum = np.fft.rfft(x, n_fft)
     f = np.fft.rfftfreq(n_fft, d=1.0 / fs_hz)
     weight = wk_magnitude(f)
     power = np.abs(spectrum * weight) ** 2
@@ -111,3 +116,22 @@ def wk_weighted_rms(acceleration_m_s2: np.ndarray, fs_hz: float) -> float:
     if n_fft % 2 == 0:
         factor[-1] = 1.0
     return float(math.sqrt(np.sum(factor * power) / (n_fft * n)))
+
+
+def next_fast_len(n: int) -> int:
+    """Smallest length >= ``n`` whose only prime factors are 2, 3 and 5 (the lengths pocketfft,
+    numpy's and scipy's FFT, transforms fastest; scipy.fft.next_fast_len(n, real=True))."""
+    if n <= 6:
+        return max(n, 1)
+    best = 1 << (n - 1).bit_length()  # a power of two is always a candidate
+    p5 = 1
+    while p5 < best:
+        p35 = p5
+        while p35 < best:
+            # smallest power-of-two multiple of p35 that reaches n
+            q = -(-n // p35)
+            m = p35 * (1 << (q - 1).bit_length())
+            best = min(best, m)
+            p35 *= 3
+        p5 *= 5
+    return best

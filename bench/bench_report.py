@@ -1,18 +1,24 @@
 """Benchmark of `pals report` end to end on a generated rig CAN log, and of MCAP reading.
 
-Prints, measured in one run:
+Prints, measured in one run (each measurement in a fresh interpreter, so its peak RSS is its own):
 
-* end-to-end report throughput [frames/s]: parse + decode + align + metrics of a candump ``-L``
-  log of the rig schema at 1 kHz SYNC (``build_report`` in a fresh interpreter, whose peak RSS
-  is printed too), and the same through the ``pals report --json`` command (with start-up);
-* cantools per-frame ``decode_message`` on a slice of the same frames [frames/s] and the ratio;
+* end-to-end report throughput [frames/s, wall and CPU]: parse + decode + align + metrics of a
+  candump ``-L`` log of the rig schema at 1 kHz SYNC (``build_report`` as ``pals report`` calls
+  it: only the metrics' signals decoded), its peak RSS and the imports' time (pydrake must not
+  be among them); with ``--all-signals`` also every signal decoded (the ``--figures`` path);
+  and the ``pals report --json`` command with interpreter start-up, and ``pals report --help``;
+* python-can ``CanutilsLogReader`` + cantools ``decode_message`` per frame on the first
+  ``--reference-frames`` frames, and cantools ``decode_message`` alone [frames/s], and ratios;
+* asammdf (if installed): ``MDF`` + ``extract_bus_logging`` of an MF4 of the first
+  ``--mf4-frames`` frames (written by python-can), and the ratio;
 * MCAP: write and read throughput of a simulate-like log [signal samples/s]
   (samples = messages x signals per message, ``time_s`` not counted).
 
-Targets (issue 3): >= 3 M frames/s end to end, >= 10x cantools, peak memory <= 2 GB for the
-1-hour log (~20 M frames: ``--seconds 3600``), MCAP >= 1 M samples/s read.
+Targets (issue 3): >= 3 M frames/s end to end, >= 10x cantools, >= 3x asammdf, peak memory
+<= 2 GB for the 1-hour log (~18 M frames: ``--minutes 60``), MCAP >= 1 M samples/s read. The
+machine may be shared: CPU time is this process's own work, wall time includes waiting.
 
-    python bench/bench_report.py [--seconds 60] [--mcap-seconds 60] [--keep DIR]
+    python bench/bench_report.py [--minutes 1] [--log FILE] [--mcap-seconds 60] [--keep DIR]
 """
 
 from __future__ import annotations
@@ -80,61 +86,134 @@ def rig_frames(seconds: float, sync_hz: float = 1000.0, seed: int = 0):
 
 
 CHILD = """
-import json, resource, sys, time
+import json, sys, time
 sys.path.insert(0, {repo!r})
-t0 = time.perf_counter()
+w0, c0 = time.perf_counter(), time.process_time()
 from analysis.report import build_report
+from analysis.frames import REPORT_SIGNALS
 import can_bridge.logs
-t1 = time.perf_counter()
-r = build_report([{path!r}])
-dt = time.perf_counter() - t1
+imp = time.perf_counter() - w0
+w1, c1 = time.perf_counter(), time.process_time()
+r = build_report([{path!r}], signals=None if {all_signals!r} else REPORT_SIGNALS)
+wall, cpu = time.perf_counter() - w1, time.process_time() - c1
 assert r.logs, r.problems
-print(json.dumps({{"seconds": dt, "import_s": t1 - t0, "maxrss_kB": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
-                  "frames": r.logs[0].frames, "acc_rms": r.logs[0].metrics["sprung_acceleration_rms_m_s2"]}}))
+peak = 0.0
+for line in open("/proc/self/status"):
+    if line.startswith("VmHWM:"):
+        peak = int(line.split()[1]) / 1024.0
+print(json.dumps({{"seconds": wall, "cpu_s": cpu, "import_s": imp, "peak_mb": peak,
+                  "pydrake": "pydrake" in sys.modules, "frames": r.logs[0].frames,
+                  "report": r.to_json()}}))
 """
 
 
-def bench_can(seconds: float, workdir: str) -> None:
-    from can_bridge.logs import write_candump
+def _child(path: str, all_signals: bool = False) -> dict:
+    out = subprocess.run([sys.executable, "-c", CHILD.format(repo=REPO, path=path,
+                                                             all_signals=all_signals)],
+                         capture_output=True, text=True, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def _stage(stage: str, *args) -> dict:
+    """One stage of bench/bench_decode.py (cantools, asammdf) in a fresh interpreter."""
+    proc = subprocess.run([sys.executable, os.path.join(REPO, "bench", "bench_decode.py"),
+                           "--stage", stage, *map(str, args)], capture_output=True, text=True,
+                          cwd=REPO)
+    if proc.returncode != 0:
+        return {"error": (proc.stderr.strip().splitlines() or ["failed"])[-1]}
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def bench_can(minutes: float, workdir: str, log: str | None, reference_frames: int,
+              mf4_frames: int, all_signals: bool) -> None:
+    from can_bridge.logs import read_frames, write_candump, write_frames
 
     t0 = time.perf_counter()
-    frames = rig_frames(seconds)
-    path = os.path.join(workdir, f"rig-{seconds:g}s.log")
-    write_candump(frames, path)
-    n = len(frames)
-    print(f"generated {n} frames ({seconds:g} s at 1 kHz SYNC), {os.path.getsize(path) / 1e6:.1f} MB "
-          f"candump, in {time.perf_counter() - t0:.1f} s")
+    if log:
+        path = log
+        frames = None
+        print(f"log {path}: {os.path.getsize(path) / 1e6:.1f} MB candump")
+    else:
+        frames = rig_frames(minutes * 60.0)
+        path = os.path.join(workdir, f"rig-{minutes:g}min.log")
+        write_candump(frames, path)
+        print(f"generated {len(frames)} frames ({minutes:g} min at 1 kHz SYNC), "
+              f"{os.path.getsize(path) / 1e6:.1f} MB candump, in {time.perf_counter() - t0:.1f} s")
 
-    out = subprocess.run([sys.executable, "-c", CHILD.format(repo=REPO, path=path)],
-                         capture_output=True, text=True, check=True)
-    res = json.loads(out.stdout.strip().splitlines()[-1])
-    e2e = n / res["seconds"]
-    print(f"end-to-end build_report (read + parse + decode + align + metrics): {res['seconds']:.2f} s "
-          f"= {e2e / 1e6:.2f} M frames/s (+ {res['import_s']:.2f} s of imports, once per process); "
-          f"peak RSS {res['maxrss_kB'] / 1024:.0f} MB; frames {res['frames']}")
+    res = _child(path)
+    n = res["frames"]["total"]
+    e2e, e2e_cpu = n / res["seconds"], n / res["cpu_s"]
+    print(f"end-to-end build_report (read + parse + decode + align + metrics, the metrics' "
+          f"signals): {res['seconds']:.2f} s wall, {res['cpu_s']:.2f} s CPU = "
+          f"{e2e / 1e6:.2f} M frames/s wall, {e2e_cpu / 1e6:.2f} M frames/s CPU; "
+          f"peak RSS {res['peak_mb']:.0f} MB; imports {res['import_s']:.2f} s "
+          f"(pydrake imported: {res['pydrake']}); {n} frames {res['frames']}")
+    if all_signals:
+        full = _child(path, all_signals=True)
+        same = full["report"] == res["report"]
+        print(f"  every signal decoded (--figures path): {n / full['seconds'] / 1e6:.2f} M frames/s "
+              f"wall, {n / full['cpu_s'] / 1e6:.2f} M/s CPU, peak RSS {full['peak_mb']:.0f} MB; "
+              f"same JSON: {same}")
 
     t0 = time.perf_counter()
     subprocess.run([sys.executable, "-m", "pals_cli.main", "report", path, "--json"], cwd=REPO,
                    capture_output=True, text=True, check=True)
     cli_s = time.perf_counter() - t0
-    print(f"`pals report --json` command incl. interpreter start-up: {cli_s:.2f} s = {n / cli_s / 1e6:.2f} M frames/s")
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "pals_cli.main", "report", "--help"], cwd=REPO,
+                   capture_output=True, text=True, check=True)
+    help_s = time.perf_counter() - t0
+    print(f"`pals report --json` incl. interpreter start-up: {cli_s:.2f} s wall = "
+          f"{n / cli_s / 1e6:.2f} M frames/s; `pals report --help` (start-up alone): {help_s:.2f} s")
 
+    # references on the first frames of the same log (their rates are per frame)
+    if frames is None:
+        frames = read_frames(path).frames
+    m = min(len(frames), reference_frames)
+    ref = _stage("cantools", path, m)
+    if "seconds" in ref:
+        rate, rate_cpu = ref["frames"] / ref["seconds"], ref["frames"] / ref["cpu_s"]
+        print(f"python-can CanutilsLogReader + cantools decode_message per frame ({ref['frames']} "
+              f"frames): {rate / 1e6:.3f} M frames/s wall, {rate_cpu / 1e6:.3f} M/s CPU -> "
+              f"end to end is {e2e / rate:.1f}x wall, {e2e_cpu / rate_cpu:.1f}x CPU")
+    else:
+        print(f"cantools reference: {ref}")
     import cantools
 
     db = cantools.database.load_file(os.path.join(REPO, "can_bridge", "pals_rig.dbc"))
-    m = min(n, 200_000)
     ids, dlc, data = frames.arbitration_id[:m].tolist(), frames.dlc[:m].tolist(), frames.data[:m]
     known = {msg.frame_id for msg in db.messages}
-    t0 = time.perf_counter()
+    c0 = time.process_time()
     for i in range(m):
         if ids[i] in known:
             try:
                 db.decode_message(ids[i], bytes(data[i, : dlc[i]]), decode_choices=False)
             except Exception:
                 pass
-    ct = m / (time.perf_counter() - t0)
-    print(f"cantools decode_message per frame (decode only, {m} frames): {ct / 1e6:.3f} M frames/s; "
-          f"end-to-end report is {e2e / ct:.1f}x cantools' decode alone")
+    ct_cpu = m / (time.process_time() - c0)
+    print(f"cantools decode_message alone (no parsing, {m} frames): {ct_cpu / 1e6:.3f} M frames/s "
+          f"CPU -> end to end is {e2e_cpu / ct_cpu:.1f}x CPU")
+
+    try:
+        import asammdf  # noqa: F401
+    except ImportError:
+        print("asammdf: not installed (pip install asammdf, the 'mf4' extra): no comparison")
+        return
+    k = min(len(frames), mf4_frames)
+    mf4 = os.path.join(workdir, "rig-ref.mf4")
+    t0 = time.perf_counter()
+    write_frames(frames.take(slice(0, k)), mf4)
+    del frames
+    mdf = _stage("asammdf", mf4)
+    if "seconds" in mdf:
+        rate, rate_cpu = k / mdf["seconds"], k / mdf["cpu_s"]
+        print(f"asammdf MDF + extract_bus_logging (MF4 of {k} frames, written in "
+              f"{time.perf_counter() - t0:.1f} s): {rate / 1e6:.3f} M frames/s wall, "
+              f"{rate_cpu / 1e6:.3f} M/s CPU, peak RSS {mdf['peak_mb']:.0f} MB -> end to end is "
+              f"{e2e / rate:.1f}x wall, {e2e_cpu / rate_cpu:.1f}x CPU")
+    else:
+        print(f"asammdf: {mdf}")
+    os.unlink(mf4)
 
 
 def bench_mcap(seconds: float, workdir: str) -> None:
@@ -167,14 +246,24 @@ def bench_mcap(seconds: float, workdir: str) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--seconds", type=float, default=60.0, help="CAN log length [s] (3600: the 1-hour log)")
+    ap.add_argument("--minutes", type=float, default=1.0,
+                    help="CAN log length [min] at 1 kHz SYNC (60: the 1-hour log)")
+    ap.add_argument("--seconds", type=float, help=argparse.SUPPRESS)  # older spelling
+    ap.add_argument("--log", help="an existing candump log to use instead of generating one")
+    ap.add_argument("--reference-frames", type=int, default=200_000,
+                    help="frames for the per-frame cantools reference")
+    ap.add_argument("--mf4-frames", type=int, default=300_000, help="frames of the MF4 for asammdf")
+    ap.add_argument("--all-signals", action="store_true",
+                    help="also time the report with every signal decoded (the --figures path)")
     ap.add_argument("--mcap-seconds", type=float, default=60.0, help="MCAP log length [s] at 1 kHz")
     ap.add_argument("--keep", help="directory to keep the generated logs in")
     args = ap.parse_args()
+    minutes = args.seconds / 60.0 if args.seconds else args.minutes
     with tempfile.TemporaryDirectory() as tmp:
         workdir = args.keep or tmp
         os.makedirs(workdir, exist_ok=True)
-        bench_can(args.seconds, workdir)
+        bench_can(minutes, workdir, args.log, args.reference_frames, args.mf4_frames,
+                  args.all_signals)
         bench_mcap(args.mcap_seconds, workdir)
 
 
