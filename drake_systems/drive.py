@@ -37,16 +37,15 @@ M = tanh(T_HSS omega_HSS / P0), and eta^M realised as the blend (1+M)/2 eta + (1
 equals eta^M at M = +-1 (motoring: the gearbox loses (1-eta) of the input; generating: the LSS must
 supply 1/eta of what reaches the HSS); J_m domega_LSS/dt = T_LSS - T_s (5), omega_HSS = G omega_LSS.
 
-State units (why two states are not in the units of the equations above): Drake's error-controlled
+State units (why the speed reference is not in the units of the equations above): Drake's error-controlled
 integrators bound the *absolute* local error of every state with one tolerance (pydrake does not
 expose the per-state weights), so a state kept in large units dominates the step-size control.
-The current-PI integral is therefore held in amperes, I_i = Kp_i I_A (``current_integral_A``:
-v_unsat = Kp_i (e_i + I_A), dI_A/dt = e_i/Ti_i + (v_q - v_unsat)/(Kp_i Ti_i)), and the speed
-reference at the LSS, omega_ref = G omega_ref,LSS (``lss_speed_ref_rad_s``, as ``omega_lss``;
-speed and slew limits divided by G). The same equations, in the units of the current and the
-LSS speed they stand for: the error-controlled RK3 takes ~1.4x fewer steps in the torque and
-position schemes at the same accuracy (held to <= 1e-6 V and HSS rad/s errors before, ~100x
-tighter than the current and speed states themselves).
+The speed reference is therefore held at the LSS, omega_ref = G omega_ref,LSS
+(``lss_speed_ref_rad_s``, in the units of ``omega_lss``; speed and slew limits divided by G): the
+same equations, ~3-5 % fewer steps in the torque/position schemes. The current-PI integral stays
+in volts on purpose: held in amperes (I_i / Kp_i) it saved 1.4x steps in those schemes, but its
+looser effective tolerance (1e-3 A instead of 1e-3 V = 8e-5 A) put the LSS torque RMS 4e-3 off
+a 1e-6 run in the low-current position-scheme sweep (1e-5 in volts).
 
 State ``DRIVE_STATE_NAMES``; input ``DRIVE_INPUT_NAMES``; output ``DRIVE_OUTPUTS`` (state
 functions only: no direct feedthrough, so the drive -> shaft -> drive loop is not algebraic).
@@ -61,7 +60,7 @@ from drake_systems.geometry import NUMPY_OPS
 from drake_systems.parameters import Parameters
 
 DRIVE_STATE_NAMES = (
-    "iq", "current_integral_A", "velocity_integral_A", "iq_ref", "lss_speed_ref_rad_s",
+    "iq", "current_integral_V", "velocity_integral_A", "iq_ref", "lss_speed_ref_rad_s",
     "theta_lss", "omega_lss", "i2t_A2s",
 )
 DRIVE_INPUT_NAMES = ("mode_of_operation", "target_torque_Nm", "target_lss_angle_rad", "rocker_torque_Nm")
@@ -125,9 +124,9 @@ def drive_evaluate(x: Sequence, u: Sequence, p: Parameters, ops=NUMPY_OPS) -> di
     # Current PI with back-calculation anti-windup -> q-axis voltage -> q-axis current.
     e_i = iq_ref - iq
     kp_i, ti_i, v_lim = p.current_kp_V_per_A, p.current_ti_s, p.voltage_limit_V
-    vq_unsat = kp_i * (e_i + i_int)  # integral held in A (module docstring: state units)
+    vq_unsat = kp_i * e_i + i_int
     vq = _clip(vq_unsat, -v_lim, v_lim, ops)
-    i_int_dot = e_i / ti_i + (vq - vq_unsat) / (kp_i * ti_i)
+    i_int_dot = kp_i / ti_i * e_i + (vq - vq_unsat) / ti_i
     iq_dot = (vq - p.stator_resistance_ohm * iq - p.back_emf_V_per_rad_s * w_hss) / p.q_inductance_H
 
     # Torque flow, eqs. (1)-(5).

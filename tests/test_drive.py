@@ -54,12 +54,12 @@ def test_the_same_quadrants_through_the_drive_mechanics():
 
 
 def test_current_pi_and_q_axis_by_hand():
-    x = state(iq=1.0, iq_ref=2.0, current_integral_A=0.5 / P.current_kp_V_per_A, omega_lss=3.0)  # 0.5 V
+    x = state(iq=1.0, iq_ref=2.0, current_integral_V=0.5, omega_lss=3.0)
     d, out = ev(x)
     e = 2.0 - 1.0
     vq = P.current_kp_V_per_A * e + 0.5
     assert out["vq_V"] == pytest.approx(vq)
-    assert P.current_kp_V_per_A * d["current_integral_A"] == pytest.approx(P.current_kp_V_per_A / P.current_ti_s * e)
+    assert d["current_integral_V"] == pytest.approx(P.current_kp_V_per_A / P.current_ti_s * e)
     w_hss = G * 3.0
     assert d["iq"] == pytest.approx((vq - P.stator_resistance_ohm * 1.0 - P.back_emf_V_per_rad_s * w_hss) / P.q_inductance_H)
     assert out["electromagnetic_torque_Nm"] == pytest.approx(KE * 1.0)
@@ -67,12 +67,12 @@ def test_current_pi_and_q_axis_by_hand():
 
 
 def test_voltage_clamp_with_back_calculation_anti_windup():
-    x = state(iq=0.0, iq_ref=7.0, current_integral_A=150.0 / P.current_kp_V_per_A)  # 150 V
+    x = state(iq=0.0, iq_ref=7.0, current_integral_V=150.0)
     d, out = ev(x)
     v_unsat = P.current_kp_V_per_A * 7.0 + 150.0
     assert v_unsat > P.voltage_limit_V
     assert out["vq_V"] == pytest.approx(P.voltage_limit_V)
-    assert P.current_kp_V_per_A * d["current_integral_A"] == pytest.approx(
+    assert d["current_integral_V"] == pytest.approx(
         P.current_kp_V_per_A / P.current_ti_s * 7.0 + (P.voltage_limit_V - v_unsat) / P.current_ti_s)
 
 
