@@ -20,7 +20,10 @@ Execution model
 * Default cluster: a ``LocalCluster`` with one single-threaded worker *process* per core (Drake
   and numpy hold the GIL in Python LeafSystem callbacks, so threads would not scale); or
   ``scheduler="tcp://host:8786"`` connects to a running cluster and uses it unchanged;
-  ``serial=True`` runs every case in this process (no Dask), the reference for tests.
+  ``serial=True`` runs every case in this process (no Dask), the reference for tests. The local
+  workers run with memory pausing off: memory held by Diagrams never frees, so a worker at its
+  limit is better restarted by its nanny (its case rescheduled) than paused for good.
+* One process per sweep directory at a time (``ResultStore.lock``, an flock on ``DIR/.lock``).
 
 Task keys are ``case-<case_key>`` (``-<attempt>`` appended for a resubmission), so the dashboard
 names every task by its case.
