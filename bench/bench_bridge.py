@@ -179,7 +179,8 @@ def lockstep(ns: Netns, tmp: Path, plant: str, seconds: float) -> dict:
 
 def equivalence(tmp: Path, scheme: str, seconds: float) -> dict:
     from can_bridge.run import (
-        RunConfig, compare_metrics, controlled_topics, run_bridge, sync_sampled_topics,
+        RunConfig, compare_metrics, controlled_topics, quantize_to_bus, run_bridge,
+        sync_sampled_topics,
     )
     from drake_systems.road import parse_road
     from drake_systems.simulate import SimulationConfig, run_simulation, write_mcap
@@ -189,8 +190,13 @@ def equivalence(tmp: Path, scheme: str, seconds: float) -> dict:
     write_mcap(sim, tmp / f"sim-{scheme}.mcap")
     run_bridge(RunConfig(scheme=scheme, duration_s=seconds, out_dir=str(tmp / f"br-{scheme}"),
                          formats=(".mcap",)))
-    return compare_metrics(sync_sampled_topics(tmp / f"sim-{scheme}.mcap", 0.005, seconds),
-                           controlled_topics(tmp / f"br-{scheme}" / "bus.mcap", 0.005, seconds))
+    sim = sync_sampled_topics(tmp / f"sim-{scheme}.mcap", 0.005, seconds)
+    bridge = controlled_topics(tmp / f"br-{scheme}" / "bus.mcap", 0.005, seconds)
+    raw = compare_metrics(sim, bridge)
+    quant = compare_metrics(quantize_to_bus(sim), bridge)
+    for k, v in raw.items():
+        v["diff_quantized_percent"] = quant[k]["diff_percent"]
+    return raw
 
 
 def main() -> None:
@@ -238,7 +244,9 @@ def main() -> None:
                           f"{worst[1]['diff_percent']:.2f} %")
                     for k, v in rows.items():
                         print(f"  {k:38s} simulate {v['simulate']:10.4f}  bridge "
-                              f"{v['bridge']:10.4f}  {v['diff_percent']:7.2f} %")
+                              f"{v['bridge']:10.4f}  {v['diff_percent']:7.2f} % "
+                              f"(vs simulation quantized like the bus: "
+                              f"{v['diff_quantized_percent']:.2f} %)")
     finally:
         ns.close()
 
