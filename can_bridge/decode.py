@@ -14,10 +14,14 @@ import logging
 from dataclasses import dataclass, field
 from typing import Iterable, Iterator
 
-import numpy as np
-from cantools.database.can import Database, Message, Signal
+from typing import TYPE_CHECKING
 
-from can_bridge.dbc import accepted_lengths, load_dbc
+import numpy as np
+
+from can_bridge.dbc import accepted_lengths, load_layout
+
+if TYPE_CHECKING:  # a cantools Database or the import-light can_bridge.dbc.Layout
+    from cantools.database.can import Database, Message, Signal
 
 log = logging.getLogger(__name__)
 
@@ -301,13 +305,14 @@ def message_order(db: Database) -> list[Message]:
 
 
 def decode_frames(frames: Frames, db: Database | None = None) -> DecodeResult:
-    """Decode every frame of ``frames`` whose identifier is in ``db`` (default: the project DBC).
+    """Decode every frame of ``frames`` whose identifier is in ``db`` (a cantools Database or a
+    :class:`can_bridge.dbc.Layout`; default: the project DBC's layout).
 
     Frames with identifiers outside the DBC (including every 29-bit identifier, the schema being
     11-bit) are counted as ``unknown_id``; frames whose length is not one the message accepts
     (:func:`can_bridge.dbc.accepted_lengths`) as ``bad_length``; both are skipped.
     """
-    db = db if db is not None else load_dbc()
+    db = db if db is not None else load_layout()
     out, stats = decode_frames_stats(frames, db)
     problems = stats.problems(db)
     for p in problems:

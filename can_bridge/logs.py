@@ -30,7 +30,7 @@ from can_bridge.decode import (
     FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE, FLAG_TX, MAX_DLC, DecodeResult, DecodeStats, Frames,
     decode_frames, decode_frames_stats, message_order,
 )
-from can_bridge.dbc import load_dbc
+from can_bridge.dbc import load_layout
 
 log = logging.getLogger(__name__)
 
@@ -891,14 +891,15 @@ def read_can_log(path: str | Path, *, dbc=None, keep_raw: bool = True,
     frames or without a single frame of the DBC.
     """
     path = Path(path)
-    db = dbc if (dbc is None or hasattr(dbc, "messages")) else load_dbc(dbc)
+    # the default layout comes without importing cantools (pals_rig_layout.json)
+    db = dbc if hasattr(dbc, "messages") else load_layout(dbc)
     wanted = None if signals is None else set(signals)
     if not keep_raw and _check_input(path) == ".log":
-        streamed = _read_candump_streamed(path, db if db is not None else load_dbc(), wanted)
+        streamed = _read_candump_streamed(path, db, wanted)
         if streamed is not None:
             return streamed
     if wanted is not None:
-        db_full = db if db is not None else load_dbc()
+        db_full = db
     parsed = read_frames(path)
     frames = parsed.frames
     if len(frames) == 0:
@@ -921,7 +922,7 @@ def read_can_log(path: str | Path, *, dbc=None, keep_raw: bool = True,
                         f"(first {MAX_QUOTED_LINES} shown)")
     problems += result.problems
     problems += _order_problems(path, frames)
-    dbm = {m.name: m for m in (db if db is not None else load_dbc()).messages}
+    dbm = {m.name: m for m in db.messages}
     spans = {name: (int(sigs["time_s"].size), float(np.max(sigs["time_s"])),
                     tuple(sg.name for sg in dbm[name].signals) if name in dbm else tuple(sigs))
              for name, sigs in result.messages.items() if sigs["time_s"].size}

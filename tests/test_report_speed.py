@@ -156,3 +156,45 @@ def test_vector_parser_agrees_with_line_parser_on_every_one_character_corruption
                 assert (f.timestamp[k], f.arbitration_id[k], f.dlc[k], f.flags[k]) == \
                     (t, ident, dlc, flags), line
                 assert bytes(f.data[k, :dlc]) == data and not f.data[k, dlc:].any(), line
+
+
+def test_committed_decode_layout_is_what_cantools_reads_from_the_dbc():
+    """pals_rig_layout.json (read without importing cantools) is the DBC's layout now; after an
+    edit of the DBC run `python -m can_bridge.dbc`."""
+    from can_bridge.dbc import DBC_PATH, LAYOUT_PATH, layout_json
+
+    assert LAYOUT_PATH.read_text(encoding="utf-8") == layout_json(load_dbc(), DBC_PATH.read_bytes())
+
+
+def test_layout_decodes_as_the_cantools_database():
+    from can_bridge.dbc import load_layout
+    from can_bridge.decode import decode_frames
+
+    rng = np.random.default_rng(5)
+    db = load_dbc()
+    ids = np.array([m.frame_id for m in db.messages], np.uint32)
+    n = 20000
+    pick = rng.integers(0, ids.size, n)
+    lengths = np.array([m.length for m in db.messages], np.uint8)[pick]
+    frames = Frames(np.arange(n) * 1e-4, ids[pick], lengths, rng.integers(0, 256, (n, 8), dtype=np.uint8)
+                    * (np.arange(8)[None, :] < lengths[:, None]), np.zeros(n, np.uint8))
+    a, b = decode_frames(frames, db), decode_frames(frames, load_layout())
+    assert a.counts == b.counts and a.problems == b.problems and list(a.messages) == list(b.messages)
+    for name, sigs in a.messages.items():
+        for sig, v in sigs.items():
+            w = b.messages[name][sig]
+            assert v.dtype == w.dtype and np.array_equal(v, w, equal_nan=True), (name, sig)
+
+
+def test_report_path_imports_neither_cantools_nor_python_can_nor_scipy():
+    import subprocess
+    import sys
+
+    code = ("import sys; from analysis.report import build_report; "
+            "from analysis.frames import REPORT_SIGNALS; "
+            f"r = build_report([{str(SAMPLE)!r}], signals=REPORT_SIGNALS); assert r.logs; "
+            "print(sorted(m for m in ('cantools', 'can', 'scipy', 'pydrake', 'asammdf') "
+            "if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True,
+                         check=True)
+    assert out.stdout.strip() == "[]"
