@@ -195,6 +195,7 @@ class DriveNode:
         self._last_emcy_s: dict[int, float] = {}
         self._bus_off = False
         self.events: list[tuple[float, str]] = []   # (time, what): for logs and tests
+        self._wall_to_clock = self.clock() - time.time()  # msg.timestamp -> this node's clock
         #: applied command of the last SYNC: (mode, torque N*m, LSS angle rad)
         self.applied = (MODE_TORQUE, 0.0, 0.0)
         self.max_applied_torque_Nm = 0.0
@@ -298,7 +299,11 @@ class DriveNode:
             self._pending_rpdo1 = (int(v["controlword"]), float(v["target_torque_Nm"]),
                                    float(v["target_lss_angle_rad"]))
             self.watchdog.on_valid_rpdo()
-            self._last_valid_rpdo_s = now
+            # arrival time, not processing time: an RPDO that arrived in time while the drive
+            # was busy stepping the plant must not count as late (kernel receive timestamps are
+            # wall clock; the node's clock is monotonic)
+            arrived = (msg.timestamp + self._wall_to_clock) if msg.timestamp else now
+            self._last_valid_rpdo_s = min(now, arrived) if arrived > now - 1.0 else now
         elif fid == RPDO2:
             if not self.nmt_drive.pdo_allowed:
                 self.counts["rpdo_not_operational"] += 1
