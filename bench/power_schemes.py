@@ -18,7 +18,42 @@ prints per run:
   while the backlash is inside its gap (|theta_b| < 0.98 alpha) -- the "velocity loop fighting
   backlash" hypothesis.
 
-    python bench/power_schemes.py
+    python bench/power_schemes.py [--calibrated FILE.json] [--set NAME=VALUE ...] [--default-only]
+
+``--calibrated``: a parameter file (``pals residual --save-model``, or the Table III calibration
+that ``pals table3 --calibrated`` caches); ``--set`` applies on top (e.g.
+``suspension_friction_N=0`` to take the calibrated friction out again).
+
+Measured (harmonic, [3, 4] s; P+ = motoring energy per second, W):
+
+=========================  ==========  ===========  ===========  ===========
+model / weights            torque      pos. e=0.5   pos. e=0.67  pos. e=1.0
+=========================  ==========  ===========  ===========  ===========
+uncal., first attempt      acc 1.21    1.06         1.24         1.51
+                           P+ 24.3     28.7         20.1         10.8
+                           mot-mean 34 57           43           27
+uncal., default weights    acc 2.24    2.00         2.17         2.37
+                           P+ 2.72     1.45         0.23         0.03
+calibrated, default        acc 2.01    2.03         2.11         2.19
+                           P+ 6.33     9.23         3.72         0.60
+                           mot-mean 8.7 17.1        7.5          1.5
+=========================  ==========  ===========  ===========  ===========
+
+* epsilon = 0.5 makes the position scheme a ~1.3x stronger actuator than the torque scheme for
+  the same H-inf output (2 Hz torque fundamental 2.27 vs 2.08, 1.39 vs 1.02, 1.66 vs 1.29 N*m at
+  the motor; copper loss 1.3-1.9x): 1/epsilon = 2 against the describing function's 1/0.67 at
+  these amplitudes. At epsilon = 0.67 the position scheme matches the torque scheme's
+  acceleration within 5 % and uses less motoring energy in every model variant.
+* Not losses the position loop fights: the motor-to-rocker loss (mech - rocker power) is the
+  same for both schemes (15.4 vs 15.5 W first attempt, 4.5 vs 4.6 W calibrated).
+* Not the velocity loop fighting the backlash: motoring energy spent while the backlash is in its
+  gap is 0.1 J of 28.7 J (position) against 1.75 J of 24.3 J (torque); 89-97 % of the position
+  scheme's i_q variance is at the 2 Hz road frequency.
+* The Table III figure is a mean over *motoring samples*: the position scheme motors during fewer
+  samples (50 % vs 71 %, first attempt), which inflates its mean (57 vs 34 W) far beyond its
+  energy (28.7 vs 24.3 W). With the first-attempt weights torque and speed are in quadrature at
+  2 Hz (phase -88 to -95 deg: the actuator acts as a spring, net ~0 W, +-70 W reactive swing), so
+  the motoring figure is half a reactive swing.
 
 Research script: it swaps the weights the schemes are built with by patching
 ``hinf._cached_design`` for the duration of one run (the library has no global weights switch).
@@ -49,16 +84,20 @@ def weights_used(w: hinf.Weights):
         hinf._cached_design = original
 
 
-def measure(w: hinf.Weights, scheme: str, epsilon: float | None = None) -> dict:
+def measure(w: hinf.Weights, scheme: str, epsilon: float | None = None, model_file: str | None = None,
+            overrides: dict[str, float] | None = None) -> dict:
     import drake_systems.controllers  # noqa: F401 - registers the schemes
     from drake_systems.road import RoadSpec
     from drake_systems.simulate import SimulationConfig, run_simulation
 
-    p = Parameters()
-    overrides = {} if epsilon is None else {"epsilon": epsilon}
+    overrides = dict(overrides or {})
+    if epsilon is not None:
+        overrides["epsilon"] = epsilon
+    config = SimulationConfig(scheme=scheme, road=RoadSpec(kind="harmonic"), duration_s=4.0,
+                              overrides=tuple(sorted(overrides.items())), model_file=model_file)
+    p = config.parameters()
     with weights_used(w):
-        r = run_simulation(SimulationConfig(scheme=scheme, road=RoadSpec(kind="harmonic"), duration_s=4.0,
-                                            overrides=tuple(overrides.items())))
+        r = run_simulation(config)
 
     def sig(name):
         t, v = r.signal(name)
@@ -95,17 +134,30 @@ def measure(w: hinf.Weights, scheme: str, epsilon: float | None = None) -> dict:
     }
 
 
-def main() -> None:
+def main(argv: list[str]) -> None:
+    import argparse
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--calibrated", default=None, metavar="FILE.json")
+    ap.add_argument("--set", dest="sets", action="append", default=[], metavar="NAME=VALUE")
+    ap.add_argument("--default-only", action="store_true", help="only the default weights")
+    args = ap.parse_args(argv)
+    overrides = {k: float(v) for k, v in (item.split("=", 1) for item in args.sets)}
     os.environ.setdefault("PALS_CACHE_DIR", tempfile.mkdtemp(prefix="pals-power-"))
     cols = ["acc", "P+", "P-", "mot %", "mot-mean", "total", "mech", "Cu", "T1", "w1", "phase", "net", "loss",
             "iq off-2Hz", "gap E+", "E+"]
     print(f"{'weights / scheme':<30}" + "".join(f"{c:>11}" for c in cols))
-    for name, w in (("first attempt (1/350)", FIRST_ATTEMPT), ("default", hinf.Weights())):
+    runs = [("default", hinf.Weights())]
+    if not args.default_only:
+        runs.insert(0, ("first attempt (1/350)", FIRST_ATTEMPT))
+    for name, w in runs:
         for scheme, eps in (("torque", None), ("position", 0.5), ("position", 0.67), ("position", 1.0)):
-            m = measure(w, scheme, eps)
+            m = measure(w, scheme, eps, args.calibrated, overrides)
             label = f"{name} {scheme}" + ("" if eps is None else f" e={eps:g}")
             print(f"{label:<30}" + "".join(f"{m[c]:>11.3g}" for c in cols))
 
 
 if __name__ == "__main__":
-    main()
+    import sys
+
+    main(sys.argv[1:])
