@@ -120,6 +120,7 @@ def _u64(byte: int) -> np.uint64:
 
 
 _B80 = _u64(0x80)
+_HEX_BYTES = _HEX.tobytes()  #: the same table for bytes.translate
 _N0F = np.uint64(0x000F000F000F000F)
 
 
@@ -137,15 +138,30 @@ def _decimal_ascii(*blocks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         col += b.shape[1]
     value = np.zeros(n, np.uint64)
     good = np.ones(n, bool)
-    for w in padded.view("<u8").T:
+    for w in np.ascontiguousarray(padded.view("<u8").T):  # contiguous words, in-place steps
         # digit values; a byte that is no digit leaves a value >= 10 (or, below '0', a borrow
         # whose byte has its top bit set): 0x76 added sets the top bit of exactly those
-        w = w - _u64(0x30)
-        good &= (((w + _u64(0x76)) | w) & _B80) == 0
-        v = (w & _LO8) * np.uint64(10) + ((w >> np.uint64(8)) & _LO8)
-        v = (v & _LO16) * np.uint64(100) + ((v >> np.uint64(16)) & _LO16)
-        v = (v & _LO32) * np.uint64(10000) + (v >> np.uint64(32))
-        value = value * np.uint64(100_000_000) + v
+        w -= _u64(0x30)
+        flag = w + _u64(0x76)
+        flag |= w
+        flag &= _B80
+        good &= flag == 0
+        v = w & _LO8
+        v *= np.uint64(10)
+        w >>= np.uint64(8)
+        w &= _LO8
+        v += w  # 2-digit lanes
+        w = v & _LO16
+        w *= np.uint64(100)
+        v >>= np.uint64(16)
+        v &= _LO16
+        v += w  # 4-digit lanes
+        w = v & _LO32
+        w *= np.uint64(10000)
+        v >>= np.uint64(32)
+        v += w  # the word's 8 digits
+        value *= np.uint64(100_000_000)
+        value += v
     return value.view(np.int64), good
 
 
@@ -161,7 +177,9 @@ def _hex_payload(chars: np.ndarray, ndig: np.ndarray) -> tuple[np.ndarray, np.nd
     hex text after '#', characters past ``ndig`` ignored): nibbles by one table lookup per
     character, then checked and paired into bytes eight at a time as uint64 words (SWAR)."""
     k = np.clip(ndig, 0, 2 * MAX_DLC)
-    nib = _HEX.take(np.ascontiguousarray(chars)).view("<u8").reshape(-1)  # 255: not hex
+    # bytes.translate: a C loop over the bytes (np.take would widen the indices to int64 first)
+    nib = np.frombuffer(np.ascontiguousarray(chars).tobytes().translate(_HEX_BYTES),
+                        "<u8").copy()  # 255: not hex; a copy: written in place below
     inside = _CHAR_HI.take(k, axis=0).reshape(-1)  # 0x80 in the characters of the payload
     bad = (nib & ((inside >> np.uint64(7)) * np.uint64(0xF0))).reshape(-1, 2)
     good = (bad[:, 0] | bad[:, 1]) == 0
@@ -216,7 +234,8 @@ def _parse_layout(rows: np.ndarray, lengths: np.ndarray, lay: _Layout):
     ok &= digits_ok
     timestamp = ticks / 10.0 ** n_frac
     # identifier
-    idh = _HEX.take(rows[:, sp2 + 1: lay.hash])
+    idh = np.frombuffer(np.ascontiguousarray(rows[:, sp2 + 1: lay.hash]).tobytes()
+                        .translate(_HEX_BYTES), np.uint8).reshape(n, -1)
     ident = np.zeros(n, np.uint32)
     seen = np.zeros(n, np.uint8)  # OR of the nibbles: > 15 iff one is not hex (255)
     for j in range(lay.id_len):
