@@ -58,7 +58,10 @@ the noise floor only). The default is
    possible there: 8/350 gives a 2 Hz closed/open linear acceleration ratio of 0.57 and, in the
    nonlinear model, reductions of about the paper's size on the bump and the sweep (the harmonic
    reduction stays larger because the undamped 2 Hz body mode is easier to damp), i_q below 4.5 A
-   everywhere. This is a tuning of the weight's gain, which the issue allows ("tune the weights'
+   everywhere. On the Table III-calibrated model (``pals table3 --calibrated``: suspension
+   friction 514 N) the same weights give 27/26 % at 2 Hz (paper 30/28.5 %), 19/16 % on the sweep
+   (23/22 %), and the position scheme reaches the 7.5 A limit for 0.26 s near 2.5 Hz, as the
+   paper reports for the rig. This is a tuning of the weight's gain, which the issue allows ("tune the weights'
    gains if needed ... within the actuator's current limits").
 
 Resulting gains (``pals model --controller``; torque scheme, N*m/m and N*m/(m/s^2)) at
