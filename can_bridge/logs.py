@@ -375,8 +375,8 @@ class CandumpParser:
         """Parse ``chunk`` (whole lines; a last line without newline is accepted)."""
         if not chunk:
             return
-        if not chunk.endswith(b"\n"):
-            chunk += b"\n"
+        if chunk[-1:] != b"\n":  # bytes or a memoryview of a reused buffer (streamed reads)
+            chunk = bytes(chunk) + b"\n"
         a = np.frombuffer(chunk, np.uint8)
         ends = np.flatnonzero(a == 10)
         starts = np.empty_like(ends)
@@ -1125,22 +1125,34 @@ def _read_candump_streamed(path: Path, db, signals: set[str] | None,
         stats.merge(chunk_stats)
         columns.add(messages, estimate)
 
+    # One buffer, reused: the unfinished last line of a block moves to its front and the next
+    # block is read in after it (no copies of each block to join and cut it).
+    spare = 1 << 12
+    buf = bytearray(chunk_bytes + spare)
+    view = memoryview(buf)
     tail = b""
     with open(path, "rb") as fh:
         while not order.back:
-            block = fh.read(chunk_bytes)
-            if not block:
+            if len(tail) > spare:  # a very long unfinished line (junk): grow the buffer
+                spare = 2 * len(tail)
+                view.release()
+                buf = bytearray(chunk_bytes + spare)
+                view = memoryview(buf)
+            k = len(tail)
+            buf[:k] = tail
+            got = fh.readinto(view[k: k + chunk_bytes])
+            if not got:
                 break
+            end = k + got
             if not per_line[0]:
-                per_line[0] = len(block) / (block.count(b"\n") or 1)
-            block = tail + block
-            cut = block.rfind(b"\n") + 1
+                per_line[0] = got / (buf.count(b"\n", k, end) or 1)
+            cut = buf.rfind(b"\n", 0, end) + 1
+            tail = bytes(view[cut:end])
             if cut == 0:
-                tail = block
                 continue
-            tail = block[cut:]
-            parser.feed(block[:cut])
+            parser.feed(view[:cut])
             process()
+    view.release()
     if order.back:
         log.debug("%s: frames out of time order: read in one piece", path)
         return None
