@@ -62,8 +62,21 @@ def wk_magnitude(frequency_hz: np.ndarray | float) -> np.ndarray:
     """|W_k(j*2*pi*f)| (dimensionless) at ``frequency_hz`` [Hz]."""
     b, a = wk_analog()
     f = np.atleast_1d(np.asarray(frequency_hz, dtype=float))
-    s = 1j * (2.0 * math.pi * f)
-    return np.abs(np.polyval(b, s) / np.polyval(a, s))  # = scipy.signal.freqs(b, a, 2*pi*f)
+    w2 = (2.0 * math.pi * f) ** 2
+    return np.sqrt(_abs2_at_jw(b, w2) / _abs2_at_jw(a, w2))
+
+
+def _abs2_at_jw(p: np.ndarray, w2: np.ndarray) -> np.ndarray:
+    """|P(j*w)|^2 of the real polynomial ``p`` (highest power first) at ``w2`` = w^2 [rad^2/s^2]:
+    P(jw) = E(w^2) + j*w*O(w^2) with E, O its even and odd parts (signs of j^k folded in), so
+    |P|^2 = E^2 + w^2*O^2 in real arithmetic (4x less work than complex Horner on an FFT's
+    million bins; the same value to rounding)."""
+    c = np.asarray(p, dtype=float)[::-1]  # lowest power first
+    even = c[0::2] * (-1.0) ** np.arange(c[0::2].size)
+    odd = c[1::2] * (-1.0) ** np.arange(c[1::2].size)
+    e = np.polyval(even[::-1], w2)
+    o = np.polyval(odd[::-1], w2) if odd.size else np.zeros_like(w2)
+    return e * e + w2 * (o * o)
 
 
 def wk_sos(fs_hz: float) -> np.ndarray:
