@@ -236,12 +236,13 @@ def bench_mcap(seconds: float, workdir: str) -> None:
           f"= {n_samples / wt / 1e6:.2f} M samples/s ({t.size * len(topics) / wt / 1e3:.0f} k messages/s); "
           f"{os.path.getsize(path) / 1e6:.1f} MB")
     read_mcap(path)  # warm the lazy imports (pandas, pyarrow, zstandard)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     log = read_mcap(path)
-    rt = time.perf_counter() - t0
+    rt, rc = time.perf_counter() - t0, time.process_time() - c0
     assert all(np.array_equal(log.topics[k].iloc[:, 1:].to_numpy(), v) for k, v in data.items())
-    print(f"MCAP read (stream, all channels to DataFrames, bit-exact): {rt:.2f} s = "
-          f"{n_samples / rt / 1e6:.2f} M samples/s")
+    print(f"MCAP read (stream, all channels to DataFrames, bit-exact): {rt:.2f} s wall, "
+          f"{rc:.2f} s CPU = {n_samples / rt / 1e6:.2f} M samples/s wall, "
+          f"{n_samples / rc / 1e6:.2f} M samples/s CPU")
 
 
 def main() -> None:
