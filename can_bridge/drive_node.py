@@ -57,6 +57,8 @@ MODE_TORQUE = 10
 VALID_MODES = (MODE_POSITION, MODE_TORQUE)
 #: an RPDO1 target beyond this multiple of the drive's limit is rejected, not clamped
 REJECT_FACTOR = 1.5
+#: longest the drive processes queued frames before it runs its time-driven checks [s]
+DRAIN_BUDGET_S = 0.0005
 
 #: the schema signals a plant must return (what the TPDOs carry)
 PLANT_SIGNALS = ("lss_angle_rad", "electromagnetic_torque_Nm", "hss_speed_rad_s", "iq_A",
@@ -461,6 +463,16 @@ class DriveNode:
             now = self.clock()
             if msg is not None:
                 self.handle(msg, now)
+                # Drain what is already queued (bounded: a flood must not starve the watchdog)
+                # before the wall-clock checks: after a long plant step the RPDO that arrived in
+                # time may sit behind a SYNC in the queue.
+                budget_end = now + DRAIN_BUDGET_S
+                while self.clock() < budget_end:
+                    more = self.bus.recv(timeout=0.0)
+                    if more is None:
+                        break
+                    self.handle(more, self.clock())
+                now = self.clock()
             self.poll(now)
             if duration_s is not None and now - t0 >= duration_s:
                 break
