@@ -877,6 +877,7 @@ def soak_one(args, rate: int, extra_traffic: bool) -> None:
         f"{fmt(lat.get('p99'))}, max {fmt(lat.get('max'))}; overruns {cc.get('overruns')}, "
         f"skipped slots {cc.get('skipped_slots')}, missing TPDO cycles "
         f"{cc.get('missing_tpdo_cycles')}; controller exit {c.get('exit_code')} ({c.get('reason')}); "
+        f"drive {d.get('cia402_state')} (quick stop: {d.get('quick_stop_reason')}); "
         f"RSS growth " + ", ".join(f"{k} {v:+.1f} MB" for k, v in growth.items()),
         "0 valid frames lost, p99 <= 1 ms, overruns counted, RSS flat",
         lost_tpdo == 0 and (lat.get("p99") or 1) <= 1e-3
@@ -927,6 +928,19 @@ def write_doc(args, started: float) -> None:
         "that breaks an invariant (counts not adding up, non-finite or decreasing sample times); "
         "*hang* = over the per-input time limit. Text formats (candump, ASC, TRC) carry no "
         "checksum: a bit flip inside a hex digit is a valid, different frame and reads *clean*.",
+        "",
+        "Reading the bus rows: the attack and fault runs use `--plant inertia --law test` (no "
+        "pydrake, fast start-up), whose commanded torque is about zero, so *drive applied |T|* "
+        "shows what the hostile frames themselves made the drive apply (a replayed valid RPDO1 "
+        "is applied: CAN has no authentication; the limits and slew clamp still hold). A "
+        "candump capture cannot tell the drive's TPDO1 from an attacker's, so the capture's "
+        "torque figures are given only for attacks that send no 0x181. *quick stop: "
+        "controller_lost* is the drive's deadline (2.5 SYNC periods without a valid RPDO1) "
+        "firing: on a loaded machine Python nodes miss it, and the drive then reaches its safe "
+        "state (quick stop, EMCY) and the controller exits 3 after finalising its logs; a run "
+        "that ends that way measured the safe path, not the loop's endurance. The soak runs "
+        "with the deadlines relaxed (`--soak-timeout-periods`) to measure losses, latency and "
+        "memory over time rather than the deadline.",
         "",
     ]
     DOC.parent.mkdir(exist_ok=True)
