@@ -89,6 +89,10 @@ CHILD = """
 import json, sys, time
 sys.path.insert(0, {repo!r})
 w0, c0 = time.perf_counter(), time.process_time()
+tuned = False
+if {tune!r}:
+    from pals_cli.report import tune_malloc  # as the `pals report` command does
+    tuned = tune_malloc()
 from analysis.report import build_report
 from analysis.frames import REPORT_SIGNALS
 import can_bridge.logs
@@ -102,14 +106,14 @@ for line in open("/proc/self/status"):
     if line.startswith("VmHWM:"):
         peak = int(line.split()[1]) / 1024.0
 print(json.dumps({{"seconds": wall, "cpu_s": cpu, "import_s": imp, "peak_mb": peak,
-                  "pydrake": "pydrake" in sys.modules, "frames": r.logs[0].frames,
+                  "pydrake": "pydrake" in sys.modules, "frames": r.logs[0].frames, "tuned": tuned,
                   "report": r.to_json()}}))
 """
 
 
-def _child(path: str, all_signals: bool = False) -> dict:
+def _child(path: str, all_signals: bool = False, tune: bool = True) -> dict:
     out = subprocess.run([sys.executable, "-c", CHILD.format(repo=REPO, path=path,
-                                                             all_signals=all_signals)],
+                                                             all_signals=all_signals, tune=tune)],
                          capture_output=True, text=True, check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
@@ -147,7 +151,11 @@ def bench_can(minutes: float, workdir: str, log: str | None, reference_frames: i
           f"signals): {res['seconds']:.2f} s wall, {res['cpu_s']:.2f} s CPU = "
           f"{e2e / 1e6:.2f} M frames/s wall, {e2e_cpu / 1e6:.2f} M frames/s CPU; "
           f"peak RSS {res['peak_mb']:.0f} MB; imports {res['import_s']:.2f} s "
-          f"(pydrake imported: {res['pydrake']}); {n} frames {res['frames']}")
+          f"(pydrake imported: {res['pydrake']}; malloc tuned as `pals report` does: "
+          f"{res['tuned']}); {n} frames {res['frames']}")
+    plain = _child(path, tune=False)
+    print(f"  without the malloc tuning: {n / plain['seconds'] / 1e6:.2f} M frames/s wall, "
+          f"{n / plain['cpu_s'] / 1e6:.2f} M/s CPU, peak RSS {plain['peak_mb']:.0f} MB")
     if all_signals:
         full = _child(path, all_signals=True)
         same = full["report"] == res["report"]

@@ -14,6 +14,31 @@ import click
 from pals_cli.errors import clean_errors
 
 
+def tune_malloc() -> bool:
+    """Keep freed memory in the process for reuse (glibc ``mallopt``; elsewhere a no-op).
+
+    A report allocates and frees arrays of a log's length again and again (decoded chunks, per-
+    topic columns, metric temporaries). By default glibc hands each large freed block back to
+    the kernel and the next allocation faults fresh zeroed pages in: on the bench machine about
+    2 ns per byte, a third of the CPU time of a 10-minute log. With blocks up to 32 MiB served
+    from the heap and the heap never trimmed, the same pages are reused (peak RSS unchanged;
+    ``bench/bench_report.py`` measures both). Returns whether the settings took effect.
+    """
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or None)
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    m_trim_threshold, m_top_pad, m_mmap_threshold = -1, -2, -3  # <malloc.h>
+    ok = mallopt(m_mmap_threshold, 32 << 20)  # glibc's upper limit for this setting
+    ok &= mallopt(m_trim_threshold, (1 << 31) - 1)
+    ok &= mallopt(m_top_pad, 64 << 20)  # grow the heap in big steps (untouched pages cost nothing)
+    return bool(ok)
+
+
 @click.command("report")
 @click.argument("logs", nargs=-1, required=True, type=click.Path(dir_okay=True))
 @click.option("--window", metavar="T0:T1",
@@ -42,6 +67,7 @@ def report(logs, window, baseline, as_json, markdown, figures, overrides, parall
     from analysis.report import build_report
     from drake_systems.parameters import Parameters, parse_overrides
 
+    tune_malloc()
     try:
         params_over = parse_overrides(list(overrides))
     except (KeyError, ValueError) as exc:

@@ -198,3 +198,18 @@ def test_report_path_imports_neither_cantools_nor_python_can_nor_scipy():
     out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True,
                          check=True)
     assert out.stdout.strip() == "[]"
+
+
+def test_malloc_tuning_takes_effect_on_glibc():
+    """`pals report` keeps freed memory for reuse (pals_cli.report.tune_malloc); in a child
+    process: the setting is process-wide."""
+    import platform
+    import subprocess
+    import sys
+
+    if platform.system() != "Linux" or platform.libc_ver()[0] != "glibc":
+        pytest.skip("mallopt is glibc's")
+    out = subprocess.run([sys.executable, "-c", "from pals_cli.report import tune_malloc; "
+                          "print(tune_malloc())"], cwd=REPO, capture_output=True, text=True,
+                         check=True)
+    assert out.stdout.strip() == "True"
