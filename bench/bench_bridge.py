@@ -97,7 +97,8 @@ def pct(xs, q):
     return s[min(len(s) - 1, int(round(q / 100 * (len(s) - 1))))] if s else float("nan")
 
 
-def soak(ns: Netns, tmp: Path, rate: float, seconds: float, sync_timeout: float = 0.05) -> dict:
+def soak(ns: Netns, tmp: Path, rate: float, seconds: float, sync_timeout: float = 0.05,
+         extra_load: float = 1.0) -> dict:
     cap = tmp / "soak.log"
     logger = ns.pals("log", *BUS, "--rt-priority", "40", "--out", str(cap), "--out", str(tmp / "soak.mcap"),
                      "--summary", str(tmp / "log.json"), "--ready-file", str(tmp / "log.ready"))
@@ -110,7 +111,7 @@ def soak(ns: Netns, tmp: Path, rate: float, seconds: float, sync_timeout: float 
     wait_for(tmp / "drive.ready")
     # the rig's bus load at this rate is ~5 frames per period (SYNC, 3 TPDOs, RPDO1): the
     # background sender adds as many 8-byte frames again -> 2x the rig's load
-    bg = ns.popen([sys.executable, "-c", BACKGROUND, str(5 * rate), str(seconds + 60),
+    bg = ns.popen([sys.executable, "-c", BACKGROUND, str(5 * rate * extra_load), str(seconds + 60),
                    str(tmp / "bg.json"), str(tmp / "bg.ready")])
     wait_for(tmp / "bg.ready")
     # TPDO timeout 20 cycles: likewise, a missed cycle is counted (missing_tpdo_cycles), the
@@ -205,6 +206,8 @@ def main() -> None:
     ap.add_argument("--rate", type=float, default=1000.0, help="soak SYNC rate [Hz]")
     ap.add_argument("--lockstep-seconds", type=float, default=10.0)
     ap.add_argument("--skip-soak", action="store_true")
+    ap.add_argument("--extra-load", type=float, default=1.0,
+                    help="background frames as a multiple of the rig's own (1: 2x bus load, 0: none)")
     ap.add_argument("--equivalence", action="store_true")
     args = ap.parse_args()
     if os.geteuid() != 0:
@@ -214,9 +217,9 @@ def main() -> None:
         with tempfile.TemporaryDirectory() as d:
             tmp = Path(d)
             if not args.skip_soak:
-                r = soak(ns, tmp, args.rate, args.seconds)
+                r = soak(ns, tmp, args.rate, args.seconds, extra_load=args.extra_load)
                 lb, lc = r["latency_bus_s"], r["latency_controller_s"]
-                print(f"soak {r['seconds']:g} s at {r['rate_hz']:g} Hz (2x bus load, "
+                print(f"soak {r['seconds']:g} s at {r['rate_hz']:g} Hz ({1 + args.extra_load:g}x bus load, "
                       f"load {r['bus_load']['mean'] * 100:.1f} % of 1 Mbit/s without stuffing): "
                       f"controller exit {r['controller_exit']} ({r['controller_reason']})")
                 print(f"  SYNC->RPDO1 on the bus: p50 {lb['p50'] * 1e3:.3f} ms, p99 "
