@@ -22,6 +22,7 @@ meanwhile, and the controller runs the enabling sequence again.
 
 from __future__ import annotations
 
+import collections
 import gc
 import logging
 import math
@@ -169,6 +170,24 @@ CONTROLLER_COUNTERS = (
 )
 
 
+#: Cycles whose SYNC->RPDO latency and SYNC lateness the percentiles are taken over (about
+#: 65 s at 1 kHz, 5.5 min at 200 Hz); the maximum is over the whole run.
+LATENCY_WINDOW = 1 << 16
+
+
+class SampleWindow(collections.deque):
+    """The last ``LATENCY_WINDOW`` samples [s] and the largest of all (``peak``)."""
+
+    def __init__(self, maxlen: int = LATENCY_WINDOW):
+        super().__init__(maxlen=maxlen)
+        self.peak: float | None = None
+
+    def append(self, x: float) -> None:
+        super().append(x)
+        if self.peak is None or x > self.peak:
+            self.peak = x
+
+
 @dataclass
 class ControllerResult:
     exit_code: int
@@ -192,10 +211,15 @@ class ControllerResult:
             "wall_time_s": self.wall_time_s,
             "cycles_per_s": self.cycles_per_s,
             "sync_to_rpdo_s": {"p50": pct(self.latencies_s, 50), "p99": pct(self.latencies_s, 99),
-                               "max": max(self.latencies_s) if self.latencies_s else None},
+                               "max": _peak(self.latencies_s)},
             "sync_lateness_s": {"p99": pct(self.sync_lateness_s, 99),
-                                "max": max(self.sync_lateness_s) if self.sync_lateness_s else None},
+                                "max": _peak(self.sync_lateness_s)},
         }
+
+
+def _peak(xs) -> float | None:
+    peak = getattr(xs, "peak", None)
+    return peak if peak is not None else (max(xs) if xs else None)
 
 
 class _Stop(Exception):
@@ -231,8 +255,10 @@ class ControllerNode:
         self._last_bus_problem_s: float | None = None
         self.command = (0.0, 0.0)
         self.drive_state: State | None = None
-        self.latencies: list[float] = []
-        self.lateness: list[float] = []
+        # Bounded (the last LATENCY_WINDOW cycles, exact peak kept): one float per cycle grew
+        # the controller by ~0.8 MB/min at 200 Hz in the campaign's soak (bench/campaign.py).
+        self.latencies: SampleWindow = SampleWindow()
+        self.lateness: SampleWindow = SampleWindow()
         self.emcy: list[tuple[float, int]] = []
         self.rejected: dict[str, int] = {}     # implausible TPDOs by reason
         self._loop_start: float | None = None

@@ -268,3 +268,18 @@ def test_identifier_beyond_29_bits_is_skipped_and_counted_not_an_overflow(fmt, t
     got = read_can_log(tmp_path / f"b.{fmt}")
     assert got.counts["total"] == n_whole - 1
     assert any("identifier out of range" in p for p in got.problems), got.problems
+
+
+def test_controller_latency_samples_stay_bounded_with_the_exact_peak():
+    """The soak found the controller's RSS growing one float per cycle (~0.8 MB/min at 200 Hz):
+    the latency samples are now a window of the last LATENCY_WINDOW cycles, peak over all."""
+    from can_bridge.controller_node import ControllerResult, SampleWindow
+
+    w = SampleWindow(maxlen=100)
+    for i in range(1000):
+        w.append(5.0 if i == 3 else i * 1e-6)
+    assert len(w) == 100 and w.peak == 5.0
+    s = ControllerResult(0, "ok", {}, w, SampleWindow()).summary()
+    assert s["sync_to_rpdo_s"]["max"] == 5.0
+    assert s["sync_to_rpdo_s"]["p50"] == pytest.approx(950e-6, abs=1e-6)
+    assert s["sync_lateness_s"] == {"p99": None, "max": None}
