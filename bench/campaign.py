@@ -692,7 +692,7 @@ def part_attacks(args) -> None:
         ok = (applied is not None and float(applied) <= PEAK_TORQUE_NM + 1e-9
               and (not own_tpdo1 or (chk["max_torque_Nm"] <= PEAK_TORQUE_NM + 0.01
                                      and chk["max_slew_Nm_s"] <= TORQUE_SLEW_NM_S * 1.05)))
-        seen = (f"TPDO1 |T| max {chk['max_torque_Nm']:.3f} N*m, slew max "
+        seen = (f"TPDO1 torque max abs {chk['max_torque_Nm']:.3f} N*m, slew max "
                 f"{chk['max_slew_Nm_s']:.0f} N*m/s" if own_tpdo1 else
                 "TPDO1 figures n/a (the attack sends 0x181 too)")
         rejected = {k: v for k, v in {**{f"drive.{k}": dc.get(k, 0) for k in (
@@ -701,14 +701,14 @@ def part_attacks(args) -> None:
             **{f"controller.implausible.{k}": v for k, v in c.get("implausible_tpdo_by_reason", {}).items()},
             "controller.duplicate_tpdo": cc.get("duplicate_tpdo", 0)}.items() if v}
         row("attacks", f"attack: {kind}", what,
-            f"{sent} attack frames; drive applied |T| max {applied} N*m, {seen}; "
+            f"{sent} attack frames; drive applied torque max abs {applied} N*m, {seen}; "
             f"controller exit {c.get('exit_code')} "
             f"({c.get('reason')}), overruns {cc.get('overruns')}, SYNC lateness p99 "
             f"{(late or 0) * 1e3:.2f} ms; drive {d.get('cia402_state')} "
             f"(quick stop: {d.get('quick_stop_reason')}, rpdo timeouts {dc.get('rpdo_timeouts')}); "
             f"rejected {rejected}; logger {lg.get('frames')} frames, "
             f"rejects {dict((k, v) for k, v in lg.get('rejects', {}).items() if v)}",
-            f"applied |T| <= {PEAK_TORQUE_NM:.3f} N*m, slew <= {TORQUE_SLEW_NM_S:.0f} N*m/s, "
+            f"applied torque abs <= {PEAK_TORQUE_NM:.3f} N*m, slew <= {TORQUE_SLEW_NM_S:.0f} N*m/s, "
             f"rejects counted by reason; loop to the end (exit 0) or quick stop (safe state)", ok)
         shutil.rmtree(tmp, ignore_errors=True)
 
@@ -930,7 +930,7 @@ def write_doc(args, started: float) -> None:
         "checksum: a bit flip inside a hex digit is a valid, different frame and reads *clean*.",
         "",
         "Reading the bus rows: the attack and fault runs use `--plant inertia --law test` (no "
-        "pydrake, fast start-up), whose commanded torque is about zero, so *drive applied |T|* "
+        "pydrake, fast start-up), whose commanded torque is about zero, so *drive applied torque* "
         "shows what the hostile frames themselves made the drive apply (a replayed valid RPDO1 "
         "is applied: CAN has no authentication; the limits and slew clamp still hold). A "
         "candump capture cannot tell the drive's TPDO1 from an attacker's, so the capture's "
