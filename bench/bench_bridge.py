@@ -27,6 +27,8 @@ import textwrap
 import time
 from pathlib import Path
 
+from can_bridge.netns import NetworkNamespace
+
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
@@ -57,31 +59,10 @@ BACKGROUND = textwrap.dedent("""
 """)
 
 
-class Netns:
-    def __init__(self):
-        self.name = f"pals-bench-{os.getpid()}"
-        for cmd in (["ip", "netns", "add", self.name],
-                    ["ip", "netns", "exec", self.name, "ip", "link", "set", "lo", "up"],
-                    ["ip", "netns", "exec", self.name, "ip", "route", "add", "224.0.0.0/4",
-                     "dev", "lo"]):
-            subprocess.run(cmd, check=True, capture_output=True)
-
-    def popen(self, args, **kw):
-        return subprocess.Popen(["ip", "netns", "exec", self.name, *args], cwd=REPO, **kw)
-
-    def pals(self, *args, **kw):
-        kw.setdefault("stdout", subprocess.DEVNULL)
-        kw.setdefault("stderr", tempfile.TemporaryFile())
-        return self.popen([sys.executable, "-m", "pals_cli.main", "bridge", *args], **kw)
-
-    def close(self):
-        for pid in subprocess.run(["ip", "netns", "pids", self.name], capture_output=True,
-                                  text=True).stdout.split():
-            try:
-                os.kill(int(pid), signal.SIGKILL)
-            except (ProcessLookupError, ValueError):
-                pass
-        subprocess.run(["ip", "netns", "del", self.name], capture_output=True)
+def bridge(ns: NetworkNamespace, *args, **kw) -> subprocess.Popen:
+    """``pals bridge ARGS`` in the namespace, its stdout discarded (summaries go to files)."""
+    kw.setdefault("stdout", subprocess.DEVNULL)
+    return ns.pals("bridge", *args, **kw)
 
 
 def wait_for(path: Path, timeout_s: float = 60.0) -> None:
@@ -97,26 +78,26 @@ def pct(xs, q):
     return s[min(len(s) - 1, int(round(q / 100 * (len(s) - 1))))] if s else float("nan")
 
 
-def soak(ns: Netns, tmp: Path, rate: float, seconds: float, sync_timeout: float = 0.05,
+def soak(ns: NetworkNamespace, tmp: Path, rate: float, seconds: float, sync_timeout: float = 0.05,
          extra_load: float = 1.0) -> dict:
     cap = tmp / "soak.log"
-    logger = ns.pals("log", *BUS, "--rt-priority", "40", "--out", str(cap), "--out", str(tmp / "soak.mcap"),
+    logger = bridge(ns, "log", *BUS, "--rt-priority", "40", "--out", str(cap), "--out", str(tmp / "soak.mcap"),
                      "--summary", str(tmp / "log.json"), "--ready-file", str(tmp / "log.ready"))
     wait_for(tmp / "log.ready")
     # SYNC timeout 50 ms: a stall of the Python loop must show up as overruns in the figures,
     # not end the soak with a quick stop (the default 2.5 periods = 2.5 ms at 1 kHz)
-    drive = ns.pals("drive", *BUS, *RT, "--rate", str(rate), "--plant", "inertia",
+    drive = bridge(ns, "drive", *BUS, *RT, "--rate", str(rate), "--plant", "inertia",
                     "--sync-timeout", str(sync_timeout),
                     "--summary", str(tmp / "drive.json"), "--ready-file", str(tmp / "drive.ready"))
     wait_for(tmp / "drive.ready")
     # the rig's bus load at this rate is ~5 frames per period (SYNC, 3 TPDOs, RPDO1): the
     # background sender adds as many 8-byte frames again -> 2x the rig's load
     bg = ns.popen([sys.executable, "-c", BACKGROUND, str(5 * rate * extra_load), str(seconds + 60),
-                   str(tmp / "bg.json"), str(tmp / "bg.ready")])
+                   str(tmp / "bg.json"), str(tmp / "bg.ready")], stdout=None, stderr=None)
     wait_for(tmp / "bg.ready")
     # TPDO timeout 20 cycles: likewise, a missed cycle is counted (missing_tpdo_cycles), the
     # soak goes on
-    ctl = ns.pals("controller", *BUS, *RT, "--rate", str(rate), "--scheme", "torque", "--law",
+    ctl = bridge(ns, "controller", *BUS, *RT, "--rate", str(rate), "--scheme", "torque", "--law",
                   "test", "--duration", str(seconds), "--tpdo-timeout-periods", "20",
                   "--summary", str(tmp / "ctl.json"))
     ctl.wait(seconds * 3 + 60)
@@ -163,7 +144,7 @@ def soak(ns: Netns, tmp: Path, rate: float, seconds: float, sync_timeout: float 
     }
 
 
-def lockstep(ns: Netns, tmp: Path, plant: str, seconds: float) -> dict:
+def lockstep(ns: NetworkNamespace, tmp: Path, plant: str, seconds: float) -> dict:
     out = tmp / f"lock-{plant}"
     p = ns.popen([sys.executable, "-m", "pals_cli.main", "bridge", "run", "--scheme", "torque",
                   "--plant", plant, "--law", "hinf" if plant == "rig" else "test",
@@ -212,7 +193,7 @@ def main() -> None:
     args = ap.parse_args()
     if os.geteuid() != 0:
         raise SystemExit("needs root (ip netns)")
-    ns = Netns()
+    ns = NetworkNamespace("pals-bench")
     try:
         with tempfile.TemporaryDirectory() as d:
             tmp = Path(d)

@@ -11,14 +11,9 @@ command and exit 3; hostile traffic from a fourth process during a real-time run
 
 from __future__ import annotations
 
-import itertools
 import json
-import os
-import shutil
 import signal
 import subprocess
-import sys
-import tempfile
 import textwrap
 import time
 from pathlib import Path
@@ -28,75 +23,22 @@ import pytest
 from can_bridge.bus import RigCodec
 from can_bridge.cia402 import State, state_of_statusword
 from can_bridge.logs import read_frames
+from can_bridge.netns import NetworkNamespace, unavailable_reason
 
 pytestmark = pytest.mark.netns
 
 REPO = Path(__file__).resolve().parents[1]
 CODEC = RigCodec()
-_n = itertools.count()
 
 
-def _netns_reason() -> str | None:
-    if os.geteuid() != 0:
-        return "needs root for `ip netns add`"
-    if shutil.which("ip") is None:
-        return "no `ip` command (iproute2)"
-    name = f"pals-probe-{os.getpid()}"
-    r = subprocess.run(["ip", "netns", "add", name], capture_output=True, text=True)
-    if r.returncode != 0:
-        return f"`ip netns add` failed: {r.stderr.strip()}"
-    subprocess.run(["ip", "netns", "del", name], capture_output=True)
-    return None
-
-
-_REASON = _netns_reason()
+_REASON = unavailable_reason()
 if _REASON:
     pytestmark = [pytest.mark.netns, pytest.mark.skip(reason=_REASON)]
 
 
-class Netns:
-    def __init__(self):
-        self.name = f"pals-test-{os.getpid()}-{next(_n)}"
-        for cmd in (["ip", "netns", "add", self.name],
-                    ["ip", "netns", "exec", self.name, "ip", "link", "set", "lo", "up"],
-                    ["ip", "netns", "exec", self.name, "ip", "route", "add", "224.0.0.0/4",
-                     "dev", "lo"]):
-            subprocess.run(cmd, check=True, capture_output=True)
-        self.procs: list[subprocess.Popen] = []
-
-    def pals(self, *args, stdout=subprocess.PIPE, stderr=None) -> subprocess.Popen:
-        # stderr to a file, never an unread pipe: a node blocked on a full pipe is a stalled node
-        if stderr is None:
-            stderr = tempfile.TemporaryFile()
-        p = subprocess.Popen(["ip", "netns", "exec", self.name, sys.executable, "-m",
-                              "pals_cli.main", *args], cwd=REPO, stdout=stdout, stderr=stderr)
-        self.procs.append(p)
-        return p
-
-    def python(self, code: str, *args) -> subprocess.Popen:
-        p = subprocess.Popen(["ip", "netns", "exec", self.name, sys.executable, "-c", code,
-                              *args], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-        self.procs.append(p)
-        return p
-
-    def close(self):
-        for p in self.procs:
-            if p.poll() is None:
-                p.kill()
-                p.wait()
-        pids = subprocess.run(["ip", "netns", "pids", self.name], capture_output=True,
-                              text=True).stdout.split()
-        for pid in pids:  # only processes inside our own namespace
-            try:
-                os.kill(int(pid), signal.SIGKILL)
-            except (ProcessLookupError, ValueError):
-                pass
-        subprocess.run(["ip", "netns", "del", self.name], capture_output=True)
-
-
 @pytest.fixture
 def ns():
-    n = Netns()
+    n = NetworkNamespace("pals-test")
     try:
         yield n
     finally:
@@ -118,7 +60,7 @@ def wait_for(path: Path, timeout_s: float = 30.0) -> None:
 RT = ("--rt-priority", "50")  # SCHED_FIFO: other load on the machine must not delay the nodes
 
 
-def start_nodes(ns: Netns, tmp: Path, rate: int, duration: float, law: str = "test",
+def start_nodes(ns: NetworkNamespace, tmp: Path, rate: int, duration: float, law: str = "test",
                 drive_args: tuple = ()):
     """Logger (candump capture), drive, controller, all real time; returns the processes."""
     cap = tmp / "cap.log"
@@ -286,8 +228,11 @@ def test_hostile_traffic_during_realtime_run(ns, tmp_path, capsys):
     logger = ns.pals("bridge", "log", *BUS, "--out", str(cap), "--summary", str(tmp_path / "log.json"),
                      "--ready-file", str(tmp_path / "log.ready"))
     wait_for(tmp_path / "log.ready")
+    # wall-clock watchdog 0.3 s (the SYNC-counted RPDO timeout of 3 periods still applies): on
+    # 2 cores the flood's process starves the nodes for tens of ms now and then, and what this
+    # test measures is rejection and counting (the watchdog has its own tests)
     drive = ns.pals("bridge", "drive", *BUS, *RT, "--rate", "50", "--plant", "inertia",
-                    "--summary", str(tmp_path / "drive.json"),
+                    "--sync-timeout", "0.3", "--summary", str(tmp_path / "drive.json"),
                     "--ready-file", str(tmp_path / "drive.ready"))
     wait_for(tmp_path / "drive.ready")
     # the attack runs through the whole controlled run, enabling sequence included
