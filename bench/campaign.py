@@ -51,7 +51,9 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
-SAMPLE = Path("/work/shared/samples/rig-2hz-sample.log")
+
+from can_bridge.netns import NetworkNamespace, unavailable_reason  # noqa: E402
+SAMPLE = REPO.parent / "shared" / "samples" / "rig-2hz-sample.log"  # shared/ beside the repo
 DOC = REPO / "docs" / "reliability.md"
 PY = sys.executable
 MCAST = "239.74.163.2"  # python-can's default udp_multicast group (IPv4), only ever in our netns
@@ -388,64 +390,18 @@ def part_interrupt(args) -> None:
 
 # =============================================================================== network namespace
 
-_ns_n = itertools.count()
-
-
-class Netns:
-    """A private network namespace with only ``lo`` (multicast routed on it); deleted on close."""
+class Netns(NetworkNamespace):
+    """``pals-rel-<pid>-<n>``; every process's stdout and stderr piped (the campaign reads them)."""
 
     def __init__(self):
-        self.name = f"pals-rel-{os.getpid()}-{next(_ns_n)}"
-        for cmd in (["ip", "netns", "add", self.name],
-                    ["ip", "netns", "exec", self.name, "ip", "link", "set", "lo", "up"],
-                    ["ip", "netns", "exec", self.name, "ip", "route", "add", "224.0.0.0/4",
-                     "dev", "lo"]):
-            subprocess.run(cmd, check=True, capture_output=True)
-        self.procs: list[subprocess.Popen] = []
+        super().__init__("pals-rel")
 
-    def popen(self, argv: list[str]) -> subprocess.Popen:
-        p = subprocess.Popen(["ip", "netns", "exec", self.name, *argv], cwd=REPO,
-                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-        self.procs.append(p)
-        return p
-
-    def pals(self, *args) -> subprocess.Popen:
-        return self.popen([PY, "-m", "pals_cli.main", *args])
-
-    def python(self, code: str, *args) -> subprocess.Popen:
-        return self.popen([PY, "-c", code, *args])
-
-    def close(self):
-        for p in self.procs:
-            if p.poll() is None:
-                p.kill()
-                p.wait()
-        pids = subprocess.run(["ip", "netns", "pids", self.name], capture_output=True,
-                              text=True).stdout.split()
-        for pid in pids:  # only processes inside our own namespace
-            try:
-                os.kill(int(pid), signal.SIGKILL)
-            except (ProcessLookupError, ValueError):
-                pass
-        subprocess.run(["ip", "netns", "del", self.name], capture_output=True)
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
+    def pals(self, *args, **kw) -> subprocess.Popen:
+        kw.setdefault("stderr", subprocess.PIPE)
+        return super().pals(*args, **kw)
 
 
-def netns_reason() -> str | None:
-    if os.geteuid() != 0:
-        return "needs root for `ip netns add`"
-    if shutil.which("ip") is None:
-        return "no `ip` command"
-    try:
-        Netns().close()
-    except subprocess.CalledProcessError as exc:
-        return f"`ip netns add` failed: {exc.stderr}"
-    return None
+netns_reason = unavailable_reason
 
 
 BUS = ("--interface", "udp_multicast")

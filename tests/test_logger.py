@@ -25,7 +25,7 @@ from can_bridge.logger import GatewayLogger, frame_bits
 from can_bridge.logs import read_frames
 
 REPO = Path(__file__).resolve().parents[1]
-SAMPLE = Path("/work/shared/samples/rig-2hz-sample.log")
+SAMPLE = Path(__file__).resolve().parents[2] / "shared" / "samples" / "rig-2hz-sample.log"
 SMALL = REPO / "tests" / "files" / "rig_small.log"
 FORMATS = (".log", ".asc", ".blf", ".trc", ".mcap")
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import os
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -17,7 +18,7 @@ from analysis.mcap_io import McapLogWriter
 from analysis.schema import BODY, DRIVE, SUSPENSION, TIME, WHEEL
 from drake_systems.parameters import Parameters
 
-SAMPLE = "/work/shared/samples/rig-2hz-sample.log"
+SAMPLE = str(Path(__file__).resolve().parents[2] / "shared" / "samples" / "rig-2hz-sample.log")
 
 
 # ---------------------------------------------------------------- ISO 2631-1 W_k -----------

@@ -22,7 +22,7 @@ from analysis.schema import BODY, DRIVE, SUSPENSION
 from pals_cli.main import cli
 
 GOLDEN = Path(__file__).parent / "files" / "report_golden.json"
-SAMPLE = "/work/shared/samples/rig-2hz-sample.log"
+SAMPLE = str(Path(__file__).resolve().parents[2] / "shared" / "samples" / "rig-2hz-sample.log")
 K_E, R_S = 0.51, 0.6  # Parameters defaults: torque constant [N*m/A], stator resistance [ohm]
 
 

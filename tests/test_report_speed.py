@@ -22,7 +22,7 @@ from can_bridge.decode import Frames
 from can_bridge.logs import _read_candump_streamed, read_can_log, write_candump
 from can_bridge.dbc import load_dbc
 
-SAMPLE = Path("/work/shared/samples/rig-2hz-sample.log")
+SAMPLE = Path(__file__).resolve().parents[2] / "shared" / "samples" / "rig-2hz-sample.log"
 REPO = Path(__file__).resolve().parents[1]
 
 

@@ -502,7 +502,7 @@ def test_report_parallel_gives_the_serial_report(cluster, tmp_path):
 
     sample = Path(__file__).resolve().parents[2] / "shared" / "samples" / "rig-2hz-sample.log"
     if not sample.exists():
-        sample = Path("/work/shared/samples/rig-2hz-sample.log")
+        pytest.skip(f"shared rig sample not present ({sample})")
     logs = []
     for name in ("day1.log", "day2.log"):
         (tmp_path / name).write_bytes(sample.read_bytes())
