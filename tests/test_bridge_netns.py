@@ -97,6 +97,28 @@ def frames_of(cap: Path):
     return list(f.to_messages())
 
 
+def start_enabled(ns: NetworkNamespace, tmp: Path, rate: int, duration: float,
+                  drive_args: tuple = (), attempts: int = 3):
+    """start_nodes + wait_enabled, retried in a fresh directory when the start-up itself fails.
+
+    A stall of a Python node while enabling (first-call overheads, a loaded CI machine) trips the
+    drive's 2.5-period wall-clock deadline before anything is under test; the measurement after
+    a successful start is not retried. Returns (directory, cap, logger, drive, ctl).
+    """
+    last: AssertionError | None = None
+    for i in range(attempts):
+        d = tmp / f"try{i}"
+        d.mkdir()
+        cap, logger, drive, ctl = start_nodes(ns, d, rate, duration, drive_args=drive_args)
+        try:
+            wait_enabled(cap, ctl=ctl)
+            return d, cap, logger, drive, ctl
+        except AssertionError as exc:
+            last = exc
+            stop_all(ctl, drive, logger)
+    raise last
+
+
 def stop_all(*procs):
     for p in procs:
         if p.poll() is None:
@@ -133,8 +155,7 @@ def test_bridge_run_lockstep_three_processes_then_report(ns, tmp_path):
 def test_kill9_controller_drive_quick_stops_within_3_periods_and_says_so(ns, tmp_path, capsys):
     rate = 50
     period = 1.0 / rate
-    cap, logger, drive, ctl = start_nodes(ns, tmp_path, rate, 60.0)
-    wait_enabled(cap, ctl=ctl)
+    d, cap, logger, drive, ctl = start_enabled(ns, tmp_path, rate, 60.0)
     ctl.kill()  # SIGKILL: no shutdown sequence, no last frame
     ctl.wait()
     time.sleep(0.5)
@@ -151,15 +172,15 @@ def test_kill9_controller_drive_quick_stops_within_3_periods_and_says_so(ns, tmp
               f"{delay * 1e3:.1f} ms = {delay / period:.2f} periods after the last RPDO1")
     assert delay <= 3 * period, delay
     # the drive's summary (it was stopped with SIGINT) says quick stop, zero torque since
-    drive_summary = json.loads((tmp_path / "drive.json").read_text())
+    drive_summary = json.loads((d / "drive.json").read_text())
     assert drive_summary["cia402_state"] == "quick_stop_active"
     assert drive_summary["quick_stop_reason"] == "controller_lost"
 
 
 def test_kill9_drive_controller_stops_within_heartbeat_timeout(ns, tmp_path, capsys):
     # the drive's own quick stop is not under test here: a generous SYNC timeout
-    cap, logger, drive, ctl = start_nodes(ns, tmp_path, 50, 60.0, drive_args=("--sync-timeout", "1"))
-    wait_enabled(cap, ctl=ctl)
+    d, cap, logger, drive, ctl = start_enabled(ns, tmp_path, 50, 60.0,
+                                               drive_args=("--sync-timeout", "1"))
     t_kill = time.time()
     drive.kill()
     drive.wait()
@@ -167,7 +188,7 @@ def test_kill9_drive_controller_stops_within_heartbeat_timeout(ns, tmp_path, cap
     time.sleep(0.3)
     stop_all(logger)
     assert ctl.returncode == 3
-    summary = json.loads((tmp_path / "ctl.json").read_text())
+    summary = json.loads((d / "ctl.json").read_text())
     assert "TPDOs missing" in summary["reason"] or "heartbeat" in summary["reason"]
     msgs = frames_of(cap)
     stops = [m for m in msgs if m.arbitration_id == 0x201 and m.timestamp >= t_kill
