@@ -921,24 +921,16 @@ def read_can_log(path: str | Path, *, dbc=None, keep_raw: bool = True,
         db_full = db
     parsed = read_frames(path)
     frames = parsed.frames
-    if len(frames) == 0:
-        why = f" ({parsed.unparsed_lines} lines did not parse)" if parsed.unparsed_lines else ""
-        first = f": {parsed.problems[0]}" if parsed.problems else ""
-        raise LogFormatError(f"{path}: no CAN frames in the log{why}{first}")
+    _require_frames(path, len(frames), parsed.unparsed_lines, parsed.problems)
     if wanted is None:
         result = decode_frames(frames, db)
     else:
         msgs, stats = decode_frames_stats(frames, db_full, wanted)
         result = DecodeResult(msgs, dict(stats.counts), stats.problems(db_full))
-    if result.counts["decoded"] == 0:
-        raise LogFormatError(f"{path}: no rig frames: none of its {len(frames)} frames has an "
-                             f"identifier and length of the rig CAN schema")
+    _require_rig_frames(path, len(frames), result.counts["decoded"])
     counts = dict(result.counts)
     counts["unparsed_lines"] = parsed.unparsed_lines
-    problems = list(parsed.problems)
-    if parsed.unparsed_lines > MAX_QUOTED_LINES:
-        problems.append(f"{parsed.unparsed_lines} lines did not parse in all "
-                        f"(first {MAX_QUOTED_LINES} shown)")
+    problems = _parse_problems(parsed.unparsed_lines, parsed.problems)
     problems += result.problems
     problems += _order_problems(path, frames)
     dbm = {m.name: m for m in db.messages}
@@ -947,6 +939,28 @@ def read_can_log(path: str | Path, *, dbc=None, keep_raw: bool = True,
              for name, sigs in result.messages.items() if sigs["time_s"].size}
     return DecodedCanLog(result.messages, counts, problems, float(frames.timestamp[0]),
                          frames if keep_raw else None, spans)
+
+
+def _require_frames(path: Path, total: int, unparsed: int, parse_problems: list[str]) -> None:
+    """``LogFormatError`` for a log with no CAN frame at all (naming the first unparsed line)."""
+    if total == 0:
+        why = f" ({unparsed} lines did not parse)" if unparsed else ""
+        first = f": {parse_problems[0]}" if parse_problems else ""
+        raise LogFormatError(f"{path}: no CAN frames in the log{why}{first}")
+
+
+def _require_rig_frames(path: Path, total: int, decoded: int) -> None:
+    if decoded == 0:
+        raise LogFormatError(f"{path}: no rig frames: none of its {total} frames has an "
+                             f"identifier and length of the rig CAN schema")
+
+
+def _parse_problems(unparsed: int, parse_problems: list[str]) -> list[str]:
+    """The quoted unparsed lines, plus the total when more did not parse than are quoted."""
+    problems = list(parse_problems)
+    if unparsed > MAX_QUOTED_LINES:
+        problems.append(f"{unparsed} lines did not parse in all (first {MAX_QUOTED_LINES} shown)")
+    return problems
 
 
 def _order_problems(path: Path, frames: Frames) -> list[str]:
@@ -1167,19 +1181,11 @@ def _read_candump_streamed(path: Path, db, signals: set[str] | None,
     if parser.unparsed > len(parser.problems):
         log.warning("%s: %d lines did not parse in all", path, parser.unparsed)
     total = stats.counts["total"]
-    if total == 0:
-        why = f" ({parser.unparsed} lines did not parse)" if parser.unparsed else ""
-        first = f": {parser.problems[0]}" if parser.problems else ""
-        raise LogFormatError(f"{path}: no CAN frames in the log{why}{first}")
-    if stats.counts["decoded"] == 0:
-        raise LogFormatError(f"{path}: no rig frames: none of its {total} frames has an "
-                             f"identifier and length of the rig CAN schema")
+    _require_frames(path, total, parser.unparsed, parser.problems)
+    _require_rig_frames(path, total, stats.counts["decoded"])
     counts = dict(stats.counts)
     counts["unparsed_lines"] = parser.unparsed
-    problems = list(parser.problems)
-    if parser.unparsed > MAX_QUOTED_LINES:
-        problems.append(f"{parser.unparsed} lines did not parse in all "
-                        f"(first {MAX_QUOTED_LINES} shown)")
+    problems = _parse_problems(parser.unparsed, parser.problems)
     decode_problems = stats.problems(db)
     for p in decode_problems:
         log.info(p)
