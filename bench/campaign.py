@@ -20,11 +20,16 @@ Parts (``--parts``; default all):
   inside a network namespace made here (``pals-rel-<pid>-<n>``, only ``lo``, deleted after):
   flood of identifier 0x000 every 0.3 ms, random identifiers/payloads every 0.5 ms, spoofed
   RPDO1 / TPDOs every 1 ms, replay of a recorded rig log, a second SYNC producer;
-* ``faults``: a controller that stops (SIGSTOP), one that sends late (SIGSTOP for 1.5 periods,
-  repeatedly), a drive that reboots mid-run (boot-up message), bus-off (the virtual-bus tests
-  of the FaultyBus wrapper);
+* ``faults``: a controller that stops (SIGSTOP 0.5 s: quick stop, then the controller's recovery),
+  one that sends late (SIGSTOP for 1 period, 20 times, timed by a small SCHED_FIFO injector so
+  the injected delay is what was asked for), a drive that reboots mid-run (boot-up message),
+  bus-off (the virtual-bus tests of the FaultyBus wrapper);
 * ``soak``: 1 kHz real time with 2x the rig's bus load plus background attack, ``--minutes``
   (default 1): frames lost, SYNC->RPDO latency, overruns, RSS growth of every node.
+
+The drive and controller run with their defaults: SCHED_FIFO 50 with --realtime (see
+``can_bridge/realtime.py``); the logger, the load generator and the attackers run with normal
+scheduling (they are the load).
 
 Every figure printed is measured in this run; ``docs/reliability.md`` is rewritten from them
 (``--no-docs`` keeps it). The machine's load is printed with them: real-time figures on a
@@ -669,6 +674,48 @@ def part_attacks(args) -> None:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
+LATE_INJECTOR = textwrap.dedent("""
+    import os, signal, sys, time, json
+    # the fault injector, not the load: SCHED_FIFO above the nodes so that the injected delay
+    # is the one asked for (a normal process on a loaded machine oversleeps by milliseconds)
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(60))
+    except OSError:
+        pass
+    pid, stop_s, n, every_s = int(sys.argv[1]), float(sys.argv[2]), int(sys.argv[3]), float(sys.argv[4])
+    def until(t):
+        while True:
+            left = t - time.perf_counter()
+            if left <= 0:
+                return
+            if left > 0.0005:
+                time.sleep(left - 0.0005)
+    stops = []
+    nxt = time.perf_counter()
+    for _ in range(n):
+        nxt += every_s
+        until(nxt)
+        t0 = time.perf_counter()
+        os.kill(pid, signal.SIGSTOP)
+        until(t0 + stop_s)
+        os.kill(pid, signal.SIGCONT)
+        stops.append(time.perf_counter() - t0)
+    print(json.dumps(stops))
+""")
+
+
+def command_gaps(cap: Path) -> list[float]:
+    """Times [s] between consecutive RPDO1 (0x201) in a capture."""
+    from can_bridge.logs import read_frames
+
+    ts = [m.timestamp for m in read_frames(cap).frames.to_messages() if m.arbitration_id == 0x201]
+    return [b - a for a, b in zip(ts, ts[1:])]
+
+
+def load_avg() -> str:
+    return f"{os.getloadavg()[0]:.1f}"
+
+
 def part_faults(args) -> None:
     reason = netns_reason()
     print("faults: node stops, sends late, reboots; bus-off", flush=True)
@@ -699,32 +746,45 @@ def part_faults(args) -> None:
         emcy = [m for m in msgs if m.arbitration_id == 0x081 and m.timestamp > t_last]
         delay = (emcy[0].timestamp - t_last) if emcy else float("inf")
         code = codec.decode(0x081, emcy[0].data)["emcy_error_code"] if emcy else None
-        row("faults", "controller stops sending (SIGSTOP 0.5 s)",
-            "no SYNC, no RPDO1 from the controller for 0.5 s, then SIGCONT",
+        cc = s["ctl"].get("counts", {})
+        recovered = cc.get("recoveries", 0) >= 1 and s["ctl"].get("exit_code") == 0
+        enabled_after = sum(1 for m in msgs if m.arbitration_id == 0x181 and m.timestamp > t_last + 0.5
+                            and (int.from_bytes(bytes(m.data[:2]), "little") & 0x6F) == 0x27)
+        row("faults", "controller stops sending (SIGSTOP 0.5 s), then recovers",
+            "no SYNC, no RPDO1 from the controller for 0.5 s, then SIGCONT; SIGINT 1 s later",
             f"drive EMCY {f'0x{int(code):04X}' if code is not None else 'none'} "
-            f"{delay * 1e3:.1f} ms = {delay / period:.2f} periods after the last RPDO1; drive "
-            f"state {s['drive'].get('cia402_state')} ({s['drive'].get('quick_stop_reason')}); "
-            f"controller after SIGCONT: exit {s['ctl'].get('exit_code')} ({s['ctl'].get('reason')})",
-            "quick stop within 3 SYNC periods of the last valid command", delay <= 3 * period + 1e-3)
-        # 2. the controller sends late: SIGSTOP for 1.5 periods, 20 times
+            f"{delay * 1e3:.1f} ms = {delay / period:.2f} periods after the last RPDO1 (drive "
+            f"quick stop: {s['drive'].get('counts', {}).get('quick_stops')}); controller after "
+            f"SIGCONT: recoveries {cc.get('recoveries')}, re-enabled and controlled again "
+            f"({enabled_after} TPDO1 with operation enabled after the stop), exit "
+            f"{s['ctl'].get('exit_code')} ({s['ctl'].get('reason')}); load average {load_avg()}",
+            "quick stop within 3 SYNC periods of the last valid command; the controller "
+            "recovers (fault reset / re-enable) and ends cleanly",
+            delay <= 3 * period + 1e-3 and recovered and enabled_after > 0)
+        # 2. the controller sends late: SIGSTOP for 1 period, 20 times (an RT injector)
         tmp = Path(tempfile.mkdtemp(prefix="pals-rel-late-"))
         with Netns() as ns:
             rig = start_rig(ns, tmp, rate, 8.0)
-            for _ in range(20):
-                os.kill(rig.ctl.pid, signal.SIGSTOP)
-                time.sleep(1.0 * period)
-                os.kill(rig.ctl.pid, signal.SIGCONT)
-                time.sleep(0.2)
+            inj = subprocess.run([PY, "-c", LATE_INJECTOR, str(rig.ctl.pid), str(period), "20",
+                                  "0.2"], capture_output=True, text=True, timeout=60)
+            stops = json.loads(inj.stdout) if inj.returncode == 0 and inj.stdout.strip() else []
             s = rig.finish()
+            gaps = command_gaps(rig.cap)
         d, c = s["drive"], s["ctl"]
+        dc, cc = d.get("counts", {}), c.get("counts", {})
+        worst = max(gaps, default=0.0) / period
         row("faults", "controller sends late (SIGSTOP 1 period x 20)",
             f"SYNC and RPDO1 delayed by 1 period ({1e3 * period:.1f} ms), 20 times in 4 s",
-            f"drive quick stops {d.get('counts', {}).get('quick_stops')}, rpdo timeouts "
-            f"{d.get('counts', {}).get('rpdo_timeouts')}, state {d.get('cia402_state')}; controller "
-            f"exit {c.get('exit_code')} ({c.get('reason')}), overruns "
-            f"{c.get('counts', {}).get('overruns')}, skipped slots {c.get('counts', {}).get('skipped_slots')}",
+            (f"stops {min(stops) * 1e3:.2f}-{max(stops) * 1e3:.2f} ms; " if stops else "injector failed; ")
+            + f"longest RPDO1 gap on the bus {worst:.2f} periods; drive quick stops "
+            f"{dc.get('quick_stops')}, rpdo timeouts {dc.get('rpdo_timeouts')}, own stalls "
+            f"{dc.get('own_stalls')}, state {d.get('cia402_state')}; controller exit "
+            f"{c.get('exit_code')} ({c.get('reason')}), late commands {cc.get('late_commands')}, "
+            f"overruns {cc.get('overruns')}, skipped slots {cc.get('skipped_slots')}, recoveries "
+            f"{cc.get('recoveries')}; load average {load_avg()}",
             "late < 2.5 periods (the drive's deadline): no quick stop; lateness counted",
-            d.get("counts", {}).get("quick_stops", 1) == 0 and c.get("exit_code") == 0)
+            len(stops) == 20 and dc.get("quick_stops", 1) == 0 and c.get("exit_code") == 0
+            and (cc.get("late_commands") or 0) >= 1)
         # 3. the drive reboots mid-run (killed and restarted: boot-up message)
         tmp = Path(tempfile.mkdtemp(prefix="pals-rel-boot-"))
         with Netns() as ns:
@@ -775,7 +835,8 @@ def rss_kb(pid: int) -> int | None:
 def part_soak(args) -> None:
     for rate in args.soak_rates:
         soak_one(args, rate, True)
-    soak_one(args, min(args.soak_rates), False)  # the same without extra traffic: a baseline
+    if args.soak_baseline:
+        soak_one(args, min(args.soak_rates), False)  # without extra traffic: a baseline
 
 
 def soak_one(args, rate: int, extra_traffic: bool) -> None:
@@ -787,6 +848,7 @@ def soak_one(args, rate: int, extra_traffic: bool) -> None:
         row("soak", "soak", "-", f"skipped: {reason}", "-", None)
         return
     tmp = Path(tempfile.mkdtemp(prefix="pals-rel-soak-"))
+    load_start = load_avg()
     with Netns() as ns:
         rig = start_rig(ns, tmp, rate, duration + 2.0, timeout_periods=args.soak_timeout_periods)
         # 2x the rig's load: the rig is SYNC + 3 TPDOs + RPDO1 per period; as many again with
@@ -823,20 +885,31 @@ def soak_one(args, rate: int, extra_traffic: bool) -> None:
     growth = {k: (v[-1] - v[0]) / 1024 for k, v in rss.items() if len(v) >= 2}
     fmt = lambda x: "n/a" if x is None else f"{x * 1e3:.2f} ms"  # noqa: E731
     ran_s = (cc.get("cycles") or 0) / rate
+    ctl_syncs = cc.get("syncs_sent")
+    lost_sync = (ctl_syncs - per_id.get("0x080", 0)) if ctl_syncs is not None else None
+    complete = c.get("exit_code") == 0 and (cc.get("enabled_cycles") or 0) >= 0.99 * duration * rate
+    stalls = d.get("own_stalls", {})
     row("soak", f"soak {duration:g} s at {rate} Hz" + ("" if extra_traffic else ", no extra traffic"),
         (f"2x bus load ({5 * rate} extra frames/s) + random ids every 0.5 ms, {duration:g} s; "
          if extra_traffic else f"rig traffic only (baseline), {duration:g} s; ")
-        + f"RPDO/TPDO deadlines {args.soak_timeout_periods or 3} periods",
+        + (f"RPDO/TPDO deadlines {args.soak_timeout_periods} periods" if args.soak_timeout_periods
+           else "the nodes' default deadlines (drive 2.5 periods, controller 3 cycles)")
+        + "; drive and controller SCHED_FIFO 50",
         f"ran {ran_s:.1f} s: cycles {cc.get('cycles')}, enabled {cc.get('enabled_cycles')}; TPDOs sent by the drive "
-        f"{tpdos_sent}, in the logger {logged_tpdo} (lost {lost_tpdo}); SYNCs seen by the drive "
-        f"{syncs_sent}, logged {per_id.get('0x080')}; SYNC->RPDO p50 {fmt(lat.get('p50'))}, p99 "
+        f"{tpdos_sent}, in the logger {logged_tpdo} (lost {lost_tpdo}); SYNCs sent {ctl_syncs}, seen by the drive "
+        f"{syncs_sent}, logged {per_id.get('0x080')} (lost {lost_sync}); SYNC->RPDO p50 {fmt(lat.get('p50'))}, p99 "
         f"{fmt(lat.get('p99'))}, max {fmt(lat.get('max'))}; overruns {cc.get('overruns')}, "
         f"skipped slots {cc.get('skipped_slots')}, missing TPDO cycles "
-        f"{cc.get('missing_tpdo_cycles')}; controller exit {c.get('exit_code')} ({c.get('reason')}); "
+        f"{cc.get('missing_tpdo_cycles')}, late commands {cc.get('late_commands')}, longest command gap "
+        f"{fmt(c.get('max_command_gap_s'))}; drive own stalls {stalls.get('count')} (longest check gap "
+        f"{stalls.get('max_check_gap_ms')} ms, blind {stalls.get('blind_s')} s), quick stops "
+        f"{d.get('counts', {}).get('quick_stops')}, controller recoveries {cc.get('recoveries')}; "
+        f"controller exit {c.get('exit_code')} ({c.get('reason')}); "
         f"drive {d.get('cia402_state')} (quick stop: {d.get('quick_stop_reason')}); "
-        f"RSS growth " + ", ".join(f"{k} {v:+.1f} MB" for k, v in growth.items()),
-        "0 valid frames lost, p99 <= 1 ms, overruns counted, RSS flat",
-        lost_tpdo == 0 and (lat.get("p99") or 1) <= 1e-3
+        f"RSS growth " + ", ".join(f"{k} {v:+.1f} MB" for k, v in growth.items())
+        + f"; load average {load_start} at the start, {load_avg()} at the end",
+        "the whole duration; 0 valid frames lost, p99 <= 1 ms, overruns counted, RSS flat",
+        complete and lost_tpdo == 0 and lost_sync == 0 and (lat.get("p99") or 1) <= 1e-3
         and all(abs(v) < 10 for v in growth.values()))
     shutil.rmtree(tmp, ignore_errors=True)
 
@@ -919,9 +992,11 @@ def main(argv=None) -> int:
     ap.add_argument("--attack-rate", type=int, default=100,
                     help="SYNC rate [Hz] of the attack and fault runs (200 = the rig's default)")
     ap.add_argument("--minutes", type=float, default=1.0, help="soak duration [min]")
-    ap.add_argument("--soak-timeout-periods", type=int, default=20,
-                    help="drive RPDO / controller TPDO deadline in the soak [periods] (3 = the "
-                         "default, which Python nodes on a loaded 2-core machine miss at 1 kHz)")
+    ap.add_argument("--soak-timeout-periods", type=int, default=0,
+                    help="drive RPDO / controller TPDO deadline in the soak [periods] (0: the "
+                         "nodes' defaults, 3)")
+    ap.add_argument("--soak-baseline", action=argparse.BooleanOptionalAction, default=True,
+                    help="also soak without extra traffic at the lowest rate (a baseline)")
     ap.add_argument("--soak-rates", type=int, nargs="+", default=[1000, 200],
                     help="SYNC rates [Hz] of the soak runs")
     ap.add_argument("--seed", type=int, default=0)

@@ -14,7 +14,14 @@ Timing modes:
 
 Safety: a heartbeat consumer watches nodes 1 and 2; TPDOs missing for ``tpdo_timeout_periods``
 consecutive cycles, a lost heartbeat, or the drive leaving OPERATION ENABLED on its own make the
-controller command quick stop with zero targets, log why, and return a non-zero exit code. A
+controller command quick stop with zero targets, log why, and return a non-zero exit code.
+
+Recovery: when the drive quick-stops on its communication deadline (EMCY 0x8130 / 0x8250, the
+statusword's warning bit) right after this node itself sent a command late (more than
+``late_command_periods`` after the previous one: its own stall), the controller knows the cause
+and runs the enabling sequence again (quick stop active -> disable voltage -> ... -> operation
+enabled, the law reset), at most ``max_recoveries_per_min`` times a minute; any other departure
+from OPERATION ENABLED still stops it. A
 bus-off (error frames from the controller's CAN controller) flushes the transmit queue, so no
 command computed before the outage is sent after it; the drive's own watchdog has quick-stopped it
 meanwhile, and the controller runs the enabling sequence again.
@@ -23,7 +30,6 @@ meanwhile, and the controller runs the enabling sequence again.
 from __future__ import annotations
 
 import collections
-import gc
 import logging
 import math
 import threading
@@ -36,7 +42,7 @@ import can
 from can_bridge.bus import CAN_ERR_BUSOFF, CAN_ERR_RESTARTED, RigCodec
 from can_bridge.cia402 import (
     CW_DISABLE_VOLTAGE, CW_ENABLE_OPERATION, CW_FAULT_RESET, CW_QUICK_STOP, CW_SHUTDOWN,
-    CW_SWITCH_ON, State, state_of_statusword,
+    CW_SWITCH_ON, SW_WARNING, EmcyCode, State, state_of_statusword,
 )
 from can_bridge.dbc import DRIVE_NODE_ID, RIG_IO_NODE_ID
 from can_bridge.drive_node import (
@@ -45,6 +51,7 @@ from can_bridge.drive_node import (
 from can_bridge.nmt import (
     HEARTBEAT_BASE, NMT_COB_ID, SYNC_COB_ID, HeartbeatConsumer, NmtCommand, NmtState,
 )
+from can_bridge.realtime import CycleGc, wait_until
 
 log = logging.getLogger(__name__)
 
@@ -149,6 +156,14 @@ class ControllerConfig:
     boot_timeout_s: float = 3.0            # wait for both nodes' heartbeats before NMT start
     enable_timeout_s: float = 2.0          # CiA 402 enabling sequence must finish within this
     stop_cycles: int = 3                   # cycles of "shutdown" at the end of a clean run
+    #: realtime: the last part of the wait for a SYNC slot polled without blocking [s]
+    spin_s: float = 1e-4
+    #: a command sent more than this many periods after the previous one is late (own stall)
+    late_command_periods: float = 2.0
+    #: re-enable after a quick stop our own stall caused at most this often per minute (0: never)
+    max_recoveries_per_min: int = 3
+    #: a quick stop seen within this time [s] of our own late command counts as caused by it
+    recovery_window_s: float = 0.5
 
     def __post_init__(self):
         if not (math.isfinite(self.rate_hz) and 1.0 <= self.rate_hz <= 1000.0):
@@ -166,8 +181,11 @@ CONTROLLER_COUNTERS = (
     "duplicate_tpdo", "unknown_id", "bad_length", "non_data",
     "error_frames", "bus_off", "bus_off_cycles", "unsent_sync_cycles", "tx_errors", "reenables", "emcy_received",
     "node_reboots", "frames", "implausible_tpdo", "state_unconfirmed",
-    "command_saturated", "bad_heartbeats", "syncs_sent",
+    "command_saturated", "bad_heartbeats", "syncs_sent", "late_commands", "recoveries",
 )
+
+#: EMCY codes of the drive's communication deadline (its quick stop on a lost controller)
+COMM_EMCY = (int(EmcyCode.HEARTBEAT_OR_LIFEGUARD), int(EmcyCode.RPDO_TIMEOUT))
 
 
 #: Cycles whose SYNC->RPDO latency and SYNC lateness the percentiles are taken over (about
@@ -198,6 +216,8 @@ class ControllerResult:
     wall_time_s: float = 0.0
     cycles_per_s: float = 0.0    # SYNC cycles per second of the control loop (boot excluded)
     implausible: dict[str, int] = field(default_factory=dict)  # rejected TPDOs by reason
+    max_command_gap_s: float = 0.0   # longest time between two RPDO1 sent [s]
+    gc: dict = field(default_factory=dict)
 
     def summary(self) -> dict:
         def pct(xs, q):
@@ -214,6 +234,8 @@ class ControllerResult:
                                "max": _peak(self.latencies_s)},
             "sync_lateness_s": {"p99": pct(self.sync_lateness_s, 99),
                                 "max": _peak(self.sync_lateness_s)},
+            "max_command_gap_s": self.max_command_gap_s,
+            "gc": dict(self.gc),
         }
 
 
@@ -259,12 +281,19 @@ class ControllerNode:
         # the controller by ~0.8 MB/min at 200 Hz in the campaign's soak (bench/campaign.py).
         self.latencies: SampleWindow = SampleWindow()
         self.lateness: SampleWindow = SampleWindow()
-        self.emcy: list[tuple[float, int]] = []
+        self.emcy: collections.deque[tuple[float, int]] = collections.deque(maxlen=1024)
         self.rejected: dict[str, int] = {}     # implausible TPDOs by reason
         self._loop_start: float | None = None
         self._loop_end: float | None = None
         self._accepted: dict[int, dict[str, float]] = {}
         self._accepted_cycle: dict[int, int] = {}
+        self._last_rpdo_s: float | None = None
+        self._late_window: tuple[float, float] | None = None   # (previous, late) RPDO1 times
+        self._drive_comm_emcy_s: float | None = None
+        self._recovery_times: collections.deque[float] = collections.deque(maxlen=64)
+        self.max_command_gap_s = 0.0
+        self._last_hb_check_s: float | None = None
+        self.gc = CycleGc(clock=clock)
 
     # -- transmit --------------------------------------------------------------------------
     def _send(self, frame_id: int, values: Mapping[str, float] | None = None,
@@ -295,8 +324,21 @@ class ControllerNode:
         return ok
 
     def _rpdo1(self, controlword: int, torque: float, angle: float) -> bool:
-        return self._send(RPDO1, {"controlword": controlword, "target_torque_Nm": torque,
-                                  "target_lss_angle_rad": angle})
+        ok = self._send(RPDO1, {"controlword": controlword, "target_torque_Nm": torque,
+                                "target_lss_angle_rad": angle})
+        if ok:
+            now = self.clock()
+            prev = self._last_rpdo_s
+            if prev is not None:
+                gap = now - prev
+                if gap > self.max_command_gap_s:
+                    self.max_command_gap_s = gap
+                if gap > self.cfg.late_command_periods * self.cfg.period_s:
+                    # our own stall (or a skipped slot): the drive's deadline may have fired
+                    self.counts["late_commands"] += 1
+                    self._late_window = (prev, now)
+            self._last_rpdo_s = now
+        return ok
 
     # -- receive ---------------------------------------------------------------------------
     def _handle(self, msg: can.Message, now: float) -> None:
@@ -352,6 +394,8 @@ class ControllerNode:
             v = self.codec.decode(fid, msg.data)
             self.counts["emcy_received"] += 1
             self.emcy.append((now, int(v["emcy_error_code"])))
+            if fid == 0x080 + DRIVE_NODE_ID and int(v["emcy_error_code"]) in COMM_EMCY:
+                self._drive_comm_emcy_s = now
             log.info("controller: EMCY from node %d: 0x%04X", fid - 0x80,
                      int(v["emcy_error_code"]))
 
@@ -459,11 +503,41 @@ class ControllerNode:
             return CW_DISABLE_VOLTAGE   # transition 12, then the sequence again
         return CW_DISABLE_VOLTAGE
 
+    def _wait_slot(self, target: float) -> None:
+        """Handle frames until the SYNC slot ``target``; the last ``spin_s`` without blocking."""
+        def receive(timeout: float) -> None:
+            msg = self.bus.recv(timeout=timeout)
+            if msg is not None:
+                self._handle(msg, self.clock())
+        wait_until(target, receive, self.clock, self.cfg.spin_s)
+
+    def _recoverable(self, now: float, state: State | None, statusword: int) -> str | None:
+        """Why the drive's quick stop is one our own stall caused (None if it is not)."""
+        cfg = self.cfg
+        if cfg.max_recoveries_per_min <= 0 or state != State.QUICK_STOP_ACTIVE:
+            return None
+        if not statusword & SW_WARNING or self._late_window is None:
+            return None   # no warning bit: not the drive's own (communication) quick stop
+        before, late = self._late_window
+        if now - late > cfg.recovery_window_s:
+            return None
+        if self._drive_comm_emcy_s is None or self._drive_comm_emcy_s < before:
+            return None   # the drive did not say "controller lost / RPDO timeout" after it
+        recent = [t for t in self._recovery_times if now - t < 60.0]
+        if len(recent) >= cfg.max_recoveries_per_min:
+            return None
+        return f"own command gap {1e3 * (late - before):.1f} ms"
+
     def run(self, stop: threading.Event | None = None) -> ControllerResult:
-        # A full collection of everything imported so far, then freeze it: the first gen-2
-        # collection otherwise comes mid-run and stalls the loop for tens of ms.
-        gc.collect()
-        gc.freeze()
+        # gc: everything imported frozen, then collected by the loop in the slack before a
+        # SYNC slot (a full collection mid-run otherwise stalls the loop for tens of ms)
+        self.gc.enter()
+        try:
+            return self._run(stop)
+        finally:
+            self.gc.exit()
+
+    def _run(self, stop: threading.Event | None) -> ControllerResult:
         stop = stop or threading.Event()
         t_start = self.clock()
         code, reason = EXIT_OK, "duration reached"
@@ -482,7 +556,7 @@ class ControllerNode:
         self.counts["bad_heartbeats"] = self.hb.bad_heartbeats
         return ControllerResult(code, reason, dict(self.counts), self.latencies, self.lateness,
                                 wall, self.counts["cycles"] / loop if loop > 0 else 0.0,
-                                dict(self.rejected))
+                                dict(self.rejected), self.max_command_gap_s, self.gc.as_dict())
 
     def _shutdown_drive(self, clean: bool) -> None:
         """Clean: shutdown (torque off) for a few cycles, then NMT pre-operational.
@@ -524,9 +598,12 @@ class ControllerNode:
                 target = t0 + slot * period
                 now = self.clock()
                 if now < target:
-                    self._receive_until(target, False)
+                    self.gc.maybe_collect(target - now - 2 * cfg.spin_s)
+                    self._wait_slot(target)
                     now = self.clock()
                 late = now - target
+                # the whole lateness is recorded (a stall of k periods shows as k periods)
+                self.lateness.append(late)
                 if late >= period:
                     skipped = int(late // period)
                     self.counts["skipped_slots"] += skipped
@@ -535,7 +612,6 @@ class ControllerNode:
                     late -= skipped * period
                 elif late > 0.5 * period:
                     self.counts["overruns"] += 1
-                self.lateness.append(late)
             self._cycle = {}
             self._copies = {}
             t_sync = self.clock()
@@ -589,13 +665,22 @@ class ControllerNode:
             if enabled and state != State.OPERATION_ENABLED:
                 recent_bus_problem = (self._last_bus_problem_s is not None and
                                       now - self._last_bus_problem_s < 2 * cfg.heartbeat_timeout_s)
-                if not recent_bus_problem:
+                own_stall = None if recent_bus_problem else self._recoverable(
+                    now, state, int(y["statusword"]))
+                if not recent_bus_problem and not own_stall:
                     raise _Stop(EXIT_SAFETY, f"drive left operation enabled: "
                                              f"{state.value if state else 'unknown statusword'} "
                                              f"(statusword 0x{int(y['statusword']):04X})")
-                # our own bus outage made the drive quick-stop: enable again from scratch
+                # our own bus outage or stall made the drive quick-stop: enable again from scratch
                 self.counts["reenables"] += 1
-                log.warning("controller: re-enabling the drive after a bus outage")
+                if own_stall:
+                    self.counts["recoveries"] += 1
+                    self._recovery_times.append(now)
+                    self._late_window = None
+                    log.warning("controller: the drive quick-stopped after this node's own stall "
+                                "(%s); re-enabling", own_stall)
+                else:
+                    log.warning("controller: re-enabling the drive after a bus outage")
                 enabled = False
                 enable_started = now
             if not enabled:
@@ -630,6 +715,13 @@ class ControllerNode:
                 return
 
     def _check_heartbeats(self, now: float) -> None:
+        # Our own stall (checks further apart than 2 periods + 20 ms) is not the nodes' silence:
+        # frames they sent meanwhile are queued and handled now; the excess is credited.
+        last, self._last_hb_check_s = self._last_hb_check_s, now
+        if last is not None:
+            blind = (now - last) - (2 * self.cfg.period_s + 0.02)
+            if blind > 0:
+                self.hb.credit(blind, now)
         if self._bus_off:
             return  # we hear nobody while off the bus; the bus-off deadline covers it
         lost = self.hb.expired(now)

@@ -19,13 +19,21 @@ clock: SYNC k is plant time k * period, which is what makes ``--lockstep`` deter
 Safety (fault reaction): with operation enabled, no valid RPDO1 for ``rpdo_timeout_periods`` SYNC
 periods, or for ``sync_timeout_s`` of wall-clock time (the controller - the SYNC producer - is
 gone), makes the drive quick-stop (zero torque, statusword "quick stop active") and send EMCY.
+The wall-clock deadline counts only time during which the drive itself was running its loop:
+when the drive's own loop stalls (preempted, or the whole machine paused) for longer than
+``stall_allowance_s`` beyond its expected check interval, the excess is its *blind time* and is not
+held against the controller (the controller cannot have been seen while the drive was not
+looking; frames that arrived meanwhile are drained with their kernel timestamps first). A
+controller that really stops is still caught (N - 1/2) periods of the drive's running time after
+its last valid RPDO1, and at most ``resume_grace_periods`` after the drive's own stall ended (a
+drive that does not run cannot act sooner).
 Every latched target passes :class:`can_bridge.cia402.CommandGuard` (range + slew clamps); an
 RPDO1 with a target beyond 1.5x the limits (``REJECT_FACTOR``) is rejected whole and counted.
 """
 
 from __future__ import annotations
 
-import gc
+import collections
 import logging
 import math
 import threading
@@ -42,6 +50,7 @@ from can_bridge.cia402 import (
 )
 from can_bridge.dbc import DRIVE_NODE_ID, RIG_IO_NODE_ID
 from can_bridge.nmt import HEARTBEAT_BASE, NMT_COB_ID, SYNC_COB_ID, NmtCommand, NmtSlave
+from can_bridge.realtime import CycleGc
 
 log = logging.getLogger(__name__)
 
@@ -151,6 +160,12 @@ class DriveConfig:
     #: within ~4 % of total power at 5 (real-time default: each sub-step is a plant step)
     csp_substeps: int = 5
     heartbeat_period_s: float = 0.1
+    #: a gap between two watchdog checks longer than the loop's tick + drain budget + this
+    #: [s] is the drive's own stall; the excess is blind time (None: half a period)
+    stall_allowance_s: float | None = None
+    #: after its own stall the drive waits at most this many periods [of its running time] for
+    #: the controller to be heard again (the controller, paused with it, resumes at once)
+    resume_grace_periods: float = 1.5
 
     @property
     def effective_sync_timeout_s(self) -> float:
@@ -168,8 +183,11 @@ DRIVE_COUNTERS = (
     "rpdo1_out_of_range", "unknown_id",
     "bad_length", "non_data", "extended_id", "error_frames", "bad_mode", "sync_counter_gap",
     "rpdo_not_operational", "nmt_commands", "tx_errors", "quick_stops", "emcy_sent",
-    "rpdo_timeouts", "sync_timeouts", "bus_off", "tx_flushed", "plant_steps",
+    "rpdo_timeouts", "sync_timeouts", "bus_off", "tx_flushed", "plant_steps", "own_stalls",
 )
+
+#: events kept for the summary and the tests (oldest dropped: a flood must not grow memory)
+EVENTS_KEPT = 4096
 
 
 class DriveNode:
@@ -196,7 +214,12 @@ class DriveNode:
         self._last_sync_counter: int | None = None
         self._last_emcy_s: dict[int, float] = {}
         self._bus_off = False
-        self.events: list[tuple[float, str]] = []   # (time, what): for logs and tests
+        #: (time, what): for logs and tests; bounded
+        self.events: collections.deque[tuple[float, str]] = collections.deque(maxlen=EVENTS_KEPT)
+        self.blind_s = 0.0            # total own-stall time not held against the controller [s]
+        self.max_stall_s = 0.0        # longest own stall (gap between watchdog checks) [s]
+        self._last_sync_s: float | None = None
+        self.gc = CycleGc(clock=clock)
         self._wall_to_clock = self.clock() - time.time()  # msg.timestamp -> this node's clock
         #: applied command of the last SYNC: (mode, torque N*m, LSS angle rad)
         self.applied = (MODE_TORQUE, 0.0, 0.0)
@@ -305,7 +328,10 @@ class DriveNode:
             # was busy stepping the plant must not count as late (kernel receive timestamps are
             # wall clock; the node's clock is monotonic)
             arrived = (msg.timestamp + self._wall_to_clock) if msg.timestamp else now
-            self._last_valid_rpdo_s = min(now, arrived) if arrived > now - 1.0 else now
+            arrived = min(now, arrived) if arrived > now - 1.0 else now
+            # the reference only moves forward (a queued older copy must not pull it back)
+            if self._last_valid_rpdo_s is None or arrived > self._last_valid_rpdo_s:
+                self._last_valid_rpdo_s = arrived
         elif fid == RPDO2:
             if not self.nmt_drive.pdo_allowed:
                 self.counts["rpdo_not_operational"] += 1
@@ -355,6 +381,7 @@ class DriveNode:
 
     def _on_sync(self, data: bytes, now: float) -> None:
         self.counts["syncs"] += 1
+        self._last_sync_s = now
         if len(data) == 1:
             c = data[0]
             if self._last_sync_counter is not None and c != self._last_sync_counter % 240 + 1:
@@ -448,16 +475,38 @@ class DriveNode:
                 self.counts["sync_timeouts"] += 1
                 self._quick_stop("controller_lost", EmcyCode.HEARTBEAT_OR_LIFEGUARD, now)
 
+    def credit_blind(self, blind_s: float, ref_before: float | None, now: float) -> None:
+        """The drive itself did not run for ``blind_s`` [s] (see the module docstring): that time
+        is not held against the controller. ``ref_before``: the last valid RPDO1 time [s] as it
+        was before the stall (an RPDO1 drained after it may have moved the reference already)."""
+        self.counts["own_stalls"] += 1
+        self.blind_s += blind_s
+        if ref_before is not None and self._last_valid_rpdo_s is not None:
+            # deadline expiry moved by the blind time, but never beyond now + the resume grace
+            deadline = self.cfg.effective_sync_timeout_s
+            ref = min(ref_before + blind_s,
+                      now + self.cfg.resume_grace_periods * self.cfg.period_s - deadline)
+            self._last_valid_rpdo_s = min(now, max(self._last_valid_rpdo_s, ref))
+
     def run(self, stop: threading.Event, duration_s: float | None = None) -> dict:
         """Serve the bus until ``stop`` is set (or ``duration_s`` [s] of wall time has passed)."""
-        # A full collection of everything imported so far, then freeze it: the first gen-2
-        # collection otherwise comes mid-run and stalls the loop for tens of ms.
-        gc.collect()
-        gc.freeze()
+        # gc: everything imported frozen, then collected by the loop in the slack after a SYNC
+        # (a full collection mid-run otherwise stalls the loop for tens of ms)
+        self.gc.enter()
+        try:
+            return self._run(stop, duration_s)
+        finally:
+            self.gc.exit()
+
+    def _run(self, stop: threading.Event, duration_s: float | None) -> dict:
+        period = self.cfg.period_s
         t0 = self.clock()
         # poll often enough that the wall-clock watchdog resolves a fraction of a period
-        tick = max(2e-4, min(2e-3, self.cfg.period_s / 4))
+        tick = max(2e-4, min(2e-3, period / 4))
+        allowance = tick + DRAIN_BUDGET_S + (0.5 * period if self.cfg.stall_allowance_s is None
+                                             else self.cfg.stall_allowance_s)
         self.poll(t0)
+        last_check, ref_at_check = t0, self._last_valid_rpdo_s
         while not stop.is_set():
             msg = self.bus.recv(timeout=tick)
             now = self.clock()
@@ -473,7 +522,17 @@ class DriveNode:
                         break
                     self.handle(more, self.clock())
                 now = self.clock()
+            gap = now - last_check
+            if gap > self.max_stall_s:
+                self.max_stall_s = gap
+            if gap > allowance:
+                self.credit_blind(gap - allowance, ref_at_check, now)
             self.poll(now)
+            if self._last_sync_s is not None:
+                # slack: the first half of the period after a SYNC (TPDOs are out, the plant
+                # has stepped; the next SYNC is half a period away at the earliest)
+                self.gc.maybe_collect(self._last_sync_s + 0.5 * period - now)
+            last_check, ref_at_check = self.clock(), self._last_valid_rpdo_s
             if duration_s is not None and now - t0 >= duration_s:
                 break
         return self.summary()
@@ -491,4 +550,7 @@ class DriveNode:
             "quick_stop_reason": self.sm.quick_stop_reason,
             "max_applied_torque_Nm": self.max_applied_torque_Nm,
             "max_applied_lss_angle_rad": self.max_applied_lss_angle_rad,
+            "own_stalls": {"count": self.counts["own_stalls"], "blind_s": round(self.blind_s, 6),
+                           "max_check_gap_ms": round(self.max_stall_s * 1e3, 3)},
+            "gc": self.gc.as_dict(),
         }

@@ -175,6 +175,15 @@ class HeartbeatConsumer:
     def state_of(self, node_id: int) -> NmtState | None:
         return self.nodes[node_id].state
 
+    def credit(self, blind_s: float, now_s: float) -> None:
+        """The consumer itself did not run for ``blind_s`` [s] before ``now_s``: that time is not
+        held against the nodes (never moved past ``now_s``)."""
+        if self.started_s is not None:
+            self.started_s = min(now_s, self.started_s + blind_s)
+        for w in self.nodes.values():
+            if w.last_seen_s is not None:
+                w.last_seen_s = min(now_s, w.last_seen_s + blind_s)
+
     def expired(self, now_s: float) -> list[int]:
         """Node-IDs whose heartbeat is overdue at ``now_s`` (marks them lost)."""
         out = []

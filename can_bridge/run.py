@@ -100,7 +100,9 @@ class RunConfig:
     seed: int = 0
     formats: tuple[str, ...] = (".mcap", ".log")
     sync_counter: bool = False
-    rt_priority: int = 0          # SCHED_FIFO priority of drive and controller processes (0: off)
+    #: SCHED_FIFO priority of the drive and controller processes (0: off; None: the nodes'
+    #: default, can_bridge.realtime.DEFAULT_RT_PRIORITY with realtime timing)
+    rt_priority: int | None = None
     extra_env: dict = field(default_factory=dict)
 
 
@@ -244,7 +246,7 @@ def _run_processes(cfg: RunConfig) -> dict:
                 + ["--time-base", "sync" if cfg.timing == "lockstep" else "wall"] + rate
                 + ["--summary", str(out / "logger.json"), "--ready-file", str(out / "logger.ready")]
                 + [a for k, v in _metadata(cfg).items() for a in ("--meta", f"{k}={v}")])
-    rt = ["--rt-priority", str(cfg.rt_priority)] if cfg.rt_priority else []
+    rt = ["--rt-priority", str(cfg.rt_priority)] if cfg.rt_priority is not None else []
     drive_args = (["drive"] + bus + rate + lock + rt + ["--plant", cfg.plant, "--road", cfg.road,
                                                    "--seed", str(cfg.seed)] + sets
                   + ["--summary", str(out / "drive.json"), "--ready-file", str(out / "drive.ready")])

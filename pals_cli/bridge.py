@@ -46,22 +46,35 @@ def _rate_option(fn):
                         metavar="HZ", help="SYNC / control rate [Hz] (1..1000).")(fn)
 
 
-def _rt_option(fn):
-    return click.option("--rt-priority", type=click.IntRange(0, 99), default=0, show_default=True,
-                        help="Run under SCHED_FIFO with this priority (0: normal scheduling); "
-                             "needs root or CAP_SYS_NICE. What a real-time gateway does so that "
-                             "other load cannot delay a SYNC or a quick stop.")(fn)
+def _rt_option(fn, auto: bool = True):
+    default_help = ("default: 50 with --realtime, normal scheduling with --lockstep (a lockstep "
+                    "node runs flat out and must not starve the machine)" if auto else
+                    "default: normal scheduling")
+    fn = click.option("--cpus", default=None, metavar="LIST",
+                      help="Pin the process to these CPUs (e.g. 1 or 0-1; default: all).")(fn)
+    return click.option("--rt-priority", type=click.IntRange(0, 99), default=None,
+                        help="Run under SCHED_FIFO with this priority and lock the memory "
+                             "(0: normal scheduling; " + default_help + "). What a real-time "
+                             "gateway does so that other load cannot delay a SYNC or a quick "
+                             "stop; without the right to (root or CAP_SYS_NICE) one warning and "
+                             "normal scheduling.")(fn)
 
 
-def _set_rt_priority(priority: int) -> None:
-    if not priority:
-        return
-    import os
+def _log_rt_option(fn):
+    return _rt_option(fn, auto=False)
 
+
+def _set_rt_priority(priority: int | None, cpus: str | None = None, timing: str = "realtime"):
+    """Real-time setup of this process (can_bridge.realtime); returns its status dict."""
+    from can_bridge.realtime import DEFAULT_RT_PRIORITY, parse_cpus, setup_realtime
+
+    if priority is None:
+        priority = DEFAULT_RT_PRIORITY if timing == "realtime" else 0
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except (PermissionError, AttributeError, OSError) as exc:
-        raise ConfigError(f"--rt-priority {priority}: cannot set SCHED_FIFO ({exc})") from None
+        cpu_set = parse_cpus(cpus)
+    except ValueError as exc:
+        raise ConfigError(f"--cpus: {exc}") from None
+    return setup_realtime(priority, cpu_set).as_dict()
 
 
 def _check_rate(rate_hz: float) -> None:
@@ -137,7 +150,7 @@ def bridge() -> None:
 @clean_errors
 def drive(interface, channel, bitrate, rate_hz, timing, plant, road, seed, set_items,
           rpdo_timeout_periods, sync_timeout_s, csp_substeps, torque_slew, duration_s, summary_path,
-          ready_file, rt_priority):
+          ready_file, rt_priority, cpus):
     """Nodes 1 (CiA 402 drive) and 2 (rig I/O) around the rig model."""
     from can_bridge.bus import make_bus
     from can_bridge.drive_node import DriveConfig, DriveNode
@@ -150,7 +163,7 @@ def drive(interface, channel, bitrate, rate_hz, timing, plant, road, seed, set_i
         sync_timeout_s = 1.0
     stop = _stop_event()
     the_plant = make_plant(plant, road, _overrides(set_items), seed)
-    _set_rt_priority(rt_priority)
+    rt = _set_rt_priority(rt_priority, cpus, timing)
     bus = make_bus(interface, channel, bitrate)
     try:
         import dataclasses
@@ -169,6 +182,7 @@ def drive(interface, channel, bitrate, rate_hz, timing, plant, road, seed, set_i
         summary = node.run(stop, duration_s)
     finally:
         bus.shutdown()
+    summary["realtime"] = rt
     _emit(summary, summary_path)
 
 
@@ -188,11 +202,16 @@ def drive(interface, channel, bitrate, rate_hz, timing, plant, road, seed, set_i
               show_default=True, metavar="S", help="Heartbeat consumer time for nodes 1 and 2.")
 @click.option("--tpdo-timeout-periods", type=int, default=3, show_default=True,
               help="Consecutive cycles without the TPDOs before the controller stops.")
+@click.option("--max-recoveries", type=click.IntRange(0, 1000), default=3, show_default=True,
+              help="Re-enable the drive after a quick stop this node's own stall caused (EMCY "
+                   "controller lost / RPDO timeout right after a late command) at most this "
+                   "often per minute; 0: stop (exit 3) instead.")
 @click.option("--summary", "summary_path", default=None, metavar="FILE.json")
 @_rt_option
 @clean_errors
 def controller(interface, channel, bitrate, rate_hz, timing, scheme, law, duration_s, set_items,
-               sync_counter, heartbeat_timeout_s, tpdo_timeout_periods, summary_path, rt_priority):
+               sync_counter, heartbeat_timeout_s, tpdo_timeout_periods, max_recoveries,
+               summary_path, rt_priority, cpus):
     """SYNC producer, NMT master and H-inf controller; exits 3 on a safety stop."""
     from can_bridge.bus import make_bus
     from can_bridge.controller_node import ControllerConfig, ControllerNode
@@ -205,14 +224,15 @@ def controller(interface, channel, bitrate, rate_hz, timing, scheme, law, durati
     the_law = make_law(scheme, law, rate_hz, _overrides(set_items))
     cfg = ControllerConfig(rate_hz=rate_hz, timing=timing, duration_s=duration_s,
                            sync_counter=sync_counter, heartbeat_timeout_s=heartbeat_timeout_s,
-                           tpdo_timeout_periods=tpdo_timeout_periods)
-    _set_rt_priority(rt_priority)
+                           tpdo_timeout_periods=tpdo_timeout_periods,
+                           max_recoveries_per_min=max_recoveries)
+    rt = _set_rt_priority(rt_priority, cpus, timing)
     bus = make_bus(interface, channel, bitrate)
     try:
         result = ControllerNode(bus, the_law, cfg).run(stop)
     finally:
         bus.shutdown()
-    _emit(result.summary(), summary_path)
+    _emit({**result.summary(), "realtime": rt}, summary_path)
     if result.exit_code:
         click.echo(f"error: {result.reason}", err=True)
         raise SystemExit(result.exit_code)
@@ -233,10 +253,10 @@ def controller(interface, channel, bitrate, rate_hz, timing, scheme, law, durati
               help="Metadata stored in the MCAP 'gateway_logger' record.")
 @click.option("--summary", "summary_path", default=None, metavar="FILE.json")
 @click.option("--ready-file", default=None, hidden=True)
-@_rt_option
+@_log_rt_option
 @clean_errors
 def log_cmd(interface, channel, bitrate, outputs, time_base, rate_hz, duration_s, meta_items,
-            summary_path, ready_file, rt_priority):
+            summary_path, ready_file, rt_priority, cpus):
     """Gateway logger: every frame to candump/ASC/BLF/TRC and/or MCAP, with counters and bus load."""
     from can_bridge.bus import make_bus
     from can_bridge.logger import GatewayLogger, log_bus
@@ -253,7 +273,7 @@ def log_cmd(interface, channel, bitrate, outputs, time_base, rate_hz, duration_s
                            period_s=1.0 / rate_hz, metadata=meta,
                            channel=channel or interface)
     try:
-        _set_rt_priority(rt_priority)
+        rt = _set_rt_priority(rt_priority, cpus, "lockstep")  # lockstep: no default priority
         bus = make_bus(interface, channel, bitrate)
     except BaseException:
         logger.close()
@@ -264,6 +284,7 @@ def log_cmd(interface, channel, bitrate, outputs, time_base, rate_hz, duration_s
     finally:
         logger.close()
         bus.shutdown()
+    summary["realtime"] = rt
     _emit(summary, summary_path)
 
 
@@ -290,7 +311,9 @@ def log_cmd(interface, channel, bitrate, outputs, time_base, rate_hz, duration_s
 @click.option("--format", "formats", multiple=True, default=(".mcap", ".log"), show_default=True,
               type=click.Choice([".mcap", ".log", ".asc", ".blf", ".trc"]),
               help="Logger output formats (repeatable).")
-@_rt_option
+@click.option("--rt-priority", type=click.IntRange(0, 99), default=None,
+              help="SCHED_FIFO priority of the drive and controller processes (0: normal "
+                   "scheduling; default: theirs, 50 with --realtime).")
 @clean_errors
 def run(scheme, road, duration_s, out_dir, timing, rate_hz, interface, channel, bitrate, plant,
         law, set_items, seed, formats, rt_priority):
