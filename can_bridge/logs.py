@@ -21,7 +21,7 @@ import struct
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterable
+from typing import Callable, Iterable, Iterator
 
 import numpy as np
 
@@ -41,6 +41,7 @@ CHUNK_BYTES = 1 << 20
 
 CAN_ERR_FLAG = 0x20000000  # linux/can/error.h, as candump writes error frames
 CAN_ERR_BUSERROR = 0x00000080
+_TICKS_EXACT = 1 << 53  #: timestamps in units of their last digit up to here are exact floats
 
 _HEX = np.full(256, 255, dtype=np.uint8)
 for _i, _c in enumerate(b"0123456789ABCDEF"):
@@ -89,7 +90,12 @@ class _Layout:
             return None
         if line[:1] != b"(" or line[close + 1: close + 2] != b" " or hsh - sp2 - 1 not in (3, 8):
             return None
-        return cls(dot, close, line[close + 2: sp2], hsh - sp2 - 1)
+        chan = line[close + 2: sp2]
+        if not chan or min(chan) < 33 or max(chan) > 126:
+            # a tab or control character splits the line elsewhere in python-can's str.split:
+            # such lines are the per-line parser's
+            return None
+        return cls(dot, close, chan, hsh - sp2 - 1)
 
 
 def _row_any(mask: np.ndarray) -> np.ndarray:
@@ -232,6 +238,9 @@ def _parse_layout(rows: np.ndarray, lengths: np.ndarray, lay: _Layout):
     # the digits without the dot are the timestamp in units of 10**-n_frac s
     ticks, digits_ok = _decimal_ascii(rows[:, 1: lay.dot], rows[:, lay.dot + 1: lay.close])
     ok &= digits_ok
+    # below 2**53 ticks both operands are exact and the one division rounds correctly; beyond,
+    # the int -> float conversion would round first (double rounding): per-line parser (float())
+    ok &= ticks <= _TICKS_EXACT
     timestamp = ticks / 10.0 ** n_frac
     # identifier
     idh = np.frombuffer(np.ascontiguousarray(rows[:, sp2 + 1: lay.hash]).tobytes()
@@ -247,7 +256,7 @@ def _parse_layout(rows: np.ndarray, lengths: np.ndarray, lay: _Layout):
         err = ((ident & CAN_ERR_FLAG) != 0) & ((ident & CAN_ERR_BUSERROR) != 0)
         flags[:] = FLAG_EXTENDED
         flags[err] = FLAG_ERROR
-        ident &= np.uint32(0x1FFFFFFF)
+        ok &= err | (ident <= 0x1FFFFFFF)  # out of range: the per-line parser rejects it
         ident[err] = 0
     else:
         ok &= ident <= 0x7FF
@@ -265,9 +274,10 @@ def _parse_layout(rows: np.ndarray, lengths: np.ndarray, lay: _Layout):
     data, hex_ok = _hex_payload(rows[:, start: start + 2 * MAX_DLC], ndig)
     ok &= hex_ok
     dlc = (np.clip(ndig, 0, 2 * MAX_DLC) // 2).astype(np.uint8)
-    if lay.id_len == 8 and err.any():  # python-can keeps no payload of an error frame
+    if lay.id_len == 8 and err.any():  # python-can keeps no payload or direction of an error frame
         dlc[err] = 0
         data[err] = 0
+        flags[err] = FLAG_ERROR
     return ok, timestamp, ident, dlc, data, flags
 
 
@@ -310,20 +320,77 @@ def _parse_line_slow(line: bytes):
         data = bytes.fromhex(payload)
         dlc = len(data)
     if ident & CAN_ERR_FLAG and ident & CAN_ERR_BUSERROR:
-        flags = (flags & ~FLAG_EXTENDED) | FLAG_ERROR
-        ident, dlc, data = 0, 0, b""  # as python-can: an error frame without payload
+        # as python-can: an error frame without identifier, payload, remote bit or direction
+        flags = FLAG_ERROR
+        ident, dlc, data = 0, 0, b""
     if ident > 0x1FFFFFFF or (not flags & FLAG_EXTENDED and ident > 0x7FF):
         raise ValueError("identifier out of range")
     return timestamp, ident, dlc, data, flags, channel
 
 
+#: Environment variable choosing the candump parser: "auto" (the default), "numba" (the compiled
+#: scanner, can_bridge.candump_kernel) or "numpy" (vectorized passes per line layout). Both give
+#: the same frames, problems and line numbers (tests/test_candump_engines.py).
+ENGINE_ENV = "PALS_CANDUMP_PARSER"
+ENGINES = ("auto", "numba", "numpy")
+#: "auto" takes the scanner for inputs of at least this size [bytes] (once it is loaded in the
+#: process: of at least AUTO_LOADED_BYTES). Loading numba and its compiled scanner from the cache
+#: costs ~0.8 s CPU (numba's start-up imports scipy.linalg), the scanner saves ~4 ns per byte of
+#: text against the numpy passes (bench/bench_report.py prints both): it pays from ~200 MB on.
+AUTO_MIN_BYTES = 192 << 20
+AUTO_LOADED_BYTES = 1 << 20
+_KERNEL_MODULE = None  # can_bridge.candump_kernel once imported; False: numba is not available
+
+
+def candump_engine(engine: str | None = None, size_hint: int | None = None) -> str:
+    """The parser a :class:`CandumpParser` built with these arguments uses ("numba" or "numpy").
+
+    ``engine`` None: the environment's ``PALS_CANDUMP_PARSER``, else "auto": the scanner where
+    numba imports and the input (``size_hint`` [bytes], None: unknown) is large enough.
+    """
+    return "numba" if _candump_kernel(engine, size_hint) is not None else "numpy"
+
+
+def _candump_kernel(engine: str | None, size_hint: int | None = None):
+    global _KERNEL_MODULE
+    choice = (engine or os.environ.get(ENGINE_ENV) or "auto").strip().lower()
+    if choice not in ENGINES:
+        from analysis.errors import ConfigError
+
+        raise ConfigError(f"{ENGINE_ENV}={choice!r}: expected one of {', '.join(ENGINES)}")
+    if choice == "numpy":
+        return None
+    if choice == "auto":
+        floor = AUTO_LOADED_BYTES if _KERNEL_MODULE else AUTO_MIN_BYTES
+        if _KERNEL_MODULE is False or size_hint is None or size_hint < floor:
+            return None
+    if _KERNEL_MODULE is None:
+        try:
+            from can_bridge import candump_kernel
+        except ImportError as exc:  # numba missing or broken: the numpy passes read the same
+            log.debug("candump scanner unavailable (%s): numpy parser", exc)
+            _KERNEL_MODULE = False
+        else:
+            _KERNEL_MODULE = candump_kernel
+    return _KERNEL_MODULE or None
+
+
 class CandumpParser:
     """Incremental candump ``-L`` parser: feed byte chunks that end at line boundaries."""
 
-    def __init__(self, stream: bool = False) -> None:
+    def __init__(self, stream: bool = False, engine: str | None = None,
+                 size_hint: int | None = None) -> None:
         #: stream: frames are not accumulated; :meth:`take` hands out each fed chunk's frames
         self.stream = stream
+        #: the compiled scanner module, or None: numpy passes (see :func:`candump_engine`;
+        #: ``size_hint``: bytes of text to come, for "auto")
+        self._kernel = _candump_kernel(engine, size_hint)
+        self._slow_scratch: tuple[np.ndarray, np.ndarray] | None = None
         self._pending: list[tuple] = []
+        self._hints: list[tuple[int, int] | None] = []
+        #: (frames earlier than the one before, frames at its time) of the frames the last
+        #: :meth:`take` gave, when the scanner counted them; else None
+        self.order_hint: tuple[int, int] | None = None
         self.layouts: list[_Layout] = []
         self.lines_seen = 0
         self.unparsed = 0
@@ -348,11 +415,13 @@ class CandumpParser:
             new[k][: self._n] = v[: self._n]
         self._cols, self._cap = new, n_frames
 
-    def _append(self, ts, ids, dlc, data, flags) -> None:
+    def _append(self, ts, ids, dlc, data, flags, order_hint=None) -> None:
         m = len(ts)
+        if m == 0:
+            return
         if self.stream:
-            if m:
-                self._pending.append((ts, ids, dlc, data, flags))
+            self._pending.append((ts, ids, dlc, data, flags))
+            self._hints.append(order_hint)
             return
         if self._n + m > self._cap:
             self.reserve(max(self._n + m, int(self._cap * 1.5) + 1024))
@@ -377,6 +446,84 @@ class CandumpParser:
             return
         if chunk[-1:] != b"\n":  # bytes or a memoryview of a reused buffer (streamed reads)
             chunk = bytes(chunk) + b"\n"
+        if self._kernel is not None:
+            self._feed_kernel(chunk)
+        else:
+            self._feed_numpy(chunk)
+
+    def _note_channel(self, chan: str | bytes) -> None:
+        """The log's channel: that of its first frame (as ``Frames.from_messages``)."""
+        if self.channel is None:
+            self.channel = chan if isinstance(chan, str) else chan.decode("ascii", "replace")
+
+    def _feed_kernel(self, chunk) -> None:
+        """:meth:`feed` through the compiled scanner (``can_bridge.candump_kernel``), the lines
+        it leaves through the per-line parser."""
+        kern = self._kernel
+        a = np.frombuffer(chunk, np.uint8)
+        n = a.size
+        cap = n // 13 + 1  # a frame line has at least 13 bytes: "(0.0) c 080#\n"
+        ts, ids = np.empty(cap), np.empty(cap, np.uint32)
+        dlc, words, flags = np.empty(cap, np.uint8), np.empty(cap, np.uint64), np.empty(cap, np.uint8)
+        scap = n // 2 + 1  # a non-empty line has at least 2 bytes
+        if self._slow_scratch is None or self._slow_scratch[0].size < scap:
+            self._slow_scratch = (np.empty(scap, np.int64), np.empty(scap, np.int64))
+        slow_start, slow_at = self._slow_scratch
+        nf, ns, nl, first, n_back, n_equal = kern.scan_lines(
+            a, 0, n, kern.hex_table(), kern.pow10(), ts, ids, dlc, words, flags, slow_start, slow_at)
+        first_line = self.lines_seen + 1
+        self.lines_seen += nl
+        ts, ids, dlc, words, flags = ts[:nf], ids[:nf], dlc[:nf], words[:nf], flags[:nf]
+        slow_rows = []  # (frames of the scanner before it, parsed line)
+        if ns:
+            raw = chunk if isinstance(chunk, bytes) else bytes(chunk)
+            cursor = [0, 0]  # (offset, newlines before it): line numbers counted once, forward
+
+            def line_no(s: int) -> int:
+                cursor[1] += raw.count(b"\n", cursor[0], s)
+                cursor[0] = s
+                return first_line + cursor[1]
+
+            for s, at in zip(slow_start[:ns].tolist(), slow_at[:ns].tolist()):
+                e = raw.index(b"\n", s)
+                if e > s and raw[e - 1] == 13:
+                    e -= 1
+                line = raw[s:e]
+                if not line.strip():
+                    continue
+                try:
+                    slow_rows.append((at, _parse_line_slow(line)))
+                except (ValueError, UnicodeDecodeError) as exc:
+                    self._reject(line_no(s) if len(self.problems) < MAX_QUOTED_LINES else 0,
+                                 line, str(exc).split("\n")[0])
+        if self.channel is None:
+            if slow_rows and (slow_rows[0][0] == 0 or first < 0):
+                self._note_channel(slow_rows[0][1][5])
+            elif first >= 0:
+                raw = chunk if isinstance(chunk, bytes) else bytes(chunk)
+                close = raw.index(b") ", first)
+                self._note_channel(raw[close + 2: raw.index(b" ", close + 2)])
+        data = words.view(np.uint8).reshape(-1, MAX_DLC)
+        if slow_rows:
+            m = len(slow_rows)
+            total = nf + m
+            dest = np.array([r[0] for r in slow_rows], np.int64) + np.arange(m)
+            keep = np.ones(total, bool)
+            keep[dest] = False
+            merged = []
+            for col in (ts, ids, dlc, data, flags):
+                out = np.zeros((total,) + col.shape[1:], col.dtype)
+                out[keep] = col
+                merged.append(out)
+            for j, (_at, (t, i, d, payload, f, _chan)) in enumerate(slow_rows):
+                k = int(dest[j])
+                merged[0][k], merged[1][k], merged[2][k], merged[4][k] = t, i, d, f
+                merged[3][k, : len(payload)] = np.frombuffer(payload, np.uint8)
+            ts, ids, dlc, data, flags = merged
+        self._append(ts, ids, dlc, data, flags, None if slow_rows else (n_back, n_equal))
+
+    def _feed_numpy(self, chunk) -> None:
+        """:meth:`feed` with numpy passes per line layout (the fallback without numba)."""
         a = np.frombuffer(chunk, np.uint8)
         ends = np.flatnonzero(a == 10)
         starts = np.empty_like(ends)
@@ -397,6 +544,7 @@ class CandumpParser:
         if n == 0:
             return
         out = None  # (ts, ids, dlc, data, flags, done), allocated once a chunk needs merging
+        first_chan: tuple[int, bytes | str] | None = None  # (line, channel) of the first frame
         pending = np.arange(n)
         # numpy passes, one per line layout; a new layout is learned from the first pending line
         # that has a recognisable, not yet known layout
@@ -426,8 +574,7 @@ class CandumpParser:
             ok, t, i, d, dd, f = _parse_layout(rows, lengths[pending], lay)
             if out is None and attempt == 0 and ok.all():
                 # the usual case: one layout for the whole chunk, no merging
-                if self.channel is None:
-                    self.channel = lay.chan.decode("ascii", errors="replace")
+                self._note_channel(lay.chan)
                 self._append(t, i, d, dd, f)
                 return
             if out is None:
@@ -437,8 +584,8 @@ class CandumpParser:
             for dst, src in zip(out, (t, i, d, dd, f)):
                 dst[sel] = src[ok]
             out[5][sel] = True
-            if self.channel is None and sel.size:
-                self.channel = lay.chan.decode("ascii", errors="replace")
+            if sel.size and (first_chan is None or sel[0] < first_chan[0]):
+                first_chan = (int(sel[0]), lay.chan)
             pending = pending[~ok]
         if out is None:
             out = (np.zeros(n), np.zeros(n, np.uint32), np.zeros(n, np.uint8),
@@ -458,8 +605,10 @@ class CandumpParser:
             ts[k], ids[k], dlc[k], flags[k] = t, i, d, f
             data[k, : len(payload)] = np.frombuffer(payload, np.uint8)
             done[k] = True
-            if self.channel is None:
-                self.channel = chan
+            if first_chan is None or k < first_chan[0]:
+                first_chan = (k, chan)
+        if first_chan is not None:
+            self._note_channel(first_chan[1])
         if not done.all():
             ts, ids, dlc, data, flags = ts[done], ids[done], dlc[done], data[done], flags[done]
         self._append(ts, ids, dlc, data, flags)
@@ -467,6 +616,8 @@ class CandumpParser:
     def take(self) -> Frames:
         """The frames fed since the last call (stream mode), in order."""
         parts, self._pending = self._pending, []
+        hints, self._hints = self._hints, []
+        self.order_hint = hints[0] if len(hints) == 1 else None
         chan = self.channel or "can0"
         if not parts:
             return Frames.empty(chan)
@@ -488,17 +639,18 @@ class CandumpParser:
         return ParsedLog(frames, self.unparsed, list(self.problems))
 
 
-def parse_candump_bytes(text: bytes) -> ParsedLog:
-    """Parse candump ``-L`` text held in memory."""
-    parser = CandumpParser()
+def parse_candump_bytes(text: bytes, engine: str | None = None) -> ParsedLog:
+    """Parse candump ``-L`` text held in memory (``engine``: see :func:`candump_engine`)."""
+    parser = CandumpParser(engine=engine, size_hint=len(text))
     parser.feed(text)
     return parser.result()
 
 
-def read_candump(path: str | Path, chunk_bytes: int = CHUNK_BYTES) -> ParsedLog:
+def read_candump(path: str | Path, chunk_bytes: int = CHUNK_BYTES,
+                 engine: str | None = None) -> ParsedLog:
     """Parse a candump ``-L`` file chunk by chunk (memory stays ~ a few times ``chunk_bytes``
-    plus the frame arrays)."""
-    parser = CandumpParser()
+    plus the frame arrays; ``engine``: see :func:`candump_engine`)."""
+    parser = CandumpParser(engine=engine, size_hint=os.path.getsize(path))
     tail = b""
     with open(path, "rb") as fh:
         first = True
@@ -1025,16 +1177,22 @@ class _StreamOrder:
         self.n_dup = 0
         self.carry: tuple | None = None
 
-    def update(self, frames: Frames) -> None:
+    def update(self, frames: Frames, hint: tuple[int, int] | None = None) -> None:
+        """``hint``: (frames earlier than the one before, frames at its time) within ``frames``,
+        when the parser counted them (:attr:`CandumpParser.order_hint`)."""
         t = frames.timestamp
         if t.size == 0 or self.back:
             return
-        if (self.carry is not None and t[0] < self.carry[0][0]) or (np.diff(t) < 0).any():
+        back = hint[0] > 0 if hint is not None else bool((np.diff(t) < 0).any())
+        if (self.carry is not None and t[0] < self.carry[0][0]) or back:
             self.back = True
             return
         ids, dlc = frames.arbitration_id, frames.dlc
         words = frames.data.view("<u8").reshape(-1)
-        eq = np.flatnonzero(np.diff(t) == 0)
+        if hint is not None and hint[1] == 0:
+            eq = np.zeros(0, np.intp)
+        else:
+            eq = np.flatnonzero(np.diff(t) == 0)
         cand = np.unique(np.concatenate([eq, eq + 1])) if eq.size else eq
         carry = self.carry
         joined = carry is not None and t[0] == carry[0][0]
@@ -1101,52 +1259,18 @@ class _Columns:
         return out
 
 
-def _read_candump_streamed(path: Path, db, signals: set[str] | None,
-                           chunk_bytes: int = CHUNK_BYTES) -> DecodedCanLog | None:
-    """:func:`read_can_log` of a candump file without holding its frames: each chunk of text is
-    parsed, checked for order and repeats, and decoded into the growing per-message arrays.
-
-    Returns the same counts, problems (in the same order) and messages as the one-piece path;
-    None when the log has frames out of time order (the caller reads it in one piece).
-    """
-    parser = CandumpParser(stream=True)
-    order = _StreamOrder()
-    stats = DecodeStats()
-    columns = _Columns()
-    first_ts: float | None = None
-    size = os.path.getsize(path)
-    per_line = [0.0]  # mean line length [bytes] of the first block, for the estimates
-    chunk_frames = [0]  # frames of the chunk being decoded
-
-    def estimate(m_in_chunk: int) -> int:
-        # the message's share of the chunk's frames, over the whole file, +2 %
-        frames_total = size / max(per_line[0], 1.0)
-        share = m_in_chunk / max(chunk_frames[0], 1)
-        return int(share * frames_total * 1.02) + 4096
-
-    def process() -> None:
-        nonlocal first_ts
-        frames = parser.take()
-        if len(frames) == 0:
-            return
-        if first_ts is None:
-            first_ts = float(frames.timestamp[0])
-        order.update(frames)
-        if order.back:
-            return
-        chunk_frames[0] = len(frames)
-        messages, chunk_stats = decode_frames_stats(frames, db, signals)
-        stats.merge(chunk_stats)
-        columns.add(messages, estimate)
-
-    # One buffer, reused: the unfinished last line of a block moves to its front and the next
-    # block is read in after it (no copies of each block to join and cut it).
+def _line_blocks(path: Path, chunk_bytes: int, per_line: list[float]) -> Iterator[memoryview]:
+    """Blocks of whole lines of the file at ``path``, about ``chunk_bytes`` each; the last may
+    end without a newline. Each block is a view of one reused buffer, valid until the next
+    (the unfinished last line of a block moves to its front and the next block is read in after
+    it: no copies to join and cut). ``per_line[0]``: set to the mean line length [bytes] of the
+    first block."""
     spare = 1 << 12
     buf = bytearray(chunk_bytes + spare)
     view = memoryview(buf)
     tail = b""
     with open(path, "rb") as fh:
-        while not order.back:
+        while True:
             if len(tail) > spare:  # a very long unfinished line (junk): grow the buffer
                 spare = 2 * len(tail)
                 view.release()
@@ -1164,15 +1288,61 @@ def _read_candump_streamed(path: Path, db, signals: set[str] | None,
             tail = bytes(view[cut:end])
             if cut == 0:
                 continue
-            parser.feed(view[:cut])
-            process()
+            yield view[:cut]
     view.release()
+    if tail:
+        yield memoryview(tail)
+
+
+def _read_candump_streamed(path: Path, db, signals: set[str] | None,
+                           chunk_bytes: int | None = None) -> DecodedCanLog | None:
+    """:func:`read_can_log` of a candump file without holding its frames: each chunk of text is
+    parsed, checked for order and repeats, and decoded into the growing per-message arrays.
+
+    Returns the same counts, problems (in the same order) and messages as the one-piece path;
+    None when the log has frames out of time order (the caller reads it in one piece).
+    """
+    chunk_bytes = chunk_bytes or CHUNK_BYTES
+    size = os.path.getsize(path)
+    parser = CandumpParser(stream=True, size_hint=size)
+    order = _StreamOrder()
+    stats = DecodeStats()
+    columns = _Columns()
+    first_ts: float | None = None
+    per_line = [0.0]  # mean line length [bytes] of the first block, for the estimates
+    chunk_frames = [0]  # frames of the chunk being decoded
+
+    def estimate(m_in_chunk: int) -> int:
+        # the message's share of the chunk's frames, over the whole file, +2 %
+        frames_total = size / max(per_line[0], 1.0)
+        share = m_in_chunk / max(chunk_frames[0], 1)
+        return int(share * frames_total * 1.02) + 4096
+
+    def process(frames: Frames, hint) -> None:
+        nonlocal first_ts
+        if len(frames) == 0:
+            return
+        if first_ts is None:
+            first_ts = float(frames.timestamp[0])
+        order.update(frames, hint)
+        if order.back:
+            return
+        chunk_frames[0] = len(frames)
+        messages, chunk_stats = decode_frames_stats(frames, db, signals)
+        stats.merge(chunk_stats)
+        columns.add(messages, estimate)
+
+    blocks = _line_blocks(path, chunk_bytes, per_line)
+    try:
+        for block in blocks:
+            parser.feed(block)
+            process(parser.take(), parser.order_hint)
+            if order.back:
+                break
+    finally:
+        blocks.close()
     if order.back:
         log.debug("%s: frames out of time order: read in one piece", path)
-        return None
-    parser.feed(tail)
-    process()
-    if order.back:
         return None
 
     # as read_frames: the parse problems are logged as they are found

@@ -19,7 +19,7 @@ from analysis.frames import REPORT_SIGNALS, load_log, topic_ends
 from analysis.metrics import log_end_s
 from analysis.report import build_report
 from can_bridge.decode import Frames
-from can_bridge.logs import _read_candump_streamed, read_can_log, write_candump
+from can_bridge.logs import ENGINE_ENV, _read_candump_streamed, read_can_log, write_candump
 from can_bridge.dbc import load_dbc
 
 SAMPLE = Path(__file__).resolve().parents[2] / "shared" / "samples" / "rig-2hz-sample.log"
@@ -72,8 +72,12 @@ def _same_decoded(a, b) -> None:
             assert x.dtype == y.dtype and np.array_equal(x, y), (name, sig)
 
 
+@pytest.mark.parametrize("engine", ["numba", "numpy"])
 @pytest.mark.parametrize("chunk_bytes", [97, 1000, 1 << 20])
-def test_streamed_read_equals_one_piece(tmp_path, chunk_bytes):
+def test_streamed_read_equals_one_piece(tmp_path, chunk_bytes, engine, monkeypatch):
+    """Both candump parsers (tests/test_candump_engines.py); the scanner's order counts spare
+    the streamed order check its passes over the timestamps and must not change its result."""
+    monkeypatch.setenv(ENGINE_ENV, engine)
     path = tmp_path / "messy.log"
     _messy_log(path)
     ref = read_can_log(path)
@@ -86,7 +90,26 @@ def test_streamed_read_equals_one_piece(tmp_path, chunk_bytes):
     assert read_can_log(path, keep_raw=False).raw is None
 
 
-def test_out_of_order_log_falls_back_to_one_piece(tmp_path):
+@pytest.mark.parametrize("engine", ["numba", "numpy"])
+def test_streamed_read_of_a_regular_log_equals_one_piece(tmp_path, engine, monkeypatch):
+    monkeypatch.setenv(ENGINE_ENV, engine)
+    path = tmp_path / "gen.log"
+    _rig_log(path, 3.0)
+    lines = path.read_bytes().splitlines(keepends=True)
+    lines[2000] = lines[1999]  # one exact repeat
+    path.write_bytes(b"".join(lines))
+    ref = read_can_log(path)
+    assert any("1 frames repeat an earlier frame" in p for p in ref.problems)
+    # a block ending right before the repeat: the next one has no equal times within itself
+    # (the scanner counts none), the repeat is found against the carried last frame
+    cut = sum(map(len, lines[:2000]))
+    for chunk_bytes in (cut, cut + 1, 4096, 1 << 20):
+        _same_decoded(ref, _read_candump_streamed(path, load_dbc(), None, chunk_bytes=chunk_bytes))
+
+
+@pytest.mark.parametrize("engine", ["numba", "numpy"])
+def test_out_of_order_log_falls_back_to_one_piece(tmp_path, engine, monkeypatch):
+    monkeypatch.setenv(ENGINE_ENV, engine)
     path = tmp_path / "messy.log"
     _messy_log(path)
     lines = path.read_bytes().splitlines(keepends=True)
