@@ -27,15 +27,10 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from analysis.schema import TOPICS, TOPICS_BY_NAME
-from drake_systems.drive import (
-    DRIVE_COMMAND_NAMES, DRIVE_OUTPUTS, DRIVE_STATE_NAMES, MODE_TORQUE, make_drive_signals_system, make_drive_system,
-)
+from drake_systems.drive import DRIVE_COMMAND_NAMES, DRIVE_OUTPUTS, DRIVE_STATE_NAMES, MODE_TORQUE
 from drake_systems.parameters import Parameters
-from drake_systems.rig import (
-    KINEMATICS_OUTPUTS, RIG_INPUT_NAMES, RIG_SIGNALS_OUTPUTS, RIG_STATE_NAMES, RigModel, make_kinematics_systems,
-    make_rig_signals_system, make_rig_system,
-)
-from drake_systems.shaft import SHAFT_OUTPUTS, SHAFT_STATE_NAMES, SHAFT_SYSTEM_INPUT_NAMES, make_shaft_system
+from drake_systems.rig import KINEMATICS_OUTPUTS, RIG_SIGNALS_OUTPUTS, RIG_STATE_NAMES
+from drake_systems.shaft import SHAFT_OUTPUTS, SHAFT_STATE_NAMES
 
 log = logging.getLogger(__name__)
 
@@ -281,10 +276,11 @@ class BuiltDiagram:
 
 
 def set_equilibrium(diagram, systems, params: Parameters, context) -> None:
-    rig_ctx = diagram.GetMutableSubsystemContext(systems["rig"], context)
-    rig_ctx.SetContinuousState(RigModel(params).equilibrium_state())
-    diagram.GetMutableSubsystemContext(systems["shaft"], context).SetContinuousState([0.0])
-    diagram.GetMutableSubsystemContext(systems["drive"], context).SetContinuousState(np.zeros(len(DRIVE_STATE_NAMES)))
+    """Static equilibrium (rig), key centred in the gap (shaft), drive at rest: the plant's state."""
+    from drake_systems.dynamics import plant_model
+
+    plant_ctx = diagram.GetMutableSubsystemContext(systems["plant"], context)
+    plant_ctx.SetContinuousState(plant_model(params).equilibrium_state())
 
 
 def bus_names() -> tuple[str, ...]:
@@ -295,107 +291,77 @@ def bus_names() -> tuple[str, ...]:
     return names
 
 
-#: The raw vector the Diagram logs (states and the inputs that are not states): every bus signal
-#: is a function of it (:func:`raw_to_bus`). State functions only, so logging it evaluates
-#: nothing but copies.
+#: The raw vector the Diagram logs (the plant's state and its road and command inputs): every
+#: bus signal is a function of it (:func:`raw_to_bus`). Logging it evaluates nothing but copies.
 RAW_NAMES = RIG_STATE_NAMES + SHAFT_STATE_NAMES + DRIVE_STATE_NAMES + ROAD_NAMES + DRIVE_COMMAND_NAMES
 
 
 def add_plant_core(builder, params: Parameters, road_port) -> dict[str, Any]:
-    """Add rig, kinematics, shaft and drive, wired (what every derivative evaluation needs).
+    """Add the plant (rig + shaft + drive) and its kinematics, wired: what every derivative
+    evaluation needs (:func:`drake_systems.dynamics.make_plant_systems`).
 
-    Returns the systems and ports :func:`add_bus` and the raw logger connect to: "systems",
-    "command_input" (the drive's command InputPort, ``DRIVE_COMMAND_NAMES``: input 0 of the
-    "drive_inputs" Multiplexer), "road", "drive_input" (its output), "rig_input" (the
-    "rig_inputs" output). Glue is Multiplexer/Demultiplexer only (no gains between the
-    continuous systems).
-    """
-    from pydrake.systems.primitives import Demultiplexer, Multiplexer
-
-    rig = builder.AddNamedSystem("rig", make_rig_system(params))
-    powers_sys, poly_sys = make_kinematics_systems(params)
-    powers = builder.AddNamedSystem("kinematics_powers", powers_sys)
-    kin = builder.AddNamedSystem("kinematics", poly_sys)
-    shaft = builder.AddNamedSystem("shaft", make_shaft_system(params))
-    # The drive outputs its state; "drive_signals" (add_bus) computes DRIVE_OUTPUTS from it for the
-    # bus only (see make_drive_system: the shaft needs theta_LSS, omega_LSS at every evaluation).
-    drive = builder.AddNamedSystem("drive", make_drive_system(params, state_output=True))
-    assert SHAFT_OUTPUTS[0] == "rocker_torque_Nm" and DRIVE_OUTPUTS[:2] == ("lss_angle_rad", "lss_speed_rad_s")
-    assert SHAFT_SYSTEM_INPUT_NAMES == DRIVE_OUTPUTS[:2] + KINEMATICS_OUTPUTS + RIG_STATE_NAMES
-    i_lss = DRIVE_STATE_NAMES.index("theta_lss")
-    assert DRIVE_STATE_NAMES[i_lss:i_lss + 2] == ("theta_lss", "omega_lss")
-    shaft_split = builder.AddNamedSystem("shaft_outputs", Demultiplexer([1, len(SHAFT_OUTPUTS) - 1]))
-    drive_split = builder.AddNamedSystem("drive_outputs", Demultiplexer([i_lss, 2, len(DRIVE_STATE_NAMES) - i_lss - 2]))
-    builder.Connect(shaft.get_output_port(), shaft_split.get_input_port())
-    builder.Connect(drive.get_output_port(), drive_split.get_input_port())
-    builder.Connect(rig.get_output_port(), powers.get_input_port())
-    builder.Connect(powers.get_output_port(), kin.get_input_port())
-
-    # rig input [z_r, zdot_r, T_s, kinematics]
-    rig_in = builder.AddNamedSystem("rig_inputs", Multiplexer([2, 1, len(KINEMATICS_OUTPUTS)]))
-    builder.Connect(road_port, rig_in.get_input_port(0))
-    builder.Connect(shaft_split.get_output_port(0), rig_in.get_input_port(1))
-    builder.Connect(kin.get_output_port(), rig_in.get_input_port(2))
-    builder.Connect(rig_in.get_output_port(0), rig.get_input_port())
-
-    # shaft input [theta_LSS, omega_LSS, kinematics, rig state]
-    shaft_in = builder.AddNamedSystem("shaft_inputs", Multiplexer([2, len(KINEMATICS_OUTPUTS), len(RIG_STATE_NAMES)]))
-    builder.Connect(drive_split.get_output_port(1), shaft_in.get_input_port(0))
-    builder.Connect(kin.get_output_port(), shaft_in.get_input_port(1))
-    builder.Connect(rig.get_output_port(), shaft_in.get_input_port(2))
-    builder.Connect(shaft_in.get_output_port(0), shaft.get_input_port())
-
-    # drive input [mode, target torque, target angle, T_s]
-    drive_in = builder.AddNamedSystem("drive_inputs", Multiplexer([len(DRIVE_COMMAND_NAMES), 1]))
-    builder.Connect(shaft_split.get_output_port(0), drive_in.get_input_port(1))
-    builder.Connect(drive_in.get_output_port(0), drive.get_input_port())
-    systems = {"rig": rig, "kinematics_powers": powers, "kinematics": kin, "shaft": shaft, "drive": drive}
-    return {"systems": systems, "command_input": drive_in.get_input_port(0), "road": road_port,
-            "drive_input": drive_in.get_output_port(0), "rig_input": rig_in.get_output_port(0)}
-
-
-def add_bus(builder, params: Parameters, core: dict[str, Any]):
-    """Add rig_signals, drive_signals and the bus Multiplexer (``bus_names()``) to a core plant;
-    returns the bus OutputPort (adds the systems to ``core["systems"]``).
-
-    The bus is evaluated only when something reads it (a scheme's 200 Hz sample, the stepper),
-    but its two stateless SymbolicVectorSystems carry a dummy continuous state
-    (``symbolic_ops.stateless_system``) whose derivative Drake evaluates with every step stage
-    (~0.5 us each), so a Diagram that reads no bus signal (passive) does not get one.
+    Returns "systems" ("plant", "kinematics", "plant_inputs"), "command_input" (the drive's
+    command InputPort, ``DRIVE_COMMAND_NAMES``: input 1 of the "plant_inputs" Multiplexer),
+    "road" (the road port), "plant_input" (the Multiplexer's output,
+    ``dynamics.PLANT_SYSTEM_INPUT_NAMES``: road, command, kinematics) and "plant_output" (the
+    plant's output: its state ``dynamics.PLANT_STATE_NAMES``, then the kinematics powers).
     """
     from pydrake.systems.primitives import Multiplexer
 
-    systems = core["systems"]
-    rig_signals = builder.AddNamedSystem("rig_signals", make_rig_signals_system(params))
-    drive_signals = builder.AddNamedSystem("drive_signals", make_drive_signals_system(params))
-    builder.Connect(systems["drive"].get_output_port(), drive_signals.get_input_port())
-    # rig_signals input [rig state, rig input]
-    sig_in = builder.AddNamedSystem("rig_signals_inputs", Multiplexer([len(RIG_STATE_NAMES), len(RIG_INPUT_NAMES)]))
-    builder.Connect(systems["rig"].get_output_port(), sig_in.get_input_port(0))
-    builder.Connect(core["rig_input"], sig_in.get_input_port(1))
-    builder.Connect(sig_in.get_output_port(0), rig_signals.get_input_port())
+    from drake_systems.dynamics import PLANT_INPUT_NAMES, PLANT_SYSTEM_INPUT_NAMES, make_plant_systems
 
-    parts = [
-        (rig_signals.get_output_port(), RIG_SIGNALS_OUTPUTS),
-        (core["road"], ROAD_NAMES),
-        (drive_signals.get_output_port(), DRIVE_OUTPUTS),
-        (systems["shaft"].get_output_port(), SHAFT_OUTPUTS),
-        (systems["kinematics"].get_output_port(), KINEMATICS_OUTPUTS),
-        (core["drive_input"], DRIVE_COMMAND_NAMES + ("drive_rocker_torque_input_Nm",)),
-    ]
-    assert tuple(n for _, names in parts for n in names) == bus_names()
-    bus = builder.AddNamedSystem("bus", Multiplexer([len(n) for _, n in parts]))
-    for i, (port, _) in enumerate(parts):
-        builder.Connect(port, bus.get_input_port(i))
-    systems.update(rig_signals=rig_signals, drive_signals=drive_signals, bus=bus)
-    return bus.get_output_port(0)
+    plant_sys, kin_sys = make_plant_systems(params)
+    plant = builder.AddNamedSystem("plant", plant_sys)
+    kin = builder.AddNamedSystem("kinematics", kin_sys)
+    assert PLANT_SYSTEM_INPUT_NAMES == ROAD_NAMES + DRIVE_COMMAND_NAMES + KINEMATICS_OUTPUTS
+    assert PLANT_INPUT_NAMES == ROAD_NAMES + DRIVE_COMMAND_NAMES
+    plant_in = builder.AddNamedSystem(
+        "plant_inputs", Multiplexer([len(ROAD_NAMES), len(DRIVE_COMMAND_NAMES), len(KINEMATICS_OUTPUTS)]))
+    builder.Connect(plant.get_output_port(), kin.get_input_port())
+    builder.Connect(road_port, plant_in.get_input_port(0))
+    builder.Connect(kin.get_output_port(), plant_in.get_input_port(2))
+    builder.Connect(plant_in.get_output_port(0), plant.get_input_port())
+    systems = {"plant": plant, "kinematics": kin, "plant_inputs": plant_in}
+    return {"systems": systems, "command_input": plant_in.get_input_port(1), "road": road_port,
+            "plant_input": plant_in.get_output_port(0), "plant_output": plant.get_output_port()}
+
+
+def add_bus(builder, params: Parameters, core: dict[str, Any]):
+    """Add the stateless "plant_signals" system computing ``bus_names()`` from the plant's state
+    and inputs; returns the bus OutputPort (adds "plant_signals" and its input Multiplexer to
+    ``core["systems"]``).
+
+    The bus is evaluated only when something reads it (a scheme's 200 Hz sample, the stepper),
+    but a stateless SymbolicVectorSystem carries a dummy continuous state
+    (``symbolic_ops.stateless_system``) whose derivative Drake evaluates with every step stage
+    (an Environment copy of its ~24 variables, ~1.5 us), so a Diagram that reads no bus signal
+    (passive) does not get one.
+    """
+    from pydrake.systems.primitives import Demultiplexer, Multiplexer
+
+    from drake_systems.dynamics import PLANT_STATE_NAMES, PLANT_SYSTEM_INPUT_NAMES, make_plant_signals_system
+
+    systems = core["systems"]
+    n_x = len(PLANT_STATE_NAMES)
+    n_out = core["plant_output"].size()
+    state = builder.AddNamedSystem("plant_state", Demultiplexer([n_x, n_out - n_x]))
+    builder.Connect(core["plant_output"], state.get_input_port())
+    sig_in = builder.AddNamedSystem("plant_signals_inputs", Multiplexer([n_x, len(PLANT_SYSTEM_INPUT_NAMES)]))
+    builder.Connect(state.get_output_port(0), sig_in.get_input_port(0))
+    builder.Connect(core["plant_input"], sig_in.get_input_port(1))
+    names = list(bus_names())
+    names[names.index("drive_rocker_torque_input_Nm")] = "rocker_torque_Nm"  # what the drive reads: T_s
+    signals = builder.AddNamedSystem("plant_signals", make_plant_signals_system(params, names))
+    builder.Connect(sig_in.get_output_port(0), signals.get_input_port())
+    systems.update(plant_state=state, plant_signals_inputs=sig_in, plant_signals=signals)
+    return signals.get_output_port()
 
 
 def add_plant(builder, params: Parameters, road_port):
-    """Add rig, kinematics, shaft, drive, rig_signals, drive_signals and the bus.
+    """Add the plant, its kinematics and the bus (``plant_signals``).
 
     Returns (systems, command_input, bus_port, bus_names); ``command_input`` is the drive's
-    command InputPort (``DRIVE_COMMAND_NAMES``: input 0 of the "drive_inputs" Multiplexer).
+    command InputPort (``DRIVE_COMMAND_NAMES``: input 1 of the "plant_inputs" Multiplexer).
     """
     core = add_plant_core(builder, params, road_port)
     bus_port = add_bus(builder, params, core)
@@ -470,20 +436,16 @@ def build_diagram(
     # passive Diagram then has no bus systems at all (add_bus).
     from pydrake.systems.primitives import Multiplexer
 
-    # The shaft's state is not an output: its output [T_s, theta_b clamped, contact] is logged and
-    # theta_b (clamped into the gap, which is what the force law uses) selected; the drive input
-    # is [command, T_s].
-    raw_parts = [systems["rig"].get_output_port(), systems["shaft"].get_output_port(),
-                 systems["drive"].get_output_port(), core["road"], core["drive_input"]]
-    raw = builder.AddNamedSystem("raw", Multiplexer([port.size() for port in raw_parts]))
-    for i, port in enumerate(raw_parts):
-        builder.Connect(port, raw.get_input_port(i))
-    # raw mux order -> RAW_NAMES: rig state, shaft output 1 (theta_b), drive state, road, command
-    n_rig, n_drive = len(RIG_STATE_NAMES), len(DRIVE_STATE_NAMES)
-    o_shaft, o_drive = n_rig, n_rig + len(SHAFT_OUTPUTS)
-    o_road = o_drive + n_drive
-    select = list(range(n_rig)) + [o_shaft + 1] + list(range(o_drive, o_drive + n_drive)) + list(
-        range(o_road, o_road + len(ROAD_NAMES) + len(DRIVE_COMMAND_NAMES)))
+    # The raw vector: the plant's state (its output's first rows) and the road and command (the
+    # plant input's first rows); the kinematics powers and outputs are not logged.
+    from drake_systems.dynamics import PLANT_STATE_NAMES
+
+    plant_out, plant_in = core["plant_output"], core["plant_input"]
+    raw = builder.AddNamedSystem("raw", Multiplexer([plant_out.size(), plant_in.size()]))
+    builder.Connect(plant_out, raw.get_input_port(0))
+    builder.Connect(plant_in, raw.get_input_port(1))
+    n_x, o_in = len(PLANT_STATE_NAMES), plant_out.size()
+    select = list(range(n_x)) + list(range(o_in, o_in + len(ROAD_NAMES) + len(DRIVE_COMMAND_NAMES)))
     assert len(select) == len(RAW_NAMES)
     raw_sink = builder.AddNamedSystem("log raw", VectorLogSink(raw.get_output_port(0).size(), log_period_s))
     builder.Connect(raw.get_output_port(0), raw_sink.get_input_port())

@@ -20,12 +20,15 @@ import numpy as np
 from drake_systems.drive import DRIVE_STATE_NAMES, drive_evaluate
 from drake_systems.geometry import NUMPY_OPS
 from drake_systems.parameters import Parameters
-from drake_systems.rig import RIG_STATE_NAMES, RigModel
+from drake_systems.rig import KINEMATICS_OUTPUTS, RIG_STATE_NAMES, RigModel
 from drake_systems.shaft import SHAFT_STATE_NAMES, shaft_evaluate
 
 PLANT_STATE_NAMES = RIG_STATE_NAMES + SHAFT_STATE_NAMES + DRIVE_STATE_NAMES
 PLANT_INPUT_NAMES = ("road_position_m", "road_velocity_m_s", "mode_of_operation", "target_torque_Nm", "target_lss_angle_rad")
 _N_RIG, _N_SHAFT = len(RIG_STATE_NAMES), len(SHAFT_STATE_NAMES)
+#: Input of the Drake plant system (:func:`make_plant_systems`): ``PLANT_INPUT_NAMES``, then the
+#: kinematics outputs (its kinematics system's output).
+PLANT_SYSTEM_INPUT_NAMES = PLANT_INPUT_NAMES + KINEMATICS_OUTPUTS
 
 
 class PlantModel:
@@ -39,12 +42,17 @@ class PlantModel:
         """Rig at static equilibrium, key centred in the gap, drive at rest (as the Diagram starts)."""
         return np.array(self.rig.equilibrium_state() + [0.0] + [0.0] * len(DRIVE_STATE_NAMES))
 
-    def evaluate(self, x: Sequence, inputs: Sequence, ops=NUMPY_OPS) -> dict[str, Any]:
-        """``derivatives`` (len ``PLANT_STATE_NAMES``) and every schema signal of the plant."""
+    def evaluate(self, x: Sequence, inputs: Sequence, ops=NUMPY_OPS, kin: Sequence | None = None) -> dict[str, Any]:
+        """``derivatives`` (len ``PLANT_STATE_NAMES``) and every schema signal of the plant.
+
+        ``kin`` (``KINEMATICS_OUTPUTS`` values; default: the polynomials at x's theta_LW) lets the
+        Drake plant take them from its kinematics system (:func:`make_plant_systems`).
+        """
         p = self.params
         xr, xb, xd = x[:_N_RIG], x[_N_RIG], x[_N_RIG + _N_SHAFT:]
         z_r, zd_r, mode, target_torque, target_angle = inputs
-        kin = self.rig.kinematics_outputs(xr[1], ops)
+        if kin is None:
+            kin = self.rig.kinematics_outputs(xr[1], ops)
         lk = self.rig.linkage_from_outputs(xr[1], kin, ops)
         th_lss, w_lss = xd[5], xd[6]  # drive outputs are its states (no feedthrough)
         shaft = shaft_evaluate(xb, [th_lss, w_lss, kin[0], kin[1] * xr[3]], p, ops)
@@ -72,3 +80,65 @@ def signals_numpy(x: Sequence, inputs: Sequence, params: Parameters, names: Sequ
     """The schema signals ``names`` at state x and inputs (e.g. a topic's ``signal_names``)."""
     ev = plant_model(params).evaluate(x, inputs)
     return np.array([float(ev[n]) for n in names])
+
+
+def _symbolic_plant(params: Parameters):
+    """(state Variables, input Variables, PlantModel.evaluate with SYMBOLIC_OPS and kinematics inputs)."""
+    import pydrake.symbolic as sym
+
+    from drake_systems.symbolic_ops import SYMBOLIC_OPS
+
+    x = [sym.Variable(n) for n in PLANT_STATE_NAMES]
+    u = [sym.Variable(n) for n in PLANT_SYSTEM_INPUT_NAMES]
+    n_in = len(PLANT_INPUT_NAMES)
+    return x, u, plant_model(params).evaluate(x, u[:n_in], SYMBOLIC_OPS, kin=u[n_in:])
+
+
+def make_plant_systems(params: Parameters):
+    """(plant, kinematics): the Diagram's continuous plant as two C++-evaluated systems.
+
+    * ``plant``: one SymbolicVectorSystem with the whole state (``PLANT_STATE_NAMES``: rig, shaft,
+      drive), input ``PLANT_SYSTEM_INPUT_NAMES`` [road, drive command, kinematics], and output
+      [state, x^1..x^n] (x the scaled theta_LW of the kinematics polynomials,
+      ``RigModel.powers``): no direct feedthrough.
+    * ``kinematics``: an AffineSystem from that output to ``KINEMATICS_OUTPUTS`` (the four-bar and
+      strut polynomials, ``RigModel.kinematics_matrix``), wired back to the plant's input.
+
+    Why one plant and not rig/shaft/drive systems (measured, 50 s passive sweep, RK3): Drake's
+    SymbolicVectorSystem copies an Environment holding *all* its variables (state + inputs) at
+    every derivative and every output evaluation, ~0.1 us per variable, and each system and
+    port in the derivative loop costs ~0.3-2 us of cache and copy work; one plant has one input
+    mux and one loop through the kinematics (the shaft torque, the drive's LSS angle and the
+    rig's rocker angle never cross a port). The powers come out of the plant's own output
+    evaluation (which the kinematics needs every evaluation anyway), so no stateless system
+    (each costs a dummy-state derivative) is in the loop. Expressions are
+    :func:`drake_systems.symbolic_ops.fold_constants`-ed (no pow() per constant factor).
+    """
+    import numpy as np
+    from pydrake.systems.primitives import AffineSystem, SymbolicVectorSystem
+
+    from drake_systems.symbolic_ops import SYMBOLIC_OPS, expression_vector, fold_constants
+
+    model = plant_model(params)
+    x, u, ev = _symbolic_plant(params)
+    dynamics = expression_vector([fold_constants(e) for e in expression_vector(ev["derivatives"])])
+    powers = [fold_constants(e) for e in expression_vector(model.rig.powers(x[1], SYMBOLIC_OPS))]
+    plant = SymbolicVectorSystem(state=np.array(x), input=np.array(u), dynamics=dynamics,
+                                 output=expression_vector(list(x) + powers))
+    d, y0 = model.rig.kinematics_matrix()
+    kinematics = AffineSystem(D=np.hstack([np.zeros((d.shape[0], len(x))), d]), y0=y0)
+    return plant, kinematics
+
+
+def make_plant_signals_system(params: Parameters, names: Sequence[str]):
+    """Stateless SymbolicVectorSystem: input [state, ``PLANT_SYSTEM_INPUT_NAMES``] -> signals ``names``.
+
+    ``names``: any key of :meth:`PlantModel.evaluate` (schema signals of the plant, the command,
+    the road), or a kinematics output.
+    """
+    from drake_systems.symbolic_ops import fold_constants, stateless_system
+
+    x, u, ev = _symbolic_plant(params)
+    values = dict(ev)
+    values.update(zip(PLANT_SYSTEM_INPUT_NAMES, u))
+    return stateless_system(list(x) + list(u), [fold_constants(values[n]) for n in names])

@@ -286,18 +286,35 @@ class RigModel:
             ops.maximum(0.0, p.tyre_stiffness_N_per_m * compression + p.tyre_damping_Ns_per_m * compression_rate),
             0.0,
         )
+        # the practical rig's frictions (default 0: then left out of the expressions)
         yd_w = lk.scrub_rate * thd
-        f_ty = -p.plate_friction_coefficient * f_tz * ops.tanh(yd_w / p.plate_friction_speed_m_s)
-        f_rail = -p.rail_friction_N * ops.tanh(zd_s / p.rail_friction_speed_m_s)
+        f_ty = 0.0 * f_tz
+        if p.plate_friction_coefficient:
+            f_ty = -p.plate_friction_coefficient * f_tz * ops.tanh(yd_w / p.plate_friction_speed_m_s)
+        f_rail = 0.0 * zd_s
+        if p.rail_friction_N:
+            f_rail = -p.rail_friction_N * ops.tanh(zd_s / p.rail_friction_speed_m_s)
 
-        q_z = f_tz + f_rail - m11 * grav
-        q_th = (f_tz - m_u * grav) * lk.beta2 - strut_tension * lk.beta3 + f_ty * lk.scrub_rate + t_s * lk.beta1
+        # Generalized forces Q = [Q_z, Q_th] (module docstring), split for the 2x2 solve below:
+        # Q_z = F + f_rail - m11 g,  Q_th = (F - m_u g) beta2 + w_th, with w_th every theta force
+        # but the tyre's vertical one and gravity (the shaft, the strut, the plate friction).
+        w_th = t_s * lk.beta1 - strut_tension * lk.beta3 + f_ty * lk.scrub_rate
         if p.suspension_friction_N:
-            q_th = q_th - p.suspension_friction_N * ops.tanh(lk.beta2 * thd / p.suspension_friction_speed_m_s) * lk.beta2
-        r1, r2 = q_z - h1, q_th - h2
+            w_th = w_th - p.suspension_friction_N * ops.tanh(lk.beta2 * thd / p.suspension_friction_speed_m_s) * lk.beta2
+        # [zdd, thdd] = M^-1 (Q - h) by Cramer's rule, with r1 = Q_z - h1, r2 = Q_th - h2 multiplied
+        # out so the tyre force (a long unilateral expression) and w_th (holds the shaft torque)
+        # appear once per row, and gravity drops out of the theta row exactly
+        # (m11 m_u g beta2 - m12 m11 g = 0 with m12 = m_u beta2):
+        #   m11 r2 - m12 r1 = m_s beta2 F + m11 (w_th - h2) - m12 (f_rail - h1)
+        #   m22 r1 - m12 r2 = (m22 - m_u beta2^2) F + m22 (f_rail - m11 g - h1) - m12 (w_th - h2 - m_u g beta2)
+        # (C++-evaluated Expressions have no common-subexpression elimination: each use of a
+        # subexpression is evaluated again at every derivative evaluation).
         det = m11 * m22 - m12 * m12
-        zdd_s = (m22 * r1 - m12 * r2) / det
-        thdd = (m11 * r2 - m12 * r1) / det
+        n_th = m_s * lk.beta2 * f_tz + m11 * (w_th - h2) - m12 * (f_rail - h1)
+        n_z = (m22 - m_u * lk.beta2 * lk.beta2) * f_tz + m22 * (f_rail - m11 * grav - h1) - m12 * (
+            w_th - h2 - m_u * grav * lk.beta2)
+        zdd_s = n_z / det
+        thdd = n_th / det
 
         return {
             "derivatives": [zd_s, thd, zdd_s, thdd],

@@ -35,7 +35,7 @@ def test_loggers_carry_exactly_the_schema_topics():
     for name, log in built.loggers.items():
         assert log.size == len(TOPICS_BY_NAME[name].signals)
         assert [built.bus_names[i] for i in log.rows] == list(TOPICS_BY_NAME[name].signal_names)
-    for name in ("rig", "shaft", "drive", "road", "scheme"):
+    for name in ("plant", "kinematics", "road", "scheme"):
         assert name in built.systems
     assert set(CAN_MEASURED) <= set(built.bus_names)
 
@@ -127,13 +127,9 @@ def test_numpy_plant_rhs_matches_the_diagram_derivatives():
     rng = np.random.default_rng(11)
     x = plant_model(P).equilibrium_state() + rng.normal(0, 1e-3, len(PLANT_STATE_NAMES))
     x[4] = P.backlash_half_gap_rad  # key on its flank: torque flows
-    parts = {"rig": x[:4], "shaft": x[4:5], "drive": x[5:]}
-    for name, xs in parts.items():
-        d.GetMutableSubsystemContext(built.systems[name], ctx).SetContinuousState(xs)
-    got = np.concatenate([
-        built.systems[name].EvalTimeDerivatives(d.GetSubsystemContext(built.systems[name], ctx)).CopyToVector()
-        for name in parts
-    ])
+    plant = built.systems["plant"]
+    d.GetMutableSubsystemContext(plant, ctx).SetContinuousState(x)
+    got = plant.EvalTimeDerivatives(d.GetSubsystemContext(plant, ctx)).CopyToVector()
     np.testing.assert_allclose(got, rhs_numpy(0.0, x, road + [10.0, 0.0, 0.0], P), rtol=1e-9, atol=1e-9)
 
 
@@ -162,7 +158,7 @@ def test_logged_topics_equal_the_cpp_bus_and_passive_has_no_bus_systems():
     from drake_systems.diagram import MODE_TORQUE, bus_names
 
     passive = build_diagram(P, None, duration_s=0.01, road_port_factory=flat_road)
-    assert not {"bus", "rig_signals", "drive_signals"} & set(passive.systems)
+    assert not {"plant_signals", "plant_state"} & set(passive.systems)
     sinks = {}
 
     def torque_and_bus(builder, handles, params):

@@ -153,7 +153,7 @@ def test_diagram_derivatives_equal_the_reference_model_at_a_moving_state():
     """Two evaluations of the same equations: the Drake Diagram and drake_systems.reference.
 
     At a state with the rig moving, the key in contact and the drive running, every continuous
-    derivative of the rig, shaft and drive subsystems agrees with the plain-Python right-hand
+    derivative of the plant (rig, shaft and drive) agrees with the plain-Python right-hand
     side (which bench/bench_simulate.py races against the Diagram).
     """
     pytest.importorskip("pydrake")
@@ -172,13 +172,9 @@ def test_diagram_derivatives_equal_the_reference_model_at_a_moving_state():
     t = 0.7
     ctx = built.diagram.CreateDefaultContext()
     ctx.SetTime(t)
-    parts = {"rig": x[:N_RIG], "shaft": x[N_RIG:N_RIG + N_SHAFT], "drive": x[N_RIG + N_SHAFT:]}
-    for name, xs in parts.items():
-        built.diagram.GetMutableSubsystemContext(built.systems[name], ctx).SetContinuousState(xs)
-    drake = np.concatenate([
-        built.systems[name].EvalTimeDerivatives(built.diagram.GetSubsystemContext(built.systems[name], ctx)).CopyToVector()
-        for name in parts
-    ])
+    plant = built.systems["plant"]  # rig, shaft and drive: one system, state in that order
+    built.diagram.GetMutableSubsystemContext(plant, ctx).SetContinuousState(x)
+    drake = plant.EvalTimeDerivatives(built.diagram.GetSubsystemContext(plant, ctx)).CopyToVector()
     expected = np.array(ref.rhs(t, x))
     assert np.any(np.abs(expected[N_RIG + N_SHAFT:]) > 1.0)  # the drive is really driven
     assert drake == pytest.approx(expected, rel=1e-9, abs=1e-9)
