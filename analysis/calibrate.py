@@ -511,22 +511,45 @@ def residual_log(path: str | os.PathLike, *, model_file: str | None = None, cand
 TABLE3_PASSIVE = {"harmonic": (2.70, 8.6), "bump": (1.65, 4.2), "sweep": (1.81, 6.0)}
 #: Simulated windows as ``pals table3`` takes them: road -> (run duration, window) [s].
 TABLE3_WINDOWS = {"harmonic": (4.0, (3.0, 4.0)), "bump": (1.5, (0.0, 1.0)), "sweep": (50.0, (0.0, 50.0))}
-#: Plant candidates for the aggregate fit: the dissipation the rig has and the model lacks, and
-#: the declared figures most likely off (Section II.A names rail and plate friction).
+#: Plant candidates for the aggregate fit. Section II.A names rail and plate friction; the
+#: declared figures most likely off; and the actuator chain's losses (eq. 2: HSS Coulomb T_rf
+#: and viscous c_r), which the paper's passive case contains because the rocker stays keyed to
+#: the gearbox and back-drives it (the drive is in torque mode at zero target, not uncoupled),
+#: and which the paper's conclusion names as the main cause of T_RC* != T_RC: a prior from the
+#: paper's text, not from Table III. ``gearbox_efficiency`` is not a candidate: back-driven,
+#: the HSS is always generating (M = -1 in eq. 3-4), so the passive figures see T_rf/eta and
+#: c_r/eta only and cannot tell eta apart from the HSS losses (eta stays the paper's 0.70).
 TABLE3_CANDIDATES = ("rail_friction", "suspension_friction", "damper_asymmetry", "spring_nonlinearity",
-                     "sprung_mass", "unsprung_mass", "tyre_stiffness")
+                     "sprung_mass", "unsprung_mass", "tyre_stiffness", "hss_friction", "hss_damping")
 TABLE3_EXTRA = {
     "strut_damping": EffectParameter("strut_damping_Ns_per_m", 1000.0, 30000.0, 500.0),
     "plate_friction": EffectParameter("plate_friction_coefficient", 0.0, 1.0, 0.05, 0.0),
+    # J_m, the rotor reflected through 40^2 (eq. 5): a "chosen" figure, a quarter to 4x of it
+    "motor_inertia": EffectParameter("motor_side_inertia_kgm2", 0.05, 0.8, 0.02),
 }
 TABLE3_DT_S = 0.005  #: replay grid of the passive cases (200 Hz, 5 RK4 substeps)
+#: replays per free parameter a fit may take (a start across the T_rf / strut-friction valley
+#: needs ~60 for two parameters)
+TABLE3_MAX_NFEV = 60
+#: fractions of each candidate's physical range where its profile is taken (``fit_candidate``)
+TABLE3_GRID = (0.1, 0.3, 0.5, 0.7, 0.9)
+#: Two models whose BIC differ by less than this are equivalent fits of the six figures
+#: ("not worth more than a bare mention", Kass & Raftery 1995): between them the rule prefers
+#: the one that leaves the paper's stated values (Table I/II, source "paper") as they are, i.e.
+#: an effect the paper names but does not quantify over re-tuning a figure it states.
+TABLE3_BIC_TIE = 2.0
 
 
 def passive_table3_figures(params: Parameters) -> dict[str, tuple[float, float]]:
-    """Passive Table III figures of the model by replay (drive in torque mode at zero target: i_q = 0).
+    """Passive Table III figures of the model by replay (drive in torque mode at zero target).
 
     road -> (sprung acceleration RMS about the mean [m/s^2], deflection RMS about the mean [mm])
-    over the windows of ``pals table3``.
+    over the windows of ``pals table3``. The replay holds i_q = 0 (the current loop at zero
+    target; the Drake Diagram's passive run, with the PI current loop against the back-EMF,
+    gives the same figures within 0.5 %, ``tests/test_residual_table3.py``) and keeps the whole
+    actuator chain keyed to the rocker: the rocker back-drives the LSS through the backlash gap,
+    the gearbox (eta^M with M = -1) and the motor, whose losses T_rf, c_r (eq. 2) and inertia
+    J_m act on the rocker.
     """
     from drake_systems.road import RoadSpec, road_profile
 
@@ -548,26 +571,16 @@ def _t3_residual(fig: Mapping[str, tuple[float, float]]) -> np.ndarray:
     return np.array(r)
 
 
-def calibrate_to_table3(params: Parameters | None = None, candidates: Sequence[str] | None = None,
-                        max_effects: int = 2, progress: Callable[[str], None] | None = None):
-    """Which effect closes the gap between the simulated and measured PASSIVE Table III figures.
+def table3_bic(cost: float, n_free: int, n: int = 6) -> float:
+    """BIC of a fit of the ``n`` passive figures with ``n_free`` parameters, the error variance
+    estimated from the fit: n ln(SSE/n) + k ln n (SSE = ``cost``, the sum of squared log errors)."""
+    return n * math.log(max(cost, 1e-300) / n) + n_free * math.log(n)
 
-    Starting from ``params`` (default: declared), every candidate's parameters are fitted by
-    least squares on log(simulated/paper) of the six passive figures (accel and deflection RMS of
-    harmonic, bump, sweep); the best is added when it cuts the sum of squares by >= 10 %, then a
-    second is searched on top of it (greedy). Only the passive column is used: the active
-    columns stay the honest test (``pals table3 --calibrated``).
 
-    Returns ``(calibrated_params, report)``; report: ``{"before": {road: {...}}, "after": ...,
-    "paper": ..., "findings": [{"effect", "parameters", "cost"}], "candidates": [...], "cost_before"}``.
-    """
-    from scipy.optimize import least_squares
-
-    say = progress or (lambda msg: None)
-    start = params or Parameters()
-    pool: dict[str, tuple[EffectParameter, ...]] = {}
+def _table3_pool(candidates: Sequence[str] | None) -> dict[str, tuple[EffectParameter, ...]]:
     from drake_systems.effects import PLANT_EFFECTS
 
+    pool: dict[str, tuple[EffectParameter, ...]] = {}
     for name in (candidates or TABLE3_CANDIDATES + tuple(TABLE3_EXTRA)):
         if name in PLANT_EFFECTS:
             pool[name] = PLANT_EFFECTS[name].parameters
@@ -575,6 +588,39 @@ def calibrate_to_table3(params: Parameters | None = None, candidates: Sequence[s
             pool[name] = (TABLE3_EXTRA[name],)
         else:
             raise KeyError(f"unknown table3 candidate {name!r}")
+    return pool
+
+
+def _restates_paper(pars: Sequence[EffectParameter]) -> bool:
+    """Whether any of ``pars`` is a value the paper states (``Parameters`` source "paper")."""
+    source = {f.name: f.metadata.get("source") for f in dataclasses.fields(Parameters)}
+    return any(source.get(q.name) == "paper" for q in pars)
+
+
+def calibrate_to_table3(params: Parameters | None = None, candidates: Sequence[str] | None = None,
+                        max_effects: int = 2, progress: Callable[[str], None] | None = None):
+    """Which effect closes the gap between the simulated and measured PASSIVE Table III figures.
+
+    Starting from ``params`` (default: declared), every candidate's parameters are fitted by
+    least squares on log(simulated/paper) of the six passive figures (accel and deflection RMS of
+    harmonic, bump, sweep), jointly with the effects already accepted. Selection, per round:
+    the candidates within ``TABLE3_BIC_TIE`` of the lowest BIC (:func:`table3_bic`) are
+    equivalent fits; among them one that changes no paper-stated value is preferred
+    (:func:`_restates_paper`), then the lowest cost. It is added when it cuts the cost by
+    >= ``MIN_SCORE`` (10 %) and lowers the BIC; then a second is searched on top of it (greedy).
+    Only the passive column is used: the active columns stay the honest test
+    (``pals table3 --calibrated``).
+
+    Returns ``(calibrated_params, report)``; report: ``{"before": {road: {...}}, "after": ...,
+    "paper": ..., "findings": [{"effect", "parameters", "cost"}], "candidates": [{"round",
+    "effect", "parameters", "cost", "bic", "equivalent"}], "cost_before", "cost_after",
+    "bic_before", "bic_after", "rule", "note"}``.
+    """
+    from scipy.optimize import least_squares
+
+    say = progress or (lambda msg: None)
+    start = params or Parameters()
+    pool = _table3_pool(candidates)
 
     def cost_of(p: Parameters) -> tuple[float, np.ndarray, dict]:
         fig = passive_table3_figures(p)
@@ -587,39 +633,72 @@ def calibrate_to_table3(params: Parameters | None = None, candidates: Sequence[s
         lo, hi = np.array([f.lower for f in free]), np.array([f.upper for f in free])
         sc = np.array([f.scale for f in free])
         x0 = np.clip(x0, lo, hi)
-        z0 = np.where(x0 <= lo, 0.5, 0.0)
+        # y = 1 + (x - lo)/scale >= 1: scipy's diff_step is relative to |y| (a step of 0 at y = 0
+        # falls back to 1.5e-8, below the replay's resolution at a large T_rf), so from y >= 1
+        # the difference step is >= 0.01 scale units. A start on the lower bound moves half a
+        # unit inside (trf's scaling would keep it there).
+        y0 = 1.0 + (x0 - lo) / sc
+        y0 = np.where(x0 <= lo, 1.5, y0)
 
-        def p_of(z):
-            return p0.with_overrides(dict(zip(names, np.clip(x0 + z * sc, lo, hi).tolist())))
+        def p_of(y):
+            return p0.with_overrides(dict(zip(names, np.clip(lo + (y - 1.0) * sc, lo, hi).tolist())))
 
-        res = least_squares(lambda z: _t3_residual(passive_table3_figures(p_of(z))), z0,
-                            bounds=((lo - x0) / sc, (hi - x0) / sc), diff_step=1e-2, max_nfev=25 * len(free))
+        res = least_squares(lambda y: _t3_residual(passive_table3_figures(p_of(y))), y0,
+                            bounds=(np.ones_like(y0), 1.0 + (hi - lo) / sc), diff_step=1e-2,
+                            max_nfev=TABLE3_MAX_NFEV * len(free))
         p = p_of(res.x)
         return p, float(2 * res.cost)
 
+    def fit_candidate(p0: Parameters, own: Sequence[EffectParameter], joint: Sequence[EffectParameter]):
+        """Profile, then polish. Least squares from the current value alone is not enough: the
+        six figures trade one dissipation against another along narrow curved valleys (from a
+        430 N strut friction, T_rf = 0.02 N*m is a local minimum; 280 N with 0.45 N*m is 7x
+        better), and where a step lands there decides the end point. So the candidate's own
+        parameters are first set on a grid over their physical range (and their current value),
+        the accepted effects refitted at each (``fit_free`` of ``joint`` only), and the best of
+        these starts the joint fit of everything."""
+        grid = [{q.name: getattr(p0, q.name) for q in own}]
+        grid += [{q.name: q.lower + f * (q.upper - q.lower) for q in own} for f in TABLE3_GRID]
+        starts = []
+        for values in grid:
+            p = p0.with_overrides(values)
+            starts.append(fit_free(p, joint) if joint else (p, cost_of(p)[0]))
+        p_start, _ = min(starts, key=lambda pc: pc[1])
+        return fit_free(p_start, [dataclasses.replace(q, initial=None) for q in list(own) + list(joint)])
+
     c0, _, fig0 = cost_of(start)
+    bic0 = table3_bic(c0, 0)
     say(f"passive Table III, declared: cost {c0:.3f}")
-    current, c_cur = start, c0
+    current, c_cur, bic_cur = start, c0, bic0
     accepted: list[str] = []
     findings, rows = [], []
     for round_no in range(1, max_effects + 1):
-        best = None
+        tried = []
         for name, pars in pool.items():
             if name in accepted:
                 continue
-            free = list(pars) + [dataclasses.replace(q, initial=None) for a in accepted for q in pool[a]]
-            p, c = fit_free(current, free)
+            joint = [dataclasses.replace(q, initial=None) for a in accepted for q in pool[a]]
+            free = list(pars) + joint
+            p, c = fit_candidate(current, pars, joint)
             vals = {q.name: float(getattr(p, q.name)) for q in pars}
-            rows.append({"round": round_no, "effect": name, "parameters": vals, "cost": c})
-            say(f"round {round_no}: {name:<22s} cost {c:.4f}  {vals}")
-            if best is None or c < best[2]:
-                best = (name, p, c)
-        if best is None or best[2] > (1.0 - MIN_SCORE) * c_cur:
+            row = {"round": round_no, "effect": name, "parameters": vals, "cost": c,
+                   "bic": table3_bic(c, len(free)), "equivalent": False}
+            rows.append(row)
+            tried.append((row, p))
+            say(f"round {round_no}: {name:<22s} cost {c:.4f}  BIC {row['bic']:+.1f}  {vals}")
+        if not tried:
             break
-        accepted.append(best[0])
-        current, c_cur = best[1], best[2]
-        findings.append({"effect": best[0], "cost": c_cur,
-                         "parameters": {q.name: float(getattr(current, q.name)) for q in pool[best[0]]}})
+        best_bic = min(r["bic"] for r, _ in tried)
+        tie = [(r, p) for r, p in tried if r["bic"] <= best_bic + TABLE3_BIC_TIE]
+        for r, _ in tie:
+            r["equivalent"] = True
+        row, p = min(tie, key=lambda rp: (_restates_paper(pool[rp[0]["effect"]]), rp[0]["cost"]))
+        if row["cost"] > (1.0 - MIN_SCORE) * c_cur or row["bic"] >= bic_cur:
+            break
+        accepted.append(row["effect"])
+        current, c_cur, bic_cur = p, row["cost"], row["bic"]
+        findings.append({"effect": row["effect"], "cost": c_cur,
+                         "parameters": {q.name: float(getattr(current, q.name)) for q in pool[row["effect"]]}})
     for f in findings:  # values of the final joint fit
         f["parameters"] = {k: float(getattr(current, k)) for k in f["parameters"]}
     fig1 = passive_table3_figures(current)
@@ -630,8 +709,13 @@ def calibrate_to_table3(params: Parameters | None = None, candidates: Sequence[s
     report = {"before": table(fig0), "after": table(fig1),
               "paper": {road: {"sprung_acceleration_rms_m_s2": a, "suspension_deflection_rms_mm": d}
                         for road, (a, d) in TABLE3_PASSIVE.items()},
-              "cost_before": c0, "cost_after": c_cur, "findings": findings, "candidates": rows,
-              "note": "fitted on the passive column only, by replay with i_q = 0 (torque mode, zero target)"}
+              "cost_before": c0, "cost_after": c_cur, "bic_before": bic0, "bic_after": bic_cur,
+              "findings": findings, "candidates": rows,
+              "rule": (f"per round: lowest BIC; within {TABLE3_BIC_TIE:g} of it, one changing no paper-stated "
+                       f"value first, then lowest cost; accepted if it cuts the cost by >= {MIN_SCORE:.0%} "
+                       "and lowers the BIC"),
+              "note": "fitted on the passive column only, by replay with i_q = 0 (torque mode, zero target; "
+                      "the rocker back-drives gearbox and motor, their losses act)"}
     return current, report
 
 
@@ -661,9 +745,11 @@ def cached_table3_model(params: Parameters | None = None, cache_dir: str | os.Pa
     import hashlib
 
     start = params or Parameters()
-    key = json.dumps({"params": start.as_dict(), "candidates": TABLE3_CANDIDATES + tuple(TABLE3_EXTRA),
-                      "extra": {k: dataclasses.astuple(v) for k, v in TABLE3_EXTRA.items()},
-                      "min_score": MIN_SCORE, "windows": TABLE3_WINDOWS, "dt": TABLE3_DT_S, "version": 1},
+    # the key holds everything the calibration depends on: the pool with each candidate's
+    # bounds, the selection thresholds, the windows and the replay grid
+    pool = {k: [dataclasses.astuple(q) for q in v] for k, v in _table3_pool(None).items()}
+    key = json.dumps({"params": start.as_dict(), "pool": pool, "min_score": MIN_SCORE,
+                      "bic_tie": TABLE3_BIC_TIE, "max_nfev": TABLE3_MAX_NFEV, "grid": TABLE3_GRID, "windows": TABLE3_WINDOWS, "dt": TABLE3_DT_S, "version": 2},
                      sort_keys=True, default=str)
     digest = hashlib.sha256(key.encode()).hexdigest()[:16]
     root = Path(cache_dir or os.environ.get("PALS_CACHE_DIR") or Path.home() / ".cache" / "pals")

@@ -55,7 +55,7 @@ def _plant(name, field, lower, upper, scale, signature, initial=None):
     return Effect(name, PLANT, (EffectParameter(field, lower, upper, scale, initial),), signature)
 
 
-#: Plant effects, by name (issue 6's list).
+#: Plant effects, by name (issue 6's list, and the HSS losses of eq. (2)).
 PLANT_EFFECTS: dict[str, Effect] = {e.name: e for e in (
     _plant("rail_friction", "rail_friction_N", 0.0, 1000.0, 20.0,
            "Coulomb force on the carriage: flattened sprung acceleration at velocity reversals, "
@@ -75,6 +75,20 @@ PLANT_EFFECTS: dict[str, Effect] = {e.name: e for e in (
     _plant("gearbox_efficiency", "gearbox_efficiency", 0.3, 1.0, 0.05,
            "power-flow dependent torque loss: the actuator residual differs between motoring and "
            "generating half-cycles"),
+    # The actuator's own losses, eq. (2): T_HSS = T_em - (c_r |w| + T_rf) sign(w). Together they
+    # are the paper's "mechanical losses in the stages of the actuator and the gearbox"
+    # (Conclusion); the power-flow efficiency eta^M (eq. 3) only scales the transmitted torque,
+    # so the no-load drag of a back-driven 40:1 gearbox (seals, bearings, churning) shows here,
+    # referred to the HSS. Bounds: T_rf up to about half the continuous torque
+    # (K_e I_cont = 2.87 N*m: beyond it the drive could not move the rocker as both active
+    # schemes do); c_r up to a loss of the continuous torque at ~100 rad/s.
+    _plant("hss_friction", "hss_friction_Nm", 0.0, 1.5, 0.05,
+           "Coulomb torque on the motor shaft: a loss of constant size reversing with omega_HSS, "
+           "independent of i_q (unlike gearbox_efficiency); with the actuator back-driven "
+           "(passive) a Coulomb drag on the rocker of G T_rf / eta at the LSS"),
+    _plant("hss_damping", "hss_viscous_Nms_per_rad", 0.0, 0.03, 0.001,
+           "viscous torque on the motor shaft: a loss proportional to omega_HSS, independent of "
+           "i_q; back-driven, a damper on the rocker of G^2 c_r / eta at the LSS"),
     _plant("shaft_stiffness", "lss_stiffness_Nm_per_rad", 300.0, 30000.0, 300.0,
            "LSS twist: motor/rocker phase lag growing with frequency, LSS-angle residual in phase "
            "with the rocker torque"),

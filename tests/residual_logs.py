@@ -42,6 +42,8 @@ EFFECT_CASES = {
     "unsprung_mass": ({"unsprung_mass_kg": 70.0}, {}),
     "tyre_stiffness": ({"tyre_stiffness_N_per_m": 180000.0}, {}),
     "torque_constant": ({"torque_constant_Nm_per_A": 0.70}, {}),
+    "hss_friction": ({"hss_friction_Nm": 0.3}, {}),
+    "hss_damping": ({"hss_viscous_Nms_per_rad": 0.004}, {}),
     "sensor_delay": ({}, {"sensor.sprung_acceleration_m_s2.delay_s": 0.015}),
     "sensor_gain": ({}, {"sensor.suspension_deflection_m.gain": 1.25}),
     "sensor_offset": ({}, {"sensor.sprung_acceleration_m_s2.offset": 0.6}),

@@ -35,6 +35,8 @@ CONFUSABLE = {
     "unsprung_mass": ["tyre_stiffness", "sprung_mass"],
     "tyre_stiffness": ["unsprung_mass", "spring_nonlinearity"],
     "torque_constant": ["gearbox_efficiency", "sensor_gain"],
+    "hss_friction": ["gearbox_efficiency", "suspension_friction"],
+    "hss_damping": ["hss_friction", "gearbox_efficiency"],
     "sensor_delay": ["sensor_gain", "shaft_stiffness"],
     "sensor_gain": ["sprung_mass", "sensor_offset"],
     "sensor_offset": ["sensor_gain", "damper_asymmetry"],
