@@ -303,20 +303,19 @@ def add_plant_core(builder, params: Parameters, road_port) -> dict[str, Any]:
     Returns "systems" ("plant", "kinematics", "plant_inputs"), "command_input" (the drive's
     command InputPort, ``DRIVE_COMMAND_NAMES``: input 1 of the "plant_inputs" Multiplexer),
     "road" (the road port), "plant_input" (the Multiplexer's output,
-    ``dynamics.PLANT_SYSTEM_INPUT_NAMES``: road, command, kinematics) and "plant_output" (the
+    ``dynamics.plant_system_input_names``: road, command, acceleration coefficients) and "plant_output" (the
     plant's output: its state ``dynamics.PLANT_STATE_NAMES``, then the kinematics powers).
     """
     from pydrake.systems.primitives import Multiplexer
 
-    from drake_systems.dynamics import PLANT_INPUT_NAMES, PLANT_SYSTEM_INPUT_NAMES, make_plant_systems
+    from drake_systems.dynamics import PLANT_INPUT_NAMES, make_plant_systems
 
     plant_sys, kin_sys = make_plant_systems(params)
     plant = builder.AddNamedSystem("plant", plant_sys)
     kin = builder.AddNamedSystem("kinematics", kin_sys)
-    assert PLANT_SYSTEM_INPUT_NAMES == ROAD_NAMES + DRIVE_COMMAND_NAMES + KINEMATICS_OUTPUTS
     assert PLANT_INPUT_NAMES == ROAD_NAMES + DRIVE_COMMAND_NAMES
     plant_in = builder.AddNamedSystem(
-        "plant_inputs", Multiplexer([len(ROAD_NAMES), len(DRIVE_COMMAND_NAMES), len(KINEMATICS_OUTPUTS)]))
+        "plant_inputs", Multiplexer([len(ROAD_NAMES), len(DRIVE_COMMAND_NAMES), kin_sys.get_output_port().size()]))
     builder.Connect(plant.get_output_port(), kin.get_input_port())
     builder.Connect(road_port, plant_in.get_input_port(0))
     builder.Connect(kin.get_output_port(), plant_in.get_input_port(2))
@@ -339,21 +338,25 @@ def add_bus(builder, params: Parameters, core: dict[str, Any]):
     """
     from pydrake.systems.primitives import Demultiplexer, Multiplexer
 
-    from drake_systems.dynamics import PLANT_STATE_NAMES, PLANT_SYSTEM_INPUT_NAMES, make_plant_signals_system
+    from drake_systems.dynamics import PLANT_STATE_NAMES, make_kinematics_outputs_system, make_plant_signals_system
 
     systems = core["systems"]
     n_x = len(PLANT_STATE_NAMES)
     n_out = core["plant_output"].size()
     state = builder.AddNamedSystem("plant_state", Demultiplexer([n_x, n_out - n_x]))
     builder.Connect(core["plant_output"], state.get_input_port())
-    sig_in = builder.AddNamedSystem("plant_signals_inputs", Multiplexer([n_x, len(PLANT_SYSTEM_INPUT_NAMES)]))
+    kin = builder.AddNamedSystem("kinematics_outputs", make_kinematics_outputs_system(params))
+    builder.Connect(core["plant_output"], kin.get_input_port())
+    n_in = core["plant_input"].size()
+    sig_in = builder.AddNamedSystem("plant_signals_inputs", Multiplexer([n_x, n_in, len(KINEMATICS_OUTPUTS)]))
     builder.Connect(state.get_output_port(0), sig_in.get_input_port(0))
     builder.Connect(core["plant_input"], sig_in.get_input_port(1))
+    builder.Connect(kin.get_output_port(), sig_in.get_input_port(2))
     names = list(bus_names())
     names[names.index("drive_rocker_torque_input_Nm")] = "rocker_torque_Nm"  # what the drive reads: T_s
     signals = builder.AddNamedSystem("plant_signals", make_plant_signals_system(params, names))
     builder.Connect(sig_in.get_output_port(0), signals.get_input_port())
-    systems.update(plant_state=state, plant_signals_inputs=sig_in, plant_signals=signals)
+    systems.update(plant_state=state, kinematics_outputs=kin, plant_signals_inputs=sig_in, plant_signals=signals)
     return signals.get_output_port()
 
 

@@ -82,7 +82,9 @@ def gearbox_output_torque(t_hss, omega_hss, p: Parameters, ops=NUMPY_OPS):
     """T_LSS [N*m] of eq. (3)-(4) with the smoothed power-flow mode (module docstring)."""
     eta = p.gearbox_efficiency
     m = ops.tanh(t_hss * omega_hss / p.power_flow_smoothing_W)
-    eff = 0.5 * (1.0 + m) * eta + 0.5 * (1.0 - m) / eta
+    # (1+m)/2 eta + (1-m)/2 / eta, written with m once (the C++ interpreter evaluates every
+    # occurrence of a subexpression again)
+    eff = 0.5 * (eta + 1.0 / eta) + 0.5 * (eta - 1.0 / eta) * m
     return p.gearbox_ratio * t_hss * eff
 
 
@@ -96,7 +98,7 @@ def drive_evaluate(x: Sequence, u: Sequence, p: Parameters, ops=NUMPY_OPS) -> di
     # Current clamp with I^2t fold-back.
     i_cont, i_peak = p.current_limit_continuous_A, p.current_limit_peak_A
     e_max = (i_peak**2 - i_cont**2) * p.peak_current_time_s
-    i_lim = i_peak - (i_peak - i_cont) * _clip(i2t / e_max, 0.0, 1.0, ops)
+    i_lim = i_peak - (i_peak - i_cont) / e_max * _clip(i2t, 0.0, e_max, ops)  # clip(E / E_max, 0, 1), no division
     excess = iq * iq - i_cont**2
     i2t_dot = ops.where(i2t > 0.0, excess, ops.maximum(0.0, excess))
 

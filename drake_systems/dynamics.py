@@ -26,9 +26,6 @@ from drake_systems.shaft import SHAFT_STATE_NAMES, shaft_evaluate
 PLANT_STATE_NAMES = RIG_STATE_NAMES + SHAFT_STATE_NAMES + DRIVE_STATE_NAMES
 PLANT_INPUT_NAMES = ("road_position_m", "road_velocity_m_s", "mode_of_operation", "target_torque_Nm", "target_lss_angle_rad")
 _N_RIG, _N_SHAFT = len(RIG_STATE_NAMES), len(SHAFT_STATE_NAMES)
-#: Input of the Drake plant system (:func:`make_plant_systems`): ``PLANT_INPUT_NAMES``, then the
-#: kinematics outputs (its kinematics system's output).
-PLANT_SYSTEM_INPUT_NAMES = PLANT_INPUT_NAMES + KINEMATICS_OUTPUTS
 
 
 class PlantModel:
@@ -42,22 +39,28 @@ class PlantModel:
         """Rig at static equilibrium, key centred in the gap, drive at rest (as the Diagram starts)."""
         return np.array(self.rig.equilibrium_state() + [0.0] + [0.0] * len(DRIVE_STATE_NAMES))
 
-    def evaluate(self, x: Sequence, inputs: Sequence, ops=NUMPY_OPS, kin: Sequence | None = None) -> dict[str, Any]:
+    def evaluate(self, x: Sequence, inputs: Sequence, ops=NUMPY_OPS, kin: Sequence | None = None,
+                 coef: dict | None = None) -> dict[str, Any]:
         """``derivatives`` (len ``PLANT_STATE_NAMES``) and every schema signal of the plant.
 
-        ``kin`` (``KINEMATICS_OUTPUTS`` values; default: the polynomials at x's theta_LW) lets the
-        Drake plant take them from its kinematics system (:func:`make_plant_systems`).
+        ``kin`` (``KINEMATICS_OUTPUTS`` values) and ``coef`` (``RigModel.coefficients``: the
+        theta-only acceleration coefficients; default both: the polynomials at x's theta_LW) let
+        the Drake plant take them from its kinematics system (:func:`make_plant_systems`). The
+        accelerations are the rig's coefficient form (``RigModel.evaluate``), the shaft reads
+        the coefficients' rocker angle and beta1.
         """
         p = self.params
         xr, xb, xd = x[:_N_RIG], x[_N_RIG], x[_N_RIG + _N_SHAFT:]
         z_r, zd_r, mode, target_torque, target_angle = inputs
+        if coef is None:
+            coef = self.rig.coefficients(xr[1], ops)
         if kin is None:
             kin = self.rig.kinematics_outputs(xr[1], ops)
         lk = self.rig.linkage_from_outputs(xr[1], kin, ops)
         th_lss, w_lss = xd[5], xd[6]  # drive outputs are its states (no feedthrough)
-        shaft = shaft_evaluate(xb, [th_lss, w_lss, kin[0], kin[1] * xr[3]], p, ops)
+        shaft = shaft_evaluate(xb, [th_lss, w_lss, coef["rocker_angle_rad"], coef["beta1_rad_per_rad"] * xr[3]], p, ops)
         t_s = shaft["rocker_torque_Nm"]
-        rig = self.rig.evaluate(xr, [z_r, zd_r, t_s], ops, lk=lk)
+        rig = self.rig.evaluate(xr, [z_r, zd_r, t_s], ops, lk=lk, coef=coef)
         drive = drive_evaluate(xd, [mode, target_torque, target_angle, t_s], p, ops)
         out = {**drive, **shaft, **rig}
         out["derivatives"] = list(rig["derivatives"]) + list(shaft["derivatives"]) + list(drive["derivatives"])
@@ -82,37 +85,50 @@ def signals_numpy(x: Sequence, inputs: Sequence, params: Parameters, names: Sequ
     return np.array([float(ev[n]) for n in names])
 
 
-def _symbolic_plant(params: Parameters):
-    """(state Variables, input Variables, PlantModel.evaluate with SYMBOLIC_OPS and kinematics inputs)."""
+def plant_system_input_names(params: Parameters) -> tuple[str, ...]:
+    """Input of the Drake plant system (:func:`make_plant_systems`): ``PLANT_INPUT_NAMES``, then the
+    rig's acceleration coefficients (``RigModel.coefficient_names``: the kinematics system's output)."""
+    return PLANT_INPUT_NAMES + plant_model(params).rig.coefficient_names
+
+
+def _symbolic_plant(params: Parameters, with_kinematics: bool = False):
+    """(state Variables, input Variables, PlantModel.evaluate with SYMBOLIC_OPS): inputs
+    ``plant_system_input_names`` (+ ``KINEMATICS_OUTPUTS`` with ``with_kinematics``; without, the
+    signals that need them are not meaningful, the derivatives do not read them)."""
     import pydrake.symbolic as sym
 
     from drake_systems.symbolic_ops import SYMBOLIC_OPS
 
+    names = plant_system_input_names(params) + (KINEMATICS_OUTPUTS if with_kinematics else ())
     x = [sym.Variable(n) for n in PLANT_STATE_NAMES]
-    u = [sym.Variable(n) for n in PLANT_SYSTEM_INPUT_NAMES]
-    n_in = len(PLANT_INPUT_NAMES)
-    return x, u, plant_model(params).evaluate(x, u[:n_in], SYMBOLIC_OPS, kin=u[n_in:])
+    u = [sym.Variable(n) for n in names]
+    n_in, n_coef = len(PLANT_INPUT_NAMES), len(plant_model(params).rig.coefficient_names)
+    coef = dict(zip(names[n_in:n_in + n_coef], u[n_in:n_in + n_coef]))
+    kin = u[n_in + n_coef:] if with_kinematics else [coef["rocker_angle_rad"], coef["beta1_rad_per_rad"], 0.0, 0.0, 0.0]
+    return x, u, plant_model(params).evaluate(x, u[:n_in], SYMBOLIC_OPS, kin=kin, coef=coef)
 
 
 def make_plant_systems(params: Parameters):
     """(plant, kinematics): the Diagram's continuous plant as two C++-evaluated systems.
 
     * ``plant``: one SymbolicVectorSystem with the whole state (``PLANT_STATE_NAMES``: rig, shaft,
-      drive), input ``PLANT_SYSTEM_INPUT_NAMES`` [road, drive command, kinematics], and output
-      [state, x^1..x^n] (x the scaled theta_LW of the kinematics polynomials,
-      ``RigModel.powers``): no direct feedthrough.
-    * ``kinematics``: an AffineSystem from that output to ``KINEMATICS_OUTPUTS`` (the four-bar and
-      strut polynomials, ``RigModel.kinematics_matrix``), wired back to the plant's input.
+      drive), input ``plant_system_input_names`` [road, drive command, acceleration
+      coefficients], and output [state, x^1..x^n] (x the scaled theta_LW of the kinematics
+      polynomials, ``RigModel.powers``): no direct feedthrough.
+    * ``kinematics``: an AffineSystem from that output to the acceleration coefficients (their
+      polynomials, ``RigModel.coefficient_matrix``), wired back to the plant's input.
 
     Why one plant and not rig/shaft/drive systems (measured, 50 s passive sweep, RK3): Drake's
-    SymbolicVectorSystem copies an Environment holding *all* its variables (state + inputs) at
-    every derivative and every output evaluation, ~0.1 us per variable, and each system and
-    port in the derivative loop costs ~0.3-2 us of cache and copy work; one plant has one input
-    mux and one loop through the kinematics (the shaft torque, the drive's LSS angle and the
-    rig's rocker angle never cross a port). The powers come out of the plant's own output
-    evaluation (which the kinematics needs every evaluation anyway), so no stateless system
-    (each costs a dummy-state derivative) is in the loop. Expressions are
-    :func:`drake_systems.symbolic_ops.fold_constants`-ed (no pow() per constant factor).
+    SymbolicVectorSystem copies an Environment (a hash map) holding *all* its variables (state
+    + inputs) at every derivative and every output evaluation, ~0.07 us per variable, every
+    variable node it evaluates is a hash look-up (~0.04 us), every factor of a product a pow()
+    call (~0.02 us), and each system and port in the derivative loop costs ~0.3-2 us of cache
+    and copy work. One plant has one input mux and one loop through the kinematics (the shaft
+    torque, the drive's LSS angle and the rig's rocker angle never cross a port); the powers
+    come out of the plant's own output evaluation (which the loop needs anyway), so no stateless
+    system (each costs a dummy-state derivative) is in the loop; the rig's rows are the
+    coefficient form (``RigModel.evaluate``: no trig, no determinant in the interpreter);
+    expressions are :func:`drake_systems.symbolic_ops.fold_constants`-ed.
     """
     import numpy as np
     from pydrake.systems.primitives import AffineSystem, SymbolicVectorSystem
@@ -122,23 +138,35 @@ def make_plant_systems(params: Parameters):
     model = plant_model(params)
     x, u, ev = _symbolic_plant(params)
     dynamics = expression_vector([fold_constants(e) for e in expression_vector(ev["derivatives"])])
+    allowed = {v.get_id() for v in list(x) + list(u)}
+    assert all(v.get_id() in allowed for e in dynamics for v in e.GetVariables())
     powers = [fold_constants(e) for e in expression_vector(model.rig.powers(x[1], SYMBOLIC_OPS))]
     plant = SymbolicVectorSystem(state=np.array(x), input=np.array(u), dynamics=dynamics,
                                  output=expression_vector(list(x) + powers))
-    d, y0 = model.rig.kinematics_matrix()
+    d, y0 = model.rig.coefficient_matrix()
     kinematics = AffineSystem(D=np.hstack([np.zeros((d.shape[0], len(x))), d]), y0=y0)
     return plant, kinematics
 
 
+def make_kinematics_outputs_system(params: Parameters):
+    """AffineSystem: the plant's output [state, powers] -> ``KINEMATICS_OUTPUTS`` (for the bus)."""
+    import numpy as np
+    from pydrake.systems.primitives import AffineSystem
+
+    d, y0 = plant_model(params).rig.kinematics_matrix()
+    return AffineSystem(D=np.hstack([np.zeros((d.shape[0], len(PLANT_STATE_NAMES))), d]), y0=y0)
+
+
 def make_plant_signals_system(params: Parameters, names: Sequence[str]):
-    """Stateless SymbolicVectorSystem: input [state, ``PLANT_SYSTEM_INPUT_NAMES``] -> signals ``names``.
+    """Stateless SymbolicVectorSystem: input [state, ``plant_system_input_names``,
+    ``KINEMATICS_OUTPUTS``] -> signals ``names``.
 
     ``names``: any key of :meth:`PlantModel.evaluate` (schema signals of the plant, the command,
-    the road), or a kinematics output.
+    the road), or an input name.
     """
     from drake_systems.symbolic_ops import fold_constants, stateless_system
 
-    x, u, ev = _symbolic_plant(params)
+    x, u, ev = _symbolic_plant(params, with_kinematics=True)
     values = dict(ev)
-    values.update(zip(PLANT_SYSTEM_INPUT_NAMES, u))
+    values.update(zip(plant_system_input_names(params) + KINEMATICS_OUTPUTS, u))
     return stateless_system(list(x) + list(u), [fold_constants(values[n]) for n in names])

@@ -121,6 +121,25 @@ def linkage(theta, p: Parameters, ops=NUMPY_OPS) -> Linkage:
 KINEMATICS_RANGE_RAD = (-0.15, 0.25)
 ROCKER_POLY_DEGREE = 14  #: theta_RC error < 1e-10 rad, beta1 < 1e-7 relative over the range
 STRUT_POLY_DEGREE = 10  #: l_SD error < 1e-12 m
+#: Degree of the fits of the theta-only acceleration coefficients (``ACCELERATION_COEFFICIENTS``):
+#: each within 1e-12 of its largest value over the range of the functions it fits (tested).
+COEFFICIENT_POLY_DEGREE = 16
+
+#: theta_LW-only coefficients of the plant's accelerations (:meth:`RigModel.acceleration_coefficients`):
+#: the shaft's rocker angle from equilibrium [rad] and beta1 [rad/rad], the wheel height from
+#: equilibrium l_w sin(th) - z_W0 [m] and beta2 = l_w cos(th) [m/rad], then with
+#: A = m_s beta2/det, B = m11/det, C = m_u beta2/det, D = (m22 - m_u beta2^2)/det, E = m22/det
+#: (det = m11 m22 - m12^2, the mass matrix's determinant) the products the two rows multiply
+#: the tyre force F, the shaft torque T_s, the strut stretch e = l_SD - l_SD0, the strut rate
+#: and thetadot^2 by (see ``RigModel.evaluate``).
+ACCELERATION_COEFFICIENTS = (
+    "rocker_angle_rad", "beta1_rad_per_rad", "wheel_height_m", "beta2_m_per_rad",
+    "th_tyre", "th_shaft", "th_strut_stretch", "th_strut_rate", "th_velocity",
+    "z_tyre", "z_shaft", "z_strut_stretch", "z_strut_rate", "z_velocity",
+)
+#: Added to ``ACCELERATION_COEFFICIENTS`` when a friction or candidate strut effect is on
+#: (``RigModel.coefficient_names``): B, C, E and the strut's l_SD, beta3 and the scrub rate.
+EXTRA_COEFFICIENTS = ("inv_mass_b", "inv_mass_c", "inv_mass_e", "strut_length_m", "beta3_m_per_rad", "scrub_rate_m_per_rad")
 
 
 class Poly1D:
@@ -187,6 +206,13 @@ class RigModel:
         self.rocker_poly = Poly1D(lambda t: linkage(t, p).rocker_angle, th0 + lo, th0 + hi, ROCKER_POLY_DEGREE)
         self.strut_poly = Poly1D(lambda t: linkage(t, p).strut_length, th0 + lo, th0 + hi, STRUT_POLY_DEGREE)
         self.strut_length_eq_m = float(self.strut_poly.value(th0))  #: l_SD,eq of the progressive term
+        # theta-only acceleration coefficients, fitted in the same x as the four-bar polynomials
+        self.coefficient_names = ACCELERATION_COEFFICIENTS + (EXTRA_COEFFICIENTS if self.has_extra_forces else ())
+        self.coefficient_polys = {
+            name: Poly1D(lambda t, n=name: self.exact_coefficients(t)[n], th0 + lo, th0 + hi,
+                         min(COEFFICIENT_POLY_DEGREE, ROCKER_POLY_DEGREE) if name in ("rocker_angle_rad", "beta1_rad_per_rad") else COEFFICIENT_POLY_DEGREE)
+            for name in self.coefficient_names
+        }
 
     def equilibrium_state(self) -> list[float]:
         """[z_s, theta_LW, zdot_s, thetadot_LW] at static equilibrium."""
@@ -194,8 +220,60 @@ class RigModel:
 
     @property
     def n_powers(self) -> int:
-        """Number of powers x^1..x^n of the kinematics polynomials."""
-        return ROCKER_POLY_DEGREE
+        """Number of powers x^1..x^n of the kinematics and coefficient polynomials."""
+        return max(ROCKER_POLY_DEGREE, COEFFICIENT_POLY_DEGREE)
+
+    @property
+    def has_extra_forces(self) -> bool:
+        """A friction or candidate strut effect is on (they need ``EXTRA_COEFFICIENTS``)."""
+        p = self.p
+        return bool(p.plate_friction_coefficient or p.rail_friction_N or p.strut_damping_asymmetry
+                    or p.strut_progressive_stiffness_N_per_m3 or p.suspension_friction_N)
+
+    def exact_coefficients(self, theta) -> dict:
+        """The ``coefficient_names`` values from the model's kinematics (:meth:`kinematics`: the
+        four-bar polynomials and exact wheel trig) by the mass-matrix formulas; numpy, vectorized."""
+        import numpy as np
+
+        p = self.p
+        lk = self.kinematics(np.asarray(theta, dtype=float))
+        m_s, m_u, j_l = p.sprung_mass_kg, p.unsprung_mass_kg, p.rocker_inertia_kgm2
+        m11, m12 = m_s + m_u, m_u * lk.beta2
+        m22 = m_u * p.wishbone_length_m**2 + j_l * lk.beta1 * lk.beta1
+        det = m11 * m22 - m12 * m12
+        a, b, c = m_s * lk.beta2 / det, m11 / det, m12 / det
+        d, e = (m22 - m_u * lk.beta2 * lk.beta2) / det, m22 / det
+        stretch = lk.strut_length - self.strut_free_length_m
+        h2 = j_l * lk.beta1 * lk.dbeta1  # h2 / thetadot^2
+        h1 = m_u * lk.dbeta2  # h1 / thetadot^2
+        return {
+            "rocker_angle_rad": lk.rocker_angle - self.rocker_angle0_rad, "beta1_rad_per_rad": lk.beta1,
+            "wheel_height_m": lk.wheel_z - self.wheel_z0_m, "beta2_m_per_rad": lk.beta2,
+            "th_tyre": a, "th_shaft": b * lk.beta1, "th_strut_stretch": b * lk.beta3 * stretch,
+            "th_strut_rate": b * lk.beta3 * lk.beta3, "th_velocity": b * h2 - c * h1,
+            "z_tyre": d, "z_shaft": c * lk.beta1, "z_strut_stretch": c * lk.beta3 * stretch,
+            "z_strut_rate": c * lk.beta3 * lk.beta3, "z_velocity": c * h2 - e * h1,
+            "inv_mass_b": b, "inv_mass_c": c, "inv_mass_e": e, "strut_length_m": lk.strut_length,
+            "beta3_m_per_rad": lk.beta3, "scrub_rate_m_per_rad": lk.scrub_rate,
+        }
+
+    def coefficient_matrix(self):
+        """(D [k x n], y0 [k]) with the ``coefficient_names`` values = D @ powers + y0 (an AffineSystem)."""
+        import numpy as np
+
+        names = self.coefficient_names
+        d = np.zeros((len(names), self.n_powers))
+        y0 = np.zeros(len(names))
+        for i, name in enumerate(names):
+            coef = self.coefficient_polys[name].coef
+            y0[i] = coef[0]
+            d[i, : len(coef) - 1] = coef[1:]
+        return d, y0
+
+    def coefficients(self, theta, ops=NUMPY_OPS) -> dict:
+        """The ``coefficient_names`` values at theta_LW [rad] (same sums as the AffineSystem)."""
+        pw = self.powers(theta, ops)
+        return {n: Poly1D.combine(self.coefficient_polys[n].coef, pw) for n in self.coefficient_names}
 
     def powers(self, theta, ops=NUMPY_OPS) -> list:
         """[x^1, ..., x^n], x = (theta_LW - centre)/half_width (same x for both polynomials)."""
@@ -241,13 +319,55 @@ class RigModel:
         """The :class:`Linkage` the dynamics use: polynomial four-bar/strut, exact wheel trig."""
         return self.linkage_from_outputs(theta, self.kinematics_outputs(theta, ops), ops)
 
-    def evaluate(self, x: Sequence, u: Sequence, ops=NUMPY_OPS, lk: Linkage | None = None) -> dict[str, Any]:
+    def _extra_strut_tension(self, l_sd, l_sd_rate, ops):
+        """Candidate strut effects' tension [N] (0 at their defaults): damping asymmetry, progressive term."""
+        p = self.p
+        out = 0.0 * l_sd_rate
+        if p.strut_damping_asymmetry:
+            out = out + p.strut_damping_asymmetry * p.strut_damping_Ns_per_m * l_sd_rate * ops.tanh(
+                l_sd_rate / p.strut_damping_asymmetry_speed_m_s)
+        if p.strut_progressive_stiffness_N_per_m3:
+            stretch = l_sd - self.strut_length_eq_m
+            out = out + p.strut_progressive_stiffness_N_per_m3 * stretch * stretch * stretch
+        return out
+
+    def _plate_friction(self, f_tz, scrub_rate, thd, ops):
+        """Lateral tyre/plate friction F_ty [N] (0 by default)."""
+        p = self.p
+        if not p.plate_friction_coefficient:
+            return 0.0 * f_tz
+        return -p.plate_friction_coefficient * f_tz * ops.tanh(scrub_rate * thd / p.plate_friction_speed_m_s)
+
+    def _rail_friction(self, zd_s, ops):
+        """Carriage rail friction [N] (0 by default)."""
+        p = self.p
+        if not p.rail_friction_N:
+            return 0.0 * zd_s
+        return -p.rail_friction_N * ops.tanh(zd_s / p.rail_friction_speed_m_s)
+
+    def _extra_theta_forces(self, f_tz, scrub_rate, beta2, thd, ops):
+        """Generalized theta forces [N*m/rad] of the plate friction (through the scrub) and the
+        suspension's Coulomb friction (along l_s)."""
+        p = self.p
+        out = self._plate_friction(f_tz, scrub_rate, thd, ops) * scrub_rate
+        if p.suspension_friction_N:
+            out = out - p.suspension_friction_N * ops.tanh(beta2 * thd / p.suspension_friction_speed_m_s) * beta2
+        return out
+
+    def evaluate(self, x: Sequence, u: Sequence, ops=NUMPY_OPS, lk: Linkage | None = None,
+                 coef: dict | None = None) -> dict[str, Any]:
         """Derivatives and every signal at state x, input u = [z_r, zdot_r, T_s].
 
         ``lk`` (default: :meth:`kinematics` at x's theta) lets the Drake systems pass the four-bar
         values in as inputs from the separate kinematics system. Keys: ``derivatives`` (4
         entries), the names of ``RIG_STATE_NAMES``, ``RIG_SIGNAL_NAMES``, the rocker angle/speed, plus
         ``thetaddot_lw_rad_s2``.
+
+        ``coef`` (:meth:`coefficients` values, what the plant uses): the accelerations in the
+        coefficient form, the mass-matrix solve below with its theta-only factors precomputed
+        (:meth:`exact_coefficients`, fitted to < 1e-12), so the C++ interpreter evaluates each
+        row as a handful of products of state terms (no trig, no determinant); the tyre uses the
+        coefficients' wheel height and beta2 (the wheel signals stay exact trig).
         """
         p = self.p
         z_s, th, zd_s, thd = x
@@ -269,38 +389,33 @@ class RigModel:
         # Strut along G-E (tension positive here; the schema logs compression positive).
         l_sd_rate = lk.beta3 * thd
         strut_tension = p.strut_stiffness_N_per_m * (lk.strut_length - self.strut_free_length_m) + p.strut_damping_Ns_per_m * l_sd_rate
-        if p.strut_damping_asymmetry:  # candidate effects (module docstring); absent at their defaults
-            strut_tension = strut_tension + p.strut_damping_asymmetry * p.strut_damping_Ns_per_m * l_sd_rate * ops.tanh(
-                l_sd_rate / p.strut_damping_asymmetry_speed_m_s)
-        if p.strut_progressive_stiffness_N_per_m3:
-            stretch = lk.strut_length - self.strut_length_eq_m
-            strut_tension = strut_tension + p.strut_progressive_stiffness_N_per_m3 * stretch * stretch * stretch
+        if self.has_extra_forces:  # candidate effects (module docstring); absent at their defaults
+            strut_tension = strut_tension + self._extra_strut_tension(lk.strut_length, l_sd_rate, ops)
 
         # Tyre: unilateral spring-damper, no tension.
         z_u = z_s + (lk.wheel_z - self.wheel_z0_m)
         zd_u = zd_s + lk.beta2 * thd
-        compression = z_r - z_u + self.tyre_precompression_m
-        compression_rate = zd_r - zd_u
+        if coef is None:
+            compression = z_r - z_u + self.tyre_precompression_m
+            compression_rate = zd_r - zd_u
+        else:
+            compression = z_r - z_s - coef["wheel_height_m"] + self.tyre_precompression_m
+            compression_rate = zd_r - zd_s - coef["beta2_m_per_rad"] * thd
         f_tz = ops.where(
             compression > 0.0,
             ops.maximum(0.0, p.tyre_stiffness_N_per_m * compression + p.tyre_damping_Ns_per_m * compression_rate),
             0.0,
         )
         # the practical rig's frictions (default 0: then left out of the expressions)
-        yd_w = lk.scrub_rate * thd
-        f_ty = 0.0 * f_tz
-        if p.plate_friction_coefficient:
-            f_ty = -p.plate_friction_coefficient * f_tz * ops.tanh(yd_w / p.plate_friction_speed_m_s)
-        f_rail = 0.0 * zd_s
-        if p.rail_friction_N:
-            f_rail = -p.rail_friction_N * ops.tanh(zd_s / p.rail_friction_speed_m_s)
+        f_ty = self._plate_friction(f_tz, lk.scrub_rate, thd, ops)
+        f_rail = self._rail_friction(zd_s, ops)
 
         # Generalized forces Q = [Q_z, Q_th] (module docstring), split for the 2x2 solve below:
         # Q_z = F + f_rail - m11 g,  Q_th = (F - m_u g) beta2 + w_th, with w_th every theta force
         # but the tyre's vertical one and gravity (the shaft, the strut, the plate friction).
-        w_th = t_s * lk.beta1 - strut_tension * lk.beta3 + f_ty * lk.scrub_rate
-        if p.suspension_friction_N:
-            w_th = w_th - p.suspension_friction_N * ops.tanh(lk.beta2 * thd / p.suspension_friction_speed_m_s) * lk.beta2
+        w_th = t_s * lk.beta1 - strut_tension * lk.beta3
+        if self.has_extra_forces:
+            w_th = w_th + self._extra_theta_forces(f_tz, lk.scrub_rate, lk.beta2, thd, ops)
         # [zdd, thdd] = M^-1 (Q - h) by Cramer's rule, with r1 = Q_z - h1, r2 = Q_th - h2 multiplied
         # out so the tyre force (a long unilateral expression) and w_th (holds the shaft torque)
         # appear once per row, and gravity drops out of the theta row exactly
@@ -309,12 +424,32 @@ class RigModel:
         #   m22 r1 - m12 r2 = (m22 - m_u beta2^2) F + m22 (f_rail - m11 g - h1) - m12 (w_th - h2 - m_u g beta2)
         # (C++-evaluated Expressions have no common-subexpression elimination: each use of a
         # subexpression is evaluated again at every derivative evaluation).
-        det = m11 * m22 - m12 * m12
-        n_th = m_s * lk.beta2 * f_tz + m11 * (w_th - h2) - m12 * (f_rail - h1)
-        n_z = (m22 - m_u * lk.beta2 * lk.beta2) * f_tz + m22 * (f_rail - m11 * grav - h1) - m12 * (
-            w_th - h2 - m_u * grav * lk.beta2)
-        zdd_s = n_z / det
-        thdd = n_th / det
+        if coef is None:
+            det = m11 * m22 - m12 * m12
+            n_th = m_s * lk.beta2 * f_tz + m11 * (w_th - h2) - m12 * (f_rail - h1)
+            n_z = (m22 - m_u * lk.beta2 * lk.beta2) * f_tz + m22 * (f_rail - m11 * grav - h1) - m12 * (
+                w_th - h2 - m_u * grav * lk.beta2)
+            zdd_s = n_z / det
+            thdd = n_th / det
+        else:
+            # The same two rows divided through by det (``exact_coefficients``):
+            #   thdd = A F + B beta1 T_s - k_SD B beta3 e - c_SD B beta3^2 thd - (B h2' - C h1') thd^2 + [B X - C f_rail]
+            #   zdd  = D F - C beta1 T_s + k_SD C beta3 e + c_SD C beta3^2 thd + (C h2' - E h1') thd^2 - g + [E f_rail - C X]
+            # (h1 = h1' thd^2, h2 = h2' thd^2), with X = w_th - beta1 T_s + beta3 S0 the frictions' and
+            # candidate effects' theta forces (S0 = the linear strut tension) when any is on.
+            c = coef
+            k_sd, c_sd = p.strut_stiffness_N_per_m, p.strut_damping_Ns_per_m
+            thd2 = thd * thd
+            thdd = (c["th_tyre"] * f_tz + c["th_shaft"] * t_s - k_sd * c["th_strut_stretch"]
+                    - c_sd * c["th_strut_rate"] * thd - c["th_velocity"] * thd2)
+            zdd_s = (c["z_tyre"] * f_tz - c["z_shaft"] * t_s + k_sd * c["z_strut_stretch"]
+                     + c_sd * c["z_strut_rate"] * thd + c["z_velocity"] * thd2 - grav)
+            if self.has_extra_forces:
+                extra_strut = self._extra_strut_tension(c["strut_length_m"], c["beta3_m_per_rad"] * thd, ops)
+                x_th = -extra_strut * c["beta3_m_per_rad"] + self._extra_theta_forces(
+                    f_tz, c["scrub_rate_m_per_rad"], c["beta2_m_per_rad"], thd, ops)
+                thdd = thdd + c["inv_mass_b"] * x_th - c["inv_mass_c"] * f_rail
+                zdd_s = zdd_s + c["inv_mass_e"] * f_rail - c["inv_mass_c"] * x_th
 
         return {
             "derivatives": [zd_s, thd, zdd_s, thdd],

@@ -182,3 +182,24 @@ def test_rail_and_plate_friction_oppose_motion(model):
     assert float(ev["tyre_lateral_force_N"]) == pytest.approx(-0.1 * float(ev["tyre_force_N"]) * np.tanh(yd / p.plate_friction_speed_m_s))
     assert float(ev["tyre_lateral_force_N"]) * yd < 0
     assert float(ev["derivatives"][2]) < float(ev0["derivatives"][2])  # rail friction brakes the rise
+
+
+@pytest.mark.parametrize("overrides", [{}, {
+    "rail_friction_N": 20.0, "plate_friction_coefficient": 0.3, "strut_damping_asymmetry": 0.2,
+    "strut_progressive_stiffness_N_per_m3": 1e7, "suspension_friction_N": 15.0}])
+def test_coefficient_form_equals_the_mass_matrix_solve(overrides):
+    """The plant's accelerations (theta-only coefficients fitted as polynomials, RigModel.coefficients)
+    equal the mass-matrix solve with the same kinematics, also with every friction and strut effect on."""
+    m = RigModel(P.with_overrides(overrides) if overrides else P)
+    lo, hi = KINEMATICS_RANGE_RAD
+    th = m.theta0_rad + np.linspace(lo, hi, 401)
+    exact, fit = m.exact_coefficients(th), m.coefficients(th)
+    for name in m.coefficient_names:
+        assert np.max(np.abs(fit[name] - exact[name])) <= 2e-10 * np.max(np.abs(exact[name])), name
+    rng = np.random.default_rng(3)
+    for _ in range(100):
+        x = [rng.normal(0, 0.01), m.theta0_rad + rng.uniform(lo, hi), rng.normal(0, 0.3), rng.normal(0, 2.0)]
+        u = [rng.normal(0, 0.02), rng.normal(0, 0.3), rng.normal(0, 20.0)]
+        ref = m.evaluate(x, u)["derivatives"]
+        got = m.evaluate(x, u, coef=m.coefficients(x[1]))["derivatives"]
+        assert got == pytest.approx(ref, rel=1e-9, abs=1e-9)
