@@ -739,7 +739,8 @@ def cached_table3_model(params: Parameters | None = None, cache_dir: str | os.Pa
     """The Table III calibration as a model file, computed once per starting model.
 
     Cached in ``$PALS_CACHE_DIR`` (or ``~/.cache/pals``, as the H-inf synthesis) under a hash of
-    the starting parameters, the candidate list and this module's thresholds; returns
+    the starting parameters, the candidate pool with every candidate's bounds, and the selection
+    rule's constants (a changed calibration is a new entry, never the old one); returns
     ``(path, report)``. For ``pals table3 --calibrated`` without a file of its own.
     """
     import hashlib
