@@ -128,7 +128,8 @@ def drive_evaluate(x: Sequence, u: Sequence, p: Parameters, ops=NUMPY_OPS) -> di
     kp_i, ti_i, v_lim = p.current_kp_V_per_A, p.current_ti_s, p.voltage_limit_V
     vq_unsat = kp_i * e_i + i_int
     vq = _clip(vq_unsat, -v_lim, v_lim, ops)
-    i_int_dot = kp_i / ti_i * e_i + (vq - vq_unsat) / ti_i
+    # kp/ti e_i + (vq - vq_unsat)/ti, with vq_unsat = kp e_i + I_i: the integral tracks vq
+    i_int_dot = (vq - i_int) / ti_i
     iq_dot = (vq - p.stator_resistance_ohm * iq - p.back_emf_V_per_rad_s * w_hss) / p.q_inductance_H
 
     # Torque flow, eqs. (1)-(5).

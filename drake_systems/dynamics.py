@@ -26,6 +26,13 @@ from drake_systems.shaft import SHAFT_STATE_NAMES, shaft_evaluate
 PLANT_STATE_NAMES = RIG_STATE_NAMES + SHAFT_STATE_NAMES + DRIVE_STATE_NAMES
 PLANT_INPUT_NAMES = ("road_position_m", "road_velocity_m_s", "mode_of_operation", "target_torque_Nm", "target_lss_angle_rad")
 _N_RIG, _N_SHAFT = len(RIG_STATE_NAMES), len(SHAFT_STATE_NAMES)
+#: Affine functions of the state and theta_LW's polynomials the plant's kinematics system forms
+#: (``PlantModel.feature_matrix``) so the plant's expressions read one variable instead of
+#: their terms: the shaft's omega_LSS + (k/c)(theta_LSS - theta_RC) [rad/s] and the tyre's
+#: compression without the road, d0 - z_s - (z_W - z_W0) [m].
+PLANT_FEATURES = ("shaft_spring_rate_rad_s", "tyre_compression_offset_m")
+#: Rig coefficients the plant does not read (the features carry them).
+_FEATURE_COEFFICIENTS = ("rocker_angle_rad", "wheel_height_m")
 
 
 class PlantModel:
@@ -39,26 +46,56 @@ class PlantModel:
         """Rig at static equilibrium, key centred in the gap, drive at rest (as the Diagram starts)."""
         return np.array(self.rig.equilibrium_state() + [0.0] + [0.0] * len(DRIVE_STATE_NAMES))
 
+    def coefficients(self, x: Sequence, ops=NUMPY_OPS) -> dict:
+        """``plant_coefficient_names`` values at state x: the rig's theta-only acceleration
+        coefficients and the affine ``PLANT_FEATURES`` (what the plant's kinematics system outputs)."""
+        p = self.params
+        c = self.rig.coefficients(x[1], ops)
+        k_over_c = p.lss_stiffness_Nm_per_rad / p.lss_damping_Nms_per_rad
+        i_lss, i_wlss = PLANT_STATE_NAMES.index("theta_lss"), PLANT_STATE_NAMES.index("omega_lss")
+        c["shaft_spring_rate_rad_s"] = x[i_wlss] + k_over_c * (x[i_lss] - c["rocker_angle_rad"])
+        c["tyre_compression_offset_m"] = self.rig.tyre_precompression_m - x[0] - c["wheel_height_m"]
+        return c
+
+    def feature_matrix(self):
+        """(F [n_features x (n_state + n_powers)], f0): ``PLANT_FEATURES`` = F @ [state, powers] + f0."""
+        p = self.params
+        d, y0 = self.rig.coefficient_matrix()
+        rows = {n: i for i, n in enumerate(self.rig.coefficient_names)}
+        n_x = len(PLANT_STATE_NAMES)
+        f = np.zeros((len(PLANT_FEATURES), n_x + d.shape[1]))
+        f0 = np.zeros(len(PLANT_FEATURES))
+        k_over_c = p.lss_stiffness_Nm_per_rad / p.lss_damping_Nms_per_rad
+        f[0, PLANT_STATE_NAMES.index("omega_lss")] = 1.0
+        f[0, PLANT_STATE_NAMES.index("theta_lss")] = k_over_c
+        f[0, n_x:] = -k_over_c * d[rows["rocker_angle_rad"]]
+        f0[0] = -k_over_c * y0[rows["rocker_angle_rad"]]
+        f[1, 0] = -1.0
+        f[1, n_x:] = -d[rows["wheel_height_m"]]
+        f0[1] = self.rig.tyre_precompression_m - y0[rows["wheel_height_m"]]
+        return f, f0
+
     def evaluate(self, x: Sequence, inputs: Sequence, ops=NUMPY_OPS, kin: Sequence | None = None,
                  coef: dict | None = None) -> dict[str, Any]:
         """``derivatives`` (len ``PLANT_STATE_NAMES``) and every schema signal of the plant.
 
-        ``kin`` (``KINEMATICS_OUTPUTS`` values) and ``coef`` (``RigModel.coefficients``: the
-        theta-only acceleration coefficients; default both: the polynomials at x's theta_LW) let
-        the Drake plant take them from its kinematics system (:func:`make_plant_systems`). The
-        accelerations are the rig's coefficient form (``RigModel.evaluate``), the shaft reads
-        the coefficients' rocker angle and beta1.
+        ``kin`` (``KINEMATICS_OUTPUTS`` values) and ``coef`` (:meth:`coefficients`: the rig's
+        theta-only acceleration coefficients and the ``PLANT_FEATURES``; default both: the
+        polynomials at x) let the Drake plant take them from its kinematics system
+        (:func:`make_plant_systems`). The accelerations are the rig's coefficient form
+        (``RigModel.evaluate``), the shaft reads the coefficients' spring rate and beta1.
         """
         p = self.params
         xr, xb, xd = x[:_N_RIG], x[_N_RIG], x[_N_RIG + _N_SHAFT:]
         z_r, zd_r, mode, target_torque, target_angle = inputs
         if coef is None:
-            coef = self.rig.coefficients(xr[1], ops)
+            coef = self.coefficients(x, ops)
         if kin is None:
             kin = self.rig.kinematics_outputs(xr[1], ops)
         lk = self.rig.linkage_from_outputs(xr[1], kin, ops)
         th_lss, w_lss = xd[5], xd[6]  # drive outputs are its states (no feedthrough)
-        shaft = shaft_evaluate(xb, [th_lss, w_lss, coef["rocker_angle_rad"], coef["beta1_rad_per_rad"] * xr[3]], p, ops)
+        shaft = shaft_evaluate(xb, [th_lss, w_lss, kin[0], coef["beta1_rad_per_rad"] * xr[3]], p, ops,
+                               spring_rate=coef["shaft_spring_rate_rad_s"])
         t_s = shaft["rocker_torque_Nm"]
         rig = self.rig.evaluate(xr, [z_r, zd_r, t_s], ops, lk=lk, coef=coef)
         drive = drive_evaluate(xd, [mode, target_torque, target_angle, t_s], p, ops)
@@ -88,7 +125,13 @@ def signals_numpy(x: Sequence, inputs: Sequence, params: Parameters, names: Sequ
 def plant_system_input_names(params: Parameters) -> tuple[str, ...]:
     """Input of the Drake plant system (:func:`make_plant_systems`): ``PLANT_INPUT_NAMES``, then the
     rig's acceleration coefficients (``RigModel.coefficient_names``: the kinematics system's output)."""
-    return PLANT_INPUT_NAMES + plant_model(params).rig.coefficient_names
+    return PLANT_INPUT_NAMES + plant_coefficient_names(params)
+
+
+def plant_coefficient_names(params: Parameters) -> tuple[str, ...]:
+    """The kinematics system's outputs: the rig coefficients the plant reads, then ``PLANT_FEATURES``."""
+    names = plant_model(params).rig.coefficient_names
+    return tuple(n for n in names if n not in _FEATURE_COEFFICIENTS) + PLANT_FEATURES
 
 
 def _symbolic_plant(params: Parameters, with_kinematics: bool = False):
@@ -102,9 +145,9 @@ def _symbolic_plant(params: Parameters, with_kinematics: bool = False):
     names = plant_system_input_names(params) + (KINEMATICS_OUTPUTS if with_kinematics else ())
     x = [sym.Variable(n) for n in PLANT_STATE_NAMES]
     u = [sym.Variable(n) for n in names]
-    n_in, n_coef = len(PLANT_INPUT_NAMES), len(plant_model(params).rig.coefficient_names)
+    n_in, n_coef = len(PLANT_INPUT_NAMES), len(plant_coefficient_names(params))
     coef = dict(zip(names[n_in:n_in + n_coef], u[n_in:n_in + n_coef]))
-    kin = u[n_in + n_coef:] if with_kinematics else [coef["rocker_angle_rad"], coef["beta1_rad_per_rad"], 0.0, 0.0, 0.0]
+    kin = u[n_in + n_coef:] if with_kinematics else [0.0, coef["beta1_rad_per_rad"], 0.0, 0.0, 0.0]
     return x, u, plant_model(params).evaluate(x, u[:n_in], SYMBOLIC_OPS, kin=kin, coef=coef)
 
 
@@ -144,7 +187,10 @@ def make_plant_systems(params: Parameters):
     plant = SymbolicVectorSystem(state=np.array(x), input=np.array(u), dynamics=dynamics,
                                  output=expression_vector(list(x) + powers))
     d, y0 = model.rig.coefficient_matrix()
-    kinematics = AffineSystem(D=np.hstack([np.zeros((d.shape[0], len(x))), d]), y0=y0)
+    keep = [i for i, n in enumerate(model.rig.coefficient_names) if n not in _FEATURE_COEFFICIENTS]
+    f, f0 = model.feature_matrix()
+    kinematics = AffineSystem(D=np.vstack([np.hstack([np.zeros((len(keep), len(x))), d[keep]]), f]),
+                              y0=np.concatenate([y0[keep], f0]))
     return plant, kinematics
 
 

@@ -398,6 +398,9 @@ class RigModel:
         if coef is None:
             compression = z_r - z_u + self.tyre_precompression_m
             compression_rate = zd_r - zd_u
+        elif "tyre_compression_offset_m" in coef:  # -z_s - wheel height + d0, precomputed (the plant's)
+            compression = z_r + coef["tyre_compression_offset_m"]
+            compression_rate = zd_r - zd_s - coef["beta2_m_per_rad"] * thd
         else:
             compression = z_r - z_s - coef["wheel_height_m"] + self.tyre_precompression_m
             compression_rate = zd_r - zd_s - coef["beta2_m_per_rad"] * thd

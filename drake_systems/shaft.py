@@ -53,17 +53,27 @@ SHAFT_SYSTEM_INPUT_NAMES = (
 SHAFT_OUTPUTS = ("rocker_torque_Nm", "backlash_angle_rad", "backlash_contact")
 
 
-def shaft_evaluate(theta_b, u: Sequence, p: Parameters, ops=NUMPY_OPS) -> dict[str, Any]:
-    """thetadot_b [rad/s], T_s [N*m], clamped theta_b [rad], contact flag, twist rate [rad/s]."""
+def shaft_evaluate(theta_b, u: Sequence, p: Parameters, ops=NUMPY_OPS, spring_rate=None) -> dict[str, Any]:
+    """thetadot_b [rad/s], T_s [N*m], clamped theta_b [rad], contact flag, twist rate [rad/s].
+
+    ``spring_rate`` [rad/s]: omega_LSS + (k/c) (theta_LSS - theta_RC) precomputed (the plant's
+    kinematics system forms it, an affine function of the state); default from ``u``.
+    """
     th_lss, w_lss, th_rc, w_rc = u
     alpha = p.backlash_half_gap_rad
     k, c = p.lss_stiffness_Nm_per_rad, p.lss_damping_Nms_per_rad
     th_b = ops.minimum(ops.maximum(theta_b, -alpha), alpha)
     th_d, w_d = th_lss - th_rc, w_lss - w_rc
-    g = w_d + (k / c) * (th_d - th_b)
+    if spring_rate is None:
+        spring_rate = w_lss + (k / c) * th_d
+    # g = w_d + (k/c) (th_d - th_b) with th_b clamped: in contact the clamp is exactly +-alpha, in
+    # the gap theta_b itself, so each branch uses its own g (same values, no clamp to evaluate)
+    g_up = spring_rate - w_rc - (k / c) * alpha
+    g_lo = spring_rate - w_rc + (k / c) * alpha
+    g_gap = spring_rate - w_rc - (k / c) * theta_b
     upper, lower = theta_b >= alpha, theta_b <= -alpha
-    th_b_dot = ops.where(upper, ops.minimum(0.0, g), ops.where(lower, ops.maximum(0.0, g), g))
-    t_s = c * ops.where(upper, ops.maximum(0.0, g), ops.where(lower, ops.minimum(0.0, g), 0.0))
+    th_b_dot = ops.where(upper, ops.minimum(0.0, g_up), ops.where(lower, ops.maximum(0.0, g_lo), g_gap))
+    t_s = c * ops.where(upper, ops.maximum(0.0, g_up), ops.where(lower, ops.minimum(0.0, g_lo), 0.0))
     return {
         "derivatives": [th_b_dot],
         "rocker_torque_Nm": t_s,
