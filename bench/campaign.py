@@ -441,10 +441,12 @@ class Rig:
     """Logger (candump capture), drive and controller as real-time processes in ``ns``."""
 
     def __init__(self, ns: Netns, tmp: Path, rate: int, duration_s: float, law: str = "test",
-                 timeout_periods: int | None = None):
+                 timeout_periods: int | None = None, max_recoveries: int | None = None):
         self.extra_drive = (("--rpdo-timeout-periods", str(timeout_periods))
                             if timeout_periods else ())
         extra_ctl = (("--tpdo-timeout-periods", str(timeout_periods)) if timeout_periods else ())
+        if max_recoveries is not None:
+            extra_ctl += ("--max-recoveries", str(max_recoveries))
         self.ns, self.tmp, self.rate = ns, tmp, rate
         self.cap = tmp / "cap.log"
         self.logger = ns.pals("bridge", "log", *BUS, "--out", str(self.cap), "--summary",
@@ -499,13 +501,14 @@ class Rig:
 
 
 def start_rig(ns: Netns, tmp: Path, rate: int, duration_s: float, attempts: int = 2,
-              timeout_periods: int | None = None) -> Rig:
+              timeout_periods: int | None = None, max_recoveries: int | None = None) -> Rig:
     """A rig that reached operation enabled; retried once (a loaded machine can miss the
     drive's 3-period RPDO deadline while the nodes start, which ends that run)."""
     for k in range(attempts):
         sub = tmp / f"try{k}"
         sub.mkdir(parents=True, exist_ok=True)
-        rig = Rig(ns, sub, rate, duration_s, timeout_periods=timeout_periods)
+        rig = Rig(ns, sub, rate, duration_s, timeout_periods=timeout_periods,
+                  max_recoveries=max_recoveries)
         try:
             rig.wait_enabled()
             return rig
@@ -704,12 +707,23 @@ LATE_INJECTOR = textwrap.dedent("""
 """)
 
 
-def command_gaps(cap: Path) -> list[float]:
-    """Times [s] between consecutive RPDO1 (0x201) in a capture."""
+def command_gaps(cap: Path) -> tuple[list[float], list[float]]:
+    """From a capture: the times [s] between consecutive RPDO1 (0x201), and for every EMCY of the
+    drive's communication deadline (0x8130 / 0x8250) the time [s] since the last RPDO1 before it
+    (the bus's own view of how late the controller was when the drive quick-stopped)."""
     from can_bridge.logs import read_frames
 
-    ts = [m.timestamp for m in read_frames(cap).frames.to_messages() if m.arbitration_id == 0x201]
-    return [b - a for a, b in zip(ts, ts[1:])]
+    msgs = list(read_frames(cap).frames.to_messages())
+    ts = [m.timestamp for m in msgs if m.arbitration_id == 0x201]
+    since = []
+    last = None
+    for m in msgs:
+        if m.arbitration_id == 0x201:
+            last = m.timestamp
+        elif (m.arbitration_id == 0x081 and len(m.data) >= 2 and last is not None
+              and int.from_bytes(bytes(m.data[:2]), "little") in (0x8130, 0x8250)):
+            since.append(m.timestamp - last)
+    return [b - a for a, b in zip(ts, ts[1:])], since
 
 
 def load_avg() -> str:
@@ -769,21 +783,32 @@ def part_faults(args) -> None:
                                   "0.2"], capture_output=True, text=True, timeout=60)
             stops = json.loads(inj.stdout) if inj.returncode == 0 and inj.stdout.strip() else []
             s = rig.finish()
-            gaps = command_gaps(rig.cap)
+            gaps, qs_after = command_gaps(rig.cap)
         d, c = s["drive"], s["ctl"]
         dc, cc = d.get("counts", {}), c.get("counts", {})
         worst = max(gaps, default=0.0) / period
+        deadline = 2.5 * period
+        # a quick stop is wrong only if the bus shows the controller was heard within the
+        # deadline; the 1-period stop plus what the loaded machine adds can exceed it
+        over = sum(g >= deadline for g in gaps)
+        false_qs = sum(a < deadline - 1e-3 for a in qs_after)
         row("faults", "controller sends late (SIGSTOP 1 period x 20)",
             f"SYNC and RPDO1 delayed by 1 period ({1e3 * period:.1f} ms), 20 times in 4 s",
             (f"stops {min(stops) * 1e3:.2f}-{max(stops) * 1e3:.2f} ms; " if stops else "injector failed; ")
-            + f"longest RPDO1 gap on the bus {worst:.2f} periods; drive quick stops "
-            f"{dc.get('quick_stops')}, rpdo timeouts {dc.get('rpdo_timeouts')}, own stalls "
+            + f"RPDO1 gaps on the bus: longest {worst:.2f} periods, {over} at or beyond the "
+            f"deadline (2.5 periods); drive quick stops {dc.get('quick_stops')} (each "
+            f"{', '.join(f'{a / period:.2f}' for a in qs_after) or '-'} periods after the last "
+            f"RPDO1 on the bus; within the deadline: {false_qs}), rpdo timeouts "
+            f"{dc.get('rpdo_timeouts')}, own stalls "
             f"{dc.get('own_stalls')}, state {d.get('cia402_state')}; controller exit "
             f"{c.get('exit_code')} ({c.get('reason')}), late commands {cc.get('late_commands')}, "
             f"overruns {cc.get('overruns')}, skipped slots {cc.get('skipped_slots')}, recoveries "
             f"{cc.get('recoveries')}; load average {load_avg()}",
-            "late < 2.5 periods (the drive's deadline): no quick stop; lateness counted",
-            len(stops) == 20 and dc.get("quick_stops", 1) == 0 and c.get("exit_code") == 0
+            "late < 2.5 periods (the drive's deadline): no quick stop; lateness counted; a "
+            "quick stop only where the bus shows a gap beyond the deadline, then recovered",
+            len(stops) == 20 and false_qs == 0 and c.get("exit_code") == 0
+            and (dc.get("quick_stops") or 0) <= over
+            and (cc.get("recoveries") or 0) >= (dc.get("quick_stops") or 0)
             and (cc.get("late_commands") or 0) >= 1)
         # 3. the drive reboots mid-run (killed and restarted: boot-up message)
         tmp = Path(tempfile.mkdtemp(prefix="pals-rel-boot-"))
@@ -850,7 +875,10 @@ def soak_one(args, rate: int, extra_traffic: bool) -> None:
     tmp = Path(tempfile.mkdtemp(prefix="pals-rel-soak-"))
     load_start = load_avg()
     with Netns() as ns:
-        rig = start_rig(ns, tmp, rate, duration + 2.0, timeout_periods=args.soak_timeout_periods)
+        # recoveries not capped at the default 3 a minute: the soak measures losses, latency and
+        # memory over the whole duration; every quick stop and recovery is counted in the row
+        rig = start_rig(ns, tmp, rate, duration + 2.0, timeout_periods=args.soak_timeout_periods,
+                        max_recoveries=args.soak_max_recoveries)
         # 2x the rig's load: the rig is SYNC + 3 TPDOs + RPDO1 per period; as many again with
         # identifiers outside the schema, and random ids (never the schema's, so the logger's
         # TPDO counts are the drive's own) every 0.5 ms
@@ -894,7 +922,8 @@ def soak_one(args, rate: int, extra_traffic: bool) -> None:
          if extra_traffic else f"rig traffic only (baseline), {duration:g} s; ")
         + (f"RPDO/TPDO deadlines {args.soak_timeout_periods} periods" if args.soak_timeout_periods
            else "the nodes' default deadlines (drive 2.5 periods, controller 3 cycles)")
-        + "; drive and controller SCHED_FIFO 50",
+        + f"; drive and controller SCHED_FIFO 50; controller recoveries up to "
+          f"{args.soak_max_recoveries}/min",
         f"ran {ran_s:.1f} s: cycles {cc.get('cycles')}, enabled {cc.get('enabled_cycles')}; TPDOs sent by the drive "
         f"{tpdos_sent}, in the logger {logged_tpdo} (lost {lost_tpdo}); SYNCs sent {ctl_syncs}, seen by the drive "
         f"{syncs_sent}, logged {per_id.get('0x080')} (lost {lost_sync}); SYNC->RPDO p50 {fmt(lat.get('p50'))}, p99 "
@@ -992,9 +1021,11 @@ def main(argv=None) -> int:
     ap.add_argument("--attack-rate", type=int, default=100,
                     help="SYNC rate [Hz] of the attack and fault runs (200 = the rig's default)")
     ap.add_argument("--minutes", type=float, default=1.0, help="soak duration [min]")
-    ap.add_argument("--soak-timeout-periods", type=int, default=0,
+    ap.add_argument("--soak-timeout-periods", type=int, default=20,
                     help="drive RPDO / controller TPDO deadline in the soak [periods] (0: the "
-                         "nodes' defaults, 3)")
+                         "nodes' defaults, 3 - at 1 kHz 2.5 ms, less than the pauses of a shared VM)")
+    ap.add_argument("--soak-max-recoveries", type=int, default=1000,
+                    help="controller --max-recoveries (a minute) in the soak")
     ap.add_argument("--soak-baseline", action=argparse.BooleanOptionalAction, default=True,
                     help="also soak without extra traffic at the lowest rate (a baseline)")
     ap.add_argument("--soak-rates", type=int, nargs="+", default=[1000, 200],

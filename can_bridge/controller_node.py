@@ -64,6 +64,8 @@ LSS_SPEED_LIMIT_RAD_S = HSS_SPEED_LIMIT_RAD_S / 40.0
 MAX_LSS_ANGLE_RAD = 0.6
 
 CYCLE_TPDOS = (TPDO1, TPDO2, RIG_TPDO1)
+#: at a cycle's TPDO deadline, longest the controller drains frames already queued [s]
+DRAIN_BUDGET_S = 0.0003
 
 EXIT_OK = 0
 EXIT_CONFIG = 2      # a node never appeared, bad setup
@@ -469,6 +471,16 @@ class ControllerNode:
             now = self.clock()
             remaining = deadline - now
             if remaining <= 0:
+                if until_cycle_complete and len(self._cycle) < len(CYCLE_TPDOS):
+                    # What is already queued arrived in time: after our own stall (or behind
+                    # background traffic) the TPDOs may be waiting in the socket. Drain a
+                    # bounded amount before calling the cycle incomplete.
+                    budget_end = now + DRAIN_BUDGET_S
+                    while len(self._cycle) < len(CYCLE_TPDOS) and self.clock() < budget_end:
+                        msg = self.bus.recv(timeout=0.0)
+                        if msg is None:
+                            break
+                        self._handle(msg, self.clock())
                 return len(self._cycle) == len(CYCLE_TPDOS)
             msg = self.bus.recv(timeout=remaining)
             if msg is not None:

@@ -184,6 +184,7 @@ DRIVE_COUNTERS = (
     "bad_length", "non_data", "extended_id", "error_frames", "bad_mode", "sync_counter_gap",
     "rpdo_not_operational", "nmt_commands", "tx_errors", "quick_stops", "emcy_sent",
     "rpdo_timeouts", "sync_timeouts", "bus_off", "tx_flushed", "plant_steps", "own_stalls",
+    "late_syncs",
 )
 
 #: events kept for the summary and the tests (oldest dropped: a flood must not grow memory)
@@ -218,6 +219,7 @@ class DriveNode:
         self.events: collections.deque[tuple[float, str]] = collections.deque(maxlen=EVENTS_KEPT)
         self.blind_s = 0.0            # total own-stall time not held against the controller [s]
         self.max_stall_s = 0.0        # longest own stall (gap between watchdog checks) [s]
+        self.max_sync_delay_s = 0.0   # longest SYNC kernel receive -> handled [s]
         self._last_sync_s: float | None = None
         self.gc = CycleGc(clock=clock)
         self._wall_to_clock = self.clock() - time.time()  # msg.timestamp -> this node's clock
@@ -301,6 +303,13 @@ class DriveNode:
         if fid == NMT_COB_ID:
             self._on_nmt(msg.data, now)
         elif fid == SYNC_COB_ID:
+            if msg.timestamp:
+                # kernel receive time -> handled: the drive's own scheduling delay [s]
+                delay = now - (msg.timestamp + self._wall_to_clock)
+                if delay > self.max_sync_delay_s:
+                    self.max_sync_delay_s = delay
+                if delay > 0.5 * self.cfg.period_s:
+                    self.counts["late_syncs"] += 1
             self._on_sync(msg.data, now)
         elif fid == RPDO1:
             if not self.nmt_drive.pdo_allowed:
@@ -473,6 +482,8 @@ class DriveNode:
         if self.sm.torque_enabled and self._last_valid_rpdo_s is not None:
             if now - self._last_valid_rpdo_s > self.cfg.effective_sync_timeout_s:
                 self.counts["sync_timeouts"] += 1
+                self.events.append((now, f"controller_lost: {1e3 * (now - self._last_valid_rpdo_s):.1f}"
+                                         f" ms since the last valid RPDO1 (drive running time)"))
                 self._quick_stop("controller_lost", EmcyCode.HEARTBEAT_OR_LIFEGUARD, now)
 
     def credit_blind(self, blind_s: float, ref_before: float | None, now: float) -> None:
@@ -481,6 +492,7 @@ class DriveNode:
         was before the stall (an RPDO1 drained after it may have moved the reference already)."""
         self.counts["own_stalls"] += 1
         self.blind_s += blind_s
+        self.events.append((now, f"own stall: {1e3 * blind_s:.1f} ms blind"))
         if ref_before is not None and self._last_valid_rpdo_s is not None:
             # deadline expiry moved by the blind time, but never beyond now + the resume grace
             deadline = self.cfg.effective_sync_timeout_s
@@ -551,6 +563,8 @@ class DriveNode:
             "max_applied_torque_Nm": self.max_applied_torque_Nm,
             "max_applied_lss_angle_rad": self.max_applied_lss_angle_rad,
             "own_stalls": {"count": self.counts["own_stalls"], "blind_s": round(self.blind_s, 6),
-                           "max_check_gap_ms": round(self.max_stall_s * 1e3, 3)},
+                           "max_check_gap_ms": round(self.max_stall_s * 1e3, 3),
+                           "max_sync_delay_ms": round(self.max_sync_delay_s * 1e3, 3)},
             "gc": self.gc.as_dict(),
+            "events": [[round(t, 6), what] for t, what in list(self.events)[-40:]],
         }
