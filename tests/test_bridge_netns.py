@@ -286,3 +286,36 @@ def test_hostile_traffic_during_realtime_run(ns, tmp_path, capsys):
     # the drive never applied more than its peak torque, whatever was spoofed (the capture
     # cannot tell: the attacker also spoofs drive TPDOs)
     assert d["max_applied_torque_Nm"] <= 7.5 * 0.51 + 1e-9
+
+
+def test_fast_receive_path_gives_python_cans_frames_and_timestamps(ns):
+    code = r"""
+import can, time
+from can_bridge.bus import FastMulticastBus, make_bus
+fast, slow = make_bus("udp_multicast", None), make_bus("udp_multicast", None, fast_receive=False)
+tx = make_bus("udp_multicast", None, fast_receive=False)
+assert isinstance(fast, FastMulticastBus) and not isinstance(slow, FastMulticastBus)
+sent = [can.Message(arbitration_id=0x181, data=bytes(range(8)), is_extended_id=False),
+        can.Message(arbitration_id=0x080, data=b"", is_extended_id=False),
+        can.Message(arbitration_id=0x1ABCDE, data=b"\x01", is_extended_id=True),
+        can.Message(arbitration_id=0x201, is_remote_frame=True, dlc=8, is_extended_id=False),
+        can.Message(arbitration_id=0x40, is_error_frame=True, dlc=0, is_extended_id=False)]
+for m in sent:
+    tx.send(m)
+time.sleep(0.2)
+assert fast.recv(0.0) is not None
+a = [fast.recv(0.5) for _ in sent[1:]]
+b = [slow.recv(0.5) for _ in sent]
+assert fast.recv(0.0) is None and fast.recv(0.01) is None   # nothing more: timeouts honoured
+keys = ("arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame", "dlc", "data",
+        "is_fd")
+for x, y in zip(a, b[1:]):
+    assert all(getattr(x, k) == getattr(y, k) for k in keys), (x, y)
+    assert abs(x.timestamp - y.timestamp) < 1e-3 and x.timestamp > 1e9   # kernel receive time
+print("ok", len(a))
+for bus in (fast, slow, tx):
+    bus.shutdown()
+"""
+    p = ns.python(code)
+    out, err = p.communicate(timeout=60)
+    assert p.returncode == 0 and out.decode().startswith("ok 4"), err.decode()[-2000:]
