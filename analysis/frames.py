@@ -113,10 +113,10 @@ def load_log(path: str | os.PathLike, *, overrides: Mapping[str, float] | None =
     """Read one MCAP or CAN log into per-topic DataFrames (see the module docstring).
 
     ``overrides``: parameter name -> value (SI), e.g. ``{"stator_resistance_ohm": 0.8}``.
-    ``signals``: for a CAN log, decode only these signals plus every measured one
-    (``schema.CAN_MEASURED``: they decide which message times a topic, so the tables of the
-    signals kept are the same as with all) -- e.g. :data:`REPORT_SIGNALS`; None: all. An MCAP
-    log is always read whole.
+    ``signals``: for a CAN log, decode only these signals plus the measured ones of their
+    topics (``schema.CAN_MEASURED``: they decide which message times a topic, so the tables of
+    the signals kept are the same as with all; a topic without a signal asked for is left out)
+    -- e.g. :data:`REPORT_SIGNALS`; None: all. An MCAP log is always read whole.
     Raises :class:`LogFormatError` (one line, naming the file) when nothing usable is in it;
     losses that leave usable data are returned in ``warnings``.
     """
@@ -213,7 +213,7 @@ def _load_can(path: str, signals: Iterable[str] | None = None) -> LoadedLog:
         from can_bridge.logs import read_can_log
     except ImportError as exc:
         raise LogFormatError(f"{path}: CAN log support is not available ({exc})") from None
-    wanted = None if signals is None else set(signals) | set(schema.CAN_MEASURED)
+    wanted = None if signals is None else _with_measured(signals)
     # keep_raw=False: a candump log is decoded chunk by chunk, its frames never held at once
     decoded = read_can_log(path, keep_raw=False, signals=wanted)
     counts = {k: int(v) for k, v in dict(decoded.counts).items()}
@@ -231,6 +231,11 @@ def _load_can(path: str, signals: Iterable[str] | None = None) -> LoadedLog:
     topics = can_messages_to_topics(decoded.messages, start_time_s=t0, in_place=True)
     measured = [s for s in schema.CAN_MEASURED
                 if s in topics.get(schema.topic_of(s), pd.DataFrame()).columns]
+    spans = getattr(decoded, "spans", None)
+    if not measured and wanted is not None and spans:
+        # measured signals of topics not loaded count as well (as when every signal is loaded)
+        measured = [s for n, _t, sigs in spans.values() if n for s in sigs
+                    if s in schema.CAN_MEASURED]
     if not measured:
         total = counts.get("total", sum(counts.values()))
         raise LogFormatError(
@@ -239,11 +244,20 @@ def _load_can(path: str, signals: Iterable[str] | None = None) -> LoadedLog:
     if t0 is None:
         t0 = _first_time(decoded.messages)
     end_s = None
-    spans = getattr(decoded, "spans", None)
     if wanted is not None and spans:
         end_s = max(topic_ends(spans, float(t0)).values(), default=None)
     return LoadedLog(path=path, source="can", topics=topics, frames=frames, warnings=warnings,
                      start_time_s=float(t0), end_s=end_s)
+
+
+def _with_measured(signals: Iterable[str]) -> set[str]:
+    """``signals`` and the measured signals (``schema.CAN_MEASURED``) of their topics: those
+    decide the base message of each topic (:func:`can_messages_to_topics`). Measured signals of
+    other topics (shaft angle, road position for the metrics) are not decoded: ~30 MB of columns
+    each on a 1-hour log."""
+    wanted = set(signals)
+    topics = {schema.topic_of(s) for s in wanted if s in schema.SIGNALS}
+    return wanted | {s for s in schema.CAN_MEASURED if schema.topic_of(s) in topics}
 
 
 def topic_ends(spans: Mapping[str, tuple[int, float, tuple[str, ...]]],

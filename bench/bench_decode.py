@@ -14,7 +14,7 @@ period SYNC, drive TPDO1/TPDO2, rig I/O TPDO1, RPDO1 (5 frames), heartbeats of b
 (b) python-can ``CanutilsLogReader`` + cantools ``decode_message`` per frame (on the first
     ``--reference-frames`` frames: it is ~100x slower; the rate is per frame either way).
 (c) asammdf ``MDF.extract_bus_logging`` on an MF4 of the first ``--mf4-frames`` frames
-    (written by python-can's MF4Writer), if asammdf is installed; ours on the same frames from
+    (python-can's MF4Writer layout, see :func:`write_mf4_bulk`), if asammdf is installed; ours on the same frames from
     the MF4 is not comparable (python-can's MF4 reader is per frame), so (c) is compared with (a).
 """
 
@@ -173,6 +173,34 @@ def stage_cantools(path: str, limit: int) -> dict:
             "peak_mb": _peak_mb()}
 
 
+def write_mf4_bulk(frames, path, block: int = 1 << 17) -> None:
+    """An MF4 of data ``frames`` as python-can's ``MF4Writer`` writes it, block by block.
+
+    The writer's own ``on_message_received`` appends one record at a time to its asammdf MDF
+    (~0.1 ms per frame: 5 minutes for 3 M frames); this appends the same records (its
+    ``CAN_DataFrame`` structure, timestamps relative to the writer's start time) 128 k at a time
+    to the writer's MDF, so the reference can be measured on millions of frames. Remote and
+    error frames are not written (the generated rig logs have none).
+    """
+    import can
+    from can.io.mf4 import STD_DTYPE
+
+    writer = can.MF4Writer(str(path))
+    try:
+        for lo in range(0, len(frames), block):
+            f = frames.take(slice(lo, lo + block))
+            rec = np.zeros(len(f), STD_DTYPE)
+            rec["CAN_DataFrame.ID"] = f.arbitration_id
+            rec["CAN_DataFrame.IDE"] = (f.flags & 1) != 0  # FLAG_EXTENDED
+            rec["CAN_DataFrame.Dir"] = (f.flags & 8) != 0  # FLAG_TX: 1 = sent
+            rec["CAN_DataFrame.DLC"] = f.dlc
+            rec["CAN_DataFrame.DataLength"] = f.dlc
+            rec["CAN_DataFrame.DataBytes"][:, : f.data.shape[1]] = f.data
+            writer._mdf.extend(0, [(f.timestamp - writer._start_time, None), (rec, None)])
+    finally:
+        writer.stop()
+
+
 def stage_asammdf(mf4: str) -> dict:
     try:
         from asammdf import MDF
@@ -203,8 +231,9 @@ def main() -> None:
     ap.add_argument("--minutes", type=float, default=10.0, help="log length at 1 kHz [min]")
     ap.add_argument("--reference-frames", type=int, default=300_000,
                     help="frames for the slow references (cantools, asammdf)")
-    ap.add_argument("--mf4-frames", type=int, default=300_000,
-                    help="frames of the MF4 for asammdf (written by python-can, ~10 us/frame)")
+    ap.add_argument("--mf4-frames", type=int, default=2_000_000,
+                    help="frames of the MF4 for asammdf (its rate per frame falls with the size: "
+                         "1.1 M/s CPU at 0.3 M frames, 0.8 M/s at 3 M on the bench machine)")
     ap.add_argument("--keep", metavar="DIR", help="keep the generated logs in DIR")
     ap.add_argument("--stage", help=argparse.SUPPRESS)
     ap.add_argument("args", nargs="*", help=argparse.SUPPRESS)
@@ -236,7 +265,7 @@ def main() -> None:
 
         mf4_n = min(opts.mf4_frames, len(frames))
         t = time.perf_counter()
-        write_frames(frames.take(slice(0, mf4_n)), mf4_path)
+        write_mf4_bulk(frames.take(slice(0, mf4_n)), mf4_path)
         print(f"wrote the MF4 of {mf4_n:,} frames for asammdf in {time.perf_counter() - t:.1f} s")
     except ImportError:
         mf4_ok = False

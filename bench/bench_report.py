@@ -4,13 +4,17 @@ Prints, measured in one run (each measurement in a fresh interpreter, so its pea
 
 * end-to-end report throughput [frames/s, wall and CPU]: parse + decode + align + metrics of a
   candump ``-L`` log of the rig schema at 1 kHz SYNC (``build_report`` as ``pals report`` calls
-  it: only the metrics' signals decoded), its peak RSS and the imports' time (pydrake must not
-  be among them); with ``--all-signals`` also every signal decoded (the ``--figures`` path);
+  it: only the metrics' signals decoded; best of ``--repeats`` runs), its peak RSS and the
+  imports' time (pydrake must not be among them); the same with the other candump parser
+  (``PALS_CANDUMP_PARSER``: the numba scanner or the numpy passes; "auto" takes the scanner for
+  the 1-hour log); with ``--all-signals`` also every signal decoded (the ``--figures`` path);
   and the ``pals report --json`` command with interpreter start-up, and ``pals report --help``;
 * python-can ``CanutilsLogReader`` + cantools ``decode_message`` per frame on the first
   ``--reference-frames`` frames, and cantools ``decode_message`` alone [frames/s], and ratios;
 * asammdf (if installed): ``MDF`` + ``extract_bus_logging`` of an MF4 of the first
-  ``--mf4-frames`` frames (written by python-can), and the ratio;
+  ``--mf4-frames`` frames (python-can's MF4Writer layout; 2 M by default: asammdf's rate per
+  frame falls with the file's size, so a small MF4 flatters it), best of ``--repeats``, and the
+  ratios wall/wall and CPU/CPU;
 * MCAP: write and read throughput of a simulate-like log [signal samples/s]
   (samples = messages x signals per message, ``time_s`` not counted).
 
@@ -35,6 +39,7 @@ import numpy as np
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
+sys.path.insert(0, os.path.join(REPO, "bench"))
 
 
 def rig_frames(seconds: float, sync_hz: float = 1000.0, seed: int = 0):
@@ -100,6 +105,8 @@ imp = time.perf_counter() - w0
 w1, c1 = time.perf_counter(), time.process_time()
 r = build_report([{path!r}], signals=None if {all_signals!r} else REPORT_SIGNALS)
 wall, cpu = time.perf_counter() - w1, time.process_time() - c1
+import os
+engine = can_bridge.logs.candump_engine(size_hint=os.path.getsize({path!r}))
 assert r.logs, r.problems
 peak = 0.0
 for line in open("/proc/self/status"):
@@ -107,14 +114,21 @@ for line in open("/proc/self/status"):
         peak = int(line.split()[1]) / 1024.0
 print(json.dumps({{"seconds": wall, "cpu_s": cpu, "import_s": imp, "peak_mb": peak,
                   "pydrake": "pydrake" in sys.modules, "frames": r.logs[0].frames, "tuned": tuned,
+                  "engine": engine, "numba": "numba" in sys.modules,
                   "report": r.to_json()}}))
 """
 
 
-def _child(path: str, all_signals: bool = False, tune: bool = True) -> dict:
+def _child(path: str, all_signals: bool = False, tune: bool = True,
+           parser: str | None = None) -> dict:
+    """``build_report`` in a fresh interpreter; ``parser``: PALS_CANDUMP_PARSER for it (None:
+    as the environment has it, normally unset = "auto")."""
+    env = dict(os.environ)
+    if parser is not None:
+        env["PALS_CANDUMP_PARSER"] = parser
     out = subprocess.run([sys.executable, "-c", CHILD.format(repo=REPO, path=path,
                                                              all_signals=all_signals, tune=tune)],
-                         capture_output=True, text=True, check=True)
+                         capture_output=True, text=True, check=True, env=env)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
@@ -129,8 +143,8 @@ def _stage(stage: str, *args) -> dict:
 
 
 def bench_can(minutes: float, workdir: str, log: str | None, reference_frames: int,
-              mf4_frames: int, all_signals: bool) -> None:
-    from can_bridge.logs import read_frames, write_candump, write_frames
+              mf4_frames: int, all_signals: bool, repeats: int = 2) -> None:
+    from can_bridge.logs import read_frames, write_candump
 
     t0 = time.perf_counter()
     if log:
@@ -144,15 +158,25 @@ def bench_can(minutes: float, workdir: str, log: str | None, reference_frames: i
         print(f"generated {len(frames)} frames ({minutes:g} min at 1 kHz SYNC), "
               f"{os.path.getsize(path) / 1e6:.1f} MB candump, in {time.perf_counter() - t0:.1f} s")
 
-    res = _child(path)
+    runs = [_child(path) for _ in range(max(1, repeats))]
+    res = min(runs, key=lambda r: r["seconds"])
     n = res["frames"]["total"]
     e2e, e2e_cpu = n / res["seconds"], n / res["cpu_s"]
+    walls = ", ".join(f"{r['seconds']:.2f}" for r in runs)
     print(f"end-to-end build_report (read + parse + decode + align + metrics, the metrics' "
-          f"signals): {res['seconds']:.2f} s wall, {res['cpu_s']:.2f} s CPU = "
-          f"{e2e / 1e6:.2f} M frames/s wall, {e2e_cpu / 1e6:.2f} M frames/s CPU; "
-          f"peak RSS {res['peak_mb']:.0f} MB; imports {res['import_s']:.2f} s "
-          f"(pydrake imported: {res['pydrake']}; malloc tuned as `pals report` does: "
-          f"{res['tuned']}); {n} frames {res['frames']}")
+          f"signals; best of {len(runs)}: {walls} s): {res['seconds']:.2f} s wall, "
+          f"{res['cpu_s']:.2f} s CPU = {e2e / 1e6:.2f} M frames/s wall, "
+          f"{e2e_cpu / 1e6:.2f} M frames/s CPU; peak RSS {res['peak_mb']:.0f} MB; candump "
+          f"parser {res['engine']} (loading numba counted in the time); imports "
+          f"{res['import_s']:.2f} s (pydrake imported: {res['pydrake']}; malloc tuned as "
+          f"`pals report` does: {res['tuned']}); {n} frames {res['frames']}")
+    other = "numpy" if res["engine"] == "numba" else "numba"
+    alt = _child(path, parser=other)
+    same = alt["report"] == res["report"]
+    print(f"  with the {other} candump parser (PALS_CANDUMP_PARSER={other}): "
+          f"{n / alt['seconds'] / 1e6:.2f} M frames/s wall, {n / alt['cpu_s'] / 1e6:.2f} M/s CPU "
+          f"({alt['seconds']:.2f} s, {alt['cpu_s']:.2f} s CPU), peak RSS {alt['peak_mb']:.0f} MB; "
+          f"same JSON: {same}")
     plain = _child(path, tune=False)
     print(f"  without the malloc tuning: {n / plain['seconds'] / 1e6:.2f} M frames/s wall, "
           f"{n / plain['cpu_s'] / 1e6:.2f} M/s CPU, peak RSS {plain['peak_mb']:.0f} MB")
@@ -207,20 +231,28 @@ def bench_can(minutes: float, workdir: str, log: str | None, reference_frames: i
     except ImportError:
         print("asammdf: not installed (pip install asammdf, the 'mf4' extra): no comparison")
         return
+    from bench_decode import write_mf4_bulk
+
     k = min(len(frames), mf4_frames)
     mf4 = os.path.join(workdir, "rig-ref.mf4")
     t0 = time.perf_counter()
-    write_frames(frames.take(slice(0, k)), mf4)
+    write_mf4_bulk(frames.take(slice(0, k)), mf4)
+    written = time.perf_counter() - t0
     del frames
-    mdf = _stage("asammdf", mf4)
-    if "seconds" in mdf:
+    # best of as many runs as ours had: the machine may be shared, both sides alike
+    mdfs = [_stage("asammdf", mf4) for _ in range(max(1, repeats))]
+    good = [m for m in mdfs if "seconds" in m]
+    if good:
+        mdf = min(good, key=lambda m: m["seconds"])
         rate, rate_cpu = k / mdf["seconds"], k / mdf["cpu_s"]
-        print(f"asammdf MDF + extract_bus_logging (MF4 of {k} frames, written in "
-              f"{time.perf_counter() - t0:.1f} s): {rate / 1e6:.3f} M frames/s wall, "
-              f"{rate_cpu / 1e6:.3f} M/s CPU, peak RSS {mdf['peak_mb']:.0f} MB -> end to end is "
-              f"{e2e / rate:.1f}x wall, {e2e_cpu / rate_cpu:.1f}x CPU")
+        walls = ", ".join(f"{m['seconds']:.2f}" for m in good)
+        print(f"asammdf MDF + extract_bus_logging (MF4 of {k} frames in python-can's MF4Writer "
+              f"layout, written in {written:.1f} s; best of {len(good)}: {walls} s): "
+              f"{mdf['seconds']:.2f} s wall, {mdf['cpu_s']:.2f} s CPU = {rate / 1e6:.3f} M frames/s "
+              f"wall, {rate_cpu / 1e6:.3f} M/s CPU, peak RSS {mdf['peak_mb']:.0f} MB -> end to "
+              f"end is {e2e / rate:.1f}x wall, {e2e_cpu / rate_cpu:.1f}x CPU")
     else:
-        print(f"asammdf: {mdf}")
+        print(f"asammdf: {mdfs[0]}")
     os.unlink(mf4)
 
 
@@ -261,7 +293,10 @@ def main() -> None:
     ap.add_argument("--log", help="an existing candump log to use instead of generating one")
     ap.add_argument("--reference-frames", type=int, default=200_000,
                     help="frames for the per-frame cantools reference")
-    ap.add_argument("--mf4-frames", type=int, default=300_000, help="frames of the MF4 for asammdf")
+    ap.add_argument("--mf4-frames", type=int, default=2_000_000,
+                    help="frames of the MF4 for asammdf (its rate per frame falls with the size)")
+    ap.add_argument("--repeats", type=int, default=2,
+                    help="runs of the end-to-end report and of asammdf; the best of each is compared")
     ap.add_argument("--all-signals", action="store_true",
                     help="also time the report with every signal decoded (the --figures path)")
     ap.add_argument("--mcap-seconds", type=float, default=60.0, help="MCAP log length [s] at 1 kHz")
@@ -272,7 +307,7 @@ def main() -> None:
         workdir = args.keep or tmp
         os.makedirs(workdir, exist_ok=True)
         bench_can(minutes, workdir, args.log, args.reference_frames, args.mf4_frames,
-                  args.all_signals)
+                  args.all_signals, args.repeats)
         bench_mcap(args.mcap_seconds, workdir)
 
 

@@ -38,6 +38,9 @@ log = logging.getLogger(__name__)
 MAX_QUOTED_LINES = 10
 #: Bytes of candump text parsed per numpy pass (bounds memory on multi-GB logs).
 CHUNK_BYTES = 1 << 20
+#: The same for the compiled scanner: its block is decoded at once, and the decoder's per-call
+#: overhead is paid per block (25 k frames: 28 ns/frame; 100 k: 20 ns/frame, bench machine).
+SCAN_CHUNK_BYTES = 4 << 20
 
 CAN_ERR_FLAG = 0x20000000  # linux/can/error.h, as candump writes error frames
 CAN_ERR_BUSERROR = 0x00000080
@@ -385,6 +388,7 @@ class CandumpParser:
         #: the compiled scanner module, or None: numpy passes (see :func:`candump_engine`;
         #: ``size_hint``: bytes of text to come, for "auto")
         self._kernel = _candump_kernel(engine, size_hint)
+        self.engine = "numpy" if self._kernel is None else "numba"
         self._slow_scratch: tuple[np.ndarray, np.ndarray] | None = None
         self._pending: list[tuple] = []
         self._hints: list[tuple[int, int] | None] = []
@@ -646,11 +650,12 @@ def parse_candump_bytes(text: bytes, engine: str | None = None) -> ParsedLog:
     return parser.result()
 
 
-def read_candump(path: str | Path, chunk_bytes: int = CHUNK_BYTES,
+def read_candump(path: str | Path, chunk_bytes: int | None = None,
                  engine: str | None = None) -> ParsedLog:
     """Parse a candump ``-L`` file chunk by chunk (memory stays ~ a few times ``chunk_bytes``
     plus the frame arrays; ``engine``: see :func:`candump_engine`)."""
     parser = CandumpParser(engine=engine, size_hint=os.path.getsize(path))
+    chunk_bytes = chunk_bytes or (SCAN_CHUNK_BYTES if parser.engine == "numba" else CHUNK_BYTES)
     tail = b""
     with open(path, "rb") as fh:
         first = True
@@ -1302,9 +1307,9 @@ def _read_candump_streamed(path: Path, db, signals: set[str] | None,
     Returns the same counts, problems (in the same order) and messages as the one-piece path;
     None when the log has frames out of time order (the caller reads it in one piece).
     """
-    chunk_bytes = chunk_bytes or CHUNK_BYTES
     size = os.path.getsize(path)
     parser = CandumpParser(stream=True, size_hint=size)
+    chunk_bytes = chunk_bytes or (SCAN_CHUNK_BYTES if parser.engine == "numba" else CHUNK_BYTES)
     order = _StreamOrder()
     stats = DecodeStats()
     columns = _Columns()

@@ -22,7 +22,13 @@ def tune_malloc() -> bool:
     the kernel and the next allocation faults fresh zeroed pages in: on the bench machine about
     2 ns per byte, a third of the CPU time of a 10-minute log. With blocks up to 32 MiB served
     from the heap and the heap never trimmed, the same pages are reused (peak RSS unchanged;
-    ``bench/bench_report.py`` measures both). Returns whether the settings took effect.
+    ``bench/bench_report.py`` measures both).
+
+    On Linux the process also takes no transparent huge pages (``prctl(PR_SET_THP_DISABLE)``;
+    numpy asks for them on every array of 4 MiB or more): the pages a 1-hour log's columns need
+    come fresh either way, and on the bench machine (a VM) a fresh 2 MiB page cost far more than
+    512 small ones, ~1 s of 3.5 s CPU for the 1-hour log (bench/bench_report.py). Returns whether
+    the settings took effect.
     """
     import ctypes
     import ctypes.util
@@ -36,6 +42,9 @@ def tune_malloc() -> bool:
     ok = mallopt(m_mmap_threshold, 32 << 20)  # glibc's upper limit for this setting
     ok &= mallopt(m_trim_threshold, (1 << 31) - 1)
     ok &= mallopt(m_top_pad, 64 << 20)  # grow the heap in big steps (untouched pages cost nothing)
+    if sys.platform.startswith("linux"):
+        pr_set_thp_disable = 41  # <linux/prctl.h>, Linux >= 3.15
+        ok &= libc.prctl(pr_set_thp_disable, 1, 0, 0, 0) == 0
     return bool(ok)
 
 

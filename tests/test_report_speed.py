@@ -233,6 +233,9 @@ def test_malloc_tuning_takes_effect_on_glibc():
     if platform.system() != "Linux" or platform.libc_ver()[0] != "glibc":
         pytest.skip("mallopt is glibc's")
     out = subprocess.run([sys.executable, "-c", "from pals_cli.report import tune_malloc; "
-                          "print(tune_malloc())"], cwd=REPO, capture_output=True, text=True,
-                         check=True)
-    assert out.stdout.strip() == "True"
+                          "print(tune_malloc()); print([l.split()[1] for l in "
+                          "open('/proc/self/status') if l.startswith('THP_enabled')])"],
+                         cwd=REPO, capture_output=True, text=True, check=True)
+    tuned, thp = out.stdout.split("\n")[:2]
+    assert tuned == "True"
+    assert thp in ("['0']", "[]")  # no huge pages for the process (older kernels: no such line)
