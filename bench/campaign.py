@@ -28,8 +28,8 @@ Parts (``--parts``; default all):
   (default 1): frames lost, SYNC->RPDO latency, overruns, RSS growth of every node.
 
 The drive and controller run with their defaults: SCHED_FIFO 50 with --realtime (see
-``can_bridge/realtime.py``); the logger, the load generator and the attackers run with normal
-scheduling (they are the load).
+``can_bridge/realtime.py``), the gateway logger with ``--rt-priority 40``; the load generator and
+the attackers run with normal scheduling (they are the load).
 
 Every figure printed is measured in this run; ``docs/reliability.md`` is rewritten from them
 (``--no-docs`` keeps it). The machine's load is printed with them: real-time figures on a
@@ -410,6 +410,7 @@ netns_reason = unavailable_reason
 
 
 BUS = ("--interface", "udp_multicast")
+LOGGER_RT_PRIORITY = 40
 
 
 def wait_for(path: Path, timeout_s: float = 60.0) -> None:
@@ -449,7 +450,10 @@ class Rig:
             extra_ctl += ("--max-recoveries", str(max_recoveries))
         self.ns, self.tmp, self.rate = ns, tmp, rate
         self.cap = tmp / "cap.log"
-        self.logger = ns.pals("bridge", "log", *BUS, "--out", str(self.cap), "--summary",
+        # the gateway logger holds the only copy of the day's frames: SCHED_FIFO 40, below the
+        # drive and controller (50), above the background load
+        self.logger = ns.pals("bridge", "log", *BUS, "--rt-priority", str(LOGGER_RT_PRIORITY),
+                              "--out", str(self.cap), "--summary",
                               str(tmp / "log.json"), "--ready-file", str(tmp / "log.ready"))
         wait_for(tmp / "log.ready")
         self.start_drive()
@@ -922,7 +926,7 @@ def soak_one(args, rate: int, extra_traffic: bool) -> None:
          if extra_traffic else f"rig traffic only (baseline), {duration:g} s; ")
         + (f"RPDO/TPDO deadlines {args.soak_timeout_periods} periods" if args.soak_timeout_periods
            else "the nodes' default deadlines (drive 2.5 periods, controller 3 cycles)")
-        + f"; drive and controller SCHED_FIFO 50; controller recoveries up to "
+        + f"; drive and controller SCHED_FIFO 50, logger 40; controller recoveries up to "
           f"{args.soak_max_recoveries}/min",
         f"ran {ran_s:.1f} s: cycles {cc.get('cycles')}, enabled {cc.get('enabled_cycles')}; TPDOs sent by the drive "
         f"{tpdos_sent}, in the logger {logged_tpdo} (lost {lost_tpdo}); SYNCs sent {ctl_syncs}, seen by the drive "

@@ -29,6 +29,7 @@ meanwhile, and the controller runs the enabling sequence again.
 
 from __future__ import annotations
 
+import array
 import collections
 import logging
 import math
@@ -195,17 +196,36 @@ COMM_EMCY = (int(EmcyCode.HEARTBEAT_OR_LIFEGUARD), int(EmcyCode.RPDO_TIMEOUT))
 LATENCY_WINDOW = 1 << 16
 
 
-class SampleWindow(collections.deque):
-    """The last ``LATENCY_WINDOW`` samples [s] and the largest of all (``peak``)."""
+class SampleWindow:
+    """The last ``maxlen`` samples [s] and the largest of all (``peak``).
+
+    A ring in one preallocated ``array('d')``: appending allocates nothing (no float objects,
+    no deque blocks), so the controller's memory is flat from the first cycle on.
+    """
 
     def __init__(self, maxlen: int = LATENCY_WINDOW):
-        super().__init__(maxlen=maxlen)
+        self.maxlen = int(maxlen)
+        self._buf = array.array("d", bytes(8 * self.maxlen))
+        self._n = 0           # samples appended in all
         self.peak: float | None = None
 
     def append(self, x: float) -> None:
-        super().append(x)
+        self._buf[self._n % self.maxlen] = x
+        self._n += 1
         if self.peak is None or x > self.peak:
             self.peak = x
+
+    def __len__(self) -> int:
+        return min(self._n, self.maxlen)
+
+    def __iter__(self):
+        if self._n <= self.maxlen:
+            return iter(self._buf[:self._n])
+        i = self._n % self.maxlen
+        return iter(self._buf[i:] + self._buf[:i])
+
+    def __bool__(self) -> bool:
+        return self._n > 0
 
 
 @dataclass

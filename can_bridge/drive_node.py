@@ -513,8 +513,9 @@ class DriveNode:
     def _run(self, stop: threading.Event, duration_s: float | None) -> dict:
         period = self.cfg.period_s
         t0 = self.clock()
-        # poll often enough that the wall-clock watchdog resolves a fraction of a period
-        tick = max(2e-4, min(2e-3, period / 4))
+        # poll often enough that the wall-clock watchdog resolves a fraction of a period (1/8:
+        # the quick stop comes (N - 1/2 + 1/8) periods after the last command at the latest)
+        tick = max(2e-4, min(1e-3, period / 8))
         allowance = tick + DRAIN_BUDGET_S + (0.5 * period if self.cfg.stall_allowance_s is None
                                              else self.cfg.stall_allowance_s)
         self.poll(t0)
