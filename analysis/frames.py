@@ -359,6 +359,12 @@ def can_messages_to_topics(messages: Mapping[str, Mapping[str, np.ndarray]],
                         and other_period <= 2.0 * period)
             idx = (_nearest_within(base_t, t, 0.5 * period) if periodic
                    else _last_at_or_before(base_t, t))
+            if idx is _PAIRED:
+                # frame k of this message is the partner of base sample k: the column as it is
+                # (a 1-hour log's column is 29 MB; its copy and index arrays cost more than it)
+                for sig, v in cols.items():
+                    columns[sig] = v if in_place else v.copy()
+                continue
             valid = idx >= 0
             for sig, v in cols.items():
                 col = np.full(base_t.size, np.nan)
@@ -381,17 +387,37 @@ def _median_period(t: np.ndarray) -> float:
     return float(np.median(d)) if d.size else float("nan")
 
 
+#: :func:`_nearest_within`'s answer "sample k pairs with base sample k" (np.arange, not built)
+_PAIRED = np.zeros(0, np.intp)
+_PAIRED.flags.writeable = False
+
+
 def _nearest_within(base_t: np.ndarray, t: np.ndarray, tolerance_s: float) -> np.ndarray:
-    """Index into ``t`` of the sample nearest each ``base_t`` within ``tolerance_s``, else -1."""
-    if t.size == base_t.size and t.size and np.max(np.abs(t - base_t)) <= tolerance_s:
+    """Index into ``t`` of the sample nearest each ``base_t`` within ``tolerance_s``, else -1;
+    :data:`_PAIRED` for ``arange(t.size)``."""
+    if t.size == base_t.size and t.size and _max_abs_difference(t, base_t) <= tolerance_s:
         # One frame per SYNC cycle in both messages, none lost (the usual log): pair them cycle
         # by cycle, which is the match "nearest within half a period" is meant to find.
-        return np.arange(t.size)
+        return _PAIRED
     j = np.searchsorted(t, base_t)
     lo = np.clip(j - 1, 0, t.size - 1)
     hi = np.clip(j, 0, t.size - 1)
     pick = np.where(np.abs(t[hi] - base_t) < np.abs(t[lo] - base_t), hi, lo)
     return np.where(np.abs(t[pick] - base_t) <= tolerance_s, pick, -1)
+
+
+def _max_abs_difference(a: np.ndarray, b: np.ndarray, block: int = 1 << 16) -> float:
+    """``max(|a - b|)`` a block at a time (no temporaries of the arrays' length)."""
+    out = 0.0
+    for lo in range(0, a.size, block):
+        d = a[lo: lo + block] - b[lo: lo + block]
+        np.abs(d, out=d)
+        m = float(d.max())
+        if not m <= out:  # larger, or NaN (which np.max would give as well)
+            if m != m:
+                return m
+            out = m
+    return out
 
 
 def _last_at_or_before(base_t: np.ndarray, t: np.ndarray) -> np.ndarray:

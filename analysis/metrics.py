@@ -85,8 +85,16 @@ NAN = float("nan")
 
 
 def _finite(x) -> np.ndarray:
+    """The finite samples of ``x`` (``x`` itself, not a copy, when all are: callers only read)."""
     a = np.asarray(x, dtype=float).reshape(-1)
-    return a[np.isfinite(a)]
+    ok = np.isfinite(a)
+    return a if ok.all() else a[ok]
+
+
+def _both_finite(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``a`` and ``b`` where both are finite (the arrays themselves when all are)."""
+    ok = np.isfinite(a) & np.isfinite(b)
+    return (a, b) if ok.all() else (a[ok], b[ok])
 
 
 def rms_about_mean(x) -> float:
@@ -111,8 +119,7 @@ def power_metrics(power_W, torque_Nm, speed_rad_s) -> dict[str, float]:
     """Motoring/generating/total mean and motoring peak of the PMSM power [W] (module docstring)."""
     p = np.asarray(power_W, dtype=float).reshape(-1)
     mech = np.asarray(torque_Nm, dtype=float).reshape(-1) * np.asarray(speed_rad_s, dtype=float).reshape(-1)
-    ok = np.isfinite(p) & np.isfinite(mech)
-    p, mech = p[ok], mech[ok]
+    p, mech = _both_finite(p, mech)
     motoring, generating = mech > 0, mech < 0
     return {
         "power_motoring_mean_W": float(p[motoring].mean()) if motoring.any() else NAN,
@@ -131,15 +138,17 @@ def uniform_samples(time_s, values) -> tuple[np.ndarray, float]:
     """
     t = np.asarray(time_s, dtype=float).reshape(-1)
     v = np.asarray(values, dtype=float).reshape(-1)
-    ok = np.isfinite(t) & np.isfinite(v)
-    t, v = t[ok], v[ok]
+    t, v = _both_finite(t, v)
     if t.size < 2:
         return v, NAN
     d = np.diff(t)
-    dt = float(np.median(d[d > 0])) if np.any(d > 0) else NAN
+    positive = d > 0
+    dt = float(np.median(d if positive.all() else d[positive])) if positive.any() else NAN
     if not math.isfinite(dt):
         return v, NAN
-    if np.all(np.abs(d - dt) <= 1e-6 * dt):
+    d -= dt  # |d - dt| in place: d is not needed any more
+    np.abs(d, out=d)
+    if np.all(d <= 1e-6 * dt):
         return v, 1.0 / dt
     n_grid = math.floor((t[-1] - t[0]) / dt) + 1
     if n_grid > 100 * t.size + 1000:
@@ -149,7 +158,10 @@ def uniform_samples(time_s, values) -> tuple[np.ndarray, float]:
         raise LogFormatError(f"sample times span {t[-1] - t[0]:.6g} s at a {dt:.3g} s period "
                              f"for only {t.size} samples: a corrupt timestamp or a gap of over "
                              f"99 % of the record")
-    grid = t[0] + dt * np.arange(n_grid)
+    # t[0] + dt * k, built in place (int -> float is exact here, so the same values)
+    grid = np.arange(n_grid, dtype=np.float64)
+    grid *= dt
+    grid += t[0]
     return np.interp(grid, t, v), 1.0 / dt
 
 
@@ -191,18 +203,21 @@ def current_metrics(time_s, iq_A, current_limit_A: float,
     """
     t = np.asarray(time_s, dtype=float).reshape(-1)
     i = np.asarray(iq_A, dtype=float).reshape(-1)
-    ok = np.isfinite(t) & np.isfinite(i)
-    t, i = t[ok], np.abs(i[ok])
+    t, i = _both_finite(t, i)
+    i = np.abs(i)
     if i.size == 0:
         return {"iq_peak_A": NAN, "time_at_current_limit_s": NAN, "current_limit_fraction": NAN}
     at = i >= fraction * current_limit_A
+    k = np.flatnonzero(at)  # the samples at the limit (few): their intervals only
     if t.size > 1:
         d = np.diff(t)
         med = float(np.median(d))
-        dt = np.append(np.where(d > 2.0 * med, med, d), med)
+        dt = d[np.minimum(k, d.size - 1)]
+        dt = np.where(dt > 2.0 * med, med, dt)
+        dt[k == d.size] = med  # the last sample
     else:
-        dt = np.zeros(1)
-    return {"iq_peak_A": float(i.max()), "time_at_current_limit_s": float(dt[at].sum()),
+        dt = np.zeros(k.size)
+    return {"iq_peak_A": float(i.max()), "time_at_current_limit_s": float(dt.sum()),
             "current_limit_fraction": float(at.mean())}
 
 
