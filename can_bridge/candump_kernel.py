@@ -197,6 +197,14 @@ def scan_lines(buf, lo, hi, hexv, pow10, ts, ids, dlc, words, flags, slow_start,
     return nf, ns, nl, first, n_back, n_equal
 
 
+def warm_up() -> None:
+    """Load (or, the first time on a machine, compile) :func:`scan_lines` now."""
+    text = np.frombuffer(b"(1.0) c 123#00\n", np.uint8)
+    out = [np.empty(2, t) for t in (np.float64, np.uint32, np.uint8, np.uint64, np.uint8)]
+    scan_lines(text, 0, text.size, _HEX_TABLE, _POW10, *out, np.empty(9, np.int64),
+               np.empty(9, np.int64))
+
+
 def hex_table() -> np.ndarray:
     return _HEX_TABLE
 

@@ -368,13 +368,24 @@ def _candump_kernel(engine: str | None, size_hint: int | None = None):
         if _KERNEL_MODULE is False or size_hint is None or size_hint < floor:
             return None
     if _KERNEL_MODULE is None:
+        import gc
+
+        # numba's start-up makes ~10^5 long-lived objects: the cyclic collector's passes over
+        # them are wasted (~60 ms); it is off while numba loads and the scanner comes from the cache
+        collecting = gc.isenabled()
+        gc.disable()
         try:
             from can_bridge import candump_kernel
+
+            candump_kernel.warm_up()
         except ImportError as exc:  # numba missing or broken: the numpy passes read the same
             log.debug("candump scanner unavailable (%s): numpy parser", exc)
             _KERNEL_MODULE = False
         else:
             _KERNEL_MODULE = candump_kernel
+        finally:
+            if collecting:
+                gc.enable()
     return _KERNEL_MODULE or None
 
 
@@ -465,6 +476,9 @@ class CandumpParser:
         it leaves through the per-line parser."""
         kern = self._kernel
         a = np.frombuffer(chunk, np.uint8)
+        if a.flags.writeable:  # one compiled variant only (read-only input, as from bytes)
+            a = a.view()
+            a.flags.writeable = False
         n = a.size
         cap = n // 13 + 1  # a frame line has at least 13 bytes: "(0.0) c 080#\n"
         ts, ids = np.empty(cap), np.empty(cap, np.uint32)
