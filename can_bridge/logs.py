@@ -378,8 +378,12 @@ def _candump_kernel(engine: str | None, size_hint: int | None = None):
             from can_bridge import candump_kernel
 
             candump_kernel.warm_up()
-        except ImportError as exc:  # numba missing or broken: the numpy passes read the same
+        except ImportError as exc:  # numba missing: the numpy passes read the same
             log.debug("candump scanner unavailable (%s): numpy parser", exc)
+            _KERNEL_MODULE = False
+        except Exception as exc:  # noqa: BLE001 - numba failed to compile or load the scanner
+            log.warning("candump scanner failed to load (%s: %s): numpy parser",
+                        type(exc).__name__, exc)
             _KERNEL_MODULE = False
         else:
             _KERNEL_MODULE = candump_kernel

@@ -241,3 +241,27 @@ def test_without_numba_the_numpy_parser_reads_the_same(tmp_path):
     ref = _parse(text, "numba").frames
     assert out.stdout.split(" ", 2)[:2] == ["numpy", str(len(ref))]
     assert out.stdout.strip().endswith(f"{ref.flags.tolist()} False")
+
+
+def test_a_scanner_that_fails_to_load_leaves_the_numpy_parser(monkeypatch, caplog):
+    """numba present but the scanner does not compile or load (an LLVM or cache error): one
+    warning, and the log is read by the numpy passes, not lost."""
+    import sys
+    import types
+
+    broken = types.ModuleType("can_bridge.candump_kernel")
+
+    def warm_up():
+        raise RuntimeError("LLVM ERROR: out of memory")
+
+    broken.warm_up = warm_up
+    import can_bridge
+
+    monkeypatch.setitem(sys.modules, "can_bridge.candump_kernel", broken)
+    monkeypatch.setattr(can_bridge, "candump_kernel", broken, raising=False)
+    monkeypatch.setattr(logs, "_KERNEL_MODULE", None)
+    with caplog.at_level("WARNING", logger="can_bridge.logs"):
+        assert logs.candump_engine("numba") == "numpy"
+    assert "failed to load" in caplog.text and "LLVM ERROR" in caplog.text
+    parsed = logs.parse_candump_bytes(b"(1.0) can0 123#00\n", engine="numba")
+    assert len(parsed.frames) == 1
