@@ -41,6 +41,7 @@ CHUNK_BYTES = 1 << 20
 #: The same for the compiled scanner: its block is decoded at once, and the decoder's per-call
 #: overhead is paid per block (25 k frames: 28 ns/frame; 100 k: 20 ns/frame, bench machine).
 SCAN_CHUNK_BYTES = 4 << 20
+_SCAN_FEED_LIMIT = 16 << 20  # larger inputs are scanned in parts (its arrays: ~10x the input)
 
 CAN_ERR_FLAG = 0x20000000  # linux/can/error.h, as candump writes error frames
 CAN_ERR_BUSERROR = 0x00000080
@@ -465,10 +466,19 @@ class CandumpParser:
             return
         if chunk[-1:] != b"\n":  # bytes or a memoryview of a reused buffer (streamed reads)
             chunk = bytes(chunk) + b"\n"
-        if self._kernel is not None:
-            self._feed_kernel(chunk)
-        else:
+        if self._kernel is None:
             self._feed_numpy(chunk)
+        elif len(chunk) <= _SCAN_FEED_LIMIT:
+            self._feed_kernel(chunk)
+        else:  # the scanner's output arrays are sized by its input: whole lines, 16 MiB a time
+            text = bytes(chunk)
+            lo = 0
+            while lo < len(text):
+                hi = text.rfind(b"\n", lo, lo + _SCAN_FEED_LIMIT) + 1
+                if hi <= lo:  # one line longer than the limit
+                    hi = text.index(b"\n", lo) + 1
+                self._feed_kernel(text[lo:hi])
+                lo = hi
 
     def _note_channel(self, chan: str | bytes) -> None:
         """The log's channel: that of its first frame (as ``Frames.from_messages``)."""

@@ -265,3 +265,19 @@ def test_a_scanner_that_fails_to_load_leaves_the_numpy_parser(monkeypatch, caplo
     assert "failed to load" in caplog.text and "LLVM ERROR" in caplog.text
     parsed = logs.parse_candump_bytes(b"(1.0) can0 123#00\n", engine="numba")
     assert len(parsed.frames) == 1
+
+
+def test_input_beyond_the_scanner_feed_limit_is_scanned_in_parts(monkeypatch):
+    """A block larger than the scanner's limit is cut at line ends: the same frames, line
+    numbers and channel as in one piece."""
+    lines = [b"(1797000000.%06d) can0 181#2700AB53FFFFBE00" % k for k in range(300)]
+    lines[7] = b"junk"
+    lines[250] = b"(1797000000.5) can0 XYZ#00"
+    text = b"\n".join(lines) + b"\n"
+    whole = _parse(text, "numba")
+    monkeypatch.setattr(logs, "_SCAN_FEED_LIMIT", 100)
+    parts = _parse(text, "numba")
+    _same(whole, parts)
+    assert [p.split(":")[0] for p in parts.problems] == ["line 8", "line 251"]
+    monkeypatch.setattr(logs, "_SCAN_FEED_LIMIT", 20)  # shorter than a line
+    _same(whole, _parse(text, "numba"))
