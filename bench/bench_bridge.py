@@ -141,6 +141,8 @@ def soak(ns: NetworkNamespace, tmp: Path, rate: float, seconds: float, sync_time
                  "background": sent_bg - got[0x7F0]},
         "background_sent": sent_bg, "bus_load": lg["bus_load"],
         "drive_quick_stops": d["counts"]["quick_stops"],
+        "recoveries": c["counts"].get("recoveries"), "late_commands": c["counts"].get("late_commands"),
+        "drive_own_stalls": d.get("own_stalls", {}), "load_average": os.getloadavg()[0],
     }
 
 
@@ -215,6 +217,11 @@ def main() -> None:
                 print(f"  frames lost: SYNC {r['lost']['sync']}, drive/rig TPDOs "
                       f"{r['lost']['drive_tpdo']}, background {r['lost']['background']} of "
                       f"{r['background_sent']}")
+                st = r["drive_own_stalls"]
+                print(f"  controller late commands {r['late_commands']}, recoveries "
+                      f"{r['recoveries']}; drive own stalls {st.get('count')} (longest check gap "
+                      f"{st.get('max_check_gap_ms')} ms, blind {st.get('blind_s')} s); load "
+                      f"average {r['load_average']:.1f}")
             for plant in ("inertia", "rig"):
                 r = lockstep(ns, tmp, plant, args.lockstep_seconds)
                 print(f"lockstep 200 Hz, {plant} plant: {r['cycles']} cycles, "

@@ -711,22 +711,28 @@ LATE_INJECTOR = textwrap.dedent("""
 """)
 
 
+#: the drive decides to quick-stop up to one watchdog tick (<= 1 ms) + its drain budget (0.5 ms)
+#: before its EMCY is on the bus: an RPDO1 in that window came too late to count
+DECISION_S = 1.5e-3
+
+
 def command_gaps(cap: Path) -> tuple[list[float], list[float]]:
     """From a capture: the times [s] between consecutive RPDO1 (0x201), and for every EMCY of the
-    drive's communication deadline (0x8130 / 0x8250) the time [s] since the last RPDO1 before it
-    (the bus's own view of how late the controller was when the drive quick-stopped)."""
+    drive's communication deadline (0x8130 / 0x8250) the time [s] since the last RPDO1 before
+    the drive's decision (the bus's own view of how late the controller was then)."""
+    import bisect
+
     from can_bridge.logs import read_frames
 
     msgs = list(read_frames(cap).frames.to_messages())
     ts = [m.timestamp for m in msgs if m.arbitration_id == 0x201]
     since = []
-    last = None
     for m in msgs:
-        if m.arbitration_id == 0x201:
-            last = m.timestamp
-        elif (m.arbitration_id == 0x081 and len(m.data) >= 2 and last is not None
-              and int.from_bytes(bytes(m.data[:2]), "little") in (0x8130, 0x8250)):
-            since.append(m.timestamp - last)
+        if (m.arbitration_id == 0x081 and len(m.data) >= 2
+                and int.from_bytes(bytes(m.data[:2]), "little") in (0x8130, 0x8250)):
+            i = bisect.bisect_right(ts, m.timestamp - DECISION_S)
+            if i:
+                since.append(m.timestamp - ts[i - 1])
     return [b - a for a, b in zip(ts, ts[1:])], since
 
 
@@ -802,7 +808,7 @@ def part_faults(args) -> None:
             + f"RPDO1 gaps on the bus: longest {worst:.2f} periods, {over} at or beyond the "
             f"deadline (2.5 periods); drive quick stops {dc.get('quick_stops')} (each "
             f"{', '.join(f'{a / period:.2f}' for a in qs_after) or '-'} periods after the last "
-            f"RPDO1 on the bus; within the deadline: {false_qs}), rpdo timeouts "
+            f"RPDO1 on the bus before its decision; within the deadline: {false_qs}), rpdo timeouts "
             f"{dc.get('rpdo_timeouts')}, own stalls "
             f"{dc.get('own_stalls')}, state {d.get('cia402_state')}; controller exit "
             f"{c.get('exit_code')} ({c.get('reason')}), late commands {cc.get('late_commands')}, "
