@@ -264,11 +264,12 @@ class TopicLog:
 class BuiltDiagram:
     diagram: Any
     loggers: dict[str, Any]  #: topic name -> TopicLog (or VectorLogSink for /control): rows = topic.signal_names
-    systems: dict[str, Any]  #: "rig", "rig_signals", "shaft", "drive", "road", "scheme", ...
+    systems: dict[str, Any]  #: "plant", "kinematics", "road", "scheme", ... (named subsystems)
     params: Parameters
     scheme: str
     bus_names: tuple[str, ...]
     duration_s: float
+    log_period_s: float = 1e-3
 
     def initial_state(self, context) -> None:
         """Static equilibrium (rig), key centred in the gap (shaft), drive at rest."""
@@ -440,7 +441,9 @@ def build_diagram(
     from pydrake.systems.primitives import Multiplexer
 
     # The raw vector: the plant's state (its output's first rows) and the road and command (the
-    # plant input's first rows); the kinematics powers and outputs are not logged.
+    # plant input's first rows); the kinematics powers and coefficients are logged too but not
+    # used (picking the 18 raw values with Demultiplexers first was slower: every subsystem adds
+    # cache entries that each state change must invalidate).
     from drake_systems.dynamics import PLANT_STATE_NAMES
 
     plant_out, plant_in = core["plant_output"], core["plant_input"]
@@ -472,7 +475,7 @@ def build_diagram(
     named = dict(systems)
     for sub in diagram.GetSystems():
         named.setdefault(sub.get_name(), sub)
-    return BuiltDiagram(diagram, loggers, named, params, scheme, names, duration_s)
+    return BuiltDiagram(diagram, loggers, named, params, scheme, names, duration_s, log_period_s)
 
 
 def make_simulator(built: BuiltDiagram, integrator: str = DEFAULT_INTEGRATOR, accuracy: float = DEFAULT_ACCURACY,
@@ -484,6 +487,10 @@ def make_simulator(built: BuiltDiagram, integrator: str = DEFAULT_INTEGRATOR, ac
         raise ValueError(f"unknown integrator {integrator!r} (choose {', '.join(INTEGRATORS)})")
     sim = Simulator(built.diagram)
     built.initial_state(sim.get_mutable_context())
+    # Room for every sample up front: a VectorLog grows by reallocation (copies, page faults).
+    n_samples = int(built.duration_s / built.log_period_s) + 2
+    for sink in built.loggers.values():
+        sink.FindMutableLog(sim.get_context()).Reserve(n_samples)
     integ = ResetIntegratorFromFlags(sim, integrator, max_step_s)
     if integrator in ERROR_CONTROLLED:
         integ.set_target_accuracy(accuracy)
