@@ -1,11 +1,14 @@
 """CAN log files: readers and writers by suffix, and :func:`read_can_log` (frames + decoded signals).
 
-* candump ``-L`` text (``.log``), the bulk format of the gateway: parsed here with numpy over the
-  raw bytes, 1 MiB at a time (one row of bytes per line, fields at the fixed columns of the
-  line's layout; ``bench/bench_decode.py`` measures it against python-can's reader + cantools);
-  a line of another layout teaches the parser that layout, lines that fit none go through a
-  per-line parser with python-can's rules, and lines that do not parse at all are counted and
-  reported with their line numbers, never fatal while good frames remain.
+* candump ``-L`` text (``.log``), the bulk format of the gateway: for large logs scanned line by
+  line by a numba-compiled scanner (``can_bridge.candump_kernel``, 4 MiB at a time), otherwise
+  or without numba parsed with numpy over the raw bytes, 1 MiB at a time (one row of bytes per
+  line, fields at the fixed columns of the line's layout; a line of another layout teaches the
+  parser that layout); ``PALS_CANDUMP_PARSER`` chooses (:func:`candump_engine`). Lines either
+  leaves go through a per-line parser with python-can's rules, and lines that do not parse at
+  all are counted and reported with their line numbers, never fatal while good frames remain.
+  ``bench/bench_report.py`` and ``bench/bench_decode.py`` measure them against python-can's
+  reader + cantools and asammdf.
 * Vector ``.asc``, ``.blf``, PEAK ``.trc`` and ASAM ``.mf4`` (needs asammdf) through
   python-can's readers and writers. A truncated BLF yields every complete object container.
 
