@@ -342,9 +342,10 @@ ENGINE_ENV = "PALS_CANDUMP_PARSER"
 ENGINES = ("auto", "numba", "numpy")
 #: "auto" takes the scanner for inputs of at least this size [bytes] (once it is loaded in the
 #: process: of at least AUTO_LOADED_BYTES). Loading numba and its compiled scanner from the cache
-#: costs ~0.8 s CPU (numba's start-up imports scipy.linalg), the scanner saves ~4 ns per byte of
-#: text against the numpy passes (bench/bench_report.py prints both): it pays from ~200 MB on.
-AUTO_MIN_BYTES = 192 << 20
+#: costs ~0.6 s CPU (numba's start-up imports scipy.linalg); the scanner saves ~3.5 ns per byte
+#: of text against the numpy passes. build_report CPU on the bench machine, numba / numpy:
+#: 127 MB 0.76 / 0.64 s, 170 MB 0.81 / 0.89 s, 255 MB 1.1 / 1.37 s, 765 MB (1 h) 2.3 / 3.9 s.
+AUTO_MIN_BYTES = 160 << 20
 AUTO_LOADED_BYTES = 1 << 20
 _KERNEL_MODULE = None  # can_bridge.candump_kernel once imported; False: numba is not available
 
