@@ -3,9 +3,13 @@
 :func:`build_diagram` wires C++-evaluated systems only (SymbolicVectorSystems, primitives);
 Python runs only in a scheme's discrete controller (at 200 Hz) and between ``AdvanceTo`` slices.
 
-Loop structure (no algebraic loops): the rig and drive outputs are state functions; the shaft's
-torque T_s has direct feedthrough from both. Signals that depend on inputs (sprung acceleration,
-tyre force) come from the stateless ``rig_signals`` system (on the bus), which only schemes read.
+Loop structure (no algebraic loops): the continuous plant is one SymbolicVectorSystem ("plant":
+rig, shaft and drive, :func:`drake_systems.dynamics.make_plant_systems`) whose output is its
+state and the kinematics powers (no feedthrough); the "kinematics" AffineSystem turns that into
+the rig's theta-only acceleration coefficients and two affine features, fed back with the road
+and the drive command through the "plant_inputs" Multiplexer. Signals that depend on inputs
+(sprung acceleration, tyre force, shaft torque) come from the stateless "plant_signals" system
+(on the bus), which only schemes and the stepper read.
 
 Every logged/measured signal is one element of a named "bus" vector (``bus_names()``). One
 VectorLogSink logs the raw states and inputs (``RAW_NAMES``) at the log period and

@@ -41,10 +41,12 @@ F(phi, th) = |K + l_RC u(phi) - E(th)|^2 - l_PR^2 = 0 (no finite differences), s
 gives exact numpy values and exact symbolic Expressions.
 
 State x = [z_s, theta_LW, zdot_s, thetadot_LW]; input u = [z_r, zdot_r, T_s].
-Drake systems: :func:`make_rig_system` outputs its state only, so the rig -> shaft -> rig loop
-is not algebraic; :func:`make_kinematics_system` (stateless) evaluates the four-bar polynomials
-once per step for the rig and the shaft; the schema signals that depend on the inputs (sprung
-acceleration, tyre force) come from the stateless :func:`make_rig_signals_system`.
+Drake systems: the Diagram's plant is ``dynamics.make_plant_systems`` (rig, shaft and drive in
+one system, the rows in the coefficient form of :meth:`RigModel.evaluate`). The rig alone:
+:func:`make_rig_system` outputs its state only, so a rig -> shaft -> rig loop is not algebraic;
+:func:`make_kinematics_systems` evaluates the four-bar polynomials; the schema signals that
+depend on the inputs (sprung acceleration, tyre force) come from the stateless
+:func:`make_rig_signals_system` (used by tests and ``linear_model``).
 """
 
 from __future__ import annotations
