@@ -20,8 +20,9 @@ Safety (fault reaction): with operation enabled, no valid RPDO1 for ``rpdo_timeo
 periods, or for ``sync_timeout_s`` of wall-clock time (the controller - the SYNC producer - is
 gone), makes the drive quick-stop (zero torque, statusword "quick stop active") and send EMCY.
 The wall-clock deadline counts only time during which the drive itself was running its loop:
-when the drive's own loop stalls (preempted, or the whole machine paused) for longer than
-``stall_allowance_s`` beyond its expected check interval, the excess is its *blind time* and is not
+when the drive's own loop stalls (preempted, the whole machine paused, or a slow plant step)
+for longer than ``stall_allowance_s`` beyond its expected check interval, the excess is its
+*blind time* and is not
 held against the controller (the controller cannot have been seen while the drive was not
 looking; frames that arrived meanwhile are drained with their kernel timestamps first). A
 controller that really stops is still caught (N - 1/2) periods of the drive's running time after
@@ -161,7 +162,7 @@ class DriveConfig:
     csp_substeps: int = 5
     heartbeat_period_s: float = 0.1
     #: a gap between two watchdog checks longer than the loop's tick + drain budget + this
-    #: [s] is the drive's own stall; the excess is blind time (None: half a period)
+    #: [s] is the drive's own stall; the excess is blind time (None: a tenth of a period)
     stall_allowance_s: float | None = None
     #: after its own stall the drive waits at most this many periods [of its running time] for
     #: the controller to be heard again (the controller, paused with it, resumes at once)
@@ -516,7 +517,7 @@ class DriveNode:
         # poll often enough that the wall-clock watchdog resolves a fraction of a period (1/8:
         # the quick stop comes (N - 1/2 + 1/8) periods after the last command at the latest)
         tick = max(2e-4, min(1e-3, period / 8))
-        allowance = tick + DRAIN_BUDGET_S + (0.5 * period if self.cfg.stall_allowance_s is None
+        allowance = tick + DRAIN_BUDGET_S + (0.1 * period if self.cfg.stall_allowance_s is None
                                              else self.cfg.stall_allowance_s)
         self.poll(t0)
         last_check, ref_at_check = t0, self._last_valid_rpdo_s
