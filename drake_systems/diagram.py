@@ -135,11 +135,18 @@ def _selection(bus_names: Sequence[str], names: Sequence[str]) -> np.ndarray:
     return sel
 
 
+#: The passive scheme's drive command [mode, target torque, target LSS angle].
+PASSIVE_COMMAND = (MODE_TORQUE, 0.0, 0.0)
+
+
 def _passive_scheme(builder, handles: SchemeHandles, params: Parameters) -> None:
-    """The paper's "passive": drive in torque mode with zero target torque."""
+    """The paper's "passive": drive in torque mode with zero target torque.
+
+    (:func:`build_diagram` compiles this constant command into the plant instead of wiring this
+    scheme; it is what a caller passing it as ``scheme_factory`` gets.)"""
     from pydrake.systems.primitives import ConstantVectorSource
 
-    source = builder.AddNamedSystem("scheme", ConstantVectorSource([MODE_TORQUE, 0.0, 0.0]))
+    source = builder.AddNamedSystem("scheme", ConstantVectorSource(list(PASSIVE_COMMAND)))
     handles.connect_drive_command(source.get_output_port(), latency_periods=0)
 
 
@@ -301,12 +308,14 @@ def bus_names() -> tuple[str, ...]:
 RAW_NAMES = RIG_STATE_NAMES + SHAFT_STATE_NAMES + DRIVE_STATE_NAMES + ROAD_NAMES + DRIVE_COMMAND_NAMES
 
 
-def add_plant_core(builder, params: Parameters, road_port) -> dict[str, Any]:
+def add_plant_core(builder, params: Parameters, road_port, command: Sequence[float] | None = None) -> dict[str, Any]:
     """Add the plant (rig + shaft + drive) and its kinematics, wired: what every derivative
     evaluation needs (:func:`drake_systems.dynamics.make_plant_systems`).
 
     Returns "systems" ("plant", "kinematics", "plant_inputs"), "command_input" (the drive's
-    command InputPort, ``DRIVE_COMMAND_NAMES``: input 1 of the "plant_inputs" Multiplexer),
+    command InputPort, ``DRIVE_COMMAND_NAMES``: input 1 of the "plant_inputs" Multiplexer; None
+    when a constant ``command`` [mode, target torque, target angle] is compiled into the plant,
+    as :func:`build_diagram` does for the passive scheme), "command" (that constant or None),
     "road" (the road port), "plant_input" (the Multiplexer's output,
     ``dynamics.plant_system_input_names``: road, command, acceleration coefficients) and "plant_output" (the
     plant's output: its state ``dynamics.PLANT_STATE_NAMES``, then the kinematics powers).
@@ -315,18 +324,19 @@ def add_plant_core(builder, params: Parameters, road_port) -> dict[str, Any]:
 
     from drake_systems.dynamics import PLANT_INPUT_NAMES, make_plant_systems
 
-    plant_sys, kin_sys = make_plant_systems(params)
+    plant_sys, kin_sys = make_plant_systems(params, command)
     plant = builder.AddNamedSystem("plant", plant_sys)
     kin = builder.AddNamedSystem("kinematics", kin_sys)
     assert PLANT_INPUT_NAMES == ROAD_NAMES + DRIVE_COMMAND_NAMES
-    plant_in = builder.AddNamedSystem(
-        "plant_inputs", Multiplexer([len(ROAD_NAMES), len(DRIVE_COMMAND_NAMES), kin_sys.get_output_port().size()]))
+    sizes = [len(ROAD_NAMES)] + ([len(DRIVE_COMMAND_NAMES)] if command is None else []) + [kin_sys.get_output_port().size()]
+    plant_in = builder.AddNamedSystem("plant_inputs", Multiplexer(sizes))
     builder.Connect(plant.get_output_port(), kin.get_input_port())
     builder.Connect(road_port, plant_in.get_input_port(0))
-    builder.Connect(kin.get_output_port(), plant_in.get_input_port(2))
+    builder.Connect(kin.get_output_port(), plant_in.get_input_port(len(sizes) - 1))
     builder.Connect(plant_in.get_output_port(0), plant.get_input_port())
     systems = {"plant": plant, "kinematics": kin, "plant_inputs": plant_in}
-    return {"systems": systems, "command_input": plant_in.get_input_port(1), "road": road_port,
+    return {"systems": systems, "command_input": plant_in.get_input_port(1) if command is None else None,
+            "command": None if command is None else tuple(float(c) for c in command), "road": road_port,
             "plant_input": plant_in.get_output_port(0), "plant_output": plant.get_output_port()}
 
 
@@ -359,7 +369,7 @@ def add_bus(builder, params: Parameters, core: dict[str, Any]):
     builder.Connect(kin.get_output_port(), sig_in.get_input_port(2))
     names = list(bus_names())
     names[names.index("drive_rocker_torque_input_Nm")] = "rocker_torque_Nm"  # what the drive reads: T_s
-    signals = builder.AddNamedSystem("plant_signals", make_plant_signals_system(params, names))
+    signals = builder.AddNamedSystem("plant_signals", make_plant_signals_system(params, names, core.get("command")))
     builder.Connect(sig_in.get_output_port(0), signals.get_input_port())
     systems.update(plant_state=state, kinematics_outputs=kin, plant_signals_inputs=sig_in, plant_signals=signals)
     return signals.get_output_port()
@@ -416,6 +426,10 @@ def build_diagram(
     from pydrake.systems.framework import DiagramBuilder
     from pydrake.systems.primitives import VectorLogSink
 
+    # The passive scheme's command is constant: compiled into the plant (no command inputs: each
+    # variable of the plant costs at every evaluation; no position-mode branches; ~4 % of a
+    # passive run), its source kept for the log.
+    constant_command = PASSIVE_COMMAND if scheme_factory is None and scheme == "passive" else None
     if scheme_factory is None:
         if scheme not in SCHEMES:
             raise KeyError(f"unknown scheme {scheme!r} (choose {', '.join(SCHEMES)})")
@@ -428,14 +442,21 @@ def build_diagram(
         from drake_systems.road import add_road_source
 
         road_port = add_road_source(builder, road_spec, duration_s)
-    core = add_plant_core(builder, params, road_port)
+    core = add_plant_core(builder, params, road_port, command=constant_command)
     systems, names = core["systems"], bus_names()
     handles = SchemeHandles(
         builder=builder, params=params, drive_command_input=core["command_input"], bus_port=None,
         bus_names=names, control_period_s=1.0 / params.control_rate_hz, systems=systems,
         bus_factory=lambda: add_bus(builder, params, core),
     )
-    scheme_factory(builder, handles, params)
+    if constant_command is None:
+        scheme_factory(builder, handles, params)
+        road_and_command = [core["plant_input"]]  # [road, command, coefficients]
+    else:
+        from pydrake.systems.primitives import ConstantVectorSource
+
+        source = builder.AddNamedSystem("scheme", ConstantVectorSource(list(constant_command)))
+        road_and_command = [road_port, source.get_output_port()]
 
     # One VectorLogSink of the raw states and inputs (RAW_NAMES), viewed per topic; the views
     # compute the bus signals from it after the run (TopicLog). Six sinks with a selection gain
@@ -450,10 +471,11 @@ def build_diagram(
     # cache entries that each state change must invalidate).
     from drake_systems.dynamics import PLANT_STATE_NAMES
 
-    plant_out, plant_in = core["plant_output"], core["plant_input"]
-    raw = builder.AddNamedSystem("raw", Multiplexer([plant_out.size(), plant_in.size()]))
-    builder.Connect(plant_out, raw.get_input_port(0))
-    builder.Connect(plant_in, raw.get_input_port(1))
+    plant_out = core["plant_output"]
+    raw_parts = [plant_out] + road_and_command
+    raw = builder.AddNamedSystem("raw", Multiplexer([port.size() for port in raw_parts]))
+    for i, port in enumerate(raw_parts):
+        builder.Connect(port, raw.get_input_port(i))
     n_x, o_in = len(PLANT_STATE_NAMES), plant_out.size()
     select = list(range(n_x)) + list(range(o_in, o_in + len(ROAD_NAMES) + len(DRIVE_COMMAND_NAMES)))
     assert len(select) == len(RAW_NAMES)

@@ -122,10 +122,12 @@ def signals_numpy(x: Sequence, inputs: Sequence, params: Parameters, names: Sequ
     return np.array([float(ev[n]) for n in names])
 
 
-def plant_system_input_names(params: Parameters) -> tuple[str, ...]:
-    """Input of the Drake plant system (:func:`make_plant_systems`): ``PLANT_INPUT_NAMES``, then the
-    rig's acceleration coefficients (``RigModel.coefficient_names``: the kinematics system's output)."""
-    return PLANT_INPUT_NAMES + plant_coefficient_names(params)
+def plant_system_input_names(params: Parameters, command: Sequence[float] | None = None) -> tuple[str, ...]:
+    """Input of the Drake plant system (:func:`make_plant_systems`): ``PLANT_INPUT_NAMES`` (without
+    the drive command when ``command`` compiles a constant one in), then the rig's acceleration
+    coefficients and the features (``plant_coefficient_names``: the kinematics system's output)."""
+    head = PLANT_INPUT_NAMES if command is None else PLANT_INPUT_NAMES[:2]
+    return head + plant_coefficient_names(params)
 
 
 def plant_coefficient_names(params: Parameters) -> tuple[str, ...]:
@@ -134,24 +136,27 @@ def plant_coefficient_names(params: Parameters) -> tuple[str, ...]:
     return tuple(n for n in names if n not in _FEATURE_COEFFICIENTS) + PLANT_FEATURES
 
 
-def _symbolic_plant(params: Parameters, with_kinematics: bool = False):
+def _symbolic_plant(params: Parameters, with_kinematics: bool = False, command: Sequence[float] | None = None):
     """(state Variables, input Variables, PlantModel.evaluate with SYMBOLIC_OPS): inputs
     ``plant_system_input_names`` (+ ``KINEMATICS_OUTPUTS`` with ``with_kinematics``; without, the
-    signals that need them are not meaningful, the derivatives do not read them)."""
+    signals that need them are not meaningful, the derivatives do not read them). A constant
+    ``command`` [mode, target torque, target angle] is substituted (its mode's branches only)."""
     import pydrake.symbolic as sym
 
     from drake_systems.symbolic_ops import SYMBOLIC_OPS
 
-    names = plant_system_input_names(params) + (KINEMATICS_OUTPUTS if with_kinematics else ())
+    coef_names = plant_coefficient_names(params)
+    names = plant_system_input_names(params, command) + (KINEMATICS_OUTPUTS if with_kinematics else ())
     x = [sym.Variable(n) for n in PLANT_STATE_NAMES]
     u = [sym.Variable(n) for n in names]
-    n_in, n_coef = len(PLANT_INPUT_NAMES), len(plant_coefficient_names(params))
-    coef = dict(zip(names[n_in:n_in + n_coef], u[n_in:n_in + n_coef]))
-    kin = u[n_in + n_coef:] if with_kinematics else [0.0, coef["beta1_rad_per_rad"], 0.0, 0.0, 0.0]
-    return x, u, plant_model(params).evaluate(x, u[:n_in], SYMBOLIC_OPS, kin=kin, coef=coef)
+    n_in = len(plant_system_input_names(params, command)) - len(coef_names)
+    coef = dict(zip(coef_names, u[n_in:n_in + len(coef_names)]))
+    kin = u[n_in + len(coef_names):] if with_kinematics else [0.0, coef["beta1_rad_per_rad"], 0.0, 0.0, 0.0]
+    inputs = list(u[:n_in]) if command is None else list(u[:2]) + [float(c) for c in command]
+    return x, u, plant_model(params).evaluate(x, inputs, SYMBOLIC_OPS, kin=kin, coef=coef)
 
 
-def make_plant_systems(params: Parameters):
+def make_plant_systems(params: Parameters, command: Sequence[float] | None = None):
     """(plant, kinematics): the Diagram's continuous plant as two C++-evaluated systems.
 
     * ``plant``: one SymbolicVectorSystem with the whole state (``PLANT_STATE_NAMES``: rig, shaft,
@@ -171,7 +176,9 @@ def make_plant_systems(params: Parameters):
     come out of the plant's own output evaluation (which the loop needs anyway), so no stateless
     system (each costs a dummy-state derivative) is in the loop; the rig's rows are the
     coefficient form (``RigModel.evaluate``: no trig, no determinant in the interpreter);
-    expressions are :func:`drake_systems.symbolic_ops.fold_constants`-ed.
+    expressions are :func:`drake_systems.symbolic_ops.fold_constants`-ed. A constant ``command``
+    (the passive scheme's) can be compiled in: no command inputs (each variable of the system
+    costs at every evaluation), only its mode's branches.
     """
     import numpy as np
     from pydrake.systems.primitives import AffineSystem, SymbolicVectorSystem
@@ -179,7 +186,7 @@ def make_plant_systems(params: Parameters):
     from drake_systems.symbolic_ops import SYMBOLIC_OPS, expression_vector, fold_constants
 
     model = plant_model(params)
-    x, u, ev = _symbolic_plant(params)
+    x, u, ev = _symbolic_plant(params, command=command)
     dynamics = expression_vector([fold_constants(e) for e in expression_vector(ev["derivatives"])])
     allowed = {v.get_id() for v in list(x) + list(u)}
     assert all(v.get_id() in allowed for e in dynamics for v in e.GetVariables())
@@ -203,7 +210,7 @@ def make_kinematics_outputs_system(params: Parameters):
     return AffineSystem(D=np.hstack([np.zeros((d.shape[0], len(PLANT_STATE_NAMES))), d]), y0=y0)
 
 
-def make_plant_signals_system(params: Parameters, names: Sequence[str]):
+def make_plant_signals_system(params: Parameters, names: Sequence[str], command: Sequence[float] | None = None):
     """Stateless SymbolicVectorSystem: input [state, ``plant_system_input_names``,
     ``KINEMATICS_OUTPUTS``] -> signals ``names``.
 
@@ -212,7 +219,7 @@ def make_plant_signals_system(params: Parameters, names: Sequence[str]):
     """
     from drake_systems.symbolic_ops import fold_constants, stateless_system
 
-    x, u, ev = _symbolic_plant(params, with_kinematics=True)
+    x, u, ev = _symbolic_plant(params, with_kinematics=True, command=command)
     values = dict(ev)
-    values.update(zip(plant_system_input_names(params) + KINEMATICS_OUTPUTS, u))
+    values.update(zip(plant_system_input_names(params, command) + KINEMATICS_OUTPUTS, u))
     return stateless_system(list(x) + list(u), [fold_constants(values[n]) for n in names])
