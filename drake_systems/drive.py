@@ -113,7 +113,12 @@ def drive_evaluate(x: Sequence, u: Sequence, p: Parameters, ops=NUMPY_OPS) -> di
     e_v = g_ratio * (w_ref_lss - w_lss)  # = omega_ref - omega_HSS
     i_vel_unsat = p.velocity_kp_A_per_rad_s * e_v + v_int
     i_vel = _clip(i_vel_unsat, -i_lim, i_lim, ops)
-    i_torque = _clip(target_torque / k_e, -i_lim, i_lim, ops)
+    if isinstance(target_torque, (int, float)) and abs(target_torque / k_e) <= i_cont:
+        # a constant target within the continuous rating: never clamped (i_lim >= I_cont), so the
+        # compiled passive plant does not evaluate the clamp
+        i_torque = target_torque / k_e
+    else:
+        i_torque = _clip(target_torque / k_e, -i_lim, i_lim, ops)
     i_cmd = ops.where(position_mode, i_vel, i_torque)
     ti_v = p.velocity_ti_s
     v_int_dot = ops.where(

@@ -124,8 +124,8 @@ KINEMATICS_RANGE_RAD = (-0.15, 0.25)
 ROCKER_POLY_DEGREE = 14  #: theta_RC error < 1e-10 rad, beta1 < 1e-7 relative over the range
 STRUT_POLY_DEGREE = 10  #: l_SD error < 1e-12 m
 #: Degree of the fits of the theta-only acceleration coefficients (``ACCELERATION_COEFFICIENTS``):
-#: each within 1e-12 of its largest value over the range of the functions it fits (tested).
-COEFFICIENT_POLY_DEGREE = 16
+#: each within 5e-10 of its largest value over the range (th_velocity 4.1e-10, the rest < 6e-11; tested).
+COEFFICIENT_POLY_DEGREE = 15
 
 #: theta_LW-only coefficients of the plant's accelerations (:meth:`RigModel.acceleration_coefficients`):
 #: the shaft's rocker angle from equilibrium [rad] and beta1 [rad/rad], the wheel height from

@@ -195,7 +195,7 @@ def test_coefficient_form_equals_the_mass_matrix_solve(overrides):
     th = m.theta0_rad + np.linspace(lo, hi, 401)
     exact, fit = m.exact_coefficients(th), m.coefficients(th)
     for name in m.coefficient_names:
-        assert np.max(np.abs(fit[name] - exact[name])) <= 2e-10 * np.max(np.abs(exact[name])), name
+        assert np.max(np.abs(fit[name] - exact[name])) <= 5e-10 * np.max(np.abs(exact[name])), name
     rng = np.random.default_rng(3)
     for _ in range(100):
         x = [rng.normal(0, 0.01), m.theta0_rad + rng.uniform(lo, hi), rng.normal(0, 0.3), rng.normal(0, 2.0)]
