@@ -61,18 +61,22 @@ class RigStepper:
         ctx = self._sim.get_mutable_context()
         ctx.SetTime(0.0)
         set_equilibrium(self.diagram, self._systems, self.params, ctx)
-        self._command.FixValue(ctx, np.array([MODE_TORQUE, 0.0, 0.0]))
+        # one fixed value, updated in place each step (FixValue allocates a new one)
+        self._fixed = self._command.FixValue(ctx, np.array([MODE_TORQUE, 0.0, 0.0]))
+        self._command_value = np.zeros(3)
         self._sim.Initialize()
 
     def signals(self) -> dict[str, float]:
         values = self._bus.Eval(self._sim.get_context())
-        return {n: float(v) for n, v in zip(self.bus_names, values)}
+        return dict(zip(self.bus_names, values.tolist()))
 
     def step(self, dt_s: float, mode: float, target_torque_Nm: float, target_lss_angle_rad: float) -> dict[str, Any]:
         """Hold the command for ``dt_s`` seconds; signals at the new time (bus names -> float)."""
         if not dt_s > 0.0:
             raise ValueError(f"dt_s must be > 0, got {dt_s!r}")
         ctx = self._sim.get_mutable_context()
-        self._command.FixValue(ctx, np.array([float(mode), float(target_torque_Nm), float(target_lss_angle_rad)]))
+        cmd = self._command_value
+        cmd[0], cmd[1], cmd[2] = mode, target_torque_Nm, target_lss_angle_rad
+        self._fixed.GetMutableData().get_mutable_value().SetFromVector(cmd)  # notifies dependents
         self._sim.AdvanceTo(ctx.get_time() + dt_s)
         return self.signals()
