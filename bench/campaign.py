@@ -1003,12 +1003,16 @@ def write_doc(args, started: float) -> None:
         "is applied: CAN has no authentication; the limits and slew clamp still hold). A "
         "candump capture cannot tell the drive's TPDO1 from an attacker's, so the capture's "
         "torque figures are given only for attacks that send no 0x181. *quick stop: "
-        "controller_lost* is the drive's deadline (2.5 SYNC periods without a valid RPDO1) "
-        "firing: on a loaded machine Python nodes miss it, and the drive then reaches its safe "
-        "state (quick stop, EMCY) and the controller exits 3 after finalising its logs; a run "
-        "that ends that way measured the safe path, not the loop's endurance. The soak runs "
-        "with the deadlines relaxed (`--soak-timeout-periods`) to measure losses, latency and "
-        "memory over time rather than the deadline.",
+        "controller_lost* is the drive's deadline (2.5 SYNC periods of the drive's own running "
+        "time without a valid RPDO1) firing. Drive and controller run under SCHED_FIFO 50, the "
+        "logger 40, the load and the attackers with normal scheduling. This 2-core VM pauses "
+        "as a whole for 6-270 ms every few seconds (a pinned SCHED_FIFO probe that only sleeps "
+        "sees the same pauses on both vCPUs at once): the drive does not hold such blind time "
+        "against the controller, and a quick stop the controller's own stall caused is followed "
+        "by its recovery (re-enable), counted in the rows. The soak runs with the deadlines "
+        "relaxed (`--soak-timeout-periods`, 20 ms at 1 kHz) and recoveries uncapped, to measure "
+        "losses, latency and memory over the whole duration; a pause longer than that still "
+        "quick-stops the drive, and each one is counted with its recovery.",
         "",
     ]
     DOC.parent.mkdir(exist_ok=True)

@@ -85,16 +85,22 @@ def make_bus(interface: str = DEFAULT_INTERFACE, channel: str | None = None,
 #: receive buffer asked for on datagram buses [bytes]: a --lockstep run bursts ~10 k frames/s
 #: and each datagram costs ~1 kB of buffer, so the default ~200 kB overflows in 20 ms of a slow
 #: reader (the logger): frames lost that a real CAN controller's FIFO plus the bus pace would keep.
-UDP_RCVBUF_BYTES = 8 * 1024 * 1024
+#: 32 MiB (the kernel doubles it): the 10-min 1 kHz soak (12 k frames/s) lost 0.06 % of the
+#: logger's frames after a 350-ms pause of the VM when only SO_RCVBUF was applied (capped by
+#: net.core.rmem_max, 4 MiB here); the memory is only used while a reader is behind.
+UDP_RCVBUF_BYTES = 32 * 1024 * 1024
 
 
 def _enlarge_receive_buffer(bus) -> None:
     import socket
+    import sys
 
     sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
     if sock is None:
         return
-    for opt in (getattr(socket, "SO_RCVBUFFORCE", None), socket.SO_RCVBUF):
+    # Python's socket module has no SO_RCVBUFFORCE: asm-generic/socket.h says 33 on Linux
+    force = getattr(socket, "SO_RCVBUFFORCE", 33 if sys.platform.startswith("linux") else None)
+    for opt in (force, socket.SO_RCVBUF):
         if opt is None:
             continue
         try:

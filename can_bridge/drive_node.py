@@ -189,7 +189,7 @@ DRIVE_COUNTERS = (
 )
 
 #: events kept for the summary and the tests (oldest dropped: a flood must not grow memory)
-EVENTS_KEPT = 4096
+EVENTS_KEPT = 1024
 
 
 class DriveNode:

@@ -243,3 +243,61 @@ def test_no_recovery_when_disabled_controller_stops_in_the_safe_state():
                           max_recoveries_per_min=0)
     assert res.exit_code == EXIT_SAFETY and "drive left operation enabled" in res.reason
     assert res.counts["recoveries"] == 0 and drive.counts["quick_stops"] >= 1
+
+
+# -- real-time set-up --------------------------------------------------------------------------
+
+def test_realtime_setup_falls_back_with_one_warning_where_not_permitted(monkeypatch, caplog):
+    import os
+
+    from can_bridge import realtime
+
+    def refuse(*a):
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(os, "sched_setscheduler", refuse)
+    monkeypatch.setattr(realtime, "_mlockall", lambda: (False, "Operation not permitted"))
+    with caplog.at_level("WARNING", logger="can_bridge.realtime"):
+        st = realtime.setup_realtime(50)
+    assert st.priority == 0 and not st.memory_locked
+    assert len(st.warnings) == 2 and "normal scheduling" in st.warnings[0]
+    assert len([r for r in caplog.records if r.name == "can_bridge.realtime"]) == 2
+    assert realtime.setup_realtime(0).as_dict() == {"sched_fifo_priority": 0, "cpus": None,
+                                                   "memory_locked": False, "warnings": []}
+
+
+def test_cpu_lists_and_bad_cpu_option_is_one_error_line():
+    from click.testing import CliRunner
+
+    from can_bridge.realtime import parse_cpus
+    from pals_cli.main import cli
+
+    assert parse_cpus("0-1") == (0, 1) and parse_cpus("1,0") == (0, 1) and parse_cpus("") is None
+    with pytest.raises(ValueError):
+        parse_cpus("1-0")
+    r = CliRunner().invoke(cli, ["bridge", "controller", "--interface", "virtual", "--scheme",
+                                 "torque", "--law", "test", "--cpus", "x", "--duration", "0.1"])
+    assert r.exit_code == 2 and "error: --cpus" in r.output and "Traceback" not in r.output
+
+
+def test_cycle_gc_collects_only_with_slack_and_restores_the_collector():
+    import gc
+
+    from can_bridge.realtime import CycleGc
+
+    clock = FakeClock(0.0)
+    g = CycleGc(every_s=1.0, min_slack_s=2e-4, clock=clock)
+    was = gc.isenabled()
+    g.enter()
+    try:
+        assert not gc.isenabled()
+        clock.t = 2.0
+        g.maybe_collect(1e-4)          # no slack: not now
+        assert g.runs == 0
+        g.maybe_collect(5e-4)
+        assert g.runs == 1
+        g.maybe_collect(5e-4)          # within every_s of the last run
+        assert g.runs == 1
+    finally:
+        g.exit()
+    assert gc.isenabled() == was
