@@ -400,8 +400,9 @@ def raw_to_bus(params: Parameters, raw: np.ndarray) -> np.ndarray:
     x, inputs = raw[:n_x], raw[n_x:]
     model = plant_model(params)
     with np.errstate(all="ignore"):  # where() evaluates both branches
-        ev = model.evaluate(list(x), list(inputs))
-        kin = model.rig.kinematics_outputs(x[1])
+        pw = model.rig.powers(x[1])
+        kin = model.rig.kinematics_outputs(x[1], powers=pw)
+        ev = model.evaluate(list(x), list(inputs), kin=kin, coef=model.coefficients(list(x), powers=pw))
     ev.update(zip(KINEMATICS_OUTPUTS, kin))
     ev["drive_rocker_torque_input_Nm"] = ev["rocker_torque_Nm"]
     n = raw.shape[1] if raw.ndim == 2 else 1

@@ -46,11 +46,11 @@ class PlantModel:
         """Rig at static equilibrium, key centred in the gap, drive at rest (as the Diagram starts)."""
         return np.array(self.rig.equilibrium_state() + [0.0] + [0.0] * len(DRIVE_STATE_NAMES))
 
-    def coefficients(self, x: Sequence, ops=NUMPY_OPS) -> dict:
+    def coefficients(self, x: Sequence, ops=NUMPY_OPS, powers: Sequence | None = None) -> dict:
         """``plant_coefficient_names`` values at state x: the rig's theta-only acceleration
         coefficients and the affine ``PLANT_FEATURES`` (what the plant's kinematics system outputs)."""
         p = self.params
-        c = self.rig.coefficients(x[1], ops)
+        c = self.rig.coefficients(x[1], ops, powers=powers)
         k_over_c = p.lss_stiffness_Nm_per_rad / p.lss_damping_Nms_per_rad
         i_lss, i_wlss = PLANT_STATE_NAMES.index("theta_lss"), PLANT_STATE_NAMES.index("omega_lss")
         c["shaft_spring_rate_rad_s"] = x[i_wlss] + k_over_c * (x[i_lss] - c["rocker_angle_rad"])
@@ -88,10 +88,11 @@ class PlantModel:
         p = self.params
         xr, xb, xd = x[:_N_RIG], x[_N_RIG], x[_N_RIG + _N_SHAFT:]
         z_r, zd_r, mode, target_torque, target_angle = inputs
+        pw = self.rig.powers(xr[1], ops) if coef is None or kin is None else None
         if coef is None:
-            coef = self.coefficients(x, ops)
+            coef = self.coefficients(x, ops, powers=pw)
         if kin is None:
-            kin = self.rig.kinematics_outputs(xr[1], ops)
+            kin = self.rig.kinematics_outputs(xr[1], ops, powers=pw)
         lk = self.rig.linkage_from_outputs(xr[1], kin, ops)
         th_lss, w_lss = xd[5], xd[6]  # drive outputs are its states (no feedthrough)
         shaft = shaft_evaluate(xb, [th_lss, w_lss, kin[0], coef["beta1_rad_per_rad"] * xr[3]], p, ops,

@@ -54,6 +54,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Sequence
 
+import numpy as np
+
 from analysis.schema import BODY, SUSPENSION, WHEEL
 from drake_systems.geometry import NUMPY_OPS, Geometry
 from drake_systems.parameters import Parameters
@@ -272,16 +274,22 @@ class RigModel:
             d[i, : len(coef) - 1] = coef[1:]
         return d, y0
 
-    def coefficients(self, theta, ops=NUMPY_OPS) -> dict:
-        """The ``coefficient_names`` values at theta_LW [rad] (same sums as the AffineSystem)."""
-        pw = self.powers(theta, ops)
+    def coefficients(self, theta, ops=NUMPY_OPS, powers: Sequence | None = None) -> dict:
+        """The ``coefficient_names`` values at theta_LW [rad] (same sums as the AffineSystem);
+        ``powers``: :meth:`powers` at theta, if at hand."""
+        pw = self.powers(theta, ops) if powers is None else powers
         return {n: Poly1D.combine(self.coefficient_polys[n].coef, pw) for n in self.coefficient_names}
 
     def powers(self, theta, ops=NUMPY_OPS) -> list:
         """[x^1, ..., x^n], x = (theta_LW - centre)/half_width (same x for both polynomials)."""
         assert self.rocker_poly.centre == self.strut_poly.centre
         x = self.rocker_poly.x(theta)
-        return [x**k for k in range(1, self.n_powers + 1)]
+        if isinstance(x, np.ndarray):  # logs: products (numpy's float power is ~10x slower)
+            out = [x]
+            for _ in range(self.n_powers - 1):
+                out.append(out[-1] * x)
+            return out
+        return [x**k for k in range(1, self.n_powers + 1)]  # one pow() node each in an Expression
 
     def kinematics_matrix(self):
         """(D [5 x n], y0 [5]) with ``KINEMATICS_OUTPUTS`` = D @ powers + y0 (an AffineSystem)."""
@@ -298,9 +306,9 @@ class RigModel:
             d[i, : len(coef) - 1] = coef[1:]
         return d, y0
 
-    def kinematics_outputs(self, theta, ops=NUMPY_OPS) -> list:
+    def kinematics_outputs(self, theta, ops=NUMPY_OPS, powers: Sequence | None = None) -> list:
         """The ``KINEMATICS_OUTPUTS`` values at theta_LW [rad] (same sums as the AffineSystem)."""
-        pw = self.powers(theta, ops)
+        pw = self.powers(theta, ops) if powers is None else powers
         r, sd = self.rocker_poly, self.strut_poly
         return [
             Poly1D.combine(r.coef, pw) - self.rocker_angle0_rad, Poly1D.combine(r.d1, pw),
