@@ -312,13 +312,15 @@ def add_plant_core(builder, params: Parameters, road_port, command: Sequence[flo
     """Add the plant (rig + shaft + drive) and its kinematics, wired: what every derivative
     evaluation needs (:func:`drake_systems.dynamics.make_plant_systems`).
 
-    Returns "systems" ("plant", "kinematics", "plant_inputs"), "command_input" (the drive's
-    command InputPort, ``DRIVE_COMMAND_NAMES``: input 1 of the "plant_inputs" Multiplexer; None
-    when a constant ``command`` [mode, target torque, target angle] is compiled into the plant,
-    as :func:`build_diagram` does for the passive scheme), "command" (that constant or None),
-    "road" (the road port), "plant_input" (the Multiplexer's output,
-    ``dynamics.plant_system_input_names``: road, command, acceleration coefficients) and "plant_output" (the
-    plant's output: its state ``dynamics.PLANT_STATE_NAMES``, then the kinematics powers).
+    Returns "systems" ("plant", "kinematics", "kinematics_inputs"), "command_input" (the drive's
+    command InputPort, ``DRIVE_COMMAND_NAMES``: input 2 of the "kinematics_inputs" Multiplexer,
+    whose output [plant output, road, command] the kinematics AffineSystem maps to the plant's
+    input and the log records; with a constant ``command`` compiled into the plant, as
+    :func:`build_diagram` does for the passive scheme, the port only feeds the log), "command"
+    (that constant or None), "road" (the road port), "kinematics_input" (the Multiplexer's
+    output), "plant_input" (the kinematics output, ``dynamics.plant_system_input_names``) and
+    "plant_output" (the plant's output: its state ``dynamics.PLANT_STATE_NAMES``, then the
+    kinematics powers).
     """
     from pydrake.systems.primitives import Multiplexer
 
@@ -328,16 +330,17 @@ def add_plant_core(builder, params: Parameters, road_port, command: Sequence[flo
     plant = builder.AddNamedSystem("plant", plant_sys)
     kin = builder.AddNamedSystem("kinematics", kin_sys)
     assert PLANT_INPUT_NAMES == ROAD_NAMES + DRIVE_COMMAND_NAMES
-    sizes = [len(ROAD_NAMES)] + ([len(DRIVE_COMMAND_NAMES)] if command is None else []) + [kin_sys.get_output_port().size()]
-    plant_in = builder.AddNamedSystem("plant_inputs", Multiplexer(sizes))
-    builder.Connect(plant.get_output_port(), kin.get_input_port())
-    builder.Connect(road_port, plant_in.get_input_port(0))
-    builder.Connect(kin.get_output_port(), plant_in.get_input_port(len(sizes) - 1))
-    builder.Connect(plant_in.get_output_port(0), plant.get_input_port())
-    systems = {"plant": plant, "kinematics": kin, "plant_inputs": plant_in}
-    return {"systems": systems, "command_input": plant_in.get_input_port(1) if command is None else None,
+    kin_in = builder.AddNamedSystem(
+        "kinematics_inputs", Multiplexer([plant.get_output_port().size(), len(ROAD_NAMES), len(DRIVE_COMMAND_NAMES)]))
+    builder.Connect(plant.get_output_port(), kin_in.get_input_port(0))
+    builder.Connect(road_port, kin_in.get_input_port(1))
+    builder.Connect(kin_in.get_output_port(0), kin.get_input_port())
+    builder.Connect(kin.get_output_port(), plant.get_input_port())
+    systems = {"plant": plant, "kinematics": kin, "kinematics_inputs": kin_in}
+    return {"systems": systems, "command_input": kin_in.get_input_port(2),
             "command": None if command is None else tuple(float(c) for c in command), "road": road_port,
-            "plant_input": plant_in.get_output_port(0), "plant_output": plant.get_output_port()}
+            "kinematics_input": kin_in.get_output_port(0), "plant_input": kin.get_output_port(),
+            "plant_output": plant.get_output_port()}
 
 
 def add_bus(builder, params: Parameters, core: dict[str, Any]):
@@ -363,10 +366,12 @@ def add_bus(builder, params: Parameters, core: dict[str, Any]):
     kin = builder.AddNamedSystem("kinematics_outputs", make_kinematics_outputs_system(params))
     builder.Connect(core["plant_output"], kin.get_input_port())
     n_in = core["plant_input"].size()
-    sig_in = builder.AddNamedSystem("plant_signals_inputs", Multiplexer([n_x, n_in, len(KINEMATICS_OUTPUTS)]))
+    sig_in = builder.AddNamedSystem(
+        "plant_signals_inputs", Multiplexer([n_x, n_in, len(ROAD_NAMES), len(KINEMATICS_OUTPUTS)]))
     builder.Connect(state.get_output_port(0), sig_in.get_input_port(0))
     builder.Connect(core["plant_input"], sig_in.get_input_port(1))
-    builder.Connect(kin.get_output_port(), sig_in.get_input_port(2))
+    builder.Connect(core["road"], sig_in.get_input_port(2))
+    builder.Connect(kin.get_output_port(), sig_in.get_input_port(3))
     names = list(bus_names())
     names[names.index("drive_rocker_torque_input_Nm")] = "rocker_torque_Nm"  # what the drive reads: T_s
     signals = builder.AddNamedSystem("plant_signals", make_plant_signals_system(params, names, core.get("command")))
@@ -402,7 +407,7 @@ def raw_to_bus(params: Parameters, raw: np.ndarray) -> np.ndarray:
     with np.errstate(all="ignore"):  # where() evaluates both branches
         pw = model.rig.powers(x[1])
         kin = model.rig.kinematics_outputs(x[1], powers=pw)
-        ev = model.evaluate(list(x), list(inputs), kin=kin, coef=model.coefficients(list(x), powers=pw))
+        ev = model.evaluate(list(x), list(inputs), kin=kin, coef=model.coefficients(list(x), list(inputs[:2]), powers=pw))
     ev.update(zip(KINEMATICS_OUTPUTS, kin))
     ev["drive_rocker_torque_input_Nm"] = ev["rocker_torque_Nm"]
     n = raw.shape[1] if raw.ndim == 2 else 1
@@ -452,36 +457,29 @@ def build_diagram(
     )
     if constant_command is None:
         scheme_factory(builder, handles, params)
-        road_and_command = [core["plant_input"]]  # [road, command, coefficients]
     else:
         from pydrake.systems.primitives import ConstantVectorSource
 
         source = builder.AddNamedSystem("scheme", ConstantVectorSource(list(constant_command)))
-        road_and_command = [road_port, source.get_output_port()]
+        builder.Connect(source.get_output_port(), core["command_input"])
 
     # One VectorLogSink of the raw states and inputs (RAW_NAMES), viewed per topic; the views
     # compute the bus signals from it after the run (TopicLog). Six sinks with a selection gain
     # each cost 6 publish events per sample (one sink was ~20 % faster overall); logging the raw
     # vector instead of the C++-evaluated bus is ~15 % faster again (passive sweep, RK3), and a
     # passive Diagram then has no bus systems at all (add_bus).
-    from pydrake.systems.primitives import Multiplexer
-
-    # The raw vector: the plant's state (its output's first rows) and the road and command (the
-    # plant input's first rows); the kinematics powers and coefficients are logged too but not
-    # used (picking the 18 raw values with Demultiplexers first was slower: every subsystem adds
-    # cache entries that each state change must invalidate).
     from drake_systems.dynamics import PLANT_STATE_NAMES
 
-    plant_out = core["plant_output"]
-    raw_parts = [plant_out] + road_and_command
-    raw = builder.AddNamedSystem("raw", Multiplexer([port.size() for port in raw_parts]))
-    for i, port in enumerate(raw_parts):
-        builder.Connect(port, raw.get_input_port(i))
-    n_x, o_in = len(PLANT_STATE_NAMES), plant_out.size()
+    # The kinematics' input [plant output (state, powers), road, command] is logged as it is: the
+    # raw vector is its state, road and command rows (the powers are logged but not used; a mux
+    # or Demultiplexers of the log's own were slower: every subsystem adds cache entries that
+    # each state change must invalidate).
+    raw = core["kinematics_input"]
+    n_x, o_in = len(PLANT_STATE_NAMES), core["plant_output"].size()
     select = list(range(n_x)) + list(range(o_in, o_in + len(ROAD_NAMES) + len(DRIVE_COMMAND_NAMES)))
     assert len(select) == len(RAW_NAMES)
-    raw_sink = builder.AddNamedSystem("log raw", VectorLogSink(raw.get_output_port(0).size(), log_period_s))
-    builder.Connect(raw.get_output_port(0), raw_sink.get_input_port())
+    raw_sink = builder.AddNamedSystem("log raw", VectorLogSink(raw.size(), log_period_s))
+    builder.Connect(raw, raw_sink.get_input_port())
     raw_bus = _RawBus(params)
 
     def bus_of(log):

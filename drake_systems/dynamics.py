@@ -25,12 +25,14 @@ from drake_systems.shaft import SHAFT_STATE_NAMES, shaft_evaluate
 
 PLANT_STATE_NAMES = RIG_STATE_NAMES + SHAFT_STATE_NAMES + DRIVE_STATE_NAMES
 PLANT_INPUT_NAMES = ("road_position_m", "road_velocity_m_s", "mode_of_operation", "target_torque_Nm", "target_lss_angle_rad")
+ROAD_NAMES, DRIVE_COMMAND_NAMES = PLANT_INPUT_NAMES[:2], PLANT_INPUT_NAMES[2:]
 _N_RIG, _N_SHAFT = len(RIG_STATE_NAMES), len(SHAFT_STATE_NAMES)
-#: Affine functions of the state and theta_LW's polynomials the plant's kinematics system forms
-#: (``PlantModel.feature_matrix``) so the plant's expressions read one variable instead of
-#: their terms: the shaft's omega_LSS + (k/c)(theta_LSS - theta_RC) [rad/s] and the tyre's
-#: compression without the road, d0 - z_s - (z_W - z_W0) [m].
-PLANT_FEATURES = ("shaft_spring_rate_rad_s", "tyre_compression_offset_m")
+#: Affine functions of the state, theta_LW's polynomials and the road that the plant's kinematics
+#: system forms (``PlantModel.feature_matrix``) so the plant's expressions read one variable
+#: instead of their terms: the shaft's omega_LSS + (k/c)(theta_LSS - theta_RC) [rad/s], the
+#: tyre's compression d = z_r - z_s - (z_W - z_W0) + d0 [m] and k_t d + c_t (zdot_r - zdot_s) [N]
+#: (its force law's argument but for the -c_t beta2 thetadot term).
+PLANT_FEATURES = ("shaft_spring_rate_rad_s", "tyre_compression_m", "tyre_force_linear_N")
 #: Rig coefficients the plant does not read (the features carry them).
 _FEATURE_COEFFICIENTS = ("rocker_angle_rad", "wheel_height_m")
 
@@ -46,33 +48,43 @@ class PlantModel:
         """Rig at static equilibrium, key centred in the gap, drive at rest (as the Diagram starts)."""
         return np.array(self.rig.equilibrium_state() + [0.0] + [0.0] * len(DRIVE_STATE_NAMES))
 
-    def coefficients(self, x: Sequence, ops=NUMPY_OPS, powers: Sequence | None = None) -> dict:
-        """``plant_coefficient_names`` values at state x: the rig's theta-only acceleration
-        coefficients and the affine ``PLANT_FEATURES`` (what the plant's kinematics system outputs)."""
+    def coefficients(self, x: Sequence, road: Sequence, ops=NUMPY_OPS, powers: Sequence | None = None) -> dict:
+        """``plant_coefficient_names`` values at state x, road [z_r, zdot_r]: the rig's theta-only
+        acceleration coefficients and the affine ``PLANT_FEATURES`` (what the plant's kinematics
+        system outputs, but for the command it passes through)."""
         p = self.params
         c = self.rig.coefficients(x[1], ops, powers=powers)
         k_over_c = p.lss_stiffness_Nm_per_rad / p.lss_damping_Nms_per_rad
         i_lss, i_wlss = PLANT_STATE_NAMES.index("theta_lss"), PLANT_STATE_NAMES.index("omega_lss")
         c["shaft_spring_rate_rad_s"] = x[i_wlss] + k_over_c * (x[i_lss] - c["rocker_angle_rad"])
-        c["tyre_compression_offset_m"] = self.rig.tyre_precompression_m - x[0] - c["wheel_height_m"]
+        compression = road[0] - x[0] - c["wheel_height_m"] + self.rig.tyre_precompression_m
+        c["tyre_compression_m"] = compression
+        c["tyre_force_linear_N"] = (p.tyre_stiffness_N_per_m * compression
+                                    + p.tyre_damping_Ns_per_m * (road[1] - x[2]))
         return c
 
     def feature_matrix(self):
-        """(F [n_features x (n_state + n_powers)], f0): ``PLANT_FEATURES`` = F @ [state, powers] + f0."""
+        """(F [n_features x (n_state + n_powers + 2)], f0): ``PLANT_FEATURES`` = F @ [state,
+        powers, road] + f0."""
         p = self.params
         d, y0 = self.rig.coefficient_matrix()
         rows = {n: i for i, n in enumerate(self.rig.coefficient_names)}
-        n_x = len(PLANT_STATE_NAMES)
-        f = np.zeros((len(PLANT_FEATURES), n_x + d.shape[1]))
+        n_x, n_pw = len(PLANT_STATE_NAMES), d.shape[1]
+        f = np.zeros((len(PLANT_FEATURES), n_x + n_pw + 2))
         f0 = np.zeros(len(PLANT_FEATURES))
         k_over_c = p.lss_stiffness_Nm_per_rad / p.lss_damping_Nms_per_rad
         f[0, PLANT_STATE_NAMES.index("omega_lss")] = 1.0
         f[0, PLANT_STATE_NAMES.index("theta_lss")] = k_over_c
-        f[0, n_x:] = -k_over_c * d[rows["rocker_angle_rad"]]
+        f[0, n_x:n_x + n_pw] = -k_over_c * d[rows["rocker_angle_rad"]]
         f0[0] = -k_over_c * y0[rows["rocker_angle_rad"]]
-        f[1, 0] = -1.0
-        f[1, n_x:] = -d[rows["wheel_height_m"]]
+        f[1, 0] = -1.0  # -z_s
+        f[1, n_x:n_x + n_pw] = -d[rows["wheel_height_m"]]
+        f[1, n_x + n_pw] = 1.0  # z_r
         f0[1] = self.rig.tyre_precompression_m - y0[rows["wheel_height_m"]]
+        f[2] = p.tyre_stiffness_N_per_m * f[1]
+        f0[2] = p.tyre_stiffness_N_per_m * f0[1]
+        f[2, 2] -= p.tyre_damping_Ns_per_m  # -c_t zdot_s
+        f[2, n_x + n_pw + 1] += p.tyre_damping_Ns_per_m  # c_t zdot_r
         return f, f0
 
     def evaluate(self, x: Sequence, inputs: Sequence, ops=NUMPY_OPS, kin: Sequence | None = None,
@@ -90,7 +102,7 @@ class PlantModel:
         z_r, zd_r, mode, target_torque, target_angle = inputs
         pw = self.rig.powers(xr[1], ops) if coef is None or kin is None else None
         if coef is None:
-            coef = self.coefficients(x, ops, powers=pw)
+            coef = self.coefficients(x, inputs[:2], ops, powers=pw)
         if kin is None:
             kin = self.rig.kinematics_outputs(xr[1], ops, powers=pw)
         lk = self.rig.linkage_from_outputs(xr[1], kin, ops)
@@ -124,10 +136,11 @@ def signals_numpy(x: Sequence, inputs: Sequence, params: Parameters, names: Sequ
 
 
 def plant_system_input_names(params: Parameters, command: Sequence[float] | None = None) -> tuple[str, ...]:
-    """Input of the Drake plant system (:func:`make_plant_systems`): ``PLANT_INPUT_NAMES`` (without
-    the drive command when ``command`` compiles a constant one in), then the rig's acceleration
-    coefficients and the features (``plant_coefficient_names``: the kinematics system's output)."""
-    head = PLANT_INPUT_NAMES if command is None else PLANT_INPUT_NAMES[:2]
+    """Input of the Drake plant system (:func:`make_plant_systems`), its kinematics system's
+    output: the drive command (``DRIVE_COMMAND_NAMES``, passed through; not when ``command``
+    compiles a constant one in), then the rig's acceleration coefficients and the features
+    (``plant_coefficient_names``). The road reaches the plant through the features only."""
+    head = DRIVE_COMMAND_NAMES if command is None else ()
     return head + plant_coefficient_names(params)
 
 
@@ -139,22 +152,24 @@ def plant_coefficient_names(params: Parameters) -> tuple[str, ...]:
 
 def _symbolic_plant(params: Parameters, with_kinematics: bool = False, command: Sequence[float] | None = None):
     """(state Variables, input Variables, PlantModel.evaluate with SYMBOLIC_OPS): inputs
-    ``plant_system_input_names`` (+ ``KINEMATICS_OUTPUTS`` with ``with_kinematics``; without, the
-    signals that need them are not meaningful, the derivatives do not read them). A constant
-    ``command`` [mode, target torque, target angle] is substituted (its mode's branches only)."""
+    ``plant_system_input_names`` (+ ``ROAD_NAMES`` and ``KINEMATICS_OUTPUTS`` with
+    ``with_kinematics``, for the signals; without, the signals that need them are not
+    meaningful: the derivatives do not read them). A constant ``command`` [mode, target torque,
+    target angle] is substituted (its mode's branches only)."""
     import pydrake.symbolic as sym
 
     from drake_systems.symbolic_ops import SYMBOLIC_OPS
 
-    coef_names = plant_coefficient_names(params)
-    names = plant_system_input_names(params, command) + (KINEMATICS_OUTPUTS if with_kinematics else ())
+    head = plant_system_input_names(params, command)
+    names = head + ((ROAD_NAMES + KINEMATICS_OUTPUTS) if with_kinematics else ())
     x = [sym.Variable(n) for n in PLANT_STATE_NAMES]
     u = [sym.Variable(n) for n in names]
-    n_in = len(plant_system_input_names(params, command)) - len(coef_names)
-    coef = dict(zip(coef_names, u[n_in:n_in + len(coef_names)]))
-    kin = u[n_in + len(coef_names):] if with_kinematics else [0.0, coef["beta1_rad_per_rad"], 0.0, 0.0, 0.0]
-    inputs = list(u[:n_in]) if command is None else list(u[:2]) + [float(c) for c in command]
-    return x, u, plant_model(params).evaluate(x, inputs, SYMBOLIC_OPS, kin=kin, coef=coef)
+    v = dict(zip(names, u))
+    coef = {n: v[n] for n in plant_coefficient_names(params)}
+    kin = [v[n] for n in KINEMATICS_OUTPUTS] if with_kinematics else [0.0, coef["beta1_rad_per_rad"], 0.0, 0.0, 0.0]
+    road = [v[n] for n in ROAD_NAMES] if with_kinematics else [0.0, 0.0]
+    cmd = [v[n] for n in DRIVE_COMMAND_NAMES] if command is None else [float(c) for c in command]
+    return x, u, plant_model(params).evaluate(x, road + cmd, SYMBOLIC_OPS, kin=kin, coef=coef)
 
 
 def make_plant_systems(params: Parameters, command: Sequence[float] | None = None):
@@ -194,11 +209,24 @@ def make_plant_systems(params: Parameters, command: Sequence[float] | None = Non
     powers = [fold_constants(e) for e in expression_vector(model.rig.powers(x[1], SYMBOLIC_OPS))]
     plant = SymbolicVectorSystem(state=np.array(x), input=np.array(u), dynamics=dynamics,
                                  output=expression_vector(list(x) + powers))
+    # kinematics: input [plant output (state, powers), road, command] -> [command (passed
+    # through, unless compiled in), coefficients, features]
     d, y0 = model.rig.coefficient_matrix()
     keep = [i for i, n in enumerate(model.rig.coefficient_names) if n not in _FEATURE_COEFFICIENTS]
     f, f0 = model.feature_matrix()
-    kinematics = AffineSystem(D=np.vstack([np.hstack([np.zeros((len(keep), len(x))), d[keep]]), f]),
-                              y0=np.concatenate([y0[keep], f0]))
+    n_x, n_pw, n_cmd = len(x), d.shape[1], len(DRIVE_COMMAND_NAMES)
+    n_in = n_x + n_pw + len(ROAD_NAMES) + n_cmd
+    coef_rows = np.zeros((len(keep), n_in))
+    coef_rows[:, n_x:n_x + n_pw] = d[keep]
+    feat_rows = np.zeros((f.shape[0], n_in))
+    feat_rows[:, :f.shape[1]] = f
+    blocks, offsets = [coef_rows, feat_rows], [y0[keep], f0]
+    if command is None:
+        pass_rows = np.zeros((n_cmd, n_in))
+        pass_rows[:, n_in - n_cmd:] = np.eye(n_cmd)
+        blocks, offsets = [pass_rows] + blocks, [np.zeros(n_cmd)] + offsets
+    kinematics = AffineSystem(D=np.vstack(blocks), y0=np.concatenate(offsets))
+    assert kinematics.get_output_port().size() == len(u)
     return plant, kinematics
 
 
@@ -212,7 +240,7 @@ def make_kinematics_outputs_system(params: Parameters):
 
 
 def make_plant_signals_system(params: Parameters, names: Sequence[str], command: Sequence[float] | None = None):
-    """Stateless SymbolicVectorSystem: input [state, ``plant_system_input_names``,
+    """Stateless SymbolicVectorSystem: input [state, ``plant_system_input_names``, ``ROAD_NAMES``,
     ``KINEMATICS_OUTPUTS``] -> signals ``names``.
 
     ``names``: any key of :meth:`PlantModel.evaluate` (schema signals of the plant, the command,
@@ -222,5 +250,5 @@ def make_plant_signals_system(params: Parameters, names: Sequence[str], command:
 
     x, u, ev = _symbolic_plant(params, with_kinematics=True, command=command)
     values = dict(ev)
-    values.update(zip(plant_system_input_names(params, command) + KINEMATICS_OUTPUTS, u))
+    values.update(zip(plant_system_input_names(params, command) + ROAD_NAMES + KINEMATICS_OUTPUTS, u))
     return stateless_system(list(x) + list(u), [fold_constants(values[n]) for n in names])

@@ -405,20 +405,17 @@ class RigModel:
         # Tyre: unilateral spring-damper, no tension.
         z_u = z_s + (lk.wheel_z - self.wheel_z0_m)
         zd_u = zd_s + lk.beta2 * thd
+        k_t, c_t = p.tyre_stiffness_N_per_m, p.tyre_damping_Ns_per_m
         if coef is None:
             compression = z_r - z_u + self.tyre_precompression_m
-            compression_rate = zd_r - zd_u
-        elif "tyre_compression_offset_m" in coef:  # -z_s - wheel height + d0, precomputed (the plant's)
-            compression = z_r + coef["tyre_compression_offset_m"]
-            compression_rate = zd_r - zd_s - coef["beta2_m_per_rad"] * thd
+            force_arg = k_t * compression + c_t * (zd_r - zd_u)
+        elif "tyre_compression_m" in coef:  # the plant's: d and k_t d + c_t (zdot_r - zdot_s) precomputed
+            compression = coef["tyre_compression_m"]
+            force_arg = coef["tyre_force_linear_N"] - c_t * coef["beta2_m_per_rad"] * thd
         else:
             compression = z_r - z_s - coef["wheel_height_m"] + self.tyre_precompression_m
-            compression_rate = zd_r - zd_s - coef["beta2_m_per_rad"] * thd
-        f_tz = ops.where(
-            compression > 0.0,
-            ops.maximum(0.0, p.tyre_stiffness_N_per_m * compression + p.tyre_damping_Ns_per_m * compression_rate),
-            0.0,
-        )
+            force_arg = k_t * compression + c_t * (zd_r - zd_s - coef["beta2_m_per_rad"] * thd)
+        f_tz = ops.where(compression > 0.0, ops.maximum(0.0, force_arg), 0.0)
         # the practical rig's frictions (default 0: then left out of the expressions)
         f_ty = self._plate_friction(f_tz, lk.scrub_rate, thd, ops)
         f_rail = self._rail_friction(zd_s, ops)
