@@ -5,9 +5,10 @@ Python runs only in a scheme's discrete controller (at 200 Hz) and between ``Adv
 
 Loop structure (no algebraic loops): the continuous plant is one SymbolicVectorSystem ("plant":
 rig, shaft and drive, :func:`drake_systems.dynamics.make_plant_systems`) whose output is its
-state and the kinematics powers (no feedthrough); the "kinematics" AffineSystem turns that into
-the rig's theta-only acceleration coefficients and two affine features, fed back with the road
-and the drive command through the "plant_inputs" Multiplexer. Signals that depend on inputs
+state and the kinematics powers (no feedthrough); the "kinematics_inputs" Multiplexer adds the
+road and the drive command, and the "kinematics" AffineSystem turns that into the plant's input
+(the command, the rig's theta-only acceleration coefficients, three affine features); the log
+records the Multiplexer's output. Signals that depend on inputs
 (sprung acceleration, tyre force, shaft torque) come from the stateless "plant_signals" system
 (on the bus), which only schemes and the stepper read.
 
@@ -384,7 +385,7 @@ def add_plant(builder, params: Parameters, road_port):
     """Add the plant, its kinematics and the bus (``plant_signals``).
 
     Returns (systems, command_input, bus_port, bus_names); ``command_input`` is the drive's
-    command InputPort (``DRIVE_COMMAND_NAMES``: input 1 of the "plant_inputs" Multiplexer).
+    command InputPort (``DRIVE_COMMAND_NAMES``: input 2 of the "kinematics_inputs" Multiplexer).
     """
     core = add_plant_core(builder, params, road_port)
     bus_port = add_bus(builder, params, core)
