@@ -17,11 +17,12 @@ consecutive cycles, a lost heartbeat, or the drive leaving OPERATION ENABLED on 
 controller command quick stop with zero targets, log why, and return a non-zero exit code.
 
 Recovery: when the drive quick-stops on its communication deadline (EMCY 0x8130 / 0x8250, the
-statusword's warning bit) right after this node itself sent a command late (more than
-``late_command_periods`` after the previous one: its own stall), the controller knows the cause
-and runs the enabling sequence again (quick stop active -> disable voltage -> ... -> operation
-enabled, the law reset), at most ``max_recoveries_per_min`` times a minute; any other departure
-from OPERATION ENABLED still stops it. A
+statusword's warning bit) - right after this node itself sent a command late (more than
+``late_command_periods`` after the previous one: its own stall), or while it sent on time (the
+commands were late on the way) - the controller knows the cause and runs the enabling sequence
+again (quick stop active -> disable voltage -> ... -> operation enabled, the law reset), at most
+``max_recoveries_per_min`` times a minute; any other departure from OPERATION ENABLED (a
+controlword quick stop, a fault, NMT) still stops it. A
 bus-off (error frames from the controller's CAN controller) flushes the transmit queue, so no
 command computed before the outage is sent after it; the drive's own watchdog has quick-stopped it
 meanwhile, and the controller runs the enabling sequence again.
@@ -544,21 +545,27 @@ class ControllerNode:
         wait_until(target, receive, self.clock, self.cfg.spin_s)
 
     def _recoverable(self, now: float, state: State | None, statusword: int) -> str | None:
-        """Why the drive's quick stop is one our own stall caused (None if it is not)."""
+        """Why the drive's quick stop is one of its communication deadline that the controller
+        knows the cause of (None if it is not): the drive said so (EMCY 0x8130 / 0x8250, the
+        statusword's warning bit) within ``recovery_window_s``, and either this node itself
+        sent a command late just before (its own stall) or it sent every command on time (the
+        commands were late on the way: the bus, or the machine delivering them)."""
         cfg = self.cfg
         if cfg.max_recoveries_per_min <= 0 or state != State.QUICK_STOP_ACTIVE:
             return None
-        if not statusword & SW_WARNING or self._late_window is None:
+        if not statusword & SW_WARNING:
             return None   # no warning bit: not the drive's own (communication) quick stop
-        before, late = self._late_window
-        if now - late > cfg.recovery_window_s:
-            return None
-        if self._drive_comm_emcy_s is None or self._drive_comm_emcy_s < before:
-            return None   # the drive did not say "controller lost / RPDO timeout" after it
+        emcy = self._drive_comm_emcy_s
+        if emcy is None or now - emcy > cfg.recovery_window_s:
+            return None   # the drive did not say "controller lost / RPDO timeout"
         recent = [t for t in self._recovery_times if now - t < 60.0]
         if len(recent) >= cfg.max_recoveries_per_min:
             return None
-        return f"own command gap {1e3 * (late - before):.1f} ms"
+        if self._late_window is not None:
+            before, late = self._late_window
+            if now - late <= cfg.recovery_window_s and emcy >= before:
+                return f"own command gap {1e3 * (late - before):.1f} ms"
+        return "commands sent on time, late on the way to the drive"
 
     def run(self, stop: threading.Event | None = None) -> ControllerResult:
         # gc: everything imported frozen, then collected by the loop in the slack before a
@@ -709,8 +716,8 @@ class ControllerNode:
                     self.counts["recoveries"] += 1
                     self._recovery_times.append(now)
                     self._late_window = None
-                    log.warning("controller: the drive quick-stopped after this node's own stall "
-                                "(%s); re-enabling", own_stall)
+                    log.warning("controller: the drive quick-stopped on its communication "
+                                "deadline (%s); re-enabling", own_stall)
                 else:
                     log.warning("controller: re-enabling the drive after a bus outage")
                 enabled = False
