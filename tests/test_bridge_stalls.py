@@ -301,3 +301,26 @@ def test_cycle_gc_collects_only_with_slack_and_restores_the_collector():
     finally:
         g.exit()
     assert gc.isenabled() == was
+
+
+def test_recovery_only_for_the_drives_communication_deadline_and_rate_limited():
+    from can_bridge.cia402 import SW_WARNING, State
+
+    clock = FakeClock(10.0)
+    ctl = ControllerNode(ScriptedBus(clock, []), DeflectionRateLaw(), ControllerConfig(),
+                         clock=clock)
+    qs = State.QUICK_STOP_ACTIVE
+    assert ctl._recoverable(10.0, qs, 0x0297) is None          # no EMCY from the drive
+    ctl._drive_comm_emcy_s = 9.99
+    assert ctl._recoverable(10.0, qs, 0x0297 & ~SW_WARNING) is None   # not its own quick stop
+    assert ctl._recoverable(10.0, State.FAULT, 0x0297) is None
+    assert "on time" in ctl._recoverable(10.0, qs, 0x0297)
+    ctl._late_window = (9.90, 9.985)
+    assert "own command gap 85.0 ms" in ctl._recoverable(10.0, qs, 0x0297)
+    assert ctl._recoverable(10.6, qs, 0x0297) is None           # EMCY older than the window
+    ctl._recovery_times.extend([9.0, 9.5, 9.9])                 # 3 in the last minute
+    assert ctl._recoverable(10.0, qs, 0x0297) is None
+    off = ControllerNode(ScriptedBus(clock, []), DeflectionRateLaw(),
+                         ControllerConfig(max_recoveries_per_min=0), clock=clock)
+    off._drive_comm_emcy_s = 9.99
+    assert off._recoverable(10.0, qs, 0x0297) is None
