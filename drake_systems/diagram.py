@@ -309,7 +309,13 @@ def bus_names() -> tuple[str, ...]:
 RAW_NAMES = RIG_STATE_NAMES + SHAFT_STATE_NAMES + DRIVE_STATE_NAMES + ROAD_NAMES + DRIVE_COMMAND_NAMES
 
 
-def add_plant_core(builder, params: Parameters, road_port, command: Sequence[float] | None = None) -> dict[str, Any]:
+#: ``plant_engine`` values of :func:`build_diagram` (``drake_systems.compiled_plant``).
+PLANT_ENGINES = ("symbolic", "numba")
+DEFAULT_PLANT_ENGINE = "symbolic"
+
+
+def add_plant_core(builder, params: Parameters, road_port, command: Sequence[float] | None = None,
+                   plant_engine: str = DEFAULT_PLANT_ENGINE) -> dict[str, Any]:
     """Add the plant (rig + shaft + drive) and its kinematics, wired: what every derivative
     evaluation needs (:func:`drake_systems.dynamics.make_plant_systems`).
 
@@ -322,12 +328,23 @@ def add_plant_core(builder, params: Parameters, road_port, command: Sequence[flo
     output), "plant_input" (the kinematics output, ``dynamics.plant_system_input_names``) and
     "plant_output" (the plant's output: its state ``dynamics.PLANT_STATE_NAMES``, then the
     kinematics powers).
+
+    ``plant_engine`` "numba": the plant is ``compiled_plant.make_compiled_plant`` (the same
+    Expressions compiled, the kinematics folded in: its inputs are the road and, without a
+    constant command, the command, connected directly); the "kinematics" AffineSystem is then
+    outside the loop and only feeds "plant_input" (the bus, when a scheme reads it).
     """
     from pydrake.systems.primitives import Multiplexer
 
     from drake_systems.dynamics import PLANT_INPUT_NAMES, make_plant_systems
 
+    if plant_engine not in PLANT_ENGINES:
+        raise ValueError(f"unknown plant engine {plant_engine!r} (choose {', '.join(PLANT_ENGINES)})")
     plant_sys, kin_sys = make_plant_systems(params, command)
+    if plant_engine == "numba":
+        from drake_systems.compiled_plant import make_compiled_plant
+
+        plant_sys = make_compiled_plant(params, command)
     plant = builder.AddNamedSystem("plant", plant_sys)
     kin = builder.AddNamedSystem("kinematics", kin_sys)
     assert PLANT_INPUT_NAMES == ROAD_NAMES + DRIVE_COMMAND_NAMES
@@ -336,9 +353,24 @@ def add_plant_core(builder, params: Parameters, road_port, command: Sequence[flo
     builder.Connect(plant.get_output_port(), kin_in.get_input_port(0))
     builder.Connect(road_port, kin_in.get_input_port(1))
     builder.Connect(kin_in.get_output_port(0), kin.get_input_port())
-    builder.Connect(kin.get_output_port(), plant.get_input_port())
+    if plant_engine == "numba":
+        builder.Connect(road_port, plant.get_input_port(0))
+        if command is None:
+            # one InputPort for the caller (a scheme connects, the stepper exports it) feeding both
+            # the plant and the log's Multiplexer
+            from pydrake.systems.primitives import PassThrough
+
+            fan = builder.AddNamedSystem("command_input", PassThrough(len(DRIVE_COMMAND_NAMES)))
+            builder.Connect(fan.get_output_port(), kin_in.get_input_port(2))
+            builder.Connect(fan.get_output_port(), plant.get_input_port(1))
+            command_input = fan.get_input_port()
+        else:
+            command_input = kin_in.get_input_port(2)
+    else:
+        builder.Connect(kin.get_output_port(), plant.get_input_port())
+        command_input = kin_in.get_input_port(2)
     systems = {"plant": plant, "kinematics": kin, "kinematics_inputs": kin_in}
-    return {"systems": systems, "command_input": kin_in.get_input_port(2),
+    return {"systems": systems, "command_input": command_input,
             "command": None if command is None else tuple(float(c) for c in command), "road": road_port,
             "kinematics_input": kin_in.get_output_port(0), "plant_input": kin.get_output_port(),
             "plant_output": plant.get_output_port()}
@@ -423,12 +455,15 @@ def build_diagram(
     log_period_s: float = 1e-3,
     scheme_factory: SchemeFn | None = None,
     road_port_factory: Callable[[Any], Any] | None = None,
+    plant_engine: str = DEFAULT_PLANT_ENGINE,
 ) -> BuiltDiagram:
     """Build the full rig Diagram.
 
     ``road_spec`` is a :class:`drake_systems.road.RoadSpec` (its source is built for
     ``duration_s``); ``road_port_factory(builder) -> OutputPort [z_r, zdot_r]`` replaces it (tests).
     ``scheme_factory`` overrides ``SCHEMES[scheme]``. Loggers publish every ``log_period_s``.
+    ``plant_engine``: "symbolic" (the plant SymbolicVectorSystem) or "numba" (the same
+    Expressions compiled, :mod:`drake_systems.compiled_plant`; :func:`add_plant_core`).
     """
     from pydrake.systems.framework import DiagramBuilder
     from pydrake.systems.primitives import VectorLogSink
@@ -449,7 +484,7 @@ def build_diagram(
         from drake_systems.road import add_road_source
 
         road_port = add_road_source(builder, road_spec, duration_s)
-    core = add_plant_core(builder, params, road_port, command=constant_command)
+    core = add_plant_core(builder, params, road_port, command=constant_command, plant_engine=plant_engine)
     systems, names = core["systems"], bus_names()
     handles = SchemeHandles(
         builder=builder, params=params, drive_command_input=core["command_input"], bus_port=None,

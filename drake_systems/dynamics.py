@@ -172,6 +172,20 @@ def _symbolic_plant(params: Parameters, with_kinematics: bool = False, command: 
     return x, u, plant_model(params).evaluate(x, road + cmd, SYMBOLIC_OPS, kin=kin, coef=coef)
 
 
+def plant_expressions(params: Parameters, command: Sequence[float] | None = None):
+    """(state Variables, input Variables, dynamics, output): the Expressions of the plant
+    SymbolicVectorSystem (:func:`make_plant_systems`; ``drake_systems.compiled_plant`` compiles
+    the same ones)."""
+    from drake_systems.symbolic_ops import SYMBOLIC_OPS, expression_vector, fold_constants
+
+    x, u, ev = _symbolic_plant(params, command=command)
+    dynamics = expression_vector([fold_constants(e) for e in expression_vector(ev["derivatives"])])
+    allowed = {v.get_id() for v in list(x) + list(u)}
+    assert all(v.get_id() in allowed for e in dynamics for v in e.GetVariables())
+    powers = [fold_constants(e) for e in expression_vector(plant_model(params).rig.powers(x[1], SYMBOLIC_OPS))]
+    return x, u, dynamics, expression_vector(list(x) + powers)
+
+
 def make_plant_systems(params: Parameters, command: Sequence[float] | None = None):
     """(plant, kinematics): the Diagram's continuous plant as two C++-evaluated systems.
 
@@ -199,16 +213,9 @@ def make_plant_systems(params: Parameters, command: Sequence[float] | None = Non
     import numpy as np
     from pydrake.systems.primitives import AffineSystem, SymbolicVectorSystem
 
-    from drake_systems.symbolic_ops import SYMBOLIC_OPS, expression_vector, fold_constants
-
     model = plant_model(params)
-    x, u, ev = _symbolic_plant(params, command=command)
-    dynamics = expression_vector([fold_constants(e) for e in expression_vector(ev["derivatives"])])
-    allowed = {v.get_id() for v in list(x) + list(u)}
-    assert all(v.get_id() in allowed for e in dynamics for v in e.GetVariables())
-    powers = [fold_constants(e) for e in expression_vector(model.rig.powers(x[1], SYMBOLIC_OPS))]
-    plant = SymbolicVectorSystem(state=np.array(x), input=np.array(u), dynamics=dynamics,
-                                 output=expression_vector(list(x) + powers))
+    x, u, dynamics, output = plant_expressions(params, command)
+    plant = SymbolicVectorSystem(state=np.array(x), input=np.array(u), dynamics=dynamics, output=output)
     # kinematics: input [plant output (state, powers), road, command] -> [command (passed
     # through, unless compiled in), coefficients, features]
     d, y0 = model.rig.coefficient_matrix()

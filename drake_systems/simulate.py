@@ -57,6 +57,8 @@ class SimulationConfig:
     seed: int | None = None
     log_period_s: float = DEFAULT_LOG_PERIOD_S
     model_file: str | None = None
+    #: "symbolic" (the plant SymbolicVectorSystem) or "numba" (``drake_systems.compiled_plant``)
+    plant_engine: str = "symbolic"
 
     def __post_init__(self):
         if self.seed is not None and int(self.seed) != self.road.seed:
@@ -66,6 +68,8 @@ class SimulationConfig:
             object.__setattr__(self, "overrides", tuple(sorted(self.overrides.items())))
         if not (math.isfinite(self.duration_s) and self.duration_s > 0):
             raise ConfigError(f"--duration must be a positive number of seconds, got {self.duration_s!r}")
+        if self.plant_engine not in ("symbolic", "numba"):
+            raise ConfigError(f"--engine must be symbolic or numba, got {self.plant_engine!r}")
         if not (math.isfinite(self.log_period_s) and 0 < self.log_period_s <= self.duration_s):
             raise ConfigError(f"log period must be in (0, duration], got {self.log_period_s!r} s")
 
@@ -231,7 +235,7 @@ def run_simulation(config: SimulationConfig, progress: ProgressFn | None = None)
     t0 = time.perf_counter()
     built = diagram_module.build_diagram(
         params, config.road, scheme=config.scheme, duration_s=config.duration_s,
-        log_period_s=config.log_period_s,
+        log_period_s=config.log_period_s, plant_engine=config.plant_engine,
     )
     build_time = time.perf_counter() - t0
     t1, c1 = time.perf_counter(), time.process_time()

@@ -39,7 +39,7 @@ def available_schemes() -> tuple[str, ...]:
 
 
 def make_config(scheme: str, road: str, duration_s: float | None, set_items, seed: int,
-                model_file: str | None, out: str | None):
+                model_file: str | None, out: str | None, engine: str = "symbolic"):
     """Validate every option and return ``(SimulationConfig, output path)`` (ConfigError if bad)."""
     from drake_systems.road import parse_road
     from drake_systems.simulate import SimulationConfig, check_output_path
@@ -53,7 +53,7 @@ def make_config(scheme: str, road: str, duration_s: float | None, set_items, see
         raise ConfigError(f"--model {model_file}: no such file")
     config = SimulationConfig(scheme=scheme, road=spec, duration_s=float(duration_s),
                               overrides=tuple(sorted(overrides.items())),
-                              model_file=model_file)
+                              model_file=model_file, plant_engine=engine)
     config.parameters()  # the parameter file and overrides, validated now
     out_path = Path(out) if out is not None else default_out_path(scheme, spec.kind)
     if out is None:
@@ -125,9 +125,11 @@ def summary_line(config, result, out_path: Path) -> str:
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of random (ISO 8608) roads.")
 @click.option("--model", "model_file", default=None, metavar="FILE",
               help="JSON parameter file (e.g. edited `pals model --json`); --set applies on top.")
+@click.option("--engine", type=click.Choice(["symbolic", "numba"]), default="symbolic", show_default=True,
+              help="Plant engine: Drake's SymbolicVectorSystem, or the same equations compiled with numba.")
 @clean_errors
-def simulate(scheme, road, duration_s, set_items, out, seed, model_file) -> None:
+def simulate(scheme, road, duration_s, set_items, out, seed, model_file, engine) -> None:
     """Simulate the PALS quarter-car rig and write one MCAP file."""
-    config, out_path = make_config(scheme, road, duration_s, set_items, seed, model_file, out)
+    config, out_path = make_config(scheme, road, duration_s, set_items, seed, model_file, out, engine)
     result = run(config, out_path, show_progress=sys.stderr.isatty())
     click.echo(summary_line(config, result, out_path))

@@ -1,0 +1,304 @@
+"""Opt-in compiled plant engine: the plant's own pydrake.symbolic Expressions as one numba function.
+
+:func:`drake_systems.dynamics.plant_expressions` gives the Expressions the plant
+SymbolicVectorSystem evaluates (dynamics f(x, u), output [x, powers]); the kinematics
+AffineSystem (``make_plant_systems``) maps [output, road, command] to u. :func:`plant_source`
+translates all of it (walking ``Expression.Unapply()``, every distinct sub-expression computed
+once) into Python source of one ``@numba.njit(cache=True)`` function
+``plant(x, road, command, xdot, y)`` that writes the derivatives xdot and the output y =
+[x, powers]: the kinematics AffineSystem is folded in (its output feeds the plant and, only
+when a scheme reads the bus, the "plant_signals" system; :func:`drake_systems.diagram.add_plant_core`
+keeps an AffineSystem out of the loop for that).
+
+Why: Drake's symbolic interpreter spends most of a passive run on Environment copies, variable
+look-ups (hash maps) and one pow() per product factor; a Python LeafSystem callback costs ~6 us
+here, a compiled function call ~0.3 us on top.
+
+The module is written to ``$PALS_CACHE_DIR`` (default ``~/.cache/pals``) as
+``plant_<hash>.py``, the hash over the generated source (so over the Expressions and the
+kinematics matrix), so numba's on-disk cache is reused across runs. Expression kinds the
+translator does not know raise :class:`UnsupportedExpression` (it does not guess).
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import importlib.util
+import logging
+import os
+import sys
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import pydrake.symbolic as sym
+
+from analysis.errors import PalsError
+from drake_systems.parameters import Parameters
+
+log = logging.getLogger(__name__)
+
+PLANT_ENGINES = ("symbolic", "numba")
+
+_K = sym.ExpressionKind
+_F = sym.FormulaKind
+_UNARY = {_K.Abs: "abs", _K.Tanh: "math.tanh", _K.Sin: "math.sin", _K.Cos: "math.cos", _K.Sqrt: "math.sqrt",
+          _K.Exp: "math.exp", _K.Log: "math.log", _K.Tan: "math.tan", _K.Sinh: "math.sinh",
+          _K.Cosh: "math.cosh", _K.Asin: "math.asin", _K.Acos: "math.acos", _K.Atan: "math.atan"}
+_RELATIONS = {_F.Eq: "==", _F.Neq: "!=", _F.Gt: ">", _F.Geq: ">=", _F.Lt: "<", _F.Leq: "<="}
+
+
+class UnsupportedExpression(PalsError):
+    """An Expression/Formula kind the numba translator does not translate."""
+
+
+class _Translator:
+    """Expressions -> straight-line Python statements, one temporary per distinct sub-expression."""
+
+    def __init__(self, names: dict[int, str]):
+        self.names = names  # Variable id -> Python expression (e.g. "x[3]")
+        self.lines: list[str] = []
+        self._memo: dict[str, str] = {}
+
+    def _emit(self, key: str, code: str) -> str:
+        if key in self._memo:
+            return self._memo[key]
+        name = f"t{len(self._memo)}"
+        self._memo[key] = name
+        self.lines.append(f"    {name} = {code}")
+        return name
+
+    def expr(self, e) -> str:
+        if isinstance(e, sym.Variable):
+            e = sym.Expression(e)
+        if not isinstance(e, sym.Expression):
+            return repr(float(e))
+        kind = e.get_kind()
+        if kind == _K.Constant:
+            return repr(float(e.Evaluate()))
+        if kind == _K.Var:
+            (var,) = e.GetVariables()
+            if var.get_id() not in self.names:
+                raise UnsupportedExpression(f"variable {var.get_name()!r} is not a state or input of the plant")
+            return self.names[var.get_id()]
+        key = e.to_string()
+        if key in self._memo:
+            return self._memo[key]
+        _, args = e.Unapply()
+        if kind == _K.Add:  # c0 + sum of terms (Unapply: the constant, then the terms)
+            parts = [self.expr(a) for a in args[1:]]
+            c0 = float(args[0])
+            code = " + ".join(([repr(c0)] if c0 != 0.0 else []) + parts)
+        elif kind == _K.Mul:  # c * prod of factors
+            parts = [self.expr(a) for a in args[1:]]
+            c = float(args[0])
+            code = " * ".join(([repr(c)] if c != 1.0 else []) + parts)
+        elif kind == _K.Div:
+            code = f"{self.expr(args[0])} / {self.expr(args[1])}"
+        elif kind == _K.Pow:
+            base, exponent = args
+            if isinstance(exponent, sym.Expression) and exponent.get_kind() == _K.Constant:
+                n = float(exponent.Evaluate())
+                b = self.expr(base)
+                # std::pow(b, n) with small integer n: numba's b**n (same value to rounding)
+                code = f"{b} ** {int(n)}" if n.is_integer() and abs(n) <= 16 else f"{b} ** {n!r}"
+            else:
+                code = f"{self.expr(base)} ** {self.expr(exponent)}"
+        elif kind in _UNARY:
+            code = f"{_UNARY[kind]}({self.expr(args[0])})"
+        elif kind == _K.Atan2:
+            code = f"math.atan2({self.expr(args[0])}, {self.expr(args[1])})"
+        elif kind in (_K.Max, _K.Min):
+            # Drake: max(a, b) = a < b ? b : a (a NaN a propagates as Drake's does not matter here)
+            a, b = self.expr(args[0]), self.expr(args[1])
+            code = f"max({a}, {b})" if kind == _K.Max else f"min({a}, {b})"
+        elif kind == _K.IfThenElse:
+            cond, then, other = args
+            c = self.formula(cond)
+            # both branches as temporaries is fine: the plant's branches are finite everywhere
+            # (no division or sqrt that only the taken branch guards) -- see the test
+            code = f"{self.expr(then)} if {c} else {self.expr(other)}"
+        else:
+            raise UnsupportedExpression(f"expression kind {kind} is not supported by the numba plant "
+                                        f"translator (in {key[:120]})")
+        return self._emit(key, code)
+
+    def formula(self, f) -> str:
+        kind = f.get_kind()
+        if kind in _RELATIONS:
+            lhs, rhs = f.Unapply()[1]
+            return f"({self.expr(lhs)} {_RELATIONS[kind]} {self.expr(rhs)})"
+        if kind in (_F.And, _F.Or):
+            op = " and " if kind == _F.And else " or "
+            return "(" + op.join(self.formula(a) for a in f.Unapply()[1]) + ")"
+        if kind == _F.Not:
+            return f"(not {self.formula(f.Unapply()[1][0])})"
+        if kind == _F.True_:
+            return "True"
+        if kind == _F.False_:
+            return "False"
+        raise UnsupportedExpression(f"formula kind {kind} is not supported by the numba plant translator")
+
+
+def translate(exprs: Sequence, variables: Sequence[tuple[object, str]], targets: Sequence[str]) -> list[str]:
+    """Statements assigning ``targets[i] = exprs[i]``; ``variables``: (Variable, Python name)."""
+    tr = _Translator({v.get_id(): name for v, name in variables})
+    values = [tr.expr(e) for e in exprs]
+    return tr.lines + [f"    {t} = {v}" for t, v in zip(targets, values)]
+
+
+def _affine_lines(d: np.ndarray, y0: np.ndarray, inputs: Sequence[str], targets: Sequence[str]) -> list[str]:
+    """targets = D @ inputs + y0, nonzero entries only (the AffineSystem's matrices, exactly)."""
+    lines = []
+    for row, (target, c0) in enumerate(zip(targets, y0)):
+        terms = [f"{float(d[row, j])!r} * {inputs[j]}" for j in np.flatnonzero(d[row])]
+        lines.append(f"    {target} = " + " + ".join(([repr(float(c0))] if c0 != 0.0 or not terms else []) + terms))
+    return lines
+
+
+def plant_source(params: Parameters, command: Sequence[float] | None = None) -> tuple[str, dict]:
+    """(module source, layout): the compiled plant for ``params`` (and a constant ``command``).
+
+    layout: "n_state", "n_output", "n_road", "n_command" (0 with a constant command).
+    """
+    from drake_systems.dynamics import DRIVE_COMMAND_NAMES, ROAD_NAMES, make_plant_systems, plant_expressions
+
+    x, u, dynamics, output = plant_expressions(params, command)
+    _, kinematics = make_plant_systems(params, command)  # the very matrices the Diagram uses
+    d, y0 = np.asarray(kinematics.D()), np.asarray(kinematics.y0())
+    n_x, n_out = len(x), len(output)
+    n_cmd = len(DRIVE_COMMAND_NAMES) if command is None else 0
+    xnames = [f"x[{i}]" for i in range(n_x)]
+    out_names = [f"y[{i}]" for i in range(n_out)]
+    lines = translate(output, list(zip(x, xnames)), out_names)
+    output_body = "\n".join(lines)
+    # kinematics input [output, road, command] (command only when it is not compiled in; the
+    # AffineSystem's command columns exist in both cases)
+    kin_in = out_names + [f"road[{i}]" for i in range(len(ROAD_NAMES))] + [f"command[{i}]" for i in range(len(DRIVE_COMMAND_NAMES))]
+    if command is not None:
+        assert not np.any(d[:, n_out + len(ROAD_NAMES):]), "a constant command must not feed the kinematics"
+    unames = [f"u{i}" for i in range(len(u))]
+    lines += _affine_lines(d, y0, kin_in, unames)
+    lines += translate(dynamics, list(zip(x, xnames)) + list(zip(u, unames)), [f"xdot[{i}]" for i in range(n_x)])
+    body = "\n".join(lines)
+    n_cmd_slot = max(n_cmd, 1)
+    a, b = n_x, n_x + len(ROAD_NAMES)
+    c = b + n_cmd_slot
+    dd = c + n_x
+    e = dd + n_out
+    src = (
+        '"""Generated by drake_systems.compiled_plant (do not edit): the pals plant derivatives\n'
+        'and output [state, powers] with the kinematics AffineSystem folded in."""\n'
+        "import math\n\nimport numba\n\n\n"
+        "@numba.njit(cache=True, fastmath=False)\n"
+        "def plant(x, road, command, xdot, y):\n"
+        f"{body}\n\n\n"
+        "@numba.njit(cache=True, fastmath=False)\n"
+        "def output(x, y):\n"
+        f"{output_body}\n\n\n"
+        "# One-array entry points (each array argument costs ~0.5 us of numba dispatch here):\n"
+        "# w = [x, road, command, xdot, y]\n"
+        "@numba.njit(cache=True, fastmath=False)\n"
+        "def plant_packed(w):\n"
+        f"    plant(w[0:{a}], w[{a}:{b}], w[{b}:{c}], w[{c}:{dd}], w[{dd}:{e}])\n\n\n"
+        "@numba.njit(cache=True, fastmath=False)\n"
+        "def output_packed(w):\n"
+        f"    output(w[0:{a}], w[{dd}:{e}])\n"
+    )
+    return src, {"n_state": n_x, "n_output": n_out, "n_road": len(ROAD_NAMES), "n_command": n_cmd,
+                 "slices": {"x": (0, a), "road": (a, b), "command": (b, c), "xdot": (c, dd), "y": (dd, e)}}
+
+
+def cache_dir() -> Path:
+    return Path(os.environ.get("PALS_CACHE_DIR") or Path.home() / ".cache" / "pals")
+
+
+@functools.lru_cache(maxsize=8)
+def compiled_plant(params: Parameters, command: tuple[float, ...] | None = None):
+    """(module with numba functions plant(x, road, command, xdot, y) and output(x, y), layout),
+    written to and loaded from :func:`cache_dir` (``plant_<hash>.py``)."""
+    src, layout = plant_source(params, command)
+    digest = hashlib.sha256(src.encode()).hexdigest()[:20]
+    directory = cache_dir()
+    directory.mkdir(parents=True, exist_ok=True)
+    path = directory / f"plant_{digest}.py"
+    if not path.is_file() or path.read_text() != src:
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_text(src)
+        os.replace(tmp, path)  # atomic: concurrent runs never import half a file
+    spec = importlib.util.spec_from_file_location(f"pals_plant_{digest}", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # numba's cache loader imports the module by name
+    spec.loader.exec_module(module)
+    # compile now (or load numba's cache), not inside the first derivative evaluation
+    n_x, n_out = layout["n_state"], layout["n_output"]
+    module.output_packed(np.zeros(layout["slices"]["y"][1]))
+    module.plant_packed(np.zeros(layout["slices"]["y"][1]))
+    log.debug("compiled plant %s", path)
+    return module, layout
+
+
+def _entry_point(dispatcher):
+    """The compiled function's CPython wrapper for its one signature (float64[::1] work array):
+    skips the dispatcher's argument typing (~0.7 us a call here); the dispatcher if that is not
+    available (another numba)."""
+    try:
+        (sig,) = dispatcher.signatures
+        return dispatcher.overloads[sig].entry_point
+    except (AttributeError, KeyError, ValueError):
+        return dispatcher
+
+
+def make_compiled_plant(params: Parameters, command: Sequence[float] | None = None):
+    """A LeafSystem "plant" like the SymbolicVectorSystem's, with the kinematics folded in.
+
+    State: continuous, ``dynamics.PLANT_STATE_NAMES``. Inputs: 0 "road" [z_r m, zdot_r m/s],
+    1 "command" (``DRIVE_COMMAND_NAMES``; absent with a constant ``command``). Output 0 "y0"
+    [state, powers] (same name and layout as the SymbolicVectorSystem's), depends on the state
+    only (no direct feedthrough). The derivatives depend on the state and the inputs.
+    """
+    from pydrake.systems.framework import BasicVector, LeafSystem
+
+    module, layout = compiled_plant(params, None if command is None else tuple(float(c) for c in command))
+    n_x, n_out, n_cmd = layout["n_state"], layout["n_output"], layout["n_command"]
+    fn, output_fn = _entry_point(module.plant_packed), _entry_point(module.output_packed)
+    sl = layout["slices"]
+    x0, x1 = sl["x"]
+    r0, r1 = sl["road"]
+    c0, c1 = sl["command"]
+    d0, d1 = sl["xdot"]
+    y0_, y1 = sl["y"]
+
+    class CompiledPlant(LeafSystem):
+        def __init__(self):
+            LeafSystem.__init__(self)
+            self.DeclareContinuousState(n_x)
+            self._road = self.DeclareVectorInputPort("road", layout["n_road"])
+            self._cmd = self.DeclareVectorInputPort("command", n_cmd) if n_cmd else None
+            # one work array per system: [x, road, command, xdot, y] (Drake calls are sequential)
+            self._road_eval = self._road.Eval
+            self._cmd_eval = self._cmd.Eval if self._cmd is not None else None
+            self._w = np.zeros(y1)
+            self._wy = np.zeros(y1)
+            self.DeclareVectorOutputPort("y0", BasicVector(n_out), self._calc_output,
+                                         prerequisites_of_calc={self.xc_ticket()})
+
+        def DoCalcTimeDerivatives(self, context, derivatives):  # noqa: N802 (Drake's name)
+            w = self._w
+            w[x0:x1] = context.get_continuous_state_vector().CopyToVector()
+            w[r0:r1] = self._road_eval(context)
+            if self._cmd_eval is not None:
+                w[c0:c1] = self._cmd_eval(context)
+            fn(w)
+            derivatives.get_mutable_vector().SetFromVector(w[d0:d1])
+
+        def _calc_output(self, context, output):
+            w = self._wy
+            w[x0:x1] = context.get_continuous_state_vector().CopyToVector()
+            output_fn(w)  # the state only: the inputs are not evaluated (no feedthrough)
+            output.SetFromVector(w[y0_:y1])
+
+    system = CompiledPlant()
+    system.set_name("plant")
+    return system
