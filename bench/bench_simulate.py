@@ -18,7 +18,11 @@ Prints, measured in this one run on this machine:
 CPU time is the robust figure on a shared machine (other load inflates wall time only).
 
 Usage: ``python bench/bench_simulate.py [--duration 50] [--road sweep] [--method RK45]
-[--schemes passive,torque,position] [--scheme-duration 10] [--tight]``.
+[--schemes passive,torque,position] [--scheme-duration 10] [--tight] [--engines symbolic,numba]``.
+
+``--engines``: the plant engines (``build_diagram(plant_engine=...)``) whose passive runs are
+timed side by side in this one run (each against solve_ivp; their RMS agreement is printed);
+the first is the one the tight comparison and the schemes use.
 Single-threaded by construction (both solvers run on one core).
 """
 
@@ -61,7 +65,7 @@ def run_drake(config: SimulationConfig, accuracy: float | None = None, max_step_
     params = config.parameters()
     t0 = time.perf_counter()
     built = dg.build_diagram(params, config.road, scheme=config.scheme, duration_s=config.duration_s,
-                             log_period_s=config.log_period_s)
+                             log_period_s=config.log_period_s, plant_engine=config.plant_engine)
     build = time.perf_counter() - t0
     t1, c1 = time.perf_counter(), time.process_time()
     sim = dg.make_simulator(built, accuracy=accuracy or dg.DEFAULT_ACCURACY, max_step_s=max_step_s or dg.DEFAULT_MAX_STEP_S)
@@ -168,14 +172,25 @@ def main(argv=None) -> int:
     ap.add_argument("--scheme-duration", type=float, default=10.0, help="simulated time [s] of the torque/position runs")
     ap.add_argument("--tight", action="store_true",
                     help=f"also run Drake at accuracy {TIGHT_ACCURACY:g} and compare both solvers with it")
+    ap.add_argument("--engines", default="symbolic,numba",
+                    help="plant engines to time on the passive run (first: used for --tight and the schemes)")
     args = ap.parse_args(argv)
+    engines = [e for e in args.engines.split(",") if e]
 
     road = parse_road(args.road)
-    config = SimulationConfig(road=road, duration_s=args.duration)
-    params = config.parameters()
+    runs = {}
+    for engine in engines:
+        config = SimulationConfig(road=road, duration_s=args.duration, plant_engine=engine)
+        if engine == "numba":  # compile (or load numba's cache) before the timed run
+            from drake_systems.compiled_plant import compiled_plant
+            from drake_systems.diagram import PASSIVE_COMMAND
 
-    result, stats = run_drake(config)
-    print_drake("passive", result, stats)
+            compiled_plant(config.parameters(), PASSIVE_COMMAND)
+        r, st = run_drake(config)
+        print_drake(f"passive ({engine} plant)", r, st)
+        runs[engine] = (r, st)
+    params = config.parameters()
+    result, stats = runs[engines[0]]
     drake_rtf, drake_cpu_rtf = args.duration / result.wall_time_s, args.duration / result.cpu_time_s
 
     model = ReferenceModel(params, config.road, args.duration)
@@ -191,14 +206,26 @@ def main(argv=None) -> int:
           f"{cpu:.2f} s CPU: {scipy_rtf:.2f}x real time ({cpu / max(sol.nfev, 1) * 1e6:.1f} us CPU each)")
 
     ref = model.signals(sol.t, sol.y.T, COMPARED)
-    print("\nRMS outputs (about the mean), Drake vs solve_ivp:")
-    worst = 0.0
-    for i, name in enumerate(COMPARED):
-        t_d, v_d = result.signal(name)
-        a, b = rms(v_d), rms(ref[:, i])
-        rel = abs(a - b) / max(abs(b), 1e-300)
-        worst = max(worst, rel if b > 1e-12 else 0.0)
-        print(f"  {name:<28} {a:14.6g} {b:14.6g}   rel. diff {rel:.2e}")
+    worst_of = {}
+    for engine, (r, _) in runs.items():
+        print(f"\nRMS outputs (about the mean), Drake ({engine} plant) vs solve_ivp:")
+        worst = 0.0
+        for i, name in enumerate(COMPARED):
+            t_d, v_d = r.signal(name)
+            a, b = rms(v_d), rms(ref[:, i])
+            rel = abs(a - b) / max(abs(b), 1e-300)
+            worst = max(worst, rel if b > 1e-12 else 0.0)
+            print(f"  {name:<28} {a:14.6g} {b:14.6g}   rel. diff {rel:.2e}")
+        worst_of[engine] = worst
+    if len(runs) > 1:
+        print(f"\nRMS agreement between the engines ({engines[0]} vs the others):")
+        for engine in engines[1:]:
+            for name in COMPARED:
+                a, b = rms(result.signal(name)[1]), rms(runs[engine][0].signal(name)[1])
+                d = rms(result.signal(name)[1] - runs[engine][0].signal(name)[1])
+                print(f"  {engine}: {name:<28} RMS rel. diff {abs(a - b) / max(abs(a), 1e-300):.2e}, "
+                      f"RMS of the difference / RMS {d / max(a, 1e-300):.2e}")
+    worst = worst_of[engines[0]]
 
     if args.tight:
         tight, tight_stats = run_drake(config, TIGHT_ACCURACY, TIGHT_MAX_STEP_S)
@@ -221,14 +248,19 @@ def main(argv=None) -> int:
 
     ratio, cpu_ratio = drake_rtf / scipy_rtf, drake_cpu_rtf / scipy_cpu_rtf
     print("\n                              wall clock   CPU time (other load on the machine excluded)")
-    print(f"Drake real-time factor      {drake_rtf:8.2f}x   {drake_cpu_rtf:8.2f}x   (passive, full fidelity; "
-          f"target >= 20x: {'met' if drake_cpu_rtf >= 20 else 'NOT met'})")
+    for engine, (r, _) in runs.items():
+        w, c = args.duration / r.wall_time_s, args.duration / r.cpu_time_s
+        print(f"Drake real-time factor      {w:8.2f}x   {c:8.2f}x   (passive, {engine} plant, full fidelity; "
+              f"target >= 20x: {'met' if c >= 20 else 'NOT met'})")
     for scheme, (w, c) in scheme_rtf.items():
         print(f"  {scheme:<25} {w:8.2f}x   {c:8.2f}x   ({args.scheme_duration:g} s)")
     print(f"solve_ivp real-time factor  {scipy_rtf:8.2f}x   {scipy_cpu_rtf:8.2f}x")
-    print(f"Drake / solve_ivp           {ratio:8.2f}x   {cpu_ratio:8.2f}x   (target >= 5x: "
-          f"{'met' if cpu_ratio >= 5 else 'NOT met'})")
-    print(f"largest RMS relative difference Drake vs solve_ivp {worst:.2e}")
+    for engine, (r, _) in runs.items():
+        w, c = (args.duration / r.wall_time_s) / scipy_rtf, (args.duration / r.cpu_time_s) / scipy_cpu_rtf
+        print(f"Drake / solve_ivp           {w:8.2f}x   {c:8.2f}x   ({engine} plant; target >= 5x: "
+              f"{'met' if c >= 5 else 'NOT met'})")
+    for engine in engines:
+        print(f"largest RMS relative difference Drake ({engine}) vs solve_ivp {worst_of[engine]:.2e}")
     return 0 if math.isfinite(ratio) else 1
 
 
