@@ -312,6 +312,8 @@ RAW_NAMES = RIG_STATE_NAMES + SHAFT_STATE_NAMES + DRIVE_STATE_NAMES + ROAD_NAMES
 #: ``plant_engine`` values of :func:`build_diagram` (``drake_systems.compiled_plant``).
 PLANT_ENGINES = ("symbolic", "numba")
 DEFAULT_PLANT_ENGINE = "symbolic"
+#: What ``build_diagram(plant_engine=None)`` uses for the passive scheme (its command compiled in).
+PASSIVE_PLANT_ENGINE = "numba"
 
 
 def add_plant_core(builder, params: Parameters, road_port, command: Sequence[float] | None = None,
@@ -455,7 +457,7 @@ def build_diagram(
     log_period_s: float = 1e-3,
     scheme_factory: SchemeFn | None = None,
     road_port_factory: Callable[[Any], Any] | None = None,
-    plant_engine: str = DEFAULT_PLANT_ENGINE,
+    plant_engine: str | None = None,
 ) -> BuiltDiagram:
     """Build the full rig Diagram.
 
@@ -463,7 +465,8 @@ def build_diagram(
     ``duration_s``); ``road_port_factory(builder) -> OutputPort [z_r, zdot_r]`` replaces it (tests).
     ``scheme_factory`` overrides ``SCHEMES[scheme]``. Loggers publish every ``log_period_s``.
     ``plant_engine``: "symbolic" (the plant SymbolicVectorSystem) or "numba" (the same
-    Expressions compiled, :mod:`drake_systems.compiled_plant`; :func:`add_plant_core`).
+    Expressions compiled, :mod:`drake_systems.compiled_plant`; :func:`add_plant_core`); None:
+    ``PASSIVE_PLANT_ENGINE`` for the passive scheme, else ``DEFAULT_PLANT_ENGINE``.
     """
     from pydrake.systems.framework import DiagramBuilder
     from pydrake.systems.primitives import VectorLogSink
@@ -484,6 +487,8 @@ def build_diagram(
         from drake_systems.road import add_road_source
 
         road_port = add_road_source(builder, road_spec, duration_s)
+    if plant_engine is None:
+        plant_engine = PASSIVE_PLANT_ENGINE if constant_command is not None else DEFAULT_PLANT_ENGINE
     core = add_plant_core(builder, params, road_port, command=constant_command, plant_engine=plant_engine)
     systems, names = core["systems"], bus_names()
     handles = SchemeHandles(

@@ -57,8 +57,9 @@ class SimulationConfig:
     seed: int | None = None
     log_period_s: float = DEFAULT_LOG_PERIOD_S
     model_file: str | None = None
-    #: "symbolic" (the plant SymbolicVectorSystem) or "numba" (``drake_systems.compiled_plant``)
-    plant_engine: str = "symbolic"
+    #: "symbolic" (the plant SymbolicVectorSystem), "numba" (``drake_systems.compiled_plant``) or
+    #: None (the Diagram's default for the scheme: ``diagram.build_diagram``)
+    plant_engine: str | None = None
 
     def __post_init__(self):
         if self.seed is not None and int(self.seed) != self.road.seed:
@@ -68,7 +69,7 @@ class SimulationConfig:
             object.__setattr__(self, "overrides", tuple(sorted(self.overrides.items())))
         if not (math.isfinite(self.duration_s) and self.duration_s > 0):
             raise ConfigError(f"--duration must be a positive number of seconds, got {self.duration_s!r}")
-        if self.plant_engine not in ("symbolic", "numba"):
+        if self.plant_engine not in (None, "symbolic", "numba"):
             raise ConfigError(f"--engine must be symbolic or numba, got {self.plant_engine!r}")
         if not (math.isfinite(self.log_period_s) and 0 < self.log_period_s <= self.duration_s):
             raise ConfigError(f"log period must be in (0, duration], got {self.log_period_s!r} s")

@@ -39,7 +39,7 @@ def available_schemes() -> tuple[str, ...]:
 
 
 def make_config(scheme: str, road: str, duration_s: float | None, set_items, seed: int,
-                model_file: str | None, out: str | None, engine: str = "symbolic"):
+                model_file: str | None, out: str | None, engine: str | None = None):
     """Validate every option and return ``(SimulationConfig, output path)`` (ConfigError if bad)."""
     from drake_systems.road import parse_road
     from drake_systems.simulate import SimulationConfig, check_output_path
@@ -125,8 +125,10 @@ def summary_line(config, result, out_path: Path) -> str:
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of random (ISO 8608) roads.")
 @click.option("--model", "model_file", default=None, metavar="FILE",
               help="JSON parameter file (e.g. edited `pals model --json`); --set applies on top.")
-@click.option("--engine", type=click.Choice(["symbolic", "numba"]), default="symbolic", show_default=True,
-              help="Plant engine: Drake's SymbolicVectorSystem, or the same equations compiled with numba.")
+@click.option("--engine", type=click.Choice(["symbolic", "numba"]), default=None,
+              help="Plant engine: Drake's SymbolicVectorSystem, or the same equations compiled with numba "
+                   "(default: the Diagram's for the scheme, drake_systems.diagram.PASSIVE_PLANT_ENGINE "
+                   "for passive, else symbolic).")
 @clean_errors
 def simulate(scheme, road, duration_s, set_items, out, seed, model_file, engine) -> None:
     """Simulate the PALS quarter-car rig and write one MCAP file."""

@@ -128,3 +128,15 @@ def test_cli_engine_option(tmp_path):
     assert out.stat().st_size > 0 and "wrote" in result.output
     bad = CliRunner().invoke(cli, ["simulate", "--engine", "jax", "--duration", "0.2", "--out", str(out)])
     assert bad.exit_code == 2 and "Traceback" not in bad.output
+
+
+def test_default_engine_per_scheme():
+    from pydrake.systems.primitives import SymbolicVectorSystem
+
+    from drake_systems import diagram
+
+    road = parse_road("harmonic")
+    passive = build_diagram(PARAMS, road, duration_s=0.1).systems["plant"]
+    torque = build_diagram(PARAMS, road, scheme="torque", duration_s=0.1).systems["plant"]
+    assert isinstance(passive, SymbolicVectorSystem) == (diagram.PASSIVE_PLANT_ENGINE == "symbolic")
+    assert isinstance(torque, SymbolicVectorSystem) == (diagram.DEFAULT_PLANT_ENGINE == "symbolic")
