@@ -8,7 +8,12 @@ rig, shaft and drive, :func:`drake_systems.dynamics.make_plant_systems`) whose o
 state and the kinematics powers (no feedthrough); the "kinematics_inputs" Multiplexer adds the
 road and the drive command, and the "kinematics" AffineSystem turns that into the plant's input
 (the command, the rig's theta-only acceleration coefficients, three affine features); the log
-records the Multiplexer's output. Signals that depend on inputs
+records the Multiplexer's output. With ``plant_engine="numba"`` (the passive scheme's default)
+"plant" is instead the same Expressions compiled (:mod:`drake_systems.compiled_plant`, a Python
+LeafSystem with the kinematics folded in, reading the road and command directly; "kinematics"
+then only feeds the bus). Measured (50 s passive sweep): 24.8x vs 16.9x real time; the torque and
+position schemes run equally fast with either (their Python controllers dominate), so they
+keep the SymbolicVectorSystem. Signals that depend on inputs
 (sprung acceleration, tyre force, shaft torque) come from the stateless "plant_signals" system
 (on the bus), which only schemes and the stepper read.
 
