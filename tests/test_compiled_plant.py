@@ -140,3 +140,17 @@ def test_default_engine_per_scheme():
     torque = build_diagram(PARAMS, road, scheme="torque", duration_s=0.1).systems["plant"]
     assert isinstance(passive, SymbolicVectorSystem) == (diagram.PASSIVE_PLANT_ENGINE == "symbolic")
     assert isinstance(torque, SymbolicVectorSystem) == (diagram.DEFAULT_PLANT_ENGINE == "symbolic")
+
+
+def test_branch_not_taken_may_divide_by_zero():
+    """Both branches are computed: a division by zero in the one not taken must not raise."""
+    v = sym.Variable("v")
+    lines = translate([sym.if_then_else(v > 0.0, 1.0 / v, sym.Expression(-1.0))], [(v, "x[0]")], ["y[0]"])
+    src = "import numba\n@numba.njit(error_model='numpy')\ndef f(x, y):\n" + "\n".join(lines) + "\n"
+    ns = {}
+    exec(src, ns)
+    y = np.zeros(1)
+    ns["f"](np.array([0.0]), y)
+    assert y[0] == -1.0
+    ns["f"](np.array([4.0]), y)
+    assert y[0] == 0.25
