@@ -11,7 +11,7 @@ road and the drive command, and the "kinematics" AffineSystem turns that into th
 records the Multiplexer's output. With ``plant_engine="numba"`` (the passive scheme's default)
 "plant" is instead the same Expressions compiled (:mod:`drake_systems.compiled_plant`, a Python
 LeafSystem with the kinematics folded in, reading the road and command directly; "kinematics"
-then only feeds the bus). Measured (50 s passive sweep): 24.8x vs 16.9x real time; the torque and
+then only feeds the bus). Measured (50 s passive sweep, one bench run): 24.0x vs 18.4x real time; the torque and
 position schemes run equally fast with either (their Python controllers dominate), so they
 keep the SymbolicVectorSystem. Signals that depend on inputs
 (sprung acceleration, tyre force, shaft torque) come from the stateless "plant_signals" system
