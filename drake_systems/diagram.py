@@ -287,6 +287,8 @@ class BuiltDiagram:
     bus_names: tuple[str, ...]
     duration_s: float
     log_period_s: float = 1e-3
+    #: The plant engine the Diagram was built with ("symbolic" or "numba"), for the metadata.
+    plant_engine: str = "symbolic"
 
     def initial_state(self, context) -> None:
         """Static equilibrium (rig), key centred in the gap (shaft), drive at rest."""
@@ -322,7 +324,7 @@ PASSIVE_PLANT_ENGINE = "numba"
 
 
 def add_plant_core(builder, params: Parameters, road_port, command: Sequence[float] | None = None,
-                   plant_engine: str = DEFAULT_PLANT_ENGINE) -> dict[str, Any]:
+                   plant_engine: str = "symbolic") -> dict[str, Any]:
     """Add the plant (rig + shaft + drive) and its kinematics, wired: what every derivative
     evaluation needs (:func:`drake_systems.dynamics.make_plant_systems`).
 
@@ -546,7 +548,7 @@ def build_diagram(
     named = dict(systems)
     for sub in diagram.GetSystems():
         named.setdefault(sub.get_name(), sub)
-    return BuiltDiagram(diagram, loggers, named, params, scheme, names, duration_s, log_period_s)
+    return BuiltDiagram(diagram, loggers, named, params, scheme, names, duration_s, log_period_s, plant_engine)
 
 
 def make_simulator(built: BuiltDiagram, integrator: str = DEFAULT_INTEGRATOR, accuracy: float = DEFAULT_ACCURACY,

@@ -247,6 +247,7 @@ def run_simulation(config: SimulationConfig, progress: ProgressFn | None = None)
     for name, (t, v) in topics.items():
         if name not in TOPICS_BY_NAME or v.shape != (t.size, len(TOPICS_BY_NAME[name].signals)):
             raise RuntimeError(f"diagram logged {name} with shape {v.shape}: not the schema's")
-    md = build_metadata(config, params, {"real_time_factor": f"{config.duration_s / wall:.3f}" if wall > 0 else "nan"})
+    md = build_metadata(config, params, {"real_time_factor": f"{config.duration_s / wall:.3f}" if wall > 0 else "nan",
+                                         "plant_engine": built.plant_engine})
     return SimulationResult(topics=topics, metadata=md, config=config, wall_time_s=wall, build_time_s=build_time,
                             cpu_time_s=cpu)

@@ -73,6 +73,9 @@ def config_of(case):
     return SimulationConfig(
         scheme=case.scheme, road=road, duration_s=float(case.duration_s),
         overrides=tuple(case.overrides), seed=int(case.seed),
+        # A sweep builds one Diagram per parameter set: the numba plant compiles each new set
+        # once (~3 s, far more than a case's run), so sweep cases use the symbolic plant.
+        plant_engine="symbolic",
     )
 
 
@@ -124,7 +127,8 @@ def _entry_for(config) -> _Entry:
         _reset(entry)
         return entry
     built = D.build_diagram(config.parameters(), config.road, scheme=config.scheme,
-                            duration_s=config.duration_s, log_period_s=config.log_period_s)
+                            duration_s=config.duration_s, log_period_s=config.log_period_s,
+                            plant_engine=config.plant_engine)
     entry = _Entry(built, D.make_simulator(built), config.road)
     STATS["builds"] += 1
     _CACHE[key] = entry
