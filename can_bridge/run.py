@@ -133,7 +133,12 @@ def run_bridge(cfg: RunConfig) -> dict:
     summary["wall_time_s"] = round(time.monotonic() - t0, 3)
     summary["config"] = {k: v for k, v in asdict(cfg).items() if k != "extra_env"}
     summary["files"] = [str(p) for p in _outputs(cfg)]
-    (out / "run.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
+    try:
+        (out / "run.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
+    except OSError as exc:  # e.g. the disk the logs filled: the summary is still returned
+        log.error("could not write %s: %s", out / "run.json", exc)
+        summary["problems"].append(f"run.json not written: {exc}")
+        summary["exit_code"] = summary["exit_code"] or 2
     return summary
 
 
@@ -164,8 +169,17 @@ def _run_threads(cfg: RunConfig) -> dict:
         sync_counter=cfg.sync_counter))
     stop_drive, stop_log = threading.Event(), threading.Event()
     results: dict = {}
-    t_log = threading.Thread(target=lambda: results.update(logger=log_bus(buses[2], logger, stop_log)),
-                             name="pals-logger", daemon=True)
+    def run_logger() -> None:
+        # A logger that fails (disk full, a file gone) must not take the control loop with it:
+        # the drive and controller go on with their own safety behaviour; the failure is a
+        # problem of the run (exit code != 0) and what was written stays readable.
+        try:
+            results["logger"] = log_bus(buses[2], logger, stop_log)
+        except OSError as exc:
+            log.error("logger failed: %s", exc)
+            results["logger_error"] = str(exc)
+
+    t_log = threading.Thread(target=run_logger, name="pals-logger", daemon=True)
     t_drive = threading.Thread(target=lambda: results.update(drive=drive.run(stop_drive)),
                                name="pals-drive", daemon=True)
     t_log.start()
@@ -195,8 +209,10 @@ def _combine(cfg: RunConfig, results: dict) -> dict:
     ctl = results.get("controller") or {}
     code = ctl.get("exit_code", 1)
     problems = []
+    if "logger_error" in results:
+        problems.append(f"logger failed: {results['logger_error']}")
     for node in ("drive", "logger"):
-        if node not in results:
+        if node not in results and not (node == "logger" and "logger_error" in results):
             problems.append(f"{node} did not report")
     return {"exit_code": code if code else (1 if problems else 0), "problems": problems,
             "controller": ctl, "drive": results.get("drive"), "logger": results.get("logger")}
