@@ -323,6 +323,20 @@ DEFAULT_PLANT_ENGINE = "symbolic"
 PASSIVE_PLANT_ENGINE = "numba"
 
 
+def _numba_or_symbolic(params: Parameters, command) -> str:
+    """"numba" if the compiled plant builds here, else "symbolic" with one warning: a default
+    must not stop a simulation that the symbolic plant can run (numba missing, a read-only cache
+    directory, a numba that cannot compile). An explicit ``plant_engine="numba"`` still fails."""
+    try:
+        from drake_systems.compiled_plant import compiled_plant
+
+        compiled_plant(params, None if command is None else tuple(float(c) for c in command))
+    except Exception as exc:  # noqa: BLE001 - any failure of the optional engine means: fall back
+        log.warning("numba plant unavailable (%s: %s): using the symbolic plant", type(exc).__name__, exc)
+        return "symbolic"
+    return "numba"
+
+
 def add_plant_core(builder, params: Parameters, road_port, command: Sequence[float] | None = None,
                    plant_engine: str = "symbolic") -> dict[str, Any]:
     """Add the plant (rig + shaft + drive) and its kinematics, wired: what every derivative
@@ -496,6 +510,8 @@ def build_diagram(
         road_port = add_road_source(builder, road_spec, duration_s)
     if plant_engine is None:
         plant_engine = PASSIVE_PLANT_ENGINE if constant_command is not None else DEFAULT_PLANT_ENGINE
+        if plant_engine == "numba":
+            plant_engine = _numba_or_symbolic(params, constant_command)
     core = add_plant_core(builder, params, road_port, command=constant_command, plant_engine=plant_engine)
     systems, names = core["systems"], bus_names()
     handles = SchemeHandles(

@@ -142,6 +142,22 @@ def test_default_engine_per_scheme():
     assert isinstance(torque, SymbolicVectorSystem) == (diagram.DEFAULT_PLANT_ENGINE == "symbolic")
 
 
+def test_default_falls_back_to_symbolic_when_numba_plant_cannot_build(tmp_path, monkeypatch, caplog):
+    from pydrake.systems.primitives import SymbolicVectorSystem
+
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    monkeypatch.setenv("PALS_CACHE_DIR", str(blocker / "cache"))  # cannot be made: a file's child
+    params = PARAMS.with_overrides({"sprung_mass_kg": 321.5})  # not in compiled_plant's lru cache
+    road = parse_road("harmonic")
+    with caplog.at_level("WARNING"):
+        built = build_diagram(params, road, duration_s=0.1)
+    assert isinstance(built.systems["plant"], SymbolicVectorSystem) and built.plant_engine == "symbolic"
+    assert any("numba plant unavailable" in r.getMessage() for r in caplog.records)
+    with pytest.raises(OSError):  # asked for explicitly, the failure is not hidden
+        build_diagram(params, road, duration_s=0.1, plant_engine="numba")
+
+
 def test_branch_not_taken_may_divide_by_zero():
     """Both branches are computed: a division by zero in the one not taken must not raise."""
     v = sym.Variable("v")
