@@ -110,7 +110,8 @@ class _Translator:
         elif kind == _K.Atan2:
             code = f"math.atan2({self.expr(args[0])}, {self.expr(args[1])})"
         elif kind in (_K.Max, _K.Min):
-            # Drake: max(a, b) = a < b ? b : a (a NaN a propagates as Drake's does not matter here)
+            # Drake: max(a, b) = a < b ? b : a; Python max(a, b) = b if b > a else a: equal for
+            # non-NaN operands (how a NaN propagates does not matter here: no plant value is NaN)
             a, b = self.expr(args[0]), self.expr(args[1])
             code = f"max({a}, {b})" if kind == _K.Max else f"min({a}, {b})"
         elif kind == _K.IfThenElse:
