@@ -459,7 +459,11 @@ class DriveNode:
         if self.plant_started:
             mode, tq, ang = self.applied
             n = self.cfg.csp_substeps
-            if mode == MODE_POSITION and n > 1:
+            ramp = getattr(self.plant, "step_ramp", None)
+            if mode == MODE_POSITION and n > 1 and ramp is not None:
+                # the plant ramps the CSP target itself, continuously (the compiled rig plant)
+                self.y = dict(ramp(dt, mode, tq, self._prev_target, ang))
+            elif mode == MODE_POSITION and n > 1:
                 # CSP interpolation: a CiA 402 drive ramps linearly from the previous target to
                 # the new one over the SYNC period instead of stepping (as drake_systems.
                 # controllers models it); here as n held sub-steps at the sub-interval midpoints
@@ -559,6 +563,7 @@ class DriveNode:
             "nmt_state_drive": self.nmt_drive.state.name.lower(),
             "nmt_state_rig_io": self.nmt_rig.state.name.lower(),
             "plant_time_s": self.plant_time_s,
+            "plant_engine": getattr(self.plant, "plant_engine", type(self.plant).__name__),
             "counts": dict(self.counts),
             "clamped": dict(self.guard.counts),
             "quick_stop_reason": self.sm.quick_stop_reason,

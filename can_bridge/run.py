@@ -35,14 +35,29 @@ PLANTS = ("rig", "inertia")
 LAWS = ("hinf", "test")
 
 
-def make_plant(kind: str, road: str = "harmonic", overrides: dict | None = None, seed: int = 0):
-    """The plant behind the drive node: ``rig`` (Drake model, needs pydrake) or ``inertia``."""
+#: ``--engine`` of the rig plant: "compiled" (drake_systems.compiled_stepper: the Drake model's
+#: Expressions compiled with numba, a whole SYNC period per call), "symbolic" / "numba" (Drake's
+#: Simulator with the SymbolicVectorSystem / the numba LeafSystem plant: drake_systems.stepper)
+PLANT_ENGINES = ("compiled", "symbolic", "numba")
+DEFAULT_PLANT_ENGINE = "compiled"
+
+
+def make_plant(kind: str, road: str = "harmonic", overrides: dict | None = None, seed: int = 0,
+               engine: str | None = None):
+    """The plant behind the drive node: ``rig`` (Drake model, needs pydrake) or ``inertia``.
+
+    ``engine`` (rig only, :data:`PLANT_ENGINES`): None is "compiled" when it builds here, else
+    "symbolic" with one warning (numba missing, an unwritable cache directory); an explicit
+    engine that cannot be built is an error. The plant's ``plant_engine`` says which one runs.
+    """
     from can_bridge.drive_node import InertiaPlant
 
     if kind == "inertia":
         return InertiaPlant()
     if kind != "rig":
         raise ConfigError(f"unknown plant {kind!r} (choose {', '.join(PLANTS)})")
+    if engine is not None and engine not in PLANT_ENGINES:
+        raise ConfigError(f"unknown plant engine {engine!r} (choose {', '.join(PLANT_ENGINES)})")
     from drake_systems.parameters import Parameters
     from drake_systems.road import parse_road
 
@@ -56,7 +71,18 @@ def make_plant(kind: str, road: str = "harmonic", overrides: dict | None = None,
     except ImportError as exc:
         raise ConfigError(f"--plant rig needs the Drake rig stepper (drake_systems.stepper): "
                           f"{exc}") from None
-    return RigStepper(params, spec)
+    if engine in (None, "compiled"):
+        try:
+            from drake_systems.compiled_stepper import CompiledRigStepper
+
+            return CompiledRigStepper(params, spec)
+        except Exception as exc:  # noqa: BLE001 (numba import/compile/cache errors of any kind)
+            if engine == "compiled":
+                raise ConfigError(f"the compiled plant engine cannot be built here: {exc}") from None
+            log.warning("compiled plant engine unavailable (%s); using Drake's Simulator with the "
+                        "symbolic plant", exc)
+            engine = "symbolic"
+    return RigStepper(params, spec, plant_engine=engine)
 
 
 def make_law(scheme: str, kind: str = "hinf", rate_hz: float = 200.0,
@@ -95,6 +121,8 @@ class RunConfig:
     channel: str | None = None
     bitrate: int | None = None
     plant: str = "rig"
+    #: rig plant engine (:data:`PLANT_ENGINES`; None: the default with its fallback)
+    engine: str | None = None
     law: str = "hinf"
     set_items: tuple[str, ...] = ()
     seed: int = 0
@@ -156,7 +184,7 @@ def _run_threads(cfg: RunConfig) -> dict:
     channel = cfg.channel or f"pals-run-{os.getpid()}-{id(cfg)}"
     period = 1.0 / cfg.rate_hz
     law = make_law(cfg.scheme, cfg.law, cfg.rate_hz, overrides)
-    plant = make_plant(cfg.plant, cfg.road, overrides, cfg.seed)
+    plant = make_plant(cfg.plant, cfg.road, overrides, cfg.seed, cfg.engine)
     buses = [make_bus("virtual", channel) for _ in range(3)]
     lock = cfg.timing == "lockstep"
     drive = DriveNode(buses[0], plant, DriveConfig(period_s=period,
@@ -265,6 +293,7 @@ def _run_processes(cfg: RunConfig) -> dict:
     rt = ["--rt-priority", str(cfg.rt_priority)] if cfg.rt_priority is not None else []
     drive_args = (["drive"] + bus + rate + lock + rt + ["--plant", cfg.plant, "--road", cfg.road,
                                                    "--seed", str(cfg.seed)] + sets
+                  + (["--engine", cfg.engine] if cfg.engine else [])
                   + ["--summary", str(out / "drive.json"), "--ready-file", str(out / "drive.ready")])
     ctl_args = (["controller"] + bus + rate + lock + rt + ["--scheme", cfg.scheme, "--law", cfg.law,
                                                       "--duration", repr(cfg.duration_s)] + sets

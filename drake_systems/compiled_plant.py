@@ -202,30 +202,38 @@ def cache_dir() -> Path:
     return Path(os.environ.get("PALS_CACHE_DIR") or Path.home() / ".cache" / "pals")
 
 
+def load_generated(src: str, stem: str):
+    """Import generated source ``src`` as a module, written to :func:`cache_dir` as
+    ``<stem>_<hash>.py`` (the hash over the source), so numba's on-disk cache (``cache=True``,
+    keyed by the file) is reused by every later run with the same source."""
+    digest = hashlib.sha256(src.encode()).hexdigest()[:20]
+    directory = cache_dir()
+    directory.mkdir(parents=True, exist_ok=True)
+    path = directory / f"{stem}_{digest}.py"
+    if not path.is_file() or path.read_text() != src:
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_text(src)
+        os.replace(tmp, path)  # atomic: concurrent runs never import half a file
+    spec = importlib.util.spec_from_file_location(f"pals_{stem}_{digest}", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # numba's cache loader imports the module by name
+    spec.loader.exec_module(module)
+    return module
+
+
 @functools.lru_cache(maxsize=8)
 def compiled_plant(params: Parameters, command: tuple[float, ...] | None = None):
     """(module with numba functions plant(x, road, command, xdot, y) and output(x, y), layout),
     written to and loaded from :func:`cache_dir` (``plant_<hash>.py``)."""
     src, layout = plant_source(params, command)
-    digest = hashlib.sha256(src.encode()).hexdigest()[:20]
-    directory = cache_dir()
-    directory.mkdir(parents=True, exist_ok=True)
-    path = directory / f"plant_{digest}.py"
-    if not path.is_file() or path.read_text() != src:
-        tmp = path.with_suffix(f".{os.getpid()}.tmp")
-        tmp.write_text(src)
-        os.replace(tmp, path)  # atomic: concurrent runs never import half a file
-    spec = importlib.util.spec_from_file_location(f"pals_plant_{digest}", path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # numba's cache loader imports the module by name
-    spec.loader.exec_module(module)
+    module = load_generated(src, "plant")
     # compile now (or load numba's cache), not inside the first derivative evaluation
     n_x, n_out = layout["n_state"], layout["n_output"]
     # (C-contiguous float64 vectors: what CopyToVector and InputPort.Eval return)
     module.output(np.zeros(n_x), np.zeros(n_out))
     module.plant(np.zeros(n_x), np.zeros(layout["n_road"]), np.zeros(max(layout["n_command"], 1)),
                  np.zeros(n_x), np.zeros(n_out))
-    log.debug("compiled plant %s", path)
+    log.debug("compiled plant %s", module.__file__)
     return module, layout
 
 

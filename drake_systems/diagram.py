@@ -436,13 +436,13 @@ def add_bus(builder, params: Parameters, core: dict[str, Any]):
     return signals.get_output_port()
 
 
-def add_plant(builder, params: Parameters, road_port):
+def add_plant(builder, params: Parameters, road_port, plant_engine: str = "symbolic"):
     """Add the plant, its kinematics and the bus (``plant_signals``).
 
     Returns (systems, command_input, bus_port, bus_names); ``command_input`` is the drive's
-    command InputPort (``DRIVE_COMMAND_NAMES``: input 2 of the "kinematics_inputs" Multiplexer).
+    command InputPort (``DRIVE_COMMAND_NAMES``). ``plant_engine``: as :func:`add_plant_core`.
     """
-    core = add_plant_core(builder, params, road_port)
+    core = add_plant_core(builder, params, road_port, plant_engine=plant_engine)
     bus_port = add_bus(builder, params, core)
     return core["systems"], core["command_input"], bus_port, bus_names()
 

@@ -253,9 +253,19 @@ def make_plant_signals_system(params: Parameters, names: Sequence[str], command:
     ``names``: any key of :meth:`PlantModel.evaluate` (schema signals of the plant, the command,
     the road), or an input name.
     """
-    from drake_systems.symbolic_ops import fold_constants, stateless_system
+    from drake_systems.symbolic_ops import stateless_system
+
+    inputs, outputs = plant_signal_expressions(params, names, command)
+    return stateless_system(inputs, outputs)
+
+
+def plant_signal_expressions(params: Parameters, names: Sequence[str], command: Sequence[float] | None = None):
+    """(input Variables, Expressions) of :func:`make_plant_signals_system`: inputs [state,
+    ``plant_system_input_names``, ``ROAD_NAMES``, ``KINEMATICS_OUTPUTS``], one Expression per name
+    (``drake_systems.compiled_stepper`` compiles the same ones)."""
+    from drake_systems.symbolic_ops import fold_constants
 
     x, u, ev = _symbolic_plant(params, with_kinematics=True, command=command)
     values = dict(ev)
     values.update(zip(plant_system_input_names(params, command) + ROAD_NAMES + KINEMATICS_OUTPUTS, u))
-    return stateless_system(list(x) + list(u), [fold_constants(values[n]) for n in names])
+    return list(x) + list(u), [fold_constants(values[n]) for n in names]

@@ -23,15 +23,20 @@ class RigStepper:
     ``road_spec`` is a :class:`drake_systems.road.RoadSpec` (the road is built for
     ``duration_s``; beyond it the road holds still). ``step`` returns every bus signal (all
     schema signals of /rig/*, /actuator/* plus the kinematics extras) at the new time.
+    ``plant_engine``: the Diagram's plant, "symbolic" (SymbolicVectorSystem) or "numba"
+    (``compiled_plant``'s LeafSystem); :class:`drake_systems.compiled_stepper.CompiledRigStepper`
+    is the same model with the whole period in compiled code (the drive node's default).
     """
 
     def __init__(self, params: Parameters, road_spec, duration_s: float = 600.0,
                  integrator: str = DEFAULT_INTEGRATOR, accuracy: float = DEFAULT_ACCURACY,
-                 max_step_s: float = DEFAULT_MAX_STEP_S, road_port_factory=None):
+                 max_step_s: float = DEFAULT_MAX_STEP_S, road_port_factory=None,
+                 plant_engine: str = "symbolic"):
         from pydrake.systems.analysis import ResetIntegratorFromFlags, Simulator
         from pydrake.systems.framework import DiagramBuilder
 
         self.params = params
+        self.plant_engine = plant_engine
         builder = DiagramBuilder()
         if road_port_factory is not None:
             road_port = road_port_factory(builder)
@@ -39,7 +44,8 @@ class RigStepper:
             from drake_systems.road import add_road_source
 
             road_port = add_road_source(builder, road_spec, duration_s)
-        self._systems, command_input, bus_port, self.bus_names = add_plant(builder, params, road_port)
+        self._systems, command_input, bus_port, self.bus_names = add_plant(builder, params, road_port,
+                                                                       plant_engine=plant_engine)
         self._command_port_index = builder.ExportInput(command_input, "drive_command")
         builder.ExportOutput(bus_port, "bus")
         self.diagram = builder.Build()

@@ -127,6 +127,11 @@ def bridge() -> None:
 @_timing_options
 @click.option("--plant", type=click.Choice(["rig", "inertia"]), default="rig", show_default=True,
               help="rig: the Drake rig + drive model; inertia: a protocol-test plant (no Drake).")
+@click.option("--engine", type=click.Choice(["compiled", "symbolic", "numba"]), default=None,
+              help="Rig plant engine: compiled (the Drake model's equations compiled with numba, "
+                   "a whole SYNC period per call; default, falls back to symbolic with a "
+                   "warning), symbolic or numba (Drake's Simulator with the symbolic or the numba "
+                   "plant).")
 @click.option("--road", default="harmonic", show_default=True, metavar="ROAD",
               help="Road of the rig plant, as `pals simulate --road`.")
 @click.option("--seed", type=int, default=0, show_default=True)
@@ -148,7 +153,7 @@ def bridge() -> None:
 @click.option("--ready-file", default=None, hidden=True)
 @_rt_option
 @clean_errors
-def drive(interface, channel, bitrate, rate_hz, timing, plant, road, seed, set_items,
+def drive(interface, channel, bitrate, rate_hz, timing, plant, engine, road, seed, set_items,
           rpdo_timeout_periods, sync_timeout_s, csp_substeps, torque_slew, duration_s, summary_path,
           ready_file, rt_priority, cpus):
     """Nodes 1 (CiA 402 drive) and 2 (rig I/O) around the rig model."""
@@ -162,7 +167,7 @@ def drive(interface, channel, bitrate, rate_hz, timing, plant, road, seed, set_i
     if sync_timeout_s is None and timing == "lockstep":
         sync_timeout_s = 1.0
     stop = _stop_event()
-    the_plant = make_plant(plant, road, _overrides(set_items), seed)
+    the_plant = make_plant(plant, road, _overrides(set_items), seed, engine)
     rt = _set_rt_priority(rt_priority, cpus, timing)
     bus = make_bus(interface, channel, bitrate)
     try:
@@ -305,6 +310,8 @@ def log_cmd(interface, channel, bitrate, outputs, time_base, rate_hz, duration_s
 @click.option("--channel", default=None, metavar="NAME")
 @click.option("--bitrate", type=int, default=None)
 @click.option("--plant", type=click.Choice(["rig", "inertia"]), default="rig", show_default=True)
+@click.option("--engine", type=click.Choice(["compiled", "symbolic", "numba"]), default=None,
+              help="Rig plant engine of the drive (as `pals bridge drive --engine`).")
 @click.option("--law", type=click.Choice(["hinf", "test"]), default="hinf", show_default=True)
 @click.option("--set", "set_items", multiple=True, metavar="NAME=VALUE")
 @click.option("--seed", type=int, default=0, show_default=True)
@@ -316,7 +323,7 @@ def log_cmd(interface, channel, bitrate, outputs, time_base, rate_hz, duration_s
                    "scheduling; default: theirs, 50 with --realtime).")
 @clean_errors
 def run(scheme, road, duration_s, out_dir, timing, rate_hz, interface, channel, bitrate, plant,
-        law, set_items, seed, formats, rt_priority):
+        engine, law, set_items, seed, formats, rt_priority):
     """Drive, controller and logger on one bus; logs go straight into `pals report`."""
     from can_bridge.run import RunConfig, run_bridge
 
@@ -327,7 +334,7 @@ def run(scheme, road, duration_s, out_dir, timing, rate_hz, interface, channel, 
     summary = run_bridge(RunConfig(scheme=scheme, road=road, duration_s=duration_s,
                                    out_dir=out_dir, timing=timing, rate_hz=rate_hz,
                                    interface=interface, channel=channel, bitrate=bitrate,
-                                   plant=plant, law=law, set_items=tuple(set_items), seed=seed,
+                                   plant=plant, engine=engine, law=law, set_items=tuple(set_items), seed=seed,
                                    formats=tuple(formats), rt_priority=rt_priority))
     ctl = summary.get("controller") or {}
     click.echo(f"bridge run: {ctl.get('counts', {}).get('enabled_cycles', 0)} controlled cycles, "

@@ -413,7 +413,55 @@ def test_cli_run_virtual_threads_then_report(tmp_path):
     assert (out / "run.json").exists()
 
 
+def test_cli_run_rig_plant_engines(tmp_path):
+    """`--engine` picks the drive's rig plant; the drive's summary says which one ran, and the
+    engines give the same controlled run (the sprung acceleration TPDOs agree to a few bus
+    resolutions: the engines integrate the same equations to different accuracies)."""
+    pytest.importorskip("pydrake")
+    import json
+
+    import numpy as np
+
+    from analysis.frames import load_log
+    from pals_cli.main import cli
+
+    acc = {}
+    for engine, expected in [(None, "compiled"), ("symbolic", "symbolic"), ("numba", "numba")]:
+        out = tmp_path / expected
+        args = ["bridge", "run", "--scheme", "torque", "--duration", "0.3", "--out", str(out),
+                "--format", ".mcap"] + (["--engine", engine] if engine else [])
+        r = CliRunner().invoke(cli, args)
+        assert r.exit_code == 0, r.output
+        run = json.loads((out / "run.json").read_text())
+        assert run["drive"]["plant_engine"] == expected
+        acc[expected] = load_log(str(out / "bus.mcap")).topics["/rig/body"]["sprung_acceleration_m_s2"].to_numpy()
+    n = min(len(a) for a in acc.values())
+    assert n >= 60 and np.abs(acc["compiled"][:n]).max() > 0.1
+    for other in ("symbolic", "numba"):
+        np.testing.assert_allclose(acc[other][:n], acc["compiled"][:n], atol=0.01)
+
+
+def test_default_rig_engine_falls_back_to_drakes_simulator(monkeypatch, caplog):
+    pytest.importorskip("pydrake")
+    import drake_systems.compiled_stepper as cs
+    from analysis.errors import ConfigError
+    from can_bridge.run import make_plant
+
+    def broken(*a, **k):
+        raise OSError("read-only cache directory")
+
+    monkeypatch.setattr(cs, "CompiledRigStepper", broken)
+    with caplog.at_level("WARNING"):
+        plant = make_plant("rig", "harmonic")
+    assert plant.plant_engine == "symbolic" and "compiled plant engine unavailable" in caplog.text
+    with pytest.raises(ConfigError, match="compiled plant engine cannot be built"):
+        make_plant("rig", "harmonic", engine="compiled")
+    with pytest.raises(ConfigError, match="unknown plant engine"):
+        make_plant("rig", "harmonic", engine="fast")
+
+
 @pytest.mark.parametrize("args,needle", [
+    (["bridge", "run", "--scheme", "torque", "--out", "o", "--engine", "fast"], "Invalid value for '--engine'"),
     (["bridge", "controller", "--scheme", "torque", "--rate", "5000"], "--rate must be 1..1000"),
     (["bridge", "log", "--interface", "virtual", "--out", "x.txt"], "unknown log format"),
     (["bridge", "drive", "--interface", "nosuch", "--plant", "inertia"], "unknown CAN interface"),

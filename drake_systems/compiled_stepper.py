@@ -1,0 +1,354 @@
+"""CompiledRigStepper: the RigStepper's plant, stepped a whole period per call in compiled code.
+
+The CAN bridge's drive node advances the plant once per SYNC period (5 ms at 200 Hz) with a
+held command. :class:`drake_systems.stepper.RigStepper` does that with Drake's Simulator: its
+error-controlled RK3 takes ~21 steps (~77 derivative evaluations) per controlled period, and
+each evaluation of the symbolic plant costs ~14 us in Drake's Expression interpreter (measured:
+1.07 ms per 5 ms period in the torque scheme's closed loop), or ~6 us of Python callback with
+the numba plant as a LeafSystem. In lockstep that per-period cost, not the bus, bounds the
+bridge (the bus round trip between the three processes is ~0.19 ms a cycle): 20x real time at
+200 Hz leaves ~0.06 ms for the plant.
+
+Here the same Expressions (:func:`drake_systems.dynamics.plant_expressions` for the
+derivatives, :func:`drake_systems.dynamics.plant_signal_expressions` for the bus) are compiled
+by :mod:`drake_systems.compiled_plant`'s translator into one numba module together with
+
+* the road: the cubic Hermite interpolation of the same 1 ms samples that
+  :func:`drake_systems.road.add_road_source` hands to Drake's ``PiecewisePolynomial.CubicHermite``
+  (values and exact velocities at the knots; held at the last knot beyond the end, as Drake's
+  trajectory clamps its time);
+* an embedded Dormand-Prince 5(4) integrator (the pair of ``scipy.integrate.RK45``: FSAL, the
+  standard mixed absolute/relative error norm and step-size rule of Hairer, Norsett & Wanner,
+  *Solving ODEs I*, II.4), so one Python call advances a whole period. It is written out here,
+  not taken from a library, because no maintained integrator can call a numba function without a
+  Python round trip per stage (scipy's ``solve_ivp`` costs ~60 us per step in Python).
+
+The stepper is tested against the Drake Simulator's RigStepper (tight accuracy) on the same
+commands and road (``tests/test_compiled_stepper.py``), and its bus against the Drake bus at
+random states. Its tolerances are tighter than the Simulator's default (``DEFAULT_RTOL``), so
+it is the more accurate of the two.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+
+import numpy as np
+
+from analysis.errors import PalsError
+from drake_systems.compiled_plant import _affine_lines, _entry_point, load_generated, plant_source, translate
+from drake_systems.diagram import DEFAULT_MAX_STEP_S, bus_names
+from drake_systems.drive import MODE_TORQUE
+from drake_systems.parameters import Parameters
+
+log = logging.getLogger(__name__)
+
+#: Relative and absolute tolerances of the embedded integrator (per state, in the state's SI
+#: unit). rtol 1e-6 keeps the per-period error far below the bus quantization (schema scalings:
+#: 1e-5 m of deflection, 1e-3 m/s^2) and below the Drake Simulator's default RK3 at 1e-3.
+DEFAULT_RTOL = 1e-6
+DEFAULT_ATOL = 1e-9
+#: Road samples [s] (as ``add_road_source``'s default)
+ROAD_DT_S = 1e-3
+
+# Dormand-Prince 5(4): nodes, stage matrix, 5th-order weights (= the last stage row: FSAL) and
+# the error weights b5 - b4 (Dormand & Prince 1980; the same tables as scipy's RK45)
+_INTEGRATOR_SOURCE = '''
+
+@numba.njit(cache=True, fastmath=False, error_model="numpy")
+def road_eval(t, dt, z, zd, r):
+    """cubic Hermite through (z, zd) at knots k*dt; outside the knots' span it holds still
+    (value at the nearest end, zero velocity), as Drake's PiecewisePolynomial does"""
+    n = z.shape[0]
+    t_end = (n - 1) * dt
+    if t < 0.0:
+        r[0] = z[0]
+        r[1] = 0.0
+        return
+    if t > t_end:
+        r[0] = z[n - 1]
+        r[1] = 0.0
+        return
+    k = int(t / dt)
+    if k > n - 2:
+        k = n - 2
+    s = (t - k * dt) / dt
+    s2 = s * s
+    s3 = s2 * s
+    z0 = z[k]
+    z1 = z[k + 1]
+    m0 = zd[k] * dt
+    m1 = zd[k + 1] * dt
+    r[0] = (2.0 * s3 - 3.0 * s2 + 1.0) * z0 + (s3 - 2.0 * s2 + s) * m0 + (3.0 * s2 - 2.0 * s3) * z1 + (s3 - s2) * m1
+    r[1] = ((6.0 * s2 - 6.0 * s) * z0 + (3.0 * s2 - 4.0 * s + 1.0) * m0 + (6.0 * s - 6.0 * s2) * z1
+            + (3.0 * s2 - 2.0 * s) * m1) / dt
+
+
+@numba.njit(cache=True, fastmath=False, error_model="numpy")
+def advance(x, t, t_end, command, slope, road_dt, road_z, road_zd, h, rtol, atol, h_max, k, xs, y, r, c,
+            stats):
+    """Dormand-Prince 5(4) from t to t_end; x is updated in place.
+
+    The command is held, except its target LSS angle command[2], which ramps at ``slope``
+    [rad/s] from its value at t (CSP interpolation; 0: held). k: (7, n) stage derivatives, xs:
+    (n,) stage state, y: plant output scratch, r: road (2,), c: (3,) command of a stage,
+    stats: [steps, rejected steps, derivative evaluations] (accumulated).
+    Returns the step size to start the next call with, or -1.0 when the step size underflows.
+    """
+    n = x.shape[0]
+    a21 = 1.0 / 5.0
+    a31 = 3.0 / 40.0
+    a32 = 9.0 / 40.0
+    a41 = 44.0 / 45.0
+    a42 = -56.0 / 15.0
+    a43 = 32.0 / 9.0
+    a51 = 19372.0 / 6561.0
+    a52 = -25360.0 / 2187.0
+    a53 = 64448.0 / 6561.0
+    a54 = -212.0 / 729.0
+    a61 = 9017.0 / 3168.0
+    a62 = -355.0 / 33.0
+    a63 = 46732.0 / 5247.0
+    a64 = 49.0 / 176.0
+    a65 = -5103.0 / 18656.0
+    b1 = 35.0 / 384.0
+    b3 = 500.0 / 1113.0
+    b4 = 125.0 / 192.0
+    b5 = -2187.0 / 6784.0
+    b6 = 11.0 / 84.0
+    e1 = 71.0 / 57600.0
+    e3 = -71.0 / 16695.0
+    e4 = 71.0 / 1920.0
+    e5 = -17253.0 / 339200.0
+    e6 = 22.0 / 525.0
+    e7 = -1.0 / 40.0
+    t0 = t
+    a0 = command[2]
+    c[0] = command[0]
+    c[1] = command[1]
+    c[2] = a0
+    road_eval(t, road_dt, road_z, road_zd, r)
+    plant(x, r, c, k[0], y)
+    stats[2] += 1
+    if h <= 0.0:
+        h = 1e-4
+    if h > h_max:
+        h = h_max
+    h_next = h
+    while t < t_end:
+        last = False
+        if t + h >= t_end - 1e-15 * abs(t_end):
+            h_next = h
+            h = t_end - t
+            last = True
+        for i in range(n):
+            xs[i] = x[i] + h * a21 * k[0, i]
+        road_eval(t + 0.2 * h, road_dt, road_z, road_zd, r)
+        c[2] = a0 + slope * (t + 0.2 * h - t0)
+        plant(xs, r, c, k[1], y)
+        for i in range(n):
+            xs[i] = x[i] + h * (a31 * k[0, i] + a32 * k[1, i])
+        road_eval(t + 0.3 * h, road_dt, road_z, road_zd, r)
+        c[2] = a0 + slope * (t + 0.3 * h - t0)
+        plant(xs, r, c, k[2], y)
+        for i in range(n):
+            xs[i] = x[i] + h * (a41 * k[0, i] + a42 * k[1, i] + a43 * k[2, i])
+        road_eval(t + 0.8 * h, road_dt, road_z, road_zd, r)
+        c[2] = a0 + slope * (t + 0.8 * h - t0)
+        plant(xs, r, c, k[3], y)
+        for i in range(n):
+            xs[i] = x[i] + h * (a51 * k[0, i] + a52 * k[1, i] + a53 * k[2, i] + a54 * k[3, i])
+        road_eval(t + (8.0 / 9.0) * h, road_dt, road_z, road_zd, r)
+        c[2] = a0 + slope * (t + (8.0 / 9.0) * h - t0)
+        plant(xs, r, c, k[4], y)
+        for i in range(n):
+            xs[i] = x[i] + h * (a61 * k[0, i] + a62 * k[1, i] + a63 * k[2, i] + a64 * k[3, i] + a65 * k[4, i])
+        road_eval(t + h, road_dt, road_z, road_zd, r)
+        c[2] = a0 + slope * (t + h - t0)
+        plant(xs, r, c, k[5], y)
+        for i in range(n):
+            xs[i] = x[i] + h * (b1 * k[0, i] + b3 * k[2, i] + b4 * k[3, i] + b5 * k[4, i] + b6 * k[5, i])
+        plant(xs, r, c, k[6], y)  # FSAL: f at the new point, k1 of the next step
+        stats[2] += 6
+        err2 = 0.0
+        for i in range(n):
+            e = h * (e1 * k[0, i] + e3 * k[2, i] + e4 * k[3, i] + e5 * k[4, i] + e6 * k[5, i] + e7 * k[6, i])
+            sc = atol + rtol * max(abs(x[i]), abs(xs[i]))
+            err2 += (e / sc) ** 2
+        err = (err2 / n) ** 0.5
+        if err <= 1.0:
+            t = t_end if last else t + h
+            for i in range(n):
+                x[i] = xs[i]
+                k[0, i] = k[6, i]
+            stats[0] += 1
+            fac = 5.0 if err == 0.0 else min(5.0, max(0.2, 0.9 * err ** -0.2))
+            if last:
+                # the truncated last step says little; start the next period with the step
+                # size the error control had before the truncation (at most grown by fac)
+                h = min(h_max, max(h_next, h * fac))
+            else:
+                h = min(h_max, h * fac)
+        else:
+            stats[1] += 1
+            h = h * max(0.2, 0.9 * err ** -0.2)
+            if h < 1e-12:
+                return -1.0
+    return h
+'''
+
+
+def stepper_source(params: Parameters) -> tuple[str, dict]:
+    """(module source, layout): ``plant``/``output`` of :func:`compiled_plant.plant_source`
+    (command as an input), ``bus(x, road, command, y, out)`` (every ``bus_names()`` signal, the
+    Diagram's "plant_signals" system with its input wiring folded in), ``road_eval`` and
+    ``advance``."""
+    from drake_systems.dynamics import (
+        DRIVE_COMMAND_NAMES, PLANT_STATE_NAMES, ROAD_NAMES, make_plant_systems, plant_model,
+        plant_signal_expressions,
+    )
+
+    src, layout = plant_source(params, None)
+    n_x, n_out = layout["n_state"], layout["n_output"]
+    # the bus system's input wiring of diagram.add_bus: [state, kinematics AffineSystem output
+    # (the plant's input), road, kinematics outputs (an AffineSystem of the plant's output)]
+    _, kinematics = make_plant_systems(params, None)
+    d, y0 = np.asarray(kinematics.D()), np.asarray(kinematics.y0())
+    dk, yk = plant_model(params).rig.kinematics_matrix()
+    names = list(bus_names())
+    names[names.index("drive_rocker_torque_input_Nm")] = "rocker_torque_Nm"  # as add_bus
+    inputs, exprs = plant_signal_expressions(params, names, None)
+    x_vars, u_vars = inputs[:n_x], inputs[n_x:]
+    out_names = [f"y[{i}]" for i in range(n_out)]
+    kin_in = (out_names + [f"road[{i}]" for i in range(len(ROAD_NAMES))]
+              + [f"command[{i}]" for i in range(len(DRIVE_COMMAND_NAMES))])
+    n_u = d.shape[0]
+    unames = [f"u{i}" for i in range(n_u)]
+    knames = [f"kin{j}" for j in range(dk.shape[0])]
+    from drake_systems.dynamics import plant_expressions
+
+    x, _, _, output = plant_expressions(params, None)
+    lines = translate(output, list(zip(x, [f"x[{i}]" for i in range(n_x)])), out_names)
+    lines += _affine_lines(d, y0, kin_in, unames)
+    lines += _affine_lines(dk, yk, out_names[n_x:], knames)
+    assert len(u_vars) == n_u + len(ROAD_NAMES) + len(knames)
+    sig_vars = list(zip(x_vars, [f"x[{i}]" for i in range(n_x)]))
+    sig_vars += list(zip(u_vars, unames + [f"road[{i}]" for i in range(len(ROAD_NAMES))] + knames))
+    lines += translate(exprs, sig_vars, [f"out[{i}]" for i in range(len(names))])
+    assert len(PLANT_STATE_NAMES) == n_x
+    src += (
+        "\n\n@numba.njit(cache=True, fastmath=False, error_model=\"numpy\")\n"
+        "def bus(x, road, command, y, out):\n" + "\n".join(lines) + "\n"
+        + _INTEGRATOR_SOURCE
+    )
+    return src, dict(layout, n_bus=len(names))
+
+
+@functools.lru_cache(maxsize=8)
+def compiled_stepper_module(params: Parameters):
+    """(module, layout) of :func:`stepper_source`, compiled (or loaded from numba's cache)."""
+    src, layout = stepper_source(params)
+    module = load_generated(src, "stepper")
+    n_x, n_out = layout["n_state"], layout["n_output"]
+    z = np.zeros(3)
+    module.bus(np.zeros(n_x), np.zeros(2), z, np.zeros(n_out), np.zeros(layout["n_bus"]))
+    module.advance(np.zeros(n_x), 0.0, 1e-4, z, 0.0, ROAD_DT_S, np.zeros(3), np.zeros(3), 1e-4, 1e-6, 1e-9,
+                   1e-3, np.zeros((7, n_x)), np.zeros(n_x), np.zeros(n_out), np.zeros(2), np.zeros(3), np.zeros(3))
+    log.debug("compiled stepper %s", module.__file__)
+    return module, layout
+
+
+class CompiledRigStepper:
+    """:class:`drake_systems.stepper.RigStepper`'s interface and equations, one numba call a step.
+
+    ``road_spec``: a :class:`drake_systems.road.RoadSpec` (sampled for ``duration_s`` + 0.1 s,
+    held beyond) or None (flat road). ``step`` returns every bus signal at the new time.
+    ``stats``: integrator steps, rejected steps and derivative evaluations so far.
+    """
+
+    plant_engine = "compiled"
+
+    def __init__(self, params: Parameters, road_spec, duration_s: float = 600.0,
+                 rtol: float = DEFAULT_RTOL, atol: float = DEFAULT_ATOL,
+                 max_step_s: float = DEFAULT_MAX_STEP_S):
+        from drake_systems.dynamics import plant_model
+
+        self.params = params
+        module, layout = compiled_stepper_module(params)
+        self._advance = _entry_point(module.advance)
+        self._bus_fn = _entry_point(module.bus)
+        self._road_eval = module.road_eval
+        n_x, n_out = layout["n_state"], layout["n_output"]
+        if road_spec is None:
+            self._road_z = np.zeros(2)
+            self._road_zd = np.zeros(2)
+        else:
+            from drake_systems.road import road_profile
+
+            _, z, zd = road_profile(road_spec, duration_s + 0.1, ROAD_DT_S)
+            self._road_z = np.ascontiguousarray(z, dtype=float)
+            self._road_zd = np.ascontiguousarray(zd, dtype=float)
+        self.rtol, self.atol, self.max_step_s = float(rtol), float(atol), float(max_step_s)
+        self.bus_names = bus_names()
+        self._x0 = np.ascontiguousarray(plant_model(params).equilibrium_state(), dtype=float)
+        self._k = np.zeros((7, n_x))
+        self._xs = np.zeros(n_x)
+        self._y = np.zeros(n_out)
+        self._r = np.zeros(2)
+        self._out = np.zeros(layout["n_bus"])
+        self._c = np.zeros(3)
+        self.stats = np.zeros(3)
+        self.reset()
+
+    @property
+    def time_s(self) -> float:
+        return self._t
+
+    @property
+    def state(self) -> np.ndarray:
+        """The plant's state (``dynamics.PLANT_STATE_NAMES``), a copy."""
+        return self._x.copy()
+
+    def reset(self) -> None:
+        """Back to t = 0 at static equilibrium, passive command (torque mode, zero target)."""
+        self._t = 0.0
+        self._x = self._x0.copy()
+        self._h = 0.0
+        self._command = np.array([MODE_TORQUE, 0.0, 0.0])
+
+    def signals(self) -> dict[str, float]:
+        self._road_eval(self._t, ROAD_DT_S, self._road_z, self._road_zd, self._r)
+        self._bus_fn(self._x, self._r, self._command, self._y, self._out)
+        return dict(zip(self.bus_names, self._out.tolist()))
+
+    def step(self, dt_s: float, mode: float, target_torque_Nm: float, target_lss_angle_rad: float) -> dict[str, float]:
+        """Hold the command for ``dt_s`` seconds; signals at the new time (bus names -> float)."""
+        return self._advance_to(dt_s, mode, target_torque_Nm, target_lss_angle_rad, 0.0)
+
+    def step_ramp(self, dt_s: float, mode: float, target_torque_Nm: float, from_lss_angle_rad: float,
+                  to_lss_angle_rad: float) -> dict[str, float]:
+        """Like :meth:`step`, the target LSS angle ramping linearly from ``from_lss_angle_rad`` to
+        ``to_lss_angle_rad`` [rad] over ``dt_s``: a CiA 402 drive's CSP interpolation between two
+        SYNC targets, continuous (as ``drake_systems.controllers`` models it for ``pals
+        simulate``), where :class:`RigStepper` needs held sub-steps."""
+        if not dt_s > 0.0:
+            raise ValueError(f"dt_s must be > 0, got {dt_s!r}")
+        slope = (to_lss_angle_rad - from_lss_angle_rad) / dt_s
+        return self._advance_to(dt_s, mode, target_torque_Nm, from_lss_angle_rad, slope)
+
+    def _advance_to(self, dt_s, mode, target_torque_Nm, target_lss_angle_rad, slope):
+        if not dt_s > 0.0:
+            raise ValueError(f"dt_s must be > 0, got {dt_s!r}")
+        cmd = self._command
+        cmd[0], cmd[1], cmd[2] = mode, target_torque_Nm, target_lss_angle_rad
+        t_end = self._t + dt_s
+        h = self._advance(self._x, self._t, t_end, cmd, float(slope), ROAD_DT_S, self._road_z, self._road_zd,
+                          self._h, self.rtol, self.atol, self.max_step_s, self._k, self._xs, self._y, self._r,
+                          self._c, self.stats)
+        if not h > 0.0 or not np.isfinite(self._x).all():
+            raise PalsError(f"compiled plant: the integration failed between t = {self._t:.6f} s and "
+                            f"{t_end:.6f} s (step size underflow or a non-finite state)")
+        self._t, self._h = t_end, h
+        cmd[2] = self._c[2]  # the command at the end of the step (the ramp's end value)
+        return self.signals()
