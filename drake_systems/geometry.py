@@ -92,6 +92,12 @@ class Geometry:
             "dbeta1": d2[0], "dbeta2": d2[1], "dbeta3": d2[2],
         }
 
+    def _beta2_over_beta1(self, theta: float) -> float:
+        """betas(theta)["beta2"] / betas(theta)["beta1"] from one finite-difference stencil (the
+        position controller evaluates it every period)."""
+        _, d1, _ = self._fd(theta)
+        return d1[1] / d1[0]
+
     def strut_free_length_m(self) -> float:
         """l_SD0 such that theta_LW = wishbone_angle_eq_rad is the static equilibrium.
 
@@ -138,5 +144,5 @@ class Geometry:
     def beta_lss(self, dl_s: np.ndarray | float) -> np.ndarray:
         """eq. (25): beta(dl_s) = dl_LSS/dtheta_LSS = beta2/beta1 [m/rad] at the measured deflection."""
         th = np.atleast_1d(self.theta_from_deflection(dl_s))
-        out = np.array([self.betas(float(t))["beta2"] / self.betas(float(t))["beta1"] for t in th])
+        out = np.array([self._beta2_over_beta1(float(t)) for t in th])
         return out if np.ndim(dl_s) else out[0]
