@@ -8,7 +8,8 @@ Measures and prints (never asserts):
    measures it (SYNC sent -> RPDO1 sent), SYNC lateness and overruns, frames lost (what each
    sender sent vs what the logger received, by identifier).
 2. Lockstep throughput at 200 Hz: controlled cycles per second with the protocol-test plant and
-   with the Drake rig plant, as a multiple of real time.
+   with the rig plant (its compiled engine in both schemes; Drake's Simulator with the symbolic
+   and the numba plant), as a multiple of real time, side by side in one run.
 3. ``--equivalence``: ``pals bridge run --lockstep`` vs ``pals simulate``, Table III metrics.
 
 Usage: ``python bench/bench_bridge.py [--seconds 20] [--rate 1000] [--skip-soak] [--equivalence]``
@@ -79,14 +80,14 @@ def pct(xs, q):
 
 
 def soak(ns: NetworkNamespace, tmp: Path, rate: float, seconds: float, sync_timeout: float = 0.05,
-         extra_load: float = 1.0) -> dict:
+         extra_load: float = 1.0, plant: str = "inertia") -> dict:
     cap = tmp / "soak.log"
     logger = bridge(ns, "log", *BUS, "--rt-priority", "40", "--out", str(cap), "--out", str(tmp / "soak.mcap"),
                      "--summary", str(tmp / "log.json"), "--ready-file", str(tmp / "log.ready"))
     wait_for(tmp / "log.ready")
     # SYNC timeout 50 ms: a stall of the Python loop must show up as overruns in the figures,
     # not end the soak with a quick stop (the default 2.5 periods = 2.5 ms at 1 kHz)
-    drive = bridge(ns, "drive", *BUS, *RT, "--rate", str(rate), "--plant", "inertia",
+    drive = bridge(ns, "drive", *BUS, *RT, "--rate", str(rate), "--plant", plant,
                     "--sync-timeout", str(sync_timeout),
                     "--summary", str(tmp / "drive.json"), "--ready-file", str(tmp / "drive.ready"))
     wait_for(tmp / "drive.ready")
@@ -98,7 +99,7 @@ def soak(ns: NetworkNamespace, tmp: Path, rate: float, seconds: float, sync_time
     # TPDO timeout 20 cycles: likewise, a missed cycle is counted (missing_tpdo_cycles), the
     # soak goes on
     ctl = bridge(ns, "controller", *BUS, *RT, "--rate", str(rate), "--scheme", "torque", "--law",
-                  "test", "--duration", str(seconds), "--tpdo-timeout-periods", "20",
+                  "hinf" if plant == "rig" else "test", "--duration", str(seconds), "--tpdo-timeout-periods", "20",
                   "--summary", str(tmp / "ctl.json"))
     ctl.wait(seconds * 3 + 60)
     bg.send_signal(signal.SIGINT)
@@ -146,10 +147,12 @@ def soak(ns: NetworkNamespace, tmp: Path, rate: float, seconds: float, sync_time
     }
 
 
-def lockstep(ns: NetworkNamespace, tmp: Path, plant: str, seconds: float) -> dict:
-    out = tmp / f"lock-{plant}"
-    p = ns.popen([sys.executable, "-m", "pals_cli.main", "bridge", "run", "--scheme", "torque",
+def lockstep(ns: NetworkNamespace, tmp: Path, plant: str, seconds: float, engine: str | None = None,
+             scheme: str = "torque") -> dict:
+    out = tmp / f"lock-{plant}-{engine}-{scheme}"
+    p = ns.popen([sys.executable, "-m", "pals_cli.main", "bridge", "run", "--scheme", scheme,
                   "--plant", plant, "--law", "hinf" if plant == "rig" else "test",
+                  *(["--engine", engine] if engine else []),
                   "--duration", str(seconds), "--out", str(out), *BUS, *RT, "--format", ".mcap"],
                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     p.wait(600)
@@ -157,7 +160,8 @@ def lockstep(ns: NetworkNamespace, tmp: Path, plant: str, seconds: float) -> dic
     c = run["controller"]
     # controlled cycles per second of the controller's own loop (boot excluded: its wall time
     # starts at the first heartbeat); real time at 200 Hz = 200 cycles/s
-    return {"plant": plant, "exit": run["exit_code"], "cycles": c["counts"]["cycles"],
+    return {"plant": plant, "engine": (run.get("drive") or {}).get("plant_engine"), "scheme": scheme,
+            "exit": run["exit_code"], "cycles": c["counts"]["cycles"],
             "cycles_per_s": c["cycles_per_s"], "x_real_time": c["cycles_per_s"] / 200.0}
 
 
@@ -189,6 +193,8 @@ def main() -> None:
     ap.add_argument("--rate", type=float, default=1000.0, help="soak SYNC rate [Hz]")
     ap.add_argument("--lockstep-seconds", type=float, default=10.0)
     ap.add_argument("--skip-soak", action="store_true")
+    ap.add_argument("--soak-plant", choices=("inertia", "rig"), default="inertia",
+                    help="drive plant of the soak (rig: the compiled rig model with the H-inf law)")
     ap.add_argument("--extra-load", type=float, default=1.0,
                     help="background frames as a multiple of the rig's own (1: 2x bus load, 0: none)")
     ap.add_argument("--equivalence", action="store_true")
@@ -200,9 +206,11 @@ def main() -> None:
         with tempfile.TemporaryDirectory() as d:
             tmp = Path(d)
             if not args.skip_soak:
-                r = soak(ns, tmp, args.rate, args.seconds, extra_load=args.extra_load)
+                r = soak(ns, tmp, args.rate, args.seconds, extra_load=args.extra_load,
+                         plant=args.soak_plant)
                 lb, lc = r["latency_bus_s"], r["latency_controller_s"]
-                print(f"soak {r['seconds']:g} s at {r['rate_hz']:g} Hz ({1 + args.extra_load:g}x bus load, "
+                print(f"soak ({args.soak_plant} plant) {r['seconds']:g} s at {r['rate_hz']:g} Hz "
+                      f"({1 + args.extra_load:g}x bus load, "
                       f"load {r['bus_load']['mean'] * 100:.1f} % of 1 Mbit/s without stuffing): "
                       f"controller exit {r['controller_exit']} ({r['controller_reason']})")
                 print(f"  SYNC->RPDO1 on the bus: p50 {lb['p50'] * 1e3:.3f} ms, p99 "
@@ -222,11 +230,20 @@ def main() -> None:
                       f"{r['recoveries']}; drive own stalls {st.get('count')} (longest check gap "
                       f"{st.get('max_check_gap_ms')} ms, blind {st.get('blind_s')} s); load "
                       f"average {r['load_average']:.1f}")
-            for plant in ("inertia", "rig"):
-                r = lockstep(ns, tmp, plant, args.lockstep_seconds)
-                print(f"lockstep 200 Hz, {plant} plant: {r['cycles']} cycles, "
-                      f"{r['cycles_per_s']:.0f} cycles/s = {r['x_real_time']:.1f}x real time "
-                      f"(exit {r['exit']})")
+            # side by side in one run: the protocol-test plant (the bus's own ceiling), the rig
+            # plant's default compiled engine (both schemes), and Drake's Simulator with the
+            # symbolic and the numba plant
+            cases = [("inertia", None, "torque"), ("rig", "compiled", "torque"),
+                     ("rig", "compiled", "position"), ("rig", "symbolic", "torque"),
+                     ("rig", "numba", "torque")]
+            base = None
+            for plant, engine, scheme in cases:
+                r = lockstep(ns, tmp, plant, args.lockstep_seconds, engine, scheme)
+                base = base or r["cycles_per_s"]
+                print(f"lockstep 200 Hz, {plant} plant ({r['engine']}), {scheme} scheme: "
+                      f"{r['cycles']} cycles, {r['cycles_per_s']:.0f} cycles/s = "
+                      f"{r['x_real_time']:.1f}x real time, {r['cycles_per_s'] / base:.2f} of the "
+                      f"inertia plant's (exit {r['exit']})")
             if args.equivalence:
                 for scheme in ("torque", "position"):
                     rows = equivalence(tmp, scheme, 5.0)
