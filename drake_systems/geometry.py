@@ -35,6 +35,14 @@ NUMPY_OPS = SimpleNamespace(
     maximum=np.maximum, minimum=np.minimum, where=np.where, abs=np.abs,
 )
 
+#: The same functions on Python floats (the per-period scalar paths: the position controller's
+#: beta(dl_s) and rocker angle); numpy's ufuncs cost ~1 us per scalar call, math's ~0.05 us. The
+#: values agree to the last bit or one ulp.
+MATH_OPS = SimpleNamespace(
+    sin=math.sin, cos=math.cos, sqrt=math.sqrt, atan2=math.atan2, tanh=math.tanh,
+    maximum=max, minimum=min, where=lambda c, a, b: a if c else b, abs=abs,
+)
+
 
 @dataclass(frozen=True)
 class Kinematics:
@@ -77,8 +85,10 @@ class Geometry:
 
     # -- numeric derivatives (numpy only): design checks and the position controller ---------
     def _fd(self, theta: float, h: float = 1e-5) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        ops = MATH_OPS if isinstance(theta, float) else NUMPY_OPS
+
         def f(t):
-            k = self.kinematics(t)
+            k = self.kinematics(t, ops)
             return np.array([k.rocker_angle, k.wheel_z, k.strut_length, k.wheel_y], dtype=float)
 
         f0, fp, fm = f(theta), f(theta + h), f(theta - h)
@@ -138,6 +148,9 @@ class Geometry:
         """theta_LW from the measured deflection increment l_s - l_s0 (inverts l_s = L sin th)."""
         p = self.p
         z0 = p.wishbone_length_m * math.sin(p.wishbone_angle_eq_rad)
+        if isinstance(dl_s, float):  # the controller's per-period scalar (NaN stays NaN)
+            arg = (dl_s + z0) / p.wishbone_length_m
+            return math.asin(min(1.0, max(-1.0, arg))) if arg == arg else math.nan
         arg = np.clip((np.asarray(dl_s, dtype=float) + z0) / p.wishbone_length_m, -1.0, 1.0)
         return np.arcsin(arg)
 

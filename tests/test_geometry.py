@@ -72,3 +72,24 @@ def test_beta_lss_inverts_geometry():
     g = Geometry(Parameters())
     assert g.beta_lss(0.0) == pytest.approx(1 / 8.0, rel=0.01)
     assert g.beta_lss(np.array([-0.01, 0.0, 0.01])).shape == (3,)
+
+
+def test_scalar_math_path_equals_the_numpy_path():
+    """The per-period scalar paths (math functions on floats) give the numpy path's values."""
+    import numpy as np
+
+    from drake_systems.geometry import MATH_OPS, NUMPY_OPS, Geometry
+    from drake_systems.parameters import Parameters
+
+    g = Geometry(Parameters())
+    dl = np.linspace(-0.06, 0.06, 41)
+    np.testing.assert_allclose([g.theta_from_deflection(float(v)) for v in dl], g.theta_from_deflection(dl),
+                               rtol=1e-15, atol=1e-16)
+    assert np.isnan(g.theta_from_deflection(float("nan")))
+    for th in g.theta_from_deflection(dl)[::8]:
+        km, kn = g.kinematics(float(th), MATH_OPS), g.kinematics(np.float64(th), NUMPY_OPS)
+        for name in ("wheel_y", "wheel_z", "rocker_angle", "strut_length", "joint_y", "joint_z"):
+            assert getattr(km, name) == pytest.approx(float(getattr(kn, name)), rel=1e-14, abs=1e-15)
+    b = g.betas(0.01)
+    assert g.beta_lss(float(g.p.wishbone_length_m * (np.sin(0.01) - np.sin(g.p.wishbone_angle_eq_rad)))) == \
+        pytest.approx(b["beta2"] / b["beta1"], rel=1e-9)
