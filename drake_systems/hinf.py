@@ -63,6 +63,14 @@ the noise floor only). The default is
    (23/22 %), and the position scheme reaches the 7.5 A limit for 0.26 s near 2.5 Hz, as the
    paper reports for the rig. This is a tuning of the weight's gain, which the issue allows ("tune the weights'
    gains if needed ... within the actuator's current limits").
+   A reading of the paper gives the same factor (found later, docs/table3-active-gap.md): Section
+   IV.A synthesizes on the linear equivalent model (21), whose actuator is the force
+   F_RC = (beta1/beta2) T_RC between the masses (eq. 18: F_RC dl_s = T_RC dtheta_RC). Read as
+   1/350 per **newton** of F_RC, eq. (24)'s gain is (beta1/beta2)/350 per N*m of T_RC, and
+   beta1/beta2 = sqrt(k_LSS_eq/k_LSS) = sqrt(211 200/3300) = 8.000 from the paper's own figures
+   (8.0004 in our geometry): 8/350 to 0.005 %. Read as 1/350 per N*m (``effort_gain_scale`` 1),
+   the calibrated model's Table III agreement drops from 14 to 11 of 28 figures (position
+   scheme: harmonic acceleration 1.40 against 1.93 m/s^2, i_q at the 7.5 A limit).
 
 Resulting gains (``pals model --controller``; torque scheme, N*m/m and N*m/(m/s^2)) at
 0.1/0.5/2/5/20 Hz: from deflection 24/228/164/55/2, from acceleration 1.8/16.7/12.1/4.0/0.1:

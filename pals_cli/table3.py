@@ -184,6 +184,64 @@ def json_rows(results: list[dict]) -> dict:
     return {"rows": rows}
 
 
+#: The issue's goal for every Table III figure: within this fraction of the paper's value.
+AGREEMENT_TOLERANCE = 0.15
+
+
+def paper_orderings() -> list[tuple[str, str, str, str]]:
+    """The orderings Table III shows, as ``(road, metric, lower_scheme, higher_scheme)``.
+
+    Two kinds: torque vs position for every figure both active columns state (11, e.g. the
+    position scheme's harmonic deflection 3.6 < the torque scheme's 4.0), and each active
+    scheme below passive for the RMS figures (12: the "reduction over the passive case")."""
+    out = []
+    for road in ROADS:
+        for metric, paper in PAPER[road].items():
+            t, p = paper["torque"], paper["position"]
+            if t is not None and p is not None and t != p:
+                out.append((road, metric, "torque", "position") if t < p else (road, metric, "position", "torque"))
+            if metric in RELATIVE_METRICS:
+                out += [(road, metric, s, "passive") for s in ("torque", "position") if paper[s] < paper["passive"]]
+    return out
+
+
+def paper_agreement(results: list[dict], tolerance: float = AGREEMENT_TOLERANCE) -> dict:
+    """How far the simulated Table III is from the issue's goal (every figure within
+    ``tolerance`` of the paper's, the paper's orderings kept), over the cases in ``results``.
+
+    Returns ``{"within": n, "figures": m, "outside": [(road, scheme, metric, simulated, paper)],
+    "orderings_kept": k, "orderings": j, "broken": [(road, metric, lower, higher)]}``; a figure
+    or an ordering whose cases were not run (or gave NaN) is not counted."""
+    by = {(r["case"].road, r["case"].scheme): r["metrics"] for r in results}
+
+    def sim(road, scheme, metric):
+        m = by.get((road, scheme))
+        return _num(m.get(metric)) if m is not None else None
+
+    within, outside = 0, []
+    for road in ROADS:
+        for metric, paper in PAPER[road].items():
+            for scheme in SCHEMES:
+                ref, value = paper[scheme], sim(road, scheme, metric)
+                if ref is None or value is None:
+                    continue
+                if abs(value - ref) <= tolerance * abs(ref):
+                    within += 1
+                else:
+                    outside.append((road, scheme, metric, value, ref))
+    kept, broken = 0, []
+    for road, metric, lower, higher in paper_orderings():
+        a, b = sim(road, lower, metric), sim(road, higher, metric)
+        if a is None or b is None:
+            continue
+        if a < b:
+            kept += 1
+        else:
+            broken.append((road, metric, lower, higher))
+    return {"within": within, "figures": within + len(outside), "outside": outside,
+            "orderings_kept": kept, "orderings": kept + len(broken), "broken": broken}
+
+
 def _pct(value, base):
     value, base = _num(value), _num(base)
     if value is None or base is None or base == 0:
@@ -221,6 +279,13 @@ def text_table(results: list[dict], quick: bool, model_file: str | None = None) 
                 p = _fmt(paper[scheme]) + (_pct(paper[scheme], psv) if relative else "")
                 cells.append(f"{s + ' / ' + p:>26}")
             lines.append(f"{road:<9} {metric + ' [' + unit + ']':<30} " + " ".join(cells))
+    agree = paper_agreement(results)
+    if agree["figures"]:
+        lines.append(f"Goal (issue 6): {agree['within']} of {agree['figures']} figures within "
+                     f"+-{100 * AGREEMENT_TOLERANCE:g} % of the paper's; {agree['orderings_kept']} of "
+                     f"{agree['orderings']} of the paper's orderings kept"
+                     + (" (broken: " + "; ".join(f"{road} {metric} {lo} < {hi}" for road, metric, lo, hi
+                                                  in agree["broken"]) + ")" if agree["broken"] else "") + ".")
     lines.append("")
     lines.append("Beyond the table (simulated): " + ", ".join(EXTRA_METRICS))
     for road in ROADS:

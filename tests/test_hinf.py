@@ -120,6 +120,22 @@ def test_the_printed_weights_give_no_band_pass(tmp_path, monkeypatch):
         assert g[key][0] > 0.5 * g[key][2]  # 0.1 Hz gain not below half the 2 Hz gain
 
 
+def test_default_effort_gain_is_1_per_350_newton_of_the_equivalent_actuator_force():
+    """Eq. (24)'s 1/350 read in the unit of the linear equivalent model's actuator force,
+    F_RC = (beta1/beta2) T_RC (eq. 18), is the default 8/350 per N*m of rocker torque: beta1/beta2
+    = sqrt(k_LSS_eq/k_LSS) = sqrt(211200/3300) = 8 from the paper's figures (eq. 20)."""
+    from drake_systems import linear_model
+
+    ratio = linear_model.Equivalents.from_parameters(Parameters()).beta1_over_beta2_rad_per_m
+    assert ratio == pytest.approx(math.sqrt(211200.0 / 3300.0), rel=1e-3)
+    w = hinf.Weights()
+    per_newton = w.effort_gain_per_Nm * w.effort_gain_scale / ratio  # [1/N] on F_RC
+    assert per_newton == pytest.approx(1.0 / 350.0, rel=1e-3)
+    s = 1j * 2 * math.pi * 1e-3  # the weight's shape factors are 1 at DC, bar the added DC rise
+    dc = abs(w.tf()["W_eff"](s)) / (w.effort_lowfreq_ratio ** w.effort_lowfreq_order)
+    assert dc == pytest.approx(per_newton * ratio, rel=1e-2)
+
+
 def test_closed_loop_attenuates_the_2hz_body_resonance(designs):
     """Linear closed loop at 2 Hz: acceleration cut by a paper-like amount (measured ratio 0.57),
     not the ~75 % of eq. (24)'s 1/350 effort gain (ratio 0.24)."""

@@ -107,3 +107,49 @@ def test_calibrated_model_changes_the_simulation(tmp_path):
     pick = lambda rows: next(r["simulated"] for r in rows if r["road"] == "bump" and r["scheme"] == "passive"  # noqa: E731
                              and r["metric"] == "suspension_deflection_rms_mm")
     assert pick(calib) != pytest.approx(pick(plain), rel=0.01)
+
+
+def _results_from(values):
+    """Fake run_table3 results: every case with ``values[(road, scheme)]`` as its metrics."""
+    plan = {c.road: c for c in t3.cases()}
+    return [{"case": t3.Case(road, scheme, plan[road].duration_s, plan[road].window_s), "metrics": dict(m)}
+            for (road, scheme), m in values.items()]
+
+
+def _paper_as_results():
+    values = {(road, scheme): {} for road in t3.ROADS for scheme in t3.SCHEMES}
+    for road, figs in t3.PAPER.items():
+        for metric, cols in figs.items():
+            for scheme, v in cols.items():
+                if v is not None:
+                    values[(road, scheme)][metric] = v
+    return values
+
+
+def test_the_paper_itself_meets_the_goal_and_its_orderings():
+    agree = t3.paper_agreement(_results_from(_paper_as_results()))
+    assert (agree["within"], agree["figures"]) == (28, 28)  # the issue's "28 figures"
+    assert (agree["orderings_kept"], agree["orderings"]) == (23, 23) and agree["broken"] == []
+    # e.g. the position scheme's harmonic deflection (3.6 mm) is below the torque scheme's (4.0 mm)
+    assert ("harmonic", "suspension_deflection_rms_mm", "position", "torque") in t3.paper_orderings()
+
+
+def test_agreement_counts_a_figure_out_of_tolerance_and_a_broken_ordering():
+    values = _paper_as_results()
+    values[("harmonic", "torque")]["power_motoring_mean_W"] = 9.34  # 28.7 W on the rig: -67 %
+    values[("bump", "position")]["suspension_deflection_rms_mm"] = 3.56  # above torque's 3.3 mm: +32 %
+    values[("sweep", "torque")]["sprung_acceleration_rms_m_s2"] = 1.39 * 1.149  # inside +-15 %
+    agree = t3.paper_agreement(_results_from(values))
+    assert agree["within"] == 26 and len(agree["outside"]) == 2
+    assert ("harmonic", "torque", "power_motoring_mean_W", 9.34, 28.7) in agree["outside"]
+    # 9.34 W is below the position scheme's 9.8 W, 3.56 mm above the torque scheme's 3.3 mm, and
+    # 1.597 m/s^2 above the position scheme's 1.42: three orderings break, though the last figure
+    # is within tolerance
+    assert sorted(agree["broken"]) == [("bump", "suspension_deflection_rms_mm", "position", "torque"),
+                                       ("harmonic", "power_motoring_mean_W", "position", "torque"),
+                                       ("sweep", "sprung_acceleration_rms_m_s2", "torque", "position")]
+    assert agree["orderings"] - agree["orderings_kept"] == 3
+    # cases not run are not counted (a --cases subset)
+    only = t3.paper_agreement(_results_from({k: v for k, v in values.items() if k[0] == "bump"}))
+    assert only["figures"] == 2 + 2 + 2 + 2  # bump: acc x3, defl x3, peak power x2
+    assert only["orderings"] == 3 + 4
