@@ -55,6 +55,13 @@ calibrated, default        acc 2.01    2.03         2.11         2.19
   2 Hz (phase -88 to -95 deg: the actuator acts as a spring, net ~0 W, +-70 W reactive swing), so
   the motoring figure is half a reactive swing.
 
+``--table3-variants`` (docs/table3-active-gap.md): the calibrated ``pals table3`` cases of the
+torque and position schemes once per hypothesis variant of that note (weights read per N*m,
+eq. (24) as printed, epsilon 0.67, alpha 0.02 on the same calibration, T_rf back at its default),
+each printed with the issue's goal count (``pals_cli.table3.paper_agreement``; the passive
+column from the baseline calibrated run). ``--roads harmonic,bump`` for a shorter run. Needs
+``--calibrated FILE`` (the cached Table III model that ``pals table3 --calibrated`` names).
+
 Research script: it swaps the weights the schemes are built with by patching
 ``hinf._cached_design`` for the duration of one run (the library has no global weights switch).
 """
@@ -134,6 +141,47 @@ def measure(w: hinf.Weights, scheme: str, epsilon: float | None = None, model_fi
     }
 
 
+#: docs/table3-active-gap.md: name -> (weights or None for the default, parameter overrides)
+TABLE3_VARIANTS = {
+    "baseline": (None, {}),
+    "effort gain 1/350 per N*m": (hinf.Weights(effort_gain_scale=1.0), {}),
+    "eq. (24) as printed": (hinf.Weights.paper(), {}),
+    "epsilon 0.67": (None, {"epsilon": 0.67}),
+    "alpha 0.02, same calibration": (None, {"backlash_half_gap_rad": 0.02}),
+    "T_rf 0.02 (sensitivity)": (None, {"hss_friction_Nm": 0.02}),
+}
+
+
+def table3_variants(model_file: str, roads=("harmonic", "bump", "sweep"), names=None) -> None:
+    """Print each variant's active figures beside the paper's and its goal count."""
+    import math
+    from pathlib import Path
+
+    from pals_cli import table3 as t3
+
+    with tempfile.TemporaryDirectory(prefix="pals-gap-") as tmp:
+        passive = {c.road: t3.run_case(c, {}, Path(tmp), model_file)
+                   for c in t3.cases(False, {(r, "passive") for r in roads})}
+    for name, (w, overrides) in TABLE3_VARIANTS.items():
+        if names and name not in names:
+            continue
+        results = list(passive.values())
+        with weights_used(w) if w is not None else contextlib.nullcontext(), \
+                tempfile.TemporaryDirectory(prefix="pals-gap-") as tmp:
+            for c in t3.cases(False, {(r, s) for r in roads for s in ("torque", "position")}):
+                results.append(t3.run_case(c, overrides, Path(tmp), model_file))
+        print(f"== {name}")
+        by = {(r["case"].road, r["case"].scheme): r["metrics"] for r in results}
+        for road in roads:
+            for metric, paper in t3.PAPER[road].items():
+                cells = [f"{s} {by[(road, s)][metric]:8.2f} / {paper[s]:7.2f}" for s in ("torque", "position")
+                         if math.isfinite(by[(road, s)][metric])]
+                print(f"  {road:<9} {metric:<30} " + "   ".join(cells))
+        a = t3.paper_agreement(results)
+        print(f"  within +-15 %: {a['within']}/{a['figures']}, orderings kept {a['orderings_kept']}/{a['orderings']}",
+              flush=True)
+
+
 def main(argv: list[str]) -> None:
     import argparse
 
@@ -141,9 +189,17 @@ def main(argv: list[str]) -> None:
     ap.add_argument("--calibrated", default=None, metavar="FILE.json")
     ap.add_argument("--set", dest="sets", action="append", default=[], metavar="NAME=VALUE")
     ap.add_argument("--default-only", action="store_true", help="only the default weights")
+    ap.add_argument("--table3-variants", action="store_true", help="docs/table3-active-gap.md variants")
+    ap.add_argument("--roads", default="harmonic,bump,sweep", help="with --table3-variants")
+    ap.add_argument("--variant", action="append", default=None, help="with --table3-variants: only these")
     args = ap.parse_args(argv)
     overrides = {k: float(v) for k, v in (item.split("=", 1) for item in args.sets)}
     os.environ.setdefault("PALS_CACHE_DIR", tempfile.mkdtemp(prefix="pals-power-"))
+    if args.table3_variants:
+        if not args.calibrated:
+            ap.error("--table3-variants needs --calibrated FILE.json")
+        table3_variants(args.calibrated, tuple(args.roads.split(",")), args.variant)
+        return
     cols = ["acc", "P+", "P-", "mot %", "mot-mean", "total", "mech", "Cu", "T1", "w1", "phase", "net", "loss",
             "iq off-2Hz", "gap E+", "E+"]
     print(f"{'weights / scheme':<30}" + "".join(f"{c:>11}" for c in cols))
