@@ -670,11 +670,14 @@ class SchemeLaw:
 
     def rocker_angle_rad(self, dl_s: float) -> float:
         """theta_RC - theta_RC0 [rad] at the deflection increment dl_s [m] (exact kinematics)."""
-        th = float(self.geometry.theta_from_deflection(dl_s))
-        return float(self.geometry.kinematics(th).rocker_angle) - self._rocker0
+        from drake_systems.geometry import MATH_OPS
 
-    def lss_angle_target_rad(self, dl_s: float, dl_tor_m: float) -> float:
-        beta = float(self.geometry.beta_lss(dl_s))  # m/rad
+        th = float(self.geometry.theta_from_deflection(float(dl_s)))
+        return float(self.geometry.kinematics(th, MATH_OPS).rocker_angle) - self._rocker0
+
+    def lss_angle_target_rad(self, dl_s: float, dl_tor_m: float, beta: float | None = None) -> float:
+        """theta_LSS* [rad] from dl_TOR* (eq. (25) with epsilon); ``beta`` [m/rad]: beta_lss(dl_s) if already known."""
+        beta = float(self.geometry.beta_lss(float(dl_s))) if beta is None else beta
         return self.rocker_angle_rad(dl_s) + dl_tor_m / (self.epsilon * beta)
 
     def compute(self, x: np.ndarray, y) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -687,8 +690,9 @@ class SchemeLaw:
             command = np.array([MODE_TORQUE, u / self.p.gearbox_ratio, 0.0])
             control_ = np.array([u, u, 0.0])
         else:
-            target = self.lss_angle_target_rad(float(y[0]), u)
-            torque = self.p.lss_stiffness_Nm_per_rad * u / float(self.geometry.beta_lss(float(y[0])))
+            beta = float(self.geometry.beta_lss(float(y[0])))  # m/rad, once a period
+            target = self.lss_angle_target_rad(float(y[0]), u, beta)
+            torque = self.p.lss_stiffness_Nm_per_rad * u / beta
             command = np.array([MODE_POSITION, 0.0, target])
             control_ = np.array([u, torque, target])
         return x_next, command, control_
