@@ -191,7 +191,9 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=20.0, help="soak length [s]")
     ap.add_argument("--rate", type=float, default=1000.0, help="soak SYNC rate [Hz]")
-    ap.add_argument("--lockstep-seconds", type=float, default=10.0)
+    ap.add_argument("--lockstep-seconds", type=float, default=60.0,
+                    help="controlled time of each lockstep run [s] (~3 s of wall clock: long "
+                         "enough that one of the VM's 6-270 ms pauses does not dominate)")
     ap.add_argument("--skip-soak", action="store_true")
     ap.add_argument("--soak-plant", choices=("inertia", "rig"), default="inertia",
                     help="drive plant of the soak (rig: the compiled rig model with the H-inf law)")

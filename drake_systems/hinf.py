@@ -96,6 +96,7 @@ bisection on scipy's Riccati solver with the existence checks X >= 0, Y >= 0, rh
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import logging
@@ -659,6 +660,13 @@ class SchemeLaw:
         self.geometry = Geometry(self.p)
         self.epsilon = backlash_df.epsilon(self.p) if scheme == "position" else 1.0
         self._rocker0 = float(self.geometry.kinematics(self.p.wishbone_angle_eq_rad).rocker_angle)
+        # (beta, rocker angle) per measured deflection: a pure function of dl_s, memoised (exact
+        # values). On the bus the deflection arrives quantized (10 um steps), so a run keeps
+        # revisiting a few thousand values; continuous inputs just miss.
+        self._geometry_terms = functools.lru_cache(maxsize=8192)(self._geometry_terms_uncached)
+
+    def _geometry_terms_uncached(self, dl_s: float) -> tuple[float, float]:
+        return float(self.geometry.beta_lss(dl_s)), self.rocker_angle_rad(dl_s)
 
     @property
     def nstates(self) -> int:
@@ -690,8 +698,8 @@ class SchemeLaw:
             command = np.array([MODE_TORQUE, u / self.p.gearbox_ratio, 0.0])
             control_ = np.array([u, u, 0.0])
         else:
-            beta = float(self.geometry.beta_lss(float(y[0])))  # m/rad, once a period
-            target = self.lss_angle_target_rad(float(y[0]), u, beta)
+            beta, rocker = self._geometry_terms(float(y[0]))  # m/rad, rad
+            target = rocker + u / (self.epsilon * beta)  # = lss_angle_target_rad(y[0], u)
             torque = self.p.lss_stiffness_Nm_per_rad * u / beta
             command = np.array([MODE_POSITION, 0.0, target])
             control_ = np.array([u, torque, target])

@@ -64,6 +64,10 @@ def test_position_scheme_twists_the_shaft_by_the_compensated_equivalent_deformat
     # first-order form of Fig. 12: (dl_s + dl_TOR/eps)/beta, within 1 mrad at 8 mm
     assert command[2] == pytest.approx((0.008 + u / 0.5) / beta, abs=1e-3)
     assert control[1] == pytest.approx(p.lss_stiffness_Nm_per_rad * u / beta)
+    # the memoised geometry terms (a quantized deflection seen again) give the same command
+    c2 = hinf.SchemeController("position", p)
+    assert c2.step(y)[0][2] == command[2]
+    assert law._geometry_terms(0.008) == (float(beta), law.rocker_angle_rad(0.008))
 
 
 def test_rocker_angle_follows_the_geometry():
