@@ -69,6 +69,10 @@ MAX_NFEV = 40
 #: relative tolerances of the fits: 1e-5 of the cost or the scaled parameters is far below what
 #: the held-out score can resolve (scipy's 1e-8 default costs twice the replays)
 FIT_TOL = 1e-5
+#: forward-difference step of the fits [scale units of each parameter], the same everywhere
+#: (see ``fit``: the solver's variables are offset by Z_OFFSET so scipy's relative step is this)
+FD_STEP = 1e-3
+Z_OFFSET = 10.0
 
 
 # --------------------------------------------------------------------------------------------
@@ -256,26 +260,30 @@ def fit(ev: Evaluator, start: Model, free: Sequence[EffectParameter], effect: Ef
     plant_free = any(not n.startswith("sensor.") for n in names)
     sl = ev.fit_slice
 
-    def model_of(z):
-        x = np.clip(x_start + z * scale, lo, hi)
+    # The solver works on y = z + Z_OFFSET: scipy's relative diff_step is a fraction of |y|, and
+    # at y = 0 (every fit starts at z = 0) it falls back to sqrt(eps) = 1.5e-8 of a scale unit,
+    # a step that friction, backlash and quantized data answer with noise or nothing. With the
+    # offset the step is FD_STEP scale units wherever the fit goes (|z| << Z_OFFSET).
+    def model_of(y):
+        x = np.clip(x_start + (y - Z_OFFSET) * scale, lo, hi)
         return start.with_values(dict(zip(names, x.tolist())))
 
     if plant_free:
-        def fun(z):
-            return ev.residual_vector(ev.predict(model_of(z)), sl)
+        def fun(y):
+            return ev.residual_vector(ev.predict(model_of(y)), sl)
     else:  # sensors only: the plant prediction is fixed
         plant_pred, _ = ev.plant_outputs(start.params)
 
-        def fun(z):
-            return ev.residual_vector(apply_sensors(model_of(z), ev.data.time_s, plant_pred), sl)
+        def fun(y):
+            return ev.residual_vector(apply_sensors(model_of(y), ev.data.time_s, plant_pred), sl)
 
     # trf's Coleman-Li scaling shrinks steps to the distance from a bound, so a start exactly on
     # a bound (a friction of 0) would never leave it: start half a scale unit inside.
     z0 = np.zeros(len(free))
     z0[x_start <= lo] = np.minimum(0.5, 0.5 * (hi - lo)[x_start <= lo] / scale[x_start <= lo])
     z0[x_start >= hi] = -np.minimum(0.5, 0.5 * (hi - lo)[x_start >= hi] / scale[x_start >= hi])
-    res = least_squares(fun, z0, bounds=((lo - x_start) / scale, (hi - x_start) / scale),
-                        method="trf", diff_step=1e-3, x_scale=1.0, max_nfev=MAX_NFEV * len(free),
+    res = least_squares(fun, z0 + Z_OFFSET, bounds=((lo - x_start) / scale + Z_OFFSET, (hi - x_start) / scale + Z_OFFSET),
+                        method="trf", diff_step=FD_STEP / Z_OFFSET, x_scale=1.0, max_nfev=MAX_NFEV * len(free),
                         ftol=FIT_TOL, xtol=FIT_TOL, gtol=FIT_TOL)
     model = model_of(res.x)
     values = {n: model.value(n) for n in (f.name for f in (effect.parameters if effect else ()))}
