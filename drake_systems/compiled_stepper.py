@@ -52,9 +52,11 @@ DEFAULT_ATOL = 1e-9
 #: Road samples [s] (as ``add_road_source``'s default)
 ROAD_DT_S = 1e-3
 
-# Dormand-Prince 5(4): nodes, stage matrix, 5th-order weights (= the last stage row: FSAL) and
-# the error weights b5 - b4 (Dormand & Prince 1980; the same tables as scipy's RK45)
+# The road and the integrator, appended to the plant's generated module: they call plant() as
+# a module global (a jitted function passed as an argument would defeat numba's on-disk cache).
+# The tableau is Dormand & Prince (1980), the same as scipy's RK45.
 _INTEGRATOR_SOURCE = '''
+import numpy as np  # noqa: E402 (the tableau below; the generated module's header is the plant's)
 
 @numba.njit(cache=True, fastmath=False, error_model="numpy")
 def road_eval(t, dt, z, zd, r):
@@ -85,6 +87,22 @@ def road_eval(t, dt, z, zd, r):
             + (3.0 * s2 - 2.0 * s) * m1) / dt
 
 
+# Dormand-Prince 5(4) tableau: stage nodes C, stage rows A (row 6: the 5th-order weights, so
+# stage 6 is f at the new point: FSAL), error weights E = b5 - b4
+DP_C = np.array([0.0, 1.0 / 5.0, 3.0 / 10.0, 4.0 / 5.0, 8.0 / 9.0, 1.0, 1.0])
+DP_A = np.array([
+    [0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+    [1.0 / 5.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+    [3.0 / 40.0, 9.0 / 40.0, 0.0, 0.0, 0.0, 0.0],
+    [44.0 / 45.0, -56.0 / 15.0, 32.0 / 9.0, 0.0, 0.0, 0.0],
+    [19372.0 / 6561.0, -25360.0 / 2187.0, 64448.0 / 6561.0, -212.0 / 729.0, 0.0, 0.0],
+    [9017.0 / 3168.0, -355.0 / 33.0, 46732.0 / 5247.0, 49.0 / 176.0, -5103.0 / 18656.0, 0.0],
+    [35.0 / 384.0, 0.0, 500.0 / 1113.0, 125.0 / 192.0, -2187.0 / 6784.0, 11.0 / 84.0],
+])
+DP_E = np.array([71.0 / 57600.0, 0.0, -71.0 / 16695.0, 71.0 / 1920.0, -17253.0 / 339200.0, 22.0 / 525.0,
+                 -1.0 / 40.0])
+
+
 @numba.njit(cache=True, fastmath=False, error_model="numpy")
 def advance(x, t, t_end, command, slope, road_dt, road_z, road_zd, h, rtol, atol, h_max, k, xs, y, r, c,
             stats):
@@ -92,37 +110,12 @@ def advance(x, t, t_end, command, slope, road_dt, road_z, road_zd, h, rtol, atol
 
     The command is held, except its target LSS angle command[2], which ramps at ``slope``
     [rad/s] from its value at t (CSP interpolation; 0: held). k: (7, n) stage derivatives, xs:
-    (n,) stage state, y: plant output scratch, r: road (2,), c: (3,) command of a stage,
-    stats: [steps, rejected steps, derivative evaluations] (accumulated).
-    Returns the step size to start the next call with, or -1.0 when the step size underflows.
+    (n,) stage state (at the end of a step: the 5th-order solution), y: plant output scratch, r:
+    road (2,), c: (3,) command of a stage, stats: [steps, rejected steps, derivative
+    evaluations] (accumulated). Returns the step size to start the next call with, or -1.0 when
+    the step size underflows.
     """
     n = x.shape[0]
-    a21 = 1.0 / 5.0
-    a31 = 3.0 / 40.0
-    a32 = 9.0 / 40.0
-    a41 = 44.0 / 45.0
-    a42 = -56.0 / 15.0
-    a43 = 32.0 / 9.0
-    a51 = 19372.0 / 6561.0
-    a52 = -25360.0 / 2187.0
-    a53 = 64448.0 / 6561.0
-    a54 = -212.0 / 729.0
-    a61 = 9017.0 / 3168.0
-    a62 = -355.0 / 33.0
-    a63 = 46732.0 / 5247.0
-    a64 = 49.0 / 176.0
-    a65 = -5103.0 / 18656.0
-    b1 = 35.0 / 384.0
-    b3 = 500.0 / 1113.0
-    b4 = 125.0 / 192.0
-    b5 = -2187.0 / 6784.0
-    b6 = 11.0 / 84.0
-    e1 = 71.0 / 57600.0
-    e3 = -71.0 / 16695.0
-    e4 = 71.0 / 1920.0
-    e5 = -17253.0 / 339200.0
-    e6 = 22.0 / 525.0
-    e7 = -1.0 / 40.0
     t0 = t
     a0 = command[2]
     c[0] = command[0]
@@ -142,46 +135,31 @@ def advance(x, t, t_end, command, slope, road_dt, road_z, road_zd, h, rtol, atol
             h_next = h
             h = t_end - t
             last = True
-        for i in range(n):
-            xs[i] = x[i] + h * a21 * k[0, i]
-        road_eval(t + 0.2 * h, road_dt, road_z, road_zd, r)
-        c[2] = a0 + slope * (t + 0.2 * h - t0)
-        plant(xs, r, c, k[1], y)
-        for i in range(n):
-            xs[i] = x[i] + h * (a31 * k[0, i] + a32 * k[1, i])
-        road_eval(t + 0.3 * h, road_dt, road_z, road_zd, r)
-        c[2] = a0 + slope * (t + 0.3 * h - t0)
-        plant(xs, r, c, k[2], y)
-        for i in range(n):
-            xs[i] = x[i] + h * (a41 * k[0, i] + a42 * k[1, i] + a43 * k[2, i])
-        road_eval(t + 0.8 * h, road_dt, road_z, road_zd, r)
-        c[2] = a0 + slope * (t + 0.8 * h - t0)
-        plant(xs, r, c, k[3], y)
-        for i in range(n):
-            xs[i] = x[i] + h * (a51 * k[0, i] + a52 * k[1, i] + a53 * k[2, i] + a54 * k[3, i])
-        road_eval(t + (8.0 / 9.0) * h, road_dt, road_z, road_zd, r)
-        c[2] = a0 + slope * (t + (8.0 / 9.0) * h - t0)
-        plant(xs, r, c, k[4], y)
-        for i in range(n):
-            xs[i] = x[i] + h * (a61 * k[0, i] + a62 * k[1, i] + a63 * k[2, i] + a64 * k[3, i] + a65 * k[4, i])
-        road_eval(t + h, road_dt, road_z, road_zd, r)
-        c[2] = a0 + slope * (t + h - t0)
-        plant(xs, r, c, k[5], y)
-        for i in range(n):
-            xs[i] = x[i] + h * (b1 * k[0, i] + b3 * k[2, i] + b4 * k[3, i] + b5 * k[4, i] + b6 * k[5, i])
-        plant(xs, r, c, k[6], y)  # FSAL: f at the new point, k1 of the next step
+        for s in range(1, 7):
+            for i in range(n):
+                acc = 0.0
+                for j in range(s):
+                    acc += DP_A[s, j] * k[j, i]
+                xs[i] = x[i] + h * acc
+            ts = t + DP_C[s] * h
+            if s < 6:  # stage 6 is at t + h, as stage 5: the same road
+                road_eval(ts, road_dt, road_z, road_zd, r)
+            c[2] = a0 + slope * (ts - t0)
+            plant(xs, r, c, k[s], y)
         stats[2] += 6
         err2 = 0.0
         for i in range(n):
-            e = h * (e1 * k[0, i] + e3 * k[2, i] + e4 * k[3, i] + e5 * k[4, i] + e6 * k[5, i] + e7 * k[6, i])
+            e = 0.0
+            for j in range(7):
+                e += DP_E[j] * k[j, i]
             sc = atol + rtol * max(abs(x[i]), abs(xs[i]))
-            err2 += (e / sc) ** 2
+            err2 += (h * e / sc) ** 2
         err = (err2 / n) ** 0.5
         if err <= 1.0:
             t = t_end if last else t + h
             for i in range(n):
                 x[i] = xs[i]
-                k[0, i] = k[6, i]
+                k[0, i] = k[6, i]  # FSAL: f at the new point is the next step's first stage
             stats[0] += 1
             fac = 5.0 if err == 0.0 else min(5.0, max(0.2, 0.9 * err ** -0.2))
             if last:
