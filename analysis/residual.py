@@ -28,6 +28,8 @@ from typing import Mapping
 
 import numpy as np
 
+from analysis.schema import unit_of
+
 log = logging.getLogger(__name__)
 
 #: Two-sided 99 % quantile of the standard normal: the whiteness/independence bound is Z99/sqrt(N).
@@ -202,13 +204,19 @@ def write_figures(directory: str | os.PathLike, before: Mapping[str, SignalDiagn
         ax[0, 0].plot(arr["time_s"], arr["predicted"], "C0", lw=0.8, label=f"declared ({d.normalised_rms:.3f})")
         if a is not None:
             ax[0, 0].plot(a.arrays["time_s"], a.arrays["predicted"], "C3", lw=0.8, label=f"with findings ({a.normalised_rms:.3f})")
+        try:
+            unit = unit_of(name)
+        except KeyError:
+            unit = "1"
         ax[0, 0].set_xlabel("time [s]")
+        ax[0, 0].set_ylabel(f"{name} [{unit}]")
         ax[0, 0].set_title(name)
         ax[0, 0].legend(fontsize=8)
         ax[0, 1].semilogy(arr["frequency_hz"], arr["psd"] + 1e-30, "C0", label="declared")
         if a is not None:
             ax[0, 1].semilogy(a.arrays["frequency_hz"], a.arrays["psd"] + 1e-30, "C3", label="with findings")
         ax[0, 1].set_xlabel("frequency [Hz]")
+        ax[0, 1].set_ylabel(f"residual PSD [({unit})^2/Hz]")
         ax[0, 1].set_title("residual PSD")
         ax[0, 1].legend(fontsize=8)
         for diag, colour, label in ((d, "C0", "declared"), (a, "C3", "with findings")):
@@ -218,6 +226,7 @@ def write_figures(directory: str | os.PathLike, before: Mapping[str, SignalDiagn
         ax[1, 0].axhline(d.bound_99, color="k", ls="--", lw=0.6)
         ax[1, 0].axhline(-d.bound_99, color="k", ls="--", lw=0.6, label="99 % bounds")
         ax[1, 0].set_xlabel("lag [s]")
+        ax[1, 0].set_ylabel("autocorrelation [1]")
         ax[1, 0].set_title("residual autocorrelation (whiteness)")
         ax[1, 0].legend(fontsize=8)
         src = a if a is not None else d
@@ -227,6 +236,7 @@ def write_figures(directory: str | os.PathLike, before: Mapping[str, SignalDiagn
         ax[1, 1].axhline(src.bound_99, color="k", ls="--", lw=0.6)
         ax[1, 1].axhline(-src.bound_99, color="k", ls="--", lw=0.6)
         ax[1, 1].set_xlabel("lag [s]")
+        ax[1, 1].set_ylabel("normalised cross-correlation [1]")
         ax[1, 1].set_title("residual cross-correlation" + (" (with findings)" if a is not None else ""))
         ax[1, 1].legend(fontsize=7)
         if title:
@@ -248,7 +258,10 @@ def write_candidate_figure(directory: str | os.PathLike, rows: list[dict], min_s
 
     os.makedirs(directory, exist_ok=True)
     rounds = sorted({r["round"] for r in rows}) or [1]
-    fig, axes = plt.subplots(1, len(rounds), figsize=(6 * len(rounds), 0.28 * max(len(rows), 8) + 1.5), squeeze=False)
+    n_max = max(sum(r["round"] == rnd for r in rows) for rnd in rounds) if rows else 1
+    # constrained layout: the long effect names and the titles stay inside the figure
+    fig, axes = plt.subplots(1, len(rounds), figsize=(7.5 * len(rounds), 0.28 * max(n_max, 8) + 2.0),
+                             squeeze=False, layout="constrained")
     for ax, rnd in zip(axes[0], rounds):
         sel = [r for r in rows if r["round"] == rnd]
         y = np.arange(len(sel))
@@ -258,9 +271,11 @@ def write_candidate_figure(directory: str | os.PathLike, rows: list[dict], min_s
         ax.set_yticks(y, [f"{r['effect']} (dRMS {r.get('rms_reduction', float('nan')):.3f})" for r in sel], fontsize=7)
         ax.axvline(min_score, color="k", ls="--", lw=0.7)
         ax.set_xlabel("held-out score (relative reduction of squared error)")
-        ax.set_title(f"round {rnd} (red: accepted; also needs dRMS >= 0.01, dBIC < 0)")
+        ax.set_title(f"round {rnd}")
         ax.invert_yaxis()
-    fig.tight_layout()
+    fig.suptitle("Candidate effects: held-out score per greedy round (red: accepted, which also needs "
+                 f"score >= {min_score:g}, dRMS >= 0.01 and dBIC < 0; scores below -0.5 drawn at -0.5)",
+                 fontsize=9)
     path = os.path.join(os.fspath(directory), "residual_candidates.png")
     fig.savefig(path, dpi=90)
     plt.close(fig)
