@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import signal
 import subprocess
+import sys
 import textwrap
 import time
 from pathlib import Path
@@ -150,6 +151,29 @@ def test_bridge_run_lockstep_three_processes_then_report(ns, tmp_path):
         assert not loaded.warnings, loaded.warnings
         assert len(loaded.topics["/rig/road"]) >= 200
     assert run["logger"]["rejects"]["unknown_id"] == 0
+
+
+@pytest.mark.parametrize("scheme", ["torque", "position"])
+def test_bridge_run_rig_plant_hinf_three_processes(ns, tmp_path, scheme):
+    """The rig model (default compiled engine) and the H-inf scheme as three processes in
+    lockstep: every cycle controlled, the drive says which engine ran, the log reports."""
+    pytest.importorskip("pydrake")
+    out = tmp_path / "run"
+    p = ns.pals("bridge", "run", "--scheme", scheme, "--duration", "1", "--out", str(out), *BUS,
+                "--format", ".mcap", stderr=subprocess.PIPE)
+    stdout, stderr = p.communicate(timeout=180)
+    assert p.returncode == 0, stderr.decode()[-3000:]
+    run = json.loads((out / "run.json").read_text())
+    assert run["drive"]["plant_engine"] == "compiled"
+    assert run["controller"]["counts"]["enabled_cycles"] == 200
+    assert run["controller"]["counts"]["missing_tpdo_cycles"] == 0
+    assert run["drive"]["counts"]["quick_stops"] == 0
+    r = subprocess.run([sys.executable, "-m", "pals_cli.main", "report", str(out / "bus.mcap"), "--json"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    doc = json.loads(r.stdout)
+    text = json.dumps(doc)
+    assert "sprung_acceleration_rms_m_s2" in text
 
 
 def test_kill9_controller_drive_quick_stops_within_3_periods_and_says_so(ns, tmp_path, capsys):
