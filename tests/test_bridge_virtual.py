@@ -512,12 +512,10 @@ def test_lockstep_bridge_matches_simulate_within_2_percent(tmp_path, scheme, dur
     # is where the 2.866 mN*m / 5.62 mA resolution shows), once the simulation is quantized
     quantized = compare_metrics(quantize_to_bus(sim_topics), bridge_topics)
     assert set(quantized) >= set(physical) | {"power_motoring_mean_W", "motoring_fraction"}
-    # Position scheme: the simulated drive ramps the CSP target continuously, the bridge's in 20
-    # held sub-steps per period; what that leaves shows in the metrics that split samples at a
-    # threshold (sign of T_em * omega, P95 of the speed; measured at 3 s: motoring fraction
-    # 2.3 % = 3 of 600 samples, motoring mean 2.3 %, speed overshoot 2.2 %). They get 5 %,
-    # everything else 2 %.
-    loose = ({"motoring_fraction", "hss_speed_overshoot_percent", "power_motoring_mean_W",
-              "power_generating_mean_W"} if scheme == "position" else set())
+    # Position scheme: both drives ramp the CSP target continuously (the bridge's compiled rig
+    # plant inside its integrator). What remains shows in the P95-based speed overshoot
+    # (measured at 3 s: 2.4 %, the same with the simulation at accuracy 1e-6, so not integration
+    # error; every other metric <= 1.6 %). It gets 5 %, everything else 2 %.
+    loose = {"hss_speed_overshoot_percent"} if scheme == "position" else set()
     bad = {k: v for k, v in quantized.items() if v["diff_percent"] > (5.0 if k in loose else 2.0)}
     assert not bad, bad
