@@ -513,9 +513,10 @@ def test_lockstep_bridge_matches_simulate_within_2_percent(tmp_path, scheme, dur
     quantized = compare_metrics(quantize_to_bus(sim_topics), bridge_topics)
     assert set(quantized) >= set(physical) | {"power_motoring_mean_W", "motoring_fraction"}
     # Position scheme: both drives ramp the CSP target continuously (the bridge's compiled rig
-    # plant inside its integrator). What remains shows in the P95-based speed overshoot
-    # (measured at 3 s: 2.4 %, the same with the simulation at accuracy 1e-6, so not integration
-    # error; every other metric <= 1.6 %). It gets 5 %, everything else 2 %.
+    # plant inside its integrator). The speed overshoot 100 (peak/P95 - 1) is the excess of a
+    # ratio near 1, so it magnifies: measured at 3 s, peak/P95 1.0650 vs 1.0635 (0.14 %) is 2.4 %
+    # of the overshoot (the same with the simulation at accuracy 1e-6). It gets 5 %, every other
+    # metric 2 % (all <= 1.6 %).
     loose = {"hss_speed_overshoot_percent"} if scheme == "position" else set()
     bad = {k: v for k, v in quantized.items() if v["diff_percent"] > (5.0 if k in loose else 2.0)}
     assert not bad, bad
