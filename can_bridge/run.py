@@ -39,7 +39,6 @@ LAWS = ("hinf", "test")
 #: Expressions compiled with numba, a whole SYNC period per call), "symbolic" / "numba" (Drake's
 #: Simulator with the SymbolicVectorSystem / the numba LeafSystem plant: drake_systems.stepper)
 PLANT_ENGINES = ("compiled", "symbolic", "numba")
-DEFAULT_PLANT_ENGINE = "compiled"
 
 
 def make_plant(kind: str, road: str = "harmonic", overrides: dict | None = None, seed: int = 0,

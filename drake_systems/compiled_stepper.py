@@ -183,7 +183,7 @@ def stepper_source(params: Parameters) -> tuple[str, dict]:
     Diagram's "plant_signals" system with its input wiring folded in), ``road_eval`` and
     ``advance``."""
     from drake_systems.dynamics import (
-        DRIVE_COMMAND_NAMES, PLANT_STATE_NAMES, ROAD_NAMES, make_plant_systems, plant_model,
+        DRIVE_COMMAND_NAMES, ROAD_NAMES, make_plant_systems, plant_expressions, plant_model,
         plant_signal_expressions,
     )
 
@@ -204,8 +204,6 @@ def stepper_source(params: Parameters) -> tuple[str, dict]:
     n_u = d.shape[0]
     unames = [f"u{i}" for i in range(n_u)]
     knames = [f"kin{j}" for j in range(dk.shape[0])]
-    from drake_systems.dynamics import plant_expressions
-
     x, _, _, output = plant_expressions(params, None)
     lines = translate(output, list(zip(x, [f"x[{i}]" for i in range(n_x)])), out_names)
     lines += _affine_lines(d, y0, kin_in, unames)
@@ -214,7 +212,6 @@ def stepper_source(params: Parameters) -> tuple[str, dict]:
     sig_vars = list(zip(x_vars, [f"x[{i}]" for i in range(n_x)]))
     sig_vars += list(zip(u_vars, unames + [f"road[{i}]" for i in range(len(ROAD_NAMES))] + knames))
     lines += translate(exprs, sig_vars, [f"out[{i}]" for i in range(len(names))])
-    assert len(PLANT_STATE_NAMES) == n_x
     src += (
         "\n\n@numba.njit(cache=True, fastmath=False, error_model=\"numpy\")\n"
         "def bus(x, road, command, y, out):\n" + "\n".join(lines) + "\n"
@@ -310,9 +307,7 @@ class CompiledRigStepper:
         ``to_lss_angle_rad`` [rad] over ``dt_s``: a CiA 402 drive's CSP interpolation between two
         SYNC targets, continuous (as ``drake_systems.controllers`` models it for ``pals
         simulate``), where :class:`RigStepper` needs held sub-steps."""
-        if not dt_s > 0.0:
-            raise ValueError(f"dt_s must be > 0, got {dt_s!r}")
-        slope = (to_lss_angle_rad - from_lss_angle_rad) / dt_s
+        slope = (to_lss_angle_rad - from_lss_angle_rad) / dt_s if dt_s > 0.0 else 0.0
         return self._advance_to(dt_s, mode, target_torque_Nm, from_lss_angle_rad, slope)
 
     def _advance_to(self, dt_s, mode, target_torque_Nm, target_lss_angle_rad, slope):

@@ -118,3 +118,25 @@ def test_non_finite_command_is_a_clear_error():
         compiled.step(0.005, 10, float("nan"), 0.0)
     with pytest.raises(ValueError):
         compiled.step(0.0, 10, 0.0, 0.0)
+
+
+def test_csp_ramp_equals_fine_held_substeps():
+    """step_ramp: the target LSS angle ramps linearly over the step (CSP interpolation); held
+    sub-steps at the sub-interval midpoints converge to it, and a flat ramp is a held step."""
+    a = CompiledRigStepper(P, None)
+    b = CompiledRigStepper(P, None)
+    c = CompiledRigStepper(P, None)
+    prev = 0.0
+    for i in range(40):
+        target = 0.05 * np.sin(2 * np.pi * i / 20.0)
+        ya = a.step_ramp(0.005, 8.0, 0.0, prev, target)
+        for j in range(50):
+            yb = b.step(0.0001, 8.0, 0.0, prev + (target - prev) * (j + 0.5) / 50)
+        yc = c.step_ramp(0.005, 8.0, 0.0, target, target)
+        prev = target
+    np.testing.assert_allclose(a.state, b.state, rtol=1e-3, atol=1e-6)
+    assert abs(ya["lss_angle_rad"] - yb["lss_angle_rad"]) < 1e-4 * 0.05
+    assert abs(yc["lss_angle_rad"] - ya["lss_angle_rad"]) > 1e-3  # held targets lead the ramp
+    d, e = CompiledRigStepper(P, None), CompiledRigStepper(P, None)
+    for _ in range(3):
+        assert d.step(0.005, 8.0, 0.0, 0.02) == e.step_ramp(0.005, 8.0, 0.0, 0.02, 0.02)
