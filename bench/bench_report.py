@@ -142,6 +142,15 @@ def _stage(stage: str, *args) -> dict:
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
+def _best(runs: list[dict], n: int) -> tuple[dict, float, float, str]:
+    """The fastest of ``runs`` (dicts with "seconds" and "cpu_s"), its rates over ``n`` frames
+    [frames/s wall, CPU] and every run's wall time, for the printout (best of: the machine may
+    be shared, both sides measured alike)."""
+    best = min(runs, key=lambda r: r["seconds"])
+    walls = ", ".join(f"{r['seconds']:.2f}" for r in runs)
+    return best, n / best["seconds"], n / best["cpu_s"], walls
+
+
 def bench_can(minutes: float, workdir: str, log: str | None, reference_frames: int,
               mf4_frames: int, all_signals: bool, repeats: int = 2) -> None:
     from can_bridge.logs import read_frames, write_candump
@@ -159,10 +168,8 @@ def bench_can(minutes: float, workdir: str, log: str | None, reference_frames: i
               f"{os.path.getsize(path) / 1e6:.1f} MB candump, in {time.perf_counter() - t0:.1f} s")
 
     runs = [_child(path) for _ in range(max(1, repeats))]
-    res = min(runs, key=lambda r: r["seconds"])
+    res, e2e, e2e_cpu, walls = _best(runs, runs[0]["frames"]["total"])
     n = res["frames"]["total"]
-    e2e, e2e_cpu = n / res["seconds"], n / res["cpu_s"]
-    walls = ", ".join(f"{r['seconds']:.2f}" for r in runs)
     print(f"end-to-end build_report (read + parse + decode + align + metrics, the metrics' "
           f"signals; best of {len(runs)}: {walls} s): {res['seconds']:.2f} s wall, "
           f"{res['cpu_s']:.2f} s CPU = {e2e / 1e6:.2f} M frames/s wall, "
@@ -243,9 +250,7 @@ def bench_can(minutes: float, workdir: str, log: str | None, reference_frames: i
     mdfs = [_stage("asammdf", mf4) for _ in range(max(1, repeats))]
     good = [m for m in mdfs if "seconds" in m]
     if good:
-        mdf = min(good, key=lambda m: m["seconds"])
-        rate, rate_cpu = k / mdf["seconds"], k / mdf["cpu_s"]
-        walls = ", ".join(f"{m['seconds']:.2f}" for m in good)
+        mdf, rate, rate_cpu, walls = _best(good, k)
         print(f"asammdf MDF + extract_bus_logging (MF4 of {k} frames in python-can's MF4Writer "
               f"layout, written in {written:.1f} s; best of {len(good)}: {walls} s): "
               f"{mdf['seconds']:.2f} s wall, {mdf['cpu_s']:.2f} s CPU = {rate / 1e6:.3f} M frames/s "
