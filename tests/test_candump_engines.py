@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from can_bridge import logs
@@ -135,6 +135,7 @@ def test_engines_and_the_line_parser_read_every_line_alike(lines, chunk, final_n
 
 @settings(max_examples=30, deadline=None)
 @given(st.lists(_line(), min_size=1, max_size=60))
+@example(lines=[b"(100.) c 00000000#R\tR", b"(100.5) c 123#11"])
 def test_engines_read_the_lines_python_can_reads_as_python_can(lines):
     """Of the random lines, those the per-line parser accepts (python-can's reader raises on
     the others, or splits a line with a carriage return inside into two)."""
@@ -146,6 +147,9 @@ def test_engines_read_the_lines_python_can_reads_as_python_can(lines):
             continue
         try:
             logs._parse_line_slow(line.rstrip(b"\r"))
+            # python-can splits on any whitespace but looks for the direction flag after a
+            # space only ("...#R\tR" raises there): compare on the lines both readers accept
+            list(can.CanutilsLogReader(io.StringIO(line.decode("ascii") + "\n")))
         except (ValueError, UnicodeDecodeError):
             continue
         kept.append(line)
