@@ -31,7 +31,7 @@ import numpy as np
 
 from analysis.errors import ConfigError
 from analysis.schema import TOPICS_BY_NAME
-from drake_systems.parameters import Parameters
+from drake_systems.parameters import Parameters, check_values
 from drake_systems.road import RoadSpec
 
 log = logging.getLogger(__name__)
@@ -91,27 +91,26 @@ class SimulationConfig:
 def load_parameter_file(path: str | os.PathLike) -> dict[str, float]:
     """Parameter values from a JSON file: ``{"parameters": {name: {"value": v} | v}}`` or ``{name: v}``.
 
-    Raises ConfigError (one line) for unreadable JSON, unknown names or non-numeric values;
-    OSError (missing file, permissions) propagates for the CLI to report.
+    Every value is checked as ``--set`` values are (:func:`drake_systems.parameters.check_values`:
+    a finite number inside the parameter's range, consistent with the rest of the model), so a
+    bad file fails before any work starts. Raises ConfigError (one line naming the file, and the
+    parameter, its value and its range); OSError (missing file, permissions) propagates for the
+    CLI to report.
     """
-    text = Path(path).read_text()
+    raw = Path(path).read_bytes()
     try:
-        doc = json.loads(text)
-    except ValueError as exc:
-        raise ConfigError(f"{path}: not a JSON parameter file ({exc})") from None
+        doc = json.loads(raw.decode("utf-8"))
+    except (ValueError, RecursionError) as exc:  # not UTF-8, not JSON, nested beyond the parser
+        reason = exc if isinstance(exc, ValueError) else "nested too deeply"
+        raise ConfigError(f"{path}: not a JSON parameter file ({reason})") from None
     rows = doc.get("parameters", doc) if isinstance(doc, dict) else None
     if not isinstance(rows, dict):
         raise ConfigError(f"{path}: expected an object of parameters")
-    known = {f.name for f in dataclasses.fields(Parameters)}
-    out: dict[str, float] = {}
-    for name, row in rows.items():
-        value = row.get("value") if isinstance(row, dict) else row
-        if name not in known:
-            raise ConfigError(f"{path}: unknown parameter {name!r}")
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            raise ConfigError(f"{path}: parameter {name!r} must be a finite number, got {value!r}")
-        out[name] = float(value)
-    return out
+    values = {name: row.get("value") if isinstance(row, dict) else row for name, row in rows.items()}
+    try:
+        return check_values(values, source=str(path))
+    except KeyError as exc:
+        raise ConfigError(f"{exc.args[0]} (see `pals model` for the names)") from None
 
 
 @dataclass
@@ -173,6 +172,83 @@ def build_metadata(config: SimulationConfig, params: Parameters, extra: Mapping[
     if extra:
         md.update({str(k): str(v) for k, v in extra.items()})
     return md
+
+
+#: Bytes per logged value (a signal or a time stamp at one sample), for the size check before a
+#: run: float64 in memory about four times over while the logs are gathered and written (Drake's
+#: log with its doubling capacity, the numpy copy, the writer's buffer); on disk at most a JSON
+#: number (the MCAP files take about 12 B a value).
+MEMORY_BYTES_PER_VALUE = 32
+DISK_BYTES_PER_VALUE = 32
+
+
+def logged_values_per_sample() -> int:
+    """Values a run logs per sample, at most: every signal and time stamp of every schema topic."""
+    from analysis.schema import TOPICS
+
+    return sum(len(t.signals) + 1 for t in TOPICS)
+
+
+def run_size_bytes(duration_s: float, log_period_s: float = DEFAULT_LOG_PERIOD_S) -> tuple[float, float]:
+    """``(memory, disk)`` [bytes] that one run of ``duration_s`` logged every ``log_period_s`` needs."""
+    values = (duration_s / log_period_s + 1.0) * logged_values_per_sample()
+    return values * MEMORY_BYTES_PER_VALUE, values * DISK_BYTES_PER_VALUE
+
+
+def available_memory_bytes() -> float | None:
+    """Memory a new allocation can get without swapping [bytes] (Linux MemAvailable), or None."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return float(line.split()[1]) * 1024.0
+    except OSError:
+        pass
+    try:
+        return float(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def free_disk_bytes(path: str | os.PathLike) -> float | None:
+    """Free space [bytes] on the file system that holds ``path`` (its nearest existing parent)."""
+    import shutil
+
+    where = Path(path).absolute()
+    while not where.exists() and where != where.parent:
+        where = where.parent
+    try:
+        return float(shutil.disk_usage(where).free)
+    except OSError:
+        return None
+
+
+def _size(n: float) -> str:
+    for unit in ("B", "kB", "MB", "GB", "TB", "PB"):
+        if n < 1000.0 or unit == "PB":
+            return f"{n:.3g} {unit}"
+        n /= 1000.0
+    return f"{n:.3g} PB"  # pragma: no cover
+
+
+def check_room(what: str, memory_B: float, disk_B: float, path: str | os.PathLike | None) -> None:
+    """ConfigError (one line) when ``memory_B`` exceeds the available memory or ``disk_B`` the
+    free space at ``path``; ``what`` names the cause, e.g. ``"--duration 1e+09 s"``."""
+    problems = []
+    avail = available_memory_bytes() if memory_B > 0 else None
+    if avail is not None and memory_B > avail:
+        problems.append(f"about {_size(memory_B)} of memory ({_size(avail)} available)")
+    free = free_disk_bytes(path) if path is not None and disk_B > 0 else None
+    if free is not None and disk_B > free:
+        problems.append(f"about {_size(disk_B)} on disk at {path} ({_size(free)} free)")
+    if problems:
+        raise ConfigError(f"{what}: the run would need {' and '.join(problems)}; shorten it")
+
+
+def check_run_size(config: SimulationConfig, out_path: str | os.PathLike | None) -> None:
+    """Fail before a run whose logs cannot fit in memory or on disk at ``out_path``."""
+    memory, disk = run_size_bytes(config.duration_s, config.log_period_s)
+    check_room(f"--duration {config.duration_s:g} s", memory, disk if out_path is not None else 0.0, out_path)
 
 
 def check_output_path(path: str | os.PathLike) -> Path:

@@ -3,7 +3,9 @@
 JSON document (``--json``), keys kept stable for scripts and the golden test
 (``tests/files/model.json``):
 
-* ``parameters``: name -> {"value", "unit", "source" ("paper" | "chosen"), "description"};
+* ``parameters``: name -> {"value", "unit", "source" ("paper" | "chosen"), "description",
+  "range" (the allowed values, e.g. ``"(0, 1]"``; ``--set`` and ``--model`` values outside it are
+  refused), "range_reason" (the physics that sets its ends)};
 * ``equivalent``: ``beta1_rad_per_rad``, ``beta2_m_per_rad``, ``beta3_m_per_rad``,
   ``beta1_over_beta2_rad_per_m``, ``beta3_over_beta2``, ``k_sd_eq_N_per_m`` (eq. 14),
   ``c_sd_eq_Ns_per_m`` (eq. 15), ``k_lss_eq_N_per_m`` (eq. 20), strut preload and free length;
@@ -38,7 +40,11 @@ def model_document(overrides: dict[str, float] | None = None) -> dict:
     from drake_systems.model_summary import model_summary
     from drake_systems.parameters import Parameters
 
-    return model_summary(Parameters().with_overrides(overrides or {}))
+    params = Parameters().with_overrides(overrides or {}, source="--set")
+    doc = model_summary(params)
+    for row in params.table():
+        doc["parameters"][row["name"]].update(range=row["range"], range_reason=row["range_reason"])
+    return doc
 
 
 def render_text(doc: dict) -> str:
@@ -47,7 +53,8 @@ def render_text(doc: dict) -> str:
     rows = doc["parameters"]
     width = max(len(n) for n in rows)
     for name, row in rows.items():
-        lines.append(f"  {name:<{width}}  {row['value']:>14.6g} {row['unit']:<12} {row['source']}")
+        lines.append(f"  {name:<{width}}  {row['value']:>14.6g} {row['unit']:<12} {row['source']:<6}  "
+                     f"range {row['range']}")
     eq = doc["equivalent"]
     lines += [
         "",

@@ -16,6 +16,7 @@ from pathlib import Path
 import click
 
 from analysis.errors import ConfigError
+from analysis.sweep_cases import SCHEMES
 from pals_cli.errors import clean_errors
 from pals_cli.model import parse_set
 
@@ -42,7 +43,7 @@ def make_config(scheme: str, road: str, duration_s: float | None, set_items, see
                 model_file: str | None, out: str | None, engine: str | None = None):
     """Validate every option and return ``(SimulationConfig, output path)`` (ConfigError if bad)."""
     from drake_systems.road import parse_road
-    from drake_systems.simulate import SimulationConfig, check_output_path
+    from drake_systems.simulate import SimulationConfig, check_output_path, check_run_size
 
     spec = parse_road(road, seed=seed)
     if duration_s is None:
@@ -59,6 +60,7 @@ def make_config(scheme: str, road: str, duration_s: float | None, set_items, see
     if out is None:
         DEFAULT_OUT_DIR.mkdir(exist_ok=True)
     check_output_path(out_path)
+    check_run_size(config, out_path)
     schemes = available_schemes()  # last: the only check that imports the Diagram (and pydrake)
     if scheme not in schemes:
         raise ConfigError(f"unknown scheme {scheme!r} (choose {', '.join(schemes)})")
@@ -110,10 +112,18 @@ def summary_line(config, result, out_path: Path) -> str:
             f"({result.real_time_factor:.1f}x real time, build {result.build_time_s:.2f} s)")
 
 
+def complete_road(ctx, param, incomplete: str) -> list[str]:
+    """Shell completion of ``--road``: the road kinds and the ISO 8608 classes."""
+    from drake_systems.road import KINDS
+
+    words = [k for k in KINDS if k != "iso8608"] + [f"iso8608:{c}" for c in "ABCDEFGH"]
+    return [w for w in words if w.startswith(incomplete)]
+
+
 @click.command()
-@click.option("--scheme", default="passive", show_default=True,
-              help="Control scheme: passive, torque, position (the names in drake_systems.diagram.SCHEMES).")
-@click.option("--road", default="harmonic", show_default=True, metavar="ROAD",
+@click.option("--scheme", default="passive", show_default=True, type=click.Choice(SCHEMES),
+              help="Control scheme (the names in drake_systems.diagram.SCHEMES).")
+@click.option("--road", default="harmonic", show_default=True, metavar="ROAD", shell_complete=complete_road,
               help="harmonic | bump | sweep | iso8608:CLASS (A..H), options as :name=value, "
                    "e.g. iso8608:C:speed=20.")
 @click.option("--duration", "duration_s", type=float, default=None, metavar="S",
