@@ -116,6 +116,18 @@ def _overrides(set_items) -> dict:
     return parse_set(set_items)
 
 
+#: Bytes the logger writes per SYNC cycle into one output file, at most (the ~10 frames of a
+#: cycle: ~180 B in candump form, ~430 B in MCAP with the decoded channels).
+LOG_BYTES_PER_CYCLE = 1000
+
+
+def _check_log_room(duration_s: float, rate_hz: float, n_files: int, out_dir: str) -> None:
+    """One error line before a run whose bus logs cannot fit on the disk at ``out_dir``."""
+    from drake_systems.simulate import check_room
+
+    check_room(f"--duration {duration_s:g} s", 0.0, duration_s * rate_hz * LOG_BYTES_PER_CYCLE * n_files, out_dir)
+
+
 @click.group()
 def bridge() -> None:
     """The rig on a CAN bus: simulated drive (drive), controller node, gateway logger (log), run."""
@@ -331,6 +343,7 @@ def run(scheme, road, duration_s, out_dir, timing, rate_hz, interface, channel, 
     if not duration_s > 0:
         raise ConfigError(f"--duration must be positive, got {duration_s:g}")
     _overrides(set_items)  # validate before starting anything
+    _check_log_room(duration_s, rate_hz, len(formats), out_dir)
     summary = run_bridge(RunConfig(scheme=scheme, road=road, duration_s=duration_s,
                                    out_dir=out_dir, timing=timing, rate_hz=rate_hz,
                                    interface=interface, channel=channel, bitrate=bitrate,
