@@ -195,6 +195,7 @@ def sweep(ctx, schemes, roads, vary, set_items, samples, seed, duration_s, windo
     spec = make_spec(_split(schemes), _split(roads), vary, sets, duration_s=duration_s, samples=samples, seed=seed,
                      window_s=window_s)
     cases = expand(spec)
+    _check_cases(cases, duration_s, serial=serial, scheduler=scheduler, n_workers=n_workers)
     if dry_run:
         click.echo(f"{len(cases)} cases")
         for case in cases[:10]:
@@ -226,6 +227,30 @@ def sweep(ctx, schemes, roads, vary, set_items, samples, seed, duration_s, windo
             click.echo(f"failed {row['case_key']} ({row['scheme']}, {row['road']}): {row['error']}", err=True)
         if len(bad) > 5:
             click.echo(f"... {len(bad) - 5} more failed cases in {out_dir}/results.parquet (column error)", err=True)
+
+
+def _check_cases(cases, duration_s: float, *, serial: bool, scheduler: str | None, n_workers: int | None) -> None:
+    """Before any case runs: every case's parameters in their ranges (the same check as
+    ``pals simulate --set``), and the cases running at once fit in this machine's memory."""
+    import os
+
+    from drake_systems.parameters import check_values
+    from drake_systems.simulate import check_room, run_size_bytes
+
+    checked = set()
+    for case in cases:
+        if case.overrides in checked:
+            continue
+        checked.add(case.overrides)
+        try:
+            check_values(dict(case.overrides), source="--set/--vary")
+        except KeyError as exc:
+            raise ConfigError(f"{exc.args[0]} (see `pals model` for the names)") from None
+    if scheduler is None and cases:  # a remote cluster's memory is not ours to measure
+        parallel = 1 if serial else min(len(cases), n_workers or os.cpu_count() or 1)
+        memory, _ = run_size_bytes(duration_s)
+        at_once = f" ({parallel} cases at once)" if parallel > 1 else ""
+        check_room(f"--duration {duration_s:g} s{at_once}", memory * parallel, 0.0, None)
 
 
 def _parse_sets(items) -> dict[str, float]:

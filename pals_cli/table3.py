@@ -384,7 +384,10 @@ def table3(as_json: bool, figures_dir: str | None, set_items, quick: bool, case_
 
         if not Path(model_file).is_file():
             raise ConfigError(f"--calibrated {model_file}: no such file")
-        load_parameter_file(model_file)  # validated before any simulation
+        from drake_systems.parameters import Parameters
+
+        # the file, and --set on top of it, validated before any simulation
+        Parameters().with_overrides({**load_parameter_file(model_file), **overrides}, source="--calibrated/--set")
     out_dir = Path(figures_dir) if figures_dir else None
 
     def progress(r):
