@@ -58,7 +58,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from can_bridge.netns import NetworkNamespace, unavailable_reason  # noqa: E402
-SAMPLE = REPO.parent / "shared" / "samples" / "rig-2hz-sample.log"  # shared/ beside the repo
+SAMPLE = REPO / "tests" / "files" / "rig-2hz-sample.log"  # 5 s of the rig bus, candump -L
 DOC = REPO / "docs" / "reliability.md"
 PY = sys.executable
 MCAST = "239.74.163.2"  # python-can's default udp_multicast group (IPv4), only ever in our netns
@@ -955,6 +955,18 @@ def soak_one(args, rate: int, extra_traffic: bool) -> None:
 
 # =============================================================================== report
 
+def shown_arg(arg: str) -> str:
+    """A command-line argument as the document shows it, naming no local path outside the
+    repository: a path inside it relative to the root (where the command runs), one outside it by
+    its file name."""
+    option, eq, value = arg.partition("=") if arg.startswith("--") else ("", "", arg)
+    if not os.path.isabs(value):
+        return arg
+    path = Path(value).resolve()
+    value = str(path.relative_to(REPO)) if path.is_relative_to(REPO) else path.name
+    return option + eq + value
+
+
 def write_doc(args, started: float) -> None:
     load = os.getloadavg()
     stamp = f"{_dt.datetime.now(_dt.timezone.utc):%Y-%m-%d %H:%M} UTC"
@@ -962,7 +974,7 @@ def write_doc(args, started: float) -> None:
         "# Reliability campaign",
         "",
         "Written by `bench/campaign.py` from the figures it measured (do not edit by hand; rerun "
-        "it). Run: `python bench/campaign.py " + " ".join(sys.argv[1:]) + "` on "
+        "it). Run: `python bench/campaign.py " + " ".join(map(shown_arg, sys.argv[1:])) + "` on "
         f"{_dt.datetime.now(_dt.timezone.utc):%Y-%m-%d %H:%M} UTC, {os.cpu_count()} cores, load "
         f"average {load[0]:.1f} at the end (a shared machine: real-time figures are upper bounds "
         f"of a quiet gateway), {time.monotonic() - started:.0f} s in all.",

@@ -2,7 +2,7 @@
 
 Deterministic (seeded), so ``tests/test_convert.py`` can check the committed files are what
 this script makes. ``rig_small.log``: 20 SYNC periods of the rig bus at 200 Hz in the schema
-of shared/spec/can-schema.md. ``rig_small_bad.log``: the same with a line that does not
+of tests/files/can-schema.md. ``rig_small_bad.log``: the same with a line that does not
 parse, a frame with an identifier outside the schema and a rig I/O frame of wrong length.
 """
 

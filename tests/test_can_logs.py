@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -15,8 +13,7 @@ from can_bridge.decode import FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE, FLAG_TX, F
 from can_bridge.logs import (
     FORMATS, parse_candump_bytes, read_can_log, read_frames, write_candump, write_frames,
 )
-
-SAMPLE = Path(__file__).resolve().parents[1] / ".." / "shared" / "samples" / "rig-2hz-sample.log"
+from repo_files import SAMPLE_LOG as SAMPLE
 
 
 def _rms(x: np.ndarray) -> float:
@@ -65,8 +62,6 @@ def _assert_same(a: Frames, b: Frames, *, ignore_flags: int = 0, atol_s: float =
 # ------------------------------------------------------------------ the sample log
 
 def test_sample_log_decodes_to_the_readme_figures():
-    if not SAMPLE.exists():
-        pytest.skip(f"sample log not found at {SAMPLE}")
     log = read_can_log(SAMPLE)
     assert log.counts == {"decoded": 5100, "unknown_id": 0, "bad_length": 0, "non_data": 0,
                           "total": 5100, "unparsed_lines": 0}
@@ -82,8 +77,6 @@ def test_sample_log_decodes_to_the_readme_figures():
 
 
 def test_sample_log_parses_like_python_can():
-    if not SAMPLE.exists():
-        pytest.skip(f"sample log not found at {SAMPLE}")
     import can
 
     ours = read_frames(SAMPLE).frames
@@ -92,8 +85,6 @@ def test_sample_log_parses_like_python_can():
 
 
 def test_candump_writer_reproduces_the_sample_byte_for_byte(tmp_path):
-    if not SAMPLE.exists():
-        pytest.skip(f"sample log not found at {SAMPLE}")
     out = tmp_path / "again.log"
     write_candump(read_frames(SAMPLE).frames, out)
     assert out.read_bytes() == SAMPLE.read_bytes()

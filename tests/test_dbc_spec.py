@@ -1,4 +1,4 @@
-"""The DBC and EDS in can_bridge encode exactly the rig CAN schema (shared/spec/can-schema.md).
+"""The DBC and EDS in can_bridge encode exactly the rig CAN schema (tests/files/can-schema.md).
 
 The spec's markdown tables are parsed here, row by row and field by field, and every
 identifier, length, byte offset, type, signedness and scale factor is compared with the DBC;
@@ -10,22 +10,19 @@ from __future__ import annotations
 import configparser
 import math
 import re
-from pathlib import Path
 
 import pytest
 
 from analysis import schema
 from can_bridge.dbc import DBC_PATH, EDS_PATH, accepted_lengths, load_dbc
+from repo_files import CAN_SCHEMA as SPEC
 
-SPEC = Path(__file__).resolve().parents[1] / ".." / "shared" / "spec" / "can-schema.md"
 TYPES = {"U8": (8, False), "U16": (16, False), "U32": (32, False),
          "I8": (8, True), "I16": (16, True), "I32": (32, True)}
 NODE_IDS = (1, 2)
 
 
 def _spec_text() -> str:
-    if not SPEC.exists():
-        pytest.skip(f"CAN spec not found at {SPEC} (the tests hold the DBC against it)")
     return SPEC.read_text(encoding="utf-8")
 
 
@@ -133,7 +130,7 @@ def test_dbc_has_exactly_the_spec_frames():
     assert all(not m.is_extended_frame for m in db.messages)  # 11-bit identifiers
 
 
-@pytest.mark.parametrize("frame", _spec_frames(SPEC.read_text()) if SPEC.exists() else [],
+@pytest.mark.parametrize("frame", _spec_frames(SPEC.read_text(encoding="utf-8")),
                          ids=lambda f: f"0x{f['cob_id']:03X}")
 def test_dbc_row_matches_spec(frame):
     text = _spec_text()
@@ -242,6 +239,38 @@ def test_eds_pdo_agrees_with_dbc(comm, mapping, name):
             assert s.name == "drive_tpdo2_reserved"
         bit += length
     assert bit == 8 * msg.length
+
+
+@pytest.mark.parametrize("comm", ["1400", "1401", "1800", "1801"])
+def test_eds_pdo_matches_the_spec_row(comm):
+    """Each drive PDO of the EDS: COB-ID, mapped objects, bit layout and signedness as the spec's row."""
+    eds, text = _eds(), _spec_text()
+    cob_id = _int(eds[f"{comm}sub1"]["DefaultValue"], node_id=1)
+    (row,) = [f for f in _spec_frames(text) if f["cob_id"] == cob_id]
+    mapping = f"{int(comm, 16) + 0x200:04X}"  # 0x1400 -> 0x1600, 0x1800 -> 0x1A00
+    entries = [_int(eds[f"{mapping}sub{k}"]["DefaultValue"])
+               for k in range(1, _int(eds[f"{mapping}sub0"]["DefaultValue"]) + 1)]
+    assert len(entries) == len(row["fields"])
+    bit = 0
+    for entry, (offset, bits, signed, _unit, obj) in zip(entries, row["fields"]):
+        index, length = entry >> 16, entry & 0xFF
+        assert (bit, length) == (8 * offset, bits), (comm, offset)
+        if obj is None:  # "U8 reserved": the EDS maps the UNSIGNED8 dummy object
+            assert index == 0x0005 and not signed
+        else:
+            assert f"0x{index:04X}" == obj
+            assert EDS_TYPES[_int(eds[f"{index:04X}"]["DataType"])] == (bits, signed), obj
+        bit += length
+    assert bit == 8 * max(row["lengths"])
+
+
+def test_eds_rated_values_and_heartbeat_match_the_spec():
+    eds, text = _eds(), _spec_text()
+    current_A, torque_Nm = _rated(text)
+    heartbeat_ms = int(re.search(r"every (\d+) ms", text).group(1))
+    assert _int(eds["6075"]["DefaultValue"]) == round(current_A * 1000)  # rated current, mA
+    assert _int(eds["6076"]["DefaultValue"]) == round(torque_Nm * 1000)  # rated torque, mN*m
+    assert _int(eds["1017"]["DefaultValue"]) == heartbeat_ms  # producer heartbeat time, ms
 
 
 def test_dbc_file_is_the_packaged_one():

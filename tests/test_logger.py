@@ -1,7 +1,7 @@
 """The gateway logger: every format written and read back, counters, bus load, SIGINT, SIGKILL.
 
 The SIGINT/SIGKILL tests run the real ``pals bridge log`` command in a fresh interpreter with
-pydrake blocked; a thread of that interpreter replays the shared 5-s sample rig log on python-can's
+pydrake blocked; a thread of that interpreter replays the 5-s sample rig log on python-can's
 in-process ``virtual`` bus at its recorded pace (no network traffic at all).
 """
 
@@ -23,16 +23,14 @@ import pytest
 
 from can_bridge.logger import GatewayLogger, frame_bits
 from can_bridge.logs import read_frames
+from repo_files import SAMPLE_LOG as SAMPLE
 
 REPO = Path(__file__).resolve().parents[1]
-SAMPLE = Path(__file__).resolve().parents[2] / "shared" / "samples" / "rig-2hz-sample.log"
 SMALL = REPO / "tests" / "files" / "rig_small.log"
 FORMATS = (".log", ".asc", ".blf", ".trc", ".mcap")
 
 
 def sample_messages(path: Path = SAMPLE) -> list[can.Message]:
-    if not path.exists():
-        pytest.skip(f"{path} not present")
     return list(read_frames(path).frames.to_messages())
 
 
@@ -166,8 +164,6 @@ FEEDER = textwrap.dedent("""
 
 
 def start_logger(tmp_path: Path, outs: list[Path]) -> tuple[subprocess.Popen, Path]:
-    if not SAMPLE.exists():
-        pytest.skip(f"{SAMPLE} not present")
     progress = tmp_path / "progress"
     proc = subprocess.Popen([sys.executable, "-c", FEEDER, str(SAMPLE), str(progress),
                              f"feed-{os.getpid()}", *map(str, outs)],

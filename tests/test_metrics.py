@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -17,8 +15,9 @@ from analysis.frames import add_derived_signals, can_messages_to_topics, load_lo
 from analysis.mcap_io import McapLogWriter
 from analysis.schema import BODY, DRIVE, SUSPENSION, TIME, WHEEL
 from drake_systems.parameters import Parameters
+from repo_files import SAMPLE_LOG
 
-SAMPLE = str(Path(__file__).resolve().parents[2] / "shared" / "samples" / "rig-2hz-sample.log")
+SAMPLE = str(SAMPLE_LOG)
 
 
 # ---------------------------------------------------------------- ISO 2631-1 W_k -----------
@@ -263,14 +262,13 @@ def test_metrics_of_a_synthetic_log(tmp_path):
     assert set(m) == set(metrics.METRICS)
 
 
-@pytest.mark.skipif(not os.path.exists(SAMPLE), reason="shared sample log not present")
 def test_shared_sample_log_matches_the_independent_decoder():
     log = load_log(SAMPLE)
     assert log.source == "can"
     assert log.frames["decoded"] == 5100 and log.frames["unknown_id"] == 0 and log.frames["bad_length"] == 0
     assert len(log.topics[BODY.name]) == 1000
     m, _ = metrics.compute_metrics(log.topics, current_limit_A=7.5)
-    # shared/samples/README.md: figures of an independent decoder over the whole record
+    # tests/files/rig-2hz-sample.md: figures of an independent decoder over the whole record
     assert m["sprung_acceleration_rms_m_s2"] == pytest.approx(1.9981, abs=1e-4)
     assert m["suspension_deflection_rms_mm"] == pytest.approx(10.7652, abs=1e-4)
     assert m["iq_peak_A"] == pytest.approx(2.355, abs=1e-3)

@@ -49,7 +49,6 @@ def rows():
     campaign.ROWS.clear()
 
 
-@pytest.mark.skipif(not campaign.SAMPLE.exists(), reason="shared rig sample not present")
 def test_one_sigkill_of_the_logger_leaves_every_file_readable(rows, capsys):
     campaign.part_kill9(_Args())
     assert [r["test"] for r in rows] == ["kill -9 logger, .mcap", "kill -9 logger, .blf",
@@ -62,7 +61,6 @@ def _can_mount_tmpfs() -> bool:
     return os.geteuid() == 0 and shutil.which("mount") is not None
 
 
-@pytest.mark.skipif(not campaign.SAMPLE.exists(), reason="shared rig sample not present")
 @pytest.mark.skipif(not _can_mount_tmpfs(), reason="mounting a tmpfs needs root")
 def test_disk_full_is_one_clear_error_and_what_was_written_stays_readable(rows):
     campaign.part_diskfull(_Args())

@@ -20,9 +20,10 @@ from click.testing import CliRunner
 from analysis.mcap_io import McapLogWriter
 from analysis.schema import BODY, DRIVE, SUSPENSION
 from pals_cli.main import cli
+from repo_files import SAMPLE_LOG
 
 GOLDEN = Path(__file__).parent / "files" / "report_golden.json"
-SAMPLE = str(Path(__file__).resolve().parents[2] / "shared" / "samples" / "rig-2hz-sample.log")
+SAMPLE = str(SAMPLE_LOG)
 K_E, R_S = 0.51, 0.6  # Parameters defaults: torque constant [N*m/A], stator resistance [ohm]
 
 
@@ -212,13 +213,12 @@ def test_truncated_mcap_reports_what_was_lost_and_the_rest(tmp_path):
     assert entry["metrics"]["sprung_acceleration_rms_m_s2"] == pytest.approx(1 / math.sqrt(2), rel=0.01)
 
 
-@pytest.mark.skipif(not os.path.exists(SAMPLE), reason="shared sample log not present")
 def test_shared_sample_log_report():
     result = _run(SAMPLE, "--json")
     assert result.exit_code == 0, result.output
     (entry,) = json.loads(result.stdout)["logs"]
     assert entry["frames"] == {"decoded": 5100, "unknown_id": 0, "bad_length": 0}
-    # independent decoder's figures, shared/samples/README.md
+    # independent decoder's figures, tests/files/rig-2hz-sample.md
     assert entry["metrics"]["sprung_acceleration_rms_m_s2"] == pytest.approx(1.9981, abs=1e-4)
     assert entry["metrics"]["suspension_deflection_rms_mm"] == pytest.approx(10.7652, abs=1e-4)
     assert entry["metrics"]["iq_peak_A"] == pytest.approx(2.355, abs=1e-3)
@@ -284,7 +284,6 @@ def test_report_leaves_the_can_bridge_logger_as_it_found_it(tmp_path):
     assert logging.getLogger("can_bridge").level == before
 
 
-@pytest.mark.skipif(not os.path.exists(SAMPLE), reason="shared sample log not present")
 def test_a_can_log_and_its_mcap_conversion_give_the_same_metrics(tmp_path):
     import importlib.util
 

@@ -21,8 +21,8 @@ from analysis.report import build_report
 from can_bridge.decode import Frames
 from can_bridge.logs import ENGINE_ENV, _read_candump_streamed, read_can_log, write_candump
 from can_bridge.dbc import load_dbc
+from repo_files import SAMPLE_LOG as SAMPLE
 
-SAMPLE = Path(__file__).resolve().parents[2] / "shared" / "samples" / "rig-2hz-sample.log"
 REPO = Path(__file__).resolve().parents[1]
 
 

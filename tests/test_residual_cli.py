@@ -16,10 +16,9 @@ from pals_cli.main import cli
 
 sys.path.insert(0, str(Path(__file__).parent))
 import residual_logs as RL  # noqa: E402
+from repo_files import SAMPLE_LOG as SAMPLE  # noqa: E402
 
 pytestmark = pytest.mark.slow
-
-SAMPLE = Path(__file__).resolve().parents[2] / "shared" / "samples" / "rig-2hz-sample.log"
 
 #: The effect and the candidates it is most easily confused with (keeps each run short); the
 #: full candidate list runs on the clean logs and on one effect log below.
@@ -115,9 +114,7 @@ def test_saved_model_runs_in_pals_simulate(tmp_path):
 
 
 def test_shared_sample_log_runs_through():
-    """The shared 5 s rig sample (velocity-feedback torque control, no metadata) is replayed."""
-    if not SAMPLE.exists():
-        pytest.skip("shared sample not present")
+    """The 5 s rig sample (velocity-feedback torque control, no metadata) is replayed."""
     res = _run(SAMPLE)
     assert res.exit_code == 0, res.output
     assert "total (mean)" in res.stdout

@@ -24,6 +24,7 @@ from analysis.errors import ConfigError
 from analysis.sweep import SweepProgress, execute_case, run_sweep
 from analysis.sweep_cases import SweepCase, expand, make_spec, parse_vary
 from analysis.sweep_store import ResultStore
+from repo_files import SAMPLE_LOG
 
 # ------------------------------------------------------------------------------------------
 # case runners (pure functions of the case; they run on the workers)
@@ -437,12 +438,15 @@ def test_sweep_cli_end_to_end_with_the_real_runner(tmp_path, monkeypatch):
     assert len(df) == 4 and (df["status"] == "ok").all() and (out / "results.csv").exists()
     assert set(METRICS) <= set(df.columns)
     assert df["sprung_acceleration_rms_m_s2"].notna().all() and df["power_total_mean_W"].notna().all()
-    # a row from the cluster equals the same case run here, to the last digit
+    # a row from the cluster equals the same case run here, to rounding: in another process the
+    # same arithmetic may round differently in the last bits (numpy's SIMD reductions, for one,
+    # depend on memory alignment); seen: 1.1144770749847215 against ...7228 m/s^2, 1.2e-15
+    # relative. 1e-9 relative is far above that and far below what any change of case or model gives.
     case = next(c for c in expand(make_spec(["torque"], ["harmonic"], ["alpha=0.02"], duration_s=0.5)))
     here = W.run_case(case)
     row = df.set_index("case_key").loc[case.key]
     for k in METRICS:
-        assert (math.isnan(here[k]) and math.isnan(row[k])) or here[k] == row[k], k
+        assert row[k] == pytest.approx(here[k], rel=1e-9, abs=0, nan_ok=True), k
     # the same command again: nothing left to run
     again = CliRunner().invoke(cli, args)
     assert again.exit_code == 0 and "4 cases: 0 ok, 0 failed this run, 4 already done" in again.stdout
@@ -500,12 +504,9 @@ def test_report_parallel_gives_the_serial_report(cluster, tmp_path):
 
     from pals_cli.main import cli
 
-    sample = Path(__file__).resolve().parents[2] / "shared" / "samples" / "rig-2hz-sample.log"
-    if not sample.exists():
-        pytest.skip(f"shared rig sample not present ({sample})")
     logs = []
     for name in ("day1.log", "day2.log"):
-        (tmp_path / name).write_bytes(sample.read_bytes())
+        (tmp_path / name).write_bytes(SAMPLE_LOG.read_bytes())
         logs.append(str(tmp_path / name))
     (tmp_path / "broken.log").write_text("this is not candump\n")
     args = ["report", *logs, str(tmp_path / "broken.log"), "--baseline", logs[0], "--json", "--window", "1:4"]

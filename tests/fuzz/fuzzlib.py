@@ -536,7 +536,7 @@ def classify(fmt: str, path: Path) -> Outcome:
     except Exception as exc:  # noqa: BLE001 - this is what a fuzzer is for
         tb = traceback.extract_tb(exc.__traceback__)
         where = next((f"{Path(f.filename).name}:{f.lineno}" for f in reversed(tb)
-                      if "/work/main/" in f.filename or "site-packages" not in f.filename),
+                      if f.filename.startswith(str(REPO)) or "site-packages" not in f.filename),
                      f"{Path(tb[-1].filename).name}:{tb[-1].lineno}" if tb else "?")
         return Outcome("crash", f"{type(exc).__name__} at {where}: {str(exc)[:200]}")
 
