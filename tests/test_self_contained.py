@@ -209,7 +209,8 @@ def test_the_scan_sees_the_repository():
 
 
 def test_no_python_file_reaches_outside_the_repository():
-    problems = [p for f in _sources("python")
+    # this file is left out: its examples below are the forms it forbids
+    problems = [p for f in _sources("python") if f != PurePosixPath("tests/test_self_contained.py")
                 for p in python_problems((REPO / f).read_text(encoding="utf-8"), str(f))]
     assert problems == []
 
