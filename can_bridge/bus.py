@@ -51,6 +51,13 @@ def resolve_channel(interface: str, channel: str | None) -> str:
     return DEFAULT_CHANNELS.get(interface, DEFAULT_CHANNEL)
 
 
+def check_interface(interface: str) -> None:
+    """ConfigError (one line, python-can's list) unless python-can has an interface of that name."""
+    if interface not in can.VALID_INTERFACES:
+        raise ConfigError(f"unknown CAN interface {interface!r}; python-can knows: "
+                          f"{', '.join(sorted(can.VALID_INTERFACES))}")
+
+
 def make_bus(interface: str = DEFAULT_INTERFACE, channel: str | None = None,
              bitrate: int | None = None, fast_receive: bool = True, **kwargs: Any) -> can.BusABC:
     """Open a python-can bus; ConfigError (one line) if the interface/channel cannot be opened.
@@ -61,9 +68,7 @@ def make_bus(interface: str = DEFAULT_INTERFACE, channel: str | None = None,
     ``bitrate`` [bit/s] is passed to interfaces that set it at open time (e.g. ``pcan``,
     ``kvaser``); SocketCAN takes it from ``ip link`` and the virtual buses have none.
     """
-    if interface not in can.VALID_INTERFACES:
-        raise ConfigError(f"unknown CAN interface {interface!r}; python-can knows: "
-                          f"{', '.join(sorted(can.VALID_INTERFACES))}")
+    check_interface(interface)
     channel = resolve_channel(interface, channel)
     if bitrate is not None and interface not in _NO_BITRATE:
         kwargs["bitrate"] = int(bitrate)

@@ -51,7 +51,8 @@ from can_bridge.drive_node import (
     MODE_POSITION, MODE_TORQUE, RIG_TPDO1, RPDO1, RPDO2, TPDO1, TPDO2,
 )
 from can_bridge.nmt import (
-    HEARTBEAT_BASE, NMT_COB_ID, SYNC_COB_ID, HeartbeatConsumer, NmtCommand, NmtState,
+    HEARTBEAT_BASE, HEARTBEAT_PERIOD_S, NMT_COB_ID, SYNC_COB_ID, HeartbeatConsumer, NmtCommand,
+    NmtState, RunClock,
 )
 from can_bridge.realtime import CycleGc, wait_until
 
@@ -293,6 +294,16 @@ class ControllerNode:
         self.hb = HeartbeatConsumer()
         self.hb.watch(DRIVE_NODE_ID, self.cfg.heartbeat_timeout_s)
         self.hb.watch(RIG_IO_NODE_ID, self.cfg.heartbeat_timeout_s)
+        # lockstep: a second consumer on the run's time (the SYNC count, as a lockstep drive
+        # produces them); a node is lost only when silent on both clocks, so a drive producing
+        # on either (a wall-clock drive, or a lockstep one slower than real time) stays heard
+        self.run_clock: RunClock | None = None
+        self.hb_run: HeartbeatConsumer | None = None
+        if self.cfg.timing == "lockstep":
+            self.run_clock = RunClock("sync", self.cfg.period_s, HEARTBEAT_PERIOD_S)
+            self.hb_run = HeartbeatConsumer()
+            for node in (DRIVE_NODE_ID, RIG_IO_NODE_ID):
+                self.hb_run.watch(node, self.cfg.heartbeat_timeout_s)
         self._cycle: dict[int, dict[str, float]] = {}
         self._copies: dict[int, list[dict[str, float]]] = {}
         self._sync_counter = 0
@@ -344,6 +355,8 @@ class ControllerNode:
         else:
             ok = self._send(SYNC_COB_ID, data=b"")
         self.counts["syncs_sent"] += ok
+        if ok and self.run_clock is not None:
+            self.run_clock.on_sync(self.clock())
         return ok
 
     def _rpdo1(self, controlword: int, torque: float, angle: float) -> bool:
@@ -409,6 +422,8 @@ class ControllerNode:
         elif HEARTBEAT_BASE < fid <= HEARTBEAT_BASE + 0x7F:
             node = fid - HEARTBEAT_BASE
             state = self.codec.decode(fid, msg.data)["heartbeat_nmt_state"]
+            if self.hb_run is not None:
+                self.hb_run.on_heartbeat(node, int(state), self.run_clock.now(now))
             if self.hb.on_heartbeat(node, int(state), now):
                 self.counts["node_reboots"] += 1
                 log.warning("controller: node %d sent boot-up mid-run (rebooted)", node)
@@ -511,6 +526,8 @@ class ControllerNode:
     def _boot(self, stop: threading.Event) -> None:
         t0 = self.clock()
         self.hb.start(t0)
+        if self.hb_run is not None:
+            self.hb_run.start(self.run_clock.now(t0))
         while not stop.is_set():
             if all(w.state is not None for w in self.hb.nodes.values()):
                 break
@@ -764,6 +781,8 @@ class ControllerNode:
         if self._bus_off:
             return  # we hear nobody while off the bus; the bus-off deadline covers it
         lost = self.hb.expired(now)
+        if lost and self.hb_run is not None:
+            lost = [n for n in self.hb_run.expired(self.run_clock.now(now)) if n in lost]
         if lost:
             raise _Stop(EXIT_SAFETY, f"heartbeat of node(s) {lost} lost "
                                      f"(> {self.cfg.heartbeat_timeout_s} s)")

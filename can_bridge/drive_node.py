@@ -50,7 +50,9 @@ from can_bridge.cia402 import (
     Cia402StateMachine, CommandGuard, CommandLimits, EmcyCode, RpdoWatchdog, State,
 )
 from can_bridge.dbc import DRIVE_NODE_ID, RIG_IO_NODE_ID
-from can_bridge.nmt import HEARTBEAT_BASE, NMT_COB_ID, SYNC_COB_ID, NmtCommand, NmtSlave
+from can_bridge.nmt import (
+    HEARTBEAT_BASE, NMT_COB_ID, SYNC_COB_ID, NmtCommand, NmtSlave, RunClock,
+)
 from can_bridge.realtime import CycleGc
 
 log = logging.getLogger(__name__)
@@ -161,6 +163,9 @@ class DriveConfig:
     #: within ~4 % of total power at 5 (real-time default: each sub-step is a plant step)
     csp_substeps: int = 5
     heartbeat_period_s: float = 0.1
+    #: heartbeat producer time: "wall" (the node's clock) or "sync" (the SYNC count, for
+    #: --lockstep: the 0x1017 cycle kept in the controlled time; nmt.RunClock)
+    heartbeat_clock: str = "wall"
     #: a gap between two watchdog checks longer than the loop's tick + drain budget + this
     #: [s] is the drive's own stall; the excess is blind time (None: a tenth of a period)
     stall_allowance_s: float | None = None
@@ -204,6 +209,8 @@ class DriveNode:
         self.clock = clock
         self.nmt_drive = NmtSlave(DRIVE_NODE_ID, self.cfg.heartbeat_period_s)
         self.nmt_rig = NmtSlave(RIG_IO_NODE_ID, self.cfg.heartbeat_period_s)
+        self.run_clock = RunClock(self.cfg.heartbeat_clock, self.cfg.period_s,
+                                  self.cfg.heartbeat_period_s)
         self.counts = {k: 0 for k in DRIVE_COUNTERS}
         self._reset_application()
         # the plant's signals at rest (RigStepper: signals(); InertiaPlant: outputs())
@@ -312,6 +319,7 @@ class DriveNode:
                 if delay > 0.5 * self.cfg.period_s:
                     self.counts["late_syncs"] += 1
             self._on_sync(msg.data, now)
+            self.run_clock.on_sync(now)
         elif fid == RPDO1:
             if not self.nmt_drive.pdo_allowed:
                 self.counts["rpdo_not_operational"] += 1
@@ -481,8 +489,9 @@ class DriveNode:
     # -- time-driven duties ----------------------------------------------------------------
     def poll(self, now: float | None = None) -> None:
         now = self.clock() if now is None else now
+        t_run = self.run_clock.now(now)
         for nmt in (self.nmt_drive, self.nmt_rig):
-            for state in nmt.poll(now):
+            for state in nmt.poll(t_run):
                 self._send(HEARTBEAT_BASE + nmt.node_id, {"heartbeat_nmt_state": int(state)})
         if self.sm.torque_enabled and self._last_valid_rpdo_s is not None:
             if now - self._last_valid_rpdo_s > self.cfg.effective_sync_timeout_s:

@@ -27,6 +27,7 @@ SYNC's time plus its wall-clock offset within the period (at most 0.999 period).
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import os
@@ -448,3 +449,152 @@ def log_bus(bus, logger: GatewayLogger, stop, duration_s: float | None = None,
     finally:
         summary = logger.close()
     return summary
+
+
+# --------------------------------------------------------------------------------------------
+# t = 0 at the road's start
+# --------------------------------------------------------------------------------------------
+#: ``start_at`` of :func:`make_logger`: "first-frame" (t = 0 at the first frame received) or
+#: "enabled" (t = 0 at the road's start, :class:`RoadStartLogger`)
+START_AT = ("first-frame", "enabled")
+
+
+def operation_enabled(data: bytes) -> bool:
+    """A drive TPDO1 payload whose CiA 402 statusword (bytes 0-1) says OPERATION ENABLED."""
+    if len(data) < 2:
+        return False
+    return (int.from_bytes(data[:2], "little") & 0x6F) == 0x27
+
+
+class RoadStartLogger:
+    """Bus files whose t = 0 is the road's start; what came before it in a startup log.
+
+    The drive starts its plant and the road at the first SYNC after which it is in OPERATION
+    ENABLED (``DriveConfig.road_start``), and says so in the TPDO1 it sends right after that
+    SYNC. That SYNC opens ``main``'s files, so their first frame, t = 0 of every reader (and of
+    the SYNC-count time base), is the road's start, as t = 0 of ``pals simulate``. Frames
+    before it (boot-up, NMT, heartbeats, the enabling sequence) go to ``startup``, on its own
+    axis: no frame is lost, and no file needs a negative time stamp (candump readers and MCAP's
+    unsigned log times have none). The frames of the current SYNC cycle are held until its
+    TPDO1 shows whether this cycle is the road's start (at most ``max_cycle_frames``).
+
+    ``progress_path``: a small JSON file (frames, controlled cycles, controlled time [s])
+    rewritten at each flush, for ``pals bridge run``'s progress line.
+    """
+
+    def __init__(self, main: GatewayLogger, startup: GatewayLogger,
+                 progress_path: str | os.PathLike | None = None, max_cycle_frames: int = 4096):
+        self.main = main
+        self.startup = startup
+        self.period_s = main.period_s
+        self.progress_path = Path(progress_path) if progress_path else None
+        self.max_cycle_frames = int(max_cycle_frames)
+        self.started = False
+        self.frames = 0
+        self.syncs = 0             # SYNCs since the road's start (controlled cycles)
+        self._pending: list[can.Message] = []   # this cycle's frames, SYNC first
+        self._last_flush = time.monotonic()
+        self.summary: dict | None = None
+
+    @property
+    def stats(self) -> LoggerStats:
+        return self.main.stats
+
+    def on_message(self, msg: can.Message) -> None:
+        self.frames += 1
+        if self.started:
+            self._to_main(msg)
+            self._maybe_flush()
+            return
+        plain = not (msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id)
+        fid = msg.arbitration_id
+        if plain and fid == SYNC_COB_ID:
+            self._release()
+            self._pending = [msg]
+        elif plain and fid == TPDO1 and operation_enabled(bytes(msg.data or b"")):
+            self.started = True
+            for m in self._pending + [msg]:
+                self._to_main(m)
+            self._pending = []
+            log.info("logger: road start (drive operation enabled): t = 0 of %s",
+                     ", ".join(str(p) for p in self.main.paths))
+        elif self._pending:
+            self._pending.append(msg)
+            if len(self._pending) > self.max_cycle_frames:
+                self._release()
+        else:
+            self.startup.on_message(msg)
+        self._maybe_flush()
+
+    def _to_main(self, msg: can.Message) -> None:
+        if (msg.arbitration_id == SYNC_COB_ID and not msg.is_extended_id
+                and not msg.is_error_frame):
+            self.syncs += 1
+        self.main.on_message(msg)
+
+    def _release(self) -> None:
+        for m in self._pending:
+            self.startup.on_message(m)
+        self._pending = []
+
+    def _maybe_flush(self) -> None:
+        if time.monotonic() - self._last_flush >= self.main.flush_interval_s:
+            self.flush()
+
+    def progress(self) -> dict:
+        """Frames received, controlled cycles and controlled time [s] so far."""
+        return {"frames": self.frames, "started": self.started, "cycles": self.syncs,
+                "controlled_s": round(self.syncs * (self.period_s or 0.0), 6)}
+
+    def flush(self) -> None:
+        self._last_flush = time.monotonic()
+        self.startup.flush()
+        self.main.flush()
+        self._write_progress()
+
+    def _write_progress(self) -> None:
+        if self.progress_path is None:
+            return
+        tmp = self.progress_path.with_name(self.progress_path.name + ".partial")
+        try:
+            tmp.write_text(json.dumps(self.progress()) + "\n")
+            tmp.replace(self.progress_path)
+        except OSError as exc:  # progress is a convenience; the logs are what matters
+            log.debug("progress file: %s", exc)
+
+    def close(self) -> dict:
+        if self.summary is not None:
+            return self.summary
+        self._release()
+        startup = self.startup.close()
+        self.summary = dict(self.main.close())
+        self.summary["start_at"] = "enabled"
+        self.summary["road_started"] = self.started
+        self.summary["startup"] = startup
+        if not self.started:
+            log.warning("logger: the drive never reported operation enabled; every frame is in "
+                        "%s", ", ".join(str(p) for p in self.startup.paths))
+        self._write_progress()
+        return self.summary
+
+
+def make_logger(outputs, *, start_at: str = "first-frame", startup_outputs=(),
+                progress_path=None, **kwargs):
+    """The gateway logger for ``outputs``: t = 0 at the first frame, or (``start_at="enabled"``)
+    at the road's start with the frames before it in ``startup_outputs``."""
+    if start_at not in START_AT:
+        raise ConfigError(f"start-at must be one of {', '.join(START_AT)}, got {start_at!r}")
+    if start_at == "first-frame":
+        return GatewayLogger(outputs, **kwargs)
+    if not startup_outputs:
+        raise ConfigError("--start-at enabled needs a --startup-out file for the frames before "
+                          "the road's start")
+    main = GatewayLogger(outputs, **kwargs)
+    try:
+        kw = dict(kwargs)
+        kw["metadata"] = {**(kw.get("metadata") or {}), "part": "startup"}
+        startup = GatewayLogger(startup_outputs, **kw)
+    except BaseException:
+        main.close()
+        raise
+    return RoadStartLogger(main, startup, progress_path)

@@ -195,3 +195,44 @@ class HeartbeatConsumer:
                 w.lost = True
                 out.append(node_id)
         return out
+
+
+class RunClock:
+    """The run's time [s] that heartbeats are produced and consumed on.
+
+    ``mode="wall"``: the node's clock as given. ``mode="sync"`` (``--lockstep``, where the
+    controlled time runs at the pace of the SYNCs, not of the wall clock): each SYNC advances it
+    by one SYNC period ``period_s``; while no SYNC has come for ``idle_s`` of the node's clock
+    (boot, after the run, a stalled cycle) it follows that clock. A producer and a consumer on
+    this clock keep the declared 100 ms heartbeat cycle in the controlled time.
+    """
+
+    def __init__(self, mode: str = "wall", period_s: float = 0.005,
+                 idle_s: float = HEARTBEAT_PERIOD_S):
+        if mode not in ("wall", "sync"):
+            raise ValueError(f"run clock mode must be wall or sync, got {mode!r}")
+        self.mode = mode
+        self.period_s = float(period_s)
+        self.idle_s = float(idle_s)
+        self._t: float | None = None
+        self._last_clock: float | None = None
+        self._last_sync: float | None = None
+
+    def now(self, clock_s: float) -> float:
+        """The run time at the node's clock reading ``clock_s``."""
+        if self.mode == "wall":
+            return clock_s
+        if self._t is None:
+            self._t = clock_s
+        elif self._last_sync is None or clock_s - self._last_sync > self.idle_s:
+            self._t += max(0.0, clock_s - self._last_clock)
+        self._last_clock = clock_s
+        return self._t
+
+    def on_sync(self, clock_s: float) -> float:
+        """A SYNC was sent or received at ``clock_s``: one period more (sync mode)."""
+        t = self.now(clock_s)
+        if self.mode == "sync":
+            self._t = t + self.period_s
+            self._last_sync = clock_s
+        return self._t if self.mode == "sync" else t

@@ -8,7 +8,12 @@ the controller exits the drive and the logger get SIGINT and finalise their file
 frames, no second process.
 
 Output directory: ``bus.mcap`` (raw frames + decoded signals: ``pals report DIR/bus.mcap``),
-``bus.log`` (candump -L), ``drive.json``, ``controller.json``, ``logger.json``, ``run.json``.
+``bus.log`` (candump -L), ``startup.log``, ``drive.json``, ``controller.json``, ``logger.json``,
+``run.json``. The bus files start at the road's start, t = 0 as in ``pals simulate``: the SYNC
+after which the drive first reports OPERATION ENABLED (:class:`can_bridge.logger.RoadStartLogger`);
+``startup.log`` holds the frames before it (boot-up, NMT, the enabling sequence). With
+``--lockstep`` the time stamps are the controlled time (SYNC k at k periods), with
+``--realtime`` the receive times.
 
 This module also builds what the node commands need from their options: :func:`make_plant`
 (the Drake rig stepper, imported only when asked for) and :func:`make_law`.
@@ -26,6 +31,7 @@ import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Callable
 
 from analysis.errors import ConfigError
 
@@ -146,20 +152,38 @@ def _outputs(cfg: RunConfig) -> list[Path]:
     return [Path(cfg.out_dir) / f"bus{s}" for s in cfg.formats]
 
 
-def run_bridge(cfg: RunConfig) -> dict:
-    """Run the three nodes for ``cfg.duration_s`` of controlled time; returns the run summary."""
-    out = Path(cfg.out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+#: the frames before the road's start (boot-up, NMT, the enabling sequence): candump
+STARTUP_LOG = "startup.log"
+#: the logger's progress (frames, controlled cycles and time), rewritten 4 times a second
+PROGRESS_FILE = "logger.progress"
+
+
+#: seconds between two progress reports of :func:`run_bridge`
+PROGRESS_INTERVAL_S = 0.25
+
+
+def run_bridge(cfg: RunConfig, progress: Callable[[dict], None] | None = None) -> dict:
+    """Run the three nodes for ``cfg.duration_s`` of controlled time; returns the run summary.
+
+    ``progress``: called about every :data:`PROGRESS_INTERVAL_S` while the run goes with the
+    logger's count so far: ``frames`` received, ``cycles`` and ``controlled_s`` [s] since the
+    road's start (``started``: whether it has started).
+    """
+    from can_bridge.bus import check_interface
+
     if cfg.timing not in ("lockstep", "realtime"):
         raise ConfigError(f"timing must be lockstep or realtime, got {cfg.timing!r}")
+    check_interface(cfg.interface)  # before any node is started or any file made
+    out = Path(cfg.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
     if cfg.interface == "virtual":
-        summary = _run_threads(cfg)
+        summary = _run_threads(cfg, progress)
     else:
-        summary = _run_processes(cfg)
+        summary = _run_processes(cfg, progress)
     summary["wall_time_s"] = round(time.monotonic() - t0, 3)
     summary["config"] = {k: v for k, v in asdict(cfg).items() if k != "extra_env"}
-    summary["files"] = [str(p) for p in _outputs(cfg)]
+    summary["files"] = [str(p) for p in _outputs(cfg)] + [str(out / STARTUP_LOG)]
     try:
         (out / "run.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
     except OSError as exc:  # e.g. the disk the logs filled: the summary is still returned
@@ -169,11 +193,11 @@ def run_bridge(cfg: RunConfig) -> dict:
     return summary
 
 
-def _run_threads(cfg: RunConfig) -> dict:
+def _run_threads(cfg: RunConfig, progress=None) -> dict:
     from can_bridge.bus import make_bus
     from can_bridge.controller_node import ControllerConfig, ControllerNode
     from can_bridge.drive_node import DriveConfig, DriveNode
-    from can_bridge.logger import GatewayLogger, log_bus
+    from can_bridge.logger import log_bus, make_logger
     from drake_systems.parameters import parse_overrides
 
     try:
@@ -188,9 +212,12 @@ def _run_threads(cfg: RunConfig) -> dict:
     lock = cfg.timing == "lockstep"
     drive = DriveNode(buses[0], plant, DriveConfig(period_s=period,
                                                    sync_timeout_s=1.0 if lock else None,
-                                                   csp_substeps=20 if lock else 5))
-    logger = GatewayLogger(_outputs(cfg), time_base="sync" if lock else "wall", period_s=period,
-                           metadata=_metadata(cfg))
+                                                   csp_substeps=20 if lock else 5,
+                                                   heartbeat_clock="sync" if lock else "wall"))
+    logger = make_logger(_outputs(cfg), start_at="enabled",
+                         startup_outputs=[Path(cfg.out_dir) / STARTUP_LOG],
+                         time_base="sync" if lock else "wall", period_s=period,
+                         metadata=_metadata(cfg))
     ctl = ControllerNode(buses[1], law, ControllerConfig(
         rate_hz=cfg.rate_hz, timing=cfg.timing, duration_s=cfg.duration_s,
         sync_counter=cfg.sync_counter))
@@ -211,9 +238,20 @@ def _run_threads(cfg: RunConfig) -> dict:
                                name="pals-drive", daemon=True)
     t_log.start()
     t_drive.start()
+    done = threading.Event()
+    t_progress = None
+    if progress is not None:
+        def report() -> None:
+            while not done.wait(PROGRESS_INTERVAL_S):
+                progress(logger.progress())
+        t_progress = threading.Thread(target=report, name="pals-progress", daemon=True)
+        t_progress.start()
     try:
         res = ctl.run()
     finally:
+        done.set()
+        if t_progress is not None:
+            t_progress.join(1)
         time.sleep(0.05)
         stop_drive.set()
         t_drive.join(5)
@@ -254,14 +292,33 @@ def _spawn(args: list[str], cfg: RunConfig, name: str, out: Path) -> subprocess.
     return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err, env=env)
 
 
+def last_error_line(stderr_path: Path) -> str | None:
+    """The last ``error: ...`` line a node wrote to its stderr file (its own words), or None."""
+    try:
+        with open(stderr_path, "rb") as f:
+            f.seek(0, os.SEEK_END)
+            f.seek(max(0, f.tell() - 65536))  # the tail is enough: the error line is the last
+            lines = f.read().decode("utf-8", "replace").splitlines()
+    except OSError:
+        return None
+    for line in reversed(lines):
+        if line.startswith("error:"):
+            return line[len("error:"):].strip()
+    return None
+
+
 def _wait_file(path: Path, proc: subprocess.Popen, timeout_s: float, name: str) -> None:
     t_end = time.monotonic() + timeout_s
     while time.monotonic() < t_end:
         if path.exists():
             return
         if proc.poll() is not None:
+            stderr = path.parent / (name + ".stderr")
+            said = last_error_line(stderr)
+            if said:
+                raise ConfigError(f"{name}: {said}")
             raise ConfigError(f"{name} exited with code {proc.returncode} before it was ready "
-                              f"(see {path.parent / (name + '.stderr')})")
+                              f"(see {stderr})")
         time.sleep(0.02)
     raise ConfigError(f"{name} not ready within {timeout_s} s")
 
@@ -277,7 +334,14 @@ def _stop(proc: subprocess.Popen, timeout_s: float = 10.0) -> int:
     return proc.returncode
 
 
-def _run_processes(cfg: RunConfig) -> dict:
+def _read_progress(path: Path) -> dict | None:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None   # not written yet, or being replaced
+
+
+def _run_processes(cfg: RunConfig, progress=None) -> dict:
     out = Path(cfg.out_dir)
     bus = _bus_args(cfg)
     lock = ["--lockstep"] if cfg.timing == "lockstep" else ["--realtime"]
@@ -287,6 +351,8 @@ def _run_processes(cfg: RunConfig) -> dict:
         (out / f"{name}.ready").unlink(missing_ok=True)
     log_args = (["log"] + bus + [a for p in _outputs(cfg) for a in ("--out", str(p))]
                 + ["--time-base", "sync" if cfg.timing == "lockstep" else "wall"] + rate
+                + ["--start-at", "enabled", "--startup-out", str(out / STARTUP_LOG),
+                   "--progress-file", str(out / PROGRESS_FILE)]
                 + ["--summary", str(out / "logger.json"), "--ready-file", str(out / "logger.ready")]
                 + [a for k, v in _metadata(cfg).items() for a in ("--meta", f"{k}={v}")])
     rt = ["--rt-priority", str(cfg.rt_priority)] if cfg.rt_priority is not None else []
@@ -306,11 +372,20 @@ def _run_processes(cfg: RunConfig) -> dict:
         _wait_file(out / "drive.ready", procs["drive"], 60, "drive")
         procs["controller"] = _spawn(ctl_args, cfg, "controller", out)
         budget = 120 + cfg.duration_s * (20 if cfg.timing == "realtime" else 10)
-        try:
-            procs["controller"].wait(budget)
-        except subprocess.TimeoutExpired:
-            procs["controller"].kill()
-            procs["controller"].wait()
+        t_end = time.monotonic() + budget
+        while True:
+            try:
+                procs["controller"].wait(min(PROGRESS_INTERVAL_S, max(0.0, t_end - time.monotonic())))
+                break
+            except subprocess.TimeoutExpired:
+                if time.monotonic() >= t_end:
+                    procs["controller"].kill()
+                    procs["controller"].wait()
+                    break
+            if progress is not None:
+                p = _read_progress(out / PROGRESS_FILE)
+                if p is not None:
+                    progress(p)
         time.sleep(0.1)
         _stop(procs["drive"])
         time.sleep(0.1)

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import signal
+import sys
 import threading
 from pathlib import Path
 
@@ -194,7 +195,10 @@ def drive(interface, channel, bitrate, rate_hz, timing, plant, engine, road, see
                                                      rpdo_timeout_periods=rpdo_timeout_periods,
                                                      sync_timeout_s=sync_timeout_s, limits=limits,
                                                      csp_substeps=csp_substeps or (
-                                                         20 if timing == "lockstep" else 5)))
+                                                         20 if timing == "lockstep" else 5),
+                                                     heartbeat_clock=(
+                                                         "sync" if timing == "lockstep"
+                                                         else "wall")))
         _touch(ready_file)
         summary = node.run(stop, duration_s)
     finally:
@@ -268,15 +272,23 @@ def controller(interface, channel, bitrate, rate_hz, timing, scheme, law, durati
               help="Stop after this long [s] (default: until SIGINT/SIGTERM).")
 @click.option("--meta", "meta_items", multiple=True, metavar="KEY=VALUE",
               help="Metadata stored in the MCAP 'gateway_logger' record.")
+@click.option("--start-at", type=click.Choice(["first-frame", "enabled"]), default="first-frame",
+              show_default=True,
+              help="t = 0 of the --out files: the first frame, or the road's start (the SYNC "
+                   "after which the drive first reports operation enabled); with 'enabled' the "
+                   "frames before it go to the --startup-out files.")
+@click.option("--startup-out", "startup_outputs", multiple=True, metavar="FILE",
+              help="With --start-at enabled: file(s) for the frames before the road's start.")
 @click.option("--summary", "summary_path", default=None, metavar="FILE.json")
 @click.option("--ready-file", default=None, hidden=True)
+@click.option("--progress-file", default=None, hidden=True)
 @_log_rt_option
 @clean_errors
 def log_cmd(interface, channel, bitrate, outputs, time_base, rate_hz, duration_s, meta_items,
-            summary_path, ready_file, rt_priority, cpus):
+            start_at, startup_outputs, summary_path, ready_file, progress_file, rt_priority, cpus):
     """Gateway logger: every frame to candump/ASC/BLF/TRC and/or MCAP, with counters and bus load."""
     from can_bridge.bus import make_bus
-    from can_bridge.logger import GatewayLogger, log_bus
+    from can_bridge.logger import log_bus, make_logger
 
     _check_rate(rate_hz)
     meta = {}
@@ -286,9 +298,9 @@ def log_cmd(interface, channel, bitrate, outputs, time_base, rate_hz, duration_s
             raise ConfigError(f"--meta expects KEY=VALUE, got {item!r}")
         meta[k] = v
     stop = _stop_event()
-    logger = GatewayLogger(list(outputs), bitrate=bitrate, time_base=time_base,
-                           period_s=1.0 / rate_hz, metadata=meta,
-                           channel=channel or interface)
+    logger = make_logger(list(outputs), start_at=start_at, startup_outputs=list(startup_outputs),
+                         progress_path=progress_file, bitrate=bitrate, time_base=time_base,
+                         period_s=1.0 / rate_hz, metadata=meta, channel=channel or interface)
     try:
         rt = _set_rt_priority(rt_priority, cpus, "lockstep")  # lockstep: no default priority
         bus = make_bus(interface, channel, bitrate)
@@ -303,6 +315,40 @@ def log_cmd(interface, channel, bitrate, outputs, time_base, rate_hz, duration_s
         bus.shutdown()
     summary["realtime"] = rt
     _emit(summary, summary_path)
+
+
+def format_progress(p: dict, duration_s: float) -> str:
+    """The progress line of `pals bridge run`: controlled cycles and time [s], frames logged."""
+    frames = int(p.get("frames", 0))
+    if not p.get("started"):
+        return f"bridge run: starting, {frames} frames"
+    return (f"bridge run: {int(p.get('cycles', 0))} cycles, "
+            f"{float(p.get('controlled_s', 0.0)):.2f}/{duration_s:g} s controlled, {frames} frames")
+
+
+class _RunProgress:
+    """A one-line rich status on stderr while the run goes, only when stderr is a terminal."""
+
+    def __init__(self, duration_s: float, enabled: bool):
+        self.duration_s = duration_s
+        self._status = None
+        if enabled:
+            from rich.console import Console
+
+            self._status = Console(stderr=True).status(format_progress({}, duration_s))
+
+    def __enter__(self):
+        if self._status is not None:
+            self._status.start()
+            return self
+        return None   # run_bridge then skips progress reports altogether
+
+    def __call__(self, p: dict) -> None:
+        self._status.update(format_progress(p, self.duration_s))
+
+    def __exit__(self, *exc):
+        if self._status is not None:
+            self._status.stop()
 
 
 @bridge.command()
@@ -344,11 +390,13 @@ def run(scheme, road, duration_s, out_dir, timing, rate_hz, interface, channel, 
         raise ConfigError(f"--duration must be positive, got {duration_s:g}")
     _overrides(set_items)  # validate before starting anything
     _check_log_room(duration_s, rate_hz, len(formats), out_dir)
-    summary = run_bridge(RunConfig(scheme=scheme, road=road, duration_s=duration_s,
-                                   out_dir=out_dir, timing=timing, rate_hz=rate_hz,
-                                   interface=interface, channel=channel, bitrate=bitrate,
-                                   plant=plant, engine=engine, law=law, set_items=tuple(set_items), seed=seed,
-                                   formats=tuple(formats), rt_priority=rt_priority))
+    cfg = RunConfig(scheme=scheme, road=road, duration_s=duration_s, out_dir=out_dir,
+                    timing=timing, rate_hz=rate_hz, interface=interface, channel=channel,
+                    bitrate=bitrate, plant=plant, engine=engine, law=law,
+                    set_items=tuple(set_items), seed=seed, formats=tuple(formats),
+                    rt_priority=rt_priority)
+    with _RunProgress(duration_s, enabled=sys.stderr.isatty()) as progress:
+        summary = run_bridge(cfg, progress=progress)
     ctl = summary.get("controller") or {}
     click.echo(f"bridge run: {ctl.get('counts', {}).get('enabled_cycles', 0)} controlled cycles, "
                f"controller: {ctl.get('reason', 'no report')}; logs in {out_dir} "
