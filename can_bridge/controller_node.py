@@ -351,7 +351,7 @@ class ControllerNode:
     def _sync(self) -> bool:
         if self.cfg.sync_counter:
             self._sync_counter = self._sync_counter % 240 + 1
-            ok = self._send(SYNC_COB_ID, {"sync_counter": self._sync_counter})
+            ok = self._send(SYNC_COB_ID, data=bytes([self._sync_counter]))  # not a DBC signal
         else:
             ok = self._send(SYNC_COB_ID, data=b"")
         self.counts["syncs_sent"] += ok

@@ -60,16 +60,19 @@ def load_dbc(path: str | Path | None = None) -> Database:
 def accepted_lengths(message: Message) -> tuple[int, ...]:
     """Data lengths [bytes] a frame of ``message`` may have to be decoded.
 
-    The nominal length, and down to the message's ``MinDLC`` attribute where the DBC sets one
-    (SYNC: 0 or 1 byte, CiA 301). Signals beyond a shorter frame's data decode as 0.
+    The nominal length, down to the message's ``MinDLC`` and up to its ``MaxDLC`` attribute
+    where the DBC sets them (SYNC: declared with 0 bytes, 1 with the CiA 301 counter). Signals
+    beyond a shorter frame's data decode as 0; bytes beyond the nominal length are not decoded.
     """
     if isinstance(message, LayoutMessage):
         return message.lengths
     attributes = message.dbc.attributes if message.dbc is not None else {}
-    minimum = message.length
+    minimum = maximum = message.length
     if "MinDLC" in attributes:
         minimum = min(int(attributes["MinDLC"].value), message.length)
-    return tuple(range(minimum, message.length + 1))
+    if "MaxDLC" in attributes:
+        maximum = max(int(attributes["MaxDLC"].value), message.length)
+    return tuple(range(minimum, maximum + 1))
 
 
 # --------------------------------------------------------------------------- decode layout

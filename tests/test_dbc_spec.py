@@ -135,11 +135,14 @@ def test_dbc_has_exactly_the_spec_frames():
 def test_dbc_row_matches_spec(frame):
     text = _spec_text()
     m = load_dbc().get_message_by_frame_id(frame["cob_id"])
-    assert m.length == max(frame["lengths"])
+    # the DBC declares a frame's shortest form (SYNC: without its optional counter, as the
+    # bus sends it, so strict DBC decoders accept it) with the fields that fit in it
+    assert m.length == min(frame["lengths"])
     assert set(accepted_lengths(m)) == set(frame["lengths"])
-    assert len(m.signals) == len(frame["fields"])
+    fields = [f for f in frame["fields"] if f[0] + f[1] // 8 <= m.length]
+    assert len(m.signals) == len(fields)
     by_start = {s.start: s for s in m.signals}
-    for offset, bits, signed, unit_text, obj in frame["fields"]:
+    for offset, bits, signed, unit_text, obj in fields:
         s = by_start[8 * offset]  # little-endian: DBC start bit = LSB = byte offset * 8
         assert s.byte_order == "little_endian"
         assert s.length == bits, s.name

@@ -123,7 +123,8 @@ def test_unknown_ids_and_wrong_lengths_are_counted_and_skipped():
     assert res.counts == {"decoded": 4, "unknown_id": 2, "bad_length": 2, "non_data": 2,
                           "total": 10}
     assert sum(v for k, v in res.counts.items() if k != "total") == res.counts["total"]
-    assert res.messages["SYNC"]["sync_counter"].tolist() == [0, 5]
+    # the DBC declares SYNC without counter: both lengths decode, to no signal
+    assert list(res.messages["SYNC"]) == ["time_s"]
     assert res.messages["SYNC"]["time_s"].tolist() == [0.0, 0.001]
     rig = res.messages["RIG_IO_TPDO1"]
     assert rig["sprung_acceleration_m_s2"].tolist() == [1.0]  # 1000 x 0.001 m/s^2
