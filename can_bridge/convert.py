@@ -87,7 +87,7 @@ def convert_log(source: str | os.PathLike, output: str | os.PathLike, *, dbc=Non
             if len(frames) == 0:
                 raise LogFormatError(f"{src}: no CAN frames to convert"
                                      + (f" ({problems[0]})" if problems else ""))
-            write_frames(frames, partial)
+            write_frames(frames, partial, name=dst)  # a TRC header names the final file
             result = ConvertResult(str(src), str(dst), len(frames), counts=counts,
                                    problems=problems)
         os.replace(partial, dst)

@@ -43,11 +43,12 @@ from analysis import schema
 from analysis.errors import ConfigError
 from can_bridge.bus import DEFAULT_BITRATE, RigCodec
 from can_bridge.drive_node import RIG_TPDO1, RPDO1, RPDO2, TPDO1, TPDO2
+from can_bridge.logs import CandumpWriter
 from can_bridge.nmt import HEARTBEAT_BASE, NMT_COB_ID, SYNC_COB_ID
 
 log = logging.getLogger(__name__)
 
-#: frame file formats written with python-can's writers, by suffix
+#: frame file formats, by suffix (candump -L text: can_bridge.logs; the others: python-can's)
 FILE_SUFFIXES = (".log", ".asc", ".blf", ".trc")
 MCAP_SUFFIX = ".mcap"
 #: uncompressed BLF container / MCAP chunk [bytes]: at the rig's ~60 kB/s (BLF) and ~300 kB/s
@@ -129,7 +130,7 @@ class GatewayLogger:
                 elif s == ".trc":
                     self._writers.append((s, can.TRCWriter(str(p), channel=1)))
                 else:
-                    self._writers.append((s, can.CanutilsLogWriter(str(p), channel=channel)))
+                    self._writers.append((s, CandumpWriter(p, channel=channel)))
         except BaseException:
             self._close_writers()
             raise
@@ -139,6 +140,7 @@ class GatewayLogger:
         self._sync_wall: float | None = None
         self._first_sync_s = 0.0
         self._last_t = -1.0
+        self._dated_shift_s: float | None = None
         self._cycle: dict[int, dict[str, float]] = {}
         self._cycle_time: float | None = None
         self._mode = math.nan
@@ -221,8 +223,19 @@ class GatewayLogger:
                                    is_extended_id=msg.is_extended_id,
                                    is_remote_frame=msg.is_remote_frame,
                                    is_error_frame=msg.is_error_frame, dlc=msg.dlc)
+        if self._dated_shift_s is None:
+            # ASC, BLF and TRC date their header from the first frame and store times from
+            # it: on the sync time base (times from 0) they get the run's time on the wall
+            # clock of that frame, so the header gives the day of the run, not 1970-01-01
+            self._dated_shift_s = wall - t if self.time_base == "sync" else 0.0
+        dated_msg = file_msg
+        if self._dated_shift_s:
+            dated_msg = can.Message(timestamp=t + self._dated_shift_s, arbitration_id=fid,
+                                    data=data, is_extended_id=msg.is_extended_id,
+                                    is_remote_frame=msg.is_remote_frame,
+                                    is_error_frame=msg.is_error_frame, dlc=msg.dlc)
         for suffix, w in self._writers:
-            w.on_message_received(file_msg)
+            w.on_message_received(file_msg if suffix == ".log" else dated_msg)
             if suffix == ".blf" and st.frames == 1:
                 _rewrite_blf_header(w)
         if self.mcap is not None:

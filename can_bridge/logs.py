@@ -23,6 +23,7 @@ import stat
 import struct
 import zlib
 from dataclasses import dataclass, field
+from datetime import datetime, timezone
 from pathlib import Path
 from typing import Callable, Iterable, Iterator
 
@@ -711,20 +712,70 @@ def read_candump(path: str | Path, chunk_bytes: int | None = None,
     return parser.result()
 
 
-def write_candump(frames: Frames, path: str | Path, *, direction: bool = False) -> None:
-    """Write candump ``-L`` text as python-can's CanutilsLogWriter does (``(%f)`` microsecond
-    timestamps, 3/8 hex digit identifiers, upper-case payload, ``R`` for remote frames).
+#: Digits of whole seconds candump -L writes at least (``(%010lu.%06lu)``, can-utils candump.c).
+CANDUMP_SECONDS_DIGITS = 10
+
+
+def write_candump(frames: Frames, path: str | Path) -> None:
+    """Write the lines can-utils' ``candump -L`` writes: ``(SSSSSSSSSS.UUUUUU) chan ID#DATA``.
+
+    Whole seconds zero-padded to 10 digits, microseconds (rounded as ``%f`` rounds), 3 / 8 upper
+    hex digits for 11- / 29-bit identifiers, upper-case payload, ``R`` (``R<dlc>``) for remote
+    frames, no direction column (candump adds one only with ``-x``). The bridge's logger writes
+    the same lines one at a time (:class:`CandumpWriter`).
 
     Vectorized: every line is laid out in fixed slots of a byte matrix and the unused slots
-    are dropped in one boolean compaction. ``direction`` appends python-can's `` R``/`` T``.
+    are dropped in one boolean compaction.
     """
     path = Path(path)
     with open(path, "wb") as fh:
         for lo in range(0, len(frames), 1 << 20):
-            fh.write(_candump_bytes(frames.take(slice(lo, lo + (1 << 20))), direction))
+            fh.write(_candump_bytes(frames.take(slice(lo, lo + (1 << 20)))))
 
 
-def _candump_bytes(frames: Frames, direction: bool) -> bytes:
+def candump_line(timestamp: float, channel: str, arbitration_id: int, data: bytes = b"", *,
+                 dlc: int | None = None, is_extended_id: bool = False,
+                 is_remote_frame: bool = False, is_error_frame: bool = False) -> str:
+    """One ``candump -L`` line (with its newline), the form of :func:`write_candump`."""
+    sign = "-" if timestamp < 0 else ""
+    # '%0*.6f' pads the whole seconds with zeros; the rounding is '%f''s (of the exact value)
+    stamp = f"{sign}{abs(timestamp):0{CANDUMP_SECONDS_DIGITS + 7}.6f}"
+    if is_error_frame:
+        return f"({stamp}) {channel} {CAN_ERR_FLAG | CAN_ERR_BUSERROR:08X}#\n"
+    ident = f"{arbitration_id:08X}" if is_extended_id else f"{arbitration_id:03X}"
+    if is_remote_frame:
+        n = len(data) if dlc is None else dlc
+        return f"({stamp}) {channel} {ident}#R{n if n else ''}\n"
+    return f"({stamp}) {channel} {ident}#{bytes(data).hex().upper()}\n"
+
+
+class CandumpWriter:
+    """candump ``-L`` text written message by message: a python-can listener
+    (``on_message_received``, ``stop``, ``file``) with the lines of :func:`write_candump`.
+
+    ``channel``: the interface name of a message without one (an integer channel n is
+    written ``can<n>``, as python-can's CanutilsLogWriter writes it).
+    """
+
+    def __init__(self, path: str | Path, channel: str = "can0"):
+        self.channel = channel
+        self.file = open(path, "w", encoding="ascii", newline="\n")
+
+    def on_message_received(self, msg) -> None:
+        channel = self.channel if msg.channel is None else msg.channel
+        if isinstance(channel, int) or str(channel).isdigit():
+            channel = f"can{channel}"
+        self.file.write(candump_line(
+            msg.timestamp or 0.0, str(channel), msg.arbitration_id, bytes(msg.data or b""),
+            dlc=msg.dlc, is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame,
+            is_error_frame=msg.is_error_frame))
+
+    def stop(self) -> None:
+        if not self.file.closed:
+            self.file.close()
+
+
+def _candump_bytes(frames: Frames) -> bytes:
     n = len(frames)
     if n == 0:
         return b""
@@ -750,7 +801,8 @@ def _candump_bytes(frames: Frames, direction: bool) -> bytes:
     int_digits = 19  # 10**18 is the largest power of ten in int64
     pow10 = 10 ** np.arange(int_digits - 1, -1, -1, dtype=np.int64)
     idig = (whole[:, None] // pow10[None, :]) % 10
-    n_int = 1 + (whole[:, None] >= pow10[None, :-1]).sum(axis=1)
+    n_int = np.maximum(1 + (whole[:, None] >= pow10[None, :-1]).sum(axis=1),
+                       CANDUMP_SECONDS_DIGITS)  # zero-padded as candump pads
     fdig = (frac[:, None] // (10 ** np.arange(5, -1, -1, dtype=np.int64))[None, :]) % 10
     err = (frames.flags & FLAG_ERROR) != 0
     wide = ((frames.flags & FLAG_EXTENDED) != 0) | err
@@ -760,7 +812,6 @@ def _candump_bytes(frames: Frames, direction: bool) -> bytes:
     data_nib = np.empty((n, 16), np.int64)
     data_nib[:, 0::2] = frames.data >> 4
     data_nib[:, 1::2] = frames.data & 15
-    tx = (frames.flags & FLAG_TX) != 0
 
     cols: list[np.ndarray] = []
     keep: list[np.ndarray] = []
@@ -789,9 +840,6 @@ def _candump_bytes(frames: Frames, direction: bool) -> bytes:
     put(ord("R"), rtr)
     put(frames.dlc[:, None] + np.uint8(48), rtr & (frames.dlc > 0))  # "R3": remote, DLC 3
     put(hexd[data_nib], ~rtr[:, None] & (np.arange(16)[None, :] < 2 * frames.dlc[:, None]))
-    if direction:
-        put(ord(" "), ~err)
-        put(np.where(tx, ord("T"), ord("R")).astype(np.uint8)[:, None], ~err)
     put(ord("\n"))
     matrix = np.concatenate(cols, axis=1)
     mask = np.concatenate([np.broadcast_to(k, c.shape) for k, c in zip(keep, cols)], axis=1)
@@ -981,24 +1029,27 @@ def _read_python_can(path: Path) -> ParsedLog:
     return ParsedLog(Frames.from_messages(messages), unparsed, problems)
 
 
-def _write_python_can(frames: Frames, path: Path) -> None:
+def _write_python_can(frames: Frames, path: Path, name: Path | None = None) -> None:
     import can
 
     suffix = path.suffix.lower()
     first = float(frames.timestamp[0]) if len(frames) else 0.0
     if suffix == ".asc":
-        writer = can.ASCWriter(str(path), channel=1)
         # The ASC header holds the start time to the millisecond: anchor the (microsecond)
         # relative timestamps on a whole millisecond so absolute times survive the round trip.
-        writer.log_event("pals convert", timestamp=np.floor(first * 1000) / 1000)
+        start = np.floor(first * 1000) / 1000
+        writer = dated_asc_writer(path, start)
+        writer.log_event("pals convert", timestamp=start)
     elif suffix == ".blf":
-        writer = can.BLFWriter(str(path), channel=1)
+        writer = can.BLFWriter(str(path), channel=1)  # dated from its first frame
     elif suffix == ".trc":
-        writer = can.TRCWriter(str(path), channel=1)
+        writer = can.TRCWriter(str(path), channel=1)  # dated from its first frame
+        # the header names the file; a conversion writes a temporary one first
+        writer.filepath = str(Path(name or path).resolve())
     elif suffix == ".mf4":
         if can.io.mf4.asammdf is None:
             raise LogFormatError(f"{path}: writing MF4 needs asammdf (pip install asammdf)")
-        writer = can.MF4Writer(str(path))
+        writer = dated_mf4_writer(path, first)
     else:  # pragma: no cover
         raise LogFormatError(f"{path}: no writer for {suffix}")
     try:
@@ -1009,9 +1060,46 @@ def _write_python_can(frames: Frames, path: Path) -> None:
         writer.stop()
 
 
+def dated_asc_writer(path: str | Path, start_s: float, channel: int = 1):
+    """python-can's ASCWriter whose ``date`` line is ``start_s`` [s, Unix time] (python-can's
+    is the moment the file is opened); its ``Begin Triggerblock`` is dated from the first
+    frame or event, as python-can dates it."""
+    import can
+
+    class DatedASCWriter(can.ASCWriter):
+        def __init__(self, file, **kwargs):
+            self._date_line = datetime.fromtimestamp(start_s)  # local time, as python-can's
+            super().__init__(file, **kwargs)
+
+        def _format_header_datetime(self, dt: datetime) -> str:
+            # called first for the date line (from __init__), then for the trigger block
+            date, self._date_line = self._date_line, None
+            return super()._format_header_datetime(date or dt)
+
+    return DatedASCWriter(str(path), channel=channel)
+
+
+def dated_mf4_writer(path: str | Path, start_s: float):
+    """python-can's MF4Writer with its header start time at ``start_s`` [s, Unix time].
+
+    python-can's sets the header to the moment the file is opened and stores every frame's
+    time relative to it; a log recorded earlier then reads (in asammdf, against the header)
+    at large negative times. The header start and the writer's time origin are set together,
+    as asammdf's author advises (python-can issue 1629).
+    """
+    import can
+
+    writer = can.MF4Writer(str(path))
+    writer._mdf.header.start_time = datetime.fromtimestamp(start_s, timezone.utc)
+    writer._start_time = writer.last_timestamp = start_s
+    return writer
+
+
 #: suffix -> (reader, writer, description)
-FORMATS: dict[str, tuple[Callable[[Path], ParsedLog], Callable[[Frames, Path], None], str]] = {
-    ".log": (lambda p: read_candump(p), lambda f, p: write_candump(f, p), "candump -L text"),
+FORMATS: dict[str, tuple[Callable[[Path], ParsedLog], Callable[[Frames, Path, Path | None], None],
+                         str]] = {
+    ".log": (lambda p: read_candump(p), lambda f, p, name=None: write_candump(f, p),
+             "candump -L text"),
     ".asc": (_read_python_can, _write_python_can, "Vector ASCII"),
     ".blf": (_read_python_can, _write_python_can, "Vector binary logging format"),
     ".trc": (_read_python_can, _write_python_can, "PEAK trace"),
@@ -1049,8 +1137,9 @@ def read_frames(path: str | Path) -> ParsedLog:
     return parsed
 
 
-def write_frames(frames: Frames, path: str | Path) -> None:
-    """Write ``frames`` to ``path`` in the format of its suffix."""
+def write_frames(frames: Frames, path: str | Path, *, name: str | Path | None = None) -> None:
+    """Write ``frames`` to ``path`` in the format of its suffix. ``name``: the file name a
+    header gives (TRC names its file), when ``path`` is a temporary file renamed to it."""
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix not in FORMATS:
@@ -1058,7 +1147,7 @@ def write_frames(frames: Frames, path: str | Path) -> None:
                              f"known: {', '.join(FORMATS)}")
     if path.is_dir():
         raise LogFormatError(f"{path}: is a directory")
-    FORMATS[suffix][1](frames, path)
+    FORMATS[suffix][1](frames, path, None if name is None else Path(name))
 
 
 @dataclass

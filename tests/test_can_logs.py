@@ -293,28 +293,129 @@ def test_candump_parser_matches_python_can_on_random_lines(rows):
     _assert_same(parsed.frames, theirs)
 
 
-@settings(max_examples=20, deadline=None)
+def _candump_L(t: float, ext: bool, ident: int, data: bytes, kind: str, dlc: int) -> str:
+    """The line can-utils' ``candump -L`` writes (candump.c ``sprint_timestamp``, lib.c
+    ``snprintf_canframe``): ``(%010llu.%06llu) `` seconds and microseconds, the interface,
+    3 / 8 upper hex identifier digits, '#', upper hex data or ``R``/``R<dlc>``; no direction
+    (only ``-x`` adds one). Microseconds: the exact binary time rounded half-even, as '%f'."""
+    from decimal import ROUND_HALF_EVEN, Decimal
+
+    us = int(Decimal(t).quantize(Decimal("0.000001"), rounding=ROUND_HALF_EVEN) * 1_000_000)
+    stamp = f"({us // 1_000_000:010d}.{us % 1_000_000:06d}) vcan0 "
+    if kind == "error":
+        return stamp + "20000080#\n"  # CAN_ERR_FLAG | CAN_ERR_BUSERROR
+    head = f"{ident:08X}#" if ext else f"{ident:03X}#"
+    if kind == "remote":
+        return stamp + head + "R" + (str(dlc) if dlc else "") + "\n"
+    return stamp + head + data.hex().upper() + "\n"
+
+
+@settings(max_examples=30, deadline=None)
 @given(st.lists(st.tuples(
-    st.floats(0, 2e9, allow_nan=False), st.booleans(), st.integers(0, 0x1FFFFFFF),
-    st.binary(max_size=8), st.sampled_from(["data", "remote", "error"]), st.booleans(),
+    st.one_of(st.floats(0, 2e9, allow_nan=False), st.floats(0, 100, allow_nan=False)),
+    st.booleans(), st.integers(0, 0x1FFFFFFF), st.binary(max_size=8),
+    st.sampled_from(["data", "remote", "error"]), st.integers(0, 8), st.booleans(),
 ), min_size=1, max_size=40))
-def test_candump_writer_matches_python_can_byte_for_byte(tmp_path_factory, rows):
+def test_both_candump_writers_write_the_lines_candump_L_writes(tmp_path_factory, rows):
+    """``write_candump`` (pals convert) and ``CandumpWriter`` (the bridge's logger) write the
+    same bytes, each line the one ``candump -L`` writes, and python-can reads them back."""
     import can
 
-    rows = sorted(rows)  # python-can's writer clamps timestamps that go backwards
-    # remote frames with DLC 0: for DLC > 0 we write candump's "R<dlc>" where python-can
-    # writes "R" and loses the DLC (its reader does read "R<dlc>")
-    messages = [can.Message(timestamp=t, arbitration_id=ident if ext else ident & 0x7FF,
-                            is_extended_id=ext, data=data if kind == "data" else None,
-                            is_remote_frame=kind == "remote", is_error_frame=kind == "error",
-                            dlc=len(data) if kind == "data" else 0, is_rx=not tx,
-                            channel="vcan0")
-                for t, ext, ident, data, kind, tx in rows]
+    from can_bridge.logs import CandumpWriter
+
+    rows = [(t, ext, ident if ext else ident & 0x7FF, data if kind == "data" else b"", kind,
+             len(data) if kind == "data" else dlc if kind == "remote" else 0, tx)
+            for t, ext, ident, data, kind, dlc, tx in rows]
+    messages = [can.Message(timestamp=t, arbitration_id=ident, is_extended_id=ext,
+                            data=data or None, is_remote_frame=kind == "remote",
+                            is_error_frame=kind == "error", dlc=dlc, is_rx=not tx)
+                for t, ext, ident, data, kind, dlc, tx in rows]
     folder = tmp_path_factory.mktemp("w")
-    theirs, ours = folder / "theirs.log", folder / "ours.log"
-    writer = can.CanutilsLogWriter(str(theirs), channel="vcan0")
+    bulk, streamed = folder / "convert.log", folder / "logger.log"
+    write_candump(Frames.from_messages(messages, channel="vcan0"), bulk)
+    writer = CandumpWriter(streamed, channel="vcan0")
     for m in messages:
         writer.on_message_received(m)
     writer.stop()
-    write_candump(Frames.from_messages(messages), ours, direction=True)
-    assert ours.read_bytes() == theirs.read_bytes()
+    expected = "".join(_candump_L(t, ext, ident, data, kind, dlc)
+                       for t, ext, ident, data, kind, dlc, _ in rows)
+    assert bulk.read_text() == expected
+    assert streamed.read_bytes() == bulk.read_bytes()
+    # python-can's reader takes the lines; the times it reads are the microseconds written
+    back = Frames.from_messages(can.CanutilsLogReader(str(bulk)), channel="vcan0")
+    ours = read_frames(bulk).frames
+    _assert_same(ours, back)
+    # half a microsecond of rounding, and the float64 spacing of the times read
+    err = np.abs(back.timestamp - np.array([r[0] for r in rows]))
+    assert np.all(err <= 5e-7 + 2 * np.spacing(np.abs(back.timestamp)))
+
+
+def test_reader_reads_candump_lines_with_and_without_a_direction_flag(tmp_path):
+    """python-can's writer ends a line with ' R' (received) or ' T' (sent); candump -L and our
+    writers end it after the data. Both read to the same frames; ' T' marks a sent frame."""
+    import can
+
+    odd = odd_frames()
+    odd.dlc[1] = 0  # python-can writes a remote frame as "R" without its DLC
+    frames = Frames.concatenate([rig_frames(20), odd])
+    ours = tmp_path / "ours.log"
+    write_candump(frames, ours)
+    assert not any(line.endswith((" R", " T")) for line in ours.read_text().splitlines())
+    theirs = tmp_path / "python-can.log"
+    writer = can.CanutilsLogWriter(str(theirs), channel="vcan0")
+    for m in frames.to_messages():
+        writer.on_message_received(m)
+    writer.stop()
+    lines = theirs.read_text().splitlines()
+    assert sum(line.endswith(" R") for line in lines) == len(frames) - 2  # error frame: none
+    assert sum(line.endswith(" T") for line in lines) == 1
+    for path in (ours, theirs):
+        parsed = read_frames(path)
+        assert parsed.unparsed_lines == 0, parsed.problems
+        _assert_same(parsed.frames, frames, ignore_flags=FLAG_TX if path == ours else 0,
+                     atol_s=5e-7)
+    assert read_frames(theirs).frames.flags[len(frames) - 3] & FLAG_TX
+
+
+# ------------------------------------------------------------------ the bridge logger's files
+
+def test_bridge_logger_dates_its_headers_from_the_first_frame_on_the_sync_time_base(tmp_path):
+    """A lockstep run logs the run's time (from 0 s). ASC, BLF and TRC headers carry the wall
+    clock of the first frame (the run's day, not 1970-01-01) and the frames' times from it are
+    the run's time, as in the candump log beside them."""
+    from datetime import datetime
+
+    import can
+
+    from can_bridge.logger import GatewayLogger
+    from repo_files import FILES
+
+    frames = read_frames(FILES / "rig_small.log").frames
+    wall0 = 1797012345.678912  # the wall clock of the first frame received
+    frames.timestamp = frames.timestamp - frames.timestamp[0] + wall0
+    outs = {s: tmp_path / f"bus{s}" for s in (".log", ".asc", ".blf", ".trc")}
+    logger = GatewayLogger(list(outs.values()), time_base="sync", period_s=0.005)
+    for m in frames.to_messages():
+        logger.on_message(m)
+    logger.close()
+    run = read_frames(outs[".log"]).frames.timestamp
+    assert run[0] == 0.0 and run[-1] < 1.0  # the run's time
+
+    lines = outs[".asc"].read_text().splitlines()
+    local = datetime.fromtimestamp(wall0)
+    stamp = local.strftime("%a %b %d %H:%M:%S") + f".{local.microsecond // 1000} {local.year}"
+    assert f"Begin Triggerblock {stamp}" in lines[:5]
+    offsets = [m.timestamp for m in can.ASCReader(str(outs[".asc"]))]  # relative to the start
+    np.testing.assert_allclose(offsets, run, rtol=0, atol=2e-6)
+
+    reader = can.TRCReader(str(outs[".trc"]))
+    trc = [m.timestamp for m in reader]
+    start = reader.start_time.timestamp()
+    assert start == pytest.approx(wall0, abs=1e-5)
+    np.testing.assert_allclose(np.array(trc) - start, run, rtol=0, atol=2e-6)
+    assert f";   {outs['.trc'].resolve()}" in outs[".trc"].read_text().splitlines()[:6]
+
+    reader = can.BLFReader(str(outs[".blf"]))
+    assert reader.start_timestamp == pytest.approx(wall0, abs=1e-3)  # BLF: ms in its header
+    blf = np.array([m.timestamp for m in reader])
+    np.testing.assert_allclose(blf - blf[0], run, rtol=0, atol=2e-6)

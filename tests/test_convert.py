@@ -121,3 +121,82 @@ def test_convert_runs_with_pydrake_blocked(tmp_path):
                           env={**os.environ, "PYTHONPATH": str(REPO)})
     assert proc.returncode == 0, proc.stderr
     assert out.exists() and "wrote" in proc.stdout
+
+
+# ------------------------------------------------------------------ dated headers
+
+def _shifted_sample(tmp_path: Path, first_s: float) -> Path:
+    """rig_small.log with its first frame at ``first_s`` [s] (the other frames as far after)."""
+    from can_bridge.logs import write_candump
+
+    frames = read_frames(FILES / "rig_small.log").frames
+    frames.timestamp = frames.timestamp - frames.timestamp[0] + first_s
+    path = tmp_path / "src.log"
+    write_candump(frames, path)
+    return path
+
+
+@pytest.mark.parametrize("first_s", [1797012345.678912, 0.5])
+def test_convert_to_mf4_asammdf_reads_the_frames_at_their_times(tmp_path, first_s):
+    """asammdf: the header starts at the first frame and the bus logging group's time stamps
+    are the frames' times from it (python-can's writer took the moment of writing as start:
+    -1.8e9 s for a log whose times start near 0)."""
+    from asammdf import MDF
+
+    from can_bridge.dbc import DBC_PATH
+
+    src = _shifted_sample(tmp_path, first_s)
+    out = tmp_path / "bus.mf4"
+    convert_log(src, out)
+    frames = read_frames(src).frames
+    mdf = MDF(out)
+    start = mdf.header.start_time.timestamp()
+    assert start == pytest.approx(frames.timestamp[0], abs=1e-6)
+    ids = mdf.get("CAN_DataFrame.ID", group=0)
+    assert ids.samples.tolist() == frames.arbitration_id.tolist()
+    assert ids.timestamps[0] == pytest.approx(0.0, abs=1e-6)
+    np.testing.assert_allclose(start + ids.timestamps, frames.timestamp, rtol=0, atol=1e-6)
+    # asammdf decodes the bus with the project's DBC: samples and times of the rig I/O TPDO1
+    signals = mdf.extract_bus_logging({"CAN": [(str(DBC_PATH), 0)]})
+    acc = signals.get("sprung_acceleration_m_s2")
+    rig = read_can_log(src).messages["RIG_IO_TPDO1"]
+    np.testing.assert_allclose(acc.samples, rig["sprung_acceleration_m_s2"], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(signals.header.start_time.timestamp() + acc.timestamps,
+                               rig["time_s"], rtol=0, atol=1e-6)
+
+
+def test_convert_dates_asc_and_trc_headers_from_the_first_frame(tmp_path):
+    """The ASC ``date`` and ``Begin Triggerblock`` lines and the TRC start time are the first
+    frame's; the TRC header names the file written, not its temporary name."""
+    from datetime import datetime, timedelta, timezone
+
+    import can
+
+    first = 1797012345.678912
+    src = _shifted_sample(tmp_path, first)
+    frames = read_frames(src).frames
+    asc, trc = tmp_path / "bus.asc", tmp_path / "bus.trc"
+    convert_log(src, asc)
+    convert_log(src, trc)
+
+    # ASC: local time to the millisecond (python-can reads it back as local time)
+    local = datetime.fromtimestamp(np.floor(first * 1000) / 1000)
+    stamp = local.strftime("%a %b %d %H:%M:%S") + f".{local.microsecond // 1000} {local.year}"
+    lines = asc.read_text().splitlines()
+    assert lines[0] == f"date {stamp}"
+    assert f"Begin Triggerblock {stamp}" in lines[:5]
+    back = list(can.ASCReader(str(asc), relative_timestamp=False))
+    np.testing.assert_allclose([m.timestamp for m in back], frames.timestamp, rtol=0, atol=2e-6)
+
+    # TRC 2.1: $STARTTIME in days since 1899-12-30 (UTC), the readable start time, the name
+    head = trc.read_text().splitlines()[:10]
+    assert f";   {trc.resolve()}" in head and not any("partial" in ln for ln in head)
+    days = float(next(ln for ln in head if ln.startswith(";$STARTTIME=")).split("=")[1])
+    epoch_1899 = datetime(1899, 12, 30, tzinfo=timezone.utc)
+    assert (epoch_1899 + timedelta(days=days)).timestamp() == pytest.approx(first, abs=1e-5)
+    utc = datetime.fromtimestamp(first, timezone.utc)
+    assert f";   Start time: {utc}" in head
+    reader = can.TRCReader(str(trc))
+    back = list(reader)
+    assert reader.start_time.timestamp() == pytest.approx(first, abs=1e-5)
+    np.testing.assert_allclose([m.timestamp for m in back], frames.timestamp, rtol=0, atol=2e-6)
