@@ -261,7 +261,8 @@ class RigCodec:
                            is_extended_id=False)
 
     def decode(self, frame_id: int, data: bytes) -> dict[str, float]:
-        """SI values of a frame whose length :meth:`length_ok` accepted (shorter SYNC: counter 0)."""
+        """SI values of a frame whose length :meth:`length_ok` accepted (signals past a shorter
+        frame's data are 0; bytes past the DBC's length, as a SYNC's counter, are not decoded)."""
         msg = self._by_id[frame_id]
         payload = bytes(data)
         if len(payload) < msg.length:
