@@ -1,0 +1,207 @@
+"""`pals bridge run` as a user sees it: one time axis with `pals simulate`, heartbeats at their
+declared cycle in lockstep, the output on a terminal and off it, and bad interfaces.
+
+Runs on python-can's in-process ``virtual`` bus (threads) with the protocol-test plant, except
+where a node process must die (there: a SocketCAN channel that does not exist, no traffic).
+The three-process runs on udp_multicast are in tests/test_bridge_netns.py.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import can
+import pytest
+from click.testing import CliRunner
+
+from can_bridge.drive_node import RIG_TPDO1, TPDO1
+from can_bridge.logger import GatewayLogger, RoadStartLogger, make_logger, operation_enabled
+from can_bridge.logs import read_frames
+from can_bridge.nmt import SYNC_COB_ID, RunClock
+from pals_cli.bridge import format_progress
+from pals_cli.main import cli
+
+PERIOD_S = 0.005
+
+
+def run_cli(args: list[str]):
+    return CliRunner().invoke(cli, ["bridge", "run", *args])
+
+
+def frames(path: Path) -> list[can.Message]:
+    return list(read_frames(path).frames.to_messages())
+
+
+def heartbeat_counts(msgs, t0: float, t1: float) -> dict[int, int]:
+    out = {1: 0, 2: 0}
+    for m in msgs:
+        if 0x701 <= m.arbitration_id <= 0x702 and t0 <= m.timestamp < t1:
+            out[m.arbitration_id - 0x700] += 1
+    return out
+
+
+# -- t = 0 at the road's start ------------------------------------------------------------------
+
+@pytest.mark.parametrize("timing", ["--lockstep", "--realtime"])
+def test_bus_log_starts_at_the_road_start_and_startup_keeps_the_rest(tmp_path, timing):
+    out = tmp_path / "run"
+    r = run_cli(["--scheme", "torque", "--plant", "inertia", "--law", "test", "--duration", "1",
+                 timing, "--out", str(out), "--format", ".log", "--format", ".mcap"])
+    assert r.exit_code == 0, r.output
+    bus, startup = frames(out / "bus.log"), frames(out / "startup.log")
+    # first frame: the SYNC that opened the first cycle with operation enabled, then its TPDO1
+    assert bus[0].arbitration_id == SYNC_COB_ID
+    assert bus[1].arbitration_id == TPDO1 and operation_enabled(bytes(bus[1].data))
+    # ... and no TPDO1 before it said so: the startup log has the enabling sequence
+    assert not any(m.arbitration_id == TPDO1 and operation_enabled(bytes(m.data)) for m in startup)
+    assert [m.arbitration_id for m in startup][:2] == [0x701, 0x702]          # boot-up
+    assert any(m.arbitration_id == TPDO1 for m in startup)                    # enabling
+    # no frame lost: the logger saw startup + bus frames
+    logger = json.loads((out / "run.json").read_text())["logger"]
+    assert logger["frames"] == len(bus) and logger["startup"]["frames"] == len(startup)
+    from analysis.frames import load_log
+
+    loaded = load_log(str(out / "bus.mcap"))
+    road = loaded.topics["/rig/road"]
+    # t = 0: the plant at rest at the road's start (the inertia plant's road is 13.75 mm sin(4 pi t))
+    assert road["time_s"].iloc[0] == 0.0 and road["road_position_m"].iloc[0] == 0.0
+    k = int(round(0.0625 / PERIOD_S)) if timing == "--lockstep" else None
+    if k is not None:
+        # lockstep: sample k at k periods of controlled time; the road's peak at 1/8 s
+        assert road["time_s"].iloc[k] == pytest.approx(k * PERIOD_S, abs=1e-9)
+        assert road["road_position_m"].iloc[k + 1] == pytest.approx(
+            0.01375 * math.sin(4 * math.pi * (k + 1) * PERIOD_S), abs=2e-5)
+
+
+def test_road_start_logger_holds_only_the_current_cycle(tmp_path):
+    """Frames go to the startup log as soon as a cycle is known not to be the road's start."""
+    lg = make_logger([tmp_path / "bus.log"], start_at="enabled",
+                     startup_outputs=[tmp_path / "startup.log"], time_base="sync",
+                     period_s=PERIOD_S)
+    assert isinstance(lg, RoadStartLogger)
+    t = [1000.0]
+
+    def msg(fid, data=b""):
+        t[0] += 0.001
+        return can.Message(timestamp=t[0], arbitration_id=fid, data=data, is_extended_id=False)
+
+    not_enabled = (0x0233).to_bytes(2, "little") + bytes(6)   # switched on
+    enabled = (0x0237).to_bytes(2, "little") + bytes(6)       # operation enabled
+    sent = [msg(0x701, b"\x00"), msg(SYNC_COB_ID), msg(TPDO1, not_enabled), msg(RIG_TPDO1, bytes(7))]
+    for m in sent:
+        lg.on_message(m)
+    assert len(lg._pending) == 3 and not lg.started
+    nxt = msg(SYNC_COB_ID)
+    lg.on_message(nxt)           # the previous cycle was not the start: released
+    assert lg._pending == [nxt] and lg.startup.stats.frames == 4
+    rest = [msg(TPDO1, enabled), msg(RIG_TPDO1, bytes(7)), msg(SYNC_COB_ID), msg(TPDO1, enabled)]
+    for m in rest:
+        lg.on_message(m)
+    summary = lg.close()
+    assert summary["road_started"] and summary["frames"] == 5 and summary["startup"]["frames"] == 4
+    bus = frames(tmp_path / "bus.log")
+    assert [m.arbitration_id for m in bus] == [SYNC_COB_ID, TPDO1, RIG_TPDO1, SYNC_COB_ID, TPDO1]
+    # sync time base: t = 0 at the start SYNC, the next SYNC one period later
+    assert bus[0].timestamp == 0.0 and bus[3].timestamp == pytest.approx(PERIOD_S, abs=1e-9)
+    assert [m.arbitration_id for m in frames(tmp_path / "startup.log")] == \
+        [0x701, SYNC_COB_ID, TPDO1, RIG_TPDO1]
+
+
+def test_road_start_logger_without_enable_keeps_every_frame_in_startup(tmp_path):
+    lg = make_logger([tmp_path / "bus.log"], start_at="enabled",
+                     startup_outputs=[tmp_path / "startup.log"])
+    for i in range(5):
+        lg.on_message(can.Message(timestamp=10.0 + i, arbitration_id=SYNC_COB_ID,
+                                  is_extended_id=False))
+    summary = lg.close()
+    assert not summary["road_started"] and summary["frames"] == 0
+    assert summary["startup"]["frames"] == 5 and len(frames(tmp_path / "startup.log")) == 5
+    assert isinstance(make_logger([tmp_path / "x.log"]), GatewayLogger)
+    with pytest.raises(Exception, match="startup-out"):
+        make_logger([tmp_path / "y.log"], start_at="enabled")
+
+
+# -- heartbeats in lockstep --------------------------------------------------------------------
+
+def test_lockstep_heartbeats_keep_their_declared_cycle_in_controlled_time(tmp_path):
+    """3 s of controlled time take well under 3 s of wall clock: the 100 ms producer time counts
+    in the run's time, so the log holds 3 s / 0.1 s heartbeats per node over [0, 3) s."""
+    out = tmp_path / "run"
+    duration = 3.0
+    r = run_cli(["--scheme", "torque", "--plant", "inertia", "--law", "test", "--duration",
+                 str(duration), "--out", str(out), "--format", ".log"])
+    assert r.exit_code == 0, r.output
+    run = json.loads((out / "run.json").read_text())
+    counts = heartbeat_counts(frames(out / "bus.log"), 0.0, duration)
+    expected = duration / 0.1
+    assert all(abs(n - expected) <= 1 for n in counts.values()), (counts, run["wall_time_s"])
+
+
+def test_run_clock_follows_syncs_and_the_wall_clock_when_they_stop():
+    c = RunClock("sync", period_s=0.005, idle_s=0.1)
+    assert c.now(50.0) == 50.0
+    for i in range(1, 21):                      # 20 SYNCs 1 ms apart on the wall clock
+        c.on_sync(50.0 + 0.001 * i)
+    # before the first SYNC the wall clock (1 ms), then 20 periods, not 20 ms
+    assert c.now(50.021) == pytest.approx(50.001 + 20 * 0.005, abs=1e-12)
+    assert c.now(50.1) == pytest.approx(50.101, abs=1e-12)   # within idle_s of a SYNC: held
+    assert c.now(50.3) == pytest.approx(50.301, abs=1e-12)   # SYNCs stopped: the wall clock
+    assert RunClock("wall").now(7.5) == 7.5
+
+
+# -- what the command prints --------------------------------------------------------------------
+
+def test_off_a_terminal_the_output_is_the_one_summary_line(tmp_path):
+    out = tmp_path / "run"
+    r = run_cli(["--scheme", "torque", "--plant", "inertia", "--law", "test", "--duration", "0.5",
+                 "--out", str(out), "--format", ".mcap"])
+    assert r.exit_code == 0, r.output
+    assert r.output == (f"bridge run: 100 controlled cycles, controller: duration reached; logs in "
+                        f"{out} (pals report {out / 'bus.mcap'})\n")
+
+
+def test_progress_line_and_its_reports(tmp_path):
+    assert format_progress({}, 3.0) == "bridge run: starting, 0 frames"
+    assert format_progress({"frames": 12, "started": False}, 3.0) == "bridge run: starting, 12 frames"
+    assert format_progress({"frames": 2341, "started": True, "cycles": 456, "controlled_s": 2.28},
+                           3.0) == "bridge run: 456 cycles, 2.28/3 s controlled, 2341 frames"
+    from can_bridge.run import RunConfig, run_bridge
+
+    seen: list[dict] = []
+    run_bridge(RunConfig(scheme="torque", plant="inertia", law="test", duration_s=3.0,
+                         out_dir=str(tmp_path / "run"), formats=(".log",)), progress=seen.append)
+    started = [p for p in seen if p["started"]]
+    assert started, seen
+    cycles = [p["cycles"] for p in started]
+    assert cycles == sorted(cycles)
+    assert all(p["controlled_s"] == pytest.approx(p["cycles"] * PERIOD_S) for p in started)
+
+
+# -- bad interfaces -----------------------------------------------------------------------------
+
+def test_unknown_interface_is_one_line_before_anything_starts(tmp_path):
+    out = tmp_path / "run"
+    r = run_cli(["--scheme", "torque", "--out", str(out), "--interface", "nonsense"])
+    assert r.exit_code == 2
+    lines = r.output.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: unknown CAN interface 'nonsense'")
+    # python-can's own list of interfaces
+    assert all(name in lines[0] for name in sorted(can.VALID_INTERFACES))
+    assert not out.exists()   # no node was started, no file made
+
+
+def test_a_node_that_dies_early_says_why_in_its_own_words(tmp_path):
+    """A known interface whose channel cannot be opened: the logger process exits 2; the run
+    prints that process's error line, not "exited with code 2 (see logger.stderr)"."""
+    out = tmp_path / "run"
+    r = run_cli(["--scheme", "torque", "--plant", "inertia", "--law", "test", "--out", str(out),
+                 "--interface", "socketcan", "--channel", "palsnosuch0"])
+    assert r.exit_code == 2
+    lines = r.output.strip().splitlines()
+    assert len(lines) == 1, r.output
+    assert lines[0].startswith("error: logger: cannot open CAN bus socketcan/palsnosuch0: ")
+    said = (out / "logger.stderr").read_text().strip().splitlines()[-1]
+    assert lines[0] == f"error: logger: {said[len('error: '):]}"
+    assert "exited with code" not in r.output and "Traceback" not in r.output
