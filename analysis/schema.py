@@ -135,7 +135,7 @@ NETWORK = _topic(
     "CiA 301 network management: NMT, SYNC, EMCY, heartbeats, sample counters.",
     ("nmt_command", "1", "NMT command specifier (0x01 start, 0x02 stop, 0x80, 0x81, 0x82)"),
     ("nmt_node_id", "1", "node-ID an NMT command addresses (0 = all)"),
-    ("sync_counter", "1", "SYNC counter 1..240 (0: SYNC without counter byte)"),
+    ("sync_counter", "1", "SYNC counter 1..240 (empty, NaN, where the SYNC carries no counter byte)"),
     ("heartbeat_nmt_state", "1", "NMT state in a heartbeat (0 boot-up, 4, 5 operational, 0x7F)"),
     ("emcy_error_code", "1", "EMCY error code"),
     ("emcy_error_register", "1", "EMCY error register (0x1001)"),
