@@ -1,18 +1,22 @@
 """MCAP logs of the PALS rig: a writer for ``pals simulate`` / the gateway logger, and a stream reader.
 
-Layout of a pals MCAP file (profile ``"pals"``):
+Layout of a pals MCAP file (the standard empty profile ``""``):
 
 * one channel per schema topic (:mod:`analysis.schema`), named like the topic (``/rig/body``),
   JSON message encoding, with a JSON schema Foxglove can plot: an object with ``time_s`` and one
-  number per signal. Every message is one sample of the whole topic (or of the subset of signals
-  the channel was registered with).
+  ``"type": "number"`` property per signal. Every message is one sample of the whole topic (or of
+  the subset of signals the channel was registered with).
 * raw CAN frames on ``/can/raw`` (fields ``time_s``, ``arbitration_id``, ``dlc``, ``data`` as a hex
   string, ``is_extended``, ``is_error``, ``is_remote``, ``channel``; a remote frame has no data,
   its ``dlc`` is the requested length; a file without ``is_remote`` reads as data frames).
 * metadata records (``name`` -> str:str dict), e.g. scheme, road, parameters, package version.
-* ``log_time`` = ``publish_time`` = ``round(time_s * 1e9)`` integer nanoseconds.
+* ``log_time`` = ``publish_time`` = ``round(time_s * 1e9)`` integer nanoseconds; messages are in
+  log-time order across channels (the writer merges what it is given between flushes).
 
-Non-finite values (NaN, +-inf) are written as JSON ``null`` (JSON has no NaN) and read back as NaN.
+A non-finite value (NaN, +-inf: a signal missing from that sample) is left out of its message:
+JSON has no NaN, and a ``null`` is not a number to a JSON-schema consumer. Plots skip the sample;
+the reader gives NaN for it, and for a schema property no message carries. Files of older pals
+versions (``"type": ["number", "null"]``, ``null`` values, profile ``"pals"``) read the same.
 
 The writer imports no pandas (the gateway logger runs on small boards); the reader imports pandas
 lazily inside :func:`read_mcap`. The reader frames the file's records itself, sequentially, and
@@ -32,6 +36,7 @@ import stat
 import struct
 import time
 import zlib
+from collections import Counter
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
@@ -44,13 +49,18 @@ if TYPE_CHECKING:  # pragma: no cover
 
 log = logging.getLogger(__name__)
 
-PROFILE = "pals"
+PROFILE = ""  # the standard profile: no extra conventions a reader must know
 RAW_CAN_TOPIC = "/can/raw"
 _MAGIC = b"\x89MCAP0\r\n"
 
 # Record opcodes of the MCAP spec (https://mcap.dev/spec).
 _OP_HEADER, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
-_OP_METADATA, _OP_DATA_END = 0x0C, 0x0F
+_OP_MESSAGE_INDEX, _OP_METADATA, _OP_DATA_END = 0x07, 0x0C, 0x0F
+
+#: messages encoded and written per step of the merge (bounds the memory of the JSON text)
+_MERGE_SLICE = 1 << 15
+#: single-message writes held before they are merged and written without waiting for a flush
+_MAX_PENDING_SINGLES = 1 << 18
 
 _RAW_CAN_FIELDS = ("time_s", "arbitration_id", "dlc", "data", "is_extended", "is_error", "is_remote",
                    "channel")
@@ -73,18 +83,24 @@ _RAW_CAN_SCHEMA = {
 
 
 def topic_json_schema(topic: Topic, signals: Sequence[str] | None = None) -> dict[str, Any]:
-    """Foxglove-plottable JSON schema of one topic: ``time_s`` plus one number per signal."""
+    """Foxglove-plottable JSON schema of one topic: ``time_s`` plus one number per signal.
+
+    One type string per property (Foxglove's JSON-schema parser accepts no type lists); a
+    signal absent from a message (non-finite sample) is simply not there.
+    """
     chosen = _select_signals(topic, signals)
     by_name = {s.name: s for s in topic.signals}
     props: dict[str, Any] = {TIME: {"type": "number", "description": "sample time [s]"}}
     for name in chosen:
         sig = by_name[name]
-        props[name] = {"type": ["number", "null"], "description": f"{sig.description} [{sig.unit}]"}
+        props[name] = {"type": "number",
+                       "description": f"{sig.description} [{sig.unit}]; absent when not finite"}
     return {
         "type": "object",
         "title": "pals" + topic.name.replace("/", "."),
         "description": topic.description,
         "properties": props,
+        "required": [TIME],
     }
 
 
@@ -99,16 +115,24 @@ def _select_signals(topic: Topic, signals: Sequence[str] | None) -> tuple[str, .
 
 def _ns(time_s: float) -> int:
     """Seconds -> integer nanoseconds (MCAP log_time); negative times are not representable."""
-    ns = round(time_s * 1e9)
-    if ns < 0:
-        raise ValueError(f"MCAP timestamps must be >= 0 s, got {time_s!r}")
-    return ns
+    time_s = float(time_s)
+    if not math.isfinite(time_s) or time_s < 0:
+        raise ValueError(f"MCAP timestamps must be finite and >= 0 s, got {time_s!r}")
+    return round(time_s * 1e9)
 
 
-def _num(x: float) -> str:
-    """One JSON number; non-finite -> null."""
-    x = float(x)
-    return repr(x) if math.isfinite(x) else "null"
+def _block_ns(name: str, t: "np.ndarray") -> "np.ndarray":
+    import numpy as np
+
+    if t.size and (not np.all(np.isfinite(t)) or t.min() < 0):
+        raise ValueError(f"{name}: sample times must be finite and >= 0 s")
+    return np.rint(t * 1e9).astype(np.int64)
+
+
+def _sample_json(names: Sequence[str], time_s: float, row: Sequence[float]) -> bytes:
+    """One sample as a JSON object; non-finite values are left out."""
+    body = "".join(f',"{n}":{x!r}' for n, x in zip(names, map(float, row)) if math.isfinite(x))
+    return f'{{"{TIME}":{float(time_s)!r}{body}}}'.encode()
 
 
 class _UnbufferedFile:
@@ -138,8 +162,138 @@ class _UnbufferedFile:
         self._f.close()
 
 
+# -- what the writer holds until it merges: one kind per way of writing -------------------------
+
+class _SampleBlock:
+    """``write_block`` samples, kept as the caller's arrays and encoded at the merge."""
+
+    __slots__ = ("channel_id", "names", "t", "v", "ns", "_templates")
+
+    def __init__(self, channel_id: int, names: tuple[str, ...], t, v, ns):
+        self.channel_id, self.names, self.t, self.v, self.ns = channel_id, names, t, v, ns
+        self._templates: dict[bytes, str] = {}
+
+    def _template(self, mask) -> str:
+        key = mask.tobytes()
+        tmpl = self._templates.get(key)
+        if tmpl is None:
+            # %r of a Python float is its shortest round-trip repr, i.e. valid JSON when finite
+            tmpl = ('{"' + TIME + '":%r'
+                    + "".join(f',"{n}":%r' for n, keep in zip(self.names, mask.tolist()) if keep) + "}")
+            self._templates[key] = tmpl
+        return tmpl
+
+    def take(self, rows) -> "_SampleBlock":
+        return _SampleBlock(self.channel_id, self.names, self.t[rows], self.v[rows], self.ns[rows])
+
+    def encode(self, rows) -> list[bytes]:
+        import numpy as np
+
+        t, v = self.t[rows], self.v[rows]
+        finite = np.isfinite(v)
+        if finite.all():
+            tmpl = self._template(np.ones(len(self.names), bool))
+            return [(tmpl % tuple(r)).encode() for r in np.column_stack([t, v]).tolist()]
+        # one template per pattern of missing signals (few per block: a signal not yet valid,
+        # a frame lost in a cycle), each filled with whole arrays
+        patterns, which = np.unique(finite, axis=0, return_inverse=True)
+        which = which.reshape(-1)
+        out = np.empty(len(rows), dtype=object)
+        for k, mask in enumerate(patterns):
+            sel = np.flatnonzero(which == k)
+            tmpl = self._template(mask)
+            out[sel] = [(tmpl % tuple(r)).encode()
+                        for r in np.column_stack([t[sel], v[sel][:, mask]]).tolist()]
+        return out.tolist()
+
+
+class _RawBlock:
+    """``write_raw_can_block`` frames, kept as arrays and encoded at the merge."""
+
+    __slots__ = ("channel_id", "t", "ids", "lens", "payload", "ext", "rtr", "chan", "ns")
+
+    def __init__(self, channel_id, t, ids, lens, payload, ext, rtr, chan, ns):
+        self.channel_id, self.t, self.ids, self.lens, self.payload = channel_id, t, ids, lens, payload
+        self.ext, self.rtr, self.chan, self.ns = ext, rtr, chan, ns
+
+    def take(self, rows) -> "_RawBlock":
+        return _RawBlock(self.channel_id, self.t[rows], self.ids[rows], self.lens[rows],
+                         self.payload[rows], self.ext[rows], self.rtr[rows], self.chan, self.ns[rows])
+
+    def encode(self, rows) -> list[bytes]:
+        out = []
+        chan = self.chan
+        t, ids, lens = self.t[rows].tolist(), self.ids[rows].tolist(), self.lens[rows].tolist()
+        ext, rtr, payload = self.ext[rows].tolist(), self.rtr[rows].tolist(), self.payload[rows]
+        for i, ts in enumerate(t):
+            n = lens[i]
+            out.append(
+                (f'{{"time_s":{ts!r},"arbitration_id":{ids[i]},"dlc":{n},'
+                 f'"data":"{"" if rtr[i] else payload[i, :n].tobytes().hex()}",'
+                 f'"is_extended":{"true" if ext[i] else "false"},"is_error":false,'
+                 f'"is_remote":{"true" if rtr[i] else "false"},"channel":{chan}}}').encode())
+        return out
+
+
+class _Singles:
+    """Messages of one channel written one at a time, already encoded."""
+
+    __slots__ = ("channel_id", "stamps", "payloads")
+
+    def __init__(self, channel_id: int):
+        self.channel_id = channel_id
+        self.stamps: list[int] = []
+        self.payloads: list[bytes] = []
+
+    @property
+    def ns(self):
+        import numpy as np
+
+        return np.asarray(self.stamps, dtype=np.int64)
+
+    def take(self, rows) -> "_Singles":
+        kept = _Singles(self.channel_id)
+        kept.stamps = [self.stamps[i] for i in rows.tolist()]
+        kept.payloads = self.encode(rows)
+        return kept
+
+    def encode(self, rows) -> list[bytes]:
+        p = self.payloads
+        return [p[i] for i in rows.tolist()]
+
+
+_PACKED_INDEX: Any = None
+
+
+def _packed_message_index():
+    """``mcap.records.MessageIndex`` kept and written as arrays (the library's writes 2 struct
+    calls per message: a third of the writer's time)."""
+    global _PACKED_INDEX
+    if _PACKED_INDEX is None:
+        import numpy as np
+        from mcap.records import MessageIndex
+
+        class PackedMessageIndex(MessageIndex):
+            """``records``: (log_time [ns], offset [bytes]) array pairs, one per write."""
+
+            def write(self, stream) -> None:
+                pairs = np.column_stack([np.concatenate([a for a, _ in self.records]),
+                                         np.concatenate([b for _, b in self.records])])
+                body = struct.pack("<HI", self.channel_id, pairs.nbytes) + pairs.astype("<u8").tobytes()
+                stream.write(struct.pack("<BQ", _OP_MESSAGE_INDEX, len(body)) + body)
+
+        _PACKED_INDEX = PackedMessageIndex
+    return _PACKED_INDEX
+
+
 class McapLogWriter:
     """Write a pals MCAP log (context manager).
+
+    Messages go to the file in log-time order across channels: what is written between two
+    flushes (``flush()``, the flush interval, ``close()``) is held, then merged by log time and
+    written. Blocks are held as the caller's arrays (not copied: do not change them before the
+    next flush) and encoded slice by slice during the merge, so the JSON text of a long run is
+    never in memory at once.
 
     :param path: output file.
     :param chunk_size: uncompressed chunk size [bytes]; a chunk is the unit a cut-short file loses.
@@ -147,11 +301,12 @@ class McapLogWriter:
     :param atomic: write to ``<path>.partial`` and rename to ``path`` on a clean close, so an
         interrupted run never leaves a half-written ``path`` (the ``.partial`` file is removed when
         the ``with`` block raises). ``atomic=False`` writes ``path`` in place, unbuffered, so the
-        file is readable after a SIGKILL up to its last complete chunk (for the CAN logger).
-    :param profile: MCAP header profile.
-    :param flush_interval_s: finish the open chunk when this much wall-clock time [s] has passed
-        since the last one (bounds what a crash of a slow logger loses). Default: 1 s when
-        ``atomic=False``, never otherwise.
+        file is readable after a SIGKILL up to its last flush.
+    :param profile: MCAP header profile (default the standard empty profile).
+    :param flush_interval_s: before a write, flush what is held when this much wall-clock time
+        [s] has passed since the last flush (bounds what a crash of a slow logger loses; a write
+        call's own messages are merged with the next ones). Default: 1 s when ``atomic=False``,
+        never otherwise; ``math.inf``: never.
     :param compression: ``"zstd"`` (default), ``"lz4"`` or ``"none"``.
     """
 
@@ -174,6 +329,8 @@ class McapLogWriter:
             chunk_size = 1024 * 1024 if atomic else 64 * 1024
         if flush_interval_s is None and not atomic:
             flush_interval_s = 1.0
+        if flush_interval_s is not None and math.isinf(flush_interval_s):
+            flush_interval_s = None
         self._flush_interval_s = flush_interval_s
         try:
             comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
@@ -188,6 +345,9 @@ class McapLogWriter:
         self._writer.start(profile=profile, library="pals-rig analysis.mcap_io")
         self._channels: dict[str, tuple[int, tuple[str, ...]]] = {}
         self._raw_can_id: int | None = None
+        self._pending: list[Any] = []  # _SampleBlock | _RawBlock | _Singles, in write order
+        self._singles: dict[int, _Singles] = {}
+        self._n_singles = 0
         self._last_flush = time.monotonic()
         self._closed = False
         self.message_count = 0
@@ -229,11 +389,8 @@ class McapLogWriter:
             row = list(values)
             if len(row) != len(names):
                 raise ValueError(f"{topic_name} carries {len(names)} signals, got {len(row)} values")
-        body = ",".join(f'"{n}":{_num(v)}' for n, v in zip(names, row))
-        data = f'{{"{TIME}":{_num(time_s)},{body}}}'.encode()
         ns = _ns(time_s)
-        self._writer.add_message(channel_id, ns, data, ns)
-        self._after_write(1)
+        self._add_single(channel_id, ns, _sample_json(names, time_s, row))
 
     def write_block(self, topic_name: str, time_s: "np.ndarray", values: "np.ndarray") -> None:
         """Many samples at once: ``time_s`` shape (N,) [s], ``values`` shape (N, n_signals)."""
@@ -248,19 +405,8 @@ class McapLogWriter:
             raise ValueError(f"{topic_name}: values shape {v.shape} != ({t.size}, {len(names)})")
         if t.size == 0:
             return
-        if not np.all(np.isfinite(t)) or t.min() < 0:
-            raise ValueError(f"{topic_name}: sample times must be finite and >= 0 s")
-        ns = np.rint(t * 1e9).astype(np.int64).tolist()
-        # %r of a Python float is its shortest round-trip repr, i.e. valid JSON for finite values.
-        template = '{"' + TIME + '":%r,' + ",".join(f'"{n}":%r' for n in names) + "}"
-        rows = np.column_stack([t, v])
-        if np.all(np.isfinite(v)):
-            payloads = [(template % tuple(row)).encode() for row in rows.tolist()]
-        else:
-            template = template.replace("%r", "%s")
-            payloads = [(template % tuple(_num(x) for x in row)).encode() for row in rows.tolist()]
-        self._add_messages(channel_id, ns, payloads)
-        self._after_write(t.size)
+        ns = _block_ns(topic_name, t)
+        self._add_pending(_SampleBlock(channel_id, names, t, v, ns), t.size)
 
     # -- raw CAN -----------------------------------------------------------------------------
     def _raw_channel(self) -> int:
@@ -280,14 +426,13 @@ class McapLogWriter:
         channel_id = self._raw_channel()
         payload = b"" if is_remote else bytes(data)
         length = len(payload) if dlc is None else int(dlc)
-        msg = (f'{{"time_s":{_num(time_s)},"arbitration_id":{int(arbitration_id)},'
+        ns = _ns(time_s)
+        msg = (f'{{"time_s":{float(time_s)!r},"arbitration_id":{int(arbitration_id)},'
                f'"dlc":{length},"data":"{payload.hex()}",'
                f'"is_extended":{"true" if is_extended else "false"},'
                f'"is_error":{"true" if is_error else "false"},'
                f'"is_remote":{"true" if is_remote else "false"},"channel":{json.dumps(str(channel))}}}')
-        ns = _ns(time_s)
-        self._writer.add_message(channel_id, ns, msg.encode(), ns)
-        self._after_write(1)
+        self._add_single(channel_id, ns, msg.encode())
 
     def write_raw_can_block(self, time_s: "np.ndarray", arbitration_id: "np.ndarray",
                             data: "np.ndarray", dlc: "np.ndarray", *,
@@ -299,34 +444,102 @@ class McapLogWriter:
 
         channel_id = self._raw_channel()
         t = np.asarray(time_s, dtype=float).reshape(-1)
-        ids = np.asarray(arbitration_id, dtype=np.int64).reshape(-1).tolist()
-        lens = np.asarray(dlc, dtype=np.int64).reshape(-1).tolist()
-        payload = np.ascontiguousarray(np.asarray(data, dtype=np.uint8).reshape(t.size, -1))
-        ext = np.broadcast_to(np.asarray(is_extended, dtype=bool), t.shape).tolist()
-        rtr = np.broadcast_to(np.asarray(is_remote, dtype=bool), t.shape).tolist()
-        ns = np.rint(t * 1e9).astype(np.int64).tolist()
-        chan = json.dumps(str(channel))
-        payloads = []
-        for i, ts in enumerate(t.tolist()):
-            n = lens[i]
-            payloads.append(
-                (f'{{"time_s":{ts!r},"arbitration_id":{ids[i]},"dlc":{n},'
-                 f'"data":"{"" if rtr[i] else payload[i, :n].tobytes().hex()}",'
-                 f'"is_extended":{"true" if ext[i] else "false"},"is_error":false,'
-                 f'"is_remote":{"true" if rtr[i] else "false"},"channel":{chan}}}').encode())
-        self._add_messages(channel_id, ns, payloads)
-        self._after_write(t.size)
+        if t.size == 0:
+            return
+        ns = _block_ns(RAW_CAN_TOPIC, t)
+        block = _RawBlock(
+            channel_id, t,
+            np.asarray(arbitration_id, dtype=np.int64).reshape(-1),
+            np.asarray(dlc, dtype=np.int64).reshape(-1),
+            np.asarray(data, dtype=np.uint8).reshape(t.size, -1),
+            np.broadcast_to(np.asarray(is_extended, dtype=bool), t.shape),
+            np.broadcast_to(np.asarray(is_remote, dtype=bool), t.shape),
+            json.dumps(str(channel)), ns)
+        self._add_pending(block, t.size)
 
-    def _add_messages(self, channel_id: int, stamps: list[int], payloads: list[bytes]) -> None:
-        """Append many messages (log_time = publish_time = stamp [ns]) to the open chunk.
+    # -- the merge ---------------------------------------------------------------------------
+    def _add_single(self, channel_id: int, ns: int, payload: bytes) -> None:
+        self._maybe_flush()
+        s = self._singles.get(channel_id)
+        if s is None:
+            s = self._singles[channel_id] = _Singles(channel_id)
+            self._pending.append(s)
+        s.stamps.append(ns)
+        s.payloads.append(payload)
+        self.message_count += 1
+        self._n_singles += 1
+        if self._n_singles >= _MAX_PENDING_SINGLES:
+            self._merge()
+
+    def _add_pending(self, block, n: int) -> None:
+        self._maybe_flush()
+        self._pending.append(block)
+        self.message_count += n
+
+    def _maybe_flush(self) -> None:
+        if self._flush_interval_s is not None and self._pending:
+            if time.monotonic() - self._last_flush >= self._flush_interval_s:
+                self.flush()
+
+    def _merge(self, before_ns: int | None = None) -> None:
+        """Write what is held, merged by log time (stable: equal times keep write order); with
+        ``before_ns`` only the messages logged before it, the rest stays held."""
+        import numpy as np
+
+        blocks, self._pending, self._singles, self._n_singles = self._pending, [], {}, 0
+        if not blocks:
+            return
+        stamps = [b.ns for b in blocks]
+        if before_ns is not None:
+            kept = [b.take(np.flatnonzero(ns >= before_ns)) for b, ns in zip(blocks, stamps)]
+            self._pending = [b for b in kept if b.ns.size]
+            self._n_singles = sum(len(b.payloads) for b in self._pending if isinstance(b, _Singles))
+            early = [np.flatnonzero(ns < before_ns) for ns in stamps]
+            blocks = [b.take(rows) if rows.size < ns.size else b
+                      for b, rows, ns in zip(blocks, early, stamps) if rows.size]
+            if not blocks:
+                return
+            stamps = [b.ns for b in blocks]
+        if len(blocks) == 1:
+            order = np.argsort(stamps[0], kind="stable")
+            which = np.zeros(order.size, np.int64)
+            rows = order
+            merged_ns = stamps[0][order]
+        else:
+            sizes = np.array([s.size for s in stamps])
+            all_ns = np.concatenate(stamps)
+            order = np.argsort(all_ns, kind="stable")
+            which = np.repeat(np.arange(len(blocks)), sizes)[order]
+            rows = order - (np.cumsum(sizes) - sizes)[which]
+            merged_ns = all_ns[order]
+        cids = np.array([b.channel_id for b in blocks], dtype=np.int64)
+        for lo in range(0, order.size, _MERGE_SLICE):
+            hi = min(lo + _MERGE_SLICE, order.size)
+            w, r = which[lo:hi], rows[lo:hi]
+            present = np.unique(w).tolist()
+            if len(present) == 1:
+                payloads = blocks[present[0]].encode(r)
+            else:
+                out = np.empty(hi - lo, dtype=object)
+                for k in present:
+                    sel = np.flatnonzero(w == k)
+                    out[sel] = blocks[k].encode(r[sel])
+                payloads = out.tolist()
+            self._add_messages(cids[w], merged_ns[lo:hi], payloads)
+
+    def _add_messages(self, cids: "np.ndarray", stamps: "np.ndarray", payloads: list[bytes]) -> None:
+        """Append messages (log_time = publish_time = ``stamps[i]`` [ns], channel ``cids[i]``) in order.
 
         ``mcap.writer.Writer.add_message`` costs ~10 us per message in Python, which would
-        dominate ``pals simulate`` (6 topics x 1 kHz). This does the same bookkeeping once per
-        block: the same message records, message indexes, chunk boundaries (a chunk is finished
-        once it exceeds ``chunk_size``, as the Writer does) and statistics. It uses the Writer's
-        private state (mcap 1.x); if that is not there, it falls back to ``add_message``.
-        ``tests/test_mcap_io.py`` reads the result back with the mcap library's indexed reader.
+        dominate ``pals simulate`` (6 topics x 1 kHz). This does the same bookkeeping with whole
+        arrays: the same message records (headers packed by numpy), message indexes, chunk
+        boundaries (a chunk is finished once it exceeds ``chunk_size``, as the Writer does) and
+        statistics. It uses the Writer's private state (mcap 1.x); if that is not there, it falls
+        back to ``add_message``. ``tests/test_mcap_io.py`` reads the result back with the mcap
+        library's indexed reader.
         """
+        import numpy as np
+
         if not payloads:
             return
         w = self._writer
@@ -336,44 +549,59 @@ class McapLogWriter:
             chunk_size = w._Writer__chunk_size
             finalize = w._Writer__finalize_chunk
             cb.record_writer._buffer  # noqa: B018 - probe the private layout once
-            from mcap.records import MessageIndex
+            index_type = _packed_message_index()
         except AttributeError:  # pragma: no cover - other mcap versions
             cb = None
         if cb is None:  # pragma: no cover
-            for stamp, data in zip(stamps, payloads):
-                w.add_message(channel_id, stamp, data, stamp)
+            for cid, stamp, data in zip(cids.tolist(), stamps.tolist(), payloads):
+                w.add_message(cid, stamp, data, stamp)
             return
-        lo, hi = min(stamps), max(stamps)
+        n = len(payloads)
+        lo, hi = int(stamps.min()), int(stamps.max())
         stats.message_start_time = lo if stats.message_count == 0 else min(lo, stats.message_start_time)
         stats.message_end_time = max(hi, stats.message_end_time)
-        stats.channel_message_counts[channel_id] += len(payloads)
-        stats.message_count += len(payloads)
-        pack = _MSG_RECORD_HEAD.pack
-        i, n = 0, len(payloads)
+        for cid, count in zip(*(x.tolist() for x in np.unique(cids, return_counts=True))):
+            stats.channel_message_counts[cid] += count
+        stats.message_count += n
+        lens = np.fromiter(map(len, payloads), np.int64, n)
+        ends = np.cumsum(lens + _HEAD_LEN)
+        starts = ends - (lens + _HEAD_LEN)  # record offsets from the first one [bytes]
+        i = 0
         while i < n:
-            index = cb.message_indices.get(channel_id)
-            if index is None:
-                index = cb.message_indices[channel_id] = MessageIndex(channel_id=channel_id, records=[])
-            records = index.records
             buf = cb.record_writer._buffer  # a new BytesIO after every finished chunk
             offset = buf.tell()
-            parts = []
-            j = i
-            while j < n and offset <= chunk_size:
-                data = payloads[j]
-                stamp = stamps[j]
-                rec = pack(_OP_MESSAGE, 22 + len(data), channel_id, 0, stamp, stamp)
-                records.append((stamp, offset))
-                parts.append(rec)
-                parts.append(data)
-                offset += 31 + len(data)
-                j += 1
-            buf.write(b"".join(parts))
-            lo, hi = min(stamps[i:j]), max(stamps[i:j])
-            cb.message_start_time = lo if cb.num_messages == 0 else min(lo, cb.message_start_time)
-            cb.message_end_time = max(hi, cb.message_end_time)
+            # messages go into this chunk while it is at most chunk_size before them
+            j = max(i + 1, int(np.searchsorted(starts, chunk_size - offset + starts[i], "right")))
+            local = starts[i:j] - starts[i]
+            size = int(ends[j - 1] - starts[i])
+            heads = np.zeros(j - i, _MSG_RECORD_DTYPE)
+            heads["op"] = _OP_MESSAGE
+            heads["length"] = lens[i:j] + _MSG_HEAD.size
+            heads["channel_id"] = cids[i:j]
+            heads["log_time"] = stamps[i:j]
+            heads["publish_time"] = stamps[i:j]
+            record = np.empty(size, np.uint8)
+            at_head = (local[:, None] + np.arange(_HEAD_LEN)).reshape(-1)
+            is_payload = np.ones(size, bool)
+            is_payload[at_head] = False
+            record[at_head] = heads.view(np.uint8)
+            record[is_payload] = np.frombuffer(b"".join(payloads[i:j]), np.uint8)
+            buf.write(record.data)
+            seg_cids, seg_stamps, seg_offsets = cids[i:j], stamps[i:j], local + offset
+            for cid in np.unique(seg_cids).tolist():
+                mine = seg_cids == cid
+                index = cb.message_indices.get(cid)
+                if index is None:
+                    index = cb.message_indices[cid] = index_type(channel_id=cid, records=[])
+                if isinstance(index, index_type):
+                    index.records.append((seg_stamps[mine], seg_offsets[mine]))
+                else:  # pragma: no cover - an index the library started (add_message)
+                    index.records.extend(zip(seg_stamps[mine].tolist(), seg_offsets[mine].tolist()))
+            seg_lo, seg_hi = int(seg_stamps.min()), int(seg_stamps.max())
+            cb.message_start_time = seg_lo if cb.num_messages == 0 else min(seg_lo, cb.message_start_time)
+            cb.message_end_time = max(seg_hi, cb.message_end_time)
             cb.num_messages += j - i
-            if offset > chunk_size:
+            if offset + size > chunk_size:
                 finalize()
             i = j
 
@@ -383,15 +611,14 @@ class McapLogWriter:
         self._writer.add_metadata(str(name), {str(k): v if isinstance(v, str) else str(v)
                                               for k, v in data.items()})
 
-    def _after_write(self, n: int) -> None:
-        self.message_count += n
-        if self._flush_interval_s is not None:
-            now = time.monotonic()
-            if now - self._last_flush >= self._flush_interval_s:
-                self.flush()
+    def flush(self, before_s: float | None = None) -> None:
+        """Merge and write what is held, finish the open chunk, hand everything to the OS.
 
-    def flush(self) -> None:
-        """Finish the open chunk and hand everything written so far to the OS."""
+        ``before_s`` [s]: write only the messages logged before this time and hold the rest
+        (a logger whose open cycle's samples are still to come, with earlier log times than
+        frames already received, keeps the file in log-time order this way).
+        """
+        self._merge(None if before_s is None else _ns(max(float(before_s), 0.0)))
         self._writer.flush()
         self._file.flush()
         self._last_flush = time.monotonic()
@@ -402,6 +629,7 @@ class McapLogWriter:
             return
         self._closed = True
         try:
+            self._merge()
             self._writer.finish()
         finally:
             self._file.close()
@@ -413,6 +641,7 @@ class McapLogWriter:
         if self._closed:
             return
         self._closed = True
+        self._pending, self._singles = [], {}
         try:
             self._file.close()
         finally:
@@ -433,6 +662,7 @@ class McapLogWriter:
         else:
             # In-place logger: keep what was recorded, properly finished, even on an error.
             self.close()
+
 
 
 # ======================================================================================
@@ -465,6 +695,9 @@ _U32 = struct.Struct("<I")
 _REC = struct.Struct("<BQ")
 _MSG_HEAD = struct.Struct("<HIQQ")  # channel_id, sequence, log_time, publish_time
 _MSG_RECORD_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, then _MSG_HEAD
+_HEAD_LEN = _MSG_RECORD_HEAD.size  # opcode + record length + message header = 31 bytes
+_MSG_RECORD_DTYPE = [("op", "u1"), ("length", "<u8"), ("channel_id", "<u2"), ("sequence", "<u4"),
+                     ("log_time", "<u8"), ("publish_time", "<u8")]  # packed: _MSG_RECORD_HEAD
 
 
 class _Buf:
@@ -601,7 +834,7 @@ def _read_buffer(path: str, buf: Any, include_raw_can: bool) -> McapLog:
     if len(buf) < len(_MAGIC) or buf[:len(_MAGIC)] != _MAGIC:
         raise LogFormatError(f"{path}: not an MCAP file (bad magic)")
 
-    schemas: dict[int, tuple[str, str]] = {}
+    schemas: dict[int, tuple[str, str, bytes]] = {}  # id -> name, encoding, data
     channels: dict[int, _Channel] = {}
     metadata: dict[str, dict[str, str]] = {}
     warnings: list[str] = []
@@ -617,8 +850,7 @@ def _read_buffer(path: str, buf: Any, include_raw_can: bool) -> McapLog:
         sid = b.u16()
         name = b.string()
         enc = b.string()
-        b.take(b.u32())
-        schemas[sid] = (name, enc)
+        schemas[sid] = (name, enc, bytes(b.take(b.u32())))
 
     def on_channel(b: _Buf) -> None:
         cid = b.u16()
@@ -717,7 +949,7 @@ def _read_buffer(path: str, buf: Any, include_raw_can: bool) -> McapLog:
 
     if not complete and n_messages == 0 and not metadata:
         raise LogFormatError(warnings[-1] if warnings else f"{path}: empty MCAP file")
-    return _build_log(path, channels, metadata, warnings, profile, n_messages, complete)
+    return _build_log(path, channels, schemas, metadata, warnings, profile, n_messages, complete)
 
 
 def _read_chunk(raw: bytes, channels: dict[int, _Channel], on_schema, on_channel,
@@ -784,8 +1016,6 @@ def _loop_chunk(raw: bytes, channels: dict[int, _Channel], on_schema, on_channel
     return count, latest
 
 
-_HEAD_LEN = 9 + _MSG_HEAD.size  # opcode + record length + message header = 31 bytes
-
 
 def _vector_chunk(raw: bytes, channels: dict[int, _Channel]):
     """numpy framing of a chunk whose records are all messages with a JSON-object payload.
@@ -793,9 +1023,8 @@ def _vector_chunk(raw: bytes, channels: dict[int, _Channel]):
     Candidate record starts are bytes 0x05 followed, 31 bytes on, by ``{"``. The candidates are
     accepted only if they chain exactly from byte 0 to the chunk's end (each start + 9 + its
     length is the next start), which is then the chunk's one true framing; otherwise None and
-    the caller frames record by record. Each channel's payloads become one NDJSON fragment: the
-    chunk's bytes with every 31-byte message header replaced by a newline and spaces, and the
-    other channels' messages by spaces (JSON whitespace).
+    the caller frames record by record. Each channel's payloads become one NDJSON fragment, one
+    payload a line.
     """
     import numpy as np
 
@@ -820,36 +1049,49 @@ def _vector_chunk(raw: bytes, channels: dict[int, _Channel]):
         return None
     cids = arr[cand + 9].astype(np.int64) | (arr[cand + 10].astype(np.int64) << 8)
     log_times = u64_at(cand + 15).astype(np.int64)
+    # Every channel's payloads become one NDJSON piece, one payload a line (slicing the bytes
+    # in Python is cheaper than a numpy gather of interleaved channels).
+    text = raw.replace(b"\n", b" ")  # newlines inside payloads are JSON whitespace
+    pstarts, pends = (cand + _HEAD_LEN).tolist(), ends.tolist()
+    perm = np.argsort(cids, kind="stable")
+    ucids, firsts, counts = np.unique(cids[perm], return_index=True, return_counts=True)
     count = 0
-    for cid in np.unique(cids).tolist():
+    for cid, i0, k in zip(ucids.tolist(), firsts.tolist(), counts.tolist()):
         ch = channels.get(cid)
-        mine = cids == cid
         if ch is None:
             continue
+        mine = perm[i0:i0 + k]
         if not ch.keep:
             ch.skip_many(log_times[mine])
             continue
-        text = arr.copy()
-        text[text == 0x0A] = 0x20  # newlines inside payloads are JSON whitespace
-        others = ~mine
-        if others.any():
-            # blank the other channels' records entirely: +1 at their start, -1 at their end
-            marks = np.zeros(n + 1, np.int64)
-            np.add.at(marks, cand[others], 1)
-            np.add.at(marks, ends[others], -1)
-            text[np.cumsum(marks[:n]) > 0] = 0x20
-        heads = (cand[mine][:, None] + np.arange(_HEAD_LEN)).reshape(-1)
-        text[heads] = 0x20
-        text[cand[mine]] = 0x0A
-        first = int(cand[mine][0]) + 1
-        ch.pieces.append(text[first:].tobytes())
-        ch.count += int(mine.sum())
+        ch.pieces.append(b"\n".join([text[pstarts[i]:pends[i]] for i in mine.tolist()]))
+        ch.count += k
         ch.times.append(log_times[mine])
-        count += int(mine.sum())
+        count += k
     return count, int(log_times.max())
 
 
-def _build_log(path, channels, metadata, warnings, profile, n_messages, complete) -> McapLog:
+def _schema_numbers(schema: tuple[str, str, bytes] | None) -> list[str]:
+    """The numeric properties a JSON schema declares, in its order ([] if none or not JSON)."""
+    if schema is None or schema[1] != "jsonschema":
+        return []
+    try:
+        props = json.loads(schema[2]).get("properties", {})
+    except (ValueError, AttributeError, UnicodeDecodeError):
+        return []
+    if not isinstance(props, dict):
+        return []
+    numbers = []
+    for name, spec in props.items():
+        kind = spec.get("type") if isinstance(spec, dict) else None
+        kinds = kind if isinstance(kind, list) else [kind]
+        if "number" in kinds or "integer" in kinds:
+            numbers.append(name)
+    return numbers
+
+
+def _build_log(path, channels, schemas, metadata, warnings, profile, n_messages,
+               complete) -> McapLog:
     import numpy as np
     import pandas as pd
 
@@ -872,6 +1114,12 @@ def _build_log(path, channels, metadata, warnings, profile, n_messages, complete
             cols = _json_columns_py(path, ch, warnings)
         if not cols:
             continue
+        # a signal left out of every message (never finite) is still a column, in schema order
+        declared = _schema_numbers(schemas.get(ch.schema_id))
+        if declared:
+            rows = len(next(iter(cols.values())))
+            cols = {**{k: cols.pop(k) if k in cols else np.full(rows, np.nan)
+                       for k in declared if k in cols or k != TIME}, **cols}
         if TIME not in cols:
             if any(len(c) != len(log_times) for c in cols.values()):
                 warnings.append(f"{path}: channel {ch.topic} has no time_s field and undecodable "

@@ -111,7 +111,8 @@ def _can_to_mcap(src: Path, out: Path, dbc) -> ConvertResult:
     decoded.messages = {}  # the topic tables hold the signals now: free the arrays
     raw = decoded.raw
     samples = 0
-    with McapLogWriter(out, atomic=False) as writer:
+    # one merge at the end: every channel's messages in log-time order (no interval flushes)
+    with McapLogWriter(out, atomic=False, flush_interval_s=float("inf")) as writer:
         for name, df in topics.items():
             topic = schema.TOPICS_BY_NAME[name]
             signals = [c for c in df.columns if c != schema.TIME]

@@ -154,8 +154,9 @@ class GatewayLogger:
     def _open_mcap(self, path: Path, chunk: int, metadata: dict[str, Any]) -> None:
         from analysis.mcap_io import McapLogWriter
 
+        # the logger flushes on its own interval (flush()), cycle-aware: none of the writer's
         self.mcap = McapLogWriter(path, atomic=False, chunk_size=chunk,
-                                  flush_interval_s=self.flush_interval_s)
+                                  flush_interval_s=float("inf"))
         on_bus = {s.name for m in self.codec.db.messages for s in m.signals}
         self._topics: dict[str, tuple[str, ...]] = {}
         for topic in schema.TOPICS:
@@ -368,7 +369,9 @@ class GatewayLogger:
             w.file.flush()
         if self.mcap is not None:
             self._flush_batches()
-            self.mcap.flush()
+            # the open cycle's row comes at its end, stamped with the cycle's start: hold the
+            # frames since then, so the file stays in log-time order
+            self.mcap.flush(before_s=self._cycle_time)
 
     # -- end -------------------------------------------------------------------------------
     def _close_writers(self) -> list[str]:

@@ -39,7 +39,7 @@ def test_round_trip_is_bit_exact_for_every_topic_metadata_and_raw_can(tmp_path):
         w.write_raw_can(0.002, 0x1ABCDEF, b"", is_extended=True, is_error=False)
     assert not (tmp_path / "run.mcap.partial").exists()
     log = read_mcap(path)
-    assert log.warnings == [] and log.complete and log.profile == "pals"
+    assert log.warnings == [] and log.complete and log.profile == ""  # the standard profile
     drive = log.topics[DRIVE.name]
     assert list(drive.columns) == [TIME, *DRIVE.signal_names]
     # repr() of a float is its shortest round-trip form: JSON loses no bits.
@@ -48,7 +48,7 @@ def test_round_trip_is_bit_exact_for_every_topic_metadata_and_raw_can(tmp_path):
     body = log.topics[BODY.name]
     assert body[TIME].tolist() == [0.25, 0.5]
     assert body["sprung_acceleration_m_s2"].iloc[0] == 1.5
-    # JSON has no NaN/inf: both are written as null and read back as NaN.
+    # JSON has no NaN/inf: both are left out of the message and read back as NaN.
     assert np.isnan(body["sprung_velocity_m_s"].iloc[1]) and np.isnan(body["sprung_acceleration_m_s2"].iloc[1])
     assert log.metadata == {"run": {"scheme": "passive", "duration_s": "0.5"}}
     raw = log.raw_can
