@@ -314,3 +314,89 @@ def test_foreign_json_mcap_with_newlines_and_key_order_changes(tmp_path):
     df = read_mcap(path).topics["/rig/body"]
     assert df[TIME].tolist() == pytest.approx([i * 0.01 for i in range(200)])
     assert df["sprung_acceleration_m_s2"].tolist() == [i * 0.25 for i in range(200)]
+
+
+def test_non_finite_values_are_left_out_of_the_message_and_read_back_as_nan(tmp_path):
+    from mcap.reader import make_reader
+
+    path = tmp_path / "nan.mcap"
+    nan, inf = float("nan"), float("inf")
+    v = np.array([[1.0, nan, 2.0], [nan, nan, 3.0], [4.0, 5.0, -inf], [6.0, nan, 7.0]])
+    with McapLogWriter(path) as w:
+        w.add_topic(BODY)
+        w.add_topic(DRIVE, ["iq_A", "hss_speed_rad_s"])
+        w.write_block(BODY.name, [0.0, 0.1, 0.2, 0.3], v)
+        w.write(DRIVE.name, 0.15, [nan, 1.25])
+        w.write(DRIVE.name, 0.25, {"iq_A": inf, "hss_speed_rad_s": 2.5})
+    with open(path, "rb") as f:
+        payloads = [(c.topic, m.data) for _s, c, m in make_reader(f).iter_messages(log_time_order=False)]
+    assert payloads == [
+        (BODY.name, b'{"time_s":0.0,"sprung_position_m":1.0,"sprung_acceleration_m_s2":2.0}'),
+        (BODY.name, b'{"time_s":0.1,"sprung_acceleration_m_s2":3.0}'),
+        (DRIVE.name, b'{"time_s":0.15,"hss_speed_rad_s":1.25}'),
+        (BODY.name, b'{"time_s":0.2,"sprung_position_m":4.0,"sprung_velocity_m_s":5.0}'),
+        (DRIVE.name, b'{"time_s":0.25,"hss_speed_rad_s":2.5}'),
+        (BODY.name, b'{"time_s":0.3,"sprung_position_m":6.0,"sprung_acceleration_m_s2":7.0}'),
+    ]
+    log = read_mcap(path)
+    body = log.topics[BODY.name]
+    assert list(body.columns) == [TIME, *BODY.signal_names]
+    np.testing.assert_array_equal(body[list(BODY.signal_names)].to_numpy(),
+                                  np.where(np.isfinite(v), v, np.nan))
+    drive = log.topics[DRIVE.name]
+    # iq_A is in no message at all: still a column (from the schema), in the channel's order
+    assert list(drive.columns) == [TIME, "iq_A", "hss_speed_rad_s"]
+    assert drive["iq_A"].isna().all() and drive["hss_speed_rad_s"].tolist() == [1.25, 2.5]
+
+
+def test_files_of_the_previous_writer_read_the_same():
+    """tests/files/mcap_v1_nulls.mcap: written by the writer before this one ("type":
+    ["number", "null"] schemas, null for non-finite values, profile "pals", a channel at a time)."""
+    log = read_mcap(os.path.join(REPO, "tests", "files", "mcap_v1_nulls.mcap"))
+    assert log.warnings == [] and log.complete and log.profile == "pals"
+    nan = float("nan")
+    body = log.topics[BODY.name]
+    assert list(body.columns) == [TIME, *BODY.signal_names]
+    assert body[TIME].tolist() == [0.0, 0.001, 0.002, 0.003]
+    np.testing.assert_array_equal(body[list(BODY.signal_names)].to_numpy(), np.array(
+        [[0.0, 1.0, nan], [0.5, nan, -2.0], [0.25, 0.125, nan], [-1.5, nan, 3.0]]))
+    drive = log.topics[DRIVE.name]
+    assert list(drive.columns) == [TIME, "hss_speed_rad_s", "iq_A"]
+    np.testing.assert_array_equal(drive.to_numpy(), np.array(
+        [[0.0015, 10.0, nan], [0.0025, nan, nan], [0.0035, 12.5, -0.75]]))
+    assert log.raw_can["arbitration_id"].tolist() == [0x181, 0x80]
+    assert log.raw_can["data"].tolist() == [b"\x01\x02\x03", b""]
+    assert log.metadata == {"pals_simulate": {"scheme": "passive", "road": "bump"}}
+
+
+def test_messages_are_merged_in_log_time_order_across_channels_and_writes(tmp_path):
+    """Blocks of different channels over the same time span, single writes in between and a
+    flush that holds back what is not yet due: the file is in log-time order (as ``mcap
+    doctor`` checks it) and reads back whole, with the mcap library and with ours."""
+    from mcap.reader import make_reader
+
+    path = tmp_path / "merge.mcap"
+    tb, vb = _signals(2500, len(BODY.signals), seed=8)  # 1 kHz
+    tr = np.arange(0, 2.5, 2.5e-3) + 1e-4                # 400 Hz, in between
+    with McapLogWriter(path, chunk_size=4096) as w:
+        w.add_topic(BODY)
+        w.add_topic(DRIVE, ["iq_A"])
+        w.write_block(BODY.name, tb[:1500], vb[:1500])
+        w.write_block(DRIVE.name, tr, tr * 10.0)
+        for i in range(0, 2500, 100):
+            w.write_raw_can(tb[i] + 5e-4, 0x181, bytes([i % 256]))
+        w.flush(before_s=1.0)  # what is logged from 1 s on stays held
+        w.write_block(BODY.name, tb[1500:], vb[1500:])
+        w.write_raw_can_block(tb[1000:1010] + 2e-4, np.full(10, 0x182), np.zeros((10, 8), np.uint8),
+                              np.full(10, 2))
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        stamps = [(c.topic, m.log_time) for _s, c, m in reader.iter_messages(log_time_order=False)]
+    times = np.array([t for _c, t in stamps])
+    assert len(times) == 2500 + tr.size + 25 + 10
+    assert np.all(np.diff(times) >= 0)
+    log = read_mcap(path)
+    np.testing.assert_array_equal(log.topics[BODY.name][TIME].to_numpy(), tb)
+    np.testing.assert_array_equal(log.topics[BODY.name][list(BODY.signal_names)].to_numpy(), vb)
+    np.testing.assert_array_equal(log.topics[DRIVE.name]["iq_A"].to_numpy(), tr * 10.0)
+    assert len(log.raw_can) == 35 and log.raw_can["time_s"].is_monotonic_increasing

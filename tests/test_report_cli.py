@@ -245,7 +245,9 @@ def test_foxglove_layout_plots_only_signals_our_mcap_files_have():
     for needed in ("sprung_acceleration_m_s2", "suspension_deflection_m", "hss_speed_rad_s", "iq_A",
                    "electromagnetic_torque_Nm", "pmsm_power_W"):
         assert any(p.endswith("." + needed) for p in paths), needed
-    assert any(cfg.get("topicPath") == RAW_CAN_TOPIC for cfg in panels.values())
+    # raw frames are in bus logs only: the bus-log layout shows them (tests/test_foxglove.py)
+    bus = json.loads((Path(__file__).parent.parent / "docs" / "foxglove-layout-bus.json").read_text())
+    assert any(cfg.get("topicPath") == RAW_CAN_TOPIC for cfg in bus["configById"].values())
 
 
 def test_an_unexpected_failure_on_one_log_is_one_line_and_the_rest_is_reported(logs, monkeypatch):
