@@ -197,6 +197,27 @@ def files(tmp_path_factory) -> dict[str, Path]:
     for msg in _frames(RIG_LOG):
         lg.on_message(msg)
     lg.close()
+    # the simulate run's samples again, with small chunks, single writes and blocks interleaved,
+    # in two halves with a flush between that holds back what is not yet due
+    from analysis.mcap_io import McapLogWriter, read_mcap
+    from analysis.schema import TOPICS_BY_NAME
+
+    sim = read_mcap(out["simulate"])
+    out["chunky"] = d / "chunky.mcap"
+    with McapLogWriter(out["chunky"], chunk_size=2048) as w:
+        for name in sim.topics:
+            w.add_topic(TOPICS_BY_NAME[name])
+        for half in (0, 1):
+            for k, (name, df) in enumerate(sim.topics.items()):
+                df = df[(df["time_s"] >= 0.2) == bool(half)]
+                t, v = df["time_s"].to_numpy(), df.drop(columns="time_s").to_numpy()
+                if k % 2:
+                    for i in range(0, len(t), 7):
+                        w.write(name, t[i], v[i])
+                else:
+                    w.write_block(name, t, v)
+                w.write_raw_can(0.2 * half + 0.01 * k, 0x181, bytes([k]))
+            w.flush(before_s=0.15)
     return out
 
 
@@ -242,6 +263,160 @@ def test_messages_are_in_log_time_order_with_the_standard_profile(files, kind):
     # interleaved, not a channel at a time: a channel's messages are not one run
     runs = 1 + sum(a != b for a, b in zip(topics, topics[1:]))
     assert runs > 10 * len(set(topics))
+
+
+# -- a port of the mcap CLI's doctor ----------------------------------------------------------
+# The checks of rust/cli/src/commands/doctor.rs in the foxglove/mcap repository (commit
+# 95d0673564eac0b27fd9a8616083fdd47c4c2ec7) that apply to the records pals writes, with the
+# message order strict (doctor's --strict-message-order; an error, not a warning); plus the
+# message indexes, which doctor leaves to the readers: every message of a chunk indexed, at its
+# offset and log time. (The CLI itself is on no package registry.)
+
+def doctor(path: Path) -> list[str]:
+    import io
+
+    from mcap.data_stream import ReadDataStream
+    from mcap.records import Channel, Chunk, ChunkIndex, MessageIndex, Schema, Statistics
+    from mcap.stream_reader import get_chunk_data_stream
+
+    data = path.read_bytes()
+    errors: list[str] = []
+    schemas, channels, summary_channels, summary_schemas = set(), {}, set(), set()
+    chunks: dict[int, Chunk] = {}
+    chunk_indexes: list[ChunkIndex] = []
+    statistics: list[Statistics] = []
+    count, lo, hi, per_channel = 0, None, None, {}
+    last_chunk: tuple[bytes, dict[int, set]] | None = None
+    data_end = footer = in_summary = False
+    pos = 8
+    assert data[:8] == b"\x89MCAP0\r\n"
+    while pos < len(data) - 8:
+        op, length = data[pos], int.from_bytes(data[pos + 1:pos + 9], "little")
+        body = data[pos + 9:pos + 9 + length]
+        stream = ReadDataStream(io.BytesIO(body))
+        if op == 0x03:
+            sid = Schema.read(stream).id
+            (summary_schemas if in_summary else schemas).add(sid)
+        elif op == 0x04:
+            ch = Channel.read(stream)
+            if in_summary:
+                summary_channels.add(ch.id)
+            else:
+                channels[ch.id] = ch
+        elif op == 0x06:
+            chunk = Chunk.read(stream)
+            chunks[pos] = chunk
+            cstream, clen = get_chunk_data_stream(chunk, validate_crc=True)
+            raw = cstream.read(clen)
+            seen: dict[int, set] = {}
+            cmin = cmax = None
+            i = 0
+            while i < len(raw):
+                rop, rlen = raw[i], int.from_bytes(raw[i + 1:i + 9], "little")
+                rbody = raw[i + 9:i + 9 + rlen]
+                if rop == 0x03:
+                    schemas.add(Schema.read(ReadDataStream(io.BytesIO(rbody))).id)
+                elif rop == 0x04:
+                    ch = Channel.read(ReadDataStream(io.BytesIO(rbody)))
+                    channels[ch.id] = ch
+                    if ch.schema_id and ch.schema_id not in schemas:
+                        errors.append(f"Channel ({ch.id}) with unknown Schema ({ch.schema_id})")
+                elif rop == 0x05:
+                    cid = int.from_bytes(rbody[0:2], "little")
+                    log_time = int.from_bytes(rbody[6:14], "little")
+                    if cid not in channels:
+                        errors.append(f"Message for channel {cid} before a channel record")
+                    if hi is not None and log_time < hi:
+                        errors.append(f"Message.log_time {log_time} on {channels[cid].topic!r} "
+                                      f"is less than the latest log time {hi}")
+                    seen.setdefault(cid, set()).add((log_time, i))
+                    cmin = log_time if cmin is None else min(cmin, log_time)
+                    cmax = log_time if cmax is None else max(cmax, log_time)
+                    lo = log_time if lo is None else min(lo, log_time)
+                    hi = log_time if hi is None else max(hi, log_time)
+                    count += 1
+                    per_channel[cid] = per_channel.get(cid, 0) + 1
+                else:
+                    errors.append(f"Illegal record in chunk: opcode {rop:#x}")
+                i += 9 + rlen
+            if cmin is not None and (cmin, cmax) != (chunk.message_start_time, chunk.message_end_time):
+                errors.append(f"Chunk at {pos}: message times {chunk.message_start_time}.."
+                              f"{chunk.message_end_time}, messages {cmin}..{cmax}")
+            last_chunk = (raw, seen)
+        elif op == 0x07:
+            index = MessageIndex.read(stream)
+            raw, seen = last_chunk
+            indexed = set(index.records)
+            if indexed != seen.get(index.channel_id, set()):
+                errors.append(f"MessageIndex of channel {index.channel_id}: {len(indexed)} entries "
+                              f"for {len(seen.get(index.channel_id, ()))} messages, or not at them")
+            stamps = [t for t, _o in index.records]
+            if stamps != sorted(stamps):
+                errors.append(f"MessageIndex of channel {index.channel_id} not in log-time order")
+        elif op == 0x0F:
+            data_end, in_summary = True, True
+        elif op == 0x08:
+            chunk_indexes.append(ChunkIndex.read(stream))
+        elif op == 0x0B:
+            statistics.append(Statistics.read(stream))
+        elif op == 0x02:
+            footer = True
+        pos += 9 + length
+    if not data_end:
+        errors.append("File does not contain a DataEnd record")
+    if not footer:
+        errors.append("File does not contain a Footer record")
+    for ci in chunk_indexes:
+        chunk = chunks.get(ci.chunk_start_offset)
+        if chunk is None:
+            errors.append(f"Chunk index points to offset {ci.chunk_start_offset}: no chunk there")
+            continue
+        if ((chunk.message_start_time, chunk.message_end_time, chunk.compression, len(chunk.data),
+             chunk.uncompressed_size) != (ci.message_start_time, ci.message_end_time, ci.compression,
+                                          ci.compressed_size, ci.uncompressed_size)):
+            errors.append(f"Chunk at offset {ci.chunk_start_offset} differs from its chunk index")
+    if len(chunk_indexes) != len(chunks):
+        errors.append(f"{len(chunks)} chunks, {len(chunk_indexes)} chunk indexes")
+    if len(statistics) != 1:
+        errors.append(f"{len(statistics)} Statistics records")
+    else:
+        st = statistics[0]
+        if (st.message_count, st.message_start_time, st.message_end_time) != (count, lo, hi):
+            errors.append(f"Statistics: {st.message_count} messages {st.message_start_time}.."
+                          f"{st.message_end_time}; found {count} {lo}..{hi}")
+        if dict(st.channel_message_counts) != per_channel:
+            errors.append(f"Statistics.channel_message_counts {dict(st.channel_message_counts)} "
+                          f"!= {per_channel}")
+    for cid in per_channel:
+        if cid not in summary_channels:
+            errors.append(f"channel ({cid}) not duplicated in summary section")
+        elif channels[cid].schema_id and channels[cid].schema_id not in summary_schemas:
+            errors.append(f"schema ({channels[cid].schema_id}) not duplicated in summary section")
+    return errors
+
+
+def test_the_doctor_port_finds_what_it_checks(tmp_path):
+    """The checker on a file written a channel at a time by the mcap library itself."""
+    from mcap.writer import Writer
+
+    path = tmp_path / "unordered.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f, chunk_size=256)
+        w.start(profile="", library="test")
+        sid = w.register_schema("x", "jsonschema", b"{}")
+        a, b = w.register_channel("/a", "json", sid), w.register_channel("/b", "json", sid)
+        for cid in (a, b):
+            for i in range(20):
+                w.add_message(cid, i * 1000, b"{}", i * 1000)
+        w.finish()
+    errors = doctor(path)
+    assert errors and all("is less than the latest log time" in e for e in errors)
+    assert len(errors) == 19  # /b's messages but its last, against /a's last at 19000
+
+
+@pytest.mark.parametrize("kind", ["simulate", "convert", "logger", "chunky"])
+def test_the_mcap_doctor_checks_pass(files, kind):
+    assert doctor(files[kind]) == []
 
 
 def _layout_paths(layout: dict) -> tuple[list[str], list[str]]:
