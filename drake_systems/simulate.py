@@ -5,10 +5,13 @@ parameter files and the MCAP writer are usable without Drake.
 
 * :class:`SimulationConfig` (frozen) names everything a run depends on: scheme, road, duration,
   parameter overrides, seed, log period, optional parameter file.
-* :func:`run_simulation` builds the Diagram with :func:`drake_systems.diagram.build_diagram`,
-  advances it in slices (calling ``progress(t_s, duration_s)`` between them, never per step)
-  and returns a :class:`SimulationResult`: one ``(t_s, values[N, n])`` pair per schema topic,
-  plus the metadata record.
+* :func:`run_simulation` runs the configuration on its engine: ``"fast"``
+  (:mod:`drake_systems.fast_engine`: the Diagram's Expressions compiled, its discrete laws
+  stepped at their instants) or ``"drake"`` (the Diagram of
+  :func:`drake_systems.diagram.build_diagram` in Drake's Simulator, the reference), calling
+  ``progress(t_s, duration_s)`` about 100 times (never per step), and returns a
+  :class:`SimulationResult`: one ``(t_s, values[N, n])`` pair per schema topic, plus the
+  metadata record.
 * :func:`write_mcap` writes one MCAP file: one channel per schema topic (JSON schema, ns
   timestamps, via :class:`analysis.mcap_io.McapLogWriter`, atomically) and the metadata record
   ``"pals"``: scheme, road (label and full spec as JSON), duration, seed, package version and
@@ -37,6 +40,8 @@ from drake_systems.road import RoadSpec
 log = logging.getLogger(__name__)
 
 METADATA_NAME = "pals"
+#: ``SimulationConfig.engine`` values (``drake_systems.fast_engine.ENGINES``, without importing it)
+ENGINES = ("fast", "drake")
 DEFAULT_LOG_PERIOD_S = 1e-3  #: 1 kHz logging: 5x the 200 Hz control rate, resolves 28 Hz road content
 
 
@@ -58,8 +63,10 @@ class SimulationConfig:
     log_period_s: float = DEFAULT_LOG_PERIOD_S
     model_file: str | None = None
     #: "symbolic" (the plant SymbolicVectorSystem), "numba" (``drake_systems.compiled_plant``) or
-    #: None (the Diagram's default for the scheme: ``diagram.build_diagram``)
+    #: None (the Diagram's default for the scheme: ``diagram.build_diagram``); engine "drake" only
     plant_engine: str | None = None
+    #: "fast" (``drake_systems.fast_engine``) or "drake" (Drake's Simulator: the reference)
+    engine: str = "drake"
 
     def __post_init__(self):
         if self.seed is not None and int(self.seed) != self.road.seed:
@@ -71,6 +78,10 @@ class SimulationConfig:
             raise ConfigError(f"--duration must be a positive number of seconds, got {self.duration_s!r}")
         if self.plant_engine not in (None, "symbolic", "numba"):
             raise ConfigError(f"--engine must be symbolic or numba, got {self.plant_engine!r}")
+        if self.engine not in ENGINES:
+            raise ConfigError(f"--engine must be one of {', '.join(ENGINES)}, got {self.engine!r}")
+        if self.engine == "fast" and self.plant_engine is not None:
+            raise ConfigError(f"plant engine {self.plant_engine!r} is a Drake Simulator plant; the fast engine has its own")
         if not (math.isfinite(self.log_period_s) and 0 < self.log_period_s <= self.duration_s):
             raise ConfigError(f"log period must be in (0, duration], got {self.log_period_s!r} s")
 
@@ -296,9 +307,10 @@ ProgressFn = Callable[[float, float], None]
 
 
 def run_simulation(config: SimulationConfig, progress: ProgressFn | None = None) -> SimulationResult:
-    """Build the Diagram for ``config``, simulate ``duration_s`` and collect every logged topic.
+    """Simulate ``config`` on its engine and collect every logged topic.
 
-    ``progress(t_s, duration_s)`` is called about 100 times (between ``AdvanceTo`` slices).
+    ``progress(t_s, duration_s)`` is called about 100 times. ``build_time_s`` is the Diagram
+    construction (drake) or the compiled module's load and the law's design (fast).
     """
     from drake_systems import diagram as diagram_module
 
@@ -310,20 +322,33 @@ def run_simulation(config: SimulationConfig, progress: ProgressFn | None = None)
         raise ConfigError(f"unknown scheme {config.scheme!r} (choose {', '.join(schemes)})")
 
     t0 = time.perf_counter()
-    built = diagram_module.build_diagram(
-        params, config.road, scheme=config.scheme, duration_s=config.duration_s,
-        log_period_s=config.log_period_s, plant_engine=config.plant_engine,
-    )
-    build_time = time.perf_counter() - t0
-    t1, c1 = time.perf_counter(), time.process_time()
-    topics = diagram_module.simulate(built, config.duration_s, progress=progress)
+    if config.engine == "fast":
+        from drake_systems import fast_engine
+
+        prepared = fast_engine.prepare(params, config.scheme)
+        build_time = time.perf_counter() - t0
+        t1, c1 = time.perf_counter(), time.process_time()
+        topics, _ = fast_engine.simulate_fast(params, config.road, config.scheme, config.duration_s,
+                                              log_period_s=config.log_period_s, progress=progress,
+                                              prepared=prepared)
+        plant_engine = fast_engine.PLANT_ENGINE
+    else:
+        built = diagram_module.build_diagram(
+            params, config.road, scheme=config.scheme, duration_s=config.duration_s,
+            log_period_s=config.log_period_s, plant_engine=config.plant_engine,
+        )
+        build_time = time.perf_counter() - t0
+        t1, c1 = time.perf_counter(), time.process_time()
+        topics = diagram_module.simulate(built, config.duration_s, progress=progress)
+        plant_engine = built.plant_engine
     wall, cpu = time.perf_counter() - t1, time.process_time() - c1
-    log.info("simulated %.3f s in %.3f s wall (build %.3f s)", config.duration_s, wall, build_time)
+    log.info("simulated %.3f s in %.3f s wall on the %s engine (build %.3f s)", config.duration_s, wall,
+             config.engine, build_time)
     topics = {name: (np.asarray(t, float), np.asarray(v, float)) for name, (t, v) in topics.items()}
     for name, (t, v) in topics.items():
         if name not in TOPICS_BY_NAME or v.shape != (t.size, len(TOPICS_BY_NAME[name].signals)):
-            raise RuntimeError(f"diagram logged {name} with shape {v.shape}: not the schema's")
+            raise RuntimeError(f"{config.engine} engine logged {name} with shape {v.shape}: not the schema's")
     md = build_metadata(config, params, {"real_time_factor": f"{config.duration_s / wall:.3f}" if wall > 0 else "nan",
-                                         "plant_engine": built.plant_engine})
+                                         "engine": config.engine, "plant_engine": plant_engine})
     return SimulationResult(topics=topics, metadata=md, config=config, wall_time_s=wall, build_time_s=build_time,
                             cpu_time_s=cpu)

@@ -1,8 +1,9 @@
 """``pals simulate``: run the rig Diagram on one road case and write one MCAP file.
 
 Everything the user typed is checked before the simulation starts (road, scheme, --set names
-and values, the parameter file, the output path), so a typo costs no simulation time and ends
-with one ``error:`` line and exit code 2.
+and values inside their ranges, the parameter file, the output path, the duration against the
+memory and disk its logs need), so a typo costs no simulation time and ends with one ``error:``
+line and exit code 2.
 
 The module imports no pydrake at import time (``pals --help`` lists commands without Drake);
 the scheme names come from ``drake_systems.diagram.SCHEMES`` when the command runs.
@@ -52,9 +53,11 @@ def make_config(scheme: str, road: str, duration_s: float | None, set_items, see
     overrides = parse_set(set_items)
     if model_file is not None and not Path(model_file).is_file():
         raise ConfigError(f"--model {model_file}: no such file")
+    engine = engine or "fast"
     config = SimulationConfig(scheme=scheme, road=spec, duration_s=float(duration_s),
-                              overrides=tuple(sorted(overrides.items())),
-                              model_file=model_file, plant_engine=engine)
+                              overrides=tuple(sorted(overrides.items())), model_file=model_file,
+                              engine="fast" if engine == "fast" else "drake",
+                              plant_engine=engine if engine in ("symbolic", "numba") else None)
     config.parameters()  # the parameter file and overrides, validated now
     out_path = Path(out) if out is not None else default_out_path(scheme, spec.kind)
     if out is None:
@@ -100,9 +103,25 @@ def run(config, out_path: Path, show_progress: bool):
     from drake_systems.simulate import run_simulation, write_mcap
 
     with _Progress(config.duration_s, show_progress) as progress:
-        result = run_simulation(config, progress=progress)
+        try:
+            result = run_simulation(config, progress=progress)
+        except RuntimeError as exc:
+            raise diverged(exc) from None
     write_mcap(result, out_path)
     return result
+
+
+#: Drake's integrator gives up with this when the state blows up (the parameters are in their
+#: ranges, but together too stiff or unstable to integrate).
+DRAKE_STEP_FAILURE = "Error control wants to select step smaller than minimum allowed"
+
+
+def diverged(exc: RuntimeError) -> Exception:
+    """Drake's integrator failure as one ConfigError line; any other RuntimeError unchanged."""
+    if DRAKE_STEP_FAILURE not in str(exc):
+        return exc
+    return ConfigError(f"the simulation diverged ({str(exc).split('. ')[0]}): the parameters, each in its "
+                       f"range, make the model unstable or too stiff to integrate")
 
 
 def summary_line(config, result, out_path: Path) -> str:
@@ -135,10 +154,12 @@ def complete_road(ctx, param, incomplete: str) -> list[str]:
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of random (ISO 8608) roads.")
 @click.option("--model", "model_file", default=None, metavar="FILE",
               help="JSON parameter file (e.g. edited `pals model --json`); --set applies on top.")
-@click.option("--engine", type=click.Choice(["symbolic", "numba"]), default=None,
-              help="Plant engine: Drake's SymbolicVectorSystem, or the same equations compiled with numba "
-                   "(default: the Diagram's for the scheme, drake_systems.diagram.PASSIVE_PLANT_ENGINE "
-                   "for passive, else symbolic).")
+@click.option("--engine", type=click.Choice(["fast", "drake", "symbolic", "numba"]), default="fast",
+              show_default=True,
+              help="fast: the Diagram's equations compiled and its discrete laws stepped at their instants "
+                   "(drake_systems.fast_engine), every scheme; drake: Drake's Simulator on the Diagram (the "
+                   "reference); symbolic / numba: the Simulator with that plant (Drake's SymbolicVectorSystem, "
+                   "or its Expressions compiled with numba).")
 @clean_errors
 def simulate(scheme, road, duration_s, set_items, out, seed, model_file, engine) -> None:
     """Simulate the PALS quarter-car rig and write one MCAP file."""

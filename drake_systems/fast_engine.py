@@ -1,0 +1,273 @@
+"""The fast engine of ``pals simulate``: the rig Diagram's model run in compiled code.
+
+The model stays defined once. The continuous plant is the Diagram's own pydrake.symbolic
+Expressions (:func:`drake_systems.dynamics.plant_expressions`, the kinematics AffineSystem and
+the bus, :func:`drake_systems.dynamics.plant_signal_expressions`) translated by
+:mod:`drake_systems.compiled_plant` into numba, with the road's cubic Hermite interpolation and
+the embedded Dormand-Prince 5(4) integrator of :mod:`drake_systems.compiled_stepper`. The
+discrete part is the scheme's own law, :class:`drake_systems.hinf.SchemeLaw` (the numpy code the
+Diagram's ``HinfSchemeSystem`` runs at every SYNC), stepped at the Diagram's instants with the
+Diagram's semantics:
+
+* SYNC k at t_k = k T (T = 1 / ``control_rate_hz``, the first at t = 0): the law samples
+  [suspension_deflection_m, sprung_acceleration_m_s2] from the bus at t_k and stores its command
+  and /control values; simultaneous discrete updates read pre-update values, so the
+  ``command_latency`` ZeroOrderHold latches the command of SYNC k-1 (zeros before SYNC 0: torque
+  mode, zero target), which the drive sees during [t_k, t_k+1);
+* position scheme (``controllers.connect_interpolated_command``): during [t_k, t_k+1) the target
+  LSS angle ramps linearly from the target of SYNC k-2 to that of SYNC k-1 (the Diagram's held
+  rate integrated and re-anchored at every SYNC);
+* the 1 kHz log records the plant's state, road and command at every log instant before that
+  instant's discrete updates (Drake publishes at the end of the step that reaches it), and
+  /control the law's stored output; the topics are computed from that raw log by
+  :func:`drake_systems.diagram.raw_to_bus`, as the Diagram's loggers do.
+
+The passive scheme has no discrete part: one compiled call integrates the whole run.
+
+One numba call advances a whole SYNC period and writes the log samples inside it; the law runs in
+Python once per SYNC (200 Hz). The engine is held against the Drake Simulator at tight accuracy
+(``tests/test_fast_engine.py``); ``bench/bench_simulate.py`` times both side by side.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import math
+from typing import Callable
+
+import numpy as np
+
+from analysis.errors import PalsError
+from analysis.schema import TOPICS_BY_NAME
+from drake_systems.parameters import Parameters
+
+log = logging.getLogger(__name__)
+
+#: Tolerances of the embedded Dormand-Prince 5(4) (per state, in the state's SI unit): as the
+#: bridge's compiled stepper, far tighter than the Simulator's default RK3 at 1e-3.
+DEFAULT_RTOL = 1e-6
+DEFAULT_ATOL = 1e-9
+
+#: What the metadata's ``plant_engine`` records for a fast run
+PLANT_ENGINE = "compiled"
+
+# Appended to compiled_stepper.stepper_source (plant, bus, road_eval, advance are module
+# globals there, so numba's on-disk cache holds; a jitted function passed as an argument would not).
+_KERNEL_SOURCE = '''
+
+@numba.njit(cache=True, fastmath=False, error_model="numpy")
+def advance_logged(x, t, t_end, command, slope, log_t, raw, row0, road_dt, road_z, road_zd, h, rtol, atol,
+                   h_max, k, xs, y, r, c, stats, cs, bus_out):
+    """From t to t_end with the command held (its target angle ramping at ``slope`` [rad/s] from
+    command[2] at t); at each log_t (in (t, t_end], ascending) the raw row
+    [state, road, command] goes to raw[row0 + j]; at t_end, bus_out gets every bus signal.
+    Returns the next step size (-1.0: the step size underflowed)."""
+    n = x.shape[0]
+    a0 = command[2]
+    cs[0] = command[0]
+    cs[1] = command[1]
+    tt = t
+    for j in range(log_t.shape[0]):
+        tj = log_t[j]
+        if tj > tt:
+            cs[2] = a0 + slope * (tt - t)
+            h = advance(x, tt, tj, cs, slope, road_dt, road_z, road_zd, h, rtol, atol, h_max, k, xs, y, r, c,
+                        stats)
+            if h < 0.0:
+                return h
+            tt = tj
+        row = row0 + j
+        for i in range(n):
+            raw[row, i] = x[i]
+        road_eval(tj, road_dt, road_z, road_zd, r)
+        raw[row, n] = r[0]
+        raw[row, n + 1] = r[1]
+        raw[row, n + 2] = command[0]
+        raw[row, n + 3] = command[1]
+        raw[row, n + 4] = a0 + slope * (tj - t)
+    if t_end > tt:
+        cs[2] = a0 + slope * (tt - t)
+        h = advance(x, tt, t_end, cs, slope, road_dt, road_z, road_zd, h, rtol, atol, h_max, k, xs, y, r, c,
+                    stats)
+        if h < 0.0:
+            return h
+    road_eval(t_end, road_dt, road_z, road_zd, r)
+    cs[2] = a0 + slope * (t_end - t)
+    bus(x, r, cs, y, bus_out)
+    return h
+'''
+
+
+def engine_source(params: Parameters) -> tuple[str, dict]:
+    """(module source, layout): :func:`compiled_stepper.stepper_source` plus ``advance_logged``."""
+    from drake_systems.compiled_stepper import stepper_source
+
+    src, layout = stepper_source(params)
+    return src + _KERNEL_SOURCE, layout
+
+
+@functools.lru_cache(maxsize=8)
+def engine_module(params: Parameters):
+    """(module, layout) of :func:`engine_source`, compiled (or loaded from numba's cache)."""
+    from drake_systems.compiled_plant import load_generated
+    from drake_systems.compiled_stepper import ROAD_DT_S
+
+    src, layout = engine_source(params)
+    module = load_generated(src, "engine")
+    n_x, n_out, n_bus = layout["n_state"], layout["n_output"], layout["n_bus"]
+    z3 = np.zeros(3)
+    module.advance_logged(np.zeros(n_x), 0.0, 1e-4, z3, 0.0, np.array([1e-4]), np.zeros((1, n_x + 5)), 0,
+                          ROAD_DT_S, z3, z3, 1e-4, 1e-6, 1e-9, 1e-3, np.zeros((7, n_x)), np.zeros(n_x),
+                          np.zeros(n_out), np.zeros(2), z3.copy(), np.zeros(3), z3.copy(), np.zeros(n_bus))
+    log.debug("compiled engine %s", module.__file__)
+    return module, layout
+
+
+def prepare(params: Parameters, scheme: str):
+    """(module, layout, law): the compiled engine (or numba's cache of it) and the scheme's
+    :class:`drake_systems.hinf.SchemeLaw` (None for passive), what a run needs before t = 0."""
+    from drake_systems.diagram import SCHEMES
+
+    if scheme not in SCHEMES:
+        raise KeyError(f"unknown scheme {scheme!r} (choose {', '.join(SCHEMES)})")
+    module, layout = engine_module(params)
+    if scheme == "passive":
+        return module, layout, None
+    from drake_systems.hinf import SchemeLaw
+
+    return module, layout, SchemeLaw(scheme, params)
+
+
+def _interval_rows(log_t: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """Index into ``log_t`` where each interval (edges[k], edges[k+1]] starts; a log instant
+    within 1e-9 s of an edge belongs to the interval that ends there (logged before the update)."""
+    return np.searchsorted(log_t, edges + 1e-9, side="right")
+
+
+def simulate_fast(params: Parameters, road_spec, scheme: str, duration_s: float, log_period_s: float = 1e-3,
+                  progress: Callable[[float, float], None] | None = None, rtol: float = DEFAULT_RTOL,
+                  atol: float = DEFAULT_ATOL, max_step_s: float | None = None, prepared=None
+                  ) -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], dict[str, float]]:
+    """Run ``scheme`` on ``road_spec`` from static equilibrium for ``duration_s``.
+
+    Returns (topic -> (t_s [N], values [N, n_signals]), the same topics as
+    :func:`drake_systems.diagram.simulate`; integrator statistics: steps, rejected steps and
+    derivative evaluations). ``progress(t_s, duration_s)`` is called about 100 times.
+    ``prepared``: :func:`prepare`'s result for these parameters and scheme (else made here).
+    ``max_step_s`` [s]: the integrator's largest step (default the Diagram's).
+    """
+    from drake_systems.compiled_plant import _entry_point
+    from drake_systems.compiled_stepper import ROAD_DT_S
+    from drake_systems.diagram import (
+        DEFAULT_MAX_STEP_S, PASSIVE_COMMAND, RAW_NAMES, SIMULATED_TOPICS, bus_names, raw_to_bus,
+    )
+    from drake_systems.dynamics import plant_model
+    from drake_systems.road import road_profile
+
+    if not (math.isfinite(duration_s) and duration_s > 0 and 0 < log_period_s <= duration_s):
+        raise ValueError(f"need duration > 0 and a log period in (0, duration], got {duration_s!r}, {log_period_s!r}")
+    module, layout, law = prepared if prepared is not None else prepare(params, scheme)
+    period = law.period_s if law is not None else duration_s
+    kernel = _entry_point(module.advance_logged)
+    n_x, n_out = layout["n_state"], layout["n_output"]
+    names = bus_names()
+    i_defl, i_acc = names.index("suspension_deflection_m"), names.index("sprung_acceleration_m_s2")
+
+    # Log instants as Drake's periodic publish computes them (offset 0, i * period).
+    n_log = int(math.floor(duration_s / log_period_s + 1e-9)) + 1
+    log_t = np.arange(n_log) * log_period_s
+    n_sync = max(1, int(math.ceil(duration_s / period - 1e-9)))
+    edges = np.minimum(np.arange(n_sync + 1) * period, duration_s)
+    edges[-1] = duration_s
+    starts = _interval_rows(log_t, edges)
+    starts[0] = 1  # the t = 0 sample is the initial state, written below
+
+    _, z, zd = road_profile(road_spec, duration_s + 0.1, ROAD_DT_S)
+    road_z, road_zd = np.ascontiguousarray(z, dtype=float), np.ascontiguousarray(zd, dtype=float)
+    x = np.ascontiguousarray(plant_model(params).equilibrium_state(), dtype=float)
+    raw = np.empty((n_log, len(RAW_NAMES)))
+    raw[0, :n_x] = x
+    r0 = np.zeros(2)
+    module.road_eval(0.0, ROAD_DT_S, road_z, road_zd, r0)
+    raw[0, n_x:n_x + 2] = r0
+    k_stage, xs, y, r, c, cs = np.zeros((7, n_x)), np.zeros(n_x), np.zeros(n_out), np.zeros(2), np.zeros(3), np.zeros(3)
+    bus_out = np.zeros(layout["n_bus"])
+    stats = np.zeros(3)
+    h = 0.0
+    h_max = float(max_step_s if max_step_s is not None else DEFAULT_MAX_STEP_S)
+
+    def step(t0, t1, command, slope, j0, j1):
+        nonlocal h
+        h = kernel(x, t0, t1, command, slope, log_t[j0:j1], raw, j0, ROAD_DT_S, road_z, road_zd, h, rtol, atol,
+                   h_max, k_stage, xs, y, r, c, stats, cs, bus_out)
+        if not h > 0.0 or not np.isfinite(x).all():
+            raise PalsError(f"the simulation diverged between t = {t0:.6f} s and {t1:.6f} s (fast engine: step "
+                            f"size underflow or a non-finite state): the parameters make the model unstable or "
+                            f"too stiff to integrate")
+
+    report_every = max(1, n_sync // 100)
+    control = None
+    if law is None:
+        command = np.array(PASSIVE_COMMAND, dtype=float)
+        raw[0, n_x + 2:] = command
+        # one call a progress slice (the integrator's state carries over: h)
+        n_slices = 100 if progress is not None else 1
+        cuts = np.minimum(np.arange(n_slices + 1) * (duration_s / n_slices), duration_s)
+        cuts[-1] = duration_s
+        rows = _interval_rows(log_t, cuts)
+        rows[0] = 1
+        for s in range(n_slices):
+            step(float(cuts[s]), float(cuts[s + 1]), command, 0.0, int(rows[s]), int(rows[s + 1]))
+            if progress is not None:
+                progress(float(cuts[s + 1]), duration_s)
+    else:
+        position = scheme == "position"
+        raw[0, n_x + 2:] = 0.0
+        control_rows = np.zeros((n_log, len(TOPICS_BY_NAME["/control"].signals)))
+        x_law = np.zeros(law.nstates)
+        held = np.zeros(3)  # the command_latency hold: command of SYNC k-1 (zeros before SYNC 0)
+        stored = np.zeros(3)  # the law's command state (SYNC k)
+        ramp_held = np.zeros(2)  # [target of SYNC k-2, (target k-1 - target k-2) / T] (position)
+        # the bus at t = 0 (the measurements of SYNC 0): command zeros
+        module.bus(x, r0, held, y, bus_out)
+        meas = np.zeros(2)
+        for kk in range(n_sync):
+            t0, t1 = float(edges[kk]), float(edges[kk + 1])
+            meas[0], meas[1] = bus_out[i_defl], bus_out[i_acc]
+            previous = stored
+            x_law, new_command, new_control = law.compute(x_law, meas)
+            # simultaneous updates at t_k read the pre-update values: the hold latches SYNC k-1's
+            # command and ramp, the law stores SYNC k's
+            held = previous
+            if position:
+                rate = (new_command[2] - previous[2]) / period
+                ramp_now = ramp_held
+                ramp_held = np.array([previous[2], rate])
+                command = np.array([held[0], held[1], ramp_now[0]])
+                slope = float(ramp_now[1])
+            else:
+                command, slope = held, 0.0
+            stored = new_command
+            j0, j1 = int(starts[kk]), int(starts[kk + 1])
+            control_rows[j0:j1] = new_control
+            step(t0, t1, np.ascontiguousarray(command, dtype=float), slope, j0, j1)
+            if progress is not None and (kk % report_every == report_every - 1 or kk == n_sync - 1):
+                progress(t1, duration_s)
+        control = control_rows
+
+    raw_t = raw.T
+    bus = raw_to_bus(params, raw_t)
+    topics: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    for name in SIMULATED_TOPICS:
+        rows = [names.index(n) for n in TOPICS_BY_NAME[name].signal_names]
+        topics[name] = (log_t.copy(), np.ascontiguousarray(bus[rows].T))
+    if control is not None:
+        topics["/control"] = (log_t.copy(), control)
+    from types import SimpleNamespace
+
+    from drake_systems.diagram import _check_kinematics_range
+
+    _check_kinematics_range(SimpleNamespace(params=params), topics)
+    st = {"steps": float(stats[0]), "rejected_steps": float(stats[1]), "derivative_evaluations": float(stats[2])}
+    return topics, st
