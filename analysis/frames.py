@@ -17,7 +17,7 @@ within half the base period (the frames of one SYNC cycle pair up; a base sample
 in that window gets NaN). Slower, event-driven messages (mode changes, ...) are *held*: each base
 sample takes the last value received at or before it (NaN before the first).
 
-Derived signals (``shared/spec/can-schema.md``, "Derived quantities"):
+Derived signals (``tests/files/can-schema.md``, "Derived quantities"):
 
 * ``electromagnetic_torque_Nm = K_e * iq_A`` when the log lacks it;
 * ``pmsm_power_W = T_em * omega_HSS + 1.5 * R_s * iq_A^2`` [W] (motoring > 0) when the log lacks

@@ -16,7 +16,7 @@ whose signal is not in the log, or that has no qualifying samples, is NaN -> JSO
     (``T_em*omega_HSS > 0``), over the *generating samples* (``T_em*omega_HSS < 0``), and over
     *all samples*. (So total = f_m*motoring + f_g*generating with the sample fractions f_m, f_g;
     Table III's +28.7/-18.1/+8.3 W is consistent with f_m = 0.56.) The mode follows the
-    mechanical power sign (shared/spec/can-schema.md); near standstill a generating sample can
+    mechanical power sign (tests/files/can-schema.md); near standstill a generating sample can
     have P > 0 (copper loss above the recovered power).
 ``power_motoring_peak_W``
     Maximum of P over the motoring samples [W] (Table III "PMSM power in motoring mode (peak)").

@@ -20,7 +20,7 @@ from analysis.metrics import METRICS, compute_metrics, log_end_s, reduction_perc
 
 log = logging.getLogger(__name__)
 
-#: The CAN frame counts the JSON ``frames`` object carries (issue 3).
+#: The CAN frame counts the JSON ``frames`` object carries (README, ``pals report --json``).
 FRAME_KEYS = ("decoded", "unknown_id", "bad_length")
 
 
@@ -66,7 +66,7 @@ class Report:
         return items
 
     def to_json(self) -> dict[str, Any]:
-        """``{"logs": [...]}`` exactly as issue 3 specifies (NaN -> null)."""
+        """``{"logs": [...]}`` exactly as the README states it (NaN -> null)."""
         return {"logs": [r.to_json() for r in self.logs]}
 
     def to_markdown(self) -> str:

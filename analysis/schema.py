@@ -4,7 +4,7 @@ Standard library only: Drake output ports (``drake_systems``), MCAP channels, DB
 (``can_bridge/pals_rig.dbc``) and DataFrame columns (``analysis``) all take their names from
 here, so a signal has the same name and unit wherever it appears.
 
-Sign conventions (the CAN schema's, ``shared/spec/can-schema.md``):
+Sign conventions (the CAN schema's, ``tests/files/can-schema.md``):
 
 * vertical positions ``z`` are up positive, measured from static equilibrium;
 * suspension deflection ``l_s = z_u - z_s`` (compression positive); the logged
@@ -119,7 +119,7 @@ CONTROL = _topic(
     ("lss_angle_ref_rad", "rad", "LSS angle reference dtheta_LSS* (position scheme)"),
 )
 
-# CANopen state and network-management fields of the bus (shared/spec/can-schema.md) that are
+# CANopen state and network-management fields of the bus (tests/files/can-schema.md) that are
 # not physical quantities: dimensionless, decoded by the DBC, logged by the gateway.
 DRIVE_STATE = _topic(
     "/can/drive_state",

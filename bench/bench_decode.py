@@ -2,9 +2,9 @@
 vs asammdf, measured in one run. Prints frames/s, the ratios and the peak memory of each.
 
     python bench/bench_decode.py --minutes 10          # ~3 M frames
-    python bench/bench_decode.py --minutes 60          # the 1-hour, ~18 M frame log of the issue
+    python bench/bench_decode.py --minutes 60          # the 1-hour, ~18 M frame log
 
-The log is generated in the schema of shared/spec/can-schema.md at a 1 kHz SYNC rate: per
+The log is generated in the schema of tests/files/can-schema.md at a 1 kHz SYNC rate: per
 period SYNC, drive TPDO1/TPDO2, rig I/O TPDO1, RPDO1 (5 frames), heartbeats of both nodes every
 100 ms. Each measurement runs in a fresh subprocess, so its peak RSS (getrusage) is its own.
 

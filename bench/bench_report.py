@@ -18,7 +18,7 @@ Prints, measured in one run (each measurement in a fresh interpreter, so its pea
 * MCAP: write and read throughput of a simulate-like log [signal samples/s]
   (samples = messages x signals per message, ``time_s`` not counted).
 
-Targets (issue 3): >= 3 M frames/s end to end, >= 10x cantools, >= 3x asammdf, peak memory
+Targets: >= 3 M frames/s end to end, >= 10x cantools, >= 3x asammdf, peak memory
 <= 2 GB for the 1-hour log (~18 M frames: ``--minutes 60``), MCAP >= 1 M samples/s read. The
 machine may be shared: CPU time is this process's own work, wall time includes waiting.
 

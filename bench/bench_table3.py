@@ -1,4 +1,4 @@
-"""Wall time of the full 9-case `pals table3` (issue 4 goal: <= 60 s on this machine).
+"""Wall time of the full 9-case `pals table3` (goal: <= 60 s on this machine).
 
 Prints each case's simulated duration, wall time and real-time factor, the total, and the ratio
 to the 60 s goal. Also the H-inf synthesis time without and with the cache. No assertions.

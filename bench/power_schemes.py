@@ -1,4 +1,4 @@
-"""Why does one scheme draw more motoring power than the other? (issue 4, Table III power rows)
+"""Why does one scheme draw more motoring power than the other? (Table III power rows)
 
 Runs the 2 Hz harmonic road (window [3, 4] s, as `pals table3`) for the torque scheme and the
 position scheme at several epsilon, with the default H-inf weights and with the first
@@ -58,7 +58,7 @@ calibrated, default        acc 2.01    2.03         2.11         2.19
 ``--table3-variants`` (docs/table3-active-gap.md): the calibrated ``pals table3`` cases of the
 torque and position schemes once per hypothesis variant of that note (weights read per N*m,
 eq. (24) as printed, epsilon 0.67, alpha 0.02 on the same calibration, T_rf back at its default),
-each printed with the issue's goal count (``pals_cli.table3.paper_agreement``; the passive
+each printed with its goal count (``pals_cli.table3.paper_agreement``; the passive
 column from the baseline calibrated run). ``--roads harmonic,bump`` for a shorter run. Needs
 ``--calibrated FILE`` (the cached Table III model that ``pals table3 --calibrated`` names).
 

@@ -1,6 +1,6 @@
 """The project's DBC (``pals_rig.dbc``) and EDS (``pals_drive.eds``): loading and small queries.
 
-The DBC is the single source of truth for the CAN layout of ``shared/spec/can-schema.md``:
+The DBC is the single source of truth for the CAN layout of ``tests/files/can-schema.md``:
 identifiers, lengths, bit positions, signedness and the scale factors to SI units. Everything
 that encodes or decodes rig frames (the vectorized decoder, the bridge nodes, ``pals convert``)
 takes the layout from here; ``tests/test_dbc_spec.py`` holds it against every row of the spec.

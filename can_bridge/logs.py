@@ -1085,7 +1085,8 @@ def dated_mf4_writer(path: str | Path, start_s: float):
     python-can's sets the header to the moment the file is opened and stores every frame's
     time relative to it; a log recorded earlier then reads (in asammdf, against the header)
     at large negative times. The header start and the writer's time origin are set together,
-    as asammdf's author advises (python-can issue 1629).
+    as asammdf's author advises (python-can's GitHub thread "Dealing with negative timestamps -
+    MF4Writer").
     """
     import can
 

@@ -2,7 +2,7 @@
 
 Pure Python, no bus: the nodes feed these objects with decoded commands and the current time
 (seconds, any monotonic clock) and send what they return. The COB-IDs and state bytes are those
-of ``shared/spec/can-schema.md``: NMT on 0x000 (command, node-ID; 0 = all nodes), heartbeat on
+of ``tests/files/can-schema.md``: NMT on 0x000 (command, node-ID; 0 = all nodes), heartbeat on
 0x700 + node-ID carrying the NMT state every 100 ms.
 """
 

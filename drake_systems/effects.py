@@ -55,7 +55,7 @@ def _plant(name, field, lower, upper, scale, signature, initial=None):
     return Effect(name, PLANT, (EffectParameter(field, lower, upper, scale, initial),), signature)
 
 
-#: Plant effects, by name (issue 6's list, and the HSS losses of eq. (2)).
+#: Plant effects, by name (friction, strut, backlash and gearbox candidates, and the HSS losses of eq. (2)).
 PLANT_EFFECTS: dict[str, Effect] = {e.name: e for e in (
     _plant("rail_friction", "rail_friction_N", 0.0, 1000.0, 20.0,
            "Coulomb force on the carriage: flattened sprung acceleration at velocity reversals, "

@@ -61,8 +61,7 @@ the noise floor only). The default is
    everywhere. On the Table III-calibrated model (``pals table3 --calibrated``: suspension
    friction 514 N) the same weights give 27/26 % at 2 Hz (paper 30/28.5 %), 19/16 % on the sweep
    (23/22 %), and the position scheme reaches the 7.5 A limit for 0.26 s near 2.5 Hz, as the
-   paper reports for the rig. This is a tuning of the weight's gain, which the issue allows ("tune the weights'
-   gains if needed ... within the actuator's current limits").
+   paper reports for the rig. This tunes the weight's gain only, within the actuator's current limits.
    A reading of the paper gives the same factor (found later, docs/table3-active-gap.md): Section
    IV.A synthesizes on the linear equivalent model (21), whose actuator is the force
    F_RC = (beta1/beta2) T_RC between the masses (eq. 18: F_RC dl_s = T_RC dtheta_RC). Read as

@@ -184,7 +184,7 @@ def json_rows(results: list[dict]) -> dict:
     return {"rows": rows}
 
 
-#: The issue's goal for every Table III figure: within this fraction of the paper's value.
+#: The goal for every Table III figure: within this fraction of the paper's value.
 AGREEMENT_TOLERANCE = 0.15
 
 
@@ -206,7 +206,7 @@ def paper_orderings() -> list[tuple[str, str, str, str]]:
 
 
 def paper_agreement(results: list[dict], tolerance: float = AGREEMENT_TOLERANCE) -> dict:
-    """How far the simulated Table III is from the issue's goal (every figure within
+    """How far the simulated Table III is from the goal (every figure within
     ``tolerance`` of the paper's, the paper's orderings kept), over the cases in ``results``.
 
     Returns ``{"within": n, "figures": m, "outside": [(road, scheme, metric, simulated, paper)],
@@ -281,7 +281,7 @@ def text_table(results: list[dict], quick: bool, model_file: str | None = None) 
             lines.append(f"{road:<9} {metric + ' [' + unit + ']':<30} " + " ".join(cells))
     agree = paper_agreement(results)
     if agree["figures"]:
-        lines.append(f"Goal (issue 6): {agree['within']} of {agree['figures']} figures within "
+        lines.append(f"Goal: {agree['within']} of {agree['figures']} figures within "
                      f"+-{100 * AGREEMENT_TOLERANCE:g} % of the paper's; {agree['orderings_kept']} of "
                      f"{agree['orderings']} of the paper's orderings kept"
                      + (" (broken: " + "; ".join(f"{road} {metric} {lo} < {hi}" for road, metric, lo, hi

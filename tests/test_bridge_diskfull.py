@@ -1,4 +1,4 @@
-"""Disk full under a running bridge (issue 8): the control loop keeps its safety behaviour.
+"""Disk full under a running bridge: the control loop keeps its safety behaviour.
 
 `pals bridge run` on python-can's virtual bus (nodes as threads) with its output directory on a
 48 kB tmpfs, so the gateway logger runs out of space about a second into a 3-s run. Expected:

@@ -1,4 +1,4 @@
-"""The two candump parsers read every line alike, bit for bit (issue 3, "Speed").
+"""The two candump parsers read every line alike, bit for bit.
 
 ``can_bridge.logs.CandumpParser`` scans candump ``-L`` text either with the numba-compiled
 scanner (``can_bridge.candump_kernel``, the default) or with numpy passes per line layout (the

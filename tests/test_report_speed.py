@@ -1,4 +1,4 @@
-"""The fast `pals report` paths give the reference results (issue 3, "Speed").
+"""The fast `pals report` paths give the reference results.
 
 * ``read_can_log(keep_raw=False)`` parses and decodes a candump log chunk by chunk; its
   messages, counts, problems and start time must equal the one-piece read (with ``keep_raw``),

@@ -15,7 +15,7 @@ pytestmark = pytest.mark.slow
 
 
 def test_declared_model_is_far_from_the_measured_passive_figures():
-    """The frictionless declared model: ~4.4 m/s^2 at 2 Hz against the rig's 2.70 (issue 4/6)."""
+    """The frictionless declared model: ~4.4 m/s^2 at 2 Hz against the rig's 2.70 (Table III)."""
     fig = C.passive_table3_figures(Parameters())
     assert 4.0 < fig["harmonic"][0] < 4.9
     assert fig["harmonic"][1] > 1.5 * C.TABLE3_PASSIVE["harmonic"][1]
@@ -75,7 +75,7 @@ def test_table3_calibrated_without_a_file_uses_the_passive_calibration(tmp_path,
     assert "rail_friction (rail_friction_N = 150)" in res.output
 
 
-# --- the actuator chain in the passive case (issue 6: which effect the passive column identifies)
+# --- the actuator chain in the passive case (which effect the passive column identifies)
 #: the calibration found from the declared model (kept in step with analysis.calibrate by
 #: test_calibration_trades_strut_friction_for_the_actuator_friction)
 CALIBRATED = {"suspension_friction_N": 278.0, "hss_friction_Nm": 0.446}

@@ -5,7 +5,10 @@ every path is built from inside the checkout. Python files are read as syntax tr
 expression rooted at ``__file__`` (``.parent``, ``.parents[k]``, ``/ ".."``, ``os.path.dirname``,
 ``os.path.join``) must not climb above the repository root, and no string names a local absolute
 path or the ``shared/`` folder that sat beside the repository. Shell scripts and the docs are
-checked by pattern. No test may skip because a file is missing.
+checked by pattern, and no tracked text file (docstrings, comments, the DBC and EDS included)
+points at that folder: the schema a file refers to is the copy in tests/files/. No tracked text
+names an issue by number: a reader of the repository has no tracker, so a text says what it means.
+No test may skip because a file is missing.
 """
 
 from __future__ import annotations
@@ -22,7 +25,13 @@ from repo_files import CAN_SCHEMA, FILES, REPO, SAMPLE_LOG, SAMPLE_README
 
 # absolute paths of one machine (a home, a work area) and the folder beside the old checkout
 LOCAL_PATH = re.compile(r"(^|[\s\"'`=(])(/work/|/home/|/root/|/Users/|/mnt/)|\.\./shared\b|"
-                        r"(^|[/\"'`\s])shared/(samples|spec)/")
+                        r"(^|[/\"'`\s(\[])shared/(samples|spec|paper)/")
+# an issue named by number ("issue N", "issues N/M", "Issue #N", "issue-N", "test_issue_N", "#N" on
+# its own, "PR N", "gh-N").
+# Not matched: a CAN frame in candump form (181#2700..., "0x701#00": the "#" follows a hex digit),
+# a Markdown heading ("# Title"), and a link into an upstream project's tracker (".../issues/N").
+ISSUE_NUMBER = re.compile(r"(?i:(?<![a-z])(?:issues?|tickets?|pull[ _-]requests?)(?![a-z]))[ \t_-]*#?[ \t]*\d+|"
+                          r"\bPRs?[ \t]*#?[ \t]*\d+|(?:^|(?<=[\s(\[,;]))#\d+\b|(?i:\bgh-\d+\b)")
 # a shell script climbing out of its directory twice (.ci/.. is the root, .ci/../.. is not)
 SHELL_ESCAPE = re.compile(r"\.\./\.\.")
 # untracked or generated trees a walk of a copy without .git must not read
@@ -164,6 +173,12 @@ def text_problems(text: str, relpath: str, *, shell: bool) -> list[str]:
     return problems
 
 
+def issue_problems(text: str, relpath: str) -> list[str]:
+    """Every line of a text that names an issue by its number (empty when none)."""
+    return [f"{relpath}:{n}: names an issue by number: {line.strip()[:120]!r}"
+            for n, line in enumerate(text.splitlines(), 1) if ISSUE_NUMBER.search(line)]
+
+
 def _skip_on_missing_file(source: str, relpath: str) -> list[str]:
     """Tests that skip when a file is absent (a fixture must be in the repository instead)."""
     tree = ast.parse(source)
@@ -191,6 +206,19 @@ def _skip_on_missing_file(source: str, relpath: str) -> list[str]:
 
 
 # ------------------------------------------------------------------- the repository itself
+
+def text_files() -> list[tuple[PurePosixPath, str]]:
+    """Every tracked file that is text (UTF-8 without NUL bytes), with its content."""
+    found = []
+    for p in tracked_files():
+        data = (REPO / p).read_bytes()
+        if b"\0" not in data:
+            try:
+                found.append((p, data.decode("utf-8")))
+            except UnicodeDecodeError:
+                pass  # binary data (an MCAP, an MF4)
+    return found
+
 
 def _sources(kind: str) -> list[PurePosixPath]:
     files = tracked_files()
@@ -224,6 +252,22 @@ def test_no_shell_script_reaches_outside_the_repository():
 def test_the_docs_name_no_local_path_outside_the_repository():
     problems = [p for f in _sources("docs")
                 for p in text_problems((REPO / f).read_text(encoding="utf-8"), str(f), shell=False)]
+    assert problems == []
+
+
+def test_no_text_file_points_outside_the_repository():
+    """Docstrings, comments, the DBC's and the EDS's descriptions too (the in-repo schema is
+    tests/files/can-schema.md); this file is left out: its examples are the forms it forbids."""
+    problems = [p for f, text in text_files() if f != PurePosixPath("tests/test_self_contained.py")
+                for p in text_problems(text, str(f), shell=False)]
+    assert problems == []
+
+
+def test_no_text_file_names_an_issue_by_number():
+    files = text_files()
+    assert {"README.md", "pals_cli/table3.py", "can_bridge/pals_rig.dbc",
+            "tests/test_self_contained.py"} <= {str(f) for f, _ in files}
+    problems = [p for f, text in files for p in issue_problems(text, str(f))]
     assert problems == []
 
 
@@ -278,6 +322,40 @@ def test_the_checker_finds_shell_and_doc_escapes():
     assert text_problems('cd "$(dirname "$0")/.."', ".ci/run", shell=True) == []
     assert text_problems("--json /work/notes/campaign_fuzz.json", "docs/x.md", shell=False)
     assert text_problems("--json bench/campaign_fuzz.json", "docs/x.md", shell=False) == []
+    # the forms the DBC's and EDS's descriptions and the docstrings used for the schema
+    assert text_problems("CiA 402 (shared/spec/can-schema.md, schema version 1)", "x.eds", shell=False)
+    assert text_problems("Derived signals (``shared/spec/can-schema.md``):", "x.py", shell=False)
+    assert text_problems("CiA 402 (tests/files/can-schema.md, schema version 1)", "x.eds", shell=False) == []
+
+
+# built at run time so that this file holds no issue number itself
+@pytest.mark.parametrize("line", [
+    'lines.append(f"Goal (issue {n}): {{agree}} of 28 figures")',
+    "# Table III: why the active columns miss (issue #{n}, last open goal)",
+    '"""Disk full under a running bridge (Issue {n}): the control loop keeps its behaviour."""',
+    "~4.4 m/s^2 at 2 Hz against the rig's 2.70 (issues {n}/4).",
+    "as asammdf's author advises (python-can issue {n}29).",
+    "fixed in #{n}, see also PR {n} and gh-{n}",
+    "# the issue-{n} keys, plus how sure",
+    "def test_issue_{n}_goal():",
+])
+def test_the_checker_finds_an_issue_number(line):
+    assert issue_problems("first line\n" + line.format(n=6), "x.py") == [
+        f"x.py:2: names an issue by number: {line.format(n=6).strip()!r}"]
+
+
+@pytest.mark.parametrize("line", [
+    "(1797000000.000120) vcan0 181#2700000000000200",
+    '"drive process killed and restarted: boot-up 0x701#00 mid-run",',
+    'lines.insert(10, after(9, "123#0102"))  # identifier outside the schema',
+    "# Table III: why the active columns miss",
+    "## 2 Hz harmonic road, 28 figures",
+    "as asammdf's author advises (https://github.com/hardbyte/python-can/issues/1629)",
+    "the issue of rail friction at 2 Hz, 514 N",
+    "rig I/O TPDO1 with 8 bytes, not 7",
+])
+def test_the_checker_accepts_text_without_an_issue_number(line):
+    assert issue_problems(line, "x.py") == []
 
 
 @pytest.mark.parametrize("source", [

@@ -15,7 +15,7 @@ def cache(tmp_path, monkeypatch):
     monkeypatch.setenv("PALS_CACHE_DIR", str(tmp_path / "cache"))  # never the user's ~/.cache
 
 
-def test_paper_table_is_the_issue_table():
+def test_paper_table_holds_the_papers_figures():
     assert t3.PAPER["harmonic"]["sprung_acceleration_rms_m_s2"] == {"passive": 2.70, "torque": 1.89, "position": 1.93}
     assert t3.PAPER["harmonic"]["power_total_mean_W"] == {"passive": None, "torque": 8.3, "position": -3.2}
     assert t3.PAPER["sweep"]["power_motoring_peak_W"]["position"] == 44.0
@@ -128,10 +128,21 @@ def _paper_as_results():
 
 def test_the_paper_itself_meets_the_goal_and_its_orderings():
     agree = t3.paper_agreement(_results_from(_paper_as_results()))
-    assert (agree["within"], agree["figures"]) == (28, 28)  # the issue's "28 figures"
+    assert (agree["within"], agree["figures"]) == (28, 28)  # all of Table III's 28 figures
     assert (agree["orderings_kept"], agree["orderings"]) == (23, 23) and agree["broken"] == []
     # e.g. the position scheme's harmonic deflection (3.6 mm) is below the torque scheme's (4.0 mm)
     assert ("harmonic", "suspension_deflection_rms_mm", "position", "torque") in t3.paper_orderings()
+
+
+def test_the_text_table_states_the_goal_count_in_its_own_words():
+    """The line under the table says what it counts (no pointer to anything outside the output)."""
+    values = _paper_as_results()
+    values[("harmonic", "torque")]["power_motoring_mean_W"] = 9.34  # -67 %, and below position's 9.8
+    results = [dict(r, window_s=r["case"].window_s, wall_s=1.0) for r in _results_from(values)]
+    text = t3.text_table(results, quick=False)
+    goal = [ln for ln in text.splitlines() if ln.startswith("Goal")]
+    assert goal == ["Goal: 27 of 28 figures within +-15 % of the paper's; 22 of 23 of the paper's "
+                    "orderings kept (broken: harmonic power_motoring_mean_W position < torque)."]
 
 
 def test_agreement_counts_a_figure_out_of_tolerance_and_a_broken_ordering():
