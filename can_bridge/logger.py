@@ -21,8 +21,10 @@ including the 3-bit interframe space; stuffing adds up to ~20 %, so this is a lo
 
 Time base: ``wall`` keeps the receive timestamps (files) and uses seconds from the first frame
 (MCAP); ``sync`` puts SYNC k at k * period [s] (for ``--lockstep`` runs, whose wall clock means
-nothing; SYNC 0 at its wall-clock offset from the first frame) and every other frame at its
-SYNC's time plus its wall-clock offset within the period (at most 0.999 period).
+nothing; SYNC 0 at its wall-clock offset from the first frame) and every other frame of a cycle
+where a real bus would carry it: back to back after the SYNC at the bit rate, in the order
+received (at most 0.999 period after its SYNC; the same log from every run of the same case).
+Once the SYNC stream has stopped for over a second, the wall clock goes on from the last SYNC.
 """
 
 from __future__ import annotations
@@ -138,6 +140,7 @@ class GatewayLogger:
         self._t0_wall: float | None = None
         self._sync_index = -1
         self._sync_wall: float | None = None
+        self._cycle_bits = 0   # bits on the bus since the current SYNC (sync time base)
         self._first_sync_s = 0.0
         self._last_t = -1.0
         self._dated_shift_s: float | None = None
@@ -184,12 +187,16 @@ class GatewayLogger:
         base = self._first_sync_s + self._sync_index * self.period_s
         if is_sync:
             t = base
+            self._cycle_bits = 0
         else:
             offset = max(wall - self._sync_wall, 0.0)
-            # within a cycle: its wall-clock offset, at most 0.999 period; once the SYNC stream
-            # has stopped for over a second (end of run), the wall clock goes on from the last
+            # within a cycle: after the frames before it at the bit rate (not the wall-clock
+            # offset: a lockstep cycle's wall time is the machine's pace, it varies run to run
+            # and would move samples across a report window's edge); once the SYNC stream has
+            # stopped for over a second (end of run), the wall clock goes on from the last
             # SYNC, so heartbeats after it do not pile up at one instant
-            t = base + (offset if offset > 1.0 else min(offset, 0.999 * self.period_s))
+            t = base + (offset if offset > 1.0 else
+                        min(self._cycle_bits / self.bitrate, 0.999 * self.period_s))
         # strictly increasing (1 us steps where frames pile up at a cycle's end): two identical
         # heartbeats must not look like one frame logged twice
         if t <= self._last_t:
@@ -212,6 +219,8 @@ class GatewayLogger:
                 self._first_sync_s = self._time(wall, False)
             self._sync_wall = wall
         t = self._time(wall, is_sync)
+        if not msg.is_error_frame:
+            self._cycle_bits += frame_bits(len(msg.data or b""), msg.is_extended_id)
         if st.first_s is None:
             st.first_s = t
         st.last_s = t

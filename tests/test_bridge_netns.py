@@ -343,3 +343,53 @@ for bus in (fast, slow, tx):
     p = ns.python(code)
     out, err = p.communicate(timeout=60)
     assert p.returncode == 0 and out.decode().startswith("ok 4"), err.decode()[-2000:]
+
+
+#: Table III's rows for the 2 Hz harmonic road (the paper gives the motoring peak for the bump
+#: and the sweep only): RMS of the sprung acceleration and of the deflection, mean PMSM power
+#: in motoring, generating and in total
+TABLE3_HARMONIC = ("sprung_acceleration_rms_m_s2", "suspension_deflection_rms_mm",
+                   "power_motoring_mean_W", "power_generating_mean_W", "power_total_mean_W")
+
+
+def pals_report(path: Path, window: str) -> dict:
+    r = subprocess.run([sys.executable, "-m", "pals_cli.main", "report", str(path), "--window",
+                        window, "--json"], capture_output=True, text=True, timeout=180)
+    assert r.returncode == 0, r.stderr
+    return json.loads(r.stdout)["logs"][0]
+
+
+def test_bridge_log_and_simulate_on_one_time_axis_position_scheme(ns, tmp_path, capsys):
+    """`pals bridge run --lockstep` as three processes on udp_multicast and `pals simulate` of the
+    same case: both logs put t = 0 at the road's start, so `pals report --window 1:3` of each
+    measures the same two seconds; Table III's metrics agree within 2 %. The lockstep log also
+    keeps the declared 100 ms heartbeat cycle in its controlled time."""
+    pytest.importorskip("pydrake")
+    duration = 3.0
+    out = tmp_path / "run"
+    p = ns.pals("bridge", "run", "--lockstep", "--scheme", "position", "--road", "harmonic",
+                "--duration", str(duration), "--out", str(out), *BUS, stderr=subprocess.PIPE)
+    _, stderr = p.communicate(timeout=300)
+    assert p.returncode == 0, stderr.decode()[-3000:]
+    sim = tmp_path / "sim.mcap"
+    r = subprocess.run([sys.executable, "-m", "pals_cli.main", "simulate", "--scheme", "position",
+                        "--road", "harmonic", "--duration", str(duration), "--out", str(sim)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    bus = pals_report(out / "bus.log", "1:3")
+    ref = pals_report(sim, "1:3")
+    assert bus["window_s"] == ref["window_s"] == [1.0, 3.0]
+    diff = {k: 100 * abs(bus["metrics"][k] - ref["metrics"][k]) / abs(ref["metrics"][k])
+            for k in TABLE3_HARMONIC}
+    with capsys.disabled():
+        print("\n  window 1:3, bus.log vs simulate [%]: "
+              + ", ".join(f"{k} {v:.2f}" for k, v in diff.items()))
+    assert all(v <= 2.0 for v in diff.values()), (diff, bus["metrics"], ref["metrics"])
+    # before: the bus log counted from its first frame (boot-up), 1.8 s ahead of the road
+    msgs = frames_of(out / "bus.log")
+    assert msgs[0].arbitration_id == 0x080 and msgs[0].timestamp == 0.0
+    hb = {n: sum(1 for m in msgs if m.arbitration_id == 0x700 + n and m.timestamp < duration)
+          for n in (1, 2)}
+    assert all(abs(c - duration / 0.1) <= 1 for c in hb.values()), hb
+    run = json.loads((out / "run.json").read_text())
+    assert run["logger"]["startup"]["frames"] > 0 and run["logger"]["road_started"]

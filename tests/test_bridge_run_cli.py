@@ -170,10 +170,12 @@ def test_progress_line_and_its_reports(tmp_path):
     from can_bridge.run import RunConfig, run_bridge
 
     seen: list[dict] = []
-    run_bridge(RunConfig(scheme="torque", plant="inertia", law="test", duration_s=3.0,
-                         out_dir=str(tmp_path / "run"), formats=(".log",)), progress=seen.append)
+    # real time: 1 s of wall clock, so several reports every 0.25 s
+    run_bridge(RunConfig(scheme="torque", plant="inertia", law="test", duration_s=1.0,
+                         timing="realtime", out_dir=str(tmp_path / "run"), formats=(".log",)),
+               progress=seen.append)
     started = [p for p in seen if p["started"]]
-    assert started, seen
+    assert len(started) >= 2, seen
     cycles = [p["cycles"] for p in started]
     assert cycles == sorted(cycles)
     assert all(p["controlled_s"] == pytest.approx(p["cycles"] * PERIOD_S) for p in started)
