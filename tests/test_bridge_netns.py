@@ -359,23 +359,29 @@ def pals_report(path: Path, window: str) -> dict:
     return json.loads(r.stdout)["logs"][0]
 
 
-def test_bridge_log_and_simulate_on_one_time_axis_position_scheme(ns, tmp_path, capsys):
-    """`pals bridge run --lockstep` as three processes on udp_multicast and `pals simulate` of the
-    same case: both logs put t = 0 at the road's start, so `pals report --window 1:3` of each
-    measures the same two seconds; Table III's metrics agree within 2 %. The lockstep log also
-    keeps the declared 100 ms heartbeat cycle in its controlled time."""
-    pytest.importorskip("pydrake")
-    duration = 3.0
+def bridge_and_simulate(ns, tmp_path: Path, scheme: str, duration: float) -> tuple[Path, Path]:
+    """`pals bridge run --lockstep` (three processes on udp_multicast) and `pals simulate` of the
+    same case; returns (the run's directory, the simulate MCAP)."""
     out = tmp_path / "run"
-    p = ns.pals("bridge", "run", "--lockstep", "--scheme", "position", "--road", "harmonic",
+    p = ns.pals("bridge", "run", "--lockstep", "--scheme", scheme, "--road", "harmonic",
                 "--duration", str(duration), "--out", str(out), *BUS, stderr=subprocess.PIPE)
     _, stderr = p.communicate(timeout=300)
     assert p.returncode == 0, stderr.decode()[-3000:]
     sim = tmp_path / "sim.mcap"
-    r = subprocess.run([sys.executable, "-m", "pals_cli.main", "simulate", "--scheme", "position",
+    r = subprocess.run([sys.executable, "-m", "pals_cli.main", "simulate", "--scheme", scheme,
                         "--road", "harmonic", "--duration", str(duration), "--out", str(sim)],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
+    return out, sim
+
+
+def test_bridge_log_and_simulate_on_one_time_axis_position_scheme(ns, tmp_path, capsys):
+    """Both logs put t = 0 at the road's start, so `pals report --window 1:3` of each measures
+    the same two seconds; Table III's metrics agree within 2 %. The lockstep log also keeps the
+    declared 100 ms heartbeat cycle in its controlled time."""
+    pytest.importorskip("pydrake")
+    duration = 3.0
+    out, sim = bridge_and_simulate(ns, tmp_path, "position", duration)
     bus = pals_report(out / "bus.log", "1:3")
     ref = pals_report(sim, "1:3")
     assert bus["window_s"] == ref["window_s"] == [1.0, 3.0]
@@ -393,3 +399,25 @@ def test_bridge_log_and_simulate_on_one_time_axis_position_scheme(ns, tmp_path, 
     assert all(abs(c - duration / 0.1) <= 1 for c in hb.values()), hb
     run = json.loads((out / "run.json").read_text())
     assert run["logger"]["startup"]["frames"] > 0 and run["logger"]["road_started"]
+
+
+def test_bridge_log_and_simulate_on_one_time_axis_torque_scheme(ns, tmp_path, capsys):
+    """The torque scheme's power changes sign within a SYNC period (the held torque against the
+    moving speed), so its mean powers depend on the sampling: `pals simulate` logs at 1 kHz, the
+    bus at the 200 Hz SYNC. The simulate log is read at the SYNC instants here; the bus log
+    through `pals report --window 1:3` as in the position case."""
+    pytest.importorskip("pydrake")
+    from analysis.metrics import compute_metrics
+    from can_bridge.run import sync_sampled_topics
+
+    duration = 3.0
+    out, sim = bridge_and_simulate(ns, tmp_path, "torque", duration)
+    bus = pals_report(out / "bus.log", "1:3")
+    ref, window = compute_metrics(sync_sampled_topics(sim, 0.005, duration + 0.005),
+                                  current_limit_A=7.5, window=(1.0, 3.0))
+    assert bus["window_s"] == list(window) == [1.0, 3.0]
+    diff = {k: 100 * abs(bus["metrics"][k] - ref[k]) / abs(ref[k]) for k in TABLE3_HARMONIC}
+    with capsys.disabled():
+        print("\n  torque, window 1:3, bus.log vs simulate at the SYNC instants [%]: "
+              + ", ".join(f"{k} {v:.2f}" for k, v in diff.items()))
+    assert all(v <= 2.0 for v in diff.values()), (diff, bus["metrics"], ref)
