@@ -105,6 +105,8 @@ def a_over_alpha_from_current(p: Parameters | None = None) -> tuple[float, float
     p = p or Parameters()
 
     def ratio(i_a):
+        if p.backlash_half_gap_rad == 0.0:  # no gap: any amplitude is infinitely many gaps (epsilon 1)
+            return math.inf
         t_lss = p.torque_constant_Nm_per_A * i_a * p.gearbox_ratio * p.gearbox_efficiency
         return (t_lss / p.lss_stiffness_Nm_per_rad + p.backlash_half_gap_rad) / p.backlash_half_gap_rad
 
