@@ -611,14 +611,18 @@ class McapLogWriter:
         self._writer.add_metadata(str(name), {str(k): v if isinstance(v, str) else str(v)
                                               for k, v in data.items()})
 
-    def flush(self, before_s: float | None = None) -> None:
-        """Merge and write what is held, finish the open chunk, hand everything to the OS.
+    def write_held(self, before_s: float | None = None) -> None:
+        """Merge what is held into the chunks (finished as they fill, as the file grows).
 
-        ``before_s`` [s]: write only the messages logged before this time and hold the rest
-        (a logger whose open cycle's samples are still to come, with earlier log times than
-        frames already received, keeps the file in log-time order this way).
+        ``before_s`` [s]: only the messages logged before this time; the rest stays held (a
+        logger whose open cycle's samples are still to come, with earlier log times than frames
+        already received, keeps the file in log-time order this way).
         """
         self._merge(None if before_s is None else _ns(max(float(before_s), 0.0)))
+
+    def flush(self, before_s: float | None = None) -> None:
+        """:meth:`write_held`, then finish the open chunk and hand everything to the OS."""
+        self.write_held(before_s)
         self._writer.flush()
         self._file.flush()
         self._last_flush = time.monotonic()

@@ -350,6 +350,9 @@ class GatewayLogger:
                 self.mcap.write_block(topic, np.array([r[0] for r in rows]),
                                       np.array([r[1] for r in rows], dtype=float))
         self._rows = {}
+        # into the chunks (a full one goes to the file); the open cycle's row comes at its end,
+        # stamped with the cycle's start: hold the frames since then (log-time order)
+        self.mcap.write_held(before_s=self._cycle_time)
 
     def _bus_load(self, t: float, msg: can.Message) -> None:
         st = self.stats
@@ -378,9 +381,7 @@ class GatewayLogger:
             w.file.flush()
         if self.mcap is not None:
             self._flush_batches()
-            # the open cycle's row comes at its end, stamped with the cycle's start: hold the
-            # frames since then, so the file stays in log-time order
-            self.mcap.flush(before_s=self._cycle_time)
+            self.mcap.flush(before_s=self._cycle_time)  # the open cycle held, as above
 
     # -- end -------------------------------------------------------------------------------
     def _close_writers(self) -> list[str]:

@@ -400,3 +400,21 @@ def test_messages_are_merged_in_log_time_order_across_channels_and_writes(tmp_pa
     np.testing.assert_array_equal(log.topics[BODY.name][list(BODY.signal_names)].to_numpy(), vb)
     np.testing.assert_array_equal(log.topics[DRIVE.name]["iq_A"].to_numpy(), tr * 10.0)
     assert len(log.raw_can) == 35 and log.raw_can["time_s"].is_monotonic_increasing
+
+
+def test_held_messages_go_to_the_file_chunk_by_chunk_on_write_held(tmp_path):
+    """The logger's path: what is held is merged into chunks at each batch, a full chunk goes
+    to the file at once (what a crash or a full disk leaves readable), not at the next flush."""
+    path = tmp_path / "live.mcap"
+    t, v = _signals(2000, len(BODY.signals), seed=4)
+    w = McapLogWriter(path, atomic=False, chunk_size=4096, flush_interval_s=float("inf"))
+    w.add_topic(BODY)
+    w.write_block(BODY.name, t, v)
+    assert os.path.getsize(path) < 200  # held: the header only
+    w.write_held(before_s=1.0)  # t[:1000]
+    live = read_mcap(path)  # no footer yet: the finished chunks
+    df = live.topics[BODY.name]
+    assert not live.complete and 500 < len(df) < 1000
+    np.testing.assert_array_equal(df[TIME].to_numpy(), t[:len(df)])
+    w.close()
+    np.testing.assert_array_equal(read_mcap(path).topics[BODY.name][TIME].to_numpy(), t)
