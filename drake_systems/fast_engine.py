@@ -44,10 +44,11 @@ from drake_systems.parameters import Parameters
 
 log = logging.getLogger(__name__)
 
-#: Tolerances of the embedded Dormand-Prince 5(4) (per state, in the state's SI unit): as the
-#: bridge's compiled stepper, far tighter than the Simulator's default RK3 at 1e-3.
-DEFAULT_RTOL = 1e-6
-DEFAULT_ATOL = 1e-9
+#: Tolerances of the embedded Dormand-Prince 5(4) (per state, in the state's SI unit): tight
+#: enough that the 0/+-1 backlash contact flag, which flips at samples where the key creeps
+#: along a stop, keeps its RMS within 1e-3 of the tight Simulator (docs/fast-engine.md).
+DEFAULT_RTOL = 1e-7
+DEFAULT_ATOL = 1e-10
 
 #: What the metadata's ``plant_engine`` records for a fast run
 PLANT_ENGINE = "compiled"

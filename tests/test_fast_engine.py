@@ -1,0 +1,188 @@
+"""The fast engine (drake_systems.fast_engine) against Drake's Simulator on the same Diagram.
+
+Every scheme on every road kind, the Simulator at tight accuracy (RK3 at 1e-6, steps <= 0.2 ms)
+as the reference: the same topics at the same sample times, every logged signal's RMS within
+1e-3 relative, the command and /control series sample by sample (a SYNC of latency more or
+less, or a CSP ramp started at the wrong target, moves them by several % of their RMS), and
+every Table III metric within 0.5 % over the Table III quick windows, the sign-split power
+figures within the tolerance measured for them (SIGN_SPLIT_TOLERANCE).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from analysis.metrics import compute_metrics
+from analysis.schema import TIME, TOPICS_BY_NAME
+from drake_systems import diagram as dg
+from drake_systems.fast_engine import simulate_fast
+from drake_systems.parameters import Parameters
+from drake_systems.road import parse_road
+
+TIGHT_ACCURACY, TIGHT_MAX_STEP_S = 1e-6, 2e-4
+#: road kind -> (road text, duration [s], metric window [s]): `pals table3 --quick`'s cases
+#: (the sweep over 5 s), and an ISO 8608 road
+CASES = {
+    "harmonic": ("harmonic", 2.0, (1.0, 2.0)),
+    "bump": ("bump", 1.0, (0.0, 1.0)),
+    "sweep": ("sweep:sweep_duration=5", 5.0, (0.0, 5.0)),
+    "iso8608": ("iso8608:C", 2.0, None),
+}
+SCHEMES = ("passive", "torque", "position")
+#: Metrics that count samples by the sign of T_em * omega_HSS: a sample near zero power changes
+#: class with any numerical difference. Measured against the tight Simulator on these cases:
+#: up to 2.0e-2 relative (torque and position on the bump, whose 1 s window holds many samples
+#: near standstill), <= 2.5e-3 on the others; tolerance 3 %.
+SIGN_SPLIT = ("power_motoring_mean_W", "power_generating_mean_W", "motoring_fraction")
+SIGN_SPLIT_TOLERANCE = 3e-2
+METRIC_TOLERANCE = 5e-3
+RMS_TOLERANCE = 1e-3
+#: The command the drive sees and the law's output: follow the SYNC timing exactly.
+DISCRETE_SIGNALS = {"/actuator/drive": ("mode_of_operation", "target_torque_Nm", "target_lss_angle_rad"),
+                    "/control": ("control_effort", "rocker_torque_ref_Nm", "lss_angle_ref_rad")}
+
+
+def rms(x):
+    return float(np.sqrt(np.mean((x - np.mean(x)) ** 2)))
+
+
+@functools.cache
+def runs(scheme: str, road: str):
+    """(fast topics, tight Simulator topics) of one case, computed once for the module."""
+    text, duration, _ = CASES[road]
+    params, spec = Parameters(), parse_road(text)
+    fast, _ = simulate_fast(params, spec, scheme, duration)
+    built = dg.build_diagram(params, spec, scheme=scheme, duration_s=duration)
+    drake = dg.simulate(built, duration, accuracy=TIGHT_ACCURACY, max_step_s=TIGHT_MAX_STEP_S)
+    return fast, drake
+
+
+CASE_IDS = [(s, r) for s in SCHEMES for r in CASES]
+
+
+@pytest.mark.parametrize("scheme,road", CASE_IDS)
+def test_every_logged_signal_rms_within_1e3_of_the_simulator(scheme, road):
+    fast, drake = runs(scheme, road)
+    assert set(fast) == set(drake)
+    worst = []
+    for name, (t, v) in drake.items():
+        tf, vf = fast[name]
+        assert tf.shape == t.shape and np.allclose(tf, t, rtol=0, atol=1e-12), name
+        assert vf.shape == v.shape, name
+        for i, signal in enumerate(TOPICS_BY_NAME[name].signal_names):
+            a, b = rms(vf[:, i]), rms(v[:, i])
+            if b < 1e-12:  # a constant signal (e.g. the mode) stays constant
+                assert a < 1e-12 and np.allclose(vf[:, i], v[:, i], rtol=0, atol=1e-12), (name, signal)
+                continue
+            worst.append((abs(a - b) / b, signal))
+    assert max(worst)[0] <= RMS_TOLERANCE, sorted(worst, reverse=True)[:3]
+
+
+@pytest.mark.parametrize("scheme,road", [c for c in CASE_IDS if c[0] != "passive"])
+def test_commands_follow_the_diagrams_sync_timing(scheme, road):
+    """The drive's command and /control sample by sample: RMS of the difference <= 1e-3 of the
+    signal's RMS, and before the first command takes effect (t <= 1 SYNC) the drive sees zeros."""
+    fast, drake = runs(scheme, road)
+    period = 1.0 / Parameters().control_rate_hz
+    for name, signals in DISCRETE_SIGNALS.items():
+        names = TOPICS_BY_NAME[name].signal_names
+        t = drake[name][0]
+        for s in signals:
+            a, b = fast[name][1][:, names.index(s)], drake[name][1][:, names.index(s)]
+            if rms(b) < 1e-12:
+                assert np.array_equal(a, b), (name, s)
+                continue
+            assert rms(a - b) <= 1e-3 * rms(b), (name, s, rms(a - b) / rms(b))
+    names = TOPICS_BY_NAME["/actuator/drive"].signal_names
+    t, v = fast["/actuator/drive"]
+    early = t <= period + 1e-9
+    assert np.all(v[early, names.index("mode_of_operation")] == 0.0)
+    assert np.all(v[~early, names.index("mode_of_operation")] == (10.0 if scheme == "torque" else 8.0))
+
+
+def _frames(topics):
+    return {n: pd.DataFrame({TIME: t, **{s: v[:, i] for i, s in enumerate(TOPICS_BY_NAME[n].signal_names)}})
+            for n, (t, v) in topics.items()}
+
+
+@pytest.mark.parametrize("scheme,road", CASE_IDS)
+def test_table3_metrics_within_half_a_percent_of_the_simulator(scheme, road):
+    fast, drake = runs(scheme, road)
+    window = CASES[road][2]
+    limit = Parameters().current_limit_peak_A
+    mf, _ = compute_metrics(_frames(fast), current_limit_A=limit, window=window)
+    md, _ = compute_metrics(_frames(drake), current_limit_A=limit, window=window)
+    assert set(mf) == set(md)
+    checked = 0
+    for key, ref in md.items():
+        if not np.isfinite(ref):
+            assert not np.isfinite(mf[key]), key
+            continue
+        if abs(ref) < 1e-12:
+            assert abs(mf[key]) < 1e-9, (key, mf[key])
+            continue
+        tol = SIGN_SPLIT_TOLERANCE if key in SIGN_SPLIT else METRIC_TOLERANCE
+        assert abs(mf[key] - ref) <= tol * abs(ref), (key, mf[key], ref)
+        checked += 1
+    assert checked >= 10
+
+
+def test_sample_times_and_partial_periods_as_the_simulator():
+    """A duration that is neither a whole SYNC period nor a whole log period: the same samples
+    (the last log instant before the end, not the end itself) and the same values."""
+    params, spec, duration = Parameters(), parse_road("harmonic"), 0.0123
+    fast, _ = simulate_fast(params, spec, "torque", duration)
+    built = dg.build_diagram(params, spec, scheme="torque", duration_s=duration)
+    drake = dg.simulate(built, duration, accuracy=TIGHT_ACCURACY, max_step_s=TIGHT_MAX_STEP_S)
+    for name, (t, v) in drake.items():
+        assert np.allclose(fast[name][0], t, rtol=0, atol=1e-12), name
+        assert np.allclose(fast[name][1], v, rtol=1e-5, atol=1e-9), name
+    assert fast["/rig/body"][0][-1] == pytest.approx(0.012)
+
+
+def test_progress_reaches_the_end_in_about_100_calls():
+    calls = []
+    simulate_fast(Parameters(), parse_road("harmonic"), "torque", 0.6, progress=lambda t, d: calls.append((t, d)))
+    times = [t for t, _ in calls]
+    assert 50 <= len(calls) <= 130 and times == sorted(times) and times[-1] == pytest.approx(0.6)
+    calls.clear()
+    simulate_fast(Parameters(), parse_road("harmonic"), "passive", 0.6, progress=lambda t, d: calls.append((t, d)))
+    assert len(calls) == 100 and calls[-1][0] == pytest.approx(0.6)
+
+
+def test_cli_default_is_the_fast_engine_and_drake_the_reference(tmp_path):
+    """`pals simulate` runs the fast engine unless told `--engine drake`; both files read back
+    (the pals reader) and say which engine made them; their signals agree."""
+    from click.testing import CliRunner
+
+    from analysis.mcap_io import read_mcap
+    from pals_cli.main import cli
+
+    out = {}
+    for engine in (None, "drake"):
+        path = tmp_path / f"{engine or 'default'}.mcap"
+        args = ["simulate", "--scheme", "position", "--duration", "0.3", "--out", str(path)]
+        result = CliRunner().invoke(cli, args + (["--engine", engine] if engine else []))
+        assert result.exit_code == 0, result.output
+        log = read_mcap(path)
+        assert not log.warnings and log.complete
+        out[engine] = (log.metadata["pals"], log.topics["/rig/body"]["sprung_acceleration_m_s2"].to_numpy())
+    assert out[None][0]["engine"] == "fast" and out[None][0]["plant_engine"] == "compiled"
+    assert out["drake"][0]["engine"] == "drake"
+    a, b = out[None][1], out["drake"][1]
+    assert a.shape == b.shape == (301,)
+    assert abs(rms(a) - rms(b)) <= 2e-3 * rms(b)  # the Simulator at its default accuracy 1e-3
+
+
+def test_fast_engine_rejects_a_drake_plant_choice():
+    from analysis.errors import ConfigError
+    from drake_systems.simulate import SimulationConfig
+
+    with pytest.raises(ConfigError, match="fast engine"):
+        SimulationConfig(engine="fast", plant_engine="numba")
+    with pytest.raises(ConfigError, match="--engine"):
+        SimulationConfig(engine="rk4")
