@@ -130,13 +130,33 @@ def sensor_effect(kind: str, channel: str, channel_rms: float = 1.0) -> Effect:
 #: ``kind:signal`` selects one).
 CANDIDATE_NAMES = tuple(PLANT_EFFECTS) + SENSOR_KINDS
 
-#: Declared-model refinement fitted with every candidate: the paper's linearised strut
-#: (k_SD, c_SD of Table I) are the least certain of its figures, and a few % of either must not
-#: be mistaken for an effect. Never reported as a finding; written into the saved model.
+@dataclass(frozen=True)
+class Refined:
+    """A declared value the refinement may move: within +-``band`` of it (relative), with a
+    Gaussian prior of relative standard deviation ``prior`` about it."""
+
+    name: str
+    band: float
+    prior: float
+
+
+#: Declared-model refinement, fitted before and with every candidate so that nominal mismatch
+#: (a few % in masses, stiffnesses, damping, actuator constants) is not taken for an effect:
+#: the paper's linearised strut (k_SD, c_SD of Table I) is its least certain figure (a wider band,
+#: not so wide that c_SD could stand in for a Coulomb friction at one frequency); the masses,
+#: tyre stiffness, torque constant and gearbox efficiency are known to a few %.
+#: Never reported as a finding; written into the saved model. A candidate effect on one of these
+#: parameters is an effect only outside its band (``drake_systems.identify``).
 REFINEMENT = (
-    EffectParameter("strut_stiffness_N_per_m", 0.7 * 157614.0, 1.3 * 157614.0, 2000.0),
-    EffectParameter("strut_damping_Ns_per_m", 0.5 * 5792.0, 1.5 * 5792.0, 100.0),
+    Refined("strut_stiffness_N_per_m", 0.12, 0.05),
+    Refined("strut_damping_Ns_per_m", 0.15, 0.05),
+    Refined("sprung_mass_kg", 0.07, 0.03),
+    Refined("unsprung_mass_kg", 0.08, 0.03),
+    Refined("tyre_stiffness_N_per_m", 0.08, 0.03),
+    Refined("torque_constant_Nm_per_A", 0.07, 0.03),
+    Refined("gearbox_efficiency", 0.07, 0.03),
 )
+REFINED_NAMES = frozenset(r.name for r in REFINEMENT)
 
 
 def resolve_candidates(names: Sequence[str] | None, channels: Sequence[str],

@@ -205,7 +205,7 @@ def rhs(x, z_r, zd_r, iq, P, kc, kih, rp, rp1, rp2, sp, sp1, dx):
     return zdd_s
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)  # nogil: candidates are screened on two threads
 def replay(dt, n_sub, z_r, iq, x0, P, kc, kih, rp, rp1, rp2, sp, sp1, out, states):
     """RK4, ``n_sub`` steps per sample interval; inputs linear within each interval."""
     n = z_r.shape[0]

@@ -1,7 +1,7 @@
 """``pals residual``: replay a measured log, name the effect the model misses, error before/after.
 
-Never imports pydrake: the replay is ``drake_systems.replay`` (numba), the fitting
-``analysis.calibrate``.
+Never imports pydrake: the replay is ``drake_systems.replay`` (numba), the search
+``drake_systems.identify``.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ def _num(x: float) -> str:
 
 
 @click.command("residual")
-@click.argument("log_path", metavar="LOG", type=click.Path(dir_okay=True))
+@click.argument("log_path", metavar="LOG", type=click.Path(dir_okay=True), required=False)
 @click.option("--json", "as_json", is_flag=True, help="Print the result as JSON to stdout.")
 @click.option("--figures", metavar="DIR", type=click.Path(file_okay=False),
               help="Write residual diagnostics (overlay, PSD, whiteness, cross-correlation) per signal into DIR.")
@@ -39,12 +39,12 @@ def _num(x: float) -> str:
 def residual(log_path, as_json, figures, save_model, candidates, model_file, substeps, list_only):
     """Replay LOG (.mcap or a CAN log in the rig schema) through the model and trace its residual.
 
-    The road from the cam encoder and the measured current drive the model; each candidate
-    effect is fitted by least squares and judged on a held-out window; significant ones are
-    added greedily (up to two). Errors are the residual RMS normalised by the measured RMS,
-    averaged over the measured signals.
+    The road from the cam encoder and the measured current drive the model; the declared
+    values are refined within a few %; each candidate effect is fitted and judged by two-fold
+    cross-validation over interleaved blocks of the whole log; significant ones are added
+    greedily (up to two), each only if it lowers the whole-log error. Errors are the residual
+    RMS normalised by the measured RMS, averaged over the measured signals.
     """
-    from analysis.calibrate import residual_log
     from analysis.errors import ConfigError
     from drake_systems.effects import CANDIDATE_NAMES, PLANT_EFFECTS, sensor_effect
 
@@ -54,6 +54,10 @@ def residual(log_path, as_json, figures, save_model, candidates, model_file, sub
             pars = ", ".join(f"{p.name} [{p.lower:g}, {p.upper:g}]" for p in eff.parameters)
             click.echo(f"{name:<22s} {pars}\n    {eff.signature}")
         return
+    if log_path is None:
+        raise ConfigError("pals residual: give a LOG (or --list for the candidate effects)")
+    from drake_systems.identify import residual_log
+
     names = [c for c in candidates.split(",")] if candidates else None
     if names is not None and not any(n.strip() for n in names):
         raise ConfigError("--candidates: give at least one effect name")
@@ -72,14 +76,12 @@ def residual(log_path, as_json, figures, save_model, candidates, model_file, sub
     else:
         _print(result)
     if save_model:
-        from analysis.calibrate import save_model_file
+        from drake_systems.identify import save_model_file
 
         click.echo(f"model: {save_model_file(result, save_model)}", err=True)
     if figures:
-        from analysis.residual import write_figures
-
-        from analysis.calibrate import MIN_SCORE
-        from analysis.residual import write_candidate_figure
+        from analysis.residual import write_candidate_figure, write_figures
+        from drake_systems.identify import MIN_SCORE
 
         paths = write_figures(figures, result.diagnostics_before, result.diagnostics_after, title=str(log_path))
         paths.append(write_candidate_figure(figures, result.candidates, MIN_SCORE))
@@ -91,15 +93,24 @@ def _print(result) -> None:
     d = result.data
     click.echo(f"replayed {d.time_s[-1]:.2f} s at {1.0 / d.dt_s:.0f} Hz (current: {d.current_source}), "
                f"{result.n_replays} replays in {result.wall_time_s:.1f} s")
-    click.echo(f"strut refinement (declared-model calibration): "
+    click.echo(f"refinement (declared values within a few %): "
                + ", ".join(f"{k} = {v:.6g}" for k, v in result.refinement.items()))
     if result.findings:
         click.echo("findings (in the order added):")
         for f in result.findings:
             pars = ", ".join(f"{k} = {v:.6g}" for k, v in f["parameters"].items())
-            click.echo(f"  {f['effect']:<22s} {pars}  error after {_num(f['error_after'])}  score {f['score']:.3f}")
+            ci = ", ".join(f"{k} in [{v[0]:.4g}, {v[1]:.4g}]" for k, v in (f.get("interval") or {}).items() if v)
+            label = f["effect"] + (f":{f['channel']}" if f.get("channel") else "")
+            click.echo(f"  {label:<22s} {pars}  error after {_num(f['error_after'])}  score {f['score']:.3f}")
+            if ci:
+                click.echo(f"      95 % interval: {ci}")
+            ru = f.get("runner_up")
+            if ru:
+                what = "ambiguous with" if f.get("ambiguous") else "runner-up"
+                rp = ", ".join(f"{k} = {v:.6g}" for k, v in ru["parameters"].items())
+                click.echo(f"      {what}: {ru['effect']} ({rp}) score {ru['score']:.3f}")
     else:
-        click.echo("findings: none significant (the declared model, strut refined, explains the log)")
+        click.echo("findings: none significant (the declared model, refined, explains the log)")
     click.echo(f"{'signal':<28s} {'error before':>12s} {'error after':>12s} {'whiteness out (after)':>22s}")
     for name, s in result.signals.items():
         w = result.diagnostics_after.get(name)

@@ -65,17 +65,39 @@ def inputs(t: np.ndarray, current_amplitude_A: float = 1.0) -> tuple[np.ndarray,
 
 
 def truth(duration_s: float, plant: dict | None = None, sensors: dict | None = None, seed: int = 0,
-          mismatch: bool = True) -> dict[str, np.ndarray]:
-    """Signals a rig would log at 200 Hz (noise added, not yet quantized)."""
+          mismatch: bool = True, road: str = "mixed", perturb: dict | None = None,
+          current_lag_s: float | None = None) -> dict[str, np.ndarray]:
+    """Signals a rig would log at 200 Hz (noise added, not yet quantized).
+
+    ``road``: "mixed" (:func:`inputs`) or "sweep" (the 0-2.5 Hz, 2.75 cm sweep of
+    ``drake_systems.road``); ``perturb``: relative factors on declared values (e.g. +-3 % on
+    masses, tyre, strut, torque constant); ``current_lag_s``: the current is a command held
+    over each 5 ms SYNC period through a first-order loop of that time constant (a drive's
+    current loop, not the replay's sample-linear current), integrated on a 0.25 ms grid.
+    """
     overrides = dict(MISMATCH) if mismatch else {}
+    for name, factor in (perturb or {}).items():
+        overrides[name] = overrides.get(name, getattr(Parameters(), name)) * factor
     overrides.update(plant or {})
     p = Parameters().with_overrides(overrides)
-    fine = 1e-3
+    fine = 1e-3 if current_lag_s is None else 2.5e-4
     n = int(round(duration_s / fine)) + 1
     tf = fine * np.arange(n)
     z, iq = inputs(tf)
-    out = Replayer(p, ReplayInputs(fine, z, iq), substeps=4).run()
+    if road == "sweep":
+        from drake_systems.road import RoadSpec, road_at
+
+        z = road_at(RoadSpec(kind="sweep"), tf)[0]
     step = int(round(1.0 / RATE_HZ / fine))
+    if current_lag_s is not None:
+        held = np.repeat(iq[::step], step)[:n]
+        a = math.exp(-fine / current_lag_s)
+        x, lagged = 0.0, np.empty(n)
+        for k in range(n):  # exact first-order lag of the held command
+            lagged[k] = x
+            x = held[k] + (x - held[k]) * a
+        iq = lagged
+    out = Replayer(p, ReplayInputs(fine, z, iq), substeps=4 if step == 5 else 1).run()
     t = tf[::step]
     sig = {"time_s": t, "road_position_m": z[::step], "iq_A": iq[::step]}
     for k, name in enumerate(OUTPUT_NAMES):
@@ -176,11 +198,19 @@ def write_mcap(sig, path: Path) -> Path:
     return path
 
 
-def effect_log(effect: str, directory: Path, fmt: str = "can", duration_s: float = 4.0, seed: int = 1) -> Path:
+def effect_log(effect: str, directory: Path, fmt: str = "can", duration_s: float = 4.0, seed: int = 1,
+               name: str | None = None, **kw) -> Path:
+    """A log with ``effect`` (``EFFECT_CASES``, or "clean"); ``kw`` go to :func:`truth`."""
     plant, sensors = EFFECT_CASES[effect] if effect != "clean" else ({}, {})
-    sig = truth(duration_s, plant, sensors, seed=seed)
-    path = Path(directory) / f"{effect}.{'log' if fmt == 'can' else 'mcap'}"
+    sig = truth(duration_s, plant, sensors, seed=seed, **kw)
+    path = Path(directory) / f"{name or effect}.{'log' if fmt == 'can' else 'mcap'}"
     return write_can(sig, path) if fmt == "can" else write_mcap(sig, path)
+
+
+#: Nominal mismatch of the "unseen-like" logs: every declared value the refinement carries,
+#: off by up to 3 % (a log made with values no one declared).
+PERTURB = {"sprung_mass_kg": 1.03, "unsprung_mass_kg": 0.97, "tyre_stiffness_N_per_m": 1.03,
+           "torque_constant_Nm_per_A": 0.97, "gearbox_efficiency": 1.02}
 
 
 def amplitude(x) -> float:

@@ -59,7 +59,9 @@ def _check_found(doc: dict, effect: str):
     assert doc["findings"], f"{effect}: nothing found"
     assert doc["findings"][0]["effect"] == effect, doc["findings"]
     assert doc["error_after"] <= 0.4 * doc["error_before"], (doc["error_before"], doc["error_after"])
-    assert set(doc["findings"][0]) == {"effect", "parameters", "error_after", "score"}
+    # the issue-6 keys, plus how sure: interval, runner_up, ambiguous (and a sensor's channel)
+    keys = {"effect", "parameters", "error_after", "score", "interval", "runner_up", "ambiguous"}
+    assert set(doc["findings"][0]) - {"channel"} == keys
 
 
 @pytest.mark.parametrize("effect", sorted(CONFUSABLE))
@@ -118,6 +120,16 @@ def test_shared_sample_log_runs_through():
     res = _run(SAMPLE)
     assert res.exit_code == 0, res.output
     assert "total (mean)" in res.stdout
+
+
+def test_list_needs_no_log():
+    """`pals residual --list` names every candidate without a LOG; without both, one error line."""
+    res = CliRunner().invoke(cli, ["residual", "--list"], catch_exceptions=False)
+    assert res.exit_code == 0, res.output
+    for name in CANDIDATE_NAMES:
+        assert name in res.output
+    res = CliRunner().invoke(cli, ["residual"], catch_exceptions=False)
+    assert res.exit_code == 2 and res.output.startswith("error:") and "--list" in res.output
 
 
 def test_bad_input_is_one_line_exit_2(tmp_path):

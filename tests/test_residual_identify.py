@@ -1,0 +1,155 @@
+"""The identification of ``pals residual`` (``drake_systems.identify``): judged on the whole log,
+never worse, a clean log with nominal mismatch is clean, and each finding says how sure it is.
+
+The logs differ from the replay where a rig does: every refined declared value off by up to 3 %,
+a 50 s 0-2.5 Hz sweep, the current a 200 Hz held command through a first-order current loop (not
+the replay's sample-linear current), noise and the schema's quantization.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from analysis.frames import load_log
+from drake_systems import identify as I
+from drake_systems.parameters import Parameters
+from drake_systems.road import RoadSpec, sweep_frequency_hz
+from pals_cli.main import cli
+
+sys.path.insert(0, str(Path(__file__).parent))
+import residual_logs as RL  # noqa: E402
+
+FINDING_KEYS = {"effect", "parameters", "error_after", "score", "interval", "runner_up", "ambiguous"}
+
+
+def _json(*args) -> dict:
+    res = CliRunner().invoke(cli, ["residual", *map(str, args), "--json"], catch_exceptions=False)
+    assert res.exit_code == 0, res.output
+    return json.loads(res.stdout)
+
+
+def test_blocks_of_both_folds_cover_every_part_of_a_sweep():
+    """On a 50 s 0-2.5 Hz sweep at 200 Hz the two folds are contiguous 2 s blocks, alternating,
+    together the whole evaluation window, and each has samples in every 0.25 Hz of the sweep:
+    every frequency is both fitted and judged."""
+    dt, n = 0.005, 10001
+    data = I.ReplayData(dt * np.arange(n), dt, np.zeros(n), np.zeros(n), "measured",
+                        {"suspension_deflection_m": np.zeros(n), "sprung_acceleration_m_s2": np.zeros(n)})
+    ev = I.Evaluator(data, Parameters())
+    a, b = ev.folds
+    assert a.size == 2 * ev.n_eval and not np.any(a & b) and np.all(a | b)
+    fold = I.block_folds(ev.n_eval, dt)
+    np.testing.assert_array_equal(a[: ev.n_eval], fold == 0)
+    changes = np.flatnonzero(np.diff(fold)) + 1
+    assert np.all(np.diff(changes) == round(I.BLOCK_S / dt))  # 2 s blocks, alternating
+    t = data.time_s[ev.eval_slice]
+    f = sweep_frequency_hz(RoadSpec(kind="sweep"), t)
+    for lo in np.arange(0.0, 2.5, 0.25):
+        band = (f >= lo) & (f < lo + 0.25)
+        if band.sum() < 2 * round(I.BLOCK_S / dt):  # the warm-up trims the first band
+            continue
+        assert np.any(band & (fold == 0)) and np.any(band & (fold == 1)), lo
+    # a short log still gets at least MIN_BLOCKS blocks
+    short = I.block_folds(680, dt)
+    assert np.count_nonzero(np.diff(short)) + 1 >= I.MIN_BLOCKS
+
+
+@pytest.fixture(scope="module")
+def clean_sweep(tmp_path_factory):
+    d = tmp_path_factory.mktemp("clean")
+    return RL.effect_log("clean", d, "can", duration_s=50.0, name="clean_sweep", road="sweep",
+                         perturb=RL.PERTURB, current_lag_s=1.3e-3)
+
+
+@pytest.mark.slow
+def test_clean_log_with_nominal_mismatch_is_clean_and_never_worse(clean_sweep):
+    """Masses, tyre, torque constant, efficiency off by 2-3 %, the strut by 4-5 %, a first-order
+    current loop, noise, quantization: every candidate, nothing found, the refinement absorbs
+    the mismatch and the error after is below the declared model's."""
+    doc = _json(clean_sweep)
+    assert set(doc) == {"error_before", "error_after", "findings", "signals"}
+    assert doc["findings"] == []
+    assert doc["error_after"] <= doc["error_before"]
+    assert doc["error_after"] < 0.5 * doc["error_before"]  # the refinement took the mismatch
+
+
+def test_never_worse_when_the_refinement_cannot_help(tmp_path):
+    """A log made by the declared model itself (no mismatch, no effect): whatever the fits do,
+    the error after is never above the declared model's, and nothing is found."""
+    log = RL.effect_log("clean", tmp_path, "mcap", duration_s=4.0, mismatch=False)
+    res = I.residual_log(log, candidates=["rail_friction", "sensor_gain", "torque_constant"])
+    assert res.error_after <= res.error_before
+    assert res.findings == []
+    assert all(s["error_after"] <= s["error_before"] * 1.05 for s in res.signals.values())
+
+
+def test_interval_and_runner_up_on_a_synthetic_log(tmp_path):
+    """Suspension friction of 120 N in a log of the model's own equations (strut mismatch,
+    noise, quantization): the finding's 95 % interval holds the true value and is narrow, the
+    runner-up is another candidate with a lower score, the JSON keeps the contract and adds
+    interval, runner_up and ambiguous."""
+    log = RL.effect_log("suspension_friction", tmp_path, "mcap", duration_s=6.0)
+    doc = _json(log, "--candidates", "suspension_friction,rail_friction,damper_asymmetry,sprung_mass")
+    assert set(doc) == {"error_before", "error_after", "findings", "signals"}
+    assert [f["effect"] for f in doc["findings"]] == ["suspension_friction"]
+    f = doc["findings"][0]
+    assert set(f) == FINDING_KEYS
+    lo, hi = f["interval"]["suspension_friction_N"]
+    assert lo <= 120.0 <= hi and lo < f["parameters"]["suspension_friction_N"] < hi
+    assert hi - lo < 0.1 * 120.0
+    ru = f["runner_up"]
+    assert ru["effect"] != "suspension_friction" and ru["score"] < f["score"]
+    assert set(ru) >= {"effect", "parameters", "score"}
+    assert f["ambiguous"] is False
+    assert doc["error_after"] <= 0.4 * doc["error_before"]
+
+
+@pytest.mark.slow
+def test_friction_on_a_sweep_with_a_current_loop_and_mismatch(tmp_path):
+    """The same friction in a 15 s sweep whose current is a held command through a first-order
+    loop, every refined value off by 2-3 %: found, within 5 %, the error cut by > 80 %."""
+    log = RL.effect_log("suspension_friction", tmp_path, "can", duration_s=15.0, road="sweep",
+                        perturb=RL.PERTURB, current_lag_s=1.3e-3)
+    doc = _json(log, "--candidates", "suspension_friction,rail_friction,damper_asymmetry,sprung_mass")
+    assert [f["effect"] for f in doc["findings"]] == ["suspension_friction"]
+    assert doc["findings"][0]["parameters"]["suspension_friction_N"] == pytest.approx(120.0, rel=0.05)
+    assert doc["error_after"] <= 0.2 * doc["error_before"]
+
+
+def test_a_declared_value_is_an_effect_only_outside_its_band():
+    """Nominal candidates (a refined value, or a declared non-zero one) need a value outside the
+    band nominal mismatch explains; effects declared 0 and sensor effects do not."""
+    from drake_systems.effects import PLANT_EFFECTS, sensor_effect
+
+    declared = I.Model(Parameters())
+    assert not I._outside_band(PLANT_EFFECTS["sprung_mass"], 320.0 * 1.07, declared)
+    assert I._outside_band(PLANT_EFFECTS["sprung_mass"], 320.0 * 0.90, declared)
+    assert not I._outside_band(PLANT_EFFECTS["backlash_gap"], 0.0105, declared)
+    assert I._outside_band(PLANT_EFFECTS["backlash_gap"], 0.015, declared)
+    assert I._outside_band(PLANT_EFFECTS["rail_friction"], 5.0, declared)
+    assert I._outside_band(sensor_effect("sensor_gain", "suspension_deflection_m"), 0.99, declared)
+
+
+def test_interval_from_the_normal_matrix_is_the_hand_derived_one():
+    """One parameter, J^T J = 4 (prior included), SSE 2.0, n_eff 101: sd = sqrt(2/100 / 4) units."""
+    model = I.Model(Parameters().with_overrides({"rail_friction_N": 50.0}))
+    free = [I.Free("rail_friction_N", 0.0, 1000.0, 20.0)]
+    fit = I.JointFit(model, 2.0, 2.0, np.array([[4.0]]), free, None)
+    lo, hi = I.intervals(fit, 101.0)["rail_friction_N"]
+    half = I.Z95 * 20.0 * np.sqrt(2.0 / 100.0 / 4.0)
+    assert lo == pytest.approx(50.0 - half) and hi == pytest.approx(50.0 + half)
+
+
+def test_prepare_uses_the_whole_log(tmp_path):
+    """No search window any more: the evaluation covers the log after the warm-up."""
+    log = RL.effect_log("clean", tmp_path, "can", duration_s=6.0)
+    data = I.prepare(load_log(log), Parameters())
+    ev = I.Evaluator(data, Parameters())
+    assert ev.eval_slice.stop == data.time_s.size
+    assert ev.eval_slice.start * data.dt_s == pytest.approx(0.9, abs=0.01)  # 15 % of 6 s
