@@ -399,6 +399,13 @@ def test_bridge_log_and_simulate_on_one_time_axis_position_scheme(ns, tmp_path, 
     assert all(abs(c - duration / 0.1) <= 1 for c in hb.values()), hb
     run = json.loads((out / "run.json").read_text())
     assert run["logger"]["startup"]["frames"] > 0 and run["logger"]["road_started"]
+    # the logger process's last progress report (what `pals bridge run` shows on a terminal):
+    # the controlled cycles and the shutdown cycles after them, every frame of the bus files
+    progress = json.loads((out / "logger.progress").read_text())
+    assert progress["started"] and progress["frames"] == run["logger"]["frames"] + \
+        run["logger"]["startup"]["frames"]
+    assert 600 <= progress["cycles"] <= 610
+    assert progress["controlled_s"] == pytest.approx(progress["cycles"] * 0.005)
 
 
 def test_bridge_log_and_simulate_on_one_time_axis_torque_scheme(ns, tmp_path, capsys):
