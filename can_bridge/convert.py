@@ -113,16 +113,17 @@ def _can_to_mcap(src: Path, out: Path, dbc) -> ConvertResult:
     samples = 0
     # one merge at the end: every channel's messages in log-time order (no interval flushes)
     with McapLogWriter(out, atomic=False, flush_interval_s=float("inf")) as writer:
-        for name, df in topics.items():
+        topic_names = sorted(topics)
+        for name in list(topics):
+            df = topics.pop(name)  # the writer holds the arrays until it merges: free the table
             topic = schema.TOPICS_BY_NAME[name]
             signals = [c for c in df.columns if c != schema.TIME]
             writer.add_topic(topic, signals)
-            # back to the log's absolute time: raw frames and signals share one clock
-            t = df[schema.TIME].to_numpy() + t0
-            values = df[signals].to_numpy(dtype=float)
-            for lo in range(0, len(t), BLOCK_ROWS):  # bounded memory of the JSON encoding
-                writer.write_block(name, t[lo: lo + BLOCK_ROWS], values[lo: lo + BLOCK_ROWS])
+            # back to the log's absolute time: raw frames and signals share one clock; the
+            # writer encodes slice by slice (bounded memory of the JSON text)
+            writer.write_block(name, df[schema.TIME].to_numpy() + t0, df[signals].to_numpy(dtype=float))
             samples += len(df)
+            del df
         # raw frames in log order, one block per run of the same kind (11-bit, 29-bit, error)
         kind = np.where((raw.flags & FLAG_ERROR) != 0, 2,
                         np.where((raw.flags & FLAG_EXTENDED) != 0, 1, 0))
@@ -146,7 +147,7 @@ def _can_to_mcap(src: Path, out: Path, dbc) -> ConvertResult:
             **{f"frames_{k}": v for k, v in decoded.counts.items()},
         })
     return ConvertResult(str(src), str(out), len(raw), samples, dict(decoded.counts),
-                         list(decoded.problems), sorted(topics))
+                         list(decoded.problems), topic_names)
 
 
 def _mcap_raw_frames(src: Path) -> tuple[Frames, list[str], dict[str, int]]:
