@@ -36,7 +36,6 @@ import stat
 import struct
 import time
 import zlib
-from collections import Counter
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
