@@ -94,8 +94,8 @@ def parse_json_schema(root: dict, root_type_name: str) -> dict[str, list[tuple]]
                     raise UnsupportedSchema(f"Unsupported type {json.dumps(item_kind)} for array "
                                             f"item {where}")
             else:  # "null", a list of types, missing: all rejected
-                raise UnsupportedSchema(f"Unsupported type {json.dumps(kind, separators=(',', ':'))} "
-                                        f"for {where}")
+                shown = "undefined" if kind is None else json.dumps(kind, separators=(",", ":"))
+                raise UnsupportedSchema(f"Unsupported type {shown} for {where}")
         datatypes[type_name] = fields
 
     add_fields(root, root_type_name, [])
