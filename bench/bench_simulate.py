@@ -1,6 +1,14 @@
-"""Benchmark: the 50 s swept-sine road, full fidelity, Drake Diagram vs scipy ``solve_ivp``.
+"""Benchmark: the 50 s swept-sine road, full fidelity: the fast engine vs Drake's Simulator vs
+scipy ``solve_ivp``.
 
 Prints, measured in this one run on this machine:
+
+* side by side per scheme, the fast engine (``--engine fast``, ``drake_systems.fast_engine``) and
+  Drake's Simulator (``--engine drake``): whole ``pals simulate`` processes (start-up, the run,
+  the MCAP; wall and CPU of the child process; the fast engine's compiled module warmed once
+  first, as after any earlier run) and in-process integration (build and MCAP excluded), each as
+  real-time factors and their ratio; with ``--tight`` also each engine's accuracy against the
+  Simulator at accuracy 1e-6 (every logged signal's RMS, the Table III metrics);
 
 * the Drake real-time factor (simulated s per wall-clock s and per CPU s, Diagram build
   excluded, MCAP writing excluded) of what ``drake_systems.simulate.run_simulation`` runs (the
@@ -18,7 +26,8 @@ Prints, measured in this one run on this machine:
 CPU time is the robust figure on a shared machine (other load inflates wall time only).
 
 Usage: ``python bench/bench_simulate.py [--duration 50] [--road sweep] [--method RK45]
-[--schemes passive,torque,position] [--scheme-duration 10] [--tight] [--engines symbolic,numba]``.
+[--schemes passive,torque,position] [--scheme-duration 10] [--tight] [--engines symbolic,numba]
+[--no-processes] [--only-engines]``.
 
 ``--engines``: the plant engines (``build_diagram(plant_engine=...)``) whose passive runs are
 timed side by side in this one run (each against solve_ivp; their RMS agreement is printed);
@@ -31,7 +40,11 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import re
+import resource
+import subprocess
 import sys
+import tempfile
 import time
 
 import numpy as np
@@ -161,6 +174,101 @@ def print_accuracy(label: str, topics, reference, current_limit_A: float) -> Non
           + ", ".join(f"{k} {d:.1e}" for d, k in diffs[:3]))
 
 
+SUMMARY = re.compile(r"simulated in ([0-9.]+) s \(([0-9.]+)x real time, build ([0-9.]+) s\)")
+
+
+def run_process(args: list[str]) -> dict[str, float]:
+    """One ``pals`` process: wall and CPU [s] (the child's user + system time), and what its
+    summary line says (in-process simulation and build [s])."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-c", "import sys; from pals_cli.main import cli; sys.exit(cli())", *args],
+                          capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    if proc.returncode != 0:
+        raise RuntimeError(f"pals {' '.join(args)} failed: {proc.stderr.strip()[-400:]}")
+    m = SUMMARY.search(proc.stdout)
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return {"wall": wall, "cpu": cpu, "sim": float(m.group(1)) if m else math.nan,
+            "build": float(m.group(3)) if m else math.nan}
+
+
+def run_fast(config: SimulationConfig):
+    """What ``run_simulation`` does on the fast engine, plus the integrator's statistics (the
+    compiled module loaded before the clock starts, as the build is for Drake)."""
+    from drake_systems import fast_engine
+    from drake_systems.simulate import SimulationResult, build_metadata
+
+    params = config.parameters()
+    t0 = time.perf_counter()
+    prepared = fast_engine.prepare(params, config.scheme)
+    build = time.perf_counter() - t0
+    t1, c1 = time.perf_counter(), time.process_time()
+    topics, stats = fast_engine.simulate_fast(params, config.road, config.scheme, config.duration_s,
+                                              log_period_s=config.log_period_s, prepared=prepared)
+    wall, cpu = time.perf_counter() - t1, time.process_time() - c1
+    result = SimulationResult(topics=topics, metadata=build_metadata(config, params), config=config,
+                              wall_time_s=wall, build_time_s=build, cpu_time_s=cpu)
+    return result, stats
+
+
+def engines_side_by_side(road_text: str, duration: float, schemes: list[str], processes: bool, tight: bool) -> list:
+    """The fast engine and Drake's Simulator per scheme: whole processes and in-process runs."""
+    road = parse_road(road_text)
+    print(f"Fast engine vs Drake's Simulator: {duration:g} s of {road.label()} per scheme "
+          f"(x real time = simulated s per wall / CPU s)")
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        if processes:  # the compiled module (one per parameter set) compiled or loaded once
+            run_process(["simulate", "--duration", "0.01", "--out", os.path.join(tmp, "warm.mcap")])
+        for scheme in schemes:
+            row = {"scheme": scheme}
+            for engine in ("drake", "fast"):
+                if processes:
+                    row[f"{engine}_process"] = run_process(
+                        ["simulate", "--scheme", scheme, "--road", road_text, "--duration", str(duration),
+                         "--engine", engine, "--out", os.path.join(tmp, f"{scheme}-{engine}.mcap")])
+                config = SimulationConfig(scheme=scheme, road=road, duration_s=duration, engine=engine)
+                r, st = run_drake(config) if engine == "drake" else run_fast(config)
+                row[engine] = (r, st)
+            rows.append(row)
+            _print_engine_row(row, duration)
+        if tight:
+            print(f"\nAgainst Drake at accuracy {TIGHT_ACCURACY:g}, steps <= {TIGHT_MAX_STEP_S:g} s:")
+            params = SimulationConfig().parameters()
+            for row in rows:
+                config = SimulationConfig(scheme=row["scheme"], road=road, duration_s=duration)
+                ref, ref_stats = run_drake(config, TIGHT_ACCURACY, TIGHT_MAX_STEP_S)
+                print(f"  {row['scheme']} (tight run: {ref_stats['steps']} steps, {ref.cpu_time_s:.1f} s CPU)")
+                for engine in ("fast", "drake"):
+                    print_accuracy(f"  {engine}", row[engine][0].topics, ref.topics, params.current_limit_peak_A)
+    print()
+    return rows
+
+
+def _print_engine_row(row, duration: float) -> None:
+    def rtf(t):
+        return duration / t if t > 0 else math.nan
+
+    scheme = row["scheme"]
+    (rd, sd), (rf, sf) = row["drake"], row["fast"]
+    if "drake_process" in row:
+        pd_, pf = row["drake_process"], row["fast_process"]
+        print(f"  {scheme:<9} whole process  drake {pd_['wall']:6.2f} s wall {rtf(pd_['wall']):7.1f}x, "
+              f"{pd_['cpu']:6.2f} s CPU {rtf(pd_['cpu']):7.1f}x | fast {pf['wall']:6.2f} s wall "
+              f"{rtf(pf['wall']):7.1f}x, {pf['cpu']:6.2f} s CPU {rtf(pf['cpu']):7.1f}x | fast/drake "
+              f"{pd_['wall'] / pf['wall']:5.1f}x wall, {pd_['cpu'] / pf['cpu']:5.1f}x CPU")
+    print(f"  {scheme:<9} in-process     drake {rd.wall_time_s:6.2f} s wall {rtf(rd.wall_time_s):7.1f}x, "
+          f"{rd.cpu_time_s:6.2f} s CPU {rtf(rd.cpu_time_s):7.1f}x | fast {rf.wall_time_s:6.2f} s wall "
+          f"{rtf(rf.wall_time_s):7.1f}x, {rf.cpu_time_s:6.2f} s CPU {rtf(rf.cpu_time_s):7.1f}x | fast/drake "
+          f"{rd.wall_time_s / rf.wall_time_s:5.1f}x wall, {rd.cpu_time_s / rf.cpu_time_s:5.1f}x CPU")
+    print(f"  {'':<9} steps          drake {sd['steps']} RK3 ({sd['derivative_evaluations']} derivative "
+          f"evaluations) | fast {int(sf['steps'])} DP5(4) ({int(sf['derivative_evaluations'])}); "
+          f"load/build: drake {rd.build_time_s:.2f} s, fast {rf.build_time_s:.2f} s")
+    sys.stdout.flush()
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=50.0, help="simulated time [s] (default 50: the whole sweep)")
@@ -174,8 +282,16 @@ def main(argv=None) -> int:
                     help=f"also run Drake at accuracy {TIGHT_ACCURACY:g} and compare both solvers with it")
     ap.add_argument("--engines", default="symbolic,numba",
                     help="plant engines to time on the passive run (first: used for --tight and the schemes)")
+    ap.add_argument("--no-processes", action="store_true",
+                    help="time the fast engine and Drake in this process only (no whole pals processes)")
+    ap.add_argument("--only-engines", action="store_true",
+                    help="only the fast engine vs Drake table (no plant engines, solve_ivp or scheme runs)")
     args = ap.parse_args(argv)
     engines = [e for e in args.engines.split(",") if e]
+    all_schemes = ["passive"] + [s for s in args.schemes.split(",") if s and s != "passive"]
+    side = engines_side_by_side(args.road, args.duration, all_schemes, not args.no_processes, args.tight)
+    if args.only_engines:
+        return 0
 
     road = parse_road(args.road)
     runs = {}
@@ -259,8 +375,19 @@ def main(argv=None) -> int:
         w, c = (args.duration / r.wall_time_s) / scipy_rtf, (args.duration / r.cpu_time_s) / scipy_cpu_rtf
         print(f"Drake / solve_ivp           {w:8.2f}x   {c:8.2f}x   ({engine} plant; target >= 5x: "
               f"{'met' if c >= 5 else 'NOT met'})")
+    fast_passive = side[0]["fast"][0]
+    w, c = args.duration / fast_passive.wall_time_s, args.duration / fast_passive.cpu_time_s
+    print(f"fast engine real-time factor{w:8.2f}x   {c:8.2f}x   (passive, in-process)")
+    print(f"fast engine / solve_ivp     {w / scipy_rtf:8.2f}x   {c / scipy_cpu_rtf:8.2f}x   (target >= 20x: "
+          f"{'met' if c / scipy_cpu_rtf >= 20 else 'NOT met'})")
+    for engine, (r, _) in runs.items():
+        print(f"fast engine / Drake         {r.wall_time_s / fast_passive.wall_time_s:8.2f}x   "
+              f"{r.cpu_time_s / fast_passive.cpu_time_s:8.2f}x   (passive, Drake with the {engine} plant)")
     for engine in engines:
         print(f"largest RMS relative difference Drake ({engine}) vs solve_ivp {worst_of[engine]:.2e}")
+    fast_rms = [abs(rms(fast_passive.signal(n)[1]) - rms(ref[:, i])) / max(rms(ref[:, i]), 1e-300)
+                for i, n in enumerate(COMPARED) if rms(ref[:, i]) > 1e-12]
+    print(f"largest RMS relative difference fast engine vs solve_ivp {max(fast_rms):.2e}")
     return 0 if math.isfinite(ratio) else 1
 
 

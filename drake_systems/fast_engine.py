@@ -97,15 +97,112 @@ def advance_logged(x, t, t_end, command, slope, log_t, raw, row0, road_dt, road_
     cs[2] = a0 + slope * (t_end - t)
     bus(x, r, cs, y, bus_out)
     return h
+
+
+@numba.njit(cache=True, fastmath=False, error_model="numpy")
+def run_sync(k0, k1, x, edges, starts, log_t, raw, control, position, period, la, lb, lc, ld, xc, xn, gear,
+             epsilon, k_lss, latch, road_dt, road_z, road_zd, rtol, atol, h_max, k, xs, y, r, c, stats, cs,
+             bus_out, i_defl, i_acc, g, command, new):
+    """SYNC periods k0..k1-1 of a scheme: at each SYNC the law (u = C xc + D y, xc' = A xc + B y
+    on y = [deflection, sprung acceleration] from the bus), then the period with the latched
+    command (advance_logged). latch: [held command (3), stored command (3), ramp start, ramp
+    rate, step size]: the hold, the law's command state, the CSP ramp hold, the integrator.
+    Returns the first SYNC not done: k1, or the failing one."""
+    nc = xc.shape[0]
+    for kk in range(k0, k1):
+        y0 = bus_out[i_defl]
+        y1 = bus_out[i_acc]
+        u = ld[0, 0] * y0 + ld[0, 1] * y1
+        for i in range(nc):
+            u += lc[0, i] * xc[i]
+        for i in range(nc):
+            acc = lb[i, 0] * y0 + lb[i, 1] * y1
+            for j in range(nc):
+                acc += la[i, j] * xc[j]
+            xn[i] = acc
+        for i in range(nc):
+            xc[i] = xn[i]
+        if position:
+            geometry_terms(y0, g)
+            target = g[1] + u / (epsilon * g[0])
+            new[0] = 8.0
+            new[1] = 0.0
+            new[2] = target
+            c0 = u
+            c1 = k_lss * u / g[0]
+            c2 = target
+        else:
+            new[0] = 10.0
+            new[1] = u / gear
+            new[2] = 0.0
+            c0 = u
+            c1 = u
+            c2 = 0.0
+        # simultaneous updates read pre-update values: the hold latches SYNC k-1's command (and
+        # the CSP ramp from SYNC k-2's target to SYNC k-1's), the law stores SYNC k's
+        command[0] = latch[3]
+        command[1] = latch[4]
+        if position:
+            command[2] = latch[6]
+            slope = latch[7]
+            latch[6] = latch[5]
+            latch[7] = (new[2] - latch[5]) / period
+        else:
+            command[2] = latch[5]
+            slope = 0.0
+        for i in range(3):
+            latch[i] = latch[3 + i]
+            latch[3 + i] = new[i]
+        j0 = starts[kk]
+        j1 = starts[kk + 1]
+        for j in range(j0, j1):
+            control[j, 0] = c0
+            control[j, 1] = c1
+            control[j, 2] = c2
+        h = advance_logged(x, edges[kk], edges[kk + 1], command, slope, log_t[j0:j1], raw, j0, road_dt, road_z,
+                           road_zd, latch[8], rtol, atol, h_max, k, xs, y, r, c, stats, cs, bus_out)
+        if not h > 0.0:
+            return kk
+        for i in range(x.shape[0]):
+            if not math.isfinite(x[i]):
+                return kk
+        latch[8] = h
+    return k1
 '''
 
 
+def geometry_source(params: Parameters) -> str:
+    """``geometry_terms(dl, g)``: g = [beta(dl) m/rad, theta_RC(dl) - theta_RC0 rad], the position
+    law's geometry (``hinf.SchemeLaw``: ``Geometry.beta_lss`` and ``rocker_angle_rad`` at the
+    measured deflection dl [m]), from ``Geometry.kinematics`` as pydrake.symbolic Expressions."""
+    import pydrake.symbolic as sym
+
+    from drake_systems.compiled_plant import translate
+    from drake_systems.geometry import Geometry
+    from drake_systems.symbolic_ops import SYMBOLIC_OPS
+
+    geometry = Geometry(params)
+    dl = sym.Variable("dl")
+    # Geometry.theta_from_deflection (the clamped arcsine) and Geometry._fd's central stencil
+    z0 = params.wishbone_length_m * math.sin(params.wishbone_angle_eq_rad)
+    theta = sym.asin(sym.min(1.0, sym.max(-1.0, (dl + z0) / params.wishbone_length_m)))
+    step = 1e-5
+    fp, fm = geometry.kinematics(theta + step, SYMBOLIC_OPS), geometry.kinematics(theta - step, SYMBOLIC_OPS)
+    beta = ((fp.wheel_z - fm.wheel_z) / (2 * step)) / ((fp.rocker_angle - fm.rocker_angle) / (2 * step))
+    rocker0 = float(geometry.kinematics(params.wishbone_angle_eq_rad).rocker_angle)
+    rocker = geometry.kinematics(theta, SYMBOLIC_OPS).rocker_angle - rocker0
+    lines = translate([beta, rocker], [(dl, "dl")], ["g[0]", "g[1]"])
+    return ("\n\n@numba.njit(cache=True, fastmath=False, error_model=\"numpy\")\n"
+            "def geometry_terms(dl, g):\n" + "\n".join(lines) + "\n")
+
+
 def engine_source(params: Parameters) -> tuple[str, dict]:
-    """(module source, layout): :func:`compiled_stepper.stepper_source` plus ``advance_logged``."""
+    """(module source, layout): :func:`compiled_stepper.stepper_source`, the position law's
+    geometry (:func:`geometry_source`), ``advance_logged`` and ``run_sync``."""
     from drake_systems.compiled_stepper import stepper_source
 
     src, layout = stepper_source(params)
-    return src + _KERNEL_SOURCE, layout
+    return src + geometry_source(params) + _KERNEL_SOURCE, layout
 
 
 @functools.lru_cache(maxsize=8)
@@ -121,6 +218,12 @@ def engine_module(params: Parameters):
     module.advance_logged(np.zeros(n_x), 0.0, 1e-4, z3, 0.0, np.array([1e-4]), np.zeros((1, n_x + 5)), 0,
                           ROAD_DT_S, z3, z3, 1e-4, 1e-6, 1e-9, 1e-3, np.zeros((7, n_x)), np.zeros(n_x),
                           np.zeros(n_out), np.zeros(2), z3.copy(), np.zeros(3), z3.copy(), np.zeros(n_bus))
+    z2 = np.zeros((1, 2))
+    module.run_sync(0, 0, np.zeros(n_x), np.zeros(2), np.zeros(2, dtype=np.int64), np.zeros(1), np.zeros((1, n_x + 5)),
+                    np.zeros((1, 3)), True, 5e-3, np.zeros((1, 1)), z2.T.copy(), np.zeros((1, 1)), z2, np.zeros(1),
+                    np.zeros(1), 1.0, 1.0, 1.0, np.zeros(9), ROAD_DT_S, z3, z3, 1e-6, 1e-9, 1e-3, np.zeros((7, n_x)),
+                    np.zeros(n_x), np.zeros(n_out), np.zeros(2), z3.copy(), np.zeros(3), z3.copy(), np.zeros(n_bus),
+                    0, 1, np.zeros(2), np.zeros(3), np.zeros(3))
     log.debug("compiled engine %s", module.__file__)
     return module, layout
 
@@ -148,15 +251,18 @@ def _interval_rows(log_t: np.ndarray, edges: np.ndarray) -> np.ndarray:
 
 def simulate_fast(params: Parameters, road_spec, scheme: str, duration_s: float, log_period_s: float = 1e-3,
                   progress: Callable[[float, float], None] | None = None, rtol: float = DEFAULT_RTOL,
-                  atol: float = DEFAULT_ATOL, max_step_s: float | None = None, prepared=None
-                  ) -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], dict[str, float]]:
+                  atol: float = DEFAULT_ATOL, max_step_s: float | None = None, prepared=None,
+                  compiled_law: bool = True) -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], dict[str, float]]:
     """Run ``scheme`` on ``road_spec`` from static equilibrium for ``duration_s``.
 
     Returns (topic -> (t_s [N], values [N, n_signals]), the same topics as
     :func:`drake_systems.diagram.simulate`; integrator statistics: steps, rejected steps and
     derivative evaluations). ``progress(t_s, duration_s)`` is called about 100 times.
     ``prepared``: :func:`prepare`'s result for these parameters and scheme (else made here).
-    ``max_step_s`` [s]: the integrator's largest step (default the Diagram's).
+    ``max_step_s`` [s]: the integrator's largest step (default the Diagram's). ``compiled_law``:
+    the law and the SYNC latches in the compiled loop (``run_sync``, 100 calls a run), else
+    :meth:`SchemeLaw.compute` itself in Python at every SYNC (the reference the compiled law is
+    tested against).
     """
     from drake_systems.compiled_plant import _entry_point
     from drake_systems.compiled_stepper import ROAD_DT_S
@@ -222,6 +328,31 @@ def simulate_fast(params: Parameters, road_spec, scheme: str, duration_s: float,
             step(float(cuts[s]), float(cuts[s + 1]), command, 0.0, int(rows[s]), int(rows[s + 1]))
             if progress is not None:
                 progress(float(cuts[s + 1]), duration_s)
+    elif compiled_law:
+        raw[0, n_x + 2:] = 0.0
+        control = np.zeros((n_log, len(TOPICS_BY_NAME["/control"].signals)))
+        ctrl = law.controller
+        la, lb, lc, ld = (np.ascontiguousarray(m, dtype=float) for m in (ctrl.A, ctrl.B, ctrl.C, ctrl.D))
+        xc, xn = np.zeros(law.nstates), np.zeros(law.nstates)
+        latch = np.zeros(9)  # held command, stored command, ramp start and rate, step size
+        module.bus(x, r0, np.zeros(3), y, bus_out)  # the measurements of SYNC 0 (command zeros)
+        run = _entry_point(module.run_sync)
+        starts_i = starts.astype(np.int64)
+        n_chunks = 100 if progress is not None else 1
+        bounds = np.unique(np.linspace(0, n_sync, n_chunks + 1).astype(np.int64))
+        for k0, k1 in zip(bounds[:-1], bounds[1:]):
+            done = run(int(k0), int(k1), x, edges, starts_i, log_t, raw, control, scheme == "position", period,
+                       la, lb, lc, ld, xc, xn, float(params.gearbox_ratio), float(law.epsilon),
+                       float(params.lss_stiffness_Nm_per_rad), latch, ROAD_DT_S, road_z, road_zd, rtol, atol, h_max,
+                       k_stage, xs, y, r, c, stats, cs, bus_out, i_defl, i_acc, np.zeros(2), np.zeros(3),
+                       np.zeros(3))
+            if done != k1:
+                t0 = float(edges[done])
+                raise PalsError(f"the simulation diverged between t = {t0:.6f} s and {float(edges[done + 1]):.6f} s "
+                                f"(fast engine: step size underflow or a non-finite state): the parameters make "
+                                f"the model unstable or too stiff to integrate")
+            if progress is not None:
+                progress(float(edges[k1]), duration_s)
     else:
         position = scheme == "position"
         raw[0, n_x + 2:] = 0.0

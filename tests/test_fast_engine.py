@@ -186,3 +186,33 @@ def test_fast_engine_rejects_a_drake_plant_choice():
         SimulationConfig(engine="fast", plant_engine="numba")
     with pytest.raises(ConfigError, match="--engine"):
         SimulationConfig(engine="rk4")
+
+
+@pytest.mark.parametrize("scheme", ["torque", "position"])
+def test_compiled_law_is_the_scheme_law(scheme):
+    """The compiled loop's law and latches (run_sync) against SchemeLaw.compute called in Python at
+    every SYNC: the same run to rounding (1e-7 of each signal's RMS at every sample)."""
+    params, spec = Parameters(), parse_road("iso8608:D")
+    compiled, _ = simulate_fast(params, spec, scheme, 1.0)
+    python, _ = simulate_fast(params, spec, scheme, 1.0, compiled_law=False)
+    for name, (t, v) in python.items():
+        assert np.array_equal(compiled[name][0], t)
+        scale = np.sqrt(np.mean(v**2, axis=0)) + 1e-12
+        assert np.all(np.abs(compiled[name][1] - v) <= 1e-7 * scale), name
+
+
+def test_compiled_geometry_terms_are_the_laws():
+    """geometry_terms (generated from Geometry.kinematics as Expressions) against SchemeLaw's
+    numpy beta and rocker angle over the deflection range, to 1e-9 relative."""
+    from drake_systems.fast_engine import engine_module
+    from drake_systems.hinf import SchemeLaw
+
+    params = Parameters()
+    module, _ = engine_module(params)
+    law = SchemeLaw("position", params)
+    g = np.zeros(2)
+    for dl in np.linspace(-0.04, 0.04, 81):
+        module.geometry_terms(float(dl), g)
+        beta = float(law.geometry.beta_lss(float(dl)))
+        assert g[0] == pytest.approx(beta, rel=1e-9)
+        assert g[1] == pytest.approx(law.rocker_angle_rad(float(dl)), rel=1e-9, abs=1e-12)
