@@ -139,7 +139,10 @@ def load_log(path: str | os.PathLike, *, overrides: Mapping[str, float] | None =
     params = Parameters()
     meta_params = _parameters_from_metadata(loaded.metadata)
     if meta_params:
-        params = params.with_overrides(meta_params)
+        try:
+            params = params.with_overrides(meta_params)
+        except ValueError as exc:  # recorded outside today's ranges: the log's data still reports
+            loaded.warnings.append(f"{path}: its recorded parameters are not used ({exc})")
     if overrides:
         try:
             params = params.with_overrides(overrides)

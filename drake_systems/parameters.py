@@ -20,6 +20,12 @@ from analysis.errors import ConfigError
 
 RPM = 2.0 * math.pi / 60.0  #: rad/s per rpm
 
+#: theta_LW range [rad] about ``wishbone_angle_eq_rad`` that the model covers: drake_systems.rig
+#: fits its polynomial kinematics over it (deflection about -60 mm .. +99 mm; the four-bar
+#: reaches its toggle near -0.31 rad in rebound, where beta1 diverges). The geometry check
+#: below asks the four-bar to close over all of it.
+KINEMATICS_RANGE_RAD = (-0.15, 0.25)
+
 
 class ParameterError(ConfigError, ValueError):
     """A parameter value that is not a number, not finite, outside its range or inconsistent
@@ -283,15 +289,25 @@ def _check_consistency(p: Parameters) -> None:
     if p.strut_mount_radius_m > p.wishbone_length_m:
         raise ParameterError(f"strut_mount_radius_m = {p.strut_mount_radius_m:g} m is outside its range "
                              f"(0, wishbone_length_m = {p.wishbone_length_m:g}] (E lies on the wishbone)")
-    # Hard points at theta_LW = wishbone_angle_eq_rad (drake_systems.geometry.Geometry.kinematics).
-    th = p.wishbone_angle_eq_rad
-    ey, ez = p.strut_mount_radius_m * math.cos(th), p.strut_mount_radius_m * math.sin(th)
-    d = math.hypot(ey - p.rocker_pivot_y_m, ez - p.rocker_pivot_z_m)
+    # The four-bar must close over the whole wishbone travel the model covers (the polynomial
+    # kinematics of drake_systems.rig), or its rocker angle is NaN there (hard points as in
+    # drake_systems.geometry.Geometry.kinematics).
+    th0 = p.wishbone_angle_eq_rad
+    travel = [th0 + KINEMATICS_RANGE_RAD[0] + (KINEMATICS_RANGE_RAD[1] - KINEMATICS_RANGE_RAD[0]) * i / 80
+              for i in range(81)]
+    if not (-math.pi / 2 < travel[0] and travel[-1] < math.pi / 2):
+        raise ParameterError(f"wishbone_angle_eq_rad = {th0:.12g} rad: its travel {travel[0]:.4g}..{travel[-1]:.4g} rad "
+                             f"leaves (-pi/2, pi/2), where the wheel stops rising with the wishbone")
     lo, hi = abs(p.rocker_length_m - p.pushrod_length_m), p.rocker_length_m + p.pushrod_length_m
-    if not lo < d < hi:
-        raise ParameterError(f"the rocker and pushrod do not assemble: |K - E| = {d:.4g} m at equilibrium is outside "
-                             f"(|rocker_length_m - pushrod_length_m|, rocker_length_m + pushrod_length_m) = "
-                             f"({lo:.4g}, {hi:.4g}) m")
+    for th in travel:
+        ey, ez = p.strut_mount_radius_m * math.cos(th), p.strut_mount_radius_m * math.sin(th)
+        d = math.hypot(ey - p.rocker_pivot_y_m, ez - p.rocker_pivot_z_m)
+        if not lo < d < hi:
+            raise ParameterError(
+                f"the rocker and pushrod do not assemble: |K - E| = {d:.4g} m at theta_LW = {th:.3g} rad "
+                f"(travel {travel[0]:.3g}..{travel[-1]:.3g} rad) is outside (|rocker_length_m - pushrod_length_m|, "
+                f"rocker_length_m + pushrod_length_m) = ({lo:.4g}, {hi:.4g}) m")
+    ey, ez = p.strut_mount_radius_m * math.cos(th0), p.strut_mount_radius_m * math.sin(th0)
     gy, gz = ey - p.strut_top_y_m, ez - p.strut_top_z_m
     l_sd = math.hypot(gy, gz)
     # beta3 = d l_SD / d theta_LW: the coil-over strut must shorten as the wheel rises, so that

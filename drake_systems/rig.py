@@ -58,7 +58,7 @@ import numpy as np
 
 from analysis.schema import BODY, SUSPENSION, WHEEL
 from drake_systems.geometry import NUMPY_OPS, Geometry
-from drake_systems.parameters import Parameters
+from drake_systems.parameters import KINEMATICS_RANGE_RAD, Parameters  # the range: theta_LW of the polynomial kinematics
 
 RIG_STATE_NAMES = ("z_s", "theta_lw", "zdot_s", "thetadot_lw")
 #: Outputs of the kinematics (powers system + AffineSystem, input: the rig state): rocker angle
@@ -120,9 +120,6 @@ def linkage(theta, p: Parameters, ops=NUMPY_OPS) -> Linkage:
     )
 
 
-#: theta_LW range [rad] of the polynomial kinematics (deflection about -60 mm .. +99 mm; the
-#: four-bar reaches its toggle near -0.31 rad in rebound, where beta1 diverges).
-KINEMATICS_RANGE_RAD = (-0.15, 0.25)
 ROCKER_POLY_DEGREE = 14  #: theta_RC error < 1e-10 rad, beta1 < 1e-7 relative over the range
 STRUT_POLY_DEGREE = 10  #: l_SD error < 1e-12 m
 #: Degree of the fits of the theta-only acceleration coefficients (``ACCELERATION_COEFFICIENTS``):

@@ -57,7 +57,7 @@ def test_json_matches_golden(doc):
 def test_contract_keys(doc):
     assert {"parameters", "equivalent", "natural_frequencies_hz"} <= set(doc)
     for row in doc["parameters"].values():
-        assert {"value", "unit", "source"} <= set(row)
+        assert {"value", "unit", "source", "range", "range_reason"} <= set(row)
         assert row["source"] in ("paper", "chosen")
     for key in ("k_sd_eq_N_per_m", "c_sd_eq_Ns_per_m", "k_lss_eq_N_per_m", "beta1_over_beta2_rad_per_m",
                 "beta1_rad_per_rad", "beta2_m_per_rad", "beta3_m_per_rad"):
