@@ -591,7 +591,10 @@ class RoadStartLogger:
     def close(self) -> dict:
         if self.summary is not None:
             return self.summary
-        self._release()
+        try:
+            self._release()
+        except OSError as exc:  # (a full disk) the files must still be finalised
+            log.error("logger: could not write the last startup frames: %s", exc)
         startup = self.startup.close()
         self.summary = dict(self.main.close())
         self.summary["start_at"] = "enabled"

@@ -349,6 +349,7 @@ def _run_processes(cfg: RunConfig, progress=None) -> dict:
     sets = [a for item in cfg.set_items for a in ("--set", item)]
     for name in ("logger", "drive"):
         (out / f"{name}.ready").unlink(missing_ok=True)
+    (out / PROGRESS_FILE).unlink(missing_ok=True)  # not a previous run's progress
     log_args = (["log"] + bus + [a for p in _outputs(cfg) for a in ("--out", str(p))]
                 + ["--time-base", "sync" if cfg.timing == "lockstep" else "wall"] + rate
                 + ["--start-at", "enabled", "--startup-out", str(out / STARTUP_LOG),
@@ -375,7 +376,8 @@ def _run_processes(cfg: RunConfig, progress=None) -> dict:
         t_end = time.monotonic() + budget
         while True:
             try:
-                procs["controller"].wait(min(PROGRESS_INTERVAL_S, max(0.0, t_end - time.monotonic())))
+                procs["controller"].wait(max(0.0, min(PROGRESS_INTERVAL_S,
+                                                      t_end - time.monotonic())))
                 break
             except subprocess.TimeoutExpired:
                 if time.monotonic() >= t_end:
