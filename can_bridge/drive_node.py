@@ -318,8 +318,12 @@ class DriveNode:
                     self.max_sync_delay_s = delay
                 if delay > 0.5 * self.cfg.period_s:
                     self.counts["late_syncs"] += 1
-            self._on_sync(msg.data, now)
             self.run_clock.on_sync(now)
+            if self.run_clock.mode == "sync":
+                # heartbeats due on the SYNC count go out before this SYNC's TPDOs: always in
+                # this cycle (the controller's next SYNC waits for the TPDOs)
+                self._heartbeats(self.run_clock.now(now))
+            self._on_sync(msg.data, now)
         elif fid == RPDO1:
             if not self.nmt_drive.pdo_allowed:
                 self.counts["rpdo_not_operational"] += 1
@@ -489,16 +493,19 @@ class DriveNode:
     # -- time-driven duties ----------------------------------------------------------------
     def poll(self, now: float | None = None) -> None:
         now = self.clock() if now is None else now
-        t_run = self.run_clock.now(now)
-        for nmt in (self.nmt_drive, self.nmt_rig):
-            for state in nmt.poll(t_run):
-                self._send(HEARTBEAT_BASE + nmt.node_id, {"heartbeat_nmt_state": int(state)})
+        self._heartbeats(self.run_clock.now(now))
         if self.sm.torque_enabled and self._last_valid_rpdo_s is not None:
             if now - self._last_valid_rpdo_s > self.cfg.effective_sync_timeout_s:
                 self.counts["sync_timeouts"] += 1
                 self.events.append((now, f"controller_lost: {1e3 * (now - self._last_valid_rpdo_s):.1f}"
                                          f" ms since the last valid RPDO1 (drive running time)"))
                 self._quick_stop("controller_lost", EmcyCode.HEARTBEAT_OR_LIFEGUARD, now)
+
+    def _heartbeats(self, t_run: float) -> None:
+        """Boot-up and heartbeat frames of both nodes due at run time ``t_run`` [s]."""
+        for nmt in (self.nmt_drive, self.nmt_rig):
+            for state in nmt.poll(t_run):
+                self._send(HEARTBEAT_BASE + nmt.node_id, {"heartbeat_nmt_state": int(state)})
 
     def credit_blind(self, blind_s: float, ref_before: float | None, now: float) -> None:
         """The drive itself did not run for ``blind_s`` [s] (see the module docstring): that time

@@ -394,9 +394,10 @@ def test_bridge_log_and_simulate_on_one_time_axis_position_scheme(ns, tmp_path, 
     # before: the bus log counted from its first frame (boot-up), 1.8 s ahead of the road
     msgs = frames_of(out / "bus.log")
     assert msgs[0].arbitration_id == 0x080 and msgs[0].timestamp == 0.0
-    hb = {n: sum(1 for m in msgs if m.arbitration_id == 0x700 + n and m.timestamp < duration)
+    hb = {n: [m.timestamp for m in msgs if m.arbitration_id == 0x700 + n and m.timestamp < duration]
           for n in (1, 2)}
-    assert all(abs(c - duration / 0.1) <= 1 for c in hb.values()), hb
+    assert {n: len(t) for n, t in hb.items()} == {1: 30, 2: 30}, hb
+    assert all(abs(b - a - 0.1) < 1e-6 for t in hb.values() for a, b in zip(t, t[1:])), hb
     run = json.loads((out / "run.json").read_text())
     assert run["logger"]["startup"]["frames"] > 0 and run["logger"]["road_started"]
     # the logger process's last progress report (what `pals bridge run` shows on a terminal):

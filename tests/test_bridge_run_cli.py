@@ -134,9 +134,14 @@ def test_lockstep_heartbeats_keep_their_declared_cycle_in_controlled_time(tmp_pa
                  str(duration), "--out", str(out), "--format", ".log"])
     assert r.exit_code == 0, r.output
     run = json.loads((out / "run.json").read_text())
-    counts = heartbeat_counts(frames(out / "bus.log"), 0.0, duration)
-    expected = duration / 0.1
-    assert all(abs(n - expected) <= 1 for n in counts.values()), (counts, run["wall_time_s"])
+    msgs = frames(out / "bus.log")
+    counts = heartbeat_counts(msgs, 0.0, duration)
+    assert counts == {1: 30, 2: 30}, (counts, run["wall_time_s"])
+    assert run["wall_time_s"] < duration     # (the run is faster than real time)
+    for node in (1, 2):
+        t = [m.timestamp for m in msgs if m.arbitration_id == 0x700 + node and m.timestamp < duration]
+        # sent before the TPDOs of every 20th SYNC: exactly 100 ms apart in controlled time
+        assert all(abs(b - a - 0.1) < 1e-6 for a, b in zip(t, t[1:])), t
 
 
 def test_run_clock_follows_syncs_and_the_wall_clock_when_they_stop():
