@@ -12,9 +12,11 @@ Timing modes:
 * ``lockstep``: SYNC k+1 goes out as soon as cycle k's TPDOs have arrived and RPDO1 is sent:
   deterministic (the plant's time base is the SYNC count) and as fast as the machine allows.
 
-Safety: a heartbeat consumer watches nodes 1 and 2; TPDOs missing for ``tpdo_timeout_periods``
-consecutive cycles, a lost heartbeat, or the drive leaving OPERATION ENABLED on its own make the
-controller command quick stop with zero targets, log why, and return a non-zero exit code.
+Safety: a heartbeat consumer watches nodes 1 and 2 (in lockstep on the wall clock and on the SYNC
+count, :class:`can_bridge.nmt.RunClock`: a node is lost when silent on both); TPDOs missing for
+``tpdo_timeout_periods`` consecutive cycles, a lost heartbeat, or the drive leaving OPERATION
+ENABLED on its own make the controller command quick stop with zero targets, log why, and return a
+non-zero exit code.
 
 Recovery: when the drive quick-stops on its communication deadline (EMCY 0x8130 / 0x8250, the
 statusword's warning bit) - right after this node itself sent a command late (more than

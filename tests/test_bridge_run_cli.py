@@ -212,3 +212,46 @@ def test_a_node_that_dies_early_says_why_in_its_own_words(tmp_path):
     said = (out / "logger.stderr").read_text().strip().splitlines()[-1]
     assert lines[0] == f"error: logger: {said[len('error: '):]}"
     assert "exited with code" not in r.output and "Traceback" not in r.output
+
+
+def test_lockstep_controller_loses_a_node_only_when_silent_on_both_clocks():
+    """Heartbeat consumer in lockstep: a drive producing on the SYNC count may be 1 s apart on
+    the wall clock (a lockstep run slower than real time), one producing on the wall clock may
+    be 0.5 s of controlled time apart (one faster): neither is lost; silence on both is."""
+    from can_bridge.controller_node import ControllerConfig, ControllerNode, DeflectionRateLaw, _Stop
+
+    node = ControllerNode(None, DeflectionRateLaw(), ControllerConfig(timing="lockstep"))
+    wall = [0.0]
+    node.clock = lambda: wall[0]
+
+    def heartbeat(n):
+        node._handle(can.Message(arbitration_id=0x700 + n, data=b"\x05", is_extended_id=False),
+                     wall[0])
+
+    node.hb.start(0.0)
+    node.hb_run.start(node.run_clock.now(0.0))
+    # slow lockstep: 20 SYNCs (0.1 s controlled) take 1 s of wall clock, a heartbeat each 0.1 s
+    for _ in range(10):
+        for _ in range(20):
+            wall[0] += 0.05
+            node.run_clock.on_sync(wall[0])
+            node._check_heartbeats(wall[0])
+        heartbeat(1), heartbeat(2)
+    # fast lockstep, wall-clock producer: 100 SYNCs (0.5 s controlled) in 0.1 s of wall clock
+    for _ in range(5):
+        for _ in range(100):
+            wall[0] += 0.001
+            node.run_clock.on_sync(wall[0])
+            node._check_heartbeats(wall[0])
+        heartbeat(1), heartbeat(2)
+    # node 2 goes silent: lost once both 0.35 s of wall clock and of controlled time have passed
+    silent_from = wall[0]
+    with pytest.raises(_Stop, match=r"heartbeat of node\(s\) \[2\] lost"):
+        for _ in range(1000):
+            wall[0] += 0.001
+            node.run_clock.on_sync(wall[0])
+            if round(wall[0] * 1000) % 50 == 0:
+                heartbeat(1)
+            node._check_heartbeats(wall[0])
+    # lost after 0.35 s of wall clock (the controlled time, 5x faster, had long passed)
+    assert 0.35 < wall[0] - silent_from <= 0.352, wall[0] - silent_from
