@@ -72,7 +72,7 @@ LM_DAMPING = (0.0, 0.1, 1.0, 10.0)  #: Levenberg-Marquardt damping tried in turn
 JUDGE_ITERATIONS = 3  #: ... for each judged candidate (it starts from its screened solution)
 JOINT_TOL = 1e-3
 JAC_STEP = 0.2  #: finite-difference step of the refinement's Jacobian [prior standard deviations]
-BRENT_ITER = 8  #: bounded scalar search per candidate, after the grid
+BRENT_ITER = 6  #: bounded scalar search per candidate, after the grid
 #: threads of the screening (the replay kernel releases the GIL)
 WORKERS = max(1, min(2, os.cpu_count() or 1))
 Z95 = 1.959963984540054  #: two-sided 95 % normal quantile of the intervals
@@ -683,13 +683,13 @@ def find_effects(data: ReplayData, declared: Model | None = None, candidates: Se
         ranked = sorted(screened, key=lambda c: c.score, reverse=True)
         if round_no == 1:
             round1 = [c.effect.label for c in ranked]
-        judged: list[Judged] = []
-        for cand in [c for c in ranked if c.score > 0][:JUDGED if round_no == 1 else JUDGED - 1]:
-            j = judge(ev, cand, base, ho_base, free, n_eff, declared)
-            judged.append(j)
+        top = [c for c in ranked if c.score > 0][:JUDGED if round_no == 1 else JUDGED - 1]
+        with ThreadPoolExecutor(max_workers=WORKERS) as pool:
+            judged = list(pool.map(lambda c: judge(ev, c, base, ho_base, free, n_eff, declared), top))
+        for cand, j in zip(top, judged):
             say(f"round {round_no}: {cand.effect.label:<45s} score {j.score:+.3f}  dRMS {j.rms_reduction:+.4f}  "
                 f"dBIC {j.delta_bic:+.1f}  p {j.p_value:.2g}  value {j.value:.6g}"
-                + ("" if j.outside_band else "  (within the nominal band)") + f"  [{ev.replayer.n_replays} replays]")
+                + ("" if j.outside_band else "  (within the nominal band)"))
         judged.sort(key=lambda j: j.score, reverse=True)
         for c in ranked:
             j = next((j for j in judged if j.effect is c.effect), None)
@@ -735,7 +735,7 @@ def find_effects(data: ReplayData, declared: Model | None = None, candidates: Se
     final = base.model
     # the findings' parameters are those of the final joint model, with their intervals
     if findings:
-        ci = intervals(base, n_eff)
+        ci = intervals(base, ev.effective_samples(ev.residual(final)))
         for fnd, eff in zip(findings, accepted):
             fnd["parameters"] = {p.name: final.value(p.name) for p in eff.parameters}
             fnd["interval"] = {p.name: list(ci[p.name]) for p in eff.parameters}

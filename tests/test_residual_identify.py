@@ -153,3 +153,35 @@ def test_prepare_uses_the_whole_log(tmp_path):
     ev = I.Evaluator(data, Parameters())
     assert ev.eval_slice.stop == data.time_s.size
     assert ev.eval_slice.start * data.dt_s == pytest.approx(0.9, abs=0.01)  # 15 % of 6 s
+
+
+# --- logs of the corpus generator (bench/residual_corpus.py): made differently from the replay
+def _corpus():
+    root = Path(__file__).resolve().parents[1]
+    if str(root) not in sys.path:
+        sys.path.insert(0, str(root))
+    import bench.residual_corpus as RC
+
+    return RC
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("family, effect, parameter, value, duration_s, candidates", [
+    # the independent linear-equivalent model with a first-order current loop (family B)
+    ("B", "suspension_friction", "suspension_friction_N", 250.0, 6.0,
+     "suspension_friction,rail_friction,damper_asymmetry,spring_nonlinearity"),
+    # the Drake Diagram with the drive's PI cascade (family A)
+    ("A", "rail_friction", "rail_friction_N", 90.0, 8.0,
+     "rail_friction,suspension_friction,sprung_mass,hss_friction"),
+])
+def test_corpus_logs_name_the_hidden_effect(tmp_path, family, effect, parameter, value, duration_s, candidates):
+    """Short harmonic logs of the corpus generator (every declared value perturbed by up to
+    3 %, noise, the schema's quantization, its own velocity-feedback controller): the hidden
+    effect is named first, its value within 25 %, the error cut by >= 60 %, never worse."""
+    RC = _corpus()
+    case = RC.Case(f"{effect}-{family}-test", family, "harmonic", duration_s, "can", 7, effect, ((parameter, value),))
+    entry = RC.build_case(case, str(tmp_path))
+    doc = _json(entry["path"], "--candidates", candidates)
+    assert doc["findings"] and doc["findings"][0]["effect"] == effect, doc["findings"]
+    assert doc["findings"][0]["parameters"][parameter] == pytest.approx(value, rel=0.25)
+    assert doc["error_after"] <= 0.4 * doc["error_before"]
