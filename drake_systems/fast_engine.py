@@ -22,18 +22,32 @@ Diagram's semantics:
   /control the law's stored output; the topics are computed from that raw log by
   :func:`drake_systems.diagram.raw_to_bus`, as the Diagram's loggers do.
 
-The passive scheme has no discrete part: one compiled call integrates the whole run.
+The passive scheme has no discrete part: one compiled call integrates the whole run. For the
+schemes the law's discrete controller (A, B, C, D), the latches and the position law's geometry
+(``Geometry.kinematics`` at the measured deflection, generated from its Expressions like the
+plant) run inside the compiled loop ``run_sync``, called ~100 times a run for the progress;
+``compiled_law=False`` calls :meth:`SchemeLaw.compute` itself at every SYNC instead (the
+reference the compiled law is tested against).
 
-One numba call advances a whole SYNC period and writes the log samples inside it; the law runs in
-Python once per SYNC (200 Hz). The engine is held against the Drake Simulator at tight accuracy
-(``tests/test_fast_engine.py``); ``bench/bench_simulate.py`` times both side by side.
+Cache: the generated module (``compiled_plant.load_generated``: numba's on-disk cache, keyed by
+the file) and the laws' matrices are indexed in ``engine_index_<model_key>.json`` in the cache
+directory; a process that finds its key there imports neither pydrake nor python-control.
+The engine is held against the Drake Simulator at tight accuracy (``tests/test_fast_engine.py``);
+``bench/bench_simulate.py`` times both side by side.
 """
 
 from __future__ import annotations
 
 import functools
+import hashlib
+import importlib.util
+import json
 import logging
 import math
+import os
+import sys
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Callable
 
 import numpy as np
@@ -52,6 +66,10 @@ DEFAULT_ATOL = 1e-10
 
 #: What the metadata's ``plant_engine`` records for a fast run
 PLANT_ENGINE = "compiled"
+#: The schemes the fast engine has a compiled law for (any other runs on ``--engine drake``)
+FAST_SCHEMES = ("passive", "torque", "position")
+#: Road samples [s]: ``road.add_road_source``'s default, which the Diagram interpolates
+ROAD_DT_S = 1e-3
 
 # Appended to compiled_stepper.stepper_source (plant, bus, road_eval, advance are module
 # globals there, so numba's on-disk cache holds; a jitted function passed as an argument would not).
@@ -205,14 +223,86 @@ def engine_source(params: Parameters) -> tuple[str, dict]:
     return src + geometry_source(params) + _KERNEL_SOURCE, layout
 
 
-@functools.lru_cache(maxsize=8)
-def engine_module(params: Parameters):
-    """(module, layout) of :func:`engine_source`, compiled (or loaded from numba's cache)."""
+def cache_dir() -> Path:
+    """Where the generated modules live (``compiled_plant.cache_dir``, without importing pydrake)."""
+    return Path(os.environ.get("PALS_CACHE_DIR") or Path.home() / ".cache" / "pals")
+
+
+#: The modules the engine and its laws are generated from (the model, the law, the translator)
+MODEL_MODULES = ("backlash_df", "compiled_plant", "compiled_stepper", "diagram", "drive", "dynamics", "effects",
+                 "fast_engine", "geometry", "hinf", "linear_model", "parameters", "rig", "shaft", "symbolic_ops")
+
+
+@functools.lru_cache(maxsize=64)
+def model_key(params: Parameters) -> str:
+    """Hash of what the engine is generated from: the source of every module in
+    ``MODEL_MODULES`` and the schema, the parameter values, numba's and numpy's versions (once
+    a process: the module and the laws it indexes are those of the code it runs)."""
+    import numba
+
+    h = hashlib.sha256()
+    here = Path(__file__).resolve().parent
+    for f in [here / f"{m}.py" for m in MODEL_MODULES] + [here.parent / "analysis" / "schema.py"]:
+        h.update(f.name.encode() + b"\0" + f.read_bytes())
+    h.update(repr(params).encode() + numba.__version__.encode() + np.__version__.encode())
+    return h.hexdigest()[:24]
+
+
+def _index_path(params: Parameters) -> Path:
+    return cache_dir() / f"engine_index_{model_key(params)}.json"
+
+
+def _read_index(params: Parameters) -> dict:
+    try:
+        return json.loads(_index_path(params).read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def _write_index(params: Parameters, update: dict) -> None:
+    """Merge ``update`` into the index (atomically: a concurrent reader sees the old or new file).
+    An index that cannot be written costs the next run its warm start only: one warning."""
+    path = _index_path(params)
+    doc = _read_index(params)
+    doc.update(update)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_text(json.dumps(doc))
+        os.replace(tmp, path)
+    except OSError as exc:
+        log.warning("fast engine index %s not written (%s): the next run generates the engine again", path, exc)
+
+
+def _import_file(path: str, name: str):
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module  # numba's cache loader imports the module by name
+    spec.loader.exec_module(module)
+    return module
+
+
+def _generated_module(params: Parameters):
+    """(module, layout): the generated module named by the index for :func:`model_key` (no
+    pydrake needed), else generated from the Expressions, written and indexed."""
+    entry = _read_index(params).get("module")
+    if entry and Path(entry["path"]).is_file():
+        try:
+            return _import_file(entry["path"], entry["name"]), entry["layout"]
+        except Exception as exc:  # a damaged cache file: generate it again
+            log.warning("fast engine cache %s unusable (%s): generating it again", entry["path"], exc)
     from drake_systems.compiled_plant import load_generated
-    from drake_systems.compiled_stepper import ROAD_DT_S
 
     src, layout = engine_source(params)
     module = load_generated(src, "engine")
+    _write_index(params, {"module": {"path": module.__file__, "name": module.__name__, "layout": layout}})
+    return module, layout
+
+
+@functools.lru_cache(maxsize=8)
+def engine_module(params: Parameters):
+    """(module, layout) of :func:`engine_source`, compiled (or loaded from numba's cache)."""
+    module, layout = _generated_module(params)
     n_x, n_out, n_bus = layout["n_state"], layout["n_output"], layout["n_bus"]
     z3 = np.zeros(3)
     module.advance_logged(np.zeros(n_x), 0.0, 1e-4, z3, 0.0, np.array([1e-4]), np.zeros((1, n_x + 5)), 0,
@@ -228,19 +318,84 @@ def engine_module(params: Parameters):
     return module, layout
 
 
-def prepare(params: Parameters, scheme: str):
-    """(module, layout, law): the compiled engine (or numba's cache of it) and the scheme's
-    :class:`drake_systems.hinf.SchemeLaw` (None for passive), what a run needs before t = 0."""
-    from drake_systems.diagram import SCHEMES
+@dataclass(frozen=True)
+class LawData:
+    """What the compiled loop needs of a :class:`drake_systems.hinf.SchemeLaw`: its discrete
+    controller (x' = A x + B y, u = C x + D y at ``period_s`` [s]) and the backlash compensation
+    ``epsilon`` (1). Kept in the engine's index, so a warm start imports no python-control."""
 
-    if scheme not in SCHEMES:
-        raise KeyError(f"unknown scheme {scheme!r} (choose {', '.join(SCHEMES)})")
+    scheme: str
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    D: np.ndarray
+    period_s: float
+    epsilon: float
+
+    @property
+    def nstates(self) -> int:
+        return self.A.shape[0]
+
+    @classmethod
+    def of(cls, law) -> "LawData":
+        k = law.controller
+        return cls(law.scheme, *(np.array(np.atleast_2d(m), dtype=float) for m in (k.A, k.B, k.C, k.D)),
+                   float(law.period_s), float(law.epsilon))
+
+    def as_json(self) -> dict:
+        return {"A": self.A.tolist(), "B": self.B.tolist(), "C": self.C.tolist(), "D": self.D.tolist(),
+                "period_s": self.period_s, "epsilon": self.epsilon}
+
+    @classmethod
+    def from_json(cls, scheme: str, doc: dict) -> "LawData":
+        mats = [np.array(doc[m], dtype=float).reshape(np.array(doc[m]).shape or (1, 1)) for m in "ABCD"]
+        return cls(scheme, *mats, float(doc["period_s"]), float(doc["epsilon"]))
+
+
+def law_data(params: Parameters, scheme: str) -> LawData:
+    """The scheme's :class:`LawData`, from the index, else from :class:`SchemeLaw` (and indexed)."""
+    doc = _read_index(params).get("laws", {}).get(scheme)
+    if doc is not None:
+        try:
+            return LawData.from_json(scheme, doc)
+        except (KeyError, TypeError, ValueError):
+            pass
+    from drake_systems.hinf import SchemeLaw
+
+    data = LawData.of(SchemeLaw(scheme, params))
+    laws = dict(_read_index(params).get("laws", {}))
+    laws[scheme] = data.as_json()
+    _write_index(params, {"laws": laws})
+    return data
+
+
+def prepare(params: Parameters, scheme: str, compiled_law: bool = True):
+    """(module, layout, law): the compiled engine (or numba's cache of it) and the scheme's law
+    (None for passive; :class:`LawData`, or with ``compiled_law=False`` the
+    :class:`drake_systems.hinf.SchemeLaw` itself), what a run needs before t = 0."""
+    from analysis.errors import ConfigError
+
+    if scheme not in FAST_SCHEMES:
+        raise ConfigError(f"scheme {scheme!r} has no fast-engine law (fast: {', '.join(FAST_SCHEMES)}); "
+                          f"run it with --engine drake")
     module, layout = engine_module(params)
     if scheme == "passive":
         return module, layout, None
-    from drake_systems.hinf import SchemeLaw
+    if not compiled_law:
+        from drake_systems.hinf import SchemeLaw
 
-    return module, layout, SchemeLaw(scheme, params)
+        return module, layout, SchemeLaw(scheme, params)
+    return module, layout, law_data(params, scheme)
+
+
+def _entry_point(dispatcher):
+    """The compiled function's CPython wrapper for its one signature (as
+    ``compiled_plant._entry_point``, which imports pydrake): skips the dispatcher's argument typing."""
+    try:
+        (sig,) = dispatcher.signatures
+        return dispatcher.overloads[sig].entry_point
+    except (AttributeError, KeyError, ValueError):
+        return dispatcher
 
 
 def _interval_rows(log_t: np.ndarray, edges: np.ndarray) -> np.ndarray:
@@ -264,8 +419,6 @@ def simulate_fast(params: Parameters, road_spec, scheme: str, duration_s: float,
     :meth:`SchemeLaw.compute` itself in Python at every SYNC (the reference the compiled law is
     tested against).
     """
-    from drake_systems.compiled_plant import _entry_point
-    from drake_systems.compiled_stepper import ROAD_DT_S
     from drake_systems.diagram import (
         DEFAULT_MAX_STEP_S, PASSIVE_COMMAND, RAW_NAMES, SIMULATED_TOPICS, bus_names, raw_to_bus,
     )
@@ -274,7 +427,9 @@ def simulate_fast(params: Parameters, road_spec, scheme: str, duration_s: float,
 
     if not (math.isfinite(duration_s) and duration_s > 0 and 0 < log_period_s <= duration_s):
         raise ValueError(f"need duration > 0 and a log period in (0, duration], got {duration_s!r}, {log_period_s!r}")
-    module, layout, law = prepared if prepared is not None else prepare(params, scheme)
+    module, layout, law = prepared if prepared is not None else prepare(params, scheme, compiled_law)
+    if law is not None and compiled_law != isinstance(law, LawData):
+        raise ValueError("prepared with the other compiled_law choice")
     period = law.period_s if law is not None else duration_s
     kernel = _entry_point(module.advance_logged)
     n_x, n_out = layout["n_state"], layout["n_output"]
@@ -331,8 +486,7 @@ def simulate_fast(params: Parameters, road_spec, scheme: str, duration_s: float,
     elif compiled_law:
         raw[0, n_x + 2:] = 0.0
         control = np.zeros((n_log, len(TOPICS_BY_NAME["/control"].signals)))
-        ctrl = law.controller
-        la, lb, lc, ld = (np.ascontiguousarray(m, dtype=float) for m in (ctrl.A, ctrl.B, ctrl.C, ctrl.D))
+        la, lb, lc, ld = (np.ascontiguousarray(m, dtype=float) for m in (law.A, law.B, law.C, law.D))
         xc, xn = np.zeros(law.nstates), np.zeros(law.nstates)
         latch = np.zeros(9)  # held command, stored command, ramp start and rate, step size
         module.bus(x, r0, np.zeros(3), y, bus_out)  # the measurements of SYNC 0 (command zeros)

@@ -315,17 +315,25 @@ def run_simulation(config: SimulationConfig, progress: ProgressFn | None = None)
     from drake_systems import diagram as diagram_module
 
     params = config.parameters()
-    # control schemes register themselves into SCHEMES when drake_systems.controllers imports
-    getattr(diagram_module, "_register_optional_schemes", lambda: None)()
-    schemes = tuple(diagram_module.SCHEMES)
-    if config.scheme not in schemes:
-        raise ConfigError(f"unknown scheme {config.scheme!r} (choose {', '.join(schemes)})")
-
-    t0 = time.perf_counter()
-    if config.engine == "fast":
+    engine, prepared = config.engine, None
+    if engine == "fast":
         from drake_systems import fast_engine
 
-        prepared = fast_engine.prepare(params, config.scheme)
+        t0 = time.perf_counter()
+        try:
+            prepared = fast_engine.prepare(params, config.scheme)
+        except (OSError, ImportError) as exc:
+            # a default must not stop a run the Simulator can do (no numba, a read-only cache)
+            log.warning("fast engine unavailable (%s): running Drake's Simulator", exc)
+            engine = "drake"
+    if engine != "fast":  # (the fast engine checks its own schemes without pydrake)
+        # control schemes register themselves into SCHEMES when drake_systems.controllers imports
+        getattr(diagram_module, "_register_optional_schemes", lambda: None)()
+        schemes = tuple(diagram_module.SCHEMES)
+        if config.scheme not in schemes:
+            raise ConfigError(f"unknown scheme {config.scheme!r} (choose {', '.join(schemes)})")
+
+    if engine == "fast":
         build_time = time.perf_counter() - t0
         t1, c1 = time.perf_counter(), time.process_time()
         topics, _ = fast_engine.simulate_fast(params, config.road, config.scheme, config.duration_s,
@@ -333,6 +341,7 @@ def run_simulation(config: SimulationConfig, progress: ProgressFn | None = None)
                                               prepared=prepared)
         plant_engine = fast_engine.PLANT_ENGINE
     else:
+        t0 = time.perf_counter()
         built = diagram_module.build_diagram(
             params, config.road, scheme=config.scheme, duration_s=config.duration_s,
             log_period_s=config.log_period_s, plant_engine=config.plant_engine,
@@ -343,12 +352,12 @@ def run_simulation(config: SimulationConfig, progress: ProgressFn | None = None)
         plant_engine = built.plant_engine
     wall, cpu = time.perf_counter() - t1, time.process_time() - c1
     log.info("simulated %.3f s in %.3f s wall on the %s engine (build %.3f s)", config.duration_s, wall,
-             config.engine, build_time)
+             engine, build_time)
     topics = {name: (np.asarray(t, float), np.asarray(v, float)) for name, (t, v) in topics.items()}
     for name, (t, v) in topics.items():
         if name not in TOPICS_BY_NAME or v.shape != (t.size, len(TOPICS_BY_NAME[name].signals)):
-            raise RuntimeError(f"{config.engine} engine logged {name} with shape {v.shape}: not the schema's")
+            raise RuntimeError(f"{engine} engine logged {name} with shape {v.shape}: not the schema's")
     md = build_metadata(config, params, {"real_time_factor": f"{config.duration_s / wall:.3f}" if wall > 0 else "nan",
-                                         "engine": config.engine, "plant_engine": plant_engine})
+                                         "engine": engine, "plant_engine": plant_engine})
     return SimulationResult(topics=topics, metadata=md, config=config, wall_time_s=wall, build_time_s=build_time,
                             cpu_time_s=cpu)

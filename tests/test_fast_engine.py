@@ -11,6 +11,8 @@ figures within the tolerance measured for them (SIGN_SPLIT_TOLERANCE).
 from __future__ import annotations
 
 import functools
+import json
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -216,3 +218,78 @@ def test_compiled_geometry_terms_are_the_laws():
         beta = float(law.geometry.beta_lss(float(dl)))
         assert g[0] == pytest.approx(beta, rel=1e-9)
         assert g[1] == pytest.approx(law.rocker_angle_rad(float(dl)), rel=1e-9, abs=1e-12)
+
+
+def test_warm_start_needs_neither_pydrake_nor_python_control(tmp_path):
+    """After one run (the generated module and the laws indexed under the model's key), a new
+    process runs every scheme without importing pydrake or python-control, on the same module."""
+    import subprocess
+    import sys
+
+    from drake_systems.fast_engine import _index_path, prepare
+
+    for scheme in SCHEMES:
+        prepare(Parameters(), scheme)
+    index = json.loads(_index_path(Parameters()).read_text())
+    assert {"torque", "position"} <= set(index["laws"])
+    code = (
+        "import sys\n"
+        "from drake_systems.fast_engine import simulate_fast\n"
+        "from drake_systems.parameters import Parameters\n"
+        "from drake_systems.road import parse_road\n"
+        "for s in ('passive', 'torque', 'position'):\n"
+        "    topics, _ = simulate_fast(Parameters(), parse_road('bump'), s, 0.05)\n"
+        "    assert topics['/rig/body'][1].shape == (51, len(topics['/rig/body'][1][0]))\n"
+        "mods = [m for m in sys.modules if m.startswith(('pals_engine_', 'pydrake', 'control'))]\n"
+        "print(' '.join(sorted(mods)))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert out == [index["module"]["name"]]
+
+
+def test_a_damaged_cache_is_generated_again(tmp_path, monkeypatch):
+    """An index naming a module file that is not Python: one warning, the module generated again
+    into the cache directory (imported only: numba compiles at the first call) and indexed."""
+    import logging
+
+    from drake_systems import fast_engine
+
+    params = Parameters()
+    monkeypatch.setenv("PALS_CACHE_DIR", str(tmp_path))
+    bad = tmp_path / "engine_broken.py"
+    bad.write_text("this is not python\n")
+    fast_engine._write_index(params, {"module": {"path": str(bad), "name": "pals_engine_broken",
+                                                 "layout": {"n_state": 1}}})
+    caplog_records = []
+    handler = logging.Handler()
+    handler.emit = caplog_records.append
+    logging.getLogger("drake_systems.fast_engine").addHandler(handler)
+    try:
+        module, layout = fast_engine._generated_module(params)
+    finally:
+        logging.getLogger("drake_systems.fast_engine").removeHandler(handler)
+    assert any("unusable" in r.getMessage() for r in caplog_records)
+    assert Path(module.__file__).parent == tmp_path and layout["n_state"] > 1
+    assert json.loads(fast_engine._index_path(params).read_text())["module"]["path"] == module.__file__
+
+
+def test_an_unusable_cache_directory_falls_back_to_the_simulator(tmp_path, monkeypatch, caplog):
+    """`pals simulate`'s default must not stop a run Drake can do: with $PALS_CACHE_DIR a plain
+    file, one warning and the run on Drake's Simulator (the metadata says so)."""
+    import logging
+
+    from drake_systems import fast_engine
+    from drake_systems.simulate import SimulationConfig, run_simulation
+
+    not_a_dir = tmp_path / "file"
+    not_a_dir.write_text("")
+    monkeypatch.setenv("PALS_CACHE_DIR", str(not_a_dir))
+    fast_engine.engine_module.cache_clear()
+    try:
+        with caplog.at_level(logging.WARNING, logger="drake_systems.simulate"):
+            result = run_simulation(SimulationConfig(engine="fast", duration_s=0.05))
+    finally:
+        fast_engine.engine_module.cache_clear()
+    assert result.metadata["engine"] == "drake"
+    assert "fast engine unavailable" in caplog.text
+    assert result.topics["/rig/body"][0].shape == (51,)
