@@ -156,6 +156,16 @@ def test_pals_model_shows_every_range():
     assert "gearbox_efficiency" in text and "range (0, 1]" in text
 
 
+def test_no_backlash_is_inside_the_range_and_works():
+    """alpha = 0 closes the range [0, pi): the controller summary's A/alpha is then infinite and
+    the dead zone's describing function 1 (a shaft without gap), not a ZeroDivisionError."""
+    result = _invoke(["model", "--controller", "--json", "--set", "backlash_half_gap_rad=0"])
+    assert result.exit_code == 0, result.output
+    eps = json.loads(result.output)["epsilon"]
+    assert eps["a_over_alpha_interval"] == [math.inf, math.inf]
+    assert eps["describing_function_interval"] == [1.0, 1.0]
+
+
 # -- the cases of the issue -----------------------------------------------------------------------
 
 @pytest.mark.parametrize("args,needle", [
@@ -381,6 +391,48 @@ def test_property_in_range_values_simulate_or_give_one_line(scheme, values, tmp_
         _one_error_line(result)
 
 
+class _Reached(Exception):
+    """Raised by a stand-in for the long run of a command: its parameters were accepted."""
+
+
+def _reached(*a, **k):
+    raise _Reached
+
+
+DRY_COMMANDS = {
+    # each validates the values, then stops cheaply: the sweep lists its cases, Table III reaches
+    # its run (a stand-in), the controller node synthesizes its H-inf law and fails to open its bus
+    "model": (["model", "--json"], None),
+    "sweep": (["sweep", "--scheme", "torque,position", "--road", "harmonic", "--dry-run"], None),
+    "table3": (["table3", "--quick"], None),
+    "bridge": (["bridge", "controller", "--scheme", "position", "--interface", "nosuch"], "unknown CAN interface"),
+}
+
+
+@settings(_settings, max_examples=16)
+@given(command=st.sampled_from(sorted(DRY_COMMANDS)),
+       values=st.dictionaries(st.sampled_from(NAMES), st.none(), min_size=1, max_size=4).flatmap(
+           lambda d: st.fixed_dictionaries({n: _in_range(n) for n in d})))
+def test_property_in_range_values_pass_every_command_s_checks(command, values):
+    """Values inside their ranges pass every command's checks (or, inconsistent together, give
+    one error line): `pals model` computes its equivalents, the sweep lists its cases, the
+    controller synthesizes its law for them; never a traceback."""
+    import pals_cli.table3
+
+    args, stop = DRY_COMMANDS[command]
+    sets = [a for n, v in values.items() for a in ("--set", f"{n}={v!r}")]
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(pals_cli.table3, "run_table3", _reached)
+        result = _invoke([*args, *sets])
+    if isinstance(result.exception, _Reached):
+        assert command == "table3"
+    elif result.exit_code != 0:
+        line = _one_error_line(result)
+        assert stop is None or stop in line or "--set" in line, line
+    else:
+        assert command in ("model", "sweep"), result.output
+
+
 def _model_documents():
     value = st.one_of(st.floats(), st.integers(), _TEXT, st.booleans(), st.none(), st.lists(st.floats(), max_size=2))
     row = st.one_of(value, st.fixed_dictionaries({"value": value}), st.dictionaries(_TEXT, value, max_size=2))
@@ -392,14 +444,6 @@ def _model_documents():
     broken = st.one_of(_TEXT, as_json.map(lambda t: t[: max(0, len(t) - 1)]), st.binary(max_size=16).map(
         lambda b: b.decode("latin-1")), st.just("[" * 100000))
     return st.one_of(as_json, broken)
-
-
-class _Reached(Exception):
-    """Raised by a stand-in for the long run of a command: its parameter file was accepted."""
-
-
-def _reached(*a, **k):
-    raise _Reached
 
 
 MODEL_COMMANDS = {
