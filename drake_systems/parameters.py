@@ -1,4 +1,10 @@
-"""Every parameter of the PALS rig model: value, SI unit, source ("paper" or "chosen").
+"""Every parameter of the PALS rig model: value, SI unit, source ("paper" or "chosen") and the
+range of values it may take (a :class:`Range` with the physics that sets its ends).
+
+Every :class:`Parameters` is checked when it is built: each value a finite number inside its
+range, the geometry assembling over the travel the model covers. :func:`check_values` is that
+check for user-given values (``--set``, parameter files, sweep cases): one
+:class:`ParameterError` line naming the parameter, its value and its range.
 
 Standard library only (no pydrake): ``pals report`` needs ``stator_resistance_ohm`` and
 ``torque_constant_Nm_per_A`` on a gateway without Drake, and ``pals model`` prints this table.
