@@ -121,10 +121,32 @@ class _Progress:
             self._bar.stop()
 
 
+def _complete_list(words):
+    """Shell completion of a comma-separated option: the choices for the item after the last comma."""
+
+    def complete(ctx, param, incomplete: str) -> list[str]:
+        head, sep, last = incomplete.rpartition(",")
+        return [head + sep + w for w in words(ctx, param, "") if w.startswith(last)]
+
+    return complete
+
+
+def _scheme_words(ctx, param, incomplete):
+    from analysis.sweep_cases import SCHEMES
+
+    return list(SCHEMES)
+
+
+def _road_words(ctx, param, incomplete):
+    from pals_cli.simulate import complete_road
+
+    return complete_road(ctx, param, incomplete)
+
+
 @click.group(invoke_without_command=True, subcommand_metavar="[plot DIR]")
-@click.option("--scheme", "schemes", multiple=True, metavar="S[,S...]",
+@click.option("--scheme", "schemes", multiple=True, metavar="S[,S...]", shell_complete=_complete_list(_scheme_words),
               help="Control schemes: passive, torque, position (comma-separated or repeated).")
-@click.option("--road", "roads", multiple=True, metavar="R[,R...]",
+@click.option("--road", "roads", multiple=True, metavar="R[,R...]", shell_complete=_complete_list(_road_words),
               help="Roads as for `pals simulate` (harmonic, bump, sweep, iso8608:C, iso8608:D:speed=20).")
 @click.option("--vary", "vary", multiple=True, metavar="NAME=SPEC",
               help="NAME=START:STOP:COUNT, NAME=V1,V2,..., or random with --samples: NAME=~10% "

@@ -293,6 +293,11 @@ def test_shell_completion_of_scheme_and_road():
     assert "position" in _complete("pals simulate --scheme p", shell="zsh")
 
 
+def test_shell_completion_of_sweep_lists():
+    assert _complete("pals sweep --scheme torque,p").splitlines() == ["plain,torque,passive", "plain,torque,position"]
+    assert "plain,harmonic,iso8608:B" in _complete("pals sweep --road harmonic,iso").splitlines()
+
+
 def test_the_completion_scheme_names_are_the_diagrams():
     from drake_systems import diagram
 
