@@ -237,7 +237,7 @@ class Parameters:
         value; ``source`` (``"--set"``, a file name) prefixes the message."""
         if not overrides:
             return self
-        return dataclasses.replace(self, **check_values(overrides, source, base=self))
+        return _apply(overrides, source, self)[1]
 
     def table(self) -> list[dict[str, Any]]:
         """One row per parameter: name, value, unit, source, description, range, range_reason."""
@@ -271,6 +271,8 @@ class Parameters:
 
 
 def _check_number(name: str, value: Any) -> None:
+    if type(value) is float and value - value == 0.0:  # the common case, fast: finite float
+        return
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
         raise ParameterError(f"{name} = {_show(value)} is not a number")
     try:
@@ -299,8 +301,8 @@ def _check_consistency(p: Parameters) -> None:
     # kinematics of drake_systems.rig), or its rocker angle is NaN there (hard points as in
     # drake_systems.geometry.Geometry.kinematics).
     th0 = p.wishbone_angle_eq_rad
-    travel = [th0 + KINEMATICS_RANGE_RAD[0] + (KINEMATICS_RANGE_RAD[1] - KINEMATICS_RANGE_RAD[0]) * i / 80
-              for i in range(81)]
+    travel = [th0 + KINEMATICS_RANGE_RAD[0] + (KINEMATICS_RANGE_RAD[1] - KINEMATICS_RANGE_RAD[0]) * i / 40
+              for i in range(41)]  # every 10 mrad
     if not (-math.pi / 2 < travel[0] and travel[-1] < math.pi / 2):
         raise ParameterError(f"wishbone_angle_eq_rad = {th0:.12g} rad: its travel {travel[0]:.4g}..{travel[-1]:.4g} rad "
                              f"leaves (-pi/2, pi/2), where the wheel stops rising with the wishbone")
@@ -332,19 +334,21 @@ def check_values(values: Mapping[str, Any], source: str = "", base: Parameters |
     consistent with each other. Returns ``{name: float}``; raises ``KeyError`` (unknown name) or
     :class:`ParameterError` (one line naming the parameter, its value and its range), both
     prefixed with ``source`` (e.g. ``"--set"``, the file name) when given."""
+    return _apply(values, source, base or DEFAULT)[0]
+
+
+def _apply(values: Mapping[str, Any], source: str, base: Parameters) -> tuple[dict[str, float], Parameters]:
     prefix = f"{source}: " if source else ""
-    names = {f.name for f in dataclasses.fields(Parameters)}
     out: dict[str, float] = {}
     try:
         for name, value in values.items():
-            if name not in names:
+            if name not in _NAMES:
                 raise KeyError(f"{prefix}unknown parameter {name!r}")
             _check_number(name, value)
             out[name] = float(value)
-        dataclasses.replace(base or DEFAULT, **out)  # __post_init__: ranges and consistency
+        return out, dataclasses.replace(base, **out)  # __post_init__: ranges and consistency
     except ParameterError as exc:
         raise ParameterError(f"{prefix}{exc}") from None
-    return out
 
 
 def parse_overrides(items: list[str] | tuple[str, ...], source: str = "--set") -> dict[str, float]:
@@ -361,4 +365,5 @@ def parse_overrides(items: list[str] | tuple[str, ...], source: str = "--set") -
     return check_values(out, source)
 
 
+_NAMES = frozenset(f.name for f in dataclasses.fields(Parameters))
 DEFAULT = Parameters()
