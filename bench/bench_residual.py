@@ -33,6 +33,7 @@ import os
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -163,6 +164,8 @@ def summarise(rows: list[dict]) -> dict:
         "wall_s_mean": sum(walls) / len(walls) if walls else None, "wall_s_max": max(walls) if walls else None,
         "wall_s_per_50s_log_max": max(per50) if per50 else None,
         "cpu_s_mean": sum(r["cpu_s"] for r in ran) / len(ran) if ran else None,
+        "cpu_s_per_50s_log_max": max(r["cpu_s"] * 50.0 / r["duration_s"] for r in ran) if ran else None,
+        "load_average_1min": os.getloadavg()[0],
     }
     summary["goals"] = {
         "right >= 90 % of effect logs": summary["right_rate"] is not None and summary["right_rate"] >= GOAL_RIGHT,
@@ -217,8 +220,10 @@ def print_table(rows: list[dict], summary: dict, elapsed_s: float) -> None:
     print(f"never-worse violations: {len(s['never_worse_violations'])} "
           f"{', '.join(s['never_worse_violations'])} (goal 0)")
     print(f"wall time per log: mean {_fmt(s['wall_s_mean'], '.1f')} s, max {_fmt(s['wall_s_max'], '.1f')} s; "
-          f"per 50 s log at most {_fmt(s['wall_s_per_50s_log_max'], '.1f')} s (goal <= 30 s); CPU mean "
-          f"{_fmt(s['cpu_s_mean'], '.1f')} s; load average {os.getloadavg()[0]:.1f}")
+          f"per 50 s log at most {_fmt(s['wall_s_per_50s_log_max'], '.1f')} s (goal <= 30 s)")
+    print(f"CPU time per log: mean {_fmt(s['cpu_s_mean'], '.1f')} s, per 50 s log at most "
+          f"{_fmt(s['cpu_s_per_50s_log_max'], '.1f')} s (the wall time is the CPU time only on an idle "
+          f"machine; load average now {s['load_average_1min']:.1f})")
     print("goals: " + "; ".join(f"{k}: {'met' if v else 'NOT met'}" for k, v in s["goals"].items()))
     print(f"bench wall time {elapsed_s:.0f} s")
 
@@ -243,9 +248,17 @@ def main(argv=None) -> int:
         print("error: no log of the corpus selected", file=sys.stderr)
         return 2
 
+    out = Path(args.corpus) / ("bench_results_quick.json" if args.quick else "bench_results.json")
+    partial = out.with_suffix(".partial.json")
+    finished: list[dict] = []
+    lock = threading.Lock()
+
     def one(entry):
         row = judge(entry, run_cli(entry["path"], args.timeout))
         say(f"{entry['name']}: {'right' if row['right'] else 'not right'} ({row['wall_s']:.0f} s)")
+        with lock:  # rows so far, for a run stopped before the end
+            finished.append(row)
+            partial.write_text(json.dumps({"summary": summarise(finished), "logs": finished}, indent=1))
         return row
 
     with ThreadPoolExecutor(max_workers=jobs) as pool:
@@ -253,9 +266,9 @@ def main(argv=None) -> int:
     summary = summarise(rows)
     elapsed = time.perf_counter() - t0
     result = {"summary": summary, "logs": rows, "bench_wall_s": elapsed, "corpus": str(args.corpus)}
-    out = Path(args.corpus) / ("bench_results_quick.json" if args.quick else "bench_results.json")
     if only is None:
         out.write_text(json.dumps(result, indent=1))
+    partial.unlink(missing_ok=True)
     if args.json:
         print(json.dumps(result, indent=1))
     else:

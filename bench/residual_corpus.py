@@ -47,8 +47,9 @@ from drake_systems.parameters import Parameters  # noqa: E402
 
 log = logging.getLogger("residual_corpus")
 
-#: Bumped whenever a change alters what a case generates (invalidates the cache).
-GENERATOR_VERSION = 3
+#: Bumped whenever a change alters what a case of that family generates (invalidates its cache).
+FAMILY_VERSION = {"A": 4, "B": 3}
+GENERATOR_VERSION = max(FAMILY_VERSION.values())
 RATE_HZ = 200.0  #: rig logger / SYNC rate
 FINE_S = 1e-3  #: truth grid [s] (sensor delays are applied on it, then sampled at the SYNCs)
 CAN_T0_S = 1.7e9  #: absolute time of the first SYNC in the candump [s]
@@ -135,7 +136,7 @@ class Case:
         return f"{self.name}.{'log' if self.fmt == 'can' else 'mcap'}"
 
     def key(self) -> str:
-        blob = json.dumps([GENERATOR_VERSION, dataclasses.asdict(self)], sort_keys=True)
+        blob = json.dumps([FAMILY_VERSION[self.family], dataclasses.asdict(self)], sort_keys=True)
         return hashlib.blake2b(blob.encode(), digest_size=8).hexdigest()
 
 
@@ -206,13 +207,14 @@ class SkyhookLaw:
         return float(min(max(SKYHOOK_GAIN_NM_PER_M_S * self.v_est, -SKYHOOK_LIMIT_NM), SKYHOOK_LIMIT_NM))
 
 
-def _skyhook_system(period_s: float):
+def _skyhook_system(period_s: float, torque_scale: float = 1.0):
     from pydrake.systems.framework import BasicVector, LeafSystem
 
     from drake_systems.drive import MODE_TORQUE
 
     class VelocityFeedback(LeafSystem):
-        """SkyhookLaw as a Drake system: input sprung acceleration, state output the drive command."""
+        """SkyhookLaw as a Drake system: input sprung acceleration, state output the drive command
+        (its torque times ``torque_scale``)."""
 
         def __init__(self):
             super().__init__()
@@ -227,7 +229,7 @@ def _skyhook_system(period_s: float):
             self.law.v_est = float(context.get_discrete_state(self._v).get_value()[0])
             torque = self.law.step(float(self.accel.Eval(context)[0]))
             state.set_value(self._v, [self.law.v_est])
-            state.set_value(self._cmd, [MODE_TORQUE, torque, 0.0])
+            state.set_value(self._cmd, [MODE_TORQUE, torque * torque_scale, 0.0])
 
     return VelocityFeedback()
 
@@ -235,15 +237,21 @@ def _skyhook_system(period_s: float):
 # --------------------------------------------------------------------------------------------
 # Family A: the Drake Diagram
 def family_a(case: Case, params: Parameters) -> dict[str, np.ndarray]:
-    """Truth on the 1 kHz grid from the full Diagram (``pals simulate``'s) under the skyhook."""
+    """Truth on the 1 kHz grid from the full Diagram (``pals simulate``'s) under the skyhook.
+
+    The Diagram's drive turns a torque target into current with the plant's K_e; a real drive
+    uses its configured (declared) constant, so the target is scaled by K_e,true / K_e,declared
+    on its way in (and the log carries what the controller sent).
+    """
     from analysis.schema import TOPICS_BY_NAME
     from drake_systems import diagram as D
 
     def wire(builder, handles, p):
-        system = builder.AddNamedSystem("scheme", _skyhook_system(handles.control_period_s))
+        system = builder.AddNamedSystem("scheme", _skyhook_system(handles.control_period_s, scale))
         builder.Connect(handles.signal_port(["sprung_acceleration_m_s2"]), system.accel)
         handles.connect_drive_command(system.command, latency_periods=1)
 
+    scale = params.torque_constant_Nm_per_A / Parameters().torque_constant_Nm_per_A
     built = D.build_diagram(params, road_spec(case), scheme="velocity_feedback", duration_s=case.duration_s,
                             log_period_s=FINE_S, scheme_factory=wire)
     out = D.simulate(built, case.duration_s)
@@ -258,7 +266,8 @@ def family_a(case: Case, params: Parameters) -> dict[str, np.ndarray]:
     # the drive's input is the command after its SYNC of latency: the RPDO carrying it was sent
     # at the SYNC before (shift it back one period for the log)
     step = int(round(1.0 / RATE_HZ / FINE_S))
-    sig["target_torque_Nm"] = np.concatenate([sig["target_torque_Nm"][step:], np.full(step, sig["target_torque_Nm"][-1])])
+    sent = sig["target_torque_Nm"] / scale
+    sig["target_torque_Nm"] = np.concatenate([sent[step:], np.full(step, sent[-1])])
     return sig
 
 
