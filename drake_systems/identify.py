@@ -150,8 +150,22 @@ def prepare(loaded, params: Parameters, max_duration_s: float | None = None) -> 
 
 # --------------------------------------------------------------------------------------------
 # Model = plant parameters + sensor corrections
+#: The replay's input timing, refined with the declared values: the measured current is linear
+#: between its samples, but a drive's current follows each held command within a fraction of
+#: the period (a fast current loop), so the sample-linear current lags the real one by up to
+#: half a period; the replay's current is advanced by this lead [s].
+IQ_LEAD = "input.iq_lead_s"
+
+
+def _correction(name: str) -> bool:
+    return name.startswith("sensor.") or name.startswith("input.")
+
+
 @dataclass(frozen=True)
 class Model:
+    """Plant parameters, sensor corrections (``sensor.<signal>.<kind>``) and the input timing
+    (``IQ_LEAD``)."""
+
     params: Parameters
     sensors: tuple[tuple[str, float], ...] = ()
 
@@ -159,13 +173,13 @@ class Model:
         return dict(self.sensors).get(key, default)
 
     def with_values(self, values: Mapping[str, float]) -> "Model":
-        plant = {k: v for k, v in values.items() if not k.startswith("sensor.")}
+        plant = {k: v for k, v in values.items() if not _correction(k)}
         sens = dict(self.sensors)
-        sens.update({k: float(v) for k, v in values.items() if k.startswith("sensor.")})
+        sens.update({k: float(v) for k, v in values.items() if _correction(k)})
         return Model(self.params.with_overrides(plant) if plant else self.params, tuple(sorted(sens.items())))
 
     def value(self, name: str) -> float:
-        if name.startswith("sensor."):
+        if _correction(name):
             return self.sensor(name, 1.0 if name.endswith(".gain") else 0.0)
         return float(getattr(self.params, name))
 
@@ -214,11 +228,14 @@ class Evaluator:
         self._meas = np.concatenate([data.measured[c][ev] / self.scale[c] for c in self.channels])
         self._cache: dict = {}
 
-    def plant_outputs(self, params: Parameters, with_states: bool = False):
-        key = (tuple(sorted(params.as_dict().items())), with_states)
+    def plant_outputs(self, params: Parameters, with_states: bool = False, lead_s: float = 0.0):
+        """Predicted outputs (and states) for ``params``, the current advanced by ``lead_s``."""
+        key = (tuple(sorted(params.as_dict().items())), with_states, lead_s)
         hit = self._cache.get(key)  # (get/set only: the screening threads share the cache)
         if hit is None:
-            res = self.replayer.run(_diff(params, self.replayer.base), with_states=with_states)
+            t = self.data.time_s
+            iq = np.interp(t + lead_s, t, self.data.iq_A) if lead_s else None
+            res = self.replayer.run(_diff(params, self.replayer.base), with_states=with_states, iq_A=iq)
             out, states = res if with_states else (res, None)
             hit = ({name: out[:, OUTPUT_NAMES.index(name)] for name in self.channels}, states)
             if len(self._cache) > 64:
@@ -227,7 +244,7 @@ class Evaluator:
         return hit
 
     def predict(self, model: Model) -> dict[str, np.ndarray]:
-        pred, _ = self.plant_outputs(model.params)
+        pred, _ = self.plant_outputs(model.params, lead_s=model.value(IQ_LEAD))
         return apply_sensors(model, self.data.time_s, pred)
 
     def residual_vector(self, pred: Mapping[str, np.ndarray]) -> np.ndarray:
@@ -273,8 +290,10 @@ class Free:
     prior_sd: float | None = None
 
 
-def refinement_free(declared: Model, exclude: Sequence[str] = ()) -> list[Free]:
-    out = []
+def refinement_free(declared: Model, dt_s: float, exclude: Sequence[str] = ()) -> list[Free]:
+    """The refinement's free values: ``effects.REFINEMENT`` about the declared model, and the
+    current's lead within +-half a sample period (prior: 0, sd a quarter period)."""
+    out = [Free(IQ_LEAD, -0.5 * dt_s, 0.5 * dt_s, 0.25 * dt_s, declared.value(IQ_LEAD), 0.25 * dt_s)]
     for r in REFINEMENT:
         if r.name in exclude:
             continue
@@ -500,7 +519,7 @@ def search(lin: Linearized, effect: Effect, n_eff: float, declared: Model) -> Ca
     cols = lin.columns(name)
     n_before = ev.replayer.n_replays
     if effect.kind == SENSOR:
-        plant_pred, _ = ev.plant_outputs(base.params)
+        plant_pred, _ = ev.plant_outputs(base.params, lead_s=base.value(IQ_LEAD))
 
         def resid(v):
             return ev.residual_vector(apply_sensors(base.with_values({name: v}), ev.data.time_s, plant_pred))
@@ -652,7 +671,7 @@ def find_effects(data: ReplayData, declared: Model | None = None, candidates: Se
     e_decl = rd.mean_error(err_declared)
     r_decl = ev.residual(declared)
     n_eff = ev.effective_samples(r_decl)
-    ref_free = refinement_free(declared)
+    ref_free = refinement_free(declared, data.dt_s)
     lam = _lambda(float(r_decl @ r_decl), n_eff)
     # the declared model linearised: the anchor of the first round's screening
     anchor = Linearized(ev, declared, ref_free, lam)
@@ -740,7 +759,7 @@ def find_effects(data: ReplayData, declared: Model | None = None, candidates: Se
             fnd["parameters"] = {p.name: final.value(p.name) for p in eff.parameters}
             fnd["interval"] = {p.name: list(ci[p.name]) for p in eff.parameters}
     err_after = ev.errors(final)
-    refinement = {r.name: final.value(r.name) for r in REFINEMENT}
+    refinement = {f.name: final.value(f.name) for f in ref_free}
     signals = {c: {"error_before": err_declared[c], "error_after": err_after[c]} for c in ev.channels}
 
     sl = ev.eval_slice
@@ -757,7 +776,7 @@ def find_effects(data: ReplayData, declared: Model | None = None, candidates: Se
 
 def _regressors(ev: Evaluator, model: Model) -> dict[str, np.ndarray]:
     """Inputs and model states on the evaluation window, for the cross-correlations."""
-    _, states = ev.plant_outputs(model.params, with_states=True)
+    _, states = ev.plant_outputs(model.params, with_states=True, lead_s=model.value(IQ_LEAD))
     sl = ev.eval_slice
     regs = {"road_position_m": ev.data.road_position_m[sl], "iq_A": ev.data.iq_A[sl]}
     for name in ("zdot_s", "thetadot_lw", "omega_lss"):

@@ -307,8 +307,10 @@ class Replayer:
     def set_initial_state(self, x0) -> None:
         self._x0 = np.asarray(x0, float)
 
-    def run(self, overrides: dict[str, float] | None = None, *, with_states: bool = False):
-        """Predicted ``OUTPUT_NAMES`` [N, 4] (and states [N, 7] with ``with_states``)."""
+    def run(self, overrides: dict[str, float] | None = None, *, with_states: bool = False,
+            iq_A: np.ndarray | None = None):
+        """Predicted ``OUTPUT_NAMES`` [N, 4] (and states [N, 7] with ``with_states``);
+        ``iq_A``: a current [A] to use instead of the inputs' (same length)."""
         _, replay = kernels()
         p = self.params(overrides)
         vec = parameter_vector(p, self.model)
@@ -320,7 +322,7 @@ class Replayer:
         x0[4] = min(max(x0[4], -p.backlash_half_gap_rad), p.backlash_half_gap_rad)
         k = self.kin
         replay(float(self.inputs.dt_s), self.substeps, np.ascontiguousarray(self.inputs.road_position_m, float),
-               np.ascontiguousarray(self.inputs.iq_A, float), x0, vec, k.centre, k.inv_half_width,
+               np.ascontiguousarray(self.inputs.iq_A if iq_A is None else iq_A, float), x0, vec, k.centre, k.inv_half_width,
                k.rocker, k.rocker_d1, k.rocker_d2, k.strut, k.strut_d1, out, states)
         self.n_replays += 1
         return (out, states) if with_states else out
