@@ -336,16 +336,17 @@ def _not_a_number(text: str) -> bool:
 
 @st.composite
 def _set_item(draw):
-    """``--set NAME=VALUE`` text and whether it is in range (None: not a number or not a name)."""
+    """A ``--set NAME=VALUE`` text no command may accept: out of range, not finite, not a number,
+    or not a parameter's name."""
     name = draw(st.sampled_from(NAMES))
     kind = draw(st.sampled_from(["out", "out", "bad", "text", "name"]))
     if kind == "out":
-        return f"{name}={draw(_out_of_range(name))!r}", False
+        return f"{name}={draw(_out_of_range(name))!r}"
     if kind == "bad":
-        return f"{name}={draw(_NOT_NUMBERS)!r}", False
+        return f"{name}={draw(_NOT_NUMBERS)!r}"
     if kind == "text":
-        return f"{name}={draw(_TEXT.filter(_not_a_number))}", None
-    return f"{draw(_TEXT)}={draw(st.floats())!r}", None
+        return f"{name}={draw(_TEXT.filter(_not_a_number))}"
+    return f"{draw(_TEXT)}={draw(st.floats())!r}"
 
 
 COMMANDS = {
@@ -362,7 +363,7 @@ _settings = settings(max_examples=40, deadline=None, suppress_health_check=list(
 @given(command=st.sampled_from(sorted(COMMANDS)), item=_set_item())
 def test_property_bad_set_values_never_trace_back(command, item, tmp_path_factory):
     """Out of range, NaN, inf, overflow, text, unknown names: one error line, before any work."""
-    text, _ = item
+    text = item
     tmp = tmp_path_factory.mktemp("p")
     with pytest.MonkeyPatch.context() as mp:
         def boom(*a, **k):
