@@ -84,7 +84,9 @@ def _fmt(x: float) -> str:
     return f"{x:g}"
 
 
-def _p(value: float, unit: str, source: str, description: str, allowed: str, reason: str) -> Any:
+def _p(value: float, unit: str, source: str, description: str, allowed: str = "(-inf, inf)", reason: str = "") -> Any:
+    # A parameter declared without a range takes any finite value; tests/test_bad_values.py asks
+    # every parameter for its range and reason.
     return field(default=value, metadata={"unit": unit, "source": source, "description": description,
                                           "range": Range.parse(allowed, reason)})
 

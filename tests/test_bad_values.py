@@ -79,6 +79,8 @@ def test_every_default_lies_in_its_range_and_every_range_says_why():
         assert isinstance(rng, Range), f.name
         assert getattr(p, f.name) in rng, (f.name, getattr(p, f.name), str(rng))
         assert rng.low < rng.high and len(rng.reason) > 10, f.name
+        # finite ends: a huge value (1e300 N/m) is refused, not integrated until it stalls
+        assert math.isfinite(rng.low) and math.isfinite(rng.high), f.name
 
 
 def test_ranges_follow_the_physics():
