@@ -2,21 +2,31 @@
 
 Layout of a pals MCAP file (the standard empty profile ``""``):
 
-* one channel per schema topic (:mod:`analysis.schema`), named like the topic (``/rig/body``),
-  JSON message encoding, with a JSON schema Foxglove can plot: an object with ``time_s`` and one
-  ``"type": "number"`` property per signal. Every message is one sample of the whole topic (or of
-  the subset of signals the channel was registered with).
-* raw CAN frames on ``/can/raw`` (fields ``time_s``, ``arbitration_id``, ``dlc``, ``data`` as a hex
-  string, ``is_extended``, ``is_error``, ``is_remote``, ``channel``; a remote frame has no data,
-  its ``dlc`` is the requested length; a file without ``is_remote`` reads as data frames).
+* one channel per schema topic (:mod:`analysis.schema`), named like the topic (``/rig/body``).
+  Every message is one sample of the whole topic (or of the subset of signals the channel was
+  registered with): ``time_s`` [s] and one number per signal, named as the signal (its unit in
+  its name). Two message encodings, both read natively by Foxglove and read the same here:
+
+  - ``protobuf`` (the default): schema a FileDescriptorSet of one proto3 message
+    (``pals.RigBody`` for ``/rig/body``), ``time_s`` field 1 then one ``double`` per signal;
+    every field is written, in field order, so a channel's messages have one fixed size and a
+    block of samples is one numpy array. A non-finite value (a signal missing from that
+    sample) is written as NaN; Foxglove's plots leave a gap.
+  - ``json``: a JSON schema (an object with ``time_s`` and one ``"type": "number"`` property
+    per signal). A non-finite value is left out of its message: JSON has no NaN, and a ``null``
+    is not a number to a JSON-schema consumer. The reader gives NaN for it, and for a schema
+    property no message carries.
+
+* raw CAN frames on ``/can/raw`` (fields ``time_s``, ``arbitration_id``, ``dlc``, ``data``,
+  ``is_extended``, ``is_error``, ``is_remote``, ``channel``; ``data`` is hex text in JSON, bytes
+  in protobuf; a remote frame has no data, its ``dlc`` is the requested length; a file without
+  ``is_remote`` reads as data frames).
 * metadata records (``name`` -> str:str dict), e.g. scheme, road, parameters, package version.
 * ``log_time`` = ``publish_time`` = ``round(time_s * 1e9)`` integer nanoseconds; messages are in
   log-time order across channels (the writer merges what it is given between flushes).
 
-A non-finite value (NaN, +-inf: a signal missing from that sample) is left out of its message:
-JSON has no NaN, and a ``null`` is not a number to a JSON-schema consumer. Plots skip the sample;
-the reader gives NaN for it, and for a schema property no message carries. Files of older pals
-versions (``"type": ["number", "null"]``, ``null`` values, profile ``"pals"``) read the same.
+Files of older pals versions (JSON only; ``"type": ["number", "null"]``, ``null`` values, profile
+``"pals"``) read the same.
 
 The writer imports no pandas (the gateway logger runs on small boards); the reader imports pandas
 lazily inside :func:`read_mcap`. The reader frames the file's records itself, sequentially, and
@@ -32,6 +42,7 @@ import logging
 import math
 import mmap
 import os
+import re
 import stat
 import struct
 import time
@@ -48,6 +59,9 @@ if TYPE_CHECKING:  # pragma: no cover
 
 log = logging.getLogger(__name__)
 
+#: message encodings the writer offers (both read back the same)
+ENCODINGS = ("protobuf", "json")
+DEFAULT_ENCODING = "protobuf"
 PROFILE = ""  # the standard profile: no extra conventions a reader must know
 RAW_CAN_TOPIC = "/can/raw"
 _MAGIC = b"\x89MCAP0\r\n"
@@ -161,15 +175,162 @@ class _UnbufferedFile:
         self._f.close()
 
 
+# -- protobuf: the binary encoding (https://protobuf.dev/programming-guides/encoding/) ------------
+# Every pals message is a proto3 message written with all its fields, in field-number order, so
+# the messages of a channel have one fixed layout (a tag byte before each 8-byte double) and a
+# whole block is one numpy array. The schema is a FileDescriptorSet, what Foxglove and the mcap
+# readers expect of the "protobuf" schema encoding; non-finite values are written as NaN.
+
+#: FieldDescriptorProto.Type numbers (google/protobuf/descriptor.proto)
+_PB_DOUBLE, _PB_FLOAT, _PB_INT64, _PB_UINT64, _PB_INT32, _PB_FIXED64, _PB_FIXED32, _PB_BOOL = range(1, 9)
+_PB_STRING, _PB_BYTES, _PB_UINT32, _PB_ENUM, _PB_SFIXED32, _PB_SFIXED64, _PB_SINT32, _PB_SINT64 = (
+    9, 12, 13, 14, 15, 16, 17, 18)
+_PB_WIRE = {_PB_DOUBLE: 1, _PB_FIXED64: 1, _PB_SFIXED64: 1, _PB_FLOAT: 5, _PB_FIXED32: 5,
+            _PB_SFIXED32: 5, _PB_STRING: 2, _PB_BYTES: 2}  # others: varint (0)
+_PB_PACKAGE = "pals"
+
+
+def _varint(n: int) -> bytes:
+    out = bytearray()
+    while n > 0x7F:
+        out.append((n & 0x7F) | 0x80)
+        n >>= 7
+    out.append(n)
+    return bytes(out)
+
+
+def _pb_tag(number: int, wire: int) -> bytes:
+    return _varint(number << 3 | wire)
+
+
+def _pb_bytes(number: int, data: bytes) -> bytes:
+    return _pb_tag(number, 2) + _varint(len(data)) + data
+
+
+def _pb_descriptor_set(full_name: str, fields: Sequence[tuple[str, int]]) -> bytes:
+    """A FileDescriptorSet of one proto3 message ``full_name`` whose fields are ``(name, type)``,
+    numbered from 1 in order."""
+    package, _, name = full_name.rpartition(".")
+    message = _pb_bytes(1, name.encode())
+    for number, (field_name, field_type) in enumerate(fields, 1):
+        message += _pb_bytes(2, _pb_bytes(1, field_name.encode())
+                             + _pb_tag(3, 0) + _varint(number)       # number
+                             + _pb_tag(4, 0) + _varint(1)            # label: optional
+                             + _pb_tag(5, 0) + _varint(field_type))  # type
+    file = (_pb_bytes(1, f"{full_name.replace('.', '/')}.proto".encode()) + _pb_bytes(2, package.encode())
+            + _pb_bytes(4, message) + _pb_bytes(12, b"proto3"))
+    return _pb_bytes(1, file)
+
+
+def protobuf_message_name(topic_name: str) -> str:
+    """Fully qualified protobuf message name of a topic: ``/rig/body`` -> ``pals.RigBody``."""
+    parts = [p for p in re.split(r"[^0-9A-Za-z]+", topic_name) if p]
+    return _PB_PACKAGE + "." + "".join(p[:1].upper() + p[1:] for p in parts)
+
+
+def topic_protobuf_schema(topic: Topic, signals: Sequence[str] | None = None) -> tuple[str, bytes]:
+    """(message name, FileDescriptorSet) of one topic: ``time_s`` [s] then one double per signal
+    (the signal names carry their units)."""
+    chosen = _select_signals(topic, signals)
+    return (protobuf_message_name(topic.name),
+            _pb_descriptor_set(protobuf_message_name(topic.name), [(n, _PB_DOUBLE) for n in (TIME, *chosen)]))
+
+
+#: /can/raw in protobuf: (name, type) in field-number order; on the wire the fixed-size fields come
+#: first, then channel, then data (any field order is valid protobuf), so only the end varies
+_RAW_CAN_PB_NAME = "pals.can.RawFrame"
+_RAW_CAN_PB_FIELDS = (("time_s", _PB_DOUBLE), ("arbitration_id", _PB_FIXED32), ("dlc", _PB_UINT32),
+                      ("data", _PB_BYTES), ("is_extended", _PB_BOOL), ("is_error", _PB_BOOL),
+                      ("is_remote", _PB_BOOL), ("channel", _PB_STRING))
+# the 22 bytes before the channel: tag, value for time_s, arbitration_id, dlc, the three flags
+_RAW_PB_HEAD = struct.Struct("<BdBIBBBBBBBB")
+
+
+def _raw_can_protobuf(time_s: float, arbitration_id: int, data: bytes, dlc: int, is_extended: bool,
+                      is_error: bool, is_remote: bool, channel: str) -> bytes:
+    if not 0 <= dlc < 128 or len(data) >= 128:
+        raise ValueError(f"CAN frame dlc {dlc} / {len(data)} data bytes: at most 127")
+    return (_RAW_PB_HEAD.pack(0x09, time_s, 0x15, arbitration_id & 0xFFFFFFFF, 0x18, dlc,
+                              0x28, bool(is_extended), 0x30, bool(is_error), 0x38, bool(is_remote))
+            + _pb_bytes(8, channel.encode()) + _pb_bytes(4, data))
+
+
+class _Layout:
+    """The fixed record layout of one protobuf topic channel: record head, then per field its tag
+    and double. ``dtype`` views a record (``itemsize`` bytes) with fields ``log_time``,
+    ``publish_time`` and the value names; ``template`` is a record with every constant byte set."""
+
+    def __init__(self, channel_id: int, names: Sequence[str]):
+        import numpy as np
+
+        self.names = tuple(names)
+        payload = bytearray()
+        offsets = []
+        for number in range(1, len(self.names) + 1):
+            payload += _pb_tag(number, 1)
+            offsets.append(_HEAD_LEN + len(payload))
+            payload += bytes(8)
+        self.payload_size = len(payload)
+        self.itemsize = _HEAD_LEN + self.payload_size
+        head = _MSG_RECORD_HEAD.pack(_OP_MESSAGE, _MSG_HEAD.size + self.payload_size, channel_id, 0, 0, 0)
+        self.template = np.frombuffer(head + bytes(payload), np.uint8)
+        self.dtype = np.dtype({"names": ["log_time", "publish_time", *self.names],
+                               "formats": ["<u8", "<u8"] + ["<f8"] * len(self.names),
+                               "offsets": [15, 23, *offsets], "itemsize": self.itemsize})
+
+    def records(self, ns, t, v) -> "np.ndarray":
+        """Records of samples ``t`` [s], ``v`` (n, len(names) - 1) at ``ns`` [ns]: (n, itemsize) uint8."""
+        import numpy as np
+
+        out = np.empty((ns.size, self.itemsize), np.uint8)
+        out[:] = self.template
+        rec = out.reshape(-1).view(self.dtype)
+        rec["log_time"] = ns
+        rec["publish_time"] = ns
+        rec[self.names[0]] = t
+        if v.size and not np.isfinite(v).all():
+            v = np.where(np.isfinite(v), v, np.nan)  # inf is a missing sample too: as in JSON
+        for j, name in enumerate(self.names[1:]):
+            rec[name] = v[:, j]
+        return out
+
+
+def _build_records(cid, stamps, payloads: list[bytes]) -> tuple["np.ndarray", "np.ndarray"]:
+    """Message records (flat uint8, record lengths) of ``payloads`` on channel(s) ``cid`` at ``stamps`` [ns]."""
+    import numpy as np
+
+    n = len(payloads)
+    lens = np.fromiter(map(len, payloads), np.int64, n)
+    rec_lens = lens + _HEAD_LEN
+    starts = np.cumsum(rec_lens) - rec_lens
+    heads = np.zeros(n, _MSG_RECORD_DTYPE)
+    heads["op"] = _OP_MESSAGE
+    heads["length"] = lens + _MSG_HEAD.size
+    heads["channel_id"] = cid
+    heads["log_time"] = stamps
+    heads["publish_time"] = stamps
+    out = np.empty(int(rec_lens.sum()), np.uint8)
+    at_head = (starts[:, None] + np.arange(_HEAD_LEN)).reshape(-1)
+    is_payload = np.ones(out.size, bool)
+    is_payload[at_head] = False
+    out[at_head] = heads.view(np.uint8)
+    out[is_payload] = np.frombuffer(b"".join(payloads), np.uint8)
+    return out, rec_lens
+
+
 # -- what the writer holds until it merges: one kind per way of writing -------------------------
+# ``records(rows)`` gives the message records of those rows: (flat uint8, record lengths), and
+# ``fixed`` the record size when every record of the kind has the same (protobuf samples).
 
 class _SampleBlock:
     """``write_block`` samples, kept as the caller's arrays and encoded at the merge."""
 
-    __slots__ = ("channel_id", "names", "t", "v", "ns", "_templates")
+    __slots__ = ("channel_id", "names", "t", "v", "ns", "layout", "fixed", "_templates")
 
-    def __init__(self, channel_id: int, names: tuple[str, ...], t, v, ns):
+    def __init__(self, channel_id: int, names: tuple[str, ...], t, v, ns, layout: "_Layout | None" = None):
         self.channel_id, self.names, self.t, self.v, self.ns = channel_id, names, t, v, ns
+        self.layout = layout
+        self.fixed = layout.itemsize if layout is not None else None
         self._templates: dict[bytes, str] = {}
 
     def _template(self, mask) -> str:
@@ -183,9 +344,17 @@ class _SampleBlock:
         return tmpl
 
     def take(self, rows) -> "_SampleBlock":
-        return _SampleBlock(self.channel_id, self.names, self.t[rows], self.v[rows], self.ns[rows])
+        return _SampleBlock(self.channel_id, self.names, self.t[rows], self.v[rows], self.ns[rows], self.layout)
 
-    def encode(self, rows) -> list[bytes]:
+    def records(self, rows):
+        import numpy as np
+
+        if self.layout is not None:
+            out = self.layout.records(self.ns[rows], self.t[rows], self.v[rows])
+            return out.reshape(-1), np.full(len(rows), self.fixed, np.int64)
+        return _build_records(self.channel_id, self.ns[rows], self.encode_json(rows))
+
+    def encode_json(self, rows) -> list[bytes]:
         import numpy as np
 
         t, v = self.t[rows], self.v[rows]
@@ -209,19 +378,63 @@ class _SampleBlock:
 class _RawBlock:
     """``write_raw_can_block`` frames, kept as arrays and encoded at the merge."""
 
-    __slots__ = ("channel_id", "t", "ids", "lens", "payload", "ext", "rtr", "chan", "ns")
+    __slots__ = ("channel_id", "t", "ids", "lens", "payload", "ext", "rtr", "chan", "ns", "binary")
+    fixed = None
 
-    def __init__(self, channel_id, t, ids, lens, payload, ext, rtr, chan, ns):
+    def __init__(self, channel_id, t, ids, lens, payload, ext, rtr, chan, ns, binary):
         self.channel_id, self.t, self.ids, self.lens, self.payload = channel_id, t, ids, lens, payload
-        self.ext, self.rtr, self.chan, self.ns = ext, rtr, chan, ns
+        self.ext, self.rtr, self.chan, self.ns, self.binary = ext, rtr, chan, ns, binary
 
     def take(self, rows) -> "_RawBlock":
         return _RawBlock(self.channel_id, self.t[rows], self.ids[rows], self.lens[rows],
-                         self.payload[rows], self.ext[rows], self.rtr[rows], self.chan, self.ns[rows])
+                         self.payload[rows], self.ext[rows], self.rtr[rows], self.chan, self.ns[rows],
+                         self.binary)
 
-    def encode(self, rows) -> list[bytes]:
+    def records(self, rows):
+        if self.binary:
+            return self._records_protobuf(rows)
+        return _build_records(self.channel_id, self.ns[rows], self.encode_json(rows))
+
+    def _records_protobuf(self, rows):
+        """Whole-array protobuf: a row of head, channel, data tag and length, data, cut at its
+        length (so the records of a block differ only in their data bytes)."""
+        import numpy as np
+
+        n = len(rows)
+        chan = _pb_bytes(8, self.chan.encode())
+        data_at = _HEAD_LEN + _RAW_PB_HEAD.size + len(chan) + 2
+        lens = np.where(self.rtr[rows], 0, self.lens[rows])
+        if lens.size and (lens.max() >= 128 or self.lens[rows].max() >= 128):
+            raise ValueError("CAN frame dlc: at most 127")
+        width = data_at + self.payload.shape[1]
+        head = np.zeros(n, [("op", "u1"), ("length", "<u8"), ("channel_id", "<u2"), ("sequence", "<u4"),
+                            ("log_time", "<u8"), ("publish_time", "<u8"), ("t_tag", "u1"), ("t", "<f8"),
+                            ("id_tag", "u1"), ("id", "<u4"), ("dlc_tag", "u1"), ("dlc", "u1"),
+                            ("ext_tag", "u1"), ("ext", "u1"), ("err_tag", "u1"), ("err", "u1"),
+                            ("rtr_tag", "u1"), ("rtr", "u1")])
+        payload_lens = data_at - _HEAD_LEN + lens
+        head["op"] = _OP_MESSAGE
+        head["length"] = payload_lens + _MSG_HEAD.size
+        head["channel_id"] = self.channel_id
+        head["log_time"] = head["publish_time"] = self.ns[rows]
+        head["t_tag"], head["t"] = 0x09, self.t[rows]
+        head["id_tag"], head["id"] = 0x15, self.ids[rows] & 0xFFFFFFFF
+        head["dlc_tag"], head["dlc"] = 0x18, self.lens[rows]
+        head["ext_tag"], head["ext"] = 0x28, self.ext[rows]
+        head["err_tag"] = 0x30
+        head["rtr_tag"], head["rtr"] = 0x38, self.rtr[rows]
+        mat = np.empty((n, width), np.uint8)
+        mat[:, :head.dtype.itemsize] = head.view(np.uint8).reshape(n, -1)
+        mat[:, head.dtype.itemsize:data_at - 2] = np.frombuffer(chan, np.uint8)
+        mat[:, data_at - 2] = 0x22
+        mat[:, data_at - 1] = lens
+        mat[:, data_at:] = self.payload[rows]
+        rec_lens = data_at + lens
+        return mat[np.arange(width) < rec_lens[:, None]], rec_lens
+
+    def encode_json(self, rows) -> list[bytes]:
         out = []
-        chan = self.chan
+        chan = json.dumps(self.chan)
         t, ids, lens = self.t[rows].tolist(), self.ids[rows].tolist(), self.lens[rows].tolist()
         ext, rtr, payload = self.ext[rows].tolist(), self.rtr[rows].tolist(), self.payload[rows]
         for i, ts in enumerate(t):
@@ -238,6 +451,7 @@ class _Singles:
     """Messages of one channel written one at a time, already encoded."""
 
     __slots__ = ("channel_id", "stamps", "payloads")
+    fixed = None
 
     def __init__(self, channel_id: int):
         self.channel_id = channel_id
@@ -253,13 +467,12 @@ class _Singles:
     def take(self, rows) -> "_Singles":
         kept = _Singles(self.channel_id)
         kept.stamps = [self.stamps[i] for i in rows.tolist()]
-        kept.payloads = self.encode(rows)
+        kept.payloads = [self.payloads[i] for i in rows.tolist()]
         return kept
 
-    def encode(self, rows) -> list[bytes]:
+    def records(self, rows):
         p = self.payloads
-        return [p[i] for i in rows.tolist()]
-
+        return _build_records(self.channel_id, self.ns[rows], [p[i] for i in rows.tolist()])
 
 _PACKED_INDEX: Any = None
 
@@ -307,6 +520,8 @@ class McapLogWriter:
         call's own messages are merged with the next ones). Default: 1 s when ``atomic=False``,
         never otherwise; ``math.inf``: never.
     :param compression: ``"zstd"`` (default), ``"lz4"`` or ``"none"``.
+    :param encoding: message encoding, ``"protobuf"`` (default: binary, whole arrays, a third of
+        the JSON file) or ``"json"`` (text; non-finite values left out). Foxglove reads both.
     """
 
     def __init__(
@@ -318,8 +533,13 @@ class McapLogWriter:
         profile: str = PROFILE,
         flush_interval_s: float | None = None,
         compression: str = "zstd",
+        encoding: str = DEFAULT_ENCODING,
     ):
         from mcap.writer import CompressionType, Writer
+
+        if encoding not in ENCODINGS:
+            raise ValueError(f"unknown message encoding {encoding!r} ({', '.join(ENCODINGS)})")
+        self.encoding = encoding
 
         self.path = os.fspath(path)
         self.atomic = atomic
@@ -344,6 +564,9 @@ class McapLogWriter:
         self._writer.start(profile=profile, library="pals-rig analysis.mcap_io")
         self._channels: dict[str, tuple[int, tuple[str, ...]]] = {}
         self._raw_can_id: int | None = None
+        self._layouts: dict[int, _Layout] = {}  # protobuf topic channels: their record layout
+        self._single_packers: dict[int, struct.Struct] = {}
+        self._zstd: Any = None  # the chunk compressor (_finish_chunk)
         self._pending: list[Any] = []  # _SampleBlock | _RawBlock | _Singles, in write order
         self._singles: dict[int, _Singles] = {}
         self._n_singles = 0
@@ -357,11 +580,18 @@ class McapLogWriter:
         if topic.name in self._channels:
             raise ValueError(f"topic {topic.name} already registered")
         chosen = _select_signals(topic, signals)
-        schema = topic_json_schema(topic, chosen)
-        schema_id = self._writer.register_schema(
-            name=schema["title"], encoding="jsonschema", data=json.dumps(schema).encode())
-        channel_id = self._writer.register_channel(
-            topic=topic.name, message_encoding="json", schema_id=schema_id)
+        if self.encoding == "protobuf":
+            name, data = topic_protobuf_schema(topic, chosen)
+            schema_id = self._writer.register_schema(name=name, encoding="protobuf", data=data)
+            channel_id = self._writer.register_channel(
+                topic=topic.name, message_encoding="protobuf", schema_id=schema_id)
+            self._layouts[channel_id] = _Layout(channel_id, (TIME, *chosen))
+        else:
+            schema = topic_json_schema(topic, chosen)
+            schema_id = self._writer.register_schema(
+                name=schema["title"], encoding="jsonschema", data=json.dumps(schema).encode())
+            channel_id = self._writer.register_channel(
+                topic=topic.name, message_encoding="json", schema_id=schema_id)
         self._channels[topic.name] = (channel_id, chosen)
 
     def signals_of(self, topic_name: str) -> tuple[str, ...]:
@@ -389,7 +619,20 @@ class McapLogWriter:
             if len(row) != len(names):
                 raise ValueError(f"{topic_name} carries {len(names)} signals, got {len(row)} values")
         ns = _ns(time_s)
-        self._add_single(channel_id, ns, _sample_json(names, time_s, row))
+        if self.encoding == "protobuf":
+            row = [x if math.isfinite(x) else math.nan for x in map(float, row)]
+            packer = self._single_packers.get(channel_id)
+            if packer is None:
+                packer = self._single_packers[channel_id] = struct.Struct("<" + "Bd" * (len(names) + 1))
+            tags = range(0x09, 0x09 + 8 * (len(names) + 1), 8)  # field k: (k << 3) | 1, k <= 15
+            if len(names) + 1 > 15:
+                payload = b"".join(_pb_tag(k, 1) + struct.pack("<d", x)
+                                   for k, x in enumerate([float(time_s), *row], 1))
+            else:
+                payload = packer.pack(*(y for pair in zip(tags, [float(time_s), *row]) for y in pair))
+        else:
+            payload = _sample_json(names, time_s, row)
+        self._add_single(channel_id, ns, payload)
 
     def write_block(self, topic_name: str, time_s: "np.ndarray", values: "np.ndarray") -> None:
         """Many samples at once: ``time_s`` shape (N,) [s], ``values`` shape (N, n_signals)."""
@@ -405,16 +648,21 @@ class McapLogWriter:
         if t.size == 0:
             return
         ns = _block_ns(topic_name, t)
-        self._add_pending(_SampleBlock(channel_id, names, t, v, ns), t.size)
+        self._add_pending(_SampleBlock(channel_id, names, t, v, ns, self._layouts.get(channel_id)), t.size)
 
     # -- raw CAN -----------------------------------------------------------------------------
     def _raw_channel(self) -> int:
         if self._raw_can_id is None:
-            schema_id = self._writer.register_schema(
-                name=_RAW_CAN_SCHEMA["title"], encoding="jsonschema",
-                data=json.dumps(_RAW_CAN_SCHEMA).encode())
+            if self.encoding == "protobuf":
+                schema_id = self._writer.register_schema(
+                    name=_RAW_CAN_PB_NAME, encoding="protobuf",
+                    data=_pb_descriptor_set(_RAW_CAN_PB_NAME, _RAW_CAN_PB_FIELDS))
+            else:
+                schema_id = self._writer.register_schema(
+                    name=_RAW_CAN_SCHEMA["title"], encoding="jsonschema",
+                    data=json.dumps(_RAW_CAN_SCHEMA).encode())
             self._raw_can_id = self._writer.register_channel(
-                topic=RAW_CAN_TOPIC, message_encoding="json", schema_id=schema_id)
+                topic=RAW_CAN_TOPIC, message_encoding=self.encoding, schema_id=schema_id)
         return self._raw_can_id
 
     def write_raw_can(self, time_s: float, arbitration_id: int, data: bytes, *,
@@ -426,12 +674,17 @@ class McapLogWriter:
         payload = b"" if is_remote else bytes(data)
         length = len(payload) if dlc is None else int(dlc)
         ns = _ns(time_s)
-        msg = (f'{{"time_s":{float(time_s)!r},"arbitration_id":{int(arbitration_id)},'
-               f'"dlc":{length},"data":"{payload.hex()}",'
-               f'"is_extended":{"true" if is_extended else "false"},'
-               f'"is_error":{"true" if is_error else "false"},'
-               f'"is_remote":{"true" if is_remote else "false"},"channel":{json.dumps(str(channel))}}}')
-        self._add_single(channel_id, ns, msg.encode())
+        if self.encoding == "protobuf":
+            msg = _raw_can_protobuf(float(time_s), int(arbitration_id), payload, length, is_extended,
+                                    is_error, is_remote, str(channel))
+        else:
+            msg = (f'{{"time_s":{float(time_s)!r},"arbitration_id":{int(arbitration_id)},'
+                   f'"dlc":{length},"data":"{payload.hex()}",'
+                   f'"is_extended":{"true" if is_extended else "false"},'
+                   f'"is_error":{"true" if is_error else "false"},'
+                   f'"is_remote":{"true" if is_remote else "false"},"channel":{json.dumps(str(channel))}}}'
+                   ).encode()
+        self._add_single(channel_id, ns, msg)
 
     def write_raw_can_block(self, time_s: "np.ndarray", arbitration_id: "np.ndarray",
                             data: "np.ndarray", dlc: "np.ndarray", *,
@@ -453,7 +706,7 @@ class McapLogWriter:
             np.asarray(data, dtype=np.uint8).reshape(t.size, -1),
             np.broadcast_to(np.asarray(is_extended, dtype=bool), t.shape),
             np.broadcast_to(np.asarray(is_remote, dtype=bool), t.shape),
-            json.dumps(str(channel)), ns)
+            str(channel), ns, self.encoding == "protobuf")
         self._add_pending(block, t.size)
 
     # -- the merge ---------------------------------------------------------------------------
@@ -512,35 +765,68 @@ class McapLogWriter:
             rows = order - (np.cumsum(sizes) - sizes)[which]
             merged_ns = all_ns[order]
         cids = np.array([b.channel_id for b in blocks], dtype=np.int64)
-        for lo in range(0, order.size, _MERGE_SLICE):
-            hi = min(lo + _MERGE_SLICE, order.size)
+        step = max(len(blocks), _MERGE_SLICE - _MERGE_SLICE % len(blocks))  # whole turns of the blocks
+        for lo in range(0, order.size, step):
+            hi = min(lo + step, order.size)
             w, r = which[lo:hi], rows[lo:hi]
-            present = np.unique(w).tolist()
-            if len(present) == 1:
-                payloads = blocks[present[0]].encode(r)
-            else:
-                out = np.empty(hi - lo, dtype=object)
-                for k in present:
-                    sel = np.flatnonzero(w == k)
-                    out[sel] = blocks[k].encode(r[sel])
-                payloads = out.tolist()
-            self._add_messages(cids[w], merged_ns[lo:hi], payloads)
+            flat, rec_lens = self._slice_records(blocks, w, r)
+            self._add_messages(cids[w], merged_ns[lo:hi], flat, rec_lens)
 
-    def _add_messages(self, cids: "np.ndarray", stamps: "np.ndarray", payloads: list[bytes]) -> None:
-        """Append messages (log_time = publish_time = ``stamps[i]`` [ns], channel ``cids[i]``) in order.
+    @staticmethod
+    def _slice_records(blocks, w, r):
+        """The records of one merge slice (message i: row ``r[i]`` of ``blocks[w[i]]``), in order."""
+        import numpy as np
+
+        present = np.unique(w).tolist()
+        if len(present) == 1:
+            return blocks[present[0]].records(r)
+        k = len(present)
+        period = w[:k]
+        if (all(blocks[b].fixed for b in present) and w.size % k == 0
+                and np.unique(period).size == k and (w.reshape(-1, k) == period).all()):
+            # the channels take turns (samples of every topic at the same instants): each
+            # block's records are one column band of a (turns, period bytes) array
+            sizes = [blocks[b].fixed for b in period.tolist()]
+            out = np.empty((w.size // k, sum(sizes)), np.uint8)
+            at = 0
+            for j, (b, size) in enumerate(zip(period.tolist(), sizes)):
+                flat, _ = blocks[b].records(r[j::k])
+                out[:, at:at + size] = flat.reshape(-1, size)
+                at += size
+            return out.reshape(-1), np.tile(np.array(sizes, np.int64), w.size // k)
+        # any interleaving: every block's records, gathered byte by byte into the merged order
+        parts, src_start, rec_lens = [], np.empty(w.size, np.int64), np.empty(w.size, np.int64)
+        base = 0
+        for b in present:
+            sel = np.flatnonzero(w == b)
+            flat, lens = blocks[b].records(r[sel])
+            parts.append(flat)
+            src_start[sel] = base + np.cumsum(lens) - lens
+            rec_lens[sel] = lens
+            base += flat.size
+        dst_start = np.cumsum(rec_lens) - rec_lens
+        idx = np.repeat(src_start - dst_start, rec_lens) + np.arange(base)
+        return np.concatenate(parts)[idx], rec_lens
+
+    def _add_messages(self, cids: "np.ndarray", stamps: "np.ndarray", records: "np.ndarray",
+                      rec_lens: "np.ndarray") -> None:
+        """Append message records (flat uint8, their lengths [bytes]; log_time = publish_time =
+        ``stamps[i]`` [ns], channel ``cids[i]``) in order.
 
         ``mcap.writer.Writer.add_message`` costs ~10 us per message in Python, which would
         dominate ``pals simulate`` (6 topics x 1 kHz). This does the same bookkeeping with whole
-        arrays: the same message records (headers packed by numpy), message indexes, chunk
-        boundaries (a chunk is finished once it exceeds ``chunk_size``, as the Writer does) and
-        statistics. It uses the Writer's private state (mcap 1.x); if that is not there, it falls
-        back to ``add_message``. ``tests/test_mcap_io.py`` reads the result back with the mcap
-        library's indexed reader.
+        arrays: the same message records, message indexes, chunk boundaries (a chunk is finished
+        once it exceeds ``chunk_size``, as the Writer does) and statistics. It uses the Writer's
+        private state (mcap 1.x); if that is not there, it falls back to ``add_message``.
+        ``tests/test_mcap_io.py`` reads the result back with the mcap library's indexed reader.
         """
         import numpy as np
 
-        if not payloads:
+        n = rec_lens.size
+        if not n:
             return
+        ends = np.cumsum(rec_lens)
+        starts = ends - rec_lens  # record offsets from the first one [bytes]
         w = self._writer
         try:
             cb = w._Writer__chunk_builder
@@ -552,41 +838,24 @@ class McapLogWriter:
         except AttributeError:  # pragma: no cover - other mcap versions
             cb = None
         if cb is None:  # pragma: no cover
-            for cid, stamp, data in zip(cids.tolist(), stamps.tolist(), payloads):
-                w.add_message(cid, stamp, data, stamp)
+            for cid, stamp, a, b in zip(cids.tolist(), stamps.tolist(), starts.tolist(), ends.tolist()):
+                w.add_message(cid, stamp, records[a + _HEAD_LEN:b].tobytes(), stamp)
             return
-        n = len(payloads)
         lo, hi = int(stamps.min()), int(stamps.max())
         stats.message_start_time = lo if stats.message_count == 0 else min(lo, stats.message_start_time)
         stats.message_end_time = max(hi, stats.message_end_time)
         for cid, count in zip(*(x.tolist() for x in np.unique(cids, return_counts=True))):
             stats.channel_message_counts[cid] += count
         stats.message_count += n
-        lens = np.fromiter(map(len, payloads), np.int64, n)
-        ends = np.cumsum(lens + _HEAD_LEN)
-        starts = ends - (lens + _HEAD_LEN)  # record offsets from the first one [bytes]
         i = 0
         while i < n:
             buf = cb.record_writer._buffer  # a new BytesIO after every finished chunk
             offset = buf.tell()
             # messages go into this chunk while it is at most chunk_size before them
             j = max(i + 1, int(np.searchsorted(starts, chunk_size - offset + starts[i], "right")))
-            local = starts[i:j] - starts[i]
             size = int(ends[j - 1] - starts[i])
-            heads = np.zeros(j - i, _MSG_RECORD_DTYPE)
-            heads["op"] = _OP_MESSAGE
-            heads["length"] = lens[i:j] + _MSG_HEAD.size
-            heads["channel_id"] = cids[i:j]
-            heads["log_time"] = stamps[i:j]
-            heads["publish_time"] = stamps[i:j]
-            record = np.empty(size, np.uint8)
-            at_head = (local[:, None] + np.arange(_HEAD_LEN)).reshape(-1)
-            is_payload = np.ones(size, bool)
-            is_payload[at_head] = False
-            record[at_head] = heads.view(np.uint8)
-            record[is_payload] = np.frombuffer(b"".join(payloads[i:j]), np.uint8)
-            buf.write(record.data)
-            seg_cids, seg_stamps, seg_offsets = cids[i:j], stamps[i:j], local + offset
+            buf.write(records[starts[i]:ends[j - 1]].data)
+            seg_cids, seg_stamps, seg_offsets = cids[i:j], stamps[i:j], starts[i:j] - starts[i] + offset
             for cid in np.unique(seg_cids).tolist():
                 mine = seg_cids == cid
                 index = cb.message_indices.get(cid)
@@ -601,8 +870,57 @@ class McapLogWriter:
             cb.message_end_time = max(seg_hi, cb.message_end_time)
             cb.num_messages += j - i
             if offset + size > chunk_size:
-                finalize()
+                self._finish_chunk(finalize)
             i = j
+
+    def _finish_chunk(self, finalize) -> None:
+        """``Writer.__finalize_chunk`` (``finalize``) with one reused zstd compressor at level 1:
+        the library compresses each chunk with a new level-3 context, half the writer's time
+        for a file 1 % smaller. The same records: chunk, its message indexes, its chunk index."""
+        from mcap.records import Chunk, ChunkIndex
+        from mcap.writer import CompressionType, IndexType
+
+        w = self._writer
+        try:
+            if w._Writer__compression != CompressionType.ZSTD:
+                return finalize()
+            cb, rb, stream = w._Writer__chunk_builder, w._Writer__record_builder, w._Writer__stream
+            flush, stats = w._Writer__flush, w._Writer__statistics
+            chunk_indices, index_types = w._Writer__chunk_indices, w._Writer__index_types
+            crcs = w._Writer__enable_crcs
+        except AttributeError:  # pragma: no cover - other mcap versions
+            return finalize()
+        if cb.num_messages == 0:
+            return None
+        if self._zstd is None:
+            import zstandard
+
+            self._zstd = zstandard.ZstdCompressor(level=1)
+        stats.chunk_count += 1
+        data = cb.end()
+        packed = self._zstd.compress(data)
+        chunk = Chunk(compression="zstd", data=packed, message_start_time=cb.message_start_time,
+                      message_end_time=cb.message_end_time,
+                      uncompressed_crc=zlib.crc32(data) if crcs else 0, uncompressed_size=len(data))
+        flush()
+        start = stream.tell()
+        chunk.write(rb)
+        index = ChunkIndex(message_start_time=chunk.message_start_time,
+                           message_end_time=chunk.message_end_time, chunk_start_offset=start,
+                           chunk_length=rb.count, message_index_offsets={}, message_index_length=0,
+                           compression="zstd", compressed_size=len(packed),
+                           uncompressed_size=len(data))
+        flush()
+        index_start = stream.tell()
+        if index_types & IndexType.MESSAGE:
+            for cid, message_index in cb.message_indices.items():
+                index.message_index_offsets[cid] = index_start + rb.count
+                message_index.write(rb)
+        index.message_index_length = rb.count
+        flush()
+        chunk_indices.append(index)
+        cb.reset()
+        return None
 
     # -- metadata / lifecycle ----------------------------------------------------------------
     def add_metadata(self, name: str, data: Mapping[str, Any]) -> None:
@@ -744,14 +1062,18 @@ class _Short(Exception):
 
 
 class _Channel:
-    """Messages of one channel as NDJSON fragments (one payload per line) plus their log times."""
+    """Messages of one channel plus their log times: NDJSON fragments (one payload per line) of a
+    JSON channel; of a protobuf one (``plan``), uint8 matrices of fixed-layout messages or lists
+    of payloads."""
 
     __slots__ = ("topic", "encoding", "schema_id", "pieces", "count", "times", "keep", "skipped",
-                 "skipped_first_ns")
+                 "skipped_first_ns", "plan")
 
-    def __init__(self, topic: str, encoding: str, schema_id: int, keep: bool = True):
+    def __init__(self, topic: str, encoding: str, schema_id: int, keep: bool = True,
+                 plan: "_PbPlan | None" = None):
         self.topic, self.encoding, self.schema_id = topic, encoding, schema_id
-        self.pieces: list[bytes] = []  #: NDJSON fragments, joined with b"\n" at the end
+        self.plan = plan
+        self.pieces: list[Any] = []  #: NDJSON fragments, joined with b"\n" at the end (JSON)
         self.count = 0  #: messages in ``pieces``
         self.times: list[Any] = []  #: log_time [ns] arrays/lists, in the order of ``pieces``
         self.keep = keep  #: False: count the messages, keep nothing (raw CAN not wanted)
@@ -759,6 +1081,11 @@ class _Channel:
         self.skipped_first_ns: int | None = None
 
     def add(self, payloads: list[bytes], log_times: list[int]) -> None:
+        if self.plan is not None:
+            self.pieces.append(list(payloads))
+            self.count += len(payloads)
+            self.times.append(log_times)
+            return
         # JSON allows newlines only as whitespace (raw newlines in strings are invalid), so
         # replacing them by spaces keeps each payload on its one NDJSON line.
         self.pieces.append(b"\n".join(p.replace(b"\n", b" ") if b"\n" in p else p for p in payloads))
@@ -798,14 +1125,14 @@ def _decompress(compression: str, data: memoryview, size: int) -> bytes:
 
 
 def read_mcap(path: str | os.PathLike, *, include_raw_can: bool = True) -> McapLog:
-    """Read a pals (or any JSON-encoded) MCAP file sequentially into DataFrames.
+    """Read a pals (or any JSON- or protobuf-encoded) MCAP file sequentially into DataFrames.
 
     The file is framed record by record from the start (the summary is never needed), so a file
     cut short keeps every complete chunk; a corrupt chunk (bad CRC, undecodable) is skipped when
     the record framing around it is intact. Every loss is one line in ``warnings``.
 
     Raises :class:`LogFormatError` when the file is not MCAP, or when nothing usable remains.
-    Channels with other message encodings than JSON are skipped with a warning.
+    Channels with other message encodings than JSON and protobuf are skipped with a warning.
     ``include_raw_can=False`` counts the ``/can/raw`` frames (``McapLog.raw_can_count``,
     ``raw_can_start_time_s``) without decoding them (``raw_can`` is None): what the report
     needs from a converted CAN log, at a fraction of the time and memory.
@@ -861,7 +1188,12 @@ def _read_buffer(path: str, buf: Any, include_raw_can: bool) -> McapLog:
         topic = b.string()
         enc = b.string()
         if cid not in channels:
-            channels[cid] = _Channel(topic, enc, sid, keep=include_raw_can or topic != RAW_CAN_TOPIC)
+            plan = None
+            schema = schemas.get(sid)
+            if enc == "protobuf" and schema is not None and schema[1] == "protobuf":
+                plan = _PbPlan.from_schema(schema[0], schema[2])
+            channels[cid] = _Channel(topic, enc, sid, keep=include_raw_can or topic != RAW_CAN_TOPIC,
+                                     plan=plan)
 
     def on_message(body: memoryview) -> None:
         nonlocal n_messages, last_time_ns
@@ -963,7 +1295,16 @@ def _read_chunk(raw: bytes, channels: dict[int, _Channel], on_schema, on_channel
     it (``_Short``) contributes nothing. Chunks of JSON-object messages only (what pals writes)
     take the vectorized path; anything else the per-record loop.
     """
-    fast = _vector_chunk(raw, channels)
+    # the schemas and channels a chunk starts with (the first chunk, a new channel) are
+    # dispatched first: the vectorized path takes the messages after them
+    n, start, view = len(raw), 0, memoryview(raw)
+    while start + 9 <= n and raw[start] in (_OP_SCHEMA, _OP_CHANNEL):
+        op, length = _REC.unpack_from(raw, start)
+        if start + 9 + length > n:
+            raise _Short()
+        (on_channel if op == _OP_CHANNEL else on_schema)(_Buf(view[start + 9:start + 9 + length]))
+        start += 9 + length
+    fast = _vector_chunk(raw, channels, start)
     if fast is not None:
         count, latest = fast
     else:
@@ -1020,58 +1361,284 @@ def _loop_chunk(raw: bytes, channels: dict[int, _Channel], on_schema, on_channel
 
 
 
-def _vector_chunk(raw: bytes, channels: dict[int, _Channel]):
-    """numpy framing of a chunk whose records are all messages with a JSON-object payload.
+def _vector_chunk(raw: bytes, channels: dict[int, _Channel], start: int = 0):
+    """numpy framing of a chunk whose records from ``start`` on are all messages of known
+    channels, with a JSON-object payload or a protobuf one starting with field 1 as a double
+    (pals's layouts).
 
-    Candidate record starts are bytes 0x05 followed, 31 bytes on, by ``{"``. The candidates are
-    accepted only if they chain exactly from byte 0 to the chunk's end (each start + 9 + its
-    length is the next start), which is then the chunk's one true framing; otherwise None and
-    the caller frames record by record. Each channel's payloads become one NDJSON fragment, one
-    payload a line.
+    Candidate record starts are bytes 0x05 with a record length below 4 GiB, a known channel
+    id, and, 31 bytes on, ``{"`` or the tag 0x09. The candidates are accepted only if they chain
+    exactly from ``start`` to the chunk's end (each start + 9 + its length is the next start),
+    which is then the chunk's one true framing; otherwise None and the caller frames record by
+    record. Each JSON channel's payloads become one NDJSON fragment, one payload a line; a
+    protobuf channel's fixed-size records one (messages, bytes) matrix.
     """
     import numpy as np
+    from numpy.lib.stride_tricks import as_strided
 
     n = len(raw)
-    if n < _HEAD_LEN + 2:
+    if n < start + _HEAD_LEN + 2:
         return None
     arr = np.frombuffer(raw, dtype=np.uint8)
-    cand = np.flatnonzero(arr[: n - _HEAD_LEN - 1] == _OP_MESSAGE)
-    cand = cand[(arr[cand + _HEAD_LEN] == 0x7B) & (arr[cand + _HEAD_LEN + 1] == 0x22)]  # '{"'
-    if cand.size == 0 or cand[0] != 0:
+    cand = np.flatnonzero(arr[start: n - _HEAD_LEN - 1] == _OP_MESSAGE) + start
+    first, second = arr[cand + _HEAD_LEN], arr[cand + _HEAD_LEN + 1]
+    cand = cand[((first == 0x7B) & (second == 0x22)) | (first == 0x09)]  # '{"' or field 1, double
+    cand = cand[(arr[cand + 5] | arr[cand + 6] | arr[cand + 7] | arr[cand + 8]) == 0]
+    known = np.zeros(1 << 16, bool)
+    known[list(channels)] = True
+    cand = cand[known[arr[cand + 9].astype(np.int64) | (arr[cand + 10].astype(np.int64) << 8)]]
+    if cand.size == 0 or cand[0] != start:
         return None
 
     def u64_at(offsets):
         idx = offsets[:, None] + np.arange(8)
         return np.ascontiguousarray(arr[idx]).view("<u8").reshape(-1)
 
-    lengths = u64_at(cand + 1)
-    if np.any(lengths > n):
-        return None
-    ends = cand + 9 + lengths.astype(np.int64)
+    lengths = arr[cand + 1].astype(np.int64)  # the high 4 bytes are 0 (filtered above)
+    for byte in (1, 2, 3):
+        lengths |= arr[cand + 1 + byte].astype(np.int64) << (8 * byte)
+    ends = cand + 9 + lengths
     if ends[-1] != n or np.any(ends[:-1] != cand[1:]) or np.any(lengths < _MSG_HEAD.size + 2):
         return None
     cids = arr[cand + 9].astype(np.int64) | (arr[cand + 10].astype(np.int64) << 8)
-    log_times = u64_at(cand + 15).astype(np.int64)
-    # Every channel's payloads become one NDJSON piece, one payload a line (slicing the bytes
-    # in Python is cheaper than a numpy gather of interleaved channels).
-    text = raw.replace(b"\n", b" ")  # newlines inside payloads are JSON whitespace
-    pstarts, pends = (cand + _HEAD_LEN).tolist(), ends.tolist()
+    text = None
     perm = np.argsort(cids, kind="stable")
     ucids, firsts, counts = np.unique(cids[perm], return_index=True, return_counts=True)
-    count = 0
+    count, latest = 0, None
     for cid, i0, k in zip(ucids.tolist(), firsts.tolist(), counts.tolist()):
-        ch = channels.get(cid)
-        if ch is None:
-            continue
+        ch = channels[cid]
         mine = perm[i0:i0 + k]
-        if not ch.keep:
-            ch.skip_many(log_times[mine])
-            continue
-        ch.pieces.append(b"\n".join([text[pstarts[i]:pends[i]] for i in mine.tolist()]))
-        ch.count += k
-        ch.times.append(log_times[mine])
-        count += k
-    return count, int(log_times.max())
+        pos = cand[mine]
+        size = ch.plan.fixed_size if ch.plan is not None else None
+        if size is not None and ch.keep and (lengths[mine] == _MSG_HEAD.size + size).all():
+            # fixed-size records: equally spaced ones (channels taking turns) are one strided
+            # view, the others gathered byte by byte
+            width = _HEAD_LEN + size
+            step = int(pos[1] - pos[0]) if k > 1 else width
+            if step >= width and (k == 1 or (np.diff(pos) == step).all()):
+                recs = as_strided(arr[pos[0]:], shape=(k, width), strides=(step, 1)).copy()
+            else:
+                recs = arr[pos[:, None] + np.arange(width)]
+            times = np.ascontiguousarray(recs[:, 15:23]).view("<u8").reshape(-1).astype(np.int64)
+            ch.pieces.append(recs)
+            ch.count += k
+            ch.times.append(times)
+            count += k
+        else:
+            times = u64_at(pos + 15).astype(np.int64)
+            if not ch.keep:
+                ch.skip_many(times)
+            elif ch.plan is not None:
+                ch.add([raw[a:b] for a, b in zip((pos + _HEAD_LEN).tolist(), ends[mine].tolist())], times)
+                count += k
+            else:
+                # every JSON channel's payloads become one NDJSON piece, one payload a line
+                # (slicing the bytes in Python is cheaper than a numpy gather of interleaved
+                # channels); newlines inside payloads are JSON whitespace
+                if text is None:
+                    text = raw.replace(b"\n", b" ")
+                ch.pieces.append(b"\n".join([text[a:b] for a, b in zip(
+                    (pos + _HEAD_LEN).tolist(), ends[mine].tolist())]))
+                ch.count += k
+                ch.times.append(times)
+                count += k
+        top = int(times.max())
+        latest = top if latest is None else max(latest, top)
+    return count, latest
+
+
+# -- protobuf reading ------------------------------------------------------------------------
+
+def _read_varint(buf, i: int) -> tuple[int, int]:
+    value = shift = 0
+    while True:
+        if i >= len(buf) or shift > 63:
+            raise ValueError("protobuf varint overruns its message")
+        b = buf[i]
+        i += 1
+        value |= (b & 0x7F) << shift
+        if b < 0x80:
+            return value, i
+        shift += 7
+
+
+def _pb_parse(buf) -> list[tuple[int, int, Any]]:
+    """The fields of one protobuf message on the wire: (number, wire type, value) in order."""
+    out = []
+    i, n = 0, len(buf)
+    while i < n:
+        key, i = _read_varint(buf, i)
+        number, wire = key >> 3, key & 7
+        if wire == 0:
+            value, i = _read_varint(buf, i)
+        elif wire in (1, 5):
+            size = 8 if wire == 1 else 4
+            value, i = bytes(buf[i:i + size]), i + size
+        elif wire == 2:
+            size, i = _read_varint(buf, i)
+            value, i = bytes(buf[i:i + size]), i + size
+        else:
+            raise ValueError(f"protobuf wire type {wire} is not supported")
+        if i > n:
+            raise ValueError("protobuf field overruns its message")
+        out.append((number, wire, value))
+    return out
+
+
+_PB_FIXED_FORMATS = {_PB_DOUBLE: "<d", _PB_FLOAT: "<f", _PB_FIXED32: "<I", _PB_SFIXED32: "<i",
+                     _PB_FIXED64: "<Q", _PB_SFIXED64: "<q"}
+_PB_TEXT = (_PB_STRING, _PB_BYTES)
+
+
+def _pb_value(field_type: int, wire: int, value):
+    """One wire value as the field's Python value (None when the wire type does not fit)."""
+    if field_type in _PB_FIXED_FORMATS:
+        fmt = _PB_FIXED_FORMATS[field_type]
+        return struct.unpack(fmt, value)[0] if wire == (1 if fmt[1] in "dQq" else 5) else None
+    if field_type in _PB_TEXT:
+        if wire != 2:
+            return None
+        return value.decode("utf-8", "replace") if field_type == _PB_STRING else value
+    if wire != 0:
+        return None
+    if field_type in (_PB_SINT32, _PB_SINT64):
+        return (value >> 1) ^ -(value & 1)
+    if field_type == _PB_BOOL:
+        return bool(value)
+    if field_type in (_PB_INT32, _PB_INT64, _PB_ENUM) and value >= 1 << 63:
+        return value - (1 << 64)
+    return value
+
+
+def _pb_default(field_type: int):
+    return "" if field_type == _PB_STRING else b"" if field_type == _PB_BYTES else (
+        False if field_type == _PB_BOOL else 0)
+
+
+class _PbPlan:
+    """How to decode the messages of one protobuf channel, from its schema (a FileDescriptorSet).
+
+    ``fields``: (name, number, type) of the message's singular scalar fields, in declaration
+    order. Messages of pals's fixed layout (every field a double, written in number order with
+    its tag: ``fixed_size`` bytes) are decoded as one numpy array; any other protobuf message
+    field by field.
+    """
+
+    def __init__(self, fields: list[tuple[str, int, int]]):
+        import numpy as np
+
+        self.fields = fields
+        self.fixed_size = None
+        if fields and all(t == _PB_DOUBLE for _n, _num, t in fields):
+            order = sorted(fields, key=lambda f: f[1])
+            tag_at, tags, offsets, at = [], [], [], 0
+            for _name, number, _t in order:
+                tag = _pb_tag(number, 1)
+                tag_at.extend(range(at, at + len(tag)))
+                tags.extend(tag)
+                offsets.append(at + len(tag))
+                at += len(tag) + 8
+            self.fixed_size = at
+            self.tag_at, self.tags = np.array(tag_at), np.array(tags, np.uint8)
+            self.dtype = np.dtype({"names": [f[0] for f in order], "formats": ["<f8"] * len(order),
+                                   "offsets": offsets, "itemsize": at})
+
+    @classmethod
+    def from_schema(cls, name: str, data: bytes) -> "_PbPlan | None":
+        """The plan of message ``name`` (fully qualified) of a FileDescriptorSet; None if absent."""
+        try:
+            for number, _w, file in _pb_parse(data):
+                if number != 1:
+                    continue
+                parts = _pb_parse(file)
+                package = next((v.decode() for k, w, v in parts if k == 2 and w == 2), "")
+                for k, w, message in parts:
+                    if k != 4 or w != 2:
+                        continue
+                    desc = _pb_parse(message)
+                    short = next((v.decode() for kk, ww, v in desc if kk == 1 and ww == 2), "")
+                    if (f"{package}.{short}" if package else short) != name.lstrip("."):
+                        continue
+                    fields = []
+                    for kk, ww, field in desc:
+                        if kk != 2 or ww != 2:
+                            continue
+                        f = {fk: fv for fk, _fw, fv in _pb_parse(field)}
+                        if f.get(4, 1) == 3 or f.get(5) in (None, 10, 11):  # repeated, group, message
+                            continue
+                        fields.append((f.get(1, b"").decode(), int(f.get(3, 0)), int(f[5])))
+                    return cls(fields)
+        except (ValueError, UnicodeDecodeError, KeyError):
+            return None
+        return None
+
+    def matrix_columns(self, mat) -> "dict[str, np.ndarray] | None":
+        """Columns of (n, fixed_size) uint8 message bytes (or (n, 31 + fixed_size): whole message
+        records), or None unless every message has the layout."""
+        import numpy as np
+
+        if self.fixed_size is None or mat.shape[1] not in (self.fixed_size, _HEAD_LEN + self.fixed_size):
+            return None
+        head = mat.shape[1] - self.fixed_size  # whole records (the vectorized path) or payloads
+        if mat.shape[0] and not (mat[:, head + self.tag_at] == self.tags).all():
+            return None
+        dtype = self.dtype if not head else np.dtype({
+            "names": self.dtype.names, "formats": ["<f8"] * len(self.dtype.names),
+            "offsets": [head + off for _dt, off in self.dtype.fields.values()],
+            "itemsize": head + self.fixed_size})
+        rec = np.ascontiguousarray(mat).reshape(-1).view(dtype)
+        return {name: np.array(rec[name]) for name in dtype.names}
+
+    def records(self, payloads: list[bytes]) -> tuple[list[dict[str, Any]], int]:
+        """Field-by-field decode: one dict per decodable message (proto3 defaults for absent
+        fields), and the count of undecodable ones."""
+        by_number = {num: (name, t) for name, num, t in self.fields}
+        defaults = {name: _pb_default(t) for name, _num, t in self.fields}
+        out, bad = [], 0
+        for p in payloads:
+            try:
+                rec = dict(defaults)
+                for number, wire, value in _pb_parse(p):
+                    spec = by_number.get(number)
+                    if spec is not None:
+                        v = _pb_value(spec[1], wire, value)
+                        if v is not None:
+                            rec[spec[0]] = v
+                out.append(rec)
+            except (ValueError, struct.error):
+                bad += 1
+        return out, bad
+
+    def columns(self, pieces, path: str, topic: str, warnings: list[str]) -> "dict[str, np.ndarray]":
+        """Numeric columns of a channel's pieces (uint8 matrices of the fixed layout, or lists of
+        payloads), in piece order."""
+        import numpy as np
+
+        parts: list[dict[str, np.ndarray]] = []
+        bad = 0
+        for piece in pieces:
+            cols = None
+            if isinstance(piece, list) and self.fixed_size is not None and piece and all(
+                    len(p) == self.fixed_size for p in piece):
+                piece = np.frombuffer(b"".join(piece), np.uint8).reshape(len(piece), -1)
+            if not isinstance(piece, list):
+                cols = self.matrix_columns(piece)
+                if cols is None:
+                    piece = [row[piece.shape[1] - self.fixed_size:].tobytes() for row in piece]
+            if cols is None:
+                records, nbad = self.records(piece)
+                bad += nbad
+                cols = {}
+                for name, _num, t in self.fields:
+                    if t in _PB_TEXT:
+                        continue
+                    cols[name] = np.array([float(r[name]) for r in records], dtype=float)
+            parts.append(cols)
+        if bad:
+            warnings.append(f"{path}: {bad} undecodable protobuf messages on {topic} skipped")
+        names = [name for name, _num, t in self.fields if t not in _PB_TEXT]
+        return {name: np.concatenate([p[name] for p in parts]) if parts else np.zeros(0)
+                for name in names}
 
 
 def _schema_numbers(schema: tuple[str, str, bytes] | None) -> list[str]:
@@ -1103,18 +1670,32 @@ def _build_log(path, channels, schemas, metadata, warnings, profile, n_messages,
     for ch in channels.values():
         if not ch.count:
             continue
-        if ch.encoding != "json":
+        if ch.encoding == "protobuf" and ch.plan is None:
+            warnings.append(f"{path}: channel {ch.topic}: protobuf without a readable schema, skipped")
+            continue
+        if ch.encoding not in ("json", "protobuf"):
             warnings.append(f"{path}: channel {ch.topic} has encoding {ch.encoding!r}, skipped")
             continue
         log_times = ch.log_times()
         if ch.topic == RAW_CAN_TOPIC:
-            records = _json_records(path, ch, warnings)
+            if ch.plan is not None:
+                records, bad = ch.plan.records([p for piece in ch.pieces for p in (
+                    piece if isinstance(piece, list) else
+                    [row[_HEAD_LEN:].tobytes() for row in piece])])
+                if bad:
+                    warnings.append(f"{path}: {bad} undecodable protobuf messages on {ch.topic} skipped")
+            else:
+                records = _json_records(path, ch, warnings)
             if records:
                 raw_can = _raw_can_frame(records, log_times)
             continue
-        cols = _json_columns_arrow(b"\n".join(ch.pieces), ch.count)
-        if cols is None:
-            cols = _json_columns_py(path, ch, warnings)
+        if ch.plan is not None:
+            cols = ch.plan.columns(ch.pieces, path, ch.topic, warnings)
+            ch.pieces = []
+        else:
+            cols = _json_columns_arrow(b"\n".join(ch.pieces), ch.count)
+            if cols is None:
+                cols = _json_columns_py(path, ch, warnings)
         if not cols:
             continue
         # a signal left out of every message (never finite) is still a column, in schema order
@@ -1224,7 +1805,8 @@ def _raw_can_frame(records: list[dict], log_times) -> "pd.DataFrame":
     missing = np.isnan(t)
     if missing.any() and len(log_times) == len(t):
         t[missing] = log_times[missing] * 1e-9
-    data = [bytes.fromhex(h) if isinstance(h, str) else b"" for h in col("data", "")]
+    data = [bytes.fromhex(h) if isinstance(h, str) else h if isinstance(h, bytes) else b""
+            for h in col("data", "")]
     return pd.DataFrame({
         "time_s": t,
         "arbitration_id": np.array(col("arbitration_id", 0), dtype=np.int64),

@@ -55,7 +55,8 @@ def _suffix(path: Path, role: str) -> str:
     return suffix
 
 
-def convert_log(source: str | os.PathLike, output: str | os.PathLike, *, dbc=None) -> ConvertResult:
+def convert_log(source: str | os.PathLike, output: str | os.PathLike, *, dbc=None,
+                encoding: str = "protobuf") -> ConvertResult:
     """Convert ``source`` to ``output``, formats by suffix (see the module docstring)."""
     src, dst = Path(source), Path(output)
     if not src.exists():
@@ -76,7 +77,7 @@ def convert_log(source: str | os.PathLike, output: str | os.PathLike, *, dbc=Non
     partial = dst.with_name(f"{dst.stem}.partial{dst.suffix}")
     try:
         if out_suffix == MCAP_SUFFIX:
-            result = _can_to_mcap(src, partial, dbc)
+            result = _can_to_mcap(src, partial, dbc, encoding)
         else:
             if in_suffix == MCAP_SUFFIX:
                 frames, problems, counts = _mcap_raw_frames(src)
@@ -98,7 +99,7 @@ def convert_log(source: str | os.PathLike, output: str | os.PathLike, *, dbc=Non
     return result
 
 
-def _can_to_mcap(src: Path, out: Path, dbc) -> ConvertResult:
+def _can_to_mcap(src: Path, out: Path, dbc, encoding: str = "protobuf") -> ConvertResult:
     from analysis import schema
     from analysis.frames import can_messages_to_topics  # pandas lives in analysis
     from analysis.mcap_io import McapLogWriter
@@ -112,7 +113,7 @@ def _can_to_mcap(src: Path, out: Path, dbc) -> ConvertResult:
     raw = decoded.raw
     samples = 0
     # one merge at the end: every channel's messages in log-time order (no interval flushes)
-    with McapLogWriter(out, atomic=False, flush_interval_s=float("inf")) as writer:
+    with McapLogWriter(out, atomic=False, flush_interval_s=float("inf"), encoding=encoding) as writer:
         topic_names = sorted(topics)
         for name in list(topics):
             df = topics.pop(name)  # the writer holds the arrays until it merges: free the table

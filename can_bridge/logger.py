@@ -93,7 +93,8 @@ class GatewayLogger:
                  metadata: dict[str, Any] | None = None,
                  flush_interval_s: float = FLUSH_INTERVAL_S,
                  mcap_chunk_bytes: int = MCAP_CHUNK_BYTES,
-                 blf_container_bytes: int = BLF_CONTAINER_BYTES):
+                 blf_container_bytes: int = BLF_CONTAINER_BYTES,
+                 mcap_encoding: str = "protobuf"):
         if not outputs:
             raise ConfigError("give at least one --out file (.log, .asc, .blf, .trc or .mcap)")
         if time_base not in ("wall", "sync"):
@@ -106,6 +107,7 @@ class GatewayLogger:
         self.period_s = period_s
         self.channel = channel
         self.flush_interval_s = flush_interval_s
+        self.mcap_encoding = mcap_encoding  # message encoding of .mcap outputs: protobuf | json
         self.stats = LoggerStats()
         self.paths = [Path(p) for p in outputs]
         for p in self.paths:
@@ -159,7 +161,7 @@ class GatewayLogger:
 
         # the logger flushes on its own interval (flush()), cycle-aware: none of the writer's
         self.mcap = McapLogWriter(path, atomic=False, chunk_size=chunk,
-                                  flush_interval_s=float("inf"))
+                                  flush_interval_s=float("inf"), encoding=self.mcap_encoding)
         on_bus = {s.name for m in self.codec.db.messages for s in m.signals}
         self._topics: dict[str, tuple[str, ...]] = {}
         for topic in schema.TOPICS:

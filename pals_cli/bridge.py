@@ -280,12 +280,16 @@ def controller(interface, channel, bitrate, rate_hz, timing, scheme, law, durati
 @click.option("--startup-out", "startup_outputs", multiple=True, metavar="FILE",
               help="With --start-at enabled: file(s) for the frames before the road's start.")
 @click.option("--summary", "summary_path", default=None, metavar="FILE.json")
+@click.option("--encoding", type=click.Choice(["protobuf", "json"]), default="protobuf", show_default=True,
+              help="MCAP message encoding: protobuf (binary, compact, fast) or json (text). Foxglove "
+                   "and pals read both.")
 @click.option("--ready-file", default=None, hidden=True)
 @click.option("--progress-file", default=None, hidden=True)
 @_log_rt_option
 @clean_errors
 def log_cmd(interface, channel, bitrate, outputs, time_base, rate_hz, duration_s, meta_items,
-            start_at, startup_outputs, summary_path, ready_file, progress_file, rt_priority, cpus):
+            start_at, startup_outputs, summary_path, encoding, ready_file, progress_file, rt_priority,
+            cpus):
     """Gateway logger: every frame to candump/ASC/BLF/TRC and/or MCAP, with counters and bus load."""
     from can_bridge.bus import make_bus
     from can_bridge.logger import log_bus, make_logger
@@ -300,7 +304,8 @@ def log_cmd(interface, channel, bitrate, outputs, time_base, rate_hz, duration_s
     stop = _stop_event()
     logger = make_logger(list(outputs), start_at=start_at, startup_outputs=list(startup_outputs),
                          progress_path=progress_file, bitrate=bitrate, time_base=time_base,
-                         period_s=1.0 / rate_hz, metadata=meta, channel=channel or interface)
+                         period_s=1.0 / rate_hz, metadata=meta, channel=channel or interface,
+                         mcap_encoding=encoding)
     try:
         rt = _set_rt_priority(rt_priority, cpus, "lockstep")  # lockstep: no default priority
         bus = make_bus(interface, channel, bitrate)

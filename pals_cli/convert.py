@@ -19,8 +19,11 @@ from pals_cli.errors import clean_errors
 @click.option("--dbc", type=click.Path(dir_okay=False),
               help="DBC to decode with for MCAP output (default: the rig schema's pals_rig.dbc).")
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON summary to stdout.")
+@click.option("--encoding", type=click.Choice(["protobuf", "json"]), default="protobuf", show_default=True,
+              help="Message encoding of an MCAP OUT: protobuf (binary, compact, fast) or json (text). "
+                   "Foxglove and pals read both.")
 @clean_errors
-def convert(source, output, dbc, as_json):
+def convert(source, output, dbc, as_json, encoding):
     """Convert the CAN log IN to OUT, formats by suffix.
 
     Between candump -L .log, Vector .asc/.blf, PEAK .trc (and .mf4 with asammdf): every frame.
@@ -32,7 +35,7 @@ def convert(source, output, dbc, as_json):
     if logging.getLogger().getEffectiveLevel() >= logging.WARNING:
         # problems come back in the result and are printed once below
         logging.getLogger("can_bridge").setLevel(logging.ERROR)
-    result = convert_log(source, output, dbc=dbc)
+    result = convert_log(source, output, dbc=dbc, encoding=encoding)
     for p in result.problems:
         click.echo(f"warning: {p}", err=True)
     if as_json:

@@ -98,17 +98,32 @@ class _Progress:
             self._bar.stop()
 
 
-def run(config, out_path: Path, show_progress: bool):
-    """Simulate ``config``, write ``out_path``; returns the SimulationResult."""
-    from drake_systems.simulate import run_simulation, write_mcap
+def run(config, out_path: Path, show_progress: bool, encoding: str = "protobuf"):
+    """Simulate ``config``, write ``out_path`` (MCAP message ``encoding``); returns the SimulationResult."""
+    from drake_systems.simulate import run_simulation
 
     with _Progress(config.duration_s, show_progress) as progress:
         try:
             result = run_simulation(config, progress=progress)
         except RuntimeError as exc:
             raise diverged(exc) from None
-    write_mcap(result, out_path)
+    write_result(result, out_path, encoding)
     return result
+
+
+def write_result(result, out_path: Path, encoding: str = "protobuf") -> Path:
+    """``drake_systems.simulate.write_mcap`` with a choice of message encoding: one channel per
+    topic, the run's metadata record, written atomically."""
+    from analysis.mcap_io import McapLogWriter
+    from analysis.schema import TOPICS_BY_NAME
+    from drake_systems.simulate import METADATA_NAME
+
+    with McapLogWriter(out_path, atomic=True, encoding=encoding) as writer:
+        writer.add_metadata(METADATA_NAME, result.metadata)
+        for topic_name, (t, values) in result.topics.items():
+            writer.add_topic(TOPICS_BY_NAME[topic_name])
+            writer.write_block(topic_name, t, values)
+    return Path(out_path)
 
 
 #: Drake's integrator gives up with this when the state blows up (the parameters are in their
@@ -160,9 +175,12 @@ def complete_road(ctx, param, incomplete: str) -> list[str]:
                    "(drake_systems.fast_engine), every scheme; drake: Drake's Simulator on the Diagram (the "
                    "reference); symbolic / numba: the Simulator with that plant (Drake's SymbolicVectorSystem, "
                    "or its Expressions compiled with numba).")
+@click.option("--encoding", type=click.Choice(["protobuf", "json"]), default="protobuf", show_default=True,
+              help="MCAP message encoding: protobuf (binary, compact, fast) or json (text). Foxglove "
+                   "and pals read both.")
 @clean_errors
-def simulate(scheme, road, duration_s, set_items, out, seed, model_file, engine) -> None:
+def simulate(scheme, road, duration_s, set_items, out, seed, model_file, engine, encoding) -> None:
     """Simulate the PALS quarter-car rig and write one MCAP file."""
     config, out_path = make_config(scheme, road, duration_s, set_items, seed, model_file, out, engine)
-    result = run(config, out_path, show_progress=sys.stderr.isatty())
+    result = run(config, out_path, show_progress=sys.stderr.isatty(), encoding=encoding)
     click.echo(summary_line(config, result, out_path))

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from analysis.errors import LogFormatError
-from analysis.mcap_io import RAW_CAN_TOPIC, McapLogWriter, read_mcap, topic_json_schema
+from analysis.mcap_io import ENCODINGS, RAW_CAN_TOPIC, McapLogWriter, read_mcap, topic_json_schema
 from analysis.schema import BODY, DRIVE, SUSPENSION, TIME
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -24,10 +24,11 @@ def _signals(n: int, k: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     return np.arange(n) * 1e-3, rng.standard_normal((n, k)) * 10.0 ** rng.integers(-6, 4, size=k)
 
 
-def test_round_trip_is_bit_exact_for_every_topic_metadata_and_raw_can(tmp_path):
+@pytest.mark.parametrize("encoding", ENCODINGS)
+def test_round_trip_is_bit_exact_for_every_topic_metadata_and_raw_can(tmp_path, encoding):
     path = tmp_path / "run.mcap"
     t, v = _signals(500, len(DRIVE.signals))
-    with McapLogWriter(path) as w:
+    with McapLogWriter(path, encoding=encoding) as w:
         w.add_topic(DRIVE)
         w.add_topic(BODY)
         w.write_block(DRIVE.name, t, v)
@@ -42,13 +43,14 @@ def test_round_trip_is_bit_exact_for_every_topic_metadata_and_raw_can(tmp_path):
     assert log.warnings == [] and log.complete and log.profile == ""  # the standard profile
     drive = log.topics[DRIVE.name]
     assert list(drive.columns) == [TIME, *DRIVE.signal_names]
-    # repr() of a float is its shortest round-trip form: JSON loses no bits.
+    # protobuf doubles are the bits; repr() of a float is its shortest round-trip form: JSON
+    # loses no bits either.
     np.testing.assert_array_equal(drive[TIME].to_numpy(), t)
     np.testing.assert_array_equal(drive[list(DRIVE.signal_names)].to_numpy(), v)
     body = log.topics[BODY.name]
     assert body[TIME].tolist() == [0.25, 0.5]
     assert body["sprung_acceleration_m_s2"].iloc[0] == 1.5
-    # JSON has no NaN/inf: both are left out of the message and read back as NaN.
+    # NaN/inf: a missing sample, read back as NaN (left out of a JSON message, NaN in protobuf).
     assert np.isnan(body["sprung_velocity_m_s"].iloc[1]) and np.isnan(body["sprung_acceleration_m_s2"].iloc[1])
     assert log.metadata == {"run": {"scheme": "passive", "duration_s": "0.5"}}
     raw = log.raw_can
@@ -214,13 +216,14 @@ def test_writer_module_imports_without_pandas():
     subprocess.run([sys.executable, "-c", code], check=True, cwd=REPO)
 
 
-def test_bulk_block_writes_are_a_valid_indexed_mcap_for_the_mcap_library(tmp_path):
+@pytest.mark.parametrize("encoding", ENCODINGS)
+def test_bulk_block_writes_are_a_valid_indexed_mcap_for_the_mcap_library(tmp_path, encoding):
     """write_block's bulk path keeps chunks, message indexes and statistics right."""
     from mcap.reader import make_reader
 
     path = tmp_path / "bulk.mcap"
     t, v = _signals(3000, len(BODY.signals), seed=5)
-    with McapLogWriter(path, chunk_size=8192) as w:
+    with McapLogWriter(path, chunk_size=8192, encoding=encoding) as w:
         w.add_topic(BODY)
         w.add_topic(DRIVE, ["iq_A"])
         w.write(DRIVE.name, 0.0, [1.0])                  # per-message path, then bulk, interleaved
@@ -263,12 +266,13 @@ def test_raw_can_can_be_counted_without_decoding(tmp_path):
     assert lean.topics[BODY.name].equals(full.topics[BODY.name])
 
 
-def test_vectorized_chunk_path_equals_the_record_loop(tmp_path, monkeypatch):
+@pytest.mark.parametrize("encoding", ENCODINGS)
+def test_vectorized_chunk_path_equals_the_record_loop(tmp_path, monkeypatch, encoding):
     import analysis.mcap_io as mio
 
     path = tmp_path / "mixed.mcap"
     rng = np.random.default_rng(2)
-    with McapLogWriter(path, chunk_size=4096) as w:
+    with McapLogWriter(path, chunk_size=4096, encoding=encoding) as w:
         w.add_topic(BODY)
         w.add_topic(DRIVE, ["iq_A", "hss_speed_rad_s"])
         w.add_topic(SUSPENSION, ["suspension_deflection_m"])
@@ -279,8 +283,12 @@ def test_vectorized_chunk_path_equals_the_record_loop(tmp_path, monkeypatch):
             if i % 3 == 0:
                 w.write(SUSPENSION.name, i * 1e-3, [i * 1e-5])
         w.write_raw_can(0.3, 0x182, b"\x01\x02")
+    calls = []
+    vector_chunk = mio._vector_chunk
+    monkeypatch.setattr(mio, "_vector_chunk", lambda *a: calls.append(vector_chunk(*a)) or calls[-1])
     fast = read_mcap(path)
-    monkeypatch.setattr(mio, "_vector_chunk", lambda raw, channels: None)
+    assert len(calls) > 5 and all(c is not None for c in calls)  # every chunk took the fast path
+    monkeypatch.setattr(mio, "_vector_chunk", lambda *a: None)
     slow = read_mcap(path)
     assert set(fast.topics) == set(slow.topics) == {BODY.name, DRIVE.name, SUSPENSION.name}
     for name in fast.topics:
@@ -316,13 +324,13 @@ def test_foreign_json_mcap_with_newlines_and_key_order_changes(tmp_path):
     assert df["sprung_acceleration_m_s2"].tolist() == [i * 0.25 for i in range(200)]
 
 
-def test_non_finite_values_are_left_out_of_the_message_and_read_back_as_nan(tmp_path):
+def test_json_non_finite_values_are_left_out_of_the_message_and_read_back_as_nan(tmp_path):
     from mcap.reader import make_reader
 
     path = tmp_path / "nan.mcap"
     nan, inf = float("nan"), float("inf")
     v = np.array([[1.0, nan, 2.0], [nan, nan, 3.0], [4.0, 5.0, -inf], [6.0, nan, 7.0]])
-    with McapLogWriter(path) as w:
+    with McapLogWriter(path, encoding="json") as w:
         w.add_topic(BODY)
         w.add_topic(DRIVE, ["iq_A", "hss_speed_rad_s"])
         w.write_block(BODY.name, [0.0, 0.1, 0.2, 0.3], v)

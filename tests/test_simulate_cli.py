@@ -36,9 +36,11 @@ def test_write_mcap_channels_timestamps_and_metadata(tmp_path):
         topics = {c.topic for c in summary.channels.values()}
         assert topics == {BODY.name, ROAD.name}
         for schema in summary.schemas.values():
-            assert schema.encoding == "jsonschema"
-            props = json.loads(schema.data)["properties"]
-            assert "time_s" in props
+            assert schema.encoding == "protobuf"  # the default message encoding
+            from google.protobuf import descriptor_pb2
+
+            files = descriptor_pb2.FileDescriptorSet.FromString(schema.data).file
+            assert "time_s" in [f.name for f in files[0].message_type[0].field]
         stamps = [m.log_time for _, c, m in reader.iter_messages(topics=[BODY.name])]
     expected = np.rint(res.topics[BODY.name][0] * 1e9).astype(np.int64)
     assert stamps == expected.tolist()  # integer nanoseconds
