@@ -16,11 +16,27 @@ JSON document (``--json``), keys kept stable for scripts and the golden test
 from __future__ import annotations
 
 import json
+import math
 
 import click
 
 from analysis.errors import ConfigError
 from pals_cli.errors import clean_errors
+
+
+def strict_json(doc) -> str:
+    """``doc`` as standard JSON: a non-finite float (an infinite A/alpha without a backlash gap)
+    is null, since ``Infinity``/``NaN`` are not JSON and strict readers refuse them."""
+    def clean(x):
+        if isinstance(x, float):
+            return x if math.isfinite(x) else None
+        if isinstance(x, dict):
+            return {k: clean(v) for k, v in x.items()}
+        if isinstance(x, (list, tuple)):
+            return [clean(v) for v in x]
+        return x
+
+    return json.dumps(clean(doc), indent=2, allow_nan=False)
 
 
 def parse_set(items) -> dict[str, float]:
@@ -85,7 +101,7 @@ def render_text(doc: dict) -> str:
 def run_model(set_items, as_json: bool) -> str:
     """Command body (kept apart from click so other options can extend it): the text to print."""
     doc = model_document(parse_set(set_items))
-    return json.dumps(doc, indent=2) if as_json else render_text(doc)
+    return strict_json(doc) if as_json else render_text(doc)
 
 
 @click.command()
@@ -104,7 +120,7 @@ def model(as_json: bool, set_items: tuple[str, ...], controller: bool = False, f
 
         overrides = parse_set(set_items)
         doc = controller_info.controller_document(overrides)
-        click.echo(json.dumps(doc, indent=2) if as_json else controller_info.render_text(doc))
+        click.echo(strict_json(doc) if as_json else controller_info.render_text(doc))
         for path in controller_info.write_figures(overrides, figures_dir) if figures_dir else ():
             click.echo(f"wrote {path}", err=True)
         return

@@ -114,3 +114,26 @@ def test_model_runs_without_pydrake():
                           cwd=Path(__file__).parent.parent)
     assert proc.returncode == 0, proc.stderr
     assert json.loads(proc.stdout)["equivalent"]["k_lss_eq_N_per_m"] > 0
+
+
+def _refuse_constant(name):
+    raise ValueError(f"not JSON: {name}")
+
+
+@pytest.mark.parametrize("args", [("--json",), ("--json", "--controller", "--set", "backlash_half_gap_rad=0")])
+def test_json_is_standard_json_even_without_a_backlash_gap(args):
+    """Infinity/NaN are not JSON: with no gap the describing function's A/alpha is infinite and
+    is written as null, so strict readers (jq, JavaScript's JSON.parse) take the document."""
+    result = _run(*args)
+    assert result.exit_code == 0, result.output
+    doc = json.loads(result.output, parse_constant=_refuse_constant)
+    if "--controller" in args:
+        assert None in _leaves(doc)
+
+
+def _leaves(x):
+    if isinstance(x, dict):
+        return [v for y in x.values() for v in _leaves(y)]
+    if isinstance(x, list):
+        return [v for y in x for v in _leaves(y)]
+    return [x]
