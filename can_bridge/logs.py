@@ -1183,8 +1183,9 @@ def read_can_log(path: str | Path, *, dbc=None, keep_raw: bool = True,
     ``keep_raw=False``: the frames are not needed (``raw`` is None); a candump log is then
     parsed and decoded chunk by chunk into per-message arrays, so the frames of the whole log
     are never held at once (peak memory ~ the decoded signals; same result, see
-    :func:`_read_candump_streamed`). ``signals``: decode only these signal names (every
-    message still gets ``time_s``); None: all.
+    :func:`_read_candump_streamed`). ``signals``: decode only these signal names; a message
+    with none of them is left out of ``messages`` (its frames are in ``spans``); None: all.
+    ``messages`` are in the DBC's order (:func:`can_bridge.decode.message_order`) either way.
     Raises LogFormatError for a missing file, a directory, an unknown suffix, a log without
     frames or without a single frame of the DBC.
     """
@@ -1216,7 +1217,10 @@ def read_can_log(path: str | Path, *, dbc=None, keep_raw: bool = True,
     spans = {name: (int(sigs["time_s"].size), float(np.max(sigs["time_s"])),
                     tuple(sg.name for sg in dbm[name].signals) if name in dbm else tuple(sigs))
              for name, sigs in result.messages.items() if sigs["time_s"].size}
-    return DecodedCanLog(result.messages, counts, problems, float(frames.timestamp[0]),
+    messages = result.messages
+    if wanted is not None:  # as the streamed read: a message without a wanted signal is counted
+        messages = {name: sigs for name, sigs in messages.items() if len(sigs) > 1}
+    return DecodedCanLog(messages, counts, problems, float(frames.timestamp[0]),
                          frames if keep_raw else None, spans)
 
 
@@ -1344,9 +1348,12 @@ class _StreamOrder:
 
 
 class _Columns:
-    """Per-message signal arrays growing chunk by chunk, preallocated from an estimate."""
+    """Per-message signal arrays growing chunk by chunk, preallocated from an estimate.
+    ``partial``: only some signals are decoded; a message with none of them is only counted
+    (its frames go to the spans, not to the arrays)."""
 
-    def __init__(self) -> None:
+    def __init__(self, partial: bool = False) -> None:
+        self.partial = partial
         self.n: dict[str, int] = {}
         self.t_max: dict[str, float] = {}
         self.cols: dict[str, dict[str, np.ndarray]] = {}
@@ -1356,7 +1363,9 @@ class _Columns:
             m = len(sigs["time_s"])
             t_max = float(np.max(sigs["time_s"]))
             self.t_max[name] = max(self.t_max.get(name, t_max), t_max)
-            if len(sigs) == 1:  # no wanted signal: only counted (spans)
+            # only time_s: no wanted signal when decoding some (a message without any signal,
+            # SYNC, is kept when decoding all)
+            if self.partial and len(sigs) == 1:
                 self.n[name] = self.n.get(name, 0) + m
                 continue
             lo = self.n.get(name, 0)
@@ -1434,7 +1443,7 @@ def _read_candump_streamed(path: Path, db, signals: set[str] | None,
     chunk_bytes = chunk_bytes or (SCAN_CHUNK_BYTES if parser.engine == "numba" else CHUNK_BYTES)
     order = _StreamOrder()
     stats = DecodeStats()
-    columns = _Columns()
+    columns = _Columns(partial=signals is not None)
     first_ts: float | None = None
     per_line = [0.0]  # mean line length [bytes] of the first block, for the estimates
     chunk_frames = [0]  # frames of the chunk being decoded

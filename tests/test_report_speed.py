@@ -65,6 +65,7 @@ def _same_decoded(a, b) -> None:
     assert a.problems == b.problems
     assert a.start_time_s == b.start_time_s
     assert list(a.messages) == list(b.messages)
+    assert a.spans == b.spans
     for name in a.messages:
         assert list(a.messages[name]) == list(b.messages[name])
         for sig, x in a.messages[name].items():
@@ -88,6 +89,26 @@ def test_streamed_read_equals_one_piece(tmp_path, chunk_bytes, engine, monkeypat
     assert fast is not None and fast.raw is None
     _same_decoded(ref, fast)
     assert read_can_log(path, keep_raw=False).raw is None
+    # SYNC has no signal: it is still a message, its times those of the log's 0-byte SYNC lines
+    sync = [float(line[1:line.index(b")")]) for line in path.read_bytes().splitlines()
+            if line.endswith(b" can0 080#")]
+    assert list(fast.messages)[0] == "SYNC" and fast.messages["SYNC"]["time_s"].tolist() == sync
+
+
+@pytest.mark.parametrize("engine", ["numba", "numpy"])
+def test_streamed_read_of_some_signals_equals_one_piece(tmp_path, engine, monkeypatch):
+    """Decoding some signals, both readers leave out the messages without one of them (SYNC,
+    heartbeats, ...) and count their frames in the spans."""
+    monkeypatch.setenv(ENGINE_ENV, engine)
+    path = tmp_path / "messy.log"
+    _messy_log(path)
+    wanted = {"iq_A", "sprung_acceleration_m_s2"}
+    ref = read_can_log(path, signals=wanted)
+    assert list(ref.messages) == ["DRIVE_TPDO2", "RIG_IO_TPDO1"]
+    assert list(ref.messages["DRIVE_TPDO2"]) == ["time_s", "iq_A"]
+    assert "SYNC" in ref.spans and "DRIVE_HEARTBEAT" in ref.spans
+    for chunk_bytes in (97, 1000, 1 << 20):
+        _same_decoded(ref, _read_candump_streamed(path, load_dbc(), wanted, chunk_bytes=chunk_bytes))
 
 
 @pytest.mark.parametrize("engine", ["numba", "numpy"])
