@@ -3,7 +3,9 @@ order, and layouts whose every path is a field of the files they are for.
 
 The files are real: a ``pals simulate`` run, ``pals convert`` of a rig candump log, and the
 gateway logger's MCAP fed with the frames of that log (one flush per frame, as a slow bus makes
-it). They are read with the ``mcap`` library's own reader, not with ours.
+it), each in both message encodings (protobuf, the default, and ``--encoding json``). They are
+read with the ``mcap`` library's own reader, not with ours, and protobuf messages decoded with
+the protobuf library.
 """
 
 from __future__ import annotations
@@ -117,23 +119,89 @@ def parse_json_channel(message_encoding: str, schema_name: str, schema_encoding:
     return parse_json_schema(schema, schema_name)
 
 
-def check_value(datatypes: dict, type_name: str, value: dict, where: str) -> None:
+# -- a port of Foxglove's protobuf channel parser ---------------------------------------------
+# parseProtobufSchema and protobufDefinitionsToDatatypes of the foxglove/mcap repository,
+# typescript/support/src (commit 3dacc7b82e44db2443f0541ce54ef4da70d70d1a): the schema is a
+# FileDescriptorSet, the schema name the fully qualified message type (lookupType throws when it
+# is not there), a field becomes (name, type, is_array, is_complex) with the scalar types mapped
+# to ROS primitives, bytes to a uint8 array. The messages are decoded with google.protobuf, all
+# fields with their defaults (toObject's ``defaults: true``).
+
+_PB_PRIMITIVE = {"TYPE_DOUBLE": "float64", "TYPE_FLOAT": "float32", "TYPE_INT32": "int32",
+                 "TYPE_SINT32": "int32", "TYPE_SFIXED32": "int32", "TYPE_UINT32": "uint32",
+                 "TYPE_FIXED32": "uint32", "TYPE_INT64": "int64", "TYPE_SINT64": "int64",
+                 "TYPE_SFIXED64": "int64", "TYPE_UINT64": "uint64", "TYPE_FIXED64": "uint64",
+                 "TYPE_BOOL": "bool", "TYPE_STRING": "string"}
+
+
+def parse_protobuf_channel(schema_name: str, schema_encoding: str, schema_data: bytes):
+    """(datatypes, deserialize) of a protobuf channel; raises what parseChannel throws."""
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+    from google.protobuf.descriptor import FieldDescriptor
+
+    if schema_encoding != "protobuf":
+        raise UnsupportedSchema(f"Message encoding protobuf with schema encoding '{schema_encoding}' "
+                                f"is not supported (expected protobuf)")
+    pool = descriptor_pool.DescriptorPool()
+    for file in descriptor_pb2.FileDescriptorSet.FromString(schema_data).file:
+        pool.Add(file)
+    try:
+        root = pool.FindMessageTypeByName(schema_name)
+    except KeyError:
+        raise UnsupportedSchema(f"no type {schema_name} in the schema") from None
+    names = {v: k for k, v in vars(FieldDescriptor).items() if k.startswith("TYPE_")}
+    datatypes: dict[str, list[tuple]] = {}
+
+    def add(desc) -> None:
+        fields: list[tuple] = []
+        datatypes[desc.full_name] = fields
+        for f in desc.fields:
+            repeated = f.is_repeated if hasattr(f, "is_repeated") else f.label == f.LABEL_REPEATED
+            if f.enum_type is not None:
+                fields += [(v.name, "int32", False, False) for v in f.enum_type.values]
+                fields.append((f.name, "int32", False, False))
+            elif f.message_type is not None:
+                fields.append((f.name, f.message_type.full_name, repeated, True))
+                if f.message_type.full_name not in datatypes:
+                    add(f.message_type)
+            elif f.type == FieldDescriptor.TYPE_BYTES:
+                assert not repeated, "Repeated bytes are not currently supported"
+                fields.append((f.name, "uint8", True, False))
+            else:
+                fields.append((f.name, _PB_PRIMITIVE[names[f.type]], repeated, False))
+
+    add(root)
+    cls = message_factory.GetMessageClass(root)
+
+    def deserialize(data: bytes) -> dict:
+        msg = cls.FromString(data)
+        return {f.name: getattr(msg, f.name) for f in root.fields}
+
+    return datatypes, deserialize
+
+
+def check_value(datatypes: dict, type_name: str, value: dict, where: str, binary: bool = False) -> None:
     """Every field of a message is one its schema declares, with a value of that type (a plot
-    takes numbers; a null or a string there plots nothing)."""
+    takes numbers; a null or a string there plots nothing). ``binary``: a protobuf message."""
     fields = {f[0]: f for f in datatypes[type_name]}
     assert isinstance(value, dict), where
     for key, x in value.items():
         assert key in fields, f"{where}: field {key} not in the schema"
         _name, kind, is_array, is_complex = fields[key]
         items = x if is_array and kind != "uint8" else [x]
+        if is_array and kind == "uint8" and binary:  # protobuf bytes
+            assert isinstance(x, bytes), f"{where}.{key}"
+            continue
         if is_array:
             assert isinstance(x, (list, str)), f"{where}.{key}"
         for item in items:
             if is_complex:
-                check_value(datatypes, kind, item, f"{where}.{key}")
-            elif kind == "float64":
+                check_value(datatypes, kind, item, f"{where}.{key}", binary)
+            elif kind == "float64":  # a JSON number is finite; a protobuf NaN plots as a gap
                 assert isinstance(item, (int, float)) and not isinstance(item, bool) \
-                    and math.isfinite(item), f"{where}.{key} = {item!r}"
+                    and (math.isfinite(item) or (binary and math.isnan(item))), f"{where}.{key} = {item!r}"
+            elif kind == "uint32":
+                assert isinstance(item, int) and 0 <= item < 1 << 32, f"{where}.{key} = {item!r}"
             elif kind == "bool":
                 assert isinstance(item, bool), f"{where}.{key} = {item!r}"
             elif kind == "uint8":
@@ -171,6 +239,46 @@ def test_the_port_rejects_and_accepts_what_the_typescript_tests_say():
         parse_json_schema({"type": "object", "properties": {"x": {"type": ["number", "null"]}}}, "X")
 
 
+def test_the_protobuf_port_takes_the_pals_schemas_and_rejects_a_wrong_name():
+    from analysis.mcap_io import RAW_CAN_TOPIC, McapLogWriter, topic_protobuf_schema
+    from analysis.schema import BODY, DRIVE
+
+    name, data = topic_protobuf_schema(DRIVE, ["iq_A", "hss_speed_rad_s"])
+    assert name == "pals.ActuatorDrive"
+    datatypes, deserialize = parse_protobuf_channel(name, "protobuf", data)
+    assert datatypes == {name: [("time_s", "float64", False, False), ("iq_A", "float64", False, False),
+                                ("hss_speed_rad_s", "float64", False, False)]}
+    # field k (1, 2, 3) of wire type 1 (64-bit): tag 8k + 1, then the little-endian double
+    assert deserialize(bytes([9]) + np.float64(0.5).tobytes() + bytes([17]) + np.float64(-2.0).tobytes()
+                       + bytes([25]) + np.float64(np.nan).tobytes()) == {
+        "time_s": 0.5, "iq_A": -2.0, "hss_speed_rad_s": pytest.approx(np.nan, nan_ok=True)}
+    with pytest.raises(UnsupportedSchema, match="no type pals.RigBody"):
+        parse_protobuf_channel("pals.RigBody", "protobuf", data)  # a schema name not in the set
+    with pytest.raises(UnsupportedSchema, match="schema encoding 'jsonschema'"):
+        parse_protobuf_channel(name, "jsonschema", data)
+    assert topic_protobuf_schema(BODY)[0] == "pals.RigBody"
+    # /can/raw: the frame's fields with Foxglove's types (bytes: a uint8 array)
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "raw.mcap"
+        with McapLogWriter(path) as w:
+            w.write_raw_can(0.0, 0x181, b"\x01")
+        from mcap.reader import make_reader
+
+        with open(path, "rb") as f:
+            summary = make_reader(f).get_summary()
+    (channel,) = summary.channels.values()
+    schema = summary.schemas[channel.schema_id]
+    assert channel.topic == RAW_CAN_TOPIC and (schema.name, schema.encoding) == ("pals.can.RawFrame", "protobuf")
+    datatypes, _ = parse_protobuf_channel(schema.name, schema.encoding, schema.data)
+    assert datatypes["pals.can.RawFrame"] == [
+        ("time_s", "float64", False, False), ("arbitration_id", "uint32", False, False),
+        ("dlc", "uint32", False, False), ("data", "uint8", True, False), ("is_extended", "bool", False, False),
+        ("is_error", "bool", False, False), ("is_remote", "bool", False, False),
+        ("channel", "string", False, False)]
+
+
 # -- the real files ----------------------------------------------------------------------------
 
 def _frames(path: Path):
@@ -186,17 +294,22 @@ def files(tmp_path_factory) -> dict[str, Path]:
     from pals_cli.main import cli
 
     d = tmp_path_factory.mktemp("foxglove")
-    out = {"simulate": d / "sim.mcap", "convert": d / "conv.mcap", "logger": d / "bus.mcap"}
-    result = CliRunner().invoke(cli, ["simulate", "--scheme", "torque", "--road", "bump",
-                                      "--duration", "0.4", "--out", str(out["simulate"])])
-    assert result.exit_code == 0, result.output
-    result = CliRunner().invoke(cli, ["convert", str(RIG_LOG), str(out["convert"])])
-    assert result.exit_code == 0, result.output
-    # flush_interval_s=0: every frame flushes, the open cycle's frames are held back
-    lg = GatewayLogger([out["logger"]], flush_interval_s=0.0)
-    for msg in _frames(RIG_LOG):
-        lg.on_message(msg)
-    lg.close()
+    out = {}
+    for encoding, tail in (("protobuf", ""), ("json", "-json")):
+        out.update({f"simulate{tail}": d / f"sim{tail}.mcap", f"convert{tail}": d / f"conv{tail}.mcap",
+                    f"logger{tail}": d / f"bus{tail}.mcap"})
+        result = CliRunner().invoke(cli, ["simulate", "--scheme", "torque", "--road", "bump",
+                                          "--duration", "0.4", "--out", str(out[f"simulate{tail}"]),
+                                          "--encoding", encoding])
+        assert result.exit_code == 0, result.output
+        result = CliRunner().invoke(cli, ["convert", str(RIG_LOG), str(out[f"convert{tail}"]),
+                                          "--encoding", encoding])
+        assert result.exit_code == 0, result.output
+        # flush_interval_s=0: every frame flushes, the open cycle's frames are held back
+        lg = GatewayLogger([out[f"logger{tail}"]], flush_interval_s=0.0, mcap_encoding=encoding)
+        for msg in _frames(RIG_LOG):
+            lg.on_message(msg)
+        lg.close()
     # the simulate run's samples again, with small chunks, single writes and blocks interleaved,
     # in two halves with a flush between that holds back what is not yet due
     from analysis.mcap_io import McapLogWriter, read_mcap
@@ -222,38 +335,50 @@ def files(tmp_path_factory) -> dict[str, Path]:
 
 
 def _read(path: Path):
-    """(channels by topic with their parsed schema, messages in file order) via the mcap library."""
+    """(profile, channels by topic: (schema name, parsed schema, is protobuf), messages in file
+    order: (topic, log time, decoded value)) via the mcap library, protobuf via google.protobuf."""
     from mcap.reader import make_reader
 
     with open(path, "rb") as f:
         reader = make_reader(f)
         header_profile = reader.get_header().profile
         summary = reader.get_summary()
-        messages = [(channel.topic, m.log_time, m.data)
-                    for _s, channel, m in reader.iter_messages(log_time_order=False)]
-    channels = {}
+        raw = [(channel.topic, m.log_time, m.data)
+               for _s, channel, m in reader.iter_messages(log_time_order=False)]
+    channels, decoders = {}, {}
     for channel in summary.channels.values():
         schema = summary.schemas[channel.schema_id]
-        channels[channel.topic] = (schema.name, parse_json_channel(
-            channel.message_encoding, schema.name, schema.encoding, schema.data))
+        if channel.message_encoding == "protobuf":
+            datatypes, decoders[channel.topic] = parse_protobuf_channel(
+                schema.name, schema.encoding, schema.data)
+        else:
+            datatypes = parse_json_channel(channel.message_encoding, schema.name, schema.encoding,
+                                           schema.data)
+            decoders[channel.topic] = json.loads
+        channels[channel.topic] = (schema.name, datatypes, channel.message_encoding == "protobuf")
+    messages = [(topic, t, decoders[topic](data)) for topic, t, data in raw]
     return header_profile, channels, messages
 
 
-@pytest.mark.parametrize("kind", ["simulate", "convert", "logger"])
+KINDS = ["simulate", "convert", "logger", "simulate-json", "convert-json", "logger-json"]
+
+
+@pytest.mark.parametrize("kind", KINDS)
 def test_every_channel_parses_and_every_message_fits_its_schema(files, kind):
     _profile, channels, messages = _read(files[kind])
     assert len(channels) >= 7
-    for topic, (name, datatypes) in channels.items():
+    for topic, (name, datatypes, binary) in channels.items():
         assert datatypes, topic  # a schema with fields, not an empty one
+        assert binary == (not kind.endswith("-json")), topic
     seen = set()
-    for topic, _t, data in messages:
-        name, datatypes = channels[topic]
-        check_value(datatypes, name, json.loads(data), topic)
+    for topic, _t, value in messages:
+        name, datatypes, binary = channels[topic]
+        check_value(datatypes, name, value, topic, binary)
         seen.add(topic)
     assert seen == set(channels)
 
 
-@pytest.mark.parametrize("kind", ["simulate", "convert", "logger"])
+@pytest.mark.parametrize("kind", KINDS)
 def test_messages_are_in_log_time_order_with_the_standard_profile(files, kind):
     profile, _channels, messages = _read(files[kind])
     assert profile == ""
@@ -414,7 +539,7 @@ def test_the_doctor_port_finds_what_it_checks(tmp_path):
     assert len(errors) == 19  # /b's messages but its last, against /a's last at 19000
 
 
-@pytest.mark.parametrize("kind", ["simulate", "convert", "logger", "chunky"])
+@pytest.mark.parametrize("kind", [*KINDS, "chunky"])
 def test_the_mcap_doctor_checks_pass(files, kind):
     assert doctor(files[kind]) == []
 
@@ -433,21 +558,22 @@ def _layout_paths(layout: dict) -> tuple[list[str], list[str]]:
     return paths, topics
 
 
-@pytest.mark.parametrize("layout_file, kinds", [(SIM_LAYOUT, ["simulate"]),
-                                                (BUS_LAYOUT, ["convert", "logger"])])
+@pytest.mark.parametrize("layout_file, kinds", [
+    (SIM_LAYOUT, ["simulate", "simulate-json"]),
+    (BUS_LAYOUT, ["convert", "logger", "convert-json", "logger-json"])])
 def test_every_layout_path_is_a_plotted_field_of_its_files(files, layout_file, kinds):
     paths, raw_topics = _layout_paths(json.loads(layout_file.read_text()))
     assert len(paths) >= 10 and raw_topics
     for kind in kinds:
         _profile, channels, messages = _read(files[kind])
         finite: dict[str, set[str]] = {}
-        for topic, _t, data in messages:
+        for topic, _t, value in messages:
             finite.setdefault(topic, set()).update(
-                k for k, x in json.loads(data).items() if isinstance(x, (int, float)))
+                k for k, x in value.items() if isinstance(x, (int, float)) and math.isfinite(x))
         for path in paths:
             topic, _, fieldname = path.rpartition(".")
             assert topic in channels, f"{layout_file.name}: {path}: no channel {topic} in {kind}"
-            name, datatypes = channels[topic]
+            name, datatypes, _binary = channels[topic]
             assert (fieldname, "float64", False, False) in datatypes[name], f"{path} in {kind}"
             assert fieldname in finite[topic], f"{path}: no message of {kind} has a value"
         for topic in raw_topics:
