@@ -426,3 +426,133 @@ def test_held_messages_go_to_the_file_chunk_by_chunk_on_write_held(tmp_path):
     np.testing.assert_array_equal(df[TIME].to_numpy(), t[:len(df)])
     w.close()
     np.testing.assert_array_equal(read_mcap(path).topics[BODY.name][TIME].to_numpy(), t)
+
+
+def _mixed_writes(w: McapLogWriter) -> dict:
+    """The same content for any encoding: blocks, single samples, non-finite values, a signal
+    subset, raw frames (data, remote, extended, error, another channel name). Returns what was
+    written, by topic."""
+    nan, inf = float("nan"), float("inf")
+    w.add_topic(BODY)
+    w.add_topic(DRIVE, ["iq_A", "hss_speed_rad_s"])
+    t, v = _signals(40, 3, seed=3)
+    v[5, 1], v[7, 0], v[9, 2] = nan, inf, -inf
+    w.write_block(BODY.name, t, v)
+    w.write(DRIVE.name, 0.0105, [nan, 1.25])
+    w.write(DRIVE.name, 0.0205, {"iq_A": -3.5, "hss_speed_rad_s": inf})
+    w.write_raw_can(0.001, 0x181, bytes([1, 2, 3]), channel="vcan0")
+    w.write_raw_can(0.002, 0x1ABCDEF, b"", is_extended=True, is_remote=True, dlc=4)
+    w.write_raw_can(0.003, 0, b"", is_error=True)
+    w.write_raw_can_block(t[:6] + 2e-4, np.array([0x80, 0x181, 0x201, 0x7FF, 0x1FFFFFFF, 5]),
+                          np.arange(48, dtype=np.uint8).reshape(6, 8), np.array([0, 1, 8, 2, 8, 3]),
+                          is_extended=np.array([0, 0, 0, 0, 1, 0], bool),
+                          is_remote=np.array([0, 0, 0, 0, 0, 1], bool), channel="can1")
+    w.add_metadata("run", {"scheme": "passive"})
+    return {BODY.name: (t, v), DRIVE.name: ([0.0105, 0.0205], [[nan, 1.25], [-3.5, inf]])}
+
+
+def test_both_encodings_read_back_identically(tmp_path):
+    logs = {}
+    for encoding in ENCODINGS:
+        with McapLogWriter(tmp_path / f"{encoding}.mcap", encoding=encoding, chunk_size=512) as w:
+            written = _mixed_writes(w)
+        logs[encoding] = read_mcap(tmp_path / f"{encoding}.mcap")
+    pb, js = logs["protobuf"], logs["json"]
+    assert pb.warnings == js.warnings == [] and pb.message_count == js.message_count == 40 + 2 + 3 + 6
+    assert set(pb.topics) == set(js.topics) == {BODY.name, DRIVE.name}
+    for name in pb.topics:
+        assert pb.topics[name].equals(js.topics[name]), name
+    t, v = written[BODY.name]
+    np.testing.assert_array_equal(pb.topics[BODY.name][list(BODY.signal_names)].to_numpy(),
+                                  np.where(np.isfinite(v), v, np.nan))  # inf: missing, as in JSON
+    assert pb.raw_can.equals(js.raw_can)
+    # in log-time order: the block's frames 0.2 ms after each ms, the single ones on it
+    assert pb.raw_can["data"].tolist() == [b"", b"\x01\x02\x03", bytes([8]), b"", bytes(range(16, 24)),
+                                           b"", bytes([24, 25]), bytes(range(32, 40)), b""]
+    assert pb.raw_can["dlc"].tolist() == [0, 3, 1, 4, 8, 0, 2, 8, 3]
+    assert pb.raw_can["channel"].tolist() == ["can1", "vcan0", "can1", "can0", "can1", "can0"] + ["can1"] * 3
+    assert pb.metadata == js.metadata == {"run": {"scheme": "passive"}}
+
+
+def test_protobuf_messages_are_what_the_protobuf_library_decodes(tmp_path):
+    """Every message decoded independently (mcap-protobuf-support, google.protobuf): the values
+    written, NaN for non-finite ones; sizes as the wire format gives them: a tag byte and 8
+    bytes per double; a frame 22 bytes of fixed fields, then channel and data (tag, length, bytes)."""
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    path = tmp_path / "pb.mcap"
+    with McapLogWriter(path, chunk_size=1024) as w:
+        written = _mixed_writes(w)
+    got: dict[str, list] = {}
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        for schema, channel, message, decoded in reader.iter_decoded_messages(log_time_order=False):
+            assert (schema.encoding, channel.message_encoding) == ("protobuf", "protobuf")
+            got.setdefault(channel.topic, []).append((message, decoded))
+    t, v = written[BODY.name]
+    body = got[BODY.name]
+    assert all(len(m.data) == 4 * 9 for m, _d in body)
+    assert [m.log_time for m, _d in body] == [round(x * 1e9) for x in t]
+    np.testing.assert_array_equal([d.time_s for _m, d in body], t)
+    np.testing.assert_array_equal([[getattr(d, n) for n in BODY.signal_names] for _m, d in body],
+                                  np.where(np.isfinite(v), v, np.nan))
+    drive = got[DRIVE.name]
+    assert all(len(m.data) == 3 * 9 for m, _d in drive)
+    assert [d.ListFields()[0][1] for _m, d in drive] == [0.0105, 0.0205]
+    np.testing.assert_array_equal([[d.iq_A, d.hss_speed_rad_s] for _m, d in drive], [[np.nan, 1.25], [-3.5, np.nan]])
+    raw = got[RAW_CAN_TOPIC]
+    frames = [(d.arbitration_id, d.dlc, d.data, d.is_extended, d.is_error, d.is_remote, d.channel)
+              for _m, d in raw]
+    assert frames == [(0x80, 0, b"", False, False, False, "can1"),
+                      (0x181, 3, b"\x01\x02\x03", False, False, False, "vcan0"),
+                      (0x181, 1, bytes([8]), False, False, False, "can1"),
+                      (0x1ABCDEF, 4, b"", True, False, True, "can0"),
+                      (0x201, 8, bytes(range(16, 24)), False, False, False, "can1"),
+                      (0, 0, b"", False, True, False, "can0"),
+                      (0x7FF, 2, bytes([24, 25]), False, False, False, "can1"),
+                      (0x1FFFFFFF, 8, bytes(range(32, 40)), True, False, False, "can1"),
+                      (5, 3, b"", False, False, True, "can1")]
+    np.testing.assert_array_equal([d.time_s for _m, d in raw],
+                                  np.sort(np.r_[t[:6] + 2e-4, [1e-3, 2e-3, 3e-3]]))
+    assert [len(m.data) for m, _d in raw[:2]] == [22 + (2 + 4) + (2 + 0), 22 + (2 + 5) + (2 + 3)]
+
+
+def test_a_protobuf_mcap_of_another_writer_reads_field_by_field(tmp_path):
+    """proto3 as the protobuf library writes it: zero values left out, fields in any order; a
+    channel whose schema lacks its message type is skipped with a warning."""
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+    from mcap.writer import Writer
+
+    from analysis.mcap_io import topic_protobuf_schema
+
+    name, data = topic_protobuf_schema(BODY)
+    pool = descriptor_pool.DescriptorPool()
+    for file in descriptor_pb2.FileDescriptorSet.FromString(data).file:
+        pool.Add(file)
+    cls = message_factory.GetMessageClass(pool.FindMessageTypeByName(name))
+    path = tmp_path / "foreign.mcap"
+    rows = [(0.0, 0.0, 1.5, 0.0), (0.001, -2.0, 0.0, 3.25), (0.002, 0.5, 0.25, 0.125)]
+    with open(path, "wb") as f:
+        w = Writer(f, chunk_size=64)
+        w.start()
+        sid = w.register_schema(name, "protobuf", data)
+        cid = w.register_channel(BODY.name, "protobuf", sid)
+        bad = w.register_channel(DRIVE.name, "protobuf", w.register_schema("pals.Nothing", "protobuf", data))
+        for i, (t, *vals) in enumerate(rows):
+            msg = cls(time_s=t, **dict(zip(BODY.signal_names, vals)))
+            w.add_message(cid, round(t * 1e9), msg.SerializeToString(), round(t * 1e9), sequence=i)
+            w.add_message(bad, round(t * 1e9), b"\x09" + bytes(8), round(t * 1e9))
+        w.finish()
+    assert len(cls(time_s=0.0, sprung_velocity_m_s=1.5).SerializeToString()) == 9  # zeros omitted
+    log = read_mcap(path)
+    np.testing.assert_array_equal(log.topics[BODY.name].to_numpy(), np.array(rows))
+    assert list(log.topics[BODY.name].columns) == [TIME, *BODY.signal_names]
+    assert DRIVE.name not in log.topics
+    assert any("protobuf without a readable schema" in x for x in log.warnings)
+
+
+def test_an_unknown_message_encoding_is_a_value_error(tmp_path):
+    with pytest.raises(ValueError, match="unknown message encoding 'cbor'"):
+        McapLogWriter(tmp_path / "x.mcap", encoding="cbor")
+    assert not list(tmp_path.iterdir())
