@@ -22,9 +22,15 @@ def _measure(job: tuple[str, Any, Any, bool]) -> tuple[Any, list[str]]:
     """Worker side: ``(LogReport or None, problems)`` of one log."""
     path, window, overrides, keep_frames = job
     # each problem of a CAN log is logged as it is read and also returned in the report's
-    # warnings, which the client prints once; keep the worker's stderr for real trouble
-    logging.getLogger("can_bridge").setLevel(logging.ERROR)
-    one = build_report([path], window=window, overrides=overrides)
+    # warnings, which the client prints once; keep the worker's stderr for real trouble (the
+    # level restored after: an in-process worker keeps its caller's logging)
+    bridge_log = logging.getLogger("can_bridge")
+    saved = bridge_log.level
+    bridge_log.setLevel(logging.ERROR)
+    try:
+        one = build_report([path], window=window, overrides=overrides)
+    finally:
+        bridge_log.setLevel(saved)
     log = one.logs[0] if one.logs else None
     if log is not None and not keep_frames:
         log.loaded = None  # the DataFrames stay on the worker

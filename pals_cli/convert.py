@@ -6,11 +6,10 @@ Never imports pydrake.
 from __future__ import annotations
 
 import json
-import logging
 
 import click
 
-from pals_cli.errors import clean_errors
+from pals_cli.errors import clean_errors, problems_printed_once
 
 
 @click.command("convert")
@@ -32,10 +31,8 @@ def convert(source, output, dbc, as_json, encoding):
     """
     from can_bridge.convert import convert_log
 
-    if logging.getLogger().getEffectiveLevel() >= logging.WARNING:
-        # problems come back in the result and are printed once below
-        logging.getLogger("can_bridge").setLevel(logging.ERROR)
-    result = convert_log(source, output, dbc=dbc, encoding=encoding)
+    with problems_printed_once():  # they come back in the result and are printed below
+        result = convert_log(source, output, dbc=dbc, encoding=encoding)
     for p in result.problems:
         click.echo(f"warning: {p}", err=True)
     if as_json:

@@ -1,8 +1,11 @@
-"""Turn domain errors into one clear line and a non-zero exit (never a traceback)."""
+"""Turn domain errors into one clear line and a non-zero exit (never a traceback); print a
+reader's problems once."""
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import logging
 
 import click
 
@@ -39,3 +42,18 @@ def clean_errors(fn):
 def _fail(message: str, code: int) -> int:
     click.echo(f"error: {message}", err=True)
     return code
+
+
+@contextlib.contextmanager
+def problems_printed_once(logger: str = "can_bridge"):
+    """While a command reads logs whose problems come back in its result (and are printed once),
+    ``logger`` logs errors only, unless ``pals -v`` asked for more. Its level is restored after:
+    in-process callers (tests, CliRunner) keep their logging."""
+    reader_log = logging.getLogger(logger)
+    saved = reader_log.level
+    if logging.getLogger().getEffectiveLevel() >= logging.WARNING:
+        reader_log.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        reader_log.setLevel(saved)

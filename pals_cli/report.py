@@ -6,12 +6,11 @@ Never imports pydrake (``drake_systems.parameters`` is standard library only).
 from __future__ import annotations
 
 import json
-import logging
 import sys
 
 import click
 
-from pals_cli.errors import clean_errors
+from pals_cli.errors import clean_errors, problems_printed_once
 
 
 def tune_malloc() -> bool:
@@ -83,13 +82,9 @@ def report(logs, window, baseline, as_json, markdown, figures, overrides, parall
         raise ConfigError(str(exc.args[0] if exc.args else exc)) from None
     win = parse_window(window)
 
-    bridge_log = logging.getLogger("can_bridge")
-    saved_level = bridge_log.level
-    if logging.getLogger().getEffectiveLevel() >= logging.WARNING:
-        # can_bridge logs each problem of a CAN log as it reads it; they come back in
-        # result.warnings and are printed once below, with the file name.
-        bridge_log.setLevel(logging.ERROR)
-    try:
+    # can_bridge logs each problem of a CAN log as it reads it; they come back in
+    # result.warnings and are printed once below, with the file name.
+    with problems_printed_once():
         if parallel or scheduler:
             from pals_cli.sweep import parallel_report
 
@@ -101,8 +96,6 @@ def report(logs, window, baseline, as_json, markdown, figures, overrides, parall
             # without figures only the metrics' signals are decoded (same metrics, less work)
             result = build_report(list(logs), window=win, baseline=baseline, overrides=params_over,
                                   signals=None if figures else REPORT_SIGNALS)
-    finally:
-        bridge_log.setLevel(saved_level)  # in-process callers (tests) keep their logging
     for p in result.problems:
         click.echo(f"error: {p}", err=True)
     for w in result.warnings:

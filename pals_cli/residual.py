@@ -7,12 +7,11 @@ Never imports pydrake: the replay is ``drake_systems.replay`` (numba), the searc
 from __future__ import annotations
 
 import json
-import logging
 import math
 
 import click
 
-from pals_cli.errors import clean_errors
+from pals_cli.errors import clean_errors, problems_printed_once
 
 
 def _num(x: float) -> str:
@@ -61,12 +60,11 @@ def residual(log_path, as_json, figures, save_model, candidates, model_file, sub
     names = [c for c in candidates.split(",")] if candidates else None
     if names is not None and not any(n.strip() for n in names):
         raise ConfigError("--candidates: give at least one effect name")
-    if logging.getLogger().getEffectiveLevel() >= logging.WARNING:
-        logging.getLogger("can_bridge").setLevel(logging.ERROR)
     progress = None if as_json else (lambda msg: click.echo(msg, err=True))
     try:
-        result = residual_log(log_path, model_file=model_file, candidates=names, substeps=substeps,
-                              progress=progress)
+        with problems_printed_once():  # the log's problems are in result.data.warnings
+            result = residual_log(log_path, model_file=model_file, candidates=names,
+                                  substeps=substeps, progress=progress)
     except KeyError as exc:
         raise ConfigError(str(exc.args[0] if exc.args else exc)) from None
     for w in result.data.warnings:
@@ -81,10 +79,10 @@ def residual(log_path, as_json, figures, save_model, candidates, model_file, sub
         click.echo(f"model: {save_model_file(result, save_model)}", err=True)
     if figures:
         from analysis.residual import write_candidate_figure, write_figures
-        from drake_systems.identify import MIN_SCORE
+        from drake_systems.identify import MIN_RMS_REDUCTION, MIN_SCORE
 
         paths = write_figures(figures, result.diagnostics_before, result.diagnostics_after, title=str(log_path))
-        paths.append(write_candidate_figure(figures, result.candidates, MIN_SCORE))
+        paths.append(write_candidate_figure(figures, result.candidates, MIN_SCORE, MIN_RMS_REDUCTION))
         for path in paths:
             click.echo(f"figure: {path}", err=True)
 
