@@ -362,7 +362,7 @@ class _RunProgress:
 @click.option("--duration", "duration_s", type=float, default=5.0, show_default=True, metavar="S",
               help="Controlled time [s].")
 @click.option("--out", "out_dir", required=True, metavar="DIR",
-              help="Output directory: bus.mcap, bus.log, per-node JSON summaries.")
+              help="Output directory: bus.<suffix> per --format, startup.log, JSON summaries.")
 @click.option("--lockstep", "timing", flag_value="lockstep", default=True,
               help="Deterministic, as fast as possible (default).")
 @click.option("--realtime", "timing", flag_value="realtime", help="Wall-clock SYNC.")
@@ -403,8 +403,14 @@ def run(scheme, road, duration_s, out_dir, timing, rate_hz, interface, channel, 
     with _RunProgress(duration_s, enabled=sys.stderr.isatty()) as progress:
         summary = run_bridge(cfg, progress=progress)
     ctl = summary.get("controller") or {}
+    # the logs as written (the --format ones, then startup.log); pals report reads any of them
+    written = [Path(f) for f in dict.fromkeys(summary.get("files", [])) if Path(f).is_file()]
+    bus = [p for p in written if p.stem == "bus"]
+    report = next((p for p in bus if p.suffix == ".mcap"), bus[0] if bus else None)
+    logs = (f"logs in {out_dir}: {', '.join(p.name for p in written)}" if written
+            else f"no logs in {out_dir}")
     click.echo(f"bridge run: {ctl.get('counts', {}).get('enabled_cycles', 0)} controlled cycles, "
-               f"controller: {ctl.get('reason', 'no report')}; logs in {out_dir} "
-               f"(pals report {Path(out_dir) / 'bus.mcap'})")
+               f"controller: {ctl.get('reason', 'no report')}; {logs}"
+               + (f" (pals report {report})" if report else ""))
     if summary["exit_code"]:
         raise SystemExit(summary["exit_code"])

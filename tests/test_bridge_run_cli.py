@@ -158,13 +158,24 @@ def test_run_clock_follows_syncs_and_the_wall_clock_when_they_stop():
 
 # -- what the command prints --------------------------------------------------------------------
 
-def test_off_a_terminal_the_output_is_the_one_summary_line(tmp_path):
+@pytest.mark.parametrize("formats, report", [
+    ([".mcap"], "bus.mcap"),
+    ([".log", ".mcap"], "bus.mcap"),  # the MCAP has the decoded signals as well
+    ([".asc", ".log"], "bus.asc"),
+])
+def test_off_a_terminal_the_output_is_the_one_summary_line(tmp_path, formats, report):
+    """The line names the files written, and a `pals report` of one that reads."""
     out = tmp_path / "run"
     r = run_cli(["--scheme", "torque", "--plant", "inertia", "--law", "test", "--duration", "0.5",
-                 "--out", str(out), "--format", ".mcap"])
+                 "--out", str(out), *[a for f in formats for a in ("--format", f)]])
     assert r.exit_code == 0, r.output
+    names = ", ".join([f"bus{f}" for f in formats] + ["startup.log"])
     assert r.output == (f"bridge run: 100 controlled cycles, controller: duration reached; logs in "
-                        f"{out} (pals report {out / 'bus.mcap'})\n")
+                        f"{out}: {names} (pals report {out / report})\n")
+    assert sorted(p.name for p in out.iterdir() if p.suffix not in (".json", ".progress")) == \
+        sorted(names.split(", "))
+    rep = CliRunner().invoke(cli, ["report", str(out / report), "--json"])
+    assert rep.exit_code == 0, rep.output
 
 
 def test_progress_line_and_its_reports(tmp_path):
