@@ -3,8 +3,8 @@
 Two 12 s, 2 Hz harmonic cases with the same seed (the same +-3 % perturbation): one of family A
 (the Drake Diagram) with a large rail friction, as candump; one clean of family B (the
 independent paper model), as MCAP through the convert path. Checked: the manifest, that the
-hidden effect is in the signals, that family B agrees with family A where nothing is hidden
-and imports neither the replay nor the rig model, that the logged values sit on the DBC's
+hidden effect is in the signals, that family B agrees with family A where nothing is hidden and
+shows the effect as the Diagram does, that it imports neither the replay nor the rig model, that the logged values sit on the DBC's
 quantization grid (python-can + cantools, not the project's decoder), that ``pals report``
 reads both logs. Whether ``pals residual`` finds the effect is the residual tests' business.
 """
@@ -42,6 +42,7 @@ def corpus(tmp_path_factory):
         "A_rail": RC.family_a(RAIL, params_rail),
         "A_clean": RC.family_a(dataclasses.replace(CLEAN, family="A"), params_clean),
         "B_clean": RC.family_b(CLEAN, params_clean),
+        "B_rail": RC.family_b(dataclasses.replace(RAIL, family="B"), params_rail),
     }
     logs = {"rail": RC.write_log(RAIL, RC.measured(RAIL, truth["A_rail"], {}), out),
             "clean": RC.write_log(CLEAN, RC.measured(CLEAN, truth["B_clean"], {}), out)}
@@ -114,6 +115,17 @@ def test_family_b_agrees_with_the_diagram_where_nothing_is_hidden(corpus):
         nrms = np.sqrt(np.mean((x - y) ** 2)) / np.std(x)
         assert 0.0 < nrms < 0.10, (name, nrms)
         assert np.corrcoef(x, y)[0, 1] > 0.99, name
+
+
+def test_family_b_hides_the_effect_as_the_diagram_does(corpus):
+    """The same parameter means the same physics in both families: the change rail friction
+    makes to the signals is alike in shape and size."""
+    tr = corpus["truth"]
+    for name in ("sprung_acceleration_m_s2", "suspension_deflection_m", "hss_speed_rad_s"):
+        da = _settled(tr["A_rail"], name) - _settled(tr["A_clean"], name)
+        db = _settled(tr["B_rail"], name) - _settled(tr["B_clean"], name)
+        assert np.corrcoef(da, db)[0, 1] > 0.9, name
+        assert np.std(db) == pytest.approx(np.std(da), rel=0.3), name
 
 
 def test_family_b_imports_neither_the_replay_nor_the_rig_model():
