@@ -228,6 +228,41 @@ def print_table(rows: list[dict], summary: dict, elapsed_s: float) -> None:
     print(f"bench wall time {elapsed_s:.0f} s")
 
 
+def print_markdown(rows: list[dict], summary: dict, elapsed_s: float) -> None:
+    """The confusion table and the summary as Markdown (for docs/residual.md)."""
+    print("| log | hidden | first finding | found | magnitude error | error before -> after | cut | spurious "
+          "| wall [s] | CPU [s] | right |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        hidden = "clean" if r["effect"] is None else \
+            f"{r['effect']} {', '.join(f'{v:.4g}' for v in r['true'].values())}"
+        if not r["ok"]:
+            print(f"| {r['name']} | {hidden} | failed: {r['error'][:60]} | | | | | | {r['wall_s']:.0f} | | no |")
+            continue
+        first = r["findings"][0]["effect"] + _channel(r["findings"][0]) if r["findings"] else "none"
+        cut = "-" if r.get("cut") is None else f"{100 * r['cut']:.0f} %"
+        print(f"| {r['name']} | {hidden} | {first} | {_fmt(r.get('found'), '.4g')} | {_pct(r.get('magnitude_error'))} "
+              f"| {_fmt(r.get('error_before'))} -> {_fmt(r.get('error_after'))} | {cut} "
+              f"| {', '.join(r.get('spurious', [])) or '-'} | {r['wall_s']:.0f} | {r['cpu_s']:.0f} "
+              f"| {'yes' if r['right'] else 'no'} |")
+    s = summary
+
+    def pct(x):
+        return "-" if x is None else f"{100 * x:.0f} %"
+
+    print()
+    print(f"- right: {pct(s['right_rate'])} of {s['effect_logs']} effect logs (goal >= 90 %); named first "
+          f"{pct(s['named_first_rate'])}, magnitude within +-25 % {pct(s['magnitude_within_25pct_rate'])}, "
+          f"error cut >= 60 % {pct(s['cut_60pct_rate'])}, {s['effect_logs_with_spurious']} with a spurious finding")
+    print(f"- clean logs: {s['false_findings_on_clean']} findings in {s['clean_logs_with_findings']} of "
+          f"{s['clean_logs']} (goal 0)")
+    print(f"- never-worse violations: {len(s['never_worse_violations'])} (goal 0); failed runs: "
+          f"{len(s['failed_runs'])}")
+    print(f"- wall per log mean {_fmt(s['wall_s_mean'], '.0f')} s, max {_fmt(s['wall_s_max'], '.0f')} s; CPU per "
+          f"log mean {_fmt(s['cpu_s_mean'], '.0f')} s, per 50 s log at most {_fmt(s['cpu_s_per_50s_log_max'], '.0f')} s "
+          f"(goal <= 30 s per 50 s log)")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description="pals residual on the residual corpus: the confusion table")
     ap.add_argument("--corpus", default="/tmp/pals_corpus", help="corpus directory (generated if missing)")
@@ -236,7 +271,17 @@ def main(argv=None) -> int:
     ap.add_argument("--only", default="", help="comma-separated log names")
     ap.add_argument("--timeout", type=float, default=DEFAULT_TIMEOUT_S, help="seconds per CLI run")
     ap.add_argument("--json", action="store_true", help="print the results document as JSON")
+    ap.add_argument("--results", metavar="FILE", help="print the table of a saved results document "
+                    "(bench_results.json) without running anything")
+    ap.add_argument("--markdown", action="store_true", help="the table as Markdown")
     args = ap.parse_args(argv)
+    if args.results:
+        doc = json.loads(Path(args.results).read_text())
+        rows = doc["logs"]
+        (print_markdown if args.markdown else print_table)(rows, summarise(rows) | {
+            "load_average_1min": doc["summary"].get("load_average_1min", float("nan"))},
+            doc.get("bench_wall_s", float("nan")))
+        return 0
     jobs = max(1, min(args.jobs, 2))
     t0 = time.perf_counter()
     say = (lambda m: print(m, file=sys.stderr, flush=True)) if args.json else (lambda m: print(m, flush=True))
@@ -273,7 +318,7 @@ def main(argv=None) -> int:
         print(json.dumps(result, indent=1))
     else:
         print()
-        print_table(rows, summary, elapsed)
+        (print_markdown if args.markdown else print_table)(rows, summary, elapsed)
     return 0
 
 
