@@ -1679,9 +1679,14 @@ def _build_log(path, channels, schemas, metadata, warnings, profile, n_messages,
         log_times = ch.log_times()
         if ch.topic == RAW_CAN_TOPIC:
             if ch.plan is not None:
-                records, bad = ch.plan.records([p for piece in ch.pieces for p in (
-                    piece if isinstance(piece, list) else
-                    [row[_HEAD_LEN:].tobytes() for row in piece])])
+                payloads = [p for piece in ch.pieces for p in (
+                    piece if isinstance(piece, list) else [row[_HEAD_LEN:].tobytes() for row in piece])]
+                ch.pieces = []
+                cols = _raw_can_protobuf_columns(payloads)
+                if cols is not None:
+                    raw_can = pd.DataFrame(cols)
+                    continue
+                records, bad = ch.plan.records(payloads)
                 if bad:
                     warnings.append(f"{path}: {bad} undecodable protobuf messages on {ch.topic} skipped")
             else:
@@ -1792,6 +1797,52 @@ def _json_columns_py(path: str, ch: _Channel, warnings: list[str]) -> "dict[str,
         except (TypeError, ValueError):
             warnings.append(f"{path}: field {k} of {ch.topic} is not numeric, skipped")
     return cols
+
+
+def _raw_can_protobuf_columns(payloads: list[bytes]) -> "dict[str, Any] | None":
+    """The ``raw_can`` columns of protobuf frames in the writer's field order (the 22 bytes of
+    fixed fields, channel, data: see ``_raw_can_protobuf``), with whole arrays; None when a
+    payload is laid out otherwise (another writer: decoded field by field)."""
+    import numpy as np
+
+    n = len(payloads)
+    if not n:
+        return None
+    lens = np.fromiter(map(len, payloads), np.int64, n)
+    if lens.min() < _RAW_PB_HEAD.size + 4:
+        return None
+    joined = b"".join(payloads)
+    arr = np.frombuffer(joined, np.uint8)
+    at = np.cumsum(lens) - lens
+    for offset, tag in ((0, 0x09), (9, 0x15), (14, 0x18), (16, 0x28), (18, 0x30), (20, 0x38), (22, 0x42)):
+        if not (arr[at + offset] == tag).all():
+            return None
+    if (arr[at + 15] > 0x7F).any() or (arr[at + 23] > 0x7F).any() or (
+            arr[at[:, None] + np.array([17, 19, 21])] > 1).any():  # 1-byte varints, bools
+        return None
+    chan_len = arr[at + 23].astype(np.int64)
+    data_at = at + 24 + chan_len
+    if (data_at + 2 > at + lens).any() or not (arr[data_at] == 0x22).all():
+        return None
+    data_len = arr[data_at + 1].astype(np.int64)
+    if (data_len > 0x7F).any() or not (26 + chan_len + data_len == lens).all():
+        return None
+
+    def field(offset: int, size: int, dtype: str):
+        return np.ascontiguousarray(arr[(at + offset)[:, None] + np.arange(size)]).view(dtype).reshape(-1)
+
+    names: dict[bytes, str] = {}
+    channel = []
+    for a, k in zip((at + 24).tolist(), chan_len.tolist()):
+        key = joined[a:a + k]
+        name = names.get(key)
+        if name is None:
+            name = names[key] = key.decode("utf-8", "replace")
+        channel.append(name)
+    data = [joined[a:a + k] for a, k in zip((data_at + 2).tolist(), data_len.tolist())]
+    return {"time_s": field(1, 8, "<f8"), "arbitration_id": field(10, 4, "<u4").astype(np.int64),
+            "dlc": arr[at + 15].astype(np.int64), "data": data, "is_extended": arr[at + 17].astype(bool),
+            "is_error": arr[at + 19].astype(bool), "is_remote": arr[at + 21].astype(bool), "channel": channel}
 
 
 def _raw_can_frame(records: list[dict], log_times) -> "pd.DataFrame":
