@@ -588,3 +588,20 @@ def test_the_bus_layout_shows_the_raw_frames_and_the_simulate_layout_the_power()
     for needed in ("sprung_acceleration_m_s2", "suspension_deflection_m", "hss_speed_rad_s", "iq_A",
                    "electromagnetic_torque_Nm"):
         assert any(p.endswith("." + needed) for p in sim) and any(p.endswith("." + needed) for p in bus)
+
+
+@pytest.mark.parametrize("args, encoding", [([], "protobuf"), (["--encoding", "json"], "json")])
+def test_pals_bridge_log_writes_the_encoding_asked(tmp_path, args, encoding):
+    from mcap.reader import make_reader
+
+    from pals_cli.main import cli
+
+    out = tmp_path / "bus.mcap"
+    result = CliRunner().invoke(cli, ["bridge", "log", "--interface", "virtual", "--channel",
+                                      f"fox-{encoding}", "--duration", "0.1", "--out", str(out), *args])
+    assert result.exit_code == 0, result.output
+    with open(out, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert len(summary.channels) >= 5
+    assert {c.message_encoding for c in summary.channels.values()} == {encoding}
+    assert {s.encoding for s in summary.schemas.values()} == {"protobuf" if encoding == "protobuf" else "jsonschema"}
