@@ -42,7 +42,6 @@ import logging
 import math
 import mmap
 import os
-import re
 import stat
 import struct
 import time
@@ -50,6 +49,7 @@ import zlib
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
+from analysis import mcap_protobuf as pb
 from analysis.errors import LogFormatError
 from analysis.schema import TIME, Topic
 
@@ -117,6 +117,12 @@ def topic_json_schema(topic: Topic, signals: Sequence[str] | None = None) -> dic
     }
 
 
+def topic_protobuf_schema(topic: Topic, signals: Sequence[str] | None = None) -> tuple[str, bytes]:
+    """(message name, FileDescriptorSet) of one topic's protobuf channel: ``time_s`` [s] then one
+    double per signal (default: all of the topic's), e.g. ``pals.RigBody`` for ``/rig/body``."""
+    return pb.topic_schema(topic, _select_signals(topic, signals))
+
+
 def _select_signals(topic: Topic, signals: Sequence[str] | None) -> tuple[str, ...]:
     if signals is None:
         return topic.signal_names
@@ -175,86 +181,6 @@ class _UnbufferedFile:
         self._f.close()
 
 
-# -- protobuf: the binary encoding (https://protobuf.dev/programming-guides/encoding/) ------------
-# Every pals message is a proto3 message written with all its fields, in field-number order, so
-# the messages of a channel have one fixed layout (a tag byte before each 8-byte double) and a
-# whole block is one numpy array. The schema is a FileDescriptorSet, what Foxglove and the mcap
-# readers expect of the "protobuf" schema encoding; non-finite values are written as NaN.
-
-#: FieldDescriptorProto.Type numbers (google/protobuf/descriptor.proto)
-_PB_DOUBLE, _PB_FLOAT, _PB_INT64, _PB_UINT64, _PB_INT32, _PB_FIXED64, _PB_FIXED32, _PB_BOOL = range(1, 9)
-_PB_STRING, _PB_BYTES, _PB_UINT32, _PB_ENUM, _PB_SFIXED32, _PB_SFIXED64, _PB_SINT32, _PB_SINT64 = (
-    9, 12, 13, 14, 15, 16, 17, 18)
-_PB_WIRE = {_PB_DOUBLE: 1, _PB_FIXED64: 1, _PB_SFIXED64: 1, _PB_FLOAT: 5, _PB_FIXED32: 5,
-            _PB_SFIXED32: 5, _PB_STRING: 2, _PB_BYTES: 2}  # others: varint (0)
-_PB_PACKAGE = "pals"
-
-
-def _varint(n: int) -> bytes:
-    out = bytearray()
-    while n > 0x7F:
-        out.append((n & 0x7F) | 0x80)
-        n >>= 7
-    out.append(n)
-    return bytes(out)
-
-
-def _pb_tag(number: int, wire: int) -> bytes:
-    return _varint(number << 3 | wire)
-
-
-def _pb_bytes(number: int, data: bytes) -> bytes:
-    return _pb_tag(number, 2) + _varint(len(data)) + data
-
-
-def _pb_descriptor_set(full_name: str, fields: Sequence[tuple[str, int]]) -> bytes:
-    """A FileDescriptorSet of one proto3 message ``full_name`` whose fields are ``(name, type)``,
-    numbered from 1 in order."""
-    package, _, name = full_name.rpartition(".")
-    message = _pb_bytes(1, name.encode())
-    for number, (field_name, field_type) in enumerate(fields, 1):
-        message += _pb_bytes(2, _pb_bytes(1, field_name.encode())
-                             + _pb_tag(3, 0) + _varint(number)       # number
-                             + _pb_tag(4, 0) + _varint(1)            # label: optional
-                             + _pb_tag(5, 0) + _varint(field_type))  # type
-    file = (_pb_bytes(1, f"{full_name.replace('.', '/')}.proto".encode()) + _pb_bytes(2, package.encode())
-            + _pb_bytes(4, message) + _pb_bytes(12, b"proto3"))
-    return _pb_bytes(1, file)
-
-
-def protobuf_message_name(topic_name: str) -> str:
-    """Fully qualified protobuf message name of a topic: ``/rig/body`` -> ``pals.RigBody``."""
-    parts = [p for p in re.split(r"[^0-9A-Za-z]+", topic_name) if p]
-    return _PB_PACKAGE + "." + "".join(p[:1].upper() + p[1:] for p in parts)
-
-
-def topic_protobuf_schema(topic: Topic, signals: Sequence[str] | None = None) -> tuple[str, bytes]:
-    """(message name, FileDescriptorSet) of one topic: ``time_s`` [s] then one double per signal
-    (the signal names carry their units)."""
-    chosen = _select_signals(topic, signals)
-    return (protobuf_message_name(topic.name),
-            _pb_descriptor_set(protobuf_message_name(topic.name), [(n, _PB_DOUBLE) for n in (TIME, *chosen)]))
-
-
-#: /can/raw in protobuf: (name, type) in field-number order; on the wire the fixed-size fields come
-#: first, then channel, then data (any field order is valid protobuf), so only the end varies
-_RAW_CAN_PB_NAME = "pals.can.RawFrame"
-_RAW_CAN_PB_FIELDS = (("time_s", _PB_DOUBLE), ("arbitration_id", _PB_FIXED32), ("dlc", _PB_UINT32),
-                      ("data", _PB_BYTES), ("is_extended", _PB_BOOL), ("is_error", _PB_BOOL),
-                      ("is_remote", _PB_BOOL), ("channel", _PB_STRING))
-# the 22 bytes before the channel: tag, value for time_s, arbitration_id, dlc, the three flags
-_RAW_PB_HEAD = struct.Struct("<BdBIBBBBBBBB")
-
-
-def _raw_can_protobuf(time_s: float, arbitration_id: int, data: bytes, dlc: int, is_extended: bool,
-                      is_error: bool, is_remote: bool, channel: str) -> bytes:
-    if not 0 <= dlc < 128 or len(data) >= 128:
-        raise ValueError(f"CAN frame dlc {dlc} / {len(data)} data bytes: at most 127")
-    return (_RAW_PB_HEAD.pack(0x09, time_s, 0x15, arbitration_id & 0xFFFFFFFF, 0x18, dlc,
-                              0x28, bool(is_extended), 0x30, bool(is_error), 0x38, bool(is_remote))
-            + _pb_bytes(8, channel.encode()) + _pb_bytes(4, data))
-
-
 class _Layout:
     """The fixed record layout of one protobuf topic channel: record head, then per field its tag
     and double. ``dtype`` views a record (``itemsize`` bytes) with fields ``log_time``,
@@ -267,7 +193,7 @@ class _Layout:
         payload = bytearray()
         offsets = []
         for number in range(1, len(self.names) + 1):
-            payload += _pb_tag(number, 1)
+            payload += pb.field_key(number, 1)
             offsets.append(_HEAD_LEN + len(payload))
             payload += bytes(8)
         self.payload_size = len(payload)
@@ -401,8 +327,8 @@ class _RawBlock:
         import numpy as np
 
         n = len(rows)
-        chan = _pb_bytes(8, self.chan.encode())
-        data_at = _HEAD_LEN + _RAW_PB_HEAD.size + len(chan) + 2
+        chan = pb.length_delimited(8, self.chan.encode())
+        data_at = _HEAD_LEN + pb.RAW_CAN_HEAD.size + len(chan) + 2
         lens = np.where(self.rtr[rows], 0, self.lens[rows])
         if lens.size and (lens.max() >= 128 or self.lens[rows].max() >= 128):
             raise ValueError("CAN frame dlc: at most 127")
@@ -581,7 +507,7 @@ class McapLogWriter:
             raise ValueError(f"topic {topic.name} already registered")
         chosen = _select_signals(topic, signals)
         if self.encoding == "protobuf":
-            name, data = topic_protobuf_schema(topic, chosen)
+            name, data = pb.topic_schema(topic, chosen)
             schema_id = self._writer.register_schema(name=name, encoding="protobuf", data=data)
             channel_id = self._writer.register_channel(
                 topic=topic.name, message_encoding="protobuf", schema_id=schema_id)
@@ -626,7 +552,7 @@ class McapLogWriter:
                 packer = self._single_packers[channel_id] = struct.Struct("<" + "Bd" * (len(names) + 1))
             tags = range(0x09, 0x09 + 8 * (len(names) + 1), 8)  # field k: (k << 3) | 1, k <= 15
             if len(names) + 1 > 15:
-                payload = b"".join(_pb_tag(k, 1) + struct.pack("<d", x)
+                payload = b"".join(pb.field_key(k, 1) + struct.pack("<d", x)
                                    for k, x in enumerate([float(time_s), *row], 1))
             else:
                 payload = packer.pack(*(y for pair in zip(tags, [float(time_s), *row]) for y in pair))
@@ -655,8 +581,8 @@ class McapLogWriter:
         if self._raw_can_id is None:
             if self.encoding == "protobuf":
                 schema_id = self._writer.register_schema(
-                    name=_RAW_CAN_PB_NAME, encoding="protobuf",
-                    data=_pb_descriptor_set(_RAW_CAN_PB_NAME, _RAW_CAN_PB_FIELDS))
+                    name=pb.RAW_CAN_NAME, encoding="protobuf",
+                    data=pb.descriptor_set(pb.RAW_CAN_NAME, pb.RAW_CAN_FIELDS))
             else:
                 schema_id = self._writer.register_schema(
                     name=_RAW_CAN_SCHEMA["title"], encoding="jsonschema",
@@ -675,7 +601,7 @@ class McapLogWriter:
         length = len(payload) if dlc is None else int(dlc)
         ns = _ns(time_s)
         if self.encoding == "protobuf":
-            msg = _raw_can_protobuf(float(time_s), int(arbitration_id), payload, length, is_extended,
+            msg = pb.encode_raw_can(float(time_s), int(arbitration_id), payload, length, is_extended,
                                     is_error, is_remote, str(channel))
         else:
             msg = (f'{{"time_s":{float(time_s)!r},"arbitration_id":{int(arbitration_id)},'
@@ -1070,7 +996,7 @@ class _Channel:
                  "skipped_first_ns", "plan")
 
     def __init__(self, topic: str, encoding: str, schema_id: int, keep: bool = True,
-                 plan: "_PbPlan | None" = None):
+                 plan: "pb.Plan | None" = None):
         self.topic, self.encoding, self.schema_id = topic, encoding, schema_id
         self.plan = plan
         self.pieces: list[Any] = []  #: NDJSON fragments, joined with b"\n" at the end (JSON)
@@ -1191,7 +1117,7 @@ def _read_buffer(path: str, buf: Any, include_raw_can: bool) -> McapLog:
             plan = None
             schema = schemas.get(sid)
             if enc == "protobuf" and schema is not None and schema[1] == "protobuf":
-                plan = _PbPlan.from_schema(schema[0], schema[2])
+                plan = pb.Plan.from_schema(schema[0], schema[2])
             channels[cid] = _Channel(topic, enc, sid, keep=include_raw_can or topic != RAW_CAN_TOPIC,
                                      plan=plan)
 
@@ -1447,200 +1373,6 @@ def _vector_chunk(raw: bytes, channels: dict[int, _Channel], start: int = 0):
     return count, latest
 
 
-# -- protobuf reading ------------------------------------------------------------------------
-
-def _read_varint(buf, i: int) -> tuple[int, int]:
-    value = shift = 0
-    while True:
-        if i >= len(buf) or shift > 63:
-            raise ValueError("protobuf varint overruns its message")
-        b = buf[i]
-        i += 1
-        value |= (b & 0x7F) << shift
-        if b < 0x80:
-            return value, i
-        shift += 7
-
-
-def _pb_parse(buf) -> list[tuple[int, int, Any]]:
-    """The fields of one protobuf message on the wire: (number, wire type, value) in order."""
-    out = []
-    i, n = 0, len(buf)
-    while i < n:
-        key, i = _read_varint(buf, i)
-        number, wire = key >> 3, key & 7
-        if wire == 0:
-            value, i = _read_varint(buf, i)
-        elif wire in (1, 5):
-            size = 8 if wire == 1 else 4
-            value, i = bytes(buf[i:i + size]), i + size
-        elif wire == 2:
-            size, i = _read_varint(buf, i)
-            value, i = bytes(buf[i:i + size]), i + size
-        else:
-            raise ValueError(f"protobuf wire type {wire} is not supported")
-        if i > n:
-            raise ValueError("protobuf field overruns its message")
-        out.append((number, wire, value))
-    return out
-
-
-_PB_FIXED_FORMATS = {_PB_DOUBLE: "<d", _PB_FLOAT: "<f", _PB_FIXED32: "<I", _PB_SFIXED32: "<i",
-                     _PB_FIXED64: "<Q", _PB_SFIXED64: "<q"}
-_PB_TEXT = (_PB_STRING, _PB_BYTES)
-
-
-def _pb_value(field_type: int, wire: int, value):
-    """One wire value as the field's Python value (None when the wire type does not fit)."""
-    if field_type in _PB_FIXED_FORMATS:
-        fmt = _PB_FIXED_FORMATS[field_type]
-        return struct.unpack(fmt, value)[0] if wire == (1 if fmt[1] in "dQq" else 5) else None
-    if field_type in _PB_TEXT:
-        if wire != 2:
-            return None
-        return value.decode("utf-8", "replace") if field_type == _PB_STRING else value
-    if wire != 0:
-        return None
-    if field_type in (_PB_SINT32, _PB_SINT64):
-        return (value >> 1) ^ -(value & 1)
-    if field_type == _PB_BOOL:
-        return bool(value)
-    if field_type in (_PB_INT32, _PB_INT64, _PB_ENUM) and value >= 1 << 63:
-        return value - (1 << 64)
-    return value
-
-
-def _pb_default(field_type: int):
-    return "" if field_type == _PB_STRING else b"" if field_type == _PB_BYTES else (
-        False if field_type == _PB_BOOL else 0)
-
-
-class _PbPlan:
-    """How to decode the messages of one protobuf channel, from its schema (a FileDescriptorSet).
-
-    ``fields``: (name, number, type) of the message's singular scalar fields, in declaration
-    order. Messages of pals's fixed layout (every field a double, written in number order with
-    its tag: ``fixed_size`` bytes) are decoded as one numpy array; any other protobuf message
-    field by field.
-    """
-
-    def __init__(self, fields: list[tuple[str, int, int]]):
-        import numpy as np
-
-        self.fields = fields
-        self.fixed_size = None
-        if fields and all(t == _PB_DOUBLE for _n, _num, t in fields):
-            order = sorted(fields, key=lambda f: f[1])
-            tag_at, tags, offsets, at = [], [], [], 0
-            for _name, number, _t in order:
-                tag = _pb_tag(number, 1)
-                tag_at.extend(range(at, at + len(tag)))
-                tags.extend(tag)
-                offsets.append(at + len(tag))
-                at += len(tag) + 8
-            self.fixed_size = at
-            self.tag_at, self.tags = np.array(tag_at), np.array(tags, np.uint8)
-            self.dtype = np.dtype({"names": [f[0] for f in order], "formats": ["<f8"] * len(order),
-                                   "offsets": offsets, "itemsize": at})
-
-    @classmethod
-    def from_schema(cls, name: str, data: bytes) -> "_PbPlan | None":
-        """The plan of message ``name`` (fully qualified) of a FileDescriptorSet; None if absent."""
-        try:
-            for number, _w, file in _pb_parse(data):
-                if number != 1:
-                    continue
-                parts = _pb_parse(file)
-                package = next((v.decode() for k, w, v in parts if k == 2 and w == 2), "")
-                for k, w, message in parts:
-                    if k != 4 or w != 2:
-                        continue
-                    desc = _pb_parse(message)
-                    short = next((v.decode() for kk, ww, v in desc if kk == 1 and ww == 2), "")
-                    if (f"{package}.{short}" if package else short) != name.lstrip("."):
-                        continue
-                    fields = []
-                    for kk, ww, field in desc:
-                        if kk != 2 or ww != 2:
-                            continue
-                        f = {fk: fv for fk, _fw, fv in _pb_parse(field)}
-                        if f.get(4, 1) == 3 or f.get(5) in (None, 10, 11):  # repeated, group, message
-                            continue
-                        fields.append((f.get(1, b"").decode(), int(f.get(3, 0)), int(f[5])))
-                    return cls(fields)
-        except (ValueError, UnicodeDecodeError, KeyError):
-            return None
-        return None
-
-    def matrix_columns(self, mat) -> "dict[str, np.ndarray] | None":
-        """Columns of (n, fixed_size) uint8 message bytes (or (n, 31 + fixed_size): whole message
-        records), or None unless every message has the layout."""
-        import numpy as np
-
-        if self.fixed_size is None or mat.shape[1] not in (self.fixed_size, _HEAD_LEN + self.fixed_size):
-            return None
-        head = mat.shape[1] - self.fixed_size  # whole records (the vectorized path) or payloads
-        if mat.shape[0] and not (mat[:, head + self.tag_at] == self.tags).all():
-            return None
-        dtype = self.dtype if not head else np.dtype({
-            "names": self.dtype.names, "formats": ["<f8"] * len(self.dtype.names),
-            "offsets": [head + off for _dt, off in self.dtype.fields.values()],
-            "itemsize": head + self.fixed_size})
-        rec = np.ascontiguousarray(mat).reshape(-1).view(dtype)
-        return {name: np.array(rec[name]) for name in dtype.names}
-
-    def records(self, payloads: list[bytes]) -> tuple[list[dict[str, Any]], int]:
-        """Field-by-field decode: one dict per decodable message (proto3 defaults for absent
-        fields), and the count of undecodable ones."""
-        by_number = {num: (name, t) for name, num, t in self.fields}
-        defaults = {name: _pb_default(t) for name, _num, t in self.fields}
-        out, bad = [], 0
-        for p in payloads:
-            try:
-                rec = dict(defaults)
-                for number, wire, value in _pb_parse(p):
-                    spec = by_number.get(number)
-                    if spec is not None:
-                        v = _pb_value(spec[1], wire, value)
-                        if v is not None:
-                            rec[spec[0]] = v
-                out.append(rec)
-            except (ValueError, struct.error):
-                bad += 1
-        return out, bad
-
-    def columns(self, pieces, path: str, topic: str, warnings: list[str]) -> "dict[str, np.ndarray]":
-        """Numeric columns of a channel's pieces (uint8 matrices of the fixed layout, or lists of
-        payloads), in piece order."""
-        import numpy as np
-
-        parts: list[dict[str, np.ndarray]] = []
-        bad = 0
-        for piece in pieces:
-            cols = None
-            if isinstance(piece, list) and self.fixed_size is not None and piece and all(
-                    len(p) == self.fixed_size for p in piece):
-                piece = np.frombuffer(b"".join(piece), np.uint8).reshape(len(piece), -1)
-            if not isinstance(piece, list):
-                cols = self.matrix_columns(piece)
-                if cols is None:
-                    piece = [row[piece.shape[1] - self.fixed_size:].tobytes() for row in piece]
-            if cols is None:
-                records, nbad = self.records(piece)
-                bad += nbad
-                cols = {}
-                for name, _num, t in self.fields:
-                    if t in _PB_TEXT:
-                        continue
-                    cols[name] = np.array([float(r[name]) for r in records], dtype=float)
-            parts.append(cols)
-        if bad:
-            warnings.append(f"{path}: {bad} undecodable protobuf messages on {topic} skipped")
-        names = [name for name, _num, t in self.fields if t not in _PB_TEXT]
-        return {name: np.concatenate([p[name] for p in parts]) if parts else np.zeros(0)
-                for name in names}
-
-
 def _schema_numbers(schema: tuple[str, str, bytes] | None) -> list[str]:
     """The numeric properties a JSON schema declares, in its order ([] if none or not JSON)."""
     if schema is None or schema[1] != "jsonschema":
@@ -1682,7 +1414,7 @@ def _build_log(path, channels, schemas, metadata, warnings, profile, n_messages,
                 payloads = [p for piece in ch.pieces for p in (
                     piece if isinstance(piece, list) else [row[_HEAD_LEN:].tobytes() for row in piece])]
                 ch.pieces = []
-                cols = _raw_can_protobuf_columns(payloads)
+                cols = pb.raw_can_columns(payloads)
                 if cols is not None:
                     raw_can = pd.DataFrame(cols)
                     continue
@@ -1797,52 +1529,6 @@ def _json_columns_py(path: str, ch: _Channel, warnings: list[str]) -> "dict[str,
         except (TypeError, ValueError):
             warnings.append(f"{path}: field {k} of {ch.topic} is not numeric, skipped")
     return cols
-
-
-def _raw_can_protobuf_columns(payloads: list[bytes]) -> "dict[str, Any] | None":
-    """The ``raw_can`` columns of protobuf frames in the writer's field order (the 22 bytes of
-    fixed fields, channel, data: see ``_raw_can_protobuf``), with whole arrays; None when a
-    payload is laid out otherwise (another writer: decoded field by field)."""
-    import numpy as np
-
-    n = len(payloads)
-    if not n:
-        return None
-    lens = np.fromiter(map(len, payloads), np.int64, n)
-    if lens.min() < _RAW_PB_HEAD.size + 4:
-        return None
-    joined = b"".join(payloads)
-    arr = np.frombuffer(joined, np.uint8)
-    at = np.cumsum(lens) - lens
-    for offset, tag in ((0, 0x09), (9, 0x15), (14, 0x18), (16, 0x28), (18, 0x30), (20, 0x38), (22, 0x42)):
-        if not (arr[at + offset] == tag).all():
-            return None
-    if (arr[at + 15] > 0x7F).any() or (arr[at + 23] > 0x7F).any() or (
-            arr[at[:, None] + np.array([17, 19, 21])] > 1).any():  # 1-byte varints, bools
-        return None
-    chan_len = arr[at + 23].astype(np.int64)
-    data_at = at + 24 + chan_len
-    if (data_at + 2 > at + lens).any() or not (arr[data_at] == 0x22).all():
-        return None
-    data_len = arr[data_at + 1].astype(np.int64)
-    if (data_len > 0x7F).any() or not (26 + chan_len + data_len == lens).all():
-        return None
-
-    def field(offset: int, size: int, dtype: str):
-        return np.ascontiguousarray(arr[(at + offset)[:, None] + np.arange(size)]).view(dtype).reshape(-1)
-
-    names: dict[bytes, str] = {}
-    channel = []
-    for a, k in zip((at + 24).tolist(), chan_len.tolist()):
-        key = joined[a:a + k]
-        name = names.get(key)
-        if name is None:
-            name = names[key] = key.decode("utf-8", "replace")
-        channel.append(name)
-    data = [joined[a:a + k] for a, k in zip((data_at + 2).tolist(), data_len.tolist())]
-    return {"time_s": field(1, 8, "<f8"), "arbitration_id": field(10, 4, "<u4").astype(np.int64),
-            "dlc": arr[at + 15].astype(np.int64), "data": data, "is_extended": arr[at + 17].astype(bool),
-            "is_error": arr[at + 19].astype(bool), "is_remote": arr[at + 21].astype(bool), "channel": channel}
 
 
 def _raw_can_frame(records: list[dict], log_times) -> "pd.DataFrame":
