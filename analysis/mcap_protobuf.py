@@ -217,7 +217,7 @@ class Plan:
                             continue
                         fields.append((f.get(1, b"").decode(), int(f.get(3, 0)), int(f[5])))
                     return cls(fields)
-        except (ValueError, UnicodeDecodeError, KeyError):
+        except (ValueError, UnicodeDecodeError, KeyError, AttributeError, TypeError):  # not a descriptor
             return None
         return None
 

@@ -556,3 +556,27 @@ def test_an_unknown_message_encoding_is_a_value_error(tmp_path):
     with pytest.raises(ValueError, match="unknown message encoding 'cbor'"):
         McapLogWriter(tmp_path / "x.mcap", encoding="cbor")
     assert not list(tmp_path.iterdir())
+
+
+def test_garbage_protobuf_schemas_and_messages_are_warnings_not_crashes(tmp_path):
+    from mcap.writer import Writer
+
+    from analysis.mcap_io import topic_protobuf_schema
+
+    name, data = topic_protobuf_schema(BODY)
+    path = tmp_path / "garbage.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start()
+        good = w.register_channel(BODY.name, "protobuf", w.register_schema(name, "protobuf", data))
+        junk = w.register_channel(DRIVE.name, "protobuf", w.register_schema("pals.X", "protobuf", b"\xff\xff\x0a"))
+        for i in range(4):
+            ok = b"".join(bytes([8 * k + 9]) + np.float64(i + k).tobytes() for k in range(4))
+            w.add_message(good, i, ok if i != 2 else b"\x09\x00\x00", i)  # message 2: cut inside a double
+            w.add_message(junk, i, b"\xff" * 7, i)
+        w.finish()
+    log = read_mcap(path)
+    assert log.topics[BODY.name][TIME].tolist() == [0.0, 1.0, 3.0]
+    assert log.topics[BODY.name]["sprung_acceleration_m_s2"].tolist() == [3.0, 4.0, 6.0]
+    assert any("1 undecodable protobuf messages on /rig/body" in x for x in log.warnings)
+    assert any(f"channel {DRIVE.name}: protobuf without a readable schema" in x for x in log.warnings)
