@@ -181,6 +181,10 @@ class _UnbufferedFile:
         self._f.close()
 
 
+# -- message records -----------------------------------------------------------------------------
+# A protobuf topic message has every field, in field order (analysis.mcap_protobuf), so each of a
+# channel's records has one size and a block of samples is one numpy array, record heads included.
+
 class _Layout:
     """The fixed record layout of one protobuf topic channel: record head, then per field its tag
     and double. ``dtype`` views a record (``itemsize`` bytes) with fields ``log_time``,

@@ -40,7 +40,7 @@ sys.path.insert(0, {repo!r})
 import numpy as np
 from analysis.mcap_io import McapLogWriter, read_mcap
 from analysis.schema import TOPICS_BY_NAME
-import pandas, pyarrow.json, zstandard  # the reader's lazy imports: start-up, not reading
+import pandas, pyarrow.json, zstandard, mcap.writer, mcap.records  # lazy imports: start-up
 
 what, src, out, encoding = {what!r}, {src!r}, {out!r}, {encoding!r}
 if what == "write":
