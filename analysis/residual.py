@@ -95,7 +95,7 @@ def spectrum(x, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
 
 def effective_samples(x, max_lag: int | None = None) -> float:
     """N / (1 + 2 sum r(k)) over the initial positive autocorrelation (Bartlett): how many
-    independent samples a correlated residual is worth (for the BIC of ``analysis.calibrate``)."""
+    independent samples a correlated residual is worth (for the tests and priors of ``drake_systems.identify``)."""
     x = np.asarray(x, float)
     n = x.size
     if n < 4:
@@ -249,8 +249,10 @@ def write_figures(directory: str | os.PathLike, before: Mapping[str, SignalDiagn
     return paths
 
 
-def write_candidate_figure(directory: str | os.PathLike, rows: list[dict], min_score: float) -> str:
-    """Bar chart of every candidate's held-out score per greedy round (accepted ones marked)."""
+def write_candidate_figure(directory: str | os.PathLike, rows: list[dict], min_score: float,
+                           min_rms_reduction: float = 0.0) -> str:
+    """Bar chart of every candidate's score per greedy round (accepted ones marked): the held-out
+    score of the judged candidates, the screening score of the others."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -270,11 +272,11 @@ def write_candidate_figure(directory: str | os.PathLike, rows: list[dict], min_s
         ax.barh(y, scores, color=colours)
         ax.set_yticks(y, [f"{r['effect']} (dRMS {r.get('rms_reduction', float('nan')):.3f})" for r in sel], fontsize=7)
         ax.axvline(min_score, color="k", ls="--", lw=0.7)
-        ax.set_xlabel("held-out score (relative reduction of squared error)")
+        ax.set_xlabel("score (relative reduction of squared error; held-out for the judged)")
         ax.set_title(f"round {rnd}")
         ax.invert_yaxis()
     fig.suptitle("Candidate effects: held-out score per greedy round (red: accepted, which also needs "
-                 f"score >= {min_score:g}, dRMS >= 0.01 and dBIC < 0; scores below -0.5 drawn at -0.5)",
+                 f"score >= {min_score:g}, dRMS >= {min_rms_reduction:g} and dBIC < 0; scores below -0.5 drawn at -0.5)",
                  fontsize=9)
     path = os.path.join(os.fspath(directory), "residual_candidates.png")
     fig.savefig(path, dpi=90)

@@ -48,7 +48,7 @@ MIN_BLOCK_S = 0.25
 #: relative reduction of the held-out squared error ...
 MIN_SCORE = 0.25
 #: ... absolute reduction of the held-out RMS normalised residual [1] ...
-MIN_RMS_REDUCTION = 0.01
+MIN_RMS_REDUCTION = 0.003
 #: ... the nested F-test of the added parameter with the effective sample count (p below this),
 #: and a lower BIC (n_eff ln(SSE ratio) + k ln n_eff < 0).
 MAX_P_VALUE = 0.01

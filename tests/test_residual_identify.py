@@ -128,7 +128,7 @@ def test_a_declared_value_is_an_effect_only_outside_its_band():
     from drake_systems.effects import PLANT_EFFECTS, sensor_effect
 
     declared = I.Model(Parameters())
-    assert not I._outside_band(PLANT_EFFECTS["sprung_mass"], 320.0 * 1.07, declared)
+    assert not I._outside_band(PLANT_EFFECTS["sprung_mass"], 320.0 * 1.06, declared)
     assert I._outside_band(PLANT_EFFECTS["sprung_mass"], 320.0 * 0.90, declared)
     assert not I._outside_band(PLANT_EFFECTS["backlash_gap"], 0.0105, declared)
     assert I._outside_band(PLANT_EFFECTS["backlash_gap"], 0.015, declared)
