@@ -1040,13 +1040,18 @@ class _Channel:
         return np.concatenate(parts) if parts else np.zeros(0, np.int64)
 
 
-def _decompress(compression: str, data: memoryview, size: int) -> bytes:
+def _decompress(compression: str, data: memoryview, size: int, contexts: dict) -> bytes:
+    """One chunk's records; ``contexts`` keeps the zstd decompressor of one read (not shared
+    between threads) for its next chunks."""
     if compression == "":
         return bytes(data)
     if compression == "zstd":
-        import zstandard
+        ctx = contexts.get("zstd")
+        if ctx is None:
+            import zstandard
 
-        return zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
+            ctx = contexts["zstd"] = zstandard.ZstdDecompressor()
+        return ctx.decompress(data, max_output_size=size)
     if compression == "lz4":
         import lz4.frame
 
@@ -1105,6 +1110,7 @@ def _read_buffer(path: str, buf: Any, include_raw_can: bool) -> McapLog:
     pos = len(_MAGIC)
     size = len(buf)
     view = memoryview(buf)
+    contexts: dict[str, Any] = {}
 
     def on_schema(b: _Buf) -> None:
         sid = b.u16()
@@ -1169,7 +1175,7 @@ def _read_buffer(path: str, buf: Any, include_raw_can: bool) -> McapLog:
                 compression = b.string()
                 data = b.take(b.u64())
                 try:
-                    raw = _decompress(compression, data, usize)
+                    raw = _decompress(compression, data, usize, contexts)
                     if crc and zlib.crc32(raw) != crc:
                         raise ValueError("CRC mismatch")
                     if len(raw) != usize:
