@@ -20,6 +20,7 @@ import time
 from typing import Any, Mapping
 
 import can
+from can.interfaces.virtual import VirtualBus
 
 from analysis.errors import ConfigError
 from can_bridge.dbc import accepted_lengths, load_dbc
@@ -75,7 +76,10 @@ def make_bus(interface: str = DEFAULT_INTERFACE, channel: str | None = None,
     if interface == "virtual":
         kwargs.setdefault("receive_own_messages", False)
     try:
-        bus = can.Bus(interface=interface, channel=channel, **kwargs)
+        if interface == "virtual":
+            bus = OrderedVirtualBus(channel=channel, **kwargs)
+        else:
+            bus = can.Bus(interface=interface, channel=channel, **kwargs)
     except (can.CanError, OSError, ValueError, ImportError, TypeError) as exc:
         raise ConfigError(f"cannot open CAN bus {interface}/{channel}: {exc}") from None
     if interface == "udp_multicast":
@@ -85,6 +89,41 @@ def make_bus(interface: str = DEFAULT_INTERFACE, channel: str | None = None,
             if fast is not None:
                 return fast
     return bus
+
+
+class OrderedVirtualBus(VirtualBus):
+    """python-can's in-process ``virtual`` bus with one order of frames for every receiver, as on
+    a CAN bus.
+
+    VirtualBus.send copies a frame into the receivers' queues one after the other, unlocked: a
+    node that answers the frame from its own queue can get its answer into a third node's queue
+    first (the logger then saw a cycle's TPDO after the next SYNC, under load). Here a frame
+    reaches every queue of the channel before another send on the channel starts. Receive
+    queues are unbounded (``rx_queue_size=0``, python-can's default): a put never blocks while
+    the lock is held.
+    """
+
+    _locks: dict[Any, threading.Lock] = {}
+    _locks_guard = threading.Lock()
+
+    def __init__(self, channel: Any = "channel-0", **kwargs: Any) -> None:
+        if kwargs.get("rx_queue_size", 0):
+            raise ValueError("OrderedVirtualBus needs unbounded receive queues (rx_queue_size=0)")
+        super().__init__(channel=channel, **kwargs)
+        with self._locks_guard:
+            self._send_lock = self._locks.setdefault(self.channel_id, threading.Lock())
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        with self._send_lock:
+            super().send(msg, timeout)
+
+    def shutdown(self) -> None:
+        super().shutdown()
+        from can.interfaces.virtual import channels
+
+        with self._locks_guard:  # the channel's last bus gone: so is its lock
+            if self.channel_id not in channels:
+                self._locks.pop(self.channel_id, None)
 
 
 #: receive buffer asked for on datagram buses [bytes]: a --lockstep run bursts ~10 k frames/s

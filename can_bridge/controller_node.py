@@ -624,7 +624,10 @@ class ControllerNode:
         """
         cw = CW_SHUTDOWN if clean else CW_QUICK_STOP
         self.command = (0.0, 0.0)
-        wait = min(self.cfg.period_s, 0.01)
+        # lockstep: a clean stop's cycles wait for their TPDOs as the loop's do (the log stays
+        # whole on a loaded machine); a safety stop does not wait on a drive that may be gone
+        lockstep = self.cfg.timing == "lockstep"
+        wait = self.cfg.lockstep_wait_s if clean and lockstep else min(self.cfg.period_s, 0.01)
         # the cycle's RPDO1 was already sent: each stop cycle is SYNC (latches the previous
         # RPDO1), TPDOs, then the stop command; a final SYNC latches the last one.
         for _ in range(self.cfg.stop_cycles if clean else 2):

@@ -58,6 +58,8 @@ MCAP_SUFFIX = ".mcap"
 BLF_CONTAINER_BYTES = 16 * 1024
 MCAP_CHUNK_BYTES = 64 * 1024
 FLUSH_INTERVAL_S = 0.25
+#: at most this long [s] the logger goes on with the frames already received once told to stop
+DRAIN_S = 2.0
 #: raw frames buffered before one block write to MCAP (the per-message path costs ~4x more)
 BATCH_FRAMES = 512
 
@@ -458,7 +460,10 @@ def _rewrite_blf_header(w) -> None:
 
 def log_bus(bus, logger: GatewayLogger, stop, duration_s: float | None = None,
             idle_exit_s: float | None = None) -> dict:
-    """Receive from ``bus`` into ``logger`` until ``stop`` is set (or duration / idle timeout)."""
+    """Receive from ``bus`` into ``logger`` until ``stop`` is set (or duration / idle timeout).
+
+    When ``stop`` is set, the frames the bus has already received are still logged (for at most
+    :data:`DRAIN_S`): a logger behind the bus (a loaded machine) keeps the run's last cycles."""
     t0 = time.monotonic()
     last_frame = t0
     try:
@@ -474,6 +479,13 @@ def log_bus(bus, logger: GatewayLogger, stop, duration_s: float | None = None,
                 break
             if idle_exit_s is not None and now - last_frame >= idle_exit_s:
                 break
+        else:
+            drain_end = time.monotonic() + DRAIN_S
+            while time.monotonic() < drain_end:
+                msg = bus.recv(timeout=0)
+                if msg is None:
+                    break
+                logger.on_message(msg)
     finally:
         summary = logger.close()
     return summary
