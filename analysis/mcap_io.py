@@ -1338,12 +1338,17 @@ def _vector_chunk(raw: bytes, channels: dict[int, _Channel], start: int = 0):
         return None
     cids = arr[cand + 9].astype(np.int64) | (arr[cand + 10].astype(np.int64) << 8)
     text = None
-    perm = np.argsort(cids, kind="stable")
-    ucids, firsts, counts = np.unique(cids[perm], return_index=True, return_counts=True)
+    present = np.flatnonzero(np.bincount(cids)).tolist()
+    if len(present) <= 16:  # a few channels: one mask each is cheaper than a sort
+        groups = [(cid, np.flatnonzero(cids == cid)) for cid in present]
+    else:
+        perm = np.argsort(cids, kind="stable")
+        ucids, firsts, counts = np.unique(cids[perm], return_index=True, return_counts=True)
+        groups = [(cid, perm[i0:i0 + k]) for cid, i0, k in zip(ucids.tolist(), firsts.tolist(), counts.tolist())]
     count, latest = 0, None
-    for cid, i0, k in zip(ucids.tolist(), firsts.tolist(), counts.tolist()):
+    for cid, mine in groups:
         ch = channels[cid]
-        mine = perm[i0:i0 + k]
+        k = mine.size
         pos = cand[mine]
         size = ch.plan.fixed_size if ch.plan is not None else None
         if size is not None and ch.keep and (lengths[mine] == _MSG_HEAD.size + size).all():
