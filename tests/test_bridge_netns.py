@@ -273,9 +273,10 @@ def test_hostile_traffic_during_realtime_run(ns, tmp_path, capsys):
     logger = ns.pals("bridge", "log", *BUS, "--out", str(cap), "--summary", str(tmp_path / "log.json"),
                      "--ready-file", str(tmp_path / "log.ready"))
     wait_for(tmp_path / "log.ready")
-    # wall-clock watchdog 0.3 s (the SYNC-counted RPDO timeout of 3 periods still applies): on
-    # 2 cores the flood's process starves the nodes for tens of ms now and then, and what this
-    # test measures is rejection and counting (the watchdog has its own tests)
+    # wall-clock watchdog 0.3 s (the SYNC-counted RPDO timeout of 3 periods still applies), and
+    # the controller's TPDO timeout as long (15 periods): on 2 cores the flood's process starves
+    # the nodes for tens of ms now and then (stalls of ~100 ms seen under other load), and what
+    # this test measures is rejection and counting (the timeouts have their own tests)
     drive = ns.pals("bridge", "drive", *BUS, *RT, "--rate", "50", "--plant", "inertia",
                     "--sync-timeout", "0.3", "--summary", str(tmp_path / "drive.json"),
                     "--ready-file", str(tmp_path / "drive.ready"))
@@ -284,7 +285,8 @@ def test_hostile_traffic_during_realtime_run(ns, tmp_path, capsys):
     attacker = ns.python(ATTACKER, "60", str(tmp_path / "attack.ready"))
     wait_for(tmp_path / "attack.ready")
     ctl = ns.pals("bridge", "controller", *BUS, *RT, "--rate", "50", "--scheme", "torque",
-                  "--law", "test", "--duration", "3", "--summary", str(tmp_path / "ctl.json"))
+                  "--law", "test", "--duration", "3", "--tpdo-timeout-periods", "15",
+                  "--summary", str(tmp_path / "ctl.json"))
     ctl.communicate(timeout=60)
     attacker.send_signal(signal.SIGINT)
     out, err = attacker.communicate(timeout=30)
