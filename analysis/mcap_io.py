@@ -1186,7 +1186,8 @@ def _read_buffer(path: str, buf: Any, include_raw_can: bool) -> McapLog:
                     continue
                 try:
                     n_messages, last_time_ns = _read_chunk(
-                        raw, channels, on_schema, on_channel, n_messages, last_time_ns)
+                        raw, channels, on_schema, on_channel, n_messages, last_time_ns,
+                        _indexed_offsets(view, next_pos, size))
                 except _Short:
                     warnings.append(lost_at(pos, "corrupt chunk skipped (records overrun the chunk)"))
                     pos = next_pos
@@ -1223,8 +1224,31 @@ def _read_buffer(path: str, buf: Any, include_raw_can: bool) -> McapLog:
     return _build_log(path, channels, schemas, metadata, warnings, profile, n_messages, complete)
 
 
+def _indexed_offsets(view: memoryview, pos: int, size: int) -> "np.ndarray | None":
+    """The message offsets [bytes into the chunk's records] the message index records at
+    ``pos`` (right after their chunk) give, sorted; None when there are none (a file cut short,
+    a writer without them) or they are malformed. Only a hint: the framing checks them."""
+    import numpy as np
+
+    parts = []
+    while pos + 9 <= size and view[pos] == _OP_MESSAGE_INDEX:
+        _op, length = _REC.unpack_from(view, pos)
+        body = pos + 9
+        if length < 6 or body + length > size:
+            return None
+        (pairs,) = _U32.unpack_from(view, body + 2)
+        if pairs % 16 or 6 + pairs > length:
+            return None
+        parts.append(np.frombuffer(bytes(view[body + 6:body + 6 + pairs]), "<u8")[1::2])
+        pos = body + length
+    if not parts:
+        return None
+    return np.sort(np.concatenate(parts).astype(np.int64))  # sorted as signed: bounds checked at the ends
+
+
 def _read_chunk(raw: bytes, channels: dict[int, _Channel], on_schema, on_channel,
-                n_messages: int, last_time_ns: int | None) -> tuple[int, int | None]:
+                n_messages: int, last_time_ns: int | None,
+                offsets: "np.ndarray | None" = None) -> tuple[int, int | None]:
     """Dispatch the records of one decompressed chunk.
 
     The chunk is framed completely before any message is kept, so a chunk whose records overrun
@@ -1240,7 +1264,7 @@ def _read_chunk(raw: bytes, channels: dict[int, _Channel], on_schema, on_channel
             raise _Short()
         (on_channel if op == _OP_CHANNEL else on_schema)(_Buf(view[start + 9:start + 9 + length]))
         start += 9 + length
-    fast = _vector_chunk(raw, channels, start)
+    fast = _vector_chunk(raw, channels, start, offsets)
     if fast is not None:
         count, latest = fast
     else:
@@ -1297,7 +1321,8 @@ def _loop_chunk(raw: bytes, channels: dict[int, _Channel], on_schema, on_channel
 
 
 
-def _vector_chunk(raw: bytes, channels: dict[int, _Channel], start: int = 0):
+def _vector_chunk(raw: bytes, channels: dict[int, _Channel], start: int = 0,
+                  offsets: "np.ndarray | None" = None):
     """numpy framing of a chunk whose records from ``start`` on are all messages of known
     channels, with a JSON-object payload or a protobuf one starting with field 1 as a double
     (pals's layouts).
@@ -1306,7 +1331,8 @@ def _vector_chunk(raw: bytes, channels: dict[int, _Channel], start: int = 0):
     id, and, 31 bytes on, ``{"`` or the tag 0x09. The candidates are accepted only if they chain
     exactly from ``start`` to the chunk's end (each start + 9 + its length is the next start),
     which is then the chunk's one true framing; otherwise None and the caller frames record by
-    record. Each JSON channel's payloads become one NDJSON fragment, one payload a line; a
+    record. The chunk's message indexes (``offsets``), when there, are the candidates tried
+    first: no scan of the chunk. Each JSON channel's payloads become one NDJSON fragment, one payload a line; a
     protobuf channel's fixed-size records one (messages, bytes) matrix.
     """
     import numpy as np
@@ -1316,26 +1342,43 @@ def _vector_chunk(raw: bytes, channels: dict[int, _Channel], start: int = 0):
     if n < start + _HEAD_LEN + 2:
         return None
     arr = np.frombuffer(raw, dtype=np.uint8)
-    cand = np.flatnonzero(arr[start: n - _HEAD_LEN - 1] == _OP_MESSAGE) + start
-    first, second = arr[cand + _HEAD_LEN], arr[cand + _HEAD_LEN + 1]
-    cand = cand[((first == 0x7B) & (second == 0x22)) | (first == 0x09)]  # '{"' or field 1, double
-    cand = cand[(arr[cand + 5] | arr[cand + 6] | arr[cand + 7] | arr[cand + 8]) == 0]
     known = np.zeros(1 << 16, bool)
     known[list(channels)] = True
-    cand = cand[known[arr[cand + 9].astype(np.int64) | (arr[cand + 10].astype(np.int64) << 8)]]
-    if cand.size == 0 or cand[0] != start:
-        return None
 
-    def u64_at(offsets):
-        idx = offsets[:, None] + np.arange(8)
+    def chained(cand):
+        """(cand, lengths, ends) if the candidates frame the chunk from ``start`` exactly."""
+        if cand.size == 0 or cand[0] != start or cand[-1] > n - _HEAD_LEN - 2:
+            return None
+        lengths = arr[cand + 1].astype(np.int64)  # the high 4 bytes are 0 (checked before)
+        for byte in (1, 2, 3):
+            lengths |= arr[cand + 1 + byte].astype(np.int64) << (8 * byte)
+        ends = cand + 9 + lengths
+        if ends[-1] != n or np.any(ends[:-1] != cand[1:]) or np.any(lengths < _MSG_HEAD.size + 2):
+            return None
+        return cand, lengths, ends
+
+    def plausible(cand):
+        """Message opcode, a length below 4 GiB, a known channel."""
+        return ((arr[cand] == _OP_MESSAGE) & ((arr[cand + 5] | arr[cand + 6] | arr[cand + 7] | arr[cand + 8]) == 0)
+                & known[arr[cand + 9].astype(np.int64) | (arr[cand + 10].astype(np.int64) << 8)])
+
+    framed = None
+    if offsets is not None and offsets.size and offsets[0] == start and offsets[-1] <= n - _HEAD_LEN - 2:
+        if plausible(offsets).all():
+            framed = chained(offsets)
+    if framed is None:
+        cand = np.flatnonzero(arr[start: n - _HEAD_LEN - 1] == _OP_MESSAGE) + start
+        first, second = arr[cand + _HEAD_LEN], arr[cand + _HEAD_LEN + 1]
+        cand = cand[((first == 0x7B) & (second == 0x22)) | (first == 0x09)]  # '{"' or field 1, double
+        framed = chained(cand[plausible(cand)])
+    if framed is None:
+        return None
+    cand, lengths, ends = framed
+
+    def u64_at(at):
+        idx = at[:, None] + np.arange(8)
         return np.ascontiguousarray(arr[idx]).view("<u8").reshape(-1)
 
-    lengths = arr[cand + 1].astype(np.int64)  # the high 4 bytes are 0 (filtered above)
-    for byte in (1, 2, 3):
-        lengths |= arr[cand + 1 + byte].astype(np.int64) << (8 * byte)
-    ends = cand + 9 + lengths
-    if ends[-1] != n or np.any(ends[:-1] != cand[1:]) or np.any(lengths < _MSG_HEAD.size + 2):
-        return None
     cids = arr[cand + 9].astype(np.int64) | (arr[cand + 10].astype(np.int64) << 8)
     text = None
     present = np.flatnonzero(np.bincount(cids)).tolist()

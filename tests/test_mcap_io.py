@@ -580,3 +580,28 @@ def test_garbage_protobuf_schemas_and_messages_are_warnings_not_crashes(tmp_path
     assert log.topics[BODY.name]["sprung_acceleration_m_s2"].tolist() == [3.0, 4.0, 6.0]
     assert any("1 undecodable protobuf messages on /rig/body" in x for x in log.warnings)
     assert any(f"channel {DRIVE.name}: protobuf without a readable schema" in x for x in log.warnings)
+
+
+@pytest.mark.parametrize("encoding", ENCODINGS)
+def test_the_message_indexes_frame_the_chunks_and_a_wrong_one_is_only_a_hint(tmp_path, monkeypatch, encoding):
+    import analysis.mcap_io as mio
+
+    path = tmp_path / "two.mcap"
+    t, v = _signals(1200, len(BODY.signals), seed=4)
+    with McapLogWriter(path, chunk_size=4096, encoding=encoding) as w:
+        w.add_topic(BODY)
+        w.add_topic(DRIVE, ["iq_A"])
+        w.write_block(BODY.name, t, v)
+        w.write_block(DRIVE.name, t[::3] + 1e-4, v[::3, :1])
+    given = []
+    indexed = mio._indexed_offsets
+    monkeypatch.setattr(mio, "_indexed_offsets", lambda *a: given.append(indexed(*a)) or given[-1])
+    ref = read_mcap(path)
+    assert len(given) > 10 and all(g is not None and g.size for g in given)  # every chunk has them
+    for hint in (lambda *a: None, lambda *a: indexed(*a) + 1, lambda *a: indexed(*a)[::2]):
+        monkeypatch.setattr(mio, "_indexed_offsets", hint)  # none, off by one byte, half of them
+        log = read_mcap(path)
+        assert log.warnings == [] and log.message_count == ref.message_count == 1200 + 400
+        for name in (BODY.name, DRIVE.name):
+            assert log.topics[name].equals(ref.topics[name])
+    np.testing.assert_array_equal(ref.topics[BODY.name][list(BODY.signal_names)].to_numpy(), v)
