@@ -160,15 +160,16 @@ def test_pals_model_shows_every_range():
 
 def test_no_backlash_is_inside_the_range_and_works():
     """alpha = 0 closes the range [0, pi): the controller summary's A/alpha is then infinite and
-    the dead zone's describing function 1 (a shaft without gap), not a ZeroDivisionError."""
+    the dead zone's describing function 1 (a shaft without gap), not a ZeroDivisionError; JSON
+    has no infinity, so the document says null there."""
     result = _invoke(["model", "--controller", "--json", "--set", "backlash_half_gap_rad=0"])
     assert result.exit_code == 0, result.output
     eps = json.loads(result.output)["epsilon"]
-    assert eps["a_over_alpha_interval"] == [math.inf, math.inf]
+    assert eps["a_over_alpha_interval"] == [None, None]
     assert eps["describing_function_interval"] == [1.0, 1.0]
 
 
-# -- the cases of the issue -----------------------------------------------------------------------
+# -- the reported cases -------------------------------------------------------------------------
 
 @pytest.mark.parametrize("args,needle", [
     (["--set", "gearbox_ratio=0"], "gearbox_ratio = 0 is outside its range (0, 1000]"),
