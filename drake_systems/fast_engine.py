@@ -274,6 +274,13 @@ def _write_index(params: Parameters, update: dict) -> None:
         log.warning("fast engine index %s not written (%s): the next run generates the engine again", path, exc)
 
 
+def is_warm(params: Parameters) -> bool:
+    """Whether the engine of ``params`` is generated and indexed already (a run starts without
+    the generation and compile a new parameter set costs)."""
+    entry = _read_index(params).get("module")
+    return bool(entry) and Path(entry["path"]).is_file()
+
+
 def _import_file(path: str, name: str):
     spec = importlib.util.spec_from_file_location(name, path)
     module = importlib.util.module_from_spec(spec)

@@ -53,7 +53,9 @@ def make_config(scheme: str, road: str, duration_s: float | None, set_items, see
     overrides = parse_set(set_items)
     if model_file is not None and not Path(model_file).is_file():
         raise ConfigError(f"--model {model_file}: no such file")
-    engine = engine or "fast"
+    engine = engine or "auto"
+    if engine == "auto":
+        engine = _auto_engine(model_file, overrides)
     config = SimulationConfig(scheme=scheme, road=spec, duration_s=float(duration_s),
                               overrides=tuple(sorted(overrides.items())), model_file=model_file,
                               engine="fast" if engine == "fast" else "drake",
@@ -68,6 +70,27 @@ def make_config(scheme: str, road: str, duration_s: float | None, set_items, see
     if scheme not in schemes:
         raise ConfigError(f"unknown scheme {scheme!r} (choose {', '.join(schemes)})")
     return config, out_path
+
+
+def _auto_engine(model_file: str | None, overrides: dict) -> str:
+    """``--engine auto``: the fast engine where it starts warm (its module for these parameters
+    generated already) or for the declared model (one generation per installation); Drake's
+    Simulator for a new parameter set, whose generation and compile (~15 s CPU) would cost a
+    short run more than it saves. ``--engine fast`` generates it for any set."""
+    from drake_systems import fast_engine
+    from drake_systems.parameters import Parameters
+
+    if model_file is None and not overrides:
+        return "fast"
+    from drake_systems.simulate import load_parameter_file
+
+    values = dict(load_parameter_file(model_file)) if model_file else {}
+    values.update(overrides)
+    if fast_engine.is_warm(Parameters().with_overrides(values)):
+        return "fast"
+    click.echo("note: engine drake (the fast engine is not generated for this parameter set yet; "
+               "--engine fast generates it, ~15 s once)", err=True)
+    return "drake"
 
 
 class _Progress:
@@ -169,9 +192,10 @@ def complete_road(ctx, param, incomplete: str) -> list[str]:
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of random (ISO 8608) roads.")
 @click.option("--model", "model_file", default=None, metavar="FILE",
               help="JSON parameter file (e.g. edited `pals model --json`); --set applies on top.")
-@click.option("--engine", type=click.Choice(["fast", "drake", "symbolic", "numba"]), default="fast",
+@click.option("--engine", type=click.Choice(["auto", "fast", "drake", "symbolic", "numba"]), default="auto",
               show_default=True,
-              help="fast: the Diagram's equations compiled and its discrete laws stepped at their instants "
+              help="auto: fast for the declared model and every parameter set already generated, drake for a "
+                   "new one (generating it costs ~15 s once: --engine fast does); fast: the Diagram's equations compiled and its discrete laws stepped at their instants "
                    "(drake_systems.fast_engine), every scheme; drake: Drake's Simulator on the Diagram (the "
                    "reference); symbolic / numba: the Simulator with that plant (Drake's SymbolicVectorSystem, "
                    "or its Expressions compiled with numba).")

@@ -180,6 +180,30 @@ def test_cli_default_is_the_fast_engine_and_drake_the_reference(tmp_path):
     assert abs(rms(a) - rms(b)) <= 2e-3 * rms(b)  # the Simulator at its default accuracy 1e-3
 
 
+def test_cli_auto_engine_takes_drake_for_a_new_parameter_set_and_fast_once_it_is_generated(tmp_path, monkeypatch):
+    """`--engine auto` (the default): a parameter set whose engine is not generated runs on the
+    Simulator with one note (its generation would cost a short run more than it saves); after
+    `--engine fast` has generated it, the same set runs fast."""
+    from click.testing import CliRunner
+
+    from analysis.mcap_io import read_mcap
+    from pals_cli.main import cli
+
+    monkeypatch.setenv("PALS_CACHE_DIR", str(tmp_path / "cache"))
+    args = ["simulate", "--scheme", "passive", "--duration", "0.2", "--set", "sprung_mass_kg=317.5"]
+
+    def engine_of(extra, name):
+        result = CliRunner().invoke(cli, args + ["--out", str(tmp_path / name)] + extra)
+        assert result.exit_code == 0, result.output
+        return read_mcap(tmp_path / name).metadata["pals"]["engine"], result.output
+
+    engine, output = engine_of([], "first.mcap")
+    assert engine == "drake" and "note: engine drake" in output
+    assert engine_of(["--engine", "fast"], "generate.mcap")[0] == "fast"
+    engine, output = engine_of([], "warm.mcap")
+    assert engine == "fast" and "note:" not in output
+
+
 def test_fast_engine_rejects_a_drake_plant_choice():
     from analysis.errors import ConfigError
     from drake_systems.simulate import SimulationConfig
