@@ -3,8 +3,10 @@
 The drive tests run :meth:`DriveNode.run` itself on a fake clock with a scripted bus (the
 frames a controller would send, at given times, and the stalls as jumps of the clock while the
 drive waits), so the timing is exact and the tests cannot be disturbed by the machine. The
-controller tests run both nodes as threads on python-can's virtual bus in real time, with the
-stall injected into the controller's own loop (its control law sleeping).
+controller tests run both nodes as threads on python-can's virtual bus in real time, under
+SCHED_FIFO where permitted (other load on the machine otherwise starves the drive's thread: the
+drive then credits its own stall and the injected one makes no quick stop), with the stall
+injected into the controller's own loop (its control law sleeping).
 """
 
 from __future__ import annotations
@@ -200,23 +202,44 @@ class StallingLaw(DeflectionRateLaw):
         return super().step(y)
 
 
+def _fifo(target, *args):
+    """``target`` in a thread under SCHED_FIFO, as `pals bridge` runs its nodes: the only stall
+    these tests see is the one they inject, not other load on the machine (normal scheduling
+    where the right to it is missing)."""
+
+    def run():
+        import os
+
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))  # this thread only
+        except (AttributeError, OSError):
+            pass
+        out.append(target(*args))
+
+    out: list = []
+    th = threading.Thread(target=run, daemon=True)
+    th.start()
+    return th, out
+
+
 def run_pair(law, rate_hz=100.0, duration_s=1.0, **ctl_cfg):
     ch = f"pals-stall-{next(_chan)}"
     dbus, cbus = make_bus("virtual", ch), make_bus("virtual", ch)
     drive = DriveNode(dbus, InertiaPlant(), DriveConfig(period_s=1.0 / rate_hz))
     stop = threading.Event()
-    th = threading.Thread(target=drive.run, args=(stop,), daemon=True)
-    th.start()
+    th, _ = _fifo(drive.run, stop)
     try:
         ctl = ControllerNode(cbus, law, ControllerConfig(rate_hz=rate_hz, timing="realtime",
                                                          duration_s=duration_s, **ctl_cfg))
-        res = ctl.run()
+        tc, res = _fifo(ctl.run)
+        tc.join(60)
     finally:
         stop.set()
         th.join(5)
         dbus.shutdown()
         cbus.shutdown()
-    return res, drive
+    assert res, "the controller did not finish"
+    return res[0], drive
 
 
 def test_controller_recovers_after_its_own_stall_made_the_drive_quick_stop():
