@@ -52,13 +52,17 @@ MIN_RMS_REDUCTION = 0.003
 #: ... the nested F-test of the added parameter with the effective sample count (p below this),
 #: and a lower BIC (n_eff ln(SSE ratio) + k ln n_eff < 0).
 MAX_P_VALUE = 0.01
-#: Two candidates whose held-out squared errors differ by less than this fraction explain the
-#: residual equally well: the finding is "ambiguous" and names both.
+#: Two candidates whose held-out squared errors and gains differ by less than this fraction
+#: explain the residual equally well: the finding is "ambiguous" and names both.
 AMBIGUITY = 0.05
 #: A candidate on a declared non-zero plant value outside the refinement (backlash gap, shaft
 #: stiffness, rotor losses) is an effect only this far (relative) from the declared value; the
 #: refined ones only outside their band (``effects.REFINEMENT``).
 NOMINAL_BAND = 0.10
+#: A refined value this close (relative) to its band's edge after the refinement is one the band
+#: cannot hold: its own candidate needs only a better held-out error (and the BIC and F-test)
+#: when fitted outside the band. No clean corpus log came within 0.9 % of an edge.
+SATURATION = 0.005
 MAX_EFFECTS = 2
 #: Candidates per round refitted nonlinearly with the refinement and judged (the best screened)
 JUDGED = 3
@@ -617,11 +621,33 @@ class Judged:
     delta_bic: float
     p_value: float
     outside_band: bool
+    #: the refinement had pushed this candidate's (refined) value to the edge of its band
+    saturated: bool = False
 
     @property
     def accepted(self) -> bool:
-        return (self.score >= MIN_SCORE and self.rms_reduction >= MIN_RMS_REDUCTION and self.delta_bic < 0
-                and self.p_value < MAX_P_VALUE and self.outside_band)
+        tests = self.delta_bic < 0 and self.p_value < MAX_P_VALUE and self.outside_band
+        if self.saturated:  # the band is already known too narrow: better held-out is enough
+            return tests and self.score > 0 and self.rms_reduction > 0
+        return tests and self.score >= MIN_SCORE and self.rms_reduction >= MIN_RMS_REDUCTION
+
+
+def _saturated(model: Model, declared: Model) -> set[str]:
+    """Refined values within ``SATURATION`` of their band's edge (relative)."""
+    out = set()
+    for r in REFINEMENT:
+        x0 = declared.value(r.name)
+        if x0 and abs(model.value(r.name) / x0 - 1.0) > r.band - SATURATION:
+            out.add(r.name)
+    return out
+
+
+def _ambiguous(best: "Judged", other: "Judged") -> bool:
+    """Two candidates explain the residual equally well: held-out squared errors within
+    ``AMBIGUITY`` of each other and the other's gain at least 1 - ``AMBIGUITY`` x the best's
+    (so two that both gain little over the base are not "equal" for it)."""
+    return (other.held_out <= best.held_out * (1.0 + AMBIGUITY) and best.score > 0
+            and other.score >= (1.0 - AMBIGUITY) * best.score)
 
 
 def _outside_band(effect: Effect, value: float, declared: Model) -> bool:
@@ -636,7 +662,7 @@ def _outside_band(effect: Effect, value: float, declared: Model) -> bool:
 
 
 def judge(ev: Evaluator, cand: Candidate, base: JointFit, ho_base: float, free: Sequence[Free],
-          n_eff: float, declared: Model) -> Judged:
+          n_eff: float, declared: Model, saturated: set[str] = frozenset()) -> Judged:
     """The nonlinear joint fit of a screened candidate (from its linearised solution) and its
     cross-validated score against the base."""
     (par,) = cand.effect.parameters
@@ -649,7 +675,7 @@ def judge(ev: Evaluator, cand: Candidate, base: JointFit, ho_base: float, free: 
     dbic = n_eff * math.log(max(jf.sse, 1e-300) / max(base.sse, 1e-300)) + math.log(n_eff)
     p = f_test(base.sse, jf.sse, 1, len(jf.free), n_eff)
     return Judged(cand.effect, jf, value, cand.score, float(score), ho, float(rms_red), float(dbic), p,
-                  _outside_band(cand.effect, value, declared))
+                  _outside_band(cand.effect, value, declared), par.name in saturated)
 
 
 def find_effects(data: ReplayData, declared: Model | None = None, candidates: Sequence[str] | None = None,
@@ -693,6 +719,9 @@ def find_effects(data: ReplayData, declared: Model | None = None, candidates: Se
     for round_no in range(1, max_effects + 1):
         free = _free_with(ref_free, accepted)
         ho_base = base.lin.cross_validated()
+        saturated = _saturated(base.model, declared) - {a.parameters[0].name for a in accepted}
+        if saturated:
+            say(f"refinement at the edge of its band: {', '.join(sorted(saturated))}")
         todo = [eff for eff in effects if not any(a.label == eff.label for a in accepted)
                 and (round_no == 1 or eff.label in round1[:ROUND2_SCREENED + len(accepted)])]
         with ThreadPoolExecutor(max_workers=WORKERS) as pool:
@@ -704,7 +733,7 @@ def find_effects(data: ReplayData, declared: Model | None = None, candidates: Se
             round1 = [c.effect.label for c in ranked]
         top = [c for c in ranked if c.score > 0][:JUDGED if round_no == 1 else JUDGED - 1]
         with ThreadPoolExecutor(max_workers=WORKERS) as pool:
-            judged = list(pool.map(lambda c: judge(ev, c, base, ho_base, free, n_eff, declared), top))
+            judged = list(pool.map(lambda c: judge(ev, c, base, ho_base, free, n_eff, declared, saturated), top))
         for cand, j in zip(top, judged):
             say(f"round {round_no}: {cand.effect.label:<45s} score {j.score:+.3f}  dRMS {j.rms_reduction:+.4f}  "
                 f"dBIC {j.delta_bic:+.1f}  p {j.p_value:.2g}  value {j.value:.6g}"
@@ -716,7 +745,8 @@ def find_effects(data: ReplayData, declared: Model | None = None, candidates: Se
                          "score": j.score if j else c.score, "rms_reduction": j.rms_reduction if j else c.rms_reduction,
                          "delta_bic": j.delta_bic if j else c.delta_bic, "p_value": j.p_value if j else c.p_value,
                          "parameters": {c.effect.parameters[0].name: j.value if j else c.value},
-                         "outside_band": j.outside_band if j else c.outside_band, "accepted": False})
+                         "outside_band": j.outside_band if j else c.outside_band,
+                         "saturated": bool(j.saturated) if j else False, "accepted": False})
         chosen = None
         for j in [j for j in judged if j.accepted]:
             e_new = ev.error(j.fit.model)
@@ -735,7 +765,7 @@ def find_effects(data: ReplayData, declared: Model | None = None, candidates: Se
         if others:
             ru = {"effect": others[0].effect.name, "parameters": {others[0].effect.parameters[0].name: others[0].value},
                   "score": others[0].score}
-            ambiguous = others[0].held_out <= j.held_out * (1.0 + AMBIGUITY)
+            ambiguous = _ambiguous(j, others[0])
         else:
             rest = [c for c in ranked if c.effect is not j.effect]
             ru = None if not rest else {"effect": rest[0].effect.name,

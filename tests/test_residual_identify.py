@@ -136,6 +136,38 @@ def test_a_declared_value_is_an_effect_only_outside_its_band():
     assert I._outside_band(sensor_effect("sensor_gain", "suspension_deflection_m"), 0.99, declared)
 
 
+def test_a_refined_value_at_its_band_edge_needs_only_a_better_held_out_error():
+    """The refinement pushed m_u to -8 % (its band): the unsprung-mass candidate fitted at -16 %
+    is an effect with any held-out gain that the BIC and F-test support; unsaturated, the same
+    numbers are not enough."""
+    from drake_systems.effects import PLANT_EFFECTS
+
+    declared = I.Model(Parameters())
+    edge = declared.with_values({"unsprung_mass_kg": 50.0 * 0.921, "sprung_mass_kg": 320.0 * 1.05})
+    assert I._saturated(edge, declared) == {"unsprung_mass_kg"}
+    j = I.Judged(PLANT_EFFECTS["unsprung_mass"], None, 42.0, 0.5, 0.03, 1.0, 0.0002, -150.0, 1e-30,
+                 I._outside_band(PLANT_EFFECTS["unsprung_mass"], 42.0, declared), saturated=True)
+    assert j.accepted
+    j.saturated = False
+    assert not j.accepted
+    j.saturated, j.delta_bic = True, 5.0
+    assert not j.accepted
+
+
+def test_ambiguous_when_two_candidates_explain_the_residual_equally_well():
+    from drake_systems.effects import PLANT_EFFECTS
+
+    def j(name, score, held_out):
+        return I.Judged(PLANT_EFFECTS[name], None, 1.0, score, score, held_out, 0.01, -10.0, 1e-9, True)
+
+    # base held-out 10: both leave 0.50 / 0.51 (gains 0.95 and 0.949)
+    assert I._ambiguous(j("rail_friction", 0.95, 0.50), j("suspension_friction", 0.949, 0.51))
+    # one leaves twice the other's residual: not equal, though both gain > 90 %
+    assert not I._ambiguous(j("rail_friction", 0.95, 0.50), j("suspension_friction", 0.90, 1.0))
+    # both gain little over the base (held-out within 5 %), one 7x the other's gain: not equal
+    assert not I._ambiguous(j("unsprung_mass", 0.028, 9.72), j("torque_constant", 0.004, 9.96))
+
+
 def test_interval_from_the_normal_matrix_is_the_hand_derived_one():
     """One parameter, J^T J = 4 (prior included), SSE 2.0, n_eff 101: sd = sqrt(2/100 / 4) units."""
     model = I.Model(Parameters().with_overrides({"rail_friction_N": 50.0}))
