@@ -59,7 +59,7 @@ def _check_found(doc: dict, effect: str):
     assert doc["findings"], f"{effect}: nothing found"
     assert doc["findings"][0]["effect"] == effect, doc["findings"]
     assert doc["error_after"] <= 0.4 * doc["error_before"], (doc["error_before"], doc["error_after"])
-    # the issue-6 keys, plus how sure: interval, runner_up, ambiguous (and a sensor's channel)
+    # the contract keys, plus how sure: interval, runner_up, ambiguous (and a sensor's channel)
     keys = {"effect", "parameters", "error_after", "score", "interval", "runner_up", "ambiguous"}
     assert set(doc["findings"][0]) - {"channel"} == keys
 
