@@ -194,7 +194,7 @@ def test_simulate_refuses_a_model_file_with_a_negative_mass(tmp_path, no_work):
 
 
 def _save_model_file(path: Path, **parameters) -> Path:
-    """A file in the form `pals residual --save-model` writes (analysis.calibrate.save_model_file)."""
+    """A file in the form `pals residual --save-model` writes (drake_systems.identify.save_model_file)."""
     path.write_text(json.dumps({"parameters": parameters, "sensors": {}}))
     return path
 
