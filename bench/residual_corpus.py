@@ -28,13 +28,12 @@ import argparse
 import dataclasses
 import hashlib
 import json
-import logging
 import math
 import os
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -45,7 +44,6 @@ if str(ROOT) not in sys.path:
 
 from drake_systems.parameters import Parameters  # noqa: E402
 
-log = logging.getLogger("residual_corpus")
 
 #: Bumped whenever a change alters what a case of that family generates (invalidates its cache).
 FAMILY_VERSION = {"A": 4, "B": 3}
@@ -545,8 +543,15 @@ def generate(out_dir: str | os.PathLike, quick: bool = False, jobs: int = 2, nam
     todo = [c for c in cases if c.name not in done]
 
     def save():
-        entries = [done[c.name] for c in corpus_cases(quick) if c.name in done]
-        others = [e for n, e in old.items() if n not in done and Path(e["path"]).exists()
+        # every log of the corpus that is built (a run limited to some names keeps the others),
+        # then entries of other corpora (--quick) sharing the directory
+        entries = []
+        for c in corpus_cases(quick):
+            e = done.get(c.name) or old.get(c.name)
+            if e is not None and e.get("key") == c.key() and Path(e["path"]).exists():
+                entries.append(e)
+        names_here = {e["name"] for e in entries}
+        others = [e for n, e in old.items() if n not in names_here and Path(e["path"]).exists()
                   and n not in {c.name for c in corpus_cases(quick)}]
         doc = {"generator_version": GENERATOR_VERSION, "rate_hz": RATE_HZ, "logs": entries + others}
         tmp = mpath.with_suffix(".json.partial")
