@@ -191,3 +191,27 @@ def test_pals_report_reads_both_logs(corpus):
         acc = corpus["truth"][key]["sprung_acceleration_m_s2"][::5]
         expected = np.hypot(np.std(acc), RC.NOISE["sprung_acceleration_m_s2"])
         assert metrics["sprung_acceleration_rms_m_s2"] == pytest.approx(expected, rel=0.02), key
+
+
+def test_manifest_keeps_every_built_log_and_rebuilds_only_stale_ones(tmp_path, monkeypatch):
+    built = []
+
+    def fake_build(case, out_dir):  # the bookkeeping only: an empty file stands for the log
+        built.append(case.name)
+        path = Path(out_dir) / case.filename
+        path.write_bytes(b"")
+        return RC.manifest_entry(case, path, 0.0)
+
+    monkeypatch.setattr(RC, "build_case", fake_build)
+    a, b = (c.name for c in RC.corpus_cases()[:2])
+    RC.generate(tmp_path, jobs=1, names=[a])
+    doc = RC.generate(tmp_path, jobs=1, names=[b])
+    assert [e["name"] for e in doc["logs"]] == [a, b] and built == [a, b]
+    assert RC.generate(tmp_path, jobs=1, names=[a, b])["logs"] == doc["logs"] and built == [a, b]
+    # a stale entry (another generator version) is rebuilt, the other kept
+    stale = json.loads((tmp_path / "manifest.json").read_text())
+    stale["logs"][0]["key"] = "0"
+    (tmp_path / "manifest.json").write_text(json.dumps(stale))
+    RC.generate(tmp_path, jobs=1, names=[a, b])
+    assert built == [a, b, a]
+    assert len(json.loads((tmp_path / "manifest.json").read_text())["logs"]) == 2
