@@ -6,6 +6,8 @@ from __future__ import annotations
 import contextlib
 import functools
 import logging
+import os
+import sys
 
 import click
 
@@ -18,7 +20,11 @@ def clean_errors(fn):
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         try:
-            return fn(*args, **kwargs)
+            result = fn(*args, **kwargs)
+            sys.stdout.flush()  # a closed pipe shows here, not in the interpreter's exit
+            return result
+        except BrokenPipeError:
+            raise SystemExit(_stdout_closed())
         except click.exceptions.Exit:
             raise
         except click.ClickException:
@@ -37,6 +43,14 @@ def clean_errors(fn):
             raise SystemExit(_fail("interrupted", 130))
 
     return wrapper
+
+
+def _stdout_closed() -> int:
+    """The reader of stdout has gone (``pals ... | head``): stop quietly, as a tool killed by
+    SIGPIPE does (exit 128 + 13), with stdout pointed at /dev/null so the exit flush is silent."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())
+    return 141
 
 
 def _fail(message: str, code: int) -> int:
