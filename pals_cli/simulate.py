@@ -28,16 +28,15 @@ def default_out_path(scheme: str, road_kind: str) -> Path:
     return DEFAULT_OUT_DIR / f"simulate-{scheme}-{road_kind}.mcap"
 
 
-def available_schemes() -> tuple[str, ...]:
+def require_pydrake() -> None:
+    """`pals simulate` needs pydrake (the Diagram, and the fast engine's generation from its
+    Expressions). The scheme names are ``analysis.sweep_cases.SCHEMES``, held equal to the
+    Diagram's registry by a test: checking them does not import the controllers (python-control,
+    ~2 s of a warm fast run)."""
     try:
         import pydrake  # noqa: F401
     except ImportError:
         raise ConfigError("pals simulate needs pydrake (pip install drake); it is not importable here") from None
-    from drake_systems import diagram
-
-    # Control schemes register themselves into SCHEMES when drake_systems.controllers imports.
-    getattr(diagram, "_register_optional_schemes", lambda: None)()
-    return tuple(diagram.SCHEMES)
 
 
 def make_config(scheme: str, road: str, duration_s: float | None, set_items, seed: int,
@@ -66,9 +65,9 @@ def make_config(scheme: str, road: str, duration_s: float | None, set_items, see
         DEFAULT_OUT_DIR.mkdir(exist_ok=True)
     check_output_path(out_path)
     check_run_size(config, out_path)
-    schemes = available_schemes()  # last: the only check that imports the Diagram (and pydrake)
-    if scheme not in schemes:
-        raise ConfigError(f"unknown scheme {scheme!r} (choose {', '.join(schemes)})")
+    require_pydrake()
+    if scheme not in SCHEMES:
+        raise ConfigError(f"unknown scheme {scheme!r} (choose {', '.join(SCHEMES)})")
     return config, out_path
 
 
