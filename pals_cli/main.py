@@ -27,7 +27,33 @@ COMMANDS = {
 }
 
 
+#: command name -> the first paragraph of its help (what `pals --help` lists without importing
+#: the command's module; tests/test_cli_help.py holds it equal to the command's own help)
+SUMMARIES = {
+    "bridge": "The rig on a CAN bus: simulated drive (drive), controller node, gateway logger (log), run.",
+    "convert": "Convert the CAN log IN to OUT, formats by suffix.",
+    "demo": "Simulate the passive rig on the 2 Hz, 2.75 cm harmonic road and print its metrics.",
+    "model": "Every model parameter, the geometry's derived equivalents and the natural frequencies.",
+    "report": "Metrics of each LOG (.mcap, or a CAN log: .log/.asc/.blf/.trc).",
+    "residual": "Replay LOG (.mcap or a CAN log in the rig schema) through the model and trace its residual.",
+    "simulate": "Simulate the PALS quarter-car rig and write one MCAP file.",
+    "sweep": "Run a parameter sweep (simulate + metrics per case) as Dask tasks; results in --out DIR.",
+    "table3": "Simulate the 9 road x scheme cases and print Table III beside the paper's.",
+}
+
+
 class LazyGroup(click.Group):
+    def format_commands(self, ctx, formatter):
+        """As click's, from ``SUMMARIES``: listing the commands imports none of them (each pulls
+        in numpy, pandas or pydrake), so `pals --help` starts in a fraction of a second."""
+        names = self.list_commands(ctx)
+        if not names:
+            return
+        limit = formatter.width - 6 - max(len(n) for n in names)
+        rows = [(n, click.utils.make_default_short_help(SUMMARIES.get(n, ""), limit)) for n in names]
+        with formatter.section("Commands"):
+            formatter.write_dl(rows)
+
     def list_commands(self, ctx):
         return sorted(
             name for name, target in COMMANDS.items()
