@@ -60,6 +60,7 @@ sys.path.insert(0, str(REPO))
 from can_bridge.netns import NetworkNamespace, unavailable_reason  # noqa: E402
 SAMPLE = REPO / "tests" / "files" / "rig-2hz-sample.log"  # 5 s of the rig bus, candump -L
 DOC = REPO / "docs" / "reliability.md"
+HAND_WRITTEN = "## Running the campaign"  # heading of the document's hand-written tail
 PY = sys.executable
 MCAST = "239.74.163.2"  # python-can's default udp_multicast group (IPv4), only ever in our netns
 PEAK_TORQUE_NM = 7.5 * 0.51  # drive clamp: peak current x K_e (Table II)
@@ -1027,6 +1028,9 @@ def write_doc(args, started: float) -> None:
         "quick-stops the drive, and each one is counted with its recovery.",
         "",
     ]
+    # the hand-written section at the end (how to run the campaign) is kept as it was
+    if DOC.exists() and HAND_WRITTEN in (old := DOC.read_text()):
+        lines += [HAND_WRITTEN + old.split(HAND_WRITTEN, 1)[1].rstrip("\n"), ""]
     DOC.parent.mkdir(exist_ok=True)
     DOC.write_text("\n".join(lines))
     print(f"wrote {DOC}")
