@@ -217,3 +217,32 @@ def test_corpus_logs_name_the_hidden_effect(tmp_path, family, effect, parameter,
     assert doc["findings"] and doc["findings"][0]["effect"] == effect, doc["findings"]
     assert doc["findings"][0]["parameters"][parameter] == pytest.approx(value, rel=0.25)
     assert doc["error_after"] <= 0.4 * doc["error_before"]
+
+
+def test_the_bench_judges_the_value_against_the_true_value():
+    """bench/bench_residual.py: a finding's magnitude is its value against the true value,
+    relative. 0.0363 N*m of rotor friction for a true 0.03 N*m (0.02 declared) is +21 %, right;
+    its departure from the declared value (0.0163 for 0.01, +63 %) is kept but does not decide.
+    A value off by 30 % is not right; a saved row is judged again by the same rule."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+    import bench_residual as B
+
+    entry = {"name": "hss_friction-1-B", "family": "B", "road": "sweep", "format": "candump",
+             "duration_s": 50.0, "effect": "hss_friction", "parameters": {"hss_friction_Nm": 0.03},
+             "declared": {"hss_friction_Nm": 0.02}}
+
+    def run(found):
+        return {"returncode": 0, "wall_s": 1.0, "cpu_s": 1.0, "timed_out": False, "stderr_tail": [],
+                "result": {"error_before": 0.058, "error_after": 0.022, "signals": {}, "findings": [
+                    {"effect": "hss_friction", "parameters": {"hss_friction_Nm": found}}]}}
+
+    row = B.judge(entry, run(0.0363))
+    assert row["magnitude_error"] == pytest.approx(0.0063 / 0.03)  # +21 %
+    assert row["departure_error"] == pytest.approx(0.0163 / 0.01 - 1.0)  # +63 %
+    assert row["right"] is True
+    off = B.judge(entry, run(0.039))  # +30 % on the value
+    assert off["magnitude_error"] == pytest.approx(0.3) and off["right"] is False
+    # a row saved under the departure rule is judged again by the value rule
+    saved = dict(row, magnitude_error=0.63, magnitude_ok=False, right=False)
+    again = B.rejudge(saved)
+    assert again["magnitude_error"] == pytest.approx(0.21) and again["right"] is True
