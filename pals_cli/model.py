@@ -15,28 +15,16 @@ JSON document (``--json``), keys kept stable for scripts and the golden test
 
 from __future__ import annotations
 
-import json
-import math
-
 import click
 
+from analysis import jsondoc
 from analysis.errors import ConfigError
 from pals_cli.errors import clean_errors
 
 
 def strict_json(doc) -> str:
-    """``doc`` as standard JSON: a non-finite float (an infinite A/alpha without a backlash gap)
-    is null, since ``Infinity``/``NaN`` are not JSON and strict readers refuse them."""
-    def clean(x):
-        if isinstance(x, float):
-            return x if math.isfinite(x) else None
-        if isinstance(x, dict):
-            return {k: clean(v) for k, v in x.items()}
-        if isinstance(x, (list, tuple)):
-            return [clean(v) for v in x]
-        return x
-
-    return json.dumps(clean(doc), indent=2, allow_nan=False)
+    """``doc`` as standard JSON (an infinite A/alpha without a backlash gap is null)."""
+    return jsondoc.dumps(doc, indent=2)
 
 
 def parse_set(items) -> dict[str, float]:
