@@ -26,6 +26,7 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
+from analysis import jsondoc
 from analysis import residual as rd
 from analysis.errors import ConfigError, LogFormatError
 from analysis.schema import TIME
@@ -578,18 +579,8 @@ class ResidualResult:
 
     def as_json(self) -> dict:
         """The ``--json`` document (exactly these four keys; NaN -> null)."""
-        return _finite({"error_before": self.error_before, "error_after": self.error_after,
+        return jsondoc.finite({"error_before": self.error_before, "error_after": self.error_after,
                         "findings": self.findings, "signals": self.signals})
-
-
-def _finite(obj):
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_finite(v) for v in obj]
-    return obj
 
 
 def _lambda(sse: float, n_eff: float) -> float:
@@ -833,7 +824,7 @@ def save_model_file(result: ResidualResult, path: str | os.PathLike) -> Path:
     only the values that differ from the declared defaults) and ``"sensors"`` (``pals residual --model``)."""
     default = Parameters().as_dict()
     params = {k: v for k, v in result.final.params.as_dict().items() if v != default[k]}
-    doc = _finite({"source": "pals residual", "log": result.log_path,
+    doc = jsondoc.finite({"source": "pals residual", "log": result.log_path,
                    "parameters": params, "sensors": dict(result.final.sensors), "findings": result.findings,
                    "error_before": result.error_before, "error_after": result.error_after})
     out = Path(path)
