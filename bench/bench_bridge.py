@@ -170,7 +170,7 @@ def equivalence(tmp: Path, scheme: str, seconds: float) -> dict:
         RunConfig, compare_metrics, controlled_topics, quantize_to_bus, run_bridge,
         sync_sampled_topics,
     )
-    from drake_systems.road import parse_road
+    from analysis.roads import parse_road
     from drake_systems.simulate import SimulationConfig, run_simulation, write_mcap
 
     sim = run_simulation(SimulationConfig(scheme=scheme, road=parse_road("harmonic"),

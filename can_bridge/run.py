@@ -63,8 +63,8 @@ def make_plant(kind: str, road: str = "harmonic", overrides: dict | None = None,
         raise ConfigError(f"unknown plant {kind!r} (choose {', '.join(PLANTS)})")
     if engine is not None and engine not in PLANT_ENGINES:
         raise ConfigError(f"unknown plant engine {engine!r} (choose {', '.join(PLANT_ENGINES)})")
-    from drake_systems.parameters import Parameters
-    from drake_systems.road import parse_road
+    from analysis.parameters import Parameters
+    from analysis.roads import parse_road
 
     spec = parse_road(road, seed=seed)
     try:
@@ -103,7 +103,7 @@ def make_law(scheme: str, kind: str = "hinf", rate_hz: float = 200.0,
                                  period_s=1.0 / rate_hz)
     if kind != "hinf":
         raise ConfigError(f"unknown law {kind!r} (choose {', '.join(LAWS)})")
-    from drake_systems.parameters import Parameters
+    from analysis.parameters import Parameters
 
     values = dict(overrides or {})
     values["control_rate_hz"] = float(rate_hz)
@@ -198,7 +198,7 @@ def _run_threads(cfg: RunConfig, progress=None) -> dict:
     from can_bridge.controller_node import ControllerConfig, ControllerNode
     from can_bridge.drive_node import DriveConfig, DriveNode
     from can_bridge.logger import log_bus, make_logger
-    from drake_systems.parameters import parse_overrides
+    from analysis.parameters import parse_overrides
 
     try:
         overrides = parse_overrides(list(cfg.set_items)) if cfg.set_items else {}

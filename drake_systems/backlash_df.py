@@ -26,7 +26,7 @@ import math
 
 import numpy as np
 
-from drake_systems.parameters import Parameters
+from analysis.parameters import Parameters
 
 #: A/alpha grid of :func:`epsilon_table`
 TABLE_RATIOS = (1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 3.8, 4.0, 4.2, 5.0, 6.0, 8.0, 10.0, 20.0)

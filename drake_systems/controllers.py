@@ -35,7 +35,7 @@ from pydrake.systems.framework import BasicVector, LeafSystem
 from analysis.schema import CONTROL
 from drake_systems import diagram, hinf
 from drake_systems.drive import DRIVE_COMMAND_NAMES
-from drake_systems.parameters import Parameters
+from analysis.parameters import Parameters
 
 MEASUREMENT_NAMES = ("suspension_deflection_m", "sprung_acceleration_m_s2")
 

@@ -38,7 +38,7 @@ import numpy as np
 
 from analysis.schema import TOPICS, TOPICS_BY_NAME
 from drake_systems.drive import DRIVE_COMMAND_NAMES, DRIVE_OUTPUTS, DRIVE_STATE_NAMES, MODE_TORQUE
-from drake_systems.parameters import Parameters
+from analysis.parameters import Parameters
 from drake_systems.rig import KINEMATICS_OUTPUTS, RIG_SIGNALS_OUTPUTS, RIG_STATE_NAMES
 from drake_systems.shaft import SHAFT_OUTPUTS, SHAFT_STATE_NAMES
 

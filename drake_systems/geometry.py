@@ -28,7 +28,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from drake_systems.parameters import Parameters
+from analysis.parameters import Parameters
 
 NUMPY_OPS = SimpleNamespace(
     sin=np.sin, cos=np.cos, sqrt=np.sqrt, atan2=np.arctan2, tanh=np.tanh,

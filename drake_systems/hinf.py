@@ -112,7 +112,7 @@ import numpy as np
 import scipy.linalg
 
 from drake_systems import linear_model
-from drake_systems.parameters import Parameters
+from analysis.parameters import Parameters
 
 log = logging.getLogger(__name__)
 

@@ -42,7 +42,7 @@ import control
 import numpy as np
 
 from drake_systems.geometry import Geometry
-from drake_systems.parameters import Parameters
+from analysis.parameters import Parameters
 
 STATE_NAMES = ("sprung_velocity_m_s", "unsprung_velocity_m_s", "suspension_deflection_m", "tyre_deflection_m")
 OUTPUT_NAMES = ("sprung_velocity_m_s", "suspension_deflection_m", "tyre_deflection_m", "sprung_acceleration_m_s2")

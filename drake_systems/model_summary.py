@@ -26,7 +26,7 @@ import math
 import numpy as np
 
 from drake_systems.geometry import Geometry
-from drake_systems.parameters import Parameters
+from analysis.parameters import Parameters
 
 
 def _modes(m: np.ndarray, c: np.ndarray, k: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

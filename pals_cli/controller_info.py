@@ -16,7 +16,7 @@ OUTPUT_UNIT = {"torque": "N*m", "position": "m"}
 
 def controller_document(overrides: dict[str, float]) -> dict:
     from drake_systems import backlash_df, hinf
-    from drake_systems.parameters import Parameters
+    from analysis.parameters import Parameters
 
     p = Parameters().with_overrides(overrides)
     doc: dict = {"schemes": {}}
@@ -72,7 +72,7 @@ def write_figures(overrides: dict[str, float], directory: str) -> list[str]:
 
     from analysis.control_figures import controller_bode_figure, epsilon_figure
     from drake_systems import backlash_df, hinf
-    from drake_systems.parameters import Parameters
+    from analysis.parameters import Parameters
 
     p = Parameters().with_overrides(overrides)
     f = np.logspace(-2, 2, 400)

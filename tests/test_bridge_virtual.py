@@ -491,7 +491,7 @@ def test_lockstep_bridge_matches_simulate_within_2_percent(tmp_path, scheme, dur
         RunConfig, compare_metrics, controlled_topics, quantize_to_bus, run_bridge,
         sync_sampled_topics,
     )
-    from drake_systems.road import parse_road
+    from analysis.roads import parse_road
     from drake_systems.simulate import SimulationConfig, run_simulation, write_mcap
 
     sim = run_simulation(SimulationConfig(scheme=scheme, road=parse_road("harmonic"),

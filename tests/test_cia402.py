@@ -173,7 +173,7 @@ def test_guard_holds_previous_value_on_non_finite():
 
 
 def test_limits_from_parameters_use_peak_current_and_speed_limit():
-    from drake_systems.parameters import DEFAULT
+    from analysis.parameters import DEFAULT
     lim = CommandLimits.from_parameters(DEFAULT)
     assert lim.max_torque_Nm == pytest.approx(7.5 * 0.51)
     assert lim.lss_slew_rad_s == pytest.approx(3000 * 2 * math.pi / 60 / 40)

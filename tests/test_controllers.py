@@ -6,7 +6,7 @@ import pytest
 pytest.importorskip("pydrake")
 
 from drake_systems import hinf  # noqa: E402
-from drake_systems.parameters import Parameters  # noqa: E402
+from analysis.parameters import Parameters  # noqa: E402
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -79,7 +79,7 @@ def test_rocker_angle_follows_the_geometry():
 
 def test_schemes_are_registered_and_wired_with_one_sync_of_latency(controllers):
     from drake_systems import diagram
-    from drake_systems.road import RoadSpec
+    from analysis.roads import RoadSpec
 
     assert {"passive", "torque", "position"} <= set(diagram.SCHEMES)
     built = diagram.build_diagram(Parameters(), RoadSpec(), scheme="torque", duration_s=0.1)
@@ -92,7 +92,7 @@ def test_command_takes_effect_one_sync_after_its_samples(controllers):
     """In the Diagram, the drive's target torque during [SYNC k+1, SYNC k+2) is the T_RC*/G_gbx the
     controller computed at SYNC k (CiA 301), and before the first command the drive is passive."""
     from drake_systems import diagram
-    from drake_systems.road import RoadSpec
+    from analysis.roads import RoadSpec
 
     p = Parameters()
     built = diagram.build_diagram(p, RoadSpec(kind="bump", start_s=0.0), scheme="torque", duration_s=0.1,
@@ -121,7 +121,7 @@ def test_position_target_is_interpolated_between_syncs(controllers):
     computed at SYNC k-1 to the one computed at SYNC k, reaching it at SYNC k+2."""
     from analysis.schema import CONTROL, DRIVE
     from drake_systems import diagram
-    from drake_systems.road import RoadSpec
+    from analysis.roads import RoadSpec
 
     p = Parameters()
     built = diagram.build_diagram(p, RoadSpec(kind="bump", start_s=0.0), scheme="position", duration_s=0.08,

@@ -8,7 +8,7 @@ import pytest
 import scipy.optimize
 
 from drake_systems import hinf
-from drake_systems.parameters import Parameters
+from analysis.parameters import Parameters
 
 
 def scalar_problem(a):
