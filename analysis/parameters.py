@@ -173,6 +173,32 @@ class Parameters:
         "[0, 100]", "a friction torque opposes motion (T_rf >= 0)")
     hss_friction_speed_rad_s: float = _p(1.0, "rad/s", "chosen", "tanh smoothing speed of sign(omega_HSS) in eq. (2) and of the power-flow mode M",
         "(0, 1e3]", "a smoothing speed divides: > 0")
+    # Losses under load, identified from Table III's calibration set (drake_systems.table3_fit);
+    # every default leaves eqs. (1)-(4) as the paper writes them.
+    gearbox_generating_efficiency_ratio: float = _p(
+        1.0, "1", "chosen",
+        "eta_gen / eta_gbx: efficiency back-driven (M = -1) over the motoring eta_gbx "
+        "(1: eq. 3 as printed, one eta both ways)",
+        "[0.5, 1.4]", "a back-driven stage loses from half to all of the forward loss again; "
+        "eta_gen = ratio * eta <= 1 is checked with eta")
+    gearbox_coulomb_friction_Nm: float = _p(
+        0.0, "N*m", "chosen",
+        "T_c, load-independent gearbox friction at the LSS: -T_c tanh(omega_HSS/w0) on T_LSS "
+        "(0: declared model)",
+        "[0, 50]", "a friction torque opposes motion (>= 0); 50 N*m at the LSS is 60 % of the "
+        "actuator's rated output")
+    gearbox_load_friction_coefficient: float = _p(
+        0.0, "1", "chosen",
+        "mu_gbx, gearbox friction proportional to the transmitted torque: "
+        "-mu G |T_HSS| tanh(omega_HSS/w0) on T_LSS (0: declared model)",
+        "[0, 0.5]", "tooth friction grows with the load it carries (>= 0); above half the load "
+        "no gearbox is rated")
+    torque_constant_ratio: float = _p(
+        1.0, "1", "chosen",
+        "K_e,motor / K_e: the motor's torque (and back-EMF) constant over the drive's K_e of "
+        "Table II, which sets i_q* and the reported T_em (1: declared model)",
+        "[0.6, 1.15]", "a PMSM's K_e is within +-10 % of its rating new and drops with magnet "
+        "heating or demagnetisation, to ~0.6 for a damaged rotor")
     lss_stiffness_Nm_per_rad: float = _p(3300.0, "N*m/rad", "paper", "k_LSS (eq. 7)",
         "(0, 1e8]", "a shaft is stiff (k > 0: the rocker torque of eq. 6 needs it)")
     lss_damping_Nms_per_rad: float = _p(10.0, "N*m*s/rad", "paper", "c_LSS (eq. 6)",
@@ -296,6 +322,12 @@ def _check_consistency(p: Parameters) -> None:
     if p.current_limit_peak_A < p.current_limit_continuous_A:
         raise ParameterError(f"current_limit_peak_A = {p.current_limit_peak_A:g} A is below "
                              f"current_limit_continuous_A = {p.current_limit_continuous_A:g} A")
+    if p.gearbox_efficiency * p.gearbox_generating_efficiency_ratio > 1.0:
+        eta_gen = p.gearbox_efficiency * p.gearbox_generating_efficiency_ratio
+        raise ParameterError(f"gearbox_generating_efficiency_ratio = "
+                             f"{p.gearbox_generating_efficiency_ratio:g} gives a back-driven "
+                             f"efficiency {eta_gen:g} > 1 with gearbox_efficiency = "
+                             f"{p.gearbox_efficiency:g}")
     if p.strut_mount_radius_m > p.wishbone_length_m:
         raise ParameterError(f"strut_mount_radius_m = {p.strut_mount_radius_m:g} m is outside its range "
                              f"(0, wishbone_length_m = {p.wishbone_length_m:g}] (E lies on the wishbone)")
