@@ -8,11 +8,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from analysis.errors import LogFormatError
-from can_bridge import logs
+from can_bridge.logfiles import candump
 from can_bridge.decode import FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE, FLAG_TX, Frames
-from can_bridge.logs import (
-    FORMATS, parse_candump_bytes, read_can_log, read_frames, write_candump, write_frames,
-)
+from can_bridge.logfiles import FORMATS, read_can_log, read_frames, write_frames
+from can_bridge.logfiles.candump import parse_candump_bytes
+from can_bridge.logfiles.candump_writer import write_candump
 from repo_files import SAMPLE_LOG as SAMPLE
 
 
@@ -141,7 +141,7 @@ def test_many_bad_lines_are_all_counted_few_quoted():
     text = b"".join(b"(1.000000) vcan0 701#05\n" if i % 2 else b"nonsense\n" for i in range(100))
     parsed = parse_candump_bytes(text)
     assert parsed.unparsed_lines == 50
-    assert len(parsed.problems) == logs.MAX_QUOTED_LINES
+    assert len(parsed.problems) == candump.MAX_QUOTED_LINES
     assert len(parsed.frames) == 50
 
 
@@ -150,7 +150,7 @@ def test_chunked_reading_equals_whole_file(tmp_path):
     path = tmp_path / "chunks.log"
     write_candump(frames, path)
     whole = read_frames(path).frames
-    small = logs.read_candump(path, chunk_bytes=997)  # chunks end mid-line
+    small = candump.read_candump(path, chunk_bytes=997)  # chunks end mid-line
     _assert_same(whole, small.frames)
     _assert_same(whole, frames, ignore_flags=FLAG_TX, atol_s=5e-7)  # text keeps microseconds
 
@@ -168,8 +168,8 @@ def test_layout_change_mid_file_is_learned(tmp_path, monkeypatch):
     cut = int(np.argmax(ts >= 10.0))
     path.write_bytes(b"".join(lines[:cut] + [b"garbage\n"] + lines[cut:]))
     slow_lines = []
-    real = logs._parse_line_slow
-    monkeypatch.setattr(logs, "_parse_line_slow", lambda line: slow_lines.append(line) or real(line))
+    real = candump.parse_line
+    monkeypatch.setattr(candump, "parse_line", lambda line: slow_lines.append(line) or real(line))
     parsed = read_frames(path)
     _assert_same(parsed.frames, frames, atol_s=1e-9)
     assert parsed.unparsed_lines == 1 and parsed.problems[0].startswith(f"line {cut + 1}:")
@@ -321,7 +321,7 @@ def test_both_candump_writers_write_the_lines_candump_L_writes(tmp_path_factory,
     same bytes, each line the one ``candump -L`` writes, and python-can reads them back."""
     import can
 
-    from can_bridge.logs import CandumpWriter
+    from can_bridge.logfiles.candump_writer import CandumpWriter
 
     rows = [(t, ext, ident if ext else ident & 0x7FF, data if kind == "data" else b"", kind,
              len(data) if kind == "data" else dlc if kind == "remote" else 0, tx)

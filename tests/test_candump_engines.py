@@ -1,7 +1,7 @@
 """The two candump parsers read every line alike, bit for bit.
 
-``can_bridge.logs.CandumpParser`` scans candump ``-L`` text either with the numba-compiled
-scanner (``can_bridge.candump_kernel``, the default) or with numpy passes per line layout (the
+``can_bridge.candump.CandumpParser`` scans candump ``-L`` text either with the numba-compiled
+scanner (``can_bridge.logfiles.candump_kernel``, the default) or with numpy passes per line layout (the
 fallback without numba). Both hand the lines they do not take to the per-line parser with
 python-can's rules. On random logs of regular and odd lines (every field corrupted in turn,
 odd widths, remote/error/FD frames, CRLF, blank and junk lines), in chunks cut anywhere:
@@ -22,15 +22,15 @@ import pytest
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
-from can_bridge import logs
+from can_bridge.logfiles import candump
 from can_bridge.decode import FLAG_ERROR, FLAG_TX, MAX_DLC, Frames
 
-pytestmark = pytest.mark.skipif(logs.candump_engine("numba") != "numba",
+pytestmark = pytest.mark.skipif(candump.candump_engine("numba") != "numba",
                                 reason="numba not importable: only the numpy parser exists")
 
 
-def _parse(text: bytes, engine: str, chunk: int | None = None) -> logs.ParsedLog:
-    parser = logs.CandumpParser(engine=engine)  # explicit engine: no size rule
+def _parse(text: bytes, engine: str, chunk: int | None = None) -> candump.ParsedLog:
+    parser = candump.CandumpParser(engine=engine)  # explicit engine: no size rule
     if chunk is None:
         parser.feed(text)
     else:  # cut into blocks of whole lines, as read_candump does
@@ -44,7 +44,7 @@ def _parse(text: bytes, engine: str, chunk: int | None = None) -> logs.ParsedLog
     return parser.result()
 
 
-def _same(a: logs.ParsedLog, b: logs.ParsedLog) -> None:
+def _same(a: candump.ParsedLog, b: candump.ParsedLog) -> None:
     fa, fb = a.frames, b.frames
     assert len(fa) == len(fb)
     assert fa.timestamp.view(np.uint64).tolist() == fb.timestamp.view(np.uint64).tolist()
@@ -63,7 +63,7 @@ def _line_by_line(text: bytes) -> tuple[list[tuple], int, str | None]:
         if not line.strip():
             continue
         try:
-            t, i, d, payload, f, c = logs._parse_line_slow(line)
+            t, i, d, payload, f, c = candump.parse_line(line)
         except (ValueError, UnicodeDecodeError):
             bad += 1
             continue
@@ -146,7 +146,7 @@ def test_engines_read_the_lines_python_can_reads_as_python_can(lines):
         if b"\r" in line.rstrip(b"\r") or not line.strip():
             continue
         try:
-            logs._parse_line_slow(line.rstrip(b"\r"))
+            candump.parse_line(line.rstrip(b"\r"))
             # python-can splits on any whitespace but looks for the direction flag after a
             # space only ("...#R\tR" raises there): compare on the lines both readers accept
             list(can.CanutilsLogReader(io.StringIO(line.decode("ascii") + "\n")))
@@ -172,8 +172,8 @@ def test_engines_read_the_lines_python_can_reads_as_python_can(lines):
 def test_scanner_takes_the_regular_lines_itself(monkeypatch):
     """The per-line parser sees only the odd lines: a gateway log never leaves the scanner."""
     seen = []
-    real = logs._parse_line_slow
-    monkeypatch.setattr(logs, "_parse_line_slow", lambda line: seen.append(line) or real(line))
+    real = candump.parse_line
+    monkeypatch.setattr(candump, "parse_line", lambda line: seen.append(line) or real(line))
     regular = (b"(1797000000.000000) can0 080#\n(1797000000.000120) can0 181#2700AB53FFFFBE00\n"
                b"(1797000000.000250) can0 12345678#0102 T\r\n(1797000000.000300) can0 "
                b"20000080#0000000000000000\n")
@@ -200,22 +200,22 @@ def test_timestamps_beyond_exact_ticks_are_read_as_float_reads_them():
 def test_unknown_engine_is_one_config_error(monkeypatch):
     from analysis.errors import ConfigError
 
-    monkeypatch.setenv(logs.ENGINE_ENV, "fortran")
+    monkeypatch.setenv(candump.ENGINE_ENV, "fortran")
     with pytest.raises(ConfigError, match="PALS_CANDUMP_PARSER"):
-        logs.CandumpParser()
-    monkeypatch.setenv(logs.ENGINE_ENV, "numpy")
-    assert logs.candump_engine() == "numpy"
+        candump.CandumpParser()
+    monkeypatch.setenv(candump.ENGINE_ENV, "numpy")
+    assert candump.candump_engine() == "numpy"
 
 
 def test_auto_takes_the_scanner_for_large_inputs_only(monkeypatch):
-    monkeypatch.delenv(logs.ENGINE_ENV, raising=False)
-    monkeypatch.setattr(logs, "_KERNEL_MODULE", None)  # as in a fresh process
-    assert logs.candump_engine(size_hint=1 << 20) == "numpy"  # loading numba would not pay
-    assert logs.candump_engine(size_hint=None) == "numpy"
-    assert logs.candump_engine(size_hint=logs.AUTO_MIN_BYTES) == "numba"
+    monkeypatch.delenv(candump.ENGINE_ENV, raising=False)
+    monkeypatch.setattr(candump, "_KERNEL_MODULE", None)  # as in a fresh process
+    assert candump.candump_engine(size_hint=1 << 20) == "numpy"  # loading numba would not pay
+    assert candump.candump_engine(size_hint=None) == "numpy"
+    assert candump.candump_engine(size_hint=candump.AUTO_MIN_BYTES) == "numba"
     # loaded now: from AUTO_LOADED_BYTES on
-    assert logs.candump_engine(size_hint=logs.AUTO_LOADED_BYTES) == "numba"
-    assert logs.candump_engine(size_hint=logs.AUTO_LOADED_BYTES - 1) == "numpy"
+    assert candump.candump_engine(size_hint=candump.AUTO_LOADED_BYTES) == "numba"
+    assert candump.candump_engine(size_hint=candump.AUTO_LOADED_BYTES - 1) == "numpy"
 
 
 def test_without_numba_the_numpy_parser_reads_the_same(tmp_path):
@@ -235,9 +235,9 @@ def test_without_numba_the_numpy_parser_reads_the_same(tmp_path):
                 if name == "numba" or name.startswith("numba."):
                     raise ImportError("numba blocked")
         sys.meta_path.insert(0, Block())
-        from can_bridge import logs
-        p = logs.read_candump({str(path)!r}, engine="numba")
-        print(logs.candump_engine("numba"), len(p.frames), p.frames.flags.tolist(),
+        from can_bridge.logfiles import candump
+        p = candump.read_candump({str(path)!r}, engine="numba")
+        print(candump.candump_engine("numba"), len(p.frames), p.frames.flags.tolist(),
               "numba" in sys.modules)
     """)
     out = subprocess.run([sys.executable, "-c", code], cwd=str(Path(__file__).resolve().parents[1]),
@@ -253,21 +253,21 @@ def test_a_scanner_that_fails_to_load_leaves_the_numpy_parser(monkeypatch, caplo
     import sys
     import types
 
-    broken = types.ModuleType("can_bridge.candump_kernel")
+    broken = types.ModuleType("can_bridge.logfiles.candump_kernel")
 
     def warm_up():
         raise RuntimeError("LLVM ERROR: out of memory")
 
     broken.warm_up = warm_up
-    import can_bridge
+    import can_bridge.logfiles
 
-    monkeypatch.setitem(sys.modules, "can_bridge.candump_kernel", broken)
-    monkeypatch.setattr(can_bridge, "candump_kernel", broken, raising=False)
-    monkeypatch.setattr(logs, "_KERNEL_MODULE", None)
-    with caplog.at_level("WARNING", logger="can_bridge.logs"):
-        assert logs.candump_engine("numba") == "numpy"
+    monkeypatch.setitem(sys.modules, "can_bridge.logfiles.candump_kernel", broken)
+    monkeypatch.setattr(can_bridge.logfiles, "candump_kernel", broken, raising=False)
+    monkeypatch.setattr(candump, "_KERNEL_MODULE", None)
+    with caplog.at_level("WARNING", logger="can_bridge.logfiles.candump"):
+        assert candump.candump_engine("numba") == "numpy"
     assert "failed to load" in caplog.text and "LLVM ERROR" in caplog.text
-    parsed = logs.parse_candump_bytes(b"(1.0) can0 123#00\n", engine="numba")
+    parsed = candump.parse_candump_bytes(b"(1.0) can0 123#00\n", engine="numba")
     assert len(parsed.frames) == 1
 
 
@@ -279,9 +279,9 @@ def test_input_beyond_the_scanner_feed_limit_is_scanned_in_parts(monkeypatch):
     lines[250] = b"(1797000000.5) can0 XYZ#00"
     text = b"\n".join(lines) + b"\n"
     whole = _parse(text, "numba")
-    monkeypatch.setattr(logs, "_SCAN_FEED_LIMIT", 100)
+    monkeypatch.setattr(candump, "_SCAN_FEED_LIMIT", 100)
     parts = _parse(text, "numba")
     _same(whole, parts)
     assert [p.split(":")[0] for p in parts.problems] == ["line 8", "line 251"]
-    monkeypatch.setattr(logs, "_SCAN_FEED_LIMIT", 20)  # shorter than a line
+    monkeypatch.setattr(candump, "_SCAN_FEED_LIMIT", 20)  # shorter than a line
     _same(whole, _parse(text, "numba"))

@@ -1,0 +1,381 @@
+"""A rig CAN log decoded through the DBC, with ordering checks: :func:`read_can_log`.
+
+Frames out of time order and exact repeats are kept but named in ``problems``. A candump log
+read without its frames (``keep_raw=False``) is parsed and decoded chunk by chunk
+(:func:`read_candump_streamed`): peak memory ~ the decoded signals, the same result.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterable, Iterator
+
+import numpy as np
+
+from analysis.errors import LogFormatError
+from can_bridge.dbc import load_layout
+from can_bridge.decode import (
+    DecodeResult, DecodeStats, Frames, decode_frames, decode_frames_stats, message_order,
+)
+from can_bridge.logfiles.candump import CHUNK_BYTES, SCAN_CHUNK_BYTES, CandumpParser
+from can_bridge.logfiles.parsed import MAX_QUOTED_LINES
+from can_bridge.logfiles.registry import check_input, read_frames
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class DecodedCanLog:
+    """A CAN log decoded through the DBC.
+
+    ``messages``: message name -> {"time_s": absolute timestamps [s] as in the log, signal:
+    values in the DBC's SI units}. ``counts``: "total" frames read, of which "decoded",
+    "unknown_id" (identifier not in the DBC), "bad_length" (wrong data length for the
+    identifier), "non_data" (remote/error frames); and "unparsed_lines" (text lines or file
+    records that are no frame at all, not part of "total"). ``problems``: one human-readable
+    line per problem. ``start_time_s``: first frame's timestamp [s]. ``raw``: the frames
+    (None when read with ``keep_raw=False``). ``spans``: see the field.
+    """
+
+    messages: dict[str, dict[str, np.ndarray]]
+    counts: dict[str, int]
+    problems: list[str]
+    start_time_s: float
+    raw: Frames | None
+    #: message name -> (frames decoded, latest timestamp [s], the message's signal names in
+    #: the DBC), for every decoded message, also those left out of ``messages`` when only
+    #: some ``signals`` were asked for (the log's end is computed as if all were decoded)
+    spans: dict[str, tuple[int, float, tuple[str, ...]]] = field(default_factory=dict)
+
+
+def read_can_log(path: str | Path, *, dbc=None, keep_raw: bool = True,
+                 signals: Iterable[str] | None = None) -> DecodedCanLog:
+    """Read and decode a rig CAN log (``.log``, ``.asc``, ``.blf``, ``.trc``, ``.mf4``).
+
+    ``dbc``: a cantools Database or DBC path (default: the project's ``pals_rig.dbc``).
+    ``keep_raw=False``: the frames are not needed (``raw`` is None); a candump log is then
+    parsed and decoded chunk by chunk into per-message arrays, so the frames of the whole log
+    are never held at once (peak memory ~ the decoded signals; same result, see
+    :func:`read_candump_streamed`). ``signals``: decode only these signal names; a message
+    with none of them is left out of ``messages`` (its frames are in ``spans``); None: all.
+    ``messages`` are in the DBC's order (:func:`can_bridge.decode.message_order`) either way.
+    Raises LogFormatError for a missing file, a directory, an unknown suffix, a log without
+    frames or without a single frame of the DBC.
+    """
+    path = Path(path)
+    # the default layout comes without importing cantools (pals_rig_layout.json)
+    db = dbc if hasattr(dbc, "messages") else load_layout(dbc)
+    wanted = None if signals is None else set(signals)
+    if not keep_raw and check_input(path) == ".log":
+        streamed = read_candump_streamed(path, db, wanted)
+        if streamed is not None:
+            return streamed
+    if wanted is not None:
+        db_full = db
+    parsed = read_frames(path)
+    frames = parsed.frames
+    _require_frames(path, len(frames), parsed.unparsed_lines, parsed.problems)
+    if wanted is None:
+        result = decode_frames(frames, db)
+    else:
+        msgs, stats = decode_frames_stats(frames, db_full, wanted)
+        result = DecodeResult(msgs, dict(stats.counts), stats.problems(db_full))
+    _require_rig_frames(path, len(frames), result.counts["decoded"])
+    counts = dict(result.counts)
+    counts["unparsed_lines"] = parsed.unparsed_lines
+    problems = _parse_problems(parsed.unparsed_lines, parsed.problems)
+    problems += result.problems
+    problems += _order_problems(path, frames)
+    dbm = {m.name: m for m in db.messages}
+    spans = {name: (int(sigs["time_s"].size), float(np.max(sigs["time_s"])),
+                    tuple(sg.name for sg in dbm[name].signals) if name in dbm else tuple(sigs))
+             for name, sigs in result.messages.items() if sigs["time_s"].size}
+    messages = result.messages
+    if wanted is not None:  # as the streamed read: a message without a wanted signal is counted
+        messages = {name: sigs for name, sigs in messages.items() if len(sigs) > 1}
+    return DecodedCanLog(messages, counts, problems, float(frames.timestamp[0]),
+                         frames if keep_raw else None, spans)
+
+
+def _require_frames(path: Path, total: int, unparsed: int, parse_problems: list[str]) -> None:
+    """``LogFormatError`` for a log with no CAN frame at all (naming the first unparsed line)."""
+    if total == 0:
+        why = f" ({unparsed} lines did not parse)" if unparsed else ""
+        first = f": {parse_problems[0]}" if parse_problems else ""
+        raise LogFormatError(f"{path}: no CAN frames in the log{why}{first}")
+
+
+def _require_rig_frames(path: Path, total: int, decoded: int) -> None:
+    if decoded == 0:
+        raise LogFormatError(f"{path}: no rig frames: none of its {total} frames has an "
+                             f"identifier and length of the rig CAN schema")
+
+
+def _parse_problems(unparsed: int, parse_problems: list[str]) -> list[str]:
+    """The quoted unparsed lines, plus the total when more did not parse than are quoted."""
+    problems = list(parse_problems)
+    if unparsed > MAX_QUOTED_LINES:
+        problems.append(f"{unparsed} lines did not parse in all (first {MAX_QUOTED_LINES} shown)")
+    return problems
+
+
+def _order_problems(path: Path, frames: Frames) -> list[str]:
+    """Frames out of time order and exact repeats: kept (a merged multi-bus log can be out of
+    order by a few microseconds), but named, so a log edited, spliced or replayed into itself
+    does not pass silently (found by bench/fuzz: reordered/duplicated records read clean)."""
+    out = []
+    t = frames.timestamp
+    back = np.flatnonzero(np.diff(t) < 0)
+    if back.size:
+        k = int(back[0]) + 1
+        out.append(f"{path}: {back.size} frames have a timestamp earlier than the frame before "
+                   f"them (first: frame {k + 1} at {t[k]:.6f} s after {t[k - 1]:.6f} s)")
+    if len(t) > 1:
+        # Exact repeats share a timestamp. In a time-ordered log those are runs of equal
+        # timestamps, usually none: only their frames are sorted and compared (a full lexsort
+        # of an 18 M-frame log would cost as much as parsing it).
+        words = frames.data.view("<u8").reshape(-1)
+        if back.size:
+            cand = np.arange(len(t))
+        else:
+            eq = np.flatnonzero(np.diff(t) == 0)
+            cand = np.unique(np.concatenate([eq, eq + 1])) if eq.size else eq
+        n_dup = 0
+        if cand.size > 1:
+            ct, cid, cdlc, cw = (t[cand], frames.arbitration_id[cand], frames.dlc[cand],
+                                 words[cand])
+            order = np.lexsort((cw, cdlc, cid, ct))
+            ct, cid, cdlc, cw = ct[order], cid[order], cdlc[order], cw[order]
+            same = ((np.diff(ct) == 0) & (np.diff(cid) == 0) & (np.diff(cdlc) == 0)
+                    & (np.diff(cw) == 0))
+            n_dup = int(np.count_nonzero(same))
+        if n_dup:
+            out.append(f"{path}: {n_dup} frames repeat an earlier frame exactly (same time, "
+                       f"identifier and data)")
+    return out
+
+
+
+def _count_repeats(t, ids, dlc, words) -> int:
+    """Frames equal (time, identifier, length, payload) to another frame of the arrays."""
+    if t.size < 2:
+        return 0
+    order = np.lexsort((words, dlc, ids, t))
+    t, ids, dlc, words = t[order], ids[order], dlc[order], words[order]
+    same = ((np.diff(t) == 0) & (np.diff(ids) == 0) & (np.diff(dlc) == 0)
+            & (np.diff(words) == 0))
+    return int(np.count_nonzero(same))
+
+
+class _StreamOrder:
+    """:func:`_order_problems` over a log fed chunk by chunk.
+
+    Repeats are counted within each run of equal timestamps; a run that spans chunks is
+    carried over (``carry``: the frames at the last timestamp of the chunks so far). A frame
+    earlier than the one before it sets ``back``: the caller then reads the log in one piece
+    (out-of-order logs compare every frame, which a stream cannot).
+    """
+
+    def __init__(self) -> None:
+        self.back = False
+        self.n_dup = 0
+        self.carry: tuple | None = None
+
+    def update(self, frames: Frames, hint: tuple[int, int] | None = None) -> None:
+        """``hint``: (frames earlier than the one before, frames at its time) within ``frames``,
+        when the parser counted them (:attr:`CandumpParser.order_hint`)."""
+        t = frames.timestamp
+        if t.size == 0 or self.back:
+            return
+        back = hint[0] > 0 if hint is not None else bool((np.diff(t) < 0).any())
+        if (self.carry is not None and t[0] < self.carry[0][0]) or back:
+            self.back = True
+            return
+        ids, dlc = frames.arbitration_id, frames.dlc
+        words = frames.data.view("<u8").reshape(-1)
+        if hint is not None and hint[1] == 0:
+            eq = np.zeros(0, np.intp)
+        else:
+            eq = np.flatnonzero(np.diff(t) == 0)
+        cand = np.unique(np.concatenate([eq, eq + 1])) if eq.size else eq
+        carry = self.carry
+        joined = carry is not None and t[0] == carry[0][0]
+        if joined:
+            k = int(np.searchsorted(t, t[0], side="right"))  # leading frames of the carried run
+            group = tuple(np.concatenate([c, a[:k]]) for c, a in zip(carry, (t, ids, dlc, words)))
+            self.n_dup += _count_repeats(*group) - _count_repeats(*carry)
+            cand = cand[cand >= k]
+        if cand.size > 1:
+            self.n_dup += _count_repeats(t[cand], ids[cand], dlc[cand], words[cand])
+        j = int(np.searchsorted(t, t[-1], side="left"))
+        tail = (t[j:].copy(), ids[j:].copy(), dlc[j:].copy(), words[j:].copy())
+        if joined and j == 0:
+            tail = tuple(np.concatenate([c, a]) for c, a in zip(carry, tail))
+        self.carry = tail
+
+    def problems(self, path: Path) -> list[str]:
+        if not self.n_dup:
+            return []
+        return [f"{path}: {self.n_dup} frames repeat an earlier frame exactly (same time, "
+                f"identifier and data)"]
+
+
+class _Columns:
+    """Per-message signal arrays growing chunk by chunk, preallocated from an estimate.
+    ``partial``: only some signals are decoded; a message with none of them is only counted
+    (its frames go to the spans, not to the arrays)."""
+
+    def __init__(self, partial: bool = False) -> None:
+        self.partial = partial
+        self.n: dict[str, int] = {}
+        self.t_max: dict[str, float] = {}
+        self.cols: dict[str, dict[str, np.ndarray]] = {}
+
+    def add(self, messages: dict[str, dict[str, np.ndarray]], estimate: Callable[[int], int]):
+        for name, sigs in messages.items():
+            m = len(sigs["time_s"])
+            t_max = float(np.max(sigs["time_s"]))
+            self.t_max[name] = max(self.t_max.get(name, t_max), t_max)
+            # only time_s: no wanted signal when decoding some (a message without any signal,
+            # SYNC, is kept when decoding all)
+            if self.partial and len(sigs) == 1:
+                self.n[name] = self.n.get(name, 0) + m
+                continue
+            lo = self.n.get(name, 0)
+            cols = self.cols.setdefault(name, {})
+            cap = len(next(iter(cols.values()))) if cols else 0
+            if lo + m > cap:
+                new_cap = max(lo + m, estimate(m) if not cols else int(cap * 1.25) + 4096)
+                for sig, v in sigs.items():
+                    grown = np.empty(new_cap, v.dtype)
+                    if sig in cols:
+                        grown[:lo] = cols[sig][:lo]
+                    cols[sig] = grown
+            for sig, v in sigs.items():
+                cols[sig][lo: lo + m] = v
+            self.n[name] = lo + m
+
+    def result(self, names: list[str]) -> dict[str, dict[str, np.ndarray]]:
+        """The arrays, messages in the order of ``names`` (the DBC's, as one pass gives)."""
+        out = {}
+        for name in sorted(self.cols, key=names.index):
+            cols = self.cols[name]
+            n = self.n[name]
+            # give back the unused tail; a copy (one column at a time) only if > 10 % spare
+            out[name] = {sig: (v[:n].copy() if len(v) > 1.1 * n else v[:n])
+                         for sig, v in cols.items()}
+            cols.clear()
+        return out
+
+
+def _line_blocks(path: Path, chunk_bytes: int, per_line: list[float]) -> Iterator[memoryview]:
+    """Blocks of whole lines of the file at ``path``, about ``chunk_bytes`` each; the last may
+    end without a newline. Each block is a view of one reused buffer, valid until the next
+    (the unfinished last line of a block moves to its front and the next block is read in after
+    it: no copies to join and cut). ``per_line[0]``: set to the mean line length [bytes] of the
+    first block."""
+    spare = 1 << 12
+    buf = bytearray(chunk_bytes + spare)
+    view = memoryview(buf)
+    tail = b""
+    with open(path, "rb") as fh:
+        while True:
+            if len(tail) > spare:  # a very long unfinished line (junk): grow the buffer
+                spare = 2 * len(tail)
+                view.release()
+                buf = bytearray(chunk_bytes + spare)
+                view = memoryview(buf)
+            k = len(tail)
+            buf[:k] = tail
+            got = fh.readinto(view[k: k + chunk_bytes])
+            if not got:
+                break
+            end = k + got
+            if not per_line[0]:
+                per_line[0] = got / (buf.count(b"\n", k, end) or 1)
+            cut = buf.rfind(b"\n", 0, end) + 1
+            tail = bytes(view[cut:end])
+            if cut == 0:
+                continue
+            yield view[:cut]
+    view.release()
+    if tail:
+        yield memoryview(tail)
+
+
+def read_candump_streamed(path: Path, db, signals: set[str] | None,
+                           chunk_bytes: int | None = None) -> DecodedCanLog | None:
+    """:func:`read_can_log` of a candump file without holding its frames: each chunk of text is
+    parsed, checked for order and repeats, and decoded into the growing per-message arrays.
+
+    Returns the same counts, problems (in the same order) and messages as the one-piece path;
+    None when the log has frames out of time order (the caller reads it in one piece).
+    """
+    size = os.path.getsize(path)
+    parser = CandumpParser(stream=True, size_hint=size)
+    chunk_bytes = chunk_bytes or (SCAN_CHUNK_BYTES if parser.engine == "numba" else CHUNK_BYTES)
+    order = _StreamOrder()
+    stats = DecodeStats()
+    columns = _Columns(partial=signals is not None)
+    first_ts: float | None = None
+    per_line = [0.0]  # mean line length [bytes] of the first block, for the estimates
+    chunk_frames = [0]  # frames of the chunk being decoded
+
+    def estimate(m_in_chunk: int) -> int:
+        # the message's share of the chunk's frames, over the whole file, +2 %
+        frames_total = size / max(per_line[0], 1.0)
+        share = m_in_chunk / max(chunk_frames[0], 1)
+        return int(share * frames_total * 1.02) + 4096
+
+    def process(frames: Frames, hint) -> None:
+        nonlocal first_ts
+        if len(frames) == 0:
+            return
+        if first_ts is None:
+            first_ts = float(frames.timestamp[0])
+        order.update(frames, hint)
+        if order.back:
+            return
+        chunk_frames[0] = len(frames)
+        messages, chunk_stats = decode_frames_stats(frames, db, signals)
+        stats.merge(chunk_stats)
+        columns.add(messages, estimate)
+
+    blocks = _line_blocks(path, chunk_bytes, per_line)
+    try:
+        for block in blocks:
+            parser.feed(block)
+            process(parser.take(), parser.order_hint)
+            if order.back:
+                break
+    finally:
+        blocks.close()
+    if order.back:
+        log.debug("%s: frames out of time order: read in one piece", path)
+        return None
+
+    # as read_frames: the parse problems are logged as they are found
+    for p in parser.problems:
+        log.warning(p)
+    if parser.unparsed > len(parser.problems):
+        log.warning("%s: %d lines did not parse in all", path, parser.unparsed)
+    total = stats.counts["total"]
+    _require_frames(path, total, parser.unparsed, parser.problems)
+    _require_rig_frames(path, total, stats.counts["decoded"])
+    counts = dict(stats.counts)
+    counts["unparsed_lines"] = parser.unparsed
+    problems = _parse_problems(parser.unparsed, parser.problems)
+    decode_problems = stats.problems(db)
+    for p in decode_problems:
+        log.info(p)
+    problems += decode_problems
+    problems += order.problems(path)
+    names = [m.name for m in message_order(db)]
+    dbm = {m.name: m for m in db.messages}
+    spans = {name: (columns.n[name], columns.t_max[name],
+                    tuple(sg.name for sg in dbm[name].signals))
+             for name in sorted(columns.n, key=names.index)}
+    return DecodedCanLog(columns.result(names), counts, problems, float(first_ts), None, spans)
