@@ -1,37 +1,19 @@
-"""Logs -> tidy DataFrames: one per schema topic, ``time_s`` from the log's first sample.
+"""Logs as tidy DataFrames: one per schema topic, ``time_s`` from the log's first sample.
 
-Two kinds of logs become the same tables:
-
-* **MCAP** (``pals simulate``, the gateway logger, ``pals convert``): read with
-  :func:`analysis.mcap_io.read_mcap`; one DataFrame per channel topic.
-* **CAN logs** (candump ``-L``, ``.asc``, ``.blf``, ``.trc``): parsed and decoded by
-  ``can_bridge.logs.read_can_log`` (python-can and the DBC stay in ``can_bridge``); this module
-  maps each decoded signal to its schema topic (:func:`analysis.schema.topic_of`) and aligns the
-  messages of a topic onto common sample instants.
-
-Alignment of CAN messages (they arrive at different instants of each SYNC period): per topic the
-*base* message is the one carrying the most measured signals (``schema.CAN_MEASURED``), then the
-most samples; its timestamps are the topic's sample instants. Every other message of the topic
-that is periodic at no less than half the base rate is matched to the *nearest* base instant
-within half the base period (the frames of one SYNC cycle pair up; a base sample with no partner
-in that window gets NaN). Slower, event-driven messages (mode changes, ...) are *held*: each base
-sample takes the last value received at or before it (NaN before the first).
-
-Derived signals (``tests/files/can-schema.md``, "Derived quantities"):
-
-* ``electromagnetic_torque_Nm = K_e * iq_A`` when the log lacks it;
-* ``pmsm_power_W = T_em * omega_HSS + 1.5 * R_s * iq_A^2`` [W] (motoring > 0) when the log lacks
-  it, or whenever ``R_s`` or ``K_e`` is overridden (``--set``), so the override takes effect.
-
-``R_s``/``K_e`` come from :class:`drake_systems.parameters.Parameters` (standard library only),
-updated from an MCAP ``parameters`` metadata record when the log has one, then by overrides.
+The readers (``can_bridge.logfiles``) hand over numpy columns: an MCAP file's channels
+(:func:`tables_of_mcap`), or a CAN log's decoded messages (:func:`tables_of_can`), whose
+signals are mapped to their schema topics and aligned onto common sample instants
+(:func:`can_messages_to_topics`: per topic the base message with the most measured signals,
+periodic partners matched to the nearest base instant, slower messages held).
+:func:`finish_loaded` applies the parameters (an MCAP ``parameters`` record, then overrides),
+adds the derived signals (``T_em = K_e * i_q``, PMSM power) and checks that rig signals are
+there. docs/mcap.md and tests/files/can-schema.md give the rules in full.
 """
 
 from __future__ import annotations
 
 import json
 import logging
-import os
 from dataclasses import dataclass, field
 from typing import Any, Iterable, Mapping
 
@@ -40,15 +22,10 @@ import pandas as pd
 
 from analysis import schema
 from analysis.errors import ConfigError, LogFormatError
-from analysis.mcap_io import _MAGIC as MCAP_MAGIC
-from analysis.mcap_io import read_mcap
 from analysis.schema import TIME
-from drake_systems.parameters import Parameters
+from analysis.parameters import Parameters
 
 log = logging.getLogger(__name__)
-
-#: File suffixes read as CAN logs (python-can's readers, in ``can_bridge``).
-CAN_SUFFIXES = (".log", ".asc", ".blf", ".trc", ".mf4")
 
 #: Signals of which a log must have at least one to be a rig log (the measured ones + tyre force).
 RIG_SIGNALS = (*schema.CAN_MEASURED, "tyre_force_N")
@@ -92,50 +69,23 @@ class LoadedLog:
         return df[[TIME, name]]
 
 
-def detect_format(path: str) -> str:
-    """``"mcap"`` (by the file's magic bytes) or ``"can"`` (by suffix); LogFormatError otherwise."""
-    with open(path, "rb") as f:
-        head = f.read(len(MCAP_MAGIC))
-    if head == MCAP_MAGIC:
-        return "mcap"
-    suffix = os.path.splitext(path)[1].lower()
-    if suffix == ".mcap":
-        raise LogFormatError(f"{path}: not an MCAP file (bad magic)")
-    if suffix in CAN_SUFFIXES:
-        return "can"
-    raise LogFormatError(
-        f"{path}: unknown log format {suffix or '(no suffix)'!r} "
-        f"(expected .mcap or a CAN log: {', '.join(CAN_SUFFIXES)})")
+@dataclass
+class LoadFailure:
+    """A log that could not be loaded: its path and the one line saying why."""
+
+    path: str
+    message: str
 
 
-def load_log(path: str | os.PathLike, *, overrides: Mapping[str, float] | None = None,
-             signals: Iterable[str] | None = None) -> LoadedLog:
-    """Read one MCAP or CAN log into per-topic DataFrames (see the module docstring).
+def finish_loaded(loaded: LoadedLog, overrides: Mapping[str, float] | None = None) -> LoadedLog:
+    """Parameters, derived signals and the rig check of a freshly read log (in place).
 
-    ``overrides``: parameter name -> value (SI), e.g. ``{"stator_resistance_ohm": 0.8}``.
-    ``signals``: for a CAN log, decode only these signals plus the measured ones of their
-    topics (``schema.CAN_MEASURED``: they decide which message times a topic, so the tables of
-    the signals kept are the same as with all; a topic without a signal asked for is left out)
-    -- e.g. :data:`REPORT_SIGNALS`; None: all. An MCAP log is always read whole.
-    Raises :class:`LogFormatError` (one line, naming the file) when nothing usable is in it;
-    losses that leave usable data are returned in ``warnings``.
+    ``overrides``: parameter name -> value (SI), applied over the log's recorded parameters
+    (ConfigError when one is unknown or out of range). Raises LogFormatError when the log has
+    no rig samples or none of :data:`RIG_SIGNALS`.
     """
-    path = os.fspath(path)
-    if not os.path.exists(path):
-        raise LogFormatError(f"{path}: no such file")
-    if os.path.isdir(path):
-        raise LogFormatError(f"{path}: is a directory, not a log")
-    if not os.path.isfile(path):
-        # opening a FIFO would block forever: never a hang
-        raise LogFormatError(f"{path}: not a regular file (FIFO, socket or device), not a log")
-    if not os.path.isfile(path):  # a FIFO would block detect_format's open() forever (bench/fuzz)
-        raise LogFormatError(f"{path}: not a regular file (FIFO, socket or device), not a log")
+    path = loaded.path
     overrides = dict(overrides or {})
-    fmt = detect_format(path)
-    if fmt == "mcap":
-        loaded = _load_mcap(path)
-    else:
-        loaded = _load_can(path, signals)
     params = Parameters()
     meta_params = _parameters_from_metadata(loaded.metadata)
     if meta_params:
@@ -158,6 +108,36 @@ def load_log(path: str | os.PathLike, *, overrides: Mapping[str, float] | None =
         raise LogFormatError(f"{path}: no rig signals (none of {', '.join(RIG_SIGNALS)}) in "
                              f"its channels {', '.join(sorted(loaded.topics))}")
     return loaded
+
+
+@dataclass
+class McapTables:
+    """An MCAP file's contents as DataFrames (the fields of ``can_bridge.logfiles.McapLog``).
+
+    ``topics``: topic -> DataFrame (``time_s`` [s, as recorded] + one column per signal);
+    ``raw_can``: DataFrame of the ``/can/raw`` frames, or None.
+    """
+
+    topics: dict[str, pd.DataFrame]
+    metadata: dict[str, dict[str, str]]
+    raw_can: pd.DataFrame | None
+    warnings: list[str] = field(default_factory=list)
+    profile: str = ""
+    message_count: int = 0
+    complete: bool = True
+    raw_can_count: int = 0
+    raw_can_start_time_s: float | None = None
+
+
+def mcap_tables(mlog: Any) -> McapTables:
+    """DataFrames of what ``can_bridge.logfiles.read_mcap`` read (columns are not copied)."""
+    return McapTables(
+        topics={name: pd.DataFrame(cols, copy=False) for name, cols in mlog.topics.items()},
+        metadata=mlog.metadata,
+        raw_can=None if mlog.raw_can is None else pd.DataFrame(mlog.raw_can),
+        warnings=mlog.warnings, profile=mlog.profile, message_count=mlog.message_count,
+        complete=mlog.complete, raw_can_count=mlog.raw_can_count,
+        raw_can_start_time_s=mlog.raw_can_start_time_s)
 
 
 def _parameters_from_metadata(metadata: dict[str, dict[str, str]]) -> dict[str, float]:
@@ -191,10 +171,14 @@ def _parameters_from_metadata(metadata: dict[str, dict[str, str]]) -> dict[str, 
     return out
 
 
-def _load_mcap(path: str) -> LoadedLog:
-    # Raw CAN frames (``pals convert`` output) are not needed for the tables: only counted.
-    mlog = read_mcap(path, include_raw_can=False)
-    topics = {name: df for name, df in mlog.topics.items() if len(df)}
+def tables_of_mcap(path: str, mlog: Any) -> LoadedLog:
+    """An MCAP file's channels as a :class:`LoadedLog` (times from its first sample).
+
+    ``mlog``: what ``can_bridge.logfiles.read_mcap`` gives (columns per topic, metadata,
+    warnings, the raw CAN frames counted only). Raises LogFormatError without signal channels.
+    """
+    topics = {name: pd.DataFrame(cols, copy=False) for name, cols in mlog.topics.items()
+              if len(cols.get(TIME, ()))}
     starts = [float(df[TIME].iloc[0]) for df in topics.values()]
     if mlog.raw_can_start_time_s is not None:
         starts.append(mlog.raw_can_start_time_s)
@@ -211,14 +195,13 @@ def _load_mcap(path: str) -> LoadedLog:
                      warnings=list(mlog.warnings), metadata=mlog.metadata, start_time_s=t0)
 
 
-def _load_can(path: str, signals: Iterable[str] | None = None) -> LoadedLog:
-    try:
-        from can_bridge.logs import read_can_log
-    except ImportError as exc:
-        raise LogFormatError(f"{path}: CAN log support is not available ({exc})") from None
-    wanted = None if signals is None else _with_measured(signals)
-    # keep_raw=False: a candump log is decoded chunk by chunk, its frames never held at once
-    decoded = read_can_log(path, keep_raw=False, signals=wanted)
+def tables_of_can(path: str, decoded: Any, wanted: set[str] | None = None) -> LoadedLog:
+    """A decoded CAN log as a :class:`LoadedLog` (its arrays are taken over, not copied).
+
+    ``decoded``: what ``can_bridge.logfiles.read_can_log`` gives (messages, counts, problems,
+    start time, spans); ``wanted``: the signals it decoded (:func:`with_measured`), None: all.
+    Raises LogFormatError when no measured rig signal is in it.
+    """
     counts = {k: int(v) for k, v in dict(decoded.counts).items()}
     frames = {"decoded": counts.get("decoded", 0), "unknown_id": counts.get("unknown_id", 0),
               "bad_length": counts.get("bad_length", 0)}
@@ -228,7 +211,7 @@ def _load_can(path: str, signals: Iterable[str] | None = None) -> LoadedLog:
     t0 = getattr(decoded, "start_time_s", None)
     if t0 is None:  # before the times become relative in place
         t0 = _first_time(decoded.messages)
-    if hasattr(decoded, "raw"):
+    if getattr(decoded, "raw", None) is not None:
         decoded.raw = None  # the frames themselves are not needed any more: free them early
     # the decoded arrays are ours: their times become relative in place (no copy per message)
     topics = can_messages_to_topics(decoded.messages, start_time_s=t0, in_place=True)
@@ -253,7 +236,7 @@ def _load_can(path: str, signals: Iterable[str] | None = None) -> LoadedLog:
                      start_time_s=float(t0), end_s=end_s)
 
 
-def _with_measured(signals: Iterable[str]) -> set[str]:
+def with_measured(signals: Iterable[str]) -> set[str]:
     """``signals`` and the measured signals (``schema.CAN_MEASURED``) of their topics: those
     decide the base message of each topic (:func:`can_messages_to_topics`). Measured signals of
     other topics (shaft angle, road position for the metrics) are not decoded: ~30 MB of columns

@@ -1,9 +1,11 @@
-"""Library side of ``pals report``: logs -> metrics per log, reductions, JSON and Markdown.
+"""Library side of ``pals report``: loaded logs -> metrics per log, reductions, JSON, Markdown.
 
-:func:`build_report` loads every log it can (:func:`analysis.frames.load_log`), computes
-:func:`analysis.metrics.compute_metrics` over the window, and, with a baseline log, the
-percentage reduction of each metric. A log that cannot be used becomes one line in
-``Report.problems``; the caller decides the exit status (non-zero only when no log is usable).
+:func:`build_report` takes the logs as loaded (``analysis.log_tables.LoadedLog``, or the
+``LoadFailure`` line of one that could not be: ``can_bridge.logfiles.load_or_failure`` gives
+either), computes :func:`analysis.metrics.compute_metrics` over the window of each, and, with
+a baseline, the percentage reduction of each metric. A log that cannot be used becomes one
+line in ``Report.problems``; the caller decides the exit status (non-zero only when no log is
+usable).
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ from dataclasses import dataclass, field
 from typing import Any, Mapping, Sequence
 
 from analysis.errors import LogFormatError, PalsError
-from analysis.frames import LoadedLog, load_log
+from analysis.log_tables import LoadedLog, LoadFailure
 from analysis.metrics import METRICS, compute_metrics, log_end_s, reduction_percent
 
 log = logging.getLogger(__name__)
@@ -89,8 +91,13 @@ def label_of(loaded: LoadedLog) -> str:
     return f"{stem} ({', '.join(bits)})" if bits else stem
 
 
-def _one(path: str, window, overrides, signals=None) -> LogReport:
-    loaded = load_log(path, overrides=overrides, signals=signals)
+def measure_log(loaded: LoadedLog, window: tuple[float, float | None] | None = None) -> LogReport:
+    """The metrics of one loaded log over ``window`` [s from its first sample] (None: whole).
+
+    Raises PalsError when the window starts at or after the log's end, LogFormatError (naming
+    the file) when the window holds too few samples for the metrics.
+    """
+    path = loaded.path
     limit = loaded.parameters.current_limit_peak_A
     end = log_end_s(loaded.topics) if loaded.end_s is None else loaded.end_s
     if window is not None and window[0] >= end:
@@ -106,44 +113,55 @@ def _one(path: str, window, overrides, signals=None) -> LogReport:
                      warnings=list(loaded.warnings), loaded=loaded)
 
 
-def _guarded(path: str, window, overrides, signals=None) -> tuple[LogReport | None, str | None]:
-    """One log's report, or the one line saying why there is none.
+#: What :func:`build_report` takes per log: a loaded log or the line of one that failed; a path
+#: is loaded here (transitional, for callers not yet loading their logs themselves).
+ReportInput = "LoadedLog | LoadFailure | str | os.PathLike"
 
-    Besides the domain errors, any other failure while reading one log (an OS error, or a bug
-    tripped by a strange file) becomes that log's problem line, so the other logs are still
-    reported; the traceback goes to the debug log (``pals -vv report``).
-    """
+
+def _entry(item, window, overrides, signals) -> tuple[LogReport | None, str | None]:
+    """One log's report, or the one line saying why there is none."""
     from analysis.errors import ConfigError
 
+    if isinstance(item, (str, os.PathLike)):
+        item = _load_path(item, overrides, signals)
+    if isinstance(item, LoadFailure):
+        return None, item.message
     try:
-        return _one(path, window, overrides, signals), None
+        return measure_log(item, window), None
     except ConfigError:
-        raise  # a bad option is not one log's problem
+        raise
     except PalsError as exc:
         return None, str(exc)
-    except OSError as exc:
-        return None, f"{path}: {exc.strerror or exc}"
     except Exception as exc:  # noqa: BLE001 - one line per unusable log, never a traceback
-        log.debug("reading %s failed", path, exc_info=True)
-        return None, f"{path}: cannot be read ({type(exc).__name__}: {exc})"
+        log.debug("measuring %s failed", item.path, exc_info=True)
+        return None, f"{item.path}: cannot be measured ({type(exc).__name__}: {exc})"
 
 
-def build_report(paths: Sequence[str], *, window: tuple[float, float | None] | None = None,
-                 baseline: str | None = None,
+def _load_path(path, overrides, signals) -> LoadedLog | LoadFailure:
+    # transitional: callers that still pass paths (pals demo, table3, the Dask report) get
+    # them loaded by the readers' layer; to go when they load their logs themselves
+    from can_bridge.logfiles.load import load_or_failure
+
+    return load_or_failure(os.fspath(path), overrides=overrides, signals=signals)
+
+
+def build_report(logs: Sequence[ReportInput], *, window: tuple[float, float | None] | None = None,
+                 baseline: ReportInput | None = None,
                  overrides: Mapping[str, float] | None = None,
                  signals: Sequence[str] | None = None) -> Report:
-    """Metrics of every usable log in ``paths`` (and reductions against ``baseline``).
+    """Metrics of every usable log of ``logs`` (and reductions against ``baseline``).
 
-    ``signals``: load only these from CAN logs (``analysis.frames.REPORT_SIGNALS``: what the
-    metrics need; faster, less memory, the same metrics); None: every signal (figures)."""
+    ``overrides`` and ``signals`` apply to paths only (a loaded log has its parameters):
+    ``signals`` loads only these from CAN logs (``analysis.log_tables.REPORT_SIGNALS``: what
+    the metrics need; faster, less memory, the same metrics); None: every signal (figures)."""
     report = Report(logs=[])
     if baseline is not None:
-        entry, problem = _guarded(os.fspath(baseline), window, overrides, signals)
+        entry, problem = _entry(baseline, window, overrides, signals)
         report.baseline = entry
         if problem:
             report.problems.append(f"baseline {problem}")
-    for p in paths:
-        entry, problem = _guarded(os.fspath(p), window, overrides, signals)
+    for item in logs:
+        entry, problem = _entry(item, window, overrides, signals)
         if entry is not None:
             report.logs.append(entry)
         else:

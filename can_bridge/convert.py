@@ -1,9 +1,9 @@
 """``pals convert`` library side: CAN logs between python-can formats, and CAN log -> MCAP.
 
 * ``.log``/``.asc``/``.blf``/``.trc``/``.mf4`` -> any of them: every classic CAN frame, as read
-  (:func:`can_bridge.logs.read_frames`, :func:`can_bridge.logs.write_frames`).
+  (:func:`can_bridge.logfiles.read_frames`, :func:`can_bridge.logfiles.write_frames`).
 * CAN log -> ``.mcap``: the decoded signals on the schema topics (aligned per topic exactly as
-  ``pals report`` aligns them, :func:`analysis.frames.can_messages_to_topics`), every raw frame on
+  ``pals report`` aligns them, :func:`analysis.log_tables.can_messages_to_topics`), every raw frame on
   ``/can/raw``, and a ``pals_convert`` metadata record with the source and the frame counts.
   Times in the MCAP stay the log's absolute timestamps [s].
 * ``.mcap`` (with ``/can/raw``) -> a CAN log: its raw frames.
@@ -23,7 +23,7 @@ import numpy as np
 
 from analysis.errors import LogFormatError
 from can_bridge.decode import FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE, MAX_DLC, Frames
-from can_bridge.logs import FORMATS, read_can_log, read_frames, write_frames
+from can_bridge.logfiles import FORMATS, read_can_log, read_frames, write_frames
 
 log = logging.getLogger(__name__)
 
@@ -35,7 +35,7 @@ BLOCK_ROWS = 65536
 @dataclass
 class ConvertResult:
     """What a conversion wrote: ``frames`` raw frames, ``samples`` decoded topic samples (MCAP
-    only), ``counts`` as :class:`can_bridge.logs.DecodedCanLog` (``unparsed_lines`` etc.),
+    only), ``counts`` as :class:`can_bridge.logfiles.DecodedCanLog` (``unparsed_lines`` etc.),
     ``problems`` one line each, ``topics`` the MCAP topics written."""
 
     source: str
@@ -101,8 +101,8 @@ def convert_log(source: str | os.PathLike, output: str | os.PathLike, *, dbc=Non
 
 def _can_to_mcap(src: Path, out: Path, dbc, encoding: str = "protobuf") -> ConvertResult:
     from analysis import schema
-    from analysis.frames import can_messages_to_topics  # pandas lives in analysis
-    from analysis.mcap_io import McapLogWriter
+    from analysis.log_tables import can_messages_to_topics  # pandas lives in analysis
+    from can_bridge.logfiles.mcap_writer import McapLogWriter
 
     decoded = read_can_log(src, dbc=dbc)
     t0 = decoded.start_time_s
@@ -152,28 +152,29 @@ def _can_to_mcap(src: Path, out: Path, dbc, encoding: str = "protobuf") -> Conve
 
 
 def _mcap_raw_frames(src: Path) -> tuple[Frames, list[str], dict[str, int]]:
-    from analysis.mcap_io import read_mcap
+    from can_bridge.logfiles.mcap_reader import read_mcap
 
     mlog = read_mcap(src)
     raw = mlog.raw_can
     problems = list(mlog.warnings)
-    if raw is None or len(raw) == 0:
+    if raw is None or len(raw["time_s"]) == 0:
         raise LogFormatError(f"{src}: MCAP has no raw CAN frames (/can/raw) to convert")
-    t = raw["time_s"].to_numpy(dtype=float)
+    t = np.asarray(raw["time_s"], dtype=float)
     order = np.argsort(t, kind="stable")
-    data_list = raw["data"].tolist()  # once (per frame it made the conversion quadratic)
+    data_list = list(raw["data"])  # once (per frame it made the conversion quadratic)
     payloads = [data_list[k] for k in order.tolist()]
     n = len(order)
     data = np.zeros((n, MAX_DLC), np.uint8)
     for i, payload in enumerate(payloads):
         payload = bytes(payload or b"")[:MAX_DLC]
         data[i, : len(payload)] = np.frombuffer(payload, np.uint8)
-    dlc = np.minimum(raw["dlc"].to_numpy(dtype=np.int64)[order], MAX_DLC)
-    flags = np.where(raw["is_extended"].to_numpy(dtype=bool)[order], FLAG_EXTENDED, 0)
-    if "is_remote" in raw.columns:  # absent in files written before the field existed
-        flags = np.where(raw["is_remote"].to_numpy(dtype=bool)[order], flags | FLAG_REMOTE, flags)
-    flags = np.where(raw["is_error"].to_numpy(dtype=bool)[order], FLAG_ERROR, flags)
-    channels = raw["channel"].tolist()
+    dlc = np.minimum(np.asarray(raw["dlc"], dtype=np.int64)[order], MAX_DLC)
+    flags = np.where(np.asarray(raw["is_extended"], dtype=bool)[order], FLAG_EXTENDED, 0)
+    if "is_remote" in raw:  # absent in files written before the field existed
+        flags = np.where(np.asarray(raw["is_remote"], dtype=bool)[order], flags | FLAG_REMOTE,
+                         flags)
+    flags = np.where(np.asarray(raw["is_error"], dtype=bool)[order], FLAG_ERROR, flags)
+    channels = list(raw["channel"])
     channel = str(channels[0]) if channels and channels[0] else "can0"
-    frames = Frames(t[order], raw["arbitration_id"].to_numpy()[order], dlc, data, flags, channel)
+    frames = Frames(t[order], np.asarray(raw["arbitration_id"])[order], dlc, data, flags, channel)
     return frames, problems, {"total": n, "unparsed_lines": 0}

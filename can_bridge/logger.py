@@ -3,8 +3,8 @@
 No Drake anywhere on this path (``pals bridge log`` runs on boards without pydrake): python-can,
 cantools (through :mod:`can_bridge.bus`) and the pandas-free MCAP writer only.
 
-MCAP content (``analysis.mcap_io``, written in place with ``atomic=False`` and small chunks so a
-SIGKILL loses at most the open chunk):
+MCAP content (``can_bridge.logfiles.mcap_writer``, written in place with ``atomic=False`` and
+small chunks so a SIGKILL loses at most the open chunk):
 
 * ``/can/raw``: every frame, as received (error frames included);
 * one row per SYNC cycle on each schema topic the bus carries (``/rig/body``, ``/rig/suspension``,
@@ -45,12 +45,12 @@ from analysis import schema
 from analysis.errors import ConfigError
 from can_bridge.bus import DEFAULT_BITRATE, RigCodec
 from can_bridge.drive_node import RIG_TPDO1, RPDO1, RPDO2, TPDO1, TPDO2
-from can_bridge.logs import CandumpWriter
+from can_bridge.logfiles.candump_writer import CandumpWriter
 from can_bridge.nmt import HEARTBEAT_BASE, NMT_COB_ID, SYNC_COB_ID
 
 log = logging.getLogger(__name__)
 
-#: frame file formats, by suffix (candump -L text: can_bridge.logs; the others: python-can's)
+#: frame file formats, by suffix (candump -L text: can_bridge.logfiles; the others: python-can's)
 FILE_SUFFIXES = (".log", ".asc", ".blf", ".trc")
 MCAP_SUFFIX = ".mcap"
 #: uncompressed BLF container / MCAP chunk [bytes]: at the rig's ~60 kB/s (BLF) and ~300 kB/s
@@ -159,7 +159,7 @@ class GatewayLogger:
 
     # -- setup -----------------------------------------------------------------------------
     def _open_mcap(self, path: Path, chunk: int, metadata: dict[str, Any]) -> None:
-        from analysis.mcap_io import McapLogWriter
+        from can_bridge.logfiles.mcap_writer import McapLogWriter
 
         # the logger flushes on its own interval (flush()), cycle-aware: none of the writer's
         self.mcap = McapLogWriter(path, atomic=False, chunk_size=chunk,

@@ -1,6 +1,7 @@
 """``pals report``: Table III metrics (and more) of MCAP and CAN logs, with figures.
 
-Never imports pydrake (``drake_systems.parameters`` is standard library only).
+Logs are loaded by ``can_bridge.logfiles`` and measured by ``analysis.report``; never imports
+pydrake.
 """
 
 from __future__ import annotations
@@ -72,8 +73,7 @@ def report(logs, window, baseline, as_json, markdown, figures, overrides, parall
     """
     from analysis.errors import ConfigError
     from analysis.metrics import parse_window
-    from analysis.report import build_report
-    from drake_systems.parameters import Parameters, parse_overrides
+    from analysis.parameters import Parameters, parse_overrides
 
     tune_malloc()
     try:
@@ -91,11 +91,11 @@ def report(logs, window, baseline, as_json, markdown, figures, overrides, parall
             result = parallel_report(logs, window=win, baseline=baseline, overrides=params_over,
                                      keep_frames=bool(figures), scheduler=scheduler)
         else:
-            from analysis.frames import REPORT_SIGNALS
+            from analysis.log_tables import REPORT_SIGNALS
 
             # without figures only the metrics' signals are decoded (same metrics, less work)
-            result = build_report(list(logs), window=win, baseline=baseline, overrides=params_over,
-                                  signals=None if figures else REPORT_SIGNALS)
+            result = report_logs(list(logs), window=win, baseline=baseline,
+                                 overrides=params_over, signals=None if figures else REPORT_SIGNALS)
     for p in result.problems:
         click.echo(f"error: {p}", err=True)
     for w in result.warnings:
@@ -125,6 +125,19 @@ def report(logs, window, baseline, as_json, markdown, figures, overrides, parall
             click.echo(f"figure: {path}", err=True)
         if not written:
             click.echo("warning: no figure: the logs have none of the plotted signals", err=True)
+
+
+def report_logs(paths, *, window=None, baseline=None, overrides=None, signals=None):
+    """Load each log (``can_bridge.logfiles.load_or_failure``: a log that cannot be used is one
+    line) and measure them (``analysis.report.build_report``); returns the Report."""
+    from analysis.report import build_report
+    from can_bridge.logfiles.load import load_or_failure
+
+    def load(path):
+        return load_or_failure(path, overrides=overrides, signals=signals)
+
+    base = None if baseline is None else load(baseline)  # first, as its problems are listed
+    return build_report([load(p) for p in paths], window=window, baseline=base)
 
 
 def _print_table(result) -> None:

@@ -16,7 +16,7 @@ from pathlib import Path
 from click.testing import CliRunner
 
 from can_bridge.dbc import DBC_PATH, load_dbc
-from can_bridge.logs import read_frames
+from can_bridge.logfiles import read_frames
 from repo_files import SAMPLE_LOG
 
 #: a decoded line: the candump line, " :: ", the message name and its signals in parentheses

@@ -35,7 +35,7 @@ def _state() -> dict:
     lambda tmp: ["residual", SHORT_LOG],
 ], ids=["report", "convert-mcap", "convert-blf", "residual"])
 def test_command_leaves_logging_as_it_was(tmp_path, args, caplog):
-    for name in ("can_bridge", "can_bridge.logs", "analysis", "drake_systems"):
+    for name in ("can_bridge", "can_bridge.logfiles", "analysis", "drake_systems"):
         logging.getLogger(name)  # exist before the run: their state is compared
     before = _state()
     args = [str(a) for a in args(tmp_path)]

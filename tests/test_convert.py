@@ -13,7 +13,8 @@ import pytest
 from click.testing import CliRunner
 
 from can_bridge.convert import convert_log
-from can_bridge.logs import read_can_log, read_frames
+from can_bridge.logfiles import load_log, read_can_log, read_frames
+from mcap_read import read_mcap_tables
 from pals_cli.main import cli
 
 FILES = Path(__file__).with_name("files")
@@ -44,15 +45,13 @@ def test_convert_between_formats_keeps_every_frame(tmp_path, suffix):
 
 
 def test_convert_to_mcap_and_back(tmp_path):
-    from analysis.frames import load_log
-    from analysis.mcap_io import read_mcap
 
     src = FILES / "rig_small_bad.log"
     mcap = tmp_path / "out.mcap"
     result = convert_log(src, mcap)
     assert result.counts == {"decoded": 102, "unknown_id": 1, "bad_length": 1, "non_data": 0,
                              "total": 104, "unparsed_lines": 1}
-    mlog = read_mcap(mcap)
+    mlog = read_mcap_tables(mcap)
     assert mlog.complete and mlog.warnings == []
     assert len(mlog.raw_can) == 104  # every frame, also the skipped ones
     assert mlog.metadata["pals_convert"]["frames_unknown_id"] == "1"
@@ -127,7 +126,7 @@ def test_convert_runs_with_pydrake_blocked(tmp_path):
 
 def _shifted_sample(tmp_path: Path, first_s: float) -> Path:
     """rig_small.log with its first frame at ``first_s`` [s] (the other frames as far after)."""
-    from can_bridge.logs import write_candump
+    from can_bridge.logfiles.candump_writer import write_candump
 
     frames = read_frames(FILES / "rig_small.log").frames
     frames.timestamp = frames.timestamp - frames.timestamp[0] + first_s

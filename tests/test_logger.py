@@ -22,7 +22,8 @@ import numpy as np
 import pytest
 
 from can_bridge.logger import GatewayLogger, frame_bits
-from can_bridge.logs import read_frames
+from can_bridge.logfiles import read_frames
+from mcap_read import read_mcap_tables
 from repo_files import SAMPLE_LOG as SAMPLE
 
 REPO = Path(__file__).resolve().parents[1]
@@ -52,9 +53,8 @@ def test_every_format_round_trips_every_frame(tmp_path):
                [(m.arbitration_id, bytes(m.data)) for m in msgs], suffix
         # timestamps survive to the format's resolution (ASC: 1 us relative to a ms anchor)
         assert np.allclose([m.timestamp for m in back], [m.timestamp for m in msgs], atol=2e-6)
-    from analysis.mcap_io import read_mcap
 
-    mlog = read_mcap(tmp_path / "bus.mcap")
+    mlog = read_mcap_tables(tmp_path / "bus.mcap")
     assert len(mlog.raw_can) == len(msgs) and not mlog.warnings
 
 
@@ -65,9 +65,8 @@ def test_mcap_decoded_signals_match_the_independent_figures(tmp_path):
     for m in msgs:
         lg.on_message(m)
     summary = lg.close()
-    from analysis.mcap_io import read_mcap
 
-    topics = read_mcap(tmp_path / "bus.mcap").topics
+    topics = read_mcap_tables(tmp_path / "bus.mcap").topics
     acc = topics["/rig/body"]["sprung_acceleration_m_s2"].to_numpy()
     dfl = topics["/rig/suspension"]["suspension_deflection_m"].to_numpy()
     iq = topics["/actuator/drive"]["iq_A"].to_numpy()
@@ -138,7 +137,7 @@ FEEDER = textwrap.dedent("""
                 raise ImportError("pydrake blocked")
     sys.meta_path.insert(0, BlockPydrake())
     import can
-    from can_bridge.logs import read_frames
+    from can_bridge.logfiles import read_frames
     sample, progress, channel = sys.argv[1], sys.argv[2], sys.argv[3]
     outs = sys.argv[4:]
     msgs = list(read_frames(sample).frames.to_messages())
@@ -194,9 +193,8 @@ def test_sigint_finalises_every_file_and_exits_0(tmp_path):
     summary = json.loads(out)
     assert summary["frames"] >= n and summary["close_errors"] == []
     assert json.loads((tmp_path / "g.mcap.json").read_text())["frames"] == summary["frames"]
-    from analysis.mcap_io import read_mcap
 
-    mlog = read_mcap(outs[0])
+    mlog = read_mcap_tables(outs[0])
     assert mlog.warnings == [] and len(mlog.raw_can) == summary["frames"]
     for o in outs[1:]:
         parsed = read_frames(o)
@@ -214,10 +212,9 @@ def test_sigkill_leaves_files_readable_up_to_the_last_chunk(tmp_path, capsys):
     i_sent, ts_sent = (int(x) if k == 0 else float(x)
                        for k, x in enumerate(progress.read_text().split()))
     msgs = sample_messages()
-    from analysis.mcap_io import read_mcap
 
     lost = {}
-    mlog = read_mcap(outs[0])
+    mlog = read_mcap_tables(outs[0])
     assert len(mlog.raw_can) > 0
     last_mcap = float(mlog.raw_can["time_s"].max())  # seconds from the first frame
     lost[".mcap"] = (ts_sent - msgs[0].timestamp) - last_mcap

@@ -1,4 +1,4 @@
-"""MCAP writer/reader of analysis.mcap_io: round trips, atomic writes, truncated and corrupt files."""
+"""MCAP writer/reader of can_bridge.logfiles: round trips, atomic writes, truncated and corrupt files."""
 
 from __future__ import annotations
 
@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 from analysis.errors import LogFormatError
-from analysis.mcap_io import ENCODINGS, RAW_CAN_TOPIC, McapLogWriter, read_mcap, topic_json_schema
+from can_bridge.logfiles import ENCODINGS, RAW_CAN_TOPIC, McapLogWriter, topic_json_schema
+from mcap_read import read_mcap_tables
 from analysis.schema import BODY, DRIVE, SUSPENSION, TIME
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -39,7 +40,7 @@ def test_round_trip_is_bit_exact_for_every_topic_metadata_and_raw_can(tmp_path, 
         w.write_raw_can(0.001, 0x181, bytes([1, 2, 3]), channel="vcan0")
         w.write_raw_can(0.002, 0x1ABCDEF, b"", is_extended=True, is_error=False)
     assert not (tmp_path / "run.mcap.partial").exists()
-    log = read_mcap(path)
+    log = read_mcap_tables(path)
     assert log.warnings == [] and log.complete and log.profile == ""  # the standard profile
     drive = log.topics[DRIVE.name]
     assert list(drive.columns) == [TIME, *DRIVE.signal_names]
@@ -72,7 +73,7 @@ def test_channel_with_a_subset_of_signals_and_its_schema(tmp_path):
             w.write(DRIVE.name, 1.0, [2.0])
         with pytest.raises(ValueError):
             w.write("/not/registered", 1.0, [2.0])
-    df = read_mcap(path).topics[DRIVE.name]
+    df = read_mcap_tables(path).topics[DRIVE.name]
     assert list(df.columns) == [TIME, "hss_speed_rad_s", "iq_A"]
     schema = topic_json_schema(DRIVE, ["iq_A"])
     assert schema["type"] == "object" and set(schema["properties"]) == {TIME, "iq_A"}
@@ -107,7 +108,7 @@ def test_in_place_writer_is_readable_after_sigkill_up_to_the_last_chunk(tmp_path
     script = textwrap.dedent(f"""
         import sys, time
         sys.path.insert(0, {REPO!r})
-        from analysis.mcap_io import McapLogWriter
+        from can_bridge.logfiles import McapLogWriter
         from analysis.schema import BODY
         w = McapLogWriter({str(path)!r}, atomic=False, chunk_size=2048)
         w.add_topic(BODY)
@@ -124,7 +125,7 @@ def test_in_place_writer_is_readable_after_sigkill_up_to_the_last_chunk(tmp_path
     finally:
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
-    log = read_mcap(path)
+    log = read_mcap_tables(path)
     assert not log.complete and any("truncated" in w for w in log.warnings)
     body = log.topics[BODY.name]
     # flush() finished the open chunk before the kill: every sample survived.
@@ -152,7 +153,7 @@ def test_a_file_cut_short_anywhere_keeps_its_complete_chunks(tmp_path):
     for cut in offsets:
         cut_path.write_bytes(data[:cut])
         try:
-            log = read_mcap(cut_path)
+            log = read_mcap_tables(cut_path)
         except LogFormatError as exc:
             assert str(exc)  # one clear line
             continue
@@ -169,7 +170,7 @@ def test_a_file_cut_short_anywhere_keeps_its_complete_chunks(tmp_path):
             kept_any += 1
     assert kept_any > 10
     # a cut at the very end loses nothing
-    assert read_mcap(path).complete
+    assert read_mcap_tables(path).complete
 
 
 def test_corrupt_bytes_give_log_format_error_or_warnings_never_a_crash(tmp_path):
@@ -183,7 +184,7 @@ def test_corrupt_bytes_give_log_format_error_or_warnings_never_a_crash(tmp_path)
         damaged[pos] ^= 0xFF
         bad_path.write_bytes(bytes(damaged))
         try:
-            log = read_mcap(bad_path)
+            log = read_mcap_tables(bad_path)
         except LogFormatError:
             continue
         if BODY.name in log.topics:
@@ -204,15 +205,26 @@ def test_not_an_mcap_file_is_one_clear_error(tmp_path):
     p = tmp_path / "x.mcap"
     p.write_text("(1797000000.000000) vcan0 080#\n")
     with pytest.raises(LogFormatError, match="not an MCAP file"):
-        read_mcap(p)
+        read_mcap_tables(p)
     p.write_bytes(b"")
     with pytest.raises(LogFormatError):
-        read_mcap(p)
+        read_mcap_tables(p)
 
 
-def test_writer_module_imports_without_pandas():
-    code = ("import sys; import analysis.mcap_io; "
-            "assert 'pandas' not in sys.modules and 'matplotlib' not in sys.modules, sorted(sys.modules)")
+def test_the_log_formats_write_and_read_mcap_without_pandas(tmp_path):
+    """The gateway's layer (can_bridge.logfiles) writes and reads MCAP with numpy only."""
+    code = textwrap.dedent(f"""
+        import sys
+        import numpy as np
+        from analysis.schema import BODY
+        from can_bridge.logfiles import McapLogWriter, read_mcap
+        with McapLogWriter({str(tmp_path / "x.mcap")!r}) as w:
+            w.add_topic(BODY)
+            w.write_block(BODY.name, np.arange(5.0), np.ones((5, len(BODY.signals))))
+        cols = read_mcap({str(tmp_path / "x.mcap")!r}).topics[BODY.name]
+        assert cols["time_s"].tolist() == [0.0, 1.0, 2.0, 3.0, 4.0], cols
+        assert "pandas" not in sys.modules and "matplotlib" not in sys.modules, sorted(sys.modules)
+    """)
     subprocess.run([sys.executable, "-c", code], check=True, cwd=REPO)
 
 
@@ -247,7 +259,7 @@ def test_bulk_block_writes_are_a_valid_indexed_mcap_for_the_mcap_library(tmp_pat
         window = [m.log_time for _s, _c, m in make_reader(f).iter_messages(
             topics=[BODY.name], starting_at=round(t[500] * 1e9), ending_before=round(t[700] * 1e9))]
     assert window == [round(x * 1e9) for x in t[500:700]]
-    log = read_mcap(path)
+    log = read_mcap_tables(path)
     np.testing.assert_array_equal(log.topics[BODY.name][list(BODY.signal_names)].to_numpy(), v)
     assert log.topics[DRIVE.name]["iq_A"].tolist() == [1.0] + np.arange(1.0, 2000.0).tolist()
     assert len(log.raw_can) == 50 and set(log.raw_can["dlc"]) == {7}
@@ -259,8 +271,8 @@ def test_raw_can_can_be_counted_without_decoding(tmp_path):
         w.add_topic(BODY, ["sprung_acceleration_m_s2"])
         w.write(BODY.name, 5.0, [1.0])
         w.write_raw_can_block([4.5, 4.6, 4.7], [0x181] * 3, np.zeros((3, 8), np.uint8), [8, 8, 8])
-    full = read_mcap(path)
-    lean = read_mcap(path, include_raw_can=False)
+    full = read_mcap_tables(path)
+    lean = read_mcap_tables(path, include_raw_can=False)
     assert len(full.raw_can) == 3 and full.raw_can_count == 3
     assert lean.raw_can is None and lean.raw_can_count == 3 and lean.raw_can_start_time_s == pytest.approx(4.5)
     assert lean.topics[BODY.name].equals(full.topics[BODY.name])
@@ -268,7 +280,7 @@ def test_raw_can_can_be_counted_without_decoding(tmp_path):
 
 @pytest.mark.parametrize("encoding", ENCODINGS)
 def test_vectorized_chunk_path_equals_the_record_loop(tmp_path, monkeypatch, encoding):
-    import analysis.mcap_io as mio
+    import can_bridge.logfiles.mcap_reader as mio
 
     path = tmp_path / "mixed.mcap"
     rng = np.random.default_rng(2)
@@ -286,10 +298,10 @@ def test_vectorized_chunk_path_equals_the_record_loop(tmp_path, monkeypatch, enc
     calls = []
     vector_chunk = mio._vector_chunk
     monkeypatch.setattr(mio, "_vector_chunk", lambda *a: calls.append(vector_chunk(*a)) or calls[-1])
-    fast = read_mcap(path)
+    fast = read_mcap_tables(path)
     assert len(calls) > 5 and all(c is not None for c in calls)  # every chunk took the fast path
     monkeypatch.setattr(mio, "_vector_chunk", lambda *a: None)
-    slow = read_mcap(path)
+    slow = read_mcap_tables(path)
     assert set(fast.topics) == set(slow.topics) == {BODY.name, DRIVE.name, SUSPENSION.name}
     for name in fast.topics:
         assert fast.topics[name].equals(slow.topics[name]), name
@@ -319,7 +331,7 @@ def test_foreign_json_mcap_with_newlines_and_key_order_changes(tmp_path):
                     _json.dumps(msg).replace(", ", ",\n ") if i % 3 == 0 else _json.dumps(msg))
             w.add_message(cid, i * 10_000_000, text.encode(), i * 10_000_000)
         w.finish()
-    df = read_mcap(path).topics["/rig/body"]
+    df = read_mcap_tables(path).topics["/rig/body"]
     assert df[TIME].tolist() == pytest.approx([i * 0.01 for i in range(200)])
     assert df["sprung_acceleration_m_s2"].tolist() == [i * 0.25 for i in range(200)]
 
@@ -346,7 +358,7 @@ def test_json_non_finite_values_are_left_out_of_the_message_and_read_back_as_nan
         (DRIVE.name, b'{"time_s":0.25,"hss_speed_rad_s":2.5}'),
         (BODY.name, b'{"time_s":0.3,"sprung_position_m":6.0,"sprung_acceleration_m_s2":7.0}'),
     ]
-    log = read_mcap(path)
+    log = read_mcap_tables(path)
     body = log.topics[BODY.name]
     assert list(body.columns) == [TIME, *BODY.signal_names]
     np.testing.assert_array_equal(body[list(BODY.signal_names)].to_numpy(),
@@ -360,7 +372,7 @@ def test_json_non_finite_values_are_left_out_of_the_message_and_read_back_as_nan
 def test_files_of_the_previous_writer_read_the_same():
     """tests/files/mcap_v1_nulls.mcap: written by the writer before this one ("type":
     ["number", "null"] schemas, null for non-finite values, profile "pals", a channel at a time)."""
-    log = read_mcap(os.path.join(REPO, "tests", "files", "mcap_v1_nulls.mcap"))
+    log = read_mcap_tables(os.path.join(REPO, "tests", "files", "mcap_v1_nulls.mcap"))
     assert log.warnings == [] and log.complete and log.profile == "pals"
     nan = float("nan")
     body = log.topics[BODY.name]
@@ -403,7 +415,7 @@ def test_messages_are_merged_in_log_time_order_across_channels_and_writes(tmp_pa
     times = np.array([t for _c, t in stamps])
     assert len(times) == 2500 + tr.size + 25 + 10
     assert np.all(np.diff(times) >= 0)
-    log = read_mcap(path)
+    log = read_mcap_tables(path)
     np.testing.assert_array_equal(log.topics[BODY.name][TIME].to_numpy(), tb)
     np.testing.assert_array_equal(log.topics[BODY.name][list(BODY.signal_names)].to_numpy(), vb)
     np.testing.assert_array_equal(log.topics[DRIVE.name]["iq_A"].to_numpy(), tr * 10.0)
@@ -420,12 +432,12 @@ def test_held_messages_go_to_the_file_chunk_by_chunk_on_write_held(tmp_path):
     w.write_block(BODY.name, t, v)
     assert os.path.getsize(path) < 200  # held: the header only
     w.write_held(before_s=1.0)  # t[:1000]
-    live = read_mcap(path)  # no footer yet: the finished chunks
+    live = read_mcap_tables(path)  # no footer yet: the finished chunks
     df = live.topics[BODY.name]
     assert not live.complete and 500 < len(df) < 1000
     np.testing.assert_array_equal(df[TIME].to_numpy(), t[:len(df)])
     w.close()
-    np.testing.assert_array_equal(read_mcap(path).topics[BODY.name][TIME].to_numpy(), t)
+    np.testing.assert_array_equal(read_mcap_tables(path).topics[BODY.name][TIME].to_numpy(), t)
 
 
 def _mixed_writes(w: McapLogWriter) -> dict:
@@ -456,7 +468,7 @@ def test_both_encodings_read_back_identically(tmp_path):
     for encoding in ENCODINGS:
         with McapLogWriter(tmp_path / f"{encoding}.mcap", encoding=encoding, chunk_size=512) as w:
             written = _mixed_writes(w)
-        logs[encoding] = read_mcap(tmp_path / f"{encoding}.mcap")
+        logs[encoding] = read_mcap_tables(tmp_path / f"{encoding}.mcap")
     pb, js = logs["protobuf"], logs["json"]
     assert pb.warnings == js.warnings == [] and pb.message_count == js.message_count == 40 + 2 + 3 + 6
     assert set(pb.topics) == set(js.topics) == {BODY.name, DRIVE.name}
@@ -524,7 +536,7 @@ def test_a_protobuf_mcap_of_another_writer_reads_field_by_field(tmp_path):
     from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
     from mcap.writer import Writer
 
-    from analysis.mcap_io import topic_protobuf_schema
+    from can_bridge.logfiles import topic_protobuf_schema
 
     name, data = topic_protobuf_schema(BODY)
     pool = descriptor_pool.DescriptorPool()
@@ -545,7 +557,7 @@ def test_a_protobuf_mcap_of_another_writer_reads_field_by_field(tmp_path):
             w.add_message(bad, round(t * 1e9), b"\x09" + bytes(8), round(t * 1e9))
         w.finish()
     assert len(cls(time_s=0.0, sprung_velocity_m_s=1.5).SerializeToString()) == 9  # zeros omitted
-    log = read_mcap(path)
+    log = read_mcap_tables(path)
     np.testing.assert_array_equal(log.topics[BODY.name].to_numpy(), np.array(rows))
     assert list(log.topics[BODY.name].columns) == [TIME, *BODY.signal_names]
     assert DRIVE.name not in log.topics
@@ -561,7 +573,7 @@ def test_an_unknown_message_encoding_is_a_value_error(tmp_path):
 def test_garbage_protobuf_schemas_and_messages_are_warnings_not_crashes(tmp_path):
     from mcap.writer import Writer
 
-    from analysis.mcap_io import topic_protobuf_schema
+    from can_bridge.logfiles import topic_protobuf_schema
 
     name, data = topic_protobuf_schema(BODY)
     path = tmp_path / "garbage.mcap"
@@ -575,7 +587,7 @@ def test_garbage_protobuf_schemas_and_messages_are_warnings_not_crashes(tmp_path
             w.add_message(good, i, ok if i != 2 else b"\x09\x00\x00", i)  # message 2: cut inside a double
             w.add_message(junk, i, b"\xff" * 7, i)
         w.finish()
-    log = read_mcap(path)
+    log = read_mcap_tables(path)
     assert log.topics[BODY.name][TIME].tolist() == [0.0, 1.0, 3.0]
     assert log.topics[BODY.name]["sprung_acceleration_m_s2"].tolist() == [3.0, 4.0, 6.0]
     assert any("1 undecodable protobuf messages on /rig/body" in x for x in log.warnings)
@@ -584,7 +596,7 @@ def test_garbage_protobuf_schemas_and_messages_are_warnings_not_crashes(tmp_path
 
 @pytest.mark.parametrize("encoding", ENCODINGS)
 def test_the_message_indexes_frame_the_chunks_and_a_wrong_one_is_only_a_hint(tmp_path, monkeypatch, encoding):
-    import analysis.mcap_io as mio
+    import can_bridge.logfiles.mcap_reader as mio
 
     path = tmp_path / "two.mcap"
     t, v = _signals(1200, len(BODY.signals), seed=4)
@@ -596,11 +608,11 @@ def test_the_message_indexes_frame_the_chunks_and_a_wrong_one_is_only_a_hint(tmp
     given = []
     indexed = mio._indexed_offsets
     monkeypatch.setattr(mio, "_indexed_offsets", lambda *a: given.append(indexed(*a)) or given[-1])
-    ref = read_mcap(path)
+    ref = read_mcap_tables(path)
     assert len(given) > 10 and all(g is not None and g.size for g in given)  # every chunk has them
     for hint in (lambda *a: None, lambda *a: indexed(*a) + 1, lambda *a: indexed(*a)[::2]):
         monkeypatch.setattr(mio, "_indexed_offsets", hint)  # none, off by one byte, half of them
-        log = read_mcap(path)
+        log = read_mcap_tables(path)
         assert log.warnings == [] and log.message_count == ref.message_count == 1200 + 400
         for name in (BODY.name, DRIVE.name):
             assert log.topics[name].equals(ref.topics[name])

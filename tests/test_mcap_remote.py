@@ -6,10 +6,12 @@ import json
 
 import numpy as np
 
-from analysis.mcap_io import McapLogWriter, read_mcap
+from can_bridge.logfiles import McapLogWriter
 from can_bridge.convert import convert_log
 from can_bridge.decode import FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE, Frames
-from can_bridge.logs import read_frames, write_candump
+from can_bridge.logfiles import read_frames
+from can_bridge.logfiles.candump_writer import write_candump
+from mcap_read import read_mcap_tables
 
 
 def _frames() -> Frames:
@@ -33,7 +35,7 @@ def test_writer_and_reader_carry_is_remote(tmp_path):
         w.write_raw_can_block(np.array([1.002, 1.003]), np.array([0x701, 0x702]),
                               np.array([[9] * 8, [7] * 8], np.uint8), np.array([0, 1]),
                               is_remote=np.array([True, False]))
-    raw = read_mcap(path).raw_can
+    raw = read_mcap_tables(path).raw_can
     assert raw["is_remote"].tolist() == [True, False, True, False]
     assert raw["dlc"].tolist() == [4, 2, 0, 1]
     assert raw["data"].tolist() == [b"", b"\x01\x02", b"", b"\x07"]
@@ -46,7 +48,7 @@ def test_remote_frames_round_trip_through_mcap_convert(tmp_path):
     assert (before.flags & FLAG_REMOTE).sum() == 3 * FLAG_REMOTE
     mcap = tmp_path / "mid.mcap"
     convert_log(src, mcap)
-    raw = read_mcap(mcap).raw_can
+    raw = read_mcap_tables(mcap).raw_can
     assert raw["is_remote"].tolist() == [bool(f & FLAG_REMOTE) for f in before.flags]
     back = tmp_path / "back.log"
     convert_log(mcap, back)
@@ -62,12 +64,12 @@ def test_mcap_without_is_remote_reads_as_data_frames(tmp_path):
     path = tmp_path / "old.mcap"
     with McapLogWriter(path) as w:
         w.write_raw_can(1.0, 0x181, b"\x01")
-    raw = read_mcap(path).raw_can
+    raw = read_mcap_tables(path).raw_can
     assert "is_remote" in raw.columns
     # the reader's default for a record lacking the key
-    from analysis.mcap_io import _raw_can_frame
+    from can_bridge.logfiles.mcap_reader import raw_can_columns
 
-    old = _raw_can_frame([json.loads('{"time_s": 1.0, "arbitration_id": 385, "dlc": 1, '
+    old = raw_can_columns([json.loads('{"time_s": 1.0, "arbitration_id": 385, "dlc": 1, '
                                      '"data": "01", "is_extended": false, "is_error": false, '
                                      '"channel": "can0"}')], np.zeros(1, np.int64))
     assert old["is_remote"].tolist() == [False]

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from analysis.mcap_io import McapLogWriter
+from can_bridge.logfiles import McapLogWriter
 from analysis.schema import BODY, DRIVE, SUSPENSION
 from pals_cli.main import cli
 from repo_files import SAMPLE_LOG
@@ -225,7 +225,7 @@ def test_shared_sample_log_report():
 
 
 def test_foxglove_layout_plots_only_signals_our_mcap_files_have():
-    from analysis.mcap_io import RAW_CAN_TOPIC
+    from can_bridge.logfiles import RAW_CAN_TOPIC
     from analysis.schema import TOPICS_BY_NAME
 
     layout = json.loads((Path(__file__).parent.parent / "docs" / "foxglove-layout.json").read_text())
@@ -251,17 +251,17 @@ def test_foxglove_layout_plots_only_signals_our_mcap_files_have():
 
 
 def test_an_unexpected_failure_on_one_log_is_one_line_and_the_rest_is_reported(logs, monkeypatch):
-    import analysis.report as report_lib
+    import can_bridge.logfiles.load as load_lib
 
     active, passive = logs
-    real = report_lib.load_log
+    real = load_lib.load_log
 
     def flaky(path, **kw):
         if str(path).endswith("passive.mcap"):
             raise RuntimeError("decoder bug")
         return real(path, **kw)
 
-    monkeypatch.setattr(report_lib, "load_log", flaky)
+    monkeypatch.setattr(load_lib, "load_log", flaky)
     result = _run(passive, active, "--json")
     assert result.exit_code == 0, result.output
     assert result.stderr.strip() == f"error: {passive}: cannot be read (RuntimeError: decoder bug)"

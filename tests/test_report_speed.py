@@ -3,7 +3,7 @@
 * ``read_can_log(keep_raw=False)`` parses and decodes a candump log chunk by chunk; its
   messages, counts, problems and start time must equal the one-piece read (with ``keep_raw``),
   also on a log full of problems whose runs of equal timestamps and repeats straddle chunks.
-* ``build_report(signals=REPORT_SIGNALS)`` decodes only the metrics' signals: the JSON (metrics,
+* ``report_logs(signals=REPORT_SIGNALS)`` decodes only the metrics' signals: the JSON (metrics,
   window, frame counts) must equal the report over every signal.
 """
 
@@ -15,12 +15,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from analysis.frames import REPORT_SIGNALS, load_log, topic_ends
+from analysis.log_tables import REPORT_SIGNALS, topic_ends
 from analysis.metrics import log_end_s
-from analysis.report import build_report
 from can_bridge.decode import Frames
-from can_bridge.logs import ENGINE_ENV, _read_candump_streamed, read_can_log, write_candump
+from can_bridge.logfiles import load_log, read_can_log
+from can_bridge.logfiles.candump import ENGINE_ENV
+from can_bridge.logfiles.candump_writer import write_candump
+from can_bridge.logfiles.decoded import read_candump_streamed
 from can_bridge.dbc import load_dbc
+from pals_cli.report import report_logs
 from repo_files import SAMPLE_LOG as SAMPLE
 
 REPO = Path(__file__).resolve().parents[1]
@@ -85,7 +88,7 @@ def test_streamed_read_equals_one_piece(tmp_path, chunk_bytes, engine, monkeypat
     assert ref.counts["bad_length"] and ref.counts["unknown_id"] and ref.counts["non_data"]
     assert any("repeat an earlier frame" in p for p in ref.problems)
     assert ref.counts["unparsed_lines"] == 4
-    fast = _read_candump_streamed(path, load_dbc(), None, chunk_bytes=chunk_bytes)
+    fast = read_candump_streamed(path, load_dbc(), None, chunk_bytes=chunk_bytes)
     assert fast is not None and fast.raw is None
     _same_decoded(ref, fast)
     assert read_can_log(path, keep_raw=False).raw is None
@@ -108,7 +111,7 @@ def test_streamed_read_of_some_signals_equals_one_piece(tmp_path, engine, monkey
     assert list(ref.messages["DRIVE_TPDO2"]) == ["time_s", "iq_A"]
     assert "SYNC" in ref.spans and "DRIVE_HEARTBEAT" in ref.spans
     for chunk_bytes in (97, 1000, 1 << 20):
-        _same_decoded(ref, _read_candump_streamed(path, load_dbc(), wanted, chunk_bytes=chunk_bytes))
+        _same_decoded(ref, read_candump_streamed(path, load_dbc(), wanted, chunk_bytes=chunk_bytes))
 
 
 @pytest.mark.parametrize("engine", ["numba", "numpy"])
@@ -125,7 +128,7 @@ def test_streamed_read_of_a_regular_log_equals_one_piece(tmp_path, engine, monke
     # (the scanner counts none), the repeat is found against the carried last frame
     cut = sum(map(len, lines[:2000]))
     for chunk_bytes in (cut, cut + 1, 4096, 1 << 20):
-        _same_decoded(ref, _read_candump_streamed(path, load_dbc(), None, chunk_bytes=chunk_bytes))
+        _same_decoded(ref, read_candump_streamed(path, load_dbc(), None, chunk_bytes=chunk_bytes))
 
 
 @pytest.mark.parametrize("engine", ["numba", "numpy"])
@@ -136,7 +139,7 @@ def test_out_of_order_log_falls_back_to_one_piece(tmp_path, engine, monkeypatch)
     lines = path.read_bytes().splitlines(keepends=True)
     lines[1500], lines[1600] = lines[1600], lines[1500]
     path.write_bytes(b"".join(lines))
-    assert _read_candump_streamed(path, load_dbc(), None, chunk_bytes=1000) is None
+    assert read_candump_streamed(path, load_dbc(), None, chunk_bytes=1000) is None
     ref = read_can_log(path)
     assert any("earlier than the frame before" in p for p in ref.problems)
     _same_decoded(ref, read_can_log(path, keep_raw=False))
@@ -149,8 +152,8 @@ def test_report_of_metric_signals_equals_full_report(tmp_path, which):
     else:
         path = tmp_path / f"{which}.log"
         (_rig_log if which == "generated" else _messy_log)(path)
-    full = build_report([str(path)])
-    fast = build_report([str(path)], signals=REPORT_SIGNALS)
+    full = report_logs([str(path)])
+    fast = report_logs([str(path)], signals=REPORT_SIGNALS)
     assert full.logs, full.problems
     assert json.dumps(full.to_json()) == json.dumps(fast.to_json())
     assert full.warnings == fast.warnings
@@ -167,15 +170,15 @@ def test_report_with_window_equal(tmp_path):
     path = tmp_path / "gen.log"
     _rig_log(path, 3.0)
     for window in [(0.5, 2.0), (1.0, None)]:
-        full = build_report([str(path)], window=window)
-        fast = build_report([str(path)], window=window, signals=REPORT_SIGNALS)
+        full = report_logs([str(path)], window=window)
+        fast = report_logs([str(path)], window=window, signals=REPORT_SIGNALS)
         assert full.to_json() == fast.to_json()
 
 
 def test_vector_parser_agrees_with_line_parser_on_every_one_character_corruption():
     """The SWAR digit and hex checks of the numpy candump parser accept exactly the lines the
     per-line parser (python-can's rules) accepts, with the same values."""
-    from can_bridge.logs import _parse_line_slow, parse_candump_bytes
+    from can_bridge.logfiles.candump import parse_candump_bytes, parse_line
 
     good = [b"(1797000000.000120) can0 181#2700E8030000D2FF", b"(1797000000.000250) can0 182#0A0BFC0D0E0F10",
             b"(1797000000.000380) can0 080#", b"(1797000000.000400) can0 12345678#00112233"]
@@ -185,7 +188,7 @@ def test_vector_parser_agrees_with_line_parser_on_every_one_character_corruption
             for ch in b"0 9:/@AFGafg.#x(\xff":
                 line = base[:pos] + bytes([ch]) + base[pos + 1:]
                 try:
-                    want = _parse_line_slow(line)
+                    want = parse_line(line)
                 except (ValueError, UnicodeDecodeError):
                     want = None
                 parsed = parse_candump_bytes(pad + line + b"\n" + pad)
@@ -234,9 +237,9 @@ def test_report_path_imports_neither_cantools_nor_python_can_nor_scipy():
     import subprocess
     import sys
 
-    code = ("import sys; from analysis.report import build_report; "
-            "from analysis.frames import REPORT_SIGNALS; "
-            f"r = build_report([{str(SAMPLE)!r}], signals=REPORT_SIGNALS); assert r.logs; "
+    code = ("import sys; from pals_cli.report import report_logs; "
+            "from analysis.log_tables import REPORT_SIGNALS; "
+            f"r = report_logs([{str(SAMPLE)!r}], signals=REPORT_SIGNALS); assert r.logs; "
             "print(sorted(m for m in ('cantools', 'can', 'scipy', 'pydrake', 'asammdf') "
             "if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True,

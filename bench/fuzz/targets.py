@@ -36,8 +36,8 @@ def main() -> None:
     logging.disable(logging.CRITICAL)
     with atheris.instrument_imports(include=["can_bridge", "analysis"]):
         import fuzzlib as fl
-        from analysis import frames, mcap_io, report  # noqa: F401 - instrumented
-        from can_bridge import decode, logs  # noqa: F401
+        from analysis import log_tables, report  # noqa: F401 - instrumented
+        from can_bridge import decode, logfiles  # noqa: F401
     if fmt not in fl.FORMATS:
         sys.exit(f"unknown format {fmt!r}: {', '.join(fl.FORMATS)}")
     files = [a for a in sys.argv[1:] if not a.startswith("-")]

@@ -14,8 +14,16 @@ This package imports only ``analysis`` (never pydrake, never pandas).
 """
 
 from can_bridge.logfiles.decoded import DecodedCanLog, read_can_log
+from can_bridge.logfiles.load import detect_format, load_log, load_or_failure
+from can_bridge.logfiles.mcap_format import (
+    ENCODINGS, MAGIC, RAW_CAN_TOPIC, topic_json_schema, topic_protobuf_schema,
+)
+from can_bridge.logfiles.mcap_reader import McapLog, read_mcap
+from can_bridge.logfiles.mcap_writer import McapLogWriter
 from can_bridge.logfiles.parsed import ParsedLog
 from can_bridge.logfiles.registry import CAN_SUFFIXES, FORMATS, read_frames, write_frames
 
-__all__ = ["CAN_SUFFIXES", "FORMATS", "DecodedCanLog", "ParsedLog", "read_can_log",
-           "read_frames", "write_frames"]
+__all__ = ["CAN_SUFFIXES", "ENCODINGS", "FORMATS", "MAGIC", "RAW_CAN_TOPIC", "DecodedCanLog",
+           "McapLog", "McapLogWriter", "ParsedLog", "detect_format", "load_log",
+           "load_or_failure", "read_can_log", "read_frames", "read_mcap", "topic_json_schema",
+           "topic_protobuf_schema", "write_frames"]

@@ -3,8 +3,8 @@
 Shared by the hypothesis property tests (``tests/fuzz/test_fuzz_*.py``), the mutation-count
 driver (``bench/fuzz/run.py``) and the atheris targets (``bench/fuzz/targets.py``).
 
-Formats: ``mcap`` (``analysis.mcap_io.read_mcap`` + ``analysis.frames.load_log``), the CAN logs
-``log`` (candump ``-L``), ``asc``, ``blf``, ``trc`` (``can_bridge.logs.read_can_log`` +
+Formats: ``mcap`` (``can_bridge.logfiles.read_mcap`` + ``load_log``), the CAN logs ``log``
+(candump ``-L``), ``asc``, ``blf``, ``trc`` (``can_bridge.logfiles.read_can_log`` +
 ``load_log``), and ``dbc`` (the vectorized decoder ``can_bridge.decode.decode_frames`` on frames
 built from the input bytes).
 
@@ -56,13 +56,13 @@ def rig_text(n_cycles: int) -> bytes:
 
 
 def _frames(n_cycles: int):
-    from can_bridge.logs import parse_candump_bytes
+    from can_bridge.logfiles.candump import parse_candump_bytes
 
     return parse_candump_bytes(rig_text(n_cycles)).frames
 
 
 def _write_can(frames, suffix: str, **blf) -> bytes:
-    from can_bridge.logs import write_frames
+    from can_bridge.logfiles import write_frames
 
     with tempfile.TemporaryDirectory() as d:
         p = Path(d) / f"seed.{suffix}"
@@ -95,7 +95,7 @@ def _gateway_mcap(frames, chunk_bytes: int) -> bytes:
 def _simulate_mcap(chunk_bytes: int, compression: str, n_samples: int) -> bytes:
     """What ``pals simulate`` writes (every schema topic, block writes), without running Drake."""
     from analysis import schema
-    from analysis.mcap_io import McapLogWriter
+    from can_bridge.logfiles import McapLogWriter
 
     rng = np.random.default_rng(7)
     t = np.arange(n_samples) * 1e-3
@@ -483,11 +483,12 @@ def _check_loaded(loaded) -> None:
 
 def read_path(fmt: str, path: Path) -> str:
     """Run every reader of ``fmt`` on ``path``: 'clean' or 'partial', or raise."""
-    from analysis.report import _one
+    from analysis.report import measure_log
+    from can_bridge.logfiles import load_log
 
     problems: list[str] = []
     if fmt == "mcap":
-        from analysis.mcap_io import read_mcap
+        from can_bridge.logfiles import read_mcap
 
         mlog = read_mcap(path)
         problems += mlog.warnings
@@ -501,13 +502,13 @@ def read_path(fmt: str, path: Path) -> str:
             raise Garbage(f"counts do not add up: {c}")
         return "partial" if res.problems else "clean"
     else:
-        from can_bridge.logs import read_can_log
+        from can_bridge.logfiles import read_can_log
 
         decoded = read_can_log(path)
         _check_frames_result(decoded)
         problems += decoded.problems
     # what `pals report` does with one log: load, align, derive, every metric
-    rep = _one(str(path), None, {})
+    rep = measure_log(load_log(str(path)), None)
     _check_loaded(rep.loaded)
     for key, value in rep.metrics.items():
         if value is not None and not isinstance(value, (int, float)):

@@ -71,7 +71,7 @@ def test_empty_directory_and_fifo_are_refused_at_once_with_one_line(fmt, tmp_pat
 
 
 def _decoded(path: Path) -> dict[str, dict[str, np.ndarray]]:
-    from can_bridge.logs import read_can_log
+    from can_bridge.logfiles import read_can_log
 
     return read_can_log(path).messages
 
@@ -103,7 +103,7 @@ def test_text_log_cut_anywhere_decodes_a_prefix_of_the_whole(fmt, tmp_path):
 
 def test_blf_cut_at_every_container_and_inside_keeps_a_prefix(tmp_path):
     from analysis.errors import LogFormatError
-    from can_bridge.logs import read_frames
+    from can_bridge.logfiles import read_frames
 
     for data in seeds("blf"):
         (tmp_path / "w.blf").write_bytes(data)
@@ -126,17 +126,17 @@ def test_mcap_cut_at_every_record_keeps_each_complete_chunk(tmp_path):
     """Samples kept grow with the cut offset and are a prefix of each topic; every cut
     before the footer is named in the warnings."""
     from analysis.errors import LogFormatError
-    from analysis.mcap_io import read_mcap
+    from mcap_read import read_mcap_tables
 
     for data in seeds("mcap")[:2]:
         (tmp_path / "w.mcap").write_bytes(data)
-        whole = read_mcap(tmp_path / "w.mcap")
+        whole = read_mcap_tables(tmp_path / "w.mcap")
         last = -1
         for end in fl.boundaries("mcap", data)[:-1]:
             for at in (end, end + 5):
                 (tmp_path / "c.mcap").write_bytes(data[:at])
                 try:
-                    part = read_mcap(tmp_path / "c.mcap")
+                    part = read_mcap_tables(tmp_path / "c.mcap")
                 except LogFormatError:
                     continue
                 assert part.warnings and not part.complete
@@ -149,7 +149,7 @@ def test_mcap_cut_at_every_record_keeps_each_complete_chunk(tmp_path):
 
 
 def test_reordered_and_duplicated_frames_are_named(tmp_path):
-    from can_bridge.logs import read_can_log
+    from can_bridge.logfiles import read_can_log
 
     lines = seeds("log")[0].splitlines(keepends=True)
     swapped = lines[:5] + [lines[6], lines[5]] + lines[7:]
@@ -161,7 +161,7 @@ def test_reordered_and_duplicated_frames_are_named(tmp_path):
 
 
 def test_trc_frame_whose_dlc_disagrees_with_its_data_is_skipped_and_counted(tmp_path):
-    from can_bridge.logs import read_can_log
+    from can_bridge.logfiles import read_can_log
 
     data = seeds("trc")[0]
     whole_path = tmp_path / "w.trc"
@@ -208,7 +208,8 @@ def test_one_corrupt_timestamp_digit_is_one_error_line_not_a_petabyte_grid(tmp_p
     """atheris found it: '(1797000000.100380)' with its '.' flipped to a digit is a valid
     candump timestamp 1e14 s later; the ISO 2631 resampling then asked for 255 PiB."""
     from analysis.errors import LogFormatError
-    from analysis.report import _one
+    from analysis.report import measure_log
+    from can_bridge.logfiles import load_log
 
     lines = seeds("log")[0].splitlines(keepends=True)
     k = next(i for i, l in enumerate(lines) if b" 182#" in l and i > 40)
@@ -216,7 +217,7 @@ def test_one_corrupt_timestamp_digit_is_one_error_line_not_a_petabyte_grid(tmp_p
     p = tmp_path / "corrupt.log"
     p.write_bytes(b"".join(lines))
     with pytest.raises(LogFormatError, match=r"corrupt\.log: sample times span .* corrupt timestamp"):
-        _one(str(p), None, {})
+        measure_log(load_log(str(p)), None)
     assert fl.classify("log", p).kind == "rejected"
 
 
@@ -225,7 +226,7 @@ def test_blf_inner_object_smaller_than_its_header_stops_reading_not_loops(size, 
     """atheris found it: python-can's BLF loop never advances past an inner object of size 0
     (it yields the same frame forever). The container holding it and all after are dropped
     and named; the frames before it are kept."""
-    from can_bridge.logs import read_frames
+    from can_bridge.logfiles import read_frames
 
     data = bytearray(seeds("blf")[0])  # uncompressed containers of 1 KiB
     (first, _), (second, _) = fl.blf_objects(bytes(data))[:2]
@@ -254,7 +255,7 @@ def test_blf_inner_object_smaller_than_its_header_stops_reading_not_loops(size, 
 def test_identifier_beyond_29_bits_is_skipped_and_counted_not_an_overflow(fmt, tmp_path):
     """atheris found it: python-can's TRC reader takes any hex number as the identifier; a
     180-bit one overflowed the uint32 frame column (OverflowError traceback)."""
-    from can_bridge.logs import read_can_log
+    from can_bridge.logfiles import read_can_log
 
     data = seeds(fmt)[0]
     whole_path = tmp_path / f"w.{fmt}"

@@ -1,4 +1,4 @@
-"""Protobuf wire format for the MCAP logs (:mod:`analysis.mcap_io`): what pals writes and reads.
+"""Protobuf wire format of the pals MCAP logs: what pals writes and reads.
 
 The encoding is https://protobuf.dev/programming-guides/encoding/; a schema is a
 FileDescriptorSet (google/protobuf/descriptor.proto), what Foxglove and the mcap readers expect of
