@@ -17,6 +17,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+#: values of ``mode_of_operation`` (CiA 402 object 0x6060, modes of operation): cyclic
+#: synchronous torque and cyclic synchronous position; the drive, the laws and the logs share them
+MODE_TORQUE = 10
+MODE_POSITION = 8
+
 
 @dataclass(frozen=True)
 class Signal:

@@ -166,18 +166,24 @@ def lockstep(ns: NetworkNamespace, tmp: Path, plant: str, seconds: float, engine
 
 
 def equivalence(tmp: Path, scheme: str, seconds: float) -> dict:
+    from analysis.roads import parse_road
     from can_bridge.run import (
-        RunConfig, compare_metrics, controlled_topics, quantize_to_bus, run_bridge,
+        RunConfig,
+        compare_metrics,
+        controlled_topics,
+        quantize_to_bus,
+        run_bridge,
         sync_sampled_topics,
     )
-    from analysis.roads import parse_road
     from drake_systems.simulate import SimulationConfig, run_simulation, write_mcap
 
     sim = run_simulation(SimulationConfig(scheme=scheme, road=parse_road("harmonic"),
                                           duration_s=seconds + 0.01))
     write_mcap(sim, tmp / f"sim-{scheme}.mcap")
+    from pals_cli.bridge_parts import law_for_run, plant_for_run
+
     run_bridge(RunConfig(scheme=scheme, duration_s=seconds, out_dir=str(tmp / f"br-{scheme}"),
-                         formats=(".mcap",)))
+                         formats=(".mcap",)), plant_factory=plant_for_run, law_factory=law_for_run)
     sim = sync_sampled_topics(tmp / f"sim-{scheme}.mcap", 0.005, seconds)
     bridge = controlled_topics(tmp / f"br-{scheme}" / "bus.mcap", 0.005, seconds)
     raw = compare_metrics(sim, bridge)

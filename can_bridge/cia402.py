@@ -28,7 +28,13 @@ import logging
 import math
 from dataclasses import dataclass, field
 
+from analysis.schema import MODE_POSITION, MODE_TORQUE
+
 log = logging.getLogger(__name__)
+
+#: the modes of operation (0x6060) the drive accepts; the values are the schema's, shared with
+#: the Drake drive model and the logs
+VALID_MODES = (MODE_POSITION, MODE_TORQUE)
 
 
 class State(enum.Enum):
@@ -325,7 +331,7 @@ class CommandGuard:
         if not math.isfinite(angle):
             angle = self.last_lss_angle_rad
             reasons.append("not_finite")
-        if mode == 10:
+        if mode == MODE_TORQUE:
             if abs(torque) > lim.max_torque_Nm:
                 torque = math.copysign(lim.max_torque_Nm, torque)
                 reasons.append("torque_range")
@@ -334,7 +340,7 @@ class CommandGuard:
                 torque = self.last_torque_Nm + math.copysign(step, torque - self.last_torque_Nm)
                 reasons.append("torque_slew")
             self.last_torque_Nm = torque
-        elif mode == 8:
+        elif mode == MODE_POSITION:
             if abs(angle) > lim.max_lss_angle_rad:
                 angle = math.copysign(lim.max_lss_angle_rad, angle)
                 reasons.append("position_range")

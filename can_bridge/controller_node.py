@@ -39,22 +39,35 @@ import math
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Mapping, Protocol
+from typing import Callable, Mapping, Protocol, Sequence
 
 import can
 
 from can_bridge.bus import CAN_ERR_BUSOFF, CAN_ERR_RESTARTED, RigCodec
 from can_bridge.cia402 import (
-    CW_DISABLE_VOLTAGE, CW_ENABLE_OPERATION, CW_FAULT_RESET, CW_QUICK_STOP, CW_SHUTDOWN,
-    CW_SWITCH_ON, SW_WARNING, EmcyCode, State, state_of_statusword,
+    CW_DISABLE_VOLTAGE,
+    CW_ENABLE_OPERATION,
+    CW_FAULT_RESET,
+    CW_QUICK_STOP,
+    CW_SHUTDOWN,
+    CW_SWITCH_ON,
+    MODE_POSITION,
+    MODE_TORQUE,
+    SW_WARNING,
+    EmcyCode,
+    State,
+    state_of_statusword,
 )
 from can_bridge.dbc import DRIVE_NODE_ID, RIG_IO_NODE_ID
-from can_bridge.drive_node import (
-    MODE_POSITION, MODE_TORQUE, RIG_TPDO1, RPDO1, RPDO2, TPDO1, TPDO2,
-)
+from can_bridge.drive_node import RIG_TPDO1, RPDO1, RPDO2, TPDO1, TPDO2
 from can_bridge.nmt import (
-    HEARTBEAT_BASE, HEARTBEAT_PERIOD_S, NMT_COB_ID, SYNC_COB_ID, HeartbeatConsumer, NmtCommand,
-    NmtState, RunClock,
+    HEARTBEAT_BASE,
+    HEARTBEAT_PERIOD_S,
+    NMT_COB_ID,
+    SYNC_COB_ID,
+    HeartbeatConsumer,
+    NmtCommand,
+    RunClock,
 )
 from can_bridge.realtime import CycleGc, wait_until
 
@@ -116,28 +129,40 @@ class DeflectionRateLaw:
         return 0.0, self.gain_pos * dl
 
 
-class HinfLaw:
-    """The paper's H-inf scheme (``drake_systems.hinf.SchemeController``, numpy only).
+class SchemeStep(Protocol):
+    """A discrete H-inf scheme with its state, as ``pals simulate`` runs it at each SYNC
+    (``drake_systems.hinf_law.SchemeController``; pals_cli builds it and hands it over)."""
 
-    The same law object ``pals simulate`` runs at each SYNC: y = [suspension_deflection_m,
-    sprung_acceleration_m_s2] from rig I/O TPDO1, command = target torque at the motor shaft
-    (torque scheme, mode 10) or target LSS angle (position scheme, mode 8). ``last_control``
-    keeps the /control topic values [control_effort, rocker_torque_ref_Nm, lss_angle_ref_rad].
+    period_s: float  #: its sample period [s]
+
+    def reset(self) -> None: ...
+
+    def step(self, y: Sequence[float]) -> tuple[Sequence[float], Sequence[float]]:
+        """y = [suspension_deflection_m, sprung_acceleration_m_s2] -> (command, control):
+        command = [mode, target_torque_Nm, target_lss_angle_rad], control = the /control
+        values [control_effort, rocker_torque_ref_Nm, lss_angle_ref_rad]."""
+
+
+class HinfLaw:
+    """The paper's H-inf scheme on the bus: a :class:`SchemeStep` fed from the TPDOs.
+
+    y = [suspension_deflection_m, sprung_acceleration_m_s2] from rig I/O TPDO1, command = target
+    torque at the motor shaft (torque scheme, mode 10) or target LSS angle (position scheme,
+    mode 8). ``last_control`` keeps the /control topic values [control_effort,
+    rocker_torque_ref_Nm, lss_angle_ref_rad].
     """
 
-    def __init__(self, scheme: str, params=None):
-        from drake_systems.hinf import SchemeController  # numpy/scipy/control, no pydrake
-
+    def __init__(self, scheme: str, controller: SchemeStep):
         if scheme not in ("torque", "position"):
             raise ValueError(f"scheme must be torque or position, got {scheme!r}")
         self.scheme = scheme
-        self.ctl = SchemeController(scheme, params)
+        self.ctl = controller
         self.mode = MODE_TORQUE if scheme == "torque" else MODE_POSITION
         self.last_control = (0.0, 0.0, 0.0)
 
     @property
     def period_s(self) -> float:
-        return self.ctl.law.period_s
+        return float(self.ctl.period_s)
 
     def reset(self) -> None:
         self.ctl.reset()

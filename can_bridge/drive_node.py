@@ -47,11 +47,24 @@ import can
 from can_bridge import cia402
 from can_bridge.bus import CAN_ERR_BUSOFF, CAN_ERR_RESTARTED, RigCodec
 from can_bridge.cia402 import (
-    Cia402StateMachine, CommandGuard, CommandLimits, EmcyCode, RpdoWatchdog, State,
+    MODE_POSITION,
+    MODE_TORQUE,
+    VALID_MODES,
+    Cia402StateMachine,
+    CommandGuard,
+    CommandLimits,
+    EmcyCode,
+    RpdoWatchdog,
+    State,
 )
 from can_bridge.dbc import DRIVE_NODE_ID, RIG_IO_NODE_ID
 from can_bridge.nmt import (
-    HEARTBEAT_BASE, NMT_COB_ID, SYNC_COB_ID, NmtCommand, NmtSlave, RunClock,
+    HEARTBEAT_BASE,
+    NMT_COB_ID,
+    SYNC_COB_ID,
+    NmtCommand,
+    NmtSlave,
+    RunClock,
 )
 from can_bridge.realtime import CycleGc
 
@@ -64,9 +77,6 @@ TPDO2 = 0x280 + DRIVE_NODE_ID
 RIG_TPDO1 = 0x180 + RIG_IO_NODE_ID
 DRIVE_EMCY = 0x080 + DRIVE_NODE_ID
 
-MODE_POSITION = 8
-MODE_TORQUE = 10
-VALID_MODES = (MODE_POSITION, MODE_TORQUE)
 #: an RPDO1 target beyond this multiple of the drive's limit is rejected, not clamped
 REJECT_FACTOR = 1.5
 #: longest the drive processes queued frames before it runs its time-driven checks [s]

@@ -15,8 +15,9 @@ after which the drive first reports OPERATION ENABLED (:class:`can_bridge.logger
 ``--lockstep`` the time stamps are the controlled time (SYNC k at k periods), with
 ``--realtime`` the receive times.
 
-This module also builds what the node commands need from their options: :func:`make_plant`
-(the Drake rig stepper, imported only when asked for) and :func:`make_law`.
+The caller hands a run its plant and law (``plant_factory`` / ``law_factory``: pals_cli builds
+the rig model and the H-inf law); without them only the protocol-test parts run
+(:func:`protocol_plant`, :func:`protocol_law`).
 """
 
 from __future__ import annotations
@@ -34,84 +35,15 @@ from pathlib import Path
 from typing import Callable
 
 from analysis.errors import ConfigError
+from analysis.parameters import parse_overrides
+from can_bridge.cia402 import MODE_POSITION, MODE_TORQUE
+from can_bridge.controller_node import ControlLaw, DeflectionRateLaw
+from can_bridge.drive_node import InertiaPlant, Plant
 
 log = logging.getLogger(__name__)
 
 PLANTS = ("rig", "inertia")
 LAWS = ("hinf", "test")
-
-
-#: ``--engine`` of the rig plant: "compiled" (drake_systems.compiled_stepper: the Drake model's
-#: Expressions compiled with numba, a whole SYNC period per call), "symbolic" / "numba" (Drake's
-#: Simulator with the SymbolicVectorSystem / the numba LeafSystem plant: drake_systems.stepper)
-PLANT_ENGINES = ("compiled", "symbolic", "numba")
-
-
-def make_plant(kind: str, road: str = "harmonic", overrides: dict | None = None, seed: int = 0,
-               engine: str | None = None):
-    """The plant behind the drive node: ``rig`` (Drake model, needs pydrake) or ``inertia``.
-
-    ``engine`` (rig only, :data:`PLANT_ENGINES`): None is "compiled" when it builds here, else
-    "symbolic" with one warning (numba missing, an unwritable cache directory); an explicit
-    engine that cannot be built is an error. The plant's ``plant_engine`` says which one runs.
-    """
-    from can_bridge.drive_node import InertiaPlant
-
-    if kind == "inertia":
-        return InertiaPlant()
-    if kind != "rig":
-        raise ConfigError(f"unknown plant {kind!r} (choose {', '.join(PLANTS)})")
-    if engine is not None and engine not in PLANT_ENGINES:
-        raise ConfigError(f"unknown plant engine {engine!r} (choose {', '.join(PLANT_ENGINES)})")
-    from analysis.parameters import Parameters
-    from analysis.roads import parse_road
-
-    spec = parse_road(road, seed=seed)
-    try:
-        params = Parameters().with_overrides(overrides or {})
-    except (KeyError, ValueError) as exc:
-        raise ConfigError(str(exc.args[0] if exc.args else exc)) from None
-    try:
-        from drake_systems.stepper import RigStepper
-    except ImportError as exc:
-        raise ConfigError(f"--plant rig needs the Drake rig stepper (drake_systems.stepper): "
-                          f"{exc}") from None
-    if engine in (None, "compiled"):
-        try:
-            from drake_systems.compiled_stepper import CompiledRigStepper
-
-            return CompiledRigStepper(params, spec)
-        except Exception as exc:  # noqa: BLE001 (numba import/compile/cache errors of any kind)
-            if engine == "compiled":
-                raise ConfigError(f"the compiled plant engine cannot be built here: {exc}") from None
-            log.warning("compiled plant engine unavailable (%s); using Drake's Simulator with the "
-                        "symbolic plant", exc)
-            engine = "symbolic"
-    return RigStepper(params, spec, plant_engine=engine)
-
-
-def make_law(scheme: str, kind: str = "hinf", rate_hz: float = 200.0,
-             overrides: dict | None = None):
-    """The control law of the controller node for ``scheme`` (torque | position)."""
-    from can_bridge.controller_node import DeflectionRateLaw, HinfLaw
-    from can_bridge.drive_node import MODE_POSITION, MODE_TORQUE
-
-    if scheme not in ("torque", "position"):
-        raise ConfigError(f"unknown scheme {scheme!r} (choose torque or position)")
-    if kind == "test":
-        return DeflectionRateLaw(MODE_TORQUE if scheme == "torque" else MODE_POSITION,
-                                 period_s=1.0 / rate_hz)
-    if kind != "hinf":
-        raise ConfigError(f"unknown law {kind!r} (choose {', '.join(LAWS)})")
-    from analysis.parameters import Parameters
-
-    values = dict(overrides or {})
-    values["control_rate_hz"] = float(rate_hz)
-    try:
-        params = Parameters().with_overrides(values)
-    except (KeyError, ValueError) as exc:
-        raise ConfigError(str(exc.args[0] if exc.args else exc)) from None
-    return HinfLaw(scheme, params)
 
 
 @dataclass
@@ -126,7 +58,7 @@ class RunConfig:
     channel: str | None = None
     bitrate: int | None = None
     plant: str = "rig"
-    #: rig plant engine (:data:`PLANT_ENGINES`; None: the default with its fallback)
+    #: rig plant engine (``pals bridge drive --engine``; None: the default with its fallback)
     engine: str | None = None
     law: str = "hinf"
     set_items: tuple[str, ...] = ()
@@ -162,12 +94,42 @@ PROGRESS_FILE = "logger.progress"
 PROGRESS_INTERVAL_S = 0.25
 
 
-def run_bridge(cfg: RunConfig, progress: Callable[[dict], None] | None = None) -> dict:
+#: a run's plant / control law from its config and its parsed ``--set`` values
+PlantFactory = Callable[[RunConfig, dict], Plant]
+LawFactory = Callable[[RunConfig, dict], ControlLaw]
+
+
+def protocol_plant(cfg: RunConfig, overrides: dict) -> Plant:
+    """The plant can_bridge builds itself: ``inertia`` (:class:`InertiaPlant`) only."""
+    if cfg.plant not in PLANTS:
+        raise ConfigError(f"unknown plant {cfg.plant!r} (choose {', '.join(PLANTS)})")
+    if cfg.plant != "inertia":
+        raise ConfigError(f"--plant {cfg.plant} is built by the caller (plant_factory)")
+    return InertiaPlant()
+
+
+def protocol_law(cfg: RunConfig, overrides: dict) -> ControlLaw:
+    """The law can_bridge builds itself: ``test`` (:class:`DeflectionRateLaw`) only."""
+    if cfg.scheme not in ("torque", "position"):
+        raise ConfigError(f"unknown scheme {cfg.scheme!r} (choose torque or position)")
+    if cfg.law not in LAWS:
+        raise ConfigError(f"unknown law {cfg.law!r} (choose {', '.join(LAWS)})")
+    if cfg.law != "test":
+        raise ConfigError(f"--law {cfg.law} is built by the caller (law_factory)")
+    return DeflectionRateLaw(MODE_TORQUE if cfg.scheme == "torque" else MODE_POSITION,
+                             period_s=1.0 / cfg.rate_hz)
+
+
+def run_bridge(cfg: RunConfig, progress: Callable[[dict], None] | None = None, *,
+               plant_factory: PlantFactory = protocol_plant,
+               law_factory: LawFactory = protocol_law) -> dict:
     """Run the three nodes for ``cfg.duration_s`` of controlled time; returns the run summary.
 
     ``progress``: called about every :data:`PROGRESS_INTERVAL_S` while the run goes with the
     logger's count so far: ``frames`` received, ``cycles`` and ``controlled_s`` [s] since the
-    road's start (``started``: whether it has started).
+    road's start (``started``: whether it has started). ``plant_factory`` / ``law_factory``
+    build the drive's plant and the controller's law of a ``virtual`` (in-process) run; the
+    node processes of any other interface build their own (``pals bridge drive|controller``).
     """
     from can_bridge.bus import check_interface
 
@@ -178,7 +140,7 @@ def run_bridge(cfg: RunConfig, progress: Callable[[dict], None] | None = None) -
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
     if cfg.interface == "virtual":
-        summary = _run_threads(cfg, progress)
+        summary = _run_threads(cfg, progress, plant_factory, law_factory)
     else:
         summary = _run_processes(cfg, progress)
     summary["wall_time_s"] = round(time.monotonic() - t0, 3)
@@ -193,12 +155,12 @@ def run_bridge(cfg: RunConfig, progress: Callable[[dict], None] | None = None) -
     return summary
 
 
-def _run_threads(cfg: RunConfig, progress=None) -> dict:
+def _run_threads(cfg: RunConfig, progress, plant_factory: PlantFactory,
+                 law_factory: LawFactory) -> dict:
     from can_bridge.bus import make_bus
     from can_bridge.controller_node import ControllerConfig, ControllerNode
     from can_bridge.drive_node import DriveConfig, DriveNode
     from can_bridge.logger import log_bus, make_logger
-    from analysis.parameters import parse_overrides
 
     try:
         overrides = parse_overrides(list(cfg.set_items)) if cfg.set_items else {}
@@ -206,8 +168,8 @@ def _run_threads(cfg: RunConfig, progress=None) -> dict:
         raise ConfigError(f"--set: {exc.args[0] if exc.args else exc}") from None
     channel = cfg.channel or f"pals-run-{os.getpid()}-{id(cfg)}"
     period = 1.0 / cfg.rate_hz
-    law = make_law(cfg.scheme, cfg.law, cfg.rate_hz, overrides)
-    plant = make_plant(cfg.plant, cfg.road, overrides, cfg.seed, cfg.engine)
+    law = law_factory(cfg, overrides)
+    plant = plant_factory(cfg, overrides)
     buses = [make_bus("virtual", channel) for _ in range(3)]
     lock = cfg.timing == "lockstep"
     drive = DriveNode(buses[0], plant, DriveConfig(period_s=period,
@@ -422,8 +384,8 @@ def controlled_topics(bridge_log: str | os.PathLike, period_s: float, duration_s
     """
     import numpy as np
 
-    from analysis.frames import load_log
     from analysis.schema import TIME
+    from can_bridge.logfiles import load_log
 
     topics = load_log(str(bridge_log)).topics
     state = topics["/can/drive_state"]
@@ -448,8 +410,8 @@ def sync_sampled_topics(sim_log: str | os.PathLike, period_s: float, duration_s:
     """A ``pals simulate`` log's topics at the SYNC instants k * period, k < duration / period."""
     import numpy as np
 
-    from analysis.frames import load_log
     from analysis.schema import TIME
+    from can_bridge.logfiles import load_log
 
     topics = load_log(str(sim_log)).topics
     out = {}

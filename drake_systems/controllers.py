@@ -4,7 +4,7 @@ Registers ``"torque"`` and ``"position"`` in :data:`drake_systems.diagram.SCHEME
 
 :class:`HinfSchemeSystem` is a Python LeafSystem that runs only at the control rate (one periodic
 discrete update per SYNC; python-callback cost ~10-30 us per call is irrelevant at 200 Hz). Its
-law is :class:`drake_systems.hinf.SchemeLaw`, the same numpy code the CAN controller node runs,
+law is :class:`drake_systems.hinf_law.SchemeLaw`, the same numpy code the CAN controller node runs,
 so simulation and bridge agree by construction.
 
 Timing (CiA 301): at SYNC k (t = k/200 s, offset 0) the update samples
@@ -32,10 +32,10 @@ from __future__ import annotations
 import numpy as np
 from pydrake.systems.framework import BasicVector, LeafSystem
 
-from analysis.schema import CONTROL
-from drake_systems import diagram, hinf
-from drake_systems.drive import DRIVE_COMMAND_NAMES
 from analysis.parameters import Parameters
+from analysis.schema import CONTROL
+from drake_systems import diagram, hinf_law
+from drake_systems.drive import DRIVE_COMMAND_NAMES
 
 MEASUREMENT_NAMES = ("suspension_deflection_m", "sprung_acceleration_m_s2")
 
@@ -44,7 +44,7 @@ class HinfSchemeSystem(LeafSystem):
     """Discrete H-inf scheme: input ``measurements`` [dl_s (m), zddot_s (m/s^2)]; state output
     ports ``drive_command`` (``DRIVE_COMMAND_NAMES``) and ``control`` (/control topic order)."""
 
-    def __init__(self, law: hinf.SchemeLaw):
+    def __init__(self, law: hinf_law.SchemeLaw):
         super().__init__()
         self._law = law
         n = law.nstates
@@ -65,7 +65,7 @@ class HinfSchemeSystem(LeafSystem):
         return self._measurements
 
     @property
-    def law(self) -> hinf.SchemeLaw:
+    def law(self) -> hinf_law.SchemeLaw:
         return self._law
 
     def _update(self, context, discrete_state):
@@ -110,7 +110,7 @@ def connect_interpolated_command(builder, handles: diagram.SchemeHandles, system
 
 def _make_scheme(name: str, interpolate_position: bool = True):
     def wire(builder, handles: diagram.SchemeHandles, params: Parameters) -> None:
-        law = hinf.SchemeLaw(name, params)
+        law = hinf_law.SchemeLaw(name, params)
         system = builder.AddNamedSystem("scheme", HinfSchemeSystem(law))
         builder.Connect(handles.signal_port(MEASUREMENT_NAMES), system.measurements_port)
         if name == "position" and interpolate_position:

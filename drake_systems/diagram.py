@@ -36,9 +36,9 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from analysis.schema import TOPICS, TOPICS_BY_NAME
-from drake_systems.drive import DRIVE_COMMAND_NAMES, DRIVE_OUTPUTS, DRIVE_STATE_NAMES, MODE_TORQUE
 from analysis.parameters import Parameters
+from analysis.schema import MODE_TORQUE, TOPICS_BY_NAME
+from drake_systems.drive import DRIVE_COMMAND_NAMES, DRIVE_OUTPUTS, DRIVE_STATE_NAMES
 from drake_systems.rig import KINEMATICS_OUTPUTS, RIG_SIGNALS_OUTPUTS, RIG_STATE_NAMES
 from drake_systems.shaft import SHAFT_OUTPUTS, SHAFT_STATE_NAMES
 
@@ -142,7 +142,7 @@ def _selection(bus_names: Sequence[str], names: Sequence[str]) -> np.ndarray:
 
 
 #: The passive scheme's drive command [mode, target torque, target LSS angle].
-PASSIVE_COMMAND = (MODE_TORQUE, 0.0, 0.0)
+PASSIVE_COMMAND = (float(MODE_TORQUE), 0.0, 0.0)
 
 
 def _passive_scheme(builder, handles: SchemeHandles, params: Parameters) -> None:
@@ -159,48 +159,24 @@ def _passive_scheme(builder, handles: SchemeHandles, params: Parameters) -> None
 SchemeFn = Callable[[Any, SchemeHandles, Parameters], None]
 
 
-class _SchemeRegistry(dict):
-    """name -> scheme; reading it (``in``, iteration, lookup) first imports
-    ``drake_systems.controllers``, which registers "torque" and "position" (its import pulls in
-    python-control, ~2 s, so it is not done when this module is imported)."""
-
-    _loaded = False
-
-    def _load(self) -> None:
-        if not _SchemeRegistry._loaded:
-            _SchemeRegistry._loaded = True
-            try:
-                import drake_systems.controllers  # noqa: F401  (registers itself via setdefault)
-            except ImportError as exc:
-                log.debug("no controllers module: %s", exc)
-
-    def __contains__(self, key):
-        self._load()
-        return super().__contains__(key)
-
-    def __iter__(self):
-        self._load()
-        return super().__iter__()
-
-    def __getitem__(self, key):
-        self._load()
-        return super().__getitem__(key)
-
-    def keys(self):
-        self._load()
-        return super().keys()
-
-    def items(self):
-        self._load()
-        return super().items()
-
-    def __len__(self):
-        self._load()
-        return super().__len__()
+#: name -> callable(builder, handles, params). "passive" is defined here; the H-inf schemes add
+#: themselves when drake_systems.controllers is imported (python-control, ~2 s, so not at this
+#: module's import): :func:`load_schemes` gives the whole registry.
+SCHEMES: dict[str, SchemeFn] = {"passive": _passive_scheme}
 
 
-#: name -> callable(builder, handles, params); drake_systems.controllers registers "torque", "position".
-SCHEMES: dict[str, SchemeFn] = _SchemeRegistry(passive=_passive_scheme)
+def load_schemes() -> dict[str, SchemeFn]:
+    """:data:`SCHEMES` after importing the modules that register schemes (torque, position)."""
+    try:
+        from drake_systems import controllers  # noqa: F401  (registers itself via setdefault)
+    except ImportError as exc:
+        log.debug("no controllers module: %s", exc)
+    return SCHEMES
+
+
+#: the old name of :func:`load_schemes`, still called (through getattr) by drake_systems.simulate
+#: and tests/test_bad_values.py; goes when they call load_schemes
+_register_optional_schemes = load_schemes
 
 
 class _RowsLog:
@@ -412,7 +388,11 @@ def add_bus(builder, params: Parameters, core: dict[str, Any]):
     """
     from pydrake.systems.primitives import Demultiplexer, Multiplexer
 
-    from drake_systems.dynamics import PLANT_STATE_NAMES, make_kinematics_outputs_system, make_plant_signals_system
+    from drake_systems.dynamics import (
+        PLANT_STATE_NAMES,
+        make_kinematics_outputs_system,
+        make_plant_signals_system,
+    )
 
     systems = core["systems"]
     n_x = len(PLANT_STATE_NAMES)
@@ -497,9 +477,10 @@ def build_diagram(
     # passive run), its source kept for the log.
     constant_command = PASSIVE_COMMAND if scheme_factory is None and scheme == "passive" else None
     if scheme_factory is None:
-        if scheme not in SCHEMES:
-            raise KeyError(f"unknown scheme {scheme!r} (choose {', '.join(SCHEMES)})")
-        scheme_factory = SCHEMES[scheme]
+        schemes = load_schemes()
+        if scheme not in schemes:
+            raise KeyError(f"unknown scheme {scheme!r} (choose {', '.join(schemes)})")
+        scheme_factory = schemes[scheme]
 
     builder = DiagramBuilder()
     if road_port_factory is not None:

@@ -172,7 +172,7 @@ def drive(interface, channel, bitrate, rate_hz, timing, plant, engine, road, see
     """Nodes 1 (CiA 402 drive) and 2 (rig I/O) around the rig model."""
     from can_bridge.bus import make_bus
     from can_bridge.drive_node import DriveConfig, DriveNode
-    from can_bridge.run import make_plant
+    from pals_cli.bridge_parts import make_plant
 
     _check_rate(rate_hz)
     if rpdo_timeout_periods < 1:
@@ -236,7 +236,7 @@ def controller(interface, channel, bitrate, rate_hz, timing, scheme, law, durati
     """SYNC producer, NMT master and H-inf controller; exits 3 on a safety stop."""
     from can_bridge.bus import make_bus
     from can_bridge.controller_node import ControllerConfig, ControllerNode
-    from can_bridge.run import make_law
+    from pals_cli.bridge_parts import make_law
 
     _check_rate(rate_hz)
     if not duration_s > 0:
@@ -389,6 +389,7 @@ def run(scheme, road, duration_s, out_dir, timing, rate_hz, interface, channel, 
         engine, law, set_items, seed, formats, rt_priority):
     """Drive, controller and logger on one bus; logs go straight into `pals report`."""
     from can_bridge.run import RunConfig, run_bridge
+    from pals_cli.bridge_parts import law_for_run, plant_for_run
 
     _check_rate(rate_hz)
     if not duration_s > 0:
@@ -401,7 +402,8 @@ def run(scheme, road, duration_s, out_dir, timing, rate_hz, interface, channel, 
                     set_items=tuple(set_items), seed=seed, formats=tuple(formats),
                     rt_priority=rt_priority)
     with _RunProgress(duration_s, enabled=sys.stderr.isatty()) as progress:
-        summary = run_bridge(cfg, progress=progress)
+        summary = run_bridge(cfg, progress=progress, plant_factory=plant_for_run,
+                             law_factory=law_for_run)
     ctl = summary.get("controller") or {}
     # the logs as written (the --format ones, then startup.log); pals report reads any of them
     written = [Path(f) for f in dict.fromkeys(summary.get("files", [])) if Path(f).is_file()]

@@ -8,7 +8,6 @@ from bus-off without stale commands, the controller stopping when the drive goes
 from __future__ import annotations
 
 import itertools
-import math
 import threading
 import time
 
@@ -16,14 +15,24 @@ import can
 import pytest
 from click.testing import CliRunner
 
-from can_bridge import cia402
 from can_bridge.bus import FaultyBus, RigCodec, make_bus
-from can_bridge.cia402 import CommandLimits, EmcyCode, State, state_of_statusword
+from can_bridge.cia402 import MODE_TORQUE, CommandLimits, EmcyCode, State, state_of_statusword
 from can_bridge.controller_node import (
-    EXIT_OK, EXIT_SAFETY, ControllerConfig, ControllerNode, DeflectionRateLaw,
+    EXIT_OK,
+    EXIT_SAFETY,
+    ControllerConfig,
+    ControllerNode,
+    DeflectionRateLaw,
 )
 from can_bridge.drive_node import (
-    DRIVE_EMCY, MODE_TORQUE, RIG_TPDO1, RPDO1, RPDO2, TPDO1, DriveConfig, DriveNode, InertiaPlant,
+    DRIVE_EMCY,
+    RIG_TPDO1,
+    RPDO1,
+    RPDO2,
+    TPDO1,
+    DriveConfig,
+    DriveNode,
+    InertiaPlant,
 )
 
 CODEC = RigCodec()
@@ -445,7 +454,7 @@ def test_default_rig_engine_falls_back_to_drakes_simulator(monkeypatch, caplog):
     pytest.importorskip("pydrake")
     import drake_systems.compiled_stepper as cs
     from analysis.errors import ConfigError
-    from can_bridge.run import make_plant
+    from pals_cli.bridge_parts import make_plant
 
     def broken(*a, **k):
         raise OSError("read-only cache directory")
@@ -487,18 +496,24 @@ def test_lockstep_bridge_matches_simulate_within_2_percent(tmp_path, scheme, dur
     read at the same SYNC instants.
     """
     pytest.importorskip("pydrake")
+    from analysis.roads import parse_road
     from can_bridge.run import (
-        RunConfig, compare_metrics, controlled_topics, quantize_to_bus, run_bridge,
+        RunConfig,
+        compare_metrics,
+        controlled_topics,
+        quantize_to_bus,
+        run_bridge,
         sync_sampled_topics,
     )
-    from analysis.roads import parse_road
     from drake_systems.simulate import SimulationConfig, run_simulation, write_mcap
+    from pals_cli.bridge_parts import law_for_run, plant_for_run
 
     sim = run_simulation(SimulationConfig(scheme=scheme, road=parse_road("harmonic"),
                                           duration_s=duration + 0.01))
     write_mcap(sim, tmp_path / "sim.mcap")
     summary = run_bridge(RunConfig(scheme=scheme, road="harmonic", duration_s=duration,
-                                   out_dir=str(tmp_path / "br"), formats=(".mcap",)))
+                                   out_dir=str(tmp_path / "br"), formats=(".mcap",)),
+                         plant_factory=plant_for_run, law_factory=law_for_run)
     assert summary["exit_code"] == 0, summary["controller"]["reason"]
     sim_topics = sync_sampled_topics(tmp_path / "sim.mcap", 0.005, duration)
     bridge_topics = controlled_topics(tmp_path / "br" / "bus.mcap", 0.005, duration)

@@ -5,8 +5,8 @@ import pytest
 
 pytest.importorskip("pydrake")
 
-from drake_systems import hinf  # noqa: E402
 from analysis.parameters import Parameters  # noqa: E402
+from drake_systems import hinf_law  # noqa: E402
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -25,10 +25,10 @@ def controllers():
 
 @pytest.mark.parametrize("scheme", ["torque", "position"])
 def test_discrete_update_is_the_numpy_controller(controllers, scheme):
-    law = hinf.SchemeLaw(scheme, Parameters())
+    law = hinf_law.SchemeLaw(scheme, Parameters())
     system = controllers.HinfSchemeSystem(law)
     context = system.CreateDefaultContext()
-    reference = hinf.SchemeController(scheme, Parameters(), law.design)
+    reference = hinf_law.SchemeController(scheme, Parameters(), law.design)
     rng = np.random.default_rng(3)
     for _ in range(5):
         y = rng.normal(size=2) * [0.005, 1.0]
@@ -43,7 +43,7 @@ def test_discrete_update_is_the_numpy_controller(controllers, scheme):
 
 def test_torque_scheme_commands_the_motor_torque_through_the_gearbox():
     p = Parameters()
-    c = hinf.SchemeController("torque", p)
+    c = hinf_law.SchemeController("torque", p)
     command, control = c.step([0.004, -0.5])
     assert command[0] == 10.0  # cyclic synchronous torque
     assert command[1] == pytest.approx(control[1] / p.gearbox_ratio)  # T_em* = T_RC*/G_gbx
@@ -52,7 +52,7 @@ def test_torque_scheme_commands_the_motor_torque_through_the_gearbox():
 
 def test_position_scheme_twists_the_shaft_by_the_compensated_equivalent_deformation():
     p = Parameters().with_overrides({"epsilon": 0.5})
-    c = hinf.SchemeController("position", p)
+    c = hinf_law.SchemeController("position", p)
     law = c.law
     y = [0.008, 0.3]
     u = float((law.controller.C @ c.x + law.controller.D @ np.asarray(y))[0])  # dl_TOR* at x = 0
@@ -65,21 +65,21 @@ def test_position_scheme_twists_the_shaft_by_the_compensated_equivalent_deformat
     assert command[2] == pytest.approx((0.008 + u / 0.5) / beta, abs=1e-3)
     assert control[1] == pytest.approx(p.lss_stiffness_Nm_per_rad * u / beta)
     # the memoised geometry terms (a quantized deflection seen again) give the same command
-    c2 = hinf.SchemeController("position", p)
+    c2 = hinf_law.SchemeController("position", p)
     assert c2.step(y)[0][2] == command[2]
     assert law._geometry_terms(0.008) == (float(beta), law.rocker_angle_rad(0.008))
 
 
 def test_rocker_angle_follows_the_geometry():
-    law = hinf.SchemeLaw("position", Parameters())
+    law = hinf_law.SchemeLaw("position", Parameters())
     assert law.rocker_angle_rad(0.0) == 0.0
     # small deflection: dtheta_RC = (beta1/beta2) dl_s = dl_s / beta
     assert law.rocker_angle_rad(1e-5) == pytest.approx(1e-5 / law.geometry.beta_lss(0.0), rel=1e-3)
 
 
 def test_schemes_are_registered_and_wired_with_one_sync_of_latency(controllers):
-    from drake_systems import diagram
     from analysis.roads import RoadSpec
+    from drake_systems import diagram
 
     assert {"passive", "torque", "position"} <= set(diagram.SCHEMES)
     built = diagram.build_diagram(Parameters(), RoadSpec(), scheme="torque", duration_s=0.1)
@@ -91,8 +91,8 @@ def test_schemes_are_registered_and_wired_with_one_sync_of_latency(controllers):
 def test_command_takes_effect_one_sync_after_its_samples(controllers):
     """In the Diagram, the drive's target torque during [SYNC k+1, SYNC k+2) is the T_RC*/G_gbx the
     controller computed at SYNC k (CiA 301), and before the first command the drive is passive."""
-    from drake_systems import diagram
     from analysis.roads import RoadSpec
+    from drake_systems import diagram
 
     p = Parameters()
     built = diagram.build_diagram(p, RoadSpec(kind="bump", start_s=0.0), scheme="torque", duration_s=0.1,
@@ -119,9 +119,9 @@ def test_command_takes_effect_one_sync_after_its_samples(controllers):
 def test_position_target_is_interpolated_between_syncs(controllers):
     """CSP mode: during [SYNC k+1, SYNC k+2) the drive's target ramps linearly from the command
     computed at SYNC k-1 to the one computed at SYNC k, reaching it at SYNC k+2."""
+    from analysis.roads import RoadSpec
     from analysis.schema import CONTROL, DRIVE
     from drake_systems import diagram
-    from analysis.roads import RoadSpec
 
     p = Parameters()
     built = diagram.build_diagram(p, RoadSpec(kind="bump", start_s=0.0), scheme="position", duration_s=0.08,
