@@ -1,21 +1,13 @@
-"""Library side of ``pals simulate``: run the rig Diagram for one configuration, write its MCAP.
+"""Library side of ``pals simulate``: run the rig model for one configuration, return its data.
 
-Import-light: pydrake is imported inside :func:`run_simulation` only, so configurations,
-parameter files and the MCAP writer are usable without Drake.
-
-* :class:`SimulationConfig` (frozen) names everything a run depends on: scheme, road, duration,
-  parameter overrides, seed, log period, optional parameter file.
-* :func:`run_simulation` runs the configuration on its engine: ``"fast"``
-  (:mod:`drake_systems.fast_engine`: the Diagram's Expressions compiled, its discrete laws
-  stepped at their instants) or ``"drake"`` (the Diagram of
-  :func:`drake_systems.diagram.build_diagram` in Drake's Simulator, the reference), calling
-  ``progress(t_s, duration_s)`` about 100 times (never per step), and returns a
-  :class:`SimulationResult`: one ``(t_s, values[N, n])`` pair per schema topic, plus the
-  metadata record.
-* :func:`write_mcap` writes one MCAP file: one channel per schema topic (JSON schema, ns
-  timestamps, via :class:`analysis.mcap_io.McapLogWriter`, atomically) and the metadata record
-  ``"pals"``: scheme, road (label and full spec as JSON), duration, seed, package version and
-  every parameter value (JSON).
+Import-light: pydrake is imported inside :func:`run_simulation` only. :class:`SimulationConfig`
+(frozen) names everything a run depends on (scheme, road, duration, overrides, seed, log
+period, parameter file, engine). :func:`run_simulation` runs it on the fast engine
+(:mod:`drake_systems.fast_engine`) or Drake's Simulator (the reference), calling
+``progress(t_s, duration_s)`` about 100 times, and returns a :class:`SimulationResult`: one
+``(t_s, values[N, n])`` pair per schema topic and the metadata record :data:`METADATA_NAME`
+(scheme, road and its spec, duration, seed, package version, every parameter as JSON). Writing
+the MCAP file is the caller's (``pals_cli.simulate.write_result``).
 """
 
 from __future__ import annotations
@@ -34,15 +26,16 @@ import numpy as np
 
 from analysis.errors import ConfigError
 from analysis.schema import TOPICS_BY_NAME
-from drake_systems.parameters import Parameters, check_values
-from drake_systems.road import RoadSpec
+from analysis.parameters import Parameters, check_values
+from analysis.roads import RoadSpec
 
 log = logging.getLogger(__name__)
 
 METADATA_NAME = "pals"
 #: ``SimulationConfig.engine`` values (``drake_systems.fast_engine.ENGINES``, without importing it)
 ENGINES = ("fast", "drake")
-DEFAULT_LOG_PERIOD_S = 1e-3  #: 1 kHz logging: 5x the 200 Hz control rate, resolves 28 Hz road content
+#: 1 kHz logging: 5x the 200 Hz control rate, resolves 28 Hz road content
+DEFAULT_LOG_PERIOD_S = 1e-3
 
 
 @dataclass(frozen=True)
@@ -75,13 +68,15 @@ class SimulationConfig:
         if isinstance(self.overrides, Mapping):
             object.__setattr__(self, "overrides", tuple(sorted(self.overrides.items())))
         if not (math.isfinite(self.duration_s) and self.duration_s > 0):
-            raise ConfigError(f"--duration must be a positive number of seconds, got {self.duration_s!r}")
+            raise ConfigError(f"--duration must be a positive number of seconds, "
+                              f"got {self.duration_s!r}")
         if self.plant_engine not in (None, "symbolic", "numba"):
             raise ConfigError(f"--engine must be symbolic or numba, got {self.plant_engine!r}")
         if self.engine not in ENGINES:
             raise ConfigError(f"--engine must be one of {', '.join(ENGINES)}, got {self.engine!r}")
         if self.engine == "fast" and self.plant_engine is not None:
-            raise ConfigError(f"plant engine {self.plant_engine!r} is a Drake Simulator plant; the fast engine has its own")
+            raise ConfigError(f"plant engine {self.plant_engine!r} is a Drake Simulator plant; "
+                              f"the fast engine has its own")
         if not (math.isfinite(self.log_period_s) and 0 < self.log_period_s <= self.duration_s):
             raise ConfigError(f"log period must be in (0, duration], got {self.log_period_s!r} s")
 
@@ -100,7 +95,8 @@ class SimulationConfig:
 
 
 def load_parameter_file(path: str | os.PathLike) -> dict[str, float]:
-    """Parameter values from a JSON file: ``{"parameters": {name: {"value": v} | v}}`` or ``{name: v}``.
+    """Parameter values from a JSON file: ``{"parameters": {name: {"value": v} | v}}`` or
+    ``{name: v}``.
 
     Every value is checked as ``--set`` values are (:func:`drake_systems.parameters.check_values`:
     a finite number inside the parameter's range, consistent with the rest of the model), so a
@@ -117,7 +113,8 @@ def load_parameter_file(path: str | os.PathLike) -> dict[str, float]:
     rows = doc.get("parameters", doc) if isinstance(doc, dict) else None
     if not isinstance(rows, dict):
         raise ConfigError(f"{path}: expected an object of parameters")
-    values = {name: row.get("value") if isinstance(row, dict) else row for name, row in rows.items()}
+    values = {name: row.get("value") if isinstance(row, dict) else row
+              for name, row in rows.items()}
     try:
         return check_values(values, source=str(path))
     except KeyError as exc:
@@ -138,7 +135,8 @@ class SimulationResult:
     config: SimulationConfig | None = None
     wall_time_s: float = float("nan")
     build_time_s: float = float("nan")
-    cpu_time_s: float = float("nan")  #: process CPU time of the simulation (robust on a shared machine)
+    #: process CPU time of the simulation (robust on a shared machine)
+    cpu_time_s: float = float("nan")
 
     @property
     def real_time_factor(self) -> float:
@@ -165,7 +163,8 @@ def package_version() -> str:
         return "unknown"
 
 
-def build_metadata(config: SimulationConfig, params: Parameters, extra: Mapping[str, str] | None = None) -> dict[str, str]:
+def build_metadata(config: SimulationConfig, params: Parameters,
+                   extra: Mapping[str, str] | None = None) -> dict[str, str]:
     """The ``"pals"`` metadata record (all values strings; structured ones as JSON)."""
     md = {
         "source": "pals simulate",
@@ -200,8 +199,10 @@ def logged_values_per_sample() -> int:
     return sum(len(t.signals) + 1 for t in TOPICS)
 
 
-def run_size_bytes(duration_s: float, log_period_s: float = DEFAULT_LOG_PERIOD_S) -> tuple[float, float]:
-    """``(memory, disk)`` [bytes] that one run of ``duration_s`` logged every ``log_period_s`` needs."""
+def run_size_bytes(duration_s: float,
+                   log_period_s: float = DEFAULT_LOG_PERIOD_S) -> tuple[float, float]:
+    """``(memory, disk)`` [bytes] that one run of ``duration_s`` logged every ``log_period_s``
+    needs."""
     values = (duration_s / log_period_s + 1.0) * logged_values_per_sample()
     return values * MEMORY_BYTES_PER_VALUE, values * DISK_BYTES_PER_VALUE
 
@@ -259,7 +260,8 @@ def check_room(what: str, memory_B: float, disk_B: float, path: str | os.PathLik
 def check_run_size(config: SimulationConfig, out_path: str | os.PathLike | None) -> None:
     """Fail before a run whose logs cannot fit in memory or on disk at ``out_path``."""
     memory, disk = run_size_bytes(config.duration_s, config.log_period_s)
-    check_room(f"--duration {config.duration_s:g} s", memory, disk if out_path is not None else 0.0, out_path)
+    check_room(f"--duration {config.duration_s:g} s", memory,
+               disk if out_path is not None else 0.0, out_path)
 
 
 def check_output_path(path: str | os.PathLike) -> Path:
@@ -291,22 +293,18 @@ def check_output_path(path: str | os.PathLike) -> Path:
 
 
 def write_mcap(result: SimulationResult, path: str | os.PathLike) -> Path:
-    """Write ``result`` to ``path`` (atomically: ``<path>.partial`` renamed on success)."""
-    from analysis.mcap_io import McapLogWriter
+    """Transitional: ``pals_cli.simulate.write_result`` writes a result (protobuf MCAP,
+    atomically); this delegates to it until the callers call it themselves."""
+    from pals_cli.simulate import write_result
 
-    out = Path(path)
-    with McapLogWriter(out, atomic=True) as writer:
-        writer.add_metadata(METADATA_NAME, result.metadata)
-        for topic_name, (t, values) in result.topics.items():
-            writer.add_topic(TOPICS_BY_NAME[topic_name])
-            writer.write_block(topic_name, t, values)
-    return out
+    return write_result(result, Path(path))
 
 
 ProgressFn = Callable[[float, float], None]
 
 
-def run_simulation(config: SimulationConfig, progress: ProgressFn | None = None) -> SimulationResult:
+def run_simulation(config: SimulationConfig,
+                   progress: ProgressFn | None = None) -> SimulationResult:
     """Simulate ``config`` on its engine and collect every logged topic.
 
     ``progress(t_s, duration_s)`` is called about 100 times. ``build_time_s`` is the Diagram
@@ -327,9 +325,7 @@ def run_simulation(config: SimulationConfig, progress: ProgressFn | None = None)
             log.warning("fast engine unavailable (%s): running Drake's Simulator", exc)
             engine = "drake"
     if engine != "fast":  # (the fast engine checks its own schemes without pydrake)
-        # control schemes register themselves into SCHEMES when drake_systems.controllers imports
-        getattr(diagram_module, "_register_optional_schemes", lambda: None)()
-        schemes = tuple(diagram_module.SCHEMES)
+        schemes = tuple(diagram_module.load_schemes())
         if config.scheme not in schemes:
             raise ConfigError(f"unknown scheme {config.scheme!r} (choose {', '.join(schemes)})")
 
@@ -351,13 +347,15 @@ def run_simulation(config: SimulationConfig, progress: ProgressFn | None = None)
         topics = diagram_module.simulate(built, config.duration_s, progress=progress)
         plant_engine = built.plant_engine
     wall, cpu = time.perf_counter() - t1, time.process_time() - c1
-    log.info("simulated %.3f s in %.3f s wall on the %s engine (build %.3f s)", config.duration_s, wall,
-             engine, build_time)
+    log.info("simulated %.3f s in %.3f s wall on the %s engine (build %.3f s)",
+             config.duration_s, wall, engine, build_time)
     topics = {name: (np.asarray(t, float), np.asarray(v, float)) for name, (t, v) in topics.items()}
     for name, (t, v) in topics.items():
         if name not in TOPICS_BY_NAME or v.shape != (t.size, len(TOPICS_BY_NAME[name].signals)):
-            raise RuntimeError(f"{engine} engine logged {name} with shape {v.shape}: not the schema's")
-    md = build_metadata(config, params, {"real_time_factor": f"{config.duration_s / wall:.3f}" if wall > 0 else "nan",
-                                         "engine": engine, "plant_engine": plant_engine})
-    return SimulationResult(topics=topics, metadata=md, config=config, wall_time_s=wall, build_time_s=build_time,
-                            cpu_time_s=cpu)
+            raise RuntimeError(f"{engine} engine logged {name} with shape {v.shape}: "
+                               f"not the schema's")
+    factor = f"{config.duration_s / wall:.3f}" if wall > 0 else "nan"
+    md = build_metadata(config, params, {"real_time_factor": factor, "engine": engine,
+                                         "plant_engine": plant_engine})
+    return SimulationResult(topics=topics, metadata=md, config=config, wall_time_s=wall,
+                            build_time_s=build_time, cpu_time_s=cpu)
