@@ -1,96 +1,15 @@
-"""H-infinity outer loop of Section IV.A: generalized plant (Fig. 10), synthesis, verification.
+"""H-infinity synthesis of Section IV.A: generalized plant (Fig. 10), weights, verified design.
 
-numpy / scipy / python-control only (no pydrake): the CAN bridge's controller node runs the
-discrete controller built here.
+:func:`design` returns a :class:`HinfDesign` (the continuous controller u = K y in physical
+units, y = [suspension deflection (m), sprung acceleration (m/s^2)], u = rocker torque (N*m,
+torque scheme) or dl_TOR (m, position scheme)) through an on-disk cache;
+:meth:`HinfDesign.discrete` gives its Tustin discretization. Synthesis by our two-Riccati gamma
+iteration (SLICOT SB10AD as a cross-check, in a subprocess with a timeout); every controller is
+closed around the generalized plant by our own interconnection and its norm measured by a
+frequency sweep. The run-time law is :mod:`drake_systems.hinf_law`.
 
-Generalized plant (Fig. 10)::
-
-    w = [d1 road velocity, d2 deflection-sensor noise, d3 accelerometer noise]   (normalized, 1)
-    u = rocker torque T_RC* [N*m] (torque scheme) or dl_TOR* [m] (position scheme)
-    e = [W_Acc zddot_s, W_TD dl_t, W_eff u]
-    y = [y1 = dl_s + W_d2 d2  (m),  y2 = zddot_s + W_d3 d3  (m/s^2)]
-
-Weights, eq. (23)-(24), and every change made here (see :class:`Weights`):
-
-* W_Acc = (1/3)/(s/(2 pi 20)+1) [1/(m/s^2)], W_TD = (1/0.003)/(s/(2 pi 10)+1) [1/m],
-  W_road = 0.25 [m/s]: as printed.
-* W_eff: the paper prints (1/350)[(s/(2 pi 3)+1)/(s/(2 pi 100)+1)]^2 and gives no unit. We read
-  1/350 as 1/(N*m) on the **rocker torque** T_RC, for both schemes: the actuator's peak rocker
-  torque is K_e*i_q,peak*G_gbx = 0.51*7.5*40 = 153 N*m, so 350 N*m is "a little above what the
-  drive can give", which is what a DC effort weight means. For the position scheme the same
-  penalty is expressed on dl_TOR through T_RC = k_LSS (beta1/beta2) dl_TOR
-  (linear_model.Equivalents), i.e. W_eff,pos = W_eff * 26 400 N*m/m. Both schemes therefore solve
-  the same problem and their controllers differ only by that static factor at the output
-  (tested): the paper's two schemes share the H-inf design and differ in how the command reaches
-  the rocker (Section V).
-* W_d2 = 0.01/(s/(2 pi 5)+1) [m], W_d3 = 0.5/(s/(2 pi 5)+1) [m/s^2] are strictly proper: D21 = 0
-  and the problem is singular (assumption A2 fails; sb10ad then fails or bisects for minutes).
-  We add a high-frequency floor with a zero at ``noise_floor_hz`` = 500 Hz:
-  W_d = k (s/(2 pi 500)+1)/(s/(2 pi 5)+1), i.e. a floor of k/100 (0.1 mm, 0.005 m/s^2) above
-  500 Hz, two decades above the weights' 5 Hz corner and above the 100 Hz Nyquist rate of the
-  200 Hz controller, so it changes nothing in the 0-20 Hz band that matters.
-
-Changes to W_eff (defaults of :class:`Weights`; ``Weights.paper()`` is eq. (24) as printed, with
-the noise floor only). The default is
-
-    W_eff = (8/350) [(s + 2 pi 1)/(s + 2 pi/30)]^2 [(s/(2 pi 8)+1)/(s/(2 pi 100)+1)]^3   [1/(N*m)]
-
-1. Low-frequency factor [(s + 2 pi 1)/(s + 2 pi 1/30)]^2 (``effort_lowfreq_*``), not in eq. (24).
-   With eq. (24) as printed the controller is a *low-pass* from both measurements (measured:
-   |K_y2| 8.8 N*m/(m/s^2) at DC, 0.53 at 2 Hz): a constant rocker torque moves no acceleration at
-   DC and costs only the flat 1/350. The paper states the controller is a band-pass 0.5-5 Hz for
-   both inputs, and its garbled W_eff line carries a "[(s/(2 pi 3)+1)/s]^2" fragment, i.e. a
-   *squared* effort weight that grows towards DC. Why squared: the penalty of a first-order factor
-   is ~ f_c/f in the band, whatever its DC ratio (measured: ratio 30 -> 10 000 at 1 Hz changed
-   |K(0.1 Hz)| by 0.1 %), only 10x at 0.1 Hz, and H-inf leaves K free wherever no channel binds:
-   |K_y1(0.1 Hz)| stayed at 0.66 of |K_y1(0.5 Hz)|. Squared, K falls as f^2 below ~0.5 Hz. It
-   also keeps accelerometer bias and potentiometer offset from commanding a static torque.
-2. High-frequency factor cubed with its zero at 8 Hz (``effort_order`` 3, ``effort_zero_hz`` 8)
-   instead of squared at 3 Hz. Eq. (24)'s squared 3 Hz zero bends the gain down from ~1 Hz (|K|
-   at 5 Hz 1/5 of 0.5 Hz), and a squared factor with a higher zero leaves K free again near 20 Hz
-   (measured: zero 6 Hz squared gave |K_y1(20 Hz)| = 659 N*m/m, above the 2 Hz gain). Cubed at
-   8 Hz keeps the 0.5-5 Hz band and puts 20 Hz a decade or more below it.
-3. Gain 8/350 instead of 1/350 (``effort_gain_scale`` = 8). With 1/350 the
-   nonlinear closed loop cut the sprung-acceleration RMS by 72-80 % (2 Hz harmonic) against the
-   paper's measured 28-30 %, drew i_q up to 7.2 A (peak limit 7.5 A) and reached the limit on the
-   bump. The rig's passive suspension dissipates more than our uncalibrated model (2.70 vs
-   4.39 m/s^2 RMS passive at 2 Hz), so a controller as aggressive as ours would not have been
-   possible there: 8/350 gives a 2 Hz closed/open linear acceleration ratio of 0.57 and, in the
-   nonlinear model, reductions of about the paper's size on the bump and the sweep (the harmonic
-   reduction stays larger because the undamped 2 Hz body mode is easier to damp), i_q below 4.5 A
-   everywhere. On the Table III-calibrated model (``pals table3 --calibrated``: suspension
-   friction 514 N) the same weights give 27/26 % at 2 Hz (paper 30/28.5 %), 19/16 % on the sweep
-   (23/22 %), and the position scheme reaches the 7.5 A limit for 0.26 s near 2.5 Hz, as the
-   paper reports for the rig. This tunes the weight's gain only, within the actuator's current limits.
-   A reading of the paper gives the same factor (found later, docs/table3-active-gap.md): Section
-   IV.A synthesizes on the linear equivalent model (21), whose actuator is the force
-   F_RC = (beta1/beta2) T_RC between the masses (eq. 18: F_RC dl_s = T_RC dtheta_RC). Read as
-   1/350 per **newton** of F_RC, eq. (24)'s gain is (beta1/beta2)/350 per N*m of T_RC, and
-   beta1/beta2 = sqrt(k_LSS_eq/k_LSS) = sqrt(211 200/3300) = 8.000 from the paper's own figures
-   (8.0004 in our geometry): 8/350 to 0.005 %. Read as 1/350 per N*m (``effort_gain_scale`` 1),
-   the calibrated model's Table III agreement drops from 14 to 11 of 28 figures (position
-   scheme: harmonic acceleration 1.40 against 1.93 m/s^2, i_q at the 7.5 A limit).
-
-Resulting gains (``pals model --controller``; torque scheme, N*m/m and N*m/(m/s^2)) at
-0.1/0.5/2/5/20 Hz: from deflection 24/228/164/55/2, from acceleration 1.8/16.7/12.1/4.0/0.1:
-0.1 Hz and 20 Hz are below half of the lowest gain in 0.5-5 Hz for both inputs (tested). With
-eq. (24) as printed: 1090/1657/692/329/118 and 81/123/49/18/5.6 with factor 1 first-order, a
-low-pass without it.
-
-Numerics. The synthesis runs on a scaled plant (u in units of ``u_scale``, y1 in mm) and the
-controller is scaled back. ``control.hinfsyn`` calls SLICOT SB10AD with an initial gamma of 1e100
-and bisection, which can run for minutes; we call SB10AD directly with a sensible initial gamma in
-a subprocess with a timeout. Its returned gamma is not trusted: every controller is closed around
-the *unweighted-input* generalized plant by our own interconnection (:func:`lft`), checked for
-stability, and its H-inf norm is measured by a frequency sweep (:func:`hinf_norm`). Measured (torque scheme): with
-eq. (24) as printed (``Weights.paper()``) SB10AD returned gamma 1.2715 for a closed loop whose
-verified norm is 1.333 (peak at DC), with X-Riccati rcond 4.5e-17 -- inconsistent, and below the
-optimum 1.2978 our gamma iteration brackets (its controller verifies at 1.2976). With the default
-weights SB10AD is far off: gamma 1.555 reported, 9.82 verified, rcond 1.6e-17; our iteration
-gives 3.6450 reported, 3.6430 verified (its final back-off keeps it 0.05 % above the norm).
-The fallback
-and default is :func:`riccati_gamma_iteration`, the two-Riccati (Doyle-Glover-Khargonekar-Francis)
-bisection on scipy's Riccati solver with the existence checks X >= 0, Y >= 0, rho(XY) < gamma^2.
+The weights of eq. (23)-(24), the changes made to them and why, and the measured gains and
+norms: docs/control.md. numpy / scipy / python-control only (no pydrake).
 """
 
 from __future__ import annotations
@@ -132,11 +51,11 @@ class Weights:
     tyre_gain_per_m: float = 1.0 / 0.003
     tyre_corner_hz: float = 10.0
     effort_gain_per_Nm: float = 1.0 / 350.0  #: on the rocker torque T_RC, both schemes
-    effort_zero_hz: float = 8.0  #: eq. (24): 3 Hz (change 2 of the module docstring)
+    effort_zero_hz: float = 8.0  #: eq. (24): 3 Hz (change 2, docs/control.md)
     effort_pole_hz: float = 100.0
-    effort_order: int = 3  #: power of (s/(2 pi zero)+1)/(s/(2 pi pole)+1) (eq. 24: 2; change 2)
+    effort_order: int = 3  #: power of the factor (eq. 24: 2; change 2)
     effort_gain_scale: float = 8.0  #: tuning factor on W_eff (1 = the paper's 1/350; change 3)
-    effort_lowfreq_hz: float = 1.0  #: corner of the added low-frequency effort factor (0: off; change 1)
+    effort_lowfreq_hz: float = 1.0  #: added low-frequency factor's corner (0: off; change 1)
     effort_lowfreq_ratio: float = 30.0  #: its DC gain (s + 2 pi f)/(s + 2 pi f / ratio)
     effort_lowfreq_order: int = 2  #: power of that factor (change 1: squared)
     road_velocity_m_s: float = 0.25

@@ -55,7 +55,8 @@ def make_plant(kind: str, road: str = "harmonic", overrides: dict | None = None,
             return CompiledRigStepper(params, spec)
         except Exception as exc:  # noqa: BLE001 (numba import/compile/cache errors of any kind)
             if engine == "compiled":
-                raise ConfigError(f"the compiled plant engine cannot be built here: {exc}") from None
+                raise ConfigError(
+                    f"the compiled plant engine cannot be built here: {exc}") from None
             log.warning("compiled plant engine unavailable (%s); using Drake's Simulator with the "
                         "symbolic plant", exc)
             engine = "symbolic"
