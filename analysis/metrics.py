@@ -130,6 +130,15 @@ def power_metrics(power_W, torque_Nm, speed_rad_s) -> dict[str, float]:
     }
 
 
+def airgap_power_metrics(torque_Nm, speed_rad_s) -> dict[str, float]:
+    """:func:`power_metrics` of the mechanical (air-gap) power T_em*omega_HSS [W]: what the rig
+    computes from its current transducers (T_em = K_e i_q) and encoder, the paper's reading of
+    "PMSM power" (docs/table3-active-gap.md)."""
+    torque = np.asarray(torque_Nm, dtype=float).reshape(-1)
+    speed = np.asarray(speed_rad_s, dtype=float).reshape(-1)
+    return power_metrics(torque * speed, torque, speed)
+
+
 def uniform_samples(time_s, values) -> tuple[np.ndarray, float]:
     """Finite samples on a uniform grid at the median sample period: (values, fs [Hz]).
 

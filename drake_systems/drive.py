@@ -31,11 +31,13 @@ Modes (input ``mode_of_operation`` as a number; 8 selects position, anything els
   dI_v/dt = Kp_v/Ti_v e_v + (i_cmd - i_unsat)/Ti_v (back-calculation).
   No speed limit is applied in torque mode (the drive's limit acts on the reference only).
 
-Mechanical: T_em = K_e i_q (1); T_M = c_r omega_HSS + T_rf tanh(omega_HSS / w0) (2), tanh for
+Mechanical: T_em = K_e i_q (1), reported with the drive's K_e; the motor makes r_K T_em (r_K:
+``torque_constant_ratio``, 1 declared); T_M = c_r omega_HSS + T_rf tanh(omega_HSS / w0) (2), tanh for
 sign(); T_HSS = T_em - T_M; T_LSS = G T_HSS eta^M (3) with the power-flow mode (4) smoothed,
-M = tanh(T_HSS omega_HSS / P0), and eta^M realised as the blend (1+M)/2 eta + (1-M)/2 / eta, which
+M = tanh(T_HSS omega_HSS / P0), and eta^M realised as the blend (1+M)/2 eta + (1-M)/2 / eta_gen, which
 equals eta^M at M = +-1 (motoring: the gearbox loses (1-eta) of the input; generating: the LSS must
-supply 1/eta of what reaches the HSS); J_m domega_LSS/dt = T_LSS - T_s (5), omega_HSS = G omega_LSS.
+supply 1/eta_gen of what reaches the HSS; eta_gen = eta declared), less the gearbox friction
+(T_c + mu G |T_HSS|) tanh(omega_HSS / w0) (0 declared); J_m domega_LSS/dt = T_LSS - T_s (5), omega_HSS = G omega_LSS.
 
 State units (why the speed reference is not in the units of the equations above): Drake's error-controlled
 integrators bound the *absolute* local error of every state with one tolerance (pydrake does not
@@ -81,11 +83,18 @@ def _clip(x, lo, hi, ops):
 def gearbox_output_torque(t_hss, omega_hss, p: Parameters, ops=NUMPY_OPS):
     """T_LSS [N*m] of eq. (3)-(4) with the smoothed power-flow mode (module docstring)."""
     eta = p.gearbox_efficiency
+    eta_gen = eta * p.gearbox_generating_efficiency_ratio  # back-driven (M = -1)
     m = ops.tanh(t_hss * omega_hss / p.power_flow_smoothing_W)
-    # (1+m)/2 eta + (1-m)/2 / eta, written with m once (the C++ interpreter evaluates every
+    # (1+m)/2 eta + (1-m)/2 / eta_gen, written with m once (the C++ interpreter evaluates every
     # occurrence of a subexpression again)
-    eff = 0.5 * (eta + 1.0 / eta) + 0.5 * (eta - 1.0 / eta) * m
-    return p.gearbox_ratio * t_hss * eff
+    eff = 0.5 * (eta + 1.0 / eta_gen) + 0.5 * (eta - 1.0 / eta_gen) * m
+    g_ratio = p.gearbox_ratio
+    # gearbox friction against the motion: Coulomb T_c plus mu of the transmitted torque
+    # (Drake folds the term away when both are 0: the declared model's Expression is unchanged)
+    friction = ((p.gearbox_coulomb_friction_Nm
+                 + p.gearbox_load_friction_coefficient * g_ratio * ops.abs(t_hss))
+                * ops.tanh(omega_hss / p.hss_friction_speed_rad_s))
+    return g_ratio * t_hss * eff - friction
 
 
 def drive_evaluate(x: Sequence, u: Sequence, p: Parameters, ops=NUMPY_OPS) -> dict[str, Any]:
@@ -135,12 +144,16 @@ def drive_evaluate(x: Sequence, u: Sequence, p: Parameters, ops=NUMPY_OPS) -> di
     vq = _clip(vq_unsat, -v_lim, v_lim, ops)
     # kp/ti e_i + (vq - vq_unsat)/ti, with vq_unsat = kp e_i + I_i: the integral tracks vq
     i_int_dot = (vq - i_int) / ti_i
-    iq_dot = (vq - p.stator_resistance_ohm * iq - p.back_emf_V_per_rad_s * w_hss) / p.q_inductance_H
+    # the motor's own K_e (torque_constant_ratio) sets its torque and back-EMF; the drive's K_e
+    # (Table II) converts the torque target and reports T_em, as the rig measures it from i_q
+    k_motor = p.torque_constant_ratio
+    back_emf = k_motor * p.back_emf_V_per_rad_s * w_hss
+    iq_dot = (vq - p.stator_resistance_ohm * iq - back_emf) / p.q_inductance_H
 
     # Torque flow, eqs. (1)-(5).
     t_em = k_e * iq
     t_loss = p.hss_viscous_Nms_per_rad * w_hss + p.hss_friction_Nm * ops.tanh(w_hss / p.hss_friction_speed_rad_s)
-    t_lss = gearbox_output_torque(t_em - t_loss, w_hss, p, ops)
+    t_lss = gearbox_output_torque(k_motor * t_em - t_loss, w_hss, p, ops)
     w_lss_dot = (t_lss - t_s) / p.motor_side_inertia_kgm2
 
     return {

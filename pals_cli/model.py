@@ -22,6 +22,29 @@ from analysis.errors import ConfigError
 from pals_cli.errors import clean_errors
 
 
+#: Named models: ``--model NAME`` wherever ``--model FILE`` is taken. "calibrated": the
+#: Table III calibration shipped with pals (rebuilt by ``python -m drake_systems.table3_fit``).
+NAMED_MODELS = {"calibrated": "calibrated_model.json"}
+
+
+def model_path(text: str, option: str = "--model") -> str:
+    """The parameter file ``text`` names: a named model (:data:`NAMED_MODELS`) -> its shipped
+    file, anything else the path itself; a missing file is a one-line ConfigError."""
+    from pathlib import Path
+
+    import analysis
+
+    if text in NAMED_MODELS and not Path(text).is_file():
+        path = Path(analysis.__file__).resolve().parent / NAMED_MODELS[text]
+        if not path.is_file():
+            raise ConfigError(f"{option} {text}: the shipped model {path} is missing "
+                              "(rebuild: python -m drake_systems.table3_fit)")
+        return str(path)
+    if not Path(text).is_file():
+        raise ConfigError(f"{option} {text}: no such file")
+    return text
+
+
 def strict_json(doc) -> str:
     """``doc`` as standard JSON (an infinite A/alpha without a backlash gap is null)."""
     return jsondoc.dumps(doc, indent=2)

@@ -10,8 +10,12 @@ bump [0, 1] s, the second that contains the bump (it starts at 0.2 s and lasts 0
 the whole 50 s. ``--quick`` shortens every case (harmonic [1, 2] s, bump [0, 1] s, a 5 s sweep)
 for tests and smoke runs: its numbers are not the paper's cases, and the output says so.
 
-JSON (``--json``): exactly ``{"rows": [{"road", "scheme", "metric", "simulated", "paper"}]}``,
-``metric`` a report metric key, NaN/missing -> null, ``paper`` null where Table III has "-".
+JSON (``--json``): ``{"rows": [{"road", "scheme", "metric", "simulated", "paper", "set"}],
+"protocol", "pmsm_power", "goal", "calibration"?}``; ``metric`` a report metric key, NaN/missing
+-> null, ``paper`` null where Table III has "-", ``set`` "calibration" | "validation" (the
+protocol of ``analysis.paper.SPLITS``); ``goal`` the counts per set and the orderings;
+``calibration`` the effects a calibrated model file records. The power figures are the paper's
+reading of "PMSM power", T_em*omega_HSS (``analysis.metrics.airgap_power_metrics``).
 """
 
 from __future__ import annotations
@@ -27,30 +31,10 @@ import click
 
 from pals_cli.errors import clean_errors
 
-ROADS = ("harmonic", "bump", "sweep")
-SCHEMES = ("passive", "torque", "position")
-SCHEME_LABELS = {"passive": "passive", "torque": "active-t", "position": "active-p"}
+from analysis.paper import ROADS, SCHEMES, SPLITS, figure_set
+from analysis.paper import TABLE3 as PAPER
 
-#: Table III of the paper (measured on the rig). None = "-" in the table.
-PAPER: dict[str, dict[str, dict[str, float | None]]] = {
-    "harmonic": {
-        "sprung_acceleration_rms_m_s2": {"passive": 2.70, "torque": 1.89, "position": 1.93},
-        "suspension_deflection_rms_mm": {"passive": 8.6, "torque": 4.0, "position": 3.6},
-        "power_motoring_mean_W": {"passive": None, "torque": 28.7, "position": 9.8},
-        "power_generating_mean_W": {"passive": None, "torque": -18.1, "position": -25.1},
-        "power_total_mean_W": {"passive": None, "torque": 8.3, "position": -3.2},
-    },
-    "bump": {
-        "sprung_acceleration_rms_m_s2": {"passive": 1.65, "torque": 1.24, "position": 1.37},
-        "suspension_deflection_rms_mm": {"passive": 4.2, "torque": 3.3, "position": 2.7},
-        "power_motoring_peak_W": {"passive": None, "torque": 61.2, "position": 35.1},
-    },
-    "sweep": {
-        "sprung_acceleration_rms_m_s2": {"passive": 1.81, "torque": 1.39, "position": 1.42},
-        "suspension_deflection_rms_mm": {"passive": 6.0, "torque": 3.2, "position": 2.5},
-        "power_motoring_peak_W": {"passive": None, "torque": 75.1, "position": 44.0},
-    },
-}
+SCHEME_LABELS = {"passive": "passive", "torque": "active-t", "position": "active-p"}
 
 #: Metrics whose reduction over passive Table III states (not the power figures: passive draws ~0 W).
 RELATIVE_METRICS = ("sprung_acceleration_rms_m_s2", "suspension_deflection_rms_mm")
@@ -114,8 +98,11 @@ def run_case(case: Case, overrides: dict[str, float], out_dir: Path, model_file:
     report = build_report([str(path)], window=case.window_s)
     if report.problems:
         raise PalsError("; ".join(report.problems))
-    out = {"case": case, "path": str(path), "metrics": dict(report.logs[0].metrics),
-           "window_s": tuple(report.logs[0].window_s), "wall_s": time.perf_counter() - t0}
+    metrics = dict(report.logs[0].metrics)
+    window = tuple(report.logs[0].window_s)
+    metrics.update(airgap_power(result, window))
+    out = {"case": case, "path": str(path), "metrics": metrics,
+           "window_s": window, "wall_s": time.perf_counter() - t0}
     if case.road == "sweep":
         out["sweep_local_overshoot_percent"] = local_overshoot_percent(result, case.sweep_duration_s)
     if case.road == "sweep":  # i_q saturation near 2.5 Hz: the last fifth of the sweep
@@ -123,6 +110,17 @@ def run_case(case: Case, overrides: dict[str, float], out_dir: Path, model_file:
         r2 = build_report([str(path)], window=tail)
         out["sweep_tail"] = {"window_s": tail, "metrics": dict(r2.logs[0].metrics)} if not r2.problems else None
     return out
+
+
+def airgap_power(result, window_s: tuple[float, float]) -> dict[str, float]:
+    """The power figures of one run as the paper reads "PMSM power": T_em*omega_HSS [W] over
+    the window (inclusive, as ``pals report``)."""
+    from analysis.metrics import airgap_power_metrics
+
+    t, torque = result.signal("electromagnetic_torque_Nm")
+    _, speed = result.signal("hss_speed_rad_s")
+    m = (t >= window_s[0]) & (t <= window_s[1])
+    return airgap_power_metrics(torque[m], speed[m])
 
 
 def local_overshoot_percent(result, sweep_duration_s: float, n_windows: int = 8) -> float:
@@ -171,7 +169,16 @@ def _num(x):
     return x if math.isfinite(x) else None
 
 
-def json_rows(results: list[dict]) -> dict:
+#: The protocol, stated before any fit (text and JSON).
+PROTOCOL = ("calibration set: the passive column (6 figures) and the torque scheme on the 2 Hz "
+            "harmonic road (acceleration, deflection, motoring/generating/total mean power: 5); "
+            "validation set: the other 17, never fitted nor used to choose an effect; check split: "
+            "calibrate on the harmonic road (all schemes, 12), validate on bump and sweep (16)")
+PMSM_POWER = ("mechanical, T_em*omega_HSS with T_em = K_e i_q (what the rig's current transducers "
+              "and encoder give; the paper names no voltage measurement)")
+
+
+def json_rows(results: list[dict], model_doc: dict | None = None, split: str = "primary") -> dict:
     by = {(r["case"].road, r["case"].scheme): r for r in results}
     rows = []
     for road in ROADS:
@@ -180,8 +187,31 @@ def json_rows(results: list[dict]) -> dict:
                 r = by.get((road, scheme))
                 rows.append({"road": road, "scheme": scheme, "metric": metric,
                              "simulated": _num(r["metrics"].get(metric)) if r else None,
-                             "paper": paper[scheme]})
-    return {"rows": rows}
+                             "paper": paper[scheme], "set": figure_set(road, scheme, split)})
+    agree = paper_agreement(results, split=split)
+    goal = {"sets": agree["sets"], "within": agree["within"], "figures": agree["figures"],
+            "orderings_kept": agree["orderings_kept"], "orderings": agree["orderings"],
+            "broken": [list(b) for b in agree["broken"]]}
+    doc = {"rows": rows, "protocol": PROTOCOL, "pmsm_power": PMSM_POWER, "goal": goal}
+    if model_doc is not None:
+        doc["calibration"] = calibration_summary(model_doc)
+    return doc
+
+
+def calibration_summary(model_doc: dict) -> dict:
+    """What a calibrated model file records: its effects (stage 1 on the passive column, stage
+    2 on the calibration set) with their values, and the check split's refit."""
+    rep = model_doc.get("report") or {}
+    if "stage2" not in rep:  # a stage-1 file (``--calibrated passive``, older caches)
+        return {"effects": [{"stage": 1, **f} for f in rep.get("findings", [])]}
+    effects = [{"stage": 1, **f} for f in rep["stage1"].get("findings", [])]
+    effects += [{"stage": 2, **f} for f in rep["stage2"].get("findings", [])]
+    flat = [c["effect"] for c in rep["stage2"].get("candidates", []) if c.get("flat")]
+    return {"effects": effects, "flat": sorted(set(flat)), "power": rep.get("power"),
+            "parameters": model_doc.get("parameters", {}),
+            "split2": {k: rep["split2"].get(k) for k in ("parameters", "cost", "findings") if k in rep["split2"]},
+            "cost": {"stage2_before": rep["stage2"].get("cost_before"),
+                     "stage2_after": rep["stage2"].get("cost_after")}}
 
 
 #: The goal for every Table III figure: within this fraction of the paper's value.
@@ -205,12 +235,15 @@ def paper_orderings() -> list[tuple[str, str, str, str]]:
     return out
 
 
-def paper_agreement(results: list[dict], tolerance: float = AGREEMENT_TOLERANCE) -> dict:
+def paper_agreement(results: list[dict], tolerance: float = AGREEMENT_TOLERANCE,
+                    split: str = "primary") -> dict:
     """How far the simulated Table III is from the goal (every figure within
     ``tolerance`` of the paper's, the paper's orderings kept), over the cases in ``results``.
 
     Returns ``{"within": n, "figures": m, "outside": [(road, scheme, metric, simulated, paper)],
-    "orderings_kept": k, "orderings": j, "broken": [(road, metric, lower, higher)]}``; a figure
+    "orderings_kept": k, "orderings": j, "broken": [(road, metric, lower, higher)],
+    "sets": {"calibration"|"validation": {"within", "figures"}}, "split"}`` (the sets of
+    ``split``, ``analysis.paper.SPLITS``); a figure
     or an ordering whose cases were not run (or gave NaN) is not counted."""
     by = {(r["case"].road, r["case"].scheme): r["metrics"] for r in results}
 
@@ -219,14 +252,18 @@ def paper_agreement(results: list[dict], tolerance: float = AGREEMENT_TOLERANCE)
         return _num(m.get(metric)) if m is not None else None
 
     within, outside = 0, []
+    sets = {name: {"within": 0, "figures": 0} for name in ("calibration", "validation")}
     for road in ROADS:
         for metric, paper in PAPER[road].items():
             for scheme in SCHEMES:
                 ref, value = paper[scheme], sim(road, scheme, metric)
                 if ref is None or value is None:
                     continue
+                tally = sets[figure_set(road, scheme, split)]
+                tally["figures"] += 1
                 if abs(value - ref) <= tolerance * abs(ref):
                     within += 1
+                    tally["within"] += 1
                 else:
                     outside.append((road, scheme, metric, value, ref))
     kept, broken = 0, []
@@ -239,7 +276,8 @@ def paper_agreement(results: list[dict], tolerance: float = AGREEMENT_TOLERANCE)
         else:
             broken.append((road, metric, lower, higher))
     return {"within": within, "figures": within + len(outside), "outside": outside,
-            "orderings_kept": kept, "orderings": kept + len(broken), "broken": broken}
+            "orderings_kept": kept, "orderings": kept + len(broken), "broken": broken,
+            "sets": sets, "split": split}
 
 
 def _pct(value, base):
@@ -254,13 +292,17 @@ def _fmt(x, digits=2):
     return "-" if x is None else f"{x:.{digits}f}"
 
 
-def text_table(results: list[dict], quick: bool, model_file: str | None = None) -> str:
+def text_table(results: list[dict], quick: bool, model_file: str | None = None,
+               model_doc: dict | None = None) -> str:
     from analysis.metrics import METRICS
 
     by = {(r["case"].road, r["case"].scheme): r for r in results}
     lines = ["Table III, simulated (sim) beside the paper's measurements (paper); (x %) = reduction over passive.",
              (f"Model: calibrated parameter file {model_file}." if model_file else
-              "Model: uncalibrated declared model (no rail/plate friction): expect passive far above the rig's.")]
+              "Model: uncalibrated declared model (no rail/plate friction): expect passive far above the rig's."),
+             f"Protocol: {PROTOCOL}.", f"PMSM power: {PMSM_POWER}."]
+    if model_doc is not None:
+        lines += calibration_lines(calibration_summary(model_doc))
     if quick:
         lines.append("QUICK RUN: shortened cases (5 s sweep); these are not the paper's cases.")
     head = f"{'road':<9} {'metric':<30} " + " ".join(f"{SCHEME_LABELS[s] + ' sim/paper':>26}" for s in SCHEMES)
@@ -286,6 +328,12 @@ def text_table(results: list[dict], quick: bool, model_file: str | None = None) 
                      f"{agree['orderings']} of the paper's orderings kept"
                      + (" (broken: " + "; ".join(f"{road} {metric} {lo} < {hi}" for road, metric, lo, hi
                                                   in agree["broken"]) + ")" if agree["broken"] else "") + ".")
+        sets = agree["sets"]
+        lines.append("Goal by set: " + "; ".join(
+            f"{name} {sets[name]['within']} of {sets[name]['figures']} within +-"
+            f"{100 * AGREEMENT_TOLERANCE:g} %" for name in ("calibration", "validation")) + ".")
+    lines.append("")
+    lines += figure_lines(by)
     lines.append("")
     lines.append("Beyond the table (simulated): " + ", ".join(EXTRA_METRICS))
     for road in ROADS:
@@ -318,6 +366,38 @@ def text_table(results: list[dict], quick: bool, model_file: str | None = None) 
     return "\n".join(lines)
 
 
+def figure_lines(by: dict, split: str = "primary") -> list[str]:
+    """Every stated figure on one line: sim, paper, deviation, its set."""
+    lines = [f"{'road':<9} {'scheme':<9} {'figure':<30} {'sim':>8} {'paper':>8} {'dev':>8}  set"]
+    for road in ROADS:
+        for metric, paper in PAPER[road].items():
+            for scheme in SCHEMES:
+                ref, r = paper[scheme], by.get((road, scheme))
+                if ref is None or r is None:
+                    continue
+                value = _num(r["metrics"].get(metric))
+                dev = "-" if value is None else f"{100 * (value - ref) / abs(ref):+.0f} %"
+                mark = "" if value is not None and abs(value - ref) <= AGREEMENT_TOLERANCE * abs(ref) else " *"
+                lines.append(f"{road:<9} {SCHEME_LABELS[scheme]:<9} {metric:<30} {_fmt(value):>8} "
+                             f"{_fmt(ref):>8} {dev:>8}  {figure_set(road, scheme, split)}{mark}")
+    lines.append(f"(* = outside +-{100 * AGREEMENT_TOLERANCE:g} %)")
+    return lines
+
+
+def calibration_lines(summary: dict) -> list[str]:
+    """The effects a calibrated model file records, one line each."""
+    lines = []
+    for e in summary.get("effects", []):
+        values = ", ".join(f"{k} = {v:.4g}" for k, v in e.get("parameters", {}).items())
+        lines.append(f"Found (stage {e['stage']}): {e['effect']} ({values})")
+    if not summary.get("effects"):
+        lines.append("Found: nothing")
+    if summary.get("flat"):
+        lines.append("Not identifiable on the calibration set (flat over their range): "
+                     + ", ".join(summary["flat"]))
+    return lines
+
+
 def write_figures(results: list[dict], directory: Path) -> list[str]:
     """Per road, the report library's figures with passive / active-t / active-p overlaid."""
     from analysis.figures import write_figures as report_figures
@@ -338,9 +418,10 @@ def write_figures(results: list[dict], directory: Path) -> list[str]:
 
 
 def _calibrate_on_passive_column(overrides: dict, quiet: bool) -> str:
-    """``--calibrated`` alone: ``analysis.calibrate.cached_table3_model`` from the declared model
-    (+ ``--set``); prints what it found and the passive figures before/after to stderr."""
-    from analysis.calibrate import cached_table3_model
+    """``--calibrated passive``: stage 1 alone (``drake_systems.table3_fit.cached_table3_model``)
+    from the declared model (+ ``--set``); prints what it found and the passive figures
+    before/after to stderr."""
+    from drake_systems.table3_fit import cached_table3_model
     from drake_systems.parameters import Parameters
 
     path, rep = cached_table3_model(Parameters().with_overrides(overrides))
@@ -367,27 +448,39 @@ def _calibrate_on_passive_column(overrides: dict, quiet: bool) -> str:
 @click.option("--calibrated", "model_file", default=None, metavar="FILE.json", is_flag=False, flag_value="auto",
               help="Simulate a calibrated model: a parameter file from `pals residual --save-model` "
                    "(or `pals model --json`); --set applies on top. `--calibrated` without a file: "
-                   "first fit the candidate effects to the paper's passive column (cached).")
+                   "the shipped Table III calibration (`--model calibrated`); `--calibrated passive`: "
+                   "fit the passive column only, first (cached).")
+@click.option("--model", "model_name", default=None, metavar="NAME|FILE.json",
+              help="A parameter file, or a named model: `calibrated` (shipped with pals).")
 @clean_errors
 def table3(as_json: bool, figures_dir: str | None, set_items, quick: bool, case_list: str | None,
-           model_file: str | None) -> None:
+           model_file: str | None, model_name: str | None = None) -> None:
     """Simulate the 9 road x scheme cases and print Table III beside the paper's."""
-    from pals_cli.model import parse_set
+    from analysis.errors import ConfigError
+    from pals_cli.model import model_path, parse_set
 
     overrides = parse_set(set_items)
     only = parse_cases(case_list)
-    if model_file == "auto" and not Path("auto").is_file():
+    if model_file is not None and model_name is not None:
+        raise ConfigError("--calibrated and --model name the model twice: give one")
+    if not as_json:  # the protocol, before any fit or simulation
+        click.echo(f"protocol: {PROTOCOL}", err=True)
+    if model_file == "passive" and not Path("passive").is_file():
         model_file = _calibrate_on_passive_column(overrides, quiet=as_json)
+    elif model_file == "auto" and not Path("auto").is_file():
+        model_file = model_path("calibrated", "--calibrated")
+    elif model_file is not None:
+        model_file = model_path(model_file, "--calibrated")
+    elif model_name is not None:
+        model_file = model_path(model_name)
+    model_doc = None
     if model_file is not None:
-        from analysis.errors import ConfigError
         from drake_systems.simulate import load_parameter_file
-
-        if not Path(model_file).is_file():
-            raise ConfigError(f"--calibrated {model_file}: no such file")
         from drake_systems.parameters import Parameters
 
         # the file, and --set on top of it, validated before any simulation
         Parameters().with_overrides({**load_parameter_file(model_file), **overrides}, source="--calibrated/--set")
+        model_doc = _model_document(model_file)
     out_dir = Path(figures_dir) if figures_dir else None
 
     def progress(r):
@@ -400,6 +493,15 @@ def table3(as_json: bool, figures_dir: str | None, set_items, quick: bool, case_
         for path in write_figures(results, out_dir):
             click.echo(f"wrote {path}", err=True)
     if as_json:
-        click.echo(json.dumps(json_rows(results), indent=1))
+        click.echo(json.dumps(json_rows(results, model_doc), indent=1))
     else:
-        click.echo(text_table(results, quick, model_file))
+        click.echo(text_table(results, quick, model_file, model_doc))
+
+
+def _model_document(path: str) -> dict | None:
+    """The whole JSON document of a model file when it records a calibration report."""
+    try:
+        doc = json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return None
+    return doc if isinstance(doc, dict) and isinstance(doc.get("report"), dict) else None

@@ -73,10 +73,16 @@ def test_reduced_run_end_to_end():
     res = CliRunner().invoke(cli, ["table3", "--quick", "--json", "--cases", "bump:passive,bump:torque"])
     assert res.exit_code == 0, res.output
     doc = json.loads(res.output)
-    assert list(doc) == ["rows"]
+    assert list(doc)[0] == "rows" and {"protocol", "pmsm_power", "goal"} <= set(doc)
     rows = doc["rows"]
     assert len(rows) == 3 * (5 + 3 + 3)
-    assert all(list(r) == ["road", "scheme", "metric", "simulated", "paper"] for r in rows)
+    # the original keys first, in order, then the protocol's set of each figure
+    assert all(list(r) == ["road", "scheme", "metric", "simulated", "paper", "set"] for r in rows)
+    assert {r["set"] for r in rows if r["road"] == "bump"} == {"calibration", "validation"}
+    assert all(r["set"] == ("calibration" if r["scheme"] == "passive" else "validation")
+               for r in rows if r["road"] == "bump")
+    assert doc["goal"]["sets"]["calibration"]["figures"] == 2  # bump passive: acc, deflection
+    assert doc["goal"]["sets"]["validation"]["figures"] == 3  # bump torque: acc, deflection, peak
     by = {(r["road"], r["scheme"], r["metric"]): r for r in rows}
     acc_p = by[("bump", "passive", "sprung_acceleration_rms_m_s2")]["simulated"]
     acc_t = by[("bump", "torque", "sprung_acceleration_rms_m_s2")]["simulated"]
