@@ -42,7 +42,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from drake_systems.parameters import Parameters  # noqa: E402
+from analysis.parameters import Parameters  # noqa: E402
 
 
 #: Bumped whenever a change alters what a case of that family generates (invalidates its cache).
@@ -186,7 +186,7 @@ def case_parameters(case: Case) -> tuple[Parameters, dict[str, float], dict[str,
 
 
 def road_spec(case: Case):
-    from drake_systems.road import RoadSpec
+    from analysis.roads import RoadSpec
 
     return RoadSpec(kind=case.road)
 
@@ -293,7 +293,7 @@ def family_b(case: Case, params: Parameters, sensor_noise_seed: int | None = Non
     """
     from scipy.integrate import solve_ivp
 
-    from drake_systems.road import road_at
+    from analysis.roads import road_at
 
     p, d0 = params, Parameters()
     r = math.sqrt(K_LSS_EQ / d0.lss_stiffness_Nm_per_rad)
@@ -421,49 +421,26 @@ def measured(case: Case, truth: dict[str, np.ndarray], sensors: dict[str, float]
 
 
 def to_frames(sig: dict[str, np.ndarray], t0: float = CAN_T0_S):
-    """The rig's CAN traffic at 200 Hz, each payload encoded by cantools through the project's
-    DBC (scaled, rounded, saturated to the field's range): SYNC, the controller's RPDO1/RPDO2
-    (torque target, mode 10) and the drive's and rig I/O's TPDOs, in bus order after each SYNC."""
-    from can_bridge.dbc import load_dbc
-    from can_bridge.decode import Frames
+    """The rig's CAN traffic at 200 Hz, each payload encoded through the project's DBC (scaled,
+    rounded, saturated to the field's range: ``can_bridge.frame_encode``): SYNC, the
+    controller's RPDO1/RPDO2 (torque target, mode 10) and the drive's and rig I/O's TPDOs, in
+    bus order after each SYNC."""
+    from can_bridge.frame_encode import frames_at
 
-    db = load_dbc()
-    t = np.asarray(sig["time_s"], float)
-    n = t.size
-    k = np.arange(n)
+    k = np.arange(np.asarray(sig["time_s"]).size)
     rows = (
-        (0x080, 0.0, {"sync_counter": (k % 240) + 1}),
-        (0x181, 1.2e-4, {"statusword": np.full(n, 0x27), "lss_angle_rad": sig["lss_angle_rad"],
+        (0x080, 0.0, {}),
+        (0x181, 1.2e-4, {"statusword": 0x27, "lss_angle_rad": sig["lss_angle_rad"],
                          "electromagnetic_torque_Nm": sig["electromagnetic_torque_Nm"]}),
         (0x281, 2.5e-4, {"hss_speed_rad_s": sig["hss_speed_rad_s"], "iq_A": sig["iq_A"],
-                         "mode_of_operation_display": np.full(n, 10), "drive_tpdo2_reserved": np.zeros(n)}),
+                         "mode_of_operation_display": 10}),
         (0x182, 3.8e-4, {"sprung_acceleration_m_s2": sig["sprung_acceleration_m_s2"],
                          "suspension_deflection_m": sig["suspension_deflection_m"],
                          "road_position_m": sig["road_position_m"], "rig_io_sample_counter": k % 256}),
-        (0x201, 1.6e-3, {"controlword": np.full(n, 0x0F), "target_lss_angle_rad": np.zeros(n),
-                         "target_torque_Nm": sig["target_torque_Nm"]}),
-        (0x301, 1.8e-3, {"mode_of_operation": np.full(n, 10)}),
+        (0x201, 1.6e-3, {"controlword": 0x0F, "target_torque_Nm": sig["target_torque_Nm"]}),
+        (0x301, 1.8e-3, {"mode_of_operation": 10}),
     )
-    ts, ids, dlc, data = [], [], [], []
-    for fid, dt, values in rows:
-        msg = db.get_message_by_frame_id(fid)
-        cols = {}
-        for s in msg.signals:
-            v = np.nan_to_num(np.asarray(values[s.name], float))
-            lo = s.minimum if s.minimum is not None else -np.inf
-            hi = s.maximum if s.maximum is not None else np.inf
-            cols[s.name] = np.clip(v, lo, hi)
-        payload = np.zeros((n, 8), dtype=np.uint8)
-        for i in range(n):
-            raw = msg.encode({name: float(c[i]) for name, c in cols.items()}, strict=False)
-            payload[i, :len(raw)] = np.frombuffer(raw, dtype=np.uint8)
-        ts.append(t0 + t + dt)
-        ids.append(np.full(n, fid, dtype=np.uint32))
-        dlc.append(np.full(n, msg.length, dtype=np.uint8))
-        data.append(payload)
-    order = np.argsort(np.concatenate(ts), kind="stable")
-    return Frames(np.concatenate(ts)[order], np.concatenate(ids)[order], np.concatenate(dlc)[order],
-                  np.concatenate(data)[order], np.zeros(len(rows) * n, dtype=np.uint8))
+    return frames_at(sig["time_s"], rows, t0)
 
 
 def write_log(case: Case, sig: dict[str, np.ndarray], out_dir: Path) -> Path:

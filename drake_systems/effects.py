@@ -1,7 +1,7 @@
 """The candidate-effect library of ``pals residual``: physical effects the declared model may miss.
 
 Each :class:`Effect` is a parametrised change of the model: plant effects set fields of
-:class:`~drake_systems.parameters.Parameters` (the Drake Diagram and the replay both read them;
+:class:`~analysis.parameters.Parameters` (the Drake Diagram and the replay both read them;
 each default leaves the declared model unchanged), sensor effects act on one predicted output
 channel (what a sensor reports is not what the plant does: they never enter the Diagram). Every
 effect states its physical signature: what it does to the residual, which is what tells it apart

@@ -31,7 +31,7 @@ from analysis import residual as rd
 from analysis.errors import ConfigError, LogFormatError
 from analysis.schema import TIME
 from drake_systems.effects import PLANT, REFINEMENT, SENSOR, Effect, resolve_candidates
-from drake_systems.parameters import Parameters
+from analysis.parameters import Parameters
 from drake_systems.replay import (
     OUTPUT_NAMES, STATE_NAMES, Replayer, ReplayInputs, current_from_torque_commands, initial_state,
     substeps_for,

@@ -38,7 +38,7 @@ import numba
 import numpy as np
 
 from drake_systems.geometry import Geometry
-from drake_systems.parameters import Parameters
+from analysis.parameters import Parameters
 from drake_systems.rig import RigModel
 
 log = logging.getLogger(__name__)

@@ -8,7 +8,7 @@ resolution with 4 RK4 substeps (4 kHz), with:
   channel applied to what the sensor reports);
 * a nominal mismatch the fit must absorb: strut stiffness +4 %, strut damping -5 %;
 * measurement noise (white, a few quantization steps) and the schema's quantization: the CAN
-  form goes through the project's DBC encoder (``can_bridge.bus.RigCodec``) and the candump
+  form goes through the project's DBC encoder (``can_bridge.frame_encode``) and the candump
   writer; the MCAP form carries the values decoded from those same frames.
 
 Inputs: a 2 Hz harmonic cam (2.75 cm peak-to-peak, as the paper's Table III case) plus a smaller
@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from drake_systems.parameters import Parameters
+from analysis.parameters import Parameters
 from drake_systems.replay import OUTPUT_NAMES, Replayer, ReplayInputs
 
 RATE_HZ = 200.0
@@ -70,7 +70,7 @@ def truth(duration_s: float, plant: dict | None = None, sensors: dict | None = N
     """Signals a rig would log at 200 Hz (noise added, not yet quantized).
 
     ``road``: "mixed" (:func:`inputs`) or "sweep" (the 0-2.5 Hz, 2.75 cm sweep of
-    ``drake_systems.road``); ``perturb``: relative factors on declared values (e.g. +-3 % on
+    ``analysis.roads``); ``perturb``: relative factors on declared values (e.g. +-3 % on
     masses, tyre, strut, torque constant); ``current_lag_s``: the current is a command held
     over each 5 ms SYNC period through a first-order loop of that time constant (a drive's
     current loop, not the replay's sample-linear current), integrated on a 0.25 ms grid.
@@ -85,7 +85,7 @@ def truth(duration_s: float, plant: dict | None = None, sensors: dict | None = N
     tf = fine * np.arange(n)
     z, iq = inputs(tf)
     if road == "sweep":
-        from drake_systems.road import RoadSpec, road_at
+        from analysis.roads import RoadSpec, road_at
 
         z = road_at(RoadSpec(kind="sweep"), tf)[0]
     step = int(round(1.0 / RATE_HZ / fine))
@@ -117,36 +117,14 @@ def truth(duration_s: float, plant: dict | None = None, sensors: dict | None = N
     return sig
 
 
-def _encode(message, columns: dict[str, np.ndarray], n: int) -> np.ndarray:
-    """Payloads [n, 8] of ``message`` for column-wise SI values: the DBC's little-endian,
-    byte-aligned fields, scaled, rounded and saturated to each field's range (as RigCodec)."""
-    data = np.zeros((n, 8), dtype=np.uint8)
-    for sig in message.signals:
-        v = np.broadcast_to(np.asarray(columns.get(sig.name, 0.0), float), (n,))
-        v = np.nan_to_num(v, nan=0.0)
-        if sig.minimum is not None:
-            v = np.maximum(v, sig.minimum)
-        if sig.maximum is not None:
-            v = np.minimum(v, sig.maximum)
-        raw = np.round((v - sig.offset) / sig.scale).astype(np.int64)
-        assert sig.byte_order == "little_endian" and sig.start % 8 == 0 and sig.length % 8 == 0
-        raw &= (1 << sig.length) - 1  # two's complement of signed fields
-        for b in range(sig.length // 8):
-            data[:, sig.start // 8 + b] = (raw >> (8 * b)) & 0xFF
-    return data
-
-
 def to_frames(sig: dict[str, np.ndarray], t0: float = 1.7e9):
-    """CAN frames of the schema at 200 Hz: SYNC, drive TPDO1/TPDO2, rig I/O TPDO1 (DBC layout)."""
-    from can_bridge.dbc import load_dbc
-    from can_bridge.decode import Frames
+    """CAN frames of the schema at 200 Hz: SYNC, drive TPDO1/TPDO2, rig I/O TPDO1 (DBC layout,
+    encoded by ``can_bridge.frame_encode``)."""
+    from can_bridge.frame_encode import frames_at
 
-    db = load_dbc()
-    t = np.asarray(sig["time_s"], float)
-    n = t.size
-    k = np.arange(n)
+    k = np.arange(np.asarray(sig["time_s"]).size)
     rows = (
-        (0x080, 0.0, {"sync_counter": (k % 240) + 1}),
+        (0x080, 0.0, {}),
         (0x181, 1.2e-4, {"statusword": 0x27, "lss_angle_rad": sig["lss_angle_rad"],
                          "electromagnetic_torque_Nm": sig["electromagnetic_torque_Nm"]}),
         (0x281, 2.5e-4, {"hss_speed_rad_s": sig["hss_speed_rad_s"], "iq_A": sig["iq_A"],
@@ -155,16 +133,7 @@ def to_frames(sig: dict[str, np.ndarray], t0: float = 1.7e9):
                          "suspension_deflection_m": sig["suspension_deflection_m"],
                          "road_position_m": sig["road_position_m"], "rig_io_sample_counter": k % 256}),
     )
-    ts, ids, dlc, data = [], [], [], []
-    for fid, dt, values in rows:
-        msg = db.get_message_by_frame_id(fid)
-        ts.append(t0 + t + dt)
-        ids.append(np.full(n, fid))
-        dlc.append(np.full(n, msg.length))
-        data.append(_encode(msg, values, n))
-    order = np.argsort(np.concatenate(ts), kind="stable")
-    cat = lambda parts: np.concatenate(parts)[order]
-    return Frames(cat(ts), cat(ids), cat(dlc), np.concatenate(data)[order], np.zeros(4 * n, dtype=np.uint8))
+    return frames_at(sig["time_s"], rows, t0)
 
 
 def write_can(sig, path: Path) -> Path:

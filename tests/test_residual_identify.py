@@ -18,8 +18,8 @@ from click.testing import CliRunner
 
 from analysis.frames import load_log
 from drake_systems import identify as I
-from drake_systems.parameters import Parameters
-from drake_systems.road import RoadSpec, sweep_frequency_hz
+from analysis.parameters import Parameters
+from analysis.roads import RoadSpec, sweep_frequency_hz
 from pals_cli.main import cli
 
 sys.path.insert(0, str(Path(__file__).parent))

@@ -11,7 +11,7 @@ import pytest
 from analysis import residual as rd
 from drake_systems import replay as R
 from drake_systems.drive import DRIVE_STATE_NAMES, drive_evaluate
-from drake_systems.parameters import Parameters
+from analysis.parameters import Parameters
 from drake_systems.rig import RigModel
 from drake_systems.shaft import shaft_evaluate
 
@@ -114,7 +114,7 @@ def test_replay_agrees_with_the_drake_diagram():
     """The Drake Diagram (full drive, Drake's integrator) with rail and suspension friction and a
     progressive spring: replaying its road and current through the kernel gives the same
     sprung acceleration, deflection, motor speed and LSS angle within 3 %."""
-    from drake_systems.road import RoadSpec
+    from analysis.roads import RoadSpec
     from drake_systems.simulate import SimulationConfig, run_simulation
 
     over = {"rail_friction_N": 60.0, "suspension_friction_N": 40.0, "strut_progressive_stiffness_N_per_m3": 3e9,

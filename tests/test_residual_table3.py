@@ -8,7 +8,7 @@ import math
 import pytest
 
 from analysis import calibrate as C
-from drake_systems.parameters import Parameters
+from analysis.parameters import Parameters
 from drake_systems.simulate import load_parameter_file
 
 pytestmark = pytest.mark.slow
@@ -120,7 +120,7 @@ def test_passive_replay_is_converged_at_the_calibrated_friction():
     import numpy as np
 
     from drake_systems.replay import Replayer, ReplayInputs
-    from drake_systems.road import RoadSpec, road_profile
+    from analysis.roads import RoadSpec, road_profile
 
     p = Parameters(**CALIBRATED)
     t, z, _ = road_profile(RoadSpec(kind="harmonic"), 4.0, 0.005)
@@ -138,7 +138,7 @@ def test_replay_at_zero_current_is_the_diagrams_passive_scheme():
     import numpy as np
 
     from analysis import residual as rd
-    from drake_systems.road import RoadSpec
+    from analysis.roads import RoadSpec
     from drake_systems.simulate import SimulationConfig, run_simulation
 
     cfg = SimulationConfig(scheme="passive", road=RoadSpec(kind="harmonic"), duration_s=4.0,
