@@ -2,8 +2,11 @@
 
 Prints each case's simulated duration, wall time and real-time factor, the total, and the ratio
 to the 60 s goal. Also the H-inf synthesis time without and with the cache. No assertions.
+``--calibrated``: instead, the whole ``pals table3 --calibrated`` process twice in an empty
+cache directory (cold: H-inf synthesis and engines; then cached), wall and CPU time each (goal
+<= 30 s cold, <= 10 s cached).
 
-    python bench/bench_table3.py [--quick]
+    python bench/bench_table3.py [--quick] [--calibrated]
 """
 
 from __future__ import annotations
@@ -16,8 +19,30 @@ import time
 from pals_cli.table3 import run_table3
 
 
+def calibrated_process(quick: bool) -> None:
+    import resource
+    import subprocess
+
+    cmd = [sys.executable, "-m", "pals_cli.main", "table3", "--calibrated", "--json"]
+    cmd += ["--quick"] if quick else []
+    with tempfile.TemporaryDirectory() as cache:
+        env = {**os.environ, "PALS_CACHE_DIR": cache}
+        for label in ("cold", "cached"):
+            before = resource.getrusage(resource.RUSAGE_CHILDREN)
+            t0 = time.perf_counter()
+            subprocess.run(cmd, env=env, check=True, stdout=subprocess.DEVNULL)
+            wall = time.perf_counter() - t0
+            after = resource.getrusage(resource.RUSAGE_CHILDREN)
+            cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+            print(f"pals table3 --calibrated{' --quick' if quick else ''}, {label}: "
+                  f"wall {wall:.1f} s, CPU {cpu:.1f} s")
+
+
 def main() -> None:
     quick = "--quick" in sys.argv
+    if "--calibrated" in sys.argv:
+        calibrated_process(quick)
+        return
     with tempfile.TemporaryDirectory() as cache:
         os.environ["PALS_CACHE_DIR"] = cache
         from drake_systems import hinf

@@ -157,6 +157,7 @@ def table3_variants(model_file: str, roads=("harmonic", "bump", "sweep"), names=
     import math
     from pathlib import Path
 
+    from analysis.paper import TABLE3
     from pals_cli import table3 as t3
 
     with tempfile.TemporaryDirectory(prefix="pals-gap-") as tmp:
@@ -173,11 +174,11 @@ def table3_variants(model_file: str, roads=("harmonic", "bump", "sweep"), names=
         print(f"== {name}")
         by = {(r["case"].road, r["case"].scheme): r["metrics"] for r in results}
         for road in roads:
-            for metric, paper in t3.PAPER[road].items():
+            for metric, paper in TABLE3[road].items():
                 cells = [f"{s} {by[(road, s)][metric]:8.2f} / {paper[s]:7.2f}" for s in ("torque", "position")
                          if math.isfinite(by[(road, s)][metric])]
                 print(f"  {road:<9} {metric:<30} " + "   ".join(cells))
-        a = t3.paper_agreement(results)
+        a = t3.paper_agreement(results)  # counts per set of the primary split in a["sets"]
         print(f"  within +-15 %: {a['within']}/{a['figures']}, orderings kept {a['orderings_kept']}/{a['orderings']}",
               flush=True)
 

@@ -1,7 +1,8 @@
 """``pals demo``: simulate the passive scheme on the 2 Hz harmonic road and print its metrics.
 
 The first command of the README's two-command set-up: it shows the whole chain (Drake Diagram
--> MCAP file -> metrics read back from that file) in a few seconds.
+-> MCAP file -> metrics read back from that file) in a few seconds, then the same case with the
+shipped calibrated model (``--model calibrated``) and the paper's passive figures side by side.
 """
 
 from __future__ import annotations
@@ -54,4 +55,23 @@ def demo(out: str) -> None:
     click.echo(f"passive, 2 Hz harmonic road, 2.75 cm peak-to-peak; metrics of {out_path} over {lo:g}-{hi:g} s:")
     for desc, unit, cells in metric_rows(report):
         click.echo(f"  {desc:<52} {cells[0]:>10} {unit}")
-    click.echo("  (paper, Table III, passive: acceleration RMS 2.70 m/s^2, deflection variation RMS 8.6 mm)")
+    from analysis.paper import TABLE3
+    from pals_cli.model import model_path
+
+    calibrated = model_path("calibrated")
+    cal_path = out_path.with_name(out_path.stem + "-calibrated" + out_path.suffix)
+    cal_config = SimulationConfig(scheme="passive", road=parse_road("harmonic"),
+                                  duration_s=DEMO_DURATION_S, model_file=calibrated)
+    run(cal_config, cal_path, show_progress=sys.stderr.isatty())
+    cal = demo_report(cal_path).logs[0].metrics
+    dec = report.logs[0].metrics
+    click.echo("")
+    click.echo(f"declared model, calibrated model (--model calibrated: {cal_path}) and the paper's "
+               "Table III (passive, its 1 s window):")
+    click.echo(f"  {'':<36} {'declared':>10} {'calibrated':>11} {'paper':>8}")
+    for key, label in (("sprung_acceleration_rms_m_s2", "sprung acceleration RMS [m/s^2]"),
+                       ("suspension_deflection_rms_mm", "deflection variation RMS [mm]")):
+        click.echo(f"  {label:<36} {dec[key]:>10.2f} {cal[key]:>11.2f} "
+                   f"{TABLE3['harmonic'][key]['passive']:>8.2f}")
+    click.echo("  the calibrated model: the declared one with the effects `pals table3 --calibrated` "
+               "identifies from Table III")
