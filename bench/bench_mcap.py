@@ -7,7 +7,8 @@ binary encoding). From it, in one run (each measurement in a fresh interpreter, 
 machine):
 
 * writing the run's topics with ``McapLogWriter`` [messages/s], per encoding, and the ratio;
-* ``read_mcap`` of each file [messages/s], and the whole ``pals report FILE --json`` process
+* ``read_mcap`` of each file (numpy columns) and ``load_log`` (read + the report's DataFrames
+  and derived signals) [messages/s], and the whole ``pals report FILE --json`` process
   (start-up, read, metrics) [messages/s of the whole process], and the ratios; the start-up
   alone (``pals report --help``);
 * file sizes and protobuf / JSON;
@@ -38,14 +39,15 @@ CHILD = r"""
 import json, sys, time
 sys.path.insert(0, {repo!r})
 import numpy as np
-from analysis.mcap_io import McapLogWriter, read_mcap
 from analysis.schema import TOPICS_BY_NAME
-import pandas, pyarrow.json, zstandard, mcap.writer, mcap.records  # lazy imports: start-up
+from can_bridge.logfiles import McapLogWriter, load_log, read_mcap
+import analysis.log_tables, pyarrow.json, zstandard, mcap.writer, mcap.records  # start-up
 
 what, src, out, encoding = {what!r}, {src!r}, {out!r}, {encoding!r}
 if what == "write":
     log = read_mcap(src)
-    topics = {{k: (df["time_s"].to_numpy(), df.drop(columns="time_s").to_numpy()) for k, df in log.topics.items()}}
+    topics = {{k: (c["time_s"], np.column_stack([v for s, v in c.items() if s != "time_s"]))
+              for k, c in log.topics.items()}}
     n = sum(t.size for t, _v in topics.values())
     c0, w0 = time.process_time(), time.perf_counter()
     with McapLogWriter(out, encoding=encoding) as w:
@@ -56,6 +58,10 @@ elif what == "read":
     c0, w0 = time.process_time(), time.perf_counter()
     log = read_mcap(src)
     n = log.message_count
+elif what == "load":
+    c0, w0 = time.process_time(), time.perf_counter()
+    loaded = load_log(src)
+    n = sum(len(df) for df in loaded.topics.values())
 elif what == "raw-write":
     n = {frames}
     rng = np.random.default_rng(0)
@@ -69,7 +75,7 @@ elif what == "raw-write":
 elif what == "raw-read":
     c0, w0 = time.process_time(), time.perf_counter()
     log = read_mcap(src)
-    n = len(log.raw_can)
+    n = len(log.raw_can["time_s"])
 print(json.dumps({{"n": n, "cpu_s": time.process_time() - c0, "wall_s": time.perf_counter() - w0}}))
 """
 
@@ -120,6 +126,7 @@ def main() -> None:
     for e in ENCODINGS:
         res[e] = {"write": best([child("write", src, files[e], e) for _ in range(args.repeats)])}
         res[e]["read"] = best([child("read", files[e]) for _ in range(args.repeats)])
+        res[e]["load"] = best([child("load", files[e]) for _ in range(args.repeats)])
         runs = [whole_process(["report", files[e], "--json"]) for _ in range(args.repeats)]
         res[e]["report"] = {"n": res[e]["read"]["n"], "cpu_s": min(r["cpu_s"] for r in runs),
                             "wall_s": min(r["wall_s"] for r in runs)}
@@ -136,6 +143,7 @@ def main() -> None:
     print(f"\n50 s passive sweep, {n} messages; best of {args.repeats}, CPU (wall)")
     print(f"{'':34s}{'protobuf':>24s}{'json':>24s}{'protobuf/json':>16s}")
     for key, label in (("write", "McapLogWriter"), ("read", "read_mcap"),
+                       ("load", "load_log (read + DataFrames)"),
                        ("report", "pals report, whole process"),
                        ("raw-write", f"raw CAN write, {args.frames} frames"),
                        ("raw-read", "raw CAN read_mcap")):

@@ -617,3 +617,35 @@ def test_the_message_indexes_frame_the_chunks_and_a_wrong_one_is_only_a_hint(tmp
         for name in (BODY.name, DRIVE.name):
             assert log.topics[name].equals(ref.topics[name])
     np.testing.assert_array_equal(ref.topics[BODY.name][list(BODY.signal_names)].to_numpy(), v)
+
+
+@pytest.mark.parametrize("hint", ["none", "half", "double", "foreign"])
+def test_the_statistics_are_only_a_hint_for_the_reader(tmp_path, monkeypatch, hint):
+    """The reader preallocates a channel's columns from the summary's message counts and copies
+    each chunk into them; counts missing, too small, too large or of other channels give the
+    same tables as the counts the file has."""
+    import can_bridge.logfiles.mcap_reader as mio
+
+    path = tmp_path / "s.mcap"
+    t, v = _signals(3000, len(BODY.signals), seed=5)
+    with McapLogWriter(path, chunk_size=4096) as w:
+        w.add_topic(BODY)
+        w.add_topic(DRIVE, ["iq_A"])
+        w.write_block(BODY.name, t, v)
+        w.write_block(DRIVE.name, t, v[:, :1])  # the same instants: channels take turns
+    calls = []
+    strided = mio._Channel.add_strided
+    monkeypatch.setattr(mio._Channel, "add_strided", lambda *a: calls.append(1) or strided(*a))
+    ref = read_mcap_tables(path)
+    assert len(calls) > 10  # the chunks' columns were copied straight out
+    real = mio._statistics_counts
+    assert sorted(real(memoryview(path.read_bytes()), path.stat().st_size).values()) == [3000, 3000]
+    change = {"none": lambda c: {}, "half": lambda c: {k: n // 2 for k, n in c.items()},
+              "double": lambda c: {k: 2 * n for k, n in c.items()},
+              "foreign": lambda c: {k + 7: n for k, n in c.items()}}[hint]
+    monkeypatch.setattr(mio, "_statistics_counts", lambda *a: change(real(*a)))
+    log = read_mcap_tables(path)
+    assert log.warnings == [] and log.message_count == 6000
+    for name in (BODY.name, DRIVE.name):
+        assert log.topics[name].equals(ref.topics[name]), name
+    np.testing.assert_array_equal(log.topics[BODY.name][list(BODY.signal_names)].to_numpy(), v)

@@ -113,7 +113,7 @@ class _Channel:
     of payloads."""
 
     __slots__ = ("topic", "encoding", "schema_id", "pieces", "count", "times", "keep", "skipped",
-                 "skipped_first_ns", "plan")
+                 "skipped_first_ns", "plan", "out", "n_out", "capacity", "need_times")
 
     def __init__(self, topic: str, encoding: str, schema_id: int, keep: bool = True,
                  plan: "pb.Plan | None" = None):
@@ -125,8 +125,40 @@ class _Channel:
         self.keep = keep  #: False: count the messages, keep nothing (raw CAN not wanted)
         self.skipped = 0
         self.skipped_first_ns: int | None = None
+        #: final columns preallocated from the file's statistics (fixed-layout protobuf):
+        #: chunks are copied straight into them; ``n_out`` rows filled
+        self.out: dict[str, Any] | None = None
+        self.n_out = 0
+        self.capacity = 0  #: messages the statistics give (0: unknown)
+        #: log times are kept only where a message may lack ``time_s`` (or for raw frames)
+        self.need_times = (plan is None or TIME not in {f[0] for f in plan.fields}
+                           or topic == RAW_CAN_TOPIC)
+
+    def spill(self) -> None:
+        """The preallocated columns so far become a piece (before a piece of another kind)."""
+        if self.out is not None:
+            if self.n_out:
+                self.pieces.append({k: v[:self.n_out] for k, v in self.out.items()})
+            self.out, self.n_out, self.capacity = None, 0, 0
+
+    def add_strided(self, cols: dict[str, Any], k: int) -> None:
+        """``k`` messages as column views of a chunk buffer about to be reused: copied."""
+        import numpy as np
+
+        if self.out is None and not self.pieces and self.capacity >= k:
+            self.out = {name: np.empty(self.capacity) for name in cols}
+        if self.out is not None and self.n_out + k <= self.capacity:
+            lo = self.n_out
+            for name, v in cols.items():
+                self.out[name][lo:lo + k] = v
+            self.n_out += k
+        else:
+            self.spill()
+            self.pieces.append({name: np.array(v) for name, v in cols.items()})
+        self.count += k
 
     def add(self, payloads: list[bytes], log_times: list[int]) -> None:
+        self.spill()
         if self.plan is not None:
             self.pieces.append(list(payloads))
             self.count += len(payloads)
@@ -156,9 +188,14 @@ class _Channel:
         return np.concatenate(parts) if parts else np.zeros(0, np.int64)
 
 
-def _decompress(compression: str, data: memoryview, size: int, contexts: dict) -> bytes:
+def _decompress(compression: str, data: memoryview, size: int, contexts: dict):
     """One chunk's records; ``contexts`` keeps the zstd decompressor of one read (not shared
-    between threads) for its next chunks."""
+    between threads) and its output buffer for the next chunks.
+
+    A zstd chunk is decompressed into that one reused buffer (a memoryview of it is returned,
+    valid until the next chunk): fresh pages cost a cold process ~1 ns per byte, a third of
+    the read. The caller copies what it keeps.
+    """
     if compression == "":
         return bytes(data)
     if compression == "zstd":
@@ -167,7 +204,18 @@ def _decompress(compression: str, data: memoryview, size: int, contexts: dict) -
             import zstandard
 
             ctx = contexts["zstd"] = zstandard.ZstdDecompressor()
-        return ctx.decompress(data, max_output_size=size)
+        buf = contexts.get("buf")
+        if buf is None or len(buf) < size + 1:
+            buf = contexts["buf"] = bytearray(max(size + 1, 2 * len(buf or b"")))
+        out = memoryview(buf)
+        got = 0
+        with ctx.stream_reader(data, read_across_frames=True) as reader:
+            while got <= size:  # one byte more than declared: a longer chunk is a mismatch
+                n = reader.readinto(out[got:size + 1])
+                if not n:
+                    break
+                got += n
+        return out[:got]
     if compression == "lz4":
         import lz4.frame
 
@@ -227,6 +275,7 @@ def _read_buffer(path: str, buf: Any, include_raw_can: bool) -> McapLog:
     size = len(buf)
     view = memoryview(buf)
     contexts: dict[str, Any] = {}
+    counts = _statistics_counts(view, size)  # messages per channel: a hint for preallocation
 
     def on_schema(b: _Buf) -> None:
         sid = b.u16()
@@ -244,8 +293,11 @@ def _read_buffer(path: str, buf: Any, include_raw_can: bool) -> McapLog:
             schema = schemas.get(sid)
             if enc == "protobuf" and schema is not None and schema[1] == "protobuf":
                 plan = pb.Plan.from_schema(schema[0], schema[2])
-            channels[cid] = _Channel(topic, enc, sid, keep=include_raw_can or topic != RAW_CAN_TOPIC,
-                                     plan=plan)
+            ch = channels[cid] = _Channel(topic, enc, sid,
+                                          keep=include_raw_can or topic != RAW_CAN_TOPIC, plan=plan)
+            if plan is not None and plan.fixed_size and ch.keep and not ch.need_times:
+                # at most the messages the file could hold: a corrupt count allocates nothing big
+                ch.capacity = min(counts.get(cid, 0), size // (HEAD_LEN + plan.fixed_size) * 64)
 
     def on_message(body: memoryview) -> None:
         nonlocal n_messages, last_time_ns
@@ -304,6 +356,11 @@ def _read_buffer(path: str, buf: Any, include_raw_can: bool) -> McapLog:
                     n_messages, last_time_ns = _read_chunk(
                         raw, channels, on_schema, on_channel, n_messages, last_time_ns,
                         _indexed_offsets(view, next_pos, size))
+                    if isinstance(raw, memoryview):
+                        try:
+                            raw.release()  # its buffer is the next chunk's
+                        except BufferError:  # pragma: no cover - a view kept by mistake
+                            contexts.pop("buf", None)  # the next chunk gets a new buffer
                 except _Short:
                     warnings.append(lost_at(pos, "corrupt chunk skipped (records overrun the chunk)"))
                     pos = next_pos
@@ -338,6 +395,35 @@ def _read_buffer(path: str, buf: Any, include_raw_can: bool) -> McapLog:
     if not complete and n_messages == 0 and not metadata:
         raise LogFormatError(warnings[-1] if warnings else f"{path}: empty MCAP file")
     return _build_log(path, channels, schemas, metadata, warnings, profile, n_messages, complete)
+
+
+_OP_STATISTICS = 0x0B
+
+
+def _statistics_counts(view: memoryview, size: int) -> dict[int, int]:
+    """Messages per channel id from the summary's statistics record, or {} (no footer, no
+    statistics, anything malformed). Only a hint: the chunks are read whatever it says."""
+    try:
+        foot = size - len(MAGIC) - 29  # footer record: opcode, length 20, 2 x u64, u32
+        if foot < len(MAGIC) or bytes(view[size - len(MAGIC):]) != MAGIC or view[foot] != OP_FOOTER:
+            return {}
+        (summary,) = _U64.unpack_from(view, foot + 9)
+        pos = summary
+        while summary and len(MAGIC) <= pos < foot:
+            op, length = _REC.unpack_from(view, pos)
+            if op == _OP_STATISTICS:
+                b = _Buf(view[pos + 9:pos + 9 + length])
+                b.take(8 + 2 + 4 + 4 + 4 + 4 + 8 + 8)
+                end = b.u32() + b.i
+                counts = {}
+                while b.i < end:
+                    cid = b.u16()
+                    counts[cid] = b.u64()
+                return counts
+            pos += 9 + length
+    except (_Short, struct.error, IndexError):
+        pass
+    return {}
 
 
 def _indexed_offsets(view: memoryview, pos: int, size: int) -> "np.ndarray | None":
@@ -378,13 +464,13 @@ def _read_chunk(raw: bytes, channels: dict[int, _Channel], on_schema, on_channel
         op, length = _REC.unpack_from(raw, start)
         if start + 9 + length > n:
             raise _Short()
-        (on_channel if op == OP_CHANNEL else on_schema)(_Buf(view[start + 9:start + 9 + length]))
+        (on_channel if op == OP_CHANNEL else on_schema)(_Buf(bytes(view[start + 9:start + 9 + length])))
         start += 9 + length
     fast = _vector_chunk(raw, channels, start, offsets)
     if fast is not None:
         count, latest = fast
     else:
-        count, latest = _loop_chunk(raw, channels, on_schema, on_channel)
+        count, latest = _loop_chunk(bytes(raw), channels, on_schema, on_channel)
     n_messages += count
     if latest is not None:
         last_time_ns = latest if last_time_ns is None else max(last_time_ns, latest)
@@ -452,7 +538,6 @@ def _vector_chunk(raw: bytes, channels: dict[int, _Channel], start: int = 0,
     protobuf channel's fixed-size records one (messages, bytes) matrix.
     """
     import numpy as np
-    from numpy.lib.stride_tricks import as_strided
 
     n = len(raw)
     if n < start + HEAD_LEN + 2:
@@ -515,28 +600,42 @@ def _vector_chunk(raw: bytes, channels: dict[int, _Channel], start: int = 0,
             # view, the others gathered byte by byte
             width = HEAD_LEN + size
             step = int(pos[1] - pos[0]) if k > 1 else width
+            piece = None
             if step >= width and (k == 1 or (np.diff(pos) == step).all()):
-                recs = as_strided(arr[pos[0]:], shape=(k, width), strides=(step, 1)).copy()
+                # equally spaced (channels taking turns): columns are strided views of the
+                # chunk, copied once, into the channel's final columns (a cold process pays
+                # ~2 ns per fresh byte: no intermediate copies)
+                at = int(pos[0])
+                piece = ch.plan.strided_columns(raw, at + HEAD_LEN, k, step)
+                stamps = np.ndarray((k,), "<u8", raw, at + 15, (step,))
+            if piece is not None:
+                ch.add_strided(piece, k)
+                if ch.need_times:
+                    ch.times.append(stamps.astype(np.int64))
+                times = stamps
             else:
-                recs = arr[pos[:, None] + np.arange(width)]
-            times = np.ascontiguousarray(recs[:, 15:23]).view("<u8").reshape(-1).astype(np.int64)
-            ch.pieces.append(recs)
-            ch.count += k
-            ch.times.append(times)
+                piece = arr[pos[:, None] + np.arange(width)]
+                times = np.ascontiguousarray(piece[:, 15:23]).view("<u8").reshape(-1)
+                times = times.astype(np.int64)
+                ch.spill()
+                ch.pieces.append(piece)
+                ch.count += k
+                ch.times.append(times)
             count += k
         else:
             times = u64_at(pos + 15).astype(np.int64)
             if not ch.keep:
                 ch.skip_many(times)
             elif ch.plan is not None:
-                ch.add([raw[a:b] for a, b in zip((pos + HEAD_LEN).tolist(), ends[mine].tolist())], times)
+                ch.add([bytes(raw[a:b]) for a, b in zip((pos + HEAD_LEN).tolist(),
+                                                        ends[mine].tolist())], times)
                 count += k
             else:
                 # every JSON channel's payloads become one NDJSON piece, one payload a line
                 # (slicing the bytes in Python is cheaper than a numpy gather of interleaved
                 # channels); newlines inside payloads are JSON whitespace
                 if text is None:
-                    text = raw.replace(b"\n", b" ")
+                    text = bytes(raw).replace(b"\n", b" ")
                 ch.pieces.append(b"\n".join([text[a:b] for a, b in zip(
                     (pos + HEAD_LEN).tolist(), ends[mine].tolist())]))
                 ch.count += k
@@ -581,8 +680,9 @@ def _build_log(path, channels, schemas, metadata, warnings, profile, n_messages,
         if ch.encoding not in ("json", "protobuf"):
             warnings.append(f"{path}: channel {ch.topic} has encoding {ch.encoding!r}, skipped")
             continue
-        log_times = ch.log_times()
+        ch.spill()
         if ch.topic == RAW_CAN_TOPIC:
+            log_times = ch.log_times()
             if ch.plan is not None:
                 payloads = [p for piece in ch.pieces for p in (
                     piece if isinstance(piece, list) else [row[HEAD_LEN:].tobytes() for row in piece])]
@@ -615,6 +715,7 @@ def _build_log(path, channels, schemas, metadata, warnings, profile, n_messages,
             cols = {**{k: cols.pop(k) if k in cols else np.full(rows, np.nan)
                        for k in declared if k in cols or k != TIME}, **cols}
         if TIME not in cols:
+            log_times = ch.log_times()
             if any(len(c) != len(log_times) for c in cols.values()):
                 warnings.append(f"{path}: channel {ch.topic} has no time_s field and undecodable "
                                 f"messages: skipped")

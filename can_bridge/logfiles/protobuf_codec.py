@@ -238,6 +238,19 @@ class Plan:
         rec = np.ascontiguousarray(mat).reshape(-1).view(dtype)
         return {name: np.array(rec[name]) for name in dtype.names}
 
+    def strided_columns(self, buf, at: int, k: int, step: int) -> "dict[str, np.ndarray] | None":
+        """Columns of ``k`` messages of the fixed layout at bytes ``at``, ``at + step``, ... of
+        ``buf``, as views of it (no copy); None unless every message has the layout."""
+        import numpy as np
+
+        if self.fixed_size is None:
+            return None
+        for j, tag in zip(self.tag_at.tolist(), self.tags.tolist()):
+            if not (np.ndarray((k,), np.uint8, buf, at + j, (step,)) == tag).all():
+                return None
+        return {name: np.ndarray((k,), "<f8", buf, at + off, (step,))
+                for name, (_dt, off) in self.dtype.fields.items()}
+
     def records(self, payloads: list[bytes]) -> tuple[list[dict[str, Any]], int]:
         """Field-by-field decode: one dict per decodable message (proto3 defaults for absent
         fields), and the count of undecodable ones."""
@@ -259,13 +272,16 @@ class Plan:
         return out, bad
 
     def columns(self, pieces, path: str, topic: str, warnings: list[str]) -> "dict[str, np.ndarray]":
-        """Numeric columns of a channel's pieces (uint8 matrices of the fixed layout, or lists of
-        payloads), in piece order."""
+        """Numeric columns of a channel's pieces (columns from :meth:`strided_columns`, uint8
+        matrices of the fixed layout, or lists of payloads), in piece order."""
         import numpy as np
 
         parts: list[dict[str, np.ndarray]] = []
         bad = 0
         for piece in pieces:
+            if isinstance(piece, dict):  # columns already (views of a chunk: strided_columns)
+                parts.append(piece)
+                continue
             cols = None
             if isinstance(piece, list) and self.fixed_size is not None and piece and all(
                     len(p) == self.fixed_size for p in piece):
@@ -286,6 +302,8 @@ class Plan:
         if bad:
             warnings.append(f"{path}: {bad} undecodable protobuf messages on {topic} skipped")
         names = [name for name, _num, t in self.fields if t not in _TEXT]
+        if len(parts) == 1:  # one piece (the preallocated columns): no copy
+            return {name: np.asarray(parts[0][name], float) for name in names}
         return {name: np.concatenate([p[name] for p in parts]) if parts else np.zeros(0)
                 for name in names}
 
