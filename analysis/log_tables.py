@@ -61,6 +61,11 @@ class LoadedLog:
     #: every signal would give: :func:`topic_ends`); None: the end of ``topics``
     end_s: float | None = None
 
+    def has_signal(self, name: str) -> bool:
+        """Whether the log has the schema signal ``name`` (in its topic's table)."""
+        df = self.topics.get(schema.topic_of(name)) if name in schema.SIGNALS else None
+        return df is not None and name in df.columns
+
     def signal(self, name: str) -> pd.DataFrame | None:
         """``time_s`` and one signal's column from its schema topic, or None if not logged."""
         df = self.topics.get(schema.topic_of(name)) if name in schema.SIGNALS else None
@@ -103,7 +108,7 @@ def finish_loaded(loaded: LoadedLog, overrides: Mapping[str, float] | None = Non
                         recompute_power=any(k in overrides for k in POWER_PARAMETERS))
     if not any(len(df) for df in loaded.topics.values()):
         raise LogFormatError(f"{path}: no rig samples in the log")
-    rig = [s for s in RIG_SIGNALS if loaded.signal(s) is not None]
+    rig = [s for s in RIG_SIGNALS if loaded.has_signal(s)]
     if not rig:
         raise LogFormatError(f"{path}: no rig signals (none of {', '.join(RIG_SIGNALS)}) in "
                              f"its channels {', '.join(sorted(loaded.topics))}")
@@ -177,14 +182,16 @@ def tables_of_mcap(path: str, mlog: Any) -> LoadedLog:
     ``mlog``: what ``can_bridge.logfiles.read_mcap`` gives (columns per topic, metadata,
     warnings, the raw CAN frames counted only). Raises LogFormatError without signal channels.
     """
-    topics = {name: pd.DataFrame(cols, copy=False) for name, cols in mlog.topics.items()
-              if len(cols.get(TIME, ()))}
-    starts = [float(df[TIME].iloc[0]) for df in topics.values()]
+    channels = {name: cols for name, cols in mlog.topics.items() if len(cols.get(TIME, ()))}
+    starts = [float(cols[TIME][0]) for cols in channels.values()]
     if mlog.raw_can_start_time_s is not None:
         starts.append(mlog.raw_can_start_time_s)
     t0 = min(starts) if starts else 0.0
-    for df in topics.values():
-        df[TIME] = df[TIME] - t0
+    topics = {}
+    for name, cols in channels.items():
+        t = np.asarray(cols[TIME], dtype=float)
+        # x - 0.0 is x: a simulate log's times (from 0) are not copied
+        topics[name] = pd.DataFrame({**cols, TIME: t - t0 if t0 != 0.0 else t}, copy=False)
     if not topics:
         if mlog.raw_can_count:
             raise LogFormatError(f"{path}: MCAP has raw CAN frames only; decode them with "
