@@ -19,8 +19,12 @@ def _plt():
     return plt
 
 
-def controller_bode_figure(freqs_hz: Sequence[float], responses: Mapping[str, Mapping[str, np.ndarray]],
-                           path: str, band_hz: tuple[float, float] = (0.5, 5.0)) -> str:
+def controller_bode_figure(
+    freqs_hz: Sequence[float],
+    responses: Mapping[str, Mapping[str, np.ndarray]],
+    path: str,
+    band_hz: tuple[float, float] = (0.5, 5.0),
+) -> str:
     """Bode magnitude/phase of each controller channel.
 
     ``responses``: scheme label -> {channel label (with unit): complex response array}. One
@@ -39,7 +43,9 @@ def controller_bode_figure(freqs_hz: Sequence[float], responses: Mapping[str, Ma
         for ax in (mag_ax, ph_ax):
             ax.axvspan(*band_hz, color="0.9", zorder=0)
             ax.grid(True, which="both", alpha=0.3)
-        mag_ax.set_title(f"H-inf controller, {scheme} scheme (shaded: {band_hz[0]:g}-{band_hz[1]:g} Hz)")
+        mag_ax.set_title(
+            f"H-inf controller, {scheme} scheme (shaded: {band_hz[0]:g}-{band_hz[1]:g} Hz)"
+        )
         mag_ax.set_ylabel("gain [dB of the physical unit ratio]")
         ph_ax.set_ylabel("phase [deg]")
         ph_ax.set_xlabel("frequency [Hz]")
@@ -57,7 +63,11 @@ def epsilon_figure(ratio: np.ndarray, eps: np.ndarray, path: str, tuned: float,
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6.5, 4.2))
     ax.plot(ratio, eps, label="dead-zone describing function N_A/k_LSS")
-    ax.axvspan(*interval, color="0.85", label=f"A/alpha from the current limits ({interval[0]:.2f}-{interval[1]:.2f})")
+    ax.axvspan(
+        *interval,
+        color="0.85",
+        label=f"A/alpha from the current limits ({interval[0]:.2f}-{interval[1]:.2f})",
+    )
     ax.axhline(tuned, color="C3", ls="--", label=f"hand-tuned epsilon = {tuned:g} (rig)")
     ax.set_xlabel("A / alpha [1]")
     ax.set_ylabel("epsilon [1]")

@@ -110,9 +110,21 @@ def operating_points_figure(reports: Sequence[LogReport], path: str, *,
     ax.fill_between([0, wmax], 0, tmax, color="tab:red", alpha=0.06, lw=0)
     ax.fill_between([-wmax, 0], -tmax, 0, color="tab:red", alpha=0.06, lw=0)
     ax.text(0.98 * wmax, 0.97 * tmax, "motoring", ha="right", va="top", color="tab:red", alpha=0.7)
-    ax.text(-0.98 * wmax, -0.97 * tmax, "motoring", ha="left", va="bottom", color="tab:red", alpha=0.7)
-    ax.text(-0.98 * wmax, 0.97 * tmax, "generating", ha="left", va="top", color="tab:green", alpha=0.8)
-    ax.text(0.98 * wmax, -0.97 * tmax, "generating", ha="right", va="bottom", color="tab:green", alpha=0.8)
+    ax.text(
+        -0.98 * wmax, -0.97 * tmax, "motoring", ha="left", va="bottom", color="tab:red", alpha=0.7
+    )
+    ax.text(
+        -0.98 * wmax, 0.97 * tmax, "generating", ha="left", va="top", color="tab:green", alpha=0.8
+    )
+    ax.text(
+        0.98 * wmax,
+        -0.97 * tmax,
+        "generating",
+        ha="right",
+        va="bottom",
+        color="tab:green",
+        alpha=0.8,
+    )
     for r, p in zip(reports, pts):
         if p is not None:
             ax.plot(p[0], p[1], ".", ms=2.5, alpha=0.6, label=r.label)
@@ -143,7 +155,9 @@ def inner_loop_figure(reports: Sequence[LogReport], path: str) -> str | None:
     if not pairs:
         return None
     plt = _mpl()
-    fig, axes = plt.subplots(len(pairs), 1, figsize=(10, 3.2 * len(pairs)), squeeze=False, sharex=True)
+    fig, axes = plt.subplots(
+        len(pairs), 1, figsize=(10, 3.2 * len(pairs)), squeeze=False, sharex=True
+    )
     for ax, (r, iq, ref) in zip(axes[:, 0], pairs):
         ax.plot(ref[0], ref[1], lw=1.2, color="k", ls="--", label="reference i_q*")
         ax.plot(iq[0], iq[1], lw=1.0, color="tab:blue", label="actual i_q")

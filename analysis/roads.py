@@ -78,7 +78,9 @@ class RoadSpec:
 
     def __post_init__(self):
         if self.kind not in KINDS:
-            raise ConfigError(f"unknown road kind {self.kind!r} (choose harmonic, bump, sweep or iso8608:A..H)")
+            raise ConfigError(
+                f"unknown road kind {self.kind!r} (choose harmonic, bump, sweep or iso8608:A..H)"
+            )
         if self.iso_class not in tuple(ISO_CLASSES):
             raise ConfigError(f"unknown ISO 8608 class {self.iso_class!r} (choose one of A..H)")
         for f in dataclasses.fields(self):
@@ -114,7 +116,8 @@ class RoadSpec:
         extra = [
             f"{f.name}={getattr(self, f.name)}"
             for f in dataclasses.fields(self)
-            if f.name not in ("kind", "iso_class") and getattr(self, f.name) != getattr(default, f.name)
+            if f.name not in ("kind", "iso_class")
+            and getattr(self, f.name) != getattr(default, f.name)
         ]
         return ":".join([head, *extra])
 
@@ -127,9 +130,18 @@ class RoadSpec:
 _FIELDS = {f.name: f for f in dataclasses.fields(RoadSpec)}
 #: short option names accepted in ``--road`` text, mapped to RoadSpec fields
 _ALIASES = {
-    "speed": "speed_m_s", "height": "height_m", "amplitude": "height_m", "frequency": "frequency_hz",
-    "freq": "frequency_hz", "ramp": "ramp_s", "length": "bump_length_m", "start": "start_s",
-    "f0": "sweep_start_hz", "f1": "sweep_end_hz", "sweep_duration": "sweep_duration_s", "seed": "seed",
+    "speed": "speed_m_s",
+    "height": "height_m",
+    "amplitude": "height_m",
+    "frequency": "frequency_hz",
+    "freq": "frequency_hz",
+    "ramp": "ramp_s",
+    "length": "bump_length_m",
+    "start": "start_s",
+    "f0": "sweep_start_hz",
+    "f1": "sweep_end_hz",
+    "sweep_duration": "sweep_duration_s",
+    "seed": "seed",
 }
 
 
@@ -152,7 +164,9 @@ def parse_road(text: str, seed: int | None = None) -> RoadSpec:
             raise ConfigError(f"road {text!r}: give the ISO 8608 class, e.g. iso8608:C")
         values["iso_class"] = rest[0].upper()
         if values["iso_class"] not in tuple(ISO_CLASSES):
-            raise ConfigError(f"road {text!r}: unknown ISO 8608 class {rest[0]!r} (choose one of A..H)")
+            raise ConfigError(
+                f"road {text!r}: unknown ISO 8608 class {rest[0]!r} (choose one of A..H)"
+            )
         rest = rest[1:]
     if seed is not None:
         values["seed"] = int(seed)
@@ -186,7 +200,9 @@ def _ramp(t: np.ndarray, ramp_s: float) -> tuple[np.ndarray, np.ndarray]:
 def sweep_frequency_hz(spec: RoadSpec, t: np.ndarray) -> np.ndarray:
     """Instantaneous frequency of the sweep [Hz] (linear over sweep_duration_s, then held)."""
     tt = np.minimum(np.asarray(t, dtype=float), spec.sweep_duration_s)
-    return spec.sweep_start_hz + (spec.sweep_end_hz - spec.sweep_start_hz) * tt / spec.sweep_duration_s
+    return (
+        spec.sweep_start_hz + (spec.sweep_end_hz - spec.sweep_start_hz) * tt / spec.sweep_duration_s
+    )
 
 
 def _sweep_phase(spec: RoadSpec, t: np.ndarray) -> np.ndarray:
@@ -225,7 +241,12 @@ def iso_spatial_profile(spec: RoadSpec, x_m: np.ndarray) -> tuple[np.ndarray, np
     i0 = np.floor(pos).astype(int) % n_grid
     i1 = (i0 + 1) % n_grid
     u = pos - np.floor(pos)
-    h00, h10, h01, h11 = 2 * u**3 - 3 * u**2 + 1, u**3 - 2 * u**2 + u, -2 * u**3 + 3 * u**2, u**3 - u**2
+    h00, h10, h01, h11 = (
+        2 * u**3 - 3 * u**2 + 1,
+        u**3 - 2 * u**2 + u,
+        -2 * u**3 + 3 * u**2,
+        u**3 - u**2,
+    )
     z = h00 * z_grid[i0] + h10 * dx * s_grid[i0] + h01 * z_grid[i1] + h11 * dx * s_grid[i1]
     d00, d10, d01, d11 = 6 * u**2 - 6 * u, 3 * u**2 - 4 * u + 1, -6 * u**2 + 6 * u, 3 * u**2 - 2 * u
     s = (d00 * z_grid[i0] + d01 * z_grid[i1]) / dx + d10 * s_grid[i0] + d11 * s_grid[i1]
@@ -251,7 +272,9 @@ def road_at(spec: RoadSpec, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         x = v * (tp - spec.start_s)
         inside = (x > 0.0) & (x < length)
         z = np.where(inside, half * (1.0 - np.cos(2.0 * np.pi * x / length)), 0.0)
-        zd = np.where(inside, half * 2.0 * np.pi * v / length * np.sin(2.0 * np.pi * x / length), 0.0)
+        zd = np.where(
+            inside, half * 2.0 * np.pi * v / length * np.sin(2.0 * np.pi * x / length), 0.0
+        )
     else:  # iso8608
         v = spec.speed
         zx, sx = iso_spatial_profile(spec, v * tp)
@@ -262,10 +285,14 @@ def road_at(spec: RoadSpec, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.where(before, 0.0, z), np.where(before, 0.0, zd)
 
 
-def road_profile(spec: RoadSpec, duration_s: float, dt_s: float = 1e-3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def road_profile(
+    spec: RoadSpec, duration_s: float, dt_s: float = 1e-3
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Samples ``(t [s], z_r [m], dz_r/dt [m/s])`` on 0, dt, ..., duration (inclusive)."""
     if not (duration_s > 0 and dt_s > 0 and math.isfinite(duration_s) and math.isfinite(dt_s)):
-        raise ConfigError(f"road profile needs duration > 0 and dt > 0, got {duration_s!r}, {dt_s!r}")
+        raise ConfigError(
+            f"road profile needs duration > 0 and dt > 0, got {duration_s!r}, {dt_s!r}"
+        )
     n = int(math.ceil(duration_s / dt_s - 1e-9))
     t = np.arange(n + 1) * dt_s
     z, zd = road_at(spec, t)

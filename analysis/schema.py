@@ -65,7 +65,11 @@ BODY = _topic(
 WHEEL = _topic(
     "/rig/wheel",
     "Unsprung mass (wheel/upright) and tyre.",
-    ("unsprung_position_m", "m", "wheel-centre vertical position z_u from equilibrium, up positive"),
+    (
+        "unsprung_position_m",
+        "m",
+        "wheel-centre vertical position z_u from equilibrium, up positive",
+    ),
     ("unsprung_velocity_m_s", "m/s", "wheel-centre vertical velocity dz_u/dt"),
     ("wheel_scrub_m", "m", "wheel-centre lateral displacement from equilibrium (scrub)"),
     ("tyre_deflection_m", "m", "tyre deflection increment l_t - l_t0 (compression positive)"),
@@ -97,7 +101,11 @@ SHAFT = _topic(
     ("rocker_angle_rad", "rad", "rocker angle theta_RC from equilibrium"),
     ("rocker_speed_rad_s", "rad/s", "rocker angular speed"),
     ("backlash_angle_rad", "rad", "backlash angle theta_b in [-alpha, +alpha]"),
-    ("backlash_contact", "1", "-1 / 0 / +1: in contact at -alpha, in the gap, in contact at +alpha"),
+    (
+        "backlash_contact",
+        "1",
+        "-1 / 0 / +1: in contact at -alpha, in the gap, in contact at +alpha",
+    ),
     ("rocker_torque_Nm", "N*m", "torque T_RC the LSS applies to the rocker (= T_s)"),
     ("lss_torque_Nm", "N*m", "gearbox output torque T_LSS"),
 )
@@ -140,7 +148,11 @@ NETWORK = _topic(
     "CiA 301 network management: NMT, SYNC, EMCY, heartbeats, sample counters.",
     ("nmt_command", "1", "NMT command specifier (0x01 start, 0x02 stop, 0x80, 0x81, 0x82)"),
     ("nmt_node_id", "1", "node-ID an NMT command addresses (0 = all)"),
-    ("sync_counter", "1", "SYNC counter 1..240 (empty, NaN, where the SYNC carries no counter byte)"),
+    (
+        "sync_counter",
+        "1",
+        "SYNC counter 1..240 (empty, NaN, where the SYNC carries no counter byte)",
+    ),
     ("heartbeat_nmt_state", "1", "NMT state in a heartbeat (0 boot-up, 4, 5 operational, 0x7F)"),
     ("emcy_error_code", "1", "EMCY error code"),
     ("emcy_error_register", "1", "EMCY error register (0x1001)"),

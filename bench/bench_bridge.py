@@ -82,8 +82,21 @@ def pct(xs, q):
 def soak(ns: NetworkNamespace, tmp: Path, rate: float, seconds: float, sync_timeout: float = 0.05,
          extra_load: float = 1.0, plant: str = "inertia") -> dict:
     cap = tmp / "soak.log"
-    logger = bridge(ns, "log", *BUS, "--rt-priority", "40", "--out", str(cap), "--out", str(tmp / "soak.mcap"),
-                     "--summary", str(tmp / "log.json"), "--ready-file", str(tmp / "log.ready"))
+    logger = bridge(
+        ns,
+        "log",
+        *BUS,
+        "--rt-priority",
+        "40",
+        "--out",
+        str(cap),
+        "--out",
+        str(tmp / "soak.mcap"),
+        "--summary",
+        str(tmp / "log.json"),
+        "--ready-file",
+        str(tmp / "log.ready"),
+    )
     wait_for(tmp / "log.ready")
     # SYNC timeout 50 ms: a stall of the Python loop must show up as overruns in the figures,
     # not end the soak with a quick stop (the default 2.5 periods = 2.5 ms at 1 kHz)
@@ -98,9 +111,24 @@ def soak(ns: NetworkNamespace, tmp: Path, rate: float, seconds: float, sync_time
     wait_for(tmp / "bg.ready")
     # TPDO timeout 20 cycles: likewise, a missed cycle is counted (missing_tpdo_cycles), the
     # soak goes on
-    ctl = bridge(ns, "controller", *BUS, *RT, "--rate", str(rate), "--scheme", "torque", "--law",
-                  "hinf" if plant == "rig" else "test", "--duration", str(seconds), "--tpdo-timeout-periods", "20",
-                  "--summary", str(tmp / "ctl.json"))
+    ctl = bridge(
+        ns,
+        "controller",
+        *BUS,
+        *RT,
+        "--rate",
+        str(rate),
+        "--scheme",
+        "torque",
+        "--law",
+        "hinf" if plant == "rig" else "test",
+        "--duration",
+        str(seconds),
+        "--tpdo-timeout-periods",
+        "20",
+        "--summary",
+        str(tmp / "ctl.json"),
+    )
     ctl.wait(seconds * 3 + 60)
     bg.send_signal(signal.SIGINT)
     bg.wait(60)
@@ -128,22 +156,34 @@ def soak(ns: NetworkNamespace, tmp: Path, rate: float, seconds: float, sync_time
     got = {k: ids.count(k) for k in (0x080, 0x181, 0x281, 0x182, 0x201, 0x7F0)}
     syncs_sent = c["counts"]["syncs_sent"]
     return {
-        "rate_hz": rate, "seconds": seconds, "controller_exit": c["exit_code"],
+        "rate_hz": rate,
+        "seconds": seconds,
+        "controller_exit": c["exit_code"],
         "controller_reason": c["reason"],
-        "latency_bus_s": {"p50": pct(lat, 50), "p99": pct(lat, 99), "max": max(lat) if lat else None,
-                          "n": len(lat)},
+        "latency_bus_s": {
+            "p50": pct(lat, 50),
+            "p99": pct(lat, 99),
+            "max": max(lat) if lat else None,
+            "n": len(lat),
+        },
         "latency_controller_s": c["sync_to_rpdo_s"],
         "sync_lateness_s": c["sync_lateness_s"],
-        "overruns": c["counts"]["overruns"], "skipped_slots": c["counts"]["skipped_slots"],
+        "overruns": c["counts"]["overruns"],
+        "skipped_slots": c["counts"]["skipped_slots"],
         "missing_tpdo_cycles": c["counts"]["missing_tpdo_cycles"],
         "cycles": c["counts"]["cycles"],
-        "lost": {"sync": syncs_sent - got[0x080],
-                 "drive_tpdo": d["counts"]["tpdos_sent"] - got[0x181] - got[0x281] - got[0x182],
-                 "background": sent_bg - got[0x7F0]},
-        "background_sent": sent_bg, "bus_load": lg["bus_load"],
+        "lost": {
+            "sync": syncs_sent - got[0x080],
+            "drive_tpdo": d["counts"]["tpdos_sent"] - got[0x181] - got[0x281] - got[0x182],
+            "background": sent_bg - got[0x7F0],
+        },
+        "background_sent": sent_bg,
+        "bus_load": lg["bus_load"],
         "drive_quick_stops": d["counts"]["quick_stops"],
-        "recoveries": c["counts"].get("recoveries"), "late_commands": c["counts"].get("late_commands"),
-        "drive_own_stalls": d.get("own_stalls", {}), "load_average": os.getloadavg()[0],
+        "recoveries": c["counts"].get("recoveries"),
+        "late_commands": c["counts"].get("late_commands"),
+        "drive_own_stalls": d.get("own_stalls", {}),
+        "load_average": os.getloadavg()[0],
     }
 
 
@@ -160,9 +200,15 @@ def lockstep(ns: NetworkNamespace, tmp: Path, plant: str, seconds: float, engine
     c = run["controller"]
     # controlled cycles per second of the controller's own loop (boot excluded: its wall time
     # starts at the first heartbeat); real time at 200 Hz = 200 cycles/s
-    return {"plant": plant, "engine": (run.get("drive") or {}).get("plant_engine"), "scheme": scheme,
-            "exit": run["exit_code"], "cycles": c["counts"]["cycles"],
-            "cycles_per_s": c["cycles_per_s"], "x_real_time": c["cycles_per_s"] / 200.0}
+    return {
+        "plant": plant,
+        "engine": (run.get("drive") or {}).get("plant_engine"),
+        "scheme": scheme,
+        "exit": run["exit_code"],
+        "cycles": c["counts"]["cycles"],
+        "cycles_per_s": c["cycles_per_s"],
+        "x_real_time": c["cycles_per_s"] / 200.0,
+    }
 
 
 def equivalence(tmp: Path, scheme: str, seconds: float) -> dict:
@@ -175,13 +221,13 @@ def equivalence(tmp: Path, scheme: str, seconds: float) -> dict:
         run_bridge,
         sync_sampled_topics,
     )
-    from drake_systems.simulate import SimulationConfig, run_simulation, write_mcap
+    from drake_systems.simulate import SimulationConfig, run_simulation
+    from pals_cli.bridge_parts import law_for_run, plant_for_run
+    from pals_cli.simulate import write_result
 
     sim = run_simulation(SimulationConfig(scheme=scheme, road=parse_road("harmonic"),
                                           duration_s=seconds + 0.01))
-    write_mcap(sim, tmp / f"sim-{scheme}.mcap")
-    from pals_cli.bridge_parts import law_for_run, plant_for_run
-
+    write_result(sim, tmp / f"sim-{scheme}.mcap")
     run_bridge(RunConfig(scheme=scheme, duration_s=seconds, out_dir=str(tmp / f"br-{scheme}"),
                          formats=(".mcap",)), plant_factory=plant_for_run, law_factory=law_for_run)
     sim = sync_sampled_topics(tmp / f"sim-{scheme}.mcap", 0.005, seconds)
@@ -203,8 +249,12 @@ def main() -> None:
     ap.add_argument("--skip-soak", action="store_true")
     ap.add_argument("--soak-plant", choices=("inertia", "rig"), default="inertia",
                     help="drive plant of the soak (rig: the compiled rig model with the H-inf law)")
-    ap.add_argument("--extra-load", type=float, default=1.0,
-                    help="background frames as a multiple of the rig's own (1: 2x bus load, 0: none)")
+    ap.add_argument(
+        "--extra-load",
+        type=float,
+        default=1.0,
+        help="background frames as a multiple of the rig's own (1: 2x bus load, 0: none)",
+    )
     ap.add_argument("--equivalence", action="store_true")
     args = ap.parse_args()
     if os.geteuid() != 0:
@@ -221,8 +271,10 @@ def main() -> None:
                       f"({1 + args.extra_load:g}x bus load, "
                       f"load {r['bus_load']['mean'] * 100:.1f} % of 1 Mbit/s without stuffing): "
                       f"controller exit {r['controller_exit']} ({r['controller_reason']})")
-                print(f"  SYNC->RPDO1 on the bus: p50 {lb['p50'] * 1e3:.3f} ms, p99 "
-                      f"{lb['p99'] * 1e3:.3f} ms, max {lb['max'] * 1e3:.3f} ms over {lb['n']} cycles")
+                print(
+                    f"  SYNC->RPDO1 on the bus: p50 {lb['p50'] * 1e3:.3f} ms, p99 "
+                    f"{lb['p99'] * 1e3:.3f} ms, max {lb['max'] * 1e3:.3f} ms over {lb['n']} cycles"
+                )
                 print(f"  SYNC->RPDO1 in the controller: p50 {lc['p50'] * 1e3:.3f} ms, p99 "
                       f"{lc['p99'] * 1e3:.3f} ms, max {lc['max'] * 1e3:.3f} ms")
                 print(f"  SYNC lateness p99 {r['sync_lateness_s']['p99'] * 1e3:.3f} ms, max "

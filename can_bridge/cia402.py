@@ -11,7 +11,8 @@ State machine (CiA 402 Fig. "state machine", transition numbers as in the standa
     OPERATION ENABLED --5 disable operation--> SWITCHED ON --6 shutdown--> READY
     OPERATION ENABLED --8 shutdown--> READY;  READY/SWITCHED ON/QUICK STOP --7/10/12 disable
     voltage (or quick stop from READY/SWITCHED ON)--> SWITCH ON DISABLED
-    OPERATION ENABLED --11 quick stop--> QUICK STOP ACTIVE --16 enable operation--> OPERATION ENABLED
+    OPERATION ENABLED --11 quick stop--> QUICK STOP ACTIVE --16 enable operation--> OPERATION
+    ENABLED
     any --13 fault--> FAULT REACTION ACTIVE --14--> FAULT --15 fault reset (bit 7 rising)-->
     SWITCH ON DISABLED
 
@@ -223,7 +224,8 @@ class Cia402StateMachine:
         return []  # pragma: no cover - every state handled above
 
     def quick_stop_fault(self, reason: str) -> list[int]:
-        """The drive's own quick stop (communication lost): zero torque, no resume without re-enable.
+        """The drive's own quick stop (communication lost): zero torque, no resume without
+        re-enable.
 
         Only meaningful in OPERATION ENABLED (no torque elsewhere); returns [] otherwise.
         """
@@ -346,7 +348,9 @@ class CommandGuard:
                 reasons.append("position_range")
             step = lim.lss_slew_rad_s * dt_s
             if abs(angle - self.last_lss_angle_rad) > step + 1e-12:
-                angle = self.last_lss_angle_rad + math.copysign(step, angle - self.last_lss_angle_rad)
+                angle = self.last_lss_angle_rad + math.copysign(
+                    step, angle - self.last_lss_angle_rad
+                )
                 reasons.append("position_slew")
             self.last_lss_angle_rad = angle
         for r in reasons:

@@ -209,11 +209,31 @@ class ControllerConfig:
 
 
 CONTROLLER_COUNTERS = (
-    "cycles", "enabled_cycles", "overruns", "skipped_slots", "missing_tpdo_cycles",
-    "duplicate_tpdo", "unknown_id", "bad_length", "non_data",
-    "error_frames", "bus_off", "bus_off_cycles", "unsent_sync_cycles", "tx_errors", "reenables", "emcy_received",
-    "node_reboots", "frames", "implausible_tpdo", "state_unconfirmed",
-    "command_saturated", "bad_heartbeats", "syncs_sent", "late_commands", "recoveries",
+    "cycles",
+    "enabled_cycles",
+    "overruns",
+    "skipped_slots",
+    "missing_tpdo_cycles",
+    "duplicate_tpdo",
+    "unknown_id",
+    "bad_length",
+    "non_data",
+    "error_frames",
+    "bus_off",
+    "bus_off_cycles",
+    "unsent_sync_cycles",
+    "tx_errors",
+    "reenables",
+    "emcy_received",
+    "node_reboots",
+    "frames",
+    "implausible_tpdo",
+    "state_unconfirmed",
+    "command_saturated",
+    "bad_heartbeats",
+    "syncs_sent",
+    "late_commands",
+    "recoveries",
 )
 
 #: EMCY codes of the drive's communication deadline (its quick stop on a lost controller)

@@ -12,9 +12,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
-from typing import Iterable, Iterator
-
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Iterable, Iterator
 
 import numpy as np
 
@@ -59,7 +57,9 @@ class Frames:
         self.data = np.ascontiguousarray(self.data, dtype=np.uint8).reshape(-1, MAX_DLC)
         self.flags = np.ascontiguousarray(self.flags, dtype=np.uint8)
         n = len(self.timestamp)
-        if not (len(self.arbitration_id) == len(self.dlc) == len(self.data) == len(self.flags) == n):
+        if not (
+            len(self.arbitration_id) == len(self.dlc) == len(self.data) == len(self.flags) == n
+        ):
             raise ValueError("Frames columns differ in length")
 
     def __len__(self) -> int:
@@ -293,8 +293,10 @@ class DecodeStats:
             n_bad, dlcs = self.bad_length[i]
             m = messages_list[i]
             lengths = accepted_lengths(m)
-            problems.append(f"{n_bad} {m.name} (0x{m.frame_id:03X}) frames with {sorted(dlcs)} data "
-                            f"bytes skipped (expected {' or '.join(map(str, lengths))})")
+            problems.append(
+                f"{n_bad} {m.name} (0x{m.frame_id:03X}) frames with {sorted(dlcs)} data "
+                f"bytes skipped (expected {' or '.join(map(str, lengths))})"
+            )
         return problems
 
 

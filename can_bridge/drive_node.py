@@ -457,7 +457,9 @@ class DriveNode:
             self.max_applied_lss_angle_rad = max(self.max_applied_lss_angle_rad, abs(ang))
         else:
             self.applied = (MODE_TORQUE, 0.0, 0.0)  # no torque outside OPERATION ENABLED
-        if not self.plant_started and (self.cfg.road_start == "first_sync" or self.sm.torque_enabled):
+        if not self.plant_started and (
+            self.cfg.road_start == "first_sync" or self.sm.torque_enabled
+        ):
             self.plant_started = True
         # 3. TPDOs: the state sampled at this SYNC, sent right away
         y = self.y
@@ -507,8 +509,13 @@ class DriveNode:
         if self.sm.torque_enabled and self._last_valid_rpdo_s is not None:
             if now - self._last_valid_rpdo_s > self.cfg.effective_sync_timeout_s:
                 self.counts["sync_timeouts"] += 1
-                self.events.append((now, f"controller_lost: {1e3 * (now - self._last_valid_rpdo_s):.1f}"
-                                         f" ms since the last valid RPDO1 (drive running time)"))
+                self.events.append(
+                    (
+                        now,
+                        f"controller_lost: {1e3 * (now - self._last_valid_rpdo_s):.1f}"
+                        f" ms since the last valid RPDO1 (drive running time)",
+                    )
+                )
                 self._quick_stop("controller_lost", EmcyCode.HEARTBEAT_OR_LIFEGUARD, now)
 
     def _heartbeats(self, t_run: float) -> None:

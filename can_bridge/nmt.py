@@ -135,7 +135,8 @@ class _Watched:
 
 @dataclass
 class HeartbeatConsumer:
-    """Heartbeat consumer (0x1016): watches nodes, reports those silent for longer than their timeout.
+    """Heartbeat consumer (0x1016): watches nodes, reports those silent for longer than their
+    timeout.
 
     A node counts as lost if it was never heard within ``timeout_s`` of :meth:`start`, or if its
     last heartbeat is older than ``timeout_s``. A boot-up message from a node that was already

@@ -319,10 +319,17 @@ def _run_processes(cfg: RunConfig, progress=None) -> dict:
                 + ["--summary", str(out / "logger.json"), "--ready-file", str(out / "logger.ready")]
                 + [a for k, v in _metadata(cfg).items() for a in ("--meta", f"{k}={v}")])
     rt = ["--rt-priority", str(cfg.rt_priority)] if cfg.rt_priority is not None else []
-    drive_args = (["drive"] + bus + rate + lock + rt + ["--plant", cfg.plant, "--road", cfg.road,
-                                                   "--seed", str(cfg.seed)] + sets
-                  + (["--engine", cfg.engine] if cfg.engine else [])
-                  + ["--summary", str(out / "drive.json"), "--ready-file", str(out / "drive.ready")])
+    drive_args = (
+        ["drive"]
+        + bus
+        + rate
+        + lock
+        + rt
+        + ["--plant", cfg.plant, "--road", cfg.road, "--seed", str(cfg.seed)]
+        + sets
+        + (["--engine", cfg.engine] if cfg.engine else [])
+        + ["--summary", str(out / "drive.json"), "--ready-file", str(out / "drive.ready")]
+    )
     ctl_args = (["controller"] + bus + rate + lock + rt + ["--scheme", cfg.scheme, "--law", cfg.law,
                                                       "--duration", repr(cfg.duration_s)] + sets
                 + ["--summary", str(out / "controller.json")]
@@ -465,7 +472,9 @@ def quantize_to_bus(topics: dict, stator_resistance_ohm: float = 0.6,
                 df[col] = np.round(df[col].to_numpy() / scale[col]) * scale[col]
         out[name] = df
     drive = out.get("/actuator/drive")
-    if drive is not None and {"iq_A", "hss_speed_rad_s", "electromagnetic_torque_Nm"} <= set(drive.columns):
+    if drive is not None and {"iq_A", "hss_speed_rad_s", "electromagnetic_torque_Nm"} <= set(
+        drive.columns
+    ):
         T = drive["electromagnetic_torque_Nm"].to_numpy()
         w = drive["hss_speed_rad_s"].to_numpy()
         i = drive["iq_A"].to_numpy()

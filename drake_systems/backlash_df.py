@@ -36,7 +36,9 @@ def epsilon_closed_form(a_over_alpha):
     """Dead-zone describing function / k_LSS at amplitude ratio A/alpha (array or scalar)."""
     r = np.asarray(a_over_alpha, dtype=float)
     inv = np.where(r > 1.0, 1.0 / np.maximum(r, 1.0), 1.0)
-    eps = 1.0 - (2.0 / math.pi) * (np.arcsin(inv) + inv * np.sqrt(np.clip(1.0 - inv * inv, 0.0, None)))
+    eps = 1.0 - (2.0 / math.pi) * (
+        np.arcsin(inv) + inv * np.sqrt(np.clip(1.0 - inv * inv, 0.0, None))
+    )
     eps = np.where(r > 1.0, eps, 0.0)
     return float(eps) if np.ndim(a_over_alpha) == 0 else eps
 
@@ -105,10 +107,14 @@ def a_over_alpha_from_current(p: Parameters | None = None) -> tuple[float, float
     p = p or Parameters()
 
     def ratio(i_a):
-        if p.backlash_half_gap_rad == 0.0:  # no gap: any amplitude is infinitely many gaps (epsilon 1)
+        if (
+            p.backlash_half_gap_rad == 0.0
+        ):  # no gap: any amplitude is infinitely many gaps (epsilon 1)
             return math.inf
         t_lss = p.torque_constant_Nm_per_A * i_a * p.gearbox_ratio * p.gearbox_efficiency
-        return (t_lss / p.lss_stiffness_Nm_per_rad + p.backlash_half_gap_rad) / p.backlash_half_gap_rad
+        return (
+            t_lss / p.lss_stiffness_Nm_per_rad + p.backlash_half_gap_rad
+        ) / p.backlash_half_gap_rad
 
     return ratio(p.current_limit_continuous_A), ratio(p.current_limit_peak_A)
 

@@ -48,14 +48,18 @@ class HinfSchemeSystem(LeafSystem):
         super().__init__()
         self._law = law
         n = law.nstates
-        self._measurements = self.DeclareVectorInputPort("measurements", BasicVector(len(MEASUREMENT_NAMES)))
+        self._measurements = self.DeclareVectorInputPort(
+            "measurements", BasicVector(len(MEASUREMENT_NAMES))
+        )
         self._x_index = self.DeclareDiscreteState(n)
         # before the first SYNC the drive sees "no mode" -> torque mode, zero target (passive)
         self._command_index = self.DeclareDiscreteState(len(DRIVE_COMMAND_NAMES))
         self._control_index = self.DeclareDiscreteState(len(CONTROL.signals))
         # [previous target angle c_{k-1} (rad), rate (c_k - c_{k-1})/T (rad/s)] for the CSP ramp
         self._ramp_index = self.DeclareDiscreteState(2)
-        self.DeclarePeriodicDiscreteUpdateEvent(period_sec=law.period_s, offset_sec=0.0, update=self._update)
+        self.DeclarePeriodicDiscreteUpdateEvent(
+            period_sec=law.period_s, offset_sec=0.0, update=self._update
+        )
         self.drive_command_port = self.DeclareStateOutputPort("drive_command", self._command_index)
         self.control_port = self.DeclareStateOutputPort("control", self._control_index)
         self.target_ramp_port = self.DeclareStateOutputPort("target_ramp", self._ramp_index)
@@ -73,13 +77,17 @@ class HinfSchemeSystem(LeafSystem):
         x = context.get_discrete_state(self._x_index).get_value()
         x_next, command, control = self._law.compute(x, y)
         previous = context.get_discrete_state(self._command_index).get_value()[2]
-        discrete_state.set_value(self._ramp_index, [previous, (command[2] - previous) / self._law.period_s])
+        discrete_state.set_value(
+            self._ramp_index, [previous, (command[2] - previous) / self._law.period_s]
+        )
         discrete_state.set_value(self._x_index, x_next)
         discrete_state.set_value(self._command_index, command)
         discrete_state.set_value(self._control_index, control)
 
 
-def connect_interpolated_command(builder, handles: diagram.SchemeHandles, system: HinfSchemeSystem) -> None:
+def connect_interpolated_command(
+    builder, handles: diagram.SchemeHandles, system: HinfSchemeSystem
+) -> None:
     """One SYNC of latency (ZeroOrderHold "command_latency", as ``connect_drive_command``) and the
     CSP linear interpolation of the target angle (module docstring)."""
     from pydrake.systems.primitives import Integrator, MatrixGain, Multiplexer, ZeroOrderHold
@@ -96,8 +104,14 @@ def connect_interpolated_command(builder, handles: diagram.SchemeHandles, system
     anchor = builder.AddNamedSystem("target_ramp_anchor", ZeroOrderHold(period, 1))  # s(t_SYNC)
     builder.Connect(ramp.get_output_port(), anchor.get_input_port())
     mux = builder.AddSystem(Multiplexer([3, 2, 1, 1]))
-    for i, port in enumerate((hold.get_output_port(), ramp_hold.get_output_port(), ramp.get_output_port(),
-                              anchor.get_output_port())):
+    for i, port in enumerate(
+        (
+            hold.get_output_port(),
+            ramp_hold.get_output_port(),
+            ramp.get_output_port(),
+            anchor.get_output_port(),
+        )
+    ):
         builder.Connect(port, mux.get_input_port(i))
     # [mode, torque, angle, c_prev, rate, s, s_anchor] -> [mode, torque, c_prev + s - s_anchor]
     select = np.zeros((3, 7))
@@ -120,7 +134,9 @@ def _make_scheme(name: str, interpolate_position: bool = True):
         handles.control_port = system.control_port
         handles.systems["scheme"] = system
 
-    wire.__doc__ = f"The {name} scheme: H-inf at {Parameters().control_rate_hz:g} Hz, one SYNC of latency."
+    wire.__doc__ = (
+        f"The {name} scheme: H-inf at {Parameters().control_rate_hz:g} Hz, one SYNC of latency."
+    )
     return wire
 
 

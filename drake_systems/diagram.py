@@ -47,7 +47,14 @@ log = logging.getLogger(__name__)
 ROAD_NAMES = ("road_position_m", "road_velocity_m_s")
 #: Topics the simulation logs (the CAN-only topics are the bridge's; /control only if the scheme
 #: provides it).
-SIMULATED_TOPICS = ("/rig/body", "/rig/wheel", "/rig/suspension", "/rig/road", "/actuator/shaft", "/actuator/drive")
+SIMULATED_TOPICS = (
+    "/rig/body",
+    "/rig/wheel",
+    "/rig/suspension",
+    "/rig/road",
+    "/actuator/shaft",
+    "/actuator/drive",
+)
 
 #: Integrator names accepted by :func:`simulate` (Drake's ResetIntegratorFromFlags names).
 INTEGRATORS = (
@@ -119,12 +126,16 @@ class SchemeHandles:
         # computed at SYNC k-1 is applied during [SYNC k, SYNC k+1): one period. Each further
         # period is one DiscreteTimeDelay step.
         n = len(DRIVE_COMMAND_NAMES)
-        hold = self.builder.AddNamedSystem("command_latency", ZeroOrderHold(self.control_period_s, n))
+        hold = self.builder.AddNamedSystem(
+            "command_latency", ZeroOrderHold(self.control_period_s, n)
+        )
         self.builder.Connect(port, hold.get_input_port())
         out = hold.get_output_port()
         if latency_periods > 1:
             delay = self.builder.AddNamedSystem(
-                "command_latency_extra", DiscreteTimeDelay(self.control_period_s, int(latency_periods) - 1, n))
+                "command_latency_extra",
+                DiscreteTimeDelay(self.control_period_s, int(latency_periods) - 1, n),
+            )
             self.builder.Connect(out, delay.get_input_port())
             out = delay.get_output_port()
         self.builder.Connect(out, self.drive_command_input)
@@ -223,7 +234,9 @@ class _RawBus:
         raw = np.ascontiguousarray(log.data(), dtype=float)
         key = (raw.shape, hashlib.blake2b(raw.tobytes(), digest_size=16).digest())
         if key != self._key:
-            self._bus = raw_to_bus(self.params, raw) if raw.shape[1] else np.zeros((len(bus_names()), 0))
+            self._bus = (
+                raw_to_bus(self.params, raw) if raw.shape[1] else np.zeros((len(bus_names()), 0))
+            )
             self._key = key
         return self._bus
 
@@ -256,7 +269,9 @@ class TopicLog:
 @dataclass
 class BuiltDiagram:
     diagram: Any
-    loggers: dict[str, Any]  #: topic name -> TopicLog (or VectorLogSink for /control): rows = topic.signal_names
+    loggers: dict[
+        str, Any
+    ]  #: topic name -> TopicLog (or VectorLogSink for /control): rows = topic.signal_names
     systems: dict[str, Any]  #: "plant", "kinematics", "road", "scheme", ... (named subsystems)
     params: Parameters
     scheme: str
@@ -272,7 +287,8 @@ class BuiltDiagram:
 
 
 def set_equilibrium(diagram, systems, params: Parameters, context) -> None:
-    """Static equilibrium (rig), key centred in the gap (shaft), drive at rest: the plant's state."""
+    """The plant's state at static equilibrium (rig), key centred in the gap (shaft), drive at
+    rest."""
     from drake_systems.dynamics import plant_model
 
     plant_ctx = diagram.GetMutableSubsystemContext(systems["plant"], context)
@@ -289,7 +305,9 @@ def bus_names() -> tuple[str, ...]:
 
 #: The raw vector the Diagram logs (the plant's state and its road and command inputs): every
 #: bus signal is a function of it (:func:`raw_to_bus`). Logging it evaluates nothing but copies.
-RAW_NAMES = RIG_STATE_NAMES + SHAFT_STATE_NAMES + DRIVE_STATE_NAMES + ROAD_NAMES + DRIVE_COMMAND_NAMES
+RAW_NAMES = (
+    RIG_STATE_NAMES + SHAFT_STATE_NAMES + DRIVE_STATE_NAMES + ROAD_NAMES + DRIVE_COMMAND_NAMES
+)
 
 
 #: ``plant_engine`` values of :func:`build_diagram` (``drake_systems.compiled_plant``).
@@ -308,7 +326,9 @@ def _numba_or_symbolic(params: Parameters, command) -> str:
 
         compiled_plant(params, None if command is None else tuple(float(c) for c in command))
     except Exception as exc:  # noqa: BLE001 - any failure of the optional engine means: fall back
-        log.warning("numba plant unavailable (%s: %s): using the symbolic plant", type(exc).__name__, exc)
+        log.warning(
+            "numba plant unavailable (%s: %s): using the symbolic plant", type(exc).__name__, exc
+        )
         return "symbolic"
     return "numba"
 
@@ -338,7 +358,9 @@ def add_plant_core(builder, params: Parameters, road_port, command: Sequence[flo
     from drake_systems.dynamics import PLANT_INPUT_NAMES, make_plant_systems
 
     if plant_engine not in PLANT_ENGINES:
-        raise ValueError(f"unknown plant engine {plant_engine!r} (choose {', '.join(PLANT_ENGINES)})")
+        raise ValueError(
+            f"unknown plant engine {plant_engine!r} (choose {', '.join(PLANT_ENGINES)})"
+        )
     plant_sys, kin_sys = make_plant_systems(params, command)
     if plant_engine == "numba":
         from drake_systems.compiled_plant import make_compiled_plant
@@ -348,7 +370,9 @@ def add_plant_core(builder, params: Parameters, road_port, command: Sequence[flo
     kin = builder.AddNamedSystem("kinematics", kin_sys)
     assert PLANT_INPUT_NAMES == ROAD_NAMES + DRIVE_COMMAND_NAMES
     kin_in = builder.AddNamedSystem(
-        "kinematics_inputs", Multiplexer([plant.get_output_port().size(), len(ROAD_NAMES), len(DRIVE_COMMAND_NAMES)]))
+        "kinematics_inputs",
+        Multiplexer([plant.get_output_port().size(), len(ROAD_NAMES), len(DRIVE_COMMAND_NAMES)]),
+    )
     builder.Connect(plant.get_output_port(), kin_in.get_input_port(0))
     builder.Connect(road_port, kin_in.get_input_port(1))
     builder.Connect(kin_in.get_output_port(0), kin.get_input_port())
@@ -369,10 +393,15 @@ def add_plant_core(builder, params: Parameters, road_port, command: Sequence[flo
         builder.Connect(kin.get_output_port(), plant.get_input_port())
         command_input = kin_in.get_input_port(2)
     systems = {"plant": plant, "kinematics": kin, "kinematics_inputs": kin_in}
-    return {"systems": systems, "command_input": command_input,
-            "command": None if command is None else tuple(float(c) for c in command), "road": road_port,
-            "kinematics_input": kin_in.get_output_port(0), "plant_input": kin.get_output_port(),
-            "plant_output": plant.get_output_port()}
+    return {
+        "systems": systems,
+        "command_input": command_input,
+        "command": None if command is None else tuple(float(c) for c in command),
+        "road": road_port,
+        "kinematics_input": kin_in.get_output_port(0),
+        "plant_input": kin.get_output_port(),
+        "plant_output": plant.get_output_port(),
+    }
 
 
 def add_bus(builder, params: Parameters, core: dict[str, Any]):
@@ -409,10 +438,17 @@ def add_bus(builder, params: Parameters, core: dict[str, Any]):
     builder.Connect(core["road"], sig_in.get_input_port(2))
     builder.Connect(kin.get_output_port(), sig_in.get_input_port(3))
     names = list(bus_names())
-    names[names.index("drive_rocker_torque_input_Nm")] = "rocker_torque_Nm"  # what the drive reads: T_s
-    signals = builder.AddNamedSystem("plant_signals", make_plant_signals_system(params, names, core.get("command")))
+    names[names.index("drive_rocker_torque_input_Nm")] = "rocker_torque_Nm"
+    signals = builder.AddNamedSystem(
+        "plant_signals", make_plant_signals_system(params, names, core.get("command"))
+    )
     builder.Connect(sig_in.get_output_port(0), signals.get_input_port())
-    systems.update(plant_state=state, kinematics_outputs=kin, plant_signals_inputs=sig_in, plant_signals=signals)
+    systems.update(
+        plant_state=state,
+        kinematics_outputs=kin,
+        plant_signals_inputs=sig_in,
+        plant_signals=signals,
+    )
     return signals.get_output_port()
 
 
@@ -428,7 +464,8 @@ def add_plant(builder, params: Parameters, road_port, plant_engine: str = "symbo
 
 
 def raw_to_bus(params: Parameters, raw: np.ndarray) -> np.ndarray:
-    """Every bus signal (``bus_names()`` order, rows) from raw samples (``RAW_NAMES`` rows, N columns).
+    """Every bus signal (``bus_names()`` order, rows) from raw samples (``RAW_NAMES`` rows, N
+    columns).
 
     The plant's own equations with numpy, vectorized over the samples
     (:class:`drake_systems.dynamics.PlantModel`: the same functions as the Drake systems, the same
@@ -443,11 +480,18 @@ def raw_to_bus(params: Parameters, raw: np.ndarray) -> np.ndarray:
     with np.errstate(all="ignore"):  # where() evaluates both branches
         pw = model.rig.powers(x[1])
         kin = model.rig.kinematics_outputs(x[1], powers=pw)
-        ev = model.evaluate(list(x), list(inputs), kin=kin, coef=model.coefficients(list(x), list(inputs[:2]), powers=pw))
+        ev = model.evaluate(
+            list(x),
+            list(inputs),
+            kin=kin,
+            coef=model.coefficients(list(x), list(inputs[:2]), powers=pw),
+        )
     ev.update(zip(KINEMATICS_OUTPUTS, kin))
     ev["drive_rocker_torque_input_Nm"] = ev["rocker_torque_Nm"]
     n = raw.shape[1] if raw.ndim == 2 else 1
-    return np.vstack([np.broadcast_to(np.asarray(ev[name], dtype=float), (n,)) for name in bus_names()])
+    return np.vstack(
+        [np.broadcast_to(np.asarray(ev[name], dtype=float), (n,)) for name in bus_names()]
+    )
 
 
 def build_diagram(
@@ -490,10 +534,14 @@ def build_diagram(
 
         road_port = add_road_source(builder, road_spec, duration_s)
     if plant_engine is None:
-        plant_engine = PASSIVE_PLANT_ENGINE if constant_command is not None else DEFAULT_PLANT_ENGINE
+        plant_engine = (
+            PASSIVE_PLANT_ENGINE if constant_command is not None else DEFAULT_PLANT_ENGINE
+        )
         if plant_engine == "numba":
             plant_engine = _numba_or_symbolic(params, constant_command)
-    core = add_plant_core(builder, params, road_port, command=constant_command, plant_engine=plant_engine)
+    core = add_plant_core(
+        builder, params, road_port, command=constant_command, plant_engine=plant_engine
+    )
     systems, names = core["systems"], bus_names()
     handles = SchemeHandles(
         builder=builder, params=params, drive_command_input=core["command_input"], bus_port=None,
@@ -533,10 +581,14 @@ def build_diagram(
     loggers: dict[str, Any] = {}
     for name in SIMULATED_TOPICS:
         topic = TOPICS_BY_NAME[name]
-        loggers[name] = TopicLog(raw_sink, [names.index(n) for n in topic.signal_names], name, bus_of)
+        loggers[name] = TopicLog(
+            raw_sink, [names.index(n) for n in topic.signal_names], name, bus_of
+        )
     if handles.control_port is not None:
         topic = TOPICS_BY_NAME["/control"]
-        sink = builder.AddNamedSystem("log /control", VectorLogSink(len(topic.signals), log_period_s))
+        sink = builder.AddNamedSystem(
+            "log /control", VectorLogSink(len(topic.signals), log_period_s)
+        )
         builder.Connect(handles.control_port, sink.get_input_port())
         loggers["/control"] = sink
 
@@ -545,12 +597,19 @@ def build_diagram(
     named = dict(systems)
     for sub in diagram.GetSystems():
         named.setdefault(sub.get_name(), sub)
-    return BuiltDiagram(diagram, loggers, named, params, scheme, names, duration_s, log_period_s, plant_engine)
+    return BuiltDiagram(
+        diagram, loggers, named, params, scheme, names, duration_s, log_period_s, plant_engine
+    )
 
 
-def make_simulator(built: BuiltDiagram, integrator: str = DEFAULT_INTEGRATOR, accuracy: float = DEFAULT_ACCURACY,
-                   max_step_s: float = DEFAULT_MAX_STEP_S):
-    """A Simulator at the equilibrium initial state with the chosen (error-controlled) integrator."""
+def make_simulator(
+    built: BuiltDiagram,
+    integrator: str = DEFAULT_INTEGRATOR,
+    accuracy: float = DEFAULT_ACCURACY,
+    max_step_s: float = DEFAULT_MAX_STEP_S,
+):
+    """A Simulator at the equilibrium initial state with the chosen (error-controlled)
+    integrator."""
     from pydrake.systems.analysis import ResetIntegratorFromFlags, Simulator
 
     if integrator not in INTEGRATORS:
@@ -568,9 +627,14 @@ def make_simulator(built: BuiltDiagram, integrator: str = DEFAULT_INTEGRATOR, ac
     return sim
 
 
-def simulate(built: BuiltDiagram, duration_s: float, integrator: str = DEFAULT_INTEGRATOR,
-             progress: Callable[[float, float], None] | None = None, accuracy: float = DEFAULT_ACCURACY,
-             max_step_s: float = DEFAULT_MAX_STEP_S) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+def simulate(
+    built: BuiltDiagram,
+    duration_s: float,
+    integrator: str = DEFAULT_INTEGRATOR,
+    progress: Callable[[float, float], None] | None = None,
+    accuracy: float = DEFAULT_ACCURACY,
+    max_step_s: float = DEFAULT_MAX_STEP_S,
+) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """Run from equilibrium to ``duration_s``; topic -> (t_s [N], values [N, n_signals]).
 
     ``progress(t_s, duration_s)`` is called after each of ~100 ``AdvanceTo`` slices.
@@ -600,5 +664,11 @@ def _check_kinematics_range(built: BuiltDiagram, out) -> None:
     theta = out["/rig/suspension"][1][:, topic.signal_names.index("lower_wishbone_angle_rad")]
     lo, hi = (built.params.wishbone_angle_eq_rad + r for r in KINEMATICS_RANGE_RAD)
     if theta.min() < lo or theta.max() > hi:
-        log.warning("theta_LW reached [%.3f, %.3f] rad, outside the kinematics fit [%.3f, %.3f] rad: "
-                    "the four-bar polynomials extrapolate there", theta.min(), theta.max(), lo, hi)
+        log.warning(
+            "theta_LW reached [%.3f, %.3f] rad, outside the kinematics fit [%.3f, %.3f] rad: "
+            "the four-bar polynomials extrapolate there",
+            theta.min(),
+            theta.max(),
+            lo,
+            hi,
+        )

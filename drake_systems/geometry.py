@@ -119,7 +119,9 @@ class Geometry:
         th0 = p.wishbone_angle_eq_rad
         b = self.betas(th0)
         l_sd = float(self.kinematics(th0).strut_length)
-        return l_sd - p.sprung_mass_kg * p.gravity_m_s2 / (p.strut_stiffness_N_per_m * b["beta3"] / b["beta2"])
+        return l_sd - p.sprung_mass_kg * p.gravity_m_s2 / (
+            p.strut_stiffness_N_per_m * b["beta3"] / b["beta2"]
+        )
 
     def equivalents(self, theta: float | None = None) -> dict[str, float]:
         """k_SD^eq (eq. 14, both terms), c_SD^eq (eq. 15), k_LSS^eq (eq. 20) at theta_LW."""
@@ -129,7 +131,9 @@ class Geometry:
         ratio = b["beta3"] / b["beta2"]
         stretch = float(self.kinematics(th).strut_length) - self.strut_free_length_m()
         k_sd = p.strut_stiffness_N_per_m
-        k_eq = k_sd * ratio**2 + k_sd * stretch / b["beta2"] ** 2 * (b["dbeta3"] - ratio * b["dbeta2"])
+        k_eq = k_sd * ratio**2 + k_sd * stretch / b["beta2"] ** 2 * (
+            b["dbeta3"] - ratio * b["dbeta2"]
+        )
         b12 = b["beta1"] / b["beta2"]
         return {
             "beta1_rad_per_rad": b["beta1"],
@@ -155,7 +159,8 @@ class Geometry:
         return np.arcsin(arg)
 
     def beta_lss(self, dl_s: np.ndarray | float) -> np.ndarray:
-        """eq. (25): beta(dl_s) = dl_LSS/dtheta_LSS = beta2/beta1 [m/rad] at the measured deflection."""
+        """eq. (25): beta(dl_s) = dl_LSS/dtheta_LSS = beta2/beta1 [m/rad] at the measured
+        deflection."""
         th = np.atleast_1d(self.theta_from_deflection(dl_s))
         out = np.array([self._beta2_over_beta1(float(t)) for t in th])
         return out if np.ndim(dl_s) else out[0]

@@ -66,7 +66,8 @@ class Weights:
 
     @classmethod
     def paper(cls) -> "Weights":
-        """Eq. (23)-(24) as printed (W_eff on the rocker torque, 1/(N*m)), only the noise floor added."""
+        """Eq. (23)-(24) as printed (W_eff on the rocker torque, 1/(N*m)), only the noise floor
+        added."""
         return cls(effort_zero_hz=3.0, effort_order=2, effort_gain_scale=1.0, effort_lowfreq_hz=0.0)
 
     def _lowfreq(self, s):
@@ -84,7 +85,10 @@ class Weights:
         return {
             "W_Acc": self.acc_gain_per_m_s2 * lp(self.acc_corner_hz),
             "W_TD": self.tyre_gain_per_m * lp(self.tyre_corner_hz),
-            "W_eff": self.effort_gain_per_Nm * self.effort_gain_scale * eff ** int(self.effort_order) * self._lowfreq(s),
+            "W_eff": self.effort_gain_per_Nm
+            * self.effort_gain_scale
+            * eff ** int(self.effort_order)
+            * self._lowfreq(s),
             "W_d2": self.deflection_noise_m * floor * lp(self.noise_corner_hz),
             "W_d3": self.acceleration_noise_m_s2 * floor * lp(self.noise_corner_hz),
         }
@@ -109,7 +113,8 @@ class PlantScaling:
 
 
 def effort_unit_factor(scheme: str, p: Parameters) -> float:
-    """Rocker torque per unit of the scheme's control input: 1 (torque) or k_LSS*beta1/beta2 [N*m/m]."""
+    """Rocker torque per unit of the scheme's control input: 1 (torque) or k_LSS*beta1/beta2
+    [N*m/m] (position)."""
     if scheme == "torque":
         return 1.0
     if scheme == "position":
@@ -117,8 +122,9 @@ def effort_unit_factor(scheme: str, p: Parameters) -> float:
     raise ValueError(f"unknown control scheme {scheme!r} (torque|position)")
 
 
-def generalized_plant(scheme: str, p: Parameters | None = None,
-                      weights: Weights = DEFAULT_WEIGHTS) -> tuple[control.StateSpace, PlantScaling]:
+def generalized_plant(
+    scheme: str, p: Parameters | None = None, weights: Weights = DEFAULT_WEIGHTS
+) -> tuple[control.StateSpace, PlantScaling]:
     """Scaled generalized plant P: inputs [d1, d2, d3, u], outputs [e1, e2, e3, y1, y2].
 
     Scaling: u_scaled = u / u_per_unit with u_per_unit = 100 N*m of rocker torque; y1 in mm.
@@ -141,12 +147,22 @@ def generalized_plant(scheme: str, p: Parameters | None = None,
         _ss(W["W_eff"] * 100.0, "u", "e3"),
         _ss(W["W_d2"] / sc.y1_per_unit_m, "d2", "n1"),
         _ss(W["W_d3"] / sc.y2_per_unit_m_s2, "d3", "n2"),
-        control.ss([], [], [], [[1.0 / sc.y1_per_unit_m, 1.0]], inputs=["dl_s", "n1"], outputs=["y1"]),
-        control.ss([], [], [], [[1.0 / sc.y2_per_unit_m_s2, 1.0]], inputs=["acc", "n2"], outputs=["y2"]),
+        control.ss(
+            [], [], [], [[1.0 / sc.y1_per_unit_m, 1.0]], inputs=["dl_s", "n1"], outputs=["y1"]
+        ),
+        control.ss(
+            [], [], [], [[1.0 / sc.y2_per_unit_m_s2, 1.0]], inputs=["acc", "n2"], outputs=["y2"]
+        ),
     ]
-    P = control.interconnect(blocks, inplist=["d1", "d2", "d3", "u"], outlist=["e1", "e2", "e3", "y1", "y2"],
-                             check_unused=False)
-    P = control.ss(P.A, P.B, P.C, P.D, inputs=["d1", "d2", "d3", "u"], outputs=["e1", "e2", "e3", "y1", "y2"])
+    P = control.interconnect(
+        blocks,
+        inplist=["d1", "d2", "d3", "u"],
+        outlist=["e1", "e2", "e3", "y1", "y2"],
+        check_unused=False,
+    )
+    P = control.ss(
+        P.A, P.B, P.C, P.D, inputs=["d1", "d2", "d3", "u"], outputs=["e1", "e2", "e3", "y1", "y2"]
+    )
     return P, sc
 
 
@@ -156,7 +172,17 @@ def generalized_plant(scheme: str, p: Parameters | None = None,
 def _partition(P: control.StateSpace, nu: int, ny: int):
     A, B, C, D = (np.asarray(m, dtype=float) for m in (P.A, P.B, P.C, P.D))
     nw, nz = B.shape[1] - nu, C.shape[0] - ny
-    return A, B[:, :nw], B[:, nw:], C[:nz], C[nz:], D[:nz, :nw], D[:nz, nw:], D[nz:, :nw], D[nz:, nw:]
+    return (
+        A,
+        B[:, :nw],
+        B[:, nw:],
+        C[:nz],
+        C[nz:],
+        D[:nz, :nw],
+        D[:nz, nw:],
+        D[nz:, :nw],
+        D[nz:, nw:],
+    )
 
 
 def lft(P: control.StateSpace, K: control.StateSpace, nu: int, ny: int) -> control.StateSpace:
@@ -258,7 +284,9 @@ def central_controller(P: control.StateSpace, nu: int, ny: int, gamma: float) ->
     Ax = A - B2n @ D12n.T @ C1
     X = _hamiltonian_are(Ax, g2 * B1 @ B1.T - B2n @ B2n.T, C1.T @ (np.eye(nz) - D12n @ D12n.T) @ C1)
     Ay = A - B1 @ D21n.T @ C2n
-    Y = _hamiltonian_are(Ay.T, g2 * C1.T @ C1 - C2n.T @ C2n, B1 @ (np.eye(nw) - D21n.T @ D21n) @ B1.T)
+    Y = _hamiltonian_are(
+        Ay.T, g2 * C1.T @ C1 - C2n.T @ C2n, B1 @ (np.eye(nw) - D21n.T @ D21n) @ B1.T
+    )
     tol = 1e-9 * max(1.0, np.linalg.norm(X), np.linalg.norm(Y))
     if np.min(np.linalg.eigvalsh(X)) < -tol or np.min(np.linalg.eigvalsh(Y)) < -tol:
         raise RiccatiFailure("X or Y not positive semidefinite")
@@ -274,8 +302,14 @@ def central_controller(P: control.StateSpace, nu: int, ny: int, gamma: float) ->
     return control.ss(Ak, Bk, Ck, np.zeros((nu, ny)))
 
 
-def riccati_gamma_iteration(P: control.StateSpace, nu: int, ny: int, gamma_hi: float = 10.0,
-                            rel_tol: float = 1e-3, max_iter: int = 200) -> tuple[control.StateSpace, float]:
+def riccati_gamma_iteration(
+    P: control.StateSpace,
+    nu: int,
+    ny: int,
+    gamma_hi: float = 10.0,
+    rel_tol: float = 1e-3,
+    max_iter: int = 200,
+) -> tuple[control.StateSpace, float]:
     """Bisection on gamma with :func:`central_controller`; returns (K, gamma) at the smallest
     feasible gamma found (within ``rel_tol``), the controller verified stable in closed loop."""
     def feasible(g):
@@ -291,7 +325,9 @@ def riccati_gamma_iteration(P: control.StateSpace, nu: int, ny: int, gamma_hi: f
         hi *= 4.0
         it += 1
         if it > 30:
-            raise RiccatiFailure("no feasible gamma below 1e18: check stabilizability/detectability")
+            raise RiccatiFailure(
+                "no feasible gamma below 1e18: check stabilizability/detectability"
+            )
         K_hi = feasible(hi)
     lo = 0.0
     for _ in range(max_iter):
@@ -334,16 +370,27 @@ def slycot_hinfsyn(P: control.StateSpace, nu: int, ny: int, gamma0: float,
     A, B, C, D = (np.asarray(x, dtype=float) for x in (P.A, P.B, P.C, P.D))
     args = (A.shape[0], B.shape[1], C.shape[0], nu, ny, float(gamma0), A, B, C, D)
     root = str(Path(__file__).resolve().parent.parent)
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")]))}
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")])),
+    }
     try:
-        proc = subprocess.run([sys.executable, "-c", "from drake_systems.hinf import _sb10ad_main; _sb10ad_main()"],
-                              input=pickle.dumps(args), capture_output=True, timeout=timeout_s, env=env, check=False)
+        proc = subprocess.run(
+            [sys.executable, "-c", "from drake_systems.hinf import _sb10ad_main; _sb10ad_main()"],
+            input=pickle.dumps(args),
+            capture_output=True,
+            timeout=timeout_s,
+            env=env,
+            check=False,
+        )
     except subprocess.TimeoutExpired:
         raise TimeoutError(f"SB10AD did not finish in {timeout_s:g} s") from None
     try:
         status, payload = pickle.loads(proc.stdout)
     except Exception:  # noqa: BLE001
-        raise RuntimeError(f"SB10AD child failed: {proc.stderr.decode(errors='replace')[-500:]}") from None
+        raise RuntimeError(
+            f"SB10AD child failed: {proc.stderr.decode(errors='replace')[-500:]}"
+        ) from None
     if status != "ok":
         raise RuntimeError(f"SB10AD failed: {payload}")
     gam, Ak, Bk, Ck, Dk, rcond = payload
@@ -382,17 +429,25 @@ class HinfDesign:
 
 
 def _unscale(K: control.StateSpace, sc: PlantScaling) -> control.StateSpace:
-    # scaled: u_s = K_s [y1_mm, y2];  physical: u = u_per_unit * K_s * diag(1/y1_per_unit, 1/y2_per_unit) y
+    # scaled: u_s = K_s [y1_mm, y2];
+    # physical: u = u_per_unit * K_s * diag(1/y1_per_unit, 1/y2_per_unit) y
     out = sc.u_per_unit
     inp = np.diag([1.0 / sc.y1_per_unit_m, 1.0 / sc.y2_per_unit_m_s2])
-    return control.ss(K.A, K.B @ inp, out * K.C, out * K.D @ inp,
-                      inputs=["suspension_deflection_m", "sprung_acceleration_m_s2"],
-                      outputs=["rocker_torque_ref_Nm" if sc.u_per_unit == 100.0 else "dl_tor_ref_m"])
+    return control.ss(
+        K.A,
+        K.B @ inp,
+        out * K.C,
+        out * K.D @ inp,
+        inputs=["suspension_deflection_m", "sprung_acceleration_m_s2"],
+        outputs=["rocker_torque_ref_Nm" if sc.u_per_unit == 100.0 else "dl_tor_ref_m"],
+    )
 
 
 def _rescale_to_plant(K_phys: control.StateSpace, sc: PlantScaling) -> control.StateSpace:
     inp = np.diag([sc.y1_per_unit_m, sc.y2_per_unit_m_s2])
-    return control.ss(K_phys.A, K_phys.B @ inp, K_phys.C / sc.u_per_unit, K_phys.D @ inp / sc.u_per_unit)
+    return control.ss(
+        K_phys.A, K_phys.B @ inp, K_phys.C / sc.u_per_unit, K_phys.D @ inp / sc.u_per_unit
+    )
 
 
 def verify(P: control.StateSpace, K_scaled: control.StateSpace) -> tuple[bool, float, float]:
@@ -426,7 +481,9 @@ def synthesize(scheme: str, p: Parameters | None = None, weights: Weights = DEFA
                    gamma_verified=norm, peak_hz=f, closed_loop_stable=stable, rcond=rcond,
                    weights=weights, notes=notes)
     if not d.consistent:
-        d.notes.append(f"reported gamma {g:.4g} but verified closed-loop norm {norm:.4g} (stable={stable})")
+        d.notes.append(
+            f"reported gamma {g:.4g} but verified closed-loop norm {norm:.4g} (stable={stable})"
+        )
         log.warning("%s H-inf (%s): %s", scheme, method, d.notes[-1])
     return d
 
@@ -438,18 +495,41 @@ def cache_dir() -> Path:
 def cache_key(scheme: str, p: Parameters, weights: Weights, method: str) -> str:
     """sha256 of everything the synthesis depends on (only the parameters the plant uses)."""
     used = {k: v for k, v in p.as_dict().items() if k in _PLANT_PARAMETERS}
-    blob = json.dumps({"v": CACHE_VERSION, "scheme": scheme, "method": method, "weights": asdict(weights),
-                       "params": used}, sort_keys=True)
+    blob = json.dumps(
+        {
+            "v": CACHE_VERSION,
+            "scheme": scheme,
+            "method": method,
+            "weights": asdict(weights),
+            "params": used,
+        },
+        sort_keys=True,
+    )
     return hashlib.sha256(blob.encode()).hexdigest()[:24]
 
 
 #: Parameters the linear model reads (geometry, masses, stiffnesses): others do not change K.
-_PLANT_PARAMETERS = frozenset({
-    "sprung_mass_kg", "unsprung_mass_kg", "strut_stiffness_N_per_m", "strut_damping_Ns_per_m",
-    "tyre_stiffness_N_per_m", "tyre_damping_Ns_per_m", "rocker_length_m", "pushrod_length_m", "gravity_m_s2",
-    "wishbone_length_m", "wishbone_angle_eq_rad", "strut_mount_radius_m", "strut_top_y_m", "strut_top_z_m",
-    "rocker_pivot_y_m", "rocker_pivot_z_m", "lss_stiffness_Nm_per_rad",
-})
+_PLANT_PARAMETERS = frozenset(
+    {
+        "sprung_mass_kg",
+        "unsprung_mass_kg",
+        "strut_stiffness_N_per_m",
+        "strut_damping_Ns_per_m",
+        "tyre_stiffness_N_per_m",
+        "tyre_damping_Ns_per_m",
+        "rocker_length_m",
+        "pushrod_length_m",
+        "gravity_m_s2",
+        "wishbone_length_m",
+        "wishbone_angle_eq_rad",
+        "strut_mount_radius_m",
+        "strut_top_y_m",
+        "strut_top_z_m",
+        "rocker_pivot_y_m",
+        "rocker_pivot_z_m",
+        "lss_stiffness_Nm_per_rad",
+    }
+)
 
 
 def design(scheme: str, p: Parameters | None = None, weights: Weights = DEFAULT_WEIGHTS,
@@ -470,11 +550,21 @@ def design(scheme: str, p: Parameters | None = None, weights: Weights = DEFAULT_
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
             K = d.controller
-            blob = {"K": [np.asarray(K.A), np.asarray(K.B), np.asarray(K.C), np.asarray(K.D)],
-                    "inputs": list(K.input_labels), "outputs": list(K.output_labels),
-                    "meta": {"scheme": d.scheme, "method": d.method, "gamma_reported": d.gamma_reported,
-                             "gamma_verified": d.gamma_verified, "peak_hz": d.peak_hz,
-                             "closed_loop_stable": d.closed_loop_stable, "rcond": d.rcond, "notes": d.notes}}
+            blob = {
+                "K": [np.asarray(K.A), np.asarray(K.B), np.asarray(K.C), np.asarray(K.D)],
+                "inputs": list(K.input_labels),
+                "outputs": list(K.output_labels),
+                "meta": {
+                    "scheme": d.scheme,
+                    "method": d.method,
+                    "gamma_reported": d.gamma_reported,
+                    "gamma_verified": d.gamma_verified,
+                    "peak_hz": d.peak_hz,
+                    "closed_loop_stable": d.closed_loop_stable,
+                    "rcond": d.rcond,
+                    "notes": d.notes,
+                },
+            }
             tmp = path.with_suffix(f".tmp{os.getpid()}")
             with tmp.open("wb") as fh:
                 pickle.dump(blob, fh)
@@ -506,7 +596,9 @@ class DiscreteController:
     """
 
     def __init__(self, A, B, C, D, dt: float):
-        self.A, self.B, self.C, self.D = (np.atleast_2d(np.asarray(m, dtype=float)) for m in (A, B, C, D))
+        self.A, self.B, self.C, self.D = (
+            np.atleast_2d(np.asarray(m, dtype=float)) for m in (A, B, C, D)
+        )
         self.dt = float(dt)
         self.x = np.zeros(self.A.shape[0])
 

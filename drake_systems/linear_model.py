@@ -41,11 +41,21 @@ from dataclasses import dataclass
 import control
 import numpy as np
 
-from drake_systems.geometry import Geometry
 from analysis.parameters import Parameters
+from drake_systems.geometry import Geometry
 
-STATE_NAMES = ("sprung_velocity_m_s", "unsprung_velocity_m_s", "suspension_deflection_m", "tyre_deflection_m")
-OUTPUT_NAMES = ("sprung_velocity_m_s", "suspension_deflection_m", "tyre_deflection_m", "sprung_acceleration_m_s2")
+STATE_NAMES = (
+    "sprung_velocity_m_s",
+    "unsprung_velocity_m_s",
+    "suspension_deflection_m",
+    "tyre_deflection_m",
+)
+OUTPUT_NAMES = (
+    "sprung_velocity_m_s",
+    "suspension_deflection_m",
+    "tyre_deflection_m",
+    "sprung_acceleration_m_s2",
+)
 ROAD_INPUT = "road_velocity_m_s"
 POSITION_INPUT = "dl_tor_m"  #: dl_TOR = dl_LSS - dl_s [m]
 TORQUE_INPUT = "rocker_torque_Nm"  #: T_RC [N*m]
@@ -87,7 +97,8 @@ class Equivalents:
 
 
 def _force_input_model(e: Equivalents) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(A, B, C, D) with inputs [zdot_r (m/s), F (N)], F the generalized force towards compression."""
+    """(A, B, C, D) with inputs [zdot_r (m/s), F (N)], F the generalized force towards
+    compression."""
     ms, mu = e.m_s_kg, e.m_u_kg
     k, c, kt, ct = e.k_sd_eq_N_per_m, e.c_sd_eq_Ns_per_m, e.k_t_N_per_m, e.c_t_Ns_per_m
     # x = [zs', zu', dl_s, dl_t];  dl_s' = zu' - zs';  dl_t' = zr' - zu'
@@ -113,17 +124,34 @@ def position_model(p: Parameters | None = None) -> control.StateSpace:
     e = Equivalents.from_parameters(p or Parameters())
     A, B, C, D = _force_input_model(e)
     scale = np.diag([1.0, e.k_lss_eq_N_per_m])  # F = k_LSS^eq * dl_TOR
-    return control.ss(A, B @ scale, C, D @ scale, inputs=[ROAD_INPUT, POSITION_INPUT],
-                      outputs=list(OUTPUT_NAMES), states=list(STATE_NAMES), name="pals_linear_position")
+    return control.ss(
+        A,
+        B @ scale,
+        C,
+        D @ scale,
+        inputs=[ROAD_INPUT, POSITION_INPUT],
+        outputs=list(OUTPUT_NAMES),
+        states=list(STATE_NAMES),
+        name="pals_linear_position",
+    )
 
 
 def torque_model(p: Parameters | None = None) -> control.StateSpace:
-    """Same plant with the rocker torque as input: [zdot_r (m/s), T_RC (N*m)], F = T_RC*beta1/beta2."""
+    """Same plant with the rocker torque as input: [zdot_r (m/s), T_RC (N*m)],
+    F = T_RC*beta1/beta2."""
     e = Equivalents.from_parameters(p or Parameters())
     A, B, C, D = _force_input_model(e)
     scale = np.diag([1.0, e.beta1_over_beta2_rad_per_m])
-    return control.ss(A, B @ scale, C, D @ scale, inputs=[ROAD_INPUT, TORQUE_INPUT],
-                      outputs=list(OUTPUT_NAMES), states=list(STATE_NAMES), name="pals_linear_torque")
+    return control.ss(
+        A,
+        B @ scale,
+        C,
+        D @ scale,
+        inputs=[ROAD_INPUT, TORQUE_INPUT],
+        outputs=list(OUTPUT_NAMES),
+        states=list(STATE_NAMES),
+        name="pals_linear_torque",
+    )
 
 
 def model(scheme: str, p: Parameters | None = None) -> control.StateSpace:

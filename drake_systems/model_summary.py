@@ -25,12 +25,15 @@ import math
 
 import numpy as np
 
-from drake_systems.geometry import Geometry
 from analysis.parameters import Parameters
+from drake_systems.geometry import Geometry
 
 
-def _modes(m: np.ndarray, c: np.ndarray, k: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Undamped frequencies [Hz] (ascending), damped |lambda| [Hz] and damping ratios, paired by order."""
+def _modes(
+    m: np.ndarray, c: np.ndarray, k: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Undamped frequencies [Hz] (ascending), damped |lambda| [Hz] and damping ratios, paired
+    by order."""
     minv = np.linalg.inv(m)
     undamped = np.sqrt(np.sort(np.linalg.eigvals(minv @ k).real)) / (2.0 * math.pi)
     n = m.shape[0]

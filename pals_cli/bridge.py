@@ -29,8 +29,12 @@ def _bus_options(fn):
     fn = click.option("--channel", default=None, metavar="NAME",
                       help="python-can channel (default vcan0 for socketcan, 239.74.163.2 for "
                            "udp_multicast).")(fn)
-    fn = click.option("--interface", default="socketcan", show_default=True,
-                      help="python-can interface name (socketcan, udp_multicast, virtual, pcan, ...).")(fn)
+    fn = click.option(
+        "--interface",
+        default="socketcan",
+        show_default=True,
+        help="python-can interface name (socketcan, udp_multicast, virtual, pcan, ...).",
+    )(fn)
     return fn
 
 
@@ -126,7 +130,12 @@ def _check_log_room(duration_s: float, rate_hz: float, n_files: int, out_dir: st
     """One error line before a run whose bus logs cannot fit on the disk at ``out_dir``."""
     from drake_systems.simulate import check_room
 
-    check_room(f"--duration {duration_s:g} s", 0.0, duration_s * rate_hz * LOG_BYTES_PER_CYCLE * n_files, out_dir)
+    check_room(
+        f"--duration {duration_s:g} s",
+        0.0,
+        duration_s * rate_hz * LOG_BYTES_PER_CYCLE * n_files,
+        out_dir,
+    )
 
 
 @click.group()
@@ -280,17 +289,38 @@ def controller(interface, channel, bitrate, rate_hz, timing, scheme, law, durati
 @click.option("--startup-out", "startup_outputs", multiple=True, metavar="FILE",
               help="With --start-at enabled: file(s) for the frames before the road's start.")
 @click.option("--summary", "summary_path", default=None, metavar="FILE.json")
-@click.option("--encoding", type=click.Choice(["protobuf", "json"]), default="protobuf", show_default=True,
-              help="MCAP message encoding: protobuf (binary, compact, fast) or json (text). Foxglove "
-                   "and pals read both.")
+@click.option(
+    "--encoding",
+    type=click.Choice(["protobuf", "json"]),
+    default="protobuf",
+    show_default=True,
+    help="MCAP message encoding: protobuf (binary, compact, fast) or json (text). Foxglove "
+    "and pals read both.",
+)
 @click.option("--ready-file", default=None, hidden=True)
 @click.option("--progress-file", default=None, hidden=True)
 @_log_rt_option
 @clean_errors
-def log_cmd(interface, channel, bitrate, outputs, time_base, rate_hz, duration_s, meta_items,
-            start_at, startup_outputs, summary_path, encoding, ready_file, progress_file, rt_priority,
-            cpus):
-    """Gateway logger: every frame to candump/ASC/BLF/TRC and/or MCAP, with counters and bus load."""
+def log_cmd(
+    interface,
+    channel,
+    bitrate,
+    outputs,
+    time_base,
+    rate_hz,
+    duration_s,
+    meta_items,
+    start_at,
+    startup_outputs,
+    summary_path,
+    encoding,
+    ready_file,
+    progress_file,
+    rt_priority,
+    cpus,
+):
+    """Gateway logger: every frame to candump/ASC/BLF/TRC and/or MCAP, with counters and bus
+    load."""
     from can_bridge.bus import make_bus
     from can_bridge.logger import log_bus, make_logger
 

@@ -30,14 +30,18 @@ COMMANDS = {
 #: command name -> the first paragraph of its help (what `pals --help` lists without importing
 #: the command's module; tests/test_cli_help.py holds it equal to the command's own help)
 SUMMARIES = {
-    "bridge": "The rig on a CAN bus: simulated drive (drive), controller node, gateway logger (log), run.",
+    "bridge": "The rig on a CAN bus: simulated drive (drive), controller node, gateway logger "
+              "(log), run.",
     "convert": "Convert the CAN log IN to OUT, formats by suffix.",
     "demo": "Simulate the passive rig on the 2 Hz, 2.75 cm harmonic road and print its metrics.",
-    "model": "Every model parameter, the geometry's derived equivalents and the natural frequencies.",
+    "model": "Every model parameter, the geometry's derived equivalents and the natural "
+             "frequencies.",
     "report": "Metrics of each LOG (.mcap, or a CAN log: .log/.asc/.blf/.trc).",
-    "residual": "Replay LOG (.mcap or a CAN log in the rig schema) through the model and trace its residual.",
+    "residual": "Replay LOG (.mcap or a CAN log in the rig schema) through the model and trace its "
+                "residual.",
     "simulate": "Simulate the PALS quarter-car rig and write one MCAP file.",
-    "sweep": "Run a parameter sweep (simulate + metrics per case) as Dask tasks; results in --out DIR.",
+    "sweep": "Run a parameter sweep (simulate + metrics per case) as Dask tasks; results in --out "
+             "DIR.",
     "table3": "Simulate the 9 road x scheme cases and print Table III beside the paper's.",
 }
 
@@ -50,7 +54,9 @@ class LazyGroup(click.Group):
         if not names:
             return
         limit = formatter.width - 6 - max(len(n) for n in names)
-        rows = [(n, click.utils.make_default_short_help(SUMMARIES.get(n, ""), limit)) for n in names]
+        rows = [
+            (n, click.utils.make_default_short_help(SUMMARIES.get(n, ""), limit)) for n in names
+        ]
         with formatter.section("Commands"):
             formatter.write_dl(rows)
 
@@ -78,7 +84,11 @@ class LazyGroup(click.Group):
             rv = super().main(args, prog_name, complete_var, False, **extra)
         except click.ClickException as exc:
             ctx = getattr(exc, "ctx", None)
-            hint = f" (see `{ctx.command_path} --help`)" if isinstance(exc, click.UsageError) and ctx else ""
+            hint = (
+                f" (see `{ctx.command_path} --help`)"
+                if isinstance(exc, click.UsageError) and ctx
+                else ""
+            )
             click.echo(f"error: {exc.format_message()}{hint}", err=True)
             sys.exit(exc.exit_code)
         except click.exceptions.Abort:

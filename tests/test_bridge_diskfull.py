@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import os
 import subprocess
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,7 +19,6 @@ import pytest
 from analysis.mcap_io import read_mcap
 from can_bridge.logs import read_frames
 from can_bridge.run import RunConfig, run_bridge
-
 
 DISK_BYTES = 48 * 1024
 
@@ -31,20 +29,33 @@ def full_disk(tmp_path):
     mnt.mkdir()
     if os.geteuid() != 0:
         pytest.skip("mounting a tmpfs needs root")
-    r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={DISK_BYTES // 1024}k", "tmpfs", str(mnt)],
-                       capture_output=True, text=True)
+    r = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", f"size={DISK_BYTES // 1024}k", "tmpfs", str(mnt)],
+        capture_output=True,
+        text=True,
+    )
     if r.returncode != 0:
         pytest.skip(f"cannot mount a tmpfs here: {r.stderr.strip()}")
     try:
         yield mnt
     finally:
-        subprocess.run(["umount", "-l", str(mnt)], capture_output=True)  # lazy: even if a file is open
+        subprocess.run(
+            ["umount", "-l", str(mnt)], capture_output=True
+        )  # lazy: even if a file is open
 
 
 def test_disk_full_stops_the_logger_not_the_loop(full_disk, capfd):
     duration = 3.0
-    summary = run_bridge(RunConfig(scheme="torque", duration_s=duration, out_dir=str(full_disk / "run"),
-                                   plant="inertia", law="test", formats=(".mcap", ".log")))
+    summary = run_bridge(
+        RunConfig(
+            scheme="torque",
+            duration_s=duration,
+            out_dir=str(full_disk / "run"),
+            plant="inertia",
+            law="test",
+            formats=(".mcap", ".log"),
+        )
+    )
     err = capfd.readouterr().err
     assert "Traceback" not in err
 

@@ -68,8 +68,21 @@ def start_nodes(ns: NetworkNamespace, tmp: Path, rate: int, duration: float, law
     logger = ns.pals("bridge", "log", *BUS, "--out", str(cap), "--summary", str(tmp / "log.json"),
                      "--ready-file", str(tmp / "log.ready"))
     wait_for(tmp / "log.ready")
-    drive = ns.pals("bridge", "drive", *BUS, *RT, *drive_args, "--rate", str(rate), "--plant", "inertia",
-                    "--summary", str(tmp / "drive.json"), "--ready-file", str(tmp / "drive.ready"))
+    drive = ns.pals(
+        "bridge",
+        "drive",
+        *BUS,
+        *RT,
+        *drive_args,
+        "--rate",
+        str(rate),
+        "--plant",
+        "inertia",
+        "--summary",
+        str(tmp / "drive.json"),
+        "--ready-file",
+        str(tmp / "drive.ready"),
+    )
     wait_for(tmp / "drive.ready")
     ctl = ns.pals("bridge", "controller", *BUS, *RT, "--rate", str(rate), "--scheme", "torque",
                   "--law", law, "--duration", str(duration), "--summary", str(tmp / "ctl.json"))
@@ -168,8 +181,12 @@ def test_bridge_run_rig_plant_hinf_three_processes(ns, tmp_path, scheme):
     assert run["controller"]["counts"]["enabled_cycles"] == 200
     assert run["controller"]["counts"]["missing_tpdo_cycles"] == 0
     assert run["drive"]["counts"]["quick_stops"] == 0
-    r = subprocess.run([sys.executable, "-m", "pals_cli.main", "report", str(out / "bus.mcap"), "--json"],
-                       capture_output=True, text=True, timeout=120)
+    r = subprocess.run(
+        [sys.executable, "-m", "pals_cli.main", "report", str(out / "bus.mcap"), "--json"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.returncode == 0, r.stderr
     doc = json.loads(r.stdout)
     text = json.dumps(doc)
@@ -270,8 +287,17 @@ ATTACKER = textwrap.dedent("""
 
 def test_hostile_traffic_during_realtime_run(ns, tmp_path, capsys):
     cap = tmp_path / "cap.log"
-    logger = ns.pals("bridge", "log", *BUS, "--out", str(cap), "--summary", str(tmp_path / "log.json"),
-                     "--ready-file", str(tmp_path / "log.ready"))
+    logger = ns.pals(
+        "bridge",
+        "log",
+        *BUS,
+        "--out",
+        str(cap),
+        "--summary",
+        str(tmp_path / "log.json"),
+        "--ready-file",
+        str(tmp_path / "log.ready"),
+    )
     wait_for(tmp_path / "log.ready")
     # wall-clock watchdog 0.3 s (the SYNC-counted RPDO timeout of 3 periods still applies), and
     # the controller's TPDO timeout as long (15 periods): on 2 cores the flood's process starves

@@ -65,7 +65,8 @@ def test_bus_log_starts_at_the_road_start_and_startup_keeps_the_rest(tmp_path, t
 
     loaded = load_log(str(out / "bus.mcap"))
     road = loaded.topics["/rig/road"]
-    # t = 0: the plant at rest at the road's start (the inertia plant's road is 13.75 mm sin(4 pi t))
+    # t = 0: the plant at rest at the road's start (the inertia plant's road is
+    # 13.75 mm sin(4 pi t))
     assert road["time_s"].iloc[0] == 0.0 and road["road_position_m"].iloc[0] == 0.0
     k = int(round(0.0625 / PERIOD_S)) if timing == "--lockstep" else None
     if k is not None:
@@ -88,8 +89,13 @@ def test_road_start_logger_holds_only_the_current_cycle(tmp_path):
         return can.Message(timestamp=t[0], arbitration_id=fid, data=data, is_extended_id=False)
 
     not_enabled = (0x0233).to_bytes(2, "little") + bytes(6)   # switched on
-    enabled = (0x0237).to_bytes(2, "little") + bytes(6)       # operation enabled
-    sent = [msg(0x701, b"\x00"), msg(SYNC_COB_ID), msg(TPDO1, not_enabled), msg(RIG_TPDO1, bytes(7))]
+    enabled = (0x0237).to_bytes(2, "little") + bytes(6)  # operation enabled
+    sent = [
+        msg(0x701, b"\x00"),
+        msg(SYNC_COB_ID),
+        msg(TPDO1, not_enabled),
+        msg(RIG_TPDO1, bytes(7)),
+    ]
     for m in sent:
         lg.on_message(m)
     assert len(lg._pending) == 3 and not lg.started
@@ -139,7 +145,9 @@ def test_lockstep_heartbeats_keep_their_declared_cycle_in_controlled_time(tmp_pa
     assert counts == {1: 30, 2: 30}, (counts, run["wall_time_s"])
     assert run["wall_time_s"] < duration     # (the run is faster than real time)
     for node in (1, 2):
-        t = [m.timestamp for m in msgs if m.arbitration_id == 0x700 + node and m.timestamp < duration]
+        t = [
+            m.timestamp for m in msgs if m.arbitration_id == 0x700 + node and m.timestamp < duration
+        ]
         # sent before the TPDOs of every 20th SYNC: exactly 100 ms apart in controlled time
         assert all(abs(b - a - 0.1) < 1e-6 for a, b in zip(t, t[1:])), t
 
@@ -180,7 +188,9 @@ def test_off_a_terminal_the_output_is_the_one_summary_line(tmp_path, formats, re
 
 def test_progress_line_and_its_reports(tmp_path):
     assert format_progress({}, 3.0) == "bridge run: starting, 0 frames"
-    assert format_progress({"frames": 12, "started": False}, 3.0) == "bridge run: starting, 12 frames"
+    assert (
+        format_progress({"frames": 12, "started": False}, 3.0) == "bridge run: starting, 12 frames"
+    )
     assert format_progress({"frames": 2341, "started": True, "cycles": 456, "controlled_s": 2.28},
                            3.0) == "bridge run: 456 cycles, 2.28/3 s controlled, 2341 frames"
     from can_bridge.run import RunConfig, run_bridge
@@ -229,7 +239,12 @@ def test_lockstep_controller_loses_a_node_only_when_silent_on_both_clocks():
     """Heartbeat consumer in lockstep: a drive producing on the SYNC count may be 1 s apart on
     the wall clock (a lockstep run slower than real time), one producing on the wall clock may
     be 0.5 s of controlled time apart (one faster): neither is lost; silence on both is."""
-    from can_bridge.controller_node import ControllerConfig, ControllerNode, DeflectionRateLaw, _Stop
+    from can_bridge.controller_node import (
+        ControllerConfig,
+        ControllerNode,
+        DeflectionRateLaw,
+        _Stop,
+    )
 
     node = ControllerNode(None, DeflectionRateLaw(), ControllerConfig(timing="lockstep"))
     wall = [0.0]

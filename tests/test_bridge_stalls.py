@@ -22,7 +22,11 @@ import pytest
 from can_bridge.bus import RigCodec, make_bus
 from can_bridge.cia402 import EmcyCode, State
 from can_bridge.controller_node import (
-    EXIT_OK, EXIT_SAFETY, ControllerConfig, ControllerNode, DeflectionRateLaw,
+    EXIT_OK,
+    EXIT_SAFETY,
+    ControllerConfig,
+    ControllerNode,
+    DeflectionRateLaw,
 )
 from can_bridge.drive_node import DRIVE_EMCY, RPDO1, RPDO2, DriveConfig, DriveNode, InertiaPlant
 

@@ -179,19 +179,27 @@ def test_hostile_traffic_rejected_clamped_counted_and_loop_continues():
 
         def attack():
             frames = [
-                can.Message(arbitration_id=0x000, data=bytes(8), is_extended_id=False),  # flood, bad length
+                can.Message(
+                    arbitration_id=0x000, data=bytes(8), is_extended_id=False
+                ),  # flood, bad length
                 can.Message(arbitration_id=0x123, data=b"\x01\x02", is_extended_id=False),
                 can.Message(arbitration_id=RPDO1, data=b"\x0f\x00\x00", is_extended_id=False),
                 can.Message(arbitration_id=0x1ABCDEF, data=b"\x00", is_extended_id=True),
                 can.Message(arbitration_id=RPDO1, is_remote_frame=True, is_extended_id=False),
                 # spoofed RPDO1: enable operation, 93 N*m target (24x the drive's peak torque)
-                CODEC.frame(RPDO1, {"controlword": 0x0F, "target_torque_Nm": 93.0,
-                                    "target_lss_angle_rad": 100.0}),
+                CODEC.frame(
+                    RPDO1,
+                    {"controlword": 0x0F, "target_torque_Nm": 93.0, "target_lss_angle_rad": 100.0},
+                ),
                 # spoofed RPDO1s in range but alternating: over-slew, beyond the peak torque
-                CODEC.frame(RPDO1, {"controlword": 0x0F, "target_torque_Nm": 5.0,
-                                    "target_lss_angle_rad": 0.0}),
-                CODEC.frame(RPDO1, {"controlword": 0x0F, "target_torque_Nm": -5.0,
-                                    "target_lss_angle_rad": 0.0}),
+                CODEC.frame(
+                    RPDO1,
+                    {"controlword": 0x0F, "target_torque_Nm": 5.0, "target_lss_angle_rad": 0.0},
+                ),
+                CODEC.frame(
+                    RPDO1,
+                    {"controlword": 0x0F, "target_torque_Nm": -5.0, "target_lss_angle_rad": 0.0},
+                ),
                 CODEC.frame(RPDO2, {"mode_of_operation": 3}),  # no such mode
             ]
             i = 0
@@ -443,7 +451,11 @@ def test_cli_run_rig_plant_engines(tmp_path):
         assert r.exit_code == 0, r.output
         run = json.loads((out / "run.json").read_text())
         assert run["drive"]["plant_engine"] == expected
-        acc[expected] = load_log(str(out / "bus.mcap")).topics["/rig/body"]["sprung_acceleration_m_s2"].to_numpy()
+        acc[expected] = (
+            load_log(str(out / "bus.mcap"))
+            .topics["/rig/body"]["sprung_acceleration_m_s2"]
+            .to_numpy()
+        )
     n = min(len(a) for a in acc.values())
     assert n >= 60 and np.abs(acc["compiled"][:n]).max() > 0.1
     for other in ("symbolic", "numba"):
@@ -469,13 +481,25 @@ def test_default_rig_engine_falls_back_to_drakes_simulator(monkeypatch, caplog):
         make_plant("rig", "harmonic", engine="fast")
 
 
-@pytest.mark.parametrize("args,needle", [
-    (["bridge", "run", "--scheme", "torque", "--out", "o", "--engine", "fast"], "Invalid value for '--engine'"),
-    (["bridge", "controller", "--scheme", "torque", "--rate", "5000"], "--rate must be 1..1000"),
-    (["bridge", "log", "--interface", "virtual", "--out", "x.txt"], "unknown log format"),
-    (["bridge", "drive", "--interface", "nosuch", "--plant", "inertia"], "unknown CAN interface"),
-    (["bridge", "run", "--scheme", "torque", "--out", "o", "--set", "nope=1"], "nope"),
-])
+@pytest.mark.parametrize(
+    "args,needle",
+    [
+        (
+            ["bridge", "run", "--scheme", "torque", "--out", "o", "--engine", "fast"],
+            "Invalid value for '--engine'",
+        ),
+        (
+            ["bridge", "controller", "--scheme", "torque", "--rate", "5000"],
+            "--rate must be 1..1000",
+        ),
+        (["bridge", "log", "--interface", "virtual", "--out", "x.txt"], "unknown log format"),
+        (
+            ["bridge", "drive", "--interface", "nosuch", "--plant", "inertia"],
+            "unknown CAN interface",
+        ),
+        (["bridge", "run", "--scheme", "torque", "--out", "o", "--set", "nope=1"], "nope"),
+    ],
+)
 def test_cli_bad_input_is_one_error_line(args, needle, tmp_path, monkeypatch):
     from pals_cli.main import cli
 
@@ -505,12 +529,13 @@ def test_lockstep_bridge_matches_simulate_within_2_percent(tmp_path, scheme, dur
         run_bridge,
         sync_sampled_topics,
     )
-    from drake_systems.simulate import SimulationConfig, run_simulation, write_mcap
+    from drake_systems.simulate import SimulationConfig, run_simulation
     from pals_cli.bridge_parts import law_for_run, plant_for_run
+    from pals_cli.simulate import write_result
 
     sim = run_simulation(SimulationConfig(scheme=scheme, road=parse_road("harmonic"),
                                           duration_s=duration + 0.01))
-    write_mcap(sim, tmp_path / "sim.mcap")
+    write_result(sim, tmp_path / "sim.mcap")
     summary = run_bridge(RunConfig(scheme=scheme, road="harmonic", duration_s=duration,
                                    out_dir=str(tmp_path / "br"), formats=(".mcap",)),
                          plant_factory=plant_for_run, law_factory=law_for_run)

@@ -10,8 +10,15 @@ import pytest
 
 from can_bridge import cia402
 from can_bridge.cia402 import (
-    Cia402StateMachine, Command, CommandGuard, CommandLimits, EmcyCode, RpdoWatchdog, State,
-    decode_controlword, state_of_statusword,
+    Cia402StateMachine,
+    Command,
+    CommandGuard,
+    CommandLimits,
+    EmcyCode,
+    RpdoWatchdog,
+    State,
+    decode_controlword,
+    state_of_statusword,
 )
 from can_bridge.nmt import HeartbeatConsumer, NmtCommand, NmtSlave, NmtState
 
@@ -159,8 +166,10 @@ def test_guard_clamps_range_then_slew_and_counts_each_reason():
     assert why == ["torque_range", "torque_slew"] and t == pytest.approx(0.5)
     for _ in range(10):
         t, _, _ = g.apply(1e6, 0.0, 0.005, mode=10)
-    assert t == pytest.approx(3.0)                   # reaches the range limit at slew rate
-    assert g.counts["torque_range"] == 11 and g.counts["torque_slew"] == 5  # 6th step lands exactly on 3.0
+    assert t == pytest.approx(3.0)  # reaches the range limit at slew rate
+    assert (
+        g.counts["torque_range"] == 11 and g.counts["torque_slew"] == 5
+    )  # 6th step lands exactly on 3.0
     _, a, why = g.apply(0.0, -7.0, 0.005, mode=8)
     assert why == ["position_range", "position_slew"] and a == pytest.approx(-0.01)
 

@@ -1,4 +1,5 @@
-"""The schemes as Drake systems: the discrete update is the numpy law, commands land one SYNC late."""
+"""The schemes as Drake systems: the discrete update is the numpy law, commands land one SYNC
+late."""
 
 import numpy as np
 import pytest
@@ -95,8 +96,9 @@ def test_command_takes_effect_one_sync_after_its_samples(controllers):
     from drake_systems import diagram
 
     p = Parameters()
-    built = diagram.build_diagram(p, RoadSpec(kind="bump", start_s=0.0), scheme="torque", duration_s=0.1,
-                                  log_period_s=1e-3)
+    built = diagram.build_diagram(
+        p, RoadSpec(kind="bump", start_s=0.0), scheme="torque", duration_s=0.1, log_period_s=1e-3
+    )
     out = diagram.simulate(built, 0.1)
     t_c, control = out["/control"]
     t_d, drive = out["/actuator/drive"]
@@ -124,8 +126,9 @@ def test_position_target_is_interpolated_between_syncs(controllers):
     from drake_systems import diagram
 
     p = Parameters()
-    built = diagram.build_diagram(p, RoadSpec(kind="bump", start_s=0.0), scheme="position", duration_s=0.08,
-                                  log_period_s=1e-3)
+    built = diagram.build_diagram(
+        p, RoadSpec(kind="bump", start_s=0.0), scheme="position", duration_s=0.08, log_period_s=1e-3
+    )
     out = diagram.simulate(built, 0.08)
     t_c, control = out["/control"]
     t_d, drive = out["/actuator/drive"]

@@ -12,10 +12,10 @@ import math
 import re
 
 import pytest
+from repo_files import CAN_SCHEMA as SPEC
 
 from analysis import schema
 from can_bridge.dbc import DBC_PATH, EDS_PATH, accepted_lengths, load_dbc
-from repo_files import CAN_SCHEMA as SPEC
 
 TYPES = {"U8": (8, False), "U16": (16, False), "U32": (32, False),
          "I8": (8, True), "I16": (16, True), "I32": (32, True)}
@@ -31,7 +31,11 @@ def _tables(text: str) -> list[list[dict[str, str]]]:
     tables, lines = [], text.splitlines()
     i = 0
     while i < len(lines):
-        if lines[i].startswith("|") and i + 1 < len(lines) and re.match(r"^\|[-| ]+\|$", lines[i + 1]):
+        if (
+            lines[i].startswith("|")
+            and i + 1 < len(lines)
+            and re.match(r"^\|[-| ]+\|$", lines[i + 1])
+        ):
             # header cells by their first word ("fields (byte offset: ...)" -> "fields")
             head = [c.strip().split(" ")[0] for c in lines[i].strip("|").split("|")]
             rows = []
@@ -246,7 +250,8 @@ def test_eds_pdo_agrees_with_dbc(comm, mapping, name):
 
 @pytest.mark.parametrize("comm", ["1400", "1401", "1800", "1801"])
 def test_eds_pdo_matches_the_spec_row(comm):
-    """Each drive PDO of the EDS: COB-ID, mapped objects, bit layout and signedness as the spec's row."""
+    """Each drive PDO of the EDS: COB-ID, mapped objects, bit layout and signedness as the
+    spec's row."""
     eds, text = _eds(), _spec_text()
     cob_id = _int(eds[f"{comm}sub1"]["DefaultValue"], node_id=1)
     (row,) = [f for f in _spec_frames(text) if f["cob_id"] == cob_id]

@@ -7,14 +7,16 @@ import numpy as np
 import pytest
 import scipy.optimize
 
-from drake_systems import hinf
 from analysis.parameters import Parameters
+from drake_systems import hinf
 
 
 def scalar_problem(a):
     """x' = a x + w1 + u, z = [x; u], y = x + w2: both Riccatis are -k X^2 + 2 a X + 1 = 0
     (k = 1 - 1/gamma^2), X = (a + sqrt(a^2 + k))/k, and gamma_opt solves X = gamma."""
-    P = control.ss([[a]], [[1.0, 0.0, 1.0]], [[1.0], [0.0], [1.0]], [[0, 0, 0], [0, 0, 1], [0, 1, 0]])
+    P = control.ss(
+        [[a]], [[1.0, 0.0, 1.0]], [[1.0], [0.0], [1.0]], [[0, 0, 0], [0, 0, 1], [0, 1, 0]]
+    )
     f = lambda g: (a + math.sqrt(a * a + 1 - g**-2)) / (1 - g**-2) - g  # noqa: E731
     return P, scipy.optimize.brentq(f, 1.0 + 1e-9, 100.0)
 
@@ -73,14 +75,18 @@ def test_controllers_are_verified_by_our_own_closed_loop(designs):
     for d in designs.values():
         assert d.method == "riccati" and d.closed_loop_stable and d.consistent
         assert d.gamma_verified == pytest.approx(d.gamma_reported, rel=0.01)
-        assert d.gamma_verified <= d.gamma_reported * (1 + 1e-6)  # ||F_l(P, K)|| < gamma for a central controller at gamma
+        assert d.gamma_verified <= d.gamma_reported * (
+            1 + 1e-6
+        )  # ||F_l(P, K)|| < gamma for a central controller at gamma
         assert 1.0 < d.gamma_verified < 10.0
 
 
 def test_an_inconsistent_synthesis_claim_is_flagged(monkeypatch):
     """A routine that claims a gamma its controller does not reach is reported, not trusted."""
     real = hinf.riccati_gamma_iteration
-    monkeypatch.setattr(hinf, "riccati_gamma_iteration", lambda P, nu, ny: (real(P, nu, ny)[0], 0.5))
+    monkeypatch.setattr(
+        hinf, "riccati_gamma_iteration", lambda P, nu, ny: (real(P, nu, ny)[0], 0.5)
+    )
     d = hinf.synthesize("torque")
     assert not d.consistent and d.gamma_verified > 1.0
     assert any("reported gamma 0.5" in n for n in d.notes)
@@ -200,7 +206,9 @@ def test_cache_is_keyed_by_the_inputs(designs, tmp_path, monkeypatch):
     hinf.design("torque", weights=hinf.Weights(effort_gain_scale=2.0))  # a weight change: new key
     hinf.design("torque", weights=hinf.Weights(effort_lowfreq_order=1))
     hinf.design("torque", Parameters().with_overrides({"sprung_mass_kg": 300.0}))
-    hinf.design("torque", Parameters().with_overrides({"epsilon": 0.7}))  # not a plant parameter: same key
+    hinf.design(
+        "torque", Parameters().with_overrides({"epsilon": 0.7})
+    )  # not a plant parameter: same key
     assert len(list(tmp_path.glob("hinf-torque-*.pkl"))) == 4
     files[0].write_bytes(b"garbage")  # a corrupt entry is recomputed, not fatal
     assert hinf.design("torque").consistent
@@ -217,13 +225,21 @@ def test_model_controller_cli_without_pydrake(tmp_path):
             "from pals_cli.main import cli\n"
             "cli(['model', '--controller', '--json', '--figures', sys.argv[1]])\n")
     env = {**os.environ, "PALS_CACHE_DIR": str(tmp_path / "cache"), "MPLBACKEND": "Agg"}
-    proc = subprocess.run([sys.executable, "-c", code, str(tmp_path / "figs")], capture_output=True, text=True,
-                          env=env, cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))), timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-c", code, str(tmp_path / "figs")],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+        timeout=120,
+    )
     assert proc.returncode == 0, proc.stderr
     doc = json.loads(proc.stdout)
     g = doc["schemes"]["torque"]["gains"]
     assert g["frequency_hz"] == [0.1, 0.5, 2.0, 5.0, 20.0]
-    assert doc["schemes"]["torque"]["gamma_verified"] == pytest.approx(doc["schemes"]["torque"]["gamma_reported"], rel=0.01)
+    assert doc["schemes"]["torque"]["gamma_verified"] == pytest.approx(
+        doc["schemes"]["torque"]["gamma_reported"], rel=0.01
+    )
     assert doc["epsilon"]["applied"] == 0.5
     assert (tmp_path / "figs" / "controller_bode.png").stat().st_size > 10_000
     assert (tmp_path / "figs" / "epsilon.png").stat().st_size > 5_000

@@ -53,6 +53,7 @@ KNOWN: frozenset[str] = frozenset({
     "analysis/sweep_cases.py: drake_systems.road",
     "analysis/sweep_plot.py: drake_systems.parameters",
     "drake_systems/fast_engine.py: drake_systems.diagram:_check_kinematics_range",
+    "drake_systems/simulate.py: pals_cli.simulate",
 })
 
 

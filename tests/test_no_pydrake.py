@@ -74,7 +74,9 @@ def _small_log(path):
         w.add_topic(BODY, ["sprung_acceleration_m_s2"])
         w.write_block(BODY.name, t, np.sin(2 * np.pi * 2 * t))
         w.add_topic(DRIVE, ["hss_speed_rad_s", "iq_A"])
-        w.write_block(DRIVE.name, t, np.column_stack([np.sin(2 * np.pi * 2 * t), np.cos(2 * np.pi * 2 * t)]))
+        w.write_block(
+            DRIVE.name, t, np.column_stack([np.sin(2 * np.pi * 2 * t), np.cos(2 * np.pi * 2 * t)])
+        )
     return path
 
 
@@ -82,8 +84,12 @@ def _candump(path):
     lines = []
     for k in range(20):
         t = 1797000000.0 + 5e-3 * k
-        lines += [f"({t:.6f}) vcan0 080#", f"({t + 1e-4:.6f}) vcan0 181#2700000000000200",
-                  f"({t + 2e-4:.6f}) vcan0 281#10270000F4010A00", f"({t + 3e-4:.6f}) vcan0 182#E803640000000{k % 10}"]
+        lines += [
+            f"({t:.6f}) vcan0 080#",
+            f"({t + 1e-4:.6f}) vcan0 181#2700000000000200",
+            f"({t + 2e-4:.6f}) vcan0 281#10270000F4010A00",
+            f"({t + 3e-4:.6f}) vcan0 182#E803640000000{k % 10}",
+        ]
     path.write_text("\n".join(lines) + "\n")
     return path
 
