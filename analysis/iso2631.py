@@ -1,24 +1,12 @@
 """ISO 2631-1:1997 frequency weighting W_k (vertical whole-body vibration, seated/standing).
 
-The weighting is the product of the standard's Annex A transfer functions (s = j*2*pi*f):
-
-* band limiting, 2nd-order Butterworth high-pass at f1 = 0.4 Hz and low-pass at f2 = 100 Hz
-  (Q1 = Q2 = 1/sqrt(2)):
-  ``H_h = s^2 / (s^2 + w1*s/Q1 + w1^2)``, ``H_l = w2^2 / (s^2 + w2*s/Q2 + w2^2)``;
-* acceleration-velocity transition, f3 = f4 = 12.5 Hz, Q4 = 0.63:
-  ``H_t = (1 + s/w3) / (1 + s/(Q4*w4) + s^2/w4^2)``;
-* upward step, f5 = 2.37 Hz, Q5 = 0.91, f6 = 3.35 Hz, Q6 = 0.91:
-  ``H_s = (1 + s/(Q5*w5) + s^2/w5^2) / (1 + s/(Q6*w6) + s^2/w6^2) * (w5/w6)^2``.
-
-``W_k = H_h * H_l * H_t * H_s`` (dimensionless gain on acceleration). The tabulated values of
-ISO 2631-1 Table 3 are this magnitude at the one-third-octave centre frequencies
-(``tests/test_metrics.py`` checks a few).
-
-The weighted r.m.s. (:func:`wk_weighted_rms`) applies the exact analog magnitude in the frequency
-domain (FFT of the mean-removed record, Parseval): it has no start-up transient and no
-bilinear-transform warping near the Nyquist frequency of slow logs (a 200 Hz CAN log has its
-Nyquist frequency at f2 = 100 Hz). :func:`wk_filter` is the causal time-domain filter (bilinear
-transform) for plotting weighted time series.
+:func:`wk_magnitude` is the product of the standard's Annex A transfer functions (band limiting,
+acceleration-velocity transition, upward step; written out in :func:`wk_analog`), whose values
+at the one-third-octave centres are its Table 3 (``tests/test_metrics.py`` checks a few).
+:func:`wk_weighted_rms` applies the exact analog magnitude in the frequency domain (FFT of the
+mean-removed record, Parseval): no start-up transient and no bilinear warping near the Nyquist
+frequency of slow logs (a 200 Hz CAN log has its Nyquist frequency at f2 = 100 Hz).
+:func:`wk_filter` is the causal time-domain filter (bilinear transform) for plotting.
 """
 
 from __future__ import annotations
@@ -44,7 +32,16 @@ def _poly_mul(*polys: np.ndarray) -> np.ndarray:
 
 
 def wk_analog(band_limiting_lowpass: bool = True) -> tuple[np.ndarray, np.ndarray]:
-    """``(b, a)`` polynomial coefficients in s of the analog W_k (highest power first)."""
+    """``(b, a)`` polynomial coefficients in s of the analog W_k (highest power first).
+
+    W_k = H_h H_l H_t H_s (s = j 2 pi f; dimensionless gain on acceleration), ISO 2631-1 Annex A:
+    band limiting, 2nd-order Butterworth high-pass at f1 = 0.4 Hz and low-pass at f2 = 100 Hz
+    (Q1 = Q2 = 1/sqrt(2)): H_h = s^2 / (s^2 + w1 s/Q1 + w1^2), H_l = w2^2 / (s^2 + w2 s/Q2 +
+    w2^2); acceleration-velocity transition, f3 = f4 = 12.5 Hz, Q4 = 0.63:
+    H_t = (1 + s/w3) / (1 + s/(Q4 w4) + s^2/w4^2); upward step, f5 = 2.37 Hz, Q5 = 0.91,
+    f6 = 3.35 Hz, Q6 = 0.91: H_s = (1 + s/(Q5 w5) + s^2/w5^2) / (1 + s/(Q6 w6) + s^2/w6^2)
+    (w5/w6)^2. ``band_limiting_lowpass=False`` leaves H_l out.
+    """
     w1, w2, w3, w4, w5, w6 = (2.0 * math.pi * f for f in (F1_HZ, F2_HZ, F3_HZ, F4_HZ, F5_HZ, F6_HZ))
     num = [np.array([1.0, 0.0, 0.0]),                                   # H_h numerator s^2
            np.array([1.0 / w3, 1.0]),                                   # H_t numerator

@@ -1,31 +1,12 @@
 """Road (cam) profiles under the tyre: the paper's three test cases and ISO 8608 random roads.
 
 numpy only: every layer reads road specs and regenerates profiles without Drake; the Drake
-source that plays a profile is :func:`drake_systems.road.add_road_source`.
-
-The road is the cam displacement ``z_r`` under the tyre, up positive, in metres, starting from 0
-at t = 0 (the rig at static equilibrium) with zero velocity, so no case kicks the model with a
-velocity step. The cases (Section V of the paper):
-
-* ``harmonic``: 2 Hz, 2.75 cm peak-to-peak, ``z_r = w(t) * (H/2) sin(2 pi f t)`` with a half-cosine
-  ramp ``w`` over the first ``ramp_s`` (0.5 s, one period at 2 Hz); full amplitude afterwards.
-  Zero mean: the rig's cam excursion is centred on the equilibrium, so the static deflection
-  does not drift.
-* ``bump``: smoothed (1 - cos) bump, 2.75 cm high, 1.4 m long, crossed at 10 km/h; it starts at
-  ``start_s`` = 0.2 s and lasts 1.4 m / 2.78 m/s = 0.504 s, so it lies inside the paper's
-  0-1 s metric window (Table III) with the response settling after it.
-* ``sweep``: linear chirp 0 -> 2.5 Hz over 50 s, 2.75 cm peak-to-peak. The phase is the integral
-  of the instantaneous frequency, ``phi = 2 pi (f0 t + (f1 - f0) t^2 / (2 T))``; beyond T the
-  frequency stays at f1. At t = 0 the frequency is 0, so the start is smooth without a ramp.
-* ``iso8608:<class>``: ISO 8608 random road of class A..H at the class's geometric-mean
-  displacement PSD ``G_d(n) = G_d(n0) (n/n0)^-w`` (n0 = 0.1 cycles/m, waviness w = 2), spatial
-  frequencies 0.011..2.83 cycles/m (the standard's band), driven over at ``speed_m_s``
-  (default 10 m/s = 36 km/h: the band then maps to 0.11-28 Hz, covering body and wheel-hop
-  modes). Sinusoid superposition with deterministic amplitudes ``sqrt(2 G_d(n_k) dn)`` and
-  seeded uniform random phases, on a spatial grid of period ``L >= 1024 m``
-  (dn = 1/L; evaluated by an inverse real FFT). The profile is a function of distance only, so
-  one seed gives the same road for any duration up to L / speed. It is faded in with the same
-  half-cosine ramp (``ramp_s``) so it starts at 0 with zero velocity.
+source that plays a profile is :func:`drake_systems.road.add_road_source`. The road is the cam
+displacement ``z_r`` under the tyre, up positive, in metres, starting from 0 at t = 0 (the rig at
+static equilibrium) with zero velocity, so no case kicks the model with a velocity step.
+:class:`RoadSpec` is a case (``harmonic``, ``bump``, ``sweep``, ``iso8608:<class>``; each one's
+definition is in its docstring), :func:`parse_road` reads the ``--road`` text, :func:`road_at`
+evaluates a profile and its velocity at any times, :func:`road_profile` samples it.
 """
 
 from __future__ import annotations
@@ -60,7 +41,27 @@ class RoadSpec:
 
     ``height_m`` is the peak-to-peak amplitude of ``harmonic`` / ``sweep`` and the height of
     ``bump``; ``speed_m_s`` = None takes the case's default (10 km/h for the bump, 10 m/s for
-    ISO roads; unused by harmonic and sweep, which are time-domain cam motions).
+    ISO roads; unused by harmonic and sweep, which are time-domain cam motions). The cases
+    (Section V of the paper):
+
+    * ``harmonic``: 2 Hz, 2.75 cm peak-to-peak, ``z_r = w(t) (H/2) sin(2 pi f t)`` with a
+      half-cosine ramp ``w`` over the first ``ramp_s`` (0.5 s, one period at 2 Hz). Zero mean:
+      the rig's cam excursion is centred on the equilibrium, so the static deflection does not
+      drift.
+    * ``bump``: smoothed (1 - cos) bump, 2.75 cm high, 1.4 m long, crossed at 10 km/h; it starts
+      at ``start_s`` = 0.2 s and lasts 1.4 m / 2.78 m/s = 0.504 s, inside the paper's 0-1 s
+      metric window (Table III) with the response settling after it.
+    * ``sweep``: linear chirp 0 -> 2.5 Hz over 50 s, 2.75 cm peak-to-peak; the phase is the
+      integral of the instantaneous frequency, ``phi = 2 pi (f0 t + (f1 - f0) t^2 / (2 T))``,
+      beyond T the frequency stays at f1. The frequency is 0 at t = 0: no ramp needed.
+    * ``iso8608:<class>``: ISO 8608 random road of class A..H at the class's geometric-mean
+      displacement PSD ``G_d(n) = G_d(n0) (n/n0)^-w`` (n0 = 0.1 cycles/m, waviness w = 2),
+      spatial frequencies 0.011..2.83 cycles/m (the standard's band), driven over at
+      ``speed_m_s`` (default 10 m/s: the band maps to 0.11-28 Hz, body and wheel-hop modes).
+      Sinusoid superposition with deterministic amplitudes ``sqrt(2 G_d(n_k) dn)`` and seeded
+      uniform random phases on a spatial grid of period ``L >= 1024 m`` (dn = 1/L; an inverse
+      real FFT), a function of distance only, so one seed gives the same road for any duration
+      up to L / speed; faded in with the same half-cosine ramp (``ramp_s``).
     """
 
     kind: str = "harmonic"

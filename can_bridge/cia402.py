@@ -2,24 +2,14 @@
 
 Pure Python, no bus. The drive node feeds the controlword latched at each SYNC into
 :class:`Cia402StateMachine`, passes the latched targets through :class:`CommandGuard` (range and
-slew clamps, counted by reason) and ticks :class:`RpdoWatchdog` once per SYNC.
+slew clamps, counted by reason) and ticks :class:`RpdoWatchdog` once per SYNC. The modes of
+operation are :data:`MODE_TORQUE` (10) and :data:`MODE_POSITION` (8), the schema's values.
 
-State machine (CiA 402 Fig. "state machine", transition numbers as in the standard)::
-
-    NOT READY TO SWITCH ON --1--> SWITCH ON DISABLED --2 shutdown--> READY TO SWITCH ON
-    READY --3 switch on--> SWITCHED ON --4 enable operation--> OPERATION ENABLED
-    OPERATION ENABLED --5 disable operation--> SWITCHED ON --6 shutdown--> READY
-    OPERATION ENABLED --8 shutdown--> READY;  READY/SWITCHED ON/QUICK STOP --7/10/12 disable
-    voltage (or quick stop from READY/SWITCHED ON)--> SWITCH ON DISABLED
-    OPERATION ENABLED --11 quick stop--> QUICK STOP ACTIVE --16 enable operation--> OPERATION
-    ENABLED
-    any --13 fault--> FAULT REACTION ACTIVE --14--> FAULT --15 fault reset (bit 7 rising)-->
-    SWITCH ON DISABLED
-
-Quick stop here behaves like quick-stop option code 6 (0x605A): torque goes to zero and the drive
+Quick stop behaves like quick-stop option code 6 (0x605A): torque goes to zero and the drive
 stays in QUICK STOP ACTIVE. A quick stop the *drive* starts because the controller stopped
 talking (RPDO or SYNC timeout) refuses transition 16: the controller has to go through disable
 voltage and the full enabling sequence again, so a late or replayed RPDO cannot re-enable torque.
+The transitions, numbered as in the standard: :class:`Cia402StateMachine`.
 """
 
 from __future__ import annotations
@@ -139,6 +129,17 @@ class Cia402StateMachine:
     :meth:`apply_controlword` is called with the controlword latched at each SYNC; it returns the
     transition numbers taken. :meth:`quick_stop_fault` and :meth:`fault` are the drive's own
     reactions. Torque may be produced only in OPERATION ENABLED (:attr:`torque_enabled`).
+    The transitions (CiA 402 Fig. "state machine", numbered as in the standard)::
+
+        NOT READY TO SWITCH ON --1--> SWITCH ON DISABLED --2 shutdown--> READY TO SWITCH ON
+        READY --3 switch on--> SWITCHED ON --4 enable operation--> OPERATION ENABLED
+        OPERATION ENABLED --5 disable operation--> SWITCHED ON --6 shutdown--> READY
+        OPERATION ENABLED --8 shutdown--> READY;  READY/SWITCHED ON/QUICK STOP --7/10/12
+            disable voltage (or quick stop from READY/SWITCHED ON)--> SWITCH ON DISABLED
+        OPERATION ENABLED --11 quick stop--> QUICK STOP ACTIVE --16 enable operation-->
+            OPERATION ENABLED
+        any --13 fault--> FAULT REACTION ACTIVE --14--> FAULT --15 fault reset (bit 7 rising)-->
+            SWITCH ON DISABLED
     """
 
     def __init__(self) -> None:

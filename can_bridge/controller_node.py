@@ -1,33 +1,18 @@
 """The controller node: SYNC producer, NMT master, CiA 402 enabling sequence, the control law.
 
-One cycle per SYNC period: send SYNC, collect the TPDOs the drive (node 1: TPDO1, TPDO2) and rig
-I/O (node 2: TPDO1) send right after it, run the control law on them and send RPDO1 (controlword
-+ target) at once, so it is latched at the next SYNC (CiA 301: one period of command latency).
+One cycle per SYNC period: send SYNC, collect the TPDOs the drive (node 1) and rig I/O (node 2)
+send after it, run the :class:`ControlLaw` on them and send RPDO1 at once (latched at the next
+SYNC: one period of command latency). ``realtime`` timing: SYNC k at t0 + k * period, a SYNC
+later than half a period an overrun, lost slots skipped; ``lockstep``: SYNC k+1 as soon as cycle
+k is done (deterministic, as fast as the machine allows). The law is handed in (pals_cli builds
+the H-inf scheme, :class:`HinfLaw` around a :class:`SchemeStep`; :class:`DeflectionRateLaw` for
+protocol tests).
 
-Timing modes:
-
-* ``realtime``: SYNC k at t0 + k * period on ``time.perf_counter``. A SYNC sent later than half a
-  period after its slot counts as an overrun; slots lost entirely are skipped (re-anchored), never
-  sent in a burst.
-* ``lockstep``: SYNC k+1 goes out as soon as cycle k's TPDOs have arrived and RPDO1 is sent:
-  deterministic (the plant's time base is the SYNC count) and as fast as the machine allows.
-
-Safety: a heartbeat consumer watches nodes 1 and 2 (in lockstep on the wall clock and on the SYNC
-count, :class:`can_bridge.nmt.RunClock`: a node is lost when silent on both); TPDOs missing for
-``tpdo_timeout_periods`` consecutive cycles, a lost heartbeat, or the drive leaving OPERATION
-ENABLED on its own make the controller command quick stop with zero targets, log why, and return a
-non-zero exit code.
-
-Recovery: when the drive quick-stops on its communication deadline (EMCY 0x8130 / 0x8250, the
-statusword's warning bit) - right after this node itself sent a command late (more than
-``late_command_periods`` after the previous one: its own stall), or while it sent on time (the
-commands were late on the way) - the controller knows the cause and runs the enabling sequence
-again (quick stop active -> disable voltage -> ... -> operation enabled, the law reset), at most
-``max_recoveries_per_min`` times a minute; any other departure from OPERATION ENABLED (a
-controlword quick stop, a fault, NMT) still stops it. A
-bus-off (error frames from the controller's CAN controller) flushes the transmit queue, so no
-command computed before the outage is sent after it; the drive's own watchdog has quick-stopped it
-meanwhile, and the controller runs the enabling sequence again.
+Safety: a lost heartbeat, TPDOs missing for ``tpdo_timeout_periods`` cycles or the drive leaving
+OPERATION ENABLED on its own command quick stop and a non-zero exit code; a quick stop on the
+drive's communication deadline that this node's own lateness (or the bus) caused is recovered by
+the enabling sequence, at most ``max_recoveries_per_min`` a minute; bus-off flushes the transmit
+queue. Details: :class:`ControllerConfig`, docs/bridge.md.
 """
 
 from __future__ import annotations

@@ -1,35 +1,17 @@
 """Node 1 (CiA 402 servo drive) and node 2 (rig I/O) of the rig bus, around an injected plant.
 
 One :class:`DriveNode` answers for both node-IDs on one bus: NMT and heartbeats for each, the
-CiA 402 state machine of node 1, and the synchronous PDOs of both. CiA 301 timing, exactly:
+CiA 402 state machine of node 1, and the synchronous PDOs of both. CiA 301 timing: an RPDO
+received between SYNC k-1 and SYNC k is latched at SYNC k; at SYNC k the node sends the TPDOs
+with the plant's state at SYNC k, then steps the plant one SYNC period under the latched
+command, so a command computed from the TPDOs of SYNC k acts from SYNC k+1.
 
-* an RPDO (controlword + targets on RPDO1, mode on RPDO2) received between SYNC k-1 and SYNC k is
-  latched at SYNC k;
-* at SYNC k the node samples the plant - its state at SYNC k - and sends drive TPDO1, TPDO2 and
-  rig I/O TPDO1 right away, then steps the plant by one SYNC period with the command latched at
-  SYNC k. A command computed from the TPDOs of SYNC k therefore acts from SYNC k+1 on: one period
-  of command latency, as ``pals simulate`` models it (``drake_systems.hinf.DiscreteController``
-  leaves that delay to its caller).
-
-The plant is anything with ``step(dt_s, mode, target_torque_Nm, target_lss_angle_rad) -> {schema
-signal: value}`` (the Drake rig model ``drake_systems.stepper.RigStepper`` for ``pals bridge
-drive``; :class:`InertiaPlant` for protocol tests). Its time base is the SYNC count, not the wall
-clock: SYNC k is plant time k * period, which is what makes ``--lockstep`` deterministic.
-
-Safety (fault reaction): with operation enabled, no valid RPDO1 for ``rpdo_timeout_periods`` SYNC
-periods, or for ``sync_timeout_s`` of wall-clock time (the controller - the SYNC producer - is
-gone), makes the drive quick-stop (zero torque, statusword "quick stop active") and send EMCY.
-The wall-clock deadline counts only time during which the drive itself was running its loop:
-when the drive's own loop stalls (preempted, the whole machine paused, or a slow plant step)
-for longer than ``stall_allowance_s`` beyond its expected check interval, the excess is its
-*blind time* and is not
-held against the controller (the controller cannot have been seen while the drive was not
-looking; frames that arrived meanwhile are drained with their kernel timestamps first). A
-controller that really stops is still caught (N - 1/2) periods of the drive's running time after
-its last valid RPDO1, and at most ``resume_grace_periods`` after the drive's own stall ended (a
-drive that does not run cannot act sooner).
-Every latched target passes :class:`can_bridge.cia402.CommandGuard` (range + slew clamps); an
-RPDO1 with a target beyond 1.5x the limits (``REJECT_FACTOR``) is rejected whole and counted.
+The plant is a :class:`Plant` (``step(dt_s, mode, target_torque_Nm, target_lss_angle_rad) ->
+{schema signal: value}``): the rig model pals_cli hands it, or :class:`InertiaPlant` for protocol
+tests. Its time base is the SYNC count (SYNC k is plant time k * period), which makes
+``--lockstep`` deterministic. Every latched target passes :class:`can_bridge.cia402.CommandGuard`;
+an RPDO1 target beyond ``REJECT_FACTOR`` times the limits is rejected whole. The fault reaction
+(no valid RPDO1, the drive's own blind time not counted): :class:`DriveConfig`, docs/bridge.md.
 """
 
 from __future__ import annotations

@@ -1,26 +1,14 @@
 """What a real-time Linux gateway process does before its control loop, and inside it.
 
-* :func:`setup_realtime`: ``SCHED_FIFO`` priority (so that other load on the machine - the
-  logger, background traffic, other users' jobs - cannot delay a SYNC or a quick stop), optional
-  CPU affinity, and ``mlockall`` (no page fault of a swapped or not yet touched page inside a
-  cycle). Where the process may not do that (no root / CAP_SYS_NICE, no CAP_IPC_LOCK) it logs one
-  warning and runs with normal scheduling: the node still works, only with worse jitter.
-* :class:`CycleGc`: the cyclic garbage collector is disabled inside the loop and run by the loop
-  itself, at most once per ``every_s`` and only where the cycle has slack. ``gc.freeze`` after
-  start-up moves everything imported into the permanent generation, so the collections the loop
-  runs only scan what was allocated since (measured: a full collection of a freshly started node
-  takes ~33 ms, after the freeze ~0 ms).
+* :func:`setup_realtime`: ``SCHED_FIFO`` priority, optional CPU affinity and ``mlockall``; where
+  the process may not (no CAP_SYS_NICE / CAP_IPC_LOCK) one warning and normal scheduling.
+* :class:`CycleGc`: the cyclic garbage collector disabled inside the loop and run by the loop
+  itself in its slack, at most once per ``every_s``, after ``gc.freeze`` of the start-up objects.
 * :func:`wait_until`: sleep (in the bus's receive, so frames are still handled) to shortly before
-  a deadline, then poll without blocking up to it: a blocking wait's wake-up jitter (timer slack,
-  scheduler latency) is taken out of the SYNC instant.
+  a deadline, then poll up to it, taking a blocking wait's wake-up jitter out of the SYNC instant.
 
-Measured on the 2-core development VM (``bench/campaign.py``, README "Reliability"): the 6-95 ms
-stalls of the nodes were not garbage collection, logging or the receive path. A pinned
-``SCHED_FIFO`` probe that only sleeps 1 ms, one per vCPU, sees the same pauses at the same
-wall-clock instant on both vCPUs every 4-10 s: the virtual machine itself is paused. No guest
-setting removes those; the nodes tolerate them (the drive does not count its own blind time
-against the controller's deadline, the controller recovers from a quick stop its own stall caused)
-and count them.
+Why each, and what was measured on the development VM (its whole-machine pauses): docs/bridge.md,
+"Real time".
 """
 
 from __future__ import annotations

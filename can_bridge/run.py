@@ -1,23 +1,17 @@
-"""``pals bridge run``: drive, controller and gateway logger on one bus, started and stopped cleanly.
+"""``pals bridge run``: drive, controller and gateway logger on one bus, started, stopped cleanly.
 
-With a real inter-process bus (``socketcan``, ``udp_multicast``, any python-can interface) the
-three run as separate processes (``python -m pals_cli.main bridge drive|controller|log``), each
-writing a JSON summary; the logger starts first, then the drive, then the controller, and when
-the controller exits the drive and the logger get SIGINT and finalise their files. With
-``virtual`` (python-can's in-process bus) they run as threads of this process: same code, same
-frames, no second process.
-
-Output directory: ``bus.mcap`` (raw frames + decoded signals: ``pals report DIR/bus.mcap``),
-``bus.log`` (candump -L), ``startup.log``, ``drive.json``, ``controller.json``, ``logger.json``,
-``run.json``. The bus files start at the road's start, t = 0 as in ``pals simulate``: the SYNC
-after which the drive first reports OPERATION ENABLED (:class:`can_bridge.logger.RoadStartLogger`);
-``startup.log`` holds the frames before it (boot-up, NMT, the enabling sequence). With
-``--lockstep`` the time stamps are the controlled time (SYNC k at k periods), with
-``--realtime`` the receive times.
-
+On a real inter-process bus (``socketcan``, ``udp_multicast``, any python-can interface) the
+three run as processes (``python -m pals_cli.main bridge drive|controller|log``), each writing a
+JSON summary: logger first, then drive, then controller; when the controller exits the others
+get SIGINT and finalise their files. On ``virtual`` they run as threads of this process.
 The caller hands a run its plant and law (``plant_factory`` / ``law_factory``: pals_cli builds
 the rig model and the H-inf law); without them only the protocol-test parts run
 (:func:`protocol_plant`, :func:`protocol_law`).
+
+Output directory: ``bus.mcap``, ``bus.log`` (the bus from the road's start, t = 0 as in
+``pals simulate``), ``startup.log`` (the frames before it), ``drive.json``, ``controller.json``,
+``logger.json``, ``run.json``. Also the comparison with ``pals simulate``
+(:func:`controlled_topics`, :func:`sync_sampled_topics`, :func:`compare_metrics`).
 """
 
 from __future__ import annotations

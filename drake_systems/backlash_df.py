@@ -1,23 +1,13 @@
 """Backlash compensation factor epsilon(A/alpha) from the describing function (eqs. 26-30).
 
-numpy only (no pydrake): the CAN controller node applies 1/epsilon.
-
-With no torque offset (B = 0) and c_LSS neglected (eq. 28), the LSS-rocker joint with a gap of
-2*alpha transmits T_s = k_LSS * dz(theta_d), dz the dead zone of half width alpha, for the
-motor-load angle difference theta_d = A sin(w t). Its describing function divided by the shaft
-without backlash (eq. 29) is the standard dead-zone describing function
-
-    epsilon(r) = N_A / k_LSS = 1 - (2/pi) [asin(1/r) + (1/r) sqrt(1 - 1/r^2)],  r = A/alpha >= 1
-
-(0 for r <= 1). It gives epsilon = 0.641 at A/alpha = 3.5 and 0.700 at 4.2, the interval the paper
-derives from the current limits with eq. (30) -- not the paper's stated 0.5-0.7. The rig used the
-hand-tuned epsilon = 0.5 (Section V.A), which is ``Parameters.epsilon`` and the default of the
-position scheme; ``--set epsilon=0.67`` selects the describing-function value.
-
-:func:`epsilon_numeric` computes the same first harmonic by quadrature of the dead-zone output
-(a check of the closed form), :func:`epsilon_simulated` integrates the damped backlash model of
-eq. (10) itself (limited integrator with k_LSS/c_LSS) and returns the complex ratio of eq. (29),
-showing how little phase the backlash adds.
+numpy only (no pydrake). With no torque offset and c_LSS neglected (eq. 28) the LSS-rocker joint
+with a gap of 2 alpha is a dead zone, and eq. (29) is the standard dead-zone describing function
+epsilon(r) = 1 - (2/pi) [asin(1/r) + (1/r) sqrt(1 - 1/r^2)], r = A/alpha >= 1 (0 for r <= 1):
+:func:`epsilon_closed_form`. :func:`epsilon_numeric` is the same first harmonic by
+quadrature (a check of the closed form); :func:`epsilon_simulated` integrates the damped
+backlash model of eq. (10) and returns the complex ratio of eq. (29). What it gives against
+the paper's 0.5-0.7 and the rig's hand-tuned 0.5 (``Parameters.epsilon``): docs/control.md,
+"Backlash compensation".
 """
 
 from __future__ import annotations

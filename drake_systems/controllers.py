@@ -1,30 +1,17 @@
 """The torque and position schemes as Drake systems at the 200 Hz SYNC rate (Section IV, V).
 
-Registers ``"torque"`` and ``"position"`` in :data:`drake_systems.diagram.SCHEMES` on import.
+Registers ``"torque"`` and ``"position"`` in :data:`drake_systems.diagram.SCHEMES` on import
+(:func:`drake_systems.diagram.load_schemes` does it). :class:`HinfSchemeSystem` is a Python
+LeafSystem that runs only at the control rate (one periodic discrete update per SYNC); its law is
+:class:`drake_systems.hinf_law.SchemeLaw`, the numpy code the CAN controller node runs too.
 
-:class:`HinfSchemeSystem` is a Python LeafSystem that runs only at the control rate (one periodic
-discrete update per SYNC; python-callback cost ~10-30 us per call is irrelevant at 200 Hz). Its
-law is :class:`drake_systems.hinf_law.SchemeLaw`, the same numpy code the CAN controller node runs,
-so simulation and bridge agree by construction.
-
-Timing (CiA 301): at SYNC k (t = k/200 s, offset 0) the update samples
-y = [suspension_deflection_m, sprung_acceleration_m_s2] and stores the command computed from it
-in discrete state; the state output port holds it from t_k on. The scheme wiring connects that
-port to the drive through ``SchemeHandles.connect_drive_command(port, latency_periods=1)`` (a
-ZeroOrderHold at the SYNC instants), so the command computed at SYNC k takes effect at SYNC k+1.
-
-Position target interpolation (position scheme, ``interpolate_position=True``): a CiA 402 drive
-in cyclic synchronous position mode does not apply the 200 Hz target as a staircase; it
-interpolates linearly between the last two targets over each SYNC period (its own loops run at
-kHz rates). Fed the staircase, the modelled drive's position P (40 000 rpm/rad) turns every 5 ms
-step into a speed-reference jump and i_q pulses to ~7 A at every SYNC (measured: 2.6 A RMS of
-i_q in 150-500 Hz at the 2 Hz road; 107 W mean motoring power against 60 W with a 5 ms
-smoothing). So during [SYNC k+1, SYNC k+2) the drive target ramps from the command computed at
-SYNC k-1 to the one computed at SYNC k (reaching it at SYNC k+2: half a period more delay than
-the hold). Built from C++ primitives without drift: target = c_{k-1} + s(t) - s(t_{k+1}), s the
-integral of the held rate (c_k - c_{k-1})/T, re-anchored at every SYNC by a ZeroOrderHold.
-This belongs to the drive model; it lives here until the drive (and the CAN bridge's virtual
-drive) interpolate CSP targets themselves.
+Timing (CiA 301): at SYNC k (t = k/200 s) the update samples y = [suspension_deflection_m,
+sprung_acceleration_m_s2] and stores the command computed from it in discrete state, wired to
+the drive through ``SchemeHandles.connect_drive_command(port, latency_periods=1)`` (a
+ZeroOrderHold at the SYNC instants): the command computed at SYNC k acts from SYNC k+1. With
+``interpolate_position=True`` (position scheme) the drive target ramps linearly over each SYNC
+period, as a CiA 402 drive in cyclic synchronous position mode does (built from C++ primitives
+without drift); why, and what the staircase costs: docs/control.md, "Schemes".
 """
 
 from __future__ import annotations

@@ -2,30 +2,15 @@
 
 :func:`build_diagram` wires C++-evaluated systems only (SymbolicVectorSystems, primitives);
 Python runs only in a scheme's discrete controller (at 200 Hz) and between ``AdvanceTo`` slices.
-
-Loop structure (no algebraic loops): the continuous plant is one SymbolicVectorSystem ("plant":
-rig, shaft and drive, :func:`drake_systems.dynamics.make_plant_systems`) whose output is its
-state and the kinematics powers (no feedthrough); the "kinematics_inputs" Multiplexer adds the
-road and the drive command, and the "kinematics" AffineSystem turns that into the plant's input
-(the command, the rig's theta-only acceleration coefficients, three affine features); the log
-records the Multiplexer's output. With ``plant_engine="numba"`` (the passive scheme's default)
-"plant" is instead the same Expressions compiled (:mod:`drake_systems.compiled_plant`, a Python
-LeafSystem with the kinematics folded in, reading the road and command directly; "kinematics"
-then only feeds the bus). Measured (50 s passive sweep, one bench run): 24.0x vs 18.4x real time; the torque and
-position schemes run equally fast with either (their Python controllers dominate), so they
-keep the SymbolicVectorSystem. Signals that depend on inputs
-(sprung acceleration, tyre force, shaft torque) come from the stateless "plant_signals" system
-(on the bus), which only schemes and the stepper read.
+Its loop structure (no algebraic loops) and the plant engines: :func:`build_diagram`.
 
 Every logged/measured signal is one element of a named "bus" vector (``bus_names()``). One
-VectorLogSink logs the raw states and inputs (``RAW_NAMES``) at the log period and
-``BuiltDiagram.loggers[topic]`` is a :class:`TopicLog` view whose rows are exactly that topic's
-``signal_names`` in schema order, computed from the raw log after the run by the same equations in
-numpy (:func:`raw_to_bus`; a test checks them against the C++ bus at every sample). Schemes get
-measured signals from the C++ bus (:meth:`SchemeHandles.signal_port`, which adds the bus systems
-on first use) and command the
-drive through :meth:`SchemeHandles.connect_drive_command`, which inserts the CiA 301 one-SYNC latency (a ZeroOrderHold at the control period): a
-command a controller computes from the samples at SYNC k-1 takes effect at SYNC k.
+VectorLogSink logs the raw states and inputs (``RAW_NAMES``) and ``BuiltDiagram.loggers[topic]``
+is a :class:`TopicLog` view whose rows are that topic's ``signal_names`` in schema order, computed
+after the run by the same equations in numpy (:func:`raw_to_bus`; a test holds them to the C++
+bus). Schemes read measured signals from the C++ bus (:meth:`SchemeHandles.signal_port`) and
+command the drive through :meth:`SchemeHandles.connect_drive_command`, which inserts the CiA 301
+one-SYNC latency. The schemes: :data:`SCHEMES` and :func:`load_schemes`.
 """
 
 from __future__ import annotations
@@ -512,6 +497,19 @@ def build_diagram(
     ``plant_engine``: "symbolic" (the plant SymbolicVectorSystem) or "numba" (the same
     Expressions compiled, :mod:`drake_systems.compiled_plant`; :func:`add_plant_core`); None:
     ``PASSIVE_PLANT_ENGINE`` for the passive scheme, else ``DEFAULT_PLANT_ENGINE``.
+
+    Loop structure (no algebraic loops): the continuous plant is one SymbolicVectorSystem
+    ("plant": rig, shaft and drive, :func:`drake_systems.dynamics.make_plant_systems`) whose
+    output is its state and the kinematics powers (no feedthrough); the "kinematics_inputs"
+    Multiplexer adds the road and the drive command, and the "kinematics" AffineSystem turns
+    that into the plant's input (the command, the rig's theta-only acceleration coefficients,
+    three affine features); the log records the Multiplexer's output. With ``"numba"`` "plant"
+    is the same Expressions compiled (a Python LeafSystem with the kinematics folded in, reading
+    the road and command directly; "kinematics" then only feeds the bus): faster for the
+    passive scheme, equally fast for the torque and position schemes, whose Python controllers
+    dominate (docs/performance.md), so they keep the SymbolicVectorSystem. Signals that depend
+    on inputs (sprung acceleration, tyre force, shaft torque) come from the stateless
+    "plant_signals" system (on the bus), which only schemes and the stepper read.
     """
     from pydrake.systems.framework import DiagramBuilder
     from pydrake.systems.primitives import VectorLogSink

@@ -1,23 +1,14 @@
 """Planar kinematics of the PALS corner: double wishbone + rocker-pushrod four-bar + strut.
 
 No pydrake import here: the same formulas are evaluated with numpy (``NUMPY_OPS``) for the
-design checks, the scipy reference model and the position controller's beta(dl_s) on a gateway,
-and with ``pydrake.symbolic`` (``drake_systems.symbolic_ops.SYMBOLIC_OPS``) to build the C++
-evaluated Drake plant.
+design checks, the scipy reference model and the position controller's beta(dl_s), and with
+``pydrake.symbolic`` (``drake_systems.symbolic_ops.SYMBOLIC_OPS``) to build the Drake plant.
 
 Body frame (moves with the sprung mass): y lateral outboard, z up, lower-wishbone pivot A at the
-origin. The only degree of freedom of the corner relative to the body is the lower-wishbone angle
-theta_LW (counter-clockwise from +y, i.e. wheel up = theta_LW up):
-
-* wheel centre W = A + L_w (cos th, sin th): the upper and lower wishbones form a parallelogram,
-  so the upright translates; W moves on an arc, hence the lateral scrub y_W - y_W0.
-* strut/pushrod lower mount E = A + r_E (cos th, sin th); strut G-E with G fixed on the body;
-* rocker K-J with K (LSS axis) fixed on the body, |K-J| = l_RC; pushrod J-E with |J-E| = l_PR.
-  J is the intersection of circle(K, l_RC) and circle(E, l_PR) on the branch with the pushrod to
-  the left of K->E (the assembly of the design point).
-
-Suspension deflection l_s = z_u - z_s = z_W + const (compression positive); eq. (12):
-beta1 = d theta_RC/d theta_LW, beta2 = d l_s/d theta_LW, beta3 = d l_SD/d theta_LW.
+origin; the corner's one degree of freedom is the lower-wishbone angle theta_LW
+(counter-clockwise from +y: wheel up = theta_LW up). The points and the assembly branch:
+:class:`Geometry`. Suspension deflection l_s = z_u - z_s = z_W + const (compression positive);
+eq. (12): beta1 = d theta_RC/d theta_LW, beta2 = d l_s/d theta_LW, beta3 = d l_SD/d theta_LW.
 """
 
 from __future__ import annotations
@@ -57,7 +48,18 @@ class Kinematics:
 
 
 class Geometry:
-    """Kinematics and eq. (12)-(20) equivalents from the hard points in :class:`Parameters`."""
+    """Kinematics and eq. (12)-(20) equivalents from the hard points in :class:`Parameters`.
+
+    In the body frame, at the lower-wishbone angle th = theta_LW:
+
+    * wheel centre W = A + L_w (cos th, sin th): the upper and lower wishbones form a
+      parallelogram, so the upright translates; W moves on an arc, hence the lateral scrub
+      y_W - y_W0;
+    * strut/pushrod lower mount E = A + r_E (cos th, sin th); strut G-E with G fixed on the body;
+    * rocker K-J with K (LSS axis) fixed on the body, |K-J| = l_RC; pushrod J-E with
+      |J-E| = l_PR. J is the intersection of circle(K, l_RC) and circle(E, l_PR) on the branch
+      with the pushrod to the left of K->E (the assembly of the design point).
+    """
 
     def __init__(self, p: Parameters):
         self.p = p

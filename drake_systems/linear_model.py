@@ -1,37 +1,18 @@
 """Elastic linear equivalent model of the PALS quarter car (Section III, eqs. 13-22).
 
-numpy / python-control only (no pydrake): the CAN bridge's controller node builds the H-inf
-controller from this model on a gateway without Drake.
-
+numpy / python-control only (no pydrake): the H-inf synthesis runs on a gateway without Drake.
 Sign conventions (``analysis/schema.py``): z up positive from static equilibrium; suspension
-deflection l_s = z_u - z_s (compression positive); tyre deflection l_t = z_r - z_u (compression
-positive). State, outputs and inputs of eq. (22)::
+deflection l_s = z_u - z_s and tyre deflection l_t = z_r - z_u (compression positive). State,
+outputs and inputs of eq. (22)::
 
     x = [zdot_s (m/s), zdot_u (m/s), dl_s (m), dl_t (m)]
-    y = [zdot_s (m/s), dl_s (m), dl_t (m), zddot_s (m/s^2)]      (zddot_s added: the H-inf objective)
-    u = [zdot_r (m/s), dl_TOR (m)]            with dl_TOR = dl_LSS - dl_s (eq. 22)
+    y = [zdot_s (m/s), dl_s (m), dl_t (m), zddot_s (m/s^2)]    (zddot_s: the H-inf objective)
+    u = [zdot_r (m/s), dl_TOR (m)]          with dl_TOR = dl_LSS - dl_s (eq. 22)
 
-Forces. A compressed strut (dl_s > 0) pushes the masses apart: +F_SD on m_s, -F_SD on m_u. The
-linear equivalent actuator of length l_LSS in series with the spring k_LSS^eq (eq. 13, 18) pulls
-the masses together when dl_LSS > dl_s (it "wants" more compression): -k_LSS^eq*dl_TOR on m_s,
-+k_LSS^eq*dl_TOR on m_u. A compressed tyre pushes the wheel up. So::
-
-    m_s zddot_s =  k_SD^eq dl_s + c_SD^eq dl_s' - k_LSS^eq dl_TOR
-    m_u zddot_u = -k_SD^eq dl_s - c_SD^eq dl_s' + k_LSS^eq dl_TOR + k_t dl_t + c_t dl_t'
-
-The sprung equation is eq. (21) rewritten with dl_LSS = dl_s + dl_TOR:
-(k_LSS + k_SD) dl_s - k_LSS dl_LSS = k_SD dl_s - k_LSS dl_TOR. The paper's unsprung equation
-reads (k_LSS - k_SD) dl_s + k_LSS dl_LSS, i.e. +k_LSS (dl_s + dl_LSS): the suspension force on m_u
-would then not be the negative of the one on m_s (Newton's third law fails, and the LSS spring
-would act even with zero twist). The consistent form, used here, is
--(k_LSS + k_SD) dl_s - c_SD dl_s' + k_LSS dl_LSS.
-
-Torque variant (torque scheme): the input is the rocker torque T_RC [N*m] that the LSS applies to
-the rocker. By virtual work (eq. 16-18) it acts on the suspension as the generalized force
-F = T_RC * beta1/beta2 [N] in the l_s coordinate (positive: towards compression), i.e. exactly
-where k_LSS^eq*dl_TOR acts in the position model. Hence T_RC = k_LSS (beta1/beta2) dl_TOR is the
-static map between the two inputs (the shaft twist theta_LSS - theta_RC = (beta1/beta2) dl_TOR,
-eq. 11, 19).
+:func:`model` gives it for either scheme: the torque scheme's input is the rocker torque T_RC
+[N*m], acting as F = T_RC beta1/beta2 [N] in the l_s coordinate. The force balance and the
+correction of the paper's unsprung equation (Newton's third law): docs/control.md, "Linear
+equivalent model".
 """
 
 from __future__ import annotations

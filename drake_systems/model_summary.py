@@ -1,22 +1,13 @@
 """What ``pals model`` reports: parameters, geometry equivalents and natural frequencies.
 
-numpy only (no pydrake): the summary is plain linear algebra on :class:`Parameters` and
-:class:`Geometry`, so it runs on a gateway without Drake.
-
-Natural frequencies are those of the linearised passive quarter car at static equilibrium:
-
-* the 2-DOF model (z_s, z_u) with the strut's equivalents k_SD^eq (eq. 14) and c_SD^eq
-  (eq. 15) between the masses and the tyre k_t, c_t under the wheel (eq. 21 with the LSS
-  disengaged: in the passive scheme the drive holds zero torque and the backlash gap is open
-  at rest, so the actuator adds no stiffness);
-* the shaft-motor mode sqrt(k_LSS / J_m) (motor-side inertia on the LSS spring with the rocker
-  held, eqs. 5-6);
-* for reference, the 3-DOF model (z_s, z_u, theta_LSS) with the backlash closed, in which the
-  motor-side inertia hangs on k_LSS off the rocker (theta_RC = (beta1/beta2) * l_s, eq. 11, 20)
-  and the rocker inertia J_l acts as an inerter (beta1/beta2)^2 * J_l between the masses.
-
-Undamped frequencies are sqrt(eig(M^-1 K)) / 2 pi; damping ratios come from the eigenvalues of
-the damped first-order system (zeta = -Re(lambda) / |lambda|).
+numpy only (no pydrake): plain linear algebra on :class:`Parameters` and :class:`Geometry`, so it
+runs on a gateway without Drake. Natural frequencies are those of the linearised passive quarter
+car at static equilibrium: the 2-DOF model (z_s, z_u) with the strut's equivalents (eqs. 14, 15)
+and the tyre, the LSS disengaged (the passive drive holds zero torque, the backlash gap is open at
+rest); the shaft-motor mode sqrt(k_LSS / J_m) with the rocker held (eqs. 5-6); and, for
+reference, the 3-DOF model (z_s, z_u, theta_LSS) with the backlash closed, the rocker inertia
+acting as an inerter (beta1/beta2)^2 J_l between the masses (eqs. 11, 20). Undamped frequencies
+are sqrt(eig(M^-1 K)) / 2 pi; damping ratios -Re(lambda) / |lambda| of the damped system.
 """
 
 from __future__ import annotations
