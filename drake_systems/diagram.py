@@ -648,19 +648,23 @@ def simulate(
     for name, sink in built.loggers.items():
         data = sink.FindLog(context)
         out[name] = (np.array(data.sample_times()), np.array(data.data()).T)
-    _check_kinematics_range(built, out)
+    check_kinematics_range(built.params, out)
     return out
 
 
-def _check_kinematics_range(built: BuiltDiagram, out) -> None:
-    """Warn when theta_LW left the range the four-bar polynomials were fitted on."""
+def check_kinematics_range(params: Parameters, topics) -> None:
+    """Warn when theta_LW left the range the four-bar polynomials were fitted on.
+
+    ``topics``: {topic name: (times [s], rows of the topic's signals)}, as :func:`simulate`
+    returns them; only "/rig/suspension" is read.
+    """
     from drake_systems.rig import KINEMATICS_RANGE_RAD
 
     topic = TOPICS_BY_NAME["/rig/suspension"]
-    if "/rig/suspension" not in out or not len(out["/rig/suspension"][0]):
+    if "/rig/suspension" not in topics or not len(topics["/rig/suspension"][0]):
         return
-    theta = out["/rig/suspension"][1][:, topic.signal_names.index("lower_wishbone_angle_rad")]
-    lo, hi = (built.params.wishbone_angle_eq_rad + r for r in KINEMATICS_RANGE_RAD)
+    theta = topics["/rig/suspension"][1][:, topic.signal_names.index("lower_wishbone_angle_rad")]
+    lo, hi = (params.wishbone_angle_eq_rad + r for r in KINEMATICS_RANGE_RAD)
     if theta.min() < lo or theta.max() > hi:
         log.warning(
             "theta_LW reached [%.3f, %.3f] rad, outside the kinematics fit [%.3f, %.3f] rad: "
@@ -670,3 +674,9 @@ def _check_kinematics_range(built: BuiltDiagram, out) -> None:
             lo,
             hi,
         )
+
+
+def _check_kinematics_range(built, out) -> None:
+    """The old name of :func:`check_kinematics_range` (takes anything with ``.params``), still
+    called by drake_systems.fast_engine and tests/test_diagram.py; goes when they call that."""
+    check_kinematics_range(built.params, out)
