@@ -35,7 +35,8 @@ import numpy as np
 import pydrake.symbolic as sym
 
 from analysis.errors import PalsError
-from drake_systems.parameters import Parameters
+from analysis.parameters import Parameters
+from drake_systems.engine_params import entry_point
 
 log = logging.getLogger(__name__)
 
@@ -54,10 +55,15 @@ class UnsupportedExpression(PalsError):
 
 
 class _Translator:
-    """Expressions -> straight-line Python statements, one temporary per distinct sub-expression."""
+    """Expressions -> straight-line Python statements, one temporary per distinct sub-expression.
 
-    def __init__(self, names: dict[int, str]):
+    ``hoist`` (a :class:`Hoisted`): sub-expressions of parameter Variables only are not computed
+    in the function but once per parameter set, in the generated ``derive(q)``, and read as
+    ``q[k]``; a sum's or product's parameter-only terms or factors are gathered into one."""
+
+    def __init__(self, names: dict[int, str], hoist: "Hoisted | None" = None):
         self.names = names  # Variable id -> Python expression (e.g. "x[3]")
+        self.hoist = hoist
         self.lines: list[str] = []
         self._memo: dict[str, str] = {}
 
@@ -68,6 +74,9 @@ class _Translator:
         self._memo[key] = name
         self.lines.append(f"    {name} = {code}")
         return name
+
+    def _parameter_only(self, e) -> bool:
+        return self.hoist is not None and self.hoist.covers(e)
 
     def expr(self, e) -> str:
         if isinstance(e, sym.Variable):
@@ -82,18 +91,35 @@ class _Translator:
             if var.get_id() not in self.names:
                 raise UnsupportedExpression(f"variable {var.get_name()!r} is not a state or input of the plant")
             return self.names[var.get_id()]
+        if self._parameter_only(e):
+            return self.hoist.expr(e)
         key = e.to_string()
         if key in self._memo:
             return self._memo[key]
         _, args = e.Unapply()
         if kind == _K.Add:  # c0 + sum of terms (Unapply: the constant, then the terms)
-            parts = [self.expr(a) for a in args[1:]]
             c0 = float(args[0])
-            code = " + ".join(([repr(c0)] if c0 != 0.0 else []) + parts)
+            terms = list(args[1:])
+            fixed = [a for a in terms if self._parameter_only(a)]
+            if fixed:  # c0 + the parameter-only terms: one value of derive()
+                terms = [a for a in terms if not self._parameter_only(a)]
+                parts = [self.hoist.expr(sum(fixed, sym.Expression(c0)))] + [self.expr(a) for a in terms]
+            else:
+                parts = ([repr(c0)] if c0 != 0.0 else []) + [self.expr(a) for a in terms]
+            code = " + ".join(parts)
         elif kind == _K.Mul:  # c * prod of factors
-            parts = [self.expr(a) for a in args[1:]]
             c = float(args[0])
-            code = " * ".join(([repr(c)] if c != 1.0 else []) + parts)
+            factors = list(args[1:])
+            fixed = [a for a in factors if self._parameter_only(a)]
+            if fixed:
+                factors = [a for a in factors if not self._parameter_only(a)]
+                prod = sym.Expression(c)
+                for a in fixed:
+                    prod = prod * a
+                parts = [self.hoist.expr(prod)] + [self.expr(a) for a in factors]
+            else:
+                parts = ([repr(c)] if c != 1.0 else []) + [self.expr(a) for a in factors]
+            code = " * ".join(parts)
         elif kind == _K.Div:
             code = f"{self.expr(args[0])} / {self.expr(args[1])}"
         elif kind == _K.Pow:
@@ -143,19 +169,72 @@ class _Translator:
         raise UnsupportedExpression(f"formula kind {kind} is not supported by the numba plant translator")
 
 
-def translate(exprs: Sequence, variables: Sequence[tuple[object, str]], targets: Sequence[str]) -> list[str]:
-    """Statements assigning ``targets[i] = exprs[i]``; ``variables``: (Variable, Python name)."""
-    tr = _Translator({v.get_id(): name for v, name in variables})
+class Hoisted:
+    """The parameter-only values of a generated module: ``q[k]`` for k >= the base values,
+    computed by one ``derive(q)`` function (:meth:`source`) from the base values ``q[i]``
+    (``variables``: (Variable, base index))."""
+
+    def __init__(self, variables: Sequence[tuple[object, int]]):
+        self.ids = {v.get_id() for v, _ in variables}
+        self.n_base = len(variables)
+        self._tr = _Translator({v.get_id(): f"q[{i}]" for v, i in variables})
+        self._next = self.n_base
+        self._memo: dict[str, str] = {}
+
+    def covers(self, e) -> bool:
+        """Whether ``e`` reads parameter Variables only (and is not a constant)."""
+        if not isinstance(e, sym.Expression):
+            return False
+        variables = e.GetVariables()
+        return variables.size() > 0 and all(v.get_id() in self.ids for v in variables)
+
+    def expr(self, e) -> str:
+        if e.get_kind() == _K.Var:
+            return self._tr.expr(e)
+        key = e.to_string()
+        if key not in self._memo:
+            code = self._tr.expr(e)
+            name = f"q[{self._next}]"
+            self._next += 1
+            self._tr.lines.append(f"    {name} = {code}")
+            self._memo[key] = name
+        return self._memo[key]
+
+    @property
+    def n_q(self) -> int:
+        return self._next
+
+    def source(self) -> str:
+        """``derive(q)``, plain Python (once a parameter set: compiling it would cost more);
+        q a float64 numpy array, so a division by zero is inf as in the compiled code."""
+        return ("\n\ndef derive(q):\n" + "\n".join(self._tr.lines or ["    pass"]) + "\n")
+
+
+def translate(exprs: Sequence, variables: Sequence[tuple[object, str]], targets: Sequence[str],
+              hoist: Hoisted | None = None) -> list[str]:
+    """Statements assigning ``targets[i] = exprs[i]``; ``variables``: (Variable, Python name);
+    ``hoist``: parameter Variables and where their parameter-only values go."""
+    tr = _Translator({v.get_id(): name for v, name in variables}, hoist)
+    if hoist is not None:
+        tr.names.update(hoist._tr.names)
     values = [tr.expr(e) for e in exprs]
     return tr.lines + [f"    {t} = {v}" for t, v in zip(targets, values)]
 
 
-def _affine_lines(d: np.ndarray, y0: np.ndarray, inputs: Sequence[str], targets: Sequence[str]) -> list[str]:
-    """targets = D @ inputs + y0, nonzero entries only (the AffineSystem's matrices, exactly)."""
+def affine_lines(d: np.ndarray, y0: np.ndarray, inputs: Sequence[str], targets: Sequence[str],
+                 entry=None) -> list[str]:
+    """targets = D @ inputs + y0, nonzero entries of D only (an AffineSystem's matrices). The
+    numbers are written out, or with ``entry(i, j)`` / ``entry(i, None)`` (Python names of
+    D[i, j] / y0[i], e.g. elements of a parameter vector) read at run time."""
     lines = []
     for row, (target, c0) in enumerate(zip(targets, y0)):
-        terms = [f"{float(d[row, j])!r} * {inputs[j]}" for j in np.flatnonzero(d[row])]
-        lines.append(f"    {target} = " + " + ".join(([repr(float(c0))] if c0 != 0.0 or not terms else []) + terms))
+        if entry is None:
+            terms = [f"{float(d[row, j])!r} * {inputs[j]}" for j in np.flatnonzero(d[row])]
+            head = [repr(float(c0))] if c0 != 0.0 or not terms else []
+        else:
+            terms = [f"{entry(row, j)} * {inputs[j]}" for j in np.flatnonzero(d[row])]
+            head = [entry(row, None)]
+        lines.append(f"    {target} = " + " + ".join(head + terms))
     return lines
 
 
@@ -181,7 +260,7 @@ def plant_source(params: Parameters, command: Sequence[float] | None = None) -> 
     if command is not None:
         assert not np.any(d[:, n_out + len(ROAD_NAMES):]), "a constant command must not feed the kinematics"
     unames = [f"u{i}" for i in range(len(u))]
-    lines += _affine_lines(d, y0, kin_in, unames)
+    lines += affine_lines(d, y0, kin_in, unames)
     lines += translate(dynamics, list(zip(x, xnames)) + list(zip(u, unames)), [f"xdot[{i}]" for i in range(n_x)])
     body = "\n".join(lines)
     src = (
@@ -237,17 +316,6 @@ def compiled_plant(params: Parameters, command: tuple[float, ...] | None = None)
     return module, layout
 
 
-def _entry_point(dispatcher):
-    """The compiled function's CPython wrapper for its one signature (C-contiguous float64
-    vectors): skips the dispatcher's argument typing (~1 us a call here); the dispatcher if that
-    is not available (another numba)."""
-    try:
-        (sig,) = dispatcher.signatures
-        return dispatcher.overloads[sig].entry_point
-    except (AttributeError, KeyError, ValueError):
-        return dispatcher
-
-
 def make_compiled_plant(params: Parameters, command: Sequence[float] | None = None):
     """A LeafSystem "plant" like the SymbolicVectorSystem's, with the kinematics folded in.
 
@@ -260,7 +328,7 @@ def make_compiled_plant(params: Parameters, command: Sequence[float] | None = No
 
     module, layout = compiled_plant(params, None if command is None else tuple(float(c) for c in command))
     n_x, n_out, n_cmd = layout["n_state"], layout["n_output"], layout["n_command"]
-    fn, output_fn = _entry_point(module.plant), _entry_point(module.output)
+    fn, output_fn = entry_point(module.plant), entry_point(module.output)
 
     class CompiledPlant(LeafSystem):
         def __init__(self):

@@ -37,10 +37,10 @@ import logging
 import numpy as np
 
 from analysis.errors import PalsError
-from drake_systems.compiled_plant import _affine_lines, _entry_point, load_generated, plant_source, translate
+from analysis.parameters import Parameters
 from drake_systems.diagram import DEFAULT_MAX_STEP_S, bus_names
 from drake_systems.drive import MODE_TORQUE
-from drake_systems.parameters import Parameters
+from drake_systems.engine_params import entry_point
 
 log = logging.getLogger(__name__)
 
@@ -51,6 +51,8 @@ DEFAULT_RTOL = 1e-6
 DEFAULT_ATOL = 1e-9
 #: Road samples [s] (as ``add_road_source``'s default)
 ROAD_DT_S = 1e-3
+#: The bus signals a scheme's law samples at every SYNC (``measure`` of the generated module)
+MEASURED = ("suspension_deflection_m", "sprung_acceleration_m_s2")
 
 # The road and the integrator, appended to the plant's generated module: they call plant() as
 # a module global (a jitted function passed as an argument would defeat numba's on-disk cache).
@@ -104,12 +106,12 @@ DP_E = np.array([71.0 / 57600.0, 0.0, -71.0 / 16695.0, 71.0 / 1920.0, -17253.0 /
 
 
 @numba.njit(cache=True, fastmath=False, error_model="numpy")
-def advance(x, t, t_end, command, slope, road_dt, road_z, road_zd, h, rtol, atol, h_max, k, xs, y, r, c,
-            stats):
+def advance(x, t, t_end, command, slope, q, road_dt, road_z, road_zd, h, rtol, atol, h_max, k, xs, y, r,
+            c, stats):
     """Dormand-Prince 5(4) from t to t_end; x is updated in place.
 
     The command is held, except its target LSS angle command[2], which ramps at ``slope``
-    [rad/s] from its value at t (CSP interpolation; 0: held). k: (7, n) stage derivatives, xs:
+    [rad/s] from its value at t (CSP interpolation; 0: held). q: the parameter vector. k: (7, n) stage derivatives, xs:
     (n,) stage state (at the end of a step: the 5th-order solution), y: plant output scratch, r:
     road (2,), c: (3,) command of a stage, stats: [steps, rejected steps, derivative
     evaluations] (accumulated). Returns the step size to start the next call with, or -1.0 when
@@ -122,7 +124,7 @@ def advance(x, t, t_end, command, slope, road_dt, road_z, road_zd, h, rtol, atol
     c[1] = command[1]
     c[2] = a0
     road_eval(t, road_dt, road_z, road_zd, r)
-    plant(x, r, c, k[0], y)
+    plant(x, r, c, q, k[0], y)
     stats[2] += 1
     if h <= 0.0:
         h = 1e-4
@@ -145,7 +147,7 @@ def advance(x, t, t_end, command, slope, road_dt, road_z, road_zd, h, rtol, atol
             if s < 6:  # stage 6 is at t + h, as stage 5: the same road
                 road_eval(ts, road_dt, road_z, road_zd, r)
             c[2] = a0 + slope * (ts - t0)
-            plant(xs, r, c, k[s], y)
+            plant(xs, r, c, q, k[s], y)
         stats[2] += 6
         err2 = 0.0
         for i in range(n):
@@ -177,61 +179,191 @@ def advance(x, t, t_end, command, slope, road_dt, road_z, road_zd, h, rtol, atol
 '''
 
 
-def stepper_source(params: Parameters) -> tuple[str, dict]:
-    """(module source, layout): ``plant``/``output`` of :func:`compiled_plant.plant_source`
-    (command as an input), ``bus(x, road, command, y, out)`` (every ``bus_names()`` signal, the
-    Diagram's "plant_signals" system with its input wiring folded in), ``road_eval`` and
-    ``advance``."""
-    from drake_systems.dynamics import (
-        DRIVE_COMMAND_NAMES, ROAD_NAMES, make_plant_systems, plant_expressions, plant_model,
-        plant_signal_expressions,
-    )
+def symbolic_plant(view, with_kinematics: bool = False):
+    """(state Variables, input Variables, ``PlantModel.evaluate`` with SYMBOLIC_OPS) of the
+    plant at a :class:`engine_params.SymbolicParameters` view, the command an input: the wiring
+    of ``dynamics.plant_expressions`` / ``plant_signal_expressions`` (inputs
+    ``plant_system_input_names``, + ``ROAD_NAMES`` and ``KINEMATICS_OUTPUTS`` with
+    ``with_kinematics``), whose check that the Expressions read states and inputs only would
+    reject the parameter Variables."""
+    import pydrake.symbolic as sym
 
-    src, layout = plant_source(params, None)
-    n_x, n_out = layout["n_state"], layout["n_output"]
-    # the bus system's input wiring of diagram.add_bus: [state, kinematics AffineSystem output
-    # (the plant's input), road, kinematics outputs (an AffineSystem of the plant's output)]
-    _, kinematics = make_plant_systems(params, None)
-    d, y0 = np.asarray(kinematics.D()), np.asarray(kinematics.y0())
-    dk, yk = plant_model(params).rig.kinematics_matrix()
+    from drake_systems.dynamics import (
+        DRIVE_COMMAND_NAMES, PLANT_STATE_NAMES, ROAD_NAMES, plant_coefficient_names, plant_model,
+        plant_system_input_names,
+    )
+    from drake_systems.rig import KINEMATICS_OUTPUTS
+    from drake_systems.symbolic_ops import SYMBOLIC_OPS
+
+    head = plant_system_input_names(view, None)
+    names = head + ((ROAD_NAMES + KINEMATICS_OUTPUTS) if with_kinematics else ())
+    x = [sym.Variable(n) for n in PLANT_STATE_NAMES]
+    u = [sym.Variable(n) for n in names]
+    v = dict(zip(names, u))
+    coef = {n: v[n] for n in plant_coefficient_names(view)}
+    kin = [v[n] for n in KINEMATICS_OUTPUTS] if with_kinematics else [0.0, coef["beta1_rad_per_rad"], 0.0, 0.0, 0.0]
+    road = [v[n] for n in ROAD_NAMES] if with_kinematics else [0.0, 0.0]
+    cmd = [v[n] for n in DRIVE_COMMAND_NAMES]
+    return x, u, plant_model(view).evaluate(x, road + cmd, SYMBOLIC_OPS, kin=kin, coef=coef)
+
+
+_NJIT = "\n\n@numba.njit(cache=True, fastmath=False, error_model=\"numpy\")\n"
+
+
+def stepper_source(params: Parameters, extra=None) -> tuple[str, dict]:
+    """(module source, layout) of the engine for ``params``' structure, its parameters read at
+    run time from the vector ``q`` (:mod:`drake_systems.engine_params`): ``derive(q)``,
+    ``plant(x, road, command, q, xdot, y)``, ``output(x, q, y)``, ``bus(x, road, command, q, y,
+    out)`` (every ``bus_names()`` signal: the Diagram's "plant_signals" system with its input
+    wiring folded in), ``road_eval`` and ``advance``. ``extra(view)``: more functions, a list
+    of (``def`` line, Expressions, [(Variable, name)], targets), translated alike.
+
+    layout: "n_state", "n_output", "n_work" (the size of ``y``: the output, then the loops'
+    sums), "n_road", "n_command", "n_bus", "q_names" (the base values), "n_q"."""
+    from drake_systems.compiled_plant import Hoisted, affine_lines, translate
+    from drake_systems.dynamics import DRIVE_COMMAND_NAMES, ROAD_NAMES, plant_system_input_names
+    from drake_systems.engine_params import base_values, engine_matrices, symbolic_view
+    from drake_systems.rig import KINEMATICS_OUTPUTS
+    from drake_systems.symbolic_ops import SYMBOLIC_OPS, expression_vector, fold_constants
+
+    view, model = symbolic_view(params)
+    x, u, ev = symbolic_plant(view)
+    dynamics = [fold_constants(e) for e in expression_vector(ev["derivatives"])]
+    powers = [fold_constants(e) for e in expression_vector(model.rig.powers(x[1], SYMBOLIC_OPS))]
+    output = list(expression_vector(list(x) + powers))
     names = list(bus_names())
     names[names.index("drive_rocker_torque_input_Nm")] = "rocker_torque_Nm"  # as add_bus
-    inputs, exprs = plant_signal_expressions(params, names, None)
-    x_vars, u_vars = inputs[:n_x], inputs[n_x:]
+    xb, ub, evb = symbolic_plant(view, with_kinematics=True)
+    values = dict(evb)
+    values.update(zip(plant_system_input_names(view, None) + ROAD_NAMES + KINEMATICS_OUTPUTS, ub))
+    signals = [fold_constants(values[n]) for n in names]
+    extra_functions = extra(view) if extra is not None else []
+
+    # the matrices are numbers of the parameter set, read from q (their sparsity is structure)
+    matrices = engine_matrices(params)
+    (d, y0, d_mask), (dk, yk, dk_mask) = matrices["kin"], matrices["kout"]
+    n_x, n_out = len(x), len(output)
+    n_pw = n_out - n_x
+    # the matrices' power columns (the kinematics polynomials: dense) as loops over one block of
+    # q each (numba's compile time grows with every statement, most with every array read); the
+    # other entries (features, command pass-through) written out. Block names come first in q.
+    kin_power = [i for i in range(d.shape[0]) if d_mask[i, n_x:n_out].all()]
+    blocks = {"kin": (kin_power, n_x), "kout": (list(range(dk.shape[0])), 0)}
+    for name, (rows, col0) in blocks.items():
+        for i in rows:
+            for j in range(col0, col0 + n_pw):
+                view.variable(f"{name}:{i}:{j}")
+    for name, (m, m0, mask) in matrices.items():
+        rows, col0 = blocks[name]
+        for i, j in zip(*np.nonzero(mask)):
+            if not (i in rows and col0 <= j < col0 + n_pw):
+                view.variable(f"{name}:{i}:{j}")
+        for i in range(len(m0)):
+            view.variable(f"{name}0:{i}")
+    q_names = list(view.variables)
+    index = {n: i for i, n in enumerate(q_names)}
+    hoist = Hoisted([(v, index[n]) for n, v in view.variables.items()])
+    available = base_values(params)
+    missing = [n for n in q_names if n not in available]
+    assert not missing, f"base values the run time cannot fill: {missing}"
+
+    work = n_out  # y[n_out:]: the loops' results
+    loops: dict[str, list[str]] = {}
+    sums: dict[str, dict[int, str]] = {}
+    for name, (rows, col0) in blocks.items():
+        if not rows:
+            loops[name], sums[name] = [], {}
+            continue
+        first = index[f"{name}:{rows[0]}:{col0}"]
+        loops[name] = [f"    for i in range({len(rows)}):", "        acc = 0.0",
+                       f"        for j in range({n_pw}):",
+                       f"            acc += q[{first} + {n_pw} * i + j] * y[{n_x} + j]",
+                       f"        y[{work} + i] = acc"]
+        sums[name] = {i: f"y[{work + k}]" for k, i in enumerate(rows)}
+        work += len(rows)
+
+    def affine(name, m, m0, mask, inputs, targets):
+        rows, col0 = blocks[name]
+        lines = list(loops[name])
+        for i, target in enumerate(targets):
+            terms = [f"q[{index[f'{name}0:{i}']}]"] + ([sums[name][i]] if i in sums[name] else [])
+            terms += [f"q[{index[f'{name}:{i}:{j}']}] * {inputs[j]}" for j in np.flatnonzero(mask[i])
+                      if not (i in rows and col0 <= j < col0 + n_pw)]
+            lines.append(f"    {target} = " + " + ".join(terms))
+        return lines
+
+    xnames = [f"x[{i}]" for i in range(n_x)]
     out_names = [f"y[{i}]" for i in range(n_out)]
     kin_in = (out_names + [f"road[{i}]" for i in range(len(ROAD_NAMES))]
               + [f"command[{i}]" for i in range(len(DRIVE_COMMAND_NAMES))])
-    n_u = d.shape[0]
-    unames = [f"u{i}" for i in range(n_u)]
+    unames = [f"u{i}" for i in range(d.shape[0])]
     knames = [f"kin{j}" for j in range(dk.shape[0])]
-    x, _, _, output = plant_expressions(params, None)
-    lines = translate(output, list(zip(x, [f"x[{i}]" for i in range(n_x)])), out_names)
-    lines += _affine_lines(d, y0, kin_in, unames)
-    lines += _affine_lines(dk, yk, out_names[n_x:], knames)
-    assert len(u_vars) == n_u + len(ROAD_NAMES) + len(knames)
-    sig_vars = list(zip(x_vars, [f"x[{i}]" for i in range(n_x)]))
-    sig_vars += list(zip(u_vars, unames + [f"road[{i}]" for i in range(len(ROAD_NAMES))] + knames))
-    lines += translate(exprs, sig_vars, [f"out[{i}]" for i in range(len(names))])
-    src += (
-        "\n\n@numba.njit(cache=True, fastmath=False, error_model=\"numpy\")\n"
-        "def bus(x, road, command, y, out):\n" + "\n".join(lines) + "\n"
-        + _INTEGRATOR_SOURCE
-    )
-    return src, dict(layout, n_bus=len(names))
+    out_lines = translate(output, list(zip(x, xnames)), out_names, hoist)
+    kin_lines = affine("kin", d, y0, d_mask, kin_in, unames)
+    plant_lines = out_lines + kin_lines + translate(dynamics, list(zip(x, xnames)) + list(zip(u, unames)),
+                                                    [f"xdot[{i}]" for i in range(n_x)], hoist)
+    kout_lines = affine("kout", dk, yk, dk_mask, out_names[n_x:], knames)
+    bus_lines = out_lines + kin_lines + kout_lines
+    x_b, u_b = xb, ub
+    assert len(u_b) == len(unames) + len(ROAD_NAMES) + len(knames)
+    sig_vars = list(zip(x_b, xnames)) + list(zip(u_b, unames + [f"road[{i}]" for i in range(len(ROAD_NAMES))]
+                                                 + knames))
+    bus_lines += translate(signals, sig_vars, [f"out[{i}]" for i in range(len(names))], hoist)
+    # what a scheme's law samples at every SYNC: the bus's deflection and sprung acceleration
+    # alone (the whole bus compiles ~3x longer; the bridge's stepper compiles it when it runs)
+    sampled = [names.index(n) for n in MEASURED]
+    measure_lines = out_lines + kin_lines + kout_lines + translate([signals[i] for i in sampled], sig_vars,
+                                                      ["out[0]", "out[1]"], hoist)
+    parts = [
+        _NJIT + "def plant(x, road, command, q, xdot, y):\n" + "\n".join(plant_lines) + "\n",
+        _NJIT + "def output(x, q, y):\n" + "\n".join(out_lines) + "\n",
+        _NJIT + "def bus(x, road, command, q, y, out):\n" + "\n".join(bus_lines) + "\n",
+        _NJIT + "def measure(x, road, command, q, y, out):\n" + "\n".join(measure_lines) + "\n",
+    ]
+    for header, exprs, variables, targets in extra_functions:
+        parts.append(_NJIT + header + "\n" + "\n".join(translate(exprs, variables, targets, hoist)) + "\n")
+    src = ('"""Generated by drake_systems.compiled_stepper (do not edit): the pals plant, its bus and\n'
+           'integrator, every parameter read from q."""\n'
+           "import math\n\nimport numba\n" + hoist.source() + "".join(parts) + _INTEGRATOR_SOURCE)
+    layout = {"n_state": n_x, "n_output": n_out, "n_work": work, "n_road": len(ROAD_NAMES),
+              "n_command": len(DRIVE_COMMAND_NAMES), "n_bus": len(names), "q_names": q_names,
+              "n_q": hoist.n_q}
+    return src, layout
 
 
-@functools.lru_cache(maxsize=8)
+def stepper_engine(params: Parameters):
+    """(module, layout, q): the engine of ``params``' structure
+    (:func:`drake_systems.fast_engine.engine_module`: one compiled module per model structure,
+    shared with ``pals simulate``) and ``params``' parameter vector."""
+    from drake_systems.fast_engine import engine_module, parameter_vector
+
+    module, layout = engine_module(params)
+    return module, layout, parameter_vector(params, module, layout)
+
+
+class _Bound:
+    """The engine's ``bus`` and ``advance`` for one parameter set, with the signatures they had
+    when the values were compiled in (no ``q``; ``y`` any scratch: the engine's own is used)."""
+
+    def __init__(self, module, layout, q):
+        self._m, self._q = module, q
+        self._y = np.zeros(layout["n_work"])
+        self.road_eval = module.road_eval
+
+    def bus(self, x, road, command, y, out):
+        self._m.bus(x, road, command, self._q, self._y, out)
+        y[:] = self._y[:len(y)]
+
+    def advance(self, x, t, t_end, command, slope, road_dt, road_z, road_zd, h, rtol, atol, h_max, k, xs, y, r,
+                c, stats):
+        return self._m.advance(x, t, t_end, command, slope, self._q, road_dt, road_z, road_zd, h, rtol, atol,
+                               h_max, k, xs, self._y, r, c, stats)
+
+
 def compiled_stepper_module(params: Parameters):
-    """(module, layout) of :func:`stepper_source`, compiled (or loaded from numba's cache)."""
-    src, layout = stepper_source(params)
-    module = load_generated(src, "stepper")
-    n_x, n_out = layout["n_state"], layout["n_output"]
-    z = np.zeros(3)
-    module.bus(np.zeros(n_x), np.zeros(2), z, np.zeros(n_out), np.zeros(layout["n_bus"]))
-    module.advance(np.zeros(n_x), 0.0, 1e-4, z, 0.0, ROAD_DT_S, np.zeros(3), np.zeros(3), 1e-4, 1e-6, 1e-9,
-                   1e-3, np.zeros((7, n_x)), np.zeros(n_x), np.zeros(n_out), np.zeros(2), np.zeros(3), np.zeros(3))
-    log.debug("compiled stepper %s", module.__file__)
-    return module, layout
+    """(engine functions bound to ``params``: ``bus``, ``advance``, ``road_eval``, layout)."""
+    module, layout, q = stepper_engine(params)
+    return _Bound(module, layout, q), layout
 
 
 class CompiledRigStepper:
@@ -250,11 +382,11 @@ class CompiledRigStepper:
         from drake_systems.dynamics import plant_model
 
         self.params = params
-        module, layout = compiled_stepper_module(params)
-        self._advance = _entry_point(module.advance)
-        self._bus_fn = _entry_point(module.bus)
+        module, layout, self._q = stepper_engine(params)
+        self._advance = entry_point(module.advance)
+        self._bus_fn = entry_point(module.bus)
         self._road_eval = module.road_eval
-        n_x, n_out = layout["n_state"], layout["n_output"]
+        n_x, n_out = layout["n_state"], layout["n_work"]
         if road_spec is None:
             self._road_z = np.zeros(2)
             self._road_zd = np.zeros(2)
@@ -294,7 +426,7 @@ class CompiledRigStepper:
 
     def signals(self) -> dict[str, float]:
         self._road_eval(self._t, ROAD_DT_S, self._road_z, self._road_zd, self._r)
-        self._bus_fn(self._x, self._r, self._command, self._y, self._out)
+        self._bus_fn(self._x, self._r, self._command, self._q, self._y, self._out)
         return dict(zip(self.bus_names, self._out.tolist()))
 
     def step(self, dt_s: float, mode: float, target_torque_Nm: float, target_lss_angle_rad: float) -> dict[str, float]:
@@ -316,7 +448,7 @@ class CompiledRigStepper:
         cmd = self._command
         cmd[0], cmd[1], cmd[2] = mode, target_torque_Nm, target_lss_angle_rad
         t_end = self._t + dt_s
-        h = self._advance(self._x, self._t, t_end, cmd, float(slope), ROAD_DT_S, self._road_z, self._road_zd,
+        h = self._advance(self._x, self._t, t_end, cmd, float(slope), self._q, ROAD_DT_S, self._road_z, self._road_zd,
                           self._h, self.rtol, self.atol, self.max_step_s, self._k, self._xs, self._y, self._r,
                           self._c, self.stats)
         if not h > 0.0 or not np.isfinite(self._x).all():

@@ -38,7 +38,6 @@ The engine is held against the Drake Simulator at tight accuracy (``tests/test_f
 
 from __future__ import annotations
 
-import functools
 import hashlib
 import importlib.util
 import json
@@ -54,7 +53,8 @@ import numpy as np
 
 from analysis.errors import PalsError
 from analysis.schema import TOPICS_BY_NAME
-from drake_systems.parameters import Parameters
+from analysis.parameters import Parameters
+from drake_systems.engine_params import base_vector, entry_point, structure_key
 
 log = logging.getLogger(__name__)
 
@@ -76,11 +76,12 @@ ROAD_DT_S = 1e-3
 _KERNEL_SOURCE = '''
 
 @numba.njit(cache=True, fastmath=False, error_model="numpy")
-def advance_logged(x, t, t_end, command, slope, log_t, raw, row0, road_dt, road_z, road_zd, h, rtol, atol,
-                   h_max, k, xs, y, r, c, stats, cs, bus_out):
+def advance_logged(x, t, t_end, command, slope, q, log_t, raw, row0, road_dt, road_z, road_zd, h, rtol,
+                   atol, h_max, k, xs, y, r, c, stats, cs, bus_out):
     """From t to t_end with the command held (its target angle ramping at ``slope`` [rad/s] from
     command[2] at t); at each log_t (in (t, t_end], ascending) the raw row
-    [state, road, command] goes to raw[row0 + j]; at t_end, bus_out gets every bus signal.
+    [state, road, command] goes to raw[row0 + j]; at t_end, bus_out gets the signals a law
+    samples (``compiled_stepper.MEASURED``).
     Returns the next step size (-1.0: the step size underflowed)."""
     n = x.shape[0]
     a0 = command[2]
@@ -91,8 +92,8 @@ def advance_logged(x, t, t_end, command, slope, log_t, raw, row0, road_dt, road_
         tj = log_t[j]
         if tj > tt:
             cs[2] = a0 + slope * (tt - t)
-            h = advance(x, tt, tj, cs, slope, road_dt, road_z, road_zd, h, rtol, atol, h_max, k, xs, y, r, c,
-                        stats)
+            h = advance(x, tt, tj, cs, slope, q, road_dt, road_z, road_zd, h, rtol, atol, h_max, k, xs, y, r,
+                        c, stats)
             if h < 0.0:
                 return h
             tt = tj
@@ -107,20 +108,20 @@ def advance_logged(x, t, t_end, command, slope, log_t, raw, row0, road_dt, road_
         raw[row, n + 4] = a0 + slope * (tj - t)
     if t_end > tt:
         cs[2] = a0 + slope * (tt - t)
-        h = advance(x, tt, t_end, cs, slope, road_dt, road_z, road_zd, h, rtol, atol, h_max, k, xs, y, r, c,
-                    stats)
+        h = advance(x, tt, t_end, cs, slope, q, road_dt, road_z, road_zd, h, rtol, atol, h_max, k, xs, y, r,
+                    c, stats)
         if h < 0.0:
             return h
     road_eval(t_end, road_dt, road_z, road_zd, r)
     cs[2] = a0 + slope * (t_end - t)
-    bus(x, r, cs, y, bus_out)
+    measure(x, r, cs, q, y, bus_out)
     return h
 
 
 @numba.njit(cache=True, fastmath=False, error_model="numpy")
-def run_sync(k0, k1, x, edges, starts, log_t, raw, control, position, period, la, lb, lc, ld, xc, xn, gear,
-             epsilon, k_lss, latch, road_dt, road_z, road_zd, rtol, atol, h_max, k, xs, y, r, c, stats, cs,
-             bus_out, i_defl, i_acc, g, command, new):
+def run_sync(k0, k1, x, q, edges, starts, log_t, raw, control, position, period, la, lb, lc, ld, xc, xn,
+             gear, epsilon, k_lss, latch, road_dt, road_z, road_zd, rtol, atol, h_max, k, xs, y, r, c, stats, cs,
+             bus_out, g, command, new):
     """SYNC periods k0..k1-1 of a scheme: at each SYNC the law (u = C xc + D y, xc' = A xc + B y
     on y = [deflection, sprung acceleration] from the bus), then the period with the latched
     command (advance_logged). latch: [held command (3), stored command (3), ramp start, ramp
@@ -128,8 +129,8 @@ def run_sync(k0, k1, x, edges, starts, log_t, raw, control, position, period, la
     Returns the first SYNC not done: k1, or the failing one."""
     nc = xc.shape[0]
     for kk in range(k0, k1):
-        y0 = bus_out[i_defl]
-        y1 = bus_out[i_acc]
+        y0 = bus_out[0]
+        y1 = bus_out[1]
         u = ld[0, 0] * y0 + ld[0, 1] * y1
         for i in range(nc):
             u += lc[0, i] * xc[i]
@@ -141,7 +142,7 @@ def run_sync(k0, k1, x, edges, starts, log_t, raw, control, position, period, la
         for i in range(nc):
             xc[i] = xn[i]
         if position:
-            geometry_terms(y0, g)
+            geometry_terms(y0, q, g)
             target = g[1] + u / (epsilon * g[0])
             new[0] = 8.0
             new[1] = 0.0
@@ -177,8 +178,8 @@ def run_sync(k0, k1, x, edges, starts, log_t, raw, control, position, period, la
             control[j, 0] = c0
             control[j, 1] = c1
             control[j, 2] = c2
-        h = advance_logged(x, edges[kk], edges[kk + 1], command, slope, log_t[j0:j1], raw, j0, road_dt, road_z,
-                           road_zd, latch[8], rtol, atol, h_max, k, xs, y, r, c, stats, cs, bus_out)
+        h = advance_logged(x, edges[kk], edges[kk + 1], command, slope, q, log_t[j0:j1], raw, j0, road_dt,
+                           road_z, road_zd, latch[8], rtol, atol, h_max, k, xs, y, r, c, stats, cs, bus_out)
         if not h > 0.0:
             return kk
         for i in range(x.shape[0]):
@@ -189,38 +190,39 @@ def run_sync(k0, k1, x, edges, starts, log_t, raw, control, position, period, la
 '''
 
 
-def geometry_source(params: Parameters) -> str:
-    """``geometry_terms(dl, g)``: g = [beta(dl) m/rad, theta_RC(dl) - theta_RC0 rad], the position
-    law's geometry (``hinf.SchemeLaw``: ``Geometry.beta_lss`` and ``rocker_angle_rad`` at the
-    measured deflection dl [m]), from ``Geometry.kinematics`` as pydrake.symbolic Expressions."""
+def geometry_functions(view) -> list:
+    """``geometry_terms(dl, q, g)``: g = [beta(dl) m/rad, theta_RC(dl) - theta_RC0 rad], the
+    position law's geometry (``hinf.SchemeLaw``: ``Geometry.beta_lss`` and ``rocker_angle_rad``
+    at the measured deflection dl [m]), from ``Geometry.kinematics`` as Expressions of the
+    parameters ``view`` (``engine_params.SymbolicParameters``): a function spec of
+    ``compiled_stepper.stepper_source``."""
     import pydrake.symbolic as sym
 
-    from drake_systems.compiled_plant import translate
     from drake_systems.geometry import Geometry
     from drake_systems.symbolic_ops import SYMBOLIC_OPS
 
-    geometry = Geometry(params)
+    geometry = Geometry(view)
     dl = sym.Variable("dl")
     # Geometry.theta_from_deflection (the clamped arcsine) and Geometry._fd's central stencil
-    z0 = params.wishbone_length_m * math.sin(params.wishbone_angle_eq_rad)
-    theta = sym.asin(sym.min(1.0, sym.max(-1.0, (dl + z0) / params.wishbone_length_m)))
+    length, theta_eq = view.wishbone_length_m, view.wishbone_angle_eq_rad
+    z0 = length * sym.sin(theta_eq)
+    theta = sym.asin(sym.min(1.0, sym.max(-1.0, (dl + z0) / length)))
     step = 1e-5
     fp, fm = geometry.kinematics(theta + step, SYMBOLIC_OPS), geometry.kinematics(theta - step, SYMBOLIC_OPS)
     beta = ((fp.wheel_z - fm.wheel_z) / (2 * step)) / ((fp.rocker_angle - fm.rocker_angle) / (2 * step))
-    rocker0 = float(geometry.kinematics(params.wishbone_angle_eq_rad).rocker_angle)
+    rocker0 = geometry.kinematics(theta_eq + 0.0 * dl, SYMBOLIC_OPS).rocker_angle
     rocker = geometry.kinematics(theta, SYMBOLIC_OPS).rocker_angle - rocker0
-    lines = translate([beta, rocker], [(dl, "dl")], ["g[0]", "g[1]"])
-    return ("\n\n@numba.njit(cache=True, fastmath=False, error_model=\"numpy\")\n"
-            "def geometry_terms(dl, g):\n" + "\n".join(lines) + "\n")
+    return [("def geometry_terms(dl, q, g):", [beta, rocker], [(dl, "dl")], ["g[0]", "g[1]"])]
 
 
 def engine_source(params: Parameters) -> tuple[str, dict]:
-    """(module source, layout): :func:`compiled_stepper.stepper_source`, the position law's
-    geometry (:func:`geometry_source`), ``advance_logged`` and ``run_sync``."""
+    """(module source, layout): :func:`compiled_stepper.stepper_source` with the position law's
+    geometry (:func:`geometry_functions`), ``advance_logged`` and ``run_sync``, for the
+    structure of ``params`` (its values are read from ``q`` at run time)."""
     from drake_systems.compiled_stepper import stepper_source
 
-    src, layout = stepper_source(params)
-    return src + geometry_source(params) + _KERNEL_SOURCE, layout
+    src, layout = stepper_source(params, extra=geometry_functions)
+    return src + _KERNEL_SOURCE, layout
 
 
 def cache_dir() -> Path:
@@ -228,42 +230,40 @@ def cache_dir() -> Path:
     return Path(os.environ.get("PALS_CACHE_DIR") or Path.home() / ".cache" / "pals")
 
 
-#: The modules the engine and its laws are generated from (the model, the law, the translator)
-MODEL_MODULES = ("backlash_df", "compiled_plant", "compiled_stepper", "diagram", "drive", "dynamics", "effects",
-                 "fast_engine", "geometry", "hinf", "linear_model", "parameters", "rig", "shaft", "symbolic_ops")
-
-
-@functools.lru_cache(maxsize=64)
 def model_key(params: Parameters) -> str:
-    """Hash of what the engine is generated from: the source of every module in
-    ``MODEL_MODULES`` and the schema, the parameter values, numba's and numpy's versions (once
-    a process: the module and the laws it indexes are those of the code it runs)."""
-    import numba
+    """The engine's cache key: the structure of ``params`` (``engine_params.structure_key``:
+    the model's code, numba's and numpy's versions, which parameters are zero), not its values."""
+    return structure_key(params)
 
-    h = hashlib.sha256()
-    here = Path(__file__).resolve().parent
-    for f in [here / f"{m}.py" for m in MODEL_MODULES] + [here.parent / "analysis" / "schema.py"]:
-        h.update(f.name.encode() + b"\0" + f.read_bytes())
-    h.update(repr(params).encode() + numba.__version__.encode() + np.__version__.encode())
-    return h.hexdigest()[:24]
+
+def _values_key(params: Parameters) -> str:
+    """Key of what depends on the values too (the laws): the structure and every value."""
+    return hashlib.sha256((structure_key(params) + repr(params)).encode()).hexdigest()[:24]
 
 
 def _index_path(params: Parameters) -> Path:
     return cache_dir() / f"engine_index_{model_key(params)}.json"
 
 
-def _read_index(params: Parameters) -> dict:
+def _laws_path(params: Parameters) -> Path:
+    return cache_dir() / f"engine_laws_{_values_key(params)}.json"
+
+
+def _read_json(path: Path) -> dict:
     try:
-        return json.loads(_index_path(params).read_text())
+        return json.loads(path.read_text())
     except (OSError, ValueError):
         return {}
 
 
-def _write_index(params: Parameters, update: dict) -> None:
-    """Merge ``update`` into the index (atomically: a concurrent reader sees the old or new file).
-    An index that cannot be written costs the next run its warm start only: one warning."""
-    path = _index_path(params)
-    doc = _read_index(params)
+def _read_index(params: Parameters) -> dict:
+    return _read_json(_index_path(params))
+
+
+def _write_json(path: Path, update: dict) -> None:
+    """Merge ``update`` into the JSON file (atomically: a concurrent reader sees the old or new
+    file). A file that cannot be written costs the next run its warm start only: one warning."""
+    doc = _read_json(path)
     doc.update(update)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -271,14 +271,32 @@ def _write_index(params: Parameters, update: dict) -> None:
         tmp.write_text(json.dumps(doc))
         os.replace(tmp, path)
     except OSError as exc:
-        log.warning("fast engine index %s not written (%s): the next run generates the engine again", path, exc)
+        log.warning("fast engine index %s not written (%s): the next run generates it again", path, exc)
+
+
+def _write_index(params: Parameters, update: dict) -> None:
+    _write_json(_index_path(params), update)
 
 
 def is_warm(params: Parameters) -> bool:
-    """Whether the engine of ``params`` is generated and indexed already (a run starts without
-    the generation and compile a new parameter set costs)."""
+    """Whether the engine of ``params``' structure is generated and indexed already (a run
+    starts without the generation and compile a new structure costs; any values)."""
     entry = _read_index(params).get("module")
     return bool(entry) and Path(entry["path"]).is_file()
+
+
+def engine_for(scheme: str) -> str:
+    """The engine a run of ``scheme`` should take by default (``SimulationConfig.engine``):
+    "fast" for every scheme with a fast law, else "drake"."""
+    return "fast" if scheme in FAST_SCHEMES else "drake"
+
+
+def needs_pydrake(params: Parameters, engine: str) -> bool:
+    """Whether a run of ``engine`` ("fast" or "drake") on ``params`` needs pydrake and it is not
+    installed: the Simulator always does, the fast engine only to generate a new structure."""
+    if importlib.util.find_spec("pydrake") is not None:
+        return False
+    return engine != "fast" or not is_warm(params)
 
 
 def _import_file(path: str, name: str):
@@ -306,30 +324,51 @@ def _generated_module(params: Parameters):
     return module, layout
 
 
-@functools.lru_cache(maxsize=8)
+_MODULES: dict[str, tuple] = {}
+
+
+def forget_modules() -> None:
+    """Drop the modules this process holds (tests: a new cache directory)."""
+    _MODULES.clear()
+
+
 def engine_module(params: Parameters):
-    """(module, layout) of :func:`engine_source`, compiled (or loaded from numba's cache)."""
+    """(module, layout) of :func:`engine_source` for ``params``' structure, compiled (or loaded
+    from numba's cache); one per structure and process, whatever the values."""
+    key = model_key(params)
+    if key in _MODULES:
+        return _MODULES[key]
     module, layout = _generated_module(params)
-    n_x, n_out, n_bus = layout["n_state"], layout["n_output"], layout["n_bus"]
-    z3 = np.zeros(3)
-    module.advance_logged(np.zeros(n_x), 0.0, 1e-4, z3, 0.0, np.array([1e-4]), np.zeros((1, n_x + 5)), 0,
+    n_x, n_out, n_q = layout["n_state"], layout["n_work"], layout["n_q"]
+    z3, q = np.zeros(3), np.ones(n_q)
+    module.advance_logged(np.zeros(n_x), 0.0, 1e-4, z3, 0.0, q, np.array([1e-4]), np.zeros((1, n_x + 5)), 0,
                           ROAD_DT_S, z3, z3, 1e-4, 1e-6, 1e-9, 1e-3, np.zeros((7, n_x)), np.zeros(n_x),
-                          np.zeros(n_out), np.zeros(2), z3.copy(), np.zeros(3), z3.copy(), np.zeros(n_bus))
+                          np.zeros(n_out), np.zeros(2), z3.copy(), np.zeros(3), z3.copy(), np.zeros(2))
     z2 = np.zeros((1, 2))
-    module.run_sync(0, 0, np.zeros(n_x), np.zeros(2), np.zeros(2, dtype=np.int64), np.zeros(1), np.zeros((1, n_x + 5)),
-                    np.zeros((1, 3)), True, 5e-3, np.zeros((1, 1)), z2.T.copy(), np.zeros((1, 1)), z2, np.zeros(1),
-                    np.zeros(1), 1.0, 1.0, 1.0, np.zeros(9), ROAD_DT_S, z3, z3, 1e-6, 1e-9, 1e-3, np.zeros((7, n_x)),
-                    np.zeros(n_x), np.zeros(n_out), np.zeros(2), z3.copy(), np.zeros(3), z3.copy(), np.zeros(n_bus),
-                    0, 1, np.zeros(2), np.zeros(3), np.zeros(3))
+    module.run_sync(0, 0, np.zeros(n_x), q, np.zeros(2), np.zeros(2, dtype=np.int64), np.zeros(1),
+                    np.zeros((1, n_x + 5)), np.zeros((1, 3)), True, 5e-3, np.zeros((1, 1)), z2.T.copy(),
+                    np.zeros((1, 1)), z2, np.zeros(1), np.zeros(1), 1.0, 1.0, 1.0, np.zeros(9), ROAD_DT_S, z3, z3,
+                    1e-6, 1e-9, 1e-3, np.zeros((7, n_x)), np.zeros(n_x), np.zeros(n_out), np.zeros(2), z3.copy(),
+                    np.zeros(3), z3.copy(), np.zeros(2), np.zeros(2), np.zeros(3), np.zeros(3))
     log.debug("compiled engine %s", module.__file__)
+    _MODULES[key] = (module, layout)
     return module, layout
+
+
+def parameter_vector(params: Parameters, module, layout) -> np.ndarray:
+    """The vector ``q`` the engine reads ``params`` from: the base values
+    (``engine_params.base_vector``) and the parameter-only values ``module.derive`` computes."""
+    q = base_vector(params, layout["q_names"], layout["n_q"])
+    with np.errstate(all="ignore"):
+        module.derive(q)
+    return q
 
 
 @dataclass(frozen=True)
 class LawData:
     """What the compiled loop needs of a :class:`drake_systems.hinf.SchemeLaw`: its discrete
     controller (x' = A x + B y, u = C x + D y at ``period_s`` [s]) and the backlash compensation
-    ``epsilon`` (1). Kept in the engine's index, so a warm start imports no python-control."""
+    ``epsilon`` (1). Kept in a file per parameter set, so a warm start imports no python-control."""
 
     scheme: str
     A: np.ndarray
@@ -360,8 +399,10 @@ class LawData:
 
 
 def law_data(params: Parameters, scheme: str) -> LawData:
-    """The scheme's :class:`LawData`, from the index, else from :class:`SchemeLaw` (and indexed)."""
-    doc = _read_index(params).get("laws", {}).get(scheme)
+    """The scheme's :class:`LawData`, from the laws file of ``params``, else from
+    :class:`SchemeLaw` (and written there)."""
+    path = _laws_path(params)
+    doc = _read_json(path).get(scheme)
     if doc is not None:
         try:
             return LawData.from_json(scheme, doc)
@@ -370,39 +411,42 @@ def law_data(params: Parameters, scheme: str) -> LawData:
     from drake_systems.hinf import SchemeLaw
 
     data = LawData.of(SchemeLaw(scheme, params))
-    laws = dict(_read_index(params).get("laws", {}))
-    laws[scheme] = data.as_json()
-    _write_index(params, {"laws": laws})
+    _write_json(path, {scheme: data.as_json()})
     return data
 
 
-def prepare(params: Parameters, scheme: str, compiled_law: bool = True):
-    """(module, layout, law): the compiled engine (or numba's cache of it) and the scheme's law
-    (None for passive; :class:`LawData`, or with ``compiled_law=False`` the
-    :class:`drake_systems.hinf.SchemeLaw` itself), what a run needs before t = 0."""
+@dataclass(frozen=True)
+class Prepared:
+    """What a run needs before t = 0: the compiled module and its layout, the parameter vector
+    ``q`` and the scheme's law (None for passive; :class:`LawData`, or the
+    :class:`drake_systems.hinf.SchemeLaw` itself with ``compiled_law=False``)."""
+
+    module: object
+    layout: dict
+    q: np.ndarray
+    law: object
+
+    def __iter__(self):  # (module, layout, law), as before the parameter vector
+        return iter((self.module, self.layout, self.law))
+
+
+def prepare(params: Parameters, scheme: str, compiled_law: bool = True) -> Prepared:
+    """The compiled engine of ``params``' structure (or numba's cache of it), the parameter
+    vector and the scheme's law: what a run needs before t = 0."""
     from analysis.errors import ConfigError
 
     if scheme not in FAST_SCHEMES:
         raise ConfigError(f"scheme {scheme!r} has no fast-engine law (fast: {', '.join(FAST_SCHEMES)}); "
                           f"run it with --engine drake")
     module, layout = engine_module(params)
+    q = parameter_vector(params, module, layout)
     if scheme == "passive":
-        return module, layout, None
+        return Prepared(module, layout, q, None)
     if not compiled_law:
         from drake_systems.hinf import SchemeLaw
 
-        return module, layout, SchemeLaw(scheme, params)
-    return module, layout, law_data(params, scheme)
-
-
-def _entry_point(dispatcher):
-    """The compiled function's CPython wrapper for its one signature (as
-    ``compiled_plant._entry_point``, which imports pydrake): skips the dispatcher's argument typing."""
-    try:
-        (sig,) = dispatcher.signatures
-        return dispatcher.overloads[sig].entry_point
-    except (AttributeError, KeyError, ValueError):
-        return dispatcher
+        return Prepared(module, layout, q, SchemeLaw(scheme, params))
+    return Prepared(module, layout, q, law_data(params, scheme))
 
 
 def _interval_rows(log_t: np.ndarray, edges: np.ndarray) -> np.ndarray:
@@ -434,14 +478,16 @@ def simulate_fast(params: Parameters, road_spec, scheme: str, duration_s: float,
 
     if not (math.isfinite(duration_s) and duration_s > 0 and 0 < log_period_s <= duration_s):
         raise ValueError(f"need duration > 0 and a log period in (0, duration], got {duration_s!r}, {log_period_s!r}")
-    module, layout, law = prepared if prepared is not None else prepare(params, scheme, compiled_law)
+    if prepared is None:
+        prepared = prepare(params, scheme, compiled_law)
+    module, layout, law = prepared
+    q = prepared.q if isinstance(prepared, Prepared) else parameter_vector(params, module, layout)
     if law is not None and compiled_law != isinstance(law, LawData):
         raise ValueError("prepared with the other compiled_law choice")
     period = law.period_s if law is not None else duration_s
-    kernel = _entry_point(module.advance_logged)
-    n_x, n_out = layout["n_state"], layout["n_output"]
+    kernel = entry_point(module.advance_logged)
+    n_x, n_out = layout["n_state"], layout["n_work"]
     names = bus_names()
-    i_defl, i_acc = names.index("suspension_deflection_m"), names.index("sprung_acceleration_m_s2")
 
     # Log instants as Drake's periodic publish computes them (offset 0, i * period).
     n_log = int(math.floor(duration_s / log_period_s + 1e-9)) + 1
@@ -461,14 +507,14 @@ def simulate_fast(params: Parameters, road_spec, scheme: str, duration_s: float,
     module.road_eval(0.0, ROAD_DT_S, road_z, road_zd, r0)
     raw[0, n_x:n_x + 2] = r0
     k_stage, xs, y, r, c, cs = np.zeros((7, n_x)), np.zeros(n_x), np.zeros(n_out), np.zeros(2), np.zeros(3), np.zeros(3)
-    bus_out = np.zeros(layout["n_bus"])
+    bus_out = np.zeros(2)  # compiled_stepper.MEASURED
     stats = np.zeros(3)
     h = 0.0
     h_max = float(max_step_s if max_step_s is not None else DEFAULT_MAX_STEP_S)
 
     def step(t0, t1, command, slope, j0, j1):
         nonlocal h
-        h = kernel(x, t0, t1, command, slope, log_t[j0:j1], raw, j0, ROAD_DT_S, road_z, road_zd, h, rtol, atol,
+        h = kernel(x, t0, t1, command, slope, q, log_t[j0:j1], raw, j0, ROAD_DT_S, road_z, road_zd, h, rtol, atol,
                    h_max, k_stage, xs, y, r, c, stats, cs, bus_out)
         if not h > 0.0 or not np.isfinite(x).all():
             raise PalsError(f"the simulation diverged between t = {t0:.6f} s and {t1:.6f} s (fast engine: step "
@@ -496,16 +542,16 @@ def simulate_fast(params: Parameters, road_spec, scheme: str, duration_s: float,
         la, lb, lc, ld = (np.ascontiguousarray(m, dtype=float) for m in (law.A, law.B, law.C, law.D))
         xc, xn = np.zeros(law.nstates), np.zeros(law.nstates)
         latch = np.zeros(9)  # held command, stored command, ramp start and rate, step size
-        module.bus(x, r0, np.zeros(3), y, bus_out)  # the measurements of SYNC 0 (command zeros)
-        run = _entry_point(module.run_sync)
+        module.measure(x, r0, np.zeros(3), q, y, bus_out)  # the measurements of SYNC 0 (command zeros)
+        run = entry_point(module.run_sync)
         starts_i = starts.astype(np.int64)
         n_chunks = 100 if progress is not None else 1
         bounds = np.unique(np.linspace(0, n_sync, n_chunks + 1).astype(np.int64))
         for k0, k1 in zip(bounds[:-1], bounds[1:]):
-            done = run(int(k0), int(k1), x, edges, starts_i, log_t, raw, control, scheme == "position", period,
+            done = run(int(k0), int(k1), x, q, edges, starts_i, log_t, raw, control, scheme == "position", period,
                        la, lb, lc, ld, xc, xn, float(params.gearbox_ratio), float(law.epsilon),
                        float(params.lss_stiffness_Nm_per_rad), latch, ROAD_DT_S, road_z, road_zd, rtol, atol, h_max,
-                       k_stage, xs, y, r, c, stats, cs, bus_out, i_defl, i_acc, np.zeros(2), np.zeros(3),
+                       k_stage, xs, y, r, c, stats, cs, bus_out, np.zeros(2), np.zeros(3),
                        np.zeros(3))
             if done != k1:
                 t0 = float(edges[done])
@@ -523,11 +569,11 @@ def simulate_fast(params: Parameters, road_spec, scheme: str, duration_s: float,
         stored = np.zeros(3)  # the law's command state (SYNC k)
         ramp_held = np.zeros(2)  # [target of SYNC k-2, (target k-1 - target k-2) / T] (position)
         # the bus at t = 0 (the measurements of SYNC 0): command zeros
-        module.bus(x, r0, held, y, bus_out)
+        module.measure(x, r0, held, q, y, bus_out)
         meas = np.zeros(2)
         for kk in range(n_sync):
             t0, t1 = float(edges[kk]), float(edges[kk + 1])
-            meas[0], meas[1] = bus_out[i_defl], bus_out[i_acc]
+            meas[0], meas[1] = bus_out[0], bus_out[1]
             previous = stored
             x_law, new_command, new_control = law.compute(x_law, meas)
             # simultaneous updates at t_k read the pre-update values: the hold latches SYNC k-1's

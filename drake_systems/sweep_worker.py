@@ -1,41 +1,16 @@
-"""The worker side of ``pals sweep``: one case -> simulate -> metrics, with a per-process diagram cache.
+"""The worker side of ``pals sweep``: one case -> simulate -> metrics.
 
-:func:`run_case` is the default case runner of :func:`analysis.sweep.run_sweep`. It runs in a
-Dask worker process and receives a plain :class:`analysis.sweep_cases.SweepCase` (no Drake
-object ever crosses a process boundary); it builds Drake objects itself.
-
-Build once, reset between cases
--------------------------------
-Every Parameters value is *baked into* the Diagram: the rig, kinematics, shaft and drive are
-``SymbolicVectorSystem`` / ``AffineSystem`` built from the numbers (``drake_systems.rig``,
-``diagram.add_plant``), and the torque/position schemes hold an H-inf law synthesized from them
-(``drake_systems.hinf``). None are numeric Drake parameters of a Context, so a new parameter set
-needs a new Diagram. The road is different: it is one C++ ``TrajectorySource`` named "road"
-whose trajectory can be replaced in place (``UpdateTrajectory``).
-
-So each worker process keeps a small LRU cache (:data:`CACHE_SIZE` entries, module level: it
-lives as long as the worker process) of built Diagrams + Simulators keyed by
-``(scheme, duration, log period, parameter overrides)``. A case whose key is cached reuses that
-Diagram: the road trajectory is swapped if the road differs, the Context is reset to its
-defaults (discrete controller and hold states too), time to 0, the rig to static equilibrium,
-every logger's log cleared, and a fresh integrator is installed (same type, accuracy and max
-step as :func:`drake_systems.diagram.make_simulator`, so a reused run equals a fresh one to the
-last bit: tests hold it). Cases are expanded with the road varying fastest, so sweeps over roads,
-speeds or seeds rebuild only when the parameters change; Python LeafSystems (the scheme) are then
-created once per parameter set, not once per case, and an evicted Diagram is dropped for good.
-
-The scheme's Python LeafSystem keeps its Diagram alive after the cache lets go of it (pybind
-reference cycles): measured here ~1.7 MB per torque-scheme build, none for passive, i.e. ~600
-parameter sets per GB per worker. The local cluster of ``pals sweep`` therefore runs its workers
-with memory *pausing* off (``analysis.sweep.dask_client``): a worker whose held memory reaches
-the nanny's limit (95 % of its share of RAM) is restarted with an empty cache, and its case is
-rescheduled, rather than paused forever on memory that never frees. (A worker restarting
-itself between cases was tried: with Dask keeping results on the worker until the client
-gathers them it lost results and could hang, so it is not done.)
-
-Metrics are the report's (:func:`analysis.metrics.compute_metrics` through
-:func:`analysis.sweep_metrics.metrics_from_topics`), computed from the in-memory result over the
-case's window (default: the whole run): no MCAP file is written per case.
+:func:`run_case` (the default runner of :func:`analysis.sweep.run_sweep`) runs a plain
+:class:`analysis.sweep_cases.SweepCase` in a Dask worker process on the fast engine
+(:mod:`drake_systems.fast_engine`): one compiled module per model structure, loaded once per
+process and shared by every parameter set, each case only filling its parameter vector (and,
+for a scheme, designing its law). :func:`run_case_drake` runs the same case on Drake's
+Simulator (the reference, ``--runner drake_systems.sweep_worker:run_case_drake``), keeping the
+last :data:`CACHE_SIZE` built Diagrams per process: cases that differ only by road reuse one
+(trajectory swapped in place, Context reset: bit for bit a fresh run). A scheme without a fast
+law runs on Drake either way. Metrics are the report's
+(:func:`analysis.sweep_metrics.metrics_from_topics`) over the case's window; no MCAP is written.
+Measurements and the Diagram cache's memory behaviour: docs/performance.md.
 """
 
 from __future__ import annotations
@@ -50,11 +25,11 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
-#: Built Diagrams kept per worker process (each a few MB; LRU).
+#: Built Diagrams kept per worker process by :func:`run_case_drake` (each a few MB; LRU).
 CACHE_SIZE = 2
 
 _CACHE: "OrderedDict[tuple, _Entry]" = OrderedDict()
-STATS = {"builds": 0, "reuses": 0, "road_updates": 0}
+STATS = {"builds": 0, "reuses": 0, "road_updates": 0, "fast": 0}
 
 
 @dataclass
@@ -64,18 +39,20 @@ class _Entry:
     road: Any  #: the RoadSpec whose trajectory the road source holds
 
 
-def config_of(case):
-    """The :class:`~drake_systems.simulate.SimulationConfig` of a sweep case (validated)."""
+def config_of(case, engine: str = "fast"):
+    """The :class:`~drake_systems.simulate.SimulationConfig` of a sweep case (validated):
+    ``engine`` "fast", or "drake" (the Simulator with the symbolic plant: the numba plant
+    compiles per parameter set); a scheme without a fast law runs on "drake"."""
+    from drake_systems.fast_engine import FAST_SCHEMES
     from drake_systems.road import parse_road
     from drake_systems.simulate import SimulationConfig
 
     road = parse_road(case.road, seed=case.seed)
+    fast = engine == "fast" and case.scheme in FAST_SCHEMES
     return SimulationConfig(
         scheme=case.scheme, road=road, duration_s=float(case.duration_s),
         overrides=tuple(case.overrides), seed=int(case.seed),
-        # A sweep builds one Diagram per parameter set: the numba plant compiles each new set
-        # once (~3 s, far more than a case's run), so sweep cases use the symbolic plant.
-        plant_engine="symbolic",
+        engine="fast" if fast else "drake", plant_engine=None if fast else "symbolic",
     )
 
 
@@ -137,11 +114,25 @@ def _entry_for(config) -> _Entry:
     return entry
 
 
-def simulate_case(case):
-    """Simulate one case on this process's cached Diagram: a :class:`SimulationResult`."""
+def simulate_case(case, engine: str = "fast"):
+    """Simulate one case (:func:`config_of`): a :class:`SimulationResult`."""
     from drake_systems.simulate import SimulationResult, build_metadata
 
-    config = config_of(case)
+    config = config_of(case, engine)
+    if config.engine == "fast":
+        from drake_systems import fast_engine
+
+        params = config.parameters()
+        t0 = time.perf_counter()
+        prepared = fast_engine.prepare(params, config.scheme)
+        t1 = time.perf_counter()
+        topics, _ = fast_engine.simulate_fast(params, config.road, config.scheme, config.duration_s,
+                                              log_period_s=config.log_period_s, prepared=prepared)
+        wall = time.perf_counter() - t1
+        STATS["fast"] += 1
+        md = build_metadata(config, params, {"source": "pals sweep", "engine": "fast",
+                                             "plant_engine": fast_engine.PLANT_ENGINE})
+        return SimulationResult(topics=topics, metadata=md, config=config, wall_time_s=wall, build_time_s=t1 - t0)
     t0 = time.perf_counter()
     n_before = STATS["builds"]
     entry = _entry_for(config)
@@ -154,15 +145,24 @@ def simulate_case(case):
     for name, sink in entry.built.loggers.items():
         data = sink.FindLog(ctx)
         topics[name] = (np.array(data.sample_times(), dtype=float), np.array(data.data(), dtype=float).T)
-    md = build_metadata(config, entry.built.params, {"source": "pals sweep"})
-    result = SimulationResult(topics=topics, metadata=md, config=config, wall_time_s=wall,
-                              build_time_s=(t1 - t0) if STATS["builds"] > n_before else 0.0)
-    return result
+    md = build_metadata(config, entry.built.params, {"source": "pals sweep", "engine": "drake"})
+    return SimulationResult(topics=topics, metadata=md, config=config, wall_time_s=wall,
+                            build_time_s=(t1 - t0) if STATS["builds"] > n_before else 0.0)
 
 
 def run_case(case) -> dict[str, Any]:
-    """The default sweep runner: simulate ``case`` and return the report's metrics (flat dict)."""
-    result = simulate_case(case)
+    """The default sweep runner: simulate ``case`` on the fast engine and return the report's
+    metrics (flat dict) with the run's and the preparation's wall time [s]."""
+    return _run(case, "fast")
+
+
+def run_case_drake(case) -> dict[str, Any]:
+    """:func:`run_case` on Drake's Simulator (the reference)."""
+    return _run(case, "drake")
+
+
+def _run(case, engine: str) -> dict[str, Any]:
+    result = simulate_case(case, engine)
     metrics = _metrics(result, getattr(case, "window_s", None))
     metrics["sim_wall_s"] = float(result.wall_time_s)
     metrics["build_s"] = float(result.build_time_s)

@@ -5,8 +5,9 @@ and values inside their ranges, the parameter file, the output path, the duratio
 memory and disk its logs need), so a typo costs no simulation time and ends with one ``error:``
 line and exit code 2.
 
-The module imports no pydrake at import time (``pals --help`` lists commands without Drake);
-the scheme names come from ``drake_systems.diagram.SCHEMES`` when the command runs.
+The module imports no pydrake (``pals --help`` lists commands without Drake; a warm fast engine
+runs without it); the scheme names are ``analysis.sweep_cases.SCHEMES``, held equal to the
+Diagram's registry by a test.
 """
 
 from __future__ import annotations
@@ -28,17 +29,6 @@ def default_out_path(scheme: str, road_kind: str) -> Path:
     return DEFAULT_OUT_DIR / f"simulate-{scheme}-{road_kind}.mcap"
 
 
-def require_pydrake() -> None:
-    """`pals simulate` needs pydrake (the Diagram, and the fast engine's generation from its
-    Expressions). The scheme names are ``analysis.sweep_cases.SCHEMES``, held equal to the
-    Diagram's registry by a test: checking them does not import the controllers (python-control,
-    ~2 s of a warm fast run)."""
-    try:
-        import pydrake  # noqa: F401
-    except ImportError:
-        raise ConfigError("pals simulate needs pydrake (pip install drake); it is not importable here") from None
-
-
 def make_config(scheme: str, road: str, duration_s: float | None, set_items, seed: int,
                 model_file: str | None, out: str | None, engine: str | None = None):
     """Validate every option and return ``(SimulationConfig, output path)`` (ConfigError if bad)."""
@@ -55,6 +45,8 @@ def make_config(scheme: str, road: str, duration_s: float | None, set_items, see
     engine = engine or "auto"
     if engine == "auto":
         engine = _auto_engine(model_file, overrides)
+    if scheme not in SCHEMES:
+        raise ConfigError(f"unknown scheme {scheme!r} (choose {', '.join(SCHEMES)})")
     config = SimulationConfig(scheme=scheme, road=spec, duration_s=float(duration_s),
                               overrides=tuple(sorted(overrides.items())), model_file=model_file,
                               engine="fast" if engine == "fast" else "drake",
@@ -65,17 +57,20 @@ def make_config(scheme: str, road: str, duration_s: float | None, set_items, see
         DEFAULT_OUT_DIR.mkdir(exist_ok=True)
     check_output_path(out_path)
     check_run_size(config, out_path)
-    require_pydrake()
-    if scheme not in SCHEMES:
-        raise ConfigError(f"unknown scheme {scheme!r} (choose {', '.join(SCHEMES)})")
+    from drake_systems.fast_engine import needs_pydrake
+
+    if needs_pydrake(config.parameters(), config.engine):
+        raise ConfigError(f"pals simulate --engine {engine} needs pydrake (pip install drake) for this model; "
+                          f"it is not importable here")
     return config, out_path
 
 
 def _auto_engine(model_file: str | None, overrides: dict) -> str:
-    """``--engine auto``: the fast engine where it starts warm (its module for these parameters
-    generated already) or for the declared model (one generation per installation); Drake's
-    Simulator for a new parameter set, whose generation and compile (~15 s CPU) would cost a
-    short run more than it saves. ``--engine fast`` generates it for any set."""
+    """``--engine auto``: the fast engine for every parameter set of a model structure that is
+    compiled already, or of the declared model's structure (one compile per installation);
+    Drake's Simulator, with a note, for a set that changes the structure (a parameter at zero
+    leaves its terms out), whose compile (~15 s CPU) would cost a short run more than it saves.
+    ``--engine fast`` compiles any structure."""
     from drake_systems import fast_engine
     from drake_systems.parameters import Parameters
 
@@ -85,10 +80,11 @@ def _auto_engine(model_file: str | None, overrides: dict) -> str:
 
     values = dict(load_parameter_file(model_file)) if model_file else {}
     values.update(overrides)
-    if fast_engine.is_warm(Parameters().with_overrides(values)):
+    params = Parameters().with_overrides(values)
+    if fast_engine.is_warm(params) or fast_engine.model_key(params) == fast_engine.model_key(Parameters()):
         return "fast"
-    click.echo("note: engine drake (the fast engine is not generated for this parameter set yet; "
-               "--engine fast generates it, ~15 s once)", err=True)
+    click.echo("note: engine drake (this parameter set changes the fast engine's model structure, "
+               "a parameter at zero; --engine fast compiles it, ~15 s once)", err=True)
     return "drake"
 
 
@@ -193,8 +189,9 @@ def complete_road(ctx, param, incomplete: str) -> list[str]:
               help="JSON parameter file (e.g. edited `pals model --json`); --set applies on top.")
 @click.option("--engine", type=click.Choice(["auto", "fast", "drake", "symbolic", "numba"]), default="auto",
               show_default=True,
-              help="auto: fast for the declared model and every parameter set already generated, drake for a "
-                   "new one (generating it costs ~15 s once: --engine fast does); fast: the Diagram's equations compiled and its discrete laws stepped at their instants "
+              help="auto: fast for every parameter set (one compiled module per model structure), drake "
+                   "for a set that changes the structure (a parameter at zero; --engine fast compiles it, "
+                   "~15 s once); fast: the Diagram's equations compiled and its discrete laws stepped at their instants "
                    "(drake_systems.fast_engine), every scheme; drake: Drake's Simulator on the Diagram (the "
                    "reference); symbolic / numba: the Simulator with that plant (Drake's SymbolicVectorSystem, "
                    "or its Expressions compiled with numba).")

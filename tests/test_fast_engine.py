@@ -180,28 +180,70 @@ def test_cli_default_is_the_fast_engine_and_drake_the_reference(tmp_path):
     assert abs(rms(a) - rms(b)) <= 2e-3 * rms(b)  # the Simulator at its default accuracy 1e-3
 
 
-def test_cli_auto_engine_takes_drake_for_a_new_parameter_set_and_fast_once_it_is_generated(tmp_path, monkeypatch):
-    """`--engine auto` (the default): a parameter set whose engine is not generated runs on the
-    Simulator with one note (its generation would cost a short run more than it saves); after
-    `--engine fast` has generated it, the same set runs fast."""
+def test_cli_auto_engine_is_fast_for_new_values_and_drake_for_a_new_structure(tmp_path, monkeypatch):
+    """`--engine auto` (the default): a new parameter set of the declared structure runs fast (one
+    module per structure, no note); a set with a parameter at zero changes the structure and,
+    not compiled yet, runs on the Simulator with one note; `--engine fast` compiles it."""
     from click.testing import CliRunner
 
     from analysis.mcap_io import read_mcap
+    from drake_systems.fast_engine import prepare
     from pals_cli.main import cli
 
-    monkeypatch.setenv("PALS_CACHE_DIR", str(tmp_path / "cache"))
-    args = ["simulate", "--scheme", "passive", "--duration", "0.2", "--set", "sprung_mass_kg=317.5"]
+    prepare(Parameters(), "passive")  # the declared structure, compiled in the default cache
 
     def engine_of(extra, name):
-        result = CliRunner().invoke(cli, args + ["--out", str(tmp_path / name)] + extra)
+        args = ["simulate", "--scheme", "passive", "--duration", "0.2", "--out", str(tmp_path / name)]
+        result = CliRunner().invoke(cli, args + extra)
         assert result.exit_code == 0, result.output
         return read_mcap(tmp_path / name).metadata["pals"]["engine"], result.output
 
-    engine, output = engine_of([], "first.mcap")
-    assert engine == "drake" and "note: engine drake" in output
-    assert engine_of(["--engine", "fast"], "generate.mcap")[0] == "fast"
-    engine, output = engine_of([], "warm.mcap")
+    engine, output = engine_of(["--set", "sprung_mass_kg=317.5"], "values.mcap")
     assert engine == "fast" and "note:" not in output
+    monkeypatch.setenv("PALS_CACHE_DIR", str(tmp_path / "cache"))
+    engine, output = engine_of(["--set", "tyre_damping_Ns_per_m=0"], "structure.mcap")
+    assert engine == "drake" and "note: engine drake" in output
+
+
+def test_two_parameter_sets_run_on_one_compiled_module():
+    """Two parameter sets (other masses, stiffnesses, gains and drive limits) share one compiled
+    module, and each matches the tight Simulator: every logged signal's RMS within 1e-3."""
+    from drake_systems.fast_engine import engine_module, prepare
+
+    other = Parameters().with_overrides({"sprung_mass_kg": 280.0, "unsprung_mass_kg": 58.0,
+                                         "tyre_stiffness_N_per_m": 240000.0, "strut_damping_Ns_per_m": 4500.0,
+                                         "lss_stiffness_Nm_per_rad": 2500.0, "current_kp_V_per_A": 10.0,
+                                         "current_limit_peak_A": 9.0})
+    assert engine_module(other)[0] is engine_module(Parameters())[0]
+    spec = parse_road("bump")
+    for params in (Parameters(), other):
+        prepared = prepare(params, "torque")
+        assert prepared.module is engine_module(Parameters())[0]
+        fast, _ = simulate_fast(params, spec, "torque", 1.0, prepared=prepared)
+        built = dg.build_diagram(params, spec, scheme="torque", duration_s=1.0)
+        drake = dg.simulate(built, 1.0, accuracy=TIGHT_ACCURACY, max_step_s=TIGHT_MAX_STEP_S)
+        for name, (t, v) in drake.items():
+            for i, signal in enumerate(TOPICS_BY_NAME[name].signal_names):
+                b = rms(v[:, i])
+                if b > 1e-12 and signal != "backlash_contact":
+                    assert abs(rms(fast[name][1][:, i]) - b) <= RMS_TOLERANCE * b, (name, signal)
+    a = simulate_fast(Parameters(), spec, "torque", 1.0)[0]["/rig/body"][1]
+    b = simulate_fast(other, spec, "torque", 1.0)[0]["/rig/body"][1]
+    assert rms(a[:, 0] - b[:, 0]) > 1e-2 * rms(a[:, 0])  # the values did reach the module
+
+
+def test_the_generated_source_holds_no_parameter_value():
+    """The engine's source is the same for two parameter sets of one structure (every value is
+    read from the parameter vector), and differs when a parameter is zero."""
+    from drake_systems.fast_engine import engine_source, model_key
+
+    base = Parameters()
+    other = base.with_overrides({"sprung_mass_kg": 301.0, "rocker_length_m": 0.0750, "gearbox_ratio": 36.0,
+                                 "stator_resistance_ohm": 0.5})
+    assert model_key(base) == model_key(other)
+    assert engine_source(base)[0] == engine_source(other)[0]
+    zero = base.with_overrides({"tyre_damping_Ns_per_m": 0.0})
+    assert model_key(zero) != model_key(base)
 
 
 def test_fast_engine_rejects_a_drake_plant_choice():
@@ -230,33 +272,29 @@ def test_compiled_law_is_the_scheme_law(scheme):
 def test_compiled_geometry_terms_are_the_laws():
     """geometry_terms (generated from Geometry.kinematics as Expressions) against SchemeLaw's
     numpy beta and rocker angle over the deflection range, to 1e-9 relative."""
-    from drake_systems.fast_engine import engine_module
+    from drake_systems.fast_engine import engine_module, parameter_vector
     from drake_systems.hinf import SchemeLaw
 
     params = Parameters()
-    module, _ = engine_module(params)
+    module, layout = engine_module(params)
+    q = parameter_vector(params, module, layout)
     law = SchemeLaw("position", params)
     g = np.zeros(2)
     for dl in np.linspace(-0.04, 0.04, 81):
-        module.geometry_terms(float(dl), g)
+        module.geometry_terms(float(dl), q, g)
         beta = float(law.geometry.beta_lss(float(dl)))
         assert g[0] == pytest.approx(beta, rel=1e-9)
         assert g[1] == pytest.approx(law.rocker_angle_rad(float(dl)), rel=1e-9, abs=1e-12)
 
 
 def test_warm_start_needs_neither_pydrake_nor_python_control(tmp_path):
-    """After one run (the generated module and the laws indexed under the model's key), a new
-    process runs every scheme without importing pydrake or python-control, on the same module."""
+    """After one run (the generated module indexed under the structure's key, the laws in the
+    parameter set's file), a new process runs every scheme without importing pydrake or
+    python-control, on the same module. (Both processes are fresh: each keys the code it reads.)"""
     import subprocess
     import sys
 
-    from drake_systems.fast_engine import _index_path, prepare
-
-    for scheme in SCHEMES:
-        prepare(Parameters(), scheme)
-    index = json.loads(_index_path(Parameters()).read_text())
-    assert {"torque", "position"} <= set(index["laws"])
-    code = (
+    run = (
         "import sys\n"
         "from drake_systems.fast_engine import simulate_fast\n"
         "from drake_systems.parameters import Parameters\n"
@@ -267,8 +305,9 @@ def test_warm_start_needs_neither_pydrake_nor_python_control(tmp_path):
         "mods = [m for m in sys.modules if m.startswith(('pals_engine_', 'pydrake', 'control'))]\n"
         "print(' '.join(sorted(mods)))\n"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
-    assert out == [index["module"]["name"]]
+    subprocess.run([sys.executable, "-c", run], capture_output=True, text=True, check=True)
+    out = subprocess.run([sys.executable, "-c", run], capture_output=True, text=True, check=True).stdout.split()
+    assert len(out) == 1 and out[0].startswith("pals_engine_"), out
 
 
 def test_a_damaged_cache_is_generated_again(tmp_path, monkeypatch):
@@ -308,12 +347,25 @@ def test_an_unusable_cache_directory_falls_back_to_the_simulator(tmp_path, monke
     not_a_dir = tmp_path / "file"
     not_a_dir.write_text("")
     monkeypatch.setenv("PALS_CACHE_DIR", str(not_a_dir))
-    fast_engine.engine_module.cache_clear()
+    fast_engine.forget_modules()
     try:
         with caplog.at_level(logging.WARNING, logger="drake_systems.simulate"):
             result = run_simulation(SimulationConfig(engine="fast", duration_s=0.05))
     finally:
-        fast_engine.engine_module.cache_clear()
+        fast_engine.forget_modules()
     assert result.metadata["engine"] == "drake"
     assert "fast engine unavailable" in caplog.text
     assert result.topics["/rig/body"][0].shape == (51,)
+
+
+def test_the_kinematics_matrices_are_the_diagrams():
+    """engine_params.kinematics_affine (numpy, what a warm start fills the parameter vector
+    from) equals the kinematics AffineSystem the Diagram's plant is wired with."""
+    from drake_systems.dynamics import make_plant_systems
+    from drake_systems.engine_params import kinematics_affine
+
+    for params in (Parameters(), Parameters().with_overrides({"rail_friction_N": 5.0, "sprung_mass_kg": 290.0})):
+        d, y0, mask = kinematics_affine(params)
+        _, kinematics = make_plant_systems(params, None)
+        assert np.array_equal(d, kinematics.D()) and np.array_equal(y0, kinematics.y0())
+        assert not np.any(d[~mask])

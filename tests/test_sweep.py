@@ -402,12 +402,12 @@ def test_worker_reuses_its_diagram_and_equals_a_fresh_simulation_bit_for_bit(tmp
     spec = make_spec(["passive"], ["harmonic", "iso8608:C"], ["alpha=0.015"], duration_s=0.4)
     torque = make_spec(["torque"], ["harmonic"], ["alpha=0.015"], duration_s=0.4)
     cases = expand(spec) + expand(torque) * 2
-    results = [W.simulate_case(c) for c in cases]
+    results = [W.simulate_case(c, "drake") for c in cases]
     assert W.STATS["builds"] - before["builds"] == 2
     assert W.STATS["reuses"] - before["reuses"] == 2
     assert W.STATS["road_updates"] - before["road_updates"] == 1
     for case, got in zip(cases[1:3], results[1:3]):  # the reused ones
-        fresh = run_simulation(W.config_of(case))
+        fresh = run_simulation(W.config_of(case, "drake"))
         assert set(got.topics) == set(fresh.topics)
         for name, (t, v) in fresh.topics.items():
             assert np.array_equal(got.topics[name][0], t) and np.array_equal(got.topics[name][1], v), name
@@ -415,9 +415,9 @@ def test_worker_reuses_its_diagram_and_equals_a_fresh_simulation_bit_for_bit(tmp
     assert not np.array_equal(results[0].topics["/rig/road"][1], results[1].topics["/rig/road"][1])
 
 
-def test_sweep_cli_end_to_end_with_the_real_runner(tmp_path, monkeypatch):
+def test_sweep_cli_end_to_end_with_the_real_runner(tmp_path):
     pytest.importorskip("pydrake")
-    monkeypatch.setenv("PALS_CACHE_DIR", str(tmp_path / "cache"))  # the workers inherit it
+    # (the default cache: the workers load the fast engine's compiled module from it)
     from click.testing import CliRunner
 
     from analysis.metrics import METRICS
@@ -458,6 +458,30 @@ def test_sweep_cli_end_to_end_with_the_real_runner(tmp_path, monkeypatch):
     assert [p.name for p in paths] == ["sprung_acceleration_rms_m_s2__vs__backlash_half_gap_rad.png",
                                        "power_motoring_peak_W__vs__backlash_half_gap_rad.png"]
     assert all(p.stat().st_size > 10_000 for p in paths)
+
+
+def test_fast_runner_matches_the_drake_runner_on_one_compiled_module():
+    """The default runner (fast engine) against the Drake runner (the Simulator at its default
+    accuracy 1e-3, whose own error dominates: the tight comparison is tests/test_fast_engine.py)
+    on cases of three parameter sets: the Table III metrics that are not sign-split within 2 %
+    (the sign-split ones move by up to 25 % with the Simulator's accuracy); every case on one
+    compiled module."""
+    pytest.importorskip("pydrake")
+    from drake_systems import fast_engine
+    from drake_systems import sweep_worker as W
+
+    spec = make_spec(["passive", "torque"], ["harmonic"], ["alpha=0.008,0.012", "m_s=300"], duration_s=1.0)
+    cases = expand(spec)
+    assert len(cases) == 4
+    modules = set()
+    for case in cases:
+        fast, drake = W.run_case(case), W.run_case_drake(case)
+        modules.add(id(fast_engine.engine_module(W.config_of(case).parameters())[0]))
+        for key in ("sprung_acceleration_rms_m_s2", "suspension_deflection_rms_mm", "power_total_mean_W",
+                    "power_motoring_peak_W"):
+            if np.isfinite(drake[key]) and abs(drake[key]) > 1e-9:
+                assert fast[key] == pytest.approx(drake[key], rel=2e-2), (case.key, key)
+    assert len(modules) == 1
 
 
 @pytest.mark.parametrize("args, message", [
