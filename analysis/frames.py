@@ -4,8 +4,14 @@ that have not moved yet.
 """
 
 from analysis.log_tables import (  # noqa: F401
-    POWER_PARAMETERS, REPORT_SIGNALS, RIG_SIGNALS, LoadedLog, add_derived_signals,
-    can_messages_to_topics, describe, topic_ends,
+    POWER_PARAMETERS,
+    REPORT_SIGNALS,
+    RIG_SIGNALS,
+    LoadedLog,
+    add_derived_signals,
+    can_messages_to_topics,
+    describe,
+    topic_ends,
 )
 
 

@@ -22,8 +22,8 @@ import pandas as pd
 
 from analysis import schema
 from analysis.errors import ConfigError, LogFormatError
-from analysis.schema import TIME
 from analysis.parameters import Parameters
+from analysis.schema import TIME
 
 log = logging.getLogger(__name__)
 
@@ -233,7 +233,8 @@ def tables_of_can(path: str, decoded: Any, wanted: set[str] | None = None) -> Lo
         total = counts.get("total", sum(counts.values()))
         raise LogFormatError(
             f"{path}: no rig frames (no drive TPDO or rig I/O TPDO1 among {total} frames; "
-            f"{frames['unknown_id']} with unknown identifiers, {frames['bad_length']} of wrong length)")
+            f"{frames['unknown_id']} with unknown identifiers, {frames['bad_length']} of wrong "
+            f"length)")
     if t0 is None:
         t0 = _first_time(decoded.messages)
     end_s = None
@@ -335,7 +336,8 @@ def can_messages_to_topics(messages: Mapping[str, Mapping[str, np.ndarray]],
             rel = t
             rel -= t0  # the same float64 subtraction as below, without the copy
         else:
-            rel = (t if order is None else t[order]) - t0  # one copy per message, shared by its topics
+            # one copy per message, shared by its topics
+            rel = (t if order is None else t[order]) - t0
         for topic, cols in per_topic.items():
             by_topic.setdefault(topic, []).append((msg_name, rel, cols))
 

@@ -8,7 +8,12 @@ from __future__ import annotations
 import os
 
 from can_bridge.logfiles.mcap_format import (  # noqa: F401
-    DEFAULT_ENCODING, ENCODINGS, MAGIC, PROFILE, RAW_CAN_TOPIC, topic_json_schema,
+    DEFAULT_ENCODING,
+    ENCODINGS,
+    MAGIC,
+    PROFILE,
+    RAW_CAN_TOPIC,
+    topic_json_schema,
     topic_protobuf_schema,
 )
 from can_bridge.logfiles.mcap_writer import McapLogWriter  # noqa: F401

@@ -202,21 +202,24 @@ def to_markdown(report: Report) -> str:
         frames = ""
         if r.frames is not None:
             frames = (f"; CAN frames: {r.frames.get('decoded', 0)} decoded, "
-                      f"{r.frames.get('unknown_id', 0)} unknown id, {r.frames.get('bad_length', 0)} bad length")
-        lines.append(f"{i}. `{r.path}` ({r.source}), window {r.window_s[0]:g}-{r.window_s[1]:g} s{frames}")
+                      f"{r.frames.get('unknown_id', 0)} unknown id, "
+                      f"{r.frames.get('bad_length', 0)} bad length")
+        lines.append(f"{i}. `{r.path}` ({r.source}), window "
+                     f"{r.window_s[0]:g}-{r.window_s[1]:g} s{frames}")
     if report.baseline is not None:
-        lines.append(f"\nBaseline: `{report.baseline.path}`; percentages in brackets are the reduction "
-                     f"100*(baseline - value)/|baseline|.")
-    lines += ["", "| metric | unit | " + " | ".join(f"{i}. {r.label}" for i, r in enumerate(report.logs, 1)) + " |",
-              "|---|---|" + "---|" * len(report.logs)]
+        lines.append(f"\nBaseline: `{report.baseline.path}`; percentages in brackets are the "
+                     f"reduction 100*(baseline - value)/|baseline|.")
+    labels = " | ".join(f"{i}. {r.label}" for i, r in enumerate(report.logs, 1))
+    lines += ["", "| metric | unit | " + labels + " |", "|---|---|" + "---|" * len(report.logs)]
     for desc, unit, cells in metric_rows(report):
         desc = desc.replace("|", "\\|")  # |omega| would end the cell
         lines.append(f"| {desc} | {unit} | " + " | ".join(cells) + " |")
     lines += ["", "Definitions: RMS values are about the mean over the window. PMSM power "
-              "P = T_em*omega_HSS + 1.5*R_s*i_q^2; motoring samples have T_em*omega_HSS > 0, generating "
-              "samples < 0; the motoring/generating means average P over those samples, the total mean "
-              "over all samples, the peak is the largest P among motoring samples. Speed overshoot = "
-              "100*(max|omega_HSS| / P95|omega_HSS| - 1). Current limit: |i_q| >= 98 % of the peak limit."]
+              "P = T_em*omega_HSS + 1.5*R_s*i_q^2; motoring samples have T_em*omega_HSS > 0, "
+              "generating samples < 0; the motoring/generating means average P over those "
+              "samples, the total mean over all samples, the peak is the largest P among motoring "
+              "samples. Speed overshoot = 100*(max|omega_HSS| / P95|omega_HSS| - 1). Current "
+              "limit: |i_q| >= 98 % of the peak limit."]
     if report.problems or report.warnings:
         lines += ["", "Problems:", ""] + [f"- {p}" for p in report.problems + report.warnings]
     return "\n".join(lines) + "\n"

@@ -8,9 +8,9 @@ The log is generated in the schema of tests/files/can-schema.md at a 1 kHz SYNC 
 period SYNC, drive TPDO1/TPDO2, rig I/O TPDO1, RPDO1 (5 frames), heartbeats of both nodes every
 100 ms. Each measurement runs in a fresh subprocess, so its peak RSS (getrusage) is its own.
 
-(a) ours: ``can_bridge.logs.read_can_log`` (numpy parse of the text + vectorized DBC decode),
+(a) ours: ``can_bridge.logfiles.read_can_log`` (numpy parse of the text + vectorized DBC decode),
     and, where the analysis package has it, the whole ``pals report`` pipeline
-    (``analysis.report.build_report``: parse + decode + DataFrames + metrics).
+    (``pals_cli.report.report_logs``: parse + decode + DataFrames + metrics).
 (b) python-can ``CanutilsLogReader`` + cantools ``decode_message`` per frame (on the first
     ``--reference-frames`` frames: it is ~100x slower; the rate is per frame either way).
 (c) asammdf ``MDF.extract_bus_logging`` on an MF4 of the first ``--mf4-frames`` frames
@@ -118,7 +118,7 @@ def stage_ours(path: str, repeats: int = 3) -> dict:
     and decode separately once. The peak RSS is that of one read_can_log (results are freed
     between runs)."""
     from can_bridge.decode import decode_frames
-    from can_bridge.logs import read_can_log, read_frames
+    from can_bridge.logfiles import read_can_log, read_frames
 
     walls, cpus = [], []
     for _ in range(repeats):
@@ -142,11 +142,11 @@ def stage_ours(path: str, repeats: int = 3) -> dict:
 
 def stage_report(path: str) -> dict:
     try:
-        from analysis.report import build_report
+        from pals_cli.report import report_logs
     except ImportError as exc:
-        return {"skipped": f"analysis.report not available ({exc})"}
+        return {"skipped": f"pals_cli.report not available ({exc})"}
     with _Clock() as c:
-        build_report([path])
+        report_logs([path])
     return {"report_s": c.wall, "report_cpu_s": c.cpu, "peak_mb": _peak_mb()}
 
 
@@ -245,7 +245,7 @@ def main() -> None:
         print(json.dumps(fn(*args)))
         return
 
-    from can_bridge.logs import write_frames
+    from can_bridge.logfiles import write_frames
 
     workdir = Path(opts.keep or tempfile.mkdtemp(prefix="pals-bench-"))
     workdir.mkdir(parents=True, exist_ok=True)
@@ -290,7 +290,7 @@ def main() -> None:
           f"{rates(n, ours['decode_s'], ours['decode_cpu_s'])}]  {n:,} frames, "
           f"peak RSS {ours['peak_mb']:.0f} MB")
     if "report_s" in report:
-        print(f"    pals report pipeline (analysis.report.build_report): "
+        print(f"    pals report pipeline (pals_cli.report.report_logs): "
               f"{rates(n, report['report_s'], report['report_cpu_s'])}, "
               f"peak RSS {report['peak_mb']:.0f} MB")
     else:

@@ -18,7 +18,7 @@ machine):
 Goals: writing >= 2 M messages/s, ``pals report`` reading >= 3 M messages/s, files <= 40 % of
 the JSON size.
 
-    python bench/bench_mcap.py [--repeats 3] [--frames 1000000] [--keep DIR]
+    python bench/bench_mcap.py [--repeats 3] [--frames 1000000] [--keep DIR] [--source FILE]
 """
 
 from __future__ import annotations
@@ -114,12 +114,17 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--frames", type=int, default=1_000_000, help="raw CAN frames to write and read")
     ap.add_argument("--keep", metavar="DIR", help="keep the files in DIR")
+    ap.add_argument("--source", metavar="FILE",
+                    help="the data: an MCAP file of that run (default: simulated here)")
     args = ap.parse_args()
     workdir = args.keep or tempfile.mkdtemp(prefix="bench-mcap-")
     os.makedirs(workdir, exist_ok=True)
-    src = os.path.join(workdir, "simulate-json.mcap")
-    print("pals simulate --scheme passive --road sweep --encoding json (the data, written once) ...", flush=True)
-    whole_process(["simulate", "--scheme", "passive", "--road", "sweep", "--encoding", "json", "--out", src])
+    src = args.source or os.path.join(workdir, "simulate-json.mcap")
+    if not args.source:
+        print("pals simulate --scheme passive --road sweep --encoding json (the data, written "
+              "once) ...", flush=True)
+        whole_process(["simulate", "--scheme", "passive", "--road", "sweep", "--encoding", "json",
+                       "--out", src])
 
     files = {e: os.path.join(workdir, f"sweep-{e}.mcap") for e in ENCODINGS}
     res: dict[str, dict] = {}

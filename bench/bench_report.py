@@ -3,7 +3,7 @@
 Prints, measured in one run (each measurement in a fresh interpreter, so its peak RSS is its own):
 
 * end-to-end report throughput [frames/s, wall and CPU]: parse + decode + align + metrics of a
-  candump ``-L`` log of the rig schema at 1 kHz SYNC (``build_report`` as ``pals report`` calls
+  candump ``-L`` log of the rig schema at 1 kHz SYNC (``report_logs`` as ``pals report`` calls
   it: only the metrics' signals decoded; best of ``--repeats`` runs), its peak RSS and the
   imports' time (pydrake must not be among them); the same with the other candump parser
   (``PALS_CANDUMP_PARSER``: the numba scanner or the numpy passes; "auto" takes the scanner for
@@ -98,15 +98,15 @@ tuned = False
 if {tune!r}:
     from pals_cli.report import tune_malloc  # as the `pals report` command does
     tuned = tune_malloc()
-from analysis.report import build_report
-from analysis.frames import REPORT_SIGNALS
-import can_bridge.logs
+from pals_cli.report import report_logs
+from analysis.log_tables import REPORT_SIGNALS
+import can_bridge.logfiles.candump
 imp = time.perf_counter() - w0
 w1, c1 = time.perf_counter(), time.process_time()
-r = build_report([{path!r}], signals=None if {all_signals!r} else REPORT_SIGNALS)
+r = report_logs([{path!r}], signals=None if {all_signals!r} else REPORT_SIGNALS)
 wall, cpu = time.perf_counter() - w1, time.process_time() - c1
 import os
-engine = can_bridge.logs.candump_engine(size_hint=os.path.getsize({path!r}))
+engine = can_bridge.logfiles.candump.candump_engine(size_hint=os.path.getsize({path!r}))
 assert r.logs, r.problems
 peak = 0.0
 for line in open("/proc/self/status"):
@@ -121,7 +121,7 @@ print(json.dumps({{"seconds": wall, "cpu_s": cpu, "import_s": imp, "peak_mb": pe
 
 def _child(path: str, all_signals: bool = False, tune: bool = True,
            parser: str | None = None) -> dict:
-    """``build_report`` in a fresh interpreter; ``parser``: PALS_CANDUMP_PARSER for it (None:
+    """``report_logs`` in a fresh interpreter; ``parser``: PALS_CANDUMP_PARSER for it (None:
     as the environment has it, normally unset = "auto")."""
     env = dict(os.environ)
     if parser is not None:
@@ -153,7 +153,8 @@ def _best(runs: list[dict], n: int) -> tuple[dict, float, float, str]:
 
 def bench_can(minutes: float, workdir: str, log: str | None, reference_frames: int,
               mf4_frames: int, all_signals: bool, repeats: int = 2) -> None:
-    from can_bridge.logs import read_frames, write_candump
+    from can_bridge.logfiles import read_frames
+    from can_bridge.logfiles.candump_writer import write_candump
 
     t0 = time.perf_counter()
     if log:
@@ -170,7 +171,7 @@ def bench_can(minutes: float, workdir: str, log: str | None, reference_frames: i
     runs = [_child(path) for _ in range(max(1, repeats))]
     res, e2e, e2e_cpu, walls = _best(runs, runs[0]["frames"]["total"])
     n = res["frames"]["total"]
-    print(f"end-to-end build_report (read + parse + decode + align + metrics, the metrics' "
+    print(f"end-to-end report_logs (read + parse + decode + align + metrics, the metrics' "
           f"signals; best of {len(runs)}: {walls} s): {res['seconds']:.2f} s wall, "
           f"{res['cpu_s']:.2f} s CPU = {e2e / 1e6:.2f} M frames/s wall, "
           f"{e2e_cpu / 1e6:.2f} M frames/s CPU; peak RSS {res['peak_mb']:.0f} MB; candump "
@@ -262,8 +263,9 @@ def bench_can(minutes: float, workdir: str, log: str | None, reference_frames: i
 
 
 def bench_mcap(seconds: float, workdir: str) -> None:
-    from analysis.mcap_io import McapLogWriter, read_mcap
+    from analysis.log_tables import mcap_tables
     from analysis.schema import BODY, DRIVE, ROAD, SHAFT, SUSPENSION, WHEEL
+    from can_bridge.logfiles import McapLogWriter, read_mcap
 
     topics = (BODY, WHEEL, SUSPENSION, ROAD, SHAFT, DRIVE)
     t = np.arange(0, seconds, 1e-3)
@@ -282,7 +284,7 @@ def bench_mcap(seconds: float, workdir: str) -> None:
           f"{os.path.getsize(path) / 1e6:.1f} MB")
     read_mcap(path)  # warm the lazy imports (pandas, pyarrow, zstandard)
     t0, c0 = time.perf_counter(), time.process_time()
-    log = read_mcap(path)
+    log = mcap_tables(read_mcap(path))
     rt, rc = time.perf_counter() - t0, time.process_time() - c0
     assert all(np.array_equal(log.topics[k].iloc[:, 1:].to_numpy(), v) for k, v in data.items())
     print(f"MCAP read (stream, all channels to DataFrames, bit-exact): {rt:.2f} s wall, "

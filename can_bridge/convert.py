@@ -3,9 +3,9 @@
 * ``.log``/``.asc``/``.blf``/``.trc``/``.mf4`` -> any of them: every classic CAN frame, as read
   (:func:`can_bridge.logfiles.read_frames`, :func:`can_bridge.logfiles.write_frames`).
 * CAN log -> ``.mcap``: the decoded signals on the schema topics (aligned per topic exactly as
-  ``pals report`` aligns them, :func:`analysis.log_tables.can_messages_to_topics`), every raw frame on
-  ``/can/raw``, and a ``pals_convert`` metadata record with the source and the frame counts.
-  Times in the MCAP stay the log's absolute timestamps [s].
+  ``pals report`` aligns them, :func:`analysis.log_tables.can_messages_to_topics`), every raw
+  frame on ``/can/raw``, and a ``pals_convert`` metadata record with the source and the frame
+  counts. Times in the MCAP stay the log's absolute timestamps [s].
 * ``.mcap`` (with ``/can/raw``) -> a CAN log: its raw frames.
 
 The output is written to ``<out>.partial`` and renamed on success, so a failed conversion
@@ -113,7 +113,8 @@ def _can_to_mcap(src: Path, out: Path, dbc, encoding: str = "protobuf") -> Conve
     raw = decoded.raw
     samples = 0
     # one merge at the end: every channel's messages in log-time order (no interval flushes)
-    with McapLogWriter(out, atomic=False, flush_interval_s=float("inf"), encoding=encoding) as writer:
+    with McapLogWriter(out, atomic=False, flush_interval_s=float("inf"),
+                       encoding=encoding) as writer:
         topic_names = sorted(topics)
         for name in list(topics):
             df = topics.pop(name)  # the writer holds the arrays until it merges: free the table
@@ -122,7 +123,8 @@ def _can_to_mcap(src: Path, out: Path, dbc, encoding: str = "protobuf") -> Conve
             writer.add_topic(topic, signals)
             # back to the log's absolute time: raw frames and signals share one clock; the
             # writer encodes slice by slice (bounded memory of the JSON text)
-            writer.write_block(name, df[schema.TIME].to_numpy() + t0, df[signals].to_numpy(dtype=float))
+            writer.write_block(name, df[schema.TIME].to_numpy() + t0,
+                               df[signals].to_numpy(dtype=float))
             samples += len(df)
             del df
         # raw frames in log order, one block per run of the same kind (11-bit, 29-bit, error)

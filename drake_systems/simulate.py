@@ -25,9 +25,9 @@ from typing import Callable, Mapping
 import numpy as np
 
 from analysis.errors import ConfigError
-from analysis.schema import TOPICS_BY_NAME
 from analysis.parameters import Parameters, check_values
 from analysis.roads import RoadSpec
+from analysis.schema import TOPICS_BY_NAME
 
 log = logging.getLogger(__name__)
 

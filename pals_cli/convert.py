@@ -18,9 +18,10 @@ from pals_cli.errors import clean_errors, problems_printed_once
 @click.option("--dbc", type=click.Path(dir_okay=False),
               help="DBC to decode with for MCAP output (default: the rig schema's pals_rig.dbc).")
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON summary to stdout.")
-@click.option("--encoding", type=click.Choice(["protobuf", "json"]), default="protobuf", show_default=True,
-              help="Message encoding of an MCAP OUT: protobuf (binary, compact, fast) or json (text). "
-                   "Foxglove and pals read both.")
+@click.option("--encoding", type=click.Choice(["protobuf", "json"]), default="protobuf",
+              show_default=True,
+              help="Message encoding of an MCAP OUT: protobuf (binary, compact, fast) or json "
+                   "(text). Foxglove and pals read both.")
 @clean_errors
 def convert(source, output, dbc, as_json, encoding):
     """Convert the CAN log IN to OUT, formats by suffix.

@@ -61,7 +61,8 @@ def tune_malloc() -> bool:
               help="Write PNG figures (time series, operating points) into DIR.")
 @click.option("--set", "overrides", multiple=True, metavar="NAME=VALUE",
               help="Override a model parameter, e.g. stator_resistance_ohm=0.8 (repeatable).")
-@click.option("--parallel", is_flag=True, help="One Dask task per log (a local cluster, or --scheduler).")
+@click.option("--parallel", is_flag=True,
+              help="One Dask task per log (a local cluster, or --scheduler).")
 @click.option("--scheduler", metavar="ADDRESS", help="Dask scheduler for --parallel, e.g. tcp://host:8786.")
 @clean_errors
 def report(logs, window, baseline, as_json, markdown, figures, overrides, parallel, scheduler):

@@ -6,14 +6,13 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from repo_files import SAMPLE_LOG as SAMPLE
 
 from analysis.errors import LogFormatError
-from can_bridge.logfiles import candump
 from can_bridge.decode import FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE, FLAG_TX, Frames
-from can_bridge.logfiles import FORMATS, read_can_log, read_frames, write_frames
+from can_bridge.logfiles import FORMATS, candump, read_can_log, read_frames, write_frames
 from can_bridge.logfiles.candump import parse_candump_bytes
 from can_bridge.logfiles.candump_writer import write_candump
-from repo_files import SAMPLE_LOG as SAMPLE
 
 
 def _rms(x: np.ndarray) -> float:
@@ -386,9 +385,9 @@ def test_bridge_logger_dates_its_headers_from_the_first_frame_on_the_sync_time_b
     from datetime import datetime
 
     import can
+    from repo_files import FILES
 
     from can_bridge.logger import GatewayLogger
-    from repo_files import FILES
 
     frames = read_frames(FILES / "rig_small.log").frames
     wall0 = 1797012345.678912  # the wall clock of the first frame received

@@ -22,8 +22,8 @@ import pytest
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
-from can_bridge.logfiles import candump
 from can_bridge.decode import FLAG_ERROR, FLAG_TX, MAX_DLC, Frames
+from can_bridge.logfiles import candump
 
 pytestmark = pytest.mark.skipif(candump.candump_engine("numba") != "numba",
                                 reason="numba not importable: only the numpy parser exists")

@@ -14,10 +14,10 @@ import sys
 from pathlib import Path
 
 from click.testing import CliRunner
+from repo_files import SAMPLE_LOG
 
 from can_bridge.dbc import DBC_PATH, load_dbc
 from can_bridge.logfiles import read_frames
-from repo_files import SAMPLE_LOG
 
 #: a decoded line: the candump line, " :: ", the message name and its signals in parentheses
 DECODED = re.compile(r"^\(\d+\.\d{6}\) \S+ [0-9A-F]{3}#[0-9A-F]* :: (?P<name>[A-Z0-9_]+)\(.*\)$")

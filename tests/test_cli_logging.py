@@ -11,9 +11,9 @@ import logging
 
 import pytest
 from click.testing import CliRunner
+from repo_files import FILES
 
 from pals_cli.main import cli
-from repo_files import FILES
 
 BAD_LOG = FILES / "rig_small_bad.log"  # frames of wrong length and unknown identifiers
 SHORT_LOG = FILES / "rig_small.log"  # too short for a replay: `pals residual` stops after reading it

@@ -11,10 +11,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from mcap_read import read_mcap_tables
 
 from can_bridge.convert import convert_log
 from can_bridge.logfiles import load_log, read_can_log, read_frames
-from mcap_read import read_mcap_tables
 from pals_cli.main import cli
 
 FILES = Path(__file__).with_name("files")

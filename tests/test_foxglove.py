@@ -240,8 +240,8 @@ def test_the_port_rejects_and_accepts_what_the_typescript_tests_say():
 
 
 def test_the_protobuf_port_takes_the_pals_schemas_and_rejects_a_wrong_name():
-    from can_bridge.logfiles import RAW_CAN_TOPIC, McapLogWriter, topic_protobuf_schema
     from analysis.schema import BODY, DRIVE
+    from can_bridge.logfiles import RAW_CAN_TOPIC, McapLogWriter, topic_protobuf_schema
 
     name, data = topic_protobuf_schema(DRIVE, ["iq_A", "hss_speed_rad_s"])
     assert name == "pals.ActuatorDrive"
@@ -312,9 +312,10 @@ def files(tmp_path_factory) -> dict[str, Path]:
         lg.close()
     # the simulate run's samples again, with small chunks, single writes and blocks interleaved,
     # in two halves with a flush between that holds back what is not yet due
-    from can_bridge.logfiles import McapLogWriter
     from mcap_read import read_mcap_tables
+
     from analysis.schema import TOPICS_BY_NAME
+    from can_bridge.logfiles import McapLogWriter
 
     sim = read_mcap_tables(out["simulate"])
     out["chunky"] = d / "chunky.mcap"

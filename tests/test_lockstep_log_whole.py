@@ -14,8 +14,8 @@ import can
 from can_bridge.bus import OrderedVirtualBus, make_bus
 from can_bridge.controller_node import EXIT_OK, ControllerConfig, ControllerNode, DeflectionRateLaw
 from can_bridge.drive_node import RIG_TPDO1, TPDO1, TPDO2, DriveConfig, DriveNode, InertiaPlant
-from can_bridge.logger import GatewayLogger, log_bus
 from can_bridge.logfiles import read_frames
+from can_bridge.logger import GatewayLogger, log_bus
 from can_bridge.nmt import SYNC_COB_ID
 
 _chan = itertools.count()

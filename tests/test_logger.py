@@ -8,7 +8,6 @@ in-process ``virtual`` bus at its recorded pace (no network traffic at all).
 from __future__ import annotations
 
 import json
-import math
 import os
 import signal
 import subprocess
@@ -20,11 +19,11 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
-
-from can_bridge.logger import GatewayLogger, frame_bits
-from can_bridge.logfiles import read_frames
 from mcap_read import read_mcap_tables
 from repo_files import SAMPLE_LOG as SAMPLE
+
+from can_bridge.logfiles import read_frames
+from can_bridge.logger import GatewayLogger, frame_bits
 
 REPO = Path(__file__).resolve().parents[1]
 SMALL = REPO / "tests" / "files" / "rig_small.log"

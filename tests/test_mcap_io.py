@@ -7,15 +7,14 @@ import signal
 import subprocess
 import sys
 import textwrap
-import time
 
 import numpy as np
 import pytest
+from mcap_read import read_mcap_tables
 
 from analysis.errors import LogFormatError
-from can_bridge.logfiles import ENCODINGS, RAW_CAN_TOPIC, McapLogWriter, topic_json_schema
-from mcap_read import read_mcap_tables
 from analysis.schema import BODY, DRIVE, SUSPENSION, TIME
+from can_bridge.logfiles import ENCODINGS, RAW_CAN_TOPIC, McapLogWriter, topic_json_schema
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

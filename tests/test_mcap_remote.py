@@ -5,13 +5,12 @@ from __future__ import annotations
 import json
 
 import numpy as np
+from mcap_read import read_mcap_tables
 
-from can_bridge.logfiles import McapLogWriter
 from can_bridge.convert import convert_log
 from can_bridge.decode import FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE, Frames
-from can_bridge.logfiles import read_frames
+from can_bridge.logfiles import McapLogWriter, read_frames
 from can_bridge.logfiles.candump_writer import write_candump
-from mcap_read import read_mcap_tables
 
 
 def _frames() -> Frames:

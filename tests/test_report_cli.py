@@ -16,11 +16,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 from click.testing import CliRunner
-
-from can_bridge.logfiles import McapLogWriter
-from analysis.schema import BODY, DRIVE, SUSPENSION
-from pals_cli.main import cli
 from repo_files import SAMPLE_LOG
+
+from analysis.schema import BODY, DRIVE, SUSPENSION
+from can_bridge.logfiles import McapLogWriter
+from pals_cli.main import cli
 
 GOLDEN = Path(__file__).parent / "files" / "report_golden.json"
 SAMPLE = str(SAMPLE_LOG)
@@ -225,8 +225,8 @@ def test_shared_sample_log_report():
 
 
 def test_foxglove_layout_plots_only_signals_our_mcap_files_have():
-    from can_bridge.logfiles import RAW_CAN_TOPIC
     from analysis.schema import TOPICS_BY_NAME
+    from can_bridge.logfiles import RAW_CAN_TOPIC
 
     layout = json.loads((Path(__file__).parent.parent / "docs" / "foxglove-layout.json").read_text())
     panels = layout["configById"]

@@ -14,17 +14,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from repo_files import SAMPLE_LOG as SAMPLE
 
 from analysis.log_tables import REPORT_SIGNALS, topic_ends
 from analysis.metrics import log_end_s
+from can_bridge.dbc import load_dbc
 from can_bridge.decode import Frames
 from can_bridge.logfiles import load_log, read_can_log
 from can_bridge.logfiles.candump import ENGINE_ENV
 from can_bridge.logfiles.candump_writer import write_candump
 from can_bridge.logfiles.decoded import read_candump_streamed
-from can_bridge.dbc import load_dbc
 from pals_cli.report import report_logs
-from repo_files import SAMPLE_LOG as SAMPLE
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -36,6 +36,7 @@ def main() -> None:
     logging.disable(logging.CRITICAL)
     with atheris.instrument_imports(include=["can_bridge", "analysis"]):
         import fuzzlib as fl
+
         from analysis import log_tables, report  # noqa: F401 - instrumented
         from can_bridge import decode, logfiles  # noqa: F401
     if fmt not in fl.FORMATS:

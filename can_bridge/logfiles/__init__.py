@@ -16,7 +16,11 @@ This package imports only ``analysis`` (never pydrake, never pandas).
 from can_bridge.logfiles.decoded import DecodedCanLog, read_can_log
 from can_bridge.logfiles.load import detect_format, load_log, load_or_failure
 from can_bridge.logfiles.mcap_format import (
-    ENCODINGS, MAGIC, RAW_CAN_TOPIC, topic_json_schema, topic_protobuf_schema,
+    ENCODINGS,
+    MAGIC,
+    RAW_CAN_TOPIC,
+    topic_json_schema,
+    topic_protobuf_schema,
 )
 from can_bridge.logfiles.mcap_reader import McapLog, read_mcap
 from can_bridge.logfiles.mcap_writer import McapLogWriter

@@ -11,6 +11,7 @@ from typing import Iterable
 
 from analysis.errors import LogFormatError
 
+
 def _blf_complete_length(path: Path) -> tuple[int, int]:
     """(bytes up to the end of the last complete BLF object, file size)."""
     size = path.stat().st_size
@@ -35,7 +36,8 @@ def _blf_complete_length(path: Path) -> tuple[int, int]:
     return pos, size
 
 
-#: Largest decompressed BLF container accepted [bytes] (writers use 128 KiB; a zlib bomb stops here).
+#: Largest decompressed BLF container accepted [bytes] (writers use 128 KiB; a zlib bomb stops
+#: here).
 BLF_MAX_CONTAINER_BYTES = 64 << 20
 
 

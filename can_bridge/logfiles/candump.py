@@ -18,7 +18,10 @@ import numpy as np
 
 from can_bridge.decode import FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE, FLAG_TX, MAX_DLC, Frames
 from can_bridge.logfiles.candump_layout import (
-    CAN_ERR_BUSERROR, CAN_ERR_FLAG, Layout, parse_layout,
+    CAN_ERR_BUSERROR,
+    CAN_ERR_FLAG,
+    Layout,
+    parse_layout,
 )
 from can_bridge.logfiles.parsed import MAX_QUOTED_LINES, ParsedLog
 
@@ -80,8 +83,8 @@ def parse_line(line: bytes):
 
 
 #: Environment variable choosing the candump parser: "auto" (the default), "numba" (the compiled
-#: scanner, can_bridge.logfiles.candump_kernel) or "numpy" (vectorized passes per line layout). Both give
-#: the same frames, problems and line numbers (tests/test_candump_engines.py).
+#: scanner, can_bridge.logfiles.candump_kernel) or "numpy" (vectorized passes per line layout).
+#: Both give the same frames, problems and line numbers (tests/test_candump_engines.py).
 ENGINE_ENV = "PALS_CANDUMP_PARSER"
 ENGINES = ("auto", "numba", "numpy")
 #: "auto" takes the scanner for inputs of at least this size [bytes] (once it is loaded in the
@@ -91,7 +94,8 @@ ENGINES = ("auto", "numba", "numpy")
 #: 127 MB 0.76 / 0.64 s, 170 MB 0.81 / 0.89 s, 255 MB 1.1 / 1.37 s, 765 MB (1 h) 2.3 / 3.9 s.
 AUTO_MIN_BYTES = 160 << 20
 AUTO_LOADED_BYTES = 1 << 20
-_KERNEL_MODULE = None  # can_bridge.logfiles.candump_kernel once imported; False: numba is not available
+#: can_bridge.logfiles.candump_kernel once imported; False: numba is not available
+_KERNEL_MODULE = None
 
 
 def candump_engine(engine: str | None = None, size_hint: int | None = None) -> str:
@@ -234,7 +238,7 @@ class CandumpParser:
             self.channel = chan if isinstance(chan, str) else chan.decode("ascii", "replace")
 
     def _feed_kernel(self, chunk) -> None:
-        """:meth:`feed` through the compiled scanner (``can_bridge.logfiles.candump_kernel``), the lines
+        """:meth:`feed` through the compiled scanner (:mod:`.candump_kernel`), the lines
         it leaves through the per-line parser."""
         kern = self._kernel
         a = np.frombuffer(chunk, np.uint8)
@@ -244,13 +248,15 @@ class CandumpParser:
         n = a.size
         cap = n // 13 + 1  # a frame line has at least 13 bytes: "(0.0) c 080#\n"
         ts, ids = np.empty(cap), np.empty(cap, np.uint32)
-        dlc, words, flags = np.empty(cap, np.uint8), np.empty(cap, np.uint64), np.empty(cap, np.uint8)
+        dlc, words = np.empty(cap, np.uint8), np.empty(cap, np.uint64)
+        flags = np.empty(cap, np.uint8)
         scap = n // 2 + 1  # a non-empty line has at least 2 bytes
         if self._slow_scratch is None or self._slow_scratch[0].size < scap:
             self._slow_scratch = (np.empty(scap, np.int64), np.empty(scap, np.int64))
         slow_start, slow_at = self._slow_scratch
         nf, ns, nl, first, n_back, n_equal = kern.scan_lines(
-            a, 0, n, kern.hex_table(), kern.pow10(), ts, ids, dlc, words, flags, slow_start, slow_at)
+            a, 0, n, kern.hex_table(), kern.pow10(), ts, ids, dlc, words, flags, slow_start,
+            slow_at)
         first_line = self.lines_seen + 1
         self.lines_seen += nl
         ts, ids, dlc, words, flags = ts[:nf], ids[:nf], dlc[:nf], words[:nf], flags[:nf]

@@ -3,7 +3,7 @@
 One pass over the bytes of a block of whole lines: each line of the regular shape
 ``(DIGITS.DIGITS) CHANNEL III#HEX[ R|T]`` (11-bit identifier in 3 hex digits, 29-bit or error
 frame in 8) becomes a frame; every other non-empty line is handed back by its offset, to be read
-by the per-line parser with python-can's rules (``can_bridge.logfiles.candump.parse_line``), which also
+by the per-line parser with python-can's rules (:func:`.candump.parse_line`), which also
 rejects what is no frame. The scanner accepts a line only where that parser would give the same
 frame, so the two together read every line exactly as the per-line parser alone:
 

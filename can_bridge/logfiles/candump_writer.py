@@ -125,7 +125,8 @@ def _candump_bytes(frames: Frames) -> bytes:
 
     put(ord("("))
     put(ord("-"), neg)
-    put((idig + 48).astype(np.uint8), np.arange(int_digits)[None, :] >= (int_digits - n_int)[:, None])
+    put((idig + 48).astype(np.uint8),
+        np.arange(int_digits)[None, :] >= (int_digits - n_int)[:, None])
     put(ord("."))
     put((fdig + 48).astype(np.uint8))
     put(np.frombuffer(b") ", np.uint8))

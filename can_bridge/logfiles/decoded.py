@@ -18,7 +18,12 @@ import numpy as np
 from analysis.errors import LogFormatError
 from can_bridge.dbc import load_layout
 from can_bridge.decode import (
-    DecodeResult, DecodeStats, Frames, decode_frames, decode_frames_stats, message_order,
+    DecodeResult,
+    DecodeStats,
+    Frames,
+    decode_frames,
+    decode_frames_stats,
+    message_order,
 )
 from can_bridge.logfiles.candump import CHUNK_BYTES, SCAN_CHUNK_BYTES, CandumpParser
 from can_bridge.logfiles.parsed import MAX_QUOTED_LINES
@@ -142,7 +147,7 @@ def _order_problems(path: Path, frames: Frames) -> list[str]:
             cand = np.arange(len(t))
         else:
             eq = np.flatnonzero(np.diff(t) == 0)
-            cand = np.unique(np.concatenate([eq, eq + 1])) if eq.size else eq
+            cand = _and_next(eq)
         n_dup = 0
         if cand.size > 1:
             ct, cid, cdlc, cw = (t[cand], frames.arbitration_id[cand], frames.dlc[cand],
@@ -157,6 +162,18 @@ def _order_problems(path: Path, frames: Frames) -> list[str]:
                        f"identifier and data)")
     return out
 
+
+
+def _and_next(eq: np.ndarray) -> np.ndarray:
+    """The sorted union of the sorted indices ``eq`` and ``eq + 1``, without ``np.unique``
+    (whose first call imports numpy.ma: ~25 ms of a report's start)."""
+    if not eq.size:
+        return eq
+    both = np.sort(np.concatenate([eq, eq + 1]))
+    keep = np.empty(both.size, bool)
+    keep[0] = True
+    np.not_equal(both[1:], both[:-1], out=keep[1:])
+    return both[keep]
 
 
 def _count_repeats(t, ids, dlc, words) -> int:
@@ -200,7 +217,7 @@ class _StreamOrder:
             eq = np.zeros(0, np.intp)
         else:
             eq = np.flatnonzero(np.diff(t) == 0)
-        cand = np.unique(np.concatenate([eq, eq + 1])) if eq.size else eq
+        cand = _and_next(eq)
         carry = self.carry
         joined = carry is not None and t[0] == carry[0][0]
         if joined:

@@ -24,7 +24,8 @@ RAW_CAN_TOPIC = "/can/raw"
 MAGIC = b"\x89MCAP0\r\n"
 
 # Record opcodes of the MCAP spec (https://mcap.dev/spec).
-OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
+OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL = 0x01, 0x02, 0x03, 0x04
+OP_MESSAGE, OP_CHUNK = 0x05, 0x06
 OP_MESSAGE_INDEX, OP_METADATA, OP_DATA_END = 0x07, 0x0C, 0x0F
 
 RAW_CAN_JSON_SCHEMA = {
@@ -39,7 +40,8 @@ RAW_CAN_JSON_SCHEMA = {
         "is_extended": {"type": "boolean", "description": "29-bit identifier"},
         "is_error": {"type": "boolean", "description": "error frame"},
         "is_remote": {"type": "boolean",
-                      "description": "remote transmission request: no data, dlc = length requested"},
+                      "description": "remote transmission request: no data, "
+                                     "dlc = length requested"},
         "channel": {"type": "string", "description": "bus/interface name"},
     },
 }

@@ -25,8 +25,18 @@ from analysis.errors import LogFormatError
 from analysis.schema import TIME
 from can_bridge.logfiles import protobuf_codec as pb
 from can_bridge.logfiles.mcap_format import (
-    HEAD_LEN, MAGIC, MSG_HEAD, OP_CHANNEL, OP_CHUNK,
-    OP_DATA_END, OP_FOOTER, OP_HEADER, OP_MESSAGE, OP_MESSAGE_INDEX, OP_METADATA, OP_SCHEMA,
+    HEAD_LEN,
+    MAGIC,
+    MSG_HEAD,
+    OP_CHANNEL,
+    OP_CHUNK,
+    OP_DATA_END,
+    OP_FOOTER,
+    OP_HEADER,
+    OP_MESSAGE,
+    OP_MESSAGE_INDEX,
+    OP_METADATA,
+    OP_SCHEMA,
     RAW_CAN_TOPIC,
 )
 
@@ -166,7 +176,8 @@ class _Channel:
             return
         # JSON allows newlines only as whitespace (raw newlines in strings are invalid), so
         # replacing them by spaces keeps each payload on its one NDJSON line.
-        self.pieces.append(b"\n".join(p.replace(b"\n", b" ") if b"\n" in p else p for p in payloads))
+        self.pieces.append(b"\n".join(p.replace(b"\n", b" ") if b"\n" in p else p
+                                      for p in payloads))
         self.count += len(payloads)
         self.times.append(log_times)
 
@@ -243,7 +254,8 @@ def read_mcap(path: str | os.PathLike, *, include_raw_can: bool = True) -> McapL
         raise LogFormatError(f"{path}: no such file") from None
     if not stat.S_ISREG(mode):
         # a directory fails open() with a traceback, a FIFO blocks it forever (bench/fuzz)
-        kind = "a directory" if stat.S_ISDIR(mode) else "not a regular file (FIFO, socket or device)"
+        kind = ("a directory" if stat.S_ISDIR(mode)
+                else "not a regular file (FIFO, socket or device)")
         raise LogFormatError(f"{path}: {kind}, not an MCAP file")
     with open(path, "rb") as f:
         size = os.fstat(f.fileno()).st_size
@@ -362,7 +374,8 @@ def _read_buffer(path: str, buf: Any, include_raw_can: bool) -> McapLog:
                         except BufferError:  # pragma: no cover - a view kept by mistake
                             contexts.pop("buf", None)  # the next chunk gets a new buffer
                 except _Short:
-                    warnings.append(lost_at(pos, "corrupt chunk skipped (records overrun the chunk)"))
+                    warnings.append(lost_at(pos, "corrupt chunk skipped (records overrun the "
+                                                 "chunk)"))
                     pos = next_pos
                     continue
             elif op == OP_MESSAGE:
@@ -387,7 +400,8 @@ def _read_buffer(path: str, buf: Any, include_raw_can: bool) -> McapLog:
                 raise ValueError("invalid opcode 0x00")
             # other opcodes (indexes, statistics, attachments, summary) are not needed
         except (_Short, UnicodeDecodeError, ValueError, struct.error) as exc:
-            what = "corrupt record" if not isinstance(exc, _Short) else "record shorter than its fields"
+            what = ("corrupt record" if not isinstance(exc, _Short)
+                    else "record shorter than its fields")
             warnings.append(lost_at(pos, f"{what} (opcode 0x{op:02x}); reading stopped"))
             break
         pos = next_pos
@@ -445,7 +459,8 @@ def _indexed_offsets(view: memoryview, pos: int, size: int) -> "np.ndarray | Non
         pos = body + length
     if not parts:
         return None
-    return np.sort(np.concatenate(parts).astype(np.int64))  # sorted as signed: bounds checked at the ends
+    # sorted as signed: bounds checked at the ends
+    return np.sort(np.concatenate(parts).astype(np.int64))
 
 
 def _read_chunk(raw: bytes, channels: dict[int, _Channel], on_schema, on_channel,
@@ -464,7 +479,8 @@ def _read_chunk(raw: bytes, channels: dict[int, _Channel], on_schema, on_channel
         op, length = _REC.unpack_from(raw, start)
         if start + 9 + length > n:
             raise _Short()
-        (on_channel if op == OP_CHANNEL else on_schema)(_Buf(bytes(view[start + 9:start + 9 + length])))
+        body = _Buf(bytes(view[start + 9:start + 9 + length]))
+        (on_channel if op == OP_CHANNEL else on_schema)(body)
         start += 9 + length
     fast = _vector_chunk(raw, channels, start, offsets)
     if fast is not None:
@@ -534,8 +550,8 @@ def _vector_chunk(raw: bytes, channels: dict[int, _Channel], start: int = 0,
     exactly from ``start`` to the chunk's end (each start + 9 + its length is the next start),
     which is then the chunk's one true framing; otherwise None and the caller frames record by
     record. The chunk's message indexes (``offsets``), when there, are the candidates tried
-    first: no scan of the chunk. Each JSON channel's payloads become one NDJSON fragment, one payload a line; a
-    protobuf channel's fixed-size records one (messages, bytes) matrix.
+    first: no scan of the chunk. Each JSON channel's payloads become one NDJSON fragment, one
+    payload a line; a protobuf channel's fixed-size records are copied out as columns.
     """
     import numpy as np
 
@@ -560,17 +576,20 @@ def _vector_chunk(raw: bytes, channels: dict[int, _Channel], start: int = 0,
 
     def plausible(cand):
         """Message opcode, a length below 4 GiB, a known channel."""
-        return ((arr[cand] == OP_MESSAGE) & ((arr[cand + 5] | arr[cand + 6] | arr[cand + 7] | arr[cand + 8]) == 0)
+        high = arr[cand + 5] | arr[cand + 6] | arr[cand + 7] | arr[cand + 8]
+        return ((arr[cand] == OP_MESSAGE) & (high == 0)
                 & known[arr[cand + 9].astype(np.int64) | (arr[cand + 10].astype(np.int64) << 8)])
 
     framed = None
-    if offsets is not None and offsets.size and offsets[0] == start and offsets[-1] <= n - HEAD_LEN - 2:
+    if (offsets is not None and offsets.size and offsets[0] == start
+            and offsets[-1] <= n - HEAD_LEN - 2):
         if plausible(offsets).all():
             framed = chained(offsets)
     if framed is None:
         cand = np.flatnonzero(arr[start: n - HEAD_LEN - 1] == OP_MESSAGE) + start
         first, second = arr[cand + HEAD_LEN], arr[cand + HEAD_LEN + 1]
-        cand = cand[((first == 0x7B) & (second == 0x22)) | (first == 0x09)]  # '{"' or field 1, double
+        # '{"' or field 1, a double
+        cand = cand[((first == 0x7B) & (second == 0x22)) | (first == 0x09)]
         framed = chained(cand[plausible(cand)])
     if framed is None:
         return None
@@ -588,7 +607,8 @@ def _vector_chunk(raw: bytes, channels: dict[int, _Channel], start: int = 0,
     else:
         perm = np.argsort(cids, kind="stable")
         ucids, firsts, counts = np.unique(cids[perm], return_index=True, return_counts=True)
-        groups = [(cid, perm[i0:i0 + k]) for cid, i0, k in zip(ucids.tolist(), firsts.tolist(), counts.tolist())]
+        groups = [(cid, perm[i0:i0 + k])
+                  for cid, i0, k in zip(ucids.tolist(), firsts.tolist(), counts.tolist())]
     count, latest = 0, None
     for cid, mine in groups:
         ch = channels[cid]
@@ -675,7 +695,8 @@ def _build_log(path, channels, schemas, metadata, warnings, profile, n_messages,
         if not ch.count:
             continue
         if ch.encoding == "protobuf" and ch.plan is None:
-            warnings.append(f"{path}: channel {ch.topic}: protobuf without a readable schema, skipped")
+            warnings.append(f"{path}: channel {ch.topic}: protobuf without a readable schema, "
+                            f"skipped")
             continue
         if ch.encoding not in ("json", "protobuf"):
             warnings.append(f"{path}: channel {ch.topic} has encoding {ch.encoding!r}, skipped")
@@ -685,7 +706,8 @@ def _build_log(path, channels, schemas, metadata, warnings, profile, n_messages,
             log_times = ch.log_times()
             if ch.plan is not None:
                 payloads = [p for piece in ch.pieces for p in (
-                    piece if isinstance(piece, list) else [row[HEAD_LEN:].tobytes() for row in piece])]
+                    piece if isinstance(piece, list)
+                    else [row[HEAD_LEN:].tobytes() for row in piece])]
                 ch.pieces = []
                 cols = pb.raw_can_columns(payloads)
                 if cols is not None:
@@ -693,7 +715,8 @@ def _build_log(path, channels, schemas, metadata, warnings, profile, n_messages,
                     continue
                 records, bad = ch.plan.records(payloads)
                 if bad:
-                    warnings.append(f"{path}: {bad} undecodable protobuf messages on {ch.topic} skipped")
+                    warnings.append(f"{path}: {bad} undecodable protobuf messages on "
+                                    f"{ch.topic} skipped")
             else:
                 records = _json_records(path, ch, warnings)
             if records:
@@ -733,7 +756,8 @@ def _build_log(path, channels, schemas, metadata, warnings, profile, n_messages,
         if ch.topic == RAW_CAN_TOPIC:
             raw_count += ch.count + ch.skipped
             t = ch.log_times()
-            firsts = [x for x in (int(t.min()) if t.size else None, ch.skipped_first_ns) if x is not None]
+            firsts = [x for x in (int(t.min()) if t.size else None, ch.skipped_first_ns)
+                      if x is not None]
             if firsts:
                 raw_first = min(firsts) if raw_first is None else min(raw_first, *firsts)
     return McapLog(topics=topics, metadata=metadata, raw_can=raw_can, warnings=warnings,

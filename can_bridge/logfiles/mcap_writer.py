@@ -22,8 +22,18 @@ from typing import TYPE_CHECKING, Any, Mapping, Sequence
 from analysis.schema import TIME, Topic
 from can_bridge.logfiles import protobuf_codec as pb
 from can_bridge.logfiles.mcap_format import (
-    DEFAULT_ENCODING, ENCODINGS, HEAD_LEN, MSG_HEAD, MSG_RECORD_DTYPE, MSG_RECORD_HEAD,
-    OP_MESSAGE, OP_MESSAGE_INDEX, PROFILE, RAW_CAN_JSON_SCHEMA, RAW_CAN_TOPIC, select_signals,
+    DEFAULT_ENCODING,
+    ENCODINGS,
+    HEAD_LEN,
+    MSG_HEAD,
+    MSG_RECORD_DTYPE,
+    MSG_RECORD_HEAD,
+    OP_MESSAGE,
+    OP_MESSAGE_INDEX,
+    PROFILE,
+    RAW_CAN_JSON_SCHEMA,
+    RAW_CAN_TOPIC,
+    select_signals,
     topic_json_schema,
 )
 
@@ -32,6 +42,10 @@ if TYPE_CHECKING:  # pragma: no cover
 
 log = logging.getLogger(__name__)
 
+#: zstd level of the chunks per message encoding: protobuf's doubles compress as well at a fast
+#: negative level (half the time of level 1, chunks 3 % larger); JSON text needs level 1
+#: (negative levels double its size). docs/mcap.md gives the measurements.
+ZSTD_LEVELS = {"protobuf": -6, "json": 1}
 #: messages encoded and written per step of the merge (bounds the memory of the JSON text)
 _MERGE_SLICE = 1 << 15
 #: single-message writes held before they are merged and written without waiting for a flush
@@ -89,7 +103,7 @@ class _UnbufferedFile:
 
 
 # -- message records -----------------------------------------------------------------------------
-# A protobuf topic message has every field, in field order (can_bridge.logfiles.protobuf_codec), so each of a
+# A protobuf topic message has every field, in field order (protobuf_codec), so each of a
 # channel's records has one size and a block of samples is one numpy array, record heads included.
 
 class _Layout:
@@ -109,14 +123,16 @@ class _Layout:
             payload += bytes(8)
         self.payload_size = len(payload)
         self.itemsize = HEAD_LEN + self.payload_size
-        head = MSG_RECORD_HEAD.pack(OP_MESSAGE, MSG_HEAD.size + self.payload_size, channel_id, 0, 0, 0)
+        head = MSG_RECORD_HEAD.pack(OP_MESSAGE, MSG_HEAD.size + self.payload_size, channel_id,
+                                    0, 0, 0)
         self.template = np.frombuffer(head + bytes(payload), np.uint8)
         self.dtype = np.dtype({"names": ["log_time", "publish_time", *self.names],
                                "formats": ["<u8", "<u8"] + ["<f8"] * len(self.names),
                                "offsets": [15, 23, *offsets], "itemsize": self.itemsize})
 
     def records(self, ns, t, v) -> "np.ndarray":
-        """Records of samples ``t`` [s], ``v`` (n, len(names) - 1) at ``ns`` [ns]: (n, itemsize) uint8."""
+        """Records of samples ``t`` [s], ``v`` (n, len(names) - 1) at ``ns`` [ns]: (n, itemsize)
+        uint8."""
         import numpy as np
 
         out = np.empty((ns.size, self.itemsize), np.uint8)
@@ -133,7 +149,8 @@ class _Layout:
 
 
 def _build_records(cid, stamps, payloads: list[bytes]) -> tuple["np.ndarray", "np.ndarray"]:
-    """Message records (flat uint8, record lengths) of ``payloads`` on channel(s) ``cid`` at ``stamps`` [ns]."""
+    """Message records (flat uint8, record lengths) of ``payloads`` on channel(s) ``cid`` at
+    ``stamps`` [ns]."""
     import numpy as np
 
     n = len(payloads)
@@ -164,7 +181,8 @@ class _SampleBlock:
 
     __slots__ = ("channel_id", "names", "t", "v", "ns", "layout", "fixed", "_templates")
 
-    def __init__(self, channel_id: int, names: tuple[str, ...], t, v, ns, layout: "_Layout | None" = None):
+    def __init__(self, channel_id: int, names: tuple[str, ...], t, v, ns,
+                 layout: "_Layout | None" = None):
         self.channel_id, self.names, self.t, self.v, self.ns = channel_id, names, t, v, ns
         self.layout = layout
         self.fixed = layout.itemsize if layout is not None else None
@@ -176,12 +194,14 @@ class _SampleBlock:
         if tmpl is None:
             # %r of a Python float is its shortest round-trip repr, i.e. valid JSON when finite
             tmpl = ('{"' + TIME + '":%r'
-                    + "".join(f',"{n}":%r' for n, keep in zip(self.names, mask.tolist()) if keep) + "}")
+                    + "".join(f',"{n}":%r' for n, keep in zip(self.names, mask.tolist()) if keep)
+                    + "}")
             self._templates[key] = tmpl
         return tmpl
 
     def take(self, rows) -> "_SampleBlock":
-        return _SampleBlock(self.channel_id, self.names, self.t[rows], self.v[rows], self.ns[rows], self.layout)
+        return _SampleBlock(self.channel_id, self.names, self.t[rows], self.v[rows], self.ns[rows],
+                            self.layout)
 
     def records(self, rows):
         import numpy as np
@@ -219,13 +239,14 @@ class _RawBlock:
     fixed = None
 
     def __init__(self, channel_id, t, ids, lens, payload, ext, rtr, chan, ns, binary):
-        self.channel_id, self.t, self.ids, self.lens, self.payload = channel_id, t, ids, lens, payload
+        self.channel_id, self.t, self.ids, self.lens = channel_id, t, ids, lens
+        self.payload = payload
         self.ext, self.rtr, self.chan, self.ns, self.binary = ext, rtr, chan, ns, binary
 
     def take(self, rows) -> "_RawBlock":
         return _RawBlock(self.channel_id, self.t[rows], self.ids[rows], self.lens[rows],
-                         self.payload[rows], self.ext[rows], self.rtr[rows], self.chan, self.ns[rows],
-                         self.binary)
+                         self.payload[rows], self.ext[rows], self.rtr[rows], self.chan,
+                         self.ns[rows], self.binary)
 
     def records(self, rows):
         if self.binary:
@@ -244,8 +265,9 @@ class _RawBlock:
         if lens.size and (lens.max() >= 128 or self.lens[rows].max() >= 128):
             raise ValueError("CAN frame dlc: at most 127")
         width = data_at + self.payload.shape[1]
-        head = np.zeros(n, [("op", "u1"), ("length", "<u8"), ("channel_id", "<u2"), ("sequence", "<u4"),
-                            ("log_time", "<u8"), ("publish_time", "<u8"), ("t_tag", "u1"), ("t", "<f8"),
+        head = np.zeros(n, [("op", "u1"), ("length", "<u8"), ("channel_id", "<u2"),
+                            ("sequence", "<u4"), ("log_time", "<u8"), ("publish_time", "<u8"),
+                            ("t_tag", "u1"), ("t", "<f8"),
                             ("id_tag", "u1"), ("id", "<u4"), ("dlc_tag", "u1"), ("dlc", "u1"),
                             ("ext_tag", "u1"), ("ext", "u1"), ("err_tag", "u1"), ("err", "u1"),
                             ("rtr_tag", "u1"), ("rtr", "u1")])
@@ -328,7 +350,8 @@ def _packed_message_index():
             def write(self, stream) -> None:
                 pairs = np.column_stack([np.concatenate([a for a, _ in self.records]),
                                          np.concatenate([b for _, b in self.records])])
-                body = struct.pack("<HI", self.channel_id, pairs.nbytes) + pairs.astype("<u8").tobytes()
+                body = (struct.pack("<HI", self.channel_id, pairs.nbytes)
+                        + pairs.astype("<u8").tobytes())
                 stream.write(struct.pack("<BQ", OP_MESSAGE_INDEX, len(body)) + body)
 
         _PACKED_INDEX = PackedMessageIndex
@@ -413,7 +436,8 @@ class McapLogWriter:
 
     # -- registration ------------------------------------------------------------------------
     def add_topic(self, topic: Topic, signals: Sequence[str] | None = None) -> None:
-        """Register a channel named ``topic.name`` carrying ``signals`` (default: all of the topic's)."""
+        """Register a channel named ``topic.name`` carrying ``signals`` (default: all of the
+        topic's)."""
         if topic.name in self._channels:
             raise ValueError(f"topic {topic.name} already registered")
         chosen = select_signals(topic, signals)
@@ -444,7 +468,8 @@ class McapLogWriter:
     # -- samples -----------------------------------------------------------------------------
     def write(self, topic_name: str, time_s: float,
               values: Mapping[str, float] | Sequence[float]) -> None:
-        """One sample of a topic at ``time_s`` [s]: a mapping by signal name or a sequence in order."""
+        """One sample of a topic at ``time_s`` [s]: a mapping by signal name or a sequence in
+        order."""
         channel_id, names = self._channel(topic_name)
         if isinstance(values, Mapping):
             try:
@@ -454,19 +479,22 @@ class McapLogWriter:
         else:
             row = list(values)
             if len(row) != len(names):
-                raise ValueError(f"{topic_name} carries {len(names)} signals, got {len(row)} values")
+                raise ValueError(f"{topic_name} carries {len(names)} signals, "
+                                 f"got {len(row)} values")
         ns = _ns(time_s)
         if self.encoding == "protobuf":
             row = [x if math.isfinite(x) else math.nan for x in map(float, row)]
             packer = self._single_packers.get(channel_id)
             if packer is None:
-                packer = self._single_packers[channel_id] = struct.Struct("<" + "Bd" * (len(names) + 1))
+                packer = struct.Struct("<" + "Bd" * (len(names) + 1))
+                self._single_packers[channel_id] = packer
             tags = range(0x09, 0x09 + 8 * (len(names) + 1), 8)  # field k: (k << 3) | 1, k <= 15
             if len(names) + 1 > 15:
                 payload = b"".join(pb.field_key(k, 1) + struct.pack("<d", x)
                                    for k, x in enumerate([float(time_s), *row], 1))
             else:
-                payload = packer.pack(*(y for pair in zip(tags, [float(time_s), *row]) for y in pair))
+                payload = packer.pack(*(y for pair in zip(tags, [float(time_s), *row])
+                                        for y in pair))
         else:
             payload = _sample_json(names, time_s, row)
         self._add_single(channel_id, ns, payload)
@@ -485,7 +513,8 @@ class McapLogWriter:
         if t.size == 0:
             return
         ns = _block_ns(topic_name, t)
-        self._add_pending(_SampleBlock(channel_id, names, t, v, ns, self._layouts.get(channel_id)), t.size)
+        block = _SampleBlock(channel_id, names, t, v, ns, self._layouts.get(channel_id))
+        self._add_pending(block, t.size)
 
     # -- raw CAN -----------------------------------------------------------------------------
     def _raw_channel(self) -> int:
@@ -512,14 +541,15 @@ class McapLogWriter:
         length = len(payload) if dlc is None else int(dlc)
         ns = _ns(time_s)
         if self.encoding == "protobuf":
-            msg = pb.encode_raw_can(float(time_s), int(arbitration_id), payload, length, is_extended,
-                                    is_error, is_remote, str(channel))
+            msg = pb.encode_raw_can(float(time_s), int(arbitration_id), payload, length,
+                                    is_extended, is_error, is_remote, str(channel))
         else:
             msg = (f'{{"time_s":{float(time_s)!r},"arbitration_id":{int(arbitration_id)},'
                    f'"dlc":{length},"data":"{payload.hex()}",'
                    f'"is_extended":{"true" if is_extended else "false"},'
                    f'"is_error":{"true" if is_error else "false"},'
-                   f'"is_remote":{"true" if is_remote else "false"},"channel":{json.dumps(str(channel))}}}'
+                   f'"is_remote":{"true" if is_remote else "false"},'
+                   f'"channel":{json.dumps(str(channel))}}}'
                    ).encode()
         self._add_single(channel_id, ns, msg)
 
@@ -602,7 +632,8 @@ class McapLogWriter:
             rows = order - (np.cumsum(sizes) - sizes)[which]
             merged_ns = all_ns[order]
         cids = np.array([b.channel_id for b in blocks], dtype=np.int64)
-        step = max(len(blocks), _MERGE_SLICE - _MERGE_SLICE % len(blocks))  # whole turns of the blocks
+        # whole turns of the blocks
+        step = max(len(blocks), _MERGE_SLICE - _MERGE_SLICE % len(blocks))
         for lo in range(0, order.size, step):
             hi = min(lo + step, order.size)
             w, r = which[lo:hi], rows[lo:hi]
@@ -611,16 +642,17 @@ class McapLogWriter:
 
     @staticmethod
     def _slice_records(blocks, w, r):
-        """The records of one merge slice (message i: row ``r[i]`` of ``blocks[w[i]]``), in order."""
+        """The records of one merge slice (message i: row ``r[i]`` of ``blocks[w[i]]``), in
+        order."""
         import numpy as np
 
-        present = np.unique(w).tolist()
+        present = np.flatnonzero(np.bincount(w)).tolist()  # (np.unique sorts: 5x slower)
         if len(present) == 1:
             return blocks[present[0]].records(r)
         k = len(present)
         period = w[:k]
         if (all(blocks[b].fixed for b in present) and w.size % k == 0
-                and np.unique(period).size == k and (w.reshape(-1, k) == period).all()):
+                and len(set(period.tolist())) == k and (w.reshape(-1, k) == period).all()):
             # the channels take turns (samples of every topic at the same instants): each
             # block's records are one column band of a (turns, period bytes) array
             sizes = [blocks[b].fixed for b in period.tolist()]
@@ -675,14 +707,17 @@ class McapLogWriter:
         except AttributeError:  # pragma: no cover - other mcap versions
             cb = None
         if cb is None:  # pragma: no cover
-            for cid, stamp, a, b in zip(cids.tolist(), stamps.tolist(), starts.tolist(), ends.tolist()):
+            for cid, stamp, a, b in zip(cids.tolist(), stamps.tolist(), starts.tolist(),
+                                        ends.tolist()):
                 w.add_message(cid, stamp, records[a + HEAD_LEN:b].tobytes(), stamp)
             return
         lo, hi = int(stamps.min()), int(stamps.max())
-        stats.message_start_time = lo if stats.message_count == 0 else min(lo, stats.message_start_time)
+        stats.message_start_time = (lo if stats.message_count == 0
+                                    else min(lo, stats.message_start_time))
         stats.message_end_time = max(hi, stats.message_end_time)
-        for cid, count in zip(*(x.tolist() for x in np.unique(cids, return_counts=True))):
-            stats.channel_message_counts[cid] += count
+        per_channel = np.bincount(cids)
+        for cid in np.flatnonzero(per_channel).tolist():
+            stats.channel_message_counts[cid] += int(per_channel[cid])
         stats.message_count += n
         i = 0
         while i < n:
@@ -692,8 +727,9 @@ class McapLogWriter:
             j = max(i + 1, int(np.searchsorted(starts, chunk_size - offset + starts[i], "right")))
             size = int(ends[j - 1] - starts[i])
             buf.write(records[starts[i]:ends[j - 1]].data)
-            seg_cids, seg_stamps, seg_offsets = cids[i:j], stamps[i:j], starts[i:j] - starts[i] + offset
-            for cid in np.unique(seg_cids).tolist():
+            seg_cids, seg_stamps = cids[i:j], stamps[i:j]
+            seg_offsets = starts[i:j] - starts[i] + offset
+            for cid in np.flatnonzero(np.bincount(seg_cids)).tolist():
                 mine = seg_cids == cid
                 index = cb.message_indices.get(cid)
                 if index is None:
@@ -703,7 +739,8 @@ class McapLogWriter:
                 else:  # pragma: no cover - an index the library started (add_message)
                     index.records.extend(zip(seg_stamps[mine].tolist(), seg_offsets[mine].tolist()))
             seg_lo, seg_hi = int(seg_stamps.min()), int(seg_stamps.max())
-            cb.message_start_time = seg_lo if cb.num_messages == 0 else min(seg_lo, cb.message_start_time)
+            cb.message_start_time = (seg_lo if cb.num_messages == 0
+                                     else min(seg_lo, cb.message_start_time))
             cb.message_end_time = max(seg_hi, cb.message_end_time)
             cb.num_messages += j - i
             if offset + size > chunk_size:
@@ -711,9 +748,9 @@ class McapLogWriter:
             i = j
 
     def _finish_chunk(self, finalize) -> None:
-        """``Writer.__finalize_chunk`` (``finalize``) with one reused zstd compressor at level 1:
-        the library compresses each chunk with a new level-3 context, half the writer's time
-        for a file 1 % smaller. The same records: chunk, its message indexes, its chunk index."""
+        """``Writer.__finalize_chunk`` (``finalize``) with one reused zstd compressor (the
+        library compresses each chunk with a new level-3 context) at :data:`ZSTD_LEVELS` of
+        the encoding. The same records: chunk, its message indexes, its chunk index."""
         from mcap.records import Chunk, ChunkIndex
         from mcap.writer import CompressionType, IndexType
 
@@ -732,7 +769,7 @@ class McapLogWriter:
         if self._zstd is None:
             import zstandard
 
-            self._zstd = zstandard.ZstdCompressor(level=1)
+            self._zstd = zstandard.ZstdCompressor(level=ZSTD_LEVELS[self.encoding])
         stats.chunk_count += 1
         data = cb.end()
         packed = self._zstd.compress(data)
@@ -782,7 +819,8 @@ class McapLogWriter:
         self._last_flush = time.monotonic()
 
     def close(self) -> None:
-        """Write the summary and footer; with ``atomic=True`` rename ``<path>.partial`` to ``path``."""
+        """Write the summary and footer; with ``atomic=True`` rename ``<path>.partial`` to
+        ``path``."""
         if self._closed:
             return
         self._closed = True

@@ -58,8 +58,9 @@ def descriptor_set(full_name: str, fields: Sequence[tuple[str, int]]) -> bytes:
                              + field_key(3, 0) + varint(number)       # number
                              + field_key(4, 0) + varint(1)            # label: optional
                              + field_key(5, 0) + varint(field_type))  # type
-    file = (length_delimited(1, f"{full_name.replace('.', '/')}.proto".encode()) + length_delimited(2, package.encode())
-            + length_delimited(4, message) + length_delimited(12, b"proto3"))
+    file = (length_delimited(1, f"{full_name.replace('.', '/')}.proto".encode())
+            + length_delimited(2, package.encode()) + length_delimited(4, message)
+            + length_delimited(12, b"proto3"))
     return length_delimited(1, file)
 
 
@@ -213,11 +214,13 @@ class Plan:
                         if kk != 2 or ww != 2:
                             continue
                         f = {fk: fv for fk, _fw, fv in parse(field)}
-                        if f.get(4, 1) == 3 or f.get(5) in (None, 10, 11):  # repeated, group, message
+                        # repeated, group, message
+                        if f.get(4, 1) == 3 or f.get(5) in (None, 10, 11):
                             continue
                         fields.append((f.get(1, b"").decode(), int(f.get(3, 0)), int(f[5])))
                     return cls(fields)
-        except (ValueError, UnicodeDecodeError, KeyError, AttributeError, TypeError):  # not a descriptor
+        # not a descriptor
+        except (ValueError, UnicodeDecodeError, KeyError, AttributeError, TypeError):
             return None
         return None
 
@@ -271,7 +274,8 @@ class Plan:
                 bad += 1
         return out, bad
 
-    def columns(self, pieces, path: str, topic: str, warnings: list[str]) -> "dict[str, np.ndarray]":
+    def columns(self, pieces, path: str, topic: str,
+                warnings: list[str]) -> "dict[str, np.ndarray]":
         """Numeric columns of a channel's pieces (columns from :meth:`strided_columns`, uint8
         matrices of the fixed layout, or lists of payloads), in piece order."""
         import numpy as np
@@ -324,7 +328,8 @@ def raw_can_columns(payloads: list[bytes]) -> "dict[str, Any] | None":
     joined = b"".join(payloads)
     arr = np.frombuffer(joined, np.uint8)
     at = np.cumsum(lens) - lens
-    for offset, tag in ((0, 0x09), (9, 0x15), (14, 0x18), (16, 0x28), (18, 0x30), (20, 0x38), (22, 0x42)):
+    for offset, tag in ((0, 0x09), (9, 0x15), (14, 0x18), (16, 0x28), (18, 0x30), (20, 0x38),
+                        (22, 0x42)):
         if not (arr[at + offset] == tag).all():
             return None
     if (arr[at + 15] > 0x7F).any() or (arr[at + 23] > 0x7F).any() or (
@@ -339,7 +344,8 @@ def raw_can_columns(payloads: list[bytes]) -> "dict[str, Any] | None":
         return None
 
     def field(offset: int, size: int, dtype: str):
-        return np.ascontiguousarray(arr[(at + offset)[:, None] + np.arange(size)]).view(dtype).reshape(-1)
+        gathered = np.ascontiguousarray(arr[(at + offset)[:, None] + np.arange(size)])
+        return gathered.view(dtype).reshape(-1)
 
     names: dict[bytes, str] = {}
     channel = []
@@ -351,5 +357,6 @@ def raw_can_columns(payloads: list[bytes]) -> "dict[str, Any] | None":
         channel.append(name)
     data = [joined[a:a + k] for a, k in zip((data_at + 2).tolist(), data_len.tolist())]
     return {"time_s": field(1, 8, "<f8"), "arbitration_id": field(10, 4, "<u4").astype(np.int64),
-            "dlc": arr[at + 15].astype(np.int64), "data": data, "is_extended": arr[at + 17].astype(bool),
-            "is_error": arr[at + 19].astype(bool), "is_remote": arr[at + 21].astype(bool), "channel": channel}
+            "dlc": arr[at + 15].astype(np.int64), "data": data,
+            "is_extended": arr[at + 17].astype(bool), "is_error": arr[at + 19].astype(bool),
+            "is_remote": arr[at + 21].astype(bool), "channel": channel}

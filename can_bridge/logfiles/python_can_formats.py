@@ -17,6 +17,7 @@ from can_bridge.decode import MAX_DLC, Frames
 from can_bridge.logfiles.blf import open_blf
 from can_bridge.logfiles.parsed import ParsedLog
 
+
 def read_python_can(path: Path) -> ParsedLog:
     import can
 

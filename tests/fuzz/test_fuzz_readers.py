@@ -14,12 +14,11 @@ import struct
 import threading
 from pathlib import Path
 
+import fuzzlib as fl
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-
-import fuzzlib as fl
 
 READER_FORMATS = ("mcap", "log", "asc", "blf", "trc")
 _SEEDS: dict[str, list[bytes]] = {}
@@ -125,8 +124,9 @@ def test_blf_cut_at_every_container_and_inside_keeps_a_prefix(tmp_path):
 def test_mcap_cut_at_every_record_keeps_each_complete_chunk(tmp_path):
     """Samples kept grow with the cut offset and are a prefix of each topic; every cut
     before the footer is named in the warnings."""
-    from analysis.errors import LogFormatError
     from mcap_read import read_mcap_tables
+
+    from analysis.errors import LogFormatError
 
     for data in seeds("mcap")[:2]:
         (tmp_path / "w.mcap").write_bytes(data)
