@@ -182,21 +182,32 @@ def test_diagram_derivatives_equal_the_reference_model_at_a_moving_state():
     assert drake == pytest.approx(expected, rel=1e-9, abs=1e-9)
 
 
-def test_simulate_without_pydrake_is_one_clear_line():
+def test_simulate_without_pydrake_is_one_clear_line_or_the_warm_fast_engine(tmp_path):
+    """Without pydrake: bad input and the Simulator (`--engine drake`) are one `error:` line; the
+    fast engine, compiled already for the model's structure, runs (it needs no pydrake)."""
     import subprocess
     import sys
     from pathlib import Path
 
+    from drake_systems.fast_engine import prepare
+    from drake_systems.parameters import Parameters
+
+    prepare(Parameters(), "passive")  # the declared structure compiled (the default cache)
     code = ("import sys; sys.modules['pydrake'] = None\n"
             "from pals_cli.main import cli\n"
             "cli(sys.argv[1:])\n")
     root = Path(__file__).parent.parent
-    for args, needle in ((["--road", "gravel"], "unknown road"), (["--out", "/tmp/pals-nodrake.mcap"], "needs pydrake")):
+    out = str(tmp_path / "nodrake.mcap")
+    for args, needle in ((["--road", "gravel"], "unknown road"), (["--out", out, "--engine", "drake"], "needs pydrake")):
         proc = subprocess.run([sys.executable, "-c", code, "simulate", *args], capture_output=True, text=True,
                               timeout=60, cwd=root)
         assert proc.returncode == 2, proc.stderr
         lines = proc.stderr.strip().splitlines()
         assert len(lines) == 1 and needle in lines[0], proc.stderr
+    proc = subprocess.run([sys.executable, "-c", code, "simulate", "--duration", "0.5", "--out", out],
+                          capture_output=True, text=True, timeout=60, cwd=root)
+    assert proc.returncode == 0 and "wrote" in proc.stdout, proc.stderr
+    assert read_mcap(out).metadata["pals"]["engine"] == "fast"
 
 
 @pytest.mark.slow
