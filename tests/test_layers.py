@@ -122,8 +122,53 @@ def imports_of(source: str, path: str) -> list[tuple[int, str, list[str]]]:
     return sorted(found)
 
 
-def check_source(source: str, path: str) -> list[Violation]:
-    """The violations of the rule in one module's source; path is relative to the repository."""
+def _dotted(node: ast.AST) -> str | None:
+    """``a.b.c`` of a Name / Attribute chain, else None."""
+    if isinstance(node, ast.Name):
+        return node.id
+    if isinstance(node, ast.Attribute):
+        head = _dotted(node.value)
+        return None if head is None else f"{head}.{node.attr}"
+    return None
+
+
+def reach_ins(source: str, path: str, modules: frozenset[str]) -> list[tuple[int, str, str]]:
+    """``(line, module, name)`` of every ``module._name`` / ``getattr(module, "_name")`` where
+    module is one of ``modules`` (this project's) bound by an import in source."""
+    tree = ast.parse(source, filename=path)
+    bound: dict[str, str] = {}  # local dotted name -> module
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            for a in node.names:
+                if a.asname:
+                    bound[a.asname] = a.name
+                else:
+                    parts = a.name.split(".")
+                    for k in range(1, len(parts) + 1):
+                        bound[".".join(parts[:k])] = ".".join(parts[:k])
+        elif isinstance(node, ast.ImportFrom):
+            base = _resolve(node, path)
+            for a in node.names:
+                if f"{base}.{a.name}" in modules:
+                    bound[a.asname or a.name] = f"{base}.{a.name}"
+    found = []
+    for node in ast.walk(tree):
+        target, name = None, None
+        if isinstance(node, ast.Attribute):
+            target, name = _dotted(node.value), node.attr
+        elif (isinstance(node, ast.Call) and isinstance(node.func, ast.Name)
+              and node.func.id in ("getattr", "hasattr", "setattr") and len(node.args) >= 2
+              and isinstance(node.args[1], ast.Constant) and isinstance(node.args[1].value, str)):
+            target, name = _dotted(node.args[0]), node.args[1].value
+        module = bound.get(target) if target else None
+        if module in modules and _private(name):
+            found.append((node.lineno, module, name))
+    return sorted(set(found))
+
+
+def check_source(source: str, path: str, modules: frozenset[str] = frozenset()) -> list[Violation]:
+    """The violations of the rule in one module's source; path is relative to the repository,
+    ``modules`` the project's module names (for private names reached through a module)."""
     package = path.split("/")[0]
     if package not in PACKAGES:
         raise ValueError(f"{path} is in none of {PACKAGES}")
@@ -143,15 +188,28 @@ def check_source(source: str, path: str) -> list[Violation]:
             if _private(part) and top in PACKAGES and not own.startswith(module):
                 out.append(Violation(path, line, module, "private module"))
                 break
+    for line, module, name in reach_ins(source, path, modules):
+        if module != own:
+            out.append(Violation(path, line, f"{module}:{name}", "private name reached"))
     return out
 
 
+def project_modules(root: Path = ROOT) -> frozenset[str]:
+    """Every module and package name of the four packages."""
+    names = set()
+    for package in PACKAGES:
+        for file in (root / package).rglob("*.py"):
+            names.add(_module_name(file.relative_to(root).as_posix()))
+    return frozenset(names)
+
+
 def check_tree(root: Path = ROOT) -> list[Violation]:
+    modules = project_modules(root)
     out = []
     for package in PACKAGES:
         for file in sorted((root / package).rglob("*.py")):
             rel = file.relative_to(root).as_posix()
-            out += check_source(file.read_text(encoding="utf-8"), rel)
+            out += check_source(file.read_text(encoding="utf-8"), rel, modules)
     return out
 
 
@@ -161,6 +219,10 @@ def check_tree(root: Path = ROOT) -> list[Violation]:
 
 def _keys(source: str, path: str) -> list[str]:
     return [v.key for v in check_source(source, path)]
+
+
+def _keys_m(source: str, path: str, modules: frozenset[str]) -> list[str]:
+    return [v.key for v in check_source(source, path, modules)]
 
 
 def test_bottom_layer_imports_no_other_package():
@@ -205,6 +267,23 @@ def test_private_names_from_other_modules():
     assert _keys("from can_bridge.logs import __version__\n", "can_bridge/x.py") == []
     assert _keys("from analysis._kernel import run\n", "analysis/x.py") == [
         "analysis/x.py: analysis._kernel"]
+
+
+def test_private_names_reached_through_a_module():
+    mods = frozenset({"drake_systems", "drake_systems.diagram", "drake_systems.hinf"})
+    src = "from drake_systems import diagram, hinf as H\nimport drake_systems.hinf\n"
+    src += "def f(x):\n    getattr(diagram, '_register', None)()\n    H._design(x)\n"
+    src += "    drake_systems.hinf._cache.clear()\n    diagram.SCHEMES\n    x._own\n"
+    assert _keys_m(src, "pals_cli/x.py", mods) == [
+        "pals_cli/x.py: drake_systems.diagram:_register",
+        "pals_cli/x.py: drake_systems.hinf:_design",
+        "pals_cli/x.py: drake_systems.hinf:_cache",
+    ]
+    # its own private names, and a name that is no module, are not reach-ins
+    assert _keys_m("import drake_systems.hinf\ndrake_systems.hinf._x\n",
+                   "drake_systems/hinf.py", mods) == []
+    assert _keys_m("from drake_systems.hinf import design\ndesign._x\n",
+                   "pals_cli/y.py", mods) == []
 
 
 def test_relative_and_literal_imports_are_resolved():
