@@ -183,6 +183,37 @@ def table3_variants(model_file: str, roads=("harmonic", "bump", "sweep"), names=
               flush=True)
 
 
+def identify_variant(model_file: str, effort_gain_scale: float | None, power: str,
+                     candidates: list[str] | None) -> None:
+    """Stage 2 of ``drake_systems.table3_fit`` under other readings (docs/table3-active-gap.md,
+    "the hypothesis left"): the H-inf effort gain scaled (a controller reading, not a loss)
+    and/or the electrical reading of the PMSM power; then all 9 cases with what it found and
+    the counts per set. Prints only; nothing here is shipped."""
+    from pathlib import Path
+
+    from drake_systems import table3_fit as F
+    from drake_systems.simulate import load_parameter_file
+    from pals_cli import table3 as t3
+
+    start = Parameters().with_overrides(load_parameter_file(model_file))
+    w = hinf.Weights(effort_gain_scale=effort_gain_scale) if effort_gain_scale else None
+    with weights_used(w) if w is not None else contextlib.nullcontext():
+        p, rep = F.identify_losses(start, "primary", power, candidates=candidates,
+                                   progress=lambda m: print(m, flush=True))
+        print(f"found {rep['findings']}; cost {rep['cost_before']:.4f} -> {rep['cost_after']:.4f}", flush=True)
+        changed = {k: v for k, v in p.as_dict().items() if v != Parameters().as_dict()[k]}
+        with tempfile.TemporaryDirectory(prefix="pals-gap-") as tmp:
+            results = [t3.run_case(c, changed, Path(tmp)) for c in t3.cases()]
+    if power == "electrical":
+        for r in results:
+            r["metrics"].update(r["electrical_power"])
+    by = {(r["case"].road, r["case"].scheme): r for r in results}
+    print("\n".join(t3.figure_lines(by)))
+    a = t3.paper_agreement(results)
+    print(f"calibration {a['sets']['calibration']}, validation {a['sets']['validation']}, orderings "
+          f"{a['orderings_kept']}/{a['orderings']} broken {a['broken']}", flush=True)
+
+
 def main(argv: list[str]) -> None:
     import argparse
 
@@ -193,7 +224,15 @@ def main(argv: list[str]) -> None:
     ap.add_argument("--table3-variants", action="store_true", help="docs/table3-active-gap.md variants")
     ap.add_argument("--roads", default="harmonic,bump,sweep", help="with --table3-variants")
     ap.add_argument("--variant", action="append", default=None, help="with --table3-variants: only these")
+    ap.add_argument("--identify", action="store_true", help="stage 2 under another reading (needs --calibrated)")
+    ap.add_argument("--effort-gain-scale", type=float, default=None, help="with --identify")
+    ap.add_argument("--power", default="mechanical", choices=("mechanical", "electrical"), help="with --identify")
+    ap.add_argument("--candidates", default=None, help="with --identify: comma-separated")
     args = ap.parse_args(argv)
+    if args.identify:
+        identify_variant(args.calibrated, args.effort_gain_scale, args.power,
+                         args.candidates.split(",") if args.candidates else None)
+        return
     overrides = {k: float(v) for k, v in (item.split("=", 1) for item in args.sets)}
     os.environ.setdefault("PALS_CACHE_DIR", tempfile.mkdtemp(prefix="pals-power-"))
     if args.table3_variants:

@@ -78,7 +78,13 @@ def cases(quick: bool = False, only: set[tuple[str, str]] | None = None) -> list
             for road in ROADS for scheme in SCHEMES if only is None or (road, scheme) in only]
 
 
-def run_case(case: Case, overrides: dict[str, float], out_dir: Path, model_file: str | None = None) -> dict:
+#: Engines of ``pals table3`` ("fast": ``drake_systems.fast_engine``, one compile per model
+#: structure, ~15 s CPU, then cached; "drake": Drake's Simulator, the reference).
+ENGINES = ("fast", "drake")
+
+
+def run_case(case: Case, overrides: dict[str, float], out_dir: Path, model_file: str | None = None,
+             engine: str = "fast") -> dict:
     """Simulate one case, write its MCAP into ``out_dir``; its metrics over the case window."""
     import drake_systems.controllers  # noqa: F401 - registers "torque" and "position"
     from analysis.errors import PalsError
@@ -90,7 +96,8 @@ def run_case(case: Case, overrides: dict[str, float], out_dir: Path, model_file:
     if case.road == "sweep":
         road = replace(road, sweep_duration_s=case.sweep_duration_s)
     config = SimulationConfig(scheme=case.scheme, road=road, duration_s=case.duration_s,
-                              overrides=tuple(sorted(overrides.items())), model_file=model_file)
+                              overrides=tuple(sorted(overrides.items())), model_file=model_file,
+                              engine=engine)
     t0 = time.perf_counter()
     result = run_simulation(config)
     path = out_dir / f"table3-{case.road}-{case.scheme}.mcap"
@@ -100,8 +107,9 @@ def run_case(case: Case, overrides: dict[str, float], out_dir: Path, model_file:
         raise PalsError("; ".join(report.problems))
     metrics = dict(report.logs[0].metrics)
     window = tuple(report.logs[0].window_s)
+    electrical = {k: v for k, v in metrics.items() if k.startswith("power_")}
     metrics.update(airgap_power(result, window))
-    out = {"case": case, "path": str(path), "metrics": metrics,
+    out = {"case": case, "path": str(path), "metrics": metrics, "electrical_power": electrical,
            "window_s": window, "wall_s": time.perf_counter() - t0}
     if case.road == "sweep":
         out["sweep_local_overshoot_percent"] = local_overshoot_percent(result, case.sweep_duration_s)
@@ -144,7 +152,7 @@ def local_overshoot_percent(result, sweep_duration_s: float, n_windows: int = 8)
 
 def run_table3(overrides: dict[str, float] | None = None, quick: bool = False, out_dir: Path | None = None,
                progress=None, only: set[tuple[str, str]] | None = None,
-               model_file: str | None = None) -> list[dict]:
+               model_file: str | None = None, engine: str = "fast") -> list[dict]:
     """Every case's result dict (see :func:`run_case`), in ROADS x SCHEMES order.
 
     ``model_file``: a JSON parameter file (``pals residual --save-model``, ``pals model --json``)
@@ -156,7 +164,7 @@ def run_table3(overrides: dict[str, float] | None = None, quick: bool = False, o
         target = Path(out_dir) if out_dir is not None else Path(tmp)
         target.mkdir(parents=True, exist_ok=True)
         for case in cases(quick, only):
-            results.append(run_case(case, overrides, target, model_file))
+            results.append(run_case(case, overrides, target, model_file, engine))
             if progress is not None:
                 progress(results[-1])
     return results
@@ -452,9 +460,11 @@ def _calibrate_on_passive_column(overrides: dict, quiet: bool) -> str:
                    "fit the passive column only, first (cached).")
 @click.option("--model", "model_name", default=None, metavar="NAME|FILE.json",
               help="A parameter file, or a named model: `calibrated` (shipped with pals).")
+@click.option("--engine", type=click.Choice(ENGINES), default="fast", show_default=True,
+              help="fast: compiled (once per model structure, ~15 s); drake: Drake's Simulator.")
 @clean_errors
 def table3(as_json: bool, figures_dir: str | None, set_items, quick: bool, case_list: str | None,
-           model_file: str | None, model_name: str | None = None) -> None:
+           model_file: str | None, model_name: str | None = None, engine: str = "fast") -> None:
     """Simulate the 9 road x scheme cases and print Table III beside the paper's."""
     from analysis.errors import ConfigError
     from pals_cli.model import model_path, parse_set
@@ -488,7 +498,7 @@ def table3(as_json: bool, figures_dir: str | None, set_items, quick: bool, case_
         click.echo(f"  {c.road}/{c.scheme}: {c.duration_s:g} s simulated in {r['wall_s']:.1f} s", err=True)
 
     results = run_table3(overrides, quick=quick, out_dir=out_dir, progress=None if as_json else progress,
-                         only=only, model_file=model_file)
+                         only=only, model_file=model_file, engine=engine)
     if out_dir is not None:
         for path in write_figures(results, out_dir):
             click.echo(f"wrote {path}", err=True)
