@@ -1,21 +1,15 @@
 """Benchmark: parse + decode of a 1 kHz rig CAN log (candump -L), ours vs python-can + cantools
 vs asammdf, measured in one run. Prints frames/s, the ratios and the peak memory of each.
 
-    python bench/bench_decode.py --minutes 10          # ~3 M frames
-    python bench/bench_decode.py --minutes 60          # the 1-hour, ~18 M frame log
+    python bench/bench_decode.py --minutes 10          # ~3 M frames; 60: the 1-hour log
 
-The log is generated in the schema of tests/files/can-schema.md at a 1 kHz SYNC rate: per
-period SYNC, drive TPDO1/TPDO2, rig I/O TPDO1, RPDO1 (5 frames), heartbeats of both nodes every
-100 ms. Each measurement runs in a fresh subprocess, so its peak RSS (getrusage) is its own.
-
-(a) ours: ``can_bridge.logfiles.read_can_log`` (numpy parse of the text + vectorized DBC decode),
-    and, where the analysis package has it, the whole ``pals report`` pipeline
-    (``pals_cli.report.report_logs``: parse + decode + DataFrames + metrics).
-(b) python-can ``CanutilsLogReader`` + cantools ``decode_message`` per frame (on the first
-    ``--reference-frames`` frames: it is ~100x slower; the rate is per frame either way).
-(c) asammdf ``MDF.extract_bus_logging`` on an MF4 of the first ``--mf4-frames`` frames
-    (python-can's MF4Writer layout, see :func:`write_mf4_bulk`), if asammdf is installed; ours on the same frames from
-    the MF4 is not comparable (python-can's MF4 reader is per frame), so (c) is compared with (a).
+The log follows tests/files/can-schema.md at a 1 kHz SYNC (SYNC, drive TPDO1/2, rig I/O TPDO1,
+RPDO1 per period, heartbeats every 100 ms); each measurement runs in a fresh subprocess (its
+peak RSS is its own). (a) ours: ``can_bridge.logfiles.read_can_log``, and the ``pals report``
+pipeline (``pals_cli.report.report_logs``); (b) python-can ``CanutilsLogReader`` + cantools
+``decode_message`` per frame on the first ``--reference-frames`` frames; (c) asammdf
+``MDF.extract_bus_logging`` on an MF4 of the first ``--mf4-frames`` frames (python-can's
+MF4Writer layout, :func:`write_mf4_bulk`), compared with (a).
 """
 
 from __future__ import annotations

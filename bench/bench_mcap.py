@@ -1,22 +1,14 @@
 """Benchmark of the MCAP message encodings, protobuf (the default) against JSON, side by side.
 
-The data are a real run: ``pals simulate --scheme passive --road sweep`` (50 s, 6 topics at
-1 kHz, 300 k messages) written once with ``--encoding json`` (the file pals wrote before the
-binary encoding). From it, in one run (each measurement in a fresh interpreter, best of
-``--repeats``; CPU time is the process's own work, wall time includes waiting on a shared
-machine):
-
-* writing the run's topics with ``McapLogWriter`` [messages/s], per encoding, and the ratio;
-* ``read_mcap`` of each file (numpy columns) and ``load_log`` (read + the report's DataFrames
-  and derived signals) [messages/s], and the whole ``pals report FILE --json`` process
-  (start-up, read, metrics) [messages/s of the whole process], and the ratios; the start-up
-  alone (``pals report --help``);
-* file sizes and protobuf / JSON;
-* raw CAN frames (``pals convert`` / the logger's ``/can/raw``): ``write_raw_can_block`` and
-  ``read_mcap`` of ``--frames`` frames of 8 bytes [frames/s].
-
-Goals: writing >= 2 M messages/s, ``pals report`` reading >= 3 M messages/s, files <= 40 % of
-the JSON size.
+The data: the 50 s passive sweep (``pals simulate --scheme passive --road sweep``, 6 topics at
+1 kHz, 300 k messages), simulated here with ``--encoding json`` or given by ``--source``. In
+one run, each measurement in a fresh interpreter, best of ``--repeats`` (CPU time is the
+process's own, wall time includes waiting on a shared machine): ``McapLogWriter`` writing the
+run; ``read_mcap`` (numpy columns) and ``load_log`` (+ the report's DataFrames) of each file;
+the whole ``pals report FILE --json`` process and ``pals report --help``; file sizes; raw CAN
+``write_raw_can_block`` and ``read_mcap`` of ``--frames`` frames. Rates in messages/s, and
+protobuf / JSON. Goals: writing >= 2 M messages/s, ``pals report`` reading >= 3 M messages/s,
+files <= 40 % of the JSON size (docs/mcap.md).
 
     python bench/bench_mcap.py [--repeats 3] [--frames 1000000] [--keep DIR] [--source FILE]
 """
@@ -80,7 +72,8 @@ print(json.dumps({{"n": n, "cpu_s": time.process_time() - c0, "wall_s": time.per
 """
 
 
-def child(what: str, src: str = "", out: str = "", encoding: str = "protobuf", frames: int = 0) -> dict:
+def child(what: str, src: str = "", out: str = "", encoding: str = "protobuf",
+          frames: int = 0) -> dict:
     code = CHILD.format(repo=REPO, what=what, src=src, out=out, encoding=encoding, frames=frames)
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO)
     if proc.returncode:
@@ -89,20 +82,22 @@ def child(what: str, src: str = "", out: str = "", encoding: str = "protobuf", f
 
 
 def best(runs: list[dict]) -> dict:
-    return {"n": runs[0]["n"], "cpu_s": min(r["cpu_s"] for r in runs), "wall_s": min(r["wall_s"] for r in runs)}
+    return {"n": runs[0]["n"], "cpu_s": min(r["cpu_s"] for r in runs),
+            "wall_s": min(r["wall_s"] for r in runs)}
 
 
 def whole_process(args: list[str]) -> dict:
     """Wall and CPU time [s] of a ``pals`` command run as the user runs it."""
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     w0 = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-m", "pals_cli.main", *args], capture_output=True, text=True,
-                          cwd=REPO)
+    proc = subprocess.run([sys.executable, "-m", "pals_cli.main", *args], capture_output=True,
+                          text=True, cwd=REPO)
     wall = time.perf_counter() - w0
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if proc.returncode:
         sys.exit(f"error: pals {' '.join(args)}: {proc.stderr.strip()}")
-    return {"wall_s": wall, "cpu_s": (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)}
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return {"wall_s": wall, "cpu_s": cpu}
 
 
 def rate(n: int, seconds: float) -> str:
@@ -112,7 +107,8 @@ def rate(n: int, seconds: float) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--frames", type=int, default=1_000_000, help="raw CAN frames to write and read")
+    ap.add_argument("--frames", type=int, default=1_000_000,
+                    help="raw CAN frames to write and read")
     ap.add_argument("--keep", metavar="DIR", help="keep the files in DIR")
     ap.add_argument("--source", metavar="FILE",
                     help="the data: an MCAP file of that run (default: simulated here)")
@@ -156,7 +152,8 @@ def main() -> None:
         print(f"{label:34s}{rate(a['n'], a['cpu_s'])} ({rate(a['n'], a['wall_s'])})"
               f"{rate(b['n'], b['cpu_s'])} ({rate(b['n'], b['wall_s'])})"
               f"{b['cpu_s'] / a['cpu_s']:12.1f}x")
-    print(f"{'(pals report --help: start-up)':34s}{start_up['cpu_s']:15.2f} s ({start_up['wall_s']:.2f} s)")
+    print(f"{'(pals report --help: start-up)':34s}{start_up['cpu_s']:15.2f} s "
+          f"({start_up['wall_s']:.2f} s)")
     print(f"{'file size [MB]':34s}{pb['size'] / 1e6:24.2f}{js['size'] / 1e6:24.2f}"
           f"{100 * pb['size'] / js['size']:14.0f} %")
     print(f"{'raw CAN file size [MB]':34s}{pb['raw-size'] / 1e6:24.2f}{js['raw-size'] / 1e6:24.2f}"

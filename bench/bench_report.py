@@ -1,26 +1,15 @@
 """Benchmark of `pals report` end to end on a generated rig CAN log, and of MCAP reading.
 
-Prints, measured in one run (each measurement in a fresh interpreter, so its peak RSS is its own):
-
-* end-to-end report throughput [frames/s, wall and CPU]: parse + decode + align + metrics of a
-  candump ``-L`` log of the rig schema at 1 kHz SYNC (``report_logs`` as ``pals report`` calls
-  it: only the metrics' signals decoded; best of ``--repeats`` runs), its peak RSS and the
-  imports' time (pydrake must not be among them); the same with the other candump parser
-  (``PALS_CANDUMP_PARSER``: the numba scanner or the numpy passes; "auto" takes the scanner for
-  the 1-hour log); with ``--all-signals`` also every signal decoded (the ``--figures`` path);
-  and the ``pals report --json`` command with interpreter start-up, and ``pals report --help``;
-* python-can ``CanutilsLogReader`` + cantools ``decode_message`` per frame on the first
-  ``--reference-frames`` frames, and cantools ``decode_message`` alone [frames/s], and ratios;
-* asammdf (if installed): ``MDF`` + ``extract_bus_logging`` of an MF4 of the first
-  ``--mf4-frames`` frames (python-can's MF4Writer layout; 2 M by default: asammdf's rate per
-  frame falls with the file's size, so a small MF4 flatters it), best of ``--repeats``, and the
-  ratios wall/wall and CPU/CPU;
-* MCAP: write and read throughput of a simulate-like log [signal samples/s]
-  (samples = messages x signals per message, ``time_s`` not counted).
-
-Targets: >= 3 M frames/s end to end, >= 10x cantools, >= 3x asammdf, peak memory
-<= 2 GB for the 1-hour log (~18 M frames: ``--minutes 60``), MCAP >= 1 M samples/s read. The
-machine may be shared: CPU time is this process's own work, wall time includes waiting.
+Measured in one run, each measurement in a fresh interpreter (its peak RSS is its own): the
+end-to-end report [frames/s, wall and CPU] of a candump ``-L`` log of the rig schema at 1 kHz
+SYNC (``report_logs`` as ``pals report`` calls it, best of ``--repeats``), its peak RSS and
+imports, with either candump parser (``PALS_CANDUMP_PARSER``), with ``--all-signals`` every
+signal decoded, the ``pals report --json`` and ``--help`` commands; python-can + cantools per
+frame on ``--reference-frames`` frames; asammdf on an MF4 of ``--mf4-frames`` frames; MCAP
+writing and a first (cold) read of a simulate-like log [messages/s and signal samples/s].
+Targets: >= 3 M frames/s end to end, >= 10x cantools, >= 3x asammdf, <= 2 GB for the 1-hour
+log (``--minutes 60``), MCAP >= 3 M messages/s read. CPU time is this process's own work,
+wall time includes waiting on a shared machine.
 
     python bench/bench_report.py [--minutes 1] [--log FILE] [--mcap-seconds 60] [--keep DIR]
 """
@@ -74,7 +63,8 @@ def rig_frames(seconds: float, sync_hz: float = 1000.0, seed: int = 0):
 
     add(0.0, 0x080, np.zeros((n, 0), np.uint8))
     add(120e-6, 0x181, np.hstack([le(np.full(n, 0x27), 2), le(pos, 4), le(torque, 2)]))
-    add(250e-6, 0x281, np.hstack([le(vel, 4), le(cur, 2), le(np.full(n, 10), 1), le(np.zeros(n), 1)]))
+    add(250e-6, 0x281, np.hstack([le(vel, 4), le(cur, 2), le(np.full(n, 10), 1),
+                                  le(np.zeros(n), 1)]))
     add(380e-6, 0x182, np.hstack([le(acc, 2), le(defl, 2), le(road, 2), le(np.arange(n) % 256, 1)]))
     add(720e-6, 0x201, np.hstack([le(np.full(n, 0x0F), 2), le(np.zeros(n), 4), le(torque, 2)]))
     hb = np.arange(0, n, int(sync_hz / 10))
@@ -82,11 +72,13 @@ def rig_frames(seconds: float, sync_hz: float = 1000.0, seed: int = 0):
         m = hb.size
         data = np.zeros((m, 8), np.uint8)
         data[:, 0] = 5
-        parts.append((t_sync[hb] + 900e-6 + node * 1e-4, np.full(m, 0x700 + node), np.ones(m), data))
+        parts.append((t_sync[hb] + 900e-6 + node * 1e-4, np.full(m, 0x700 + node), np.ones(m),
+                      data))
     t = np.concatenate([p[0] for p in parts])
     order = np.argsort(t, kind="stable")
     return Frames(t[order], np.concatenate([p[1] for p in parts])[order],
-                  np.concatenate([p[2] for p in parts])[order], np.concatenate([p[3] for p in parts])[order],
+                  np.concatenate([p[2] for p in parts])[order],
+                  np.concatenate([p[3] for p in parts])[order],
                   np.zeros(t.size, np.uint8), "can0")
 
 
@@ -191,9 +183,9 @@ def bench_can(minutes: float, workdir: str, log: str | None, reference_frames: i
     if all_signals:
         full = _child(path, all_signals=True)
         same = full["report"] == res["report"]
-        print(f"  every signal decoded (--figures path): {n / full['seconds'] / 1e6:.2f} M frames/s "
-              f"wall, {n / full['cpu_s'] / 1e6:.2f} M/s CPU, peak RSS {full['peak_mb']:.0f} MB; "
-              f"same JSON: {same}")
+        print(f"  every signal decoded (--figures path): {n / full['seconds'] / 1e6:.2f} "
+              f"M frames/s wall, {n / full['cpu_s'] / 1e6:.2f} M/s CPU, peak RSS "
+              f"{full['peak_mb']:.0f} MB; same JSON: {same}")
 
     t0 = time.perf_counter()
     subprocess.run([sys.executable, "-m", "pals_cli.main", "report", path, "--json"], cwd=REPO,
@@ -204,7 +196,8 @@ def bench_can(minutes: float, workdir: str, log: str | None, reference_frames: i
                    capture_output=True, text=True, check=True)
     help_s = time.perf_counter() - t0
     print(f"`pals report --json` incl. interpreter start-up: {cli_s:.2f} s wall = "
-          f"{n / cli_s / 1e6:.2f} M frames/s; `pals report --help` (start-up alone): {help_s:.2f} s")
+          f"{n / cli_s / 1e6:.2f} M frames/s; `pals report --help` (start-up alone): "
+          f"{help_s:.2f} s")
 
     # references on the first frames of the same log (their rates are per frame)
     if frames is None:
@@ -254,9 +247,9 @@ def bench_can(minutes: float, workdir: str, log: str | None, reference_frames: i
         mdf, rate, rate_cpu, walls = _best(good, k)
         print(f"asammdf MDF + extract_bus_logging (MF4 of {k} frames in python-can's MF4Writer "
               f"layout, written in {written:.1f} s; best of {len(good)}: {walls} s): "
-              f"{mdf['seconds']:.2f} s wall, {mdf['cpu_s']:.2f} s CPU = {rate / 1e6:.3f} M frames/s "
-              f"wall, {rate_cpu / 1e6:.3f} M/s CPU, peak RSS {mdf['peak_mb']:.0f} MB -> end to "
-              f"end is {e2e / rate:.1f}x wall, {e2e_cpu / rate_cpu:.1f}x CPU")
+              f"{mdf['seconds']:.2f} s wall, {mdf['cpu_s']:.2f} s CPU = {rate / 1e6:.3f} "
+              f"M frames/s wall, {rate_cpu / 1e6:.3f} M/s CPU, peak RSS {mdf['peak_mb']:.0f} MB "
+              f"-> end to end is {e2e / rate:.1f}x wall, {e2e_cpu / rate_cpu:.1f}x CPU")
     else:
         print(f"asammdf: {mdfs[0]}")
     os.unlink(mf4)
@@ -279,17 +272,23 @@ def bench_mcap(seconds: float, workdir: str) -> None:
             w.add_topic(tp)
             w.write_block(tp.name, t, data[tp.name])
     wt = time.perf_counter() - t0
-    print(f"MCAP write: {t.size * len(topics)} messages, {n_samples} signal samples in {wt:.2f} s "
-          f"= {n_samples / wt / 1e6:.2f} M samples/s ({t.size * len(topics) / wt / 1e3:.0f} k messages/s); "
+    print(f"MCAP write: {t.size * len(topics)} messages, {n_samples} signal samples in "
+          f"{wt:.2f} s "
+          f"= {n_samples / wt / 1e6:.2f} M samples/s "
+          f"({t.size * len(topics) / wt / 1e6:.2f} M messages/s); "
           f"{os.path.getsize(path) / 1e6:.1f} MB")
-    read_mcap(path)  # warm the lazy imports (pandas, pyarrow, zstandard)
+    import mcap.records  # noqa: F401 - the lazy imports are start-up, not reading
+    import pyarrow.json  # noqa: F401
+    import zstandard  # noqa: F401
+
     t0, c0 = time.perf_counter(), time.process_time()
-    log = mcap_tables(read_mcap(path))
+    log = mcap_tables(read_mcap(path))  # the first read of the file: cold, as `pals report`'s
     rt, rc = time.perf_counter() - t0, time.process_time() - c0
+    n_messages = t.size * len(topics)
     assert all(np.array_equal(log.topics[k].iloc[:, 1:].to_numpy(), v) for k, v in data.items())
-    print(f"MCAP read (stream, all channels to DataFrames, bit-exact): {rt:.2f} s wall, "
-          f"{rc:.2f} s CPU = {n_samples / rt / 1e6:.2f} M samples/s wall, "
-          f"{n_samples / rc / 1e6:.2f} M samples/s CPU")
+    print(f"MCAP first read (all channels to DataFrames, bit-exact): {rt:.2f} s wall, "
+          f"{rc:.2f} s CPU = {n_messages / rc / 1e6:.2f} M messages/s CPU "
+          f"({n_messages / rt / 1e6:.2f} wall), {n_samples / rc / 1e6:.2f} M samples/s CPU")
 
 
 def main() -> None:
@@ -303,7 +302,8 @@ def main() -> None:
     ap.add_argument("--mf4-frames", type=int, default=2_000_000,
                     help="frames of the MF4 for asammdf (its rate per frame falls with the size)")
     ap.add_argument("--repeats", type=int, default=2,
-                    help="runs of the end-to-end report and of asammdf; the best of each is compared")
+                    help="runs of the end-to-end report and of asammdf; the best of each is "
+                         "compared")
     ap.add_argument("--all-signals", action="store_true",
                     help="also time the report with every signal decoded (the --figures path)")
     ap.add_argument("--mcap-seconds", type=float, default=60.0, help="MCAP log length [s] at 1 kHz")

@@ -1,30 +1,15 @@
 """The gateway logger: every frame of the rig bus to candump/ASC/BLF/TRC files and/or MCAP.
 
-No Drake anywhere on this path (``pals bridge log`` runs on boards without pydrake): python-can,
-cantools (through :mod:`can_bridge.bus`) and the pandas-free MCAP writer only.
-
-MCAP content (``can_bridge.logfiles.mcap_writer``, written in place with ``atomic=False`` and
-small chunks so a SIGKILL loses at most the open chunk):
-
-* ``/can/raw``: every frame, as received (error frames included);
-* one row per SYNC cycle on each schema topic the bus carries (``/rig/body``, ``/rig/suspension``,
-  ``/rig/road``, ``/actuator/shaft``, ``/actuator/drive``, ``/can/drive_state``): the TPDOs sent
-  after SYNC k (the samples at SYNC k) and the RPDO1 received during period k (the command
-  computed from them, which acts from SYNC k+1). A signal whose frame is missing in a cycle is
-  NaN; the mode of operation (RPDO2, event-driven) is held;
-* ``/can/network``: one row per NMT, heartbeat and EMCY frame (fields a frame lacks are NaN).
-
-Counters: frames per identifier, rejects by reason (``unknown_id``, ``bad_length``,
-``error_frames``, ``non_data``, ``extended_id``, ``duplicate_in_cycle``) and the bus load per
-1-s window (bits of each frame without stuffing, 47 + 8 * DLC for an 11-bit data frame,
-including the 3-bit interframe space; stuffing adds up to ~20 %, so this is a lower bound).
-
-Time base: ``wall`` keeps the receive timestamps (files) and uses seconds from the first frame
-(MCAP); ``sync`` puts SYNC k at k * period [s] (for ``--lockstep`` runs, whose wall clock means
-nothing; SYNC 0 at its wall-clock offset from the first frame) and every other frame of a cycle
-where a real bus would carry it: back to back after the SYNC at the bit rate, in the order
-received (at most 0.999 period after its SYNC; the same log from every run of the same case).
-Once the SYNC stream has stopped for over a second, the wall clock goes on from the last SYNC.
+No Drake on this path (``pals bridge log`` runs on boards without pydrake): python-can,
+cantools (through :mod:`can_bridge.bus`) and the pandas-free MCAP writer only. The MCAP file
+(written in place, ``atomic=False``, small chunks: a SIGKILL loses at most the open chunk) has
+``/can/raw`` (every frame as received), one row per SYNC cycle on each schema topic the bus
+carries (the TPDOs after SYNC k and the RPDO1 received during period k; a missing frame's
+signals NaN, the mode of operation held) and ``/can/network`` (NMT, heartbeat, EMCY). Counters:
+frames per identifier, rejects by reason, bus load per 1-s window (a lower bound: no stuffing).
+Time base ``wall``: receive timestamps (MCAP: seconds from the first frame); ``sync``: SYNC k at
+k * period, the other frames of a cycle back to back after it at the bit rate (the same log
+from every run of a lockstep case). docs/mcap.md gives the rules in full.
 """
 
 from __future__ import annotations

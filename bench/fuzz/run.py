@@ -4,17 +4,13 @@
     python bench/fuzz/run.py --inputs 500 --formats log mcap --json out.json
     python bench/fuzz/run.py --repro mcap 1234     # write mutant 1234 of mcap to ./repro.mcap
 
-Per format: the seed files of ``tests/fuzz/fuzzlib.py`` (made by the project's own writers),
-mutant ``i`` built deterministically from (format, --seed, i) (truncation at record boundaries
-and random offsets, bit flips, wrong lengths, duplicated / reordered records, timestamps going
-backwards, huge length fields, garbage lines, two at once), plus three special inputs: an empty
-file, a directory and a FIFO nobody writes to.
-
-Every input runs in a worker process under limits: ``--timeout-s`` per input (wall clock; the
-parent kills the worker by its pid and counts a *hang*), ``--memory-mb`` of address space above
-the worker's baseline (``RLIMIT_AS``; a MemoryError or a killed worker is a *crash*). The worker
-is restarted after a hang or crash. Outcomes (see fuzzlib): clean / partial / rejected / crash /
-hang; the target is crash = hang = 0.
+Per format: the seeds of ``tests/fuzz/fuzzlib.py``, mutant ``i`` built deterministically from
+(format, --seed, i) (truncations, bit flips, wrong lengths, duplicated / reordered records,
+time going backwards, huge lengths, garbage lines, two at once), plus an empty file, a
+directory and a FIFO. Each input runs in a worker under ``--timeout-s`` (a *hang*: the worker
+is killed by its pid) and ``--memory-mb`` of address space (``RLIMIT_AS``; a MemoryError or a
+killed worker is a *crash*). Outcomes (fuzzlib): clean / partial / rejected / crash / hang;
+the target is crash = hang = 0.
 """
 
 from __future__ import annotations
@@ -185,7 +181,8 @@ def main(argv=None) -> int:
     ap.add_argument("--formats", nargs="+", default=list(fl.FORMATS), choices=fl.FORMATS)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--timeout-s", type=float, default=5.0, help="per input (wall clock)")
-    ap.add_argument("--memory-mb", type=int, default=1024, help="address space per worker above its baseline")
+    ap.add_argument("--memory-mb", type=int, default=1024,
+                    help="address space per worker above its baseline")
     ap.add_argument("--budget-s", type=float, default=None, help="wall-clock budget per format")
     ap.add_argument("--json", dest="json_path", default=None, help="also write the results as JSON")
     ap.add_argument("--repro", nargs=2, metavar=("FORMAT", "INDEX"),

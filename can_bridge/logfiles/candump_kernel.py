@@ -1,23 +1,16 @@
-"""The candump ``-L`` line scanner compiled with numba (imported lazily by ``can_bridge.logs``).
+"""The candump ``-L`` line scanner compiled with numba (imported lazily by :mod:`.candump`).
 
-One pass over the bytes of a block of whole lines: each line of the regular shape
+One pass over a block of whole lines: each line of the regular shape
 ``(DIGITS.DIGITS) CHANNEL III#HEX[ R|T]`` (11-bit identifier in 3 hex digits, 29-bit or error
-frame in 8) becomes a frame; every other non-empty line is handed back by its offset, to be read
-by the per-line parser with python-can's rules (:func:`.candump.parse_line`), which also
-rejects what is no frame. The scanner accepts a line only where that parser would give the same
-frame, so the two together read every line exactly as the per-line parser alone:
-
-* timestamp: at most 18 digits in all and below 2**53 units of its last digit, so
-  ``ticks / 10**n_frac`` (both exact in float64, one correctly rounded division) is the
-  correctly rounded value of the text, which is what ``float()`` returns;
-* channel: printable ASCII without space (anything else splits differently in ``str.split``);
-* identifier in range (11-bit <= 0x7FF, 29-bit <= 0x1FFFFFFF), or an error frame (bits
-  ``CAN_ERR_FLAG | CAN_ERR_BUSERROR``: no identifier, payload or direction, as python-can);
-* payload 0..8 bytes of hex digits (either case); direction suffix `` R``/`` T``; one ``\\r``
-  before the newline. Remote frames, CAN FD, lower-case directions and so on: per-line parser.
-
-``nogil=True``: blocks can be scanned in a thread beside the decoding; ``cache=True``: compiled
-once per machine into ``__pycache__`` (the first run costs a few seconds, later ones load it).
+frame in 8) becomes a frame; every other non-empty line is handed back by its offset to the
+per-line parser with python-can's rules (:func:`.candump.parse_line`). A line is accepted only
+where that parser gives the same frame: a timestamp of at most 18 digits below 2**53 units of
+its last digit (``ticks / 10**n_frac`` is then the correctly rounded ``float()``); a printable
+channel without space; an identifier in range, or an error frame (``CAN_ERR_FLAG |
+CAN_ERR_BUSERROR``: no identifier, payload or direction); 0..8 payload bytes of hex digits; a
+direction `` R``/`` T``; one ``\\r`` before the newline. Remote frames, CAN FD and the rest go
+to the per-line parser. Compiled with ``nogil=True`` (a thread can scan beside the decoding)
+and ``cache=True`` (once per machine, into ``__pycache__``).
 """
 
 from __future__ import annotations
