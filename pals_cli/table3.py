@@ -337,7 +337,7 @@ def text_table(results: list[dict], quick: bool, model_file: str | None = None,
                      + (" (broken: " + "; ".join(f"{road} {metric} {lo} < {hi}" for road, metric, lo, hi
                                                   in agree["broken"]) + ")" if agree["broken"] else "") + ".")
         sets = agree["sets"]
-        lines.append("Goal by set: " + "; ".join(
+        lines.append("Per set: " + "; ".join(
             f"{name} {sets[name]['within']} of {sets[name]['figures']} within +-"
             f"{100 * AGREEMENT_TOLERANCE:g} %" for name in ("calibration", "validation")) + ".")
     lines.append("")

@@ -170,3 +170,27 @@ def test_agreement_counts_a_figure_out_of_tolerance_and_a_broken_ordering():
     only = t3.paper_agreement(_results_from({k: v for k, v in values.items() if k[0] == "bump"}))
     assert only["figures"] == 2 + 2 + 2 + 2  # bump: acc x3, defl x3, peak power x2
     assert only["orderings"] == 3 + 4
+
+
+@pytest.mark.slow
+def test_calibrated_command_states_protocol_sets_and_found_effects():
+    """`pals table3 --calibrated` (the shipped model): the protocol before the table, every
+    figure's set, the effects the model records (each value inside its range), both counts."""
+    pytest.importorskip("pydrake")
+    from analysis.parameters import Parameters
+
+    args = ["table3", "--calibrated", "--quick", "--cases", "harmonic:torque"]
+    res = CliRunner().invoke(cli, args + ["--json"])
+    assert res.exit_code == 0, res.output
+    doc = json.loads(res.output)
+    cal = doc["calibration"]
+    assert [e["stage"] for e in cal["effects"]][:2] == [1, 1]  # the passive column's two effects
+    for name, value in cal["parameters"].items():
+        assert value in Parameters.range_of(name), name
+    cells = {(r["road"], r["scheme"]): r["set"] for r in doc["rows"]}
+    assert cells[("harmonic", "torque")] == "calibration" and cells[("sweep", "torque")] == "validation"
+    assert doc["goal"]["sets"]["calibration"]["figures"] == 5
+    text = CliRunner().invoke(cli, args).output
+    assert text.index("protocol: calibration set") < text.index("Table III, simulated")
+    assert "Found (stage 1): suspension_friction" in text and "Per set: calibration" in text
+    assert "harmonic  active-t  power_motoring_mean_W" in text and "  calibration" in text
