@@ -18,6 +18,7 @@ import json
 import logging
 import math
 import os
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -78,8 +79,28 @@ JUDGE_ITERATIONS = 3  #: ... for each judged candidate (it starts from its scree
 JOINT_TOL = 1e-3
 JAC_STEP = 0.2  #: finite-difference step of the refinement's Jacobian [prior standard deviations]
 BRENT_ITER = 6  #: bounded scalar search per candidate, after the grid
-#: threads of the screening (the replay kernel releases the GIL)
+#: threads of the replays that do not depend on each other (the replay kernel releases the GIL):
+#: the candidates of a screening, the columns of a finite-difference Jacobian
 WORKERS = max(1, min(2, os.cpu_count() or 1))
+_IN_WORKER = threading.local()
+
+
+def _pmap(fn: Callable, items: Sequence) -> list:
+    """``[fn(x) for x in items]`` on ``WORKERS`` threads; serially inside one of them (a
+    Jacobian of a candidate screened on a worker thread), so the threads never nest."""
+    items = list(items)
+    if WORKERS <= 1 or len(items) <= 1 or getattr(_IN_WORKER, "on", False):
+        return [fn(x) for x in items]
+
+    def run(x):
+        _IN_WORKER.on = True
+        try:
+            return fn(x)
+        finally:
+            _IN_WORKER.on = False
+
+    with ThreadPoolExecutor(max_workers=WORKERS) as pool:
+        return list(pool.map(run, items))
 Z95 = 1.959963984540054  #: two-sided 95 % normal quantile of the intervals
 
 
@@ -398,14 +419,15 @@ class Linearized:
         self.ev, self.model, self.free, self.lam = ev, model, list(free), lam
         r0 = ev.residual(model)
         if jac is None:
-            cols = []
-            for f in self.free:
+            def column(f: Free) -> np.ndarray:
                 x = model.value(f.name)
                 step = JAC_STEP * f.unit
                 if x + step > f.upper:
                     step = -step
                 rs = ev.residual(model.with_values({f.name: x + step}))
-                cols.append((rs - r0) / (step / f.unit))
+                return (rs - r0) / (step / f.unit)
+
+            cols = _pmap(column, self.free)
             jac = np.column_stack(cols) if cols else np.zeros((r0.size, 0))
         self.J = jac
         x0 = np.array([model.value(f.name) for f in self.free])
@@ -715,16 +737,16 @@ def find_effects(data: ReplayData, declared: Model | None = None, candidates: Se
             say(f"refinement at the edge of its band: {', '.join(sorted(saturated))}")
         todo = [eff for eff in effects if not any(a.label == eff.label for a in accepted)
                 and (round_no == 1 or eff.label in round1[:ROUND2_SCREENED + len(accepted)])]
-        with ThreadPoolExecutor(max_workers=WORKERS) as pool:
-            screened = list(pool.map(lambda eff: search(anchor, eff, n_eff, declared), todo))
+        screened = _pmap(lambda eff: search(anchor, eff, n_eff, declared), todo)
         for cand in screened:
             say(f"round {round_no}: {cand.effect.label:<45s} screen {cand.score:+.3f}  value {cand.value:.6g}")
         ranked = sorted(screened, key=lambda c: c.score, reverse=True)
         if round_no == 1:
             round1 = [c.effect.label for c in ranked]
         top = [c for c in ranked if c.score > 0][:JUDGED if round_no == 1 else JUDGED - 1]
-        with ThreadPoolExecutor(max_workers=WORKERS) as pool:
-            judged = list(pool.map(lambda c: judge(ev, c, base, ho_base, free, n_eff, declared, saturated), top))
+        # one candidate at a time, each Jacobian's columns on the threads (three fits on two
+        # threads would leave one alone at the end)
+        judged = [judge(ev, c, base, ho_base, free, n_eff, declared, saturated) for c in top]
         for cand, j in zip(top, judged):
             say(f"round {round_no}: {cand.effect.label:<45s} score {j.score:+.3f}  dRMS {j.rms_reduction:+.4f}  "
                 f"dBIC {j.delta_bic:+.1f}  p {j.p_value:.2g}  value {j.value:.6g}"

@@ -130,7 +130,7 @@ def horner(c, x):
     return acc
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")  # IEEE division: no zero-divisor checks
 def rhs(x, z_r, zd_r, iq, P, kc, kih, rp, rp1, rp2, sp, sp1, dx):
     """dx/dt into ``dx``; returns the sprung acceleration [m/s^2] (the rig's zddot_s)."""
     z_s, th, zd_s, thd, th_b_raw, th_lss, w_lss = x[0], x[1], x[2], x[3], x[4], x[5], x[6]
@@ -155,7 +155,8 @@ def rhs(x, z_r, zd_r, iq, P, kc, kih, rp, rp1, rp2, sp, sp1, dx):
     # c_SD (1 + a tanh(v/v0)): rebound (extension, v > 0) c(1+a), compression c(1-a)
     v_sd = beta3 * thd
     dl = l_sd - P[LEQ]
-    damping = P[CSD] * (1.0 + P[ASYM] * math.tanh(v_sd / P[VASYM]))
+    # (terms whose coefficient is 0, as declared, skip their tanh: a third of the kernel's time)
+    damping = P[CSD] * (1.0 + P[ASYM] * math.tanh(v_sd / P[VASYM])) if P[ASYM] != 0.0 else P[CSD]
     tension = P[KSD] * (l_sd - P[L0]) + P[K3] * dl * dl * dl + damping * v_sd
     # tyre: unilateral spring-damper
     z_u = z_s + (lw * s - P[ZW0])
@@ -164,9 +165,10 @@ def rhs(x, z_r, zd_r, iq, P, kc, kih, rp, rp1, rp2, sp, sp1, dx):
     f_tz = 0.0
     if comp > 0.0:
         f_tz = max(0.0, P[KT] * comp + P[CT] * (zd_r - zd_u))
-    f_ty = -P[MUPL] * f_tz * math.tanh(scrub * thd / P[VPL])
-    f_rail = -P[FRAIL] * math.tanh(zd_s / P[VRAIL])
-    f_susp = -P[FSUS] * math.tanh(beta2 * thd / P[VSUS])  # along l_s, dl_s/dtheta = beta2
+    f_ty = -P[MUPL] * f_tz * math.tanh(scrub * thd / P[VPL]) if P[MUPL] != 0.0 else 0.0
+    f_rail = -P[FRAIL] * math.tanh(zd_s / P[VRAIL]) if P[FRAIL] != 0.0 else 0.0
+    # along l_s, dl_s/dtheta = beta2
+    f_susp = -P[FSUS] * math.tanh(beta2 * thd / P[VSUS]) if P[FSUS] != 0.0 else 0.0
     # shaft and backlash key (shaft.py)
     alpha, k, cl = P[ALPHA], P[KLSS], P[CLSS]
     th_b = min(max(th_b_raw, -alpha), alpha)
@@ -205,7 +207,7 @@ def rhs(x, z_r, zd_r, iq, P, kc, kih, rp, rp1, rp2, sp, sp1, dx):
     return zdd_s
 
 
-@numba.njit(cache=True, nogil=True)  # nogil: candidates are screened on two threads
+@numba.njit(cache=True, nogil=True, error_model="numpy")  # nogil: candidates are screened on two threads
 def replay(dt, n_sub, z_r, iq, x0, P, kc, kih, rp, rp1, rp2, sp, sp1, out, states):
     """RK4, ``n_sub`` steps per sample interval; inputs linear within each interval."""
     n = z_r.shape[0]
