@@ -66,12 +66,17 @@ def demo(out: str) -> None:
     cal = demo_report(cal_path).logs[0].metrics
     dec = report.logs[0].metrics
     click.echo("")
-    click.echo(f"declared model, calibrated model (--model calibrated: {cal_path}) and the paper's "
-               "Table III (passive, its 1 s window):")
+    click.echo(f"declared model, calibrated model (--model calibrated, {cal_path}) over {lo:g}-{hi:g} s, "
+               "and the paper's Table III (passive, 1 s of the rig's record):")
     click.echo(f"  {'':<36} {'declared':>10} {'calibrated':>11} {'paper':>8}")
     for key, label in (("sprung_acceleration_rms_m_s2", "sprung acceleration RMS [m/s^2]"),
                        ("suspension_deflection_rms_mm", "deflection variation RMS [mm]")):
         click.echo(f"  {label:<36} {dec[key]:>10.2f} {cal[key]:>11.2f} "
                    f"{TABLE3['harmonic'][key]['passive']:>8.2f}")
-    click.echo("  the calibrated model: the declared one with the effects `pals table3 --calibrated` "
-               "identifies from Table III")
+    import json
+
+    from pals_cli.table3 import calibration_lines, calibration_summary
+
+    for line in calibration_lines(calibration_summary(json.loads(Path(calibrated).read_text()))):
+        click.echo(f"  calibrated model: {line}")
+    click.echo("  every Table III figure beside the paper's: pals table3 --calibrated")
