@@ -6,7 +6,10 @@ to the 60 s goal. Also the H-inf synthesis time without and with the cache. No a
 cache directory (cold: H-inf synthesis and engines; then cached), wall and CPU time each (goal
 <= 30 s cold, <= 10 s cached).
 
-    python bench/bench_table3.py [--quick] [--calibrated]
+``--split2``: the 9 cases with the check split's model (the shipped model's report, "split2"),
+counted on that split (calibration: the harmonic road; validation: bump and sweep).
+
+    python bench/bench_table3.py [--quick] [--calibrated] [--split2]
 """
 
 from __future__ import annotations
@@ -38,8 +41,30 @@ def calibrated_process(quick: bool) -> None:
                   f"wall {wall:.1f} s, CPU {cpu:.1f} s")
 
 
+def split2() -> None:
+    import json
+    from pathlib import Path
+
+    from pals_cli import table3 as t3
+    from pals_cli.model import model_path
+
+    doc = json.loads(Path(model_path("calibrated")).read_text())
+    values = doc["report"]["split2"]["model"]
+    results = run_table3(values)
+    by = {(r["case"].road, r["case"].scheme): r for r in results}
+    print(f"check split model {values}")
+    print("\n".join(t3.figure_lines(by, split="harmonic")))
+    for split in ("harmonic", "primary"):
+        a = t3.paper_agreement(results, split=split)
+        print(f"{split}: calibration {a['sets']['calibration']}, validation {a['sets']['validation']}, "
+              f"orderings {a['orderings_kept']}/{a['orderings']}, broken {a['broken']}")
+
+
 def main() -> None:
     quick = "--quick" in sys.argv
+    if "--split2" in sys.argv:
+        split2()
+        return
     if "--calibrated" in sys.argv:
         calibrated_process(quick)
         return

@@ -197,13 +197,15 @@ def identify_variant(model_file: str, effort_gain_scale: float | None, power: st
 
     start = Parameters().with_overrides(load_parameter_file(model_file))
     w = hinf.Weights(effort_gain_scale=effort_gain_scale) if effort_gain_scale else None
+    engine = "drake" if w is not None else "fast"  # the swapped weights reach the Simulator only
+    F.FIT_ENGINE = engine
     with weights_used(w) if w is not None else contextlib.nullcontext():
         p, rep = F.identify_losses(start, "primary", power, candidates=candidates,
                                    progress=lambda m: print(m, flush=True))
         print(f"found {rep['findings']}; cost {rep['cost_before']:.4f} -> {rep['cost_after']:.4f}", flush=True)
         changed = {k: v for k, v in p.as_dict().items() if v != Parameters().as_dict()[k]}
         with tempfile.TemporaryDirectory(prefix="pals-gap-") as tmp:
-            results = [t3.run_case(c, changed, Path(tmp)) for c in t3.cases()]
+            results = [t3.run_case(c, changed, Path(tmp), engine=engine) for c in t3.cases()]
     if power == "electrical":
         for r in results:
             r["metrics"].update(r["electrical_power"])

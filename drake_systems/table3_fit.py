@@ -373,8 +373,15 @@ def cell_figures(signal: Callable[[str], tuple[np.ndarray, np.ndarray]], window:
     return {m: out[m] for m in metrics}
 
 
-def simulate_cell(p: Parameters, road: str, scheme: str, power: str = "mechanical") -> dict[str, float]:
-    """The stated Table III figures of one active cell, simulated (Drake, no file written)."""
+#: Engine of the fit's simulations: "fast" (compiled once per model structure, values at run
+#: time; within 0.2 % of Drake on Table III) or "drake" (the Simulator; a controller swapped in
+#: by hand, as bench/power_schemes.py does, reaches only this one)
+FIT_ENGINE = "fast"
+
+
+def simulate_cell(p: Parameters, road: str, scheme: str, power: str = "mechanical",
+                  engine: str | None = None) -> dict[str, float]:
+    """The stated Table III figures of one active cell, simulated (no file written)."""
     from analysis.roads import RoadSpec
     from drake_systems.simulate import SimulationConfig, run_simulation
     import drake_systems.controllers  # noqa: F401 - registers "torque" and "position"
@@ -383,7 +390,8 @@ def simulate_cell(p: Parameters, road: str, scheme: str, power: str = "mechanica
     default = Parameters().as_dict()
     changed = {k: v for k, v in p.as_dict().items() if v != default[k]}
     result = run_simulation(SimulationConfig(scheme=scheme, road=RoadSpec(kind=road), duration_s=duration,
-                                             overrides=tuple(sorted(changed.items()))))
+                                             overrides=tuple(sorted(changed.items())),
+                                             engine=engine or FIT_ENGINE))
     metrics = [m for m, row in TABLE3[road].items() if row[scheme] is not None]
     return cell_figures(result.signal, window, metrics, power)
 
@@ -510,6 +518,7 @@ def identify_losses(start: Parameters, split: str = "primary", power: str = "mec
         r, p = run(res.x)
         return p, float(r @ r)
 
+    start = obj.refit_passive(start)  # the baseline is a joint fit on this split's passive figures
     r0 = obj.residual(start)
     c0 = float(r0 @ r0)
     k_passive = len(PASSIVE_FREE)
