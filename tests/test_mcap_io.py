@@ -648,3 +648,41 @@ def test_the_statistics_are_only_a_hint_for_the_reader(tmp_path, monkeypatch, hi
     for name in (BODY.name, DRIVE.name):
         assert log.topics[name].equals(ref.topics[name]), name
     np.testing.assert_array_equal(log.topics[BODY.name][list(BODY.signal_names)].to_numpy(), v)
+
+
+def test_raw_frames_are_compressed_for_their_size_and_samples_for_speed(tmp_path, monkeypatch):
+    """Raw CAN chunks keep zstd level 1 (a fast negative level makes them ~20 % larger, larger
+    than the JSON file); a file of samples only takes the fast level: on these random samples
+    15 % larger than at level 1 (simulation runs: 3-6 %, docs/mcap.md), bounded here at 20 %."""
+    import can_bridge.logfiles.mcap_writer as mw
+
+    rng = np.random.default_rng(0)
+    n = 60_000
+    t = np.arange(n) * 2e-4
+    ids = rng.choice([0x80, 0x181, 0x281, 0x201, 0x701], n)
+    data = rng.integers(0, 256, (n, 8), dtype=np.uint8)
+    dlc = rng.integers(0, 9, n)
+    size = {}
+    for enc in ENCODINGS:
+        path = tmp_path / f"raw-{enc}.mcap"
+        with McapLogWriter(path, encoding=enc) as w:
+            w.write_raw_can_block(t, ids, data, dlc)
+        size[enc] = path.stat().st_size
+    assert size["protobuf"] < size["json"]
+
+    tb, v = _signals(40_000, len(BODY.signals), seed=3)
+
+    def samples(name):
+        path = tmp_path / name
+        with McapLogWriter(path) as w:
+            w.add_topic(BODY)
+            w.write_block(BODY.name, tb, v)
+        return path
+
+    fast = samples("fast.mcap")
+    monkeypatch.setitem(mw.ZSTD_LEVELS, "protobuf", 1)
+    level1 = samples("level1.mcap")
+    assert mw.ZSTD_LEVELS["json"] == 1
+    assert fast.stat().st_size <= 1.2 * level1.stat().st_size
+    back = read_mcap_tables(fast)
+    np.testing.assert_array_equal(back.topics[BODY.name][list(BODY.signal_names)].to_numpy(), v)

@@ -42,10 +42,10 @@ if TYPE_CHECKING:  # pragma: no cover
 
 log = logging.getLogger(__name__)
 
-#: zstd level of the chunks per message encoding: protobuf's doubles compress as well at a fast
-#: negative level (half the time of level 1, chunks 3 % larger); JSON text needs level 1
-#: (negative levels double its size). docs/mcap.md gives the measurements.
-ZSTD_LEVELS = {"protobuf": -6, "json": 1}
+#: zstd level of the chunks: protobuf samples (doubles) compress as well at a fast negative
+#: level (half the time of level 1, chunks 3 % larger); JSON text and raw CAN frames need level
+#: 1 (a negative level doubles JSON, and makes raw frames 20 % larger). docs/mcap.md measures.
+ZSTD_LEVELS = {"protobuf": -6, "json": 1, "raw_can": 1}
 #: messages encoded and written per step of the merge (bounds the memory of the JSON text)
 _MERGE_SLICE = 1 << 15
 #: single-message writes held before they are merged and written without waiting for a flush
@@ -426,7 +426,7 @@ class McapLogWriter:
         self._raw_can_id: int | None = None
         self._layouts: dict[int, _Layout] = {}  # protobuf topic channels: their record layout
         self._single_packers: dict[int, struct.Struct] = {}
-        self._zstd: Any = None  # the chunk compressor (_finish_chunk)
+        self._zstd: dict[int, Any] = {}  # the chunk compressors by level (_finish_chunk)
         self._pending: list[Any] = []  # _SampleBlock | _RawBlock | _Singles, in write order
         self._singles: dict[int, _Singles] = {}
         self._n_singles = 0
@@ -766,13 +766,16 @@ class McapLogWriter:
             return finalize()
         if cb.num_messages == 0:
             return None
-        if self._zstd is None:
+        # a file with raw frames (logger, convert) is compressed for them
+        level = ZSTD_LEVELS["raw_can" if self._raw_can_id is not None else self.encoding]
+        ctx = self._zstd.get(level)
+        if ctx is None:
             import zstandard
 
-            self._zstd = zstandard.ZstdCompressor(level=ZSTD_LEVELS[self.encoding])
+            ctx = self._zstd[level] = zstandard.ZstdCompressor(level=level)
         stats.chunk_count += 1
         data = cb.end()
-        packed = self._zstd.compress(data)
+        packed = ctx.compress(data)
         chunk = Chunk(compression="zstd", data=packed, message_start_time=cb.message_start_time,
                       message_end_time=cb.message_end_time,
                       uncompressed_crc=zlib.crc32(data) if crcs else 0, uncompressed_size=len(data))
