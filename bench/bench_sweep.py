@@ -12,8 +12,14 @@
       own time, per case (what the client-worker pipeline fails to hide).
     Both as % of the wall time of one 10 s simulation (target <= 5 %).
 
-    python bench/bench_sweep.py                      # ~2 min on 2 cores
+(c) the 100-case sweep: 100 parameter sets (backlash gap x sprung mass) of the passive scheme on
+    the 50 s swept sine, on a new LocalCluster of 2 workers: wall time from the cluster's start to
+    the last row (goal <= 60 s), the workers' CPU time, and how many compiled engines each worker
+    loaded (one: every parameter set runs on one module per model structure).
+
+    python bench/bench_sweep.py                      # ~3 min on 2 cores
     python bench/bench_sweep.py --cases 12 --duration 3 --scheme torque
+    python bench/bench_sweep.py --only-big           # (c) only
 
 The machine's load average is printed: other processes on a 2-core machine lower the ratio.
 """
@@ -37,9 +43,12 @@ from analysis.sweep_store import ResultStore  # noqa: E402
 
 
 def _warm():
-    import drake_systems.sweep_worker  # noqa: F401
-    import pydrake.systems.analysis  # noqa: F401
     import analysis.sweep_metrics  # noqa: F401
+    import drake_systems.sweep_worker  # noqa: F401
+    from drake_systems import fast_engine
+    from drake_systems.parameters import Parameters
+
+    fast_engine.engine_module(Parameters())  # the compiled engine loaded, as after a first case
 
     return os.getpid()
 
@@ -80,6 +89,43 @@ def timed_sweep(cases, runner, n_workers: int, label: str, tmp: Path) -> dict:
     }
 
 
+def _worker_state():
+    import time as _time
+
+    from drake_systems import fast_engine
+
+    return _time.process_time(), len(fast_engine._MODULES)
+
+
+def big_sweep(n_cases: int, duration: float, tmp: Path) -> None:
+    """(c): ``n_cases`` passive 50 s sweep cases, each its own parameter set, on 2 new workers."""
+    from distributed import Client, LocalCluster
+
+    n_alpha = max(1, n_cases // 2)
+    spec = make_spec(["passive"], ["sweep"], [f"alpha=0.005:0.03:{n_alpha}", "m_s=300,340"], duration_s=duration)
+    cases = expand(spec)[:n_cases]
+    store = ResultStore(tmp / "big")
+    store.create_or_check({"bench": "big"}, len(cases))
+    t0 = time.perf_counter()
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0") as lc, \
+            Client(lc) as client:
+        client.wait_for_workers(2)
+        t_ready = time.perf_counter()
+        cpu0 = {w: v[0] for w, v in client.run(_worker_state).items()}
+        summary = run_sweep(cases, store, _runner(), client=client)
+        t_end = time.perf_counter()
+        after = client.run(_worker_state)
+    assert summary.ok == len(cases), f"big sweep: {summary.failed} cases failed"
+    cpu = sum(v[0] - cpu0[w] for w, v in after.items())
+    wall = t_end - t0
+    print(f"\n(c) {len(cases)} cases of {duration:g} s (passive, 50 s sweep road, {len(cases)} parameter sets), "
+          f"2 workers: {wall:.1f} s wall from the cluster's start ({t_ready - t0:.1f} s of it starting the "
+          f"cluster; goal <= 60 s: {'met' if wall <= 60 else 'NOT met'}); workers' CPU {cpu:.1f} s "
+          f"({cpu / len(cases):.2f} s a case); mean case {statistics.mean(summary.runtimes_s):.2f} s wall; "
+          f"compiled engines loaded per worker: {sorted(v[1] for v in after.values())}")
+    sys.stdout.flush()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--cases", type=int, default=16, help="cases in the throughput sweep")
@@ -88,10 +134,17 @@ def main() -> None:
     ap.add_argument("--noop-cases", type=int, default=200, help="cases of the engine-only overhead run")
     ap.add_argument("--insitu-cases", type=int, default=3, help="10 s cases of the in-situ overhead run")
     ap.add_argument("--sim-duration", type=float, default=10.0, help="the reference simulation [s]")
+    ap.add_argument("--big-cases", type=int, default=100, help="cases of the (c) sweep")
+    ap.add_argument("--big-duration", type=float, default=50.0, help="simulated s per (c) case")
+    ap.add_argument("--only-big", action="store_true", help="run (c) only")
     args = ap.parse_args()
 
     print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f} "
           f"{os.getloadavg()[1]:.2f} {os.getloadavg()[2]:.2f} (1/5/15 min)")
+    if args.only_big:
+        with tempfile.TemporaryDirectory(prefix="bench-sweep-") as tmp_s:
+            big_sweep(args.big_cases, args.big_duration, Path(tmp_s))
+        return
     schemes = [s for s in args.scheme.split(",") if s]
     n_alpha = max(1, -(-args.cases // len(schemes)))
     spec = make_spec(schemes, ["iso8608:C"], [f"alpha=0.005:0.03:{n_alpha}"], duration_s=args.duration)
@@ -134,6 +187,7 @@ def main() -> None:
               f"= {100 * per_case / sim10:.2f} % (target <= 5 %)")
         print(f"  in situ ({situ['cases']} x {args.sim_duration:g} s cases, 1 worker): {1e3 * gap:.1f} ms/case "
               f"not hidden = {100 * gap / sim10:.2f} %")
+        big_sweep(args.big_cases, args.big_duration, tmp)
 
 
 def _runner():
