@@ -1,23 +1,13 @@
-"""Opt-in compiled plant engine: the plant's own pydrake.symbolic Expressions as one numba function.
+"""The Expression -> numba translator, and the Drake Simulator's compiled plant.
 
-:func:`drake_systems.dynamics.plant_expressions` gives the Expressions the plant
-SymbolicVectorSystem evaluates (dynamics f(x, u), output [x, powers]); the kinematics
-AffineSystem (``make_plant_systems``) maps [output, road, command] to u. :func:`plant_source`
-translates all of it (walking ``Expression.Unapply()``, every distinct sub-expression computed
-once) into Python source of one ``@numba.njit(cache=True, error_model="numpy")`` function
-``plant(x, road, command, xdot, y)`` that writes the derivatives xdot and the output y =
-[x, powers]: the kinematics AffineSystem is folded in (its output feeds the plant and, only
-when a scheme reads the bus, the "plant_signals" system; :func:`drake_systems.diagram.add_plant_core`
-keeps an AffineSystem out of the loop for that).
-
-Why: Drake's symbolic interpreter spends most of a passive run on Environment copies, variable
-look-ups (hash maps) and one pow() per product factor; a Python LeafSystem callback costs ~6 us
-here, a compiled function call ~0.3 us on top.
-
-The module is written to ``$PALS_CACHE_DIR`` (default ``~/.cache/pals``) as
-``plant_<hash>.py``, the hash over the generated source (so over the Expressions and the
-kinematics matrix), so numba's on-disk cache is reused across runs. Expression kinds the
-translator does not know raise :class:`UnsupportedExpression` (it does not guess).
+:func:`translate` turns pydrake.symbolic Expressions into straight-line Python statements
+(``Expression.Unapply()``, each distinct sub-expression once; with :class:`Hoisted`, the
+parameter-only ones go to a ``derive(q)`` run once a parameter set); kinds it does not know
+raise :class:`UnsupportedExpression`. :func:`make_compiled_plant` is the Simulator's
+``plant_engine="numba"``: :func:`drake_systems.dynamics.plant_expressions` and the kinematics
+AffineSystem as one ``@numba.njit(cache=True)`` function behind a LeafSystem, its values
+compiled in, written to ``$PALS_CACHE_DIR`` (default ``~/.cache/pals``) as ``plant_<hash>.py``
+so numba's on-disk cache is reused. Measurements: docs/performance.md.
 """
 
 from __future__ import annotations

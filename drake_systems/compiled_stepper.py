@@ -1,32 +1,14 @@
-"""CompiledRigStepper: the RigStepper's plant, stepped a whole period per call in compiled code.
+"""The compiled engine's source and the bridge's stepper on it.
 
-The CAN bridge's drive node advances the plant once per SYNC period (5 ms at 200 Hz) with a
-held command. :class:`drake_systems.stepper.RigStepper` does that with Drake's Simulator: its
-error-controlled RK3 takes ~21 steps (~77 derivative evaluations) per controlled period, and
-each evaluation of the symbolic plant costs ~14 us in Drake's Expression interpreter (measured:
-1.07 ms per 5 ms period in the torque scheme's closed loop), or ~6 us of Python callback with
-the numba plant as a LeafSystem. In lockstep that per-period cost, not the bus, bounds the
-bridge (the bus round trip between the three processes is ~0.19 ms a cycle): 20x real time at
-200 Hz leaves ~0.06 ms for the plant.
-
-Here the same Expressions (:func:`drake_systems.dynamics.plant_expressions` for the
-derivatives, :func:`drake_systems.dynamics.plant_signal_expressions` for the bus) are compiled
-by :mod:`drake_systems.compiled_plant`'s translator into one numba module together with
-
-* the road: the cubic Hermite interpolation of the same 1 ms samples that
-  :func:`drake_systems.road.add_road_source` hands to Drake's ``PiecewisePolynomial.CubicHermite``
-  (values and exact velocities at the knots; held at the last knot beyond the end, as Drake's
-  trajectory clamps its time);
-* an embedded Dormand-Prince 5(4) integrator (the pair of ``scipy.integrate.RK45``: FSAL, the
-  standard mixed absolute/relative error norm and step-size rule of Hairer, Norsett & Wanner,
-  *Solving ODEs I*, II.4), so one Python call advances a whole period. It is written out here,
-  not taken from a library, because no maintained integrator can call a numba function without a
-  Python round trip per stage (scipy's ``solve_ivp`` costs ~60 us per step in Python).
-
-The stepper is tested against the Drake Simulator's RigStepper (tight accuracy) on the same
-commands and road (``tests/test_compiled_stepper.py``), and its bus against the Drake bus at
-random states. Its tolerances are tighter than the Simulator's default (``DEFAULT_RTOL``), so
-it is the more accurate of the two.
+:func:`stepper_source` translates the plant's Expressions (the derivatives, the bus of the
+Diagram's "plant_signals" system, the SYNC measurements) at a symbolic view of the parameters
+(:mod:`drake_systems.engine_params`) into one numba module with the road's cubic Hermite
+interpolation (Drake's ``PiecewisePolynomial.CubicHermite`` of the same 1 ms samples, held
+beyond its end) and an embedded Dormand-Prince 5(4) (scipy's RK45 pair and error norm), so one
+call advances a whole period; every parameter is read from the vector ``q``.
+:class:`CompiledRigStepper` is :class:`drake_systems.stepper.RigStepper`'s interface on that
+module (the CAN bridge's drive node), tested against the Drake RigStepper at tight accuracy
+(``tests/test_compiled_stepper.py``). Why a hand-written integrator: docs/fast-engine.md.
 """
 
 from __future__ import annotations

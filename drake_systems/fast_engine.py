@@ -1,39 +1,17 @@
 """The fast engine of ``pals simulate``: the rig Diagram's model run in compiled code.
 
-The model stays defined once. The continuous plant is the Diagram's own pydrake.symbolic
-Expressions (:func:`drake_systems.dynamics.plant_expressions`, the kinematics AffineSystem and
-the bus, :func:`drake_systems.dynamics.plant_signal_expressions`) translated by
-:mod:`drake_systems.compiled_plant` into numba, with the road's cubic Hermite interpolation and
-the embedded Dormand-Prince 5(4) integrator of :mod:`drake_systems.compiled_stepper`. The
-discrete part is the scheme's own law, :class:`drake_systems.hinf.SchemeLaw` (the numpy code the
-Diagram's ``HinfSchemeSystem`` runs at every SYNC), stepped at the Diagram's instants with the
-Diagram's semantics:
-
-* SYNC k at t_k = k T (T = 1 / ``control_rate_hz``, the first at t = 0): the law samples
-  [suspension_deflection_m, sprung_acceleration_m_s2] from the bus at t_k and stores its command
-  and /control values; simultaneous discrete updates read pre-update values, so the
-  ``command_latency`` ZeroOrderHold latches the command of SYNC k-1 (zeros before SYNC 0: torque
-  mode, zero target), which the drive sees during [t_k, t_k+1);
-* position scheme (``controllers.connect_interpolated_command``): during [t_k, t_k+1) the target
-  LSS angle ramps linearly from the target of SYNC k-2 to that of SYNC k-1 (the Diagram's held
-  rate integrated and re-anchored at every SYNC);
-* the 1 kHz log records the plant's state, road and command at every log instant before that
-  instant's discrete updates (Drake publishes at the end of the step that reaches it), and
-  /control the law's stored output; the topics are computed from that raw log by
-  :func:`drake_systems.diagram.raw_to_bus`, as the Diagram's loggers do.
-
-The passive scheme has no discrete part: one compiled call integrates the whole run. For the
-schemes the law's discrete controller (A, B, C, D), the latches and the position law's geometry
-(``Geometry.kinematics`` at the measured deflection, generated from its Expressions like the
-plant) run inside the compiled loop ``run_sync``, called ~100 times a run for the progress;
-``compiled_law=False`` calls :meth:`SchemeLaw.compute` itself at every SYNC instead (the
-reference the compiled law is tested against).
-
-Cache: the generated module (``compiled_plant.load_generated``: numba's on-disk cache, keyed by
-the file) and the laws' matrices are indexed in ``engine_index_<model_key>.json`` in the cache
-directory; a process that finds its key there imports neither pydrake nor python-control.
-The engine is held against the Drake Simulator at tight accuracy (``tests/test_fast_engine.py``);
-``bench/bench_simulate.py`` times both side by side.
+The continuous plant, its bus and the position law's geometry are the Diagram's own Expressions
+compiled by :mod:`drake_systems.compiled_stepper` (with the road's cubic Hermite and an embedded
+Dormand-Prince 5(4)), every parameter read at run time from one vector ``q``
+(:mod:`drake_systems.engine_params`): one compiled module per model structure, cached on disk,
+shared by every parameter set. The discrete part is the scheme's law
+(:class:`drake_systems.hinf.SchemeLaw`'s matrices) stepped at the Diagram's SYNC instants with
+its semantics (the command latched one SYNC late, the CSP ramp, the log before the updates), in
+the compiled loop ``run_sync``; ``compiled_law=False`` calls ``SchemeLaw.compute`` instead.
+The index ``engine_index_<structure key>.json`` names the module and
+``engine_laws_<values key>.json`` holds the laws: a warm start imports neither pydrake nor
+python-control. Held against the Drake Simulator by ``tests/test_fast_engine.py``; the timing
+semantics and the figures: docs/fast-engine.md.
 """
 
 from __future__ import annotations
