@@ -174,7 +174,9 @@ def _road_words(ctx, param, incomplete):
 @click.option("--retry-failed", is_flag=True, help="Run again the cases recorded as failed.")
 @click.option("--dry-run", is_flag=True, help="Print the number of cases and the first few, run nothing.")
 @click.option("--runner", default=DEFAULT_RUNNER, show_default=True, metavar="MODULE:FUNCTION",
-              help="Advanced: the function case -> {metric: value} the workers run (must be importable there).")
+              help="Advanced: the function case -> {metric: value} the workers run (must be importable there); "
+                   "the default runs the fast engine, drake_systems.sweep_worker:run_case_drake Drake's Simulator "
+                   "(the reference).")
 @click.pass_context
 @clean_errors
 def sweep(ctx, schemes, roads, vary, set_items, samples, seed, duration_s, window, out_dir, scheduler, n_workers,
