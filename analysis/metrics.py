@@ -118,7 +118,9 @@ def suspension_deflection_rms_mm(deflection_m) -> float:
 def power_metrics(power_W, torque_Nm, speed_rad_s) -> dict[str, float]:
     """Motoring/generating/total mean and motoring peak of the PMSM power [W] (module docstring)."""
     p = np.asarray(power_W, dtype=float).reshape(-1)
-    mech = np.asarray(torque_Nm, dtype=float).reshape(-1) * np.asarray(speed_rad_s, dtype=float).reshape(-1)
+    mech = np.asarray(torque_Nm, dtype=float).reshape(-1) * np.asarray(
+        speed_rad_s, dtype=float
+    ).reshape(-1)
     p, mech = _both_finite(p, mech)
     motoring, generating = mech > 0, mech < 0
     return {
@@ -164,9 +166,11 @@ def uniform_samples(time_s, values) -> tuple[np.ndarray, float]:
         # One corrupt timestamp (a flipped digit: 1797000000.1 -> 179700000000000.1) made the
         # span ~1e14 s: the grid would need petabytes (found by bench/fuzz). Gaps of >99 % of
         # the record leave nothing to weight either.
-        raise LogFormatError(f"sample times span {t[-1] - t[0]:.6g} s at a {dt:.3g} s period "
-                             f"for only {t.size} samples: a corrupt timestamp or a gap of over "
-                             f"99 % of the record")
+        raise LogFormatError(
+            f"sample times span {t[-1] - t[0]:.6g} s at a {dt:.3g} s period "
+            f"for only {t.size} samples: a corrupt timestamp or a gap of over "
+            f"99 % of the record"
+        )
     # t[0] + dt * k, built in place (int -> float is exact here, so the same values)
     grid = np.arange(n_grid, dtype=np.float64)
     grid *= dt
@@ -199,12 +203,15 @@ def speed_metrics(speed_rad_s) -> dict[str, float]:
         return {"hss_speed_peak_rad_s": NAN, "hss_speed_overshoot_percent": NAN}
     peak = float(w.max())
     p95 = float(np.percentile(w, 95.0))
-    return {"hss_speed_peak_rad_s": peak,
-            "hss_speed_overshoot_percent": 100.0 * (peak / p95 - 1.0) if p95 > 0 else NAN}
+    return {
+        "hss_speed_peak_rad_s": peak,
+        "hss_speed_overshoot_percent": 100.0 * (peak / p95 - 1.0) if p95 > 0 else NAN,
+    }
 
 
-def current_metrics(time_s, iq_A, current_limit_A: float,
-                    fraction: float = CURRENT_LIMIT_FRACTION) -> dict[str, float]:
+def current_metrics(
+    time_s, iq_A, current_limit_A: float, fraction: float = CURRENT_LIMIT_FRACTION
+) -> dict[str, float]:
     """Peak |i_q| [A]; time [s] and share of samples with |i_q| >= fraction * limit.
 
     Each sample stands for the interval to the next one (the last: the median interval);
@@ -226,13 +233,17 @@ def current_metrics(time_s, iq_A, current_limit_A: float,
         dt[k == d.size] = med  # the last sample
     else:
         dt = np.zeros(k.size)
-    return {"iq_peak_A": float(i.max()), "time_at_current_limit_s": float(dt.sum()),
-            "current_limit_fraction": float(at.mean())}
+    return {
+        "iq_peak_A": float(i.max()),
+        "time_at_current_limit_s": float(dt.sum()),
+        "current_limit_fraction": float(at.mean()),
+    }
 
 
 # --------------------------------------------------------------------------------------
 # Windows and whole logs
 # --------------------------------------------------------------------------------------
+
 
 def parse_window(text: str | None) -> tuple[float, float | None] | None:
     """``"T0:T1"`` (either side may be empty) -> (t0, t1 or None) [s]; ConfigError if malformed."""
@@ -255,9 +266,12 @@ def log_end_s(topics: Mapping[str, pd.DataFrame]) -> float:
     return max((float(df[TIME].iloc[-1]) for df in topics.values() if len(df)), default=0.0)
 
 
-def select_window(topics: Mapping[str, pd.DataFrame],
-                  window: tuple[float, float | None] | None, *, end_s: float | None = None
-                  ) -> tuple[dict[str, pd.DataFrame], tuple[float, float]]:
+def select_window(
+    topics: Mapping[str, pd.DataFrame],
+    window: tuple[float, float | None] | None,
+    *,
+    end_s: float | None = None,
+) -> tuple[dict[str, pd.DataFrame], tuple[float, float]]:
     """Rows with t0 <= time_s <= t1 of every topic, and the window clipped to the log [s]
     (its end ``end_s``, default that of ``topics``)."""
     end = log_end_s(topics) if end_s is None else end_s
@@ -278,25 +292,35 @@ def _col(topics: Mapping[str, pd.DataFrame], signal: str) -> pd.DataFrame | None
     return df
 
 
-def compute_metrics(topics: Mapping[str, pd.DataFrame], *, current_limit_A: float,
-                    window: tuple[float, float | None] | None = None,
-                    end_s: float | None = None
-                    ) -> tuple[dict[str, float], tuple[float, float]]:
+def compute_metrics(
+    topics: Mapping[str, pd.DataFrame],
+    *,
+    current_limit_A: float,
+    window: tuple[float, float | None] | None = None,
+    end_s: float | None = None,
+) -> tuple[dict[str, float], tuple[float, float]]:
     """Every metric of :data:`METRICS` for one log's topics, and the window used [s]
     (``end_s``: the log's end when ``topics`` hold only some of its signals)."""
     win, window_s = select_window(topics, window, end_s=end_s)
     m: dict[str, float] = {k: NAN for k in METRICS}
     body = _col(win, "sprung_acceleration_m_s2")
     if body is not None:
-        m["sprung_acceleration_rms_m_s2"] = sprung_acceleration_rms(body["sprung_acceleration_m_s2"])
+        m["sprung_acceleration_rms_m_s2"] = sprung_acceleration_rms(
+            body["sprung_acceleration_m_s2"]
+        )
         m["iso2631_wk_rms_m_s2"] = iso2631_wk_rms(body[TIME], body["sprung_acceleration_m_s2"])
     susp = _col(win, "suspension_deflection_m")
     if susp is not None:
-        m["suspension_deflection_rms_mm"] = suspension_deflection_rms_mm(susp["suspension_deflection_m"])
+        m["suspension_deflection_rms_mm"] = suspension_deflection_rms_mm(
+            susp["suspension_deflection_m"]
+        )
     drive = _col(win, "pmsm_power_W")
     if drive is not None and {"electromagnetic_torque_Nm", "hss_speed_rad_s"} <= set(drive.columns):
-        m.update(power_metrics(drive["pmsm_power_W"], drive["electromagnetic_torque_Nm"],
-                               drive["hss_speed_rad_s"]))
+        m.update(
+            power_metrics(
+                drive["pmsm_power_W"], drive["electromagnetic_torque_Nm"], drive["hss_speed_rad_s"]
+            )
+        )
     wheel = _col(win, "tyre_force_N")
     if wheel is not None:
         m.update(tyre_load_metrics(wheel["tyre_force_N"]))
@@ -309,7 +333,9 @@ def compute_metrics(topics: Mapping[str, pd.DataFrame], *, current_limit_A: floa
     return m, window_s
 
 
-def reduction_percent(metrics: Mapping[str, float], baseline: Mapping[str, float]) -> dict[str, float]:
+def reduction_percent(
+    metrics: Mapping[str, float], baseline: Mapping[str, float]
+) -> dict[str, float]:
     """100*(baseline - value)/|baseline| per metric; NaN where undefined.
 
     Undefined: either value NaN, a zero baseline, or value and baseline of opposite sign (a
@@ -318,7 +344,13 @@ def reduction_percent(metrics: Mapping[str, float], baseline: Mapping[str, float
     out = {}
     for k in METRICS:
         v, b = metrics.get(k, NAN), baseline.get(k, NAN)
-        ok = (v is not None and b is not None and math.isfinite(v) and math.isfinite(b) and b != 0
-              and (v == 0 or (v > 0) == (b > 0)))
+        ok = (
+            v is not None
+            and b is not None
+            and math.isfinite(v)
+            and math.isfinite(b)
+            and b != 0
+            and (v == 0 or (v > 0) == (b > 0))
+        )
         out[k] = 100.0 * (b - v) / abs(b) if ok else NAN
     return out

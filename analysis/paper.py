@@ -34,15 +34,23 @@ TABLE3: dict[str, dict[str, dict[str, float | None]]] = {
 
 #: The passive column: road -> (sprung acceleration RMS [m/s^2], deflection RMS [mm]).
 TABLE3_PASSIVE: dict[str, tuple[float, float]] = {
-    road: (TABLE3[road]["sprung_acceleration_rms_m_s2"]["passive"],
-           TABLE3[road]["suspension_deflection_rms_mm"]["passive"]) for road in ROADS}
+    road: (
+        TABLE3[road]["sprung_acceleration_rms_m_s2"]["passive"],
+        TABLE3[road]["suspension_deflection_rms_mm"]["passive"],
+    )
+    for road in ROADS
+}
 
 
 def table3_figures() -> list[tuple[str, str, str, float]]:
     """Every stated figure as ``(road, scheme, metric, value)``, in table order (28)."""
-    return [(road, scheme, metric, row[scheme]) for road in ROADS
-            for metric, row in TABLE3[road].items() for scheme in SCHEMES
-            if row[scheme] is not None]
+    return [
+        (road, scheme, metric, row[scheme])
+        for road in ROADS
+        for metric, row in TABLE3[road].items()
+        for scheme in SCHEMES
+        if row[scheme] is not None
+    ]
 
 
 #: The protocol of the Table III identification, fixed before any fit. A split names its

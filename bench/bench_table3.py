@@ -37,8 +37,10 @@ def calibrated_process(quick: bool) -> None:
             wall = time.perf_counter() - t0
             after = resource.getrusage(resource.RUSAGE_CHILDREN)
             cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
-            print(f"pals table3 --calibrated{' --quick' if quick else ''}, {label}: "
-                  f"wall {wall:.1f} s, CPU {cpu:.1f} s")
+            print(
+                f"pals table3 --calibrated{' --quick' if quick else ''}, {label}: "
+                f"wall {wall:.1f} s, CPU {cpu:.1f} s"
+            )
 
 
 def split2() -> None:
@@ -56,8 +58,10 @@ def split2() -> None:
     print("\n".join(t3.figure_lines(by, split="harmonic")))
     for split in ("harmonic", "primary"):
         a = t3.paper_agreement(results, split=split)
-        print(f"{split}: calibration {a['sets']['calibration']}, validation {a['sets']['validation']}, "
-              f"orderings {a['orderings_kept']}/{a['orderings']}, broken {a['broken']}")
+        print(
+            f"{split}: calibration {a['sets']['calibration']}, validation {a['sets']['validation']}, "
+            f"orderings {a['orderings_kept']}/{a['orderings']}, broken {a['broken']}"
+        )
 
 
 def main() -> None:
@@ -77,15 +81,21 @@ def main() -> None:
         t1 = time.perf_counter()
         hinf.design("torque"), hinf.design("position")
         t2 = time.perf_counter()
-        print(f"H-inf synthesis + verification, both schemes: {t1 - t0:.2f} s; from the cache: {t2 - t1:.3f} s")
+        print(
+            f"H-inf synthesis + verification, both schemes: {t1 - t0:.2f} s; from the cache: {t2 - t1:.3f} s"
+        )
         t0 = time.perf_counter()
         results = run_table3(quick=quick)
         total = time.perf_counter() - t0
     for r in results:
         c = r["case"]
-        print(f"{c.road:<9} {c.scheme:<9} {c.duration_s:6.1f} s simulated in {r['wall_s']:7.2f} s "
-              f"({c.duration_s / r['wall_s']:6.2f}x real time)")
-    print(f"total {total:.1f} s for {'quick' if quick else 'full'} table3; ratio to the 60 s goal: {total / 60.0:.2f}")
+        print(
+            f"{c.road:<9} {c.scheme:<9} {c.duration_s:6.1f} s simulated in {r['wall_s']:7.2f} s "
+            f"({c.duration_s / r['wall_s']:6.2f}x real time)"
+        )
+    print(
+        f"total {total:.1f} s for {'quick' if quick else 'full'} table3; ratio to the 60 s goal: {total / 60.0:.2f}"
+    )
 
 
 if __name__ == "__main__":

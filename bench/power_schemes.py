@@ -77,22 +77,33 @@ import numpy as np
 from drake_systems import hinf
 from drake_systems.parameters import Parameters
 
-FIRST_ATTEMPT = hinf.Weights(effort_zero_hz=3.0, effort_order=2, effort_lowfreq_hz=1.0,
-                             effort_lowfreq_order=1, effort_gain_scale=1.0)
+FIRST_ATTEMPT = hinf.Weights(
+    effort_zero_hz=3.0,
+    effort_order=2,
+    effort_lowfreq_hz=1.0,
+    effort_lowfreq_order=1,
+    effort_gain_scale=1.0,
+)
 
 
 @contextlib.contextmanager
 def weights_used(w: hinf.Weights):
-    original = hinf._cached_design
-    hinf._cached_design = lambda scheme, p, **_: original(scheme, p, weights=w)
+    # drake_systems.hinf_law.SchemeLaw designs through hinf.design (the cached synthesis)
+    original = hinf.design
+    hinf.design = lambda scheme, p=None, **kw: original(scheme, p, **{**kw, "weights": w})
     try:
         yield
     finally:
-        hinf._cached_design = original
+        hinf.design = original
 
 
-def measure(w: hinf.Weights, scheme: str, epsilon: float | None = None, model_file: str | None = None,
-            overrides: dict[str, float] | None = None) -> dict:
+def measure(
+    w: hinf.Weights,
+    scheme: str,
+    epsilon: float | None = None,
+    model_file: str | None = None,
+    overrides: dict[str, float] | None = None,
+) -> dict:
     import drake_systems.controllers  # noqa: F401 - registers the schemes
     from drake_systems.road import RoadSpec
     from drake_systems.simulate import SimulationConfig, run_simulation
@@ -100,8 +111,13 @@ def measure(w: hinf.Weights, scheme: str, epsilon: float | None = None, model_fi
     overrides = dict(overrides or {})
     if epsilon is not None:
         overrides["epsilon"] = epsilon
-    config = SimulationConfig(scheme=scheme, road=RoadSpec(kind="harmonic"), duration_s=4.0,
-                              overrides=tuple(sorted(overrides.items())), model_file=model_file)
+    config = SimulationConfig(
+        scheme=scheme,
+        road=RoadSpec(kind="harmonic"),
+        duration_s=4.0,
+        overrides=tuple(sorted(overrides.items())),
+        model_file=model_file,
+    )
     p = config.parameters()
     with weights_used(w):
         r = run_simulation(config)
@@ -130,14 +146,22 @@ def measure(w: hinf.Weights, scheme: str, epsilon: float | None = None, model_fi
     gap = np.abs(theta_b) < 0.98 * p.backlash_half_gap_rad
     mot = P > 0
     return {
-        "acc": float(np.sqrt(np.mean(acc ** 2))),
-        "P+": float(np.mean(np.maximum(P, 0))), "P-": float(np.mean(np.minimum(P, 0))),
-        "mot %": 100.0 * float(mot.mean()), "mot-mean": float(P[mot].mean()) if mot.any() else float("nan"),
-        "total": float(P.mean()), "mech": float(mech.mean()), "Cu": float((P - mech).mean()),
-        "T1": float(abs(T1)), "w1": float(abs(W1)), "phase": float(np.degrees(np.angle(T1 / W1))),
-        "net": float(0.5 * np.real(T1 * np.conj(W1))), "loss": float(mech.mean() - p_rocker.mean()),
+        "acc": float(np.sqrt(np.mean(acc**2))),
+        "P+": float(np.mean(np.maximum(P, 0))),
+        "P-": float(np.mean(np.minimum(P, 0))),
+        "mot %": 100.0 * float(mot.mean()),
+        "mot-mean": float(P[mot].mean()) if mot.any() else float("nan"),
+        "total": float(P.mean()),
+        "mech": float(mech.mean()),
+        "Cu": float((P - mech).mean()),
+        "T1": float(abs(T1)),
+        "w1": float(abs(W1)),
+        "phase": float(np.degrees(np.angle(T1 / W1))),
+        "net": float(0.5 * np.real(T1 * np.conj(W1))),
+        "loss": float(mech.mean() - p_rocker.mean()),
         "iq off-2Hz": float(spec[(f < 1.5) | (f >= 2.5)].sum() / spec.sum()),
-        "gap E+": float(P[mot & gap].sum() * dt), "E+": float(P[mot].sum() * dt),
+        "gap E+": float(P[mot & gap].sum() * dt),
+        "E+": float(P[mot].sum() * dt),
     }
 
 
@@ -161,30 +185,40 @@ def table3_variants(model_file: str, roads=("harmonic", "bump", "sweep"), names=
     from pals_cli import table3 as t3
 
     with tempfile.TemporaryDirectory(prefix="pals-gap-") as tmp:
-        passive = {c.road: t3.run_case(c, {}, Path(tmp), model_file)
-                   for c in t3.cases(False, {(r, "passive") for r in roads})}
+        passive = {
+            c.road: t3.run_case(c, {}, Path(tmp), model_file)
+            for c in t3.cases(False, {(r, "passive") for r in roads})
+        }
     for name, (w, overrides) in TABLE3_VARIANTS.items():
         if names and name not in names:
             continue
         results = list(passive.values())
-        with weights_used(w) if w is not None else contextlib.nullcontext(), \
-                tempfile.TemporaryDirectory(prefix="pals-gap-") as tmp:
+        with (
+            weights_used(w) if w is not None else contextlib.nullcontext(),
+            tempfile.TemporaryDirectory(prefix="pals-gap-") as tmp,
+        ):
             for c in t3.cases(False, {(r, s) for r in roads for s in ("torque", "position")}):
                 results.append(t3.run_case(c, overrides, Path(tmp), model_file))
         print(f"== {name}")
         by = {(r["case"].road, r["case"].scheme): r["metrics"] for r in results}
         for road in roads:
             for metric, paper in TABLE3[road].items():
-                cells = [f"{s} {by[(road, s)][metric]:8.2f} / {paper[s]:7.2f}" for s in ("torque", "position")
-                         if math.isfinite(by[(road, s)][metric])]
+                cells = [
+                    f"{s} {by[(road, s)][metric]:8.2f} / {paper[s]:7.2f}"
+                    for s in ("torque", "position")
+                    if math.isfinite(by[(road, s)][metric])
+                ]
                 print(f"  {road:<9} {metric:<30} " + "   ".join(cells))
         a = t3.paper_agreement(results)  # counts per set of the primary split in a["sets"]
-        print(f"  within +-15 %: {a['within']}/{a['figures']}, orderings kept {a['orderings_kept']}/{a['orderings']}",
-              flush=True)
+        print(
+            f"  within +-15 %: {a['within']}/{a['figures']}, orderings kept {a['orderings_kept']}/{a['orderings']}",
+            flush=True,
+        )
 
 
-def identify_variant(model_file: str, effort_gain_scale: float | None, power: str,
-                     candidates: list[str] | None) -> None:
+def identify_variant(
+    model_file: str, effort_gain_scale: float | None, power: str, candidates: list[str] | None
+) -> None:
     """Stage 2 of ``drake_systems.table3_fit`` under other readings (docs/table3-active-gap.md,
     "the hypothesis left"): the H-inf effort gain scaled (a controller reading, not a loss)
     and/or the electrical reading of the PMSM power; then all 9 cases with what it found and
@@ -200,9 +234,13 @@ def identify_variant(model_file: str, effort_gain_scale: float | None, power: st
     engine = "drake" if w is not None else "fast"  # the swapped weights reach the Simulator only
     F.FIT_ENGINE = engine
     with weights_used(w) if w is not None else contextlib.nullcontext():
-        p, rep = F.identify_losses(start, "primary", power, candidates=candidates,
-                                   progress=lambda m: print(m, flush=True))
-        print(f"found {rep['findings']}; cost {rep['cost_before']:.4f} -> {rep['cost_after']:.4f}", flush=True)
+        p, rep = F.identify_losses(
+            start, "primary", power, candidates=candidates, progress=lambda m: print(m, flush=True)
+        )
+        print(
+            f"found {rep['findings']}; cost {rep['cost_before']:.4f} -> {rep['cost_after']:.4f}",
+            flush=True,
+        )
         changed = {k: v for k, v in p.as_dict().items() if v != Parameters().as_dict()[k]}
         with tempfile.TemporaryDirectory(prefix="pals-gap-") as tmp:
             results = [t3.run_case(c, changed, Path(tmp), engine=engine) for c in t3.cases()]
@@ -212,8 +250,11 @@ def identify_variant(model_file: str, effort_gain_scale: float | None, power: st
     by = {(r["case"].road, r["case"].scheme): r for r in results}
     print("\n".join(t3.figure_lines(by)))
     a = t3.paper_agreement(results)
-    print(f"calibration {a['sets']['calibration']}, validation {a['sets']['validation']}, orderings "
-          f"{a['orderings_kept']}/{a['orderings']} broken {a['broken']}", flush=True)
+    print(
+        f"calibration {a['sets']['calibration']}, validation {a['sets']['validation']}, orderings "
+        f"{a['orderings_kept']}/{a['orderings']} broken {a['broken']}",
+        flush=True,
+    )
 
 
 def main(argv: list[str]) -> None:
@@ -223,17 +264,32 @@ def main(argv: list[str]) -> None:
     ap.add_argument("--calibrated", default=None, metavar="FILE.json")
     ap.add_argument("--set", dest="sets", action="append", default=[], metavar="NAME=VALUE")
     ap.add_argument("--default-only", action="store_true", help="only the default weights")
-    ap.add_argument("--table3-variants", action="store_true", help="docs/table3-active-gap.md variants")
+    ap.add_argument(
+        "--table3-variants", action="store_true", help="docs/table3-active-gap.md variants"
+    )
     ap.add_argument("--roads", default="harmonic,bump,sweep", help="with --table3-variants")
-    ap.add_argument("--variant", action="append", default=None, help="with --table3-variants: only these")
-    ap.add_argument("--identify", action="store_true", help="stage 2 under another reading (needs --calibrated)")
+    ap.add_argument(
+        "--variant", action="append", default=None, help="with --table3-variants: only these"
+    )
+    ap.add_argument(
+        "--identify", action="store_true", help="stage 2 under another reading (needs --calibrated)"
+    )
     ap.add_argument("--effort-gain-scale", type=float, default=None, help="with --identify")
-    ap.add_argument("--power", default="mechanical", choices=("mechanical", "electrical"), help="with --identify")
+    ap.add_argument(
+        "--power",
+        default="mechanical",
+        choices=("mechanical", "electrical"),
+        help="with --identify",
+    )
     ap.add_argument("--candidates", default=None, help="with --identify: comma-separated")
     args = ap.parse_args(argv)
     if args.identify:
-        identify_variant(args.calibrated, args.effort_gain_scale, args.power,
-                         args.candidates.split(",") if args.candidates else None)
+        identify_variant(
+            args.calibrated,
+            args.effort_gain_scale,
+            args.power,
+            args.candidates.split(",") if args.candidates else None,
+        )
         return
     overrides = {k: float(v) for k, v in (item.split("=", 1) for item in args.sets)}
     os.environ.setdefault("PALS_CACHE_DIR", tempfile.mkdtemp(prefix="pals-power-"))
@@ -242,14 +298,35 @@ def main(argv: list[str]) -> None:
             ap.error("--table3-variants needs --calibrated FILE.json")
         table3_variants(args.calibrated, tuple(args.roads.split(",")), args.variant)
         return
-    cols = ["acc", "P+", "P-", "mot %", "mot-mean", "total", "mech", "Cu", "T1", "w1", "phase", "net", "loss",
-            "iq off-2Hz", "gap E+", "E+"]
+    cols = [
+        "acc",
+        "P+",
+        "P-",
+        "mot %",
+        "mot-mean",
+        "total",
+        "mech",
+        "Cu",
+        "T1",
+        "w1",
+        "phase",
+        "net",
+        "loss",
+        "iq off-2Hz",
+        "gap E+",
+        "E+",
+    ]
     print(f"{'weights / scheme':<30}" + "".join(f"{c:>11}" for c in cols))
     runs = [("default", hinf.Weights())]
     if not args.default_only:
         runs.insert(0, ("first attempt (1/350)", FIRST_ATTEMPT))
     for name, w in runs:
-        for scheme, eps in (("torque", None), ("position", 0.5), ("position", 0.67), ("position", 1.0)):
+        for scheme, eps in (
+            ("torque", None),
+            ("position", 0.5),
+            ("position", 0.67),
+            ("position", 1.0),
+        ):
             m = measure(w, scheme, eps, args.calibrated, overrides)
             label = f"{name} {scheme}" + ("" if eps is None else f" e={eps:g}")
             print(f"{label:<30}" + "".join(f"{m[c]:>11.3g}" for c in cols))

@@ -62,15 +62,34 @@ from drake_systems.geometry import NUMPY_OPS
 from drake_systems.parameters import Parameters
 
 DRIVE_STATE_NAMES = (
-    "iq", "current_integral_V", "velocity_integral_A", "iq_ref", "lss_speed_ref_rad_s",
-    "theta_lss", "omega_lss", "i2t_A2s",
+    "iq",
+    "current_integral_V",
+    "velocity_integral_A",
+    "iq_ref",
+    "lss_speed_ref_rad_s",
+    "theta_lss",
+    "omega_lss",
+    "i2t_A2s",
 )
-DRIVE_INPUT_NAMES = ("mode_of_operation", "target_torque_Nm", "target_lss_angle_rad", "rocker_torque_Nm")
+DRIVE_INPUT_NAMES = (
+    "mode_of_operation",
+    "target_torque_Nm",
+    "target_lss_angle_rad",
+    "rocker_torque_Nm",
+)
 #: The drive's command inputs (the first three of ``DRIVE_INPUT_NAMES``), as a scheme sets them.
 DRIVE_COMMAND_NAMES = DRIVE_INPUT_NAMES[:3]
 DRIVE_OUTPUTS = (
-    "lss_angle_rad", "lss_speed_rad_s", "hss_speed_rad_s", "iq_A", "iq_ref_A",
-    "electromagnetic_torque_Nm", "vq_V", "pmsm_power_W", "lss_torque_Nm", "current_limit_A",
+    "lss_angle_rad",
+    "lss_speed_rad_s",
+    "hss_speed_rad_s",
+    "iq_A",
+    "iq_ref_A",
+    "electromagnetic_torque_Nm",
+    "vq_V",
+    "pmsm_power_W",
+    "lss_torque_Nm",
+    "current_limit_A",
 )
 MODE_TORQUE = 10.0  #: CiA 402 cyclic synchronous torque
 MODE_POSITION = 8.0  #: CiA 402 cyclic synchronous position
@@ -91,9 +110,10 @@ def gearbox_output_torque(t_hss, omega_hss, p: Parameters, ops=NUMPY_OPS):
     g_ratio = p.gearbox_ratio
     # gearbox friction against the motion: Coulomb T_c plus mu of the transmitted torque
     # (Drake folds the term away when both are 0: the declared model's Expression is unchanged)
-    friction = ((p.gearbox_coulomb_friction_Nm
-                 + p.gearbox_load_friction_coefficient * g_ratio * ops.abs(t_hss))
-                * ops.tanh(omega_hss / p.hss_friction_speed_rad_s))
+    friction = (
+        p.gearbox_coulomb_friction_Nm
+        + p.gearbox_load_friction_coefficient * g_ratio * ops.abs(t_hss)
+    ) * ops.tanh(omega_hss / p.hss_friction_speed_rad_s)
     return g_ratio * t_hss * eff - friction
 
 
@@ -107,7 +127,9 @@ def drive_evaluate(x: Sequence, u: Sequence, p: Parameters, ops=NUMPY_OPS) -> di
     # Current clamp with I^2t fold-back.
     i_cont, i_peak = p.current_limit_continuous_A, p.current_limit_peak_A
     e_max = (i_peak**2 - i_cont**2) * p.peak_current_time_s
-    i_lim = i_peak - (i_peak - i_cont) / e_max * _clip(i2t, 0.0, e_max, ops)  # clip(E / E_max, 0, 1), no division
+    i_lim = i_peak - (i_peak - i_cont) / e_max * _clip(
+        i2t, 0.0, e_max, ops
+    )  # clip(E / E_max, 0, 1), no division
     excess = iq * iq - i_cont**2
     i2t_dot = ops.where(i2t > 0.0, excess, ops.maximum(0.0, excess))
 
@@ -115,10 +137,16 @@ def drive_evaluate(x: Sequence, u: Sequence, p: Parameters, ops=NUMPY_OPS) -> di
     position_mode = ops.abs(mode - MODE_POSITION) < 0.5  # any other value (also 0): torque mode
     # the reference is held at the LSS (module docstring: state units); the limits act on HSS speed
     w_lim_lss = p.speed_limit_rad_s / g_ratio
-    w_cmd_lss = _clip(p.position_kp_rad_s_per_rad / g_ratio * (target_angle - th_lss), -w_lim_lss, w_lim_lss, ops)
-    w_cmd_lss = ops.where(position_mode, w_cmd_lss, w_lss)  # torque mode: reference follows the motor
+    w_cmd_lss = _clip(
+        p.position_kp_rad_s_per_rad / g_ratio * (target_angle - th_lss), -w_lim_lss, w_lim_lss, ops
+    )
+    w_cmd_lss = ops.where(
+        position_mode, w_cmd_lss, w_lss
+    )  # torque mode: reference follows the motor
     a_lim_lss = p.acceleration_limit_rad_s2 / g_ratio
-    w_ref_dot = _clip((w_cmd_lss - w_ref_lss) / p.speed_reference_tracking_s, -a_lim_lss, a_lim_lss, ops)
+    w_ref_dot = _clip(
+        (w_cmd_lss - w_ref_lss) / p.speed_reference_tracking_s, -a_lim_lss, a_lim_lss, ops
+    )
     e_v = g_ratio * (w_ref_lss - w_lss)  # = omega_ref - omega_HSS
     i_vel_unsat = p.velocity_kp_A_per_rad_s * e_v + v_int
     i_vel = _clip(i_vel_unsat, -i_lim, i_lim, ops)
@@ -152,12 +180,23 @@ def drive_evaluate(x: Sequence, u: Sequence, p: Parameters, ops=NUMPY_OPS) -> di
 
     # Torque flow, eqs. (1)-(5).
     t_em = k_e * iq
-    t_loss = p.hss_viscous_Nms_per_rad * w_hss + p.hss_friction_Nm * ops.tanh(w_hss / p.hss_friction_speed_rad_s)
+    t_loss = p.hss_viscous_Nms_per_rad * w_hss + p.hss_friction_Nm * ops.tanh(
+        w_hss / p.hss_friction_speed_rad_s
+    )
     t_lss = gearbox_output_torque(k_motor * t_em - t_loss, w_hss, p, ops)
     w_lss_dot = (t_lss - t_s) / p.motor_side_inertia_kgm2
 
     return {
-        "derivatives": [iq_dot, i_int_dot, v_int_dot, iq_ref_dot, w_ref_dot, w_lss, w_lss_dot, i2t_dot],
+        "derivatives": [
+            iq_dot,
+            i_int_dot,
+            v_int_dot,
+            iq_ref_dot,
+            w_ref_dot,
+            w_lss,
+            w_lss_dot,
+            i2t_dot,
+        ],
         "lss_angle_rad": th_lss,
         "lss_speed_rad_s": w_lss,
         "hss_speed_rad_s": w_hss,
@@ -191,7 +230,8 @@ def make_drive_system(p: Parameters, state_output: bool = False):
     u = [sym.Variable(n) for n in DRIVE_INPUT_NAMES]
     ev = drive_evaluate(x, u, p, SYMBOLIC_OPS)
     return SymbolicVectorSystem(
-        state=np.array(x), input=np.array(u),
+        state=np.array(x),
+        input=np.array(u),
         dynamics=expression_vector(ev["derivatives"]),
         output=expression_vector(x if state_output else [ev[n] for n in DRIVE_OUTPUTS]),
     )
@@ -206,9 +246,7 @@ def make_drive_signals_system(p: Parameters):
     """
     import pydrake.symbolic as sym
 
-    from drake_systems.symbolic_ops import SYMBOLIC_OPS, stateless_system
-
-    from drake_systems.symbolic_ops import as_expression
+    from drake_systems.symbolic_ops import SYMBOLIC_OPS, as_expression, stateless_system
 
     x = [sym.Variable(n) for n in DRIVE_STATE_NAMES]
     u = [sym.Variable(n) for n in DRIVE_INPUT_NAMES]

@@ -24,7 +24,13 @@ from drake_systems.rig import KINEMATICS_OUTPUTS, RIG_STATE_NAMES, RigModel
 from drake_systems.shaft import SHAFT_STATE_NAMES, shaft_evaluate
 
 PLANT_STATE_NAMES = RIG_STATE_NAMES + SHAFT_STATE_NAMES + DRIVE_STATE_NAMES
-PLANT_INPUT_NAMES = ("road_position_m", "road_velocity_m_s", "mode_of_operation", "target_torque_Nm", "target_lss_angle_rad")
+PLANT_INPUT_NAMES = (
+    "road_position_m",
+    "road_velocity_m_s",
+    "mode_of_operation",
+    "target_torque_Nm",
+    "target_lss_angle_rad",
+)
 ROAD_NAMES, DRIVE_COMMAND_NAMES = PLANT_INPUT_NAMES[:2], PLANT_INPUT_NAMES[2:]
 _N_RIG, _N_SHAFT = len(RIG_STATE_NAMES), len(SHAFT_STATE_NAMES)
 #: Affine functions of the state, theta_LW's polynomials and the road that the plant's kinematics
@@ -48,7 +54,9 @@ class PlantModel:
         """Rig at static equilibrium, key centred in the gap, drive at rest (as the Diagram starts)."""
         return np.array(self.rig.equilibrium_state() + [0.0] + [0.0] * len(DRIVE_STATE_NAMES))
 
-    def coefficients(self, x: Sequence, road: Sequence, ops=NUMPY_OPS, powers: Sequence | None = None) -> dict:
+    def coefficients(
+        self, x: Sequence, road: Sequence, ops=NUMPY_OPS, powers: Sequence | None = None
+    ) -> dict:
         """``plant_coefficient_names`` values at state x, road [z_r, zdot_r]: the rig's theta-only
         acceleration coefficients and the affine ``PLANT_FEATURES`` (what the plant's kinematics
         system outputs, but for the command it passes through)."""
@@ -59,8 +67,9 @@ class PlantModel:
         c["shaft_spring_rate_rad_s"] = x[i_wlss] + k_over_c * (x[i_lss] - c["rocker_angle_rad"])
         compression = road[0] - x[0] - c["wheel_height_m"] + self.rig.tyre_precompression_m
         c["tyre_compression_m"] = compression
-        c["tyre_force_linear_N"] = (p.tyre_stiffness_N_per_m * compression
-                                    + p.tyre_damping_Ns_per_m * (road[1] - x[2]))
+        c["tyre_force_linear_N"] = (
+            p.tyre_stiffness_N_per_m * compression + p.tyre_damping_Ns_per_m * (road[1] - x[2])
+        )
         return c
 
     def feature_matrix(self):
@@ -75,10 +84,10 @@ class PlantModel:
         k_over_c = p.lss_stiffness_Nm_per_rad / p.lss_damping_Nms_per_rad
         f[0, PLANT_STATE_NAMES.index("omega_lss")] = 1.0
         f[0, PLANT_STATE_NAMES.index("theta_lss")] = k_over_c
-        f[0, n_x:n_x + n_pw] = -k_over_c * d[rows["rocker_angle_rad"]]
+        f[0, n_x : n_x + n_pw] = -k_over_c * d[rows["rocker_angle_rad"]]
         f0[0] = -k_over_c * y0[rows["rocker_angle_rad"]]
         f[1, 0] = -1.0  # -z_s
-        f[1, n_x:n_x + n_pw] = -d[rows["wheel_height_m"]]
+        f[1, n_x : n_x + n_pw] = -d[rows["wheel_height_m"]]
         f[1, n_x + n_pw] = 1.0  # z_r
         f0[1] = self.rig.tyre_precompression_m - y0[rows["wheel_height_m"]]
         f[2] = p.tyre_stiffness_N_per_m * f[1]
@@ -87,8 +96,14 @@ class PlantModel:
         f[2, n_x + n_pw + 1] += p.tyre_damping_Ns_per_m  # c_t zdot_r
         return f, f0
 
-    def evaluate(self, x: Sequence, inputs: Sequence, ops=NUMPY_OPS, kin: Sequence | None = None,
-                 coef: dict | None = None) -> dict[str, Any]:
+    def evaluate(
+        self,
+        x: Sequence,
+        inputs: Sequence,
+        ops=NUMPY_OPS,
+        kin: Sequence | None = None,
+        coef: dict | None = None,
+    ) -> dict[str, Any]:
         """``derivatives`` (len ``PLANT_STATE_NAMES``) and every schema signal of the plant.
 
         ``kin`` (``KINEMATICS_OUTPUTS`` values) and ``coef`` (:meth:`coefficients`: the rig's
@@ -98,7 +113,7 @@ class PlantModel:
         (``RigModel.evaluate``), the shaft reads the coefficients' spring rate and beta1.
         """
         p = self.params
-        xr, xb, xd = x[:_N_RIG], x[_N_RIG], x[_N_RIG + _N_SHAFT:]
+        xr, xb, xd = x[:_N_RIG], x[_N_RIG], x[_N_RIG + _N_SHAFT :]
         z_r, zd_r, mode, target_torque, target_angle = inputs
         pw = self.rig.powers(xr[1], ops) if coef is None or kin is None else None
         if coef is None:
@@ -107,15 +122,27 @@ class PlantModel:
             kin = self.rig.kinematics_outputs(xr[1], ops, powers=pw)
         lk = self.rig.linkage_from_outputs(xr[1], kin, ops)
         th_lss, w_lss = xd[5], xd[6]  # drive outputs are its states (no feedthrough)
-        shaft = shaft_evaluate(xb, [th_lss, w_lss, kin[0], coef["beta1_rad_per_rad"] * xr[3]], p, ops,
-                               spring_rate=coef["shaft_spring_rate_rad_s"])
+        shaft = shaft_evaluate(
+            xb,
+            [th_lss, w_lss, kin[0], coef["beta1_rad_per_rad"] * xr[3]],
+            p,
+            ops,
+            spring_rate=coef["shaft_spring_rate_rad_s"],
+        )
         t_s = shaft["rocker_torque_Nm"]
         rig = self.rig.evaluate(xr, [z_r, zd_r, t_s], ops, lk=lk, coef=coef)
         drive = drive_evaluate(xd, [mode, target_torque, target_angle, t_s], p, ops)
         out = {**drive, **shaft, **rig}
-        out["derivatives"] = list(rig["derivatives"]) + list(shaft["derivatives"]) + list(drive["derivatives"])
-        out.update(road_position_m=z_r, road_velocity_m_s=zd_r, mode_of_operation=mode,
-                   target_torque_Nm=target_torque, target_lss_angle_rad=target_angle)
+        out["derivatives"] = (
+            list(rig["derivatives"]) + list(shaft["derivatives"]) + list(drive["derivatives"])
+        )
+        out.update(
+            road_position_m=z_r,
+            road_velocity_m_s=zd_r,
+            mode_of_operation=mode,
+            target_torque_Nm=target_torque,
+            target_lss_angle_rad=target_angle,
+        )
         return out
 
 
@@ -129,13 +156,17 @@ def rhs_numpy(t: float, x: Sequence, inputs: Sequence, params: Parameters) -> np
     return np.array([float(v) for v in plant_model(params).evaluate(x, inputs)["derivatives"]])
 
 
-def signals_numpy(x: Sequence, inputs: Sequence, params: Parameters, names: Sequence[str]) -> np.ndarray:
+def signals_numpy(
+    x: Sequence, inputs: Sequence, params: Parameters, names: Sequence[str]
+) -> np.ndarray:
     """The schema signals ``names`` at state x and inputs (e.g. a topic's ``signal_names``)."""
     ev = plant_model(params).evaluate(x, inputs)
     return np.array([float(ev[n]) for n in names])
 
 
-def plant_system_input_names(params: Parameters, command: Sequence[float] | None = None) -> tuple[str, ...]:
+def plant_system_input_names(
+    params: Parameters, command: Sequence[float] | None = None
+) -> tuple[str, ...]:
     """Input of the Drake plant system (:func:`make_plant_systems`), its kinematics system's
     output: the drive command (``DRIVE_COMMAND_NAMES``, passed through; not when ``command``
     compiles a constant one in), then the rig's acceleration coefficients and the features
@@ -150,7 +181,9 @@ def plant_coefficient_names(params: Parameters) -> tuple[str, ...]:
     return tuple(n for n in names if n not in _FEATURE_COEFFICIENTS) + PLANT_FEATURES
 
 
-def _symbolic_plant(params: Parameters, with_kinematics: bool = False, command: Sequence[float] | None = None):
+def _symbolic_plant(
+    params: Parameters, with_kinematics: bool = False, command: Sequence[float] | None = None
+):
     """(state Variables, input Variables, PlantModel.evaluate with SYMBOLIC_OPS): inputs
     ``plant_system_input_names`` (+ ``ROAD_NAMES`` and ``KINEMATICS_OUTPUTS`` with
     ``with_kinematics``, for the signals; without, the signals that need them are not
@@ -166,7 +199,11 @@ def _symbolic_plant(params: Parameters, with_kinematics: bool = False, command: 
     u = [sym.Variable(n) for n in names]
     v = dict(zip(names, u))
     coef = {n: v[n] for n in plant_coefficient_names(params)}
-    kin = [v[n] for n in KINEMATICS_OUTPUTS] if with_kinematics else [0.0, coef["beta1_rad_per_rad"], 0.0, 0.0, 0.0]
+    kin = (
+        [v[n] for n in KINEMATICS_OUTPUTS]
+        if with_kinematics
+        else [0.0, coef["beta1_rad_per_rad"], 0.0, 0.0, 0.0]
+    )
     road = [v[n] for n in ROAD_NAMES] if with_kinematics else [0.0, 0.0]
     cmd = [v[n] for n in DRIVE_COMMAND_NAMES] if command is None else [float(c) for c in command]
     return x, u, plant_model(params).evaluate(x, road + cmd, SYMBOLIC_OPS, kin=kin, coef=coef)
@@ -182,7 +219,10 @@ def plant_expressions(params: Parameters, command: Sequence[float] | None = None
     dynamics = expression_vector([fold_constants(e) for e in expression_vector(ev["derivatives"])])
     allowed = {v.get_id() for v in list(x) + list(u)}
     assert all(v.get_id() in allowed for e in dynamics for v in e.GetVariables())
-    powers = [fold_constants(e) for e in expression_vector(plant_model(params).rig.powers(x[1], SYMBOLIC_OPS))]
+    powers = [
+        fold_constants(e)
+        for e in expression_vector(plant_model(params).rig.powers(x[1], SYMBOLIC_OPS))
+    ]
     return x, u, dynamics, expression_vector(list(x) + powers)
 
 
@@ -215,7 +255,9 @@ def make_plant_systems(params: Parameters, command: Sequence[float] | None = Non
 
     model = plant_model(params)
     x, u, dynamics, output = plant_expressions(params, command)
-    plant = SymbolicVectorSystem(state=np.array(x), input=np.array(u), dynamics=dynamics, output=output)
+    plant = SymbolicVectorSystem(
+        state=np.array(x), input=np.array(u), dynamics=dynamics, output=output
+    )
     # kinematics: input [plant output (state, powers), road, command] -> [command (passed
     # through, unless compiled in), coefficients, features]
     d, y0 = model.rig.coefficient_matrix()
@@ -224,13 +266,13 @@ def make_plant_systems(params: Parameters, command: Sequence[float] | None = Non
     n_x, n_pw, n_cmd = len(x), d.shape[1], len(DRIVE_COMMAND_NAMES)
     n_in = n_x + n_pw + len(ROAD_NAMES) + n_cmd
     coef_rows = np.zeros((len(keep), n_in))
-    coef_rows[:, n_x:n_x + n_pw] = d[keep]
+    coef_rows[:, n_x : n_x + n_pw] = d[keep]
     feat_rows = np.zeros((f.shape[0], n_in))
-    feat_rows[:, :f.shape[1]] = f
+    feat_rows[:, : f.shape[1]] = f
     blocks, offsets = [coef_rows, feat_rows], [y0[keep], f0]
     if command is None:
         pass_rows = np.zeros((n_cmd, n_in))
-        pass_rows[:, n_in - n_cmd:] = np.eye(n_cmd)
+        pass_rows[:, n_in - n_cmd :] = np.eye(n_cmd)
         blocks, offsets = [pass_rows] + blocks, [np.zeros(n_cmd)] + offsets
     kinematics = AffineSystem(D=np.vstack(blocks), y0=np.concatenate(offsets))
     assert kinematics.get_output_port().size() == len(u)
@@ -246,7 +288,9 @@ def make_kinematics_outputs_system(params: Parameters):
     return AffineSystem(D=np.hstack([np.zeros((d.shape[0], len(PLANT_STATE_NAMES))), d]), y0=y0)
 
 
-def make_plant_signals_system(params: Parameters, names: Sequence[str], command: Sequence[float] | None = None):
+def make_plant_signals_system(
+    params: Parameters, names: Sequence[str], command: Sequence[float] | None = None
+):
     """Stateless SymbolicVectorSystem: input [state, ``plant_system_input_names``, ``ROAD_NAMES``,
     ``KINEMATICS_OUTPUTS``] -> signals ``names``.
 
@@ -259,7 +303,9 @@ def make_plant_signals_system(params: Parameters, names: Sequence[str], command:
     return stateless_system(inputs, outputs)
 
 
-def plant_signal_expressions(params: Parameters, names: Sequence[str], command: Sequence[float] | None = None):
+def plant_signal_expressions(
+    params: Parameters, names: Sequence[str], command: Sequence[float] | None = None
+):
     """(input Variables, Expressions) of :func:`make_plant_signals_system`: inputs [state,
     ``plant_system_input_names``, ``ROAD_NAMES``, ``KINEMATICS_OUTPUTS``], one Expression per name
     (``drake_systems.compiled_stepper`` compiles the same ones)."""
@@ -267,5 +313,7 @@ def plant_signal_expressions(params: Parameters, names: Sequence[str], command: 
 
     x, u, ev = _symbolic_plant(params, with_kinematics=True, command=command)
     values = dict(ev)
-    values.update(zip(plant_system_input_names(params, command) + ROAD_NAMES + KINEMATICS_OUTPUTS, u))
+    values.update(
+        zip(plant_system_input_names(params, command) + ROAD_NAMES + KINEMATICS_OUTPUTS, u)
+    )
     return list(x) + list(u), [fold_constants(values[n]) for n in names]

@@ -58,13 +58,20 @@ import numpy as np
 
 from analysis.schema import BODY, SUSPENSION, WHEEL
 from drake_systems.geometry import NUMPY_OPS, Geometry
-from drake_systems.parameters import KINEMATICS_RANGE_RAD, Parameters  # the range: theta_LW of the polynomial kinematics
+from drake_systems.parameters import (
+    KINEMATICS_RANGE_RAD,
+    Parameters,
+)  # the range: theta_LW of the polynomial kinematics
 
 RIG_STATE_NAMES = ("z_s", "theta_lw", "zdot_s", "thetadot_lw")
 #: Outputs of the kinematics (powers system + AffineSystem, input: the rig state): rocker angle
 #: from equilibrium [rad], beta1 [rad/rad], beta1' [rad/rad^2], l_SD [m], beta3 [m/rad].
 KINEMATICS_OUTPUTS = (
-    "rocker_angle_rad", "beta1_rad_per_rad", "dbeta1_rad_per_rad2", "strut_length_m", "beta3_m_per_rad",
+    "rocker_angle_rad",
+    "beta1_rad_per_rad",
+    "dbeta1_rad_per_rad2",
+    "strut_length_m",
+    "beta3_m_per_rad",
 )
 #: Rig input: road [z_r, zdot_r], shaft torque T_s, and the kinematics outputs.
 RIG_INPUT_NAMES = ("road_position_m", "road_velocity_m_s", "rocker_torque_Nm") + KINEMATICS_OUTPUTS
@@ -113,10 +120,17 @@ def linkage(theta, p: Parameters, ops=NUMPY_OPS) -> Linkage:
     sy, sz = ey - p.strut_top_y_m, ez - p.strut_top_z_m
     l_sd = k.strut_length
     return Linkage(
-        rocker_angle=k.rocker_angle, beta1=beta1, dbeta1=dbeta1,
-        wheel_y=k.wheel_y, wheel_z=k.wheel_z, beta2=l_w * c, dbeta2=-l_w * s,
-        scrub_rate=-l_w * s, dscrub_rate=-l_w * c,
-        strut_length=l_sd, beta3=(sy * dey + sz * dez) / l_sd,
+        rocker_angle=k.rocker_angle,
+        beta1=beta1,
+        dbeta1=dbeta1,
+        wheel_y=k.wheel_y,
+        wheel_z=k.wheel_z,
+        beta2=l_w * c,
+        dbeta2=-l_w * s,
+        scrub_rate=-l_w * s,
+        dscrub_rate=-l_w * c,
+        strut_length=l_sd,
+        beta3=(sy * dey + sz * dez) / l_sd,
     )
 
 
@@ -134,13 +148,31 @@ COEFFICIENT_POLY_DEGREE = 15
 #: the tyre force F, the shaft torque T_s, the strut stretch e = l_SD - l_SD0, the strut rate
 #: and thetadot^2 by (see ``RigModel.evaluate``).
 ACCELERATION_COEFFICIENTS = (
-    "rocker_angle_rad", "beta1_rad_per_rad", "wheel_height_m", "beta2_m_per_rad",
-    "th_tyre", "th_shaft", "th_strut_stretch", "th_strut_rate", "th_velocity",
-    "z_tyre", "z_shaft", "z_strut_stretch", "z_strut_rate", "z_velocity",
+    "rocker_angle_rad",
+    "beta1_rad_per_rad",
+    "wheel_height_m",
+    "beta2_m_per_rad",
+    "th_tyre",
+    "th_shaft",
+    "th_strut_stretch",
+    "th_strut_rate",
+    "th_velocity",
+    "z_tyre",
+    "z_shaft",
+    "z_strut_stretch",
+    "z_strut_rate",
+    "z_velocity",
 )
 #: Added to ``ACCELERATION_COEFFICIENTS`` when a friction or candidate strut effect is on
 #: (``RigModel.coefficient_names``): B, C, E and the strut's l_SD, beta3 and the scrub rate.
-EXTRA_COEFFICIENTS = ("inv_mass_b", "inv_mass_c", "inv_mass_e", "strut_length_m", "beta3_m_per_rad", "scrub_rate_m_per_rad")
+EXTRA_COEFFICIENTS = (
+    "inv_mass_b",
+    "inv_mass_c",
+    "inv_mass_e",
+    "strut_length_m",
+    "beta3_m_per_rad",
+    "scrub_rate_m_per_rad",
+)
 
 
 class Poly1D:
@@ -162,7 +194,9 @@ class Poly1D:
 
         self.centre, self.half_width = 0.5 * (lo + hi), 0.5 * (hi - lo)
         xs = np.cos(np.pi * (np.arange(n_nodes) + 0.5) / n_nodes)
-        coef = chebyshev.cheb2poly(chebyshev.chebfit(xs, f(self.centre + self.half_width * xs), degree))
+        coef = chebyshev.cheb2poly(
+            chebyshev.chebfit(xs, f(self.centre + self.half_width * xs), degree)
+        )
         self.coef = [float(c) for c in coef]
         self.d1 = [float(c) / self.half_width for c in polynomial.polyder(coef)]
         self.d2 = [float(c) / self.half_width**2 for c in polynomial.polyder(coef, 2)]
@@ -202,16 +236,32 @@ class RigModel:
         self.wheel_z0_m = float(lk0.wheel_z)
         self.rocker_angle0_rad = float(lk0.rocker_angle)
         #: tyre compression at rest [m]: carries (m_s + m_u) g
-        self.tyre_precompression_m = (p.sprung_mass_kg + p.unsprung_mass_kg) * p.gravity_m_s2 / p.tyre_stiffness_N_per_m
+        self.tyre_precompression_m = (
+            (p.sprung_mass_kg + p.unsprung_mass_kg) * p.gravity_m_s2 / p.tyre_stiffness_N_per_m
+        )
         lo, hi = KINEMATICS_RANGE_RAD
-        self.rocker_poly = Poly1D(lambda t: linkage(t, p).rocker_angle, th0 + lo, th0 + hi, ROCKER_POLY_DEGREE)
-        self.strut_poly = Poly1D(lambda t: linkage(t, p).strut_length, th0 + lo, th0 + hi, STRUT_POLY_DEGREE)
-        self.strut_length_eq_m = float(self.strut_poly.value(th0))  #: l_SD,eq of the progressive term
+        self.rocker_poly = Poly1D(
+            lambda t: linkage(t, p).rocker_angle, th0 + lo, th0 + hi, ROCKER_POLY_DEGREE
+        )
+        self.strut_poly = Poly1D(
+            lambda t: linkage(t, p).strut_length, th0 + lo, th0 + hi, STRUT_POLY_DEGREE
+        )
+        self.strut_length_eq_m = float(
+            self.strut_poly.value(th0)
+        )  #: l_SD,eq of the progressive term
         # theta-only acceleration coefficients, fitted in the same x as the four-bar polynomials
-        self.coefficient_names = ACCELERATION_COEFFICIENTS + (EXTRA_COEFFICIENTS if self.has_extra_forces else ())
+        self.coefficient_names = ACCELERATION_COEFFICIENTS + (
+            EXTRA_COEFFICIENTS if self.has_extra_forces else ()
+        )
         self.coefficient_polys = {
-            name: Poly1D(lambda t, n=name: self.exact_coefficients(t)[n], th0 + lo, th0 + hi,
-                         min(COEFFICIENT_POLY_DEGREE, ROCKER_POLY_DEGREE) if name in ("rocker_angle_rad", "beta1_rad_per_rad") else COEFFICIENT_POLY_DEGREE)
+            name: Poly1D(
+                lambda t, n=name: self.exact_coefficients(t)[n],
+                th0 + lo,
+                th0 + hi,
+                min(COEFFICIENT_POLY_DEGREE, ROCKER_POLY_DEGREE)
+                if name in ("rocker_angle_rad", "beta1_rad_per_rad")
+                else COEFFICIENT_POLY_DEGREE,
+            )
             for name in self.coefficient_names
         }
 
@@ -228,8 +278,13 @@ class RigModel:
     def has_extra_forces(self) -> bool:
         """A friction or candidate strut effect is on (they need ``EXTRA_COEFFICIENTS``)."""
         p = self.p
-        return bool(p.plate_friction_coefficient or p.rail_friction_N or p.strut_damping_asymmetry
-                    or p.strut_progressive_stiffness_N_per_m3 or p.suspension_friction_N)
+        return bool(
+            p.plate_friction_coefficient
+            or p.rail_friction_N
+            or p.strut_damping_asymmetry
+            or p.strut_progressive_stiffness_N_per_m3
+            or p.suspension_friction_N
+        )
 
     def exact_coefficients(self, theta) -> dict:
         """The ``coefficient_names`` values from the model's kinematics (:meth:`kinematics`: the
@@ -248,14 +303,26 @@ class RigModel:
         h2 = j_l * lk.beta1 * lk.dbeta1  # h2 / thetadot^2
         h1 = m_u * lk.dbeta2  # h1 / thetadot^2
         return {
-            "rocker_angle_rad": lk.rocker_angle - self.rocker_angle0_rad, "beta1_rad_per_rad": lk.beta1,
-            "wheel_height_m": lk.wheel_z - self.wheel_z0_m, "beta2_m_per_rad": lk.beta2,
-            "th_tyre": a, "th_shaft": b * lk.beta1, "th_strut_stretch": b * lk.beta3 * stretch,
-            "th_strut_rate": b * lk.beta3 * lk.beta3, "th_velocity": b * h2 - c * h1,
-            "z_tyre": d, "z_shaft": c * lk.beta1, "z_strut_stretch": c * lk.beta3 * stretch,
-            "z_strut_rate": c * lk.beta3 * lk.beta3, "z_velocity": c * h2 - e * h1,
-            "inv_mass_b": b, "inv_mass_c": c, "inv_mass_e": e, "strut_length_m": lk.strut_length,
-            "beta3_m_per_rad": lk.beta3, "scrub_rate_m_per_rad": lk.scrub_rate,
+            "rocker_angle_rad": lk.rocker_angle - self.rocker_angle0_rad,
+            "beta1_rad_per_rad": lk.beta1,
+            "wheel_height_m": lk.wheel_z - self.wheel_z0_m,
+            "beta2_m_per_rad": lk.beta2,
+            "th_tyre": a,
+            "th_shaft": b * lk.beta1,
+            "th_strut_stretch": b * lk.beta3 * stretch,
+            "th_strut_rate": b * lk.beta3 * lk.beta3,
+            "th_velocity": b * h2 - c * h1,
+            "z_tyre": d,
+            "z_shaft": c * lk.beta1,
+            "z_strut_stretch": c * lk.beta3 * stretch,
+            "z_strut_rate": c * lk.beta3 * lk.beta3,
+            "z_velocity": c * h2 - e * h1,
+            "inv_mass_b": b,
+            "inv_mass_c": c,
+            "inv_mass_e": e,
+            "strut_length_m": lk.strut_length,
+            "beta3_m_per_rad": lk.beta3,
+            "scrub_rate_m_per_rad": lk.scrub_rate,
         }
 
     def coefficient_matrix(self):
@@ -275,7 +342,9 @@ class RigModel:
         """The ``coefficient_names`` values at theta_LW [rad] (same sums as the AffineSystem);
         ``powers``: :meth:`powers` at theta, if at hand."""
         pw = self.powers(theta, ops) if powers is None else powers
-        return {n: Poly1D.combine(self.coefficient_polys[n].coef, pw) for n in self.coefficient_names}
+        return {
+            n: Poly1D.combine(self.coefficient_polys[n].coef, pw) for n in self.coefficient_names
+        }
 
     def powers(self, theta, ops=NUMPY_OPS) -> list:
         """[x^1, ..., x^n], x = (theta_LW - centre)/half_width (same x for both polynomials)."""
@@ -293,8 +362,11 @@ class RigModel:
         import numpy as np
 
         rows = [
-            (self.rocker_poly.coef, -self.rocker_angle0_rad), (self.rocker_poly.d1, 0.0),
-            (self.rocker_poly.d2, 0.0), (self.strut_poly.coef, 0.0), (self.strut_poly.d1, 0.0),
+            (self.rocker_poly.coef, -self.rocker_angle0_rad),
+            (self.rocker_poly.d1, 0.0),
+            (self.rocker_poly.d2, 0.0),
+            (self.strut_poly.coef, 0.0),
+            (self.strut_poly.d1, 0.0),
         ]
         d = np.zeros((len(rows), self.n_powers))
         y0 = np.zeros(len(rows))
@@ -308,8 +380,11 @@ class RigModel:
         pw = self.powers(theta, ops) if powers is None else powers
         r, sd = self.rocker_poly, self.strut_poly
         return [
-            Poly1D.combine(r.coef, pw) - self.rocker_angle0_rad, Poly1D.combine(r.d1, pw),
-            Poly1D.combine(r.d2, pw), Poly1D.combine(sd.coef, pw), Poly1D.combine(sd.d1, pw),
+            Poly1D.combine(r.coef, pw) - self.rocker_angle0_rad,
+            Poly1D.combine(r.d1, pw),
+            Poly1D.combine(r.d2, pw),
+            Poly1D.combine(sd.coef, pw),
+            Poly1D.combine(sd.d1, pw),
         ]
 
     def linkage_from_outputs(self, theta, kin: Sequence, ops=NUMPY_OPS) -> Linkage:
@@ -317,9 +392,17 @@ class RigModel:
         l_w = self.p.wishbone_length_m
         c, s = ops.cos(theta), ops.sin(theta)
         return Linkage(
-            rocker_angle=kin[0] + self.rocker_angle0_rad, beta1=kin[1], dbeta1=kin[2],
-            wheel_y=l_w * c, wheel_z=l_w * s, beta2=l_w * c, dbeta2=-l_w * s,
-            scrub_rate=-l_w * s, dscrub_rate=-l_w * c, strut_length=kin[3], beta3=kin[4],
+            rocker_angle=kin[0] + self.rocker_angle0_rad,
+            beta1=kin[1],
+            dbeta1=kin[2],
+            wheel_y=l_w * c,
+            wheel_z=l_w * s,
+            beta2=l_w * c,
+            dbeta2=-l_w * s,
+            scrub_rate=-l_w * s,
+            dscrub_rate=-l_w * c,
+            strut_length=kin[3],
+            beta3=kin[4],
         )
 
     def kinematics(self, theta, ops=NUMPY_OPS) -> Linkage:
@@ -332,7 +415,8 @@ class RigModel:
         out = 0.0 * l_sd_rate
         if p.strut_damping_asymmetry:
             out = out + p.strut_damping_asymmetry * p.strut_damping_Ns_per_m * l_sd_rate * ops.tanh(
-                l_sd_rate / p.strut_damping_asymmetry_speed_m_s)
+                l_sd_rate / p.strut_damping_asymmetry_speed_m_s
+            )
         if p.strut_progressive_stiffness_N_per_m3:
             stretch = l_sd - self.strut_length_eq_m
             out = out + p.strut_progressive_stiffness_N_per_m3 * stretch * stretch * stretch
@@ -343,7 +427,11 @@ class RigModel:
         p = self.p
         if not p.plate_friction_coefficient:
             return 0.0 * f_tz
-        return -p.plate_friction_coefficient * f_tz * ops.tanh(scrub_rate * thd / p.plate_friction_speed_m_s)
+        return (
+            -p.plate_friction_coefficient
+            * f_tz
+            * ops.tanh(scrub_rate * thd / p.plate_friction_speed_m_s)
+        )
 
     def _rail_friction(self, zd_s, ops):
         """Carriage rail friction [N] (0 by default)."""
@@ -358,11 +446,22 @@ class RigModel:
         p = self.p
         out = self._plate_friction(f_tz, scrub_rate, thd, ops) * scrub_rate
         if p.suspension_friction_N:
-            out = out - p.suspension_friction_N * ops.tanh(beta2 * thd / p.suspension_friction_speed_m_s) * beta2
+            out = (
+                out
+                - p.suspension_friction_N
+                * ops.tanh(beta2 * thd / p.suspension_friction_speed_m_s)
+                * beta2
+            )
         return out
 
-    def evaluate(self, x: Sequence, u: Sequence, ops=NUMPY_OPS, lk: Linkage | None = None,
-                 coef: dict | None = None) -> dict[str, Any]:
+    def evaluate(
+        self,
+        x: Sequence,
+        u: Sequence,
+        ops=NUMPY_OPS,
+        lk: Linkage | None = None,
+        coef: dict | None = None,
+    ) -> dict[str, Any]:
         """Derivatives and every signal at state x, input u = [z_r, zdot_r, T_s].
 
         ``lk`` (default: :meth:`kinematics` at x's theta) lets the Drake systems pass the four-bar
@@ -381,7 +480,12 @@ class RigModel:
         z_r, zd_r, t_s = u
         if lk is None:
             lk = self.kinematics(th, ops)
-        m_s, m_u, j_l, grav = p.sprung_mass_kg, p.unsprung_mass_kg, p.rocker_inertia_kgm2, p.gravity_m_s2
+        m_s, m_u, j_l, grav = (
+            p.sprung_mass_kg,
+            p.unsprung_mass_kg,
+            p.rocker_inertia_kgm2,
+            p.gravity_m_s2,
+        )
 
         # Mass matrix and velocity-product terms (module docstring).
         m11 = m_s + m_u
@@ -395,9 +499,14 @@ class RigModel:
 
         # Strut along G-E (tension positive here; the schema logs compression positive).
         l_sd_rate = lk.beta3 * thd
-        strut_tension = p.strut_stiffness_N_per_m * (lk.strut_length - self.strut_free_length_m) + p.strut_damping_Ns_per_m * l_sd_rate
+        strut_tension = (
+            p.strut_stiffness_N_per_m * (lk.strut_length - self.strut_free_length_m)
+            + p.strut_damping_Ns_per_m * l_sd_rate
+        )
         if self.has_extra_forces:  # candidate effects (module docstring); absent at their defaults
-            strut_tension = strut_tension + self._extra_strut_tension(lk.strut_length, l_sd_rate, ops)
+            strut_tension = strut_tension + self._extra_strut_tension(
+                lk.strut_length, l_sd_rate, ops
+            )
 
         # Tyre: unilateral spring-damper, no tension.
         z_u = z_s + (lk.wheel_z - self.wheel_z0_m)
@@ -406,7 +515,9 @@ class RigModel:
         if coef is None:
             compression = z_r - z_u + self.tyre_precompression_m
             force_arg = k_t * compression + c_t * (zd_r - zd_u)
-        elif "tyre_compression_m" in coef:  # the plant's: d and k_t d + c_t (zdot_r - zdot_s) precomputed
+        elif (
+            "tyre_compression_m" in coef
+        ):  # the plant's: d and k_t d + c_t (zdot_r - zdot_s) precomputed
             compression = coef["tyre_compression_m"]
             force_arg = coef["tyre_force_linear_N"] - c_t * coef["beta2_m_per_rad"] * thd
         else:
@@ -434,8 +545,11 @@ class RigModel:
         if coef is None:
             det = m11 * m22 - m12 * m12
             n_th = m_s * lk.beta2 * f_tz + m11 * (w_th - h2) - m12 * (f_rail - h1)
-            n_z = (m22 - m_u * lk.beta2 * lk.beta2) * f_tz + m22 * (f_rail - m11 * grav - h1) - m12 * (
-                w_th - h2 - m_u * grav * lk.beta2)
+            n_z = (
+                (m22 - m_u * lk.beta2 * lk.beta2) * f_tz
+                + m22 * (f_rail - m11 * grav - h1)
+                - m12 * (w_th - h2 - m_u * grav * lk.beta2)
+            )
             zdd_s = n_z / det
             thdd = n_th / det
         else:
@@ -447,21 +561,38 @@ class RigModel:
             c = coef
             k_sd, c_sd = p.strut_stiffness_N_per_m, p.strut_damping_Ns_per_m
             thd2 = thd * thd
-            thdd = (c["th_tyre"] * f_tz + c["th_shaft"] * t_s - k_sd * c["th_strut_stretch"]
-                    - c_sd * c["th_strut_rate"] * thd - c["th_velocity"] * thd2)
-            zdd_s = (c["z_tyre"] * f_tz - c["z_shaft"] * t_s + k_sd * c["z_strut_stretch"]
-                     + c_sd * c["z_strut_rate"] * thd + c["z_velocity"] * thd2 - grav)
+            thdd = (
+                c["th_tyre"] * f_tz
+                + c["th_shaft"] * t_s
+                - k_sd * c["th_strut_stretch"]
+                - c_sd * c["th_strut_rate"] * thd
+                - c["th_velocity"] * thd2
+            )
+            zdd_s = (
+                c["z_tyre"] * f_tz
+                - c["z_shaft"] * t_s
+                + k_sd * c["z_strut_stretch"]
+                + c_sd * c["z_strut_rate"] * thd
+                + c["z_velocity"] * thd2
+                - grav
+            )
             if self.has_extra_forces:
-                extra_strut = self._extra_strut_tension(c["strut_length_m"], c["beta3_m_per_rad"] * thd, ops)
+                extra_strut = self._extra_strut_tension(
+                    c["strut_length_m"], c["beta3_m_per_rad"] * thd, ops
+                )
                 x_th = -extra_strut * c["beta3_m_per_rad"] + self._extra_theta_forces(
-                    f_tz, c["scrub_rate_m_per_rad"], c["beta2_m_per_rad"], thd, ops)
+                    f_tz, c["scrub_rate_m_per_rad"], c["beta2_m_per_rad"], thd, ops
+                )
                 thdd = thdd + c["inv_mass_b"] * x_th - c["inv_mass_c"] * f_rail
                 zdd_s = zdd_s + c["inv_mass_e"] * f_rail - c["inv_mass_c"] * x_th
 
         return {
             "derivatives": [zd_s, thd, zdd_s, thdd],
             "thetaddot_lw_rad_s2": thdd,
-            "z_s": z_s, "theta_lw": th, "zdot_s": zd_s, "thetadot_lw": thd,
+            "z_s": z_s,
+            "theta_lw": th,
+            "zdot_s": zd_s,
+            "thetadot_lw": thd,
             "rocker_angle_rad": lk.rocker_angle - self.rocker_angle0_rad,
             "rocker_speed_rad_s": lk.beta1 * thd,
             # /rig/body
@@ -509,8 +640,10 @@ def make_rig_system(p: Parameters):
 
     x, u, ev = _symbolic_rig(p, RIG_STATE_NAMES, RIG_INPUT_NAMES)
     return SymbolicVectorSystem(
-        state=np.array(x), input=np.array(u),
-        dynamics=expression_vector(ev["derivatives"]), output=expression_vector(x),
+        state=np.array(x),
+        input=np.array(u),
+        dynamics=expression_vector(ev["derivatives"]),
+        output=expression_vector(x),
     )
 
 

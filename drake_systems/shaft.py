@@ -46,14 +46,24 @@ SHAFT_INPUT_NAMES = ("lss_angle_rad", "lss_speed_rad_s", "rocker_angle_rad", "ro
 #: (``rig.KINEMATICS_OUTPUTS``: theta_RC, beta1, ...) and the rig state (``rig.RIG_STATE_NAMES``);
 #: omega_RC = beta1 * thetadot_LW is formed inside.
 SHAFT_SYSTEM_INPUT_NAMES = (
-    "lss_angle_rad", "lss_speed_rad_s",
-    "rocker_angle_rad", "beta1_rad_per_rad", "dbeta1_rad_per_rad2", "strut_length_m", "beta3_m_per_rad",
-    "z_s", "theta_lw", "zdot_s", "thetadot_lw",
+    "lss_angle_rad",
+    "lss_speed_rad_s",
+    "rocker_angle_rad",
+    "beta1_rad_per_rad",
+    "dbeta1_rad_per_rad2",
+    "strut_length_m",
+    "beta3_m_per_rad",
+    "z_s",
+    "theta_lw",
+    "zdot_s",
+    "thetadot_lw",
 )
 SHAFT_OUTPUTS = ("rocker_torque_Nm", "backlash_angle_rad", "backlash_contact")
 
 
-def shaft_evaluate(theta_b, u: Sequence, p: Parameters, ops=NUMPY_OPS, spring_rate=None) -> dict[str, Any]:
+def shaft_evaluate(
+    theta_b, u: Sequence, p: Parameters, ops=NUMPY_OPS, spring_rate=None
+) -> dict[str, Any]:
     """thetadot_b [rad/s], T_s [N*m], clamped theta_b [rad], contact flag, twist rate [rad/s].
 
     ``spring_rate`` [rad/s]: omega_LSS + (k/c) (theta_LSS - theta_RC) precomputed (the plant's
@@ -72,8 +82,12 @@ def shaft_evaluate(theta_b, u: Sequence, p: Parameters, ops=NUMPY_OPS, spring_ra
     g_lo = spring_rate - w_rc + (k / c) * alpha
     g_gap = spring_rate - w_rc - (k / c) * theta_b
     upper, lower = theta_b >= alpha, theta_b <= -alpha
-    th_b_dot = ops.where(upper, ops.minimum(0.0, g_up), ops.where(lower, ops.maximum(0.0, g_lo), g_gap))
-    t_s = c * ops.where(upper, ops.maximum(0.0, g_up), ops.where(lower, ops.minimum(0.0, g_lo), 0.0))
+    th_b_dot = ops.where(
+        upper, ops.minimum(0.0, g_up), ops.where(lower, ops.maximum(0.0, g_lo), g_gap)
+    )
+    t_s = c * ops.where(
+        upper, ops.maximum(0.0, g_up), ops.where(lower, ops.minimum(0.0, g_lo), 0.0)
+    )
     return {
         "derivatives": [th_b_dot],
         "rocker_torque_Nm": t_s,
@@ -94,10 +108,16 @@ def make_shaft_system(p: Parameters):
 
     x = [sym.Variable(n) for n in SHAFT_STATE_NAMES]
     v = {n: sym.Variable(n) for n in SHAFT_SYSTEM_INPUT_NAMES}
-    u = [v["lss_angle_rad"], v["lss_speed_rad_s"], v["rocker_angle_rad"], v["beta1_rad_per_rad"] * v["thetadot_lw"]]
+    u = [
+        v["lss_angle_rad"],
+        v["lss_speed_rad_s"],
+        v["rocker_angle_rad"],
+        v["beta1_rad_per_rad"] * v["thetadot_lw"],
+    ]
     ev = shaft_evaluate(x[0], u, p, SYMBOLIC_OPS)
     return SymbolicVectorSystem(
-        state=np.array(x), input=np.array(list(v.values())),
+        state=np.array(x),
+        input=np.array(list(v.values())),
         dynamics=expression_vector(ev["derivatives"]),
         output=expression_vector([ev[n] for n in SHAFT_OUTPUTS]),
     )

@@ -36,7 +36,11 @@ TABLE3_MIN_SCORE = 0.10
 # --------------------------------------------------------------------------------------------
 # Aggregate targets: the passive column of the paper's Table III (``pals table3 --calibrated``)
 #: Simulated windows as ``pals table3`` takes them: road -> (run duration, window) [s].
-TABLE3_WINDOWS = {"harmonic": (4.0, (3.0, 4.0)), "bump": (1.5, (0.0, 1.0)), "sweep": (50.0, (0.0, 50.0))}
+TABLE3_WINDOWS = {
+    "harmonic": (4.0, (3.0, 4.0)),
+    "bump": (1.5, (0.0, 1.0)),
+    "sweep": (50.0, (0.0, 50.0)),
+}
 #: Plant candidates for the aggregate fit. Section II.A names rail and plate friction; the
 #: declared figures most likely off; and the actuator chain's losses (eq. 2: HSS Coulomb T_rf
 #: and viscous c_r), which the paper's passive case contains because the rocker stays keyed to
@@ -45,8 +49,17 @@ TABLE3_WINDOWS = {"harmonic": (4.0, (3.0, 4.0)), "bump": (1.5, (0.0, 1.0)), "swe
 #: paper's text, not from Table III. ``gearbox_efficiency`` is not a candidate: back-driven,
 #: the HSS is always generating (M = -1 in eq. 3-4), so the passive figures see T_rf/eta and
 #: c_r/eta only and cannot tell eta apart from the HSS losses (eta stays the paper's 0.70).
-TABLE3_CANDIDATES = ("rail_friction", "suspension_friction", "damper_asymmetry", "spring_nonlinearity",
-                     "sprung_mass", "unsprung_mass", "tyre_stiffness", "hss_friction", "hss_damping")
+TABLE3_CANDIDATES = (
+    "rail_friction",
+    "suspension_friction",
+    "damper_asymmetry",
+    "spring_nonlinearity",
+    "sprung_mass",
+    "unsprung_mass",
+    "tyre_stiffness",
+    "hss_friction",
+    "hss_damping",
+)
 TABLE3_EXTRA = {
     "strut_damping": EffectParameter("strut_damping_Ns_per_m", 1000.0, 30000.0, 500.0),
     "plate_friction": EffectParameter("plate_friction_coefficient", 0.0, 1.0, 0.05, 0.0),
@@ -83,7 +96,9 @@ def passive_table3_figures(params: Parameters) -> dict[str, tuple[float, float]]
     out = {}
     for road, (duration, (w0, w1)) in TABLE3_WINDOWS.items():
         t, z, _ = road_profile(RoadSpec(kind=road), duration, TABLE3_DT_S)
-        o = Replayer(passive_equivalent(params), ReplayInputs(TABLE3_DT_S, z, np.zeros_like(z))).run()
+        o = Replayer(
+            passive_equivalent(params), ReplayInputs(TABLE3_DT_S, z, np.zeros_like(z))
+        ).run()
         m = (t >= w0 - 1e-9) & (t <= w1 + 1e-9)
         out[road] = (rd.rms_about_mean(o[m, 0]), 1e3 * rd.rms_about_mean(o[m, 1]))
     return out
@@ -102,11 +117,16 @@ def passive_equivalent(p: Parameters) -> Parameters:
     if p.gearbox_generating_efficiency_ratio == 1.0 and mu == 0.0 and t_c == 0.0:
         return p
     scale = 1.0 + mu * eta_gen
-    return p.with_overrides({
-        "gearbox_efficiency": eta_gen, "gearbox_generating_efficiency_ratio": 1.0,
-        "gearbox_load_friction_coefficient": 0.0, "gearbox_coulomb_friction_Nm": 0.0,
-        "hss_viscous_Nms_per_rad": p.hss_viscous_Nms_per_rad * scale,
-        "hss_friction_Nm": p.hss_friction_Nm * scale + eta_gen * t_c / p.gearbox_ratio})
+    return p.with_overrides(
+        {
+            "gearbox_efficiency": eta_gen,
+            "gearbox_generating_efficiency_ratio": 1.0,
+            "gearbox_load_friction_coefficient": 0.0,
+            "gearbox_coulomb_friction_Nm": 0.0,
+            "hss_viscous_Nms_per_rad": p.hss_viscous_Nms_per_rad * scale,
+            "hss_friction_Nm": p.hss_friction_Nm * scale + eta_gen * t_c / p.gearbox_ratio,
+        }
+    )
 
 
 def _t3_residual(fig: Mapping[str, tuple[float, float]]) -> np.ndarray:
@@ -128,7 +148,7 @@ def _table3_pool(candidates: Sequence[str] | None) -> dict[str, tuple[EffectPara
     from drake_systems.effects import PLANT_EFFECTS
 
     pool: dict[str, tuple[EffectParameter, ...]] = {}
-    for name in (candidates or TABLE3_CANDIDATES + tuple(TABLE3_EXTRA)):
+    for name in candidates or TABLE3_CANDIDATES + tuple(TABLE3_EXTRA):
         if name in PLANT_EFFECTS:
             pool[name] = PLANT_EFFECTS[name].parameters
         elif name in TABLE3_EXTRA:
@@ -144,8 +164,12 @@ def _restates_paper(pars: Sequence[EffectParameter]) -> bool:
     return any(source.get(q.name) == "paper" for q in pars)
 
 
-def calibrate_to_table3(params: Parameters | None = None, candidates: Sequence[str] | None = None,
-                        max_effects: int = 2, progress: Callable[[str], None] | None = None):
+def calibrate_to_table3(
+    params: Parameters | None = None,
+    candidates: Sequence[str] | None = None,
+    max_effects: int = 2,
+    progress: Callable[[str], None] | None = None,
+):
     """Which effect closes the gap between the simulated and measured PASSIVE Table III figures.
 
     Starting from ``params`` (default: declared), every candidate's parameters are fitted by
@@ -176,7 +200,9 @@ def calibrate_to_table3(params: Parameters | None = None, candidates: Sequence[s
 
     def fit_free(p0: Parameters, free: Sequence[EffectParameter]):
         names = [f.name for f in free]
-        x0 = np.array([f.initial if f.initial is not None else getattr(p0, f.name) for f in free], float)
+        x0 = np.array(
+            [f.initial if f.initial is not None else getattr(p0, f.name) for f in free], float
+        )
         lo, hi = np.array([f.lower for f in free]), np.array([f.upper for f in free])
         sc = np.array([f.scale for f in free])
         x0 = np.clip(x0, lo, hi)
@@ -188,15 +214,23 @@ def calibrate_to_table3(params: Parameters | None = None, candidates: Sequence[s
         y0 = np.where(x0 <= lo, 1.5, y0)
 
         def p_of(y):
-            return p0.with_overrides(dict(zip(names, np.clip(lo + (y - 1.0) * sc, lo, hi).tolist())))
+            return p0.with_overrides(
+                dict(zip(names, np.clip(lo + (y - 1.0) * sc, lo, hi).tolist()))
+            )
 
-        res = least_squares(lambda y: _t3_residual(passive_table3_figures(p_of(y))), y0,
-                            bounds=(np.ones_like(y0), 1.0 + (hi - lo) / sc), diff_step=1e-2,
-                            max_nfev=TABLE3_MAX_NFEV * len(free))
+        res = least_squares(
+            lambda y: _t3_residual(passive_table3_figures(p_of(y))),
+            y0,
+            bounds=(np.ones_like(y0), 1.0 + (hi - lo) / sc),
+            diff_step=1e-2,
+            max_nfev=TABLE3_MAX_NFEV * len(free),
+        )
         p = p_of(res.x)
         return p, float(2 * res.cost)
 
-    def fit_candidate(p0: Parameters, own: Sequence[EffectParameter], joint: Sequence[EffectParameter]):
+    def fit_candidate(
+        p0: Parameters, own: Sequence[EffectParameter], joint: Sequence[EffectParameter]
+    ):
         """Profile, then polish. Least squares from the current value alone is not enough: the
         six figures trade one dissipation against another along narrow curved valleys (from a
         430 N strut friction, T_rf = 0.02 N*m is a local minimum; 280 N with 0.45 N*m is 7x
@@ -211,7 +245,9 @@ def calibrate_to_table3(params: Parameters | None = None, candidates: Sequence[s
             p = p0.with_overrides(values)
             starts.append(fit_free(p, joint) if joint else (p, cost_of(p)[0]))
         p_start, _ = min(starts, key=lambda pc: pc[1])
-        return fit_free(p_start, [dataclasses.replace(q, initial=None) for q in list(own) + list(joint)])
+        return fit_free(
+            p_start, [dataclasses.replace(q, initial=None) for q in list(own) + list(joint)]
+        )
 
     c0, _, fig0 = cost_of(start)
     bic0 = table3_bic(c0, 0)
@@ -228,8 +264,14 @@ def calibrate_to_table3(params: Parameters | None = None, candidates: Sequence[s
             free = list(pars) + joint
             p, c = fit_candidate(current, pars, joint)
             vals = {q.name: float(getattr(p, q.name)) for q in pars}
-            row = {"round": round_no, "effect": name, "parameters": vals, "cost": c,
-                   "bic": table3_bic(c, len(free)), "equivalent": False}
+            row = {
+                "round": round_no,
+                "effect": name,
+                "parameters": vals,
+                "cost": c,
+                "bic": table3_bic(c, len(free)),
+                "equivalent": False,
+            }
             rows.append(row)
             tried.append((row, p))
             say(f"round {round_no}: {name:<22s} cost {c:.4f}  BIC {row['bic']:+.1f}  {vals}")
@@ -244,25 +286,46 @@ def calibrate_to_table3(params: Parameters | None = None, candidates: Sequence[s
             break
         accepted.append(row["effect"])
         current, c_cur, bic_cur = p, row["cost"], row["bic"]
-        findings.append({"effect": row["effect"], "cost": c_cur,
-                         "parameters": {q.name: float(getattr(current, q.name)) for q in pool[row["effect"]]}})
+        findings.append(
+            {
+                "effect": row["effect"],
+                "cost": c_cur,
+                "parameters": {
+                    q.name: float(getattr(current, q.name)) for q in pool[row["effect"]]
+                },
+            }
+        )
     for f in findings:  # values of the final joint fit
         f["parameters"] = {k: float(getattr(current, k)) for k in f["parameters"]}
     fig1 = passive_table3_figures(current)
 
     def table(fig):
-        return {road: {"sprung_acceleration_rms_m_s2": a, "suspension_deflection_rms_mm": d} for road, (a, d) in fig.items()}
+        return {
+            road: {"sprung_acceleration_rms_m_s2": a, "suspension_deflection_rms_mm": d}
+            for road, (a, d) in fig.items()
+        }
 
-    report = {"before": table(fig0), "after": table(fig1),
-              "paper": {road: {"sprung_acceleration_rms_m_s2": a, "suspension_deflection_rms_mm": d}
-                        for road, (a, d) in TABLE3_PASSIVE.items()},
-              "cost_before": c0, "cost_after": c_cur, "bic_before": bic0, "bic_after": bic_cur,
-              "findings": findings, "candidates": rows,
-              "rule": (f"per round: lowest BIC; within {TABLE3_BIC_TIE:g} of it, one changing no paper-stated "
-                       f"value first, then lowest cost; accepted if it cuts the cost by >= {TABLE3_MIN_SCORE:.0%} "
-                       "and lowers the BIC"),
-              "note": "fitted on the passive column only, by replay with i_q = 0 (torque mode, zero target; "
-                      "the rocker back-drives gearbox and motor, their losses act)"}
+    report = {
+        "before": table(fig0),
+        "after": table(fig1),
+        "paper": {
+            road: {"sprung_acceleration_rms_m_s2": a, "suspension_deflection_rms_mm": d}
+            for road, (a, d) in TABLE3_PASSIVE.items()
+        },
+        "cost_before": c0,
+        "cost_after": c_cur,
+        "bic_before": bic0,
+        "bic_after": bic_cur,
+        "findings": findings,
+        "candidates": rows,
+        "rule": (
+            f"per round: lowest BIC; within {TABLE3_BIC_TIE:g} of it, one changing no paper-stated "
+            f"value first, then lowest cost; accepted if it cuts the cost by >= {TABLE3_MIN_SCORE:.0%} "
+            "and lowers the BIC"
+        ),
+        "note": "fitted on the passive column only, by replay with i_q = 0 (torque mode, zero target; "
+        "the rocker back-drives gearbox and motor, their losses act)",
+    }
     return current, report
 
 
@@ -271,9 +334,11 @@ def write_table3_model(path: str | os.PathLike, params: Parameters, report: Mapp
     ``pals simulate --model FILE`` (values that differ from the declared defaults), with the
     calibration report beside it."""
     default = Parameters().as_dict()
-    doc = {"source": "drake_systems.table3_fit.calibrate_to_table3 (passive column of Table III)",
-           "parameters": {k: v for k, v in params.as_dict().items() if v != default[k]},
-           "report": report}
+    doc = {
+        "source": "drake_systems.table3_fit.calibrate_to_table3 (passive column of Table III)",
+        "parameters": {k: v for k, v in params.as_dict().items() if v != default[k]},
+        "report": report,
+    }
     out = Path(path)
     tmp = out.with_name(out.name + ".partial")
     tmp.write_text(json.dumps(doc, indent=2, sort_keys=True) + "\n")
@@ -281,8 +346,11 @@ def write_table3_model(path: str | os.PathLike, params: Parameters, report: Mapp
     return out
 
 
-def cached_table3_model(params: Parameters | None = None, cache_dir: str | os.PathLike | None = None,
-                        progress: Callable[[str], None] | None = None) -> tuple[Path, dict]:
+def cached_table3_model(
+    params: Parameters | None = None,
+    cache_dir: str | os.PathLike | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> tuple[Path, dict]:
     """The Table III calibration as a model file, computed once per starting model.
 
     Cached in ``$PALS_CACHE_DIR`` (or ``~/.cache/pals``, as the H-inf synthesis) under a hash of
@@ -296,9 +364,21 @@ def cached_table3_model(params: Parameters | None = None, cache_dir: str | os.Pa
     # the key holds everything the calibration depends on: the pool with each candidate's
     # bounds, the selection thresholds, the windows and the replay grid
     pool = {k: [dataclasses.astuple(q) for q in v] for k, v in _table3_pool(None).items()}
-    key = json.dumps({"params": start.as_dict(), "pool": pool, "min_score": TABLE3_MIN_SCORE,
-                      "bic_tie": TABLE3_BIC_TIE, "max_nfev": TABLE3_MAX_NFEV, "grid": TABLE3_GRID, "windows": TABLE3_WINDOWS, "dt": TABLE3_DT_S, "version": 2},
-                     sort_keys=True, default=str)
+    key = json.dumps(
+        {
+            "params": start.as_dict(),
+            "pool": pool,
+            "min_score": TABLE3_MIN_SCORE,
+            "bic_tie": TABLE3_BIC_TIE,
+            "max_nfev": TABLE3_MAX_NFEV,
+            "grid": TABLE3_GRID,
+            "windows": TABLE3_WINDOWS,
+            "dt": TABLE3_DT_S,
+            "version": 2,
+        },
+        sort_keys=True,
+        default=str,
+    )
     digest = hashlib.sha256(key.encode()).hexdigest()[:16]
     root = Path(cache_dir or os.environ.get("PALS_CACHE_DIR") or Path.home() / ".cache" / "pals")
     path = root / f"table3-calibrated-{digest}.json"
@@ -325,10 +405,12 @@ def cached_table3_model(params: Parameters | None = None, cache_dir: str | os.Pa
 ACTIVE_CANDIDATES: dict[str, tuple[EffectParameter, ...]] = {
     "gearbox_efficiency_per_direction": (
         EffectParameter("gearbox_efficiency", 0.5, 0.95, 0.05),
-        EffectParameter("gearbox_generating_efficiency_ratio", 0.5, 1.4, 0.05)),
+        EffectParameter("gearbox_generating_efficiency_ratio", 0.5, 1.4, 0.05),
+    ),
     "gearbox_load_friction": (
         EffectParameter("gearbox_coulomb_friction_Nm", 0.0, 50.0, 2.0),
-        EffectParameter("gearbox_load_friction_coefficient", 0.0, 0.5, 0.02)),
+        EffectParameter("gearbox_load_friction_coefficient", 0.0, 0.5, 0.02),
+    ),
     "torque_constant": (EffectParameter("torque_constant_ratio", 0.6, 1.15, 0.02),),
     "rotor_viscous_loss": (EffectParameter("hss_viscous_Nms_per_rad", 0.0, 0.03, 0.001),),
     "copper_loss": (EffectParameter("stator_resistance_ohm", 0.1, 5.0, 0.2),),
@@ -336,8 +418,10 @@ ACTIVE_CANDIDATES: dict[str, tuple[EffectParameter, ...]] = {
     "i2t_limit": (EffectParameter("peak_current_time_s", 0.2, 10.0, 0.5),),
 }
 #: the passive-stage effects refitted (replay only) at every step of stage 2
-PASSIVE_FREE = (EffectParameter("suspension_friction_N", 0.0, 1000.0, 20.0),
-                EffectParameter("hss_friction_Nm", 0.0, 1.5, 0.05))
+PASSIVE_FREE = (
+    EffectParameter("suspension_friction_N", 0.0, 1000.0, 20.0),
+    EffectParameter("hss_friction_Nm", 0.0, 1.5, 0.05),
+)
 #: "mechanical": T_em omega_HSS with T_em = K_e i_q (the paper's reading, docs); "electrical":
 #: the drive's pmsm_power_W (+ 1.5 R_s i_q^2)
 POWER_READINGS = ("mechanical", "electrical")
@@ -348,8 +432,12 @@ FLAT_FRACTION = 0.01
 ACTIVE_MAX_NFEV = 4
 
 
-def cell_figures(signal: Callable[[str], tuple[np.ndarray, np.ndarray]], window: tuple[float, float],
-                 metrics: Sequence[str], power: str = "mechanical") -> dict[str, float]:
+def cell_figures(
+    signal: Callable[[str], tuple[np.ndarray, np.ndarray]],
+    window: tuple[float, float],
+    metrics: Sequence[str],
+    power: str = "mechanical",
+) -> dict[str, float]:
     """Table III figures of one simulated cell over ``window`` [s] (inclusive, as ``pals
     report``): ``signal(name) -> (t_s, values)`` of a run; ``power`` the reading of the PMSM
     power (``POWER_READINGS``)."""
@@ -361,9 +449,13 @@ def cell_figures(signal: Callable[[str], tuple[np.ndarray, np.ndarray]], window:
 
     out = {}
     if "sprung_acceleration_rms_m_s2" in metrics:
-        out["sprung_acceleration_rms_m_s2"] = am.sprung_acceleration_rms(cut("sprung_acceleration_m_s2"))
+        out["sprung_acceleration_rms_m_s2"] = am.sprung_acceleration_rms(
+            cut("sprung_acceleration_m_s2")
+        )
     if "suspension_deflection_rms_mm" in metrics:
-        out["suspension_deflection_rms_mm"] = am.suspension_deflection_rms_mm(cut("suspension_deflection_m"))
+        out["suspension_deflection_rms_mm"] = am.suspension_deflection_rms_mm(
+            cut("suspension_deflection_m")
+        )
     if any(m.startswith("power_") for m in metrics):
         torque, speed = cut("electromagnetic_torque_Nm"), cut("hss_speed_rad_s")
         if power == "mechanical":
@@ -379,19 +471,26 @@ def cell_figures(signal: Callable[[str], tuple[np.ndarray, np.ndarray]], window:
 FIT_ENGINE = "fast"
 
 
-def simulate_cell(p: Parameters, road: str, scheme: str, power: str = "mechanical",
-                  engine: str | None = None) -> dict[str, float]:
+def simulate_cell(
+    p: Parameters, road: str, scheme: str, power: str = "mechanical", engine: str | None = None
+) -> dict[str, float]:
     """The stated Table III figures of one active cell, simulated (no file written)."""
+    import drake_systems.controllers  # noqa: F401 - registers "torque" and "position"
     from analysis.roads import RoadSpec
     from drake_systems.simulate import SimulationConfig, run_simulation
-    import drake_systems.controllers  # noqa: F401 - registers "torque" and "position"
 
     duration, window = TABLE3_WINDOWS[road]
     default = Parameters().as_dict()
     changed = {k: v for k, v in p.as_dict().items() if v != default[k]}
-    result = run_simulation(SimulationConfig(scheme=scheme, road=RoadSpec(kind=road), duration_s=duration,
-                                             overrides=tuple(sorted(changed.items())),
-                                             engine=engine or FIT_ENGINE))
+    result = run_simulation(
+        SimulationConfig(
+            scheme=scheme,
+            road=RoadSpec(kind=road),
+            duration_s=duration,
+            overrides=tuple(sorted(changed.items())),
+            engine=engine or FIT_ENGINE,
+        )
+    )
     metrics = [m for m, row in TABLE3[road].items() if row[scheme] is not None]
     return cell_figures(result.signal, window, metrics, power)
 
@@ -420,13 +519,20 @@ class SplitObjective:
 
     def n_figures(self) -> int:
         n = 2 * len(self.passive_roads)
-        return n + sum(sum(v is not None for v in (row[s] for row in TABLE3[r].values()))
-                       for r, s in self.active_cells)
+        return n + sum(
+            sum(v is not None for v in (row[s] for row in TABLE3[r].values()))
+            for r, s in self.active_cells
+        )
 
     def passive_residual(self, p: Parameters) -> np.ndarray:
         fig = passive_table3_figures(p)
-        return np.array([_relative(v, ref) for road in self.passive_roads
-                         for v, ref in zip(fig[road], TABLE3_PASSIVE[road])])
+        return np.array(
+            [
+                _relative(v, ref)
+                for road in self.passive_roads
+                for v, ref in zip(fig[road], TABLE3_PASSIVE[road])
+            ]
+        )
 
     def refit_passive(self, p: Parameters) -> Parameters:
         from scipy.optimize import least_squares
@@ -439,8 +545,14 @@ class SplitObjective:
             return p.with_overrides({f.name: float(v) for f, v in zip(free, np.clip(x, lo, hi))})
 
         x_scale = np.array([f.scale for f in free])
-        res = least_squares(lambda x: self.passive_residual(p_of(x)), x0, bounds=(lo, hi),
-                            x_scale=x_scale, diff_step=1e-3, max_nfev=40)
+        res = least_squares(
+            lambda x: self.passive_residual(p_of(x)),
+            x0,
+            bounds=(lo, hi),
+            x_scale=x_scale,
+            diff_step=1e-3,
+            max_nfev=40,
+        )
         return p_of(res.x)
 
     def figures(self, p: Parameters) -> dict[tuple[str, str, str], float]:
@@ -457,7 +569,9 @@ class SplitObjective:
         return out
 
     def residual(self, p: Parameters) -> np.ndarray:
-        return np.array([_relative(v, TABLE3[r][m][s]) for (r, s, m), v in sorted(self.figures(p).items())])
+        return np.array(
+            [_relative(v, TABLE3[r][m][s]) for (r, s, m), v in sorted(self.figures(p).items())]
+        )
 
 
 def _clamped(p: Parameters, values: Mapping[str, float]) -> Parameters:
@@ -470,9 +584,14 @@ def _clamped(p: Parameters, values: Mapping[str, float]) -> Parameters:
     return p.with_overrides(values)
 
 
-def identify_losses(start: Parameters, split: str = "primary", power: str = "mechanical",
-                    candidates: Sequence[str] | None = None, max_effects: int = 2,
-                    progress: Callable[[str], None] | None = None):
+def identify_losses(
+    start: Parameters,
+    split: str = "primary",
+    power: str = "mechanical",
+    candidates: Sequence[str] | None = None,
+    max_effects: int = 2,
+    progress: Callable[[str], None] | None = None,
+):
     """Stage 2: the losses under load that close the gap on ``split``'s calibration set.
 
     From ``start`` (stage 1's model), per round every candidate of ``ACTIVE_CANDIDATES`` not
@@ -513,8 +632,13 @@ def identify_losses(start: Parameters, split: str = "primary", power: str = "mec
             return cache[key]
 
         y0 = 1.0 + (x0 - lo) / sc
-        res = least_squares(lambda y: run(y)[0], y0, bounds=(np.ones_like(y0), 1.0 + (hi - lo) / sc),
-                            diff_step=5e-2, max_nfev=ACTIVE_MAX_NFEV * len(free))
+        res = least_squares(
+            lambda y: run(y)[0],
+            y0,
+            bounds=(np.ones_like(y0), 1.0 + (hi - lo) / sc),
+            diff_step=5e-2,
+            max_nfev=ACTIVE_MAX_NFEV * len(free),
+        )
         r, p = run(res.x)
         return p, float(r @ r)
 
@@ -534,24 +658,39 @@ def identify_losses(start: Parameters, split: str = "primary", power: str = "mec
             if name in accepted:
                 continue
             own = ACTIVE_CANDIDATES[name]
-            grid = [{q.name: q.lower + f * (q.upper - q.lower) for q in own} for f in (0.0, 0.5, 1.0)]
+            grid = [
+                {q.name: q.lower + f * (q.upper - q.lower) for q in own} for f in (0.0, 0.5, 1.0)
+            ]
             profile = [cost_at(current, g) for g in grid]
             costs = [c for c, _ in profile]
             row = {"round": round_no, "effect": name, "profile": costs, "flat": False}
             if max(costs) - min(costs) < FLAT_FRACTION * c_cur:
-                row.update(flat=True, cost=c_cur, bic=bic_cur,
-                           parameters={q.name: float(getattr(current, q.name)) for q in own})
-                say(f"round {round_no}: {name:<34s} flat over its range (cost {min(costs):.4f}..{max(costs):.4f})")
+                row.update(
+                    flat=True,
+                    cost=c_cur,
+                    bic=bic_cur,
+                    parameters={q.name: float(getattr(current, q.name)) for q in own},
+                )
+                say(
+                    f"round {round_no}: {name:<34s} flat over its range "
+                    f"(cost {min(costs):.4f}..{max(costs):.4f})"
+                )
                 rows.append(row)
                 continue
             best = min(profile + [(c_cur, current)], key=lambda cp: cp[0])[1]
             p, c = fit(best, list(own) + joint)
             k = k_passive + len(own) + len(joint)
-            row.update(cost=c, bic=table3_bic(c, k, n),
-                       parameters={q.name: float(getattr(p, q.name)) for q in own})
+            row.update(
+                cost=c,
+                bic=table3_bic(c, k, n),
+                parameters={q.name: float(getattr(p, q.name)) for q in own},
+            )
             rows.append(row)
             tried.append((row, p))
-            say(f"round {round_no}: {name:<34s} cost {c:.4f}  BIC {row['bic']:+.1f}  {row['parameters']}")
+            say(
+                f"round {round_no}: {name:<34s} cost {c:.4f}  BIC {row['bic']:+.1f}  "
+                f"{row['parameters']}"
+            )
         if not tried:
             break
         row, p = min(tried, key=lambda rp: rp[0]["bic"])
@@ -562,18 +701,31 @@ def identify_losses(start: Parameters, split: str = "primary", power: str = "mec
         findings.append({"effect": row["effect"], "parameters": dict(row["parameters"])})
     for f in findings:  # values of the final joint fit
         f["parameters"] = {k: float(getattr(current, k)) for k in f["parameters"]}
-    report = {"split": split, "power": power, "figures": n, "cost_before": c0, "cost_after": c_cur,
-              "bic_before": bic0, "bic_after": bic_cur, "findings": findings, "candidates": rows,
-              "passive_refit": {f.name: float(getattr(current, f.name)) for f in PASSIVE_FREE},
-              "simulations": obj.evaluations,
-              "rule": (f"per round: profile at both ends and the middle of each range (flat if the cost "
-                       f"moves < {FLAT_FRACTION:.0%}), least squares from the best point; lowest BIC "
-                       f"(n = {n}); accepted if it cuts the cost by >= {TABLE3_MIN_SCORE:.0%} and lowers the BIC")}
+    report = {
+        "split": split,
+        "power": power,
+        "figures": n,
+        "cost_before": c0,
+        "cost_after": c_cur,
+        "bic_before": bic0,
+        "bic_after": bic_cur,
+        "findings": findings,
+        "candidates": rows,
+        "passive_refit": {f.name: float(getattr(current, f.name)) for f in PASSIVE_FREE},
+        "simulations": obj.evaluations,
+        "rule": (
+            f"per round: profile at both ends and the middle of each range (flat if the cost "
+            f"moves < {FLAT_FRACTION:.0%}), least squares from the best point; lowest BIC "
+            f"(n = {n}); accepted if it cuts the cost by >= {TABLE3_MIN_SCORE:.0%} "
+            "and lowers the BIC"
+        ),
+    }
     return current, report
 
 
-def refit_structure(start: Parameters, findings: Sequence[Mapping], split: str,
-                    power: str = "mechanical") -> tuple[Parameters, dict]:
+def refit_structure(
+    start: Parameters, findings: Sequence[Mapping], split: str, power: str = "mechanical"
+) -> tuple[Parameters, dict]:
     """The effects ``findings`` found, their values refitted on another split's calibration set
     (least squares, the passive-stage effects refitted as in :func:`identify_losses`)."""
     from scipy.optimize import least_squares
@@ -597,11 +749,20 @@ def refit_structure(start: Parameters, findings: Sequence[Mapping], split: str,
             cache[key] = (obj.residual(p), p)
         return cache[key]
 
-    res = least_squares(lambda y: run(y)[0], y0, bounds=(np.ones_like(y0), 1.0 + (hi - lo) / sc),
-                        diff_step=5e-2, max_nfev=ACTIVE_MAX_NFEV * len(free))
+    res = least_squares(
+        lambda y: run(y)[0],
+        y0,
+        bounds=(np.ones_like(y0), 1.0 + (hi - lo) / sc),
+        diff_step=5e-2,
+        max_nfev=ACTIVE_MAX_NFEV * len(free),
+    )
     r, p = run(res.x)
-    return p, {"split": split, "cost": float(r @ r), "simulations": obj.evaluations,
-               "parameters": {f.name: float(getattr(p, f.name)) for f in free}}
+    return p, {
+        "split": split,
+        "cost": float(r @ r),
+        "simulations": obj.evaluations,
+        "parameters": {f.name: float(getattr(p, f.name)) for f in free},
+    }
 
 
 def declared_key() -> str:
@@ -613,9 +774,13 @@ def declared_key() -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
-def build_calibrated_model(out: str | os.PathLike, start: Parameters | None = None,
-                           power: str = "mechanical", split2_selection: bool = False,
-                           progress: Callable[[str], None] | None = None) -> Path:
+def build_calibrated_model(
+    out: str | os.PathLike,
+    start: Parameters | None = None,
+    power: str = "mechanical",
+    split2_selection: bool = False,
+    progress: Callable[[str], None] | None = None,
+) -> Path:
     """Stage 1 and stage 2 on the primary split, the check on the harmonic split; writes the
     model file (``pals ... --model calibrated`` ships the one built from the declared model).
 
@@ -636,12 +801,21 @@ def build_calibrated_model(out: str | os.PathLike, start: Parameters | None = No
         p3, rep3 = refit_structure(p1, rep2["findings"], "harmonic", power)
     rep3["model"] = _changed(p3)
     t3 = time.perf_counter()
-    report = {"stage1": rep1, "stage2": rep2, "split2": rep3, "power": power,
-              "declared_key": declared_key(), "start": _changed(start),
-              "cpu_note": "wall times of the build under shared load",
-              "wall_s": {"stage1": t1 - t0, "stage2": t2 - t1, "split2": t3 - t2}}
-    doc = {"source": "drake_systems.table3_fit.build_calibrated_model (Table III, primary split)",
-           "parameters": _changed(p2), "report": report}
+    report = {
+        "stage1": rep1,
+        "stage2": rep2,
+        "split2": rep3,
+        "power": power,
+        "declared_key": declared_key(),
+        "start": _changed(start),
+        "cpu_note": "wall times of the build under shared load",
+        "wall_s": {"stage1": t1 - t0, "stage2": t2 - t1, "split2": t3 - t2},
+    }
+    doc = {
+        "source": "drake_systems.table3_fit.build_calibrated_model (Table III, primary split)",
+        "parameters": _changed(p2),
+        "report": report,
+    }
     path = Path(out)
     tmp = path.with_name(path.name + ".partial")
     tmp.write_text(json.dumps(doc, indent=1, sort_keys=True) + "\n")
@@ -659,14 +833,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     import argparse
 
     ap = argparse.ArgumentParser(description=main.__doc__)
-    ap.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "analysis"
-                                         / "calibrated_model.json"))
+    ap.add_argument(
+        "--out",
+        default=str(Path(__file__).resolve().parents[1] / "analysis" / "calibrated_model.json"),
+    )
     ap.add_argument("--power", choices=POWER_READINGS, default="mechanical")
     ap.add_argument("--split2-selection", action="store_true")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
-    path = build_calibrated_model(args.out, power=args.power, split2_selection=args.split2_selection,
-                                  progress=log.info)
+    path = build_calibrated_model(
+        args.out, power=args.power, split2_selection=args.split2_selection, progress=log.info
+    )
     log.info("wrote %s", path)
     return 0
 

@@ -33,26 +33,35 @@ def demo_report(path: Path):
 
 
 @click.command()
-@click.option("--out", default="out/demo-passive-harmonic.mcap", show_default=True, metavar="FILE.mcap",
-              help="Where to write the demo's MCAP file.")
+@click.option(
+    "--out",
+    default="out/demo-passive-harmonic.mcap",
+    show_default=True,
+    metavar="FILE.mcap",
+    help="Where to write the demo's MCAP file.",
+)
 @clean_errors
 def demo(out: str) -> None:
     """Simulate the passive rig on the 2 Hz, 2.75 cm harmonic road and print its metrics."""
-    from pals_cli.simulate import run, summary_line
     from drake_systems.road import parse_road
     from drake_systems.simulate import SimulationConfig, check_output_path
+    from pals_cli.simulate import run, summary_line
 
     out_path = Path(out)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     check_output_path(out_path)
-    config = SimulationConfig(scheme="passive", road=parse_road("harmonic"), duration_s=DEMO_DURATION_S)
+    config = SimulationConfig(
+        scheme="passive", road=parse_road("harmonic"), duration_s=DEMO_DURATION_S
+    )
     result = run(config, out_path, show_progress=sys.stderr.isatty())
     click.echo(summary_line(config, result, out_path))
     from analysis.report import metric_rows
 
     report = demo_report(out_path)
     lo, hi = report.logs[0].window_s
-    click.echo(f"passive, 2 Hz harmonic road, 2.75 cm peak-to-peak; metrics of {out_path} over {lo:g}-{hi:g} s:")
+    click.echo(
+        f"passive, 2 Hz harmonic road, 2.75 cm peak-to-peak; metrics of {out_path} over {lo:g}-{hi:g} s:"
+    )
     for desc, unit, cells in metric_rows(report):
         click.echo(f"  {desc:<52} {cells[0]:>10} {unit}")
     from analysis.paper import TABLE3
@@ -60,19 +69,29 @@ def demo(out: str) -> None:
 
     calibrated = model_path("calibrated")
     cal_path = out_path.with_name(out_path.stem + "-calibrated" + out_path.suffix)
-    cal_config = SimulationConfig(scheme="passive", road=parse_road("harmonic"),
-                                  duration_s=DEMO_DURATION_S, model_file=calibrated)
+    cal_config = SimulationConfig(
+        scheme="passive",
+        road=parse_road("harmonic"),
+        duration_s=DEMO_DURATION_S,
+        model_file=calibrated,
+    )
     run(cal_config, cal_path, show_progress=sys.stderr.isatty())
     cal = demo_report(cal_path).logs[0].metrics
     dec = report.logs[0].metrics
     click.echo("")
-    click.echo(f"declared model, calibrated model (--model calibrated, {cal_path}) over {lo:g}-{hi:g} s, "
-               "and the paper's Table III (passive, 1 s of the rig's record):")
+    click.echo(
+        f"declared model, calibrated model (--model calibrated, {cal_path}) over {lo:g}-{hi:g} s, "
+        "and the paper's Table III (passive, 1 s of the rig's record):"
+    )
     click.echo(f"  {'':<36} {'declared':>10} {'calibrated':>11} {'paper':>8}")
-    for key, label in (("sprung_acceleration_rms_m_s2", "sprung acceleration RMS [m/s^2]"),
-                       ("suspension_deflection_rms_mm", "deflection variation RMS [mm]")):
-        click.echo(f"  {label:<36} {dec[key]:>10.2f} {cal[key]:>11.2f} "
-                   f"{TABLE3['harmonic'][key]['passive']:>8.2f}")
+    for key, label in (
+        ("sprung_acceleration_rms_m_s2", "sprung acceleration RMS [m/s^2]"),
+        ("suspension_deflection_rms_mm", "deflection variation RMS [mm]"),
+    ):
+        click.echo(
+            f"  {label:<36} {dec[key]:>10.2f} {cal[key]:>11.2f} "
+            f"{TABLE3['harmonic'][key]['passive']:>8.2f}"
+        )
     import json
 
     from pals_cli.table3 import calibration_lines, calibration_summary

@@ -21,7 +21,6 @@ from analysis import jsondoc
 from analysis.errors import ConfigError
 from pals_cli.errors import clean_errors
 
-
 #: Named models: ``--model NAME`` wherever ``--model FILE`` is taken. "calibrated": the
 #: Table III calibration shipped with pals (rebuilt by ``python -m drake_systems.table3_fit``).
 NAMED_MODELS = {"calibrated": "calibrated_model.json"}
@@ -37,8 +36,10 @@ def model_path(text: str, option: str = "--model") -> str:
     if text in NAMED_MODELS and not Path(text).is_file():
         path = Path(analysis.__file__).resolve().parent / NAMED_MODELS[text]
         if not path.is_file():
-            raise ConfigError(f"{option} {text}: the shipped model {path} is missing "
-                              "(rebuild: python -m drake_systems.table3_fit)")
+            raise ConfigError(
+                f"{option} {text}: the shipped model {path} is missing "
+                "(rebuild: python -m drake_systems.table3_fit)"
+            )
         return str(path)
     if not Path(text).is_file():
         raise ConfigError(f"{option} {text}: no such file")
@@ -80,8 +81,10 @@ def render_text(doc: dict) -> str:
     rows = doc["parameters"]
     width = max(len(n) for n in rows)
     for name, row in rows.items():
-        lines.append(f"  {name:<{width}}  {row['value']:>14.6g} {row['unit']:<12} {row['source']:<6}  "
-                     f"range {row['range']}")
+        lines.append(
+            f"  {name:<{width}}  {row['value']:>14.6g} {row['unit']:<12} {row['source']:<6}  "
+            f"range {row['range']}"
+        )
     eq = doc["equivalent"]
     lines += [
         "",
@@ -117,16 +120,36 @@ def run_model(set_items, as_json: bool) -> str:
 
 @click.command()
 @click.option("--json", "as_json", is_flag=True, help="Print the JSON document instead of tables.")
-@click.option("--set", "set_items", multiple=True, metavar="NAME=VALUE",
-              help="Override a parameter (repeatable), e.g. --set backlash_half_gap_rad=0.02.")
-@click.option("--controller", is_flag=True,
-              help="Print the H-inf controllers' gains at 0.1/0.5/2/5/20 Hz and the backlash epsilon instead.")
-@click.option("--figures", "figures_dir", default=None, metavar="DIR",
-              help="With --controller: write DIR/controller_bode.png and DIR/epsilon.png.")
+@click.option(
+    "--set",
+    "set_items",
+    multiple=True,
+    metavar="NAME=VALUE",
+    help="Override a parameter (repeatable), e.g. --set backlash_half_gap_rad=0.02.",
+)
+@click.option(
+    "--controller",
+    is_flag=True,
+    help="Print the H-inf controllers' gains at 0.1/0.5/2/5/20 Hz and the backlash epsilon instead.",
+)
+@click.option(
+    "--figures",
+    "figures_dir",
+    default=None,
+    metavar="DIR",
+    help="With --controller: write DIR/controller_bode.png and DIR/epsilon.png.",
+)
 @clean_errors
-def model(as_json: bool, set_items: tuple[str, ...], controller: bool = False, figures_dir: str | None = None) -> None:
+def model(
+    as_json: bool,
+    set_items: tuple[str, ...],
+    controller: bool = False,
+    figures_dir: str | None = None,
+) -> None:
     """Every model parameter, the geometry's derived equivalents and the natural frequencies."""
-    if controller:  # drake_systems.hinf / pals_cli.controller_info (numpy + python-control, no pydrake)
+    if (
+        controller
+    ):  # drake_systems.hinf / pals_cli.controller_info (numpy + python-control, no pydrake)
         from pals_cli import controller_info
 
         overrides = parse_set(set_items)

@@ -29,10 +29,9 @@ from pathlib import Path
 
 import click
 
-from pals_cli.errors import clean_errors
-
-from analysis.paper import ROADS, SCHEMES, SPLITS, figure_set
+from analysis.paper import ROADS, SCHEMES, figure_set
 from analysis.paper import TABLE3 as PAPER
+from pals_cli.errors import clean_errors
 
 SCHEME_LABELS = {"passive": "passive", "torque": "active-t", "position": "active-p"}
 
@@ -63,19 +62,33 @@ def parse_cases(text: str | None) -> set[tuple[str, str]] | None:
     for item in text.split(","):
         road, _, scheme = item.strip().partition(":")
         if road not in ROADS or scheme not in SCHEMES:
-            raise ConfigError(f"--cases: {item.strip()!r} is not ROAD:SCHEME with ROAD in {'|'.join(ROADS)} "
-                              f"and SCHEME in {'|'.join(SCHEMES)}")
+            raise ConfigError(
+                f"--cases: {item.strip()!r} is not ROAD:SCHEME with ROAD in {'|'.join(ROADS)} "
+                f"and SCHEME in {'|'.join(SCHEMES)}"
+            )
         out.add((road, scheme))
     return out
 
 
 def cases(quick: bool = False, only: set[tuple[str, str]] | None = None) -> list[Case]:
     if quick:
-        plan = {"harmonic": (2.0, (1.0, 2.0)), "bump": (1.0, (0.0, 1.0)), "sweep": (5.0, (0.0, 5.0))}
+        plan = {
+            "harmonic": (2.0, (1.0, 2.0)),
+            "bump": (1.0, (0.0, 1.0)),
+            "sweep": (5.0, (0.0, 5.0)),
+        }
     else:
-        plan = {"harmonic": (4.0, (3.0, 4.0)), "bump": (1.5, (0.0, 1.0)), "sweep": (50.0, (0.0, 50.0))}
-    return [Case(road, scheme, plan[road][0], plan[road][1], sweep_duration_s=plan["sweep"][0])
-            for road in ROADS for scheme in SCHEMES if only is None or (road, scheme) in only]
+        plan = {
+            "harmonic": (4.0, (3.0, 4.0)),
+            "bump": (1.5, (0.0, 1.0)),
+            "sweep": (50.0, (0.0, 50.0)),
+        }
+    return [
+        Case(road, scheme, plan[road][0], plan[road][1], sweep_duration_s=plan["sweep"][0])
+        for road in ROADS
+        for scheme in SCHEMES
+        if only is None or (road, scheme) in only
+    ]
 
 
 #: Engines of ``pals table3`` ("fast": ``drake_systems.fast_engine``, one compile per model
@@ -83,8 +96,13 @@ def cases(quick: bool = False, only: set[tuple[str, str]] | None = None) -> list
 ENGINES = ("fast", "drake")
 
 
-def run_case(case: Case, overrides: dict[str, float], out_dir: Path, model_file: str | None = None,
-             engine: str = "fast") -> dict:
+def run_case(
+    case: Case,
+    overrides: dict[str, float],
+    out_dir: Path,
+    model_file: str | None = None,
+    engine: str = "fast",
+) -> dict:
     """Simulate one case, write its MCAP into ``out_dir``; its metrics over the case window."""
     import drake_systems.controllers  # noqa: F401 - registers "torque" and "position"
     from analysis.errors import PalsError
@@ -95,9 +113,14 @@ def run_case(case: Case, overrides: dict[str, float], out_dir: Path, model_file:
     road = RoadSpec(kind=case.road)
     if case.road == "sweep":
         road = replace(road, sweep_duration_s=case.sweep_duration_s)
-    config = SimulationConfig(scheme=case.scheme, road=road, duration_s=case.duration_s,
-                              overrides=tuple(sorted(overrides.items())), model_file=model_file,
-                              engine=engine)
+    config = SimulationConfig(
+        scheme=case.scheme,
+        road=road,
+        duration_s=case.duration_s,
+        overrides=tuple(sorted(overrides.items())),
+        model_file=model_file,
+        engine=engine,
+    )
     t0 = time.perf_counter()
     result = run_simulation(config)
     path = out_dir / f"table3-{case.road}-{case.scheme}.mcap"
@@ -109,14 +132,24 @@ def run_case(case: Case, overrides: dict[str, float], out_dir: Path, model_file:
     window = tuple(report.logs[0].window_s)
     electrical = {k: v for k, v in metrics.items() if k.startswith("power_")}
     metrics.update(airgap_power(result, window))
-    out = {"case": case, "path": str(path), "metrics": metrics, "electrical_power": electrical,
-           "window_s": window, "wall_s": time.perf_counter() - t0}
+    out = {
+        "case": case,
+        "path": str(path),
+        "metrics": metrics,
+        "electrical_power": electrical,
+        "window_s": window,
+        "wall_s": time.perf_counter() - t0,
+    }
     if case.road == "sweep":
-        out["sweep_local_overshoot_percent"] = local_overshoot_percent(result, case.sweep_duration_s)
+        out["sweep_local_overshoot_percent"] = local_overshoot_percent(
+            result, case.sweep_duration_s
+        )
     if case.road == "sweep":  # i_q saturation near 2.5 Hz: the last fifth of the sweep
         tail = (0.8 * case.sweep_duration_s, case.sweep_duration_s)
         r2 = build_report([str(path)], window=tail)
-        out["sweep_tail"] = {"window_s": tail, "metrics": dict(r2.logs[0].metrics)} if not r2.problems else None
+        out["sweep_tail"] = (
+            {"window_s": tail, "metrics": dict(r2.logs[0].metrics)} if not r2.problems else None
+        )
     return out
 
 
@@ -145,14 +178,23 @@ def local_overshoot_percent(result, sweep_duration_s: float, n_windows: int = 8)
 
     t, w = result.signal("hss_speed_rad_s")
     edges = np.linspace(0.2 * sweep_duration_s, sweep_duration_s, n_windows + 1)
-    values = [speed_metrics(w[(t >= a) & (t < b)])["hss_speed_overshoot_percent"] for a, b in zip(edges, edges[1:])]
+    values = [
+        speed_metrics(w[(t >= a) & (t < b)])["hss_speed_overshoot_percent"]
+        for a, b in zip(edges, edges[1:])
+    ]
     values = [v for v in values if math.isfinite(v)]
     return float(np.mean(values)) if values else float("nan")
 
 
-def run_table3(overrides: dict[str, float] | None = None, quick: bool = False, out_dir: Path | None = None,
-               progress=None, only: set[tuple[str, str]] | None = None,
-               model_file: str | None = None, engine: str = "fast") -> list[dict]:
+def run_table3(
+    overrides: dict[str, float] | None = None,
+    quick: bool = False,
+    out_dir: Path | None = None,
+    progress=None,
+    only: set[tuple[str, str]] | None = None,
+    model_file: str | None = None,
+    engine: str = "fast",
+) -> list[dict]:
     """Every case's result dict (see :func:`run_case`), in ROADS x SCHEMES order.
 
     ``model_file``: a JSON parameter file (``pals residual --save-model``, ``pals model --json``)
@@ -178,12 +220,16 @@ def _num(x):
 
 
 #: The protocol, stated before any fit (text and JSON).
-PROTOCOL = ("calibration set: the passive column (6 figures) and the torque scheme on the 2 Hz "
-            "harmonic road (acceleration, deflection, motoring/generating/total mean power: 5); "
-            "validation set: the other 17, never fitted nor used to choose an effect; check split: "
-            "calibrate on the harmonic road (all schemes, 12), validate on bump and sweep (16)")
-PMSM_POWER = ("mechanical, T_em*omega_HSS with T_em = K_e i_q (what the rig's current transducers "
-              "and encoder give; the paper names no voltage measurement)")
+PROTOCOL = (
+    "calibration set: the passive column (6 figures) and the torque scheme on the 2 Hz "
+    "harmonic road (acceleration, deflection, motoring/generating/total mean power: 5); "
+    "validation set: the other 17, never fitted nor used to choose an effect; check split: "
+    "calibrate on the harmonic road (all schemes, 12), validate on bump and sweep (16)"
+)
+PMSM_POWER = (
+    "mechanical, T_em*omega_HSS with T_em = K_e i_q (what the rig's current transducers "
+    "and encoder give; the paper names no voltage measurement)"
+)
 
 
 def json_rows(results: list[dict], model_doc: dict | None = None, split: str = "primary") -> dict:
@@ -193,13 +239,25 @@ def json_rows(results: list[dict], model_doc: dict | None = None, split: str = "
         for metric, paper in PAPER[road].items():
             for scheme in SCHEMES:
                 r = by.get((road, scheme))
-                rows.append({"road": road, "scheme": scheme, "metric": metric,
-                             "simulated": _num(r["metrics"].get(metric)) if r else None,
-                             "paper": paper[scheme], "set": figure_set(road, scheme, split)})
+                rows.append(
+                    {
+                        "road": road,
+                        "scheme": scheme,
+                        "metric": metric,
+                        "simulated": _num(r["metrics"].get(metric)) if r else None,
+                        "paper": paper[scheme],
+                        "set": figure_set(road, scheme, split),
+                    }
+                )
     agree = paper_agreement(results, split=split)
-    goal = {"sets": agree["sets"], "within": agree["within"], "figures": agree["figures"],
-            "orderings_kept": agree["orderings_kept"], "orderings": agree["orderings"],
-            "broken": [list(b) for b in agree["broken"]]}
+    goal = {
+        "sets": agree["sets"],
+        "within": agree["within"],
+        "figures": agree["figures"],
+        "orderings_kept": agree["orderings_kept"],
+        "orderings": agree["orderings"],
+        "broken": [list(b) for b in agree["broken"]],
+    }
     doc = {"rows": rows, "protocol": PROTOCOL, "pmsm_power": PMSM_POWER, "goal": goal}
     if model_doc is not None:
         doc["calibration"] = calibration_summary(model_doc)
@@ -215,11 +273,21 @@ def calibration_summary(model_doc: dict) -> dict:
     effects = [{"stage": 1, **f} for f in rep["stage1"].get("findings", [])]
     effects += [{"stage": 2, **f} for f in rep["stage2"].get("findings", [])]
     flat = [c["effect"] for c in rep["stage2"].get("candidates", []) if c.get("flat")]
-    return {"effects": effects, "flat": sorted(set(flat)), "power": rep.get("power"),
-            "parameters": model_doc.get("parameters", {}),
-            "split2": {k: rep["split2"].get(k) for k in ("parameters", "cost", "findings") if k in rep["split2"]},
-            "cost": {"stage2_before": rep["stage2"].get("cost_before"),
-                     "stage2_after": rep["stage2"].get("cost_after")}}
+    return {
+        "effects": effects,
+        "flat": sorted(set(flat)),
+        "power": rep.get("power"),
+        "parameters": model_doc.get("parameters", {}),
+        "split2": {
+            k: rep["split2"].get(k)
+            for k in ("parameters", "cost", "findings")
+            if k in rep["split2"]
+        },
+        "cost": {
+            "stage2_before": rep["stage2"].get("cost_before"),
+            "stage2_after": rep["stage2"].get("cost_after"),
+        },
+    }
 
 
 #: The goal for every Table III figure: within this fraction of the paper's value.
@@ -237,14 +305,23 @@ def paper_orderings() -> list[tuple[str, str, str, str]]:
         for metric, paper in PAPER[road].items():
             t, p = paper["torque"], paper["position"]
             if t is not None and p is not None and t != p:
-                out.append((road, metric, "torque", "position") if t < p else (road, metric, "position", "torque"))
+                out.append(
+                    (road, metric, "torque", "position")
+                    if t < p
+                    else (road, metric, "position", "torque")
+                )
             if metric in RELATIVE_METRICS:
-                out += [(road, metric, s, "passive") for s in ("torque", "position") if paper[s] < paper["passive"]]
+                out += [
+                    (road, metric, s, "passive")
+                    for s in ("torque", "position")
+                    if paper[s] < paper["passive"]
+                ]
     return out
 
 
-def paper_agreement(results: list[dict], tolerance: float = AGREEMENT_TOLERANCE,
-                    split: str = "primary") -> dict:
+def paper_agreement(
+    results: list[dict], tolerance: float = AGREEMENT_TOLERANCE, split: str = "primary"
+) -> dict:
     """How far the simulated Table III is from the goal (every figure within
     ``tolerance`` of the paper's, the paper's orderings kept), over the cases in ``results``.
 
@@ -283,9 +360,16 @@ def paper_agreement(results: list[dict], tolerance: float = AGREEMENT_TOLERANCE,
             kept += 1
         else:
             broken.append((road, metric, lower, higher))
-    return {"within": within, "figures": within + len(outside), "outside": outside,
-            "orderings_kept": kept, "orderings": kept + len(broken), "broken": broken,
-            "sets": sets, "split": split}
+    return {
+        "within": within,
+        "figures": within + len(outside),
+        "outside": outside,
+        "orderings_kept": kept,
+        "orderings": kept + len(broken),
+        "broken": broken,
+        "sets": sets,
+        "split": split,
+    }
 
 
 def _pct(value, base):
@@ -300,20 +384,29 @@ def _fmt(x, digits=2):
     return "-" if x is None else f"{x:.{digits}f}"
 
 
-def text_table(results: list[dict], quick: bool, model_file: str | None = None,
-               model_doc: dict | None = None) -> str:
+def text_table(
+    results: list[dict], quick: bool, model_file: str | None = None, model_doc: dict | None = None
+) -> str:
     from analysis.metrics import METRICS
 
     by = {(r["case"].road, r["case"].scheme): r for r in results}
-    lines = ["Table III, simulated (sim) beside the paper's measurements (paper); (x %) = reduction over passive.",
-             (f"Model: calibrated parameter file {model_file}." if model_file else
-              "Model: uncalibrated declared model (no rail/plate friction): expect passive far above the rig's."),
-             f"Protocol: {PROTOCOL}.", f"PMSM power: {PMSM_POWER}."]
+    lines = [
+        "Table III, simulated (sim) beside the paper's measurements (paper); (x %) = reduction over passive.",
+        (
+            f"Model: calibrated parameter file {model_file}."
+            if model_file
+            else "Model: uncalibrated declared model (no rail/plate friction): expect passive far above the rig's."
+        ),
+        f"Protocol: {PROTOCOL}.",
+        f"PMSM power: {PMSM_POWER}.",
+    ]
     if model_doc is not None:
         lines += calibration_lines(calibration_summary(model_doc))
     if quick:
         lines.append("QUICK RUN: shortened cases (5 s sweep); these are not the paper's cases.")
-    head = f"{'road':<9} {'metric':<30} " + " ".join(f"{SCHEME_LABELS[s] + ' sim/paper':>26}" for s in SCHEMES)
+    head = f"{'road':<9} {'metric':<30} " + " ".join(
+        f"{SCHEME_LABELS[s] + ' sim/paper':>26}" for s in SCHEMES
+    )
     lines += [head, "-" * len(head)]
     for road in ROADS:
         for metric, paper in PAPER[road].items():
@@ -322,7 +415,11 @@ def text_table(results: list[dict], quick: bool, model_file: str | None = None,
             for scheme in SCHEMES:
                 r = by.get((road, scheme))
                 sim = r["metrics"].get(metric) if r else None
-                base_sim = by[(road, "passive")]["metrics"].get(metric) if (road, "passive") in by else None
+                base_sim = (
+                    by[(road, "passive")]["metrics"].get(metric)
+                    if (road, "passive") in by
+                    else None
+                )
                 psv = paper["passive"]
                 relative = scheme != "passive" and metric in RELATIVE_METRICS
                 s = _fmt(sim) + (_pct(sim, base_sim) if relative else "")
@@ -331,15 +428,31 @@ def text_table(results: list[dict], quick: bool, model_file: str | None = None,
             lines.append(f"{road:<9} {metric + ' [' + unit + ']':<30} " + " ".join(cells))
     agree = paper_agreement(results)
     if agree["figures"]:
-        lines.append(f"Goal: {agree['within']} of {agree['figures']} figures within "
-                     f"+-{100 * AGREEMENT_TOLERANCE:g} % of the paper's; {agree['orderings_kept']} of "
-                     f"{agree['orderings']} of the paper's orderings kept"
-                     + (" (broken: " + "; ".join(f"{road} {metric} {lo} < {hi}" for road, metric, lo, hi
-                                                  in agree["broken"]) + ")" if agree["broken"] else "") + ".")
+        lines.append(
+            f"Goal: {agree['within']} of {agree['figures']} figures within "
+            f"+-{100 * AGREEMENT_TOLERANCE:g} % of the paper's; {agree['orderings_kept']} of "
+            f"{agree['orderings']} of the paper's orderings kept"
+            + (
+                " (broken: "
+                + "; ".join(
+                    f"{road} {metric} {lo} < {hi}" for road, metric, lo, hi in agree["broken"]
+                )
+                + ")"
+                if agree["broken"]
+                else ""
+            )
+            + "."
+        )
         sets = agree["sets"]
-        lines.append("Per set: " + "; ".join(
-            f"{name} {sets[name]['within']} of {sets[name]['figures']} within +-"
-            f"{100 * AGREEMENT_TOLERANCE:g} %" for name in ("calibration", "validation")) + ".")
+        lines.append(
+            "Per set: "
+            + "; ".join(
+                f"{name} {sets[name]['within']} of {sets[name]['figures']} within +-"
+                f"{100 * AGREEMENT_TOLERANCE:g} %"
+                for name in ("calibration", "validation")
+            )
+            + "."
+        )
     lines.append("")
     lines += figure_lines(by)
     lines.append("")
@@ -348,29 +461,48 @@ def text_table(results: list[dict], quick: bool, model_file: str | None = None,
         for metric in EXTRA_METRICS:
             if not any((road, s) in by for s in SCHEMES):
                 continue
-            cells = [f"{_fmt(by[(road, s)]['metrics'].get(metric)) if (road, s) in by else '-':>12}" for s in SCHEMES]
+            cells = [
+                f"{_fmt(by[(road, s)]['metrics'].get(metric)) if (road, s) in by else '-':>12}"
+                for s in SCHEMES
+            ]
             lines.append(f"{road:<9} {metric:<30} " + " ".join(cells))
-    local = {s: by[("sweep", s)].get("sweep_local_overshoot_percent") for s in SCHEMES if ("sweep", s) in by}
+    local = {
+        s: by[("sweep", s)].get("sweep_local_overshoot_percent")
+        for s in SCHEMES
+        if ("sweep", s) in by
+    }
     if local:
         cells = [f"{_fmt(local.get(s)):>12}" for s in SCHEMES]
-        lines.append(f"{'sweep':<9} {'hss_speed_overshoot, windows':<30} " + " ".join(cells)
-                     + "   (mean of 8 windows over the last 80 %; the whole-record figure measures the"
-                       " sweep's amplitude growth)")
+        lines.append(
+            f"{'sweep':<9} {'hss_speed_overshoot, windows':<30} "
+            + " ".join(cells)
+            + "   (mean of 8 windows over the last 80 %; the whole-record figure measures the"
+            " sweep's amplitude growth)"
+        )
     for scheme in SCHEMES:
         r = by.get(("sweep", scheme))
         tail = r.get("sweep_tail") if r else None
         if tail:
             m = tail["metrics"]
-            lines.append(f"sweep {SCHEME_LABELS[scheme]}: last {tail['window_s'][1] - tail['window_s'][0]:g} s "
-                         f"(2.0-2.5 Hz): peak i_q {_fmt(m.get('iq_peak_A'))} A, "
-                         f"{_fmt(m.get('time_at_current_limit_s'), 3)} s at the current limit")
+            lines.append(
+                f"sweep {SCHEME_LABELS[scheme]}: last {tail['window_s'][1] - tail['window_s'][0]:g} s "
+                f"(2.0-2.5 Hz): peak i_q {_fmt(m.get('iq_peak_A'))} A, "
+                f"{_fmt(m.get('time_at_current_limit_s'), 3)} s at the current limit"
+            )
     lines.append("")
-    lines.append("Windows: " + "; ".join(
-        f"{r['case'].road} {r['window_s'][0]:g}-{r['window_s'][1]:g} s"
-        for r in {r['case'].road: r for r in results}.values())
-        + " (harmonic: 1 s of steady state; bump: the 1 s containing it; sweep: the whole record).")
-    lines.append("Wall time: " + ", ".join(f"{r['case'].road}/{r['case'].scheme} {r['wall_s']:.1f} s" for r in results)
-                 + f"; total {sum(r['wall_s'] for r in results):.1f} s")
+    lines.append(
+        "Windows: "
+        + "; ".join(
+            f"{r['case'].road} {r['window_s'][0]:g}-{r['window_s'][1]:g} s"
+            for r in {r["case"].road: r for r in results}.values()
+        )
+        + " (harmonic: 1 s of steady state; bump: the 1 s containing it; sweep: the whole record)."
+    )
+    lines.append(
+        "Wall time: "
+        + ", ".join(f"{r['case'].road}/{r['case'].scheme} {r['wall_s']:.1f} s" for r in results)
+        + f"; total {sum(r['wall_s'] for r in results):.1f} s"
+    )
     return "\n".join(lines)
 
 
@@ -385,9 +517,15 @@ def figure_lines(by: dict, split: str = "primary") -> list[str]:
                     continue
                 value = _num(r["metrics"].get(metric))
                 dev = "-" if value is None else f"{100 * (value - ref) / abs(ref):+.0f} %"
-                mark = "" if value is not None and abs(value - ref) <= AGREEMENT_TOLERANCE * abs(ref) else " *"
-                lines.append(f"{road:<9} {SCHEME_LABELS[scheme]:<9} {metric:<30} {_fmt(value):>8} "
-                             f"{_fmt(ref):>8} {dev:>8}  {figure_set(road, scheme, split)}{mark}")
+                mark = (
+                    ""
+                    if value is not None and abs(value - ref) <= AGREEMENT_TOLERANCE * abs(ref)
+                    else " *"
+                )
+                lines.append(
+                    f"{road:<9} {SCHEME_LABELS[scheme]:<9} {metric:<30} {_fmt(value):>8} "
+                    f"{_fmt(ref):>8} {dev:>8}  {figure_set(road, scheme, split)}{mark}"
+                )
     lines.append(f"(* = outside +-{100 * AGREEMENT_TOLERANCE:g} %)")
     return lines
 
@@ -401,8 +539,10 @@ def calibration_lines(summary: dict) -> list[str]:
     if not summary.get("effects"):
         lines.append("Found: nothing")
     if summary.get("flat"):
-        lines.append("Not identifiable on the calibration set (flat over their range): "
-                     + ", ".join(summary["flat"]))
+        lines.append(
+            "Not identifiable on the calibration set (flat over their range): "
+            + ", ".join(summary["flat"])
+        )
     return lines
 
 
@@ -420,8 +560,12 @@ def write_figures(results: list[dict], directory: Path) -> list[str]:
         if not rs:
             continue
         rep = build_report([r["path"] for r in rs], window=rs[0]["window_s"])
-        written += report_figures(rep.logs, str(directory / road), rated_torque_Nm=k * p.current_limit_continuous_A,
-                                  peak_torque_Nm=k * p.current_limit_peak_A)
+        written += report_figures(
+            rep.logs,
+            str(directory / road),
+            rated_torque_Nm=k * p.current_limit_continuous_A,
+            peak_torque_Nm=k * p.current_limit_peak_A,
+        )
     return written
 
 
@@ -429,42 +573,97 @@ def _calibrate_on_passive_column(overrides: dict, quiet: bool) -> str:
     """``--calibrated passive``: stage 1 alone (``drake_systems.table3_fit.cached_table3_model``)
     from the declared model (+ ``--set``); prints what it found and the passive figures
     before/after to stderr."""
-    from drake_systems.table3_fit import cached_table3_model
     from drake_systems.parameters import Parameters
+    from drake_systems.table3_fit import cached_table3_model
 
     path, rep = cached_table3_model(Parameters().with_overrides(overrides))
     if not quiet:
-        found = ", ".join(f"{f['effect']} (" + ", ".join(f"{k} = {v:.4g}" for k, v in f["parameters"].items()) + ")"
-                          for f in rep["findings"]) or "nothing"
-        click.echo(f"calibration on the passive column of Table III (replay, i_q = 0): {found}; model {path}", err=True)
+        found = (
+            ", ".join(
+                f"{f['effect']} ("
+                + ", ".join(f"{k} = {v:.4g}" for k, v in f["parameters"].items())
+                + ")"
+                for f in rep["findings"]
+            )
+            or "nothing"
+        )
+        click.echo(
+            f"calibration on the passive column of Table III (replay, i_q = 0): {found}; model {path}",
+            err=True,
+        )
         for road, figs in rep["paper"].items():
             for metric, paper in figs.items():
-                click.echo(f"  {road:<9s} {metric:<30s} before {rep['before'][road][metric]:6.2f}  "
-                           f"after {rep['after'][road][metric]:6.2f}  paper {paper:6.2f}", err=True)
+                click.echo(
+                    f"  {road:<9s} {metric:<30s} before {rep['before'][road][metric]:6.2f}  "
+                    f"after {rep['after'][road][metric]:6.2f}  paper {paper:6.2f}",
+                    err=True,
+                )
     return str(path)
 
 
 @click.command()
-@click.option("--json", "as_json", is_flag=True, help="Print {\"rows\": [...]} as JSON.")
-@click.option("--figures", "figures_dir", default=None, metavar="DIR",
-              help="Write the 9 MCAP files and per-road figures (time series, operating points) into DIR.")
-@click.option("--set", "set_items", multiple=True, metavar="NAME=VALUE",
-              help="Override a parameter (repeatable), e.g. --set epsilon=0.67.")
-@click.option("--quick", is_flag=True, help="Shortened cases (tests, smoke runs); not the paper's windows.")
-@click.option("--cases", "case_list", default=None, metavar="ROAD:SCHEME,...",
-              help="Run only these cases (e.g. harmonic:passive,harmonic:torque); default all 9.")
-@click.option("--calibrated", "model_file", default=None, metavar="FILE.json", is_flag=False, flag_value="auto",
-              help="Simulate a calibrated model: a parameter file from `pals residual --save-model` "
-                   "(or `pals model --json`); --set applies on top. `--calibrated` without a file: "
-                   "the shipped Table III calibration (`--model calibrated`); `--calibrated passive`: "
-                   "fit the passive column only, first (cached).")
-@click.option("--model", "model_name", default=None, metavar="NAME|FILE.json",
-              help="A parameter file, or a named model: `calibrated` (shipped with pals).")
-@click.option("--engine", type=click.Choice(ENGINES), default="fast", show_default=True,
-              help="fast: compiled (once per model structure, ~15 s); drake: Drake's Simulator.")
+@click.option("--json", "as_json", is_flag=True, help='Print {"rows": [...]} as JSON.')
+@click.option(
+    "--figures",
+    "figures_dir",
+    default=None,
+    metavar="DIR",
+    help="Write the 9 MCAP files and per-road figures (time series, operating points) into DIR.",
+)
+@click.option(
+    "--set",
+    "set_items",
+    multiple=True,
+    metavar="NAME=VALUE",
+    help="Override a parameter (repeatable), e.g. --set epsilon=0.67.",
+)
+@click.option(
+    "--quick", is_flag=True, help="Shortened cases (tests, smoke runs); not the paper's windows."
+)
+@click.option(
+    "--cases",
+    "case_list",
+    default=None,
+    metavar="ROAD:SCHEME,...",
+    help="Run only these cases (e.g. harmonic:passive,harmonic:torque); default all 9.",
+)
+@click.option(
+    "--calibrated",
+    "model_file",
+    default=None,
+    metavar="FILE.json",
+    is_flag=False,
+    flag_value="auto",
+    help="Simulate a calibrated model: a parameter file from `pals residual --save-model` "
+    "(or `pals model --json`); --set applies on top. `--calibrated` without a file: "
+    "the shipped Table III calibration (`--model calibrated`); `--calibrated passive`: "
+    "fit the passive column only, first (cached).",
+)
+@click.option(
+    "--model",
+    "model_name",
+    default=None,
+    metavar="NAME|FILE.json",
+    help="A parameter file, or a named model: `calibrated` (shipped with pals).",
+)
+@click.option(
+    "--engine",
+    type=click.Choice(ENGINES),
+    default="fast",
+    show_default=True,
+    help="fast: compiled (once per model structure, ~15 s); drake: Drake's Simulator.",
+)
 @clean_errors
-def table3(as_json: bool, figures_dir: str | None, set_items, quick: bool, case_list: str | None,
-           model_file: str | None, model_name: str | None = None, engine: str = "fast") -> None:
+def table3(
+    as_json: bool,
+    figures_dir: str | None,
+    set_items,
+    quick: bool,
+    case_list: str | None,
+    model_file: str | None,
+    model_name: str | None = None,
+    engine: str = "fast",
+) -> None:
     """Simulate the 9 road x scheme cases and print Table III beside the paper's."""
     from analysis.errors import ConfigError
     from pals_cli.model import model_path, parse_set
@@ -485,20 +684,31 @@ def table3(as_json: bool, figures_dir: str | None, set_items, quick: bool, case_
         model_file = model_path(model_name)
     model_doc = None
     if model_file is not None:
-        from drake_systems.simulate import load_parameter_file
         from drake_systems.parameters import Parameters
+        from drake_systems.simulate import load_parameter_file
 
         # the file, and --set on top of it, validated before any simulation
-        Parameters().with_overrides({**load_parameter_file(model_file), **overrides}, source="--calibrated/--set")
+        Parameters().with_overrides(
+            {**load_parameter_file(model_file), **overrides}, source="--calibrated/--set"
+        )
         model_doc = _model_document(model_file)
     out_dir = Path(figures_dir) if figures_dir else None
 
     def progress(r):
         c = r["case"]
-        click.echo(f"  {c.road}/{c.scheme}: {c.duration_s:g} s simulated in {r['wall_s']:.1f} s", err=True)
+        click.echo(
+            f"  {c.road}/{c.scheme}: {c.duration_s:g} s simulated in {r['wall_s']:.1f} s", err=True
+        )
 
-    results = run_table3(overrides, quick=quick, out_dir=out_dir, progress=None if as_json else progress,
-                         only=only, model_file=model_file, engine=engine)
+    results = run_table3(
+        overrides,
+        quick=quick,
+        out_dir=out_dir,
+        progress=None if as_json else progress,
+        only=only,
+        model_file=model_file,
+        engine=engine,
+    )
     if out_dir is not None:
         for path in write_figures(results, out_dir):
             click.echo(f"wrote {path}", err=True)

@@ -18,8 +18,12 @@ def test_demo_shows_declared_calibrated_and_paper_side_by_side(tmp_path):
     assert res.exit_code == 0, res.output
     assert (tmp_path / "demo-calibrated.mcap").is_file()
     first = re.search(r"sprung-mass acceleration RMS\s+([0-9.]+) m/s\^2", res.output)
-    row = re.search(r"sprung acceleration RMS \[m/s\^2\]\s+([0-9.]+)\s+([0-9.]+)\s+([0-9.]+)", res.output)
-    dfl = re.search(r"deflection variation RMS \[mm\]\s+([0-9.]+)\s+([0-9.]+)\s+([0-9.]+)", res.output)
+    row = re.search(
+        r"sprung acceleration RMS \[m/s\^2\]\s+([0-9.]+)\s+([0-9.]+)\s+([0-9.]+)", res.output
+    )
+    dfl = re.search(
+        r"deflection variation RMS \[mm\]\s+([0-9.]+)\s+([0-9.]+)\s+([0-9.]+)", res.output
+    )
     assert first and row and dfl, res.output
     declared, calibrated, paper = (float(g) for g in row.groups())
     assert declared == pytest.approx(float(first.group(1)), abs=0.01)  # the file it wrote first

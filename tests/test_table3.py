@@ -16,8 +16,16 @@ def cache(tmp_path, monkeypatch):
 
 
 def test_paper_table_holds_the_papers_figures():
-    assert t3.PAPER["harmonic"]["sprung_acceleration_rms_m_s2"] == {"passive": 2.70, "torque": 1.89, "position": 1.93}
-    assert t3.PAPER["harmonic"]["power_total_mean_W"] == {"passive": None, "torque": 8.3, "position": -3.2}
+    assert t3.PAPER["harmonic"]["sprung_acceleration_rms_m_s2"] == {
+        "passive": 2.70,
+        "torque": 1.89,
+        "position": 1.93,
+    }
+    assert t3.PAPER["harmonic"]["power_total_mean_W"] == {
+        "passive": None,
+        "torque": 8.3,
+        "position": -3.2,
+    }
     assert t3.PAPER["sweep"]["power_motoring_peak_W"]["position"] == 44.0
     # the paper's percentages follow from its numbers: 30.0 % and 53.5 % at 2 Hz (active-t)
     assert 100 * (2.70 - 1.89) / 2.70 == pytest.approx(30.0, abs=0.05)
@@ -56,7 +64,10 @@ def test_full_plan_has_the_paper_windows():
     assert len(plan) == 9
     assert plan[("harmonic", "torque")].window_s == (3.0, 4.0)  # 1 s of steady state
     assert plan[("bump", "passive")].window_s == (0.0, 1.0)
-    assert plan[("sweep", "position")].window_s == (0.0, 50.0) and plan[("sweep", "position")].duration_s == 50.0
+    assert (
+        plan[("sweep", "position")].window_s == (0.0, 50.0)
+        and plan[("sweep", "position")].duration_s == 50.0
+    )
 
 
 def test_bad_case_list_is_one_clean_error():
@@ -70,7 +81,9 @@ def test_bad_case_list_is_one_clean_error():
 @pytest.mark.slow
 def test_reduced_run_end_to_end():
     pytest.importorskip("pydrake")
-    res = CliRunner().invoke(cli, ["table3", "--quick", "--json", "--cases", "bump:passive,bump:torque"])
+    res = CliRunner().invoke(
+        cli, ["table3", "--quick", "--json", "--cases", "bump:passive,bump:torque"]
+    )
     assert res.exit_code == 0, res.output
     doc = json.loads(res.output)
     assert list(doc)[0] == "rows" and {"protocol", "pmsm_power", "goal"} <= set(doc)
@@ -79,8 +92,11 @@ def test_reduced_run_end_to_end():
     # the original keys first, in order, then the protocol's set of each figure
     assert all(list(r) == ["road", "scheme", "metric", "simulated", "paper", "set"] for r in rows)
     assert {r["set"] for r in rows if r["road"] == "bump"} == {"calibration", "validation"}
-    assert all(r["set"] == ("calibration" if r["scheme"] == "passive" else "validation")
-               for r in rows if r["road"] == "bump")
+    assert all(
+        r["set"] == ("calibration" if r["scheme"] == "passive" else "validation")
+        for r in rows
+        if r["road"] == "bump"
+    )
     assert doc["goal"]["sets"]["calibration"]["figures"] == 2  # bump passive: acc, deflection
     assert doc["goal"]["sets"]["validation"]["figures"] == 3  # bump torque: acc, deflection, peak
     by = {(r["road"], r["scheme"], r["metric"]): r for r in rows}
@@ -89,7 +105,9 @@ def test_reduced_run_end_to_end():
     assert math.isfinite(acc_p) and math.isfinite(acc_t)
     assert acc_t < acc_p  # the H-inf torque scheme improves ride comfort over the bump
     assert by[("bump", "torque", "power_motoring_peak_W")]["simulated"] > 1.0  # it draws power
-    assert by[("harmonic", "torque", "sprung_acceleration_rms_m_s2")]["simulated"] is None  # not run
+    assert (
+        by[("harmonic", "torque", "sprung_acceleration_rms_m_s2")]["simulated"] is None
+    )  # not run
     assert by[("harmonic", "torque", "sprung_acceleration_rms_m_s2")]["paper"] == 1.89
 
 
@@ -99,7 +117,9 @@ def test_calibrated_model_file_is_checked_before_simulating(tmp_path):
     bad = tmp_path / "bad.json"
     bad.write_text('{"parameters": {"no_such_parameter": 1.0}}')
     res = CliRunner().invoke(cli, ["table3", "--calibrated", str(bad)])
-    assert res.exit_code == 2 and "no_such_parameter" in res.output and "Traceback" not in res.output
+    assert (
+        res.exit_code == 2 and "no_such_parameter" in res.output and "Traceback" not in res.output
+    )
 
 
 @pytest.mark.slow
@@ -110,16 +130,26 @@ def test_calibrated_model_changes_the_simulation(tmp_path):
     args = ["table3", "--quick", "--json", "--cases", "bump:passive"]
     plain = json.loads(CliRunner().invoke(cli, args).output)["rows"]
     calib = json.loads(CliRunner().invoke(cli, args + ["--calibrated", str(model)]).output)["rows"]
-    pick = lambda rows: next(r["simulated"] for r in rows if r["road"] == "bump" and r["scheme"] == "passive"  # noqa: E731
-                             and r["metric"] == "suspension_deflection_rms_mm")
+    pick = lambda rows: next(
+        r["simulated"]
+        for r in rows
+        if r["road"] == "bump"
+        and r["scheme"] == "passive"  # noqa: E731
+        and r["metric"] == "suspension_deflection_rms_mm"
+    )
     assert pick(calib) != pytest.approx(pick(plain), rel=0.01)
 
 
 def _results_from(values):
     """Fake run_table3 results: every case with ``values[(road, scheme)]`` as its metrics."""
     plan = {c.road: c for c in t3.cases()}
-    return [{"case": t3.Case(road, scheme, plan[road].duration_s, plan[road].window_s), "metrics": dict(m)}
-            for (road, scheme), m in values.items()]
+    return [
+        {
+            "case": t3.Case(road, scheme, plan[road].duration_s, plan[road].window_s),
+            "metrics": dict(m),
+        }
+        for (road, scheme), m in values.items()
+    ]
 
 
 def _paper_as_results():
@@ -137,24 +167,35 @@ def test_the_paper_itself_meets_the_goal_and_its_orderings():
     assert (agree["within"], agree["figures"]) == (28, 28)  # all of Table III's 28 figures
     assert (agree["orderings_kept"], agree["orderings"]) == (23, 23) and agree["broken"] == []
     # e.g. the position scheme's harmonic deflection (3.6 mm) is below the torque scheme's (4.0 mm)
-    assert ("harmonic", "suspension_deflection_rms_mm", "position", "torque") in t3.paper_orderings()
+    assert (
+        "harmonic",
+        "suspension_deflection_rms_mm",
+        "position",
+        "torque",
+    ) in t3.paper_orderings()
 
 
 def test_the_text_table_states_the_goal_count_in_its_own_words():
     """The line under the table says what it counts (no pointer to anything outside the output)."""
     values = _paper_as_results()
-    values[("harmonic", "torque")]["power_motoring_mean_W"] = 9.34  # -67 %, and below position's 9.8
+    values[("harmonic", "torque")]["power_motoring_mean_W"] = (
+        9.34  # -67 %, and below position's 9.8
+    )
     results = [dict(r, window_s=r["case"].window_s, wall_s=1.0) for r in _results_from(values)]
     text = t3.text_table(results, quick=False)
     goal = [ln for ln in text.splitlines() if ln.startswith("Goal")]
-    assert goal == ["Goal: 27 of 28 figures within +-15 % of the paper's; 22 of 23 of the paper's "
-                    "orderings kept (broken: harmonic power_motoring_mean_W position < torque)."]
+    assert goal == [
+        "Goal: 27 of 28 figures within +-15 % of the paper's; 22 of 23 of the paper's "
+        "orderings kept (broken: harmonic power_motoring_mean_W position < torque)."
+    ]
 
 
 def test_agreement_counts_a_figure_out_of_tolerance_and_a_broken_ordering():
     values = _paper_as_results()
     values[("harmonic", "torque")]["power_motoring_mean_W"] = 9.34  # 28.7 W on the rig: -67 %
-    values[("bump", "position")]["suspension_deflection_rms_mm"] = 3.56  # above torque's 3.3 mm: +32 %
+    values[("bump", "position")]["suspension_deflection_rms_mm"] = (
+        3.56  # above torque's 3.3 mm: +32 %
+    )
     values[("sweep", "torque")]["sprung_acceleration_rms_m_s2"] = 1.39 * 1.149  # inside +-15 %
     agree = t3.paper_agreement(_results_from(values))
     assert agree["within"] == 26 and len(agree["outside"]) == 2
@@ -162,9 +203,11 @@ def test_agreement_counts_a_figure_out_of_tolerance_and_a_broken_ordering():
     # 9.34 W is below the position scheme's 9.8 W, 3.56 mm above the torque scheme's 3.3 mm, and
     # 1.597 m/s^2 above the position scheme's 1.42: three orderings break, though the last figure
     # is within tolerance
-    assert sorted(agree["broken"]) == [("bump", "suspension_deflection_rms_mm", "position", "torque"),
-                                       ("harmonic", "power_motoring_mean_W", "position", "torque"),
-                                       ("sweep", "sprung_acceleration_rms_m_s2", "torque", "position")]
+    assert sorted(agree["broken"]) == [
+        ("bump", "suspension_deflection_rms_mm", "position", "torque"),
+        ("harmonic", "power_motoring_mean_W", "position", "torque"),
+        ("sweep", "sprung_acceleration_rms_m_s2", "torque", "position"),
+    ]
     assert agree["orderings"] - agree["orderings_kept"] == 3
     # cases not run are not counted (a --cases subset)
     only = t3.paper_agreement(_results_from({k: v for k, v in values.items() if k[0] == "bump"}))
@@ -188,7 +231,10 @@ def test_calibrated_command_states_protocol_sets_and_found_effects():
     for name, value in cal["parameters"].items():
         assert value in Parameters.range_of(name), name
     cells = {(r["road"], r["scheme"]): r["set"] for r in doc["rows"]}
-    assert cells[("harmonic", "torque")] == "calibration" and cells[("sweep", "torque")] == "validation"
+    assert (
+        cells[("harmonic", "torque")] == "calibration"
+        and cells[("sweep", "torque")] == "validation"
+    )
     assert doc["goal"]["sets"]["calibration"]["figures"] == 5
     text = CliRunner().invoke(cli, args).output
     assert text.index("protocol: calibration set") < text.index("Table III, simulated")

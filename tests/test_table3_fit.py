@@ -16,11 +16,20 @@ from analysis import paper
 from analysis.errors import ConfigError
 from analysis.metrics import airgap_power_metrics
 from analysis.parameters import ParameterError, Parameters
-from drake_systems.drive import DRIVE_STATE_NAMES, MODE_TORQUE, drive_evaluate, gearbox_output_torque
 from drake_systems import table3_fit as F
+from drake_systems.drive import (
+    DRIVE_STATE_NAMES,
+    MODE_TORQUE,
+    drive_evaluate,
+    gearbox_output_torque,
+)
 
-LOSSES = {"torque_constant_ratio": 0.8, "gearbox_generating_efficiency_ratio": 0.9,
-          "gearbox_coulomb_friction_Nm": 3.0, "gearbox_load_friction_coefficient": 0.1}
+LOSSES = {
+    "torque_constant_ratio": 0.8,
+    "gearbox_generating_efficiency_ratio": 0.9,
+    "gearbox_coulomb_friction_Nm": 3.0,
+    "gearbox_load_friction_coefficient": 0.1,
+}
 
 
 def _state(iq: float, w_lss: float) -> list[float]:
@@ -40,7 +49,8 @@ def test_lss_acceleration_and_back_emf_with_the_losses_by_hand(iq):
     t_lss = g * t_hss * eff - (3.0 + 0.1 * g * abs(t_hss))
     assert ev["lss_torque_Nm"] == pytest.approx(t_lss, rel=1e-9)
     assert ev["derivatives"][DRIVE_STATE_NAMES.index("omega_lss")] == pytest.approx(
-        (t_lss - t_s) / 0.20, rel=1e-9)
+        (t_lss - t_s) / 0.20, rel=1e-9
+    )
     # the drive reports T_em with its own K_e (Table II), the motor's back-EMF is r_K of it
     assert ev["electromagnetic_torque_Nm"] == pytest.approx(k_e * iq)
     v_q = ev["vq_V"]
@@ -63,8 +73,9 @@ def test_the_declared_gearbox_expression_is_the_papers_eq_3():
 
 def test_back_driven_efficiency_above_one_is_refused():
     with pytest.raises(ParameterError, match="back-driven efficiency"):
-        Parameters().with_overrides({"gearbox_efficiency": 0.9,
-                                     "gearbox_generating_efficiency_ratio": 1.2})
+        Parameters().with_overrides(
+            {"gearbox_efficiency": 0.9, "gearbox_generating_efficiency_ratio": 1.2}
+        )
 
 
 @pytest.mark.parametrize("w_lss", [0.5, -2.0])
@@ -85,7 +96,11 @@ def test_protocol_splits_are_11_17_and_12_16():
     assert (len(primary["calibration"]), len(primary["validation"])) == (11, 17)
     assert (len(harmonic["calibration"]), len(harmonic["validation"])) == (12, 16)
     assert {(r, s) for r, s, _, _ in primary["calibration"]} == {
-        ("harmonic", "passive"), ("bump", "passive"), ("sweep", "passive"), ("harmonic", "torque")}
+        ("harmonic", "passive"),
+        ("bump", "passive"),
+        ("sweep", "passive"),
+        ("harmonic", "torque"),
+    }
     assert paper.figure_set("bump", "position") == "validation"
     assert paper.figure_set("harmonic", "position", "harmonic") == "calibration"
     assert F.SplitObjective("primary").n_figures() == 11
