@@ -778,14 +778,14 @@ def build_calibrated_model(
     out: str | os.PathLike,
     start: Parameters | None = None,
     power: str = "mechanical",
-    split2_selection: bool = False,
+    split2_selection: bool = True,
     progress: Callable[[str], None] | None = None,
 ) -> Path:
     """Stage 1 and stage 2 on the primary split, the check on the harmonic split; writes the
     model file (``pals ... --model calibrated`` ships the one built from the declared model).
 
-    The harmonic split refits the primary split's effects on its own calibration set
-    (``split2_selection``: runs the whole selection there instead)."""
+    The harmonic split runs stage 2 on its own calibration set from stage 1's model
+    (``split2_selection`` False: refits the primary split's effect set there, no selection)."""
     import time
 
     say = progress or (lambda msg: None)
@@ -838,11 +838,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         default=str(Path(__file__).resolve().parents[1] / "analysis" / "calibrated_model.json"),
     )
     ap.add_argument("--power", choices=POWER_READINGS, default="mechanical")
-    ap.add_argument("--split2-selection", action="store_true")
+    ap.add_argument("--split2-refit", action="store_true",
+                    help="the check split refits the primary split's effects instead of selecting")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     path = build_calibrated_model(
-        args.out, power=args.power, split2_selection=args.split2_selection, progress=log.info
+        args.out, power=args.power, split2_selection=not args.split2_refit, progress=log.info
     )
     log.info("wrote %s", path)
     return 0
