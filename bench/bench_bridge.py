@@ -213,14 +213,13 @@ def lockstep(ns: NetworkNamespace, tmp: Path, plant: str, seconds: float, engine
 
 def equivalence(tmp: Path, scheme: str, seconds: float) -> dict:
     from analysis.roads import parse_road
-    from can_bridge.run import (
-        RunConfig,
+    from can_bridge.equivalence import (
         compare_metrics,
         controlled_topics,
         quantize_to_bus,
-        run_bridge,
         sync_sampled_topics,
     )
+    from can_bridge.run import RunConfig, run_bridge
     from drake_systems.simulate import SimulationConfig, run_simulation
     from pals_cli.bridge_parts import law_for_run, plant_for_run
     from pals_cli.simulate import write_result

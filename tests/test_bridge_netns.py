@@ -444,7 +444,7 @@ def test_bridge_log_and_simulate_on_one_time_axis_torque_scheme(ns, tmp_path, ca
     through `pals report --window 1:3` as in the position case."""
     pytest.importorskip("pydrake")
     from analysis.metrics import compute_metrics
-    from can_bridge.run import sync_sampled_topics
+    from can_bridge.equivalence import sync_sampled_topics
 
     duration = 3.0
     out, sim = bridge_and_simulate(ns, tmp_path, "torque", duration)

@@ -521,14 +521,13 @@ def test_lockstep_bridge_matches_simulate_within_2_percent(tmp_path, scheme, dur
     """
     pytest.importorskip("pydrake")
     from analysis.roads import parse_road
-    from can_bridge.run import (
-        RunConfig,
+    from can_bridge.equivalence import (
         compare_metrics,
         controlled_topics,
         quantize_to_bus,
-        run_bridge,
         sync_sampled_topics,
     )
+    from can_bridge.run import RunConfig, run_bridge
     from drake_systems.simulate import SimulationConfig, run_simulation
     from pals_cli.bridge_parts import law_for_run, plant_for_run
     from pals_cli.simulate import write_result
