@@ -240,3 +240,11 @@ def test_calibrated_command_states_protocol_sets_and_found_effects():
     assert text.index("protocol: calibration set") < text.index("Table III, simulated")
     assert "Found (stage 1): suspension_friction" in text and "Per set: calibration" in text
     assert "harmonic  active-t  power_motoring_mean_W" in text and "  calibration" in text
+
+
+def test_model_option_errors_are_one_line(tmp_path):
+    res = CliRunner().invoke(cli, ["table3", "--model", str(tmp_path / "nosuch.json")])
+    assert res.exit_code == 2 and "error: --model" in res.output and "no such file" in res.output
+    res = CliRunner().invoke(cli, ["table3", "--model", "calibrated", "--calibrated", "x.json"])
+    assert res.exit_code == 2 and "name the model twice" in res.output
+    assert "Traceback" not in res.output
