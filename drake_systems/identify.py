@@ -68,6 +68,12 @@ SATURATION = 0.005
 MAX_EFFECTS = 2
 #: Candidates per round refitted nonlinearly with the refinement and judged (the best screened)
 JUDGED = 3
+#: ... of those in round 1, only the ones whose screening score reaches this (or that a band
+#: could not hold, ``SATURATION``): on the corpus no round-1 judged score exceeded its
+#: screening score by more than 0.06, so one screened under 0.1 does not reach ``MIN_SCORE``
+#: and its fit is not run. Round 2's screening, linearised about the first effect's fit, is
+#: a poorer guide (0.05 screened, 0.45 judged): there every top candidate is judged.
+JUDGE_MIN_SCREEN = 0.10
 #: Candidates screened in round 2: the best of round 1's screening (a second effect that
 #: explained little alone is not searched on top of the first one)
 ROUND2_SCREENED = 4
@@ -691,6 +697,16 @@ def judge(ev: Evaluator, cand: Candidate, base: JointFit, ho_base: float, free: 
                   _outside_band(cand.effect, value, declared), par.name in saturated)
 
 
+def to_judge(ranked: Sequence[Candidate], saturated: set[str], n: int,
+             min_screen: float = JUDGE_MIN_SCREEN) -> list[Candidate]:
+    """The screened candidates (best first) worth a nonlinear fit: the best ``n`` of those with
+    a positive screening score that reaches ``min_screen`` or is on a value whose band could
+    not hold it (``saturated``)."""
+    keep = [c for c in ranked if c.score > 0 and (c.score >= min_screen
+                                                  or c.effect.parameters[0].name in saturated)]
+    return keep[:n]
+
+
 def find_effects(data: ReplayData, declared: Model | None = None, candidates: Sequence[str] | None = None,
                  substeps: int | None = None, max_effects: int = MAX_EFFECTS,
                  progress: Callable[[str], None] | None = None) -> ResidualResult:
@@ -743,7 +759,8 @@ def find_effects(data: ReplayData, declared: Model | None = None, candidates: Se
         ranked = sorted(screened, key=lambda c: c.score, reverse=True)
         if round_no == 1:
             round1 = [c.effect.label for c in ranked]
-        top = [c for c in ranked if c.score > 0][:JUDGED if round_no == 1 else JUDGED - 1]
+        top = (to_judge(ranked, saturated, JUDGED) if round_no == 1
+               else to_judge(ranked, saturated, JUDGED - 1, min_screen=0.0))
         # one candidate at a time, each Jacobian's columns on the threads (three fits on two
         # threads would leave one alone at the end)
         judged = [judge(ev, c, base, ho_base, free, n_eff, declared, saturated) for c in top]

@@ -246,3 +246,40 @@ def test_the_bench_judges_the_value_against_the_true_value():
     saved = dict(row, magnitude_error=0.63, magnitude_ok=False, right=False)
     again = B.rejudge(saved)
     assert again["magnitude_error"] == pytest.approx(0.21) and again["right"] is True
+
+
+def test_only_candidates_screened_high_enough_are_fitted_and_judged():
+    """In round 1 a candidate screened below JUDGE_MIN_SCREEN is not fitted (on the corpus no
+    judged score exceeded its screening score by more than 0.06, far from MIN_SCORE); one on a
+    value the refinement pinned to its band's edge is, with any positive screening score; in
+    round 2 (min_screen 0) every positive one is."""
+    from drake_systems.effects import PLANT_EFFECTS
+
+    def cand(name, score):
+        return I.Candidate(PLANT_EFFECTS[name], 1.0, None, score, 1.0, 1.0, 0.0, 0.0, 1.0, True)
+
+    assert I.JUDGE_MIN_SCREEN < I.MIN_SCORE / 2
+    ranked = [cand("rail_friction", 0.6), cand("hss_friction", 0.09), cand("unsprung_mass", 0.02),
+              cand("tyre_stiffness", 0.0)]
+    assert [c.effect.name for c in I.to_judge(ranked, set(), 3)] == ["rail_friction"]
+    assert [c.effect.name for c in I.to_judge(ranked, {"unsprung_mass_kg", "tyre_stiffness_N_per_m"}, 3)] \
+        == ["rail_friction", "unsprung_mass"]
+    assert [c.effect.name for c in I.to_judge(ranked, set(), 3, min_screen=0.0)] == \
+        ["rail_friction", "hss_friction", "unsprung_mass"]
+    strong = [cand(n, s) for n, s in (("rail_friction", 0.5), ("suspension_friction", 0.4),
+                                      ("sprung_mass", 0.3), ("backlash_gap", 0.2))]
+    assert [c.effect.name for c in I.to_judge(strong, set(), 3)] == \
+        ["rail_friction", "suspension_friction", "sprung_mass"]
+
+
+def test_a_jacobian_on_two_threads_is_the_serial_one(tmp_path, monkeypatch):
+    """The finite-difference columns run on the worker threads give the serial Jacobian exactly
+    (the replays share one evaluator and its cache)."""
+    data = I.prepare(load_log(RL.effect_log("rail_friction", tmp_path, duration_s=3.0)), Parameters())
+    declared = I.Model(Parameters())
+    free = I.refinement_free(declared, data.dt_s)
+    monkeypatch.setattr(I, "WORKERS", 1)
+    serial = I.Linearized(I.Evaluator(data, Parameters()), declared, free, 1.0).J
+    monkeypatch.setattr(I, "WORKERS", 2)
+    threaded = I.Linearized(I.Evaluator(data, Parameters()), declared, free, 1.0).J
+    assert serial.shape[1] == len(free) and np.array_equal(serial, threaded)
