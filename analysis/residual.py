@@ -1,21 +1,12 @@
 """Residual diagnostics of a replayed log, in the manner of MATLAB's ``resid``.
 
-For every measured signal y and its prediction y_hat (same uniform time grid, sample time dt):
-
-* ``normalised_rms``: RMS(y - y_hat) / RMS(y about its mean): 0 is a perfect model, 1 is as bad
-  as predicting the mean. The error of ``pals residual`` is the average of this over the signals.
-* ``spectrum``: Welch PSD of the residual [unit^2/Hz] and the frequency of its peak (where the
-  model is most wrong: the body mode, wheel hop, a harmonic of the excitation ...).
-* ``whiteness``: normalised autocorrelation r(k) of the residual for lags 1..K with the 99 %
-  bounds +-2.576/sqrt(N) of a white sequence (two-sided normal quantile); a model that explains
-  everything but noise leaves a residual inside them. Reported: the fraction of lags outside and
-  the largest |r(k)|.
-* ``cross_correlation`` of the residual with each input and model state for lags -K..K, with the
-  same 99 % bounds (under independence of a white residual): a residual correlated with an input
-  means unexplained dynamics from that input (``resid``'s second plot). Reported: the peak |r|,
-  its lag [s] and whether it is outside the bounds.
-
-Numbers come from :func:`diagnose`; :func:`write_figures` draws them (matplotlib, Agg).
+For every measured signal y and its prediction y_hat (same uniform grid): ``normalised_rms``
+(RMS(y - y_hat) / RMS(y about its mean); ``pals residual``'s error is its mean over the
+signals), ``spectrum`` (Welch PSD of the residual and its peak frequency), ``whiteness``
+(autocorrelation for lags 1..K against the 99 % bounds +-2.576/sqrt(N) of white noise),
+``cross_correlation`` of the residual with each input and model state (same bounds), and
+``effective_samples`` (what a coloured residual is worth in independent samples). Numbers come
+from :func:`diagnose`; :func:`write_figures` draws them (matplotlib, Agg).
 """
 
 from __future__ import annotations

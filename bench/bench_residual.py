@@ -2,21 +2,9 @@
 
 Runs the real CLI, ``pals residual LOG --json`` (a whole process per log, at most 2 at once), on
 every log of the corpus (generated first where missing or stale) and prints the confusion table
-(per log: the hidden effect, the first finding and its value, the magnitude error, the error
-before -> after and its cut, spurious findings, wall and CPU time) and the summary against the
-goals of the residual workflow:
-
-* >= 90 % of the logs with an effect *right*: the effect named first (a sensor effect on the right
-  channel), its value within +-25 % of the true value, the whole-log error cut by >= 60 %, nothing spurious,
-  the error never larger after;
-* 0 findings on clean logs; the error after never larger than before on any log;
-* <= 30 s wall per 50 s, 200 Hz log.
-
-The magnitude of an effect is judged on the fitted parameter's value against its true value,
-relative: (found - true) / true (90 N of rail friction found as 87 N is -3 %; 0.0363 N*m of rotor
-friction for a true 0.03 N*m is +21 %). The departure from the declared value, relative to the
-true departure, is kept too (``departure_error``: the same 0.0363 N*m against 0.02 declared is
-+63 %), but it does not decide.
+and the summary against the goals: >= 90 % of the effect logs *right* (named first, the value
+within +-25 % of the true value, the error cut by >= 60 %, nothing spurious, never worse), 0
+findings on clean logs, <= 30 s wall per 50 s log. The rules in full: docs/residual.md.
 
     python bench/bench_residual.py [--corpus DIR] [--quick] [--jobs 2] [--only NAME,...] [--json]
 

@@ -1,23 +1,14 @@
 """A corpus of rig logs that the replay did not make, for judging ``pals residual``.
 
 Each log has one undeclared ("hidden") effect or none, every declared parameter perturbed by up
-to +-3 % (uniform, seeded), sensor noise and the CAN schema's quantization, sampled at 200 Hz as
-the rig logger does; the manifest records what is hidden, in the parameter ``pals residual``
-reports it in. Two families of truth, both differing from ``drake_systems.replay``:
-
-* **A**: the full Drake Diagram of ``pals simulate`` (``drake_systems.diagram``: the nonlinear
-  double-wishbone geometry, the drive's PI current/speed cascade, the I^2t clamp) with a
-  velocity-feedback torque controller of its own (:class:`VelocityFeedback`, not the H-inf law).
-* **B**: an independent model written from the paper's equations (:func:`family_b`): the
-  linear-equivalent quarter car with the paper's equivalents k_SD^eq, c_SD^eq and the lever
-  ratio sqrt(k_LSS^eq / k_LSS), the actuator chain of eqs. (1)-(10) (rotor losses, 40:1 gearbox
-  with power-flow efficiency eta^M, elastic LSS with the backlash state of eq. (10)), a
-  first-order current loop instead of the PI cascade, integrated with scipy's ``solve_ivp``
-  between the 200 Hz SYNC instants under the same controller law.
-
-Logs are written as candump -L (frames encoded through can_bridge/pals_rig.dbc with cantools) or
-as MCAP made from that candump by the project's convert path (``pals convert``). Results are
-cached: a log whose manifest entry (case and generator version) is unchanged is not rebuilt.
+to +-3 % (uniform, seeded), sensor noise and the CAN schema's quantization, at 200 Hz; the
+manifest records what is hidden, in the parameter ``pals residual`` reports it in. Two
+families of truth, both unlike ``drake_systems.replay``: **A**, the full Drake Diagram of
+``pals simulate`` under a velocity-feedback torque controller of its own; **B**, an independent
+linear-equivalent model from the paper's equations (:func:`family_b`, scipy ``solve_ivp``).
+Logs are candump -L (frames by ``can_bridge.frame_encode``) or MCAP converted from it; a log
+whose case and generator version are unchanged is not rebuilt. The families in full:
+docs/residual.md.
 
     python bench/residual_corpus.py --out /tmp/pals_corpus [--quick] [--jobs 2]
 """

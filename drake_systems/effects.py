@@ -1,21 +1,14 @@
 """The candidate-effect library of ``pals residual``: physical effects the declared model may miss.
 
 Each :class:`Effect` is a parametrised change of the model: plant effects set fields of
-:class:`~analysis.parameters.Parameters` (the Drake Diagram and the replay both read them;
-each default leaves the declared model unchanged), sensor effects act on one predicted output
-channel (what a sensor reports is not what the plant does: they never enter the Diagram). Every
-effect states its physical signature: what it does to the residual, which is what tells it apart
-from the others.
-
-Bounds are physical ranges (a fit outside them is not the effect; the frictions go up to
-1000 N, 0.3 g of the 320 kg body: the passive Table III figures ask for several hundred N);
-``scale`` is a typical size used to condition the least-squares problem.
-
-Sensor effects are per channel: ``sensor_delay`` expands to one candidate per measured output
-(``sensor_delay:sprung_acceleration_m_s2`` ...); their parameter names are
-``sensor.<signal>.delay_s`` / ``.gain`` / ``.offset`` (offset in the signal's SI unit). A saved
-model file keeps them under ``"sensors"``, beside the ``"parameters"`` that ``pals simulate
---model`` reads.
+:class:`~analysis.parameters.Parameters` (each default leaves the declared model unchanged),
+sensor effects act on one predicted output channel (never on the Diagram). Every effect states
+its physical signature. Bounds are physical ranges (a fit outside them is not the effect);
+``scale`` is a typical size that conditions the least-squares problem. Sensor effects are per
+channel (``sensor_delay:sprung_acceleration_m_s2``); their parameters are
+``sensor.<signal>.delay_s`` / ``.gain`` / ``.offset`` (SI), kept under ``"sensors"`` in a
+saved model. :data:`REFINEMENT`: the declared values fitted within a band before and with every
+candidate. Ranges and bands, and why: docs/residual.md.
 """
 
 from __future__ import annotations

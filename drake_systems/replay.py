@@ -1,30 +1,15 @@
 """Replay: drive the rig model with a log's own inputs, fast enough to fit parameters on it.
 
-Inputs (sampled at the log's rate, e.g. the rig's 200 Hz SYNC):
-
-* the road displacement z_r [m] from the cam encoder (linear between samples, so zdot_r is the
-  slope of each sample interval);
-* the measured q-axis current i_q [A] (linear between samples): T_em = K_e i_q, so the whole
-  electrical loop of ``drive.py`` drops out. A log with commands but no current gets i_q from
-  the torque-mode command path instead (:func:`current_from_torque_commands`).
-
-What is integrated: the rig (``rig.RigModel``: z_s, theta_LW and rates), the backlash key
-(``shaft.shaft_evaluate``: theta_b) and the motor-side mechanics of ``drive.drive_evaluate``
-(theta_LSS, omega_LSS: eq. (1)-(5) with the smoothed power-flow efficiency), 7 states, plus
-the candidate effects (``parameters.py``: suspension friction, strut damping asymmetry,
-progressive strut spring) that ``rig.py`` also carries.
-
-Why not the Drake Diagram: its SymbolicVectorSystems bake the parameter values into their
-Expressions (no numeric parameters), so every residual evaluation of a fit would rebuild the
-Diagram (measured 0.16 s) and run Drake's error-controlled integrator with the full drive
-(measured: 5 s of the torque scheme in 3.4 s; the 50 s passive sweep in tens of seconds on this
-shared machine), and ``pals residual`` needs several hundred evaluations. The same equations
-here, compiled with numba and integrated with a fixed-step RK4 (step <= 1 ms), replay 50 s of a
-200 Hz log in 33 ms of CPU (``bench/bench_residual.py``): ~100x less than one Diagram run. The equations are held against ``RigModel.evaluate`` /
-``shaft_evaluate`` / ``drive_evaluate`` (numpy) at random states in ``tests/test_residual_replay.py``,
-and the final model of a fit is checked against the Drake Diagram by the same test.
-
-Parameters enter as a float vector (:func:`parameter_vector`), so a fit never recompiles.
+Inputs on the log's sample grid (e.g. the rig's 200 Hz SYNC), linear between samples: the road
+displacement z_r [m] and the measured q-axis current i_q [A] (T_em = K_e i_q, so the electrical
+loop drops out; a log with torque commands but no current gets i_q from the drive's torque
+path, :func:`current_from_torque_commands`). Integrated: the rig (``rig.RigModel``: z_s,
+theta_LW and rates), the backlash key (``shaft.py``) and the motor-side mechanics of
+``drive.py`` (theta_LSS, omega_LSS, eqs. (1)-(5)), 7 states, with the candidate effects the
+rig carries; fixed-step RK4 in a numba kernel (step <= 1 ms). Parameters enter as a float
+vector (:func:`parameter_vector`), so a fit never recompiles. The equations are held against
+the numpy models and the Drake Diagram in ``tests/test_residual_replay.py``. Why not the
+Diagram, and the replay's cost: docs/residual.md.
 """
 
 from __future__ import annotations

@@ -1,19 +1,12 @@
 """Synthetic rig logs with an undeclared effect in them, for the ``pals residual`` tests and bench.
 
-The "truth" is the model's own equations (``drake_systems.replay``, verified against rig.py /
-shaft.py / drive.py and the Diagram in tests/test_residual_replay.py) integrated at 1 kHz input
-resolution with 4 RK4 substeps (4 kHz), with:
-
-* the effect under test switched on (plant: a Parameters field; sensor: delay/gain/offset of one
-  channel applied to what the sensor reports);
-* a nominal mismatch the fit must absorb: strut stiffness +4 %, strut damping -5 %;
-* measurement noise (white, a few quantization steps) and the schema's quantization: the CAN
-  form goes through the project's DBC encoder (``can_bridge.frame_encode``) and the candump
-  writer; the MCAP form carries the values decoded from those same frames.
-
-Inputs: a 2 Hz harmonic cam (2.75 cm peak-to-peak, as the paper's Table III case) plus a smaller
-5.3 Hz component, and a multi-sine current (what a rig engineer would inject to excite the
-actuator chain), each sampled by the log at 200 Hz.
+The "truth" is the replay's own equations (``drake_systems.replay``) at 1 kHz input resolution
+with 4 RK4 substeps, with the effect under test switched on (plant: a Parameters field; sensor:
+delay/gain/offset of one channel), a nominal mismatch the fit must absorb (strut stiffness
++4 %, strut damping -5 %), white measurement noise and the schema's quantization (the CAN form
+through ``can_bridge.frame_encode`` and the candump writer; the MCAP form carries the values
+decoded from those frames). Inputs: a 2 Hz harmonic cam (2.75 cm peak-to-peak) plus a 5.3 Hz
+component, and a multi-sine current, sampled at 200 Hz; or the 0-2.5 Hz sweep.
 """
 
 from __future__ import annotations
