@@ -7,7 +7,7 @@ import math
 
 import pytest
 
-from analysis import calibrate as C
+from drake_systems import table3_fit as C
 from analysis.parameters import Parameters
 from drake_systems.simulate import load_parameter_file
 
@@ -52,8 +52,8 @@ def test_cached_table3_model_is_computed_once(tmp_path, monkeypatch):
     assert "suspension_friction_N" in load_parameter_file(path)
 
 
-def test_table3_calibrated_without_a_file_uses_the_passive_calibration(tmp_path, monkeypatch):
-    """`pals table3 --calibrated` (no FILE) simulates the model cached_table3_model returns."""
+def test_table3_calibrated_passive_uses_the_passive_calibration(tmp_path, monkeypatch):
+    """`pals table3 --calibrated passive` simulates the model cached_table3_model returns."""
     from click.testing import CliRunner
 
     from pals_cli.main import cli
@@ -68,15 +68,15 @@ def test_table3_calibrated_without_a_file_uses_the_passive_calibration(tmp_path,
         return model, json.loads(model.read_text())["report"]
 
     monkeypatch.setattr(C, "cached_table3_model", fake)
-    res = CliRunner().invoke(cli, ["table3", "--calibrated", "--quick", "--cases", "bump:passive"],
-                             catch_exceptions=False)
+    res = CliRunner().invoke(cli, ["table3", "--calibrated", "passive", "--quick",
+                                   "--cases", "bump:passive"], catch_exceptions=False)
     assert res.exit_code == 0, res.output
     assert len(seen) == 1 and f"calibrated parameter file {model}" in res.output
     assert "rail_friction (rail_friction_N = 150)" in res.output
 
 
 # --- the actuator chain in the passive case (which effect the passive column identifies)
-#: the calibration found from the declared model (kept in step with analysis.calibrate by
+#: the calibration found from the declared model (kept in step with drake_systems.table3_fit by
 #: test_calibration_trades_strut_friction_for_the_actuator_friction)
 CALIBRATED = {"suspension_friction_N": 278.0, "hss_friction_Nm": 0.446}
 
