@@ -54,7 +54,8 @@ def _assert_same(a: Frames, b: Frames, *, ignore_flags: int = 0, atol_s: float =
     np.testing.assert_array_equal(a.arbitration_id, b.arbitration_id)
     np.testing.assert_array_equal(a.dlc, b.dlc)
     np.testing.assert_array_equal(a.data, b.data)
-    np.testing.assert_array_equal(a.flags & ~np.uint8(ignore_flags), b.flags & ~np.uint8(ignore_flags))
+    mask = ~np.uint8(ignore_flags)
+    np.testing.assert_array_equal(a.flags & mask, b.flags & mask)
     np.testing.assert_allclose(a.timestamp, b.timestamp, rtol=0, atol=atol_s)
 
 

@@ -1,10 +1,11 @@
 """The two candump parsers read every line alike, bit for bit.
 
-``can_bridge.candump.CandumpParser`` scans candump ``-L`` text either with the numba-compiled
-scanner (``can_bridge.logfiles.candump_kernel``, the default) or with numpy passes per line layout (the
-fallback without numba). Both hand the lines they do not take to the per-line parser with
-python-can's rules. On random logs of regular and odd lines (every field corrupted in turn,
-odd widths, remote/error/FD frames, CRLF, blank and junk lines), in chunks cut anywhere:
+``can_bridge.logfiles.candump.CandumpParser`` scans candump ``-L`` text either with the
+numba-compiled scanner (``can_bridge.logfiles.candump_kernel``, the default) or with numpy
+passes per line layout (the fallback without numba). Both hand the lines they do not take to
+the per-line parser with python-can's rules. On random logs of regular and odd lines (every
+field corrupted in turn, odd widths, remote/error/FD frames, CRLF, blank and junk lines), in
+chunks cut anywhere:
 
 * both engines give the same frames (timestamps compared as bits), channel, unparsed-line count
   and problem lines (with line numbers);

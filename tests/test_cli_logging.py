@@ -16,7 +16,8 @@ from repo_files import FILES
 from pals_cli.main import cli
 
 BAD_LOG = FILES / "rig_small_bad.log"  # frames of wrong length and unknown identifiers
-SHORT_LOG = FILES / "rig_small.log"  # too short for a replay: `pals residual` stops after reading it
+# too short for a replay: `pals residual` stops after reading it
+SHORT_LOG = FILES / "rig_small.log"
 
 
 def _state() -> dict:

@@ -51,8 +51,8 @@ def parse_json_schema(root: dict, root_type_name: str) -> dict[str, list[tuple]]
         for name, fs in props.items():
             where = ".".join([*key_path, name])
             if isinstance(fs.get("oneOf"), list):
-                if all(isinstance(alt.get("const"), (int, float)) and not isinstance(alt.get("const"), bool)
-                       for alt in fs["oneOf"]):
+                if all(isinstance(alt.get("const"), (int, float))
+                       and not isinstance(alt.get("const"), bool) for alt in fs["oneOf"]):
                     fields += [(alt.get("title"), "uint32", False, False) for alt in fs["oneOf"]]
                     fields.append((name, "uint32", False, False))
                     continue
@@ -68,7 +68,8 @@ def parse_json_schema(root: dict, root_type_name: str) -> dict[str, list[tuple]]
                 elif enc == "base64":
                     fields.append((name, "uint8", True, False))
                 else:
-                    raise UnsupportedSchema(f"Unsupported contentEncoding {json.dumps(enc)} in {where}")
+                    raise UnsupportedSchema(f"Unsupported contentEncoding {json.dumps(enc)} "
+                                            f"in {where}")
             elif kind in ("number", "integer"):
                 fields.append((name, "float64", False, False))
             elif kind == "object":
@@ -106,7 +107,8 @@ def parse_json_schema(root: dict, root_type_name: str) -> dict[str, list[tuple]]
 
 def parse_json_channel(message_encoding: str, schema_name: str, schema_encoding: str,
                        schema_data: bytes) -> dict[str, list[tuple]]:
-    """parseChannel for a JSON channel: jsonschema (or no) schema, a JSON object, then the parser."""
+    """parseChannel for a JSON channel: jsonschema (or no) schema, a JSON object, then the
+    parser."""
     assert message_encoding == "json"
     if schema_encoding != "jsonschema":
         raise UnsupportedSchema(f"Message encoding json with schema encoding '{schema_encoding}' "
@@ -115,7 +117,8 @@ def parse_json_channel(message_encoding: str, schema_name: str, schema_encoding:
     if schema is None:
         return {}
     if not isinstance(schema, dict):
-        raise UnsupportedSchema(f"Invalid schema, expected JSON object, got {type(schema).__name__}")
+        raise UnsupportedSchema(f"Invalid schema, expected JSON object, "
+                                f"got {type(schema).__name__}")
     return parse_json_schema(schema, schema_name)
 
 
@@ -140,8 +143,8 @@ def parse_protobuf_channel(schema_name: str, schema_encoding: str, schema_data: 
     from google.protobuf.descriptor import FieldDescriptor
 
     if schema_encoding != "protobuf":
-        raise UnsupportedSchema(f"Message encoding protobuf with schema encoding '{schema_encoding}' "
-                                f"is not supported (expected protobuf)")
+        raise UnsupportedSchema(f"Message encoding protobuf with schema encoding "
+                                f"'{schema_encoding}' is not supported (expected protobuf)")
     pool = descriptor_pool.DescriptorPool()
     for file in descriptor_pb2.FileDescriptorSet.FromString(schema_data).file:
         pool.Add(file)
@@ -180,7 +183,8 @@ def parse_protobuf_channel(schema_name: str, schema_encoding: str, schema_data: 
     return datatypes, deserialize
 
 
-def check_value(datatypes: dict, type_name: str, value: dict, where: str, binary: bool = False) -> None:
+def check_value(datatypes: dict, type_name: str, value: dict, where: str,
+                binary: bool = False) -> None:
     """Every field of a message is one its schema declares, with a value of that type (a plot
     takes numbers; a null or a string there plots nothing). ``binary``: a protobuf message."""
     fields = {f[0]: f for f in datatypes[type_name]}
@@ -199,7 +203,8 @@ def check_value(datatypes: dict, type_name: str, value: dict, where: str, binary
                 check_value(datatypes, kind, item, f"{where}.{key}", binary)
             elif kind == "float64":  # a JSON number is finite; a protobuf NaN plots as a gap
                 assert isinstance(item, (int, float)) and not isinstance(item, bool) \
-                    and (math.isfinite(item) or (binary and math.isnan(item))), f"{where}.{key} = {item!r}"
+                    and (math.isfinite(item) or (binary and math.isnan(item))), \
+                    f"{where}.{key} = {item!r}"
             elif kind == "uint32":
                 assert isinstance(item, int) and 0 <= item < 1 << 32, f"{where}.{key} = {item!r}"
             elif kind == "bool":
@@ -216,7 +221,8 @@ def test_the_port_rejects_and_accepts_what_the_typescript_tests_say():
                      ({"type": "string"}, 'Expected "type": "object"'),
                      ({"type": "object", "properties": {"x": {"type": "null"}}},
                       'Unsupported type "null" for x'),
-                     ({"type": "object", "properties": {"x": {"type": "string", "contentEncoding": "X"}}},
+                     ({"type": "object",
+                       "properties": {"x": {"type": "string", "contentEncoding": "X"}}},
                       'Unsupported contentEncoding "X"'),
                      ({"type": "object", "properties": {"x": {"type": "array", "items": {
                          "type": "string", "contentEncoding": "base64"}}}},
@@ -236,7 +242,8 @@ def test_the_port_rejects_and_accepts_what_the_typescript_tests_say():
                 ("bar", "Foo.bar", False, True)]}
     # the schema pals wrote before: Foxglove's "Unsupported type" error
     with pytest.raises(UnsupportedSchema, match=r'Unsupported type \["number","null"\] for x'):
-        parse_json_schema({"type": "object", "properties": {"x": {"type": ["number", "null"]}}}, "X")
+        parse_json_schema({"type": "object",
+                           "properties": {"x": {"type": ["number", "null"]}}}, "X")
 
 
 def test_the_protobuf_port_takes_the_pals_schemas_and_rejects_a_wrong_name():
@@ -246,10 +253,12 @@ def test_the_protobuf_port_takes_the_pals_schemas_and_rejects_a_wrong_name():
     name, data = topic_protobuf_schema(DRIVE, ["iq_A", "hss_speed_rad_s"])
     assert name == "pals.ActuatorDrive"
     datatypes, deserialize = parse_protobuf_channel(name, "protobuf", data)
-    assert datatypes == {name: [("time_s", "float64", False, False), ("iq_A", "float64", False, False),
+    assert datatypes == {name: [("time_s", "float64", False, False),
+                                ("iq_A", "float64", False, False),
                                 ("hss_speed_rad_s", "float64", False, False)]}
     # field k (1, 2, 3) of wire type 1 (64-bit): tag 8k + 1, then the little-endian double
-    assert deserialize(bytes([9]) + np.float64(0.5).tobytes() + bytes([17]) + np.float64(-2.0).tobytes()
+    assert deserialize(bytes([9]) + np.float64(0.5).tobytes()
+                       + bytes([17]) + np.float64(-2.0).tobytes()
                        + bytes([25]) + np.float64(np.nan).tobytes()) == {
         "time_s": 0.5, "iq_A": -2.0, "hss_speed_rad_s": pytest.approx(np.nan, nan_ok=True)}
     with pytest.raises(UnsupportedSchema, match="no type pals.RigBody"):
@@ -270,11 +279,13 @@ def test_the_protobuf_port_takes_the_pals_schemas_and_rejects_a_wrong_name():
             summary = make_reader(f).get_summary()
     (channel,) = summary.channels.values()
     schema = summary.schemas[channel.schema_id]
-    assert channel.topic == RAW_CAN_TOPIC and (schema.name, schema.encoding) == ("pals.can.RawFrame", "protobuf")
+    assert channel.topic == RAW_CAN_TOPIC
+    assert (schema.name, schema.encoding) == ("pals.can.RawFrame", "protobuf")
     datatypes, _ = parse_protobuf_channel(schema.name, schema.encoding, schema.data)
     assert datatypes["pals.can.RawFrame"] == [
         ("time_s", "float64", False, False), ("arbitration_id", "uint32", False, False),
-        ("dlc", "uint32", False, False), ("data", "uint8", True, False), ("is_extended", "bool", False, False),
+        ("dlc", "uint32", False, False), ("data", "uint8", True, False),
+        ("is_extended", "bool", False, False),
         ("is_error", "bool", False, False), ("is_remote", "bool", False, False),
         ("channel", "string", False, False)]
 
@@ -296,7 +307,8 @@ def files(tmp_path_factory) -> dict[str, Path]:
     d = tmp_path_factory.mktemp("foxglove")
     out = {}
     for encoding, tail in (("protobuf", ""), ("json", "-json")):
-        out.update({f"simulate{tail}": d / f"sim{tail}.mcap", f"convert{tail}": d / f"conv{tail}.mcap",
+        out.update({f"simulate{tail}": d / f"sim{tail}.mcap",
+                    f"convert{tail}": d / f"conv{tail}.mcap",
                     f"logger{tail}": d / f"bus{tail}.mcap"})
         result = CliRunner().invoke(cli, ["simulate", "--scheme", "torque", "--road", "bump",
                                           "--duration", "0.4", "--out", str(out[f"simulate{tail}"]),
@@ -466,7 +478,8 @@ def doctor(path: Path) -> list[str]:
                 else:
                     errors.append(f"Illegal record in chunk: opcode {rop:#x}")
                 i += 9 + rlen
-            if cmin is not None and (cmin, cmax) != (chunk.message_start_time, chunk.message_end_time):
+            if cmin is not None and (cmin, cmax) != (chunk.message_start_time,
+                                                     chunk.message_end_time):
                 errors.append(f"Chunk at {pos}: message times {chunk.message_start_time}.."
                               f"{chunk.message_end_time}, messages {cmin}..{cmax}")
             last_chunk = (raw, seen)
@@ -499,8 +512,9 @@ def doctor(path: Path) -> list[str]:
             errors.append(f"Chunk index points to offset {ci.chunk_start_offset}: no chunk there")
             continue
         if ((chunk.message_start_time, chunk.message_end_time, chunk.compression, len(chunk.data),
-             chunk.uncompressed_size) != (ci.message_start_time, ci.message_end_time, ci.compression,
-                                          ci.compressed_size, ci.uncompressed_size)):
+             chunk.uncompressed_size) != (ci.message_start_time, ci.message_end_time,
+                                          ci.compression, ci.compressed_size,
+                                          ci.uncompressed_size)):
             errors.append(f"Chunk at offset {ci.chunk_start_offset} differs from its chunk index")
     if len(chunk_indexes) != len(chunks):
         errors.append(f"{len(chunks)} chunks, {len(chunk_indexes)} chunk indexes")
@@ -589,7 +603,8 @@ def test_the_bus_layout_shows_the_raw_frames_and_the_simulate_layout_the_power()
     assert "/can/raw" in bus_raw
     for needed in ("sprung_acceleration_m_s2", "suspension_deflection_m", "hss_speed_rad_s", "iq_A",
                    "electromagnetic_torque_Nm"):
-        assert any(p.endswith("." + needed) for p in sim) and any(p.endswith("." + needed) for p in bus)
+        assert any(p.endswith("." + needed) for p in sim)
+        assert any(p.endswith("." + needed) for p in bus)
 
 
 @pytest.mark.parametrize("args, encoding", [([], "protobuf"), (["--encoding", "json"], "json")])
@@ -600,10 +615,12 @@ def test_pals_bridge_log_writes_the_encoding_asked(tmp_path, args, encoding):
 
     out = tmp_path / "bus.mcap"
     result = CliRunner().invoke(cli, ["bridge", "log", "--interface", "virtual", "--channel",
-                                      f"fox-{encoding}", "--duration", "0.1", "--out", str(out), *args])
+                                      f"fox-{encoding}", "--duration", "0.1", "--out", str(out),
+                                      *args])
     assert result.exit_code == 0, result.output
     with open(out, "rb") as f:
         summary = make_reader(f).get_summary()
     assert len(summary.channels) >= 5
     assert {c.message_encoding for c in summary.channels.values()} == {encoding}
-    assert {s.encoding for s in summary.schemas.values()} == {"protobuf" if encoding == "protobuf" else "jsonschema"}
+    schema_encoding = "protobuf" if encoding == "protobuf" else "jsonschema"
+    assert {s.encoding for s in summary.schemas.values()} == {schema_encoding}

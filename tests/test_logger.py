@@ -83,10 +83,13 @@ def test_rejects_counted_by_reason_and_bus_load(tmp_path):
     t = 1000.0
     frames = [
         can.Message(timestamp=t, arbitration_id=0x080, data=b"", is_extended_id=False),
-        can.Message(timestamp=t + 0.1, arbitration_id=0x123, data=b"\x00" * 8, is_extended_id=False),
-        can.Message(timestamp=t + 0.2, arbitration_id=0x181, data=b"\x00" * 3, is_extended_id=False),
+        can.Message(timestamp=t + 0.1, arbitration_id=0x123, data=b"\x00" * 8,
+                    is_extended_id=False),
+        can.Message(timestamp=t + 0.2, arbitration_id=0x181, data=b"\x00" * 3,
+                    is_extended_id=False),
         can.Message(timestamp=t + 0.3, arbitration_id=0x1ABCDE, data=b"\x00", is_extended_id=True),
-        can.Message(timestamp=t + 0.4, arbitration_id=0x201, is_remote_frame=True, is_extended_id=False),
+        can.Message(timestamp=t + 0.4, arbitration_id=0x201, is_remote_frame=True,
+                    is_extended_id=False),
         can.Message(timestamp=t + 0.5, arbitration_id=0x20000080, is_error_frame=True),
         can.Message(timestamp=t + 2.5, arbitration_id=0x080, data=b"", is_extended_id=False),
     ]

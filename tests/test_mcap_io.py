@@ -1,4 +1,5 @@
-"""MCAP writer/reader of can_bridge.logfiles: round trips, atomic writes, truncated and corrupt files."""
+"""MCAP writer/reader of can_bridge.logfiles: round trips, atomic writes, truncated and corrupt
+files."""
 
 from __future__ import annotations
 
@@ -51,7 +52,8 @@ def test_round_trip_is_bit_exact_for_every_topic_metadata_and_raw_can(tmp_path, 
     assert body[TIME].tolist() == [0.25, 0.5]
     assert body["sprung_acceleration_m_s2"].iloc[0] == 1.5
     # NaN/inf: a missing sample, read back as NaN (left out of a JSON message, NaN in protobuf).
-    assert np.isnan(body["sprung_velocity_m_s"].iloc[1]) and np.isnan(body["sprung_acceleration_m_s2"].iloc[1])
+    assert np.isnan(body["sprung_velocity_m_s"].iloc[1])
+    assert np.isnan(body["sprung_acceleration_m_s2"].iloc[1])
     assert log.metadata == {"run": {"scheme": "passive", "duration_s": "0.5"}}
     raw = log.raw_can
     assert raw["arbitration_id"].tolist() == [0x181, 0x1ABCDEF]
@@ -241,7 +243,8 @@ def test_bulk_block_writes_are_a_valid_indexed_mcap_for_the_mcap_library(tmp_pat
         w.write_block(BODY.name, t[:1000], v[:1000])
         w.write_block(DRIVE.name, t[1:2000], np.arange(1.0, 2000.0))
         w.write_block(BODY.name, t[1000:], v[1000:])
-        w.write_raw_can_block(t[:50], np.full(50, 0x182), np.zeros((50, 8), np.uint8), np.full(50, 7))
+        w.write_raw_can_block(t[:50], np.full(50, 0x182), np.zeros((50, 8), np.uint8),
+                              np.full(50, 7))
     with open(path, "rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()
@@ -273,7 +276,8 @@ def test_raw_can_can_be_counted_without_decoding(tmp_path):
     full = read_mcap_tables(path)
     lean = read_mcap_tables(path, include_raw_can=False)
     assert len(full.raw_can) == 3 and full.raw_can_count == 3
-    assert lean.raw_can is None and lean.raw_can_count == 3 and lean.raw_can_start_time_s == pytest.approx(4.5)
+    assert lean.raw_can is None and lean.raw_can_count == 3
+    assert lean.raw_can_start_time_s == pytest.approx(4.5)
     assert lean.topics[BODY.name].equals(full.topics[BODY.name])
 
 
@@ -296,7 +300,8 @@ def test_vectorized_chunk_path_equals_the_record_loop(tmp_path, monkeypatch, enc
         w.write_raw_can(0.3, 0x182, b"\x01\x02")
     calls = []
     vector_chunk = mio._vector_chunk
-    monkeypatch.setattr(mio, "_vector_chunk", lambda *a: calls.append(vector_chunk(*a)) or calls[-1])
+    monkeypatch.setattr(mio, "_vector_chunk",
+                        lambda *a: calls.append(vector_chunk(*a)) or calls[-1])
     fast = read_mcap_tables(path)
     assert len(calls) > 5 and all(c is not None for c in calls)  # every chunk took the fast path
     monkeypatch.setattr(mio, "_vector_chunk", lambda *a: None)
@@ -348,7 +353,8 @@ def test_json_non_finite_values_are_left_out_of_the_message_and_read_back_as_nan
         w.write(DRIVE.name, 0.15, [nan, 1.25])
         w.write(DRIVE.name, 0.25, {"iq_A": inf, "hss_speed_rad_s": 2.5})
     with open(path, "rb") as f:
-        payloads = [(c.topic, m.data) for _s, c, m in make_reader(f).iter_messages(log_time_order=False)]
+        payloads = [(c.topic, m.data)
+                    for _s, c, m in make_reader(f).iter_messages(log_time_order=False)]
     assert payloads == [
         (BODY.name, b'{"time_s":0.0,"sprung_position_m":1.0,"sprung_acceleration_m_s2":2.0}'),
         (BODY.name, b'{"time_s":0.1,"sprung_acceleration_m_s2":3.0}'),
@@ -469,7 +475,8 @@ def test_both_encodings_read_back_identically(tmp_path):
             written = _mixed_writes(w)
         logs[encoding] = read_mcap_tables(tmp_path / f"{encoding}.mcap")
     pb, js = logs["protobuf"], logs["json"]
-    assert pb.warnings == js.warnings == [] and pb.message_count == js.message_count == 40 + 2 + 3 + 6
+    assert pb.warnings == js.warnings == []
+    assert pb.message_count == js.message_count == 40 + 2 + 3 + 6
     assert set(pb.topics) == set(js.topics) == {BODY.name, DRIVE.name}
     for name in pb.topics:
         assert pb.topics[name].equals(js.topics[name]), name
@@ -478,17 +485,20 @@ def test_both_encodings_read_back_identically(tmp_path):
                                   np.where(np.isfinite(v), v, np.nan))  # inf: missing, as in JSON
     assert pb.raw_can.equals(js.raw_can)
     # in log-time order: the block's frames 0.2 ms after each ms, the single ones on it
-    assert pb.raw_can["data"].tolist() == [b"", b"\x01\x02\x03", bytes([8]), b"", bytes(range(16, 24)),
-                                           b"", bytes([24, 25]), bytes(range(32, 40)), b""]
+    assert pb.raw_can["data"].tolist() == [b"", b"\x01\x02\x03", bytes([8]), b"",
+                                           bytes(range(16, 24)), b"", bytes([24, 25]),
+                                           bytes(range(32, 40)), b""]
     assert pb.raw_can["dlc"].tolist() == [0, 3, 1, 4, 8, 0, 2, 8, 3]
-    assert pb.raw_can["channel"].tolist() == ["can1", "vcan0", "can1", "can0", "can1", "can0"] + ["can1"] * 3
+    assert pb.raw_can["channel"].tolist() == (["can1", "vcan0", "can1", "can0", "can1", "can0"]
+                                              + ["can1"] * 3)
     assert pb.metadata == js.metadata == {"run": {"scheme": "passive"}}
 
 
 def test_protobuf_messages_are_what_the_protobuf_library_decodes(tmp_path):
     """Every message decoded independently (mcap-protobuf-support, google.protobuf): the values
     written, NaN for non-finite ones; sizes as the wire format gives them: a tag byte and 8
-    bytes per double; a frame 22 bytes of fixed fields, then channel and data (tag, length, bytes)."""
+    bytes per double; a frame 22 bytes of fixed fields, then channel and data (tag, length,
+    bytes)."""
     from mcap.reader import make_reader
     from mcap_protobuf.decoder import DecoderFactory
 
@@ -511,7 +521,8 @@ def test_protobuf_messages_are_what_the_protobuf_library_decodes(tmp_path):
     drive = got[DRIVE.name]
     assert all(len(m.data) == 3 * 9 for m, _d in drive)
     assert [d.ListFields()[0][1] for _m, d in drive] == [0.0105, 0.0205]
-    np.testing.assert_array_equal([[d.iq_A, d.hss_speed_rad_s] for _m, d in drive], [[np.nan, 1.25], [-3.5, np.nan]])
+    np.testing.assert_array_equal([[d.iq_A, d.hss_speed_rad_s] for _m, d in drive],
+                                  [[np.nan, 1.25], [-3.5, np.nan]])
     raw = got[RAW_CAN_TOPIC]
     frames = [(d.arbitration_id, d.dlc, d.data, d.is_extended, d.is_error, d.is_remote, d.channel)
               for _m, d in raw]
@@ -549,7 +560,8 @@ def test_a_protobuf_mcap_of_another_writer_reads_field_by_field(tmp_path):
         w.start()
         sid = w.register_schema(name, "protobuf", data)
         cid = w.register_channel(BODY.name, "protobuf", sid)
-        bad = w.register_channel(DRIVE.name, "protobuf", w.register_schema("pals.Nothing", "protobuf", data))
+        bad = w.register_channel(DRIVE.name, "protobuf",
+                                 w.register_schema("pals.Nothing", "protobuf", data))
         for i, (t, *vals) in enumerate(rows):
             msg = cls(time_s=t, **dict(zip(BODY.signal_names, vals)))
             w.add_message(cid, round(t * 1e9), msg.SerializeToString(), round(t * 1e9), sequence=i)
@@ -580,21 +592,25 @@ def test_garbage_protobuf_schemas_and_messages_are_warnings_not_crashes(tmp_path
         w = Writer(f)
         w.start()
         good = w.register_channel(BODY.name, "protobuf", w.register_schema(name, "protobuf", data))
-        junk = w.register_channel(DRIVE.name, "protobuf", w.register_schema("pals.X", "protobuf", b"\xff\xff\x0a"))
+        junk = w.register_channel(DRIVE.name, "protobuf",
+                                  w.register_schema("pals.X", "protobuf", b"\xff\xff\x0a"))
         for i in range(4):
             ok = b"".join(bytes([8 * k + 9]) + np.float64(i + k).tobytes() for k in range(4))
-            w.add_message(good, i, ok if i != 2 else b"\x09\x00\x00", i)  # message 2: cut inside a double
+            # message 2: cut inside a double
+            w.add_message(good, i, ok if i != 2 else b"\x09\x00\x00", i)
             w.add_message(junk, i, b"\xff" * 7, i)
         w.finish()
     log = read_mcap_tables(path)
     assert log.topics[BODY.name][TIME].tolist() == [0.0, 1.0, 3.0]
     assert log.topics[BODY.name]["sprung_acceleration_m_s2"].tolist() == [3.0, 4.0, 6.0]
     assert any("1 undecodable protobuf messages on /rig/body" in x for x in log.warnings)
-    assert any(f"channel {DRIVE.name}: protobuf without a readable schema" in x for x in log.warnings)
+    assert any(f"channel {DRIVE.name}: protobuf without a readable schema" in x
+               for x in log.warnings)
 
 
 @pytest.mark.parametrize("encoding", ENCODINGS)
-def test_the_message_indexes_frame_the_chunks_and_a_wrong_one_is_only_a_hint(tmp_path, monkeypatch, encoding):
+def test_the_message_indexes_frame_the_chunks_and_a_wrong_one_is_only_a_hint(tmp_path, monkeypatch,
+                                                                           encoding):
     import can_bridge.logfiles.mcap_reader as mio
 
     path = tmp_path / "two.mcap"

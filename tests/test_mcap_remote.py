@@ -1,4 +1,5 @@
-"""Remote frames keep their kind through MCAP ``/can/raw`` (field ``is_remote``) and `pals convert`."""
+"""Remote frames keep their kind through MCAP ``/can/raw`` (field ``is_remote``) and
+`pals convert`."""
 
 from __future__ import annotations
 

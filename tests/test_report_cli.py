@@ -1,4 +1,5 @@
-"""`pals report`: golden JSON, hand-checked metrics, figures, and bad input (one line, no traceback).
+"""`pals report`: golden JSON, hand-checked metrics, figures, and bad input (one line, no
+traceback).
 
 The golden file ``tests/files/report_golden.json`` holds ``pals report A.mcap --baseline B.mcap
 --json`` for the synthetic logs below (paths replaced by their file names). Regenerate it after
@@ -32,7 +33,8 @@ def _run(*args):
 
 
 def _write_log(path, acc_amp, defl_amp_m, iq_amp, t_end=2.0):
-    """2 Hz harmonic response at 1 kHz: acc, deflection, and a drive whose iq leads omega by 45 deg."""
+    """2 Hz harmonic response at 1 kHz: acc, deflection, and a drive whose iq leads omega by
+    45 deg."""
     t = np.arange(0.0, t_end, 1e-3)
     ph = 2 * np.pi * 2.0 * t
     with McapLogWriter(path) as w:
@@ -88,16 +90,17 @@ def test_json_report_matches_golden_and_hand_derived_values(logs):
     assert set(entry) == {"path", "source", "window_s", "metrics", "reduction_percent"}
     assert entry["source"] == "mcap" and entry["window_s"] == [0.0, 1.999]
     m = entry["metrics"]
-    for key in ("sprung_acceleration_rms_m_s2", "suspension_deflection_rms_mm", "power_motoring_mean_W",
-                "power_generating_mean_W", "power_total_mean_W", "power_motoring_peak_W",
-                "iso2631_wk_rms_m_s2"):
+    for key in ("sprung_acceleration_rms_m_s2", "suspension_deflection_rms_mm",
+                "power_motoring_mean_W", "power_generating_mean_W", "power_total_mean_W",
+                "power_motoring_peak_W", "iso2631_wk_rms_m_s2"):
         assert key in m
     # whole periods of sines: RMS = amplitude / sqrt(2)
     assert m["sprung_acceleration_rms_m_s2"] == pytest.approx(1.4 / math.sqrt(2), rel=1e-6)
     assert m["suspension_deflection_rms_mm"] == pytest.approx(4.0 / math.sqrt(2), rel=1e-6)
     # P = K_e*iq*w + 1.5*R_s*iq^2 with iq = 2 sin(x + pi/4), w = 50 sin(x): the mean over all
     # samples is K_e*2*50*cos(pi/4)/2 + 1.5*R_s*2^2/2
-    assert m["power_total_mean_W"] == pytest.approx(K_E * 100 * math.cos(math.pi / 4) / 2 + 1.5 * R_S * 2, rel=1e-3)
+    assert m["power_total_mean_W"] == pytest.approx(
+        K_E * 100 * math.cos(math.pi / 4) / 2 + 1.5 * R_S * 2, rel=1e-3)
     # motoring when sin(x)*sin(x + pi/4) > 0: 3/4 of the period
     assert m["motoring_fraction"] == pytest.approx(0.75, abs=5e-3)  # zero crossings: neither mode
     assert m["iq_peak_A"] == pytest.approx(2.0, rel=1e-4)
@@ -114,7 +117,8 @@ def test_table_markdown_and_figures(logs, tmp_path):
     figs = tmp_path / "figs"
     result = _run(active, passive, "--window", "0.5:1.5", "--markdown", md, "--figures", figs)
     assert result.exit_code == 0, result.output
-    assert "sprung-mass acceleration RMS" in result.stdout and "active (active, harmonic)" in result.stdout
+    assert "sprung-mass acceleration RMS" in result.stdout
+    assert "active (active, harmonic)" in result.stdout
     text = md.read_text()
     assert "| sprung-mass acceleration RMS | m/s^2 |" in text and "window 0.5-1.5 s" in text
     rows = [line for line in text.splitlines() if line.startswith("| ")]
@@ -139,7 +143,10 @@ def _rig_cycle(k, t0=1797000000.0):
     cur = (500 if k % 2 else -500) & 0xFFFF       # +-500 per mille of 5.62 A = 2.81 A
     vel = 100000 & 0xFFFFFFFF                     # 1000 rpm in 0.01 rpm
     torque = (490 if k % 2 else -490) & 0xFFFF    # per mille of 2.866 N*m
-    le = lambda v, n: v.to_bytes(n, "little").hex().upper()
+
+    def le(v, n):
+        return v.to_bytes(n, "little").hex().upper()
+
     return [f"({t:.6f}) vcan0 080#",
             f"({t + 120e-6:.6f}) vcan0 181#2700{le(0, 4)}{le(torque, 2)}",
             f"({t + 250e-6:.6f}) vcan0 281#{le(vel, 4)}{le(cur, 2)}0A00",
@@ -179,7 +186,8 @@ def test_bad_inputs_one_line_each_nonzero_only_when_nothing_usable(logs, tmp_pat
     junk.write_bytes(b"\x89MCAP0\r\n" + os.urandom(64))
     unknown = tmp_path / "x.xyz"
     unknown.write_text("1 2 3\n")
-    no_rig = _candump(tmp_path / "norig.log", ["(1.000000) vcan0 123#00", "(1.001000) vcan0 456#0102"])
+    no_rig = _candump(tmp_path / "norig.log",
+                      ["(1.000000) vcan0 123#00", "(1.001000) vcan0 456#0102"])
     garbage = _candump(tmp_path / "garbage.log", ["hello", "world"])
     result = _run(missing, junk, unknown, no_rig, garbage)
     assert result.exit_code == 2
@@ -193,7 +201,8 @@ def test_bad_inputs_one_line_each_nonzero_only_when_nothing_usable(logs, tmp_pat
                          ((active, "--window", "3:1"), "--window"),
                          ((active, "--window", "50:60"), "after the log's end")):
         result = _run(*args)
-        assert result.exit_code == 2 and needle in result.stderr and "Traceback" not in result.output, args
+        assert result.exit_code == 2 and needle in result.stderr, args
+        assert "Traceback" not in result.output, args
 
 
 def test_truncated_mcap_reports_what_was_lost_and_the_rest(tmp_path):
@@ -207,10 +216,12 @@ def test_truncated_mcap_reports_what_was_lost_and_the_rest(tmp_path):
     cut.write_bytes(data[: len(data) // 2])
     result = _run(cut, "--json")
     assert result.exit_code == 0, result.output
-    assert result.stderr.startswith("warning: ") and "truncated" in result.stderr and "last complete message at t=" in result.stderr
+    assert result.stderr.startswith("warning: ") and "truncated" in result.stderr
+    assert "last complete message at t=" in result.stderr
     (entry,) = json.loads(result.stdout)["logs"]
     assert 3.0 < entry["window_s"][1] < 17.0
-    assert entry["metrics"]["sprung_acceleration_rms_m_s2"] == pytest.approx(1 / math.sqrt(2), rel=0.01)
+    assert entry["metrics"]["sprung_acceleration_rms_m_s2"] == pytest.approx(1 / math.sqrt(2),
+                                                                             rel=0.01)
 
 
 def test_shared_sample_log_report():
@@ -228,7 +239,8 @@ def test_foxglove_layout_plots_only_signals_our_mcap_files_have():
     from analysis.schema import TOPICS_BY_NAME
     from can_bridge.logfiles import RAW_CAN_TOPIC
 
-    layout = json.loads((Path(__file__).parent.parent / "docs" / "foxglove-layout.json").read_text())
+    docs = Path(__file__).parent.parent / "docs"
+    layout = json.loads((docs / "foxglove-layout.json").read_text())
     panels = layout["configById"]
 
     def leaves(node):
@@ -246,7 +258,7 @@ def test_foxglove_layout_plots_only_signals_our_mcap_files_have():
                    "electromagnetic_torque_Nm", "pmsm_power_W"):
         assert any(p.endswith("." + needed) for p in paths), needed
     # raw frames are in bus logs only: the bus-log layout shows them (tests/test_foxglove.py)
-    bus = json.loads((Path(__file__).parent.parent / "docs" / "foxglove-layout-bus.json").read_text())
+    bus = json.loads((docs / "foxglove-layout-bus.json").read_text())
     assert any(cfg.get("topicPath") == RAW_CAN_TOPIC for cfg in bus["configById"].values())
 
 
@@ -265,7 +277,8 @@ def test_an_unexpected_failure_on_one_log_is_one_line_and_the_rest_is_reported(l
     result = _run(passive, active, "--json")
     assert result.exit_code == 0, result.output
     assert result.stderr.strip() == f"error: {passive}: cannot be read (RuntimeError: decoder bug)"
-    assert [os.path.basename(e["path"]) for e in json.loads(result.stdout)["logs"]] == ["active.mcap"]
+    logs = json.loads(result.stdout)["logs"]
+    assert [os.path.basename(e["path"]) for e in logs] == ["active.mcap"]
 
 
 def test_a_fifo_is_refused_not_waited_on(tmp_path):

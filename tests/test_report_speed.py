@@ -180,8 +180,9 @@ def test_vector_parser_agrees_with_line_parser_on_every_one_character_corruption
     per-line parser (python-can's rules) accepts, with the same values."""
     from can_bridge.logfiles.candump import parse_candump_bytes, parse_line
 
-    good = [b"(1797000000.000120) can0 181#2700E8030000D2FF", b"(1797000000.000250) can0 182#0A0BFC0D0E0F10",
-            b"(1797000000.000380) can0 080#", b"(1797000000.000400) can0 12345678#00112233"]
+    good = [b"(1797000000.000120) can0 181#2700E8030000D2FF",
+            b"(1797000000.000250) can0 182#0A0BFC0D0E0F10", b"(1797000000.000380) can0 080#",
+            b"(1797000000.000400) can0 12345678#00112233"]
     pad = b"\n".join(good * 30) + b"\n"  # enough lines of each layout for the vector path
     for base in good:
         for pos in range(len(base)):
@@ -223,10 +224,12 @@ def test_layout_decodes_as_the_cantools_database():
     n = 20000
     pick = rng.integers(0, ids.size, n)
     lengths = np.array([m.length for m in db.messages], np.uint8)[pick]
-    frames = Frames(np.arange(n) * 1e-4, ids[pick], lengths, rng.integers(0, 256, (n, 8), dtype=np.uint8)
-                    * (np.arange(8)[None, :] < lengths[:, None]), np.zeros(n, np.uint8))
+    payload = (rng.integers(0, 256, (n, 8), dtype=np.uint8)
+               * (np.arange(8)[None, :] < lengths[:, None]))
+    frames = Frames(np.arange(n) * 1e-4, ids[pick], lengths, payload, np.zeros(n, np.uint8))
     a, b = decode_frames(frames, db), decode_frames(frames, load_layout())
-    assert a.counts == b.counts and a.problems == b.problems and list(a.messages) == list(b.messages)
+    assert a.counts == b.counts and a.problems == b.problems
+    assert list(a.messages) == list(b.messages)
     for name, sigs in a.messages.items():
         for sig, v in sigs.items():
             w = b.messages[name][sig]

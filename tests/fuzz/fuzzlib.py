@@ -110,7 +110,8 @@ def _simulate_mcap(chunk_bytes: int, compression: str, n_samples: int) -> bytes:
 
 
 def seeds(fmt: str) -> list[bytes]:
-    """Real files of format ``fmt`` made by the project's own writers (small: fuzzing is per byte)."""
+    """Real files of format ``fmt`` made by the project's own writers (small: fuzzing is per
+    byte)."""
     if fmt == "log":
         return [rig_text(20), rig_text(60)]
     if fmt == "mcap":
@@ -343,7 +344,8 @@ def huge_length(fmt: str, data: bytes, rng: random.Random) -> bytes:
         k = rng.randrange(len(text))
         for pat in (b" d 8 ", b" d 6 ", b" d 7 ", b" d 0 ", b" 8 ", b" 6 ", b" 7 "):
             if pat in text[k]:
-                text[k] = text[k].replace(pat, pat[:-2] + str(rng.choice([9, 15, 64, 255, 99999])).encode() + b" ", 1)
+                wrong = str(rng.choice([9, 15, 64, 255, 99999])).encode()
+                text[k] = text[k].replace(pat, pat[:-2] + wrong + b" ", 1)
                 break
         return b"\n".join(text)
     if fmt == "dbc":
@@ -390,8 +392,8 @@ def insert_garbage_line(fmt: str, data: bytes, rng: random.Random) -> bytes:
 
 
 MUTATIONS = ("truncate_boundary", "truncate_random", "bit_flip", "bit_flips", "random_bytes",
-             "wrong_length", "duplicate", "reorder", "time_backwards", "huge_length", "garbage_line",
-             "splice")
+             "wrong_length", "duplicate", "reorder", "time_backwards", "huge_length",
+             "garbage_line", "splice")
 
 
 def mutate(fmt: str, data: bytes, rng: random.Random, kind: str | None = None) -> tuple[str, bytes]:

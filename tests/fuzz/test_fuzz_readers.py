@@ -48,8 +48,10 @@ def test_seed_files_read_clean(fmt, tmp_path):
 
 
 @pytest.mark.parametrize("fmt", READER_FORMATS + ("dbc",))
-@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(kind=st.sampled_from(fl.MUTATIONS), seed=st.integers(0, 2 ** 32 - 1), which=st.integers(0, 7))
+@settings(max_examples=30, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(kind=st.sampled_from(fl.MUTATIONS), seed=st.integers(0, 2 ** 32 - 1),
+       which=st.integers(0, 7))
 def test_any_mutant_is_read_partly_or_rejected_never_a_crash(fmt, kind, seed, which, tmp_path):
     files = seeds(fmt)
     _, data = fl.mutate(fmt, files[which % len(files)], random.Random(seed), kind)
@@ -154,7 +156,8 @@ def test_reordered_and_duplicated_frames_are_named(tmp_path):
     lines = seeds("log")[0].splitlines(keepends=True)
     swapped = lines[:5] + [lines[6], lines[5]] + lines[7:]
     (tmp_path / "s.log").write_bytes(b"".join(swapped))
-    assert any("earlier than the frame before" in p for p in read_can_log(tmp_path / "s.log").problems)
+    assert any("earlier than the frame before" in p
+               for p in read_can_log(tmp_path / "s.log").problems)
     dup = lines[:5] + [lines[5]] + lines[5:]
     (tmp_path / "d.log").write_bytes(b"".join(dup))
     assert any("repeat an earlier frame" in p for p in read_can_log(tmp_path / "d.log").problems)
@@ -188,7 +191,8 @@ def test_decoder_counts_every_frame_once_whatever_the_frames(rows):
     frames = fl.records_to_frames(data)
     res = decode_frames(frames)
     c = res.counts
-    assert c["decoded"] + c["unknown_id"] + c["bad_length"] + c["non_data"] == c["total"] == len(rows)
+    assert (c["decoded"] + c["unknown_id"] + c["bad_length"] + c["non_data"] == c["total"]
+            == len(rows))
     db = load_dbc()
     expect = 0
     for i, d, f, _ in rows:
@@ -212,11 +216,12 @@ def test_one_corrupt_timestamp_digit_is_one_error_line_not_a_petabyte_grid(tmp_p
     from can_bridge.logfiles import load_log
 
     lines = seeds("log")[0].splitlines(keepends=True)
-    k = next(i for i, l in enumerate(lines) if b" 182#" in l and i > 40)
+    k = next(i for i, line in enumerate(lines) if b" 182#" in line and i > 40)
     lines[k] = lines[k].replace(b"1797000000.", b"17970000000000", 1)
     p = tmp_path / "corrupt.log"
     p.write_bytes(b"".join(lines))
-    with pytest.raises(LogFormatError, match=r"corrupt\.log: sample times span .* corrupt timestamp"):
+    with pytest.raises(LogFormatError,
+                       match=r"corrupt\.log: sample times span .* corrupt timestamp"):
         measure_log(load_log(str(p)), None)
     assert fl.classify("log", p).kind == "rejected"
 
