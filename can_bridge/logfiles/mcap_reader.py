@@ -199,6 +199,11 @@ class _Channel:
         return np.concatenate(parts) if parts else np.zeros(0, np.int64)
 
 
+#: Largest chunk [bytes] decompressed into the reused buffer (writers use 64 KiB to 1 MiB; a
+#: bogus size in a corrupt chunk must not allocate and zero-fill gigabytes up front).
+_REUSED_CHUNK_BYTES = 64 << 20
+
+
 def _decompress(compression: str, data: memoryview, size: int, contexts: dict):
     """One chunk's records; ``contexts`` keeps the zstd decompressor of one read (not shared
     between threads) and its output buffer for the next chunks.
@@ -215,6 +220,8 @@ def _decompress(compression: str, data: memoryview, size: int, contexts: dict):
             import zstandard
 
             ctx = contexts["zstd"] = zstandard.ZstdDecompressor()
+        if size > _REUSED_CHUNK_BYTES:  # an odd chunk size: its own output, as zstd sizes it
+            return ctx.decompress(data, max_output_size=size)
         buf = contexts.get("buf")
         if buf is None or len(buf) < size + 1:
             buf = contexts["buf"] = bytearray(max(size + 1, 2 * len(buf or b"")))
