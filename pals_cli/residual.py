@@ -39,9 +39,9 @@ def residual(log_path, as_json, figures, save_model, candidates, model_file, sub
     """Replay LOG (.mcap or a CAN log in the rig schema) through the model and trace its residual.
 
     The road from the cam encoder and the measured current drive the model; the declared
-    values are refined within a few %; each candidate effect is fitted and judged by two-fold
-    cross-validation over interleaved blocks of the whole log; significant ones are added
-    greedily (up to two), each only if it lowers the whole-log error. Errors are the residual
+    values are refined within a few %; every candidate effect is screened on the whole log and
+    the best are fitted and judged by two-fold cross-validation over interleaved blocks of it;
+    significant ones are added greedily (up to two), each only if it lowers the whole-log error. Errors are the residual
     RMS normalised by the measured RMS, averaged over the measured signals.
     """
     from analysis.errors import ConfigError
