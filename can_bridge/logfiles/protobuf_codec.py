@@ -248,9 +248,9 @@ class Plan:
 
         if self.fixed_size is None:
             return None
-        for j, tag in zip(self.tag_at.tolist(), self.tags.tolist()):
-            if not (np.ndarray((k,), np.uint8, buf, at + j, (step,)) == tag).all():
-                return None
+        messages = np.ndarray((k, self.fixed_size), np.uint8, buf, at, (step, 1))
+        if not (messages[:, self.tag_at] == self.tags).all():  # every tag byte in place
+            return None
         return {name: np.ndarray((k,), "<f8", buf, at + off, (step,))
                 for name, (_dt, off) in self.dtype.fields.items()}
 
