@@ -401,7 +401,8 @@ def cached_table3_model(
 #: gearbox friction; the motor's torque constant; the rotor's viscous loss (its Coulomb part
 #: T_rf is stage 1's, refitted with the passive figures at every step); copper loss (enters
 #: the figures only with the electrical reading of the power); current-loop voltage and I^2t
-#: limits (the torque scheme's 2 Hz currents reach neither, so they are expected to be flat).
+#: limits (the torque scheme's 2 Hz currents reach neither, so they are expected to be flat);
+#: the backlash gap, whose overshoots the paper blames for the torque scheme's power.
 ACTIVE_CANDIDATES: dict[str, tuple[EffectParameter, ...]] = {
     "gearbox_efficiency_per_direction": (
         EffectParameter("gearbox_efficiency", 0.5, 0.95, 0.05),
@@ -416,6 +417,9 @@ ACTIVE_CANDIDATES: dict[str, tuple[EffectParameter, ...]] = {
     "copper_loss": (EffectParameter("stator_resistance_ohm", 0.1, 5.0, 0.2),),
     "voltage_limit": (EffectParameter("dc_bus_voltage_V", 48.0, 600.0, 20.0),),
     "i2t_limit": (EffectParameter("peak_current_time_s", 0.2, 10.0, 0.5),),
+    # the LSS-rocker key's gap: the paper's 0.01 rad is the design value; a worn keyway (the
+    # gearbox is rated "with fatigue effect") opens it, up to three times; not below half
+    "backlash_gap": (EffectParameter("backlash_half_gap_rad", 0.005, 0.03, 0.001),),
 }
 #: the passive-stage effects refitted (replay only) at every step of stage 2
 PASSIVE_FREE = (
