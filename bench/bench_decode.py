@@ -136,6 +136,8 @@ def stage_ours(path: str, repeats: int = 3) -> dict:
 
 def stage_report(path: str) -> dict:
     try:
+        import analysis.report  # noqa: F401 - its imports (pandas) are start-up, not the pipeline
+        import can_bridge.logfiles.load  # noqa: F401
         from pals_cli.report import report_logs
     except ImportError as exc:
         return {"skipped": f"pals_cli.report not available ({exc})"}

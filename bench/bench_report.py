@@ -90,6 +90,8 @@ tuned = False
 if {tune!r}:
     from pals_cli.report import tune_malloc  # as the `pals report` command does
     tuned = tune_malloc()
+import analysis.report  # imported before the clock, as before report_logs loaded it lazily
+import can_bridge.logfiles.load
 from pals_cli.report import report_logs
 from analysis.log_tables import REPORT_SIGNALS
 import can_bridge.logfiles.candump
