@@ -317,3 +317,24 @@ def test_a_can_log_and_its_mcap_conversion_give_the_same_metrics(tmp_path):
             assert mcap["metrics"][key] is None, key
         else:
             assert mcap["metrics"][key] == pytest.approx(value, rel=1e-6, abs=1e-9), key
+
+
+def test_build_report_takes_loaded_logs_and_the_lines_of_those_that_failed(logs, tmp_path):
+    """The library measures what the caller loaded (can_bridge.logfiles.load_or_failure gives a
+    LoadedLog or a LoadFailure line); the report of loaded logs equals the one of their paths."""
+    from analysis.log_tables import LoadedLog, LoadFailure
+    from analysis.report import build_report
+    from can_bridge.logfiles import load_or_failure
+    from pals_cli.report import report_logs
+
+    active, passive = logs
+    missing = load_or_failure(tmp_path / "gone.mcap")
+    assert isinstance(missing, LoadFailure) and missing.message.endswith("gone.mcap: no such file")
+    loaded = [load_or_failure(active), missing]
+    assert isinstance(loaded[0], LoadedLog)
+    report = build_report(loaded, baseline=load_or_failure(passive), window=(0.5, 1.5))
+    assert [r.path for r in report.logs] == [str(active)] and report.problems == [missing.message]
+    by_path = report_logs([str(active), str(tmp_path / "gone.mcap")], baseline=str(passive),
+                          window=(0.5, 1.5))
+    assert by_path.to_json() == report.to_json() and by_path.problems == report.problems
+    assert report.logs[0].reduction_percent["sprung_acceleration_rms_m_s2"] == pytest.approx(30.0)
