@@ -60,8 +60,13 @@ from drake_systems.road import parse_road  # noqa: E402
 from drake_systems.simulate import SimulationConfig  # noqa: E402
 
 COMPARED = (
-    "sprung_acceleration_m_s2", "suspension_deflection_m", "tyre_force_N", "hss_speed_rad_s", "iq_A",
-    "rocker_torque_Nm", "backlash_angle_rad",
+    "sprung_acceleration_m_s2",
+    "suspension_deflection_m",
+    "tyre_force_N",
+    "hss_speed_rad_s",
+    "iq_A",
+    "rocker_torque_Nm",
+    "backlash_angle_rad",
 )
 #: The 0/+-1 contact flag's RMS counts samples in contact (a discontinuous functional of the run):
 #: reported, but not part of the continuous-signal accuracy figure.
@@ -74,18 +79,31 @@ def rms(x: np.ndarray) -> float:
     return float(np.sqrt(np.mean((x - np.mean(x)) ** 2)))
 
 
-def run_drake(config: SimulationConfig, accuracy: float | None = None, max_step_s: float | None = None):
-    """What ``run_simulation`` does (build, simulate, collect the logs), plus integrator statistics."""
+def run_drake(
+    config: SimulationConfig, accuracy: float | None = None, max_step_s: float | None = None
+):
+    """What ``run_simulation`` does (build, simulate, collect the logs), plus integrator
+    statistics."""
     from drake_systems import diagram as dg
     from drake_systems.simulate import SimulationResult, build_metadata
 
     params = config.parameters()
     t0 = time.perf_counter()
-    built = dg.build_diagram(params, config.road, scheme=config.scheme, duration_s=config.duration_s,
-                             log_period_s=config.log_period_s, plant_engine=config.plant_engine)
+    built = dg.build_diagram(
+        params,
+        config.road,
+        scheme=config.scheme,
+        duration_s=config.duration_s,
+        log_period_s=config.log_period_s,
+        plant_engine=config.plant_engine,
+    )
     build = time.perf_counter() - t0
     t1, c1 = time.perf_counter(), time.process_time()
-    sim = dg.make_simulator(built, accuracy=accuracy or dg.DEFAULT_ACCURACY, max_step_s=max_step_s or dg.DEFAULT_MAX_STEP_S)
+    sim = dg.make_simulator(
+        built,
+        accuracy=accuracy or dg.DEFAULT_ACCURACY,
+        max_step_s=max_step_s or dg.DEFAULT_MAX_STEP_S,
+    )
     sim.AdvanceTo(config.duration_s)
     context = sim.get_context()
     topics = {}
@@ -102,21 +120,32 @@ def run_drake(config: SimulationConfig, accuracy: float | None = None, max_step_
         "rejected_steps": integ.get_num_step_shrinkages_from_error_control(),
         "smallest_step_s": integ.get_smallest_adapted_step_size_taken(),
     }
-    result = SimulationResult(topics=topics, metadata=build_metadata(config, params), config=config,
-                              wall_time_s=wall, build_time_s=build, cpu_time_s=cpu)
+    result = SimulationResult(
+        topics=topics,
+        metadata=build_metadata(config, params),
+        config=config,
+        wall_time_s=wall,
+        build_time_s=build,
+        cpu_time_s=cpu,
+    )
     return result, stats
 
 
 def print_drake(label: str, result, stats) -> None:
     d = result.config.duration_s
     n_deriv = stats["derivative_evaluations"]
-    print(f"Drake {label}: {d:g} s of {result.config.road.label()} in {result.wall_time_s:.2f} s wall, "
-          f"{result.cpu_time_s:.2f} s CPU (build {result.build_time_s:.2f} s): "
-          f"{d / result.wall_time_s:.2f}x real time wall, {d / result.cpu_time_s:.2f}x CPU")
-    print(f"    {stats['integrator']} accuracy {stats['accuracy']:g}: {stats['steps']} steps "
-          f"({stats['rejected_steps']} rejected), {n_deriv} derivative evaluations "
-          f"({result.cpu_time_s / max(n_deriv, 1) * 1e6:.1f} us CPU each, logging included), "
-          f"smallest step {stats['smallest_step_s']:.2g} s")
+    print(
+        f"Drake {label}: {d:g} s of {result.config.road.label()} in {result.wall_time_s:.2f} s "
+        "wall, "
+        f"{result.cpu_time_s:.2f} s CPU (build {result.build_time_s:.2f} s): "
+        f"{d / result.wall_time_s:.2f}x real time wall, {d / result.cpu_time_s:.2f}x CPU"
+    )
+    print(
+        f"    {stats['integrator']} accuracy {stats['accuracy']:g}: {stats['steps']} steps "
+        f"({stats['rejected_steps']} rejected), {n_deriv} derivative evaluations "
+        f"({result.cpu_time_s / max(n_deriv, 1) * 1e6:.1f} us CPU each, logging included), "
+        f"smallest step {stats['smallest_step_s']:.2g} s"
+    )
     sys.stdout.flush()
 
 
@@ -143,8 +172,13 @@ def table3_metrics(topics, current_limit_A: float) -> dict[str, float]:
     from analysis.metrics import compute_metrics
     from analysis.schema import TIME, TOPICS_BY_NAME
 
-    frames = {name: pd.DataFrame({TIME: t, **{s: v[:, i] for i, s in enumerate(TOPICS_BY_NAME[name].signal_names)}})
-              for name, (t, v) in topics.items() if name in TOPICS_BY_NAME}
+    frames = {
+        name: pd.DataFrame(
+            {TIME: t, **{s: v[:, i] for i, s in enumerate(TOPICS_BY_NAME[name].signal_names)}}
+        )
+        for name, (t, v) in topics.items()
+        if name in TOPICS_BY_NAME
+    }
     return compute_metrics(frames, current_limit_A=current_limit_A)[0]
 
 
@@ -159,7 +193,12 @@ def reference_topics(model, sol, topic_names) -> dict[str, tuple[np.ndarray, np.
     for name in topic_names:
         names = TOPICS_BY_NAME[name].signal_names
         if all(n in evals[0] or n in command for n in names):
-            out[name] = (sol.t, np.array([[float(ev[n]) if n in ev else command[n] for n in names] for ev in evals]))
+            out[name] = (
+                sol.t,
+                np.array(
+                    [[float(ev[n]) if n in ev else command[n] for n in names] for ev in evals]
+                ),
+            )
     return out
 
 
@@ -168,14 +207,25 @@ def print_accuracy(label: str, topics, reference, current_limit_A: float) -> Non
     continuous = [r for r in rows if r[0] not in COUNTING_SIGNALS]
     worst = max(continuous, key=lambda r: r[3])
     counting = ", ".join(f"{r[0]} {r[3]:.1e}" for r in rows if r[0] in COUNTING_SIGNALS)
-    print(f"  {label}: worst RMS difference of {len(continuous)} continuous signals {worst[3]:.2e} ({worst[0]}); "
-          f"{counting or 'no counting signal'}")
+    print(
+        f"  {label}: worst RMS difference of {len(continuous)} continuous signals {worst[3]:.2e} "
+        f"({worst[0]}); "
+        f"{counting or 'no counting signal'}"
+    )
     m, m_ref = table3_metrics(topics, current_limit_A), table3_metrics(reference, current_limit_A)
-    diffs = sorted(((abs(m[k] - m_ref[k]) / abs(m_ref[k]), k) for k in m_ref
-                    if np.isfinite(m_ref[k]) and abs(m_ref[k]) > 1e-12 and np.isfinite(m[k])), reverse=True)
+    diffs = sorted(
+        (
+            (abs(m[k] - m_ref[k]) / abs(m_ref[k]), k)
+            for k in m_ref
+            if np.isfinite(m_ref[k]) and abs(m_ref[k]) > 1e-12 and np.isfinite(m[k])
+        ),
+        reverse=True,
+    )
     within = sum(1 for d, _ in diffs if d <= 5e-3)
-    print(f"    Table III metrics within 0.5 %: {within} of {len(diffs)}; largest: "
-          + ", ".join(f"{k} {d:.1e}" for d, k in diffs[:3]))
+    print(
+        f"    Table III metrics within 0.5 %: {within} of {len(diffs)}; largest: "
+        + ", ".join(f"{k} {d:.1e}" for d, k in diffs[:3])
+    )
 
 
 SUMMARY = re.compile(r"simulated in ([0-9.]+) s \(([0-9.]+)x real time, build ([0-9.]+) s\)")
@@ -186,16 +236,23 @@ def run_process(args: list[str]) -> dict[str, float]:
     summary line says (in-process simulation and build [s])."""
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-c", "import sys; from pals_cli.main import cli; sys.exit(cli())", *args],
-                          capture_output=True, text=True)
+    proc = subprocess.run(
+        [sys.executable, "-c", "import sys; from pals_cli.main import cli; sys.exit(cli())", *args],
+        capture_output=True,
+        text=True,
+    )
     wall = time.perf_counter() - t0
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if proc.returncode != 0:
         raise RuntimeError(f"pals {' '.join(args)} failed: {proc.stderr.strip()[-400:]}")
     m = SUMMARY.search(proc.stdout)
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
-    return {"wall": wall, "cpu": cpu, "sim": float(m.group(1)) if m else math.nan,
-            "build": float(m.group(3)) if m else math.nan}
+    return {
+        "wall": wall,
+        "cpu": cpu,
+        "sim": float(m.group(1)) if m else math.nan,
+        "build": float(m.group(3)) if m else math.nan,
+    }
 
 
 def run_fast(config: SimulationConfig):
@@ -209,50 +266,101 @@ def run_fast(config: SimulationConfig):
     prepared = fast_engine.prepare(params, config.scheme)
     build = time.perf_counter() - t0
     t1, c1 = time.perf_counter(), time.process_time()
-    topics, stats = fast_engine.simulate_fast(params, config.road, config.scheme, config.duration_s,
-                                              log_period_s=config.log_period_s, prepared=prepared)
+    topics, stats = fast_engine.simulate_fast(
+        params,
+        config.road,
+        config.scheme,
+        config.duration_s,
+        log_period_s=config.log_period_s,
+        prepared=prepared,
+    )
     wall, cpu = time.perf_counter() - t1, time.process_time() - c1
-    result = SimulationResult(topics=topics, metadata=build_metadata(config, params), config=config,
-                              wall_time_s=wall, build_time_s=build, cpu_time_s=cpu)
+    result = SimulationResult(
+        topics=topics,
+        metadata=build_metadata(config, params),
+        config=config,
+        wall_time_s=wall,
+        build_time_s=build,
+        cpu_time_s=cpu,
+    )
     return result, stats
 
 
-def engines_side_by_side(road_text: str, duration: float, schemes: list[str], processes: bool, tight: bool) -> list:
+def engines_side_by_side(
+    road_text: str, duration: float, schemes: list[str], processes: bool, tight: bool
+) -> list:
     """The fast engine and Drake's Simulator per scheme: whole processes and in-process runs."""
     road = parse_road(road_text)
-    print(f"Fast engine vs Drake's Simulator: {duration:g} s of {road.label()} per scheme "
-          f"(x real time = simulated s per wall / CPU s)")
+    print(
+        f"Fast engine vs Drake's Simulator: {duration:g} s of {road.label()} per scheme "
+        f"(x real time = simulated s per wall / CPU s)"
+    )
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         if processes:  # the compiled module (one per model structure) and the laws made once
             for scheme in schemes:
-                run_process(["simulate", "--scheme", scheme, "--duration", "0.01", "--out",
-                             os.path.join(tmp, "warm.mcap")])
+                run_process(
+                    [
+                        "simulate",
+                        "--scheme",
+                        scheme,
+                        "--duration",
+                        "0.01",
+                        "--out",
+                        os.path.join(tmp, "warm.mcap"),
+                    ]
+                )
         for scheme in schemes:
             row = {"scheme": scheme}
             for engine in ("drake", "fast"):
                 if processes:
                     row[f"{engine}_process"] = run_process(
-                        ["simulate", "--scheme", scheme, "--road", road_text, "--duration", str(duration),
-                         "--engine", engine, "--out", os.path.join(tmp, f"{scheme}-{engine}.mcap")])
-                config = SimulationConfig(scheme=scheme, road=road, duration_s=duration, engine=engine)
+                        [
+                            "simulate",
+                            "--scheme",
+                            scheme,
+                            "--road",
+                            road_text,
+                            "--duration",
+                            str(duration),
+                            "--engine",
+                            engine,
+                            "--out",
+                            os.path.join(tmp, f"{scheme}-{engine}.mcap"),
+                        ]
+                    )
+                config = SimulationConfig(
+                    scheme=scheme, road=road, duration_s=duration, engine=engine
+                )
                 if engine == "drake":
                     r, st = run_drake(config)
                 else:  # the best of 3 (a run is short: the machine's other load moves one)
-                    r, st = min((run_fast(config) for _ in range(3)), key=lambda rs: rs[0].cpu_time_s)
+                    r, st = min(
+                        (run_fast(config) for _ in range(3)), key=lambda rs: rs[0].cpu_time_s
+                    )
                 row[engine] = (r, st)
             rows.append(row)
             _print_engine_row(row, duration)
         _print_goals(rows, duration)
         if tight:
-            print(f"\nAgainst Drake at accuracy {TIGHT_ACCURACY:g}, steps <= {TIGHT_MAX_STEP_S:g} s:")
+            print(
+                f"\nAgainst Drake at accuracy {TIGHT_ACCURACY:g}, steps <= {TIGHT_MAX_STEP_S:g} s:"
+            )
             params = SimulationConfig().parameters()
             for row in rows:
                 config = SimulationConfig(scheme=row["scheme"], road=road, duration_s=duration)
                 ref, ref_stats = run_drake(config, TIGHT_ACCURACY, TIGHT_MAX_STEP_S)
-                print(f"  {row['scheme']} (tight run: {ref_stats['steps']} steps, {ref.cpu_time_s:.1f} s CPU)")
+                print(
+                    f"  {row['scheme']} (tight run: {ref_stats['steps']} steps, "
+                    f"{ref.cpu_time_s:.1f} s CPU)"
+                )
                 for engine in ("fast", "drake"):
-                    print_accuracy(f"  {engine}", row[engine][0].topics, ref.topics, params.current_limit_peak_A)
+                    print_accuracy(
+                        f"  {engine}",
+                        row[engine][0].topics,
+                        ref.topics,
+                        params.current_limit_peak_A,
+                    )
     print()
     return rows
 
@@ -267,11 +375,17 @@ def _print_goals(rows, duration: float) -> None:
     for row in rows:
         scheme, (rf, _) = row["scheme"], row["fast"]
         inproc = duration / rf.cpu_time_s
-        line = f"    {scheme:<9} in-process {inproc:6.1f}x (>= {IN_PROCESS_GOAL:g}x: " \
-               f"{'met' if inproc >= IN_PROCESS_GOAL else 'NOT met'})"
+        line = (
+            f"    {scheme:<9} in-process {inproc:6.1f}x (>= {IN_PROCESS_GOAL:g}x: "
+            f"{'met' if inproc >= IN_PROCESS_GOAL else 'NOT met'})"
+        )
         if "fast_process" in row:
-            whole, goal = duration / row["fast_process"]["cpu"], WHOLE_PROCESS_GOAL.get(scheme, 25.0)
-            line += f"; whole process {whole:6.1f}x (>= {goal:g}x: {'met' if whole >= goal else 'NOT met'})"
+            whole, goal = (
+                duration / row["fast_process"]["cpu"],
+                WHOLE_PROCESS_GOAL.get(scheme, 25.0),
+            )
+            verdict = "met" if whole >= goal else "NOT met"
+            line += f"; whole process {whole:6.1f}x (>= {goal:g}x: {verdict})"
         print(line)
     sys.stdout.flush()
 
@@ -284,43 +398,91 @@ def _print_engine_row(row, duration: float) -> None:
     (rd, sd), (rf, sf) = row["drake"], row["fast"]
     if "drake_process" in row:
         pd_, pf = row["drake_process"], row["fast_process"]
-        print(f"  {scheme:<9} whole process  drake {pd_['wall']:6.2f} s wall {rtf(pd_['wall']):7.1f}x, "
-              f"{pd_['cpu']:6.2f} s CPU {rtf(pd_['cpu']):7.1f}x | fast {pf['wall']:6.2f} s wall "
-              f"{rtf(pf['wall']):7.1f}x, {pf['cpu']:6.2f} s CPU {rtf(pf['cpu']):7.1f}x | fast/drake "
-              f"{pd_['wall'] / pf['wall']:5.1f}x wall, {pd_['cpu'] / pf['cpu']:5.1f}x CPU")
-    print(f"  {scheme:<9} in-process     drake {rd.wall_time_s:6.2f} s wall {rtf(rd.wall_time_s):7.1f}x, "
-          f"{rd.cpu_time_s:6.2f} s CPU {rtf(rd.cpu_time_s):7.1f}x | fast {rf.wall_time_s:6.2f} s wall "
-          f"{rtf(rf.wall_time_s):7.1f}x, {rf.cpu_time_s:6.2f} s CPU {rtf(rf.cpu_time_s):7.1f}x | fast/drake "
-          f"{rd.wall_time_s / rf.wall_time_s:5.1f}x wall, {rd.cpu_time_s / rf.cpu_time_s:5.1f}x CPU")
-    print(f"  {'':<9} steps          drake {sd['steps']} RK3 ({sd['derivative_evaluations']} derivative "
-          f"evaluations) | fast {int(sf['steps'])} DP5(4) ({int(sf['derivative_evaluations'])}); "
-          f"load/build: drake {rd.build_time_s:.2f} s, fast {rf.build_time_s:.2f} s")
+        print(
+            f"  {scheme:<9} whole process  drake {pd_['wall']:6.2f} s wall "
+            f"{rtf(pd_['wall']):7.1f}x, "
+            f"{pd_['cpu']:6.2f} s CPU {rtf(pd_['cpu']):7.1f}x | fast {pf['wall']:6.2f} s wall "
+            f"{rtf(pf['wall']):7.1f}x, {pf['cpu']:6.2f} s CPU {rtf(pf['cpu']):7.1f}x | fast/drake "
+            f"{pd_['wall'] / pf['wall']:5.1f}x wall, {pd_['cpu'] / pf['cpu']:5.1f}x CPU"
+        )
+    print(
+        f"  {scheme:<9} in-process     drake {rd.wall_time_s:6.2f} s wall "
+        f"{rtf(rd.wall_time_s):7.1f}x, "
+        f"{rd.cpu_time_s:6.2f} s CPU {rtf(rd.cpu_time_s):7.1f}x | fast {rf.wall_time_s:6.2f} s "
+        "wall "
+        f"{rtf(rf.wall_time_s):7.1f}x, {rf.cpu_time_s:6.2f} s CPU {rtf(rf.cpu_time_s):7.1f}x | "
+        "fast/drake "
+        f"{rd.wall_time_s / rf.wall_time_s:5.1f}x wall, {rd.cpu_time_s / rf.cpu_time_s:5.1f}x CPU"
+    )
+    print(
+        f"  {'':<9} steps          drake {sd['steps']} RK3 ({sd['derivative_evaluations']} "
+        "derivative "
+        f"evaluations) | fast {int(sf['steps'])} DP5(4) ({int(sf['derivative_evaluations'])}); "
+        f"load/build: drake {rd.build_time_s:.2f} s, fast {rf.build_time_s:.2f} s"
+    )
     sys.stdout.flush()
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--duration", type=float, default=50.0, help="simulated time [s] (default 50: the whole sweep)")
+    ap.add_argument(
+        "--duration",
+        type=float,
+        default=50.0,
+        help="simulated time [s] (default 50: the whole sweep)",
+    )
     ap.add_argument("--road", default="sweep")
     ap.add_argument("--method", default="RK45", help="solve_ivp method (RK45, LSODA, Radau, ...)")
-    ap.add_argument("--rtol", type=float, default=DEFAULT_RTOL,
-                    help="solve_ivp rtol (default: the fast engine's, matched accuracy)")
-    ap.add_argument("--atol", type=float, default=DEFAULT_ATOL, help="solve_ivp atol (default: the fast engine's)")
-    ap.add_argument("--schemes", default="passive,torque,position",
-                    help="schemes to time in Drake (passive is always run; it is the one raced against solve_ivp)")
-    ap.add_argument("--scheme-duration", type=float, default=10.0, help="simulated time [s] of the torque/position runs")
-    ap.add_argument("--tight", action="store_true",
-                    help=f"also run Drake at accuracy {TIGHT_ACCURACY:g} and compare both solvers with it")
-    ap.add_argument("--engines", default="symbolic,numba",
-                    help="plant engines to time on the passive run (first: used for --tight and the schemes)")
-    ap.add_argument("--no-processes", action="store_true",
-                    help="time the fast engine and Drake in this process only (no whole pals processes)")
-    ap.add_argument("--only-engines", action="store_true",
-                    help="only the fast engine vs Drake table (no plant engines, solve_ivp or scheme runs)")
+    ap.add_argument(
+        "--rtol",
+        type=float,
+        default=DEFAULT_RTOL,
+        help="solve_ivp rtol (default: the fast engine's, matched accuracy)",
+    )
+    ap.add_argument(
+        "--atol",
+        type=float,
+        default=DEFAULT_ATOL,
+        help="solve_ivp atol (default: the fast engine's)",
+    )
+    ap.add_argument(
+        "--schemes",
+        default="passive,torque,position",
+        help="schemes to time in Drake (passive is always run; it is the one raced against "
+        "solve_ivp)",
+    )
+    ap.add_argument(
+        "--scheme-duration",
+        type=float,
+        default=10.0,
+        help="simulated time [s] of the torque/position runs",
+    )
+    ap.add_argument(
+        "--tight",
+        action="store_true",
+        help=f"also run Drake at accuracy {TIGHT_ACCURACY:g} and compare both solvers with it",
+    )
+    ap.add_argument(
+        "--engines",
+        default="symbolic,numba",
+        help="plant engines to time on the passive run (first: used for --tight and the schemes)",
+    )
+    ap.add_argument(
+        "--no-processes",
+        action="store_true",
+        help="time the fast engine and Drake in this process only (no whole pals processes)",
+    )
+    ap.add_argument(
+        "--only-engines",
+        action="store_true",
+        help="only the fast engine vs Drake table (no plant engines, solve_ivp or scheme runs)",
+    )
     args = ap.parse_args(argv)
     engines = [e for e in args.engines.split(",") if e]
     all_schemes = ["passive"] + [s for s in args.schemes.split(",") if s and s != "passive"]
-    side = engines_side_by_side(args.road, args.duration, all_schemes, not args.no_processes, args.tight)
+    side = engines_side_by_side(
+        args.road, args.duration, all_schemes, not args.no_processes, args.tight
+    )
     if args.only_engines:
         return 0
 
@@ -338,19 +500,25 @@ def main(argv=None) -> int:
         runs[engine] = (r, st)
     params = config.parameters()
     result, stats = runs[engines[0]]
-    drake_rtf, drake_cpu_rtf = args.duration / result.wall_time_s, args.duration / result.cpu_time_s
+    drake_rtf = args.duration / result.wall_time_s
 
     model = ReferenceModel(params, config.road, args.duration)
     t_log = np.round(np.arange(0.0, args.duration + 1e-9, config.log_period_s), 9)
     t0, c0 = time.perf_counter(), time.process_time()
-    sol = solve(model, args.duration, t_eval=t_log, method=args.method, rtol=args.rtol, atol=args.atol)
+    sol = solve(
+        model, args.duration, t_eval=t_log, method=args.method, rtol=args.rtol, atol=args.atol
+    )
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     if sol.status != 0:
         print(f"solve_ivp failed: {sol.message}")
         return 1
     scipy_rtf, scipy_cpu_rtf = args.duration / wall, args.duration / cpu
-    print(f"solve_ivp: {args.method} rtol {args.rtol:g} atol {args.atol:g}, {sol.nfev} right-hand-side evaluations in {wall:.2f} s wall, "
-          f"{cpu:.2f} s CPU: {scipy_rtf:.2f}x real time ({cpu / max(sol.nfev, 1) * 1e6:.1f} us CPU each)")
+    print(
+        f"solve_ivp: {args.method} rtol {args.rtol:g} atol {args.atol:g}, {sol.nfev} "
+        f"right-hand-side evaluations in {wall:.2f} s wall, "
+        f"{cpu:.2f} s CPU: {scipy_rtf:.2f}x real time ({cpu / max(sol.nfev, 1) * 1e6:.1f} us CPU "
+        "each)"
+    )
 
     ref = model.signals(sol.t, sol.y.T, COMPARED)
     worst_of = {}
@@ -370,54 +538,92 @@ def main(argv=None) -> int:
             for name in COMPARED:
                 a, b = rms(result.signal(name)[1]), rms(runs[engine][0].signal(name)[1])
                 d = rms(result.signal(name)[1] - runs[engine][0].signal(name)[1])
-                print(f"  {engine}: {name:<28} RMS rel. diff {abs(a - b) / max(abs(a), 1e-300):.2e}, "
-                      f"RMS of the difference / RMS {d / max(a, 1e-300):.2e}")
+                print(
+                    f"  {engine}: {name:<28} RMS rel. diff {abs(a - b) / max(abs(a), 1e-300):.2e}, "
+                    f"RMS of the difference / RMS {d / max(a, 1e-300):.2e}"
+                )
     worst = worst_of[engines[0]]
 
     if args.tight:
         tight, tight_stats = run_drake(config, TIGHT_ACCURACY, TIGHT_MAX_STEP_S)
-        print(f"\nAgainst Drake at accuracy {TIGHT_ACCURACY:g}, steps <= {TIGHT_MAX_STEP_S:g} s "
-              f"({tight_stats['steps']} steps, {tight.cpu_time_s:.1f} s CPU):")
-        print_accuracy(f"Drake {stats['integrator']} {stats['accuracy']:g}", result.topics, tight.topics,
-                       params.current_limit_peak_A)
+        print(
+            f"\nAgainst Drake at accuracy {TIGHT_ACCURACY:g}, steps <= {TIGHT_MAX_STEP_S:g} s "
+            f"({tight_stats['steps']} steps, {tight.cpu_time_s:.1f} s CPU):"
+        )
+        print_accuracy(
+            f"Drake {stats['integrator']} {stats['accuracy']:g}",
+            result.topics,
+            tight.topics,
+            params.current_limit_peak_A,
+        )
         scipy_topics = reference_topics(model, sol, list(tight.topics))
-        print_accuracy(f"solve_ivp {args.method} rtol {args.rtol:g} ({', '.join(scipy_topics)})", scipy_topics,
-                       {k: tight.topics[k] for k in scipy_topics}, params.current_limit_peak_A)
+        print_accuracy(
+            f"solve_ivp {args.method} rtol {args.rtol:g} ({', '.join(scipy_topics)})",
+            scipy_topics,
+            {k: tight.topics[k] for k in scipy_topics},
+            params.current_limit_peak_A,
+        )
 
     schemes = [s for s in args.schemes.split(",") if s and s != "passive"]
     scheme_rtf = {}
     if schemes:
         print()
     for scheme in schemes:
-        r, st = run_drake(SimulationConfig(scheme=scheme, road=road, duration_s=args.scheme_duration))
+        r, st = run_drake(
+            SimulationConfig(scheme=scheme, road=road, duration_s=args.scheme_duration)
+        )
         print_drake(scheme, r, st)
-        scheme_rtf[scheme] = (args.scheme_duration / r.wall_time_s, args.scheme_duration / r.cpu_time_s)
+        scheme_rtf[scheme] = (
+            args.scheme_duration / r.wall_time_s,
+            args.scheme_duration / r.cpu_time_s,
+        )
 
-    ratio, cpu_ratio = drake_rtf / scipy_rtf, drake_cpu_rtf / scipy_cpu_rtf
-    print("\n                              wall clock   CPU time (other load on the machine excluded)")
+    ratio = drake_rtf / scipy_rtf
+    print(
+        "\n                              wall clock   CPU time (other load on the machine excluded)"
+    )
     for engine, (r, _) in runs.items():
         w, c = args.duration / r.wall_time_s, args.duration / r.cpu_time_s
-        print(f"Drake real-time factor      {w:8.2f}x   {c:8.2f}x   (passive, {engine} plant, full fidelity; "
-              f"target >= 20x: {'met' if c >= 20 else 'NOT met'})")
+        print(
+            f"Drake real-time factor      {w:8.2f}x   {c:8.2f}x   (passive, {engine} plant, full "
+            "fidelity; "
+            f"target >= 20x: {'met' if c >= 20 else 'NOT met'})"
+        )
     for scheme, (w, c) in scheme_rtf.items():
         print(f"  {scheme:<25} {w:8.2f}x   {c:8.2f}x   ({args.scheme_duration:g} s)")
     print(f"solve_ivp real-time factor  {scipy_rtf:8.2f}x   {scipy_cpu_rtf:8.2f}x")
     for engine, (r, _) in runs.items():
-        w, c = (args.duration / r.wall_time_s) / scipy_rtf, (args.duration / r.cpu_time_s) / scipy_cpu_rtf
-        print(f"Drake / solve_ivp           {w:8.2f}x   {c:8.2f}x   ({engine} plant; target >= 5x: "
-              f"{'met' if c >= 5 else 'NOT met'})")
+        w, c = (
+            (args.duration / r.wall_time_s) / scipy_rtf,
+            (args.duration / r.cpu_time_s) / scipy_cpu_rtf,
+        )
+        print(
+            f"Drake / solve_ivp           {w:8.2f}x   {c:8.2f}x   ({engine} plant; target >= 5x: "
+            f"{'met' if c >= 5 else 'NOT met'})"
+        )
     fast_passive = side[0]["fast"][0]
     w, c = args.duration / fast_passive.wall_time_s, args.duration / fast_passive.cpu_time_s
     print(f"fast engine real-time factor{w:8.2f}x   {c:8.2f}x   (passive, in-process)")
-    print(f"fast engine / solve_ivp     {w / scipy_rtf:8.2f}x   {c / scipy_cpu_rtf:8.2f}x   (target >= 20x: "
-          f"{'met' if c / scipy_cpu_rtf >= 20 else 'NOT met'})")
+    print(
+        f"fast engine / solve_ivp     {w / scipy_rtf:8.2f}x   {c / scipy_cpu_rtf:8.2f}x   (target "
+        ">= 20x: "
+        f"{'met' if c / scipy_cpu_rtf >= 20 else 'NOT met'})"
+    )
     for engine, (r, _) in runs.items():
-        print(f"fast engine / Drake         {r.wall_time_s / fast_passive.wall_time_s:8.2f}x   "
-              f"{r.cpu_time_s / fast_passive.cpu_time_s:8.2f}x   (passive, Drake with the {engine} plant)")
+        print(
+            f"fast engine / Drake         {r.wall_time_s / fast_passive.wall_time_s:8.2f}x   "
+            f"{r.cpu_time_s / fast_passive.cpu_time_s:8.2f}x   (passive, Drake with the {engine} "
+            "plant)"
+        )
     for engine in engines:
-        print(f"largest RMS relative difference Drake ({engine}) vs solve_ivp {worst_of[engine]:.2e}")
-    fast_rms = [abs(rms(fast_passive.signal(n)[1]) - rms(ref[:, i])) / max(rms(ref[:, i]), 1e-300)
-                for i, n in enumerate(COMPARED) if rms(ref[:, i]) > 1e-12]
+        print(
+            f"largest RMS relative difference Drake ({engine}) vs solve_ivp {worst_of[engine]:.2e}"
+        )
+    fast_rms = [
+        abs(rms(fast_passive.signal(n)[1]) - rms(ref[:, i])) / max(rms(ref[:, i]), 1e-300)
+        for i, n in enumerate(COMPARED)
+        if rms(ref[:, i]) > 1e-12
+    ]
     print(f"largest RMS relative difference fast engine vs solve_ivp {max(fast_rms):.2e}")
     return 0 if math.isfinite(ratio) else 1
 

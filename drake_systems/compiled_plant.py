@@ -34,9 +34,21 @@ PLANT_ENGINES = ("symbolic", "numba")
 
 _K = sym.ExpressionKind
 _F = sym.FormulaKind
-_UNARY = {_K.Abs: "abs", _K.Tanh: "math.tanh", _K.Sin: "math.sin", _K.Cos: "math.cos", _K.Sqrt: "math.sqrt",
-          _K.Exp: "math.exp", _K.Log: "math.log", _K.Tan: "math.tan", _K.Sinh: "math.sinh",
-          _K.Cosh: "math.cosh", _K.Asin: "math.asin", _K.Acos: "math.acos", _K.Atan: "math.atan"}
+_UNARY = {
+    _K.Abs: "abs",
+    _K.Tanh: "math.tanh",
+    _K.Sin: "math.sin",
+    _K.Cos: "math.cos",
+    _K.Sqrt: "math.sqrt",
+    _K.Exp: "math.exp",
+    _K.Log: "math.log",
+    _K.Tan: "math.tan",
+    _K.Sinh: "math.sinh",
+    _K.Cosh: "math.cosh",
+    _K.Asin: "math.asin",
+    _K.Acos: "math.acos",
+    _K.Atan: "math.atan",
+}
 _RELATIONS = {_F.Eq: "==", _F.Neq: "!=", _F.Gt: ">", _F.Geq: ">=", _F.Lt: "<", _F.Leq: "<="}
 
 
@@ -79,7 +91,9 @@ class _Translator:
         if kind == _K.Var:
             (var,) = e.GetVariables()
             if var.get_id() not in self.names:
-                raise UnsupportedExpression(f"variable {var.get_name()!r} is not a state or input of the plant")
+                raise UnsupportedExpression(
+                    f"variable {var.get_name()!r} is not a state or input of the plant"
+                )
             return self.names[var.get_id()]
         if self._parameter_only(e):
             return self.hoist.expr(e)
@@ -93,7 +107,9 @@ class _Translator:
             fixed = [a for a in terms if self._parameter_only(a)]
             if fixed:  # c0 + the parameter-only terms: one value of derive()
                 terms = [a for a in terms if not self._parameter_only(a)]
-                parts = [self.hoist.expr(sum(fixed, sym.Expression(c0)))] + [self.expr(a) for a in terms]
+                parts = [self.hoist.expr(sum(fixed, sym.Expression(c0)))] + [
+                    self.expr(a) for a in terms
+                ]
             else:
                 parts = ([repr(c0)] if c0 != 0.0 else []) + [self.expr(a) for a in terms]
             code = " + ".join(parts)
@@ -138,8 +154,10 @@ class _Translator:
             # the branch not taken inf/nan (as in C++), not an exception, and the choice discards it
             code = f"{self.expr(then)} if {c} else {self.expr(other)}"
         else:
-            raise UnsupportedExpression(f"expression kind {kind} is not supported by the numba plant "
-                                        f"translator (in {key[:120]})")
+            raise UnsupportedExpression(
+                f"expression kind {kind} is not supported by the numba plant "
+                f"translator (in {key[:120]})"
+            )
         return self._emit(key, code)
 
     def formula(self, f) -> str:
@@ -156,7 +174,9 @@ class _Translator:
             return "True"
         if kind == _F.False_:
             return "False"
-        raise UnsupportedExpression(f"formula kind {kind} is not supported by the numba plant translator")
+        raise UnsupportedExpression(
+            f"formula kind {kind} is not supported by the numba plant translator"
+        )
 
 
 class Hoisted:
@@ -197,11 +217,15 @@ class Hoisted:
     def source(self) -> str:
         """``derive(q)``, plain Python (once a parameter set: compiling it would cost more);
         q a float64 numpy array, so a division by zero is inf as in the compiled code."""
-        return ("\n\ndef derive(q):\n" + "\n".join(self._tr.lines or ["    pass"]) + "\n")
+        return "\n\ndef derive(q):\n" + "\n".join(self._tr.lines or ["    pass"]) + "\n"
 
 
-def translate(exprs: Sequence, variables: Sequence[tuple[object, str]], targets: Sequence[str],
-              hoist: Hoisted | None = None) -> list[str]:
+def translate(
+    exprs: Sequence,
+    variables: Sequence[tuple[object, str]],
+    targets: Sequence[str],
+    hoist: Hoisted | None = None,
+) -> list[str]:
     """Statements assigning ``targets[i] = exprs[i]``; ``variables``: (Variable, Python name);
     ``hoist``: parameter Variables and where their parameter-only values go."""
     tr = _Translator({v.get_id(): name for v, name in variables}, hoist)
@@ -211,8 +235,9 @@ def translate(exprs: Sequence, variables: Sequence[tuple[object, str]], targets:
     return tr.lines + [f"    {t} = {v}" for t, v in zip(targets, values)]
 
 
-def affine_lines(d: np.ndarray, y0: np.ndarray, inputs: Sequence[str], targets: Sequence[str],
-                 entry=None) -> list[str]:
+def affine_lines(
+    d: np.ndarray, y0: np.ndarray, inputs: Sequence[str], targets: Sequence[str], entry=None
+) -> list[str]:
     """targets = D @ inputs + y0, nonzero entries of D only (an AffineSystem's matrices). The
     numbers are written out, or with ``entry(i, j)`` / ``entry(i, None)`` (Python names of
     D[i, j] / y0[i], e.g. elements of a parameter vector) read at run time."""
@@ -233,7 +258,12 @@ def plant_source(params: Parameters, command: Sequence[float] | None = None) -> 
 
     layout: "n_state", "n_output", "n_road", "n_command" (0 with a constant command).
     """
-    from drake_systems.dynamics import DRIVE_COMMAND_NAMES, ROAD_NAMES, make_plant_systems, plant_expressions
+    from drake_systems.dynamics import (
+        DRIVE_COMMAND_NAMES,
+        ROAD_NAMES,
+        make_plant_systems,
+        plant_expressions,
+    )
 
     x, u, dynamics, output = plant_expressions(params, command)
     _, kinematics = make_plant_systems(params, command)  # the very matrices the Diagram uses
@@ -246,21 +276,29 @@ def plant_source(params: Parameters, command: Sequence[float] | None = None) -> 
     output_body = "\n".join(lines)
     # kinematics input [output, road, command] (command only when it is not compiled in; the
     # AffineSystem's command columns exist in both cases)
-    kin_in = out_names + [f"road[{i}]" for i in range(len(ROAD_NAMES))] + [f"command[{i}]" for i in range(len(DRIVE_COMMAND_NAMES))]
+    kin_in = (
+        out_names
+        + [f"road[{i}]" for i in range(len(ROAD_NAMES))]
+        + [f"command[{i}]" for i in range(len(DRIVE_COMMAND_NAMES))]
+    )
     if command is not None:
-        assert not np.any(d[:, n_out + len(ROAD_NAMES):]), "a constant command must not feed the kinematics"
+        assert not np.any(d[:, n_out + len(ROAD_NAMES) :]), (
+            "a constant command must not feed the kinematics"
+        )
     unames = [f"u{i}" for i in range(len(u))]
     lines += affine_lines(d, y0, kin_in, unames)
-    lines += translate(dynamics, list(zip(x, xnames)) + list(zip(u, unames)), [f"xdot[{i}]" for i in range(n_x)])
+    lines += translate(
+        dynamics, list(zip(x, xnames)) + list(zip(u, unames)), [f"xdot[{i}]" for i in range(n_x)]
+    )
     body = "\n".join(lines)
     src = (
         '"""Generated by drake_systems.compiled_plant (do not edit): the pals plant derivatives\n'
         'and output [state, powers] with the kinematics AffineSystem folded in."""\n'
         "import math\n\nimport numba\n\n\n"
-        "@numba.njit(cache=True, fastmath=False, error_model=\"numpy\")\n"
+        '@numba.njit(cache=True, fastmath=False, error_model="numpy")\n'
         "def plant(x, road, command, xdot, y):\n"
         f"{body}\n\n\n"
-        "@numba.njit(cache=True, fastmath=False, error_model=\"numpy\")\n"
+        '@numba.njit(cache=True, fastmath=False, error_model="numpy")\n'
         "def output(x, y):\n"
         f"{output_body}\n"
     )
@@ -300,8 +338,13 @@ def compiled_plant(params: Parameters, command: tuple[float, ...] | None = None)
     n_x, n_out = layout["n_state"], layout["n_output"]
     # (C-contiguous float64 vectors: what CopyToVector and InputPort.Eval return)
     module.output(np.zeros(n_x), np.zeros(n_out))
-    module.plant(np.zeros(n_x), np.zeros(layout["n_road"]), np.zeros(max(layout["n_command"], 1)),
-                 np.zeros(n_x), np.zeros(n_out))
+    module.plant(
+        np.zeros(n_x),
+        np.zeros(layout["n_road"]),
+        np.zeros(max(layout["n_command"], 1)),
+        np.zeros(n_x),
+        np.zeros(n_out),
+    )
     log.debug("compiled plant %s", module.__file__)
     return module, layout
 
@@ -316,7 +359,9 @@ def make_compiled_plant(params: Parameters, command: Sequence[float] | None = No
     """
     from pydrake.systems.framework import BasicVector, LeafSystem
 
-    module, layout = compiled_plant(params, None if command is None else tuple(float(c) for c in command))
+    module, layout = compiled_plant(
+        params, None if command is None else tuple(float(c) for c in command)
+    )
     n_x, n_out, n_cmd = layout["n_state"], layout["n_output"], layout["n_command"]
     fn, output_fn = entry_point(module.plant), entry_point(module.output)
 
@@ -330,18 +375,29 @@ def make_compiled_plant(params: Parameters, command: Sequence[float] | None = No
             self._cmd_eval = self._cmd.Eval if self._cmd is not None else None
             # scratch arrays per system (Drake calls a system's callbacks one at a time)
             self._no_cmd, self._xdot, self._y = np.zeros(1), np.zeros(n_x), np.zeros(n_out)
-            self.DeclareVectorOutputPort("y0", BasicVector(n_out), self._calc_output,
-                                         prerequisites_of_calc={self.xc_ticket()})
+            self.DeclareVectorOutputPort(
+                "y0",
+                BasicVector(n_out),
+                self._calc_output,
+                prerequisites_of_calc={self.xc_ticket()},
+            )
 
         def DoCalcTimeDerivatives(self, context, derivatives):  # noqa: N802 (Drake's name)
             cmd = self._cmd_eval(context) if self._cmd_eval is not None else self._no_cmd
-            fn(context.get_continuous_state_vector().CopyToVector(), self._road_eval(context), cmd,
-               self._xdot, self._y)
+            fn(
+                context.get_continuous_state_vector().CopyToVector(),
+                self._road_eval(context),
+                cmd,
+                self._xdot,
+                self._y,
+            )
             derivatives.SetFromVector(self._xdot)
 
         def _calc_output(self, context, output):
             y = self._y
-            output_fn(context.get_continuous_state_vector().CopyToVector(), y)  # state only: no feedthrough
+            output_fn(
+                context.get_continuous_state_vector().CopyToVector(), y
+            )  # state only: no feedthrough
             output.SetFromVector(y)
 
     system = CompiledPlant()

@@ -13,7 +13,6 @@ module (the CAN bridge's drive node), tested against the Drake RigStepper at tig
 
 from __future__ import annotations
 
-import functools
 import logging
 
 import numpy as np
@@ -66,7 +65,8 @@ def road_eval(t, dt, z, zd, r):
     z1 = z[k + 1]
     m0 = zd[k] * dt
     m1 = zd[k + 1] * dt
-    r[0] = (2.0 * s3 - 3.0 * s2 + 1.0) * z0 + (s3 - 2.0 * s2 + s) * m0 + (3.0 * s2 - 2.0 * s3) * z1 + (s3 - s2) * m1
+    r[0] = ((2.0 * s3 - 3.0 * s2 + 1.0) * z0 + (s3 - 2.0 * s2 + s) * m0 + (3.0 * s2 - 2.0 * s3) * z1
+            + (s3 - s2) * m1)
     r[1] = ((6.0 * s2 - 6.0 * s) * z0 + (3.0 * s2 - 4.0 * s + 1.0) * m0 + (6.0 * s - 6.0 * s2) * z1
             + (3.0 * s2 - 2.0 * s) * m1) / dt
 
@@ -83,17 +83,20 @@ DP_A = np.array([
     [9017.0 / 3168.0, -355.0 / 33.0, 46732.0 / 5247.0, 49.0 / 176.0, -5103.0 / 18656.0, 0.0],
     [35.0 / 384.0, 0.0, 500.0 / 1113.0, 125.0 / 192.0, -2187.0 / 6784.0, 11.0 / 84.0],
 ])
-DP_E = np.array([71.0 / 57600.0, 0.0, -71.0 / 16695.0, 71.0 / 1920.0, -17253.0 / 339200.0, 22.0 / 525.0,
+DP_E = np.array([71.0 / 57600.0, 0.0, -71.0 / 16695.0, 71.0 / 1920.0, -17253.0 / 339200.0,
+                 22.0 / 525.0,
                  -1.0 / 40.0])
 
 
 @numba.njit(cache=True, fastmath=False, error_model="numpy")
-def advance(x, t, t_end, command, slope, q, road_dt, road_z, road_zd, h, rtol, atol, h_max, k, xs, y, r,
+def advance(x, t, t_end, command, slope, q, road_dt, road_z, road_zd, h, rtol, atol, h_max, k, xs,
+            y, r,
             c, stats):
     """Dormand-Prince 5(4) from t to t_end; x is updated in place.
 
     The command is held, except its target LSS angle command[2], which ramps at ``slope``
-    [rad/s] from its value at t (CSP interpolation; 0: held). q: the parameter vector. k: (7, n) stage derivatives, xs:
+    [rad/s] from its value at t (CSP interpolation; 0: held). q: the parameter vector. k: (7, n)
+    stage derivatives, xs:
     (n,) stage state (at the end of a step: the 5th-order solution), y: plant output scratch, r:
     road (2,), c: (3,) command of a stage, stats: [steps, rejected steps, derivative
     evaluations] (accumulated). Returns the step size to start the next call with, or -1.0 when
@@ -171,7 +174,11 @@ def symbolic_plant(view, with_kinematics: bool = False):
     import pydrake.symbolic as sym
 
     from drake_systems.dynamics import (
-        DRIVE_COMMAND_NAMES, PLANT_STATE_NAMES, ROAD_NAMES, plant_coefficient_names, plant_model,
+        DRIVE_COMMAND_NAMES,
+        PLANT_STATE_NAMES,
+        ROAD_NAMES,
+        plant_coefficient_names,
+        plant_model,
         plant_system_input_names,
     )
     from drake_systems.rig import KINEMATICS_OUTPUTS
@@ -183,13 +190,17 @@ def symbolic_plant(view, with_kinematics: bool = False):
     u = [sym.Variable(n) for n in names]
     v = dict(zip(names, u))
     coef = {n: v[n] for n in plant_coefficient_names(view)}
-    kin = [v[n] for n in KINEMATICS_OUTPUTS] if with_kinematics else [0.0, coef["beta1_rad_per_rad"], 0.0, 0.0, 0.0]
+    kin = (
+        [v[n] for n in KINEMATICS_OUTPUTS]
+        if with_kinematics
+        else [0.0, coef["beta1_rad_per_rad"], 0.0, 0.0, 0.0]
+    )
     road = [v[n] for n in ROAD_NAMES] if with_kinematics else [0.0, 0.0]
     cmd = [v[n] for n in DRIVE_COMMAND_NAMES]
     return x, u, plant_model(view).evaluate(x, road + cmd, SYMBOLIC_OPS, kin=kin, coef=coef)
 
 
-_NJIT = "\n\n@numba.njit(cache=True, fastmath=False, error_model=\"numpy\")\n"
+_NJIT = '\n\n@numba.njit(cache=True, fastmath=False, error_model="numpy")\n'
 
 
 def stepper_source(params: Parameters, extra=None) -> tuple[str, dict]:
@@ -202,7 +213,7 @@ def stepper_source(params: Parameters, extra=None) -> tuple[str, dict]:
 
     layout: "n_state", "n_output", "n_work" (the size of ``y``: the output, then the loops'
     sums), "n_road", "n_command", "n_bus", "q_names" (the base values), "n_q"."""
-    from drake_systems.compiled_plant import Hoisted, affine_lines, translate
+    from drake_systems.compiled_plant import Hoisted, translate
     from drake_systems.dynamics import DRIVE_COMMAND_NAMES, ROAD_NAMES, plant_system_input_names
     from drake_systems.engine_params import base_values, engine_matrices, symbolic_view
     from drake_systems.rig import KINEMATICS_OUTPUTS
@@ -257,10 +268,13 @@ def stepper_source(params: Parameters, extra=None) -> tuple[str, dict]:
             loops[name], sums[name] = [], {}
             continue
         first = index[f"{name}:{rows[0]}:{col0}"]
-        loops[name] = [f"    for i in range({len(rows)}):", "        acc = 0.0",
-                       f"        for j in range({n_pw}):",
-                       f"            acc += q[{first} + {n_pw} * i + j] * y[{n_x} + j]",
-                       f"        y[{work} + i] = acc"]
+        loops[name] = [
+            f"    for i in range({len(rows)}):",
+            "        acc = 0.0",
+            f"        for j in range({n_pw}):",
+            f"            acc += q[{first} + {n_pw} * i + j] * y[{n_x} + j]",
+            f"        y[{work} + i] = acc",
+        ]
         sums[name] = {i: f"y[{work + k}]" for k, i in enumerate(rows)}
         work += len(rows)
 
@@ -269,33 +283,52 @@ def stepper_source(params: Parameters, extra=None) -> tuple[str, dict]:
         lines = list(loops[name])
         for i, target in enumerate(targets):
             terms = [f"q[{index[f'{name}0:{i}']}]"] + ([sums[name][i]] if i in sums[name] else [])
-            terms += [f"q[{index[f'{name}:{i}:{j}']}] * {inputs[j]}" for j in np.flatnonzero(mask[i])
-                      if not (i in rows and col0 <= j < col0 + n_pw)]
+            terms += [
+                f"q[{index[f'{name}:{i}:{j}']}] * {inputs[j]}"
+                for j in np.flatnonzero(mask[i])
+                if not (i in rows and col0 <= j < col0 + n_pw)
+            ]
             lines.append(f"    {target} = " + " + ".join(terms))
         return lines
 
     xnames = [f"x[{i}]" for i in range(n_x)]
     out_names = [f"y[{i}]" for i in range(n_out)]
-    kin_in = (out_names + [f"road[{i}]" for i in range(len(ROAD_NAMES))]
-              + [f"command[{i}]" for i in range(len(DRIVE_COMMAND_NAMES))])
+    kin_in = (
+        out_names
+        + [f"road[{i}]" for i in range(len(ROAD_NAMES))]
+        + [f"command[{i}]" for i in range(len(DRIVE_COMMAND_NAMES))]
+    )
     unames = [f"u{i}" for i in range(d.shape[0])]
     knames = [f"kin{j}" for j in range(dk.shape[0])]
     out_lines = translate(output, list(zip(x, xnames)), out_names, hoist)
     kin_lines = affine("kin", d, y0, d_mask, kin_in, unames)
-    plant_lines = out_lines + kin_lines + translate(dynamics, list(zip(x, xnames)) + list(zip(u, unames)),
-                                                    [f"xdot[{i}]" for i in range(n_x)], hoist)
+    plant_lines = (
+        out_lines
+        + kin_lines
+        + translate(
+            dynamics,
+            list(zip(x, xnames)) + list(zip(u, unames)),
+            [f"xdot[{i}]" for i in range(n_x)],
+            hoist,
+        )
+    )
     kout_lines = affine("kout", dk, yk, dk_mask, out_names[n_x:], knames)
     bus_lines = out_lines + kin_lines + kout_lines
     x_b, u_b = xb, ub
     assert len(u_b) == len(unames) + len(ROAD_NAMES) + len(knames)
-    sig_vars = list(zip(x_b, xnames)) + list(zip(u_b, unames + [f"road[{i}]" for i in range(len(ROAD_NAMES))]
-                                                 + knames))
+    sig_vars = list(zip(x_b, xnames)) + list(
+        zip(u_b, unames + [f"road[{i}]" for i in range(len(ROAD_NAMES))] + knames)
+    )
     bus_lines += translate(signals, sig_vars, [f"out[{i}]" for i in range(len(names))], hoist)
     # what a scheme's law samples at every SYNC: the bus's deflection and sprung acceleration
     # alone (the whole bus compiles ~3x longer; the bridge's stepper compiles it when it runs)
     sampled = [names.index(n) for n in MEASURED]
-    measure_lines = out_lines + kin_lines + kout_lines + translate([signals[i] for i in sampled], sig_vars,
-                                                      ["out[0]", "out[1]"], hoist)
+    measure_lines = (
+        out_lines
+        + kin_lines
+        + kout_lines
+        + translate([signals[i] for i in sampled], sig_vars, ["out[0]", "out[1]"], hoist)
+    )
     parts = [
         _NJIT + "def plant(x, road, command, q, xdot, y):\n" + "\n".join(plant_lines) + "\n",
         _NJIT + "def output(x, q, y):\n" + "\n".join(out_lines) + "\n",
@@ -303,13 +336,25 @@ def stepper_source(params: Parameters, extra=None) -> tuple[str, dict]:
         _NJIT + "def measure(x, road, command, q, y, out):\n" + "\n".join(measure_lines) + "\n",
     ]
     for header, exprs, variables, targets in extra_functions:
-        parts.append(_NJIT + header + "\n" + "\n".join(translate(exprs, variables, targets, hoist)) + "\n")
-    src = ('"""Generated by drake_systems.compiled_stepper (do not edit): the pals plant, its bus and\n'
-           'integrator, every parameter read from q."""\n'
-           "import math\n\nimport numba\n" + hoist.source() + "".join(parts) + _INTEGRATOR_SOURCE)
-    layout = {"n_state": n_x, "n_output": n_out, "n_work": work, "n_road": len(ROAD_NAMES),
-              "n_command": len(DRIVE_COMMAND_NAMES), "n_bus": len(names), "q_names": q_names,
-              "n_q": hoist.n_q}
+        parts.append(
+            _NJIT + header + "\n" + "\n".join(translate(exprs, variables, targets, hoist)) + "\n"
+        )
+    src = (
+        '"""Generated by drake_systems.compiled_stepper (do not edit): the pals plant, its bus'
+        " and\n"
+        'integrator, every parameter read from q."""\n'
+        "import math\n\nimport numba\n" + hoist.source() + "".join(parts) + _INTEGRATOR_SOURCE
+    )
+    layout = {
+        "n_state": n_x,
+        "n_output": n_out,
+        "n_work": work,
+        "n_road": len(ROAD_NAMES),
+        "n_command": len(DRIVE_COMMAND_NAMES),
+        "n_bus": len(names),
+        "q_names": q_names,
+        "n_q": hoist.n_q,
+    }
     return src, layout
 
 
@@ -334,12 +379,50 @@ class _Bound:
 
     def bus(self, x, road, command, y, out):
         self._m.bus(x, road, command, self._q, self._y, out)
-        y[:] = self._y[:len(y)]
+        y[:] = self._y[: len(y)]
 
-    def advance(self, x, t, t_end, command, slope, road_dt, road_z, road_zd, h, rtol, atol, h_max, k, xs, y, r,
-                c, stats):
-        return self._m.advance(x, t, t_end, command, slope, self._q, road_dt, road_z, road_zd, h, rtol, atol,
-                               h_max, k, xs, self._y, r, c, stats)
+    def advance(
+        self,
+        x,
+        t,
+        t_end,
+        command,
+        slope,
+        road_dt,
+        road_z,
+        road_zd,
+        h,
+        rtol,
+        atol,
+        h_max,
+        k,
+        xs,
+        y,
+        r,
+        c,
+        stats,
+    ):
+        return self._m.advance(
+            x,
+            t,
+            t_end,
+            command,
+            slope,
+            self._q,
+            road_dt,
+            road_z,
+            road_zd,
+            h,
+            rtol,
+            atol,
+            h_max,
+            k,
+            xs,
+            self._y,
+            r,
+            c,
+            stats,
+        )
 
 
 def compiled_stepper_module(params: Parameters):
@@ -358,9 +441,15 @@ class CompiledRigStepper:
 
     plant_engine = "compiled"
 
-    def __init__(self, params: Parameters, road_spec, duration_s: float = 600.0,
-                 rtol: float = DEFAULT_RTOL, atol: float = DEFAULT_ATOL,
-                 max_step_s: float = DEFAULT_MAX_STEP_S):
+    def __init__(
+        self,
+        params: Parameters,
+        road_spec,
+        duration_s: float = 600.0,
+        rtol: float = DEFAULT_RTOL,
+        atol: float = DEFAULT_ATOL,
+        max_step_s: float = DEFAULT_MAX_STEP_S,
+    ):
         from drake_systems.dynamics import plant_model
 
         self.params = params
@@ -411,12 +500,20 @@ class CompiledRigStepper:
         self._bus_fn(self._x, self._r, self._command, self._q, self._y, self._out)
         return dict(zip(self.bus_names, self._out.tolist()))
 
-    def step(self, dt_s: float, mode: float, target_torque_Nm: float, target_lss_angle_rad: float) -> dict[str, float]:
+    def step(
+        self, dt_s: float, mode: float, target_torque_Nm: float, target_lss_angle_rad: float
+    ) -> dict[str, float]:
         """Hold the command for ``dt_s`` seconds; signals at the new time (bus names -> float)."""
         return self._advance_to(dt_s, mode, target_torque_Nm, target_lss_angle_rad, 0.0)
 
-    def step_ramp(self, dt_s: float, mode: float, target_torque_Nm: float, from_lss_angle_rad: float,
-                  to_lss_angle_rad: float) -> dict[str, float]:
+    def step_ramp(
+        self,
+        dt_s: float,
+        mode: float,
+        target_torque_Nm: float,
+        from_lss_angle_rad: float,
+        to_lss_angle_rad: float,
+    ) -> dict[str, float]:
         """Like :meth:`step`, the target LSS angle ramping linearly from ``from_lss_angle_rad`` to
         ``to_lss_angle_rad`` [rad] over ``dt_s``: a CiA 402 drive's CSP interpolation between two
         SYNC targets, continuous (as ``drake_systems.controllers`` models it for ``pals
@@ -430,12 +527,32 @@ class CompiledRigStepper:
         cmd = self._command
         cmd[0], cmd[1], cmd[2] = mode, target_torque_Nm, target_lss_angle_rad
         t_end = self._t + dt_s
-        h = self._advance(self._x, self._t, t_end, cmd, float(slope), self._q, ROAD_DT_S, self._road_z, self._road_zd,
-                          self._h, self.rtol, self.atol, self.max_step_s, self._k, self._xs, self._y, self._r,
-                          self._c, self.stats)
+        h = self._advance(
+            self._x,
+            self._t,
+            t_end,
+            cmd,
+            float(slope),
+            self._q,
+            ROAD_DT_S,
+            self._road_z,
+            self._road_zd,
+            self._h,
+            self.rtol,
+            self.atol,
+            self.max_step_s,
+            self._k,
+            self._xs,
+            self._y,
+            self._r,
+            self._c,
+            self.stats,
+        )
         if not h > 0.0 or not np.isfinite(self._x).all():
-            raise PalsError(f"compiled plant: the integration failed between t = {self._t:.6f} s and "
-                            f"{t_end:.6f} s (step size underflow or a non-finite state)")
+            raise PalsError(
+                f"compiled plant: the integration failed between t = {self._t:.6f} s and "
+                f"{t_end:.6f} s (step size underflow or a non-finite state)"
+            )
         self._t, self._h = t_end, h
         cmd[2] = self._c[2]  # the command at the end of the step (the ramp's end value)
         return self.signals()

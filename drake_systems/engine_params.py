@@ -27,9 +27,23 @@ import numpy as np
 from analysis.parameters import Parameters
 
 #: The modules the engine is generated from (the model, the law, the translator)
-MODEL_MODULES = ("backlash_df", "compiled_plant", "compiled_stepper", "diagram", "drive", "dynamics", "effects",
-                 "engine_params", "fast_engine", "geometry", "hinf", "linear_model", "rig", "shaft",
-                 "symbolic_ops")
+MODEL_MODULES = (
+    "backlash_df",
+    "compiled_plant",
+    "compiled_stepper",
+    "diagram",
+    "drive",
+    "dynamics",
+    "effects",
+    "engine_params",
+    "fast_engine",
+    "geometry",
+    "hinf",
+    "linear_model",
+    "rig",
+    "shaft",
+    "symbolic_ops",
+)
 FIELD_NAMES = tuple(f.name for f in dataclasses.fields(Parameters))
 
 
@@ -54,7 +68,12 @@ def kinematics_affine(params: Parameters) -> tuple[np.ndarray, np.ndarray, np.nd
     two equal): [plant output (state, powers), road, command] -> [command, coefficients,
     features]. ``mask``: the entries the engine reads, D's nonzeros and every power column of
     the polynomial rows (a fitted coefficient that happens to be 0 is no structure)."""
-    from drake_systems.dynamics import DRIVE_COMMAND_NAMES, PLANT_STATE_NAMES, ROAD_NAMES, plant_model
+    from drake_systems.dynamics import (
+        DRIVE_COMMAND_NAMES,
+        PLANT_STATE_NAMES,
+        ROAD_NAMES,
+        plant_model,
+    )
 
     model = plant_model(params)
     d, y0 = model.rig.coefficient_matrix()
@@ -64,14 +83,14 @@ def kinematics_affine(params: Parameters) -> tuple[np.ndarray, np.ndarray, np.nd
     n_x, n_pw, n_cmd = len(PLANT_STATE_NAMES), d.shape[1], len(DRIVE_COMMAND_NAMES)
     n_in = n_x + n_pw + len(ROAD_NAMES) + n_cmd
     pass_rows = np.zeros((n_cmd, n_in))
-    pass_rows[:, n_in - n_cmd:] = np.eye(n_cmd)
+    pass_rows[:, n_in - n_cmd :] = np.eye(n_cmd)
     coef_rows = np.zeros((len(keep), n_in))
-    coef_rows[:, n_x:n_x + n_pw] = d[keep]
+    coef_rows[:, n_x : n_x + n_pw] = d[keep]
     feat_rows = np.zeros((f.shape[0], n_in))
-    feat_rows[:, :f.shape[1]] = f
+    feat_rows[:, : f.shape[1]] = f
     full = np.vstack([pass_rows, coef_rows, feat_rows])
     mask = full != 0
-    mask[n_cmd:n_cmd + len(keep), n_x:n_x + n_pw] = True
+    mask[n_cmd : n_cmd + len(keep), n_x : n_x + n_pw] = True
     return full, np.concatenate([np.zeros(n_cmd), y0[keep], f0]), mask
 
 
@@ -104,7 +123,7 @@ def base_vector(params: Parameters, q_names: Sequence[str], n_q: int) -> np.ndar
     """The engine's ``q`` with its base part filled (``derive(q)`` fills the rest)."""
     values = base_values(params)
     q = np.zeros(n_q)
-    q[:len(q_names)] = [values[n] for n in q_names]
+    q[: len(q_names)] = [values[n] for n in q_names]
     return q
 
 
@@ -116,8 +135,9 @@ def code_key() -> str:
 
     h = hashlib.sha256()
     here = Path(__file__).resolve().parent
-    for f in [here / f"{m}.py" for m in MODEL_MODULES] + [here.parent / "analysis" / n
-                                                           for n in ("schema.py", "parameters.py")]:
+    for f in [here / f"{m}.py" for m in MODEL_MODULES] + [
+        here.parent / "analysis" / n for n in ("schema.py", "parameters.py")
+    ]:
         h.update(f.name.encode() + b"\0" + f.read_bytes())
     h.update(numba.__version__.encode() + np.__version__.encode())
     return h.hexdigest()
@@ -130,15 +150,21 @@ def structure_key(params: Parameters) -> str:
 
     h = hashlib.sha256(code_key().encode())
     model = plant_model(params)
-    zero = sorted(n for n, v in base_values(params).items() if v == 0.0 and ":" in n
-                  and n.split(":")[0] in ("field", "model", "rig"))
+    zero = sorted(
+        n
+        for n, v in base_values(params).items()
+        if v == 0.0 and ":" in n and n.split(":")[0] in ("field", "model", "rig")
+    )
     h.update(repr(zero).encode())
     h.update(repr(model.rig.coefficient_names).encode())
     for name, (d, y0, mask) in sorted(engine_matrices(params).items()):
         h.update(name.encode() + np.packbits(mask).tobytes() + repr(d.shape).encode())
     polys = [model.rig.rocker_poly, model.rig.strut_poly, *model.rig.coefficient_polys.values()]
-    h.update(repr([(p.centre, p.half_width) == (polys[0].centre, polys[0].half_width)
-                   for p in polys]).encode())
+    h.update(
+        repr(
+            [(p.centre, p.half_width) == (polys[0].centre, polys[0].half_width) for p in polys]
+        ).encode()
+    )
     return h.hexdigest()[:24]
 
 
@@ -217,10 +243,10 @@ class _Shared:
 def symbolic_view(params: Parameters):
     """(view, model): a :class:`SymbolicParameters` and the :class:`dynamics.PlantModel` that
     ``dynamics.plant_model(view)`` returns, whose derived numbers are Variables too."""
+    import pydrake.symbolic as sym
+
     from drake_systems.dynamics import plant_model
     from drake_systems.rig import Poly1D
-
-    import pydrake.symbolic as sym
 
     view = SymbolicParameters(params)
     model = plant_model(view)  # built numerically (the fits), cached under the view

@@ -30,8 +30,8 @@ from typing import Callable
 import numpy as np
 
 from analysis.errors import PalsError
-from analysis.schema import TOPICS_BY_NAME
 from analysis.parameters import Parameters
+from analysis.schema import TOPICS_BY_NAME
 from drake_systems.engine_params import base_vector, entry_point, structure_key
 
 log = logging.getLogger(__name__)
@@ -54,8 +54,8 @@ ROAD_DT_S = 1e-3
 _KERNEL_SOURCE = '''
 
 @numba.njit(cache=True, fastmath=False, error_model="numpy")
-def advance_logged(x, t, t_end, command, slope, q, log_t, raw, row0, road_dt, road_z, road_zd, h, rtol,
-                   atol, h_max, k, xs, y, r, c, stats, cs, bus_out):
+def advance_logged(x, t, t_end, command, slope, q, log_t, raw, row0, road_dt, road_z, road_zd, h,
+                   rtol, atol, h_max, k, xs, y, r, c, stats, cs, bus_out):
     """From t to t_end with the command held (its target angle ramping at ``slope`` [rad/s] from
     command[2] at t); at each log_t (in (t, t_end], ascending) the raw row
     [state, road, command] goes to raw[row0 + j]; at t_end, bus_out gets the signals a law
@@ -70,8 +70,8 @@ def advance_logged(x, t, t_end, command, slope, q, log_t, raw, row0, road_dt, ro
         tj = log_t[j]
         if tj > tt:
             cs[2] = a0 + slope * (tt - t)
-            h = advance(x, tt, tj, cs, slope, q, road_dt, road_z, road_zd, h, rtol, atol, h_max, k, xs, y, r,
-                        c, stats)
+            h = advance(x, tt, tj, cs, slope, q, road_dt, road_z, road_zd, h, rtol, atol, h_max,
+                        k, xs, y, r, c, stats)
             if h < 0.0:
                 return h
             tt = tj
@@ -86,8 +86,8 @@ def advance_logged(x, t, t_end, command, slope, q, log_t, raw, row0, road_dt, ro
         raw[row, n + 4] = a0 + slope * (tj - t)
     if t_end > tt:
         cs[2] = a0 + slope * (tt - t)
-        h = advance(x, tt, t_end, cs, slope, q, road_dt, road_z, road_zd, h, rtol, atol, h_max, k, xs, y, r,
-                    c, stats)
+        h = advance(x, tt, t_end, cs, slope, q, road_dt, road_z, road_zd, h, rtol, atol, h_max,
+                    k, xs, y, r, c, stats)
         if h < 0.0:
             return h
     road_eval(t_end, road_dt, road_z, road_zd, r)
@@ -97,9 +97,9 @@ def advance_logged(x, t, t_end, command, slope, q, log_t, raw, row0, road_dt, ro
 
 
 @numba.njit(cache=True, fastmath=False, error_model="numpy")
-def run_sync(k0, k1, x, q, edges, starts, log_t, raw, control, position, period, la, lb, lc, ld, xc, xn,
-             gear, epsilon, k_lss, latch, road_dt, road_z, road_zd, rtol, atol, h_max, k, xs, y, r, c, stats, cs,
-             bus_out, g, command, new):
+def run_sync(k0, k1, x, q, edges, starts, log_t, raw, control, position, period, la, lb, lc, ld,
+             xc, xn, gear, epsilon, k_lss, latch, road_dt, road_z, road_zd, rtol, atol, h_max, k,
+             xs, y, r, c, stats, cs, bus_out, g, command, new):
     """SYNC periods k0..k1-1 of a scheme: at each SYNC the law (u = C xc + D y, xc' = A xc + B y
     on y = [deflection, sprung acceleration] from the bus), then the period with the latched
     command (advance_logged). latch: [held command (3), stored command (3), ramp start, ramp
@@ -156,8 +156,9 @@ def run_sync(k0, k1, x, q, edges, starts, log_t, raw, control, position, period,
             control[j, 0] = c0
             control[j, 1] = c1
             control[j, 2] = c2
-        h = advance_logged(x, edges[kk], edges[kk + 1], command, slope, q, log_t[j0:j1], raw, j0, road_dt,
-                           road_z, road_zd, latch[8], rtol, atol, h_max, k, xs, y, r, c, stats, cs, bus_out)
+        h = advance_logged(x, edges[kk], edges[kk + 1], command, slope, q, log_t[j0:j1], raw, j0,
+                           road_dt, road_z, road_zd, latch[8], rtol, atol, h_max, k, xs, y, r, c,
+                           stats, cs, bus_out)
         if not h > 0.0:
             return kk
         for i in range(x.shape[0]):
@@ -186,8 +187,13 @@ def geometry_functions(view) -> list:
     z0 = length * sym.sin(theta_eq)
     theta = sym.asin(sym.min(1.0, sym.max(-1.0, (dl + z0) / length)))
     step = 1e-5
-    fp, fm = geometry.kinematics(theta + step, SYMBOLIC_OPS), geometry.kinematics(theta - step, SYMBOLIC_OPS)
-    beta = ((fp.wheel_z - fm.wheel_z) / (2 * step)) / ((fp.rocker_angle - fm.rocker_angle) / (2 * step))
+    fp, fm = (
+        geometry.kinematics(theta + step, SYMBOLIC_OPS),
+        geometry.kinematics(theta - step, SYMBOLIC_OPS),
+    )
+    beta = ((fp.wheel_z - fm.wheel_z) / (2 * step)) / (
+        (fp.rocker_angle - fm.rocker_angle) / (2 * step)
+    )
     rocker0 = geometry.kinematics(theta_eq + 0.0 * dl, SYMBOLIC_OPS).rocker_angle
     rocker = geometry.kinematics(theta, SYMBOLIC_OPS).rocker_angle - rocker0
     return [("def geometry_terms(dl, q, g):", [beta, rocker], [(dl, "dl")], ["g[0]", "g[1]"])]
@@ -204,7 +210,7 @@ def engine_source(params: Parameters) -> tuple[str, dict]:
 
 
 def cache_dir() -> Path:
-    """Where the generated modules live (``compiled_plant.cache_dir``, without importing pydrake)."""
+    """Where the generated modules live (``compiled_plant.cache_dir``, without pydrake)."""
     return Path(os.environ.get("PALS_CACHE_DIR") or Path.home() / ".cache" / "pals")
 
 
@@ -249,7 +255,9 @@ def _write_json(path: Path, update: dict) -> None:
         tmp.write_text(json.dumps(doc))
         os.replace(tmp, path)
     except OSError as exc:
-        log.warning("fast engine index %s not written (%s): the next run generates it again", path, exc)
+        log.warning(
+            "fast engine index %s not written (%s): the next run generates it again", path, exc
+        )
 
 
 def _write_index(params: Parameters, update: dict) -> None:
@@ -293,12 +301,16 @@ def _generated_module(params: Parameters):
         try:
             return _import_file(entry["path"], entry["name"]), entry["layout"]
         except Exception as exc:  # a damaged cache file: generate it again
-            log.warning("fast engine cache %s unusable (%s): generating it again", entry["path"], exc)
+            log.warning(
+                "fast engine cache %s unusable (%s): generating it again", entry["path"], exc
+            )
     from drake_systems.compiled_plant import load_generated
 
     src, layout = engine_source(params)
     module = load_generated(src, "engine")
-    _write_index(params, {"module": {"path": module.__file__, "name": module.__name__, "layout": layout}})
+    _write_index(
+        params, {"module": {"path": module.__file__, "name": module.__name__, "layout": layout}}
+    )
     return module, layout
 
 
@@ -319,15 +331,73 @@ def engine_module(params: Parameters):
     module, layout = _generated_module(params)
     n_x, n_out, n_q = layout["n_state"], layout["n_work"], layout["n_q"]
     z3, q = np.zeros(3), np.ones(n_q)
-    module.advance_logged(np.zeros(n_x), 0.0, 1e-4, z3, 0.0, q, np.array([1e-4]), np.zeros((1, n_x + 5)), 0,
-                          ROAD_DT_S, z3, z3, 1e-4, 1e-6, 1e-9, 1e-3, np.zeros((7, n_x)), np.zeros(n_x),
-                          np.zeros(n_out), np.zeros(2), z3.copy(), np.zeros(3), z3.copy(), np.zeros(2))
+    module.advance_logged(
+        np.zeros(n_x),
+        0.0,
+        1e-4,
+        z3,
+        0.0,
+        q,
+        np.array([1e-4]),
+        np.zeros((1, n_x + 5)),
+        0,
+        ROAD_DT_S,
+        z3,
+        z3,
+        1e-4,
+        1e-6,
+        1e-9,
+        1e-3,
+        np.zeros((7, n_x)),
+        np.zeros(n_x),
+        np.zeros(n_out),
+        np.zeros(2),
+        z3.copy(),
+        np.zeros(3),
+        z3.copy(),
+        np.zeros(2),
+    )
     z2 = np.zeros((1, 2))
-    module.run_sync(0, 0, np.zeros(n_x), q, np.zeros(2), np.zeros(2, dtype=np.int64), np.zeros(1),
-                    np.zeros((1, n_x + 5)), np.zeros((1, 3)), True, 5e-3, np.zeros((1, 1)), z2.T.copy(),
-                    np.zeros((1, 1)), z2, np.zeros(1), np.zeros(1), 1.0, 1.0, 1.0, np.zeros(9), ROAD_DT_S, z3, z3,
-                    1e-6, 1e-9, 1e-3, np.zeros((7, n_x)), np.zeros(n_x), np.zeros(n_out), np.zeros(2), z3.copy(),
-                    np.zeros(3), z3.copy(), np.zeros(2), np.zeros(2), np.zeros(3), np.zeros(3))
+    module.run_sync(
+        0,
+        0,
+        np.zeros(n_x),
+        q,
+        np.zeros(2),
+        np.zeros(2, dtype=np.int64),
+        np.zeros(1),
+        np.zeros((1, n_x + 5)),
+        np.zeros((1, 3)),
+        True,
+        5e-3,
+        np.zeros((1, 1)),
+        z2.T.copy(),
+        np.zeros((1, 1)),
+        z2,
+        np.zeros(1),
+        np.zeros(1),
+        1.0,
+        1.0,
+        1.0,
+        np.zeros(9),
+        ROAD_DT_S,
+        z3,
+        z3,
+        1e-6,
+        1e-9,
+        1e-3,
+        np.zeros((7, n_x)),
+        np.zeros(n_x),
+        np.zeros(n_out),
+        np.zeros(2),
+        z3.copy(),
+        np.zeros(3),
+        z3.copy(),
+        np.zeros(2),
+        np.zeros(2),
+        np.zeros(3),
+        np.zeros(3),
+    )
     log.debug("compiled engine %s", module.__file__)
     _MODULES[key] = (module, layout)
     return module, layout
@@ -363,16 +433,28 @@ class LawData:
     @classmethod
     def of(cls, law) -> "LawData":
         k = law.controller
-        return cls(law.scheme, *(np.array(np.atleast_2d(m), dtype=float) for m in (k.A, k.B, k.C, k.D)),
-                   float(law.period_s), float(law.epsilon))
+        return cls(
+            law.scheme,
+            *(np.array(np.atleast_2d(m), dtype=float) for m in (k.A, k.B, k.C, k.D)),
+            float(law.period_s),
+            float(law.epsilon),
+        )
 
     def as_json(self) -> dict:
-        return {"A": self.A.tolist(), "B": self.B.tolist(), "C": self.C.tolist(), "D": self.D.tolist(),
-                "period_s": self.period_s, "epsilon": self.epsilon}
+        return {
+            "A": self.A.tolist(),
+            "B": self.B.tolist(),
+            "C": self.C.tolist(),
+            "D": self.D.tolist(),
+            "period_s": self.period_s,
+            "epsilon": self.epsilon,
+        }
 
     @classmethod
     def from_json(cls, scheme: str, doc: dict) -> "LawData":
-        mats = [np.array(doc[m], dtype=float).reshape(np.array(doc[m]).shape or (1, 1)) for m in "ABCD"]
+        mats = [
+            np.array(doc[m], dtype=float).reshape(np.array(doc[m]).shape or (1, 1)) for m in "ABCD"
+        ]
         return cls(scheme, *mats, float(doc["period_s"]), float(doc["epsilon"]))
 
 
@@ -414,8 +496,10 @@ def prepare(params: Parameters, scheme: str, compiled_law: bool = True) -> Prepa
     from analysis.errors import ConfigError
 
     if scheme not in FAST_SCHEMES:
-        raise ConfigError(f"scheme {scheme!r} has no fast-engine law (fast: {', '.join(FAST_SCHEMES)}); "
-                          f"run it with --engine drake")
+        raise ConfigError(
+            f"scheme {scheme!r} has no fast-engine law (fast: {', '.join(FAST_SCHEMES)}); "
+            f"run it with --engine drake"
+        )
     module, layout = engine_module(params)
     q = parameter_vector(params, module, layout)
     if scheme == "passive":
@@ -433,10 +517,19 @@ def _interval_rows(log_t: np.ndarray, edges: np.ndarray) -> np.ndarray:
     return np.searchsorted(log_t, edges + 1e-9, side="right")
 
 
-def simulate_fast(params: Parameters, road_spec, scheme: str, duration_s: float, log_period_s: float = 1e-3,
-                  progress: Callable[[float, float], None] | None = None, rtol: float = DEFAULT_RTOL,
-                  atol: float = DEFAULT_ATOL, max_step_s: float | None = None, prepared=None,
-                  compiled_law: bool = True) -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], dict[str, float]]:
+def simulate_fast(
+    params: Parameters,
+    road_spec,
+    scheme: str,
+    duration_s: float,
+    log_period_s: float = 1e-3,
+    progress: Callable[[float, float], None] | None = None,
+    rtol: float = DEFAULT_RTOL,
+    atol: float = DEFAULT_ATOL,
+    max_step_s: float | None = None,
+    prepared=None,
+    compiled_law: bool = True,
+) -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], dict[str, float]]:
     """Run ``scheme`` on ``road_spec`` from static equilibrium for ``duration_s``.
 
     Returns (topic -> (t_s [N], values [N, n_signals]), the same topics as
@@ -449,13 +542,21 @@ def simulate_fast(params: Parameters, road_spec, scheme: str, duration_s: float,
     tested against).
     """
     from drake_systems.diagram import (
-        DEFAULT_MAX_STEP_S, PASSIVE_COMMAND, RAW_NAMES, SIMULATED_TOPICS, bus_names, raw_to_bus,
+        DEFAULT_MAX_STEP_S,
+        PASSIVE_COMMAND,
+        RAW_NAMES,
+        SIMULATED_TOPICS,
+        bus_names,
+        raw_to_bus,
     )
     from drake_systems.dynamics import plant_model
     from drake_systems.road import road_profile
 
     if not (math.isfinite(duration_s) and duration_s > 0 and 0 < log_period_s <= duration_s):
-        raise ValueError(f"need duration > 0 and a log period in (0, duration], got {duration_s!r}, {log_period_s!r}")
+        raise ValueError(
+            f"need duration > 0 and a log period in (0, duration], got {duration_s!r}, "
+            f"{log_period_s!r}"
+        )
     if prepared is None:
         prepared = prepare(params, scheme, compiled_law)
     module, layout, law = prepared
@@ -483,8 +584,15 @@ def simulate_fast(params: Parameters, road_spec, scheme: str, duration_s: float,
     raw[0, :n_x] = x
     r0 = np.zeros(2)
     module.road_eval(0.0, ROAD_DT_S, road_z, road_zd, r0)
-    raw[0, n_x:n_x + 2] = r0
-    k_stage, xs, y, r, c, cs = np.zeros((7, n_x)), np.zeros(n_x), np.zeros(n_out), np.zeros(2), np.zeros(3), np.zeros(3)
+    raw[0, n_x : n_x + 2] = r0
+    k_stage, xs, y, r, c, cs = (
+        np.zeros((7, n_x)),
+        np.zeros(n_x),
+        np.zeros(n_out),
+        np.zeros(2),
+        np.zeros(3),
+        np.zeros(3),
+    )
     bus_out = np.zeros(2)  # compiled_stepper.MEASURED
     stats = np.zeros(3)
     h = 0.0
@@ -492,18 +600,44 @@ def simulate_fast(params: Parameters, road_spec, scheme: str, duration_s: float,
 
     def step(t0, t1, command, slope, j0, j1):
         nonlocal h
-        h = kernel(x, t0, t1, command, slope, q, log_t[j0:j1], raw, j0, ROAD_DT_S, road_z, road_zd, h, rtol, atol,
-                   h_max, k_stage, xs, y, r, c, stats, cs, bus_out)
+        h = kernel(
+            x,
+            t0,
+            t1,
+            command,
+            slope,
+            q,
+            log_t[j0:j1],
+            raw,
+            j0,
+            ROAD_DT_S,
+            road_z,
+            road_zd,
+            h,
+            rtol,
+            atol,
+            h_max,
+            k_stage,
+            xs,
+            y,
+            r,
+            c,
+            stats,
+            cs,
+            bus_out,
+        )
         if not h > 0.0 or not np.isfinite(x).all():
-            raise PalsError(f"the simulation diverged between t = {t0:.6f} s and {t1:.6f} s (fast engine: step "
-                            f"size underflow or a non-finite state): the parameters make the model unstable or "
-                            f"too stiff to integrate")
+            raise PalsError(
+                f"the simulation diverged between t = {t0:.6f} s and {t1:.6f} s (fast engine: step "
+                f"size underflow or a non-finite state): the parameters make the model unstable or "
+                f"too stiff to integrate"
+            )
 
     report_every = max(1, n_sync // 100)
     control = None
     if law is None:
         command = np.array(PASSIVE_COMMAND, dtype=float)
-        raw[0, n_x + 2:] = command
+        raw[0, n_x + 2 :] = command
         # one call a progress slice (the integrator's state carries over: h)
         n_slices = 100 if progress is not None else 1
         cuts = np.minimum(np.arange(n_slices + 1) * (duration_s / n_slices), duration_s)
@@ -515,32 +649,74 @@ def simulate_fast(params: Parameters, road_spec, scheme: str, duration_s: float,
             if progress is not None:
                 progress(float(cuts[s + 1]), duration_s)
     elif compiled_law:
-        raw[0, n_x + 2:] = 0.0
+        raw[0, n_x + 2 :] = 0.0
         control = np.zeros((n_log, len(TOPICS_BY_NAME["/control"].signals)))
-        la, lb, lc, ld = (np.ascontiguousarray(m, dtype=float) for m in (law.A, law.B, law.C, law.D))
+        la, lb, lc, ld = (
+            np.ascontiguousarray(m, dtype=float) for m in (law.A, law.B, law.C, law.D)
+        )
         xc, xn = np.zeros(law.nstates), np.zeros(law.nstates)
         latch = np.zeros(9)  # held command, stored command, ramp start and rate, step size
-        module.measure(x, r0, np.zeros(3), q, y, bus_out)  # the measurements of SYNC 0 (command zeros)
+        module.measure(
+            x, r0, np.zeros(3), q, y, bus_out
+        )  # the measurements of SYNC 0 (command zeros)
         run = entry_point(module.run_sync)
         starts_i = starts.astype(np.int64)
         n_chunks = 100 if progress is not None else 1
         bounds = np.unique(np.linspace(0, n_sync, n_chunks + 1).astype(np.int64))
         for k0, k1 in zip(bounds[:-1], bounds[1:]):
-            done = run(int(k0), int(k1), x, q, edges, starts_i, log_t, raw, control, scheme == "position", period,
-                       la, lb, lc, ld, xc, xn, float(params.gearbox_ratio), float(law.epsilon),
-                       float(params.lss_stiffness_Nm_per_rad), latch, ROAD_DT_S, road_z, road_zd, rtol, atol, h_max,
-                       k_stage, xs, y, r, c, stats, cs, bus_out, np.zeros(2), np.zeros(3),
-                       np.zeros(3))
+            done = run(
+                int(k0),
+                int(k1),
+                x,
+                q,
+                edges,
+                starts_i,
+                log_t,
+                raw,
+                control,
+                scheme == "position",
+                period,
+                la,
+                lb,
+                lc,
+                ld,
+                xc,
+                xn,
+                float(params.gearbox_ratio),
+                float(law.epsilon),
+                float(params.lss_stiffness_Nm_per_rad),
+                latch,
+                ROAD_DT_S,
+                road_z,
+                road_zd,
+                rtol,
+                atol,
+                h_max,
+                k_stage,
+                xs,
+                y,
+                r,
+                c,
+                stats,
+                cs,
+                bus_out,
+                np.zeros(2),
+                np.zeros(3),
+                np.zeros(3),
+            )
             if done != k1:
                 t0 = float(edges[done])
-                raise PalsError(f"the simulation diverged between t = {t0:.6f} s and {float(edges[done + 1]):.6f} s "
-                                f"(fast engine: step size underflow or a non-finite state): the parameters make "
-                                f"the model unstable or too stiff to integrate")
+                raise PalsError(
+                    f"the simulation diverged between t = {t0:.6f} s and "
+                    f"{float(edges[done + 1]):.6f} s (fast engine: step size underflow or a "
+                    f"non-finite state): the parameters make "
+                    f"the model unstable or too stiff to integrate"
+                )
             if progress is not None:
                 progress(float(edges[k1]), duration_s)
     else:
         position = scheme == "position"
-        raw[0, n_x + 2:] = 0.0
+        raw[0, n_x + 2 :] = 0.0
         control_rows = np.zeros((n_log, len(TOPICS_BY_NAME["/control"].signals)))
         x_law = np.zeros(law.nstates)
         held = np.zeros(3)  # the command_latency hold: command of SYNC k-1 (zeros before SYNC 0)
@@ -586,5 +762,9 @@ def simulate_fast(params: Parameters, road_spec, scheme: str, duration_s: float,
     from drake_systems.diagram import _check_kinematics_range
 
     _check_kinematics_range(SimpleNamespace(params=params), topics)
-    st = {"steps": float(stats[0]), "rejected_steps": float(stats[1]), "derivative_evaluations": float(stats[2])}
+    st = {
+        "steps": float(stats[0]),
+        "rejected_steps": float(stats[1]),
+        "derivative_evaluations": float(stats[2]),
+    }
     return topics, st

@@ -50,18 +50,28 @@ def config_of(case, engine: str = "fast"):
     road = parse_road(case.road, seed=case.seed)
     fast = engine == "fast" and case.scheme in FAST_SCHEMES
     return SimulationConfig(
-        scheme=case.scheme, road=road, duration_s=float(case.duration_s),
-        overrides=tuple(case.overrides), seed=int(case.seed),
-        engine="fast" if fast else "drake", plant_engine=None if fast else "symbolic",
+        scheme=case.scheme,
+        road=road,
+        duration_s=float(case.duration_s),
+        overrides=tuple(case.overrides),
+        seed=int(case.seed),
+        engine="fast" if fast else "drake",
+        plant_engine=None if fast else "symbolic",
     )
 
 
 def _structural_key(config) -> tuple:
-    return (config.scheme, float(config.duration_s), float(config.log_period_s), tuple(sorted(config.overrides)))
+    return (
+        config.scheme,
+        float(config.duration_s),
+        float(config.log_period_s),
+        tuple(sorted(config.overrides)),
+    )
 
 
 def _road_trajectory(spec, duration_s: float):
-    """The trajectory :func:`drake_systems.road.add_road_source` builds (same knots, same 0.1 s tail)."""
+    """The trajectory :func:`drake_systems.road.add_road_source` builds (same knots, same 0.1 s
+    tail)."""
     from pydrake.trajectories import PiecewisePolynomial
 
     from drake_systems.road import road_profile
@@ -98,14 +108,21 @@ def _entry_for(config) -> _Entry:
         _CACHE.move_to_end(key)
         STATS["reuses"] += 1
         if entry.road != config.road:
-            entry.built.systems["road"].UpdateTrajectory(_road_trajectory(config.road, config.duration_s))
+            entry.built.systems["road"].UpdateTrajectory(
+                _road_trajectory(config.road, config.duration_s)
+            )
             entry.road = config.road
             STATS["road_updates"] += 1
         _reset(entry)
         return entry
-    built = D.build_diagram(config.parameters(), config.road, scheme=config.scheme,
-                            duration_s=config.duration_s, log_period_s=config.log_period_s,
-                            plant_engine=config.plant_engine)
+    built = D.build_diagram(
+        config.parameters(),
+        config.road,
+        scheme=config.scheme,
+        duration_s=config.duration_s,
+        log_period_s=config.log_period_s,
+        plant_engine=config.plant_engine,
+    )
     entry = _Entry(built, D.make_simulator(built), config.road)
     STATS["builds"] += 1
     _CACHE[key] = entry
@@ -126,13 +143,24 @@ def simulate_case(case, engine: str = "fast"):
         t0 = time.perf_counter()
         prepared = fast_engine.prepare(params, config.scheme)
         t1 = time.perf_counter()
-        topics, _ = fast_engine.simulate_fast(params, config.road, config.scheme, config.duration_s,
-                                              log_period_s=config.log_period_s, prepared=prepared)
+        topics, _ = fast_engine.simulate_fast(
+            params,
+            config.road,
+            config.scheme,
+            config.duration_s,
+            log_period_s=config.log_period_s,
+            prepared=prepared,
+        )
         wall = time.perf_counter() - t1
         STATS["fast"] += 1
-        md = build_metadata(config, params, {"source": "pals sweep", "engine": "fast",
-                                             "plant_engine": fast_engine.PLANT_ENGINE})
-        return SimulationResult(topics=topics, metadata=md, config=config, wall_time_s=wall, build_time_s=t1 - t0)
+        md = build_metadata(
+            config,
+            params,
+            {"source": "pals sweep", "engine": "fast", "plant_engine": fast_engine.PLANT_ENGINE},
+        )
+        return SimulationResult(
+            topics=topics, metadata=md, config=config, wall_time_s=wall, build_time_s=t1 - t0
+        )
     t0 = time.perf_counter()
     n_before = STATS["builds"]
     entry = _entry_for(config)
@@ -144,10 +172,18 @@ def simulate_case(case, engine: str = "fast"):
     topics = {}
     for name, sink in entry.built.loggers.items():
         data = sink.FindLog(ctx)
-        topics[name] = (np.array(data.sample_times(), dtype=float), np.array(data.data(), dtype=float).T)
+        topics[name] = (
+            np.array(data.sample_times(), dtype=float),
+            np.array(data.data(), dtype=float).T,
+        )
     md = build_metadata(config, entry.built.params, {"source": "pals sweep", "engine": "drake"})
-    return SimulationResult(topics=topics, metadata=md, config=config, wall_time_s=wall,
-                            build_time_s=(t1 - t0) if STATS["builds"] > n_before else 0.0)
+    return SimulationResult(
+        topics=topics,
+        metadata=md,
+        config=config,
+        wall_time_s=wall,
+        build_time_s=(t1 - t0) if STATS["builds"] > n_before else 0.0,
+    )
 
 
 def run_case(case) -> dict[str, Any]:

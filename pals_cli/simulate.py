@@ -29,8 +29,16 @@ def default_out_path(scheme: str, road_kind: str) -> Path:
     return DEFAULT_OUT_DIR / f"simulate-{scheme}-{road_kind}.mcap"
 
 
-def make_config(scheme: str, road: str, duration_s: float | None, set_items, seed: int,
-                model_file: str | None, out: str | None, engine: str | None = None):
+def make_config(
+    scheme: str,
+    road: str,
+    duration_s: float | None,
+    set_items,
+    seed: int,
+    model_file: str | None,
+    out: str | None,
+    engine: str | None = None,
+):
     """Validate every option and return ``(SimulationConfig, output path)`` (ConfigError if bad)."""
     from drake_systems.road import parse_road
     from drake_systems.simulate import SimulationConfig, check_output_path, check_run_size
@@ -47,10 +55,15 @@ def make_config(scheme: str, road: str, duration_s: float | None, set_items, see
         engine = _auto_engine(model_file, overrides)
     if scheme not in SCHEMES:
         raise ConfigError(f"unknown scheme {scheme!r} (choose {', '.join(SCHEMES)})")
-    config = SimulationConfig(scheme=scheme, road=spec, duration_s=float(duration_s),
-                              overrides=tuple(sorted(overrides.items())), model_file=model_file,
-                              engine="fast" if engine == "fast" else "drake",
-                              plant_engine=engine if engine in ("symbolic", "numba") else None)
+    config = SimulationConfig(
+        scheme=scheme,
+        road=spec,
+        duration_s=float(duration_s),
+        overrides=tuple(sorted(overrides.items())),
+        model_file=model_file,
+        engine="fast" if engine == "fast" else "drake",
+        plant_engine=engine if engine in ("symbolic", "numba") else None,
+    )
     config.parameters()  # the parameter file and overrides, validated now
     out_path = Path(out) if out is not None else default_out_path(scheme, spec.kind)
     if out is None:
@@ -60,8 +73,10 @@ def make_config(scheme: str, road: str, duration_s: float | None, set_items, see
     from drake_systems.fast_engine import needs_pydrake
 
     if needs_pydrake(config.parameters(), config.engine):
-        raise ConfigError(f"pals simulate --engine {engine} needs pydrake (pip install drake) for this model; "
-                          f"it is not importable here")
+        raise ConfigError(
+            f"pals simulate --engine {engine} needs pydrake (pip install drake) for this model; "
+            f"it is not importable here"
+        )
     return config, out_path
 
 
@@ -81,10 +96,15 @@ def _auto_engine(model_file: str | None, overrides: dict) -> str:
     values = dict(load_parameter_file(model_file)) if model_file else {}
     values.update(overrides)
     params = Parameters().with_overrides(values)
-    if fast_engine.is_warm(params) or fast_engine.model_key(params) == fast_engine.model_key(Parameters()):
+    if fast_engine.is_warm(params) or fast_engine.model_key(params) == fast_engine.model_key(
+        Parameters()
+    ):
         return "fast"
-    click.echo("note: engine drake (this parameter set changes the fast engine's model structure, "
-               "a parameter at zero; --engine fast compiles it, ~15 s once)", err=True)
+    click.echo(
+        "note: engine drake (this parameter set changes the fast engine's model structure, "
+        "a parameter at zero; --engine fast compiles it, ~15 s once)",
+        err=True,
+    )
     return "drake"
 
 
@@ -97,9 +117,14 @@ class _Progress:
             from rich.console import Console
             from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-            self._bar = Progress(TextColumn("simulating"), BarColumn(),
-                                 TextColumn("{task.completed:.1f}/{task.total:.1f} s"),
-                                 TimeRemainingColumn(), console=Console(stderr=True), transient=True)
+            self._bar = Progress(
+                TextColumn("simulating"),
+                BarColumn(),
+                TextColumn("{task.completed:.1f}/{task.total:.1f} s"),
+                TimeRemainingColumn(),
+                console=Console(stderr=True),
+                transient=True,
+            )
             self._task = self._bar.add_task("sim", total=duration_s)
 
     def __enter__(self):
@@ -117,7 +142,8 @@ class _Progress:
 
 
 def run(config, out_path: Path, show_progress: bool, encoding: str = "protobuf"):
-    """Simulate ``config``, write ``out_path`` (MCAP message ``encoding``); returns the SimulationResult."""
+    """Simulate ``config``, write ``out_path`` (MCAP message ``encoding``); returns the
+    SimulationResult."""
     from drake_systems.simulate import run_simulation
 
     with _Progress(config.duration_s, show_progress) as progress:
@@ -153,15 +179,19 @@ def diverged(exc: RuntimeError) -> Exception:
     """Drake's integrator failure as one ConfigError line; any other RuntimeError unchanged."""
     if DRAKE_STEP_FAILURE not in str(exc):
         return exc
-    return ConfigError(f"the simulation diverged ({str(exc).split('. ')[0]}): the parameters, each in its "
-                       f"range, make the model unstable or too stiff to integrate")
+    return ConfigError(
+        f"the simulation diverged ({str(exc).split('. ')[0]}): the parameters, each in its "
+        f"range, make the model unstable or too stiff to integrate"
+    )
 
 
 def summary_line(config, result, out_path: Path) -> str:
     n = sum(t.size for t, _ in result.topics.values())
-    return (f"wrote {out_path}: {config.duration_s:g} s of {config.scheme} on {config.road.label()}, "
-            f"{len(result.topics)} channels, {n} messages; simulated in {result.wall_time_s:.2f} s "
-            f"({result.real_time_factor:.1f}x real time, build {result.build_time_s:.2f} s)")
+    return (
+        f"wrote {out_path}: {config.duration_s:g} s of {config.scheme} on {config.road.label()}, "
+        f"{len(result.topics)} channels, {n} messages; simulated in {result.wall_time_s:.2f} s "
+        f"({result.real_time_factor:.1f}x real time, build {result.build_time_s:.2f} s)"
+    )
 
 
 def complete_road(ctx, param, incomplete: str) -> list[str]:
@@ -173,34 +203,79 @@ def complete_road(ctx, param, incomplete: str) -> list[str]:
 
 
 @click.command()
-@click.option("--scheme", default="passive", show_default=True, type=click.Choice(SCHEMES),
-              help="Control scheme (the names in drake_systems.diagram.SCHEMES).")
-@click.option("--road", default="harmonic", show_default=True, metavar="ROAD", shell_complete=complete_road,
-              help="harmonic | bump | sweep | iso8608:CLASS (A..H), options as :name=value, "
-                   "e.g. iso8608:C:speed=20.")
-@click.option("--duration", "duration_s", type=float, default=None, metavar="S",
-              help="Simulated time [s] (default 50 for the sweep, else 5).")
-@click.option("--set", "set_items", multiple=True, metavar="NAME=VALUE",
-              help="Override a parameter (repeatable); names as in `pals model`.")
-@click.option("--out", default=None, metavar="FILE.mcap",
-              help="Output MCAP file (default out/simulate-SCHEME-ROAD.mcap).")
-@click.option("--seed", type=int, default=0, show_default=True, help="Seed of random (ISO 8608) roads.")
-@click.option("--model", "model_file", default=None, metavar="FILE",
-              help="JSON parameter file (e.g. edited `pals model --json`); --set applies on top.")
-@click.option("--engine", type=click.Choice(["auto", "fast", "drake", "symbolic", "numba"]), default="auto",
-              show_default=True,
-              help="auto: fast for every parameter set (one compiled module per model structure), drake "
-                   "for a set that changes the structure (a parameter at zero; --engine fast compiles it, "
-                   "~15 s once); fast: the Diagram's equations compiled and its discrete laws stepped at their instants "
-                   "(drake_systems.fast_engine), every scheme; drake: Drake's Simulator on the Diagram (the "
-                   "reference); symbolic / numba: the Simulator with that plant (Drake's SymbolicVectorSystem, "
-                   "or its Expressions compiled with numba).")
-@click.option("--encoding", type=click.Choice(["protobuf", "json"]), default="protobuf", show_default=True,
-              help="MCAP message encoding: protobuf (binary, compact, fast) or json (text). Foxglove "
-                   "and pals read both.")
+@click.option(
+    "--scheme",
+    default="passive",
+    show_default=True,
+    type=click.Choice(SCHEMES),
+    help="Control scheme (the names in drake_systems.diagram.SCHEMES).",
+)
+@click.option(
+    "--road",
+    default="harmonic",
+    show_default=True,
+    metavar="ROAD",
+    shell_complete=complete_road,
+    help="harmonic | bump | sweep | iso8608:CLASS (A..H), options as :name=value, "
+    "e.g. iso8608:C:speed=20.",
+)
+@click.option(
+    "--duration",
+    "duration_s",
+    type=float,
+    default=None,
+    metavar="S",
+    help="Simulated time [s] (default 50 for the sweep, else 5).",
+)
+@click.option(
+    "--set",
+    "set_items",
+    multiple=True,
+    metavar="NAME=VALUE",
+    help="Override a parameter (repeatable); names as in `pals model`.",
+)
+@click.option(
+    "--out",
+    default=None,
+    metavar="FILE.mcap",
+    help="Output MCAP file (default out/simulate-SCHEME-ROAD.mcap).",
+)
+@click.option(
+    "--seed", type=int, default=0, show_default=True, help="Seed of random (ISO 8608) roads."
+)
+@click.option(
+    "--model",
+    "model_file",
+    default=None,
+    metavar="FILE",
+    help="JSON parameter file (e.g. edited `pals model --json`); --set applies on top.",
+)
+@click.option(
+    "--engine",
+    type=click.Choice(["auto", "fast", "drake", "symbolic", "numba"]),
+    default="auto",
+    show_default=True,
+    help="auto: fast for every parameter set (one compiled module per model structure), drake "
+    "for a set that changes the structure (a parameter at zero; --engine fast compiles it, "
+    "~15 s once); fast: the Diagram's equations compiled and its discrete laws stepped at "
+    "their instants "
+    "(drake_systems.fast_engine), every scheme; drake: Drake's Simulator on the Diagram (the "
+    "reference); symbolic / numba: the Simulator with that plant (Drake's SymbolicVectorSystem, "
+    "or its Expressions compiled with numba).",
+)
+@click.option(
+    "--encoding",
+    type=click.Choice(["protobuf", "json"]),
+    default="protobuf",
+    show_default=True,
+    help="MCAP message encoding: protobuf (binary, compact, fast) or json (text). Foxglove "
+    "and pals read both.",
+)
 @clean_errors
 def simulate(scheme, road, duration_s, set_items, out, seed, model_file, engine, encoding) -> None:
     """Simulate the PALS quarter-car rig and write one MCAP file."""
-    config, out_path = make_config(scheme, road, duration_s, set_items, seed, model_file, out, engine)
+    config, out_path = make_config(
+        scheme, road, duration_s, set_items, seed, model_file, out, engine
+    )
     result = run(config, out_path, show_progress=sys.stderr.isatty(), encoding=encoding)
     click.echo(summary_line(config, result, out_path))

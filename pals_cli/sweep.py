@@ -83,24 +83,43 @@ class _Progress:
         self._use_bar = enabled_bar
 
     def start(self, info) -> None:
-        where = {"serial": "in this process", "local": "a local Dask cluster"}.get(info.scheduler, info.scheduler)
+        where = {"serial": "in this process", "local": "a local Dask cluster"}.get(
+            info.scheduler, info.scheduler
+        )
         click.echo(
-            f"sweep: {info.total} cases, {info.skipped} already done, {info.to_run} to run on {where}"
-            + (f" ({info.workers} workers, {info.threads} threads)" if info.scheduler != "serial" else ""),
+            f"sweep: {info.total} cases, {info.skipped} already done, {info.to_run} to run "
+            f"on {where}"
+            + (
+                f" ({info.workers} workers, {info.threads} threads)"
+                if info.scheduler != "serial"
+                else ""
+            ),
             err=True,
         )
         if info.dashboard:
             click.echo(f"dask dashboard: {info.dashboard}{_bokeh_note()}", err=True)
         if self._use_bar and info.to_run:
             from rich.console import Console
-            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+            from rich.progress import (
+                BarColumn,
+                MofNCompleteColumn,
+                Progress,
+                TextColumn,
+                TimeRemainingColumn,
+            )
 
             self._bar = Progress(
-                TextColumn("cases"), BarColumn(), MofNCompleteColumn(),
+                TextColumn("cases"),
+                BarColumn(),
+                MofNCompleteColumn(),
                 TextColumn("{task.fields[failed]} failed, {task.fields[remaining]} remaining, ETA"),
-                TimeRemainingColumn(), console=Console(stderr=True), transient=False,
+                TimeRemainingColumn(),
+                console=Console(stderr=True),
+                transient=False,
             )
-            self._task = self._bar.add_task("sweep", total=info.to_run, failed=0, remaining=info.to_run)
+            self._task = self._bar.add_task(
+                "sweep", total=info.to_run, failed=0, remaining=info.to_run
+            )
             self._bar.start()
 
     def update(self, p) -> None:
@@ -111,7 +130,8 @@ class _Progress:
         if p.remaining == 0 or now - self._last >= self._every:
             self._last = now
             click.echo(
-                f"progress: {p.done + p.skipped}/{p.total} done ({p.done} this run), {p.failed} failed, "
+                f"progress: {p.done + p.skipped}/{p.total} done ({p.done} this run), "
+                f"{p.failed} failed, "
                 f"{p.remaining} remaining, ETA {_fmt_s(p.eta_s)}",
                 err=True,
             )
@@ -122,7 +142,8 @@ class _Progress:
 
 
 def _complete_list(words):
-    """Shell completion of a comma-separated option: the choices for the item after the last comma."""
+    """Shell completion of a comma-separated option: the choices for the item after the last
+    comma."""
 
     def complete(ctx, param, incomplete: str) -> list[str]:
         head, sep, last = incomplete.rpartition(",")
@@ -144,43 +165,123 @@ def _road_words(ctx, param, incomplete):
 
 
 @click.group(invoke_without_command=True, subcommand_metavar="[plot DIR]")
-@click.option("--scheme", "schemes", multiple=True, metavar="S[,S...]", shell_complete=_complete_list(_scheme_words),
-              help="Control schemes: passive, torque, position (comma-separated or repeated).")
-@click.option("--road", "roads", multiple=True, metavar="R[,R...]", shell_complete=_complete_list(_road_words),
-              help="Roads as for `pals simulate` (harmonic, bump, sweep, iso8608:C, iso8608:D:speed=20).")
-@click.option("--vary", "vary", multiple=True, metavar="NAME=SPEC",
-              help="NAME=START:STOP:COUNT, NAME=V1,V2,..., or random with --samples: NAME=~10% "
-                   "(+-10 % around nominal), NAME=~D (+-D), NAME=LO~HI. NAME: a parameter of "
-                   "`pals model`, an alias (alpha, eps, m_s, m_u, k_t, k_lss, ...) or the road's speed.")
-@click.option("--set", "set_items", multiple=True, metavar="NAME=VALUE",
-              help="Parameter value for every case (repeatable).")
-@click.option("--samples", type=int, default=None,
-              help="N seeded random draws of the ~ / LO~HI parameters, per grid point; with grid "
-                   "options only: N random cases drawn from their ranges instead of the product.")
-@click.option("--seed", type=int, default=0, show_default=True,
-              help="Seed of the random draws and of the ISO 8608 road (one road for all cases).")
-@click.option("--duration", "duration_s", type=float, default=10.0, show_default=True,
-              help="Simulated time per case [s].")
-@click.option("--window", "window", default=None, metavar="T0:T1",
-              help="Metrics window, seconds from the start (as for `pals report`; default: the whole run).")
-@click.option("--out", "out_dir", type=click.Path(file_okay=False), default=None,
-              help="Sweep directory (created; rerun the same command on it to resume).")
-@click.option("--scheduler", default=None, metavar="ADDRESS",
-              help="A running Dask scheduler, e.g. tcp://host:8786 (default: a local cluster).")
-@click.option("--workers", "n_workers", type=int, default=None,
-              help="Worker processes of the local cluster (default: one per core).")
+@click.option(
+    "--scheme",
+    "schemes",
+    multiple=True,
+    metavar="S[,S...]",
+    shell_complete=_complete_list(_scheme_words),
+    help="Control schemes: passive, torque, position (comma-separated or repeated).",
+)
+@click.option(
+    "--road",
+    "roads",
+    multiple=True,
+    metavar="R[,R...]",
+    shell_complete=_complete_list(_road_words),
+    help="Roads as for `pals simulate` (harmonic, bump, sweep, iso8608:C, iso8608:D:speed=20).",
+)
+@click.option(
+    "--vary",
+    "vary",
+    multiple=True,
+    metavar="NAME=SPEC",
+    help="NAME=START:STOP:COUNT, NAME=V1,V2,..., or random with --samples: NAME=~10% "
+    "(+-10 % around nominal), NAME=~D (+-D), NAME=LO~HI. NAME: a parameter of "
+    "`pals model`, an alias (alpha, eps, m_s, m_u, k_t, k_lss, ...) or the road's speed.",
+)
+@click.option(
+    "--set",
+    "set_items",
+    multiple=True,
+    metavar="NAME=VALUE",
+    help="Parameter value for every case (repeatable).",
+)
+@click.option(
+    "--samples",
+    type=int,
+    default=None,
+    help="N seeded random draws of the ~ / LO~HI parameters, per grid point; with grid "
+    "options only: N random cases drawn from their ranges instead of the product.",
+)
+@click.option(
+    "--seed",
+    type=int,
+    default=0,
+    show_default=True,
+    help="Seed of the random draws and of the ISO 8608 road (one road for all cases).",
+)
+@click.option(
+    "--duration",
+    "duration_s",
+    type=float,
+    default=10.0,
+    show_default=True,
+    help="Simulated time per case [s].",
+)
+@click.option(
+    "--window",
+    "window",
+    default=None,
+    metavar="T0:T1",
+    help="Metrics window, seconds from the start (as for `pals report`; default: the whole run).",
+)
+@click.option(
+    "--out",
+    "out_dir",
+    type=click.Path(file_okay=False),
+    default=None,
+    help="Sweep directory (created; rerun the same command on it to resume).",
+)
+@click.option(
+    "--scheduler",
+    default=None,
+    metavar="ADDRESS",
+    help="A running Dask scheduler, e.g. tcp://host:8786 (default: a local cluster).",
+)
+@click.option(
+    "--workers",
+    "n_workers",
+    type=int,
+    default=None,
+    help="Worker processes of the local cluster (default: one per core).",
+)
 @click.option("--serial", is_flag=True, help="Run every case in this process, without Dask.")
 @click.option("--csv", "csv", is_flag=True, help="Also write DIR/results.csv.")
 @click.option("--retry-failed", is_flag=True, help="Run again the cases recorded as failed.")
-@click.option("--dry-run", is_flag=True, help="Print the number of cases and the first few, run nothing.")
-@click.option("--runner", default=DEFAULT_RUNNER, show_default=True, metavar="MODULE:FUNCTION",
-              help="Advanced: the function case -> {metric: value} the workers run (must be importable there); "
-                   "the default runs the fast engine, drake_systems.sweep_worker:run_case_drake Drake's Simulator "
-                   "(the reference).")
+@click.option(
+    "--dry-run", is_flag=True, help="Print the number of cases and the first few, run nothing."
+)
+@click.option(
+    "--runner",
+    default=DEFAULT_RUNNER,
+    show_default=True,
+    metavar="MODULE:FUNCTION",
+    help="Advanced: the function case -> {metric: value} the workers run (must be importable "
+    "there); the default runs the fast engine, drake_systems.sweep_worker:run_case_drake "
+    "Drake's Simulator (the reference).",
+)
 @click.pass_context
 @clean_errors
-def sweep(ctx, schemes, roads, vary, set_items, samples, seed, duration_s, window, out_dir, scheduler, n_workers,
-          serial, csv, retry_failed, dry_run, runner):
+def sweep(
+    ctx,
+    schemes,
+    roads,
+    vary,
+    set_items,
+    samples,
+    seed,
+    duration_s,
+    window,
+    out_dir,
+    scheduler,
+    n_workers,
+    serial,
+    csv,
+    retry_failed,
+    dry_run,
+    runner,
+):
     """Run a parameter sweep (simulate + metrics per case) as Dask tasks; results in --out DIR.
 
     \b
@@ -216,8 +317,16 @@ def sweep(ctx, schemes, roads, vary, set_items, samples, seed, duration_s, windo
         from analysis.metrics import parse_window
 
         window_s = parse_window(window)
-    spec = make_spec(_split(schemes), _split(roads), vary, sets, duration_s=duration_s, samples=samples, seed=seed,
-                     window_s=window_s)
+    spec = make_spec(
+        _split(schemes),
+        _split(roads),
+        vary,
+        sets,
+        duration_s=duration_s,
+        samples=samples,
+        seed=seed,
+        window_s=window_s,
+    )
     cases = expand(spec)
     _check_cases(cases, duration_s, serial=serial, scheduler=scheduler, n_workers=n_workers)
     if dry_run:
@@ -234,8 +343,16 @@ def sweep(ctx, schemes, roads, vary, set_items, samples, seed, duration_s, windo
     progress = _Progress(enabled_bar=sys.stderr.isatty())
     try:
         summary = run_sweep(
-            cases, store, fn, scheduler=scheduler, n_workers=n_workers, serial=serial,
-            retry_failed=retry_failed, csv=csv, on_start=progress.start, on_progress=progress.update,
+            cases,
+            store,
+            fn,
+            scheduler=scheduler,
+            n_workers=n_workers,
+            serial=serial,
+            retry_failed=retry_failed,
+            csv=csv,
+            on_start=progress.start,
+            on_progress=progress.update,
         )
     finally:
         progress.stop()
@@ -248,12 +365,20 @@ def sweep(ctx, schemes, roads, vary, set_items, samples, seed, duration_s, windo
         df = store.dataframe()
         bad = df[df["status"] == "error"]
         for _, row in bad.head(5).iterrows():
-            click.echo(f"failed {row['case_key']} ({row['scheme']}, {row['road']}): {row['error']}", err=True)
+            click.echo(
+                f"failed {row['case_key']} ({row['scheme']}, {row['road']}): {row['error']}",
+                err=True,
+            )
         if len(bad) > 5:
-            click.echo(f"... {len(bad) - 5} more failed cases in {out_dir}/results.parquet (column error)", err=True)
+            click.echo(
+                f"... {len(bad) - 5} more failed cases in {out_dir}/results.parquet (column error)",
+                err=True,
+            )
 
 
-def _check_cases(cases, duration_s: float, *, serial: bool, scheduler: str | None, n_workers: int | None) -> None:
+def _check_cases(
+    cases, duration_s: float, *, serial: bool, scheduler: str | None, n_workers: int | None
+) -> None:
     """Before any case runs: every case's parameters in their ranges (the same check as
     ``pals simulate --set``), and the cases running at once fit in this machine's memory."""
     import os
@@ -301,9 +426,16 @@ def _version() -> str:
 
 @sweep.command("plot")
 @click.argument("directory", type=click.Path(exists=True, file_okay=False))
-@click.option("--out", "fig_dir", type=click.Path(file_okay=False), default=None,
-              help="Figure directory (default: DIR/figures).")
-@click.option("--metric", "metrics", multiple=True, help="Only these metrics (repeatable; default: all).")
+@click.option(
+    "--out",
+    "fig_dir",
+    type=click.Path(file_okay=False),
+    default=None,
+    help="Figure directory (default: DIR/figures).",
+)
+@click.option(
+    "--metric", "metrics", multiple=True, help="Only these metrics (repeatable; default: all)."
+)
 @clean_errors
 def plot(directory, fig_dir, metrics):
     """Figures of each metric against each varied parameter, one line per scheme."""
@@ -326,5 +458,12 @@ def parallel_report(logs, *, window, baseline, overrides, keep_frames: bool, sch
         if info.dashboard:
             click.echo(f"dask dashboard: {info.dashboard}{_bokeh_note()}", err=True)
 
-    return build_report_parallel(list(logs), window=window, baseline=baseline, overrides=overrides,
-                                 keep_frames=keep_frames, scheduler=scheduler, on_start=on_start)
+    return build_report_parallel(
+        list(logs),
+        window=window,
+        baseline=baseline,
+        overrides=overrides,
+        keep_frames=keep_frames,
+        scheduler=scheduler,
+        on_start=on_start,
+    )

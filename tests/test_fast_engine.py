@@ -44,8 +44,10 @@ SIGN_SPLIT_TOLERANCE = 3e-2
 METRIC_TOLERANCE = 5e-3
 RMS_TOLERANCE = 1e-3
 #: The command the drive sees and the law's output: follow the SYNC timing exactly.
-DISCRETE_SIGNALS = {"/actuator/drive": ("mode_of_operation", "target_torque_Nm", "target_lss_angle_rad"),
-                    "/control": ("control_effort", "rocker_torque_ref_Nm", "lss_angle_ref_rad")}
+DISCRETE_SIGNALS = {
+    "/actuator/drive": ("mode_of_operation", "target_torque_Nm", "target_lss_angle_rad"),
+    "/control": ("control_effort", "rocker_torque_ref_Nm", "lss_angle_ref_rad"),
+}
 
 
 def rms(x):
@@ -78,7 +80,10 @@ def test_every_logged_signal_rms_within_1e3_of_the_simulator(scheme, road):
         for i, signal in enumerate(TOPICS_BY_NAME[name].signal_names):
             a, b = rms(vf[:, i]), rms(v[:, i])
             if b < 1e-12:  # a constant signal (e.g. the mode) stays constant
-                assert a < 1e-12 and np.allclose(vf[:, i], v[:, i], rtol=0, atol=1e-12), (name, signal)
+                assert a < 1e-12 and np.allclose(vf[:, i], v[:, i], rtol=0, atol=1e-12), (
+                    name,
+                    signal,
+                )
                 continue
             worst.append((abs(a - b) / b, signal))
     assert max(worst)[0] <= RMS_TOLERANCE, sorted(worst, reverse=True)[:3]
@@ -103,12 +108,18 @@ def test_commands_follow_the_diagrams_sync_timing(scheme, road):
     t, v = fast["/actuator/drive"]
     early = t <= period + 1e-9
     assert np.all(v[early, names.index("mode_of_operation")] == 0.0)
-    assert np.all(v[~early, names.index("mode_of_operation")] == (10.0 if scheme == "torque" else 8.0))
+    assert np.all(
+        v[~early, names.index("mode_of_operation")] == (10.0 if scheme == "torque" else 8.0)
+    )
 
 
 def _frames(topics):
-    return {n: pd.DataFrame({TIME: t, **{s: v[:, i] for i, s in enumerate(TOPICS_BY_NAME[n].signal_names)}})
-            for n, (t, v) in topics.items()}
+    return {
+        n: pd.DataFrame(
+            {TIME: t, **{s: v[:, i] for i, s in enumerate(TOPICS_BY_NAME[n].signal_names)}}
+        )
+        for n, (t, v) in topics.items()
+    }
 
 
 @pytest.mark.parametrize("scheme,road", CASE_IDS)
@@ -148,11 +159,23 @@ def test_sample_times_and_partial_periods_as_the_simulator():
 
 def test_progress_reaches_the_end_in_about_100_calls():
     calls = []
-    simulate_fast(Parameters(), parse_road("harmonic"), "torque", 0.6, progress=lambda t, d: calls.append((t, d)))
+    simulate_fast(
+        Parameters(),
+        parse_road("harmonic"),
+        "torque",
+        0.6,
+        progress=lambda t, d: calls.append((t, d)),
+    )
     times = [t for t, _ in calls]
     assert 50 <= len(calls) <= 130 and times == sorted(times) and times[-1] == pytest.approx(0.6)
     calls.clear()
-    simulate_fast(Parameters(), parse_road("harmonic"), "passive", 0.6, progress=lambda t, d: calls.append((t, d)))
+    simulate_fast(
+        Parameters(),
+        parse_road("harmonic"),
+        "passive",
+        0.6,
+        progress=lambda t, d: calls.append((t, d)),
+    )
     assert len(calls) == 100 and calls[-1][0] == pytest.approx(0.6)
 
 
@@ -172,7 +195,10 @@ def test_cli_default_is_the_fast_engine_and_drake_the_reference(tmp_path):
         assert result.exit_code == 0, result.output
         log = read_mcap(path)
         assert not log.warnings and log.complete
-        out[engine] = (log.metadata["pals"], log.topics["/rig/body"]["sprung_acceleration_m_s2"].to_numpy())
+        out[engine] = (
+            log.metadata["pals"],
+            log.topics["/rig/body"]["sprung_acceleration_m_s2"].to_numpy(),
+        )
     assert out[None][0]["engine"] == "fast" and out[None][0]["plant_engine"] == "compiled"
     assert out["drake"][0]["engine"] == "drake"
     a, b = out[None][1], out["drake"][1]
@@ -180,7 +206,9 @@ def test_cli_default_is_the_fast_engine_and_drake_the_reference(tmp_path):
     assert abs(rms(a) - rms(b)) <= 2e-3 * rms(b)  # the Simulator at its default accuracy 1e-3
 
 
-def test_cli_auto_engine_is_fast_for_new_values_and_drake_for_a_new_structure(tmp_path, monkeypatch):
+def test_cli_auto_engine_is_fast_for_new_values_and_drake_for_a_new_structure(
+    tmp_path, monkeypatch
+):
     """`--engine auto` (the default): a new parameter set of the declared structure runs fast (one
     module per structure, no note); a set with a parameter at zero changes the structure and,
     not compiled yet, runs on the Simulator with one note; `--engine fast` compiles it."""
@@ -193,7 +221,15 @@ def test_cli_auto_engine_is_fast_for_new_values_and_drake_for_a_new_structure(tm
     prepare(Parameters(), "passive")  # the declared structure, compiled in the default cache
 
     def engine_of(extra, name):
-        args = ["simulate", "--scheme", "passive", "--duration", "0.2", "--out", str(tmp_path / name)]
+        args = [
+            "simulate",
+            "--scheme",
+            "passive",
+            "--duration",
+            "0.2",
+            "--out",
+            str(tmp_path / name),
+        ]
         result = CliRunner().invoke(cli, args + extra)
         assert result.exit_code == 0, result.output
         return read_mcap(tmp_path / name).metadata["pals"]["engine"], result.output
@@ -210,10 +246,17 @@ def test_two_parameter_sets_run_on_one_compiled_module():
     module, and each matches the tight Simulator: every logged signal's RMS within 1e-3."""
     from drake_systems.fast_engine import engine_module, prepare
 
-    other = Parameters().with_overrides({"sprung_mass_kg": 280.0, "unsprung_mass_kg": 58.0,
-                                         "tyre_stiffness_N_per_m": 240000.0, "strut_damping_Ns_per_m": 4500.0,
-                                         "lss_stiffness_Nm_per_rad": 2500.0, "current_kp_V_per_A": 10.0,
-                                         "current_limit_peak_A": 9.0})
+    other = Parameters().with_overrides(
+        {
+            "sprung_mass_kg": 280.0,
+            "unsprung_mass_kg": 58.0,
+            "tyre_stiffness_N_per_m": 240000.0,
+            "strut_damping_Ns_per_m": 4500.0,
+            "lss_stiffness_Nm_per_rad": 2500.0,
+            "current_kp_V_per_A": 10.0,
+            "current_limit_peak_A": 9.0,
+        }
+    )
     assert engine_module(other)[0] is engine_module(Parameters())[0]
     spec = parse_road("bump")
     for params in (Parameters(), other):
@@ -238,8 +281,14 @@ def test_the_generated_source_holds_no_parameter_value():
     from drake_systems.fast_engine import engine_source, model_key
 
     base = Parameters()
-    other = base.with_overrides({"sprung_mass_kg": 301.0, "rocker_length_m": 0.0750, "gearbox_ratio": 36.0,
-                                 "stator_resistance_ohm": 0.5})
+    other = base.with_overrides(
+        {
+            "sprung_mass_kg": 301.0,
+            "rocker_length_m": 0.0750,
+            "gearbox_ratio": 36.0,
+            "stator_resistance_ohm": 0.5,
+        }
+    )
     assert model_key(base) == model_key(other)
     assert engine_source(base)[0] == engine_source(other)[0]
     zero = base.with_overrides({"tyre_damping_Ns_per_m": 0.0})
@@ -306,7 +355,9 @@ def test_warm_start_needs_neither_pydrake_nor_python_control(tmp_path):
         "print(' '.join(sorted(mods)))\n"
     )
     subprocess.run([sys.executable, "-c", run], capture_output=True, text=True, check=True)
-    out = subprocess.run([sys.executable, "-c", run], capture_output=True, text=True, check=True).stdout.split()
+    out = subprocess.run(
+        [sys.executable, "-c", run], capture_output=True, text=True, check=True
+    ).stdout.split()
     assert len(out) == 1 and out[0].startswith("pals_engine_"), out
 
 
@@ -321,8 +372,10 @@ def test_a_damaged_cache_is_generated_again(tmp_path, monkeypatch):
     monkeypatch.setenv("PALS_CACHE_DIR", str(tmp_path))
     bad = tmp_path / "engine_broken.py"
     bad.write_text("this is not python\n")
-    fast_engine._write_index(params, {"module": {"path": str(bad), "name": "pals_engine_broken",
-                                                 "layout": {"n_state": 1}}})
+    fast_engine._write_index(
+        params,
+        {"module": {"path": str(bad), "name": "pals_engine_broken", "layout": {"n_state": 1}}},
+    )
     caplog_records = []
     handler = logging.Handler()
     handler.emit = caplog_records.append
@@ -333,7 +386,9 @@ def test_a_damaged_cache_is_generated_again(tmp_path, monkeypatch):
         logging.getLogger("drake_systems.fast_engine").removeHandler(handler)
     assert any("unusable" in r.getMessage() for r in caplog_records)
     assert Path(module.__file__).parent == tmp_path and layout["n_state"] > 1
-    assert json.loads(fast_engine._index_path(params).read_text())["module"]["path"] == module.__file__
+    assert (
+        json.loads(fast_engine._index_path(params).read_text())["module"]["path"] == module.__file__
+    )
 
 
 def test_an_unusable_cache_directory_falls_back_to_the_simulator(tmp_path, monkeypatch, caplog):
@@ -364,7 +419,10 @@ def test_the_kinematics_matrices_are_the_diagrams():
     from drake_systems.dynamics import make_plant_systems
     from drake_systems.engine_params import kinematics_affine
 
-    for params in (Parameters(), Parameters().with_overrides({"rail_friction_N": 5.0, "sprung_mass_kg": 290.0})):
+    for params in (
+        Parameters(),
+        Parameters().with_overrides({"rail_friction_N": 5.0, "sprung_mass_kg": 290.0}),
+    ):
         d, y0, mask = kinematics_affine(params)
         _, kinematics = make_plant_systems(params, None)
         assert np.array_equal(d, kinematics.D()) and np.array_equal(y0, kinematics.y0())

@@ -17,11 +17,17 @@ from pals_cli.main import cli
 
 
 def _fake_result(duration=0.2, dt=1e-3):
-    cfg = sim.SimulationConfig(road=parse_road("bump"), duration_s=duration, overrides={"sprung_mass_kg": 330.0})
+    cfg = sim.SimulationConfig(
+        road=parse_road("bump"), duration_s=duration, overrides={"sprung_mass_kg": 330.0}
+    )
     t = np.round(np.arange(0.0, duration + dt / 2, dt), 9)
-    topics = {BODY.name: (t, np.column_stack([t, 2 * t, np.sin(t)])),
-              ROAD.name: (t, np.column_stack([np.cos(t), -np.sin(t)]))}
-    return sim.SimulationResult(topics=topics, metadata=sim.build_metadata(cfg, cfg.parameters()), config=cfg)
+    topics = {
+        BODY.name: (t, np.column_stack([t, 2 * t, np.sin(t)])),
+        ROAD.name: (t, np.column_stack([np.cos(t), -np.sin(t)])),
+    }
+    return sim.SimulationResult(
+        topics=topics, metadata=sim.build_metadata(cfg, cfg.parameters()), config=cfg
+    )
 
 
 def test_write_mcap_channels_timestamps_and_metadata(tmp_path):
@@ -46,7 +52,9 @@ def test_write_mcap_channels_timestamps_and_metadata(tmp_path):
     assert stamps == expected.tolist()  # integer nanoseconds
     log = read_mcap(path)
     assert list(log.topics[BODY.name].columns) == ["time_s", *BODY.signal_names]
-    assert log.topics[BODY.name]["sprung_velocity_m_s"].to_numpy() == pytest.approx(res.topics[BODY.name][1][:, 1])
+    assert log.topics[BODY.name]["sprung_velocity_m_s"].to_numpy() == pytest.approx(
+        res.topics[BODY.name][1][:, 1]
+    )
     md = log.metadata["pals"]
     assert md["scheme"] == "passive" and md["road"] == "bump" and float(md["duration_s"]) == 0.2
     assert json.loads(md["parameters"])["sprung_mass_kg"] == 330.0
@@ -63,7 +71,12 @@ def test_parameter_file_round_trips_pals_model_json(tmp_path):
     p = cfg.parameters()
     assert p.backlash_half_gap_rad == 0.02 and p.sprung_mass_kg == 300.0
     (tmp_path / "flat.json").write_text('{"tyre_stiffness_N_per_m": 250000}')
-    assert sim.SimulationConfig(model_file=str(tmp_path / "flat.json")).parameters().tyre_stiffness_N_per_m == 250000
+    assert (
+        sim.SimulationConfig(model_file=str(tmp_path / "flat.json"))
+        .parameters()
+        .tyre_stiffness_N_per_m
+        == 250000
+    )
     for bad in ('{"nope": 1}', '{"sprung_mass_kg": "heavy"}', "[1, 2]", "{oops"):
         (tmp_path / "bad.json").write_text(bad)
         with pytest.raises(ConfigError):
@@ -80,26 +93,32 @@ def no_simulation(monkeypatch):
     monkeypatch.setattr(sim, "run_simulation", boom)
 
 
-@pytest.mark.parametrize("args", [
-    ["--road", "gravel"],
-    ["--road", "iso8608:Q"],
-    ["--road", "bump:speed=fast"],
-    ["--set", "nope=1"],
-    ["--set", "sprung_mass_kg=heavy"],
-    ["--set", "sprung_mass_kg"],
-    ["--duration", "-1"],
-    ["--duration", "nan"],
-    ["--out", "/nonexistent-dir/x.mcap"],
-    ["--out", "OUTDIR"],
-    ["--out", "x.csv"],
-    ["--model", "/nonexistent.json"],
-    ["--model", "BADJSON"],
-    ["--scheme", "levitation"],
-])
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["--road", "gravel"],
+        ["--road", "iso8608:Q"],
+        ["--road", "bump:speed=fast"],
+        ["--set", "nope=1"],
+        ["--set", "sprung_mass_kg=heavy"],
+        ["--set", "sprung_mass_kg"],
+        ["--duration", "-1"],
+        ["--duration", "nan"],
+        ["--out", "/nonexistent-dir/x.mcap"],
+        ["--out", "OUTDIR"],
+        ["--out", "x.csv"],
+        ["--model", "/nonexistent.json"],
+        ["--model", "BADJSON"],
+        ["--scheme", "levitation"],
+    ],
+)
 def test_bad_input_is_one_line_exit_2_before_simulating(args, tmp_path, no_simulation, monkeypatch):
     monkeypatch.chdir(tmp_path)
     (tmp_path / "bad.json").write_text("{")
-    args = [str(tmp_path) if a == "OUTDIR" else str(tmp_path / "bad.json") if a == "BADJSON" else a for a in args]
+    args = [
+        str(tmp_path) if a == "OUTDIR" else str(tmp_path / "bad.json") if a == "BADJSON" else a
+        for a in args
+    ]
     if "--out" not in args:
         args += ["--out", str(tmp_path / "x.mcap")]
     result = CliRunner().invoke(cli, ["simulate", *args])
@@ -125,13 +144,32 @@ def test_unwritable_output_directory(tmp_path, no_simulation):
 @pytest.mark.slow
 def test_simulate_end_to_end_writes_a_readable_mcap(tmp_path):
     out = tmp_path / "x.mcap"
-    result = CliRunner().invoke(cli, ["simulate", "--road", "harmonic", "--duration", "0.5", "--out", str(out),
-                                      "--set", "backlash_half_gap_rad=0.02"])
+    result = CliRunner().invoke(
+        cli,
+        [
+            "simulate",
+            "--road",
+            "harmonic",
+            "--duration",
+            "0.5",
+            "--out",
+            str(out),
+            "--set",
+            "backlash_half_gap_rad=0.02",
+        ],
+    )
     assert result.exit_code == 0, result.output
     assert str(out) in result.output and "real time" in result.output
     log = read_mcap(out)
     assert log.complete and not log.warnings
-    for name in ("/rig/body", "/rig/wheel", "/rig/suspension", "/rig/road", "/actuator/shaft", "/actuator/drive"):
+    for name in (
+        "/rig/body",
+        "/rig/wheel",
+        "/rig/suspension",
+        "/rig/road",
+        "/actuator/shaft",
+        "/actuator/drive",
+    ):
         df = log.topics[name]
         assert list(df.columns) == ["time_s", *TOPICS_BY_NAME[name].signal_names], name
         t = df["time_s"].to_numpy()
@@ -141,7 +179,9 @@ def test_simulate_end_to_end_writes_a_readable_mcap(tmp_path):
     ref = parse_road("harmonic")
     from drake_systems.road import road_at
 
-    assert road["road_position_m"].to_numpy() == pytest.approx(road_at(ref, road["time_s"].to_numpy())[0], abs=1e-6)
+    assert road["road_position_m"].to_numpy() == pytest.approx(
+        road_at(ref, road["time_s"].to_numpy())[0], abs=1e-6
+    )
     md = log.metadata["pals"]
     assert md["scheme"] == "passive" and md["road"] == "harmonic" and float(md["duration_s"]) == 0.5
     assert json.loads(md["parameters"])["backlash_half_gap_rad"] == 0.02
@@ -170,7 +210,7 @@ def test_diagram_derivatives_equal_the_reference_model_at_a_moving_state():
     # rig: z_s, theta_LW, zdot_s, thetadot_LW; shaft: theta_b at +alpha (contact); drive states
     x[:N_RIG] += [0.004, 0.02, -0.05, 0.3]
     x[N_RIG] = p.backlash_half_gap_rad
-    x[N_RIG + N_SHAFT:] = [0.8, 1.5, 0.3, 0.7, 20.0, 0.05, 1.2, 0.0]
+    x[N_RIG + N_SHAFT :] = [0.8, 1.5, 0.3, 0.7, 20.0, 0.05, 1.2, 0.0]
     t = 0.7
     ctx = built.diagram.CreateDefaultContext()
     ctx.SetTime(t)
@@ -178,7 +218,7 @@ def test_diagram_derivatives_equal_the_reference_model_at_a_moving_state():
     built.diagram.GetMutableSubsystemContext(plant, ctx).SetContinuousState(x)
     drake = plant.EvalTimeDerivatives(built.diagram.GetSubsystemContext(plant, ctx)).CopyToVector()
     expected = np.array(ref.rhs(t, x))
-    assert np.any(np.abs(expected[N_RIG + N_SHAFT:]) > 1.0)  # the drive is really driven
+    assert np.any(np.abs(expected[N_RIG + N_SHAFT :]) > 1.0)  # the drive is really driven
     assert drake == pytest.approx(expected, rel=1e-9, abs=1e-9)
 
 
@@ -193,19 +233,34 @@ def test_simulate_without_pydrake_is_one_clear_line_or_the_warm_fast_engine(tmp_
     from drake_systems.parameters import Parameters
 
     prepare(Parameters(), "passive")  # the declared structure compiled (the default cache)
-    code = ("import sys; sys.modules['pydrake'] = None\n"
-            "from pals_cli.main import cli\n"
-            "cli(sys.argv[1:])\n")
+    code = (
+        "import sys; sys.modules['pydrake'] = None\n"
+        "from pals_cli.main import cli\n"
+        "cli(sys.argv[1:])\n"
+    )
     root = Path(__file__).parent.parent
     out = str(tmp_path / "nodrake.mcap")
-    for args, needle in ((["--road", "gravel"], "unknown road"), (["--out", out, "--engine", "drake"], "needs pydrake")):
-        proc = subprocess.run([sys.executable, "-c", code, "simulate", *args], capture_output=True, text=True,
-                              timeout=60, cwd=root)
+    for args, needle in (
+        (["--road", "gravel"], "unknown road"),
+        (["--out", out, "--engine", "drake"], "needs pydrake"),
+    ):
+        proc = subprocess.run(
+            [sys.executable, "-c", code, "simulate", *args],
+            capture_output=True,
+            text=True,
+            timeout=60,
+            cwd=root,
+        )
         assert proc.returncode == 2, proc.stderr
         lines = proc.stderr.strip().splitlines()
         assert len(lines) == 1 and needle in lines[0], proc.stderr
-    proc = subprocess.run([sys.executable, "-c", code, "simulate", "--duration", "0.5", "--out", out],
-                          capture_output=True, text=True, timeout=60, cwd=root)
+    proc = subprocess.run(
+        [sys.executable, "-c", code, "simulate", "--duration", "0.5", "--out", out],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=root,
+    )
     assert proc.returncode == 0 and "wrote" in proc.stdout, proc.stderr
     assert read_mcap(out).metadata["pals"]["engine"] == "fast"
 
@@ -221,7 +276,9 @@ def test_demo_prints_the_metrics_of_the_file_it_wrote(tmp_path):
     assert match, result.output
     body = read_mcap(out).topics["/rig/body"]
     win = body[(body.time_s >= 2.0) & (body.time_s <= 4.0)]["sprung_acceleration_m_s2"].to_numpy()
-    assert float(match.group(1)) == pytest.approx(np.sqrt(np.mean((win - win.mean()) ** 2)), rel=0.01)
+    assert float(match.group(1)) == pytest.approx(
+        np.sqrt(np.mean((win - win.mean()) ** 2)), rel=0.01
+    )
     assert "suspension deflection variation RMS" in result.output
 
 
@@ -230,5 +287,9 @@ def test_config_seed_is_the_road_seed_and_is_recorded():
     assert cfg.road.seed == 5 and cfg.seed == 5
     assert sim.SimulationConfig(road=parse_road("iso8608:C:seed=3")).seed == 3
     md = sim.build_metadata(cfg, cfg.parameters())
-    assert md["seed"] == "5" and json.loads(md["road_spec"])["seed"] == 5 and md["road"] == "iso8608:C:seed=5"
+    assert (
+        md["seed"] == "5"
+        and json.loads(md["road_spec"])["seed"] == 5
+        and md["road"] == "iso8608:C:seed=5"
+    )
     assert parse_road(md["road"]) == cfg.road  # the record gives back the exact road

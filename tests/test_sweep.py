@@ -19,12 +19,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from repo_files import SAMPLE_LOG
 
 from analysis.errors import ConfigError
 from analysis.sweep import SweepProgress, execute_case, run_sweep
 from analysis.sweep_cases import SweepCase, expand, make_spec, parse_vary
 from analysis.sweep_store import ResultStore
-from repo_files import SAMPLE_LOG
 
 # ------------------------------------------------------------------------------------------
 # case runners (pure functions of the case; they run on the workers)
@@ -48,12 +48,18 @@ def oscillator_runner(case: SweepCase) -> dict:
         v += a * dt
         x += v * dt
         xs[i] = x
-    return {"rms_m": float(np.sqrt(np.mean(xs**2))), "peak_m": float(np.max(np.abs(xs))), "final": {"x_m": x}}
+    return {
+        "rms_m": float(np.sqrt(np.mean(xs**2))),
+        "peak_m": float(np.max(np.abs(xs))),
+        "final": {"x_m": x},
+    }
 
 
 def failing_runner(case: SweepCase) -> dict:
     if case.overrides_dict.get("epsilon") == 0.7:
-        raise ValueError(f"diverged at epsilon 0.7 (alpha {case.overrides_dict['backlash_half_gap_rad']})")
+        raise ValueError(
+            f"diverged at epsilon 0.7 (alpha {case.overrides_dict['backlash_half_gap_rad']})"
+        )
     return oscillator_runner(case)
 
 
@@ -89,8 +95,13 @@ def executions(log_path: Path) -> list[tuple[str, int]]:
 
 
 def small_spec(duration_s=0.5, **kw):
-    return make_spec(["torque", "position"], ["iso8608:B"], ["alpha=0.005:0.03:3", "epsilon=0.4,0.7"],
-                     duration_s=duration_s, **kw)
+    return make_spec(
+        ["torque", "position"],
+        ["iso8608:B"],
+        ["alpha=0.005:0.03:3", "epsilon=0.4,0.7"],
+        duration_s=duration_s,
+        **kw,
+    )
 
 
 def new_store(tmp_path, spec, name="sweep") -> tuple[ResultStore, list[SweepCase]]:
@@ -114,8 +125,9 @@ def _pickle_runners_by_value():
 def cluster():
     """One LocalCluster with 2 single-threaded worker processes for the module's engine tests."""
     distributed = pytest.importorskip("distributed")
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                                  dashboard_address=":0") as lc:
+    with distributed.LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0"
+    ) as lc:
         with distributed.Client(lc) as client:
             client.wait_for_workers(2, timeout=60)
             yield lc, client
@@ -139,38 +151,59 @@ def test_vary_grammar_grid_list_and_random_forms():
     assert (u.target, u.name, u.low, u.high) == ("road", "speed_m_s", 5.0, 20.0)
 
 
-@pytest.mark.parametrize("text, message", [
-    ("alfa=0.01", "did you mean alpha"),
-    ("alpha", "NAME=SPEC"),
-    ("alpha=0.01:0.02:0", "COUNT"),
-    ("alpha=0.01:x", "START:STOP:COUNT"),
-    ("alpha=0.03~0.01", "LO <= HI"),
-    ("alpha=nan", "finite"),
-])
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("alfa=0.01", "did you mean alpha"),
+        ("alpha", "NAME=SPEC"),
+        ("alpha=0.01:0.02:0", "COUNT"),
+        ("alpha=0.01:x", "START:STOP:COUNT"),
+        ("alpha=0.03~0.01", "LO <= HI"),
+        ("alpha=nan", "finite"),
+    ],
+)
 def test_bad_vary_is_one_clear_error(text, message):
     with pytest.raises(ConfigError, match=message):
         parse_vary(text)
 
 
 def test_cartesian_product_size_and_key_is_documented_hash():
-    spec = make_spec(["torque", "position"], ["iso8608:B", "iso8608:C"],
-                     ["alpha=0.005:0.03:6", "epsilon=0.4,0.5,0.7"], duration_s=10)
+    spec = make_spec(
+        ["torque", "position"],
+        ["iso8608:B", "iso8608:C"],
+        ["alpha=0.005:0.03:6", "epsilon=0.4,0.5,0.7"],
+        duration_s=10,
+    )
     cases = expand(spec)
     assert len(cases) == 2 * 2 * 6 * 3 == len({c.key for c in cases})
     c = cases[0]
-    canonical = json.dumps({"scheme": "torque", "road": "iso8608:B", "duration_s": 10.0, "seed": 0,
-                            "overrides": {"backlash_half_gap_rad": 0.005, "epsilon": 0.4}},
-                           sort_keys=True, separators=(",", ":"))
+    canonical = json.dumps(
+        {
+            "scheme": "torque",
+            "road": "iso8608:B",
+            "duration_s": 10.0,
+            "seed": 0,
+            "overrides": {"backlash_half_gap_rad": 0.005, "epsilon": 0.4},
+        },
+        sort_keys=True,
+        separators=(",", ":"),
+    )
     assert c.key == hashlib.sha256(canonical.encode()).hexdigest()[:16]
     # the order of --vary options does not change any key
-    swapped = make_spec(["torque", "position"], ["iso8608:B", "iso8608:C"],
-                        ["epsilon=0.4,0.5,0.7", "alpha=0.005:0.03:6"], duration_s=10)
+    swapped = make_spec(
+        ["torque", "position"],
+        ["iso8608:B", "iso8608:C"],
+        ["epsilon=0.4,0.5,0.7", "alpha=0.005:0.03:6"],
+        duration_s=10,
+    )
     assert {x.key for x in expand(swapped)} == {x.key for x in cases}
 
 
 def test_monte_carlo_draws_are_seeded_paired_and_within_bounds():
     kw = dict(samples=5, duration_s=1)
-    spec = make_spec(["torque", "position"], ["iso8608:B"], ["alpha=0.01,0.02", "m_s=~10%"], seed=3, **kw)
+    spec = make_spec(
+        ["torque", "position"], ["iso8608:B"], ["alpha=0.01,0.02", "m_s=~10%"], seed=3, **kw
+    )
     cases = expand(spec)
     assert len(cases) == 2 * 2 * 5
     masses = {(c.scheme, c.overrides_dict["backlash_half_gap_rad"]): [] for c in cases}
@@ -180,15 +213,29 @@ def test_monte_carlo_draws_are_seeded_paired_and_within_bounds():
         masses[(c.scheme, c.overrides_dict["backlash_half_gap_rad"])].append(m)
     # the same 5 draws for every scheme and grid point (paired comparison)
     assert len({tuple(v) for v in masses.values()}) == 1
-    again = expand(make_spec(["torque", "position"], ["iso8608:B"], ["alpha=0.01,0.02", "m_s=~10%"], seed=3, **kw))
+    again = expand(
+        make_spec(
+            ["torque", "position"], ["iso8608:B"], ["alpha=0.01,0.02", "m_s=~10%"], seed=3, **kw
+        )
+    )
     assert [c.key for c in again] == [c.key for c in cases]
-    other = expand(make_spec(["torque", "position"], ["iso8608:B"], ["alpha=0.01,0.02", "m_s=~10%"], seed=4, **kw))
+    other = expand(
+        make_spec(
+            ["torque", "position"], ["iso8608:B"], ["alpha=0.01,0.02", "m_s=~10%"], seed=4, **kw
+        )
+    )
     assert {c.key for c in other}.isdisjoint({c.key for c in cases})
 
 
 def test_samples_with_grid_options_only_is_a_random_design():
-    spec = make_spec(["torque"], ["iso8608:B", "iso8608:C"], ["alpha=0.005:0.03:6", "eps=0.4,0.5,0.7"],
-                     samples=7, seed=1, duration_s=1)
+    spec = make_spec(
+        ["torque"],
+        ["iso8608:B", "iso8608:C"],
+        ["alpha=0.005:0.03:6", "eps=0.4,0.5,0.7"],
+        samples=7,
+        seed=1,
+        duration_s=1,
+    )
     cases = expand(spec)
     assert len(cases) == 7 * 2  # not 6 x 3 x 2
     alphas = [c.overrides_dict["backlash_half_gap_rad"] for c in cases]
@@ -223,7 +270,9 @@ def test_varied_road_speed_goes_into_the_road_text():
 def test_store_atomic_parts_resume_keys_and_consolidation(tmp_path):
     spec = small_spec()
     store, cases = new_store(tmp_path, spec)
-    (store.parts / f".{cases[0].key}.ok.parquet.tmp-1-2").write_bytes(b"half a file")  # a crash leftover
+    (store.parts / f".{cases[0].key}.ok.parquet.tmp-1-2").write_bytes(
+        b"half a file"
+    )  # a crash leftover
     rows = [execute_case(failing_runner, c) for c in cases]
     for row in rows:
         store.write(row)
@@ -259,7 +308,9 @@ def test_store_keeps_rows_whose_metric_changes_type_and_locks_its_directory(tmp_
     df = store.dataframe().set_index("case_key")
     assert df.loc[cases[0].key, "note"] == "1.5" and df.loc[cases[1].key, "note"] == "n/a"
     with store.lock():
-        with pytest.raises(ConfigError, match=f"in use by another pals sweep \\(pid {os.getpid()}\\)"):
+        with pytest.raises(
+            ConfigError, match=f"in use by another pals sweep \\(pid {os.getpid()}\\)"
+        ):
             run_sweep(cases, ResultStore(store.dir), oscillator_runner, serial=True)
     assert run_sweep(cases[:3], store, oscillator_runner, serial=True).ok == 1  # 2 were recorded
 
@@ -299,8 +350,12 @@ def test_failing_case_is_recorded_and_the_others_finish(cluster, tmp_path):
 def test_killing_a_worker_mid_sweep_loses_no_result_and_the_sweep_completes(cluster, tmp_path):
     lc, client = cluster
     client.wait_for_workers(2, timeout=60)
-    spec = make_spec(["torque", "position"], ["iso8608:B"], ["alpha=0.005:0.03:4", "epsilon=0.4,0.7"],
-                     duration_s=0.2)
+    spec = make_spec(
+        ["torque", "position"],
+        ["iso8608:B"],
+        ["alpha=0.005:0.03:4", "epsilon=0.4,0.7"],
+        duration_s=0.2,
+    )
     store, cases = new_store(tmp_path, spec)
     log_path = tmp_path / "runs.log"
     before_kill: dict = {}
@@ -314,10 +369,17 @@ def test_killing_a_worker_mid_sweep_loses_no_result_and_the_sweep_completes(clus
             os.kill(victim, signal.SIGKILL)
             killed.append(victim)
 
-    summary = run_sweep(cases, store, make_logging_runner(str(log_path), 0.15),
-                        client=client, on_progress=kill_one_worker)
+    summary = run_sweep(
+        cases,
+        store,
+        make_logging_runner(str(log_path), 0.15),
+        client=client,
+        on_progress=kill_one_worker,
+    )
     df = store.dataframe()
-    assert killed and summary.ok == len(cases) and summary.failed == 0, df[df.status != "ok"].error.tolist()
+    assert killed and summary.ok == len(cases) and summary.failed == 0, df[
+        df.status != "ok"
+    ].error.tolist()
     df = store.dataframe().set_index("case_key")
     assert set(df.index) == {c.key for c in cases} and (df["status"] == "ok").all()
     # every row written before the kill is still there, untouched, and its case never ran again
@@ -373,10 +435,15 @@ def test_a_case_that_kills_every_worker_is_recorded_as_failed(tmp_path):
     # allowed-failures 0: the first worker death of a task makes it a KilledWorker (default 3),
     # which also blames whatever else was queued on the dying worker
     with dask.config.set({"distributed.scheduler.allowed-failures": 0}):
-        with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                                      dashboard_address=":0") as lc:
-            summary = run_sweep(cases, store, make_crashing_runner(bad, str(log_path)),
-                                scheduler=lc.scheduler_address)
+        with distributed.LocalCluster(
+            n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0"
+        ) as lc:
+            summary = run_sweep(
+                cases,
+                store,
+                make_crashing_runner(bad, str(log_path)),
+                scheduler=lc.scheduler_address,
+            )
     df = store.dataframe().set_index("case_key")
     assert summary.failed == 1 and summary.ok == len(cases) - 1
     assert df.loc[bad, "status"] == "error" and "KilledWorker" in df.loc[bad, "error"]
@@ -410,7 +477,9 @@ def test_worker_reuses_its_diagram_and_equals_a_fresh_simulation_bit_for_bit(tmp
         fresh = run_simulation(W.config_of(case, "drake"))
         assert set(got.topics) == set(fresh.topics)
         for name, (t, v) in fresh.topics.items():
-            assert np.array_equal(got.topics[name][0], t) and np.array_equal(got.topics[name][1], v), name
+            assert np.array_equal(got.topics[name][0], t) and np.array_equal(
+                got.topics[name][1], v
+            ), name
     # two different roads really gave two different runs
     assert not np.array_equal(results[0].topics["/rig/road"][1], results[1].topics["/rig/road"][1])
 
@@ -425,11 +494,27 @@ def test_sweep_cli_end_to_end_with_the_real_runner(tmp_path):
     from pals_cli.main import cli
 
     out = tmp_path / "wear"
-    args = ["sweep", "--scheme", "passive,torque", "--road", "harmonic", "--vary", "alpha=0.01,0.02",
-            "--duration", "0.5", "--workers", "2", "--out", str(out), "--csv"]
+    args = [
+        "sweep",
+        "--scheme",
+        "passive,torque",
+        "--road",
+        "harmonic",
+        "--vary",
+        "alpha=0.01,0.02",
+        "--duration",
+        "0.5",
+        "--workers",
+        "2",
+        "--out",
+        str(out),
+        "--csv",
+    ]
     res = CliRunner().invoke(cli, args)
     assert res.exit_code == 0, res.output
-    assert "sweep: 4 cases, 0 already done, 4 to run on a local Dask cluster (2 workers" in res.stderr
+    assert (
+        "sweep: 4 cases, 0 already done, 4 to run on a local Dask cluster (2 workers" in res.stderr
+    )
     assert "dask dashboard: http://" in res.stderr
     assert "progress: 4/4 done (4 this run), 0 failed, 0 remaining" in res.stderr
     assert "4 cases: 4 ok, 0 failed this run, 0 already done" in res.stdout
@@ -437,26 +522,45 @@ def test_sweep_cli_end_to_end_with_the_real_runner(tmp_path):
     df = store.dataframe()
     assert len(df) == 4 and (df["status"] == "ok").all() and (out / "results.csv").exists()
     assert set(METRICS) <= set(df.columns)
-    assert df["sprung_acceleration_rms_m_s2"].notna().all() and df["power_total_mean_W"].notna().all()
+    assert (
+        df["sprung_acceleration_rms_m_s2"].notna().all() and df["power_total_mean_W"].notna().all()
+    )
     # a row from the cluster equals the same case run here, to rounding: in another process the
     # same arithmetic may round differently in the last bits (numpy's SIMD reductions, for one,
     # depend on memory alignment); seen: 1.1144770749847215 against ...7228 m/s^2, 1.2e-15
-    # relative. 1e-9 relative is far above that and far below what any change of case or model gives.
-    case = next(c for c in expand(make_spec(["torque"], ["harmonic"], ["alpha=0.02"], duration_s=0.5)))
+    # relative. 1e-9 relative is far above that and far below what any change of case or model
+    # gives.
+    case = next(
+        c for c in expand(make_spec(["torque"], ["harmonic"], ["alpha=0.02"], duration_s=0.5))
+    )
     here = W.run_case(case)
     row = df.set_index("case_key").loc[case.key]
     for k in METRICS:
         assert row[k] == pytest.approx(here[k], rel=1e-9, abs=0, nan_ok=True), k
     # the same command again: nothing left to run
     again = CliRunner().invoke(cli, args)
-    assert again.exit_code == 0 and "4 cases: 0 ok, 0 failed this run, 4 already done" in again.stdout
+    assert (
+        again.exit_code == 0 and "4 cases: 0 ok, 0 failed this run, 4 already done" in again.stdout
+    )
     # figures: each metric against alpha, one line per scheme
-    figs = CliRunner().invoke(cli, ["sweep", "plot", str(out), "--metric", "sprung_acceleration_rms_m_s2",
-                                    "--metric", "power_motoring_peak_W"])
+    figs = CliRunner().invoke(
+        cli,
+        [
+            "sweep",
+            "plot",
+            str(out),
+            "--metric",
+            "sprung_acceleration_rms_m_s2",
+            "--metric",
+            "power_motoring_peak_W",
+        ],
+    )
     assert figs.exit_code == 0, figs.output
     paths = [Path(p) for p in figs.stdout.split()]
-    assert [p.name for p in paths] == ["sprung_acceleration_rms_m_s2__vs__backlash_half_gap_rad.png",
-                                       "power_motoring_peak_W__vs__backlash_half_gap_rad.png"]
+    assert [p.name for p in paths] == [
+        "sprung_acceleration_rms_m_s2__vs__backlash_half_gap_rad.png",
+        "power_motoring_peak_W__vs__backlash_half_gap_rad.png",
+    ]
     assert all(p.stat().st_size > 10_000 for p in paths)
 
 
@@ -470,28 +574,46 @@ def test_fast_runner_matches_the_drake_runner_on_one_compiled_module():
     from drake_systems import fast_engine
     from drake_systems import sweep_worker as W
 
-    spec = make_spec(["passive", "torque"], ["harmonic"], ["alpha=0.008,0.012", "m_s=300"], duration_s=1.0)
+    spec = make_spec(
+        ["passive", "torque"], ["harmonic"], ["alpha=0.008,0.012", "m_s=300"], duration_s=1.0
+    )
     cases = expand(spec)
     assert len(cases) == 4
     modules = set()
     for case in cases:
         fast, drake = W.run_case(case), W.run_case_drake(case)
         modules.add(id(fast_engine.engine_module(W.config_of(case).parameters())[0]))
-        for key in ("sprung_acceleration_rms_m_s2", "suspension_deflection_rms_mm", "power_total_mean_W",
-                    "power_motoring_peak_W"):
+        for key in (
+            "sprung_acceleration_rms_m_s2",
+            "suspension_deflection_rms_mm",
+            "power_total_mean_W",
+            "power_motoring_peak_W",
+        ):
             if np.isfinite(drake[key]) and abs(drake[key]) > 1e-9:
                 assert fast[key] == pytest.approx(drake[key], rel=2e-2), (case.key, key)
     assert len(modules) == 1
 
 
-@pytest.mark.parametrize("args, message", [
-    (["--scheme", "torque", "--road", "iso8608:B", "--vary", "alpha=1:2", "--out", "X"], "START:STOP:COUNT"),
-    (["--scheme", "torque", "--road", "iso8608:B", "--vary", "m_s=~10%", "--out", "X"], "needs --samples"),
-    (["--scheme", "torque", "--road", "iso8608:B"], "give --out DIR"),
-    (["--road", "iso8608:B", "--out", "X"], "give --scheme"),
-    (["--scheme", "torque", "--road", "iso8608:B", "--out", "X", "--runner", "nope"], "MODULE:FUNCTION"),
-    (["--scheme", "torque", "--road", "iso8608:B", "--out", "X", "--window", "2:1"], "T0 < T1"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (
+            ["--scheme", "torque", "--road", "iso8608:B", "--vary", "alpha=1:2", "--out", "X"],
+            "START:STOP:COUNT",
+        ),
+        (
+            ["--scheme", "torque", "--road", "iso8608:B", "--vary", "m_s=~10%", "--out", "X"],
+            "needs --samples",
+        ),
+        (["--scheme", "torque", "--road", "iso8608:B"], "give --out DIR"),
+        (["--road", "iso8608:B", "--out", "X"], "give --scheme"),
+        (
+            ["--scheme", "torque", "--road", "iso8608:B", "--out", "X", "--runner", "nope"],
+            "MODULE:FUNCTION",
+        ),
+        (["--scheme", "torque", "--road", "iso8608:B", "--out", "X", "--window", "2:1"], "T0 < T1"),
+    ],
+)
 def test_sweep_cli_bad_input_is_one_line_exit_2(tmp_path, args, message):
     from click.testing import CliRunner
 
@@ -510,9 +632,24 @@ def test_sweep_cli_serial_with_a_custom_runner_and_a_different_sweep_refused(tmp
 
     monkeypatch.syspath_prepend(str(Path(__file__).parent))
     out = str(tmp_path / "s")
-    base = ["sweep", "--scheme", "torque", "--road", "iso8608:B", "--vary", "alpha=0.01,0.02",
-            "--vary", "eps=0.5,0.7", "--duration", "0.2", "--out", out, "--serial",
-            "--runner", "test_sweep:failing_runner"]
+    base = [
+        "sweep",
+        "--scheme",
+        "torque",
+        "--road",
+        "iso8608:B",
+        "--vary",
+        "alpha=0.01,0.02",
+        "--vary",
+        "eps=0.5,0.7",
+        "--duration",
+        "0.2",
+        "--out",
+        out,
+        "--serial",
+        "--runner",
+        "test_sweep:failing_runner",
+    ]
     res = CliRunner().invoke(cli, base)
     assert res.exit_code == 0, res.output
     assert "4 cases: 2 ok, 2 failed this run" in res.stdout
@@ -533,7 +670,16 @@ def test_report_parallel_gives_the_serial_report(cluster, tmp_path):
         (tmp_path / name).write_bytes(SAMPLE_LOG.read_bytes())
         logs.append(str(tmp_path / name))
     (tmp_path / "broken.log").write_text("this is not candump\n")
-    args = ["report", *logs, str(tmp_path / "broken.log"), "--baseline", logs[0], "--json", "--window", "1:4"]
+    args = [
+        "report",
+        *logs,
+        str(tmp_path / "broken.log"),
+        "--baseline",
+        logs[0],
+        "--json",
+        "--window",
+        "1:4",
+    ]
     serial = CliRunner().invoke(cli, args)
     par = CliRunner().invoke(cli, args + ["--parallel", "--scheduler", lc.scheduler_address])
     assert serial.exit_code == par.exit_code == 0, par.output
@@ -541,5 +687,5 @@ def test_report_parallel_gives_the_serial_report(cluster, tmp_path):
     assert len(json.loads(par.stdout)["logs"]) == 2
     assert f"report: 4 logs on {lc.scheduler_address} (2 workers)" in par.stderr
     # the bad log is one error line in both
-    err = lambda r: sorted(l for l in r.stderr.splitlines() if l.startswith("error:"))  # noqa: E731
+    err = lambda r: sorted(x for x in r.stderr.splitlines() if x.startswith("error:"))  # noqa: E731
     assert err(par) == err(serial) and len(err(par)) == 1 and "broken.log" in err(par)[0]
