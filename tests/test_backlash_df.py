@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from drake_systems import backlash_df as bdf
-from drake_systems.parameters import Parameters
+from analysis.parameters import Parameters
 
 
 @pytest.mark.parametrize("ratio", [1.2, 2.0, 3.5, 4.2, 7.0, 30.0])

@@ -21,7 +21,7 @@ from hypothesis import strategies as st
 from analysis.errors import ConfigError
 from analysis.schema import TOPICS
 from drake_systems import simulate as sim
-from drake_systems.parameters import Parameters, ParameterError, Range, check_values
+from analysis.parameters import Parameters, ParameterError, Range, check_values
 from pals_cli.main import cli
 
 FILES = Path(__file__).parent / "files"
@@ -304,8 +304,8 @@ def test_shell_completion_of_sweep_lists():
 def test_the_completion_scheme_names_are_the_diagrams():
     from drake_systems import diagram
 
-    getattr(diagram, "_register_optional_schemes", lambda: None)()
-    assert set(_complete("pals simulate --scheme ").replace("plain,", "").split()) == set(diagram.SCHEMES)
+    schemes = diagram.load_schemes()
+    assert set(_complete("pals simulate --scheme ").replace("plain,", "").split()) == set(schemes)
 
 
 # -- property test: no value and no file gives a traceback ---------------------------------------
@@ -493,8 +493,9 @@ def test_a_log_recording_parameters_outside_their_ranges_still_reports(tmp_path)
     model's parameters and says why, instead of refusing the log."""
     import numpy as np
 
+    from analysis.roads import parse_road
     from analysis.schema import BODY, ROAD
-    from drake_systems.road import parse_road
+    from pals_cli.simulate import write_result
 
     cfg = sim.SimulationConfig(road=parse_road("harmonic"), duration_s=2.0)
     t = np.round(np.arange(0.0, 2.0005, 1e-3), 9)
@@ -503,7 +504,8 @@ def test_a_log_recording_parameters_outside_their_ranges_still_reports(tmp_path)
               ROAD.name: (t, np.column_stack([0.01 * acc, 0.1 * acc]))}
     md = sim.build_metadata(cfg, Parameters())
     md["parameters"] = json.dumps({**Parameters().as_dict(), "gearbox_efficiency": 1.5})
-    path = sim.write_mcap(sim.SimulationResult(topics=topics, metadata=md, config=cfg), tmp_path / "old.mcap")
+    simulated = sim.SimulationResult(topics=topics, metadata=md, config=cfg)
+    path = write_result(simulated, tmp_path / "old.mcap")
     result = CliRunner().invoke(cli, ["report", str(path), "--json"])
     assert result.exit_code == 0, result.output
     assert "recorded parameters are not used (gearbox_efficiency = 1.5 is outside its range (0, 1]" in result.stderr

@@ -5,7 +5,7 @@ import pytest
 
 from analysis.schema import CAN_MEASURED, TOPICS_BY_NAME
 from drake_systems.diagram import SCHEMES, SIMULATED_TOPICS, build_diagram, simulate
-from drake_systems.parameters import Parameters
+from analysis.parameters import Parameters
 from drake_systems.stepper import RigStepper
 
 P = Parameters()
@@ -87,7 +87,7 @@ def test_scheme_commands_take_effect_one_sync_later():
 
 
 def test_harmonic_road_from_road_module_runs():
-    from drake_systems.road import parse_road
+    from analysis.roads import parse_road
 
     built = build_diagram(P, parse_road("harmonic"), duration_s=0.2)
     t, road = simulate(built, 0.2)["/rig/road"]
@@ -142,11 +142,11 @@ def test_leaving_the_kinematics_fit_range_is_reported(caplog):
     n = len(TOPICS_BY_NAME["/rig/suspension"].signals)
     inside = np.zeros((3, n))
     with caplog.at_level(logging.WARNING, logger="drake_systems.diagram"):
-        D._check_kinematics_range(built, {"/rig/suspension": (np.arange(3.0), inside)})
+        D.check_kinematics_range(built.params, {"/rig/suspension": (np.arange(3.0), inside)})
         assert not caplog.records
         outside = inside.copy()
         outside[1, TOPICS_BY_NAME["/rig/suspension"].signal_names.index("lower_wishbone_angle_rad")] = 0.4
-        D._check_kinematics_range(built, {"/rig/suspension": (np.arange(3.0), outside)})
+        D.check_kinematics_range(built.params, {"/rig/suspension": (np.arange(3.0), outside)})
     assert "outside the kinematics fit" in caplog.text
 
 
@@ -155,7 +155,8 @@ def test_logged_topics_equal_the_cpp_bus_and_passive_has_no_bus_systems():
     C++-evaluated bus at every sample, for a run through backlash contact and a torque command."""
     from pydrake.systems.primitives import ConstantVectorSource, VectorLogSink
 
-    from drake_systems.diagram import MODE_TORQUE, bus_names
+    from analysis.schema import MODE_TORQUE
+    from drake_systems.diagram import bus_names
 
     passive = build_diagram(P, None, duration_s=0.01, road_port_factory=flat_road)
     assert not {"plant_signals", "plant_state"} & set(passive.systems)

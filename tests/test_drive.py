@@ -5,11 +5,12 @@ import math
 import numpy as np
 import pytest
 
+from analysis.parameters import Parameters
+from analysis.schema import MODE_POSITION, MODE_TORQUE
 from drake_systems.drive import (
-    DRIVE_INPUT_NAMES, DRIVE_OUTPUTS, DRIVE_STATE_NAMES, MODE_POSITION, MODE_TORQUE, drive_evaluate,
-    gearbox_output_torque, make_drive_system,
+    DRIVE_INPUT_NAMES, DRIVE_OUTPUTS, DRIVE_STATE_NAMES, drive_evaluate, gearbox_output_torque,
+    make_drive_system,
 )
-from drake_systems.parameters import Parameters
 
 P = Parameters()
 G, ETA, KE = P.gearbox_ratio, P.gearbox_efficiency, P.torque_constant_Nm_per_A

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from drake_systems.geometry import Geometry
-from drake_systems.parameters import Parameters
+from analysis.parameters import Parameters
 
 
 @pytest.fixture(scope="module")
@@ -79,7 +79,7 @@ def test_scalar_math_path_equals_the_numpy_path():
     import numpy as np
 
     from drake_systems.geometry import MATH_OPS, NUMPY_OPS, Geometry
-    from drake_systems.parameters import Parameters
+    from analysis.parameters import Parameters
 
     g = Geometry(Parameters())
     dl = np.linspace(-0.06, 0.06, 41)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from drake_systems import linear_model as lm
-from drake_systems.parameters import Parameters
+from analysis.parameters import Parameters
 
 
 @pytest.fixture(scope="module")

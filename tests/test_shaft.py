@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from drake_systems.parameters import Parameters
+from analysis.parameters import Parameters
 from drake_systems.shaft import SHAFT_OUTPUTS, SHAFT_SYSTEM_INPUT_NAMES, make_shaft_system, shaft_evaluate
 
 P = Parameters()
