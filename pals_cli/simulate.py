@@ -84,7 +84,7 @@ def _auto_engine(model_file: str | None, overrides: dict) -> str:
     """``--engine auto``: the fast engine for every parameter set of a model structure that is
     compiled already, or of the declared model's structure (one compile per installation);
     Drake's Simulator, with a note, for a set that changes the structure (a parameter at zero
-    leaves its terms out), whose compile (~15 s CPU) would cost a short run more than it saves.
+    leaves its terms out), whose compile (~8 s CPU) would cost a short run more than it saves.
     ``--engine fast`` compiles any structure."""
     from drake_systems import fast_engine
     from drake_systems.parameters import Parameters
@@ -102,7 +102,7 @@ def _auto_engine(model_file: str | None, overrides: dict) -> str:
         return "fast"
     click.echo(
         "note: engine drake (this parameter set changes the fast engine's model structure, "
-        "a parameter at zero; --engine fast compiles it, ~15 s once)",
+        "a parameter at zero; --engine fast compiles it, ~8 s once)",
         err=True,
     )
     return "drake"
@@ -257,7 +257,7 @@ def complete_road(ctx, param, incomplete: str) -> list[str]:
     show_default=True,
     help="auto: fast for every parameter set (one compiled module per model structure), drake "
     "for a set that changes the structure (a parameter at zero; --engine fast compiles it, "
-    "~15 s once); fast: the Diagram's equations compiled and its discrete laws stepped at "
+    "~8 s once); fast: the Diagram's equations compiled and its discrete laws stepped at "
     "their instants "
     "(drake_systems.fast_engine), every scheme; drake: Drake's Simulator on the Diagram (the "
     "reference); symbolic / numba: the Simulator with that plant (Drake's SymbolicVectorSystem, "
