@@ -141,7 +141,7 @@ def soak(ns: NetworkNamespace, tmp: Path, rate: float, seconds: float, sync_time
     d = json.loads((tmp / "drive.json").read_text())
     lg = json.loads((tmp / "log.json").read_text())
     sent_bg = json.loads((tmp / "bg.json").read_text())["sent"]
-    from can_bridge.logs import read_frames
+    from can_bridge.logfiles import read_frames
 
     frames = read_frames(cap).frames
     ids = frames.arbitration_id.tolist()

@@ -23,7 +23,7 @@ import pytest
 
 from can_bridge.bus import RigCodec
 from can_bridge.cia402 import State, state_of_statusword
-from can_bridge.logs import read_frames
+from can_bridge.logfiles import read_frames
 from can_bridge.netns import NetworkNamespace, unavailable_reason
 
 pytestmark = pytest.mark.netns
@@ -157,7 +157,7 @@ def test_bridge_run_lockstep_three_processes_then_report(ns, tmp_path):
     assert run["return_codes"] == {"logger": 0, "drive": 0, "controller": 0}
     assert run["controller"]["counts"]["enabled_cycles"] == 200
     assert run["controller"]["counts"]["missing_tpdo_cycles"] == 0
-    from analysis.frames import load_log
+    from can_bridge.logfiles import load_log
 
     for name in ("bus.mcap", "bus.blf"):
         loaded = load_log(str(out / name))

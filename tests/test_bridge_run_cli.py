@@ -18,7 +18,7 @@ from click.testing import CliRunner
 
 from can_bridge.drive_node import RIG_TPDO1, TPDO1
 from can_bridge.logger import GatewayLogger, RoadStartLogger, make_logger, operation_enabled
-from can_bridge.logs import read_frames
+from can_bridge.logfiles import read_frames
 from can_bridge.nmt import SYNC_COB_ID, RunClock
 from pals_cli.bridge import format_progress
 from pals_cli.main import cli
@@ -61,7 +61,7 @@ def test_bus_log_starts_at_the_road_start_and_startup_keeps_the_rest(tmp_path, t
     # no frame lost: the logger saw startup + bus frames
     logger = json.loads((out / "run.json").read_text())["logger"]
     assert logger["frames"] == len(bus) and logger["startup"]["frames"] == len(startup)
-    from analysis.frames import load_log
+    from can_bridge.logfiles import load_log
 
     loaded = load_log(str(out / "bus.mcap"))
     road = loaded.topics["/rig/road"]

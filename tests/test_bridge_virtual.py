@@ -422,7 +422,7 @@ def test_cli_run_virtual_threads_then_report(tmp_path):
                                  "--format", ".mcap", "--format", ".blf"])
     assert r.exit_code == 0, r.output
     assert "100 controlled cycles" in r.output
-    from analysis.frames import load_log
+    from can_bridge.logfiles import load_log
 
     for name in ("bus.mcap", "bus.blf"):
         loaded = load_log(str(out / name))
@@ -439,7 +439,7 @@ def test_cli_run_rig_plant_engines(tmp_path):
 
     import numpy as np
 
-    from analysis.frames import load_log
+    from can_bridge.logfiles import load_log
     from pals_cli.main import cli
 
     acc = {}

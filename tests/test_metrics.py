@@ -11,10 +11,10 @@ import pytest
 
 from analysis import iso2631, metrics
 from analysis.errors import ConfigError, LogFormatError
-from analysis.frames import add_derived_signals, can_messages_to_topics, load_log
-from analysis.mcap_io import McapLogWriter
+from analysis.log_tables import add_derived_signals, can_messages_to_topics
+from analysis.parameters import Parameters
 from analysis.schema import BODY, DRIVE, SUSPENSION, TIME, WHEEL
-from drake_systems.parameters import Parameters
+from can_bridge.logfiles import McapLogWriter, load_log
 from repo_files import SAMPLE_LOG
 
 SAMPLE = str(SAMPLE_LOG)

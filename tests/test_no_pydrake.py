@@ -18,7 +18,7 @@ import textwrap
 import numpy as np
 import pytest
 
-from analysis.mcap_io import McapLogWriter
+from can_bridge.logfiles import McapLogWriter
 from analysis.schema import BODY, DRIVE
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

@@ -28,7 +28,7 @@ ATTACK = textwrap.dedent("""
     n = 0
     t0 = time.monotonic(); t_end = t0 + duration
     if kind == "replay":
-        from can_bridge.logs import read_frames
+        from can_bridge.logfiles import read_frames
         msgs = list(read_frames(sys.argv[3]).frames.to_messages())
         ts0 = msgs[0].timestamp
         while time.monotonic() < t_end:

@@ -63,7 +63,7 @@ def command_gaps(cap: Path) -> tuple[list[float], list[float]]:
     the drive's decision (the bus's own view of how late the controller was then)."""
     import bisect
 
-    from can_bridge.logs import read_frames
+    from can_bridge.logfiles import read_frames
 
     msgs = list(read_frames(cap).frames.to_messages())
     ts = [m.timestamp for m in msgs if m.arbitration_id == 0x201]
@@ -98,7 +98,7 @@ def part_faults(args) -> None:
             time.sleep(1.0)
             rig.ctl.send_signal(signal.SIGINT)
             s = rig.finish()
-            from can_bridge.logs import read_frames
+            from can_bridge.logfiles import read_frames
 
             msgs = list(read_frames(rig.cap).frames.to_messages())
         rp = [m.timestamp for m in msgs if m.arbitration_id == 0x201]

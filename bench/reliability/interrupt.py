@@ -21,7 +21,7 @@ def part_interrupt(args) -> None:
     print("interrupt: Ctrl-C of pals simulate / pals sweep", flush=True)
     rng = random.Random(args.seed + 1)
     from analysis.errors import PalsError
-    from analysis.mcap_io import read_mcap
+    from can_bridge.logfiles import read_mcap
 
     results = []
     for k in range(args.interrupt_runs):

@@ -34,7 +34,7 @@ FEEDER = textwrap.dedent("""
                 raise ImportError("pydrake blocked")
     sys.meta_path.insert(0, BlockPydrake())
     import can
-    from can_bridge.logs import read_frames
+    from can_bridge.logfiles import read_frames
     sample, progress, channel, loops = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4])
     outs = sys.argv[5:]
     msgs = list(read_frames(sample).frames.to_messages())
@@ -103,13 +103,13 @@ def last_readable(path: Path) -> tuple[float | None, str]:
 
     try:
         if path.suffix == ".mcap":
-            from analysis.mcap_io import read_mcap
+            from can_bridge.logfiles import read_mcap
 
             m = read_mcap(path)
             if m.raw_can is None or not len(m.raw_can):
                 return None, "; ".join(m.warnings) or "no frames"
             return float(m.raw_can["time_s"].max()), "; ".join(m.warnings)
-        from can_bridge.logs import read_frames
+        from can_bridge.logfiles import read_frames
 
         p = read_frames(path)
         if not len(p.frames):
@@ -120,7 +120,7 @@ def last_readable(path: Path) -> tuple[float | None, str]:
 
 
 def part_kill9(args) -> None:
-    from can_bridge.logs import read_frames
+    from can_bridge.logfiles import read_frames
 
     print(f"kill9: {args.kill_runs} runs of `pals bridge log` killed at random moments", flush=True)
     if not SAMPLE.exists():
@@ -189,14 +189,15 @@ def part_signals(args) -> None:
             problems.append("summary file differs")
         for o in outs:
             if o.suffix == ".mcap":
-                from analysis.mcap_io import read_mcap
+                from can_bridge.logfiles import read_mcap
 
                 m = read_mcap(o)
-                got, why = len(m.raw_can) if m.raw_can is not None else 0, m.warnings
+                got = len(m.raw_can["time_s"]) if m.raw_can is not None else 0
+                why = m.warnings
                 if not m.complete:
                     why = why + ["no footer"]
             else:
-                from can_bridge.logs import read_frames
+                from can_bridge.logfiles import read_frames
 
                 p = read_frames(o)
                 got, why = len(p.frames), p.problems

@@ -151,7 +151,7 @@ def start_rig(ns: Netns, tmp: Path, rate: int, duration_s: float, attempts: int 
 def capture_checks(cap: Path, period_s: float) -> dict:
     """From the logger's capture: the drive's reported torque (range, slew), SYNC periods."""
     from can_bridge.bus import RigCodec
-    from can_bridge.logs import read_frames
+    from can_bridge.logfiles import read_frames
 
     codec = RigCodec()
     f = read_frames(cap).frames
