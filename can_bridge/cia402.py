@@ -286,7 +286,7 @@ class CommandLimits:
 
     @classmethod
     def from_parameters(cls, params, **overrides) -> "CommandLimits":
-        """Limits from a :class:`drake_systems.parameters.Parameters` (duck-typed)."""
+        """Limits from a :class:`analysis.parameters.Parameters` (duck-typed)."""
         base = dict(
             max_torque_Nm=params.current_limit_peak_A * params.torque_constant_Nm_per_A,
             lss_slew_rad_s=params.speed_limit_rad_s / params.gearbox_ratio,

@@ -170,8 +170,8 @@ def load_schemes() -> dict[str, SchemeFn]:
     return SCHEMES
 
 
-#: the old name of :func:`load_schemes`, still called (through getattr) by drake_systems.simulate
-#: and tests/test_bad_values.py; goes when they call load_schemes
+#: the old name of :func:`load_schemes`; nothing calls it any more, it goes with the other
+#: transitional names
 _register_optional_schemes = load_schemes
 
 
@@ -491,7 +491,7 @@ def build_diagram(
 ) -> BuiltDiagram:
     """Build the full rig Diagram.
 
-    ``road_spec`` is a :class:`drake_systems.road.RoadSpec` (its source is built for
+    ``road_spec`` is a :class:`analysis.roads.RoadSpec` (its source is built for
     ``duration_s``); ``road_port_factory(builder) -> OutputPort [z_r, zdot_r]`` replaces it (tests).
     ``scheme_factory`` overrides ``SCHEMES[scheme]``. Loggers publish every ``log_period_s``.
     ``plant_engine``: "symbolic" (the plant SymbolicVectorSystem) or "numba" (the same
@@ -678,5 +678,5 @@ def check_kinematics_range(params: Parameters, topics) -> None:
 
 def _check_kinematics_range(built, out) -> None:
     """The old name of :func:`check_kinematics_range` (takes anything with ``.params``), still
-    called by drake_systems.fast_engine and tests/test_diagram.py; goes when they call that."""
+    called by drake_systems.fast_engine; goes when it calls that."""
     check_kinematics_range(built.params, out)

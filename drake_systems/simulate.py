@@ -98,8 +98,8 @@ def load_parameter_file(path: str | os.PathLike) -> dict[str, float]:
     """Parameter values from a JSON file: ``{"parameters": {name: {"value": v} | v}}`` or
     ``{name: v}``.
 
-    Every value is checked as ``--set`` values are (:func:`drake_systems.parameters.check_values`:
-    a finite number inside the parameter's range, consistent with the rest of the model), so a
+    Every value is checked as ``--set`` values are (:func:`analysis.parameters.check_values`: a
+    finite number inside the parameter's range, consistent with the rest of the model), so a
     bad file fails before any work starts. Raises ConfigError (one line naming the file, and the
     parameter, its value and its range); OSError (missing file, permissions) propagates for the
     CLI to report.

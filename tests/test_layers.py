@@ -40,10 +40,6 @@ CONFINED = {
 #: Only ever delete entries: the test fails on a violation missing here and on an entry that no
 #: longer occurs.
 KNOWN: frozenset[str] = frozenset({
-    "analysis/calibrate.py: drake_systems.effects",
-    "analysis/calibrate.py: drake_systems.parameters",
-    "analysis/calibrate.py: drake_systems.replay",
-    "analysis/calibrate.py: drake_systems.road",
     "analysis/frames.py: can_bridge.logfiles.load",
     "analysis/mcap_io.py: can_bridge.logfiles.mcap_format",
     "analysis/mcap_io.py: can_bridge.logfiles.mcap_reader",
@@ -262,9 +258,11 @@ def test_third_party_libraries_are_confined():
 
 
 def test_private_names_from_other_modules():
-    src = "from can_bridge.logs import _MAGIC, load\nfrom __future__ import annotations\n"
-    assert _keys(src, "can_bridge/x.py") == ["can_bridge/x.py: can_bridge.logs:_MAGIC"]
-    assert _keys("from can_bridge.logs import __version__\n", "can_bridge/x.py") == []
+    src = "from can_bridge.logfiles.mcap_format import _MAGIC, MAGIC\n"
+    src += "from __future__ import annotations\n"
+    assert _keys(src, "can_bridge/x.py") == [
+        "can_bridge/x.py: can_bridge.logfiles.mcap_format:_MAGIC"]
+    assert _keys("from can_bridge.logfiles import __version__\n", "can_bridge/x.py") == []
     assert _keys("from analysis._kernel import run\n", "analysis/x.py") == [
         "analysis/x.py: analysis._kernel"]
 
