@@ -374,7 +374,8 @@ def decode_frames_stats(frames: Frames, db: Database,
         n_bad = int(rows.size - np.count_nonzero(ok))
         if n_bad:
             stats.counts["bad_length"] += n_bad
-            stats.bad_length[i] = [n_bad, set(np.unique(dlc[~ok]).tolist())]
+            # the lengths seen (small ints): bincount, as np.unique's first call imports numpy.ma
+            stats.bad_length[i] = [n_bad, set(np.flatnonzero(np.bincount(dlc[~ok])).tolist())]
             rows = rows[ok]
         if rows.size == 0:
             continue

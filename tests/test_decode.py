@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
+from pathlib import Path
 
 import cantools
 import numpy as np
@@ -135,6 +138,29 @@ def test_unknown_ids_and_wrong_lengths_are_counted_and_skipped():
     text = " | ".join(res.problems)
     assert "0x123" in text and "0x00000182" in text
     assert "RIG_IO_TPDO1 (0x182)" in text and "SYNC (0x080)" in text
+    assert "SYNC (0x080) frames with [2] data" in text
+    assert "RIG_IO_TPDO1 (0x182) frames with [8] data" in text
+
+
+def test_decoding_frames_of_wrong_length_does_not_import_numpy_ma():
+    """np.unique's first call imports numpy.ma (10-20 ms CPU); a damaged log decodes without."""
+    code = (
+        "import sys\n"
+        "import numpy as np\n"
+        "from can_bridge.decode import Frames, decode_frames\n"
+        "data = np.zeros((3, 8), np.uint8)\n"
+        "f = Frames(np.array([0.0, 0.1, 0.2]), np.array([0x80, 0x80, 0x182]),\n"
+        "           np.array([2, 3, 8]), data, np.zeros(3), 'vcan0')\n"
+        "res = decode_frames(f)\n"
+        "assert res.counts['bad_length'] == 3, res.counts\n"
+        "print(' | '.join(res.problems))\n"
+        "print('numpy.ma' in sys.modules)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, cwd=Path(__file__).resolve().parents[1]).stdout
+    problems, ma_loaded = out.splitlines()
+    assert "frames with [2, 3] data" in problems
+    assert ma_loaded == "False"
 
 
 def test_sync_accepts_zero_or_one_byte_only():
