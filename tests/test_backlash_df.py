@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from drake_systems import backlash_df as bdf
 from analysis.parameters import Parameters
+from drake_systems import backlash_df as bdf
 
 
 @pytest.mark.parametrize("ratio", [1.2, 2.0, 3.5, 4.2, 7.0, 30.0])

@@ -10,7 +10,6 @@ draws values and model files for every parameter and command and finds no traceb
 import dataclasses
 import json
 import math
-import os
 from pathlib import Path
 
 import pytest
@@ -19,9 +18,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from analysis.errors import ConfigError
+from analysis.parameters import ParameterError, Parameters, Range, check_values
 from analysis.schema import TOPICS
 from drake_systems import simulate as sim
-from analysis.parameters import Parameters, ParameterError, Range, check_values
 from pals_cli.main import cli
 
 FILES = Path(__file__).parent / "files"

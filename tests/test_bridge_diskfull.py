@@ -16,8 +16,7 @@ import subprocess
 import numpy as np
 import pytest
 
-from can_bridge.logfiles import read_mcap
-from can_bridge.logfiles import read_frames
+from can_bridge.logfiles import read_frames, read_mcap
 from can_bridge.run import RunConfig, run_bridge
 
 DISK_BYTES = 48 * 1024

@@ -17,8 +17,8 @@ import pytest
 from click.testing import CliRunner
 
 from can_bridge.drive_node import RIG_TPDO1, TPDO1
-from can_bridge.logger import GatewayLogger, RoadStartLogger, make_logger, operation_enabled
 from can_bridge.logfiles import read_frames
+from can_bridge.logger import GatewayLogger, RoadStartLogger, make_logger, operation_enabled
 from can_bridge.nmt import SYNC_COB_ID, RunClock
 from pals_cli.bridge import format_progress
 from pals_cli.main import cli

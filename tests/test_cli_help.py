@@ -6,9 +6,9 @@ import sys
 import click
 import pytest
 from click.testing import CliRunner
+from repo_files import REPO
 
 from pals_cli.main import COMMANDS, SUMMARIES, cli
-from repo_files import REPO
 
 
 @pytest.mark.parametrize("name", sorted(COMMANDS))

@@ -4,7 +4,6 @@ import subprocess
 import sys
 
 import pytest
-
 from repo_files import REPO, SAMPLE_LOG
 
 

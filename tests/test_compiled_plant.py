@@ -12,11 +12,11 @@ pytest.importorskip("numba")
 
 import pydrake.symbolic as sym  # noqa: E402
 
+from analysis.parameters import Parameters  # noqa: E402
+from analysis.roads import parse_road  # noqa: E402
 from drake_systems.compiled_plant import UnsupportedExpression, make_compiled_plant, translate  # noqa: E402
 from drake_systems.diagram import DEFAULT_ACCURACY, PASSIVE_COMMAND, build_diagram, simulate  # noqa: E402
 from drake_systems.dynamics import make_plant_systems, plant_model  # noqa: E402
-from analysis.parameters import Parameters  # noqa: E402
-from analysis.roads import parse_road  # noqa: E402
 
 PARAMS = Parameters()
 

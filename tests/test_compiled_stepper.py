@@ -13,10 +13,10 @@ pytest.importorskip("pydrake")
 pytest.importorskip("numba")
 
 from analysis.errors import PalsError  # noqa: E402
-from drake_systems.compiled_stepper import ROAD_DT_S, CompiledRigStepper, compiled_stepper_module  # noqa: E402
-from drake_systems.dynamics import plant_model  # noqa: E402
 from analysis.parameters import Parameters  # noqa: E402
 from analysis.roads import parse_road  # noqa: E402
+from drake_systems.compiled_stepper import ROAD_DT_S, CompiledRigStepper, compiled_stepper_module  # noqa: E402
+from drake_systems.dynamics import plant_model  # noqa: E402
 from drake_systems.stepper import RigStepper  # noqa: E402
 
 P = Parameters()

@@ -15,7 +15,12 @@ from hypothesis import strategies as st
 
 from can_bridge.dbc import accepted_lengths, load_dbc
 from can_bridge.decode import (
-    FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE, Frames, decode_frames, decode_message_frames,
+    FLAG_ERROR,
+    FLAG_EXTENDED,
+    FLAG_REMOTE,
+    Frames,
+    decode_frames,
+    decode_message_frames,
     identifier_counts,
 )
 

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
+from analysis.parameters import Parameters
 from analysis.schema import CAN_MEASURED, TOPICS_BY_NAME
 from drake_systems.diagram import SCHEMES, SIMULATED_TOPICS, build_diagram, simulate
-from analysis.parameters import Parameters
 from drake_systems.stepper import RigStepper
 
 P = Parameters()

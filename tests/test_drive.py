@@ -8,7 +8,11 @@ import pytest
 from analysis.parameters import Parameters
 from analysis.schema import MODE_POSITION, MODE_TORQUE
 from drake_systems.drive import (
-    DRIVE_INPUT_NAMES, DRIVE_OUTPUTS, DRIVE_STATE_NAMES, drive_evaluate, gearbox_output_torque,
+    DRIVE_INPUT_NAMES,
+    DRIVE_OUTPUTS,
+    DRIVE_STATE_NAMES,
+    drive_evaluate,
+    gearbox_output_torque,
     make_drive_system,
 )
 

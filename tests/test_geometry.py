@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from drake_systems.geometry import Geometry
 from analysis.parameters import Parameters
+from drake_systems.geometry import Geometry
 
 
 @pytest.fixture(scope="module")
@@ -78,8 +78,8 @@ def test_scalar_math_path_equals_the_numpy_path():
     """The per-period scalar paths (math functions on floats) give the numpy path's values."""
     import numpy as np
 
-    from drake_systems.geometry import MATH_OPS, NUMPY_OPS, Geometry
     from analysis.parameters import Parameters
+    from drake_systems.geometry import MATH_OPS, NUMPY_OPS, Geometry
 
     g = Geometry(Parameters())
     dl = np.linspace(-0.06, 0.06, 41)

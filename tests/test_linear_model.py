@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from drake_systems import linear_model as lm
 from analysis.parameters import Parameters
+from drake_systems import linear_model as lm
 
 
 @pytest.fixture(scope="module")
@@ -78,7 +78,12 @@ def test_matches_the_drake_rig_linearized_at_equilibrium():
     from pydrake.systems.framework import DiagramBuilder
     from pydrake.systems.primitives import Linearize, Multiplexer
 
-    from drake_systems.rig import KINEMATICS_OUTPUTS, RigModel, make_kinematics_systems, make_rig_system
+    from drake_systems.rig import (
+        KINEMATICS_OUTPUTS,
+        RigModel,
+        make_kinematics_systems,
+        make_rig_system,
+    )
 
     p = Parameters().with_overrides({"rail_friction_N": 0.0, "plate_friction_coefficient": 0.0})
     b = DiagramBuilder()

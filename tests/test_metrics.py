@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pandas as pd
 import pytest
+from repo_files import SAMPLE_LOG
 
 from analysis import iso2631, metrics
 from analysis.errors import ConfigError, LogFormatError
@@ -15,7 +16,6 @@ from analysis.log_tables import add_derived_signals, can_messages_to_topics
 from analysis.parameters import Parameters
 from analysis.schema import BODY, DRIVE, SUSPENSION, TIME, WHEEL
 from can_bridge.logfiles import McapLogWriter, load_log
-from repo_files import SAMPLE_LOG
 
 SAMPLE = str(SAMPLE_LOG)
 

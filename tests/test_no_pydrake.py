@@ -18,8 +18,8 @@ import textwrap
 import numpy as np
 import pytest
 
-from can_bridge.logfiles import McapLogWriter
 from analysis.schema import BODY, DRIVE
+from can_bridge.logfiles import McapLogWriter
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

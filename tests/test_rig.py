@@ -3,11 +3,17 @@
 import numpy as np
 import pytest
 
-from drake_systems.geometry import Geometry
 from analysis.parameters import Parameters
+from drake_systems.geometry import Geometry
 from drake_systems.rig import (
-    KINEMATICS_RANGE_RAD, RIG_INPUT_NAMES, RIG_SIGNALS_OUTPUTS, RigModel, linkage, make_kinematics_systems,
-    make_rig_signals_system, make_rig_system,
+    KINEMATICS_RANGE_RAD,
+    RIG_INPUT_NAMES,
+    RIG_SIGNALS_OUTPUTS,
+    RigModel,
+    linkage,
+    make_kinematics_systems,
+    make_rig_signals_system,
+    make_rig_system,
 )
 
 P = Parameters()

@@ -6,8 +6,14 @@ from scipy.signal import welch
 
 from analysis.errors import ConfigError
 from analysis.roads import (
-    ISO_BAND_CYCLES_PER_M, ISO_N0_CYCLES_PER_M, RoadSpec, iso_spatial_profile, parse_road,
-    road_at, road_profile, sweep_frequency_hz,
+    ISO_BAND_CYCLES_PER_M,
+    ISO_N0_CYCLES_PER_M,
+    RoadSpec,
+    iso_spatial_profile,
+    parse_road,
+    road_at,
+    road_profile,
+    sweep_frequency_hz,
 )
 
 

@@ -20,7 +20,6 @@ import subprocess
 from pathlib import Path, PurePosixPath
 
 import pytest
-
 from repo_files import CAN_SCHEMA, FILES, REPO, SAMPLE_LOG, SAMPLE_README
 
 # absolute paths of one machine (a home, a work area) and the folder beside the old checkout

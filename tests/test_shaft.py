@@ -4,7 +4,12 @@ import numpy as np
 import pytest
 
 from analysis.parameters import Parameters
-from drake_systems.shaft import SHAFT_OUTPUTS, SHAFT_SYSTEM_INPUT_NAMES, make_shaft_system, shaft_evaluate
+from drake_systems.shaft import (
+    SHAFT_OUTPUTS,
+    SHAFT_SYSTEM_INPUT_NAMES,
+    make_shaft_system,
+    shaft_evaluate,
+)
 
 P = Parameters()
 ALPHA = P.backlash_half_gap_rad
