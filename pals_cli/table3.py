@@ -270,9 +270,19 @@ def calibration_summary(model_doc: dict) -> dict:
     rep = model_doc.get("report") or {}
     if "stage2" not in rep:  # a stage-1 file (``--calibrated passive``, older caches)
         return {"effects": [{"stage": 1, **f} for f in rep.get("findings", [])]}
-    effects = [{"stage": 1, **f} for f in rep["stage1"].get("findings", [])]
-    effects += [{"stage": 2, **f} for f in rep["stage2"].get("findings", [])]
-    flat = [c["effect"] for c in rep["stage2"].get("candidates", []) if c.get("flat")]
+    final = model_doc.get("parameters", {})
+
+    def valued(stage, finding):  # the model's values: stage 2 refits stage 1's effects
+        values = {k: final.get(k, v) for k, v in finding.get("parameters", {}).items()}
+        return {"stage": stage, "effect": finding["effect"], "parameters": values}
+
+    effects = [valued(1, f) for f in rep["stage1"].get("findings", [])]
+    effects += [valued(2, f) for f in rep["stage2"].get("findings", [])]
+    # flat in every round it was tried: not identifiable on the calibration set
+    rounds: dict[str, list[bool]] = {}
+    for c in rep["stage2"].get("candidates", []):
+        rounds.setdefault(c["effect"], []).append(bool(c.get("flat")))
+    flat = [name for name, f in rounds.items() if all(f)]
     return {
         "effects": effects,
         "flat": sorted(set(flat)),
@@ -280,7 +290,7 @@ def calibration_summary(model_doc: dict) -> dict:
         "parameters": model_doc.get("parameters", {}),
         "split2": {
             k: rep["split2"].get(k)
-            for k in ("parameters", "cost", "findings")
+            for k in ("model", "findings", "cost_before", "cost_after")
             if k in rep["split2"]
         },
         "cost": {
