@@ -57,8 +57,9 @@ def controller_bode_figure(
     return path
 
 
-def epsilon_figure(ratio: np.ndarray, eps: np.ndarray, path: str, tuned: float,
-                   interval: tuple[float, float]) -> str:
+def epsilon_figure(
+    ratio: np.ndarray, eps: np.ndarray, path: str, tuned: float, interval: tuple[float, float]
+) -> str:
     """epsilon(A/alpha) with the paper's A/alpha interval and the hand-tuned value."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6.5, 4.2))

@@ -72,8 +72,15 @@ def time_series_figure(reports: Sequence[LogReport], path: str) -> str | None:
         ax.set_ylabel(ylabel)
         ax.grid(True, alpha=0.3)
         if not any(xy is not None for xy in row):
-            ax.text(0.5, 0.5, f"{sig} not in the logs", ha="center", va="center",
-                    transform=ax.transAxes, color="0.5")
+            ax.text(
+                0.5,
+                0.5,
+                f"{sig} not in the logs",
+                ha="center",
+                va="center",
+                transform=ax.transAxes,
+                color="0.5",
+            )
     for ax in axes[1]:
         ax.set_xlabel("time from first sample [s]")
     handles, labels = [], []
@@ -89,8 +96,9 @@ def time_series_figure(reports: Sequence[LogReport], path: str) -> str | None:
     return path
 
 
-def operating_points_figure(reports: Sequence[LogReport], path: str, *,
-                            rated_torque_Nm: float, peak_torque_Nm: float) -> str | None:
+def operating_points_figure(
+    reports: Sequence[LogReport], path: str, *, rated_torque_Nm: float, peak_torque_Nm: float
+) -> str | None:
     """Fig. 15-style T_em vs omega_HSS scatter with rated/peak torque bounds."""
     pts = []
     for r in reports:
@@ -129,10 +137,20 @@ def operating_points_figure(reports: Sequence[LogReport], path: str, *,
         if p is not None:
             ax.plot(p[0], p[1], ".", ms=2.5, alpha=0.6, label=r.label)
     for sign in (1, -1):
-        ax.axhline(sign * rated_torque_Nm, color="k", ls="--", lw=1.2,
-                   label=f"rated torque ±{rated_torque_Nm:.3f} N·m" if sign > 0 else None)
-        ax.axhline(sign * peak_torque_Nm, color="k", ls="-", lw=1.2,
-                   label=f"peak torque ±{peak_torque_Nm:.3f} N·m" if sign > 0 else None)
+        ax.axhline(
+            sign * rated_torque_Nm,
+            color="k",
+            ls="--",
+            lw=1.2,
+            label=f"rated torque ±{rated_torque_Nm:.3f} N·m" if sign > 0 else None,
+        )
+        ax.axhline(
+            sign * peak_torque_Nm,
+            color="k",
+            ls="-",
+            lw=1.2,
+            label=f"peak torque ±{peak_torque_Nm:.3f} N·m" if sign > 0 else None,
+        )
     ax.axhline(0, color="0.6", lw=0.6)
     ax.axvline(0, color="0.6", lw=0.6)
     ax.set_xlim(-wmax, wmax)
@@ -172,14 +190,19 @@ def inner_loop_figure(reports: Sequence[LogReport], path: str) -> str | None:
     return path
 
 
-def write_figures(reports: Sequence[LogReport], directory: str, *,
-                  rated_torque_Nm: float, peak_torque_Nm: float) -> list[str]:
+def write_figures(
+    reports: Sequence[LogReport], directory: str, *, rated_torque_Nm: float, peak_torque_Nm: float
+) -> list[str]:
     """Write every figure that the logs have data for into ``directory``; their paths."""
     os.makedirs(directory, exist_ok=True)
     out = [
         time_series_figure(reports, os.path.join(directory, "time_series.png")),
-        operating_points_figure(reports, os.path.join(directory, "operating_points.png"),
-                                rated_torque_Nm=rated_torque_Nm, peak_torque_Nm=peak_torque_Nm),
+        operating_points_figure(
+            reports,
+            os.path.join(directory, "operating_points.png"),
+            rated_torque_Nm=rated_torque_Nm,
+            peak_torque_Nm=peak_torque_Nm,
+        ),
         inner_loop_figure(reports, os.path.join(directory, "inner_loop.png")),
     ]
     return [p for p in out if p is not None]

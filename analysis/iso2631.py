@@ -43,12 +43,16 @@ def wk_analog(band_limiting_lowpass: bool = True) -> tuple[np.ndarray, np.ndarra
     (w5/w6)^2. ``band_limiting_lowpass=False`` leaves H_l out.
     """
     w1, w2, w3, w4, w5, w6 = (2.0 * math.pi * f for f in (F1_HZ, F2_HZ, F3_HZ, F4_HZ, F5_HZ, F6_HZ))
-    num = [np.array([1.0, 0.0, 0.0]),                                   # H_h numerator s^2
-           np.array([1.0 / w3, 1.0]),                                   # H_t numerator
-           np.array([1.0 / w5**2, 1.0 / (Q5 * w5), 1.0]) * (w5 / w6) ** 2]  # H_s numerator
-    den = [np.array([1.0, w1 / Q12, w1**2]),
-           np.array([1.0 / w4**2, 1.0 / (Q4 * w4), 1.0]),
-           np.array([1.0 / w6**2, 1.0 / (Q6 * w6), 1.0])]
+    num = [
+        np.array([1.0, 0.0, 0.0]),  # H_h numerator s^2
+        np.array([1.0 / w3, 1.0]),  # H_t numerator
+        np.array([1.0 / w5**2, 1.0 / (Q5 * w5), 1.0]) * (w5 / w6) ** 2,
+    ]  # H_s numerator
+    den = [
+        np.array([1.0, w1 / Q12, w1**2]),
+        np.array([1.0 / w4**2, 1.0 / (Q4 * w4), 1.0]),
+        np.array([1.0 / w6**2, 1.0 / (Q6 * w6), 1.0]),
+    ]
     if band_limiting_lowpass:
         num.append(np.array([w2**2]))
         den.append(np.array([1.0, w2 / Q12, w2**2]))

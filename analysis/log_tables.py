@@ -32,8 +32,15 @@ RIG_SIGNALS = (*schema.CAN_MEASURED, "tyre_force_N")
 
 #: Signals ``pals report``'s metrics read (:func:`analysis.metrics.compute_metrics`), to
 #: pass as ``load_log(signals=...)``; the derived torque and power come from them.
-REPORT_SIGNALS = ("sprung_acceleration_m_s2", "suspension_deflection_m", "iq_A",
-                  "hss_speed_rad_s", "electromagnetic_torque_Nm", "pmsm_power_W", "tyre_force_N")
+REPORT_SIGNALS = (
+    "sprung_acceleration_m_s2",
+    "suspension_deflection_m",
+    "iq_A",
+    "hss_speed_rad_s",
+    "electromagnetic_torque_Nm",
+    "pmsm_power_W",
+    "tyre_force_N",
+)
 
 #: Parameters the derived signals use; an override of either recomputes pmsm_power_W.
 POWER_PARAMETERS = ("stator_resistance_ohm", "torque_constant_Nm_per_A")
@@ -104,14 +111,17 @@ def finish_loaded(loaded: LoadedLog, overrides: Mapping[str, float] | None = Non
         except (KeyError, ValueError) as exc:
             raise ConfigError(f"--set: {exc.args[0] if exc.args else exc}") from None
     loaded.parameters = params
-    add_derived_signals(loaded.topics, params,
-                        recompute_power=any(k in overrides for k in POWER_PARAMETERS))
+    add_derived_signals(
+        loaded.topics, params, recompute_power=any(k in overrides for k in POWER_PARAMETERS)
+    )
     if not any(len(df) for df in loaded.topics.values()):
         raise LogFormatError(f"{path}: no rig samples in the log")
     rig = [s for s in RIG_SIGNALS if loaded.has_signal(s)]
     if not rig:
-        raise LogFormatError(f"{path}: no rig signals (none of {', '.join(RIG_SIGNALS)}) in "
-                             f"its channels {', '.join(sorted(loaded.topics))}")
+        raise LogFormatError(
+            f"{path}: no rig signals (none of {', '.join(RIG_SIGNALS)}) in "
+            f"its channels {', '.join(sorted(loaded.topics))}"
+        )
     return loaded
 
 
@@ -140,9 +150,13 @@ def mcap_tables(mlog: Any) -> McapTables:
         topics={name: pd.DataFrame(cols, copy=False) for name, cols in mlog.topics.items()},
         metadata=mlog.metadata,
         raw_can=None if mlog.raw_can is None else pd.DataFrame(mlog.raw_can),
-        warnings=mlog.warnings, profile=mlog.profile, message_count=mlog.message_count,
-        complete=mlog.complete, raw_can_count=mlog.raw_can_count,
-        raw_can_start_time_s=mlog.raw_can_start_time_s)
+        warnings=mlog.warnings,
+        profile=mlog.profile,
+        message_count=mlog.message_count,
+        complete=mlog.complete,
+        raw_can_count=mlog.raw_can_count,
+        raw_can_start_time_s=mlog.raw_can_start_time_s,
+    )
 
 
 def _parameters_from_metadata(metadata: dict[str, dict[str, str]]) -> dict[str, float]:
@@ -194,12 +208,22 @@ def tables_of_mcap(path: str, mlog: Any) -> LoadedLog:
         topics[name] = pd.DataFrame({**cols, TIME: t - t0 if t0 != 0.0 else t}, copy=False)
     if not topics:
         if mlog.raw_can_count:
-            raise LogFormatError(f"{path}: MCAP has raw CAN frames only; decode them with "
-                                 f"`pals convert` first")
-        raise LogFormatError(f"{path}: MCAP has no signal channels"
-                             + (f" ({mlog.warnings[-1]})" if mlog.warnings else ""))
-    return LoadedLog(path=path, source="mcap", topics=topics, frames=None,
-                     warnings=list(mlog.warnings), metadata=mlog.metadata, start_time_s=t0)
+            raise LogFormatError(
+                f"{path}: MCAP has raw CAN frames only; decode them with `pals convert` first"
+            )
+        raise LogFormatError(
+            f"{path}: MCAP has no signal channels"
+            + (f" ({mlog.warnings[-1]})" if mlog.warnings else "")
+        )
+    return LoadedLog(
+        path=path,
+        source="mcap",
+        topics=topics,
+        frames=None,
+        warnings=list(mlog.warnings),
+        metadata=mlog.metadata,
+        start_time_s=t0,
+    )
 
 
 def tables_of_can(path: str, decoded: Any, wanted: set[str] | None = None) -> LoadedLog:
@@ -210,11 +234,16 @@ def tables_of_can(path: str, decoded: Any, wanted: set[str] | None = None) -> Lo
     Raises LogFormatError when no measured rig signal is in it.
     """
     counts = {k: int(v) for k, v in dict(decoded.counts).items()}
-    frames = {"decoded": counts.get("decoded", 0), "unknown_id": counts.get("unknown_id", 0),
-              "bad_length": counts.get("bad_length", 0)}
+    frames = {
+        "decoded": counts.get("decoded", 0),
+        "unknown_id": counts.get("unknown_id", 0),
+        "bad_length": counts.get("bad_length", 0),
+    }
     frames.update({k: v for k, v in counts.items() if k not in frames})
-    warnings = [str(p) if str(p).startswith(path) else f"{path}: {p}"
-                for p in getattr(decoded, "problems", [])]
+    warnings = [
+        str(p) if str(p).startswith(path) else f"{path}: {p}"
+        for p in getattr(decoded, "problems", [])
+    ]
     t0 = getattr(decoded, "start_time_s", None)
     if t0 is None:  # before the times become relative in place
         t0 = _first_time(decoded.messages)
@@ -222,26 +251,38 @@ def tables_of_can(path: str, decoded: Any, wanted: set[str] | None = None) -> Lo
         decoded.raw = None  # the frames themselves are not needed any more: free them early
     # the decoded arrays are ours: their times become relative in place (no copy per message)
     topics = can_messages_to_topics(decoded.messages, start_time_s=t0, in_place=True)
-    measured = [s for s in schema.CAN_MEASURED
-                if s in topics.get(schema.topic_of(s), pd.DataFrame()).columns]
+    measured = [
+        s
+        for s in schema.CAN_MEASURED
+        if s in topics.get(schema.topic_of(s), pd.DataFrame()).columns
+    ]
     spans = getattr(decoded, "spans", None)
     if not measured and wanted is not None and spans:
         # measured signals of topics not loaded count as well (as when every signal is loaded)
-        measured = [s for n, _t, sigs in spans.values() if n for s in sigs
-                    if s in schema.CAN_MEASURED]
+        measured = [
+            s for n, _t, sigs in spans.values() if n for s in sigs if s in schema.CAN_MEASURED
+        ]
     if not measured:
         total = counts.get("total", sum(counts.values()))
         raise LogFormatError(
             f"{path}: no rig frames (no drive TPDO or rig I/O TPDO1 among {total} frames; "
             f"{frames['unknown_id']} with unknown identifiers, {frames['bad_length']} of wrong "
-            f"length)")
+            f"length)"
+        )
     if t0 is None:
         t0 = _first_time(decoded.messages)
     end_s = None
     if wanted is not None and spans:
         end_s = max(topic_ends(spans, float(t0)).values(), default=None)
-    return LoadedLog(path=path, source="can", topics=topics, frames=frames, warnings=warnings,
-                     start_time_s=float(t0), end_s=end_s)
+    return LoadedLog(
+        path=path,
+        source="can",
+        topics=topics,
+        frames=frames,
+        warnings=warnings,
+        start_time_s=float(t0),
+        end_s=end_s,
+    )
 
 
 def with_measured(signals: Iterable[str]) -> set[str]:
@@ -254,8 +295,9 @@ def with_measured(signals: Iterable[str]) -> set[str]:
     return wanted | {s for s in schema.CAN_MEASURED if schema.topic_of(s) in topics}
 
 
-def topic_ends(spans: Mapping[str, tuple[int, float, tuple[str, ...]]],
-               start_time_s: float) -> dict[str, float]:
+def topic_ends(
+    spans: Mapping[str, tuple[int, float, tuple[str, ...]]], start_time_s: float
+) -> dict[str, float]:
     """Last sample time [s from ``start_time_s``] of each topic :func:`can_messages_to_topics`
     builds from messages with ``spans`` (name -> (samples, latest time [s], signal names)),
     by the same rules: a signal's owner is the message with the most samples, a topic's base
@@ -291,9 +333,12 @@ def _first_time(messages: Mapping[str, Mapping[str, np.ndarray]]) -> float:
     return min(firsts) if firsts else 0.0
 
 
-def can_messages_to_topics(messages: Mapping[str, Mapping[str, np.ndarray]],
-                           start_time_s: float | None = None, *,
-                           in_place: bool = False) -> dict[str, pd.DataFrame]:
+def can_messages_to_topics(
+    messages: Mapping[str, Mapping[str, np.ndarray]],
+    start_time_s: float | None = None,
+    *,
+    in_place: bool = False,
+) -> dict[str, pd.DataFrame]:
     """Decoded CAN messages -> per-topic DataFrames aligned as the module docstring describes.
 
     ``messages``: message name -> {"time_s": times [s], signal name: values}. Signals outside
@@ -331,8 +376,13 @@ def can_messages_to_topics(messages: Mapping[str, Mapping[str, np.ndarray]],
             per_topic.setdefault(schema.topic_of(sig), {})[sig] = v if order is None else v[order]
         if not per_topic:
             continue
-        if order is None and in_place and isinstance(sigs[TIME], np.ndarray) \
-                and sigs[TIME].dtype == np.float64 and sigs[TIME].flags.writeable:
+        if (
+            order is None
+            and in_place
+            and isinstance(sigs[TIME], np.ndarray)
+            and sigs[TIME].dtype == np.float64
+            and sigs[TIME].flags.writeable
+        ):
             rel = t
             rel -= t0  # the same float64 subtraction as below, without the copy
         else:
@@ -350,10 +400,14 @@ def can_messages_to_topics(messages: Mapping[str, Mapping[str, np.ndarray]],
         period = _median_period(base_t)
         for _name, t, cols in parts[1:]:
             other_period = _median_period(t)
-            periodic = (np.isfinite(period) and np.isfinite(other_period)
-                        and other_period <= 2.0 * period)
-            idx = (_nearest_within(base_t, t, 0.5 * period) if periodic
-                   else _last_at_or_before(base_t, t))
+            periodic = (
+                np.isfinite(period) and np.isfinite(other_period) and other_period <= 2.0 * period
+            )
+            idx = (
+                _nearest_within(base_t, t, 0.5 * period)
+                if periodic
+                else _last_at_or_before(base_t, t)
+            )
             if idx is _PAIRED:
                 # frame k of this message is the partner of base sample k: the column as it is
                 # (a 1-hour log's column is 29 MB; its copy and index arrays cost more than it)
@@ -405,7 +459,7 @@ def _max_abs_difference(a: np.ndarray, b: np.ndarray, block: int = 1 << 16) -> f
     """``max(|a - b|)`` a block at a time (no temporaries of the arrays' length)."""
     out = 0.0
     for lo in range(0, a.size, block):
-        d = a[lo: lo + block] - b[lo: lo + block]
+        d = a[lo : lo + block] - b[lo : lo + block]
         np.abs(d, out=d)
         m = float(d.max())
         if not m <= out:  # larger, or NaN (which np.max would give as well)
@@ -420,8 +474,9 @@ def _last_at_or_before(base_t: np.ndarray, t: np.ndarray) -> np.ndarray:
     return np.searchsorted(t, base_t, side="right") - 1
 
 
-def add_derived_signals(topics: dict[str, pd.DataFrame], params: Parameters, *,
-                        recompute_power: bool = False) -> list[str]:
+def add_derived_signals(
+    topics: dict[str, pd.DataFrame], params: Parameters, *, recompute_power: bool = False
+) -> list[str]:
     """Add T_em and PMSM power to the drive topic where the log lacks them (in place).
 
     Returns the names of the signals added. Equations: ``T_em = K_e * i_q`` (eq. 1) and
@@ -437,8 +492,10 @@ def add_derived_signals(topics: dict[str, pd.DataFrame], params: Parameters, *,
         added.append("electromagnetic_torque_Nm")
     have = {"electromagnetic_torque_Nm", "hss_speed_rad_s", "iq_A"} <= set(drive.columns)
     if have and (recompute_power or "pmsm_power_W" not in drive.columns):
-        drive["pmsm_power_W"] = (drive["electromagnetic_torque_Nm"] * drive["hss_speed_rad_s"]
-                                 + 1.5 * params.stator_resistance_ohm * drive["iq_A"] ** 2)
+        drive["pmsm_power_W"] = (
+            drive["electromagnetic_torque_Nm"] * drive["hss_speed_rad_s"]
+            + 1.5 * params.stator_resistance_ohm * drive["iq_A"] ** 2
+        )
         added.append("pmsm_power_W")
     return added
 
@@ -446,8 +503,10 @@ def add_derived_signals(topics: dict[str, pd.DataFrame], params: Parameters, *,
 def describe(loaded: LoadedLog) -> dict[str, Any]:
     """Small summary (topics, rows, duration) for log output and tests."""
     return {
-        "path": loaded.path, "source": loaded.source,
+        "path": loaded.path,
+        "source": loaded.source,
         "topics": {k: len(v) for k, v in loaded.topics.items()},
-        "duration_s": max((float(df[TIME].iloc[-1]) for df in loaded.topics.values() if len(df)),
-                          default=0.0),
+        "duration_s": max(
+            (float(df[TIME].iloc[-1]) for df in loaded.topics.values() if len(df)), default=0.0
+        ),
     }

@@ -112,8 +112,14 @@ class Parameters:
     """Model parameters in SI units. Build variants with :meth:`with_overrides`."""
 
     # --- Table I: quarter-car rig ---------------------------------------------------------
-    sprung_mass_kg: float = _p(320.0, "kg", "paper", "m_s, sprung mass (Table I)",
-        "(0, 1e4]", "a mass is positive; 1e4 kg is a quarter of a 40 t truck")
+    sprung_mass_kg: float = _p(
+        320.0,
+        "kg",
+        "paper",
+        "m_s, sprung mass (Table I)",
+        "(0, 1e4]",
+        "a mass is positive; 1e4 kg is a quarter of a 40 t truck",
+    )
     unsprung_mass_kg: float = _p(
         50.0,
         "kg",
@@ -148,14 +154,38 @@ class Parameters:
         "(0, 1e8]",
         "a tyre pushes back when compressed; 1e8 N/m is a rigid steel wheel",
     )
-    tyre_damping_Ns_per_m: float = _p(300.0, "N*s/m", "paper", "c_t, tyre damping (Table I)",
-        "[0, 1e6]", "a damper dissipates (c >= 0)")
-    rocker_length_m: float = _p(0.0742, "m", "paper", "l_RC, rocker K-J (Table I)",
-        "(0, 2]", "a length; 2 m is beyond any corner")
-    pushrod_length_m: float = _p(0.1479, "m", "paper", "l_PR, pushrod J-E (Table I)",
-        "(0, 2]", "a length; 2 m is beyond any corner")
-    gravity_m_s2: float = _p(9.81, "m/s^2", "chosen", "g, standard gravity",
-        "[0, 30]", "0 (no weight) up to ~3 g, beyond any planet's surface but Jupiter's 24.8")
+    tyre_damping_Ns_per_m: float = _p(
+        300.0,
+        "N*s/m",
+        "paper",
+        "c_t, tyre damping (Table I)",
+        "[0, 1e6]",
+        "a damper dissipates (c >= 0)",
+    )
+    rocker_length_m: float = _p(
+        0.0742,
+        "m",
+        "paper",
+        "l_RC, rocker K-J (Table I)",
+        "(0, 2]",
+        "a length; 2 m is beyond any corner",
+    )
+    pushrod_length_m: float = _p(
+        0.1479,
+        "m",
+        "paper",
+        "l_PR, pushrod J-E (Table I)",
+        "(0, 2]",
+        "a length; 2 m is beyond any corner",
+    )
+    gravity_m_s2: float = _p(
+        9.81,
+        "m/s^2",
+        "chosen",
+        "g, standard gravity",
+        "[0, 30]",
+        "0 (no weight) up to ~3 g, beyond any planet's surface but Jupiter's 24.8",
+    )
 
     # --- Geometry hard points (body frame: y lateral outboard, z up; LW pivot A at origin) ---
     # Chosen so that at static equilibrium the equivalents of eqs. (14), (15), (20) match the
@@ -186,10 +216,22 @@ class Parameters:
         "(0, 2]",
         "E lies on the wishbone beyond its pivot A (at most its length, checked with it)",
     )
-    strut_top_y_m: float = _p(0.1084, "m", "chosen", "G, strut upper mount on the body, lateral",
-        "[-2, 2]", "a hard point within 2 m of the wishbone pivot")
-    strut_top_z_m: float = _p(0.3257, "m", "chosen", "G, strut upper mount on the body, vertical",
-        "[-2, 2]", "a hard point within 2 m of the wishbone pivot")
+    strut_top_y_m: float = _p(
+        0.1084,
+        "m",
+        "chosen",
+        "G, strut upper mount on the body, lateral",
+        "[-2, 2]",
+        "a hard point within 2 m of the wishbone pivot",
+    )
+    strut_top_z_m: float = _p(
+        0.3257,
+        "m",
+        "chosen",
+        "G, strut upper mount on the body, vertical",
+        "[-2, 2]",
+        "a hard point within 2 m of the wishbone pivot",
+    )
     rocker_pivot_y_m: float = _p(
         0.1322,
         "m",
@@ -233,8 +275,14 @@ class Parameters:
         "[0, 2]",
         "a friction coefficient is >= 0; 2 is beyond any dry contact (PTFE on steel ~0.05)",
     )
-    plate_friction_speed_m_s: float = _p(0.005, "m/s", "chosen", "tanh smoothing speed of F_ty",
-        "(0, 10]", "a smoothing speed divides: v0 > 0")
+    plate_friction_speed_m_s: float = _p(
+        0.005,
+        "m/s",
+        "chosen",
+        "tanh smoothing speed of F_ty",
+        "(0, 10]",
+        "a smoothing speed divides: v0 > 0",
+    )
     rocker_inertia_kgm2: float = _p(
         2.0e-3,
         "kg*m^2",
@@ -354,33 +402,61 @@ class Parameters:
     # Losses under load, identified from Table III's calibration set (drake_systems.table3_fit);
     # every default leaves eqs. (1)-(4) as the paper writes them.
     gearbox_generating_efficiency_ratio: float = _p(
-        1.0, "1", "chosen",
+        1.0,
+        "1",
+        "chosen",
         "eta_gen / eta_gbx: efficiency back-driven (M = -1) over the motoring eta_gbx "
         "(1: eq. 3 as printed, one eta both ways)",
-        "[0.5, 1.4]", "a back-driven stage loses from half to all of the forward loss again; "
-        "eta_gen = ratio * eta <= 1 is checked with eta")
+        "[0.5, 1.4]",
+        "a back-driven stage loses from half to all of the forward loss again; "
+        "eta_gen = ratio * eta <= 1 is checked with eta",
+    )
     gearbox_coulomb_friction_Nm: float = _p(
-        0.0, "N*m", "chosen",
+        0.0,
+        "N*m",
+        "chosen",
         "T_c, load-independent gearbox friction at the LSS: -T_c tanh(omega_HSS/w0) on T_LSS "
         "(0: declared model)",
-        "[0, 50]", "a friction torque opposes motion (>= 0); 50 N*m at the LSS is 60 % of the "
-        "actuator's rated output")
+        "[0, 50]",
+        "a friction torque opposes motion (>= 0); 50 N*m at the LSS is 60 % of the "
+        "actuator's rated output",
+    )
     gearbox_load_friction_coefficient: float = _p(
-        0.0, "1", "chosen",
+        0.0,
+        "1",
+        "chosen",
         "mu_gbx, gearbox friction proportional to the transmitted torque: "
         "-mu G |T_HSS| tanh(omega_HSS/w0) on T_LSS (0: declared model)",
-        "[0, 0.5]", "tooth friction grows with the load it carries (>= 0); above half the load "
-        "no gearbox is rated")
+        "[0, 0.5]",
+        "tooth friction grows with the load it carries (>= 0); above half the load "
+        "no gearbox is rated",
+    )
     torque_constant_ratio: float = _p(
-        1.0, "1", "chosen",
+        1.0,
+        "1",
+        "chosen",
         "K_e,motor / K_e: the motor's torque (and back-EMF) constant over the drive's K_e of "
         "Table II, which sets i_q* and the reported T_em (1: declared model)",
-        "[0.6, 1.15]", "a PMSM's K_e is within +-10 % of its rating new and drops with magnet "
-        "heating or demagnetisation, to ~0.6 for a damaged rotor")
-    lss_stiffness_Nm_per_rad: float = _p(3300.0, "N*m/rad", "paper", "k_LSS (eq. 7)",
-        "(0, 1e8]", "a shaft is stiff (k > 0: the rocker torque of eq. 6 needs it)")
-    lss_damping_Nms_per_rad: float = _p(10.0, "N*m*s/rad", "paper", "c_LSS (eq. 6)",
-        "(0, 1e5]", "the shaft twist relaxes at k_LSS/c_LSS (eq. 6-7): c_LSS > 0")
+        "[0.6, 1.15]",
+        "a PMSM's K_e is within +-10 % of its rating new and drops with magnet "
+        "heating or demagnetisation, to ~0.6 for a damaged rotor",
+    )
+    lss_stiffness_Nm_per_rad: float = _p(
+        3300.0,
+        "N*m/rad",
+        "paper",
+        "k_LSS (eq. 7)",
+        "(0, 1e8]",
+        "a shaft is stiff (k > 0: the rocker torque of eq. 6 needs it)",
+    )
+    lss_damping_Nms_per_rad: float = _p(
+        10.0,
+        "N*m*s/rad",
+        "paper",
+        "c_LSS (eq. 6)",
+        "(0, 1e5]",
+        "the shaft twist relaxes at k_LSS/c_LSS (eq. 6-7): c_LSS > 0",
+    )
     backlash_half_gap_rad: float = _p(
         0.01,
         "rad",
@@ -410,12 +486,30 @@ class Parameters:
         "(0, 10]",
         "L_q > 0: the current's rate divides by it",
     )
-    dc_bus_voltage_V: float = _p(300.0, "V", "chosen", "DC link; |v_q| <= V_dc/sqrt(3)",
-        "(0, 1e4]", "the drive needs a DC link voltage")
-    current_kp_V_per_A: float = _p(12.3, "V/A", "paper", "current PI proportional gain (Table II)",
-        "(0, 1e4]", "a PI gain of the current loop: > 0 or the current is not controlled")
-    current_ti_s: float = _p(0.725e-3, "s", "paper", "current PI integral time (Table II)",
-        "(0, 10]", "an integral time divides (Kp/Ti): > 0")
+    dc_bus_voltage_V: float = _p(
+        300.0,
+        "V",
+        "chosen",
+        "DC link; |v_q| <= V_dc/sqrt(3)",
+        "(0, 1e4]",
+        "the drive needs a DC link voltage",
+    )
+    current_kp_V_per_A: float = _p(
+        12.3,
+        "V/A",
+        "paper",
+        "current PI proportional gain (Table II)",
+        "(0, 1e4]",
+        "a PI gain of the current loop: > 0 or the current is not controlled",
+    )
+    current_ti_s: float = _p(
+        0.725e-3,
+        "s",
+        "paper",
+        "current PI integral time (Table II)",
+        "(0, 10]",
+        "an integral time divides (Kp/Ti): > 0",
+    )
     current_limit_continuous_A: float = _p(
         5.62,
         "A",
@@ -424,8 +518,14 @@ class Parameters:
         "(0, 1e3]",
         "a current clamp is positive (at most the peak clamp, checked with it)",
     )
-    current_limit_peak_A: float = _p(7.50, "A", "paper", "peak current clamp (Table II)",
-        "(0, 1e3]", "a current clamp is positive and not below the continuous one")
+    current_limit_peak_A: float = _p(
+        7.50,
+        "A",
+        "paper",
+        "peak current clamp (Table II)",
+        "(0, 1e3]",
+        "a current clamp is positive and not below the continuous one",
+    )
     velocity_kp_A_per_rad_s: float = _p(
         0.083 / RPM,
         "A/(rad/s)",
@@ -434,8 +534,14 @@ class Parameters:
         "(0, 1e3]",
         "a PI gain of the speed loop: > 0",
     )
-    velocity_ti_s: float = _p(6.0e-3, "s", "paper", "velocity PI integral time (Table II)",
-        "(0, 10]", "an integral time divides: > 0")
+    velocity_ti_s: float = _p(
+        6.0e-3,
+        "s",
+        "paper",
+        "velocity PI integral time (Table II)",
+        "(0, 10]",
+        "an integral time divides: > 0",
+    )
     speed_limit_rad_s: float = _p(
         3000.0 * RPM,
         "rad/s",
@@ -549,8 +655,15 @@ class Parameters:
         for f in dataclasses.fields(self):
             meta = {k: v for k, v in f.metadata.items() if k != "range"}
             rng = f.metadata["range"]
-            rows.append({"name": f.name, "value": getattr(self, f.name), **meta,
-                         "range": str(rng), "range_reason": rng.reason})
+            rows.append(
+                {
+                    "name": f.name,
+                    "value": getattr(self, f.name),
+                    **meta,
+                    "range": str(rng),
+                    "range_reason": rng.reason,
+                }
+            )
         return rows
 
     @classmethod
@@ -598,14 +711,18 @@ def _check_consistency(p: Parameters) -> None:
     """Ranges that depend on other parameters: the geometry must assemble at the static
     equilibrium, and the peak current clamp is not below the continuous one."""
     if p.current_limit_peak_A < p.current_limit_continuous_A:
-        raise ParameterError(f"current_limit_peak_A = {p.current_limit_peak_A:g} A is below "
-                             f"current_limit_continuous_A = {p.current_limit_continuous_A:g} A")
+        raise ParameterError(
+            f"current_limit_peak_A = {p.current_limit_peak_A:g} A is below "
+            f"current_limit_continuous_A = {p.current_limit_continuous_A:g} A"
+        )
     if p.gearbox_efficiency * p.gearbox_generating_efficiency_ratio > 1.0:
         eta_gen = p.gearbox_efficiency * p.gearbox_generating_efficiency_ratio
-        raise ParameterError(f"gearbox_generating_efficiency_ratio = "
-                             f"{p.gearbox_generating_efficiency_ratio:g} gives a back-driven "
-                             f"efficiency {eta_gen:g} > 1 with gearbox_efficiency = "
-                             f"{p.gearbox_efficiency:g}")
+        raise ParameterError(
+            f"gearbox_generating_efficiency_ratio = "
+            f"{p.gearbox_generating_efficiency_ratio:g} gives a back-driven "
+            f"efficiency {eta_gen:g} > 1 with gearbox_efficiency = "
+            f"{p.gearbox_efficiency:g}"
+        )
     if p.strut_mount_radius_m > p.wishbone_length_m:
         raise ParameterError(
             f"strut_mount_radius_m = {p.strut_mount_radius_m:g} m is outside its range "

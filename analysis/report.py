@@ -101,16 +101,25 @@ def measure_log(loaded: LoadedLog, window: tuple[float, float | None] | None = N
     limit = loaded.parameters.current_limit_peak_A
     end = log_end_s(loaded.topics) if loaded.end_s is None else loaded.end_s
     if window is not None and window[0] >= end:
-        raise PalsError(f"{path}: window starts at {window[0]:g} s, at or after the log's end "
-                        f"({end:g} s)")
+        raise PalsError(
+            f"{path}: window starts at {window[0]:g} s, at or after the log's end ({end:g} s)"
+        )
     try:
-        values, window_s = compute_metrics(loaded.topics, current_limit_A=limit, window=window,
-                                           end_s=loaded.end_s)
+        values, window_s = compute_metrics(
+            loaded.topics, current_limit_A=limit, window=window, end_s=loaded.end_s
+        )
     except LogFormatError as exc:  # the metrics cannot know which file the samples came from
         raise LogFormatError(f"{path}: {exc}") from None
-    return LogReport(path=path, source=loaded.source, window_s=window_s, metrics=values,
-                     label=label_of(loaded), frames=loaded.frames,
-                     warnings=list(loaded.warnings), loaded=loaded)
+    return LogReport(
+        path=path,
+        source=loaded.source,
+        window_s=window_s,
+        metrics=values,
+        label=label_of(loaded),
+        frames=loaded.frames,
+        warnings=list(loaded.warnings),
+        loaded=loaded,
+    )
 
 
 #: What :func:`build_report` takes per log: a loaded log or the line of one that failed; a path
@@ -145,10 +154,14 @@ def _load_path(path, overrides, signals) -> LoadedLog | LoadFailure:
     return load_or_failure(os.fspath(path), overrides=overrides, signals=signals)
 
 
-def build_report(logs: Sequence[ReportInput], *, window: tuple[float, float | None] | None = None,
-                 baseline: ReportInput | None = None,
-                 overrides: Mapping[str, float] | None = None,
-                 signals: Sequence[str] | None = None) -> Report:
+def build_report(
+    logs: Sequence[ReportInput],
+    *,
+    window: tuple[float, float | None] | None = None,
+    baseline: ReportInput | None = None,
+    overrides: Mapping[str, float] | None = None,
+    signals: Sequence[str] | None = None,
+) -> Report:
     """Metrics of every usable log of ``logs`` (and reductions against ``baseline``).
 
     ``overrides`` and ``signals`` apply to paths only (a loaded log has its parameters):
@@ -201,25 +214,33 @@ def to_markdown(report: Report) -> str:
     for i, r in enumerate(report.logs, 1):
         frames = ""
         if r.frames is not None:
-            frames = (f"; CAN frames: {r.frames.get('decoded', 0)} decoded, "
-                      f"{r.frames.get('unknown_id', 0)} unknown id, "
-                      f"{r.frames.get('bad_length', 0)} bad length")
-        lines.append(f"{i}. `{r.path}` ({r.source}), window "
-                     f"{r.window_s[0]:g}-{r.window_s[1]:g} s{frames}")
+            frames = (
+                f"; CAN frames: {r.frames.get('decoded', 0)} decoded, "
+                f"{r.frames.get('unknown_id', 0)} unknown id, "
+                f"{r.frames.get('bad_length', 0)} bad length"
+            )
+        lines.append(
+            f"{i}. `{r.path}` ({r.source}), window {r.window_s[0]:g}-{r.window_s[1]:g} s{frames}"
+        )
     if report.baseline is not None:
-        lines.append(f"\nBaseline: `{report.baseline.path}`; percentages in brackets are the "
-                     f"reduction 100*(baseline - value)/|baseline|.")
+        lines.append(
+            f"\nBaseline: `{report.baseline.path}`; percentages in brackets are the "
+            f"reduction 100*(baseline - value)/|baseline|."
+        )
     labels = " | ".join(f"{i}. {r.label}" for i, r in enumerate(report.logs, 1))
     lines += ["", "| metric | unit | " + labels + " |", "|---|---|" + "---|" * len(report.logs)]
     for desc, unit, cells in metric_rows(report):
         desc = desc.replace("|", "\\|")  # |omega| would end the cell
         lines.append(f"| {desc} | {unit} | " + " | ".join(cells) + " |")
-    lines += ["", "Definitions: RMS values are about the mean over the window. PMSM power "
-              "P = T_em*omega_HSS + 1.5*R_s*i_q^2; motoring samples have T_em*omega_HSS > 0, "
-              "generating samples < 0; the motoring/generating means average P over those "
-              "samples, the total mean over all samples, the peak is the largest P among motoring "
-              "samples. Speed overshoot = 100*(max|omega_HSS| / P95|omega_HSS| - 1). Current "
-              "limit: |i_q| >= 98 % of the peak limit."]
+    lines += [
+        "",
+        "Definitions: RMS values are about the mean over the window. PMSM power "
+        "P = T_em*omega_HSS + 1.5*R_s*i_q^2; motoring samples have T_em*omega_HSS > 0, "
+        "generating samples < 0; the motoring/generating means average P over those "
+        "samples, the total mean over all samples, the peak is the largest P among motoring "
+        "samples. Speed overshoot = 100*(max|omega_HSS| / P95|omega_HSS| - 1). Current "
+        "limit: |i_q| >= 98 % of the peak limit.",
+    ]
     if report.problems or report.warnings:
         lines += ["", "Problems:", ""] + [f"- {p}" for p in report.problems + report.warnings]
     return "\n".join(lines) + "\n"

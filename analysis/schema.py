@@ -161,7 +161,15 @@ NETWORK = _topic(
 )
 
 TOPICS: tuple[Topic, ...] = (
-    BODY, WHEEL, SUSPENSION, ROAD, SHAFT, DRIVE, CONTROL, DRIVE_STATE, NETWORK,
+    BODY,
+    WHEEL,
+    SUSPENSION,
+    ROAD,
+    SHAFT,
+    DRIVE,
+    CONTROL,
+    DRIVE_STATE,
+    NETWORK,
 )
 TOPICS_BY_NAME: dict[str, Topic] = {t.name: t for t in TOPICS}
 SIGNALS: dict[str, Signal] = {s.name: s for t in TOPICS for s in t.signals}

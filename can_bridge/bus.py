@@ -55,12 +55,19 @@ def resolve_channel(interface: str, channel: str | None) -> str:
 def check_interface(interface: str) -> None:
     """ConfigError (one line, python-can's list) unless python-can has an interface of that name."""
     if interface not in can.VALID_INTERFACES:
-        raise ConfigError(f"unknown CAN interface {interface!r}; python-can knows: "
-                          f"{', '.join(sorted(can.VALID_INTERFACES))}")
+        raise ConfigError(
+            f"unknown CAN interface {interface!r}; python-can knows: "
+            f"{', '.join(sorted(can.VALID_INTERFACES))}"
+        )
 
 
-def make_bus(interface: str = DEFAULT_INTERFACE, channel: str | None = None,
-             bitrate: int | None = None, fast_receive: bool = True, **kwargs: Any) -> can.BusABC:
+def make_bus(
+    interface: str = DEFAULT_INTERFACE,
+    channel: str | None = None,
+    bitrate: int | None = None,
+    fast_receive: bool = True,
+    **kwargs: Any,
+) -> can.BusABC:
     """Open a python-can bus; ConfigError (one line) if the interface/channel cannot be opened.
 
     ``fast_receive``: a ``udp_multicast`` bus comes wrapped in :class:`FastMulticastBus` (the
@@ -213,18 +220,24 @@ class FastMulticastBus:
         try:
             d = self._unpack(data, raw=False)
             if anc:
-                sec, ns = self._ts.unpack(anc[0][2][:self._ts.size])
+                sec, ns = self._ts.unpack(anc[0][2][: self._ts.size])
                 ts = sec + ns * 1e-9
             else:
                 ts = d.get("timestamp", 0.0)
-            return can.Message(timestamp=ts, arbitration_id=d["arbitration_id"],
-                               is_extended_id=d["is_extended_id"],
-                               is_remote_frame=d["is_remote_frame"],
-                               is_error_frame=d["is_error_frame"], channel=d.get("channel"),
-                               dlc=d["dlc"], data=d["data"], is_fd=d.get("is_fd", False),
-                               bitrate_switch=d.get("bitrate_switch", False),
-                               error_state_indicator=d.get("error_state_indicator", False),
-                               check=True)
+            return can.Message(
+                timestamp=ts,
+                arbitration_id=d["arbitration_id"],
+                is_extended_id=d["is_extended_id"],
+                is_remote_frame=d["is_remote_frame"],
+                is_error_frame=d["is_error_frame"],
+                channel=d.get("channel"),
+                dlc=d["dlc"],
+                data=d["data"],
+                is_fd=d.get("is_fd", False),
+                bitrate_switch=d.get("bitrate_switch", False),
+                error_state_indicator=d.get("error_state_indicator", False),
+                check=True,
+            )
         except Exception as exc:  # noqa: BLE001 - a malformed datagram, as python-can reports it
             raise can.CanOperationError("could not unpack received message") from exc
 
@@ -296,8 +309,9 @@ class RigCodec:
         return bytes(msg.encode(data, scaling=True, strict=False))
 
     def frame(self, frame_id: int, values: Mapping[str, float]) -> can.Message:
-        return can.Message(arbitration_id=frame_id, data=self.encode(frame_id, values),
-                           is_extended_id=False)
+        return can.Message(
+            arbitration_id=frame_id, data=self.encode(frame_id, values), is_extended_id=False
+        )
 
     def decode(self, frame_id: int, data: bytes) -> dict[str, float]:
         """SI values of a frame whose length :meth:`length_ok` accepted (signals past a shorter
@@ -345,16 +359,22 @@ class FaultyBus:
     def bus_off(self) -> None:
         with self._lock:
             self._off = True
-            self._rx_events.append(can.Message(arbitration_id=CAN_ERR_BUSOFF, is_error_frame=True,
-                                               timestamp=time.time()))
+            self._rx_events.append(
+                can.Message(
+                    arbitration_id=CAN_ERR_BUSOFF, is_error_frame=True, timestamp=time.time()
+                )
+            )
 
     def recover(self) -> None:
         with self._lock:
             self._off = False
             stale = list(self._queue)
             self._queue.clear()
-            self._rx_events.append(can.Message(arbitration_id=CAN_ERR_RESTARTED,
-                                               is_error_frame=True, timestamp=time.time()))
+            self._rx_events.append(
+                can.Message(
+                    arbitration_id=CAN_ERR_RESTARTED, is_error_frame=True, timestamp=time.time()
+                )
+            )
         for msg in stale:
             self.inner.send(msg)
             self.stale_sent += 1

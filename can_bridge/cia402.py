@@ -52,12 +52,12 @@ STATUS_MASKS: dict[State, tuple[int, int]] = {
 }
 
 #: statusword bits outside the state masks
-SW_VOLTAGE_ENABLED = 1 << 4   # DC link present (always, in the simulated drive)
-SW_QUICK_STOP = 1 << 5         # 1 = quick stop NOT active (bit is part of the 0x6F masks)
+SW_VOLTAGE_ENABLED = 1 << 4  # DC link present (always, in the simulated drive)
+SW_QUICK_STOP = 1 << 5  # 1 = quick stop NOT active (bit is part of the 0x6F masks)
 SW_WARNING = 1 << 7
-SW_REMOTE = 1 << 9             # controlled over the bus (CiA 402: controlword is processed)
+SW_REMOTE = 1 << 9  # controlled over the bus (CiA 402: controlword is processed)
 SW_TARGET_REACHED = 1 << 10
-SW_INTERNAL_LIMIT = 1 << 11    # a target was clamped by the command guard this cycle
+SW_INTERNAL_LIMIT = 1 << 11  # a target was clamped by the command guard this cycle
 
 CW_FAULT_RESET = 1 << 7
 
@@ -87,7 +87,7 @@ class Command(enum.Enum):
     DISABLE_VOLTAGE = "disable_voltage"
     QUICK_STOP = "quick_stop"
     SHUTDOWN = "shutdown"
-    SWITCH_ON = "switch_on"            # also "disable operation" from OPERATION ENABLED
+    SWITCH_ON = "switch_on"  # also "disable operation" from OPERATION ENABLED
     ENABLE_OPERATION = "enable_operation"
 
 
@@ -103,19 +103,19 @@ def decode_controlword(controlword: int) -> Command:
     if not cw & 0x04:
         return Command.QUICK_STOP
     if not cw & 0x01:
-        return Command.SHUTDOWN          # 0xxx x110
+        return Command.SHUTDOWN  # 0xxx x110
     if not cw & 0x08:
-        return Command.SWITCH_ON         # 0xxx 0111
-    return Command.ENABLE_OPERATION      # 0xxx 1111
+        return Command.SWITCH_ON  # 0xxx 0111
+    return Command.ENABLE_OPERATION  # 0xxx 1111
 
 
 class EmcyCode(enum.IntEnum):
     """EMCY error codes the simulated drive sends (CiA 301 Table 'emergency error codes')."""
 
-    NO_ERROR = 0x0000             # error reset (sent when a fault / comm quick stop clears)
+    NO_ERROR = 0x0000  # error reset (sent when a fault / comm quick stop clears)
     HEARTBEAT_OR_LIFEGUARD = 0x8130  # controller lost: no SYNC within the SYNC timeout
-    PDO_LENGTH = 0x8210           # PDO not processed due to length error
-    RPDO_TIMEOUT = 0x8250         # no valid RPDO1 for N SYNC periods
+    PDO_LENGTH = 0x8210  # PDO not processed due to length error
+    RPDO_TIMEOUT = 0x8250  # no valid RPDO1 for N SYNC periods
 
 
 #: error register 0x1001 bits
@@ -317,8 +317,9 @@ class CommandGuard:
         self.last_torque_Nm = float(torque_Nm)
         self.last_lss_angle_rad = float(lss_angle_rad)
 
-    def apply(self, target_torque_Nm: float, target_lss_angle_rad: float, dt_s: float,
-              mode: int) -> tuple[float, float, list[str]]:
+    def apply(
+        self, target_torque_Nm: float, target_lss_angle_rad: float, dt_s: float, mode: int
+    ) -> tuple[float, float, list[str]]:
         """Clamp one latched command; only the target the active ``mode`` uses is slew-limited.
 
         Returns (torque [N*m], LSS angle [rad], reasons). A non-finite value holds the previous

@@ -71,8 +71,8 @@ CYCLE_TPDOS = (TPDO1, TPDO2, RIG_TPDO1)
 DRAIN_BUDGET_S = 0.0003
 
 EXIT_OK = 0
-EXIT_CONFIG = 2      # a node never appeared, bad setup
-EXIT_SAFETY = 3      # lost node, missing TPDOs, drive left operation enabled
+EXIT_CONFIG = 2  # a node never appeared, bad setup
+EXIT_SAFETY = 3  # lost node, missing TPDOs, drive left operation enabled
 
 
 class ControlLaw(Protocol):
@@ -94,8 +94,13 @@ class DeflectionRateLaw:
     to make commands move and to test clamps; the H-inf scheme is :class:`HinfLaw`.
     """
 
-    def __init__(self, mode: int = MODE_TORQUE, period_s: float = 0.005, gain: float = 5.0,
-                 gain_pos: float = 2.0):
+    def __init__(
+        self,
+        mode: int = MODE_TORQUE,
+        period_s: float = 0.005,
+        gain: float = 5.0,
+        gain_pos: float = 2.0,
+    ):
         self.mode = mode
         self.period_s = period_s
         self.gain = gain
@@ -153,8 +158,9 @@ class HinfLaw:
         self.ctl.reset()
 
     def step(self, y):
-        command, control = self.ctl.step([float(y["suspension_deflection_m"]),
-                                          float(y["sprung_acceleration_m_s2"])])
+        command, control = self.ctl.step(
+            [float(y["suspension_deflection_m"]), float(y["sprung_acceleration_m_s2"])]
+        )
         self.last_control = tuple(float(c) for c in control)
         return float(command[1]), float(command[2])
 
@@ -164,15 +170,15 @@ class ControllerConfig:
     """Timing and safety settings of the controller node (times in s)."""
 
     rate_hz: float = 200.0
-    timing: str = "realtime"               # "realtime" | "lockstep"
-    duration_s: float | None = 10.0        # controlled time from the first enabled cycle
-    sync_counter: bool = False             # 1-byte SYNC counter 1..240
-    heartbeat_timeout_s: float = 0.35      # > 3 heartbeat periods of 100 ms (0x1016)
-    tpdo_timeout_periods: int = 3          # consecutive cycles without the TPDOs -> stop
-    lockstep_wait_s: float = 0.5           # lockstep: how long to wait for a cycle's TPDOs
-    boot_timeout_s: float = 3.0            # wait for both nodes' heartbeats before NMT start
-    enable_timeout_s: float = 2.0          # CiA 402 enabling sequence must finish within this
-    stop_cycles: int = 3                   # cycles of "shutdown" at the end of a clean run
+    timing: str = "realtime"  # "realtime" | "lockstep"
+    duration_s: float | None = 10.0  # controlled time from the first enabled cycle
+    sync_counter: bool = False  # 1-byte SYNC counter 1..240
+    heartbeat_timeout_s: float = 0.35  # > 3 heartbeat periods of 100 ms (0x1016)
+    tpdo_timeout_periods: int = 3  # consecutive cycles without the TPDOs -> stop
+    lockstep_wait_s: float = 0.5  # lockstep: how long to wait for a cycle's TPDOs
+    boot_timeout_s: float = 3.0  # wait for both nodes' heartbeats before NMT start
+    enable_timeout_s: float = 2.0  # CiA 402 enabling sequence must finish within this
+    stop_cycles: int = 3  # cycles of "shutdown" at the end of a clean run
     #: realtime: the last part of the wait for a SYNC slot polled without blocking [s]
     spin_s: float = 1e-4
     #: a command sent more than this many periods after the previous one is late (own stall)
@@ -240,7 +246,7 @@ class SampleWindow:
     def __init__(self, maxlen: int = LATENCY_WINDOW):
         self.maxlen = int(maxlen)
         self._buf = array.array("d", bytes(8 * self.maxlen))
-        self._n = 0           # samples appended in all
+        self._n = 0  # samples appended in all
         self.peak: float | None = None
 
     def append(self, x: float) -> None:
@@ -254,7 +260,7 @@ class SampleWindow:
 
     def __iter__(self):
         if self._n <= self.maxlen:
-            return iter(self._buf[:self._n])
+            return iter(self._buf[: self._n])
         i = self._n % self.maxlen
         return iter(self._buf[i:] + self._buf[:i])
 
@@ -267,12 +273,12 @@ class ControllerResult:
     exit_code: int
     reason: str
     counts: dict[str, int]
-    latencies_s: list[float] = field(default_factory=list)   # SYNC sent -> RPDO1 sent
+    latencies_s: list[float] = field(default_factory=list)  # SYNC sent -> RPDO1 sent
     sync_lateness_s: list[float] = field(default_factory=list)  # realtime: SYNC vs its slot
     wall_time_s: float = 0.0
-    cycles_per_s: float = 0.0    # SYNC cycles per second of the control loop (boot excluded)
+    cycles_per_s: float = 0.0  # SYNC cycles per second of the control loop (boot excluded)
     implausible: dict[str, int] = field(default_factory=dict)  # rejected TPDOs by reason
-    max_command_gap_s: float = 0.0   # longest time between two RPDO1 sent [s]
+    max_command_gap_s: float = 0.0  # longest time between two RPDO1 sent [s]
     gc: dict = field(default_factory=dict)
 
     def summary(self) -> dict:
@@ -281,15 +287,24 @@ class ControllerResult:
                 return None
             s = sorted(xs)
             return s[min(len(s) - 1, int(round(q / 100 * (len(s) - 1))))]
+
         return {
-            "node": "controller", "exit_code": self.exit_code, "reason": self.reason,
-            "counts": dict(self.counts), "implausible_tpdo_by_reason": dict(self.implausible),
+            "node": "controller",
+            "exit_code": self.exit_code,
+            "reason": self.reason,
+            "counts": dict(self.counts),
+            "implausible_tpdo_by_reason": dict(self.implausible),
             "wall_time_s": self.wall_time_s,
             "cycles_per_s": self.cycles_per_s,
-            "sync_to_rpdo_s": {"p50": pct(self.latencies_s, 50), "p99": pct(self.latencies_s, 99),
-                               "max": _peak(self.latencies_s)},
-            "sync_lateness_s": {"p99": pct(self.sync_lateness_s, 99),
-                                "max": _peak(self.sync_lateness_s)},
+            "sync_to_rpdo_s": {
+                "p50": pct(self.latencies_s, 50),
+                "p99": pct(self.latencies_s, 99),
+                "max": _peak(self.latencies_s),
+            },
+            "sync_lateness_s": {
+                "p99": pct(self.sync_lateness_s, 99),
+                "max": _peak(self.sync_lateness_s),
+            },
             "max_command_gap_s": self.max_command_gap_s,
             "gc": dict(self.gc),
         }
@@ -313,9 +328,15 @@ class ControllerNode:
     for tests and the equivalence check.
     """
 
-    def __init__(self, bus, law: ControlLaw, config: ControllerConfig | None = None,
-                 codec: RigCodec | None = None, clock: Callable[[], float] = time.perf_counter,
-                 trace: list | None = None):
+    def __init__(
+        self,
+        bus,
+        law: ControlLaw,
+        config: ControllerConfig | None = None,
+        codec: RigCodec | None = None,
+        clock: Callable[[], float] = time.perf_counter,
+        trace: list | None = None,
+    ):
         self.bus = bus
         self.law = law
         self.cfg = config or ControllerConfig()
@@ -348,13 +369,13 @@ class ControllerNode:
         self.latencies: SampleWindow = SampleWindow()
         self.lateness: SampleWindow = SampleWindow()
         self.emcy: collections.deque[tuple[float, int]] = collections.deque(maxlen=1024)
-        self.rejected: dict[str, int] = {}     # implausible TPDOs by reason
+        self.rejected: dict[str, int] = {}  # implausible TPDOs by reason
         self._loop_start: float | None = None
         self._loop_end: float | None = None
         self._accepted: dict[int, dict[str, float]] = {}
         self._accepted_cycle: dict[int, int] = {}
         self._last_rpdo_s: float | None = None
-        self._late_window: tuple[float, float] | None = None   # (previous, late) RPDO1 times
+        self._late_window: tuple[float, float] | None = None  # (previous, late) RPDO1 times
         self._drive_comm_emcy_s: float | None = None
         self._recovery_times: collections.deque[float] = collections.deque(maxlen=64)
         self.max_command_gap_s = 0.0
@@ -362,12 +383,16 @@ class ControllerNode:
         self.gc = CycleGc(clock=clock)
 
     # -- transmit --------------------------------------------------------------------------
-    def _send(self, frame_id: int, values: Mapping[str, float] | None = None,
-              data: bytes = b"") -> bool:
+    def _send(
+        self, frame_id: int, values: Mapping[str, float] | None = None, data: bytes = b""
+    ) -> bool:
         if self._bus_off:
             return False
-        msg = (self.codec.frame(frame_id, values) if values is not None
-               else can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))
+        msg = (
+            self.codec.frame(frame_id, values)
+            if values is not None
+            else can.Message(arbitration_id=frame_id, data=data, is_extended_id=False)
+        )
         try:
             self.bus.send(msg)
             return True
@@ -392,8 +417,10 @@ class ControllerNode:
         return ok
 
     def _rpdo1(self, controlword: int, torque: float, angle: float) -> bool:
-        ok = self._send(RPDO1, {"controlword": controlword, "target_torque_Nm": torque,
-                                "target_lss_angle_rad": angle})
+        ok = self._send(
+            RPDO1,
+            {"controlword": controlword, "target_torque_Nm": torque, "target_lss_angle_rad": angle},
+        )
         if ok:
             now = self.clock()
             prev = self._last_rpdo_s
@@ -466,8 +493,7 @@ class ControllerNode:
             self.emcy.append((now, int(v["emcy_error_code"])))
             if fid == 0x080 + DRIVE_NODE_ID and int(v["emcy_error_code"]) in COMM_EMCY:
                 self._drive_comm_emcy_s = now
-            log.info("controller: EMCY from node %d: 0x%04X", fid - 0x80,
-                     int(v["emcy_error_code"]))
+            log.info("controller: EMCY from node %d: 0x%04X", fid - 0x80, int(v["emcy_error_code"]))
 
     def _implausible(self, fid: int, v: dict[str, float]) -> str | None:
         """Why a TPDO cannot be a real sample (None if it can): range, rate of change, counter.
@@ -480,7 +506,7 @@ class ControllerNode:
         ``tpdo_timeout_periods`` cycles without an accepted TPDO1.
         """
         last = self._accepted.get(fid)
-        gap = self.counts["cycles"] - self._accepted_cycle.get(fid, -10**9)
+        gap = self.counts["cycles"] - self._accepted_cycle.get(fid, -(10**9))
         if fid == TPDO1:
             if state_of_statusword(int(v["statusword"])) is None:
                 return "statusword"
@@ -511,8 +537,11 @@ class ControllerNode:
         to the last unambiguous sample is used and the reference is left alone, so a spoofed
         copy can never become the yardstick for the real node's next frame.
         """
-        key = {TPDO1: "lss_angle_rad", TPDO2: "hss_speed_rad_s",
-               RIG_TPDO1: "suspension_deflection_m"}
+        key = {
+            TPDO1: "lss_angle_rad",
+            TPDO2: "hss_speed_rad_s",
+            RIG_TPDO1: "suspension_deflection_m",
+        }
         for fid, copies in self._copies.items():
             if len(copies) == 1:
                 self._accepted[fid] = copies[0]
@@ -565,8 +594,10 @@ class ControllerNode:
                 break
             if self.clock() - t0 > self.cfg.boot_timeout_s:
                 missing = [n for n, w in self.hb.nodes.items() if w.state is None]
-                raise _Stop(EXIT_CONFIG, f"no heartbeat from node(s) {missing} within "
-                                         f"{self.cfg.boot_timeout_s} s")
+                raise _Stop(
+                    EXIT_CONFIG,
+                    f"no heartbeat from node(s) {missing} within {self.cfg.boot_timeout_s} s",
+                )
             self._receive_until(self.clock() + 0.02, False)
         self._nmt(NmtCommand.START, 0)
         self._send(RPDO2, {"mode_of_operation": self.law.mode})
@@ -582,15 +613,17 @@ class ControllerNode:
             # fault reset is the rising edge of bit 7: alternate 0 / bit 7
             return CW_FAULT_RESET if cycle_in_state % 2 else CW_DISABLE_VOLTAGE
         if state == State.QUICK_STOP_ACTIVE:
-            return CW_DISABLE_VOLTAGE   # transition 12, then the sequence again
+            return CW_DISABLE_VOLTAGE  # transition 12, then the sequence again
         return CW_DISABLE_VOLTAGE
 
     def _wait_slot(self, target: float) -> None:
         """Handle frames until the SYNC slot ``target``; the last ``spin_s`` without blocking."""
+
         def receive(timeout: float) -> None:
             msg = self.bus.recv(timeout=timeout)
             if msg is not None:
                 self._handle(msg, self.clock())
+
         wait_until(target, receive, self.clock, self.cfg.spin_s)
 
     def _recoverable(self, now: float, state: State | None, statusword: int) -> str | None:
@@ -603,10 +636,10 @@ class ControllerNode:
         if cfg.max_recoveries_per_min <= 0 or state != State.QUICK_STOP_ACTIVE:
             return None
         if not statusword & SW_WARNING:
-            return None   # no warning bit: not the drive's own (communication) quick stop
+            return None  # no warning bit: not the drive's own (communication) quick stop
         emcy = self._drive_comm_emcy_s
         if emcy is None or now - emcy > cfg.recovery_window_s:
-            return None   # the drive did not say "controller lost / RPDO timeout"
+            return None  # the drive did not say "controller lost / RPDO timeout"
         recent = [t for t in self._recovery_times if now - t < 60.0]
         if len(recent) >= cfg.max_recoveries_per_min:
             return None
@@ -642,9 +675,18 @@ class ControllerNode:
         wall = self.clock() - t_start
         loop = (self._loop_end or self.clock()) - (self._loop_start or t_start)
         self.counts["bad_heartbeats"] = self.hb.bad_heartbeats
-        return ControllerResult(code, reason, dict(self.counts), self.latencies, self.lateness,
-                                wall, self.counts["cycles"] / loop if loop > 0 else 0.0,
-                                dict(self.rejected), self.max_command_gap_s, self.gc.as_dict())
+        return ControllerResult(
+            code,
+            reason,
+            dict(self.counts),
+            self.latencies,
+            self.lateness,
+            wall,
+            self.counts["cycles"] / loop if loop > 0 else 0.0,
+            dict(self.rejected),
+            self.max_command_gap_s,
+            self.gc.as_dict(),
+        )
 
     def _shutdown_drive(self, clean: bool) -> None:
         """Clean: shutdown (torque off) for a few cycles, then NMT pre-operational.
@@ -725,8 +767,11 @@ class ControllerNode:
                 raise _Stop(EXIT_SAFETY, f"node {node} rebooted mid-run (boot-up message)")
             if self._bus_off or not sent:
                 self.counts["bus_off_cycles" if self._bus_off else "unsent_sync_cycles"] += 1
-                if self._last_bus_problem_s is not None and \
-                        now - self._last_bus_problem_s > cfg.heartbeat_timeout_s and self._bus_off:
+                if (
+                    self._last_bus_problem_s is not None
+                    and now - self._last_bus_problem_s > cfg.heartbeat_timeout_s
+                    and self._bus_off
+                ):
                     raise _Stop(EXIT_SAFETY, f"bus-off for more than {cfg.heartbeat_timeout_s} s")
                 continue
             if not complete:
@@ -734,8 +779,11 @@ class ControllerNode:
                 missing_run += 1
                 if missing_run >= cfg.tpdo_timeout_periods:
                     have = sorted(f"0x{f:03X}" for f in self._cycle)
-                    raise _Stop(EXIT_SAFETY, f"TPDOs missing for {missing_run} consecutive cycles "
-                                             f"(got {have or 'none'})")
+                    raise _Stop(
+                        EXIT_SAFETY,
+                        f"TPDOs missing for {missing_run} consecutive cycles "
+                        f"(got {have or 'none'})",
+                    )
                 # hold the last command for this cycle; a fresh one needs fresh measurements
                 if enabled:
                     self._rpdo1(CW_ENABLE_OPERATION, *self.command)
@@ -754,22 +802,33 @@ class ControllerNode:
                 self._rpdo1(CW_ENABLE_OPERATION, *self.command)
                 continue
             if enabled and state != State.OPERATION_ENABLED:
-                recent_bus_problem = (self._last_bus_problem_s is not None and
-                                      now - self._last_bus_problem_s < 2 * cfg.heartbeat_timeout_s)
-                own_stall = None if recent_bus_problem else self._recoverable(
-                    now, state, int(y["statusword"]))
+                recent_bus_problem = (
+                    self._last_bus_problem_s is not None
+                    and now - self._last_bus_problem_s < 2 * cfg.heartbeat_timeout_s
+                )
+                own_stall = (
+                    None
+                    if recent_bus_problem
+                    else self._recoverable(now, state, int(y["statusword"]))
+                )
                 if not recent_bus_problem and not own_stall:
-                    raise _Stop(EXIT_SAFETY, f"drive left operation enabled: "
-                                             f"{state.value if state else 'unknown statusword'} "
-                                             f"(statusword 0x{int(y['statusword']):04X})")
+                    raise _Stop(
+                        EXIT_SAFETY,
+                        f"drive left operation enabled: "
+                        f"{state.value if state else 'unknown statusword'} "
+                        f"(statusword 0x{int(y['statusword']):04X})",
+                    )
                 # our own bus outage or stall made the drive quick-stop: enable again from scratch
                 self.counts["reenables"] += 1
                 if own_stall:
                     self.counts["recoveries"] += 1
                     self._recovery_times.append(now)
                     self._late_window = None
-                    log.warning("controller: the drive quick-stopped on its communication "
-                                "deadline (%s); re-enabling", own_stall)
+                    log.warning(
+                        "controller: the drive quick-stopped on its communication "
+                        "deadline (%s); re-enabling",
+                        own_stall,
+                    )
                 else:
                     log.warning("controller: re-enabling the drive after a bus outage")
                 enabled = False
@@ -780,8 +839,11 @@ class ControllerNode:
                     self.law.reset()
                 else:
                     if now - enable_started > cfg.enable_timeout_s and not lockstep:
-                        raise _Stop(EXIT_SAFETY, f"drive not enabled within {cfg.enable_timeout_s}"
-                                                 f" s (state {state.value if state else '?'})")
+                        raise _Stop(
+                            EXIT_SAFETY,
+                            f"drive not enabled within {cfg.enable_timeout_s}"
+                            f" s (state {state.value if state else '?'})",
+                        )
                     self.command = (0.0, 0.0)
                     self._rpdo1(self._controlword_for(state, state_cycles), 0.0, 0.0)
                     self.latencies.append(self.clock() - t_sync)
@@ -797,9 +859,14 @@ class ControllerNode:
             self._rpdo1(CW_ENABLE_OPERATION, *self.command)
             self.latencies.append(self.clock() - t_sync)
             if self.trace is not None:
-                self.trace.append({"cycle": self.counts["enabled_cycles"], "y": y,
-                                   "target_torque_Nm": self.command[0],
-                                   "target_lss_angle_rad": self.command[1]})
+                self.trace.append(
+                    {
+                        "cycle": self.counts["enabled_cycles"],
+                        "y": y,
+                        "target_torque_Nm": self.command[0],
+                        "target_lss_angle_rad": self.command[1],
+                    }
+                )
             self.counts["enabled_cycles"] += 1
             if n_run is not None and self.counts["enabled_cycles"] >= n_run:
                 self._loop_end = self.clock()
@@ -819,5 +886,7 @@ class ControllerNode:
         if lost and self.hb_run is not None:
             lost = [n for n in self.hb_run.expired(self.run_clock.now(now)) if n in lost]
         if lost:
-            raise _Stop(EXIT_SAFETY, f"heartbeat of node(s) {lost} lost "
-                                     f"(> {self.cfg.heartbeat_timeout_s} s)")
+            raise _Stop(
+                EXIT_SAFETY,
+                f"heartbeat of node(s) {lost} lost (> {self.cfg.heartbeat_timeout_s} s)",
+            )

@@ -50,13 +50,16 @@ class ConvertResult:
 def _suffix(path: Path, role: str) -> str:
     suffix = path.suffix.lower()
     if suffix not in FORMATS and suffix != MCAP_SUFFIX:
-        raise LogFormatError(f"{path}: unknown {role} format {suffix or '(no suffix)'!r}; known: "
-                             f"{', '.join([*FORMATS, MCAP_SUFFIX])}")
+        raise LogFormatError(
+            f"{path}: unknown {role} format {suffix or '(no suffix)'!r}; known: "
+            f"{', '.join([*FORMATS, MCAP_SUFFIX])}"
+        )
     return suffix
 
 
-def convert_log(source: str | os.PathLike, output: str | os.PathLike, *, dbc=None,
-                encoding: str = "protobuf") -> ConvertResult:
+def convert_log(
+    source: str | os.PathLike, output: str | os.PathLike, *, dbc=None, encoding: str = "protobuf"
+) -> ConvertResult:
     """Convert ``source`` to ``output``, formats by suffix (see the module docstring)."""
     src, dst = Path(source), Path(output)
     if not src.exists():
@@ -86,11 +89,13 @@ def convert_log(source: str | os.PathLike, output: str | os.PathLike, *, dbc=Non
                 frames, problems = parsed.frames, list(parsed.problems)
                 counts = {"total": len(frames), "unparsed_lines": parsed.unparsed_lines}
             if len(frames) == 0:
-                raise LogFormatError(f"{src}: no CAN frames to convert"
-                                     + (f" ({problems[0]})" if problems else ""))
+                raise LogFormatError(
+                    f"{src}: no CAN frames to convert" + (f" ({problems[0]})" if problems else "")
+                )
             write_frames(frames, partial, name=dst)  # a TRC header names the final file
-            result = ConvertResult(str(src), str(dst), len(frames), counts=counts,
-                                   problems=problems)
+            result = ConvertResult(
+                str(src), str(dst), len(frames), counts=counts, problems=problems
+            )
         os.replace(partial, dst)
     finally:
         if partial.exists():
@@ -113,8 +118,9 @@ def _can_to_mcap(src: Path, out: Path, dbc, encoding: str = "protobuf") -> Conve
     raw = decoded.raw
     samples = 0
     # one merge at the end: every channel's messages in log-time order (no interval flushes)
-    with McapLogWriter(out, atomic=False, flush_interval_s=float("inf"),
-                       encoding=encoding) as writer:
+    with McapLogWriter(
+        out, atomic=False, flush_interval_s=float("inf"), encoding=encoding
+    ) as writer:
         topic_names = sorted(topics)
         for name in list(topics):
             df = topics.pop(name)  # the writer holds the arrays until it merges: free the table
@@ -123,13 +129,15 @@ def _can_to_mcap(src: Path, out: Path, dbc, encoding: str = "protobuf") -> Conve
             writer.add_topic(topic, signals)
             # back to the log's absolute time: raw frames and signals share one clock; the
             # writer encodes slice by slice (bounded memory of the JSON text)
-            writer.write_block(name, df[schema.TIME].to_numpy() + t0,
-                               df[signals].to_numpy(dtype=float))
+            writer.write_block(
+                name, df[schema.TIME].to_numpy() + t0, df[signals].to_numpy(dtype=float)
+            )
             samples += len(df)
             del df
         # raw frames in log order, one block per run of the same kind (11-bit, 29-bit, error)
-        kind = np.where((raw.flags & FLAG_ERROR) != 0, 2,
-                        np.where((raw.flags & FLAG_EXTENDED) != 0, 1, 0))
+        kind = np.where(
+            (raw.flags & FLAG_ERROR) != 0, 2, np.where((raw.flags & FLAG_EXTENDED) != 0, 1, 0)
+        )
         edges = np.flatnonzero(np.diff(kind)) + 1
         for lo, hi in zip([0, *edges.tolist()], [*edges.tolist(), len(raw)]):
             if hi <= lo:
@@ -140,17 +148,32 @@ def _can_to_mcap(src: Path, out: Path, dbc, encoding: str = "protobuf") -> Conve
                 continue
             for a in range(lo, hi, BLOCK_ROWS):
                 b = min(a + BLOCK_ROWS, hi)
-                writer.write_raw_can_block(raw.timestamp[a:b], raw.arbitration_id[a:b],
-                                           raw.data[a:b], raw.dlc[a:b],
-                                           is_extended=bool(kind[lo] == 1),
-                                           is_remote=(raw.flags[a:b] & FLAG_REMOTE) != 0,
-                                           channel=raw.channel)
-        writer.add_metadata("pals_convert", {
-            "source": str(src), "start_time_s": repr(t0),
-            **{f"frames_{k}": v for k, v in decoded.counts.items()},
-        })
-    return ConvertResult(str(src), str(out), len(raw), samples, dict(decoded.counts),
-                         list(decoded.problems), topic_names)
+                writer.write_raw_can_block(
+                    raw.timestamp[a:b],
+                    raw.arbitration_id[a:b],
+                    raw.data[a:b],
+                    raw.dlc[a:b],
+                    is_extended=bool(kind[lo] == 1),
+                    is_remote=(raw.flags[a:b] & FLAG_REMOTE) != 0,
+                    channel=raw.channel,
+                )
+        writer.add_metadata(
+            "pals_convert",
+            {
+                "source": str(src),
+                "start_time_s": repr(t0),
+                **{f"frames_{k}": v for k, v in decoded.counts.items()},
+            },
+        )
+    return ConvertResult(
+        str(src),
+        str(out),
+        len(raw),
+        samples,
+        dict(decoded.counts),
+        list(decoded.problems),
+        topic_names,
+    )
 
 
 def _mcap_raw_frames(src: Path) -> tuple[Frames, list[str], dict[str, int]]:
@@ -173,8 +196,9 @@ def _mcap_raw_frames(src: Path) -> tuple[Frames, list[str], dict[str, int]]:
     dlc = np.minimum(np.asarray(raw["dlc"], dtype=np.int64)[order], MAX_DLC)
     flags = np.where(np.asarray(raw["is_extended"], dtype=bool)[order], FLAG_EXTENDED, 0)
     if "is_remote" in raw:  # absent in files written before the field existed
-        flags = np.where(np.asarray(raw["is_remote"], dtype=bool)[order], flags | FLAG_REMOTE,
-                         flags)
+        flags = np.where(
+            np.asarray(raw["is_remote"], dtype=bool)[order], flags | FLAG_REMOTE, flags
+        )
     flags = np.where(np.asarray(raw["is_error"], dtype=bool)[order], FLAG_ERROR, flags)
     channels = list(raw["channel"])
     channel = str(channels[0]) if channels and channels[0] else "can0"

@@ -47,8 +47,12 @@ def _load(path: str) -> Database:
         return cantools.database.load_file(path, database_format="dbc", strict=True)
     except FileNotFoundError:
         raise ConfigError(f"DBC file not found: {path}") from None
-    except (cantools.database.errors.ParseError, cantools.database.UnsupportedDatabaseFormatError,
-            ValueError, UnicodeDecodeError) as exc:
+    except (
+        cantools.database.errors.ParseError,
+        cantools.database.UnsupportedDatabaseFormatError,
+        ValueError,
+        UnicodeDecodeError,
+    ) as exc:
         raise ConfigError(f"cannot read DBC {path}: {str(exc).splitlines()[0]}") from None
 
 
@@ -76,6 +80,7 @@ def accepted_lengths(message: Message) -> tuple[int, ...]:
 
 
 # --------------------------------------------------------------------------- decode layout
+
 
 @dataclass(frozen=True)
 class LayoutSignal:
@@ -114,22 +119,40 @@ class Layout:
     messages: tuple[LayoutMessage, ...]
 
 
-_SIGNAL_FIELDS = ("name", "start", "length", "byte_order", "is_signed", "is_float", "scale",
-                  "offset")
+_SIGNAL_FIELDS = (
+    "name",
+    "start",
+    "length",
+    "byte_order",
+    "is_signed",
+    "is_float",
+    "scale",
+    "offset",
+)
 
 
 def layout_json(db: Database, dbc_bytes: bytes) -> str:
     """The decode layout of ``db`` as JSON text (keyed by the SHA-256 of the DBC's bytes)."""
-    messages = [{
-        "name": m.name, "frame_id": m.frame_id, "is_extended_frame": m.is_extended_frame,
-        "length": m.length, "lengths": list(accepted_lengths(m)),
-        "multiplexed": bool(m.is_multiplexed()),
-        "signals": [{k: getattr(sg, k) for k in _SIGNAL_FIELDS} for sg in m.signals],
-    } for m in db.messages]
+    messages = [
+        {
+            "name": m.name,
+            "frame_id": m.frame_id,
+            "is_extended_frame": m.is_extended_frame,
+            "length": m.length,
+            "lengths": list(accepted_lengths(m)),
+            "multiplexed": bool(m.is_multiplexed()),
+            "signals": [{k: getattr(sg, k) for k in _SIGNAL_FIELDS} for sg in m.signals],
+        }
+        for m in db.messages
+    ]
     # ints stay ints (cantools keeps integer arithmetic for integer scale/offset), floats
     # round-trip exactly through repr
-    return json.dumps({"dbc_sha256": hashlib.sha256(dbc_bytes).hexdigest(),
-                       "messages": messages}, indent=1) + "\n"
+    return (
+        json.dumps(
+            {"dbc_sha256": hashlib.sha256(dbc_bytes).hexdigest(), "messages": messages}, indent=1
+        )
+        + "\n"
+    )
 
 
 def write_layout() -> None:
@@ -138,11 +161,20 @@ def write_layout() -> None:
 
 
 def _layout_from(data: dict) -> Layout:
-    return Layout(tuple(
-        LayoutMessage(m["name"], m["frame_id"], m["is_extended_frame"], m["length"],
-                      tuple(LayoutSignal(**sg) for sg in m["signals"]), tuple(m["lengths"]),
-                      m["multiplexed"])
-        for m in data["messages"]))
+    return Layout(
+        tuple(
+            LayoutMessage(
+                m["name"],
+                m["frame_id"],
+                m["is_extended_frame"],
+                m["length"],
+                tuple(LayoutSignal(**sg) for sg in m["signals"]),
+                tuple(m["lengths"]),
+                m["multiplexed"],
+            )
+            for m in data["messages"]
+        )
+    )
 
 
 @functools.lru_cache(maxsize=1)

@@ -67,8 +67,14 @@ class Frames:
 
     @classmethod
     def empty(cls, channel: str = "can0") -> "Frames":
-        return cls(np.zeros(0), np.zeros(0, np.uint32), np.zeros(0, np.uint8),
-                   np.zeros((0, MAX_DLC), np.uint8), np.zeros(0, np.uint8), channel)
+        return cls(
+            np.zeros(0),
+            np.zeros(0, np.uint32),
+            np.zeros(0, np.uint8),
+            np.zeros((0, MAX_DLC), np.uint8),
+            np.zeros(0, np.uint8),
+            channel,
+        )
 
     @classmethod
     def concatenate(cls, parts: list["Frames"], channel: str | None = None) -> "Frames":
@@ -85,8 +91,14 @@ class Frames:
 
     def take(self, index) -> "Frames":
         """The frames at ``index`` (a boolean mask or integer indices)."""
-        return Frames(self.timestamp[index], self.arbitration_id[index], self.dlc[index],
-                      self.data[index], self.flags[index], self.channel)
+        return Frames(
+            self.timestamp[index],
+            self.arbitration_id[index],
+            self.dlc[index],
+            self.data[index],
+            self.flags[index],
+            self.channel,
+        )
 
     @classmethod
     def from_messages(cls, messages: Iterable, channel: str | None = None) -> "Frames":
@@ -121,9 +133,14 @@ class Frames:
             payload += data.ljust(MAX_DLC, b"\0")
         if channel is None:
             channel = _channel_name(first_channel)
-        return cls(np.array(ts, np.float64), np.array(ids, np.uint32), np.array(dlcs, np.uint8),
-                   np.frombuffer(bytes(payload), np.uint8).reshape(-1, MAX_DLC),
-                   np.array(flags, np.uint8), channel)
+        return cls(
+            np.array(ts, np.float64),
+            np.array(ids, np.uint32),
+            np.array(dlcs, np.uint8),
+            np.frombuffer(bytes(payload), np.uint8).reshape(-1, MAX_DLC),
+            np.array(flags, np.uint8),
+            channel,
+        )
 
     def to_messages(self) -> Iterator:
         """python-can ``can.Message`` objects, one per frame, in order."""
@@ -138,10 +155,14 @@ class Frames:
             f = flags[i]
             remote = bool(f & FLAG_REMOTE)
             yield can.Message(
-                timestamp=ts[i], arbitration_id=ids[i], is_extended_id=bool(f & FLAG_EXTENDED),
-                is_remote_frame=remote, is_error_frame=bool(f & FLAG_ERROR),
-                is_rx=not (f & FLAG_TX), dlc=dlcs[i],
-                data=None if remote else data[8 * i: 8 * i + dlcs[i]],
+                timestamp=ts[i],
+                arbitration_id=ids[i],
+                is_extended_id=bool(f & FLAG_EXTENDED),
+                is_remote_frame=remote,
+                is_error_frame=bool(f & FLAG_ERROR),
+                is_rx=not (f & FLAG_TX),
+                dlc=dlcs[i],
+                data=None if remote else data[8 * i : 8 * i + dlcs[i]],
                 channel=self.channel,
             )
 
@@ -221,8 +242,9 @@ def decode_message_frames(message: Message, data: np.ndarray) -> dict[str, np.nd
     return _decode_words(message, data.view("<u8").reshape(-1))
 
 
-def _decode_words(message: Message, word: np.ndarray,
-                  signals: "set[str] | None" = None) -> dict[str, np.ndarray]:
+def _decode_words(
+    message: Message, word: np.ndarray, signals: "set[str] | None" = None
+) -> dict[str, np.ndarray]:
     """Every signal of ``message`` (or those in ``signals``) from its payloads as little-endian
     uint64 words."""
     wanted = [s for s in message.signals if signals is None or s.name in signals]
@@ -237,20 +259,24 @@ def _decode_words(message: Message, word: np.ndarray,
 DECODE_BLOCK = 1 << 16
 
 
-def _decode_rows(message: Message, rows: np.ndarray, words: np.ndarray,
-                 timestamp: np.ndarray, signals: "set[str] | None" = None
-                 ) -> dict[str, np.ndarray]:
+def _decode_rows(
+    message: Message,
+    rows: np.ndarray,
+    words: np.ndarray,
+    timestamp: np.ndarray,
+    signals: "set[str] | None" = None,
+) -> dict[str, np.ndarray]:
     """{"time_s", signal: values} of the frames at ``rows`` (payload ``words``), by blocks."""
     n = rows.size
     if n <= DECODE_BLOCK:
         return {"time_s": timestamp[rows], **_decode_words(message, words[rows], signals)}
     out: dict[str, np.ndarray] = {"time_s": timestamp[rows]}
     for lo in range(0, n, DECODE_BLOCK):
-        block = _decode_words(message, words[rows[lo: lo + DECODE_BLOCK]], signals)
+        block = _decode_words(message, words[rows[lo : lo + DECODE_BLOCK]], signals)
         for name, values in block.items():
             if name not in out:  # dtype as the first block decodes it (the same every block)
                 out[name] = np.empty(n, values.dtype)
-            out[name][lo: lo + values.size] = values
+            out[name][lo : lo + values.size] = values
     return out
 
 
@@ -262,8 +288,15 @@ class DecodeStats:
     message index -> [frames, set of data lengths seen]; the lengths each message accepts.
     """
 
-    counts: dict[str, int] = field(default_factory=lambda: {
-        "decoded": 0, "unknown_id": 0, "bad_length": 0, "non_data": 0, "total": 0})
+    counts: dict[str, int] = field(
+        default_factory=lambda: {
+            "decoded": 0,
+            "unknown_id": 0,
+            "bad_length": 0,
+            "non_data": 0,
+            "total": 0,
+        }
+    )
     unknown: dict[int, int] = field(default_factory=dict)
     bad_length: dict[int, list] = field(default_factory=dict)
 
@@ -285,8 +318,10 @@ class DecodeStats:
             uid = sorted(self.unknown)
             shown = ", ".join(_id_text(int(i)) + f" ({int(self.unknown[i])})" for i in uid[:8])
             more = f" and {len(uid) - 8} more" if len(uid) > 8 else ""
-            problems.append(f"{self.counts['unknown_id']} frames with identifiers outside the DBC "
-                            f"skipped: {shown}{more}")
+            problems.append(
+                f"{self.counts['unknown_id']} frames with identifiers outside the DBC "
+                f"skipped: {shown}{more}"
+            )
         if self.counts["non_data"]:
             problems.append(f"{self.counts['non_data']} remote/error frames skipped")
         for i in sorted(self.bad_length):
@@ -302,8 +337,9 @@ class DecodeStats:
 
 def message_order(db: Database) -> list[Message]:
     """The DBC's messages, 11-bit ones first (the index :class:`DecodeStats` keys by)."""
-    return ([m for m in db.messages if not m.is_extended_frame]
-            + [m for m in db.messages if m.is_extended_frame])
+    return [m for m in db.messages if not m.is_extended_frame] + [
+        m for m in db.messages if m.is_extended_frame
+    ]
 
 
 def decode_frames(frames: Frames, db: Database | None = None) -> DecodeResult:
@@ -322,9 +358,9 @@ def decode_frames(frames: Frames, db: Database | None = None) -> DecodeResult:
     return DecodeResult(out, dict(stats.counts), problems)
 
 
-def decode_frames_stats(frames: Frames, db: Database,
-                        signals: "set[str] | None" = None
-                        ) -> tuple[dict[str, dict[str, np.ndarray]], DecodeStats]:
+def decode_frames_stats(
+    frames: Frames, db: Database, signals: "set[str] | None" = None
+) -> tuple[dict[str, dict[str, np.ndarray]], DecodeStats]:
     """:func:`decode_frames` without the problem texts: (messages, :class:`DecodeStats`), for
     decoding a log chunk by chunk. ``signals``: decode only these (every signal if None; a
     message none of whose signals is wanted still gets its ``time_s``)."""
@@ -334,7 +370,7 @@ def decode_frames_stats(frames: Frames, db: Database,
     # One lookup table per identifier space maps identifier -> message index (-1: unknown).
     messages_list = message_order(db)
     std_messages = [m for m in messages_list if not m.is_extended_frame]
-    ext_messages = messages_list[len(std_messages):]
+    ext_messages = messages_list[len(std_messages) :]
     if len(messages_list) > 127:
         raise ValueError("more than 127 messages in the DBC")
     ids = frames.arbitration_id
@@ -351,11 +387,17 @@ def decode_frames_stats(frames: Frames, db: Database,
 
     unknown = (slot < 0) & ~non_data
     stats = DecodeStats()
-    stats.counts.update({"unknown_id": int(np.count_nonzero(unknown)),
-                         "non_data": int(np.count_nonzero(non_data)), "total": n})
+    stats.counts.update(
+        {
+            "unknown_id": int(np.count_nonzero(unknown)),
+            "non_data": int(np.count_nonzero(non_data)),
+            "total": n,
+        }
+    )
     if stats.counts["unknown_id"]:
-        uid, ucount = np.unique(ids[unknown] | (extended[unknown].astype(np.uint32) << 31),
-                                return_counts=True)
+        uid, ucount = np.unique(
+            ids[unknown] | (extended[unknown].astype(np.uint32) << 31), return_counts=True
+        )
         stats.unknown = dict(zip(uid.tolist(), ucount.tolist()))
 
     # Group frames by message: a stable sort of the int8 slots (numpy radix-sorts 8-bit keys)
@@ -365,7 +407,7 @@ def decode_frames_stats(frames: Frames, db: Database,
     words = frames.data.view("<u8").reshape(-1)
     out: dict[str, dict[str, np.ndarray]] = {}
     for i, m in enumerate(messages_list):
-        rows = order[bounds[i + 1]: bounds[i + 2]]
+        rows = order[bounds[i + 1] : bounds[i + 2]]
         if rows.size == 0:
             continue
         dlc = frames.dlc[rows]

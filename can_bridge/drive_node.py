@@ -65,13 +65,21 @@ REJECT_FACTOR = 1.5
 DRAIN_BUDGET_S = 0.0005
 
 #: the schema signals a plant must return (what the TPDOs carry)
-PLANT_SIGNALS = ("lss_angle_rad", "electromagnetic_torque_Nm", "hss_speed_rad_s", "iq_A",
-                 "sprung_acceleration_m_s2", "suspension_deflection_m", "road_position_m")
+PLANT_SIGNALS = (
+    "lss_angle_rad",
+    "electromagnetic_torque_Nm",
+    "hss_speed_rad_s",
+    "iq_A",
+    "sprung_acceleration_m_s2",
+    "suspension_deflection_m",
+    "road_position_m",
+)
 
 
 class Plant(Protocol):
-    def step(self, dt_s: float, mode: int, target_torque_Nm: float,
-             target_lss_angle_rad: float) -> Mapping[str, float]:
+    def step(
+        self, dt_s: float, mode: int, target_torque_Nm: float, target_lss_angle_rad: float
+    ) -> Mapping[str, float]:
         """Advance by ``dt_s`` [s] under the command; schema signals at the end of the step."""
 
 
@@ -88,11 +96,17 @@ class InertiaPlant:
     moves.
     """
 
-    def __init__(self, inertia_kgm2: float = 0.2, damping_Nms_per_rad: float = 20.0,
-                 stiffness_Nm_per_rad: float = 3300.0,
-                 torque_constant_Nm_per_A: float = 0.51, gear_ratio: float = 40.0,
-                 position_kp_Nm_per_rad: float = 40.0, position_kd_Nms_per_rad: float = 1.0,
-                 max_torque_Nm: float = 3.825):
+    def __init__(
+        self,
+        inertia_kgm2: float = 0.2,
+        damping_Nms_per_rad: float = 20.0,
+        stiffness_Nm_per_rad: float = 3300.0,
+        torque_constant_Nm_per_A: float = 0.51,
+        gear_ratio: float = 40.0,
+        position_kp_Nm_per_rad: float = 40.0,
+        position_kd_Nms_per_rad: float = 1.0,
+        max_torque_Nm: float = 3.825,
+    ):
         self.J = inertia_kgm2
         self.c = damping_Nms_per_rad
         self.k = stiffness_Nm_per_rad
@@ -126,7 +140,7 @@ class InertiaPlant:
             tq = target_torque_Nm
         self.torque = max(-self.max_torque, min(self.max_torque, tq))
         # semi-implicit Euler on substeps: enough for a protocol-test plant
-        n = max(1, int(math.ceil(dt_s / 2.5e-4)))   # 0.25 ms substeps: omega_n * h = 0.03
+        n = max(1, int(math.ceil(dt_s / 2.5e-4)))  # 0.25 ms substeps: omega_n * h = 0.03
         h = dt_s / n
         for _ in range(n):
             accel = (self.G * self.torque - self.c * self.omega - self.k * self.theta) / self.J
@@ -141,15 +155,15 @@ class InertiaPlant:
 class DriveConfig:
     """Timing and safety settings of the drive node (times in s)."""
 
-    period_s: float = 0.005               # communication cycle period 0x1006 = plant step
-    rpdo_timeout_periods: int = 3         # SYNC periods without valid RPDO1 -> quick stop
-    sync_timeout_s: float | None = None   # wall clock without valid RPDO1 (None: N - 1/2 periods)
+    period_s: float = 0.005  # communication cycle period 0x1006 = plant step
+    rpdo_timeout_periods: int = 3  # SYNC periods without valid RPDO1 -> quick stop
+    sync_timeout_s: float | None = None  # wall clock without valid RPDO1 (None: N - 1/2 periods)
     limits: CommandLimits = field(default_factory=CommandLimits)
     #: "enabled": the plant (and its road) starts at the first SYNC in OPERATION ENABLED, so plant
     #: time 0 is the first controlled period, as in ``pals simulate``; before that the rig rests at
     #: equilibrium. "first_sync": the plant runs from the first SYNC.
     road_start: str = "enabled"
-    emcy_inhibit_s: float = 0.1           # 0x1015 inhibit time for repeated non-safety EMCY
+    emcy_inhibit_s: float = 0.1  # 0x1015 inhibit time for repeated non-safety EMCY
     #: mode 8: sub-steps of the linear target interpolation over one period (1: staircase); the
     #: position-scheme metrics match ``pals simulate`` within ~1 % at 20 (lockstep default),
     #: within ~4 % of total power at 5 (real-time default: each sub-step is a plant step)
@@ -177,11 +191,31 @@ class DriveConfig:
 
 #: reject / event counters of the drive node (all start at 0, all reported)
 DRIVE_COUNTERS = (
-    "frames", "syncs", "tpdos_sent", "rpdo1", "rpdo2", "rpdo1_extra_in_period",
-    "rpdo1_out_of_range", "unknown_id",
-    "bad_length", "non_data", "extended_id", "error_frames", "bad_mode", "sync_counter_gap",
-    "rpdo_not_operational", "nmt_commands", "tx_errors", "quick_stops", "emcy_sent",
-    "rpdo_timeouts", "sync_timeouts", "bus_off", "tx_flushed", "plant_steps", "own_stalls",
+    "frames",
+    "syncs",
+    "tpdos_sent",
+    "rpdo1",
+    "rpdo2",
+    "rpdo1_extra_in_period",
+    "rpdo1_out_of_range",
+    "unknown_id",
+    "bad_length",
+    "non_data",
+    "extended_id",
+    "error_frames",
+    "bad_mode",
+    "sync_counter_gap",
+    "rpdo_not_operational",
+    "nmt_commands",
+    "tx_errors",
+    "quick_stops",
+    "emcy_sent",
+    "rpdo_timeouts",
+    "sync_timeouts",
+    "bus_off",
+    "tx_flushed",
+    "plant_steps",
+    "own_stalls",
     "late_syncs",
 )
 
@@ -192,8 +226,14 @@ EVENTS_KEPT = 1024
 class DriveNode:
     """Nodes 1 and 2 on one bus. Call :meth:`run` (a loop) or feed :meth:`handle`/:meth:`poll`."""
 
-    def __init__(self, bus, plant: Plant, config: DriveConfig | None = None,
-                 codec: RigCodec | None = None, clock: Callable[[], float] = time.monotonic):
+    def __init__(
+        self,
+        bus,
+        plant: Plant,
+        config: DriveConfig | None = None,
+        codec: RigCodec | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ):
         self.bus = bus
         self.plant = plant
         self.cfg = config or DriveConfig()
@@ -201,14 +241,16 @@ class DriveNode:
         self.clock = clock
         self.nmt_drive = NmtSlave(DRIVE_NODE_ID, self.cfg.heartbeat_period_s)
         self.nmt_rig = NmtSlave(RIG_IO_NODE_ID, self.cfg.heartbeat_period_s)
-        self.run_clock = RunClock(self.cfg.heartbeat_clock, self.cfg.period_s,
-                                  self.cfg.heartbeat_period_s)
+        self.run_clock = RunClock(
+            self.cfg.heartbeat_clock, self.cfg.period_s, self.cfg.heartbeat_period_s
+        )
         self.counts = {k: 0 for k in DRIVE_COUNTERS}
         self._reset_application()
         # the plant's signals at rest (RigStepper: signals(); InertiaPlant: outputs())
         initial = getattr(plant, "outputs", None) or getattr(plant, "signals", None)
-        self.y: dict[str, float] = dict(initial()) if callable(initial) else {
-            s: 0.0 for s in PLANT_SIGNALS}
+        self.y: dict[str, float] = (
+            dict(initial()) if callable(initial) else {s: 0.0 for s in PLANT_SIGNALS}
+        )
         self.plant_started = False
         self.plant_time_s = 0.0
         self.rig_counter = 0
@@ -217,9 +259,9 @@ class DriveNode:
         self._bus_off = False
         #: (time, what): for logs and tests; bounded
         self.events: collections.deque[tuple[float, str]] = collections.deque(maxlen=EVENTS_KEPT)
-        self.blind_s = 0.0            # total own-stall time not held against the controller [s]
-        self.max_stall_s = 0.0        # longest own stall (gap between watchdog checks) [s]
-        self.max_sync_delay_s = 0.0   # longest SYNC kernel receive -> handled [s]
+        self.blind_s = 0.0  # total own-stall time not held against the controller [s]
+        self.max_stall_s = 0.0  # longest own stall (gap between watchdog checks) [s]
+        self.max_sync_delay_s = 0.0  # longest SYNC kernel receive -> handled [s]
         self._last_sync_s: float | None = None
         self.gc = CycleGc(clock=clock)
         self._wall_to_clock = self.clock() - time.time()  # msg.timestamp -> this node's clock
@@ -242,12 +284,16 @@ class DriveNode:
         self.sm.initialise()
 
     # -- transmit ------------------------------------------------------------------------
-    def _send(self, frame_id: int, values: Mapping[str, float] | None = None,
-              data: bytes | None = None) -> bool:
+    def _send(
+        self, frame_id: int, values: Mapping[str, float] | None = None, data: bytes | None = None
+    ) -> bool:
         if self._bus_off:
             return False  # nothing is queued while off the bus: no stale frames on recovery
-        msg = (self.codec.frame(frame_id, values) if values is not None else
-               can.Message(arbitration_id=frame_id, data=data or b"", is_extended_id=False))
+        msg = (
+            self.codec.frame(frame_id, values)
+            if values is not None
+            else can.Message(arbitration_id=frame_id, data=data or b"", is_extended_id=False)
+        )
         try:
             self.bus.send(msg)
             return True
@@ -256,15 +302,22 @@ class DriveNode:
             log.debug("drive: send 0x%03X failed: %s", frame_id, exc)
             return False
 
-    def _emcy(self, code: EmcyCode, register: int, vendor: int, now: float,
-              inhibit: bool = False) -> None:
+    def _emcy(
+        self, code: EmcyCode, register: int, vendor: int, now: float, inhibit: bool = False
+    ) -> None:
         if inhibit:
             last = self._last_emcy_s.get(int(code))
             if last is not None and now - last < self.cfg.emcy_inhibit_s:
                 return
         self._last_emcy_s[int(code)] = now
-        if self._send(DRIVE_EMCY, {"emcy_error_code": int(code), "emcy_error_register": register,
-                                   "emcy_vendor_data": vendor}):
+        if self._send(
+            DRIVE_EMCY,
+            {
+                "emcy_error_code": int(code),
+                "emcy_error_register": register,
+                "emcy_vendor_data": vendor,
+            },
+        ):
             self.counts["emcy_sent"] += 1
         self.events.append((now, f"emcy 0x{int(code):04X}"))
 
@@ -274,8 +327,9 @@ class DriveNode:
             self.guard.reset(0.0, self.y.get("lss_angle_rad", 0.0))
             log.warning("drive: quick stop (%s)", reason)
             self.events.append((now, f"quick_stop {reason}"))
-            self._emcy(code, cia402.ERR_GENERIC | cia402.ERR_COMMUNICATION,
-                       self.watchdog.missed, now)
+            self._emcy(
+                code, cia402.ERR_GENERIC | cia402.ERR_COMMUNICATION, self.watchdog.missed, now
+            )
 
     # -- receive -------------------------------------------------------------------------
     def handle(self, msg: can.Message, now: float | None = None) -> None:
@@ -323,8 +377,10 @@ class DriveNode:
             v = self.codec.decode(fid, msg.data)
             self.counts["rpdo1"] += 1
             lim = self.cfg.limits
-            if (abs(v["target_torque_Nm"]) > REJECT_FACTOR * lim.max_torque_Nm
-                    or abs(v["target_lss_angle_rad"]) > REJECT_FACTOR * lim.max_lss_angle_rad):
+            if (
+                abs(v["target_torque_Nm"]) > REJECT_FACTOR * lim.max_torque_Nm
+                or abs(v["target_lss_angle_rad"]) > REJECT_FACTOR * lim.max_lss_angle_rad
+            ):
                 # Far beyond what the drive can do: no saturated controller output (the
                 # controller node saturates to the limits) but a corrupt or spoofed frame. The
                 # whole frame, controlword included, is dropped; it does not feed the watchdog.
@@ -335,8 +391,11 @@ class DriveNode:
                 # A second RPDO1 in one period: a spoofing node or a duplicate. The last one wins
                 # (CiA 301: the object holds the last written value), but it is still clamped.
                 self.counts["rpdo1_extra_in_period"] += 1
-            self._pending_rpdo1 = (int(v["controlword"]), float(v["target_torque_Nm"]),
-                                   float(v["target_lss_angle_rad"]))
+            self._pending_rpdo1 = (
+                int(v["controlword"]),
+                float(v["target_torque_Nm"]),
+                float(v["target_lss_angle_rad"]),
+            )
             self.watchdog.on_valid_rpdo()
             # arrival time, not processing time: an RPDO that arrived in time while the drive
             # was busy stepping the plant must not count as late (kernel receive timestamps are
@@ -383,8 +442,10 @@ class DriveNode:
         v = self.codec.decode(NMT_COB_ID, data)
         cmd, node = int(v["nmt_command"]), int(v["nmt_node_id"])
         self.counts["nmt_commands"] += 1
-        if self.nmt_drive.on_command(cmd, node) and cmd in (NmtCommand.RESET_NODE,
-                                                              NmtCommand.RESET_COMMUNICATION):
+        if self.nmt_drive.on_command(cmd, node) and cmd in (
+            NmtCommand.RESET_NODE,
+            NmtCommand.RESET_COMMUNICATION,
+        ):
             if cmd == NmtCommand.RESET_NODE:
                 self._reset_application()  # the drive disables: torque off, state machine anew
         self.nmt_rig.on_command(cmd, node)
@@ -417,8 +478,10 @@ class DriveNode:
                 self._pending_mode = None
             if fresh is not None:
                 self.latched = fresh
-                was_qs_comm = (self.sm.state == State.QUICK_STOP_ACTIVE
-                               and self.sm.quick_stop_reason not in (None, "controlword"))
+                was_qs_comm = (
+                    self.sm.state == State.QUICK_STOP_ACTIVE
+                    and self.sm.quick_stop_reason not in (None, "controlword")
+                )
                 taken = self.sm.apply_controlword(fresh[0])
                 if 4 in taken or 16 in taken:
                     # (re-)enabled: slew starts from rest at the actual position
@@ -448,17 +511,34 @@ class DriveNode:
         self.y_sampled = y  # exact (unquantized) values of this SYNC's TPDOs, for diagnostics
         if self.nmt_drive.pdo_allowed:
             sw = self.sm.statusword(internal_limit=clamped)
-            self._send(TPDO1, {"statusword": sw, "lss_angle_rad": y["lss_angle_rad"],
-                               "electromagnetic_torque_Nm": y["electromagnetic_torque_Nm"]})
-            self._send(TPDO2, {"hss_speed_rad_s": y["hss_speed_rad_s"], "iq_A": y["iq_A"],
-                               "mode_of_operation_display": self.mode,
-                               "drive_tpdo2_reserved": 0})
+            self._send(
+                TPDO1,
+                {
+                    "statusword": sw,
+                    "lss_angle_rad": y["lss_angle_rad"],
+                    "electromagnetic_torque_Nm": y["electromagnetic_torque_Nm"],
+                },
+            )
+            self._send(
+                TPDO2,
+                {
+                    "hss_speed_rad_s": y["hss_speed_rad_s"],
+                    "iq_A": y["iq_A"],
+                    "mode_of_operation_display": self.mode,
+                    "drive_tpdo2_reserved": 0,
+                },
+            )
             self.counts["tpdos_sent"] += 2
         if self.nmt_rig.pdo_allowed:
-            self._send(RIG_TPDO1, {"sprung_acceleration_m_s2": y["sprung_acceleration_m_s2"],
-                                   "suspension_deflection_m": y["suspension_deflection_m"],
-                                   "road_position_m": y["road_position_m"],
-                                   "rig_io_sample_counter": self.rig_counter})
+            self._send(
+                RIG_TPDO1,
+                {
+                    "sprung_acceleration_m_s2": y["sprung_acceleration_m_s2"],
+                    "suspension_deflection_m": y["suspension_deflection_m"],
+                    "road_position_m": y["road_position_m"],
+                    "rig_io_sample_counter": self.rig_counter,
+                },
+            )
             self.rig_counter = (self.rig_counter + 1) % 256
             self.counts["tpdos_sent"] += 1
         # 4. step the plant over the coming period with the command latched at this SYNC
@@ -516,8 +596,10 @@ class DriveNode:
         if ref_before is not None and self._last_valid_rpdo_s is not None:
             # deadline expiry moved by the blind time, but never beyond now + the resume grace
             deadline = self.cfg.effective_sync_timeout_s
-            ref = min(ref_before + blind_s,
-                      now + self.cfg.resume_grace_periods * self.cfg.period_s - deadline)
+            ref = min(
+                ref_before + blind_s,
+                now + self.cfg.resume_grace_periods * self.cfg.period_s - deadline,
+            )
             self._last_valid_rpdo_s = min(now, max(self._last_valid_rpdo_s, ref))
 
     def run(self, stop: threading.Event, duration_s: float | None = None) -> dict:
@@ -536,8 +618,11 @@ class DriveNode:
         # poll often enough that the wall-clock watchdog resolves a fraction of a period (1/8:
         # the quick stop comes (N - 1/2 + 1/8) periods after the last command at the latest)
         tick = max(2e-4, min(1e-3, period / 8))
-        allowance = tick + DRAIN_BUDGET_S + (0.1 * period if self.cfg.stall_allowance_s is None
-                                             else self.cfg.stall_allowance_s)
+        allowance = (
+            tick
+            + DRAIN_BUDGET_S
+            + (0.1 * period if self.cfg.stall_allowance_s is None else self.cfg.stall_allowance_s)
+        )
         self.poll(t0)
         last_check, ref_at_check = t0, self._last_valid_rpdo_s
         while not stop.is_set():
@@ -584,9 +669,12 @@ class DriveNode:
             "quick_stop_reason": self.sm.quick_stop_reason,
             "max_applied_torque_Nm": self.max_applied_torque_Nm,
             "max_applied_lss_angle_rad": self.max_applied_lss_angle_rad,
-            "own_stalls": {"count": self.counts["own_stalls"], "blind_s": round(self.blind_s, 6),
-                           "max_check_gap_ms": round(self.max_stall_s * 1e3, 3),
-                           "max_sync_delay_ms": round(self.max_sync_delay_s * 1e3, 3)},
+            "own_stalls": {
+                "count": self.counts["own_stalls"],
+                "blind_s": round(self.blind_s, 6),
+                "max_check_gap_ms": round(self.max_stall_s * 1e3, 3),
+                "max_sync_delay_ms": round(self.max_sync_delay_s * 1e3, 3),
+            },
             "gc": self.gc.as_dict(),
             "events": [[round(t, 6), what] for t, what in list(self.events)[-40:]],
         }

@@ -80,8 +80,9 @@ def compare_metrics(sim_topics: dict, bridge_topics: dict, current_limit_A: floa
     return rows
 
 
-def quantize_to_bus(topics: dict, stator_resistance_ohm: float = 0.6,
-                    torque_constant_Nm_per_A: float = 0.51) -> dict:
+def quantize_to_bus(
+    topics: dict, stator_resistance_ohm: float = 0.6, torque_constant_Nm_per_A: float = 0.51
+) -> dict:
     """A copy of ``topics`` with every signal the bus carries rounded to its DBC resolution.
 
     Then ``pmsm_power_W`` is recomputed from the rounded T_em, omega_HSS and i_q exactly as the
@@ -93,8 +94,12 @@ def quantize_to_bus(topics: dict, stator_resistance_ohm: float = 0.6,
 
     from can_bridge.bus import RigCodec
 
-    scale = {s.name: float(s.scale) for m in RigCodec().db.messages for s in m.signals
-             if s.scale not in (None, 1, 1.0)}
+    scale = {
+        s.name: float(s.scale)
+        for m in RigCodec().db.messages
+        for s in m.signals
+        if s.scale not in (None, 1, 1.0)
+    }
     out = {}
     for name, df in topics.items():
         df = df.copy()
@@ -109,5 +114,5 @@ def quantize_to_bus(topics: dict, stator_resistance_ohm: float = 0.6,
         T = drive["electromagnetic_torque_Nm"].to_numpy()
         w = drive["hss_speed_rad_s"].to_numpy()
         i = drive["iq_A"].to_numpy()
-        drive["pmsm_power_W"] = T * w + 1.5 * stator_resistance_ohm * i ** 2
+        drive["pmsm_power_W"] = T * w + 1.5 * stator_resistance_ohm * i**2
     return out

@@ -22,8 +22,13 @@ Row = tuple[int, float, Mapping[str, object]]
 
 
 def _vectorisable(signal) -> bool:
-    return (signal.byte_order == "little_endian" and not signal.is_float
-            and signal.start % 8 == 0 and signal.length % 8 == 0 and signal.length <= 56)
+    return (
+        signal.byte_order == "little_endian"
+        and not signal.is_float
+        and signal.start % 8 == 0
+        and signal.length % 8 == 0
+        and signal.length <= 56
+    )
 
 
 def encode_columns(message, columns: Mapping[str, object], n: int) -> np.ndarray:
@@ -50,8 +55,10 @@ def encode_columns(message, columns: Mapping[str, object], n: int) -> np.ndarray
                 data[:, sig.start // 8 + b] = (raw >> (8 * b)) & 0xFF
         return data
     for i in range(n):
-        raw = message.encode({k: float(v[i]) for k, v in values.items()}, scaling=True, strict=False)
-        data[i, :len(raw)] = np.frombuffer(bytes(raw), dtype=np.uint8)
+        raw = message.encode(
+            {k: float(v[i]) for k, v in values.items()}, scaling=True, strict=False
+        )
+        data[i, : len(raw)] = np.frombuffer(bytes(raw), dtype=np.uint8)
     return data
 
 
@@ -69,5 +76,10 @@ def frames_at(time_s: np.ndarray, rows: Sequence[Row], t0_s: float = 0.0, db=Non
         dlc.append(np.full(n, msg.length, dtype=np.uint8))
         data.append(encode_columns(msg, columns, n))
     order = np.argsort(np.concatenate(ts), kind="stable")
-    return Frames(np.concatenate(ts)[order], np.concatenate(ids)[order], np.concatenate(dlc)[order],
-                  np.concatenate(data)[order], np.zeros(len(rows) * n, dtype=np.uint8))
+    return Frames(
+        np.concatenate(ts)[order],
+        np.concatenate(ids)[order],
+        np.concatenate(dlc)[order],
+        np.concatenate(data)[order],
+        np.zeros(len(rows) * n, dtype=np.uint8),
+    )

@@ -74,14 +74,21 @@ class LoggerStats:
 class GatewayLogger:
     """Write every frame to ``outputs`` (suffix picks the format); :meth:`close` -> summary dict."""
 
-    def __init__(self, outputs: list[str | os.PathLike], *, codec: RigCodec | None = None,
-                 bitrate: int = DEFAULT_BITRATE, time_base: str = "wall",
-                 period_s: float | None = None, channel: str = "can0",
-                 metadata: dict[str, Any] | None = None,
-                 flush_interval_s: float = FLUSH_INTERVAL_S,
-                 mcap_chunk_bytes: int = MCAP_CHUNK_BYTES,
-                 blf_container_bytes: int = BLF_CONTAINER_BYTES,
-                 mcap_encoding: str = "protobuf"):
+    def __init__(
+        self,
+        outputs: list[str | os.PathLike],
+        *,
+        codec: RigCodec | None = None,
+        bitrate: int = DEFAULT_BITRATE,
+        time_base: str = "wall",
+        period_s: float | None = None,
+        channel: str = "can0",
+        metadata: dict[str, Any] | None = None,
+        flush_interval_s: float = FLUSH_INTERVAL_S,
+        mcap_chunk_bytes: int = MCAP_CHUNK_BYTES,
+        blf_container_bytes: int = BLF_CONTAINER_BYTES,
+        mcap_encoding: str = "protobuf",
+    ):
         if not outputs:
             raise ConfigError("give at least one --out file (.log, .asc, .blf, .trc or .mcap)")
         if time_base not in ("wall", "sync"):
@@ -100,8 +107,10 @@ class GatewayLogger:
         for p in self.paths:
             s = p.suffix.lower()
             if s not in FILE_SUFFIXES + (MCAP_SUFFIX,):
-                raise ConfigError(f"{p}: unknown log format {s or '(no suffix)'!r}; "
-                                  f"use .log, .asc, .blf, .trc or .mcap")
+                raise ConfigError(
+                    f"{p}: unknown log format {s or '(no suffix)'!r}; "
+                    f"use .log, .asc, .blf, .trc or .mcap"
+                )
             if p.is_dir():
                 raise ConfigError(f"{p}: is a directory")
             if not p.parent.exists():
@@ -114,8 +123,14 @@ class GatewayLogger:
                 if s == MCAP_SUFFIX:
                     self._open_mcap(p, mcap_chunk_bytes, metadata or {})
                 elif s == ".blf":
-                    self._writers.append((s, can.BLFWriter(str(p), channel=1,
-                                                           max_container_size=blf_container_bytes)))
+                    self._writers.append(
+                        (
+                            s,
+                            can.BLFWriter(
+                                str(p), channel=1, max_container_size=blf_container_bytes
+                            ),
+                        )
+                    )
                 elif s == ".asc":
                     self._writers.append((s, can.ASCWriter(str(p), channel=1)))
                 elif s == ".trc":
@@ -129,7 +144,7 @@ class GatewayLogger:
         self._t0_wall: float | None = None
         self._sync_index = -1
         self._sync_wall: float | None = None
-        self._cycle_bits = 0   # bits on the bus since the current SYNC (sync time base)
+        self._cycle_bits = 0  # bits on the bus since the current SYNC (sync time base)
         self._first_sync_s = 0.0
         self._last_t = -1.0
         self._dated_shift_s: float | None = None
@@ -139,16 +154,21 @@ class GatewayLogger:
         self._net_last = {s: math.nan for s in schema.NETWORK.signal_names}
         self._closed = False
         self.summary: dict | None = None
-        self._raw: list[tuple[float, int, bytes, bool]] = []   # MCAP batches, written at least
-        self._rows: dict[str, list] = {}                        # every flush interval
+        self._raw: list[tuple[float, int, bytes, bool]] = []  # MCAP batches, written at least
+        self._rows: dict[str, list] = {}  # every flush interval
 
     # -- setup -----------------------------------------------------------------------------
     def _open_mcap(self, path: Path, chunk: int, metadata: dict[str, Any]) -> None:
         from can_bridge.logfiles.mcap_writer import McapLogWriter
 
         # the logger flushes on its own interval (flush()), cycle-aware: none of the writer's
-        self.mcap = McapLogWriter(path, atomic=False, chunk_size=chunk,
-                                  flush_interval_s=float("inf"), encoding=self.mcap_encoding)
+        self.mcap = McapLogWriter(
+            path,
+            atomic=False,
+            chunk_size=chunk,
+            flush_interval_s=float("inf"),
+            encoding=self.mcap_encoding,
+        )
         on_bus = {s.name for m in self.codec.db.messages for s in m.signals}
         self._topics: dict[str, tuple[str, ...]] = {}
         for topic in schema.TOPICS:
@@ -159,8 +179,11 @@ class GatewayLogger:
                 sigs = topic.signal_names
             self.mcap.add_topic(topic, sigs)
             self._topics[topic.name] = sigs
-        meta = {"source": "pals bridge log", "time_base": self.time_base,
-                "bitrate_bit_s": self.bitrate}
+        meta = {
+            "source": "pals bridge log",
+            "time_base": self.time_base,
+            "bitrate_bit_s": self.bitrate,
+        }
         if self.period_s:
             meta["sync_period_s"] = self.period_s
         meta.update(metadata)
@@ -184,8 +207,11 @@ class GatewayLogger:
             # and would move samples across a report window's edge); once the SYNC stream has
             # stopped for over a second (end of run), the wall clock goes on from the last
             # SYNC, so heartbeats after it do not pile up at one instant
-            t = base + (offset if offset > 1.0 else
-                        min(self._cycle_bits / self.bitrate, 0.999 * self.period_s))
+            t = base + (
+                offset
+                if offset > 1.0
+                else min(self._cycle_bits / self.bitrate, 0.999 * self.period_s)
+            )
         # strictly increasing (1 us steps where frames pile up at a cycle's end): two identical
         # heartbeats must not look like one frame logged twice
         if t <= self._last_t:
@@ -198,7 +224,7 @@ class GatewayLogger:
         st = self.stats
         st.frames += 1
         fid = msg.arbitration_id
-        is_sync = (not msg.is_error_frame and fid == SYNC_COB_ID and not msg.is_extended_id)
+        is_sync = not msg.is_error_frame and fid == SYNC_COB_ID and not msg.is_extended_id
         if is_sync:
             self._end_cycle()
             self._sync_index += 1
@@ -218,10 +244,15 @@ class GatewayLogger:
         # files: every frame, as received (timestamp in the chosen time base)
         file_msg = msg
         if self.time_base == "sync":
-            file_msg = can.Message(timestamp=t, arbitration_id=fid, data=data,
-                                   is_extended_id=msg.is_extended_id,
-                                   is_remote_frame=msg.is_remote_frame,
-                                   is_error_frame=msg.is_error_frame, dlc=msg.dlc)
+            file_msg = can.Message(
+                timestamp=t,
+                arbitration_id=fid,
+                data=data,
+                is_extended_id=msg.is_extended_id,
+                is_remote_frame=msg.is_remote_frame,
+                is_error_frame=msg.is_error_frame,
+                dlc=msg.dlc,
+            )
         if self._dated_shift_s is None:
             # ASC, BLF and TRC date their header from the first frame and store times from
             # it: on the sync time base (times from 0) they get the run's time on the wall
@@ -229,10 +260,15 @@ class GatewayLogger:
             self._dated_shift_s = wall - t if self.time_base == "sync" else 0.0
         dated_msg = file_msg
         if self._dated_shift_s:
-            dated_msg = can.Message(timestamp=t + self._dated_shift_s, arbitration_id=fid,
-                                    data=data, is_extended_id=msg.is_extended_id,
-                                    is_remote_frame=msg.is_remote_frame,
-                                    is_error_frame=msg.is_error_frame, dlc=msg.dlc)
+            dated_msg = can.Message(
+                timestamp=t + self._dated_shift_s,
+                arbitration_id=fid,
+                data=data,
+                is_extended_id=msg.is_extended_id,
+                is_remote_frame=msg.is_remote_frame,
+                is_error_frame=msg.is_error_frame,
+                dlc=msg.dlc,
+            )
         for suffix, w in self._writers:
             w.on_message_received(file_msg if suffix == ".log" else dated_msg)
             if suffix == ".blf" and st.frames == 1:
@@ -240,8 +276,14 @@ class GatewayLogger:
         if self.mcap is not None:
             if msg.is_error_frame or len(data) > 8:
                 self._flush_batches()  # keep /can/raw in time order
-                self.mcap.write_raw_can(t, fid, data, is_extended=msg.is_extended_id,
-                                        is_error=msg.is_error_frame, channel=self.channel)
+                self.mcap.write_raw_can(
+                    t,
+                    fid,
+                    data,
+                    is_extended=msg.is_extended_id,
+                    is_error=msg.is_error_frame,
+                    channel=self.channel,
+                )
             else:
                 self._raw.append((t, fid, data, msg.is_extended_id))
                 if len(self._raw) >= BATCH_FRAMES:
@@ -328,16 +370,23 @@ class GatewayLogger:
             n = len(self._raw)
             data = np.zeros((n, 8), dtype=np.uint8)
             for i, (_, _, d, _) in enumerate(self._raw):
-                data[i, :len(d)] = np.frombuffer(d, dtype=np.uint8)
+                data[i, : len(d)] = np.frombuffer(d, dtype=np.uint8)
             self.mcap.write_raw_can_block(
-                np.array([r[0] for r in self._raw]), np.array([r[1] for r in self._raw]), data,
+                np.array([r[0] for r in self._raw]),
+                np.array([r[1] for r in self._raw]),
+                data,
                 np.array([len(r[2]) for r in self._raw]),
-                is_extended=np.array([r[3] for r in self._raw]), channel=self.channel)
+                is_extended=np.array([r[3] for r in self._raw]),
+                channel=self.channel,
+            )
             self._raw = []
         for topic, rows in self._rows.items():
             if rows:
-                self.mcap.write_block(topic, np.array([r[0] for r in rows]),
-                                      np.array([r[1] for r in rows], dtype=float))
+                self.mcap.write_block(
+                    topic,
+                    np.array([r[0] for r in rows]),
+                    np.array([r[1] for r in rows], dtype=float),
+                )
         self._rows = {}
         # into the chunks (a full one goes to the file); the open cycle's row comes at its end,
         # stamped with the cycle's start: hold the frames since then (log-time order)
@@ -419,12 +468,24 @@ class GatewayLogger:
             "duration_s": round(duration, 6),
             "sync_cycles": st.cycles,
             "per_id": {f"0x{k:03X}": v for k, v in sorted(st.per_id.items())},
-            "rejects": {k: st.rejects.get(k, 0) for k in ("unknown_id", "bad_length",
-                        "error_frames", "non_data", "extended_id", "duplicate_in_cycle")},
-            "bus_load": {"mean": round(sum(windows) / len(windows), 6) if windows else 0.0,
-                         "max": round(max(windows), 6) if windows else 0.0,
-                         "windows_s": 1.0, "bitrate_bit_s": self.bitrate,
-                         "note": "without bit stuffing (lower bound)"},
+            "rejects": {
+                k: st.rejects.get(k, 0)
+                for k in (
+                    "unknown_id",
+                    "bad_length",
+                    "error_frames",
+                    "non_data",
+                    "extended_id",
+                    "duplicate_in_cycle",
+                )
+            },
+            "bus_load": {
+                "mean": round(sum(windows) / len(windows), 6) if windows else 0.0,
+                "max": round(max(windows), 6) if windows else 0.0,
+                "windows_s": 1.0,
+                "bitrate_bit_s": self.bitrate,
+                "note": "without bit stuffing (lower bound)",
+            },
         }
 
 
@@ -443,8 +504,13 @@ def _rewrite_blf_header(w) -> None:
     w.file.seek(pos)
 
 
-def log_bus(bus, logger: GatewayLogger, stop, duration_s: float | None = None,
-            idle_exit_s: float | None = None) -> dict:
+def log_bus(
+    bus,
+    logger: GatewayLogger,
+    stop,
+    duration_s: float | None = None,
+    idle_exit_s: float | None = None,
+) -> dict:
     """Receive from ``bus`` into ``logger`` until ``stop`` is set (or duration / idle timeout).
 
     When ``stop`` is set, the frames the bus has already received are still logged (for at most
@@ -507,8 +573,13 @@ class RoadStartLogger:
     rewritten at each flush, for ``pals bridge run``'s progress line.
     """
 
-    def __init__(self, main: GatewayLogger, startup: GatewayLogger,
-                 progress_path: str | os.PathLike | None = None, max_cycle_frames: int = 4096):
+    def __init__(
+        self,
+        main: GatewayLogger,
+        startup: GatewayLogger,
+        progress_path: str | os.PathLike | None = None,
+        max_cycle_frames: int = 4096,
+    ):
         self.main = main
         self.startup = startup
         self.period_s = main.period_s
@@ -516,8 +587,8 @@ class RoadStartLogger:
         self.max_cycle_frames = int(max_cycle_frames)
         self.started = False
         self.frames = 0
-        self.syncs = 0             # SYNCs since the road's start (controlled cycles)
-        self._pending: list[can.Message] = []   # this cycle's frames, SYNC first
+        self.syncs = 0  # SYNCs since the road's start (controlled cycles)
+        self._pending: list[can.Message] = []  # this cycle's frames, SYNC first
         self._last_flush = time.monotonic()
         self.summary: dict | None = None
 
@@ -541,8 +612,10 @@ class RoadStartLogger:
             for m in self._pending + [msg]:
                 self._to_main(m)
             self._pending = []
-            log.info("logger: road start (drive operation enabled): t = 0 of %s",
-                     ", ".join(str(p) for p in self.main.paths))
+            log.info(
+                "logger: road start (drive operation enabled): t = 0 of %s",
+                ", ".join(str(p) for p in self.main.paths),
+            )
         elif self._pending:
             self._pending.append(msg)
             if len(self._pending) > self.max_cycle_frames:
@@ -552,8 +625,7 @@ class RoadStartLogger:
         self._maybe_flush()
 
     def _to_main(self, msg: can.Message) -> None:
-        if (msg.arbitration_id == SYNC_COB_ID and not msg.is_extended_id
-                and not msg.is_error_frame):
+        if msg.arbitration_id == SYNC_COB_ID and not msg.is_extended_id and not msg.is_error_frame:
             self.syncs += 1
         self.main.on_message(msg)
 
@@ -568,8 +640,12 @@ class RoadStartLogger:
 
     def progress(self) -> dict:
         """Frames received, controlled cycles and controlled time [s] so far."""
-        return {"frames": self.frames, "started": self.started, "cycles": self.syncs,
-                "controlled_s": round(self.syncs * (self.period_s or 0.0), 6)}
+        return {
+            "frames": self.frames,
+            "started": self.started,
+            "cycles": self.syncs,
+            "controlled_s": round(self.syncs * (self.period_s or 0.0), 6),
+        }
 
     def flush(self) -> None:
         self._last_flush = time.monotonic()
@@ -600,14 +676,17 @@ class RoadStartLogger:
         self.summary["road_started"] = self.started
         self.summary["startup"] = startup
         if not self.started:
-            log.warning("logger: the drive never reported operation enabled; every frame is in "
-                        "%s", ", ".join(str(p) for p in self.startup.paths))
+            log.warning(
+                "logger: the drive never reported operation enabled; every frame is in %s",
+                ", ".join(str(p) for p in self.startup.paths),
+            )
         self._write_progress()
         return self.summary
 
 
-def make_logger(outputs, *, start_at: str = "first-frame", startup_outputs=(),
-                progress_path=None, **kwargs):
+def make_logger(
+    outputs, *, start_at: str = "first-frame", startup_outputs=(), progress_path=None, **kwargs
+):
     """The gateway logger for ``outputs``: t = 0 at the first frame, or (``start_at="enabled"``)
     at the road's start with the frames before it in ``startup_outputs``."""
     if start_at not in START_AT:
@@ -615,8 +694,9 @@ def make_logger(outputs, *, start_at: str = "first-frame", startup_outputs=(),
     if start_at == "first-frame":
         return GatewayLogger(outputs, **kwargs)
     if not startup_outputs:
-        raise ConfigError("--start-at enabled needs a --startup-out file for the frames before "
-                          "the road's start")
+        raise ConfigError(
+            "--start-at enabled needs a --startup-out file for the frames before the road's start"
+        )
     main = GatewayLogger(outputs, **kwargs)
     try:
         kw = dict(kwargs)

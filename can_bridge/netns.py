@@ -45,10 +45,11 @@ class NetworkNamespace:
         self.name = f"{prefix}-{os.getpid()}-{next(_counter)}"
         self.cwd = cwd
         self.procs: list[subprocess.Popen] = []
-        for cmd in (["ip", "netns", "add", self.name],
-                    ["ip", "netns", "exec", self.name, "ip", "link", "set", "lo", "up"],
-                    ["ip", "netns", "exec", self.name, "ip", "route", "add", "224.0.0.0/4",
-                     "dev", "lo"]):
+        for cmd in (
+            ["ip", "netns", "add", self.name],
+            ["ip", "netns", "exec", self.name, "ip", "link", "set", "lo", "up"],
+            ["ip", "netns", "exec", self.name, "ip", "route", "add", "224.0.0.0/4", "dev", "lo"],
+        ):
             subprocess.run(cmd, check=True, capture_output=True)
 
     def popen(self, argv: list[str], **kw) -> subprocess.Popen:
@@ -76,8 +77,9 @@ class NetworkNamespace:
             if p.poll() is None:
                 p.kill()
                 p.wait()
-        pids = subprocess.run(["ip", "netns", "pids", self.name], capture_output=True,
-                              text=True).stdout.split()
+        pids = subprocess.run(
+            ["ip", "netns", "pids", self.name], capture_output=True, text=True
+        ).stdout.split()
         for pid in pids:  # only processes inside our own namespace
             try:
                 os.kill(int(pid), signal.SIGKILL)

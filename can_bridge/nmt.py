@@ -119,8 +119,10 @@ class NmtSlave:
         if now_s >= self._next_heartbeat_s:
             out.append(int(self.state))
             # Schedule from the nominal time, but never let a stall queue up a burst.
-            self._next_heartbeat_s = max(self._next_heartbeat_s + self.heartbeat_period_s,
-                                         now_s + 0.5 * self.heartbeat_period_s)
+            self._next_heartbeat_s = max(
+                self._next_heartbeat_s + self.heartbeat_period_s,
+                now_s + 0.5 * self.heartbeat_period_s,
+            )
         return out
 
 
@@ -145,7 +147,7 @@ class HeartbeatConsumer:
 
     nodes: dict[int, _Watched] = field(default_factory=dict)
     started_s: float | None = None
-    bad_heartbeats: int = 0   # heartbeat frames with a state byte no NMT state has
+    bad_heartbeats: int = 0  # heartbeat frames with a state byte no NMT state has
 
     def watch(self, node_id: int, timeout_s: float) -> None:
         self.nodes[node_id] = _Watched(timeout_s=float(timeout_s))
@@ -208,8 +210,9 @@ class RunClock:
     this clock keep the declared 100 ms heartbeat cycle in the controlled time.
     """
 
-    def __init__(self, mode: str = "wall", period_s: float = 0.005,
-                 idle_s: float = HEARTBEAT_PERIOD_S):
+    def __init__(
+        self, mode: str = "wall", period_s: float = 0.005, idle_s: float = HEARTBEAT_PERIOD_S
+    ):
         if mode not in ("wall", "sync"):
             raise ValueError(f"run clock mode must be wall or sync, got {mode!r}")
         self.mode = mode

@@ -36,15 +36,18 @@ _MCL_FUTURE = 2
 class RealtimeStatus:
     """What :func:`setup_realtime` obtained (reported in the node's summary)."""
 
-    priority: int = 0                  # SCHED_FIFO priority in effect (0: normal scheduling)
+    priority: int = 0  # SCHED_FIFO priority in effect (0: normal scheduling)
     cpus: tuple[int, ...] | None = None  # CPU affinity in effect (None: all)
     memory_locked: bool = False
     warnings: tuple[str, ...] = ()
 
     def as_dict(self) -> dict:
-        return {"sched_fifo_priority": self.priority,
-                "cpus": list(self.cpus) if self.cpus is not None else None,
-                "memory_locked": self.memory_locked, "warnings": list(self.warnings)}
+        return {
+            "sched_fifo_priority": self.priority,
+            "cpus": list(self.cpus) if self.cpus is not None else None,
+            "memory_locked": self.memory_locked,
+            "warnings": list(self.warnings),
+        }
 
 
 def parse_cpus(text: str | None) -> tuple[int, ...] | None:
@@ -66,8 +69,9 @@ def parse_cpus(text: str | None) -> tuple[int, ...] | None:
     return tuple(sorted(out))
 
 
-def setup_realtime(priority: int, cpus: tuple[int, ...] | None = None,
-                   lock_memory: bool = True) -> RealtimeStatus:
+def setup_realtime(
+    priority: int, cpus: tuple[int, ...] | None = None, lock_memory: bool = True
+) -> RealtimeStatus:
     """Apply the real-time settings to the calling process; never raises for a missing right.
 
     ``priority`` 0 leaves the scheduling alone (and then locks no memory either: a normal
@@ -87,8 +91,10 @@ def setup_realtime(priority: int, cpus: tuple[int, ...] | None = None,
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
             status.priority = int(priority)
         except (PermissionError, AttributeError, OSError) as exc:
-            warnings.append(f"SCHED_FIFO priority {priority} not permitted ({exc}); running with "
-                            f"normal scheduling (expect more jitter on a loaded machine)")
+            warnings.append(
+                f"SCHED_FIFO priority {priority} not permitted ({exc}); running with "
+                f"normal scheduling (expect more jitter on a loaded machine)"
+            )
         if lock_memory:
             ok, why = _mlockall()
             status.memory_locked = ok
@@ -121,8 +127,12 @@ class CycleGc:
     cost [s].
     """
 
-    def __init__(self, every_s: float = 1.0, min_slack_s: float = 2e-4,
-                 clock: Callable[[], float] = time.perf_counter):
+    def __init__(
+        self,
+        every_s: float = 1.0,
+        min_slack_s: float = 2e-4,
+        clock: Callable[[], float] = time.perf_counter,
+    ):
         self.every_s = every_s
         self.min_slack_s = min_slack_s
         self.clock = clock
@@ -142,7 +152,7 @@ class CycleGc:
         now = self.clock()
         if now - self._last < self.every_s or slack_s < self.min_slack_s:
             return
-        gc.collect(1)   # the young generations: what the cycles allocated since the last run
+        gc.collect(1)  # the young generations: what the cycles allocated since the last run
         t = self.clock()
         self.runs += 1
         self.max_s = max(self.max_s, t - now)
@@ -156,8 +166,9 @@ class CycleGc:
         return {"runs": self.runs, "max_ms": round(self.max_s * 1e3, 3)}
 
 
-def wait_until(deadline: float, receive: Callable[[float], None],
-               clock: Callable[[], float], spin_s: float) -> None:
+def wait_until(
+    deadline: float, receive: Callable[[float], None], clock: Callable[[], float], spin_s: float
+) -> None:
     """Handle frames until ``deadline`` [s on ``clock``]: ``receive(timeout_s)`` blocks for at
     most its argument; the last ``spin_s`` [s] are polled with timeout 0 (a precise deadline)."""
     while True:

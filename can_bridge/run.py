@@ -109,13 +109,18 @@ def protocol_law(cfg: RunConfig, overrides: dict) -> ControlLaw:
         raise ConfigError(f"unknown law {cfg.law!r} (choose {', '.join(LAWS)})")
     if cfg.law != "test":
         raise ConfigError(f"--law {cfg.law} is built by the caller (law_factory)")
-    return DeflectionRateLaw(MODE_TORQUE if cfg.scheme == "torque" else MODE_POSITION,
-                             period_s=1.0 / cfg.rate_hz)
+    return DeflectionRateLaw(
+        MODE_TORQUE if cfg.scheme == "torque" else MODE_POSITION, period_s=1.0 / cfg.rate_hz
+    )
 
 
-def run_bridge(cfg: RunConfig, progress: Callable[[dict], None] | None = None, *,
-               plant_factory: PlantFactory = protocol_plant,
-               law_factory: LawFactory = protocol_law) -> dict:
+def run_bridge(
+    cfg: RunConfig,
+    progress: Callable[[dict], None] | None = None,
+    *,
+    plant_factory: PlantFactory = protocol_plant,
+    law_factory: LawFactory = protocol_law,
+) -> dict:
     """Run the three nodes for ``cfg.duration_s`` of controlled time; returns the run summary.
 
     ``progress``: called about every :data:`PROGRESS_INTERVAL_S` while the run goes with the
@@ -148,8 +153,9 @@ def run_bridge(cfg: RunConfig, progress: Callable[[dict], None] | None = None, *
     return summary
 
 
-def _run_threads(cfg: RunConfig, progress, plant_factory: PlantFactory,
-                 law_factory: LawFactory) -> dict:
+def _run_threads(
+    cfg: RunConfig, progress, plant_factory: PlantFactory, law_factory: LawFactory
+) -> dict:
     from can_bridge.bus import make_bus
     from can_bridge.controller_node import ControllerConfig, ControllerNode
     from can_bridge.drive_node import DriveConfig, DriveNode
@@ -165,19 +171,37 @@ def _run_threads(cfg: RunConfig, progress, plant_factory: PlantFactory,
     plant = plant_factory(cfg, overrides)
     buses = [make_bus("virtual", channel) for _ in range(3)]
     lock = cfg.timing == "lockstep"
-    drive = DriveNode(buses[0], plant, DriveConfig(period_s=period,
-                                                   sync_timeout_s=1.0 if lock else None,
-                                                   csp_substeps=20 if lock else 5,
-                                                   heartbeat_clock="sync" if lock else "wall"))
-    logger = make_logger(_outputs(cfg), start_at="enabled",
-                         startup_outputs=[Path(cfg.out_dir) / STARTUP_LOG],
-                         time_base="sync" if lock else "wall", period_s=period,
-                         metadata=_metadata(cfg))
-    ctl = ControllerNode(buses[1], law, ControllerConfig(
-        rate_hz=cfg.rate_hz, timing=cfg.timing, duration_s=cfg.duration_s,
-        sync_counter=cfg.sync_counter))
+    drive = DriveNode(
+        buses[0],
+        plant,
+        DriveConfig(
+            period_s=period,
+            sync_timeout_s=1.0 if lock else None,
+            csp_substeps=20 if lock else 5,
+            heartbeat_clock="sync" if lock else "wall",
+        ),
+    )
+    logger = make_logger(
+        _outputs(cfg),
+        start_at="enabled",
+        startup_outputs=[Path(cfg.out_dir) / STARTUP_LOG],
+        time_base="sync" if lock else "wall",
+        period_s=period,
+        metadata=_metadata(cfg),
+    )
+    ctl = ControllerNode(
+        buses[1],
+        law,
+        ControllerConfig(
+            rate_hz=cfg.rate_hz,
+            timing=cfg.timing,
+            duration_s=cfg.duration_s,
+            sync_counter=cfg.sync_counter,
+        ),
+    )
     stop_drive, stop_log = threading.Event(), threading.Event()
     results: dict = {}
+
     def run_logger() -> None:
         # A logger that fails (disk full, a file gone) must not take the control loop with it:
         # the drive and controller go on with their own safety behaviour; the failure is a
@@ -189,16 +213,19 @@ def _run_threads(cfg: RunConfig, progress, plant_factory: PlantFactory,
             results["logger_error"] = str(exc)
 
     t_log = threading.Thread(target=run_logger, name="pals-logger", daemon=True)
-    t_drive = threading.Thread(target=lambda: results.update(drive=drive.run(stop_drive)),
-                               name="pals-drive", daemon=True)
+    t_drive = threading.Thread(
+        target=lambda: results.update(drive=drive.run(stop_drive)), name="pals-drive", daemon=True
+    )
     t_log.start()
     t_drive.start()
     done = threading.Event()
     t_progress = None
     if progress is not None:
+
         def report() -> None:
             while not done.wait(PROGRESS_INTERVAL_S):
                 progress(logger.progress())
+
         t_progress = threading.Thread(target=report, name="pals-progress", daemon=True)
         t_progress.start()
     try:
@@ -220,9 +247,15 @@ def _run_threads(cfg: RunConfig, progress, plant_factory: PlantFactory,
 
 
 def _metadata(cfg: RunConfig) -> dict:
-    return {"scheme": cfg.scheme, "road": cfg.road, "timing": cfg.timing,
-            "rate_hz": cfg.rate_hz, "plant": cfg.plant, "law": cfg.law,
-            "set": ";".join(cfg.set_items)}
+    return {
+        "scheme": cfg.scheme,
+        "road": cfg.road,
+        "timing": cfg.timing,
+        "rate_hz": cfg.rate_hz,
+        "plant": cfg.plant,
+        "law": cfg.law,
+        "set": ";".join(cfg.set_items),
+    }
 
 
 def _combine(cfg: RunConfig, results: dict) -> dict:
@@ -234,8 +267,13 @@ def _combine(cfg: RunConfig, results: dict) -> dict:
     for node in ("drive", "logger"):
         if node not in results and not (node == "logger" and "logger_error" in results):
             problems.append(f"{node} did not report")
-    return {"exit_code": code if code else (1 if problems else 0), "problems": problems,
-            "controller": ctl, "drive": results.get("drive"), "logger": results.get("logger")}
+    return {
+        "exit_code": code if code else (1 if problems else 0),
+        "problems": problems,
+        "controller": ctl,
+        "drive": results.get("drive"),
+        "logger": results.get("logger"),
+    }
 
 
 def _spawn(args: list[str], cfg: RunConfig, name: str, out: Path) -> subprocess.Popen:
@@ -258,7 +296,7 @@ def last_error_line(stderr_path: Path) -> str | None:
         return None
     for line in reversed(lines):
         if line.startswith("error:"):
-            return line[len("error:"):].strip()
+            return line[len("error:") :].strip()
     return None
 
 
@@ -272,8 +310,9 @@ def _wait_file(path: Path, proc: subprocess.Popen, timeout_s: float, name: str) 
             said = last_error_line(stderr)
             if said:
                 raise ConfigError(f"{name}: {said}")
-            raise ConfigError(f"{name} exited with code {proc.returncode} before it was ready "
-                              f"(see {stderr})")
+            raise ConfigError(
+                f"{name} exited with code {proc.returncode} before it was ready (see {stderr})"
+            )
         time.sleep(0.02)
     raise ConfigError(f"{name} not ready within {timeout_s} s")
 
@@ -293,7 +332,7 @@ def _read_progress(path: Path) -> dict | None:
     try:
         return json.loads(path.read_text())
     except (OSError, ValueError):
-        return None   # not written yet, or being replaced
+        return None  # not written yet, or being replaced
 
 
 def _run_processes(cfg: RunConfig, progress=None) -> dict:
@@ -305,12 +344,23 @@ def _run_processes(cfg: RunConfig, progress=None) -> dict:
     for name in ("logger", "drive"):
         (out / f"{name}.ready").unlink(missing_ok=True)
     (out / PROGRESS_FILE).unlink(missing_ok=True)  # not a previous run's progress
-    log_args = (["log"] + bus + [a for p in _outputs(cfg) for a in ("--out", str(p))]
-                + ["--time-base", "sync" if cfg.timing == "lockstep" else "wall"] + rate
-                + ["--start-at", "enabled", "--startup-out", str(out / STARTUP_LOG),
-                   "--progress-file", str(out / PROGRESS_FILE)]
-                + ["--summary", str(out / "logger.json"), "--ready-file", str(out / "logger.ready")]
-                + [a for k, v in _metadata(cfg).items() for a in ("--meta", f"{k}={v}")])
+    log_args = (
+        ["log"]
+        + bus
+        + [a for p in _outputs(cfg) for a in ("--out", str(p))]
+        + ["--time-base", "sync" if cfg.timing == "lockstep" else "wall"]
+        + rate
+        + [
+            "--start-at",
+            "enabled",
+            "--startup-out",
+            str(out / STARTUP_LOG),
+            "--progress-file",
+            str(out / PROGRESS_FILE),
+        ]
+        + ["--summary", str(out / "logger.json"), "--ready-file", str(out / "logger.ready")]
+        + [a for k, v in _metadata(cfg).items() for a in ("--meta", f"{k}={v}")]
+    )
     rt = ["--rt-priority", str(cfg.rt_priority)] if cfg.rt_priority is not None else []
     drive_args = (
         ["drive"]
@@ -323,10 +373,17 @@ def _run_processes(cfg: RunConfig, progress=None) -> dict:
         + (["--engine", cfg.engine] if cfg.engine else [])
         + ["--summary", str(out / "drive.json"), "--ready-file", str(out / "drive.ready")]
     )
-    ctl_args = (["controller"] + bus + rate + lock + rt + ["--scheme", cfg.scheme, "--law", cfg.law,
-                                                      "--duration", repr(cfg.duration_s)] + sets
-                + ["--summary", str(out / "controller.json")]
-                + (["--sync-counter"] if cfg.sync_counter else []))
+    ctl_args = (
+        ["controller"]
+        + bus
+        + rate
+        + lock
+        + rt
+        + ["--scheme", cfg.scheme, "--law", cfg.law, "--duration", repr(cfg.duration_s)]
+        + sets
+        + ["--summary", str(out / "controller.json")]
+        + (["--sync-counter"] if cfg.sync_counter else [])
+    )
     procs: dict[str, subprocess.Popen] = {}
     try:
         procs["logger"] = _spawn(log_args, cfg, "logger", out)
@@ -338,8 +395,9 @@ def _run_processes(cfg: RunConfig, progress=None) -> dict:
         t_end = time.monotonic() + budget
         while True:
             try:
-                procs["controller"].wait(max(0.0, min(PROGRESS_INTERVAL_S,
-                                                      t_end - time.monotonic())))
+                procs["controller"].wait(
+                    max(0.0, min(PROGRESS_INTERVAL_S, t_end - time.monotonic()))
+                )
                 break
             except subprocess.TimeoutExpired:
                 if time.monotonic() >= t_end:

@@ -50,8 +50,13 @@ def epsilon_numeric(a_over_alpha: float, n: int = 4096) -> float:
     return b1 / amp
 
 
-def epsilon_simulated(a_over_alpha: float, frequency_hz: float = 2.0, p: Parameters | None = None,
-                      periods: int = 6, steps_per_period: int = 4000) -> complex:
+def epsilon_simulated(
+    a_over_alpha: float,
+    frequency_hz: float = 2.0,
+    p: Parameters | None = None,
+    periods: int = 6,
+    steps_per_period: int = 4000,
+) -> complex:
     """eq. (29) from a simulation of eq. (10): theta_d = A sin(wt), theta_b the limited integrator
     theta_b' = theta_d' + (k/c)(theta_d - theta_b) clamped to [-alpha, alpha];
     T_s = k (theta_d - theta_b) + c (theta_d' - theta_b'). Returns first harmonic of T_s over
@@ -85,8 +90,14 @@ def epsilon_simulated(a_over_alpha: float, frequency_hz: float = 2.0, p: Paramet
 
 def epsilon_table(ratios=TABLE_RATIOS) -> list[dict[str, float]]:
     """Rows {a_over_alpha, epsilon_closed_form, epsilon_numeric}."""
-    return [{"a_over_alpha": float(r), "epsilon_closed_form": epsilon_closed_form(float(r)),
-             "epsilon_numeric": epsilon_numeric(float(r))} for r in ratios]
+    return [
+        {
+            "a_over_alpha": float(r),
+            "epsilon_closed_form": epsilon_closed_form(float(r)),
+            "epsilon_numeric": epsilon_numeric(float(r)),
+        }
+        for r in ratios
+    ]
 
 
 def a_over_alpha_from_current(p: Parameters | None = None) -> tuple[float, float]:

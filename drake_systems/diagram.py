@@ -43,7 +43,12 @@ SIMULATED_TOPICS = (
 
 #: Integrator names accepted by :func:`simulate` (Drake's ResetIntegratorFromFlags names).
 INTEGRATORS = (
-    "runge_kutta3", "bogacki_shampine3", "runge_kutta5", "runge_kutta2", "radau3", "implicit_euler",
+    "runge_kutta3",
+    "bogacki_shampine3",
+    "runge_kutta5",
+    "runge_kutta2",
+    "radau3",
+    "implicit_euler",
 )
 ERROR_CONTROLLED = frozenset(INTEGRATORS) - {"runge_kutta2"}
 # Chosen by measurement (2 Hz harmonic, 4 s, RMS of every logged signal vs a 1e-7 run): RK3 at
@@ -282,8 +287,15 @@ def set_equilibrium(diagram, systems, params: Parameters, context) -> None:
 
 def bus_names() -> tuple[str, ...]:
     """Names of the bus elements, in order (every schema signal of the plant once, plus extras)."""
-    names = (RIG_SIGNALS_OUTPUTS + ROAD_NAMES + DRIVE_OUTPUTS + SHAFT_OUTPUTS + KINEMATICS_OUTPUTS
-             + DRIVE_COMMAND_NAMES + ("drive_rocker_torque_input_Nm",))
+    names = (
+        RIG_SIGNALS_OUTPUTS
+        + ROAD_NAMES
+        + DRIVE_OUTPUTS
+        + SHAFT_OUTPUTS
+        + KINEMATICS_OUTPUTS
+        + DRIVE_COMMAND_NAMES
+        + ("drive_rocker_torque_input_Nm",)
+    )
     assert len(set(names)) == len(names), "bus signal names must be unique"
     return names
 
@@ -303,7 +315,7 @@ PASSIVE_PLANT_ENGINE = "numba"
 
 
 def _numba_or_symbolic(params: Parameters, command) -> str:
-    """"numba" if the compiled plant builds here, else "symbolic" with one warning: a default
+    """ "numba" if the compiled plant builds here, else "symbolic" with one warning: a default
     must not stop a simulation that the symbolic plant can run (numba missing, a read-only cache
     directory, a numba that cannot compile). An explicit ``plant_engine="numba"`` still fails."""
     try:
@@ -318,8 +330,13 @@ def _numba_or_symbolic(params: Parameters, command) -> str:
     return "numba"
 
 
-def add_plant_core(builder, params: Parameters, road_port, command: Sequence[float] | None = None,
-                   plant_engine: str = "symbolic") -> dict[str, Any]:
+def add_plant_core(
+    builder,
+    params: Parameters,
+    road_port,
+    command: Sequence[float] | None = None,
+    plant_engine: str = "symbolic",
+) -> dict[str, Any]:
     """Add the plant (rig + shaft + drive) and its kinematics, wired: what every derivative
     evaluation needs (:func:`drake_systems.dynamics.make_plant_systems`).
 
@@ -417,7 +434,8 @@ def add_bus(builder, params: Parameters, core: dict[str, Any]):
     builder.Connect(core["plant_output"], kin.get_input_port())
     n_in = core["plant_input"].size()
     sig_in = builder.AddNamedSystem(
-        "plant_signals_inputs", Multiplexer([n_x, n_in, len(ROAD_NAMES), len(KINEMATICS_OUTPUTS)]))
+        "plant_signals_inputs", Multiplexer([n_x, n_in, len(ROAD_NAMES), len(KINEMATICS_OUTPUTS)])
+    )
     builder.Connect(state.get_output_port(0), sig_in.get_input_port(0))
     builder.Connect(core["plant_input"], sig_in.get_input_port(1))
     builder.Connect(core["road"], sig_in.get_input_port(2))
@@ -542,8 +560,13 @@ def build_diagram(
     )
     systems, names = core["systems"], bus_names()
     handles = SchemeHandles(
-        builder=builder, params=params, drive_command_input=core["command_input"], bus_port=None,
-        bus_names=names, control_period_s=1.0 / params.control_rate_hz, systems=systems,
+        builder=builder,
+        params=params,
+        drive_command_input=core["command_input"],
+        bus_port=None,
+        bus_names=names,
+        control_period_s=1.0 / params.control_rate_hz,
+        systems=systems,
         bus_factory=lambda: add_bus(builder, params, core),
     )
     if constant_command is None:

@@ -22,16 +22,30 @@ import numpy as np
 from analysis.parameters import Parameters
 
 NUMPY_OPS = SimpleNamespace(
-    sin=np.sin, cos=np.cos, sqrt=np.sqrt, atan2=np.arctan2, tanh=np.tanh,
-    maximum=np.maximum, minimum=np.minimum, where=np.where, abs=np.abs,
+    sin=np.sin,
+    cos=np.cos,
+    sqrt=np.sqrt,
+    atan2=np.arctan2,
+    tanh=np.tanh,
+    maximum=np.maximum,
+    minimum=np.minimum,
+    where=np.where,
+    abs=np.abs,
 )
 
 #: The same functions on Python floats (the per-period scalar paths: the position controller's
 #: beta(dl_s) and rocker angle); numpy's ufuncs cost ~1 us per scalar call, math's ~0.05 us. The
 #: values agree to the last bit or one ulp.
 MATH_OPS = SimpleNamespace(
-    sin=math.sin, cos=math.cos, sqrt=math.sqrt, atan2=math.atan2, tanh=math.tanh,
-    maximum=max, minimum=min, where=lambda c, a, b: a if c else b, abs=abs,
+    sin=math.sin,
+    cos=math.cos,
+    sqrt=math.sqrt,
+    atan2=math.atan2,
+    tanh=math.tanh,
+    maximum=max,
+    minimum=min,
+    where=lambda c, a, b: a if c else b,
+    abs=abs,
 )
 
 
@@ -100,8 +114,13 @@ class Geometry:
         """beta1 [rad/rad], beta2 [m/rad], beta3 [m/rad] of eq. (12) and their theta-derivatives."""
         _, d1, d2 = self._fd(theta)
         return {
-            "beta1": d1[0], "beta2": d1[1], "beta3": d1[2], "scrub_rate_m_per_rad": d1[3],
-            "dbeta1": d2[0], "dbeta2": d2[1], "dbeta3": d2[2],
+            "beta1": d1[0],
+            "beta2": d1[1],
+            "beta3": d1[2],
+            "scrub_rate_m_per_rad": d1[3],
+            "dbeta1": d2[0],
+            "dbeta2": d2[1],
+            "dbeta3": d2[2],
         }
 
     def _beta2_over_beta1(self, theta: float) -> float:

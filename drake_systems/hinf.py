@@ -135,9 +135,12 @@ def generalized_plant(
     sc = PlantScaling(u_per_unit=100.0 / torque_per_u)
     W = weights.tf()
     plant = control.ss(
-        g.A, g.B @ np.diag([weights.road_velocity_m_s, sc.u_per_unit]), g.C,
+        g.A,
+        g.B @ np.diag([weights.road_velocity_m_s, sc.u_per_unit]),
+        g.C,
         g.D @ np.diag([weights.road_velocity_m_s, sc.u_per_unit]),
-        inputs=["d1", "u"], outputs=["v_s", "dl_s", "dl_t", "acc"],
+        inputs=["d1", "u"],
+        outputs=["v_s", "dl_s", "dl_t", "acc"],
     )
     # e3 = W_eff(T_RC): effort weight on the rocker torque of one scaled unit = 100 N*m
     blocks = [
@@ -202,15 +205,18 @@ def lft(P: control.StateSpace, K: control.StateSpace, nu: int, ny: int) -> contr
     return control.ss(Acl, Bcl, Ccl, Dcl)
 
 
-def hinf_norm(sys: control.StateSpace, f_min_hz: float = 1e-3, f_max_hz: float = 1e4,
-              n: int = 1500) -> tuple[float, float]:
+def hinf_norm(
+    sys: control.StateSpace, f_min_hz: float = 1e-3, f_max_hz: float = 1e4, n: int = 1500
+) -> tuple[float, float]:
     """(peak largest singular value, frequency [Hz]) on a log sweep, refined around the peak."""
+
     def peak(freqs):
         H = sys(1j * TWO_PI * freqs)
         H = np.asarray(H).reshape(sys.noutputs, sys.ninputs, -1)
         sv = np.linalg.svd(np.moveaxis(H, -1, 0), compute_uv=False)[:, 0]
         i = int(np.argmax(sv))
         return sv, i
+
     f = np.logspace(math.log10(f_min_hz), math.log10(f_max_hz), n)
     sv, i = peak(f)
     lo, hi = f[max(i - 1, 0)], f[min(i + 1, n - 1)]
@@ -262,7 +268,7 @@ def _inv_sqrt(M: np.ndarray) -> np.ndarray:
     w, V = np.linalg.eigh(0.5 * (M + M.T))
     if np.min(w) <= 1e-14 * max(1.0, np.max(w)):
         raise ValueError("singular D12'D12 or D21 D21' (the problem is not regular, assumption A2)")
-    return V @ np.diag(w ** -0.5) @ V.T
+    return V @ np.diag(w**-0.5) @ V.T
 
 
 def central_controller(P: control.StateSpace, nu: int, ny: int, gamma: float) -> control.StateSpace:
@@ -312,6 +318,7 @@ def riccati_gamma_iteration(
 ) -> tuple[control.StateSpace, float]:
     """Bisection on gamma with :func:`central_controller`; returns (K, gamma) at the smallest
     feasible gamma found (within ``rel_tol``), the controller verified stable in closed loop."""
+
     def feasible(g):
         try:
             K = central_controller(P, nu, ny, g)
@@ -363,8 +370,9 @@ def _sb10ad_main() -> None:  # pragma: no cover - runs in the child process
     pickle.dump(result, sys.stdout.buffer)
 
 
-def slycot_hinfsyn(P: control.StateSpace, nu: int, ny: int, gamma0: float,
-                   timeout_s: float = 20.0) -> tuple[control.StateSpace, float, np.ndarray]:
+def slycot_hinfsyn(
+    P: control.StateSpace, nu: int, ny: int, gamma0: float, timeout_s: float = 20.0
+) -> tuple[control.StateSpace, float, np.ndarray]:
     """SB10AD (what ``control.hinfsyn`` calls, but from ``gamma0`` instead of 1e100, bisection
     only) in a child process killed after ``timeout_s``. Returns (K, gamma_reported, rcond)."""
     A, B, C, D = (np.asarray(x, dtype=float) for x in (P.A, P.B, P.C, P.D))
@@ -458,8 +466,13 @@ def verify(P: control.StateSpace, K_scaled: control.StateSpace) -> tuple[bool, f
     return stable, norm, f
 
 
-def synthesize(scheme: str, p: Parameters | None = None, weights: Weights = DEFAULT_WEIGHTS,
-               method: str = "riccati", timeout_s: float = 20.0) -> HinfDesign:
+def synthesize(
+    scheme: str,
+    p: Parameters | None = None,
+    weights: Weights = DEFAULT_WEIGHTS,
+    method: str = "riccati",
+    timeout_s: float = 20.0,
+) -> HinfDesign:
     """Synthesize and verify (no cache). ``method``: "riccati" (ours, default) or "slycot"."""
     p = p or Parameters()
     P, sc = generalized_plant(scheme, p, weights)
@@ -477,9 +490,18 @@ def synthesize(scheme: str, p: Parameters | None = None, weights: Weights = DEFA
     else:
         raise ValueError(f"unknown synthesis method {method!r} (riccati|slycot)")
     stable, norm, f = verify(P, Ks)
-    d = HinfDesign(scheme=scheme, method=method, controller=_unscale(Ks, sc), gamma_reported=g,
-                   gamma_verified=norm, peak_hz=f, closed_loop_stable=stable, rcond=rcond,
-                   weights=weights, notes=notes)
+    d = HinfDesign(
+        scheme=scheme,
+        method=method,
+        controller=_unscale(Ks, sc),
+        gamma_reported=g,
+        gamma_verified=norm,
+        peak_hz=f,
+        closed_loop_stable=stable,
+        rcond=rcond,
+        weights=weights,
+        notes=notes,
+    )
     if not d.consistent:
         d.notes.append(
             f"reported gamma {g:.4g} but verified closed-loop norm {norm:.4g} (stable={stable})"
@@ -532,8 +554,13 @@ _PLANT_PARAMETERS = frozenset(
 )
 
 
-def design(scheme: str, p: Parameters | None = None, weights: Weights = DEFAULT_WEIGHTS,
-           method: str = "riccati", use_cache: bool = True) -> HinfDesign:
+def design(
+    scheme: str,
+    p: Parameters | None = None,
+    weights: Weights = DEFAULT_WEIGHTS,
+    method: str = "riccati",
+    use_cache: bool = True,
+) -> HinfDesign:
     """:func:`synthesize` through the on-disk cache ($PALS_CACHE_DIR or ~/.cache/pals)."""
     p = p or Parameters()
     path = cache_dir() / f"hinf-{scheme}-{cache_key(scheme, p, weights, method)}.pkl"
@@ -577,9 +604,11 @@ def design(scheme: str, p: Parameters | None = None, weights: Weights = DEFAULT_
 def band_gains(K: control.StateSpace, freqs_hz=BAND_FREQUENCIES_HZ) -> dict[str, list[float]]:
     """|K(j 2 pi f)| from each measurement, in physical units per unit input."""
     H = np.asarray(K(1j * TWO_PI * np.asarray(freqs_hz, dtype=float))).reshape(1, 2, -1)
-    return {"frequency_hz": [float(f) for f in freqs_hz],
-            "from_suspension_deflection": [float(v) for v in np.abs(H[0, 0])],
-            "from_sprung_acceleration": [float(v) for v in np.abs(H[0, 1])]}
+    return {
+        "frequency_hz": [float(f) for f in freqs_hz],
+        "from_suspension_deflection": [float(v) for v in np.abs(H[0, 0])],
+        "from_sprung_acceleration": [float(v) for v in np.abs(H[0, 1])],
+    }
 
 
 # --------------------------------------------------------------------------------------------

@@ -71,8 +71,9 @@ class SchemeLaw:
         th = float(self.geometry.theta_from_deflection(float(dl_s)))
         return float(self.geometry.kinematics(th, MATH_OPS).rocker_angle) - self._rocker0
 
-    def lss_angle_target_rad(self, dl_s: float, dl_tor_m: float,
-                             beta: float | None = None) -> float:
+    def lss_angle_target_rad(
+        self, dl_s: float, dl_tor_m: float, beta: float | None = None
+    ) -> float:
         """theta_LSS* [rad] from dl_TOR* (eq. (25) with epsilon); ``beta`` [m/rad]:
         beta_lss(dl_s) if already known."""
         beta = float(self.geometry.beta_lss(float(dl_s))) if beta is None else beta

@@ -83,18 +83,22 @@ def _force_input_model(e: Equivalents) -> tuple[np.ndarray, np.ndarray, np.ndarr
     ms, mu = e.m_s_kg, e.m_u_kg
     k, c, kt, ct = e.k_sd_eq_N_per_m, e.c_sd_eq_Ns_per_m, e.k_t_N_per_m, e.c_t_Ns_per_m
     # x = [zs', zu', dl_s, dl_t];  dl_s' = zu' - zs';  dl_t' = zr' - zu'
-    A = np.array([
-        [-c / ms, c / ms, k / ms, 0.0],
-        [c / mu, -(c + ct) / mu, -k / mu, kt / mu],
-        [-1.0, 1.0, 0.0, 0.0],
-        [0.0, -1.0, 0.0, 0.0],
-    ])
-    B = np.array([
-        [0.0, -1.0 / ms],
-        [ct / mu, 1.0 / mu],
-        [0.0, 0.0],
-        [1.0, 0.0],
-    ])
+    A = np.array(
+        [
+            [-c / ms, c / ms, k / ms, 0.0],
+            [c / mu, -(c + ct) / mu, -k / mu, kt / mu],
+            [-1.0, 1.0, 0.0, 0.0],
+            [0.0, -1.0, 0.0, 0.0],
+        ]
+    )
+    B = np.array(
+        [
+            [0.0, -1.0 / ms],
+            [ct / mu, 1.0 / mu],
+            [0.0, 0.0],
+            [1.0, 0.0],
+        ]
+    )
     C = np.vstack([np.eye(4)[[0, 2, 3]], A[0]])
     D = np.vstack([np.zeros((3, 2)), B[0]])
     return A, B, C, D

@@ -81,7 +81,9 @@ def model_summary(p: Parameters) -> dict:
     return {
         "parameters": {
             row["name"]: {
-                "value": row["value"], "unit": row["unit"], "source": row["source"],
+                "value": row["value"],
+                "unit": row["unit"],
+                "source": row["source"],
                 "description": row["description"],
             }
             for row in p.table()

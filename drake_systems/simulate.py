@@ -68,15 +68,18 @@ class SimulationConfig:
         if isinstance(self.overrides, Mapping):
             object.__setattr__(self, "overrides", tuple(sorted(self.overrides.items())))
         if not (math.isfinite(self.duration_s) and self.duration_s > 0):
-            raise ConfigError(f"--duration must be a positive number of seconds, "
-                              f"got {self.duration_s!r}")
+            raise ConfigError(
+                f"--duration must be a positive number of seconds, got {self.duration_s!r}"
+            )
         if self.plant_engine not in (None, "symbolic", "numba"):
             raise ConfigError(f"--engine must be symbolic or numba, got {self.plant_engine!r}")
         if self.engine not in ENGINES:
             raise ConfigError(f"--engine must be one of {', '.join(ENGINES)}, got {self.engine!r}")
         if self.engine == "fast" and self.plant_engine is not None:
-            raise ConfigError(f"plant engine {self.plant_engine!r} is a Drake Simulator plant; "
-                              f"the fast engine has its own")
+            raise ConfigError(
+                f"plant engine {self.plant_engine!r} is a Drake Simulator plant; "
+                f"the fast engine has its own"
+            )
         if not (math.isfinite(self.log_period_s) and 0 < self.log_period_s <= self.duration_s):
             raise ConfigError(f"log period must be in (0, duration], got {self.log_period_s!r} s")
 
@@ -113,8 +116,9 @@ def load_parameter_file(path: str | os.PathLike) -> dict[str, float]:
     rows = doc.get("parameters", doc) if isinstance(doc, dict) else None
     if not isinstance(rows, dict):
         raise ConfigError(f"{path}: expected an object of parameters")
-    values = {name: row.get("value") if isinstance(row, dict) else row
-              for name, row in rows.items()}
+    values = {
+        name: row.get("value") if isinstance(row, dict) else row for name, row in rows.items()
+    }
     try:
         return check_values(values, source=str(path))
     except KeyError as exc:
@@ -163,8 +167,9 @@ def package_version() -> str:
         return "unknown"
 
 
-def build_metadata(config: SimulationConfig, params: Parameters,
-                   extra: Mapping[str, str] | None = None) -> dict[str, str]:
+def build_metadata(
+    config: SimulationConfig, params: Parameters, extra: Mapping[str, str] | None = None
+) -> dict[str, str]:
     """The ``"pals"`` metadata record (all values strings; structured ones as JSON)."""
     md = {
         "source": "pals simulate",
@@ -199,8 +204,9 @@ def logged_values_per_sample() -> int:
     return sum(len(t.signals) + 1 for t in TOPICS)
 
 
-def run_size_bytes(duration_s: float,
-                   log_period_s: float = DEFAULT_LOG_PERIOD_S) -> tuple[float, float]:
+def run_size_bytes(
+    duration_s: float, log_period_s: float = DEFAULT_LOG_PERIOD_S
+) -> tuple[float, float]:
     """``(memory, disk)`` [bytes] that one run of ``duration_s`` logged every ``log_period_s``
     needs."""
     values = (duration_s / log_period_s + 1.0) * logged_values_per_sample()
@@ -260,8 +266,12 @@ def check_room(what: str, memory_B: float, disk_B: float, path: str | os.PathLik
 def check_run_size(config: SimulationConfig, out_path: str | os.PathLike | None) -> None:
     """Fail before a run whose logs cannot fit in memory or on disk at ``out_path``."""
     memory, disk = run_size_bytes(config.duration_s, config.log_period_s)
-    check_room(f"--duration {config.duration_s:g} s", memory,
-               disk if out_path is not None else 0.0, out_path)
+    check_room(
+        f"--duration {config.duration_s:g} s",
+        memory,
+        disk if out_path is not None else 0.0,
+        out_path,
+    )
 
 
 def check_output_path(path: str | os.PathLike) -> Path:
@@ -303,8 +313,9 @@ def write_mcap(result: SimulationResult, path: str | os.PathLike) -> Path:
 ProgressFn = Callable[[float, float], None]
 
 
-def run_simulation(config: SimulationConfig,
-                   progress: ProgressFn | None = None) -> SimulationResult:
+def run_simulation(
+    config: SimulationConfig, progress: ProgressFn | None = None
+) -> SimulationResult:
     """Simulate ``config`` on its engine and collect every logged topic.
 
     ``progress(t_s, duration_s)`` is called about 100 times. ``build_time_s`` is the Diagram
@@ -332,30 +343,53 @@ def run_simulation(config: SimulationConfig,
     if engine == "fast":
         build_time = time.perf_counter() - t0
         t1, c1 = time.perf_counter(), time.process_time()
-        topics, _ = fast_engine.simulate_fast(params, config.road, config.scheme, config.duration_s,
-                                              log_period_s=config.log_period_s, progress=progress,
-                                              prepared=prepared)
+        topics, _ = fast_engine.simulate_fast(
+            params,
+            config.road,
+            config.scheme,
+            config.duration_s,
+            log_period_s=config.log_period_s,
+            progress=progress,
+            prepared=prepared,
+        )
         plant_engine = fast_engine.PLANT_ENGINE
     else:
         t0 = time.perf_counter()
         built = diagram_module.build_diagram(
-            params, config.road, scheme=config.scheme, duration_s=config.duration_s,
-            log_period_s=config.log_period_s, plant_engine=config.plant_engine,
+            params,
+            config.road,
+            scheme=config.scheme,
+            duration_s=config.duration_s,
+            log_period_s=config.log_period_s,
+            plant_engine=config.plant_engine,
         )
         build_time = time.perf_counter() - t0
         t1, c1 = time.perf_counter(), time.process_time()
         topics = diagram_module.simulate(built, config.duration_s, progress=progress)
         plant_engine = built.plant_engine
     wall, cpu = time.perf_counter() - t1, time.process_time() - c1
-    log.info("simulated %.3f s in %.3f s wall on the %s engine (build %.3f s)",
-             config.duration_s, wall, engine, build_time)
+    log.info(
+        "simulated %.3f s in %.3f s wall on the %s engine (build %.3f s)",
+        config.duration_s,
+        wall,
+        engine,
+        build_time,
+    )
     topics = {name: (np.asarray(t, float), np.asarray(v, float)) for name, (t, v) in topics.items()}
     for name, (t, v) in topics.items():
         if name not in TOPICS_BY_NAME or v.shape != (t.size, len(TOPICS_BY_NAME[name].signals)):
-            raise RuntimeError(f"{engine} engine logged {name} with shape {v.shape}: "
-                               f"not the schema's")
+            raise RuntimeError(
+                f"{engine} engine logged {name} with shape {v.shape}: not the schema's"
+            )
     factor = f"{config.duration_s / wall:.3f}" if wall > 0 else "nan"
-    md = build_metadata(config, params, {"real_time_factor": factor, "engine": engine,
-                                         "plant_engine": plant_engine})
-    return SimulationResult(topics=topics, metadata=md, config=config, wall_time_s=wall,
-                            build_time_s=build_time, cpu_time_s=cpu)
+    md = build_metadata(
+        config, params, {"real_time_factor": factor, "engine": engine, "plant_engine": plant_engine}
+    )
+    return SimulationResult(
+        topics=topics,
+        metadata=md,
+        config=config,
+        wall_time_s=wall,
+        build_time_s=build_time,
+        cpu_time_s=cpu,
+    )

@@ -29,8 +29,13 @@ def _parameters(values: dict) -> Parameters:
         raise ConfigError(str(exc.args[0] if exc.args else exc)) from None
 
 
-def make_plant(kind: str, road: str = "harmonic", overrides: dict | None = None, seed: int = 0,
-               engine: str | None = None):
+def make_plant(
+    kind: str,
+    road: str = "harmonic",
+    overrides: dict | None = None,
+    seed: int = 0,
+    engine: str | None = None,
+):
     """The plant behind the drive node: ``rig`` (Drake model, needs pydrake) or ``inertia``.
 
     ``engine`` (rig only, :data:`PLANT_ENGINES`): None is "compiled" when it builds here, else
@@ -46,8 +51,9 @@ def make_plant(kind: str, road: str = "harmonic", overrides: dict | None = None,
     try:
         from drake_systems.stepper import RigStepper
     except ImportError as exc:
-        raise ConfigError(f"--plant rig needs the Drake rig stepper (drake_systems.stepper): "
-                          f"{exc}") from None
+        raise ConfigError(
+            f"--plant rig needs the Drake rig stepper (drake_systems.stepper): {exc}"
+        ) from None
     if engine in (None, "compiled"):
         try:
             from drake_systems.compiled_stepper import CompiledRigStepper
@@ -56,15 +62,20 @@ def make_plant(kind: str, road: str = "harmonic", overrides: dict | None = None,
         except Exception as exc:  # noqa: BLE001 (numba import/compile/cache errors of any kind)
             if engine == "compiled":
                 raise ConfigError(
-                    f"the compiled plant engine cannot be built here: {exc}") from None
-            log.warning("compiled plant engine unavailable (%s); using Drake's Simulator with the "
-                        "symbolic plant", exc)
+                    f"the compiled plant engine cannot be built here: {exc}"
+                ) from None
+            log.warning(
+                "compiled plant engine unavailable (%s); using Drake's Simulator with the "
+                "symbolic plant",
+                exc,
+            )
             engine = "symbolic"
     return RigStepper(params, spec, plant_engine=engine)
 
 
-def make_law(scheme: str, kind: str = "hinf", rate_hz: float = 200.0,
-             overrides: dict | None = None):
+def make_law(
+    scheme: str, kind: str = "hinf", rate_hz: float = 200.0, overrides: dict | None = None
+):
     """The control law of the controller node for ``scheme`` (torque | position)."""
     cfg = RunConfig(scheme=scheme, law=kind, rate_hz=rate_hz)
     if kind != "hinf" or scheme not in ("torque", "position"):
@@ -86,5 +97,12 @@ def law_for_run(cfg: RunConfig, overrides: dict):
     return make_law(cfg.scheme, cfg.law, cfg.rate_hz, overrides)
 
 
-__all__ = ["LAWS", "PLANTS", "PLANT_ENGINES", "law_for_run", "make_law", "make_plant",
-           "plant_for_run"]
+__all__ = [
+    "LAWS",
+    "PLANTS",
+    "PLANT_ENGINES",
+    "law_for_run",
+    "make_law",
+    "make_plant",
+    "plant_for_run",
+]

@@ -15,13 +15,20 @@ from pals_cli.errors import clean_errors, problems_printed_once
 @click.command("convert")
 @click.argument("source", metavar="IN", type=click.Path(dir_okay=True))
 @click.argument("output", metavar="OUT", type=click.Path(dir_okay=True))
-@click.option("--dbc", type=click.Path(dir_okay=False),
-              help="DBC to decode with for MCAP output (default: the rig schema's pals_rig.dbc).")
+@click.option(
+    "--dbc",
+    type=click.Path(dir_okay=False),
+    help="DBC to decode with for MCAP output (default: the rig schema's pals_rig.dbc).",
+)
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON summary to stdout.")
-@click.option("--encoding", type=click.Choice(["protobuf", "json"]), default="protobuf",
-              show_default=True,
-              help="Message encoding of an MCAP OUT: protobuf (binary, compact, fast) or json "
-                   "(text). Foxglove and pals read both.")
+@click.option(
+    "--encoding",
+    type=click.Choice(["protobuf", "json"]),
+    default="protobuf",
+    show_default=True,
+    help="Message encoding of an MCAP OUT: protobuf (binary, compact, fast) or json "
+    "(text). Foxglove and pals read both.",
+)
 @clean_errors
 def convert(source, output, dbc, as_json, encoding):
     """Convert the CAN log IN to OUT, formats by suffix.
@@ -37,17 +44,28 @@ def convert(source, output, dbc, as_json, encoding):
     for p in result.problems:
         click.echo(f"warning: {p}", err=True)
     if as_json:
-        click.echo(json.dumps({
-            "input": result.source, "output": result.output, "frames": result.frames,
-            "samples": result.samples, "counts": result.counts, "topics": result.topics,
-            "problems": result.problems,
-        }, indent=2))
+        click.echo(
+            json.dumps(
+                {
+                    "input": result.source,
+                    "output": result.output,
+                    "frames": result.frames,
+                    "samples": result.samples,
+                    "counts": result.counts,
+                    "topics": result.topics,
+                    "problems": result.problems,
+                },
+                indent=2,
+            )
+        )
         return
     c = result.counts
     detail = ""
     if "decoded" in c:
-        detail = (f" ({c['decoded']} decoded, {c['unknown_id']} unknown id, "
-                  f"{c['bad_length']} bad length, {c.get('unparsed_lines', 0)} unparsed lines)")
+        detail = (
+            f" ({c['decoded']} decoded, {c['unknown_id']} unknown id, "
+            f"{c['bad_length']} bad length, {c.get('unparsed_lines', 0)} unparsed lines)"
+        )
     elif c.get("unparsed_lines"):
         detail = f" ({c['unparsed_lines']} unparsed lines skipped)"
     samples = f", {result.samples} samples on {len(result.topics)} topics" if result.topics else ""

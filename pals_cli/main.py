@@ -31,17 +31,17 @@ COMMANDS = {
 #: the command's module; tests/test_cli_help.py holds it equal to the command's own help)
 SUMMARIES = {
     "bridge": "The rig on a CAN bus: simulated drive (drive), controller node, gateway logger "
-              "(log), run.",
+    "(log), run.",
     "convert": "Convert the CAN log IN to OUT, formats by suffix.",
     "demo": "Simulate the passive rig on the 2 Hz, 2.75 cm harmonic road and print its metrics.",
     "model": "Every model parameter, the geometry's derived equivalents and the natural "
-             "frequencies.",
+    "frequencies.",
     "report": "Metrics of each LOG (.mcap, or a CAN log: .log/.asc/.blf/.trc).",
     "residual": "Replay LOG (.mcap or a CAN log in the rig schema) through the model and trace its "
-                "residual.",
+    "residual.",
     "simulate": "Simulate the PALS quarter-car rig and write one MCAP file.",
     "sweep": "Run a parameter sweep (simulate + metrics per case) as Dask tasks; results in --out "
-             "DIR.",
+    "DIR.",
     "table3": "Simulate the 9 road x scheme cases and print Table III beside the paper's.",
 }
 
@@ -62,7 +62,8 @@ class LazyGroup(click.Group):
 
     def list_commands(self, ctx):
         return sorted(
-            name for name, target in COMMANDS.items()
+            name
+            for name, target in COMMANDS.items()
             if importlib.util.find_spec(target.split(":")[0]) is not None
         )
 

@@ -50,20 +50,43 @@ def tune_malloc() -> bool:
 
 @click.command("report")
 @click.argument("logs", nargs=-1, required=True, type=click.Path(dir_okay=True))
-@click.option("--window", metavar="T0:T1",
-              help="Time window in seconds from each log's first sample (default: whole log).")
-@click.option("--baseline", metavar="LOG", type=click.Path(),
-              help="Log the reductions are taken against (e.g. the passive run).")
+@click.option(
+    "--window",
+    metavar="T0:T1",
+    help="Time window in seconds from each log's first sample (default: whole log).",
+)
+@click.option(
+    "--baseline",
+    metavar="LOG",
+    type=click.Path(),
+    help="Log the reductions are taken against (e.g. the passive run).",
+)
 @click.option("--json", "as_json", is_flag=True, help="Print JSON to stdout instead of a table.")
-@click.option("--markdown", metavar="FILE", type=click.Path(dir_okay=False),
-              help="Also write the table as Markdown to FILE.")
-@click.option("--figures", metavar="DIR", type=click.Path(file_okay=False),
-              help="Write PNG figures (time series, operating points) into DIR.")
-@click.option("--set", "overrides", multiple=True, metavar="NAME=VALUE",
-              help="Override a model parameter, e.g. stator_resistance_ohm=0.8 (repeatable).")
-@click.option("--parallel", is_flag=True,
-              help="One Dask task per log (a local cluster, or --scheduler).")
-@click.option("--scheduler", metavar="ADDRESS", help="Dask scheduler for --parallel, e.g. tcp://host:8786.")
+@click.option(
+    "--markdown",
+    metavar="FILE",
+    type=click.Path(dir_okay=False),
+    help="Also write the table as Markdown to FILE.",
+)
+@click.option(
+    "--figures",
+    metavar="DIR",
+    type=click.Path(file_okay=False),
+    help="Write PNG figures (time series, operating points) into DIR.",
+)
+@click.option(
+    "--set",
+    "overrides",
+    multiple=True,
+    metavar="NAME=VALUE",
+    help="Override a model parameter, e.g. stator_resistance_ohm=0.8 (repeatable).",
+)
+@click.option(
+    "--parallel", is_flag=True, help="One Dask task per log (a local cluster, or --scheduler)."
+)
+@click.option(
+    "--scheduler", metavar="ADDRESS", help="Dask scheduler for --parallel, e.g. tcp://host:8786."
+)
 @clean_errors
 def report(logs, window, baseline, as_json, markdown, figures, overrides, parallel, scheduler):
     """Metrics of each LOG (.mcap, or a CAN log: .log/.asc/.blf/.trc).
@@ -89,14 +112,25 @@ def report(logs, window, baseline, as_json, markdown, figures, overrides, parall
         if parallel or scheduler:
             from pals_cli.sweep import parallel_report
 
-            result = parallel_report(logs, window=win, baseline=baseline, overrides=params_over,
-                                     keep_frames=bool(figures), scheduler=scheduler)
+            result = parallel_report(
+                logs,
+                window=win,
+                baseline=baseline,
+                overrides=params_over,
+                keep_frames=bool(figures),
+                scheduler=scheduler,
+            )
         else:
             from analysis.log_tables import REPORT_SIGNALS
 
             # without figures only the metrics' signals are decoded (same metrics, less work)
-            result = report_logs(list(logs), window=win, baseline=baseline,
-                                 overrides=params_over, signals=None if figures else REPORT_SIGNALS)
+            result = report_logs(
+                list(logs),
+                window=win,
+                baseline=baseline,
+                overrides=params_over,
+                signals=None if figures else REPORT_SIGNALS,
+            )
     for p in result.problems:
         click.echo(f"error: {p}", err=True)
     for w in result.warnings:
@@ -119,8 +153,11 @@ def report(logs, window, baseline, as_json, markdown, figures, overrides, parall
         p = result.logs[0].loaded.parameters if result.logs[0].loaded else Parameters()
         rated = p.torque_constant_Nm_per_A * p.current_limit_continuous_A
         peak = p.torque_constant_Nm_per_A * p.current_limit_peak_A
-        shown = ([result.baseline] if result.baseline and result.baseline.path not in
-                 {r.path for r in result.logs} else []) + result.logs
+        shown = (
+            [result.baseline]
+            if result.baseline and result.baseline.path not in {r.path for r in result.logs}
+            else []
+        ) + result.logs
         written = write_figures(shown, figures, rated_torque_Nm=rated, peak_torque_Nm=peak)
         for path in written:
             click.echo(f"figure: {path}", err=True)
@@ -155,12 +192,16 @@ def _print_table(result) -> None:
     table.add_column("metric")
     table.add_column("unit")
     for i, r in enumerate(result.logs, 1):
-        table.add_column(f"{i}. {r.label}\n{r.source}, {r.window_s[0]:g}-{r.window_s[1]:g} s",
-                         justify="right")
+        table.add_column(
+            f"{i}. {r.label}\n{r.source}, {r.window_s[0]:g}-{r.window_s[1]:g} s", justify="right"
+        )
     for desc, unit, cells in metric_rows(result):
         table.add_row(desc, unit, *cells)
     if any(r.frames is not None for r in result.logs):
         for key in ("decoded", "unknown_id", "bad_length"):
-            table.add_row(f"CAN frames {key}", "1",
-                          *[str(r.frames.get(key, 0)) if r.frames else "-" for r in result.logs])
+            table.add_row(
+                f"CAN frames {key}",
+                "1",
+                *[str(r.frames.get(key, 0)) if r.frames else "-" for r in result.logs],
+            )
     console.print(table)

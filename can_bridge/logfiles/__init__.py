@@ -27,7 +27,23 @@ from can_bridge.logfiles.mcap_writer import McapLogWriter
 from can_bridge.logfiles.parsed import ParsedLog
 from can_bridge.logfiles.registry import CAN_SUFFIXES, FORMATS, read_frames, write_frames
 
-__all__ = ["CAN_SUFFIXES", "ENCODINGS", "FORMATS", "MAGIC", "RAW_CAN_TOPIC", "DecodedCanLog",
-           "McapLog", "McapLogWriter", "ParsedLog", "detect_format", "load_log",
-           "load_or_failure", "read_can_log", "read_frames", "read_mcap", "topic_json_schema",
-           "topic_protobuf_schema", "write_frames"]
+__all__ = [
+    "CAN_SUFFIXES",
+    "ENCODINGS",
+    "FORMATS",
+    "MAGIC",
+    "RAW_CAN_TOPIC",
+    "DecodedCanLog",
+    "McapLog",
+    "McapLogWriter",
+    "ParsedLog",
+    "detect_format",
+    "load_log",
+    "load_or_failure",
+    "read_can_log",
+    "read_frames",
+    "read_mcap",
+    "topic_json_schema",
+    "topic_protobuf_schema",
+    "write_frames",
+]

@@ -109,21 +109,26 @@ def open_blf(path: Path) -> tuple[Iterable, list[str]]:
     bad = _blf_first_bad_container(path, complete)
     if bad is not None:
         complete = bad[0]
-        problems.append(f"{path}: corrupt BLF object container at byte {bad[0]} ({bad[1]}): "
-                        f"reading stopped there, {size - bad[0]} bytes ignored")
+        problems.append(
+            f"{path}: corrupt BLF object container at byte {bad[0]} ({bad[1]}): "
+            f"reading stopped there, {size - bad[0]} bytes ignored"
+        )
     with open(path, "rb") as fh:
         head = fh.read(32)
     declared = struct.unpack_from("<Q", head, 16)[0] if len(head) >= 24 else 0  # file size
     if complete == size and declared > size:
         # cut exactly at a container boundary: only the header's file size tells (bench/fuzz)
-        problems.append(f"{path}: truncated BLF, the header gives {declared} bytes, the file has "
-                        f"{size}: the containers after byte {size} are lost")
+        problems.append(
+            f"{path}: truncated BLF, the header gives {declared} bytes, the file has "
+            f"{size}: the containers after byte {size} are lost"
+        )
     if complete < size:
         if bad is None:
-            problems.append(f"{path}: truncated BLF, {size - complete} bytes after the last "
-                            f"complete object container ignored")
+            problems.append(
+                f"{path}: truncated BLF, {size - complete} bytes after the last "
+                f"complete object container ignored"
+            )
         with open(path, "rb") as fh:
             buf = io.BytesIO(fh.read(complete))
         return can.BLFReader(buf), problems
     return can.BLFReader(str(path)), problems
-

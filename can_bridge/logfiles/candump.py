@@ -135,8 +135,9 @@ def _candump_kernel(engine: str | None, size_hint: int | None = None):
             log.debug("candump scanner unavailable (%s): numpy parser", exc)
             _KERNEL_MODULE = False
         except Exception as exc:  # noqa: BLE001 - numba failed to compile or load the scanner
-            log.warning("candump scanner failed to load (%s: %s): numpy parser",
-                        type(exc).__name__, exc)
+            log.warning(
+                "candump scanner failed to load (%s: %s): numpy parser", type(exc).__name__, exc
+            )
             _KERNEL_MODULE = False
         else:
             _KERNEL_MODULE = candump_kernel
@@ -149,8 +150,9 @@ def _candump_kernel(engine: str | None, size_hint: int | None = None):
 class CandumpParser:
     """Incremental candump ``-L`` parser: feed byte chunks that end at line boundaries."""
 
-    def __init__(self, stream: bool = False, engine: str | None = None,
-                 size_hint: int | None = None) -> None:
+    def __init__(
+        self, stream: bool = False, engine: str | None = None, size_hint: int | None = None
+    ) -> None:
         #: stream: frames are not accumulated; :meth:`take` hands out each fed chunk's frames
         self.stream = stream
         #: the compiled scanner module, or None: numpy passes (see :func:`candump_engine`;
@@ -178,11 +180,13 @@ class CandumpParser:
         """Make room for ``n_frames`` frames in all (e.g. estimated from the file size)."""
         if n_frames <= self._cap:
             return
-        new = {"timestamp": np.empty(n_frames, np.float64),
-               "arbitration_id": np.empty(n_frames, np.uint32),
-               "dlc": np.empty(n_frames, np.uint8),
-               "data": np.empty((n_frames, MAX_DLC), np.uint8),
-               "flags": np.empty(n_frames, np.uint8)}
+        new = {
+            "timestamp": np.empty(n_frames, np.float64),
+            "arbitration_id": np.empty(n_frames, np.uint32),
+            "dlc": np.empty(n_frames, np.uint8),
+            "data": np.empty((n_frames, MAX_DLC), np.uint8),
+            "flags": np.empty(n_frames, np.uint8),
+        }
         for k, v in self._cols.items():
             new[k][: self._n] = v[: self._n]
         self._cols, self._cap = new, n_frames
@@ -255,8 +259,8 @@ class CandumpParser:
             self._slow_scratch = (np.empty(scap, np.int64), np.empty(scap, np.int64))
         slow_start, slow_at = self._slow_scratch
         nf, ns, nl, first, n_back, n_equal = kern.scan_lines(
-            a, 0, n, kern.hex_table(), kern.pow10(), ts, ids, dlc, words, flags, slow_start,
-            slow_at)
+            a, 0, n, kern.hex_table(), kern.pow10(), ts, ids, dlc, words, flags, slow_start, slow_at
+        )
         first_line = self.lines_seen + 1
         self.lines_seen += nl
         ts, ids, dlc, words, flags = ts[:nf], ids[:nf], dlc[:nf], words[:nf], flags[:nf]
@@ -280,15 +284,18 @@ class CandumpParser:
                 try:
                     slow_rows.append((at, parse_line(line)))
                 except (ValueError, UnicodeDecodeError) as exc:
-                    self._reject(line_no(s) if len(self.problems) < MAX_QUOTED_LINES else 0,
-                                 line, str(exc).split("\n")[0])
+                    self._reject(
+                        line_no(s) if len(self.problems) < MAX_QUOTED_LINES else 0,
+                        line,
+                        str(exc).split("\n")[0],
+                    )
         if self.channel is None:
             if slow_rows and (slow_rows[0][0] == 0 or first < 0):
                 self._note_channel(slow_rows[0][1][5])
             elif first >= 0:
                 raw = chunk if isinstance(chunk, bytes) else bytes(chunk)
                 close = raw.index(b") ", first)
-                self._note_channel(raw[close + 2: raw.index(b" ", close + 2)])
+                self._note_channel(raw[close + 2 : raw.index(b" ", close + 2)])
         data = words.view(np.uint8).reshape(-1, MAX_DLC)
         if slow_rows:
             m = len(slow_rows)
@@ -343,7 +350,7 @@ class CandumpParser:
                 lay = None
                 for k in pending[:16].tolist():
                     s = int(starts[k])
-                    cand = Layout.of(bytes(a[s: s + int(lengths[k])]))
+                    cand = Layout.of(bytes(a[s : s + int(lengths[k])]))
                     if cand is not None and cand not in self.layouts:
                         lay = cand
                         break
@@ -364,8 +371,14 @@ class CandumpParser:
                 self._append(t, i, d, dd, f)
                 return
             if out is None:
-                out = (np.zeros(n), np.zeros(n, np.uint32), np.zeros(n, np.uint8),
-                       np.zeros((n, MAX_DLC), np.uint8), np.zeros(n, np.uint8), np.zeros(n, bool))
+                out = (
+                    np.zeros(n),
+                    np.zeros(n, np.uint32),
+                    np.zeros(n, np.uint8),
+                    np.zeros((n, MAX_DLC), np.uint8),
+                    np.zeros(n, np.uint8),
+                    np.zeros(n, bool),
+                )
             sel = pending[ok]
             for dst, src in zip(out, (t, i, d, dd, f)):
                 dst[sel] = src[ok]
@@ -374,12 +387,18 @@ class CandumpParser:
                 first_chan = (int(sel[0]), lay.chan)
             pending = pending[~ok]
         if out is None:
-            out = (np.zeros(n), np.zeros(n, np.uint32), np.zeros(n, np.uint8),
-                   np.zeros((n, MAX_DLC), np.uint8), np.zeros(n, np.uint8), np.zeros(n, bool))
+            out = (
+                np.zeros(n),
+                np.zeros(n, np.uint32),
+                np.zeros(n, np.uint8),
+                np.zeros((n, MAX_DLC), np.uint8),
+                np.zeros(n, np.uint8),
+                np.zeros(n, bool),
+            )
         ts, ids, dlc, data, flags, done = out
         for k in pending.tolist():
             s = int(starts[k])
-            line = bytes(a[s: s + int(lengths[k])])
+            line = bytes(a[s : s + int(lengths[k])])
             if not line.strip():
                 continue
             line_no = first_line + (k if line_index is None else int(line_index[k]))
@@ -417,11 +436,20 @@ class CandumpParser:
         else:
             c = self._cols
             if self._n < self._cap:  # give back the unused tail (a copy only if > 10 % spare)
-                keep = (lambda a: a[: self._n].copy()) if self._cap > 1.1 * self._n else \
-                    (lambda a: a[: self._n])
+                keep = (
+                    (lambda a: a[: self._n].copy())
+                    if self._cap > 1.1 * self._n
+                    else (lambda a: a[: self._n])
+                )
                 c = {k: keep(v) for k, v in c.items()}
-            frames = Frames(c["timestamp"], c["arbitration_id"], c["dlc"], c["data"], c["flags"],
-                            self.channel or "can0")
+            frames = Frames(
+                c["timestamp"],
+                c["arbitration_id"],
+                c["dlc"],
+                c["data"],
+                c["flags"],
+                self.channel or "can0",
+            )
         return ParsedLog(frames, self.unparsed, list(self.problems))
 
 
@@ -432,8 +460,9 @@ def parse_candump_bytes(text: bytes, engine: str | None = None) -> ParsedLog:
     return parser.result()
 
 
-def read_candump(path: str | Path, chunk_bytes: int | None = None,
-                 engine: str | None = None) -> ParsedLog:
+def read_candump(
+    path: str | Path, chunk_bytes: int | None = None, engine: str | None = None
+) -> ParsedLog:
     """Parse a candump ``-L`` file chunk by chunk (memory stays ~ a few times ``chunk_bytes``
     plus the frame arrays; ``engine``: see :func:`candump_engine`)."""
     parser = CandumpParser(engine=engine, size_hint=os.path.getsize(path))
@@ -459,5 +488,3 @@ def read_candump(path: str | Path, chunk_bytes: int | None = None,
             parser.feed(block[:cut])
     parser.feed(tail)
     return parser.result()
-
-

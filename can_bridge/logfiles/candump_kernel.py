@@ -32,7 +32,7 @@ for _i, _c in enumerate(b"0123456789ABCDEF"):
     _HEX_TABLE[_c] = _i
 for _i, _c in enumerate(b"abcdef"):
     _HEX_TABLE[_c] = 10 + _i
-_POW10 = np.array([10.0 ** k for k in range(19)])  # exact in float64 up to 10**22
+_POW10 = np.array([10.0**k for k in range(19)])  # exact in float64 up to 10**22
 
 
 @numba.njit(cache=True, nogil=True, boundscheck=False)
@@ -194,8 +194,9 @@ def warm_up() -> None:
     """Load (or, the first time on a machine, compile) :func:`scan_lines` now."""
     text = np.frombuffer(b"(1.0) c 123#00\n", np.uint8)
     out = [np.empty(2, t) for t in (np.float64, np.uint32, np.uint8, np.uint64, np.uint8)]
-    scan_lines(text, 0, text.size, _HEX_TABLE, _POW10, *out, np.empty(9, np.int64),
-               np.empty(9, np.int64))
+    scan_lines(
+        text, 0, text.size, _HEX_TABLE, _POW10, *out, np.empty(9, np.int64), np.empty(9, np.int64)
+    )
 
 
 def hex_table() -> np.ndarray:

@@ -52,9 +52,9 @@ class Layout:
             hsh = line.index(b"#", sp2)
         except ValueError:
             return None
-        if line[:1] != b"(" or line[close + 1: close + 2] != b" " or hsh - sp2 - 1 not in (3, 8):
+        if line[:1] != b"(" or line[close + 1 : close + 2] != b" " or hsh - sp2 - 1 not in (3, 8):
             return None
-        chan = line[close + 2: sp2]
+        chan = line[close + 2 : sp2]
         if not chan or min(chan) < 33 or max(chan) > 126:
             # a tab or control character splits the line elsewhere in python-can's str.split:
             # such lines are the per-line parser's
@@ -104,7 +104,7 @@ def _decimal_ascii(*blocks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     padded = np.full((n, 8 * words), ord("0"), np.uint8)  # leading '0's keep the value
     col = 8 * words - k
     for b in blocks:
-        padded[:, col: col + b.shape[1]] = b
+        padded[:, col : col + b.shape[1]] = b
         col += b.shape[1]
     value = np.zeros(n, np.uint64)
     good = np.ones(n, bool)
@@ -136,10 +136,20 @@ def _decimal_ascii(*blocks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 #: uint64 with 0x80 in the bytes of the first k characters / 0xFF in the first k bytes
-_CHAR_HI = np.array([[int.from_bytes(bytes([0x80] * min(max(k - 8 * j, 0), 8)).ljust(8, b"\0"),
-                                     "little") for j in range(2)] for k in range(17)], np.uint64)
-_BYTE_MASK = np.array([int.from_bytes(bytes([0xFF] * k).ljust(8, b"\0"), "little")
-                       for k in range(MAX_DLC + 1)], np.uint64)
+_CHAR_HI = np.array(
+    [
+        [
+            int.from_bytes(bytes([0x80] * min(max(k - 8 * j, 0), 8)).ljust(8, b"\0"), "little")
+            for j in range(2)
+        ]
+        for k in range(17)
+    ],
+    np.uint64,
+)
+_BYTE_MASK = np.array(
+    [int.from_bytes(bytes([0xFF] * k).ljust(8, b"\0"), "little") for k in range(MAX_DLC + 1)],
+    np.uint64,
+)
 
 
 def _hex_payload(chars: np.ndarray, ndig: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -148,8 +158,9 @@ def _hex_payload(chars: np.ndarray, ndig: np.ndarray) -> tuple[np.ndarray, np.nd
     character, then checked and paired into bytes eight at a time as uint64 words (SWAR)."""
     k = np.clip(ndig, 0, 2 * MAX_DLC)
     # bytes.translate: a C loop over the bytes (np.take would widen the indices to int64 first)
-    nib = np.frombuffer(np.ascontiguousarray(chars).tobytes().translate(_HEX_BYTES),
-                        "<u8").copy()  # 255: not hex; a copy: written in place below
+    nib = np.frombuffer(
+        np.ascontiguousarray(chars).tobytes().translate(_HEX_BYTES), "<u8"
+    ).copy()  # 255: not hex; a copy: written in place below
     inside = _CHAR_HI.take(k, axis=0).reshape(-1)  # 0x80 in the characters of the payload
     bad = (nib & ((inside >> np.uint64(7)) * np.uint64(0xF0))).reshape(-1, 2)
     good = (bad[:, 0] | bad[:, 1]) == 0
@@ -183,7 +194,7 @@ def parse_layout(rows: np.ndarray, lengths: np.ndarray, lay: Layout):
     template = b") " + lay.chan + b" "
     width = -(-len(template) // 8) * 8  # compared as uint64 words, zero-padded
     fixed = np.zeros((n, width), np.uint8)
-    fixed[:, : len(template)] = rows[:, lay.close: sp2 + 1]
+    fixed[:, : len(template)] = rows[:, lay.close : sp2 + 1]
     want = np.frombuffer(template.ljust(width, b"\0"), "<u8")
     words = fixed.view("<u8")
     ok = words[:, 0] == want[0]
@@ -197,18 +208,23 @@ def parse_layout(rows: np.ndarray, lengths: np.ndarray, lay: Layout):
     n_frac = lay.close - lay.dot - 1
     if lay.dot - 1 + n_frac > 18:
         ok[:] = False  # beyond int64: leave such lines to the per-line parser
-        return ok, *(np.zeros(n, t) for t in (np.float64, np.uint32, np.uint8)), \
-            np.zeros((n, MAX_DLC), np.uint8), np.zeros(n, np.uint8)
+        return (
+            ok,
+            *(np.zeros(n, t) for t in (np.float64, np.uint32, np.uint8)),
+            np.zeros((n, MAX_DLC), np.uint8),
+            np.zeros(n, np.uint8),
+        )
     # the digits without the dot are the timestamp in units of 10**-n_frac s
-    ticks, digits_ok = _decimal_ascii(rows[:, 1: lay.dot], rows[:, lay.dot + 1: lay.close])
+    ticks, digits_ok = _decimal_ascii(rows[:, 1 : lay.dot], rows[:, lay.dot + 1 : lay.close])
     ok &= digits_ok
     # below 2**53 ticks both operands are exact and the one division rounds correctly; beyond,
     # the int -> float conversion would round first (double rounding): per-line parser (float())
     ok &= ticks <= _TICKS_EXACT
-    timestamp = ticks / 10.0 ** n_frac
+    timestamp = ticks / 10.0**n_frac
     # identifier
-    idh = np.frombuffer(np.ascontiguousarray(rows[:, sp2 + 1: lay.hash]).tobytes()
-                        .translate(_HEX_BYTES), np.uint8).reshape(n, -1)
+    idh = np.frombuffer(
+        np.ascontiguousarray(rows[:, sp2 + 1 : lay.hash]).tobytes().translate(_HEX_BYTES), np.uint8
+    ).reshape(n, -1)
     ident = np.zeros(n, np.uint32)
     seen = np.zeros(n, np.uint8)  # OR of the nibbles: > 15 iff one is not hex (255)
     for j in range(lay.id_len):
@@ -235,7 +251,7 @@ def parse_layout(rows: np.ndarray, lengths: np.ndarray, lay: Layout):
         flags[suffix & (direction == ord("T"))] |= FLAG_TX
     ndig = lengths - start - 2 * suffix
     ok &= (ndig >= 0) & (ndig <= 2 * MAX_DLC) & (ndig % 2 == 0)
-    data, hex_ok = _hex_payload(rows[:, start: start + 2 * MAX_DLC], ndig)
+    data, hex_ok = _hex_payload(rows[:, start : start + 2 * MAX_DLC], ndig)
     ok &= hex_ok
     dlc = (np.clip(ndig, 0, 2 * MAX_DLC) // 2).astype(np.uint8)
     if lay.id_len == 8 and err.any():  # python-can keeps no payload or direction of an error frame
@@ -243,4 +259,3 @@ def parse_layout(rows: np.ndarray, lengths: np.ndarray, lay: Layout):
         data[err] = 0
         flags[err] = FLAG_ERROR
     return ok, timestamp, ident, dlc, data, flags
-

@@ -30,9 +30,17 @@ def write_candump(frames: Frames, path: str | Path) -> None:
             fh.write(_candump_bytes(frames.take(slice(lo, lo + (1 << 20)))))
 
 
-def candump_line(timestamp: float, channel: str, arbitration_id: int, data: bytes = b"", *,
-                 dlc: int | None = None, is_extended_id: bool = False,
-                 is_remote_frame: bool = False, is_error_frame: bool = False) -> str:
+def candump_line(
+    timestamp: float,
+    channel: str,
+    arbitration_id: int,
+    data: bytes = b"",
+    *,
+    dlc: int | None = None,
+    is_extended_id: bool = False,
+    is_remote_frame: bool = False,
+    is_error_frame: bool = False,
+) -> str:
     """One ``candump -L`` line (with its newline), the form of :func:`write_candump`."""
     sign = "-" if timestamp < 0 else ""
     # '%0*.6f' pads the whole seconds with zeros; the rounding is '%f''s (of the exact value)
@@ -62,10 +70,18 @@ class CandumpWriter:
         channel = self.channel if msg.channel is None else msg.channel
         if isinstance(channel, int) or str(channel).isdigit():
             channel = f"can{channel}"
-        self.file.write(candump_line(
-            msg.timestamp or 0.0, str(channel), msg.arbitration_id, bytes(msg.data or b""),
-            dlc=msg.dlc, is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame,
-            is_error_frame=msg.is_error_frame))
+        self.file.write(
+            candump_line(
+                msg.timestamp or 0.0,
+                str(channel),
+                msg.arbitration_id,
+                bytes(msg.data or b""),
+                dlc=msg.dlc,
+                is_extended_id=msg.is_extended_id,
+                is_remote_frame=msg.is_remote_frame,
+                is_error_frame=msg.is_error_frame,
+            )
+        )
 
     def stop(self) -> None:
         if not self.file.closed:
@@ -98,8 +114,9 @@ def _candump_bytes(frames: Frames) -> bytes:
     int_digits = 19  # 10**18 is the largest power of ten in int64
     pow10 = 10 ** np.arange(int_digits - 1, -1, -1, dtype=np.int64)
     idig = (whole[:, None] // pow10[None, :]) % 10
-    n_int = np.maximum(1 + (whole[:, None] >= pow10[None, :-1]).sum(axis=1),
-                       CANDUMP_SECONDS_DIGITS)  # zero-padded as candump pads
+    n_int = np.maximum(
+        1 + (whole[:, None] >= pow10[None, :-1]).sum(axis=1), CANDUMP_SECONDS_DIGITS
+    )  # zero-padded as candump pads
     fdig = (frac[:, None] // (10 ** np.arange(5, -1, -1, dtype=np.int64))[None, :]) % 10
     err = (frames.flags & FLAG_ERROR) != 0
     wide = ((frames.flags & FLAG_EXTENDED) != 0) | err
@@ -120,13 +137,16 @@ def _candump_bytes(frames: Frames) -> bytes:
         elif values.ndim == 1:
             values = np.broadcast_to(values[None, :], (n, len(values)))
         cols.append(values)
-        keep.append(np.broadcast_to(np.asarray(mask).reshape(n if np.ndim(mask) else 1, -1),
-                                    values.shape))
+        keep.append(
+            np.broadcast_to(np.asarray(mask).reshape(n if np.ndim(mask) else 1, -1), values.shape)
+        )
 
     put(ord("("))
     put(ord("-"), neg)
-    put((idig + 48).astype(np.uint8),
-        np.arange(int_digits)[None, :] >= (int_digits - n_int)[:, None])
+    put(
+        (idig + 48).astype(np.uint8),
+        np.arange(int_digits)[None, :] >= (int_digits - n_int)[:, None],
+    )
     put(ord("."))
     put((fdig + 48).astype(np.uint8))
     put(np.frombuffer(b") ", np.uint8))
@@ -142,4 +162,3 @@ def _candump_bytes(frames: Frames) -> bytes:
     matrix = np.concatenate(cols, axis=1)
     mask = np.concatenate([np.broadcast_to(k, c.shape) for k, c in zip(keep, cols)], axis=1)
     return matrix[mask].tobytes()
-

@@ -56,8 +56,9 @@ class DecodedCanLog:
     spans: dict[str, tuple[int, float, tuple[str, ...]]] = field(default_factory=dict)
 
 
-def read_can_log(path: str | Path, *, dbc=None, keep_raw: bool = True,
-                 signals: Iterable[str] | None = None) -> DecodedCanLog:
+def read_can_log(
+    path: str | Path, *, dbc=None, keep_raw: bool = True, signals: Iterable[str] | None = None
+) -> DecodedCanLog:
     """Read and decode a rig CAN log (``.log``, ``.asc``, ``.blf``, ``.trc``, ``.mf4``).
 
     ``dbc``: a cantools Database or DBC path (default: the project's ``pals_rig.dbc``).
@@ -95,14 +96,21 @@ def read_can_log(path: str | Path, *, dbc=None, keep_raw: bool = True,
     problems += result.problems
     problems += _order_problems(path, frames)
     dbm = {m.name: m for m in db.messages}
-    spans = {name: (int(sigs["time_s"].size), float(np.max(sigs["time_s"])),
-                    tuple(sg.name for sg in dbm[name].signals) if name in dbm else tuple(sigs))
-             for name, sigs in result.messages.items() if sigs["time_s"].size}
+    spans = {
+        name: (
+            int(sigs["time_s"].size),
+            float(np.max(sigs["time_s"])),
+            tuple(sg.name for sg in dbm[name].signals) if name in dbm else tuple(sigs),
+        )
+        for name, sigs in result.messages.items()
+        if sigs["time_s"].size
+    }
     messages = result.messages
     if wanted is not None:  # as the streamed read: a message without a wanted signal is counted
         messages = {name: sigs for name, sigs in messages.items() if len(sigs) > 1}
-    return DecodedCanLog(messages, counts, problems, float(frames.timestamp[0]),
-                         frames if keep_raw else None, spans)
+    return DecodedCanLog(
+        messages, counts, problems, float(frames.timestamp[0]), frames if keep_raw else None, spans
+    )
 
 
 def _require_frames(path: Path, total: int, unparsed: int, parse_problems: list[str]) -> None:
@@ -115,8 +123,10 @@ def _require_frames(path: Path, total: int, unparsed: int, parse_problems: list[
 
 def _require_rig_frames(path: Path, total: int, decoded: int) -> None:
     if decoded == 0:
-        raise LogFormatError(f"{path}: no rig frames: none of its {total} frames has an "
-                             f"identifier and length of the rig CAN schema")
+        raise LogFormatError(
+            f"{path}: no rig frames: none of its {total} frames has an "
+            f"identifier and length of the rig CAN schema"
+        )
 
 
 def _parse_problems(unparsed: int, parse_problems: list[str]) -> list[str]:
@@ -136,8 +146,10 @@ def _order_problems(path: Path, frames: Frames) -> list[str]:
     back = np.flatnonzero(np.diff(t) < 0)
     if back.size:
         k = int(back[0]) + 1
-        out.append(f"{path}: {back.size} frames have a timestamp earlier than the frame before "
-                   f"them (first: frame {k + 1} at {t[k]:.6f} s after {t[k - 1]:.6f} s)")
+        out.append(
+            f"{path}: {back.size} frames have a timestamp earlier than the frame before "
+            f"them (first: frame {k + 1} at {t[k]:.6f} s after {t[k - 1]:.6f} s)"
+        )
     if len(t) > 1:
         # Exact repeats share a timestamp. In a time-ordered log those are runs of equal
         # timestamps, usually none: only their frames are sorted and compared (a full lexsort
@@ -150,18 +162,24 @@ def _order_problems(path: Path, frames: Frames) -> list[str]:
             cand = _and_next(eq)
         n_dup = 0
         if cand.size > 1:
-            ct, cid, cdlc, cw = (t[cand], frames.arbitration_id[cand], frames.dlc[cand],
-                                 words[cand])
+            ct, cid, cdlc, cw = (
+                t[cand],
+                frames.arbitration_id[cand],
+                frames.dlc[cand],
+                words[cand],
+            )
             order = np.lexsort((cw, cdlc, cid, ct))
             ct, cid, cdlc, cw = ct[order], cid[order], cdlc[order], cw[order]
-            same = ((np.diff(ct) == 0) & (np.diff(cid) == 0) & (np.diff(cdlc) == 0)
-                    & (np.diff(cw) == 0))
+            same = (
+                (np.diff(ct) == 0) & (np.diff(cid) == 0) & (np.diff(cdlc) == 0) & (np.diff(cw) == 0)
+            )
             n_dup = int(np.count_nonzero(same))
         if n_dup:
-            out.append(f"{path}: {n_dup} frames repeat an earlier frame exactly (same time, "
-                       f"identifier and data)")
+            out.append(
+                f"{path}: {n_dup} frames repeat an earlier frame exactly (same time, "
+                f"identifier and data)"
+            )
     return out
-
 
 
 def _and_next(eq: np.ndarray) -> np.ndarray:
@@ -182,8 +200,7 @@ def _count_repeats(t, ids, dlc, words) -> int:
         return 0
     order = np.lexsort((words, dlc, ids, t))
     t, ids, dlc, words = t[order], ids[order], dlc[order], words[order]
-    same = ((np.diff(t) == 0) & (np.diff(ids) == 0) & (np.diff(dlc) == 0)
-            & (np.diff(words) == 0))
+    same = (np.diff(t) == 0) & (np.diff(ids) == 0) & (np.diff(dlc) == 0) & (np.diff(words) == 0)
     return int(np.count_nonzero(same))
 
 
@@ -236,8 +253,10 @@ class _StreamOrder:
     def problems(self, path: Path) -> list[str]:
         if not self.n_dup:
             return []
-        return [f"{path}: {self.n_dup} frames repeat an earlier frame exactly (same time, "
-                f"identifier and data)"]
+        return [
+            f"{path}: {self.n_dup} frames repeat an earlier frame exactly (same time, "
+            f"identifier and data)"
+        ]
 
 
 class _Columns:
@@ -272,7 +291,7 @@ class _Columns:
                         grown[:lo] = cols[sig][:lo]
                     cols[sig] = grown
             for sig, v in sigs.items():
-                cols[sig][lo: lo + m] = v
+                cols[sig][lo : lo + m] = v
             self.n[name] = lo + m
 
     def result(self, names: list[str]) -> dict[str, dict[str, np.ndarray]]:
@@ -282,8 +301,9 @@ class _Columns:
             cols = self.cols[name]
             n = self.n[name]
             # give back the unused tail; a copy (one column at a time) only if > 10 % spare
-            out[name] = {sig: (v[:n].copy() if len(v) > 1.1 * n else v[:n])
-                         for sig, v in cols.items()}
+            out[name] = {
+                sig: (v[:n].copy() if len(v) > 1.1 * n else v[:n]) for sig, v in cols.items()
+            }
             cols.clear()
         return out
 
@@ -307,7 +327,7 @@ def _line_blocks(path: Path, chunk_bytes: int, per_line: list[float]) -> Iterato
                 view = memoryview(buf)
             k = len(tail)
             buf[:k] = tail
-            got = fh.readinto(view[k: k + chunk_bytes])
+            got = fh.readinto(view[k : k + chunk_bytes])
             if not got:
                 break
             end = k + got
@@ -323,8 +343,9 @@ def _line_blocks(path: Path, chunk_bytes: int, per_line: list[float]) -> Iterato
         yield memoryview(tail)
 
 
-def read_candump_streamed(path: Path, db, signals: set[str] | None,
-                           chunk_bytes: int | None = None) -> DecodedCanLog | None:
+def read_candump_streamed(
+    path: Path, db, signals: set[str] | None, chunk_bytes: int | None = None
+) -> DecodedCanLog | None:
     """:func:`read_can_log` of a candump file without holding its frames: each chunk of text is
     parsed, checked for order and repeats, and decoded into the growing per-message arrays.
 
@@ -392,7 +413,8 @@ def read_candump_streamed(path: Path, db, signals: set[str] | None,
     problems += order.problems(path)
     names = [m.name for m in message_order(db)]
     dbm = {m.name: m for m in db.messages}
-    spans = {name: (columns.n[name], columns.t_max[name],
-                    tuple(sg.name for sg in dbm[name].signals))
-             for name in sorted(columns.n, key=names.index)}
+    spans = {
+        name: (columns.n[name], columns.t_max[name], tuple(sg.name for sg in dbm[name].signals))
+        for name in sorted(columns.n, key=names.index)
+    }
     return DecodedCanLog(columns.result(names), counts, problems, float(first_ts), None, spans)

@@ -34,11 +34,16 @@ def detect_format(path: str) -> str:
         return "can"
     raise LogFormatError(
         f"{path}: unknown log format {suffix or '(no suffix)'!r} "
-        f"(expected .mcap or a CAN log: {', '.join(CAN_SUFFIXES)})")
+        f"(expected .mcap or a CAN log: {', '.join(CAN_SUFFIXES)})"
+    )
 
 
-def load_log(path: str | os.PathLike, *, overrides: Mapping[str, float] | None = None,
-             signals: Iterable[str] | None = None) -> "LoadedLog":
+def load_log(
+    path: str | os.PathLike,
+    *,
+    overrides: Mapping[str, float] | None = None,
+    signals: Iterable[str] | None = None,
+) -> "LoadedLog":
     """Read one MCAP or CAN log into per-topic DataFrames (``analysis.log_tables.LoadedLog``).
 
     ``overrides``: parameter name -> value (SI), e.g. ``{"stator_resistance_ohm": 0.8}``.
@@ -72,8 +77,12 @@ def load_log(path: str | os.PathLike, *, overrides: Mapping[str, float] | None =
     return finish_loaded(loaded, overrides)
 
 
-def load_or_failure(path: str | os.PathLike, *, overrides: Mapping[str, float] | None = None,
-                    signals: Iterable[str] | None = None) -> "LoadedLog | LoadFailure":
+def load_or_failure(
+    path: str | os.PathLike,
+    *,
+    overrides: Mapping[str, float] | None = None,
+    signals: Iterable[str] | None = None,
+) -> "LoadedLog | LoadFailure":
     """:func:`load_log`, or the one line saying why the log cannot be used.
 
     Besides the domain errors, any other failure while reading one log (an OS error, a bug

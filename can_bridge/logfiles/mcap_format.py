@@ -39,9 +39,10 @@ RAW_CAN_JSON_SCHEMA = {
         "data": {"type": "string", "description": "payload, hex, 2 characters per byte"},
         "is_extended": {"type": "boolean", "description": "29-bit identifier"},
         "is_error": {"type": "boolean", "description": "error frame"},
-        "is_remote": {"type": "boolean",
-                      "description": "remote transmission request: no data, "
-                                     "dlc = length requested"},
+        "is_remote": {
+            "type": "boolean",
+            "description": "remote transmission request: no data, dlc = length requested",
+        },
         "channel": {"type": "string", "description": "bus/interface name"},
     },
 }
@@ -58,8 +59,10 @@ def topic_json_schema(topic: Topic, signals: Sequence[str] | None = None) -> dic
     props: dict[str, Any] = {TIME: {"type": "number", "description": "sample time [s]"}}
     for name in chosen:
         sig = by_name[name]
-        props[name] = {"type": "number",
-                       "description": f"{sig.description} [{sig.unit}]; absent when not finite"}
+        props[name] = {
+            "type": "number",
+            "description": f"{sig.description} [{sig.unit}]; absent when not finite",
+        }
     return {
         "type": "object",
         "title": "pals" + topic.name.replace("/", "."),
@@ -87,5 +90,11 @@ def select_signals(topic: Topic, signals: Sequence[str] | None) -> tuple[str, ..
 MSG_HEAD = struct.Struct("<HIQQ")  # channel_id, sequence, log_time, publish_time
 MSG_RECORD_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, then MSG_HEAD
 HEAD_LEN = MSG_RECORD_HEAD.size  # opcode + record length + message header = 31 bytes
-MSG_RECORD_DTYPE = [("op", "u1"), ("length", "<u8"), ("channel_id", "<u2"), ("sequence", "<u4"),
-                     ("log_time", "<u8"), ("publish_time", "<u8")]  # packed: MSG_RECORD_HEAD
+MSG_RECORD_DTYPE = [
+    ("op", "u1"),
+    ("length", "<u8"),
+    ("channel_id", "<u2"),
+    ("sequence", "<u4"),
+    ("log_time", "<u8"),
+    ("publish_time", "<u8"),
+]  # packed: MSG_RECORD_HEAD

@@ -88,7 +88,7 @@ class _Buf:
     def take(self, n: int) -> memoryview:
         if n < 0 or self.i + n > len(self.b):
             raise _Short()
-        v = memoryview(self.b)[self.i:self.i + n]
+        v = memoryview(self.b)[self.i : self.i + n]
         self.i += n
         return v
 
@@ -122,11 +122,31 @@ class _Channel:
     JSON channel; of a protobuf one (``plan``), uint8 matrices of fixed-layout messages or lists
     of payloads."""
 
-    __slots__ = ("topic", "encoding", "schema_id", "pieces", "count", "times", "keep", "skipped",
-                 "skipped_first_ns", "plan", "out", "n_out", "capacity", "need_times")
+    __slots__ = (
+        "topic",
+        "encoding",
+        "schema_id",
+        "pieces",
+        "count",
+        "times",
+        "keep",
+        "skipped",
+        "skipped_first_ns",
+        "plan",
+        "out",
+        "n_out",
+        "capacity",
+        "need_times",
+    )
 
-    def __init__(self, topic: str, encoding: str, schema_id: int, keep: bool = True,
-                 plan: "pb.Plan | None" = None):
+    def __init__(
+        self,
+        topic: str,
+        encoding: str,
+        schema_id: int,
+        keep: bool = True,
+        plan: "pb.Plan | None" = None,
+    ):
         self.topic, self.encoding, self.schema_id = topic, encoding, schema_id
         self.plan = plan
         self.pieces: list[Any] = []  #: NDJSON fragments, joined with b"\n" at the end (JSON)
@@ -141,14 +161,15 @@ class _Channel:
         self.n_out = 0
         self.capacity = 0  #: messages the statistics give (0: unknown)
         #: log times are kept only where a message may lack ``time_s`` (or for raw frames)
-        self.need_times = (plan is None or TIME not in {f[0] for f in plan.fields}
-                           or topic == RAW_CAN_TOPIC)
+        self.need_times = (
+            plan is None or TIME not in {f[0] for f in plan.fields} or topic == RAW_CAN_TOPIC
+        )
 
     def spill(self) -> None:
         """The preallocated columns so far become a piece (before a piece of another kind)."""
         if self.out is not None:
             if self.n_out:
-                self.pieces.append({k: v[:self.n_out] for k, v in self.out.items()})
+                self.pieces.append({k: v[: self.n_out] for k, v in self.out.items()})
             self.out, self.n_out, self.capacity = None, 0, 0
 
     def add_strided(self, cols: dict[str, Any], k: int) -> None:
@@ -160,7 +181,7 @@ class _Channel:
         if self.out is not None and self.n_out + k <= self.capacity:
             lo = self.n_out
             for name, v in cols.items():
-                self.out[name][lo:lo + k] = v
+                self.out[name][lo : lo + k] = v
             self.n_out += k
         else:
             self.spill()
@@ -176,8 +197,9 @@ class _Channel:
             return
         # JSON allows newlines only as whitespace (raw newlines in strings are invalid), so
         # replacing them by spaces keeps each payload on its one NDJSON line.
-        self.pieces.append(b"\n".join(p.replace(b"\n", b" ") if b"\n" in p else p
-                                      for p in payloads))
+        self.pieces.append(
+            b"\n".join(p.replace(b"\n", b" ") if b"\n" in p else p for p in payloads)
+        )
         self.count += len(payloads)
         self.times.append(log_times)
 
@@ -229,7 +251,7 @@ def _decompress(compression: str, data: memoryview, size: int, contexts: dict):
         got = 0
         with ctx.stream_reader(data, read_across_frames=True) as reader:
             while got <= size:  # one byte more than declared: a longer chunk is a mismatch
-                n = reader.readinto(out[got:size + 1])
+                n = reader.readinto(out[got : size + 1])
                 if not n:
                     break
                 got += n
@@ -261,8 +283,9 @@ def read_mcap(path: str | os.PathLike, *, include_raw_can: bool = True) -> McapL
         raise LogFormatError(f"{path}: no such file") from None
     if not stat.S_ISREG(mode):
         # a directory fails open() with a traceback, a FIFO blocks it forever (bench/fuzz)
-        kind = ("a directory" if stat.S_ISDIR(mode)
-                else "not a regular file (FIFO, socket or device)")
+        kind = (
+            "a directory" if stat.S_ISDIR(mode) else "not a regular file (FIFO, socket or device)"
+        )
         raise LogFormatError(f"{path}: {kind}, not an MCAP file")
     with open(path, "rb") as f:
         size = os.fstat(f.fileno()).st_size
@@ -279,7 +302,7 @@ def read_mcap(path: str | os.PathLike, *, include_raw_can: bool = True) -> McapL
 
 
 def _read_buffer(path: str, buf: Any, include_raw_can: bool) -> McapLog:
-    if len(buf) < len(MAGIC) or buf[:len(MAGIC)] != MAGIC:
+    if len(buf) < len(MAGIC) or buf[: len(MAGIC)] != MAGIC:
         raise LogFormatError(f"{path}: not an MCAP file (bad magic)")
 
     schemas: dict[int, tuple[str, str, bytes]] = {}  # id -> name, encoding, data
@@ -312,8 +335,9 @@ def _read_buffer(path: str, buf: Any, include_raw_can: bool) -> McapLog:
             schema = schemas.get(sid)
             if enc == "protobuf" and schema is not None and schema[1] == "protobuf":
                 plan = pb.Plan.from_schema(schema[0], schema[2])
-            ch = channels[cid] = _Channel(topic, enc, sid,
-                                          keep=include_raw_can or topic != RAW_CAN_TOPIC, plan=plan)
+            ch = channels[cid] = _Channel(
+                topic, enc, sid, keep=include_raw_can or topic != RAW_CAN_TOPIC, plan=plan
+            )
             if plan is not None and plan.fixed_size and ch.keep and not ch.need_times:
                 # at most the messages the file could hold: a corrupt count allocates nothing big
                 ch.capacity = min(counts.get(cid, 0), size // (HEAD_LEN + plan.fixed_size) * 64)
@@ -329,13 +353,16 @@ def _read_buffer(path: str, buf: Any, include_raw_can: bool) -> McapLog:
         if not ch.keep:
             ch.skip_many([log_time])
             return
-        ch.add([bytes(body[MSG_HEAD.size:])], [log_time])
+        ch.add([bytes(body[MSG_HEAD.size :])], [log_time])
         n_messages += 1
         last_time_ns = log_time if last_time_ns is None else max(last_time_ns, log_time)
 
     def lost_at(where: int, what: str) -> str:
-        tail = ("no complete message before it" if last_time_ns is None
-                else f"last complete message at t={last_time_ns * 1e-9:.6f} s")
+        tail = (
+            "no complete message before it"
+            if last_time_ns is None
+            else f"last complete message at t={last_time_ns * 1e-9:.6f} s"
+        )
         return f"{path}: {what} at byte {where} of {size}: {tail}"
 
     while True:
@@ -348,10 +375,15 @@ def _read_buffer(path: str, buf: Any, include_raw_can: bool) -> McapLog:
         op, length = _REC.unpack_from(view, pos)
         start = pos + _REC.size
         if length > size - start:
-            warnings.append(lost_at(pos, f"truncated inside a record (opcode 0x{op:02x}, "
-                                         f"{length} bytes declared, {size - start} present)"))
+            warnings.append(
+                lost_at(
+                    pos,
+                    f"truncated inside a record (opcode 0x{op:02x}, "
+                    f"{length} bytes declared, {size - start} present)",
+                )
+            )
             break
-        body = view[start:start + length]
+        body = view[start : start + length]
         next_pos = start + length
         try:
             if op == OP_CHUNK:
@@ -373,16 +405,23 @@ def _read_buffer(path: str, buf: Any, include_raw_can: bool) -> McapLog:
                     continue
                 try:
                     n_messages, last_time_ns = _read_chunk(
-                        raw, channels, on_schema, on_channel, n_messages, last_time_ns,
-                        _indexed_offsets(view, next_pos, size))
+                        raw,
+                        channels,
+                        on_schema,
+                        on_channel,
+                        n_messages,
+                        last_time_ns,
+                        _indexed_offsets(view, next_pos, size),
+                    )
                     if isinstance(raw, memoryview):
                         try:
                             raw.release()  # its buffer is the next chunk's
                         except BufferError:  # pragma: no cover - a view kept by mistake
                             contexts.pop("buf", None)  # the next chunk gets a new buffer
                 except _Short:
-                    warnings.append(lost_at(pos, "corrupt chunk skipped (records overrun the "
-                                                 "chunk)"))
+                    warnings.append(
+                        lost_at(pos, "corrupt chunk skipped (records overrun the chunk)")
+                    )
                     pos = next_pos
                     continue
             elif op == OP_MESSAGE:
@@ -407,8 +446,11 @@ def _read_buffer(path: str, buf: Any, include_raw_can: bool) -> McapLog:
                 raise ValueError("invalid opcode 0x00")
             # other opcodes (indexes, statistics, attachments, summary) are not needed
         except (_Short, UnicodeDecodeError, ValueError, struct.error) as exc:
-            what = ("corrupt record" if not isinstance(exc, _Short)
-                    else "record shorter than its fields")
+            what = (
+                "corrupt record"
+                if not isinstance(exc, _Short)
+                else "record shorter than its fields"
+            )
             warnings.append(lost_at(pos, f"{what} (opcode 0x{op:02x}); reading stopped"))
             break
         pos = next_pos
@@ -426,14 +468,18 @@ def _statistics_counts(view: memoryview, size: int) -> dict[int, int]:
     statistics, anything malformed). Only a hint: the chunks are read whatever it says."""
     try:
         foot = size - len(MAGIC) - 29  # footer record: opcode, length 20, 2 x u64, u32
-        if foot < len(MAGIC) or bytes(view[size - len(MAGIC):]) != MAGIC or view[foot] != OP_FOOTER:
+        if (
+            foot < len(MAGIC)
+            or bytes(view[size - len(MAGIC) :]) != MAGIC
+            or view[foot] != OP_FOOTER
+        ):
             return {}
         (summary,) = _U64.unpack_from(view, foot + 9)
         pos = summary
         while summary and len(MAGIC) <= pos < foot:
             op, length = _REC.unpack_from(view, pos)
             if op == _OP_STATISTICS:
-                b = _Buf(view[pos + 9:pos + 9 + length])
+                b = _Buf(view[pos + 9 : pos + 9 + length])
                 b.take(8 + 2 + 4 + 4 + 4 + 4 + 8 + 8)
                 end = b.u32() + b.i
                 counts = {}
@@ -462,7 +508,7 @@ def _indexed_offsets(view: memoryview, pos: int, size: int) -> "np.ndarray | Non
         (pairs,) = _U32.unpack_from(view, body + 2)
         if pairs % 16 or 6 + pairs > length:
             return None
-        parts.append(np.frombuffer(bytes(view[body + 6:body + 6 + pairs]), "<u8")[1::2])
+        parts.append(np.frombuffer(bytes(view[body + 6 : body + 6 + pairs]), "<u8")[1::2])
         pos = body + length
     if not parts:
         return None
@@ -470,9 +516,15 @@ def _indexed_offsets(view: memoryview, pos: int, size: int) -> "np.ndarray | Non
     return np.sort(np.concatenate(parts).astype(np.int64))
 
 
-def _read_chunk(raw: bytes, channels: dict[int, _Channel], on_schema, on_channel,
-                n_messages: int, last_time_ns: int | None,
-                offsets: "np.ndarray | None" = None) -> tuple[int, int | None]:
+def _read_chunk(
+    raw: bytes,
+    channels: dict[int, _Channel],
+    on_schema,
+    on_channel,
+    n_messages: int,
+    last_time_ns: int | None,
+    offsets: "np.ndarray | None" = None,
+) -> tuple[int, int | None]:
     """Dispatch the records of one decompressed chunk.
 
     The chunk is framed completely before any message is kept, so a chunk whose records overrun
@@ -486,7 +538,7 @@ def _read_chunk(raw: bytes, channels: dict[int, _Channel], on_schema, on_channel
         op, length = _REC.unpack_from(raw, start)
         if start + 9 + length > n:
             raise _Short()
-        body = _Buf(bytes(view[start + 9:start + 9 + length]))
+        body = _Buf(bytes(view[start + 9 : start + 9 + length]))
         (on_channel if op == OP_CHANNEL else on_schema)(body)
         start += 9 + length
     fast = _vector_chunk(raw, channels, start, offsets)
@@ -531,7 +583,7 @@ def _loop_chunk(raw: bytes, channels: dict[int, _Channel], on_schema, on_channel
         if cid not in channels:
             continue
         payloads, times = per.setdefault(cid, ([], []))
-        payloads.append(raw[start + 22:end])
+        payloads.append(raw[start + 22 : end])
         times.append(log_time)
     for cid, (payloads, times) in per.items():
         ch = channels[cid]
@@ -545,9 +597,9 @@ def _loop_chunk(raw: bytes, channels: dict[int, _Channel], on_schema, on_channel
     return count, latest
 
 
-
-def _vector_chunk(raw: bytes, channels: dict[int, _Channel], start: int = 0,
-                  offsets: "np.ndarray | None" = None):
+def _vector_chunk(
+    raw: bytes, channels: dict[int, _Channel], start: int = 0, offsets: "np.ndarray | None" = None
+):
     """numpy framing of a chunk whose records from ``start`` on are all messages of known
     channels, with a JSON-object payload or a protobuf one starting with field 1 as a double
     (pals's layouts).
@@ -584,16 +636,23 @@ def _vector_chunk(raw: bytes, channels: dict[int, _Channel], start: int = 0,
     def plausible(cand):
         """Message opcode, a length below 4 GiB, a known channel."""
         high = arr[cand + 5] | arr[cand + 6] | arr[cand + 7] | arr[cand + 8]
-        return ((arr[cand] == OP_MESSAGE) & (high == 0)
-                & known[arr[cand + 9].astype(np.int64) | (arr[cand + 10].astype(np.int64) << 8)])
+        return (
+            (arr[cand] == OP_MESSAGE)
+            & (high == 0)
+            & known[arr[cand + 9].astype(np.int64) | (arr[cand + 10].astype(np.int64) << 8)]
+        )
 
     framed = None
-    if (offsets is not None and offsets.size and offsets[0] == start
-            and offsets[-1] <= n - HEAD_LEN - 2):
+    if (
+        offsets is not None
+        and offsets.size
+        and offsets[0] == start
+        and offsets[-1] <= n - HEAD_LEN - 2
+    ):
         if plausible(offsets).all():
             framed = chained(offsets)
     if framed is None:
-        cand = np.flatnonzero(arr[start: n - HEAD_LEN - 1] == OP_MESSAGE) + start
+        cand = np.flatnonzero(arr[start : n - HEAD_LEN - 1] == OP_MESSAGE) + start
         first, second = arr[cand + HEAD_LEN], arr[cand + HEAD_LEN + 1]
         # '{"' or field 1, a double
         cand = cand[((first == 0x7B) & (second == 0x22)) | (first == 0x09)]
@@ -614,8 +673,10 @@ def _vector_chunk(raw: bytes, channels: dict[int, _Channel], start: int = 0,
     else:
         perm = np.argsort(cids, kind="stable")
         ucids, firsts, counts = np.unique(cids[perm], return_index=True, return_counts=True)
-        groups = [(cid, perm[i0:i0 + k])
-                  for cid, i0, k in zip(ucids.tolist(), firsts.tolist(), counts.tolist())]
+        groups = [
+            (cid, perm[i0 : i0 + k])
+            for cid, i0, k in zip(ucids.tolist(), firsts.tolist(), counts.tolist())
+        ]
     count, latest = 0, None
     for cid, mine in groups:
         ch = channels[cid]
@@ -654,8 +715,13 @@ def _vector_chunk(raw: bytes, channels: dict[int, _Channel], start: int = 0,
             if not ch.keep:
                 ch.skip_many(times)
             elif ch.plan is not None:
-                ch.add([bytes(raw[a:b]) for a, b in zip((pos + HEAD_LEN).tolist(),
-                                                        ends[mine].tolist())], times)
+                ch.add(
+                    [
+                        bytes(raw[a:b])
+                        for a, b in zip((pos + HEAD_LEN).tolist(), ends[mine].tolist())
+                    ],
+                    times,
+                )
                 count += k
             else:
                 # every JSON channel's payloads become one NDJSON piece, one payload a line
@@ -663,8 +729,11 @@ def _vector_chunk(raw: bytes, channels: dict[int, _Channel], start: int = 0,
                 # channels); newlines inside payloads are JSON whitespace
                 if text is None:
                     text = bytes(raw).replace(b"\n", b" ")
-                ch.pieces.append(b"\n".join([text[a:b] for a, b in zip(
-                    (pos + HEAD_LEN).tolist(), ends[mine].tolist())]))
+                ch.pieces.append(
+                    b"\n".join(
+                        [text[a:b] for a, b in zip((pos + HEAD_LEN).tolist(), ends[mine].tolist())]
+                    )
+                )
                 ch.count += k
                 ch.times.append(times)
                 count += k
@@ -692,8 +761,9 @@ def _schema_numbers(schema: tuple[str, str, bytes] | None) -> list[str]:
     return numbers
 
 
-def _build_log(path, channels, schemas, metadata, warnings, profile, n_messages,
-               complete) -> McapLog:
+def _build_log(
+    path, channels, schemas, metadata, warnings, profile, n_messages, complete
+) -> McapLog:
     import numpy as np
 
     topics: dict[str, Columns] = {}
@@ -702,8 +772,9 @@ def _build_log(path, channels, schemas, metadata, warnings, profile, n_messages,
         if not ch.count:
             continue
         if ch.encoding == "protobuf" and ch.plan is None:
-            warnings.append(f"{path}: channel {ch.topic}: protobuf without a readable schema, "
-                            f"skipped")
+            warnings.append(
+                f"{path}: channel {ch.topic}: protobuf without a readable schema, skipped"
+            )
             continue
         if ch.encoding not in ("json", "protobuf"):
             warnings.append(f"{path}: channel {ch.topic} has encoding {ch.encoding!r}, skipped")
@@ -712,9 +783,15 @@ def _build_log(path, channels, schemas, metadata, warnings, profile, n_messages,
         if ch.topic == RAW_CAN_TOPIC:
             log_times = ch.log_times()
             if ch.plan is not None:
-                payloads = [p for piece in ch.pieces for p in (
-                    piece if isinstance(piece, list)
-                    else [row[HEAD_LEN:].tobytes() for row in piece])]
+                payloads = [
+                    p
+                    for piece in ch.pieces
+                    for p in (
+                        piece
+                        if isinstance(piece, list)
+                        else [row[HEAD_LEN:].tobytes() for row in piece]
+                    )
+                ]
                 ch.pieces = []
                 cols = pb.raw_can_columns(payloads)
                 if cols is not None:
@@ -722,8 +799,9 @@ def _build_log(path, channels, schemas, metadata, warnings, profile, n_messages,
                     continue
                 records, bad = ch.plan.records(payloads)
                 if bad:
-                    warnings.append(f"{path}: {bad} undecodable protobuf messages on "
-                                    f"{ch.topic} skipped")
+                    warnings.append(
+                        f"{path}: {bad} undecodable protobuf messages on {ch.topic} skipped"
+                    )
             else:
                 records = _json_records(path, ch, warnings)
             if records:
@@ -742,13 +820,21 @@ def _build_log(path, channels, schemas, metadata, warnings, profile, n_messages,
         declared = _schema_numbers(schemas.get(ch.schema_id))
         if declared:
             rows = len(next(iter(cols.values())))
-            cols = {**{k: cols.pop(k) if k in cols else np.full(rows, np.nan)
-                       for k in declared if k in cols or k != TIME}, **cols}
+            cols = {
+                **{
+                    k: cols.pop(k) if k in cols else np.full(rows, np.nan)
+                    for k in declared
+                    if k in cols or k != TIME
+                },
+                **cols,
+            }
         if TIME not in cols:
             log_times = ch.log_times()
             if any(len(c) != len(log_times) for c in cols.values()):
-                warnings.append(f"{path}: channel {ch.topic} has no time_s field and undecodable "
-                                f"messages: skipped")
+                warnings.append(
+                    f"{path}: channel {ch.topic} has no time_s field and undecodable "
+                    f"messages: skipped"
+                )
                 continue
             cols = {TIME: log_times * 1e-9, **cols}
         else:
@@ -763,14 +849,22 @@ def _build_log(path, channels, schemas, metadata, warnings, profile, n_messages,
         if ch.topic == RAW_CAN_TOPIC:
             raw_count += ch.count + ch.skipped
             t = ch.log_times()
-            firsts = [x for x in (int(t.min()) if t.size else None, ch.skipped_first_ns)
-                      if x is not None]
+            firsts = [
+                x for x in (int(t.min()) if t.size else None, ch.skipped_first_ns) if x is not None
+            ]
             if firsts:
                 raw_first = min(firsts) if raw_first is None else min(raw_first, *firsts)
-    return McapLog(topics=topics, metadata=metadata, raw_can=raw_can, warnings=warnings,
-                   profile=profile, message_count=n_messages, complete=complete,
-                   raw_can_count=raw_count,
-                   raw_can_start_time_s=None if raw_first is None else raw_first * 1e-9)
+    return McapLog(
+        topics=topics,
+        metadata=metadata,
+        raw_can=raw_can,
+        warnings=warnings,
+        profile=profile,
+        message_count=n_messages,
+        complete=complete,
+        raw_can_count=raw_count,
+        raw_can_start_time_s=None if raw_first is None else raw_first * 1e-9,
+    )
 
 
 def _json_columns_arrow(ndjson: bytes, count: int) -> "dict[str, np.ndarray] | None":
@@ -780,8 +874,9 @@ def _json_columns_arrow(ndjson: bytes, count: int) -> "dict[str, np.ndarray] | N
     import pyarrow.json as pj
 
     try:
-        table = pj.read_json(pa.BufferReader(ndjson),
-                             read_options=pj.ReadOptions(block_size=1 << 22))
+        table = pj.read_json(
+            pa.BufferReader(ndjson), read_options=pj.ReadOptions(block_size=1 << 22)
+        )
     except (pa.ArrowException, ValueError):
         return None
     if table.num_rows != count:
@@ -848,8 +943,10 @@ def raw_can_columns(records: list[dict], log_times) -> Columns:
     missing = np.isnan(t)
     if missing.any() and len(log_times) == len(t):
         t[missing] = log_times[missing] * 1e-9
-    data = [bytes.fromhex(h) if isinstance(h, str) else h if isinstance(h, bytes) else b""
-            for h in col("data", "")]
+    data = [
+        bytes.fromhex(h) if isinstance(h, str) else h if isinstance(h, bytes) else b""
+        for h in col("data", "")
+    ]
     return {
         "time_s": t,
         "arbitration_id": np.array(col("arbitration_id", 0), dtype=np.int64),

@@ -74,7 +74,6 @@ def _sample_json(names: Sequence[str], time_s: float, row: Sequence[float]) -> b
     return f'{{"{TIME}":{float(time_s)!r}{body}}}'.encode()
 
 
-
 class _UnbufferedFile:
     """A write-through file for ``atomic=False``.
 
@@ -106,6 +105,7 @@ class _UnbufferedFile:
 # A protobuf topic message has every field, in field order (protobuf_codec), so each of a
 # channel's records has one size and a block of samples is one numpy array, record heads included.
 
+
 class _Layout:
     """The fixed record layout of one protobuf topic channel: record head, then per field its tag
     and double. ``dtype`` views a record (``itemsize`` bytes) with fields ``log_time``,
@@ -123,12 +123,18 @@ class _Layout:
             payload += bytes(8)
         self.payload_size = len(payload)
         self.itemsize = HEAD_LEN + self.payload_size
-        head = MSG_RECORD_HEAD.pack(OP_MESSAGE, MSG_HEAD.size + self.payload_size, channel_id,
-                                    0, 0, 0)
+        head = MSG_RECORD_HEAD.pack(
+            OP_MESSAGE, MSG_HEAD.size + self.payload_size, channel_id, 0, 0, 0
+        )
         self.template = np.frombuffer(head + bytes(payload), np.uint8)
-        self.dtype = np.dtype({"names": ["log_time", "publish_time", *self.names],
-                               "formats": ["<u8", "<u8"] + ["<f8"] * len(self.names),
-                               "offsets": [15, 23, *offsets], "itemsize": self.itemsize})
+        self.dtype = np.dtype(
+            {
+                "names": ["log_time", "publish_time", *self.names],
+                "formats": ["<u8", "<u8"] + ["<f8"] * len(self.names),
+                "offsets": [15, 23, *offsets],
+                "itemsize": self.itemsize,
+            }
+        )
 
     def records(self, ns, t, v) -> "np.ndarray":
         """Records of samples ``t`` [s], ``v`` (n, len(names) - 1) at ``ns`` [ns]: (n, itemsize)
@@ -176,13 +182,15 @@ def _build_records(cid, stamps, payloads: list[bytes]) -> tuple["np.ndarray", "n
 # ``records(rows)`` gives the message records of those rows: (flat uint8, record lengths), and
 # ``fixed`` the record size when every record of the kind has the same (protobuf samples).
 
+
 class _SampleBlock:
     """``write_block`` samples, kept as the caller's arrays and encoded at the merge."""
 
     __slots__ = ("channel_id", "names", "t", "v", "ns", "layout", "fixed", "_templates")
 
-    def __init__(self, channel_id: int, names: tuple[str, ...], t, v, ns,
-                 layout: "_Layout | None" = None):
+    def __init__(
+        self, channel_id: int, names: tuple[str, ...], t, v, ns, layout: "_Layout | None" = None
+    ):
         self.channel_id, self.names, self.t, self.v, self.ns = channel_id, names, t, v, ns
         self.layout = layout
         self.fixed = layout.itemsize if layout is not None else None
@@ -193,15 +201,20 @@ class _SampleBlock:
         tmpl = self._templates.get(key)
         if tmpl is None:
             # %r of a Python float is its shortest round-trip repr, i.e. valid JSON when finite
-            tmpl = ('{"' + TIME + '":%r'
-                    + "".join(f',"{n}":%r' for n, keep in zip(self.names, mask.tolist()) if keep)
-                    + "}")
+            tmpl = (
+                '{"'
+                + TIME
+                + '":%r'
+                + "".join(f',"{n}":%r' for n, keep in zip(self.names, mask.tolist()) if keep)
+                + "}"
+            )
             self._templates[key] = tmpl
         return tmpl
 
     def take(self, rows) -> "_SampleBlock":
-        return _SampleBlock(self.channel_id, self.names, self.t[rows], self.v[rows], self.ns[rows],
-                            self.layout)
+        return _SampleBlock(
+            self.channel_id, self.names, self.t[rows], self.v[rows], self.ns[rows], self.layout
+        )
 
     def records(self, rows):
         import numpy as np
@@ -227,8 +240,10 @@ class _SampleBlock:
         for k, mask in enumerate(patterns):
             sel = np.flatnonzero(which == k)
             tmpl = self._template(mask)
-            out[sel] = [(tmpl % tuple(r)).encode()
-                        for r in np.column_stack([t[sel], v[sel][:, mask]]).tolist()]
+            out[sel] = [
+                (tmpl % tuple(r)).encode()
+                for r in np.column_stack([t[sel], v[sel][:, mask]]).tolist()
+            ]
         return out.tolist()
 
 
@@ -244,9 +259,18 @@ class _RawBlock:
         self.ext, self.rtr, self.chan, self.ns, self.binary = ext, rtr, chan, ns, binary
 
     def take(self, rows) -> "_RawBlock":
-        return _RawBlock(self.channel_id, self.t[rows], self.ids[rows], self.lens[rows],
-                         self.payload[rows], self.ext[rows], self.rtr[rows], self.chan,
-                         self.ns[rows], self.binary)
+        return _RawBlock(
+            self.channel_id,
+            self.t[rows],
+            self.ids[rows],
+            self.lens[rows],
+            self.payload[rows],
+            self.ext[rows],
+            self.rtr[rows],
+            self.chan,
+            self.ns[rows],
+            self.binary,
+        )
 
     def records(self, rows):
         if self.binary:
@@ -265,12 +289,29 @@ class _RawBlock:
         if lens.size and (lens.max() >= 128 or self.lens[rows].max() >= 128):
             raise ValueError("CAN frame dlc: at most 127")
         width = data_at + self.payload.shape[1]
-        head = np.zeros(n, [("op", "u1"), ("length", "<u8"), ("channel_id", "<u2"),
-                            ("sequence", "<u4"), ("log_time", "<u8"), ("publish_time", "<u8"),
-                            ("t_tag", "u1"), ("t", "<f8"),
-                            ("id_tag", "u1"), ("id", "<u4"), ("dlc_tag", "u1"), ("dlc", "u1"),
-                            ("ext_tag", "u1"), ("ext", "u1"), ("err_tag", "u1"), ("err", "u1"),
-                            ("rtr_tag", "u1"), ("rtr", "u1")])
+        head = np.zeros(
+            n,
+            [
+                ("op", "u1"),
+                ("length", "<u8"),
+                ("channel_id", "<u2"),
+                ("sequence", "<u4"),
+                ("log_time", "<u8"),
+                ("publish_time", "<u8"),
+                ("t_tag", "u1"),
+                ("t", "<f8"),
+                ("id_tag", "u1"),
+                ("id", "<u4"),
+                ("dlc_tag", "u1"),
+                ("dlc", "u1"),
+                ("ext_tag", "u1"),
+                ("ext", "u1"),
+                ("err_tag", "u1"),
+                ("err", "u1"),
+                ("rtr_tag", "u1"),
+                ("rtr", "u1"),
+            ],
+        )
         payload_lens = data_at - HEAD_LEN + lens
         head["op"] = OP_MESSAGE
         head["length"] = payload_lens + MSG_HEAD.size
@@ -283,8 +324,8 @@ class _RawBlock:
         head["err_tag"] = 0x30
         head["rtr_tag"], head["rtr"] = 0x38, self.rtr[rows]
         mat = np.empty((n, width), np.uint8)
-        mat[:, :head.dtype.itemsize] = head.view(np.uint8).reshape(n, -1)
-        mat[:, head.dtype.itemsize:data_at - 2] = np.frombuffer(chan, np.uint8)
+        mat[:, : head.dtype.itemsize] = head.view(np.uint8).reshape(n, -1)
+        mat[:, head.dtype.itemsize : data_at - 2] = np.frombuffer(chan, np.uint8)
         mat[:, data_at - 2] = 0x22
         mat[:, data_at - 1] = lens
         mat[:, data_at:] = self.payload[rows]
@@ -299,10 +340,13 @@ class _RawBlock:
         for i, ts in enumerate(t):
             n = lens[i]
             out.append(
-                (f'{{"time_s":{ts!r},"arbitration_id":{ids[i]},"dlc":{n},'
-                 f'"data":"{"" if rtr[i] else payload[i, :n].tobytes().hex()}",'
-                 f'"is_extended":{"true" if ext[i] else "false"},"is_error":false,'
-                 f'"is_remote":{"true" if rtr[i] else "false"},"channel":{chan}}}').encode())
+                (
+                    f'{{"time_s":{ts!r},"arbitration_id":{ids[i]},"dlc":{n},'
+                    f'"data":"{"" if rtr[i] else payload[i, :n].tobytes().hex()}",'
+                    f'"is_extended":{"true" if ext[i] else "false"},"is_error":false,'
+                    f'"is_remote":{"true" if rtr[i] else "false"},"channel":{chan}}}'
+                ).encode()
+            )
         return out
 
 
@@ -333,6 +377,7 @@ class _Singles:
         p = self.payloads
         return _build_records(self.channel_id, self.ns[rows], [p[i] for i in rows.tolist()])
 
+
 _PACKED_INDEX: Any = None
 
 
@@ -348,10 +393,16 @@ def _packed_message_index():
             """``records``: (log_time [ns], offset [bytes]) array pairs, one per write."""
 
             def write(self, stream) -> None:
-                pairs = np.column_stack([np.concatenate([a for a, _ in self.records]),
-                                         np.concatenate([b for _, b in self.records])])
-                body = (struct.pack("<HI", self.channel_id, pairs.nbytes)
-                        + pairs.astype("<u8").tobytes())
+                pairs = np.column_stack(
+                    [
+                        np.concatenate([a for a, _ in self.records]),
+                        np.concatenate([b for _, b in self.records]),
+                    ]
+                )
+                body = (
+                    struct.pack("<HI", self.channel_id, pairs.nbytes)
+                    + pairs.astype("<u8").tobytes()
+                )
                 stream.write(struct.pack("<BQ", OP_MESSAGE_INDEX, len(body)) + body)
 
         _PACKED_INDEX = PackedMessageIndex
@@ -412,8 +463,11 @@ class McapLogWriter:
             flush_interval_s = None
         self._flush_interval_s = flush_interval_s
         try:
-            comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
-                    "none": CompressionType.NONE}[compression]
+            comp = {
+                "zstd": CompressionType.ZSTD,
+                "lz4": CompressionType.LZ4,
+                "none": CompressionType.NONE,
+            }[compression]
         except KeyError:
             raise ValueError(f"unknown compression {compression!r} (zstd, lz4, none)") from None
         if atomic:
@@ -445,14 +499,17 @@ class McapLogWriter:
             name, data = pb.topic_schema(topic, chosen)
             schema_id = self._writer.register_schema(name=name, encoding="protobuf", data=data)
             channel_id = self._writer.register_channel(
-                topic=topic.name, message_encoding="protobuf", schema_id=schema_id)
+                topic=topic.name, message_encoding="protobuf", schema_id=schema_id
+            )
             self._layouts[channel_id] = _Layout(channel_id, (TIME, *chosen))
         else:
             schema = topic_json_schema(topic, chosen)
             schema_id = self._writer.register_schema(
-                name=schema["title"], encoding="jsonschema", data=json.dumps(schema).encode())
+                name=schema["title"], encoding="jsonschema", data=json.dumps(schema).encode()
+            )
             channel_id = self._writer.register_channel(
-                topic=topic.name, message_encoding="json", schema_id=schema_id)
+                topic=topic.name, message_encoding="json", schema_id=schema_id
+            )
         self._channels[topic.name] = (channel_id, chosen)
 
     def signals_of(self, topic_name: str) -> tuple[str, ...]:
@@ -466,8 +523,9 @@ class McapLogWriter:
             raise ValueError(f"topic {topic_name} is not registered (add_topic first)") from None
 
     # -- samples -----------------------------------------------------------------------------
-    def write(self, topic_name: str, time_s: float,
-              values: Mapping[str, float] | Sequence[float]) -> None:
+    def write(
+        self, topic_name: str, time_s: float, values: Mapping[str, float] | Sequence[float]
+    ) -> None:
         """One sample of a topic at ``time_s`` [s]: a mapping by signal name or a sequence in
         order."""
         channel_id, names = self._channel(topic_name)
@@ -479,8 +537,9 @@ class McapLogWriter:
         else:
             row = list(values)
             if len(row) != len(names):
-                raise ValueError(f"{topic_name} carries {len(names)} signals, "
-                                 f"got {len(row)} values")
+                raise ValueError(
+                    f"{topic_name} carries {len(names)} signals, got {len(row)} values"
+                )
         ns = _ns(time_s)
         if self.encoding == "protobuf":
             row = [x if math.isfinite(x) else math.nan for x in map(float, row)]
@@ -490,11 +549,14 @@ class McapLogWriter:
                 self._single_packers[channel_id] = packer
             tags = range(0x09, 0x09 + 8 * (len(names) + 1), 8)  # field k: (k << 3) | 1, k <= 15
             if len(names) + 1 > 15:
-                payload = b"".join(pb.field_key(k, 1) + struct.pack("<d", x)
-                                   for k, x in enumerate([float(time_s), *row], 1))
+                payload = b"".join(
+                    pb.field_key(k, 1) + struct.pack("<d", x)
+                    for k, x in enumerate([float(time_s), *row], 1)
+                )
             else:
-                payload = packer.pack(*(y for pair in zip(tags, [float(time_s), *row])
-                                        for y in pair))
+                payload = packer.pack(
+                    *(y for pair in zip(tags, [float(time_s), *row]) for y in pair)
+                )
         else:
             payload = _sample_json(names, time_s, row)
         self._add_single(channel_id, ns, payload)
@@ -521,19 +583,33 @@ class McapLogWriter:
         if self._raw_can_id is None:
             if self.encoding == "protobuf":
                 schema_id = self._writer.register_schema(
-                    name=pb.RAW_CAN_NAME, encoding="protobuf",
-                    data=pb.descriptor_set(pb.RAW_CAN_NAME, pb.RAW_CAN_FIELDS))
+                    name=pb.RAW_CAN_NAME,
+                    encoding="protobuf",
+                    data=pb.descriptor_set(pb.RAW_CAN_NAME, pb.RAW_CAN_FIELDS),
+                )
             else:
                 schema_id = self._writer.register_schema(
-                    name=RAW_CAN_JSON_SCHEMA["title"], encoding="jsonschema",
-                    data=json.dumps(RAW_CAN_JSON_SCHEMA).encode())
+                    name=RAW_CAN_JSON_SCHEMA["title"],
+                    encoding="jsonschema",
+                    data=json.dumps(RAW_CAN_JSON_SCHEMA).encode(),
+                )
             self._raw_can_id = self._writer.register_channel(
-                topic=RAW_CAN_TOPIC, message_encoding=self.encoding, schema_id=schema_id)
+                topic=RAW_CAN_TOPIC, message_encoding=self.encoding, schema_id=schema_id
+            )
         return self._raw_can_id
 
-    def write_raw_can(self, time_s: float, arbitration_id: int, data: bytes, *,
-                      is_extended: bool = False, is_error: bool = False, is_remote: bool = False,
-                      dlc: int | None = None, channel: str = "can0") -> None:
+    def write_raw_can(
+        self,
+        time_s: float,
+        arbitration_id: int,
+        data: bytes,
+        *,
+        is_extended: bool = False,
+        is_error: bool = False,
+        is_remote: bool = False,
+        dlc: int | None = None,
+        channel: str = "can0",
+    ) -> None:
         """One raw CAN frame on ``/can/raw`` (``dlc``: default the payload's length; a remote
         frame's requested length, its ``data`` being ignored)."""
         channel_id = self._raw_channel()
@@ -541,22 +617,38 @@ class McapLogWriter:
         length = len(payload) if dlc is None else int(dlc)
         ns = _ns(time_s)
         if self.encoding == "protobuf":
-            msg = pb.encode_raw_can(float(time_s), int(arbitration_id), payload, length,
-                                    is_extended, is_error, is_remote, str(channel))
+            msg = pb.encode_raw_can(
+                float(time_s),
+                int(arbitration_id),
+                payload,
+                length,
+                is_extended,
+                is_error,
+                is_remote,
+                str(channel),
+            )
         else:
-            msg = (f'{{"time_s":{float(time_s)!r},"arbitration_id":{int(arbitration_id)},'
-                   f'"dlc":{length},"data":"{payload.hex()}",'
-                   f'"is_extended":{"true" if is_extended else "false"},'
-                   f'"is_error":{"true" if is_error else "false"},'
-                   f'"is_remote":{"true" if is_remote else "false"},'
-                   f'"channel":{json.dumps(str(channel))}}}'
-                   ).encode()
+            msg = (
+                f'{{"time_s":{float(time_s)!r},"arbitration_id":{int(arbitration_id)},'
+                f'"dlc":{length},"data":"{payload.hex()}",'
+                f'"is_extended":{"true" if is_extended else "false"},'
+                f'"is_error":{"true" if is_error else "false"},'
+                f'"is_remote":{"true" if is_remote else "false"},'
+                f'"channel":{json.dumps(str(channel))}}}'
+            ).encode()
         self._add_single(channel_id, ns, msg)
 
-    def write_raw_can_block(self, time_s: "np.ndarray", arbitration_id: "np.ndarray",
-                            data: "np.ndarray", dlc: "np.ndarray", *,
-                            is_extended: "np.ndarray | bool" = False,
-                            is_remote: "np.ndarray | bool" = False, channel: str = "can0") -> None:
+    def write_raw_can_block(
+        self,
+        time_s: "np.ndarray",
+        arbitration_id: "np.ndarray",
+        data: "np.ndarray",
+        dlc: "np.ndarray",
+        *,
+        is_extended: "np.ndarray | bool" = False,
+        is_remote: "np.ndarray | bool" = False,
+        channel: str = "can0",
+    ) -> None:
         """Many raw CAN frames: ``data`` shape (N, 8) uint8, only the first ``dlc[i]`` bytes used
         (none of a remote frame's: its ``dlc`` is the length requested)."""
         import numpy as np
@@ -567,13 +659,17 @@ class McapLogWriter:
             return
         ns = _block_ns(RAW_CAN_TOPIC, t)
         block = _RawBlock(
-            channel_id, t,
+            channel_id,
+            t,
             np.asarray(arbitration_id, dtype=np.int64).reshape(-1),
             np.asarray(dlc, dtype=np.int64).reshape(-1),
             np.asarray(data, dtype=np.uint8).reshape(t.size, -1),
             np.broadcast_to(np.asarray(is_extended, dtype=bool), t.shape),
             np.broadcast_to(np.asarray(is_remote, dtype=bool), t.shape),
-            str(channel), ns, self.encoding == "protobuf")
+            str(channel),
+            ns,
+            self.encoding == "protobuf",
+        )
         self._add_pending(block, t.size)
 
     # -- the merge ---------------------------------------------------------------------------
@@ -614,8 +710,11 @@ class McapLogWriter:
             self._pending = [b for b in kept if b.ns.size]
             self._n_singles = sum(len(b.payloads) for b in self._pending if isinstance(b, _Singles))
             early = [np.flatnonzero(ns < before_ns) for ns in stamps]
-            blocks = [b.take(rows) if rows.size < ns.size else b
-                      for b, rows, ns in zip(blocks, early, stamps) if rows.size]
+            blocks = [
+                b.take(rows) if rows.size < ns.size else b
+                for b, rows, ns in zip(blocks, early, stamps)
+                if rows.size
+            ]
             if not blocks:
                 return
             stamps = [b.ns for b in blocks]
@@ -651,8 +750,12 @@ class McapLogWriter:
             return blocks[present[0]].records(r)
         k = len(present)
         period = w[:k]
-        if (all(blocks[b].fixed for b in present) and w.size % k == 0
-                and len(set(period.tolist())) == k and (w.reshape(-1, k) == period).all()):
+        if (
+            all(blocks[b].fixed for b in present)
+            and w.size % k == 0
+            and len(set(period.tolist())) == k
+            and (w.reshape(-1, k) == period).all()
+        ):
             # the channels take turns (samples of every topic at the same instants): each
             # block's records are one column band of a (turns, period bytes) array
             sizes = [blocks[b].fixed for b in period.tolist()]
@@ -660,7 +763,7 @@ class McapLogWriter:
             at = 0
             for j, (b, size) in enumerate(zip(period.tolist(), sizes)):
                 flat, _ = blocks[b].records(r[j::k])
-                out[:, at:at + size] = flat.reshape(-1, size)
+                out[:, at : at + size] = flat.reshape(-1, size)
                 at += size
             return out.reshape(-1), np.tile(np.array(sizes, np.int64), w.size // k)
         # any interleaving: every block's records, gathered byte by byte into the merged order
@@ -677,8 +780,13 @@ class McapLogWriter:
         idx = np.repeat(src_start - dst_start, rec_lens) + np.arange(base)
         return np.concatenate(parts)[idx], rec_lens
 
-    def _add_messages(self, cids: "np.ndarray", stamps: "np.ndarray", records: "np.ndarray",
-                      rec_lens: "np.ndarray") -> None:
+    def _add_messages(
+        self,
+        cids: "np.ndarray",
+        stamps: "np.ndarray",
+        records: "np.ndarray",
+        rec_lens: "np.ndarray",
+    ) -> None:
         """Append message records (flat uint8, their lengths [bytes]; log_time = publish_time =
         ``stamps[i]`` [ns], channel ``cids[i]``) in order.
 
@@ -707,13 +815,15 @@ class McapLogWriter:
         except AttributeError:  # pragma: no cover - other mcap versions
             cb = None
         if cb is None:  # pragma: no cover
-            for cid, stamp, a, b in zip(cids.tolist(), stamps.tolist(), starts.tolist(),
-                                        ends.tolist()):
-                w.add_message(cid, stamp, records[a + HEAD_LEN:b].tobytes(), stamp)
+            for cid, stamp, a, b in zip(
+                cids.tolist(), stamps.tolist(), starts.tolist(), ends.tolist()
+            ):
+                w.add_message(cid, stamp, records[a + HEAD_LEN : b].tobytes(), stamp)
             return
         lo, hi = int(stamps.min()), int(stamps.max())
-        stats.message_start_time = (lo if stats.message_count == 0
-                                    else min(lo, stats.message_start_time))
+        stats.message_start_time = (
+            lo if stats.message_count == 0 else min(lo, stats.message_start_time)
+        )
         stats.message_end_time = max(hi, stats.message_end_time)
         per_channel = np.bincount(cids)
         for cid in np.flatnonzero(per_channel).tolist():
@@ -726,7 +836,7 @@ class McapLogWriter:
             # messages go into this chunk while it is at most chunk_size before them
             j = max(i + 1, int(np.searchsorted(starts, chunk_size - offset + starts[i], "right")))
             size = int(ends[j - 1] - starts[i])
-            buf.write(records[starts[i]:ends[j - 1]].data)
+            buf.write(records[starts[i] : ends[j - 1]].data)
             seg_cids, seg_stamps = cids[i:j], stamps[i:j]
             seg_offsets = starts[i:j] - starts[i] + offset
             for cid in np.flatnonzero(np.bincount(seg_cids)).tolist():
@@ -739,8 +849,9 @@ class McapLogWriter:
                 else:  # pragma: no cover - an index the library started (add_message)
                     index.records.extend(zip(seg_stamps[mine].tolist(), seg_offsets[mine].tolist()))
             seg_lo, seg_hi = int(seg_stamps.min()), int(seg_stamps.max())
-            cb.message_start_time = (seg_lo if cb.num_messages == 0
-                                     else min(seg_lo, cb.message_start_time))
+            cb.message_start_time = (
+                seg_lo if cb.num_messages == 0 else min(seg_lo, cb.message_start_time)
+            )
             cb.message_end_time = max(seg_hi, cb.message_end_time)
             cb.num_messages += j - i
             if offset + size > chunk_size:
@@ -776,17 +887,28 @@ class McapLogWriter:
         stats.chunk_count += 1
         data = cb.end()
         packed = ctx.compress(data)
-        chunk = Chunk(compression="zstd", data=packed, message_start_time=cb.message_start_time,
-                      message_end_time=cb.message_end_time,
-                      uncompressed_crc=zlib.crc32(data) if crcs else 0, uncompressed_size=len(data))
+        chunk = Chunk(
+            compression="zstd",
+            data=packed,
+            message_start_time=cb.message_start_time,
+            message_end_time=cb.message_end_time,
+            uncompressed_crc=zlib.crc32(data) if crcs else 0,
+            uncompressed_size=len(data),
+        )
         flush()
         start = stream.tell()
         chunk.write(rb)
-        index = ChunkIndex(message_start_time=chunk.message_start_time,
-                           message_end_time=chunk.message_end_time, chunk_start_offset=start,
-                           chunk_length=rb.count, message_index_offsets={}, message_index_length=0,
-                           compression="zstd", compressed_size=len(packed),
-                           uncompressed_size=len(data))
+        index = ChunkIndex(
+            message_start_time=chunk.message_start_time,
+            message_end_time=chunk.message_end_time,
+            chunk_start_offset=start,
+            chunk_length=rb.count,
+            message_index_offsets={},
+            message_index_length=0,
+            compression="zstd",
+            compressed_size=len(packed),
+            uncompressed_size=len(data),
+        )
         flush()
         index_start = stream.tell()
         if index_types & IndexType.MESSAGE:
@@ -802,8 +924,9 @@ class McapLogWriter:
     # -- metadata / lifecycle ----------------------------------------------------------------
     def add_metadata(self, name: str, data: Mapping[str, Any]) -> None:
         """A metadata record; values that are not ``str`` are stored as ``str(value)``."""
-        self._writer.add_metadata(str(name), {str(k): v if isinstance(v, str) else str(v)
-                                              for k, v in data.items()})
+        self._writer.add_metadata(
+            str(name), {str(k): v if isinstance(v, str) else str(v) for k, v in data.items()}
+        )
 
     def write_held(self, before_s: float | None = None) -> None:
         """Merge what is held into the chunks (finished as they fill, as the file grows).
@@ -861,6 +984,3 @@ class McapLogWriter:
         else:
             # In-place logger: keep what was recorded, properly finished, even on an error.
             self.close()
-
-
-

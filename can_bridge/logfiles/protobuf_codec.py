@@ -54,13 +54,22 @@ def descriptor_set(full_name: str, fields: Sequence[tuple[str, int]]) -> bytes:
     package, _, name = full_name.rpartition(".")
     message = length_delimited(1, name.encode())
     for number, (field_name, field_type) in enumerate(fields, 1):
-        message += length_delimited(2, length_delimited(1, field_name.encode())
-                             + field_key(3, 0) + varint(number)       # number
-                             + field_key(4, 0) + varint(1)            # label: optional
-                             + field_key(5, 0) + varint(field_type))  # type
-    file = (length_delimited(1, f"{full_name.replace('.', '/')}.proto".encode())
-            + length_delimited(2, package.encode()) + length_delimited(4, message)
-            + length_delimited(12, b"proto3"))
+        message += length_delimited(
+            2,
+            length_delimited(1, field_name.encode())
+            + field_key(3, 0)
+            + varint(number)  # number
+            + field_key(4, 0)
+            + varint(1)  # label: optional
+            + field_key(5, 0)
+            + varint(field_type),
+        )  # type
+    file = (
+        length_delimited(1, f"{full_name.replace('.', '/')}.proto".encode())
+        + length_delimited(2, package.encode())
+        + length_delimited(4, message)
+        + length_delimited(12, b"proto3")
+    )
     return length_delimited(1, file)
 
 
@@ -73,31 +82,63 @@ def message_name(topic_name: str) -> str:
 def topic_schema(topic: Topic, signals: Sequence[str]) -> tuple[str, bytes]:
     """(message name, FileDescriptorSet) of a channel of ``topic`` carrying ``signals``: ``time_s``
     [s] then one double per signal (the signal names carry their units)."""
-    return (message_name(topic.name),
-            descriptor_set(message_name(topic.name), [(n, DOUBLE) for n in (TIME, *signals)]))
+    return (
+        message_name(topic.name),
+        descriptor_set(message_name(topic.name), [(n, DOUBLE) for n in (TIME, *signals)]),
+    )
 
 
 #: /can/raw in protobuf: (name, type) in field-number order; on the wire the fixed-size fields come
 #: first, then channel, then data (any field order is valid protobuf), so only the end varies
 RAW_CAN_NAME = "pals.can.RawFrame"
-RAW_CAN_FIELDS = (("time_s", DOUBLE), ("arbitration_id", FIXED32), ("dlc", UINT32),
-                      ("data", BYTES), ("is_extended", BOOL), ("is_error", BOOL),
-                      ("is_remote", BOOL), ("channel", STRING))
+RAW_CAN_FIELDS = (
+    ("time_s", DOUBLE),
+    ("arbitration_id", FIXED32),
+    ("dlc", UINT32),
+    ("data", BYTES),
+    ("is_extended", BOOL),
+    ("is_error", BOOL),
+    ("is_remote", BOOL),
+    ("channel", STRING),
+)
 # the 22 bytes before the channel: tag, value for time_s, arbitration_id, dlc, the three flags
 RAW_CAN_HEAD = struct.Struct("<BdBIBBBBBBBB")
 
 
-def encode_raw_can(time_s: float, arbitration_id: int, data: bytes, dlc: int, is_extended: bool,
-                      is_error: bool, is_remote: bool, channel: str) -> bytes:
+def encode_raw_can(
+    time_s: float,
+    arbitration_id: int,
+    data: bytes,
+    dlc: int,
+    is_extended: bool,
+    is_error: bool,
+    is_remote: bool,
+    channel: str,
+) -> bytes:
     if not 0 <= dlc < 128 or len(data) >= 128:
         raise ValueError(f"CAN frame dlc {dlc} / {len(data)} data bytes: at most 127")
-    return (RAW_CAN_HEAD.pack(0x09, time_s, 0x15, arbitration_id & 0xFFFFFFFF, 0x18, dlc,
-                              0x28, bool(is_extended), 0x30, bool(is_error), 0x38, bool(is_remote))
-            + length_delimited(8, channel.encode()) + length_delimited(4, data))
-
+    return (
+        RAW_CAN_HEAD.pack(
+            0x09,
+            time_s,
+            0x15,
+            arbitration_id & 0xFFFFFFFF,
+            0x18,
+            dlc,
+            0x28,
+            bool(is_extended),
+            0x30,
+            bool(is_error),
+            0x38,
+            bool(is_remote),
+        )
+        + length_delimited(8, channel.encode())
+        + length_delimited(4, data)
+    )
 
 
 # -- reading -----------------------------------------------------------------------------------
+
 
 def _read_varint(buf, i: int) -> tuple[int, int]:
     value = shift = 0
@@ -123,10 +164,10 @@ def parse(buf) -> list[tuple[int, int, Any]]:
             value, i = _read_varint(buf, i)
         elif wire in (1, 5):
             size = 8 if wire == 1 else 4
-            value, i = bytes(buf[i:i + size]), i + size
+            value, i = bytes(buf[i : i + size]), i + size
         elif wire == 2:
             size, i = _read_varint(buf, i)
-            value, i = bytes(buf[i:i + size]), i + size
+            value, i = bytes(buf[i : i + size]), i + size
         else:
             raise ValueError(f"protobuf wire type {wire} is not supported")
         if i > n:
@@ -135,8 +176,14 @@ def parse(buf) -> list[tuple[int, int, Any]]:
     return out
 
 
-_FIXED_FORMATS = {DOUBLE: "<d", FLOAT: "<f", FIXED32: "<I", SFIXED32: "<i",
-                     FIXED64: "<Q", SFIXED64: "<q"}
+_FIXED_FORMATS = {
+    DOUBLE: "<d",
+    FLOAT: "<f",
+    FIXED32: "<I",
+    SFIXED32: "<i",
+    FIXED64: "<Q",
+    SFIXED64: "<q",
+}
 _TEXT = (STRING, BYTES)
 
 
@@ -161,8 +208,13 @@ def _value(field_type: int, wire: int, value):
 
 
 def _default(field_type: int):
-    return "" if field_type == STRING else b"" if field_type == BYTES else (
-        False if field_type == BOOL else 0)
+    return (
+        ""
+        if field_type == STRING
+        else b""
+        if field_type == BYTES
+        else (False if field_type == BOOL else 0)
+    )
 
 
 class Plan:
@@ -190,8 +242,14 @@ class Plan:
                 at += len(tag) + 8
             self.fixed_size = at
             self.tag_at, self.tags = np.array(tag_at), np.array(tags, np.uint8)
-            self.dtype = np.dtype({"names": [f[0] for f in order], "formats": ["<f8"] * len(order),
-                                   "offsets": offsets, "itemsize": at})
+            self.dtype = np.dtype(
+                {
+                    "names": [f[0] for f in order],
+                    "formats": ["<f8"] * len(order),
+                    "offsets": offsets,
+                    "itemsize": at,
+                }
+            )
 
     @classmethod
     def from_schema(cls, name: str, data: bytes) -> "Plan | None":
@@ -234,10 +292,18 @@ class Plan:
         head = mat.shape[1] - self.fixed_size  # bytes before each payload (an MCAP record's head)
         if mat.shape[0] and not (mat[:, head + self.tag_at] == self.tags).all():
             return None
-        dtype = self.dtype if not head else np.dtype({
-            "names": self.dtype.names, "formats": ["<f8"] * len(self.dtype.names),
-            "offsets": [head + off for _dt, off in self.dtype.fields.values()],
-            "itemsize": head + self.fixed_size})
+        dtype = (
+            self.dtype
+            if not head
+            else np.dtype(
+                {
+                    "names": self.dtype.names,
+                    "formats": ["<f8"] * len(self.dtype.names),
+                    "offsets": [head + off for _dt, off in self.dtype.fields.values()],
+                    "itemsize": head + self.fixed_size,
+                }
+            )
+        )
         rec = np.ascontiguousarray(mat).reshape(-1).view(dtype)
         return {name: np.array(rec[name]) for name in dtype.names}
 
@@ -251,8 +317,10 @@ class Plan:
         messages = np.ndarray((k, self.fixed_size), np.uint8, buf, at, (step, 1))
         if not (messages[:, self.tag_at] == self.tags).all():  # every tag byte in place
             return None
-        return {name: np.ndarray((k,), "<f8", buf, at + off, (step,))
-                for name, (_dt, off) in self.dtype.fields.items()}
+        return {
+            name: np.ndarray((k,), "<f8", buf, at + off, (step,))
+            for name, (_dt, off) in self.dtype.fields.items()
+        }
 
     def records(self, payloads: list[bytes]) -> tuple[list[dict[str, Any]], int]:
         """Field-by-field decode: one dict per decodable message (proto3 defaults for absent
@@ -274,8 +342,9 @@ class Plan:
                 bad += 1
         return out, bad
 
-    def columns(self, pieces, path: str, topic: str,
-                warnings: list[str]) -> "dict[str, np.ndarray]":
+    def columns(
+        self, pieces, path: str, topic: str, warnings: list[str]
+    ) -> "dict[str, np.ndarray]":
         """Numeric columns of a channel's pieces (columns from :meth:`strided_columns`, uint8
         matrices of the fixed layout, or lists of payloads), in piece order."""
         import numpy as np
@@ -287,13 +356,17 @@ class Plan:
                 parts.append(piece)
                 continue
             cols = None
-            if isinstance(piece, list) and self.fixed_size is not None and piece and all(
-                    len(p) == self.fixed_size for p in piece):
+            if (
+                isinstance(piece, list)
+                and self.fixed_size is not None
+                and piece
+                and all(len(p) == self.fixed_size for p in piece)
+            ):
                 piece = np.frombuffer(b"".join(piece), np.uint8).reshape(len(piece), -1)
             if not isinstance(piece, list):
                 cols = self.matrix_columns(piece)
                 if cols is None:
-                    piece = [row[piece.shape[1] - self.fixed_size:].tobytes() for row in piece]
+                    piece = [row[piece.shape[1] - self.fixed_size :].tobytes() for row in piece]
             if cols is None:
                 records, nbad = self.records(piece)
                 bad += nbad
@@ -308,9 +381,10 @@ class Plan:
         names = [name for name, _num, t in self.fields if t not in _TEXT]
         if len(parts) == 1:  # one piece (the preallocated columns): no copy
             return {name: np.asarray(parts[0][name], float) for name in names}
-        return {name: np.concatenate([p[name] for p in parts]) if parts else np.zeros(0)
-                for name in names}
-
+        return {
+            name: np.concatenate([p[name] for p in parts]) if parts else np.zeros(0)
+            for name in names
+        }
 
 
 def raw_can_columns(payloads: list[bytes]) -> "dict[str, Any] | None":
@@ -328,12 +402,22 @@ def raw_can_columns(payloads: list[bytes]) -> "dict[str, Any] | None":
     joined = b"".join(payloads)
     arr = np.frombuffer(joined, np.uint8)
     at = np.cumsum(lens) - lens
-    for offset, tag in ((0, 0x09), (9, 0x15), (14, 0x18), (16, 0x28), (18, 0x30), (20, 0x38),
-                        (22, 0x42)):
+    for offset, tag in (
+        (0, 0x09),
+        (9, 0x15),
+        (14, 0x18),
+        (16, 0x28),
+        (18, 0x30),
+        (20, 0x38),
+        (22, 0x42),
+    ):
         if not (arr[at + offset] == tag).all():
             return None
-    if (arr[at + 15] > 0x7F).any() or (arr[at + 23] > 0x7F).any() or (
-            arr[at[:, None] + np.array([17, 19, 21])] > 1).any():  # 1-byte varints, bools
+    if (
+        (arr[at + 15] > 0x7F).any()
+        or (arr[at + 23] > 0x7F).any()
+        or (arr[at[:, None] + np.array([17, 19, 21])] > 1).any()
+    ):  # 1-byte varints, bools
         return None
     chan_len = arr[at + 23].astype(np.int64)
     data_at = at + 24 + chan_len
@@ -350,13 +434,19 @@ def raw_can_columns(payloads: list[bytes]) -> "dict[str, Any] | None":
     names: dict[bytes, str] = {}
     channel = []
     for a, k in zip((at + 24).tolist(), chan_len.tolist()):
-        key = joined[a:a + k]
+        key = joined[a : a + k]
         name = names.get(key)
         if name is None:
             name = names[key] = key.decode("utf-8", "replace")
         channel.append(name)
-    data = [joined[a:a + k] for a, k in zip((data_at + 2).tolist(), data_len.tolist())]
-    return {"time_s": field(1, 8, "<f8"), "arbitration_id": field(10, 4, "<u4").astype(np.int64),
-            "dlc": arr[at + 15].astype(np.int64), "data": data,
-            "is_extended": arr[at + 17].astype(bool), "is_error": arr[at + 19].astype(bool),
-            "is_remote": arr[at + 21].astype(bool), "channel": channel}
+    data = [joined[a : a + k] for a, k in zip((data_at + 2).tolist(), data_len.tolist())]
+    return {
+        "time_s": field(1, 8, "<f8"),
+        "arbitration_id": field(10, 4, "<u4").astype(np.int64),
+        "dlc": arr[at + 15].astype(np.int64),
+        "data": data,
+        "is_extended": arr[at + 17].astype(bool),
+        "is_error": arr[at + 19].astype(bool),
+        "is_remote": arr[at + 21].astype(bool),
+        "channel": channel,
+    }

@@ -54,16 +54,18 @@ def read_python_can(path: Path) -> ParsedLog:
                 # found by bench/fuzz: TRC "3" with 8 data bytes decoded as an 8-byte frame)
                 bad_dlc += 1
                 continue
-            if not (0 <= msg.arbitration_id <= (0x1FFFFFFF if msg.is_extended_id else 0x7FF)) \
-                    or not np.isfinite(msg.timestamp):
+            if not (
+                0 <= msg.arbitration_id <= (0x1FFFFFFF if msg.is_extended_id else 0x7FF)
+            ) or not np.isfinite(msg.timestamp):
                 # python-can's text readers take any hex number as identifier (atheris: a
                 # 180-bit TRC identifier overflowed the uint32 column) and any float as time
                 bad_field += 1
                 continue
             messages.append(msg)
     except Exception as exc:  # a corrupt object mid-file: keep what came before it
-        problems.append(f"{path}: read stopped after {len(messages)} frames: "
-                        f"{type(exc).__name__}: {exc}")
+        problems.append(
+            f"{path}: read stopped after {len(messages)} frames: {type(exc).__name__}: {exc}"
+        )
     finally:
         try:
             reader.stop()
@@ -75,12 +77,15 @@ def read_python_can(path: Path) -> ParsedLog:
         problems.append(f"{skipped_fd} CAN FD frames skipped (the rig bus is classic CAN)")
     if bad_dlc:
         unparsed += bad_dlc
-        problems.append(f"{bad_dlc} frames whose DLC disagrees with their number of data bytes "
-                        f"skipped")
+        problems.append(
+            f"{bad_dlc} frames whose DLC disagrees with their number of data bytes skipped"
+        )
     if bad_field:
         unparsed += bad_field
-        problems.append(f"{bad_field} frames with an identifier out of range or a timestamp "
-                        f"that is not a finite number skipped")
+        problems.append(
+            f"{bad_field} frames with an identifier out of range or a timestamp "
+            f"that is not a finite number skipped"
+        )
     return ParsedLog(Frames.from_messages(messages), unparsed, problems)
 
 

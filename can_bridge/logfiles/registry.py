@@ -17,10 +17,14 @@ from can_bridge.logfiles.python_can_formats import read_python_can, write_python
 log = logging.getLogger(__name__)
 
 #: suffix -> (reader, writer, description)
-FORMATS: dict[str, tuple[Callable[[Path], ParsedLog], Callable[[Frames, Path, Path | None], None],
-                         str]] = {
-    ".log": (lambda p: read_candump(p), lambda f, p, name=None: write_candump(f, p),
-             "candump -L text"),
+FORMATS: dict[
+    str, tuple[Callable[[Path], ParsedLog], Callable[[Frames, Path, Path | None], None], str]
+] = {
+    ".log": (
+        lambda p: read_candump(p),
+        lambda f, p, name=None: write_candump(f, p),
+        "candump -L text",
+    ),
     ".asc": (read_python_can, write_python_can, "Vector ASCII"),
     ".blf": (read_python_can, write_python_can, "Vector binary logging format"),
     ".trc": (read_python_can, write_python_can, "PEAK trace"),
@@ -40,8 +44,10 @@ def check_input(path: Path) -> str:
         raise LogFormatError(f"{path}: not a regular file (FIFO, socket or device), not a CAN log")
     suffix = path.suffix.lower()
     if suffix not in FORMATS:
-        raise LogFormatError(f"{path}: unknown CAN log format {suffix or '(no suffix)'!r}; "
-                             f"known: {', '.join(FORMATS)}")
+        raise LogFormatError(
+            f"{path}: unknown CAN log format {suffix or '(no suffix)'!r}; "
+            f"known: {', '.join(FORMATS)}"
+        )
     return suffix
 
 
@@ -66,9 +72,10 @@ def write_frames(frames: Frames, path: str | Path, *, name: str | Path | None = 
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix not in FORMATS:
-        raise LogFormatError(f"{path}: unknown CAN log format {suffix or '(no suffix)'!r}; "
-                             f"known: {', '.join(FORMATS)}")
+        raise LogFormatError(
+            f"{path}: unknown CAN log format {suffix or '(no suffix)'!r}; "
+            f"known: {', '.join(FORMATS)}"
+        )
     if path.is_dir():
         raise LogFormatError(f"{path}: is a directory")
     FORMATS[suffix][1](frames, path, None if name is None else Path(name))
-
