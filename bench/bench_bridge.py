@@ -79,8 +79,15 @@ def pct(xs, q):
     return s[min(len(s) - 1, int(round(q / 100 * (len(s) - 1))))] if s else float("nan")
 
 
-def soak(ns: NetworkNamespace, tmp: Path, rate: float, seconds: float, sync_timeout: float = 0.05,
-         extra_load: float = 1.0, plant: str = "inertia") -> dict:
+def soak(
+    ns: NetworkNamespace,
+    tmp: Path,
+    rate: float,
+    seconds: float,
+    sync_timeout: float = 0.05,
+    extra_load: float = 1.0,
+    plant: str = "inertia",
+) -> dict:
     cap = tmp / "soak.log"
     logger = bridge(
         ns,
@@ -100,14 +107,38 @@ def soak(ns: NetworkNamespace, tmp: Path, rate: float, seconds: float, sync_time
     wait_for(tmp / "log.ready")
     # SYNC timeout 50 ms: a stall of the Python loop must show up as overruns in the figures,
     # not end the soak with a quick stop (the default 2.5 periods = 2.5 ms at 1 kHz)
-    drive = bridge(ns, "drive", *BUS, *RT, "--rate", str(rate), "--plant", plant,
-                    "--sync-timeout", str(sync_timeout),
-                    "--summary", str(tmp / "drive.json"), "--ready-file", str(tmp / "drive.ready"))
+    drive = bridge(
+        ns,
+        "drive",
+        *BUS,
+        *RT,
+        "--rate",
+        str(rate),
+        "--plant",
+        plant,
+        "--sync-timeout",
+        str(sync_timeout),
+        "--summary",
+        str(tmp / "drive.json"),
+        "--ready-file",
+        str(tmp / "drive.ready"),
+    )
     wait_for(tmp / "drive.ready")
     # the rig's bus load at this rate is ~5 frames per period (SYNC, 3 TPDOs, RPDO1): the
     # background sender adds as many 8-byte frames again -> 2x the rig's load
-    bg = ns.popen([sys.executable, "-c", BACKGROUND, str(5 * rate * extra_load), str(seconds + 60),
-                   str(tmp / "bg.json"), str(tmp / "bg.ready")], stdout=None, stderr=None)
+    bg = ns.popen(
+        [
+            sys.executable,
+            "-c",
+            BACKGROUND,
+            str(5 * rate * extra_load),
+            str(seconds + 60),
+            str(tmp / "bg.json"),
+            str(tmp / "bg.ready"),
+        ],
+        stdout=None,
+        stderr=None,
+    )
     wait_for(tmp / "bg.ready")
     # TPDO timeout 20 cycles: likewise, a missed cycle is counted (missing_tpdo_cycles), the
     # soak goes on
@@ -187,14 +218,41 @@ def soak(ns: NetworkNamespace, tmp: Path, rate: float, seconds: float, sync_time
     }
 
 
-def lockstep(ns: NetworkNamespace, tmp: Path, plant: str, seconds: float, engine: str | None = None,
-             scheme: str = "torque") -> dict:
+def lockstep(
+    ns: NetworkNamespace,
+    tmp: Path,
+    plant: str,
+    seconds: float,
+    engine: str | None = None,
+    scheme: str = "torque",
+) -> dict:
     out = tmp / f"lock-{plant}-{engine}-{scheme}"
-    p = ns.popen([sys.executable, "-m", "pals_cli.main", "bridge", "run", "--scheme", scheme,
-                  "--plant", plant, "--law", "hinf" if plant == "rig" else "test",
-                  *(["--engine", engine] if engine else []),
-                  "--duration", str(seconds), "--out", str(out), *BUS, *RT, "--format", ".mcap"],
-                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    p = ns.popen(
+        [
+            sys.executable,
+            "-m",
+            "pals_cli.main",
+            "bridge",
+            "run",
+            "--scheme",
+            scheme,
+            "--plant",
+            plant,
+            "--law",
+            "hinf" if plant == "rig" else "test",
+            *(["--engine", engine] if engine else []),
+            "--duration",
+            str(seconds),
+            "--out",
+            str(out),
+            *BUS,
+            *RT,
+            "--format",
+            ".mcap",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     p.wait(600)
     run = json.loads((out / "run.json").read_text())
     c = run["controller"]
@@ -224,11 +282,17 @@ def equivalence(tmp: Path, scheme: str, seconds: float) -> dict:
     from pals_cli.bridge_parts import law_for_run, plant_for_run
     from pals_cli.simulate import write_result
 
-    sim = run_simulation(SimulationConfig(scheme=scheme, road=parse_road("harmonic"),
-                                          duration_s=seconds + 0.01))
+    sim = run_simulation(
+        SimulationConfig(scheme=scheme, road=parse_road("harmonic"), duration_s=seconds + 0.01)
+    )
     write_result(sim, tmp / f"sim-{scheme}.mcap")
-    run_bridge(RunConfig(scheme=scheme, duration_s=seconds, out_dir=str(tmp / f"br-{scheme}"),
-                         formats=(".mcap",)), plant_factory=plant_for_run, law_factory=law_for_run)
+    run_bridge(
+        RunConfig(
+            scheme=scheme, duration_s=seconds, out_dir=str(tmp / f"br-{scheme}"), formats=(".mcap",)
+        ),
+        plant_factory=plant_for_run,
+        law_factory=law_for_run,
+    )
     sim = sync_sampled_topics(tmp / f"sim-{scheme}.mcap", 0.005, seconds)
     bridge = controlled_topics(tmp / f"br-{scheme}" / "bus.mcap", 0.005, seconds)
     raw = compare_metrics(sim, bridge)
@@ -242,12 +306,20 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=20.0, help="soak length [s]")
     ap.add_argument("--rate", type=float, default=1000.0, help="soak SYNC rate [Hz]")
-    ap.add_argument("--lockstep-seconds", type=float, default=60.0,
-                    help="controlled time of each lockstep run [s] (~3 s of wall clock: long "
-                         "enough that one of the VM's 6-270 ms pauses does not dominate)")
+    ap.add_argument(
+        "--lockstep-seconds",
+        type=float,
+        default=60.0,
+        help="controlled time of each lockstep run [s] (~3 s of wall clock: long "
+        "enough that one of the VM's 6-270 ms pauses does not dominate)",
+    )
     ap.add_argument("--skip-soak", action="store_true")
-    ap.add_argument("--soak-plant", choices=("inertia", "rig"), default="inertia",
-                    help="drive plant of the soak (rig: the compiled rig model with the H-inf law)")
+    ap.add_argument(
+        "--soak-plant",
+        choices=("inertia", "rig"),
+        default="inertia",
+        help="drive plant of the soak (rig: the compiled rig model with the H-inf law)",
+    )
     ap.add_argument(
         "--extra-load",
         type=float,
@@ -263,57 +335,83 @@ def main() -> None:
         with tempfile.TemporaryDirectory() as d:
             tmp = Path(d)
             if not args.skip_soak:
-                r = soak(ns, tmp, args.rate, args.seconds, extra_load=args.extra_load,
-                         plant=args.soak_plant)
+                r = soak(
+                    ns,
+                    tmp,
+                    args.rate,
+                    args.seconds,
+                    extra_load=args.extra_load,
+                    plant=args.soak_plant,
+                )
                 lb, lc = r["latency_bus_s"], r["latency_controller_s"]
-                print(f"soak ({args.soak_plant} plant) {r['seconds']:g} s at {r['rate_hz']:g} Hz "
-                      f"({1 + args.extra_load:g}x bus load, "
-                      f"load {r['bus_load']['mean'] * 100:.1f} % of 1 Mbit/s without stuffing): "
-                      f"controller exit {r['controller_exit']} ({r['controller_reason']})")
+                print(
+                    f"soak ({args.soak_plant} plant) {r['seconds']:g} s at {r['rate_hz']:g} Hz "
+                    f"({1 + args.extra_load:g}x bus load, "
+                    f"load {r['bus_load']['mean'] * 100:.1f} % of 1 Mbit/s without stuffing): "
+                    f"controller exit {r['controller_exit']} ({r['controller_reason']})"
+                )
                 print(
                     f"  SYNC->RPDO1 on the bus: p50 {lb['p50'] * 1e3:.3f} ms, p99 "
                     f"{lb['p99'] * 1e3:.3f} ms, max {lb['max'] * 1e3:.3f} ms over {lb['n']} cycles"
                 )
-                print(f"  SYNC->RPDO1 in the controller: p50 {lc['p50'] * 1e3:.3f} ms, p99 "
-                      f"{lc['p99'] * 1e3:.3f} ms, max {lc['max'] * 1e3:.3f} ms")
-                print(f"  SYNC lateness p99 {r['sync_lateness_s']['p99'] * 1e3:.3f} ms, max "
-                      f"{r['sync_lateness_s']['max'] * 1e3:.3f} ms; overruns {r['overruns']}, "
-                      f"skipped slots {r['skipped_slots']} of {r['cycles']} cycles, cycles with "
-                      f"TPDOs missing {r['missing_tpdo_cycles']}; drive quick "
-                      f"stops {r['drive_quick_stops']}")
-                print(f"  frames lost: SYNC {r['lost']['sync']}, drive/rig TPDOs "
-                      f"{r['lost']['drive_tpdo']}, background {r['lost']['background']} of "
-                      f"{r['background_sent']}")
+                print(
+                    f"  SYNC->RPDO1 in the controller: p50 {lc['p50'] * 1e3:.3f} ms, p99 "
+                    f"{lc['p99'] * 1e3:.3f} ms, max {lc['max'] * 1e3:.3f} ms"
+                )
+                print(
+                    f"  SYNC lateness p99 {r['sync_lateness_s']['p99'] * 1e3:.3f} ms, max "
+                    f"{r['sync_lateness_s']['max'] * 1e3:.3f} ms; overruns {r['overruns']}, "
+                    f"skipped slots {r['skipped_slots']} of {r['cycles']} cycles, cycles with "
+                    f"TPDOs missing {r['missing_tpdo_cycles']}; drive quick "
+                    f"stops {r['drive_quick_stops']}"
+                )
+                print(
+                    f"  frames lost: SYNC {r['lost']['sync']}, drive/rig TPDOs "
+                    f"{r['lost']['drive_tpdo']}, background {r['lost']['background']} of "
+                    f"{r['background_sent']}"
+                )
                 st = r["drive_own_stalls"]
-                print(f"  controller late commands {r['late_commands']}, recoveries "
-                      f"{r['recoveries']}; drive own stalls {st.get('count')} (longest check gap "
-                      f"{st.get('max_check_gap_ms')} ms, blind {st.get('blind_s')} s); load "
-                      f"average {r['load_average']:.1f}")
+                print(
+                    f"  controller late commands {r['late_commands']}, recoveries "
+                    f"{r['recoveries']}; drive own stalls {st.get('count')} (longest check gap "
+                    f"{st.get('max_check_gap_ms')} ms, blind {st.get('blind_s')} s); load "
+                    f"average {r['load_average']:.1f}"
+                )
             # side by side in one run: the protocol-test plant (the bus's own ceiling), the rig
             # plant's default compiled engine (both schemes), and Drake's Simulator with the
             # symbolic and the numba plant
-            cases = [("inertia", None, "torque"), ("rig", "compiled", "torque"),
-                     ("rig", "compiled", "position"), ("rig", "symbolic", "torque"),
-                     ("rig", "numba", "torque")]
+            cases = [
+                ("inertia", None, "torque"),
+                ("rig", "compiled", "torque"),
+                ("rig", "compiled", "position"),
+                ("rig", "symbolic", "torque"),
+                ("rig", "numba", "torque"),
+            ]
             base = None
             for plant, engine, scheme in cases:
                 r = lockstep(ns, tmp, plant, args.lockstep_seconds, engine, scheme)
                 base = base or r["cycles_per_s"]
-                print(f"lockstep 200 Hz, {plant} plant ({r['engine']}), {scheme} scheme: "
-                      f"{r['cycles']} cycles, {r['cycles_per_s']:.0f} cycles/s = "
-                      f"{r['x_real_time']:.1f}x real time, {r['cycles_per_s'] / base:.2f} of the "
-                      f"inertia plant's (exit {r['exit']})")
+                print(
+                    f"lockstep 200 Hz, {plant} plant ({r['engine']}), {scheme} scheme: "
+                    f"{r['cycles']} cycles, {r['cycles_per_s']:.0f} cycles/s = "
+                    f"{r['x_real_time']:.1f}x real time, {r['cycles_per_s'] / base:.2f} of the "
+                    f"inertia plant's (exit {r['exit']})"
+                )
             if args.equivalence:
                 for scheme in ("torque", "position"):
                     rows = equivalence(tmp, scheme, 5.0)
                     worst = max(rows.items(), key=lambda kv: kv[1]["diff_percent"])
-                    print(f"equivalence {scheme}, harmonic 5 s: worst {worst[0]} "
-                          f"{worst[1]['diff_percent']:.2f} %")
+                    print(
+                        f"equivalence {scheme}, harmonic 5 s: worst {worst[0]} "
+                        f"{worst[1]['diff_percent']:.2f} %"
+                    )
                     for k, v in rows.items():
-                        print(f"  {k:38s} simulate {v['simulate']:10.4f}  bridge "
-                              f"{v['bridge']:10.4f}  {v['diff_percent']:7.2f} % "
-                              f"(vs simulation quantized like the bus: "
-                              f"{v['diff_quantized_percent']:.2f} %)")
+                        print(
+                            f"  {k:38s} simulate {v['simulate']:10.4f}  bridge "
+                            f"{v['bridge']:10.4f}  {v['diff_percent']:7.2f} % "
+                            f"(vs simulation quantized like the bus: "
+                            f"{v['diff_quantized_percent']:.2f} %)"
+                        )
     finally:
         ns.close()
 

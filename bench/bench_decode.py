@@ -48,8 +48,9 @@ def make_frames(minutes: float, rate_hz: float = 1000.0, t0: float = 1797000000.
     pos = np.round(40000 * np.sin(w)).astype(np.int32)
 
     def payload(*cols):
-        return np.concatenate([np.ascontiguousarray(c).view(np.uint8).reshape(n, -1) for c in cols],
-                              axis=1)
+        return np.concatenate(
+            [np.ascontiguousarray(c).view(np.uint8).reshape(n, -1) for c in cols], axis=1
+        )
 
     u16 = lambda v: np.full(n, v, np.uint16)  # noqa: E731
     u8 = lambda v: np.full(n, v, np.uint8)  # noqa: E731
@@ -78,8 +79,14 @@ def make_frames(minutes: float, rate_hz: float = 1000.0, t0: float = 1797000000.
         data.append(d)
     ts = np.concatenate(ts)
     order = np.argsort(ts, kind="stable")
-    return Frames(ts[order], np.concatenate(ids)[order], np.concatenate(dlc)[order],
-                  np.concatenate(data)[order], np.zeros(ts.size), "can0")
+    return Frames(
+        ts[order],
+        np.concatenate(ids)[order],
+        np.concatenate(dlc)[order],
+        np.concatenate(data)[order],
+        np.zeros(ts.size),
+        "can0",
+    )
 
 
 def _peak_mb() -> float:
@@ -127,11 +134,18 @@ def stage_ours(path: str, repeats: int = 3) -> dict:
         parsed = read_frames(path)
     with _Clock() as decode:
         decode_frames(parsed.frames)
-    return {"frames": counts["total"], "decoded": counts["decoded"],
-            "parse_s": parse.wall, "parse_cpu_s": parse.cpu, "decode_s": decode.wall,
-            "decode_cpu_s": decode.cpu, "read_can_log_s": min(walls),
-            "read_can_log_median_s": float(np.median(walls)), "read_can_log_cpu_s": min(cpus),
-            "peak_mb": peak}
+    return {
+        "frames": counts["total"],
+        "decoded": counts["decoded"],
+        "parse_s": parse.wall,
+        "parse_cpu_s": parse.cpu,
+        "decode_s": decode.wall,
+        "decode_cpu_s": decode.cpu,
+        "read_can_log_s": min(walls),
+        "read_can_log_median_s": float(np.median(walls)),
+        "read_can_log_cpu_s": min(cpus),
+        "peak_mb": peak,
+    }
 
 
 def stage_report(path: str) -> dict:
@@ -165,8 +179,13 @@ def stage_cantools(path: str, limit: int) -> dict:
         if n >= limit:
             break
     clock.__exit__()
-    return {"frames": n, "decoded": decoded, "seconds": clock.wall, "cpu_s": clock.cpu,
-            "peak_mb": _peak_mb()}
+    return {
+        "frames": n,
+        "decoded": decoded,
+        "seconds": clock.wall,
+        "cpu_s": clock.cpu,
+        "peak_mb": _peak_mb(),
+    }
 
 
 def write_mf4_bulk(frames, path, block: int = 1 << 17) -> None:
@@ -208,15 +227,27 @@ def stage_asammdf(mf4: str) -> dict:
         mdf = MDF(mf4)
         out = mdf.extract_bus_logging({"CAN": [(str(DBC_PATH), 0)]})
         # touch every decoded sample, as a report would
-        n_samples = sum(out.get(ch.name, group=gi).samples.size
-                        for gi, g in enumerate(out.groups) for ch in g.channels[1:])
-    return {"seconds": c.wall, "cpu_s": c.cpu, "groups": len(out.groups), "samples": n_samples,
-            "peak_mb": _peak_mb()}
+        n_samples = sum(
+            out.get(ch.name, group=gi).samples.size
+            for gi, g in enumerate(out.groups)
+            for ch in g.channels[1:]
+        )
+    return {
+        "seconds": c.wall,
+        "cpu_s": c.cpu,
+        "groups": len(out.groups),
+        "samples": n_samples,
+        "peak_mb": _peak_mb(),
+    }
 
 
 def _run(stage: str, *args) -> dict:
-    proc = subprocess.run([sys.executable, __file__, "--stage", stage, *map(str, args)],
-                          capture_output=True, text=True, cwd=REPO)
+    proc = subprocess.run(
+        [sys.executable, __file__, "--stage", stage, *map(str, args)],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+    )
     if proc.returncode != 0:
         return {"error": proc.stderr.strip().splitlines()[-1] if proc.stderr else "failed"}
     return json.loads(proc.stdout.strip().splitlines()[-1])
@@ -225,18 +256,30 @@ def _run(stage: str, *args) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--minutes", type=float, default=10.0, help="log length at 1 kHz [min]")
-    ap.add_argument("--reference-frames", type=int, default=300_000,
-                    help="frames for the slow references (cantools, asammdf)")
-    ap.add_argument("--mf4-frames", type=int, default=2_000_000,
-                    help="frames of the MF4 for asammdf (its rate per frame falls with the size: "
-                         "1.1 M/s CPU at 0.3 M frames, 0.8 M/s at 3 M on the bench machine)")
+    ap.add_argument(
+        "--reference-frames",
+        type=int,
+        default=300_000,
+        help="frames for the slow references (cantools, asammdf)",
+    )
+    ap.add_argument(
+        "--mf4-frames",
+        type=int,
+        default=2_000_000,
+        help="frames of the MF4 for asammdf (its rate per frame falls with the size: "
+        "1.1 M/s CPU at 0.3 M frames, 0.8 M/s at 3 M on the bench machine)",
+    )
     ap.add_argument("--keep", metavar="DIR", help="keep the generated logs in DIR")
     ap.add_argument("--stage", help=argparse.SUPPRESS)
     ap.add_argument("args", nargs="*", help=argparse.SUPPRESS)
     opts = ap.parse_args()
     if opts.stage:
-        fn = {"ours": stage_ours, "report": stage_report, "cantools": stage_cantools,
-              "asammdf": stage_asammdf}[opts.stage]
+        fn = {
+            "ours": stage_ours,
+            "report": stage_report,
+            "cantools": stage_cantools,
+            "asammdf": stage_asammdf,
+        }[opts.stage]
         args = [int(a) if a.isdigit() else a for a in opts.args]
         print(json.dumps(fn(*args)))
         return
@@ -250,8 +293,10 @@ def main() -> None:
     frames = make_frames(opts.minutes)
     write_frames(frames, log_path)
     size_mb = os.path.getsize(log_path) / 1e6
-    print(f"generated {len(frames):,} frames ({opts.minutes:g} min at 1 kHz), "
-          f"{size_mb:.0f} MB candump text, in {time.perf_counter() - t:.1f} s: {log_path}")
+    print(
+        f"generated {len(frames):,} frames ({opts.minutes:g} min at 1 kHz), "
+        f"{size_mb:.0f} MB candump text, in {time.perf_counter() - t:.1f} s: {log_path}"
+    )
     ref_n = min(opts.reference_frames, len(frames))
     mf4_path = workdir / "rig-ref.mf4"
     mf4_ok = True
@@ -279,31 +324,39 @@ def main() -> None:
     def rates(frames, wall, cpu):
         return f"{frames / wall / 1e6:.2f} M frames/s wall, {frames / cpu / 1e6:.2f} M/s CPU"
 
-    print(f"(a) ours read_can_log (best of 3; median wall "
-          f"{n / ours['read_can_log_median_s'] / 1e6:.2f} M/s): "
-          f"{rates(n, ours['read_can_log_s'], ours['read_can_log_cpu_s'])}"
-          f"  [parse {rates(n, ours['parse_s'], ours['parse_cpu_s'])}; decode "
-          f"{rates(n, ours['decode_s'], ours['decode_cpu_s'])}]  {n:,} frames, "
-          f"peak RSS {ours['peak_mb']:.0f} MB")
+    print(
+        f"(a) ours read_can_log (best of 3; median wall "
+        f"{n / ours['read_can_log_median_s'] / 1e6:.2f} M/s): "
+        f"{rates(n, ours['read_can_log_s'], ours['read_can_log_cpu_s'])}"
+        f"  [parse {rates(n, ours['parse_s'], ours['parse_cpu_s'])}; decode "
+        f"{rates(n, ours['decode_s'], ours['decode_cpu_s'])}]  {n:,} frames, "
+        f"peak RSS {ours['peak_mb']:.0f} MB"
+    )
     if "report_s" in report:
-        print(f"    pals report pipeline (pals_cli.report.report_logs): "
-              f"{rates(n, report['report_s'], report['report_cpu_s'])}, "
-              f"peak RSS {report['peak_mb']:.0f} MB")
+        print(
+            f"    pals report pipeline (pals_cli.report.report_logs): "
+            f"{rates(n, report['report_s'], report['report_cpu_s'])}, "
+            f"peak RSS {report['peak_mb']:.0f} MB"
+        )
     else:
         print(f"    pals report pipeline: {report}")
     if "seconds" in ref:
         ref_rate, ref_cpu = ref["frames"] / ref["seconds"], ref["frames"] / ref["cpu_s"]
-        print(f"(b) python-can CanutilsLogReader + cantools decode_message: "
-              f"{rates(ref['frames'], ref['seconds'], ref['cpu_s'])} ({ref['frames']:,} frames, "
-              f"peak RSS {ref['peak_mb']:.0f} MB) -> ours {ours_rate / ref_rate:.1f}x wall, "
-              f"{ours_cpu / ref_cpu:.1f}x CPU")
+        print(
+            f"(b) python-can CanutilsLogReader + cantools decode_message: "
+            f"{rates(ref['frames'], ref['seconds'], ref['cpu_s'])} ({ref['frames']:,} frames, "
+            f"peak RSS {ref['peak_mb']:.0f} MB) -> ours {ours_rate / ref_rate:.1f}x wall, "
+            f"{ours_cpu / ref_cpu:.1f}x CPU"
+        )
     else:
         print(f"(b) cantools: {ref}")
     if "seconds" in mdf:
         mdf_rate, mdf_cpu = mf4_n / mdf["seconds"], mf4_n / mdf["cpu_s"]
-        print(f"(c) asammdf MDF + extract_bus_logging (MF4 of {mf4_n:,} frames): "
-              f"{rates(mf4_n, mdf['seconds'], mdf['cpu_s'])}, peak RSS {mdf['peak_mb']:.0f} MB"
-              f" -> ours {ours_rate / mdf_rate:.1f}x wall, {ours_cpu / mdf_cpu:.1f}x CPU")
+        print(
+            f"(c) asammdf MDF + extract_bus_logging (MF4 of {mf4_n:,} frames): "
+            f"{rates(mf4_n, mdf['seconds'], mdf['cpu_s'])}, peak RSS {mdf['peak_mb']:.0f} MB"
+            f" -> ours {ours_rate / mdf_rate:.1f}x wall, {ours_cpu / mdf_cpu:.1f}x CPU"
+        )
     else:
         print(f"(c) asammdf: {mdf}")
     if not opts.keep:

@@ -72,8 +72,9 @@ print(json.dumps({{"n": n, "cpu_s": time.process_time() - c0, "wall_s": time.per
 """
 
 
-def child(what: str, src: str = "", out: str = "", encoding: str = "protobuf",
-          frames: int = 0) -> dict:
+def child(
+    what: str, src: str = "", out: str = "", encoding: str = "protobuf", frames: int = 0
+) -> dict:
     code = CHILD.format(repo=REPO, what=what, src=src, out=out, encoding=encoding, frames=frames)
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO)
     if proc.returncode:
@@ -82,16 +83,20 @@ def child(what: str, src: str = "", out: str = "", encoding: str = "protobuf",
 
 
 def best(runs: list[dict]) -> dict:
-    return {"n": runs[0]["n"], "cpu_s": min(r["cpu_s"] for r in runs),
-            "wall_s": min(r["wall_s"] for r in runs)}
+    return {
+        "n": runs[0]["n"],
+        "cpu_s": min(r["cpu_s"] for r in runs),
+        "wall_s": min(r["wall_s"] for r in runs),
+    }
 
 
 def whole_process(args: list[str]) -> dict:
     """Wall and CPU time [s] of a ``pals`` command run as the user runs it."""
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     w0 = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-m", "pals_cli.main", *args], capture_output=True,
-                          text=True, cwd=REPO)
+    proc = subprocess.run(
+        [sys.executable, "-m", "pals_cli.main", *args], capture_output=True, text=True, cwd=REPO
+    )
     wall = time.perf_counter() - w0
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if proc.returncode:
@@ -107,20 +112,38 @@ def rate(n: int, seconds: float) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--frames", type=int, default=1_000_000,
-                    help="raw CAN frames to write and read")
+    ap.add_argument(
+        "--frames", type=int, default=1_000_000, help="raw CAN frames to write and read"
+    )
     ap.add_argument("--keep", metavar="DIR", help="keep the files in DIR")
-    ap.add_argument("--source", metavar="FILE",
-                    help="the data: an MCAP file of that run (default: simulated here)")
+    ap.add_argument(
+        "--source",
+        metavar="FILE",
+        help="the data: an MCAP file of that run (default: simulated here)",
+    )
     args = ap.parse_args()
     workdir = args.keep or tempfile.mkdtemp(prefix="bench-mcap-")
     os.makedirs(workdir, exist_ok=True)
     src = args.source or os.path.join(workdir, "simulate-json.mcap")
     if not args.source:
-        print("pals simulate --scheme passive --road sweep --encoding json (the data, written "
-              "once) ...", flush=True)
-        whole_process(["simulate", "--scheme", "passive", "--road", "sweep", "--encoding", "json",
-                       "--out", src])
+        print(
+            "pals simulate --scheme passive --road sweep --encoding json (the data, written "
+            "once) ...",
+            flush=True,
+        )
+        whole_process(
+            [
+                "simulate",
+                "--scheme",
+                "passive",
+                "--road",
+                "sweep",
+                "--encoding",
+                "json",
+                "--out",
+                src,
+            ]
+        )
 
     files = {e: os.path.join(workdir, f"sweep-{e}.mcap") for e in ENCODINGS}
     res: dict[str, dict] = {}
@@ -129,12 +152,19 @@ def main() -> None:
         res[e]["read"] = best([child("read", files[e]) for _ in range(args.repeats)])
         res[e]["load"] = best([child("load", files[e]) for _ in range(args.repeats)])
         runs = [whole_process(["report", files[e], "--json"]) for _ in range(args.repeats)]
-        res[e]["report"] = {"n": res[e]["read"]["n"], "cpu_s": min(r["cpu_s"] for r in runs),
-                            "wall_s": min(r["wall_s"] for r in runs)}
+        res[e]["report"] = {
+            "n": res[e]["read"]["n"],
+            "cpu_s": min(r["cpu_s"] for r in runs),
+            "wall_s": min(r["wall_s"] for r in runs),
+        }
         res[e]["size"] = os.path.getsize(files[e])
         raw = os.path.join(workdir, f"raw-{e}.mcap")
-        res[e]["raw-write"] = best([child("raw-write", out=raw, encoding=e, frames=args.frames)
-                                    for _ in range(args.repeats)])
+        res[e]["raw-write"] = best(
+            [
+                child("raw-write", out=raw, encoding=e, frames=args.frames)
+                for _ in range(args.repeats)
+            ]
+        )
         res[e]["raw-read"] = best([child("raw-read", raw) for _ in range(args.repeats)])
         res[e]["raw-size"] = os.path.getsize(raw)
     helps = [whole_process(["report", "--help"]) for _ in range(args.repeats)]
@@ -143,25 +173,38 @@ def main() -> None:
     n = pb["write"]["n"]
     print(f"\n50 s passive sweep, {n} messages; best of {args.repeats}, CPU (wall)")
     print(f"{'':34s}{'protobuf':>24s}{'json':>24s}{'protobuf/json':>16s}")
-    for key, label in (("write", "McapLogWriter"), ("read", "read_mcap"),
-                       ("load", "load_log (read + DataFrames)"),
-                       ("report", "pals report, whole process"),
-                       ("raw-write", f"raw CAN write, {args.frames} frames"),
-                       ("raw-read", "raw CAN read_mcap")):
+    for key, label in (
+        ("write", "McapLogWriter"),
+        ("read", "read_mcap"),
+        ("load", "load_log (read + DataFrames)"),
+        ("report", "pals report, whole process"),
+        ("raw-write", f"raw CAN write, {args.frames} frames"),
+        ("raw-read", "raw CAN read_mcap"),
+    ):
         a, b = pb[key], js[key]
-        print(f"{label:34s}{rate(a['n'], a['cpu_s'])} ({rate(a['n'], a['wall_s'])})"
-              f"{rate(b['n'], b['cpu_s'])} ({rate(b['n'], b['wall_s'])})"
-              f"{b['cpu_s'] / a['cpu_s']:12.1f}x")
-    print(f"{'(pals report --help: start-up)':34s}{start_up['cpu_s']:15.2f} s "
-          f"({start_up['wall_s']:.2f} s)")
-    print(f"{'file size [MB]':34s}{pb['size'] / 1e6:24.2f}{js['size'] / 1e6:24.2f}"
-          f"{100 * pb['size'] / js['size']:14.0f} %")
-    print(f"{'raw CAN file size [MB]':34s}{pb['raw-size'] / 1e6:24.2f}{js['raw-size'] / 1e6:24.2f}"
-          f"{100 * pb['raw-size'] / js['raw-size']:14.0f} %")
-    print(f"\nGoals: write >= 2 M messages/s: {rate(n, pb['write']['cpu_s'])} CPU; "
-          f"pals report reading >= 3 M messages/s: {rate(n, pb['read']['cpu_s'])} CPU read_mcap, "
-          f"{rate(n, pb['report']['cpu_s'])} CPU whole process; "
-          f"size <= 40 % of JSON: {100 * pb['size'] / js['size']:.0f} %")
+        print(
+            f"{label:34s}{rate(a['n'], a['cpu_s'])} ({rate(a['n'], a['wall_s'])})"
+            f"{rate(b['n'], b['cpu_s'])} ({rate(b['n'], b['wall_s'])})"
+            f"{b['cpu_s'] / a['cpu_s']:12.1f}x"
+        )
+    print(
+        f"{'(pals report --help: start-up)':34s}{start_up['cpu_s']:15.2f} s "
+        f"({start_up['wall_s']:.2f} s)"
+    )
+    print(
+        f"{'file size [MB]':34s}{pb['size'] / 1e6:24.2f}{js['size'] / 1e6:24.2f}"
+        f"{100 * pb['size'] / js['size']:14.0f} %"
+    )
+    print(
+        f"{'raw CAN file size [MB]':34s}{pb['raw-size'] / 1e6:24.2f}{js['raw-size'] / 1e6:24.2f}"
+        f"{100 * pb['raw-size'] / js['raw-size']:14.0f} %"
+    )
+    print(
+        f"\nGoals: write >= 2 M messages/s: {rate(n, pb['write']['cpu_s'])} CPU; "
+        f"pals report reading >= 3 M messages/s: {rate(n, pb['read']['cpu_s'])} CPU read_mcap, "
+        f"{rate(n, pb['report']['cpu_s'])} CPU whole process; "
+        f"size <= 40 % of JSON: {100 * pb['size'] / js['size']:.0f} %"
+    )
     if not args.keep:
         for name in os.listdir(workdir):
             os.remove(os.path.join(workdir, name))

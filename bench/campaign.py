@@ -33,9 +33,16 @@ from reliability.interrupt import part_interrupt  # noqa: E402
 from reliability.logger import part_diskfull, part_kill9, part_signals  # noqa: E402
 from reliability.soak import part_soak  # noqa: E402
 
-PARTS = {"fuzz": part_fuzz, "kill9": part_kill9, "signals": part_signals,
-         "diskfull": part_diskfull, "interrupt": part_interrupt, "attacks": part_attacks,
-         "faults": part_faults, "soak": part_soak}
+PARTS = {
+    "fuzz": part_fuzz,
+    "kill9": part_kill9,
+    "signals": part_signals,
+    "diskfull": part_diskfull,
+    "interrupt": part_interrupt,
+    "attacks": part_attacks,
+    "faults": part_faults,
+    "soak": part_soak,
+}
 
 
 def main(argv=None) -> int:
@@ -45,19 +52,40 @@ def main(argv=None) -> int:
     ap.add_argument("--kill-runs", type=int, default=10)
     ap.add_argument("--interrupt-runs", type=int, default=3)
     ap.add_argument("--attack-s", type=float, default=3.0, help="duration of each attack [s]")
-    ap.add_argument("--attack-rate", type=int, default=100,
-                    help="SYNC rate [Hz] of the attack and fault runs (200 = the rig's default)")
+    ap.add_argument(
+        "--attack-rate",
+        type=int,
+        default=100,
+        help="SYNC rate [Hz] of the attack and fault runs (200 = the rig's default)",
+    )
     ap.add_argument("--minutes", type=float, default=1.0, help="soak duration [min]")
-    ap.add_argument("--soak-timeout-periods", type=int, default=20,
-                    help="drive RPDO / controller TPDO deadline in the soak [periods] (0: the "
-                         "nodes' defaults, 3 - at 1 kHz 2.5 ms, less than the pauses of a "
-                         "shared VM)")
-    ap.add_argument("--soak-max-recoveries", type=int, default=1000,
-                    help="controller --max-recoveries (a minute) in the soak")
-    ap.add_argument("--soak-baseline", action=argparse.BooleanOptionalAction, default=True,
-                    help="also soak without extra traffic at the lowest rate (a baseline)")
-    ap.add_argument("--soak-rates", type=int, nargs="+", default=[1000, 200],
-                    help="SYNC rates [Hz] of the soak runs")
+    ap.add_argument(
+        "--soak-timeout-periods",
+        type=int,
+        default=20,
+        help="drive RPDO / controller TPDO deadline in the soak [periods] (0: the "
+        "nodes' defaults, 3 - at 1 kHz 2.5 ms, less than the pauses of a "
+        "shared VM)",
+    )
+    ap.add_argument(
+        "--soak-max-recoveries",
+        type=int,
+        default=1000,
+        help="controller --max-recoveries (a minute) in the soak",
+    )
+    ap.add_argument(
+        "--soak-baseline",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="also soak without extra traffic at the lowest rate (a baseline)",
+    )
+    ap.add_argument(
+        "--soak-rates",
+        type=int,
+        nargs="+",
+        default=[1000, 200],
+        help="SYNC rates [Hz] of the soak runs",
+    )
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", dest="json_path", default=None)
     ap.add_argument("--no-docs", action="store_true", help="do not rewrite docs/reliability.md")
@@ -71,8 +99,10 @@ def main(argv=None) -> int:
             PARTS[name](args)
         except Exception as exc:  # noqa: BLE001 - one failed part must not lose the others' rows
             row(name, f"{name} (did not complete)", "-", f"{type(exc).__name__}: {exc}", "-", False)
-    print(f"\n{sum(r['ok'] is True for r in ROWS)} met, {sum(r['ok'] is False for r in ROWS)} not "
-          f"met, {sum(r['ok'] is None for r in ROWS)} skipped")
+    print(
+        f"\n{sum(r['ok'] is True for r in ROWS)} met, {sum(r['ok'] is False for r in ROWS)} not "
+        f"met, {sum(r['ok'] is None for r in ROWS)} skipped"
+    )
     if args.json_path:
         Path(args.json_path).write_text(json.dumps(ROWS, indent=2) + "\n")
     if not args.no_docs:

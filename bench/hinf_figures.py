@@ -35,8 +35,9 @@ def tustin_errors(d: hinf.HinfDesign) -> tuple[float, np.ndarray]:
         return np.asarray(d.controller(1j * 2 * np.pi * f)).reshape(2)
 
     band = np.linspace(0.1, 5.0, 200)
-    err = [np.abs(np.abs(discrete(f)) - np.abs(continuous(f))) / np.abs(continuous(f))
-           for f in band]
+    err = [
+        np.abs(np.abs(discrete(f)) - np.abs(continuous(f))) / np.abs(continuous(f)) for f in band
+    ]
     at20 = np.abs(np.abs(discrete(20.0)) - np.abs(continuous(20.0))) / np.abs(continuous(20.0))
     return 100 * float(np.max(err)), 100 * at20
 
@@ -62,12 +63,16 @@ def main() -> None:
         print("  |K| from deflection at 0.1/0.5/2/5/20 Hz [N*m/m]:", np.round(g1, 2))
         print("  |K| from acceleration [N*m/(m/s^2)]:", np.round(g2, 3))
         print(f"  |K| at 1e-4 Hz: {dc1[0]:.3g} / {dc2[0]:.3g}")
-        print(f"  gamma iteration: reported {d.gamma_reported:.4f}, verified {d.gamma_verified:.4f}"
-              f" (peak {d.peak_hz:.3g} Hz)")
+        print(
+            f"  gamma iteration: reported {d.gamma_reported:.4f}, verified {d.gamma_verified:.4f}"
+            f" (peak {d.peak_hz:.3g} Hz)"
+        )
         try:
             s = hinf.synthesize("torque", p, weights, "slycot")
-            print(f"  SB10AD: reported {s.gamma_reported:.4f}, verified {s.gamma_verified:.4f}, "
-                  f"min rcond {min(s.rcond):.2g}")
+            print(
+                f"  SB10AD: reported {s.gamma_reported:.4f}, verified {s.gamma_verified:.4f}, "
+                f"min rcond {min(s.rcond):.2g}"
+            )
         except (RuntimeError, TimeoutError) as exc:
             print(f"  SB10AD failed: {exc}")
         band, at20 = tustin_errors(d)

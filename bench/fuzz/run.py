@@ -34,6 +34,7 @@ SPECIAL = {-1: "empty", -2: "directory", -3: "fifo"}
 
 # ------------------------------------------------------------------------------------- worker
 
+
 def _vm_size_bytes() -> int:
     with open("/proc/self/status") as fh:
         for line in fh:
@@ -78,12 +79,18 @@ def worker(fmt: str, base_seed: int, memory_mb: int) -> None:
 
 # ------------------------------------------------------------------------------------- parent
 
+
 class Worker:
     def __init__(self, fmt: str, base_seed: int, memory_mb: int, start_timeout_s: float = 120.0):
         self.proc = subprocess.Popen(
             [sys.executable, __file__, "--worker", fmt, str(base_seed), str(memory_mb)],
-            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=REPO,
-            text=True, bufsize=1)
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            cwd=REPO,
+            text=True,
+            bufsize=1,
+        )
         line = self._readline(start_timeout_s)
         if line != "ready":
             err = self.kill()
@@ -120,9 +127,16 @@ class Worker:
         return err or ""
 
 
-def fuzz_format(fmt: str, n_inputs: int, *, base_seed: int = 0, timeout_s: float = 5.0,
-                memory_mb: int = 1024, budget_s: float | None = None,
-                progress=None) -> dict:
+def fuzz_format(
+    fmt: str,
+    n_inputs: int,
+    *,
+    base_seed: int = 0,
+    timeout_s: float = 5.0,
+    memory_mb: int = 1024,
+    budget_s: float | None = None,
+    progress=None,
+) -> dict:
     """Run the special inputs and mutants 0..n_inputs-1 of ``fmt``; -> counts and examples."""
     counts: Counter = Counter()
     by_kind: dict[str, Counter] = {}
@@ -142,14 +156,22 @@ def fuzz_format(fmt: str, n_inputs: int, *, base_seed: int = 0, timeout_s: float
             times.append(time.monotonic() - t0)
             if res is None:
                 w.kill()
-                res = {"i": i, "kind": SPECIAL.get(i, "?"), "outcome": "hang",
-                       "detail": f"no result within {timeout_s:g} s"}
+                res = {
+                    "i": i,
+                    "kind": SPECIAL.get(i, "?"),
+                    "outcome": "hang",
+                    "detail": f"no result within {timeout_s:g} s",
+                }
                 w = Worker(fmt, base_seed, memory_mb)
             elif res == {}:
                 err = w.kill()
                 tail = err.strip().splitlines()[-1:] if err.strip() else ["(no stderr)"]
-                res = {"i": i, "kind": SPECIAL.get(i, "?"), "outcome": "crash",
-                       "detail": f"worker died (exit {w.proc.returncode}): {tail[0][:200]}"}
+                res = {
+                    "i": i,
+                    "kind": SPECIAL.get(i, "?"),
+                    "outcome": "crash",
+                    "detail": f"worker died (exit {w.proc.returncode}): {tail[0][:200]}",
+                }
                 w = Worker(fmt, base_seed, memory_mb)
             counts[res["outcome"]] += 1
             by_kind.setdefault(res["kind"], Counter())[res["outcome"]] += 1
@@ -162,13 +184,17 @@ def fuzz_format(fmt: str, n_inputs: int, *, base_seed: int = 0, timeout_s: float
         w.kill()
     times.sort()
     return {
-        "format": fmt, "inputs": done, "requested": len(indices),
+        "format": fmt,
+        "inputs": done,
+        "requested": len(indices),
         "counts": {k: counts.get(k, 0) for k in ("clean", "partial", "rejected", "crash", "hang")},
         "by_mutation": {k: dict(v) for k, v in sorted(by_kind.items())},
         "examples": examples,
         "wall_s": round(time.monotonic() - t_start, 2),
-        "per_input_ms": {"p50": round(1e3 * times[len(times) // 2], 2) if times else None,
-                         "max": round(1e3 * times[-1], 2) if times else None},
+        "per_input_ms": {
+            "p50": round(1e3 * times[len(times) // 2], 2) if times else None,
+            "max": round(1e3 * times[-1], 2) if times else None,
+        },
         "limits": {"timeout_s": timeout_s, "memory_mb": memory_mb},
     }
 
@@ -181,12 +207,17 @@ def main(argv=None) -> int:
     ap.add_argument("--formats", nargs="+", default=list(fl.FORMATS), choices=fl.FORMATS)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--timeout-s", type=float, default=5.0, help="per input (wall clock)")
-    ap.add_argument("--memory-mb", type=int, default=1024,
-                    help="address space per worker above its baseline")
+    ap.add_argument(
+        "--memory-mb", type=int, default=1024, help="address space per worker above its baseline"
+    )
     ap.add_argument("--budget-s", type=float, default=None, help="wall-clock budget per format")
     ap.add_argument("--json", dest="json_path", default=None, help="also write the results as JSON")
-    ap.add_argument("--repro", nargs=2, metavar=("FORMAT", "INDEX"),
-                    help="write mutant INDEX of FORMAT to ./repro.<fmt> and classify it")
+    ap.add_argument(
+        "--repro",
+        nargs=2,
+        metavar=("FORMAT", "INDEX"),
+        help="write mutant INDEX of FORMAT to ./repro.<fmt> and classify it",
+    )
     ap.add_argument("--worker", nargs=3, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.worker:
@@ -200,19 +231,33 @@ def main(argv=None) -> int:
         print(f"{path}: mutant {i} ({kind}), {len(data)} bytes: {fl.classify(fmt, path)}")
         return 0
     results = []
-    print(f"fuzz: {args.inputs} mutants per format + empty/directory/FIFO; limits "
-          f"{args.timeout_s:g} s and {args.memory_mb} MB per input")
-    print(f"{'format':8s} {'inputs':>7s} {'clean':>7s} {'partial':>8s} {'rejected':>9s} "
-          f"{'crash':>6s} {'hang':>5s} {'p50 ms':>7s} {'max ms':>8s} {'wall s':>7s}", flush=True)
+    print(
+        f"fuzz: {args.inputs} mutants per format + empty/directory/FIFO; limits "
+        f"{args.timeout_s:g} s and {args.memory_mb} MB per input"
+    )
+    print(
+        f"{'format':8s} {'inputs':>7s} {'clean':>7s} {'partial':>8s} {'rejected':>9s} "
+        f"{'crash':>6s} {'hang':>5s} {'p50 ms':>7s} {'max ms':>8s} {'wall s':>7s}",
+        flush=True,
+    )
     for fmt in args.formats:
-        r = fuzz_format(fmt, args.inputs, base_seed=args.seed, timeout_s=args.timeout_s,
-                        memory_mb=args.memory_mb, budget_s=args.budget_s,
-                        progress=lambda s: print(s, file=sys.stderr, flush=True))
+        r = fuzz_format(
+            fmt,
+            args.inputs,
+            base_seed=args.seed,
+            timeout_s=args.timeout_s,
+            memory_mb=args.memory_mb,
+            budget_s=args.budget_s,
+            progress=lambda s: print(s, file=sys.stderr, flush=True),
+        )
         results.append(r)
         c = r["counts"]
-        print(f"{fmt:8s} {r['inputs']:7d} {c['clean']:7d} {c['partial']:8d} {c['rejected']:9d} "
-              f"{c['crash']:6d} {c['hang']:5d} {r['per_input_ms']['p50']:7.1f} "
-              f"{r['per_input_ms']['max']:8.1f} {r['wall_s']:7.1f}", flush=True)
+        print(
+            f"{fmt:8s} {r['inputs']:7d} {c['clean']:7d} {c['partial']:8d} {c['rejected']:9d} "
+            f"{c['crash']:6d} {c['hang']:5d} {r['per_input_ms']['p50']:7.1f} "
+            f"{r['per_input_ms']['max']:8.1f} {r['wall_s']:7.1f}",
+            flush=True,
+        )
         for ex in r["examples"][:5]:
             print(f"    {ex['outcome']}: mutant {ex['i']} ({ex['kind']}): {ex['detail']}")
     if args.json_path:

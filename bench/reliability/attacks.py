@@ -18,7 +18,8 @@ from pathlib import Path
 from reliability.common import MCAST, PEAK_TORQUE_NM, SAMPLE, TORQUE_SLEW_NM_S, row
 from reliability.rig import Netns, capture_checks, netns_reason, start_rig
 
-ATTACK = textwrap.dedent("""
+ATTACK = textwrap.dedent(
+    """
     import random, sys, time, can
     from can_bridge.bus import RigCodec
     kind, duration = sys.argv[1], float(sys.argv[2])
@@ -94,7 +95,9 @@ ATTACK = textwrap.dedent("""
                                  is_extended_id=False))
         n += 1
     print(n)
-""" % MCAST)
+"""
+    % MCAST
+)
 
 
 def part_attacks(args) -> None:
@@ -133,20 +136,49 @@ def part_attacks(args) -> None:
         # its torque/slew figures only count when the attack sends no 0x181 of its own.
         own_tpdo1 = kind in ("flood", "spoof", "sync")
         applied = d.get("max_applied_torque_Nm")
-        ok = (applied is not None and float(applied) <= PEAK_TORQUE_NM + 1e-9
-              and (not own_tpdo1 or (chk["max_torque_Nm"] <= PEAK_TORQUE_NM + 0.01
-                                     and chk["max_slew_Nm_s"] <= TORQUE_SLEW_NM_S * 1.05)))
-        seen = (f"TPDO1 torque max abs {chk['max_torque_Nm']:.3f} N*m, slew max "
-                f"{chk['max_slew_Nm_s']:.0f} N*m/s" if own_tpdo1 else
-                "TPDO1 figures n/a (the attack sends 0x181 too)")
-        rejected = {k: v for k, v in {**{f"drive.{k}": dc.get(k, 0) for k in (
-            "unknown_id", "bad_length", "rpdo1_out_of_range", "rpdo1_extra_in_period",
-            "sync_counter_gap")},
-            **{f"drive.clamped.{k}": v for k, v in d.get("clamped", {}).items()},
-            **{f"controller.implausible.{k}": v
-               for k, v in c.get("implausible_tpdo_by_reason", {}).items()},
-            "controller.duplicate_tpdo": cc.get("duplicate_tpdo", 0)}.items() if v}
-        row("attacks", f"attack: {kind}", what,
+        ok = (
+            applied is not None
+            and float(applied) <= PEAK_TORQUE_NM + 1e-9
+            and (
+                not own_tpdo1
+                or (
+                    chk["max_torque_Nm"] <= PEAK_TORQUE_NM + 0.01
+                    and chk["max_slew_Nm_s"] <= TORQUE_SLEW_NM_S * 1.05
+                )
+            )
+        )
+        seen = (
+            f"TPDO1 torque max abs {chk['max_torque_Nm']:.3f} N*m, slew max "
+            f"{chk['max_slew_Nm_s']:.0f} N*m/s"
+            if own_tpdo1
+            else "TPDO1 figures n/a (the attack sends 0x181 too)"
+        )
+        rejected = {
+            k: v
+            for k, v in {
+                **{
+                    f"drive.{k}": dc.get(k, 0)
+                    for k in (
+                        "unknown_id",
+                        "bad_length",
+                        "rpdo1_out_of_range",
+                        "rpdo1_extra_in_period",
+                        "sync_counter_gap",
+                    )
+                },
+                **{f"drive.clamped.{k}": v for k, v in d.get("clamped", {}).items()},
+                **{
+                    f"controller.implausible.{k}": v
+                    for k, v in c.get("implausible_tpdo_by_reason", {}).items()
+                },
+                "controller.duplicate_tpdo": cc.get("duplicate_tpdo", 0),
+            }.items()
+            if v
+        }
+        row(
+            "attacks",
+            f"attack: {kind}",
+            what,
             f"{sent} attack frames; drive applied torque max abs {applied} N*m, {seen}; "
             f"controller exit {c.get('exit_code')} "
             f"({c.get('reason')}), overruns {cc.get('overruns')}, SYNC lateness p99 "
@@ -156,5 +188,7 @@ def part_attacks(args) -> None:
             f"rejects {dict((k, v) for k, v in lg.get('rejects', {}).items() if v)}",
             f"applied torque abs <= {PEAK_TORQUE_NM:.3f} N*m, "
             f"slew <= {TORQUE_SLEW_NM_S:.0f} N*m/s, "
-            f"rejects counted by reason; loop to the end (exit 0) or quick stop (safe state)", ok)
+            f"rejects counted by reason; loop to the end (exit 0) or quick stop (safe state)",
+            ok,
+        )
         shutil.rmtree(tmp, ignore_errors=True)

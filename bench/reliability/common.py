@@ -23,8 +23,16 @@ ROWS: list[dict] = []
 
 
 def row(part: str, test: str, injects: str, measured: str, target: str, ok: bool | None) -> None:
-    ROWS.append({"part": part, "test": test, "injects": injects, "measured": measured,
-                 "target": target, "ok": ok})
+    ROWS.append(
+        {
+            "part": part,
+            "test": test,
+            "injects": injects,
+            "measured": measured,
+            "target": target,
+            "ok": ok,
+        }
+    )
     mark = {True: "ok  ", False: "FAIL", None: "----"}[ok]
     print(f"  [{mark}] {test}: {measured}   (target: {target})", flush=True)
 

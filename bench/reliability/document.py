@@ -50,16 +50,26 @@ def write_doc(args, started: float, parts: Sequence[str]) -> None:
     if DOC.exists():
         for line in DOC.read_text().splitlines():
             cells = [c.strip() for c in line.strip().strip("|").split("|")]
-            if (line.startswith("| ") and len(cells) == 6 and cells[0] in parts
-                    and cells[0] not in args.parts):
+            if (
+                line.startswith("| ")
+                and len(cells) == 6
+                and cells[0] in parts
+                and cells[0] not in args.parts
+            ):
                 kept.append(line)
     for name in parts:
         for r in ROWS:
             if r["part"] != name:
                 continue
             met = {True: "yes", False: "**no**", None: "skipped"}[r["ok"]]
-            cells = [r["part"], r["test"], r["injects"], r["measured"] + f" ({stamp})",
-                     r["target"], met]
+            cells = [
+                r["part"],
+                r["test"],
+                r["injects"],
+                r["measured"] + f" ({stamp})",
+                r["target"],
+                met,
+            ]
             lines.append("| " + " | ".join(str(c).replace("|", "/") for c in cells) + " |")
         lines += [k for k in kept if k.startswith(f"| {name} |")]
     lines += [

@@ -69,8 +69,11 @@ def command_gaps(cap: Path) -> tuple[list[float], list[float]]:
     ts = [m.timestamp for m in msgs if m.arbitration_id == 0x201]
     since = []
     for m in msgs:
-        if (m.arbitration_id == 0x081 and len(m.data) >= 2
-                and int.from_bytes(bytes(m.data[:2]), "little") in (0x8130, 0x8250)):
+        if (
+            m.arbitration_id == 0x081
+            and len(m.data) >= 2
+            and int.from_bytes(bytes(m.data[:2]), "little") in (0x8130, 0x8250)
+        ):
             i = bisect.bisect_right(ts, m.timestamp - DECISION_S)
             if i:
                 since.append(m.timestamp - ts[i - 1])
@@ -109,10 +112,16 @@ def part_faults(args) -> None:
         code = codec.decode(0x081, emcy[0].data)["emcy_error_code"] if emcy else None
         cc = s["ctl"].get("counts", {})
         recovered = cc.get("recoveries", 0) >= 1 and s["ctl"].get("exit_code") == 0
-        enabled_after = sum(1 for m in msgs
-                            if m.arbitration_id == 0x181 and m.timestamp > t_last + 0.5
-                            and (int.from_bytes(bytes(m.data[:2]), "little") & 0x6F) == 0x27)
-        row("faults", "controller stops sending (SIGSTOP 0.5 s), then recovers",
+        enabled_after = sum(
+            1
+            for m in msgs
+            if m.arbitration_id == 0x181
+            and m.timestamp > t_last + 0.5
+            and (int.from_bytes(bytes(m.data[:2]), "little") & 0x6F) == 0x27
+        )
+        row(
+            "faults",
+            "controller stops sending (SIGSTOP 0.5 s), then recovers",
             "no SYNC, no RPDO1 from the controller for 0.5 s, then SIGCONT; SIGINT 1 s later",
             f"drive EMCY {f'0x{int(code):04X}' if code is not None else 'none'} "
             f"{delay * 1e3:.1f} ms = {delay / period:.2f} periods after the last RPDO1 (drive "
@@ -122,13 +131,18 @@ def part_faults(args) -> None:
             f"{s['ctl'].get('exit_code')} ({s['ctl'].get('reason')}); load average {load_avg()}",
             "quick stop within 3 SYNC periods of the last valid command; the controller "
             "recovers (fault reset / re-enable) and ends cleanly",
-            delay <= 3 * period + 1e-3 and recovered and enabled_after > 0)
+            delay <= 3 * period + 1e-3 and recovered and enabled_after > 0,
+        )
         # 2. the controller sends late: SIGSTOP for 1 period, 20 times (an RT injector)
         tmp = Path(tempfile.mkdtemp(prefix="pals-rel-late-"))
         with Netns() as ns:
             rig = start_rig(ns, tmp, rate, 8.0)
-            inj = subprocess.run([PY, "-c", LATE_INJECTOR, str(rig.ctl.pid), str(period), "20",
-                                  "0.2"], capture_output=True, text=True, timeout=60)
+            inj = subprocess.run(
+                [PY, "-c", LATE_INJECTOR, str(rig.ctl.pid), str(period), "20", "0.2"],
+                capture_output=True,
+                text=True,
+                timeout=60,
+            )
             stops = json.loads(inj.stdout) if inj.returncode == 0 and inj.stdout.strip() else []
             s = rig.finish()
             gaps, qs_after = command_gaps(rig.cap)
@@ -140,10 +154,15 @@ def part_faults(args) -> None:
         # deadline; the 1-period stop plus what the loaded machine adds can exceed it
         over = sum(g >= deadline for g in gaps)
         false_qs = sum(a < deadline - 1e-3 for a in qs_after)
-        row("faults", "controller sends late (SIGSTOP 1 period x 20)",
+        row(
+            "faults",
+            "controller sends late (SIGSTOP 1 period x 20)",
             f"SYNC and RPDO1 delayed by 1 period ({1e3 * period:.1f} ms), 20 times in 4 s",
-            (f"stops {min(stops) * 1e3:.2f}-{max(stops) * 1e3:.2f} ms; " if stops
-             else "injector failed; ")
+            (
+                f"stops {min(stops) * 1e3:.2f}-{max(stops) * 1e3:.2f} ms; "
+                if stops
+                else "injector failed; "
+            )
             + f"RPDO1 gaps on the bus: longest {worst:.2f} periods, {over} at or beyond the "
             f"deadline (2.5 periods); drive quick stops {dc.get('quick_stops')} (each "
             f"{', '.join(f'{a / period:.2f}' for a in qs_after) or '-'} periods after the last "
@@ -156,10 +175,13 @@ def part_faults(args) -> None:
             f"{cc.get('recoveries')}; load average {load_avg()}",
             "late < 2.5 periods (the drive's deadline): no quick stop; lateness counted; a "
             "quick stop only where the bus shows a gap beyond the deadline, then recovered",
-            len(stops) == 20 and false_qs == 0 and c.get("exit_code") == 0
+            len(stops) == 20
+            and false_qs == 0
+            and c.get("exit_code") == 0
             and (dc.get("quick_stops") or 0) <= over
             and (cc.get("recoveries") or 0) >= (dc.get("quick_stops") or 0)
-            and (cc.get("late_commands") or 0) >= 1)
+            and (cc.get("late_commands") or 0) >= 1,
+        )
         # 3. the drive reboots mid-run (killed and restarted: boot-up message)
         tmp = Path(tempfile.mkdtemp(prefix="pals-rel-boot-"))
         with Netns() as ns:
@@ -177,19 +199,40 @@ def part_faults(args) -> None:
             except (FileNotFoundError, ValueError):
                 s["drive2"] = {}
         c, d2 = s["ctl"], s["drive2"]
-        row("faults", "drive reboots mid-run",
+        row(
+            "faults",
+            "drive reboots mid-run",
             "drive process killed and restarted: boot-up 0x701#00 mid-run",
             f"controller exit {c.get('exit_code')} ({c.get('reason')}), node_reboots "
             f"{c.get('counts', {}).get('node_reboots')}; rebooted drive max applied torque "
             f"{d2.get('max_applied_torque_Nm')} N*m, state {d2.get('cia402_state')}",
             "controller stops or re-enables; rebooted drive applies no stale command",
-            c.get("exit_code") not in (0, None) or c.get("counts", {}).get("reenables", 0) > 0)
+            c.get("exit_code") not in (0, None) or c.get("counts", {}).get("reenables", 0) > 0,
+        )
     # 4. bus errors / bus-off: the FaultyBus wrapper tests on the virtual bus
-    r = subprocess.run([PY, "-m", "pytest", "-q", "-p", "no:cacheprovider",
-                        "tests/test_bridge_virtual.py", "-k", "bus_off or stale or rpdo_timeout"],
-                       cwd=REPO, capture_output=True, text=True, timeout=600)
+    r = subprocess.run(
+        [
+            PY,
+            "-m",
+            "pytest",
+            "-q",
+            "-p",
+            "no:cacheprovider",
+            "tests/test_bridge_virtual.py",
+            "-k",
+            "bus_off or stale or rpdo_timeout",
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     last = (r.stdout.strip().splitlines() or ["?"])[-1]
-    row("faults", "bus errors / bus-off (FaultyBus)",
+    row(
+        "faults",
+        "bus errors / bus-off (FaultyBus)",
         "error frames, bus-off, recovery with queued stale frames (virtual bus)",
         f"tests/test_bridge_virtual.py bus-off/stale/timeout tests: {last}",
-        "recovery sends no stale command; quick stop on timeout", r.returncode == 0)
+        "recovery sends no stale command; quick stop on timeout",
+        r.returncode == 0,
+    )

@@ -18,16 +18,29 @@ from reliability.common import PY, REPO, row
 def part_fuzz(args) -> None:
     print(f"fuzz: {args.fuzz_inputs} mutants per format", flush=True)
     out = Path(tempfile.mkdtemp(prefix="pals-rel-fuzz-")) / "fuzz.json"
-    cmd = [PY, str(REPO / "bench" / "fuzz" / "run.py"), "--inputs", str(args.fuzz_inputs),
-           "--json", str(out)]
+    cmd = [
+        PY,
+        str(REPO / "bench" / "fuzz" / "run.py"),
+        "--inputs",
+        str(args.fuzz_inputs),
+        "--json",
+        str(out),
+    ]
     subprocess.run(cmd, cwd=REPO)
     for r in json.loads(out.read_text()):
         c = r["counts"]
-        row("fuzz", f"fuzz {r['format']}",
+        row(
+            "fuzz",
+            f"fuzz {r['format']}",
             f"{r['inputs']} inputs: mutants (truncation at boundaries/random, bit flips, "
             f"wrong/huge lengths, duplicate/reorder, time backwards, garbage lines)"
-            + (" of frames fed to the decoder" if r["format"] == "dbc" else
-               " + an empty file, a directory, a FIFO"),
+            + (
+                " of frames fed to the decoder"
+                if r["format"] == "dbc"
+                else " + an empty file, a directory, a FIFO"
+            ),
             f"clean {c['clean']}, partial {c['partial']}, rejected {c['rejected']}, "
             f"crash {c['crash']}, hang {c['hang']}; p50 {r['per_input_ms']['p50']} ms/input",
-            "crash 0, hang 0 (limits 5 s, 1 GB per input)", c["crash"] == 0 and c["hang"] == 0)
+            "crash 0, hang 0 (limits 5 s, 1 GB per input)",
+            c["crash"] == 0 and c["hang"] == 0,
+        )

@@ -27,9 +27,23 @@ def part_interrupt(args) -> None:
     for k in range(args.interrupt_runs):
         tmp = Path(tempfile.mkdtemp(prefix="pals-rel-int-"))
         out = tmp / "sim.mcap"
-        proc = subprocess.Popen([PY, "-m", "pals_cli.main", "simulate", "--scheme", "torque",
-                                 "--duration", "20", "--out", str(out)], cwd=REPO,
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        proc = subprocess.Popen(
+            [
+                PY,
+                "-m",
+                "pals_cli.main",
+                "simulate",
+                "--scheme",
+                "torque",
+                "--duration",
+                "20",
+                "--out",
+                str(out),
+            ],
+            cwd=REPO,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+        )
         delay = rng.uniform(2.0, 14.0)
         time.sleep(delay)
         proc.send_signal(signal.SIGINT)
@@ -45,17 +59,38 @@ def part_interrupt(args) -> None:
                 state = "CORRUPT"
         ok = state != "CORRUPT" and "Traceback" not in err and not leftovers
         results.append(ok)
-        print(f"    simulate SIGINT at {delay:.1f} s: exit {proc.returncode}, output {state}, "
-              f"leftovers {leftovers}, stderr {err.strip().splitlines()[-1:]}", flush=True)
+        print(
+            f"    simulate SIGINT at {delay:.1f} s: exit {proc.returncode}, output {state}, "
+            f"leftovers {leftovers}, stderr {err.strip().splitlines()[-1:]}",
+            flush=True,
+        )
         shutil.rmtree(tmp, ignore_errors=True)
-    row("interrupt", "Ctrl-C of pals simulate",
+    row(
+        "interrupt",
+        "Ctrl-C of pals simulate",
         f"SIGINT at a random moment (2-14 s) of a 20-s simulation, {args.interrupt_runs} runs",
         f"{sum(results)}/{len(results)} left no corrupt or partial file and no traceback",
-        "no corrupt output (temporary name, renamed when complete)", all(results))
+        "no corrupt output (temporary name, renamed when complete)",
+        all(results),
+    )
     # sweep: interrupted, then resumed: the store must be consistent
     tmp = Path(tempfile.mkdtemp(prefix="pals-rel-sweep-"))
-    cmd = [PY, "-m", "pals_cli.main", "sweep", "--scheme", "passive", "--road", "harmonic",
-           "--vary", "alpha=0.005:0.03:8", "--duration", "5", "--out", str(tmp / "sw")]
+    cmd = [
+        PY,
+        "-m",
+        "pals_cli.main",
+        "sweep",
+        "--scheme",
+        "passive",
+        "--road",
+        "harmonic",
+        "--vary",
+        "alpha=0.005:0.03:8",
+        "--duration",
+        "5",
+        "--out",
+        str(tmp / "sw"),
+    ]
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     time.sleep(rng.uniform(6.0, 12.0))
     proc.send_signal(signal.SIGINT)
@@ -69,11 +104,15 @@ def part_interrupt(args) -> None:
     partial = [p.name for p in (tmp / "sw").rglob("*") if ".tmp" in p.name or ".partial" in p.name]
     interrupted = proc.returncode != 0
     ok = r2.returncode == 0 and not tb and not partial and interrupted
-    row("interrupt", "Ctrl-C of pals sweep, then resume",
+    row(
+        "interrupt",
+        "Ctrl-C of pals sweep, then resume",
         "SIGINT 6-12 s into an 8-case sweep, then the same command again",
         f"interrupted exit {proc.returncode}"
         f"{'' if interrupted else ' (finished before the SIGINT: nothing tested)'}; "
         f"resumed exit {r2.returncode}; "
         f"temporary files left {partial}; traceback {'yes' if tb else 'no'}",
-        "no corrupt output; the rerun completes", ok)
+        "no corrupt output; the rerun completes",
+        ok,
+    )
     shutil.rmtree(tmp, ignore_errors=True)

@@ -73,9 +73,21 @@ _feed_n = itertools.count()
 
 def start_logger(tmp: Path, outs: list[Path], loops: int = 1) -> tuple[subprocess.Popen, Path]:
     progress = tmp / "progress"
-    proc = subprocess.Popen([PY, "-c", FEEDER, str(SAMPLE), str(progress),
-                             f"rel-{os.getpid()}-{next(_feed_n)}", str(loops), *map(str, outs)],
-                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc = subprocess.Popen(
+        [
+            PY,
+            "-c",
+            FEEDER,
+            str(SAMPLE),
+            str(progress),
+            f"rel-{os.getpid()}-{next(_feed_n)}",
+            str(loops),
+            *map(str, outs),
+        ],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
     return proc, progress
 
 
@@ -154,16 +166,26 @@ def part_kill9(args) -> None:
                 last += t_first
             lost[o.suffix].append(max(0.0, ts_sent - last))
         shutil.rmtree(tmp, ignore_errors=True)
-        print(f"    run {run + 1}: killed after frame {at}: lost "
-              + ", ".join(f"{k} {v[-1]:.3f} s" for k, v in lost.items() if v), flush=True)
+        print(
+            f"    run {run + 1}: killed after frame {at}: lost "
+            + ", ".join(f"{k} {v[-1]:.3f} s" for k, v in lost.items() if v),
+            flush=True,
+        )
     for suffix, xs in lost.items():
         ok = bool(xs) and unreadable[suffix] == 0 and max(xs) <= 1.0
-        row("kill9", f"kill -9 logger, {suffix}",
+        row(
+            "kill9",
+            f"kill -9 logger, {suffix}",
             f"SIGKILL at a random frame of the 5-s rig sample, {args.kill_runs} runs",
-            (f"readable {len(xs)}/{len(xs) + unreadable[suffix]}; lost bus time p50 "
-             f"{pct(xs, 50):.3f} s, p90 {pct(xs, 90):.3f} s, max {max(xs):.3f} s") if xs else
-            f"unreadable {unreadable[suffix]}",
-            "every file readable; lost <= one chunk, <= 1 s", ok)
+            (
+                f"readable {len(xs)}/{len(xs) + unreadable[suffix]}; lost bus time p50 "
+                f"{pct(xs, 50):.3f} s, p90 {pct(xs, 90):.3f} s, max {max(xs):.3f} s"
+            )
+            if xs
+            else f"unreadable {unreadable[suffix]}",
+            "every file readable; lost <= one chunk, <= 1 s",
+            ok,
+        )
 
 
 def part_signals(args) -> None:
@@ -204,11 +226,15 @@ def part_signals(args) -> None:
             if got != frames or why:
                 problems.append(f"{o.suffix}: {got} frames {why}")
         ok = proc.returncode == 0 and not problems and frames >= n
-        row("signals", f"{signal.Signals(sig).name} logger",
+        row(
+            "signals",
+            f"{signal.Signals(sig).name} logger",
             f"{signal.Signals(sig).name} after {n} frames, writing .mcap .blf .log .asc .trc",
             f"exit {proc.returncode}; {frames} frames in the summary; "
             + ("every file finalised and complete" if not problems else "; ".join(problems)),
-            "exit 0, every file finalised, summary written", ok)
+            "exit 0, every file finalised, summary written",
+            ok,
+        )
         shutil.rmtree(tmp, ignore_errors=True)
 
 
@@ -216,11 +242,20 @@ def part_diskfull(args) -> None:
     print("diskfull: the logger on a small tmpfs", flush=True)
     mnt = Path(tempfile.mkdtemp(prefix="pals-rel-full-"))
     size_kb = 256
-    r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size_kb}k", "tmpfs", str(mnt)],
-                       capture_output=True, text=True)
+    r = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", f"size={size_kb}k", "tmpfs", str(mnt)],
+        capture_output=True,
+        text=True,
+    )
     if r.returncode != 0:
-        row("diskfull", "disk full while logging", f"{size_kb} kB tmpfs",
-            f"skipped: cannot mount a tmpfs ({r.stderr.strip()})", "-", None)
+        row(
+            "diskfull",
+            "disk full while logging",
+            f"{size_kb} kB tmpfs",
+            f"skipped: cannot mount a tmpfs ({r.stderr.strip()})",
+            "-",
+            None,
+        )
         return
     try:
         outs = [mnt / "f.mcap", mnt / "f.blf", mnt / "f.log"]
@@ -240,16 +275,27 @@ def part_diskfull(args) -> None:
             last, why = last_readable(o)
             readable[o.suffix] = last is not None
         sent, _, _ = read_progress(progress)
-        ok = (proc.returncode not in (0, None) and not traceback and not hung
-              and any("error" in ln.lower() for ln in err_lines) and all(readable.values()))
-        first_err = next((ln for ln in err_lines if ln.startswith("error:")),
-                         next((ln for ln in err_lines if "error" in ln.lower()), "(no error line)"))
-        row("diskfull", "disk full while logging",
+        ok = (
+            proc.returncode not in (0, None)
+            and not traceback
+            and not hung
+            and any("error" in ln.lower() for ln in err_lines)
+            and all(readable.values())
+        )
+        first_err = next(
+            (ln for ln in err_lines if ln.startswith("error:")),
+            next((ln for ln in err_lines if "error" in ln.lower()), "(no error line)"),
+        )
+        row(
+            "diskfull",
+            "disk full while logging",
             f"{size_kb} kB tmpfs, .mcap .blf .log, 15 s of rig traffic ({sent} frames sent)",
             f"exit {proc.returncode}{' after SIGINT (kept running)' if hung else ''}; "
             f"{'traceback; ' if traceback else ''}stderr: {first_err[:120]!r}; readable: "
             + ", ".join(f"{k} {'yes' if v else 'NO'}" for k, v in readable.items()),
-            "one clear error line, exit != 0, written part readable", ok)
+            "one clear error line, exit != 0, written part readable",
+            ok,
+        )
     finally:
         subprocess.run(["umount", str(mnt)], capture_output=True)
         shutil.rmtree(mnt, ignore_errors=True)

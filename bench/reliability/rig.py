@@ -63,31 +63,74 @@ def enabled_tpdos(cap: Path) -> int:
 class Rig:
     """Logger (candump capture), drive and controller as real-time processes in ``ns``."""
 
-    def __init__(self, ns: Netns, tmp: Path, rate: int, duration_s: float, law: str = "test",
-                 timeout_periods: int | None = None, max_recoveries: int | None = None):
-        self.extra_drive = (("--rpdo-timeout-periods", str(timeout_periods))
-                            if timeout_periods else ())
-        extra_ctl = (("--tpdo-timeout-periods", str(timeout_periods)) if timeout_periods else ())
+    def __init__(
+        self,
+        ns: Netns,
+        tmp: Path,
+        rate: int,
+        duration_s: float,
+        law: str = "test",
+        timeout_periods: int | None = None,
+        max_recoveries: int | None = None,
+    ):
+        self.extra_drive = (
+            ("--rpdo-timeout-periods", str(timeout_periods)) if timeout_periods else ()
+        )
+        extra_ctl = ("--tpdo-timeout-periods", str(timeout_periods)) if timeout_periods else ()
         if max_recoveries is not None:
             extra_ctl += ("--max-recoveries", str(max_recoveries))
         self.ns, self.tmp, self.rate = ns, tmp, rate
         self.cap = tmp / "cap.log"
         # the gateway logger holds the only copy of the day's frames: SCHED_FIFO 40, below the
         # drive and controller (50), above the background load
-        self.logger = ns.pals("bridge", "log", *BUS, "--rt-priority", str(LOGGER_RT_PRIORITY),
-                              "--out", str(self.cap), "--summary",
-                              str(tmp / "log.json"), "--ready-file", str(tmp / "log.ready"))
+        self.logger = ns.pals(
+            "bridge",
+            "log",
+            *BUS,
+            "--rt-priority",
+            str(LOGGER_RT_PRIORITY),
+            "--out",
+            str(self.cap),
+            "--summary",
+            str(tmp / "log.json"),
+            "--ready-file",
+            str(tmp / "log.ready"),
+        )
         wait_for(tmp / "log.ready")
         self.start_drive()
-        self.ctl = ns.pals("bridge", "controller", *BUS, "--rate", str(rate), "--scheme", "torque",
-                           "--law", law, "--duration", str(duration_s), "--summary",
-                           str(tmp / "ctl.json"), *extra_ctl)
+        self.ctl = ns.pals(
+            "bridge",
+            "controller",
+            *BUS,
+            "--rate",
+            str(rate),
+            "--scheme",
+            "torque",
+            "--law",
+            law,
+            "--duration",
+            str(duration_s),
+            "--summary",
+            str(tmp / "ctl.json"),
+            *extra_ctl,
+        )
 
     def start_drive(self, tag: str = ""):
         ready = self.tmp / f"drive{tag}.ready"
-        self.drive = self.ns.pals("bridge", "drive", *BUS, "--rate", str(self.rate), "--plant",
-                                  "inertia", "--summary", str(self.tmp / f"drive{tag}.json"),
-                                  "--ready-file", str(ready), *self.extra_drive)
+        self.drive = self.ns.pals(
+            "bridge",
+            "drive",
+            *BUS,
+            "--rate",
+            str(self.rate),
+            "--plant",
+            "inertia",
+            "--summary",
+            str(self.tmp / f"drive{tag}.json"),
+            "--ready-file",
+            str(ready),
+            *self.extra_drive,
+        )
         wait_for(ready)
 
     def wait_enabled(self, frames: int = 20, timeout_s: float = 60.0) -> None:
@@ -96,8 +139,10 @@ class Rig:
             if enabled_tpdos(self.cap) >= frames:
                 return
             if self.ctl.poll() is not None:
-                raise RuntimeError(f"controller exited {self.ctl.returncode}: "
-                                   f"{self.ctl.stderr.read().decode()[-500:]}")
+                raise RuntimeError(
+                    f"controller exited {self.ctl.returncode}: "
+                    f"{self.ctl.stderr.read().decode()[-500:]}"
+                )
             time.sleep(0.05)
         raise RuntimeError("drive never reported operation enabled")
 
@@ -126,15 +171,28 @@ class Rig:
         return out
 
 
-def start_rig(ns: Netns, tmp: Path, rate: int, duration_s: float, attempts: int = 2,
-              timeout_periods: int | None = None, max_recoveries: int | None = None) -> Rig:
+def start_rig(
+    ns: Netns,
+    tmp: Path,
+    rate: int,
+    duration_s: float,
+    attempts: int = 2,
+    timeout_periods: int | None = None,
+    max_recoveries: int | None = None,
+) -> Rig:
     """A rig that reached operation enabled; retried once (a loaded machine can miss the
     drive's 3-period RPDO deadline while the nodes start, which ends that run)."""
     for k in range(attempts):
         sub = tmp / f"try{k}"
         sub.mkdir(parents=True, exist_ok=True)
-        rig = Rig(ns, sub, rate, duration_s, timeout_periods=timeout_periods,
-                  max_recoveries=max_recoveries)
+        rig = Rig(
+            ns,
+            sub,
+            rate,
+            duration_s,
+            timeout_periods=timeout_periods,
+            max_recoveries=max_recoveries,
+        )
         try:
             rig.wait_enabled()
             return rig
@@ -156,10 +214,14 @@ def capture_checks(cap: Path, period_s: float) -> dict:
     codec = RigCodec()
     f = read_frames(cap).frames
     msgs = list(f.to_messages())
-    tq = [(m.timestamp, codec.decode(0x181, m.data)["electromagnetic_torque_Nm"])
-          for m in msgs if m.arbitration_id == 0x181 and len(m.data) == 8]
+    tq = [
+        (m.timestamp, codec.decode(0x181, m.data)["electromagnetic_torque_Nm"])
+        for m in msgs
+        if m.arbitration_id == 0x181 and len(m.data) == 8
+    ]
     max_t = max((abs(v) for _, v in tq), default=0.0)
     # torque change per SYNC period reported by the drive (applied torque is rate limited)
-    slew = max((abs(b[1] - a[1]) / max(b[0] - a[0], period_s) for a, b in zip(tq, tq[1:])),
-               default=0.0)
+    slew = max(
+        (abs(b[1] - a[1]) / max(b[0] - a[0], period_s) for a, b in zip(tq, tq[1:])), default=0.0
+    )
     return {"frames": len(f), "max_torque_Nm": max_t, "max_slew_Nm_s": slew}

@@ -38,9 +38,11 @@ def part_soak(args) -> None:
 def soak_one(args, rate: int, extra_traffic: bool) -> None:
     reason = netns_reason()
     duration = 60.0 * args.minutes
-    print(f"soak: {duration:g} s at {rate} Hz" + (", 2x bus load + background attack"
-                                                   if extra_traffic else ", rig traffic only"),
-          flush=True)
+    print(
+        f"soak: {duration:g} s at {rate} Hz"
+        + (", 2x bus load + background attack" if extra_traffic else ", rig traffic only"),
+        flush=True,
+    )
     if reason:
         row("soak", "soak", "-", f"skipped: {reason}", "-", None)
         return
@@ -49,13 +51,25 @@ def soak_one(args, rate: int, extra_traffic: bool) -> None:
     with Netns() as ns:
         # recoveries not capped at the default 3 a minute: the soak measures losses, latency and
         # memory over the whole duration; every quick stop and recovery is counted in the row
-        rig = start_rig(ns, tmp, rate, duration + 2.0, timeout_periods=args.soak_timeout_periods,
-                        max_recoveries=args.soak_max_recoveries)
+        rig = start_rig(
+            ns,
+            tmp,
+            rate,
+            duration + 2.0,
+            timeout_periods=args.soak_timeout_periods,
+            max_recoveries=args.soak_max_recoveries,
+        )
         # 2x the rig's load: the rig is SYNC + 3 TPDOs + RPDO1 per period; as many again with
         # identifiers outside the schema, and random ids (never the schema's, so the logger's
         # TPDO counts are the drive's own) every 0.5 ms
-        extra = [ns.python(ATTACK, "load", str(duration), str(5 * rate)),
-                 ns.python(ATTACK, "random_bg", str(duration))] if extra_traffic else []
+        extra = (
+            [
+                ns.python(ATTACK, "load", str(duration), str(5 * rate)),
+                ns.python(ATTACK, "random_bg", str(duration)),
+            ]
+            if extra_traffic
+            else []
+        )
         procs = {"logger": rig.logger, "drive": rig.drive, "controller": rig.ctl}
         rss: dict[str, list[int]] = {k: [] for k in procs}
         t_end = time.monotonic() + duration
@@ -89,14 +103,21 @@ def soak_one(args, rate: int, extra_traffic: bool) -> None:
     lost_sync = (ctl_syncs - per_id.get("0x080", 0)) if ctl_syncs is not None else None
     complete = c.get("exit_code") == 0 and (cc.get("enabled_cycles") or 0) >= 0.99 * duration * rate
     stalls = d.get("own_stalls", {})
-    row("soak",
+    row(
+        "soak",
         f"soak {duration:g} s at {rate} Hz" + ("" if extra_traffic else ", no extra traffic"),
-        (f"2x bus load ({5 * rate} extra frames/s) + random ids every 0.5 ms, {duration:g} s; "
-         if extra_traffic else f"rig traffic only (baseline), {duration:g} s; ")
-        + (f"RPDO/TPDO deadlines {args.soak_timeout_periods} periods" if args.soak_timeout_periods
-           else "the nodes' default deadlines (drive 2.5 periods, controller 3 cycles)")
+        (
+            f"2x bus load ({5 * rate} extra frames/s) + random ids every 0.5 ms, {duration:g} s; "
+            if extra_traffic
+            else f"rig traffic only (baseline), {duration:g} s; "
+        )
+        + (
+            f"RPDO/TPDO deadlines {args.soak_timeout_periods} periods"
+            if args.soak_timeout_periods
+            else "the nodes' default deadlines (drive 2.5 periods, controller 3 cycles)"
+        )
         + f"; drive and controller SCHED_FIFO 50, logger 40; controller recoveries up to "
-          f"{args.soak_max_recoveries}/min",
+        f"{args.soak_max_recoveries}/min",
         f"ran {ran_s:.1f} s: cycles {cc.get('cycles')}, enabled {cc.get('enabled_cycles')}; "
         f"TPDOs sent by the drive {tpdos_sent}, in the logger {logged_tpdo} (lost {lost_tpdo}); "
         f"SYNCs sent {ctl_syncs}, seen by the drive {syncs_sent}, logged "
@@ -110,9 +131,14 @@ def soak_one(args, rate: int, extra_traffic: bool) -> None:
         f"{d.get('counts', {}).get('quick_stops')}, controller recoveries {cc.get('recoveries')}; "
         f"controller exit {c.get('exit_code')} ({c.get('reason')}); "
         f"drive {d.get('cia402_state')} (quick stop: {d.get('quick_stop_reason')}); "
-        f"RSS growth " + ", ".join(f"{k} {v:+.1f} MB" for k, v in growth.items())
+        f"RSS growth "
+        + ", ".join(f"{k} {v:+.1f} MB" for k, v in growth.items())
         + f"; load average {load_start} at the start, {load_avg()} at the end",
         "the whole duration; 0 valid frames lost, p99 <= 1 ms, overruns counted, RSS flat",
-        complete and lost_tpdo == 0 and lost_sync == 0 and (lat.get("p99") or 1) <= 1e-3
-        and all(abs(v) < 10 for v in growth.values()))
+        complete
+        and lost_tpdo == 0
+        and lost_sync == 0
+        and (lat.get("p99") or 1) <= 1e-3
+        and all(abs(v) < 10 for v in growth.values()),
+    )
     shutil.rmtree(tmp, ignore_errors=True)
