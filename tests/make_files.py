@@ -25,7 +25,8 @@ def rig_small_text(n_cycles: int = 20) -> bytes:
 
         def line(dt_us, ident, payload):
             t = us + dt_us
-            return f"({t // 1_000_000}.{t % 1_000_000:06d}) vcan0 {ident:03X}#{payload.hex().upper()}\n"
+            stamp = f"({t // 1_000_000}.{t % 1_000_000:06d})"
+            return f"{stamp} vcan0 {ident:03X}#{payload.hex().upper()}\n"
 
         acc = int(rng.integers(-3000, 3000))  # 0.001 m/s^2
         defl = int(rng.integers(-1500, 1500))  # 0.01 mm
@@ -34,15 +35,43 @@ def rig_small_text(n_cycles: int = 20) -> bytes:
         vel = int(rng.integers(-200000, 200000))  # 0.01 rpm
         pos = int(rng.integers(-50000, 50000))  # increments
         lines.append(line(0, 0x080, b""))
-        lines.append(line(120, 0x181, (0x27).to_bytes(2, "little") + pos.to_bytes(4, "little", signed=True)
-                          + (iq * 2866 // 2866).to_bytes(2, "little", signed=True)))
-        lines.append(line(250, 0x281, vel.to_bytes(4, "little", signed=True)
-                          + iq.to_bytes(2, "little", signed=True) + bytes([10, 0])))
-        lines.append(line(380, 0x182, acc.to_bytes(2, "little", signed=True)
-                          + defl.to_bytes(2, "little", signed=True)
-                          + road.to_bytes(2, "little", signed=True) + bytes([k % 256])))
-        lines.append(line(720, 0x201, (0x0F).to_bytes(2, "little") + bytes(4)
-                          + (iq // 2).to_bytes(2, "little", signed=True)))
+        lines.append(
+            line(
+                120,
+                0x181,
+                (0x27).to_bytes(2, "little")
+                + pos.to_bytes(4, "little", signed=True)
+                + (iq * 2866 // 2866).to_bytes(2, "little", signed=True),
+            )
+        )
+        lines.append(
+            line(
+                250,
+                0x281,
+                vel.to_bytes(4, "little", signed=True)
+                + iq.to_bytes(2, "little", signed=True)
+                + bytes([10, 0]),
+            )
+        )
+        lines.append(
+            line(
+                380,
+                0x182,
+                acc.to_bytes(2, "little", signed=True)
+                + defl.to_bytes(2, "little", signed=True)
+                + road.to_bytes(2, "little", signed=True)
+                + bytes([k % 256]),
+            )
+        )
+        lines.append(
+            line(
+                720,
+                0x201,
+                (0x0F).to_bytes(2, "little")
+                + bytes(4)
+                + (iq // 2).to_bytes(2, "little", signed=True),
+            )
+        )
         if k % 20 == 0:
             lines.append(line(920, 0x701, b"\x05"))
             lines.append(line(1020, 0x702, b"\x05"))

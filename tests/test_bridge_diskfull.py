@@ -75,12 +75,18 @@ def test_disk_full_stops_the_logger_not_the_loop(full_disk, capfd):
     run = full_disk / "run"
     parsed = read_frames(run / "bus.log")
     assert parsed.unparsed_lines <= 1  # at most the line the disk cut
-    log_keys = _keys(parsed.frames.timestamp, parsed.frames.arbitration_id,
-                     [bytes(d[:n]) for d, n in zip(parsed.frames.data, parsed.frames.dlc)])
+    log_keys = _keys(
+        parsed.frames.timestamp,
+        parsed.frames.arbitration_id,
+        [bytes(d[:n]) for d, n in zip(parsed.frames.data, parsed.frames.dlc)],
+    )
     m = read_mcap(run / "bus.mcap")
     raw = m.raw_can
-    mcap_keys = [] if raw is None else _keys(raw["time_s"], raw["arbitration_id"],
-                                             [bytes(d) for d in raw["data"]])
+    mcap_keys = (
+        []
+        if raw is None
+        else _keys(raw["time_s"], raw["arbitration_id"], [bytes(d) for d in raw["data"]])
+    )
     # the disk filled: the logs took it (a page per file may stay unused). Which file holds
     # how much of it depends on when each one's buffered block or chunk went out (the
     # logger's flushes are on the wall clock), so only the share of both is fixed.

@@ -61,12 +61,27 @@ def wait_for(path: Path, timeout_s: float = 30.0) -> None:
 RT = ("--rt-priority", "50")  # SCHED_FIFO: other load on the machine must not delay the nodes
 
 
-def start_nodes(ns: NetworkNamespace, tmp: Path, rate: int, duration: float, law: str = "test",
-                drive_args: tuple = ()):
+def start_nodes(
+    ns: NetworkNamespace,
+    tmp: Path,
+    rate: int,
+    duration: float,
+    law: str = "test",
+    drive_args: tuple = (),
+):
     """Logger (candump capture), drive, controller, all real time; returns the processes."""
     cap = tmp / "cap.log"
-    logger = ns.pals("bridge", "log", *BUS, "--out", str(cap), "--summary", str(tmp / "log.json"),
-                     "--ready-file", str(tmp / "log.ready"))
+    logger = ns.pals(
+        "bridge",
+        "log",
+        *BUS,
+        "--out",
+        str(cap),
+        "--summary",
+        str(tmp / "log.json"),
+        "--ready-file",
+        str(tmp / "log.ready"),
+    )
     wait_for(tmp / "log.ready")
     drive = ns.pals(
         "bridge",
@@ -84,8 +99,22 @@ def start_nodes(ns: NetworkNamespace, tmp: Path, rate: int, duration: float, law
         str(tmp / "drive.ready"),
     )
     wait_for(tmp / "drive.ready")
-    ctl = ns.pals("bridge", "controller", *BUS, *RT, "--rate", str(rate), "--scheme", "torque",
-                  "--law", law, "--duration", str(duration), "--summary", str(tmp / "ctl.json"))
+    ctl = ns.pals(
+        "bridge",
+        "controller",
+        *BUS,
+        *RT,
+        "--rate",
+        str(rate),
+        "--scheme",
+        "torque",
+        "--law",
+        law,
+        "--duration",
+        str(duration),
+        "--summary",
+        str(tmp / "ctl.json"),
+    )
     return cap, logger, drive, ctl
 
 
@@ -97,9 +126,15 @@ def wait_enabled(cap: Path, frames: int = 40, timeout_s: float = 30.0, ctl=None)
             out, _ = ctl.communicate()
             raise AssertionError(f"controller exited {ctl.returncode}: {out.decode()[-1500:]}")
         if cap.exists():
-            n = sum(1 for line in cap.read_text().splitlines() if " 181#" in line
-                    and state_of_statusword(int.from_bytes(bytes.fromhex(
-                        line.split("#")[1][:4]), "little")) == State.OPERATION_ENABLED)
+            n = sum(
+                1
+                for line in cap.read_text().splitlines()
+                if " 181#" in line
+                and state_of_statusword(
+                    int.from_bytes(bytes.fromhex(line.split("#")[1][:4]), "little")
+                )
+                == State.OPERATION_ENABLED
+            )
             if n >= frames:
                 return
         time.sleep(0.05)
@@ -111,8 +146,14 @@ def frames_of(cap: Path):
     return list(f.to_messages())
 
 
-def start_enabled(ns: NetworkNamespace, tmp: Path, rate: int, duration: float,
-                  drive_args: tuple = (), attempts: int = 3):
+def start_enabled(
+    ns: NetworkNamespace,
+    tmp: Path,
+    rate: int,
+    duration: float,
+    drive_args: tuple = (),
+    attempts: int = 3,
+):
     """start_nodes + wait_enabled, retried in a fresh directory when the start-up itself fails.
 
     A stall of a Python node while enabling (first-call overheads, a loaded CI machine) trips the
@@ -147,9 +188,26 @@ def stop_all(*procs):
 
 def test_bridge_run_lockstep_three_processes_then_report(ns, tmp_path):
     out = tmp_path / "run"
-    p = ns.pals("bridge", "run", "--scheme", "torque", "--plant", "inertia", "--law", "test",
-                "--duration", "1", "--out", str(out), *BUS, "--format", ".mcap",
-                "--format", ".blf", stderr=subprocess.PIPE)
+    p = ns.pals(
+        "bridge",
+        "run",
+        "--scheme",
+        "torque",
+        "--plant",
+        "inertia",
+        "--law",
+        "test",
+        "--duration",
+        "1",
+        "--out",
+        str(out),
+        *BUS,
+        "--format",
+        ".mcap",
+        "--format",
+        ".blf",
+        stderr=subprocess.PIPE,
+    )
     stdout, stderr = p.communicate(timeout=120)
     assert p.returncode == 0, stderr.decode()[-3000:]
     run = json.loads((out / "run.json").read_text())
@@ -172,8 +230,20 @@ def test_bridge_run_rig_plant_hinf_three_processes(ns, tmp_path, scheme):
     lockstep: every cycle controlled, the drive says which engine ran, the log reports."""
     pytest.importorskip("pydrake")
     out = tmp_path / "run"
-    p = ns.pals("bridge", "run", "--scheme", scheme, "--duration", "1", "--out", str(out), *BUS,
-                "--format", ".mcap", stderr=subprocess.PIPE)
+    p = ns.pals(
+        "bridge",
+        "run",
+        "--scheme",
+        scheme,
+        "--duration",
+        "1",
+        "--out",
+        str(out),
+        *BUS,
+        "--format",
+        ".mcap",
+        stderr=subprocess.PIPE,
+    )
     stdout, stderr = p.communicate(timeout=180)
     assert p.returncode == 0, stderr.decode()[-3000:]
     run = json.loads((out / "run.json").read_text())
@@ -209,8 +279,10 @@ def test_kill9_controller_drive_quick_stops_within_3_periods_and_says_so(ns, tmp
     assert code in (0x8130, 0x8250)
     delay = emcy[0].timestamp - t_last_cmd
     with capsys.disabled():
-        print(f"\n  kill -9 controller at {rate} Hz: EMCY 0x{int(code):04X} "
-              f"{delay * 1e3:.1f} ms = {delay / period:.2f} periods after the last RPDO1")
+        print(
+            f"\n  kill -9 controller at {rate} Hz: EMCY 0x{int(code):04X} "
+            f"{delay * 1e3:.1f} ms = {delay / period:.2f} periods after the last RPDO1"
+        )
     assert delay <= 3 * period, delay
     # the drive's summary (it was stopped with SIGINT) says quick stop, zero torque since
     drive_summary = json.loads((d / "drive.json").read_text())
@@ -220,8 +292,9 @@ def test_kill9_controller_drive_quick_stops_within_3_periods_and_says_so(ns, tmp
 
 def test_kill9_drive_controller_stops_within_heartbeat_timeout(ns, tmp_path, capsys):
     # the drive's own quick stop is not under test here: a generous SYNC timeout
-    d, cap, logger, drive, ctl = start_enabled(ns, tmp_path, 50, 60.0,
-                                               drive_args=("--sync-timeout", "1"))
+    d, cap, logger, drive, ctl = start_enabled(
+        ns, tmp_path, 50, 60.0, drive_args=("--sync-timeout", "1")
+    )
     t_kill = time.time()
     drive.kill()
     drive.wait()
@@ -232,13 +305,20 @@ def test_kill9_drive_controller_stops_within_heartbeat_timeout(ns, tmp_path, cap
     summary = json.loads((d / "ctl.json").read_text())
     assert "TPDOs missing" in summary["reason"] or "heartbeat" in summary["reason"]
     msgs = frames_of(cap)
-    stops = [m for m in msgs if m.arbitration_id == 0x201 and m.timestamp >= t_kill
-             and CODEC.decode(0x201, m.data)["controlword"] == 0x02]
+    stops = [
+        m
+        for m in msgs
+        if m.arbitration_id == 0x201
+        and m.timestamp >= t_kill
+        and CODEC.decode(0x201, m.data)["controlword"] == 0x02
+    ]
     assert stops, "controller sent no quick stop"
     delay = stops[0].timestamp - t_kill
     with capsys.disabled():
-        print(f"\n  kill -9 drive: controller quick stop {delay * 1e3:.1f} ms after the kill "
-              f"(heartbeat timeout 350 ms): {summary['reason']}")
+        print(
+            f"\n  kill -9 drive: controller quick stop {delay * 1e3:.1f} ms after the kill "
+            f"(heartbeat timeout 350 ms): {summary['reason']}"
+        )
     assert delay < 0.35
 
 
@@ -303,16 +383,44 @@ def test_hostile_traffic_during_realtime_run(ns, tmp_path, capsys):
     # the controller's TPDO timeout as long (15 periods): on 2 cores the flood's process starves
     # the nodes for tens of ms now and then (stalls of ~100 ms seen under other load), and what
     # this test measures is rejection and counting (the timeouts have their own tests)
-    drive = ns.pals("bridge", "drive", *BUS, *RT, "--rate", "50", "--plant", "inertia",
-                    "--sync-timeout", "0.3", "--summary", str(tmp_path / "drive.json"),
-                    "--ready-file", str(tmp_path / "drive.ready"))
+    drive = ns.pals(
+        "bridge",
+        "drive",
+        *BUS,
+        *RT,
+        "--rate",
+        "50",
+        "--plant",
+        "inertia",
+        "--sync-timeout",
+        "0.3",
+        "--summary",
+        str(tmp_path / "drive.json"),
+        "--ready-file",
+        str(tmp_path / "drive.ready"),
+    )
     wait_for(tmp_path / "drive.ready")
     # the attack runs through the whole controlled run, enabling sequence included
     attacker = ns.python(ATTACKER, "60", str(tmp_path / "attack.ready"))
     wait_for(tmp_path / "attack.ready")
-    ctl = ns.pals("bridge", "controller", *BUS, *RT, "--rate", "50", "--scheme", "torque",
-                  "--law", "test", "--duration", "3", "--tpdo-timeout-periods", "15",
-                  "--summary", str(tmp_path / "ctl.json"))
+    ctl = ns.pals(
+        "bridge",
+        "controller",
+        *BUS,
+        *RT,
+        "--rate",
+        "50",
+        "--scheme",
+        "torque",
+        "--law",
+        "test",
+        "--duration",
+        "3",
+        "--tpdo-timeout-periods",
+        "15",
+        "--summary",
+        str(tmp_path / "ctl.json"),
+    )
     ctl.communicate(timeout=60)
     attacker.send_signal(signal.SIGINT)
     out, err = attacker.communicate(timeout=30)
@@ -322,16 +430,18 @@ def test_hostile_traffic_during_realtime_run(ns, tmp_path, capsys):
     d = json.loads((tmp_path / "drive.json").read_text())
     lg = json.loads((tmp_path / "log.json").read_text())
     with capsys.disabled():
-        print(f"\n  hostile: {int(out)} attack frames; controller exit {c['exit_code']} "
-              f"({c['reason']}), overruns {c['counts']['overruns']}, skipped slots "
-              f"{c['counts']['skipped_slots']}, SYNC lateness p99 "
-              f"{(c['sync_lateness_s']['p99'] or 0) * 1e3:.2f} ms; drive rejects "
-              f"bad_length {d['counts']['bad_length']} unknown_id {d['counts']['unknown_id']}, "
-              f"clamped {d['clamped']}; logger rejects {lg['rejects']}; controller implausible "
-              f"{c['implausible_tpdo_by_reason']}, duplicates {c['counts']['duplicate_tpdo']}")
+        print(
+            f"\n  hostile: {int(out)} attack frames; controller exit {c['exit_code']} "
+            f"({c['reason']}), overruns {c['counts']['overruns']}, skipped slots "
+            f"{c['counts']['skipped_slots']}, SYNC lateness p99 "
+            f"{(c['sync_lateness_s']['p99'] or 0) * 1e3:.2f} ms; drive rejects "
+            f"bad_length {d['counts']['bad_length']} unknown_id {d['counts']['unknown_id']}, "
+            f"clamped {d['clamped']}; logger rejects {lg['rejects']}; controller implausible "
+            f"{c['implausible_tpdo_by_reason']}, duplicates {c['counts']['duplicate_tpdo']}"
+        )
         print("  drive:", json.dumps(d["counts"]), d["quick_stop_reason"])
     assert c["exit_code"] == 0, json.dumps([c["reason"], c["counts"], d], default=str)
-    assert c["counts"]["implausible_tpdo"] > 0   # spoofed TPDOs were not acted upon
+    assert c["counts"]["implausible_tpdo"] > 0  # spoofed TPDOs were not acted upon
     assert d["counts"]["bad_length"] > 0 and d["counts"]["unknown_id"] > 0
     assert d["counts"]["rpdo1_out_of_range"] > 0 and d["counts"]["rpdo1_extra_in_period"] == 0
     assert lg["rejects"]["bad_length"] > 0
@@ -376,13 +486,22 @@ for bus in (fast, slow, tx):
 #: Table III's rows for the 2 Hz harmonic road (the paper gives the motoring peak for the bump
 #: and the sweep only): RMS of the sprung acceleration and of the deflection, mean PMSM power
 #: in motoring, generating and in total
-TABLE3_HARMONIC = ("sprung_acceleration_rms_m_s2", "suspension_deflection_rms_mm",
-                   "power_motoring_mean_W", "power_generating_mean_W", "power_total_mean_W")
+TABLE3_HARMONIC = (
+    "sprung_acceleration_rms_m_s2",
+    "suspension_deflection_rms_mm",
+    "power_motoring_mean_W",
+    "power_generating_mean_W",
+    "power_total_mean_W",
+)
 
 
 def pals_report(path: Path, window: str) -> dict:
-    r = subprocess.run([sys.executable, "-m", "pals_cli.main", "report", str(path), "--window",
-                        window, "--json"], capture_output=True, text=True, timeout=180)
+    r = subprocess.run(
+        [sys.executable, "-m", "pals_cli.main", "report", str(path), "--window", window, "--json"],
+        capture_output=True,
+        text=True,
+        timeout=180,
+    )
     assert r.returncode == 0, r.stderr
     return json.loads(r.stdout)["logs"][0]
 
@@ -391,14 +510,43 @@ def bridge_and_simulate(ns, tmp_path: Path, scheme: str, duration: float) -> tup
     """`pals bridge run --lockstep` (three processes on udp_multicast) and `pals simulate` of the
     same case; returns (the run's directory, the simulate MCAP)."""
     out = tmp_path / "run"
-    p = ns.pals("bridge", "run", "--lockstep", "--scheme", scheme, "--road", "harmonic",
-                "--duration", str(duration), "--out", str(out), *BUS, stderr=subprocess.PIPE)
+    p = ns.pals(
+        "bridge",
+        "run",
+        "--lockstep",
+        "--scheme",
+        scheme,
+        "--road",
+        "harmonic",
+        "--duration",
+        str(duration),
+        "--out",
+        str(out),
+        *BUS,
+        stderr=subprocess.PIPE,
+    )
     _, stderr = p.communicate(timeout=300)
     assert p.returncode == 0, stderr.decode()[-3000:]
     sim = tmp_path / "sim.mcap"
-    r = subprocess.run([sys.executable, "-m", "pals_cli.main", "simulate", "--scheme", scheme,
-                        "--road", "harmonic", "--duration", str(duration), "--out", str(sim)],
-                       capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pals_cli.main",
+            "simulate",
+            "--scheme",
+            scheme,
+            "--road",
+            "harmonic",
+            "--duration",
+            str(duration),
+            "--out",
+            str(sim),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 0, r.stderr
     return out, sim
 
@@ -413,17 +561,23 @@ def test_bridge_log_and_simulate_on_one_time_axis_position_scheme(ns, tmp_path, 
     bus = pals_report(out / "bus.log", "1:3")
     ref = pals_report(sim, "1:3")
     assert bus["window_s"] == ref["window_s"] == [1.0, 3.0]
-    diff = {k: 100 * abs(bus["metrics"][k] - ref["metrics"][k]) / abs(ref["metrics"][k])
-            for k in TABLE3_HARMONIC}
+    diff = {
+        k: 100 * abs(bus["metrics"][k] - ref["metrics"][k]) / abs(ref["metrics"][k])
+        for k in TABLE3_HARMONIC
+    }
     with capsys.disabled():
-        print("\n  window 1:3, bus.log vs simulate [%]: "
-              + ", ".join(f"{k} {v:.2f}" for k, v in diff.items()))
+        print(
+            "\n  window 1:3, bus.log vs simulate [%]: "
+            + ", ".join(f"{k} {v:.2f}" for k, v in diff.items())
+        )
     assert all(v <= 2.0 for v in diff.values()), (diff, bus["metrics"], ref["metrics"])
     # before: the bus log counted from its first frame (boot-up), 1.8 s ahead of the road
     msgs = frames_of(out / "bus.log")
     assert msgs[0].arbitration_id == 0x080 and msgs[0].timestamp == 0.0
-    hb = {n: [m.timestamp for m in msgs if m.arbitration_id == 0x700 + n and m.timestamp < duration]
-          for n in (1, 2)}
+    hb = {
+        n: [m.timestamp for m in msgs if m.arbitration_id == 0x700 + n and m.timestamp < duration]
+        for n in (1, 2)
+    }
     assert {n: len(t) for n, t in hb.items()} == {1: 30, 2: 30}, hb
     assert all(abs(b - a - 0.1) < 1e-6 for t in hb.values() for a, b in zip(t, t[1:])), hb
     run = json.loads((out / "run.json").read_text())
@@ -431,8 +585,10 @@ def test_bridge_log_and_simulate_on_one_time_axis_position_scheme(ns, tmp_path, 
     # the logger process's last progress report (what `pals bridge run` shows on a terminal):
     # the controlled cycles and the shutdown cycles after them, every frame of the bus files
     progress = json.loads((out / "logger.progress").read_text())
-    assert progress["started"] and progress["frames"] == run["logger"]["frames"] + \
-        run["logger"]["startup"]["frames"]
+    assert (
+        progress["started"]
+        and progress["frames"] == run["logger"]["frames"] + run["logger"]["startup"]["frames"]
+    )
     assert 600 <= progress["cycles"] <= 610
     assert progress["controlled_s"] == pytest.approx(progress["cycles"] * 0.005)
 
@@ -449,11 +605,14 @@ def test_bridge_log_and_simulate_on_one_time_axis_torque_scheme(ns, tmp_path, ca
     duration = 3.0
     out, sim = bridge_and_simulate(ns, tmp_path, "torque", duration)
     bus = pals_report(out / "bus.log", "1:3")
-    ref, window = compute_metrics(sync_sampled_topics(sim, 0.005, duration + 0.005),
-                                  current_limit_A=7.5, window=(1.0, 3.0))
+    ref, window = compute_metrics(
+        sync_sampled_topics(sim, 0.005, duration + 0.005), current_limit_A=7.5, window=(1.0, 3.0)
+    )
     assert bus["window_s"] == list(window) == [1.0, 3.0]
     diff = {k: 100 * abs(bus["metrics"][k] - ref[k]) / abs(ref[k]) for k in TABLE3_HARMONIC}
     with capsys.disabled():
-        print("\n  torque, window 1:3, bus.log vs simulate at the SYNC instants [%]: "
-              + ", ".join(f"{k} {v:.2f}" for k, v in diff.items()))
+        print(
+            "\n  torque, window 1:3, bus.log vs simulate at the SYNC instants [%]: "
+            + ", ".join(f"{k} {v:.2f}" for k, v in diff.items())
+        )
     assert all(v <= 2.0 for v in diff.values()), (diff, bus["metrics"], ref)

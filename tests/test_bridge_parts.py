@@ -84,11 +84,23 @@ def test_the_hinf_law_is_built_without_pydrake(tmp_path):
               type(plant).__name__)
     """)
     env = {"PALS_CACHE_DIR": str(tmp_path), "PATH": "/usr/bin:/bin"}
-    proc = subprocess.run([sys.executable, "-c", script], cwd=REPO, capture_output=True,
-                          text=True, timeout=300, env=env)
+    proc = subprocess.run(
+        [sys.executable, "-c", script],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=env,
+    )
     assert proc.returncode == 0, proc.stderr
-    assert proc.stdout.split() == ["HinfLaw", "drake_systems.hinf_law", "0.005", "True", "True",
-                                   "InertiaPlant"]
+    assert proc.stdout.split() == [
+        "HinfLaw",
+        "drake_systems.hinf_law",
+        "0.005",
+        "True",
+        "True",
+        "InertiaPlant",
+    ]
 
 
 def test_the_rig_plant_needs_the_caller_and_is_checked_first():

@@ -44,11 +44,29 @@ def heartbeat_counts(msgs, t0: float, t1: float) -> dict[int, int]:
 
 # -- t = 0 at the road's start ------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("timing", ["--lockstep", "--realtime"])
 def test_bus_log_starts_at_the_road_start_and_startup_keeps_the_rest(tmp_path, timing):
     out = tmp_path / "run"
-    r = run_cli(["--scheme", "torque", "--plant", "inertia", "--law", "test", "--duration", "1",
-                 timing, "--out", str(out), "--format", ".log", "--format", ".mcap"])
+    r = run_cli(
+        [
+            "--scheme",
+            "torque",
+            "--plant",
+            "inertia",
+            "--law",
+            "test",
+            "--duration",
+            "1",
+            timing,
+            "--out",
+            str(out),
+            "--format",
+            ".log",
+            "--format",
+            ".mcap",
+        ]
+    )
     assert r.exit_code == 0, r.output
     bus, startup = frames(out / "bus.log"), frames(out / "startup.log")
     # first frame: the SYNC that opened the first cycle with operation enabled, then its TPDO1
@@ -56,8 +74,8 @@ def test_bus_log_starts_at_the_road_start_and_startup_keeps_the_rest(tmp_path, t
     assert bus[1].arbitration_id == TPDO1 and operation_enabled(bytes(bus[1].data))
     # ... and no TPDO1 before it said so: the startup log has the enabling sequence
     assert not any(m.arbitration_id == TPDO1 and operation_enabled(bytes(m.data)) for m in startup)
-    assert [m.arbitration_id for m in startup][:2] == [0x701, 0x702]          # boot-up
-    assert any(m.arbitration_id == TPDO1 for m in startup)                    # enabling
+    assert [m.arbitration_id for m in startup][:2] == [0x701, 0x702]  # boot-up
+    assert any(m.arbitration_id == TPDO1 for m in startup)  # enabling
     # no frame lost: the logger saw startup + bus frames
     logger = json.loads((out / "run.json").read_text())["logger"]
     assert logger["frames"] == len(bus) and logger["startup"]["frames"] == len(startup)
@@ -73,14 +91,19 @@ def test_bus_log_starts_at_the_road_start_and_startup_keeps_the_rest(tmp_path, t
         # lockstep: sample k at k periods of controlled time; the road's peak at 1/8 s
         assert road["time_s"].iloc[k] == pytest.approx(k * PERIOD_S, abs=1e-9)
         assert road["road_position_m"].iloc[k + 1] == pytest.approx(
-            0.01375 * math.sin(4 * math.pi * (k + 1) * PERIOD_S), abs=2e-5)
+            0.01375 * math.sin(4 * math.pi * (k + 1) * PERIOD_S), abs=2e-5
+        )
 
 
 def test_road_start_logger_holds_only_the_current_cycle(tmp_path):
     """Frames go to the startup log as soon as a cycle is known not to be the road's start."""
-    lg = make_logger([tmp_path / "bus.log"], start_at="enabled",
-                     startup_outputs=[tmp_path / "startup.log"], time_base="sync",
-                     period_s=PERIOD_S)
+    lg = make_logger(
+        [tmp_path / "bus.log"],
+        start_at="enabled",
+        startup_outputs=[tmp_path / "startup.log"],
+        time_base="sync",
+        period_s=PERIOD_S,
+    )
     assert isinstance(lg, RoadStartLogger)
     t = [1000.0]
 
@@ -88,7 +111,7 @@ def test_road_start_logger_holds_only_the_current_cycle(tmp_path):
         t[0] += 0.001
         return can.Message(timestamp=t[0], arbitration_id=fid, data=data, is_extended_id=False)
 
-    not_enabled = (0x0233).to_bytes(2, "little") + bytes(6)   # switched on
+    not_enabled = (0x0233).to_bytes(2, "little") + bytes(6)  # switched on
     enabled = (0x0237).to_bytes(2, "little") + bytes(6)  # operation enabled
     sent = [
         msg(0x701, b"\x00"),
@@ -100,7 +123,7 @@ def test_road_start_logger_holds_only_the_current_cycle(tmp_path):
         lg.on_message(m)
     assert len(lg._pending) == 3 and not lg.started
     nxt = msg(SYNC_COB_ID)
-    lg.on_message(nxt)           # the previous cycle was not the start: released
+    lg.on_message(nxt)  # the previous cycle was not the start: released
     assert lg._pending == [nxt] and lg.startup.stats.frames == 4
     rest = [msg(TPDO1, enabled), msg(RIG_TPDO1, bytes(7)), msg(SYNC_COB_ID), msg(TPDO1, enabled)]
     for m in rest:
@@ -111,16 +134,22 @@ def test_road_start_logger_holds_only_the_current_cycle(tmp_path):
     assert [m.arbitration_id for m in bus] == [SYNC_COB_ID, TPDO1, RIG_TPDO1, SYNC_COB_ID, TPDO1]
     # sync time base: t = 0 at the start SYNC, the next SYNC one period later
     assert bus[0].timestamp == 0.0 and bus[3].timestamp == pytest.approx(PERIOD_S, abs=1e-9)
-    assert [m.arbitration_id for m in frames(tmp_path / "startup.log")] == \
-        [0x701, SYNC_COB_ID, TPDO1, RIG_TPDO1]
+    assert [m.arbitration_id for m in frames(tmp_path / "startup.log")] == [
+        0x701,
+        SYNC_COB_ID,
+        TPDO1,
+        RIG_TPDO1,
+    ]
 
 
 def test_road_start_logger_without_enable_keeps_every_frame_in_startup(tmp_path):
-    lg = make_logger([tmp_path / "bus.log"], start_at="enabled",
-                     startup_outputs=[tmp_path / "startup.log"])
+    lg = make_logger(
+        [tmp_path / "bus.log"], start_at="enabled", startup_outputs=[tmp_path / "startup.log"]
+    )
     for i in range(5):
-        lg.on_message(can.Message(timestamp=10.0 + i, arbitration_id=SYNC_COB_ID,
-                                  is_extended_id=False))
+        lg.on_message(
+            can.Message(timestamp=10.0 + i, arbitration_id=SYNC_COB_ID, is_extended_id=False)
+        )
     summary = lg.close()
     assert not summary["road_started"] and summary["frames"] == 0
     assert summary["startup"]["frames"] == 5 and len(frames(tmp_path / "startup.log")) == 5
@@ -131,19 +160,34 @@ def test_road_start_logger_without_enable_keeps_every_frame_in_startup(tmp_path)
 
 # -- heartbeats in lockstep --------------------------------------------------------------------
 
+
 def test_lockstep_heartbeats_keep_their_declared_cycle_in_controlled_time(tmp_path):
     """3 s of controlled time take well under 3 s of wall clock: the 100 ms producer time counts
     in the run's time, so the log holds 3 s / 0.1 s heartbeats per node over [0, 3) s."""
     out = tmp_path / "run"
     duration = 3.0
-    r = run_cli(["--scheme", "torque", "--plant", "inertia", "--law", "test", "--duration",
-                 str(duration), "--out", str(out), "--format", ".log"])
+    r = run_cli(
+        [
+            "--scheme",
+            "torque",
+            "--plant",
+            "inertia",
+            "--law",
+            "test",
+            "--duration",
+            str(duration),
+            "--out",
+            str(out),
+            "--format",
+            ".log",
+        ]
+    )
     assert r.exit_code == 0, r.output
     run = json.loads((out / "run.json").read_text())
     msgs = frames(out / "bus.log")
     counts = heartbeat_counts(msgs, 0.0, duration)
     assert counts == {1: 30, 2: 30}, (counts, run["wall_time_s"])
-    assert run["wall_time_s"] < duration     # (the run is faster than real time)
+    assert run["wall_time_s"] < duration  # (the run is faster than real time)
     for node in (1, 2):
         t = [
             m.timestamp for m in msgs if m.arbitration_id == 0x700 + node and m.timestamp < duration
@@ -155,33 +199,53 @@ def test_lockstep_heartbeats_keep_their_declared_cycle_in_controlled_time(tmp_pa
 def test_run_clock_follows_syncs_and_the_wall_clock_when_they_stop():
     c = RunClock("sync", period_s=0.005, idle_s=0.1)
     assert c.now(50.0) == 50.0
-    for i in range(1, 21):                      # 20 SYNCs 1 ms apart on the wall clock
+    for i in range(1, 21):  # 20 SYNCs 1 ms apart on the wall clock
         c.on_sync(50.0 + 0.001 * i)
     # before the first SYNC the wall clock (1 ms), then 20 periods, not 20 ms
     assert c.now(50.021) == pytest.approx(50.001 + 20 * 0.005, abs=1e-12)
-    assert c.now(50.1) == pytest.approx(50.101, abs=1e-12)   # within idle_s of a SYNC: held
-    assert c.now(50.3) == pytest.approx(50.301, abs=1e-12)   # SYNCs stopped: the wall clock
+    assert c.now(50.1) == pytest.approx(50.101, abs=1e-12)  # within idle_s of a SYNC: held
+    assert c.now(50.3) == pytest.approx(50.301, abs=1e-12)  # SYNCs stopped: the wall clock
     assert RunClock("wall").now(7.5) == 7.5
 
 
 # -- what the command prints --------------------------------------------------------------------
 
-@pytest.mark.parametrize("formats, report", [
-    ([".mcap"], "bus.mcap"),
-    ([".log", ".mcap"], "bus.mcap"),  # the MCAP has the decoded signals as well
-    ([".asc", ".log"], "bus.asc"),
-])
+
+@pytest.mark.parametrize(
+    "formats, report",
+    [
+        ([".mcap"], "bus.mcap"),
+        ([".log", ".mcap"], "bus.mcap"),  # the MCAP has the decoded signals as well
+        ([".asc", ".log"], "bus.asc"),
+    ],
+)
 def test_off_a_terminal_the_output_is_the_one_summary_line(tmp_path, formats, report):
     """The line names the files written, and a `pals report` of one that reads."""
     out = tmp_path / "run"
-    r = run_cli(["--scheme", "torque", "--plant", "inertia", "--law", "test", "--duration", "0.5",
-                 "--out", str(out), *[a for f in formats for a in ("--format", f)]])
+    r = run_cli(
+        [
+            "--scheme",
+            "torque",
+            "--plant",
+            "inertia",
+            "--law",
+            "test",
+            "--duration",
+            "0.5",
+            "--out",
+            str(out),
+            *[a for f in formats for a in ("--format", f)],
+        ]
+    )
     assert r.exit_code == 0, r.output
     names = ", ".join([f"bus{f}" for f in formats] + ["startup.log"])
-    assert r.output == (f"bridge run: 100 controlled cycles, controller: duration reached; logs in "
-                        f"{out}: {names} (pals report {out / report})\n")
-    assert sorted(p.name for p in out.iterdir() if p.suffix not in (".json", ".progress")) == \
-        sorted(names.split(", "))
+    assert r.output == (
+        f"bridge run: 100 controlled cycles, controller: duration reached; logs in "
+        f"{out}: {names} (pals report {out / report})\n"
+    )
+    assert sorted(
+        p.name for p in out.iterdir() if p.suffix not in (".json", ".progress")
+    ) == sorted(names.split(", "))
     rep = CliRunner().invoke(cli, ["report", str(out / report), "--json"])
     assert rep.exit_code == 0, rep.output
 
@@ -191,15 +255,26 @@ def test_progress_line_and_its_reports(tmp_path):
     assert (
         format_progress({"frames": 12, "started": False}, 3.0) == "bridge run: starting, 12 frames"
     )
-    assert format_progress({"frames": 2341, "started": True, "cycles": 456, "controlled_s": 2.28},
-                           3.0) == "bridge run: 456 cycles, 2.28/3 s controlled, 2341 frames"
+    assert (
+        format_progress({"frames": 2341, "started": True, "cycles": 456, "controlled_s": 2.28}, 3.0)
+        == "bridge run: 456 cycles, 2.28/3 s controlled, 2341 frames"
+    )
     from can_bridge.run import RunConfig, run_bridge
 
     seen: list[dict] = []
     # real time: 1 s of wall clock, so several reports every 0.25 s
-    run_bridge(RunConfig(scheme="torque", plant="inertia", law="test", duration_s=1.0,
-                         timing="realtime", out_dir=str(tmp_path / "run"), formats=(".log",)),
-               progress=seen.append)
+    run_bridge(
+        RunConfig(
+            scheme="torque",
+            plant="inertia",
+            law="test",
+            duration_s=1.0,
+            timing="realtime",
+            out_dir=str(tmp_path / "run"),
+            formats=(".log",),
+        ),
+        progress=seen.append,
+    )
     started = [p for p in seen if p["started"]]
     assert len(started) >= 2, seen
     cycles = [p["cycles"] for p in started]
@@ -209,6 +284,7 @@ def test_progress_line_and_its_reports(tmp_path):
 
 # -- bad interfaces -----------------------------------------------------------------------------
 
+
 def test_unknown_interface_is_one_line_before_anything_starts(tmp_path):
     out = tmp_path / "run"
     r = run_cli(["--scheme", "torque", "--out", str(out), "--interface", "nonsense"])
@@ -217,21 +293,35 @@ def test_unknown_interface_is_one_line_before_anything_starts(tmp_path):
     assert len(lines) == 1 and lines[0].startswith("error: unknown CAN interface 'nonsense'")
     # python-can's own list of interfaces
     assert all(name in lines[0] for name in sorted(can.VALID_INTERFACES))
-    assert not out.exists()   # no node was started, no file made
+    assert not out.exists()  # no node was started, no file made
 
 
 def test_a_node_that_dies_early_says_why_in_its_own_words(tmp_path):
     """A known interface whose channel cannot be opened: the logger process exits 2; the run
     prints that process's error line, not "exited with code 2 (see logger.stderr)"."""
     out = tmp_path / "run"
-    r = run_cli(["--scheme", "torque", "--plant", "inertia", "--law", "test", "--out", str(out),
-                 "--interface", "socketcan", "--channel", "palsnosuch0"])
+    r = run_cli(
+        [
+            "--scheme",
+            "torque",
+            "--plant",
+            "inertia",
+            "--law",
+            "test",
+            "--out",
+            str(out),
+            "--interface",
+            "socketcan",
+            "--channel",
+            "palsnosuch0",
+        ]
+    )
     assert r.exit_code == 2
     lines = r.output.strip().splitlines()
     assert len(lines) == 1, r.output
     assert lines[0].startswith("error: logger: cannot open CAN bus socketcan/palsnosuch0: ")
     said = (out / "logger.stderr").read_text().strip().splitlines()[-1]
-    assert lines[0] == f"error: logger: {said[len('error: '):]}"
+    assert lines[0] == f"error: logger: {said[len('error: ') :]}"
     assert "exited with code" not in r.output and "Traceback" not in r.output
 
 
@@ -251,8 +341,9 @@ def test_lockstep_controller_loses_a_node_only_when_silent_on_both_clocks():
     node.clock = lambda: wall[0]
 
     def heartbeat(n):
-        node._handle(can.Message(arbitration_id=0x700 + n, data=b"\x05", is_extended_id=False),
-                     wall[0])
+        node._handle(
+            can.Message(arbitration_id=0x700 + n, data=b"\x05", is_extended_id=False), wall[0]
+        )
 
     node.hb.start(0.0)
     node.hb_run.start(node.run_clock.now(0.0))

@@ -44,10 +44,33 @@ def test_frames_cross_vcan0_between_two_buses():
 @needs_vcan
 def test_bridge_run_on_vcan0_three_processes(tmp_path):
     out = tmp_path / "run"
-    p = subprocess.run([sys.executable, "-m", "pals_cli.main", "bridge", "run", "--scheme",
-                        "torque", "--plant", "inertia", "--law", "test", "--duration", "1",
-                        "--interface", "socketcan", "--channel", "vcan0", "--out", str(out)],
-                       cwd=REPO, capture_output=True, text=True, timeout=120)
+    p = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pals_cli.main",
+            "bridge",
+            "run",
+            "--scheme",
+            "torque",
+            "--plant",
+            "inertia",
+            "--law",
+            "test",
+            "--duration",
+            "1",
+            "--interface",
+            "socketcan",
+            "--channel",
+            "vcan0",
+            "--out",
+            str(out),
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert p.returncode == 0, p.stderr[-3000:]
     run = json.loads((out / "run.json").read_text())
     assert run["return_codes"] == {"logger": 0, "drive": 0, "controller": 0}

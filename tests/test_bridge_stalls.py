@@ -46,8 +46,13 @@ class ScriptedBus:
     """Frames at given times [s on the fake clock]; ``pauses`` are (start, end) windows in which
     nothing runs: a recv() that begins inside one returns at its end (the drive was blind)."""
 
-    def __init__(self, clock: FakeClock, events: list[tuple[float, can.Message]],
-                 pauses: list[tuple[float, float]] = (), stop_at: float = 10.0):
+    def __init__(
+        self,
+        clock: FakeClock,
+        events: list[tuple[float, can.Message]],
+        pauses: list[tuple[float, float]] = (),
+        stop_at: float = 10.0,
+    ):
         self.clock = clock
         self.events = collections.deque(sorted(events, key=lambda e: e[0]))
         self.pauses = list(pauses)
@@ -79,25 +84,48 @@ class ScriptedBus:
 
 
 def msg(fid, t, **values):
-    m = CODEC.frame(fid, values) if values else can.Message(arbitration_id=fid, data=b"",
-                                                             is_extended_id=False)
-    m.timestamp = t   # the kernel receive time (the drive's clock here, see _wall_to_clock)
+    m = (
+        CODEC.frame(fid, values)
+        if values
+        else can.Message(arbitration_id=fid, data=b"", is_extended_id=False)
+    )
+    m.timestamp = t  # the kernel receive time (the drive's clock here, see _wall_to_clock)
     return m
 
 
 def controller_frames(period: float, syncs: list[float], rpdo_after: float = 3e-4):
     """NMT start + mode, then per SYNC time: SYNC, and RPDO1 ``rpdo_after`` [s] later (the
     first three SYNCs carry the enabling sequence shutdown / switch on / enable operation)."""
-    ev = [(syncs[0] - period, msg(0x000, syncs[0] - period, nmt_command=1, nmt_node_id=0)),
-          (syncs[0] - period, msg(RPDO2, syncs[0] - period, mode_of_operation=10)),
-          (syncs[0] - 0.5 * period, msg(RPDO1, syncs[0] - 0.5 * period, controlword=0x06,
-                                        target_torque_Nm=0.0, target_lss_angle_rad=0.0))]
+    ev = [
+        (syncs[0] - period, msg(0x000, syncs[0] - period, nmt_command=1, nmt_node_id=0)),
+        (syncs[0] - period, msg(RPDO2, syncs[0] - period, mode_of_operation=10)),
+        (
+            syncs[0] - 0.5 * period,
+            msg(
+                RPDO1,
+                syncs[0] - 0.5 * period,
+                controlword=0x06,
+                target_torque_Nm=0.0,
+                target_lss_angle_rad=0.0,
+            ),
+        ),
+    ]
     cws = [0x07, 0x0F]
     for k, t in enumerate(syncs):
         ev.append((t, msg(0x080, t)))
         cw = cws[k] if k < len(cws) else 0x0F
-        ev.append((t + rpdo_after, msg(RPDO1, t + rpdo_after, controlword=cw,
-                                       target_torque_Nm=0.0, target_lss_angle_rad=0.0)))
+        ev.append(
+            (
+                t + rpdo_after,
+                msg(
+                    RPDO1,
+                    t + rpdo_after,
+                    controlword=cw,
+                    target_torque_Nm=0.0,
+                    target_lss_angle_rad=0.0,
+                ),
+            )
+        )
     return ev
 
 
@@ -105,21 +133,30 @@ def run_drive(period: float, events, pauses=(), stop_at: float = 2.0, **cfg):
     clock = FakeClock()
     bus = ScriptedBus(clock, events, pauses, stop_at)
     d = DriveNode(bus, InertiaPlant(), DriveConfig(period_s=period, **cfg), clock=clock)
-    d._wall_to_clock = 0.0   # message timestamps are on the fake clock
+    d._wall_to_clock = 0.0  # message timestamps are on the fake clock
     summary = d.run(bus.stop)
-    emcy = [(t, CODEC.decode(DRIVE_EMCY, m.data)["emcy_error_code"]) for t, m in bus.sent
-            if m.arbitration_id == DRIVE_EMCY]
+    emcy = [
+        (t, CODEC.decode(DRIVE_EMCY, m.data)["emcy_error_code"])
+        for t, m in bus.sent
+        if m.arbitration_id == DRIVE_EMCY
+    ]
     return d, summary, emcy
 
 
-def slots(period: float, n: int, t0: float = 1.1, skip: tuple[int, ...] = (),
-          late: dict[int, float] | None = None) -> list[float]:
+def slots(
+    period: float,
+    n: int,
+    t0: float = 1.1,
+    skip: tuple[int, ...] = (),
+    late: dict[int, float] | None = None,
+) -> list[float]:
     """SYNC times t0 + k * period for k < n, without the slots in ``skip``, some ``late``."""
     late = late or {}
     return [t0 + k * period + late.get(k, 0.0) for k in range(n) if k not in skip]
 
 
 # -- the drive's deadline ----------------------------------------------------------------------
+
 
 def test_controller_one_period_late_does_not_quick_stop():
     T = 0.01
@@ -130,7 +167,7 @@ def test_controller_one_period_late_does_not_quick_stop():
     d, s, emcy = run_drive(T, controller_frames(T, sy), stop_at=sy[-1] + T)
     assert s["counts"]["quick_stops"] == 0 and emcy == []
     assert s["cia402_state"] == "operation_enabled"
-    assert s["counts"]["own_stalls"] == 0   # the drive itself was never blind
+    assert s["counts"]["own_stalls"] == 0  # the drive itself was never blind
 
 
 def test_controller_late_beyond_the_deadline_quick_stops_within_3_periods():
@@ -183,6 +220,7 @@ def test_pause_while_enabling_does_not_fault_the_start_up():
 
 # -- the controller's recovery -----------------------------------------------------------------
 
+
 class StallingLaw(DeflectionRateLaw):
     """The test law, stalling once for ``stall_s`` [s] in ``where`` ("step" at its ``at``-th
     call, "reset" at its first call after the loop started: the enabling moment)."""
@@ -233,8 +271,11 @@ def run_pair(law, rate_hz=100.0, duration_s=1.0, **ctl_cfg):
     stop = threading.Event()
     th, _ = _fifo(drive.run, stop)
     try:
-        ctl = ControllerNode(cbus, law, ControllerConfig(rate_hz=rate_hz, timing="realtime",
-                                                         duration_s=duration_s, **ctl_cfg))
+        ctl = ControllerNode(
+            cbus,
+            law,
+            ControllerConfig(rate_hz=rate_hz, timing="realtime", duration_s=duration_s, **ctl_cfg),
+        )
         tc, res = _fifo(ctl.run)
         tc.join(60)
     finally:
@@ -266,13 +307,15 @@ def test_stall_while_enabling_start_up_recovers_by_itself():
 
 def test_no_recovery_when_disabled_controller_stops_in_the_safe_state():
     T = 0.01
-    res, drive = run_pair(StallingLaw(T, stall_s=8 * T, where="step", at=30),
-                          max_recoveries_per_min=0)
+    res, drive = run_pair(
+        StallingLaw(T, stall_s=8 * T, where="step", at=30), max_recoveries_per_min=0
+    )
     assert res.exit_code == EXIT_SAFETY and "drive left operation enabled" in res.reason
     assert res.counts["recoveries"] == 0 and drive.counts["quick_stops"] >= 1
 
 
 # -- real-time set-up --------------------------------------------------------------------------
+
 
 def test_realtime_setup_falls_back_with_one_warning_where_not_permitted(monkeypatch, caplog):
     import os
@@ -289,8 +332,12 @@ def test_realtime_setup_falls_back_with_one_warning_where_not_permitted(monkeypa
     assert st.priority == 0 and not st.memory_locked
     assert len(st.warnings) == 2 and "normal scheduling" in st.warnings[0]
     assert len([r for r in caplog.records if r.name == "can_bridge.realtime"]) == 2
-    assert realtime.setup_realtime(0).as_dict() == {"sched_fifo_priority": 0, "cpus": None,
-                                                   "memory_locked": False, "warnings": []}
+    assert realtime.setup_realtime(0).as_dict() == {
+        "sched_fifo_priority": 0,
+        "cpus": None,
+        "memory_locked": False,
+        "warnings": [],
+    }
 
 
 def test_cpu_lists_and_bad_cpu_option_is_one_error_line():
@@ -302,8 +349,23 @@ def test_cpu_lists_and_bad_cpu_option_is_one_error_line():
     assert parse_cpus("0-1") == (0, 1) and parse_cpus("1,0") == (0, 1) and parse_cpus("") is None
     with pytest.raises(ValueError):
         parse_cpus("1-0")
-    r = CliRunner().invoke(cli, ["bridge", "controller", "--interface", "virtual", "--scheme",
-                                 "torque", "--law", "test", "--cpus", "x", "--duration", "0.1"])
+    r = CliRunner().invoke(
+        cli,
+        [
+            "bridge",
+            "controller",
+            "--interface",
+            "virtual",
+            "--scheme",
+            "torque",
+            "--law",
+            "test",
+            "--cpus",
+            "x",
+            "--duration",
+            "0.1",
+        ],
+    )
     assert r.exit_code == 2 and "error: --cpus" in r.output and "Traceback" not in r.output
 
 
@@ -319,11 +381,11 @@ def test_cycle_gc_collects_only_with_slack_and_restores_the_collector():
     try:
         assert not gc.isenabled()
         clock.t = 2.0
-        g.maybe_collect(1e-4)          # no slack: not now
+        g.maybe_collect(1e-4)  # no slack: not now
         assert g.runs == 0
         g.maybe_collect(5e-4)
         assert g.runs == 1
-        g.maybe_collect(5e-4)          # within every_s of the last run
+        g.maybe_collect(5e-4)  # within every_s of the last run
         assert g.runs == 1
     finally:
         g.exit()
@@ -334,20 +396,25 @@ def test_recovery_only_for_the_drives_communication_deadline_and_rate_limited():
     from can_bridge.cia402 import SW_WARNING, State
 
     clock = FakeClock(10.0)
-    ctl = ControllerNode(ScriptedBus(clock, []), DeflectionRateLaw(), ControllerConfig(),
-                         clock=clock)
+    ctl = ControllerNode(
+        ScriptedBus(clock, []), DeflectionRateLaw(), ControllerConfig(), clock=clock
+    )
     qs = State.QUICK_STOP_ACTIVE
-    assert ctl._recoverable(10.0, qs, 0x0297) is None          # no EMCY from the drive
+    assert ctl._recoverable(10.0, qs, 0x0297) is None  # no EMCY from the drive
     ctl._drive_comm_emcy_s = 9.99
-    assert ctl._recoverable(10.0, qs, 0x0297 & ~SW_WARNING) is None   # not its own quick stop
+    assert ctl._recoverable(10.0, qs, 0x0297 & ~SW_WARNING) is None  # not its own quick stop
     assert ctl._recoverable(10.0, State.FAULT, 0x0297) is None
     assert "on time" in ctl._recoverable(10.0, qs, 0x0297)
     ctl._late_window = (9.90, 9.985)
     assert "own command gap 85.0 ms" in ctl._recoverable(10.0, qs, 0x0297)
-    assert ctl._recoverable(10.6, qs, 0x0297) is None           # EMCY older than the window
-    ctl._recovery_times.extend([9.0, 9.5, 9.9])                 # 3 in the last minute
+    assert ctl._recoverable(10.6, qs, 0x0297) is None  # EMCY older than the window
+    ctl._recovery_times.extend([9.0, 9.5, 9.9])  # 3 in the last minute
     assert ctl._recoverable(10.0, qs, 0x0297) is None
-    off = ControllerNode(ScriptedBus(clock, []), DeflectionRateLaw(),
-                         ControllerConfig(max_recoveries_per_min=0), clock=clock)
+    off = ControllerNode(
+        ScriptedBus(clock, []),
+        DeflectionRateLaw(),
+        ControllerConfig(max_recoveries_per_min=0),
+        clock=clock,
+    )
     off._drive_comm_emcy_s = 9.99
     assert off._recoverable(10.0, qs, 0x0297) is None

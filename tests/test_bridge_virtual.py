@@ -87,12 +87,14 @@ def run_controller(rig: Rig, law=None, bus=None, **cfg) -> tuple:
     cfg.setdefault("timing", "lockstep")
     cfg.setdefault("duration_s", 0.5)
     trace: list = []
-    node = ControllerNode(bus or rig.bus(), law or DeflectionRateLaw(), ControllerConfig(**cfg),
-                          trace=trace)
+    node = ControllerNode(
+        bus or rig.bus(), law or DeflectionRateLaw(), ControllerConfig(**cfg), trace=trace
+    )
     return node.run(), trace, node
 
 
 # -- whole-system runs -----------------------------------------------------------------------
+
 
 def test_lockstep_run_enables_controls_and_shuts_down():
     with Rig() as rig:
@@ -137,8 +139,9 @@ def test_command_computed_from_sync_k_acts_from_sync_k_plus_1():
             # what the plant applies after SYNC with counter c is the command computed from the
             # TPDO of SYNC c-1 (quantized by the DBC: 0.002866 N*m per unit)
             assert torque == pytest.approx(by_counter[prev], abs=0.0015), counter
-            assert torque != pytest.approx(by_counter[counter], abs=0.0015) or \
-                by_counter[prev] == pytest.approx(by_counter[counter], abs=0.0015)
+            assert torque != pytest.approx(by_counter[counter], abs=0.0015) or by_counter[
+                prev
+            ] == pytest.approx(by_counter[counter], abs=0.0015)
             checked += 1
     assert checked >= 50
 
@@ -149,8 +152,9 @@ def test_drive_silent_controller_stops_within_heartbeat_timeout():
         stopper = threading.Timer(0.6, rig.stop.set)
         stopper.start()
         t0 = time.monotonic()
-        res, _, node = run_controller(rig, timing="realtime", rate_hz=100, duration_s=5.0,
-                                      heartbeat_timeout_s=0.35)
+        res, _, node = run_controller(
+            rig, timing="realtime", rate_hz=100, duration_s=5.0, heartbeat_timeout_s=0.35
+        )
         stopped_after = time.monotonic() - t0 - 0.6
     assert res.exit_code == EXIT_SAFETY
     assert "TPDOs missing" in res.reason or "heartbeat" in res.reason
@@ -160,8 +164,12 @@ def test_drive_silent_controller_stops_within_heartbeat_timeout():
 def test_node_reboot_mid_run_stops_controller():
     with Rig() as rig:
         hostile = rig.bus()
-        threading.Timer(0.3, lambda: hostile.send(can.Message(
-            arbitration_id=0x000, data=bytes([0x81, 1]), is_extended_id=False))).start()
+        threading.Timer(
+            0.3,
+            lambda: hostile.send(
+                can.Message(arbitration_id=0x000, data=bytes([0x81, 1]), is_extended_id=False)
+            ),
+        ).start()
         res, _, _ = run_controller(rig, timing="realtime", rate_hz=100, duration_s=3.0)
     assert res.exit_code == EXIT_SAFETY
     assert "rebooted" in res.reason or "left operation enabled" in res.reason
@@ -170,7 +178,7 @@ def test_node_reboot_mid_run_stops_controller():
 
 def test_hostile_traffic_rejected_clamped_counted_and_loop_continues():
     plant = RecordingPlant()
-    limits = CommandLimits(torque_slew_Nm_per_s=200.0)   # 2 N*m per 10-ms period
+    limits = CommandLimits(torque_slew_Nm_per_s=200.0)  # 2 N*m per 10-ms period
     # (threads share the GIL with the flood: the wall-clock quick stop is not under test here)
     with Rig(DriveConfig(period_s=0.01, limits=limits, sync_timeout_s=0.2), plant) as rig:
         hostile = rig.bus()
@@ -257,8 +265,9 @@ def _bus_off_scenario():
         threading.Timer(0.5, fb.bus_off).start()
         threading.Timer(0.65, fb.recover).start()
         threading.Timer(1.0, lambda: fb.inject_errors(3)).start()
-        res, trace, _ = run_controller(rig, bus=fb, timing="realtime", rate_hz=100,
-                                       duration_s=1.5, heartbeat_timeout_s=0.35)
+        res, trace, _ = run_controller(
+            rig, bus=fb, timing="realtime", rate_hz=100, duration_s=1.5, heartbeat_timeout_s=0.35
+        )
     return res, fb, rig
 
 
@@ -272,7 +281,7 @@ def test_bus_off_recovery_sends_no_stale_commands_and_reenables():
             break
     assert res.exit_code == EXIT_OK, res.reason
     assert res.counts["bus_off"] == 1 and res.counts["bus_off_cycles"] > 0
-    assert fb.stale_sent == 0          # nothing from before / during the outage went out
+    assert fb.stale_sent == 0  # nothing from before / during the outage went out
     assert res.counts["tx_errors"] >= 3
     # the drive quick-stopped during the outage (it lost its controller) and was re-enabled
     assert rig.drive.counts["quick_stops"] >= 1 and res.counts["reenables"] >= 1
@@ -298,6 +307,7 @@ def test_faulty_bus_would_send_stale_frames_without_a_flush():
 
 
 # -- the drive by hand (deterministic timing) --------------------------------------------------
+
 
 class ListBus:
     def __init__(self):
@@ -333,8 +343,11 @@ def enabled_drive(period=0.005, **cfg):
 
 
 def sent_emcy(bus):
-    return [CODEC.decode(DRIVE_EMCY, m.data)["emcy_error_code"] for m in bus.sent
-            if m.arbitration_id == DRIVE_EMCY]
+    return [
+        CODEC.decode(DRIVE_EMCY, m.data)["emcy_error_code"]
+        for m in bus.sent
+        if m.arbitration_id == DRIVE_EMCY
+    ]
 
 
 def last_state(bus):
@@ -352,7 +365,7 @@ def test_rpdo_timeout_after_three_sync_periods_quick_stop_and_emcy():
     d.handle(can.Message(arbitration_id=0x080, data=b"", is_extended_id=False), t)
     assert d.sm.state == State.QUICK_STOP_ACTIVE
     assert sent_emcy(bus) == [EmcyCode.RPDO_TIMEOUT]
-    assert last_state(bus) == State.QUICK_STOP_ACTIVE   # said so on the bus in the same cycle
+    assert last_state(bus) == State.QUICK_STOP_ACTIVE  # said so on the bus in the same cycle
     assert d.applied[1] == 0.0
     # a late RPDO1 with enable operation does not resume torque; disable voltage clears + EMCY 0
     d.handle(frame(RPDO1, controlword=0x0F, target_torque_Nm=1.0, target_lss_angle_rad=0.0), t)
@@ -365,7 +378,7 @@ def test_rpdo_timeout_after_three_sync_periods_quick_stop_and_emcy():
 
 def test_no_sync_at_all_quick_stop_within_three_periods_of_wall_clock():
     d, bus, t = enabled_drive(period=0.005)
-    d.poll(t + 0.0124)   # 2.5 periods after the last valid RPDO1: still running
+    d.poll(t + 0.0124)  # 2.5 periods after the last valid RPDO1: still running
     assert d.sm.state == State.OPERATION_ENABLED
     d.poll(t + 0.0126)
     assert d.sm.state == State.QUICK_STOP_ACTIVE
@@ -375,7 +388,7 @@ def test_no_sync_at_all_quick_stop_within_three_periods_of_wall_clock():
 def test_rpdo_latched_at_next_sync_not_on_arrival():
     d, bus, t = enabled_drive()
     d.handle(frame(RPDO1, controlword=0x0F, target_torque_Nm=0.5, target_lss_angle_rad=0.0), t)
-    assert d.applied[1] == 0.0        # arrived, not yet latched
+    assert d.applied[1] == 0.0  # arrived, not yet latched
     d.handle(can.Message(arbitration_id=0x080, data=b"", is_extended_id=False), t + 0.005)
     assert d.applied[1] == pytest.approx(0.5, abs=0.002)
 
@@ -383,8 +396,9 @@ def test_rpdo_latched_at_next_sync_not_on_arrival():
 def test_bad_length_rpdo_rejected_with_inhibited_emcy():
     d, bus, t = enabled_drive()
     for i in range(50):
-        d.handle(can.Message(arbitration_id=RPDO1, data=b"\x0f\x00", is_extended_id=False),
-                 t + i * 1e-3)
+        d.handle(
+            can.Message(arbitration_id=RPDO1, data=b"\x0f\x00", is_extended_id=False), t + i * 1e-3
+        )
     assert d.counts["bad_length"] == 50
     assert sent_emcy(bus) == [EmcyCode.PDO_LENGTH]  # inhibit time 100 ms: one EMCY in 50 ms
 
@@ -405,21 +419,43 @@ def test_tpdos_only_when_operational_and_rig_counter_wraps():
     d.handle(frame(0x000, nmt_command=1, nmt_node_id=2), 0.0)  # start node 2 only
     for k in range(300):
         d.handle(can.Message(arbitration_id=0x080, data=b"", is_extended_id=False), 0.001 * k)
-    counters = [CODEC.decode(RIG_TPDO1, m.data)["rig_io_sample_counter"] for m in bus.sent
-                if m.arbitration_id == RIG_TPDO1]
+    counters = [
+        CODEC.decode(RIG_TPDO1, m.data)["rig_io_sample_counter"]
+        for m in bus.sent
+        if m.arbitration_id == RIG_TPDO1
+    ]
     assert len(counters) == 300 and counters[255] == 255 and counters[256] == 0
     assert not [m for m in bus.sent if m.arbitration_id == TPDO1]
 
 
 # -- CLI ---------------------------------------------------------------------------------------
 
+
 def test_cli_run_virtual_threads_then_report(tmp_path):
     from pals_cli.main import cli
 
     out = tmp_path / "run"
-    r = CliRunner().invoke(cli, ["bridge", "run", "--scheme", "torque", "--plant", "inertia",
-                                 "--law", "test", "--duration", "0.5", "--out", str(out),
-                                 "--format", ".mcap", "--format", ".blf"])
+    r = CliRunner().invoke(
+        cli,
+        [
+            "bridge",
+            "run",
+            "--scheme",
+            "torque",
+            "--plant",
+            "inertia",
+            "--law",
+            "test",
+            "--duration",
+            "0.5",
+            "--out",
+            str(out),
+            "--format",
+            ".mcap",
+            "--format",
+            ".blf",
+        ],
+    )
     assert r.exit_code == 0, r.output
     assert "100 controlled cycles" in r.output
     from can_bridge.logfiles import load_log
@@ -445,8 +481,18 @@ def test_cli_run_rig_plant_engines(tmp_path):
     acc = {}
     for engine, expected in [(None, "compiled"), ("symbolic", "symbolic"), ("numba", "numba")]:
         out = tmp_path / expected
-        args = ["bridge", "run", "--scheme", "torque", "--duration", "0.3", "--out", str(out),
-                "--format", ".mcap"] + (["--engine", engine] if engine else [])
+        args = [
+            "bridge",
+            "run",
+            "--scheme",
+            "torque",
+            "--duration",
+            "0.3",
+            "--out",
+            str(out),
+            "--format",
+            ".mcap",
+        ] + (["--engine", engine] if engine else [])
         r = CliRunner().invoke(cli, args)
         assert r.exit_code == 0, r.output
         run = json.loads((out / "run.json").read_text())
@@ -511,6 +557,7 @@ def test_cli_bad_input_is_one_error_line(args, needle, tmp_path, monkeypatch):
 
 # -- equivalence with `pals simulate` ------------------------------------------------------------
 
+
 @pytest.mark.slow
 @pytest.mark.parametrize("scheme,duration", [("torque", 2.0), ("position", 3.0)])
 def test_lockstep_bridge_matches_simulate_within_2_percent(tmp_path, scheme, duration):
@@ -532,18 +579,33 @@ def test_lockstep_bridge_matches_simulate_within_2_percent(tmp_path, scheme, dur
     from pals_cli.bridge_parts import law_for_run, plant_for_run
     from pals_cli.simulate import write_result
 
-    sim = run_simulation(SimulationConfig(scheme=scheme, road=parse_road("harmonic"),
-                                          duration_s=duration + 0.01))
+    sim = run_simulation(
+        SimulationConfig(scheme=scheme, road=parse_road("harmonic"), duration_s=duration + 0.01)
+    )
     write_result(sim, tmp_path / "sim.mcap")
-    summary = run_bridge(RunConfig(scheme=scheme, road="harmonic", duration_s=duration,
-                                   out_dir=str(tmp_path / "br"), formats=(".mcap",)),
-                         plant_factory=plant_for_run, law_factory=law_for_run)
+    summary = run_bridge(
+        RunConfig(
+            scheme=scheme,
+            road="harmonic",
+            duration_s=duration,
+            out_dir=str(tmp_path / "br"),
+            formats=(".mcap",),
+        ),
+        plant_factory=plant_for_run,
+        law_factory=law_for_run,
+    )
     assert summary["exit_code"] == 0, summary["controller"]["reason"]
     sim_topics = sync_sampled_topics(tmp_path / "sim.mcap", 0.005, duration)
     bridge_topics = controlled_topics(tmp_path / "br" / "bus.mcap", 0.005, duration)
-    physical = ("sprung_acceleration_rms_m_s2", "suspension_deflection_rms_mm",
-                "iso2631_wk_rms_m_s2", "power_total_mean_W", "power_motoring_peak_W",
-                "iq_peak_A", "hss_speed_peak_rad_s")
+    physical = (
+        "sprung_acceleration_rms_m_s2",
+        "suspension_deflection_rms_mm",
+        "iso2631_wk_rms_m_s2",
+        "power_total_mean_W",
+        "power_motoring_peak_W",
+        "iq_peak_A",
+        "hss_speed_peak_rad_s",
+    )
     raw = compare_metrics(sim_topics, bridge_topics)
     bad = {k: raw[k] for k in physical if raw[k]["diff_percent"] > 2.0}
     assert not bad, bad

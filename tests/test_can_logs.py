@@ -35,18 +35,28 @@ def rig_frames(n_cycles: int = 50, t0: float = 1797000000.0, period_s: float = 0
     data = np.zeros((len(rows), 8), np.uint8)
     for i, r in enumerate(rows):
         data[i, : len(r[2])] = list(r[2])
-    return Frames(np.array([r[0] for r in rows]), np.array([r[1] for r in rows]),
-                  np.array([len(r[2]) for r in rows]), data, np.zeros(len(rows)), "vcan0")
+    return Frames(
+        np.array([r[0] for r in rows]),
+        np.array([r[1] for r in rows]),
+        np.array([len(r[2]) for r in rows]),
+        data,
+        np.zeros(len(rows)),
+        "vcan0",
+    )
 
 
 def odd_frames() -> Frames:
     """Frames beyond the rig schema: 29-bit, remote (with and without DLC), error, sent (TX)."""
     data = np.zeros((4, 8), np.uint8)
     data[0, :3] = [1, 2, 3]
-    return Frames(np.array([1797000001.0, 1797000001.1, 1797000001.2, 1797000001.3]),
-                  np.array([0x1ABCDEF, 0x123, 0x124, 0]), np.array([3, 2, 0, 0]), data,
-                  np.array([FLAG_EXTENDED, FLAG_REMOTE | FLAG_TX, FLAG_REMOTE, FLAG_ERROR]),
-                  "vcan0")
+    return Frames(
+        np.array([1797000001.0, 1797000001.1, 1797000001.2, 1797000001.3]),
+        np.array([0x1ABCDEF, 0x123, 0x124, 0]),
+        np.array([3, 2, 0, 0]),
+        data,
+        np.array([FLAG_EXTENDED, FLAG_REMOTE | FLAG_TX, FLAG_REMOTE, FLAG_ERROR]),
+        "vcan0",
+    )
 
 
 def _assert_same(a: Frames, b: Frames, *, ignore_flags: int = 0, atol_s: float = 0.0):
@@ -61,10 +71,17 @@ def _assert_same(a: Frames, b: Frames, *, ignore_flags: int = 0, atol_s: float =
 
 # ------------------------------------------------------------------ the sample log
 
+
 def test_sample_log_decodes_to_the_readme_figures():
     log = read_can_log(SAMPLE)
-    assert log.counts == {"decoded": 5100, "unknown_id": 0, "bad_length": 0, "non_data": 0,
-                          "total": 5100, "unparsed_lines": 0}
+    assert log.counts == {
+        "decoded": 5100,
+        "unknown_id": 0,
+        "bad_length": 0,
+        "non_data": 0,
+        "total": 5100,
+        "unparsed_lines": 0,
+    }
     assert log.start_time_s == 1797000000.0
     rig = log.messages["RIG_IO_TPDO1"]
     assert rig["sprung_acceleration_m_s2"].size == 1000
@@ -91,6 +108,7 @@ def test_candump_writer_reproduces_the_sample_byte_for_byte(tmp_path):
 
 
 # ------------------------------------------------------------------ candump parsing
+
 
 def test_candump_irregular_lines_match_python_can(tmp_path):
     """Every line shape python-can's reader accepts, mixed into regular lines."""
@@ -123,17 +141,30 @@ def test_candump_irregular_lines_match_python_can(tmp_path):
 
 def test_bad_lines_are_counted_with_line_numbers_not_fatal(tmp_path):
     good = b"(1797000000.000000) vcan0 701#05\n"
-    lines = [good] * 3 + [b"garbage here\n", b"(1797000000.1) vcan0 7G1#05\n",
-                          b"(1797000000.2) vcan0 701#050\n", b"(1797000000.3) vcan0 701##105\n",
-                          b"(abc) vcan0 701#05\n"] + [good] * 2
+    lines = (
+        [good] * 3
+        + [
+            b"garbage here\n",
+            b"(1797000000.1) vcan0 7G1#05\n",
+            b"(1797000000.2) vcan0 701#050\n",
+            b"(1797000000.3) vcan0 701##105\n",
+            b"(abc) vcan0 701#05\n",
+        ]
+        + [good] * 2
+    )
     path = tmp_path / "bad.log"
     path.write_bytes(b"".join(lines))
     log = read_can_log(path)
     assert log.counts["unparsed_lines"] == 5
     assert log.counts["decoded"] == 5 and log.counts["total"] == 5
     assert log.problems[0].startswith("line 4: cannot parse 'garbage here'")
-    assert [p.split(":")[0] for p in log.problems[:5]] == ["line 4", "line 5", "line 6",
-                                                           "line 7", "line 8"]
+    assert [p.split(":")[0] for p in log.problems[:5]] == [
+        "line 4",
+        "line 5",
+        "line 6",
+        "line 7",
+        "line 8",
+    ]
     assert "CAN FD" in log.problems[3]
 
 
@@ -159,8 +190,14 @@ def test_layout_change_mid_file_is_learned(tmp_path, monkeypatch):
     """Relative timestamps crossing 9.999999 -> 10.000000 change the line layout; a garbage
     line right at the change must not hide the new layout from the numpy pass."""
     ts = np.round(np.arange(9.9, 10.2, 0.001), 6)
-    frames = Frames(ts, np.full(ts.size, 0x701), np.ones(ts.size), np.full((ts.size, 8), 0),
-                    np.zeros(ts.size), "can0")
+    frames = Frames(
+        ts,
+        np.full(ts.size, 0x701),
+        np.ones(ts.size),
+        np.full((ts.size, 8), 0),
+        np.zeros(ts.size),
+        "can0",
+    )
     frames.data[:, 0] = 5
     path = tmp_path / "rel.log"
     write_candump(frames, path)
@@ -194,8 +231,7 @@ def test_round_trip_every_format(tmp_path, suffix):
     assert back.unparsed_lines == 0 and back.problems == []
     # candump -L has no direction column; the others keep Rx/Tx. Timestamps come back to
     # the microsecond (ASC, TRC) or nanosecond (BLF, MF4) the formats store, as float64.
-    _assert_same(back.frames, frames, ignore_flags=FLAG_TX if suffix == ".log" else 0,
-                 atol_s=1e-6)
+    _assert_same(back.frames, frames, ignore_flags=FLAG_TX if suffix == ".log" else 0, atol_s=1e-6)
     decoded = read_can_log(path)
     assert decoded.counts["decoded"] == 40 * 5 + 2
 
@@ -225,6 +261,7 @@ def test_truncated_blf_keeps_every_complete_container(tmp_path):
 
 
 # ------------------------------------------------------------------ bad input
+
 
 def test_bad_inputs_raise_one_clear_error(tmp_path):
     with pytest.raises(LogFormatError, match="no such file"):
@@ -256,16 +293,22 @@ def test_registry_covers_the_issue_formats():
 
 
 @settings(max_examples=20, deadline=None)
-@given(st.lists(st.tuples(
-    st.floats(0, 2e9, allow_nan=False),  # timestamp [s], any width of '%f'
-    st.booleans(),  # 29-bit
-    st.integers(0, 0x1FFFFFFF),
-    st.binary(max_size=8),
-    st.sampled_from(["data", "remote", "error"]),
-    st.booleans(),  # sent (T) / received (R)
-    # lines python-can's reader raises on (ours counts and skips them), or none
-    st.sampled_from(["", "garbage", "(1.0) can0 12G#00", "(x) a b#", "(1.0) can0 123#0G"]),
-), min_size=1, max_size=60))
+@given(
+    st.lists(
+        st.tuples(
+            st.floats(0, 2e9, allow_nan=False),  # timestamp [s], any width of '%f'
+            st.booleans(),  # 29-bit
+            st.integers(0, 0x1FFFFFFF),
+            st.binary(max_size=8),
+            st.sampled_from(["data", "remote", "error"]),
+            st.booleans(),  # sent (T) / received (R)
+            # lines python-can's reader raises on (ours counts and skips them), or none
+            st.sampled_from(["", "garbage", "(1.0) can0 12G#00", "(x) a b#", "(1.0) can0 123#0G"]),
+        ),
+        min_size=1,
+        max_size=60,
+    )
+)
 def test_candump_parser_matches_python_can_on_random_lines(rows):
     """python-can writes the lines (its own format, with the direction column); we parse them
     as its reader does, and count the garbage lines mixed in."""
@@ -277,10 +320,17 @@ def test_candump_parser_matches_python_can_on_random_lines(rows):
     writers = [can.CanutilsLogWriter(f, channel="vcan0") for f in (good, mixed)]
     junk = 0
     for t, ext, ident, data, kind, tx, garbage in rows:
-        msg = can.Message(timestamp=t, arbitration_id=ident if ext else ident & 0x7FF,
-                          is_extended_id=ext, data=data if kind == "data" else None,
-                          is_remote_frame=kind == "remote", is_error_frame=kind == "error",
-                          dlc=len(data), is_rx=not tx, channel="vcan0")
+        msg = can.Message(
+            timestamp=t,
+            arbitration_id=ident if ext else ident & 0x7FF,
+            is_extended_id=ext,
+            data=data if kind == "data" else None,
+            is_remote_frame=kind == "remote",
+            is_error_frame=kind == "error",
+            dlc=len(data),
+            is_rx=not tx,
+            channel="vcan0",
+        )
         for w in writers:
             w.on_message_received(msg)
         if garbage:
@@ -288,8 +338,9 @@ def test_candump_parser_matches_python_can_on_random_lines(rows):
             junk += 1
     parsed = parse_candump_bytes(mixed.getvalue().encode())
     assert parsed.unparsed_lines == junk
-    theirs = Frames.from_messages(can.CanutilsLogReader(io.StringIO(good.getvalue())),
-                                  channel="vcan0")
+    theirs = Frames.from_messages(
+        can.CanutilsLogReader(io.StringIO(good.getvalue())), channel="vcan0"
+    )
     _assert_same(parsed.frames, theirs)
 
 
@@ -311,11 +362,21 @@ def _candump_L(t: float, ext: bool, ident: int, data: bytes, kind: str, dlc: int
 
 
 @settings(max_examples=30, deadline=None)
-@given(st.lists(st.tuples(
-    st.one_of(st.floats(0, 2e9, allow_nan=False), st.floats(0, 100, allow_nan=False)),
-    st.booleans(), st.integers(0, 0x1FFFFFFF), st.binary(max_size=8),
-    st.sampled_from(["data", "remote", "error"]), st.integers(0, 8), st.booleans(),
-), min_size=1, max_size=40))
+@given(
+    st.lists(
+        st.tuples(
+            st.one_of(st.floats(0, 2e9, allow_nan=False), st.floats(0, 100, allow_nan=False)),
+            st.booleans(),
+            st.integers(0, 0x1FFFFFFF),
+            st.binary(max_size=8),
+            st.sampled_from(["data", "remote", "error"]),
+            st.integers(0, 8),
+            st.booleans(),
+        ),
+        min_size=1,
+        max_size=40,
+    )
+)
 def test_both_candump_writers_write_the_lines_candump_L_writes(tmp_path_factory, rows):
     """``write_candump`` (pals convert) and ``CandumpWriter`` (the bridge's logger) write the
     same bytes, each line the one ``candump -L`` writes, and python-can reads them back."""
@@ -323,13 +384,31 @@ def test_both_candump_writers_write_the_lines_candump_L_writes(tmp_path_factory,
 
     from can_bridge.logfiles.candump_writer import CandumpWriter
 
-    rows = [(t, ext, ident if ext else ident & 0x7FF, data if kind == "data" else b"", kind,
-             len(data) if kind == "data" else dlc if kind == "remote" else 0, tx)
-            for t, ext, ident, data, kind, dlc, tx in rows]
-    messages = [can.Message(timestamp=t, arbitration_id=ident, is_extended_id=ext,
-                            data=data or None, is_remote_frame=kind == "remote",
-                            is_error_frame=kind == "error", dlc=dlc, is_rx=not tx)
-                for t, ext, ident, data, kind, dlc, tx in rows]
+    rows = [
+        (
+            t,
+            ext,
+            ident if ext else ident & 0x7FF,
+            data if kind == "data" else b"",
+            kind,
+            len(data) if kind == "data" else dlc if kind == "remote" else 0,
+            tx,
+        )
+        for t, ext, ident, data, kind, dlc, tx in rows
+    ]
+    messages = [
+        can.Message(
+            timestamp=t,
+            arbitration_id=ident,
+            is_extended_id=ext,
+            data=data or None,
+            is_remote_frame=kind == "remote",
+            is_error_frame=kind == "error",
+            dlc=dlc,
+            is_rx=not tx,
+        )
+        for t, ext, ident, data, kind, dlc, tx in rows
+    ]
     folder = tmp_path_factory.mktemp("w")
     bulk, streamed = folder / "convert.log", folder / "logger.log"
     write_candump(Frames.from_messages(messages, channel="vcan0"), bulk)
@@ -337,8 +416,9 @@ def test_both_candump_writers_write_the_lines_candump_L_writes(tmp_path_factory,
     for m in messages:
         writer.on_message_received(m)
     writer.stop()
-    expected = "".join(_candump_L(t, ext, ident, data, kind, dlc)
-                       for t, ext, ident, data, kind, dlc, _ in rows)
+    expected = "".join(
+        _candump_L(t, ext, ident, data, kind, dlc) for t, ext, ident, data, kind, dlc, _ in rows
+    )
     assert bulk.read_text() == expected
     assert streamed.read_bytes() == bulk.read_bytes()
     # python-can's reader takes the lines; the times it reads are the microseconds written
@@ -372,12 +452,14 @@ def test_reader_reads_candump_lines_with_and_without_a_direction_flag(tmp_path):
     for path in (ours, theirs):
         parsed = read_frames(path)
         assert parsed.unparsed_lines == 0, parsed.problems
-        _assert_same(parsed.frames, frames, ignore_flags=FLAG_TX if path == ours else 0,
-                     atol_s=5e-7)
+        _assert_same(
+            parsed.frames, frames, ignore_flags=FLAG_TX if path == ours else 0, atol_s=5e-7
+        )
     assert read_frames(theirs).frames.flags[len(frames) - 3] & FLAG_TX
 
 
 # ------------------------------------------------------------------ the bridge logger's files
+
 
 def test_bridge_logger_dates_its_headers_from_the_first_frame_on_the_sync_time_base(tmp_path):
     """A lockstep run logs the run's time (from 0 s). ASC, BLF and TRC headers carry the wall

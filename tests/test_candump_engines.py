@@ -26,8 +26,10 @@ from hypothesis import strategies as st
 from can_bridge.decode import FLAG_ERROR, FLAG_TX, MAX_DLC, Frames
 from can_bridge.logfiles import candump
 
-pytestmark = pytest.mark.skipif(candump.candump_engine("numba") != "numba",
-                                reason="numba not importable: only the numpy parser exists")
+pytestmark = pytest.mark.skipif(
+    candump.candump_engine("numba") != "numba",
+    reason="numba not importable: only the numpy parser exists",
+)
 
 
 def _parse(text: bytes, engine: str, chunk: int | None = None) -> candump.ParsedLog:
@@ -37,7 +39,7 @@ def _parse(text: bytes, engine: str, chunk: int | None = None) -> candump.Parsed
     else:  # cut into blocks of whole lines, as read_candump does
         tail = b""
         for lo in range(0, len(text), chunk):
-            block = tail + text[lo: lo + chunk]
+            block = tail + text[lo : lo + chunk]
             cut = block.rfind(b"\n") + 1
             tail = block[cut:]
             parser.feed(block[:cut])
@@ -81,12 +83,25 @@ _HEXCHARS = "0123456789ABCDEFabcdef"
 @st.composite
 def _line(draw) -> bytes:
     """One candump line: mostly regular, each field sometimes odd or corrupt."""
-    whole = draw(st.one_of(st.integers(0, 2_000_000_000), st.integers(0, 10 ** 13)))
+    whole = draw(st.one_of(st.integers(0, 2_000_000_000), st.integers(0, 10**13)))
     frac_digits = draw(st.sampled_from([6, 6, 6, 1, 3, 9, 12]))
-    frac = draw(st.integers(0, 10 ** frac_digits - 1))
+    frac = draw(st.integers(0, 10**frac_digits - 1))
     ts = f"{whole}.{frac:0{frac_digits}d}"
-    ts = draw(st.sampled_from([ts] * 6 + ["-" + ts, ts + "e1", f"{whole}", "." + ts.split(".")[1],
-                                          ts.split(".")[0] + ".", "inf", "1_0.5", "x"]))
+    ts = draw(
+        st.sampled_from(
+            [ts] * 6
+            + [
+                "-" + ts,
+                ts + "e1",
+                f"{whole}",
+                "." + ts.split(".")[1],
+                ts.split(".")[0] + ".",
+                "inf",
+                "1_0.5",
+                "x",
+            ]
+        )
+    )
     chan = draw(st.sampled_from(["can0"] * 5 + ["vcan0", "c", "0", "a\tb", "can0\x01", "ca)n"]))
     kind = draw(st.sampled_from(["std"] * 5 + ["ext", "err", "short", "over"]))
     if kind == "std":
@@ -108,9 +123,10 @@ def _line(draw) -> bytes:
     # one byte corrupted now and then, anywhere
     if draw(st.integers(0, 7)) == 0 and line:
         pos = draw(st.integers(0, len(line) - 1))
-        line = line[:pos] + bytes([draw(st.sampled_from(b" 0.#()\t\r\xffZ"))]) + line[pos + 1:]
-    line = draw(st.sampled_from([line] * 12 + [b"", b"   ", b"\r", b"garbage", line + b"\r",
-                                              b" " + line]))
+        line = line[:pos] + bytes([draw(st.sampled_from(b" 0.#()\t\r\xffZ"))]) + line[pos + 1 :]
+    line = draw(
+        st.sampled_from([line] * 12 + [b"", b"   ", b"\r", b"garbage", line + b"\r", b" " + line])
+    )
     return line
 
 
@@ -129,8 +145,12 @@ def test_engines_and_the_line_parser_read_every_line_alike(lines, chunk, final_n
     if want:
         assert f.channel == chan
     for k, (t, i, d, payload, flags) in enumerate(want):
-        assert (f.timestamp[k], int(f.arbitration_id[k]), int(f.dlc[k]), int(f.flags[k])) == \
-            (t, i, d, flags)
+        assert (f.timestamp[k], int(f.arbitration_id[k]), int(f.dlc[k]), int(f.flags[k])) == (
+            t,
+            i,
+            d,
+            flags,
+        )
         assert bytes(f.data[k]) == payload.ljust(MAX_DLC, b"\0")
 
 
@@ -175,9 +195,11 @@ def test_scanner_takes_the_regular_lines_itself(monkeypatch):
     seen = []
     real = candump.parse_line
     monkeypatch.setattr(candump, "parse_line", lambda line: seen.append(line) or real(line))
-    regular = (b"(1797000000.000000) can0 080#\n(1797000000.000120) can0 181#2700AB53FFFFBE00\n"
-               b"(1797000000.000250) can0 12345678#0102 T\r\n(1797000000.000300) can0 "
-               b"20000080#0000000000000000\n")
+    regular = (
+        b"(1797000000.000000) can0 080#\n(1797000000.000120) can0 181#2700AB53FFFFBE00\n"
+        b"(1797000000.000250) can0 12345678#0102 T\r\n(1797000000.000300) can0 "
+        b"20000080#0000000000000000\n"
+    )
     odd = b"(1797000000.000400) can0 123#R\n"
     parsed = _parse(regular * 50 + odd + regular, "numba")
     assert seen == [odd.strip()]
@@ -189,10 +211,14 @@ def test_scanner_takes_the_regular_lines_itself(monkeypatch):
 
 def test_timestamps_beyond_exact_ticks_are_read_as_float_reads_them():
     """18 digits (2**53 < ticks): ticks/10**k would round twice; both parsers defer to float()."""
-    lines = [b"(999999999999.999999) can0 080#", b"(9007199254.7409931) can0 080#",
-             b"(9007199254.740993) can0 080#", b"(0.123456789012345678) can0 080#"]
+    lines = [
+        b"(999999999999.999999) can0 080#",
+        b"(9007199254.7409931) can0 080#",
+        b"(9007199254.740993) can0 080#",
+        b"(0.123456789012345678) can0 080#",
+    ]
     text = b"\n".join(lines * 40) + b"\n"
-    want = [float(line[1: line.index(b")")]) for line in lines] * 40
+    want = [float(line[1 : line.index(b")")]) for line in lines] * 40
     for engine in ("numba", "numpy"):
         f = _parse(text, engine).frames
         assert f.timestamp.tolist() == want
@@ -241,8 +267,13 @@ def test_without_numba_the_numpy_parser_reads_the_same(tmp_path):
         print(candump.candump_engine("numba"), len(p.frames), p.frames.flags.tolist(),
               "numba" in sys.modules)
     """)
-    out = subprocess.run([sys.executable, "-c", code], cwd=str(Path(__file__).resolve().parents[1]),
-                         capture_output=True, text=True, check=True)
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        cwd=str(Path(__file__).resolve().parents[1]),
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     ref = _parse(text, "numba").frames
     assert out.stdout.split(" ", 2)[:2] == ["numpy", str(len(ref))]
     assert out.stdout.strip().endswith(f"{ref.flags.tolist()} False")

@@ -25,8 +25,12 @@ DECODED = re.compile(r"^\(\d+\.\d{6}\) \S+ [0-9A-F]{3}#[0-9A-F]* :: (?P<name>[A-
 
 def cantools_decode(log: Path) -> list[str]:
     with open(log, "rb") as stdin:
-        proc = subprocess.run([sys.executable, "-m", "cantools", "decode", "--single-line",
-                               str(DBC_PATH)], stdin=stdin, capture_output=True, timeout=300)
+        proc = subprocess.run(
+            [sys.executable, "-m", "cantools", "decode", "--single-line", str(DBC_PATH)],
+            stdin=stdin,
+            capture_output=True,
+            timeout=300,
+        )
     assert proc.returncode == 0, proc.stderr.decode()[-2000:]
     assert proc.stderr == b"", proc.stderr.decode()[-2000:]
     return proc.stdout.decode().splitlines()
@@ -52,9 +56,25 @@ def test_a_bridge_log_decodes_frame_by_frame_with_cantools(tmp_path):
     from pals_cli.main import cli
 
     out = tmp_path / "run"
-    r = CliRunner().invoke(cli, ["bridge", "run", "--scheme", "torque", "--plant", "inertia",
-                                 "--law", "test", "--duration", "0.5", "--out", str(out),
-                                 "--format", ".log"])
+    r = CliRunner().invoke(
+        cli,
+        [
+            "bridge",
+            "run",
+            "--scheme",
+            "torque",
+            "--plant",
+            "inertia",
+            "--law",
+            "test",
+            "--duration",
+            "0.5",
+            "--out",
+            str(out),
+            "--format",
+            ".log",
+        ],
+    )
     assert r.exit_code == 0, r.output
     log = out / "bus.log"
     assert b" 080#\n" in log.read_bytes()  # the bridge's SYNC: no counter byte
@@ -68,6 +88,12 @@ def test_a_bridge_log_decodes_frame_by_frame_with_cantools(tmp_path):
 def test_the_sample_log_decodes_frame_by_frame_with_cantools():
     counts = assert_every_frame_decodes(SAMPLE_LOG)
     # 5 s at 200 Hz and a heartbeat per node every 100 ms (tests/files/rig-2hz-sample.md)
-    assert counts == {"SYNC": 1000, "DRIVE_TPDO1": 1000, "DRIVE_TPDO2": 1000,
-                      "RIG_IO_TPDO1": 1000, "DRIVE_RPDO1": 1000, "DRIVE_HEARTBEAT": 50,
-                      "RIG_IO_HEARTBEAT": 50}
+    assert counts == {
+        "SYNC": 1000,
+        "DRIVE_TPDO1": 1000,
+        "DRIVE_TPDO2": 1000,
+        "RIG_IO_TPDO1": 1000,
+        "DRIVE_RPDO1": 1000,
+        "DRIVE_HEARTBEAT": 50,
+        "RIG_IO_HEARTBEAT": 50,
+    }

@@ -26,11 +26,11 @@ S = State
 #: controlwords exercised: the spec's five commands, bit-3/bit-0 variants the standard treats as
 #: the same command, and manufacturer/op-mode bits (4..6, 8..15) that must not matter.
 CW = {
-    "disable_voltage": [0x00, 0x04, 0x0D, 0x0C],       # bit 1 = 0
-    "quick_stop": [0x02, 0x03, 0x0B, 0x0A],             # bit 1 = 1, bit 2 = 0
-    "shutdown": [0x06, 0x0E, 0x76, 0xF006 & 0xFF7F],    # x110
-    "switch_on": [0x07, 0x77],                          # 0111
-    "enable_operation": [0x0F, 0x1F, 0x7F, 0x010F],     # 1111
+    "disable_voltage": [0x00, 0x04, 0x0D, 0x0C],  # bit 1 = 0
+    "quick_stop": [0x02, 0x03, 0x0B, 0x0A],  # bit 1 = 1, bit 2 = 0
+    "shutdown": [0x06, 0x0E, 0x76, 0xF006 & 0xFF7F],  # x110
+    "switch_on": [0x07, 0x77],  # 0111
+    "enable_operation": [0x0F, 0x1F, 0x7F, 0x010F],  # 1111
 }
 
 #: the standard's table: (state, command) -> (new state, transitions); missing = no change
@@ -87,9 +87,15 @@ def test_transition_table_every_state_and_command(state, command):
 
 
 def test_statusword_values_match_spec_masks():
-    expect = {S.SWITCH_ON_DISABLED: 0x40, S.READY_TO_SWITCH_ON: 0x21, S.SWITCHED_ON: 0x23,
-              S.OPERATION_ENABLED: 0x27, S.QUICK_STOP_ACTIVE: 0x07,
-              S.FAULT_REACTION_ACTIVE: 0x0F, S.FAULT: 0x08}
+    expect = {
+        S.SWITCH_ON_DISABLED: 0x40,
+        S.READY_TO_SWITCH_ON: 0x21,
+        S.SWITCHED_ON: 0x23,
+        S.OPERATION_ENABLED: 0x27,
+        S.QUICK_STOP_ACTIVE: 0x07,
+        S.FAULT_REACTION_ACTIVE: 0x0F,
+        S.FAULT: 0x08,
+    }
     for state, bits in expect.items():
         assert cia402.statusword_of(state) == bits
         assert state_of_statusword(bits) == state
@@ -101,17 +107,17 @@ def test_fault_reaction_then_fault_then_reset_on_rising_edge_only():
     sm = drive_in(S.OPERATION_ENABLED)
     assert sm.fault(EmcyCode.PDO_LENGTH) == [13]
     assert sm.state == S.FAULT_REACTION_ACTIVE and not sm.torque_enabled
-    assert sm.apply_controlword(0x80) == []          # no command during the reaction
+    assert sm.apply_controlword(0x80) == []  # no command during the reaction
     assert sm.step() == [14] and sm.state == S.FAULT
-    assert sm.apply_controlword(0x0F) == []          # enable does nothing in FAULT
-    sm.apply_controlword(0x80)                       # rising edge of bit 7
+    assert sm.apply_controlword(0x0F) == []  # enable does nothing in FAULT
+    sm.apply_controlword(0x80)  # rising edge of bit 7
     assert sm.state == S.SWITCH_ON_DISABLED and sm.transitions[-1] == 15
     assert sm.fault_code == EmcyCode.NO_ERROR
 
 
 def test_fault_reset_held_high_is_not_an_edge():
     sm = drive_in(S.SWITCH_ON_DISABLED)
-    sm.apply_controlword(0x80)   # bit 7 already high before the fault
+    sm.apply_controlword(0x80)  # bit 7 already high before the fault
     sm.fault(EmcyCode.RPDO_TIMEOUT)
     sm.step()
     assert sm.apply_controlword(0x80) == [] and sm.state == S.FAULT
@@ -128,7 +134,7 @@ def test_drive_quick_stop_refuses_resume_until_reenabled():
     sm = drive_in(S.OPERATION_ENABLED)
     assert sm.quick_stop_fault("rpdo_timeout") == [11]
     assert sm.statusword() & 0x6F == 0x07 and sm.statusword() & cia402.SW_WARNING
-    assert sm.apply_controlword(0x0F) == []          # a late RPDO cannot resume torque
+    assert sm.apply_controlword(0x0F) == []  # a late RPDO cannot resume torque
     assert sm.state == S.QUICK_STOP_ACTIVE
     for cw in (0x00, 0x06, 0x07, 0x0F):
         sm.apply_controlword(cw)
@@ -149,13 +155,14 @@ def test_not_ready_ignores_commands_until_initialised():
 
 
 # -- command guard ---------------------------------------------------------------------------
-LIM = CommandLimits(max_torque_Nm=3.0, torque_slew_Nm_per_s=100.0, max_lss_angle_rad=0.5,
-                    lss_slew_rad_s=2.0)
+LIM = CommandLimits(
+    max_torque_Nm=3.0, torque_slew_Nm_per_s=100.0, max_lss_angle_rad=0.5, lss_slew_rad_s=2.0
+)
 
 
 def test_guard_passes_commands_inside_limits_unchanged():
     g = CommandGuard(LIM)
-    t, a, why = g.apply(0.4, 0.0, 0.005, mode=10)   # 0.4 <= 100 N*m/s * 5 ms
+    t, a, why = g.apply(0.4, 0.0, 0.005, mode=10)  # 0.4 <= 100 N*m/s * 5 ms
     assert (t, why) == (0.4, [])
     assert sum(g.counts.values()) == 0
 
@@ -183,6 +190,7 @@ def test_guard_holds_previous_value_on_non_finite():
 
 def test_limits_from_parameters_use_peak_current_and_speed_limit():
     from analysis.parameters import DEFAULT
+
     lim = CommandLimits.from_parameters(DEFAULT)
     assert lim.max_torque_Nm == pytest.approx(7.5 * 0.51)
     assert lim.lss_slew_rad_s == pytest.approx(3000 * 2 * math.pi / 60 / 40)
@@ -208,13 +216,16 @@ def test_nmt_boot_up_then_pre_operational_then_heartbeat_every_period():
     assert n.poll(0.2) == [NmtState.OPERATIONAL]
 
 
-@pytest.mark.parametrize("cmd,node,expect", [
-    (NmtCommand.START, 0, NmtState.OPERATIONAL),
-    (NmtCommand.START, 2, NmtState.PRE_OPERATIONAL),   # addressed to another node
-    (NmtCommand.STOP, 1, NmtState.STOPPED),
-    (NmtCommand.ENTER_PRE_OPERATIONAL, 1, NmtState.PRE_OPERATIONAL),
-    (0x55, 1, NmtState.PRE_OPERATIONAL),                # unknown specifier ignored
-])
+@pytest.mark.parametrize(
+    "cmd,node,expect",
+    [
+        (NmtCommand.START, 0, NmtState.OPERATIONAL),
+        (NmtCommand.START, 2, NmtState.PRE_OPERATIONAL),  # addressed to another node
+        (NmtCommand.STOP, 1, NmtState.STOPPED),
+        (NmtCommand.ENTER_PRE_OPERATIONAL, 1, NmtState.PRE_OPERATIONAL),
+        (0x55, 1, NmtState.PRE_OPERATIONAL),  # unknown specifier ignored
+    ],
+)
 def test_nmt_commands(cmd, node, expect):
     n = NmtSlave(1)
     n.poll(0.0)
@@ -247,9 +258,9 @@ def test_heartbeat_consumer_timeout_and_reboot_detection():
     assert c.expired(0.2) == []
     c.on_heartbeat(1, 0x05, 0.25)
     assert c.expired(0.4) == [2]
-    assert c.on_heartbeat(1, 0x00, 0.45) is True       # boot-up mid-run = reboot
+    assert c.on_heartbeat(1, 0x00, 0.45) is True  # boot-up mid-run = reboot
     assert c.nodes[1].boot_ups == 2
     c2 = HeartbeatConsumer()
     c2.watch(1, 0.3)
     c2.start(10.0)
-    assert c2.expired(10.31) == [1]                    # never heard at all
+    assert c2.expired(10.31) == [1]  # never heard at all

@@ -22,19 +22,30 @@ SHORT_LOG = FILES / "rig_small.log"
 
 def _state() -> dict:
     loggers = {"": logging.getLogger()}
-    loggers.update((n, lg) for n, lg in logging.root.manager.loggerDict.items()
-                   if isinstance(lg, logging.Logger))
-    return {"disable": logging.root.manager.disable,
-            **{n: (lg.level, lg.propagate, lg.disabled, tuple(lg.handlers))
-               for n, lg in loggers.items()}}
+    loggers.update(
+        (n, lg)
+        for n, lg in logging.root.manager.loggerDict.items()
+        if isinstance(lg, logging.Logger)
+    )
+    return {
+        "disable": logging.root.manager.disable,
+        **{
+            n: (lg.level, lg.propagate, lg.disabled, tuple(lg.handlers))
+            for n, lg in loggers.items()
+        },
+    }
 
 
-@pytest.mark.parametrize("args", [
-    lambda tmp: ["report", BAD_LOG],
-    lambda tmp: ["convert", BAD_LOG, tmp / "out.mcap"],
-    lambda tmp: ["convert", BAD_LOG, tmp / "out.blf"],
-    lambda tmp: ["residual", SHORT_LOG],
-], ids=["report", "convert-mcap", "convert-blf", "residual"])
+@pytest.mark.parametrize(
+    "args",
+    [
+        lambda tmp: ["report", BAD_LOG],
+        lambda tmp: ["convert", BAD_LOG, tmp / "out.mcap"],
+        lambda tmp: ["convert", BAD_LOG, tmp / "out.blf"],
+        lambda tmp: ["residual", SHORT_LOG],
+    ],
+    ids=["report", "convert-mcap", "convert-blf", "residual"],
+)
 def test_command_leaves_logging_as_it_was(tmp_path, args, caplog):
     for name in ("can_bridge", "can_bridge.logfiles", "analysis", "drake_systems"):
         logging.getLogger(name)  # exist before the run: their state is compared

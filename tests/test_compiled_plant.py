@@ -29,7 +29,13 @@ def _random_cases(n, rng):
     for _ in range(n):
         x = x_eq + scale * rng.standard_normal(len(x_eq))
         road = np.array([0.01, 0.3]) * rng.standard_normal(2)
-        command = np.array([float(rng.choice([1, 4, 8, 10])), 2.0 * rng.standard_normal(), 0.05 * rng.standard_normal()])
+        command = np.array(
+            [
+                float(rng.choice([1, 4, 8, 10])),
+                2.0 * rng.standard_normal(),
+                0.05 * rng.standard_normal(),
+            ]
+        )
         yield x, road, command
 
 
@@ -48,10 +54,14 @@ def _compiled(plant, x, road, command):
     plant.get_input_port(0).FixValue(ctx, road)
     if plant.num_input_ports() > 1:
         plant.get_input_port(1).FixValue(ctx, command)
-    return plant.EvalTimeDerivatives(ctx).CopyToVector(), np.asarray(plant.get_output_port().Eval(ctx))
+    return plant.EvalTimeDerivatives(ctx).CopyToVector(), np.asarray(
+        plant.get_output_port().Eval(ctx)
+    )
 
 
-@pytest.mark.parametrize("command", [PASSIVE_COMMAND, None], ids=["constant-command", "command-input"])
+@pytest.mark.parametrize(
+    "command", [PASSIVE_COMMAND, None], ids=["constant-command", "command-input"]
+)
 def test_derivatives_and_outputs_equal_symbolic(command):
     plant, kin = make_plant_systems(PARAMS, command)
     compiled = make_compiled_plant(PARAMS, command)
@@ -87,7 +97,9 @@ def test_unsupported_expression_kind_is_an_error():
         translate([sym.ceil(v) + 1.0], [(v, "x[0]")], ["out"])
     with pytest.raises(UnsupportedExpression, match="not a state or input"):
         translate([sym.Variable("w") * 2.0], [(v, "x[0]")], ["out"])
-    lines = translate([sym.if_then_else(v > 1.0, sym.max(v, 2.0), sym.tanh(v)) * 3.0], [(v, "x[0]")], ["out"])
+    lines = translate(
+        [sym.if_then_else(v > 1.0, sym.max(v, 2.0), sym.tanh(v)) * 3.0], [(v, "x[0]")], ["out"]
+    )
     ns = {}
     exec("import math\ndef f(x):\n" + "\n".join(lines) + "\n    return out\n", ns)
     for value in (0.5, 1.5, 3.0):
@@ -123,10 +135,14 @@ def test_cli_engine_option(tmp_path):
     from pals_cli.main import cli
 
     out = tmp_path / "n.mcap"
-    result = CliRunner().invoke(cli, ["simulate", "--engine", "numba", "--duration", "0.2", "--out", str(out)])
+    result = CliRunner().invoke(
+        cli, ["simulate", "--engine", "numba", "--duration", "0.2", "--out", str(out)]
+    )
     assert result.exit_code == 0, result.output
     assert out.stat().st_size > 0 and "wrote" in result.output
-    bad = CliRunner().invoke(cli, ["simulate", "--engine", "jax", "--duration", "0.2", "--out", str(out)])
+    bad = CliRunner().invoke(
+        cli, ["simulate", "--engine", "jax", "--duration", "0.2", "--out", str(out)]
+    )
     assert bad.exit_code == 2 and "Traceback" not in bad.output
 
 
@@ -142,7 +158,9 @@ def test_default_engine_per_scheme():
     assert isinstance(torque, SymbolicVectorSystem) == (diagram.DEFAULT_PLANT_ENGINE == "symbolic")
 
 
-def test_default_falls_back_to_symbolic_when_numba_plant_cannot_build(tmp_path, monkeypatch, caplog):
+def test_default_falls_back_to_symbolic_when_numba_plant_cannot_build(
+    tmp_path, monkeypatch, caplog
+):
     from pydrake.systems.primitives import SymbolicVectorSystem
 
     blocker = tmp_path / "a-file"
@@ -152,7 +170,10 @@ def test_default_falls_back_to_symbolic_when_numba_plant_cannot_build(tmp_path, 
     road = parse_road("harmonic")
     with caplog.at_level("WARNING"):
         built = build_diagram(params, road, duration_s=0.1)
-    assert isinstance(built.systems["plant"], SymbolicVectorSystem) and built.plant_engine == "symbolic"
+    assert (
+        isinstance(built.systems["plant"], SymbolicVectorSystem)
+        and built.plant_engine == "symbolic"
+    )
     assert any("numba plant unavailable" in r.getMessage() for r in caplog.records)
     with pytest.raises(OSError):  # asked for explicitly, the failure is not hidden
         build_diagram(params, road, duration_s=0.1, plant_engine="numba")
@@ -161,7 +182,9 @@ def test_default_falls_back_to_symbolic_when_numba_plant_cannot_build(tmp_path, 
 def test_branch_not_taken_may_divide_by_zero():
     """Both branches are computed: a division by zero in the one not taken must not raise."""
     v = sym.Variable("v")
-    lines = translate([sym.if_then_else(v > 0.0, 1.0 / v, sym.Expression(-1.0))], [(v, "x[0]")], ["y[0]"])
+    lines = translate(
+        [sym.if_then_else(v > 0.0, 1.0 / v, sym.Expression(-1.0))], [(v, "x[0]")], ["y[0]"]
+    )
     src = "import numba\n@numba.njit(error_model='numpy')\ndef f(x, y):\n" + "\n".join(lines) + "\n"
     ns = {}
     exec(src, ns)

@@ -20,8 +20,15 @@ from drake_systems.dynamics import plant_model  # noqa: E402
 from drake_systems.stepper import RigStepper  # noqa: E402
 
 P = Parameters()
-SIGNALS = ("sprung_acceleration_m_s2", "suspension_deflection_m", "iq_A", "hss_speed_rad_s",
-           "lss_angle_rad", "electromagnetic_torque_Nm", "rocker_torque_Nm")
+SIGNALS = (
+    "sprung_acceleration_m_s2",
+    "suspension_deflection_m",
+    "iq_A",
+    "hss_speed_rad_s",
+    "lss_angle_rad",
+    "electromagnetic_torque_Nm",
+    "rocker_torque_Nm",
+)
 
 
 @pytest.fixture(scope="module")
@@ -43,7 +50,9 @@ def test_bus_equals_the_drake_bus_at_random_states(drake_stepper):
         ctx.SetTime(t)
         x = x_eq + scale * rng.standard_normal(len(x_eq))
         d.GetMutableSubsystemContext(plant, ctx).SetContinuousState(x)
-        command = np.array([float(rng.choice([8, 10])), 2.0 * rng.standard_normal(), 0.05 * rng.standard_normal()])
+        command = np.array(
+            [float(rng.choice([8, 10])), 2.0 * rng.standard_normal(), 0.05 * rng.standard_normal()]
+        )
         d.get_input_port(0).FixValue(ctx, command)
         expected = np.asarray(d.get_output_port(0).Eval(ctx))
         road = np.asarray(road_sys.get_output_port(0).Eval(d.GetSubsystemContext(road_sys, ctx)))
@@ -61,7 +70,9 @@ def test_road_equals_drakes_trajectory_source(drake_stepper):
     # inside the knots, on knots, and beyond the last knot (held)
     for t in [0.0, 0.0004, 0.2503, 1.0, 1.23456, 2.9999, 3.05, 3.2, 10.0]:
         ctx.SetTime(t)
-        expected = np.asarray(road_sys.get_output_port(0).Eval(d.GetSubsystemContext(road_sys, ctx)))
+        expected = np.asarray(
+            road_sys.get_output_port(0).Eval(d.GetSubsystemContext(road_sys, ctx))
+        )
         compiled._road_eval(t, ROAD_DT_S, compiled._road_z, compiled._road_zd, r)
         np.testing.assert_allclose(r, expected, rtol=1e-9, atol=1e-12)
 
@@ -72,7 +83,9 @@ def _commands(n):
     out = []
     for i in range(n):
         if i < n // 2:
-            out.append((10.0, 1.5 * np.sin(2 * np.pi * i / 40.0) + (0.8 if (i // 15) % 2 else -0.8), 0.0))
+            out.append(
+                (10.0, 1.5 * np.sin(2 * np.pi * i / 40.0) + (0.8 if (i // 15) % 2 else -0.8), 0.0)
+            )
         else:
             out.append((8.0, 0.0, 0.04 * np.sin(2 * np.pi * (i - n // 2) / 60.0)))
     return out
@@ -93,7 +106,7 @@ def test_steps_follow_a_tight_drake_reference():
     assert steps > 200 and evals >= 6 * steps
     for name in SIGNALS:
         ref = np.array([r[name] for r in rows["reference"]])
-        rms = np.sqrt(np.mean(ref ** 2))
+        rms = np.sqrt(np.mean(ref**2))
         assert rms > 0
         err_c = np.sqrt(np.mean((np.array([r[name] for r in rows["compiled"]]) - ref) ** 2))
         err_d = np.sqrt(np.mean((np.array([r[name] for r in rows["default"]]) - ref) ** 2))

@@ -21,6 +21,7 @@ def cache(tmp_path_factory):
 @pytest.fixture(scope="module")
 def controllers():
     from drake_systems import controllers
+
     return controllers
 
 

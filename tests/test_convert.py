@@ -49,23 +49,37 @@ def test_convert_to_mcap_and_back(tmp_path):
     src = FILES / "rig_small_bad.log"
     mcap = tmp_path / "out.mcap"
     result = convert_log(src, mcap)
-    assert result.counts == {"decoded": 102, "unknown_id": 1, "bad_length": 1, "non_data": 0,
-                             "total": 104, "unparsed_lines": 1}
+    assert result.counts == {
+        "decoded": 102,
+        "unknown_id": 1,
+        "bad_length": 1,
+        "non_data": 0,
+        "total": 104,
+        "unparsed_lines": 1,
+    }
     mlog = read_mcap_tables(mcap)
     assert mlog.complete and mlog.warnings == []
     assert len(mlog.raw_can) == 104  # every frame, also the skipped ones
     assert mlog.metadata["pals_convert"]["frames_unknown_id"] == "1"
     body = mlog.topics["/rig/body"]
     decoded = read_can_log(src)
-    np.testing.assert_array_equal(body["sprung_acceleration_m_s2"].to_numpy(),
-                                  decoded.messages["RIG_IO_TPDO1"]["sprung_acceleration_m_s2"])
-    np.testing.assert_array_equal(body["time_s"].to_numpy(),
-                                  decoded.messages["RIG_IO_TPDO1"]["time_s"])
+    np.testing.assert_array_equal(
+        body["sprung_acceleration_m_s2"].to_numpy(),
+        decoded.messages["RIG_IO_TPDO1"]["sprung_acceleration_m_s2"],
+    )
+    np.testing.assert_array_equal(
+        body["time_s"].to_numpy(), decoded.messages["RIG_IO_TPDO1"]["time_s"]
+    )
     # the report sees the same tables from the MCAP as from the CAN log
     from_can, from_mcap = load_log(src), load_log(mcap)
     for topic, df in from_can.topics.items():
-        np.testing.assert_allclose(from_mcap.topics[topic][df.columns].to_numpy(), df.to_numpy(),
-                                   rtol=0, atol=1e-9, equal_nan=True)
+        np.testing.assert_allclose(
+            from_mcap.topics[topic][df.columns].to_numpy(),
+            df.to_numpy(),
+            rtol=0,
+            atol=1e-9,
+            equal_nan=True,
+        )
     # MCAP raw frames back to candump: the frames of the original file
     back = tmp_path / "back.log"
     convert_log(mcap, back)
@@ -86,16 +100,19 @@ def test_cli_golden_output(tmp_path):
         assert summary["frames"] == 104 and summary["counts"]["unparsed_lines"] == 1
 
 
-@pytest.mark.parametrize("args,message", [
-    (["missing.log", "out.blf"], "error: missing.log: no such file"),
-    (["in.log", "out.csv"], "error: out.csv: unknown output format '.csv'"),
-    ([".", "out.blf"], "error: .: is a directory"),
-    (["in.log", "in.log"], "error: in.log: output is the input file"),
-    (["in.log", "nodir/out.blf"], "error: nodir: output directory does not exist"),
-    (["junk.log", "out.mcap"], "error: junk.log: no CAN frames in the log"),
-    (["junk.log", "out.blf"], "error: junk.log: no CAN frames to convert"),
-    (["other.log", "out.mcap"], "error: other.log: no rig frames"),
-])
+@pytest.mark.parametrize(
+    "args,message",
+    [
+        (["missing.log", "out.blf"], "error: missing.log: no such file"),
+        (["in.log", "out.csv"], "error: out.csv: unknown output format '.csv'"),
+        ([".", "out.blf"], "error: .: is a directory"),
+        (["in.log", "in.log"], "error: in.log: output is the input file"),
+        (["in.log", "nodir/out.blf"], "error: nodir: output directory does not exist"),
+        (["junk.log", "out.mcap"], "error: junk.log: no CAN frames in the log"),
+        (["junk.log", "out.blf"], "error: junk.log: no CAN frames to convert"),
+        (["other.log", "out.mcap"], "error: other.log: no rig frames"),
+    ],
+)
 def test_cli_bad_input_is_one_line_and_exit_2(tmp_path, args, message):
     runner = CliRunner()
     with runner.isolated_filesystem(temp_dir=tmp_path):
@@ -111,18 +128,26 @@ def test_cli_bad_input_is_one_line_and_exit_2(tmp_path, args, message):
 
 def test_convert_runs_with_pydrake_blocked(tmp_path):
     """`pals convert` never imports pydrake (gateway boards have no wheel for it)."""
-    code = ("import sys; sys.modules['pydrake'] = None\n"
-            "from pals_cli.main import cli\n"
-            "cli(['convert', sys.argv[1], sys.argv[2]])\n")
+    code = (
+        "import sys; sys.modules['pydrake'] = None\n"
+        "from pals_cli.main import cli\n"
+        "cli(['convert', sys.argv[1], sys.argv[2]])\n"
+    )
     out = tmp_path / "x.mcap"
-    proc = subprocess.run([sys.executable, "-c", code, str(FILES / "rig_small.log"), str(out)],
-                          capture_output=True, text=True, cwd=REPO, timeout=120,
-                          env={**os.environ, "PYTHONPATH": str(REPO)})
+    proc = subprocess.run(
+        [sys.executable, "-c", code, str(FILES / "rig_small.log"), str(out)],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        timeout=120,
+        env={**os.environ, "PYTHONPATH": str(REPO)},
+    )
     assert proc.returncode == 0, proc.stderr
     assert out.exists() and "wrote" in proc.stdout
 
 
 # ------------------------------------------------------------------ dated headers
+
 
 def _shifted_sample(tmp_path: Path, first_s: float) -> Path:
     """rig_small.log with its first frame at ``first_s`` [s] (the other frames as far after)."""
@@ -160,8 +185,9 @@ def test_convert_to_mf4_asammdf_reads_the_frames_at_their_times(tmp_path, first_
     acc = signals.get("sprung_acceleration_m_s2")
     rig = read_can_log(src).messages["RIG_IO_TPDO1"]
     np.testing.assert_allclose(acc.samples, rig["sprung_acceleration_m_s2"], rtol=0, atol=1e-12)
-    np.testing.assert_allclose(signals.header.start_time.timestamp() + acc.timestamps,
-                               rig["time_s"], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(
+        signals.header.start_time.timestamp() + acc.timestamps, rig["time_s"], rtol=0, atol=1e-6
+    )
 
 
 def test_convert_dates_asc_and_trc_headers_from_the_first_frame(tmp_path):

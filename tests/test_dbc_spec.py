@@ -17,8 +17,14 @@ from repo_files import CAN_SCHEMA as SPEC
 from analysis import schema
 from can_bridge.dbc import DBC_PATH, EDS_PATH, accepted_lengths, load_dbc
 
-TYPES = {"U8": (8, False), "U16": (16, False), "U32": (32, False),
-         "I8": (8, True), "I16": (16, True), "I32": (32, True)}
+TYPES = {
+    "U8": (8, False),
+    "U16": (16, False),
+    "U32": (32, False),
+    "I8": (8, True),
+    "I16": (16, True),
+    "I32": (32, True),
+}
 NODE_IDS = (1, 2)
 
 
@@ -90,10 +96,17 @@ def _spec_frames(text: str) -> list[dict]:
                     assert m, f"cannot read spec field {part!r}"
                     bits, signed = TYPES[m.group(2)]
                     obj = re.search(r"0x6[0-9A-F]{3}", m.group(3))
-                    fields.append((int(m.group(1)), bits, signed, m.group(3),
-                                   obj.group(0) if obj else None))
-                frames.append(dict(cob_id=int(cob, 16), name=row["PDO"],
-                                   lengths=(int(row["bytes"]),), fields=fields))
+                    fields.append(
+                        (int(m.group(1)), bits, signed, m.group(3), obj.group(0) if obj else None)
+                    )
+                frames.append(
+                    dict(
+                        cob_id=int(cob, 16),
+                        name=row["PDO"],
+                        lengths=(int(row["bytes"]),),
+                        fields=fields,
+                    )
+                )
                 continue
             content = row["content"]
             if cob in ("0x000", "0x080"):
@@ -103,8 +116,9 @@ def _spec_frames(text: str) -> list[dict]:
                 else:  # SYNC: optional 1-byte counter
                     assert "1-byte counter" in content
                     fields = [(0, 8, False, "counter", None)]
-                frames.append(dict(cob_id=int(cob, 16), name=row["name"], lengths=lengths,
-                                   fields=fields))
+                frames.append(
+                    dict(cob_id=int(cob, 16), name=row["name"], lengths=lengths, fields=fields)
+                )
                 continue
             base = int(re.match(r"(0x[0-9A-F]+) \+ n", cob).group(1), 16)
             fields, offset = [], 0
@@ -115,16 +129,23 @@ def _spec_frames(text: str) -> list[dict]:
             if not fields and row["bytes"] == "1":  # heartbeat: the one byte is the NMT state
                 fields = [(0, 8, False, content, None)]
             for n in NODE_IDS:
-                frames.append(dict(cob_id=base + n, name=f"{row['name']} node {n}",
-                                   lengths=(int(row["bytes"]),), fields=fields))
+                frames.append(
+                    dict(
+                        cob_id=base + n,
+                        name=f"{row['name']} node {n}",
+                        lengths=(int(row["bytes"]),),
+                        fields=fields,
+                    )
+                )
     return frames
 
 
 def test_spec_parses_into_every_expected_frame():
     frames = _spec_frames(_spec_text())
     ids = sorted(f["cob_id"] for f in frames)
-    assert ids == sorted([0x000, 0x080, 0x081, 0x082, 0x701, 0x702,
-                          0x201, 0x301, 0x181, 0x281, 0x182])
+    assert ids == sorted(
+        [0x000, 0x080, 0x081, 0x082, 0x701, 0x702, 0x201, 0x301, 0x181, 0x281, 0x182]
+    )
 
 
 def test_dbc_has_exactly_the_spec_frames():
@@ -134,8 +155,9 @@ def test_dbc_has_exactly_the_spec_frames():
     assert all(not m.is_extended_frame for m in db.messages)  # 11-bit identifiers
 
 
-@pytest.mark.parametrize("frame", _spec_frames(SPEC.read_text(encoding="utf-8")),
-                         ids=lambda f: f"0x{f['cob_id']:03X}")
+@pytest.mark.parametrize(
+    "frame", _spec_frames(SPEC.read_text(encoding="utf-8")), ids=lambda f: f"0x{f['cob_id']:03X}"
+)
 def test_dbc_row_matches_spec(frame):
     text = _spec_text()
     m = load_dbc().get_message_by_frame_id(frame["cob_id"])
@@ -181,8 +203,14 @@ def test_dbc_scales_match_the_brief_by_hand():
     assert sig["road_position_m"].scale == pytest.approx(1e-5, rel=1e-15)
     # 1000 per mille of rated current is the rated current
     msg = db.get_message_by_name("DRIVE_TPDO2")
-    data = msg.encode({"hss_speed_rad_s": 0, "iq_A": 5.62, "mode_of_operation_display": 10,
-                       "drive_tpdo2_reserved": 0})
+    data = msg.encode(
+        {
+            "hss_speed_rad_s": 0,
+            "iq_A": 5.62,
+            "mode_of_operation_display": 10,
+            "drive_tpdo2_reserved": 0,
+        }
+    )
     assert int.from_bytes(data[4:6], "little", signed=True) == 1000
 
 
@@ -198,15 +226,44 @@ def _int(value: str, node_id: int = 1) -> int:
     return sum(int(term, 0) for term in value.split("+"))
 
 
-EDS_TYPES = {0x0002: (8, True), 0x0003: (16, True), 0x0004: (32, True),
-             0x0005: (8, False), 0x0006: (16, False), 0x0007: (32, False)}
+EDS_TYPES = {
+    0x0002: (8, True),
+    0x0003: (16, True),
+    0x0004: (32, True),
+    0x0005: (8, False),
+    0x0006: (16, False),
+    0x0007: (32, False),
+}
 
 
 def test_eds_required_objects_and_values():
     eds = _eds()
-    for idx in ("1000", "1001", "1017", "1018", "6040", "6041", "6060", "6061", "6064", "606C",
-                "6071", "6075", "6076", "6077", "6078", "607A",
-                "1400", "1401", "1600", "1601", "1800", "1801", "1A00", "1A01"):
+    for idx in (
+        "1000",
+        "1001",
+        "1017",
+        "1018",
+        "6040",
+        "6041",
+        "6060",
+        "6061",
+        "6064",
+        "606C",
+        "6071",
+        "6075",
+        "6076",
+        "6077",
+        "6078",
+        "607A",
+        "1400",
+        "1401",
+        "1600",
+        "1601",
+        "1800",
+        "1801",
+        "1A00",
+        "1A01",
+    ):
         assert eds.has_section(idx), idx
     assert _int(eds["6075"]["DefaultValue"]) == 5620  # rated current, mA
     assert _int(eds["6076"]["DefaultValue"]) == 2866  # rated torque, mN*m
@@ -219,10 +276,15 @@ def test_eds_required_objects_and_values():
             assert f"0x{section}" in listed, section
 
 
-@pytest.mark.parametrize("comm,mapping,name", [
-    ("1400", "1600", "DRIVE_RPDO1"), ("1401", "1601", "DRIVE_RPDO2"),
-    ("1800", "1A00", "DRIVE_TPDO1"), ("1801", "1A01", "DRIVE_TPDO2"),
-])
+@pytest.mark.parametrize(
+    "comm,mapping,name",
+    [
+        ("1400", "1600", "DRIVE_RPDO1"),
+        ("1401", "1601", "DRIVE_RPDO2"),
+        ("1800", "1A00", "DRIVE_TPDO1"),
+        ("1801", "1A01", "DRIVE_TPDO2"),
+    ],
+)
 def test_eds_pdo_agrees_with_dbc(comm, mapping, name):
     eds = _eds()
     msg = load_dbc().get_message_by_name(name)
@@ -256,8 +318,10 @@ def test_eds_pdo_matches_the_spec_row(comm):
     cob_id = _int(eds[f"{comm}sub1"]["DefaultValue"], node_id=1)
     (row,) = [f for f in _spec_frames(text) if f["cob_id"] == cob_id]
     mapping = f"{int(comm, 16) + 0x200:04X}"  # 0x1400 -> 0x1600, 0x1800 -> 0x1A00
-    entries = [_int(eds[f"{mapping}sub{k}"]["DefaultValue"])
-               for k in range(1, _int(eds[f"{mapping}sub0"]["DefaultValue"]) + 1)]
+    entries = [
+        _int(eds[f"{mapping}sub{k}"]["DefaultValue"])
+        for k in range(1, _int(eds[f"{mapping}sub0"]["DefaultValue"]) + 1)
+    ]
     assert len(entries) == len(row["fields"])
     bit = 0
     for entry, (offset, bits, signed, _unit, obj) in zip(entries, row["fields"]):

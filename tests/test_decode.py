@@ -78,7 +78,7 @@ def test_every_rig_message_matches_cantools_on_random_payloads(payloads):
     data = np.frombuffer(b"".join(payloads), np.uint8).reshape(-1, 8).copy()
     for m in DB.messages:
         d = data.copy()
-        d[:, m.length:] = 0
+        d[:, m.length :] = 0
         _check_equal(m, d)
 
 
@@ -109,27 +109,39 @@ def _frames(rows):
     data = np.zeros((len(rows), 8), np.uint8)
     for i, r in enumerate(rows):
         data[i, : len(r[2])] = list(r[2])
-    return Frames(np.array([r[0] for r in rows], float), np.array([r[1] for r in rows]),
-                  np.array([len(r[2]) for r in rows]), data,
-                  np.array([r[3] if len(r) > 3 else 0 for r in rows]), "vcan0")
+    return Frames(
+        np.array([r[0] for r in rows], float),
+        np.array([r[1] for r in rows]),
+        np.array([len(r[2]) for r in rows]),
+        data,
+        np.array([r[3] if len(r) > 3 else 0 for r in rows]),
+        "vcan0",
+    )
 
 
 def test_unknown_ids_and_wrong_lengths_are_counted_and_skipped():
-    frames = _frames([
-        (0.000, 0x080, b""),  # SYNC without counter
-        (0.001, 0x080, b"\x05"),  # SYNC with counter
-        (0.002, 0x080, b"\x05\x00"),  # SYNC with 2 bytes: bad length
-        (0.003, 0x182, bytes([0xE8, 0x03, 0x10, 0x00, 0xF0, 0xFF, 0x07])),  # rig I/O, 7 bytes
-        (0.004, 0x182, bytes(8)),  # 8 bytes: bad length
-        (0.005, 0x123, b"\x01"),  # not in the schema
-        (0.006, 0x182, bytes(7), FLAG_EXTENDED),  # 29-bit 0x182: not the rig I/O node
-        (0.007, 0x181, b"", FLAG_REMOTE),
-        (0.008, 0x000, bytes(8), FLAG_ERROR),
-        (0.009, 0x701, b"\x05"),
-    ])
+    frames = _frames(
+        [
+            (0.000, 0x080, b""),  # SYNC without counter
+            (0.001, 0x080, b"\x05"),  # SYNC with counter
+            (0.002, 0x080, b"\x05\x00"),  # SYNC with 2 bytes: bad length
+            (0.003, 0x182, bytes([0xE8, 0x03, 0x10, 0x00, 0xF0, 0xFF, 0x07])),  # rig I/O, 7 bytes
+            (0.004, 0x182, bytes(8)),  # 8 bytes: bad length
+            (0.005, 0x123, b"\x01"),  # not in the schema
+            (0.006, 0x182, bytes(7), FLAG_EXTENDED),  # 29-bit 0x182: not the rig I/O node
+            (0.007, 0x181, b"", FLAG_REMOTE),
+            (0.008, 0x000, bytes(8), FLAG_ERROR),
+            (0.009, 0x701, b"\x05"),
+        ]
+    )
     res = decode_frames(frames, DB)
-    assert res.counts == {"decoded": 4, "unknown_id": 2, "bad_length": 2, "non_data": 2,
-                          "total": 10}
+    assert res.counts == {
+        "decoded": 4,
+        "unknown_id": 2,
+        "bad_length": 2,
+        "non_data": 2,
+        "total": 10,
+    }
     assert sum(v for k, v in res.counts.items() if k != "total") == res.counts["total"]
     # the DBC declares SYNC without counter: both lengths decode, to no signal
     assert list(res.messages["SYNC"]) == ["time_s"]
@@ -161,8 +173,13 @@ def test_decoding_frames_of_wrong_length_does_not_import_numpy_ma():
         "print(' | '.join(res.problems))\n"
         "print('numpy.ma' in sys.modules)\n"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         check=True, cwd=Path(__file__).resolve().parents[1]).stdout
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        check=True,
+        cwd=Path(__file__).resolve().parents[1],
+    ).stdout
     problems, ma_loaded = out.splitlines()
     assert "frames with [2, 3] data" in problems
     assert ma_loaded == "False"

@@ -26,7 +26,9 @@ def bump_then_flat(builder):
     z = 0.01 * (1.0 - np.cos(2 * np.pi * 2.0 * t))
     zd = 0.01 * 2 * np.pi * 2.0 * np.sin(2 * np.pi * 2.0 * t)
     traj = PiecewisePolynomial.CubicHermite(t, z.reshape(1, -1), zd.reshape(1, -1))
-    return builder.AddNamedSystem("road", TrajectorySource(traj, output_derivative_order=1)).get_output_port()
+    return builder.AddNamedSystem(
+        "road", TrajectorySource(traj, output_derivative_order=1)
+    ).get_output_port()
 
 
 def test_loggers_carry_exactly_the_schema_topics():
@@ -49,7 +51,9 @@ def test_no_road_stays_at_static_equilibrium():
     assert np.max(np.abs(body[:, 2])) < 1e-4  # sprung acceleration, m/s^2
     assert np.max(np.abs(susp[:, 0])) < 1e-7  # deflection, m
     wheel = out["/rig/wheel"][1]
-    assert wheel[:, 4] == pytest.approx((P.sprung_mass_kg + P.unsprung_mass_kg) * P.gravity_m_s2, rel=1e-6)
+    assert wheel[:, 4] == pytest.approx(
+        (P.sprung_mass_kg + P.unsprung_mass_kg) * P.gravity_m_s2, rel=1e-6
+    )
 
 
 def test_passive_run_over_a_bump_settles_back_to_equilibrium():
@@ -63,7 +67,9 @@ def test_passive_run_over_a_bump_settles_back_to_equilibrium():
     shaft = out["/actuator/shaft"][1]
     assert np.all(np.abs(shaft[:, 4]) <= P.backlash_half_gap_rad + 1e-12)
     drive = out["/actuator/drive"][1]
-    assert np.all(drive[:, 6] == 10.0) and np.all(drive[:, 7] == 0.0)  # passive: torque mode, zero target
+    assert np.all(drive[:, 6] == 10.0) and np.all(
+        drive[:, 7] == 0.0
+    )  # passive: torque mode, zero target
 
 
 def test_scheme_commands_take_effect_one_sync_later():
@@ -73,13 +79,17 @@ def test_scheme_commands_take_effect_one_sync_later():
     def constant_scheme(builder, handles, params):
         from pydrake.systems.primitives import ConstantVectorSource, ZeroOrderHold
 
-        zoh = builder.AddNamedSystem("scheme", ZeroOrderHold(period, 3))  # a controller's held output
+        zoh = builder.AddNamedSystem(
+            "scheme", ZeroOrderHold(period, 3)
+        )  # a controller's held output
         src = builder.AddSystem(ConstantVectorSource([10.0, 0.5, 0.0]))
         builder.Connect(src.get_output_port(), zoh.get_input_port())
         handles.connect_drive_command(zoh.get_output_port(), latency_periods=1)
         handles.signal_port(CAN_MEASURED)  # measured signals are available to controllers
 
-    built = build_diagram(P, None, duration_s=0.03, road_port_factory=flat_road, scheme_factory=constant_scheme)
+    built = build_diagram(
+        P, None, duration_s=0.03, road_port_factory=flat_road, scheme_factory=constant_scheme
+    )
     t, drive = simulate(built, 0.03)["/actuator/drive"]
     target = drive[:, 7]
     assert np.all(target[t < period - 1e-9] == 0.0)
@@ -130,7 +140,9 @@ def test_numpy_plant_rhs_matches_the_diagram_derivatives():
     plant = built.systems["plant"]
     d.GetMutableSubsystemContext(plant, ctx).SetContinuousState(x)
     got = plant.EvalTimeDerivatives(d.GetSubsystemContext(plant, ctx)).CopyToVector()
-    np.testing.assert_allclose(got, rhs_numpy(0.0, x, road + [10.0, 0.0, 0.0], P), rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(
+        got, rhs_numpy(0.0, x, road + [10.0, 0.0, 0.0], P), rtol=1e-9, atol=1e-9
+    )
 
 
 def test_leaving_the_kinematics_fit_range_is_reported(caplog):
@@ -145,7 +157,9 @@ def test_leaving_the_kinematics_fit_range_is_reported(caplog):
         D.check_kinematics_range(built.params, {"/rig/suspension": (np.arange(3.0), inside)})
         assert not caplog.records
         outside = inside.copy()
-        outside[1, TOPICS_BY_NAME["/rig/suspension"].signal_names.index("lower_wishbone_angle_rad")] = 0.4
+        outside[
+            1, TOPICS_BY_NAME["/rig/suspension"].signal_names.index("lower_wishbone_angle_rad")
+        ] = 0.4
         D.check_kinematics_range(built.params, {"/rig/suspension": (np.arange(3.0), outside)})
     assert "outside the kinematics fit" in caplog.text
 
@@ -169,7 +183,9 @@ def test_logged_topics_equal_the_cpp_bus_and_passive_has_no_bus_systems():
         builder.Connect(handles.signal_port(handles.bus_names), sink.get_input_port())
         sinks["bus"] = sink
 
-    built = build_diagram(P, None, duration_s=0.6, road_port_factory=bump_then_flat, scheme_factory=torque_and_bus)
+    built = build_diagram(
+        P, None, duration_s=0.6, road_port_factory=bump_then_flat, scheme_factory=torque_and_bus
+    )
     assert built.bus_names == bus_names()
     from drake_systems.diagram import make_simulator
 

@@ -50,10 +50,16 @@ def test_the_same_quadrants_through_the_drive_mechanics():
     for iq, w_lss in [(4.0, 2.5), (-4.0, -2.5), (4.0, -2.5), (-4.0, 2.5)]:
         d, out = ev(state(iq=iq, omega_lss=w_lss), t_s=30.0)
         w_hss = G * w_lss
-        t_hss = KE * iq - P.hss_viscous_Nms_per_rad * w_hss - P.hss_friction_Nm * math.tanh(w_hss / P.hss_friction_speed_rad_s)
+        t_hss = (
+            KE * iq
+            - P.hss_viscous_Nms_per_rad * w_hss
+            - P.hss_friction_Nm * math.tanh(w_hss / P.hss_friction_speed_rad_s)
+        )
         eff = ETA if t_hss * w_hss > 0 else 1.0 / ETA
         assert out["lss_torque_Nm"] == pytest.approx(G * t_hss * eff, rel=1e-9)
-        assert d["omega_lss"] == pytest.approx((G * t_hss * eff - 30.0) / P.motor_side_inertia_kgm2, rel=1e-9)
+        assert d["omega_lss"] == pytest.approx(
+            (G * t_hss * eff - 30.0) / P.motor_side_inertia_kgm2, rel=1e-9
+        )
         assert d["theta_lss"] == w_lss
         assert out["hss_speed_rad_s"] == pytest.approx(w_hss)
 
@@ -66,9 +72,13 @@ def test_current_pi_and_q_axis_by_hand():
     assert out["vq_V"] == pytest.approx(vq)
     assert d["current_integral_V"] == pytest.approx(P.current_kp_V_per_A / P.current_ti_s * e)
     w_hss = G * 3.0
-    assert d["iq"] == pytest.approx((vq - P.stator_resistance_ohm * 1.0 - P.back_emf_V_per_rad_s * w_hss) / P.q_inductance_H)
+    assert d["iq"] == pytest.approx(
+        (vq - P.stator_resistance_ohm * 1.0 - P.back_emf_V_per_rad_s * w_hss) / P.q_inductance_H
+    )
     assert out["electromagnetic_torque_Nm"] == pytest.approx(KE * 1.0)
-    assert out["pmsm_power_W"] == pytest.approx(KE * 1.0 * w_hss + 1.5 * P.stator_resistance_ohm * 1.0)
+    assert out["pmsm_power_W"] == pytest.approx(
+        KE * 1.0 * w_hss + 1.5 * P.stator_resistance_ohm * 1.0
+    )
 
 
 def test_voltage_clamp_with_back_calculation_anti_windup():
@@ -78,7 +88,8 @@ def test_voltage_clamp_with_back_calculation_anti_windup():
     assert v_unsat > P.voltage_limit_V
     assert out["vq_V"] == pytest.approx(P.voltage_limit_V)
     assert d["current_integral_V"] == pytest.approx(
-        P.current_kp_V_per_A / P.current_ti_s * 7.0 + (P.voltage_limit_V - v_unsat) / P.current_ti_s)
+        P.current_kp_V_per_A / P.current_ti_s * 7.0 + (P.voltage_limit_V - v_unsat) / P.current_ti_s
+    )
 
 
 def test_torque_mode_sets_the_filtered_current_reference_with_the_peak_clamp():
@@ -96,7 +107,9 @@ def test_i2t_budget_folds_the_clamp_back_to_the_continuous_rating():
     _, out = ev(state(i2t_A2s=e_max), torque=-10.0)
     assert out["current_limit_A"] == pytest.approx(P.current_limit_continuous_A)
     d, out = ev(state(i2t_A2s=0.5 * e_max, iq=7.0), torque=-10.0)
-    assert out["current_limit_A"] == pytest.approx(0.5 * (P.current_limit_peak_A + P.current_limit_continuous_A))
+    assert out["current_limit_A"] == pytest.approx(
+        0.5 * (P.current_limit_peak_A + P.current_limit_continuous_A)
+    )
     assert d["i2t_A2s"] == pytest.approx(49.0 - P.current_limit_continuous_A**2)
     d, _ = ev(state(i2t_A2s=0.0, iq=1.0))
     assert d["i2t_A2s"] == 0.0  # cool and below the rating: the budget stays full
@@ -104,17 +117,28 @@ def test_i2t_budget_folds_the_clamp_back_to_the_continuous_rating():
 
 def test_position_mode_cascade_by_hand():
     """Position P -> clamped speed command -> slew-limited reference -> velocity PI -> i_q*."""
-    x = state(lss_speed_ref_rad_s=10.0 / G, omega_lss=0.1, velocity_integral_A=0.2, theta_lss=0.001)  # 10 rad/s at the HSS
+    x = state(
+        lss_speed_ref_rad_s=10.0 / G, omega_lss=0.1, velocity_integral_A=0.2, theta_lss=0.001
+    )  # 10 rad/s at the HSS
     d, _ = ev(x, mode=MODE_POSITION, angle=0.0015)
     w_cmd = P.position_kp_rad_s_per_rad * 0.0005
     assert abs(w_cmd) < P.speed_limit_rad_s
     assert G * d["lss_speed_ref_rad_s"] == pytest.approx(
-        float(np.clip((w_cmd - 10.0) / P.speed_reference_tracking_s, -P.acceleration_limit_rad_s2, P.acceleration_limit_rad_s2)))
+        float(
+            np.clip(
+                (w_cmd - 10.0) / P.speed_reference_tracking_s,
+                -P.acceleration_limit_rad_s2,
+                P.acceleration_limit_rad_s2,
+            )
+        )
+    )
     e_v = 10.0 - G * 0.1
     i_unsat = P.velocity_kp_A_per_rad_s * e_v + 0.2
     assert abs(i_unsat) < P.current_limit_peak_A
     assert d["iq_ref"] == pytest.approx(2 * math.pi * P.iq_filter_hz * i_unsat)
-    assert d["velocity_integral_A"] == pytest.approx(P.velocity_kp_A_per_rad_s / P.velocity_ti_s * e_v)
+    assert d["velocity_integral_A"] == pytest.approx(
+        P.velocity_kp_A_per_rad_s / P.velocity_ti_s * e_v
+    )
     # a large position error saturates the speed command at 3000 rpm; the slew limit caps its rate
     d, _ = ev(state(), mode=MODE_POSITION, angle=1.0)
     assert G * d["lss_speed_ref_rad_s"] == pytest.approx(P.acceleration_limit_rad_s2)
@@ -130,8 +154,18 @@ def test_drake_system_matches_the_numpy_equations():
         ctx.SetContinuousState(x)
         system.get_input_port().FixValue(ctx, u)
         out = drive_evaluate(x, u, P)
-        np.testing.assert_allclose(system.EvalTimeDerivatives(ctx).CopyToVector(), [float(v) for v in out["derivatives"]], rtol=1e-10, atol=1e-9)
-        np.testing.assert_allclose(system.get_output_port().Eval(ctx), [float(out[n]) for n in DRIVE_OUTPUTS], rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(
+            system.EvalTimeDerivatives(ctx).CopyToVector(),
+            [float(v) for v in out["derivatives"]],
+            rtol=1e-10,
+            atol=1e-9,
+        )
+        np.testing.assert_allclose(
+            system.get_output_port().Eval(ctx),
+            [float(out[n]) for n in DRIVE_OUTPUTS],
+            rtol=1e-10,
+            atol=1e-10,
+        )
     assert system.get_input_port().size() == len(DRIVE_INPUT_NAMES)
 
 
@@ -152,5 +186,9 @@ def test_diagram_drive_outputs_its_state_and_drive_signals_the_outputs():
         sctx = signals.CreateDefaultContext()
         signals.get_input_port().FixValue(sctx, x)
         out = drive_evaluate(x, u, P)
-        np.testing.assert_allclose(signals.get_output_port().Eval(sctx), [float(out[n]) for n in DRIVE_OUTPUTS],
-                                   rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(
+            signals.get_output_port().Eval(sctx),
+            [float(out[n]) for n in DRIVE_OUTPUTS],
+            rtol=1e-10,
+            atol=1e-10,
+        )

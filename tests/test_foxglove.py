@@ -32,6 +32,7 @@ BUS_LAYOUT = REPO / "docs" / "foxglove-layout-bus.json"
 # mcap-support package, which Foxglove uses to open JSON channels). Same checks, same order,
 # same messages; a field becomes (name, type, is_array, is_complex).
 
+
 class UnsupportedSchema(ValueError):
     pass
 
@@ -43,21 +44,27 @@ def parse_json_schema(root: dict, root_type_name: str) -> dict[str, list[tuple]]
     def add_fields(schema: dict, type_name: str, key_path: list[str]) -> None:
         fields: list[tuple] = []
         if schema.get("type") != "object":
-            raise UnsupportedSchema(f'Expected "type": "object" for schema {type_name}, '
-                                    f"got {json.dumps(schema.get('type'))}")
+            raise UnsupportedSchema(
+                f'Expected "type": "object" for schema {type_name}, '
+                f"got {json.dumps(schema.get('type'))}"
+            )
         props = schema.get("properties")
         if not isinstance(props, dict):  # Object.entries(undefined) throws a TypeError
             raise UnsupportedSchema(f"schema {type_name} has no properties object")
         for name, fs in props.items():
             where = ".".join([*key_path, name])
             if isinstance(fs.get("oneOf"), list):
-                if all(isinstance(alt.get("const"), (int, float))
-                       and not isinstance(alt.get("const"), bool) for alt in fs["oneOf"]):
+                if all(
+                    isinstance(alt.get("const"), (int, float))
+                    and not isinstance(alt.get("const"), bool)
+                    for alt in fs["oneOf"]
+                ):
                     fields += [(alt.get("title"), "uint32", False, False) for alt in fs["oneOf"]]
                     fields.append((name, "uint32", False, False))
                     continue
-                raise UnsupportedSchema(f"Unsupported type for {where}: oneOf alternatives must "
-                                        f"have number values")
+                raise UnsupportedSchema(
+                    f"Unsupported type for {where}: oneOf alternatives must have number values"
+                )
             kind = fs.get("type")
             if kind == "boolean":
                 fields.append((name, "bool", False, False))
@@ -68,8 +75,9 @@ def parse_json_schema(root: dict, root_type_name: str) -> dict[str, list[tuple]]
                 elif enc == "base64":
                     fields.append((name, "uint8", True, False))
                 else:
-                    raise UnsupportedSchema(f"Unsupported contentEncoding {json.dumps(enc)} "
-                                            f"in {where}")
+                    raise UnsupportedSchema(
+                        f"Unsupported contentEncoding {json.dumps(enc)} in {where}"
+                    )
             elif kind in ("number", "integer"):
                 fields.append((name, "float64", False, False))
             elif kind == "object":
@@ -85,7 +93,8 @@ def parse_json_schema(root: dict, root_type_name: str) -> dict[str, list[tuple]]
                     if item.get("contentEncoding") is not None:
                         raise UnsupportedSchema(
                             f"Unsupported contentEncoding {json.dumps(item['contentEncoding'])} "
-                            f"for array item {where}")
+                            f"for array item {where}"
+                        )
                     fields.append((name, "string", True, False))
                 elif item_kind in ("number", "integer"):
                     fields.append((name, "float64", True, False))
@@ -94,8 +103,9 @@ def parse_json_schema(root: dict, root_type_name: str) -> dict[str, list[tuple]]
                     add_fields(item, nested, [*key_path, name])
                     fields.append((name, nested, True, True))
                 else:
-                    raise UnsupportedSchema(f"Unsupported type {json.dumps(item_kind)} for array "
-                                            f"item {where}")
+                    raise UnsupportedSchema(
+                        f"Unsupported type {json.dumps(item_kind)} for array item {where}"
+                    )
             else:  # "null", a list of types, missing: all rejected
                 shown = "undefined" if kind is None else json.dumps(kind, separators=(",", ":"))
                 raise UnsupportedSchema(f"Unsupported type {shown} for {where}")
@@ -105,20 +115,24 @@ def parse_json_schema(root: dict, root_type_name: str) -> dict[str, list[tuple]]
     return datatypes
 
 
-def parse_json_channel(message_encoding: str, schema_name: str, schema_encoding: str,
-                       schema_data: bytes) -> dict[str, list[tuple]]:
+def parse_json_channel(
+    message_encoding: str, schema_name: str, schema_encoding: str, schema_data: bytes
+) -> dict[str, list[tuple]]:
     """parseChannel for a JSON channel: jsonschema (or no) schema, a JSON object, then the
     parser."""
     assert message_encoding == "json"
     if schema_encoding != "jsonschema":
-        raise UnsupportedSchema(f"Message encoding json with schema encoding '{schema_encoding}' "
-                                f"is not supported (expected jsonschema or no schema)")
+        raise UnsupportedSchema(
+            f"Message encoding json with schema encoding '{schema_encoding}' "
+            f"is not supported (expected jsonschema or no schema)"
+        )
     schema = json.loads(schema_data.decode()) if schema_data else None
     if schema is None:
         return {}
     if not isinstance(schema, dict):
-        raise UnsupportedSchema(f"Invalid schema, expected JSON object, "
-                                f"got {type(schema).__name__}")
+        raise UnsupportedSchema(
+            f"Invalid schema, expected JSON object, got {type(schema).__name__}"
+        )
     return parse_json_schema(schema, schema_name)
 
 
@@ -130,11 +144,22 @@ def parse_json_channel(message_encoding: str, schema_name: str, schema_encoding:
 # to ROS primitives, bytes to a uint8 array. The messages are decoded with google.protobuf, all
 # fields with their defaults (toObject's ``defaults: true``).
 
-_PB_PRIMITIVE = {"TYPE_DOUBLE": "float64", "TYPE_FLOAT": "float32", "TYPE_INT32": "int32",
-                 "TYPE_SINT32": "int32", "TYPE_SFIXED32": "int32", "TYPE_UINT32": "uint32",
-                 "TYPE_FIXED32": "uint32", "TYPE_INT64": "int64", "TYPE_SINT64": "int64",
-                 "TYPE_SFIXED64": "int64", "TYPE_UINT64": "uint64", "TYPE_FIXED64": "uint64",
-                 "TYPE_BOOL": "bool", "TYPE_STRING": "string"}
+_PB_PRIMITIVE = {
+    "TYPE_DOUBLE": "float64",
+    "TYPE_FLOAT": "float32",
+    "TYPE_INT32": "int32",
+    "TYPE_SINT32": "int32",
+    "TYPE_SFIXED32": "int32",
+    "TYPE_UINT32": "uint32",
+    "TYPE_FIXED32": "uint32",
+    "TYPE_INT64": "int64",
+    "TYPE_SINT64": "int64",
+    "TYPE_SFIXED64": "int64",
+    "TYPE_UINT64": "uint64",
+    "TYPE_FIXED64": "uint64",
+    "TYPE_BOOL": "bool",
+    "TYPE_STRING": "string",
+}
 
 
 def parse_protobuf_channel(schema_name: str, schema_encoding: str, schema_data: bytes):
@@ -143,8 +168,10 @@ def parse_protobuf_channel(schema_name: str, schema_encoding: str, schema_data: 
     from google.protobuf.descriptor import FieldDescriptor
 
     if schema_encoding != "protobuf":
-        raise UnsupportedSchema(f"Message encoding protobuf with schema encoding "
-                                f"'{schema_encoding}' is not supported (expected protobuf)")
+        raise UnsupportedSchema(
+            f"Message encoding protobuf with schema encoding "
+            f"'{schema_encoding}' is not supported (expected protobuf)"
+        )
     pool = descriptor_pool.DescriptorPool()
     for file in descriptor_pb2.FileDescriptorSet.FromString(schema_data).file:
         pool.Add(file)
@@ -183,8 +210,9 @@ def parse_protobuf_channel(schema_name: str, schema_encoding: str, schema_data: 
     return datatypes, deserialize
 
 
-def check_value(datatypes: dict, type_name: str, value: dict, where: str,
-                binary: bool = False) -> None:
+def check_value(
+    datatypes: dict, type_name: str, value: dict, where: str, binary: bool = False
+) -> None:
     """Every field of a message is one its schema declares, with a value of that type (a plot
     takes numbers; a null or a string there plots nothing). ``binary``: a protobuf message."""
     fields = {f[0]: f for f in datatypes[type_name]}
@@ -202,9 +230,11 @@ def check_value(datatypes: dict, type_name: str, value: dict, where: str,
             if is_complex:
                 check_value(datatypes, kind, item, f"{where}.{key}", binary)
             elif kind == "float64":  # a JSON number is finite; a protobuf NaN plots as a gap
-                assert isinstance(item, (int, float)) and not isinstance(item, bool) \
-                    and (math.isfinite(item) or (binary and math.isnan(item))), \
-                    f"{where}.{key} = {item!r}"
+                assert (
+                    isinstance(item, (int, float))
+                    and not isinstance(item, bool)
+                    and (math.isfinite(item) or (binary and math.isnan(item)))
+                ), f"{where}.{key} = {item!r}"
             elif kind == "uint32":
                 assert isinstance(item, int) and 0 <= item < 1 << 32, f"{where}.{key} = {item!r}"
             elif kind == "bool":
@@ -217,33 +247,59 @@ def check_value(datatypes: dict, type_name: str, value: dict, where: str,
 
 def test_the_port_rejects_and_accepts_what_the_typescript_tests_say():
     # cases of parseJsonSchema.test.ts, same commit
-    for bad, msg in [({}, 'Expected "type": "object"'), ({"type": 3}, 'Expected "type": "object"'),
-                     ({"type": "string"}, 'Expected "type": "object"'),
-                     ({"type": "object", "properties": {"x": {"type": "null"}}},
-                      'Unsupported type "null" for x'),
-                     ({"type": "object",
-                       "properties": {"x": {"type": "string", "contentEncoding": "X"}}},
-                      'Unsupported contentEncoding "X"'),
-                     ({"type": "object", "properties": {"x": {"type": "array", "items": {
-                         "type": "string", "contentEncoding": "base64"}}}},
-                      'Unsupported contentEncoding "base64" for array item')]:
+    for bad, msg in [
+        ({}, 'Expected "type": "object"'),
+        ({"type": 3}, 'Expected "type": "object"'),
+        ({"type": "string"}, 'Expected "type": "object"'),
+        (
+            {"type": "object", "properties": {"x": {"type": "null"}}},
+            'Unsupported type "null" for x',
+        ),
+        (
+            {"type": "object", "properties": {"x": {"type": "string", "contentEncoding": "X"}}},
+            'Unsupported contentEncoding "X"',
+        ),
+        (
+            {
+                "type": "object",
+                "properties": {
+                    "x": {"type": "array", "items": {"type": "string", "contentEncoding": "base64"}}
+                },
+            },
+            'Unsupported contentEncoding "base64" for array item',
+        ),
+    ]:
         with pytest.raises(UnsupportedSchema, match=msg):
             parse_json_schema(bad, "X")
-    ok = {"type": "object", "properties": {
-        "str": {"type": "string"}, "bin": {"type": "string", "contentEncoding": "base64"},
-        "num": {"type": "number"}, "int": {"type": "integer"}, "bool": {"type": "boolean"},
-        "nums": {"type": "array", "items": {"type": "number"}},
-        "bar": {"type": "object", "properties": {"str": {"type": "string"}}}}}
+    ok = {
+        "type": "object",
+        "properties": {
+            "str": {"type": "string"},
+            "bin": {"type": "string", "contentEncoding": "base64"},
+            "num": {"type": "number"},
+            "int": {"type": "integer"},
+            "bool": {"type": "boolean"},
+            "nums": {"type": "array", "items": {"type": "number"}},
+            "bar": {"type": "object", "properties": {"str": {"type": "string"}}},
+        },
+    }
     assert parse_json_schema(ok, "Foo") == {
         "Foo.bar": [("str", "string", False, False)],
-        "Foo": [("str", "string", False, False), ("bin", "uint8", True, False),
-                ("num", "float64", False, False), ("int", "float64", False, False),
-                ("bool", "bool", False, False), ("nums", "float64", True, False),
-                ("bar", "Foo.bar", False, True)]}
+        "Foo": [
+            ("str", "string", False, False),
+            ("bin", "uint8", True, False),
+            ("num", "float64", False, False),
+            ("int", "float64", False, False),
+            ("bool", "bool", False, False),
+            ("nums", "float64", True, False),
+            ("bar", "Foo.bar", False, True),
+        ],
+    }
     # the schema pals wrote before: Foxglove's "Unsupported type" error
     with pytest.raises(UnsupportedSchema, match=r'Unsupported type \["number","null"\] for x'):
-        parse_json_schema({"type": "object",
-                           "properties": {"x": {"type": ["number", "null"]}}}, "X")
+        parse_json_schema(
+            {"type": "object", "properties": {"x": {"type": ["number", "null"]}}}, "X"
+        )
 
 
 def test_the_protobuf_port_takes_the_pals_schemas_and_rejects_a_wrong_name():
@@ -253,14 +309,22 @@ def test_the_protobuf_port_takes_the_pals_schemas_and_rejects_a_wrong_name():
     name, data = topic_protobuf_schema(DRIVE, ["iq_A", "hss_speed_rad_s"])
     assert name == "pals.ActuatorDrive"
     datatypes, deserialize = parse_protobuf_channel(name, "protobuf", data)
-    assert datatypes == {name: [("time_s", "float64", False, False),
-                                ("iq_A", "float64", False, False),
-                                ("hss_speed_rad_s", "float64", False, False)]}
+    assert datatypes == {
+        name: [
+            ("time_s", "float64", False, False),
+            ("iq_A", "float64", False, False),
+            ("hss_speed_rad_s", "float64", False, False),
+        ]
+    }
     # field k (1, 2, 3) of wire type 1 (64-bit): tag 8k + 1, then the little-endian double
-    assert deserialize(bytes([9]) + np.float64(0.5).tobytes()
-                       + bytes([17]) + np.float64(-2.0).tobytes()
-                       + bytes([25]) + np.float64(np.nan).tobytes()) == {
-        "time_s": 0.5, "iq_A": -2.0, "hss_speed_rad_s": pytest.approx(np.nan, nan_ok=True)}
+    assert deserialize(
+        bytes([9])
+        + np.float64(0.5).tobytes()
+        + bytes([17])
+        + np.float64(-2.0).tobytes()
+        + bytes([25])
+        + np.float64(np.nan).tobytes()
+    ) == {"time_s": 0.5, "iq_A": -2.0, "hss_speed_rad_s": pytest.approx(np.nan, nan_ok=True)}
     with pytest.raises(UnsupportedSchema, match="no type pals.RigBody"):
         parse_protobuf_channel("pals.RigBody", "protobuf", data)  # a schema name not in the set
     with pytest.raises(UnsupportedSchema, match="schema encoding 'jsonschema'"):
@@ -283,14 +347,19 @@ def test_the_protobuf_port_takes_the_pals_schemas_and_rejects_a_wrong_name():
     assert (schema.name, schema.encoding) == ("pals.can.RawFrame", "protobuf")
     datatypes, _ = parse_protobuf_channel(schema.name, schema.encoding, schema.data)
     assert datatypes["pals.can.RawFrame"] == [
-        ("time_s", "float64", False, False), ("arbitration_id", "uint32", False, False),
-        ("dlc", "uint32", False, False), ("data", "uint8", True, False),
+        ("time_s", "float64", False, False),
+        ("arbitration_id", "uint32", False, False),
+        ("dlc", "uint32", False, False),
+        ("data", "uint8", True, False),
         ("is_extended", "bool", False, False),
-        ("is_error", "bool", False, False), ("is_remote", "bool", False, False),
-        ("channel", "string", False, False)]
+        ("is_error", "bool", False, False),
+        ("is_remote", "bool", False, False),
+        ("channel", "string", False, False),
+    ]
 
 
 # -- the real files ----------------------------------------------------------------------------
+
 
 def _frames(path: Path):
     import can
@@ -307,15 +376,33 @@ def files(tmp_path_factory) -> dict[str, Path]:
     d = tmp_path_factory.mktemp("foxglove")
     out = {}
     for encoding, tail in (("protobuf", ""), ("json", "-json")):
-        out.update({f"simulate{tail}": d / f"sim{tail}.mcap",
-                    f"convert{tail}": d / f"conv{tail}.mcap",
-                    f"logger{tail}": d / f"bus{tail}.mcap"})
-        result = CliRunner().invoke(cli, ["simulate", "--scheme", "torque", "--road", "bump",
-                                          "--duration", "0.4", "--out", str(out[f"simulate{tail}"]),
-                                          "--encoding", encoding])
+        out.update(
+            {
+                f"simulate{tail}": d / f"sim{tail}.mcap",
+                f"convert{tail}": d / f"conv{tail}.mcap",
+                f"logger{tail}": d / f"bus{tail}.mcap",
+            }
+        )
+        result = CliRunner().invoke(
+            cli,
+            [
+                "simulate",
+                "--scheme",
+                "torque",
+                "--road",
+                "bump",
+                "--duration",
+                "0.4",
+                "--out",
+                str(out[f"simulate{tail}"]),
+                "--encoding",
+                encoding,
+            ],
+        )
         assert result.exit_code == 0, result.output
-        result = CliRunner().invoke(cli, ["convert", str(RIG_LOG), str(out[f"convert{tail}"]),
-                                          "--encoding", encoding])
+        result = CliRunner().invoke(
+            cli, ["convert", str(RIG_LOG), str(out[f"convert{tail}"]), "--encoding", encoding]
+        )
         assert result.exit_code == 0, result.output
         # flush_interval_s=0: every frame flushes, the open cycle's frames are held back
         lg = GatewayLogger([out[f"logger{tail}"]], flush_interval_s=0.0, mcap_encoding=encoding)
@@ -357,17 +444,21 @@ def _read(path: Path):
         reader = make_reader(f)
         header_profile = reader.get_header().profile
         summary = reader.get_summary()
-        raw = [(channel.topic, m.log_time, m.data)
-               for _s, channel, m in reader.iter_messages(log_time_order=False)]
+        raw = [
+            (channel.topic, m.log_time, m.data)
+            for _s, channel, m in reader.iter_messages(log_time_order=False)
+        ]
     channels, decoders = {}, {}
     for channel in summary.channels.values():
         schema = summary.schemas[channel.schema_id]
         if channel.message_encoding == "protobuf":
             datatypes, decoders[channel.topic] = parse_protobuf_channel(
-                schema.name, schema.encoding, schema.data)
+                schema.name, schema.encoding, schema.data
+            )
         else:
-            datatypes = parse_json_channel(channel.message_encoding, schema.name, schema.encoding,
-                                           schema.data)
+            datatypes = parse_json_channel(
+                channel.message_encoding, schema.name, schema.encoding, schema.data
+            )
             decoders[channel.topic] = json.loads
         channels[channel.topic] = (schema.name, datatypes, channel.message_encoding == "protobuf")
     messages = [(topic, t, decoders[topic](data)) for topic, t, data in raw]
@@ -411,6 +502,7 @@ def test_messages_are_in_log_time_order_with_the_standard_profile(files, kind):
 # message indexes, which doctor leaves to the readers: every message of a chunk indexed, at its
 # offset and log time. (The CLI itself is on no package registry.)
 
+
 def doctor(path: Path) -> list[str]:
     import io
 
@@ -430,8 +522,8 @@ def doctor(path: Path) -> list[str]:
     pos = 8
     assert data[:8] == b"\x89MCAP0\r\n"
     while pos < len(data) - 8:
-        op, length = data[pos], int.from_bytes(data[pos + 1:pos + 9], "little")
-        body = data[pos + 9:pos + 9 + length]
+        op, length = data[pos], int.from_bytes(data[pos + 1 : pos + 9], "little")
+        body = data[pos + 9 : pos + 9 + length]
         stream = ReadDataStream(io.BytesIO(body))
         if op == 0x03:
             sid = Schema.read(stream).id
@@ -451,8 +543,8 @@ def doctor(path: Path) -> list[str]:
             cmin = cmax = None
             i = 0
             while i < len(raw):
-                rop, rlen = raw[i], int.from_bytes(raw[i + 1:i + 9], "little")
-                rbody = raw[i + 9:i + 9 + rlen]
+                rop, rlen = raw[i], int.from_bytes(raw[i + 1 : i + 9], "little")
+                rbody = raw[i + 9 : i + 9 + rlen]
                 if rop == 0x03:
                     schemas.add(Schema.read(ReadDataStream(io.BytesIO(rbody))).id)
                 elif rop == 0x04:
@@ -466,8 +558,10 @@ def doctor(path: Path) -> list[str]:
                     if cid not in channels:
                         errors.append(f"Message for channel {cid} before a channel record")
                     if hi is not None and log_time < hi:
-                        errors.append(f"Message.log_time {log_time} on {channels[cid].topic!r} "
-                                      f"is less than the latest log time {hi}")
+                        errors.append(
+                            f"Message.log_time {log_time} on {channels[cid].topic!r} "
+                            f"is less than the latest log time {hi}"
+                        )
                     seen.setdefault(cid, set()).add((log_time, i))
                     cmin = log_time if cmin is None else min(cmin, log_time)
                     cmax = log_time if cmax is None else max(cmax, log_time)
@@ -478,18 +572,24 @@ def doctor(path: Path) -> list[str]:
                 else:
                     errors.append(f"Illegal record in chunk: opcode {rop:#x}")
                 i += 9 + rlen
-            if cmin is not None and (cmin, cmax) != (chunk.message_start_time,
-                                                     chunk.message_end_time):
-                errors.append(f"Chunk at {pos}: message times {chunk.message_start_time}.."
-                              f"{chunk.message_end_time}, messages {cmin}..{cmax}")
+            if cmin is not None and (cmin, cmax) != (
+                chunk.message_start_time,
+                chunk.message_end_time,
+            ):
+                errors.append(
+                    f"Chunk at {pos}: message times {chunk.message_start_time}.."
+                    f"{chunk.message_end_time}, messages {cmin}..{cmax}"
+                )
             last_chunk = (raw, seen)
         elif op == 0x07:
             index = MessageIndex.read(stream)
             raw, seen = last_chunk
             indexed = set(index.records)
             if indexed != seen.get(index.channel_id, set()):
-                errors.append(f"MessageIndex of channel {index.channel_id}: {len(indexed)} entries "
-                              f"for {len(seen.get(index.channel_id, ()))} messages, or not at them")
+                errors.append(
+                    f"MessageIndex of channel {index.channel_id}: {len(indexed)} entries "
+                    f"for {len(seen.get(index.channel_id, ()))} messages, or not at them"
+                )
             stamps = [t for t, _o in index.records]
             if stamps != sorted(stamps):
                 errors.append(f"MessageIndex of channel {index.channel_id} not in log-time order")
@@ -511,10 +611,19 @@ def doctor(path: Path) -> list[str]:
         if chunk is None:
             errors.append(f"Chunk index points to offset {ci.chunk_start_offset}: no chunk there")
             continue
-        if ((chunk.message_start_time, chunk.message_end_time, chunk.compression, len(chunk.data),
-             chunk.uncompressed_size) != (ci.message_start_time, ci.message_end_time,
-                                          ci.compression, ci.compressed_size,
-                                          ci.uncompressed_size)):
+        if (
+            chunk.message_start_time,
+            chunk.message_end_time,
+            chunk.compression,
+            len(chunk.data),
+            chunk.uncompressed_size,
+        ) != (
+            ci.message_start_time,
+            ci.message_end_time,
+            ci.compression,
+            ci.compressed_size,
+            ci.uncompressed_size,
+        ):
             errors.append(f"Chunk at offset {ci.chunk_start_offset} differs from its chunk index")
     if len(chunk_indexes) != len(chunks):
         errors.append(f"{len(chunks)} chunks, {len(chunk_indexes)} chunk indexes")
@@ -523,11 +632,15 @@ def doctor(path: Path) -> list[str]:
     else:
         st = statistics[0]
         if (st.message_count, st.message_start_time, st.message_end_time) != (count, lo, hi):
-            errors.append(f"Statistics: {st.message_count} messages {st.message_start_time}.."
-                          f"{st.message_end_time}; found {count} {lo}..{hi}")
+            errors.append(
+                f"Statistics: {st.message_count} messages {st.message_start_time}.."
+                f"{st.message_end_time}; found {count} {lo}..{hi}"
+            )
         if dict(st.channel_message_counts) != per_channel:
-            errors.append(f"Statistics.channel_message_counts {dict(st.channel_message_counts)} "
-                          f"!= {per_channel}")
+            errors.append(
+                f"Statistics.channel_message_counts {dict(st.channel_message_counts)} "
+                f"!= {per_channel}"
+            )
     for cid in per_channel:
         if cid not in summary_channels:
             errors.append(f"channel ({cid}) not duplicated in summary section")
@@ -574,9 +687,13 @@ def _layout_paths(layout: dict) -> tuple[list[str], list[str]]:
     return paths, topics
 
 
-@pytest.mark.parametrize("layout_file, kinds", [
-    (SIM_LAYOUT, ["simulate", "simulate-json"]),
-    (BUS_LAYOUT, ["convert", "logger", "convert-json", "logger-json"])])
+@pytest.mark.parametrize(
+    "layout_file, kinds",
+    [
+        (SIM_LAYOUT, ["simulate", "simulate-json"]),
+        (BUS_LAYOUT, ["convert", "logger", "convert-json", "logger-json"]),
+    ],
+)
 def test_every_layout_path_is_a_plotted_field_of_its_files(files, layout_file, kinds):
     paths, raw_topics = _layout_paths(json.loads(layout_file.read_text()))
     assert len(paths) >= 10 and raw_topics
@@ -585,7 +702,8 @@ def test_every_layout_path_is_a_plotted_field_of_its_files(files, layout_file, k
         finite: dict[str, set[str]] = {}
         for topic, _t, value in messages:
             finite.setdefault(topic, set()).update(
-                k for k, x in value.items() if isinstance(x, (int, float)) and math.isfinite(x))
+                k for k, x in value.items() if isinstance(x, (int, float)) and math.isfinite(x)
+            )
         for path in paths:
             topic, _, fieldname = path.rpartition(".")
             assert topic in channels, f"{layout_file.name}: {path}: no channel {topic} in {kind}"
@@ -601,8 +719,13 @@ def test_the_bus_layout_shows_the_raw_frames_and_the_simulate_layout_the_power()
     bus, bus_raw = _layout_paths(json.loads(BUS_LAYOUT.read_text()))
     assert "/actuator/drive.pmsm_power_W" in sim and "/rig/wheel.tyre_force_N" in sim
     assert "/can/raw" in bus_raw
-    for needed in ("sprung_acceleration_m_s2", "suspension_deflection_m", "hss_speed_rad_s", "iq_A",
-                   "electromagnetic_torque_Nm"):
+    for needed in (
+        "sprung_acceleration_m_s2",
+        "suspension_deflection_m",
+        "hss_speed_rad_s",
+        "iq_A",
+        "electromagnetic_torque_Nm",
+    ):
         assert any(p.endswith("." + needed) for p in sim)
         assert any(p.endswith("." + needed) for p in bus)
 
@@ -614,9 +737,22 @@ def test_pals_bridge_log_writes_the_encoding_asked(tmp_path, args, encoding):
     from pals_cli.main import cli
 
     out = tmp_path / "bus.mcap"
-    result = CliRunner().invoke(cli, ["bridge", "log", "--interface", "virtual", "--channel",
-                                      f"fox-{encoding}", "--duration", "0.1", "--out", str(out),
-                                      *args])
+    result = CliRunner().invoke(
+        cli,
+        [
+            "bridge",
+            "log",
+            "--interface",
+            "virtual",
+            "--channel",
+            f"fox-{encoding}",
+            "--duration",
+            "0.1",
+            "--out",
+            str(out),
+            *args,
+        ],
+    )
     assert result.exit_code == 0, result.output
     with open(out, "rb") as f:
         summary = make_reader(f).get_summary()

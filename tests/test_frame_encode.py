@@ -34,8 +34,8 @@ def test_payloads_are_cantools_encode_of_the_saturated_values(frame_id):
             v = 0.0 if np.isnan(cols[s.name][i]) else float(cols[s.name][i])
             values[s.name] = min(max(v, s.minimum), s.maximum)
         want = bytes(msg.encode(values, scaling=True, strict=False))
-        assert bytes(data[i, :msg.length]) == want, (msg.name, i, values)
-        assert not data[i, msg.length:].any()
+        assert bytes(data[i, : msg.length]) == want, (msg.name, i, values)
+        assert not data[i, msg.length :].any()
 
 
 def test_a_signal_the_message_lacks_is_an_error():
@@ -46,11 +46,19 @@ def test_a_signal_the_message_lacks_is_an_error():
 
 def test_frames_decode_back_to_the_quantized_values_in_bus_order():
     t = np.arange(10) / 200.0
-    rows = ((0x080, 0.0, {}),
-            (0x182, 3.8e-4, {"sprung_acceleration_m_s2": np.linspace(-1, 1, 10), "rig_io_sample_counter": 7}))
+    rows = (
+        (0x080, 0.0, {}),
+        (
+            0x182,
+            3.8e-4,
+            {"sprung_acceleration_m_s2": np.linspace(-1, 1, 10), "rig_io_sample_counter": 7},
+        ),
+    )
     frames = frames_at(t, rows, t0_s=100.0)
     assert list(frames.arbitration_id[:4]) == [0x080, 0x182, 0x080, 0x182]
     assert np.allclose(frames.timestamp[1::2], 100.0 + t + 3.8e-4)
     dec = decode_frames(frames, load_dbc()).messages
-    acc = next(m for m in dec.values() if "sprung_acceleration_m_s2" in m)["sprung_acceleration_m_s2"]
+    acc = next(m for m in dec.values() if "sprung_acceleration_m_s2" in m)[
+        "sprung_acceleration_m_s2"
+    ]
     assert np.allclose(acc, np.round(np.linspace(-1, 1, 10) / 1e-3) * 1e-3)

@@ -34,11 +34,14 @@ def test_motion_ratio_and_compression_shortens_strut(eq):
 def test_strut_preload_carries_sprung_weight(eq):
     p = Parameters()
     # virtual work: F_SD * |beta3/beta2| = m_s g
-    assert eq["strut_preload_N"] * abs(eq["beta3_over_beta2"]) == pytest.approx(p.sprung_mass_kg * p.gravity_m_s2, rel=1e-6)
+    assert eq["strut_preload_N"] * abs(eq["beta3_over_beta2"]) == pytest.approx(
+        p.sprung_mass_kg * p.gravity_m_s2, rel=1e-6
+    )
 
 
 def test_eq14_is_the_second_derivative_of_strut_energy():
-    """k_SD^eq is d^2 V_SD / d l_s^2 (the definition behind eq. 14), by finite differences in l_s."""
+    """k_SD^eq is d^2 V_SD / d l_s^2 (the definition behind eq. 14), by finite differences in
+    l_s."""
     g = Geometry(Parameters())
     p = g.p
     l0 = g.strut_free_length_m()
@@ -58,7 +61,9 @@ def test_four_bar_closes_over_the_stroke():
     for th in np.linspace(-0.15, 0.15, 31):
         k = g.kinematics(th)
         ey, ez = p.strut_mount_radius_m * np.cos(th), p.strut_mount_radius_m * np.sin(th)
-        assert np.hypot(k.joint_y - p.rocker_pivot_y_m, k.joint_z - p.rocker_pivot_z_m) == pytest.approx(p.rocker_length_m)
+        assert np.hypot(
+            k.joint_y - p.rocker_pivot_y_m, k.joint_z - p.rocker_pivot_z_m
+        ) == pytest.approx(p.rocker_length_m)
         assert np.hypot(k.joint_y - ey, k.joint_z - ez) == pytest.approx(p.pushrod_length_m)
 
 
@@ -83,13 +88,20 @@ def test_scalar_math_path_equals_the_numpy_path():
 
     g = Geometry(Parameters())
     dl = np.linspace(-0.06, 0.06, 41)
-    np.testing.assert_allclose([g.theta_from_deflection(float(v)) for v in dl], g.theta_from_deflection(dl),
-                               rtol=1e-15, atol=1e-16)
+    np.testing.assert_allclose(
+        [g.theta_from_deflection(float(v)) for v in dl],
+        g.theta_from_deflection(dl),
+        rtol=1e-15,
+        atol=1e-16,
+    )
     assert np.isnan(g.theta_from_deflection(float("nan")))
     for th in g.theta_from_deflection(dl)[::8]:
         km, kn = g.kinematics(float(th), MATH_OPS), g.kinematics(np.float64(th), NUMPY_OPS)
         for name in ("wheel_y", "wheel_z", "rocker_angle", "strut_length", "joint_y", "joint_z"):
-            assert getattr(km, name) == pytest.approx(float(getattr(kn, name)), rel=1e-14, abs=1e-15)
+            assert getattr(km, name) == pytest.approx(
+                float(getattr(kn, name)), rel=1e-14, abs=1e-15
+            )
     b = g.betas(0.01)
-    assert g.beta_lss(float(g.p.wishbone_length_m * (np.sin(0.01) - np.sin(g.p.wishbone_angle_eq_rad)))) == \
-        pytest.approx(b["beta2"] / b["beta1"], rel=1e-9)
+    assert g.beta_lss(
+        float(g.p.wishbone_length_m * (np.sin(0.01) - np.sin(g.p.wishbone_angle_eq_rad)))
+    ) == pytest.approx(b["beta2"] / b["beta1"], rel=1e-9)

@@ -138,7 +138,7 @@ def test_default_effort_gain_is_1_per_350_newton_of_the_equivalent_actuator_forc
     per_newton = w.effort_gain_per_Nm * w.effort_gain_scale / ratio  # [1/N] on F_RC
     assert per_newton == pytest.approx(1.0 / 350.0, rel=1e-3)
     s = 1j * 2 * math.pi * 1e-3  # the weight's shape factors are 1 at DC, bar the added DC rise
-    dc = abs(w.tf()["W_eff"](s)) / (w.effort_lowfreq_ratio ** w.effort_lowfreq_order)
+    dc = abs(w.tf()["W_eff"](s)) / (w.effort_lowfreq_ratio**w.effort_lowfreq_order)
     assert dc == pytest.approx(per_newton * ratio, rel=1e-2)
 
 
@@ -158,6 +158,7 @@ def test_rocker_torque_stays_within_the_drive_at_the_2hz_road(designs):
     """2.75 cm p-p at 2 Hz: |T_RC| from the linear closed loop below K_e*i_peak*G_gbx = 153 N*m."""
     d = designs["torque"]
     from drake_systems import linear_model as lm
+
     g = lm.torque_model()
     K = d.controller
     s = 1j * 2 * np.pi * 2.0
@@ -221,9 +222,11 @@ def test_model_controller_cli_without_pydrake(tmp_path):
     import subprocess
     import sys
 
-    code = ("import sys; sys.modules['pydrake'] = None\n"
-            "from pals_cli.main import cli\n"
-            "cli(['model', '--controller', '--json', '--figures', sys.argv[1]])\n")
+    code = (
+        "import sys; sys.modules['pydrake'] = None\n"
+        "from pals_cli.main import cli\n"
+        "cli(['model', '--controller', '--json', '--figures', sys.argv[1]])\n"
+    )
     env = {**os.environ, "PALS_CACHE_DIR": str(tmp_path / "cache"), "MPLBACKEND": "Agg"}
     proc = subprocess.run(
         [sys.executable, "-c", code, str(tmp_path / "figs")],

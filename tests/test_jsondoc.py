@@ -9,8 +9,18 @@ from analysis import jsondoc
 
 
 def test_non_finite_numbers_anywhere_become_null():
-    doc = {"a": math.inf, "b": [1.0, -math.inf, (math.nan, 2)], "c": {"d": float("nan"), "e": "x"}, "f": 3}
-    assert jsondoc.finite(doc) == {"a": None, "b": [1.0, None, [None, 2]], "c": {"d": None, "e": "x"}, "f": 3}
+    doc = {
+        "a": math.inf,
+        "b": [1.0, -math.inf, (math.nan, 2)],
+        "c": {"d": float("nan"), "e": "x"},
+        "f": 3,
+    }
+    assert jsondoc.finite(doc) == {
+        "a": None,
+        "b": [1.0, None, [None, 2]],
+        "c": {"d": None, "e": "x"},
+        "f": 3,
+    }
     text = jsondoc.dumps(doc, sort_keys=True)
     assert json.loads(text, parse_constant=lambda c: pytest.fail(f"not JSON: {c}"))["b"][1] is None
 

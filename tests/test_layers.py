@@ -39,18 +39,20 @@ CONFINED = {
 #: Violations still being removed, "file: imported" exactly as :func:`check_source` names them.
 #: Only ever delete entries: the test fails on a violation missing here and on an entry that no
 #: longer occurs.
-KNOWN: frozenset[str] = frozenset({
-    "analysis/frames.py: can_bridge.logfiles.load",
-    "analysis/mcap_io.py: can_bridge.logfiles.mcap_format",
-    "analysis/mcap_io.py: can_bridge.logfiles.mcap_reader",
-    "analysis/mcap_io.py: can_bridge.logfiles.mcap_writer",
-    "analysis/report.py: can_bridge.logfiles.load",
-    "analysis/sweep_cases.py: drake_systems.parameters",
-    "analysis/sweep_cases.py: drake_systems.road",
-    "analysis/sweep_plot.py: drake_systems.parameters",
-    "drake_systems/fast_engine.py: drake_systems.diagram:_check_kinematics_range",
-    "drake_systems/simulate.py: pals_cli.simulate",
-})
+KNOWN: frozenset[str] = frozenset(
+    {
+        "analysis/frames.py: can_bridge.logfiles.load",
+        "analysis/mcap_io.py: can_bridge.logfiles.mcap_format",
+        "analysis/mcap_io.py: can_bridge.logfiles.mcap_reader",
+        "analysis/mcap_io.py: can_bridge.logfiles.mcap_writer",
+        "analysis/report.py: can_bridge.logfiles.load",
+        "analysis/sweep_cases.py: drake_systems.parameters",
+        "analysis/sweep_cases.py: drake_systems.road",
+        "analysis/sweep_plot.py: drake_systems.parameters",
+        "drake_systems/fast_engine.py: drake_systems.diagram:_check_kinematics_range",
+        "drake_systems/simulate.py: pals_cli.simulate",
+    }
+)
 
 
 @dataclass(frozen=True)
@@ -152,9 +154,14 @@ def reach_ins(source: str, path: str, modules: frozenset[str]) -> list[tuple[int
         target, name = None, None
         if isinstance(node, ast.Attribute):
             target, name = _dotted(node.value), node.attr
-        elif (isinstance(node, ast.Call) and isinstance(node.func, ast.Name)
-              and node.func.id in ("getattr", "hasattr", "setattr") and len(node.args) >= 2
-              and isinstance(node.args[1], ast.Constant) and isinstance(node.args[1].value, str)):
+        elif (
+            isinstance(node, ast.Call)
+            and isinstance(node.func, ast.Name)
+            and node.func.id in ("getattr", "hasattr", "setattr")
+            and len(node.args) >= 2
+            and isinstance(node.args[1], ast.Constant)
+            and isinstance(node.args[1].value, str)
+        ):
             target, name = _dotted(node.args[0]), node.args[1].value
         module = bound.get(target) if target else None
         if module in modules and _private(name):
@@ -241,7 +248,8 @@ def test_middle_layers_import_analysis_only():
     assert _keys(src, "can_bridge/x.py") == ["can_bridge/x.py: drake_systems"]
     assert _keys(src, "drake_systems/x.py") == []
     assert _keys("import can_bridge.dbc\n", "drake_systems/y.py") == [
-        "drake_systems/y.py: can_bridge.dbc"]
+        "drake_systems/y.py: can_bridge.dbc"
+    ]
 
 
 def test_third_party_libraries_are_confined():
@@ -250,7 +258,12 @@ def test_third_party_libraries_are_confined():
     # pals_cli: pandas, pydrake, can, matplotlib, cantools
     assert len(check_source(src, "pals_cli/x.py")) == 5
     assert [v.imported for v in check_source(src, "analysis/x.py")] == [
-        "pydrake.systems.framework", "can", "click", "cantools.database", "rich"]
+        "pydrake.systems.framework",
+        "can",
+        "click",
+        "cantools.database",
+        "rich",
+    ]
     assert len(check_source(src, "drake_systems/x.py")) == 6
     assert len(check_source(src, "can_bridge/x.py")) == 5
     # a module named like a confined one inside a package is not the library
@@ -261,10 +274,12 @@ def test_private_names_from_other_modules():
     src = "from can_bridge.logfiles.mcap_format import _MAGIC, MAGIC\n"
     src += "from __future__ import annotations\n"
     assert _keys(src, "can_bridge/x.py") == [
-        "can_bridge/x.py: can_bridge.logfiles.mcap_format:_MAGIC"]
+        "can_bridge/x.py: can_bridge.logfiles.mcap_format:_MAGIC"
+    ]
     assert _keys("from can_bridge.logfiles import __version__\n", "can_bridge/x.py") == []
     assert _keys("from analysis._kernel import run\n", "analysis/x.py") == [
-        "analysis/x.py: analysis._kernel"]
+        "analysis/x.py: analysis._kernel"
+    ]
 
 
 def test_private_names_reached_through_a_module():
@@ -278,23 +293,30 @@ def test_private_names_reached_through_a_module():
         "pals_cli/x.py: drake_systems.hinf:_cache",
     ]
     # its own private names, and a name that is no module, are not reach-ins
-    assert _keys_m("import drake_systems.hinf\ndrake_systems.hinf._x\n",
-                   "drake_systems/hinf.py", mods) == []
-    assert _keys_m("from drake_systems.hinf import design\ndesign._x\n",
-                   "pals_cli/y.py", mods) == []
+    assert (
+        _keys_m("import drake_systems.hinf\ndrake_systems.hinf._x\n", "drake_systems/hinf.py", mods)
+        == []
+    )
+    assert (
+        _keys_m("from drake_systems.hinf import design\ndesign._x\n", "pals_cli/y.py", mods) == []
+    )
 
 
 def test_relative_and_literal_imports_are_resolved():
     assert _keys("from ..drake_systems import rig\n", "can_bridge/x.py") == [
-        "can_bridge/x.py: drake_systems"]
+        "can_bridge/x.py: drake_systems"
+    ]
     assert _keys("from . import _helper\n", "can_bridge/sub/x.py") == [
-        "can_bridge/sub/x.py: can_bridge.sub:_helper"]
+        "can_bridge/sub/x.py: can_bridge.sub:_helper"
+    ]
     # a package's own __init__ may gather its private modules
     assert _keys("from . import _helper\n", "can_bridge/sub/__init__.py") == []
     src = "import importlib\nm = importlib.import_module('drake_systems.simulate')\n"
     src += "n = __import__('pydrake')\nk = importlib.import_module(name)\n"
     assert _keys(src, "analysis/x.py") == [
-        "analysis/x.py: drake_systems.simulate", "analysis/x.py: pydrake"]
+        "analysis/x.py: drake_systems.simulate",
+        "analysis/x.py: pydrake",
+    ]
 
 
 def test_files_outside_the_packages_are_refused():
@@ -312,4 +334,5 @@ def test_repository_follows_the_layering_rule():
     stale = sorted(KNOWN - {v.key for v in violations})
     assert not new, "imports against the layering rule:\n" + "\n".join(new)
     assert not stale, "KNOWN lists violations that no longer occur (delete them):\n" + "\n".join(
-        stale)
+        stale
+    )

@@ -21,7 +21,8 @@ def test_road_velocity_passes_to_the_body_at_dc():
 
 
 def test_static_twist_compresses_the_strut(eq):
-    # dl_TOR > 0 pulls the masses together with k_LSS^eq dl_TOR: static dl_s = k_LSS^eq/k_SD^eq * dl_TOR
+    # dl_TOR > 0 pulls the masses together with k_LSS^eq dl_TOR:
+    # static dl_s = k_LSS^eq/k_SD^eq * dl_TOR
     g = lm.position_model()
     dc = np.asarray(g.C @ np.linalg.solve(-g.A, g.B) + g.D)
     assert dc[1, 1] == pytest.approx(eq.k_lss_eq_N_per_m / eq.k_sd_eq_N_per_m, rel=1e-9)
@@ -40,7 +41,11 @@ def test_newton_third_law_in_the_unsprung_equation(eq):
     assert force_on_unsprung == pytest.approx(-force_on_sprung, rel=1e-12)
     # and the sprung equation is eq. (21) as printed, with dl_LSS = dl_s + dl_TOR
     dls, dl_lss = x[2], x[2] + u[1]
-    paper = (eq.k_lss_eq_N_per_m + eq.k_sd_eq_N_per_m) * dls + eq.c_sd_eq_Ns_per_m * (x[1] - x[0]) - eq.k_lss_eq_N_per_m * dl_lss
+    paper = (
+        (eq.k_lss_eq_N_per_m + eq.k_sd_eq_N_per_m) * dls
+        + eq.c_sd_eq_Ns_per_m * (x[1] - x[0])
+        - eq.k_lss_eq_N_per_m * dl_lss
+    )
     assert force_on_sprung == pytest.approx(paper, rel=1e-12)
 
 
@@ -109,7 +114,10 @@ def test_matches_the_drake_rig_linearized_at_equilibrium():
         s = 2j * np.pi * f
         H = C @ np.linalg.solve(s * np.eye(A.shape[0]) - A, B) + D
         cols = []
-        for h, road in ((H[:, 0] / s + H[:, 1], 1.0 / s), (H[:, 2], 0.0)):  # road velocity: z_r = v/s
+        for h, road in (
+            (H[:, 0] / s + H[:, 1], 1.0 / s),
+            (H[:, 2], 0.0),
+        ):  # road velocity: z_r = v/s
             dls = beta2 * h[1]
             cols.append([h[2], dls, road - h[0] - dls])
         drake = np.array(cols).T

@@ -43,8 +43,9 @@ def test_a_slow_drive_s_stop_cycles_are_whole_in_lockstep():
     t = threading.Thread(target=drive.run, args=(stop,), daemon=True)
     t.start()
     try:
-        ctl = ControllerNode(cbus, DeflectionRateLaw(), ControllerConfig(timing="lockstep",
-                                                                         duration_s=0.05))
+        ctl = ControllerNode(
+            cbus, DeflectionRateLaw(), ControllerConfig(timing="lockstep", duration_s=0.05)
+        )
         res = ctl.run()
         time.sleep(0.1)
     finally:

@@ -48,8 +48,9 @@ def test_every_format_round_trips_every_frame(tmp_path):
     assert summary["frames"] == len(msgs) and summary["close_errors"] == []
     for suffix in FORMATS[:-1]:
         back = list(read_frames(tmp_path / f"bus{suffix}").frames.to_messages())
-        assert [(m.arbitration_id, bytes(m.data)) for m in back] == \
-               [(m.arbitration_id, bytes(m.data)) for m in msgs], suffix
+        assert [(m.arbitration_id, bytes(m.data)) for m in back] == [
+            (m.arbitration_id, bytes(m.data)) for m in msgs
+        ], suffix
         # timestamps survive to the format's resolution (ASC: 1 us relative to a ms anchor)
         assert np.allclose([m.timestamp for m in back], [m.timestamp for m in msgs], atol=2e-6)
 
@@ -83,13 +84,16 @@ def test_rejects_counted_by_reason_and_bus_load(tmp_path):
     t = 1000.0
     frames = [
         can.Message(timestamp=t, arbitration_id=0x080, data=b"", is_extended_id=False),
-        can.Message(timestamp=t + 0.1, arbitration_id=0x123, data=b"\x00" * 8,
-                    is_extended_id=False),
-        can.Message(timestamp=t + 0.2, arbitration_id=0x181, data=b"\x00" * 3,
-                    is_extended_id=False),
+        can.Message(
+            timestamp=t + 0.1, arbitration_id=0x123, data=b"\x00" * 8, is_extended_id=False
+        ),
+        can.Message(
+            timestamp=t + 0.2, arbitration_id=0x181, data=b"\x00" * 3, is_extended_id=False
+        ),
         can.Message(timestamp=t + 0.3, arbitration_id=0x1ABCDE, data=b"\x00", is_extended_id=True),
-        can.Message(timestamp=t + 0.4, arbitration_id=0x201, is_remote_frame=True,
-                    is_extended_id=False),
+        can.Message(
+            timestamp=t + 0.4, arbitration_id=0x201, is_remote_frame=True, is_extended_id=False
+        ),
         can.Message(timestamp=t + 0.5, arbitration_id=0x20000080, is_error_frame=True),
         can.Message(timestamp=t + 2.5, arbitration_id=0x080, data=b"", is_extended_id=False),
     ]
@@ -97,8 +101,14 @@ def test_rejects_counted_by_reason_and_bus_load(tmp_path):
     for m in frames:
         lg.on_message(m)
     s = lg.close()
-    assert s["rejects"] == {"unknown_id": 1, "bad_length": 1, "error_frames": 1, "non_data": 1,
-                            "extended_id": 1, "duplicate_in_cycle": 0}
+    assert s["rejects"] == {
+        "unknown_id": 1,
+        "bad_length": 1,
+        "error_frames": 1,
+        "non_data": 1,
+        "extended_id": 1,
+        "duplicate_in_cycle": 0,
+    }
     assert s["per_id"] == {"0x080": 2}
     # first 1-s window: SYNC 47 + 111 + 71 + 75 (29-bit id) + remote 47 bits, error frame excluded
     assert s["bus_load"]["max"] == pytest.approx((47 + 111 + 71 + 75 + 47) / 500_000)
@@ -166,9 +176,20 @@ FEEDER = textwrap.dedent("""
 
 def start_logger(tmp_path: Path, outs: list[Path]) -> tuple[subprocess.Popen, Path]:
     progress = tmp_path / "progress"
-    proc = subprocess.Popen([sys.executable, "-c", FEEDER, str(SAMPLE), str(progress),
-                             f"feed-{os.getpid()}", *map(str, outs)],
-                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            FEEDER,
+            str(SAMPLE),
+            str(progress),
+            f"feed-{os.getpid()}",
+            *map(str, outs),
+        ],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
     return proc, progress
 
 
@@ -211,8 +232,9 @@ def test_sigkill_leaves_files_readable_up_to_the_last_chunk(tmp_path, capsys):
     i_sent, ts_sent = wait_progress(progress, 2500)
     proc.kill()
     proc.communicate(timeout=30)
-    i_sent, ts_sent = (int(x) if k == 0 else float(x)
-                       for k, x in enumerate(progress.read_text().split()))
+    i_sent, ts_sent = (
+        int(x) if k == 0 else float(x) for k, x in enumerate(progress.read_text().split())
+    )
     msgs = sample_messages()
 
     lost = {}
@@ -225,7 +247,9 @@ def test_sigkill_leaves_files_readable_up_to_the_last_chunk(tmp_path, capsys):
         assert len(parsed.frames) > 0, o
         lost[o.suffix] = ts_sent - float(parsed.frames.timestamp.max())
     with capsys.disabled():
-        print(f"\n  SIGKILL after {i_sent} frames: bus time lost per format [s]: "
-              + ", ".join(f"{k} {v:.3f}" for k, v in lost.items()))
+        print(
+            f"\n  SIGKILL after {i_sent} frames: bus time lost per format [s]: "
+            + ", ".join(f"{k} {v:.3f}" for k, v in lost.items())
+        )
     for suffix, seconds in lost.items():
         assert seconds < 1.0, (suffix, seconds)

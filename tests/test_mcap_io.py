@@ -33,8 +33,15 @@ def test_round_trip_is_bit_exact_for_every_topic_metadata_and_raw_can(tmp_path, 
         w.add_topic(DRIVE)
         w.add_topic(BODY)
         w.write_block(DRIVE.name, t, v)
-        w.write(BODY.name, 0.25, {"sprung_position_m": 0.01, "sprung_velocity_m_s": -0.2,
-                                  "sprung_acceleration_m_s2": 1.5})
+        w.write(
+            BODY.name,
+            0.25,
+            {
+                "sprung_position_m": 0.01,
+                "sprung_velocity_m_s": -0.2,
+                "sprung_acceleration_m_s2": 1.5,
+            },
+        )
         w.write(BODY.name, 0.5, [0.02, float("nan"), float("inf")])
         w.add_metadata("run", {"scheme": "passive", "duration_s": 0.5})
         w.write_raw_can(0.001, 0x181, bytes([1, 2, 3]), channel="vcan0")
@@ -239,12 +246,13 @@ def test_bulk_block_writes_are_a_valid_indexed_mcap_for_the_mcap_library(tmp_pat
     with McapLogWriter(path, chunk_size=8192, encoding=encoding) as w:
         w.add_topic(BODY)
         w.add_topic(DRIVE, ["iq_A"])
-        w.write(DRIVE.name, 0.0, [1.0])                  # per-message path, then bulk, interleaved
+        w.write(DRIVE.name, 0.0, [1.0])  # per-message path, then bulk, interleaved
         w.write_block(BODY.name, t[:1000], v[:1000])
         w.write_block(DRIVE.name, t[1:2000], np.arange(1.0, 2000.0))
         w.write_block(BODY.name, t[1000:], v[1000:])
-        w.write_raw_can_block(t[:50], np.full(50, 0x182), np.zeros((50, 8), np.uint8),
-                              np.full(50, 7))
+        w.write_raw_can_block(
+            t[:50], np.full(50, 0x182), np.zeros((50, 8), np.uint8), np.full(50, 7)
+        )
     with open(path, "rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()
@@ -258,8 +266,14 @@ def test_bulk_block_writes_are_a_valid_indexed_mcap_for_the_mcap_library(tmp_pat
     assert len(by_topic[BODY.name]) == 3000 and len(by_topic[DRIVE.name]) == 2000
     assert by_topic[BODY.name] == sorted(by_topic[BODY.name])
     with open(path, "rb") as f:  # time-range queries go through the chunk and message indexes
-        window = [m.log_time for _s, _c, m in make_reader(f).iter_messages(
-            topics=[BODY.name], starting_at=round(t[500] * 1e9), ending_before=round(t[700] * 1e9))]
+        window = [
+            m.log_time
+            for _s, _c, m in make_reader(f).iter_messages(
+                topics=[BODY.name],
+                starting_at=round(t[500] * 1e9),
+                ending_before=round(t[700] * 1e9),
+            )
+        ]
     assert window == [round(x * 1e9) for x in t[500:700]]
     log = read_mcap_tables(path)
     np.testing.assert_array_equal(log.topics[BODY.name][list(BODY.signal_names)].to_numpy(), v)
@@ -300,8 +314,9 @@ def test_vectorized_chunk_path_equals_the_record_loop(tmp_path, monkeypatch, enc
         w.write_raw_can(0.3, 0x182, b"\x01\x02")
     calls = []
     vector_chunk = mio._vector_chunk
-    monkeypatch.setattr(mio, "_vector_chunk",
-                        lambda *a: calls.append(vector_chunk(*a)) or calls[-1])
+    monkeypatch.setattr(
+        mio, "_vector_chunk", lambda *a: calls.append(vector_chunk(*a)) or calls[-1]
+    )
     fast = read_mcap_tables(path)
     assert len(calls) > 5 and all(c is not None for c in calls)  # every chunk took the fast path
     monkeypatch.setattr(mio, "_vector_chunk", lambda *a: None)
@@ -331,8 +346,13 @@ def test_foreign_json_mcap_with_newlines_and_key_order_changes(tmp_path):
                 msg = dict(reversed(list(msg.items())))
             # '{"' first with a newline inside (the vectorized path), or fully pretty-printed
             # (the record loop), and compact
-            text = (_json.dumps(msg, indent=2) if i % 50 == 0 else
-                    _json.dumps(msg).replace(", ", ",\n ") if i % 3 == 0 else _json.dumps(msg))
+            text = (
+                _json.dumps(msg, indent=2)
+                if i % 50 == 0
+                else _json.dumps(msg).replace(", ", ",\n ")
+                if i % 3 == 0
+                else _json.dumps(msg)
+            )
             w.add_message(cid, i * 10_000_000, text.encode(), i * 10_000_000)
         w.finish()
     df = read_mcap_tables(path).topics["/rig/body"]
@@ -353,8 +373,9 @@ def test_json_non_finite_values_are_left_out_of_the_message_and_read_back_as_nan
         w.write(DRIVE.name, 0.15, [nan, 1.25])
         w.write(DRIVE.name, 0.25, {"iq_A": inf, "hss_speed_rad_s": 2.5})
     with open(path, "rb") as f:
-        payloads = [(c.topic, m.data)
-                    for _s, c, m in make_reader(f).iter_messages(log_time_order=False)]
+        payloads = [
+            (c.topic, m.data) for _s, c, m in make_reader(f).iter_messages(log_time_order=False)
+        ]
     assert payloads == [
         (BODY.name, b'{"time_s":0.0,"sprung_position_m":1.0,"sprung_acceleration_m_s2":2.0}'),
         (BODY.name, b'{"time_s":0.1,"sprung_acceleration_m_s2":3.0}'),
@@ -366,8 +387,9 @@ def test_json_non_finite_values_are_left_out_of_the_message_and_read_back_as_nan
     log = read_mcap_tables(path)
     body = log.topics[BODY.name]
     assert list(body.columns) == [TIME, *BODY.signal_names]
-    np.testing.assert_array_equal(body[list(BODY.signal_names)].to_numpy(),
-                                  np.where(np.isfinite(v), v, np.nan))
+    np.testing.assert_array_equal(
+        body[list(BODY.signal_names)].to_numpy(), np.where(np.isfinite(v), v, np.nan)
+    )
     drive = log.topics[DRIVE.name]
     # iq_A is in no message at all: still a column (from the schema), in the channel's order
     assert list(drive.columns) == [TIME, "iq_A", "hss_speed_rad_s"]
@@ -383,12 +405,15 @@ def test_files_of_the_previous_writer_read_the_same():
     body = log.topics[BODY.name]
     assert list(body.columns) == [TIME, *BODY.signal_names]
     assert body[TIME].tolist() == [0.0, 0.001, 0.002, 0.003]
-    np.testing.assert_array_equal(body[list(BODY.signal_names)].to_numpy(), np.array(
-        [[0.0, 1.0, nan], [0.5, nan, -2.0], [0.25, 0.125, nan], [-1.5, nan, 3.0]]))
+    np.testing.assert_array_equal(
+        body[list(BODY.signal_names)].to_numpy(),
+        np.array([[0.0, 1.0, nan], [0.5, nan, -2.0], [0.25, 0.125, nan], [-1.5, nan, 3.0]]),
+    )
     drive = log.topics[DRIVE.name]
     assert list(drive.columns) == [TIME, "hss_speed_rad_s", "iq_A"]
-    np.testing.assert_array_equal(drive.to_numpy(), np.array(
-        [[0.0015, 10.0, nan], [0.0025, nan, nan], [0.0035, 12.5, -0.75]]))
+    np.testing.assert_array_equal(
+        drive.to_numpy(), np.array([[0.0015, 10.0, nan], [0.0025, nan, nan], [0.0035, 12.5, -0.75]])
+    )
     assert log.raw_can["arbitration_id"].tolist() == [0x181, 0x80]
     assert log.raw_can["data"].tolist() == [b"\x01\x02\x03", b""]
     assert log.metadata == {"pals_simulate": {"scheme": "passive", "road": "bump"}}
@@ -402,7 +427,7 @@ def test_messages_are_merged_in_log_time_order_across_channels_and_writes(tmp_pa
 
     path = tmp_path / "merge.mcap"
     tb, vb = _signals(2500, len(BODY.signals), seed=8)  # 1 kHz
-    tr = np.arange(0, 2.5, 2.5e-3) + 1e-4                # 400 Hz, in between
+    tr = np.arange(0, 2.5, 2.5e-3) + 1e-4  # 400 Hz, in between
     with McapLogWriter(path, chunk_size=4096) as w:
         w.add_topic(BODY)
         w.add_topic(DRIVE, ["iq_A"])
@@ -412,8 +437,9 @@ def test_messages_are_merged_in_log_time_order_across_channels_and_writes(tmp_pa
             w.write_raw_can(tb[i] + 5e-4, 0x181, bytes([i % 256]))
         w.flush(before_s=1.0)  # what is logged from 1 s on stays held
         w.write_block(BODY.name, tb[1500:], vb[1500:])
-        w.write_raw_can_block(tb[1000:1010] + 2e-4, np.full(10, 0x182), np.zeros((10, 8), np.uint8),
-                              np.full(10, 2))
+        w.write_raw_can_block(
+            tb[1000:1010] + 2e-4, np.full(10, 0x182), np.zeros((10, 8), np.uint8), np.full(10, 2)
+        )
     with open(path, "rb") as f:
         reader = make_reader(f)
         stamps = [(c.topic, m.log_time) for _s, c, m in reader.iter_messages(log_time_order=False)]
@@ -440,7 +466,7 @@ def test_held_messages_go_to_the_file_chunk_by_chunk_on_write_held(tmp_path):
     live = read_mcap_tables(path)  # no footer yet: the finished chunks
     df = live.topics[BODY.name]
     assert not live.complete and 500 < len(df) < 1000
-    np.testing.assert_array_equal(df[TIME].to_numpy(), t[:len(df)])
+    np.testing.assert_array_equal(df[TIME].to_numpy(), t[: len(df)])
     w.close()
     np.testing.assert_array_equal(read_mcap_tables(path).topics[BODY.name][TIME].to_numpy(), t)
 
@@ -460,10 +486,15 @@ def _mixed_writes(w: McapLogWriter) -> dict:
     w.write_raw_can(0.001, 0x181, bytes([1, 2, 3]), channel="vcan0")
     w.write_raw_can(0.002, 0x1ABCDEF, b"", is_extended=True, is_remote=True, dlc=4)
     w.write_raw_can(0.003, 0, b"", is_error=True)
-    w.write_raw_can_block(t[:6] + 2e-4, np.array([0x80, 0x181, 0x201, 0x7FF, 0x1FFFFFFF, 5]),
-                          np.arange(48, dtype=np.uint8).reshape(6, 8), np.array([0, 1, 8, 2, 8, 3]),
-                          is_extended=np.array([0, 0, 0, 0, 1, 0], bool),
-                          is_remote=np.array([0, 0, 0, 0, 0, 1], bool), channel="can1")
+    w.write_raw_can_block(
+        t[:6] + 2e-4,
+        np.array([0x80, 0x181, 0x201, 0x7FF, 0x1FFFFFFF, 5]),
+        np.arange(48, dtype=np.uint8).reshape(6, 8),
+        np.array([0, 1, 8, 2, 8, 3]),
+        is_extended=np.array([0, 0, 0, 0, 1, 0], bool),
+        is_remote=np.array([0, 0, 0, 0, 0, 1], bool),
+        channel="can1",
+    )
     w.add_metadata("run", {"scheme": "passive"})
     return {BODY.name: (t, v), DRIVE.name: ([0.0105, 0.0205], [[nan, 1.25], [-3.5, inf]])}
 
@@ -481,16 +512,27 @@ def test_both_encodings_read_back_identically(tmp_path):
     for name in pb.topics:
         assert pb.topics[name].equals(js.topics[name]), name
     t, v = written[BODY.name]
-    np.testing.assert_array_equal(pb.topics[BODY.name][list(BODY.signal_names)].to_numpy(),
-                                  np.where(np.isfinite(v), v, np.nan))  # inf: missing, as in JSON
+    np.testing.assert_array_equal(
+        pb.topics[BODY.name][list(BODY.signal_names)].to_numpy(),
+        np.where(np.isfinite(v), v, np.nan),
+    )  # inf: missing, as in JSON
     assert pb.raw_can.equals(js.raw_can)
     # in log-time order: the block's frames 0.2 ms after each ms, the single ones on it
-    assert pb.raw_can["data"].tolist() == [b"", b"\x01\x02\x03", bytes([8]), b"",
-                                           bytes(range(16, 24)), b"", bytes([24, 25]),
-                                           bytes(range(32, 40)), b""]
+    assert pb.raw_can["data"].tolist() == [
+        b"",
+        b"\x01\x02\x03",
+        bytes([8]),
+        b"",
+        bytes(range(16, 24)),
+        b"",
+        bytes([24, 25]),
+        bytes(range(32, 40)),
+        b"",
+    ]
     assert pb.raw_can["dlc"].tolist() == [0, 3, 1, 4, 8, 0, 2, 8, 3]
-    assert pb.raw_can["channel"].tolist() == (["can1", "vcan0", "can1", "can0", "can1", "can0"]
-                                              + ["can1"] * 3)
+    assert pb.raw_can["channel"].tolist() == (
+        ["can1", "vcan0", "can1", "can0", "can1", "can0"] + ["can1"] * 3
+    )
     assert pb.metadata == js.metadata == {"run": {"scheme": "passive"}}
 
 
@@ -516,27 +558,35 @@ def test_protobuf_messages_are_what_the_protobuf_library_decodes(tmp_path):
     assert all(len(m.data) == 4 * 9 for m, _d in body)
     assert [m.log_time for m, _d in body] == [round(x * 1e9) for x in t]
     np.testing.assert_array_equal([d.time_s for _m, d in body], t)
-    np.testing.assert_array_equal([[getattr(d, n) for n in BODY.signal_names] for _m, d in body],
-                                  np.where(np.isfinite(v), v, np.nan))
+    np.testing.assert_array_equal(
+        [[getattr(d, n) for n in BODY.signal_names] for _m, d in body],
+        np.where(np.isfinite(v), v, np.nan),
+    )
     drive = got[DRIVE.name]
     assert all(len(m.data) == 3 * 9 for m, _d in drive)
     assert [d.ListFields()[0][1] for _m, d in drive] == [0.0105, 0.0205]
-    np.testing.assert_array_equal([[d.iq_A, d.hss_speed_rad_s] for _m, d in drive],
-                                  [[np.nan, 1.25], [-3.5, np.nan]])
+    np.testing.assert_array_equal(
+        [[d.iq_A, d.hss_speed_rad_s] for _m, d in drive], [[np.nan, 1.25], [-3.5, np.nan]]
+    )
     raw = got[RAW_CAN_TOPIC]
-    frames = [(d.arbitration_id, d.dlc, d.data, d.is_extended, d.is_error, d.is_remote, d.channel)
-              for _m, d in raw]
-    assert frames == [(0x80, 0, b"", False, False, False, "can1"),
-                      (0x181, 3, b"\x01\x02\x03", False, False, False, "vcan0"),
-                      (0x181, 1, bytes([8]), False, False, False, "can1"),
-                      (0x1ABCDEF, 4, b"", True, False, True, "can0"),
-                      (0x201, 8, bytes(range(16, 24)), False, False, False, "can1"),
-                      (0, 0, b"", False, True, False, "can0"),
-                      (0x7FF, 2, bytes([24, 25]), False, False, False, "can1"),
-                      (0x1FFFFFFF, 8, bytes(range(32, 40)), True, False, False, "can1"),
-                      (5, 3, b"", False, False, True, "can1")]
-    np.testing.assert_array_equal([d.time_s for _m, d in raw],
-                                  np.sort(np.r_[t[:6] + 2e-4, [1e-3, 2e-3, 3e-3]]))
+    frames = [
+        (d.arbitration_id, d.dlc, d.data, d.is_extended, d.is_error, d.is_remote, d.channel)
+        for _m, d in raw
+    ]
+    assert frames == [
+        (0x80, 0, b"", False, False, False, "can1"),
+        (0x181, 3, b"\x01\x02\x03", False, False, False, "vcan0"),
+        (0x181, 1, bytes([8]), False, False, False, "can1"),
+        (0x1ABCDEF, 4, b"", True, False, True, "can0"),
+        (0x201, 8, bytes(range(16, 24)), False, False, False, "can1"),
+        (0, 0, b"", False, True, False, "can0"),
+        (0x7FF, 2, bytes([24, 25]), False, False, False, "can1"),
+        (0x1FFFFFFF, 8, bytes(range(32, 40)), True, False, False, "can1"),
+        (5, 3, b"", False, False, True, "can1"),
+    ]
+    np.testing.assert_array_equal(
+        [d.time_s for _m, d in raw], np.sort(np.r_[t[:6] + 2e-4, [1e-3, 2e-3, 3e-3]])
+    )
     assert [len(m.data) for m, _d in raw[:2]] == [22 + (2 + 4) + (2 + 0), 22 + (2 + 5) + (2 + 3)]
 
 
@@ -560,8 +610,9 @@ def test_a_protobuf_mcap_of_another_writer_reads_field_by_field(tmp_path):
         w.start()
         sid = w.register_schema(name, "protobuf", data)
         cid = w.register_channel(BODY.name, "protobuf", sid)
-        bad = w.register_channel(DRIVE.name, "protobuf",
-                                 w.register_schema("pals.Nothing", "protobuf", data))
+        bad = w.register_channel(
+            DRIVE.name, "protobuf", w.register_schema("pals.Nothing", "protobuf", data)
+        )
         for i, (t, *vals) in enumerate(rows):
             msg = cls(time_s=t, **dict(zip(BODY.signal_names, vals)))
             w.add_message(cid, round(t * 1e9), msg.SerializeToString(), round(t * 1e9), sequence=i)
@@ -592,8 +643,9 @@ def test_garbage_protobuf_schemas_and_messages_are_warnings_not_crashes(tmp_path
         w = Writer(f)
         w.start()
         good = w.register_channel(BODY.name, "protobuf", w.register_schema(name, "protobuf", data))
-        junk = w.register_channel(DRIVE.name, "protobuf",
-                                  w.register_schema("pals.X", "protobuf", b"\xff\xff\x0a"))
+        junk = w.register_channel(
+            DRIVE.name, "protobuf", w.register_schema("pals.X", "protobuf", b"\xff\xff\x0a")
+        )
         for i in range(4):
             ok = b"".join(bytes([8 * k + 9]) + np.float64(i + k).tobytes() for k in range(4))
             # message 2: cut inside a double
@@ -604,13 +656,15 @@ def test_garbage_protobuf_schemas_and_messages_are_warnings_not_crashes(tmp_path
     assert log.topics[BODY.name][TIME].tolist() == [0.0, 1.0, 3.0]
     assert log.topics[BODY.name]["sprung_acceleration_m_s2"].tolist() == [3.0, 4.0, 6.0]
     assert any("1 undecodable protobuf messages on /rig/body" in x for x in log.warnings)
-    assert any(f"channel {DRIVE.name}: protobuf without a readable schema" in x
-               for x in log.warnings)
+    assert any(
+        f"channel {DRIVE.name}: protobuf without a readable schema" in x for x in log.warnings
+    )
 
 
 @pytest.mark.parametrize("encoding", ENCODINGS)
-def test_the_message_indexes_frame_the_chunks_and_a_wrong_one_is_only_a_hint(tmp_path, monkeypatch,
-                                                                           encoding):
+def test_the_message_indexes_frame_the_chunks_and_a_wrong_one_is_only_a_hint(
+    tmp_path, monkeypatch, encoding
+):
     import can_bridge.logfiles.mcap_reader as mio
 
     path = tmp_path / "two.mcap"
@@ -655,9 +709,12 @@ def test_the_statistics_are_only_a_hint_for_the_reader(tmp_path, monkeypatch, hi
     assert len(calls) > 10  # the chunks' columns were copied straight out
     real = mio._statistics_counts
     assert sorted(real(memoryview(path.read_bytes()), path.stat().st_size).values()) == [3000, 3000]
-    change = {"none": lambda c: {}, "half": lambda c: {k: n // 2 for k, n in c.items()},
-              "double": lambda c: {k: 2 * n for k, n in c.items()},
-              "foreign": lambda c: {k + 7: n for k, n in c.items()}}[hint]
+    change = {
+        "none": lambda c: {},
+        "half": lambda c: {k: n // 2 for k, n in c.items()},
+        "double": lambda c: {k: 2 * n for k, n in c.items()},
+        "foreign": lambda c: {k + 7: n for k, n in c.items()},
+    }[hint]
     monkeypatch.setattr(mio, "_statistics_counts", lambda *a: change(real(*a)))
     log = read_mcap_tables(path)
     assert log.warnings == [] and log.message_count == 6000

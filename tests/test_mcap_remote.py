@@ -17,8 +17,10 @@ from can_bridge.logfiles.candump_writer import write_candump
 def _frames() -> Frames:
     t = 1797000000.0 + np.arange(8) * 1e-3
     ids = np.array([0x080, 0x181, 0x701, 0x18FF0001, 0x181, 0, 0x282, 0x18FF0002], np.uint32)
-    flags = np.array([0, 0, FLAG_REMOTE, FLAG_EXTENDED | FLAG_REMOTE, FLAG_REMOTE, FLAG_ERROR, 0,
-                      FLAG_EXTENDED], np.uint8)
+    flags = np.array(
+        [0, 0, FLAG_REMOTE, FLAG_EXTENDED | FLAG_REMOTE, FLAG_REMOTE, FLAG_ERROR, 0, FLAG_EXTENDED],
+        np.uint8,
+    )
     dlc = np.array([0, 8, 0, 3, 8, 0, 2, 1], np.uint8)
     data = np.zeros((8, 8), np.uint8)
     data[1] = np.arange(1, 9)
@@ -32,9 +34,13 @@ def test_writer_and_reader_carry_is_remote(tmp_path):
     with McapLogWriter(path) as w:
         w.write_raw_can(1.0, 0x181, b"", is_remote=True, dlc=4)
         w.write_raw_can(1.001, 0x181, b"\x01\x02")
-        w.write_raw_can_block(np.array([1.002, 1.003]), np.array([0x701, 0x702]),
-                              np.array([[9] * 8, [7] * 8], np.uint8), np.array([0, 1]),
-                              is_remote=np.array([True, False]))
+        w.write_raw_can_block(
+            np.array([1.002, 1.003]),
+            np.array([0x701, 0x702]),
+            np.array([[9] * 8, [7] * 8], np.uint8),
+            np.array([0, 1]),
+            is_remote=np.array([True, False]),
+        )
     raw = read_mcap_tables(path).raw_can
     assert raw["is_remote"].tolist() == [True, False, True, False]
     assert raw["dlc"].tolist() == [4, 2, 0, 1]
@@ -69,7 +75,14 @@ def test_mcap_without_is_remote_reads_as_data_frames(tmp_path):
     # the reader's default for a record lacking the key
     from can_bridge.logfiles.mcap_reader import raw_can_columns
 
-    old = raw_can_columns([json.loads('{"time_s": 1.0, "arbitration_id": 385, "dlc": 1, '
-                                     '"data": "01", "is_extended": false, "is_error": false, '
-                                     '"channel": "can0"}')], np.zeros(1, np.int64))
+    old = raw_can_columns(
+        [
+            json.loads(
+                '{"time_s": 1.0, "arbitration_id": 385, "dlc": 1, '
+                '"data": "01", "is_extended": false, "is_error": false, '
+                '"channel": "can0"}'
+            )
+        ],
+        np.zeros(1, np.int64),
+    )
     assert old["is_remote"].tolist() == [False]

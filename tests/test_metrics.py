@@ -22,8 +22,19 @@ SAMPLE = str(SAMPLE_LOG)
 
 # ---------------------------------------------------------------- ISO 2631-1 W_k -----------
 # ISO 2631-1:1997 Table 3, W_k weighting factors (x1000) at one-third-octave band centres.
-WK_TABLE = {0.1: 31.2, 0.5: 418, 1.0: 482, 2.0: 531, 4.0: 967, 6.3: 1054, 8.0: 1036,
-            12.5: 902, 31.5: 405, 63: 186, 100: 88.7}
+WK_TABLE = {
+    0.1: 31.2,
+    0.5: 418,
+    1.0: 482,
+    2.0: 531,
+    4.0: 967,
+    6.3: 1054,
+    8.0: 1036,
+    12.5: 902,
+    31.5: 405,
+    63: 186,
+    100: 88.7,
+}
 
 
 @pytest.mark.parametrize("nominal_hz,factor", sorted(WK_TABLE.items()))
@@ -46,18 +57,23 @@ def test_time_domain_wk_filter_agrees_with_the_analog_weighting_in_steady_state(
     fs = 1000.0
     t = np.arange(0, 30.0, 1 / fs)
     a = np.sin(2 * np.pi * 5.0 * t)
-    y = iso2631.wk_filter(a, fs)[int(10 * fs):]  # after the 0.4 Hz high-pass transient
-    assert math.sqrt(np.mean(y**2)) == pytest.approx(iso2631.wk_magnitude(5.0)[0] / math.sqrt(2), rel=5e-3)
+    y = iso2631.wk_filter(a, fs)[int(10 * fs) :]  # after the 0.4 Hz high-pass transient
+    assert math.sqrt(np.mean(y**2)) == pytest.approx(
+        iso2631.wk_magnitude(5.0)[0] / math.sqrt(2), rel=5e-3
+    )
 
 
 def test_iso_rms_of_jittered_timestamps_is_resampled():
     rng = np.random.default_rng(0)
     t = np.arange(0, 10.0, 5e-3) + rng.uniform(0, 2e-4, 2000)
     a = np.sin(2 * np.pi * 2.0 * t)
-    assert metrics.iso2631_wk_rms(t, a) == pytest.approx(iso2631.wk_magnitude(2.0)[0] / math.sqrt(2), rel=0.01)
+    assert metrics.iso2631_wk_rms(t, a) == pytest.approx(
+        iso2631.wk_magnitude(2.0)[0] / math.sqrt(2), rel=0.01
+    )
 
 
 # ---------------------------------------------------------------- plain metrics ------------
+
 
 def test_rms_metrics_are_about_the_mean():
     assert metrics.rms_about_mean([1, 2, 3, 4]) == pytest.approx(math.sqrt(1.25))
@@ -81,15 +97,23 @@ def test_power_means_split_by_the_sign_of_mechanical_power():
     assert m["power_motoring_peak_W"] == 25.0
     assert m["motoring_fraction"] == pytest.approx(0.4)
     passive = metrics.power_metrics([0.1, 0.1], [0.0, 0.0], [1.0, 2.0])
-    assert math.isnan(passive["power_motoring_mean_W"]) and passive["power_total_mean_W"] == pytest.approx(0.1)
+    assert math.isnan(passive["power_motoring_mean_W"]) and passive[
+        "power_total_mean_W"
+    ] == pytest.approx(0.1)
 
 
 def test_derived_torque_and_power_from_iq():
     p = Parameters()
-    topics = {DRIVE.name: pd.DataFrame({TIME: [0.0, 1.0], "hss_speed_rad_s": [100.0, -50.0], "iq_A": [2.0, 1.0]})}
+    topics = {
+        DRIVE.name: pd.DataFrame(
+            {TIME: [0.0, 1.0], "hss_speed_rad_s": [100.0, -50.0], "iq_A": [2.0, 1.0]}
+        )
+    }
     assert add_derived_signals(topics, p) == ["electromagnetic_torque_Nm", "pmsm_power_W"]
     d = topics[DRIVE.name]
-    assert d["electromagnetic_torque_Nm"].tolist() == pytest.approx([1.02, 0.51])  # K_e = 0.51 N*m/A
+    assert d["electromagnetic_torque_Nm"].tolist() == pytest.approx(
+        [1.02, 0.51]
+    )  # K_e = 0.51 N*m/A
     # P = T*w + 1.5*R_s*iq^2 with R_s = 0.6 ohm
     assert d["pmsm_power_W"].tolist() == pytest.approx([102 + 1.5 * 0.6 * 4, -25.5 + 1.5 * 0.6 * 1])
 
@@ -99,9 +123,13 @@ def test_speed_overshoot_is_small_for_a_sine_and_large_for_spikes():
     w = 50 * np.sin(2 * np.pi * 2 * t)
     m = metrics.speed_metrics(w)
     assert m["hss_speed_peak_rad_s"] == pytest.approx(50, rel=1e-4)
-    assert m["hss_speed_overshoot_percent"] == pytest.approx(100 * (1 / math.sin(0.95 * math.pi / 2) - 1), abs=0.05)
+    assert m["hss_speed_overshoot_percent"] == pytest.approx(
+        100 * (1 / math.sin(0.95 * math.pi / 2) - 1), abs=0.05
+    )
     w[500] = 80.0
-    assert metrics.speed_metrics(w)["hss_speed_overshoot_percent"] == pytest.approx(100 * (80 / 50 / math.sin(0.95 * math.pi / 2) - 1), rel=1e-3)
+    assert metrics.speed_metrics(w)["hss_speed_overshoot_percent"] == pytest.approx(
+        100 * (80 / 50 / math.sin(0.95 * math.pi / 2) - 1), rel=1e-3
+    )
 
 
 def test_time_at_current_limit():
@@ -139,20 +167,27 @@ def test_window_parsing_and_selection():
 def test_reduction_percent():
     base = {k: math.nan for k in metrics.METRICS}
     base.update(sprung_acceleration_rms_m_s2=2.70, suspension_deflection_rms_mm=8.6)
-    act = dict(base, sprung_acceleration_rms_m_s2=1.89, suspension_deflection_rms_mm=4.0,
-               power_total_mean_W=8.3)
+    act = dict(
+        base,
+        sprung_acceleration_rms_m_s2=1.89,
+        suspension_deflection_rms_mm=4.0,
+        power_total_mean_W=8.3,
+    )
     red = metrics.reduction_percent(act, base)
     # the paper's Table III: 2.70 -> 1.89 m/s^2 is a 30.0 % reduction, 8.6 -> 4.0 mm 53.5 %
     assert red["sprung_acceleration_rms_m_s2"] == pytest.approx(30.0)
     assert red["suspension_deflection_rms_mm"] == pytest.approx(53.49, abs=0.01)
     assert math.isnan(red["power_total_mean_W"])
-    signs = metrics.reduction_percent(dict(base, power_total_mean_W=8.3, power_generating_mean_W=-25.1),
-                                      dict(base, power_total_mean_W=-0.01, power_generating_mean_W=-18.1))
+    signs = metrics.reduction_percent(
+        dict(base, power_total_mean_W=8.3, power_generating_mean_W=-25.1),
+        dict(base, power_total_mean_W=-0.01, power_generating_mean_W=-18.1),
+    )
     assert math.isnan(signs["power_total_mean_W"])  # opposite signs: no reduction
     assert signs["power_generating_mean_W"] == pytest.approx(100 * (-18.1 + 25.1) / 18.1)
 
 
 # ---------------------------------------------------------------- CAN alignment ------------
+
 
 def test_can_messages_align_onto_the_base_message_instants():
     k = np.arange(10)
@@ -160,12 +195,19 @@ def test_can_messages_align_onto_the_base_message_instants():
     sync = t0 + k * 5e-3
     messages = {
         "DRIVE_TPDO2": {TIME: sync + 250e-6, "hss_speed_rad_s": k * 1.0, "iq_A": k * 0.1},
-        "DRIVE_TPDO1": {TIME: np.delete(sync + 120e-6, 4), "electromagnetic_torque_Nm": np.delete(k * 0.051, 4),
-                        "lss_angle_rad": np.delete(k * 1e-3, 4)},
+        "DRIVE_TPDO1": {
+            TIME: np.delete(sync + 120e-6, 4),
+            "electromagnetic_torque_Nm": np.delete(k * 0.051, 4),
+            "lss_angle_rad": np.delete(k * 1e-3, 4),
+        },
         "DRIVE_RPDO2": {TIME: np.array([t0 + 0.012]), "mode_of_operation": np.array([10])},
-        "RIG_IO_TPDO1": {TIME: sync + 380e-6, "sprung_acceleration_m_s2": k * 0.5,
-                         "suspension_deflection_m": k * 1e-4, "road_position_m": k * 0.0,
-                         "rig_io_sample_counter": k},
+        "RIG_IO_TPDO1": {
+            TIME: sync + 380e-6,
+            "sprung_acceleration_m_s2": k * 0.5,
+            "suspension_deflection_m": k * 1e-4,
+            "road_position_m": k * 0.0,
+            "rig_io_sample_counter": k,
+        },
     }
     topics = can_messages_to_topics(messages, start_time_s=t0)
     drive = topics[DRIVE.name]
@@ -182,6 +224,7 @@ def test_can_messages_align_onto_the_base_message_instants():
 
 
 # ---------------------------------------------------------------- loading ------------------
+
 
 def _mcap(path, *, start=0.0, metadata=None):
     t = start + np.arange(0, 2.0, 1e-3)
@@ -215,7 +258,9 @@ def test_logged_power_is_kept_unless_a_parameter_is_overridden(tmp_path):
         w.add_topic(DRIVE, ["hss_speed_rad_s", "iq_A", "electromagnetic_torque_Nm", "pmsm_power_W"])
         w.write(DRIVE.name, 0.0, [10.0, 2.0, 1.02, 99.0])
     assert load_log(path).topics[DRIVE.name]["pmsm_power_W"].iloc[0] == 99.0
-    assert load_log(path, overrides={"stator_resistance_ohm": 0.0}).topics[DRIVE.name]["pmsm_power_W"].iloc[0] == pytest.approx(10.2)
+    assert load_log(path, overrides={"stator_resistance_ohm": 0.0}).topics[DRIVE.name][
+        "pmsm_power_W"
+    ].iloc[0] == pytest.approx(10.2)
 
 
 def test_bad_inputs_are_one_line_log_format_errors(tmp_path):
@@ -234,6 +279,7 @@ def test_bad_inputs_are_one_line_log_format_errors(tmp_path):
         load_log(raw_only)
     network_only = tmp_path / "net.mcap"
     from analysis.schema import NETWORK
+
     with McapLogWriter(network_only) as w:
         w.add_topic(NETWORK, ["sync_counter"])
         w.write(NETWORK.name, 0.0, [1.0])
@@ -246,7 +292,9 @@ def test_metrics_of_a_synthetic_log(tmp_path):
     t = np.arange(0, 4.0, 1e-3)
     with McapLogWriter(path) as w:
         w.add_topic(BODY)
-        w.write_block(BODY.name, t, np.column_stack([0 * t, 0 * t, 2.0 * np.sin(2 * np.pi * 2 * t)]))
+        w.write_block(
+            BODY.name, t, np.column_stack([0 * t, 0 * t, 2.0 * np.sin(2 * np.pi * 2 * t)])
+        )
         w.add_topic(SUSPENSION, ["suspension_deflection_m"])
         w.write_block(SUSPENSION.name, t, 0.008 * np.sin(2 * np.pi * 2 * t))
         w.add_topic(WHEEL, ["tyre_force_N"])
@@ -256,7 +304,9 @@ def test_metrics_of_a_synthetic_log(tmp_path):
     assert window_s == (1.0, 3.0)
     assert m["sprung_acceleration_rms_m_s2"] == pytest.approx(2 / math.sqrt(2), rel=1e-3)
     assert m["suspension_deflection_rms_mm"] == pytest.approx(8 / math.sqrt(2), rel=1e-3)
-    assert m["iso2631_wk_rms_m_s2"] == pytest.approx(2 / math.sqrt(2) * iso2631.wk_magnitude(2.0)[0], rel=0.01)
+    assert m["iso2631_wk_rms_m_s2"] == pytest.approx(
+        2 / math.sqrt(2) * iso2631.wk_magnitude(2.0)[0], rel=0.01
+    )
     assert m["tyre_load_rms_N"] == pytest.approx(100 / math.sqrt(2), rel=1e-3)
     assert math.isnan(m["power_total_mean_W"]) and math.isnan(m["iq_peak_A"])
     assert set(m) == set(metrics.METRICS)
@@ -265,7 +315,11 @@ def test_metrics_of_a_synthetic_log(tmp_path):
 def test_shared_sample_log_matches_the_independent_decoder():
     log = load_log(SAMPLE)
     assert log.source == "can"
-    assert log.frames["decoded"] == 5100 and log.frames["unknown_id"] == 0 and log.frames["bad_length"] == 0
+    assert (
+        log.frames["decoded"] == 5100
+        and log.frames["unknown_id"] == 0
+        and log.frames["bad_length"] == 0
+    )
     assert len(log.topics[BODY.name]) == 1000
     m, _ = metrics.compute_metrics(log.topics, current_limit_A=7.5)
     # tests/files/rig-2hz-sample.md: figures of an independent decoder over the whole record
@@ -281,5 +335,7 @@ def test_wk_rms_of_an_awkward_record_length_is_unchanged_by_fft_padding():
     n = 2 * 49999  # 49999 is prime: the FFT is zero-padded to a fast length
     t = np.arange(n) / fs
     a = np.sin(2 * np.pi * 3.0 * t) + 0.5 * np.sin(2 * np.pi * 0.9 * t)
-    expected = math.sqrt((iso2631.wk_magnitude(3.0)[0] ** 2 + 0.25 * iso2631.wk_magnitude(0.9)[0] ** 2) / 2)
+    expected = math.sqrt(
+        (iso2631.wk_magnitude(3.0)[0] ** 2 + 0.25 * iso2631.wk_magnitude(0.9)[0] ** 2) / 2
+    )
     assert iso2631.wk_weighted_rms(a, fs) == pytest.approx(expected, rel=1e-3)

@@ -46,7 +46,9 @@ def _close(a, b, where):
 def test_json_matches_golden(doc):
     golden = json.loads(GOLDEN.read_text())
     _close(doc["equivalent"], golden["equivalent"], "equivalent")
-    _close(doc["natural_frequencies_hz"], golden["natural_frequencies_hz"], "natural_frequencies_hz")
+    _close(
+        doc["natural_frequencies_hz"], golden["natural_frequencies_hz"], "natural_frequencies_hz"
+    )
     # Every golden parameter keeps its value, unit and source; parameters other helpers add
     # later do not break this golden (they are checked by their own tests).
     for name, row in golden["parameters"].items():
@@ -59,11 +61,22 @@ def test_contract_keys(doc):
     for row in doc["parameters"].values():
         assert {"value", "unit", "source", "range", "range_reason"} <= set(row)
         assert row["source"] in ("paper", "chosen")
-    for key in ("k_sd_eq_N_per_m", "c_sd_eq_Ns_per_m", "k_lss_eq_N_per_m", "beta1_over_beta2_rad_per_m",
-                "beta1_rad_per_rad", "beta2_m_per_rad", "beta3_m_per_rad"):
+    for key in (
+        "k_sd_eq_N_per_m",
+        "c_sd_eq_Ns_per_m",
+        "k_lss_eq_N_per_m",
+        "beta1_over_beta2_rad_per_m",
+        "beta1_rad_per_rad",
+        "beta2_m_per_rad",
+        "beta3_m_per_rad",
+    ):
         assert key in doc["equivalent"]
-    assert doc["parameters"]["sprung_mass_kg"] == {**doc["parameters"]["sprung_mass_kg"], "value": 320.0,
-                                                   "unit": "kg", "source": "paper"}
+    assert doc["parameters"]["sprung_mass_kg"] == {
+        **doc["parameters"]["sprung_mass_kg"],
+        "value": 320.0,
+        "unit": "kg",
+        "source": "paper",
+    }
 
 
 def test_quarter_car_frequencies_obey_the_two_mass_invariants(doc):
@@ -74,9 +87,13 @@ def test_quarter_car_frequencies_obey_the_two_mass_invariants(doc):
     w1, w2 = (2 * math.pi * nf["sprung_hz"]) ** 2, (2 * math.pi * nf["unsprung_hz"]) ** 2
     assert w1 * w2 == pytest.approx(k * kt / (ms * mu), rel=1e-9)
     assert w1 + w2 == pytest.approx(k / ms + (k + kt) / mu, rel=1e-9)
-    assert nf["sprung_hz"] == pytest.approx(2.0, abs=0.1)  # the paper's "resonant frequency at 2 Hz"
+    assert nf["sprung_hz"] == pytest.approx(
+        2.0, abs=0.1
+    )  # the paper's "resonant frequency at 2 Hz"
     jm = p["motor_side_inertia_kgm2"]["value"]
-    assert nf["shaft_motor_hz"] == pytest.approx(math.sqrt(p["lss_stiffness_Nm_per_rad"]["value"] / jm) / (2 * math.pi))
+    assert nf["shaft_motor_hz"] == pytest.approx(
+        math.sqrt(p["lss_stiffness_Nm_per_rad"]["value"] / jm) / (2 * math.pi)
+    )
 
 
 def test_set_changes_the_model():
@@ -91,10 +108,16 @@ def test_set_changes_the_model():
 def test_text_output_names_the_equivalents():
     result = _run()
     assert result.exit_code == 0
-    assert "k_SD^eq" in result.output and "beta1 / beta2" in result.output and "sprung_mass_kg" in result.output
+    assert (
+        "k_SD^eq" in result.output
+        and "beta1 / beta2" in result.output
+        and "sprung_mass_kg" in result.output
+    )
 
 
-@pytest.mark.parametrize("item", ["nope=1", "sprung_mass_kg=abc", "sprung_mass_kg", "sprung_mass_kg=inf"])
+@pytest.mark.parametrize(
+    "item", ["nope=1", "sprung_mass_kg=abc", "sprung_mass_kg", "sprung_mass_kg=inf"]
+)
 def test_bad_set_is_one_line_exit_2(item):
     result = _run("--set", item)
     assert result.exit_code == 2
@@ -107,11 +130,18 @@ def test_model_runs_without_pydrake():
     import subprocess
     import sys
 
-    code = ("import sys; sys.modules['pydrake'] = None\n"
-            "from pals_cli.main import cli\n"
-            "cli(['model', '--json'])\n")
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
-                          cwd=Path(__file__).parent.parent)
+    code = (
+        "import sys; sys.modules['pydrake'] = None\n"
+        "from pals_cli.main import cli\n"
+        "cli(['model', '--json'])\n"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=Path(__file__).parent.parent,
+    )
     assert proc.returncode == 0, proc.stderr
     assert json.loads(proc.stdout)["equivalent"]["k_lss_eq_N_per_m"] > 0
 
@@ -120,7 +150,9 @@ def _refuse_constant(name):
     raise ValueError(f"not JSON: {name}")
 
 
-@pytest.mark.parametrize("args", [("--json",), ("--json", "--controller", "--set", "backlash_half_gap_rad=0")])
+@pytest.mark.parametrize(
+    "args", [("--json",), ("--json", "--controller", "--set", "backlash_half_gap_rad=0")]
+)
 def test_json_is_standard_json_even_without_a_backlash_gap(args):
     """Infinity/NaN are not JSON: with no gap the describing function's A/alpha is infinite and
     is written as null, so strict readers (jq, JavaScript's JSON.parse) take the document."""

@@ -50,8 +50,13 @@ WRAPPER = textwrap.dedent("""
 
 
 def _pals(*args, timeout=120):
-    proc = subprocess.run([sys.executable, "-c", WRAPPER, *map(str, args)], cwd=REPO,
-                          capture_output=True, text=True, timeout=timeout)
+    proc = subprocess.run(
+        [sys.executable, "-c", WRAPPER, *map(str, args)],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
     attempts = [line for line in proc.stderr.splitlines() if line.startswith("PYDRAKE_ATTEMPTS=")]
     assert attempts == ["PYDRAKE_ATTEMPTS="], f"pydrake import attempted: {attempts}\n{proc.stderr}"
     return proc
@@ -62,9 +67,17 @@ def _has(module):
 
 
 def test_the_block_works():
-    proc = subprocess.run([sys.executable, "-c", WRAPPER.replace(
-        "from pals_cli.main import cli", "import pydrake.systems.framework")], cwd=REPO,
-        capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            WRAPPER.replace("from pals_cli.main import cli", "import pydrake.systems.framework"),
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert proc.returncode != 0 and "pydrake is blocked" in proc.stderr
 
 
@@ -95,8 +108,16 @@ def _candump(path):
 
 
 def test_report_runs_without_pydrake(tmp_path):
-    proc = _pals("report", _small_log(tmp_path / "a.mcap"), _candump(tmp_path / "b.log"), "--json",
-                 "--set", "stator_resistance_ohm=0.7", "--figures", tmp_path / "figs")
+    proc = _pals(
+        "report",
+        _small_log(tmp_path / "a.mcap"),
+        _candump(tmp_path / "b.log"),
+        "--json",
+        "--set",
+        "stator_resistance_ohm=0.7",
+        "--figures",
+        tmp_path / "figs",
+    )
     assert proc.returncode == 0, proc.stderr
     doc = json.loads(proc.stdout)
     assert [e["source"] for e in doc["logs"]] == ["mcap", "can"]

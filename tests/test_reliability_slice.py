@@ -50,8 +50,11 @@ def rows():
 
 def test_one_sigkill_of_the_logger_leaves_every_file_readable(rows, capsys):
     campaign.part_kill9(_Args())
-    assert [r["test"] for r in rows] == ["kill -9 logger, .mcap", "kill -9 logger, .blf",
-                                         "kill -9 logger, .log"]
+    assert [r["test"] for r in rows] == [
+        "kill -9 logger, .mcap",
+        "kill -9 logger, .blf",
+        "kill -9 logger, .log",
+    ]
     for r in rows:
         assert r["ok"], r
 

@@ -44,16 +44,27 @@ def _write_log(path, acc_amp, defl_amp_m, iq_amp, t_end=2.0):
         w.add_topic(SUSPENSION, ["suspension_deflection_m"])
         w.write_block(SUSPENSION.name, t, defl_amp_m * np.sin(ph))
         w.add_topic(DRIVE, ["hss_speed_rad_s", "iq_A", "iq_ref_A"])
-        w.write_block(DRIVE.name, t, np.column_stack([
-            50.0 * np.sin(ph), iq_amp * np.sin(ph + np.pi / 4), iq_amp * np.sin(ph + np.pi / 4)]))
+        w.write_block(
+            DRIVE.name,
+            t,
+            np.column_stack(
+                [
+                    50.0 * np.sin(ph),
+                    iq_amp * np.sin(ph + np.pi / 4),
+                    iq_amp * np.sin(ph + np.pi / 4),
+                ]
+            ),
+        )
     return path
 
 
 @pytest.fixture(scope="module")
 def logs(tmp_path_factory):
     d = tmp_path_factory.mktemp("logs")
-    return (_write_log(d / "active.mcap", 1.4, 0.004, 2.0),
-            _write_log(d / "passive.mcap", 2.0, 0.008, 0.0))
+    return (
+        _write_log(d / "active.mcap", 1.4, 0.004, 2.0),
+        _write_log(d / "passive.mcap", 2.0, 0.008, 0.0),
+    )
 
 
 def _names_only(doc):
@@ -90,9 +101,15 @@ def test_json_report_matches_golden_and_hand_derived_values(logs):
     assert set(entry) == {"path", "source", "window_s", "metrics", "reduction_percent"}
     assert entry["source"] == "mcap" and entry["window_s"] == [0.0, 1.999]
     m = entry["metrics"]
-    for key in ("sprung_acceleration_rms_m_s2", "suspension_deflection_rms_mm",
-                "power_motoring_mean_W", "power_generating_mean_W", "power_total_mean_W",
-                "power_motoring_peak_W", "iso2631_wk_rms_m_s2"):
+    for key in (
+        "sprung_acceleration_rms_m_s2",
+        "suspension_deflection_rms_mm",
+        "power_motoring_mean_W",
+        "power_generating_mean_W",
+        "power_total_mean_W",
+        "power_motoring_peak_W",
+        "iso2631_wk_rms_m_s2",
+    ):
         assert key in m
     # whole periods of sines: RMS = amplitude / sqrt(2)
     assert m["sprung_acceleration_rms_m_s2"] == pytest.approx(1.4 / math.sqrt(2), rel=1e-6)
@@ -100,14 +117,15 @@ def test_json_report_matches_golden_and_hand_derived_values(logs):
     # P = K_e*iq*w + 1.5*R_s*iq^2 with iq = 2 sin(x + pi/4), w = 50 sin(x): the mean over all
     # samples is K_e*2*50*cos(pi/4)/2 + 1.5*R_s*2^2/2
     assert m["power_total_mean_W"] == pytest.approx(
-        K_E * 100 * math.cos(math.pi / 4) / 2 + 1.5 * R_S * 2, rel=1e-3)
+        K_E * 100 * math.cos(math.pi / 4) / 2 + 1.5 * R_S * 2, rel=1e-3
+    )
     # motoring when sin(x)*sin(x + pi/4) > 0: 3/4 of the period
     assert m["motoring_fraction"] == pytest.approx(0.75, abs=5e-3)  # zero crossings: neither mode
     assert m["iq_peak_A"] == pytest.approx(2.0, rel=1e-4)
     assert m["tyre_load_rms_N"] is None  # the log has no tyre force
     red = entry["reduction_percent"]
-    assert red["sprung_acceleration_rms_m_s2"] == pytest.approx(30.0, rel=1e-6)   # 2.0 -> 1.4
-    assert red["suspension_deflection_rms_mm"] == pytest.approx(50.0, rel=1e-6)   # 8 -> 4 mm
+    assert red["sprung_acceleration_rms_m_s2"] == pytest.approx(30.0, rel=1e-6)  # 2.0 -> 1.4
+    assert red["suspension_deflection_rms_mm"] == pytest.approx(50.0, rel=1e-6)  # 8 -> 4 mm
     assert red["power_total_mean_W"] is None  # the passive baseline has no power to compare
 
 
@@ -138,25 +156,27 @@ def _candump(path, lines):
 def _rig_cycle(k, t0=1797000000.0):
     """One 5 ms SYNC cycle: drive TPDO1/TPDO2 and rig I/O TPDO1 (encoded by hand from the spec)."""
     t = t0 + 5e-3 * k
-    acc = (1000 * (k % 3 - 1)) & 0xFFFF          # -1, 0, +1 m/s^2 in 0.001 m/s^2
-    defl = (100 * k) & 0xFFFF                     # k mm in 0.01 mm
-    cur = (500 if k % 2 else -500) & 0xFFFF       # +-500 per mille of 5.62 A = 2.81 A
-    vel = 100000 & 0xFFFFFFFF                     # 1000 rpm in 0.01 rpm
-    torque = (490 if k % 2 else -490) & 0xFFFF    # per mille of 2.866 N*m
+    acc = (1000 * (k % 3 - 1)) & 0xFFFF  # -1, 0, +1 m/s^2 in 0.001 m/s^2
+    defl = (100 * k) & 0xFFFF  # k mm in 0.01 mm
+    cur = (500 if k % 2 else -500) & 0xFFFF  # +-500 per mille of 5.62 A = 2.81 A
+    vel = 100000 & 0xFFFFFFFF  # 1000 rpm in 0.01 rpm
+    torque = (490 if k % 2 else -490) & 0xFFFF  # per mille of 2.866 N*m
 
     def le(v, n):
         return v.to_bytes(n, "little").hex().upper()
 
-    return [f"({t:.6f}) vcan0 080#",
-            f"({t + 120e-6:.6f}) vcan0 181#2700{le(0, 4)}{le(torque, 2)}",
-            f"({t + 250e-6:.6f}) vcan0 281#{le(vel, 4)}{le(cur, 2)}0A00",
-            f"({t + 380e-6:.6f}) vcan0 182#{le(acc, 2)}{le(defl, 2)}0000{k:02X}"]
+    return [
+        f"({t:.6f}) vcan0 080#",
+        f"({t + 120e-6:.6f}) vcan0 181#2700{le(0, 4)}{le(torque, 2)}",
+        f"({t + 250e-6:.6f}) vcan0 281#{le(vel, 4)}{le(cur, 2)}0A00",
+        f"({t + 380e-6:.6f}) vcan0 182#{le(acc, 2)}{le(defl, 2)}0000{k:02X}",
+    ]
 
 
 def test_can_log_report_counts_frames_and_reports_bad_lines(tmp_path):
     lines = [line for k in range(6) for line in _rig_cycle(k)]
-    lines.insert(5, "(1797000000.004000) vcan0 123#DEADBEEF")   # unknown identifier
-    lines.insert(7, "(1797000000.004500) vcan0 182#0102")       # rig I/O TPDO1 of wrong length
+    lines.insert(5, "(1797000000.004000) vcan0 123#DEADBEEF")  # unknown identifier
+    lines.insert(7, "(1797000000.004500) vcan0 182#0102")  # rig I/O TPDO1 of wrong length
     lines.insert(9, "this is not a candump line")
     log = _candump(tmp_path / "rig.log", lines)
     result = _run(log, "--json")
@@ -186,8 +206,9 @@ def test_bad_inputs_one_line_each_nonzero_only_when_nothing_usable(logs, tmp_pat
     junk.write_bytes(b"\x89MCAP0\r\n" + os.urandom(64))
     unknown = tmp_path / "x.xyz"
     unknown.write_text("1 2 3\n")
-    no_rig = _candump(tmp_path / "norig.log",
-                      ["(1.000000) vcan0 123#00", "(1.001000) vcan0 456#0102"])
+    no_rig = _candump(
+        tmp_path / "norig.log", ["(1.000000) vcan0 123#00", "(1.001000) vcan0 456#0102"]
+    )
     garbage = _candump(tmp_path / "garbage.log", ["hello", "world"])
     result = _run(missing, junk, unknown, no_rig, garbage)
     assert result.exit_code == 2
@@ -196,10 +217,12 @@ def test_bad_inputs_one_line_each_nonzero_only_when_nothing_usable(logs, tmp_pat
     assert "no rig frames" in lines[3]
     assert "Traceback" not in result.output
 
-    for args, needle in (((active, "--set", "no_such=1"), "no_such"),
-                         ((active, "--set", "stator_resistance_ohm=abc"), "not a number"),
-                         ((active, "--window", "3:1"), "--window"),
-                         ((active, "--window", "50:60"), "after the log's end")):
+    for args, needle in (
+        ((active, "--set", "no_such=1"), "no_such"),
+        ((active, "--set", "stator_resistance_ohm=abc"), "not a number"),
+        ((active, "--window", "3:1"), "--window"),
+        ((active, "--window", "50:60"), "after the log's end"),
+    ):
         result = _run(*args)
         assert result.exit_code == 2 and needle in result.stderr, args
         assert "Traceback" not in result.output, args
@@ -220,8 +243,9 @@ def test_truncated_mcap_reports_what_was_lost_and_the_rest(tmp_path):
     assert "last complete message at t=" in result.stderr
     (entry,) = json.loads(result.stdout)["logs"]
     assert 3.0 < entry["window_s"][1] < 17.0
-    assert entry["metrics"]["sprung_acceleration_rms_m_s2"] == pytest.approx(1 / math.sqrt(2),
-                                                                             rel=0.01)
+    assert entry["metrics"]["sprung_acceleration_rms_m_s2"] == pytest.approx(
+        1 / math.sqrt(2), rel=0.01
+    )
 
 
 def test_shared_sample_log_report():
@@ -254,8 +278,14 @@ def test_foxglove_layout_plots_only_signals_our_mcap_files_have():
     for path in paths:
         topic, _, fieldname = path.rpartition(".")
         assert topic in TOPICS_BY_NAME and fieldname in TOPICS_BY_NAME[topic].signal_names, path
-    for needed in ("sprung_acceleration_m_s2", "suspension_deflection_m", "hss_speed_rad_s", "iq_A",
-                   "electromagnetic_torque_Nm", "pmsm_power_W"):
+    for needed in (
+        "sprung_acceleration_m_s2",
+        "suspension_deflection_m",
+        "hss_speed_rad_s",
+        "iq_A",
+        "electromagnetic_torque_Nm",
+        "pmsm_power_W",
+    ):
         assert any(p.endswith("." + needed) for p in paths), needed
     # raw frames are in bus logs only: the bus-log layout shows them (tests/test_foxglove.py)
     bus = json.loads((docs / "foxglove-layout-bus.json").read_text())
@@ -334,7 +364,8 @@ def test_build_report_takes_loaded_logs_and_the_lines_of_those_that_failed(logs,
     assert isinstance(loaded[0], LoadedLog)
     report = build_report(loaded, baseline=load_or_failure(passive), window=(0.5, 1.5))
     assert [r.path for r in report.logs] == [str(active)] and report.problems == [missing.message]
-    by_path = report_logs([str(active), str(tmp_path / "gone.mcap")], baseline=str(passive),
-                          window=(0.5, 1.5))
+    by_path = report_logs(
+        [str(active), str(tmp_path / "gone.mcap")], baseline=str(passive), window=(0.5, 1.5)
+    )
     assert by_path.to_json() == report.to_json() and by_path.problems == report.problems
     assert report.logs[0].reduction_percent["sprung_acceleration_rms_m_s2"] == pytest.approx(30.0)

@@ -44,8 +44,10 @@ def _messy_log(path: Path) -> None:
     n = 3000
     t = 1797000000.0 + np.repeat(np.arange(n // 3), 3) * 1e-3  # runs of 3 equal timestamps
     ids = rng.choice([0x080, 0x181, 0x281, 0x182, 0x201, 0x701, 0x123, 0x18FF0001], n)
-    dlc = np.array([{0x080: 0, 0x181: 8, 0x281: 8, 0x182: 7, 0x201: 8, 0x701: 1}.get(int(i), 8)
-                    for i in ids], np.uint8)
+    dlc = np.array(
+        [{0x080: 0, 0x181: 8, 0x281: 8, 0x182: 7, 0x201: 8, 0x701: 1}.get(int(i), 8) for i in ids],
+        np.uint8,
+    )
     dlc[rng.random(n) < 0.02] = 3  # wrong lengths
     flags = np.where(ids > 0x7FF, 1, 0).astype(np.uint8)
     flags[rng.random(n) < 0.01] |= 2  # remote frames
@@ -93,8 +95,11 @@ def test_streamed_read_equals_one_piece(tmp_path, chunk_bytes, engine, monkeypat
     _same_decoded(ref, fast)
     assert read_can_log(path, keep_raw=False).raw is None
     # SYNC has no signal: it is still a message, its times those of the log's 0-byte SYNC lines
-    sync = [float(line[1:line.index(b")")]) for line in path.read_bytes().splitlines()
-            if line.endswith(b" can0 080#")]
+    sync = [
+        float(line[1 : line.index(b")")])
+        for line in path.read_bytes().splitlines()
+        if line.endswith(b" can0 080#")
+    ]
     assert list(fast.messages)[0] == "SYNC" and fast.messages["SYNC"]["time_s"].tolist() == sync
 
 
@@ -180,14 +185,17 @@ def test_vector_parser_agrees_with_line_parser_on_every_one_character_corruption
     per-line parser (python-can's rules) accepts, with the same values."""
     from can_bridge.logfiles.candump import parse_candump_bytes, parse_line
 
-    good = [b"(1797000000.000120) can0 181#2700E8030000D2FF",
-            b"(1797000000.000250) can0 182#0A0BFC0D0E0F10", b"(1797000000.000380) can0 080#",
-            b"(1797000000.000400) can0 12345678#00112233"]
+    good = [
+        b"(1797000000.000120) can0 181#2700E8030000D2FF",
+        b"(1797000000.000250) can0 182#0A0BFC0D0E0F10",
+        b"(1797000000.000380) can0 080#",
+        b"(1797000000.000400) can0 12345678#00112233",
+    ]
     pad = b"\n".join(good * 30) + b"\n"  # enough lines of each layout for the vector path
     for base in good:
         for pos in range(len(base)):
             for ch in b"0 9:/@AFGafg.#x(\xff":
-                line = base[:pos] + bytes([ch]) + base[pos + 1:]
+                line = base[:pos] + bytes([ch]) + base[pos + 1 :]
                 try:
                     want = parse_line(line)
                 except (ValueError, UnicodeDecodeError):
@@ -201,8 +209,12 @@ def test_vector_parser_agrees_with_line_parser_on_every_one_character_corruption
                 k = len(good) * 30
                 f = parsed.frames
                 t, ident, dlc, data, flags, _chan = want
-                assert (f.timestamp[k], f.arbitration_id[k], f.dlc[k], f.flags[k]) == \
-                    (t, ident, dlc, flags), line
+                assert (f.timestamp[k], f.arbitration_id[k], f.dlc[k], f.flags[k]) == (
+                    t,
+                    ident,
+                    dlc,
+                    flags,
+                ), line
                 assert bytes(f.data[k, :dlc]) == data and not f.data[k, dlc:].any(), line
 
 
@@ -224,8 +236,9 @@ def test_layout_decodes_as_the_cantools_database():
     n = 20000
     pick = rng.integers(0, ids.size, n)
     lengths = np.array([m.length for m in db.messages], np.uint8)[pick]
-    payload = (rng.integers(0, 256, (n, 8), dtype=np.uint8)
-               * (np.arange(8)[None, :] < lengths[:, None]))
+    payload = rng.integers(0, 256, (n, 8), dtype=np.uint8) * (
+        np.arange(8)[None, :] < lengths[:, None]
+    )
     frames = Frames(np.arange(n) * 1e-4, ids[pick], lengths, payload, np.zeros(n, np.uint8))
     a, b = decode_frames(frames, db), decode_frames(frames, load_layout())
     assert a.counts == b.counts and a.problems == b.problems
@@ -240,13 +253,16 @@ def test_report_path_imports_neither_cantools_nor_python_can_nor_scipy():
     import subprocess
     import sys
 
-    code = ("import sys; from pals_cli.report import report_logs; "
-            "from analysis.log_tables import REPORT_SIGNALS; "
-            f"r = report_logs([{str(SAMPLE)!r}], signals=REPORT_SIGNALS); assert r.logs; "
-            "print(sorted(m for m in ('cantools', 'can', 'scipy', 'pydrake', 'asammdf') "
-            "if m in sys.modules))")
-    out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True,
-                         check=True)
+    code = (
+        "import sys; from pals_cli.report import report_logs; "
+        "from analysis.log_tables import REPORT_SIGNALS; "
+        f"r = report_logs([{str(SAMPLE)!r}], signals=REPORT_SIGNALS); assert r.logs; "
+        "print(sorted(m for m in ('cantools', 'can', 'scipy', 'pydrake', 'asammdf') "
+        "if m in sys.modules))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, check=True
+    )
     assert out.stdout.strip() == "[]"
 
 
@@ -259,10 +275,19 @@ def test_malloc_tuning_takes_effect_on_glibc():
 
     if platform.system() != "Linux" or platform.libc_ver()[0] != "glibc":
         pytest.skip("mallopt is glibc's")
-    out = subprocess.run([sys.executable, "-c", "from pals_cli.report import tune_malloc; "
-                          "print(tune_malloc()); print([l.split()[1] for l in "
-                          "open('/proc/self/status') if l.startswith('THP_enabled')])"],
-                         cwd=REPO, capture_output=True, text=True, check=True)
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            "from pals_cli.report import tune_malloc; "
+            "print(tune_malloc()); print([l.split()[1] for l in "
+            "open('/proc/self/status') if l.startswith('THP_enabled')])",
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     tuned, thp = out.stdout.split("\n")[:2]
     assert tuned == "True"
     assert thp in ("['0']", "[]")  # no huge pages for the process (older kernels: no such line)

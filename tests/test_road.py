@@ -67,7 +67,9 @@ def test_sweep_instantaneous_frequency_rises_linearly_to_2_5_hz_in_50_s():
     f_meas = 1.0 / np.diff(up)
     mid = 0.5 * (up[1:] + up[:-1])
     assert f_meas == pytest.approx(2.5 * mid / 50.0, rel=0.01, abs=0.01)
-    assert sweep_frequency_hz(spec, np.array([0.0, 25.0, 50.0, 60.0])) == pytest.approx([0, 1.25, 2.5, 2.5])
+    assert sweep_frequency_hz(spec, np.array([0.0, 25.0, 50.0, 60.0])) == pytest.approx(
+        [0, 1.25, 2.5, 2.5]
+    )
     late = t > 10
     assert z[late].max() - z[late].min() == pytest.approx(0.0275, rel=1e-3)
 
@@ -107,8 +109,21 @@ def test_iso8608_speed_scales_time():
     assert road_at(fast, t)[1] == pytest.approx(2 * road_at(slow, 2 * t)[1], abs=1e-9)
 
 
-@pytest.mark.parametrize("text", ["", "foo", "iso8608", "iso8608:Z", "iso8608:speed=3", "bump:wat=1",
-                                  "bump:speed=x", "bump:speed=-1", "sweep:f1=nan", "harmonic:=3"])
+@pytest.mark.parametrize(
+    "text",
+    [
+        "",
+        "foo",
+        "iso8608",
+        "iso8608:Z",
+        "iso8608:speed=3",
+        "bump:wat=1",
+        "bump:speed=x",
+        "bump:speed=-1",
+        "sweep:f1=nan",
+        "harmonic:=3",
+    ],
+)
 def test_bad_roads_raise_one_line_config_errors(text):
     with pytest.raises(ConfigError) as info:
         parse_road(text)
@@ -139,4 +154,7 @@ def test_drake_source_outputs_road_and_velocity():
             ctx.SetTime(time)
             z, zd = diagram.GetOutputPort("road").Eval(ctx)
             ez, ezd = road_at(spec, np.array([time]))
-            assert z == pytest.approx(ez[0], abs=1e-7) and zd == pytest.approx(ezd[0], abs=1e-4), (text, time)
+            assert z == pytest.approx(ez[0], abs=1e-7) and zd == pytest.approx(ezd[0], abs=1e-4), (
+                text,
+                time,
+            )

@@ -25,7 +25,8 @@ def test_dead_zone_transmits_no_torque():
     e = ev(0.0, 0.005, 0.3)  # key inside the gap
     assert e["rocker_torque_Nm"] == 0.0
     assert e["backlash_contact"] == 0.0
-    # the massless key end follows the twist relaxation: thetadot_b = thetadot_d + k/c (theta_d - theta_b)
+    # the massless key end follows the twist relaxation:
+    # thetadot_b = thetadot_d + k/c (theta_d - theta_b)
     assert e["derivatives"] == pytest.approx(0.3 + K / C * 0.005)
 
 
@@ -33,7 +34,9 @@ def test_contact_at_plus_alpha_pushes_the_rocker_forward():
     th_d, w_d = ALPHA + 0.002, 0.1  # motor side ahead by more than the gap, still closing
     e = ev(ALPHA, th_d, w_d)
     assert e["derivatives"] == 0.0  # stays in contact
-    assert e["rocker_torque_Nm"] == pytest.approx(K * (th_d - ALPHA) + C * w_d)  # eq. (6), theta_s = theta_d - alpha
+    assert e["rocker_torque_Nm"] == pytest.approx(
+        K * (th_d - ALPHA) + C * w_d
+    )  # eq. (6), theta_s = theta_d - alpha
     assert e["rocker_torque_Nm"] > 0 and e["backlash_contact"] == 1.0
 
 
@@ -68,7 +71,12 @@ def test_energy_balance_shaft_power_in_equals_rocker_power_out_plus_dissipation_
     rng = np.random.default_rng(7)
     for _ in range(200):
         th_b = rng.choice([-ALPHA, ALPHA, rng.uniform(-ALPHA, ALPHA)])
-        th_lss, w_lss, th_rc, w_rc = rng.normal(0, 0.02), rng.normal(0, 2), rng.normal(0, 0.02), rng.normal(0, 2)
+        th_lss, w_lss, th_rc, w_rc = (
+            rng.normal(0, 0.02),
+            rng.normal(0, 2),
+            rng.normal(0, 0.02),
+            rng.normal(0, 2),
+        )
         e = ev(th_b, th_lss, w_lss, th_rc, w_rc)
         t_s, th_s, w_s = e["rocker_torque_Nm"], e["twist_angle_rad"], e["twist_rate_rad_s"]
         assert t_s * w_lss == pytest.approx(t_s * w_rc + C * w_s**2 + K * th_s * w_s, abs=1e-9)
@@ -88,5 +96,9 @@ def test_drake_system_matches_the_numpy_equations():
         system.get_input_port().FixValue(ctx, [v[n] for n in SHAFT_SYSTEM_INPUT_NAMES])
         w_rc = v["beta1_rad_per_rad"] * v["thetadot_lw"]
         e = ev(th_b, v["lss_angle_rad"], v["lss_speed_rad_s"], v["rocker_angle_rad"], w_rc)
-        assert system.EvalTimeDerivatives(ctx).CopyToVector()[0] == pytest.approx(e["derivatives"], abs=1e-12)
-        np.testing.assert_allclose(system.get_output_port().Eval(ctx), [e[n] for n in SHAFT_OUTPUTS], atol=1e-12)
+        assert system.EvalTimeDerivatives(ctx).CopyToVector()[0] == pytest.approx(
+            e["derivatives"], abs=1e-12
+        )
+        np.testing.assert_allclose(
+            system.get_output_port().Eval(ctx), [e[n] for n in SHAFT_OUTPUTS], atol=1e-12
+        )

@@ -21,8 +21,12 @@ class SlowCopy(can.Message):
 
     def __deepcopy__(self, memo):
         time.sleep(0.03)
-        return can.Message(timestamp=self.timestamp, arbitration_id=self.arbitration_id,
-                           data=bytes(self.data), is_extended_id=False)
+        return can.Message(
+            timestamp=self.timestamp,
+            arbitration_id=self.arbitration_id,
+            data=bytes(self.data),
+            is_extended_id=False,
+        )
 
 
 def _answer_each(bus, n: int) -> threading.Thread:

@@ -48,6 +48,7 @@ MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 # ================================================================================ seed corpus
 
+
 def rig_text(n_cycles: int) -> bytes:
     """candump ``-L`` text of ``n_cycles`` 200 Hz SYNC periods of the rig bus (tests/make_files)."""
     import make_files
@@ -116,15 +117,21 @@ def seeds(fmt: str) -> list[bytes]:
         return [rig_text(20), rig_text(60)]
     if fmt == "mcap":
         f = _frames(40)
-        return [_gateway_mcap(f, 2048), _simulate_mcap(4096, "zstd", 60),
-                _simulate_mcap(3000, "none", 40), _simulate_mcap(4096, "lz4", 60)]
+        return [
+            _gateway_mcap(f, 2048),
+            _simulate_mcap(4096, "zstd", 60),
+            _simulate_mcap(3000, "none", 40),
+            _simulate_mcap(4096, "lz4", 60),
+        ]
     if fmt in ("asc", "trc"):
         return [_write_can(_frames(20), fmt), _write_can(_frames(60), fmt)]
     if fmt == "blf":
         f = _frames(40)
         # uncompressed containers, so mutations reach the objects inside; and zlib ones
-        return [_write_can(f, "blf", compression_level=0, max_container_size=1024),
-                _write_can(f, "blf", max_container_size=2048)]
+        return [
+            _write_can(f, "blf", compression_level=0, max_container_size=1024),
+            _write_can(f, "blf", max_container_size=2048),
+        ]
     if fmt == "dbc":
         # frames packed as 13-byte records (id u16, dlc u8, flags u8, 8 data bytes, 1 pad),
         # the fuzzed bytes of the decoder target
@@ -134,6 +141,7 @@ def seeds(fmt: str) -> list[bytes]:
 
 
 # ================================================================================ record layout
+
 
 def boundaries(fmt: str, data: bytes) -> list[int]:
     """Byte offsets where the format's own units end: lines (text), records/chunks (MCAP),
@@ -169,7 +177,7 @@ def blf_objects(data: bytes) -> list[tuple[int, int]]:
     if len(data) < 8:
         return out
     pos = struct.unpack_from("<I", data, 4)[0]
-    while pos + 16 <= len(data) and data[pos:pos + 4] == b"LOBJ":
+    while pos + 16 <= len(data) and data[pos : pos + 4] == b"LOBJ":
         size = struct.unpack_from("<I", data, pos + 8)[0]
         if size < 16:
             break
@@ -184,8 +192,16 @@ def blf_objects(data: bytes) -> list[tuple[int, int]]:
 def frames_to_records(frames) -> bytes:
     out = bytearray()
     for i in range(len(frames)):
-        out += struct.pack("<HBB", int(frames.arbitration_id[i]) & 0xFFFF, int(frames.dlc[i]),
-                           int(frames.flags[i])) + frames.data[i].tobytes() + b"\0"
+        out += (
+            struct.pack(
+                "<HBB",
+                int(frames.arbitration_id[i]) & 0xFFFF,
+                int(frames.dlc[i]),
+                int(frames.flags[i]),
+            )
+            + frames.data[i].tobytes()
+            + b"\0"
+        )
     return bytes(out)
 
 
@@ -206,8 +222,9 @@ def records_to_frames(data: bytes):
 
 # ================================================================================ mutations
 
+
 def truncate(data: bytes, at: int) -> bytes:
-    return data[:max(0, min(at, len(data)))]
+    return data[: max(0, min(at, len(data)))]
 
 
 def bit_flips(data: bytes, rng: random.Random, n: int = 1) -> bytes:
@@ -225,7 +242,7 @@ def random_bytes(data: bytes, rng: random.Random, n: int = 4) -> bytes:
         return data
     b = bytearray(data)
     i = rng.randrange(len(b))
-    b[i:i + n] = bytes(rng.randrange(256) for _ in range(n))
+    b[i : i + n] = bytes(rng.randrange(256) for _ in range(n))
     return bytes(b)
 
 
@@ -268,10 +285,10 @@ def time_backwards(fmt: str, data: bytes, rng: random.Random) -> bytes:
         k = rng.randrange(1, max(2, len(lines) - 1))
         line = lines[k] if k < len(lines) else b""
         if line.startswith(b"(") and b")" in line:
-            stamp = line[1:line.index(b")")]
+            stamp = line[1 : line.index(b")")]
             try:
                 new = float(stamp) - rng.choice([0.001, 1.0, 1e6, float(stamp)])
-                lines[k] = b"(%.6f" % new + line[line.index(b")"):]
+                lines[k] = b"(%.6f" % new + line[line.index(b")") :]
             except ValueError:
                 pass
         return b"\n".join(lines)
@@ -280,11 +297,14 @@ def time_backwards(fmt: str, data: bytes, rng: random.Random) -> bytes:
     if fmt == "blf":
         # the timestamp (u64, 10 us or 1 ns units) of an uncompressed CAN_MESSAGE object
         b = bytearray(data)
-        hits = [m for m in range(0, len(b) - 32) if b[m:m + 4] == b"LOBJ" and
-                struct.unpack_from("<I", b, m + 12)[0] in (1, 86)]
+        hits = [
+            m
+            for m in range(0, len(b) - 32)
+            if b[m : m + 4] == b"LOBJ" and struct.unpack_from("<I", b, m + 12)[0] in (1, 86)
+        ]
         if hits:
             m = rng.choice(hits)
-            struct.pack_into("<Q", b, m + 24, rng.choice([0, 1, 2 ** 40]))
+            struct.pack_into("<Q", b, m + 24, rng.choice([0, 1, 2**40]))
         return bytes(b)
     if fmt == "mcap":
         # reordering whole chunks puts later samples first
@@ -295,7 +315,7 @@ def time_backwards(fmt: str, data: bytes, rng: random.Random) -> bytes:
 def huge_length(fmt: str, data: bytes, rng: random.Random) -> bytes:
     """Put a huge value in one of the format's length/count fields."""
     b = bytearray(data)
-    huge = rng.choice([2 ** 31 - 1, 2 ** 32 - 1, 2 ** 63 - 1, 2 ** 64 - 1, 10 ** 9])
+    huge = rng.choice([2**31 - 1, 2**32 - 1, 2**63 - 1, 2**64 - 1, 10**9])
     if fmt == "mcap":
         recs = mcap_records(data)
         if not recs:
@@ -391,9 +411,20 @@ def insert_garbage_line(fmt: str, data: bytes, rng: random.Random) -> bytes:
     return data[:at] + junk + b"\n" + data[at:]
 
 
-MUTATIONS = ("truncate_boundary", "truncate_random", "bit_flip", "bit_flips", "random_bytes",
-             "wrong_length", "duplicate", "reorder", "time_backwards", "huge_length",
-             "garbage_line", "splice")
+MUTATIONS = (
+    "truncate_boundary",
+    "truncate_random",
+    "bit_flip",
+    "bit_flips",
+    "random_bytes",
+    "wrong_length",
+    "duplicate",
+    "reorder",
+    "time_backwards",
+    "huge_length",
+    "garbage_line",
+    "splice",
+)
 
 
 def mutate(fmt: str, data: bytes, rng: random.Random, kind: str | None = None) -> tuple[str, bytes]:
@@ -439,6 +470,7 @@ def mutant(fmt: str, seed_files: list[bytes], index: int, base_seed: int = 0) ->
 
 # ================================================================================ special files
 
+
 def special_paths(directory: Path, fmt: str) -> dict[str, Path]:
     """An empty file, a directory and a FIFO (nobody writes to it), all named like the format."""
     suffix = "." + (fmt if fmt != "dbc" else "log")
@@ -453,6 +485,7 @@ def special_paths(directory: Path, fmt: str) -> dict[str, Path]:
 
 
 # ================================================================================ one input
+
 
 @dataclass
 class Outcome:
@@ -538,9 +571,14 @@ def classify(fmt: str, path: Path) -> Outcome:
         return Outcome("crash", "MemoryError (over the memory limit)")
     except Exception as exc:  # noqa: BLE001 - this is what a fuzzer is for
         tb = traceback.extract_tb(exc.__traceback__)
-        where = next((f"{Path(f.filename).name}:{f.lineno}" for f in reversed(tb)
-                      if f.filename.startswith(str(REPO)) or "site-packages" not in f.filename),
-                     f"{Path(tb[-1].filename).name}:{tb[-1].lineno}" if tb else "?")
+        where = next(
+            (
+                f"{Path(f.filename).name}:{f.lineno}"
+                for f in reversed(tb)
+                if f.filename.startswith(str(REPO)) or "site-packages" not in f.filename
+            ),
+            f"{Path(tb[-1].filename).name}:{tb[-1].lineno}" if tb else "?",
+        )
         return Outcome("crash", f"{type(exc).__name__} at {where}: {str(exc)[:200]}")
 
 
@@ -558,6 +596,21 @@ def is_fifo(path: Path) -> bool:
         return False
 
 
-__all__ = ["FORMATS", "OUTCOMES", "MUTATIONS", "seeds", "mutate", "mutant", "boundaries",
-           "classify", "classify_bytes", "special_paths", "Outcome", "read_path", "is_fifo",
-           "mcap_records", "blf_objects", "zlib"]
+__all__ = [
+    "FORMATS",
+    "OUTCOMES",
+    "MUTATIONS",
+    "seeds",
+    "mutate",
+    "mutant",
+    "boundaries",
+    "classify",
+    "classify_bytes",
+    "special_paths",
+    "Outcome",
+    "read_path",
+    "is_fifo",
+    "mcap_records",
+    "blf_objects",
+    "zlib",
+]

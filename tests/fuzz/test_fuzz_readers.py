@@ -48,10 +48,10 @@ def test_seed_files_read_clean(fmt, tmp_path):
 
 
 @pytest.mark.parametrize("fmt", READER_FORMATS + ("dbc",))
-@settings(max_examples=30, deadline=None,
-          suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(kind=st.sampled_from(fl.MUTATIONS), seed=st.integers(0, 2 ** 32 - 1),
-       which=st.integers(0, 7))
+@settings(
+    max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(kind=st.sampled_from(fl.MUTATIONS), seed=st.integers(0, 2**32 - 1), which=st.integers(0, 7))
 def test_any_mutant_is_read_partly_or_rejected_never_a_crash(fmt, kind, seed, which, tmp_path):
     files = seeds(fmt)
     _, data = fl.mutate(fmt, files[which % len(files)], random.Random(seed), kind)
@@ -156,8 +156,9 @@ def test_reordered_and_duplicated_frames_are_named(tmp_path):
     lines = seeds("log")[0].splitlines(keepends=True)
     swapped = lines[:5] + [lines[6], lines[5]] + lines[7:]
     (tmp_path / "s.log").write_bytes(b"".join(swapped))
-    assert any("earlier than the frame before" in p
-               for p in read_can_log(tmp_path / "s.log").problems)
+    assert any(
+        "earlier than the frame before" in p for p in read_can_log(tmp_path / "s.log").problems
+    )
     dup = lines[:5] + [lines[5]] + lines[5:]
     (tmp_path / "d.log").write_bytes(b"".join(dup))
     assert any("repeat an earlier frame" in p for p in read_can_log(tmp_path / "d.log").problems)
@@ -179,10 +180,21 @@ def test_trc_frame_whose_dlc_disagrees_with_its_data_is_skipped_and_counted(tmp_
 
 
 @settings(max_examples=60, deadline=None)
-@given(st.lists(st.tuples(st.sampled_from([0x080, 0x181, 0x281, 0x182, 0x201, 0x301, 0x701,
-                                           0x081, 0x000, 0x7FF, 0x123]) | st.integers(0, 0xFFFF),
-                          st.integers(0, 8), st.integers(0, 15), st.binary(min_size=8, max_size=8)),
-                min_size=1, max_size=60))
+@given(
+    st.lists(
+        st.tuples(
+            st.sampled_from(
+                [0x080, 0x181, 0x281, 0x182, 0x201, 0x301, 0x701, 0x081, 0x000, 0x7FF, 0x123]
+            )
+            | st.integers(0, 0xFFFF),
+            st.integers(0, 8),
+            st.integers(0, 15),
+            st.binary(min_size=8, max_size=8),
+        ),
+        min_size=1,
+        max_size=60,
+    )
+)
 def test_decoder_counts_every_frame_once_whatever_the_frames(rows):
     from can_bridge.dbc import accepted_lengths, load_dbc
     from can_bridge.decode import FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE, decode_frames
@@ -191,8 +203,9 @@ def test_decoder_counts_every_frame_once_whatever_the_frames(rows):
     frames = fl.records_to_frames(data)
     res = decode_frames(frames)
     c = res.counts
-    assert (c["decoded"] + c["unknown_id"] + c["bad_length"] + c["non_data"] == c["total"]
-            == len(rows))
+    assert (
+        c["decoded"] + c["unknown_id"] + c["bad_length"] + c["non_data"] == c["total"] == len(rows)
+    )
     db = load_dbc()
     expect = 0
     for i, d, f, _ in rows:
@@ -220,8 +233,9 @@ def test_one_corrupt_timestamp_digit_is_one_error_line_not_a_petabyte_grid(tmp_p
     lines[k] = lines[k].replace(b"1797000000.", b"17970000000000", 1)
     p = tmp_path / "corrupt.log"
     p.write_bytes(b"".join(lines))
-    with pytest.raises(LogFormatError,
-                       match=r"corrupt\.log: sample times span .* corrupt timestamp"):
+    with pytest.raises(
+        LogFormatError, match=r"corrupt\.log: sample times span .* corrupt timestamp"
+    ):
         measure_log(load_log(str(p)), None)
     assert fl.classify("log", p).kind == "rejected"
 
