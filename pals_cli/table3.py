@@ -682,9 +682,15 @@ def table3(
     only = parse_cases(case_list)
     if model_file is not None and model_name is not None:
         raise ConfigError("--calibrated and --model name the model twice: give one")
-    if not as_json:  # the protocol, before any fit or simulation
-        click.echo(f"protocol: {PROTOCOL}", err=True)
+    from drake_systems.parameters import Parameters
+
+    # the protocol is stated after the options are checked, before any fit or simulation
+    protocol_line = None if as_json else f"protocol: {PROTOCOL}"
     if model_file == "passive" and not Path("passive").is_file():
+        Parameters().with_overrides(overrides, source="--set")
+        if protocol_line:
+            click.echo(protocol_line, err=True)
+            protocol_line = None
         model_file = _calibrate_on_passive_column(overrides, quiet=as_json)
     elif model_file == "auto" and not Path("auto").is_file():
         model_file = model_path("calibrated", "--calibrated")
@@ -694,7 +700,6 @@ def table3(
         model_file = model_path(model_name)
     model_doc = None
     if model_file is not None:
-        from drake_systems.parameters import Parameters
         from drake_systems.simulate import load_parameter_file
 
         # the file, and --set on top of it, validated before any simulation
@@ -702,6 +707,8 @@ def table3(
             {**load_parameter_file(model_file), **overrides}, source="--calibrated/--set"
         )
         model_doc = _model_document(model_file)
+    if protocol_line:
+        click.echo(protocol_line, err=True)
     out_dir = Path(figures_dir) if figures_dir else None
 
     def progress(r):
