@@ -257,6 +257,23 @@ def identify_variant(
     )
 
 
+def retune_epsilon(model_file: str, values=tuple(round(0.05 * k, 2) for k in range(1, 21))) -> None:
+    """The paper's own tuning rule for epsilon (V.A: "the best ride comfort performance within
+    the allowance of the actuator peak current") on a model: the position scheme on the 2 Hz
+    harmonic road at each epsilon, its acceleration RMS and peak i_q. Uses no Table III figure."""
+    from pathlib import Path
+
+    from pals_cli import table3 as t3
+
+    case = next(c for c in t3.cases() if (c.road, c.scheme) == ("harmonic", "position"))
+    with tempfile.TemporaryDirectory(prefix="pals-eps-") as tmp:
+        for eps in values:
+            m = t3.run_case(case, {"epsilon": eps}, Path(tmp), model_file)["metrics"]
+            print(f"epsilon {eps:5.2f}: accel {m['sprung_acceleration_rms_m_s2']:.3f} m/s^2, "
+                  f"deflection {m['suspension_deflection_rms_mm']:.2f} mm, "
+                  f"peak i_q {m['iq_peak_A']:.2f} A", flush=True)
+
+
 def main(argv: list[str]) -> None:
     import argparse
 
@@ -282,7 +299,12 @@ def main(argv: list[str]) -> None:
         help="with --identify",
     )
     ap.add_argument("--candidates", default=None, help="with --identify: comma-separated")
+    ap.add_argument("--retune-epsilon", action="store_true",
+                    help="epsilon by the paper's tuning rule on --calibrated FILE")
     args = ap.parse_args(argv)
+    if args.retune_epsilon:
+        retune_epsilon(args.calibrated)
+        return
     if args.identify:
         identify_variant(
             args.calibrated,
