@@ -35,6 +35,7 @@ MODEL_MODULES = (
     "drive",
     "dynamics",
     "effects",
+    "engine_aot",
     "engine_params",
     "fast_engine",
     "geometry",
@@ -130,16 +131,21 @@ def base_vector(params: Parameters, q_names: Sequence[str], n_q: int) -> np.ndar
 @functools.lru_cache(maxsize=1)
 def code_key() -> str:
     """Hash of the model's code (``MODEL_MODULES``, the schema, the parameter table) and numba's
-    and numpy's versions, once a process: what it generates is the code it runs."""
-    import numba
+    and numpy's versions, once a process: what it generates is the code it runs. numba's version
+    from its metadata: a warm start that runs the ahead-of-time build imports no numba."""
+    from importlib.metadata import PackageNotFoundError, version
 
+    try:
+        numba_version = version("numba")
+    except PackageNotFoundError:
+        numba_version = "none"
     h = hashlib.sha256()
     here = Path(__file__).resolve().parent
     for f in [here / f"{m}.py" for m in MODEL_MODULES] + [
         here.parent / "analysis" / n for n in ("schema.py", "parameters.py")
     ]:
         h.update(f.name.encode() + b"\0" + f.read_bytes())
-    h.update(numba.__version__.encode() + np.__version__.encode())
+    h.update(numba_version.encode() + np.__version__.encode())
     return h.hexdigest()
 
 

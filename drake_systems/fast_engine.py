@@ -23,6 +23,7 @@ import logging
 import math
 import os
 import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -244,7 +245,7 @@ def _read_index(params: Parameters) -> dict:
     return _read_json(_index_path(params))
 
 
-def _write_json(path: Path, update: dict) -> None:
+def update_json(path: Path, update: dict) -> None:
     """Merge ``update`` into the JSON file (atomically: a concurrent reader sees the old or new
     file). A file that cannot be written costs the next run its warm start only: one warning."""
     doc = _read_json(path)
@@ -261,7 +262,7 @@ def _write_json(path: Path, update: dict) -> None:
 
 
 def _write_index(params: Parameters, update: dict) -> None:
-    _write_json(_index_path(params), update)
+    update_json(_index_path(params), update)
 
 
 def is_warm(params: Parameters) -> bool:
@@ -314,12 +315,38 @@ def _generated_module(params: Parameters):
     return module, layout
 
 
+def init_numba_target() -> None:
+    """Initialise numba's CPU target (its registries, once a process) without its BLAS probe.
+
+    Loading numba's array registries imports ``scipy.linalg.cython_blas`` only to set a flag
+    that picks BLAS for ``np.correlate``/``np.convolve`` (its own loop otherwise); that import
+    (scipy.linalg, and numpy.f2py through scipy's array-API shim) is ~half of a warm start's
+    CPU, and nothing the engine compiles uses BLAS. The probe sees scipy's BLAS as missing, as
+    without scipy; numba's linear-algebra functions still import it when one is compiled.
+    A process that imported scipy.linalg already loses nothing: the probe runs as usual.
+    """
+    import numba.core.registry
+
+    blocked = "scipy.linalg.cython_blas"
+    if "scipy.linalg" in sys.modules or blocked in sys.modules:
+        numba.core.registry.cpu_target.target_context.refresh()
+        return
+    sys.modules[blocked] = None  # import raises ImportError: the probe's "no BLAS" answer
+    try:
+        numba.core.registry.cpu_target.target_context.refresh()
+    finally:
+        if sys.modules.get(blocked, False) is None:
+            del sys.modules[blocked]
+
+
 _MODULES: dict[str, tuple] = {}
+_KERNELS: dict[str, tuple] = {}
 
 
 def forget_modules() -> None:
     """Drop the modules this process holds (tests: a new cache directory)."""
     _MODULES.clear()
+    _KERNELS.clear()
 
 
 def engine_module(params: Parameters):
@@ -328,6 +355,7 @@ def engine_module(params: Parameters):
     key = model_key(params)
     if key in _MODULES:
         return _MODULES[key]
+    init_numba_target()
     module, layout = _generated_module(params)
     n_x, n_out, n_q = layout["n_state"], layout["n_work"], layout["n_q"]
     z3, q = np.zeros(3), np.ones(n_q)
@@ -403,6 +431,59 @@ def engine_module(params: Parameters):
     return module, layout
 
 
+def run_kernels(params: Parameters):
+    """(kernels, layout): what a run calls for ``params``' structure: the ahead-of-time build
+    (:mod:`drake_systems.engine_aot`, no numba imported) when the index names one, else
+    :func:`engine_module`'s JIT module (the same functions, the same results)."""
+    from drake_systems import engine_aot
+
+    key = model_key(params)
+    if key in _KERNELS:
+        return _KERNELS[key]
+    if engine_aot.mode() != "off":
+        index = _read_index(params)
+        entry, module_entry = index.get("aot") or {}, index.get("module")
+        if module_entry and "path" in entry and Path(entry["path"]).is_file():
+            try:
+                _KERNELS[key] = (engine_aot.load(entry), module_entry["layout"])
+                return _KERNELS[key]
+            except Exception as exc:  # another Python, a damaged file: the JIT module serves
+                log.warning("fast engine build %s unusable (%s): JIT module", entry["path"], exc)
+    return engine_module(params)
+
+
+def start_ahead_of_time_build(params: Parameters) -> bool:
+    """Start the ahead-of-time build of ``params``' structure (``engine_aot``: detached, or in
+    this process with ``PALS_ENGINE_AOT=sync``) unless it exists, runs, failed or is turned
+    off; needs the JIT module loaded in this process (its signatures). True if started."""
+    from drake_systems import engine_aot
+
+    key = model_key(params)
+    if engine_aot.mode() == "off" or key not in _MODULES:
+        return False
+    index = _read_index(params)
+    entry = index.get("aot")
+    if (entry and "path" in entry and Path(entry["path"]).is_file()) or engine_aot.pending(entry):
+        return False
+    module, _ = _MODULES[key]
+    try:
+        signatures = {
+            fn: engine_aot.signature_text(getattr(module, fn)) for fn in engine_aot.EXPORTS
+        }
+    except (AttributeError, ValueError) as exc:
+        log.info("no ahead-of-time build (%s)", exc)
+        return False
+    spec = {
+        "source": module.__file__,
+        "signatures": signatures,
+        "name": module.__name__.replace("pals_engine_", "pals_aot_"),
+        "out_dir": str(cache_dir()),
+    }
+    _write_index(params, {"aot": {"started": time.time()}})
+    engine_aot.start(spec, _index_path(params), sync=engine_aot.mode() == "sync")
+    return True
+
+
 def parameter_vector(params: Parameters, module, layout) -> np.ndarray:
     """The vector ``q`` the engine reads ``params`` from: the base values
     (``engine_params.base_vector``) and the parameter-only values ``module.derive`` computes."""
@@ -471,7 +552,7 @@ def law_data(params: Parameters, scheme: str) -> LawData:
     from drake_systems.hinf import SchemeLaw
 
     data = LawData.of(SchemeLaw(scheme, params))
-    _write_json(path, {scheme: data.as_json()})
+    update_json(path, {scheme: data.as_json()})
     return data
 
 
@@ -500,7 +581,7 @@ def prepare(params: Parameters, scheme: str, compiled_law: bool = True) -> Prepa
             f"scheme {scheme!r} has no fast-engine law (fast: {', '.join(FAST_SCHEMES)}); "
             f"run it with --engine drake"
         )
-    module, layout = engine_module(params)
+    module, layout = run_kernels(params)
     q = parameter_vector(params, module, layout)
     if scheme == "passive":
         return Prepared(module, layout, q, None)

@@ -152,6 +152,12 @@ def run(config, out_path: Path, show_progress: bool, encoding: str = "protobuf")
         except RuntimeError as exc:
             raise diverged(exc) from None
     write_result(result, out_path, encoding)
+    if config.engine == "fast":
+        # once per model structure: the kernels built ahead of time for the next warm start
+        # (a detached process; drake_systems.engine_aot), which then imports no numba
+        from drake_systems.fast_engine import start_ahead_of_time_build
+
+        start_ahead_of_time_build(config.parameters())
     return result
 
 

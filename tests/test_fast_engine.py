@@ -50,6 +50,12 @@ DISCRETE_SIGNALS = {
 }
 
 
+@pytest.fixture(autouse=True)
+def _no_ahead_of_time_build(monkeypatch):
+    """No detached engine build from these tests' runs (the one test of it builds in-process)."""
+    monkeypatch.setenv("PALS_ENGINE_AOT", "0")
+
+
 def rms(x):
     return float(np.sqrt(np.mean((x - np.mean(x)) ** 2)))
 
@@ -427,3 +433,76 @@ def test_the_kinematics_matrices_are_the_diagrams():
         _, kinematics = make_plant_systems(params, None)
         assert np.array_equal(d, kinematics.D()) and np.array_equal(y0, kinematics.y0())
         assert not np.any(d[~mask])
+
+
+def test_the_ahead_of_time_build_runs_bit_for_bit_and_without_numba(tmp_path, monkeypatch):
+    """The kernels built ahead of time (drake_systems.engine_aot) give every logged value of the
+    JIT module exactly, and a warm process on them imports no numba (nor pydrake)."""
+    import subprocess
+    import sys
+    from types import SimpleNamespace
+
+    from drake_systems import fast_engine
+
+    monkeypatch.setenv("PALS_CACHE_DIR", str(tmp_path))
+    monkeypatch.setenv("PALS_ENGINE_AOT", "sync")
+    fast_engine.forget_modules()
+    params, road = Parameters(), parse_road("bump")
+    try:
+        jit = {s: fast_engine.prepare(params, s) for s in ("passive", "position")}
+        assert not isinstance(jit["passive"].module, SimpleNamespace)
+        assert fast_engine.start_ahead_of_time_build(params)
+        entry = json.loads(fast_engine._index_path(params).read_text())["aot"]
+        assert Path(entry["path"]).is_file(), entry
+        assert not fast_engine.start_ahead_of_time_build(params)  # built: not again
+        fast_engine.forget_modules()
+        for scheme, prepared in jit.items():
+            aot = fast_engine.prepare(params, scheme)
+            assert isinstance(aot.module, SimpleNamespace)
+            np.testing.assert_array_equal(aot.q, prepared.q)
+            a, sa = simulate_fast(params, road, scheme, 1.0, prepared=aot)
+            b, sb = simulate_fast(params, road, scheme, 1.0, prepared=prepared)
+            assert sa == sb and a.keys() == b.keys()
+            for name in a:
+                np.testing.assert_array_equal(a[name][1], b[name][1], err_msg=name)
+    finally:
+        fast_engine.forget_modules()
+    run = (
+        "import sys\n"
+        "from drake_systems.fast_engine import simulate_fast\n"
+        "from drake_systems.parameters import Parameters\n"
+        "from drake_systems.road import parse_road\n"
+        "topics, _ = simulate_fast(Parameters(), parse_road('bump'), 'position', 0.05)\n"
+        "print(' '.join(m for m in sys.modules if m.startswith(('numba', 'pydrake', 'pals_'))))\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", run], capture_output=True, text=True, check=True
+    ).stdout.split()
+    assert out and all(m.startswith("pals_aot_") for m in out), out
+
+
+def test_a_failed_ahead_of_time_build_leaves_the_jit_module_serving(tmp_path, monkeypatch):
+    """A build that fails (no C compiler, no numba.pycc) is recorded once: no retry, and runs
+    go on on the JIT module."""
+    from types import SimpleNamespace
+
+    from drake_systems import engine_aot, fast_engine
+
+    def no_compiler(spec):
+        raise OSError("no C compiler")
+
+    monkeypatch.setenv("PALS_CACHE_DIR", str(tmp_path))
+    monkeypatch.setenv("PALS_ENGINE_AOT", "sync")
+    monkeypatch.setattr(engine_aot, "build", no_compiler)
+    fast_engine.forget_modules()
+    try:
+        params = Parameters()
+        fast_engine.prepare(params, "passive")
+        assert fast_engine.start_ahead_of_time_build(params)
+        entry = json.loads(fast_engine._index_path(params).read_text())["aot"]
+        assert "no C compiler" in entry["failed"]
+        assert not fast_engine.start_ahead_of_time_build(params)
+        fast_engine.forget_modules()
+        assert not isinstance(fast_engine.prepare(params, "passive").module, SimpleNamespace)
+    finally:
+        fast_engine.forget_modules()

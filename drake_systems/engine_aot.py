@@ -1,0 +1,183 @@
+"""The fast engine's kernels compiled ahead of time: a warm start that imports no numba.
+
+The generated engine module (:func:`drake_systems.fast_engine.engine_source`) is built once more
+by ``numba.pycc`` into a CPython extension exporting ``road_eval``, ``measure``,
+``advance_logged`` and ``run_sync`` at the signatures the JIT-compiled module was called with,
+plus ``derive`` as a plain-Python file: loading both costs ~1 ms where numba's import and target
+initialisation cost ~0.45 s CPU. Same LLVM code, same results bit for bit
+(``tests/test_fast_engine.py``). The build (~12 s CPU, a C compiler) runs in a detached, niced
+process (``python -m drake_systems.engine_aot SPEC.json``) started after a run that had no
+build yet; until it is done, and wherever it cannot be done, the JIT module serves.
+``PALS_ENGINE_AOT=0`` turns it off, ``=sync`` builds in the calling process. Figures:
+docs/fast-engine.md.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import logging
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+log = logging.getLogger(__name__)
+
+#: The kernels a run calls from Python (everything else is reached from them)
+EXPORTS = ("road_eval", "measure", "advance_logged", "run_sync")
+#: A build that started this long ago [s] and left no module is taken as dead (retried)
+STALE_BUILD_S = 600.0
+_JIT_DECORATOR = '@numba.njit(cache=True, fastmath=False, error_model="numpy")'
+
+
+def mode() -> str:
+    """``PALS_ENGINE_AOT``: "background" (default), "sync" or "off" ("0")."""
+    value = os.environ.get("PALS_ENGINE_AOT", "background").strip().lower()
+    return "off" if value in ("0", "off", "no", "false") else value
+
+
+def signature_text(dispatcher) -> str:
+    """The pycc signature ("float64(float64[::1], int64, ...)") of a JIT dispatcher's one
+    compiled signature; ValueError if it has none or several, or a non-C-contiguous array."""
+    from numba.core import types
+
+    (sig,) = dispatcher.signatures
+    ret = dispatcher.overloads[sig].signature.return_type
+    args = []
+    for t in sig:
+        if isinstance(t, types.Array):
+            if t.layout != "C":
+                raise ValueError(f"{dispatcher.__name__}: array argument of layout {t.layout}")
+            args.append(f"{t.dtype}[{', '.join([':'] * (t.ndim - 1) + ['::1'])}]")
+        else:
+            args.append(str(t))
+    rtext = "void" if ret in (types.none, types.void) else str(ret)
+    return f"{rtext}({', '.join(args)})"
+
+
+def build_source(src: str, signatures: dict[str, str], name: str) -> str:
+    """The pycc build script of the engine source ``src``: its functions as plain (uncached)
+    njit functions and one exported wrapper per :data:`EXPORTS` entry (an exported function
+    cannot call another exported one)."""
+    body = src.replace(_JIT_DECORATOR, '@numba.njit(fastmath=False, error_model="numpy")')
+    body = body.replace(
+        "import numba\n", f"import numba\nfrom numba.pycc import CC\n\ncc = CC({name!r})\n", 1
+    )
+    for fn in EXPORTS:
+        start = body.index(f"def {fn}(") + len(f"def {fn}(")
+        params = body[start : body.index("):", start)]
+        args = ", ".join(a.strip() for a in params.replace("\n", " ").split(",") if a.strip())
+        body += (
+            f"\n\n@cc.export({fn!r}, {signatures[fn]!r})\n"
+            f"def _export_{fn}({args}):\n    return {fn}({args})\n"
+        )
+    return body
+
+
+def derive_source(src: str) -> str:
+    """``derive(q)`` of the engine source as a module of its own (no numba import)."""
+    head = src[: src.index("@numba.njit")]
+    return head.replace("import numba\n", "")
+
+
+def build(spec: dict) -> dict:
+    """Compile the extension described by ``spec`` (``source``: the engine module's path,
+    ``signatures``, ``name``, ``out_dir``) and return its index entry (paths, name)."""
+    import warnings
+
+    from numba.core.errors import NumbaPendingDeprecationWarning
+
+    with warnings.catch_warnings():
+        # pycc is pending deprecation; where a numba drops it, the build fails and JIT serves
+        warnings.simplefilter("ignore", NumbaPendingDeprecationWarning)
+        return _build(spec)
+
+
+def _build(spec: dict) -> dict:
+    src = Path(spec["source"]).read_text()
+    out_dir, name = Path(spec["out_dir"]), spec["name"]
+    with tempfile.TemporaryDirectory(dir=out_dir, prefix=f".{name}.") as tmp:
+        script = Path(tmp) / f"build_{name}.py"
+        script.write_text(build_source(src, spec["signatures"], name))
+        namespace = {"__name__": f"_build_{name}", "__file__": str(script)}
+        exec(compile(script.read_text(), str(script), "exec"), namespace)  # noqa: S102
+        cc = namespace["cc"]
+        cc.output_dir = tmp
+        cc.compile()
+        (built,) = [p for p in Path(tmp).iterdir() if p.name.startswith(name + ".")]
+        so_path = out_dir / built.name
+        derive_path = out_dir / f"{name}_derive.py"
+        derive_tmp = Path(tmp) / derive_path.name
+        derive_tmp.write_text(derive_source(src))
+        os.replace(derive_tmp, derive_path)
+        shutil.move(str(built), so_path.with_suffix(".tmp"))
+        os.replace(so_path.with_suffix(".tmp"), so_path)
+    return {"path": str(so_path), "derive": str(derive_path), "name": name}
+
+
+def load(entry: dict) -> SimpleNamespace:
+    """The built kernels and ``derive`` as one namespace (what ``fast_engine.prepare`` runs)."""
+    spec = importlib.util.spec_from_file_location(entry["name"], entry["path"])
+    ext = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ext)
+    dspec = importlib.util.spec_from_file_location(entry["name"] + "_derive", entry["derive"])
+    dmod = importlib.util.module_from_spec(dspec)
+    dspec.loader.exec_module(dmod)
+    kernels = {fn: getattr(ext, fn) for fn in EXPORTS}
+    return SimpleNamespace(derive=dmod.derive, __file__=entry["path"], **kernels)
+
+
+def start(spec: dict, index_path: Path, sync: bool = False) -> None:
+    """Build ``spec`` (in a detached, niced process unless ``sync``) and record the result in
+    the index file under "aot"; a failure is recorded too (no retry for this structure)."""
+    spec = {**spec, "index": str(index_path)}
+    if sync:
+        _build_and_record(spec)
+        return
+    spec_path = Path(spec["out_dir"]) / f".{spec['name']}.spec.json"
+    spec_path.write_text(json.dumps(spec))
+    cmd = [sys.executable, "-m", "drake_systems.engine_aot", str(spec_path)]
+    subprocess.Popen(
+        cmd,
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+        preexec_fn=lambda: os.nice(10),
+        env={**os.environ, "PYTHONWARNINGS": "ignore"},
+    )
+
+
+def _build_and_record(spec: dict) -> None:
+    from drake_systems.fast_engine import update_json
+
+    try:
+        entry = build(spec)
+    except Exception as exc:  # no compiler, no pycc, a numba that cannot: the JIT module serves
+        log.info("fast engine ahead-of-time build failed (%s): the JIT module serves", exc)
+        update_json(Path(spec["index"]), {"aot": {"failed": f"{type(exc).__name__}: {exc}"}})
+        return
+    update_json(Path(spec["index"]), {"aot": entry})
+
+
+def pending(entry: dict | None) -> bool:
+    """Whether an index's "aot" entry says a build is running (started less than
+    :data:`STALE_BUILD_S` ago) or failed: then no new one is started."""
+    if not entry:
+        return False
+    if "failed" in entry:
+        return True
+    return time.time() - float(entry.get("started", 0.0)) < STALE_BUILD_S
+
+
+if __name__ == "__main__":  # the detached build process
+    _spec = json.loads(Path(sys.argv[1]).read_text())
+    try:
+        _build_and_record(_spec)
+    finally:
+        Path(sys.argv[1]).unlink(missing_ok=True)
