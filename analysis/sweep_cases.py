@@ -3,7 +3,7 @@
 Standard library + numpy only (no pydrake, no dask): the client expands and hashes cases, the
 workers receive them as plain picklable values and build their own Drake diagrams.
 
-``--vary NAME=SPEC`` grammar (NAME is a :class:`~drake_systems.parameters.Parameters` field, one
+``--vary NAME=SPEC`` grammar (NAME is a :class:`~analysis.parameters.Parameters` field, one
 of :data:`ALIASES`, or a road option such as ``speed``)::
 
     START:STOP:COUNT   COUNT values from START to STOP inclusive (numpy.linspace)    grid
@@ -48,6 +48,8 @@ from typing import Any, Iterable
 import numpy as np
 
 from analysis.errors import ConfigError
+from analysis.parameters import Parameters
+from analysis.roads import parse_road
 
 #: Short names accepted by ``--vary`` / ``--set`` in sweeps -> Parameters field.
 ALIASES = {
@@ -82,8 +84,6 @@ def _norm(value: float) -> float:
 
 
 def parameter_defaults() -> dict[str, float]:
-    from drake_systems.parameters import Parameters  # standard library only, no pydrake
-
     return Parameters().as_dict()
 
 
@@ -311,8 +311,8 @@ def make_spec(
 ) -> SweepSpec:
     """Build a :class:`SweepSpec` from option texts (``--vary`` strings, ``--set`` dict).
 
-    Roads are checked with :func:`drake_systems.road.parse_road` (numpy only) when it is
-    available, so a typo fails before any worker starts.
+    Roads are checked with :func:`analysis.roads.parse_road`, so a typo fails before any
+    worker starts.
     """
     base: dict[str, float] = {}
     for name, value in (sets or {}).items():
@@ -336,10 +336,6 @@ def make_spec(
 
 
 def _check_road(text: str) -> None:
-    try:
-        from drake_systems.road import parse_road
-    except ImportError:  # pragma: no cover - road module missing: workers will report it
-        return
     parse_road(text)
 
 
@@ -397,12 +393,7 @@ def expand(spec: SweepSpec) -> list[SweepCase]:
 
 def _road_nominal(spec: SweepSpec, v: VarySpec) -> float:
     """Nominal road option for ``~`` draws: the first road's value (e.g. its speed)."""
-    try:
-        from drake_systems.road import parse_road
-
-        road = parse_road(spec.roads[0])
-    except ImportError:  # pragma: no cover
-        raise ConfigError(f"--vary {v.text!r}: road options need drake_systems.road") from None
+    road = parse_road(spec.roads[0])
     return road.speed if v.name == "speed_m_s" else float(getattr(road, v.name))
 
 

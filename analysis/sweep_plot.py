@@ -11,12 +11,14 @@ matplotlib through its object API (``Figure`` + Agg canvas): no pyplot state, no
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import re
 from pathlib import Path
 from typing import Iterable
 
 from analysis.errors import ConfigError
+from analysis.parameters import Parameters
 from analysis.sweep_store import BOOKKEEPING, ResultStore
 
 log = logging.getLogger(__name__)
@@ -45,16 +47,10 @@ def unit_label(name: str) -> str:
 
 
 def _param_label(name: str) -> str:
-    try:
-        from drake_systems.parameters import Parameters
-        import dataclasses
-
-        meta = {f.name: f.metadata for f in dataclasses.fields(Parameters)}
-        if name in meta:
-            desc = meta[name]["description"].split(",")[0]
-            return f"{desc} ({name}) [{meta[name]['unit']}]"
-    except ImportError:  # pragma: no cover
-        pass
+    meta = {f.name: f.metadata for f in dataclasses.fields(Parameters)}
+    if name in meta:
+        desc = meta[name]["description"].split(",")[0]
+        return f"{desc} ({name}) [{meta[name]['unit']}]"
     return unit_label(name)
 
 
@@ -63,12 +59,7 @@ def metric_columns(df, varied: Iterable[str]) -> list[str]:
     import pandas as pd
 
     skip = set(CASE_COLUMNS) | set(RUN_COLUMNS) | set(BOOKKEEPING) | set(varied)
-    try:
-        from drake_systems.parameters import Parameters
-
-        skip |= set(Parameters().as_dict())
-    except ImportError:  # pragma: no cover
-        pass
+    skip |= set(Parameters().as_dict())
     out = []
     for c in df.columns:
         if c in skip or c.startswith("speed_m_s") or c.startswith("height_m"):

@@ -292,7 +292,7 @@ def sweep(
     """
     if ctx.invoked_subcommand is not None:
         return
-    from analysis.sweep import run_sweep
+    from pals_cli.sweep_runner import run_sweep
     from analysis.sweep_cases import expand, make_spec
     from analysis.sweep_store import ResultStore
 
@@ -383,7 +383,7 @@ def _check_cases(
     ``pals simulate --set``), and the cases running at once fit in this machine's memory."""
     import os
 
-    from drake_systems.parameters import check_values
+    from analysis.parameters import check_values
     from drake_systems.simulate import check_room, run_size_bytes
 
     checked = set()
@@ -448,7 +448,7 @@ def plot(directory, fig_dir, metrics):
 
 def parallel_report(logs, *, window, baseline, overrides, keep_frames: bool, scheduler: str | None):
     """``pals report --parallel``: one Dask task per log; where it runs is printed on stderr."""
-    from analysis.sweep_report import build_report_parallel
+    from pals_cli.report_parallel import build_report_parallel
 
     _quiet_dask()
 

@@ -22,7 +22,7 @@ import pytest
 from repo_files import SAMPLE_LOG
 
 from analysis.errors import ConfigError
-from analysis.sweep import SweepProgress, execute_case, run_sweep
+from pals_cli.sweep_runner import SweepProgress, execute_case, run_sweep
 from analysis.sweep_cases import SweepCase, expand, make_spec, parse_vary
 from analysis.sweep_store import ResultStore
 

@@ -1,32 +1,14 @@
 """The sweep engine: cases as ``dask.distributed`` tasks, rows into a :class:`ResultStore`.
 
-Execution model
----------------
-* The *client* (this process) expands the cases, skips the keys the store already holds, and
-  keeps a window of tasks in flight (``2 x worker threads + 2``, so every worker always has its
-  next case queued while the client writes a result). It writes each row to the store the moment
-  its task finishes, so results live on the client's disk whatever happens to the workers, and a
-  user's cluster needs no shared filesystem.
-* A *task* is :func:`execute_case` ``(runner, case)``: the runner (a picklable callable
-  ``SweepCase -> {metric: value}``) runs on the worker; any exception it raises becomes an
-  ``"error"`` row with the exception's text, and the sweep goes on.
-* A worker that dies (killed, segfault, out of memory) loses only its in-flight tasks: the
-  scheduler re-runs them elsewhere (its nanny restarts the worker). A task that was on workers
-  that died ``distributed.scheduler.allowed-failures`` + 1 times (default 4) comes back as
-  ``KilledWorker``. Dask blames every task *on* the dying worker, so an innocent case queued
-  behind the culprit can be blamed too: such suspects are run again at the end, one at a time
-  with nothing else in flight, and only a case that kills workers also when alone is recorded as
-  an ``"error"`` row (``KilledWorker: ...``).
-* Default cluster: a ``LocalCluster`` with one single-threaded worker *process* per core (Drake
-  and numpy hold the GIL in Python LeafSystem callbacks, so threads would not scale); or
-  ``scheduler="tcp://host:8786"`` connects to a running cluster and uses it unchanged;
-  ``serial=True`` runs every case in this process (no Dask), the reference for tests. The local
-  workers run with memory pausing off: memory held by Diagrams never frees, so a worker at its
-  limit is better restarted by its nanny (its case rescheduled) than paused for good.
-* One process per sweep directory at a time (``ResultStore.lock``, an flock on ``DIR/.lock``).
-
-Task keys are ``case-<case_key>`` (``-<attempt>`` appended for a resubmission), so the dashboard
-names every task by its case.
+:func:`run_sweep` runs every case of a sweep not yet in the store, each as
+:func:`execute_case` ``(runner, case)`` on a worker (the runner: a picklable callable
+``SweepCase -> {metric: value}``, e.g. ``drake_systems.sweep_worker.run_case``). The client
+writes each row the moment its task finishes; a runner's exception is an ``"error"`` row and the
+sweep goes on; a case that kills its worker also when run alone is an ``"error"`` row too.
+Clusters: a new LocalCluster (one single-threaded worker process per core), a running scheduler
+by address, or ``serial=True`` (this process, no Dask). One process per sweep directory at a
+time. :func:`parallel_map` is the same cluster choice for ``[fn(x) for x in items]``.
+The execution model in detail (window, re-runs, suspects, memory): docs/sweep.md.
 """
 
 from __future__ import annotations
