@@ -68,7 +68,12 @@ ALIASES = {
 }
 
 #: Road options that ``--vary`` accepts (they become ``:name=value`` in the case's road text).
-ROAD_OPTIONS = {"speed": "speed_m_s", "speed_m_s": "speed_m_s", "height": "height_m", "height_m": "height_m"}
+ROAD_OPTIONS = {
+    "speed": "speed_m_s",
+    "speed_m_s": "speed_m_s",
+    "height": "height_m",
+    "height_m": "height_m",
+}
 
 SCHEMES = ("passive", "torque", "position")
 
@@ -98,13 +103,18 @@ def resolve_name(name: str) -> tuple[str, str]:
     if raw.lower() in ROAD_OPTIONS:
         return "road", ROAD_OPTIONS[raw.lower()]
     close = difflib.get_close_matches(raw, [*fields, *ALIASES, *ROAD_OPTIONS], n=3)
-    hint = f" (did you mean {', '.join(close)}?)" if close else " (see `pals model` for parameter names)"
+    hint = (
+        f" (did you mean {', '.join(close)}?)"
+        if close
+        else " (see `pals model` for parameter names)"
+    )
     raise ConfigError(f"unknown sweep parameter {raw!r}{hint}")
 
 
 @dataclass(frozen=True)
 class VarySpec:
-    """One ``--vary`` option. ``kind``: ``grid`` (``values``) or ``around`` / ``uniform`` (random)."""
+    """One ``--vary`` option. ``kind``: ``grid`` (``values``), ``around`` or ``uniform``
+    (random)."""
 
     name: str  #: resolved field name (Parameters field or RoadSpec field)
     target: str  #: "param" or "road"
@@ -156,7 +166,12 @@ def parse_vary(text: str) -> VarySpec:
         if not (width >= 0 and math.isfinite(width)):
             raise ConfigError(f"--vary {text!r}: the +- width must be a finite number >= 0")
         relative = bool(m.group(2))
-        return VarySpec(kind="around", half_width=width / 100.0 if relative else width, relative=relative, **base)
+        return VarySpec(
+            kind="around",
+            half_width=width / 100.0 if relative else width,
+            relative=relative,
+            **base,
+        )
     m = re.fullmatch(rf"({_NUMBER})~({_NUMBER})", spec)
     if m:
         lo, hi = float(m.group(1)), float(m.group(2))
@@ -169,7 +184,9 @@ def parse_vary(text: str) -> VarySpec:
         if count < 1:
             raise ConfigError(f"--vary {text!r}: COUNT must be >= 1")
         values = np.linspace(start, stop, count) if count > 1 else np.array([start])
-        return VarySpec(kind="grid", values=_unique(_norm(v) for v in values), continuous=count > 1, **base)
+        return VarySpec(
+            kind="grid", values=_unique(_norm(v) for v in values), continuous=count > 1, **base
+        )
     items = [s for s in spec.split(",")]
     try:
         values = tuple(_norm(float(s)) for s in items)
@@ -200,7 +217,8 @@ class SweepCase:
     overrides: tuple[tuple[str, float], ...] = ()
     seed: int = 0
     sample: int | None = None
-    columns: tuple[tuple[str, float], ...] = field(default=(), compare=False)  #: varied values by column
+    #: varied values by column
+    columns: tuple[tuple[str, float], ...] = field(default=(), compare=False)
     window_s: tuple[float, float | None] | None = None  #: metrics window [s] (None: the whole run)
 
     @property
@@ -217,7 +235,10 @@ class SweepCase:
             "overrides": {k: float(v) for k, v in sorted(self.overrides)},
         }
         if self.window_s is not None:  # absent for the whole run, so those keys never change
-            doc["window_s"] = [float(self.window_s[0]), None if self.window_s[1] is None else float(self.window_s[1])]
+            doc["window_s"] = [
+                float(self.window_s[0]),
+                None if self.window_s[1] is None else float(self.window_s[1]),
+            ]
         return json.dumps(doc, sort_keys=True, separators=(",", ":"))
 
     @property
@@ -318,7 +339,9 @@ def make_spec(
     for name, value in (sets or {}).items():
         target, field_name = resolve_name(name)
         if target != "param":
-            raise ConfigError(f"--set {name}: road options go in the --road text (e.g. iso8608:C:speed=20)")
+            raise ConfigError(
+                f"--set {name}: road options go in the --road text (e.g. iso8608:C:speed=20)"
+            )
         base[field_name] = _norm(value)
     road_list = tuple(r.strip() for r in roads if r.strip())
     for r in road_list:
@@ -355,7 +378,11 @@ def expand(spec: SweepSpec) -> list[SweepCase]:
         for _ in range(spec.samples or 1):
             draw = {}
             for v in rand:
-                nominal = base.get(v.name, defaults.get(v.name, 0.0)) if v.target == "param" else _road_nominal(spec, v)
+                nominal = (
+                    base.get(v.name, defaults.get(v.name, 0.0))
+                    if v.target == "param"
+                    else _road_nominal(spec, v)
+                )
                 draw[v.name] = v.draw(rng, nominal)
             draws.append(draw)
     by_name = {v.name: v for v in spec.vary}
@@ -412,6 +439,15 @@ def case_from_dict(d: dict[str, Any]) -> SweepCase:
 
 
 __all__ = [
-    "ALIASES", "ROAD_OPTIONS", "SCHEMES", "SweepCase", "SweepSpec", "VarySpec",
-    "case_from_dict", "expand", "make_spec", "parse_vary", "resolve_name",
+    "ALIASES",
+    "ROAD_OPTIONS",
+    "SCHEMES",
+    "SweepCase",
+    "SweepSpec",
+    "VarySpec",
+    "case_from_dict",
+    "expand",
+    "make_spec",
+    "parse_vary",
+    "resolve_name",
 ]

@@ -31,15 +31,34 @@ SCHEME_COLORS = {"passive": "0.35", "torque": "tab:blue", "position": "tab:red"}
 ROAD_STYLES = ("-", "--", ":", "-.")
 
 _UNIT_SUFFIXES = [
-    ("_m_s2", "m/s²"), ("_m_s", "m/s"), ("_rad_s2", "rad/s²"), ("_rad_s", "rad/s"), ("_N_per_m", "N/m"),
-    ("_Ns_per_m", "N·s/m"), ("_Nm_per_rad", "N·m/rad"), ("_Nms_per_rad", "N·m·s/rad"), ("_kgm2", "kg·m²"),
-    ("_percent", "%"), ("_rad", "rad"), ("_mm", "mm"), ("_kg", "kg"), ("_Nm", "N·m"), ("_W", "W"),
-    ("_A", "A"), ("_V", "V"), ("_N", "N"), ("_s", "s"), ("_m", "m"), ("_hz", "Hz"), ("_Hz", "Hz"),
+    ("_m_s2", "m/s²"),
+    ("_m_s", "m/s"),
+    ("_rad_s2", "rad/s²"),
+    ("_rad_s", "rad/s"),
+    ("_N_per_m", "N/m"),
+    ("_Ns_per_m", "N·s/m"),
+    ("_Nm_per_rad", "N·m/rad"),
+    ("_Nms_per_rad", "N·m·s/rad"),
+    ("_kgm2", "kg·m²"),
+    ("_percent", "%"),
+    ("_rad", "rad"),
+    ("_mm", "mm"),
+    ("_kg", "kg"),
+    ("_Nm", "N·m"),
+    ("_W", "W"),
+    ("_A", "A"),
+    ("_V", "V"),
+    ("_N", "N"),
+    ("_s", "s"),
+    ("_m", "m"),
+    ("_hz", "Hz"),
+    ("_Hz", "Hz"),
 ]
 
 
 def unit_label(name: str) -> str:
-    """``sprung_acceleration_rms_m_s2`` -> ``sprung acceleration rms [m/s²]`` (units from suffix)."""
+    """``sprung_acceleration_rms_m_s2`` -> ``sprung acceleration rms [m/s²]`` (unit from the
+    suffix)."""
     for suffix, unit in _UNIT_SUFFIXES:
         if name.endswith(suffix):
             return f"{name[: -len(suffix)].replace('_', ' ')} [{unit}]"
@@ -65,12 +84,18 @@ def metric_columns(df, varied: Iterable[str]) -> list[str]:
         if c in skip or c.startswith("speed_m_s") or c.startswith("height_m"):
             continue
         col = pd.to_numeric(df[c], errors="coerce") if df[c].dtype == object else df[c]
-        if pd.api.types.is_numeric_dtype(col) and not pd.api.types.is_bool_dtype(col) and col.notna().any():
+        if (
+            pd.api.types.is_numeric_dtype(col)
+            and not pd.api.types.is_bool_dtype(col)
+            and col.notna().any()
+        ):
             out.append(c)
     return out
 
 
-def plot_sweep(directory, fig_dir=None, metrics: Iterable[str] | None = None, dpi: int = 110) -> list[Path]:
+def plot_sweep(
+    directory, fig_dir=None, metrics: Iterable[str] | None = None, dpi: int = 110
+) -> list[Path]:
     """Write ``<metric>__vs__<parameter>.png`` for every metric and varied parameter.
 
     Returns the written paths. :class:`ConfigError` if ``directory`` is not a sweep or has no
@@ -90,7 +115,9 @@ def plot_sweep(directory, fig_dir=None, metrics: Iterable[str] | None = None, dp
     df = df_all[df_all["status"] == "ok"]
     n_failed = int((df_all["status"] != "ok").sum())
     if df.empty:
-        raise ConfigError(f"{directory}: every case failed ({n_failed}); see the error column of results.parquet")
+        raise ConfigError(
+            f"{directory}: every case failed ({n_failed}); see the error column of results.parquet"
+        )
     vary = manifest["spec"].get("vary", [])
     varied = [v["name"] for v in vary]
     random_design = bool(manifest["spec"].get("samples")) and all(v["kind"] == "grid" for v in vary)
@@ -111,8 +138,11 @@ def plot_sweep(directory, fig_dir=None, metrics: Iterable[str] | None = None, dp
     if any(v["target"] == "road" for v in vary):
         # a varied road option (speed) makes every road text distinct: group by the road without it
         names_varied = {v["name"] for v in vary if v["target"] == "road"}
-        df = df.assign(_road=df["road"].map(
-            lambda r: ":".join(p for p in r.split(":") if p.split("=")[0] not in names_varied)))
+        df = df.assign(
+            _road=df["road"].map(
+                lambda r: ":".join(p for p in r.split(":") if p.split("=")[0] not in names_varied)
+            )
+        )
         road_col = "_road"
     roads = list(dict.fromkeys(df[road_col]))
     paths = []
@@ -125,7 +155,11 @@ def plot_sweep(directory, fig_dir=None, metrics: Iterable[str] | None = None, dp
             others = [v for v in varied if v != x]
             if x == "scheme":
                 means = df.groupby("scheme", sort=False)[metric].mean()
-                ax.bar(range(len(means)), means.values, color=[SCHEME_COLORS.get(s, "tab:green") for s in means.index])
+                ax.bar(
+                    range(len(means)),
+                    means.values,
+                    color=[SCHEME_COLORS.get(s, "tab:green") for s in means.index],
+                )
                 ax.set_xticks(range(len(means)), list(means.index))
                 ax.set_xlabel("scheme")
             else:
@@ -138,13 +172,26 @@ def plot_sweep(directory, fig_dir=None, metrics: Iterable[str] | None = None, dp
                         color = SCHEME_COLORS.get(scheme, f"C{si + 3}")
                         style = ROAD_STYLES[ri % len(ROAD_STYLES)]
                         if x in random:
-                            ax.plot(sub[x], sub[metric].astype(float), ls="none", marker="o", ms=4,
-                                    alpha=0.7, color=color, mfc=color if ri == 0 else "none", label=label)
+                            ax.plot(
+                                sub[x],
+                                sub[metric].astype(float),
+                                ls="none",
+                                marker="o",
+                                ms=4,
+                                alpha=0.7,
+                                color=color,
+                                mfc=color if ri == 0 else "none",
+                                label=label,
+                            )
                             continue
                         g = sub.groupby(x)[metric].agg(["mean", "min", "max"]).sort_index()
-                        ax.plot(g.index, g["mean"], ls=style, marker="o", ms=4, color=color, label=label)
+                        ax.plot(
+                            g.index, g["mean"], ls=style, marker="o", ms=4, color=color, label=label
+                        )
                         if (g["max"] > g["min"]).any():
-                            ax.fill_between(g.index, g["min"], g["max"], color=color, alpha=0.15, lw=0)
+                            ax.fill_between(
+                                g.index, g["min"], g["max"], color=color, alpha=0.15, lw=0
+                            )
                 ax.set_xlabel(_param_label(x))
                 ax.legend(fontsize="small")
             ax.set_ylabel(unit_label(metric))
@@ -166,4 +213,3 @@ def plot_sweep(directory, fig_dir=None, metrics: Iterable[str] | None = None, dp
 
 def _safe(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", name)
-

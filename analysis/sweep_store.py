@@ -71,10 +71,14 @@ class ResultStore:
         except (OSError, ValueError) as exc:
             raise LogFormatError(f"{path}: not a sweep manifest ({exc})") from None
         if doc.get("format") != FORMAT:
-            raise LogFormatError(f"{path}: not a pals sweep manifest (format {doc.get('format')!r})")
+            raise LogFormatError(
+                f"{path}: not a pals sweep manifest (format {doc.get('format')!r})"
+            )
         return doc
 
-    def create_or_check(self, description: dict[str, Any], n_cases: int, version: str = "") -> dict[str, Any]:
+    def create_or_check(
+        self, description: dict[str, Any], n_cases: int, version: str = ""
+    ) -> dict[str, Any]:
         """Write the manifest of a new sweep, or check that ``DIR`` holds this same sweep.
 
         A directory holding a *different* sweep is refused: its rows would mix into this
@@ -83,8 +87,9 @@ class ResultStore:
         old = self.manifest()
         if old is not None:
             if _canon(old.get("spec")) != _canon(description):
+                diff = _diff(old.get("spec") or {}, description)
                 raise ConfigError(
-                    f"{self.dir} holds a different sweep ({_diff(old.get('spec') or {}, description)}); "
+                    f"{self.dir} holds a different sweep ({diff}); "
                     "use another --out, or the same options to resume it"
                 )
             return old
@@ -112,7 +117,9 @@ class ResultStore:
             except BlockingIOError:
                 f.seek(0)
                 holder = f.read().strip() or "?"
-                raise ConfigError(f"{self.dir} is in use by another pals sweep (pid {holder})") from None
+                raise ConfigError(
+                    f"{self.dir} is in use by another pals sweep (pid {holder})"
+                ) from None
             f.seek(0)
             f.truncate()
             f.write(str(os.getpid()))
@@ -176,7 +183,8 @@ class ResultStore:
         for _, _, path in sorted(self._part_files()):
             try:
                 tables.append(pq.read_table(path))
-            except (OSError, pa.ArrowInvalid) as exc:  # only a foreign file can be bad: parts are atomic
+            # only a foreign file can be bad: parts are atomic
+            except (OSError, pa.ArrowInvalid) as exc:
                 log.warning("skipping unreadable part %s: %s", path, exc)
         if not tables:
             return None
@@ -228,7 +236,11 @@ class ResultStore:
 
 def _dedupe(table: pa.Table) -> pa.Table:
     keys = table.column("case_key").to_pylist()
-    stamps = table.column("finished_at").to_pylist() if "finished_at" in table.column_names else [""] * len(keys)
+    stamps = (
+        table.column("finished_at").to_pylist()
+        if "finished_at" in table.column_names
+        else [""] * len(keys)
+    )
     best: dict[str, int] = {}
     for i, (k, f) in enumerate(zip(keys, stamps)):
         # later rows (parts, read after results.parquet) win ties

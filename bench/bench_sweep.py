@@ -37,9 +37,9 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from pals_cli.sweep_runner import run_sweep  # noqa: E402
 from analysis.sweep_cases import expand, make_spec  # noqa: E402
 from analysis.sweep_store import ResultStore  # noqa: E402
+from pals_cli.sweep_runner import run_sweep  # noqa: E402
 
 
 def _warm():

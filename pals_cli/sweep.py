@@ -292,9 +292,9 @@ def sweep(
     """
     if ctx.invoked_subcommand is not None:
         return
-    from pals_cli.sweep_runner import run_sweep
     from analysis.sweep_cases import expand, make_spec
     from analysis.sweep_store import ResultStore
+    from pals_cli.sweep_runner import run_sweep
 
     if not schemes:
         raise ConfigError("give --scheme (e.g. --scheme torque,position)")

@@ -161,12 +161,36 @@ def run_sweep(
     ``retry_failed``: run again the cases recorded with status "error".
     """
     with store.lock():
-        return _run_locked(list(cases), store, runner, scheduler, client, n_workers, serial, retry_failed, csv,
-                           on_start, on_progress, window)
+        return _run_locked(
+            list(cases),
+            store,
+            runner,
+            scheduler,
+            client,
+            n_workers,
+            serial,
+            retry_failed,
+            csv,
+            on_start,
+            on_progress,
+            window,
+        )
 
 
-def _run_locked(cases, store, runner, scheduler, client, n_workers, serial, retry_failed, csv, on_start,
-                on_progress, window) -> SweepSummary:
+def _run_locked(
+    cases,
+    store,
+    runner,
+    scheduler,
+    client,
+    n_workers,
+    serial,
+    retry_failed,
+    csv,
+    on_start,
+    on_progress,
+    window,
+) -> SweepSummary:
     done_before = store.finished()
     skip = {k for k, s in done_before.items() if s == "ok" or not retry_failed}
     todo = [c for c in cases if c.key not in skip]
@@ -199,8 +223,19 @@ def _run_locked(cases, store, runner, scheduler, client, n_workers, serial, retr
             for case in todo:
                 record(execute_case(runner, case))
         else:
-            _run_dask(todo, runner, record, scheduler, client, n_workers, window, summary, on_start,
-                      len(cases), skipped)
+            _run_dask(
+                todo,
+                runner,
+                record,
+                scheduler,
+                client,
+                n_workers,
+                window,
+                summary,
+                on_start,
+                len(cases),
+                skipped,
+            )
     finally:
         summary.elapsed_s = time.perf_counter() - t0
         if progress.done or store.finished():
@@ -217,7 +252,9 @@ def dask_client(scheduler: str | None = None, client: Any = None, n_workers: int
     try:
         from distributed import Client, LocalCluster
     except ImportError:  # pragma: no cover - dask[distributed] is a dependency
-        raise ConfigError("the parallel engine needs dask[distributed] (pip install 'dask[distributed]')") from None
+        raise ConfigError(
+            "the parallel engine needs dask[distributed] (pip install 'dask[distributed]')"
+        ) from None
     if client is not None:
         yield client
         return
@@ -237,13 +274,17 @@ def dask_client(scheduler: str | None = None, client: Any = None, n_workers: int
     # No memory pausing: a worker whose memory is held by Diagrams that never free (see
     # drake_systems.sweep_worker) would pause for good; at the terminate threshold its nanny
     # restarts it instead and its case runs again elsewhere.
-    with dask.config.set({"distributed.worker.memory.pause": False}), LocalCluster(
-        n_workers=workers,
-        threads_per_worker=1,
-        processes=True,
-        dashboard_address=":0",  # any free port: several sweeps may run at once
-        silence_logs=logging.ERROR,
-    ) as cluster, Client(cluster) as own:
+    with (
+        dask.config.set({"distributed.worker.memory.pause": False}),
+        LocalCluster(
+            n_workers=workers,
+            threads_per_worker=1,
+            processes=True,
+            dashboard_address=":0",  # any free port: several sweeps may run at once
+            silence_logs=logging.ERROR,
+        ) as cluster,
+        Client(cluster) as own,
+    ):
         yield own
 
 
@@ -252,10 +293,16 @@ def _dashboard(client) -> str | None:
     return client.dashboard_link if "dashboard" in services else None
 
 
-def parallel_map(fn: Callable[[Any], Any], items: Iterable[Any], *, scheduler: str | None = None,
-                 client: Any = None, n_workers: int | None = None,
-                 on_start: Callable[[SweepInfo], None] | None = None,
-                 on_done: Callable[[int, int], None] | None = None) -> list[Any]:
+def parallel_map(
+    fn: Callable[[Any], Any],
+    items: Iterable[Any],
+    *,
+    scheduler: str | None = None,
+    client: Any = None,
+    n_workers: int | None = None,
+    on_start: Callable[[SweepInfo], None] | None = None,
+    on_done: Callable[[int, int], None] | None = None,
+) -> list[Any]:
     """``[fn(x) for x in items]`` as Dask tasks (same cluster choice as :func:`run_sweep`).
 
     Results come back in the order of ``items``; an exception of ``fn`` propagates (wrap ``fn``
@@ -267,8 +314,17 @@ def parallel_map(fn: Callable[[Any], Any], items: Iterable[Any], *, scheduler: s
     with dask_client(scheduler, client, n_workers) as c:
         nthreads = c.nthreads()
         if on_start:
-            on_start(SweepInfo(len(items), 0, len(items), scheduler or "local", workers=len(nthreads),
-                               threads=sum(nthreads.values()), dashboard=_dashboard(c)))
+            on_start(
+                SweepInfo(
+                    len(items),
+                    0,
+                    len(items),
+                    scheduler or "local",
+                    workers=len(nthreads),
+                    threads=sum(nthreads.values()),
+                    dashboard=_dashboard(c),
+                )
+            )
         futures = [c.submit(fn, x, pure=False) for x in items]
         index = {f.key: i for i, f in enumerate(futures)}
         out: list[Any] = [None] * len(items)
@@ -280,8 +336,19 @@ def parallel_map(fn: Callable[[Any], Any], items: Iterable[Any], *, scheduler: s
     return out
 
 
-def _run_dask(todo, runner, record, scheduler, given_client, n_workers, window, summary, on_start, total,
-              skipped) -> None:
+def _run_dask(
+    todo,
+    runner,
+    record,
+    scheduler,
+    given_client,
+    n_workers,
+    window,
+    summary,
+    on_start,
+    total,
+    skipped,
+) -> None:
     from distributed import as_completed
     from distributed.scheduler import KilledWorker
 
@@ -337,13 +404,22 @@ def _run_dask(todo, runner, record, scheduler, given_client, n_workers, window, 
                     # every suspect again alone at the end, and record only a repeat offender
                     suspects.append(case)
                     return AGAIN
-                return _failed_row(case, f"KilledWorker: {exc} (workers died each time they ran this case, "
-                                         "also when it ran alone)")
+                return _failed_row(
+                    case,
+                    f"KilledWorker: {exc} (workers died each time they ran this case, "
+                    "also when it ran alone)",
+                )
             except Exception as exc:  # noqa: BLE001
-                if future.status == "error":  # the task itself failed, outside the runner (e.g. unpicklable)
-                    return _failed_row(case, f"{type(exc).__name__}: {exc} (the task failed outside the case runner)")
+                # the task itself failed, outside the runner (e.g. unpicklable)
+                if future.status == "error":
+                    return _failed_row(
+                        case,
+                        f"{type(exc).__name__}: {exc} (the task failed outside the case runner)",
+                    )
                 if resubmitted.get(case.key, 0) >= 2:
-                    raise PalsError(f"lost the Dask cluster ({type(exc).__name__}: {exc}); rerun to resume") from None
+                    raise PalsError(
+                        f"lost the Dask cluster ({type(exc).__name__}: {exc}); rerun to resume"
+                    ) from None
                 # lost or cancelled, not failed (scheduler restart, a client-side hiccup): again
                 log.warning("case %s: %s: %s; resubmitting", case.key, type(exc).__name__, exc)
                 resubmitted[case.key] = resubmitted.get(case.key, 0) + 1

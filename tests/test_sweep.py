@@ -22,9 +22,9 @@ import pytest
 from repo_files import SAMPLE_LOG
 
 from analysis.errors import ConfigError
-from pals_cli.sweep_runner import SweepProgress, execute_case, run_sweep
 from analysis.sweep_cases import SweepCase, expand, make_spec, parse_vary
 from analysis.sweep_store import ResultStore
+from pals_cli.sweep_runner import SweepProgress, execute_case, run_sweep
 
 # ------------------------------------------------------------------------------------------
 # case runners (pure functions of the case; they run on the workers)
