@@ -1,37 +1,18 @@
-"""Cases of a parameter sweep: ``--vary`` grammar, expansion, and the stable key of a case.
+"""Cases of a parameter sweep: the ``--vary`` grammar, expansion, and the stable key of a case.
 
-Standard library + numpy only (no pydrake, no dask): the client expands and hashes cases, the
-workers receive them as plain picklable values and build their own Drake diagrams.
-
-``--vary NAME=SPEC`` grammar (NAME is a :class:`~analysis.parameters.Parameters` field, one
-of :data:`ALIASES`, or a road option such as ``speed``)::
+``--vary NAME=SPEC``; NAME: a :class:`~analysis.parameters.Parameters` field, one of
+:data:`ALIASES`, or a road option such as ``speed``::
 
     START:STOP:COUNT   COUNT values from START to STOP inclusive (numpy.linspace)    grid
     V1,V2,...          the listed values (one value is a one-point grid)              grid
-    ~P%                uniform within +-P % of the nominal value                      random
-    ~D                 uniform within +-D (absolute, in the parameter's unit)         random
+    ~P%  /  ~D         uniform within +-P % / +-D of the nominal value                random
     LO~HI              uniform between LO and HI                                      random
 
-Grid parameters form the cartesian product, with every ``--scheme`` and ``--road``. Random
-parameters need ``--samples N``: N seeded draws (``numpy.random.default_rng(seed)``), each draw
-a full set of the random parameters, and the *same* N draws are combined with every grid point,
-scheme and road, so schemes are compared on paired samples. So the sweep has
-``schemes x roads x prod(grid sizes) x N`` cases (N = 1 without random parameters).
-
-With ``--samples N`` and only grid options, the sweep is a random design instead of the
-product: N cases, each option drawn (``START:STOP:COUNT`` uniformly in [START, STOP], a list by
-choice), times every scheme and road. (In the result table and figures such an option is
-treated as random: points, not lines.)
-
-The nominal value of ``~`` draws is the default parameter value, or the ``--set`` value.
-The road seed of every case is ``seed`` (one road realisation for the whole study, so cases
-differ only by what is varied); the Monte-Carlo draws use the same seed.
-
-The key of a case is a SHA-256 of its canonical JSON (scheme, road text, duration, seed and the
-sorted parameter overrides, floats by their shortest round-trip repr): the same physics always
-gives the same key, on any machine, whatever the order of ``--vary`` options. Values are
-normalised to 12 significant digits first, so ``linspace`` rounding noise (0.015000000000000001)
-never splits one case into two keys.
+Grid options form the cartesian product with every scheme and road; random options need
+``--samples N`` (N seeded draws, the same draws for every grid point, scheme and road). With
+``--samples`` and grid options only, N cases drawn from their ranges instead. A case's key is a
+SHA-256 of its canonical JSON, values at 12 significant digits. Details: docs/sweep.md.
+Standard library + numpy only: the client expands and hashes, the workers get plain values.
 """
 
 from __future__ import annotations

@@ -7,13 +7,11 @@ Layout of a sweep directory::
     DIR/results.parquet                  all rows, consolidated at the end of a run
     DIR/results.csv                      the same, with --csv
 
-Every file is written under a temporary name in the same directory and renamed into place
-(``os.replace`` is atomic on POSIX), so a crash or a kill never leaves a half-written file where a
-reader looks: a part file exists only if its row is complete. Which cases are finished is known
-from the file *names* (no file needs opening to resume), plus the ``case_key``/``status`` columns
-of ``results.parquet``. Consolidation writes ``results.parquet`` first and only then deletes the
-parts it merged; a crash in between leaves a key in both, and every reader de-duplicates by key
-keeping the newest ``finished_at`` (so a retried case that now succeeds replaces its error row).
+Every file is written under a temporary name and renamed into place (atomic), so a part file
+exists only if its row is complete; the finished cases are known from the file names and the
+``case_key``/``status`` columns of ``results.parquet``. Readers de-duplicate by key, keeping
+the newest ``finished_at`` (a retried case that now succeeds replaces its error row).
+Crash safety in detail: docs/sweep.md.
 """
 
 from __future__ import annotations

@@ -1,27 +1,17 @@
 """Benchmark of the ``pals sweep`` engine on this machine, measured in one run. Prints:
 
-(a) throughput: the same sweep (real simulate + metrics cases) on a LocalCluster of 1 worker
-    process and of 2, in cases/s, and the ratio (target >= 1.7x on 2 cores). The workers are
-    warmed first (pydrake imported) and the cluster start-up is reported separately, so the
-    ratio compares the case loops; the cold figure (start-up included) is printed too.
-(b) per-case overhead (scheduling + result writing) against a 10 s simulation:
-    - engine only: a runner that returns a fixed metrics row at once, through 1 worker; every
-      case's full round trip (submit, run, return, Parquet part written atomically) is then
-      pure overhead, with nothing to hide it behind;
-    - in situ: 10 s simulations through 1 worker; wall time of the case loop minus the runner's
-      own time, per case (what the client-worker pipeline fails to hide).
-    Both as % of the wall time of one 10 s simulation (target <= 5 %).
-
-(c) the 100-case sweep: 100 parameter sets (backlash gap x sprung mass) of the passive scheme on
-    the 50 s swept sine, on a new LocalCluster of 2 workers: wall time from the cluster's start to
-    the last row (goal <= 60 s), the workers' CPU time, and how many compiled engines each worker
-    loaded (one: every parameter set runs on one module per model structure).
+(a) throughput: one sweep of real cases on a LocalCluster of 1 and of 2 worker processes
+    (warmed first; cluster start-up reported apart), cases/s and the ratio (target >= 1.7x);
+(b) per-case overhead (scheduling + result writing) as % of one 10 s simulation (target
+    <= 5 %): engine only (a runner returning a fixed row) and in situ (10 s simulations, the
+    case loop's wall time minus the runners' own);
+(c) the 100-case sweep (backlash gap x sprung mass, passive, 50 s swept sine) on 2 new local
+    workers: wall time to the last row (goal <= 60 s), CPU time, compiled engines per worker.
+What each part measures and why: docs/sweep.md. The load average is printed.
 
     python bench/bench_sweep.py                      # ~3 min on 2 cores
     python bench/bench_sweep.py --cases 12 --duration 3 --scheme torque
     python bench/bench_sweep.py --only-big           # (c) only
-
-The machine's load average is printed: other processes on a 2-core machine lower the ratio.
 """
 
 from __future__ import annotations
