@@ -147,8 +147,8 @@ def _entry(item, window, overrides, signals) -> tuple[LogReport | None, str | No
 
 
 def _load_path(path, overrides, signals) -> LoadedLog | LoadFailure:
-    # transitional: callers that still pass paths (pals demo, table3, the Dask report) get
-    # them loaded by the readers' layer; to go when they load their logs themselves
+    # transitional: callers that still pass paths (pals demo, pals table3) get them loaded by
+    # the readers' layer; to go when they load their logs themselves
     from can_bridge.logfiles.load import load_or_failure
 
     return load_or_failure(os.fspath(path), overrides=overrides, signals=signals)
