@@ -1,8 +1,8 @@
 """``pals residual``'s identification: which undeclared effect a log shows, fitted by replay.
 
-Contract of :func:`find_effects` (and :func:`residual_log` for a file): from a log on a uniform
-grid (:func:`prepare`) and a starting model, the error of the starting model (mean over the
-measured signals of the normalised residual RMS after a warm-up), the declared-value refinement,
+Contract of :func:`find_effects` (and :func:`residual_of` for a loaded log): from a log on a
+uniform grid (:func:`prepare`) and a starting model, the error of the starting model (mean over
+the measured signals of the normalised residual RMS after a warm-up), the declared refinement,
 the effects found (each with its fitted parameters, 95 % interval, held-out score, runner-up and
 whether it is ambiguous) and the error with them, which is never larger than before: a step is
 kept only when it lowers the whole-log error. The candidates come from ``drake_systems.effects``,
@@ -873,15 +873,14 @@ def save_model_file(result: ResidualResult, path: str | os.PathLike) -> Path:
     return out
 
 
-def residual_log(path: str | os.PathLike, *, model_file: str | None = None, candidates: Sequence[str] | None = None,
-                 substeps: int | None = None, progress: Callable[[str], None] | None = None) -> ResidualResult:
-    """Load a log (MCAP or CAN), run :func:`find_effects` from the declared (or ``model_file``) model."""
-    from analysis.frames import load_log
-
-    declared = load_model_file(model_file) if model_file else Model(Parameters())
-    loaded = load_log(path)
+def residual_of(loaded, *, declared: Model | None = None, candidates: Sequence[str] | None = None,
+                substeps: int | None = None, progress: Callable[[str], None] | None = None) -> ResidualResult:
+    """:func:`find_effects` on a loaded log (``can_bridge.logfiles.load_log``: the caller loads
+    it, this layer reads no files but model files) from ``declared`` (default: the declared
+    model; :func:`load_model_file` reads a ``--model`` file)."""
+    declared = declared or Model(Parameters())
     data = prepare(loaded, declared.params)
     data.warnings = list(loaded.warnings) + data.warnings
     result = find_effects(data, declared, candidates, substeps=substeps, progress=progress)
-    result.log_path = os.fspath(path)
+    result.log_path = os.fspath(loaded.path)
     return result

@@ -1,7 +1,7 @@
 """``pals residual``: replay a measured log, name the effect the model misses, error before/after.
 
-Never imports pydrake: the replay is ``drake_systems.replay`` (numba), the search
-``drake_systems.identify``.
+Never imports pydrake: the log is loaded by ``can_bridge.logfiles``, the replay is
+``drake_systems.replay`` (numba), the search ``drake_systems.identify``.
 """
 
 from __future__ import annotations
@@ -55,16 +55,18 @@ def residual(log_path, as_json, figures, save_model, candidates, model_file, sub
         return
     if log_path is None:
         raise ConfigError("pals residual: give a LOG (or --list for the candidate effects)")
-    from drake_systems.identify import residual_log
+    from can_bridge.logfiles import load_log
+    from drake_systems.identify import load_model_file, residual_of
 
     names = [c for c in candidates.split(",")] if candidates else None
     if names is not None and not any(n.strip() for n in names):
         raise ConfigError("--candidates: give at least one effect name")
     progress = None if as_json else (lambda msg: click.echo(msg, err=True))
+    declared = load_model_file(model_file) if model_file else None
     try:
         with problems_printed_once():  # the log's problems are in result.data.warnings
-            result = residual_log(log_path, model_file=model_file, candidates=names,
-                                  substeps=substeps, progress=progress)
+            result = residual_of(load_log(log_path), declared=declared, candidates=names,
+                                 substeps=substeps, progress=progress)
     except KeyError as exc:
         raise ConfigError(str(exc.args[0] if exc.args else exc)) from None
     for w in result.data.warnings:

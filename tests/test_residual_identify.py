@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from analysis.frames import load_log
+from can_bridge.logfiles import load_log
 from drake_systems import identify as I
 from analysis.parameters import Parameters
 from analysis.roads import RoadSpec, sweep_frequency_hz
@@ -83,7 +83,7 @@ def test_never_worse_when_the_refinement_cannot_help(tmp_path):
     """A log made by the declared model itself (no mismatch, no effect): whatever the fits do,
     the error after is never above the declared model's, and nothing is found."""
     log = RL.effect_log("clean", tmp_path, "mcap", duration_s=4.0, mismatch=False)
-    res = I.residual_log(log, candidates=["rail_friction", "sensor_gain", "torque_constant"])
+    res = I.residual_of(load_log(log), candidates=["rail_friction", "sensor_gain", "torque_constant"])
     assert res.error_after <= res.error_before
     assert res.findings == []
     assert all(s["error_after"] <= s["error_before"] * 1.05 for s in res.signals.values())
