@@ -16,10 +16,13 @@ Suspension with Backlash"; "chosen" values are ours, each with the reason in its
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import numbers
+import os
 import re
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Mapping
 
 from analysis.errors import ConfigError
@@ -816,3 +819,31 @@ def parse_overrides(items: list[str] | tuple[str, ...], source: str = "--set") -
 
 _NAMES = frozenset(f.name for f in dataclasses.fields(Parameters))
 DEFAULT = Parameters()
+
+
+def load_parameter_file(path: str | os.PathLike) -> dict[str, float]:
+    """Parameter values from a JSON file: ``{"parameters": {name: {"value": v} | v}}`` or
+    ``{name: v}``.
+
+    Every value is checked as ``--set`` values are (:func:`analysis.parameters.check_values`: a
+    finite number inside the parameter's range, consistent with the rest of the model), so a
+    bad file fails before any work starts. Raises ConfigError (one line naming the file, and the
+    parameter, its value and its range); OSError (missing file, permissions) propagates for the
+    CLI to report.
+    """
+    raw = Path(path).read_bytes()
+    try:
+        doc = json.loads(raw.decode("utf-8"))
+    except (ValueError, RecursionError) as exc:  # not UTF-8, not JSON, nested beyond the parser
+        reason = exc if isinstance(exc, ValueError) else "nested too deeply"
+        raise ConfigError(f"{path}: not a JSON parameter file ({reason})") from None
+    rows = doc.get("parameters", doc) if isinstance(doc, dict) else None
+    if not isinstance(rows, dict):
+        raise ConfigError(f"{path}: expected an object of parameters")
+    values = {
+        name: row.get("value") if isinstance(row, dict) else row for name, row in rows.items()
+    }
+    try:
+        return check_values(values, source=str(path))
+    except KeyError as exc:
+        raise ConfigError(f"{exc.args[0]} (see `pals model` for the names)") from None

@@ -25,7 +25,7 @@ from typing import Callable, Mapping
 import numpy as np
 
 from analysis.errors import ConfigError
-from analysis.parameters import Parameters, check_values
+from analysis.parameters import Parameters, load_parameter_file
 from analysis.roads import RoadSpec
 from analysis.schema import TOPICS_BY_NAME
 
@@ -95,34 +95,6 @@ class SimulationConfig:
             raise ConfigError(f"{exc.args[0]} (see `pals model` for the names)") from None
         except ValueError as exc:
             raise ConfigError(str(exc)) from None
-
-
-def load_parameter_file(path: str | os.PathLike) -> dict[str, float]:
-    """Parameter values from a JSON file: ``{"parameters": {name: {"value": v} | v}}`` or
-    ``{name: v}``.
-
-    Every value is checked as ``--set`` values are (:func:`analysis.parameters.check_values`: a
-    finite number inside the parameter's range, consistent with the rest of the model), so a
-    bad file fails before any work starts. Raises ConfigError (one line naming the file, and the
-    parameter, its value and its range); OSError (missing file, permissions) propagates for the
-    CLI to report.
-    """
-    raw = Path(path).read_bytes()
-    try:
-        doc = json.loads(raw.decode("utf-8"))
-    except (ValueError, RecursionError) as exc:  # not UTF-8, not JSON, nested beyond the parser
-        reason = exc if isinstance(exc, ValueError) else "nested too deeply"
-        raise ConfigError(f"{path}: not a JSON parameter file ({reason})") from None
-    rows = doc.get("parameters", doc) if isinstance(doc, dict) else None
-    if not isinstance(rows, dict):
-        raise ConfigError(f"{path}: expected an object of parameters")
-    values = {
-        name: row.get("value") if isinstance(row, dict) else row for name, row in rows.items()
-    }
-    try:
-        return check_values(values, source=str(path))
-    except KeyError as exc:
-        raise ConfigError(f"{exc.args[0]} (see `pals model` for the names)") from None
 
 
 @dataclass

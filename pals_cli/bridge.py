@@ -148,6 +148,29 @@ def _touch(path: str | None) -> None:
         Path(path).write_text("ready\n")
 
 
+def _model_items(value: str | None) -> tuple[str, ...]:
+    """``--model NAME|FILE`` as ``NAME=VALUE`` items put before ``--set``'s (which win), so the
+    nodes a run starts get the model's values through their own ``--set``."""
+    if value is None:
+        return ()
+    from analysis.parameters import load_parameter_file
+    from pals_cli.model import model_path
+
+    values = load_parameter_file(model_path(value))
+    return tuple(f"{name}={values[name]!r}" for name in sorted(values))
+
+
+def _model_option(fn):
+    return click.option(
+        "--model",
+        "model_items",
+        default=None,
+        metavar="NAME|FILE",
+        help="Parameter file (a saved model, `pals residual --save-model`) or a named model "
+        "(`calibrated`: the shipped Table III calibration); `--set` values override it.",
+    )(fn)
+
+
 def _overrides(set_items) -> dict:
     if not set_items:
         return {}
@@ -255,6 +278,7 @@ def bridge() -> None:
 )
 @click.option("--summary", "summary_path", default=None, metavar="FILE.json")
 @click.option("--ready-file", default=None, hidden=True)
+@_model_option
 @_rt_option
 @clean_errors
 def drive(
@@ -275,10 +299,12 @@ def drive(
     duration_s,
     summary_path,
     ready_file,
+    model_items,
     rt_priority,
     cpus,
 ):
     """Nodes 1 (CiA 402 drive) and 2 (rig I/O) around the rig model."""
+    set_items = _model_items(model_items) + tuple(set_items)
     from can_bridge.bus import make_bus
     from can_bridge.drive_node import DriveConfig, DriveNode
     from pals_cli.bridge_parts import make_plant
@@ -374,6 +400,7 @@ def drive(
     "often per minute; 0: stop (exit 3) instead.",
 )
 @click.option("--summary", "summary_path", default=None, metavar="FILE.json")
+@_model_option
 @_rt_option
 @clean_errors
 def controller(
@@ -391,10 +418,12 @@ def controller(
     tpdo_timeout_periods,
     max_recoveries,
     summary_path,
+    model_items,
     rt_priority,
     cpus,
 ):
     """SYNC producer, NMT master and H-inf controller; exits 3 on a safety stop."""
+    set_items = _model_items(model_items) + tuple(set_items)
     from can_bridge.bus import make_bus
     from can_bridge.controller_node import ControllerConfig, ControllerNode
     from pals_cli.bridge_parts import make_law
@@ -654,6 +683,7 @@ class _RunProgress:
     help="SCHED_FIFO priority of the drive and controller processes (0: normal "
     "scheduling; default: theirs, 50 with --realtime).",
 )
+@_model_option
 @clean_errors
 def run(
     scheme,
@@ -672,8 +702,10 @@ def run(
     seed,
     formats,
     rt_priority,
+    model_items,
 ):
     """Drive, controller and logger on one bus; logs go straight into `pals report`."""
+    set_items = _model_items(model_items) + tuple(set_items)
     from can_bridge.run import RunConfig, run_bridge
     from pals_cli.bridge_parts import law_for_run, plant_for_run
 

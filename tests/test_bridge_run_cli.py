@@ -372,3 +372,52 @@ def test_lockstep_controller_loses_a_node_only_when_silent_on_both_clocks():
             node._check_heartbeats(wall[0])
     # lost after 0.35 s of wall clock (the controlled time, 5x faster, had long passed)
     assert 0.35 < wall[0] - silent_from <= 0.352, wall[0] - silent_from
+
+
+def test_model_option_gives_the_nodes_the_model_values_and_set_wins(tmp_path):
+    """`--model calibrated` reaches the run as the shipped model's values, `--set` after it."""
+    from analysis.parameters import load_parameter_file
+    from pals_cli.model import model_path
+
+    out = tmp_path / "run"
+    r = run_cli(
+        [
+            "--scheme",
+            "torque",
+            "--plant",
+            "inertia",
+            "--law",
+            "test",
+            "--duration",
+            "0.2",
+            "--out",
+            str(out),
+            "--format",
+            ".mcap",
+            "--model",
+            "calibrated",
+            "--set",
+            "suspension_friction_N=123.5",
+        ]
+    )
+    assert r.exit_code == 0, r.output
+    model = load_parameter_file(model_path("calibrated"))
+    assert "suspension_friction_N" in model and model["suspension_friction_N"] != 123.5
+    from can_bridge.logfiles.mcap_reader import read_mcap
+
+    meta = next(iter(read_mcap(out / "bus.mcap").metadata.values()))
+    items = meta["set"].split(";")
+    values = dict(item.split("=", 1) for item in items)
+    assert set(values) == set(model)
+    assert float(values["hss_friction_Nm"]) == model["hss_friction_Nm"]
+    assert items[-1] == "suspension_friction_N=123.5"  # the later --set wins
+
+
+def test_model_option_bad_file_is_one_error_line(tmp_path):
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"rail_friction_N": -3}')
+    for model in (str(bad), str(tmp_path / "missing.json")):
+        r = run_cli(["--scheme", "torque", "--out", str(tmp_path / "run"), "--model", model])
+        assert r.exit_code == 2, r.output
+        lines = r.output.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("error: "), r.output
