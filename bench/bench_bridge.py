@@ -11,7 +11,6 @@ Measures and prints (never asserts):
    with the rig plant (its compiled engine in both schemes; Drake's Simulator with the symbolic
    and the numba plant), as a multiple of real time, side by side in one run.
 3. ``--equivalence``: ``pals bridge run --lockstep`` vs ``pals simulate``, Table III metrics.
-
 Usage: ``python bench/bench_bridge.py [--seconds 20] [--rate 1000] [--skip-soak] [--equivalence]``
 """
 

@@ -10,9 +10,8 @@ protocol tests).
 
 Safety: a lost heartbeat, TPDOs missing for ``tpdo_timeout_periods`` cycles or the drive leaving
 OPERATION ENABLED on its own command quick stop and a non-zero exit code; a quick stop on the
-drive's communication deadline that this node's own lateness (or the bus) caused is recovered by
-the enabling sequence, at most ``max_recoveries_per_min`` a minute; bus-off flushes the transmit
-queue. Details: :class:`ControllerConfig`, docs/bridge.md.
+drive's communication deadline that this node's own lateness (or the bus) caused is recovered
+(at most ``max_recoveries_per_min``); bus-off flushes the transmit queue (docs/bridge.md).
 """
 
 from __future__ import annotations

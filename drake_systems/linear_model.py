@@ -10,9 +10,8 @@ outputs and inputs of eq. (22)::
     u = [zdot_r (m/s), dl_TOR (m)]          with dl_TOR = dl_LSS - dl_s (eq. 22)
 
 :func:`model` gives it for either scheme: the torque scheme's input is the rocker torque T_RC
-[N*m], acting as F = T_RC beta1/beta2 [N] in the l_s coordinate. The force balance and the
-correction of the paper's unsprung equation (Newton's third law): docs/control.md, "Linear
-equivalent model".
+[N*m], acting as F = T_RC beta1/beta2 [N] in l_s. The force balance and the corrected unsprung
+equation: docs/control.md, "Linear equivalent model".
 """
 
 from __future__ import annotations

@@ -8,15 +8,10 @@ Formats: ``mcap`` (``can_bridge.logfiles.read_mcap`` + ``load_log``), the CAN lo
 ``load_log``), and ``dbc`` (the vectorized decoder ``can_bridge.decode.decode_frames`` on frames
 built from the input bytes).
 
-Outcome of one input (:func:`classify`):
-
-* ``clean``: read without a single problem line;
-* ``partial``: something was read and every loss is named (``problems`` / ``warnings``);
-* ``rejected``: one clear :class:`analysis.errors.PalsError` line (the CLI turns it into
-  ``error: ...`` and exit 2);
-* ``crash``: any other exception (a traceback at the CLI), or a result that breaks an invariant
-  (non-finite or decreasing sample times, counts that do not add up: garbage included silently);
-* ``hang``: over the time limit (decided by the caller that runs it under a limit).
+Outcome of one input (:func:`classify`): ``clean`` (no problem line), ``partial`` (every loss
+named), ``rejected`` (one clear :class:`analysis.errors.PalsError` line: ``error: ...``, exit 2),
+``crash`` (any other exception, or a broken invariant: non-finite or decreasing times, counts
+that do not add up), ``hang`` (over the caller's time limit).
 """
 
 from __future__ import annotations
