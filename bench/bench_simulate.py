@@ -231,15 +231,50 @@ def print_accuracy(label: str, topics, reference, current_limit_A: float) -> Non
 SUMMARY = re.compile(r"simulated in ([0-9.]+) s \(([0-9.]+)x real time, build ([0-9.]+) s\)")
 
 
-def run_process(args: list[str]) -> dict[str, float]:
-    """One ``pals`` process: wall and CPU [s] (the child's user + system time), and what its
-    summary line says (in-process simulation and build [s])."""
+#: A ``pals`` child that reports, on its last stderr line, its CPU time [s] and the wall time
+#: since its parent started it (``$BENCH_T0``) at the first step of the integrator, and
+#: whether the run took the kernels built ahead of time (``drake_systems.engine_aot``)
+FIRST_STEP_CHILD = """
+import atexit, os, sys, time
+import drake_systems.fast_engine as fe
+marks, entry = {}, fe.entry_point
+def hooked(f):
+    g = entry(f)
+    def first(*a):
+        marks.setdefault('first', (time.process_time(), time.time()))
+        return g(*a)
+    return first
+fe.entry_point = hooked
+def report():
+    c, w = marks.get('first', (float('nan'), float('nan')))
+    aot = any(m.startswith('pals_aot_') for m in sys.modules)
+    sys.stderr.write(f"FIRST {c} {w - float(os.environ['BENCH_T0'])} {int(aot)}\\n")
+atexit.register(report)
+from pals_cli.main import cli
+sys.exit(cli())
+"""
+#: A child timing a warm start: ``import drake_systems.fast_engine`` to a prepared run [s CPU]
+WARM_START_CHILD = """
+import sys, time
+c0 = time.process_time()
+import drake_systems.fast_engine as fe
+from analysis.parameters import Parameters
+prepared = fe.prepare(Parameters(), sys.argv[1])
+print(time.process_time() - c0, int('numba' in sys.modules))
+"""
+
+
+def run_process(args: list[str], env: dict | None = None) -> dict[str, float]:
+    """One ``pals`` process: wall and CPU [s] (the child's user + system time), what its
+    summary line says (in-process simulation and build [s]), and when its first step ran
+    (``first_cpu``/``first_wall`` [s] after its start; ``aot``: on the ahead-of-time build)."""
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     proc = subprocess.run(
-        [sys.executable, "-c", "import sys; from pals_cli.main import cli; sys.exit(cli())", *args],
+        [sys.executable, "-c", FIRST_STEP_CHILD, *args],
         capture_output=True,
         text=True,
+        env={**os.environ, **(env or {}), "BENCH_T0": repr(time.time())},
     )
     wall = time.perf_counter() - t0
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -247,12 +282,66 @@ def run_process(args: list[str]) -> dict[str, float]:
         raise RuntimeError(f"pals {' '.join(args)} failed: {proc.stderr.strip()[-400:]}")
     m = SUMMARY.search(proc.stdout)
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    first = [ln.split() for ln in proc.stderr.splitlines() if ln.startswith("FIRST ")]
+    first_cpu, first_wall, aot = (float(v) for v in first[-1][1:]) if first else (math.nan,) * 3
     return {
         "wall": wall,
         "cpu": cpu,
         "sim": float(m.group(1)) if m else math.nan,
         "build": float(m.group(3)) if m else math.nan,
+        "first_cpu": first_cpu,
+        "first_wall": first_wall,
+        "aot": aot,
     }
+
+
+def start_up(schemes: list[str], duration: float, road_text: str, repeats: int = 3) -> None:
+    """Warm start (import to a prepared run, CPU) and the first step's time after process start
+    of ``pals simulate`` (CPU and wall), on the ahead-of-time build and on the JIT module
+    (``PALS_ENGINE_AOT=0``): the best of ``repeats`` processes each."""
+    print("Start-up of a warm `pals simulate` (best of %d processes, CPU s):" % repeats)
+    with tempfile.TemporaryDirectory() as tmp:
+        for label, env in (
+            ("ahead-of-time build", {}),
+            ("JIT module (numba)", {"PALS_ENGINE_AOT": "0"}),
+        ):
+            for scheme in schemes:
+                warm = []
+                for _ in range(repeats):
+                    out = subprocess.run(
+                        [sys.executable, "-c", WARM_START_CHILD, scheme],
+                        capture_output=True,
+                        text=True,
+                        check=True,
+                        env={**os.environ, **env},
+                    ).stdout.split()
+                    warm.append((float(out[0]), out[1] == "1"))
+                runs = [
+                    run_process(
+                        [
+                            "simulate",
+                            "--scheme",
+                            scheme,
+                            "--road",
+                            road_text,
+                            "--duration",
+                            str(duration),
+                            "--out",
+                            os.path.join(tmp, "s.mcap"),
+                        ],
+                        env,
+                    )
+                    for _ in range(repeats)
+                ]
+                best = min(runs, key=lambda r: r["first_cpu"])
+                print(
+                    f"  {label:<20} {scheme:<9} warm start {min(w for w, _ in warm):.3f} s "
+                    f"(numba imported: {'yes' if warm[0][1] else 'no'}; goal <= 0.3 s) | first "
+                    f"step {best['first_cpu']:.3f} s CPU, {best['first_wall']:.3f} s wall after "
+                    f"start (goal <= 0.6 s) | whole process {min(r['cpu'] for r in runs):.2f} s "
+                    f"CPU | ahead-of-time kernels: {'yes' if best['aot'] else 'no'}"
+                )
+    sys.stdout.flush()
 
 
 def run_fast(config: SimulationConfig):
@@ -297,7 +386,8 @@ def engines_side_by_side(
     )
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        if processes:  # the compiled module (one per model structure) and the laws made once
+        if processes:  # the compiled module (one per model structure), its ahead-of-time build
+            # (in the process: not racing the runs below) and the laws made once
             for scheme in schemes:
                 run_process(
                     [
@@ -308,7 +398,8 @@ def engines_side_by_side(
                         "0.01",
                         "--out",
                         os.path.join(tmp, "warm.mcap"),
-                    ]
+                    ],
+                    {"PALS_ENGINE_AOT": "sync"},
                 )
         for scheme in schemes:
             row = {"scheme": scheme}
@@ -475,14 +566,25 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--only-engines",
         action="store_true",
-        help="only the fast engine vs Drake table (no plant engines, solve_ivp or scheme runs)",
+        help="only the fast engine vs Drake table and the start-up (no plant engines, solve_ivp "
+        "or scheme runs)",
+    )
+    ap.add_argument(
+        "--only-startup",
+        action="store_true",
+        help="only the start-up figures (warm start, first step, whole process)",
     )
     args = ap.parse_args(argv)
     engines = [e for e in args.engines.split(",") if e]
     all_schemes = ["passive"] + [s for s in args.schemes.split(",") if s and s != "passive"]
+    if args.only_startup:
+        start_up(all_schemes, args.duration, args.road)
+        return 0
     side = engines_side_by_side(
         args.road, args.duration, all_schemes, not args.no_processes, args.tight
     )
+    if not args.no_processes:
+        start_up(all_schemes, args.duration, args.road)
     if args.only_engines:
         return 0
 

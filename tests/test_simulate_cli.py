@@ -16,6 +16,12 @@ from drake_systems.road import parse_road
 from pals_cli.main import cli
 
 
+@pytest.fixture(autouse=True)
+def _no_ahead_of_time_build(monkeypatch):
+    """No detached engine build from these tests' runs (tests/test_fast_engine.py tests it)."""
+    monkeypatch.setenv("PALS_ENGINE_AOT", "0")
+
+
 def _fake_result(duration=0.2, dt=1e-3):
     cfg = sim.SimulationConfig(
         road=parse_road("bump"), duration_s=duration, overrides={"sprung_mass_kg": 330.0}
