@@ -58,8 +58,9 @@ from __future__ import annotations
 import math
 from typing import Any, Sequence
 
+from analysis.parameters import Parameters
+from analysis.schema import MODE_POSITION, MODE_TORQUE  # noqa: F401 - MODE_TORQUE re-exported
 from drake_systems.geometry import NUMPY_OPS
-from drake_systems.parameters import Parameters
 
 DRIVE_STATE_NAMES = (
     "iq",
@@ -91,8 +92,6 @@ DRIVE_OUTPUTS = (
     "lss_torque_Nm",
     "current_limit_A",
 )
-MODE_TORQUE = 10.0  #: CiA 402 cyclic synchronous torque
-MODE_POSITION = 8.0  #: CiA 402 cyclic synchronous position
 
 
 def _clip(x, lo, hi, ops):

@@ -17,9 +17,9 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from analysis.parameters import Parameters
 from drake_systems.drive import DRIVE_STATE_NAMES, drive_evaluate
 from drake_systems.geometry import NUMPY_OPS
-from drake_systems.parameters import Parameters
 from drake_systems.rig import KINEMATICS_OUTPUTS, RIG_STATE_NAMES, RigModel
 from drake_systems.shaft import SHAFT_STATE_NAMES, shaft_evaluate
 

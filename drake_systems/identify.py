@@ -30,11 +30,16 @@ import numpy as np
 from analysis import jsondoc
 from analysis import residual as rd
 from analysis.errors import ConfigError, LogFormatError
+from analysis.parameters import Parameters
 from analysis.schema import TIME
 from drake_systems.effects import PLANT, REFINEMENT, SENSOR, Effect, resolve_candidates
-from analysis.parameters import Parameters
 from drake_systems.replay import (
-    OUTPUT_NAMES, STATE_NAMES, Replayer, ReplayInputs, current_from_torque_commands, initial_state,
+    OUTPUT_NAMES,
+    STATE_NAMES,
+    Replayer,
+    ReplayInputs,
+    current_from_torque_commands,
+    initial_state,
     substeps_for,
 )
 
@@ -848,7 +853,7 @@ def _regressors(ev: Evaluator, model: Model) -> dict[str, np.ndarray]:
 # Files
 def load_model_file(path: str | os.PathLike) -> Model:
     """A ``--save-model`` file (or any ``pals simulate --model`` file): parameters + sensors."""
-    from drake_systems.simulate import load_parameter_file
+    from analysis.parameters import load_parameter_file
 
     values = load_parameter_file(path)
     doc = json.loads(Path(path).read_text())

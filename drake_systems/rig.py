@@ -56,12 +56,12 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from analysis.schema import BODY, SUSPENSION, WHEEL
-from drake_systems.geometry import NUMPY_OPS, Geometry
-from drake_systems.parameters import (
+from analysis.parameters import (
     KINEMATICS_RANGE_RAD,
     Parameters,
 )  # the range: theta_LW of the polynomial kinematics
+from analysis.schema import BODY, SUSPENSION, WHEEL
+from drake_systems.geometry import NUMPY_OPS, Geometry
 
 RIG_STATE_NAMES = ("z_s", "theta_lw", "zdot_s", "thetadot_lw")
 #: Outputs of the kinematics (powers system + AffineSystem, input: the rig state): rocker angle

@@ -37,8 +37,8 @@ from __future__ import annotations
 
 from typing import Any, Sequence
 
+from analysis.parameters import Parameters
 from drake_systems.geometry import NUMPY_OPS
-from drake_systems.parameters import Parameters
 
 SHAFT_STATE_NAMES = ("backlash_angle",)
 SHAFT_INPUT_NAMES = ("lss_angle_rad", "lss_speed_rad_s", "rocker_angle_rad", "rocker_speed_rad_s")

@@ -90,8 +90,7 @@ def passive_table3_figures(params: Parameters) -> dict[str, tuple[float, float]]
     the gearbox (eta^M with M = -1) and the motor, whose losses T_rf, c_r (eq. 2) and inertia
     J_m act on the rocker.
     """
-    from analysis.roads import RoadSpec
-    from drake_systems.road import road_profile
+    from analysis.roads import RoadSpec, road_profile
 
     out = {}
     for road, (duration, (w0, w1)) in TABLE3_WINDOWS.items():
