@@ -75,7 +75,7 @@ import tempfile
 import numpy as np
 
 from drake_systems import hinf
-from drake_systems.parameters import Parameters
+from analysis.parameters import Parameters
 
 FIRST_ATTEMPT = hinf.Weights(
     effort_zero_hz=3.0,
@@ -105,7 +105,7 @@ def measure(
     overrides: dict[str, float] | None = None,
 ) -> dict:
     import drake_systems.controllers  # noqa: F401 - registers the schemes
-    from drake_systems.road import RoadSpec
+    from analysis.roads import RoadSpec
     from drake_systems.simulate import SimulationConfig, run_simulation
 
     overrides = dict(overrides or {})
@@ -226,7 +226,7 @@ def identify_variant(
     from pathlib import Path
 
     from drake_systems import table3_fit as F
-    from drake_systems.simulate import load_parameter_file
+    from analysis.parameters import load_parameter_file
     from pals_cli import table3 as t3
 
     start = Parameters().with_overrides(load_parameter_file(model_file))

@@ -199,7 +199,7 @@ class SkyhookLaw:
 def _skyhook_system(period_s: float, torque_scale: float = 1.0):
     from pydrake.systems.framework import BasicVector, LeafSystem
 
-    from drake_systems.drive import MODE_TORQUE
+    from analysis.schema import MODE_TORQUE
 
     class VelocityFeedback(LeafSystem):
         """SkyhookLaw as a Drake system: input sprung acceleration, state output the drive command
@@ -437,7 +437,7 @@ def to_frames(sig: dict[str, np.ndarray], t0: float = CAN_T0_S):
 def write_log(case: Case, sig: dict[str, np.ndarray], out_dir: Path) -> Path:
     """candump -L via the rig logger's writer; MCAP from that candump through ``pals convert``'s path."""
     from can_bridge.convert import convert_log
-    from can_bridge.logs import write_frames
+    from can_bridge.logfiles import write_frames
 
     path = out_dir / case.filename
     frames = to_frames(sig)

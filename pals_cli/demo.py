@@ -22,9 +22,9 @@ METRIC_WINDOW_S = (2.0, 4.0)
 
 def demo_report(path: Path):
     """The report library's metrics of the demo file over :data:`METRIC_WINDOW_S`."""
-    from analysis.report import build_report
+    from pals_cli.report import report_logs
 
-    report = build_report([str(path)], window=METRIC_WINDOW_S)
+    report = report_logs([path], window=METRIC_WINDOW_S)
     if report.problems:
         from analysis.errors import PalsError
 
@@ -43,7 +43,7 @@ def demo_report(path: Path):
 @clean_errors
 def demo(out: str) -> None:
     """Simulate the passive rig on the 2 Hz, 2.75 cm harmonic road and print its metrics."""
-    from drake_systems.road import parse_road
+    from analysis.roads import parse_road
     from drake_systems.simulate import SimulationConfig, check_output_path
     from pals_cli.simulate import run, summary_line
 

@@ -53,7 +53,7 @@ def strict_json(doc) -> str:
 
 def parse_set(items) -> dict[str, float]:
     """``--set NAME=VALUE`` items -> overrides; a bad name or value is a one-line ConfigError."""
-    from drake_systems.parameters import parse_overrides
+    from analysis.parameters import parse_overrides
 
     try:
         return parse_overrides(list(items))
@@ -66,7 +66,7 @@ def parse_set(items) -> dict[str, float]:
 def model_document(overrides: dict[str, float] | None = None) -> dict:
     """The ``pals model --json`` document for the default parameters with ``overrides``."""
     from drake_systems.model_summary import model_summary
-    from drake_systems.parameters import Parameters
+    from analysis.parameters import Parameters
 
     params = Parameters().with_overrides(overrides or {}, source="--set")
     doc = model_summary(params)
@@ -147,9 +147,7 @@ def model(
     figures_dir: str | None = None,
 ) -> None:
     """Every model parameter, the geometry's derived equivalents and the natural frequencies."""
-    if (
-        controller
-    ):  # drake_systems.hinf / pals_cli.controller_info (numpy + python-control, no pydrake)
+    if controller:  # the H-inf schemes (numpy + python-control, no pydrake)
         from pals_cli import controller_info
 
         overrides = parse_set(set_items)

@@ -107,8 +107,10 @@ def run_case(
     import drake_systems.controllers  # noqa: F401 - registers "torque" and "position"
     from analysis.errors import PalsError
     from analysis.report import build_report
-    from drake_systems.road import RoadSpec
-    from drake_systems.simulate import SimulationConfig, run_simulation, write_mcap
+    from analysis.roads import RoadSpec
+    from can_bridge.logfiles.load import load_or_failure
+    from drake_systems.simulate import SimulationConfig, run_simulation
+    from pals_cli.simulate import write_result
 
     road = RoadSpec(kind=case.road)
     if case.road == "sweep":
@@ -124,8 +126,9 @@ def run_case(
     t0 = time.perf_counter()
     result = run_simulation(config)
     path = out_dir / f"table3-{case.road}-{case.scheme}.mcap"
-    write_mcap(result, path)
-    report = build_report([str(path)], window=case.window_s)
+    write_result(result, path)
+    loaded = load_or_failure(path)  # read once: the case window and the sweep's tail
+    report = build_report([loaded], window=case.window_s)
     if report.problems:
         raise PalsError("; ".join(report.problems))
     metrics = dict(report.logs[0].metrics)
@@ -146,7 +149,7 @@ def run_case(
         )
     if case.road == "sweep":  # i_q saturation near 2.5 Hz: the last fifth of the sweep
         tail = (0.8 * case.sweep_duration_s, case.sweep_duration_s)
-        r2 = build_report([str(path)], window=tail)
+        r2 = build_report([loaded], window=tail)
         out["sweep_tail"] = (
             {"window_s": tail, "metrics": dict(r2.logs[0].metrics)} if not r2.problems else None
         )
@@ -559,8 +562,8 @@ def calibration_lines(summary: dict) -> list[str]:
 def write_figures(results: list[dict], directory: Path) -> list[str]:
     """Per road, the report library's figures with passive / active-t / active-p overlaid."""
     from analysis.figures import write_figures as report_figures
-    from analysis.report import build_report
-    from drake_systems.parameters import Parameters
+    from analysis.parameters import Parameters
+    from pals_cli.report import report_logs
 
     p = Parameters()
     k = p.torque_constant_Nm_per_A
@@ -569,7 +572,7 @@ def write_figures(results: list[dict], directory: Path) -> list[str]:
         rs = [r for r in results if r["case"].road == road]
         if not rs:
             continue
-        rep = build_report([r["path"] for r in rs], window=rs[0]["window_s"])
+        rep = report_logs([r["path"] for r in rs], window=rs[0]["window_s"])
         written += report_figures(
             rep.logs,
             str(directory / road),
@@ -583,7 +586,7 @@ def _calibrate_on_passive_column(overrides: dict, quiet: bool) -> str:
     """``--calibrated passive``: stage 1 alone (``drake_systems.table3_fit.cached_table3_model``)
     from the declared model (+ ``--set``); prints what it found and the passive figures
     before/after to stderr."""
-    from drake_systems.parameters import Parameters
+    from analysis.parameters import Parameters
     from drake_systems.table3_fit import cached_table3_model
 
     path, rep = cached_table3_model(Parameters().with_overrides(overrides))
@@ -682,7 +685,7 @@ def table3(
     only = parse_cases(case_list)
     if model_file is not None and model_name is not None:
         raise ConfigError("--calibrated and --model name the model twice: give one")
-    from drake_systems.parameters import Parameters
+    from analysis.parameters import Parameters
 
     # the protocol is stated after the options are checked, before any fit or simulation
     protocol_line = None if as_json else f"protocol: {PROTOCOL}"
@@ -700,7 +703,7 @@ def table3(
         model_file = model_path(model_name)
     model_doc = None
     if model_file is not None:
-        from drake_systems.simulate import load_parameter_file
+        from analysis.parameters import load_parameter_file
 
         # the file, and --set on top of it, validated before any simulation
         Parameters().with_overrides(

@@ -130,7 +130,7 @@ def to_frames(sig: dict[str, np.ndarray], t0: float = 1.7e9):
 
 
 def write_can(sig, path: Path) -> Path:
-    from can_bridge.logs import write_frames
+    from can_bridge.logfiles import write_frames
 
     write_frames(to_frames(sig), path)
     return path
@@ -138,7 +138,7 @@ def write_can(sig, path: Path) -> Path:
 
 def write_mcap(sig, path: Path) -> Path:
     """MCAP with the rig's measured signals, quantized as the CAN schema quantizes them."""
-    from analysis.mcap_io import McapLogWriter
+    from can_bridge.logfiles import McapLogWriter
     from analysis.schema import TOPICS_BY_NAME
     from can_bridge.decode import decode_frames
     from can_bridge.dbc import load_dbc
@@ -182,7 +182,7 @@ def amplitude(x) -> float:
 def command_log(directory: Path, plant: dict | None = None, duration_s: float = 4.0, seed: int = 2) -> Path:
     """MCAP log with torque commands (mode 10) but no current: the drive's torque path
     (``replay.current_from_torque_commands`` on the 1 kHz truth grid) makes the current."""
-    from analysis.mcap_io import McapLogWriter
+    from can_bridge.logfiles import McapLogWriter
     from analysis.schema import TOPICS_BY_NAME
     from drake_systems.replay import current_from_torque_commands
 

@@ -61,12 +61,12 @@ def no_work(monkeypatch):
     def boom(*a, **k):
         raise AssertionError("work started despite a bad value")
 
-    import analysis.sweep
+    import pals_cli.sweep_runner
     import can_bridge.run
     import pals_cli.table3
 
     monkeypatch.setattr(sim, "run_simulation", boom)
-    monkeypatch.setattr(analysis.sweep, "run_sweep", boom)
+    monkeypatch.setattr(pals_cli.sweep_runner, "run_sweep", boom)
     monkeypatch.setattr(pals_cli.table3, "run_table3", boom)
     monkeypatch.setattr(can_bridge.run, "run_bridge", boom)
 
@@ -540,11 +540,11 @@ def test_property_bad_set_values_never_trace_back(command, item, tmp_path_factor
         def boom(*a, **k):
             raise AssertionError("work started despite a bad value")
 
-        import analysis.sweep
+        import pals_cli.sweep_runner
         import can_bridge.run
         import pals_cli.table3
 
-        for target in (sim, analysis.sweep, pals_cli.table3, can_bridge.run):
+        for target in (sim, pals_cli.sweep_runner, pals_cli.table3, can_bridge.run):
             for attr in ("run_simulation", "run_sweep", "run_table3", "run_bridge"):
                 if hasattr(target, attr):
                     mp.setattr(target, attr, boom)

@@ -9,7 +9,7 @@ import pytest
 
 from drake_systems import table3_fit as C
 from analysis.parameters import Parameters
-from drake_systems.simulate import load_parameter_file
+from analysis.parameters import load_parameter_file
 
 pytestmark = pytest.mark.slow
 

@@ -16,10 +16,10 @@ from analysis import paper
 from analysis.errors import ConfigError
 from analysis.metrics import airgap_power_metrics
 from analysis.parameters import ParameterError, Parameters
+from analysis.schema import MODE_TORQUE
 from drake_systems import table3_fit as F
 from drake_systems.drive import (
     DRIVE_STATE_NAMES,
-    MODE_TORQUE,
     drive_evaluate,
     gearbox_output_torque,
 )
