@@ -28,8 +28,9 @@ def _num(x: float) -> str:
 @click.option("--candidates", metavar="A,B,...",
               help="Candidate effects to try (default: all; `pals residual --list` names them). "
                    "A sensor effect may name its channel: sensor_delay:hss_speed_rad_s.")
-@click.option("--model", "model_file", metavar="FILE", type=click.Path(dir_okay=False),
-              help="Start from this parameter file instead of the declared model.")
+@click.option("--model", "model_file", metavar="NAME|FILE",
+              help="Start from this model instead of the declared one: a parameter file "
+                   "(`--save-model`, `pals model --json`) or `calibrated` (the shipped one).")
 @click.option("--substeps", type=click.IntRange(1, 50), default=None,
               help="RK4 steps per log sample in the replay (default: a step of at most 1 ms, "
                    "5 at the rig's 200 Hz).")
@@ -57,12 +58,13 @@ def residual(log_path, as_json, figures, save_model, candidates, model_file, sub
         raise ConfigError("pals residual: give a LOG (or --list for the candidate effects)")
     from can_bridge.logfiles import load_log
     from drake_systems.identify import load_model_file, residual_of
+    from pals_cli.model import model_path
 
     names = [c for c in candidates.split(",")] if candidates else None
     if names is not None and not any(n.strip() for n in names):
         raise ConfigError("--candidates: give at least one effect name")
     progress = None if as_json else (lambda msg: click.echo(msg, err=True))
-    declared = load_model_file(model_file) if model_file else None
+    declared = load_model_file(model_path(model_file)) if model_file else None
     try:
         with problems_printed_once():  # the log's problems are in result.data.warnings
             result = residual_of(load_log(log_path), declared=declared, candidates=names,

@@ -94,7 +94,7 @@ def test_all_candidates_on_an_mcap_log_with_save_model_and_figures(tmp_path):
     figs = tmp_path / "figs"
     doc = _json(log, "--save-model", model, "--figures", figs)
     _check_found(doc, "suspension_friction")
-    from drake_systems.simulate import load_parameter_file
+    from analysis.parameters import load_parameter_file
 
     saved = load_parameter_file(model)
     assert saved["suspension_friction_N"] == pytest.approx(120.0, rel=0.1)
@@ -140,6 +140,20 @@ def test_bad_input_is_one_line_exit_2(tmp_path):
     assert res.exit_code == 2 and "unknown candidate effect 'warp_drive'" in res.output
     res = _run(log, "--candidates", "sensor_delay:not_a_signal")
     assert res.exit_code == 2 and "not a measured channel" in res.output
+
+
+def test_model_takes_the_shipped_calibrated_model_by_name(tmp_path):
+    """`--model calibrated` starts from the shipped Table III calibration (not the declared
+    model, so the error before differs); a missing model file is one error line, exit 2."""
+    log = RL.effect_log("clean", tmp_path, "can", duration_s=1.0)
+    only = ("--candidates", "suspension_friction")
+    declared = _json(log, *only)
+    calibrated = _json(log, "--model", "calibrated", *only)
+    assert calibrated["error_before"] != pytest.approx(declared["error_before"], rel=1e-3)
+    res = _run(log, "--model", tmp_path / "no-such-model.json")
+    assert res.exit_code == 2, res.output
+    assert res.output.startswith("error: --model ") and "no such file" in res.output
+    assert len(res.output.strip().splitlines()) == 1
 
 
 def test_log_with_commands_but_no_current_goes_through_the_drive_path(tmp_path):
