@@ -71,7 +71,7 @@ def cross_correlation(x, u, max_lag: int) -> np.ndarray:
     nfft = 1 << int(math.ceil(math.log2(2 * n)))
     c = np.fft.irfft(np.fft.rfft(x, nfft) * np.conj(np.fft.rfft(u, nfft)), nfft)
     den = math.sqrt(float(np.sum(x * x) * np.sum(u * u)))
-    lags = np.concatenate([c[nfft - max_lag:], c[: max_lag + 1]])
+    lags = np.concatenate([c[nfft - max_lag :], c[: max_lag + 1]])
     return lags / den if den > 0 else np.zeros(2 * max_lag + 1)
 
 
@@ -119,18 +119,27 @@ class SignalDiagnostics:
 
     def as_dict(self) -> dict:
         return {
-            "normalised_rms": self.normalised_rms, "residual_rms": self.residual_rms,
-            "measured_rms": self.measured_rms, "residual_mean": self.residual_mean,
+            "normalised_rms": self.normalised_rms,
+            "residual_rms": self.residual_rms,
+            "measured_rms": self.measured_rms,
+            "residual_mean": self.residual_mean,
             "peak_frequency_hz": self.peak_frequency_hz,
-            "whiteness": {"fraction_outside_99": self.whiteness_fraction_outside,
-                          "max_abs_autocorrelation": self.whiteness_max, "bound_99": self.bound_99},
+            "whiteness": {
+                "fraction_outside_99": self.whiteness_fraction_outside,
+                "max_abs_autocorrelation": self.whiteness_max,
+                "bound_99": self.bound_99,
+            },
             "cross_correlation": self.cross,
         }
 
 
-def diagnose(time_s: np.ndarray, measured: Mapping[str, np.ndarray], predicted: Mapping[str, np.ndarray],
-             regressors: Mapping[str, np.ndarray] | None = None, max_lag_s: float = DEFAULT_MAX_LAG_S
-             ) -> dict[str, SignalDiagnostics]:
+def diagnose(
+    time_s: np.ndarray,
+    measured: Mapping[str, np.ndarray],
+    predicted: Mapping[str, np.ndarray],
+    regressors: Mapping[str, np.ndarray] | None = None,
+    max_lag_s: float = DEFAULT_MAX_LAG_S,
+) -> dict[str, SignalDiagnostics]:
     """Diagnostics per measured signal; ``regressors``: inputs and model states (name -> array)."""
     t = np.asarray(time_s, float)
     dt = float(np.median(np.diff(t))) if t.size > 1 else 1.0
@@ -155,18 +164,35 @@ def diagnose(time_s: np.ndarray, measured: Mapping[str, np.ndarray], predicted: 
                 continue
             cc = cross_correlation(r, u, k)
             i = int(np.argmax(np.abs(cc)))
-            cross[rname] = {"peak": float(cc[i]), "lag_s": float((i - k) * dt), "outside_99": bool(abs(cc[i]) > bound)}
+            cross[rname] = {
+                "peak": float(cc[i]),
+                "lag_s": float((i - k) * dt),
+                "outside_99": bool(abs(cc[i]) > bound),
+            }
             cc_arrays[rname] = cc
         out[name] = SignalDiagnostics(
             name=name,
             normalised_rms=normalised_rms(y, yh),
-            residual_rms=rms(r), measured_rms=rms_about_mean(y[ok]), residual_mean=float(r.mean()),
+            residual_rms=rms(r),
+            measured_rms=rms_about_mean(y[ok]),
+            residual_mean=float(r.mean()),
             peak_frequency_hz=float(f[int(np.argmax(psd))]) if psd.size else float("nan"),
             whiteness_fraction_outside=float(np.mean(np.abs(ac[1:]) > bound)),
-            whiteness_max=float(np.max(np.abs(ac[1:]))), bound_99=bound, cross=cross,
-            arrays={"time_s": t[ok], "measured": y[ok], "predicted": yh[ok], "residual": r,
-                    "frequency_hz": f, "psd": psd, "lags_s": np.arange(k + 1) * dt, "autocorrelation": ac,
-                    "cross_lags_s": np.arange(-k, k + 1) * dt, **{f"cross:{n_}": v for n_, v in cc_arrays.items()}},
+            whiteness_max=float(np.max(np.abs(ac[1:]))),
+            bound_99=bound,
+            cross=cross,
+            arrays={
+                "time_s": t[ok],
+                "measured": y[ok],
+                "predicted": yh[ok],
+                "residual": r,
+                "frequency_hz": f,
+                "psd": psd,
+                "lags_s": np.arange(k + 1) * dt,
+                "autocorrelation": ac,
+                "cross_lags_s": np.arange(-k, k + 1) * dt,
+                **{f"cross:{n_}": v for n_, v in cc_arrays.items()},
+            },
         )
     return out
 
@@ -176,8 +202,12 @@ def mean_error(errors: Mapping[str, float]) -> float:
     return float(np.mean(vals)) if vals else float("nan")
 
 
-def write_figures(directory: str | os.PathLike, before: Mapping[str, SignalDiagnostics],
-                  after: Mapping[str, SignalDiagnostics] | None = None, title: str = "") -> list[str]:
+def write_figures(
+    directory: str | os.PathLike,
+    before: Mapping[str, SignalDiagnostics],
+    after: Mapping[str, SignalDiagnostics] | None = None,
+    title: str = "",
+) -> list[str]:
     """One PNG per signal (time overlay, residual PSD, autocorrelation with 99 % bounds,
     cross-correlations with the inputs/states); ``after``: the model with the findings added."""
     import matplotlib
@@ -192,9 +222,21 @@ def write_figures(directory: str | os.PathLike, before: Mapping[str, SignalDiagn
         fig, ax = plt.subplots(2, 2, figsize=(12, 7))
         arr = d.arrays
         ax[0, 0].plot(arr["time_s"], arr["measured"], "k", lw=0.8, label="measured")
-        ax[0, 0].plot(arr["time_s"], arr["predicted"], "C0", lw=0.8, label=f"declared ({d.normalised_rms:.3f})")
+        ax[0, 0].plot(
+            arr["time_s"],
+            arr["predicted"],
+            "C0",
+            lw=0.8,
+            label=f"declared ({d.normalised_rms:.3f})",
+        )
         if a is not None:
-            ax[0, 0].plot(a.arrays["time_s"], a.arrays["predicted"], "C3", lw=0.8, label=f"with findings ({a.normalised_rms:.3f})")
+            ax[0, 0].plot(
+                a.arrays["time_s"],
+                a.arrays["predicted"],
+                "C3",
+                lw=0.8,
+                label=f"with findings ({a.normalised_rms:.3f})",
+            )
         try:
             unit = unit_of(name)
         except KeyError:
@@ -205,7 +247,9 @@ def write_figures(directory: str | os.PathLike, before: Mapping[str, SignalDiagn
         ax[0, 0].legend(fontsize=8)
         ax[0, 1].semilogy(arr["frequency_hz"], arr["psd"] + 1e-30, "C0", label="declared")
         if a is not None:
-            ax[0, 1].semilogy(a.arrays["frequency_hz"], a.arrays["psd"] + 1e-30, "C3", label="with findings")
+            ax[0, 1].semilogy(
+                a.arrays["frequency_hz"], a.arrays["psd"] + 1e-30, "C3", label="with findings"
+            )
         ax[0, 1].set_xlabel("frequency [Hz]")
         ax[0, 1].set_ylabel(f"residual PSD [({unit})^2/Hz]")
         ax[0, 1].set_title("residual PSD")
@@ -213,7 +257,13 @@ def write_figures(directory: str | os.PathLike, before: Mapping[str, SignalDiagn
         for diag, colour, label in ((d, "C0", "declared"), (a, "C3", "with findings")):
             if diag is None:
                 continue
-            ax[1, 0].plot(diag.arrays["lags_s"][1:], diag.arrays["autocorrelation"][1:], colour, lw=0.8, label=label)
+            ax[1, 0].plot(
+                diag.arrays["lags_s"][1:],
+                diag.arrays["autocorrelation"][1:],
+                colour,
+                lw=0.8,
+                label=label,
+            )
         ax[1, 0].axhline(d.bound_99, color="k", ls="--", lw=0.6)
         ax[1, 0].axhline(-d.bound_99, color="k", ls="--", lw=0.6, label="99 % bounds")
         ax[1, 0].set_xlabel("lag [s]")
@@ -228,7 +278,9 @@ def write_figures(directory: str | os.PathLike, before: Mapping[str, SignalDiagn
         ax[1, 1].axhline(-src.bound_99, color="k", ls="--", lw=0.6)
         ax[1, 1].set_xlabel("lag [s]")
         ax[1, 1].set_ylabel("normalised cross-correlation [1]")
-        ax[1, 1].set_title("residual cross-correlation" + (" (with findings)" if a is not None else ""))
+        ax[1, 1].set_title(
+            "residual cross-correlation" + (" (with findings)" if a is not None else "")
+        )
         ax[1, 1].legend(fontsize=7)
         if title:
             fig.suptitle(title)
@@ -240,8 +292,9 @@ def write_figures(directory: str | os.PathLike, before: Mapping[str, SignalDiagn
     return paths
 
 
-def write_candidate_figure(directory: str | os.PathLike, rows: list[dict], min_score: float,
-                           min_rms_reduction: float = 0.0) -> str:
+def write_candidate_figure(
+    directory: str | os.PathLike, rows: list[dict], min_score: float, min_rms_reduction: float = 0.0
+) -> str:
     """Bar chart of every candidate's score per greedy round (accepted ones marked): the held-out
     score of the judged candidates, the screening score of the others."""
     import matplotlib
@@ -253,22 +306,33 @@ def write_candidate_figure(directory: str | os.PathLike, rows: list[dict], min_s
     rounds = sorted({r["round"] for r in rows}) or [1]
     n_max = max(sum(r["round"] == rnd for r in rows) for rnd in rounds) if rows else 1
     # constrained layout: the long effect names and the titles stay inside the figure
-    fig, axes = plt.subplots(1, len(rounds), figsize=(7.5 * len(rounds), 0.28 * max(n_max, 8) + 2.0),
-                             squeeze=False, layout="constrained")
+    fig, axes = plt.subplots(
+        1,
+        len(rounds),
+        figsize=(7.5 * len(rounds), 0.28 * max(n_max, 8) + 2.0),
+        squeeze=False,
+        layout="constrained",
+    )
     for ax, rnd in zip(axes[0], rounds):
         sel = [r for r in rows if r["round"] == rnd]
         y = np.arange(len(sel))
         scores = [max(r["score"], -0.5) for r in sel]
         colours = ["C3" if r["accepted"] else "C0" for r in sel]
         ax.barh(y, scores, color=colours)
-        ax.set_yticks(y, [f"{r['effect']} (dRMS {r.get('rms_reduction', float('nan')):.3f})" for r in sel], fontsize=7)
+        ax.set_yticks(
+            y,
+            [f"{r['effect']} (dRMS {r.get('rms_reduction', float('nan')):.3f})" for r in sel],
+            fontsize=7,
+        )
         ax.axvline(min_score, color="k", ls="--", lw=0.7)
         ax.set_xlabel("score (relative reduction of squared error; held-out for the judged)")
         ax.set_title(f"round {rnd}")
         ax.invert_yaxis()
-    fig.suptitle("Candidate effects: held-out score per greedy round (red: accepted, which also needs "
-                 f"score >= {min_score:g}, dRMS >= {min_rms_reduction:g} and dBIC < 0; scores below -0.5 drawn at -0.5)",
-                 fontsize=9)
+    fig.suptitle(
+        "Candidate effects: held-out score per greedy round (red: accepted, which also needs "
+        f"score >= {min_score:g}, dRMS >= {min_rms_reduction:g} and dBIC < 0; scores below -0.5 drawn at -0.5)",
+        fontsize=9,
+    )
     path = os.path.join(os.fspath(directory), "residual_candidates.png")
     fig.savefig(path, dpi=90)
     plt.close(fig)

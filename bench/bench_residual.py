@@ -63,8 +63,13 @@ def run_cli(log_path: str, timeout_s: float = DEFAULT_TIMEOUT_S) -> dict:
         out.seek(0)
         err.seek(0)
         stdout, stderr = out.read().decode(errors="replace"), err.read().decode(errors="replace")
-    row = {"returncode": proc.returncode, "wall_s": wall, "cpu_s": usage.ru_utime + usage.ru_stime,
-           "timed_out": timed_out, "stderr_tail": stderr.strip().splitlines()[-3:] if stderr.strip() else []}
+    row = {
+        "returncode": proc.returncode,
+        "wall_s": wall,
+        "cpu_s": usage.ru_utime + usage.ru_stime,
+        "timed_out": timed_out,
+        "stderr_tail": stderr.strip().splitlines()[-3:] if stderr.strip() else [],
+    }
     if proc.returncode == 0:
         try:
             row["result"] = json.loads(stdout)
@@ -97,33 +102,66 @@ def rejudge(row: dict) -> dict:
     row = dict(row)
     (true,) = row["true"].values()
     row["magnitude_error"] = _magnitude_error(row.get("found"), true)
-    row["magnitude_ok"] = row["magnitude_error"] is not None and abs(row["magnitude_error"]) <= GOAL_MAGNITUDE
-    row["right"] = bool(row.get("named_first") and row["magnitude_ok"] and row.get("cut_ok")
-                        and not row.get("spurious") and row.get("never_worse"))
+    row["magnitude_ok"] = (
+        row["magnitude_error"] is not None and abs(row["magnitude_error"]) <= GOAL_MAGNITUDE
+    )
+    row["right"] = bool(
+        row.get("named_first")
+        and row["magnitude_ok"]
+        and row.get("cut_ok")
+        and not row.get("spurious")
+        and row.get("never_worse")
+    )
     return row
 
 
 def judge(entry: dict, run: dict) -> dict:
     """One confusion-table row: the manifest's truth against what ``pals residual`` said."""
-    row = {"name": entry["name"], "family": entry["family"], "road": entry["road"], "format": entry["format"],
-           "duration_s": entry["duration_s"], "effect": entry["effect"], "true": entry["parameters"],
-           "wall_s": run["wall_s"], "cpu_s": run["cpu_s"], "ok": run["returncode"] == 0}
+    row = {
+        "name": entry["name"],
+        "family": entry["family"],
+        "road": entry["road"],
+        "format": entry["format"],
+        "duration_s": entry["duration_s"],
+        "effect": entry["effect"],
+        "true": entry["parameters"],
+        "wall_s": run["wall_s"],
+        "cpu_s": run["cpu_s"],
+        "ok": run["returncode"] == 0,
+    }
     if not row["ok"]:
-        row.update(error="timed out" if run["timed_out"] else f"exit {run['returncode']}: "
-                   + " | ".join(run["stderr_tail"]), right=False, never_worse=None, findings=[])
+        row.update(
+            error="timed out"
+            if run["timed_out"]
+            else f"exit {run['returncode']}: " + " | ".join(run["stderr_tail"]),
+            right=False,
+            never_worse=None,
+            findings=[],
+        )
         return row
     res = run["result"]
     findings = res.get("findings") or []
     before, after = res.get("error_before"), res.get("error_after")
-    row.update(error_before=before, error_after=after, findings=[
-        {"effect": f.get("effect"), "parameters": f.get("parameters", {})} for f in findings])
+    row.update(
+        error_before=before,
+        error_after=after,
+        findings=[
+            {"effect": f.get("effect"), "parameters": f.get("parameters", {})} for f in findings
+        ],
+    )
     row["cut"] = (1.0 - after / before) if before and after is not None else None
-    row["never_worse"] = before is not None and after is not None and after <= before * (1.0 + 1e-12)
+    row["never_worse"] = (
+        before is not None and after is not None and after <= before * (1.0 + 1e-12)
+    )
     hidden = entry["effect"]
     pars = entry["parameters"]
 
     def is_hidden(f) -> bool:
-        return hidden is not None and f.get("effect") == hidden and all(p in f.get("parameters", {}) for p in pars)
+        return (
+            hidden is not None
+            and f.get("effect") == hidden
+            and all(p in f.get("parameters", {}) for p in pars)
+        )
 
     row["spurious"] = [f.get("effect") + _channel(f) for f in findings if not is_hidden(f)]
     if hidden is None:
@@ -132,20 +170,27 @@ def judge(entry: dict, run: dict) -> dict:
     first = findings[0] if findings else None
     row["first"] = None if first is None else first.get("effect") + _channel(first)
     row["named_first"] = first is not None and is_hidden(first)
-    (pname, true), = pars.items()
+    ((pname, true),) = pars.items()
     found = first.get("parameters", {}).get(pname) if row["named_first"] else None
     row["found"] = found
     row["magnitude_error"] = _magnitude_error(found, true)
     row["departure_error"] = _departure_error(found, true, entry["declared"][pname])
-    row["magnitude_ok"] = row["magnitude_error"] is not None and abs(row["magnitude_error"]) <= GOAL_MAGNITUDE
+    row["magnitude_ok"] = (
+        row["magnitude_error"] is not None and abs(row["magnitude_error"]) <= GOAL_MAGNITUDE
+    )
     row["cut_ok"] = row["cut"] is not None and row["cut"] >= GOAL_CUT
-    row["right"] = bool(row["named_first"] and row["magnitude_ok"] and row["cut_ok"] and not row["spurious"]
-                        and row["never_worse"])
+    row["right"] = bool(
+        row["named_first"]
+        and row["magnitude_ok"]
+        and row["cut_ok"]
+        and not row["spurious"]
+        and row["never_worse"]
+    )
     return row
 
 
 def _channel(f: dict) -> str:
-    """":<channel>" of a sensor finding (its parameter is sensor.<channel>.<kind>)."""
+    """ ":<channel>" of a sensor finding (its parameter is sensor.<channel>.<kind>)."""
     for name in f.get("parameters", {}):
         if name.startswith("sensor."):
             return ":" + name.split(".")[1]
@@ -163,25 +208,34 @@ def summarise(rows: list[dict]) -> dict:
     walls = [r["wall_s"] for r in ran]
     per50 = [r["wall_s"] * 50.0 / r["duration_s"] for r in ran]
     summary = {
-        "logs": len(rows), "effect_logs": len(eff), "clean_logs": len(clean),
+        "logs": len(rows),
+        "effect_logs": len(eff),
+        "clean_logs": len(clean),
         "failed_runs": [r["name"] for r in rows if not r["ok"]],
-        "right_rate": rate(eff, "right"), "named_first_rate": rate(eff, "named_first"),
-        "magnitude_within_25pct_rate": rate(eff, "magnitude_ok"), "cut_60pct_rate": rate(eff, "cut_ok"),
+        "right_rate": rate(eff, "right"),
+        "named_first_rate": rate(eff, "named_first"),
+        "magnitude_within_25pct_rate": rate(eff, "magnitude_ok"),
+        "cut_60pct_rate": rate(eff, "cut_ok"),
         "effect_logs_with_spurious": sum(bool(r.get("spurious")) for r in eff),
         "clean_logs_with_findings": sum(bool(r.get("findings")) for r in clean),
         "false_findings_on_clean": sum(len(r.get("findings", [])) for r in clean),
         "never_worse_violations": [r["name"] for r in ran if not r["never_worse"]],
-        "wall_s_mean": sum(walls) / len(walls) if walls else None, "wall_s_max": max(walls) if walls else None,
+        "wall_s_mean": sum(walls) / len(walls) if walls else None,
+        "wall_s_max": max(walls) if walls else None,
         "wall_s_per_50s_log_max": max(per50) if per50 else None,
         "cpu_s_mean": sum(r["cpu_s"] for r in ran) / len(ran) if ran else None,
-        "cpu_s_per_50s_log_max": max(r["cpu_s"] * 50.0 / r["duration_s"] for r in ran) if ran else None,
+        "cpu_s_per_50s_log_max": max(r["cpu_s"] * 50.0 / r["duration_s"] for r in ran)
+        if ran
+        else None,
         "load_average_1min": os.getloadavg()[0],
     }
     summary["goals"] = {
-        "right >= 90 % of effect logs": summary["right_rate"] is not None and summary["right_rate"] >= GOAL_RIGHT,
-        "0 findings on clean logs": summary["false_findings_on_clean"] == 0 and not any(
-            not r["ok"] for r in clean),
-        "error never larger after": not summary["never_worse_violations"] and not summary["failed_runs"],
+        "right >= 90 % of effect logs": summary["right_rate"] is not None
+        and summary["right_rate"] >= GOAL_RIGHT,
+        "0 findings on clean logs": summary["false_findings_on_clean"] == 0
+        and not any(not r["ok"] for r in clean),
+        "error never larger after": not summary["never_worse_violations"]
+        and not summary["failed_runs"],
         "<= 30 s per 50 s log": summary["wall_s_per_50s_log_max"] is not None
         and summary["wall_s_per_50s_log_max"] <= GOAL_WALL_PER_50S,
     }
@@ -197,109 +251,164 @@ def _pct(x):
 
 
 def print_table(rows: list[dict], summary: dict, elapsed_s: float) -> None:
-    head = (f"{'log':<27s} {'hidden':<38s} {'first finding':<34s} {'found':>10s} {'val err':>8s} "
-            f"{'before':>6s} {'after':>6s} {'cut':>5s} {'spurious':<24s} {'wall':>6s} ok")
+    head = (
+        f"{'log':<27s} {'hidden':<38s} {'first finding':<34s} {'found':>10s} {'val err':>8s} "
+        f"{'before':>6s} {'after':>6s} {'cut':>5s} {'spurious':<24s} {'wall':>6s} ok"
+    )
     print(head)
     print("-" * len(head))
     for r in rows:
-        hidden = "clean" if r["effect"] is None else \
-            f"{r['effect']} {', '.join(f'{v:.4g}' for v in r['true'].values())}"
+        hidden = (
+            "clean"
+            if r["effect"] is None
+            else f"{r['effect']} {', '.join(f'{v:.4g}' for v in r['true'].values())}"
+        )
         if not r["ok"]:
             print(f"{r['name']:<27s} {hidden:<38s} FAILED: {r['error'][:90]}")
             continue
         first = r["findings"][0]["effect"] + _channel(r["findings"][0]) if r["findings"] else "none"
         cut = "-" if r.get("cut") is None else f"{100 * r['cut']:.0f}%"
-        print(f"{r['name']:<27s} {hidden:<38s} {first[:34]:<34s} {_fmt(r.get('found'), '.4g'):>10s} "
-              f"{_pct(r.get('magnitude_error')):>8s} {_fmt(r.get('error_before')):>6s} {_fmt(r.get('error_after')):>6s} "
-              f"{cut:>5s} {','.join(r.get('spurious', []))[:24]:<24s} {r['wall_s']:6.1f} "
-              f"{'yes' if r['right'] else 'no'}")
+        print(
+            f"{r['name']:<27s} {hidden:<38s} {first[:34]:<34s} {_fmt(r.get('found'), '.4g'):>10s} "
+            f"{_pct(r.get('magnitude_error')):>8s} {_fmt(r.get('error_before')):>6s} {_fmt(r.get('error_after')):>6s} "
+            f"{cut:>5s} {','.join(r.get('spurious', []))[:24]:<24s} {r['wall_s']:6.1f} "
+            f"{'yes' if r['right'] else 'no'}"
+        )
     s = summary
 
     def pct(x):
         return "-" if x is None else f"{100 * x:.0f} %"
 
     print()
-    print(f"effect logs {s['effect_logs']}, clean logs {s['clean_logs']}, failed runs {len(s['failed_runs'])}")
-    print(f"right (named first, value within +-25 % of the true value, cut >= 60 %, nothing spurious, "
-          f"never worse): "
-          f"{pct(s['right_rate'])}  (goal >= 90 %)")
-    print(f"  named first {pct(s['named_first_rate'])}, value within +-25 % {pct(s['magnitude_within_25pct_rate'])}, "
-          f"error cut >= 60 % {pct(s['cut_60pct_rate'])}, effect logs with a spurious finding "
-          f"{s['effect_logs_with_spurious']}")
-    print(f"clean logs: {s['false_findings_on_clean']} findings in {s['clean_logs_with_findings']} of "
-          f"{s['clean_logs']} logs (goal 0)")
-    print(f"never-worse violations: {len(s['never_worse_violations'])} "
-          f"{', '.join(s['never_worse_violations'])} (goal 0)")
-    print(f"wall time per log: mean {_fmt(s['wall_s_mean'], '.1f')} s, max {_fmt(s['wall_s_max'], '.1f')} s; "
-          f"per 50 s log at most {_fmt(s['wall_s_per_50s_log_max'], '.1f')} s (goal <= 30 s)")
-    print(f"CPU time per log: mean {_fmt(s['cpu_s_mean'], '.1f')} s, per 50 s log at most "
-          f"{_fmt(s['cpu_s_per_50s_log_max'], '.1f')} s (the wall time is the CPU time only on an idle "
-          f"machine; load average now {s['load_average_1min']:.1f})")
+    print(
+        f"effect logs {s['effect_logs']}, clean logs {s['clean_logs']}, failed runs {len(s['failed_runs'])}"
+    )
+    print(
+        f"right (named first, value within +-25 % of the true value, cut >= 60 %, nothing spurious, "
+        f"never worse): "
+        f"{pct(s['right_rate'])}  (goal >= 90 %)"
+    )
+    print(
+        f"  named first {pct(s['named_first_rate'])}, value within +-25 % {pct(s['magnitude_within_25pct_rate'])}, "
+        f"error cut >= 60 % {pct(s['cut_60pct_rate'])}, effect logs with a spurious finding "
+        f"{s['effect_logs_with_spurious']}"
+    )
+    print(
+        f"clean logs: {s['false_findings_on_clean']} findings in {s['clean_logs_with_findings']} of "
+        f"{s['clean_logs']} logs (goal 0)"
+    )
+    print(
+        f"never-worse violations: {len(s['never_worse_violations'])} "
+        f"{', '.join(s['never_worse_violations'])} (goal 0)"
+    )
+    print(
+        f"wall time per log: mean {_fmt(s['wall_s_mean'], '.1f')} s, max {_fmt(s['wall_s_max'], '.1f')} s; "
+        f"per 50 s log at most {_fmt(s['wall_s_per_50s_log_max'], '.1f')} s (goal <= 30 s)"
+    )
+    print(
+        f"CPU time per log: mean {_fmt(s['cpu_s_mean'], '.1f')} s, per 50 s log at most "
+        f"{_fmt(s['cpu_s_per_50s_log_max'], '.1f')} s (the wall time is the CPU time only on an idle "
+        f"machine; load average now {s['load_average_1min']:.1f})"
+    )
     print("goals: " + "; ".join(f"{k}: {'met' if v else 'NOT met'}" for k, v in s["goals"].items()))
     print(f"bench wall time {elapsed_s:.0f} s")
 
 
 def print_markdown(rows: list[dict], summary: dict, elapsed_s: float) -> None:
     """The confusion table and the summary as Markdown (for docs/residual.md)."""
-    print("| log | hidden | first finding | found | value error | error before -> after | cut | spurious "
-          "| wall [s] | CPU [s] | right |")
+    print(
+        "| log | hidden | first finding | found | value error | error before -> after | cut | spurious "
+        "| wall [s] | CPU [s] | right |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        hidden = "clean" if r["effect"] is None else \
-            f"{r['effect']} {', '.join(f'{v:.4g}' for v in r['true'].values())}"
+        hidden = (
+            "clean"
+            if r["effect"] is None
+            else f"{r['effect']} {', '.join(f'{v:.4g}' for v in r['true'].values())}"
+        )
         if not r["ok"]:
-            print(f"| {r['name']} | {hidden} | failed: {r['error'][:60]} | | | | | | {r['wall_s']:.0f} | | no |")
+            print(
+                f"| {r['name']} | {hidden} | failed: {r['error'][:60]} | | | | | | {r['wall_s']:.0f} | | no |"
+            )
             continue
         first = r["findings"][0]["effect"] + _channel(r["findings"][0]) if r["findings"] else "none"
         cut = "-" if r.get("cut") is None else f"{100 * r['cut']:.0f} %"
-        print(f"| {r['name']} | {hidden} | {first} | {_fmt(r.get('found'), '.4g')} | {_pct(r.get('magnitude_error'))} "
-              f"| {_fmt(r.get('error_before'))} -> {_fmt(r.get('error_after'))} | {cut} "
-              f"| {', '.join(r.get('spurious', [])) or '-'} | {r['wall_s']:.0f} | {r['cpu_s']:.0f} "
-              f"| {'yes' if r['right'] else 'no'} |")
+        print(
+            f"| {r['name']} | {hidden} | {first} | {_fmt(r.get('found'), '.4g')} | {_pct(r.get('magnitude_error'))} "
+            f"| {_fmt(r.get('error_before'))} -> {_fmt(r.get('error_after'))} | {cut} "
+            f"| {', '.join(r.get('spurious', [])) or '-'} | {r['wall_s']:.0f} | {r['cpu_s']:.0f} "
+            f"| {'yes' if r['right'] else 'no'} |"
+        )
     s = summary
 
     def pct(x):
         return "-" if x is None else f"{100 * x:.0f} %"
 
     print()
-    print(f"- right: {pct(s['right_rate'])} of {s['effect_logs']} effect logs (goal >= 90 %); named first "
-          f"{pct(s['named_first_rate'])}, value within +-25 % of the true value "
-          f"{pct(s['magnitude_within_25pct_rate'])}, error cut >= 60 % {pct(s['cut_60pct_rate'])}, {s['effect_logs_with_spurious']} with a spurious finding")
-    print(f"- clean logs: {s['false_findings_on_clean']} findings in {s['clean_logs_with_findings']} of "
-          f"{s['clean_logs']} (goal 0)")
-    print(f"- never-worse violations: {len(s['never_worse_violations'])} (goal 0); failed runs: "
-          f"{len(s['failed_runs'])}")
-    print(f"- wall per log mean {_fmt(s['wall_s_mean'], '.0f')} s, max {_fmt(s['wall_s_max'], '.0f')} s; CPU per "
-          f"log mean {_fmt(s['cpu_s_mean'], '.0f')} s, per 50 s log at most {_fmt(s['cpu_s_per_50s_log_max'], '.0f')} s "
-          f"(goal <= 30 s per 50 s log)")
+    print(
+        f"- right: {pct(s['right_rate'])} of {s['effect_logs']} effect logs (goal >= 90 %); named first "
+        f"{pct(s['named_first_rate'])}, value within +-25 % of the true value "
+        f"{pct(s['magnitude_within_25pct_rate'])}, error cut >= 60 % {pct(s['cut_60pct_rate'])}, {s['effect_logs_with_spurious']} with a spurious finding"
+    )
+    print(
+        f"- clean logs: {s['false_findings_on_clean']} findings in {s['clean_logs_with_findings']} of "
+        f"{s['clean_logs']} (goal 0)"
+    )
+    print(
+        f"- never-worse violations: {len(s['never_worse_violations'])} (goal 0); failed runs: "
+        f"{len(s['failed_runs'])}"
+    )
+    print(
+        f"- wall per log mean {_fmt(s['wall_s_mean'], '.0f')} s, max {_fmt(s['wall_s_max'], '.0f')} s; CPU per "
+        f"log mean {_fmt(s['cpu_s_mean'], '.0f')} s, per 50 s log at most {_fmt(s['cpu_s_per_50s_log_max'], '.0f')} s "
+        f"(goal <= 30 s per 50 s log)"
+    )
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description="pals residual on the residual corpus: the confusion table")
-    ap.add_argument("--corpus", default="/tmp/pals_corpus", help="corpus directory (generated if missing)")
+    ap = argparse.ArgumentParser(
+        description="pals residual on the residual corpus: the confusion table"
+    )
+    ap.add_argument(
+        "--corpus", default="/tmp/pals_corpus", help="corpus directory (generated if missing)"
+    )
     ap.add_argument("--quick", action="store_true", help="the 8-log 20 s subset of the corpus")
     ap.add_argument("--jobs", type=int, default=2, help="CLI runs at once (1 or 2)")
     ap.add_argument("--only", default="", help="comma-separated log names")
     ap.add_argument("--timeout", type=float, default=DEFAULT_TIMEOUT_S, help="seconds per CLI run")
     ap.add_argument("--json", action="store_true", help="print the results document as JSON")
-    ap.add_argument("--results", metavar="FILE", help="print the table of a saved results document "
-                    "(bench_results.json) without running anything")
+    ap.add_argument(
+        "--results",
+        metavar="FILE",
+        help="print the table of a saved results document "
+        "(bench_results.json) without running anything",
+    )
     ap.add_argument("--markdown", action="store_true", help="the table as Markdown")
     args = ap.parse_args(argv)
     if args.results:
         doc = json.loads(Path(args.results).read_text())
         rows = [rejudge(r) for r in doc["logs"]]
-        (print_markdown if args.markdown else print_table)(rows, summarise(rows) | {
-            "load_average_1min": doc["summary"].get("load_average_1min", float("nan"))},
-            doc.get("bench_wall_s", float("nan")))
+        (print_markdown if args.markdown else print_table)(
+            rows,
+            summarise(rows)
+            | {"load_average_1min": doc["summary"].get("load_average_1min", float("nan"))},
+            doc.get("bench_wall_s", float("nan")),
+        )
         return 0
     jobs = max(1, min(args.jobs, 2))
     t0 = time.perf_counter()
-    say = (lambda m: print(m, file=sys.stderr, flush=True)) if args.json else (lambda m: print(m, flush=True))
+    say = (
+        (lambda m: print(m, file=sys.stderr, flush=True))
+        if args.json
+        else (lambda m: print(m, flush=True))
+    )
     only = [n for n in args.only.split(",") if n] or None
     doc = RC.generate(args.corpus, args.quick, jobs, only, progress=lambda m: say(f"generated {m}"))
     wanted = {c.name for c in RC.corpus_cases(args.quick)}
-    entries = [e for e in doc["logs"] if e["name"] in wanted and (only is None or e["name"] in only)]
+    entries = [
+        e for e in doc["logs"] if e["name"] in wanted and (only is None or e["name"] in only)
+    ]
     if not entries:
         print("error: no log of the corpus selected", file=sys.stderr)
         return 2
@@ -314,7 +423,9 @@ def main(argv=None) -> int:
         say(f"{entry['name']}: {'right' if row['right'] else 'not right'} ({row['wall_s']:.0f} s)")
         with lock:  # rows so far, for a run stopped before the end
             finished.append(row)
-            partial.write_text(json.dumps({"summary": summarise(finished), "logs": finished}, indent=1))
+            partial.write_text(
+                json.dumps({"summary": summarise(finished), "logs": finished}, indent=1)
+            )
         return row
 
     with ThreadPoolExecutor(max_workers=jobs) as pool:

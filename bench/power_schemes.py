@@ -74,8 +74,8 @@ import tempfile
 
 import numpy as np
 
-from drake_systems import hinf
 from analysis.parameters import Parameters
+from drake_systems import hinf
 
 FIRST_ATTEMPT = hinf.Weights(
     effort_zero_hz=3.0,
@@ -225,8 +225,8 @@ def identify_variant(
     the counts per set. Prints only; nothing here is shipped."""
     from pathlib import Path
 
-    from drake_systems import table3_fit as F
     from analysis.parameters import load_parameter_file
+    from drake_systems import table3_fit as F
     from pals_cli import table3 as t3
 
     start = Parameters().with_overrides(load_parameter_file(model_file))
@@ -269,9 +269,12 @@ def retune_epsilon(model_file: str, values=tuple(round(0.05 * k, 2) for k in ran
     with tempfile.TemporaryDirectory(prefix="pals-eps-") as tmp:
         for eps in values:
             m = t3.run_case(case, {"epsilon": eps}, Path(tmp), model_file)["metrics"]
-            print(f"epsilon {eps:5.2f}: accel {m['sprung_acceleration_rms_m_s2']:.3f} m/s^2, "
-                  f"deflection {m['suspension_deflection_rms_mm']:.2f} mm, "
-                  f"peak i_q {m['iq_peak_A']:.2f} A", flush=True)
+            print(
+                f"epsilon {eps:5.2f}: accel {m['sprung_acceleration_rms_m_s2']:.3f} m/s^2, "
+                f"deflection {m['suspension_deflection_rms_mm']:.2f} mm, "
+                f"peak i_q {m['iq_peak_A']:.2f} A",
+                flush=True,
+            )
 
 
 def main(argv: list[str]) -> None:
@@ -299,8 +302,11 @@ def main(argv: list[str]) -> None:
         help="with --identify",
     )
     ap.add_argument("--candidates", default=None, help="with --identify: comma-separated")
-    ap.add_argument("--retune-epsilon", action="store_true",
-                    help="epsilon by the paper's tuning rule on --calibrated FILE")
+    ap.add_argument(
+        "--retune-epsilon",
+        action="store_true",
+        help="epsilon by the paper's tuning rule on --calibrated FILE",
+    )
     args = ap.parse_args(argv)
     if args.retune_epsilon:
         retune_epsilon(args.calibrated)

@@ -35,7 +35,6 @@ if str(ROOT) not in sys.path:
 
 from analysis.parameters import Parameters  # noqa: E402
 
-
 #: Bumped whenever a change alters what a case of that family generates (invalidates its cache).
 FAMILY_VERSION = {"A": 4, "B": 3}
 GENERATOR_VERSION = max(FAMILY_VERSION.values())
@@ -48,11 +47,23 @@ CAN_T0_S = 1.7e9  #: absolute time of the first SYNC in the candump [s]
 #: points (measured to a fraction of a mm on a rig), the drive's configured gains and limits,
 #: the smoothing constants of the model, gravity and the effects declared 0.
 PERTURBED = (
-    "sprung_mass_kg", "unsprung_mass_kg", "strut_stiffness_N_per_m", "strut_damping_Ns_per_m",
-    "tyre_stiffness_N_per_m", "tyre_damping_Ns_per_m", "rocker_inertia_kgm2",
-    "torque_constant_Nm_per_A", "gearbox_efficiency", "motor_side_inertia_kgm2",
-    "hss_viscous_Nms_per_rad", "hss_friction_Nm", "lss_stiffness_Nm_per_rad",
-    "lss_damping_Nms_per_rad", "backlash_half_gap_rad", "stator_resistance_ohm", "q_inductance_H",
+    "sprung_mass_kg",
+    "unsprung_mass_kg",
+    "strut_stiffness_N_per_m",
+    "strut_damping_Ns_per_m",
+    "tyre_stiffness_N_per_m",
+    "tyre_damping_Ns_per_m",
+    "rocker_inertia_kgm2",
+    "torque_constant_Nm_per_A",
+    "gearbox_efficiency",
+    "motor_side_inertia_kgm2",
+    "hss_viscous_Nms_per_rad",
+    "hss_friction_Nm",
+    "lss_stiffness_Nm_per_rad",
+    "lss_damping_Nms_per_rad",
+    "backlash_half_gap_rad",
+    "stator_resistance_ohm",
+    "q_inductance_H",
 )
 PERTURBATION = 0.03
 
@@ -60,8 +71,12 @@ PERTURBATION = 0.03
 #: steps of the schema (accelerometer 1e-3 m/s^2, potentiometers 1e-5 m, encoder speed 1e-3
 #: rad/s, LSS angle 1.2e-6 rad, current 5.6e-3 A).
 NOISE = {
-    "sprung_acceleration_m_s2": 0.02, "suspension_deflection_m": 2e-5, "hss_speed_rad_s": 0.02,
-    "lss_angle_rad": 2e-6, "road_position_m": 1e-5, "iq_A": 0.01,
+    "sprung_acceleration_m_s2": 0.02,
+    "suspension_deflection_m": 2e-5,
+    "hss_speed_rad_s": 0.02,
+    "lss_angle_rad": 2e-6,
+    "road_position_m": 1e-5,
+    "iq_A": 0.01,
 }
 
 #: Hidden effects: name -> (parameter reported by ``pals residual``, two true values). Each within
@@ -91,8 +106,16 @@ EFFECTS: dict[str, tuple[str, tuple[float, float]]] = {
 }
 
 #: Effects a 2 Hz harmonic shows (the others need the sweep's band): some of their logs are harmonic.
-HARMONIC_OK = ("rail_friction", "suspension_friction", "damper_asymmetry", "hss_friction", "sensor_delay",
-               "sensor_offset", "torque_constant", "gearbox_efficiency")
+HARMONIC_OK = (
+    "rail_friction",
+    "suspension_friction",
+    "damper_asymmetry",
+    "hss_friction",
+    "sensor_delay",
+    "sensor_offset",
+    "torque_constant",
+    "gearbox_efficiency",
+)
 
 #: Velocity-feedback torque controller: motor torque = K v_est, v_est the sprung velocity from a
 #: leaky integral of the measured acceleration (time constant TAU: a 0.16 Hz high-pass), clamped
@@ -143,19 +166,48 @@ def corpus_cases(quick: bool = False) -> list[Case]:
             family = "B" if (i + j) % 2 == 0 else "A"
             road = "harmonic" if effect in HARMONIC_OK and family == "A" else "sweep"
             fmt = "mcap" if seed % 3 == 0 else "can"
-            cases.append(Case(f"{effect}-{j + 1}-{family}", family, road,
-                              HARMONIC_S if road == "harmonic" else SWEEP_S, fmt, seed, effect, ((par, mag),)))
+            cases.append(
+                Case(
+                    f"{effect}-{j + 1}-{family}",
+                    family,
+                    road,
+                    HARMONIC_S if road == "harmonic" else SWEEP_S,
+                    fmt,
+                    seed,
+                    effect,
+                    ((par, mag),),
+                )
+            )
     for k in range(8):
         seed += 1
         family = "AB"[k % 2]
         road = "harmonic" if k in (2, 3) else "sweep"
-        cases.append(Case(f"clean-{k + 1}-{family}", family, road, HARMONIC_S if road == "harmonic" else SWEEP_S,
-                          "mcap" if k in (1, 4) else "can", seed))
+        cases.append(
+            Case(
+                f"clean-{k + 1}-{family}",
+                family,
+                road,
+                HARMONIC_S if road == "harmonic" else SWEEP_S,
+                "mcap" if k in (1, 4) else "can",
+                seed,
+            )
+        )
     if quick:
-        keep = ("rail_friction-2", "suspension_friction-2", "sensor_delay-2", "hss_friction-1",
-                "damper_asymmetry-1", "sprung_mass-1", "clean-1", "clean-2")
-        cases = [dataclasses.replace(c, road="sweep", duration_s=20.0, name=c.name + "-quick")
-                 for c in cases if c.name.rsplit("-", 1)[0] in keep]
+        keep = (
+            "rail_friction-2",
+            "suspension_friction-2",
+            "sensor_delay-2",
+            "hss_friction-1",
+            "damper_asymmetry-1",
+            "sprung_mass-1",
+            "clean-1",
+            "clean-2",
+        )
+        cases = [
+            dataclasses.replace(c, road="sweep", duration_s=20.0, name=c.name + "-quick")
+            for c in cases
+            if c.name.rsplit("-", 1)[0] in keep
+        ]
     return cases
 
 
@@ -165,7 +217,9 @@ def perturbed_overrides(seed: int) -> dict[str, float]:
     """Every ``PERTURBED`` parameter scaled by U(1 - 3 %, 1 + 3 %), seeded."""
     rng = np.random.default_rng(seed)
     base = Parameters()
-    return {n: getattr(base, n) * (1.0 + rng.uniform(-PERTURBATION, PERTURBATION)) for n in PERTURBED}
+    return {
+        n: getattr(base, n) * (1.0 + rng.uniform(-PERTURBATION, PERTURBATION)) for n in PERTURBED
+    }
 
 
 def case_parameters(case: Case) -> tuple[Parameters, dict[str, float], dict[str, float]]:
@@ -193,7 +247,9 @@ class SkyhookLaw:
 
     def step(self, accel_m_s2: float) -> float:
         self.v_est = self.v_est * (1.0 - self.period_s / SKYHOOK_TAU_S) + self.period_s * accel_m_s2
-        return float(min(max(SKYHOOK_GAIN_NM_PER_M_S * self.v_est, -SKYHOOK_LIMIT_NM), SKYHOOK_LIMIT_NM))
+        return float(
+            min(max(SKYHOOK_GAIN_NM_PER_M_S * self.v_est, -SKYHOOK_LIMIT_NM), SKYHOOK_LIMIT_NM)
+        )
 
 
 def _skyhook_system(period_s: float, torque_scale: float = 1.0):
@@ -241,13 +297,23 @@ def family_a(case: Case, params: Parameters) -> dict[str, np.ndarray]:
         handles.connect_drive_command(system.command, latency_periods=1)
 
     scale = params.torque_constant_Nm_per_A / Parameters().torque_constant_Nm_per_A
-    built = D.build_diagram(params, road_spec(case), scheme="velocity_feedback", duration_s=case.duration_s,
-                            log_period_s=FINE_S, scheme_factory=wire)
+    built = D.build_diagram(
+        params,
+        road_spec(case),
+        scheme="velocity_feedback",
+        duration_s=case.duration_s,
+        log_period_s=FINE_S,
+        scheme_factory=wire,
+    )
     out = D.simulate(built, case.duration_s)
     sig: dict[str, np.ndarray] = {}
-    for topic, names in (("/rig/body", ["sprung_acceleration_m_s2"]), ("/rig/suspension", ["suspension_deflection_m"]),
-                         ("/rig/road", ["road_position_m"]), ("/actuator/shaft", ["lss_angle_rad"]),
-                         ("/actuator/drive", ["hss_speed_rad_s", "iq_A", "target_torque_Nm"])):
+    for topic, names in (
+        ("/rig/body", ["sprung_acceleration_m_s2"]),
+        ("/rig/suspension", ["suspension_deflection_m"]),
+        ("/rig/road", ["road_position_m"]),
+        ("/actuator/shaft", ["lss_angle_rad"]),
+        ("/actuator/drive", ["hss_speed_rad_s", "iq_A", "target_torque_Nm"]),
+    ):
         t, values = out[topic]
         for n in names:
             sig[n] = values[:, TOPICS_BY_NAME[topic].signal_names.index(n)]
@@ -264,13 +330,17 @@ def family_a(case: Case, params: Parameters) -> dict[str, np.ndarray]:
 # Family B: an independent model from the paper's equations
 #: Paper, Section III: equivalents at static equilibrium (N/m, N*s/m, N/m).
 K_SD_EQ, C_SD_EQ, K_LSS_EQ = 57986.0, 2029.0, 211200.0
-CURRENT_LOOP_S = 0.5e-3  #: first-order closed current loop (drive bandwidth ~780 Hz and its i_q* filter)
+CURRENT_LOOP_S = (
+    0.5e-3  #: first-order closed current loop (drive bandwidth ~780 Hz and its i_q* filter)
+)
 W0_RAD_S = 0.5  #: regularisation of sign(omega_HSS) in eq. (2) [rad/s]
 P0_W = 0.5  #: regularisation of M = sign(T_HSS omega_HSS) in eq. (4) [W]
 V0_M_S = 0.002  #: regularisation of the Coulomb frictions and of the damper blend [m/s]
 
 
-def family_b(case: Case, params: Parameters, sensor_noise_seed: int | None = None) -> dict[str, np.ndarray]:
+def family_b(
+    case: Case, params: Parameters, sensor_noise_seed: int | None = None
+) -> dict[str, np.ndarray]:
     """Truth on the 1 kHz grid from the linear-equivalent quarter car and eqs. (1)-(10).
 
     States [z_s, v_s, z_u, v_u, theta_m (motor-side LSS angle), omega_m, theta_b (eq. 10's
@@ -292,7 +362,12 @@ def family_b(case: Case, params: Parameters, sensor_noise_seed: int | None = Non
     k_eq = K_SD_EQ * p.strut_stiffness_N_per_m / d0.strut_stiffness_N_per_m
     c_eq = C_SD_EQ * p.strut_damping_Ns_per_m / d0.strut_damping_Ns_per_m
     a_asym, k3 = p.strut_damping_asymmetry, p.strut_progressive_stiffness_N_per_m3
-    m_s, m_u, k_t, c_t = p.sprung_mass_kg, p.unsprung_mass_kg, p.tyre_stiffness_N_per_m, p.tyre_damping_Ns_per_m
+    m_s, m_u, k_t, c_t = (
+        p.sprung_mass_kg,
+        p.unsprung_mass_kg,
+        p.tyre_stiffness_N_per_m,
+        p.tyre_damping_Ns_per_m,
+    )
     weight = (m_s + m_u) * p.gravity_m_s2
     f_rail, f_susp = p.rail_friction_N, p.suspension_friction_N
     G, eta, J_m = p.gearbox_ratio, p.gearbox_efficiency, p.motor_side_inertia_kgm2
@@ -310,7 +385,9 @@ def family_b(case: Case, params: Parameters, sensor_noise_seed: int | None = Non
         x = t / dt_road
         i = min(int(x), len(z_road) - 2)
         f = x - i
-        return z_road[i] + f * (z_road[i + 1] - z_road[i]), zd_road[i] + f * (zd_road[i + 1] - zd_road[i])
+        return z_road[i] + f * (z_road[i + 1] - z_road[i]), zd_road[i] + f * (
+            zd_road[i + 1] - zd_road[i]
+        )
 
     def forces(t, y, i_cmd):
         z_s, v_s, z_u, v_u, th_m, w_m, th_b, i_q = y
@@ -336,13 +413,26 @@ def family_b(case: Case, params: Parameters, sensor_noise_seed: int | None = Non
         v_strut = -rho * dl_dot  # strut extension rate (rebound > 0)
         c_eff = c_eq * (1.0 + a_asym * math.tanh(v_strut / V0_M_S))
         stroke = rho * dl
-        F_sd = k_eq * dl + c_eff * dl_dot + rho * k3 * stroke ** 3 + f_susp * math.tanh(dl_dot / V0_M_S)
+        F_sd = (
+            k_eq * dl + c_eff * dl_dot + rho * k3 * stroke**3 + f_susp * math.tanh(dl_dot / V0_M_S)
+        )
         F_c = r * T_s - F_sd  # net force compressing the suspension
-        F_t = max(k_t * (z_r - z_u) + c_t * (zd_r - v_u), -weight)  # tyre leaves the road at 0 total load
+        F_t = max(
+            k_t * (z_r - z_u) + c_t * (zd_r - v_u), -weight
+        )  # tyre leaves the road at 0 total load
         a_s = (-F_c - f_rail * math.tanh(v_s / V0_M_S)) / m_s
         a_u = (F_c + F_t) / m_u
         i_ref = min(max(i_cmd, -i_peak), i_peak)
-        return (v_s, a_s, v_u, a_u, w_m, (T_lss - T_s) / J_m, thb_dot, (i_ref - i_q) / CURRENT_LOOP_S)
+        return (
+            v_s,
+            a_s,
+            v_u,
+            a_u,
+            w_m,
+            (T_lss - T_s) / J_m,
+            thb_dot,
+            (i_ref - i_q) / CURRENT_LOOP_S,
+        )
 
     period = 1.0 / RATE_HZ
     n_sync = int(round(case.duration_s * RATE_HZ))
@@ -353,7 +443,9 @@ def family_b(case: Case, params: Parameters, sensor_noise_seed: int | None = Non
     cmd_log = np.zeros(n)
     y = np.zeros(8)
     law = SkyhookLaw(period)
-    rng = np.random.default_rng(sensor_noise_seed if sensor_noise_seed is not None else case.seed + 7)
+    rng = np.random.default_rng(
+        sensor_noise_seed if sensor_noise_seed is not None else case.seed + 7
+    )
     applied, pending = 0.0, 0.0
     for k in range(n_sync):
         t0 = k * period
@@ -363,8 +455,16 @@ def family_b(case: Case, params: Parameters, sensor_noise_seed: int | None = Non
         pending = law.step(a_now + rng.normal(0.0, NOISE["sprung_acceleration_m_s2"]))
         i_cmd = applied / d0.torque_constant_Nm_per_A
         t_eval = t0 + FINE_S * np.arange(sub + 1)
-        sol = solve_ivp(lambda t, s: forces(t, s, i_cmd), (t0, t0 + period), y, method="RK45", t_eval=t_eval,
-                        rtol=1e-7, atol=1e-9, max_step=period)
+        sol = solve_ivp(
+            lambda t, s: forces(t, s, i_cmd),
+            (t0, t0 + period),
+            y,
+            method="RK45",
+            t_eval=t_eval,
+            rtol=1e-7,
+            atol=1e-9,
+            max_step=period,
+        )
         if not sol.success:
             raise RuntimeError(f"{case.name}: solve_ivp failed at t = {t0:.3f} s: {sol.message}")
         ys = sol.y.T
@@ -380,14 +480,23 @@ def family_b(case: Case, params: Parameters, sensor_noise_seed: int | None = Non
     cmd_log[-1] = pending
     t = FINE_S * np.arange(n)
     z_r = np.asarray(road_at(road_spec(case), t)[0], float)
-    return {"time_s": t, "sprung_acceleration_m_s2": accel, "suspension_deflection_m": states[:, 2] - states[:, 0],
-            "road_position_m": z_r, "lss_angle_rad": states[:, 4], "hss_speed_rad_s": G * states[:, 5],
-            "iq_A": states[:, 7], "target_torque_Nm": cmd_log}
+    return {
+        "time_s": t,
+        "sprung_acceleration_m_s2": accel,
+        "suspension_deflection_m": states[:, 2] - states[:, 0],
+        "road_position_m": z_r,
+        "lss_angle_rad": states[:, 4],
+        "hss_speed_rad_s": G * states[:, 5],
+        "iq_A": states[:, 7],
+        "target_torque_Nm": cmd_log,
+    }
 
 
 # --------------------------------------------------------------------------------------------
 # Sensors, noise, the CAN log
-def measured(case: Case, truth: dict[str, np.ndarray], sensors: dict[str, float]) -> dict[str, np.ndarray]:
+def measured(
+    case: Case, truth: dict[str, np.ndarray], sensors: dict[str, float]
+) -> dict[str, np.ndarray]:
     """What the rig logger records at the SYNCs: sensor effects (on the 1 kHz truth), noise."""
     t = truth["time_s"]
     sig = {k: np.asarray(v, float).copy() for k, v in truth.items()}
@@ -421,13 +530,34 @@ def to_frames(sig: dict[str, np.ndarray], t0: float = CAN_T0_S):
     k = np.arange(np.asarray(sig["time_s"]).size)
     rows = (
         (0x080, 0.0, {}),
-        (0x181, 1.2e-4, {"statusword": 0x27, "lss_angle_rad": sig["lss_angle_rad"],
-                         "electromagnetic_torque_Nm": sig["electromagnetic_torque_Nm"]}),
-        (0x281, 2.5e-4, {"hss_speed_rad_s": sig["hss_speed_rad_s"], "iq_A": sig["iq_A"],
-                         "mode_of_operation_display": 10}),
-        (0x182, 3.8e-4, {"sprung_acceleration_m_s2": sig["sprung_acceleration_m_s2"],
-                         "suspension_deflection_m": sig["suspension_deflection_m"],
-                         "road_position_m": sig["road_position_m"], "rig_io_sample_counter": k % 256}),
+        (
+            0x181,
+            1.2e-4,
+            {
+                "statusword": 0x27,
+                "lss_angle_rad": sig["lss_angle_rad"],
+                "electromagnetic_torque_Nm": sig["electromagnetic_torque_Nm"],
+            },
+        ),
+        (
+            0x281,
+            2.5e-4,
+            {
+                "hss_speed_rad_s": sig["hss_speed_rad_s"],
+                "iq_A": sig["iq_A"],
+                "mode_of_operation_display": 10,
+            },
+        ),
+        (
+            0x182,
+            3.8e-4,
+            {
+                "sprung_acceleration_m_s2": sig["sprung_acceleration_m_s2"],
+                "suspension_deflection_m": sig["suspension_deflection_m"],
+                "road_position_m": sig["road_position_m"],
+                "rig_io_sample_counter": k % 256,
+            },
+        ),
         (0x201, 1.6e-3, {"controlword": 0x0F, "target_torque_Nm": sig["target_torque_Nm"]}),
         (0x301, 1.8e-3, {"mode_of_operation": 10}),
     )
@@ -465,11 +595,18 @@ def simulate_case(case: Case) -> dict[str, np.ndarray]:
 def manifest_entry(case: Case, path: Path, wall_s: float | None = None) -> dict:
     _, over, _ = case_parameters(case)
     entry = {
-        "name": case.name, "path": str(path), "format": case.fmt, "family": case.family,
-        "road": case.road, "duration_s": case.duration_s, "seed": case.seed,
-        "effect": case.effect, "parameters": dict(case.values),
+        "name": case.name,
+        "path": str(path),
+        "format": case.fmt,
+        "family": case.family,
+        "road": case.road,
+        "duration_s": case.duration_s,
+        "seed": case.seed,
+        "effect": case.effect,
+        "parameters": dict(case.values),
         "declared": {k: _declared(k) for k, _ in case.values},
-        "perturbed": over, "key": case.key(),
+        "perturbed": over,
+        "key": case.key(),
     }
     if wall_s is not None:
         entry["generate_s"] = round(wall_s, 2)
@@ -488,8 +625,13 @@ def build_case(case: Case, out_dir: str) -> dict:
     return manifest_entry(case, path, time.perf_counter() - t0)
 
 
-def generate(out_dir: str | os.PathLike, quick: bool = False, jobs: int = 2, names: list[str] | None = None,
-             progress=None) -> dict:
+def generate(
+    out_dir: str | os.PathLike,
+    quick: bool = False,
+    jobs: int = 2,
+    names: list[str] | None = None,
+    progress=None,
+) -> dict:
     """Build every missing or stale log of the corpus into ``out_dir``; returns the manifest.
 
     The manifest (``manifest.json``) is rewritten after each log, so a partial corpus is usable.
@@ -506,8 +648,11 @@ def generate(out_dir: str | os.PathLike, quick: bool = False, jobs: int = 2, nam
     cases = corpus_cases(quick)
     if names:
         cases = [c for c in cases if c.name in names]
-    done = {c.name: old[c.name] for c in cases
-            if c.name in old and old[c.name].get("key") == c.key() and (out / c.filename).exists()}
+    done = {
+        c.name: old[c.name]
+        for c in cases
+        if c.name in old and old[c.name].get("key") == c.key() and (out / c.filename).exists()
+    }
     todo = [c for c in cases if c.name not in done]
 
     def save():
@@ -519,8 +664,13 @@ def generate(out_dir: str | os.PathLike, quick: bool = False, jobs: int = 2, nam
             if e is not None and e.get("key") == c.key() and Path(e["path"]).exists():
                 entries.append(e)
         names_here = {e["name"] for e in entries}
-        others = [e for n, e in old.items() if n not in names_here and Path(e["path"]).exists()
-                  and n not in {c.name for c in corpus_cases(quick)}]
+        others = [
+            e
+            for n, e in old.items()
+            if n not in names_here
+            and Path(e["path"]).exists()
+            and n not in {c.name for c in corpus_cases(quick)}
+        ]
         doc = {"generator_version": GENERATOR_VERSION, "rate_hz": RATE_HZ, "logs": entries + others}
         tmp = mpath.with_suffix(".json.partial")
         tmp.write_text(json.dumps(doc, indent=1))
@@ -548,19 +698,30 @@ def generate(out_dir: str | os.PathLike, quick: bool = False, jobs: int = 2, nam
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--out", default="/tmp/pals_corpus", help="corpus directory (manifest.json and the logs)")
+    ap.add_argument(
+        "--out", default="/tmp/pals_corpus", help="corpus directory (manifest.json and the logs)"
+    )
     ap.add_argument("--quick", action="store_true", help="the 8-log 20 s subset")
-    ap.add_argument("--jobs", type=int, default=2, help="logs built in parallel (at most 2 on the rig PC)")
+    ap.add_argument(
+        "--jobs", type=int, default=2, help="logs built in parallel (at most 2 on the rig PC)"
+    )
     ap.add_argument("--only", default="", help="comma-separated case names")
     ap.add_argument("--list", action="store_true", help="list the cases and exit")
     args = ap.parse_args(argv)
     if args.list:
         for c in corpus_cases(args.quick):
-            print(f"{c.name:<28s} {c.family} {c.road:<8s} {c.duration_s:4.0f} s {c.fmt:<4s} {dict(c.values)}")
+            print(
+                f"{c.name:<28s} {c.family} {c.road:<8s} {c.duration_s:4.0f} s {c.fmt:<4s} {dict(c.values)}"
+            )
         return 0
     t0 = time.perf_counter()
-    doc = generate(args.out, args.quick, max(1, min(args.jobs, 2)), [n for n in args.only.split(",") if n] or None,
-                   progress=lambda m: print(m, flush=True))
+    doc = generate(
+        args.out,
+        args.quick,
+        max(1, min(args.jobs, 2)),
+        [n for n in args.only.split(",") if n] or None,
+        progress=lambda m: print(m, flush=True),
+    )
     print(f"{len(doc['logs'])} logs in {args.out} ({time.perf_counter() - t0:.0f} s)")
     return 0
 

@@ -49,57 +49,142 @@ def _plant(name, field, lower, upper, scale, signature, initial=None):
 
 
 #: Plant effects, by name (friction, strut, backlash and gearbox candidates, and the HSS losses of eq. (2)).
-PLANT_EFFECTS: dict[str, Effect] = {e.name: e for e in (
-    _plant("rail_friction", "rail_friction_N", 0.0, 1000.0, 20.0,
-           "Coulomb force on the carriage: flattened sprung acceleration at velocity reversals, "
-           "odd harmonics, less body motion near the 1-2 Hz body mode", initial=0.0),
-    _plant("suspension_friction", "suspension_friction_N", 0.0, 1000.0, 20.0,
-           "Coulomb force on the deflection: stick at deflection-rate reversals (flat tops of l_s), "
-           "odd harmonics in l_s, stiffer-looking suspension at small amplitude", initial=0.0),
-    _plant("damper_asymmetry", "strut_damping_asymmetry", -0.9, 0.9, 0.1,
-           "rebound != compression damping: even harmonics, a mean shift of the deflection "
-           "(damper jacking), asymmetric acceleration peaks", initial=0.0),
-    _plant("spring_nonlinearity", "strut_progressive_stiffness_N_per_m3", 0.0, 1.0e11, 1.0e8,
-           "progressive spring / bump stop: residual grows with the deflection amplitude as its "
-           "cube (3rd harmonic), resonance frequency rising with amplitude", initial=0.0),
-    _plant("backlash_gap", "backlash_half_gap_rad", 0.0005, 0.05, 0.002,
-           "dead zone between motor and rocker: LSS-angle residual steps at torque reversals, "
-           "spikes in sprung acceleration at the impacts"),
-    _plant("gearbox_efficiency", "gearbox_efficiency", 0.3, 1.0, 0.05,
-           "power-flow dependent torque loss: the actuator residual differs between motoring and "
-           "generating half-cycles"),
-    # The actuator's own losses, eq. (2): T_HSS = T_em - (c_r |w| + T_rf) sign(w). Together they
-    # are the paper's "mechanical losses in the stages of the actuator and the gearbox"
-    # (Conclusion); the power-flow efficiency eta^M (eq. 3) only scales the transmitted torque,
-    # so the no-load drag of a back-driven 40:1 gearbox (seals, bearings, churning) shows here,
-    # referred to the HSS. Bounds: T_rf up to about half the continuous torque
-    # (K_e I_cont = 2.87 N*m: beyond it the drive could not move the rocker as both active
-    # schemes do); c_r up to a loss of the continuous torque at ~100 rad/s.
-    _plant("hss_friction", "hss_friction_Nm", 0.0, 1.5, 0.05,
-           "Coulomb torque on the motor shaft: a loss of constant size reversing with omega_HSS, "
-           "independent of i_q (unlike gearbox_efficiency); with the actuator back-driven "
-           "(passive) a Coulomb drag on the rocker of G T_rf / eta at the LSS"),
-    _plant("hss_damping", "hss_viscous_Nms_per_rad", 0.0, 0.03, 0.001,
-           "viscous torque on the motor shaft: a loss proportional to omega_HSS, independent of "
-           "i_q; back-driven, a damper on the rocker of G^2 c_r / eta at the LSS"),
-    _plant("shaft_stiffness", "lss_stiffness_Nm_per_rad", 300.0, 30000.0, 300.0,
-           "LSS twist: motor/rocker phase lag growing with frequency, LSS-angle residual in phase "
-           "with the rocker torque"),
-    _plant("sprung_mass", "sprung_mass_kg", 200.0, 500.0, 10.0,
-           "body-mode frequency and sprung acceleration amplitude scale as 1/sqrt(m_s), 1/m_s"),
-    _plant("unsprung_mass", "unsprung_mass_kg", 20.0, 120.0, 2.0,
-           "wheel-hop frequency (~12 Hz) shifts: residual concentrated near wheel hop"),
-    _plant("tyre_stiffness", "tyre_stiffness_N_per_m", 1.0e5, 8.0e5, 1.0e4,
-           "wheel-hop frequency and the road-to-deflection gain above the body mode"),
-    _plant("torque_constant", "torque_constant_Nm_per_A", 0.2, 1.2, 0.02,
-           "actuator force proportional to the measured current: residual proportional to i_q in "
-           "every channel"),
-)}
+PLANT_EFFECTS: dict[str, Effect] = {
+    e.name: e
+    for e in (
+        _plant(
+            "rail_friction",
+            "rail_friction_N",
+            0.0,
+            1000.0,
+            20.0,
+            "Coulomb force on the carriage: flattened sprung acceleration at velocity reversals, "
+            "odd harmonics, less body motion near the 1-2 Hz body mode",
+            initial=0.0,
+        ),
+        _plant(
+            "suspension_friction",
+            "suspension_friction_N",
+            0.0,
+            1000.0,
+            20.0,
+            "Coulomb force on the deflection: stick at deflection-rate reversals (flat tops of l_s), "
+            "odd harmonics in l_s, stiffer-looking suspension at small amplitude",
+            initial=0.0,
+        ),
+        _plant(
+            "damper_asymmetry",
+            "strut_damping_asymmetry",
+            -0.9,
+            0.9,
+            0.1,
+            "rebound != compression damping: even harmonics, a mean shift of the deflection "
+            "(damper jacking), asymmetric acceleration peaks",
+            initial=0.0,
+        ),
+        _plant(
+            "spring_nonlinearity",
+            "strut_progressive_stiffness_N_per_m3",
+            0.0,
+            1.0e11,
+            1.0e8,
+            "progressive spring / bump stop: residual grows with the deflection amplitude as its "
+            "cube (3rd harmonic), resonance frequency rising with amplitude",
+            initial=0.0,
+        ),
+        _plant(
+            "backlash_gap",
+            "backlash_half_gap_rad",
+            0.0005,
+            0.05,
+            0.002,
+            "dead zone between motor and rocker: LSS-angle residual steps at torque reversals, "
+            "spikes in sprung acceleration at the impacts",
+        ),
+        _plant(
+            "gearbox_efficiency",
+            "gearbox_efficiency",
+            0.3,
+            1.0,
+            0.05,
+            "power-flow dependent torque loss: the actuator residual differs between motoring and "
+            "generating half-cycles",
+        ),
+        # The actuator's own losses, eq. (2): T_HSS = T_em - (c_r |w| + T_rf) sign(w). Together they
+        # are the paper's "mechanical losses in the stages of the actuator and the gearbox"
+        # (Conclusion); the power-flow efficiency eta^M (eq. 3) only scales the transmitted torque,
+        # so the no-load drag of a back-driven 40:1 gearbox (seals, bearings, churning) shows here,
+        # referred to the HSS. Bounds: T_rf up to about half the continuous torque
+        # (K_e I_cont = 2.87 N*m: beyond it the drive could not move the rocker as both active
+        # schemes do); c_r up to a loss of the continuous torque at ~100 rad/s.
+        _plant(
+            "hss_friction",
+            "hss_friction_Nm",
+            0.0,
+            1.5,
+            0.05,
+            "Coulomb torque on the motor shaft: a loss of constant size reversing with omega_HSS, "
+            "independent of i_q (unlike gearbox_efficiency); with the actuator back-driven "
+            "(passive) a Coulomb drag on the rocker of G T_rf / eta at the LSS",
+        ),
+        _plant(
+            "hss_damping",
+            "hss_viscous_Nms_per_rad",
+            0.0,
+            0.03,
+            0.001,
+            "viscous torque on the motor shaft: a loss proportional to omega_HSS, independent of "
+            "i_q; back-driven, a damper on the rocker of G^2 c_r / eta at the LSS",
+        ),
+        _plant(
+            "shaft_stiffness",
+            "lss_stiffness_Nm_per_rad",
+            300.0,
+            30000.0,
+            300.0,
+            "LSS twist: motor/rocker phase lag growing with frequency, LSS-angle residual in phase "
+            "with the rocker torque",
+        ),
+        _plant(
+            "sprung_mass",
+            "sprung_mass_kg",
+            200.0,
+            500.0,
+            10.0,
+            "body-mode frequency and sprung acceleration amplitude scale as 1/sqrt(m_s), 1/m_s",
+        ),
+        _plant(
+            "unsprung_mass",
+            "unsprung_mass_kg",
+            20.0,
+            120.0,
+            2.0,
+            "wheel-hop frequency (~12 Hz) shifts: residual concentrated near wheel hop",
+        ),
+        _plant(
+            "tyre_stiffness",
+            "tyre_stiffness_N_per_m",
+            1.0e5,
+            8.0e5,
+            1.0e4,
+            "wheel-hop frequency and the road-to-deflection gain above the body mode",
+        ),
+        _plant(
+            "torque_constant",
+            "torque_constant_Nm_per_A",
+            0.2,
+            1.2,
+            0.02,
+            "actuator force proportional to the measured current: residual proportional to i_q in "
+            "every channel",
+        ),
+    )
+}
 
 SENSOR_KINDS = ("sensor_delay", "sensor_gain", "sensor_offset")
 _SENSOR_SIGNATURE = {
     "sensor_delay": "a pure time shift of one channel: residual ~ delay x derivative of the signal, "
-                    "cross-correlation with the signal peaking at the lag",
+    "cross-correlation with the signal peaking at the lag",
     "sensor_gain": "a scaled channel: residual proportional to the channel itself",
     "sensor_offset": "a constant residual in one channel (non-zero residual mean)",
 }
@@ -122,6 +207,7 @@ def sensor_effect(kind: str, channel: str, channel_rms: float = 1.0) -> Effect:
 #: Every candidate name ``--candidates`` accepts (a sensor kind means: every measured channel;
 #: ``kind:signal`` selects one).
 CANDIDATE_NAMES = tuple(PLANT_EFFECTS) + SENSOR_KINDS
+
 
 @dataclass(frozen=True)
 class Refined:
@@ -152,8 +238,11 @@ REFINEMENT = (
 REFINED_NAMES = frozenset(r.name for r in REFINEMENT)
 
 
-def resolve_candidates(names: Sequence[str] | None, channels: Sequence[str],
-                       channel_rms: dict[str, float] | None = None) -> list[Effect]:
+def resolve_candidates(
+    names: Sequence[str] | None,
+    channels: Sequence[str],
+    channel_rms: dict[str, float] | None = None,
+) -> list[Effect]:
     """Effects for ``--candidates`` (None: all), sensor kinds expanded over ``channels``.
 
     ``KeyError`` names an unknown candidate or channel.
@@ -169,11 +258,15 @@ def resolve_candidates(names: Sequence[str] | None, channels: Sequence[str],
             chans = [channel] if channel else list(channels)
             for c in chans:
                 if c not in channels:
-                    raise KeyError(f"candidate {item!r}: {c!r} is not a measured channel "
-                                   f"(measured: {', '.join(channels)})")
+                    raise KeyError(
+                        f"candidate {item!r}: {c!r} is not a measured channel "
+                        f"(measured: {', '.join(channels)})"
+                    )
                 out.append(sensor_effect(kind, c, channel_rms.get(c, 1.0)))
         else:
-            raise KeyError(f"unknown candidate effect {item!r} (choose from {', '.join(CANDIDATE_NAMES)})")
+            raise KeyError(
+                f"unknown candidate effect {item!r} (choose from {', '.join(CANDIDATE_NAMES)})"
+            )
     seen, unique = set(), []
     for e in out:
         if e.label not in seen:

@@ -85,7 +85,12 @@ ROUND2_SCREENED = 4
 #: joint fits (Gauss-Newton): at most this many iterations, stopping when one gains less than
 #: JOINT_TOL of the cost
 JOINT_ITERATIONS = 4
-LM_DAMPING = (0.0, 0.1, 1.0, 10.0)  #: Levenberg-Marquardt damping tried in turn until a step lowers the cost
+LM_DAMPING = (
+    0.0,
+    0.1,
+    1.0,
+    10.0,
+)  #: Levenberg-Marquardt damping tried in turn until a step lowers the cost
 JUDGE_ITERATIONS = 3  #: ... for each judged candidate (it starts from its screened solution)
 JOINT_TOL = 1e-3
 JAC_STEP = 0.2  #: finite-difference step of the refinement's Jacobian [prior standard deviations]
@@ -112,6 +117,8 @@ def _pmap(fn: Callable, items: Sequence) -> list:
 
     with ThreadPoolExecutor(max_workers=WORKERS) as pool:
         return list(pool.map(run, items))
+
+
 Z95 = 1.959963984540054  #: two-sided 95 % normal quantile of the intervals
 
 
@@ -159,7 +166,9 @@ def prepare(loaded, params: Parameters, max_duration_s: float | None = None) -> 
         t_end = min(t_end, t0 + max_duration_s)
     n = int(math.floor((t_end - t0) / dt + 1e-9)) + 1
     if n < 50:
-        raise LogFormatError(f"{loaded.path}: only {n} samples of road and current overlap (need >= 50)")
+        raise LogFormatError(
+            f"{loaded.path}: only {n} samples of road and current overlap (need >= 50)"
+        )
     t = t0 + dt * np.arange(n)
     z_r = np.interp(t, *road)
     if iq is not None:
@@ -167,12 +176,16 @@ def prepare(loaded, params: Parameters, max_duration_s: float | None = None) -> 
     elif cmd is not None:
         mode = _series(loaded, "mode_of_operation")
         if mode is not None and np.any(np.abs(mode[1] - 8.0) < 0.5):
-            raise LogFormatError(f"{loaded.path}: no measured current and position-mode commands: "
-                                 "only torque-mode commands can be replayed without i_q")
+            raise LogFormatError(
+                f"{loaded.path}: no measured current and position-mode commands: "
+                "only torque-mode commands can be replayed without i_q"
+            )
         current = current_from_torque_commands(np.interp(t, *cmd), dt, params)
         source = "torque commands"
     else:
-        raise LogFormatError(f"{loaded.path}: neither a measured current (iq_A) nor torque commands to replay")
+        raise LogFormatError(
+            f"{loaded.path}: neither a measured current (iq_A) nor torque commands to replay"
+        )
     measured = {}
     for name in OUTPUT_NAMES:
         s = _series(loaded, name)
@@ -181,7 +194,9 @@ def prepare(loaded, params: Parameters, max_duration_s: float | None = None) -> 
         elif s is not None:
             warnings.append(f"{name}: does not cover the replay window, not used")
     if not measured:
-        raise LogFormatError(f"{loaded.path}: none of the measured signals {', '.join(OUTPUT_NAMES)} is in the log")
+        raise LogFormatError(
+            f"{loaded.path}: none of the measured signals {', '.join(OUTPUT_NAMES)} is in the log"
+        )
     return ReplayData(t - t[0], dt, z_r, current, source, measured, warnings)
 
 
@@ -213,7 +228,9 @@ class Model:
         plant = {k: v for k, v in values.items() if not _correction(k)}
         sens = dict(self.sensors)
         sens.update({k: float(v) for k, v in values.items() if _correction(k)})
-        return Model(self.params.with_overrides(plant) if plant else self.params, tuple(sorted(sens.items())))
+        return Model(
+            self.params.with_overrides(plant) if plant else self.params, tuple(sorted(sens.items()))
+        )
 
     def value(self, name: str) -> float:
         if _correction(name):
@@ -221,14 +238,18 @@ class Model:
         return float(getattr(self.params, name))
 
 
-def apply_sensors(model: Model, time_s: np.ndarray, predicted: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+def apply_sensors(
+    model: Model, time_s: np.ndarray, predicted: dict[str, np.ndarray]
+) -> dict[str, np.ndarray]:
     """What each sensor reports for the predicted plant output: y(t - delay) * gain + offset."""
     out = {}
     for name, y in predicted.items():
         d = model.sensor(f"sensor.{name}.delay_s", 0.0)
         if d:
             y = np.interp(time_s - d, time_s, y)
-        out[name] = y * model.sensor(f"sensor.{name}.gain", 1.0) + model.sensor(f"sensor.{name}.offset", 0.0)
+        out[name] = y * model.sensor(f"sensor.{name}.gain", 1.0) + model.sensor(
+            f"sensor.{name}.offset", 0.0
+        )
     return out
 
 
@@ -248,10 +269,18 @@ class Evaluator:
         self.data = data
         self.channels = tuple(data.measured)
         dt = data.dt_s
-        x0 = initial_state(base, data.road_position_m, data.measured.get("suspension_deflection_m"),
-                           data.measured.get("lss_angle_rad"), dt)
-        self.replayer = Replayer(base, ReplayInputs(dt, data.road_position_m, data.iq_A, x0),
-                                 substeps or substeps_for(dt))
+        x0 = initial_state(
+            base,
+            data.road_position_m,
+            data.measured.get("suspension_deflection_m"),
+            data.measured.get("lss_angle_rad"),
+            dt,
+        )
+        self.replayer = Replayer(
+            base,
+            ReplayInputs(dt, data.road_position_m, data.iq_A, x0),
+            substeps or substeps_for(dt),
+        )
         n = data.time_s.size
         i0 = int(min(round(WARMUP_S / dt), round(WARMUP_FRACTION * n)))
         self.eval_slice = slice(i0, n)
@@ -272,7 +301,9 @@ class Evaluator:
         if hit is None:
             t = self.data.time_s
             iq = np.interp(t + lead_s, t, self.data.iq_A) if lead_s else None
-            res = self.replayer.run(_diff(params, self.replayer.base), with_states=with_states, iq_A=iq)
+            res = self.replayer.run(
+                _diff(params, self.replayer.base), with_states=with_states, iq_A=iq
+            )
             out, states = res if with_states else (res, None)
             hit = ({name: out[:, OUTPUT_NAMES.index(name)] for name in self.channels}, states)
             if len(self._cache) > 64:
@@ -304,7 +335,9 @@ class Evaluator:
     def effective_samples(self, r: np.ndarray) -> float:
         """Independent samples a residual vector is worth: the sum over channels (Bartlett)."""
         m = self.n_eval
-        return float(sum(rd.effective_samples(r[i * m:(i + 1) * m]) for i in range(len(self.channels))))
+        return float(
+            sum(rd.effective_samples(r[i * m : (i + 1) * m]) for i in range(len(self.channels)))
+        )
 
 
 def _diff(p: Parameters, base: Parameters) -> dict[str, float]:
@@ -330,7 +363,9 @@ class Free:
 def refinement_free(declared: Model, dt_s: float, exclude: Sequence[str] = ()) -> list[Free]:
     """The refinement's free values: ``effects.REFINEMENT`` about the declared model, and the
     current's lead within +-half a sample period (prior: 0, sd a quarter period)."""
-    out = [Free(IQ_LEAD, -0.5 * dt_s, 0.5 * dt_s, 0.25 * dt_s, declared.value(IQ_LEAD), 0.25 * dt_s)]
+    out = [
+        Free(IQ_LEAD, -0.5 * dt_s, 0.5 * dt_s, 0.25 * dt_s, declared.value(IQ_LEAD), 0.25 * dt_s)
+    ]
     for r in REFINEMENT:
         if r.name in exclude:
             continue
@@ -354,8 +389,13 @@ class JointFit:
     lin: "Linearized"  #: the linearisation about ``model`` (Jacobian of the last iteration)
 
 
-def fit_joint(ev: Evaluator, start: Model, free: Sequence[Free], iterations: int = JOINT_ITERATIONS,
-              first: "Linearized | None" = None) -> JointFit:
+def fit_joint(
+    ev: Evaluator,
+    start: Model,
+    free: Sequence[Free],
+    iterations: int = JOINT_ITERATIONS,
+    first: "Linearized | None" = None,
+) -> JointFit:
     """Levenberg-Marquardt of ``free`` on the whole evaluation window, prior-weighted:
     cost = sum r^2 + lam sum ((x - centre) / sd)^2 over the parameters with a prior, lam the
     residual variance per effective sample at the current point (:func:`_lambda`, updated after
@@ -363,17 +403,25 @@ def fit_joint(ev: Evaluator, start: Model, free: Sequence[Free], iterations: int
     and one step, damped until the cost drops (a few iterations: it starts from a linearised
     solution). ``first``: the linearisation at ``start`` if the caller has it."""
     free = list(free)
-    model = start.with_values({f.name: float(np.clip(start.value(f.name), f.lower, f.upper)) for f in free})
+    model = start.with_values(
+        {f.name: float(np.clip(start.value(f.name), f.lower, f.upper)) for f in free}
+    )
     lin = None
 
     def prior(m: Model) -> float:
-        return sum(((m.value(f.name) - f.prior_centre) / f.prior_sd) ** 2 for f in free if f.prior_sd is not None)
+        return sum(
+            ((m.value(f.name) - f.prior_centre) / f.prior_sd) ** 2
+            for f in free
+            if f.prior_sd is not None
+        )
 
     r = ev.residual(model)
     sse = float(r @ r)
     lam = _lambda(sse, ev.effective_samples(r))
     for it in range(iterations):
-        lin = Linearized(ev, model, free, lam, jac=first.J if it == 0 and first is not None else None)
+        lin = Linearized(
+            ev, model, free, lam, jac=first.J if it == 0 and first is not None else None
+        )
         cols = lin.columns(None)
         cost = sse + lam * prior(model)
         improved = False
@@ -425,11 +473,19 @@ class Linearized:
     """The refinement (and the accepted effects) as a linear least-squares step about a model:
     residual(x + unit*d) ~ r + J d, with the priors as ridge terms. Solved per fold."""
 
-    def __init__(self, ev: Evaluator, model: Model, free: Sequence[Free], lam: float, jac: np.ndarray | None = None):
+    def __init__(
+        self,
+        ev: Evaluator,
+        model: Model,
+        free: Sequence[Free],
+        lam: float,
+        jac: np.ndarray | None = None,
+    ):
         """``jac``: a Jacobian to reuse (taken near ``model``) instead of finite differences."""
         self.ev, self.model, self.free, self.lam = ev, model, list(free), lam
         r0 = ev.residual(model)
         if jac is None:
+
             def column(f: Free) -> np.ndarray:
                 x = model.value(f.name)
                 step = JAC_STEP * f.unit
@@ -445,9 +501,15 @@ class Linearized:
         unit = np.array([f.unit for f in self.free])
         self.has_prior = np.array([f.prior_sd is not None for f in self.free], bool)
         # prior on d (in units): centre (x_c - x0)/unit, weight (unit/sd)^2
-        self.centre = np.array([((f.prior_centre - x) / f.unit) if f.prior_sd is not None else 0.0
-                                for f, x in zip(self.free, x0)])
-        self.weight = np.array([(f.unit / f.prior_sd) ** 2 if f.prior_sd is not None else 0.0 for f in self.free])
+        self.centre = np.array(
+            [
+                ((f.prior_centre - x) / f.unit) if f.prior_sd is not None else 0.0
+                for f, x in zip(self.free, x0)
+            ]
+        )
+        self.weight = np.array(
+            [(f.unit / f.prior_sd) ** 2 if f.prior_sd is not None else 0.0 for f in self.free]
+        )
         self.lo = np.array([(f.lower - x) / u for f, x, u in zip(self.free, x0, unit)])
         self.hi = np.array([(f.upper - x) / u for f, x, u in zip(self.free, x0, unit)])
         n = r0.size
@@ -461,7 +523,9 @@ class Linearized:
     def columns(self, exclude: str | None) -> np.ndarray:
         return np.array([i for i, n in enumerate(self.names) if n != exclude], int)
 
-    def solve(self, r: np.ndarray, fold: int, cols: np.ndarray, mu: float = 0.0) -> tuple[np.ndarray, float]:
+    def solve(
+        self, r: np.ndarray, fold: int, cols: np.ndarray, mu: float = 0.0
+    ) -> tuple[np.ndarray, float]:
         """Step d on ``cols`` minimising the fold's |r + J d|^2 + lam_f sum w (d - c)^2; its cost.
         ``mu``: Levenberg-Marquardt damping (mu diag(J^T J) added)."""
         rf = r[self.masks[fold]]
@@ -471,7 +535,9 @@ class Linearized:
         lam = self.lam * self.frac[fold]
         w, c = self.weight[cols], self.centre[cols]
         g = self.G[fold][np.ix_(cols, cols)]
-        a = g + np.diag(lam * w + mu * np.diag(g) + 1e-12 * (1.0 + np.trace(self.G[fold]) / cols.size))
+        a = g + np.diag(
+            lam * w + mu * np.diag(g) + 1e-12 * (1.0 + np.trace(self.G[fold]) / cols.size)
+        )
         d = np.linalg.solve(a, -(jf.T @ rf) + lam * w * c)
         d = np.clip(d, self.lo[cols], self.hi[cols])
         res = rf + jf @ d
@@ -497,9 +563,18 @@ class Linearized:
         return float(rh @ rh)
 
     def apply(self, model: Model, cols: np.ndarray, d: np.ndarray) -> Model:
-        return model.with_values({self.names[i]: float(np.clip(self.model.value(self.names[i]) + di * self.free[i].unit,
-                                                               self.free[i].lower, self.free[i].upper))
-                                  for i, di in zip(cols, d)})
+        return model.with_values(
+            {
+                self.names[i]: float(
+                    np.clip(
+                        self.model.value(self.names[i]) + di * self.free[i].unit,
+                        self.free[i].lower,
+                        self.free[i].upper,
+                    )
+                )
+                for i, di in zip(cols, d)
+            }
+        )
 
 
 @dataclass
@@ -518,8 +593,13 @@ class Candidate:
 
     @property
     def accepted(self) -> bool:
-        return (self.score >= MIN_SCORE and self.rms_reduction >= MIN_RMS_REDUCTION and self.delta_bic < 0
-                and self.p_value < MAX_P_VALUE and self.outside_band)
+        return (
+            self.score >= MIN_SCORE
+            and self.rms_reduction >= MIN_RMS_REDUCTION
+            and self.delta_bic < 0
+            and self.p_value < MAX_P_VALUE
+            and self.outside_band
+        )
 
 
 def _grid(lo: float, hi: float, current: float) -> list[float]:
@@ -560,8 +640,11 @@ def search(lin: Linearized, effect: Effect, n_eff: float, declared: Model) -> Ca
         plant_pred, _ = ev.plant_outputs(base.params, lead_s=base.value(IQ_LEAD))
 
         def resid(v):
-            return ev.residual_vector(apply_sensors(base.with_values({name: v}), ev.data.time_s, plant_pred))
+            return ev.residual_vector(
+                apply_sensors(base.with_values({name: v}), ev.data.time_s, plant_pred)
+            )
     else:
+
         def resid(v):
             return ev.residual(base.with_values({name: v}))
 
@@ -576,8 +659,12 @@ def search(lin: Linearized, effect: Effect, n_eff: float, declared: Model) -> Ca
     a, b = grid[max(k - 1, 0)], grid[min(k + 1, len(grid) - 1)]
     best_v, best_c = grid[k], costs[k]
     if b > a:
-        r = minimize_scalar(cost, bounds=(a, b), method="bounded",
-                            options={"maxiter": BRENT_ITER, "xatol": 1e-3 * par.scale})
+        r = minimize_scalar(
+            cost,
+            bounds=(a, b),
+            method="bounded",
+            options={"maxiter": BRENT_ITER, "xatol": 1e-3 * par.scale},
+        )
         if r.fun < best_c:
             best_v, best_c = float(r.x), float(r.fun)
     n_rows = lin.J.shape[0]
@@ -587,8 +674,19 @@ def search(lin: Linearized, effect: Effect, n_eff: float, declared: Model) -> Ca
     p = f_test(c_base, best_c, 1, cols.size + 1, n_eff)
     d, _ = lin.solve(resid(best_v), 2, cols)
     model = lin.apply(base.with_values({name: best_v}), cols, d)
-    return Candidate(effect, best_v, model, float(score), best_c, c_base, float(rms_red), float(dbic), p,
-                     _outside_band(effect, best_v, declared), ev.replayer.n_replays - n_before)
+    return Candidate(
+        effect,
+        best_v,
+        model,
+        float(score),
+        best_c,
+        c_base,
+        float(rms_red),
+        float(dbic),
+        p,
+        _outside_band(effect, best_v, declared),
+        ev.replayer.n_replays - n_before,
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -612,8 +710,14 @@ class ResidualResult:
 
     def as_json(self) -> dict:
         """The ``--json`` document (exactly these four keys; NaN -> null)."""
-        return jsondoc.finite({"error_before": self.error_before, "error_after": self.error_after,
-                        "findings": self.findings, "signals": self.signals})
+        return jsondoc.finite(
+            {
+                "error_before": self.error_before,
+                "error_after": self.error_after,
+                "findings": self.findings,
+                "signals": self.signals,
+            }
+        )
 
 
 def _lambda(sse: float, n_eff: float) -> float:
@@ -670,8 +774,11 @@ def _ambiguous(best: "Judged", other: "Judged") -> bool:
     """Two candidates explain the residual equally well: held-out squared errors within
     ``AMBIGUITY`` of each other and the other's gain at least 1 - ``AMBIGUITY`` x the best's
     (so two that both gain little over the base are not "equal" for it)."""
-    return (other.held_out <= best.held_out * (1.0 + AMBIGUITY) and best.score > 0
-            and other.score >= (1.0 - AMBIGUITY) * best.score)
+    return (
+        other.held_out <= best.held_out * (1.0 + AMBIGUITY)
+        and best.score > 0
+        and other.score >= (1.0 - AMBIGUITY) * best.score
+    )
 
 
 def _outside_band(effect: Effect, value: float, declared: Model) -> bool:
@@ -685,8 +792,16 @@ def _outside_band(effect: Effect, value: float, declared: Model) -> bool:
     return abs(value / x_decl - 1.0) > band
 
 
-def judge(ev: Evaluator, cand: Candidate, base: JointFit, ho_base: float, free: Sequence[Free],
-          n_eff: float, declared: Model, saturated: set[str] = frozenset()) -> Judged:
+def judge(
+    ev: Evaluator,
+    cand: Candidate,
+    base: JointFit,
+    ho_base: float,
+    free: Sequence[Free],
+    n_eff: float,
+    declared: Model,
+    saturated: set[str] = frozenset(),
+) -> Judged:
     """The nonlinear joint fit of a screened candidate (from its linearised solution) and its
     cross-validated score against the base."""
     (par,) = cand.effect.parameters
@@ -698,23 +813,43 @@ def judge(ev: Evaluator, cand: Candidate, base: JointFit, ho_base: float, free: 
     rms_red = math.sqrt(ho_base / n_rows) - math.sqrt(ho / n_rows)
     dbic = n_eff * math.log(max(jf.sse, 1e-300) / max(base.sse, 1e-300)) + math.log(n_eff)
     p = f_test(base.sse, jf.sse, 1, len(jf.free), n_eff)
-    return Judged(cand.effect, jf, value, cand.score, float(score), ho, float(rms_red), float(dbic), p,
-                  _outside_band(cand.effect, value, declared), par.name in saturated)
+    return Judged(
+        cand.effect,
+        jf,
+        value,
+        cand.score,
+        float(score),
+        ho,
+        float(rms_red),
+        float(dbic),
+        p,
+        _outside_band(cand.effect, value, declared),
+        par.name in saturated,
+    )
 
 
-def to_judge(ranked: Sequence[Candidate], saturated: set[str], n: int,
-             min_screen: float = JUDGE_MIN_SCREEN) -> list[Candidate]:
+def to_judge(
+    ranked: Sequence[Candidate], saturated: set[str], n: int, min_screen: float = JUDGE_MIN_SCREEN
+) -> list[Candidate]:
     """The screened candidates (best first) worth a nonlinear fit: the best ``n`` of those with
     a positive screening score that reaches ``min_screen`` or is on a value whose band could
     not hold it (``saturated``)."""
-    keep = [c for c in ranked if c.score > 0 and (c.score >= min_screen
-                                                  or c.effect.parameters[0].name in saturated)]
+    keep = [
+        c
+        for c in ranked
+        if c.score > 0 and (c.score >= min_screen or c.effect.parameters[0].name in saturated)
+    ]
     return keep[:n]
 
 
-def find_effects(data: ReplayData, declared: Model | None = None, candidates: Sequence[str] | None = None,
-                 substeps: int | None = None, max_effects: int = MAX_EFFECTS,
-                 progress: Callable[[str], None] | None = None) -> ResidualResult:
+def find_effects(
+    data: ReplayData,
+    declared: Model | None = None,
+    candidates: Sequence[str] | None = None,
+    substeps: int | None = None,
+    max_effects: int = MAX_EFFECTS,
+    progress: Callable[[str], None] | None = None,
+) -> ResidualResult:
     """The whole workflow on prepared data (see the module docstring and docs/residual.md)."""
     t_start = time.perf_counter()
     declared = declared or Model(Parameters())
@@ -724,8 +859,10 @@ def find_effects(data: ReplayData, declared: Model | None = None, candidates: Se
     for e in effects:
         if len(e.parameters) != 1:
             raise ValueError(f"candidate {e.label}: one parameter per effect expected")
-    say(f"candidates fitted and judged on the whole log ({ev.n_eval * data.dt_s:.1f} s after the warm-up, "
-        "two folds of interleaved blocks)")
+    say(
+        f"candidates fitted and judged on the whole log ({ev.n_eval * data.dt_s:.1f} s after the warm-up, "
+        "two folds of interleaved blocks)"
+    )
 
     err_declared = ev.errors(declared)
     e_decl = rd.mean_error(err_declared)
@@ -743,8 +880,11 @@ def find_effects(data: ReplayData, declared: Model | None = None, candidates: Se
     else:
         base, e_cur = fit_joint(ev, declared, ref_free, iterations=0), e_decl
     anchor.lam = base.lin.lam  # the screening's priors weighted as at the refined fit
-    say(f"declared error {e_decl:.4f}; refined -> {e_ref:.4f}" + ("" if e_ref < e_decl else " (not kept)")
-        + f" ({ev.replayer.n_replays} replays)")
+    say(
+        f"declared error {e_decl:.4f}; refined -> {e_ref:.4f}"
+        + ("" if e_ref < e_decl else " (not kept)")
+        + f" ({ev.replayer.n_replays} replays)"
+    )
 
     accepted: list[Effect] = []
     findings: list[dict] = []
@@ -756,32 +896,52 @@ def find_effects(data: ReplayData, declared: Model | None = None, candidates: Se
         saturated = _saturated(base.model, declared) - {a.parameters[0].name for a in accepted}
         if saturated:
             say(f"refinement at the edge of its band: {', '.join(sorted(saturated))}")
-        todo = [eff for eff in effects if not any(a.label == eff.label for a in accepted)
-                and (round_no == 1 or eff.label in round1[:ROUND2_SCREENED + len(accepted)])]
+        todo = [
+            eff
+            for eff in effects
+            if not any(a.label == eff.label for a in accepted)
+            and (round_no == 1 or eff.label in round1[: ROUND2_SCREENED + len(accepted)])
+        ]
         screened = _pmap(lambda eff: search(anchor, eff, n_eff, declared), todo)
         for cand in screened:
-            say(f"round {round_no}: {cand.effect.label:<45s} screen {cand.score:+.3f}  value {cand.value:.6g}")
+            say(
+                f"round {round_no}: {cand.effect.label:<45s} screen {cand.score:+.3f}  value {cand.value:.6g}"
+            )
         ranked = sorted(screened, key=lambda c: c.score, reverse=True)
         if round_no == 1:
             round1 = [c.effect.label for c in ranked]
-        top = (to_judge(ranked, saturated, JUDGED) if round_no == 1
-               else to_judge(ranked, saturated, JUDGED - 1, min_screen=0.0))
+        top = (
+            to_judge(ranked, saturated, JUDGED)
+            if round_no == 1
+            else to_judge(ranked, saturated, JUDGED - 1, min_screen=0.0)
+        )
         # one candidate at a time, each Jacobian's columns on the threads (three fits on two
         # threads would leave one alone at the end)
         judged = [judge(ev, c, base, ho_base, free, n_eff, declared, saturated) for c in top]
         for cand, j in zip(top, judged):
-            say(f"round {round_no}: {cand.effect.label:<45s} score {j.score:+.3f}  dRMS {j.rms_reduction:+.4f}  "
+            say(
+                f"round {round_no}: {cand.effect.label:<45s} score {j.score:+.3f}  dRMS {j.rms_reduction:+.4f}  "
                 f"dBIC {j.delta_bic:+.1f}  p {j.p_value:.2g}  value {j.value:.6g}"
-                + ("" if j.outside_band else "  (within the nominal band)"))
+                + ("" if j.outside_band else "  (within the nominal band)")
+            )
         judged.sort(key=lambda j: j.score, reverse=True)
         for c in ranked:
             j = next((j for j in judged if j.effect is c.effect), None)
-            rows.append({"round": round_no, "effect": c.effect.label, "screen_score": c.score,
-                         "score": j.score if j else c.score, "rms_reduction": j.rms_reduction if j else c.rms_reduction,
-                         "delta_bic": j.delta_bic if j else c.delta_bic, "p_value": j.p_value if j else c.p_value,
-                         "parameters": {c.effect.parameters[0].name: j.value if j else c.value},
-                         "outside_band": j.outside_band if j else c.outside_band,
-                         "saturated": bool(j.saturated) if j else False, "accepted": False})
+            rows.append(
+                {
+                    "round": round_no,
+                    "effect": c.effect.label,
+                    "screen_score": c.score,
+                    "score": j.score if j else c.score,
+                    "rms_reduction": j.rms_reduction if j else c.rms_reduction,
+                    "delta_bic": j.delta_bic if j else c.delta_bic,
+                    "p_value": j.p_value if j else c.p_value,
+                    "parameters": {c.effect.parameters[0].name: j.value if j else c.value},
+                    "outside_band": j.outside_band if j else c.outside_band,
+                    "saturated": bool(j.saturated) if j else False,
+                    "accepted": False,
+                }
+            )
         chosen = None
         for j in [j for j in judged if j.accepted]:
             e_new = ev.error(j.fit.model)
@@ -792,30 +952,49 @@ def find_effects(data: ReplayData, declared: Model | None = None, candidates: Se
         if chosen is None:
             break
         j, e_new = chosen
-        next(r for r in rows if r["round"] == round_no and r["effect"] == j.effect.label)["accepted"] = True
+        next(r for r in rows if r["round"] == round_no and r["effect"] == j.effect.label)[
+            "accepted"
+        ] = True
         accepted.append(j.effect)
         base, e_cur = j.fit, e_new
         anchor = j.fit.lin
         others = [o for o in judged if o is not j]
         if others:
-            ru = {"effect": others[0].effect.name, "parameters": {others[0].effect.parameters[0].name: others[0].value},
-                  "score": others[0].score}
+            ru = {
+                "effect": others[0].effect.name,
+                "parameters": {others[0].effect.parameters[0].name: others[0].value},
+                "score": others[0].score,
+            }
             ambiguous = _ambiguous(j, others[0])
         else:
             rest = [c for c in ranked if c.effect is not j.effect]
-            ru = None if not rest else {"effect": rest[0].effect.name,
-                                        "parameters": {rest[0].effect.parameters[0].name: rest[0].value},
-                                        "score": rest[0].score}
+            ru = (
+                None
+                if not rest
+                else {
+                    "effect": rest[0].effect.name,
+                    "parameters": {rest[0].effect.parameters[0].name: rest[0].value},
+                    "score": rest[0].score,
+                }
+            )
             ambiguous = False
         if ru is not None and others and others[0].effect.channel:
             ru["channel"] = others[0].effect.channel
-        finding = {"effect": j.effect.name, "parameters": {}, "error_after": e_new, "score": j.score,
-                   "runner_up": ru, "ambiguous": bool(ambiguous)}
+        finding = {
+            "effect": j.effect.name,
+            "parameters": {},
+            "error_after": e_new,
+            "score": j.score,
+            "runner_up": ru,
+            "ambiguous": bool(ambiguous),
+        }
         if j.effect.channel is not None:
             finding["channel"] = j.effect.channel
         findings.append(finding)
-        say(f"accepted {j.effect.label}: error {e_new:.4f}"
-            + (f" (ambiguous with {ru['effect']})" if ambiguous else ""))
+        say(
+            f"accepted {j.effect.label}: error {e_new:.4f}"
+            + (f" (ambiguous with {ru['effect']})" if ambiguous else "")
+        )
     final = base.model
     # the findings' parameters are those of the final joint model, with their intervals
     if findings:
@@ -825,18 +1004,34 @@ def find_effects(data: ReplayData, declared: Model | None = None, candidates: Se
             fnd["interval"] = {p.name: list(ci[p.name]) for p in eff.parameters}
     err_after = ev.errors(final)
     refinement = {f.name: final.value(f.name) for f in ref_free}
-    signals = {c: {"error_before": err_declared[c], "error_after": err_after[c]} for c in ev.channels}
+    signals = {
+        c: {"error_before": err_declared[c], "error_after": err_after[c]} for c in ev.channels
+    }
 
     sl = ev.eval_slice
     t = data.time_s[sl]
     meas = {c: data.measured[c][sl] for c in ev.channels}
-    diag_before = rd.diagnose(t, meas, {c: v[sl] for c, v in ev.predict(declared).items()}, _regressors(ev, declared))
-    diag_after = rd.diagnose(t, meas, {c: v[sl] for c, v in ev.predict(final).items()}, _regressors(ev, final))
+    diag_before = rd.diagnose(
+        t, meas, {c: v[sl] for c, v in ev.predict(declared).items()}, _regressors(ev, declared)
+    )
+    diag_after = rd.diagnose(
+        t, meas, {c: v[sl] for c, v in ev.predict(final).items()}, _regressors(ev, final)
+    )
     return ResidualResult(
-        error_before=e_decl, error_after=rd.mean_error(err_after), findings=findings, signals=signals,
-        declared=declared, final=final, refinement=refinement, candidates=rows,
-        diagnostics_before=diag_before, diagnostics_after=diag_after, data=data,
-        wall_time_s=time.perf_counter() - t_start, n_replays=ev.replayer.n_replays)
+        error_before=e_decl,
+        error_after=rd.mean_error(err_after),
+        findings=findings,
+        signals=signals,
+        declared=declared,
+        final=final,
+        refinement=refinement,
+        candidates=rows,
+        diagnostics_before=diag_before,
+        diagnostics_after=diag_after,
+        data=data,
+        wall_time_s=time.perf_counter() - t_start,
+        n_replays=ev.replayer.n_replays,
+    )
 
 
 def _regressors(ev: Evaluator, model: Model) -> dict[str, np.ndarray]:
@@ -858,9 +1053,14 @@ def load_model_file(path: str | os.PathLike) -> Model:
     values = load_parameter_file(path)
     doc = json.loads(Path(path).read_text())
     sensors = doc.get("sensors", {}) if isinstance(doc, dict) else {}
-    if not isinstance(sensors, dict) or not all(isinstance(v, (int, float)) for v in sensors.values()):
-        raise ConfigError(f"{path}: \"sensors\" must be an object of numbers")
-    return Model(Parameters().with_overrides(values), tuple(sorted((k, float(v)) for k, v in sensors.items())))
+    if not isinstance(sensors, dict) or not all(
+        isinstance(v, (int, float)) for v in sensors.values()
+    ):
+        raise ConfigError(f'{path}: "sensors" must be an object of numbers')
+    return Model(
+        Parameters().with_overrides(values),
+        tuple(sorted((k, float(v)) for k, v in sensors.items())),
+    )
 
 
 def save_model_file(result: ResidualResult, path: str | os.PathLike) -> Path:
@@ -868,9 +1068,17 @@ def save_model_file(result: ResidualResult, path: str | os.PathLike) -> Path:
     only the values that differ from the declared defaults) and ``"sensors"`` (``pals residual --model``)."""
     default = Parameters().as_dict()
     params = {k: v for k, v in result.final.params.as_dict().items() if v != default[k]}
-    doc = jsondoc.finite({"source": "pals residual", "log": result.log_path,
-                   "parameters": params, "sensors": dict(result.final.sensors), "findings": result.findings,
-                   "error_before": result.error_before, "error_after": result.error_after})
+    doc = jsondoc.finite(
+        {
+            "source": "pals residual",
+            "log": result.log_path,
+            "parameters": params,
+            "sensors": dict(result.final.sensors),
+            "findings": result.findings,
+            "error_before": result.error_before,
+            "error_after": result.error_after,
+        }
+    )
     out = Path(path)
     tmp = out.with_name(out.name + ".partial")
     tmp.write_text(json.dumps(doc, indent=2, sort_keys=True) + "\n")
@@ -878,8 +1086,14 @@ def save_model_file(result: ResidualResult, path: str | os.PathLike) -> Path:
     return out
 
 
-def residual_of(loaded, *, declared: Model | None = None, candidates: Sequence[str] | None = None,
-                substeps: int | None = None, progress: Callable[[str], None] | None = None) -> ResidualResult:
+def residual_of(
+    loaded,
+    *,
+    declared: Model | None = None,
+    candidates: Sequence[str] | None = None,
+    substeps: int | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> ResidualResult:
     """:func:`find_effects` on a loaded log (``can_bridge.logfiles.load_log``: the caller loads
     it, this layer reads no files but model files) from ``declared`` (default: the declared
     model; :func:`load_model_file` reads a ``--model`` file)."""

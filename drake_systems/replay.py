@@ -22,16 +22,29 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from drake_systems.geometry import Geometry
 from analysis.parameters import Parameters
+from drake_systems.geometry import Geometry
 from drake_systems.rig import RigModel
 
 log = logging.getLogger(__name__)
 
 #: Predicted signals, in this order (schema names): what the rig's sensors measure besides the
 #: two inputs (accelerometer, deflection potentiometer, motor speed and position of the drive).
-OUTPUT_NAMES = ("sprung_acceleration_m_s2", "suspension_deflection_m", "hss_speed_rad_s", "lss_angle_rad")
-STATE_NAMES = ("z_s", "theta_lw", "zdot_s", "thetadot_lw", "backlash_angle", "theta_lss", "omega_lss")
+OUTPUT_NAMES = (
+    "sprung_acceleration_m_s2",
+    "suspension_deflection_m",
+    "hss_speed_rad_s",
+    "lss_angle_rad",
+)
+STATE_NAMES = (
+    "z_s",
+    "theta_lw",
+    "zdot_s",
+    "thetadot_lw",
+    "backlash_angle",
+    "theta_lss",
+    "omega_lss",
+)
 #: Default RK4 substeps per log sample: 1 kHz at a 200 Hz log (the backlash gap relaxes at
 #: k_LSS/c_LSS = 330 1/s, the tyre mode is ~12 Hz; RK4's error at 1 ms is < 1e-3 of the
 #: signals, see the test against solve_ivp).
@@ -43,21 +56,83 @@ def substeps_for(dt_s: float) -> int:
     """RK4 substeps per sample interval of ``dt_s`` [s] that keep the step <= 1 ms."""
     return max(1, int(math.ceil(dt_s / MAX_STEP_S - 1e-9)))
 
+
 # Layout of the parameter vector: plain Parameters fields, then derived constants.
 _FIELDS = (
-    "sprung_mass_kg", "unsprung_mass_kg", "strut_stiffness_N_per_m", "strut_damping_Ns_per_m",
-    "tyre_stiffness_N_per_m", "tyre_damping_Ns_per_m", "gravity_m_s2", "wishbone_length_m",
-    "rail_friction_N", "rail_friction_speed_m_s", "plate_friction_coefficient", "plate_friction_speed_m_s",
-    "rocker_inertia_kgm2", "suspension_friction_N", "suspension_friction_speed_m_s",
-    "strut_damping_asymmetry", "strut_damping_asymmetry_speed_m_s", "strut_progressive_stiffness_N_per_m3",
-    "torque_constant_Nm_per_A", "gearbox_ratio", "gearbox_efficiency", "motor_side_inertia_kgm2",
-    "hss_viscous_Nms_per_rad", "hss_friction_Nm", "hss_friction_speed_rad_s", "lss_stiffness_Nm_per_rad",
-    "lss_damping_Nms_per_rad", "backlash_half_gap_rad", "power_flow_smoothing_W",
+    "sprung_mass_kg",
+    "unsprung_mass_kg",
+    "strut_stiffness_N_per_m",
+    "strut_damping_Ns_per_m",
+    "tyre_stiffness_N_per_m",
+    "tyre_damping_Ns_per_m",
+    "gravity_m_s2",
+    "wishbone_length_m",
+    "rail_friction_N",
+    "rail_friction_speed_m_s",
+    "plate_friction_coefficient",
+    "plate_friction_speed_m_s",
+    "rocker_inertia_kgm2",
+    "suspension_friction_N",
+    "suspension_friction_speed_m_s",
+    "strut_damping_asymmetry",
+    "strut_damping_asymmetry_speed_m_s",
+    "strut_progressive_stiffness_N_per_m3",
+    "torque_constant_Nm_per_A",
+    "gearbox_ratio",
+    "gearbox_efficiency",
+    "motor_side_inertia_kgm2",
+    "hss_viscous_Nms_per_rad",
+    "hss_friction_Nm",
+    "hss_friction_speed_rad_s",
+    "lss_stiffness_Nm_per_rad",
+    "lss_damping_Nms_per_rad",
+    "backlash_half_gap_rad",
+    "power_flow_smoothing_W",
 )
-_DERIVED = ("strut_free_length_m", "strut_length_eq_m", "tyre_precompression_m", "wheel_z0_m", "rocker_angle0_rad")
+_DERIVED = (
+    "strut_free_length_m",
+    "strut_length_eq_m",
+    "tyre_precompression_m",
+    "wheel_z0_m",
+    "rocker_angle0_rad",
+)
 _IDX = {n: i for i, n in enumerate(_FIELDS + _DERIVED)}
-(MS, MU, KSD, CSD, KT, CT, GRAV, LW, FRAIL, VRAIL, MUPL, VPL, JL, FSUS, VSUS, ASYM, VASYM, K3,
- KE, GR, ETA, JM, CR, TRF, WRF, KLSS, CLSS, ALPHA, P0, L0, LEQ, D0, ZW0, RC0) = range(len(_IDX))
+(
+    MS,
+    MU,
+    KSD,
+    CSD,
+    KT,
+    CT,
+    GRAV,
+    LW,
+    FRAIL,
+    VRAIL,
+    MUPL,
+    VPL,
+    JL,
+    FSUS,
+    VSUS,
+    ASYM,
+    VASYM,
+    K3,
+    KE,
+    GR,
+    ETA,
+    JM,
+    CR,
+    TRF,
+    WRF,
+    KLSS,
+    CLSS,
+    ALPHA,
+    P0,
+    L0,
+    LEQ,
+    D0,
+    ZW0,
+    RC0,
+) = range(len(_IDX))
 
 
 @dataclass(frozen=True)
@@ -75,13 +150,27 @@ class Kinematics:
     @classmethod
     def of(cls, model: RigModel) -> "Kinematics":
         rp, sp = model.rocker_poly, model.strut_poly
-        return cls(rp.centre, 1.0 / rp.half_width, np.array(rp.coef), np.array(rp.d1), np.array(rp.d2),
-                   np.array(sp.coef), np.array(sp.d1))
+        return cls(
+            rp.centre,
+            1.0 / rp.half_width,
+            np.array(rp.coef),
+            np.array(rp.d1),
+            np.array(rp.d2),
+            np.array(sp.coef),
+            np.array(sp.d1),
+        )
 
 
 _GEOMETRY_FIELDS = (
-    "wishbone_length_m", "wishbone_angle_eq_rad", "strut_mount_radius_m", "strut_top_y_m", "strut_top_z_m",
-    "rocker_pivot_y_m", "rocker_pivot_z_m", "rocker_length_m", "pushrod_length_m",
+    "wishbone_length_m",
+    "wishbone_angle_eq_rad",
+    "strut_mount_radius_m",
+    "strut_top_y_m",
+    "strut_top_z_m",
+    "rocker_pivot_y_m",
+    "rocker_pivot_z_m",
+    "rocker_length_m",
+    "pushrod_length_m",
 )
 
 
@@ -171,7 +260,9 @@ def rhs(x, z_r, zd_r, iq, P, kc, kih, rp, rp1, rp2, sp, sp1, dx):
         t_s = 0.0
     # rig generalized forces and accelerations
     q_z = f_tz + f_rail - m11 * grav
-    q_th = (f_tz - m_u * grav) * beta2 - tension * beta3 + f_ty * scrub + f_susp * beta2 + t_s * beta1
+    q_th = (
+        (f_tz - m_u * grav) * beta2 - tension * beta3 + f_ty * scrub + f_susp * beta2 + t_s * beta1
+    )
     r1, r2 = q_z - h1, q_th - h2
     det = m11 * m22 - m12 * m12
     zdd_s = (m22 * r1 - m12 * r2) / det
@@ -192,7 +283,9 @@ def rhs(x, z_r, zd_r, iq, P, kc, kih, rp, rp1, rp2, sp, sp1, dx):
     return zdd_s
 
 
-@numba.njit(cache=True, nogil=True, error_model="numpy")  # nogil: candidates are screened on two threads
+@numba.njit(
+    cache=True, nogil=True, error_model="numpy"
+)  # nogil: candidates are screened on two threads
 def replay(dt, n_sub, z_r, iq, x0, P, kc, kih, rp, rp1, rp2, sp, sp1, out, states):
     """RK4, ``n_sub`` steps per sample interval; inputs linear within each interval."""
     n = z_r.shape[0]
@@ -294,8 +387,13 @@ class Replayer:
     def set_initial_state(self, x0) -> None:
         self._x0 = np.asarray(x0, float)
 
-    def run(self, overrides: dict[str, float] | None = None, *, with_states: bool = False,
-            iq_A: np.ndarray | None = None):
+    def run(
+        self,
+        overrides: dict[str, float] | None = None,
+        *,
+        with_states: bool = False,
+        iq_A: np.ndarray | None = None,
+    ):
         """Predicted ``OUTPUT_NAMES`` [N, 4] (and states [N, 7] with ``with_states``);
         ``iq_A``: a current [A] to use instead of the inputs' (same length)."""
         _, replay = kernels()
@@ -308,9 +406,23 @@ class Replayer:
         x0 = x0.copy()
         x0[4] = min(max(x0[4], -p.backlash_half_gap_rad), p.backlash_half_gap_rad)
         k = self.kin
-        replay(float(self.inputs.dt_s), self.substeps, np.ascontiguousarray(self.inputs.road_position_m, float),
-               np.ascontiguousarray(self.inputs.iq_A if iq_A is None else iq_A, float), x0, vec, k.centre, k.inv_half_width,
-               k.rocker, k.rocker_d1, k.rocker_d2, k.strut, k.strut_d1, out, states)
+        replay(
+            float(self.inputs.dt_s),
+            self.substeps,
+            np.ascontiguousarray(self.inputs.road_position_m, float),
+            np.ascontiguousarray(self.inputs.iq_A if iq_A is None else iq_A, float),
+            x0,
+            vec,
+            k.centre,
+            k.inv_half_width,
+            k.rocker,
+            k.rocker_d1,
+            k.rocker_d2,
+            k.strut,
+            k.strut_d1,
+            out,
+            states,
+        )
         self.n_replays += 1
         return (out, states) if with_states else out
 
@@ -320,8 +432,14 @@ def equilibrium_state(p: Parameters, model: RigModel | None = None) -> np.ndarra
     return np.array(model.equilibrium_state() + [0.0, 0.0, 0.0])
 
 
-def initial_state(p: Parameters, road_position_m: np.ndarray, deflection_m: np.ndarray | None,
-                  lss_angle_rad: np.ndarray | None, dt_s: float, model: RigModel | None = None) -> np.ndarray:
+def initial_state(
+    p: Parameters,
+    road_position_m: np.ndarray,
+    deflection_m: np.ndarray | None,
+    lss_angle_rad: np.ndarray | None,
+    dt_s: float,
+    model: RigModel | None = None,
+) -> np.ndarray:
     """A state consistent with the first measured samples (no metadata needed).
 
     theta_LW from the measured deflection (inverting l_s = L sin theta), its rate from the first
@@ -347,7 +465,9 @@ def initial_state(p: Parameters, road_position_m: np.ndarray, deflection_m: np.n
     return x0
 
 
-def current_from_torque_commands(target_torque_Nm: np.ndarray, dt_s: float, p: Parameters) -> np.ndarray:
+def current_from_torque_commands(
+    target_torque_Nm: np.ndarray, dt_s: float, p: Parameters
+) -> np.ndarray:
     """i_q [A] at the samples from cyclic-synchronous-torque commands (mode 10), no current logged.
 
     The drive's torque-mode path of ``drive.py``: i_cmd = clamp(T*/K_e, +-I_peak), one SYNC of
@@ -357,8 +477,11 @@ def current_from_torque_commands(target_torque_Nm: np.ndarray, dt_s: float, p: P
     command. Not modelled here: the I^2t fold-back (a replay of a log that stays under the
     continuous rating is unaffected) and the back-EMF disturbance the PI rejects.
     """
-    cmd = np.clip(np.asarray(target_torque_Nm, float) / p.torque_constant_Nm_per_A,
-                  -p.current_limit_peak_A, p.current_limit_peak_A)
+    cmd = np.clip(
+        np.asarray(target_torque_Nm, float) / p.torque_constant_Nm_per_A,
+        -p.current_limit_peak_A,
+        p.current_limit_peak_A,
+    )
     cmd = np.concatenate([[0.0], cmd[:-1]])  # one SYNC of latency
     a1 = 2.0 * math.pi * p.iq_filter_hz
     a2 = p.current_kp_V_per_A / p.q_inductance_H

@@ -841,8 +841,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         default=str(Path(__file__).resolve().parents[1] / "analysis" / "calibrated_model.json"),
     )
     ap.add_argument("--power", choices=POWER_READINGS, default="mechanical")
-    ap.add_argument("--split2-refit", action="store_true",
-                    help="the check split refits the primary split's effects instead of selecting")
+    ap.add_argument(
+        "--split2-refit",
+        action="store_true",
+        help="the check split refits the primary split's effects instead of selecting",
+    )
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     path = build_calibrated_model(

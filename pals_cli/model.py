@@ -65,8 +65,8 @@ def parse_set(items) -> dict[str, float]:
 
 def model_document(overrides: dict[str, float] | None = None) -> dict:
     """The ``pals model --json`` document for the default parameters with ``overrides``."""
-    from drake_systems.model_summary import model_summary
     from analysis.parameters import Parameters
+    from drake_systems.model_summary import model_summary
 
     params = Parameters().with_overrides(overrides or {}, source="--set")
     doc = model_summary(params)

@@ -43,8 +43,12 @@ EFFECT_CASES = {
 }
 
 NOISE = {  # white measurement noise, standard deviation in SI
-    "sprung_acceleration_m_s2": 0.02, "suspension_deflection_m": 2e-5, "hss_speed_rad_s": 0.02,
-    "lss_angle_rad": 2e-6, "road_position_m": 1e-5, "iq_A": 0.01,
+    "sprung_acceleration_m_s2": 0.02,
+    "suspension_deflection_m": 2e-5,
+    "hss_speed_rad_s": 0.02,
+    "lss_angle_rad": 2e-6,
+    "road_position_m": 1e-5,
+    "iq_A": 0.01,
 }
 
 
@@ -52,14 +56,28 @@ def inputs(t: np.ndarray, current_amplitude_A: float = 1.0) -> tuple[np.ndarray,
     """Road z_r [m] and current i_q [A] at times t [s]."""
     ramp = np.clip(t / 0.5, 0.0, 1.0)
     z = ramp * (0.01375 * np.sin(2 * np.pi * 2.0 * t) + 0.003 * np.sin(2 * np.pi * 5.3 * t + 0.7))
-    iq = current_amplitude_A * ramp * (1.5 * np.sin(2 * np.pi * 1.3 * t) + 1.0 * np.sin(2 * np.pi * 3.7 * t + 1.0)
-                                       + 0.6 * np.sin(2 * np.pi * 7.9 * t + 2.0))
+    iq = (
+        current_amplitude_A
+        * ramp
+        * (
+            1.5 * np.sin(2 * np.pi * 1.3 * t)
+            + 1.0 * np.sin(2 * np.pi * 3.7 * t + 1.0)
+            + 0.6 * np.sin(2 * np.pi * 7.9 * t + 2.0)
+        )
+    )
     return z, iq
 
 
-def truth(duration_s: float, plant: dict | None = None, sensors: dict | None = None, seed: int = 0,
-          mismatch: bool = True, road: str = "mixed", perturb: dict | None = None,
-          current_lag_s: float | None = None) -> dict[str, np.ndarray]:
+def truth(
+    duration_s: float,
+    plant: dict | None = None,
+    sensors: dict | None = None,
+    seed: int = 0,
+    mismatch: bool = True,
+    road: str = "mixed",
+    perturb: dict | None = None,
+    current_lag_s: float | None = None,
+) -> dict[str, np.ndarray]:
     """Signals a rig would log at 200 Hz (noise added, not yet quantized).
 
     ``road``: "mixed" (:func:`inputs`) or "sweep" (the 0-2.5 Hz, 2.75 cm sweep of
@@ -118,13 +136,34 @@ def to_frames(sig: dict[str, np.ndarray], t0: float = 1.7e9):
     k = np.arange(np.asarray(sig["time_s"]).size)
     rows = (
         (0x080, 0.0, {}),
-        (0x181, 1.2e-4, {"statusword": 0x27, "lss_angle_rad": sig["lss_angle_rad"],
-                         "electromagnetic_torque_Nm": sig["electromagnetic_torque_Nm"]}),
-        (0x281, 2.5e-4, {"hss_speed_rad_s": sig["hss_speed_rad_s"], "iq_A": sig["iq_A"],
-                         "mode_of_operation_display": 10}),
-        (0x182, 3.8e-4, {"sprung_acceleration_m_s2": sig["sprung_acceleration_m_s2"],
-                         "suspension_deflection_m": sig["suspension_deflection_m"],
-                         "road_position_m": sig["road_position_m"], "rig_io_sample_counter": k % 256}),
+        (
+            0x181,
+            1.2e-4,
+            {
+                "statusword": 0x27,
+                "lss_angle_rad": sig["lss_angle_rad"],
+                "electromagnetic_torque_Nm": sig["electromagnetic_torque_Nm"],
+            },
+        ),
+        (
+            0x281,
+            2.5e-4,
+            {
+                "hss_speed_rad_s": sig["hss_speed_rad_s"],
+                "iq_A": sig["iq_A"],
+                "mode_of_operation_display": 10,
+            },
+        ),
+        (
+            0x182,
+            3.8e-4,
+            {
+                "sprung_acceleration_m_s2": sig["sprung_acceleration_m_s2"],
+                "suspension_deflection_m": sig["suspension_deflection_m"],
+                "road_position_m": sig["road_position_m"],
+                "rig_io_sample_counter": k % 256,
+            },
+        ),
     )
     return frames_at(sig["time_s"], rows, t0)
 
@@ -138,10 +177,10 @@ def write_can(sig, path: Path) -> Path:
 
 def write_mcap(sig, path: Path) -> Path:
     """MCAP with the rig's measured signals, quantized as the CAN schema quantizes them."""
-    from can_bridge.logfiles import McapLogWriter
     from analysis.schema import TOPICS_BY_NAME
-    from can_bridge.decode import decode_frames
     from can_bridge.dbc import load_dbc
+    from can_bridge.decode import decode_frames
+    from can_bridge.logfiles import McapLogWriter
 
     dec = decode_frames(to_frames(sig), load_dbc()).messages
     q = {}
@@ -149,8 +188,10 @@ def write_mcap(sig, path: Path) -> Path:
         q.update({k: v for k, v in msg.items() if k != "time_s"})
     t = sig["time_s"]
     layout = {
-        "/rig/body": ["sprung_acceleration_m_s2"], "/rig/suspension": ["suspension_deflection_m"],
-        "/rig/road": ["road_position_m"], "/actuator/shaft": ["lss_angle_rad"],
+        "/rig/body": ["sprung_acceleration_m_s2"],
+        "/rig/suspension": ["suspension_deflection_m"],
+        "/rig/road": ["road_position_m"],
+        "/actuator/shaft": ["lss_angle_rad"],
         "/actuator/drive": ["hss_speed_rad_s", "iq_A", "electromagnetic_torque_Nm"],
     }
     with McapLogWriter(path, atomic=True) as w:
@@ -160,8 +201,15 @@ def write_mcap(sig, path: Path) -> Path:
     return path
 
 
-def effect_log(effect: str, directory: Path, fmt: str = "can", duration_s: float = 4.0, seed: int = 1,
-               name: str | None = None, **kw) -> Path:
+def effect_log(
+    effect: str,
+    directory: Path,
+    fmt: str = "can",
+    duration_s: float = 4.0,
+    seed: int = 1,
+    name: str | None = None,
+    **kw,
+) -> Path:
     """A log with ``effect`` (``EFFECT_CASES``, or "clean"); ``kw`` go to :func:`truth`."""
     plant, sensors = EFFECT_CASES[effect] if effect != "clean" else ({}, {})
     sig = truth(duration_s, plant, sensors, seed=seed, **kw)
@@ -171,19 +219,26 @@ def effect_log(effect: str, directory: Path, fmt: str = "can", duration_s: float
 
 #: Nominal mismatch of the "unseen-like" logs: every declared value the refinement carries,
 #: off by up to 3 % (a log made with values no one declared).
-PERTURB = {"sprung_mass_kg": 1.03, "unsprung_mass_kg": 0.97, "tyre_stiffness_N_per_m": 1.03,
-           "torque_constant_Nm_per_A": 0.97, "gearbox_efficiency": 1.02}
+PERTURB = {
+    "sprung_mass_kg": 1.03,
+    "unsprung_mass_kg": 0.97,
+    "tyre_stiffness_N_per_m": 1.03,
+    "torque_constant_Nm_per_A": 0.97,
+    "gearbox_efficiency": 1.02,
+}
 
 
 def amplitude(x) -> float:
     return float(math.sqrt(np.mean(np.square(x))))
 
 
-def command_log(directory: Path, plant: dict | None = None, duration_s: float = 4.0, seed: int = 2) -> Path:
+def command_log(
+    directory: Path, plant: dict | None = None, duration_s: float = 4.0, seed: int = 2
+) -> Path:
     """MCAP log with torque commands (mode 10) but no current: the drive's torque path
     (``replay.current_from_torque_commands`` on the 1 kHz truth grid) makes the current."""
-    from can_bridge.logfiles import McapLogWriter
     from analysis.schema import TOPICS_BY_NAME
+    from can_bridge.logfiles import McapLogWriter
     from drake_systems.replay import current_from_torque_commands
 
     overrides = dict(MISMATCH)
@@ -198,15 +253,22 @@ def command_log(directory: Path, plant: dict | None = None, duration_s: float = 
     held = np.repeat(cmd, step)[:n]
     # the drive's lags on the fine grid (its latency is one SYNC = `step` fine samples); the drive
     # converts torque to current with its configured (declared) K_e, the motor has the true one
-    iq = current_from_torque_commands(np.concatenate([np.zeros(step - 1), held])[:n], fine, Parameters())
+    iq = current_from_torque_commands(
+        np.concatenate([np.zeros(step - 1), held])[:n], fine, Parameters()
+    )
     out = Replayer(p, ReplayInputs(fine, z, iq), substeps=4).run()
     t = tf[::step]
     rng = np.random.default_rng(seed)
-    cols = {name: out[::step, k] + rng.normal(0.0, NOISE[name], t.size) for k, name in enumerate(OUTPUT_NAMES)}
+    cols = {
+        name: out[::step, k] + rng.normal(0.0, NOISE[name], t.size)
+        for k, name in enumerate(OUTPUT_NAMES)
+    }
     cols["road_position_m"] = z[::step] + rng.normal(0.0, NOISE["road_position_m"], t.size)
     layout = {
-        "/rig/body": ["sprung_acceleration_m_s2"], "/rig/suspension": ["suspension_deflection_m"],
-        "/rig/road": ["road_position_m"], "/actuator/shaft": ["lss_angle_rad"],
+        "/rig/body": ["sprung_acceleration_m_s2"],
+        "/rig/suspension": ["suspension_deflection_m"],
+        "/rig/road": ["road_position_m"],
+        "/actuator/shaft": ["lss_angle_rad"],
         "/actuator/drive": ["hss_speed_rad_s", "mode_of_operation", "target_torque_Nm"],
     }
     cols["mode_of_operation"] = np.full(t.size, 10.0)

@@ -61,8 +61,8 @@ def no_work(monkeypatch):
     def boom(*a, **k):
         raise AssertionError("work started despite a bad value")
 
-    import pals_cli.sweep_runner
     import can_bridge.run
+    import pals_cli.sweep_runner
     import pals_cli.table3
 
     monkeypatch.setattr(sim, "run_simulation", boom)
@@ -540,8 +540,8 @@ def test_property_bad_set_values_never_trace_back(command, item, tmp_path_factor
         def boom(*a, **k):
             raise AssertionError("work started despite a bad value")
 
-        import pals_cli.sweep_runner
         import can_bridge.run
+        import pals_cli.sweep_runner
         import pals_cli.table3
 
         for target in (sim, pals_cli.sweep_runner, pals_cli.table3, can_bridge.run):

@@ -58,7 +58,10 @@ def _check_found(doc: dict, effect: str):
     assert set(doc) == {"error_before", "error_after", "findings", "signals"}
     assert doc["findings"], f"{effect}: nothing found"
     assert doc["findings"][0]["effect"] == effect, doc["findings"]
-    assert doc["error_after"] <= 0.4 * doc["error_before"], (doc["error_before"], doc["error_after"])
+    assert doc["error_after"] <= 0.4 * doc["error_before"], (
+        doc["error_before"],
+        doc["error_after"],
+    )
     # the contract keys, plus how sure: interval, runner_up, ambiguous (and a sensor's channel)
     keys = {"effect", "parameters", "error_after", "score", "interval", "runner_up", "ambiguous"}
     assert set(doc["findings"][0]) - {"channel"} == keys
@@ -83,7 +86,12 @@ def test_clean_log_has_no_effect(fmt, tmp_path):
     doc = _json(RL.effect_log("clean", tmp_path, fmt))
     assert doc["findings"] == []
     assert doc["error_after"] <= doc["error_before"]
-    assert set(doc["signals"]) == {"sprung_acceleration_m_s2", "suspension_deflection_m", "hss_speed_rad_s", "lss_angle_rad"}
+    assert set(doc["signals"]) == {
+        "sprung_acceleration_m_s2",
+        "suspension_deflection_m",
+        "hss_speed_rad_s",
+        "lss_angle_rad",
+    }
 
 
 def test_all_candidates_on_an_mcap_log_with_save_model_and_figures(tmp_path):
@@ -99,7 +107,9 @@ def test_all_candidates_on_an_mcap_log_with_save_model_and_figures(tmp_path):
     saved = load_parameter_file(model)
     assert saved["suspension_friction_N"] == pytest.approx(120.0, rel=0.1)
     assert len(list(figs.glob("residual_*.png"))) == 5  # 4 signals + the candidate scores
-    again = _json(log, "--model", model, "--candidates", "suspension_friction,rail_friction,damper_asymmetry")
+    again = _json(
+        log, "--model", model, "--candidates", "suspension_friction,rail_friction,damper_asymmetry"
+    )
     assert again["findings"] == []
     assert again["error_before"] == pytest.approx(doc["error_after"], rel=0.2)
 
@@ -109,8 +119,11 @@ def test_saved_model_runs_in_pals_simulate(tmp_path):
     model = tmp_path / "model.json"
     _json(log, "--candidates", "damper_asymmetry", "--save-model", model)
     out = tmp_path / "sim.mcap"
-    res = CliRunner().invoke(cli, ["simulate", "--model", str(model), "--duration", "0.2", "--out", str(out)],
-                             catch_exceptions=False)
+    res = CliRunner().invoke(
+        cli,
+        ["simulate", "--model", str(model), "--duration", "0.2", "--out", str(out)],
+        catch_exceptions=False,
+    )
     assert res.exit_code == 0, res.output
     assert out.stat().st_size > 0
 
@@ -172,9 +185,24 @@ def test_log_of_the_drake_diagram_under_hinf_torque_control(tmp_path):
     Drake's integrator, 1 kHz log) with suspension friction: the replay of its road and current
     names the friction and its value."""
     log = tmp_path / "drake.mcap"
-    res = CliRunner().invoke(cli, ["simulate", "--scheme", "torque", "--duration", "3", "--set",
-                                   "suspension_friction_N=80", "--out", str(log)], catch_exceptions=False)
+    res = CliRunner().invoke(
+        cli,
+        [
+            "simulate",
+            "--scheme",
+            "torque",
+            "--duration",
+            "3",
+            "--set",
+            "suspension_friction_N=80",
+            "--out",
+            str(log),
+        ],
+        catch_exceptions=False,
+    )
     assert res.exit_code == 0, res.output
     doc = _json(log, "--candidates", "suspension_friction,rail_friction,damper_asymmetry")
     _check_found(doc, "suspension_friction")
-    assert doc["findings"][0]["parameters"]["suspension_friction_N"] == pytest.approx(80.0, rel=0.05)
+    assert doc["findings"][0]["parameters"]["suspension_friction_N"] == pytest.approx(
+        80.0, rel=0.05
+    )

@@ -29,7 +29,9 @@ pytestmark = pytest.mark.slow
 
 SEED = 11
 RAIL_N = 300.0
-RAIL = RC.Case("rail-A", "A", "harmonic", 12.0, "can", SEED, "rail_friction", (("rail_friction_N", RAIL_N),))
+RAIL = RC.Case(
+    "rail-A", "A", "harmonic", 12.0, "can", SEED, "rail_friction", (("rail_friction_N", RAIL_N),)
+)
 CLEAN = RC.Case("clean-B", "B", "harmonic", 12.0, "mcap", SEED)
 
 
@@ -44,8 +46,10 @@ def corpus(tmp_path_factory):
         "B_clean": RC.family_b(CLEAN, params_clean),
         "B_rail": RC.family_b(dataclasses.replace(RAIL, family="B"), params_rail),
     }
-    logs = {"rail": RC.write_log(RAIL, RC.measured(RAIL, truth["A_rail"], {}), out),
-            "clean": RC.write_log(CLEAN, RC.measured(CLEAN, truth["B_clean"], {}), out)}
+    logs = {
+        "rail": RC.write_log(RAIL, RC.measured(RAIL, truth["A_rail"], {}), out),
+        "clean": RC.write_log(CLEAN, RC.measured(CLEAN, truth["B_clean"], {}), out),
+    }
     return {"dir": out, "truth": truth, "logs": logs}
 
 
@@ -74,7 +78,9 @@ def test_manifest_records_truth_perturbation_and_seed(corpus):
     # the sensor effects' true values are in the parameter pals residual fits
     sensor = [c for c in RC.corpus_cases() if c.effect == "sensor_delay"][0]
     assert dict(sensor.values) == {"sensor.sprung_acceleration_m_s2.delay_s": 0.003}
-    assert RC.manifest_entry(sensor, Path("x"))["declared"] == {"sensor.sprung_acceleration_m_s2.delay_s": 0.0}
+    assert RC.manifest_entry(sensor, Path("x"))["declared"] == {
+        "sensor.sprung_acceleration_m_s2.delay_s": 0.0
+    }
 
 
 def test_corpus_size_and_mix():
@@ -103,13 +109,20 @@ def test_hidden_effect_is_in_the_signals(corpus):
         assert np.sqrt(np.mean((a - b) ** 2)) > 0.05 * np.std(b), name
     # the friction dissipates: it is measurable as less body motion at the same road
     assert np.std(_settled(with_f, "sprung_acceleration_m_s2")) != pytest.approx(
-        np.std(_settled(without, "sprung_acceleration_m_s2")), rel=0.02)
+        np.std(_settled(without, "sprung_acceleration_m_s2")), rel=0.02
+    )
 
 
 def test_family_b_agrees_with_the_diagram_where_nothing_is_hidden(corpus):
     a, b = corpus["truth"]["A_clean"], corpus["truth"]["B_clean"]
     assert np.array_equal(a["time_s"], b["time_s"])
-    for name in ("sprung_acceleration_m_s2", "suspension_deflection_m", "lss_angle_rad", "hss_speed_rad_s", "iq_A"):
+    for name in (
+        "sprung_acceleration_m_s2",
+        "suspension_deflection_m",
+        "lss_angle_rad",
+        "hss_speed_rad_s",
+        "iq_A",
+    ):
         x, y = _settled(a, name), _settled(b, name)
         # the same rig, two models: the linear equivalent differs by a few % (not the same model)
         nrms = np.sqrt(np.mean((x - y) ** 2)) / np.std(x)
@@ -135,8 +148,11 @@ def test_family_b_imports_neither_the_replay_nor_the_rig_model():
         "RC.family_b(c, RC.case_parameters(c)[0])\n"
         "bad = [m for m in ('drake_systems.replay', 'drake_systems.rig', 'drake_systems.shaft',"
         " 'drake_systems.drive', 'drake_systems.dynamics', 'pydrake') if m in sys.modules]\n"
-        "print(bad)\n")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, check=True)
+        "print(bad)\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, check=True
+    )
     assert out.stdout.strip() == "[]"
 
 
@@ -150,13 +166,23 @@ def test_values_sit_on_the_dbc_quantization_grid(corpus):
     with can.LogReader(str(corpus["logs"]["rail"])) as reader:
         for msg in reader:
             ids.append(msg.arbitration_id)
-            for k, v in db.decode_message(msg.arbitration_id, msg.data, decode_choices=False).items():
+            for k, v in db.decode_message(
+                msg.arbitration_id, msg.data, decode_choices=False
+            ).items():
                 values.setdefault(k, []).append(float(v))
     n = ids.count(0x080)
     assert n == int(RAIL.duration_s * RC.RATE_HZ) + 1  # every SYNC at 200 Hz
     assert all(ids.count(f) == n for f in (0x181, 0x281, 0x182, 0x201, 0x301))
-    for name in ("sprung_acceleration_m_s2", "suspension_deflection_m", "road_position_m", "lss_angle_rad",
-                 "hss_speed_rad_s", "iq_A", "target_torque_Nm", "electromagnetic_torque_Nm"):
+    for name in (
+        "sprung_acceleration_m_s2",
+        "suspension_deflection_m",
+        "road_position_m",
+        "lss_angle_rad",
+        "hss_speed_rad_s",
+        "iq_A",
+        "target_torque_Nm",
+        "electromagnetic_torque_Nm",
+    ):
         sig = next(s for m in db.messages for s in m.signals if s.name == name)
         v = np.asarray(values[name])
         steps = (v - sig.offset) / sig.scale
@@ -181,7 +207,9 @@ def test_mcap_form_carries_the_rig_topics(corpus):
 def test_pals_report_reads_both_logs(corpus):
     from pals_cli.main import cli
 
-    res = CliRunner().invoke(cli, ["report", "--json", str(corpus["logs"]["rail"]), str(corpus["logs"]["clean"])])
+    res = CliRunner().invoke(
+        cli, ["report", "--json", str(corpus["logs"]["rail"]), str(corpus["logs"]["clean"])]
+    )
     assert res.exit_code == 0, res.output
     doc = json.loads(res.stdout)
     rail, clean = (log["metrics"] for log in doc["logs"])

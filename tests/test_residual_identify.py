@@ -16,16 +16,24 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from can_bridge.logfiles import load_log
-from drake_systems import identify as I
 from analysis.parameters import Parameters
 from analysis.roads import RoadSpec, sweep_frequency_hz
+from can_bridge.logfiles import load_log
+from drake_systems import identify as I
 from pals_cli.main import cli
 
 sys.path.insert(0, str(Path(__file__).parent))
 import residual_logs as RL  # noqa: E402
 
-FINDING_KEYS = {"effect", "parameters", "error_after", "score", "interval", "runner_up", "ambiguous"}
+FINDING_KEYS = {
+    "effect",
+    "parameters",
+    "error_after",
+    "score",
+    "interval",
+    "runner_up",
+    "ambiguous",
+}
 
 
 def _json(*args) -> dict:
@@ -39,8 +47,14 @@ def test_blocks_of_both_folds_cover_every_part_of_a_sweep():
     together the whole evaluation window, and each has samples in every 0.25 Hz of the sweep:
     every frequency is both fitted and judged."""
     dt, n = 0.005, 10001
-    data = I.ReplayData(dt * np.arange(n), dt, np.zeros(n), np.zeros(n), "measured",
-                        {"suspension_deflection_m": np.zeros(n), "sprung_acceleration_m_s2": np.zeros(n)})
+    data = I.ReplayData(
+        dt * np.arange(n),
+        dt,
+        np.zeros(n),
+        np.zeros(n),
+        "measured",
+        {"suspension_deflection_m": np.zeros(n), "sprung_acceleration_m_s2": np.zeros(n)},
+    )
     ev = I.Evaluator(data, Parameters())
     a, b = ev.folds
     assert a.size == 2 * ev.n_eval and not np.any(a & b) and np.all(a | b)
@@ -63,8 +77,16 @@ def test_blocks_of_both_folds_cover_every_part_of_a_sweep():
 @pytest.fixture(scope="module")
 def clean_sweep(tmp_path_factory):
     d = tmp_path_factory.mktemp("clean")
-    return RL.effect_log("clean", d, "can", duration_s=50.0, name="clean_sweep", road="sweep",
-                         perturb=RL.PERTURB, current_lag_s=1.3e-3)
+    return RL.effect_log(
+        "clean",
+        d,
+        "can",
+        duration_s=50.0,
+        name="clean_sweep",
+        road="sweep",
+        perturb=RL.PERTURB,
+        current_lag_s=1.3e-3,
+    )
 
 
 @pytest.mark.slow
@@ -83,7 +105,9 @@ def test_never_worse_when_the_refinement_cannot_help(tmp_path):
     """A log made by the declared model itself (no mismatch, no effect): whatever the fits do,
     the error after is never above the declared model's, and nothing is found."""
     log = RL.effect_log("clean", tmp_path, "mcap", duration_s=4.0, mismatch=False)
-    res = I.residual_of(load_log(log), candidates=["rail_friction", "sensor_gain", "torque_constant"])
+    res = I.residual_of(
+        load_log(log), candidates=["rail_friction", "sensor_gain", "torque_constant"]
+    )
     assert res.error_after <= res.error_before
     assert res.findings == []
     assert all(s["error_after"] <= s["error_before"] * 1.05 for s in res.signals.values())
@@ -95,7 +119,9 @@ def test_interval_and_runner_up_on_a_synthetic_log(tmp_path):
     runner-up is another candidate with a lower score, the JSON keeps the contract and adds
     interval, runner_up and ambiguous."""
     log = RL.effect_log("suspension_friction", tmp_path, "mcap", duration_s=6.0)
-    doc = _json(log, "--candidates", "suspension_friction,rail_friction,damper_asymmetry,sprung_mass")
+    doc = _json(
+        log, "--candidates", "suspension_friction,rail_friction,damper_asymmetry,sprung_mass"
+    )
     assert set(doc) == {"error_before", "error_after", "findings", "signals"}
     assert [f["effect"] for f in doc["findings"]] == ["suspension_friction"]
     f = doc["findings"][0]
@@ -114,11 +140,22 @@ def test_interval_and_runner_up_on_a_synthetic_log(tmp_path):
 def test_friction_on_a_sweep_with_a_current_loop_and_mismatch(tmp_path):
     """The same friction in a 15 s sweep whose current is a held command through a first-order
     loop, every refined value off by 2-3 %: found, within 5 %, the error cut by > 80 %."""
-    log = RL.effect_log("suspension_friction", tmp_path, "can", duration_s=15.0, road="sweep",
-                        perturb=RL.PERTURB, current_lag_s=1.3e-3)
-    doc = _json(log, "--candidates", "suspension_friction,rail_friction,damper_asymmetry,sprung_mass")
+    log = RL.effect_log(
+        "suspension_friction",
+        tmp_path,
+        "can",
+        duration_s=15.0,
+        road="sweep",
+        perturb=RL.PERTURB,
+        current_lag_s=1.3e-3,
+    )
+    doc = _json(
+        log, "--candidates", "suspension_friction,rail_friction,damper_asymmetry,sprung_mass"
+    )
     assert [f["effect"] for f in doc["findings"]] == ["suspension_friction"]
-    assert doc["findings"][0]["parameters"]["suspension_friction_N"] == pytest.approx(120.0, rel=0.05)
+    assert doc["findings"][0]["parameters"]["suspension_friction_N"] == pytest.approx(
+        120.0, rel=0.05
+    )
     assert doc["error_after"] <= 0.2 * doc["error_before"]
 
 
@@ -145,8 +182,19 @@ def test_a_refined_value_at_its_band_edge_needs_only_a_better_held_out_error():
     declared = I.Model(Parameters())
     edge = declared.with_values({"unsprung_mass_kg": 50.0 * 0.921, "sprung_mass_kg": 320.0 * 1.05})
     assert I._saturated(edge, declared) == {"unsprung_mass_kg"}
-    j = I.Judged(PLANT_EFFECTS["unsprung_mass"], None, 42.0, 0.5, 0.03, 1.0, 0.0002, -150.0, 1e-30,
-                 I._outside_band(PLANT_EFFECTS["unsprung_mass"], 42.0, declared), saturated=True)
+    j = I.Judged(
+        PLANT_EFFECTS["unsprung_mass"],
+        None,
+        42.0,
+        0.5,
+        0.03,
+        1.0,
+        0.0002,
+        -150.0,
+        1e-30,
+        I._outside_band(PLANT_EFFECTS["unsprung_mass"], 42.0, declared),
+        saturated=True,
+    )
     assert j.accepted
     j.saturated = False
     assert not j.accepted
@@ -158,7 +206,9 @@ def test_ambiguous_when_two_candidates_explain_the_residual_equally_well():
     from drake_systems.effects import PLANT_EFFECTS
 
     def j(name, score, held_out):
-        return I.Judged(PLANT_EFFECTS[name], None, 1.0, score, score, held_out, 0.01, -10.0, 1e-9, True)
+        return I.Judged(
+            PLANT_EFFECTS[name], None, 1.0, score, score, held_out, 0.01, -10.0, 1e-9, True
+        )
 
     # base held-out 10: both leave 0.50 / 0.51 (gains 0.95 and 0.949)
     assert I._ambiguous(j("rail_friction", 0.95, 0.50), j("suspension_friction", 0.949, 0.51))
@@ -198,20 +248,46 @@ def _corpus():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("family, effect, parameter, value, duration_s, candidates", [
-    # the independent linear-equivalent model with a first-order current loop (family B)
-    ("B", "suspension_friction", "suspension_friction_N", 250.0, 6.0,
-     "suspension_friction,rail_friction,damper_asymmetry,spring_nonlinearity"),
-    # the Drake Diagram with the drive's PI cascade (family A)
-    ("A", "rail_friction", "rail_friction_N", 90.0, 8.0,
-     "rail_friction,suspension_friction,sprung_mass,hss_friction"),
-])
-def test_corpus_logs_name_the_hidden_effect(tmp_path, family, effect, parameter, value, duration_s, candidates):
+@pytest.mark.parametrize(
+    "family, effect, parameter, value, duration_s, candidates",
+    [
+        # the independent linear-equivalent model with a first-order current loop (family B)
+        (
+            "B",
+            "suspension_friction",
+            "suspension_friction_N",
+            250.0,
+            6.0,
+            "suspension_friction,rail_friction,damper_asymmetry,spring_nonlinearity",
+        ),
+        # the Drake Diagram with the drive's PI cascade (family A)
+        (
+            "A",
+            "rail_friction",
+            "rail_friction_N",
+            90.0,
+            8.0,
+            "rail_friction,suspension_friction,sprung_mass,hss_friction",
+        ),
+    ],
+)
+def test_corpus_logs_name_the_hidden_effect(
+    tmp_path, family, effect, parameter, value, duration_s, candidates
+):
     """Short harmonic logs of the corpus generator (every declared value perturbed by up to
     3 %, noise, the schema's quantization, its own velocity-feedback controller): the hidden
     effect is named first, its value within 25 %, the error cut by >= 60 %, never worse."""
     RC = _corpus()
-    case = RC.Case(f"{effect}-{family}-test", family, "harmonic", duration_s, "can", 7, effect, ((parameter, value),))
+    case = RC.Case(
+        f"{effect}-{family}-test",
+        family,
+        "harmonic",
+        duration_s,
+        "can",
+        7,
+        effect,
+        ((parameter, value),),
+    )
     entry = RC.build_case(case, str(tmp_path))
     doc = _json(entry["path"], "--candidates", candidates)
     assert doc["findings"] and doc["findings"][0]["effect"] == effect, doc["findings"]
@@ -227,14 +303,31 @@ def test_the_bench_judges_the_value_against_the_true_value():
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
     import bench_residual as B
 
-    entry = {"name": "hss_friction-1-B", "family": "B", "road": "sweep", "format": "candump",
-             "duration_s": 50.0, "effect": "hss_friction", "parameters": {"hss_friction_Nm": 0.03},
-             "declared": {"hss_friction_Nm": 0.02}}
+    entry = {
+        "name": "hss_friction-1-B",
+        "family": "B",
+        "road": "sweep",
+        "format": "candump",
+        "duration_s": 50.0,
+        "effect": "hss_friction",
+        "parameters": {"hss_friction_Nm": 0.03},
+        "declared": {"hss_friction_Nm": 0.02},
+    }
 
     def run(found):
-        return {"returncode": 0, "wall_s": 1.0, "cpu_s": 1.0, "timed_out": False, "stderr_tail": [],
-                "result": {"error_before": 0.058, "error_after": 0.022, "signals": {}, "findings": [
-                    {"effect": "hss_friction", "parameters": {"hss_friction_Nm": found}}]}}
+        return {
+            "returncode": 0,
+            "wall_s": 1.0,
+            "cpu_s": 1.0,
+            "timed_out": False,
+            "stderr_tail": [],
+            "result": {
+                "error_before": 0.058,
+                "error_after": 0.022,
+                "signals": {},
+                "findings": [{"effect": "hss_friction", "parameters": {"hss_friction_Nm": found}}],
+            },
+        }
 
     row = B.judge(entry, run(0.0363))
     assert row["magnitude_error"] == pytest.approx(0.0063 / 0.03)  # +21 %
@@ -259,23 +352,43 @@ def test_only_candidates_screened_high_enough_are_fitted_and_judged():
         return I.Candidate(PLANT_EFFECTS[name], 1.0, None, score, 1.0, 1.0, 0.0, 0.0, 1.0, True)
 
     assert I.JUDGE_MIN_SCREEN < I.MIN_SCORE / 2
-    ranked = [cand("rail_friction", 0.6), cand("hss_friction", 0.09), cand("unsprung_mass", 0.02),
-              cand("tyre_stiffness", 0.0)]
+    ranked = [
+        cand("rail_friction", 0.6),
+        cand("hss_friction", 0.09),
+        cand("unsprung_mass", 0.02),
+        cand("tyre_stiffness", 0.0),
+    ]
     assert [c.effect.name for c in I.to_judge(ranked, set(), 3)] == ["rail_friction"]
-    assert [c.effect.name for c in I.to_judge(ranked, {"unsprung_mass_kg", "tyre_stiffness_N_per_m"}, 3)] \
-        == ["rail_friction", "unsprung_mass"]
-    assert [c.effect.name for c in I.to_judge(ranked, set(), 3, min_screen=0.0)] == \
-        ["rail_friction", "hss_friction", "unsprung_mass"]
-    strong = [cand(n, s) for n, s in (("rail_friction", 0.5), ("suspension_friction", 0.4),
-                                      ("sprung_mass", 0.3), ("backlash_gap", 0.2))]
-    assert [c.effect.name for c in I.to_judge(strong, set(), 3)] == \
-        ["rail_friction", "suspension_friction", "sprung_mass"]
+    assert [
+        c.effect.name for c in I.to_judge(ranked, {"unsprung_mass_kg", "tyre_stiffness_N_per_m"}, 3)
+    ] == ["rail_friction", "unsprung_mass"]
+    assert [c.effect.name for c in I.to_judge(ranked, set(), 3, min_screen=0.0)] == [
+        "rail_friction",
+        "hss_friction",
+        "unsprung_mass",
+    ]
+    strong = [
+        cand(n, s)
+        for n, s in (
+            ("rail_friction", 0.5),
+            ("suspension_friction", 0.4),
+            ("sprung_mass", 0.3),
+            ("backlash_gap", 0.2),
+        )
+    ]
+    assert [c.effect.name for c in I.to_judge(strong, set(), 3)] == [
+        "rail_friction",
+        "suspension_friction",
+        "sprung_mass",
+    ]
 
 
 def test_a_jacobian_on_two_threads_is_the_serial_one(tmp_path, monkeypatch):
     """The finite-difference columns run on the worker threads give the serial Jacobian exactly
     (the replays share one evaluator and its cache)."""
-    data = I.prepare(load_log(RL.effect_log("rail_friction", tmp_path, duration_s=3.0)), Parameters())
+    data = I.prepare(
+        load_log(RL.effect_log("rail_friction", tmp_path, duration_s=3.0)), Parameters()
+    )
     declared = I.Model(Parameters())
     free = I.refinement_free(declared, data.dt_s)
     monkeypatch.setattr(I, "WORKERS", 1)

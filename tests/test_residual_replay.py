@@ -9,16 +9,20 @@ import numpy as np
 import pytest
 
 from analysis import residual as rd
+from analysis.parameters import Parameters
 from drake_systems import replay as R
 from drake_systems.drive import DRIVE_STATE_NAMES, drive_evaluate
-from analysis.parameters import Parameters
 from drake_systems.rig import RigModel
 from drake_systems.shaft import shaft_evaluate
 
 EFFECTS_ON = {
-    "rail_friction_N": 40.0, "suspension_friction_N": 30.0, "strut_damping_asymmetry": 0.4,
-    "strut_progressive_stiffness_N_per_m3": 2e9, "plate_friction_coefficient": 0.3,
-    "backlash_half_gap_rad": 0.02, "gearbox_efficiency": 0.6,
+    "rail_friction_N": 40.0,
+    "suspension_friction_N": 30.0,
+    "strut_damping_asymmetry": 0.4,
+    "strut_progressive_stiffness_N_per_m3": 2e9,
+    "plate_friction_coefficient": 0.3,
+    "backlash_half_gap_rad": 0.02,
+    "gearbox_efficiency": 0.6,
 }
 
 
@@ -54,8 +58,21 @@ def test_compiled_derivatives_are_the_model_equations(overrides):
             x[4] = th_b
             z_r, zd_r, iq = 0.01 * rng.normal(), 0.1 * rng.normal(), 2.0 * rng.normal()
             dx = np.empty(7)
-            acc = rhs(x, z_r, zd_r, iq, vec, k.centre, k.inv_half_width, k.rocker, k.rocker_d1, k.rocker_d2,
-                      k.strut, k.strut_d1, dx)
+            acc = rhs(
+                x,
+                z_r,
+                zd_r,
+                iq,
+                vec,
+                k.centre,
+                k.inv_half_width,
+                k.rocker,
+                k.rocker_d1,
+                k.rocker_d2,
+                k.strut,
+                k.strut_d1,
+                dx,
+            )
             ref = _numpy_derivatives(p, x, z_r, zd_r, iq)
             np.testing.assert_allclose(dx, ref, rtol=1e-9, atol=1e-9)
             assert acc == pytest.approx(ref[2], rel=1e-12)
@@ -64,7 +81,12 @@ def test_compiled_derivatives_are_the_model_equations(overrides):
 def test_effect_parameters_at_default_leave_the_model_unchanged():
     """The candidate-effect parameters are 0 by default: the declared rig equations hold."""
     p = Parameters()
-    assert p.suspension_friction_N == p.strut_damping_asymmetry == p.strut_progressive_stiffness_N_per_m3 == 0.0
+    assert (
+        p.suspension_friction_N
+        == p.strut_damping_asymmetry
+        == p.strut_progressive_stiffness_N_per_m3
+        == 0.0
+    )
     m = RigModel(p)
     x, u = [0.001, 0.02, 0.1, 0.4], [0.002, 0.05, 3.0]
     on = RigModel(p.with_overrides({"suspension_friction_N": 50.0})).evaluate(x, u)["derivatives"]
@@ -103,10 +125,14 @@ def test_torque_commands_become_current_through_the_drive_path():
     iq = R.current_from_torque_commands(cmd, dt, p)
     assert iq[0] == 0.0 and iq[1] == 0.0  # latency: the first command acts from SYNC 1
     a1, a2 = 2 * math.pi * p.iq_filter_hz, p.current_kp_V_per_A / p.q_inductance_H
-    step = 1 - (a2 * math.exp(-a1 * dt) - a1 * math.exp(-a2 * dt)) / (a2 - a1)  # hand-derived 2nd-order step
+    step = 1 - (a2 * math.exp(-a1 * dt) - a1 * math.exp(-a2 * dt)) / (
+        a2 - a1
+    )  # hand-derived 2nd-order step
     assert iq[2] == pytest.approx(2.0 * step, rel=1e-9)
     assert iq[-1] == pytest.approx(2.0, rel=1e-9)
-    assert R.current_from_torque_commands(np.full(40, 100.0), dt, p)[-1] == pytest.approx(p.current_limit_peak_A)
+    assert R.current_from_torque_commands(np.full(40, 100.0), dt, p)[-1] == pytest.approx(
+        p.current_limit_peak_A
+    )
 
 
 @pytest.mark.slow
@@ -117,10 +143,19 @@ def test_replay_agrees_with_the_drake_diagram():
     from analysis.roads import RoadSpec
     from drake_systems.simulate import SimulationConfig, run_simulation
 
-    over = {"rail_friction_N": 60.0, "suspension_friction_N": 40.0, "strut_progressive_stiffness_N_per_m3": 3e9,
-            "strut_damping_asymmetry": 0.3}
-    cfg = SimulationConfig(scheme="passive", road=RoadSpec(kind="harmonic"), duration_s=2.5,
-                           overrides=tuple(sorted(over.items())), log_period_s=0.005)
+    over = {
+        "rail_friction_N": 60.0,
+        "suspension_friction_N": 40.0,
+        "strut_progressive_stiffness_N_per_m3": 3e9,
+        "strut_damping_asymmetry": 0.3,
+    }
+    cfg = SimulationConfig(
+        scheme="passive",
+        road=RoadSpec(kind="harmonic"),
+        duration_s=2.5,
+        overrides=tuple(sorted(over.items())),
+        log_period_s=0.005,
+    )
     res = run_simulation(cfg)
     t, z = res.signal("road_position_m")
     _, iq = res.signal("iq_A")
@@ -145,8 +180,9 @@ def test_whiteness_bounds_hold_for_white_noise_and_not_for_a_sine():
     t = 0.005 * np.arange(4000)
     white = rd.diagnose(t, {"y": rng.normal(size=t.size)}, {"y": np.zeros(t.size)})["y"]
     assert white.whiteness_fraction_outside < 0.05  # ~1 % expected at 99 % bounds
-    coloured = rd.diagnose(t, {"y": np.sin(2 * np.pi * 2 * t) + 0.1 * rng.normal(size=t.size)},
-                           {"y": np.zeros(t.size)})["y"]
+    coloured = rd.diagnose(
+        t, {"y": np.sin(2 * np.pi * 2 * t) + 0.1 * rng.normal(size=t.size)}, {"y": np.zeros(t.size)}
+    )["y"]
     assert coloured.whiteness_fraction_outside > 0.8
     assert coloured.peak_frequency_hz == pytest.approx(2.0, abs=0.2)
 

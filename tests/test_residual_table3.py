@@ -7,9 +7,8 @@ import math
 
 import pytest
 
+from analysis.parameters import Parameters, load_parameter_file
 from drake_systems import table3_fit as C
-from analysis.parameters import Parameters
-from analysis.parameters import load_parameter_file
 
 pytestmark = pytest.mark.slow
 
@@ -24,7 +23,9 @@ def test_declared_model_is_far_from_the_measured_passive_figures():
 def test_calibration_adds_dissipation_and_closes_the_passive_gap(tmp_path):
     """Two dissipation candidates, one round: the chosen one cuts the log-error cost by > 3x and
     brings the 2 Hz sprung acceleration within 15 % of 2.70; the file is a simulate/table3 model."""
-    p, rep = C.calibrate_to_table3(candidates=("rail_friction", "suspension_friction"), max_effects=1)
+    p, rep = C.calibrate_to_table3(
+        candidates=("rail_friction", "suspension_friction"), max_effects=1
+    )
     assert [f["effect"] for f in rep["findings"]] in (["rail_friction"], ["suspension_friction"])
     assert rep["cost_after"] < rep["cost_before"] / 3
     acc = rep["after"]["harmonic"]["sprung_acceleration_rms_m_s2"]
@@ -58,9 +59,16 @@ def test_table3_calibrated_passive_uses_the_passive_calibration(tmp_path, monkey
 
     from pals_cli.main import cli
 
-    model = C.write_table3_model(tmp_path / "m.json", Parameters(rail_friction_N=150.0),
-                                 {"findings": [{"effect": "rail_friction", "parameters": {"rail_friction_N": 150.0}}],
-                                  "paper": {}, "before": {}, "after": {}})
+    model = C.write_table3_model(
+        tmp_path / "m.json",
+        Parameters(rail_friction_N=150.0),
+        {
+            "findings": [{"effect": "rail_friction", "parameters": {"rail_friction_N": 150.0}}],
+            "paper": {},
+            "before": {},
+            "after": {},
+        },
+    )
     seen = []
 
     def fake(params=None, **kw):
@@ -68,8 +76,11 @@ def test_table3_calibrated_passive_uses_the_passive_calibration(tmp_path, monkey
         return model, json.loads(model.read_text())["report"]
 
     monkeypatch.setattr(C, "cached_table3_model", fake)
-    res = CliRunner().invoke(cli, ["table3", "--calibrated", "passive", "--quick",
-                                   "--cases", "bump:passive"], catch_exceptions=False)
+    res = CliRunner().invoke(
+        cli,
+        ["table3", "--calibrated", "passive", "--quick", "--cases", "bump:passive"],
+        catch_exceptions=False,
+    )
     assert res.exit_code == 0, res.output
     assert len(seen) == 1 and f"calibrated parameter file {model}" in res.output
     assert "rail_friction (rail_friction_N = 150)" in res.output
@@ -86,7 +97,10 @@ def test_hss_losses_are_candidate_effects_of_the_passive_fit():
     not (see the next test)."""
     from drake_systems.effects import PLANT_EFFECTS
 
-    for name, field in (("hss_friction", "hss_friction_Nm"), ("hss_damping", "hss_viscous_Nms_per_rad")):
+    for name, field in (
+        ("hss_friction", "hss_friction_Nm"),
+        ("hss_damping", "hss_viscous_Nms_per_rad"),
+    ):
         eff = PLANT_EFFECTS[name]
         assert [q.name for q in eff.parameters] == [field] and hasattr(Parameters(), field)
         q = eff.parameters[0]
@@ -104,9 +118,15 @@ def test_back_driven_actuator_drags_the_rocker_and_passive_sees_only_trf_over_et
     more = C.passive_table3_figures(p.with_overrides({"hss_friction_Nm": 0.6}))
     assert more["harmonic"][1] < 0.9 * base["harmonic"][1]
     k = 0.9 / 0.7
-    scaled = C.passive_table3_figures(p.with_overrides({
-        "gearbox_efficiency": 0.9, "hss_friction_Nm": k * p.hss_friction_Nm,
-        "hss_viscous_Nms_per_rad": k * p.hss_viscous_Nms_per_rad}))
+    scaled = C.passive_table3_figures(
+        p.with_overrides(
+            {
+                "gearbox_efficiency": 0.9,
+                "hss_friction_Nm": k * p.hss_friction_Nm,
+                "hss_viscous_Nms_per_rad": k * p.hss_viscous_Nms_per_rad,
+            }
+        )
+    )
     eta_only = C.passive_table3_figures(p.with_overrides({"gearbox_efficiency": 0.9}))
     for road in base:
         for i in range(2):
@@ -119,8 +139,8 @@ def test_passive_replay_is_converged_at_the_calibrated_friction():
     1/s): 5 RK4 substeps per 200 Hz sample still give the passive figures of 40 within 0.3 %."""
     import numpy as np
 
-    from drake_systems.replay import Replayer, ReplayInputs
     from analysis.roads import RoadSpec, road_profile
+    from drake_systems.replay import Replayer, ReplayInputs
 
     p = Parameters(**CALIBRATED)
     t, z, _ = road_profile(RoadSpec(kind="harmonic"), 4.0, 0.005)
@@ -141,8 +161,13 @@ def test_replay_at_zero_current_is_the_diagrams_passive_scheme():
     from analysis.roads import RoadSpec
     from drake_systems.simulate import SimulationConfig, run_simulation
 
-    cfg = SimulationConfig(scheme="passive", road=RoadSpec(kind="harmonic"), duration_s=4.0,
-                           overrides=tuple(sorted(CALIBRATED.items())), log_period_s=0.005)
+    cfg = SimulationConfig(
+        scheme="passive",
+        road=RoadSpec(kind="harmonic"),
+        duration_s=4.0,
+        overrides=tuple(sorted(CALIBRATED.items())),
+        log_period_s=0.005,
+    )
     res = run_simulation(cfg)
     replay = C.passive_table3_figures(Parameters(**CALIBRATED))["harmonic"]
     t, acc = res.signal("sprung_acceleration_m_s2")
@@ -162,7 +187,10 @@ def _synthetic_figures(p):
     gap = 1.0 - p.suspension_friction_N / 400.0 - (275000.0 - p.tyre_stiffness_N_per_m) / 100000.0
     f = math.exp(gap)
     floor = {"harmonic": 1.05, "bump": 0.97, "sweep": 1.0}  # what neither can fit: a cost floor
-    return {road: (acc * f * floor[road], dfl * f / floor[road]) for road, (acc, dfl) in C.TABLE3_PASSIVE.items()}
+    return {
+        road: (acc * f * floor[road], dfl * f / floor[road])
+        for road, (acc, dfl) in C.TABLE3_PASSIVE.items()
+    }
 
 
 def test_equivalent_fits_prefer_the_effect_that_keeps_the_papers_values(monkeypatch):
@@ -170,8 +198,10 @@ def test_equivalent_fits_prefer_the_effect_that_keeps_the_papers_values(monkeypa
     no Table I value (suspension friction, "chosen") over re-tuning k_t ("paper"), whatever the
     order; a second effect that adds nothing is not accepted (no BIC gain)."""
     monkeypatch.setattr(C, "passive_table3_figures", _synthetic_figures)
-    for order in (("tyre_stiffness", "suspension_friction", "rail_friction"),
-                  ("suspension_friction", "tyre_stiffness", "rail_friction")):
+    for order in (
+        ("tyre_stiffness", "suspension_friction", "rail_friction"),
+        ("suspension_friction", "tyre_stiffness", "rail_friction"),
+    ):
         p, rep = C.calibrate_to_table3(candidates=order, max_effects=2)
         assert [f["effect"] for f in rep["findings"]] == ["suspension_friction"], rep["candidates"]
         assert p.suspension_friction_N == pytest.approx(400.0, rel=1e-3)
@@ -189,7 +219,9 @@ def test_cache_key_follows_the_candidate_pool(tmp_path, monkeypatch):
     """A changed bound of a pool candidate is a new cache entry, not the old calibration."""
     import dataclasses
 
-    monkeypatch.setattr(C, "calibrate_to_table3", lambda params=None, **kw: (params or Parameters(), {"k": 1}))
+    monkeypatch.setattr(
+        C, "calibrate_to_table3", lambda params=None, **kw: (params or Parameters(), {"k": 1})
+    )
     path1, _ = C.cached_table3_model(cache_dir=tmp_path)
     extra = dict(C.TABLE3_EXTRA)
     extra["motor_inertia"] = dataclasses.replace(extra["motor_inertia"], upper=0.9)
@@ -202,7 +234,9 @@ def test_calibration_trades_strut_friction_for_the_actuator_friction():
     """From the declared model with the strut friction, the actuator friction and k_t as
     candidates: strut friction first (alone the best), then T_rf jointly with it (BIC -41.6 vs
     -37.3 for k_t), ~278 N + ~0.45 N*m, every passive figure within 5 % of Table III."""
-    p, rep = C.calibrate_to_table3(candidates=("suspension_friction", "hss_friction", "tyre_stiffness"))
+    p, rep = C.calibrate_to_table3(
+        candidates=("suspension_friction", "hss_friction", "tyre_stiffness")
+    )
     assert [f["effect"] for f in rep["findings"]] == ["suspension_friction", "hss_friction"]
     assert p.suspension_friction_N == pytest.approx(CALIBRATED["suspension_friction_N"], rel=0.03)
     assert p.hss_friction_Nm == pytest.approx(CALIBRATED["hss_friction_Nm"], rel=0.03)
