@@ -480,7 +480,11 @@ def start_ahead_of_time_build(params: Parameters) -> bool:
         "out_dir": str(cache_dir()),
     }
     _write_index(params, {"aot": {"started": time.time()}})
-    engine_aot.start(spec, _index_path(params), sync=engine_aot.mode() == "sync")
+    try:
+        engine_aot.start(spec, _index_path(params), sync=engine_aot.mode() == "sync")
+    except OSError as exc:  # a cache directory it cannot write, no process to start: JIT serves
+        log.warning("fast engine ahead-of-time build not started (%s)", exc)
+        return False
     return True
 
 
