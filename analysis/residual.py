@@ -86,7 +86,8 @@ def spectrum(x, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
 
 def effective_samples(x, max_lag: int | None = None) -> float:
     """N / (1 + 2 sum r(k)) over the initial positive autocorrelation (Bartlett): how many
-    independent samples a correlated residual is worth (for the tests and priors of ``drake_systems.identify``)."""
+    independent samples a correlated residual is worth (for the tests and priors of
+    ``drake_systems.identify``)."""
     x = np.asarray(x, float)
     n = x.size
     if n < 4:
@@ -330,7 +331,8 @@ def write_candidate_figure(
         ax.invert_yaxis()
     fig.suptitle(
         "Candidate effects: held-out score per greedy round (red: accepted, which also needs "
-        f"score >= {min_score:g}, dRMS >= {min_rms_reduction:g} and dBIC < 0; scores below -0.5 drawn at -0.5)",
+        f"score >= {min_score:g}, dRMS >= {min_rms_reduction:g} and dBIC < 0; "
+        "scores below -0.5 drawn at -0.5)",
         fontsize=9,
     )
     path = os.path.join(os.fspath(directory), "residual_candidates.png")

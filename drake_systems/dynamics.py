@@ -51,7 +51,8 @@ class PlantModel:
         self.rig = RigModel(params)
 
     def equilibrium_state(self) -> np.ndarray:
-        """Rig at static equilibrium, key centred in the gap, drive at rest (as the Diagram starts)."""
+        """Rig at static equilibrium, key centred in the gap, drive at rest (as the Diagram
+        starts)."""
         return np.array(self.rig.equilibrium_state() + [0.0] + [0.0] * len(DRIVE_STATE_NAMES))
 
     def coefficients(
@@ -176,7 +177,8 @@ def plant_system_input_names(
 
 
 def plant_coefficient_names(params: Parameters) -> tuple[str, ...]:
-    """The kinematics system's outputs: the rig coefficients the plant reads, then ``PLANT_FEATURES``."""
+    """The kinematics system's outputs: the rig coefficients the plant reads, then
+    ``PLANT_FEATURES``."""
     names = plant_model(params).rig.coefficient_names
     return tuple(n for n in names if n not in _FEATURE_COEFFICIENTS) + PLANT_FEATURES
 

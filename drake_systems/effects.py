@@ -48,7 +48,8 @@ def _plant(name, field, lower, upper, scale, signature, initial=None):
     return Effect(name, PLANT, (EffectParameter(field, lower, upper, scale, initial),), signature)
 
 
-#: Plant effects, by name (friction, strut, backlash and gearbox candidates, and the HSS losses of eq. (2)).
+#: Plant effects, by name (friction, strut, backlash and gearbox candidates, and the HSS losses
+#: of eq. (2)).
 PLANT_EFFECTS: dict[str, Effect] = {
     e.name: e
     for e in (
@@ -68,8 +69,9 @@ PLANT_EFFECTS: dict[str, Effect] = {
             0.0,
             1000.0,
             20.0,
-            "Coulomb force on the deflection: stick at deflection-rate reversals (flat tops of l_s), "
-            "odd harmonics in l_s, stiffer-looking suspension at small amplitude",
+            "Coulomb force on the deflection: stick at deflection-rate reversals "
+            "(flat tops of l_s), odd harmonics in l_s, stiffer-looking suspension at small "
+            "amplitude",
             initial=0.0,
         ),
         _plant(
@@ -183,8 +185,9 @@ PLANT_EFFECTS: dict[str, Effect] = {
 
 SENSOR_KINDS = ("sensor_delay", "sensor_gain", "sensor_offset")
 _SENSOR_SIGNATURE = {
-    "sensor_delay": "a pure time shift of one channel: residual ~ delay x derivative of the signal, "
-    "cross-correlation with the signal peaking at the lag",
+    "sensor_delay": "a pure time shift of one channel: "
+    "residual ~ delay x derivative of the signal, cross-correlation with the signal peaking at "
+    "the lag",
     "sensor_gain": "a scaled channel: residual proportional to the channel itself",
     "sensor_offset": "a constant residual in one channel (non-zero residual mean)",
 }

@@ -263,7 +263,8 @@ def block_folds(n: int, dt_s: float) -> np.ndarray:
 
 
 class Evaluator:
-    """Replays + normalised residuals of one log for many models (the cost functions of the fits)."""
+    """Replays + normalised residuals of one log for many models (the cost functions of the
+    fits)."""
 
     def __init__(self, data: ReplayData, base: Parameters, substeps: int | None = None):
         self.data = data
@@ -860,8 +861,8 @@ def find_effects(
         if len(e.parameters) != 1:
             raise ValueError(f"candidate {e.label}: one parameter per effect expected")
     say(
-        f"candidates fitted and judged on the whole log ({ev.n_eval * data.dt_s:.1f} s after the warm-up, "
-        "two folds of interleaved blocks)"
+        "candidates fitted and judged on the whole log "
+        f"({ev.n_eval * data.dt_s:.1f} s after the warm-up, two folds of interleaved blocks)"
     )
 
     err_declared = ev.errors(declared)
@@ -905,7 +906,8 @@ def find_effects(
         screened = _pmap(lambda eff: search(anchor, eff, n_eff, declared), todo)
         for cand in screened:
             say(
-                f"round {round_no}: {cand.effect.label:<45s} screen {cand.score:+.3f}  value {cand.value:.6g}"
+                f"round {round_no}: {cand.effect.label:<45s} screen {cand.score:+.3f}  "
+                f"value {cand.value:.6g}"
             )
         ranked = sorted(screened, key=lambda c: c.score, reverse=True)
         if round_no == 1:
@@ -920,7 +922,8 @@ def find_effects(
         judged = [judge(ev, c, base, ho_base, free, n_eff, declared, saturated) for c in top]
         for cand, j in zip(top, judged):
             say(
-                f"round {round_no}: {cand.effect.label:<45s} score {j.score:+.3f}  dRMS {j.rms_reduction:+.4f}  "
+                f"round {round_no}: {cand.effect.label:<45s} score {j.score:+.3f}  "
+                f"dRMS {j.rms_reduction:+.4f}  "
                 f"dBIC {j.delta_bic:+.1f}  p {j.p_value:.2g}  value {j.value:.6g}"
                 + ("" if j.outside_band else "  (within the nominal band)")
             )
@@ -1065,7 +1068,8 @@ def load_model_file(path: str | os.PathLike) -> Model:
 
 def save_model_file(result: ResidualResult, path: str | os.PathLike) -> Path:
     """Write the found model: ``{"parameters": {name: value}}`` (read by ``pals simulate --model``;
-    only the values that differ from the declared defaults) and ``"sensors"`` (``pals residual --model``)."""
+    only the values that differ from the declared defaults) and ``"sensors"``
+    (``pals residual --model``)."""
     default = Parameters().as_dict()
     params = {k: v for k, v in result.final.params.as_dict().items() if v != default[k]}
     doc = jsondoc.finite(

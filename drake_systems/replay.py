@@ -348,7 +348,8 @@ class ReplayInputs:
     dt_s: float
     road_position_m: np.ndarray
     iq_A: np.ndarray
-    #: initial state (``STATE_NAMES``); None: from the first measured samples (:func:`initial_state`)
+    #: initial state (``STATE_NAMES``); None: from the first measured samples
+    #: (:func:`initial_state`)
     x0: np.ndarray | None = None
 
 
@@ -356,8 +357,9 @@ _MODELS: dict[tuple, RigModel] = {}
 
 
 def rig_model(p: Parameters) -> RigModel:
-    """A RigModel with ``p``'s geometry (cached: its kinematics polynomials depend on nothing else;
-    the derived constants that depend on masses and stiffnesses come from :func:`parameter_vector`)."""
+    """A RigModel with ``p``'s geometry (cached: its kinematics polynomials depend on nothing
+    else; the derived constants that depend on masses and stiffnesses come from
+    :func:`parameter_vector`)."""
     key = geometry_key(p)
     if key not in _MODELS:
         if len(_MODELS) > 16:

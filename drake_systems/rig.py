@@ -137,16 +137,17 @@ def linkage(theta, p: Parameters, ops=NUMPY_OPS) -> Linkage:
 ROCKER_POLY_DEGREE = 14  #: theta_RC error < 1e-10 rad, beta1 < 1e-7 relative over the range
 STRUT_POLY_DEGREE = 10  #: l_SD error < 1e-12 m
 #: Degree of the fits of the theta-only acceleration coefficients (``ACCELERATION_COEFFICIENTS``):
-#: each within 5e-10 of its largest value over the range (th_velocity 4.1e-10, the rest < 6e-11; tested).
+#: each within 5e-10 of its largest value over the range (th_velocity 4.1e-10, the rest < 6e-11;
+#: tested).
 COEFFICIENT_POLY_DEGREE = 15
 
-#: theta_LW-only coefficients of the plant's accelerations (:meth:`RigModel.acceleration_coefficients`):
-#: the shaft's rocker angle from equilibrium [rad] and beta1 [rad/rad], the wheel height from
-#: equilibrium l_w sin(th) - z_W0 [m] and beta2 = l_w cos(th) [m/rad], then with
-#: A = m_s beta2/det, B = m11/det, C = m_u beta2/det, D = (m22 - m_u beta2^2)/det, E = m22/det
-#: (det = m11 m22 - m12^2, the mass matrix's determinant) the products the two rows multiply
-#: the tyre force F, the shaft torque T_s, the strut stretch e = l_SD - l_SD0, the strut rate
-#: and thetadot^2 by (see ``RigModel.evaluate``).
+#: theta_LW-only coefficients of the plant's accelerations
+#: (:meth:`RigModel.acceleration_coefficients`): the shaft's rocker angle from equilibrium [rad]
+#: and beta1 [rad/rad], the wheel height from equilibrium l_w sin(th) - z_W0 [m] and
+#: beta2 = l_w cos(th) [m/rad], then with A = m_s beta2/det, B = m11/det, C = m_u beta2/det,
+#: D = (m22 - m_u beta2^2)/det, E = m22/det (det = m11 m22 - m12^2, the mass matrix's
+#: determinant) the products the two rows multiply the tyre force F, the shaft torque T_s, the
+#: strut stretch e = l_SD - l_SD0, the strut rate and thetadot^2 by (see ``RigModel.evaluate``).
 ACCELERATION_COEFFICIENTS = (
     "rocker_angle_rad",
     "beta1_rad_per_rad",
@@ -288,7 +289,8 @@ class RigModel:
 
     def exact_coefficients(self, theta) -> dict:
         """The ``coefficient_names`` values from the model's kinematics (:meth:`kinematics`: the
-        four-bar polynomials and exact wheel trig) by the mass-matrix formulas; numpy, vectorized."""
+        four-bar polynomials and exact wheel trig) by the mass-matrix formulas; numpy,
+        vectorized."""
         import numpy as np
 
         p = self.p
@@ -326,7 +328,8 @@ class RigModel:
         }
 
     def coefficient_matrix(self):
-        """(D [k x n], y0 [k]) with the ``coefficient_names`` values = D @ powers + y0 (an AffineSystem)."""
+        """(D [k x n], y0 [k]) with the ``coefficient_names`` values = D @ powers + y0 (an
+        AffineSystem)."""
         import numpy as np
 
         names = self.coefficient_names
@@ -410,7 +413,8 @@ class RigModel:
         return self.linkage_from_outputs(theta, self.kinematics_outputs(theta, ops), ops)
 
     def _extra_strut_tension(self, l_sd, l_sd_rate, ops):
-        """Candidate strut effects' tension [N] (0 at their defaults): damping asymmetry, progressive term."""
+        """Candidate strut effects' tension [N] (0 at their defaults): damping asymmetry,
+        progressive term."""
         p = self.p
         out = 0.0 * l_sd_rate
         if p.strut_damping_asymmetry:
@@ -466,8 +470,8 @@ class RigModel:
 
         ``lk`` (default: :meth:`kinematics` at x's theta) lets the Drake systems pass the four-bar
         values in as inputs from the separate kinematics system. Keys: ``derivatives`` (4
-        entries), the names of ``RIG_STATE_NAMES``, ``RIG_SIGNAL_NAMES``, the rocker angle/speed, plus
-        ``thetaddot_lw_rad_s2``.
+        entries), the names of ``RIG_STATE_NAMES``, ``RIG_SIGNAL_NAMES``, the rocker
+        angle/speed, plus ``thetaddot_lw_rad_s2``.
 
         ``coef`` (:meth:`coefficients` values, what the plant uses): the accelerations in the
         coefficient form, the mass-matrix solve below with its theta-only factors precomputed
@@ -490,8 +494,9 @@ class RigModel:
         # Mass matrix and velocity-product terms (module docstring).
         m11 = m_s + m_u
         m12 = m_u * lk.beta2
-        # W moves on a circle of radius L_w about A: beta2^2 + s^2 = L_w^2 (and its theta-derivative
-        # is 0), so m_u's share of m22 is constant; written out, the identity saves Expression nodes.
+        # W moves on a circle of radius L_w about A: beta2^2 + s^2 = L_w^2 (and its
+        # theta-derivative is 0), so m_u's share of m22 is constant; written out, the identity
+        # saves Expression nodes.
         m22 = m_u * p.wishbone_length_m**2 + j_l * lk.beta1 * lk.beta1
         dm22 = 2.0 * j_l * lk.beta1 * lk.dbeta1
         h1 = m_u * lk.dbeta2 * thd * thd
@@ -539,7 +544,8 @@ class RigModel:
         # appear once per row, and gravity drops out of the theta row exactly
         # (m11 m_u g beta2 - m12 m11 g = 0 with m12 = m_u beta2):
         #   m11 r2 - m12 r1 = m_s beta2 F + m11 (w_th - h2) - m12 (f_rail - h1)
-        #   m22 r1 - m12 r2 = (m22 - m_u beta2^2) F + m22 (f_rail - m11 g - h1) - m12 (w_th - h2 - m_u g beta2)
+        #   m22 r1 - m12 r2 = (m22 - m_u beta2^2) F + m22 (f_rail - m11 g - h1)
+        #                     - m12 (w_th - h2 - m_u g beta2)
         # (C++-evaluated Expressions have no common-subexpression elimination: each use of a
         # subexpression is evaluated again at every derivative evaluation).
         if coef is None:
@@ -554,10 +560,12 @@ class RigModel:
             thdd = n_th / det
         else:
             # The same two rows divided through by det (``exact_coefficients``):
-            #   thdd = A F + B beta1 T_s - k_SD B beta3 e - c_SD B beta3^2 thd - (B h2' - C h1') thd^2 + [B X - C f_rail]
-            #   zdd  = D F - C beta1 T_s + k_SD C beta3 e + c_SD C beta3^2 thd + (C h2' - E h1') thd^2 - g + [E f_rail - C X]
-            # (h1 = h1' thd^2, h2 = h2' thd^2), with X = w_th - beta1 T_s + beta3 S0 the frictions' and
-            # candidate effects' theta forces (S0 = the linear strut tension) when any is on.
+            #   thdd = A F + B beta1 T_s - k_SD B beta3 e - c_SD B beta3^2 thd
+            #          - (B h2' - C h1') thd^2 + [B X - C f_rail]
+            #   zdd  = D F - C beta1 T_s + k_SD C beta3 e + c_SD C beta3^2 thd
+            #          + (C h2' - E h1') thd^2 - g + [E f_rail - C X]
+            # (h1 = h1' thd^2, h2 = h2' thd^2), with X = w_th - beta1 T_s + beta3 S0 the frictions'
+            # and candidate effects' theta forces (S0 = the linear strut tension) when any is on.
             c = coef
             k_sd, c_sd = p.strut_stiffness_N_per_m, p.strut_damping_Ns_per_m
             thd2 = thd * thd
@@ -598,7 +606,8 @@ class RigModel:
             # /rig/body
             "sprung_position_m": z_s,
             "sprung_velocity_m_s": zd_s,
-            "sprung_acceleration_m_s2": zdd_s,  # gravity removed: the accelerometer reads zdd + g - g
+            # gravity removed: the accelerometer reads zdd + g - g
+            "sprung_acceleration_m_s2": zdd_s,
             # /rig/wheel
             "unsprung_position_m": z_u,
             "unsprung_velocity_m_s": zd_u,

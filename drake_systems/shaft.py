@@ -1,4 +1,5 @@
-"""Elastic low-speed shaft (LSS) with backlash at the LSS-rocker key: eqs. (5)-(10), consistent signs.
+"""Elastic low-speed shaft (LSS) with backlash at the LSS-rocker key: eqs. (5)-(10), consistent
+signs.
 
 The paper's (5), (8), (9) mix sign conventions (theta_s = theta_LSS2 - theta_LSS would make a
 motor leading the rocker produce a negative twist while (6) still calls k theta_s the torque
@@ -99,7 +100,8 @@ def shaft_evaluate(
 
 
 def make_shaft_system(p: Parameters):
-    """SymbolicVectorSystem: state [theta_b], input ``SHAFT_SYSTEM_INPUT_NAMES``, output ``SHAFT_OUTPUTS``."""
+    """SymbolicVectorSystem: state [theta_b], input ``SHAFT_SYSTEM_INPUT_NAMES``, output
+    ``SHAFT_OUTPUTS``."""
     import numpy as np
     import pydrake.symbolic as sym
     from pydrake.systems.primitives import SymbolicVectorSystem

@@ -177,7 +177,8 @@ def calibrate_to_table3(
     the candidates within ``TABLE3_BIC_TIE`` of the lowest BIC (:func:`table3_bic`) are
     equivalent fits; among them one that changes no paper-stated value is preferred
     (:func:`_restates_paper`), then the lowest cost. It is added when it cuts the cost by
-    >= ``TABLE3_MIN_SCORE`` (10 %) and lowers the BIC; then a second is searched on top of it (greedy).
+    >= ``TABLE3_MIN_SCORE`` (10 %) and lowers the BIC; then a second is searched on top of it
+    (greedy).
     Only the passive column is used: the active columns stay the honest test
     (``pals table3 --calibrated``).
 
@@ -319,11 +320,11 @@ def calibrate_to_table3(
         "candidates": rows,
         "rule": (
             f"per round: lowest BIC; within {TABLE3_BIC_TIE:g} of it, one changing no paper-stated "
-            f"value first, then lowest cost; accepted if it cuts the cost by >= {TABLE3_MIN_SCORE:.0%} "
-            "and lowers the BIC"
+            "value first, then lowest cost; accepted if it cuts the cost by "
+            f">= {TABLE3_MIN_SCORE:.0%} and lowers the BIC"
         ),
-        "note": "fitted on the passive column only, by replay with i_q = 0 (torque mode, zero target; "
-        "the rocker back-drives gearbox and motor, their losses act)",
+        "note": "fitted on the passive column only, by replay with i_q = 0 "
+        "(torque mode, zero target; the rocker back-drives gearbox and motor, their losses act)",
     }
     return current, report
 
