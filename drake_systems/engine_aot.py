@@ -14,6 +14,8 @@ docs/fast-engine.md.
 
 from __future__ import annotations
 
+import hashlib
+import importlib.machinery
 import importlib.util
 import json
 import logging
@@ -58,6 +60,28 @@ def signature_text(dispatcher) -> str:
             args.append(str(t))
     rtext = "void" if ret in (types.none, types.void) else str(ret)
     return f"{rtext}({', '.join(args)})"
+
+
+def build_name(module_name: str, signatures: dict[str, str]) -> str:
+    """The extension's module name: a hash of what it is built from (the generated module,
+    named by its source's hash; the signatures; this module's code; numba's version; the
+    Python ABI), so a structure key that changes with the same generated source reuses it."""
+    from importlib.metadata import version
+
+    h = hashlib.sha256(module_name.encode() + json.dumps(signatures, sort_keys=True).encode())
+    h.update(Path(__file__).read_bytes() + version("numba").encode())
+    h.update(sys.implementation.cache_tag.encode())
+    return f"pals_aot_{h.hexdigest()[:20]}"
+
+
+def existing(out_dir: Path, name: str) -> dict | None:
+    """The index entry of a build of ``name`` already in ``out_dir``, else None."""
+    suffixes = importlib.machinery.EXTENSION_SUFFIXES
+    derive = out_dir / f"{name}_derive.py"
+    for so in (out_dir / f"{name}{suffix}" for suffix in suffixes):
+        if so.is_file() and derive.is_file():
+            return {"path": str(so), "derive": str(derive), "name": name}
+    return None
 
 
 def build_source(src: str, signatures: dict[str, str], name: str) -> str:

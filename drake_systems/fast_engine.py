@@ -8,9 +8,10 @@ shared by every parameter set. The discrete part is the scheme's law
 (:class:`drake_systems.hinf.SchemeLaw`'s matrices) stepped at the Diagram's SYNC instants with
 its semantics (the command latched one SYNC late, the CSP ramp, the log before the updates), in
 the compiled loop ``run_sync``; ``compiled_law=False`` calls ``SchemeLaw.compute`` instead.
-The index ``engine_index_<structure key>.json`` names the module and
+The index ``engine_index_<structure key>.json`` names the module (and its kernels built ahead
+of time, :mod:`drake_systems.engine_aot`, which a warm start runs without numba);
 ``engine_laws_<values key>.json`` holds the laws: a warm start imports neither pydrake nor
-python-control. Held against the Drake Simulator by ``tests/test_fast_engine.py``; the timing
+python-control. Held against the Simulator by ``tests/test_fast_engine.py``; the timing
 semantics and the figures: docs/fast-engine.md.
 """
 
@@ -455,7 +456,8 @@ def run_kernels(params: Parameters):
 def start_ahead_of_time_build(params: Parameters) -> bool:
     """Start the ahead-of-time build of ``params``' structure (``engine_aot``: detached, or in
     this process with ``PALS_ENGINE_AOT=sync``) unless it exists, runs, failed or is turned
-    off; needs the JIT module loaded in this process (its signatures). True if started."""
+    off; needs the JIT module loaded in this process (its signatures). True if started, or if
+    a build of the same source was there already (then indexed)."""
     from drake_systems import engine_aot
 
     key = model_key(params)
@@ -473,10 +475,15 @@ def start_ahead_of_time_build(params: Parameters) -> bool:
     except (AttributeError, ValueError) as exc:
         log.info("no ahead-of-time build (%s)", exc)
         return False
+    name = engine_aot.build_name(module.__name__, signatures)
+    built = engine_aot.existing(cache_dir(), name)
+    if built is not None:  # built for another structure key with the same generated source
+        _write_index(params, {"aot": built})
+        return True
     spec = {
         "source": module.__file__,
         "signatures": signatures,
-        "name": module.__name__.replace("pals_engine_", "pals_aot_"),
+        "name": name,
         "out_dir": str(cache_dir()),
     }
     _write_index(params, {"aot": {"started": time.time()}})

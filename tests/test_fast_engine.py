@@ -442,7 +442,7 @@ def test_the_ahead_of_time_build_runs_bit_for_bit_and_without_numba(tmp_path, mo
     import sys
     from types import SimpleNamespace
 
-    from drake_systems import fast_engine
+    from drake_systems import engine_aot, fast_engine
 
     monkeypatch.setenv("PALS_CACHE_DIR", str(tmp_path))
     monkeypatch.setenv("PALS_ENGINE_AOT", "sync")
@@ -455,6 +455,13 @@ def test_the_ahead_of_time_build_runs_bit_for_bit_and_without_numba(tmp_path, mo
         entry = json.loads(fast_engine._index_path(params).read_text())["aot"]
         assert Path(entry["path"]).is_file(), entry
         assert not fast_engine.start_ahead_of_time_build(params)  # built: not again
+        # an index without the entry (a new structure key, the same generated source) takes
+        # the build that is there, building nothing
+        fast_engine.update_json(fast_engine._index_path(params), {"aot": None})
+        monkeypatch.setattr(engine_aot, "build", None)
+        assert fast_engine.start_ahead_of_time_build(params)
+        index = json.loads(fast_engine._index_path(params).read_text())
+        assert index["aot"] == entry
         fast_engine.forget_modules()
         for scheme, prepared in jit.items():
             aot = fast_engine.prepare(params, scheme)
