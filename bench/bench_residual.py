@@ -1,4 +1,5 @@
-"""Benchmark: ``pals residual`` on the corpus of logs the replay did not make (bench/residual_corpus.py).
+"""Benchmark: ``pals residual`` on the corpus of logs the replay did not make
+(bench/residual_corpus.py).
 
 Runs the real CLI, ``pals residual LOG --json`` (a whole process per log, at most 2 at once), on
 every log of the corpus (generated first where missing or stale) and prints the confusion table
@@ -40,7 +41,8 @@ DEFAULT_TIMEOUT_S = 900.0
 
 
 def run_cli(log_path: str, timeout_s: float = DEFAULT_TIMEOUT_S) -> dict:
-    """``pals residual LOG --json`` as a user runs it: exit code, the JSON, wall and CPU time [s]."""
+    """``pals residual LOG --json`` as a user runs it: exit code, the JSON, wall and CPU time
+    [s]."""
     cmd = [sys.executable, "-m", "pals_cli.main", "residual", str(log_path), "--json"]
     with tempfile.TemporaryFile() as out, tempfile.TemporaryFile() as err:
         t0 = time.perf_counter()
@@ -270,7 +272,8 @@ def print_table(rows: list[dict], summary: dict, elapsed_s: float) -> None:
         cut = "-" if r.get("cut") is None else f"{100 * r['cut']:.0f}%"
         print(
             f"{r['name']:<27s} {hidden:<38s} {first[:34]:<34s} {_fmt(r.get('found'), '.4g'):>10s} "
-            f"{_pct(r.get('magnitude_error')):>8s} {_fmt(r.get('error_before')):>6s} {_fmt(r.get('error_after')):>6s} "
+            f"{_pct(r.get('magnitude_error')):>8s} {_fmt(r.get('error_before')):>6s} "
+            f"{_fmt(r.get('error_after')):>6s} "
             f"{cut:>5s} {','.join(r.get('spurious', []))[:24]:<24s} {r['wall_s']:6.1f} "
             f"{'yes' if r['right'] else 'no'}"
         )
@@ -281,34 +284,37 @@ def print_table(rows: list[dict], summary: dict, elapsed_s: float) -> None:
 
     print()
     print(
-        f"effect logs {s['effect_logs']}, clean logs {s['clean_logs']}, failed runs {len(s['failed_runs'])}"
+        f"effect logs {s['effect_logs']}, clean logs {s['clean_logs']}, failed runs "
+        f"{len(s['failed_runs'])}"
     )
     print(
-        f"right (named first, value within +-25 % of the true value, cut >= 60 %, nothing spurious, "
-        f"never worse): "
+        "right (named first, value within +-25 % of the true value, cut >= 60 %, nothing "
+        "spurious, never worse): "
         f"{pct(s['right_rate'])}  (goal >= 90 %)"
     )
     print(
-        f"  named first {pct(s['named_first_rate'])}, value within +-25 % {pct(s['magnitude_within_25pct_rate'])}, "
+        f"  named first {pct(s['named_first_rate'])}, value within +-25 % "
+        f"{pct(s['magnitude_within_25pct_rate'])}, "
         f"error cut >= 60 % {pct(s['cut_60pct_rate'])}, effect logs with a spurious finding "
         f"{s['effect_logs_with_spurious']}"
     )
     print(
-        f"clean logs: {s['false_findings_on_clean']} findings in {s['clean_logs_with_findings']} of "
-        f"{s['clean_logs']} logs (goal 0)"
+        f"clean logs: {s['false_findings_on_clean']} findings in {s['clean_logs_with_findings']} "
+        f"of {s['clean_logs']} logs (goal 0)"
     )
     print(
         f"never-worse violations: {len(s['never_worse_violations'])} "
         f"{', '.join(s['never_worse_violations'])} (goal 0)"
     )
     print(
-        f"wall time per log: mean {_fmt(s['wall_s_mean'], '.1f')} s, max {_fmt(s['wall_s_max'], '.1f')} s; "
+        f"wall time per log: mean {_fmt(s['wall_s_mean'], '.1f')} s, max "
+        f"{_fmt(s['wall_s_max'], '.1f')} s; "
         f"per 50 s log at most {_fmt(s['wall_s_per_50s_log_max'], '.1f')} s (goal <= 30 s)"
     )
     print(
         f"CPU time per log: mean {_fmt(s['cpu_s_mean'], '.1f')} s, per 50 s log at most "
-        f"{_fmt(s['cpu_s_per_50s_log_max'], '.1f')} s (the wall time is the CPU time only on an idle "
-        f"machine; load average now {s['load_average_1min']:.1f})"
+        f"{_fmt(s['cpu_s_per_50s_log_max'], '.1f')} s (the wall time is the CPU time only on an "
+        f"idle machine; load average now {s['load_average_1min']:.1f})"
     )
     print("goals: " + "; ".join(f"{k}: {'met' if v else 'NOT met'}" for k, v in s["goals"].items()))
     print(f"bench wall time {elapsed_s:.0f} s")
@@ -317,8 +323,8 @@ def print_table(rows: list[dict], summary: dict, elapsed_s: float) -> None:
 def print_markdown(rows: list[dict], summary: dict, elapsed_s: float) -> None:
     """The confusion table and the summary as Markdown (for docs/residual.md)."""
     print(
-        "| log | hidden | first finding | found | value error | error before -> after | cut | spurious "
-        "| wall [s] | CPU [s] | right |"
+        "| log | hidden | first finding | found | value error | error before -> after | cut | "
+        "spurious | wall [s] | CPU [s] | right |"
     )
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
@@ -329,13 +335,15 @@ def print_markdown(rows: list[dict], summary: dict, elapsed_s: float) -> None:
         )
         if not r["ok"]:
             print(
-                f"| {r['name']} | {hidden} | failed: {r['error'][:60]} | | | | | | {r['wall_s']:.0f} | | no |"
+                f"| {r['name']} | {hidden} | failed: {r['error'][:60]} | | | | | | "
+                f"{r['wall_s']:.0f} | | no |"
             )
             continue
         first = r["findings"][0]["effect"] + _channel(r["findings"][0]) if r["findings"] else "none"
         cut = "-" if r.get("cut") is None else f"{100 * r['cut']:.0f} %"
         print(
-            f"| {r['name']} | {hidden} | {first} | {_fmt(r.get('found'), '.4g')} | {_pct(r.get('magnitude_error'))} "
+            f"| {r['name']} | {hidden} | {first} | {_fmt(r.get('found'), '.4g')} | "
+            f"{_pct(r.get('magnitude_error'))} "
             f"| {_fmt(r.get('error_before'))} -> {_fmt(r.get('error_after'))} | {cut} "
             f"| {', '.join(r.get('spurious', [])) or '-'} | {r['wall_s']:.0f} | {r['cpu_s']:.0f} "
             f"| {'yes' if r['right'] else 'no'} |"
@@ -347,21 +355,24 @@ def print_markdown(rows: list[dict], summary: dict, elapsed_s: float) -> None:
 
     print()
     print(
-        f"- right: {pct(s['right_rate'])} of {s['effect_logs']} effect logs (goal >= 90 %); named first "
-        f"{pct(s['named_first_rate'])}, value within +-25 % of the true value "
-        f"{pct(s['magnitude_within_25pct_rate'])}, error cut >= 60 % {pct(s['cut_60pct_rate'])}, {s['effect_logs_with_spurious']} with a spurious finding"
+        f"- right: {pct(s['right_rate'])} of {s['effect_logs']} effect logs (goal >= 90 %); named "
+        f"first {pct(s['named_first_rate'])}, value within +-25 % of the true value "
+        f"{pct(s['magnitude_within_25pct_rate'])}, error cut >= 60 % {pct(s['cut_60pct_rate'])}, "
+        f"{s['effect_logs_with_spurious']} with a spurious finding"
     )
     print(
-        f"- clean logs: {s['false_findings_on_clean']} findings in {s['clean_logs_with_findings']} of "
-        f"{s['clean_logs']} (goal 0)"
+        f"- clean logs: {s['false_findings_on_clean']} findings in {s['clean_logs_with_findings']} "
+        f"of {s['clean_logs']} (goal 0)"
     )
     print(
         f"- never-worse violations: {len(s['never_worse_violations'])} (goal 0); failed runs: "
         f"{len(s['failed_runs'])}"
     )
     print(
-        f"- wall per log mean {_fmt(s['wall_s_mean'], '.0f')} s, max {_fmt(s['wall_s_max'], '.0f')} s; CPU per "
-        f"log mean {_fmt(s['cpu_s_mean'], '.0f')} s, per 50 s log at most {_fmt(s['cpu_s_per_50s_log_max'], '.0f')} s "
+        f"- wall per log mean {_fmt(s['wall_s_mean'], '.0f')} s, max "
+        f"{_fmt(s['wall_s_max'], '.0f')} s; CPU per "
+        f"log mean {_fmt(s['cpu_s_mean'], '.0f')} s, per 50 s log at most "
+        f"{_fmt(s['cpu_s_per_50s_log_max'], '.0f')} s "
         f"(goal <= 30 s per 50 s log)"
     )
 

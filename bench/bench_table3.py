@@ -59,7 +59,8 @@ def split2() -> None:
     for split in ("harmonic", "primary"):
         a = t3.paper_agreement(results, split=split)
         print(
-            f"{split}: calibration {a['sets']['calibration']}, validation {a['sets']['validation']}, "
+            f"{split}: calibration {a['sets']['calibration']}, "
+            f"validation {a['sets']['validation']}, "
             f"orderings {a['orderings_kept']}/{a['orderings']}, broken {a['broken']}"
         )
 
@@ -82,7 +83,8 @@ def main() -> None:
         hinf.design("torque"), hinf.design("position")
         t2 = time.perf_counter()
         print(
-            f"H-inf synthesis + verification, both schemes: {t1 - t0:.2f} s; from the cache: {t2 - t1:.3f} s"
+            f"H-inf synthesis + verification, both schemes: {t1 - t0:.2f} s; "
+            f"from the cache: {t2 - t1:.3f} s"
         )
         t0 = time.perf_counter()
         results = run_table3(quick=quick)
@@ -94,7 +96,8 @@ def main() -> None:
             f"({c.duration_s / r['wall_s']:6.2f}x real time)"
         )
     print(
-        f"total {total:.1f} s for {'quick' if quick else 'full'} table3; ratio to the 60 s goal: {total / 60.0:.2f}"
+        f"total {total:.1f} s for {'quick' if quick else 'full'} table3; "
+        f"ratio to the 60 s goal: {total / 60.0:.2f}"
     )
 
 

@@ -211,7 +211,8 @@ def table3_variants(model_file: str, roads=("harmonic", "bump", "sweep"), names=
                 print(f"  {road:<9} {metric:<30} " + "   ".join(cells))
         a = t3.paper_agreement(results)  # counts per set of the primary split in a["sets"]
         print(
-            f"  within +-15 %: {a['within']}/{a['figures']}, orderings kept {a['orderings_kept']}/{a['orderings']}",
+            f"  within +-15 %: {a['within']}/{a['figures']}, "
+            f"orderings kept {a['orderings_kept']}/{a['orderings']}",
             flush=True,
         )
 

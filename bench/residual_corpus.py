@@ -105,7 +105,8 @@ EFFECTS: dict[str, tuple[str, tuple[float, float]]] = {
     "sensor_offset": ("sensor.sprung_acceleration_m_s2.offset", (0.25, 0.10)),
 }
 
-#: Effects a 2 Hz harmonic shows (the others need the sweep's band): some of their logs are harmonic.
+#: Effects a 2 Hz harmonic shows (the others need the sweep's band): some of their logs are
+#: harmonic.
 HARMONIC_OK = (
     "rail_friction",
     "suspension_friction",
@@ -565,7 +566,8 @@ def to_frames(sig: dict[str, np.ndarray], t0: float = CAN_T0_S):
 
 
 def write_log(case: Case, sig: dict[str, np.ndarray], out_dir: Path) -> Path:
-    """candump -L via the rig logger's writer; MCAP from that candump through ``pals convert``'s path."""
+    """candump -L via the rig logger's writer; MCAP from that candump through ``pals convert``'s
+    path."""
     from can_bridge.convert import convert_log
     from can_bridge.logfiles import write_frames
 
@@ -711,7 +713,8 @@ def main(argv=None) -> int:
     if args.list:
         for c in corpus_cases(args.quick):
             print(
-                f"{c.name:<28s} {c.family} {c.road:<8s} {c.duration_s:4.0f} s {c.fmt:<4s} {dict(c.values)}"
+                f"{c.name:<28s} {c.family} {c.road:<8s} {c.duration_s:4.0f} s {c.fmt:<4s} "
+                f"{dict(c.values)}"
             )
         return 0
     t0 = time.perf_counter()

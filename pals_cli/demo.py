@@ -60,7 +60,8 @@ def demo(out: str) -> None:
     report = demo_report(out_path)
     lo, hi = report.logs[0].window_s
     click.echo(
-        f"passive, 2 Hz harmonic road, 2.75 cm peak-to-peak; metrics of {out_path} over {lo:g}-{hi:g} s:"
+        "passive, 2 Hz harmonic road, 2.75 cm peak-to-peak; "
+        f"metrics of {out_path} over {lo:g}-{hi:g} s:"
     )
     for desc, unit, cells in metric_rows(report):
         click.echo(f"  {desc:<52} {cells[0]:>10} {unit}")

@@ -104,8 +104,10 @@ def render_text(doc: dict) -> str:
     lines += [
         "",
         "Natural frequencies of the linearised passive quarter car",
-        f"  sprung (body)                     {nf['sprung_hz']:10.3f} Hz  (zeta {nf['sprung_damping_ratio']:.3f})",
-        f"  unsprung (wheel hop)              {nf['unsprung_hz']:10.3f} Hz  (zeta {nf['unsprung_damping_ratio']:.3f})",
+        f"  sprung (body)                     {nf['sprung_hz']:10.3f} Hz  "
+        f"(zeta {nf['sprung_damping_ratio']:.3f})",
+        f"  unsprung (wheel hop)              {nf['unsprung_hz']:10.3f} Hz  "
+        f"(zeta {nf['unsprung_damping_ratio']:.3f})",
         f"  shaft-motor sqrt(k_LSS/J_m)       {nf['shaft_motor_hz']:10.3f} Hz",
         f"  3-DOF with backlash closed        {closed} Hz",
     ]
@@ -130,7 +132,8 @@ def run_model(set_items, as_json: bool) -> str:
 @click.option(
     "--controller",
     is_flag=True,
-    help="Print the H-inf controllers' gains at 0.1/0.5/2/5/20 Hz and the backlash epsilon instead.",
+    help="Print the H-inf controllers' gains at 0.1/0.5/2/5/20 Hz and the backlash epsilon "
+    "instead.",
 )
 @click.option(
     "--figures",

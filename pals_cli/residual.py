@@ -25,7 +25,8 @@ def _num(x: float) -> str:
     "--figures",
     metavar="DIR",
     type=click.Path(file_okay=False),
-    help="Write residual diagnostics (overlay, PSD, whiteness, cross-correlation) per signal into DIR.",
+    help="Write residual diagnostics (overlay, PSD, whiteness, cross-correlation) per signal "
+    "into DIR.",
 )
 @click.option(
     "--save-model",
@@ -61,8 +62,9 @@ def residual(log_path, as_json, figures, save_model, candidates, model_file, sub
     The road from the cam encoder and the measured current drive the model; the declared
     values are refined within a few %; every candidate effect is screened on the whole log and
     the best are fitted and judged by two-fold cross-validation over interleaved blocks of it;
-    significant ones are added greedily (up to two), each only if it lowers the whole-log error. Errors are the residual
-    RMS normalised by the measured RMS, averaged over the measured signals.
+    significant ones are added greedily (up to two), each only if it lowers the whole-log
+    error. Errors are the residual RMS normalised by the measured RMS, averaged over the
+    measured signals.
     """
     from analysis.errors import ConfigError
     from drake_systems.effects import CANDIDATE_NAMES, PLANT_EFFECTS, sensor_effect
@@ -140,7 +142,8 @@ def _print(result) -> None:
             )
             label = f["effect"] + (f":{f['channel']}" if f.get("channel") else "")
             click.echo(
-                f"  {label:<22s} {pars}  error after {_num(f['error_after'])}  score {f['score']:.3f}"
+                f"  {label:<22s} {pars}  error after {_num(f['error_after'])}  "
+                f"score {f['score']:.3f}"
             )
             if ci:
                 click.echo(f"      95 % interval: {ci}")

@@ -35,7 +35,8 @@ from pals_cli.errors import clean_errors
 
 SCHEME_LABELS = {"passive": "passive", "torque": "active-t", "position": "active-p"}
 
-#: Metrics whose reduction over passive Table III states (not the power figures: passive draws ~0 W).
+#: Metrics whose reduction over passive Table III states (not the power figures: passive draws
+#: ~0 W).
 RELATIVE_METRICS = ("sprung_acceleration_rms_m_s2", "suspension_deflection_rms_mm")
 
 #: Metrics beyond Table III printed for the paper's qualitative claims (speed overshoots,
@@ -404,11 +405,13 @@ def text_table(
 
     by = {(r["case"].road, r["case"].scheme): r for r in results}
     lines = [
-        "Table III, simulated (sim) beside the paper's measurements (paper); (x %) = reduction over passive.",
+        "Table III, simulated (sim) beside the paper's measurements (paper); "
+        "(x %) = reduction over passive.",
         (
             f"Model: calibrated parameter file {model_file}."
             if model_file
-            else "Model: uncalibrated declared model (no rail/plate friction): expect passive far above the rig's."
+            else "Model: uncalibrated declared model (no rail/plate friction): "
+            "expect passive far above the rig's."
         ),
         f"Protocol: {PROTOCOL}.",
         f"PMSM power: {PMSM_POWER}.",
@@ -498,7 +501,8 @@ def text_table(
         if tail:
             m = tail["metrics"]
             lines.append(
-                f"sweep {SCHEME_LABELS[scheme]}: last {tail['window_s'][1] - tail['window_s'][0]:g} s "
+                f"sweep {SCHEME_LABELS[scheme]}: "
+                f"last {tail['window_s'][1] - tail['window_s'][0]:g} s "
                 f"(2.0-2.5 Hz): peak i_q {_fmt(m.get('iq_peak_A'))} A, "
                 f"{_fmt(m.get('time_at_current_limit_s'), 3)} s at the current limit"
             )
@@ -601,7 +605,8 @@ def _calibrate_on_passive_column(overrides: dict, quiet: bool) -> str:
             or "nothing"
         )
         click.echo(
-            f"calibration on the passive column of Table III (replay, i_q = 0): {found}; model {path}",
+            "calibration on the passive column of Table III (replay, i_q = 0): "
+            f"{found}; model {path}",
             err=True,
         )
         for road, figs in rep["paper"].items():

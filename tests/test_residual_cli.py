@@ -82,7 +82,8 @@ def test_each_effect_is_named_first_and_cuts_the_error(effect, tmp_path):
 
 @pytest.mark.parametrize("fmt", ["can", "mcap"])
 def test_clean_log_has_no_effect(fmt, tmp_path):
-    """No undeclared effect (but noise, quantization, strut mismatch): every candidate, none found."""
+    """No undeclared effect (but noise, quantization, strut mismatch): every candidate, none
+    found."""
     doc = _json(RL.effect_log("clean", tmp_path, fmt))
     assert doc["findings"] == []
     assert doc["error_after"] <= doc["error_before"]

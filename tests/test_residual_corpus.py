@@ -1,11 +1,11 @@
 """The residual corpus generator (bench/residual_corpus.py) checked on short logs of its own.
 
-Two 12 s, 2 Hz harmonic cases with the same seed (the same +-3 % perturbation): one of family A
-(the Drake Diagram) with a large rail friction, as candump; one clean of family B (the
-independent paper model), as MCAP through the convert path. Checked: the manifest, that the
-hidden effect is in the signals, that family B agrees with family A where nothing is hidden and
-shows the effect as the Diagram does, that it imports neither the replay nor the rig model, that the logged values sit on the DBC's
-quantization grid (python-can + cantools, not the project's decoder), that ``pals report``
+Two 12 s, 2 Hz harmonic cases with the same seed (the same +-3 % perturbation): one of family A (the
+Drake Diagram) with a large rail friction, as candump; one clean of family B (the independent paper
+model), as MCAP through the convert path. Checked: the manifest, that the hidden effect is in the
+signals, that family B agrees with family A where nothing is hidden and shows the effect as the
+Diagram does, that it imports neither the replay nor the rig model, that the logged values sit on
+the DBC's quantization grid (python-can + cantools, not the project's decoder), that ``pals report``
 reads both logs. Whether ``pals residual`` finds the effect is the residual tests' business.
 """
 

@@ -1,4 +1,5 @@
-"""Aggregate calibration on the paper's passive Table III figures (for `pals table3 --calibrated`)."""
+"""Aggregate calibration on the paper's passive Table III figures (for
+`pals table3 --calibrated`)."""
 
 from __future__ import annotations
 

@@ -130,13 +130,16 @@ def test_calibrated_model_changes_the_simulation(tmp_path):
     args = ["table3", "--quick", "--json", "--cases", "bump:passive"]
     plain = json.loads(CliRunner().invoke(cli, args).output)["rows"]
     calib = json.loads(CliRunner().invoke(cli, args + ["--calibrated", str(model)]).output)["rows"]
-    pick = lambda rows: next(
-        r["simulated"]
-        for r in rows
-        if r["road"] == "bump"
-        and r["scheme"] == "passive"  # noqa: E731
-        and r["metric"] == "suspension_deflection_rms_mm"
-    )
+
+    def pick(rows):
+        return next(
+            r["simulated"]
+            for r in rows
+            if r["road"] == "bump"
+            and r["scheme"] == "passive"
+            and r["metric"] == "suspension_deflection_rms_mm"
+        )
+
     assert pick(calib) != pytest.approx(pick(plain), rel=0.01)
 
 
