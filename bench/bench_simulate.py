@@ -56,7 +56,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 from drake_systems.fast_engine import DEFAULT_ATOL, DEFAULT_RTOL  # noqa: E402
 from drake_systems.reference import ReferenceModel, solve  # noqa: E402
-from drake_systems.road import parse_road  # noqa: E402
+from analysis.roads import parse_road  # noqa: E402
 from drake_systems.simulate import SimulationConfig  # noqa: E402
 
 COMPARED = (

@@ -434,7 +434,7 @@ def compiled_stepper_module(params: Parameters):
 class CompiledRigStepper:
     """:class:`drake_systems.stepper.RigStepper`'s interface and equations, one numba call a step.
 
-    ``road_spec``: a :class:`drake_systems.road.RoadSpec` (sampled for ``duration_s`` + 0.1 s,
+    ``road_spec``: a :class:`analysis.roads.RoadSpec` (sampled for ``duration_s`` + 0.1 s,
     held beyond) or None (flat road). ``step`` returns every bus signal at the new time.
     ``stats``: integrator steps, rejected steps and derivative evaluations so far.
     """
@@ -462,7 +462,7 @@ class CompiledRigStepper:
             self._road_z = np.zeros(2)
             self._road_zd = np.zeros(2)
         else:
-            from drake_systems.road import road_profile
+            from analysis.roads import road_profile
 
             _, z, zd = road_profile(road_spec, duration_s + 0.1, ROAD_DT_S)
             self._road_z = np.ascontiguousarray(z, dtype=float)

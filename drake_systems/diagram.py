@@ -175,11 +175,6 @@ def load_schemes() -> dict[str, SchemeFn]:
     return SCHEMES
 
 
-#: the old name of :func:`load_schemes`; nothing calls it any more, it goes with the other
-#: transitional names
-_register_optional_schemes = load_schemes
-
-
 class _RowsLog:
     """Rows of a VectorLog (same read API: sample_times(), data() [n x N], num_samples())."""
 
@@ -697,9 +692,3 @@ def check_kinematics_range(params: Parameters, topics) -> None:
             lo,
             hi,
         )
-
-
-def _check_kinematics_range(built, out) -> None:
-    """The old name of :func:`check_kinematics_range` (takes anything with ``.params``), still
-    called by drake_systems.fast_engine; goes when it calls that."""
-    check_kinematics_range(built.params, out)

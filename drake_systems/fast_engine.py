@@ -5,7 +5,7 @@ compiled by :mod:`drake_systems.compiled_stepper` (with the road's cubic Hermite
 Dormand-Prince 5(4)), every parameter read at run time from one vector ``q``
 (:mod:`drake_systems.engine_params`): one compiled module per model structure, cached on disk,
 shared by every parameter set. The discrete part is the scheme's law
-(:class:`drake_systems.hinf.SchemeLaw`'s matrices) stepped at the Diagram's SYNC instants with
+(:class:`drake_systems.hinf_law.SchemeLaw`'s matrices) stepped at the Diagram's SYNC instants with
 its semantics (the command latched one SYNC late, the CSP ramp, the log before the updates), in
 the compiled loop ``run_sync``; ``compiled_law=False`` calls ``SchemeLaw.compute`` instead.
 The index ``engine_index_<structure key>.json`` names the module (and its kernels built ahead
@@ -173,7 +173,7 @@ def run_sync(k0, k1, x, q, edges, starts, log_t, raw, control, position, period,
 
 def geometry_functions(view) -> list:
     """``geometry_terms(dl, q, g)``: g = [beta(dl) m/rad, theta_RC(dl) - theta_RC0 rad], the
-    position law's geometry (``hinf.SchemeLaw``: ``Geometry.beta_lss`` and ``rocker_angle_rad``
+    position law's geometry (``hinf_law.SchemeLaw``: ``Geometry.beta_lss`` and ``rocker_angle_rad``
     at the measured deflection dl [m]), from ``Geometry.kinematics`` as Expressions of the
     parameters ``view`` (``engine_params.SymbolicParameters``): a function spec of
     ``compiled_stepper.stepper_source``."""
@@ -506,7 +506,7 @@ def parameter_vector(params: Parameters, module, layout) -> np.ndarray:
 
 @dataclass(frozen=True)
 class LawData:
-    """What the compiled loop needs of a :class:`drake_systems.hinf.SchemeLaw`: its discrete
+    """What the compiled loop needs of a :class:`drake_systems.hinf_law.SchemeLaw`: its discrete
     controller (x' = A x + B y, u = C x + D y at ``period_s`` [s]) and the backlash compensation
     ``epsilon`` (1). Kept in a file per parameter set, so a warm start imports no python-control."""
 
@@ -560,7 +560,7 @@ def law_data(params: Parameters, scheme: str) -> LawData:
             return LawData.from_json(scheme, doc)
         except (KeyError, TypeError, ValueError):
             pass
-    from drake_systems.hinf import SchemeLaw
+    from drake_systems.hinf_law import SchemeLaw
 
     data = LawData.of(SchemeLaw(scheme, params))
     update_json(path, {scheme: data.as_json()})
@@ -571,7 +571,7 @@ def law_data(params: Parameters, scheme: str) -> LawData:
 class Prepared:
     """What a run needs before t = 0: the compiled module and its layout, the parameter vector
     ``q`` and the scheme's law (None for passive; :class:`LawData`, or the
-    :class:`drake_systems.hinf.SchemeLaw` itself with ``compiled_law=False``)."""
+    :class:`drake_systems.hinf_law.SchemeLaw` itself with ``compiled_law=False``)."""
 
     module: object
     layout: dict
@@ -597,7 +597,7 @@ def prepare(params: Parameters, scheme: str, compiled_law: bool = True) -> Prepa
     if scheme == "passive":
         return Prepared(module, layout, q, None)
     if not compiled_law:
-        from drake_systems.hinf import SchemeLaw
+        from drake_systems.hinf_law import SchemeLaw
 
         return Prepared(module, layout, q, SchemeLaw(scheme, params))
     return Prepared(module, layout, q, law_data(params, scheme))
@@ -642,7 +642,7 @@ def simulate_fast(
         raw_to_bus,
     )
     from drake_systems.dynamics import plant_model
-    from drake_systems.road import road_profile
+    from analysis.roads import road_profile
 
     if not (math.isfinite(duration_s) and duration_s > 0 and 0 < log_period_s <= duration_s):
         raise ValueError(
@@ -849,11 +849,10 @@ def simulate_fast(
         topics[name] = (log_t.copy(), np.ascontiguousarray(bus[rows].T))
     if control is not None:
         topics["/control"] = (log_t.copy(), control)
-    from types import SimpleNamespace
 
-    from drake_systems.diagram import _check_kinematics_range
+    from drake_systems.diagram import check_kinematics_range
 
-    _check_kinematics_range(SimpleNamespace(params=params), topics)
+    check_kinematics_range(params, topics)
     st = {
         "steps": float(stats[0]),
         "rejected_steps": float(stats[1]),

@@ -10,7 +10,7 @@ is re-derived here: the physics is H1a's generic equation functions
 :func:`drake_systems.diagram.add_plant` wires the systems:
 
 * rig input [z_r, zdot_r, T_s]; the road is the same cubic Hermite interpolation of the
-  :func:`drake_systems.road.road_profile` samples (1 ms) that the Diagram's TrajectorySource
+  :func:`analysis.roads.road_profile` samples (1 ms) that the Diagram's TrajectorySource
   holds, evaluated with scalar arithmetic;
 * shaft input [theta_LSS, omega_LSS (drive states), theta_RC, omega_RC (rig state functions)];
 * drive input [mode, target torque, target LSS angle, T_s]; a constant command (the passive
@@ -29,9 +29,9 @@ from typing import Sequence
 import numpy as np
 
 from drake_systems.drive import DRIVE_OUTPUTS, DRIVE_STATE_NAMES, MODE_TORQUE, drive_evaluate
-from drake_systems.parameters import Parameters
+from analysis.parameters import Parameters
 from drake_systems.rig import RIG_SIGNAL_NAMES, RIG_STATE_NAMES, RigModel
-from drake_systems.road import RoadSpec, road_profile
+from analysis.roads import RoadSpec, road_profile
 from drake_systems.shaft import SHAFT_OUTPUTS, SHAFT_STATE_NAMES, shaft_evaluate
 
 MATH_OPS = SimpleNamespace(

@@ -274,14 +274,6 @@ def check_output_path(path: str | os.PathLike) -> Path:
     return out
 
 
-def write_mcap(result: SimulationResult, path: str | os.PathLike) -> Path:
-    """Transitional: ``pals_cli.simulate.write_result`` writes a result (protobuf MCAP,
-    atomically); this delegates to it until the callers call it themselves."""
-    from pals_cli.simulate import write_result
-
-    return write_result(result, Path(path))
-
-
 ProgressFn = Callable[[float, float], None]
 
 

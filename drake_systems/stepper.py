@@ -14,13 +14,13 @@ import numpy as np
 
 from drake_systems.diagram import DEFAULT_ACCURACY, DEFAULT_INTEGRATOR, DEFAULT_MAX_STEP_S, add_plant, set_equilibrium
 from drake_systems.drive import MODE_TORQUE
-from drake_systems.parameters import Parameters
+from analysis.parameters import Parameters
 
 
 class RigStepper:
     """One Simulator of the plant; ``step`` advances it with a held drive command.
 
-    ``road_spec`` is a :class:`drake_systems.road.RoadSpec` (the road is built for
+    ``road_spec`` is a :class:`analysis.roads.RoadSpec` (the road is built for
     ``duration_s``; beyond it the road holds still). ``step`` returns every bus signal (all
     schema signals of /rig/*, /actuator/* plus the kinematics extras) at the new time.
     ``plant_engine``: the Diagram's plant, "symbolic" (SymbolicVectorSystem) or "numba"

@@ -44,7 +44,7 @@ def config_of(case, engine: str = "fast"):
     ``engine`` "fast", or "drake" (the Simulator with the symbolic plant: the numba plant
     compiles per parameter set); a scheme without a fast law runs on "drake"."""
     from drake_systems.fast_engine import FAST_SCHEMES
-    from drake_systems.road import parse_road
+    from analysis.roads import parse_road
     from drake_systems.simulate import SimulationConfig
 
     road = parse_road(case.road, seed=case.seed)
@@ -74,7 +74,7 @@ def _road_trajectory(spec, duration_s: float):
     tail)."""
     from pydrake.trajectories import PiecewisePolynomial
 
-    from drake_systems.road import road_profile
+    from analysis.roads import road_profile
 
     t, z, zd = road_profile(spec, duration_s + 0.1)
     return PiecewisePolynomial.CubicHermite(t, z.reshape(1, -1), zd.reshape(1, -1))

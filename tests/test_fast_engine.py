@@ -22,8 +22,8 @@ from analysis.metrics import compute_metrics
 from analysis.schema import TIME, TOPICS_BY_NAME
 from drake_systems import diagram as dg
 from drake_systems.fast_engine import simulate_fast
-from drake_systems.parameters import Parameters
-from drake_systems.road import parse_road
+from analysis.parameters import Parameters
+from analysis.roads import parse_road
 
 TIGHT_ACCURACY, TIGHT_MAX_STEP_S = 1e-6, 2e-4
 #: road kind -> (road text, duration [s], metric window [s]): `pals table3 --quick`'s cases
@@ -190,7 +190,7 @@ def test_cli_default_is_the_fast_engine_and_drake_the_reference(tmp_path):
     (the pals reader) and say which engine made them; their signals agree."""
     from click.testing import CliRunner
 
-    from analysis.mcap_io import read_mcap
+    from mcap_read import read_mcap_tables as read_mcap
     from pals_cli.main import cli
 
     out = {}
@@ -220,7 +220,7 @@ def test_cli_auto_engine_is_fast_for_new_values_and_drake_for_a_new_structure(
     not compiled yet, runs on the Simulator with one note; `--engine fast` compiles it."""
     from click.testing import CliRunner
 
-    from analysis.mcap_io import read_mcap
+    from mcap_read import read_mcap_tables as read_mcap
     from drake_systems.fast_engine import prepare
     from pals_cli.main import cli
 
@@ -328,7 +328,7 @@ def test_compiled_geometry_terms_are_the_laws():
     """geometry_terms (generated from Geometry.kinematics as Expressions) against SchemeLaw's
     numpy beta and rocker angle over the deflection range, to 1e-9 relative."""
     from drake_systems.fast_engine import engine_module, parameter_vector
-    from drake_systems.hinf import SchemeLaw
+    from drake_systems.hinf_law import SchemeLaw
 
     params = Parameters()
     module, layout = engine_module(params)
@@ -352,8 +352,8 @@ def test_warm_start_needs_neither_pydrake_nor_python_control(tmp_path):
     run = (
         "import sys\n"
         "from drake_systems.fast_engine import simulate_fast\n"
-        "from drake_systems.parameters import Parameters\n"
-        "from drake_systems.road import parse_road\n"
+        "from analysis.parameters import Parameters\n"
+        "from analysis.roads import parse_road\n"
         "for s in ('passive', 'torque', 'position'):\n"
         "    topics, _ = simulate_fast(Parameters(), parse_road('bump'), s, 0.05)\n"
         "    assert topics['/rig/body'][1].shape == (51, len(topics['/rig/body'][1][0]))\n"
@@ -477,8 +477,8 @@ def test_the_ahead_of_time_build_runs_bit_for_bit_and_without_numba(tmp_path, mo
     run = (
         "import sys\n"
         "from drake_systems.fast_engine import simulate_fast\n"
-        "from drake_systems.parameters import Parameters\n"
-        "from drake_systems.road import parse_road\n"
+        "from analysis.parameters import Parameters\n"
+        "from analysis.roads import parse_road\n"
         "topics, _ = simulate_fast(Parameters(), parse_road('bump'), 'position', 0.05)\n"
         "print(' '.join(m for m in sys.modules if m.startswith(('numba', 'pydrake', 'pals_'))))\n"
     )

@@ -46,8 +46,6 @@ KNOWN: frozenset[str] = frozenset(
         "analysis/mcap_io.py: can_bridge.logfiles.mcap_reader",
         "analysis/mcap_io.py: can_bridge.logfiles.mcap_writer",
         "analysis/report.py: can_bridge.logfiles.load",
-        "drake_systems/fast_engine.py: drake_systems.diagram:_check_kinematics_range",
-        "drake_systems/simulate.py: pals_cli.simulate",
     }
 )
 
