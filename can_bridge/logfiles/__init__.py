@@ -13,19 +13,30 @@
 This package imports only ``analysis`` (never pydrake, never pandas).
 """
 
-from can_bridge.logfiles.decoded import DecodedCanLog, read_can_log
-from can_bridge.logfiles.load import detect_format, load_log, load_or_failure
-from can_bridge.logfiles.mcap_format import (
-    ENCODINGS,
-    MAGIC,
-    RAW_CAN_TOPIC,
-    topic_json_schema,
-    topic_protobuf_schema,
-)
-from can_bridge.logfiles.mcap_reader import McapLog, read_mcap
-from can_bridge.logfiles.mcap_writer import McapLogWriter
-from can_bridge.logfiles.parsed import ParsedLog
-from can_bridge.logfiles.registry import CAN_SUFFIXES, FORMATS, read_frames, write_frames
+import importlib
+
+#: public name -> the submodule that defines it; loaded on first use (PEP 562), so importing
+#: one format (e.g. the MCAP writer) does not load every other
+_HOMES = {
+    "CAN_SUFFIXES": "registry",
+    "ENCODINGS": "mcap_format",
+    "FORMATS": "registry",
+    "MAGIC": "mcap_format",
+    "RAW_CAN_TOPIC": "mcap_format",
+    "DecodedCanLog": "decoded",
+    "McapLog": "mcap_reader",
+    "McapLogWriter": "mcap_writer",
+    "ParsedLog": "parsed",
+    "detect_format": "load",
+    "load_log": "load",
+    "load_or_failure": "load",
+    "read_can_log": "decoded",
+    "read_frames": "registry",
+    "read_mcap": "mcap_reader",
+    "topic_json_schema": "mcap_format",
+    "topic_protobuf_schema": "mcap_format",
+    "write_frames": "registry",
+}
 
 __all__ = [
     "CAN_SUFFIXES",
@@ -47,3 +58,16 @@ __all__ = [
     "topic_protobuf_schema",
     "write_frames",
 ]
+
+
+def __getattr__(name: str):
+    home = _HOMES.get(name)
+    if home is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{home}"), name)
+    globals()[name] = value  # later lookups skip this function
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))
