@@ -20,7 +20,7 @@ import click
 from analysis.errors import ConfigError
 from analysis.sweep_cases import SCHEMES
 from pals_cli.errors import clean_errors
-from pals_cli.model import parse_set
+from pals_cli.model import model_path, parse_set
 
 DEFAULT_OUT_DIR = Path("out")
 
@@ -40,7 +40,7 @@ def make_config(
     engine: str | None = None,
 ):
     """Validate every option and return ``(SimulationConfig, output path)`` (ConfigError if bad)."""
-    from drake_systems.road import parse_road
+    from analysis.roads import parse_road
     from drake_systems.simulate import SimulationConfig, check_output_path, check_run_size
 
     spec = parse_road(road, seed=seed)
@@ -48,8 +48,8 @@ def make_config(
         # The sweep needs its whole 50 s; the other cases settle well within 5 s.
         duration_s = spec.sweep_duration_s if spec.kind == "sweep" else 5.0
     overrides = parse_set(set_items)
-    if model_file is not None and not Path(model_file).is_file():
-        raise ConfigError(f"--model {model_file}: no such file")
+    if model_file is not None:
+        model_file = model_path(model_file)  # a named model -> its file; missing: ConfigError
     engine = engine or "auto"
     if engine == "auto":
         engine = _auto_engine(model_file, overrides)
@@ -86,13 +86,11 @@ def _auto_engine(model_file: str | None, overrides: dict) -> str:
     Drake's Simulator, with a note, for a set that changes the structure (a parameter at zero
     leaves its terms out), whose compile (~8 s CPU) would cost a short run more than it saves.
     ``--engine fast`` compiles any structure."""
+    from analysis.parameters import Parameters, load_parameter_file
     from drake_systems import fast_engine
-    from drake_systems.parameters import Parameters
 
     if model_file is None and not overrides:
         return "fast"
-    from drake_systems.simulate import load_parameter_file
-
     values = dict(load_parameter_file(model_file)) if model_file else {}
     values.update(overrides)
     params = Parameters().with_overrides(values)
@@ -162,9 +160,9 @@ def run(config, out_path: Path, show_progress: bool, encoding: str = "protobuf")
 
 
 def write_result(result, out_path: Path, encoding: str = "protobuf") -> Path:
-    """``drake_systems.simulate.write_mcap`` with a choice of message encoding: one channel per
-    topic, the run's metadata record, written atomically."""
-    from analysis.mcap_io import McapLogWriter
+    """Write a ``SimulationResult`` as MCAP (message ``encoding``): one channel per topic and
+    the run's metadata record, written atomically."""
+    from can_bridge.logfiles.mcap_writer import McapLogWriter
     from analysis.schema import TOPICS_BY_NAME
     from drake_systems.simulate import METADATA_NAME
 
@@ -202,7 +200,7 @@ def summary_line(config, result, out_path: Path) -> str:
 
 def complete_road(ctx, param, incomplete: str) -> list[str]:
     """Shell completion of ``--road``: the road kinds and the ISO 8608 classes."""
-    from drake_systems.road import KINDS
+    from analysis.roads import KINDS
 
     words = [k for k in KINDS if k != "iso8608"] + [f"iso8608:{c}" for c in "ABCDEFGH"]
     return [w for w in words if w.startswith(incomplete)]
@@ -253,8 +251,9 @@ def complete_road(ctx, param, incomplete: str) -> list[str]:
     "--model",
     "model_file",
     default=None,
-    metavar="FILE",
-    help="JSON parameter file (e.g. edited `pals model --json`); --set applies on top.",
+    metavar="NAME|FILE",
+    help="The model: a JSON parameter file (e.g. edited `pals model --json`) or `calibrated` "
+    "(the shipped one); --set applies on top.",
 )
 @click.option(
     "--engine",

@@ -8,12 +8,13 @@ import pytest
 from click.testing import CliRunner
 
 from analysis.errors import ConfigError
-from analysis.mcap_io import read_mcap
+from mcap_read import read_mcap_tables as read_mcap
 from analysis.schema import BODY, ROAD, TOPICS_BY_NAME
 from drake_systems import simulate as sim
-from drake_systems.parameters import Parameters
-from drake_systems.road import parse_road
+from analysis.parameters import Parameters
+from analysis.roads import parse_road
 from pals_cli.main import cli
+from pals_cli.simulate import write_result
 
 
 @pytest.fixture(autouse=True)
@@ -36,11 +37,11 @@ def _fake_result(duration=0.2, dt=1e-3):
     )
 
 
-def test_write_mcap_channels_timestamps_and_metadata(tmp_path):
+def test_write_result_channels_timestamps_and_metadata(tmp_path):
     from mcap.reader import make_reader
 
     res = _fake_result()
-    path = sim.write_mcap(res, tmp_path / "fake.mcap")
+    path = write_result(res, tmp_path / "fake.mcap")
     assert sorted(os.listdir(tmp_path)) == ["fake.mcap"]  # written atomically, no .partial left
     with open(path, "rb") as f:
         reader = make_reader(f)
@@ -183,7 +184,7 @@ def test_simulate_end_to_end_writes_a_readable_mcap(tmp_path):
         assert np.all(np.diff(t) > 0) and np.all(np.isfinite(df.to_numpy())), name
     road = log.topics["/rig/road"]
     ref = parse_road("harmonic")
-    from drake_systems.road import road_at
+    from analysis.roads import road_at
 
     assert road["road_position_m"].to_numpy() == pytest.approx(
         road_at(ref, road["time_s"].to_numpy())[0], abs=1e-6
@@ -236,7 +237,7 @@ def test_simulate_without_pydrake_is_one_clear_line_or_the_warm_fast_engine(tmp_
     from pathlib import Path
 
     from drake_systems.fast_engine import prepare
-    from drake_systems.parameters import Parameters
+    from analysis.parameters import Parameters
 
     prepare(Parameters(), "passive")  # the declared structure compiled (the default cache)
     code = (
@@ -299,3 +300,26 @@ def test_config_seed_is_the_road_seed_and_is_recorded():
         and md["road"] == "iso8608:C:seed=5"
     )
     assert parse_road(md["road"]) == cfg.road  # the record gives back the exact road
+
+
+def test_model_takes_the_shipped_calibrated_model_by_name(tmp_path):
+    """`--model calibrated` runs on the shipped Table III calibration: the metadata names its
+    file and carries its values; an unknown name is a missing file (one `error:` line)."""
+    from analysis.parameters import load_parameter_file
+    from pals_cli.model import model_path
+
+    out = tmp_path / "cal.mcap"
+    args = ["simulate", "--model", "calibrated", "--duration", "0.2", "--out", str(out)]
+    result = CliRunner().invoke(cli, args)
+    assert result.exit_code == 0, result.output
+    meta = read_mcap(out).metadata["pals"]
+    shipped = model_path("calibrated")
+    assert meta["model_file"] == shipped
+    params = json.loads(meta["parameters"])
+    calibrated = dict(load_parameter_file(shipped))
+    assert calibrated and all(params[k] == pytest.approx(v) for k, v in calibrated.items())
+    assert calibrated != {k: Parameters().as_dict()[k] for k in calibrated}
+
+    missing = CliRunner().invoke(cli, [*args[:2], "calibratedd", *args[3:]])
+    assert missing.exit_code == 2
+    assert missing.output.strip() == "error: --model calibratedd: no such file"
