@@ -141,6 +141,18 @@ def airgap_power_metrics(torque_Nm, speed_rad_s) -> dict[str, float]:
     return power_metrics(torque * speed, torque, speed)
 
 
+def airgap_power_in_window(
+    time_s, torque_Nm, speed_rad_s, window_s: tuple[float, float]
+) -> dict[str, float]:
+    """:func:`airgap_power_metrics` over the samples with ``window_s[0] <= t <= window_s[1]``
+    [s] (inclusive, as ``pals report``): the power figures as the paper reads "PMSM power"."""
+    t = np.asarray(time_s, dtype=float).reshape(-1)
+    m = (t >= window_s[0]) & (t <= window_s[1])
+    torque = np.asarray(torque_Nm, dtype=float).reshape(-1)
+    speed = np.asarray(speed_rad_s, dtype=float).reshape(-1)
+    return airgap_power_metrics(torque[m], speed[m])
+
+
 def uniform_samples(time_s, values) -> tuple[np.ndarray, float]:
     """Finite samples on a uniform grid at the median sample period: (values, fs [Hz]).
 
@@ -207,6 +219,26 @@ def speed_metrics(speed_rad_s) -> dict[str, float]:
         "hss_speed_peak_rad_s": peak,
         "hss_speed_overshoot_percent": 100.0 * (peak / p95 - 1.0) if p95 > 0 else NAN,
     }
+
+
+def sweep_local_overshoot_percent(
+    time_s, speed_rad_s, sweep_duration_s: float, n_windows: int = 8
+) -> float:
+    """Mean over ``n_windows`` equal windows of the last 80 % of a sweep record (``time_s`` [s]
+    from 0 to ``sweep_duration_s`` [s]) of the omega_HSS overshoot of :func:`speed_metrics`
+    (peak over P95 of |omega_HSS|, in %); windows giving NaN are left out, NaN if all do.
+
+    Per window the sweep's amplitude is nearly constant, so this measures the overshoots of the
+    speed variation, not the amplitude growth the whole-record figure sees (docs/table3.md)."""
+    t = np.asarray(time_s, dtype=float).reshape(-1)
+    w = np.asarray(speed_rad_s, dtype=float).reshape(-1)
+    edges = np.linspace(0.2 * sweep_duration_s, sweep_duration_s, n_windows + 1)
+    values = [
+        speed_metrics(w[(t >= a) & (t < b)])["hss_speed_overshoot_percent"]
+        for a, b in zip(edges, edges[1:])
+    ]
+    values = [v for v in values if math.isfinite(v)]
+    return float(np.mean(values)) if values else NAN
 
 
 def current_metrics(

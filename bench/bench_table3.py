@@ -47,7 +47,8 @@ def split2() -> None:
     import json
     from pathlib import Path
 
-    from pals_cli import table3 as t3
+    from analysis import table3 as t3
+    from analysis.table3_text import figure_lines
     from pals_cli.model import model_path
 
     doc = json.loads(Path(model_path("calibrated")).read_text())
@@ -55,7 +56,7 @@ def split2() -> None:
     results = run_table3(values)
     by = {(r["case"].road, r["case"].scheme): r for r in results}
     print(f"check split model {values}")
-    print("\n".join(t3.figure_lines(by, split="harmonic")))
+    print("\n".join(figure_lines(by, split="harmonic")))
     for split in ("harmonic", "primary"):
         a = t3.paper_agreement(results, split=split)
         print(

@@ -58,7 +58,7 @@ calibrated, default        acc 2.01    2.03         2.11         2.19
 ``--table3-variants`` (docs/table3-active-gap.md): the calibrated ``pals table3`` cases of the
 torque and position schemes once per hypothesis variant of that note (weights read per N*m,
 eq. (24) as printed, epsilon 0.67, alpha 0.02 on the same calibration, T_rf back at its default),
-each printed with its goal count (``pals_cli.table3.paper_agreement``; the passive
+each printed with its goal count (``analysis.table3.paper_agreement``; the passive
 column from the baseline calibrated run). ``--roads harmonic,bump`` for a shorter run. Needs
 ``--calibrated FILE`` (the cached Table III model that ``pals table3 --calibrated`` names).
 
@@ -181,12 +181,13 @@ def table3_variants(model_file: str, roads=("harmonic", "bump", "sweep"), names=
     import math
     from pathlib import Path
 
+    from analysis import table3 as t3
     from analysis.paper import TABLE3
-    from pals_cli import table3 as t3
+    from pals_cli.table3 import run_case
 
     with tempfile.TemporaryDirectory(prefix="pals-gap-") as tmp:
         passive = {
-            c.road: t3.run_case(c, {}, Path(tmp), model_file)
+            c.road: run_case(c, {}, Path(tmp), model_file)
             for c in t3.cases(False, {(r, "passive") for r in roads})
         }
     for name, (w, overrides) in TABLE3_VARIANTS.items():
@@ -198,7 +199,7 @@ def table3_variants(model_file: str, roads=("harmonic", "bump", "sweep"), names=
             tempfile.TemporaryDirectory(prefix="pals-gap-") as tmp,
         ):
             for c in t3.cases(False, {(r, s) for r in roads for s in ("torque", "position")}):
-                results.append(t3.run_case(c, overrides, Path(tmp), model_file))
+                results.append(run_case(c, overrides, Path(tmp), model_file))
         print(f"== {name}")
         by = {(r["case"].road, r["case"].scheme): r["metrics"] for r in results}
         for road in roads:
@@ -226,9 +227,11 @@ def identify_variant(
     the counts per set. Prints only; nothing here is shipped."""
     from pathlib import Path
 
+    from analysis import table3 as t3
     from analysis.parameters import load_parameter_file
+    from analysis.table3_text import figure_lines
     from drake_systems import table3_fit as F
-    from pals_cli import table3 as t3
+    from pals_cli.table3 import run_case
 
     start = Parameters().with_overrides(load_parameter_file(model_file))
     w = hinf.Weights(effort_gain_scale=effort_gain_scale) if effort_gain_scale else None
@@ -244,12 +247,12 @@ def identify_variant(
         )
         changed = {k: v for k, v in p.as_dict().items() if v != Parameters().as_dict()[k]}
         with tempfile.TemporaryDirectory(prefix="pals-gap-") as tmp:
-            results = [t3.run_case(c, changed, Path(tmp), engine=engine) for c in t3.cases()]
+            results = [run_case(c, changed, Path(tmp), engine=engine) for c in t3.cases()]
     if power == "electrical":
         for r in results:
             r["metrics"].update(r["electrical_power"])
     by = {(r["case"].road, r["case"].scheme): r for r in results}
-    print("\n".join(t3.figure_lines(by)))
+    print("\n".join(figure_lines(by)))
     a = t3.paper_agreement(results)
     print(
         f"calibration {a['sets']['calibration']}, validation {a['sets']['validation']}, orderings "
@@ -264,12 +267,13 @@ def retune_epsilon(model_file: str, values=tuple(round(0.05 * k, 2) for k in ran
     harmonic road at each epsilon, its acceleration RMS and peak i_q. Uses no Table III figure."""
     from pathlib import Path
 
-    from pals_cli import table3 as t3
+    from analysis import table3 as t3
+    from pals_cli.table3 import run_case
 
     case = next(c for c in t3.cases() if (c.road, c.scheme) == ("harmonic", "position"))
     with tempfile.TemporaryDirectory(prefix="pals-eps-") as tmp:
         for eps in values:
-            m = t3.run_case(case, {"epsilon": eps}, Path(tmp), model_file)["metrics"]
+            m = run_case(case, {"epsilon": eps}, Path(tmp), model_file)["metrics"]
             print(
                 f"epsilon {eps:5.2f}: accel {m['sprung_acceleration_rms_m_s2']:.3f} m/s^2, "
                 f"deflection {m['suspension_deflection_rms_mm']:.2f} mm, "

@@ -95,7 +95,8 @@ def demo(out: str) -> None:
         )
     import json
 
-    from pals_cli.table3 import calibration_lines, calibration_summary
+    from analysis.table3 import calibration_summary
+    from analysis.table3_text import calibration_lines
 
     for line in calibration_lines(calibration_summary(json.loads(Path(calibrated).read_text()))):
         click.echo(f"  calibrated model: {line}")

@@ -6,7 +6,8 @@ import math
 import pytest
 from click.testing import CliRunner
 
-from pals_cli import table3 as t3
+from analysis import table3 as t3
+from analysis.table3_text import text_table
 from pals_cli.main import cli
 
 
@@ -37,26 +38,18 @@ def test_sweep_overshoot_is_taken_per_window_not_over_the_growing_record():
     peak/P95 over the whole record reports the growth; one spike per window is seen locally."""
     import numpy as np
 
-    class Result:
-        def __init__(self, w):
-            self.w = w
-
-        def signal(self, name):
-            assert name == "hss_speed_rad_s"
-            return t, self.w
-
     t = np.arange(0.0, 50.0, 1e-3)
     clean = (1.0 + 2.0 * t) * np.sin(2 * np.pi * (0.05 * t) * t)  # 0 -> 5 Hz chirp, amplitude x100
-    from analysis.metrics import speed_metrics
+    from analysis.metrics import speed_metrics, sweep_local_overshoot_percent
 
     whole = speed_metrics(clean)["hss_speed_overshoot_percent"]  # 22 %: the amplitude growth
     assert whole > 15.0
-    assert t3.local_overshoot_percent(Result(clean), 50.0) < 0.5 * whole  # 6 %: growth within 5 s
+    assert sweep_local_overshoot_percent(t, clean, 50.0) < 0.5 * whole  # 6 %: growth within 5 s
     spiky = clean.copy()
     for a in np.arange(10.0, 50.0, 5.0) + 2.5:  # one 50 % spike in each 5 s window
         i = int(a / 1e-3)
         spiky[i] = 1.5 * (1.0 + 2.0 * t[i])
-    assert t3.local_overshoot_percent(Result(spiky), 50.0) == pytest.approx(50.0, abs=8.0)
+    assert sweep_local_overshoot_percent(t, spiky, 50.0) == pytest.approx(50.0, abs=8.0)
 
 
 def test_full_plan_has_the_paper_windows():
@@ -185,7 +178,7 @@ def test_the_text_table_states_the_goal_count_in_its_own_words():
         9.34  # -67 %, and below position's 9.8
     )
     results = [dict(r, window_s=r["case"].window_s, wall_s=1.0) for r in _results_from(values)]
-    text = t3.text_table(results, quick=False)
+    text = text_table(results, quick=False)
     goal = [ln for ln in text.splitlines() if ln.startswith("Goal")]
     assert goal == [
         "Goal: 27 of 28 figures within +-15 % of the paper's; 22 of 23 of the paper's "
