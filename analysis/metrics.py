@@ -1,48 +1,12 @@
 """Table III metrics and more, as pure functions of arrays / per-topic DataFrames.
 
-Definitions (all over the samples inside the chosen window; NaN samples are ignored; a metric
-whose signal is not in the log, or that has no qualifying samples, is NaN -> JSON ``null``):
-
-``sprung_acceleration_rms_m_s2``
-    RMS about the mean of the sprung-mass vertical acceleration a_s [m/s^2]:
-    ``sqrt(mean((a - mean(a))^2))`` (the mean is accelerometer bias / gravity-removal residue,
-    not vibration; for the paper's periodic cases it is ~0, so this equals the plain RMS).
-``suspension_deflection_rms_mm``
-    "Suspension deflection variation": RMS about the mean of the deflection increment
-    ``l_s - l_s0`` [mm].
-``power_motoring_mean_W`` / ``power_generating_mean_W`` / ``power_total_mean_W``
-    The paper's "PMSM power in motoring/generating/total mode (average)": the mean of the PMSM
-    power ``P = T_em*omega_HSS + 1.5*R_s*i_q^2`` [W] over the *motoring samples*
-    (``T_em*omega_HSS > 0``), over the *generating samples* (``T_em*omega_HSS < 0``), and over
-    *all samples*. (So total = f_m*motoring + f_g*generating with the sample fractions f_m, f_g;
-    Table III's +28.7/-18.1/+8.3 W is consistent with f_m = 0.56.) The mode follows the
-    mechanical power sign (tests/files/can-schema.md); near standstill a generating sample can
-    have P > 0 (copper loss above the recovered power).
-``power_motoring_peak_W``
-    Maximum of P over the motoring samples [W] (Table III "PMSM power in motoring mode (peak)").
-``motoring_fraction``
-    Share of samples in motoring mode (1).
-``iso2631_wk_rms_m_s2``
-    ISO 2631-1 W_k-weighted RMS of a_s [m/s^2] (:mod:`analysis.iso2631`), record resampled onto
-    its median sample period when the timestamps jitter.
-``tyre_load_rms_N`` / ``tyre_load_relative_rms``
-    RMS about the mean of the vertical tyre force F_tz [N], and that divided by the mean F_tz
-    (the dynamic load coefficient, 1). Only where the log has ``tyre_force_N`` (simulation).
-``hss_speed_peak_rad_s`` / ``hss_speed_overshoot_percent``
-    Peak ``|omega_HSS|`` [rad/s], and the overshoot of the speed variation: how far the peak
-    rises above the bulk of the motion, ``100*(peak|omega| / P95(|omega|) - 1)`` [%], P95 the 95th
-    percentile of ``|omega_HSS|``. A sinusoid gives 0.3 %; the backlash-induced spikes the paper
-    shows (Figs. 14, 16, 17) give tens of percent. (The schema logs no speed reference to
-    compare with.)
-``iq_peak_A``
-    Peak ``|i_q|`` [A].
-``time_at_current_limit_s`` / ``current_limit_fraction``
-    Time [s] (sum of the sample intervals) and share of samples with
-    ``|i_q| >= 0.98 * current_limit_peak_A`` (the drive's clamp, 7.5 A by default).
-
-``reduction_percent`` against a baseline log: ``100 * (baseline - value) / |baseline|`` for each
-metric (positive = smaller than the baseline, the paper's "reduction over the passive case");
-NaN when either is NaN, the baseline is 0, or the two have opposite signs.
+``compute_metrics`` takes a log's topics (``analysis.schema``) over a window and returns every
+key of ``METRICS`` (unit, description): all over the samples inside the window, NaN samples
+ignored; a metric whose signal is not in the log, or that has no qualifying samples, is NaN
+(JSON ``null``). Each metric's exact definition is in the docstring of the function computing
+it; ``reduction_percent`` compares with a baseline log (positive = smaller than the baseline,
+the paper's "reduction over the passive case"). Definitions and their reading (the power modes,
+the speed overshoot, the current limit): docs/table3.md, "The metrics".
 """
 
 from __future__ import annotations
@@ -116,7 +80,12 @@ def suspension_deflection_rms_mm(deflection_m) -> float:
 
 
 def power_metrics(power_W, torque_Nm, speed_rad_s) -> dict[str, float]:
-    """Motoring/generating/total mean and motoring peak of the PMSM power [W] (module docstring)."""
+    """Motoring/generating/total mean and motoring peak of the PMSM power ``power_W`` [W].
+
+    The mode of a sample follows the sign of the mechanical power ``torque_Nm*speed_rad_s``:
+    motoring > 0, generating < 0 (so near standstill a generating sample can have P > 0: copper
+    loss above the recovered power). Means over the motoring samples, the generating samples and
+    all samples; the peak over the motoring samples; ``motoring_fraction`` their share (1)."""
     p = np.asarray(power_W, dtype=float).reshape(-1)
     mech = np.asarray(torque_Nm, dtype=float).reshape(-1) * np.asarray(
         speed_rad_s, dtype=float
@@ -209,7 +178,8 @@ def tyre_load_metrics(tyre_force_N) -> dict[str, float]:
 
 
 def speed_metrics(speed_rad_s) -> dict[str, float]:
-    """Peak |omega_HSS| [rad/s] and overshoot 100*(peak / P95 - 1) [%]."""
+    """Peak |omega_HSS| [rad/s] and overshoot 100*(peak / P95 - 1) [%], P95 the 95th
+    percentile of |omega_HSS| (a sinusoid gives 0.3 %; backlash spikes tens of percent)."""
     w = np.abs(_finite(speed_rad_s))
     if w.size == 0:
         return {"hss_speed_peak_rad_s": NAN, "hss_speed_overshoot_percent": NAN}
