@@ -1,41 +1,15 @@
 """Benchmark: the 50 s swept-sine road, full fidelity: the fast engine vs Drake's Simulator vs
-scipy ``solve_ivp``.
+scipy ``solve_ivp`` (``drake_systems.reference``, matched accuracy, passive only).
 
-Prints, measured in this one run on this machine:
-
-* side by side per scheme, the fast engine (``--engine fast``, ``drake_systems.fast_engine``) and
-  Drake's Simulator (``--engine drake``): whole ``pals simulate`` processes (start-up, the run,
-  the MCAP; wall and CPU of the child process; the fast engine's compiled module warmed once
-  first, as after any earlier run) and in-process integration (build and MCAP excluded), each as
-  real-time factors and their ratio; with ``--tight`` also each engine's accuracy against the
-  Simulator at accuracy 1e-6 (every logged signal's RMS, the Table III metrics);
-
-* the Drake real-time factor (simulated s per wall-clock s and per CPU s, Diagram build
-  excluded, MCAP writing excluded) of what ``drake_systems.simulate.run_simulation`` runs (the
-  Diagram's default integrator and accuracy, 1 kHz logging), with the integrator's step
-  statistics, for the passive scheme and (``--schemes``) the torque and position schemes;
-* the ``solve_ivp`` real-time factor of the same equations (``drake_systems.reference``: the
-  rig/shaft/drive functions evaluated with scalar math, wired as the Diagram wires them; passive
-  only: the schemes' 200 Hz discrete controllers have no ``solve_ivp`` counterpart), at matched
-  accuracy by default: RK45 is the fast engine's Dormand-Prince 5(4) pair with the same error
-  norm, run at the fast engine's tolerances (``--rtol``/``--atol`` change that);
-* their ratios, against the goals (fast engine >= 20x solve_ivp; whole process passive >= 50x
-  real time, schemes >= 25x; in-process >= 150x), and the ratio to Drake's Simulator;
-* the accuracy match: relative differences of the RMS (about the mean) of the compared signals
-  between the two runs, and with ``--tight`` both against a tight-tolerance Drake run (RK3 at
-  accuracy 1e-6, steps <= 0.2 ms; ~25 s CPU more for the 50 s sweep): every logged signal's RMS
-  and the Table III metrics (``analysis.metrics``).
-
-CPU time is the robust figure on a shared machine (other load inflates wall time only).
+Prints, measured in this one run on this machine: real-time factors (per wall and CPU second)
+of whole ``pals simulate`` processes and of in-process integration for each engine and scheme,
+start-up figures, their ratios against the goals, and the accuracy match between the engines
+(``--tight``: both against Drake at accuracy 1e-6). CPU time is the robust figure on a shared
+machine. What each figure includes: docs/fast-engine.md.
 
 Usage: ``python bench/bench_simulate.py [--duration 50] [--road sweep] [--method RK45]
 [--schemes passive,torque,position] [--scheme-duration 10] [--tight] [--engines symbolic,numba]
 [--no-processes] [--only-engines]``.
-
-``--engines``: the plant engines (``build_diagram(plant_engine=...)``) whose passive runs are
-timed side by side in this one run (each against solve_ivp; their RMS agreement is printed);
-the first is the one the tight comparison and the schemes use.
-Single-threaded by construction (both solvers run on one core).
 """
 
 from __future__ import annotations
@@ -54,9 +28,9 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
+from analysis.roads import parse_road  # noqa: E402
 from drake_systems.fast_engine import DEFAULT_ATOL, DEFAULT_RTOL  # noqa: E402
 from drake_systems.reference import ReferenceModel, solve  # noqa: E402
-from analysis.roads import parse_road  # noqa: E402
 from drake_systems.simulate import SimulationConfig  # noqa: E402
 
 COMPARED = (

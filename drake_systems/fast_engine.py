@@ -633,6 +633,7 @@ def simulate_fast(
     :meth:`SchemeLaw.compute` itself in Python at every SYNC (the reference the compiled law is
     tested against).
     """
+    from analysis.roads import road_profile
     from drake_systems.diagram import (
         DEFAULT_MAX_STEP_S,
         PASSIVE_COMMAND,
@@ -642,7 +643,6 @@ def simulate_fast(
         raw_to_bus,
     )
     from drake_systems.dynamics import plant_model
-    from analysis.roads import road_profile
 
     if not (math.isfinite(duration_s) and duration_s > 0 and 0 < log_period_s <= duration_s):
         raise ValueError(

@@ -1,23 +1,15 @@
-"""The rig Diagram's equations as one plain-Python right-hand side, for ``scipy.integrate.solve_ivp``.
+"""The rig Diagram's equations as one plain-Python right-hand side, for ``solve_ivp``.
 
-No pydrake. This is the "straightforward scipy implementation of the same equations" that
-``bench/bench_simulate.py`` races the Drake Diagram against, and the independent second
-evaluation that ``tests/test_simulate_cli.py`` checks the Diagram's derivatives with. Nothing
-is re-derived here: the physics is H1a's generic equation functions
+No pydrake. The scipy implementation ``bench/bench_simulate.py`` races the Diagram against, and
+the independent evaluation ``tests/test_simulate_cli.py`` checks the Diagram's derivatives with.
+Nothing is re-derived: the rig, shaft and drive equation functions
 (:meth:`drake_systems.rig.RigModel.evaluate`, :func:`drake_systems.shaft.shaft_evaluate`,
-:func:`drake_systems.drive.drive_evaluate`) evaluated with scalar ``math`` operations
-(:data:`MATH_OPS`, faster than numpy on scalars), wired exactly as
-:func:`drake_systems.diagram.add_plant` wires the systems:
-
-* rig input [z_r, zdot_r, T_s]; the road is the same cubic Hermite interpolation of the
-  :func:`analysis.roads.road_profile` samples (1 ms) that the Diagram's TrajectorySource
-  holds, evaluated with scalar arithmetic;
-* shaft input [theta_LSS, omega_LSS (drive states), theta_RC, omega_RC (rig state functions)];
-* drive input [mode, target torque, target LSS angle, T_s]; a constant command (the passive
-  scheme: torque mode, zero target).
-
-State x = [rig (4), shaft (1), drive (8)] in the Diagram's subsystem order
-(``RIG_STATE_NAMES``, ``SHAFT_STATE_NAMES``, ``DRIVE_STATE_NAMES``).
+:func:`drake_systems.drive.drive_evaluate`) run on scalar ``math`` operations (:data:`MATH_OPS`),
+wired as :func:`drake_systems.diagram.add_plant` wires them, with the Diagram's road (the same
+cubic Hermite interpolation of :func:`analysis.roads.road_profile`) and a constant command (the
+passive scheme). State x = [rig (4), shaft (1), drive (8)] in the Diagram's subsystem order
+(``RIG_STATE_NAMES``, ``SHAFT_STATE_NAMES``, ``DRIVE_STATE_NAMES``); the wiring of each input:
+docs/fast-engine.md.
 """
 
 from __future__ import annotations
@@ -28,15 +20,22 @@ from typing import Sequence
 
 import numpy as np
 
-from drake_systems.drive import DRIVE_OUTPUTS, DRIVE_STATE_NAMES, MODE_TORQUE, drive_evaluate
 from analysis.parameters import Parameters
-from drake_systems.rig import RIG_SIGNAL_NAMES, RIG_STATE_NAMES, RigModel
 from analysis.roads import RoadSpec, road_profile
+from drake_systems.drive import DRIVE_OUTPUTS, DRIVE_STATE_NAMES, MODE_TORQUE, drive_evaluate
+from drake_systems.rig import RIG_SIGNAL_NAMES, RIG_STATE_NAMES, RigModel
 from drake_systems.shaft import SHAFT_OUTPUTS, SHAFT_STATE_NAMES, shaft_evaluate
 
 MATH_OPS = SimpleNamespace(
-    sin=math.sin, cos=math.cos, sqrt=math.sqrt, atan2=math.atan2, tanh=math.tanh,
-    maximum=max, minimum=min, where=lambda c, a, b: a if c else b, abs=abs,
+    sin=math.sin,
+    cos=math.cos,
+    sqrt=math.sqrt,
+    atan2=math.atan2,
+    tanh=math.tanh,
+    maximum=max,
+    minimum=min,
+    where=lambda c, a, b: a if c else b,
+    abs=abs,
 )
 
 STATE_NAMES = RIG_STATE_NAMES + SHAFT_STATE_NAMES + DRIVE_STATE_NAMES
@@ -47,8 +46,13 @@ PASSIVE_COMMAND = (MODE_TORQUE, 0.0, 0.0)
 class ReferenceModel:
     """Plain-Python rig + shaft + drive with a constant drive command."""
 
-    def __init__(self, params: Parameters, road: RoadSpec, duration_s: float,
-                 command: Sequence[float] = PASSIVE_COMMAND):
+    def __init__(
+        self,
+        params: Parameters,
+        road: RoadSpec,
+        duration_s: float,
+        command: Sequence[float] = PASSIVE_COMMAND,
+    ):
         self.p = params
         self.rig = RigModel(params)
         self.road = road
@@ -59,7 +63,8 @@ class ReferenceModel:
         self._z, self._zd = self._z.tolist(), self._zd.tolist()
 
     def initial_state(self) -> np.ndarray:
-        """Static equilibrium, key centred in the gap, drive at rest (as ``diagram.set_equilibrium``)."""
+        """Static equilibrium, key centred in the gap, drive at rest (as
+        ``diagram.set_equilibrium``)."""
         return np.array(self.rig.equilibrium_state() + [0.0] + [0.0] * len(DRIVE_STATE_NAMES))
 
     def _road(self, t: float) -> tuple[float, float]:
@@ -69,21 +74,38 @@ class ReferenceModel:
         u = min(max(t / h - k, 0.0), 1.0)
         z0, z1, d0, d1 = self._z[k], self._z[k + 1], self._zd[k] * h, self._zd[k + 1] * h
         u2, u3 = u * u, u * u * u
-        z = (2 * u3 - 3 * u2 + 1) * z0 + (u3 - 2 * u2 + u) * d0 + (3 * u2 - 2 * u3) * z1 + (u3 - u2) * d1
-        zd = ((6 * u2 - 6 * u) * z0 + (3 * u2 - 4 * u + 1) * d0 + (6 * u - 6 * u2) * z1 + (3 * u2 - 2 * u) * d1) / h
+        z = (
+            (2 * u3 - 3 * u2 + 1) * z0
+            + (u3 - 2 * u2 + u) * d0
+            + (3 * u2 - 2 * u3) * z1
+            + (u3 - u2) * d1
+        )
+        zd = (
+            (6 * u2 - 6 * u) * z0
+            + (3 * u2 - 4 * u + 1) * d0
+            + (6 * u - 6 * u2) * z1
+            + (3 * u2 - 2 * u) * d1
+        ) / h
         return z, zd
 
-    def evaluate(self, t: float, x: Sequence[float], road: tuple[float, float] | None = None) -> dict:
+    def evaluate(
+        self, t: float, x: Sequence[float], road: tuple[float, float] | None = None
+    ) -> dict:
         """Every derivative and signal at (t, x); ``road`` = (z_r, zdot_r) overrides the profile."""
         p = self.p
-        xr, xb, xd = list(x[:N_RIG]), x[N_RIG], list(x[N_RIG + N_SHAFT:])
+        xr, xb, xd = list(x[:N_RIG]), x[N_RIG], list(x[N_RIG + N_SHAFT :])
         z_r, zd_r = self._road(t) if road is None else road
         th, thd = xr[1], xr[3]
-        lk = self.rig.kinematics(th, MATH_OPS)  # the Diagram's polynomial four-bar, exact wheel trig
+        lk = self.rig.kinematics(
+            th, MATH_OPS
+        )  # the Diagram's polynomial four-bar, exact wheel trig
         rocker_angle = lk.rocker_angle - self.rig.rocker_angle0_rad
         rocker_speed = lk.beta1 * thd
         # drive outputs are state functions: theta_LSS and omega_LSS are drive states
-        th_lss, w_lss = xd[DRIVE_STATE_NAMES.index("theta_lss")], xd[DRIVE_STATE_NAMES.index("omega_lss")]
+        th_lss, w_lss = (
+            xd[DRIVE_STATE_NAMES.index("theta_lss")],
+            xd[DRIVE_STATE_NAMES.index("omega_lss")],
+        )
         sh = shaft_evaluate(xb, [th_lss, w_lss, rocker_angle, rocker_speed], p, MATH_OPS)
         t_s = sh["rocker_torque_Nm"]
         rg = self.rig.evaluate(xr, [z_r, zd_r, t_s], MATH_OPS, lk=lk)
@@ -111,10 +133,25 @@ class ReferenceModel:
 REFERENCE_SIGNALS = RIG_SIGNAL_NAMES + SHAFT_OUTPUTS + DRIVE_OUTPUTS
 
 
-def solve(model: ReferenceModel, duration_s: float, t_eval: np.ndarray | None = None,
-          method: str = "RK45", rtol: float = 1e-4, atol: float = 1e-8, max_step_s: float = 2e-3):
+def solve(
+    model: ReferenceModel,
+    duration_s: float,
+    t_eval: np.ndarray | None = None,
+    method: str = "RK45",
+    rtol: float = 1e-4,
+    atol: float = 1e-8,
+    max_step_s: float = 2e-3,
+):
     """``scipy.integrate.solve_ivp`` of the model from equilibrium; returns the OdeResult."""
     from scipy.integrate import solve_ivp
 
-    return solve_ivp(model.rhs, (0.0, duration_s), model.initial_state(), method=method, t_eval=t_eval,
-                     rtol=rtol, atol=atol, max_step=max_step_s)
+    return solve_ivp(
+        model.rhs,
+        (0.0, duration_s),
+        model.initial_state(),
+        method=method,
+        t_eval=t_eval,
+        rtol=rtol,
+        atol=atol,
+        max_step=max_step_s,
+    )

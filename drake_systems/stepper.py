@@ -12,9 +12,15 @@ from typing import Any
 
 import numpy as np
 
-from drake_systems.diagram import DEFAULT_ACCURACY, DEFAULT_INTEGRATOR, DEFAULT_MAX_STEP_S, add_plant, set_equilibrium
-from drake_systems.drive import MODE_TORQUE
 from analysis.parameters import Parameters
+from drake_systems.diagram import (
+    DEFAULT_ACCURACY,
+    DEFAULT_INTEGRATOR,
+    DEFAULT_MAX_STEP_S,
+    add_plant,
+    set_equilibrium,
+)
+from drake_systems.drive import MODE_TORQUE
 
 
 class RigStepper:
@@ -28,10 +34,17 @@ class RigStepper:
     is the same model with the whole period in compiled code (the drive node's default).
     """
 
-    def __init__(self, params: Parameters, road_spec, duration_s: float = 600.0,
-                 integrator: str = DEFAULT_INTEGRATOR, accuracy: float = DEFAULT_ACCURACY,
-                 max_step_s: float = DEFAULT_MAX_STEP_S, road_port_factory=None,
-                 plant_engine: str = "symbolic"):
+    def __init__(
+        self,
+        params: Parameters,
+        road_spec,
+        duration_s: float = 600.0,
+        integrator: str = DEFAULT_INTEGRATOR,
+        accuracy: float = DEFAULT_ACCURACY,
+        max_step_s: float = DEFAULT_MAX_STEP_S,
+        road_port_factory=None,
+        plant_engine: str = "symbolic",
+    ):
         from pydrake.systems.analysis import ResetIntegratorFromFlags, Simulator
         from pydrake.systems.framework import DiagramBuilder
 
@@ -44,8 +57,9 @@ class RigStepper:
             from drake_systems.road import add_road_source
 
             road_port = add_road_source(builder, road_spec, duration_s)
-        self._systems, command_input, bus_port, self.bus_names = add_plant(builder, params, road_port,
-                                                                       plant_engine=plant_engine)
+        self._systems, command_input, bus_port, self.bus_names = add_plant(
+            builder, params, road_port, plant_engine=plant_engine
+        )
         self._command_port_index = builder.ExportInput(command_input, "drive_command")
         builder.ExportOutput(bus_port, "bus")
         self.diagram = builder.Build()
@@ -76,7 +90,9 @@ class RigStepper:
         values = self._bus.Eval(self._sim.get_context())
         return dict(zip(self.bus_names, values.tolist()))
 
-    def step(self, dt_s: float, mode: float, target_torque_Nm: float, target_lss_angle_rad: float) -> dict[str, Any]:
+    def step(
+        self, dt_s: float, mode: float, target_torque_Nm: float, target_lss_angle_rad: float
+    ) -> dict[str, Any]:
         """Hold the command for ``dt_s`` seconds; signals at the new time (bus names -> float)."""
         if not dt_s > 0.0:
             raise ValueError(f"dt_s must be > 0, got {dt_s!r}")

@@ -43,8 +43,8 @@ def config_of(case, engine: str = "fast"):
     """The :class:`~drake_systems.simulate.SimulationConfig` of a sweep case (validated):
     ``engine`` "fast", or "drake" (the Simulator with the symbolic plant: the numba plant
     compiles per parameter set); a scheme without a fast law runs on "drake"."""
-    from drake_systems.fast_engine import FAST_SCHEMES
     from analysis.roads import parse_road
+    from drake_systems.fast_engine import FAST_SCHEMES
     from drake_systems.simulate import SimulationConfig
 
     road = parse_road(case.road, seed=case.seed)

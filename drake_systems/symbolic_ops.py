@@ -14,8 +14,15 @@ from types import SimpleNamespace
 import pydrake.symbolic as sym
 
 SYMBOLIC_OPS = SimpleNamespace(
-    sin=sym.sin, cos=sym.cos, sqrt=sym.sqrt, atan2=sym.atan2, tanh=sym.tanh,
-    maximum=sym.max, minimum=sym.min, where=sym.if_then_else, abs=sym.abs,
+    sin=sym.sin,
+    cos=sym.cos,
+    sqrt=sym.sqrt,
+    atan2=sym.atan2,
+    tanh=sym.tanh,
+    maximum=sym.max,
+    minimum=sym.min,
+    where=sym.if_then_else,
+    abs=sym.abs,
 )
 
 
@@ -51,20 +58,23 @@ def stateless_system(inputs, outputs):
 
     dummy = sym.Variable("unused_state")
     return SymbolicVectorSystem(
-        state=np.array([dummy]), input=np.array(inputs),
-        dynamics=np.array([sym.Expression(0.0)]), output=expression_vector(outputs),
+        state=np.array([dummy]),
+        input=np.array(inputs),
+        dynamics=np.array([sym.Expression(0.0)]),
+        output=expression_vector(outputs),
     )
 
 
 def fold_constants(e):
     """``e`` rebuilt so that Drake's Expression interpreter spends no ``pow`` on a constant factor.
 
-    ``Expression::Evaluate`` of a product c * b1^e1 * ... calls ``std::pow`` once per factor, even for
-    exponent 1 (drake/common/symbolic/expression/expression_cell.cc, ExpressionMul::Evaluate), while a
-    sum c0 + sum(c_i * t_i) multiplies its coefficients for free. So c * (sum) becomes the sum with
-    its coefficients scaled, (sum) / c likewise, and c * (n / d) becomes (c n) / d. Mathematically
-    the same Expression; the values differ by rounding only (distributing a factor). A lone c * e
-    with nothing to absorb c (a variable, a function) becomes e / (1/c): a division, no pow.
+    ``Expression::Evaluate`` of a product c * b1^e1 * ... calls ``std::pow`` once per factor,
+    even for exponent 1 (drake/common/symbolic/expression/expression_cell.cc,
+    ExpressionMul::Evaluate), while a sum c0 + sum(c_i * t_i) multiplies its coefficients for
+    free. So c * (sum) becomes the sum with its coefficients scaled, (sum) / c likewise, and
+    c * (n / d) becomes (c n) / d. Mathematically the same Expression; the values differ by
+    rounding only (distributing a factor). A lone c * e with nothing to absorb c (a variable, a
+    function) becomes e / (1/c): a division, no pow.
     """
     e = as_expression(e)
     kind = e.get_kind()
@@ -116,7 +126,10 @@ def _scaled(c: float, e):
     kind = e.get_kind()
     if kind == K.Add:
         _, args = e.Unapply()
-        return _sum(c * float(args[0]), [_scaled(c, t) if t.get_kind() == K.Mul else c * t for t in args[1:]])
+        return _sum(
+            c * float(args[0]),
+            [_scaled(c, t) if t.get_kind() == K.Mul else c * t for t in args[1:]],
+        )
     if kind == K.Mul:  # c * (c2 * factors): one product with constant c * c2
         _, args = e.Unapply()
         out = sym.Expression(c * float(args[0]))
@@ -133,7 +146,8 @@ def _scaled(c: float, e):
         return sym.if_then_else(cond, _scaled(c, a), _scaled(c, b))
     if kind in (K.Max, K.Min) and c != 0.0:
         a, b = e.Unapply()[1]
-        keep = (kind == K.Max) == (c > 0.0)  # c max(a, b) = max(c a, c b) for c > 0, min(...) for c < 0
+        # c max(a, b) = max(c a, c b) for c > 0, min(...) for c < 0
+        keep = (kind == K.Max) == (c > 0.0)
         return (sym.max if keep else sym.min)(_scaled(c, a), _scaled(c, b))
     if kind == K.Constant:
         return sym.Expression(c * e.Evaluate())

@@ -162,8 +162,8 @@ def run(config, out_path: Path, show_progress: bool, encoding: str = "protobuf")
 def write_result(result, out_path: Path, encoding: str = "protobuf") -> Path:
     """Write a ``SimulationResult`` as MCAP (message ``encoding``): one channel per topic and
     the run's metadata record, written atomically."""
-    from can_bridge.logfiles.mcap_writer import McapLogWriter
     from analysis.schema import TOPICS_BY_NAME
+    from can_bridge.logfiles.mcap_writer import McapLogWriter
     from drake_systems.simulate import METADATA_NAME
 
     with McapLogWriter(out_path, atomic=True, encoding=encoding) as writer:

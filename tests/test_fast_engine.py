@@ -19,11 +19,11 @@ import pandas as pd
 import pytest
 
 from analysis.metrics import compute_metrics
+from analysis.parameters import Parameters
+from analysis.roads import parse_road
 from analysis.schema import TIME, TOPICS_BY_NAME
 from drake_systems import diagram as dg
 from drake_systems.fast_engine import simulate_fast
-from analysis.parameters import Parameters
-from analysis.roads import parse_road
 
 TIGHT_ACCURACY, TIGHT_MAX_STEP_S = 1e-6, 2e-4
 #: road kind -> (road text, duration [s], metric window [s]): `pals table3 --quick`'s cases
@@ -189,8 +189,8 @@ def test_cli_default_is_the_fast_engine_and_drake_the_reference(tmp_path):
     """`pals simulate` runs the fast engine unless told `--engine drake`; both files read back
     (the pals reader) and say which engine made them; their signals agree."""
     from click.testing import CliRunner
-
     from mcap_read import read_mcap_tables as read_mcap
+
     from pals_cli.main import cli
 
     out = {}
@@ -219,8 +219,8 @@ def test_cli_auto_engine_is_fast_for_new_values_and_drake_for_a_new_structure(
     module per structure, no note); a set with a parameter at zero changes the structure and,
     not compiled yet, runs on the Simulator with one note; `--engine fast` compiles it."""
     from click.testing import CliRunner
-
     from mcap_read import read_mcap_tables as read_mcap
+
     from drake_systems.fast_engine import prepare
     from pals_cli.main import cli
 

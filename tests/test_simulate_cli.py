@@ -6,13 +6,13 @@ import os
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from mcap_read import read_mcap_tables as read_mcap
 
 from analysis.errors import ConfigError
-from mcap_read import read_mcap_tables as read_mcap
-from analysis.schema import BODY, ROAD, TOPICS_BY_NAME
-from drake_systems import simulate as sim
 from analysis.parameters import Parameters
 from analysis.roads import parse_road
+from analysis.schema import BODY, ROAD, TOPICS_BY_NAME
+from drake_systems import simulate as sim
 from pals_cli.main import cli
 from pals_cli.simulate import write_result
 
@@ -236,8 +236,8 @@ def test_simulate_without_pydrake_is_one_clear_line_or_the_warm_fast_engine(tmp_
     import sys
     from pathlib import Path
 
-    from drake_systems.fast_engine import prepare
     from analysis.parameters import Parameters
+    from drake_systems.fast_engine import prepare
 
     prepare(Parameters(), "passive")  # the declared structure compiled (the default cache)
     code = (
