@@ -655,16 +655,3 @@ class DiscreteController:
 
     def as_statespace(self) -> control.StateSpace:
         return control.ss(self.A, self.B, self.C, self.D, self.dt)
-
-
-#: the run-time law moved to drake_systems.hinf_law; these names reach it until every caller
-#: imports them from there
-_LAW_NAMES = frozenset({"SchemeLaw", "SchemeController", "MODE_TORQUE", "MODE_POSITION"})
-
-
-def __getattr__(name: str):
-    if name in _LAW_NAMES:
-        from drake_systems import hinf_law
-
-        return getattr(hinf_law, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

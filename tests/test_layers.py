@@ -41,10 +41,6 @@ CONFINED = {
 #: longer occurs.
 KNOWN: frozenset[str] = frozenset(
     {
-        "analysis/frames.py: can_bridge.logfiles.load",
-        "analysis/mcap_io.py: can_bridge.logfiles.mcap_format",
-        "analysis/mcap_io.py: can_bridge.logfiles.mcap_reader",
-        "analysis/mcap_io.py: can_bridge.logfiles.mcap_writer",
         "analysis/report.py: can_bridge.logfiles.load",
     }
 )
