@@ -1,57 +1,14 @@
-"""PMSM servo drive (CiA 402-like cascade) + gearbox + motor-side LSS inertia, eqs. (1)-(5),
+"""PMSM servo drive (CiA 402-like cascade) + gearbox + motor-side LSS inertia: eqs. (1)-(5),
 Table II.
 
-Why continuous: a servo drive runs its current / velocity / position loops at ~16 / 8 / 4 kHz,
-while the loops' bandwidths are ~780 Hz (current: Kp/L_q = 12.3 / 2.5e-3 = 4920 rad/s), ~50 Hz
-(velocity) and ~17 Hz (position). The sample-and-hold delays (31-125 us) are far below the
-model's resolution of those loops, so the cascade is modelled in continuous time. The part of
-the command path that IS discrete (CAN SYNC at 200 Hz, one period of RPDO latency) is modelled
-outside, in the scheme (``diagram.py``).
-
-Electrical (d-axis held at i_d = 0 by its own PI, so only the q-axis is modelled):
-
-  L_q di_q/dt = v_q - R_s i_q - k_emf omega_HSS,   k_emf = ``back_emf_V_per_rad_s``,
-  v_q = clamp(Kp_i e_i + I_i, +-V_lim), e_i = i_q* - i_q,
-  dI_i/dt = Kp_i/Ti_i e_i + (v_q - v_unsat)/Ti_i
-  (back-calculation anti-windup with tracking time Ti_i: continuous, no switching).
-
-Current reference i_q* (the ``iq_ref_A`` signal) = first-order low-pass (``iq_filter_hz``) of the
-clamped command i_cmd. Clamp: |i_cmd| <= I_lim where I_lim folds back from the peak (7.5 A) to the
-continuous (5.62 A) limit with an I^2t budget E [A^2 s]:
-dE/dt = i_q^2 - I_cont^2 (not below E = 0),
-I_lim = I_peak - (I_peak - I_cont) clip(E / E_max, 0, 1),
-E_max = (I_peak^2 - I_cont^2) * ``peak_current_time_s``: the peak is available for that long
-from cold and the clamp settles at the continuous rating if it is exceeded on average (a sweep
-whose RMS current stays below 5.62 A keeps the full 7.5 A, as in the paper's Fig. 17).
-
-Modes (input ``mode_of_operation`` as a number; 8 selects position, anything else torque):
-
-* 10, cyclic synchronous torque: i_cmd = clamp(target_torque / K_e) (target at the motor shaft);
-  the velocity-loop states track (speed reference -> omega_HSS, integral -> i_cmd: bumpless);
-* 8, cyclic synchronous position: omega* = clamp(Kp_pos (theta_LSS* - theta_LSS), +-speed limit),
-  speed reference slew-limited: domega_ref/dt = clip((omega* - omega_ref)/tau_ref, +-a_lim);
-  velocity PI on omega_HSS: i_unsat = Kp_v (omega_ref - omega_HSS) + I_v,
-  dI_v/dt = Kp_v/Ti_v e_v + (i_cmd - i_unsat)/Ti_v (back-calculation).
-  No speed limit is applied in torque mode (the drive's limit acts on the reference only).
-
-Mechanical: T_em = K_e i_q (1), reported with the drive's K_e; the motor makes r_K T_em (r_K:
-``torque_constant_ratio``, 1 declared); T_M = c_r omega_HSS + T_rf tanh(omega_HSS / w0) (2),
-tanh for sign(); T_HSS = T_em - T_M; T_LSS = G T_HSS eta^M (3) with the power-flow mode (4)
-smoothed, M = tanh(T_HSS omega_HSS / P0), and eta^M realised as the blend
-(1+M)/2 eta + (1-M)/2 / eta_gen, which equals eta^M at M = +-1 (motoring: the gearbox loses
-(1-eta) of the input; generating: the LSS must supply 1/eta_gen of what reaches the HSS;
-eta_gen = eta declared), less the gearbox friction (T_c + mu G |T_HSS|) tanh(omega_HSS / w0)
-(0 declared); J_m domega_LSS/dt = T_LSS - T_s (5), omega_HSS = G omega_LSS.
-
-State units (why the speed reference is not in the units of the equations above): Drake's
-error-controlled integrators bound the *absolute* local error of every state with one tolerance
-(pydrake does not expose the per-state weights), so a state kept in large units dominates the
-step-size control. The speed reference is therefore held at the LSS, omega_ref = G omega_ref,LSS
-(``lss_speed_ref_rad_s``, in the units of ``omega_lss``; speed and slew limits divided by G): the
-same equations, ~3-5 % fewer steps in the torque/position schemes. The current-PI integral stays in
-volts on purpose: held in amperes (I_i / Kp_i) it saved 1.4x steps in those schemes, but its looser
-effective tolerance (1e-3 A instead of 1e-3 V = 8e-5 A) put the LSS torque RMS 4e-3 off a 1e-6 run
-in the low-current position-scheme sweep (1e-5 in volts).
+The q-axis current loop (PI with voltage clamp and back-calculation anti-windup), the i_q*
+clamp folding back from the peak to the continuous limit by an I^2t budget, a low-pass on i_q*,
+and the modes of ``mode_of_operation`` (8: cyclic synchronous position, a slew-limited speed
+reference and a velocity PI; anything else, e.g. 10: cyclic synchronous torque); then the torque
+flow T_em = K_e i_q -> HSS losses -> gearbox (eta^M by the smoothed power-flow sign) -> J_m at
+the LSS. The loops are continuous (a drive samples them far above their bandwidths); the discrete
+CAN command path is the scheme's (``diagram.py``). The equations in full, and why the speed
+reference is held in LSS units: docs/model.md, "Drive".
 
 State ``DRIVE_STATE_NAMES``; input ``DRIVE_INPUT_NAMES``; output ``DRIVE_OUTPUTS`` (state
 functions only: no direct feedthrough, so the drive -> shaft -> drive loop is not algebraic).
@@ -103,7 +60,7 @@ def _clip(x, lo, hi, ops):
 
 
 def gearbox_output_torque(t_hss, omega_hss, p: Parameters, ops=NUMPY_OPS):
-    """T_LSS [N*m] of eq. (3)-(4) with the smoothed power-flow mode (module docstring)."""
+    """T_LSS [N*m] of eq. (3)-(4) with the smoothed power-flow mode (docs/model.md)."""
     eta = p.gearbox_efficiency
     eta_gen = eta * p.gearbox_generating_efficiency_ratio  # back-driven (M = -1)
     m = ops.tanh(t_hss * omega_hss / p.power_flow_smoothing_W)
@@ -138,7 +95,7 @@ def drive_evaluate(x: Sequence, u: Sequence, p: Parameters, ops=NUMPY_OPS) -> di
 
     # Position P -> slew-limited speed reference -> velocity PI (mode 8).
     position_mode = ops.abs(mode - MODE_POSITION) < 0.5  # any other value (also 0): torque mode
-    # the reference is held at the LSS (module docstring: state units); the limits act on HSS speed
+    # the reference is held at the LSS (docs/model.md, "Drive"); the limits act on HSS speed
     w_lim_lss = p.speed_limit_rad_s / g_ratio
     w_cmd_lss = _clip(
         p.position_kp_rad_s_per_rad / g_ratio * (target_angle - th_lss), -w_lim_lss, w_lim_lss, ops

@@ -1,52 +1,17 @@
 """Quarter-car rig: sprung mass on its rail, double-wishbone corner, rocker tied to the wishbone.
 
-Generalized coordinates q = [z_s, theta_LW]:
+Lagrange in q = [z_s [m] from static equilibrium, theta_LW [rad] absolute]: m_s on the rail,
+m_u at the wheel centre (moving up and sideways: scrub), the rocker inertia J_l turning with
+theta_RC(theta_LW); generalized forces from gravity, the strut, the tyre (no tension), rail and
+plate friction, the candidate effects of ``pals residual`` (0 by default, then left out) and the
+shaft torque T_s beta1. The four-bar derivatives are exact (implicit differentiation of the
+closure), in numpy and in symbolic Expressions alike. The equations: docs/model.md, "Rig".
 
-* z_s [m]: sprung-mass vertical position from static equilibrium (the carriage on its rail);
-* theta_LW [rad]: lower-wishbone angle (absolute, see ``geometry.py``).
-
-Bodies (Lagrange, d/dt(dT/dqdot) - dT/dq = Q):
-
-* m_s moves with z_s only (vertical rail);
-* m_u is a point mass at the wheel centre W: z_u = z_s + (z_W(th) - z_W0), y_W = y_W(th), so it
-  moves vertically AND laterally (scrub) with theta_LW; both velocity components enter T;
-* the rocker inertia J_l turns with theta_RC(theta_LW) (the four-bar, beta1 = dtheta_RC/dtheta_LW).
-
-  T = 1/2 m_s zdot^2 + 1/2 m_u [(zdot + beta2 thdot)^2 + (s thdot)^2] + 1/2 J_l (beta1 thdot)^2,
-
-with beta2 = dz_W/dth and s = dy_W/dth (scrub rate), so the mass matrix is
-
-  M = [[m_s + m_u, m_u beta2], [m_u beta2, m22]],   m22 = m_u (beta2^2 + s^2) + J_l beta1^2,
-
-and the velocity-product terms are h = [m_u beta2' thdot^2, 1/2 m22' thdot^2] (from d(M qdot)/dt -
-dT/dq: in row 2 the m_u beta2' zdot thdot parts of both cancel). The generalized forces (virtual
-work, Q_th per unit dtheta_LW):
-
-* gravity: Q_z -= (m_s + m_u) g, Q_th -= m_u g beta2 (the rocker's weight is neglected);
-* strut spring-damper along G-E, tension F = k_SD (l_SD - l_SD0) + c_SD beta3 thdot:
-  Q_th -= F beta3 (l_SD0 = ``Geometry.strut_free_length_m()`` makes theta_LW0 the equilibrium);
-* tyre vertical force F_tz = max(0, k_t d + c_t d') for d > 0, else 0, where d = z_r - z_u + d0
-  is the tyre compression (d0 = (m_s + m_u) g / k_t at rest): no tension, the wheel can lift off.
-  It acts at W upwards: Q_z += F_tz, Q_th += F_tz beta2;
-* lateral plate friction F_ty = -mu F_tz tanh(ydot_W / v0) at W through the scrub: Q_th += F_ty s;
-* rail friction on the carriage: Q_z -= f_rail tanh(zdot_s / v0);
-* candidate effects of ``pals residual`` (``drake_systems/effects.py``; each 0 by default, and
-  then left out of the expressions): strut damping c_SD (1 + a tanh(ldot_SD / v0)) (rebound !=
-  compression), a progressive strut term k3 (l_SD - l_SD,eq)^3 about the static length, and
-  Coulomb friction on the deflection, -f_susp tanh(ldot_s / v0) along l_s: Q_th += F beta2;
-* shaft torque on the rocker T_s (``shaft.py``): Q_th += T_s beta1 (eq. 16, virtual work).
-
-The four-bar derivatives beta1 and beta1' are exact: implicit differentiation of the closure
-F(phi, th) = |K + l_RC u(phi) - E(th)|^2 - l_PR^2 = 0 (no finite differences), so the same code
-gives exact numpy values and exact symbolic Expressions.
-
-State x = [z_s, theta_LW, zdot_s, thetadot_LW]; input u = [z_r, zdot_r, T_s].
-Drake systems: the Diagram's plant is ``dynamics.make_plant_systems`` (rig, shaft and drive in
-one system, the rows in the coefficient form of :meth:`RigModel.evaluate`). The rig alone:
-:func:`make_rig_system` outputs its state only, so a rig -> shaft -> rig loop is not algebraic;
-:func:`make_kinematics_systems` evaluates the four-bar polynomials; the schema signals that
-depend on the inputs (sprung acceleration, tyre force) come from the stateless
-:func:`make_rig_signals_system` (used by tests and ``linear_model``).
+State x = [z_s, theta_LW, zdot_s, thetadot_LW]; input u = [z_r, zdot_r, T_s]. The Diagram's plant
+is ``dynamics.make_plant_systems`` (rows in the coefficient form of :meth:`RigModel.evaluate`).
+The rig alone: :func:`make_rig_system` (state output only: a rig -> shaft -> rig loop is not
+algebraic), :func:`make_kinematics_systems` (four-bar polynomials), and the stateless
+:func:`make_rig_signals_system` (input-dependent schema signals; tests, ``linear_model``).
 """
 
 from __future__ import annotations
@@ -99,7 +64,7 @@ class Linkage:
 
 
 def linkage(theta, p: Parameters, ops=NUMPY_OPS) -> Linkage:
-    """Kinematics + exact first/second derivatives of the four-bar (see module docstring)."""
+    """Kinematics + exact first/second derivatives of the four-bar (docs/model.md, "Rig")."""
     k = Geometry(p).kinematics(theta, ops)
     c, s = ops.cos(theta), ops.sin(theta)
     r_e, l_rc, l_w = p.strut_mount_radius_m, p.rocker_length_m, p.wishbone_length_m
@@ -491,7 +456,7 @@ class RigModel:
             p.gravity_m_s2,
         )
 
-        # Mass matrix and velocity-product terms (module docstring).
+        # Mass matrix and velocity-product terms (docs/model.md, "Rig").
         m11 = m_s + m_u
         m12 = m_u * lk.beta2
         # W moves on a circle of radius L_w about A: beta2^2 + s^2 = L_w^2 (and its
@@ -508,7 +473,7 @@ class RigModel:
             p.strut_stiffness_N_per_m * (lk.strut_length - self.strut_free_length_m)
             + p.strut_damping_Ns_per_m * l_sd_rate
         )
-        if self.has_extra_forces:  # candidate effects (module docstring); absent at their defaults
+        if self.has_extra_forces:  # candidate effects (docs/model.md); absent at their defaults
             strut_tension = strut_tension + self._extra_strut_tension(
                 lk.strut_length, l_sd_rate, ops
             )
@@ -533,7 +498,7 @@ class RigModel:
         f_ty = self._plate_friction(f_tz, lk.scrub_rate, thd, ops)
         f_rail = self._rail_friction(zd_s, ops)
 
-        # Generalized forces Q = [Q_z, Q_th] (module docstring), split for the 2x2 solve below:
+        # Generalized forces Q = [Q_z, Q_th] (docs/model.md, "Rig"), split for the 2x2 solve below:
         # Q_z = F + f_rail - m11 g,  Q_th = (F - m_u g) beta2 + w_th, with w_th every theta force
         # but the tyre's vertical one and gravity (the shaft, the strut, the plate friction).
         w_th = t_s * lk.beta1 - strut_tension * lk.beta3

@@ -1,37 +1,17 @@
 """Elastic low-speed shaft (LSS) with backlash at the LSS-rocker key: eqs. (5)-(10), consistent
 signs.
 
-The paper's (5), (8), (9) mix sign conventions (theta_s = theta_LSS2 - theta_LSS would make a
-motor leading the rocker produce a negative twist while (6) still calls k theta_s the torque
-on the rocker). Ours, with every angle from static equilibrium and positive in the same sense:
-
-* theta_s = theta_LSS - theta_LSS2: shaft twist, positive when the motor end leads;
-* theta_b = theta_LSS2 - theta_RC in [-alpha, +alpha]: position of the key in its gap;
-* theta_d = theta_LSS - theta_RC = theta_s + theta_b;
-* T_s = k_LSS theta_s + c_LSS thetadot_s: torque the shaft applies to the rocker (+ drives the
-  rocker forward); the motor side feels -T_s (eq. 5: J_m thetaddot_LSS = T_LSS - T_s).
-
-The massless key end LSS2 can only carry torque in contact, so eq. (10) becomes, with
-g = thetadot_d + (k/c) (theta_d - theta_b) (the thetadot_b for which T_s = 0):
-
-* |theta_b| < alpha (gap): thetadot_b = g, T_s = 0;
-* theta_b = +alpha: thetadot_b = min(0, g), T_s = c max(0, g) >= 0 (pushes the rocker forward);
-* theta_b = -alpha: thetadot_b = max(0, g), T_s = c min(0, g) <= 0.
-
-In every case T_s = c (g - thetadot_b) with thetadot_s = thetadot_d - thetadot_b, so the shaft
-power balance T_s thetadot_LSS = T_s thetadot_RC + c thetadot_s^2 + d/dt(k theta_s^2 / 2) holds
-exactly (T_s thetadot_b = 0 in all three cases).
-
-Robustness for an error-controlled integrator: a trial step may carry theta_b a little past
-+-alpha. The contact tests use theta_b >= alpha / <= -alpha (so an overshoot is "in contact" and
-only moves back in when g changes sign) and the force law uses theta_b clamped into
-[-alpha, alpha], so the twist and T_s never see an angle outside the gap.
+theta_s = theta_LSS - theta_LSS2 (twist, + when the motor end leads), theta_b = theta_LSS2 -
+theta_RC in [-alpha, +alpha] (the key in its gap), T_s = k_LSS theta_s + c_LSS thetadot_s on the
+rocker (the motor side feels -T_s). The massless key end carries torque only in contact: T_s = 0
+in the gap, >= 0 at +alpha, <= 0 at -alpha; an integrator's overshoot past +-alpha counts as
+contact and the force law sees theta_b clamped into the gap. The equations, the sign convention
+against the paper's and the power balance: docs/model.md, "Shaft".
 
 State [theta_b]; input [theta_LSS, omega_LSS, theta_RC, omega_RC] (rad, rad/s from equilibrium;
-the Drake system takes ``SHAFT_SYSTEM_INPUT_NAMES`` and forms omega_RC itself);
-output ``SHAFT_OUTPUTS`` = [T_s, theta_b (clamped), contact flag -1/0/+1]. T_s has direct
-feedthrough from the angles (it is a spring force), so the rig and drive outputs feeding it are
-state functions.
+the Drake system takes ``SHAFT_SYSTEM_INPUT_NAMES`` and forms omega_RC itself); output
+``SHAFT_OUTPUTS`` = [T_s, theta_b (clamped), contact flag -1/0/+1]. T_s has direct feedthrough
+from the angles (a spring force), so the rig and drive outputs feeding it are state functions.
 """
 
 from __future__ import annotations
