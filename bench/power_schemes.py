@@ -1,69 +1,17 @@
 """Why does one scheme draw more motoring power than the other? (Table III power rows)
 
 Runs the 2 Hz harmonic road (window [3, 4] s, as `pals table3`) for the torque scheme and the
-position scheme at several epsilon, with the default H-inf weights and with the first
-band-pass attempt (eq. (24) + a first-order low-frequency effort factor, 1/350: the controller
-of the first `pals table3`, whose position scheme drew more motoring power than torque), and
-prints per run:
-
-* acc: sprung-acceleration RMS [m/s^2];
-* P+ / P-: mean of max(P, 0) / min(P, 0) [W] (motoring / generating energy per second),
-  mot %: share of motoring samples, mot-mean: the Table III figure (mean over motoring samples);
-* mech / Cu: mean of T_em*omega_HSS and of the copper loss 1.5 R_s i_q^2 [W];
-* T1, w1, phase: 2 Hz fundamentals of T_em [N*m] and omega_HSS [rad/s] and the phase of the
-  torque against the speed (-90 deg: the actuator acts as a spring, no net power; -180 deg: a
-  damper, generating), net = 0.5 Re(T1 conj(w1)) [W];
-* loss: motor mechanical power minus rocker power (T_RC*omega_RC) [W], the gearbox/bearing loss;
-* iq off-2Hz: share of the i_q variance outside 1.5-2.5 Hz; gap E+: motoring energy [J] spent
-  while the backlash is inside its gap (|theta_b| < 0.98 alpha) -- the "velocity loop fighting
-  backlash" hypothesis.
+position scheme at several epsilon, with the default H-inf weights and with the first band-pass
+attempt, and prints per run the acceleration RMS, the motoring/generating energy, the mechanical
+and copper power, the 2 Hz fundamentals of T_em and omega_HSS and their phase, the gearbox loss
+and the motoring energy spent inside the backlash gap. ``--table3-variants``, ``--identify``,
+``--retune-epsilon``: the docs/table3-active-gap.md studies. Prints only; nothing is shipped.
 
     python bench/power_schemes.py [--calibrated FILE.json] [--set NAME=VALUE ...] [--default-only]
 
-``--calibrated``: a parameter file (``pals residual --save-model``, or the Table III calibration
-that ``pals table3 --calibrated`` caches); ``--set`` applies on top (e.g.
-``suspension_friction_N=0`` to take the calibrated friction out again).
-
-Measured (harmonic, [3, 4] s; P+ = motoring energy per second, W):
-
-=========================  ==========  ===========  ===========  ===========
-model / weights            torque      pos. e=0.5   pos. e=0.67  pos. e=1.0
-=========================  ==========  ===========  ===========  ===========
-uncal., first attempt      acc 1.21    1.06         1.24         1.51
-                           P+ 24.3     28.7         20.1         10.8
-                           mot-mean 34 57           43           27
-uncal., default weights    acc 2.24    2.00         2.17         2.37
-                           P+ 2.72     1.45         0.23         0.03
-calibrated, default        acc 2.01    2.03         2.11         2.19
-                           P+ 6.33     9.23         3.72         0.60
-                           mot-mean 8.7 17.1        7.5          1.5
-=========================  ==========  ===========  ===========  ===========
-
-* epsilon = 0.5 makes the position scheme a ~1.3x stronger actuator than the torque scheme for
-  the same H-inf output (2 Hz torque fundamental 2.27 vs 2.08, 1.39 vs 1.02, 1.66 vs 1.29 N*m at
-  the motor; copper loss 1.3-1.9x): 1/epsilon = 2 against the describing function's 1/0.67 at
-  these amplitudes. At epsilon = 0.67 the position scheme matches the torque scheme's
-  acceleration within 5 % and uses less motoring energy in every model variant.
-* Not losses the position loop fights: the motor-to-rocker loss (mech - rocker power) is the
-  same for both schemes (15.4 vs 15.5 W first attempt, 4.5 vs 4.6 W calibrated).
-* Not the velocity loop fighting the backlash: motoring energy spent while the backlash is in its
-  gap is 0.1 J of 28.7 J (position) against 1.75 J of 24.3 J (torque); 89-97 % of the position
-  scheme's i_q variance is at the 2 Hz road frequency.
-* The Table III figure is a mean over *motoring samples*: the position scheme motors during fewer
-  samples (50 % vs 71 %, first attempt), which inflates its mean (57 vs 34 W) far beyond its
-  energy (28.7 vs 24.3 W). With the first-attempt weights torque and speed are in quadrature at
-  2 Hz (phase -88 to -95 deg: the actuator acts as a spring, net ~0 W, +-70 W reactive swing), so
-  the motoring figure is half a reactive swing.
-
-``--table3-variants`` (docs/table3-active-gap.md): the calibrated ``pals table3`` cases of the
-torque and position schemes once per hypothesis variant of that note (weights read per N*m,
-eq. (24) as printed, epsilon 0.67, alpha 0.02 on the same calibration, T_rf back at its default),
-each printed with its goal count (``analysis.table3.paper_agreement``; the passive
-column from the baseline calibrated run). ``--roads harmonic,bump`` for a shorter run. Needs
-``--calibrated FILE`` (the cached Table III model that ``pals table3 --calibrated`` names).
-
-Research script: it swaps the weights the schemes are built with by patching
-``hinf._cached_design`` for the duration of one run (the library has no global weights switch).
+``--calibrated``: a parameter file (``pals residual --save-model``, or the Table III calibration);
+``--set`` applies on top. What each column is, and what it measured: docs/table3.md, "Why one
+scheme draws more motoring power". Patches ``hinf._cached_design`` to swap the weights per run.
 """
 
 from __future__ import annotations
