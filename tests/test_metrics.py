@@ -339,3 +339,15 @@ def test_wk_rms_of_an_awkward_record_length_is_unchanged_by_fft_padding():
         (iso2631.wk_magnitude(3.0)[0] ** 2 + 0.25 * iso2631.wk_magnitude(0.9)[0] ** 2) / 2
     )
     assert iso2631.wk_weighted_rms(a, fs) == pytest.approx(expected, rel=1e-3)
+
+
+def test_airgap_power_in_window_takes_the_window_inclusive_and_reads_T_em_omega():
+    """Only the samples with t0 <= t <= t1 count, and the power is T_em*omega_HSS (no copper)."""
+    t = np.arange(11) / 10.0  # 0.0, 0.1, ..., 1.0 s (each the double nearest k/10)
+    torque = np.where(t < 0.45, 2.0, -1.0)  # N*m
+    speed = np.full_like(t, 3.0)  # rad/s
+    m = metrics.airgap_power_in_window(t, torque, speed, (0.3, 0.6))  # samples 0.3 .. 0.6
+    assert m["power_motoring_mean_W"] == pytest.approx(6.0)  # 0.3, 0.4: 2 N*m * 3 rad/s
+    assert m["power_generating_mean_W"] == pytest.approx(-3.0)  # 0.5, 0.6
+    assert m["motoring_fraction"] == pytest.approx(0.5)
+    assert m["power_total_mean_W"] == pytest.approx(1.5)
