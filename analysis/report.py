@@ -14,7 +14,7 @@ import logging
 import math
 import os
 from dataclasses import dataclass, field
-from typing import Any, Mapping, Sequence
+from typing import Any, Sequence
 
 from analysis.errors import LogFormatError, PalsError
 from analysis.log_tables import LoadedLog, LoadFailure
@@ -122,17 +122,17 @@ def measure_log(loaded: LoadedLog, window: tuple[float, float | None] | None = N
     )
 
 
-#: What :func:`build_report` takes per log: a loaded log or the line of one that failed; a path
-#: is loaded here (transitional, for callers not yet loading their logs themselves).
-ReportInput = "LoadedLog | LoadFailure | str | os.PathLike"
+#: What :func:`build_report` takes per log: a loaded log or the line of one that failed.
+ReportInput = "LoadedLog | LoadFailure"
 
 
-def _entry(item, window, overrides, signals) -> tuple[LogReport | None, str | None]:
+def _entry(item, window) -> tuple[LogReport | None, str | None]:
     """One log's report, or the one line saying why there is none."""
     from analysis.errors import ConfigError
 
-    if isinstance(item, (str, os.PathLike)):
-        item = _load_path(item, overrides, signals)
+    if not isinstance(item, (LoadedLog, LoadFailure)):
+        # paths are loaded by the caller (e.g. pals_cli.report.report_logs), not here
+        raise TypeError(f"build_report takes loaded logs, not {type(item).__name__}")
     if isinstance(item, LoadFailure):
         return None, item.message
     try:
@@ -146,35 +146,22 @@ def _entry(item, window, overrides, signals) -> tuple[LogReport | None, str | No
         return None, f"{item.path}: cannot be measured ({type(exc).__name__}: {exc})"
 
 
-def _load_path(path, overrides, signals) -> LoadedLog | LoadFailure:
-    # transitional: callers that still pass paths (pals demo, pals table3) get them loaded by
-    # the readers' layer; to go when they load their logs themselves
-    from can_bridge.logfiles.load import load_or_failure
-
-    return load_or_failure(os.fspath(path), overrides=overrides, signals=signals)
-
-
 def build_report(
     logs: Sequence[ReportInput],
     *,
     window: tuple[float, float | None] | None = None,
     baseline: ReportInput | None = None,
-    overrides: Mapping[str, float] | None = None,
-    signals: Sequence[str] | None = None,
 ) -> Report:
-    """Metrics of every usable log of ``logs`` (and reductions against ``baseline``).
-
-    ``overrides`` and ``signals`` apply to paths only (a loaded log has its parameters):
-    ``signals`` loads only these from CAN logs (``analysis.log_tables.REPORT_SIGNALS``: what
-    the metrics need; faster, less memory, the same metrics); None: every signal (figures)."""
+    """Metrics of every usable log of ``logs`` over ``window`` [s from each log's first sample]
+    (None: whole), and reductions against ``baseline``; an unusable log is one problem line."""
     report = Report(logs=[])
     if baseline is not None:
-        entry, problem = _entry(baseline, window, overrides, signals)
+        entry, problem = _entry(baseline, window)
         report.baseline = entry
         if problem:
             report.problems.append(f"baseline {problem}")
     for item in logs:
-        entry, problem = _entry(item, window, overrides, signals)
+        entry, problem = _entry(item, window)
         if entry is not None:
             report.logs.append(entry)
         else:

@@ -41,7 +41,6 @@ CONFINED = {
 #: longer occurs.
 KNOWN: frozenset[str] = frozenset(
     {
-        "analysis/report.py: can_bridge.logfiles.load",
     }
 )
 
