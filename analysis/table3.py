@@ -30,6 +30,9 @@ EXTRA_METRICS = ("hss_speed_overshoot_percent", "iq_peak_A", "time_at_current_li
 
 @dataclass(frozen=True)
 class Case:
+    """One road x scheme run: simulated for ``duration_s`` [s], metrics over ``window_s`` [s];
+    ``sweep_duration_s`` [s] the sweep road's length (the plan's, also on other roads)."""
+
     road: str
     scheme: str
     duration_s: float
@@ -54,6 +57,7 @@ def parse_cases(text: str | None) -> set[tuple[str, str]] | None:
 
 
 def cases(quick: bool = False, only: set[tuple[str, str]] | None = None) -> list[Case]:
+    """The cases in ROADS x SCHEMES order (``only``: just these); ``quick`` shortened ones."""
     if quick:
         plan = {
             "harmonic": (2.0, (1.0, 2.0)),
