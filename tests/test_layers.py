@@ -39,10 +39,7 @@ CONFINED = {
 #: Violations still being removed, "file: imported" exactly as :func:`check_source` names them.
 #: Only ever delete entries: the test fails on a violation missing here and on an entry that no
 #: longer occurs.
-KNOWN: frozenset[str] = frozenset(
-    {
-    }
-)
+KNOWN: frozenset[str] = frozenset()
 
 
 @dataclass(frozen=True)
