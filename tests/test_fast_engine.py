@@ -482,10 +482,9 @@ def test_the_ahead_of_time_build_runs_bit_for_bit_and_without_numba(tmp_path, mo
         "topics, _ = simulate_fast(Parameters(), parse_road('bump'), 'position', 0.05)\n"
         "print(' '.join(m for m in sys.modules if m.startswith(('numba', 'pydrake', 'pals_'))))\n"
     )
-    out = subprocess.run(
-        [sys.executable, "-c", run], capture_output=True, text=True, check=True
-    ).stdout.split()
-    assert out and all(m.startswith("pals_aot_") for m in out), out
+    proc = subprocess.run([sys.executable, "-c", run], capture_output=True, text=True, check=True)
+    out = proc.stdout.split()
+    assert out and all(m.startswith("pals_aot_") for m in out), (out[:5], proc.stderr)
 
 
 def test_a_failed_ahead_of_time_build_leaves_the_jit_module_serving(tmp_path, monkeypatch):
