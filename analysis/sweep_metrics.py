@@ -1,9 +1,9 @@
 """Report metrics of an in-memory simulation result (a sweep case), without writing a log.
 
 The sweep workers hold each case's logged topics as numpy arrays (``SimulationResult.topics``:
-topic -> ``(t_s [N], values [N, n])`` in schema signal order). This turns them into the same
-per-topic DataFrames :func:`analysis.frames.load_log` gives for an MCAP file (``time_s`` from the
-first sample, one column per schema signal) and runs :func:`analysis.metrics.compute_metrics`,
+topic -> ``(t_s [N], values [N, n])`` in schema signal order). This turns them into the
+per-topic DataFrames :func:`can_bridge.logfiles.load_log` gives for an MCAP file (``time_s`` from
+the first sample, one column per schema signal) and runs :func:`analysis.metrics.compute_metrics`,
 so a sweep row holds exactly the metrics ``pals report`` would print for that case's MCAP.
 """
 

@@ -35,8 +35,8 @@ from pals_cli.sweep_runner import run_sweep  # noqa: E402
 def _warm():
     import analysis.sweep_metrics  # noqa: F401
     import drake_systems.sweep_worker  # noqa: F401
+    from analysis.parameters import Parameters
     from drake_systems import fast_engine
-    from drake_systems.parameters import Parameters
 
     fast_engine.engine_module(Parameters())  # the compiled engine loaded, as after a first case
 

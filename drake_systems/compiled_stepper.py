@@ -19,8 +19,8 @@ import numpy as np
 
 from analysis.errors import PalsError
 from analysis.parameters import Parameters
+from analysis.schema import MODE_TORQUE
 from drake_systems.diagram import DEFAULT_MAX_STEP_S, bus_names
-from drake_systems.drive import MODE_TORQUE
 from drake_systems.engine_params import entry_point
 
 log = logging.getLogger(__name__)

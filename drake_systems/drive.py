@@ -20,7 +20,7 @@ import math
 from typing import Any, Sequence
 
 from analysis.parameters import Parameters
-from analysis.schema import MODE_POSITION, MODE_TORQUE  # noqa: F401 - MODE_TORQUE re-exported
+from analysis.schema import MODE_POSITION
 from drake_systems.geometry import NUMPY_OPS
 
 DRIVE_STATE_NAMES = (

@@ -22,7 +22,8 @@ import numpy as np
 
 from analysis.parameters import Parameters
 from analysis.roads import RoadSpec, road_profile
-from drake_systems.drive import DRIVE_OUTPUTS, DRIVE_STATE_NAMES, MODE_TORQUE, drive_evaluate
+from analysis.schema import MODE_TORQUE
+from drake_systems.drive import DRIVE_OUTPUTS, DRIVE_STATE_NAMES, drive_evaluate
 from drake_systems.rig import RIG_SIGNAL_NAMES, RIG_STATE_NAMES, RigModel
 from drake_systems.shaft import SHAFT_OUTPUTS, SHAFT_STATE_NAMES, shaft_evaluate
 

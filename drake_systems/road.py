@@ -1,29 +1,11 @@
 """The Drake source that plays a road (cam) profile under the tyre.
 
-The road specs and their numpy profiles live in :mod:`analysis.roads` (every layer reads them);
-the names are re-exported here until every caller imports them from there.
+The road specs and their numpy profiles live in :mod:`analysis.roads` (every layer reads them).
 """
 
 from __future__ import annotations
 
-from analysis.roads import *  # noqa: F401,F403  (re-export; import from analysis.roads)
-from analysis.roads import (  # noqa: F401
-    BUMP_SPEED_M_S,
-    ISO_BAND_CYCLES_PER_M,
-    ISO_CLASSES,
-    ISO_GD_A_M3,
-    ISO_MIN_ROAD_LENGTH_M,
-    ISO_N0_CYCLES_PER_M,
-    ISO_SPEED_M_S,
-    ISO_WAVINESS,
-    KINDS,
-    RoadSpec,
-    iso_spatial_profile,
-    parse_road,
-    road_at,
-    road_profile,
-    sweep_frequency_hz,
-)
+from analysis.roads import RoadSpec, road_profile
 
 
 def add_road_source(builder, spec: RoadSpec, duration_s: float, dt_s: float = 1e-3):

@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from analysis.parameters import Parameters
+from analysis.schema import MODE_TORQUE
 from drake_systems.diagram import (
     DEFAULT_ACCURACY,
     DEFAULT_INTEGRATOR,
@@ -20,7 +21,6 @@ from drake_systems.diagram import (
     add_plant,
     set_equilibrium,
 )
-from drake_systems.drive import MODE_TORQUE
 
 
 class RigStepper:

@@ -1,6 +1,6 @@
 """The worker side of ``pals sweep``: one case -> simulate -> metrics.
 
-:func:`run_case` (the default runner of :func:`analysis.sweep.run_sweep`) runs a plain
+:func:`run_case` (the default runner of :func:`pals_cli.sweep_runner.run_sweep`) runs a plain
 :class:`analysis.sweep_cases.SweepCase` in a Dask worker process on the fast engine
 (:mod:`drake_systems.fast_engine`): one compiled module per model structure, loaded once per
 process and shared by every parameter set, each case only filling its parameter vector (and,

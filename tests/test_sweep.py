@@ -258,7 +258,7 @@ def test_varied_road_speed_goes_into_the_road_text():
     spec = make_spec(["torque"], ["iso8608:C"], ["speed=10,20"], duration_s=1)
     roads = [c.road for c in expand(spec)]
     assert roads == ["iso8608:C:speed_m_s=10.0", "iso8608:C:speed_m_s=20.0"]
-    from drake_systems.road import parse_road
+    from analysis.roads import parse_road
 
     assert [parse_road(r).speed for r in roads] == [10.0, 20.0]
 
