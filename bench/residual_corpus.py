@@ -526,43 +526,9 @@ def to_frames(sig: dict[str, np.ndarray], t0: float = CAN_T0_S):
     rounded, saturated to the field's range: ``can_bridge.frame_encode``): SYNC, the
     controller's RPDO1/RPDO2 (torque target, mode 10) and the drive's and rig I/O's TPDOs, in
     bus order after each SYNC."""
-    from can_bridge.frame_encode import frames_at
+    from can_bridge.frame_encode import torque_mode_traffic
 
-    k = np.arange(np.asarray(sig["time_s"]).size)
-    rows = (
-        (0x080, 0.0, {}),
-        (
-            0x181,
-            1.2e-4,
-            {
-                "statusword": 0x27,
-                "lss_angle_rad": sig["lss_angle_rad"],
-                "electromagnetic_torque_Nm": sig["electromagnetic_torque_Nm"],
-            },
-        ),
-        (
-            0x281,
-            2.5e-4,
-            {
-                "hss_speed_rad_s": sig["hss_speed_rad_s"],
-                "iq_A": sig["iq_A"],
-                "mode_of_operation_display": 10,
-            },
-        ),
-        (
-            0x182,
-            3.8e-4,
-            {
-                "sprung_acceleration_m_s2": sig["sprung_acceleration_m_s2"],
-                "suspension_deflection_m": sig["suspension_deflection_m"],
-                "road_position_m": sig["road_position_m"],
-                "rig_io_sample_counter": k % 256,
-            },
-        ),
-        (0x201, 1.6e-3, {"controlword": 0x0F, "target_torque_Nm": sig["target_torque_Nm"]}),
-        (0x301, 1.8e-3, {"mode_of_operation": 10}),
-    )
-    return frames_at(sig["time_s"], rows, t0)
+    return torque_mode_traffic(sig, t0)
 
 
 def write_log(case: Case, sig: dict[str, np.ndarray], out_dir: Path) -> Path:

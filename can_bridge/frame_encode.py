@@ -83,3 +83,50 @@ def frames_at(time_s: np.ndarray, rows: Sequence[Row], t0_s: float = 0.0, db=Non
         np.concatenate(data)[order],
         np.zeros(len(rows) * n, dtype=np.uint8),
     )
+
+
+def torque_mode_traffic(
+    sig: Mapping[str, np.ndarray], t0_s: float = 0.0, with_command: bool = True, db=None
+) -> Frames:
+    """The rig bus of one torque-mode (mode 10) cycle per sample of ``sig`` (schema signal names,
+    SI): SYNC, the drive's TPDO1/TPDO2, the rig I/O's TPDO1 and, ``with_command``, the
+    controller's RPDO1 (``target_torque_Nm``) and RPDO2, at the offsets after SYNC a drive on the
+    bus shows (0.12-1.8 ms)."""
+    k = np.arange(np.asarray(sig["time_s"]).size)
+    rows: list[Row] = [
+        (0x080, 0.0, {}),
+        (
+            0x181,
+            1.2e-4,
+            {
+                "statusword": 0x27,
+                "lss_angle_rad": sig["lss_angle_rad"],
+                "electromagnetic_torque_Nm": sig["electromagnetic_torque_Nm"],
+            },
+        ),
+        (
+            0x281,
+            2.5e-4,
+            {
+                "hss_speed_rad_s": sig["hss_speed_rad_s"],
+                "iq_A": sig["iq_A"],
+                "mode_of_operation_display": 10,
+            },
+        ),
+        (
+            0x182,
+            3.8e-4,
+            {
+                "sprung_acceleration_m_s2": sig["sprung_acceleration_m_s2"],
+                "suspension_deflection_m": sig["suspension_deflection_m"],
+                "road_position_m": sig["road_position_m"],
+                "rig_io_sample_counter": k % 256,
+            },
+        ),
+    ]
+    if with_command:
+        rows += [
+            (0x201, 1.6e-3, {"controlword": 0x0F, "target_torque_Nm": sig["target_torque_Nm"]}),
+            (0x301, 1.8e-3, {"mode_of_operation": 10}),
+        ]
+    return frames_at(sig["time_s"], rows, t0_s, db)

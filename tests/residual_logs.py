@@ -131,41 +131,9 @@ def truth(
 def to_frames(sig: dict[str, np.ndarray], t0: float = 1.7e9):
     """CAN frames of the schema at 200 Hz: SYNC, drive TPDO1/TPDO2, rig I/O TPDO1 (DBC layout,
     encoded by ``can_bridge.frame_encode``)."""
-    from can_bridge.frame_encode import frames_at
+    from can_bridge.frame_encode import torque_mode_traffic
 
-    k = np.arange(np.asarray(sig["time_s"]).size)
-    rows = (
-        (0x080, 0.0, {}),
-        (
-            0x181,
-            1.2e-4,
-            {
-                "statusword": 0x27,
-                "lss_angle_rad": sig["lss_angle_rad"],
-                "electromagnetic_torque_Nm": sig["electromagnetic_torque_Nm"],
-            },
-        ),
-        (
-            0x281,
-            2.5e-4,
-            {
-                "hss_speed_rad_s": sig["hss_speed_rad_s"],
-                "iq_A": sig["iq_A"],
-                "mode_of_operation_display": 10,
-            },
-        ),
-        (
-            0x182,
-            3.8e-4,
-            {
-                "sprung_acceleration_m_s2": sig["sprung_acceleration_m_s2"],
-                "suspension_deflection_m": sig["suspension_deflection_m"],
-                "road_position_m": sig["road_position_m"],
-                "rig_io_sample_counter": k % 256,
-            },
-        ),
-    )
-    return frames_at(sig["time_s"], rows, t0)
+    return torque_mode_traffic(sig, t0, with_command=False)
 
 
 def write_can(sig, path: Path) -> Path:

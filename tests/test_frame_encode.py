@@ -62,3 +62,34 @@ def test_frames_decode_back_to_the_quantized_values_in_bus_order():
         "sprung_acceleration_m_s2"
     ]
     assert np.allclose(acc, np.round(np.linspace(-1, 1, 10) / 1e-3) * 1e-3)
+
+
+@pytest.mark.parametrize("with_command", [True, False])
+def test_torque_mode_traffic_is_one_cycle_per_sample_in_bus_order(with_command):
+    from can_bridge.frame_encode import torque_mode_traffic
+
+    n = 20
+    t = np.arange(n) / 200.0
+    sig = {
+        "time_s": t,
+        "lss_angle_rad": np.linspace(-0.01, 0.01, n),
+        "electromagnetic_torque_Nm": np.linspace(-1.0, 1.0, n),
+        "hss_speed_rad_s": np.linspace(-50.0, 50.0, n),
+        "iq_A": np.linspace(-2.0, 2.0, n),
+        "sprung_acceleration_m_s2": np.linspace(-3.0, 3.0, n),
+        "suspension_deflection_m": np.linspace(-0.02, 0.02, n),
+        "road_position_m": np.linspace(0.0, 0.01, n),
+        "target_torque_Nm": np.linspace(0.5, -0.5, n),
+    }
+    frames = torque_mode_traffic(sig, t0_s=10.0, with_command=with_command)
+    cycle = [0x080, 0x181, 0x281, 0x182] + ([0x201, 0x301] if with_command else [])
+    assert list(frames.arbitration_id) == cycle * n
+    assert np.all(np.diff(frames.timestamp) > 0)
+    dec = decode_frames(frames, load_dbc()).messages
+    got = {name: col for m in dec.values() for name, col in m.items()}
+    for name in ("iq_A", "hss_speed_rad_s", "sprung_acceleration_m_s2") + (
+        ("target_torque_Nm",) if with_command else ()
+    ):
+        assert np.allclose(got[name], sig[name], atol=0.02 * np.abs(sig[name]).max()), name
+    assert list(got["rig_io_sample_counter"]) == list(range(n))
+    assert ("target_torque_Nm" in got) == with_command
