@@ -11,8 +11,8 @@
 Grid options form the cartesian product with every scheme and road; random options need
 ``--samples N`` (N seeded draws, the same draws for every grid point, scheme and road). With
 ``--samples`` and grid options only, N cases drawn from their ranges instead. A case's key is a
-SHA-256 of its canonical JSON, values at 12 significant digits. Details: docs/sweep.md.
-Standard library + numpy only: the client expands and hashes, the workers get plain values.
+SHA-256 of its canonical JSON, values at 12 significant digits (docs/sweep.md). Standard
+library + numpy only: the client expands and hashes, the workers get plain values.
 """
 
 from __future__ import annotations

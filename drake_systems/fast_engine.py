@@ -11,8 +11,7 @@ the compiled loop ``run_sync``; ``compiled_law=False`` calls ``SchemeLaw.compute
 The index ``engine_index_<structure key>.json`` names the module (and its kernels built ahead
 of time, :mod:`drake_systems.engine_aot`, which a warm start runs without numba);
 ``engine_laws_<values key>.json`` holds the laws: a warm start imports neither pydrake nor
-python-control. Held against the Simulator by ``tests/test_fast_engine.py``; the timing
-semantics and the figures: docs/fast-engine.md.
+python-control. Timing semantics and figures: docs/fast-engine.md.
 """
 
 from __future__ import annotations
