@@ -607,7 +607,6 @@ def identify_losses(
     the two passive-stage ones included); accepted when it cuts the cost by >=
     ``TABLE3_MIN_SCORE`` and lowers the BIC. Returns ``(params, report)``.
     """
-    from scipy.optimize import least_squares
 
     say = progress or (lambda msg: None)
     obj = SplitObjective(split, power)
@@ -618,33 +617,6 @@ def identify_losses(
         p = obj.refit_passive(_clamped(p0, values))
         r = obj.residual(p)
         return float(r @ r), p
-
-    def fit(p0: Parameters, free: Sequence[EffectParameter]):
-        lo, hi = np.array([f.lower for f in free]), np.array([f.upper for f in free])
-        sc = np.array([f.scale for f in free])
-        x0 = np.clip([getattr(p0, f.name) for f in free], lo, hi)
-        # y = 1 + (x - lo)/scale (as stage 1): scipy's relative difference step stays >= 0.05
-        # scale units from y >= 1, above the simulation's resolution
-        cache: dict[tuple, tuple[np.ndarray, Parameters]] = {}
-
-        def run(y):
-            key = tuple(np.round(y, 9))
-            if key not in cache:
-                x = np.clip(lo + (y - 1.0) * sc, lo, hi)
-                p = obj.refit_passive(_clamped(p0, dict(zip([f.name for f in free], x.tolist()))))
-                cache[key] = (obj.residual(p), p)
-            return cache[key]
-
-        y0 = 1.0 + (x0 - lo) / sc
-        res = least_squares(
-            lambda y: run(y)[0],
-            y0,
-            bounds=(np.ones_like(y0), 1.0 + (hi - lo) / sc),
-            diff_step=5e-2,
-            max_nfev=ACTIVE_MAX_NFEV * len(free),
-        )
-        r, p = run(res.x)
-        return p, float(r @ r)
 
     start = obj.refit_passive(start)  # the baseline is a joint fit on this split's passive figures
     r0 = obj.residual(start)
@@ -682,7 +654,7 @@ def identify_losses(
                 rows.append(row)
                 continue
             best = min(profile + [(c_cur, current)], key=lambda cp: cp[0])[1]
-            p, c = fit(best, list(own) + joint)
+            p, c = _fit_bounded(obj, best, list(own) + joint)
             k = k_passive + len(own) + len(joint)
             row.update(
                 cost=c,
@@ -727,32 +699,29 @@ def identify_losses(
     return current, report
 
 
-def refit_structure(
-    start: Parameters, findings: Sequence[Mapping], split: str, power: str = "mechanical"
-) -> tuple[Parameters, dict]:
-    """The effects ``findings`` found, their values refitted on another split's calibration set
-    (least squares, the passive-stage effects refitted as in :func:`identify_losses`)."""
+def _fit_bounded(
+    obj: "SplitObjective", p0: Parameters, free: Sequence[EffectParameter]
+) -> tuple[Parameters, float]:
+    """Least squares (scipy, bounded to each range) of ``free`` from ``p0``, the passive-stage
+    effects refitted at every evaluation; returns (model, cost)."""
     from scipy.optimize import least_squares
 
-    obj = SplitObjective(split, power)
-    free = [q for f in findings for q in ACTIVE_CANDIDATES[f["effect"]]]
-    if not free:
-        p = obj.refit_passive(start)
-        r = obj.residual(p)
-        return p, {"split": split, "cost": float(r @ r), "parameters": {}}
     lo, hi = np.array([f.lower for f in free]), np.array([f.upper for f in free])
     sc = np.array([f.scale for f in free])
-    y0 = 1.0 + (np.clip([getattr(start, f.name) for f in free], lo, hi) - lo) / sc
+    x0 = np.clip([getattr(p0, f.name) for f in free], lo, hi)
+    # y = 1 + (x - lo)/scale (as stage 1): scipy's relative difference step stays >= 0.05
+    # scale units from y >= 1, above the simulation's resolution
     cache: dict[tuple, tuple[np.ndarray, Parameters]] = {}
 
     def run(y):
         key = tuple(np.round(y, 9))
         if key not in cache:
             x = np.clip(lo + (y - 1.0) * sc, lo, hi)
-            p = obj.refit_passive(_clamped(start, dict(zip([f.name for f in free], x.tolist()))))
+            p = obj.refit_passive(_clamped(p0, dict(zip([f.name for f in free], x.tolist()))))
             cache[key] = (obj.residual(p), p)
         return cache[key]
 
+    y0 = 1.0 + (x0 - lo) / sc
     res = least_squares(
         lambda y: run(y)[0],
         y0,
@@ -761,9 +730,25 @@ def refit_structure(
         max_nfev=ACTIVE_MAX_NFEV * len(free),
     )
     r, p = run(res.x)
+    return p, float(r @ r)
+
+
+def refit_structure(
+    start: Parameters, findings: Sequence[Mapping], split: str, power: str = "mechanical"
+) -> tuple[Parameters, dict]:
+    """The effects ``findings`` found, their values refitted on another split's calibration set
+    (least squares, the passive-stage effects refitted as in :func:`identify_losses`)."""
+
+    obj = SplitObjective(split, power)
+    free = [q for f in findings for q in ACTIVE_CANDIDATES[f["effect"]]]
+    if not free:
+        p = obj.refit_passive(start)
+        r = obj.residual(p)
+        return p, {"split": split, "cost": float(r @ r), "parameters": {}}
+    p, cost = _fit_bounded(obj, start, free)
     return p, {
         "split": split,
-        "cost": float(r @ r),
+        "cost": cost,
         "simulations": obj.evaluations,
         "parameters": {f.name: float(getattr(p, f.name)) for f in free},
     }
