@@ -139,9 +139,15 @@ class _Progress:
             self._bar.stop()
 
 
-def run(config, out_path: Path, show_progress: bool, encoding: str = "protobuf"):
-    """Simulate ``config``, write ``out_path`` (MCAP message ``encoding``); returns the
-    SimulationResult."""
+def run(
+    config,
+    out_path: Path,
+    show_progress: bool,
+    encoding: str = "protobuf",
+    precision: str = "float64",
+):
+    """Simulate ``config``, write ``out_path`` (MCAP message ``encoding``, values of
+    ``precision``); returns the SimulationResult."""
     from drake_systems.simulate import run_simulation
 
     with _Progress(config.duration_s, show_progress) as progress:
@@ -149,7 +155,7 @@ def run(config, out_path: Path, show_progress: bool, encoding: str = "protobuf")
             result = run_simulation(config, progress=progress)
         except RuntimeError as exc:
             raise diverged(exc) from None
-    write_result(result, out_path, encoding)
+    write_result(result, out_path, encoding, precision)
     if config.engine == "fast":
         # once per model structure: the kernels built ahead of time for the next warm start
         # (a detached process; drake_systems.engine_aot), which then imports no numba
@@ -159,14 +165,16 @@ def run(config, out_path: Path, show_progress: bool, encoding: str = "protobuf")
     return result
 
 
-def write_result(result, out_path: Path, encoding: str = "protobuf") -> Path:
-    """Write a ``SimulationResult`` as MCAP (message ``encoding``): one channel per topic and
-    the run's metadata record, written atomically."""
+def write_result(
+    result, out_path: Path, encoding: str = "protobuf", precision: str = "float64"
+) -> Path:
+    """Write a ``SimulationResult`` as MCAP (message ``encoding``, signal values of
+    ``precision``): one channel per topic and the run's metadata record, written atomically."""
     from analysis.schema import TOPICS_BY_NAME
     from can_bridge.logfiles.mcap_writer import McapLogWriter
     from drake_systems.simulate import METADATA_NAME
 
-    with McapLogWriter(out_path, atomic=True, encoding=encoding) as writer:
+    with McapLogWriter(out_path, atomic=True, encoding=encoding, precision=precision) as writer:
         writer.add_metadata(METADATA_NAME, result.metadata)
         for topic_name, (t, values) in result.topics.items():
             writer.add_topic(TOPICS_BY_NAME[topic_name])
@@ -276,11 +284,28 @@ def complete_road(ctx, param, incomplete: str) -> list[str]:
     help="MCAP message encoding: protobuf (binary, compact, fast) or json (text). Foxglove "
     "and pals read both.",
 )
+@click.option(
+    "--precision",
+    type=click.Choice(["float64", "float32"]),
+    default="float64",
+    show_default=True,
+    help="Signal values in the MCAP file: float64 (lossless) or float32 (rounded: relative "
+    "error <= 6e-8, below the resolution of the rig's CAN signals; the file ~30 % smaller). "
+    "time_s stays float64. Foxglove and pals read both (docs/mcap.md).",
+)
 @clean_errors
-def simulate(scheme, road, duration_s, set_items, out, seed, model_file, engine, encoding) -> None:
+def simulate(
+    scheme, road, duration_s, set_items, out, seed, model_file, engine, encoding, precision
+) -> None:
     """Simulate the PALS quarter-car rig and write one MCAP file."""
     config, out_path = make_config(
         scheme, road, duration_s, set_items, seed, model_file, out, engine
     )
-    result = run(config, out_path, show_progress=sys.stderr.isatty(), encoding=encoding)
+    result = run(
+        config,
+        out_path,
+        show_progress=sys.stderr.isatty(),
+        encoding=encoding,
+        precision=precision,
+    )
     click.echo(summary_line(config, result, out_path))

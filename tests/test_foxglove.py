@@ -229,7 +229,7 @@ def check_value(
         for item in items:
             if is_complex:
                 check_value(datatypes, kind, item, f"{where}.{key}", binary)
-            elif kind == "float64":  # a JSON number is finite; a protobuf NaN plots as a gap
+            elif kind in ("float64", "float32"):  # JSON numbers are finite; NaN plots as a gap
                 assert (
                     isinstance(item, (int, float))
                     and not isinstance(item, bool)
@@ -409,6 +409,28 @@ def files(tmp_path_factory) -> dict[str, Path]:
         for msg in _frames(RIG_LOG):
             lg.on_message(msg)
         lg.close()
+    # float32 values (--precision float32), in both encodings
+    for encoding, tail in (("protobuf", ""), ("json", "-json")):
+        out[f"simulate-f32{tail}"] = d / f"sim-f32{tail}.mcap"
+        result = CliRunner().invoke(
+            cli,
+            [
+                "simulate",
+                "--scheme",
+                "torque",
+                "--road",
+                "bump",
+                "--duration",
+                "0.4",
+                "--out",
+                str(out[f"simulate-f32{tail}"]),
+                "--encoding",
+                encoding,
+                "--precision",
+                "float32",
+            ],
+        )
+        assert result.exit_code == 0, result.output
     # the simulate run's samples again, with small chunks, single writes and blocks interleaved,
     # in two halves with a flush between that holds back what is not yet due
     from mcap_read import read_mcap_tables
@@ -465,7 +487,16 @@ def _read(path: Path):
     return header_profile, channels, messages
 
 
-KINDS = ["simulate", "convert", "logger", "simulate-json", "convert-json", "logger-json"]
+KINDS = [
+    "simulate",
+    "convert",
+    "logger",
+    "simulate-json",
+    "convert-json",
+    "logger-json",
+    "simulate-f32",
+    "simulate-f32-json",
+]
 
 
 @pytest.mark.parametrize("kind", KINDS)
@@ -493,6 +524,25 @@ def test_messages_are_in_log_time_order_with_the_standard_profile(files, kind):
     # interleaved, not a channel at a time: a channel's messages are not one run
     runs = 1 + sum(a != b for a, b in zip(topics, topics[1:]))
     assert runs > 10 * len(set(topics))
+
+
+def test_float32_files_carry_the_rounded_values_of_the_same_run(files):
+    """What Foxglove decodes of a --precision float32 run (both encodings) is the float32
+    nearest to each value of the float64 run, time_s the same double."""
+    _p, _c, full = _read(files["simulate"])
+    for kind in ("simulate-f32", "simulate-f32-json"):
+        _p, _c, rounded = _read(files[kind])
+        assert [(topic, t) for topic, t, _v in rounded] == [(topic, t) for topic, t, _v in full]
+        for (topic, _t, a), (_topic, _t2, b) in zip(full, rounded):
+            assert b["time_s"] == a["time_s"], topic
+            for name, x in a.items():
+                if name == "time_s":
+                    continue
+                want = float(np.float32(x))
+                got = b.get(name, math.nan)  # JSON leaves a non-finite value out
+                assert got == want or (math.isnan(want) and math.isnan(got)), (
+                    f"{kind} {topic}.{name}: {got!r} != {want!r}"
+                )
 
 
 # -- a port of the mcap CLI's doctor ----------------------------------------------------------
@@ -690,7 +740,7 @@ def _layout_paths(layout: dict) -> tuple[list[str], list[str]]:
 @pytest.mark.parametrize(
     "layout_file, kinds",
     [
-        (SIM_LAYOUT, ["simulate", "simulate-json"]),
+        (SIM_LAYOUT, ["simulate", "simulate-json", "simulate-f32", "simulate-f32-json"]),
         (BUS_LAYOUT, ["convert", "logger", "convert-json", "logger-json"]),
     ],
 )
@@ -708,7 +758,10 @@ def test_every_layout_path_is_a_plotted_field_of_its_files(files, layout_file, k
             topic, _, fieldname = path.rpartition(".")
             assert topic in channels, f"{layout_file.name}: {path}: no channel {topic} in {kind}"
             name, datatypes, _binary = channels[topic]
-            assert (fieldname, "float64", False, False) in datatypes[name], f"{path} in {kind}"
+            # a plotted number: a double, or with --precision float32 a protobuf float
+            kinds = {(f[0], f[1]) for f in datatypes[name] if not f[2] and not f[3]}
+            number = "float32" if kind == "simulate-f32" else "float64"
+            assert (fieldname, number) in kinds, f"{path} in {kind}"
             assert fieldname in finite[topic], f"{path}: no message of {kind} has a value"
         for topic in raw_topics:
             assert topic in finite, f"{layout_file.name}: raw messages of {topic}: none in {kind}"

@@ -759,3 +759,115 @@ def test_raw_frames_are_compressed_for_their_size_and_samples_for_speed(tmp_path
     assert fast.stat().st_size <= 1.2 * level1.stat().st_size
     back = read_mcap_tables(fast)
     np.testing.assert_array_equal(back.topics[BODY.name][list(BODY.signal_names)].to_numpy(), v)
+
+
+def _float32(v) -> np.ndarray:
+    """What float32 precision keeps of ``v``: each value rounded to float32 (IEEE round to
+    nearest even, numpy's cast), widened back; non-finite values NaN (missing)."""
+    v = np.asarray(v, float)
+    return np.where(np.isfinite(v), v, np.nan).astype(np.float32).astype(float)
+
+
+def test_float32_precision_reads_back_the_rounded_values_in_both_encodings(tmp_path):
+    """Blocks, single samples (a mapping, a sequence), NaN and inf, a signal subset: every
+    value the float32 nearest to what was written, ``time_s`` and raw frames untouched, and the
+    two encodings identical; the protobuf records 5 bytes per value (a tag and a float)."""
+    logs = {}
+    for encoding in ENCODINGS:
+        path = tmp_path / f"{encoding}.mcap"
+        with McapLogWriter(path, encoding=encoding, precision="float32", chunk_size=512) as w:
+            written = _mixed_writes(w)
+        logs[encoding] = read_mcap_tables(path)
+    pb, js = logs["protobuf"], logs["json"]
+    assert pb.warnings == js.warnings == []
+    for name in pb.topics:
+        assert pb.topics[name].equals(js.topics[name]), name
+    t, v = written[BODY.name]
+    body = pb.topics[BODY.name]
+    np.testing.assert_array_equal(body[TIME].to_numpy(), t)  # time_s stays a double
+    got = body[list(BODY.signal_names)].to_numpy()
+    np.testing.assert_array_equal(got, _float32(v))
+    finite = np.isfinite(v)
+    assert (got[finite] != v[finite]).any()  # rounded, not the doubles
+    assert np.all(np.abs(got[finite] - v[finite]) <= np.abs(v[finite]) * 2.0**-24)
+    drive = pb.topics[DRIVE.name]
+    np.testing.assert_array_equal(
+        drive[["iq_A", "hss_speed_rad_s"]].to_numpy(), _float32(written[DRIVE.name][1])
+    )
+    assert pb.raw_can.equals(js.raw_can)
+    assert pb.raw_can["time_s"].tolist() == sorted(np.r_[t[:6] + 2e-4, [1e-3, 2e-3, 3e-3]])
+
+
+def test_float32_messages_are_floats_for_the_protobuf_library_and_the_mcap_reader(tmp_path):
+    """The schema declares ``float`` values (``time_s`` a double), the protobuf library decodes
+    the float32 values, the mcap library's indexed reader finds every message in a time
+    window, and the vectorized read equals the record loop."""
+    from google.protobuf.descriptor import FieldDescriptor
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    import can_bridge.logfiles.mcap_reader as mio
+
+    path = tmp_path / "f32.mcap"
+    t, v = _signals(3000, len(DRIVE.signals), seed=9)
+    with McapLogWriter(path, precision="float32", chunk_size=4096) as w:
+        w.add_topic(DRIVE)
+        w.add_topic(BODY, ["sprung_acceleration_m_s2"])
+        w.write_block(DRIVE.name, t, v)
+        for i in range(0, 3000, 3):
+            w.write(BODY.name, t[i], [v[i, 0]])
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        rows, sizes = [], []
+        for _s, channel, message, decoded in reader.iter_decoded_messages():
+            if channel.topic == DRIVE.name:
+                types = {fd.name: fd.type for fd in decoded.DESCRIPTOR.fields}
+                rows.append([decoded.time_s, *(getattr(decoded, n) for n in DRIVE.signal_names)])
+                sizes.append(len(message.data))
+    assert types[TIME] == FieldDescriptor.TYPE_DOUBLE
+    assert {types[n] for n in DRIVE.signal_names} == {FieldDescriptor.TYPE_FLOAT}
+    assert set(sizes) == {9 + 5 * len(DRIVE.signals)}
+    rows = np.array(rows)
+    np.testing.assert_array_equal(rows[:, 0], t)
+    np.testing.assert_array_equal(rows[:, 1:], _float32(v))
+    with open(path, "rb") as f:
+        window = [
+            m.log_time
+            for _s, _c, m in make_reader(f).iter_messages(
+                topics=[DRIVE.name],
+                starting_at=round(t[1000] * 1e9),
+                ending_before=round(t[1200] * 1e9),
+            )
+        ]
+    assert window == [round(x * 1e9) for x in t[1000:1200]]
+    fast = read_mcap_tables(path)
+    np.testing.assert_array_equal(
+        fast.topics[DRIVE.name][list(DRIVE.signal_names)].to_numpy(), _float32(v)
+    )
+    np.testing.assert_array_equal(
+        fast.topics[BODY.name]["sprung_acceleration_m_s2"].to_numpy(), _float32(v[::3, 0])
+    )
+    original = mio._vector_chunk
+    try:
+        mio._vector_chunk = lambda *a: None
+        slow = read_mcap_tables(path)
+    finally:
+        mio._vector_chunk = original
+    for name in fast.topics:
+        assert fast.topics[name].equals(slow.topics[name]), name
+
+
+@pytest.mark.parametrize("encoding", ENCODINGS)
+def test_float32_precision_refuses_a_value_beyond_its_range(tmp_path, encoding):
+    with McapLogWriter(tmp_path / "big.mcap", encoding=encoding, precision="float32") as w:
+        w.add_topic(BODY)
+        with pytest.raises(ValueError, match="beyond the float32 range"):
+            w.write_block(BODY.name, np.array([0.0]), np.array([[1.0, 1e39, 0.0]]))
+        with pytest.raises(ValueError, match="beyond the float32 range"):
+            w.write(BODY.name, 0.0, [-1e300, 0.0, 0.0])
+        w.write(BODY.name, 0.0, [3.4e38, float("inf"), float("nan")])  # in range; missing
+    body = read_mcap_tables(tmp_path / "big.mcap").topics[BODY.name]
+    assert body["sprung_position_m"].tolist() == [float(np.float32(3.4e38))]
+    assert body[["sprung_velocity_m_s", "sprung_acceleration_m_s2"]].isna().all(axis=None)
+    with pytest.raises(ValueError, match="unknown precision"):
+        McapLogWriter(tmp_path / "x.mcap", precision="float16")

@@ -2,9 +2,10 @@
 channel schemas (protobuf and JSON) of a schema topic, the raw CAN channel.
 
 One channel per schema topic (``/rig/body``, ...), each message one sample: ``time_s`` [s] and
-one number per signal. ``protobuf`` (the default): ``time_s`` field 1 then one double per
-signal, every field written, so a channel's records have one size. ``json``: a non-finite value
-is left out of its message. Raw CAN frames on ``/can/raw``. ``log_time`` = ``publish_time`` =
+one number per signal. ``protobuf`` (the default): ``time_s`` field 1 then one double (with
+precision float32: float) per signal, every field written, so a channel's records have one
+size. ``json``: a non-finite value is left out of its message (float32 values: the doubles they
+widen to). Raw CAN frames on ``/can/raw``. ``log_time`` = ``publish_time`` =
 ``round(time_s * 1e9)`` ns. docs/mcap.md gives the layout in full.
 """
 
@@ -19,6 +20,9 @@ from can_bridge.logfiles import protobuf_codec as pb
 #: message encodings the writer offers (both read back the same)
 ENCODINGS = ("protobuf", "json")
 DEFAULT_ENCODING = "protobuf"
+#: precisions of the signal values (``time_s`` stays float64): float32 halves their bytes, lossy
+PRECISIONS = ("float64", "float32")
+DEFAULT_PRECISION = "float64"
 PROFILE = ""  # the standard profile: no extra conventions a reader must know
 RAW_CAN_TOPIC = "/can/raw"
 MAGIC = b"\x89MCAP0\r\n"
@@ -72,10 +76,13 @@ def topic_json_schema(topic: Topic, signals: Sequence[str] | None = None) -> dic
     }
 
 
-def topic_protobuf_schema(topic: Topic, signals: Sequence[str] | None = None) -> tuple[str, bytes]:
+def topic_protobuf_schema(
+    topic: Topic, signals: Sequence[str] | None = None, precision: str = DEFAULT_PRECISION
+) -> tuple[str, bytes]:
     """(message name, FileDescriptorSet) of one topic's protobuf channel: ``time_s`` [s] then one
-    double per signal (default: all of the topic's), e.g. ``pals.RigBody`` for ``/rig/body``."""
-    return pb.topic_schema(topic, select_signals(topic, signals))
+    double (float32 ``precision``: float) per signal (default: all of the topic's), e.g.
+    ``pals.RigBody`` for ``/rig/body``."""
+    return pb.topic_schema(topic, select_signals(topic, signals), precision)
 
 
 def select_signals(topic: Topic, signals: Sequence[str] | None) -> tuple[str, ...]:

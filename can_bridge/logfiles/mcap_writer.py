@@ -23,6 +23,7 @@ from analysis.schema import TIME, Topic
 from can_bridge.logfiles import protobuf_codec as pb
 from can_bridge.logfiles.mcap_format import (
     DEFAULT_ENCODING,
+    DEFAULT_PRECISION,
     ENCODINGS,
     HEAD_LEN,
     MSG_HEAD,
@@ -30,6 +31,7 @@ from can_bridge.logfiles.mcap_format import (
     MSG_RECORD_HEAD,
     OP_MESSAGE,
     OP_MESSAGE_INDEX,
+    PRECISIONS,
     PROFILE,
     RAW_CAN_JSON_SCHEMA,
     RAW_CAN_TOPIC,
@@ -44,8 +46,11 @@ log = logging.getLogger(__name__)
 
 #: zstd level of the chunks: protobuf samples (doubles) compress as well at a fast negative
 #: level (half the time of level 1, chunks 3 % larger); JSON text and raw CAN frames need level
-#: 1 (a negative level doubles JSON, and makes raw frames 20 % larger). docs/mcap.md measures.
-ZSTD_LEVELS = {"protobuf": -6, "json": 1, "raw_can": 1}
+#: 1 (a negative level doubles JSON, and makes raw frames 20 % larger); float32 values gain 14 %
+#: at level 1 for little time (their records are smaller). docs/mcap.md measures.
+ZSTD_LEVELS = {"protobuf": -6, "protobuf-float32": 1, "json": 1, "raw_can": 1}
+#: the largest finite float32 [-]: a finite value beyond it has no float32
+_FLOAT32_MAX = 3.4028234663852886e38
 #: messages encoded and written per step of the merge (bounds the memory of the JSON text)
 _MERGE_SLICE = 1 << 15
 #: single-message writes held before they are merged and written without waiting for a flush
@@ -66,6 +71,24 @@ def _block_ns(name: str, t: "np.ndarray") -> "np.ndarray":
     if t.size and (not np.all(np.isfinite(t)) or t.min() < 0):
         raise ValueError(f"{name}: sample times must be finite and >= 0 s")
     return np.rint(t * 1e9).astype(np.int64)
+
+
+def _float32_row(topic_name: str, row: list[float]) -> list[float]:
+    """The values rounded to float32 (as Python floats: the doubles they widen to)."""
+    if any(abs(x) > _FLOAT32_MAX for x in row if math.isfinite(x)):
+        raise ValueError(f"{topic_name}: a value beyond the float32 range (precision float32)")
+    return list(struct.unpack(f"<{len(row)}f", struct.pack(f"<{len(row)}f", *row)))
+
+
+def _float32_block(topic_name: str, v: "np.ndarray") -> "np.ndarray":
+    """``v`` rounded to float32 (a float32 copy); a finite value beyond its range: ValueError."""
+    import numpy as np
+
+    with np.errstate(over="ignore"):
+        out = v.astype(np.float32)
+    if v.size and np.isinf(out).any() and (np.isinf(out) & np.isfinite(v)).any():
+        raise ValueError(f"{topic_name}: a value beyond the float32 range (precision float32)")
+    return out
 
 
 def _sample_json(names: Sequence[str], time_s: float, row: Sequence[float]) -> bytes:
@@ -108,19 +131,23 @@ class _UnbufferedFile:
 
 class _Layout:
     """The fixed record layout of one protobuf topic channel: record head, then per field its tag
-    and double. ``dtype`` views a record (``itemsize`` bytes) with fields ``log_time``,
-    ``publish_time`` and the value names; ``template`` is a record with every constant byte set."""
+    and double (the values a float with ``precision`` float32; ``time_s`` always a double).
+    ``dtype`` views a record (``itemsize`` bytes) with fields ``log_time``, ``publish_time`` and
+    the value names; ``template`` is a record with every constant byte set."""
 
-    def __init__(self, channel_id: int, names: Sequence[str]):
+    def __init__(self, channel_id: int, names: Sequence[str], precision: str = "float64"):
         import numpy as np
 
         self.names = tuple(names)
+        value_size = 4 if precision == "float32" else 8
         payload = bytearray()
-        offsets = []
+        offsets, formats = [], []
         for number in range(1, len(self.names) + 1):
-            payload += pb.field_key(number, 1)
+            size = 8 if number == 1 else value_size
+            payload += pb.field_key(number, 1 if size == 8 else 5)
             offsets.append(HEAD_LEN + len(payload))
-            payload += bytes(8)
+            formats.append(f"<f{size}")
+            payload += bytes(size)
         self.payload_size = len(payload)
         self.itemsize = HEAD_LEN + self.payload_size
         head = MSG_RECORD_HEAD.pack(
@@ -130,7 +157,7 @@ class _Layout:
         self.dtype = np.dtype(
             {
                 "names": ["log_time", "publish_time", *self.names],
-                "formats": ["<u8", "<u8"] + ["<f8"] * len(self.names),
+                "formats": ["<u8", "<u8", *formats],
                 "offsets": [15, 23, *offsets],
                 "itemsize": self.itemsize,
             }
@@ -433,6 +460,10 @@ class McapLogWriter:
     :param compression: ``"zstd"`` (default), ``"lz4"`` or ``"none"``.
     :param encoding: message encoding, ``"protobuf"`` (default: binary, whole arrays, a third of
         the JSON file) or ``"json"`` (text; non-finite values left out). Foxglove reads both.
+    :param precision: of the signal values, ``"float64"`` (default, lossless) or ``"float32"``
+        (protobuf ``float``: values rounded to float32, a relative error <= 2**-24; a finite value
+        beyond the float32 range is a ValueError); ``time_s`` and raw CAN frames stay as they are.
+        JSON carries the same rounded values, so both encodings read back identically.
     """
 
     def __init__(
@@ -445,12 +476,16 @@ class McapLogWriter:
         flush_interval_s: float | None = None,
         compression: str = "zstd",
         encoding: str = DEFAULT_ENCODING,
+        precision: str = DEFAULT_PRECISION,
     ):
         from mcap.writer import CompressionType, Writer
 
         if encoding not in ENCODINGS:
             raise ValueError(f"unknown message encoding {encoding!r} ({', '.join(ENCODINGS)})")
+        if precision not in PRECISIONS:
+            raise ValueError(f"unknown precision {precision!r} ({', '.join(PRECISIONS)})")
         self.encoding = encoding
+        self.precision = precision
 
         self.path = os.fspath(path)
         self.atomic = atomic
@@ -496,12 +531,12 @@ class McapLogWriter:
             raise ValueError(f"topic {topic.name} already registered")
         chosen = select_signals(topic, signals)
         if self.encoding == "protobuf":
-            name, data = pb.topic_schema(topic, chosen)
+            name, data = pb.topic_schema(topic, chosen, self.precision)
             schema_id = self._writer.register_schema(name=name, encoding="protobuf", data=data)
             channel_id = self._writer.register_channel(
                 topic=topic.name, message_encoding="protobuf", schema_id=schema_id
             )
-            self._layouts[channel_id] = _Layout(channel_id, (TIME, *chosen))
+            self._layouts[channel_id] = _Layout(channel_id, (TIME, *chosen), self.precision)
         else:
             schema = topic_json_schema(topic, chosen)
             schema_id = self._writer.register_schema(
@@ -541,17 +576,22 @@ class McapLogWriter:
                     f"{topic_name} carries {len(names)} signals, got {len(row)} values"
                 )
         ns = _ns(time_s)
+        row = [x if math.isfinite(x) else math.nan for x in map(float, row)]
+        f32 = self.precision == "float32"
+        if f32:
+            row = _float32_row(topic_name, row)
         if self.encoding == "protobuf":
-            row = [x if math.isfinite(x) else math.nan for x in map(float, row)]
+            wire, fmt = (5, "f") if f32 else (1, "d")
             packer = self._single_packers.get(channel_id)
             if packer is None:
-                packer = struct.Struct("<" + "Bd" * (len(names) + 1))
+                packer = struct.Struct("<Bd" + ("B" + fmt) * len(names))
                 self._single_packers[channel_id] = packer
-            tags = range(0x09, 0x09 + 8 * (len(names) + 1), 8)  # field k: (k << 3) | 1, k <= 15
+            # field k: (k << 3) | wire, one byte for k <= 15
+            tags = [0x09, *range(0x10 + wire, 0x10 + wire + 8 * len(names), 8)]
             if len(names) + 1 > 15:
-                payload = b"".join(
-                    pb.field_key(k, 1) + struct.pack("<d", x)
-                    for k, x in enumerate([float(time_s), *row], 1)
+                payload = pb.field_key(1, 1) + struct.pack("<d", float(time_s))
+                payload += b"".join(
+                    pb.field_key(k, wire) + struct.pack("<" + fmt, x) for k, x in enumerate(row, 2)
                 )
             else:
                 payload = packer.pack(
@@ -575,6 +615,8 @@ class McapLogWriter:
         if t.size == 0:
             return
         ns = _block_ns(topic_name, t)
+        if self.precision == "float32":
+            v = _float32_block(topic_name, v)
         block = _SampleBlock(channel_id, names, t, v, ns, self._layouts.get(channel_id))
         self._add_pending(block, t.size)
 
@@ -878,7 +920,10 @@ class McapLogWriter:
         if cb.num_messages == 0:
             return None
         # a file with raw frames (logger, convert) is compressed for them
-        level = ZSTD_LEVELS["raw_can" if self._raw_can_id is not None else self.encoding]
+        kind = self.encoding
+        if kind == "protobuf" and self.precision == "float32":
+            kind = "protobuf-float32"
+        level = ZSTD_LEVELS["raw_can" if self._raw_can_id is not None else kind]
         ctx = self._zstd.get(level)
         if ctx is None:
             import zstandard

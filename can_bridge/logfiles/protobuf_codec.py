@@ -79,12 +79,20 @@ def message_name(topic_name: str) -> str:
     return PACKAGE + "." + "".join(p[:1].upper() + p[1:] for p in parts)
 
 
-def topic_schema(topic: Topic, signals: Sequence[str]) -> tuple[str, bytes]:
+#: protobuf type of a signal value by the writer's precision; ``time_s`` is always a double
+VALUE_TYPES = {"float64": DOUBLE, "float32": FLOAT}
+
+
+def topic_schema(
+    topic: Topic, signals: Sequence[str], precision: str = "float64"
+) -> tuple[str, bytes]:
     """(message name, FileDescriptorSet) of a channel of ``topic`` carrying ``signals``: ``time_s``
-    [s] then one double per signal (the signal names carry their units)."""
+    [s] (a double) then one ``double`` (``precision`` float64) or ``float`` (float32) per signal
+    (the signal names carry their units)."""
+    kind = VALUE_TYPES[precision]
     return (
         message_name(topic.name),
-        descriptor_set(message_name(topic.name), [(n, DOUBLE) for n in (TIME, *signals)]),
+        descriptor_set(message_name(topic.name), [(TIME, DOUBLE), *((n, kind) for n in signals)]),
     )
 
 
@@ -221,9 +229,9 @@ class Plan:
     """How to decode the messages of one protobuf channel, from its schema (a FileDescriptorSet).
 
     ``fields``: (name, number, type) of the message's singular scalar fields, in declaration
-    order. Messages of pals's fixed layout (every field a double, written in number order with
-    its tag: ``fixed_size`` bytes) are decoded as one numpy array; any other protobuf message
-    field by field.
+    order. Messages of pals's fixed layout (every field a double or a float, written in number
+    order with its tag: ``fixed_size`` bytes) are decoded as one numpy array; any other protobuf
+    message field by field. Columns are float64 either way (a float widened exactly).
     """
 
     def __init__(self, fields: list[tuple[str, int, int]]):
@@ -231,21 +239,23 @@ class Plan:
 
         self.fields = fields
         self.fixed_size = None
-        if fields and all(t == DOUBLE for _n, _num, t in fields):
+        if fields and all(t in (DOUBLE, FLOAT) for _n, _num, t in fields):
             order = sorted(fields, key=lambda f: f[1])
-            tag_at, tags, offsets, at = [], [], [], 0
-            for _name, number, _t in order:
-                tag = field_key(number, 1)
+            tag_at, tags, offsets, formats, at = [], [], [], [], 0
+            for _name, number, t in order:
+                size, wire = (8, 1) if t == DOUBLE else (4, 5)
+                tag = field_key(number, wire)
                 tag_at.extend(range(at, at + len(tag)))
                 tags.extend(tag)
                 offsets.append(at + len(tag))
-                at += len(tag) + 8
+                formats.append(f"<f{size}")
+                at += len(tag) + size
             self.fixed_size = at
             self.tag_at, self.tags = np.array(tag_at), np.array(tags, np.uint8)
             self.dtype = np.dtype(
                 {
                     "names": [f[0] for f in order],
-                    "formats": ["<f8"] * len(order),
+                    "formats": formats,
                     "offsets": offsets,
                     "itemsize": at,
                 }
@@ -298,18 +308,19 @@ class Plan:
             else np.dtype(
                 {
                     "names": self.dtype.names,
-                    "formats": ["<f8"] * len(self.dtype.names),
+                    "formats": [dt for dt, _off in self.dtype.fields.values()],
                     "offsets": [head + off for _dt, off in self.dtype.fields.values()],
                     "itemsize": head + self.fixed_size,
                 }
             )
         )
         rec = np.ascontiguousarray(mat).reshape(-1).view(dtype)
-        return {name: np.array(rec[name]) for name in dtype.names}
+        return {name: np.array(rec[name], dtype=float) for name in dtype.names}
 
     def strided_columns(self, buf, at: int, k: int, step: int) -> "dict[str, np.ndarray] | None":
         """Columns of ``k`` messages of the fixed layout at bytes ``at``, ``at + step``, ... of
-        ``buf``, as views of it (no copy); None unless every message has the layout."""
+        ``buf``, as views of it (no copy; a float field a float32 view); None unless every
+        message has the layout."""
         import numpy as np
 
         if self.fixed_size is None:
@@ -318,8 +329,8 @@ class Plan:
         if not (messages[:, self.tag_at] == self.tags).all():  # every tag byte in place
             return None
         return {
-            name: np.ndarray((k,), "<f8", buf, at + off, (step,))
-            for name, (_dt, off) in self.dtype.fields.items()
+            name: np.ndarray((k,), dt, buf, at + off, (step,))
+            for name, (dt, off) in self.dtype.fields.items()
         }
 
     def records(self, payloads: list[bytes]) -> tuple[list[dict[str, Any]], int]:
@@ -382,7 +393,9 @@ class Plan:
         if len(parts) == 1:  # one piece (the preallocated columns): no copy
             return {name: np.asarray(parts[0][name], float) for name in names}
         return {
-            name: np.concatenate([p[name] for p in parts]) if parts else np.zeros(0)
+            name: np.concatenate([p[name] for p in parts]).astype(float, copy=False)
+            if parts
+            else np.zeros(0)
             for name in names
         }
 
