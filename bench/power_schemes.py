@@ -230,6 +230,143 @@ def retune_epsilon(model_file: str, values=tuple(round(0.05 * k, 2) for k in ran
             )
 
 
+#: docs/table3-active-gap.md, "The position chain, link by link": readings of the conversion
+#: from the H-inf output dl_TOR* [m] to the drive's LSS angle target [rad]. Each maps
+#: (rocker angle theta_RC(dl_s) [rad], beta(dl_s) [m/rad], dl_TOR* [m], epsilon, alpha [rad])
+#: to the target; "pals" is ``SchemeLaw.compute``'s.
+POSITION_READINGS = {
+    "pals": lambda rocker, beta, u, eps, alpha: rocker + u / (eps * beta),
+    "no rocker term (absolute angle)": lambda rocker, beta, u, eps, alpha: u / (eps * beta),
+    "1/epsilon on the whole angle": lambda rocker, beta, u, eps, alpha: (rocker + u / beta) / eps,
+    "dl_TOR sign of eq. (13)": lambda rocker, beta, u, eps, alpha: rocker - u / (eps * beta),
+    "dead-zone inverse, no epsilon": lambda rocker, beta, u, eps, alpha: (
+        rocker + u / beta + alpha * np.tanh(u / beta / 1e-3)
+    ),
+}
+
+
+@contextlib.contextmanager
+def position_reading(target):
+    """``SchemeLaw.compute`` with the position target from ``target`` (``POSITION_READINGS``)."""
+    from analysis.schema import MODE_POSITION
+    from drake_systems import hinf_law
+
+    original = hinf_law.SchemeLaw.compute
+
+    def compute(self, x, y):
+        if self.scheme != "position":
+            return original(self, x, y)
+        K = self.controller
+        y = np.asarray(y, dtype=float).reshape(2)
+        u = float((K.C @ x + K.D @ y)[0])
+        beta, rocker = self._geometry_terms(float(y[0]))
+        angle = target(rocker, beta, u, self.epsilon, self.p.backlash_half_gap_rad)
+        torque = self.p.lss_stiffness_Nm_per_rad * u / beta
+        command = np.array([MODE_POSITION, 0.0, angle])
+        return K.A @ x + K.B @ y, command, np.array([u, torque, angle])
+
+    hinf_law.SchemeLaw.compute = compute
+    try:
+        yield
+    finally:
+        hinf_law.SchemeLaw.compute = original
+
+
+def chain_figures(scheme: str, road: str, p: Parameters) -> dict:
+    """One Table III case on the fast engine with the law in Python (so that a patched law or
+    weights act): its figures and the paper's qualitative checks (docs/table3-active-gap.md)."""
+    from dataclasses import replace
+
+    from analysis.metrics import airgap_power_metrics, speed_metrics, sweep_local_overshoot_percent
+    from analysis.roads import RoadSpec
+    from analysis.schema import TOPICS_BY_NAME
+    from analysis.table3 import cases
+    from drake_systems import fast_engine
+
+    case = next(c for c in cases() if (c.road, c.scheme) == (road, scheme))
+    spec = RoadSpec(kind=road)
+    if road == "sweep":
+        spec = replace(spec, sweep_duration_s=case.sweep_duration_s)
+    prepared = fast_engine.prepare(p, scheme, False)
+    topics, _ = fast_engine.simulate_fast(
+        p, spec, scheme, case.duration_s, prepared=prepared, compiled_law=False
+    )
+    signals = {
+        n: (t, v[:, i])
+        for topic, (t, v) in topics.items()
+        for i, n in enumerate(TOPICS_BY_NAME[topic].signal_names)
+    }
+    t = signals["iq_A"][0]
+    w0, w1 = case.window_s
+    m = (t >= w0 - 1e-9) & (t <= w1 + 1e-9)
+    cut = {n: v[m] for n, (_, v) in signals.items()}
+    iq = signals["iq_A"][1]
+    limit = 0.98 * p.current_limit_peak_A
+    out = {
+        "acc": float(np.std(cut["sprung_acceleration_m_s2"])),
+        "defl": 1e3 * float(np.std(cut["suspension_deflection_m"])),
+        **airgap_power_metrics(cut["electromagnetic_torque_Nm"], cut["hss_speed_rad_s"]),
+        "iq peak": float(np.max(np.abs(cut["iq_A"]))),
+        "T_em rms": float(np.sqrt(np.mean(cut["electromagnetic_torque_Nm"] ** 2))),
+        "w rms": float(np.sqrt(np.mean(cut["hss_speed_rad_s"] ** 2))),
+        "overshoot": speed_metrics(cut["hss_speed_rad_s"])["hss_speed_overshoot_percent"],
+        "iq track": float(np.sqrt(np.mean((cut["iq_A"] - cut["iq_ref_A"]) ** 2))),
+    }
+    if road == "sweep":
+        hit = np.nonzero(np.abs(iq) >= limit)[0]
+        out["sat Hz"] = 2.5 * float(t[hit[0]]) / case.sweep_duration_s if len(hit) else 0.0
+        out["local os"] = sweep_local_overshoot_percent(
+            t, signals["hss_speed_rad_s"][1], case.sweep_duration_s
+        )
+    return out
+
+
+CHAIN_COLUMNS = {
+    "acc": "acc",
+    "defl": "defl",
+    "power_motoring_mean_W": "P mot",
+    "power_generating_mean_W": "P gen",
+    "power_total_mean_W": "P tot",
+    "power_motoring_peak_W": "P peak",
+    "iq peak": "iq peak",
+    "T_em rms": "T_em rms",
+    "w rms": "w rms",
+    "overshoot": "os %",
+    "iq track": "iq trk",
+    "sat Hz": "sat Hz",
+    "local os": "loc os",
+}
+
+
+def print_chain_row(label: str, m: dict) -> None:
+    cells = [f"{CHAIN_COLUMNS[k]} {m[k]:.3g}" for k in CHAIN_COLUMNS if k in m]
+    print(f"{label:<48} " + ", ".join(cells), flush=True)
+
+
+def position_readings(model_file: str, roads, overrides: dict[str, float]) -> None:
+    """Every ``POSITION_READINGS`` entry on ``roads``, beside the torque scheme, on the model."""
+    from analysis.parameters import load_parameter_file
+
+    p = Parameters().with_overrides({**load_parameter_file(model_file), **overrides})
+    for road in roads:
+        print_chain_row(f"{road} torque", chain_figures("torque", road, p))
+        for name, target in POSITION_READINGS.items():
+            with position_reading(target):
+                print_chain_row(f"{road} position: {name}", chain_figures("position", road, p))
+
+
+def alpha_scan(model_file: str, roads, overrides: dict[str, float], alphas) -> None:
+    """Both active schemes at each backlash half gap [rad], the rest of the model as it is."""
+    from analysis.parameters import load_parameter_file
+
+    base = {**load_parameter_file(model_file), **overrides}
+    for a in alphas:
+        p = Parameters().with_overrides({**base, "backlash_half_gap_rad": a})
+        for road in roads:
+            for scheme in ("torque", "position"):
+                print_chain_row(f"alpha {a:g} {road} {scheme}", chain_figures(scheme, road, p))
+
+
 def main(argv: list[str]) -> None:
     import argparse
 
@@ -260,7 +397,29 @@ def main(argv: list[str]) -> None:
         action="store_true",
         help="epsilon by the paper's tuning rule on --calibrated FILE",
     )
+    ap.add_argument(
+        "--position-readings",
+        action="store_true",
+        help="the position chain's readings on --calibrated FILE, all roads (--roads)",
+    )
+    ap.add_argument(
+        "--alpha-scan",
+        default=None,
+        metavar="A,B,...",
+        help="both active schemes at these backlash half gaps [rad] on --calibrated FILE",
+    )
     args = ap.parse_args(argv)
+    sets = {k: float(v) for k, v in (item.split("=", 1) for item in args.sets)}
+    if args.position_readings or args.alpha_scan:
+        if not args.calibrated:
+            ap.error("--position-readings and --alpha-scan need --calibrated FILE.json")
+        roads = tuple(args.roads.split(","))
+        if args.position_readings:
+            position_readings(args.calibrated, roads, sets)
+        else:
+            alphas = [float(a) for a in args.alpha_scan.split(",")]
+            alpha_scan(args.calibrated, roads, sets, alphas)
+        return
     if args.retune_epsilon:
         retune_epsilon(args.calibrated)
         return
