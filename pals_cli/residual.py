@@ -13,14 +13,128 @@ import click
 
 from pals_cli.errors import clean_errors, problems_printed_once
 
+#: A log whose signals miss more than this many sample periods (and at least GAP_MIN_S) has a
+#: gap: linear interpolation across it would feed the replay a made-up road and current, so only
+#: the longest stretch without one is replayed. 1 % random loss leaves 3 consecutive frames of a
+#: message missing about once in 10^6 samples.
+GAP_PERIODS = 4.0
+GAP_MIN_S = 0.025
+
+
+#: The finest sample step [s] a rig log can have: the schema's SYNC is at most 1 kHz (half its
+#: period leaves room for jitter). A finer step is duplicated frames (every frame logged twice,
+#: 20 us apart, gave a 20 us step: a 10 s log took 325 s, 250x the samples, to a poorer answer).
+MIN_STEP_S = 0.5e-3
+
 
 def _num(x: float) -> str:
     return "nan" if not math.isfinite(x) else f"{x:.4f}"
 
 
+def _replayed_signals(loaded) -> list[str]:
+    """The signals ``identify.prepare`` takes from the log: road, current (or the torque
+    commands when no current is logged) and the measured outputs."""
+    from drake_systems.replay import OUTPUT_NAMES
+
+    current = "iq_A" if loaded.has_signal("iq_A") else "target_torque_Nm"
+    return [s for s in ("road_position_m", current, *OUTPUT_NAMES) if loaded.has_signal(s)]
+
+
+def gap_free_stretch(loaded) -> tuple[float, float, list[tuple[float, float]]] | None:
+    """The longest stretch [t0, t1] [s from the log's first sample] in which no replayed signal
+    has a gap (a step longer than ``GAP_PERIODS`` of its median period and ``GAP_MIN_S``), and
+    the gaps [(last sample before, first after)]; None when there is no gap."""
+    import numpy as np
+
+    from analysis.schema import TIME
+
+    gaps, starts, ends = [], [], []
+    for name in _replayed_signals(loaded):
+        df = loaded.signal(name)
+        t = df[TIME].to_numpy(float)[np.isfinite(df[name].to_numpy(float))]
+        if t.size < 3:
+            continue
+        d = np.diff(t)
+        limit = max(GAP_PERIODS * float(np.median(d)), GAP_MIN_S)
+        starts.append(t[0])
+        ends.append(t[-1])
+        gaps += [(float(t[i]), float(t[i + 1])) for i in np.flatnonzero(d > limit)]
+    if not gaps:
+        return None
+    merged: list[list[float]] = []
+    for a, b in sorted(gaps):  # the gaps of all signals, overlapping ones as one
+        if merged and a <= merged[-1][1]:
+            merged[-1][0], merged[-1][1] = min(merged[-1][0], a), max(merged[-1][1], b)
+        else:
+            merged.append([a, b])
+    edges, lo = [], max(starts)
+    for a, b in merged:  # the stretches between them
+        edges.append((lo, a))
+        lo = max(lo, b)
+    edges.append((lo, min(ends)))
+    t0, t1 = max(edges, key=lambda e: e[1] - e[0])
+    return t0, t1, [(a, b) for a, b in merged]
+
+
+def check_step(loaded) -> None:
+    """LogFormatError (one line) when the road's median sample step, the replay's grid, is
+    finer than ``MIN_STEP_S``."""
+    import numpy as np
+
+    from analysis.errors import LogFormatError
+    from analysis.schema import TIME
+
+    road = loaded.signal("road_position_m")
+    if road is None or len(road) < 2:
+        return  # identify.prepare says what is missing
+    t = road[TIME].to_numpy(float)[np.isfinite(road["road_position_m"].to_numpy(float))]
+    step = float(np.median(np.diff(t))) if t.size >= 2 else float("nan")
+    if step < MIN_STEP_S:
+        raise LogFormatError(
+            f"{loaded.path}: road samples {step * 1e3:.3g} ms apart (median), finer than the "
+            f"schema's fastest SYNC (1 kHz) allows: the same frames logged twice?"
+        )
+
+
+def _cut(loaded, t0: float, t1: float) -> None:
+    """Keep only the samples of every topic within [t0, t1] (in place)."""
+    from analysis.schema import TIME
+
+    for name, df in loaded.topics.items():
+        keep = (df[TIME] >= t0) & (df[TIME] <= t1)
+        loaded.topics[name] = df.loc[keep].reset_index(drop=True)
+
+
+def low_confidence(result) -> dict | None:
+    """``{"judged_s", "needed_s", "reason"}`` when the log judged (after the warm-up) is shorter
+    than ``identify.MIN_BLOCKS`` cross-validation blocks of ``identify.MIN_BLOCK_S`` (2 s; a 1 s
+    log judges 0.85 s): the folds then hold too little of the road's slow modes to judge by;
+    else None."""
+    from drake_systems.identify import MIN_BLOCK_S, MIN_BLOCKS, WARMUP_FRACTION, WARMUP_S
+
+    d = result.data
+    n = d.time_s.size
+    judged_s = (n - int(min(round(WARMUP_S / d.dt_s), round(WARMUP_FRACTION * n)))) * d.dt_s
+    needed_s = MIN_BLOCKS * MIN_BLOCK_S
+    if judged_s >= needed_s:
+        return None
+    return {
+        "judged_s": judged_s,
+        "needed_s": needed_s,
+        "reason": f"only {judged_s:.2f} s judged after the warm-up: fewer than {MIN_BLOCKS} "
+        f"cross-validation blocks of {MIN_BLOCK_S:g} s",
+    }
+
+
 @click.command("residual")
 @click.argument("log_path", metavar="LOG", type=click.Path(dir_okay=True), required=False)
-@click.option("--json", "as_json", is_flag=True, help="Print the result as JSON to stdout.")
+@click.option(
+    "--json",
+    "as_json",
+    is_flag=True,
+    help="Print the result as JSON to stdout; a log too short to judge (under 2 s after the "
+    "warm-up) adds `low_confidence` (judged_s, needed_s, reason).",
+)
 @click.option(
     "--figures",
     metavar="DIR",
@@ -64,7 +178,8 @@ def residual(log_path, as_json, figures, save_model, candidates, model_file, sub
     the best are fitted and judged by two-fold cross-validation over interleaved blocks of it;
     significant ones are added greedily (up to two), each only if it lowers the whole-log
     error. Errors are the residual RMS normalised by the measured RMS, averaged over the
-    measured signals.
+    measured signals. A log with a gap (signals missing for more than 4 sample periods and
+    25 ms) is replayed over its longest stretch without one; a warning names the gap.
     """
     from analysis.errors import ConfigError
     from drake_systems.effects import CANDIDATE_NAMES, PLANT_EFFECTS, sensor_effect
@@ -88,8 +203,21 @@ def residual(log_path, as_json, figures, save_model, candidates, model_file, sub
     declared = load_model_file(model_path(model_file)) if model_file else None
     try:
         with problems_printed_once():  # the log's problems are in result.data.warnings
+            loaded = load_log(log_path)
+        check_step(loaded)
+        stretch = gap_free_stretch(loaded)
+        if stretch is not None:
+            t0, t1, gaps = stretch
+            (a, b), more = max(gaps, key=lambda g: g[1] - g[0]), len(gaps) - 1
+            loaded.warnings.append(
+                f"{log_path}: no samples for {b - a:.3f} s at {a:.3f} s"
+                + (f" (and {more} more gaps)" if more else "")
+                + f"; replaying the longest stretch without a gap, {t0:.3f}-{t1:.3f} s"
+            )
+            _cut(loaded, t0, t1)
+        with problems_printed_once():
             result = residual_of(
-                load_log(log_path),
+                loaded,
                 declared=declared,
                 candidates=names,
                 substeps=substeps,
@@ -97,10 +225,14 @@ def residual(log_path, as_json, figures, save_model, candidates, model_file, sub
             )
     except KeyError as exc:
         raise ConfigError(str(exc.args[0] if exc.args else exc)) from None
-    for w in result.data.warnings:
+    low = low_confidence(result)
+    for w in result.data.warnings + ([f"low confidence: {low['reason']}"] if low else []):
         click.echo(f"warning: {w}", err=True)
     if as_json:
-        click.echo(json.dumps(result.as_json(), indent=2))
+        doc = result.as_json()
+        if low:
+            doc["low_confidence"] = low
+        click.echo(json.dumps(doc, indent=2))
     else:
         _print(result)
     if save_model:

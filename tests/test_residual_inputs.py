@@ -1,0 +1,281 @@
+"""`pals residual` on logs a rig that is not ours sends: other SYNC rates, epoch timestamps, a
+drive enabled late, foreign frames, missing RPDOs, the SYNC counter byte, lost, duplicated and
+missing stretches of frames, candump/ASC/BLF/MCAP written by other tools, short logs.
+
+The logs come from ``tests/residual_input_logs.py`` (a linear-equivalent model, not the
+replay), with a suspension friction of 150 N hidden; each must name it first at its value (or,
+clean, name nothing), through the real CLI, with the JSON contract. Runs use a few candidates
+(the effect and those it is confused with) to stay fast; one clean log runs all of them.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import math
+import sys
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+
+from pals_cli.main import cli
+
+sys.path.insert(0, str(Path(__file__).parent))
+import residual_input_logs as L  # noqa: E402
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
+
+FRICTION_N = 150.0
+HIDDEN = {"suspension_friction_N": FRICTION_N}
+CANDIDATES = "suspension_friction,rail_friction,damper_asymmetry"
+SIGNALS = {
+    "sprung_acceleration_m_s2",
+    "suspension_deflection_m",
+    "hss_speed_rad_s",
+    "lss_angle_rad",
+}
+DURATION_S = 10.0
+
+
+@functools.lru_cache(maxsize=None)
+def _truth(duration_s=DURATION_S, rate_hz=200.0, friction=True, enable_at_s=0.0, seed=3):
+    return L.simulate(
+        duration_s, rate_hz, HIDDEN if friction else None, enable_at_s=enable_at_s, seed=seed
+    )
+
+
+def _frames(**kw):
+    bus_kw = {k: kw.pop(k) for k in list(kw) if k in ("with_commands", "sync_counter", "t0_s")}
+    bus_kw.update({k: kw.pop(k) for k in list(kw) if k == "drive_pdos_from_s"})
+    return L.bus(_truth(**kw), **bus_kw)
+
+
+def _residual(path, *args) -> tuple[int, str, str]:
+    res = CliRunner().invoke(cli, ["residual", str(path), *args], catch_exceptions=False)
+    return res.exit_code, res.stdout, res.stderr
+
+
+def _doc_err(path, candidates: str | None = CANDIDATES) -> tuple[dict, str]:
+    """The ``--json`` document of a run and its stderr (the warnings)."""
+    only = ["--candidates", candidates] if candidates else []
+    code, out, err = _residual(path, "--json", *only)
+    assert code == 0, err
+    assert "Traceback" not in err
+    doc = json.loads(out)
+    _check_contract(doc)
+    return doc, err
+
+
+def _doc(path, candidates: str | None = CANDIDATES) -> dict:
+    return _doc_err(path, candidates)[0]
+
+
+def _check_contract(doc: dict) -> None:
+    """The documented JSON: keys, finite numbers, never worse."""
+    assert {"error_before", "error_after", "findings", "signals"} <= set(doc)
+    assert math.isfinite(doc["error_before"]) and math.isfinite(doc["error_after"])
+    assert 0.0 <= doc["error_after"] <= doc["error_before"]
+    assert set(doc["signals"]) == SIGNALS
+    for s in doc["signals"].values():
+        assert set(s) == {"error_before", "error_after"}
+    for f in doc["findings"]:
+        keys = {"effect", "parameters", "error_after", "score", "interval", "runner_up"}
+        assert keys <= set(f)
+        assert f["error_after"] <= doc["error_before"]
+        for name, value in f["parameters"].items():
+            lo, hi = f["interval"][name]
+            assert lo <= value <= hi
+        ru = f["runner_up"]
+        assert ru is None or {"effect", "parameters", "score"} <= set(ru)
+
+
+def _names_the_friction(doc: dict, rel: float = 0.10) -> None:
+    assert doc["findings"], f"nothing found: {doc}"
+    first = doc["findings"][0]
+    assert first["effect"] == "suspension_friction", doc["findings"]
+    assert first["parameters"]["suspension_friction_N"] == pytest.approx(FRICTION_N, rel=rel)
+    assert doc["error_after"] <= 0.4 * doc["error_before"]
+
+
+def _log(tmp_path: Path, frames, name="rig.log") -> Path:
+    return L.write(frames, tmp_path / name)
+
+
+# --------------------------------------------------------------------------------------------
+# Sample rates and time bases
+@pytest.mark.parametrize("rate_hz", [100.0, 500.0, 1000.0])
+def test_sync_rates_other_than_200_hz(rate_hz, tmp_path):
+    """The SYNC (and every PDO) at 100 Hz, 500 Hz, 1 kHz: the controller and the log at that
+    rate; the replay's grid is the log's."""
+    _names_the_friction(_doc(_log(tmp_path, _frames(rate_hz=rate_hz))))
+
+
+def test_log_at_epoch_timestamps(tmp_path):
+    """Frames at epoch seconds (1.77e9 s: float64 steps of 2.4e-7 s in candump's microseconds)."""
+    _names_the_friction(_doc(_log(tmp_path, _frames())))
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="identify.prepare: the step is the median of epoch-quantized differences "
+    "(0.00500011 s for 0.005 s), the replay's grid drifts",
+)
+def test_epoch_and_relative_timestamps_give_the_same_answer(tmp_path):
+    """The same frames at epoch seconds and from 0 s: the same answer (within 0.1 %)."""
+    epoch = _doc(_log(tmp_path, _frames(), "epoch.log"))
+    zero = _doc(_log(tmp_path, _frames(t0_s=0.0), "zero.log"))
+    assert zero["error_before"] == pytest.approx(epoch["error_before"], rel=1e-3)
+    assert zero["findings"][0]["parameters"]["suspension_friction_N"] == pytest.approx(
+        epoch["findings"][0]["parameters"]["suspension_friction_N"], rel=1e-3
+    )
+
+
+def test_drive_enabled_late(tmp_path):
+    """The first 2 s without drive PDOs (pre-operational; the rig I/O sends), then NMT start,
+    the drive switched on but not enabled (no current) until 3 s, then torque control."""
+    frames = _frames(enable_at_s=3.0, drive_pdos_from_s=2.0)
+    _names_the_friction(_doc(_log(tmp_path, frames)))
+
+
+# --------------------------------------------------------------------------------------------
+# What else is on the bus, and what is missing
+def test_foreign_error_and_remote_frames_interleaved(tmp_path):
+    frames = L.with_foreign(_frames())
+    _names_the_friction(_doc(_log(tmp_path, frames)))
+
+
+def test_only_the_drive_and_io_tpdos_logged(tmp_path):
+    """A logger filtered to the TPDOs: no SYNC, no RPDOs, no heartbeats."""
+    frames = L.only_ids(_frames(), (0x181, 0x281, 0x182))
+    _names_the_friction(_doc(_log(tmp_path, frames)))
+
+
+def test_no_controller_frames(tmp_path):
+    """The controller's RPDOs absent (a controller on another bus)."""
+    _names_the_friction(_doc(_log(tmp_path, _frames(with_commands=False))))
+
+
+def test_sync_with_counter_byte(tmp_path):
+    """CiA 301's optional SYNC counter (1..240) in a 1-byte SYNC."""
+    _names_the_friction(_doc(_log(tmp_path, _frames(sync_counter=True))))
+
+
+# --------------------------------------------------------------------------------------------
+# Losses
+def test_one_percent_of_tpdos_lost(tmp_path):
+    tpdos = (0x181, 0x281, 0x182)
+    frames = L.drop(_frames(), 0.01, ids=tpdos, seed=5)
+    sent, kept = (len(L.only_ids(f, tpdos)) for f in (_frames(), frames))
+    assert 0.005 < 1 - kept / sent < 0.02
+    doc, err = _doc_err(_log(tmp_path, frames))
+    _names_the_friction(doc)
+    assert "longest stretch" not in err  # single losses are not gaps
+
+
+def test_half_second_gap_in_the_middle(tmp_path):
+    """The logger lost every frame for 0.5 s (a USB hiccup) at 4 s: interpolated across, the
+    made-up road and current swamp the residual (error 0.37 -> 0.28, nothing found); the longest
+    stretch without the gap (4.5-10 s) is replayed instead, with a warning naming the gap."""
+    frames = L.gap(_frames(), 4.0, 0.5)
+    doc, err = _doc_err(_log(tmp_path, frames))
+    _names_the_friction(doc)
+    (line,) = [w for w in err.splitlines() if "longest stretch" in w]
+    assert "no samples for 0.5" in line and "at 3.99" in line and "4.500-10.000 s" in line, line
+    assert "more gaps" not in line
+
+
+def test_duplicated_frames(tmp_path):
+    """2 % of the frames logged twice (20 us apart)."""
+    _names_the_friction(_doc(_log(tmp_path, L.duplicate(_frames(), 0.02, seed=7))))
+
+
+def _every_frame_twice(frames, offset_s: float):
+    twice = L.duplicate(frames, 1.0)
+    twice.time_s[1::2] += offset_s - 2e-5
+    return twice
+
+
+@pytest.mark.parametrize("offset_s", [0.0, 2e-5])
+def test_every_frame_logged_twice_is_an_answer_or_one_error_line(offset_s, tmp_path):
+    """Every frame twice (two interfaces of one bus merged), at the same time or 20 us later:
+    the friction named, or one error line that says so, at once (the 20 us step made a grid of
+    250x the samples: 325 s for a 10 s log)."""
+    log = _log(tmp_path, _every_frame_twice(_frames(), offset_s))
+    code, out, err = _residual(log, "--json", "--candidates", CANDIDATES)
+    if code == 0:
+        _names_the_friction(json.loads(out))
+    else:
+        assert code == 2 and err.startswith("error:") and "logged twice" in err, err
+        assert len(err.strip().splitlines()) == 1
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="the CAN loader keeps a frame repeated 20 us later: the road's median step is 20 us "
+    "(the CLI refuses the grid); repeated frames within a fraction of a period are not dropped",
+)
+def test_every_frame_logged_twice_gives_the_answer(tmp_path):
+    _names_the_friction(_doc(_log(tmp_path, _every_frame_twice(_frames(), 2e-5))))
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="the CAN loader sorts frames by time: after a clock step back of 0.3 s (NTP) two "
+    "stretches of samples interleave, the replay's inputs and outputs are mixed up",
+)
+def test_clock_step_back(tmp_path):
+    """The logger's clock stepped back 0.3 s at 5 s (an NTP correction)."""
+    frames = _frames()
+    frames.time_s = frames.time_s.copy()
+    frames.time_s[frames.time_s - frames.time_s[0] > 5.0] -= 0.3
+    _names_the_friction(_doc(_log(tmp_path, frames)))
+
+
+# --------------------------------------------------------------------------------------------
+# Formats written by other tools
+@pytest.mark.parametrize("suffix", [".asc", ".blf"])
+def test_asc_and_blf_written_by_python_can(suffix, tmp_path):
+    frames = L.with_foreign(_frames(duration_s=6.0))
+    _names_the_friction(_doc(_log(tmp_path, frames, "rig" + suffix)))
+
+
+def test_mcap_from_pals_convert(tmp_path):
+    log = _log(tmp_path, _frames(duration_s=6.0))
+    mcap = tmp_path / "rig.mcap"
+    res = CliRunner().invoke(cli, ["convert", str(log), str(mcap)], catch_exceptions=False)
+    assert res.exit_code == 0, res.output
+    _names_the_friction(_doc(mcap))
+
+
+# --------------------------------------------------------------------------------------------
+# Short logs, and a clean one
+def test_five_second_log(tmp_path):
+    _names_the_friction(_doc(_log(tmp_path, _frames(duration_s=5.0))))
+
+
+def test_one_second_log_is_marked_low_confidence(tmp_path):
+    """1 s: fewer cross-validation blocks than the method needs. The result is still given,
+    with ``low_confidence`` in the JSON and a warning line."""
+    log = _log(tmp_path, _frames(duration_s=1.0))
+    doc = _doc(log)
+    low = doc["low_confidence"]
+    assert low["judged_s"] < low["needed_s"]
+    code, out, err = _residual(log, "--candidates", CANDIDATES)
+    assert code == 0 and "low confidence" in err
+    assert "low_confidence" not in _doc(_log(tmp_path, _frames(duration_s=5.0), "five.log"))
+
+
+def test_too_short_to_replay_is_one_error_line(tmp_path):
+    """0.2 s (40 samples): not enough to replay, one error line and exit 2."""
+    frames = _frames(duration_s=0.2)
+    code, out, err = _residual(_log(tmp_path, frames), "--json")
+    assert code == 2 and out == ""
+    assert err.startswith("error:") and len(err.strip().splitlines()) == 1
+
+
+def test_clean_log_has_no_finding(tmp_path):
+    """No hidden effect (the few-% mismatch only), every candidate: nothing named."""
+    doc = _doc(_log(tmp_path, L.bus(_truth(friction=False))), candidates=None)
+    assert doc["findings"] == [], doc["findings"]
+    assert doc["error_after"] < 0.5 * doc["error_before"]
