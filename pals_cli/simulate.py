@@ -145,9 +145,10 @@ def run(
     show_progress: bool,
     encoding: str = "protobuf",
     precision: str = "float64",
+    indexed: bool = True,
 ):
     """Simulate ``config``, write ``out_path`` (MCAP message ``encoding``, values of
-    ``precision``); returns the SimulationResult."""
+    ``precision``, ``indexed`` or not); returns the SimulationResult."""
     from drake_systems.simulate import run_simulation
 
     with _Progress(config.duration_s, show_progress) as progress:
@@ -155,7 +156,7 @@ def run(
             result = run_simulation(config, progress=progress)
         except RuntimeError as exc:
             raise diverged(exc) from None
-    write_result(result, out_path, encoding, precision)
+    write_result(result, out_path, encoding, precision, indexed)
     if config.engine == "fast":
         # once per model structure: the kernels built ahead of time for the next warm start
         # (a detached process; drake_systems.engine_aot), which then imports no numba
@@ -166,15 +167,22 @@ def run(
 
 
 def write_result(
-    result, out_path: Path, encoding: str = "protobuf", precision: str = "float64"
+    result,
+    out_path: Path,
+    encoding: str = "protobuf",
+    precision: str = "float64",
+    indexed: bool = True,
 ) -> Path:
     """Write a ``SimulationResult`` as MCAP (message ``encoding``, signal values of
-    ``precision``): one channel per topic and the run's metadata record, written atomically."""
+    ``precision``, ``indexed`` or not): one channel per topic and the run's metadata record,
+    written atomically."""
     from analysis.schema import TOPICS_BY_NAME
     from can_bridge.logfiles.mcap_writer import McapLogWriter
     from drake_systems.simulate import METADATA_NAME
 
-    with McapLogWriter(out_path, atomic=True, encoding=encoding, precision=precision) as writer:
+    with McapLogWriter(
+        out_path, atomic=True, encoding=encoding, precision=precision, indexed=indexed
+    ) as writer:
         writer.add_metadata(METADATA_NAME, result.metadata)
         for topic_name, (t, values) in result.topics.items():
             writer.add_topic(TOPICS_BY_NAME[topic_name])
@@ -293,9 +301,28 @@ def complete_road(ctx, param, incomplete: str) -> list[str]:
     "error <= 6e-8, below the resolution of the rig's CAN signals; the file ~30 % smaller). "
     "time_s stays float64. Foxglove and pals read both (docs/mcap.md).",
 )
+@click.option(
+    "--index",
+    type=click.Choice(["full", "none"]),
+    default="full",
+    show_default=True,
+    help="MCAP indexes: full (message and chunk indexes: Foxglove seeks by them) or none "
+    "(16 bytes per message less; Foxglove then loads the whole file into memory, files up "
+    "to 1 GB; pals and the mcap library read it the same). docs/mcap.md.",
+)
 @clean_errors
 def simulate(
-    scheme, road, duration_s, set_items, out, seed, model_file, engine, encoding, precision
+    scheme,
+    road,
+    duration_s,
+    set_items,
+    out,
+    seed,
+    model_file,
+    engine,
+    encoding,
+    precision,
+    index,
 ) -> None:
     """Simulate the PALS quarter-car rig and write one MCAP file."""
     config, out_path = make_config(
@@ -307,5 +334,6 @@ def simulate(
         show_progress=sys.stderr.isatty(),
         encoding=encoding,
         precision=precision,
+        indexed=index == "full",
     )
     click.echo(summary_line(config, result, out_path))

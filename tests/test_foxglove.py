@@ -11,6 +11,7 @@ the protobuf library.
 from __future__ import annotations
 
 import base64
+import io
 import json
 import math
 from pathlib import Path
@@ -409,8 +410,12 @@ def files(tmp_path_factory) -> dict[str, Path]:
         for msg in _frames(RIG_LOG):
             lg.on_message(msg)
         lg.close()
-    # float32 values (--precision float32), in both encodings
-    for encoding, tail in (("protobuf", ""), ("json", "-json")):
+    # float32 values (--precision float32), in both encodings; and without indexes
+    for encoding, tail, index in (
+        ("protobuf", "", "full"),
+        ("json", "-json", "full"),
+        ("protobuf", "-unindexed", "none"),
+    ):
         out[f"simulate-f32{tail}"] = d / f"sim-f32{tail}.mcap"
         result = CliRunner().invoke(
             cli,
@@ -428,6 +433,8 @@ def files(tmp_path_factory) -> dict[str, Path]:
                 encoding,
                 "--precision",
                 "float32",
+                "--index",
+                index,
             ],
         )
         assert result.exit_code == 0, result.output
@@ -496,6 +503,7 @@ KINDS = [
     "logger-json",
     "simulate-f32",
     "simulate-f32-json",
+    "simulate-f32-unindexed",
 ]
 
 
@@ -530,7 +538,7 @@ def test_float32_files_carry_the_rounded_values_of_the_same_run(files):
     """What Foxglove decodes of a --precision float32 run (both encodings) is the float32
     nearest to each value of the float64 run, time_s the same double."""
     _p, _c, full = _read(files["simulate"])
-    for kind in ("simulate-f32", "simulate-f32-json"):
+    for kind in ("simulate-f32", "simulate-f32-json", "simulate-f32-unindexed"):
         _p, _c, rounded = _read(files[kind])
         assert [(topic, t) for topic, t, _v in rounded] == [(topic, t) for topic, t, _v in full]
         for (topic, _t, a), (_topic, _t2, b) in zip(full, rounded):
@@ -550,10 +558,11 @@ def test_float32_files_carry_the_rounded_values_of_the_same_run(files):
 # 95d0673564eac0b27fd9a8616083fdd47c4c2ec7) that apply to the records pals writes, with the
 # message order strict (doctor's --strict-message-order; an error, not a warning); plus the
 # message indexes, which doctor leaves to the readers: every message of a chunk indexed, at its
-# offset and log time. (The CLI itself is on no package registry.)
+# offset and log time, and a chunk index per chunk; or (``indexed=False``) neither kind of index
+# (Foxglove's indexed reader needs both: see foxglove_reader). (The CLI is on no registry.)
 
 
-def doctor(path: Path) -> list[str]:
+def doctor(path: Path, indexed: bool = True) -> list[str]:
     import io
 
     from mcap.data_stream import ReadDataStream
@@ -568,6 +577,8 @@ def doctor(path: Path) -> list[str]:
     statistics: list[Statistics] = []
     count, lo, hi, per_channel = 0, None, None, {}
     last_chunk: tuple[bytes, dict[int, set]] | None = None
+    per_chunk: list[tuple[set, set]] = []  # (channels with messages, channels indexed)
+    n_message_indexes = 0
     data_end = footer = in_summary = False
     pos = 8
     assert data[:8] == b"\x89MCAP0\r\n"
@@ -631,13 +642,16 @@ def doctor(path: Path) -> list[str]:
                     f"{chunk.message_end_time}, messages {cmin}..{cmax}"
                 )
             last_chunk = (raw, seen)
+            per_chunk.append((set(seen), set()))
         elif op == 0x07:
             index = MessageIndex.read(stream)
+            n_message_indexes += 1
             raw, seen = last_chunk
-            indexed = set(index.records)
-            if indexed != seen.get(index.channel_id, set()):
+            per_chunk[-1][1].add(index.channel_id)
+            entries = set(index.records)
+            if entries != seen.get(index.channel_id, set()):
                 errors.append(
-                    f"MessageIndex of channel {index.channel_id}: {len(indexed)} entries "
+                    f"MessageIndex of channel {index.channel_id}: {len(entries)} entries "
                     f"for {len(seen.get(index.channel_id, ()))} messages, or not at them"
                 )
             stamps = [t for t, _o in index.records]
@@ -675,8 +689,17 @@ def doctor(path: Path) -> list[str]:
             ci.uncompressed_size,
         ):
             errors.append(f"Chunk at offset {ci.chunk_start_offset} differs from its chunk index")
-    if len(chunk_indexes) != len(chunks):
+    if indexed and len(chunk_indexes) != len(chunks):
         errors.append(f"{len(chunks)} chunks, {len(chunk_indexes)} chunk indexes")
+    if indexed:
+        for k, (with_messages, with_index) in enumerate(per_chunk):
+            if with_messages - with_index:
+                errors.append(f"Chunk {k}: channels {with_messages - with_index} not indexed")
+    elif n_message_indexes or chunk_indexes:
+        errors.append(
+            f"unindexed file with {n_message_indexes} message indexes, "
+            f"{len(chunk_indexes)} chunk indexes"
+        )
     if len(statistics) != 1:
         errors.append(f"{len(statistics)} Statistics records")
     else:
@@ -720,7 +743,113 @@ def test_the_doctor_port_finds_what_it_checks(tmp_path):
 
 @pytest.mark.parametrize("kind", [*KINDS, "chunky"])
 def test_the_mcap_doctor_checks_pass(files, kind):
-    assert doctor(files[kind]) == []
+    assert doctor(files[kind], indexed=not kind.endswith("unindexed")) == []
+
+
+def test_the_doctor_port_holds_the_indexes_to_all_or_nothing(files, tmp_path):
+    from mcap.writer import IndexType, Writer
+
+    errors = doctor(files["simulate-f32-unindexed"])  # checked as an indexed file
+    assert errors[0] == "1 chunks, 0 chunk indexes"
+    assert errors[1].startswith("Chunk 0: channels {") and len(errors) == 2
+    _profile, channels, _messages = _read(files["simulate-f32"])  # one chunk: an index each
+    assert doctor(files["simulate-f32"], indexed=False) == [
+        f"unindexed file with {len(channels)} message indexes, 1 chunk indexes"
+    ]
+    path = tmp_path / "chunk-index-only.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f, index_types=IndexType.ALL & ~IndexType.MESSAGE)
+        w.start(profile="", library="test")
+        cid = w.register_channel("/a", "json", w.register_schema("x", "jsonschema", b"{}"))
+        w.add_message(cid, 1000, b"{}", 1000)
+        w.finish()
+    assert doctor(path) == ["Chunk 0: channels {1} not indexed"]
+
+
+# -- a port of Foxglove's choice of MCAP reader ---------------------------------------------
+# Foxglove opens an MCAP file with @mcap/core's McapIndexedReader when its summary has chunk
+# indexes and channels (tryCreateIndexedReader of McapIterableSource, Foxglove studio 1.x), else
+# with McapUnindexedIterableSource, which loads the whole file into memory and refuses files over
+# 1 GB ("unindexed files are limited to 1GB"). The indexed reader's ChunkCursor (typescript/core/
+# src/ChunkCursor.ts, commit 95d0673564eac0b27fd9a8616083fdd47c4c2ec7) throws for a chunk index
+# without message indexes whose times are not 0, and reads of a chunk only the messages its
+# message index records list: a chunk's channel without one shows nothing.
+
+
+class FoxgloveCannotRead(Exception):
+    pass
+
+
+def foxglove_reader(path: Path) -> tuple[str, int]:
+    """("indexed" | "unindexed", messages Foxglove reaches): what Foxglove would open ``path``
+    with and how many messages it would show; raises what it would throw."""
+    from mcap.data_stream import ReadDataStream
+    from mcap.reader import make_reader
+    from mcap.records import MessageIndex
+
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+        if summary is None or not summary.chunk_indexes or not summary.channels:
+            if path.stat().st_size > 1024**3:
+                raise FoxgloveCannotRead("Unable to open unindexed MCAP file")
+            f.seek(0)
+            return "unindexed", sum(1 for _ in make_reader(f).iter_messages())
+        reached = 0
+        for ci in summary.chunk_indexes:
+            if ci.message_index_length == 0:
+                if ci.message_start_time != 0 or ci.message_end_time != 0:
+                    raise FoxgloveCannotRead(
+                        "Encountered a chunk index without message indexes and non-zero start "
+                        "and end times"
+                    )
+                continue
+            if not ci.message_index_offsets:
+                continue
+            f.seek(min(ci.message_index_offsets.values()))
+            region = f.read(ci.message_index_length)
+            at = 0
+            while at < len(region):  # parseRecord over the region; what is left over throws
+                if at + 9 > len(region):
+                    raise FoxgloveCannotRead("bytes remaining in message index section")
+                op, length = region[at], int.from_bytes(region[at + 1 : at + 9], "little")
+                body = region[at + 9 : at + 9 + length]
+                if op == 0x07:
+                    index = MessageIndex.read(ReadDataStream(io.BytesIO(body)))
+                    reached += len(index.records)
+                at += 9 + length
+    return "indexed", reached
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_foxglove_reaches_every_message_by_the_index_or_without_one(files, kind):
+    from mcap.reader import make_reader
+
+    with open(files[kind], "rb") as f:
+        total = make_reader(f).get_summary().statistics.message_count
+    expected = "unindexed" if kind.endswith("unindexed") else "indexed"
+    assert foxglove_reader(files[kind]) == (expected, total)
+
+
+def test_the_foxglove_reader_port_throws_for_chunk_indexes_without_message_indexes(tmp_path):
+    from mcap.writer import IndexType, Writer
+
+    for index_types, expected in (
+        (IndexType.ALL, ("indexed", 1)),
+        (IndexType.ALL & ~IndexType.MESSAGE, None),
+        (IndexType.ALL & ~(IndexType.MESSAGE | IndexType.CHUNK), ("unindexed", 1)),
+    ):
+        path = tmp_path / f"{index_types.value}.mcap"
+        with open(path, "wb") as f:
+            w = Writer(f, index_types=index_types)
+            w.start(profile="", library="test")
+            cid = w.register_channel("/a", "json", w.register_schema("x", "jsonschema", b"{}"))
+            w.add_message(cid, 1000, b"{}", 1000)
+            w.finish()
+        if expected is None:
+            with pytest.raises(FoxgloveCannotRead, match="without message indexes"):
+                foxglove_reader(path)
+        else:
+            assert foxglove_reader(path) == expected
 
 
 def _layout_paths(layout: dict) -> tuple[list[str], list[str]]:
@@ -740,7 +869,16 @@ def _layout_paths(layout: dict) -> tuple[list[str], list[str]]:
 @pytest.mark.parametrize(
     "layout_file, kinds",
     [
-        (SIM_LAYOUT, ["simulate", "simulate-json", "simulate-f32", "simulate-f32-json"]),
+        (
+            SIM_LAYOUT,
+            [
+                "simulate",
+                "simulate-json",
+                "simulate-f32",
+                "simulate-f32-json",
+                "simulate-f32-unindexed",
+            ],
+        ),
         (BUS_LAYOUT, ["convert", "logger", "convert-json", "logger-json"]),
     ],
 )
@@ -760,7 +898,7 @@ def test_every_layout_path_is_a_plotted_field_of_its_files(files, layout_file, k
             name, datatypes, _binary = channels[topic]
             # a plotted number: a double, or with --precision float32 a protobuf float
             kinds = {(f[0], f[1]) for f in datatypes[name] if not f[2] and not f[3]}
-            number = "float32" if kind == "simulate-f32" else "float64"
+            number = "float32" if kind in ("simulate-f32", "simulate-f32-unindexed") else "float64"
             assert (fieldname, number) in kinds, f"{path} in {kind}"
             assert fieldname in finite[topic], f"{path}: no message of {kind} has a value"
         for topic in raw_topics:

@@ -871,3 +871,60 @@ def test_float32_precision_refuses_a_value_beyond_its_range(tmp_path, encoding):
     assert body[["sprung_velocity_m_s", "sprung_acceleration_m_s2"]].isna().all(axis=None)
     with pytest.raises(ValueError, match="unknown precision"):
         McapLogWriter(tmp_path / "x.mcap", precision="float16")
+
+
+def _records(path) -> list[tuple[int, bytes]]:
+    """(opcode, body) of every top-level record of an MCAP file, in order."""
+    data = path.read_bytes()
+    out, pos = [], 8
+    while pos < len(data) - 8:
+        op, length = data[pos], int.from_bytes(data[pos + 1 : pos + 9], "little")
+        out.append((op, data[pos + 9 : pos + 9 + length]))
+        pos += 9 + length
+    return out
+
+
+@pytest.mark.parametrize("encoding", ENCODINGS)
+def test_an_unindexed_file_is_the_indexed_one_without_its_indexes(tmp_path, encoding):
+    """indexed=False: the same chunks, byte for byte, no message or chunk index records, the
+    statistics kept; pals reads the same, and the mcap library finds every message, a time
+    window and a topic without the indexes."""
+    from mcap.reader import make_reader
+
+    paths = {}
+    for indexed in (True, False):
+        paths[indexed] = tmp_path / f"{encoding}-{indexed}.mcap"
+        with McapLogWriter(
+            paths[indexed], encoding=encoding, indexed=indexed, chunk_size=1024
+        ) as w:
+            _mixed_writes(w)
+    full, bare = _records(paths[True]), _records(paths[False])
+    chunks = [body for op, body in full if op == 0x06]
+    assert len(chunks) > 3 and chunks == [body for op, body in bare if op == 0x06]
+    ops = {op for op, _b in bare}
+    assert 0x07 not in ops and 0x08 not in ops  # no message index, no chunk index
+    assert 0x0B in ops  # statistics
+    dropped = sum(9 + len(b) for op, b in full if op in (0x07, 0x08))
+    summary_offsets = sum(9 + len(b) for op, b in full if op == 0x0E)
+    kept = sum(9 + len(b) for op, b in bare if op == 0x0E)
+    size = {k: p.stat().st_size for k, p in paths.items()}
+    assert size[True] - size[False] == dropped + summary_offsets - kept
+    a, b = read_mcap_tables(paths[True]), read_mcap_tables(paths[False])
+    assert b.warnings == [] and b.message_count == a.message_count
+    for name in a.topics:
+        assert a.topics[name].equals(b.topics[name]), name
+    assert a.raw_can.equals(b.raw_can)
+
+    def messages(path, **kw):
+        with open(path, "rb") as f:
+            return [
+                (c.topic, m.log_time, m.data) for _s, c, m in make_reader(f).iter_messages(**kw)
+            ]
+
+    for kw in (
+        {},
+        {"starting_at": 5_000_000, "ending_before": 20_000_000},
+        {"topics": [BODY.name]},
+    ):
+        got = messages(paths[False], **kw)
+        assert got and got == messages(paths[True], **kw), kw

@@ -464,6 +464,11 @@ class McapLogWriter:
         (protobuf ``float``: values rounded to float32, a relative error <= 2**-24; a finite value
         beyond the float32 range is a ValueError); ``time_s`` and raw CAN frames stay as they are.
         JSON carries the same rounded values, so both encodings read back identically.
+    :param indexed: write the message indexes (16 bytes per message, uncompressed) and the
+        chunk indexes (default). ``False``: neither, a smaller file that Foxglove opens with
+        its reader of unindexed files (the whole file loaded into memory, at most 1 GB) and
+        the mcap library and pals read the same; Foxglove's indexed reader needs both
+        (docs/mcap.md).
     """
 
     def __init__(
@@ -477,8 +482,9 @@ class McapLogWriter:
         compression: str = "zstd",
         encoding: str = DEFAULT_ENCODING,
         precision: str = DEFAULT_PRECISION,
+        indexed: bool = True,
     ):
-        from mcap.writer import CompressionType, Writer
+        from mcap.writer import CompressionType, IndexType, Writer
 
         if encoding not in ENCODINGS:
             raise ValueError(f"unknown message encoding {encoding!r} ({', '.join(ENCODINGS)})")
@@ -509,7 +515,13 @@ class McapLogWriter:
             self._file: Any = open(self._target, "wb")
         else:
             self._file = _UnbufferedFile(self._target)
-        self._writer = Writer(self._file, chunk_size=chunk_size, compression=comp)
+        index_types = IndexType.ALL
+        if not indexed:  # Foxglove's indexed reader needs both: neither or both
+            index_types &= ~(IndexType.MESSAGE | IndexType.CHUNK)
+        self.indexed = bool(indexed)
+        self._writer = Writer(
+            self._file, chunk_size=chunk_size, compression=comp, index_types=index_types
+        )
         self._writer.start(profile=profile, library="pals-rig can_bridge.logfiles")
         self._channels: dict[str, tuple[int, tuple[str, ...]]] = {}
         self._raw_can_id: int | None = None
@@ -881,7 +893,7 @@ class McapLogWriter:
             buf.write(records[starts[i] : ends[j - 1]].data)
             seg_cids, seg_stamps = cids[i:j], stamps[i:j]
             seg_offsets = starts[i:j] - starts[i] + offset
-            for cid in np.flatnonzero(np.bincount(seg_cids)).tolist():
+            for cid in np.flatnonzero(np.bincount(seg_cids)).tolist() if self.indexed else ():
                 mine = seg_cids == cid
                 index = cb.message_indices.get(cid)
                 if index is None:
