@@ -214,12 +214,20 @@ CANDIDATE_NAMES = tuple(PLANT_EFFECTS) + SENSOR_KINDS
 
 @dataclass(frozen=True)
 class Refined:
-    """A declared value the refinement may move: within +-``band`` of it (relative), with a
-    Gaussian prior of relative standard deviation ``prior`` about it."""
+    """A declared value the refinement may move: within -``low`` .. +``band`` of it (relative;
+    ``low`` None: +-``band``), with a Gaussian prior of relative standard deviation ``prior``
+    about it."""
 
     name: str
     band: float
     prior: float
+    low: float | None = None
+
+    def bounds(self, declared: float) -> tuple[float, float]:
+        """[lower, upper] about ``declared`` (SI)."""
+        low = self.band if self.low is None else self.low
+        lo, hi = declared * (1.0 - low), declared * (1.0 + self.band)
+        return (lo, hi) if lo <= hi else (hi, lo)
 
 
 #: Declared-model refinement, fitted before and with every candidate so that nominal mismatch
@@ -227,6 +235,10 @@ class Refined:
 #: the paper's linearised strut (k_SD, c_SD of Table I) is its least certain figure (a wider band,
 #: not so wide that c_SD could stand in for a Coulomb friction at one frequency); the masses,
 #: tyre stiffness, torque constant and gearbox efficiency are known to a few %.
+#: The last two are the widths of the actuator's two switching laws, model constants no data
+#: sheet gives: the power flow over which the gearbox loss turns from motoring (eta) to
+#: generating (1/eta), eq. (3)-(4), and the speed over which the rotor friction reverses,
+#: eq. (2); both wide (0.1-4 W, 0.2-2 rad/s), with a prior as wide as the declared value.
 #: Never reported as a finding; written into the saved model. A candidate effect on one of these
 #: parameters is an effect only outside its band (``drake_systems.identify``).
 REFINEMENT = (
@@ -237,6 +249,8 @@ REFINEMENT = (
     Refined("tyre_stiffness_N_per_m", 0.08, 0.03),
     Refined("torque_constant_Nm_per_A", 0.07, 0.03),
     Refined("gearbox_efficiency", 0.07, 0.03),
+    Refined("power_flow_smoothing_W", 1.0, 1.0, low=0.95),
+    Refined("hss_friction_speed_rad_s", 1.0, 1.0, low=0.8),
 )
 REFINED_NAMES = frozenset(r.name for r in REFINEMENT)
 

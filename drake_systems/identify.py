@@ -371,7 +371,7 @@ def refinement_free(declared: Model, dt_s: float, exclude: Sequence[str] = ()) -
         if r.name in exclude:
             continue
         x = declared.value(r.name)
-        lo, hi = sorted((x * (1.0 - r.band), x * (1.0 + r.band)))
+        lo, hi = r.bounds(x)
         out.append(Free(r.name, lo, hi, abs(x) * r.prior, x, abs(x) * r.prior))
     return out
 
@@ -766,7 +766,11 @@ def _saturated(model: Model, declared: Model) -> set[str]:
     out = set()
     for r in REFINEMENT:
         x0 = declared.value(r.name)
-        if x0 and abs(model.value(r.name) / x0 - 1.0) > r.band - SATURATION:
+        if not x0:
+            continue
+        lo, hi = r.bounds(x0)
+        x = model.value(r.name)
+        if min(x - lo, hi - x) < SATURATION * abs(x0):
             out.add(r.name)
     return out
 
