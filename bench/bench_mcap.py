@@ -7,9 +7,9 @@ process's own, wall time includes waiting on a shared machine): ``McapLogWriter`
 run; ``read_mcap`` (numpy columns) and ``load_log`` (+ the report's DataFrames) of each file;
 the whole ``pals report FILE --json`` process and ``pals report --help``; file sizes; raw CAN
 ``write_raw_can_block`` and ``read_mcap`` of ``--frames`` frames; protobuf with float32 values
-(``--precision float32``: write, read, size). Rates in messages/s, and protobuf / JSON. Goals:
-writing >= 2 M messages/s, ``pals report`` reading >= 3 M messages/s, files <= 40 % of the
-JSON file of the goal's day (21.03 MB; docs/mcap.md).
+(``--precision float32``), also without indexes (``--index none``): write, read, size. Rates
+in messages/s, and protobuf / JSON. Goals: writing >= 2 M messages/s, ``pals report`` reading
+>= 3 M messages/s, files <= 40 % of the JSON file of the goal's day (21.03 MB; docs/mcap.md).
 
     python bench/bench_mcap.py [--repeats 3] [--frames 1000000] [--keep DIR] [--source FILE]
 """
@@ -38,14 +38,15 @@ from analysis.schema import TOPICS_BY_NAME
 from can_bridge.logfiles import McapLogWriter, load_log, read_mcap
 import analysis.log_tables, pyarrow.json, zstandard, mcap.writer, mcap.records  # start-up
 
-what, src, out, encoding, precision = {what!r}, {src!r}, {out!r}, {encoding!r}, {precision!r}
+what, src, out, encoding = {what!r}, {src!r}, {out!r}, {encoding!r}
+precision, indexed = {precision!r}, {indexed!r}
 if what == "write":
     log = read_mcap(src)
     topics = {{k: (c["time_s"], np.column_stack([v for s, v in c.items() if s != "time_s"]))
               for k, c in log.topics.items()}}
     n = sum(t.size for t, _v in topics.values())
     c0, w0 = time.process_time(), time.perf_counter()
-    with McapLogWriter(out, encoding=encoding, precision=precision) as w:
+    with McapLogWriter(out, encoding=encoding, precision=precision, indexed=indexed) as w:
         for name, (t, v) in topics.items():
             w.add_topic(TOPICS_BY_NAME[name])
             w.write_block(name, t, v)
@@ -82,6 +83,7 @@ def child(
     encoding: str = "protobuf",
     frames: int = 0,
     precision: str = "float64",
+    indexed: bool = True,
 ) -> dict:
     code = CHILD.format(
         repo=REPO,
@@ -91,6 +93,7 @@ def child(
         encoding=encoding,
         frames=frames,
         precision=precision,
+        indexed=indexed,
     )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO)
     if proc.returncode:
@@ -183,15 +186,16 @@ def main() -> None:
         )
         res[e]["raw-read"] = best([child("raw-read", raw) for _ in range(args.repeats)])
         res[e]["raw-size"] = os.path.getsize(raw)
-    f32 = os.path.join(workdir, "sweep-protobuf-float32.mcap")
-    res["f32"] = {
-        "write": best(
-            [child("write", src, f32, "protobuf", precision="float32") for _ in range(args.repeats)]
-        )
-    }
-    res["f32"]["read"] = best([child("read", f32) for _ in range(args.repeats)])
-    res["f32"]["load"] = best([child("load", f32) for _ in range(args.repeats)])
-    res["f32"]["size"] = os.path.getsize(f32)
+    for key, indexed in (("f32", True), ("f32-bare", False)):
+        out = os.path.join(workdir, f"sweep-protobuf-{key}.mcap")
+        runs = [
+            child("write", src, out, "protobuf", precision="float32", indexed=indexed)
+            for _ in range(args.repeats)
+        ]
+        res[key] = {"write": best(runs)}
+        res[key]["read"] = best([child("read", out) for _ in range(args.repeats)])
+        res[key]["load"] = best([child("load", out) for _ in range(args.repeats)])
+        res[key]["size"] = os.path.getsize(out)
     helps = [whole_process(["report", "--help"]) for _ in range(args.repeats)]
     start_up = {"cpu_s": min(r["cpu_s"] for r in helps), "wall_s": min(r["wall_s"] for r in helps)}
     pb, js = res["protobuf"], res["json"]
@@ -224,18 +228,25 @@ def main() -> None:
         f"{'raw CAN file size [MB]':34s}{pb['raw-size'] / 1e6:24.2f}{js['raw-size'] / 1e6:24.2f}"
         f"{100 * pb['raw-size'] / js['raw-size']:14.0f} %"
     )
-    f = res["f32"]
-    print("\nprotobuf, --precision float32 (values rounded to float32), CPU (wall)")
+    f, bare = res["f32"], res["f32-bare"]
+    print(
+        f"\nprotobuf, --precision float32 (values rounded to float32), CPU (wall)"
+        f"{'indexed':>14s}{'--index none':>24s}"
+    )
     for key, label in (
         ("write", "McapLogWriter"),
         ("read", "read_mcap"),
         ("load", "load_log (read + DataFrames)"),
     ):
-        a = f[key]
-        print(f"{label:34s}{rate(a['n'], a['cpu_s'])} ({rate(a['n'], a['wall_s'])})")
+        a, b = f[key], bare[key]
+        print(
+            f"{label:34s}{rate(a['n'], a['cpu_s'])} ({rate(a['n'], a['wall_s'])})"
+            f"{rate(b['n'], b['cpu_s'])} ({rate(b['n'], b['wall_s'])})"
+        )
+    print(f"{'file size [MB]':34s}{f['size'] / 1e6:24.2f}{bare['size'] / 1e6:24.2f}")
     print(
-        f"{'file size [MB]':34s}{f['size'] / 1e6:24.2f}   {100 * f['size'] / pb['size']:.0f} % "
-        f"of float64, {100 * f['size'] / GOAL_BASE_BYTES:.0f} % of the goal's 21.03 MB"
+        f"{'of the goal (21.03 MB JSON)':34s}{100 * f['size'] / GOAL_BASE_BYTES:22.0f} %"
+        f"{100 * bare['size'] / GOAL_BASE_BYTES:22.0f} %"
     )
     print(
         f"\nGoals: write >= 2 M messages/s: {rate(n, pb['write']['cpu_s'])} CPU; "
@@ -243,7 +254,8 @@ def main() -> None:
         f"{rate(n, pb['report']['cpu_s'])} CPU whole process; "
         f"size <= 40 % of 21.03 MB: {100 * pb['size'] / GOAL_BASE_BYTES:.0f} % "
         f"({100 * pb['size'] / js['size']:.0f} % of today's JSON), float32 "
-        f"{100 * f['size'] / GOAL_BASE_BYTES:.0f} %"
+        f"{100 * f['size'] / GOAL_BASE_BYTES:.0f} %, float32 unindexed "
+        f"{100 * bare['size'] / GOAL_BASE_BYTES:.0f} %"
     )
     if not args.keep:
         for name in os.listdir(workdir):
