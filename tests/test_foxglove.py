@@ -3,9 +3,10 @@ order, and layouts whose every path is a field of the files they are for.
 
 The files are real: a ``pals simulate`` run, ``pals convert`` of a rig candump log, and the
 gateway logger's MCAP fed with the frames of that log (one flush per frame, as a slow bus makes
-it), each in both message encodings (protobuf, the default, and ``--encoding json``). They are
-read with the ``mcap`` library's own reader, not with ours, and protobuf messages decoded with
-the protobuf library.
+it), each in both message encodings (protobuf, the default, and ``--encoding json``), and the
+simulate run with ``--precision float32`` (also with ``--index none``). They are read with the
+``mcap`` library's own reader, not with ours, and protobuf messages decoded with the protobuf
+library; which of Foxglove's readers opens each file follows its own choice (ported below).
 """
 
 from __future__ import annotations

@@ -458,8 +458,8 @@ class McapLogWriter:
         call's own messages are merged with the next ones). Default: 1 s when ``atomic=False``,
         never otherwise; ``math.inf``: never.
     :param compression: ``"zstd"`` (default), ``"lz4"`` or ``"none"``.
-    :param encoding: message encoding, ``"protobuf"`` (default: binary, whole arrays, a third of
-        the JSON file) or ``"json"`` (text; non-finite values left out). Foxglove reads both.
+    :param encoding: message encoding, ``"protobuf"`` (default: binary, whole arrays, 10-20x
+        faster than JSON) or ``"json"`` (text; non-finite values left out). Foxglove reads both.
     :param precision: of the signal values, ``"float64"`` (default, lossless) or ``"float32"``
         (protobuf ``float``: values rounded to float32, a relative error <= 2**-24; a finite value
         beyond the float32 range is a ValueError); ``time_s`` and raw CAN frames stay as they are.
