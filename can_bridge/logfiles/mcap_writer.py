@@ -19,6 +19,7 @@ import time
 import zlib
 from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
+from analysis.errors import ConfigError
 from analysis.schema import TIME, Topic
 from can_bridge.logfiles import protobuf_codec as pb
 from can_bridge.logfiles.mcap_format import (
@@ -73,10 +74,17 @@ def _block_ns(name: str, t: "np.ndarray") -> "np.ndarray":
     return np.rint(t * 1e9).astype(np.int64)
 
 
+class Float32RangeError(ConfigError, ValueError):
+    """A finite value beyond the float32 range with precision float32 (one line in the CLI)."""
+
+
 def _float32_row(topic_name: str, row: list[float]) -> list[float]:
     """The values rounded to float32 (as Python floats: the doubles they widen to)."""
     if any(abs(x) > _FLOAT32_MAX for x in row if math.isfinite(x)):
-        raise ValueError(f"{topic_name}: a value beyond the float32 range (precision float32)")
+        raise Float32RangeError(
+            f"{topic_name}: a value beyond the float32 range (+-3.4e38): write it with "
+            f"precision float64"
+        )
     return list(struct.unpack(f"<{len(row)}f", struct.pack(f"<{len(row)}f", *row)))
 
 
@@ -87,7 +95,10 @@ def _float32_block(topic_name: str, v: "np.ndarray") -> "np.ndarray":
     with np.errstate(over="ignore"):
         out = v.astype(np.float32)
     if v.size and np.isinf(out).any() and (np.isinf(out) & np.isfinite(v)).any():
-        raise ValueError(f"{topic_name}: a value beyond the float32 range (precision float32)")
+        raise Float32RangeError(
+            f"{topic_name}: a value beyond the float32 range (+-3.4e38): write it with "
+            f"precision float64"
+        )
     return out
 
 
