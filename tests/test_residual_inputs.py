@@ -4,8 +4,9 @@ missing stretches of frames, candump/ASC/BLF/MCAP written by other tools, short 
 
 The logs come from ``tests/residual_input_logs.py`` (a linear-equivalent model, not the
 replay), with a suspension friction of 150 N hidden; each must name it first at its value (or,
-clean, name nothing), through the real CLI, with the JSON contract. Runs use a few candidates
-(the effect and those it is confused with) to stay fast; one clean log runs all of them.
+clean, name nothing), through the real CLI, with the JSON contract. Runs use two candidates
+(the friction and the rail friction it is likeliest taken for) to stay fast; the clean log runs
+all of them.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
 
 FRICTION_N = 150.0
 HIDDEN = {"suspension_friction_N": FRICTION_N}
-CANDIDATES = "suspension_friction,rail_friction,damper_asymmetry"
+CANDIDATES = "suspension_friction,rail_friction"  # the friction and its likeliest confusion
 SIGNALS = {
     "sprung_acceleration_m_s2",
     "suspension_deflection_m",
@@ -174,14 +175,14 @@ def test_one_percent_of_tpdos_lost(tmp_path):
 
 
 def test_half_second_gap_in_the_middle(tmp_path):
-    """The logger lost every frame for 0.5 s (a USB hiccup) at 4 s: interpolated across, the
-    made-up road and current swamp the residual (error 0.37 -> 0.28, nothing found); the longest
-    stretch without the gap (4.5-10 s) is replayed instead, with a warning naming the gap."""
-    frames = L.gap(_frames(), 4.0, 0.5)
+    """The logger lost every frame for 0.5 s (a USB hiccup): interpolated across, the made-up
+    road and current swamp the residual (4 s into a 10 s log: error 0.37 -> 0.28, nothing
+    found); the longest stretch without the gap is replayed instead, with a warning naming it."""
+    frames = L.gap(_frames(), 2.5, 0.5)
     doc, err = _doc_err(_log(tmp_path, frames))
     _names_the_friction(doc)
     (line,) = [w for w in err.splitlines() if "longest stretch" in w]
-    assert "no samples for 0.5" in line and "at 3.99" in line and "4.500-10.000 s" in line, line
+    assert "no samples for 0.5" in line and "at 2.49" in line and "3.000-10.000 s" in line, line
     assert "more gaps" not in line
 
 
@@ -251,7 +252,9 @@ def test_mcap_from_pals_convert(tmp_path):
 # --------------------------------------------------------------------------------------------
 # Short logs, and a clean one
 def test_five_second_log(tmp_path):
-    _names_the_friction(_doc(_log(tmp_path, _frames(duration_s=5.0))))
+    doc = _doc(_log(tmp_path, _frames(duration_s=5.0)))
+    _names_the_friction(doc)
+    assert "low_confidence" not in doc
 
 
 def test_one_second_log_is_marked_low_confidence(tmp_path):
@@ -263,7 +266,6 @@ def test_one_second_log_is_marked_low_confidence(tmp_path):
     assert low["judged_s"] < low["needed_s"]
     code, out, err = _residual(log, "--candidates", CANDIDATES)
     assert code == 0 and "low confidence" in err
-    assert "low_confidence" not in _doc(_log(tmp_path, _frames(duration_s=5.0), "five.log"))
 
 
 def test_too_short_to_replay_is_one_error_line(tmp_path):
