@@ -238,7 +238,7 @@ class Frames:
     time_s: np.ndarray
     can_id: np.ndarray
     data: list[bytes]
-    kind: np.ndarray  #: 0 data (11-bit), 1 data (29-bit), 2 remote, 3 error frame
+    kind: np.ndarray  #: 0 data (11-bit), 1 data (29-bit), 2 remote, 3 error frame, 4 CAN FD
 
     def take(self, keep: np.ndarray) -> "Frames":
         idx = np.flatnonzero(keep) if keep.dtype == bool else keep
@@ -359,7 +359,8 @@ def bus(
 
 def with_foreign(frames: Frames, seed: int = 0) -> Frames:
     """Frames the schema does not have, between the rig's: other 11-bit and 29-bit identifiers
-    (another ECU at 50 Hz and 10 Hz), error frames and remote frames (every 0.5 s)."""
+    (another ECU at 50 Hz and 10 Hz; 29-bit ones numbered as the rig's TPDOs), error frames,
+    remote frames (every 0.5 s) and CAN FD frames of 12 bytes (20 Hz)."""
     rng = np.random.default_rng(seed)
     t0, t1 = frames.time_s[0], frames.time_s[-1]
     extra_t, extra_id, extra_data, extra_kind = [], [], [], []
@@ -369,6 +370,9 @@ def with_foreign(frames: Frames, seed: int = 0) -> Frames:
         (0x601, 0.5, 0, 8),  # an SDO request to the drive (it answers nothing in this log)
         (0x20000004, 0.5, 3, 8),  # error frame: controller problem
         (0x123, 0.5, 2, 4),  # remote frame
+        (0x182, 0.01, 1, 8),  # 29-bit identifiers with the numbers of the rig's TPDOs
+        (0x181, 0.01, 1, 8),
+        (0x3A6, 0.05, 4, 12),  # CAN FD (a bus shared with FD nodes)
     ):
         ts = np.arange(t0 + 3.3e-3, t1, period)
         extra_t.append(ts)
@@ -418,15 +422,27 @@ def only_ids(frames: Frames, ids) -> Frames:
 
 # --------------------------------------------------------------------------------------------
 # Files
-def write_candump(frames: Frames, path: Path, channel: str = "can0") -> Path:
-    """candump -L text: ``(seconds) channel ID#DATA``; 29-bit and error-frame identifiers in 8
-    hex digits (the error flag 0x20000000 set), remote frames ``ID#R``."""
+def candump_lines(frames: Frames, channel: str = "can0") -> list[tuple[float, str]]:
+    """(time, line) of candump -L: ``(seconds) channel ID#DATA``; 29-bit and error-frame
+    identifiers in 8 hex digits (the error flag 0x20000000 set), remote frames ``ID#R``, CAN FD
+    ``ID##<flags>DATA``."""
     lines = []
     for t, can_id, data, kind in zip(frames.time_s, frames.can_id, frames.data, frames.kind):
         ident = f"{int(can_id):08X}" if kind in (1, 3) else f"{int(can_id):03X}"
-        payload = "R" if kind == 2 else data.hex().upper()
-        lines.append(f"({t:.6f}) {channel} {ident}#{payload}\n")
-    path.write_text("".join(lines))
+        payload = "R" if kind == 2 else ("#0" if kind == 4 else "") + data.hex().upper()
+        lines.append((float(t), f"({t:.6f}) {channel} {ident}#{payload}\n"))
+    return lines
+
+
+def write_candump(frames: Frames, path: Path, channel: str = "can0") -> Path:
+    path.write_text("".join(line for _, line in candump_lines(frames, channel)))
+    return path
+
+
+def write_candump_channels(buses: dict[str, Frames], path: Path) -> Path:
+    """One candump -L of several interfaces (channel name -> its frames), lines in time order."""
+    lines = sorted((x for ch, f in buses.items() for x in candump_lines(f, ch)), key=lambda x: x[0])
+    path.write_text("".join(line for _, line in lines))
     return path
 
 
@@ -444,6 +460,7 @@ def write_python_can(frames: Frames, path: Path) -> Path:
                     is_extended_id=bool(kind in (1, 3)),
                     is_remote_frame=kind == 2,
                     is_error_frame=kind == 3,
+                    is_fd=kind == 4,
                     dlc=4 if kind == 2 else len(data),
                     data=None if kind == 2 else data,
                     channel=0,

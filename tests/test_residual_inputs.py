@@ -146,10 +146,40 @@ def test_foreign_error_and_remote_frames_interleaved(tmp_path):
     _names_the_friction(_doc(_log(tmp_path, frames)))
 
 
+@pytest.mark.xfail(
+    strict=True,
+    reason="the CAN loader merges every channel of a log onto one bus: a second rig's frames "
+    "on can1 interleave with can0's (error 0.111 -> 0.077, nothing found, no warning)",
+)
+def test_two_interfaces_in_one_log(tmp_path):
+    """A gateway logging two buses, a second rig (the same node-IDs) on can1: the answer for
+    can0's rig, or one error line asking which channel."""
+    other = L.bus(L.simulate(DURATION_S, 200.0, seed=11), t0_s=L.EPOCH_S + 1.7e-3)
+    log = L.write_candump_channels({"can0": _frames(), "can1": other}, tmp_path / "two.log")
+    code, out, err = _residual(log, "--json", "--candidates", CANDIDATES)
+    if code == 0:
+        _names_the_friction(json.loads(out))
+    else:
+        assert code == 2 and err.startswith("error:") and len(err.strip().splitlines()) == 1
+
+
 def test_only_the_drive_and_io_tpdos_logged(tmp_path):
     """A logger filtered to the TPDOs: no SYNC, no RPDOs, no heartbeats."""
     frames = L.only_ids(_frames(), (0x181, 0x281, 0x182))
     _names_the_friction(_doc(_log(tmp_path, frames)))
+
+
+@pytest.mark.parametrize(
+    "ids, message",
+    [
+        ((0x181, 0x281), "no road displacement"),  # the rig I/O not logged
+        ((0x181, 0x182), "neither a measured current"),  # no TPDO2 (i_q), no RPDOs
+    ],
+)
+def test_without_road_or_current_is_one_error_line(ids, message, tmp_path):
+    code, out, err = _residual(_log(tmp_path, L.only_ids(_frames(), ids)), "--json")
+    assert code == 2 and out == "", err
+    assert err.startswith("error:") and message in err and len(err.strip().splitlines()) == 1
 
 
 def test_no_controller_frames(tmp_path):
