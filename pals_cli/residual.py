@@ -15,15 +15,13 @@ from pals_cli.errors import clean_errors, problems_printed_once
 
 #: A log whose signals miss more than this many sample periods (and at least GAP_MIN_S) has a
 #: gap: linear interpolation across it would feed the replay a made-up road and current, so only
-#: the longest stretch without one is replayed. 1 % random loss leaves 3 consecutive frames of a
-#: message missing about once in 10^6 samples.
+#: the longest stretch without one is replayed. Random frame loss of 1 % drops 4 consecutive
+#: frames of a message about once in 10^8 samples.
 GAP_PERIODS = 4.0
 GAP_MIN_S = 0.025
-
-
 #: The finest sample step [s] a rig log can have: the schema's SYNC is at most 1 kHz (half its
-#: period leaves room for jitter). A finer step is duplicated frames (every frame logged twice,
-#: 20 us apart, gave a 20 us step: a 10 s log took 325 s, 250x the samples, to a poorer answer).
+#: period leaves room for jitter). A finer step is the same frames logged twice, and would make
+#: the replay's grid (and its cost) many times the log's.
 MIN_STEP_S = 0.5e-3
 
 

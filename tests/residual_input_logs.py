@@ -416,6 +416,13 @@ def duplicate(frames: Frames, fraction: float, seed: int = 0) -> Frames:
     return out
 
 
+def jitter(frames: Frames, amplitude_s: float, seed: int = 0) -> Frames:
+    """Each timestamp off by U(-a, a) (a host's software timestamps), the file order kept."""
+    rng = np.random.default_rng(seed)
+    offset = rng.uniform(-amplitude_s, amplitude_s, len(frames))
+    return Frames(frames.time_s + offset, frames.can_id, frames.data, frames.kind)
+
+
 def only_ids(frames: Frames, ids) -> Frames:
     return frames.take(np.isin(frames.can_id, ids))
 

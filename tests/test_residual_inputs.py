@@ -132,6 +132,18 @@ def test_epoch_and_relative_timestamps_give_the_same_answer(tmp_path):
     )
 
 
+def test_logger_started_while_the_rig_runs(tmp_path):
+    """The first frame 3.3 s into the run: no rest state, the replay starts mid-motion."""
+    frames = _frames()
+    _names_the_friction(_doc(_log(tmp_path, frames.take(frames.time_s >= frames.time_s[0] + 3.3))))
+
+
+def test_software_timestamps_with_jitter(tmp_path):
+    """Each frame's time off by up to +-0.2 ms (a USB adapter timestamped by the host), so that
+    frames are out of time order in the file."""
+    _names_the_friction(_doc(_log(tmp_path, L.jitter(_frames(), 2e-4, seed=1))))
+
+
 def test_drive_enabled_late(tmp_path):
     """The first 2 s without drive PDOs (pre-operational; the rig I/O sends), then NMT start,
     the drive switched on but not enabled (no current) until 3 s, then torque control."""
