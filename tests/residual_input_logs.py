@@ -88,8 +88,16 @@ def _vector(p: Parameters) -> np.ndarray:
 
 @numba.njit(cache=True)
 def _road(t, road):
+    """Cam displacement and speed [m, m/s]: the sum of ``road``'s sines, or with a row of
+    frequency < 0, the linear chirp 0 -> |f| Hz over ``road[0, 2]`` s of amplitude road[0, 0]."""
     ramp, dramp = (t / ROAD_RAMP_S, 1.0 / ROAD_RAMP_S) if t < ROAD_RAMP_S else (1.0, 0.0)
     z, zd = 0.0, 0.0
+    if road[0, 1] < 0.0:  # the chirp
+        rate = -road[0, 1] / road[0, 2]  # [Hz/s]
+        phase = 2.0 * math.pi * 0.5 * rate * t * t
+        z = road[0, 0] * math.sin(phase)
+        zd = road[0, 0] * math.cos(phase) * 2.0 * math.pi * rate * t
+        return ramp * z, ramp * zd + dramp * z
     for k in range(road.shape[0]):
         w = 2.0 * math.pi * road[k, 1]
         s, c = math.sin(w * t + road[k, 2]), math.cos(w * t + road[k, 2])
@@ -182,11 +190,14 @@ def simulate(
     plant: dict[str, float] | None = None,
     enable_at_s: float = 0.0,
     seed: int = 0,
+    sweep: bool = False,
 ) -> dict[str, np.ndarray]:
     """What the rig's sensors report at each SYNC [SI, schema names] over ``duration_s``.
 
     ``plant``: true values that differ from the declared ones (the hidden effect), on top of
-    :data:`MISMATCH`; ``enable_at_s``: the drive carries no current before this time [s].
+    :data:`MISMATCH`; ``enable_at_s``: the drive carries no current before this time [s];
+    ``sweep``: the road is a 0 -> 2.5 Hz chirp over the log (2.75 cm peak-to-peak), not
+    :data:`ROAD`.
     """
     d0 = Parameters()
     over = {k: getattr(d0, k) * f for k, f in MISMATCH.items()}
@@ -200,7 +211,7 @@ def simulate(
     out = np.zeros((n_sync, 7))
     _run(
         _vector(p),
-        np.array(ROAD, float),
+        np.array([(0.01375, -2.5, duration_s)] if sweep else ROAD, float),
         np.array(EXCITATION, float),
         period,
         n_sync,

@@ -46,9 +46,12 @@ def _truth(duration_s=DURATION_S, rate_hz=200.0, friction=True, enable_at_s=0.0,
     )
 
 
+BUS_OPTIONS = ("with_commands", "sync_counter", "t0_s", "drive_pdos_from_s")
+
+
 def _frames(**kw):
-    bus_kw = {k: kw.pop(k) for k in list(kw) if k in ("with_commands", "sync_counter", "t0_s")}
-    bus_kw.update({k: kw.pop(k) for k in list(kw) if k == "drive_pdos_from_s"})
+    """The frames of ``_truth(**kw)`` on the bus; ``L.bus``'s options among ``kw`` go to it."""
+    bus_kw = {k: kw.pop(k) for k in BUS_OPTIONS if k in kw}
     return L.bus(_truth(**kw), **bus_kw)
 
 
@@ -82,6 +85,7 @@ def _check_contract(doc: dict) -> None:
         assert set(s) == {"error_before", "error_after"}
     for f in doc["findings"]:
         keys = {"effect", "parameters", "error_after", "score", "interval", "runner_up"}
+        keys.add("ambiguous")
         assert keys <= set(f)
         assert f["error_after"] <= doc["error_before"]
         for name, value in f["parameters"].items():
@@ -218,8 +222,8 @@ def test_one_percent_of_tpdos_lost(tmp_path):
 
 def test_half_second_gap_in_the_middle(tmp_path):
     """The logger lost every frame for 0.5 s (a USB hiccup): interpolated across, the made-up
-    road and current swamp the residual (4 s into a 10 s log: error 0.37 -> 0.28, nothing
-    found); the longest stretch without the gap is replayed instead, with a warning naming it."""
+    road and current would swamp the residual; the longest stretch without the gap is replayed
+    instead, with a warning naming it."""
     frames = L.gap(_frames(), 2.5, 0.5)
     doc, err = _doc_err(_log(tmp_path, frames))
     _names_the_friction(doc)
@@ -242,8 +246,8 @@ def _every_frame_twice(frames, offset_s: float):
 @pytest.mark.parametrize("offset_s", [0.0, 2e-5])
 def test_every_frame_logged_twice_is_an_answer_or_one_error_line(offset_s, tmp_path):
     """Every frame twice (two interfaces of one bus merged), at the same time or 20 us later:
-    the friction named, or one error line that says so, at once (the 20 us step made a grid of
-    250x the samples: 325 s for a 10 s log)."""
+    the friction named, or one error line that says so, at once (not a replay on a grid of the
+    20 us step, 250x the log's samples)."""
     log = _log(tmp_path, _every_frame_twice(_frames(), offset_s))
     code, out, err = _residual(log, "--json", "--candidates", CANDIDATES)
     if code == 0:
