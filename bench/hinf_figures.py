@@ -1,7 +1,9 @@
 """The H-inf figures of docs/control.md ("Measured"): gains, norms, Tustin error, 2 Hz ratio.
 
-Torque scheme, default parameters, default weights and ``Weights.paper()``, each synthesized by
-our gamma iteration and by SLICOT SB10AD (no cache). No assertions.
+Default parameters: the position scheme (gains per N*m of rocker torque, through k_LSS
+beta1/beta2) and the torque scheme with the default weights, the torque scheme with
+``Weights.paper()``; each synthesized by our gamma iteration and by SLICOT SB10AD (no cache).
+No assertions.
 
     python bench/hinf_figures.py
 """
@@ -47,6 +49,7 @@ def closed_over_open_2hz(d: hinf.HinfDesign, p: Parameters) -> float:
     g = linear_model.model("torque", p)
     G = np.asarray(control.ss(g.A, g.B, g.C, g.D)(1j * 2 * np.pi * 2.0)).reshape(4, 2)
     K = np.asarray(d.controller(1j * 2 * np.pi * 2.0)).reshape(1, 2)
+    K = K * hinf.effort_unit_factor(d.scheme, p)  # as a rocker-torque controller
     y = [1, 3]  # outputs [v_s, dl_s, dl_t, acc]: the measurements
     u = (K @ G[y, 0]) / (1 - K @ G[y, 1])
     return float(abs((G[3, 0] + G[3, 1] * u[0]) / G[3, 0]))
@@ -54,11 +57,16 @@ def closed_over_open_2hz(d: hinf.HinfDesign, p: Parameters) -> float:
 
 def main() -> None:
     p = Parameters()
-    cases = (("default weights", hinf.Weights()), ("Weights.paper()", hinf.Weights.paper()))
-    for name, weights in cases:
-        d = hinf.synthesize("torque", p, weights, "riccati")
-        g1, g2 = gains(d.controller, BAND_HZ)
-        dc1, dc2 = gains(d.controller, [1e-4])
+    cases = (
+        ("position scheme, default weights", "position", hinf.Weights()),
+        ("torque scheme, default weights", "torque", hinf.Weights()),
+        ("torque scheme, Weights.paper()", "torque", hinf.Weights.paper()),
+    )
+    for name, scheme, weights in cases:
+        d = hinf.synthesize(scheme, p, weights, "riccati")
+        factor = hinf.effort_unit_factor(scheme, p)
+        g1, g2 = (factor * g for g in gains(d.controller, BAND_HZ))
+        dc1, dc2 = (factor * g for g in gains(d.controller, [1e-4]))
         print(f"{name}:")
         print("  |K| from deflection at 0.1/0.5/2/5/20 Hz [N*m/m]:", np.round(g1, 2))
         print("  |K| from acceleration [N*m/(m/s^2)]:", np.round(g2, 3))
@@ -68,7 +76,7 @@ def main() -> None:
             f" (peak {d.peak_hz:.3g} Hz)"
         )
         try:
-            s = hinf.synthesize("torque", p, weights, "slycot")
+            s = hinf.synthesize(scheme, p, weights, "slycot")
             print(
                 f"  SB10AD: reported {s.gamma_reported:.4f}, verified {s.gamma_verified:.4f}, "
                 f"min rcond {min(s.rcond):.2g}"

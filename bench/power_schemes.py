@@ -182,7 +182,8 @@ def identify_variant(
     from pals_cli.table3 import run_case
 
     start = Parameters().with_overrides(load_parameter_file(model_file))
-    w = hinf.Weights(effort_gain_scale=effort_gain_scale) if effort_gain_scale else None
+    g = effort_gain_scale
+    w = hinf.Weights(effort_gain_scale=g, torque_effort_gain_scale=g) if g else None
     engine = "drake" if w is not None else "fast"  # the swapped weights reach the Simulator only
     F.FIT_ENGINE = engine
     with weights_used(w) if w is not None else contextlib.nullcontext():

@@ -36,7 +36,7 @@ log = logging.getLogger(__name__)
 
 TWO_PI = 2.0 * math.pi
 BAND_FREQUENCIES_HZ = (0.1, 0.5, 2.0, 5.0, 20.0)
-CACHE_VERSION = 2  # 2: W_eff defaults changed (band-pass weights)
+CACHE_VERSION = 3  # 2: W_eff defaults changed (band-pass weights); 3: W_eff gain per scheme
 
 
 # --------------------------------------------------------------------------------------------
@@ -50,11 +50,15 @@ class Weights:
     acc_corner_hz: float = 20.0
     tyre_gain_per_m: float = 1.0 / 0.003
     tyre_corner_hz: float = 10.0
-    effort_gain_per_Nm: float = 1.0 / 350.0  #: on the rocker torque T_RC, both schemes
+    effort_gain_per_Nm: float = 1.0 / 350.0  #: eq. (24)'s 1/350, per N*m of rocker torque T_RC
     effort_zero_hz: float = 8.0  #: eq. (24): 3 Hz (change 2, docs/control.md)
     effort_pole_hz: float = 100.0
     effort_order: int = 3  #: power of the factor (eq. 24: 2; change 2)
-    effort_gain_scale: float = 8.0  #: tuning factor on W_eff (1 = the paper's 1/350; change 3)
+    #: position scheme: factor on 1/350 per N*m; 8 = beta1/beta2 makes it 1/350 per newton of the
+    #: linear equivalent actuator force F_RC = k_LSS_eq dl_TOR (change 3, docs/control.md)
+    effort_gain_scale: float = 8.0
+    #: torque scheme: factor on 1/350 per N*m of its own manipulated variable T_RC (1: as printed)
+    torque_effort_gain_scale: float = 1.0
     effort_lowfreq_hz: float = 1.0  #: added low-frequency factor's corner (0: off; change 1)
     effort_lowfreq_ratio: float = 30.0  #: its DC gain (s + 2 pi f)/(s + 2 pi f / ratio)
     effort_lowfreq_order: int = 2  #: power of that factor (change 1: squared)
@@ -68,7 +72,17 @@ class Weights:
     def paper(cls) -> "Weights":
         """Eq. (23)-(24) as printed (W_eff on the rocker torque, 1/(N*m)), only the noise floor
         added."""
-        return cls(effort_zero_hz=3.0, effort_order=2, effort_gain_scale=1.0, effort_lowfreq_hz=0.0)
+        return cls(
+            effort_zero_hz=3.0,
+            effort_order=2,
+            effort_gain_scale=1.0,
+            torque_effort_gain_scale=1.0,
+            effort_lowfreq_hz=0.0,
+        )
+
+    def effort_scale(self, scheme: str) -> float:
+        """The factor on 1/350 per N*m of rocker torque for ``scheme`` (torque|position)."""
+        return self.torque_effort_gain_scale if scheme == "torque" else self.effort_gain_scale
 
     def _lowfreq(self, s):
         if self.effort_lowfreq_hz <= 0:
@@ -77,7 +91,8 @@ class Weights:
         factor = (s + w) / (s + w / self.effort_lowfreq_ratio)
         return factor ** int(self.effort_lowfreq_order)
 
-    def tf(self) -> dict[str, control.TransferFunction]:
+    def tf(self, scheme: str = "position") -> dict[str, control.TransferFunction]:
+        """The weights as transfer functions; W_eff [1/(N*m) of T_RC] with ``scheme``'s gain."""
         s = control.tf("s")
         lp = lambda f: 1 / (s / (TWO_PI * f) + 1)  # noqa: E731
         eff = (s / (TWO_PI * self.effort_zero_hz) + 1) / (s / (TWO_PI * self.effort_pole_hz) + 1)
@@ -86,7 +101,7 @@ class Weights:
             "W_Acc": self.acc_gain_per_m_s2 * lp(self.acc_corner_hz),
             "W_TD": self.tyre_gain_per_m * lp(self.tyre_corner_hz),
             "W_eff": self.effort_gain_per_Nm
-            * self.effort_gain_scale
+            * self.effort_scale(scheme)
             * eff ** int(self.effort_order)
             * self._lowfreq(s),
             "W_d2": self.deflection_noise_m * floor * lp(self.noise_corner_hz),
@@ -133,7 +148,7 @@ def generalized_plant(
     g = linear_model.model(scheme, p)
     torque_per_u = effort_unit_factor(scheme, p)
     sc = PlantScaling(u_per_unit=100.0 / torque_per_u)
-    W = weights.tf()
+    W = weights.tf(scheme)
     plant = control.ss(
         g.A,
         g.B @ np.diag([weights.road_velocity_m_s, sc.u_per_unit]),

@@ -92,11 +92,17 @@ def test_an_inconsistent_synthesis_claim_is_flagged(monkeypatch):
     assert any("reported gamma 0.5" in n for n in d.notes)
 
 
-def test_both_schemes_are_the_same_design_through_the_shaft(designs):
-    t, p = designs["torque"].controller, designs["position"].controller
+def test_equal_effort_penalties_give_the_same_design_through_the_shaft(designs):
+    """With the torque scheme's W_eff gain set to the position scheme's (8/350 per N*m), the two
+    problems are one through the static map T_RC = k_LSS (beta1/beta2) dl_TOR: the controllers
+    differ by that factor only. The default torque design (1/350 per N*m) is a different one."""
+    t = hinf.design("torque", weights=hinf.Weights(torque_effort_gain_scale=8.0)).controller
+    p = designs["position"].controller
     factor = hinf.effort_unit_factor("position", Parameters())  # N*m of T_RC per m of dl_TOR
     f = 2 * np.pi * np.array([0.1, 1.0, 2.0, 10.0])
     assert np.allclose(np.abs(t(1j * f)), factor * np.abs(p(1j * f)), rtol=1e-3)
+    default = np.abs(designs["torque"].controller(1j * f))
+    assert not np.allclose(default, factor * np.abs(p(1j * f)), rtol=0.1)
 
 
 def _is_band_pass(gains) -> bool:
@@ -106,8 +112,10 @@ def _is_band_pass(gains) -> bool:
 
 
 def test_controller_is_a_band_pass_for_both_inputs(designs):
-    """Section IV.A: the H-inf controller is a 0.5-5 Hz band-pass from y1 and from y2."""
-    for d in designs.values():
+    """Section IV.A: the (position) H-inf controller is a 0.5-5 Hz band-pass from y1 and from y2.
+    The paper states no shape for the torque scheme's; with its W_eff gain as printed it is not
+    one (measured |K_y2| 20.2 at 5 Hz, 20.1 at 20 Hz; docs/control.md)."""
+    for d in (designs["position"],):
         g = hinf.band_gains(d.controller)
         assert g["frequency_hz"] == [0.1, 0.5, 2.0, 5.0, 20.0]
         for key in ("from_suspension_deflection", "from_sprung_acceleration"):
@@ -126,32 +134,42 @@ def test_the_printed_weights_give_no_band_pass(tmp_path, monkeypatch):
         assert g[key][0] > 0.5 * g[key][2]  # 0.1 Hz gain not below half the 2 Hz gain
 
 
-def test_default_effort_gain_is_1_per_350_newton_of_the_equivalent_actuator_force():
-    """Eq. (24)'s 1/350 read in the unit of the linear equivalent model's actuator force,
-    F_RC = (beta1/beta2) T_RC (eq. 18), is the default 8/350 per N*m of rocker torque: beta1/beta2
-    = sqrt(k_LSS_eq/k_LSS) = sqrt(211200/3300) = 8 from the paper's figures (eq. 20)."""
+def test_default_effort_gain_per_scheme():
+    """Eq. (24)'s 1/350 on each scheme's own actuator quantity. Torque scheme: per N*m of its
+    manipulated variable T_RC, as printed. Position scheme (dl_TOR in metres; 1/350 per metre
+    diverges, docs/table3-active-gap.md): per newton of the linear equivalent actuator force
+    F_RC = (beta1/beta2) T_RC (eq. 18), i.e. 8/350 per N*m: beta1/beta2 = sqrt(k_LSS_eq/k_LSS)
+    = sqrt(211200/3300) = 8 from the paper's figures (eq. 20)."""
     from drake_systems import linear_model
 
     ratio = linear_model.Equivalents.from_parameters(Parameters()).beta1_over_beta2_rad_per_m
     assert ratio == pytest.approx(math.sqrt(211200.0 / 3300.0), rel=1e-3)
     w = hinf.Weights()
-    per_newton = w.effort_gain_per_Nm * w.effort_gain_scale / ratio  # [1/N] on F_RC
+    per_newton = w.effort_gain_per_Nm * w.effort_scale("position") / ratio  # [1/N] on F_RC
     assert per_newton == pytest.approx(1.0 / 350.0, rel=1e-3)
     s = 1j * 2 * math.pi * 1e-3  # the weight's shape factors are 1 at DC, bar the added DC rise
-    dc = abs(w.tf()["W_eff"](s)) / (w.effort_lowfreq_ratio**w.effort_lowfreq_order)
-    assert dc == pytest.approx(per_newton * ratio, rel=1e-2)
+    rise = w.effort_lowfreq_ratio**w.effort_lowfreq_order
+    dc_position = abs(w.tf("position")["W_eff"](s)) / rise
+    assert dc_position == pytest.approx(per_newton * ratio, rel=1e-2)
+    dc_torque = abs(w.tf("torque")["W_eff"](s)) / rise
+    assert dc_torque == pytest.approx(1.0 / 350.0, rel=1e-2)
 
 
 def test_closed_loop_attenuates_the_2hz_body_resonance(designs):
-    """Linear closed loop at 2 Hz: acceleration cut by a paper-like amount (measured ratio 0.57),
-    not the ~75 % of eq. (24)'s 1/350 effort gain (ratio 0.24)."""
-    P, _ = hinf.generalized_plant("torque")
-    d = designs["torque"]
-    K = hinf._rescale_to_plant(d.controller, hinf.PlantScaling(u_per_unit=100.0))
+    """Linear closed loop at 2 Hz, sprung acceleration over the open loop's: the position design
+    cuts it by a paper-like amount (measured ratio 0.57); the torque design, with eq. (24)'s gain
+    per N*m, by more (measured 0.30): in the rig model its losses, the motor's torque constant
+    and the backlash take part of that away (docs/table3-active-gap.md)."""
     w = 2 * np.pi * 2.0
-    closed = abs(hinf.lft(P, K, 1, 2)(1j * w)[0, 0])
-    opened = abs(hinf.lft(P, control.ss([], [], [], np.zeros((1, 2))), 1, 2)(1j * w)[0, 0])
-    assert 0.4 * opened < closed < 0.75 * opened
+    ratios = {}
+    for scheme in ("position", "torque"):
+        P, sc = hinf.generalized_plant(scheme)
+        K = hinf._rescale_to_plant(designs[scheme].controller, sc)
+        closed = abs(hinf.lft(P, K, 1, 2)(1j * w)[0, 0])
+        opened = abs(hinf.lft(P, control.ss([], [], [], np.zeros((1, 2))), 1, 2)(1j * w)[0, 0])
+        ratios[scheme] = closed / opened
+    assert 0.4 < ratios["position"] < 0.75
+    assert 0.15 < ratios["torque"] < 0.45
 
 
 def test_rocker_torque_stays_within_the_drive_at_the_2hz_road(designs):
@@ -204,7 +222,7 @@ def test_cache_is_keyed_by_the_inputs(designs, tmp_path, monkeypatch):
     assert len(files) == 1
     d2 = hinf.design("torque")
     assert np.allclose(d1.controller.A, d2.controller.A) and d2.gamma_verified == d1.gamma_verified
-    hinf.design("torque", weights=hinf.Weights(effort_gain_scale=2.0))  # a weight change: new key
+    hinf.design("torque", weights=hinf.Weights(torque_effort_gain_scale=2.0))  # new key
     hinf.design("torque", weights=hinf.Weights(effort_lowfreq_order=1))
     hinf.design("torque", Parameters().with_overrides({"sprung_mass_kg": 300.0}))
     hinf.design(
