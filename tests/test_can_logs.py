@@ -156,7 +156,8 @@ def test_bad_lines_are_counted_with_line_numbers_not_fatal(tmp_path):
     path.write_bytes(b"".join(lines))
     log = read_can_log(path)
     assert log.counts["unparsed_lines"] == 5
-    assert log.counts["decoded"] == 5 and log.counts["total"] == 5
+    # the five good lines are one frame logged five times at one instant: four repeats dropped
+    assert log.counts["total"] == 5 and log.counts["decoded"] == 1 and log.counts["repeated"] == 4
     assert log.problems[0].startswith("line 4: cannot parse 'garbage here'")
     assert [p.split(":")[0] for p in log.problems[:5]] == [
         "line 4",
@@ -206,7 +207,9 @@ def test_layout_change_mid_file_is_learned(tmp_path, monkeypatch):
     path.write_bytes(b"".join(lines[:cut] + [b"garbage\n"] + lines[cut:]))
     slow_lines = []
     real = candump.parse_line
-    monkeypatch.setattr(candump, "parse_line", lambda line: slow_lines.append(line) or real(line))
+    monkeypatch.setattr(
+        candump, "parse_line", lambda line, *a: slow_lines.append(line) or real(line, *a)
+    )
     parsed = read_frames(path)
     _assert_same(parsed.frames, frames, atol_s=1e-9)
     assert parsed.unparsed_lines == 1 and parsed.problems[0].startswith(f"line {cut + 1}:")
@@ -501,3 +504,244 @@ def test_bridge_logger_dates_its_headers_from_the_first_frame_on_the_sync_time_b
     assert reader.start_timestamp == pytest.approx(wall0, abs=1e-3)  # BLF: ms in its header
     blf = np.array([m.timestamp for m in reader])
     np.testing.assert_allclose(blf - blf[0], run, rtol=0, atol=2e-6)
+
+
+# --------------------------------------------------------------------------------------------
+# What real rigs' loggers write: several channels, repeats, clock steps, epoch times
+def _merged(parts: list[tuple[str, Frames]]) -> bytes:
+    """One candump -L text of several channels, lines in time order (stable)."""
+    lines = []
+    for chan, f in parts:
+        for t, line in zip(f.timestamp, _lines(f, chan)):
+            lines.append((float(t), line))
+    lines.sort(key=lambda x: x[0])
+    return b"".join(line for _, line in lines)
+
+
+def _lines(f: Frames, chan: str) -> list[bytes]:
+    out = []
+    for t, i, d, data in zip(f.timestamp, f.arbitration_id, f.dlc, f.data):
+        out.append(f"({t:.6f}) {chan} {int(i):03X}#{bytes(data[:d]).hex().upper()}\n".encode())
+    return out
+
+
+def _heartbeats(n: int, t0: float = 1797000000.0005) -> Frames:
+    """A foreign bus: node 5's heartbeat every 10 ms (no rig TPDO)."""
+    data = np.zeros((n, 8), np.uint8)
+    data[:, 0] = 5
+    return Frames(t0 + 0.01 * np.arange(n), np.full(n, 0x705), np.ones(n), data, np.zeros(n))
+
+
+@pytest.mark.parametrize("engine", ["numba", "numpy"])
+def test_two_rigs_on_two_channels_is_one_error_naming_them(tmp_path, engine, monkeypatch):
+    monkeypatch.setenv(candump.ENGINE_ENV, engine)
+    a = rig_frames(40)
+    b = rig_frames(40, t0=1797000000.0017)
+    b.data = b.data[::-1].copy()  # the other rig's values
+    path = tmp_path / "two.log"
+    path.write_bytes(_merged([("can0", a), ("can1", b)]))
+    for keep_raw in (True, False):
+        with pytest.raises(LogFormatError) as exc:
+            read_can_log(path, keep_raw=keep_raw)
+        msg = str(exc.value)
+        assert "\n" not in msg and "2 channels" in msg and "--channel" in msg
+        assert "can0 (120 frames)" in msg and "can1 (120 frames)" in msg  # 3 TPDOs x 40 cycles
+    for chan, want in (("can0", a), ("can1", b)):
+        ref = read_can_log(tmp_path / _single(tmp_path, want, chan))
+        for keep_raw in (True, False):
+            got = read_can_log(path, channel=chan, keep_raw=keep_raw)
+            assert got.channel == chan and got.counts["other_channels"] == len(a)
+            assert got.counts["total"] == len(a) + len(b)
+            for name, sigs in ref.messages.items():
+                for sig, v in sigs.items():
+                    assert np.array_equal(got.messages[name][sig], v), (chan, name, sig)
+    with pytest.raises(LogFormatError, match="no channel 'can2'.*can0, can1"):
+        read_can_log(path, channel="can2", keep_raw=False)
+
+
+def _single(tmp_path, frames: Frames, chan: str) -> str:
+    name = f"single-{chan}.log"
+    (tmp_path / name).write_bytes(b"".join(_lines(frames, chan)))
+    return name
+
+
+@pytest.mark.parametrize("keep_raw", [True, False])
+def test_the_one_channel_carrying_the_rig_is_read_with_a_warning(tmp_path, keep_raw):
+    a = rig_frames(40)
+    path = tmp_path / "gw.log"
+    path.write_bytes(_merged([("can0", _heartbeats(30)), ("can1", a)]))
+    got = read_can_log(path, keep_raw=keep_raw)
+    assert got.channel == "can1" and got.counts["other_channels"] == 30
+    (line,) = [p for p in got.problems if "channel" in p]
+    assert "channel can1 read" in line and "ignored: can0 (30 frames)" in line
+    assert "DRIVE_HEARTBEAT" in got.messages and "FOREIGN" not in got.messages
+    assert got.messages["SYNC"]["time_s"].size == 40
+    assert got.start_time_s == a.timestamp[0]
+
+
+@pytest.mark.parametrize("suffix", [".asc", ".blf"])
+def test_channels_of_python_can_logs(tmp_path, suffix):
+    """ASC and BLF written by python-can's own writers, the rig on channel 2."""
+    import can
+
+    a, hb = rig_frames(30), _heartbeats(20)
+    msgs = [(m, 1) for m in hb.to_messages()] + [(m, 2) for m in a.to_messages()]
+    msgs.sort(key=lambda x: x[0].timestamp)
+    path = tmp_path / f"two{suffix}"
+    writer = can.ASCWriter(str(path)) if suffix == ".asc" else can.BLFWriter(str(path))
+    for m, chan in msgs:
+        m.channel = chan
+        writer.on_message_received(m)
+    writer.stop()
+    got = read_can_log(path)
+    assert got.counts["other_channels"] == 20 and got.messages["SYNC"]["time_s"].size == 30
+    assert any("ignored" in p for p in got.problems)
+    chosen = got.channel
+    assert read_can_log(path, channel=chosen).counts == got.counts
+
+
+def _twice(frames: Frames, delay_s: float) -> Frames:
+    idx = np.repeat(np.arange(len(frames)), 2)
+    out = frames.take(idx)
+    out.timestamp = out.timestamp.copy()
+    out.timestamp[1::2] += delay_s
+    return out
+
+
+@pytest.mark.parametrize("engine", ["numba", "numpy"])
+@pytest.mark.parametrize("delay_s", [0.0, 2e-5, 9e-5])
+def test_every_frame_logged_twice_is_read_once(tmp_path, engine, delay_s, monkeypatch):
+    monkeypatch.setenv(candump.ENGINE_ENV, engine)
+    once = rig_frames(60)
+    write_candump(once, tmp_path / "once.log")
+    write_candump(_twice(once, delay_s), tmp_path / "twice.log")
+    ref = read_can_log(tmp_path / "once.log")
+    for keep_raw in (True, False):
+        got = read_can_log(tmp_path / "twice.log", keep_raw=keep_raw)
+        assert got.counts["repeated"] == len(once) and got.counts["total"] == 2 * len(once)
+        assert got.counts["decoded"] == ref.counts["decoded"]
+        (line,) = [p for p in got.problems if "repeat" in p]
+        assert f"{len(once)} frames repeat an earlier frame" in line and "dropped" in line
+        for name, sigs in ref.messages.items():
+            for sig, v in sigs.items():
+                assert np.array_equal(got.messages[name][sig], v), (name, sig)
+    # chunks of every size: the repeat of a chunk's last frame is found in the next chunk
+    from can_bridge.dbc import load_dbc
+    from can_bridge.logfiles.decoded import read_candump_streamed
+
+    whole = read_can_log(tmp_path / "twice.log")
+    for chunk in (40, 97, 1000):
+        part = read_candump_streamed(tmp_path / "twice.log", load_dbc(), None, chunk_bytes=chunk)
+        assert part.counts == whole.counts and part.problems == whole.problems
+
+
+def test_repeats_only_within_a_tenth_of_a_millisecond(tmp_path):
+    """The same identifier and data 0.2 ms later, or one cycle later, is a frame of its own."""
+    once = rig_frames(20)
+    write_candump(_twice(once, 2e-4), tmp_path / "late.log")
+    got = read_can_log(tmp_path / "late.log")
+    assert "repeated" not in got.counts and got.counts["decoded"] == 2 * len(once)
+    # a SYNC cycle whose frames all equal the previous cycle's (a rig at rest) keeps them
+    still = rig_frames(20)
+    still.data[:] = still.data[0]
+    write_candump(still, tmp_path / "still.log")
+    assert "repeated" not in read_can_log(tmp_path / "still.log").counts
+
+
+@pytest.mark.parametrize("suffix", [".blf", ".asc"])
+def test_repeats_in_python_can_logs(tmp_path, suffix):
+    once = rig_frames(30)
+    write_frames(_twice(once, 2e-5), tmp_path / f"twice{suffix}")
+    got = read_can_log(tmp_path / f"twice{suffix}")
+    assert got.counts["repeated"] == len(once)
+    assert got.messages["SYNC"]["time_s"].size == 30
+
+
+def _stepped(frames: Frames, at: int, back_s: float) -> Frames:
+    out = frames.take(np.arange(len(frames)))
+    out.timestamp = out.timestamp.copy()
+    out.timestamp[at:] -= back_s
+    return out
+
+
+@pytest.mark.parametrize("engine", ["numba", "numpy"])
+def test_clock_step_back_splits_the_log_in_file_order(tmp_path, engine, monkeypatch):
+    monkeypatch.setenv(candump.ENGINE_ENV, engine)
+    from can_bridge.logfiles.decoded import SPLIT_GAP_S
+
+    base = rig_frames(200)  # 1 s at 5 ms
+    k = int(np.searchsorted(base.timestamp, base.timestamp[0] + 0.6))  # a SYNC at 0.6 s
+    write_candump(_stepped(base, k, 0.3), tmp_path / "step.log")
+    for keep_raw in (True, False):
+        got = read_can_log(tmp_path / "step.log", keep_raw=keep_raw)
+        (line,) = [p for p in got.problems if "clock" in p]
+        drop = base.timestamp[k - 1] - (base.timestamp[k] - 0.3)  # frame to frame, as logged
+        assert f"steps back {drop:.3f} s" in line and f"at frame {k + 1} " in line, line
+        assert not any("earlier than the frame before" in p for p in got.problems)
+        sync = got.messages["SYNC"]["time_s"]
+        d = np.diff(sync)
+        assert np.all(d > 0)  # file order kept, no interleaving
+        (jump,) = np.flatnonzero(d > 0.006)
+        # the stretch after the step starts SPLIT_GAP_S after the last frame before it
+        last_before = base.timestamp[k - 1]
+        assert sync[jump + 1] == pytest.approx(last_before + SPLIT_GAP_S, abs=1e-6)
+        assert sync.size == 200 and np.allclose(d[d < 0.006], 0.005, atol=1e-6)
+
+
+def test_jitter_and_a_frame_out_of_place_are_no_clock_step(tmp_path):
+    """Host timestamps off by up to +-0.4 ms, and one frame written 30 ms late: sorted as
+    before (named as out of order), no split."""
+    base = rig_frames(200)
+    rng = np.random.default_rng(0)
+    jit = base.take(np.arange(len(base)))
+    jit.timestamp = jit.timestamp + rng.uniform(-4e-4, 4e-4, len(base))
+    lines = b"".join(_lines(jit, "can0")).splitlines(keepends=True)
+    lines.insert(400, lines.pop(370))  # a frame 30 lines (~25 ms) late
+    (tmp_path / "jit.log").write_bytes(b"".join(lines))
+    got = read_can_log(tmp_path / "jit.log")
+    assert not any("clock" in p for p in got.problems)
+    assert any("earlier than the frame before" in p for p in got.problems)
+    assert got.counts["decoded"] == len(base)
+
+
+@pytest.mark.parametrize("engine", ["numba", "numpy"])
+def test_exact_times_keep_the_microseconds_of_epoch_timestamps(tmp_path, engine, monkeypatch):
+    """Epoch seconds in float64 step by 2.4e-7 s: relative to the first frame's whole second,
+    each time is the text's microseconds, correctly rounded, in every parser."""
+    monkeypatch.setenv(candump.ENGINE_ENV, engine)
+    f = rig_frames(100, t0=1767000000.0)
+    path = tmp_path / "epoch.log"
+    text = b"".join(_lines(f, "can0"))
+    # one remote frame: a line the per-line parser reads (python-can's rules)
+    text = text.replace(b"\n", b"\n(1767000000.000500) can0 123#R\n", 1)
+    path.write_bytes(text)
+    micros = [int(x[1 : x.index(b")")].replace(b".", b"")) for x in text.splitlines()]
+    want = np.array([m - 1767000000 * 10**6 for m in micros]) / 1e6
+    for keep_raw in (True, False):
+        got = read_can_log(path, exact_times=True, keep_raw=keep_raw)
+        assert got.time_origin_s == 1767000000.0 and got.start_time_s == 0.0
+        sync = got.messages["SYNC"]["time_s"]
+        assert np.array_equal(
+            sync, want[[i for i, x in enumerate(text.splitlines()) if x.endswith(b"080#")]]
+        )
+        # differences of exact times: within 1e-17 s of 5 ms (epoch float64: 2.4e-7 s)
+        assert np.median(np.diff(sync)) == pytest.approx(0.005, abs=1e-15)
+    parsed = candump.read_candump(path, exact_times=True)
+    assert np.array_equal(parsed.frames.timestamp, want)
+    absolute = read_can_log(path)
+    assert absolute.time_origin_s == 0.0 and absolute.start_time_s == 1767000000.0
+    quantized = np.diff(absolute.messages["SYNC"]["time_s"])
+    assert np.abs(quantized - 0.005).max() > 1e-8
+
+
+def test_load_log_tables_at_exact_times(tmp_path):
+    from can_bridge.logfiles import load_log
+
+    f = rig_frames(100, t0=1767000000.25)
+    write_candump(f, tmp_path / "epoch.log")
+    loaded = load_log(tmp_path / "epoch.log")
+    assert loaded.start_time_s == 1767000000.25
+    t = loaded.topics["/rig/body"]["time_s"].to_numpy()
+    # float64 epoch seconds would be off by up to 1.2e-7 s each
+    assert t[0] == pytest.approx(0.00038, abs=1e-15)
+    assert np.median(np.diff(t)) == pytest.approx(0.005, abs=1e-15)

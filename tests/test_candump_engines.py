@@ -194,7 +194,7 @@ def test_scanner_takes_the_regular_lines_itself(monkeypatch):
     """The per-line parser sees only the odd lines: a gateway log never leaves the scanner."""
     seen = []
     real = candump.parse_line
-    monkeypatch.setattr(candump, "parse_line", lambda line: seen.append(line) or real(line))
+    monkeypatch.setattr(candump, "parse_line", lambda line, *a: seen.append(line) or real(line, *a))
     regular = (
         b"(1797000000.000000) can0 080#\n(1797000000.000120) can0 181#2700AB53FFFFBE00\n"
         b"(1797000000.000250) can0 12345678#0102 T\r\n(1797000000.000300) can0 "

@@ -5,12 +5,15 @@ Large inputs are scanned by a numba-compiled scanner (:mod:`can_bridge.logfiles.
 (:mod:`can_bridge.logfiles.candump_layout`, 1 MiB at a time); ``PALS_CANDUMP_PARSER`` chooses
 (:func:`candump_engine`). Lines either leaves go through :func:`parse_line` (python-can's
 rules); lines that do not parse are counted and quoted with their line numbers, never fatal
-while good frames remain. Timestamps are seconds as the log has them.
+while good frames remain. Timestamps are seconds as the log has them, or (``exact_times``)
+seconds after the whole second of the first frame, exact to the text's last digit. Each frame's
+channel is kept as a code (``ParsedLog.channels``).
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import os
 from pathlib import Path
 
@@ -35,10 +38,11 @@ SCAN_CHUNK_BYTES = 4 << 20
 _SCAN_FEED_LIMIT = 16 << 20  # larger inputs are scanned in parts (its arrays: ~10x the input)
 
 
-def parse_line(line: bytes):
+def parse_line(line: bytes, origin_s: int = 0):
     """One candump ``-L`` line the way python-can's CanutilsLogReader reads it.
 
     Returns (timestamp, id, dlc, data bytes, flags, channel) or raises ValueError with a reason.
+    ``origin_s``: whole seconds subtracted from the timestamp (exactly, for ``DIGITS.DIGITS``).
     """
     text = line.decode("ascii", errors="strict").strip()
     parts = text.split()
@@ -53,6 +57,8 @@ def parse_line(line: bytes):
     timestamp = float(ts_text[1:-1])
     if not np.isfinite(timestamp):
         raise ValueError("timestamp not finite")
+    if origin_s:
+        timestamp = _after_origin(ts_text[1:-1], timestamp, origin_s)
     id_text, sep, payload = frame.partition("#")
     if not sep or not id_text:
         raise ValueError("no 'id#data'")
@@ -81,6 +87,34 @@ def parse_line(line: bytes):
         raise ValueError("identifier out of range")
     return timestamp, ident, dlc, data, flags, channel
 
+
+def _after_origin(text: str, value: float, origin_s: int) -> float:
+    """``text`` (whose float is ``value``) minus ``origin_s`` [s]: for ``DIGITS.DIGITS`` in
+    integers, then one division, as the scanner and the numpy passes compute it."""
+    whole, dot, frac = text.partition(".")
+    if dot and whole.isdigit() and frac.isdigit() and len(whole) + len(frac) <= 18:
+        ticks = int(whole + frac)
+        if ticks <= 1 << 53:
+            return float(ticks - origin_s * 10 ** len(frac)) / 10.0 ** len(frac)
+    return value - origin_s
+
+
+def _first_time(chunk, max_lines: int) -> tuple[float | None, int]:
+    """(timestamp of the first of the first ``max_lines`` lines of ``chunk`` that parses, or
+    None; lines looked at)."""
+    lines = bytes(chunk).split(b"\n", max_lines)[:max_lines]
+    for k, line in enumerate(lines):
+        if not line.strip():
+            continue
+        try:
+            return parse_line(line)[0], k + 1
+        except (ValueError, UnicodeDecodeError):
+            continue
+    return None, len(lines) - (lines[-1:] == [b""])
+
+
+#: Lines searched for the first frame's time (``exact_times``); none parses: the origin is 0 s
+_ORIGIN_PEEK_LINES = 1000
 
 #: Environment variable choosing the candump parser: "auto" (the default), "numba" (the compiled
 #: scanner, can_bridge.logfiles.candump_kernel) or "numpy" (vectorized passes per line layout).
@@ -151,10 +185,25 @@ class CandumpParser:
     """Incremental candump ``-L`` parser: feed byte chunks that end at line boundaries."""
 
     def __init__(
-        self, stream: bool = False, engine: str | None = None, size_hint: int | None = None
+        self,
+        stream: bool = False,
+        engine: str | None = None,
+        size_hint: int | None = None,
+        exact_times: bool = False,
     ) -> None:
         #: stream: frames are not accumulated; :meth:`take` hands out each fed chunk's frames
         self.stream = stream
+        #: exact_times: timestamps are seconds after :attr:`time_origin_s` (the whole second of
+        #: the first frame), exact to the text's last digit (epoch seconds in float64 are not:
+        #: steps of 2.4e-7 s at 1.8e9 s)
+        self.exact_times = exact_times
+        self.time_origin_s: int | None = None if exact_times else 0
+        self._peeked = 0  # lines searched for the first frame's time so far
+        #: channel names in order of appearance; frames carry an index into it
+        self.channel_names: list[str] = []
+        self._chan_code: dict = {}  # channel name (bytes, str or packed uint64) -> index
+        #: channel codes of the frames the last :meth:`take` gave (stream mode)
+        self.last_channels: np.ndarray | None = None
         #: the compiled scanner module, or None: numpy passes (see :func:`candump_engine`;
         #: ``size_hint``: bytes of text to come, for "auto")
         self._kernel = _candump_kernel(engine, size_hint)
@@ -186,17 +235,18 @@ class CandumpParser:
             "dlc": np.empty(n_frames, np.uint8),
             "data": np.empty((n_frames, MAX_DLC), np.uint8),
             "flags": np.empty(n_frames, np.uint8),
+            "channel": np.empty(n_frames, np.uint8),
         }
         for k, v in self._cols.items():
             new[k][: self._n] = v[: self._n]
         self._cols, self._cap = new, n_frames
 
-    def _append(self, ts, ids, dlc, data, flags, order_hint=None) -> None:
+    def _append(self, ts, ids, dlc, data, flags, chan, order_hint=None) -> None:
         m = len(ts)
         if m == 0:
             return
         if self.stream:
-            self._pending.append((ts, ids, dlc, data, flags))
+            self._pending.append((ts, ids, dlc, data, flags, chan))
             self._hints.append(order_hint)
             return
         if self._n + m > self._cap:
@@ -208,6 +258,7 @@ class CandumpParser:
         c["dlc"][lo:hi] = dlc
         c["data"][lo:hi] = data
         c["flags"][lo:hi] = flags
+        c["channel"][lo:hi] = chan
         self._n = hi
 
     def _reject(self, line_no: int, line: bytes, reason: str) -> None:
@@ -222,6 +273,13 @@ class CandumpParser:
             return
         if chunk[-1:] != b"\n":  # bytes or a memoryview of a reused buffer (streamed reads)
             chunk = bytes(chunk) + b"\n"
+        if self.time_origin_s is None:
+            first, looked = _first_time(chunk, _ORIGIN_PEEK_LINES - self._peeked)
+            self._peeked += looked
+            if first is not None:
+                self.time_origin_s = math.floor(first)
+            elif self._peeked >= _ORIGIN_PEEK_LINES:
+                self.time_origin_s = 0
         if self._kernel is None:
             self._feed_numpy(chunk)
         elif len(chunk) <= _SCAN_FEED_LIMIT:
@@ -235,6 +293,34 @@ class CandumpParser:
                     hi = text.index(b"\n", lo) + 1
                 self._feed_kernel(text[lo:hi])
                 lo = hi
+
+    def _code(self, chan: str | bytes) -> int:
+        """The index of channel ``chan`` in :attr:`channel_names` (added when new)."""
+        code = self._chan_code.get(chan)
+        if code is None:
+            name = chan if isinstance(chan, str) else chan.decode("ascii", "replace")
+            if name in self.channel_names:
+                code = self.channel_names.index(name)
+            else:
+                if len(self.channel_names) >= 255:
+                    raise ValueError("more than 255 channels in one log")
+                code = len(self.channel_names)
+                self.channel_names.append(name)
+            self._chan_code[chan] = code
+        return code
+
+    def _codes_of_words(self, cwords: np.ndarray) -> np.ndarray:
+        """Channel codes of the scanner's packed channel names (uint64, little-endian)."""
+        out = np.empty(cwords.size, np.uint8)
+        if not cwords.size:
+            return out
+        w0 = cwords[0]
+        if (cwords == w0).all():
+            out[:] = self._code(int(w0).to_bytes(8, "little").rstrip(b"\0"))
+            return out
+        for w in np.unique(cwords).tolist():
+            out[cwords == w] = self._code(int(w).to_bytes(8, "little").rstrip(b"\0"))
+        return out
 
     def _note_channel(self, chan: str | bytes) -> None:
         """The log's channel: that of its first frame (as ``Frames.from_messages``)."""
@@ -253,17 +339,33 @@ class CandumpParser:
         cap = n // 13 + 1  # a frame line has at least 13 bytes: "(0.0) c 080#\n"
         ts, ids = np.empty(cap), np.empty(cap, np.uint32)
         dlc, words = np.empty(cap, np.uint8), np.empty(cap, np.uint64)
-        flags = np.empty(cap, np.uint8)
+        flags, cwords = np.empty(cap, np.uint8), np.empty(cap, np.uint64)
         scap = n // 2 + 1  # a non-empty line has at least 2 bytes
         if self._slow_scratch is None or self._slow_scratch[0].size < scap:
             self._slow_scratch = (np.empty(scap, np.int64), np.empty(scap, np.int64))
         slow_start, slow_at = self._slow_scratch
+        origin = self.time_origin_s or 0
         nf, ns, nl, first, n_back, n_equal = kern.scan_lines(
-            a, 0, n, kern.hex_table(), kern.pow10(), ts, ids, dlc, words, flags, slow_start, slow_at
+            a,
+            0,
+            n,
+            kern.hex_table(),
+            kern.pow10(),
+            kern.pow10i(),
+            origin,
+            ts,
+            ids,
+            dlc,
+            words,
+            flags,
+            cwords,
+            slow_start,
+            slow_at,
         )
         first_line = self.lines_seen + 1
         self.lines_seen += nl
         ts, ids, dlc, words, flags = ts[:nf], ids[:nf], dlc[:nf], words[:nf], flags[:nf]
+        chan = self._codes_of_words(cwords[:nf])
         slow_rows = []  # (frames of the scanner before it, parsed line)
         if ns:
             raw = chunk if isinstance(chunk, bytes) else bytes(chunk)
@@ -282,7 +384,7 @@ class CandumpParser:
                 if not line.strip():
                     continue
                 try:
-                    slow_rows.append((at, parse_line(line)))
+                    slow_rows.append((at, parse_line(line, origin)))
                 except (ValueError, UnicodeDecodeError) as exc:
                     self._reject(
                         line_no(s) if len(self.problems) < MAX_QUOTED_LINES else 0,
@@ -304,20 +406,22 @@ class CandumpParser:
             keep = np.ones(total, bool)
             keep[dest] = False
             merged = []
-            for col in (ts, ids, dlc, data, flags):
+            for col in (ts, ids, dlc, data, flags, chan):
                 out = np.zeros((total,) + col.shape[1:], col.dtype)
                 out[keep] = col
                 merged.append(out)
-            for j, (_at, (t, i, d, payload, f, _chan)) in enumerate(slow_rows):
+            for j, (_at, (t, i, d, payload, f, ch)) in enumerate(slow_rows):
                 k = int(dest[j])
                 merged[0][k], merged[1][k], merged[2][k], merged[4][k] = t, i, d, f
                 merged[3][k, : len(payload)] = np.frombuffer(payload, np.uint8)
-            ts, ids, dlc, data, flags = merged
-        self._append(ts, ids, dlc, data, flags, None if slow_rows else (n_back, n_equal))
+                merged[5][k] = self._code(ch)
+            ts, ids, dlc, data, flags, chan = merged
+        self._append(ts, ids, dlc, data, flags, chan, None if slow_rows else (n_back, n_equal))
 
     def _feed_numpy(self, chunk) -> None:
         """:meth:`feed` with numpy passes per line layout (the fallback without numba)."""
         a = np.frombuffer(chunk, np.uint8)
+        origin = self.time_origin_s or 0
         ends = np.flatnonzero(a == 10)
         starts = np.empty_like(ends)
         starts[0] = 0
@@ -364,11 +468,11 @@ class CandumpParser:
             # checked against a fixed character, and the newline never matches one, so a short
             # line fails; data columns past the end are masked by the line length.
             rows = np.lib.stride_tricks.sliding_window_view(padded, width)[starts[pending]]
-            ok, t, i, d, dd, f = parse_layout(rows, lengths[pending], lay)
+            ok, t, i, d, dd, f = parse_layout(rows, lengths[pending], lay, origin)
             if out is None and attempt == 0 and ok.all():
                 # the usual case: one layout for the whole chunk, no merging
                 self._note_channel(lay.chan)
-                self._append(t, i, d, dd, f)
+                self._append(t, i, d, dd, f, np.full(t.size, self._code(lay.chan), np.uint8))
                 return
             if out is None:
                 out = (
@@ -378,11 +482,13 @@ class CandumpParser:
                     np.zeros((n, MAX_DLC), np.uint8),
                     np.zeros(n, np.uint8),
                     np.zeros(n, bool),
+                    np.zeros(n, np.uint8),
                 )
             sel = pending[ok]
             for dst, src in zip(out, (t, i, d, dd, f)):
                 dst[sel] = src[ok]
             out[5][sel] = True
+            out[6][sel] = self._code(lay.chan)
             if sel.size and (first_chan is None or sel[0] < first_chan[0]):
                 first_chan = (int(sel[0]), lay.chan)
             pending = pending[~ok]
@@ -394,8 +500,9 @@ class CandumpParser:
                 np.zeros((n, MAX_DLC), np.uint8),
                 np.zeros(n, np.uint8),
                 np.zeros(n, bool),
+                np.zeros(n, np.uint8),
             )
-        ts, ids, dlc, data, flags, done = out
+        ts, ids, dlc, data, flags, done, chan = out
         for k in pending.tolist():
             s = int(starts[k])
             line = bytes(a[s : s + int(lengths[k])])
@@ -403,20 +510,21 @@ class CandumpParser:
                 continue
             line_no = first_line + (k if line_index is None else int(line_index[k]))
             try:
-                t, i, d, payload, f, chan = parse_line(line)
+                t, i, d, payload, f, ch = parse_line(line, origin)
             except (ValueError, UnicodeDecodeError) as exc:
                 self._reject(line_no, line, str(exc).split("\n")[0])
                 continue
-            ts[k], ids[k], dlc[k], flags[k] = t, i, d, f
+            ts[k], ids[k], dlc[k], flags[k], chan[k] = t, i, d, f, self._code(ch)
             data[k, : len(payload)] = np.frombuffer(payload, np.uint8)
             done[k] = True
             if first_chan is None or k < first_chan[0]:
-                first_chan = (k, chan)
+                first_chan = (k, ch)
         if first_chan is not None:
             self._note_channel(first_chan[1])
         if not done.all():
             ts, ids, dlc, data, flags = ts[done], ids[done], dlc[done], data[done], flags[done]
-        self._append(ts, ids, dlc, data, flags)
+            chan = chan[done]
+        self._append(ts, ids, dlc, data, flags, chan)
 
     def take(self) -> Frames:
         """The frames fed since the last call (stream mode), in order."""
@@ -425,9 +533,12 @@ class CandumpParser:
         self.order_hint = hints[0] if len(hints) == 1 else None
         chan = self.channel or "can0"
         if not parts:
+            self.last_channels = np.zeros(0, np.uint8)
             return Frames.empty(chan)
         if len(parts) == 1:
-            return Frames(*parts[0], chan)
+            self.last_channels = parts[0][5]
+            return Frames(*parts[0][:5], chan)
+        self.last_channels = np.concatenate([p[5] for p in parts])
         return Frames(*(np.concatenate([p[k] for p in parts]) for k in range(5)), chan)
 
     def result(self) -> ParsedLog:
@@ -450,22 +561,39 @@ class CandumpParser:
                 c["flags"],
                 self.channel or "can0",
             )
-        return ParsedLog(frames, self.unparsed, list(self.problems))
+        channels = None
+        if len(self.channel_names) > 1:
+            channels = self._cols["channel"][: self._n].copy()
+        return ParsedLog(
+            frames,
+            self.unparsed,
+            list(self.problems),
+            channels=channels,
+            channel_names=list(self.channel_names),
+            time_origin_s=float(self.time_origin_s or 0),
+        )
 
 
-def parse_candump_bytes(text: bytes, engine: str | None = None) -> ParsedLog:
-    """Parse candump ``-L`` text held in memory (``engine``: see :func:`candump_engine`)."""
-    parser = CandumpParser(engine=engine, size_hint=len(text))
+def parse_candump_bytes(
+    text: bytes, engine: str | None = None, exact_times: bool = False
+) -> ParsedLog:
+    """Parse candump ``-L`` text held in memory (``engine``: see :func:`candump_engine`;
+    ``exact_times``: see :class:`CandumpParser`)."""
+    parser = CandumpParser(engine=engine, size_hint=len(text), exact_times=exact_times)
     parser.feed(text)
     return parser.result()
 
 
 def read_candump(
-    path: str | Path, chunk_bytes: int | None = None, engine: str | None = None
+    path: str | Path,
+    chunk_bytes: int | None = None,
+    engine: str | None = None,
+    exact_times: bool = False,
 ) -> ParsedLog:
     """Parse a candump ``-L`` file chunk by chunk (memory stays ~ a few times ``chunk_bytes``
-    plus the frame arrays; ``engine``: see :func:`candump_engine`)."""
-    parser = CandumpParser(engine=engine, size_hint=os.path.getsize(path))
+    plus the frame arrays; ``engine``: see :func:`candump_engine`; ``exact_times``: timestamps
+    after ``ParsedLog.time_origin_s``, see :class:`CandumpParser`)."""
+    parser = CandumpParser(engine=engine, size_hint=os.path.getsize(path), exact_times=exact_times)
     chunk_bytes = chunk_bytes or (SCAN_CHUNK_BYTES if parser.engine == "numba" else CHUNK_BYTES)
     tail = b""
     with open(path, "rb") as fh:

@@ -33,14 +33,19 @@ for _i, _c in enumerate(b"0123456789ABCDEF"):
 for _i, _c in enumerate(b"abcdef"):
     _HEX_TABLE[_c] = 10 + _i
 _POW10 = np.array([10.0**k for k in range(19)])  # exact in float64 up to 10**22
+_POW10I = np.array([10**k for k in range(19)], np.int64)
 
 
 @numba.njit(cache=True, nogil=True, boundscheck=False)
-def scan_lines(buf, lo, hi, hexv, pow10, ts, ids, dlc, words, flags, slow_start, slow_at):
+def scan_lines(
+    buf, lo, hi, hexv, pow10, pow10i, origin, ts, ids, dlc, words, flags, chans, slow_start, slow_at
+):
     """Scan the lines of ``buf[lo:hi]`` (uint8; ``buf[hi - 1]`` must be ``\\n``).
 
-    Frames go to ``ts``/``ids``/``dlc``/``words`` (payload as little-endian uint64)/``flags``
-    from index 0 (room for ``(hi - lo) // 13 + 1``: a frame line has at least 13 bytes); each
+    Frames go to ``ts`` (seconds after ``origin``, a whole number of seconds: the subtraction
+    is exact in integers)/``ids``/``dlc``/``words`` (payload as little-endian uint64)/``flags``
+    /``chans`` (the channel name's bytes as a little-endian uint64; a longer name goes to the
+    per-line parser) from index 0 (room for ``(hi - lo) // 13 + 1``: a line has >= 13 bytes); each
     non-empty line left to the per-line parser gets its start offset in ``slow_start`` and the
     number of frames before it in ``slow_at`` (room for ``(hi - lo) // 2 + 1``).
     Returns (frames, lines for the per-line parser, newlines seen, start offset of the first
@@ -96,10 +101,13 @@ def scan_lines(buf, lo, hi, hexv, pow10, ts, ids, dlc, words, flags, slow_start,
             i += 2
             c = buf[i]
             cs = i
+            cword = np.uint64(0)
             while 33 <= c <= 126:  # printable, no space
+                if i - cs < 8:
+                    cword |= np.uint64(c) << np.uint64(8 * (i - cs))
                 i += 1
                 c = buf[i]
-            if c != 32 or i == cs:
+            if c != 32 or i == cs or i - cs > 8:
                 break
             i += 1
             ident = 0
@@ -161,7 +169,7 @@ def scan_lines(buf, lo, hi, hexv, pow10, ts, ids, dlc, words, flags, slow_start,
                 f |= _FLAG_TX
             if nf == 0:
                 first = s
-            t = ticks / pow10[nfrac]
+            t = (ticks - origin * pow10i[nfrac]) / pow10[nfrac]
             if t < prev:
                 n_back += 1
             elif t == prev:
@@ -172,6 +180,7 @@ def scan_lines(buf, lo, hi, hexv, pow10, ts, ids, dlc, words, flags, slow_start,
             dlc[nf] = nb
             words[nf] = word
             flags[nf] = f
+            chans[nf] = cword
             nf += 1
             good = True
             break
@@ -195,7 +204,17 @@ def warm_up() -> None:
     text = np.frombuffer(b"(1.0) c 123#00\n", np.uint8)
     out = [np.empty(2, t) for t in (np.float64, np.uint32, np.uint8, np.uint64, np.uint8)]
     scan_lines(
-        text, 0, text.size, _HEX_TABLE, _POW10, *out, np.empty(9, np.int64), np.empty(9, np.int64)
+        text,
+        0,
+        text.size,
+        _HEX_TABLE,
+        _POW10,
+        _POW10I,
+        0,
+        *out,
+        np.empty(2, np.uint64),
+        np.empty(9, np.int64),
+        np.empty(9, np.int64),
     )
 
 
@@ -205,3 +224,7 @@ def hex_table() -> np.ndarray:
 
 def pow10() -> np.ndarray:
     return _POW10
+
+
+def pow10i() -> np.ndarray:
+    return _POW10I

@@ -180,13 +180,14 @@ def _hex_payload(chars: np.ndarray, ndig: np.ndarray) -> tuple[np.ndarray, np.nd
     return word.view(np.uint8).reshape(-1, MAX_DLC), good
 
 
-def parse_layout(rows: np.ndarray, lengths: np.ndarray, lay: Layout):
+def parse_layout(rows: np.ndarray, lengths: np.ndarray, lay: Layout, origin_s: int = 0):
     """Vectorized parse of ``rows`` (uint8 [n, >= lay.width], one line per row; bytes past the
     line's end belong to the next line) assuming layout ``lay``.
 
     Every column up to '#' is checked against a fixed character (class) and a newline never
     matches one, so a line shorter than the layout fails; data columns past the end are masked
-    by the line length. Returns (ok mask, timestamp, id, dlc, data, flags).
+    by the line length. Returns (ok mask, timestamp [s after ``origin_s``, whole seconds,
+    subtracted exactly in integers], id, dlc, data, flags).
     """
     n = len(rows)
     sp2 = lay.close + 2 + len(lay.chan)
@@ -220,6 +221,8 @@ def parse_layout(rows: np.ndarray, lengths: np.ndarray, lay: Layout):
     # below 2**53 ticks both operands are exact and the one division rounds correctly; beyond,
     # the int -> float conversion would round first (double rounding): per-line parser (float())
     ok &= ticks <= _TICKS_EXACT
+    if origin_s:
+        ticks = ticks - origin_s * 10**n_frac
     timestamp = ticks / 10.0**n_frac
     # identifier
     idh = np.frombuffer(

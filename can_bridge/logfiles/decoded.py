@@ -1,8 +1,11 @@
 """A rig CAN log decoded through the DBC, with ordering checks: :func:`read_can_log`.
 
-Frames out of time order and exact repeats are kept but named in ``problems``. A candump log
-read without its frames (``keep_raw=False``) is parsed and decoded chunk by chunk
-(:func:`read_candump_streamed`): peak memory ~ the decoded signals, the same result.
+Before decoding: one channel is chosen (:func:`choose_channel`), frames repeated within
+:data:`REPEAT_WINDOW_S` are dropped, and the clock's steps back (:func:`split_clock_steps`)
+split the log, each named in ``problems``. Frames out of time order and exact repeats further
+apart are kept but named. A candump log read without its frames (``keep_raw=False``) is parsed
+and decoded chunk by chunk (:func:`read_candump_streamed`): peak memory ~ the decoded signals,
+the same result. docs/mcap.md (the loader) says why each rule is as it is.
 """
 
 from __future__ import annotations
@@ -16,8 +19,10 @@ from typing import Callable, Iterable, Iterator
 import numpy as np
 
 from analysis.errors import LogFormatError
+from analysis.schema import CAN_MEASURED
 from can_bridge.dbc import load_layout
 from can_bridge.decode import (
+    FLAG_TX,
     DecodeResult,
     DecodeStats,
     Frames,
@@ -31,6 +36,26 @@ from can_bridge.logfiles.registry import check_input, read_frames
 
 log = logging.getLogger(__name__)
 
+#: A frame with the identifier, flags, length and data of one of the REPEAT_LAG frames before
+#: it, at most this far in time from it [s], is a repeat (a logger on two sockets, a bridge
+#: echo) and dropped: a tenth of the rig's shortest SYNC period (1 kHz), where a cyclic PDO
+#: cannot genuinely come twice
+REPEAT_WINDOW_S = 1e-4
+REPEAT_LAG = 4
+#: A frame earlier than the latest before it (in file order) by more than STEP_BACK_PERIODS
+#: SYNC periods and STEP_BACK_MIN_S [s] is a step back of the logger's clock (an NTP
+#: correction): the frames after it are moved to SPLIT_GAP_S [s] after the latest before it,
+#: in file order, so the stretches do not interleave and the log is split by a gap there
+STEP_BACK_PERIODS = 4.0
+STEP_BACK_MIN_S = 0.01
+SPLIT_GAP_S = 1.0
+_MAX_STEPS = 100  # more steps back than this: the rest is left as it is (sorted downstream)
+_STEP_WINDOW = 16  # frames each side of a drop whose medians must differ by a step
+#: A channel carries the rig when its frames of the rig's measured TPDOs are at least this
+#: share of the busiest channel's
+RIG_CHANNEL_SHARE = 0.1
+_NOT_TX = np.uint8(0xFF ^ FLAG_TX)  # flags of an 11-bit data frame, sent or received
+
 
 @dataclass
 class DecodedCanLog:
@@ -41,8 +66,12 @@ class DecodedCanLog:
     "unknown_id" (identifier not in the DBC), "bad_length" (wrong data length for the
     identifier), "non_data" (remote/error frames); and "unparsed_lines" (text lines or file
     records that are no frame at all, not part of "total"). ``problems``: one human-readable
-    line per problem. ``start_time_s``: first frame's timestamp [s]. ``raw``: the frames
-    (None when read with ``keep_raw=False``). ``spans``: see the field.
+    line per problem; "repeated" and "other_channels" (frames dropped before decoding, in
+    "total") when there are any. ``start_time_s``: first frame's timestamp [s]. ``raw``: the
+    frames decoded, after the choice of channel, the repeats dropped and the clock steps moved
+    (None when read with ``keep_raw=False``). ``spans``: see the field. ``time_origin_s``: whole
+    seconds every time [s] of ``messages``, ``start_time_s``, ``raw`` and ``spans`` is after
+    (0.0 unless read with ``exact_times``). ``channel``: the channel read.
     """
 
     messages: dict[str, dict[str, np.ndarray]]
@@ -54,10 +83,18 @@ class DecodedCanLog:
     #: the DBC), for every decoded message, also those left out of ``messages`` when only
     #: some ``signals`` were asked for (the log's end is computed as if all were decoded)
     spans: dict[str, tuple[int, float, tuple[str, ...]]] = field(default_factory=dict)
+    time_origin_s: float = 0.0
+    channel: str | None = None
 
 
 def read_can_log(
-    path: str | Path, *, dbc=None, keep_raw: bool = True, signals: Iterable[str] | None = None
+    path: str | Path,
+    *,
+    dbc=None,
+    keep_raw: bool = True,
+    signals: Iterable[str] | None = None,
+    channel: str | None = None,
+    exact_times: bool = False,
 ) -> DecodedCanLog:
     """Read and decode a rig CAN log (``.log``, ``.asc``, ``.blf``, ``.trc``, ``.mf4``).
 
@@ -68,31 +105,49 @@ def read_can_log(
     :func:`read_candump_streamed`). ``signals``: decode only these signal names; a message
     with none of them is left out of ``messages`` (its frames are in ``spans``); None: all.
     ``messages`` are in the DBC's order (:func:`can_bridge.decode.message_order`) either way.
+    ``channel``: read only this channel of a log of several (see :func:`choose_channel`).
+    ``exact_times``: times after the whole second of the first frame (``time_origin_s``), a
+    candump log's exact to its last digit (epoch seconds in float64 step by 2.4e-7 s).
     Raises LogFormatError for a missing file, a directory, an unknown suffix, a log without
-    frames or without a single frame of the DBC.
+    frames or without a single frame of the DBC, a channel not in the log, or the rig on
+    several channels and none chosen.
     """
     path = Path(path)
     # the default layout comes without importing cantools (pals_rig_layout.json)
     db = dbc if hasattr(dbc, "messages") else load_layout(dbc)
     wanted = None if signals is None else set(signals)
     if not keep_raw and check_input(path) == ".log":
-        streamed = read_candump_streamed(path, db, wanted)
+        streamed = read_candump_streamed(path, db, wanted, channel=channel, exact_times=exact_times)
         if streamed is not None:
             return streamed
     if wanted is not None:
         db_full = db
-    parsed = read_frames(path)
+    parsed = read_frames(path, exact_times=exact_times)
     frames = parsed.frames
     _require_frames(path, len(frames), parsed.unparsed_lines, parsed.problems)
+    origin = parsed.time_origin_s
+    clean_problems: list[str] = []
+    frames, chosen, n_other = choose_channel(path, parsed, db, channel, clean_problems)
+    repeat = repeat_mask(frames)
+    n_repeated = int(np.count_nonzero(repeat))
+    if n_repeated:
+        frames = frames.take(~repeat)
+        clean_problems.append(_repeat_problem(path, n_repeated))
+    frames, steps = split_clock_steps(frames)
+    if steps:
+        clean_problems.append(_step_problem(path, steps, origin))
     if wanted is None:
         result = decode_frames(frames, db)
     else:
         msgs, stats = decode_frames_stats(frames, db_full, wanted)
         result = DecodeResult(msgs, dict(stats.counts), stats.problems(db_full))
     _require_rig_frames(path, len(frames), result.counts["decoded"])
-    counts = dict(result.counts)
+    counts = _with_dropped(dict(result.counts), n_repeated, n_other)
     counts["unparsed_lines"] = parsed.unparsed_lines
     problems = _parse_problems(parsed.unparsed_lines, parsed.problems)
+    for p in clean_problems:
+        log.info(p)
+    problems += clean_problems
     problems += result.problems
     problems += _order_problems(path, frames)
     dbm = {m.name: m for m in db.messages}
@@ -109,7 +164,178 @@ def read_can_log(
     if wanted is not None:  # as the streamed read: a message without a wanted signal is counted
         messages = {name: sigs for name, sigs in messages.items() if len(sigs) > 1}
     return DecodedCanLog(
-        messages, counts, problems, float(frames.timestamp[0]), frames if keep_raw else None, spans
+        messages,
+        counts,
+        problems,
+        float(frames.timestamp[0]),
+        frames if keep_raw else None,
+        spans,
+        origin,
+        chosen,
+    )
+
+
+def _with_dropped(counts: dict[str, int], n_repeated: int, n_other: int) -> dict[str, int]:
+    """The decode counts with the frames dropped before decoding (in "total")."""
+    if n_repeated:
+        counts["repeated"] = n_repeated
+    if n_other:
+        counts["other_channels"] = n_other
+    counts["total"] = counts.get("total", 0) + n_repeated + n_other
+    return counts
+
+
+def rig_frame_ids(db) -> np.ndarray:
+    """Identifiers of the DBC's messages that carry a measured rig signal (the TPDOs)."""
+    ids = [m.frame_id for m in db.messages if any(s.name in CAN_MEASURED for s in m.signals)]
+    return np.array(sorted(ids), np.uint32)
+
+
+def choose_channel(
+    path: Path, parsed, db, channel: str | None, problems: list[str]
+) -> tuple[Frames, str | None, int]:
+    """The frames of one channel of ``parsed`` (a :class:`ParsedLog`): (frames, the channel's
+    name, frames of other channels left out).
+
+    ``channel`` given: that one (LogFormatError when the log has no such channel). Else, a log
+    of one channel: all of it; of several: the one channel carrying the rig's measured TPDOs
+    (:data:`RIG_CHANNEL_SHARE`), with a line in ``problems`` naming the channels left out;
+    LogFormatError naming them when several carry it; all merged when none does.
+    """
+    names = parsed.channel_names
+    codes = parsed.channels
+    frames = parsed.frames
+    if channel is not None:
+        if channel not in names:
+            raise LogFormatError(
+                f"{path}: no channel {channel!r} in the log (its channels: "
+                f"{', '.join(names) or 'none'})"
+            )
+        if codes is None:
+            return frames, channel, 0
+        keep = codes == names.index(channel)
+        return frames.take(keep), channel, int(len(frames) - np.count_nonzero(keep))
+    if codes is None:
+        return frames, (names[0] if names else None), 0
+    per_channel = np.bincount(codes, minlength=len(names))
+    rig = np.isin(frames.arbitration_id, rig_frame_ids(db)) & ((frames.flags & _NOT_TX) == 0)
+    rig_per_channel = np.bincount(codes[rig], minlength=len(names))
+    top = int(rig_per_channel.max())
+    if top == 0:
+        return frames, None, 0
+    carrying = [k for k in range(len(names)) if rig_per_channel[k] >= RIG_CHANNEL_SHARE * top]
+    if len(carrying) > 1:
+        listed = ", ".join(f"{names[k]} ({int(rig_per_channel[k])} frames)" for k in carrying)
+        raise LogFormatError(
+            f"{path}: the rig's TPDOs are on {len(carrying)} channels: {listed}; choose one "
+            f"(--channel NAME)"
+        )
+    (k,) = carrying
+    keep = codes == k
+    others = ", ".join(
+        f"{names[j]} ({int(per_channel[j])} frames)" for j in range(len(names)) if j != k
+    )
+    problems.append(f"{path}: channel {names[k]} read (the rig's TPDOs); ignored: {others}")
+    return frames.take(keep), names[k], int(len(frames) - np.count_nonzero(keep))
+
+
+def repeat_mask(frames: Frames, carry: Frames | None = None) -> np.ndarray:
+    """Which frames repeat one of the :data:`REPEAT_LAG` frames before them (same identifier,
+    flags, length and data, within :data:`REPEAT_WINDOW_S`); ``carry``: the frames before
+    ``frames`` (the last REPEAT_LAG of the previous chunk of a stream)."""
+    if carry is not None and len(carry):
+        both = Frames.concatenate([carry, frames])
+        return repeat_mask(both)[len(carry) :]
+    n = len(frames)
+    rep = np.zeros(n, bool)
+    if n < 2:
+        return rep
+    t, ids = frames.timestamp, frames.arbitration_id
+    words = frames.data.view("<u8").reshape(-1)
+    for j in range(1, min(REPEAT_LAG, n - 1) + 1):
+        k = np.flatnonzero(ids[j:] == ids[:-j])
+        if not k.size:
+            continue
+        kj = k + j
+        same = (
+            (words[kj] == words[k])
+            & (frames.dlc[kj] == frames.dlc[k])
+            & (frames.flags[kj] == frames.flags[k])
+            & (np.abs(t[kj] - t[k]) <= REPEAT_WINDOW_S)
+        )
+        rep[kj[same]] = True
+    return rep
+
+
+def _repeat_problem(path: Path, n: int) -> str:
+    return (
+        f"{path}: {n} frames repeat an earlier frame (same identifier and data within "
+        f"{REPEAT_WINDOW_S * 1e3:g} ms: logged twice): dropped"
+    )
+
+
+def _cycle_period(frames: Frames) -> float:
+    """The median interval [s] of the log's most frequent identifier (its SYNC, on the rig's
+    bus), over its first 10 000 frames in file order; nan without one."""
+    ids = frames.arbitration_id[:200_000]
+    std = (frames.flags[: ids.size] & _NOT_TX) == 0  # 11-bit data frames
+    if np.count_nonzero(std) < 2:
+        return float("nan")
+    top = np.bincount(ids[std].astype(np.intp)).argmax()
+    t = frames.timestamp[: ids.size][std & (ids == top)][:10_000]
+    d = np.diff(t)
+    d = d[d > 0]
+    return float(np.median(d)) if d.size else float("nan")
+
+
+def split_clock_steps(frames: Frames) -> tuple[Frames, list[tuple[int, float, float, float]]]:
+    """Frames whose clock steps back (file order) by more than :data:`STEP_BACK_PERIODS`
+    cycle periods and :data:`STEP_BACK_MIN_S`: each later stretch moved to start
+    :data:`SPLIT_GAP_S` after the latest frame before it. A step is a drop from one frame to
+    the next that the median of the :data:`_STEP_WINDOW` frames after it keeps against the
+    median of those before (a frame or two out of place is no step). Returns (frames, steps:
+    (frame index, step back [s], time before, time after [s] as logged)); the frames
+    unchanged without one."""
+    t = frames.timestamp
+    if t.size < 2:
+        return frames, []
+    drops = np.flatnonzero(np.diff(t) < -STEP_BACK_MIN_S) + 1
+    if not drops.size:
+        return frames, []
+    period = _cycle_period(frames)
+    limit = max(STEP_BACK_PERIODS * period if np.isfinite(period) else 0.0, STEP_BACK_MIN_S)
+    steps: list[tuple[int, float, float, float]] = []
+    w = _STEP_WINDOW
+    for k in drops.tolist():
+        if t[k - 1] - t[k] <= limit:
+            continue
+        before = float(np.median(t[max(k - w, 0) : k]))
+        after = float(np.median(t[k : k + w]))
+        if before - after > limit:
+            steps.append((k, float(t[k - 1] - t[k]), float(t[k - 1]), float(t[k])))
+            if len(steps) == _MAX_STEPS:
+                break
+    if not steps:
+        return frames, []
+    new_t = t.copy()
+    bounds = [k for k, *_ in steps] + [t.size]
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        latest = float(new_t[:a].max())
+        new_t[a:b] += latest + SPLIT_GAP_S - float(t[a:b].min())
+    out = Frames(
+        new_t, frames.arbitration_id, frames.dlc, frames.data, frames.flags, frames.channel
+    )
+    return out, steps
+
+
+def _step_problem(path: Path, steps, origin_s: float) -> str:
+    k, back, before, after = steps[0]
+    more = f" (and {len(steps) - 1} more steps back)" if len(steps) > 1 else ""
+    return (
+        f"{path}: the clock steps back {back:.3f} s at frame {k + 1} (from "
+        f"{origin_s + before:.6f} s to {origin_s + after:.6f} s){more}: the log is split "
+        f"there, the frames after it kept in file order, moved to {SPLIT_GAP_S:g} s after the "
+        f"ones before"
     )
 
 
@@ -344,16 +570,23 @@ def _line_blocks(path: Path, chunk_bytes: int, per_line: list[float]) -> Iterato
 
 
 def read_candump_streamed(
-    path: Path, db, signals: set[str] | None, chunk_bytes: int | None = None
+    path: Path,
+    db,
+    signals: set[str] | None,
+    chunk_bytes: int | None = None,
+    *,
+    channel: str | None = None,
+    exact_times: bool = False,
 ) -> DecodedCanLog | None:
     """:func:`read_can_log` of a candump file without holding its frames: each chunk of text is
     parsed, checked for order and repeats, and decoded into the growing per-message arrays.
 
     Returns the same counts, problems (in the same order) and messages as the one-piece path;
-    None when the log has frames out of time order (the caller reads it in one piece).
+    None when the log has frames out of time order or a second channel and no ``channel``
+    chosen (the caller reads it in one piece).
     """
     size = os.path.getsize(path)
-    parser = CandumpParser(stream=True, size_hint=size)
+    parser = CandumpParser(stream=True, size_hint=size, exact_times=exact_times)
     chunk_bytes = chunk_bytes or (SCAN_CHUNK_BYTES if parser.engine == "numba" else CHUNK_BYTES)
     order = _StreamOrder()
     stats = DecodeStats()
@@ -361,6 +594,9 @@ def read_candump_streamed(
     first_ts: float | None = None
     per_line = [0.0]  # mean line length [bytes] of the first block, for the estimates
     chunk_frames = [0]  # frames of the chunk being decoded
+    carry: Frames | None = None  # the last REPEAT_LAG frames of the channel read, for repeats
+    dropped = {"repeated": 0, "other": 0}
+    give_up = [False]  # a second channel and none chosen: read in one piece
 
     def estimate(m_in_chunk: int) -> int:
         # the message's share of the chunk's frames, over the whole file, +2 %
@@ -369,9 +605,27 @@ def read_candump_streamed(
         return int(share * frames_total * 1.02) + 4096
 
     def process(frames: Frames, hint) -> None:
-        nonlocal first_ts
+        nonlocal first_ts, carry
+        names = parser.channel_names
+        if channel is not None:
+            keep = parser.last_channels == (names.index(channel) if channel in names else 255)
+            if not keep.all():
+                dropped["other"] += len(frames) - int(np.count_nonzero(keep))
+                frames = frames.take(keep)
+        elif channel is None and len(names) > 1:
+            give_up[0] = True
+            return
         if len(frames) == 0:
             return
+        tail = frames.take(slice(max(len(frames) - REPEAT_LAG, 0), None))
+        if carry is not None and len(carry) < REPEAT_LAG:  # a chunk of fewer frames than that
+            tail = Frames.concatenate([carry, tail]).take(slice(-REPEAT_LAG, None))
+        repeat = repeat_mask(frames, carry)
+        carry = tail
+        if repeat.any():
+            dropped["repeated"] += int(np.count_nonzero(repeat))
+            frames = frames.take(~repeat)
+            hint = None
         if first_ts is None:
             first_ts = float(frames.timestamp[0])
         order.update(frames, hint)
@@ -387,12 +641,15 @@ def read_candump_streamed(
         for block in blocks:
             parser.feed(block)
             process(parser.take(), parser.order_hint)
-            if order.back:
+            if order.back or give_up[0]:
                 break
     finally:
         blocks.close()
     if order.back:
         log.debug("%s: frames out of time order: read in one piece", path)
+        return None
+    if give_up[0]:
+        log.debug("%s: frames of several channels: read in one piece", path)
         return None
 
     # as read_frames: the parse problems are logged as they are found
@@ -401,11 +658,20 @@ def read_candump_streamed(
     if parser.unparsed > len(parser.problems):
         log.warning("%s: %d lines did not parse in all", path, parser.unparsed)
     total = stats.counts["total"]
-    _require_frames(path, total, parser.unparsed, parser.problems)
+    n_read = total + dropped["repeated"] + dropped["other"]
+    _require_frames(path, n_read, parser.unparsed, parser.problems)
+    if channel is not None and channel not in parser.channel_names:
+        raise LogFormatError(
+            f"{path}: no channel {channel!r} in the log (its channels: "
+            f"{', '.join(parser.channel_names) or 'none'})"
+        )
     _require_rig_frames(path, total, stats.counts["decoded"])
-    counts = dict(stats.counts)
+    counts = _with_dropped(dict(stats.counts), dropped["repeated"], dropped["other"])
     counts["unparsed_lines"] = parser.unparsed
     problems = _parse_problems(parser.unparsed, parser.problems)
+    if dropped["repeated"]:
+        problems.append(_repeat_problem(path, dropped["repeated"]))
+        log.info(problems[-1])
     decode_problems = stats.problems(db)
     for p in decode_problems:
         log.info(p)
@@ -417,4 +683,14 @@ def read_candump_streamed(
         name: (columns.n[name], columns.t_max[name], tuple(sg.name for sg in dbm[name].signals))
         for name in sorted(columns.n, key=names.index)
     }
-    return DecodedCanLog(columns.result(names), counts, problems, float(first_ts), None, spans)
+    chosen = channel if channel is not None else (parser.channel_names or [None])[0]
+    return DecodedCanLog(
+        columns.result(names),
+        counts,
+        problems,
+        float(first_ts),
+        None,
+        spans,
+        float(parser.time_origin_s or 0),
+        chosen,
+    )

@@ -43,6 +43,7 @@ def load_log(
     *,
     overrides: Mapping[str, float] | None = None,
     signals: Iterable[str] | None = None,
+    channel: str | None = None,
 ) -> "LoadedLog":
     """Read one MCAP or CAN log into per-topic DataFrames (``analysis.log_tables.LoadedLog``).
 
@@ -50,6 +51,8 @@ def load_log(
     ``signals``: for a CAN log, decode only these signals plus the measured ones of their
     topics (the tables of the signals kept are the same as with all), e.g.
     ``analysis.log_tables.REPORT_SIGNALS``; None: all. An MCAP log is always read whole.
+    ``channel``: of a CAN log of several channels, read this one (see
+    ``can_bridge.logfiles.decoded.choose_channel``); ignored for MCAP.
     Raises LogFormatError (one line, naming the file) when nothing usable is in it; losses
     that leave usable data are returned in ``warnings``.
     """
@@ -71,9 +74,14 @@ def load_log(
         from can_bridge.logfiles.decoded import read_can_log
 
         wanted = None if signals is None else with_measured(signals)
-        # keep_raw=False: a candump log is decoded chunk by chunk, its frames never held at once
-        decoded = read_can_log(path, keep_raw=False, signals=wanted)
+        # keep_raw=False: a candump log is decoded chunk by chunk, its frames never held at once;
+        # exact_times: times after the first frame's whole second, so that the tables' times
+        # from the first sample keep the log's microseconds (epoch float64: 2.4e-7 s steps)
+        decoded = read_can_log(
+            path, keep_raw=False, signals=wanted, channel=channel, exact_times=True
+        )
         loaded = tables_of_can(path, decoded, wanted)
+        loaded.start_time_s += decoded.time_origin_s
     return finish_loaded(loaded, overrides)
 
 
@@ -82,6 +90,7 @@ def load_or_failure(
     *,
     overrides: Mapping[str, float] | None = None,
     signals: Iterable[str] | None = None,
+    channel: str | None = None,
 ) -> "LoadedLog | LoadFailure":
     """:func:`load_log`, or the one line saying why the log cannot be used.
 
@@ -94,7 +103,7 @@ def load_or_failure(
 
     path = os.fspath(path)
     try:
-        return load_log(path, overrides=overrides, signals=signals)
+        return load_log(path, overrides=overrides, signals=signals, channel=channel)
     except ConfigError:
         raise  # a bad option is not one log's problem
     except PalsError as exc:

@@ -86,7 +86,32 @@ def read_python_can(path: Path) -> ParsedLog:
             f"{bad_field} frames with an identifier out of range or a timestamp "
             f"that is not a finite number skipped"
         )
-    return ParsedLog(Frames.from_messages(messages), unparsed, problems)
+    frames = Frames.from_messages(messages)
+    names: list[str] = []
+    codes: dict = {}
+    chan = np.empty(len(messages), np.uint8)
+    for k, msg in enumerate(messages):
+        code = codes.get(msg.channel)
+        if code is None:
+            name = _channel_label(msg.channel)
+            code = codes[msg.channel] = names.index(name) if name in names else len(names)
+            if code == len(names):
+                if code >= 255:
+                    raise LogFormatError(f"{path}: more than 255 channels in one log")
+                names.append(name)
+        chan[k] = code
+    return ParsedLog(
+        frames, unparsed, problems, channels=chan if len(names) > 1 else None, channel_names=names
+    )
+
+
+def _channel_label(channel) -> str:
+    """A python-can message's channel as a name (as ``Frames.from_messages`` names it)."""
+    if channel is None:
+        return "(none)"
+    if isinstance(channel, int) or (isinstance(channel, str) and channel.isdigit()):
+        return f"can{channel}"
+    return str(channel)
 
 
 def write_python_can(frames: Frames, path: Path, name: Path | None = None) -> None:

@@ -7,6 +7,8 @@ import stat
 from pathlib import Path
 from typing import Callable
 
+import numpy as np
+
 from analysis.errors import LogFormatError
 from can_bridge.decode import Frames
 from can_bridge.logfiles.candump import read_candump
@@ -51,14 +53,27 @@ def check_input(path: Path) -> str:
     return suffix
 
 
-def read_frames(path: str | Path) -> ParsedLog:
-    """Every classic CAN frame of the log at ``path`` (format by suffix)."""
+def read_frames(path: str | Path, *, exact_times: bool = False) -> ParsedLog:
+    """Every classic CAN frame of the log at ``path`` (format by suffix).
+
+    ``exact_times``: timestamps in seconds after ``time_origin_s`` (the whole second of the
+    first frame); a candump log's are then exact to its last digit (python-can's readers give
+    float64 epoch seconds: theirs keep its steps of 2.4e-7 s).
+    """
     path = Path(path)
     suffix = check_input(path)
     try:
-        parsed = FORMATS[suffix][0](path)
+        if suffix == ".log" and exact_times:
+            parsed = read_candump(path, exact_times=True)
+        else:
+            parsed = FORMATS[suffix][0](path)
     except PermissionError:
         raise LogFormatError(f"{path}: permission denied") from None
+    if exact_times and suffix != ".log" and len(parsed.frames):
+        origin = float(np.floor(parsed.frames.timestamp[0]))
+        if np.isfinite(origin) and origin:
+            parsed.frames.timestamp -= origin
+            parsed.time_origin_s = origin
     for p in parsed.problems:
         log.warning(p)
     if parsed.unparsed_lines > len(parsed.problems) and suffix == ".log":
