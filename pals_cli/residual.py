@@ -166,9 +166,17 @@ def low_confidence(result) -> dict | None:
     help="RK4 steps per log sample in the replay (default: a step of at most 1 ms, "
     "5 at the rig's 200 Hz).",
 )
+@click.option(
+    "--channel",
+    metavar="NAME",
+    help="Of a CAN log of several interfaces, replay this channel's frames (e.g. can0); "
+    "without it, the one the rig's TPDOs are on.",
+)
 @click.option("--list", "list_only", is_flag=True, help="List the candidate effects and exit.")
 @clean_errors
-def residual(log_path, as_json, figures, save_model, candidates, model_file, substeps, list_only):
+def residual(
+    log_path, as_json, figures, save_model, candidates, model_file, substeps, channel, list_only
+):
     """Replay LOG (.mcap or a CAN log in the rig schema) through the model and trace its residual.
 
     The road from the cam encoder and the measured current drive the model; the declared
@@ -201,7 +209,7 @@ def residual(log_path, as_json, figures, save_model, candidates, model_file, sub
     declared = load_model_file(model_path(model_file)) if model_file else None
     try:
         with problems_printed_once():  # the log's problems are in result.data.warnings
-            loaded = load_log(log_path)
+            loaded = load_log(log_path, channel=channel)
         check_step(loaded)
         stretch = gap_free_stretch(loaded)
         if stretch is not None:

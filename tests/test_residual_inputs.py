@@ -121,11 +121,6 @@ def test_log_at_epoch_timestamps(tmp_path):
     _names_the_friction(_doc(_log(tmp_path, _frames())))
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="identify.prepare: the step is the median of epoch-quantized differences "
-    "(0.00500011 s for 0.005 s), the replay's grid drifts",
-)
 def test_epoch_and_relative_timestamps_give_the_same_answer(tmp_path):
     """The same frames at epoch seconds and from 0 s: the same answer (within 0.1 %)."""
     epoch = _doc(_log(tmp_path, _frames(), "epoch.log"))
@@ -162,21 +157,18 @@ def test_foreign_error_and_remote_frames_interleaved(tmp_path):
     _names_the_friction(_doc(_log(tmp_path, frames)))
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="the CAN loader merges every channel of a log onto one bus: a second rig's frames "
-    "on can1 interleave with can0's (error 0.111 -> 0.077, nothing found, no warning)",
-)
 def test_two_interfaces_in_one_log(tmp_path):
-    """A gateway logging two buses, a second rig (the same node-IDs) on can1: the answer for
-    can0's rig, or one error line asking which channel."""
+    """A gateway logging two buses, a second rig (the same node-IDs) on can1: one error line
+    naming the channels; ``--channel can0`` gives can0's rig."""
     other = L.bus(L.simulate(DURATION_S, 200.0, seed=11), t0_s=L.EPOCH_S + 1.7e-3)
     log = L.write_candump_channels({"can0": _frames(), "can1": other}, tmp_path / "two.log")
     code, out, err = _residual(log, "--json", "--candidates", CANDIDATES)
-    if code == 0:
-        _names_the_friction(json.loads(out))
-    else:
-        assert code == 2 and err.startswith("error:") and len(err.strip().splitlines()) == 1
+    assert code == 2 and out == "" and err.startswith("error:"), err
+    assert "can0" in err and "can1" in err and "--channel" in err
+    assert len(err.strip().splitlines()) == 1
+    code, out, err = _residual(log, "--json", "--candidates", CANDIDATES, "--channel", "can0")
+    assert code == 0, err
+    _names_the_friction(json.loads(out))
 
 
 def test_only_the_drive_and_io_tpdos_logged(tmp_path):
@@ -244,11 +236,19 @@ def _every_frame_twice(frames, offset_s: float):
 
 
 @pytest.mark.parametrize("offset_s", [0.0, 2e-5])
-def test_every_frame_logged_twice_is_an_answer_or_one_error_line(offset_s, tmp_path):
-    """Every frame twice (two interfaces of one bus merged), at the same time or 20 us later:
-    the friction named, or one error line that says so, at once (not a replay on a grid of the
-    20 us step, 250x the log's samples)."""
-    log = _log(tmp_path, _every_frame_twice(_frames(), offset_s))
+def test_every_frame_logged_twice(offset_s, tmp_path):
+    """Every frame twice (a logger on two sockets, a bridge's echo), at the same time or 20 us
+    later: the repeats are dropped, the answer is the log's."""
+    doc, err = _doc_err(_log(tmp_path, _every_frame_twice(_frames(), offset_s)))
+    _names_the_friction(doc)
+    assert "repeat" in err
+
+
+def test_every_frame_twice_further_apart_is_an_answer_or_one_error_line(tmp_path):
+    """Every frame twice, 0.3 ms apart (beyond what the loader takes for a repeat): the
+    friction named, or one error line that says why, at once (not a replay on a grid of the
+    0.3 ms step, 17x the log's samples)."""
+    log = _log(tmp_path, _every_frame_twice(_frames(), 3e-4))
     code, out, err = _residual(log, "--json", "--candidates", CANDIDATES)
     if code == 0:
         _names_the_friction(json.loads(out))
@@ -257,26 +257,15 @@ def test_every_frame_logged_twice_is_an_answer_or_one_error_line(offset_s, tmp_p
         assert len(err.strip().splitlines()) == 1
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="the CAN loader keeps a frame repeated 20 us later: the road's median step is 20 us "
-    "(the CLI refuses the grid); repeated frames within a fraction of a period are not dropped",
-)
-def test_every_frame_logged_twice_gives_the_answer(tmp_path):
-    _names_the_friction(_doc(_log(tmp_path, _every_frame_twice(_frames(), 2e-5))))
-
-
-@pytest.mark.xfail(
-    strict=True,
-    reason="the CAN loader sorts frames by time: after a clock step back of 0.3 s (NTP) two "
-    "stretches of samples interleave, the replay's inputs and outputs are mixed up",
-)
 def test_clock_step_back(tmp_path):
-    """The logger's clock stepped back 0.3 s at 5 s (an NTP correction)."""
+    """The logger's clock stepped back 0.3 s at 5 s (an NTP correction): the loader splits the
+    log there, the longest stretch is replayed."""
     frames = _frames()
     frames.time_s = frames.time_s.copy()
     frames.time_s[frames.time_s - frames.time_s[0] > 5.0] -= 0.3
-    _names_the_friction(_doc(_log(tmp_path, frames)))
+    doc, err = _doc_err(_log(tmp_path, frames))
+    _names_the_friction(doc)
+    assert "longest stretch" in err
 
 
 # --------------------------------------------------------------------------------------------
