@@ -21,7 +21,7 @@ from analysis.errors import PalsError
 from analysis.parameters import Parameters
 from analysis.schema import MODE_TORQUE
 from drake_systems.diagram import DEFAULT_MAX_STEP_S, bus_names
-from drake_systems.engine_params import entry_point
+from drake_systems.engine_params import STAGE_ROWS, entry_point
 
 log = logging.getLogger(__name__)
 
@@ -37,9 +37,7 @@ MEASURED = ("suspension_deflection_m", "sprung_acceleration_m_s2")
 
 # The road and the integrator, appended to the plant's generated module: they call plant() as
 # a module global (a jitted function passed as an argument would defeat numba's on-disk cache).
-# The tableau is Dormand & Prince (1980), the same as scipy's RK45.
-_INTEGRATOR_SOURCE = '''
-import numpy as np  # noqa: E402 (the tableau below; the generated module's header is the plant's)
+_ROAD_SOURCE = '''
 
 @numba.njit(cache=True, fastmath=False, error_model="numpy")
 def road_eval(t, dt, z, zd, r):
@@ -69,38 +67,123 @@ def road_eval(t, dt, z, zd, r):
             + (s3 - s2) * m1)
     r[1] = ((6.0 * s2 - 6.0 * s) * z0 + (3.0 * s2 - 4.0 * s + 1.0) * m0 + (6.0 * s - 6.0 * s2) * z1
             + (3.0 * s2 - 2.0 * s) * m1) / dt
+'''
+
+# Dormand-Prince 5(4) (Dormand & Prince 1980; scipy's RK45): stages 0-5, the 5th-order weights
+# as stage 6 (f at the new point: FSAL), error weights b5 - b4, and the free 4th-order dense
+# output (Shampine 1986; scipy's RK45.P): y(t + th h) = x + h sum_p (K^T P)[:, p] th^(p + 1)
+_DP5_C = (0.0, 1 / 5, 3 / 10, 4 / 5, 8 / 9, 1.0, 1.0)
+_DP5_A = {
+    1: {0: 1 / 5},
+    2: {0: 3 / 40, 1: 9 / 40},
+    3: {0: 44 / 45, 1: -56 / 15, 2: 32 / 9},
+    4: {0: 19372 / 6561, 1: -25360 / 2187, 2: 64448 / 6561, 3: -212 / 729},
+    5: {0: 9017 / 3168, 1: -355 / 33, 2: 46732 / 5247, 3: 49 / 176, 4: -5103 / 18656},
+    6: {0: 35 / 384, 2: 500 / 1113, 3: 125 / 192, 4: -2187 / 6784, 5: 11 / 84},
+}
+_DP5_E = {
+    0: 71 / 57600,
+    2: -71 / 16695,
+    3: 71 / 1920,
+    4: -17253 / 339200,
+    5: 22 / 525,
+    6: -1 / 40,
+}
+_DP5_P = (
+    {0: 1.0},
+    {
+        0: -8048581381 / 2820520608,
+        2: 131558114200 / 32700410799,
+        3: -1754552775 / 470086768,
+        4: 127303824393 / 49829197408,
+        5: -282668133 / 205662961,
+        6: 40617522 / 29380423,
+    },
+    {
+        0: 8663915743 / 2820520608,
+        2: -68118460800 / 10900136933,
+        3: 14199869525 / 1410260304,
+        4: -318862633887 / 49829197408,
+        5: 2019193451 / 616988883,
+        6: -110615467 / 29380423,
+    },
+    {
+        0: -12715105075 / 11282082432,
+        2: 87487479700 / 32700410799,
+        3: -10690763975 / 1880347072,
+        4: 701980252875 / 199316789632,
+        5: -1453857185 / 822651844,
+        6: 69997945 / 29380423,
+    },
+)
 
 
-# Dormand-Prince 5(4) tableau: stage nodes C, stage rows A (row 6: the 5th-order weights, so
-# stage 6 is f at the new point: FSAL), error weights E = b5 - b4
-DP_C = np.array([0.0, 1.0 / 5.0, 3.0 / 10.0, 4.0 / 5.0, 8.0 / 9.0, 1.0, 1.0])
-DP_A = np.array([
-    [0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
-    [1.0 / 5.0, 0.0, 0.0, 0.0, 0.0, 0.0],
-    [3.0 / 40.0, 9.0 / 40.0, 0.0, 0.0, 0.0, 0.0],
-    [44.0 / 45.0, -56.0 / 15.0, 32.0 / 9.0, 0.0, 0.0, 0.0],
-    [19372.0 / 6561.0, -25360.0 / 2187.0, 64448.0 / 6561.0, -212.0 / 729.0, 0.0, 0.0],
-    [9017.0 / 3168.0, -355.0 / 33.0, 46732.0 / 5247.0, 49.0 / 176.0, -5103.0 / 18656.0, 0.0],
-    [35.0 / 384.0, 0.0, 500.0 / 1113.0, 125.0 / 192.0, -2187.0 / 6784.0, 11.0 / 84.0],
-])
-DP_E = np.array([71.0 / 57600.0, 0.0, -71.0 / 16695.0, 71.0 / 1920.0, -17253.0 / 339200.0,
-                 22.0 / 525.0,
-                 -1.0 / 40.0])
+def _combination(weights: dict) -> str:
+    """sum_j w_j * k[j, i] as source text (the nonzero weights only, as exact float literals)."""
+    return " + ".join(f"{float(w)!r} * k[{j}, i]" for j, w in sorted(weights.items()))
 
+
+def integrator_source() -> str:
+    """The generated module's road, ``dense_rows`` and ``advance``, the tableau above written
+    out (nonzero weights only); ``advance``'s contract: its docstring in :data:`_ADVANCE`."""
+    stages = []
+    for s in range(1, 7):
+        stages += [
+            "        for i in range(n):",
+            f"            xs[i] = x[i] + h * ({_combination(_DP5_A[s])})",
+            f"        ts = t + {float(_DP5_C[s])!r} * h",
+        ]
+        if s < 6:  # stage 6 is at t + h, as stage 5: the same road
+            stages.append("        road_eval(ts, road_dt, road_z, road_zd, r)")
+        stages.append("        c[2] = a0 + slope * (ts - t0)")
+        stages.append(f"        plant(xs, r, c, q, k[{s}], y)")
+    dense = [f"                q{m} = {_combination(_DP5_P[m])}" for m in range(4)]
+    return (
+        _ROAD_SOURCE
+        + _DENSE.replace("{coefficients}", "\n".join(dense))
+        + _ADVANCE.replace("{stages}", "\n".join(stages)).replace("{e}", _combination(_DP5_E))
+    )
+
+
+_DENSE = '''
+
+@numba.njit(cache=True, fastmath=False, error_model="numpy")
+def dense_rows(x, xs, k, h, t, t_new, final, log_t, j, raw, row0):
+    """The state at the log instants log_t[j], ... in the accepted step of size h from (t, x) to
+    (t_new, xs) (every remaining one if ``final``) into raw[row0 + j, :n]: xs itself at the
+    step's end, else the pair's free 4th-order dense output. Returns the next j."""
+    n = x.shape[0]
+    n_log = log_t.shape[0]
+    while j < n_log and (final or log_t[j] <= t_new):
+        th = (log_t[j] - t) / h
+        row = row0 + j
+        if log_t[j] >= t_new or th >= 1.0:
+            for i in range(n):
+                raw[row, i] = xs[i]
+        else:
+            for i in range(n):
+{coefficients}
+                raw[row, i] = x[i] + h * th * (q0 + th * (q1 + th * (q2 + th * q3)))
+        j += 1
+    return j
+'''
+
+_ADVANCE = '''
 
 @numba.njit(cache=True, fastmath=False, error_model="numpy")
 def advance(x, t, t_end, command, slope, q, road_dt, road_z, road_zd, h, rtol, atol, h_max, k, xs,
-            y, r,
-            c, stats):
+            y, r, c, stats, log_t, raw, row0, first):
     """Dormand-Prince 5(4) from t to t_end; x is updated in place.
 
     The command is held, except its target LSS angle command[2], which ramps at ``slope``
-    [rad/s] from its value at t (CSP interpolation; 0: held). q: the parameter vector. k: (7, n)
-    stage derivatives, xs:
-    (n,) stage state (at the end of a step: the 5th-order solution), y: plant output scratch, r:
-    road (2,), c: (3,) command of a stage, stats: [steps, rejected steps, derivative
-    evaluations] (accumulated). Returns the step size to start the next call with, or -1.0 when
-    the step size underflows.
+    [rad/s] from its value at t (CSP interpolation; 0: held). Steps end at t_end and at the
+    road's knots k * road_dt (its cubic pieces meet there with a jump in the second derivative;
+    f carries over: FSAL). Log instants log_t (ascending, in (t, t_end]) end no steps: their
+    states go to raw[row0 + j, :n] (``dense_rows``). q: the parameter vector. k: (STAGE_ROWS,
+    n) stage derivatives, xs: (n,) stage state (at the end of a step: the 5th-order solution),
+    y: plant output scratch, r: road (2,), c: (3,) command of a stage, stats: [steps, rejected
+    steps, derivative evaluations] (accumulated), first[0]: the first accepted step's size [s].
+    Returns the step size to start the next call with, or -1.0 when the step size underflows.
     """
     n = x.shape[0]
     t0 = t
@@ -116,42 +199,48 @@ def advance(x, t, t_end, command, slope, q, road_dt, road_z, road_zd, h, rtol, a
     if h > h_max:
         h = h_max
     h_next = h
+    accepted = False
+    j = 0
+    # the next knot after t (a knot within 1 ns of t or t_end counts as that instant)
+    tiny = 1e-6 * road_dt
+    knot = int((t + tiny) / road_dt) + 1
     while t < t_end:
+        stop = t_end
+        t_knot = knot * road_dt
+        if t_knot < t_end - tiny:
+            stop = t_knot
         last = False
-        if t + h >= t_end - 1e-15 * abs(t_end):
+        if t + h >= stop - 1e-15 * abs(stop):
             h_next = h
-            h = t_end - t
+            h = stop - t
             last = True
-        for s in range(1, 7):
-            for i in range(n):
-                acc = 0.0
-                for j in range(s):
-                    acc += DP_A[s, j] * k[j, i]
-                xs[i] = x[i] + h * acc
-            ts = t + DP_C[s] * h
-            if s < 6:  # stage 6 is at t + h, as stage 5: the same road
-                road_eval(ts, road_dt, road_z, road_zd, r)
-            c[2] = a0 + slope * (ts - t0)
-            plant(xs, r, c, q, k[s], y)
+{stages}
         stats[2] += 6
         err2 = 0.0
         for i in range(n):
-            e = 0.0
-            for j in range(7):
-                e += DP_E[j] * k[j, i]
+            e = {e}
             sc = atol + rtol * max(abs(x[i]), abs(xs[i]))
             err2 += (h * e / sc) ** 2
         err = (err2 / n) ** 0.5
         if err <= 1.0:
-            t = t_end if last else t + h
+            final = last and stop == t_end
+            t_new = stop if last else t + h
+            if j < log_t.shape[0] and (final or log_t[j] <= t_new):
+                j = dense_rows(x, xs, k, h, t, t_new, final, log_t, j, raw, row0)
+            if not accepted:
+                accepted = True
+                first[0] = h
+            if last and not final:
+                knot += 1
+            t = t_new
             for i in range(n):
                 x[i] = xs[i]
                 k[0, i] = k[6, i]  # FSAL: f at the new point is the next step's first stage
             stats[0] += 1
             fac = 5.0 if err == 0.0 else min(5.0, max(0.2, 0.9 * err ** -0.2))
             if last:
-                # the truncated last step says little; start the next period with the step
-                # size the error control had before the truncation (at most grown by fac)
+                # a step truncated at a knot or t_end says little: go on with the step size
+                # the error control had before the truncation (at most grown by fac)
                 h = min(h_max, max(h_next, h * fac))
             else:
                 h = min(h_max, h * fac)
@@ -268,12 +357,15 @@ def stepper_source(params: Parameters, extra=None) -> tuple[str, dict]:
             loops[name], sums[name] = [], {}
             continue
         first = index[f"{name}:{rows[0]}:{col0}"]
+        # power by power over all rows: independent sums (each in its own order, as one row's
+        # loop would add it) where a row's loop is one dependent chain; ~12 % of a step's CPU
         loops[name] = [
             f"    for i in range({len(rows)}):",
-            "        acc = 0.0",
-            f"        for j in range({n_pw}):",
-            f"            acc += q[{first} + {n_pw} * i + j] * y[{n_x} + j]",
-            f"        y[{work} + i] = acc",
+            f"        y[{work} + i] = 0.0",
+            f"    for j in range({n_pw}):",
+            f"        p = y[{n_x} + j]",
+            f"        for i in range({len(rows)}):",
+            f"            y[{work} + i] += q[{first} + {n_pw} * i + j] * p",
         ]
         sums[name] = {i: f"y[{work + k}]" for k, i in enumerate(rows)}
         work += len(rows)
@@ -343,7 +435,7 @@ def stepper_source(params: Parameters, extra=None) -> tuple[str, dict]:
         '"""Generated by drake_systems.compiled_stepper (do not edit): the pals plant, its bus'
         " and\n"
         'integrator, every parameter read from q."""\n'
-        "import math\n\nimport numba\n" + hoist.source() + "".join(parts) + _INTEGRATOR_SOURCE
+        "import math\n\nimport numba\n" + hoist.source() + "".join(parts) + integrator_source()
     )
     layout = {
         "n_state": n_x,
@@ -375,6 +467,7 @@ class _Bound:
     def __init__(self, module, layout, q):
         self._m, self._q = module, q
         self._y = np.zeros(layout["n_work"])
+        self._no_log = (np.zeros(0), np.zeros((0, layout["n_state"])), np.zeros(1))
         self.road_eval = module.road_eval
 
     def bus(self, x, road, command, y, out):
@@ -422,6 +515,10 @@ class _Bound:
             r,
             c,
             stats,
+            self._no_log[0],
+            self._no_log[1],
+            0,
+            self._no_log[2],
         )
 
 
@@ -470,7 +567,9 @@ class CompiledRigStepper:
         self.rtol, self.atol, self.max_step_s = float(rtol), float(atol), float(max_step_s)
         self.bus_names = bus_names()
         self._x0 = np.ascontiguousarray(plant_model(params).equilibrium_state(), dtype=float)
-        self._k = np.zeros((7, n_x))
+        self._k = np.zeros((STAGE_ROWS, n_x))
+        self._no_log_t, self._no_raw = np.zeros(0), np.zeros((0, n_x))
+        self._first = np.zeros(1)  # the last step's first accepted step size [s]
         self._xs = np.zeros(n_x)
         self._y = np.zeros(n_out)
         self._r = np.zeros(2)
@@ -493,6 +592,7 @@ class CompiledRigStepper:
         self._t = 0.0
         self._x = self._x0.copy()
         self._h = 0.0
+        self._first[0] = 0.0
         self._command = np.array([MODE_TORQUE, 0.0, 0.0])
 
     def signals(self) -> dict[str, float]:
@@ -527,6 +627,9 @@ class CompiledRigStepper:
         cmd = self._command
         cmd[0], cmd[1], cmd[2] = mode, target_torque_Nm, target_lss_angle_rad
         t_end = self._t + dt_s
+        # a step is a SYNC period (a new command): start it with the previous one's first
+        # accepted step size, as the fast engine's run_sync does
+        h0 = self._first[0] if self._first[0] > 0.0 else self._h
         h = self._advance(
             self._x,
             self._t,
@@ -537,7 +640,7 @@ class CompiledRigStepper:
             ROAD_DT_S,
             self._road_z,
             self._road_zd,
-            self._h,
+            h0,
             self.rtol,
             self.atol,
             self.max_step_s,
@@ -547,6 +650,10 @@ class CompiledRigStepper:
             self._r,
             self._c,
             self.stats,
+            self._no_log_t,
+            self._no_raw,
+            0,
+            self._first,
         )
         if not h > 0.0 or not np.isfinite(self._x).all():
             raise PalsError(

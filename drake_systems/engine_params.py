@@ -27,6 +27,9 @@ import numpy as np
 from analysis.parameters import Parameters
 
 #: The modules the engine is generated from (the model, the law, the translator)
+#: Rows of the integrator's stage array ``k`` (the generated ``advance``): Dormand-Prince
+#: 5(4)'s 6 stages and f at the new point
+STAGE_ROWS = 7
 MODEL_MODULES = (
     "backlash_df",
     "compiled_plant",

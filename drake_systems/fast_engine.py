@@ -33,7 +33,7 @@ import numpy as np
 from analysis.errors import PalsError
 from analysis.parameters import Parameters
 from analysis.schema import TOPICS_BY_NAME
-from drake_systems.engine_params import base_vector, entry_point, structure_key
+from drake_systems.engine_params import STAGE_ROWS, base_vector, entry_point, structure_key
 
 log = logging.getLogger(__name__)
 
@@ -56,41 +56,30 @@ _KERNEL_SOURCE = '''
 
 @numba.njit(cache=True, fastmath=False, error_model="numpy")
 def advance_logged(x, t, t_end, command, slope, q, log_t, raw, row0, road_dt, road_z, road_zd, h,
-                   rtol, atol, h_max, k, xs, y, r, c, stats, cs, bus_out):
+                   rtol, atol, h_max, k, xs, y, r, c, stats, cs, bus_out, first):
     """From t to t_end with the command held (its target angle ramping at ``slope`` [rad/s] from
     command[2] at t); at each log_t (in (t, t_end], ascending) the raw row
     [state, road, command] goes to raw[row0 + j]; at t_end, bus_out gets the signals a law
-    samples (``compiled_stepper.MEASURED``).
+    samples (``compiled_stepper.MEASURED``); first[0]: the first accepted step size [s].
     Returns the next step size (-1.0: the step size underflowed)."""
     n = x.shape[0]
     a0 = command[2]
     cs[0] = command[0]
     cs[1] = command[1]
-    tt = t
+    cs[2] = a0
+    h = advance(x, t, t_end, cs, slope, q, road_dt, road_z, road_zd, h, rtol, atol, h_max, k, xs,
+                y, r, c, stats, log_t, raw, row0, first)
+    if h < 0.0:
+        return h
     for j in range(log_t.shape[0]):
         tj = log_t[j]
-        if tj > tt:
-            cs[2] = a0 + slope * (tt - t)
-            h = advance(x, tt, tj, cs, slope, q, road_dt, road_z, road_zd, h, rtol, atol, h_max,
-                        k, xs, y, r, c, stats)
-            if h < 0.0:
-                return h
-            tt = tj
         row = row0 + j
-        for i in range(n):
-            raw[row, i] = x[i]
         road_eval(tj, road_dt, road_z, road_zd, r)
         raw[row, n] = r[0]
         raw[row, n + 1] = r[1]
         raw[row, n + 2] = command[0]
         raw[row, n + 3] = command[1]
         raw[row, n + 4] = a0 + slope * (tj - t)
-    if t_end > tt:
-        cs[2] = a0 + slope * (tt - t)
-        h = advance(x, tt, t_end, cs, slope, q, road_dt, road_z, road_zd, h, rtol, atol, h_max,
-                    k, xs, y, r, c, stats)
-        if h < 0.0:
-            return h
     road_eval(t_end, road_dt, road_z, road_zd, r)
     cs[2] = a0 + slope * (t_end - t)
     measure(x, r, cs, q, y, bus_out)
@@ -104,7 +93,9 @@ def run_sync(k0, k1, x, q, edges, starts, log_t, raw, control, position, period,
     """SYNC periods k0..k1-1 of a scheme: at each SYNC the law (u = C xc + D y, xc' = A xc + B y
     on y = [deflection, sprung acceleration] from the bus), then the period with the latched
     command (advance_logged). latch: [held command (3), stored command (3), ramp start, ramp
-    rate, step size]: the hold, the law's command state, the CSP ramp hold, the integrator.
+    rate, step size, first step size]: the hold, the law's command state, the CSP ramp hold,
+    the integrator (a period starts with the size of the previous period's first accepted
+    step: the same transient after a command step; the carried size rejects ~2 steps).
     Returns the first SYNC not done: k1, or the failing one."""
     nc = xc.shape[0]
     for kk in range(k0, k1):
@@ -157,9 +148,10 @@ def run_sync(k0, k1, x, q, edges, starts, log_t, raw, control, position, period,
             control[j, 0] = c0
             control[j, 1] = c1
             control[j, 2] = c2
+        h0 = latch[9] if latch[9] > 0.0 else latch[8]
         h = advance_logged(x, edges[kk], edges[kk + 1], command, slope, q, log_t[j0:j1], raw, j0,
-                           road_dt, road_z, road_zd, latch[8], rtol, atol, h_max, k, xs, y, r, c,
-                           stats, cs, bus_out)
+                           road_dt, road_z, road_zd, h0, rtol, atol, h_max, k, xs, y, r, c,
+                           stats, cs, bus_out, latch[9:10])
         if not h > 0.0:
             return kk
         for i in range(x.shape[0]):
@@ -376,7 +368,7 @@ def engine_module(params: Parameters):
         1e-6,
         1e-9,
         1e-3,
-        np.zeros((7, n_x)),
+        np.zeros((STAGE_ROWS, n_x)),
         np.zeros(n_x),
         np.zeros(n_out),
         np.zeros(2),
@@ -384,6 +376,7 @@ def engine_module(params: Parameters):
         np.zeros(3),
         z3.copy(),
         np.zeros(2),
+        np.zeros(1),
     )
     z2 = np.zeros((1, 2))
     module.run_sync(
@@ -407,14 +400,14 @@ def engine_module(params: Parameters):
         1.0,
         1.0,
         1.0,
-        np.zeros(9),
+        np.zeros(10),
         ROAD_DT_S,
         z3,
         z3,
         1e-6,
         1e-9,
         1e-3,
-        np.zeros((7, n_x)),
+        np.zeros((STAGE_ROWS, n_x)),
         np.zeros(n_x),
         np.zeros(n_out),
         np.zeros(2),
@@ -677,7 +670,7 @@ def simulate_fast(
     module.road_eval(0.0, ROAD_DT_S, road_z, road_zd, r0)
     raw[0, n_x : n_x + 2] = r0
     k_stage, xs, y, r, c, cs = (
-        np.zeros((7, n_x)),
+        np.zeros((STAGE_ROWS, n_x)),
         np.zeros(n_x),
         np.zeros(n_out),
         np.zeros(2),
@@ -689,8 +682,13 @@ def simulate_fast(
     h = 0.0
     h_max = float(max_step_s if max_step_s is not None else DEFAULT_MAX_STEP_S)
 
-    def step(t0, t1, command, slope, j0, j1):
+    first = np.zeros(1)  # the first accepted step size of the last call [s]
+
+    def step(t0, t1, command, slope, j0, j1, restart=False):
+        """One kernel call; ``restart``: a new SYNC period (a command step), started with the
+        previous period's first accepted step size (as run_sync does)."""
         nonlocal h
+        h0 = first[0] if restart and first[0] > 0.0 else h
         h = kernel(
             x,
             t0,
@@ -704,7 +702,7 @@ def simulate_fast(
             ROAD_DT_S,
             road_z,
             road_zd,
-            h,
+            h0,
             rtol,
             atol,
             h_max,
@@ -716,6 +714,7 @@ def simulate_fast(
             stats,
             cs,
             bus_out,
+            first,
         )
         if not h > 0.0 or not np.isfinite(x).all():
             raise PalsError(
@@ -746,7 +745,7 @@ def simulate_fast(
             np.ascontiguousarray(m, dtype=float) for m in (law.A, law.B, law.C, law.D)
         )
         xc, xn = np.zeros(law.nstates), np.zeros(law.nstates)
-        latch = np.zeros(9)  # held command, stored command, ramp start and rate, step size
+        latch = np.zeros(10)  # held/stored command, ramp start and rate, step sizes
         module.measure(
             x, r0, np.zeros(3), q, y, bus_out
         )  # the measurements of SYNC 0 (command zeros)
@@ -835,7 +834,7 @@ def simulate_fast(
             stored = new_command
             j0, j1 = int(starts[kk]), int(starts[kk + 1])
             control_rows[j0:j1] = new_control
-            step(t0, t1, np.ascontiguousarray(command, dtype=float), slope, j0, j1)
+            step(t0, t1, np.ascontiguousarray(command, dtype=float), slope, j0, j1, restart=True)
             if progress is not None and (kk % report_every == report_every - 1 or kk == n_sync - 1):
                 progress(t1, duration_s)
         control = control_rows

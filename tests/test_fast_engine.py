@@ -156,11 +156,40 @@ def test_sample_times_and_partial_periods_as_the_simulator():
     params, spec, duration = Parameters(), parse_road("harmonic"), 0.0123
     fast, _ = simulate_fast(params, spec, "torque", duration)
     built = dg.build_diagram(params, spec, scheme="torque", duration_s=duration)
-    drake = dg.simulate(built, duration, accuracy=TIGHT_ACCURACY, max_step_s=TIGHT_MAX_STEP_S)
+    # tighter than TIGHT_ACCURACY (12 ms cost nothing): at 1e-6 the Simulator's own error on
+    # the LSS torque at 12 ms is 1e-3 relative (the fast engine at rtol 1e-7 and 1e-12 agree
+    # to 1e-8 there), which the element-wise 1e-5 below would count against the fast engine
+    drake = dg.simulate(built, duration, accuracy=1e-9, max_step_s=1e-5)
     for name, (t, v) in drake.items():
         assert np.allclose(fast[name][0], t, rtol=0, atol=1e-12), name
         assert np.allclose(fast[name][1], v, rtol=1e-5, atol=1e-9), name
     assert fast["/rig/body"][0][-1] == pytest.approx(0.012)
+
+
+def test_log_instants_inside_steps_come_from_the_dense_output():
+    """Log instants do not end the integrator's steps (DP5's 4th-order dense output gives their
+    states): a 0.5 ms log holds the 1 ms log's samples unchanged (the same steps), and every
+    signal's RMS over its samples in between is within 1e-3 of the tight Simulator's."""
+    params, spec, duration, fine_s = Parameters(), parse_road("harmonic"), 1.0, 5e-4
+    fine, fine_stats = simulate_fast(params, spec, "position", duration, log_period_s=fine_s)
+    coarse, coarse_stats = simulate_fast(params, spec, "position", duration)
+    assert fine_stats == coarse_stats
+    for name, (t, v) in coarse.items():
+        assert np.array_equal(fine[name][0][::2], t), name
+        assert np.array_equal(fine[name][1][::2], v), name
+    built = dg.build_diagram(
+        params, spec, scheme="position", duration_s=duration, log_period_s=fine_s
+    )
+    drake = dg.simulate(built, duration, accuracy=TIGHT_ACCURACY, max_step_s=TIGHT_MAX_STEP_S)
+    checked = 0
+    for name, (t, v) in drake.items():
+        assert np.allclose(fine[name][0], t, rtol=0, atol=1e-12), name
+        for i, signal in enumerate(TOPICS_BY_NAME[name].signal_names):
+            a, b = rms(fine[name][1][1::2, i]), rms(v[1::2, i])
+            if b > 1e-12:
+                assert abs(a - b) <= RMS_TOLERANCE * b, (name, signal, abs(a - b) / b)
+                checked += 1
+    assert checked >= 20
 
 
 def test_progress_reaches_the_end_in_about_100_calls():
