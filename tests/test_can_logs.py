@@ -745,3 +745,35 @@ def test_load_log_tables_at_exact_times(tmp_path):
     # float64 epoch seconds would be off by up to 1.2e-7 s each
     assert t[0] == pytest.approx(0.00038, abs=1e-15)
     assert np.median(np.diff(t)) == pytest.approx(0.005, abs=1e-15)
+
+
+def test_compiled_and_numpy_repeat_checks_agree(monkeypatch):
+    """The compiled loop (when numba is loaded) and the numpy lags mark the same repeats, on
+    frames with repeats at lags 1-6, 0-0.3 ms apart, differing in one field or none."""
+    pytest.importorskip("numba")
+    from can_bridge.logfiles import candump_kernel, decoded
+
+    rng = np.random.default_rng(5)
+    n = 20000
+    ids = rng.choice([0x80, 0x181], n).astype(np.uint32)
+    data = np.repeat(rng.integers(0, 2, (n, 1), dtype=np.uint8), 8, axis=1)  # two payloads
+    t = np.cumsum(rng.choice([0.0, 2e-5, 5e-5, 9e-5, 1.1e-4, 3e-4], n))
+    dlc = rng.choice([7, 8, 8, 8], n).astype(np.uint8)
+    flags = rng.choice([0, 0, 0, FLAG_TX], n).astype(np.uint8)
+    frames = Frames(t, ids, dlc, data, flags)
+    monkeypatch.setattr(candump, "_KERNEL_MODULE", None)
+    slow = decoded.repeat_mask(frames)
+    monkeypatch.setattr(candump, "_KERNEL_MODULE", candump_kernel)
+    fast = decoded.repeat_mask(frames)
+    assert 0.05 * n < slow.sum() < 0.5 * n
+    assert np.array_equal(slow, fast)
+    # by hand: frame i repeats i - j (j <= 4) when every field agrees within 0.1 ms
+    words = data.view("<u8").reshape(-1)
+    want = np.zeros(n, bool)
+    for i in range(1, 400):
+        for j in range(1, min(4, i) + 1):
+            k = i - j
+            same = ids[k] == ids[i] and words[k] == words[i] and dlc[k] == dlc[i]
+            if same and flags[k] == flags[i] and abs(t[i] - t[k]) <= 1e-4:
+                want[i] = True
+    assert np.array_equal(slow[:400], want[:400])
