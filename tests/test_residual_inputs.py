@@ -159,7 +159,8 @@ def test_foreign_error_and_remote_frames_interleaved(tmp_path):
 
 def test_two_interfaces_in_one_log(tmp_path):
     """A gateway logging two buses, a second rig (the same node-IDs) on can1: one error line
-    naming the channels; ``--channel can0`` gives can0's rig."""
+    naming the channels; ``--channel can0`` gives can0's rig, a channel not in the log is one
+    error line."""
     other = L.bus(L.simulate(DURATION_S, 200.0, seed=11), t0_s=L.EPOCH_S + 1.7e-3)
     log = L.write_candump_channels({"can0": _frames(), "can1": other}, tmp_path / "two.log")
     code, out, err = _residual(log, "--json", "--candidates", CANDIDATES)
@@ -169,6 +170,8 @@ def test_two_interfaces_in_one_log(tmp_path):
     code, out, err = _residual(log, "--json", "--candidates", CANDIDATES, "--channel", "can0")
     assert code == 0, err
     _names_the_friction(json.loads(out))
+    code, out, err = _residual(log, "--json", "--channel", "can7")
+    assert code == 2 and "can7" in err and len(err.strip().splitlines()) == 1, err
 
 
 def test_only_the_drive_and_io_tpdos_logged(tmp_path):
