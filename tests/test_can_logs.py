@@ -747,11 +747,10 @@ def test_load_log_tables_at_exact_times(tmp_path):
     assert np.median(np.diff(t)) == pytest.approx(0.005, abs=1e-15)
 
 
-def test_compiled_and_numpy_repeat_checks_agree(monkeypatch):
-    """The compiled loop (when numba is loaded) and the numpy lags mark the same repeats, on
-    frames with repeats at lags 1-6, 0-0.3 ms apart, differing in one field or none."""
-    pytest.importorskip("numba")
-    from can_bridge.logfiles import candump_kernel, decoded
+def test_repeat_check_against_a_hand_loop():
+    """The numpy lags mark the repeats a loop over the frames finds, on frames with repeats at
+    lags 1-6, 0-0.3 ms apart, differing in one field or none."""
+    from can_bridge.logfiles import decoded
 
     rng = np.random.default_rng(5)
     n = 20000
@@ -760,20 +759,15 @@ def test_compiled_and_numpy_repeat_checks_agree(monkeypatch):
     t = np.cumsum(rng.choice([0.0, 2e-5, 5e-5, 9e-5, 1.1e-4, 3e-4], n))
     dlc = rng.choice([7, 8, 8, 8], n).astype(np.uint8)
     flags = rng.choice([0, 0, 0, FLAG_TX], n).astype(np.uint8)
-    frames = Frames(t, ids, dlc, data, flags)
-    monkeypatch.setattr(candump, "_KERNEL_MODULE", None)
-    slow = decoded.repeat_mask(frames)
-    monkeypatch.setattr(candump, "_KERNEL_MODULE", candump_kernel)
-    fast = decoded.repeat_mask(frames)
+    slow = decoded.repeat_mask(Frames(t, ids, dlc, data, flags))
     assert 0.05 * n < slow.sum() < 0.5 * n
-    assert np.array_equal(slow, fast)
     # by hand: frame i repeats i - j (j <= 4) when every field agrees within 0.1 ms
     words = data.view("<u8").reshape(-1)
     want = np.zeros(n, bool)
-    for i in range(1, 400):
+    for i in range(1, 2000):
         for j in range(1, min(4, i) + 1):
             k = i - j
             same = ids[k] == ids[i] and words[k] == words[i] and dlc[k] == dlc[i]
             if same and flags[k] == flags[i] and abs(t[i] - t[k]) <= 1e-4:
                 want[i] = True
-    assert np.array_equal(slow[:400], want[:400])
+    assert np.array_equal(slow[:2000], want[:2000])

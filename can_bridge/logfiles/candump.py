@@ -181,12 +181,6 @@ def _candump_kernel(engine: str | None, size_hint: int | None = None):
     return _KERNEL_MODULE or None
 
 
-def loaded_kernel():
-    """The compiled scanner's module when this process has loaded it, else None (never loads
-    it: for loops over frames that are worth compiling only once numba is in)."""
-    return _KERNEL_MODULE or None
-
-
 class CandumpParser:
     """Incremental candump ``-L`` parser: feed byte chunks that end at line boundaries."""
 

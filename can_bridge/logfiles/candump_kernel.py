@@ -228,26 +228,3 @@ def pow10() -> np.ndarray:
 
 def pow10i() -> np.ndarray:
     return _POW10I
-
-
-@numba.njit(cache=True, nogil=True, boundscheck=False)
-def repeat_mask(ts, ids, dlc, words, flags, lag, window_s, out):
-    """``out[i]``: frame i has the identifier, length, payload word and flags of one of the
-    ``lag`` frames before it, at most ``window_s`` from it (as ``decoded.repeat_mask``)."""
-    n = ts.size
-    for i in range(n):
-        out[i] = False
-        for j in range(1, lag + 1):
-            if j > i:
-                break
-            k = i - j
-            if (
-                ids[k] == ids[i]
-                and words[k] == words[i]
-                and dlc[k] == dlc[i]
-                and flags[k] == flags[i]
-                and abs(ts[i] - ts[k]) <= window_s
-            ):
-                out[i] = True
-                break
-    return out

@@ -30,7 +30,6 @@ from can_bridge.decode import (
     decode_frames_stats,
     message_order,
 )
-from can_bridge.logfiles import candump
 from can_bridge.logfiles.candump import CHUNK_BYTES, SCAN_CHUNK_BYTES, CandumpParser
 from can_bridge.logfiles.parsed import MAX_QUOTED_LINES
 from can_bridge.logfiles.registry import check_input, read_frames
@@ -253,11 +252,6 @@ def repeat_mask(frames: Frames, carry: Frames | None = None) -> np.ndarray:
         return rep
     t, ids = frames.timestamp, frames.arbitration_id
     words = frames.data.view("<u8").reshape(-1)
-    kernel = candump.loaded_kernel()
-    if kernel is not None:  # the compiled scanner is loaded: its loop (~1 ns a frame, not ~5)
-        return kernel.repeat_mask(
-            t, ids, frames.dlc, words, frames.flags, REPEAT_LAG, REPEAT_WINDOW_S, rep
-        )
     for j in range(1, min(REPEAT_LAG, n - 1) + 1):
         k = np.flatnonzero(ids[j:] == ids[:-j])
         if not k.size:
