@@ -317,3 +317,48 @@ def test_input_beyond_the_scanner_feed_limit_is_scanned_in_parts(monkeypatch):
     assert [p.split(":")[0] for p in parts.problems] == ["line 8", "line 251"]
     monkeypatch.setattr(candump, "_SCAN_FEED_LIMIT", 20)  # shorter than a line
     _same(whole, _parse(text, "numba"))
+
+
+def test_channels_long_and_short_in_both_parsers(monkeypatch):
+    """Each frame's channel, names of up to 8 bytes and longer ones (hashed by the scanner),
+    in order of appearance, alike in both parsers, the scanner reading every line itself."""
+    seen = []
+    real = candump.parse_line
+    monkeypatch.setattr(candump, "parse_line", lambda line, *a: seen.append(line) or real(line, *a))
+    chans = [b"can_rig_front", b"can1", b"can_rig_front", b"vcan10", b"can_rig_back", b"can1"]
+    text = b"".join(
+        b"(1797000000.%06d) %s 181#2700AB53FFFFBE00\n" % (k, chans[k % len(chans)])
+        for k in range(600)
+    )
+    want_names = ["can_rig_front", "can1", "vcan10", "can_rig_back"]
+    want = np.array([want_names.index(chans[k % len(chans)].decode()) for k in range(600)])
+    for engine in ("numba", "numpy"):
+        for chunk in (None, 1000):
+            parsed = _parse(text, engine, chunk)
+            assert parsed.channel_names == want_names, (engine, chunk)
+            np.testing.assert_array_equal(parsed.channels, want)
+        if engine == "numba":
+            assert seen == []  # the scanner read every line itself
+    one = _parse(b"(1797000000.000000) can_rig_front 080#\n" * 3, "numba")
+    assert one.channels is None and one.channel_names == ["can_rig_front"]
+
+
+def test_exact_times_alike_in_both_parsers():
+    """Times after the first frame's whole second: the scanner, the numpy passes and the
+    per-line parser (remote frames, a 20-digit time) agree bit for bit."""
+    lines = [b"(1797000000.000120) can0 181#2700AB53FFFFBE00"] * 3 + [
+        b"(1797000000.250000) can0 080#",
+        b"(1797000000.250100) can0 123#R",
+        b"(1797000001.5) can0 080#",
+        b"(1797000002.00000000000000000001) can0 080#",
+    ]
+    text = b"\n".join(lines * 40) + b"\n"
+    got = {}
+    for engine in ("numba", "numpy"):
+        p = candump.CandumpParser(engine=engine, exact_times=True)
+        p.feed(text)
+        got[engine] = p.result()
+        assert got[engine].time_origin_s == 1797000000.0
+    a, b = got["numba"].frames.timestamp, got["numpy"].frames.timestamp
+    assert a.view(np.uint64).tolist() == b.view(np.uint64).tolist()
+    assert a[:7].tolist() == [0.00012] * 3 + [0.25, 0.2501, 1.5, 2.0]

@@ -309,18 +309,40 @@ class CandumpParser:
             self._chan_code[chan] = code
         return code
 
-    def _codes_of_words(self, cwords: np.ndarray) -> np.ndarray:
-        """Channel codes of the scanner's packed channel names (uint64, little-endian)."""
+    def _codes_of_words(self, cwords: np.ndarray, chunk) -> np.ndarray:
+        """Channel codes of the scanner's channel words (:func:`.candump_kernel.channel_word`)
+        of the frames of ``chunk``."""
         out = np.empty(cwords.size, np.uint8)
         if not cwords.size:
             return out
         w0 = cwords[0]
         if (cwords == w0).all():
-            out[:] = self._code(int(w0).to_bytes(8, "little").rstrip(b"\0"))
+            out[:] = self._word_code(int(w0), chunk)
             return out
-        for w in np.unique(cwords).tolist():
-            out[cwords == w] = self._code(int(w).to_bytes(8, "little").rstrip(b"\0"))
+        rest = np.arange(cwords.size)
+        while rest.size:  # channels in order of appearance (no np.unique: it imports numpy.ma)
+            w = cwords[rest[0]]
+            same = cwords[rest] == w
+            out[rest[same]] = self._word_code(int(w), chunk)
+            rest = rest[~same]
         return out
+
+    def _word_code(self, word: int, chunk) -> int:
+        code = self._chan_code.get(word)
+        if code is not None:
+            return code
+        if word >> 63 == 0:  # the name's bytes
+            code = self._code(word.to_bytes(8, "little").rstrip(b"\0"))
+        else:  # a hashed long name: found on the chunk's lines (once per channel)
+            for line in bytes(chunk).split(b"\n"):
+                parts = line.split(b" ", 2)
+                if len(parts) == 3 and self._kernel.channel_word(parts[1]) == word:
+                    code = self._code(parts[1])
+                    break
+            else:  # pragma: no cover - the scanner only gives words of the chunk's lines
+                raise ValueError("a channel word of no line")
+        self._chan_code[word] = code
+        return code
 
     def _note_channel(self, chan: str | bytes) -> None:
         """The log's channel: that of its first frame (as ``Frames.from_messages``)."""
@@ -365,7 +387,7 @@ class CandumpParser:
         first_line = self.lines_seen + 1
         self.lines_seen += nl
         ts, ids, dlc, words, flags = ts[:nf], ids[:nf], dlc[:nf], words[:nf], flags[:nf]
-        chan = self._codes_of_words(cwords[:nf])
+        chan = self._codes_of_words(cwords[:nf], chunk)
         slow_rows = []  # (frames of the scanner before it, parsed line)
         if ns:
             raw = chunk if isinstance(chunk, bytes) else bytes(chunk)

@@ -26,6 +26,11 @@ _FLAG_TX = 8
 _CAN_ERR_FLAG = 0x20000000
 _CAN_ERR_BUSERROR = 0x00000080
 _TICKS_EXACT = 1 << 53
+# a channel name of up to 8 bytes is packed into a uint64 (top bit clear: printable ASCII); a
+# longer one is its 64-bit FNV-1a hash with the top bit set (channel_word gives both)
+_FNV_OFFSET = np.uint64(0xCBF29CE484222325)
+_FNV_PRIME = np.uint64(0x100000001B3)
+_LONG_NAME = np.uint64(1 << 63)
 
 _HEX_TABLE = np.full(256, 255, np.uint8)
 for _i, _c in enumerate(b"0123456789ABCDEF"):
@@ -44,10 +49,10 @@ def scan_lines(
 
     Frames go to ``ts`` (seconds after ``origin``, a whole number of seconds: the subtraction
     is exact in integers)/``ids``/``dlc``/``words`` (payload as little-endian uint64)/``flags``
-    /``chans`` (the channel name's bytes as a little-endian uint64; a longer name goes to the
-    per-line parser) from index 0 (room for ``(hi - lo) // 13 + 1``: a line has >= 13 bytes); each
-    non-empty line left to the per-line parser gets its start offset in ``slow_start`` and the
-    number of frames before it in ``slow_at`` (room for ``(hi - lo) // 2 + 1``).
+    /``chans`` (the channel as :func:`channel_word` gives it) from index 0 (room for
+    ``(hi - lo) // 13 + 1``: a frame line has at least 13 bytes); each non-empty line left to
+    the per-line parser gets its start offset in ``slow_start`` and the number of frames before
+    it in ``slow_at`` (room for ``(hi - lo) // 2 + 1``).
     Returns (frames, lines for the per-line parser, newlines seen, start offset of the first
     frame's line or -1, frames earlier than the one before, frames at the time of the one
     before): the last two spare the order checks a pass over the timestamps.
@@ -102,13 +107,17 @@ def scan_lines(
             c = buf[i]
             cs = i
             cword = np.uint64(0)
+            fnv = _FNV_OFFSET
             while 33 <= c <= 126:  # printable, no space
                 if i - cs < 8:
                     cword |= np.uint64(c) << np.uint64(8 * (i - cs))
+                fnv = (fnv ^ np.uint64(c)) * _FNV_PRIME
                 i += 1
                 c = buf[i]
-            if c != 32 or i == cs or i - cs > 8:
+            if c != 32 or i == cs:
                 break
+            if i - cs > 8:
+                cword = fnv | _LONG_NAME
             i += 1
             ident = 0
             nid = 0
@@ -216,6 +225,16 @@ def warm_up() -> None:
         np.empty(9, np.int64),
         np.empty(9, np.int64),
     )
+
+
+def channel_word(name: bytes) -> int:
+    """The uint64 :func:`scan_lines` gives a line on channel ``name``."""
+    if len(name) <= 8:
+        return int.from_bytes(name, "little")
+    h = int(_FNV_OFFSET)
+    for c in name:
+        h = ((h ^ c) * int(_FNV_PRIME)) & ((1 << 64) - 1)
+    return h | (1 << 63)
 
 
 def hex_table() -> np.ndarray:

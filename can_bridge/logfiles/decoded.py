@@ -209,7 +209,7 @@ def choose_channel(
         if channel not in names:
             raise LogFormatError(
                 f"{path}: no channel {channel!r} in the log (its channels: "
-                f"{', '.join(names) or 'none'})"
+                f"{', '.join(sorted(names)) or 'none'})"
             )
         if codes is None:
             return frames, channel, 0
@@ -225,7 +225,10 @@ def choose_channel(
         return frames, None, 0
     carrying = [k for k in range(len(names)) if rig_per_channel[k] >= RIG_CHANNEL_SHARE * top]
     if len(carrying) > 1:
-        listed = ", ".join(f"{names[k]} ({int(rig_per_channel[k])} frames)" for k in carrying)
+        listed = ", ".join(
+            f"{names[k]} ({int(rig_per_channel[k])} frames)"
+            for k in sorted(carrying, key=names.__getitem__)
+        )
         raise LogFormatError(
             f"{path}: the rig's TPDOs are on {len(carrying)} channels: {listed}; choose one "
             f"(--channel NAME)"
@@ -233,7 +236,9 @@ def choose_channel(
     (k,) = carrying
     keep = codes == k
     others = ", ".join(
-        f"{names[j]} ({int(per_channel[j])} frames)" for j in range(len(names)) if j != k
+        f"{names[j]} ({int(per_channel[j])} frames)"
+        for j in sorted(range(len(names)), key=names.__getitem__)
+        if j != k
     )
     problems.append(f"{path}: channel {names[k]} read (the rig's TPDOs); ignored: {others}")
     return frames.take(keep), names[k], int(len(frames) - np.count_nonzero(keep))
@@ -663,7 +668,7 @@ def read_candump_streamed(
     if channel is not None and channel not in parser.channel_names:
         raise LogFormatError(
             f"{path}: no channel {channel!r} in the log (its channels: "
-            f"{', '.join(parser.channel_names) or 'none'})"
+            f"{', '.join(sorted(parser.channel_names)) or 'none'})"
         )
     _require_rig_frames(path, total, stats.counts["decoded"])
     counts = _with_dropped(dict(stats.counts), dropped["repeated"], dropped["other"])

@@ -108,7 +108,7 @@ def read_python_can(path: Path) -> ParsedLog:
 def _channel_label(channel) -> str:
     """A python-can message's channel as a name (as ``Frames.from_messages`` names it)."""
     if channel is None:
-        return "(none)"
+        return "can0"
     if isinstance(channel, int) or (isinstance(channel, str) and channel.isdigit()):
         return f"can{channel}"
     return str(channel)
