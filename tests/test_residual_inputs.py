@@ -116,14 +116,11 @@ def test_sync_rates_other_than_200_hz(rate_hz, tmp_path):
     _names_the_friction(_doc(_log(tmp_path, _frames(rate_hz=rate_hz))))
 
 
-def test_log_at_epoch_timestamps(tmp_path):
-    """Frames at epoch seconds (1.77e9 s: float64 steps of 2.4e-7 s in candump's microseconds)."""
-    _names_the_friction(_doc(_log(tmp_path, _frames())))
-
-
 def test_epoch_and_relative_timestamps_give_the_same_answer(tmp_path):
-    """The same frames at epoch seconds and from 0 s: the same answer (within 0.1 %)."""
+    """The same frames at epoch seconds (1.77e9 s: float64 steps of 2.4e-7 s, candump keeps
+    microseconds) and from 0 s: the same answer (within 0.1 %)."""
     epoch = _doc(_log(tmp_path, _frames(), "epoch.log"))
+    _names_the_friction(epoch)
     zero = _doc(_log(tmp_path, _frames(t0_s=0.0), "zero.log"))
     assert zero["error_before"] == pytest.approx(epoch["error_before"], rel=1e-3)
     assert zero["findings"][0]["parameters"]["suspension_friction_N"] == pytest.approx(
@@ -242,7 +239,7 @@ def _every_frame_twice(frames, offset_s: float):
 def test_every_frame_logged_twice(offset_s, tmp_path):
     """Every frame twice (a logger on two sockets, a bridge's echo), at the same time or 20 us
     later: the repeats are dropped, the answer is the log's."""
-    doc, err = _doc_err(_log(tmp_path, _every_frame_twice(_frames(), offset_s)))
+    doc, err = _doc_err(_log(tmp_path, _every_frame_twice(_frames(duration_s=6.0), offset_s)))
     _names_the_friction(doc)
     assert "repeat" in err
 
