@@ -235,10 +235,9 @@ class Refined:
 #: the paper's linearised strut (k_SD, c_SD of Table I) is its least certain figure (a wider band,
 #: not so wide that c_SD could stand in for a Coulomb friction at one frequency); the masses,
 #: tyre stiffness, torque constant and gearbox efficiency are known to a few %.
-#: The last two are the widths of the actuator's two switching laws, model constants no data
-#: sheet gives: the power flow over which the gearbox loss turns from motoring (eta) to
-#: generating (1/eta), eq. (3)-(4), and the speed over which the rotor friction reverses,
-#: eq. (2); both wide (0.1-4 W, 0.2-2 rad/s), with a prior as wide as the declared value.
+#: The last is the width of the gearbox's switching law, a model constant no data sheet gives:
+#: the power flow over which its loss turns from motoring (eta) to generating (1/eta), eqs.
+#: (3)-(4); wide (0.1-4 W), with a prior as wide as the declared value.
 #: Never reported as a finding; written into the saved model. A candidate effect on one of these
 #: parameters is an effect only outside its band (``drake_systems.identify``).
 REFINEMENT = (
@@ -250,7 +249,6 @@ REFINEMENT = (
     Refined("torque_constant_Nm_per_A", 0.07, 0.03),
     Refined("gearbox_efficiency", 0.07, 0.03),
     Refined("power_flow_smoothing_W", 1.0, 1.0, low=0.95),
-    Refined("hss_friction_speed_rad_s", 1.0, 1.0, low=0.8),
 )
 REFINED_NAMES = frozenset(r.name for r in REFINEMENT)
 
