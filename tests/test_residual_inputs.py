@@ -172,7 +172,8 @@ def test_two_interfaces_in_one_log(tmp_path):
 
 
 def test_only_the_drive_and_io_tpdos_logged(tmp_path):
-    """A logger filtered to the TPDOs: no SYNC, no RPDOs, no heartbeats."""
+    """A logger filtered to the TPDOs: no SYNC, none of the controller's RPDOs (the torque
+    commands), no heartbeats."""
     frames = L.only_ids(_frames(), (0x181, 0x281, 0x182))
     _names_the_friction(_doc(_log(tmp_path, frames)))
 
@@ -188,11 +189,6 @@ def test_without_road_or_current_is_one_error_line(ids, message, tmp_path):
     code, out, err = _residual(_log(tmp_path, L.only_ids(_frames(), ids)), "--json")
     assert code == 2 and out == "", err
     assert err.startswith("error:") and message in err and len(err.strip().splitlines()) == 1
-
-
-def test_no_controller_frames(tmp_path):
-    """The controller's RPDOs absent (a controller on another bus)."""
-    _names_the_friction(_doc(_log(tmp_path, _frames(with_commands=False))))
 
 
 def test_sync_with_counter_byte(tmp_path):
@@ -222,11 +218,6 @@ def test_half_second_gap_in_the_middle(tmp_path):
     (line,) = [w for w in err.splitlines() if "longest stretch" in w]
     assert "no samples for 0.5" in line and "at 2.49" in line and "3.000-10.000 s" in line, line
     assert "more gaps" not in line
-
-
-def test_duplicated_frames(tmp_path):
-    """2 % of the frames logged twice (20 us apart)."""
-    _names_the_friction(_doc(_log(tmp_path, L.duplicate(_frames(), 0.02, seed=7))))
 
 
 def _every_frame_twice(frames, offset_s: float):
