@@ -248,9 +248,16 @@ def repeat_mask(frames: Frames, carry: Frames | None = None) -> np.ndarray:
     """Which frames repeat one of the :data:`REPEAT_LAG` frames before them (same identifier,
     flags, length and data, within :data:`REPEAT_WINDOW_S`); ``carry``: the frames before
     ``frames`` (the last REPEAT_LAG of the previous chunk of a stream)."""
-    if carry is not None and len(carry):
-        both = Frames.concatenate([carry, frames])
-        return repeat_mask(both)[len(carry) :]
+    rep = _repeats_within(frames)
+    if carry is not None and len(carry) and len(frames):
+        # a frame repeating one of ``carry`` is among the first REPEAT_LAG (no copy of the chunk)
+        m = min(REPEAT_LAG, len(frames))
+        head = Frames.concatenate([carry, frames.take(slice(0, m))])
+        rep[:m] |= _repeats_within(head)[len(carry) :]
+    return rep
+
+
+def _repeats_within(frames: Frames) -> np.ndarray:
     n = len(frames)
     rep = np.zeros(n, bool)
     if n < 2:
