@@ -309,23 +309,20 @@ class CandumpParser:
             self._chan_code[chan] = code
         return code
 
-    def _codes_of_words(self, cwords: np.ndarray, chunk) -> np.ndarray:
-        """Channel codes of the scanner's channel words (:func:`.candump_kernel.channel_word`)
-        of the frames of ``chunk``."""
-        out = np.empty(cwords.size, np.uint8)
-        if not cwords.size:
-            return out
-        w0 = cwords[0]
-        if (cwords == w0).all():
-            out[:] = self._word_code(int(w0), chunk)
-            return out
-        rest = np.arange(cwords.size)
-        while rest.size:  # channels in order of appearance (no np.unique: it imports numpy.ma)
-            w = cwords[rest[0]]
-            same = cwords[rest] == w
-            out[rest[same]] = self._word_code(int(w), chunk)
+    def _codes_of_runs(self, run_at: np.ndarray, run_word: np.ndarray, nf: int, chunk):
+        """Channel codes of ``nf`` frames of ``chunk`` from the scanner's channel runs (first
+        frame, :func:`.candump_kernel.channel_word`), codes in order of appearance."""
+        if run_at.size <= 1:
+            code = self._word_code(int(run_word[0]), chunk) if run_at.size else 0
+            return np.full(nf, code, np.uint8)
+        codes = np.empty(run_word.size, np.uint8)
+        rest = np.arange(run_word.size)
+        while rest.size:  # the few channels in order of appearance (np.unique imports numpy.ma)
+            w = run_word[rest[0]]
+            same = run_word[rest] == w
+            codes[rest[same]] = self._word_code(int(w), chunk)
             rest = rest[~same]
-        return out
+        return np.repeat(codes, np.diff(np.append(run_at, nf)))
 
     def _word_code(self, word: int, chunk) -> int:
         code = self._chan_code.get(word)
@@ -361,13 +358,14 @@ class CandumpParser:
         cap = n // 13 + 1  # a frame line has at least 13 bytes: "(0.0) c 080#\n"
         ts, ids = np.empty(cap), np.empty(cap, np.uint32)
         dlc, words = np.empty(cap, np.uint8), np.empty(cap, np.uint64)
-        flags, cwords = np.empty(cap, np.uint8), np.empty(cap, np.uint64)
+        flags = np.empty(cap, np.uint8)
+        run_at, run_word = np.empty(cap, np.int64), np.empty(cap, np.uint64)
         scap = n // 2 + 1  # a non-empty line has at least 2 bytes
         if self._slow_scratch is None or self._slow_scratch[0].size < scap:
             self._slow_scratch = (np.empty(scap, np.int64), np.empty(scap, np.int64))
         slow_start, slow_at = self._slow_scratch
         origin = self.time_origin_s or 0
-        nf, ns, nl, first, n_back, n_equal = kern.scan_lines(
+        nf, ns, nl, first, n_back, n_equal, nruns = kern.scan_lines(
             a,
             0,
             n,
@@ -380,14 +378,15 @@ class CandumpParser:
             dlc,
             words,
             flags,
-            cwords,
+            run_at,
+            run_word,
             slow_start,
             slow_at,
         )
         first_line = self.lines_seen + 1
         self.lines_seen += nl
         ts, ids, dlc, words, flags = ts[:nf], ids[:nf], dlc[:nf], words[:nf], flags[:nf]
-        chan = self._codes_of_words(cwords[:nf], chunk)
+        chan = self._codes_of_runs(run_at[:nruns], run_word[:nruns], nf, chunk)
         slow_rows = []  # (frames of the scanner before it, parsed line)
         if ns:
             raw = chunk if isinstance(chunk, bytes) else bytes(chunk)

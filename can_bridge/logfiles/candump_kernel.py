@@ -43,21 +43,39 @@ _POW10I = np.array([10**k for k in range(19)], np.int64)
 
 @numba.njit(cache=True, nogil=True, boundscheck=False)
 def scan_lines(
-    buf, lo, hi, hexv, pow10, pow10i, origin, ts, ids, dlc, words, flags, chans, slow_start, slow_at
+    buf,
+    lo,
+    hi,
+    hexv,
+    pow10,
+    pow10i,
+    origin,
+    ts,
+    ids,
+    dlc,
+    words,
+    flags,
+    run_at,
+    run_word,
+    slow_start,
+    slow_at,
 ):
     """Scan the lines of ``buf[lo:hi]`` (uint8; ``buf[hi - 1]`` must be ``\\n``).
 
     Frames go to ``ts`` (seconds after ``origin``, a whole number of seconds: the subtraction
     is exact in integers)/``ids``/``dlc``/``words`` (payload as little-endian uint64)/``flags``
-    /``chans`` (the channel as :func:`channel_word` gives it) from index 0 (room for
+    from index 0, each run of frames of one channel (as :func:`channel_word` gives it) as its
+    first frame's index in ``run_at`` and its word in ``run_word`` (room for
     ``(hi - lo) // 13 + 1``: a frame line has at least 13 bytes); each non-empty line left to
     the per-line parser gets its start offset in ``slow_start`` and the number of frames before
     it in ``slow_at`` (room for ``(hi - lo) // 2 + 1``).
     Returns (frames, lines for the per-line parser, newlines seen, start offset of the first
     frame's line or -1, frames earlier than the one before, frames at the time of the one
-    before): the last two spare the order checks a pass over the timestamps.
+    before, channel runs): the order counts spare the order checks a pass over the timestamps.
     """
     first = -1
+    nruns = 0
+    last_word = np.uint64(0)
     n_back = 0  # frames earlier than the frame before them
     n_equal = 0  # frames at the time of the frame before them
     prev = -np.inf
@@ -107,16 +125,17 @@ def scan_lines(
             c = buf[i]
             cs = i
             cword = np.uint64(0)
-            fnv = _FNV_OFFSET
             while 33 <= c <= 126:  # printable, no space
                 if i - cs < 8:
                     cword |= np.uint64(c) << np.uint64(8 * (i - cs))
-                fnv = (fnv ^ np.uint64(c)) * _FNV_PRIME
                 i += 1
                 c = buf[i]
             if c != 32 or i == cs:
                 break
-            if i - cs > 8:
+            if i - cs > 8:  # a long name: its hash (rare; off the common path)
+                fnv = _FNV_OFFSET
+                for m in range(cs, i):
+                    fnv = (fnv ^ np.uint64(buf[m])) * _FNV_PRIME
                 cword = fnv | _LONG_NAME
             i += 1
             ident = 0
@@ -178,7 +197,9 @@ def scan_lines(
                 f |= _FLAG_TX
             if nf == 0:
                 first = s
-            t = (ticks - origin * pow10i[nfrac]) / pow10[nfrac]
+            if origin != 0:
+                ticks -= origin * pow10i[nfrac]
+            t = ticks / pow10[nfrac]
             if t < prev:
                 n_back += 1
             elif t == prev:
@@ -189,7 +210,11 @@ def scan_lines(
             dlc[nf] = nb
             words[nf] = word
             flags[nf] = f
-            chans[nf] = cword
+            if nruns == 0 or cword != last_word:
+                run_at[nruns] = nf
+                run_word[nruns] = cword
+                nruns += 1
+                last_word = cword
             nf += 1
             good = True
             break
@@ -205,7 +230,7 @@ def scan_lines(
         ns += 1
         nl += 1
         i += 1
-    return nf, ns, nl, first, n_back, n_equal
+    return nf, ns, nl, first, n_back, n_equal, nruns
 
 
 def warm_up() -> None:
@@ -221,6 +246,7 @@ def warm_up() -> None:
         _POW10I,
         0,
         *out,
+        np.empty(2, np.int64),
         np.empty(2, np.uint64),
         np.empty(9, np.int64),
         np.empty(9, np.int64),
