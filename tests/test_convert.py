@@ -73,12 +73,21 @@ def test_convert_to_mcap_and_back(tmp_path):
     # the report sees the same tables from the MCAP as from the CAN log
     from_can, from_mcap = load_log(src), load_log(mcap)
     for topic, df in from_can.topics.items():
+        signals = [c for c in df.columns if c != "time_s"]
         np.testing.assert_allclose(
-            from_mcap.topics[topic][df.columns].to_numpy(),
-            df.to_numpy(),
+            from_mcap.topics[topic][signals].to_numpy(),
+            df[signals].to_numpy(),
             rtol=0,
             atol=1e-9,
             equal_nan=True,
+        )
+        # the MCAP's float64 epoch time_s steps by 2.4e-7 s (ulp of 1.8e9 s), the CAN log's
+        # times are exact after the first frame's whole second
+        np.testing.assert_allclose(
+            from_mcap.topics[topic]["time_s"].to_numpy(),
+            df["time_s"].to_numpy(),
+            rtol=0,
+            atol=2.5e-7,
         )
     # MCAP raw frames back to candump: the frames of the original file
     back = tmp_path / "back.log"

@@ -95,10 +95,12 @@ def test_streamed_read_equals_one_piece(tmp_path, chunk_bytes, engine, monkeypat
     _same_decoded(ref, fast)
     assert read_can_log(path, keep_raw=False).raw is None
     # SYNC has no signal: it is still a message, its times those of the log's 0-byte SYNC lines
+    # but for the repeats (the same line again within the 4 frames after it: dropped)
+    lines = [x for x in path.read_bytes().splitlines() if b"XYZ" not in x]
     sync = [
         float(line[1 : line.index(b")")])
-        for line in path.read_bytes().splitlines()
-        if line.endswith(b" can0 080#")
+        for k, line in enumerate(lines)
+        if line.endswith(b" can0 080#") and line not in lines[max(k - 4, 0) : k]
     ]
     assert list(fast.messages)[0] == "SYNC" and fast.messages["SYNC"]["time_s"].tolist() == sync
 
@@ -164,7 +166,7 @@ def test_report_of_metric_signals_equals_full_report(tmp_path, which):
     assert full.warnings == fast.warnings
     # the end a partial load reports is the end of every signal's table
     loaded = load_log(path)
-    decoded = read_can_log(path, keep_raw=False)
+    decoded = read_can_log(path, keep_raw=False, exact_times=True)  # as load_log reads it
     assert max(topic_ends(decoded.spans, decoded.start_time_s).values()) == log_end_s(loaded.topics)
     part = load_log(path, signals=REPORT_SIGNALS)
     assert part.end_s == log_end_s(loaded.topics)
