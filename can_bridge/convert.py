@@ -2,11 +2,11 @@
 
 * ``.log``/``.asc``/``.blf``/``.trc``/``.mf4`` -> any of them: every classic CAN frame, as read
   (:func:`can_bridge.logfiles.read_frames`, :func:`can_bridge.logfiles.write_frames`).
-* CAN log -> ``.mcap``: the decoded signals on the schema topics (aligned per topic exactly as
-  ``pals report`` aligns them, :func:`analysis.log_tables.can_messages_to_topics`), every raw
-  frame on ``/can/raw``, and a ``pals_convert`` metadata record with the source and the frame
-  counts. Times in the MCAP stay the log's absolute timestamps [s].
-* ``.mcap`` (with ``/can/raw``) -> a CAN log: its raw frames.
+* CAN log -> ``.mcap``: the decoded signals on the schema topics (the loader's cleaned read of
+  one channel, aligned per topic as ``pals report`` aligns them), every raw frame of the source
+  on ``/can/raw`` (all channels, repeats, times as logged), and a ``pals_convert`` metadata
+  record with the source, the channel and the frame counts. Times stay absolute [s].
+* ``.mcap`` (with ``/can/raw``) -> a CAN log: its raw frames, each on its own channel.
 
 The output is written to ``<out>.partial`` and renamed on success, so a failed conversion
 never leaves a half-written file under the requested name.
@@ -24,6 +24,7 @@ import numpy as np
 from analysis.errors import LogFormatError
 from can_bridge.decode import FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE, MAX_DLC, Frames
 from can_bridge.logfiles import FORMATS, read_can_log, read_frames, write_frames
+from can_bridge.logfiles.candump_writer import write_candump
 
 log = logging.getLogger(__name__)
 
@@ -36,7 +37,8 @@ BLOCK_ROWS = 65536
 class ConvertResult:
     """What a conversion wrote: ``frames`` raw frames, ``samples`` decoded topic samples (MCAP
     only), ``counts`` as :class:`can_bridge.logfiles.DecodedCanLog` (``unparsed_lines`` etc.),
-    ``problems`` one line each, ``topics`` the MCAP topics written."""
+    ``problems`` one line each, ``topics`` the MCAP topics written, ``channel`` the channel
+    decoded (MCAP output) or written (``channel=`` to a CAN log), None: all of them."""
 
     source: str
     output: str
@@ -45,6 +47,7 @@ class ConvertResult:
     counts: dict[str, int] = field(default_factory=dict)
     problems: list[str] = field(default_factory=list)
     topics: list[str] = field(default_factory=list)
+    channel: str | None = None
 
 
 def _suffix(path: Path, role: str) -> str:
@@ -58,9 +61,20 @@ def _suffix(path: Path, role: str) -> str:
 
 
 def convert_log(
-    source: str | os.PathLike, output: str | os.PathLike, *, dbc=None, encoding: str = "protobuf"
+    source: str | os.PathLike,
+    output: str | os.PathLike,
+    *,
+    dbc=None,
+    encoding: str = "protobuf",
+    channel: str | None = None,
 ) -> ConvertResult:
-    """Convert ``source`` to ``output``, formats by suffix (see the module docstring)."""
+    """Convert ``source`` to ``output``, formats by suffix (see the module docstring).
+
+    ``channel``: of a log of several interfaces, to MCAP: decode this channel's frames (without
+    it: the one the rig's TPDOs are on, :func:`can_bridge.logfiles.decoded.choose_channel`),
+    ``/can/raw`` keeps every channel's; to a CAN log: write only this channel's frames.
+    LogFormatError when the log has no such channel.
+    """
     src, dst = Path(source), Path(output)
     if not src.exists():
         raise LogFormatError(f"{src}: no such file")
@@ -80,21 +94,24 @@ def convert_log(
     partial = dst.with_name(f"{dst.stem}.partial{dst.suffix}")
     try:
         if out_suffix == MCAP_SUFFIX:
-            result = _can_to_mcap(src, partial, dbc, encoding)
+            result = _can_to_mcap(src, partial, dbc, encoding, channel)
         else:
             if in_suffix == MCAP_SUFFIX:
-                frames, problems, counts = _mcap_raw_frames(src)
+                frames, codes, names, problems, counts = _mcap_raw_frames(src)
             else:
                 parsed = read_frames(src)
                 frames, problems = parsed.frames, list(parsed.problems)
+                codes, names = parsed.channels, parsed.channel_names or [frames.channel]
                 counts = {"total": len(frames), "unparsed_lines": parsed.unparsed_lines}
             if len(frames) == 0:
                 raise LogFormatError(
                     f"{src}: no CAN frames to convert" + (f" ({problems[0]})" if problems else "")
                 )
-            write_frames(frames, partial, name=dst)  # a TRC header names the final file
+            if channel is not None:
+                frames, codes, names = _one_channel(src, frames, codes, names, channel)
+            problems += _write_channels(frames, codes, names, partial, dst)
             result = ConvertResult(
-                str(src), str(dst), len(frames), counts=counts, problems=problems
+                str(src), str(dst), len(frames), counts=counts, problems=problems, channel=channel
             )
         os.replace(partial, dst)
     finally:
@@ -104,18 +121,67 @@ def convert_log(
     return result
 
 
-def _can_to_mcap(src: Path, out: Path, dbc, encoding: str = "protobuf") -> ConvertResult:
+def _one_channel(src: Path, frames: Frames, codes, names: list[str], channel: str):
+    """The frames of ``channel`` only: (frames, codes None, [channel])."""
+    if channel not in names:
+        raise LogFormatError(
+            f"{src}: no channel {channel!r} in the log (its channels: "
+            f"{', '.join(sorted(names)) or 'none'})"
+        )
+    if codes is not None:
+        frames = frames.take(codes == names.index(channel))
+    frames.channel = channel
+    return frames, None, [channel]
+
+
+def _write_channels(frames: Frames, codes, names: list[str], out: Path, dst: Path) -> list[str]:
+    """Write ``frames`` (``codes``: each frame's index into ``names``, None: one channel) to
+    ``out`` in the format of its suffix; a candump log names each frame's own channel. Returns
+    the problem line of a format whose writer merges the channels onto one."""
+    if codes is None or len(names) < 2:
+        frames.channel = names[0] if names else frames.channel
+        write_frames(frames, out, name=dst)  # a TRC header names the final file
+        return []
+    if out.suffix.lower() != ".log":
+        write_frames(frames, out, name=dst)
+        return [
+            f"{dst}: the {out.suffix.lower()} writer keeps one channel: the frames of "
+            f"{', '.join(sorted(names))} are written on one"
+        ]
+    # each channel's lines by the vectorized writer, put back in the frames' order
+    lines: list[bytes] = [b""] * len(frames)
+    for k, name in enumerate(names):
+        rows = np.flatnonzero(codes == k)
+        if not rows.size:
+            continue
+        part = frames.take(rows)
+        part.channel = name
+        write_candump(part, out)
+        for i, line in zip(rows.tolist(), out.read_bytes().splitlines(keepends=True)):
+            lines[i] = line
+    out.write_bytes(b"".join(lines))
+    return []
+
+
+def _can_to_mcap(
+    src: Path, out: Path, dbc, encoding: str = "protobuf", channel: str | None = None
+) -> ConvertResult:
     from analysis import schema
     from analysis.log_tables import can_messages_to_topics  # pandas lives in analysis
     from can_bridge.logfiles.mcap_writer import McapLogWriter
 
-    decoded = read_can_log(src, dbc=dbc)
+    # the topics: the loader's cleaned read of one channel (repeats dropped, clock steps split)
+    decoded = read_can_log(src, dbc=dbc, keep_raw=False, channel=channel)
     t0 = decoded.start_time_s
-    if t0 < 0:
+    # /can/raw: every frame as the source has it (all channels, repeats, times as logged)
+    parsed = read_frames(src)
+    raw = parsed.frames
+    if t0 < 0 or (len(raw) and float(raw.timestamp.min()) < 0):
         raise LogFormatError(f"{src}: negative timestamps cannot be written to MCAP")
+    names = parsed.channel_names or [raw.channel]
+    codes = parsed.channels if parsed.channels is not None else np.zeros(len(raw), np.uint8)
     topics = can_messages_to_topics(decoded.messages, start_time_s=t0)
     decoded.messages = {}  # the topic tables hold the signals now: free the arrays
-    raw = decoded.raw
     samples = 0
     # one merge at the end: every channel's messages in log-time order (no interval flushes)
     with McapLogWriter(
@@ -134,37 +200,12 @@ def _can_to_mcap(src: Path, out: Path, dbc, encoding: str = "protobuf") -> Conve
             )
             samples += len(df)
             del df
-        # raw frames in log order, one block per run of the same kind (11-bit, 29-bit, error)
-        kind = np.where(
-            (raw.flags & FLAG_ERROR) != 0, 2, np.where((raw.flags & FLAG_EXTENDED) != 0, 1, 0)
-        )
-        edges = np.flatnonzero(np.diff(kind)) + 1
-        for lo, hi in zip([0, *edges.tolist()], [*edges.tolist(), len(raw)]):
-            if hi <= lo:
-                continue
-            if kind[lo] == 2:
-                for t in raw.timestamp[lo:hi].tolist():
-                    writer.write_raw_can(t, 0, b"", is_error=True, channel=raw.channel)
-                continue
-            for a in range(lo, hi, BLOCK_ROWS):
-                b = min(a + BLOCK_ROWS, hi)
-                writer.write_raw_can_block(
-                    raw.timestamp[a:b],
-                    raw.arbitration_id[a:b],
-                    raw.data[a:b],
-                    raw.dlc[a:b],
-                    is_extended=bool(kind[lo] == 1),
-                    is_remote=(raw.flags[a:b] & FLAG_REMOTE) != 0,
-                    channel=raw.channel,
-                )
-        writer.add_metadata(
-            "pals_convert",
-            {
-                "source": str(src),
-                "start_time_s": repr(t0),
-                **{f"frames_{k}": v for k, v in decoded.counts.items()},
-            },
-        )
+        _write_raw(writer, raw, codes, names)
+        meta = {"source": str(src), "start_time_s": repr(t0)}
+        if decoded.channel is not None:
+            meta["channel"] = decoded.channel
+        meta.update({f"frames_{k}": v for k, v in decoded.counts.items()})
+        writer.add_metadata("pals_convert", meta)
     return ConvertResult(
         str(src),
         str(out),
@@ -173,10 +214,46 @@ def _can_to_mcap(src: Path, out: Path, dbc, encoding: str = "protobuf") -> Conve
         dict(decoded.counts),
         list(decoded.problems),
         topic_names,
+        decoded.channel,
     )
 
 
-def _mcap_raw_frames(src: Path) -> tuple[Frames, list[str], dict[str, int]]:
+def _write_raw(writer, raw: Frames, codes: np.ndarray, names: list[str]) -> None:
+    """Every frame of ``raw`` on ``/can/raw``, each named by its channel (``codes``: index into
+    ``names``): per run of the same kind (11-bit, 29-bit, error) in log order, one block per
+    channel of the run (the writer merges by log time; equal times keep the write order)."""
+    kind = np.where(
+        (raw.flags & FLAG_ERROR) != 0, 2, np.where((raw.flags & FLAG_EXTENDED) != 0, 1, 0)
+    )
+    edges = np.flatnonzero(np.diff(kind)) + 1
+    for lo, hi in zip([0, *edges.tolist()], [*edges.tolist(), len(raw)]):
+        if hi <= lo:
+            continue
+        run = codes[lo:hi]
+        for k, name in enumerate(names):
+            rows = lo + np.flatnonzero(run == k) if len(names) > 1 else np.arange(lo, hi)
+            if not rows.size:
+                continue
+            if kind[lo] == 2:
+                for t in raw.timestamp[rows].tolist():
+                    writer.write_raw_can(t, 0, b"", is_error=True, channel=name)
+                continue
+            for a in range(0, rows.size, BLOCK_ROWS):
+                r = rows[a : a + BLOCK_ROWS]
+                writer.write_raw_can_block(
+                    raw.timestamp[r],
+                    raw.arbitration_id[r],
+                    raw.data[r],
+                    raw.dlc[r],
+                    is_extended=bool(kind[lo] == 1),
+                    is_remote=(raw.flags[r] & FLAG_REMOTE) != 0,
+                    channel=name,
+                )
+
+
+def _mcap_raw_frames(src: Path):
+    """The ``/can/raw`` frames of an MCAP file in time order: (frames, each frame's index into
+    the channel names or None for one channel, the names, problems, counts)."""
     from can_bridge.logfiles.mcap_reader import read_mcap
 
     mlog = read_mcap(src)
@@ -200,7 +277,13 @@ def _mcap_raw_frames(src: Path) -> tuple[Frames, list[str], dict[str, int]]:
             np.asarray(raw["is_remote"], dtype=bool)[order], flags | FLAG_REMOTE, flags
         )
     flags = np.where(np.asarray(raw["is_error"], dtype=bool)[order], FLAG_ERROR, flags)
-    channels = list(raw["channel"])
-    channel = str(channels[0]) if channels and channels[0] else "can0"
-    frames = Frames(t[order], np.asarray(raw["arbitration_id"])[order], dlc, data, flags, channel)
-    return frames, problems, {"total": n, "unparsed_lines": 0}
+    labels = [str(c) if c else "can0" for c in raw["channel"]]
+    names = list(dict.fromkeys(labels[k] for k in order.tolist()))  # in order of appearance
+    codes = None
+    if len(names) > 255:
+        raise LogFormatError(f"{src}: more than 255 channels in one log")
+    if len(names) > 1:
+        index = {name: k for k, name in enumerate(names)}
+        codes = np.array([index[c] for c in labels], np.uint8)[order]
+    frames = Frames(t[order], np.asarray(raw["arbitration_id"])[order], dlc, data, flags, names[0])
+    return frames, codes, names, problems, {"total": n, "unparsed_lines": 0}

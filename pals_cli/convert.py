@@ -29,8 +29,15 @@ from pals_cli.errors import clean_errors, problems_printed_once
     help="Message encoding of an MCAP OUT: protobuf (binary, compact, fast) or json "
     "(text). Foxglove and pals read both.",
 )
+@click.option(
+    "--channel",
+    metavar="NAME",
+    help="Of a CAN log of several interfaces, decode this channel's frames (e.g. can0); "
+    "without it, the one the rig's TPDOs are on. /can/raw keeps every channel's frames; to a "
+    "CAN log OUT, only this channel's frames are written.",
+)
 @clean_errors
-def convert(source, output, dbc, as_json, encoding):
+def convert(source, output, dbc, as_json, encoding, channel):
     """Convert the CAN log IN to OUT, formats by suffix.
 
     Between candump -L .log, Vector .asc/.blf, PEAK .trc (and .mf4 with asammdf): every frame.
@@ -40,7 +47,7 @@ def convert(source, output, dbc, as_json, encoding):
     from can_bridge.convert import convert_log
 
     with problems_printed_once():  # they come back in the result and are printed below
-        result = convert_log(source, output, dbc=dbc, encoding=encoding)
+        result = convert_log(source, output, dbc=dbc, encoding=encoding, channel=channel)
     for p in result.problems:
         click.echo(f"warning: {p}", err=True)
     if as_json:
@@ -54,6 +61,7 @@ def convert(source, output, dbc, as_json, encoding):
                     "counts": result.counts,
                     "topics": result.topics,
                     "problems": result.problems,
+                    "channel": result.channel,
                 },
                 indent=2,
             )

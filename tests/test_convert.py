@@ -234,3 +234,134 @@ def test_convert_dates_asc_and_trc_headers_from_the_first_frame(tmp_path):
     back = list(reader)
     assert reader.start_time.timestamp() == pytest.approx(first, abs=1e-5)
     np.testing.assert_allclose([m.timestamp for m in back], frames.timestamp, rtol=0, atol=2e-6)
+
+
+# ------------------------------------------------------------------ several interfaces
+
+
+def _two_interface_log(tmp_path: Path) -> Path:
+    """rig_small.log on can0 with one TPDO frame logged twice 20 us apart (a logger on two
+    sockets), and every frame again on can1 50 us later with its data bytes inverted (a second
+    bus behind a gateway: rig TPDOs too, other values)."""
+    rows = []
+    for line in (FILES / "rig_small.log").read_text().splitlines():
+        stamp, _, frame = line.split(" ")
+        sec, us = (int(x) for x in stamp.strip("()").split("."))
+        rows.append((sec * 10**6 + us, "can0", frame))
+        ident, data = frame.split("#")
+        flipped = bytes(b ^ 0xFF for b in bytes.fromhex(data)).hex().upper()
+        rows.append((sec * 10**6 + us + 50, "can1", f"{ident}#{flipped}"))
+    t, _, frame = next(r for r in rows if r[2].startswith("281#"))
+    rows.append((t + 20, "can0", frame))
+    rows.sort(key=lambda r: r[0])
+    assert len({r[0] for r in rows}) == len(rows)  # no two frames at one time: order is time's
+    path = tmp_path / "two.log"
+    path.write_text(
+        "".join(f"({u // 10**6}.{u % 10**6:06d}) {c} {f}\n" for u, c, f in rows), encoding="ascii"
+    )
+    return path
+
+
+def _topics_of(mcap: Path) -> dict:
+    return read_mcap_tables(mcap).topics
+
+
+def test_can_to_mcap_keeps_every_raw_frame_and_decodes_the_chosen_channel(tmp_path):
+    src = _two_interface_log(tmp_path)
+    one = tmp_path / "can0.log"  # the can0 frames alone, without the repeat
+    one.write_bytes((FILES / "rig_small.log").read_bytes().replace(b" vcan0 ", b" can0 "))
+    convert_log(one, tmp_path / "can0.mcap")
+    mcap = tmp_path / "two.mcap"
+    result = convert_log(src, mcap, channel="can0")
+    lines = src.read_bytes().splitlines(keepends=True)
+    assert result.frames == len(lines) == 205 and result.channel == "can0"
+    assert result.counts["repeated"] == 1 and result.counts["other_channels"] == 102
+    assert result.counts["total"] == 205 and result.counts["decoded"] == 102
+    # /can/raw: every line of the source, each frame on its own channel, at its own time
+    raw = read_mcap_tables(mcap).raw_can
+    assert len(raw) == len(lines)
+    assert [str(c) for c in raw["channel"]] == [ln.split(b" ")[1].decode() for ln in lines]
+    np.testing.assert_allclose(
+        raw["time_s"].to_numpy(), [float(ln[1 : ln.index(b")")]) for ln in lines], atol=3e-7
+    )
+    # the topics are can0's, the repeat dropped: those of the can0 frames converted alone
+    expected, got = _topics_of(tmp_path / "can0.mcap"), _topics_of(mcap)
+    assert sorted(got) == sorted(expected)
+    for topic, df in expected.items():
+        np.testing.assert_array_equal(got[topic].to_numpy(), df.to_numpy(), err_msg=topic)
+    assert read_mcap_tables(mcap).metadata["pals_convert"]["channel"] == "can0"
+    # can1 carries other values
+    other = tmp_path / "can1.mcap"
+    convert_log(src, other, channel="can1")
+    acc = "sprung_acceleration_m_s2"
+    assert not np.array_equal(_topics_of(other)["/rig/body"][acc], expected["/rig/body"][acc])
+    # MCAP -> candump: the original file, line for line
+    back = tmp_path / "back.log"
+    assert convert_log(mcap, back).problems == []
+    assert back.read_bytes() == src.read_bytes()
+
+
+def test_can_log_to_can_log_of_one_channel_and_all(tmp_path):
+    src = _two_interface_log(tmp_path)
+    lines = src.read_bytes().splitlines(keepends=True)
+    every = tmp_path / "every.log"
+    assert convert_log(src, every).frames == 205
+    assert every.read_bytes() == src.read_bytes()  # each frame on its own channel
+    can1 = tmp_path / "can1.log"
+    result = convert_log(src, can1, channel="can1")
+    assert result.frames == 102 and result.channel == "can1"
+    assert can1.read_bytes() == b"".join(ln for ln in lines if b" can1 " in ln)
+    # python-can's writers keep one channel: said in one line
+    blf = tmp_path / "every.blf"
+    problems = convert_log(src, blf).problems
+    assert problems == [
+        f"{blf}: the .blf writer keeps one channel: the frames of can0, can1 are written on one"
+    ]
+    assert len(read_frames(blf).frames) == 205
+
+
+@pytest.mark.parametrize(
+    "out,extra,message",
+    [
+        # rig_small's TPDOs 181, 281 and 182: 20 frames each, on can0 one 281 more
+        (
+            "out.mcap",
+            [],
+            "the rig's TPDOs are on 2 channels: can0 (61 frames), can1 (60 frames); "
+            "choose one (--channel NAME)",
+        ),
+        (
+            "out.mcap",
+            ["--channel", "can7"],
+            "no channel 'can7' in the log (its channels: can0, can1)",
+        ),
+        (
+            "out.blf",
+            ["--channel", "can7"],
+            "no channel 'can7' in the log (its channels: can0, can1)",
+        ),
+    ],
+)
+def test_cli_channel_missing_or_not_chosen_is_one_line_and_exit_2(tmp_path, out, extra, message):
+    runner = CliRunner()
+    with runner.isolated_filesystem(temp_dir=tmp_path):
+        src = _two_interface_log(Path("."))
+        result = runner.invoke(cli, ["convert", str(src), out, *extra])
+        assert result.exit_code == 2, result.output
+        assert result.stderr.splitlines() == [f"error: {src}: {message}"], result.stderr
+        assert "Traceback" not in result.output
+        assert not Path(out).exists()
+
+
+def test_cli_channel_option(tmp_path):
+    runner = CliRunner()
+    with runner.isolated_filesystem(temp_dir=tmp_path):
+        src = _two_interface_log(Path("."))
+        result = runner.invoke(
+            cli, ["convert", str(src), "out.mcap", "--channel", "can1", "--json"]
+        )
+        assert result.exit_code == 0, result.output
+        summary = json.loads(result.stdout)
+        assert summary["channel"] == "can1" and summary["frames"] == 205
+        assert summary["counts"]["other_channels"] == 103  # can0's 102 and its repeat
+        assert "repeated" not in summary["counts"]
