@@ -87,8 +87,16 @@ def tune_malloc() -> bool:
 @click.option(
     "--scheduler", metavar="ADDRESS", help="Dask scheduler for --parallel, e.g. tcp://host:8786."
 )
+@click.option(
+    "--channel",
+    metavar="NAME",
+    help="Of a CAN log of several interfaces, read this channel's frames (e.g. can0); "
+    "without it, the one the rig's TPDOs are on. Applies to every CAN log given.",
+)
 @clean_errors
-def report(logs, window, baseline, as_json, markdown, figures, overrides, parallel, scheduler):
+def report(
+    logs, window, baseline, as_json, markdown, figures, overrides, parallel, scheduler, channel
+):
     """Metrics of each LOG (.mcap, or a CAN log: .log/.asc/.blf/.trc).
 
     Sprung-mass acceleration RMS, suspension deflection variation RMS, PMSM power
@@ -105,6 +113,8 @@ def report(logs, window, baseline, as_json, markdown, figures, overrides, parall
     except (KeyError, ValueError) as exc:
         raise ConfigError(str(exc.args[0] if exc.args else exc)) from None
     win = parse_window(window)
+    if channel is not None and (parallel or scheduler):
+        raise ConfigError("--channel: not with --parallel (give one or the other)")
 
     # can_bridge logs each problem of a CAN log as it reads it; they come back in
     # result.warnings and are printed once below, with the file name.
@@ -130,6 +140,7 @@ def report(logs, window, baseline, as_json, markdown, figures, overrides, parall
                 baseline=baseline,
                 overrides=params_over,
                 signals=None if figures else REPORT_SIGNALS,
+                channel=channel,
             )
     for p in result.problems:
         click.echo(f"error: {p}", err=True)
@@ -165,14 +176,15 @@ def report(logs, window, baseline, as_json, markdown, figures, overrides, parall
             click.echo("warning: no figure: the logs have none of the plotted signals", err=True)
 
 
-def report_logs(paths, *, window=None, baseline=None, overrides=None, signals=None):
+def report_logs(paths, *, window=None, baseline=None, overrides=None, signals=None, channel=None):
     """Load each log (``can_bridge.logfiles.load_or_failure``: a log that cannot be used is one
-    line) and measure them (``analysis.report.build_report``); returns the Report."""
+    line) and measure them (``analysis.report.build_report``); returns the Report. ``channel``:
+    the channel read of every CAN log of several (None: the one the rig's TPDOs are on)."""
     from analysis.report import build_report
     from can_bridge.logfiles.load import load_or_failure
 
     def load(path):
-        return load_or_failure(path, overrides=overrides, signals=signals)
+        return load_or_failure(path, overrides=overrides, signals=signals, channel=channel)
 
     base = None if baseline is None else load(baseline)  # first, as its problems are listed
     return build_report([load(p) for p in paths], window=window, baseline=base)

@@ -373,3 +373,66 @@ def test_build_report_takes_loaded_logs_and_the_lines_of_those_that_failed(logs,
     )
     assert by_path.to_json() == report.to_json() and by_path.problems == report.problems
     assert report.logs[0].reduction_percent["sprung_acceleration_rms_m_s2"] == pytest.approx(30.0)
+
+
+def _two_interface_log(path, cycles=6):
+    """_rig_cycle's frames on can0 and, 50 us later, on can1 with the sprung acceleration
+    doubled (-2, 0, +2 m/s^2): a second rig bus behind a gateway."""
+    rows = []
+    for k in range(cycles):
+        for line in _rig_cycle(k):
+            stamp, _, frame = line.split(" ")
+            t = float(stamp.strip("()"))
+            rows.append((t, f"({t:.6f}) can0 {frame}"))
+            ident, data = frame.split("#")
+            if ident == "182":
+                acc = 2 * int.from_bytes(bytes.fromhex(data[:4]), "little", signed=True)
+                data = acc.to_bytes(2, "little", signed=True).hex().upper() + data[4:]
+            rows.append((t + 50e-6, f"({t + 50e-6:.6f}) can1 {ident}#{data}"))
+    rows.sort(key=lambda r: r[0])
+    return _candump(path, [line for _, line in rows])
+
+
+def test_channel_option_reads_the_chosen_interface(tmp_path):
+    log = _two_interface_log(tmp_path / "two.log")
+    rms = math.sqrt(2 / 3)  # acc cycles -1, 0, +1 m/s^2: RMS about the mean
+    for channel, expected in (("can0", rms), ("can1", 2 * rms)):
+        result = _run(log, "--channel", channel, "--json")
+        assert result.exit_code == 0, result.output
+        (entry,) = json.loads(result.stdout)["logs"]
+        assert entry["frames"] == {"decoded": 24, "unknown_id": 0, "bad_length": 0}, channel
+        m = entry["metrics"]
+        assert m["sprung_acceleration_rms_m_s2"] == pytest.approx(expected, rel=1e-9), channel
+        assert m["suspension_deflection_rms_mm"] == pytest.approx(math.sqrt(35 / 12), rel=1e-9)
+    # an MCAP log has no channels to choose: the option leaves it as it is
+    mcap = _write_log(tmp_path / "a.mcap", 1.0, 0.01, 2.0)
+    plain, chosen = _run(mcap, "--json"), _run(mcap, "--json", "--channel", "can1")
+    assert chosen.exit_code == 0 and chosen.stdout == plain.stdout
+
+
+@pytest.mark.parametrize(
+    "extra,message",
+    [
+        (
+            [],
+            "the rig's TPDOs are on 2 channels: can0 (18 frames), can1 (18 frames); "
+            "choose one (--channel NAME)",
+        ),
+        (["--channel", "can7"], "no channel 'can7' in the log (its channels: can0, can1)"),
+    ],
+)
+def test_channel_not_chosen_or_missing_is_one_line_and_exit_2(tmp_path, extra, message):
+    log = _two_interface_log(tmp_path / "two.log")  # 6 cycles of 3 TPDOs on each channel
+    result = _run(log, "--json", *extra)
+    assert result.exit_code == 2, result.output
+    assert result.stderr.splitlines() == [f"error: {log}: {message}"]
+    assert "Traceback" not in result.output and result.stdout == ""
+
+
+def test_channel_with_parallel_is_refused(tmp_path):
+    log = _two_interface_log(tmp_path / "two.log")
+    result = _run(log, "--channel", "can0", "--parallel")
+    assert result.exit_code == 2
+    assert result.stderr.splitlines() == [
+        "error: --channel: not with --parallel (give one or the other)"
+    ]
