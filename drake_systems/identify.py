@@ -710,7 +710,7 @@ class ResidualResult:
     log_path: str = ""
 
     def as_json(self) -> dict:
-        """The ``--json`` document (exactly these four keys; NaN -> null)."""
+        """The ``--json`` document: these four keys (the CLI adds ``low_confidence``); NaN: null."""
         return jsondoc.finite(
             {
                 "error_before": self.error_before,
