@@ -113,8 +113,6 @@ def report(
     except (KeyError, ValueError) as exc:
         raise ConfigError(str(exc.args[0] if exc.args else exc)) from None
     win = parse_window(window)
-    if channel is not None and (parallel or scheduler):
-        raise ConfigError("--channel: not with --parallel (give one or the other)")
 
     # can_bridge logs each problem of a CAN log as it reads it; they come back in
     # result.warnings and are printed once below, with the file name.
@@ -129,6 +127,7 @@ def report(
                 overrides=params_over,
                 keep_frames=bool(figures),
                 scheduler=scheduler,
+                channel=channel,
             )
         else:
             from analysis.log_tables import REPORT_SIGNALS

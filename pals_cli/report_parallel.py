@@ -18,14 +18,15 @@ from analysis.metrics import reduction_percent
 from analysis.report import LogReport, Report, build_report
 from pals_cli.sweep_runner import SweepInfo, parallel_map
 
-Job = tuple[str, Any, dict[str, float], bool]  #: (path, window [s], overrides, keep frames)
+#: (path, window [s], overrides, keep frames, CAN channel or None: the rig's TPDOs' one)
+Job = tuple[str, Any, dict[str, float], bool, str | None]
 
 
 def _measure(job: Job) -> tuple[LogReport | None, list[str]]:
     """Worker side: ``(LogReport or None, problems)`` of one log."""
     from can_bridge.logfiles.load import load_or_failure
 
-    path, window, overrides, keep_frames = job
+    path, window, overrides, keep_frames, channel = job
     # each problem of a CAN log is logged as it is read and also returned in the report's
     # warnings, which the client prints once; keep the worker's stderr for real trouble (the
     # level restored after: an in-process worker keeps its caller's logging)
@@ -33,7 +34,8 @@ def _measure(job: Job) -> tuple[LogReport | None, list[str]]:
     saved = bridge_log.level
     bridge_log.setLevel(logging.ERROR)
     try:
-        one = build_report([load_or_failure(path, overrides=overrides)], window=window)
+        loaded = load_or_failure(path, overrides=overrides, channel=channel)
+        one = build_report([loaded], window=window)
     finally:
         bridge_log.setLevel(saved)
     log = one.logs[0] if one.logs else None
@@ -49,6 +51,7 @@ def build_report_parallel(
     baseline: str | os.PathLike | None = None,
     overrides: Mapping[str, float] | None = None,
     keep_frames: bool = False,
+    channel: str | None = None,
     scheduler: str | None = None,
     n_workers: int | None = None,
     client: Any = None,
@@ -59,10 +62,13 @@ def build_report_parallel(
     log and one for the baseline; ``window`` = (t0, t1) s or None for the whole log.
 
     ``keep_frames``: return each log's loaded DataFrames too (``--figures`` needs them).
+    ``channel``: the channel read of every CAN log of several, the baseline's too (None: the one
+    the rig's TPDOs are on), as in the serial report.
     """
-    jobs: list[Job] = [(os.fspath(p), window, dict(overrides or {}), keep_frames) for p in paths]
+    every = (window, dict(overrides or {}), keep_frames, channel)
+    jobs: list[Job] = [(os.fspath(p), *every) for p in paths]
     if baseline is not None:
-        jobs.append((os.fspath(baseline), window, dict(overrides or {}), keep_frames))
+        jobs.append((os.fspath(baseline), *every))
     results = parallel_map(
         _measure,
         jobs,

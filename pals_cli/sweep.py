@@ -446,8 +446,18 @@ def plot(directory, fig_dir, metrics):
         click.echo(str(p))
 
 
-def parallel_report(logs, *, window, baseline, overrides, keep_frames: bool, scheduler: str | None):
-    """``pals report --parallel``: one Dask task per log; where it runs is printed on stderr."""
+def parallel_report(
+    logs,
+    *,
+    window,
+    baseline,
+    overrides,
+    keep_frames: bool,
+    scheduler: str | None,
+    channel: str | None = None,
+):
+    """``pals report --parallel``: one Dask task per log; where it runs is printed on stderr.
+    ``channel``: the interface read of every CAN log (None: the one the rig's TPDOs are on)."""
     from pals_cli.report_parallel import build_report_parallel
 
     _quiet_dask()
@@ -464,6 +474,7 @@ def parallel_report(logs, *, window, baseline, overrides, keep_frames: bool, sch
         baseline=baseline,
         overrides=overrides,
         keep_frames=keep_frames,
+        channel=channel,
         scheduler=scheduler,
         on_start=on_start,
     )

@@ -429,10 +429,52 @@ def test_channel_not_chosen_or_missing_is_one_line_and_exit_2(tmp_path, extra, m
     assert "Traceback" not in result.output and result.stdout == ""
 
 
-def test_channel_with_parallel_is_refused(tmp_path):
-    log = _two_interface_log(tmp_path / "two.log")
-    result = _run(log, "--channel", "can0", "--parallel")
-    assert result.exit_code == 2
-    assert result.stderr.splitlines() == [
-        "error: --channel: not with --parallel (give one or the other)"
-    ]
+def _parallel_and_serial(args, *parallel):
+    """``pals report ARGS`` serially and with ``--parallel`` + ``parallel`` (both as run)."""
+    return _run(*args), _run(*args, "--parallel", *parallel)
+
+
+def _errors(result):
+    return [line for line in result.stderr.splitlines() if line.startswith("error:")]
+
+
+def test_channel_with_parallel_gives_the_serial_report(tmp_path):
+    distributed = pytest.importorskip("distributed")
+    two = _two_interface_log(tmp_path / "two.log")  # 6 cycles: deflection 0..5 mm
+    longer = _two_interface_log(tmp_path / "longer.log", cycles=9)  # deflection 0..8 mm
+    rms = math.sqrt(2 / 3)  # acc -1, 0, +1 m/s^2 on can0, twice that on can1: RMS about the mean
+    base = [two, longer, "--baseline", two, "--json"]
+
+    # a local cluster of its own (no --scheduler): the interface of every log and the baseline
+    serial, par = _parallel_and_serial([*base, "--channel", "can1"])
+    assert serial.exit_code == par.exit_code == 0, par.output
+    assert "local Dask cluster" in par.stderr and "Traceback" not in par.output
+    doc = json.loads(par.stdout)
+    assert doc == json.loads(serial.stdout)
+    by_name = {os.path.basename(e["path"]): e for e in doc["logs"]}
+    for name, cycles in (("two.log", 6), ("longer.log", 9)):
+        m = by_name[name]["metrics"]
+        assert by_name[name]["frames"]["decoded"] == 4 * cycles, name
+        assert m["sprung_acceleration_rms_m_s2"] == pytest.approx(2 * rms, rel=1e-9), name
+        # population std of 0, 1, ..., n-1 mm: sqrt((n^2 - 1)/12)
+        std = math.sqrt((cycles**2 - 1) / 12)
+        assert m["suspension_deflection_rms_mm"] == pytest.approx(std, rel=1e-9), name
+    assert by_name["two.log"]["reduction_percent"]["sprung_acceleration_rms_m_s2"] == 0.0
+
+    # a scheduler's workers in other processes: can0, then no channel and a missing one
+    with distributed.LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0"
+    ) as lc:
+        address = ("--scheduler", lc.scheduler_address)
+        serial, par = _parallel_and_serial([*base, "--channel", "can0"], *address)
+        assert serial.exit_code == par.exit_code == 0, par.output
+        assert f"report: 3 logs on {lc.scheduler_address}" in par.stderr
+        doc = json.loads(par.stdout)
+        assert doc == json.loads(serial.stdout)
+        for e in doc["logs"]:
+            assert e["metrics"]["sprung_acceleration_rms_m_s2"] == pytest.approx(rms, rel=1e-9)
+        for extra in ([], ["--channel", "can7"]):
+            serial, par = _parallel_and_serial([two, "--json", *extra], *address)
+            assert serial.exit_code == par.exit_code == 2, par.output
+            assert _errors(par) == _errors(serial) and len(_errors(par)) == 1, extra
+            assert par.stdout == "" and "Traceback" not in par.output
