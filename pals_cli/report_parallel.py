@@ -24,6 +24,7 @@ Job = tuple[str, Any, dict[str, float], bool, str | None]
 
 def _measure(job: Job) -> tuple[LogReport | None, list[str]]:
     """Worker side: ``(LogReport or None, problems)`` of one log."""
+    from analysis.log_tables import REPORT_SIGNALS
     from can_bridge.logfiles.load import load_or_failure
 
     path, window, overrides, keep_frames, channel = job
@@ -34,7 +35,9 @@ def _measure(job: Job) -> tuple[LogReport | None, list[str]]:
     saved = bridge_log.level
     bridge_log.setLevel(logging.ERROR)
     try:
-        loaded = load_or_failure(path, overrides=overrides, channel=channel)
+        # as the serial report: without figures only the metrics' signals are decoded
+        signals = None if keep_frames else REPORT_SIGNALS
+        loaded = load_or_failure(path, overrides=overrides, signals=signals, channel=channel)
         one = build_report([loaded], window=window)
     finally:
         bridge_log.setLevel(saved)
