@@ -492,9 +492,14 @@ class Garbage(AssertionError):
     """A result that breaks an invariant of the readers (counts, sample times)."""
 
 
+#: The parts of a decoded log's "total": decoded or rejected, or dropped before decoding (a
+#: frame repeated within 0.1 ms, a frame of another interface).
+TOTAL_PARTS = ("decoded", "unknown_id", "bad_length", "non_data", "repeated", "other_channels")
+
+
 def _check_frames_result(decoded) -> None:
     c = decoded.counts
-    if c["decoded"] + c["unknown_id"] + c["bad_length"] + c["non_data"] != c["total"]:
+    if sum(c.get(k, 0) for k in TOTAL_PARTS) != c["total"]:
         raise Garbage(f"counts do not add up: {c}")
     for name, sig in decoded.messages.items():
         t = sig["time_s"]
