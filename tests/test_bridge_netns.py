@@ -609,9 +609,15 @@ def test_bridge_log_and_simulate_on_one_time_axis_torque_scheme(ns, tmp_path, ca
         sync_sampled_topics(sim, 0.005, duration + 0.005), current_limit_A=7.5, window=(1.0, 3.0)
     )
     assert bus["window_s"] == list(window) == [1.0, 3.0]
-    diff = {k: 100 * abs(bus["metrics"][k] - ref[k]) / abs(ref[k]) for k in TABLE3_HARMONIC}
+    # the total mean is the difference of the motoring and generating parts: on this window
+    # they nearly cancel (+24 / -39 W), so its deviation is taken against their sum of magnitudes
+    power_scale = abs(ref["power_motoring_mean_W"]) + abs(ref["power_generating_mean_W"])
+    scale = {k: abs(ref[k]) for k in TABLE3_HARMONIC} | {"power_total_mean_W": power_scale}
+    diff = {k: 100 * abs(bus["metrics"][k] - ref[k]) / scale[k] for k in TABLE3_HARMONIC}
     with capsys.disabled():
         print(
+            f"\n  total mean: bus {bus['metrics']['power_total_mean_W']:.3f} W, simulate "
+            f"{ref['power_total_mean_W']:.3f} W"
             "\n  torque, window 1:3, bus.log vs simulate at the SYNC instants [%]: "
             + ", ".join(f"{k} {v:.2f}" for k, v in diff.items())
         )
