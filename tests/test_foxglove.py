@@ -377,6 +377,12 @@ def files(tmp_path_factory) -> dict[str, Path]:
 
     d = tmp_path_factory.mktemp("foxglove")
     out = {}
+
+    def simulate(path: Path, *options: str) -> None:  # 0.4 s of the torque scheme on the bump
+        args = ["simulate", "--scheme", "torque", "--road", "bump", "--duration", "0.4"]
+        result = CliRunner().invoke(cli, [*args, "--out", str(path), *options])
+        assert result.exit_code == 0, result.output
+
     for encoding, tail in (("protobuf", ""), ("json", "-json")):
         out.update(
             {
@@ -385,23 +391,7 @@ def files(tmp_path_factory) -> dict[str, Path]:
                 f"logger{tail}": d / f"bus{tail}.mcap",
             }
         )
-        result = CliRunner().invoke(
-            cli,
-            [
-                "simulate",
-                "--scheme",
-                "torque",
-                "--road",
-                "bump",
-                "--duration",
-                "0.4",
-                "--out",
-                str(out[f"simulate{tail}"]),
-                "--encoding",
-                encoding,
-            ],
-        )
-        assert result.exit_code == 0, result.output
+        simulate(out[f"simulate{tail}"], "--encoding", encoding)
         result = CliRunner().invoke(
             cli, ["convert", str(RIG_LOG), str(out[f"convert{tail}"]), "--encoding", encoding]
         )
@@ -418,27 +408,10 @@ def files(tmp_path_factory) -> dict[str, Path]:
         ("protobuf", "-unindexed", "none"),
     ):
         out[f"simulate-f32{tail}"] = d / f"sim-f32{tail}.mcap"
-        result = CliRunner().invoke(
-            cli,
-            [
-                "simulate",
-                "--scheme",
-                "torque",
-                "--road",
-                "bump",
-                "--duration",
-                "0.4",
-                "--out",
-                str(out[f"simulate-f32{tail}"]),
-                "--encoding",
-                encoding,
-                "--precision",
-                "float32",
-                "--index",
-                index,
-            ],
-        )
-        assert result.exit_code == 0, result.output
+        simulate(
+            out[f"simulate-f32{tail}"], "--encoding", encoding, "--precision", "float32",
+            "--index", index,
+        )  # fmt: skip
     # the simulate run's samples again, with small chunks, single writes and blocks interleaved,
     # in two halves with a flush between that holds back what is not yet due
     from mcap_read import read_mcap_tables
