@@ -25,6 +25,7 @@ from analysis.errors import LogFormatError
 from can_bridge.decode import FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE, MAX_DLC, Frames
 from can_bridge.logfiles import FORMATS, read_can_log, read_frames, write_frames
 from can_bridge.logfiles.candump_writer import write_candump
+from can_bridge.logfiles.decoded import require_channel
 
 log = logging.getLogger(__name__)
 
@@ -123,11 +124,7 @@ def convert_log(
 
 def _one_channel(src: Path, frames: Frames, codes, names: list[str], channel: str):
     """The frames of ``channel`` only: (frames, codes None, [channel])."""
-    if channel not in names:
-        raise LogFormatError(
-            f"{src}: no channel {channel!r} in the log (its channels: "
-            f"{', '.join(sorted(names)) or 'none'})"
-        )
+    require_channel(src, names, channel)
     if codes is not None:
         frames = frames.take(codes == names.index(channel))
     frames.channel = channel

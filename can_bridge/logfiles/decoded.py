@@ -191,6 +191,16 @@ def rig_frame_ids(db) -> np.ndarray:
     return np.array(sorted(ids), np.uint32)
 
 
+def require_channel(path: Path, names: list[str], channel: str) -> None:
+    """LogFormatError (one line, naming the log's channels) when ``channel`` is not in
+    ``names``."""
+    if channel not in names:
+        raise LogFormatError(
+            f"{path}: no channel {channel!r} in the log (its channels: "
+            f"{', '.join(sorted(names)) or 'none'})"
+        )
+
+
 def choose_channel(
     path: Path, parsed, db, channel: str | None, problems: list[str]
 ) -> tuple[Frames, str | None, int]:
@@ -206,11 +216,7 @@ def choose_channel(
     codes = parsed.channels
     frames = parsed.frames
     if channel is not None:
-        if channel not in names:
-            raise LogFormatError(
-                f"{path}: no channel {channel!r} in the log (its channels: "
-                f"{', '.join(sorted(names)) or 'none'})"
-            )
+        require_channel(path, names, channel)
         if codes is None:
             return frames, channel, 0
         keep = codes == names.index(channel)
@@ -672,11 +678,8 @@ def read_candump_streamed(
     total = stats.counts["total"]
     n_read = total + dropped["repeated"] + dropped["other"]
     _require_frames(path, n_read, parser.unparsed, parser.problems)
-    if channel is not None and channel not in parser.channel_names:
-        raise LogFormatError(
-            f"{path}: no channel {channel!r} in the log (its channels: "
-            f"{', '.join(sorted(parser.channel_names)) or 'none'})"
-        )
+    if channel is not None:
+        require_channel(path, parser.channel_names, channel)
     _require_rig_frames(path, total, stats.counts["decoded"])
     counts = _with_dropped(dict(stats.counts), dropped["repeated"], dropped["other"])
     counts["unparsed_lines"] = parser.unparsed
