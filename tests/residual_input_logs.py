@@ -50,6 +50,16 @@ MISMATCH = {
     "torque_constant_Nm_per_A": 0.98,
     "gearbox_efficiency": 1.02,
 }
+#: the declared values a random nominal mismatch (:func:`random_mismatch`) perturbs
+MISMATCH_NAMES = (
+    "sprung_mass_kg",
+    "unsprung_mass_kg",
+    "strut_stiffness_N_per_m",
+    "strut_damping_Ns_per_m",
+    "tyre_stiffness_N_per_m",
+    "lss_stiffness_Nm_per_rad",
+    "torque_constant_Nm_per_A",
+)
 EPOCH_S = 1.767e9  #: absolute time of a log's first frame (epoch seconds, Jan 2026)
 
 
@@ -89,12 +99,13 @@ def _vector(p: Parameters) -> np.ndarray:
 @numba.njit(cache=True)
 def _road(t, road):
     """Cam displacement and speed [m, m/s]: the sum of ``road``'s sines, or with a row of
-    frequency < 0, the linear chirp 0 -> |f| Hz over ``road[0, 2]`` s of amplitude road[0, 0]."""
+    frequency < 0, the linear chirp 0 -> |f| Hz over ``road[0, 2]`` s of amplitude road[0, 0]
+    (phase road[0, 3] at t = 0 when given)."""
     ramp, dramp = (t / ROAD_RAMP_S, 1.0 / ROAD_RAMP_S) if t < ROAD_RAMP_S else (1.0, 0.0)
     z, zd = 0.0, 0.0
-    if road[0, 1] < 0.0:  # the chirp
+    if road[0, 1] < 0.0:  # the chirp (a 4th column: its phase at t = 0 [rad])
         rate = -road[0, 1] / road[0, 2]  # [Hz/s]
-        phase = 2.0 * math.pi * 0.5 * rate * t * t
+        phase = 2.0 * math.pi * 0.5 * rate * t * t + (road[0, 3] if road.shape[1] > 3 else 0.0)
         z = road[0, 0] * math.sin(phase)
         zd = road[0, 0] * math.cos(phase) * 2.0 * math.pi * rate * t
         return ramp * z, ramp * zd + dramp * z
@@ -142,9 +153,15 @@ def _rhs(t, y, i_ref, P, road, dy):
 
 
 @numba.njit(cache=True)
-def _run(P, road, exc, period, n_sync, n_sub, enable_k, k_e_declared, accel_noise, out):
-    """One row of ``out`` per SYNC: [a_s, dl, theta_m, omega_hss, i_q, z_r, torque target]."""
+def _run(
+    P, road, exc, period, n_sync, n_sub, enable_k, k_e_declared, accel_noise, accel_delay, out
+):
+    """One row of ``out`` per SYNC: [a_s, dl, theta_m, omega_hss, i_q, z_r, torque target].
+
+    a_s is what the accelerometer reports, ``accel_delay`` [s] late (linear between the RK4
+    steps; 0 before the start, the rig at rest); the controller reads that too."""
     h = period / n_sub
+    hist = np.zeros(n_sync * n_sub + 1)  # true a_s at every RK4 step [m/s^2]
     y = np.zeros(8)
     k1, k2, k3, k4, tmp = np.zeros(8), np.zeros(8), np.zeros(8), np.zeros(8), np.zeros(8)
     v_est, pending = 0.0, 0.0
@@ -155,7 +172,15 @@ def _run(P, road, exc, period, n_sync, n_sub, enable_k, k_e_declared, accel_nois
         i_ref = applied / k_e_declared  # the drive's configured K_e
         if not enabled:
             y[7] = 0.0  # a disabled drive's windings carry no current
-        a_now = _rhs(t0, y, i_ref, P, road, k1)
+        hist[k * n_sub] = _rhs(t0, y, i_ref, P, road, k1)
+        a_now = hist[k * n_sub]
+        if accel_delay > 0.0:
+            x = (t0 - accel_delay) / h
+            if x <= 0.0:
+                a_now = 0.0
+            else:
+                i = int(math.floor(x))
+                a_now = hist[i] + (x - i) * (hist[i + 1] - hist[i])
         # the controller samples the (noisy) accelerometer at the SYNC
         v_est = v_est * (1.0 - period / SKYHOOK_TAU_S) + period * (a_now + accel_noise[k])
         cmd = SKYHOOK_GAIN_NM_PER_M_S * v_est
@@ -167,7 +192,7 @@ def _run(P, road, exc, period, n_sync, n_sub, enable_k, k_e_declared, accel_nois
         out[k, 3], out[k, 4], out[k, 5], out[k, 6] = P[13] * y[5], y[7], z_r, pending
         for s in range(n_sub):
             t = t0 + s * h
-            _rhs(t, y, i_ref, P, road, k1)
+            hist[k * n_sub + s] = _rhs(t, y, i_ref, P, road, k1)
             for i in range(8):
                 tmp[i] = y[i] + 0.5 * h * k1[i]
             _rhs(t + 0.5 * h, tmp, i_ref, P, road, k2)
@@ -184,6 +209,12 @@ def _run(P, road, exc, period, n_sync, n_sub, enable_k, k_e_declared, accel_nois
                 y[7] = 0.0
 
 
+def random_mismatch(seed: int, spread: float = 0.03) -> dict[str, float]:
+    """Factors on :data:`MISMATCH_NAMES`, each uniform in 1 +- ``spread``, seeded."""
+    rng = np.random.default_rng(seed)
+    return {k: float(f) for k, f in zip(MISMATCH_NAMES, rng.uniform(-spread, spread, 7) + 1.0)}
+
+
 def simulate(
     duration_s: float,
     rate_hz: float = 200.0,
@@ -191,16 +222,25 @@ def simulate(
     enable_at_s: float = 0.0,
     seed: int = 0,
     sweep: bool = False,
+    *,
+    excitation: bool = True,
+    mismatch: dict[str, float] | None = None,
+    accel_delay_s: float = 0.0,
+    sweep_phase_rad: float = 0.0,
 ) -> dict[str, np.ndarray]:
     """What the rig's sensors report at each SYNC [SI, schema names] over ``duration_s``.
 
     ``plant``: true values that differ from the declared ones (the hidden effect), on top of
-    :data:`MISMATCH`; ``enable_at_s``: the drive carries no current before this time [s];
-    ``sweep``: the road is a 0 -> 2.5 Hz chirp over the log (2.75 cm peak-to-peak), not
-    :data:`ROAD`.
+    ``mismatch`` (factors on declared values; None: :data:`MISMATCH`); ``enable_at_s``: the
+    drive carries no current before this time [s]; ``sweep``: the road is a 0 -> 2.5 Hz chirp
+    over the log (2.75 cm peak-to-peak, phase ``sweep_phase_rad`` at t = 0), not :data:`ROAD`;
+    ``excitation``: the open-loop torque :data:`EXCITATION` is added to the feedback;
+    ``accel_delay_s``: the accelerometer reports (and the controller reads) the sprung
+    acceleration that late [s].
     """
     d0 = Parameters()
-    over = {k: getattr(d0, k) * f for k, f in MISMATCH.items()}
+    factors = MISMATCH if mismatch is None else mismatch
+    over = {k: getattr(d0, k) * f for k, f in factors.items()}
     over.update(plant or {})
     p = d0.with_overrides(over)
     period = 1.0 / rate_hz
@@ -209,16 +249,18 @@ def simulate(
     rng = np.random.default_rng(seed)
     accel_noise = rng.normal(0.0, NOISE["sprung_acceleration_m_s2"], n_sync)
     out = np.zeros((n_sync, 7))
+    road = [(0.01375, -2.5, duration_s, sweep_phase_rad)] if sweep else [r + (0.0,) for r in ROAD]
     _run(
         _vector(p),
-        np.array([(0.01375, -2.5, duration_s)] if sweep else ROAD, float),
-        np.array(EXCITATION, float),
+        np.array(road, float),
+        np.array(EXCITATION if excitation else [(0.0, 1.0, 0.0)], float),
         period,
         n_sync,
         n_sub,
         int(round(enable_at_s * rate_hz)),
         d0.torque_constant_Nm_per_A,
         accel_noise,
+        float(accel_delay_s),
         out,
     )
     sig = {
