@@ -22,10 +22,11 @@ from pathlib import Path
 import numpy as np
 
 from analysis.errors import LogFormatError
+from can_bridge.dbc import load_layout
 from can_bridge.decode import FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE, MAX_DLC, Frames
-from can_bridge.logfiles import FORMATS, read_can_log, read_frames, write_frames
+from can_bridge.logfiles import FORMATS, read_frames, write_frames
 from can_bridge.logfiles.candump_writer import write_candump
-from can_bridge.logfiles.decoded import require_channel
+from can_bridge.logfiles.decoded import decode_parsed, require_channel
 
 log = logging.getLogger(__name__)
 
@@ -163,23 +164,40 @@ def _write_channels(frames: Frames, codes, names: list[str], out: Path, dst: Pat
 def _can_to_mcap(
     src: Path, out: Path, dbc, encoding: str = "protobuf", channel: str | None = None
 ) -> ConvertResult:
+    # the source is read once: /can/raw gets every frame as the source has it (all channels,
+    # repeats, times as logged), the topics the loader's cleaned read of one channel (repeats
+    # dropped, clock steps split) of the same frames
+    parsed = read_frames(src, exact_times=True)
+    db = dbc if hasattr(dbc, "messages") else load_layout(dbc)
+    decoded = decode_parsed(src, parsed, db, keep_raw=False, channel=channel)
+    return write_can_mcap(src, out, decoded, parsed, encoding)
+
+
+def write_can_mcap(
+    src: Path, out: Path, decoded, parsed, encoding: str = "protobuf"
+) -> ConvertResult:
+    """The MCAP file of a CAN log: the topics of ``decoded`` (a
+    :class:`can_bridge.logfiles.DecodedCanLog`) and every frame of ``parsed`` (its
+    :class:`can_bridge.logfiles.ParsedLog`) on ``/can/raw``, both read with ``exact_times``.
+
+    Each message's log time is the source's time in integer nanoseconds (the whole-second
+    origin plus the exact time after it), its ``time_s`` the float64 nearest to it.
+    """
     from analysis import schema
     from analysis.log_tables import can_messages_to_topics  # pandas lives in analysis
     from can_bridge.logfiles.mcap_writer import McapLogWriter
 
-    # the topics: the loader's cleaned read of one channel (repeats dropped, clock steps split)
-    decoded = read_can_log(src, dbc=dbc, keep_raw=False, channel=channel)
+    origin = float(decoded.time_origin_s)
     t0 = decoded.start_time_s
-    # /can/raw: every frame as the source has it (all channels, repeats, times as logged)
-    parsed = read_frames(src)
     raw = parsed.frames
-    if t0 < 0 or (len(raw) and float(raw.timestamp.min()) < 0):
+    if origin + t0 < 0 or (len(raw) and origin + float(raw.timestamp.min()) < 0):
         raise LogFormatError(f"{src}: negative timestamps cannot be written to MCAP")
     names = parsed.channel_names or [raw.channel]
     codes = parsed.channels if parsed.channels is not None else np.zeros(len(raw), np.uint8)
     topics = can_messages_to_topics(decoded.messages, start_time_s=t0)
     decoded.messages = {}  # the topic tables hold the signals now: free the arrays
     samples = 0
+    stamps = _Stamps(origin)
     # one merge at the end: every channel's messages in log-time order (no interval flushes)
     with McapLogWriter(
         out, atomic=False, flush_interval_s=float("inf"), encoding=encoding
@@ -192,13 +210,12 @@ def _can_to_mcap(
             writer.add_topic(topic, signals)
             # back to the log's absolute time: raw frames and signals share one clock; the
             # writer encodes slice by slice (bounded memory of the JSON text)
-            writer.write_block(
-                name, df[schema.TIME].to_numpy() + t0, df[signals].to_numpy(dtype=float)
-            )
+            time_s, ns = stamps(df[schema.TIME].to_numpy() + t0)
+            writer.write_block(name, time_s, df[signals].to_numpy(dtype=float), log_time_ns=ns)
             samples += len(df)
             del df
-        _write_raw(writer, raw, codes, names)
-        meta = {"source": str(src), "start_time_s": repr(t0)}
+        _write_raw(writer, raw, codes, names, stamps)
+        meta = {"source": str(src), "start_time_s": repr(origin + t0)}
         if decoded.channel is not None:
             meta["channel"] = decoded.channel
         meta.update({f"frames_{k}": v for k, v in decoded.counts.items()})
@@ -215,10 +232,24 @@ def _can_to_mcap(
     )
 
 
-def _write_raw(writer, raw: Frames, codes: np.ndarray, names: list[str]) -> None:
+class _Stamps:
+    """Times [s] after a whole-second origin -> (float64 epoch seconds, integer ns)."""
+
+    def __init__(self, origin_s: float) -> None:
+        self.origin_s = origin_s
+        self.origin_ns = int(origin_s) * 10**9
+
+    def __call__(self, after_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        # the sources' times are whole nanoseconds (or coarser) after the origin
+        rel_ns = np.rint(np.asarray(after_s, dtype=float) * 1e9).astype(np.int64)
+        return self.origin_s + rel_ns / 1e9, self.origin_ns + rel_ns
+
+
+def _write_raw(writer, raw: Frames, codes: np.ndarray, names: list[str], stamps) -> None:
     """Every frame of ``raw`` on ``/can/raw``, each named by its channel (``codes``: index into
     ``names``): per run of the same kind (11-bit, 29-bit, error) in log order, one block per
-    channel of the run (the writer merges by log time; equal times keep the write order)."""
+    channel of the run (the writer merges by log time; equal times keep the write order).
+    ``stamps``: the frames' times after the origin -> (time_s, log time [ns])."""
     kind = np.where(
         (raw.flags & FLAG_ERROR) != 0, 2, np.where((raw.flags & FLAG_EXTENDED) != 0, 1, 0)
     )
@@ -232,19 +263,22 @@ def _write_raw(writer, raw: Frames, codes: np.ndarray, names: list[str]) -> None
             if not rows.size:
                 continue
             if kind[lo] == 2:
-                for t in raw.timestamp[rows].tolist():
-                    writer.write_raw_can(t, 0, b"", is_error=True, channel=name)
+                time_s, ns = stamps(raw.timestamp[rows])
+                for t, n in zip(time_s.tolist(), ns.tolist()):
+                    writer.write_raw_can(t, 0, b"", is_error=True, channel=name, log_time_ns=n)
                 continue
             for a in range(0, rows.size, BLOCK_ROWS):
                 r = rows[a : a + BLOCK_ROWS]
+                time_s, ns = stamps(raw.timestamp[r])
                 writer.write_raw_can_block(
-                    raw.timestamp[r],
+                    time_s,
                     raw.arbitration_id[r],
                     raw.data[r],
                     raw.dlc[r],
                     is_extended=bool(kind[lo] == 1),
                     is_remote=(raw.flags[r] & FLAG_REMOTE) != 0,
                     channel=name,
+                    log_time_ns=ns,
                 )
 
 

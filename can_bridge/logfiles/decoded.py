@@ -120,9 +120,27 @@ def read_can_log(
         streamed = read_candump_streamed(path, db, wanted, channel=channel, exact_times=exact_times)
         if streamed is not None:
             return streamed
-    if wanted is not None:
-        db_full = db
     parsed = read_frames(path, exact_times=exact_times)
+    return decode_parsed(path, parsed, db, keep_raw=keep_raw, signals=wanted, channel=channel)
+
+
+def decode_parsed(
+    path: str | Path,
+    parsed,
+    db,
+    *,
+    keep_raw: bool = True,
+    signals: Iterable[str] | None = None,
+    channel: str | None = None,
+) -> DecodedCanLog:
+    """:func:`read_can_log` of frames already read (``parsed``: a :class:`ParsedLog` of
+    :func:`read_frames`; ``db``: a cantools Database or the layout :func:`load_layout` gives).
+
+    ``parsed`` is left as it was (the channel choice, the repeats and the clock steps make new
+    arrays), so a caller can also write its frames as read (``pals convert``'s ``/can/raw``).
+    """
+    path = Path(path)
+    wanted = None if signals is None else set(signals)
     frames = parsed.frames
     _require_frames(path, len(frames), parsed.unparsed_lines, parsed.problems)
     origin = parsed.time_origin_s
@@ -139,8 +157,8 @@ def read_can_log(
     if wanted is None:
         result = decode_frames(frames, db)
     else:
-        msgs, stats = decode_frames_stats(frames, db_full, wanted)
-        result = DecodeResult(msgs, dict(stats.counts), stats.problems(db_full))
+        msgs, stats = decode_frames_stats(frames, db, wanted)
+        result = DecodeResult(msgs, dict(stats.counts), stats.problems(db))
     _require_rig_frames(path, len(frames), result.counts["decoded"])
     counts = _with_dropped(dict(result.counts), n_repeated, n_other)
     counts["unparsed_lines"] = parsed.unparsed_lines

@@ -68,8 +68,11 @@ def load_log(
     if detect_format(path) == "mcap":
         from can_bridge.logfiles.mcap_reader import read_mcap
 
-        # raw CAN frames (``pals convert`` output) are not needed for the tables: only counted
-        loaded = tables_of_mcap(path, read_mcap(path, include_raw_can=False))
+        # raw CAN frames (``pals convert`` output) are not needed for the tables: only counted;
+        # exact_times: as a CAN log's (a converted log's integer log times, not epoch float64)
+        mlog = read_mcap(path, include_raw_can=False, exact_times=True)
+        loaded = tables_of_mcap(path, mlog)
+        loaded.start_time_s += mlog.time_origin_s
     else:
         from can_bridge.logfiles.decoded import read_can_log
 

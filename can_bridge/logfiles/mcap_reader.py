@@ -58,6 +58,7 @@ class McapLog:
     ``raw_can``: the ``/can/raw`` frames as columns (``time_s``, ``arbitration_id``, ``dlc``,
     ``data`` (list of bytes), ``is_extended``, ``is_error``, ``is_remote``, ``channel`` (list
     of str)) or None; ``warnings``: one line per problem (what was lost).
+    ``time_origin_s``: see :func:`read_mcap`'s ``exact_times``.
     ``analysis.log_tables.mcap_tables`` makes DataFrames of them.
     """
 
@@ -70,6 +71,8 @@ class McapLog:
     complete: bool = True  #: True when the footer was reached (file not cut short)
     raw_can_count: int = 0  #: frames on ``/can/raw`` (decoded into ``raw_can`` or not)
     raw_can_start_time_s: float | None = None  #: first ``/can/raw`` log_time [s]
+    #: whole seconds every time [s] above is after (0.0 unless read with ``exact_times``)
+    time_origin_s: float = 0.0
 
 
 _U64 = struct.Struct("<Q")
@@ -137,6 +140,7 @@ class _Channel:
         "n_out",
         "capacity",
         "need_times",
+        "keep_times",
     )
 
     def __init__(
@@ -146,6 +150,7 @@ class _Channel:
         schema_id: int,
         keep: bool = True,
         plan: "pb.Plan | None" = None,
+        exact: bool = False,
     ):
         self.topic, self.encoding, self.schema_id = topic, encoding, schema_id
         self.plan = plan
@@ -164,6 +169,8 @@ class _Channel:
         self.need_times = (
             plan is None or TIME not in {f[0] for f in plan.fields} or topic == RAW_CAN_TOPIC
         )
+        #: log times kept for every message (``exact_times``), else only where needed
+        self.keep_times = self.need_times or exact
 
     def spill(self) -> None:
         """The preallocated columns so far become a piece (before a piece of another kind)."""
@@ -263,7 +270,9 @@ def _decompress(compression: str, data: memoryview, size: int, contexts: dict):
     raise ValueError(f"unsupported chunk compression {compression!r}")
 
 
-def read_mcap(path: str | os.PathLike, *, include_raw_can: bool = True) -> McapLog:
+def read_mcap(
+    path: str | os.PathLike, *, include_raw_can: bool = True, exact_times: bool = False
+) -> McapLog:
     """Read a pals (or any JSON- or protobuf-encoded) MCAP file sequentially into DataFrames.
 
     The file is framed record by record from the start (the summary is never needed), so a file
@@ -275,6 +284,10 @@ def read_mcap(path: str | os.PathLike, *, include_raw_can: bool = True) -> McapL
     ``include_raw_can=False`` counts the ``/can/raw`` frames (``McapLog.raw_can_count``,
     ``raw_can_start_time_s``) without decoding them (``raw_can`` is None): what the report
     needs from a converted CAN log, at a fraction of the time and memory.
+    ``exact_times``: every time [s] after ``time_origin_s``, the first time's whole second;
+    a message's time is its integer log time's where ``time_s`` is the float64 nearest to it
+    (epoch ``time_s`` steps by 2.4e-7 s, a converted log's log times are exact), else
+    ``time_s`` minus the origin. Times from 0 s (``pals simulate``) read the same either way.
     """
     path = os.fspath(path)
     try:
@@ -292,7 +305,7 @@ def read_mcap(path: str | os.PathLike, *, include_raw_can: bool = True) -> McapL
         # A memory map reads the file through the page cache instead of a private copy.
         buf: Any = f.read() if size < 4096 else mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
     try:
-        return _read_buffer(path, buf, include_raw_can)
+        return _read_buffer(path, buf, include_raw_can, exact_times)
     finally:
         if isinstance(buf, mmap.mmap):
             try:
@@ -301,7 +314,7 @@ def read_mcap(path: str | os.PathLike, *, include_raw_can: bool = True) -> McapL
                 pass
 
 
-def _read_buffer(path: str, buf: Any, include_raw_can: bool) -> McapLog:
+def _read_buffer(path: str, buf: Any, include_raw_can: bool, exact: bool = False) -> McapLog:
     if len(buf) < len(MAGIC) or buf[: len(MAGIC)] != MAGIC:
         raise LogFormatError(f"{path}: not an MCAP file (bad magic)")
 
@@ -336,7 +349,12 @@ def _read_buffer(path: str, buf: Any, include_raw_can: bool) -> McapLog:
             if enc == "protobuf" and schema is not None and schema[1] == "protobuf":
                 plan = pb.Plan.from_schema(schema[0], schema[2])
             ch = channels[cid] = _Channel(
-                topic, enc, sid, keep=include_raw_can or topic != RAW_CAN_TOPIC, plan=plan
+                topic,
+                enc,
+                sid,
+                keep=include_raw_can or topic != RAW_CAN_TOPIC,
+                plan=plan,
+                exact=exact,
             )
             if plan is not None and plan.fixed_size and ch.keep and not ch.need_times:
                 # at most the messages the file could hold: a corrupt count allocates nothing big
@@ -457,7 +475,9 @@ def _read_buffer(path: str, buf: Any, include_raw_can: bool) -> McapLog:
 
     if not complete and n_messages == 0 and not metadata:
         raise LogFormatError(warnings[-1] if warnings else f"{path}: empty MCAP file")
-    return _build_log(path, channels, schemas, metadata, warnings, profile, n_messages, complete)
+    return _build_log(
+        path, channels, schemas, metadata, warnings, profile, n_messages, complete, exact
+    )
 
 
 _OP_STATISTICS = 0x0B
@@ -698,7 +718,7 @@ def _vector_chunk(
                 stamps = np.ndarray((k,), "<u8", raw, at + 15, (step,))
             if piece is not None:
                 ch.add_strided(piece, k)
-                if ch.need_times:
+                if ch.keep_times:
                     ch.times.append(stamps.astype(np.int64))
                 times = stamps
             else:
@@ -762,12 +782,13 @@ def _schema_numbers(schema: tuple[str, str, bytes] | None) -> list[str]:
 
 
 def _build_log(
-    path, channels, schemas, metadata, warnings, profile, n_messages, complete
+    path, channels, schemas, metadata, warnings, profile, n_messages, complete, exact=False
 ) -> McapLog:
     import numpy as np
 
     topics: dict[str, Columns] = {}
     raw_can = None
+    stamps: dict[str, Any] = {}  # exact: topic -> log times [ns] of its rows (None: unknown)
     for ch in channels.values():
         if not ch.count:
             continue
@@ -796,6 +817,7 @@ def _build_log(
                 cols = pb.raw_can_columns(payloads)
                 if cols is not None:
                     raw_can = dict(cols)
+                    stamps[ch.topic] = log_times
                     continue
                 records, bad = ch.plan.records(payloads)
                 if bad:
@@ -806,6 +828,7 @@ def _build_log(
                 records = _json_records(path, ch, warnings)
             if records:
                 raw_can = raw_can_columns(records, log_times)
+                stamps[ch.topic] = log_times
             continue
         if ch.plan is not None:
             cols = ch.plan.columns(ch.pieces, path, ch.topic, warnings)
@@ -840,10 +863,14 @@ def _build_log(
         else:
             cols = {TIME: cols.pop(TIME), **cols}
         t = cols[TIME]
+        lt = ch.log_times() if exact else None
         if t.size > 1 and not bool(np.all(t[1:] >= t[:-1])):  # NaN times sort last, as pandas'
             order = np.argsort(t, kind="stable")
             cols = {k: np.asarray(v)[order] for k, v in cols.items()}
+            if lt is not None and lt.size == t.size:
+                lt = lt[order]
         topics[ch.topic] = cols
+        stamps[ch.topic] = lt
     raw_count, raw_first = 0, None
     for ch in channels.values():
         if ch.topic == RAW_CAN_TOPIC:
@@ -854,7 +881,7 @@ def _build_log(
             ]
             if firsts:
                 raw_first = min(firsts) if raw_first is None else min(raw_first, *firsts)
-    return McapLog(
+    mlog = McapLog(
         topics=topics,
         metadata=metadata,
         raw_can=raw_can,
@@ -865,6 +892,54 @@ def _build_log(
         raw_can_count=raw_count,
         raw_can_start_time_s=None if raw_first is None else raw_first * 1e-9,
     )
+    if exact:
+        _after_origin(mlog, stamps, raw_first)
+    return mlog
+
+
+#: Origins [s] the exact times take: at least a second (times from 0 s are kept as they are),
+#: below 2^33 s (year 2242; integer nanoseconds then stay far within int64)
+_ORIGIN_RANGE_S = (1.0, float(2**33))
+
+
+def _after_origin(mlog: McapLog, stamps: dict, raw_first_ns: int | None) -> None:
+    """``mlog``'s times made seconds after the whole second of its first time
+    (``time_origin_s``), each from its log time where ``time_s`` is the float64 nearest to it
+    (:func:`read_mcap`, ``exact_times``), in place."""
+    import numpy as np
+
+    cols_by_topic = dict(mlog.topics)
+    if mlog.raw_can is not None:
+        cols_by_topic[RAW_CAN_TOPIC] = mlog.raw_can
+    firsts = []
+    for cols in cols_by_topic.values():
+        t = np.asarray(cols[TIME], dtype=float)
+        t = t[np.isfinite(t)]
+        if t.size:
+            firsts.append(float(t.min()))
+    if raw_first_ns is not None:
+        firsts.append(raw_first_ns * 1e-9)
+    if not firsts:
+        return
+    origin = float(np.floor(min(firsts)))
+    if not _ORIGIN_RANGE_S[0] <= origin < _ORIGIN_RANGE_S[1]:
+        return
+    origin_ns = int(origin) * 10**9
+    for topic, cols in cols_by_topic.items():
+        t = np.asarray(cols[TIME], dtype=float)
+        after = t - origin
+        ns = stamps.get(topic)
+        if ns is not None and ns.size == t.size:
+            rel_ns = ns - origin_ns
+            exact = rel_ns / 1e9
+            # the log time is the message's time where time_s is its float64 (whole ns within
+            # 2^53 ns of the origin convert to float64 exactly)
+            ok = (np.abs(rel_ns) < 2**53) & (origin + exact == t)
+            after[ok] = exact[ok]
+        cols[TIME] = after
+    if raw_first_ns is not None:
+        mlog.raw_can_start_time_s = (raw_first_ns - origin_ns) / 1e9
+    mlog.time_origin_s = origin
 
 
 def _json_columns_arrow(ndjson: bytes, count: int) -> "dict[str, np.ndarray] | None":

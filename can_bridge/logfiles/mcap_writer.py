@@ -66,12 +66,19 @@ def _ns(time_s: float) -> int:
     return round(time_s * 1e9)
 
 
-def _block_ns(name: str, t: "np.ndarray") -> "np.ndarray":
+def _block_ns(name: str, t: "np.ndarray", log_time_ns=None) -> "np.ndarray":
+    """The log times [ns] of a block: ``log_time_ns`` when given (checked), else ``t`` [s]
+    rounded."""
     import numpy as np
 
     if t.size and (not np.all(np.isfinite(t)) or t.min() < 0):
         raise ValueError(f"{name}: sample times must be finite and >= 0 s")
-    return np.rint(t * 1e9).astype(np.int64)
+    if log_time_ns is None:
+        return np.rint(t * 1e9).astype(np.int64)
+    ns = np.asarray(log_time_ns).reshape(-1)
+    if ns.shape != t.shape or ns.dtype.kind not in "iu" or (ns.size and ns.min() < 0):
+        raise ValueError(f"{name}: log_time_ns must be {t.size} integers >= 0 [ns]")
+    return ns.astype(np.int64)
 
 
 class Float32RangeError(ConfigError, ValueError):
@@ -624,8 +631,13 @@ class McapLogWriter:
             payload = _sample_json(names, time_s, row)
         self._add_single(channel_id, ns, payload)
 
-    def write_block(self, topic_name: str, time_s: "np.ndarray", values: "np.ndarray") -> None:
-        """Many samples at once: ``time_s`` shape (N,) [s], ``values`` shape (N, n_signals)."""
+    def write_block(
+        self, topic_name: str, time_s: "np.ndarray", values: "np.ndarray", log_time_ns=None
+    ) -> None:
+        """Many samples at once: ``time_s`` shape (N,) [s], ``values`` shape (N, n_signals).
+        ``log_time_ns``: the messages' log times [ns, integers] (default ``round(time_s *
+        1e9)``, which in float64 steps by 256 ns at epoch times: a converted log gives its own
+        exact times)."""
         import numpy as np
 
         channel_id, names = self._channel(topic_name)
@@ -637,7 +649,7 @@ class McapLogWriter:
             raise ValueError(f"{topic_name}: values shape {v.shape} != ({t.size}, {len(names)})")
         if t.size == 0:
             return
-        ns = _block_ns(topic_name, t)
+        ns = _block_ns(topic_name, t, log_time_ns)
         if self.precision == "float32":
             v = _float32_block(topic_name, v)
         block = _SampleBlock(channel_id, names, t, v, ns, self._layouts.get(channel_id))
@@ -674,13 +686,19 @@ class McapLogWriter:
         is_remote: bool = False,
         dlc: int | None = None,
         channel: str = "can0",
+        log_time_ns: int | None = None,
     ) -> None:
         """One raw CAN frame on ``/can/raw`` (``dlc``: default the payload's length; a remote
-        frame's requested length, its ``data`` being ignored)."""
+        frame's requested length, its ``data`` being ignored; ``log_time_ns``: as
+        :meth:`write_block`'s)."""
         channel_id = self._raw_channel()
         payload = b"" if is_remote else bytes(data)
         length = len(payload) if dlc is None else int(dlc)
         ns = _ns(time_s)
+        if log_time_ns is not None:
+            ns = int(log_time_ns)
+            if ns < 0:
+                raise ValueError(f"MCAP log times must be >= 0 ns, got {ns}")
         if self.encoding == "protobuf":
             msg = pb.encode_raw_can(
                 float(time_s),
@@ -713,16 +731,18 @@ class McapLogWriter:
         is_extended: "np.ndarray | bool" = False,
         is_remote: "np.ndarray | bool" = False,
         channel: str = "can0",
+        log_time_ns=None,
     ) -> None:
         """Many raw CAN frames: ``data`` shape (N, 8) uint8, only the first ``dlc[i]`` bytes used
-        (none of a remote frame's: its ``dlc`` is the length requested)."""
+        (none of a remote frame's: its ``dlc`` is the length requested); ``log_time_ns``: as
+        :meth:`write_block`'s."""
         import numpy as np
 
         channel_id = self._raw_channel()
         t = np.asarray(time_s, dtype=float).reshape(-1)
         if t.size == 0:
             return
-        ns = _block_ns(RAW_CAN_TOPIC, t)
+        ns = _block_ns(RAW_CAN_TOPIC, t, log_time_ns)
         block = _RawBlock(
             channel_id,
             t,
