@@ -25,7 +25,6 @@ from analysis.errors import LogFormatError
 from can_bridge.dbc import load_layout
 from can_bridge.decode import FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE, MAX_DLC, Frames
 from can_bridge.logfiles import FORMATS, read_frames, write_frames
-from can_bridge.logfiles.candump_writer import write_candump
 from can_bridge.logfiles.decoded import decode_parsed, require_channel
 
 log = logging.getLogger(__name__)
@@ -99,10 +98,12 @@ def convert_log(
             result = _can_to_mcap(src, partial, dbc, encoding, channel)
         else:
             if in_suffix == MCAP_SUFFIX:
-                frames, codes, names, problems, counts = _mcap_raw_frames(src)
+                frames, codes, names, problems, counts, origin = _mcap_raw_frames(src)
             else:
-                parsed = read_frames(src)
+                # times after the whole second of the first frame, as exact as the file has them
+                parsed = read_frames(src, exact_times=True)
                 frames, problems = parsed.frames, list(parsed.problems)
+                origin = parsed.time_origin_s
                 codes, names = parsed.channels, parsed.channel_names or [frames.channel]
                 counts = {"total": len(frames), "unparsed_lines": parsed.unparsed_lines}
             if len(frames) == 0:
@@ -111,7 +112,7 @@ def convert_log(
                 )
             if channel is not None:
                 frames, codes, names = _one_channel(src, frames, codes, names, channel)
-            problems += _write_channels(frames, codes, names, partial, dst)
+            problems += _write_channels(frames, codes, names, partial, dst, origin)
             result = ConvertResult(
                 str(src), str(dst), len(frames), counts=counts, problems=problems, channel=channel
             )
@@ -132,16 +133,20 @@ def _one_channel(src: Path, frames: Frames, codes, names: list[str], channel: st
     return frames, None, [channel]
 
 
-def _write_channels(frames: Frames, codes, names: list[str], out: Path, dst: Path) -> list[str]:
-    """Write ``frames`` (``codes``: each frame's index into ``names``, None: one channel) to
-    ``out`` in the format of its suffix; a candump log names each frame's own channel. Returns
-    the problem line of a format whose writer merges the channels onto one."""
+def _write_channels(
+    frames: Frames, codes, names: list[str], out: Path, dst: Path, origin_s: float = 0.0
+) -> list[str]:
+    """Write ``frames`` (``codes``: each frame's index into ``names``, None: one channel; times
+    after ``origin_s``) to ``out`` in the format of its suffix; a candump log names each
+    frame's own channel. Returns the problem line of a format whose writer merges the channels
+    onto one."""
     if codes is None or len(names) < 2:
         frames.channel = names[0] if names else frames.channel
-        write_frames(frames, out, name=dst)  # a TRC header names the final file
+        # a TRC header names the final file
+        write_frames(frames, out, name=dst, time_origin_s=origin_s)
         return []
     if out.suffix.lower() != ".log":
-        write_frames(frames, out, name=dst)
+        write_frames(frames, out, name=dst, time_origin_s=origin_s)
         return [
             f"{dst}: the {out.suffix.lower()} writer keeps one channel: the frames of "
             f"{', '.join(sorted(names))} are written on one"
@@ -154,7 +159,7 @@ def _write_channels(frames: Frames, codes, names: list[str], out: Path, dst: Pat
             continue
         part = frames.take(rows)
         part.channel = name
-        write_candump(part, out)
+        write_frames(part, out, time_origin_s=origin_s)
         for i, line in zip(rows.tolist(), out.read_bytes().splitlines(keepends=True)):
             lines[i] = line
     out.write_bytes(b"".join(lines))
@@ -284,10 +289,11 @@ def _write_raw(writer, raw: Frames, codes: np.ndarray, names: list[str], stamps)
 
 def _mcap_raw_frames(src: Path):
     """The ``/can/raw`` frames of an MCAP file in time order: (frames, each frame's index into
-    the channel names or None for one channel, the names, problems, counts)."""
+    the channel names or None for one channel, the names, problems, counts, the whole seconds
+    the frames' times are after)."""
     from can_bridge.logfiles.mcap_reader import read_mcap
 
-    mlog = read_mcap(src)
+    mlog = read_mcap(src, exact_times=True)
     raw = mlog.raw_can
     problems = list(mlog.warnings)
     if raw is None or len(raw["time_s"]) == 0:
@@ -317,4 +323,5 @@ def _mcap_raw_frames(src: Path):
         index = {name: k for k, name in enumerate(names)}
         codes = np.array([index[c] for c in labels], np.uint8)[order]
     frames = Frames(t[order], np.asarray(raw["arbitration_id"])[order], dlc, data, flags, names[0])
-    return frames, codes, names, problems, {"total": n, "unparsed_lines": 0}
+    counts = {"total": n, "unparsed_lines": 0}
+    return frames, codes, names, problems, counts, mlog.time_origin_s

@@ -81,13 +81,10 @@ def test_convert_to_mcap_and_back(tmp_path):
             atol=1e-9,
             equal_nan=True,
         )
-        # the MCAP's float64 epoch time_s steps by 2.4e-7 s (ulp of 1.8e9 s), the CAN log's
-        # times are exact after the first frame's whole second
-        np.testing.assert_allclose(
-            from_mcap.topics[topic]["time_s"].to_numpy(),
-            df["time_s"].to_numpy(),
-            rtol=0,
-            atol=2.5e-7,
+        # both exact after the first frame's whole second (the MCAP's from its integer log
+        # times: its float64 epoch time_s steps by 2.4e-7 s)
+        np.testing.assert_array_equal(
+            from_mcap.topics[topic]["time_s"].to_numpy(), df["time_s"].to_numpy()
         )
     # MCAP raw frames back to candump: the frames of the original file
     back = tmp_path / "back.log"
@@ -365,3 +362,26 @@ def test_cli_channel_option(tmp_path):
         assert summary["channel"] == "can1" and summary["frames"] == 205
         assert summary["counts"]["other_channels"] == 103  # can0's 102 and its repeat
         assert "repeated" not in summary["counts"]
+
+
+# ------------------------------------------------------------------ one read of the source
+
+
+@pytest.mark.parametrize("encoding", ["protobuf", "json"])
+@pytest.mark.parametrize("case", ["sample", "two:can0", "two:can1"])
+def test_can_to_mcap_reads_once_and_writes_what_two_reads_would(tmp_path, case, encoding):
+    """The MCAP pals convert writes from its one read of the source is the file written from
+    the loader's streamed decode and a second, raw read of the same log, byte for byte."""
+    from can_bridge.convert import write_can_mcap
+    from can_bridge.dbc import load_layout
+
+    src = FILES / "rig-2hz-sample.log" if case == "sample" else _two_interface_log(tmp_path)
+    channel = case.split(":")[1] if ":" in case else None
+    once = tmp_path / "once.mcap"
+    convert_log(src, once, channel=channel, encoding=encoding)
+    decoded = read_can_log(
+        src, dbc=load_layout(), keep_raw=False, channel=channel, exact_times=True
+    )
+    twice = tmp_path / "twice.mcap"
+    write_can_mcap(src, twice, decoded, read_frames(src, exact_times=True), encoding)
+    assert once.read_bytes() == twice.read_bytes()

@@ -3,11 +3,16 @@
 Frames python-can reads but the rig bus cannot carry (CAN FD, a DLC that disagrees with the
 data, an identifier out of range, a non-finite time) are skipped and counted as unparsed.
 ASC and MF4 writers are dated from the first frame, so absolute times survive a round trip.
+Times are read as exactly as each file holds them (:func:`file_times`): the start of the
+file (its header's date) and each frame's time after it as integers, not python-can's epoch
+float64; the BLF and MF4 writers take them the same way.
 """
 
 from __future__ import annotations
 
-from datetime import datetime, timezone
+import math
+import re
+from datetime import datetime, timedelta, timezone
 from pathlib import Path
 
 import numpy as np
@@ -18,22 +23,31 @@ from can_bridge.logfiles.blf import open_blf
 from can_bridge.logfiles.parsed import ParsedLog
 
 
-def read_python_can(path: Path) -> ParsedLog:
+def read_python_can(path: Path, *, exact_times: bool = False) -> ParsedLog:
+    """The frames of an ASC, BLF, TRC or MF4 log; ``exact_times``: their times after
+    ``time_origin_s`` (the first frame's whole second, as :func:`read_frames` says), else
+    epoch seconds (the float64 nearest to the file's time either way)."""
     import can
 
     suffix = path.suffix.lower()
     problems: list[str] = []
+    start_s = 0.0  # the start every frame's time is after (BLF, MF4: the header's)
     try:
         if suffix == ".blf":
             reader, problems = open_blf(path)
+            # python-can adds the header's start to each object's time in float64: 2.4e-7 s
+            # steps at epoch times; the frames' times are kept after it instead
+            start_s, reader.start_timestamp = reader.start_timestamp, 0.0
         elif suffix == ".asc":
-            reader = can.ASCReader(str(path), relative_timestamp=False)
+            reader = _after_block_asc_reader(path)
         elif suffix == ".trc":
             reader = can.TRCReader(str(path))
         elif suffix == ".mf4":
             if can.io.mf4.asammdf is None:
                 raise LogFormatError(f"{path}: reading MF4 needs asammdf (pip install asammdf)")
             reader = can.MF4Reader(str(path))
+            start_s, reader._start_timestamp = reader._start_timestamp, 0.0
+            start_us = _datetime_us(reader._mdf.header.start_time)
         else:  # pragma: no cover - registry guards this
             raise LogFormatError(f"{path}: no reader for {suffix}")
     except LogFormatError:
@@ -41,6 +55,7 @@ def read_python_can(path: Path) -> ParsedLog:
     except Exception as exc:  # python-can raises assorted errors on foreign files
         raise LogFormatError(f"{path}: cannot open as {suffix} log: {exc}") from None
     messages = []
+    starts: list[float] = []  # ASC: the trigger block's start of each frame [s]
     skipped_fd = 0
     bad_dlc = 0
     bad_field = 0
@@ -62,6 +77,8 @@ def read_python_can(path: Path) -> ParsedLog:
                 bad_field += 1
                 continue
             messages.append(msg)
+            if suffix == ".asc":
+                starts.append(reader.block_start_s)
     except Exception as exc:  # a corrupt object mid-file: keep what came before it
         problems.append(
             f"{path}: read stopped after {len(messages)} frames: {type(exc).__name__}: {exc}"
@@ -87,6 +104,32 @@ def read_python_can(path: Path) -> ParsedLog:
             f"that is not a finite number skipped"
         )
     frames = Frames.from_messages(messages)
+    rel = frames.timestamp  # [s] after the start(s)
+    if suffix == ".asc":
+        start = np.rint(np.asarray(starts, dtype=float) * 1e6).astype(np.int64)
+        decimals, tolerance = _asc_decimals(path), 1e-3
+    elif suffix == ".trc":
+        # python-can's TRC times are epoch float64 (its start + the offset [ms] text): the
+        # offsets are microseconds (3 decimals of ms), the start to the microsecond
+        start_s = float(getattr(reader, "_start_time", 0.0) or 0.0)
+        start = np.full(rel.size, round(start_s * 1e6), np.int64)
+        rel = rel - start_s
+        decimals, tolerance = 6, 0.25
+    elif suffix == ".mf4":
+        # float64 seconds after the header's start (to the microsecond): whole nanoseconds
+        # where they are within 0.05 ns of one (what the writer below writes)
+        start = np.full(rel.size, start_us, np.int64)
+        decimals, tolerance = 9, 0.05
+    else:  # BLF: the header's start to the millisecond, objects in 10 us or 1 ns ticks
+        start = np.full(rel.size, round(start_s * 1e6), np.int64)
+        decimals, tolerance = 9, 1e-3
+    origin = 0.0
+    stamps = file_times(start, rel, decimals, tolerance) if rel.size else None
+    if stamps is None:
+        frames.timestamp = start / 1e6 + rel
+    else:
+        origin, after = stamps
+        frames.timestamp = after if exact_times else origin + after
     names: list[str] = []
     codes: dict = {}
     chan = np.empty(len(messages), np.uint8)
@@ -101,8 +144,96 @@ def read_python_can(path: Path) -> ParsedLog:
                 names.append(name)
         chan[k] = code
     return ParsedLog(
-        frames, unparsed, problems, channels=chan if len(names) > 1 else None, channel_names=names
+        frames,
+        unparsed,
+        problems,
+        channels=chan if len(names) > 1 else None,
+        channel_names=names,
+        time_origin_s=origin if exact_times else 0.0,
     )
+
+
+#: python-can's BLF writer dates a file from 1990 on (631152000 s) [ms]; earlier: no date
+_BLF_FIRST_DATE_MS = 631152000 * 1000
+#: The largest whole-second origin [s] :func:`file_times` takes (year 2242): its times in
+#: integer nanoseconds stay within int64
+_MAX_ORIGIN_S = 2**33
+
+
+def file_times(
+    start_us: np.ndarray, after_s: np.ndarray, decimals: int | None, tolerance: float = 1e-3
+) -> tuple[float, np.ndarray] | None:
+    """Each frame's time from its start (``start_us``, integer microseconds since the epoch:
+    a header's date) and its time after that start (``after_s`` [s], float64 of a text with
+    ``decimals`` decimals, or of a count of 10^-decimals s ticks; None: float64 seconds):
+    (origin [s], the first frame's whole second; the times [s] after it).
+
+    The time after the start is taken as whole ticks where it is within ``tolerance`` ticks of
+    one, and the sum made in integers: each time is the file's, correctly rounded, instead of
+    an epoch float64's 2.4e-7 s steps. None for an origin outside 0 .. 2^33 s.
+    """
+    start_us = np.asarray(start_us, dtype=np.int64)
+    after_s = np.asarray(after_s, dtype=float)
+    first = start_us[0] / 1e6 + after_s[0]
+    if not (math.isfinite(first) and 0 <= first < _MAX_ORIGIN_S):
+        return None
+    if decimals is None:
+        origin = float(math.floor(first))
+        return origin, (start_us - int(origin) * 10**6) / 1e6 + after_s
+    q = max(decimals, 6)  # the resolution of start + after: 10^-q s
+    with np.errstate(invalid="ignore", over="ignore"):
+        scaled = after_s * 10.0**decimals
+        ticks = np.rint(scaled)
+        ok = (np.abs(scaled - ticks) <= tolerance) & (
+            np.abs(ticks) < 2.0**53 / 10 ** (q - decimals)
+        )
+    total = start_us * 10 ** (q - 6) + np.where(ok, ticks, 0).astype(np.int64) * 10 ** (
+        q - decimals
+    )
+    ok &= (start_us >= 0) & (start_us < _MAX_ORIGIN_S * 10**6)  # no int64 overflow below
+    scale = 10**q
+    origin = float(total[0] // scale) if ok[0] else float(math.floor(first))
+    after = (total - int(origin) * scale) / float(scale)
+    if not ok.all():  # not whole ticks: the float64 sum (as python-can's, after the origin)
+        bad = ~ok
+        after[bad] = (start_us[bad] - int(origin) * 10**6) / 1e6 + after_s[bad]
+    return origin, after
+
+
+def _datetime_us(when: datetime) -> int:
+    """A datetime as integer microseconds since the epoch (naive: local time, as python-can)."""
+    if when.tzinfo is None:
+        when = when.astimezone()
+    return (when - datetime(1970, 1, 1, tzinfo=timezone.utc)) // timedelta(microseconds=1)
+
+
+#: An ASC frame line's time: digits, a point, its decimals, then a channel number or CANFD
+_ASC_TIME = re.compile(rb"^[ \t]*\d+\.(\d+)[ \t]+(?:\d+|CANFD)[ \t]", re.MULTILINE)
+
+
+def _asc_decimals(path: Path, head_bytes: int = 1 << 20) -> int:
+    """The decimals of the frame times in the first ``head_bytes`` of an ASC file (6 without
+    any: python-can's and CANoe's); at most 9."""
+    with open(path, "rb") as fh:
+        head = fh.read(head_bytes)
+    found = [len(m.group(1)) for m in _ASC_TIME.finditer(head)]
+    return min(max(found), 9) if found else 6
+
+
+def _after_block_asc_reader(path: Path):
+    """python-can's ASCReader whose frame times are the time text after its trigger block's
+    start (``block_start_s`` [s, Unix time]: the block's date, as python-can reads it)."""
+    import can
+
+    class AfterBlockASCReader(can.ASCReader):
+        block_start_s = 0.0
+
+        def _datetime_to_timestamp(self, datetime_string: str) -> float:
+            # python-can adds what this returns to each time text: kept apart instead
+            self.block_start_s = can.ASCReader._datetime_to_timestamp(datetime_string)
+            return 0.0
+
+    return AfterBlockASCReader(str(path), relative_timestamp=False)
 
 
 def _channel_label(channel) -> str:
@@ -114,11 +245,22 @@ def _channel_label(channel) -> str:
     return str(channel)
 
 
-def write_python_can(frames: Frames, path: Path, name: Path | None = None) -> None:
+def write_python_can(
+    frames: Frames, path: Path, name: Path | None = None, time_origin_s: float = 0.0
+) -> None:
+    """Write ``frames`` (times [s] after ``time_origin_s``, whole seconds) as ASC, BLF, TRC or
+    MF4 by the suffix of ``path``; ``name``: the file name a TRC header gives."""
     import can
 
     suffix = path.suffix.lower()
-    first = float(frames.timestamp[0]) if len(frames) else 0.0
+    after = frames.timestamp
+    first = time_origin_s + float(after[0]) if len(frames) else 0.0
+    epoch = frames
+    if time_origin_s:
+        epoch = Frames(
+            after + time_origin_s, frames.arbitration_id, frames.dlc, frames.data, frames.flags
+        )
+        epoch.channel = frames.channel
     if suffix == ".asc":
         # The ASC header holds the start time to the millisecond: anchor the (microsecond)
         # relative timestamps on a whole millisecond so absolute times survive the round trip.
@@ -126,7 +268,21 @@ def write_python_can(frames: Frames, path: Path, name: Path | None = None) -> No
         writer = dated_asc_writer(path, start)
         writer.log_event("pals convert", timestamp=start)
     elif suffix == ".blf":
-        writer = can.BLFWriter(str(path), channel=1)  # dated from its first frame
+        # dated from its first frame's millisecond (the header's resolution), the objects in
+        # whole nanoseconds after it
+        origin_ns = int(time_origin_s) * 10**9
+        ns = origin_ns + np.rint(after * 1e9).astype(np.int64)
+        start_ms = int(ns[0]) // 10**6 if len(frames) else 0
+        if start_ms < _BLF_FIRST_DATE_MS:  # no date python-can writes: the times from 0 s
+            start_ms = 0
+        writer = _exact_blf_writer(path, start_ms)
+        epoch = Frames(
+            (ns - start_ms * 10**6) / 1e9,
+            frames.arbitration_id,
+            frames.dlc,
+            frames.data,
+            frames.flags,
+        )
     elif suffix == ".trc":
         writer = can.TRCWriter(str(path), channel=1)  # dated from its first frame
         # the header names the file; a conversion writes a temporary one first
@@ -134,15 +290,62 @@ def write_python_can(frames: Frames, path: Path, name: Path | None = None) -> No
     elif suffix == ".mf4":
         if can.io.mf4.asammdf is None:
             raise LogFormatError(f"{path}: writing MF4 needs asammdf (pip install asammdf)")
-        writer = dated_mf4_writer(path, first)
+        # dated from its first frame's microsecond; each time float64 seconds after it
+        origin_ns = int(time_origin_s) * 10**9
+        ns = origin_ns + np.rint(after * 1e9).astype(np.int64)
+        start_us = int(ns[0]) // 1000 if len(frames) else 0
+        writer = dated_mf4_writer(path, start_us / 1e6, start_us=start_us)
+        epoch = Frames(
+            (ns - start_us * 1000) / 1e9,
+            frames.arbitration_id,
+            frames.dlc,
+            frames.data,
+            frames.flags,
+        )
     else:  # pragma: no cover
         raise LogFormatError(f"{path}: no writer for {suffix}")
+    epoch.channel = frames.channel
     try:
-        for msg in frames.to_messages():
+        for msg in epoch.to_messages():
             msg.channel = None if suffix != ".mf4" else msg.channel
             writer.on_message_received(msg)
     finally:
         writer.stop()
+
+
+def _exact_blf_writer(path: Path, start_ms: int):
+    """python-can's BLFWriter dated ``start_ms`` [ms, Unix time] whose frames' times are
+    seconds after it, written as whole nanoseconds (python-can's truncates the float64
+    difference of epoch seconds: up to 2.4e-7 s off)."""
+    import can
+    from can.io import blf
+
+    class ExactBLFWriter(can.BLFWriter):
+        def _add_object(self, obj_type: int, data: bytes, timestamp: float | None = None):
+            # python-can's, with ``timestamp`` [s] after the start and rounded to the ns
+            after = self._after_s if timestamp is None else timestamp
+            self._after_s = after
+            self.stop_timestamp = start_ms / 1000 + after
+            ns = max(round(after * 1e9), 0)
+            header_size = blf.OBJ_HEADER_BASE_STRUCT.size + blf.OBJ_HEADER_V1_STRUCT.size
+            obj_size = header_size + len(data)
+            self._buffer.append(
+                blf.OBJ_HEADER_BASE_STRUCT.pack(b"LOBJ", header_size, 1, obj_size, obj_type)
+            )
+            self._buffer.append(blf.OBJ_HEADER_V1_STRUCT.pack(blf.TIME_ONE_NANS, 0, 0, ns))
+            self._buffer.append(data)
+            padding_size = len(data) % 4
+            if padding_size:
+                self._buffer.append(b"\x00" * padding_size)
+            self._buffer_size += obj_size + padding_size
+            self.object_count += 1
+            if self._buffer_size >= self.max_container_size:
+                self._flush()
+
+    writer = ExactBLFWriter(str(path), channel=1)
+    writer._after_s = 0.0
+    writer.start_timestamp = start_ms / 1000
+    return writer
 
 
 def dated_asc_writer(path: str | Path, start_s: float, channel: int = 1):
@@ -164,18 +367,25 @@ def dated_asc_writer(path: str | Path, start_s: float, channel: int = 1):
     return DatedASCWriter(str(path), channel=channel)
 
 
-def dated_mf4_writer(path: str | Path, start_s: float):
+def dated_mf4_writer(path: str | Path, start_s: float, start_us: int | None = None):
     """python-can's MF4Writer with its header start time at ``start_s`` [s, Unix time].
 
     python-can's sets the header to the moment the file is opened and stores every frame's
     time relative to it; a log recorded earlier then reads (in asammdf, against the header)
     at large negative times. The header start and the writer's time origin are set together,
     as asammdf's author advises (python-can's GitHub thread "Dealing with negative timestamps -
-    MF4Writer").
+    MF4Writer"). ``start_us``: the start as integer microseconds instead; the frames' times
+    are then given in seconds after it (float64 of small numbers, not of epoch seconds).
     """
     import can
 
     writer = can.MF4Writer(str(path))
-    writer._mdf.header.start_time = datetime.fromtimestamp(start_s, timezone.utc)
-    writer._start_time = writer.last_timestamp = start_s
+    if start_us is None:
+        writer._mdf.header.start_time = datetime.fromtimestamp(start_s, timezone.utc)
+        writer._start_time = writer.last_timestamp = start_s
+        return writer
+    # ``start_us``: the start in integer microseconds, the frames' times seconds after it
+    epoch = datetime(1970, 1, 1, tzinfo=timezone.utc)
+    writer._mdf.header.start_time = epoch + timedelta(microseconds=start_us)
+    writer._start_time = writer.last_timestamp = 0.0
     return writer

@@ -57,19 +57,21 @@ def read_frames(path: str | Path, *, exact_times: bool = False) -> ParsedLog:
     """Every classic CAN frame of the log at ``path`` (format by suffix).
 
     ``exact_times``: timestamps in seconds after ``time_origin_s`` (the whole second of the
-    first frame); a candump log's are then exact to its last digit (python-can's readers give
-    float64 epoch seconds: theirs keep its steps of 2.4e-7 s).
+    first frame), exact to the file's resolution: a candump log's to its last digit, ASC's to
+    its text's, BLF's to its ticks (10 us or 1 ns), TRC's to the microsecond, MF4's float64
+    after its header's start (epoch seconds in float64 step by 2.4e-7 s).
     """
     path = Path(path)
     suffix = check_input(path)
     try:
-        if suffix == ".log" and exact_times:
-            parsed = read_candump(path, exact_times=True)
+        if suffix == ".log":
+            parsed = read_candump(path, exact_times=exact_times)
         else:
-            parsed = FORMATS[suffix][0](path)
+            parsed = read_python_can(path, exact_times=exact_times)
     except PermissionError:
         raise LogFormatError(f"{path}: permission denied") from None
-    if exact_times and suffix != ".log" and len(parsed.frames):
+    if exact_times and suffix != ".log" and not parsed.time_origin_s and len(parsed.frames):
+        # times the exact reading cannot place (before 1970, beyond 2242): as they are
         origin = float(np.floor(parsed.frames.timestamp[0]))
         if np.isfinite(origin) and origin:
             parsed.frames.timestamp -= origin
@@ -81,9 +83,17 @@ def read_frames(path: str | Path, *, exact_times: bool = False) -> ParsedLog:
     return parsed
 
 
-def write_frames(frames: Frames, path: str | Path, *, name: str | Path | None = None) -> None:
+def write_frames(
+    frames: Frames,
+    path: str | Path,
+    *,
+    name: str | Path | None = None,
+    time_origin_s: float = 0.0,
+) -> None:
     """Write ``frames`` to ``path`` in the format of its suffix. ``name``: the file name a
-    header gives (TRC names its file), when ``path`` is a temporary file renamed to it."""
+    header gives (TRC names its file), when ``path`` is a temporary file renamed to it.
+    ``time_origin_s``: whole seconds the frames' times are after (:func:`read_frames`'s
+    ``exact_times``), so BLF and MF4 are written to their resolution."""
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix not in FORMATS:
@@ -93,4 +103,17 @@ def write_frames(frames: Frames, path: str | Path, *, name: str | Path | None = 
         )
     if path.is_dir():
         raise LogFormatError(f"{path}: is a directory")
-    FORMATS[suffix][1](frames, path, None if name is None else Path(name))
+    name = None if name is None else Path(name)
+    if suffix == ".log":
+        if time_origin_s:  # microsecond text: the epoch float64's 2.4e-7 s steps round away
+            frames = Frames(
+                frames.timestamp + time_origin_s,
+                frames.arbitration_id,
+                frames.dlc,
+                frames.data,
+                frames.flags,
+                frames.channel,
+            )
+        FORMATS[suffix][1](frames, path, name)
+    else:
+        write_python_can(frames, path, name, time_origin_s)
