@@ -141,6 +141,7 @@ class _Channel:
         "capacity",
         "need_times",
         "keep_times",
+        "first_s",
     )
 
     def __init__(
@@ -171,6 +172,7 @@ class _Channel:
         )
         #: log times kept for every message (``exact_times``), else only where needed
         self.keep_times = self.need_times or exact
+        self.first_s: float | None = None  #: time_s of the first fixed-layout record [s]
 
     def spill(self) -> None:
         """The preallocated columns so far become a piece (before a piece of another kind)."""
@@ -718,7 +720,11 @@ def _vector_chunk(
                 stamps = np.ndarray((k,), "<u8", raw, at + 15, (step,))
             if piece is not None:
                 ch.add_strided(piece, k)
-                if ch.keep_times:
+                # exact times need the log times only of a channel whose times start after
+                # 1 s (a file from 0 s keeps its times as they are)
+                if ch.keep_times and ch.first_s is None and TIME in piece:
+                    ch.first_s = float(piece[TIME][0])
+                if ch.need_times or (ch.keep_times and (ch.first_s or 0.0) >= _ORIGIN_RANGE_S[0]):
                     ch.times.append(stamps.astype(np.int64))
                 times = stamps
             else:
@@ -914,9 +920,10 @@ def _after_origin(mlog: McapLog, stamps: dict, raw_first_ns: int | None) -> None
     firsts = []
     for cols in cols_by_topic.values():
         t = np.asarray(cols[TIME], dtype=float)
-        t = t[np.isfinite(t)]
-        if t.size:
-            firsts.append(float(t.min()))
+        if t.size and np.isfinite(t[0]):  # topics are sorted (raw frames mostly are)
+            firsts.append(float(min(t[0], np.min(t)) if cols is mlog.raw_can else t[0]))
+        elif t.size and np.isfinite(t).any():
+            firsts.append(float(np.nanmin(t[np.isfinite(t)])))
     if raw_first_ns is not None:
         firsts.append(raw_first_ns * 1e-9)
     if not firsts:
