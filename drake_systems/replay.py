@@ -204,16 +204,82 @@ def horner(c, x):
     return acc
 
 
-@numba.njit(cache=True, error_model="numpy")  # IEEE division: no zero-divisor checks
-def rhs(x, z_r, zd_r, iq, P, kc, kih, rp, rp1, rp2, sp, sp1, dx):
-    """dx/dt into ``dx``; returns the sprung acceleration [m/s^2] (the rig's zddot_s)."""
-    z_s, th, zd_s, thd, th_b_raw, th_lss, w_lss = x[0], x[1], x[2], x[3], x[4], x[5], x[6]
+@numba.njit(cache=True, inline="always")
+def pack5(rp, rp1, rp2, sp, sp1):
+    """The five kinematic series as the rows of one [5, m] array, zero-padded at the high
+    orders: a zero leading coefficient leaves Horner's sums the same (0 * x + 0 = 0)."""
+    m = max(rp.shape[0], rp1.shape[0], rp2.shape[0], sp.shape[0], sp1.shape[0])
+    C = np.zeros((5, m))
+    C[0, : rp.shape[0]] = rp
+    C[1, : rp1.shape[0]] = rp1
+    C[2, : rp2.shape[0]] = rp2
+    C[3, : sp.shape[0]] = sp
+    C[4, : sp1.shape[0]] = sp1
+    return C
+
+
+@numba.njit(cache=True, inline="always")
+def param_tuple(P):
+    """The parameter vector as a tuple (held in registers, not reloaded after each store)."""
+    return (
+        P[0],
+        P[1],
+        P[2],
+        P[3],
+        P[4],
+        P[5],
+        P[6],
+        P[7],
+        P[8],
+        P[9],
+        P[10],
+        P[11],
+        P[12],
+        P[13],
+        P[14],
+        P[15],
+        P[16],
+        P[17],
+        P[18],
+        P[19],
+        P[20],
+        P[21],
+        P[22],
+        P[23],
+        P[24],
+        P[25],
+        P[26],
+        P[27],
+        P[28],
+        P[29],
+        P[30],
+        P[31],
+        P[32],
+        P[33],
+    )
+
+
+@numba.njit(cache=True, inline="always")
+def _series5(C, x):
+    """The five kinematic series (rocker angle, its two derivatives, strut length, its
+    derivative) of :func:`pack5` at ``x``: Horner in one loop, five independent chains."""
+    a0 = a1 = a2 = a3 = a4 = 0.0
+    for i in range(C.shape[1] - 1, -1, -1):
+        a0 = a0 * x + C[0, i]
+        a1 = a1 * x + C[1, i]
+        a2 = a2 * x + C[2, i]
+        a3 = a3 * x + C[3, i]
+        a4 = a4 * x + C[4, i]
+    return a0, a1, a2, a3, a4
+
+
+@numba.njit(cache=True, inline="always", error_model="numpy")
+def _deriv(z_s, th, zd_s, thd, th_b_raw, th_lss, w_lss, z_r, zd_r, iq, P, kcl, kc, kih, C):
+    """dx/dt as a tuple of 7 (dx[2] is the sprung acceleration [m/s^2]) from the state in
+    scalars, ``P`` the parameter tuple (:func:`param_tuple`), ``kcl`` = k_LSS / c_LSS [1/s] and
+    the series of :func:`pack5`."""
     xx = (th - kc) * kih
-    rc = horner(rp, xx)
-    beta1 = horner(rp1, xx)  # Poly1D's derivative series are per rad already
-    dbeta1 = horner(rp2, xx)
-    l_sd = horner(sp, xx)
-    beta3 = horner(sp1, xx)
+    rc, beta1, dbeta1, l_sd, beta3 = _series5(C, xx)  # Poly1D's derivatives are per rad
     lw = P[LW]
     c, s = math.cos(th), math.sin(th)
     beta2, dbeta2 = lw * c, -lw * s
@@ -244,11 +310,11 @@ def rhs(x, z_r, zd_r, iq, P, kc, kih, rp, rp1, rp2, sp, sp1, dx):
     # along l_s, dl_s/dtheta = beta2
     f_susp = -P[FSUS] * math.tanh(beta2 * thd / P[VSUS]) if P[FSUS] != 0.0 else 0.0
     # shaft and backlash key (shaft.py)
-    alpha, k, cl = P[ALPHA], P[KLSS], P[CLSS]
+    alpha, cl = P[ALPHA], P[CLSS]
     th_b = min(max(th_b_raw, -alpha), alpha)
     th_d = th_lss - (rc - P[RC0])
     w_d = w_lss - beta1 * thd
-    g = w_d + (k / cl) * (th_d - th_b)
+    g = w_d + kcl * (th_d - th_b)
     if th_b_raw >= alpha:
         th_b_dot = min(0.0, g)
         t_s = cl * max(0.0, g)
@@ -273,44 +339,68 @@ def rhs(x, z_r, zd_r, iq, P, kc, kih, rp, rp1, rp2, sp, sp1, dx):
     mflow = math.tanh(t_hss * w_hss / P[P0])
     eta = P[ETA]
     t_lss = P[GR] * t_hss * (0.5 * (1.0 + mflow) * eta + 0.5 * (1.0 - mflow) / eta)
-    dx[0] = zd_s
-    dx[1] = thd
-    dx[2] = zdd_s
-    dx[3] = thdd
-    dx[4] = th_b_dot
-    dx[5] = w_lss
-    dx[6] = (t_lss - t_s) / P[JM]
-    return zdd_s
+    return zd_s, thd, zdd_s, thdd, th_b_dot, w_lss, (t_lss - t_s) / P[JM]
 
 
-@numba.njit(
-    cache=True, nogil=True, error_model="numpy"
-)  # nogil: candidates are screened on two threads
-def replay(dt, n_sub, z_r, iq, x0, P, kc, kih, rp, rp1, rp2, sp, sp1, out, states):
-    """RK4, ``n_sub`` steps per sample interval; inputs linear within each interval."""
+@numba.njit(cache=True, error_model="numpy")  # IEEE division: no zero-divisor checks
+def rhs(x, z_r, zd_r, iq, P, kc, kih, rp, rp1, rp2, sp, sp1, dx):
+    """dx/dt into ``dx``; returns the sprung acceleration [m/s^2] (the rig's zddot_s)."""
+    C = pack5(rp, rp1, rp2, sp, sp1)
+    d = _deriv(
+        x[0],
+        x[1],
+        x[2],
+        x[3],
+        x[4],
+        x[5],
+        x[6],
+        z_r,
+        zd_r,
+        iq,
+        param_tuple(P),
+        P[KLSS] / P[CLSS],
+        kc,
+        kih,
+        C,
+    )
+    for m in range(7):
+        dx[m] = d[m]
+    return d[2]
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def replay_core(dt, n_sub, z_r, iq, x0, P, kc, kih, C, out, states):
+    """RK4, ``n_sub`` steps per sample interval; inputs linear within each interval; ``C`` the
+    series of :func:`pack5`. Outputs [N, 4] into ``out``, states [N, 7] into ``states``.
+
+    The state lives in scalars and the parameters in a tuple, so they stay in registers (with
+    arrays, every store made the compiler reload them): the same operations in the same order
+    as :func:`rhs` and :func:`replay`, the same results bit for bit (docs/residual-speed.md)."""
     n = z_r.shape[0]
-    x = x0.copy()
-    k1 = np.empty(7)
-    k2 = np.empty(7)
-    k3 = np.empty(7)
-    k4 = np.empty(7)
-    xt = np.empty(7)
+    Q = param_tuple(P)
+    kcl = P[KLSS] / P[CLSS]
+    lw, zw0, gr = P[LW], P[ZW0], P[GR]
+    s0, s1, s2, s3, s4, s5, s6 = x0[0], x0[1], x0[2], x0[3], x0[4], x0[5], x0[6]
     h = dt / n_sub
     for i in range(n):
         j = i if i < n - 1 else n - 2
         zd = (z_r[j + 1] - z_r[j]) / dt
         di = (iq[j + 1] - iq[j]) / dt
-        # outputs at the sample instant (the accelerometer reads zddot_s there)
-        acc = rhs(x, z_r[i], zd, iq[i], P, kc, kih, rp, rp1, rp2, sp, sp1, k1)
-        out[i, 0] = acc
-        out[i, 1] = P[LW] * math.sin(x[1]) - P[ZW0]
-        out[i, 2] = P[GR] * x[6]
-        out[i, 3] = x[5]
-        for m in range(7):
-            states[i, m] = x[m]
+        k1 = _deriv(s0, s1, s2, s3, s4, s5, s6, z_r[i], zd, iq[i], Q, kcl, kc, kih, C)
+        out[i, 0] = k1[2]
+        out[i, 1] = lw * math.sin(s1) - zw0
+        out[i, 2] = gr * s6
+        out[i, 3] = s5
+        states[i, 0] = s0
+        states[i, 1] = s1
+        states[i, 2] = s2
+        states[i, 3] = s3
+        states[i, 4] = s4
+        states[i, 5] = s5
+        states[i, 6] = s6
         if i == n - 1:
             break
-        if not (abs(x[1]) < 1.0 and abs(x[2]) < 100.0):  # diverged: leave the rest NaN
+        if not (abs(s1) < 1.0 and abs(s2) < 100.0):  # diverged: leave the rest NaN
             for r in range(i + 1, n):
                 for m in range(4):
                     out[r, m] = np.nan
@@ -321,19 +411,76 @@ def replay(dt, n_sub, z_r, iq, x0, P, kc, kih, rp, rp1, rp2, sp, sp1, out, state
             zm, im = za + zd * 0.5 * h, ia + di * 0.5 * h
             ze, ie = za + zd * h, ia + di * h
             if sub > 0:
-                rhs(x, za, zd, ia, P, kc, kih, rp, rp1, rp2, sp, sp1, k1)
-            for m in range(7):
-                xt[m] = x[m] + 0.5 * h * k1[m]
-            rhs(xt, zm, zd, im, P, kc, kih, rp, rp1, rp2, sp, sp1, k2)
-            for m in range(7):
-                xt[m] = x[m] + 0.5 * h * k2[m]
-            rhs(xt, zm, zd, im, P, kc, kih, rp, rp1, rp2, sp, sp1, k3)
-            for m in range(7):
-                xt[m] = x[m] + h * k3[m]
-            rhs(xt, ze, zd, ie, P, kc, kih, rp, rp1, rp2, sp, sp1, k4)
-            for m in range(7):
-                x[m] += h / 6.0 * (k1[m] + 2.0 * k2[m] + 2.0 * k3[m] + k4[m])
+                k1 = _deriv(s0, s1, s2, s3, s4, s5, s6, za, zd, ia, Q, kcl, kc, kih, C)
+            a = 0.5 * h
+            k2 = _deriv(
+                s0 + a * k1[0],
+                s1 + a * k1[1],
+                s2 + a * k1[2],
+                s3 + a * k1[3],
+                s4 + a * k1[4],
+                s5 + a * k1[5],
+                s6 + a * k1[6],
+                zm,
+                zd,
+                im,
+                Q,
+                kcl,
+                kc,
+                kih,
+                C,
+            )
+            k3 = _deriv(
+                s0 + a * k2[0],
+                s1 + a * k2[1],
+                s2 + a * k2[2],
+                s3 + a * k2[3],
+                s4 + a * k2[4],
+                s5 + a * k2[5],
+                s6 + a * k2[6],
+                zm,
+                zd,
+                im,
+                Q,
+                kcl,
+                kc,
+                kih,
+                C,
+            )
+            k4 = _deriv(
+                s0 + h * k3[0],
+                s1 + h * k3[1],
+                s2 + h * k3[2],
+                s3 + h * k3[3],
+                s4 + h * k3[4],
+                s5 + h * k3[5],
+                s6 + h * k3[6],
+                ze,
+                zd,
+                ie,
+                Q,
+                kcl,
+                kc,
+                kih,
+                C,
+            )
+            b = h / 6.0
+            s0 += b * (k1[0] + 2.0 * k2[0] + 2.0 * k3[0] + k4[0])
+            s1 += b * (k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1])
+            s2 += b * (k1[2] + 2.0 * k2[2] + 2.0 * k3[2] + k4[2])
+            s3 += b * (k1[3] + 2.0 * k2[3] + 2.0 * k3[3] + k4[3])
+            s4 += b * (k1[4] + 2.0 * k2[4] + 2.0 * k3[4] + k4[4])
+            s5 += b * (k1[5] + 2.0 * k2[5] + 2.0 * k3[5] + k4[5])
+            s6 += b * (k1[6] + 2.0 * k2[6] + 2.0 * k3[6] + k4[6])
     return out
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def replay(dt, n_sub, z_r, iq, x0, P, kc, kih, rp, rp1, rp2, sp, sp1, out, states):
+    """RK4, ``n_sub`` steps per sample interval; inputs linear within each interval."""
+    return replay_core(
+        dt, n_sub, z_r, iq, x0, P, kc, kih, pack5(rp, rp1, rp2, sp, sp1), out, states
+    )
 
 
 def kernels():
@@ -376,7 +523,10 @@ class Replayer:
         self.inputs = inputs
         self.substeps = int(substeps)
         self.model = rig_model(base)
-        self.kin = Kinematics.of(self.model)
+        self.kin = k = Kinematics.of(self.model)
+        self.series = pack5(k.rocker, k.rocker_d1, k.rocker_d2, k.strut, k.strut_d1)
+        self._road = np.ascontiguousarray(inputs.road_position_m, float)
+        self._iq = np.ascontiguousarray(inputs.iq_A, float)
         self._x0 = None if inputs.x0 is None else np.asarray(inputs.x0, float)
         self.n_replays = 0
 
@@ -398,7 +548,6 @@ class Replayer:
     ):
         """Predicted ``OUTPUT_NAMES`` [N, 4] (and states [N, 7] with ``with_states``);
         ``iq_A``: a current [A] to use instead of the inputs' (same length)."""
-        _, replay = kernels()
         p = self.params(overrides)
         vec = parameter_vector(p, self.model)
         n = self.inputs.road_position_m.size
@@ -407,21 +556,16 @@ class Replayer:
         x0 = self._x0 if self._x0 is not None else equilibrium_state(p, self.model)
         x0 = x0.copy()
         x0[4] = min(max(x0[4], -p.backlash_half_gap_rad), p.backlash_half_gap_rad)
-        k = self.kin
-        replay(
+        replay_core(
             float(self.inputs.dt_s),
             self.substeps,
-            np.ascontiguousarray(self.inputs.road_position_m, float),
-            np.ascontiguousarray(self.inputs.iq_A if iq_A is None else iq_A, float),
+            self._road,
+            self._iq if iq_A is None else np.ascontiguousarray(iq_A, float),
             x0,
             vec,
-            k.centre,
-            k.inv_half_width,
-            k.rocker,
-            k.rocker_d1,
-            k.rocker_d2,
-            k.strut,
-            k.strut_d1,
+            self.kin.centre,
+            self.kin.inv_half_width,
+            self.series,
             out,
             states,
         )

@@ -78,6 +78,64 @@ def test_compiled_derivatives_are_the_model_equations(overrides):
             assert acc == pytest.approx(ref[2], rel=1e-12)
 
 
+def _python_rk4(p: Parameters, dt, n_sub, z, iq, x0):
+    """The replay's integration written out in Python on the one-point derivative kernel
+    ``rhs``: inputs linear in each interval, classic RK4, outputs at the sample instants."""
+    m = RigModel(p)
+    k = R.Kinematics.of(m)
+    vec = R.parameter_vector(p, m)
+    rhs, _ = R.kernels()
+    series = (k.centre, k.inv_half_width, k.rocker, k.rocker_d1, k.rocker_d2, k.strut, k.strut_d1)
+
+    def f(x, zr, zdr, i):
+        dx = np.empty(7)
+        rhs(x, zr, zdr, i, vec, *series, dx)
+        return dx
+
+    x, h, n = np.array(x0, float), dt / n_sub, len(z)
+    out = np.empty((n, 4))
+    for i in range(n):
+        j = min(i, n - 2)
+        zd, di = (z[j + 1] - z[j]) / dt, (iq[j + 1] - iq[j]) / dt
+        out[i] = [
+            f(x, z[i], zd, iq[i])[2],
+            p.wishbone_length_m * math.sin(x[1]) - vec[R.ZW0],
+            p.gearbox_ratio * x[6],
+            x[5],
+        ]
+        for s in range(n_sub if i < n - 1 else 0):
+            za, ia = z[i] + zd * (s * h), iq[i] + di * (s * h)
+            k1 = f(x, za, zd, ia)
+            k2 = f(x + 0.5 * h * k1, za + 0.5 * h * zd, zd, ia + 0.5 * h * di)
+            k3 = f(x + 0.5 * h * k2, za + 0.5 * h * zd, zd, ia + 0.5 * h * di)
+            k4 = f(x + h * k3, za + h * zd, zd, ia + h * di)
+            x = x + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    return out
+
+
+@pytest.mark.parametrize("n_sub", [1, 5])
+def test_replay_kernel_is_rk4_on_the_derivative_kernel(n_sub):
+    """The replay kernel (state in scalars, parameters in a tuple) against RK4 in Python on the
+    one-point kernel ``rhs``, every effect on, from a state off equilibrium in contact with the
+    key: the same outputs to 1e-12."""
+    p = Parameters().with_overrides(EFFECTS_ON)
+    t = 0.005 * np.arange(60)
+    z = 0.0137 * np.sin(2 * np.pi * 2 * t)
+    iq = 2.0 * np.sin(2 * np.pi * 3.1 * t)
+    x0 = R.equilibrium_state(p) + np.array([0.002, 0.01, 0.05, -0.1, 0.0, 0.03, 0.4])
+    x0[4] = p.backlash_half_gap_rad
+    got = R.Replayer(p, R.ReplayInputs(0.005, z, iq, x0), n_sub).run()
+    want = _python_rk4(p, 0.005, n_sub, z, iq, x0)
+    scale = np.abs(want).max(axis=0)  # per output
+    assert np.all(np.abs(got - want) <= 1e-12 * scale), np.abs(got - want).max(axis=0) / scale
+
+
+def test_parameter_tuple_holds_the_whole_vector():
+    """The kernel's parameter tuple has every entry of the parameter vector, in order."""
+    n = len(R.parameter_vector(Parameters()))
+    assert R.param_tuple.py_func(np.arange(n, dtype=float)) == tuple(float(i) for i in range(n))
+
+
 def test_effect_parameters_at_default_leave_the_model_unchanged():
     """The candidate-effect parameters are 0 by default: the declared rig equations hold."""
     p = Parameters()
