@@ -183,3 +183,21 @@ def test_mcap_times_from_zero_read_the_same_and_foreign_log_times_are_not_taken(
     exact = read_mcap(path, exact_times=True)
     assert exact.time_origin_s == 1770000000.0
     np.testing.assert_array_equal(exact.topics[topic.name]["time_s"], t - 1770000000.0)
+
+
+def test_file_times_sums_start_and_ticks_in_integers():
+    """Hand-derived: a start at 1770000000.25 s and times with 9 decimals after it; a time that
+    is no whole tick keeps the float64 sum; an origin before 1970 is not placed."""
+    from can_bridge.logfiles.python_can_formats import file_times
+
+    start = np.full(3, 1770000000_250000, np.int64)
+    origin, after = file_times(start, np.array([1e-9, 7.999999999, 2.5e-10]), 9)
+    assert origin == 1770000000.0
+    # 0.250000001 s and 8.249999999 s: integers of ns over 10^9, one division each
+    assert after[0] == 250000001 / 1e9 and after[1] == 8249999999 / 1e9
+    # 0.25 ns is a quarter tick: 0.25 s + 2.5e-10 s in float64
+    assert after[2] == 0.25 + 2.5e-10
+    # microsecond text (decimals 6) at a start of whole seconds
+    origin, after = file_times(np.zeros(2, np.int64) + 10**15, np.array([0.000120, 1.5]), 6)
+    assert origin == 1e9 and after.tolist() == [120 / 1e6, 1.5]
+    assert file_times(np.array([-(10**7)], np.int64), np.array([0.5]), 6) is None
