@@ -17,6 +17,7 @@ import math
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from click.testing import CliRunner
 
@@ -307,3 +308,67 @@ def test_clean_log_has_no_finding(tmp_path):
     doc = _doc(_log(tmp_path, L.bus(_truth(friction=False))), candidates=None)
     assert doc["findings"] == [], doc["findings"]
     assert doc["error_after"] < 0.5 * doc["error_before"]
+
+
+# --------------------------------------------------------------------------------------------
+# The sweep road under the velocity feedback alone (bench/residual_rehearsal.py's logs, shorter)
+def _sweep_log(tmp_path: Path, plant=None, duration_s=10.0) -> Path:
+    """A 0 -> 2.5 Hz chirp over ``duration_s``, no open-loop excitation, the declared values."""
+    sig = L.simulate(duration_s, plant=plant, sweep=True, excitation=False, mismatch={}, seed=5)
+    return _log(tmp_path, L.bus(sig), "sweep.log")
+
+
+def test_clean_sweep_has_no_finding(tmp_path):
+    """Declared values, nothing hidden, every candidate: nothing named, the error not larger."""
+    doc = _doc(_sweep_log(tmp_path), candidates=None)
+    assert doc["findings"] == [], doc["findings"]
+
+
+def test_rotor_friction_on_a_sweep_is_named_within_25_percent(tmp_path):
+    """T_rf 0.03 N*m for the declared 0.02: named first within 25 % of 0.03 (the candidates:
+    it and the gearbox loss, the other actuator torque loss)."""
+    doc = _doc(
+        _sweep_log(tmp_path, {"hss_friction_Nm": 0.03}),
+        candidates="hss_friction,gearbox_efficiency",
+    )
+    first = doc["findings"][0]
+    assert first["effect"] == "hss_friction", doc["findings"]
+    assert first["parameters"]["hss_friction_Nm"] == pytest.approx(0.03, rel=0.25)
+    assert len(doc["findings"]) == 1
+    assert doc["error_after"] <= 0.5 * doc["error_before"]
+
+
+def test_passive_mean_deflection_differs_by_the_four_bar_spring(tmp_path):
+    """The generator's suspension is linear; the replay's strut acts through the four-bar, its
+    force along the deflection F(x) = k1 x + k2 x^2 + ..., so oscillating about the static
+    equilibrium its mean deflection moves by -(k2 / k1) <x^2>. On a passive log (drive never
+    enabled) replayed at the generator's true values, measured - predicted mean deflection is
+    that, and the LSS angle's mean differs by r times it less the rocker's own k2 term."""
+    from analysis.parameters import Parameters
+    from can_bridge.logfiles import load_log
+    from drake_systems import identify
+    from drake_systems.geometry import Geometry
+    from drake_systems.rig import RigModel
+
+    d0 = Parameters()
+    true = d0.with_overrides({k: getattr(d0, k) * f for k, f in L.MISMATCH.items()})
+    log = _log(tmp_path, L.bus(L.simulate(DURATION_S, enable_at_s=1e9, seed=1)))
+    data = identify.prepare(load_log(log), d0)
+    ev = identify.Evaluator(data, true)
+    pred = ev.predict(identify.Model(true))
+    sl = ev.eval_slice
+    meas = {c: data.measured[c][sl] for c in ("suspension_deflection_m", "lss_angle_rad")}
+    diff = {c: float(np.mean(meas[c] - pred[c][sl])) for c in meas}
+    # the four-bar's static strut force and rocker angle against the deflection (polynomials)
+    g, rig = Geometry(true), RigModel(true)
+    x = np.linspace(-0.04, 0.04, 81)
+    th = np.arcsin(x / true.wishbone_length_m)
+    l_sd = np.array([float(g.kinematics(t).strut_length) for t in th])
+    force = true.strut_stiffness_N_per_m * (l_sd - g.strut_free_length_m()) * np.gradient(l_sd, x)
+    _, k2, k1, _ = np.polyfit(x, force, 3)
+    _, a2, a1, _ = np.polyfit(x, [float(rig.rocker_poly.value(t)) for t in th], 3)
+    var = float(np.var(meas["suspension_deflection_m"]))
+    shift = k2 / k1 * var  # the replay's mean deflection below the linear model's [m]
+    assert shift > 2e-4  # 24 mm RMS of deflection: a shift the residual can see
+    assert diff["suspension_deflection_m"] == pytest.approx(shift, rel=0.1)
+    assert diff["lss_angle_rad"] == pytest.approx(a1 * shift - a2 * var, rel=0.1)
