@@ -928,3 +928,37 @@ def test_an_unindexed_file_is_the_indexed_one_without_its_indexes(tmp_path, enco
     ):
         got = messages(paths[False], **kw)
         assert got and got == messages(paths[True], **kw), kw
+
+
+@pytest.mark.parametrize("encoding", ENCODINGS)
+def test_given_log_times_are_written_and_checked(tmp_path, encoding):
+    """``log_time_ns``: each message's log time as given (a converted log's exact ns, which
+    ``round(time_s * 1e9)`` in float64 misses by up to 128 ns at 1.77e9 s); the wrong number,
+    a negative one or floats are a ValueError."""
+    from can_bridge.logfiles.mcap_reader import read_mcap
+
+    ns = 1770000000 * 10**9 + np.array([123456001, 123456999, 987654321], np.int64)
+    t = np.array([int(n) / 10**9 for n in ns])  # the float64 nearest each: 238 ns steps
+    assert (np.rint(t * 1e9).astype(np.int64) != ns).any()
+    path = tmp_path / "ns.mcap"
+    with McapLogWriter(path, encoding=encoding) as w:
+        w.add_topic(BODY, BODY.signal_names[:1])
+        w.write_block(BODY.name, t, np.ones((3, 1)), log_time_ns=ns)
+        w.write_raw_can_block(
+            t, np.full(3, 0x181), np.zeros((3, 8), np.uint8), np.full(3, 8), log_time_ns=ns
+        )
+        w.write_raw_can(float(t[0]), 0x80, b"", log_time_ns=int(ns[0]) + 1)
+        for bad in (ns[:2], -ns, ns / 1.0):
+            with pytest.raises(ValueError):
+                w.write_block(BODY.name, t, np.ones((3, 1)), log_time_ns=bad)
+        with pytest.raises(ValueError):
+            w.write_raw_can(float(t[0]), 0x80, b"", log_time_ns=-1)
+    exact = read_mcap(path, exact_times=True)
+    assert exact.time_origin_s == 1770000000.0
+    after = (ns - 1770000000 * 10**9) / 1e9
+    np.testing.assert_array_equal(exact.topics[BODY.name][TIME], after)
+    np.testing.assert_array_equal(
+        exact.raw_can["time_s"], [after[0], after[0] + 1e-9, after[1], after[2]]
+    )
+    # without exact times: time_s as written
+    np.testing.assert_array_equal(read_mcap(path).topics[BODY.name][TIME], t)

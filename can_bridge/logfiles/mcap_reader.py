@@ -939,9 +939,11 @@ def _after_origin(mlog: McapLog, stamps: dict, raw_first_ns: int | None) -> None
         if ns is not None and ns.size == t.size:
             rel_ns = ns - origin_ns
             exact = rel_ns / 1e9
-            # the log time is the message's time where time_s is its float64 (whole ns within
-            # 2^53 ns of the origin convert to float64 exactly)
-            ok = (np.abs(rel_ns) < 2**53) & (origin + exact == t)
+            # the log time is the message's time where time_s is the float64 nearest to it
+            # (within half a spacing of time_s, and the roundings of the two differences;
+            # whole ns within 2^53 ns of the origin convert to float64 exactly)
+            tol = 0.5 * np.spacing(t) + np.spacing(np.abs(after)) + np.spacing(np.abs(exact))
+            ok = (np.abs(rel_ns) < 2**53) & (np.abs(after - exact) <= tol)
             after[ok] = exact[ok]
         cols[TIME] = after
     if raw_first_ns is not None:
