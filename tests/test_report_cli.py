@@ -341,16 +341,11 @@ def test_a_can_log_and_its_mcap_conversion_give_the_same_metrics(tmp_path):
     assert result.exit_code == 0, result.output
     can, mcap = json.loads(result.stdout)["logs"]
     assert (can["source"], mcap["source"]) == ("can", "mcap")
-    assert mcap["window_s"] == pytest.approx(can["window_s"], abs=1e-6)
+    assert mcap["window_s"] == can["window_s"]
     for key, value in can["metrics"].items():
-        if value is None:
-            assert mcap["metrics"][key] is None, key
-        else:
-            # the MCAP's float64 epoch times step by 2.4e-7 s, the CAN log's are exact: the
-            # ISO 2631 weighting resamples the MCAP's jittered samples onto a uniform grid
-            # (linear interpolation, a median period 2.3e-5 longer), measured 1.1e-4 apart
-            rel = 3e-4 if key == "iso2631_wk_rms_m_s2" else 1e-6
-            assert mcap["metrics"][key] == pytest.approx(value, rel=rel, abs=1e-9), key
+        # both readers keep the times exact after the first frame's whole second (the MCAP's
+        # integer log times), so the metrics are equal, not close
+        assert mcap["metrics"][key] == value, key
 
 
 def test_build_report_takes_loaded_logs_and_the_lines_of_those_that_failed(logs, tmp_path):
