@@ -4,12 +4,13 @@ scipy ``solve_ivp`` (``drake_systems.reference``, matched accuracy, passive only
 Prints, measured in this one run on this machine: real-time factors (per wall and CPU second)
 of whole ``pals simulate`` processes and of in-process integration for each engine and scheme,
 start-up figures, their ratios against the goals, and the accuracy match between the engines
-(``--tight``: both against Drake at accuracy 1e-6). CPU time is the robust figure on a shared
-machine. What each figure includes: docs/fast-engine.md.
+(``--tight``: both against Drake at accuracy 1e-6); first, the fast engine's per-state error
+norm against one rtol for every state, side by side (``--norm-repeats``). CPU time is the
+robust figure on a shared machine. What each figure includes: docs/fast-engine.md.
 
 Usage: ``python bench/bench_simulate.py [--duration 50] [--road sweep] [--method RK45]
 [--schemes passive,torque,position] [--scheme-duration 10] [--tight] [--engines symbolic,numba]
-[--no-processes] [--only-engines]``.
+[--no-processes] [--only-engines] [--norm-repeats 7]``.
 """
 
 from __future__ import annotations
@@ -29,7 +30,12 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 from analysis.roads import parse_road  # noqa: E402
-from drake_systems.fast_engine import DEFAULT_ATOL, DEFAULT_RTOL  # noqa: E402
+from drake_systems.fast_engine import (  # noqa: E402
+    DEFAULT_ATOL,
+    DEFAULT_RTOL,
+    RTOL_SCALE,
+    rtol_vector,
+)
 from drake_systems.reference import ReferenceModel, solve  # noqa: E402
 from drake_systems.simulate import SimulationConfig  # noqa: E402
 
@@ -349,6 +355,55 @@ def run_fast(config: SimulationConfig):
     return result, stats
 
 
+def error_norms_side_by_side(road_text: str, duration: float, schemes: list[str], repeats: int):
+    """The fast engine's error norm (``fast_engine.RTOL_SCALE``: per-state rtol) against one
+    rtol for every state (the norm before it), in-process on the same compiled module,
+    alternating runs, the best of ``repeats`` CPU times each; with the accuracy of both
+    against a tight fast run (rtol 1e-10) and the ratios."""
+    from analysis.parameters import Parameters
+    from drake_systems import fast_engine
+
+    road, params = parse_road(road_text), Parameters()
+    norms = (("one rtol", {}), ("per-state rtol", None))
+    print(
+        f"Fast engine error norms side by side: {duration:g} s of {road.label()}, rtol "
+        f"{DEFAULT_RTOL:g} (per state: x{max(RTOL_SCALE.values()):g} for "
+        f"{', '.join(RTOL_SCALE)}), best of {repeats} alternating in-process runs (CPU s)"
+    )
+    for scheme in schemes:
+        prepared = fast_engine.prepare(params, scheme)
+        best, stats, topics = {}, {}, {}
+        for _ in range(repeats):
+            for label, scale in norms:
+                c0 = time.process_time()
+                topics[label], stats[label] = fast_engine.simulate_fast(
+                    params, road, scheme, duration, prepared=prepared, rtol_scale=scale
+                )
+                best[label] = min(best.get(label, math.inf), time.process_time() - c0)
+        tight, _ = fast_engine.simulate_fast(
+            params, road, scheme, duration, prepared=prepared, rtol=1e-10, atol=1e-13
+        )
+        (a, _), (b, _) = norms
+        for label, _ in norms:
+            rows = rms_differences(topics[label], tight)
+            worst = max((r for r in rows if r[0] not in COUNTING_SIGNALS), key=lambda r: r[3])
+            st = stats[label]
+            print(
+                f"  {scheme:<9} {label:<15} {best[label]:.3f} s CPU "
+                f"({duration / best[label]:6.1f}x real time), "
+                f"{int(st['derivative_evaluations'])} evaluations, {int(st['steps'])} steps "
+                f"({int(st['rejected_steps'])} rejected); worst continuous RMS vs rtol 1e-10 "
+                f"{worst[3]:.1e} ({worst[0]})"
+            )
+        ev = stats[a]["derivative_evaluations"] / stats[b]["derivative_evaluations"]
+        print(
+            f"  {scheme:<9} ratio one / per-state: CPU {best[a] / best[b]:.2f}x, "
+            f"evaluations {ev:.2f}x (load average {os.getloadavg()[0]:.1f})"
+        )
+        sys.stdout.flush()
+    print()
+
+
 def engines_side_by_side(
     road_text: str, duration: float, schemes: list[str], processes: bool, tight: bool
 ) -> list:
@@ -502,7 +557,8 @@ def main(argv=None) -> int:
         "--rtol",
         type=float,
         default=DEFAULT_RTOL,
-        help="solve_ivp rtol (default: the fast engine's, matched accuracy)",
+        help="solve_ivp rtol (default: the fast engine's, matched accuracy; scaled per state "
+        "as the fast engine's, fast_engine.RTOL_SCALE)",
     )
     ap.add_argument(
         "--atol",
@@ -544,6 +600,12 @@ def main(argv=None) -> int:
         "or scheme runs)",
     )
     ap.add_argument(
+        "--norm-repeats",
+        type=int,
+        default=7,
+        help="runs of each error norm in the side-by-side of the fast engine's norms (0: none)",
+    )
+    ap.add_argument(
         "--only-startup",
         action="store_true",
         help="only the start-up figures (warm start, first step, whole process)",
@@ -554,6 +616,8 @@ def main(argv=None) -> int:
     if args.only_startup:
         start_up(all_schemes, args.duration, args.road)
         return 0
+    if args.norm_repeats > 0:
+        error_norms_side_by_side(args.road, args.duration, all_schemes, args.norm_repeats)
     side = engines_side_by_side(
         args.road, args.duration, all_schemes, not args.no_processes, args.tight
     )
@@ -581,8 +645,14 @@ def main(argv=None) -> int:
     model = ReferenceModel(params, config.road, args.duration)
     t_log = np.round(np.arange(0.0, args.duration + 1e-9, config.log_period_s), 9)
     t0, c0 = time.perf_counter(), time.process_time()
+    # the fast engine's error norm: rtol scaled per state (scipy takes an rtol per component)
     sol = solve(
-        model, args.duration, t_eval=t_log, method=args.method, rtol=args.rtol, atol=args.atol
+        model,
+        args.duration,
+        t_eval=t_log,
+        method=args.method,
+        rtol=rtol_vector(args.rtol),
+        atol=args.atol,
     )
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     if sol.status != 0:

@@ -178,8 +178,9 @@ def advance(x, t, t_end, command, slope, q, road_dt, road_z, road_zd, h, rtol, a
     The command is held, except its target LSS angle command[2], which ramps at ``slope``
     [rad/s] from its value at t (CSP interpolation; 0: held). Steps end at t_end and at the
     road's knots k * road_dt (its cubic pieces meet there with a jump in the second derivative;
-    f carries over: FSAL). Log instants log_t (ascending, in (t, t_end]) end no steps: their
-    states go to raw[row0 + j, :n] (``dense_rows``). q: the parameter vector. k: (STAGE_ROWS,
+    f carries over: FSAL). Error norm: scipy's RK45 one with rtol (n,) a relative tolerance per
+    state, atol the absolute one. Log instants log_t (ascending, in (t, t_end]) end no steps:
+    their states go to raw[row0 + j, :n] (``dense_rows``). q: the parameter vector. k: (STAGE_ROWS,
     n) stage derivatives, xs: (n,) stage state (at the end of a step: the 5th-order solution),
     y: plant output scratch, r: road (2,), c: (3,) command of a stage, stats: [steps, rejected
     steps, derivative evaluations] (accumulated), first[0]: the first accepted step's size [s].
@@ -219,7 +220,7 @@ def advance(x, t, t_end, command, slope, q, road_dt, road_z, road_zd, h, rtol, a
         err2 = 0.0
         for i in range(n):
             e = {e}
-            sc = atol + rtol * max(abs(x[i]), abs(xs[i]))
+            sc = atol + rtol[i] * max(abs(x[i]), abs(xs[i]))
             err2 += (h * e / sc) ** 2
         err = (err2 / n) ** 0.5
         if err <= 1.0:
@@ -506,7 +507,7 @@ class _Bound:
             road_z,
             road_zd,
             h,
-            rtol,
+            np.full(x.shape[0], float(rtol)),
             atol,
             h_max,
             k,
@@ -565,6 +566,7 @@ class CompiledRigStepper:
             self._road_z = np.ascontiguousarray(z, dtype=float)
             self._road_zd = np.ascontiguousarray(zd, dtype=float)
         self.rtol, self.atol, self.max_step_s = float(rtol), float(atol), float(max_step_s)
+        self._rtol_v = np.full(n_x, self.rtol)  # one rtol for every state
         self.bus_names = bus_names()
         self._x0 = np.ascontiguousarray(plant_model(params).equilibrium_state(), dtype=float)
         self._k = np.zeros((STAGE_ROWS, n_x))
@@ -641,7 +643,7 @@ class CompiledRigStepper:
             self._road_z,
             self._road_zd,
             h0,
-            self.rtol,
+            self._rtol_v,
             self.atol,
             self.max_step_s,
             self._k,

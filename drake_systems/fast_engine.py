@@ -42,6 +42,19 @@ log = logging.getLogger(__name__)
 #: along a stop, keeps its RMS within 1e-3 of the tight Simulator (docs/fast-engine.md).
 DEFAULT_RTOL = 1e-7
 DEFAULT_ATOL = 1e-10
+#: rtol's scale per state in the error norm (any state not named: 1): the drive's current and
+#: velocity loop states (i_q [A], the current PI integral [V], the velocity PI integral [A],
+#: i_q* [A], the speed reference [rad/s]) at 30 rtol. Their local errors decay within the
+#: loops' time constants instead of accumulating as the mechanical states' do; atol stays, so a
+#: current near zero (at rest) is resolved as before. Evaluations saved and the margins kept
+#: against the tight Simulator: docs/fast-engine.md, "Per-state rtol".
+RTOL_SCALE = {
+    "iq": 30.0,
+    "current_integral_V": 30.0,
+    "velocity_integral_A": 30.0,
+    "iq_ref": 30.0,
+    "lss_speed_ref_rad_s": 30.0,
+}
 
 #: What the metadata's ``plant_engine`` records for a fast run
 PLANT_ENGINE = "compiled"
@@ -160,6 +173,18 @@ def run_sync(k0, k1, x, q, edges, starts, log_t, raw, control, position, period,
         latch[8] = h
     return k1
 '''
+
+
+def rtol_vector(rtol: float, scale: dict[str, float] | None = None) -> np.ndarray:
+    """The integrator's relative tolerance per plant state (``dynamics.PLANT_STATE_NAMES``):
+    ``rtol`` times the state's ``scale`` (default :data:`RTOL_SCALE`; 1 for a state not named)."""
+    from drake_systems.dynamics import PLANT_STATE_NAMES
+
+    scale = RTOL_SCALE if scale is None else scale
+    unknown = set(scale) - set(PLANT_STATE_NAMES)
+    if unknown:
+        raise ValueError(f"rtol scale for states the plant has not: {sorted(unknown)}")
+    return np.array([float(rtol) * float(scale.get(n, 1.0)) for n in PLANT_STATE_NAMES])
 
 
 def geometry_functions(view) -> list:
@@ -365,7 +390,7 @@ def engine_module(params: Parameters):
         z3,
         z3,
         1e-4,
-        1e-6,
+        np.full(n_x, 1e-6),
         1e-9,
         1e-3,
         np.zeros((STAGE_ROWS, n_x)),
@@ -404,7 +429,7 @@ def engine_module(params: Parameters):
         ROAD_DT_S,
         z3,
         z3,
-        1e-6,
+        np.full(n_x, 1e-6),
         1e-9,
         1e-3,
         np.zeros((STAGE_ROWS, n_x)),
@@ -613,6 +638,7 @@ def simulate_fast(
     max_step_s: float | None = None,
     prepared=None,
     compiled_law: bool = True,
+    rtol_scale: dict[str, float] | None = None,
 ) -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], dict[str, float]]:
     """Run ``scheme`` on ``road_spec`` from static equilibrium for ``duration_s``.
 
@@ -623,7 +649,8 @@ def simulate_fast(
     ``max_step_s`` [s]: the integrator's largest step (default the Diagram's). ``compiled_law``:
     the law and the SYNC latches in the compiled loop (``run_sync``, 100 calls a run), else
     :meth:`SchemeLaw.compute` itself in Python at every SYNC (the reference the compiled law is
-    tested against).
+    tested against). ``rtol_scale``: rtol's scale per state (:func:`rtol_vector`; default
+    :data:`RTOL_SCALE`, ``{}`` one rtol for every state).
     """
     from analysis.roads import road_profile
     from drake_systems.diagram import (
@@ -648,6 +675,7 @@ def simulate_fast(
     if law is not None and compiled_law != isinstance(law, LawData):
         raise ValueError("prepared with the other compiled_law choice")
     period = law.period_s if law is not None else duration_s
+    rtol_v = rtol_vector(rtol, rtol_scale)
     kernel = entry_point(module.advance_logged)
     n_x, n_out = layout["n_state"], layout["n_work"]
     names = bus_names()
@@ -703,7 +731,7 @@ def simulate_fast(
             road_z,
             road_zd,
             h0,
-            rtol,
+            rtol_v,
             atol,
             h_max,
             k_stage,
@@ -779,7 +807,7 @@ def simulate_fast(
                 ROAD_DT_S,
                 road_z,
                 road_zd,
-                rtol,
+                rtol_v,
                 atol,
                 h_max,
                 k_stage,

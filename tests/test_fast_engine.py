@@ -541,3 +541,53 @@ def test_a_failed_ahead_of_time_build_leaves_the_jit_module_serving(tmp_path, mo
         assert not isinstance(fast_engine.prepare(params, "passive").module, SimpleNamespace)
     finally:
         fast_engine.forget_modules()
+
+
+def test_the_error_norm_scales_rtol_per_state():
+    """rtol_vector: rtol times RTOL_SCALE for the states it names, rtol for the others (an
+    unknown name is an error); a scale of 1 for the named states is the one-rtol norm bit for bit,
+    the default scale takes fewer evaluations on the position scheme (the current loop no
+    longer sets the steps) and every logged signal's RMS stays within 1e-5 of a run at rtol 1e-10
+    (the 0/+-1 contact flag: at most 2 samples differ)."""
+    from drake_systems.dynamics import PLANT_STATE_NAMES
+    from drake_systems.fast_engine import DEFAULT_RTOL, RTOL_SCALE, prepare, rtol_vector
+
+    v = rtol_vector(2e-7)
+    assert RTOL_SCALE and all(s > 1.0 for s in RTOL_SCALE.values())
+    for name, r in zip(PLANT_STATE_NAMES, v):
+        assert r == pytest.approx(2e-7 * RTOL_SCALE.get(name, 1.0), rel=1e-15), name
+    assert np.array_equal(rtol_vector(2e-7, {}), np.full(len(PLANT_STATE_NAMES), 2e-7))
+    with pytest.raises(ValueError, match="no_such_state"):
+        rtol_vector(1e-7, {"no_such_state": 2.0})
+
+    params, spec, duration = Parameters(), parse_road("harmonic"), 1.0
+    prepared = prepare(params, "position")
+    one, one_stats = simulate_fast(
+        params, spec, "position", duration, prepared=prepared, rtol_scale={}
+    )
+    ones, ones_stats = simulate_fast(
+        params,
+        spec,
+        "position",
+        duration,
+        prepared=prepared,
+        rtol_scale={n: 1.0 for n in RTOL_SCALE},
+    )
+    per_state, stats = simulate_fast(params, spec, "position", duration, prepared=prepared)
+    assert ones_stats == one_stats
+    for name, (t, values) in one.items():
+        assert np.array_equal(ones[name][1], values), name
+    assert stats["derivative_evaluations"] < 0.8 * one_stats["derivative_evaluations"]
+    tight, _ = simulate_fast(
+        params, spec, "position", duration, prepared=prepared, rtol=1e-10, atol=1e-13
+    )
+    assert DEFAULT_RTOL == 1e-7
+    for name, (t, values) in tight.items():
+        for i, signal in enumerate(TOPICS_BY_NAME[name].signal_names):
+            b = rms(values[:, i])
+            if b < 1e-12:
+                continue
+            if signal == "backlash_contact":
+                assert np.sum(per_state[name][1][:, i] != values[:, i]) <= 2
+                continue
+            assert abs(rms(per_state[name][1][:, i]) - b) <= 1e-5 * b, (name, signal)
