@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import sys
 
 import click
 
@@ -23,6 +25,16 @@ GAP_MIN_S = 0.025
 #: period leaves room for jitter). A finer step is the same frames logged twice, and would make
 #: the replay's grid (and its cost) many times the log's.
 MIN_STEP_S = 0.5e-3
+
+
+def blas_threads_sleep() -> None:
+    """OpenBLAS's worker threads sleep as soon as a product is done (``OPENBLAS_THREAD_TIMEOUT``
+    4: 2^4 cycles, unless the user set it) instead of spinning on, as by default: the replays
+    keep both cores busy and a spinning BLAS thread takes CPU from them. The threads and their
+    split of the products stay, so the results are the same bit for bit
+    (docs/residual-speed.md). Effective only before numpy is loaded."""
+    if "numpy" not in sys.modules:
+        os.environ.setdefault("OPENBLAS_THREAD_TIMEOUT", "4")
 
 
 def _num(x: float) -> str:
@@ -187,6 +199,7 @@ def residual(
     measured signals. A log with a gap (signals missing for more than 4 sample periods and
     25 ms) is replayed over its longest stretch without one; a warning names the gap.
     """
+    blas_threads_sleep()
     from analysis.errors import ConfigError
     from drake_systems.effects import CANDIDATE_NAMES, PLANT_EFFECTS, sensor_effect
 
