@@ -66,10 +66,10 @@ AMBIGUITY = 0.05
 #: stiffness, rotor losses) is an effect only this far (relative) from the declared value; the
 #: refined ones only outside their band (``effects.REFINEMENT``).
 NOMINAL_BAND = 0.10
-#: A refined value this close (relative) to its band's edge after the refinement is one the band
-#: cannot hold: its own candidate needs only a better held-out error (and the BIC and F-test)
-#: when fitted outside the band. No clean corpus log came within 0.9 % of an edge.
-SATURATION = 0.005
+#: A refined value this close (relative to the declared value) to its band's edge after the
+#: refinement is one the band cannot hold: its own candidate needs only a better held-out error
+#: (and the BIC and F-test) when fitted outside the band. No clean corpus log came within 3 %.
+SATURATION = 0.01
 MAX_EFFECTS = 2
 #: Candidates per round refitted nonlinearly with the refinement and judged (the best screened)
 JUDGED = 3
@@ -807,10 +807,17 @@ def judge(
     declared: Model,
     saturated: set[str] = frozenset(),
 ) -> Judged:
-    """The nonlinear joint fit of a screened candidate (from its linearised solution) and its
-    cross-validated score against the base."""
+    """The nonlinear joint fit of a screened candidate (from its linearised solution; from the
+    base too when that one ends above the base) and its cross-validated score against the base."""
     (par,) = cand.effect.parameters
-    jf = fit_joint(ev, cand.model, _free_with(free, [cand.effect]), iterations=JUDGE_ITERATIONS)
+    cfree = _free_with(free, [cand.effect])
+    jf = fit_joint(ev, cand.model, cfree, iterations=JUDGE_ITERATIONS)
+    if jf.sse > base.sse:
+        # the candidate's model nests the base (its parameter free at the base's value): a fit
+        # ending above the base's SSE has not converged from the linearised start; from the base
+        alt = fit_joint(ev, base.model, cfree, iterations=JUDGE_ITERATIONS)
+        if alt.cost < jf.cost:
+            jf = alt
     ho = jf.lin.cross_validated()
     n_rows = jf.lin.J.shape[0]
     value = jf.model.value(par.name)

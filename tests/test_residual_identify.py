@@ -419,3 +419,41 @@ def test_a_one_sided_band_saturates_at_either_of_its_edges():
     free = {f.name: f for f in I.refinement_free(declared, 0.005)}
     f = free["power_flow_smoothing_W"]
     assert (f.lower, f.upper, f.prior_centre, f.prior_sd) == pytest.approx((0.1, 4.0, 2.0, 2.0))
+
+
+def test_a_judged_fit_never_ends_above_the_base_it_nests(tmp_path):
+    """A candidate's model nests the base (its parameter free where the base has it): when the
+    linearised start is poor (the sprung mass at 450 kg on a clean 4 s log, its base 320 kg
+    refined) three Levenberg-Marquardt iterations from it end above the base's SSE; the judged
+    fit then restarts from the base and ends at or below it."""
+    from drake_systems.effects import PLANT_EFFECTS
+
+    data = I.prepare(load_log(RL.effect_log("clean", tmp_path, duration_s=4.0)), Parameters())
+    declared = I.Model(Parameters())
+    ev = I.Evaluator(data, Parameters())
+    free = I.refinement_free(declared, data.dt_s)
+    base = I.fit_joint(ev, declared, free)
+    effect = PLANT_EFFECTS["sprung_mass"]
+    far = base.model.with_values({"sprung_mass_kg": 450.0})
+    cfree = I._free_with(free, [effect])
+    direct = I.fit_joint(ev, far, cfree, iterations=I.JUDGE_ITERATIONS)
+    assert direct.sse > base.sse  # the situation the restart is for
+    cand = I.Candidate(effect, 450.0, far, 0.5, 1.0, 2.0, 0.01, -10.0, 1e-6, True)
+    n_eff = ev.effective_samples(ev.residual(base.model))
+    j = I.judge(ev, cand, base, base.lin.cross_validated(), free, n_eff, declared)
+    assert j.fit.sse <= base.sse * (1.0 + 1e-9)
+    assert j.fit.cost < direct.cost
+    assert abs(j.value - 320.0) < abs(450.0 - 320.0) / 2  # back near the log's mass
+
+
+def test_saturation_is_one_percent_of_the_declared_value_from_the_edge():
+    """m_s's band is -7 % .. +7 % of 320 kg (297.6-342.4 kg): refined to 299.65 kg (-6.36 %,
+    0.64 % of 320 kg from the edge, as on sprung_mass-2-B) it is saturated, at 302.4 kg (-5.5 %,
+    1.5 % away) not; 341.0 kg (+6.56 %) is 0.44 % from the upper edge."""
+    declared = I.Model(Parameters())
+    assert I.SATURATION == pytest.approx(0.01)
+    at = declared.with_values({"sprung_mass_kg": 299.65})
+    assert I._saturated(at, declared) == {"sprung_mass_kg"}
+    assert I._saturated(declared.with_values({"sprung_mass_kg": 302.4}), declared) == set()
+    high = declared.with_values({"sprung_mass_kg": 341.0})
+    assert I._saturated(high, declared) == {"sprung_mass_kg"}
