@@ -66,6 +66,10 @@ AMBIGUITY = 0.05
 #: stiffness, rotor losses) is an effect only this far (relative) from the declared value; the
 #: refined ones only outside their band (``effects.REFINEMENT``).
 NOMINAL_BAND = 0.10
+#: A sensor offset on the deflection or the LSS angle is an effect only beyond this multiple of
+#: the mean shift the four-bar's strut and rocker give over a linear suspension on this log's
+#: motion (:func:`geometric_offset_band`): a linear-equivalent truth lacks that shift.
+GEOMETRY_OFFSET_MARGIN = 1.25
 #: A refined value this close (relative to the declared value) to its band's edge after the
 #: refinement is one the band cannot hold: its own candidate needs only a better held-out error
 #: (and the BIC and F-test) when fitted outside the band. No clean corpus log came within 3 %.
@@ -294,6 +298,9 @@ class Evaluator:
         self.scale = {c: rd.rms_about_mean(data.measured[c][ev]) or 1.0 for c in self.channels}
         self._meas = np.concatenate([data.measured[c][ev] / self.scale[c] for c in self.channels])
         self._cache: dict = {}
+        defl = data.measured.get("suspension_deflection_m")
+        #: the four-bar's mean shifts on this log's motion (see geometric_offset_band)
+        self.offset_band = geometric_offset_band(base, None if defl is None else defl[ev])
 
     def plant_outputs(self, params: Parameters, with_states: bool = False, lead_s: float = 0.0):
         """Predicted outputs (and states) for ``params``, the current advanced by ``lead_s``."""
@@ -685,7 +692,7 @@ def search(lin: Linearized, effect: Effect, n_eff: float, declared: Model) -> Ca
         float(rms_red),
         float(dbic),
         p,
-        _outside_band(effect, best_v, declared),
+        _outside_band(effect, best_v, declared, ev.offset_band),
         ev.replayer.n_replays - n_before,
     )
 
@@ -786,10 +793,39 @@ def _ambiguous(best: "Judged", other: "Judged") -> bool:
     )
 
 
-def _outside_band(effect: Effect, value: float, declared: Model) -> bool:
+def geometric_offset_band(params: Parameters, deflection_m: np.ndarray | None) -> dict[str, float]:
+    """|mean shift| [m, rad] of the deflection and LSS angle that the four-bar's quadratic terms
+    give about the static equilibrium, against a suspension linear in the deflection, for a
+    motion of the variance of ``deflection_m``: strut force along the deflection k1 x + k2 x^2,
+    rocker angle a1 x + a2 x^2, so the mean deflection moves by (k2/k1) <x^2>, the LSS angle by
+    a1 (k2/k1) <x^2> - a2 <x^2>."""
+    from drake_systems.geometry import Geometry
+    from drake_systems.replay import rig_model
+
+    g, rig = Geometry(params), rig_model(params)
+    x = np.linspace(-0.04, 0.04, 41)
+    th = np.arcsin(x / params.wishbone_length_m)
+    l_sd = np.array([float(g.kinematics(t).strut_length) for t in th])
+    force = params.strut_stiffness_N_per_m * (l_sd - g.strut_free_length_m()) * np.gradient(l_sd, x)
+    _, k2, k1, _ = np.polyfit(x, force, 3)
+    _, a2, a1, _ = np.polyfit(x, [float(rig.rocker_poly.value(t)) for t in th], 3)
+    var = float(np.var(deflection_m)) if deflection_m is not None else 0.0
+    shift = k2 / k1 * var
+    return {
+        "suspension_deflection_m": abs(shift),
+        "lss_angle_rad": abs(a1 * shift - a2 * var),
+    }
+
+
+def _outside_band(
+    effect: Effect, value: float, declared: Model, offset_band: Mapping[str, float] | None = None
+) -> bool:
     """Whether a plant candidate on a declared non-zero value is outside what nominal mismatch
-    explains (the refinement's band, or NOMINAL_BAND); other candidates always are."""
+    explains (the refinement's band, or NOMINAL_BAND); a deflection or LSS-angle offset beyond
+    GEOMETRY_OFFSET_MARGIN x ``offset_band``; other candidates always are."""
     (par,) = effect.parameters
+    if effect.name == "sensor_offset" and offset_band and effect.channel in offset_band:
+        return abs(value) > GEOMETRY_OFFSET_MARGIN * offset_band[effect.channel]
     x_decl = declared.value(par.name)
     if effect.kind != PLANT or x_decl == 0.0:
         return True
@@ -835,7 +871,7 @@ def judge(
         float(rms_red),
         float(dbic),
         p,
-        _outside_band(cand.effect, value, declared),
+        _outside_band(cand.effect, value, declared, ev.offset_band),
         par.name in saturated,
     )
 
