@@ -5,6 +5,8 @@ and the error drop by >= 60 %; a clean log must come back with no effect."""
 from __future__ import annotations
 
 import json
+import os
+import subprocess
 import sys
 from pathlib import Path
 
@@ -207,3 +209,27 @@ def test_log_of_the_drake_diagram_under_hinf_torque_control(tmp_path):
     assert doc["findings"][0]["parameters"]["suspension_friction_N"] == pytest.approx(
         80.0, rel=0.05
     )
+
+
+def _blas_timeout_after_the_cli_sets_it(env: dict) -> str:
+    code = (
+        "import os, sys\n"
+        "from pals_cli.main import cli\n"
+        "from pals_cli.residual import blas_threads_sleep\n"
+        "assert 'numpy' not in sys.modules, 'numpy loaded before the residual command'\n"
+        "blas_threads_sleep()\n"
+        "print(os.environ.get('OPENBLAS_THREAD_TIMEOUT'))\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=60
+    )
+    assert out.returncode == 0, out.stderr
+    return out.stdout.strip()
+
+
+def test_blas_workers_are_told_to_sleep_unless_the_user_chose_otherwise():
+    """The residual command sets OpenBLAS's spin timeout before numpy loads (the CLI's imports
+    leave numpy unloaded until then), and leaves a user's own setting alone."""
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_THREAD_TIMEOUT"}
+    assert _blas_timeout_after_the_cli_sets_it(env) == "4"
+    assert _blas_timeout_after_the_cli_sets_it({**env, "OPENBLAS_THREAD_TIMEOUT": "7"}) == "7"
