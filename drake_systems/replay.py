@@ -342,6 +342,28 @@ def _deriv(z_s, th, zd_s, thd, th_b_raw, th_lss, w_lss, z_r, zd_r, iq, P, kcl, k
     return zd_s, thd, zdd_s, thdd, th_b_dot, w_lss, (t_lss - t_s) / P[JM]
 
 
+@numba.njit(cache=True, inline="always", error_model="numpy")
+def _stage(s0, s1, s2, s3, s4, s5, s6, k, a, z_r, zd_r, iq, P, kcl, kc, kih, C):
+    """The derivatives at the state advanced by ``a`` [s] along the stage slope ``k`` (RK4)."""
+    return _deriv(
+        s0 + a * k[0],
+        s1 + a * k[1],
+        s2 + a * k[2],
+        s3 + a * k[3],
+        s4 + a * k[4],
+        s5 + a * k[5],
+        s6 + a * k[6],
+        z_r,
+        zd_r,
+        iq,
+        P,
+        kcl,
+        kc,
+        kih,
+        C,
+    )
+
+
 @numba.njit(cache=True, error_model="numpy")  # IEEE division: no zero-divisor checks
 def rhs(x, z_r, zd_r, iq, P, kc, kih, rp, rp1, rp2, sp, sp1, dx):
     """dx/dt into ``dx``; returns the sprung acceleration [m/s^2] (the rig's zddot_s)."""
@@ -413,57 +435,9 @@ def replay_core(dt, n_sub, z_r, iq, x0, P, kc, kih, C, out, states):
             if sub > 0:
                 k1 = _deriv(s0, s1, s2, s3, s4, s5, s6, za, zd, ia, Q, kcl, kc, kih, C)
             a = 0.5 * h
-            k2 = _deriv(
-                s0 + a * k1[0],
-                s1 + a * k1[1],
-                s2 + a * k1[2],
-                s3 + a * k1[3],
-                s4 + a * k1[4],
-                s5 + a * k1[5],
-                s6 + a * k1[6],
-                zm,
-                zd,
-                im,
-                Q,
-                kcl,
-                kc,
-                kih,
-                C,
-            )
-            k3 = _deriv(
-                s0 + a * k2[0],
-                s1 + a * k2[1],
-                s2 + a * k2[2],
-                s3 + a * k2[3],
-                s4 + a * k2[4],
-                s5 + a * k2[5],
-                s6 + a * k2[6],
-                zm,
-                zd,
-                im,
-                Q,
-                kcl,
-                kc,
-                kih,
-                C,
-            )
-            k4 = _deriv(
-                s0 + h * k3[0],
-                s1 + h * k3[1],
-                s2 + h * k3[2],
-                s3 + h * k3[3],
-                s4 + h * k3[4],
-                s5 + h * k3[5],
-                s6 + h * k3[6],
-                ze,
-                zd,
-                ie,
-                Q,
-                kcl,
-                kc,
-                kih,
-                C,
-            )
+            k2 = _stage(s0, s1, s2, s3, s4, s5, s6, k1, a, zm, zd, im, Q, kcl, kc, kih, C)
+            k3 = _stage(s0, s1, s2, s3, s4, s5, s6, k2, a, zm, zd, im, Q, kcl, kc, kih, C)
+            k4 = _stage(s0, s1, s2, s3, s4, s5, s6, k3, h, ze, zd, ie, Q, kcl, kc, kih, C)
             b = h / 6.0
             s0 += b * (k1[0] + 2.0 * k2[0] + 2.0 * k3[0] + k4[0])
             s1 += b * (k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1])
