@@ -347,8 +347,6 @@ def test_passive_mean_deflection_differs_by_the_four_bar_spring(tmp_path):
     from analysis.parameters import Parameters
     from can_bridge.logfiles import load_log
     from drake_systems import identify
-    from drake_systems.geometry import Geometry
-    from drake_systems.rig import RigModel
 
     d0 = Parameters()
     true = d0.with_overrides({k: getattr(d0, k) * f for k, f in L.MISMATCH.items()})
@@ -359,16 +357,9 @@ def test_passive_mean_deflection_differs_by_the_four_bar_spring(tmp_path):
     sl = ev.eval_slice
     meas = {c: data.measured[c][sl] for c in ("suspension_deflection_m", "lss_angle_rad")}
     diff = {c: float(np.mean(meas[c] - pred[c][sl])) for c in meas}
-    # the four-bar's static strut force and rocker angle against the deflection (polynomials)
-    g, rig = Geometry(true), RigModel(true)
-    x = np.linspace(-0.04, 0.04, 81)
-    th = np.arcsin(x / true.wishbone_length_m)
-    l_sd = np.array([float(g.kinematics(t).strut_length) for t in th])
-    force = true.strut_stiffness_N_per_m * (l_sd - g.strut_free_length_m()) * np.gradient(l_sd, x)
-    _, k2, k1, _ = np.polyfit(x, force, 3)
-    _, a2, a1, _ = np.polyfit(x, [float(rig.rocker_poly.value(t)) for t in th], 3)
-    var = float(np.var(meas["suspension_deflection_m"]))
-    shift = k2 / k1 * var  # the replay's mean deflection below the linear model's [m]
-    assert shift > 2e-4  # 24 mm RMS of deflection: a shift the residual can see
-    assert diff["suspension_deflection_m"] == pytest.approx(shift, rel=0.1)
-    assert diff["lss_angle_rad"] == pytest.approx(a1 * shift - a2 * var, rel=0.1)
+    # the four-bar's mean shifts for this motion (static strut force and rocker angle fitted as
+    # polynomials of the deflection), as the residual's offset band takes them
+    band = identify.geometric_offset_band(true, meas["suspension_deflection_m"])
+    for c in ("suspension_deflection_m", "lss_angle_rad"):
+        assert diff[c] == pytest.approx(band[c], rel=0.1), c
+    assert band["suspension_deflection_m"] > 2e-4  # 24 mm RMS of deflection: a visible shift
