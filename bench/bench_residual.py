@@ -165,12 +165,12 @@ def judge(entry: dict, run: dict) -> dict:
             and all(p in f.get("parameters", {}) for p in pars)
         )
 
-    row["spurious"] = [f.get("effect") + _channel(f) for f in findings if not is_hidden(f)]
+    row["spurious"] = [f.get("effect") + channel_suffix(f) for f in findings if not is_hidden(f)]
     if hidden is None:
         row["right"] = not findings and row["never_worse"]
         return row
     first = findings[0] if findings else None
-    row["first"] = None if first is None else first.get("effect") + _channel(first)
+    row["first"] = None if first is None else first.get("effect") + channel_suffix(first)
     row["named_first"] = first is not None and is_hidden(first)
     ((pname, true),) = pars.items()
     found = first.get("parameters", {}).get(pname) if row["named_first"] else None
@@ -191,7 +191,7 @@ def judge(entry: dict, run: dict) -> dict:
     return row
 
 
-def _channel(f: dict) -> str:
+def channel_suffix(f: dict) -> str:
     """ ":<channel>" of a sensor finding (its parameter is sensor.<channel>.<kind>)."""
     for name in f.get("parameters", {}):
         if name.startswith("sensor."):
@@ -244,11 +244,11 @@ def summarise(rows: list[dict]) -> dict:
     return summary
 
 
-def _fmt(x, spec=".3f", none="-"):
+def fmt(x, spec=".3f", none="-"):
     return none if x is None else format(x, spec)
 
 
-def _pct(x):
+def signed_percent(x):
     return "-" if x is None else f"{100 * x:+.0f}%"
 
 
@@ -268,12 +268,16 @@ def print_table(rows: list[dict], summary: dict, elapsed_s: float) -> None:
         if not r["ok"]:
             print(f"{r['name']:<27s} {hidden:<38s} FAILED: {r['error'][:90]}")
             continue
-        first = r["findings"][0]["effect"] + _channel(r["findings"][0]) if r["findings"] else "none"
+        first = (
+            r["findings"][0]["effect"] + channel_suffix(r["findings"][0])
+            if r["findings"]
+            else "none"
+        )
         cut = "-" if r.get("cut") is None else f"{100 * r['cut']:.0f}%"
         print(
-            f"{r['name']:<27s} {hidden:<38s} {first[:34]:<34s} {_fmt(r.get('found'), '.4g'):>10s} "
-            f"{_pct(r.get('magnitude_error')):>8s} {_fmt(r.get('error_before')):>6s} "
-            f"{_fmt(r.get('error_after')):>6s} "
+            f"{r['name']:<27s} {hidden:<38s} {first[:34]:<34s} {fmt(r.get('found'), '.4g'):>10s} "
+            f"{signed_percent(r.get('magnitude_error')):>8s} {fmt(r.get('error_before')):>6s} "
+            f"{fmt(r.get('error_after')):>6s} "
             f"{cut:>5s} {','.join(r.get('spurious', []))[:24]:<24s} {r['wall_s']:6.1f} "
             f"{'yes' if r['right'] else 'no'}"
         )
@@ -307,13 +311,13 @@ def print_table(rows: list[dict], summary: dict, elapsed_s: float) -> None:
         f"{', '.join(s['never_worse_violations'])} (goal 0)"
     )
     print(
-        f"wall time per log: mean {_fmt(s['wall_s_mean'], '.1f')} s, max "
-        f"{_fmt(s['wall_s_max'], '.1f')} s; "
-        f"per 50 s log at most {_fmt(s['wall_s_per_50s_log_max'], '.1f')} s (goal <= 30 s)"
+        f"wall time per log: mean {fmt(s['wall_s_mean'], '.1f')} s, max "
+        f"{fmt(s['wall_s_max'], '.1f')} s; "
+        f"per 50 s log at most {fmt(s['wall_s_per_50s_log_max'], '.1f')} s (goal <= 30 s)"
     )
     print(
-        f"CPU time per log: mean {_fmt(s['cpu_s_mean'], '.1f')} s, per 50 s log at most "
-        f"{_fmt(s['cpu_s_per_50s_log_max'], '.1f')} s (the wall time is the CPU time only on an "
+        f"CPU time per log: mean {fmt(s['cpu_s_mean'], '.1f')} s, per 50 s log at most "
+        f"{fmt(s['cpu_s_per_50s_log_max'], '.1f')} s (the wall time is the CPU time only on an "
         f"idle machine; load average now {s['load_average_1min']:.1f})"
     )
     print("goals: " + "; ".join(f"{k}: {'met' if v else 'NOT met'}" for k, v in s["goals"].items()))
@@ -339,12 +343,16 @@ def print_markdown(rows: list[dict], summary: dict, elapsed_s: float) -> None:
                 f"{r['wall_s']:.0f} | | no |"
             )
             continue
-        first = r["findings"][0]["effect"] + _channel(r["findings"][0]) if r["findings"] else "none"
+        first = (
+            r["findings"][0]["effect"] + channel_suffix(r["findings"][0])
+            if r["findings"]
+            else "none"
+        )
         cut = "-" if r.get("cut") is None else f"{100 * r['cut']:.0f} %"
         print(
-            f"| {r['name']} | {hidden} | {first} | {_fmt(r.get('found'), '.4g')} | "
-            f"{_pct(r.get('magnitude_error'))} "
-            f"| {_fmt(r.get('error_before'))} -> {_fmt(r.get('error_after'))} | {cut} "
+            f"| {r['name']} | {hidden} | {first} | {fmt(r.get('found'), '.4g')} | "
+            f"{signed_percent(r.get('magnitude_error'))} "
+            f"| {fmt(r.get('error_before'))} -> {fmt(r.get('error_after'))} | {cut} "
             f"| {', '.join(r.get('spurious', [])) or '-'} | {r['wall_s']:.0f} | {r['cpu_s']:.0f} "
             f"| {'yes' if r['right'] else 'no'} |"
         )
@@ -369,10 +377,10 @@ def print_markdown(rows: list[dict], summary: dict, elapsed_s: float) -> None:
         f"{len(s['failed_runs'])}"
     )
     print(
-        f"- wall per log mean {_fmt(s['wall_s_mean'], '.0f')} s, max "
-        f"{_fmt(s['wall_s_max'], '.0f')} s; CPU per "
-        f"log mean {_fmt(s['cpu_s_mean'], '.0f')} s, per 50 s log at most "
-        f"{_fmt(s['cpu_s_per_50s_log_max'], '.0f')} s "
+        f"- wall per log mean {fmt(s['wall_s_mean'], '.0f')} s, max "
+        f"{fmt(s['wall_s_max'], '.0f')} s; CPU per "
+        f"log mean {fmt(s['cpu_s_mean'], '.0f')} s, per 50 s log at most "
+        f"{fmt(s['cpu_s_per_50s_log_max'], '.0f')} s "
         f"(goal <= 30 s per 50 s log)"
     )
 

@@ -123,20 +123,6 @@ def build(name: str, out: Path) -> dict:
     return entry
 
 
-def _channel(f: dict) -> str:
-    """ ":<channel>" of a sensor finding (its parameter is sensor.<channel>.<kind>)."""
-    names = [n for n in f.get("parameters", {}) if n.startswith("sensor.")]
-    return ":" + names[0].split(".")[1] if names else ""
-
-
-def _fmt(x, spec: str) -> str:
-    return "-" if x is None else format(x, spec)
-
-
-def _pct(x) -> str:
-    return "-" if x is None else f"{100 * x:+.0f}%"
-
-
 def _table(rows: list[dict]) -> None:
     head = (
         f"{'log':<22s} {'hidden':<30s} {'first finding':<36s} {'value':>9s} {'val err':>7s} "
@@ -154,13 +140,13 @@ def _table(rows: list[dict]) -> None:
             print(f"{r['name']:<22s} {hidden:<30s} FAILED: {r['error'][:90]}")
             continue
         fs = r["findings"]
-        first = fs[0]["effect"] + _channel(fs[0]) if fs else "none"
+        first = fs[0]["effect"] + BR.channel_suffix(fs[0]) if fs else "none"
         value = next(iter(fs[0]["parameters"].values())) if fs else None
         cut = "-" if r.get("cut") is None else f"{100 * r['cut']:.0f}%"
         ba = f"{r['error_before']:.4f}->{r['error_after']:.4f}"
         print(
-            f"{r['name']:<22s} {hidden:<30s} {first[:36]:<36s} {_fmt(value, '.4g'):>9s} "
-            f"{_pct(r.get('magnitude_error')):>7s} {ba:>15s} {cut:>5s} "
+            f"{r['name']:<22s} {hidden:<30s} {first[:36]:<36s} {BR.fmt(value, '.4g'):>9s} "
+            f"{BR.signed_percent(r.get('magnitude_error')):>7s} {ba:>15s} {cut:>5s} "
             f"{','.join(r.get('spurious', []))[:26]:<26s} {r['wall_s']:5.0f} {r['cpu_s']:5.0f} "
             f"{'yes' if r['right'] else 'no'}"
         )
