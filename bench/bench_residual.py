@@ -252,10 +252,11 @@ def signed_percent(x):
     return "-" if x is None else f"{100 * x:+.0f}%"
 
 
-def print_table(rows: list[dict], summary: dict, elapsed_s: float) -> None:
+def print_rows(rows: list[dict]) -> None:
+    """One line per judged log (:func:`judge`'s rows): what was hidden, found, cut, right."""
     head = (
         f"{'log':<27s} {'hidden':<38s} {'first finding':<34s} {'found':>10s} {'val err':>8s} "
-        f"{'before':>6s} {'after':>6s} {'cut':>5s} {'spurious':<24s} {'wall':>6s} ok"
+        f"{'before':>6s} {'after':>6s} {'cut':>5s} {'spurious':<24s} {'wall':>6s} {'CPU':>6s} ok"
     )
     print(head)
     print("-" * len(head))
@@ -276,11 +277,15 @@ def print_table(rows: list[dict], summary: dict, elapsed_s: float) -> None:
         cut = "-" if r.get("cut") is None else f"{100 * r['cut']:.0f}%"
         print(
             f"{r['name']:<27s} {hidden:<38s} {first[:34]:<34s} {fmt(r.get('found'), '.4g'):>10s} "
-            f"{signed_percent(r.get('magnitude_error')):>8s} {fmt(r.get('error_before')):>6s} "
-            f"{fmt(r.get('error_after')):>6s} "
+            f"{signed_percent(r.get('magnitude_error')):>8s} "
+            f"{fmt(r.get('error_before'), '.4f'):>6s} {fmt(r.get('error_after'), '.4f'):>6s} "
             f"{cut:>5s} {','.join(r.get('spurious', []))[:24]:<24s} {r['wall_s']:6.1f} "
-            f"{'yes' if r['right'] else 'no'}"
+            f"{fmt(r.get('cpu_s'), '6.1f'):>6s} {'yes' if r['right'] else 'no'}"
         )
+
+
+def print_table(rows: list[dict], summary: dict, elapsed_s: float) -> None:
+    print_rows(rows)
     s = summary
 
     def pct(x):

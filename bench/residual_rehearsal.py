@@ -124,32 +124,7 @@ def build(name: str, out: Path) -> dict:
 
 
 def _table(rows: list[dict]) -> None:
-    head = (
-        f"{'log':<22s} {'hidden':<30s} {'first finding':<36s} {'value':>9s} {'val err':>7s} "
-        f"{'before -> after':>15s} {'cut':>5s} {'spurious':<26s} {'wall':>5s} {'CPU':>5s} right"
-    )
-    print(head)
-    print("-" * len(head))
-    for r in rows:
-        hidden = (
-            "clean"
-            if r["effect"] is None
-            else f"{r['effect']} {', '.join(f'{v:.4g}' for v in r['true'].values())}"
-        )
-        if not r["ok"]:
-            print(f"{r['name']:<22s} {hidden:<30s} FAILED: {r['error'][:90]}")
-            continue
-        fs = r["findings"]
-        first = fs[0]["effect"] + BR.channel_suffix(fs[0]) if fs else "none"
-        value = next(iter(fs[0]["parameters"].values())) if fs else None
-        cut = "-" if r.get("cut") is None else f"{100 * r['cut']:.0f}%"
-        ba = f"{r['error_before']:.4f}->{r['error_after']:.4f}"
-        print(
-            f"{r['name']:<22s} {hidden:<30s} {first[:36]:<36s} {BR.fmt(value, '.4g'):>9s} "
-            f"{BR.signed_percent(r.get('magnitude_error')):>7s} {ba:>15s} {cut:>5s} "
-            f"{','.join(r.get('spurious', []))[:26]:<26s} {r['wall_s']:5.0f} {r['cpu_s']:5.0f} "
-            f"{'yes' if r['right'] else 'no'}"
-        )
+    BR.print_rows(rows)
     print()
     print(f"right: {sum(r['right'] for r in rows)} of {len(rows)}")
 
