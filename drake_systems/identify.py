@@ -99,6 +99,13 @@ JUDGE_ITERATIONS = 3  #: ... for each judged candidate (it starts from its scree
 JOINT_TOL = 1e-3
 JAC_STEP = 0.2  #: finite-difference step of the refinement's Jacobian [prior standard deviations]
 BRENT_ITER = 6  #: bounded scalar search per candidate, after the grid
+#: A model constant freed with an effect in its judged fit and, once accepted, in the final
+#: model: (name, lower, upper) relative to the declared value, prior sd relative to it. A
+#: Coulomb friction's level and the speed over which it reverses (the tanh width of sign(omega)
+#: in eq. (2)) are seen together at each reversal; the BIC and F-test count both.
+COMPANIONS: dict[str, tuple[tuple[str, float, float, float], ...]] = {
+    "hss_friction_Nm": (("hss_friction_speed_rad_s", 0.2, 2.0, 1.0),),
+}
 #: threads of the replays that do not depend on each other (the replay kernel releases the GIL):
 #: the candidates of a screening, the columns of a finite-difference Jacobian
 WORKERS = max(1, min(2, os.cpu_count() or 1))
@@ -383,8 +390,20 @@ def refinement_free(declared: Model, dt_s: float, exclude: Sequence[str] = ()) -
     return out
 
 
-def effect_free(effect: Effect) -> list[Free]:
-    return [Free(p.name, p.lower, p.upper, p.scale) for p in effect.parameters]
+def effect_free(effect: Effect, declared: Model | None = None) -> list[Free]:
+    """The effect's parameters (no prior) and their ``COMPANIONS`` about ``declared``."""
+    out = [Free(p.name, p.lower, p.upper, p.scale) for p in effect.parameters]
+    declared = declared or Model(Parameters())
+    for p in effect.parameters:
+        for name, lo, hi, sd in COMPANIONS.get(p.name, ()):
+            x = declared.value(name)
+            out.append(Free(name, lo * x, hi * x, sd * x, x, sd * x))
+    return out
+
+
+def n_fitted(effect: Effect) -> int:
+    """Parameters an effect adds to the fit (its own and their ``COMPANIONS``)."""
+    return sum(1 + len(COMPANIONS.get(p.name, ())) for p in effect.parameters)
 
 
 @dataclass
@@ -734,10 +753,12 @@ def _lambda(sse: float, n_eff: float) -> float:
     return sse / max(n_eff, 1.0)
 
 
-def _free_with(ref_free: Sequence[Free], effects: Sequence[Effect]) -> list[Free]:
+def _free_with(
+    ref_free: Sequence[Free], effects: Sequence[Effect], declared: Model | None = None
+) -> list[Free]:
     """The refinement and the effects' parameters (an effect on a refined value replaces its
     refinement entry: bounds of the effect, no prior)."""
-    own = [f for e in effects for f in effect_free(e)]
+    own = [f for e in effects for f in effect_free(e, declared)]
     names = {f.name for f in own}
     return [f for f in ref_free if f.name not in names] + own
 
@@ -846,7 +867,7 @@ def judge(
     """The nonlinear joint fit of a screened candidate (from its linearised solution; from the
     base too when that one ends above the base) and its cross-validated score against the base."""
     (par,) = cand.effect.parameters
-    cfree = _free_with(free, [cand.effect])
+    cfree = _free_with(free, [cand.effect], declared)
     jf = fit_joint(ev, cand.model, cfree, iterations=JUDGE_ITERATIONS)
     if jf.sse > base.sse:
         # the candidate's model nests the base (its parameter free at the base's value): a fit
@@ -859,8 +880,9 @@ def judge(
     value = jf.model.value(par.name)
     score = 1.0 - ho / ho_base if ho_base > 0 else 0.0
     rms_red = math.sqrt(ho_base / n_rows) - math.sqrt(ho / n_rows)
-    dbic = n_eff * math.log(max(jf.sse, 1e-300) / max(base.sse, 1e-300)) + math.log(n_eff)
-    p = f_test(base.sse, jf.sse, 1, len(jf.free), n_eff)
+    k = n_fitted(cand.effect)
+    dbic = n_eff * math.log(max(jf.sse, 1e-300) / max(base.sse, 1e-300)) + k * math.log(n_eff)
+    p = f_test(base.sse, jf.sse, k, len(jf.free), n_eff)
     return Judged(
         cand.effect,
         jf,
@@ -939,7 +961,7 @@ def find_effects(
     rows: list[dict] = []
     round1: list[str] = []
     for round_no in range(1, max_effects + 1):
-        free = _free_with(ref_free, accepted)
+        free = _free_with(ref_free, accepted, declared)
         ho_base = base.lin.cross_validated()
         saturated = _saturated(base.model, declared) - {a.parameters[0].name for a in accepted}
         if saturated:
@@ -1045,6 +1067,14 @@ def find_effects(
             f"accepted {j.effect.label}: error {e_new:.4f}"
             + (f" (ambiguous with {ru['effect']})" if ambiguous else "")
         )
+    if accepted:
+        # the judged fit stopped after JUDGE_ITERATIONS: the accepted model converged, kept only
+        # if it lowers the whole-log error
+        conv = fit_joint(ev, base.model, _free_with(ref_free, accepted, declared))
+        e_conv = ev.error(conv.model)
+        if e_conv < e_cur:
+            base, e_cur = conv, e_conv
+            findings[-1]["error_after"] = e_conv
     final = base.model
     # the findings' parameters are those of the final joint model, with their intervals
     if findings:
