@@ -46,7 +46,6 @@ from can_bridge.dbc import DRIVE_NODE_ID, RIG_IO_NODE_ID
 from can_bridge.drive_node import RIG_TPDO1, RPDO1, RPDO2, TPDO1, TPDO2
 from can_bridge.nmt import (
     HEARTBEAT_BASE,
-    HEARTBEAT_PERIOD_S,
     NMT_COB_ID,
     SYNC_COB_ID,
     HeartbeatConsumer,
@@ -352,7 +351,7 @@ class ControllerNode:
         self.run_clock: RunClock | None = None
         self.hb_run: HeartbeatConsumer | None = None
         if self.cfg.timing == "lockstep":
-            self.run_clock = RunClock("sync", self.cfg.period_s, HEARTBEAT_PERIOD_S)
+            self.run_clock = RunClock("sync", self.cfg.period_s)
             self.hb_run = HeartbeatConsumer()
             for node in (DRIVE_NODE_ID, RIG_IO_NODE_ID):
                 self.hb_run.watch(node, self.cfg.heartbeat_timeout_s)

@@ -241,9 +241,7 @@ class DriveNode:
         self.clock = clock
         self.nmt_drive = NmtSlave(DRIVE_NODE_ID, self.cfg.heartbeat_period_s)
         self.nmt_rig = NmtSlave(RIG_IO_NODE_ID, self.cfg.heartbeat_period_s)
-        self.run_clock = RunClock(
-            self.cfg.heartbeat_clock, self.cfg.period_s, self.cfg.heartbeat_period_s
-        )
+        self.run_clock = RunClock(self.cfg.heartbeat_clock, self.cfg.period_s)
         self.counts = {k: 0 for k in DRIVE_COUNTERS}
         self._reset_application()
         # the plant's signals at rest (RigStepper: signals(); InertiaPlant: outputs())

@@ -21,6 +21,8 @@ HEARTBEAT_BASE = 0x700
 
 #: Heartbeat producer time 0x1017 of every rig node (spec: every 100 ms).
 HEARTBEAT_PERIOD_S = 0.100
+#: [s] without a SYNC after which a lockstep run clock follows the node's clock again
+RUN_CLOCK_IDLE_S = 1.0
 
 
 class NmtState(enum.IntEnum):
@@ -206,12 +208,13 @@ class RunClock:
     ``mode="wall"``: the node's clock as given. ``mode="sync"`` (``--lockstep``, where the
     controlled time runs at the pace of the SYNCs, not of the wall clock): each SYNC advances it
     by one SYNC period ``period_s``; while no SYNC has come for ``idle_s`` of the node's clock
-    (boot, after the run, a stalled cycle) it follows that clock. A producer and a consumer on
-    this clock keep the declared 100 ms heartbeat cycle in the controlled time.
+    (boot, after the run) it follows that clock. A producer and a consumer on this clock keep
+    the declared 100 ms heartbeat cycle in the controlled time, also across a stall of the
+    process shorter than ``idle_s`` (a loaded machine, a VM pause: up to 0.27 s seen).
     """
 
     def __init__(
-        self, mode: str = "wall", period_s: float = 0.005, idle_s: float = HEARTBEAT_PERIOD_S
+        self, mode: str = "wall", period_s: float = 0.005, idle_s: float = RUN_CLOCK_IDLE_S
     ):
         if mode not in ("wall", "sync"):
             raise ValueError(f"run clock mode must be wall or sync, got {mode!r}")

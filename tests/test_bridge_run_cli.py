@@ -19,7 +19,7 @@ from click.testing import CliRunner
 from can_bridge.drive_node import RIG_TPDO1, TPDO1
 from can_bridge.logfiles import read_frames
 from can_bridge.logger import GatewayLogger, RoadStartLogger, make_logger, operation_enabled
-from can_bridge.nmt import SYNC_COB_ID, RunClock
+from can_bridge.nmt import RUN_CLOCK_IDLE_S, SYNC_COB_ID, RunClock
 from pals_cli.bridge import format_progress
 from pals_cli.main import cli
 
@@ -206,6 +206,21 @@ def test_run_clock_follows_syncs_and_the_wall_clock_when_they_stop():
     assert c.now(50.1) == pytest.approx(50.101, abs=1e-12)  # within idle_s of a SYNC: held
     assert c.now(50.3) == pytest.approx(50.301, abs=1e-12)  # SYNCs stopped: the wall clock
     assert RunClock("wall").now(7.5) == 7.5
+
+
+def test_run_clock_holds_the_controlled_time_across_a_stall_of_the_process():
+    """By default a lockstep clock follows the node's clock only after RUN_CLOCK_IDLE_S without a
+    SYNC: a node paused 0.3 s between two SYNCs (a loaded machine) does not move its controlled
+    time, so its heartbeats stay 100 ms apart in it; after the run it follows the wall clock."""
+    assert RUN_CLOCK_IDLE_S >= 0.5
+    c = RunClock("sync", period_s=0.005)
+    c.now(10.0)
+    c.on_sync(10.0)
+    assert c.now(10.3) == pytest.approx(10.005, abs=1e-12)  # the stall
+    c.on_sync(10.3)
+    assert c.now(10.301) == pytest.approx(10.010, abs=1e-12)
+    t_stop = 10.301 + RUN_CLOCK_IDLE_S
+    assert c.now(t_stop + 0.1) == pytest.approx(10.010 + RUN_CLOCK_IDLE_S + 0.1, abs=1e-9)
 
 
 # -- what the command prints --------------------------------------------------------------------
