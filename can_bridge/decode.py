@@ -132,7 +132,7 @@ class Frames:
             dlcs.append(len(data) if not msg.is_remote_frame else min(msg.dlc, MAX_DLC))
             payload += data.ljust(MAX_DLC, b"\0")
         if channel is None:
-            channel = _channel_name(first_channel)
+            channel = channel_name(first_channel)
         return cls(
             np.array(ts, np.float64),
             np.array(ids, np.uint32),
@@ -167,7 +167,8 @@ class Frames:
             )
 
 
-def _channel_name(channel) -> str:
+def channel_name(channel) -> str:
+    """A python-can message's channel as a name: ``can0`` for none, ``can<N>`` for a number."""
     if channel is None:
         return "can0"
     if isinstance(channel, int) or (isinstance(channel, str) and channel.isdigit()):

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from analysis.errors import LogFormatError
-from can_bridge.decode import MAX_DLC, Frames
+from can_bridge.decode import MAX_DLC, Frames, channel_name
 from can_bridge.logfiles.blf import open_blf
 from can_bridge.logfiles.parsed import ParsedLog
 
@@ -136,7 +136,7 @@ def read_python_can(path: Path, *, exact_times: bool = False) -> ParsedLog:
     for k, msg in enumerate(messages):
         code = codes.get(msg.channel)
         if code is None:
-            name = _channel_label(msg.channel)
+            name = channel_name(msg.channel)
             code = codes[msg.channel] = names.index(name) if name in names else len(names)
             if code == len(names):
                 if code >= 255:
@@ -234,15 +234,6 @@ def _after_block_asc_reader(path: Path):
             return 0.0
 
     return AfterBlockASCReader(str(path), relative_timestamp=False)
-
-
-def _channel_label(channel) -> str:
-    """A python-can message's channel as a name (as ``Frames.from_messages`` names it)."""
-    if channel is None:
-        return "can0"
-    if isinstance(channel, int) or (isinstance(channel, str) and channel.isdigit()):
-        return f"can{channel}"
-    return str(channel)
 
 
 def write_python_can(
