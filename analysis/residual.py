@@ -326,7 +326,7 @@ def write_candidate_figure(
             fontsize=7,
         )
         ax.axvline(min_score, color="k", ls="--", lw=0.7)
-        ax.set_xlabel("score (relative reduction of squared error; held-out for the judged)")
+        ax.set_xlabel("score (relative reduction of squared error;\nheld-out for the judged)")
         ax.set_title(f"round {rnd}")
         ax.invert_yaxis()
     fig.suptitle(
