@@ -16,6 +16,7 @@ Usage: ``python bench/bench_simulate.py [--duration 50] [--road sweep] [--method
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import re
@@ -404,6 +405,97 @@ def error_norms_side_by_side(road_text: str, duration: float, schemes: list[str]
     print()
 
 
+#: A child timing the fast engine of the tree it runs in (sys.argv[1]) in-process: per scheme,
+#: the best of sys.argv[5] CPU times (the run alone), its integrator statistics, as JSON
+REVISION_CHILD = """
+import json, os, sys, time
+sys.path.insert(0, sys.argv[1])
+from analysis.parameters import Parameters
+from analysis.roads import parse_road
+from drake_systems import fast_engine as fe
+params, road, duration = Parameters(), parse_road(sys.argv[2]), float(sys.argv[3])
+out = {}
+for scheme in sys.argv[4].split(","):
+    prepared = fe.prepare(params, scheme)
+    best = float("inf")
+    for _ in range(int(sys.argv[5])):
+        c0 = time.process_time()
+        _, stats = fe.simulate_fast(params, road, scheme, duration, prepared=prepared)
+        best = min(best, time.process_time() - c0)
+    out[scheme] = {"cpu": best, **stats}
+print(json.dumps(out))
+"""
+
+
+def revisions_side_by_side(
+    rev: str, road_text: str, duration: float, schemes: list[str], repeats: int, rounds: int = 2
+) -> None:
+    """The fast engine of git revision ``rev`` (its tree from ``git archive``, its own fresh
+    ``PALS_CACHE_DIR``) against the working tree's, in-process runs in child processes
+    alternating between the two (``rounds`` each, the best of ``repeats`` runs a scheme in
+    each), both on the JIT module: CPU s, evaluations, steps and the ratios."""
+    root = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
+    road = parse_road(road_text)
+    with tempfile.TemporaryDirectory() as tmp:
+        tree = os.path.join(tmp, "tree")
+        os.makedirs(tree)
+        archive = subprocess.run(
+            ["git", "-C", root, "archive", rev], capture_output=True, check=True
+        ).stdout
+        subprocess.run(["tar", "-x", "-C", tree], input=archive, check=True)
+        sides = {
+            rev: (tree, {"PALS_CACHE_DIR": os.path.join(tmp, "cache")}),
+            "working tree": (root, {}),
+        }
+
+        def child(side: str, runs: int) -> dict:
+            path, env = sides[side]
+            proc = subprocess.run(
+                [sys.executable, "-c", REVISION_CHILD, path, road_text, repr(duration)]
+                + [",".join(schemes), str(runs)],
+                capture_output=True,
+                text=True,
+                cwd=path,
+                env={**os.environ, "PALS_ENGINE_AOT": "0", **env},
+            )
+            if proc.returncode != 0:
+                raise RuntimeError(f"{side}: {proc.stderr.strip()[-400:]}")
+            return json.loads(proc.stdout.strip().splitlines()[-1])
+
+        for side in sides:  # compile (or load) each side's module before the clock
+            child(side, 1)
+        best: dict = {}
+        load = [os.getloadavg()[0]]
+        for _ in range(rounds):
+            for side in sides:
+                for scheme, r in child(side, repeats).items():
+                    kept = best.setdefault(side, {}).get(scheme)
+                    if kept is None or r["cpu"] < kept["cpu"]:
+                        best[side][scheme] = r
+            load.append(os.getloadavg()[0])
+    print(
+        f"Fast engine of {rev} vs the working tree's: {duration:g} s of {road.label()}, "
+        f"in-process, {rounds} alternating child processes each, the best of {repeats} runs "
+        f"(CPU s; load average {min(load):.1f}-{max(load):.1f})"
+    )
+    for scheme in schemes:
+        for side in sides:
+            r = best[side][scheme]
+            print(
+                f"  {scheme:<9} {side:<14} {r['cpu']:.3f} s CPU ({duration / r['cpu']:6.1f}x real "
+                f"time), {int(r['derivative_evaluations'])} evaluations, {int(r['steps'])} steps "
+                f"({int(r['rejected_steps'])} rejected), "
+                f"{r['cpu'] / r['derivative_evaluations'] * 1e9:.0f} ns CPU each"
+            )
+        a, b = (best[side][scheme] for side in sides)
+        print(
+            f"  {scheme:<9} ratio {rev} / working tree: CPU {a['cpu'] / b['cpu']:.2f}x, "
+            f"evaluations {a['derivative_evaluations'] / b['derivative_evaluations']:.2f}x"
+        )
+    print()
+    sys.stdout.flush()
+
+
 def engines_side_by_side(
     road_text: str, duration: float, schemes: list[str], processes: bool, tight: bool
 ) -> list:
@@ -606,6 +698,18 @@ def main(argv=None) -> int:
         help="runs of each error norm in the side-by-side of the fast engine's norms (0: none)",
     )
     ap.add_argument(
+        "--against",
+        default="",
+        help="a git revision whose fast engine is timed against the working tree's first "
+        "(alternating child processes; e.g. HEAD for uncommitted changes)",
+    )
+    ap.add_argument(
+        "--against-repeats",
+        type=int,
+        default=5,
+        help="in-process runs a scheme in each child process of --against",
+    )
+    ap.add_argument(
         "--only-startup",
         action="store_true",
         help="only the start-up figures (warm start, first step, whole process)",
@@ -616,6 +720,10 @@ def main(argv=None) -> int:
     if args.only_startup:
         start_up(all_schemes, args.duration, args.road)
         return 0
+    if args.against:
+        revisions_side_by_side(
+            args.against, args.road, args.duration, all_schemes, args.against_repeats
+        )
     if args.norm_repeats > 0:
         error_norms_side_by_side(args.road, args.duration, all_schemes, args.norm_repeats)
     side = engines_side_by_side(

@@ -63,7 +63,214 @@ FAST_SCHEMES = ("passive", "torque", "position")
 #: Road samples [s]: ``road.add_road_source``'s default, which the Diagram interpolates
 ROAD_DT_S = 1e-3
 
-# Appended to compiled_stepper.stepper_source (plant, bus, road_eval, advance are module
+# Tsitouras 5(4) (Ch. Tsitouras, Comput. Math. Appl. 62 (2011) 770-775; the coefficients as
+# OrdinaryDiffEq's Tsit5 writes them): stages 0-5, the 5th-order weights as stage 6 (f at the new
+# point: FSAL), the error weights (b - b_hat) and the free 4th-order dense output
+# y(t + th h) = x + h sum_i b_i(th) k_i, b_i(th) = sum_m P[m][i] th^(m + 1). The same accuracy as
+# the bridge's Dormand-Prince 5(4) at ~10 % fewer evaluations here (docs/fast-engine.md).
+TSIT5_C = (0.0, 0.161, 0.327, 0.9, 0.9800255409045097, 1.0, 1.0)
+TSIT5_A = {
+    1: {0: 0.161},
+    2: {0: -0.008480655492356989, 1: 0.335480655492357},
+    3: {0: 2.8971530571054935, 1: -6.359448489975075, 2: 4.3622954328695815},
+    4: {
+        0: 5.325864828439257,
+        1: -11.748883564062828,
+        2: 7.4955393428898365,
+        3: -0.09249506636175525,
+    },
+    5: {
+        0: 5.86145544294642,
+        1: -12.92096931784711,
+        2: 8.159367898576159,
+        3: -0.071584973281401,
+        4: -0.028269050394068383,
+    },
+    6: {
+        0: 0.09646076681806523,
+        1: 0.01,
+        2: 0.4798896504144996,
+        3: 1.379008574103742,
+        4: -3.290069515436081,
+        5: 2.324710524099774,
+    },
+}
+TSIT5_E = {
+    0: -0.00178001105222577714,
+    1: -0.0008164344596567469,
+    2: 0.007880878010261995,
+    3: -0.1447110071732629,
+    4: 0.5823571654525552,
+    5: -0.45808210592918697,
+    6: 0.015151515151515152,
+}
+TSIT5_P = (
+    {0: 1.0},
+    {
+        0: -2.763706197274826,
+        1: 0.13169999999999998,
+        2: 3.9302962368947516,
+        3: -12.411077166933676,
+        4: 37.50931341651104,
+        5: -27.896526289197286,
+        6: 1.5,
+    },
+    {
+        0: 2.9132554618219126,
+        1: -0.2234,
+        2: -5.941033872131505,
+        3: 30.33818863028232,
+        4: -88.1789048947664,
+        5: 65.09189467479366,
+        6: -4.0,
+    },
+    {
+        0: -1.0530884977290216,
+        1: 0.1017,
+        2: 2.490627285651253,
+        3: -16.548102889244902,
+        4: 47.37952196281928,
+        5: -34.87065786149661,
+        6: 2.5,
+    },
+)
+
+
+def _combination(weights: dict) -> str:
+    """sum_j w_j * k[j, i] as source text (the nonzero weights only, as exact float literals)."""
+    return " + ".join(f"{float(w)!r} * k[{j}, i]" for j, w in sorted(weights.items()))
+
+
+def integrator_source() -> str:
+    """``tsit5_dense`` and ``tsit5_advance``: the tableau above written out (nonzero weights
+    only), with the contract of ``compiled_stepper``'s ``dense_rows`` and ``advance``."""
+    stages = []
+    for s in range(1, 7):
+        stages += [
+            "        for i in range(n):",
+            f"            xs[i] = x[i] + h * ({_combination(TSIT5_A[s])})",
+            f"        ts = t + {float(TSIT5_C[s])!r} * h",
+        ]
+        if s < 6:  # stage 6 is at t + h, as stage 5: the same road
+            stages.append("        road_eval(ts, road_dt, road_z, road_zd, r)")
+        stages.append("        c[2] = a0 + slope * (ts - t0)")
+        stages.append(f"        plant(xs, r, c, q, k[{s}], y)")
+    dense = [f"                q{m} = {_combination(TSIT5_P[m])}" for m in range(4)]
+    return _DENSE.replace("{coefficients}", "\n".join(dense)) + _ADVANCE.replace(
+        "{stages}", "\n".join(stages)
+    ).replace("{e}", _combination(TSIT5_E))
+
+
+_DENSE = '''
+
+@numba.njit(cache=True, fastmath=False, error_model="numpy")
+def tsit5_dense(x, xs, k, h, t, t_new, final, log_t, j, raw, row0):
+    """The state at the log instants log_t[j], ... in the accepted step of size h from (t, x) to
+    (t_new, xs) (every remaining one if ``final``) into raw[row0 + j, :n]: xs itself at the
+    step's end, else the pair's free 4th-order dense output. Returns the next j."""
+    n = x.shape[0]
+    n_log = log_t.shape[0]
+    while j < n_log and (final or log_t[j] <= t_new):
+        th = (log_t[j] - t) / h
+        row = row0 + j
+        if log_t[j] >= t_new or th >= 1.0:
+            for i in range(n):
+                raw[row, i] = xs[i]
+        else:
+            for i in range(n):
+{coefficients}
+                raw[row, i] = x[i] + h * th * (q0 + th * (q1 + th * (q2 + th * q3)))
+        j += 1
+    return j
+'''
+
+_ADVANCE = '''
+
+@numba.njit(cache=True, fastmath=False, error_model="numpy")
+def tsit5_advance(x, t, t_end, command, slope, q, road_dt, road_z, road_zd, h, rtol, atol, h_max,
+                  k, xs, y, r, c, stats, log_t, raw, row0, first):
+    """Tsitouras 5(4) from t to t_end; x is updated in place.
+
+    The command is held, except its target LSS angle command[2], which ramps at ``slope``
+    [rad/s] from its value at t (CSP interpolation; 0: held). Steps end at t_end and at the
+    road's knots k * road_dt (its cubic pieces meet there with a jump in the second derivative;
+    f carries over: FSAL). Error norm: scipy's RK45 one with rtol (n,) a relative tolerance per
+    state, atol the absolute one. Log instants log_t (ascending, in (t, t_end]) end no steps:
+    their states go to raw[row0 + j, :n] (``tsit5_dense``). q: the parameter vector. k:
+    (STAGE_ROWS, n) stage derivatives, xs: (n,) stage state (at the end of a step: the 5th-order
+    solution), y: plant output scratch, r: road (2,), c: (3,) command of a stage, stats: [steps,
+    rejected steps, derivative evaluations] (accumulated), first[0]: the first accepted step's
+    size [s]. Returns the step size to start the next call with, or -1.0 when the step size
+    underflows.
+    """
+    n = x.shape[0]
+    t0 = t
+    a0 = command[2]
+    c[0] = command[0]
+    c[1] = command[1]
+    c[2] = a0
+    road_eval(t, road_dt, road_z, road_zd, r)
+    plant(x, r, c, q, k[0], y)
+    stats[2] += 1
+    if h <= 0.0:
+        h = 1e-4
+    if h > h_max:
+        h = h_max
+    h_next = h
+    accepted = False
+    j = 0
+    # the next knot after t (a knot within 1 ns of t or t_end counts as that instant)
+    tiny = 1e-6 * road_dt
+    knot = int((t + tiny) / road_dt) + 1
+    while t < t_end:
+        stop = t_end
+        t_knot = knot * road_dt
+        if t_knot < t_end - tiny:
+            stop = t_knot
+        last = False
+        if t + h >= stop - 1e-15 * abs(stop):
+            h_next = h
+            h = stop - t
+            last = True
+{stages}
+        stats[2] += 6
+        err2 = 0.0
+        for i in range(n):
+            e = {e}
+            sc = atol + rtol[i] * max(abs(x[i]), abs(xs[i]))
+            err2 += (h * e / sc) ** 2
+        err = (err2 / n) ** 0.5
+        if err <= 1.0:
+            final = last and stop == t_end
+            t_new = stop if last else t + h
+            if j < log_t.shape[0] and (final or log_t[j] <= t_new):
+                j = tsit5_dense(x, xs, k, h, t, t_new, final, log_t, j, raw, row0)
+            if not accepted:
+                accepted = True
+                first[0] = h
+            if last and not final:
+                knot += 1
+            t = t_new
+            for i in range(n):
+                x[i] = xs[i]
+                k[0, i] = k[6, i]  # FSAL: f at the new point is the next step's first stage
+            stats[0] += 1
+            fac = 5.0 if err == 0.0 else min(5.0, max(0.2, 0.9 * err ** -0.2))
+            if last:
+                # a step truncated at a knot or t_end says little: go on with the step size
+                # the error control had before the truncation (at most grown by fac)
+                h = min(h_max, max(h_next, h * fac))
+            else:
+                h = min(h_max, h * fac)
+        else:
+            stats[1] += 1
+            h = h * max(0.2, 0.9 * err ** -0.2)
+            if h < 1e-12:
+                return -1.0
+    return h
+'''
+
+# Appended to compiled_stepper.stepper_source (plant, bus, road_eval, the integrator are module
 # globals there, so numba's on-disk cache holds; a jitted function passed as an argument would not).
 _KERNEL_SOURCE = '''
 
@@ -80,8 +287,8 @@ def advance_logged(x, t, t_end, command, slope, q, log_t, raw, row0, road_dt, ro
     cs[0] = command[0]
     cs[1] = command[1]
     cs[2] = a0
-    h = advance(x, t, t_end, cs, slope, q, road_dt, road_z, road_zd, h, rtol, atol, h_max, k, xs,
-                y, r, c, stats, log_t, raw, row0, first)
+    h = tsit5_advance(x, t, t_end, cs, slope, q, road_dt, road_z, road_zd, h, rtol, atol, h_max,
+                      k, xs, y, r, c, stats, log_t, raw, row0, first)
     if h < 0.0:
         return h
     for j in range(log_t.shape[0]):
@@ -224,7 +431,7 @@ def engine_source(params: Parameters) -> tuple[str, dict]:
     from drake_systems.compiled_stepper import stepper_source
 
     src, layout = stepper_source(params, extra=geometry_functions)
-    return src + _KERNEL_SOURCE, layout
+    return src + integrator_source() + _KERNEL_SOURCE, layout
 
 
 def cache_dir() -> Path:

@@ -167,8 +167,8 @@ def test_sample_times_and_partial_periods_as_the_simulator():
 
 
 def test_log_instants_inside_steps_come_from_the_dense_output():
-    """Log instants do not end the integrator's steps (DP5's 4th-order dense output gives their
-    states): a 0.5 ms log holds the 1 ms log's samples unchanged (the same steps), and every
+    """Log instants do not end the integrator's steps (the pair's 4th-order dense output gives
+    their states): a 0.5 ms log holds the 1 ms log's samples unchanged (the same steps), and every
     signal's RMS over its samples in between is within 1e-3 of the tight Simulator's."""
     params, spec, duration, fine_s = Parameters(), parse_road("harmonic"), 1.0, 5e-4
     fine, fine_stats = simulate_fast(params, spec, "position", duration, log_period_s=fine_s)
@@ -591,3 +591,47 @@ def test_the_error_norm_scales_rtol_per_state():
                 assert np.sum(per_state[name][1][:, i] != values[:, i]) <= 2
                 continue
             assert abs(rms(per_state[name][1][:, i]) - b) <= 1e-5 * b, (name, signal)
+
+
+def test_the_tsitouras_tables_are_a_5_4_pair_with_a_4th_order_dense_output():
+    """fast_engine's Tsit5 tables, one step in numpy on y' = [-2 t y0^2, y1 cos t] (exact
+    solution [1 / (1 + t^2), exp(sin t)]): the stages' rows sum to their nodes, the last stage is
+    the solution (FSAL), the error weights sum to 0; halving h divides the local error of the
+    solution by ~2^6 (5th order), of the error estimate by ~2^5 (its 4th-order partner) and of
+    the dense output inside the step by ~2^5 (4th order); the dense output ends on the solution."""
+    from drake_systems.fast_engine import TSIT5_A, TSIT5_C, TSIT5_E, TSIT5_P
+
+    for s, row in TSIT5_A.items():
+        assert sum(row.values()) == pytest.approx(TSIT5_C[s], abs=1e-14), s
+    assert TSIT5_C[6] == 1.0 and sum(TSIT5_E.values()) == pytest.approx(0.0, abs=1e-15)
+
+    def f(t, y):
+        return np.array([-2.0 * t * y[0] ** 2, y[1] * np.cos(t)])
+
+    def exact(t):
+        return np.array([1.0 / (1.0 + t * t), np.exp(np.sin(t))])
+
+    def step(t, h):
+        y = exact(t)
+        k = [f(t, y)]
+        for s in range(1, 7):
+            k.append(f(t + TSIT5_C[s] * h, y + h * sum(w * k[j] for j, w in TSIT5_A[s].items())))
+        y1 = y + h * sum(w * k[j] for j, w in TSIT5_A[6].items())
+        err = h * sum(w * k[j] for j, w in TSIT5_E.items())
+
+        def dense(th):
+            return y + h * th * sum(
+                th**m * sum(w * k[j] for j, w in TSIT5_P[m].items()) for m in range(4)
+            )
+
+        inside = max(
+            np.abs(dense(th) - exact(t + th * h)).max() for th in np.linspace(0.05, 0.95, 19)
+        )
+        assert np.allclose(dense(1.0), y1, rtol=0, atol=1e-14)
+        return np.abs(y1 - exact(t + h)).max(), np.abs(err).max(), inside
+
+    coarse, fine = step(0.3, 0.05), step(0.3, 0.025)
+    local, estimate, dense = (np.log2(a / b) for a, b in zip(coarse, fine))
+    assert 5.5 < local < 7.5, local
+    assert 4.5 < estimate < 5.5, estimate
+    assert 4.5 < dense < 5.5, dense
