@@ -406,23 +406,27 @@ def error_norms_side_by_side(road_text: str, duration: float, schemes: list[str]
 
 
 #: A child timing the fast engine of the tree it runs in (sys.argv[1]) in-process: per scheme,
-#: the best of sys.argv[5] CPU times (the run alone), its integrator statistics, as JSON
+#: the best of sys.argv[5] CPU times (the run alone), its integrator statistics, and the CPU of
+#: its prepare (with an empty cache: the cold compile, pydrake imported before), as JSON
 REVISION_CHILD = """
 import json, os, sys, time
 sys.path.insert(0, sys.argv[1])
+import pydrake.symbolic
 from analysis.parameters import Parameters
 from analysis.roads import parse_road
 from drake_systems import fast_engine as fe
 params, road, duration = Parameters(), parse_road(sys.argv[2]), float(sys.argv[3])
 out = {}
 for scheme in sys.argv[4].split(","):
+    c0 = time.process_time()
     prepared = fe.prepare(params, scheme)
+    out[scheme] = {"prepare": time.process_time() - c0}
     best = float("inf")
     for _ in range(int(sys.argv[5])):
         c0 = time.process_time()
         _, stats = fe.simulate_fast(params, road, scheme, duration, prepared=prepared)
         best = min(best, time.process_time() - c0)
-    out[scheme] = {"cpu": best, **stats}
+    out[scheme].update({"cpu": best, **stats})
 print(json.dumps(out))
 """
 
@@ -430,10 +434,11 @@ print(json.dumps(out))
 def revisions_side_by_side(
     rev: str, road_text: str, duration: float, schemes: list[str], repeats: int, rounds: int = 2
 ) -> None:
-    """The fast engine of git revision ``rev`` (its tree from ``git archive``, its own fresh
-    ``PALS_CACHE_DIR``) against the working tree's, in-process runs in child processes
-    alternating between the two (``rounds`` each, the best of ``repeats`` runs a scheme in
-    each), both on the JIT module: CPU s, evaluations, steps and the ratios."""
+    """The fast engine of git revision ``rev`` (its tree from ``git archive``) against the
+    working tree's, each with a fresh ``PALS_CACHE_DIR``: the cold compile (the first child's
+    prepare, CPU), then in-process runs in child processes alternating between the two
+    (``rounds`` each, the best of ``repeats`` runs a scheme in each), both on the JIT module:
+    CPU s, evaluations, steps and the ratios."""
     root = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
     road = parse_road(road_text)
     with tempfile.TemporaryDirectory() as tmp:
@@ -444,8 +449,8 @@ def revisions_side_by_side(
         ).stdout
         subprocess.run(["tar", "-x", "-C", tree], input=archive, check=True)
         sides = {
-            rev: (tree, {"PALS_CACHE_DIR": os.path.join(tmp, "cache")}),
-            "working tree": (root, {}),
+            rev: (tree, {"PALS_CACHE_DIR": os.path.join(tmp, "cache-rev")}),
+            "working tree": (root, {"PALS_CACHE_DIR": os.path.join(tmp, "cache")}),
         }
 
         def child(side: str, runs: int) -> dict:
@@ -462,8 +467,7 @@ def revisions_side_by_side(
                 raise RuntimeError(f"{side}: {proc.stderr.strip()[-400:]}")
             return json.loads(proc.stdout.strip().splitlines()[-1])
 
-        for side in sides:  # compile (or load) each side's module before the clock
-            child(side, 1)
+        cold = {side: child(side, 1)[schemes[0]]["prepare"] for side in sides}
         best: dict = {}
         load = [os.getloadavg()[0]]
         for _ in range(rounds):
@@ -477,6 +481,10 @@ def revisions_side_by_side(
         f"Fast engine of {rev} vs the working tree's: {duration:g} s of {road.label()}, "
         f"in-process, {rounds} alternating child processes each, the best of {repeats} runs "
         f"(CPU s; load average {min(load):.1f}-{max(load):.1f})"
+    )
+    print(
+        "  cold compile (generation and compile, fresh cache, pydrake imported before; CPU; "
+        "goal <= 10 s): " + ", ".join(f"{side} {t:.2f} s" for side, t in cold.items())
     )
     for scheme in schemes:
         for side in sides:
@@ -629,7 +637,7 @@ def _print_engine_row(row, duration: float) -> None:
     print(
         f"  {'':<9} steps          drake {sd['steps']} RK3 ({sd['derivative_evaluations']} "
         "derivative "
-        f"evaluations) | fast {int(sf['steps'])} DP5(4) ({int(sf['derivative_evaluations'])}); "
+        f"evaluations) | fast {int(sf['steps'])} Tsit5 ({int(sf['derivative_evaluations'])}); "
         f"load/build: drake {rd.build_time_s:.2f} s, fast {rf.build_time_s:.2f} s"
     )
     sys.stdout.flush()
