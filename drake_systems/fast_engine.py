@@ -1,10 +1,10 @@
 """The fast engine of ``pals simulate``: the rig Diagram's model run in compiled code.
 
 The continuous plant, its bus and the position law's geometry are the Diagram's own Expressions
-compiled by :mod:`drake_systems.compiled_stepper` (with the road's cubic Hermite and an embedded
-Dormand-Prince 5(4)), every parameter read at run time from one vector ``q``
-(:mod:`drake_systems.engine_params`): one compiled module per model structure, cached on disk,
-shared by every parameter set. The discrete part is the scheme's law
+compiled by :mod:`drake_systems.compiled_stepper` (with the road's cubic Hermite), integrated by
+an embedded Tsitouras 5(4) pair (:func:`integrator_source`), every parameter read at run time
+from one vector ``q`` (:mod:`drake_systems.engine_params`): one compiled module per model
+structure, cached on disk, shared by every parameter set. The discrete part is the scheme's law
 (:class:`drake_systems.hinf_law.SchemeLaw`'s matrices) stepped at the Diagram's SYNC instants with
 its semantics (the command latched one SYNC late, the CSP ramp, the log before the updates), in
 the compiled loop ``run_sync``; ``compiled_law=False`` calls ``SchemeLaw.compute`` instead.
