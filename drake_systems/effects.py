@@ -249,6 +249,7 @@ REFINEMENT = (
     Refined("torque_constant_Nm_per_A", 0.07, 0.03),
     Refined("gearbox_efficiency", 0.07, 0.03),
     Refined("power_flow_smoothing_W", 1.0, 1.0, low=0.95),
+    Refined("model.linkage_curvature", 1.5, 1.0),
 )
 REFINED_NAMES = frozenset(r.name for r in REFINEMENT)
 

@@ -157,6 +157,25 @@ def _series(loaded, name):
     return (t[ok], v[ok]) if ok.sum() >= 2 else None
 
 
+#: CiA 402 statusword: (mask, value) of "operation enabled", the only state with the power stage
+#: on (bits 0-3, 5, 6)
+OPERATION_ENABLED = (0x6F, 0x27)
+
+
+def zero_where_disabled(current: np.ndarray, t: np.ndarray, statusword) -> np.ndarray:
+    """The current [A] with 0 where the drive's last statusword before ``t`` is not "operation
+    enabled": a drive with its power stage off carries no current, what it reports there is its
+    sensor's noise (which would drive the replay's motor)."""
+    if statusword is None:
+        return current
+    ts, sw = statusword
+    k = np.searchsorted(ts, t, side="right") - 1
+    known = k >= 0
+    state = np.round(sw[np.clip(k, 0, None)]).astype(np.int64)
+    off = known & ((state & OPERATION_ENABLED[0]) != OPERATION_ENABLED[1])
+    return np.where(off, 0.0, current) if off.any() else current
+
+
 def prepare(loaded, params: Parameters, max_duration_s: float | None = None) -> ReplayData:
     """Inputs and measured signals of a loaded log on the road signal's (uniform) sample grid."""
     road = _series(loaded, "road_position_m")
@@ -184,6 +203,7 @@ def prepare(loaded, params: Parameters, max_duration_s: float | None = None) -> 
     z_r = np.interp(t, *road)
     if iq is not None:
         current, source = np.interp(t, *iq), "measured"
+        current = zero_where_disabled(current, t, _series(loaded, "statusword"))
     elif cmd is not None:
         mode = _series(loaded, "mode_of_operation")
         if mode is not None and np.any(np.abs(mode[1] - 8.0) < 0.5):
@@ -218,16 +238,20 @@ def prepare(loaded, params: Parameters, max_duration_s: float | None = None) -> 
 #: the period (a fast current loop), so the sample-linear current lags the real one by up to
 #: half a period; the replay's current is advanced by this lead [s].
 IQ_LEAD = "input.iq_lead_s"
+#: The replay's linkage curvature (``replay.LINKAGE_CURVATURE``: 1 the declared four-bar),
+#: refined with the declared values (``effects.REFINEMENT``).
+CURVATURE = "model.linkage_curvature"
+_DEFAULTS = {CURVATURE: 1.0}
 
 
 def _correction(name: str) -> bool:
-    return name.startswith("sensor.") or name.startswith("input.")
+    return name.startswith(("sensor.", "input.", "model."))
 
 
 @dataclass(frozen=True)
 class Model:
-    """Plant parameters, sensor corrections (``sensor.<signal>.<kind>``) and the input timing
-    (``IQ_LEAD``)."""
+    """Plant parameters, sensor corrections (``sensor.<signal>.<kind>``), the input timing
+    (``IQ_LEAD``) and the replay's linkage curvature (``CURVATURE``)."""
 
     params: Parameters
     sensors: tuple[tuple[str, float], ...] = ()
@@ -245,8 +269,13 @@ class Model:
 
     def value(self, name: str) -> float:
         if _correction(name):
-            return self.sensor(name, 1.0 if name.endswith(".gain") else 0.0)
+            return self.sensor(name, _DEFAULTS.get(name, 1.0 if name.endswith(".gain") else 0.0))
         return float(getattr(self.params, name))
+
+
+def _inputs(model: Model) -> dict[str, float]:
+    """The replay's settings of ``model`` besides its parameters (``Evaluator.plant_outputs``)."""
+    return {"lead_s": model.value(IQ_LEAD), "curvature": model.value(CURVATURE)}
 
 
 def apply_sensors(
@@ -309,15 +338,25 @@ class Evaluator:
         #: the four-bar's mean shifts on this log's motion (see geometric_offset_band)
         self.offset_band = geometric_offset_band(base, None if defl is None else defl[ev])
 
-    def plant_outputs(self, params: Parameters, with_states: bool = False, lead_s: float = 0.0):
-        """Predicted outputs (and states) for ``params``, the current advanced by ``lead_s``."""
-        key = (tuple(sorted(params.as_dict().items())), with_states, lead_s)
+    def plant_outputs(
+        self,
+        params: Parameters,
+        with_states: bool = False,
+        lead_s: float = 0.0,
+        curvature: float = 1.0,
+    ):
+        """Predicted outputs (and states) for ``params``, the current advanced by ``lead_s``,
+        the linkage's ``curvature``."""
+        key = (tuple(sorted(params.as_dict().items())), with_states, lead_s, curvature)
         hit = self._cache.get(key)  # (get/set only: the screening threads share the cache)
         if hit is None:
             t = self.data.time_s
             iq = np.interp(t + lead_s, t, self.data.iq_A) if lead_s else None
             res = self.replayer.run(
-                _diff(params, self.replayer.base), with_states=with_states, iq_A=iq
+                _diff(params, self.replayer.base),
+                with_states=with_states,
+                iq_A=iq,
+                curvature=curvature,
             )
             out, states = res if with_states else (res, None)
             hit = ({name: out[:, OUTPUT_NAMES.index(name)] for name in self.channels}, states)
@@ -327,7 +366,7 @@ class Evaluator:
         return hit
 
     def predict(self, model: Model) -> dict[str, np.ndarray]:
-        pred, _ = self.plant_outputs(model.params, lead_s=model.value(IQ_LEAD))
+        pred, _ = self.plant_outputs(model.params, **_inputs(model))
         return apply_sensors(model, self.data.time_s, pred)
 
     def residual_vector(self, pred: Mapping[str, np.ndarray]) -> np.ndarray:
@@ -664,7 +703,7 @@ def search(lin: Linearized, effect: Effect, n_eff: float, declared: Model) -> Ca
     cols = lin.columns(name)
     n_before = ev.replayer.n_replays
     if effect.kind == SENSOR:
-        plant_pred, _ = ev.plant_outputs(base.params, lead_s=base.value(IQ_LEAD))
+        plant_pred, _ = ev.plant_outputs(base.params, **_inputs(base))
 
         def resid(v):
             return ev.residual_vector(
@@ -1116,7 +1155,7 @@ def find_effects(
 
 def _regressors(ev: Evaluator, model: Model) -> dict[str, np.ndarray]:
     """Inputs and model states on the evaluation window, for the cross-correlations."""
-    _, states = ev.plant_outputs(model.params, with_states=True, lead_s=model.value(IQ_LEAD))
+    _, states = ev.plant_outputs(model.params, with_states=True, **_inputs(model))
     sl = ev.eval_slice
     regs = {"road_position_m": ev.data.road_position_m[sl], "iq_A": ev.data.iq_A[sl]}
     for name in ("zdot_s", "thetadot_lw", "omega_lss"):

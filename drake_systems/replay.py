@@ -95,7 +95,18 @@ _DERIVED = (
     "tyre_precompression_m",
     "wheel_z0_m",
     "rocker_angle0_rad",
+    "strut_ratio_eq",
+    "rocker_ratio_eq_rad_per_m",
+    "linkage_curvature",
+    "strut_preload_stiffness_N_per_m",
 )
+#: The linkage's curvature [1: the four-bar as declared]: the strut length and the rocker angle
+#: are their tangents in the deflection at the static equilibrium plus this factor times the rest
+#: of the four-bar's (0: both linear in the deflection, as the paper's linear equivalents). The
+#: strut's preload times the length's curvature is part of the linear stiffness along the
+#: deflection (2 k_SD (l_eq - l_0) l''/2, 4 % of it): a spring of (1 - curvature) times that
+#: keeps the linear stiffness, so the factor changes the curvature only.
+LINKAGE_CURVATURE = 1.0
 _IDX = {n: i for i, n in enumerate(_FIELDS + _DERIVED)}
 (
     MS,
@@ -132,6 +143,10 @@ _IDX = {n: i for i, n in enumerate(_FIELDS + _DERIVED)}
     D0,
     ZW0,
     RC0,
+    LSL,
+    RSL,
+    KAP,
+    KPC,
 ) = range(len(_IDX))
 
 
@@ -178,18 +193,34 @@ def geometry_key(p: Parameters) -> tuple:
     return tuple(getattr(p, n) for n in _GEOMETRY_FIELDS)
 
 
-def parameter_vector(p: Parameters, model: RigModel | None = None) -> np.ndarray:
-    """The kernel's parameter vector for ``p`` (derived constants as ``RigModel`` computes them)."""
+def parameter_vector(
+    p: Parameters, model: RigModel | None = None, curvature: float = LINKAGE_CURVATURE
+) -> np.ndarray:
+    """The kernel's parameter vector for ``p`` (derived constants as ``RigModel`` computes them)
+    and the linkage's ``curvature`` (:data:`LINKAGE_CURVATURE`)."""
     model = model if model is not None and geometry_key(model.p) == geometry_key(p) else RigModel(p)
     g = Geometry(p)
     th0 = p.wishbone_angle_eq_rad
+    kin = Kinematics.of(model)
+    x0 = (th0 - kin.centre) * kin.inv_half_width
+    lw_c, lw_s = p.wishbone_length_m * math.cos(th0), p.wishbone_length_m * math.sin(th0)
+    l_th = float(np.polyval(kin.strut_d1[::-1], x0))  # dl/dtheta [m/rad]
+    l_thth = float(np.polyval(np.polyder(kin.strut_d1[::-1]), x0)) * kin.inv_half_width
+    l_xx = (l_thth + l_th * lw_s / lw_c) / lw_c**2  # d2l/dx2, x = L sin theta - z0 [1/m]
+    l_free = g.strut_free_length_m()
+    l_eq = float(model.strut_poly.value(th0))
     vec = [float(getattr(p, n)) for n in _FIELDS]
     vec += [
-        g.strut_free_length_m(),  # depends on m_s and k_SD: keeps theta_LW0 the equilibrium
-        float(model.strut_poly.value(th0)),
+        l_free,  # depends on m_s and k_SD: keeps theta_LW0 the equilibrium
+        l_eq,
         (p.sprung_mass_kg + p.unsprung_mass_kg) * p.gravity_m_s2 / p.tyre_stiffness_N_per_m,
         model.wheel_z0_m,
         model.rocker_angle0_rad,
+        # d/d(deflection) = d/dtheta / (L cos theta) (the series' derivatives are per rad)
+        l_th / lw_c,
+        float(np.polyval(kin.rocker_d1[::-1], x0)) / lw_c,
+        float(curvature),
+        (1.0 - curvature) * p.strut_stiffness_N_per_m * (l_eq - l_free) * l_xx,
     ]
     return np.array(vec, dtype=np.float64)
 
@@ -256,6 +287,10 @@ def param_tuple(P):
         P[31],
         P[32],
         P[33],
+        P[34],
+        P[35],
+        P[36],
+        P[37],
     )
 
 
@@ -282,6 +317,16 @@ def _deriv(z_s, th, zd_s, thd, th_b_raw, th_lss, w_lss, z_r, zd_r, iq, P, kcl, k
     rc, beta1, dbeta1, l_sd, beta3 = _series5(C, xx)  # Poly1D's derivatives are per rad
     lw = P[LW]
     c, s = math.cos(th), math.sin(th)
+    kap = P[KAP]
+    f_pc = 0.0  # the preload's part of the linear stiffness the curvature's factor takes away
+    if kap != 1.0:  # the curvature scaled about the tangents in the deflection x = L sin - z0
+        x, dx, ddx = lw * s - P[ZW0], lw * c, -lw * s  # and dx/dtheta, d2x/dtheta2
+        l_sd = P[LEQ] + P[LSL] * x + kap * (l_sd - P[LEQ] - P[LSL] * x)
+        beta3 = P[LSL] * dx + kap * (beta3 - P[LSL] * dx)
+        rc = P[RC0] + P[RSL] * x + kap * (rc - P[RC0] - P[RSL] * x)
+        beta1 = P[RSL] * dx + kap * (beta1 - P[RSL] * dx)
+        dbeta1 = P[RSL] * ddx + kap * (dbeta1 - P[RSL] * ddx)
+        f_pc = P[KPC] * x * dx
     beta2, dbeta2 = lw * c, -lw * s
     scrub, dscrub = -lw * s, -lw * c
     m_s, m_u, j_l, grav = P[MS], P[MU], P[JL], P[GRAV]
@@ -327,7 +372,12 @@ def _deriv(z_s, th, zd_s, thd, th_b_raw, th_lss, w_lss, z_r, zd_r, iq, P, kcl, k
     # rig generalized forces and accelerations
     q_z = f_tz + f_rail - m11 * grav
     q_th = (
-        (f_tz - m_u * grav) * beta2 - tension * beta3 + f_ty * scrub + f_susp * beta2 + t_s * beta1
+        (f_tz - m_u * grav) * beta2
+        - tension * beta3
+        - f_pc
+        + f_ty * scrub
+        + f_susp * beta2
+        + t_s * beta1
     )
     r1, r2 = q_z - h1, q_th - h2
     det = m11 * m22 - m12 * m12
@@ -519,11 +569,13 @@ class Replayer:
         *,
         with_states: bool = False,
         iq_A: np.ndarray | None = None,
+        curvature: float = LINKAGE_CURVATURE,
     ):
         """Predicted ``OUTPUT_NAMES`` [N, 4] (and states [N, 7] with ``with_states``);
-        ``iq_A``: a current [A] to use instead of the inputs' (same length)."""
+        ``iq_A``: a current [A] to use instead of the inputs' (same length); ``curvature``: the
+        linkage's (:data:`LINKAGE_CURVATURE`)."""
         p = self.params(overrides)
-        vec = parameter_vector(p, self.model)
+        vec = parameter_vector(p, self.model, curvature)
         n = self.inputs.road_position_m.size
         out = np.full((n, len(OUTPUT_NAMES)), np.nan)
         states = np.full((n, len(STATE_NAMES)), np.nan)
