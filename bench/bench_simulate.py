@@ -407,11 +407,12 @@ def error_norms_side_by_side(road_text: str, duration: float, schemes: list[str]
 
 #: A child timing the fast engine of the tree it runs in (sys.argv[1]) in-process: per scheme,
 #: the best of sys.argv[5] CPU times (the run alone), its integrator statistics, and the CPU of
-#: its prepare (with an empty cache: the cold compile, pydrake imported before), as JSON
+#: its prepare (with an empty cache: the cold compile, pydrake and the model imported before),
+#: as JSON
 REVISION_CHILD = """
 import json, os, sys, time
 sys.path.insert(0, sys.argv[1])
-import pydrake.symbolic
+import pydrake.symbolic, drake_systems.diagram, drake_systems.hinf_law
 from analysis.parameters import Parameters
 from analysis.roads import parse_road
 from drake_systems import fast_engine as fe
@@ -436,9 +437,9 @@ def revisions_side_by_side(
 ) -> None:
     """The fast engine of git revision ``rev`` (its tree from ``git archive``) against the
     working tree's, each with a fresh ``PALS_CACHE_DIR``: the cold compile (the first child's
-    prepare, CPU), then in-process runs in child processes alternating between the two
-    (``rounds`` each, the best of ``repeats`` runs a scheme in each), both on the JIT module:
-    CPU s, evaluations, steps and the ratios."""
+    prepare, CPU), then in-process runs in child processes alternating between the two, the
+    order reversed every round (``rounds`` each, the best of ``repeats`` runs a scheme in each),
+    both on the JIT module: CPU s, evaluations, steps and the ratios."""
     root = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
     road = parse_road(road_text)
     with tempfile.TemporaryDirectory() as tmp:
@@ -470,8 +471,8 @@ def revisions_side_by_side(
         cold = {side: child(side, 1)[schemes[0]]["prepare"] for side in sides}
         best: dict = {}
         load = [os.getloadavg()[0]]
-        for _ in range(rounds):
-            for side in sides:
+        for n in range(rounds):  # ABBA...: the one run first gains ~10 % (measured)
+            for side in list(sides)[:: 1 if n % 2 == 0 else -1]:
                 for scheme, r in child(side, repeats).items():
                     kept = best.setdefault(side, {}).get(scheme)
                     if kept is None or r["cpu"] < kept["cpu"]:
@@ -479,11 +480,12 @@ def revisions_side_by_side(
             load.append(os.getloadavg()[0])
     print(
         f"Fast engine of {rev} vs the working tree's: {duration:g} s of {road.label()}, "
-        f"in-process, {rounds} alternating child processes each, the best of {repeats} runs "
+        f"in-process, {rounds} child processes each (ABBA...), the best of {repeats} runs "
         f"(CPU s; load average {min(load):.1f}-{max(load):.1f})"
     )
     print(
-        "  cold compile (generation and compile, fresh cache, pydrake imported before; CPU; "
+        "  cold compile (generation and compile, fresh cache, pydrake and the model imported "
+        "before; CPU; "
         "goal <= 10 s): " + ", ".join(f"{side} {t:.2f} s" for side, t in cold.items())
     )
     for scheme in schemes:
@@ -730,7 +732,7 @@ def main(argv=None) -> int:
         return 0
     if args.against:
         revisions_side_by_side(
-            args.against, args.road, args.duration, all_schemes, args.against_repeats
+            args.against, args.road, args.duration, all_schemes, args.against_repeats, 4
         )
     if args.norm_repeats > 0:
         error_norms_side_by_side(args.road, args.duration, all_schemes, args.norm_repeats)
