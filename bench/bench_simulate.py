@@ -471,7 +471,7 @@ def revisions_side_by_side(
         cold = {side: child(side, 1)[schemes[0]]["prepare"] for side in sides}
         best: dict = {}
         load = [os.getloadavg()[0]]
-        for n in range(rounds):  # ABBA...: the one run first gains ~10 % (measured)
+        for n in range(rounds):  # ABBA...: the one run first gains ~5 % (measured)
             for side in list(sides)[:: 1 if n % 2 == 0 else -1]:
                 for scheme, r in child(side, repeats).items():
                     kept = best.setdefault(side, {}).get(scheme)
