@@ -9,7 +9,9 @@ theta_LW and rates), the backlash key (``shaft.py``) and the motor-side mechanic
 rig carries; fixed-step RK4 in a numba kernel (step <= 1 ms). Parameters enter as a float
 vector (:func:`parameter_vector`), so a fit never recompiles. The equations are held against
 the numpy models and the Drake Diagram in ``tests/test_residual_replay.py``. Why not the
-Diagram, and the replay's cost: docs/residual.md.
+Diagram, and the replay's cost: docs/residual.md. ``PALS_REPLAY_KERNEL=generated``: the
+derivative generated from the Diagram's Expressions (:mod:`drake_systems.replay_codegen`)
+wherever the linkage's curvature is the Diagram's (1).
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import os
 from dataclasses import dataclass
 
 import numba
@@ -553,6 +556,11 @@ class Replayer:
         self._iq = np.ascontiguousarray(inputs.iq_A, float)
         self._x0 = None if inputs.x0 is None else np.asarray(inputs.x0, float)
         self.n_replays = 0
+        self.generated = None  # the kernel generated from the Diagram's Expressions (opt-in)
+        if os.environ.get("PALS_REPLAY_KERNEL", "hand") == "generated":
+            from drake_systems.replay_codegen import kernel_for
+
+            self.generated = kernel_for(base)
 
     def params(self, overrides: dict[str, float] | None = None) -> Parameters:
         p = self.base.with_overrides(overrides) if overrides else self.base
@@ -575,26 +583,32 @@ class Replayer:
         ``iq_A``: a current [A] to use instead of the inputs' (same length); ``curvature``: the
         linkage's (:data:`LINKAGE_CURVATURE`)."""
         p = self.params(overrides)
-        vec = parameter_vector(p, self.model, curvature)
         n = self.inputs.road_position_m.size
         out = np.full((n, len(OUTPUT_NAMES)), np.nan)
         states = np.full((n, len(STATE_NAMES)), np.nan)
         x0 = self._x0 if self._x0 is not None else equilibrium_state(p, self.model)
         x0 = x0.copy()
         x0[4] = min(max(x0[4], -p.backlash_half_gap_rad), p.backlash_half_gap_rad)
-        replay_core(
-            float(self.inputs.dt_s),
-            self.substeps,
-            self._road,
-            self._iq if iq_A is None else np.ascontiguousarray(iq_A, float),
-            x0,
-            vec,
-            self.kin.centre,
-            self.kin.inv_half_width,
-            self.series,
-            out,
-            states,
-        )
+        iq = self._iq if iq_A is None else np.ascontiguousarray(iq_A, float)
+        dt = float(self.inputs.dt_s)
+        # the Diagram has no curvature factor: the generated kernel only at the four-bar's own
+        if self.generated is not None and curvature == 1.0 and self.generated.serves(p):
+            self.generated.run(p, dt, self.substeps, self._road, iq, x0, out, states)
+        else:
+            vec = parameter_vector(p, self.model, curvature)
+            replay_core(
+                dt,
+                self.substeps,
+                self._road,
+                iq,
+                x0,
+                vec,
+                self.kin.centre,
+                self.kin.inv_half_width,
+                self.series,
+                out,
+                states,
+            )
         self.n_replays += 1
         return (out, states) if with_states else out
 

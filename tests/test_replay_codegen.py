@@ -1,0 +1,232 @@
+"""The replay kernel generated from the Diagram's Expressions: the Diagram's equations at any
+parameter set and effect combination, on one compiled module, and RK4 in its loop."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from analysis.parameters import Parameters
+from drake_systems import replay as R
+from drake_systems import replay_codegen as G
+from drake_systems.drive import DRIVE_STATE_NAMES, drive_evaluate
+from drake_systems.dynamics import PLANT_STATE_NAMES, plant_model
+from drake_systems.rig import RigModel
+from drake_systems.shaft import shaft_evaluate
+
+pytest.importorskip("pydrake")
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+#: effect coefficients and their ranges (each on or at 0 in a random parameter set)
+EFFECTS = {
+    "rail_friction_N": (0.0, 400.0),
+    "suspension_friction_N": (0.0, 300.0),
+    "strut_damping_asymmetry": (-0.6, 0.6),
+    "strut_progressive_stiffness_N_per_m3": (0.0, 5e9),
+    "plate_friction_coefficient": (0.0, 0.5),
+    "hss_friction_Nm": (0.0, 0.5),
+    "hss_viscous_Nms_per_rad": (0.0, 0.01),
+    "gearbox_coulomb_friction_Nm": (0.0, 5.0),
+}
+#: declared values moved by up to this fraction (refinement and candidates)
+MOVED = {
+    "sprung_mass_kg": 0.1,
+    "unsprung_mass_kg": 0.1,
+    "strut_stiffness_N_per_m": 0.15,
+    "strut_damping_Ns_per_m": 0.15,
+    "tyre_stiffness_N_per_m": 0.1,
+    "torque_constant_Nm_per_A": 0.1,
+    "gearbox_efficiency": 0.1,
+    "power_flow_smoothing_W": 0.8,
+    "lss_stiffness_Nm_per_rad": 0.5,
+    "hss_friction_speed_rad_s": 0.5,
+}
+
+
+@pytest.fixture(scope="module")
+def kernel():
+    return G.GeneratedKernel(Parameters())  # generated, or loaded from the cache directory
+
+
+def _random_parameters(rng, base: Parameters) -> Parameters:
+    over = {
+        n: float(rng.uniform(lo, hi)) if rng.random() < 0.5 else 0.0
+        for n, (lo, hi) in EFFECTS.items()
+    }
+    over.update({n: getattr(base, n) * float(1 + r * rng.uniform(-1, 1)) for n, r in MOVED.items()})
+    over["backlash_half_gap_rad"] = float(rng.uniform(0.001, 0.03))
+    return base.with_overrides(over)
+
+
+def _random_point(rng, p: Parameters, i: int):
+    x = np.array([0.01, 0.03, 0.2, 0.6, 0.0, 0.02, 0.5]) * rng.normal(size=7)
+    x[1] += p.wishbone_angle_eq_rad
+    alpha = p.backlash_half_gap_rad
+    x[4] = (-alpha, 0.3 * alpha, alpha, 1.2 * alpha)[i % 4]  # in contact, in the gap, beyond
+    return x, 0.01 * rng.normal(), 0.1 * rng.normal(), 2.0 * rng.normal()
+
+
+def _diagram_derivatives(p: Parameters, x, z_r, zd_r, iq):
+    """``PlantModel.evaluate`` (numpy): the Diagram's plant rows (the rig's coefficient form,
+    shaft_evaluate, drive_evaluate) with i_q set, in the replay's state order."""
+    xf = np.zeros(len(PLANT_STATE_NAMES))
+    for j, (name, _) in enumerate(G.REPLAY_STATES):
+        xf[PLANT_STATE_NAMES.index(name)] = x[j]
+    xf[PLANT_STATE_NAMES.index("iq")] = iq
+    d = plant_model(p).evaluate(xf, [z_r, zd_r, 10.0, 0.0, 0.0])["derivatives"]
+    return np.array([float(d[PLANT_STATE_NAMES.index(n)]) for n, _ in G.REPLAY_STATES])
+
+
+def _exact_derivatives(p: Parameters, x, z_r, zd_r, iq):
+    """rig.py's mass-matrix solve on the four-bar polynomials (no fitted coefficients), shaft.py
+    and the motor side of drive.py (numpy)."""
+    m = plant_model(p).rig  # RigModel(p)
+    lk = m.kinematics(x[1])
+    rc = lk.rocker_angle - m.rocker_angle0_rad
+    sh = shaft_evaluate(x[4], [x[5], x[6], rc, lk.beta1 * x[3]], p)
+    rg = m.evaluate(x[:4], [z_r, zd_r, sh["rocker_torque_Nm"]])
+    xd = np.zeros(len(DRIVE_STATE_NAMES))
+    xd[DRIVE_STATE_NAMES.index("iq")] = iq
+    xd[DRIVE_STATE_NAMES.index("theta_lss")] = x[5]
+    xd[DRIVE_STATE_NAMES.index("omega_lss")] = x[6]
+    dr = drive_evaluate(xd, [10.0, 0.0, 0.0, sh["rocker_torque_Nm"]], p)["derivatives"]
+    return np.array([*rg["derivatives"], *sh["derivatives"], dr[5], dr[6]], float)
+
+
+def _generated(kernel, p, x, z_r, zd_r, iq):
+    q, C = kernel.vectors(p)
+    dx = np.empty(7)
+    kernel.rhs(np.asarray(x, float), z_r, zd_r, iq, q, C, dx)
+    return dx
+
+
+def test_generated_derivatives_are_the_diagram_equations(kernel):
+    """At random states (in contact either side, in the gap, past a stop) and random parameter
+    sets, each effect on or exactly 0, one module's dx/dt equals the Diagram's numpy plant to
+    rounding, and the exact kinematics (rig.py without the fitted coefficients) to the fits'
+    accuracy."""
+    rng = np.random.default_rng(11)
+    for _ in range(12):
+        p = _random_parameters(rng, Parameters())
+        for i in range(8):
+            x, z_r, zd_r, iq = _random_point(rng, p, i)
+            got = _generated(kernel, p, x, z_r, zd_r, iq)
+            want = _diagram_derivatives(p, x, z_r, zd_r, iq)
+            scale = np.abs(want).max()
+            np.testing.assert_allclose(got, want, rtol=1e-11, atol=1e-12 * scale)
+            exact = _exact_derivatives(p, x, z_r, zd_r, iq)
+            np.testing.assert_allclose(got, exact, rtol=1e-7, atol=1e-9 * scale)
+
+
+def test_one_module_for_every_effect_combination():
+    """The generated source is the same text whichever effects are on (no value compiled in),
+    and a zero field outside the run-time ones is structure."""
+    on = Parameters().with_overrides({n: hi / 2 for n, (_, hi) in EFFECTS.items()})
+    src_off, _ = G.replay_source(Parameters())
+    src_on, _ = G.replay_source(on)
+    assert src_off == src_on
+    assert G.structure_key(on) == G.structure_key(Parameters())
+    assert G.structure_key(Parameters().with_overrides({"tyre_damping_Ns_per_m": 0.0})) != (
+        G.structure_key(Parameters())
+    )
+
+
+def test_fits_are_the_rig_models(kernel):
+    """The run-time fits of the theta-only coefficients are RigModel's (to rounding), and the
+    rig numbers the module reads are RigModel's exactly, after masses and the strut change."""
+    vectors = G.ReplayVectors(Parameters(), G.replay_module(Parameters())[1], lambda q: None)
+    for over in ({}, {"sprung_mass_kg": 340.0, "strut_stiffness_N_per_m": 3.3e4}):
+        p = Parameters().with_overrides({**over, "rail_friction_N": 1.0})  # every coefficient
+        fast, ref = vectors.rig_for(p), RigModel(p)
+        for name, value in vars(ref).items():
+            if isinstance(value, float):
+                assert getattr(fast, name) == value, name
+        d_ref, y_ref = ref.coefficient_matrix()
+        d, y = fast.coefficient_matrix()
+        # the polynomials' values over the fitted range (their power-basis coefficients differ
+        # by more: the basis change is ill-conditioned)
+        xs = np.linspace(-1.0, 1.0, 101)
+        powers = np.array([xs**k for k in range(1, d.shape[1] + 1)])
+        want, got = d_ref @ powers + y_ref[:, None], d @ powers + y[:, None]
+        size = np.abs(want).max(axis=1, keepdims=True)
+        assert np.all(np.abs(got - want) <= 1e-12 * size)
+
+
+def _python_rk4(f, dt, n_sub, z, iq, x0):
+    x, h, n = np.array(x0, float), dt / n_sub, len(z)
+    acc = np.empty(n)
+    for i in range(n):
+        j = min(i, n - 2)
+        zd, di = (z[j + 1] - z[j]) / dt, (iq[j + 1] - iq[j]) / dt
+        acc[i] = f(x, z[i], zd, iq[i])[2]
+        for s in range(n_sub if i < n - 1 else 0):
+            za, ia = z[i] + zd * (s * h), iq[i] + di * (s * h)
+            k1 = f(x, za, zd, ia)
+            k2 = f(x + 0.5 * h * k1, za + 0.5 * h * zd, zd, ia + 0.5 * h * di)
+            k3 = f(x + 0.5 * h * k2, za + 0.5 * h * zd, zd, ia + 0.5 * h * di)
+            k4 = f(x + h * k3, za + h * zd, zd, ia + h * di)
+            x = x + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    return acc
+
+
+@pytest.mark.parametrize("n_sub", [1, 5])
+def test_generated_replay_is_rk4_on_its_derivative(kernel, n_sub, monkeypatch):
+    """The Replayer on the generated kernel against RK4 in Python on the generated one-point
+    derivative, effects on, from a state in contact: the same sprung acceleration to 1e-12;
+    and the hand-written kernel's replay within 1e-7 of it (the fitted coefficients)."""
+    p = Parameters().with_overrides(
+        {"rail_friction_N": 40.0, "strut_damping_asymmetry": 0.4, "backlash_half_gap_rad": 0.02}
+    )
+    t = 0.005 * np.arange(60)
+    z = 0.0137 * np.sin(2 * np.pi * 2 * t)
+    iq = 2.0 * np.sin(2 * np.pi * 3.1 * t)
+    x0 = R.equilibrium_state(p) + np.array([0.002, 0.01, 0.05, -0.1, 0.0, 0.03, 0.4])
+    x0[4] = p.backlash_half_gap_rad
+    monkeypatch.setenv("PALS_REPLAY_KERNEL", "generated")
+    rp = R.Replayer(p, R.ReplayInputs(0.005, z, iq, x0), n_sub)
+    assert rp.generated is not None
+    got = rp.run()
+    want = _python_rk4(
+        lambda x, a, b, c: _generated(kernel, p, x, a, b, c), 0.005, n_sub, z, iq, x0
+    )
+    scale = np.abs(want).max()
+    assert np.abs(got[:, 0] - want).max() <= 1e-12 * scale
+    monkeypatch.setenv("PALS_REPLAY_KERNEL", "hand")
+    hand = R.Replayer(p, R.ReplayInputs(0.005, z, iq, x0), n_sub)
+    assert hand.generated is None
+    ref = hand.run()
+    assert np.all(np.abs(got - ref) <= 1e-7 * np.abs(ref).max(axis=0))
+    # a linkage curvature the Diagram has not: the hand-written kernel's replay
+    assert np.array_equal(rp.run(curvature=0.5), hand.run(curvature=0.5))
+
+
+def test_a_warm_start_needs_no_pydrake(kernel):
+    """With the module indexed, a process that cannot import pydrake replays on it."""
+    code = textwrap.dedent("""
+        import importlib.abc, sys
+        class Block(importlib.abc.MetaPathFinder):
+            def find_spec(self, name, path=None, target=None):
+                if name == "pydrake" or name.startswith("pydrake."):
+                    raise ImportError("blocked")
+        sys.meta_path.insert(0, Block())
+        import numpy as np
+        from analysis.parameters import Parameters
+        from drake_systems import replay as R
+        import os
+        os.environ["PALS_REPLAY_KERNEL"] = "generated"
+        rp = R.Replayer(Parameters(), R.ReplayInputs(0.005, np.zeros(50), np.zeros(50)))
+        assert rp.generated is not None
+        assert np.isfinite(rp.run()).all()
+        assert not any(m.startswith("pydrake") for m in sys.modules)
+        print("ok")
+    """)
+    env = dict(os.environ, PYTHONPATH=REPO)
+    proc = subprocess.run(
+        [sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True, text=True
+    )
+    assert proc.returncode == 0 and "ok" in proc.stdout, proc.stderr
