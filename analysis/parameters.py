@@ -821,6 +821,24 @@ _NAMES = frozenset(f.name for f in dataclasses.fields(Parameters))
 DEFAULT = Parameters()
 
 
+def replay_only_settings(path: str | os.PathLike) -> dict[str, float]:
+    """The ``model.<name>`` entries under ``"sensors"`` of a ``pals residual --save-model`` file
+    (e.g. ``model.linkage_curvature``): plant settings only the residual's replay has, which the
+    Diagram does not take ({} for any other file; unreadable files are load_parameter_file's)."""
+    try:
+        doc = json.loads(Path(path).read_bytes().decode("utf-8"))
+    except (OSError, ValueError, RecursionError):
+        return {}
+    sensors = doc.get("sensors") if isinstance(doc, dict) else None
+    if not isinstance(sensors, dict):
+        return {}
+    return {
+        k: float(v)
+        for k, v in sensors.items()
+        if k.startswith("model.") and isinstance(v, (int, float)) and not isinstance(v, bool)
+    }
+
+
 def load_parameter_file(path: str | os.PathLike) -> dict[str, float]:
     """Parameter values from a JSON file: ``{"parameters": {name: {"value": v} | v}}`` or
     ``{name: v}``.

@@ -328,6 +328,15 @@ def simulate(
     config, out_path = make_config(
         scheme, road, duration_s, set_items, seed, model_file, out, engine
     )
+    if config.model_file is not None:
+        from analysis.parameters import replay_only_settings
+
+        for name, value in replay_only_settings(config.model_file).items():
+            click.echo(
+                f"warning: {config.model_file}: {name} = {value:.6g} is a setting of pals "
+                "residual's replay only; pals simulate runs the declared four-bar",
+                err=True,
+            )
     result = run(
         config,
         out_path,

@@ -323,3 +323,24 @@ def test_model_takes_the_shipped_calibrated_model_by_name(tmp_path):
     missing = CliRunner().invoke(cli, [*args[:2], "calibratedd", *args[3:]])
     assert missing.exit_code == 2
     assert missing.output.strip() == "error: --model calibratedd: no such file"
+
+
+def test_model_file_of_pals_residual_warns_of_the_replay_only_curvature(tmp_path):
+    """A `pals residual --save-model` file with the replay's linkage curvature: simulate runs
+    its parameters and says, in one warning line, that the curvature is not the Diagram's."""
+    path = tmp_path / "fitted.json"
+    doc = {
+        "parameters": {"sprung_mass_kg": 241.0},
+        "sensors": {"input.iq_lead_s": 0.0017, "model.linkage_curvature": 0.25},
+    }
+    path.write_text(json.dumps(doc))
+    out = tmp_path / "fitted.mcap"
+    args = ["simulate", "--model", str(path), "--duration", "0.1", "--out", str(out)]
+    result = CliRunner().invoke(cli, args)
+    assert result.exit_code == 0, result.output
+    warnings = [ln for ln in result.output.splitlines() if ln.startswith("warning:")]
+    assert warnings == [
+        f"warning: {path}: model.linkage_curvature = 0.25 is a setting of pals residual's "
+        "replay only; pals simulate runs the declared four-bar"
+    ]
+    assert json.loads(read_mcap(out).metadata["pals"]["parameters"])["sprung_mass_kg"] == 241.0
