@@ -123,32 +123,49 @@ def _combination(weights: dict) -> str:
     return " + ".join(f"{float(w)!r} * k[{j}, i]" for j, w in sorted(weights.items()))
 
 
-def integrator_source() -> str:
-    """The generated module's road, ``dense_rows`` and ``advance``, the tableau above written
-    out (nonzero weights only); ``advance``'s contract: its docstring in :data:`_ADVANCE`."""
+def pair_source(
+    a: dict, c: tuple, e: dict, p: tuple, *, name: str, advance: str, dense: str
+) -> str:
+    """``dense`` and ``advance`` of an embedded 7-stage FSAL pair (``name``: its name in the
+    docstring) with its tableau written out (nonzero weights only): ``a`` the stage rows, ``c``
+    the nodes, ``e`` the error weights, ``p`` the dense output's 4 polynomial rows; the
+    contract: :data:`_ADVANCE`'s docstring."""
     stages = []
     for s in range(1, 7):
         stages += [
             "        for i in range(n):",
-            f"            xs[i] = x[i] + h * ({_combination(_DP5_A[s])})",
-            f"        ts = t + {float(_DP5_C[s])!r} * h",
+            f"            xs[i] = x[i] + h * ({_combination(a[s])})",
+            f"        ts = t + {float(c[s])!r} * h",
         ]
         if s < 6:  # stage 6 is at t + h, as stage 5: the same road
             stages.append("        road_eval(ts, road_dt, road_z, road_zd, r)")
         stages.append("        c[2] = a0 + slope * (ts - t0)")
         stages.append(f"        plant(xs, r, c, q, k[{s}], y)")
-    dense = [f"                q{m} = {_combination(_DP5_P[m])}" for m in range(4)]
-    return (
-        _ROAD_SOURCE
-        + _DENSE.replace("{coefficients}", "\n".join(dense))
-        + _ADVANCE.replace("{stages}", "\n".join(stages)).replace("{e}", _combination(_DP5_E))
+    coefficients = [f"                q{m} = {_combination(p[m])}" for m in range(4)]
+    src = _DENSE.replace("{coefficients}", "\n".join(coefficients)) + _ADVANCE.replace(
+        "{stages}", "\n".join(stages)
+    ).replace("{e}", _combination(e))
+    return src.replace("{pair}", name).replace("{advance}", advance).replace("{dense}", dense)
+
+
+def integrator_source() -> str:
+    """The generated module's road, ``dense_rows`` and ``advance``: the Dormand-Prince 5(4)
+    pair above (:func:`pair_source`)."""
+    return _ROAD_SOURCE + pair_source(
+        _DP5_A,
+        _DP5_C,
+        _DP5_E,
+        _DP5_P,
+        name="Dormand-Prince 5(4)",
+        advance="advance",
+        dense="dense_rows",
     )
 
 
 _DENSE = '''
 
 @numba.njit(cache=True, fastmath=False, error_model="numpy")
-def dense_rows(x, xs, k, h, t, t_new, final, log_t, j, raw, row0):
+def {dense}(x, xs, k, h, t, t_new, final, log_t, j, raw, row0):
     """The state at the log instants log_t[j], ... in the accepted step of size h from (t, x) to
     (t_new, xs) (every remaining one if ``final``) into raw[row0 + j, :n]: xs itself at the
     step's end, else the pair's free 4th-order dense output. Returns the next j."""
@@ -171,16 +188,16 @@ def dense_rows(x, xs, k, h, t, t_new, final, log_t, j, raw, row0):
 _ADVANCE = '''
 
 @numba.njit(cache=True, fastmath=False, error_model="numpy")
-def advance(x, t, t_end, command, slope, q, road_dt, road_z, road_zd, h, rtol, atol, h_max, k, xs,
+def {advance}(x, t, t_end, command, slope, q, road_dt, road_z, road_zd, h, rtol, atol, h_max, k, xs,
             y, r, c, stats, log_t, raw, row0, first):
-    """Dormand-Prince 5(4) from t to t_end; x is updated in place.
+    """{pair} from t to t_end; x is updated in place.
 
     The command is held, except its target LSS angle command[2], which ramps at ``slope``
     [rad/s] from its value at t (CSP interpolation; 0: held). Steps end at t_end and at the
     road's knots k * road_dt (its cubic pieces meet there with a jump in the second derivative;
     f carries over: FSAL). Error norm: scipy's RK45 one with rtol (n,) a relative tolerance per
     state, atol the absolute one. Log instants log_t (ascending, in (t, t_end]) end no steps:
-    their states go to raw[row0 + j, :n] (``dense_rows``). q: the parameter vector. k: (STAGE_ROWS,
+    their states go to raw[row0 + j, :n] (``{dense}``). q: the parameter vector. k: (STAGE_ROWS,
     n) stage derivatives, xs: (n,) stage state (at the end of a step: the 5th-order solution),
     y: plant output scratch, r: road (2,), c: (3,) command of a stage, stats: [steps, rejected
     steps, derivative evaluations] (accumulated), first[0]: the first accepted step's size [s].
@@ -227,7 +244,7 @@ def advance(x, t, t_end, command, slope, q, road_dt, road_z, road_zd, h, rtol, a
             final = last and stop == t_end
             t_new = stop if last else t + h
             if j < log_t.shape[0] and (final or log_t[j] <= t_new):
-                j = dense_rows(x, xs, k, h, t, t_new, final, log_t, j, raw, row0)
+                j = {dense}(x, xs, k, h, t, t_new, final, log_t, j, raw, row0)
             if not accepted:
                 accepted = True
                 first[0] = h

@@ -136,139 +136,21 @@ TSIT5_P = (
 )
 
 
-def _combination(weights: dict) -> str:
-    """sum_j w_j * k[j, i] as source text (the nonzero weights only, as exact float literals)."""
-    return " + ".join(f"{float(w)!r} * k[{j}, i]" for j, w in sorted(weights.items()))
-
-
 def integrator_source() -> str:
-    """``tsit5_dense`` and ``tsit5_advance``: the tableau above written out (nonzero weights
-    only), with the contract of ``compiled_stepper``'s ``dense_rows`` and ``advance``."""
-    stages = []
-    for s in range(1, 7):
-        stages += [
-            "        for i in range(n):",
-            f"            xs[i] = x[i] + h * ({_combination(TSIT5_A[s])})",
-            f"        ts = t + {float(TSIT5_C[s])!r} * h",
-        ]
-        if s < 6:  # stage 6 is at t + h, as stage 5: the same road
-            stages.append("        road_eval(ts, road_dt, road_z, road_zd, r)")
-        stages.append("        c[2] = a0 + slope * (ts - t0)")
-        stages.append(f"        plant(xs, r, c, q, k[{s}], y)")
-    dense = [f"                q{m} = {_combination(TSIT5_P[m])}" for m in range(4)]
-    return _DENSE.replace("{coefficients}", "\n".join(dense)) + _ADVANCE.replace(
-        "{stages}", "\n".join(stages)
-    ).replace("{e}", _combination(TSIT5_E))
+    """``tsit5_dense`` and ``tsit5_advance``: the tableau above written out by
+    ``compiled_stepper.pair_source``, with the contract of its ``dense_rows`` and ``advance``."""
+    from drake_systems.compiled_stepper import pair_source
 
+    return pair_source(
+        TSIT5_A,
+        TSIT5_C,
+        TSIT5_E,
+        TSIT5_P,
+        name="Tsitouras 5(4)",
+        advance="tsit5_advance",
+        dense="tsit5_dense",
+    )
 
-_DENSE = '''
-
-@numba.njit(cache=True, fastmath=False, error_model="numpy")
-def tsit5_dense(x, xs, k, h, t, t_new, final, log_t, j, raw, row0):
-    """The state at the log instants log_t[j], ... in the accepted step of size h from (t, x) to
-    (t_new, xs) (every remaining one if ``final``) into raw[row0 + j, :n]: xs itself at the
-    step's end, else the pair's free 4th-order dense output. Returns the next j."""
-    n = x.shape[0]
-    n_log = log_t.shape[0]
-    while j < n_log and (final or log_t[j] <= t_new):
-        th = (log_t[j] - t) / h
-        row = row0 + j
-        if log_t[j] >= t_new or th >= 1.0:
-            for i in range(n):
-                raw[row, i] = xs[i]
-        else:
-            for i in range(n):
-{coefficients}
-                raw[row, i] = x[i] + h * th * (q0 + th * (q1 + th * (q2 + th * q3)))
-        j += 1
-    return j
-'''
-
-_ADVANCE = '''
-
-@numba.njit(cache=True, fastmath=False, error_model="numpy")
-def tsit5_advance(x, t, t_end, command, slope, q, road_dt, road_z, road_zd, h, rtol, atol, h_max,
-                  k, xs, y, r, c, stats, log_t, raw, row0, first):
-    """Tsitouras 5(4) from t to t_end; x is updated in place.
-
-    The command is held, except its target LSS angle command[2], which ramps at ``slope``
-    [rad/s] from its value at t (CSP interpolation; 0: held). Steps end at t_end and at the
-    road's knots k * road_dt (its cubic pieces meet there with a jump in the second derivative;
-    f carries over: FSAL). Error norm: scipy's RK45 one with rtol (n,) a relative tolerance per
-    state, atol the absolute one. Log instants log_t (ascending, in (t, t_end]) end no steps:
-    their states go to raw[row0 + j, :n] (``tsit5_dense``). q: the parameter vector. k:
-    (STAGE_ROWS, n) stage derivatives, xs: (n,) stage state (at the end of a step: the 5th-order
-    solution), y: plant output scratch, r: road (2,), c: (3,) command of a stage, stats: [steps,
-    rejected steps, derivative evaluations] (accumulated), first[0]: the first accepted step's
-    size [s]. Returns the step size to start the next call with, or -1.0 when the step size
-    underflows.
-    """
-    n = x.shape[0]
-    t0 = t
-    a0 = command[2]
-    c[0] = command[0]
-    c[1] = command[1]
-    c[2] = a0
-    road_eval(t, road_dt, road_z, road_zd, r)
-    plant(x, r, c, q, k[0], y)
-    stats[2] += 1
-    if h <= 0.0:
-        h = 1e-4
-    if h > h_max:
-        h = h_max
-    h_next = h
-    accepted = False
-    j = 0
-    # the next knot after t (a knot within 1 ns of t or t_end counts as that instant)
-    tiny = 1e-6 * road_dt
-    knot = int((t + tiny) / road_dt) + 1
-    while t < t_end:
-        stop = t_end
-        t_knot = knot * road_dt
-        if t_knot < t_end - tiny:
-            stop = t_knot
-        last = False
-        if t + h >= stop - 1e-15 * abs(stop):
-            h_next = h
-            h = stop - t
-            last = True
-{stages}
-        stats[2] += 6
-        err2 = 0.0
-        for i in range(n):
-            e = {e}
-            sc = atol + rtol[i] * max(abs(x[i]), abs(xs[i]))
-            err2 += (h * e / sc) ** 2
-        err = (err2 / n) ** 0.5
-        if err <= 1.0:
-            final = last and stop == t_end
-            t_new = stop if last else t + h
-            if j < log_t.shape[0] and (final or log_t[j] <= t_new):
-                j = tsit5_dense(x, xs, k, h, t, t_new, final, log_t, j, raw, row0)
-            if not accepted:
-                accepted = True
-                first[0] = h
-            if last and not final:
-                knot += 1
-            t = t_new
-            for i in range(n):
-                x[i] = xs[i]
-                k[0, i] = k[6, i]  # FSAL: f at the new point is the next step's first stage
-            stats[0] += 1
-            fac = 5.0 if err == 0.0 else min(5.0, max(0.2, 0.9 * err ** -0.2))
-            if last:
-                # a step truncated at a knot or t_end says little: go on with the step size
-                # the error control had before the truncation (at most grown by fac)
-                h = min(h_max, max(h_next, h * fac))
-            else:
-                h = min(h_max, h * fac)
-        else:
-            stats[1] += 1
-            h = h * max(0.2, 0.9 * err ** -0.2)
-            if h < 1e-12:
-                return -1.0
-    return h
-'''
 
 # Appended to compiled_stepper.stepper_source (plant, bus, road_eval, the integrator are module
 # globals there, so numba's on-disk cache holds; a jitted function passed as an argument would not).
