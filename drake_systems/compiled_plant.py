@@ -18,7 +18,6 @@ import importlib.util
 import logging
 import os
 import sys
-from pathlib import Path
 from typing import Sequence
 
 import numpy as np
@@ -26,7 +25,7 @@ import pydrake.symbolic as sym
 
 from analysis.errors import PalsError
 from analysis.parameters import Parameters
-from drake_systems.engine_params import entry_point
+from drake_systems.engine_params import cache_dir, entry_point
 
 log = logging.getLogger(__name__)
 
@@ -303,10 +302,6 @@ def plant_source(params: Parameters, command: Sequence[float] | None = None) -> 
         f"{output_body}\n"
     )
     return src, {"n_state": n_x, "n_output": n_out, "n_road": len(ROAD_NAMES), "n_command": n_cmd}
-
-
-def cache_dir() -> Path:
-    return Path(os.environ.get("PALS_CACHE_DIR") or Path.home() / ".cache" / "pals")
 
 
 def load_generated(src: str, stem: str):

@@ -19,12 +19,32 @@ from __future__ import annotations
 import dataclasses
 import functools
 import hashlib
+import importlib.util
+import os
+import sys
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
 from analysis.parameters import Parameters
+
+
+def cache_dir() -> Path:
+    """Where generated modules and cached syntheses live: ``$PALS_CACHE_DIR``, default
+    ``~/.cache/pals``."""
+    return Path(os.environ.get("PALS_CACHE_DIR") or Path.home() / ".cache" / "pals")
+
+
+def import_module_file(path: str, name: str):
+    """Import the generated module at ``path`` as ``name`` (registered in ``sys.modules``:
+    numba's cache loader imports the module by name)."""
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module
+
 
 #: The modules the engine is generated from (the model, the law, the translator)
 #: Rows of the integrator's stage array ``k`` (the generated ``advance``): Dormand-Prince

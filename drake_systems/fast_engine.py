@@ -33,7 +33,14 @@ import numpy as np
 from analysis.errors import PalsError
 from analysis.parameters import Parameters
 from analysis.schema import TOPICS_BY_NAME
-from drake_systems.engine_params import STAGE_ROWS, base_vector, entry_point, structure_key
+from drake_systems.engine_params import (
+    STAGE_ROWS,
+    base_vector,
+    cache_dir,
+    entry_point,
+    import_module_file,
+    structure_key,
+)
 
 log = logging.getLogger(__name__)
 
@@ -316,11 +323,6 @@ def engine_source(params: Parameters) -> tuple[str, dict]:
     return src + integrator_source() + _KERNEL_SOURCE, layout
 
 
-def cache_dir() -> Path:
-    """Where the generated modules live (``compiled_plant.cache_dir``, without pydrake)."""
-    return Path(os.environ.get("PALS_CACHE_DIR") or Path.home() / ".cache" / "pals")
-
-
 def model_key(params: Parameters) -> str:
     """The engine's cache key: the structure of ``params`` (``engine_params.structure_key``:
     the model's code, numba's and numpy's versions, which parameters are zero), not its values."""
@@ -392,21 +394,13 @@ def needs_pydrake(params: Parameters, engine: str) -> bool:
     return engine != "fast" or not is_warm(params)
 
 
-def _import_file(path: str, name: str):
-    spec = importlib.util.spec_from_file_location(name, path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module  # numba's cache loader imports the module by name
-    spec.loader.exec_module(module)
-    return module
-
-
 def _generated_module(params: Parameters):
     """(module, layout): the generated module named by the index for :func:`model_key` (no
     pydrake needed), else generated from the Expressions, written and indexed."""
     entry = _read_index(params).get("module")
     if entry and Path(entry["path"]).is_file():
         try:
-            return _import_file(entry["path"], entry["name"]), entry["layout"]
+            return import_module_file(entry["path"], entry["name"]), entry["layout"]
         except Exception as exc:  # a damaged cache file: generate it again
             log.warning(
                 "fast engine cache %s unusable (%s): generating it again", entry["path"], exc

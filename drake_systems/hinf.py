@@ -31,6 +31,7 @@ import scipy.linalg
 
 from analysis.parameters import Parameters
 from drake_systems import linear_model
+from drake_systems.engine_params import cache_dir
 
 log = logging.getLogger(__name__)
 
@@ -523,10 +524,6 @@ def synthesize(
         )
         log.warning("%s H-inf (%s): %s", scheme, method, d.notes[-1])
     return d
-
-
-def cache_dir() -> Path:
-    return Path(os.environ.get("PALS_CACHE_DIR") or Path.home() / ".cache" / "pals")
 
 
 def cache_key(scheme: str, p: Parameters, weights: Weights, method: str) -> str:

@@ -19,13 +19,12 @@ import hashlib
 import importlib.util
 import json
 import logging
-import os
-import sys
 from pathlib import Path
 
 import numpy as np
 
 from analysis.parameters import Parameters
+from drake_systems.engine_params import cache_dir, import_module_file
 
 log = logging.getLogger(__name__)
 
@@ -503,20 +502,8 @@ def _geometry_key(p: Parameters) -> tuple:
     return geometry_key(p)
 
 
-def cache_dir() -> Path:
-    return Path(os.environ.get("PALS_CACHE_DIR") or Path.home() / ".cache" / "pals")
-
-
 def _index_path(params: Parameters) -> Path:
     return cache_dir() / f"replay_index_{structure_key(params)}.json"
-
-
-def _import_file(path: str, name: str):
-    spec = importlib.util.spec_from_file_location(name, path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module  # numba's cache loader imports the module by name
-    spec.loader.exec_module(module)
-    return module
 
 
 _MODULES: dict[str, tuple] = {}
@@ -533,7 +520,7 @@ def replay_module(params: Parameters):
     module = layout = None
     try:
         entry = json.loads(path.read_text())
-        module, layout = _import_file(entry["path"], entry["name"]), entry["layout"]
+        module, layout = import_module_file(entry["path"], entry["name"]), entry["layout"]
     except (OSError, ValueError, KeyError, ImportError, SyntaxError):
         pass
     if module is None:
