@@ -91,6 +91,10 @@ _FIELDS = (
     "lss_damping_Nms_per_rad",
     "backlash_half_gap_rad",
     "power_flow_smoothing_W",
+    "torque_constant_ratio",
+    "gearbox_generating_efficiency_ratio",
+    "gearbox_coulomb_friction_Nm",
+    "gearbox_load_friction_coefficient",
 )
 _DERIVED = (
     "strut_free_length_m",
@@ -141,6 +145,10 @@ _IDX = {n: i for i, n in enumerate(_FIELDS + _DERIVED)}
     CLSS,
     ALPHA,
     P0,
+    KM,
+    ETAG,
+    TGC,
+    MUG,
     L0,
     LEQ,
     D0,
@@ -294,6 +302,10 @@ def param_tuple(P):
         P[35],
         P[36],
         P[37],
+        P[38],
+        P[39],
+        P[40],
+        P[41],
     )
 
 
@@ -388,10 +400,14 @@ def _deriv(z_s, th, zd_s, thd, th_b_raw, th_lss, w_lss, z_r, zd_r, iq, P, kcl, k
     thdd = (m11 * r2 - m12 * r1) / det
     # motor side, eq. (1)-(5), measured current in
     w_hss = P[GR] * w_lss
-    t_hss = P[KE] * iq - (P[CR] * w_hss + P[TRF] * math.tanh(w_hss / P[WRF]))
+    # the motor's own K_e (torque_constant_ratio) over the drive's, which the logged T_em uses
+    t_hss = P[KM] * (P[KE] * iq) - (P[CR] * w_hss + P[TRF] * math.tanh(w_hss / P[WRF]))
     mflow = math.tanh(t_hss * w_hss / P[P0])
     eta = P[ETA]
-    t_lss = P[GR] * t_hss * (0.5 * (1.0 + mflow) * eta + 0.5 * (1.0 - mflow) / eta)
+    eta_gen = eta * P[ETAG]  # back-driven
+    t_lss = P[GR] * t_hss * (0.5 * (1.0 + mflow) * eta + 0.5 * (1.0 - mflow) / eta_gen)
+    if P[TGC] != 0.0 or P[MUG] != 0.0:  # gearbox friction against the motion (drive.py)
+        t_lss -= (P[TGC] + P[MUG] * P[GR] * abs(t_hss)) * math.tanh(w_hss / P[WRF])
     return zd_s, thd, zdd_s, thdd, th_b_dot, w_lss, (t_lss - t_s) / P[JM]
 
 

@@ -41,7 +41,22 @@ def _numpy_derivatives(p: Parameters, x, z_r, zd_r, iq):
     return np.array([*rg["derivatives"], *sh["derivatives"], dr[5], dr[6]], float)
 
 
-@pytest.mark.parametrize("overrides", [{}, EFFECTS_ON], ids=["declared", "effects_on"])
+#: the actuator's losses of the Table III calibration (the motor's K_e ratio, a gearbox with
+#: its own back-driven efficiency and friction): the Diagram's drive has them, so the replay too
+ACTUATOR_LOSSES = {
+    "torque_constant_ratio": 0.7,
+    "gearbox_efficiency": 0.7,
+    "gearbox_generating_efficiency_ratio": 1.2,
+    "gearbox_coulomb_friction_Nm": 5.0,
+    "gearbox_load_friction_coefficient": 0.05,
+}
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [{}, EFFECTS_ON, ACTUATOR_LOSSES],
+    ids=["declared", "effects_on", "actuator_losses"],
+)
 def test_compiled_derivatives_are_the_model_equations(overrides):
     """At random states (in the gap and in contact at either side) the kernel's dx/dt equals
     RigModel.evaluate + shaft_evaluate + drive_evaluate to rounding."""
