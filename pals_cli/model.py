@@ -46,6 +46,22 @@ def model_path(text: str, option: str = "--model") -> str:
     return text
 
 
+def plant_model_path(text: str, command: str, option: str = "--model") -> str:
+    """:func:`model_path` for a command that runs the Diagram's plant (``command``: its name),
+    with one warning line per plant setting of a ``pals residual --save-model`` file that only
+    the residual's replay has (``analysis.parameters.replay_only_settings``)."""
+    from analysis.parameters import replay_only_settings
+
+    path = model_path(text, option)
+    for name, value in replay_only_settings(path).items():
+        click.echo(
+            f"warning: {path}: {name} = {value:.6g} is a setting of pals residual's replay "
+            f"only; {command} runs the declared four-bar",
+            err=True,
+        )
+    return path
+
+
 def strict_json(doc) -> str:
     """``doc`` as standard JSON (an infinite A/alpha without a backlash gap is null)."""
     return jsondoc.dumps(doc, indent=2)

@@ -20,7 +20,7 @@ import click
 from analysis.errors import ConfigError
 from analysis.sweep_cases import SCHEMES
 from pals_cli.errors import clean_errors
-from pals_cli.model import model_path, parse_set
+from pals_cli.model import parse_set, plant_model_path
 
 DEFAULT_OUT_DIR = Path("out")
 
@@ -49,7 +49,8 @@ def make_config(
         duration_s = spec.sweep_duration_s if spec.kind == "sweep" else 5.0
     overrides = parse_set(set_items)
     if model_file is not None:
-        model_file = model_path(model_file)  # a named model -> its file; missing: ConfigError
+        # a named model -> its file; missing: ConfigError
+        model_file = plant_model_path(model_file, "pals simulate")
     engine = engine or "auto"
     if engine == "auto":
         engine = _auto_engine(model_file, overrides)
@@ -328,15 +329,6 @@ def simulate(
     config, out_path = make_config(
         scheme, road, duration_s, set_items, seed, model_file, out, engine
     )
-    if config.model_file is not None:
-        from analysis.parameters import replay_only_settings
-
-        for name, value in replay_only_settings(config.model_file).items():
-            click.echo(
-                f"warning: {config.model_file}: {name} = {value:.6g} is a setting of pals "
-                "residual's replay only; pals simulate runs the declared four-bar",
-                err=True,
-            )
     result = run(
         config,
         out_path,

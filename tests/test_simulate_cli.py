@@ -344,3 +344,19 @@ def test_model_file_of_pals_residual_warns_of_the_replay_only_curvature(tmp_path
         "replay only; pals simulate runs the declared four-bar"
     ]
     assert json.loads(read_mcap(out).metadata["pals"]["parameters"])["sprung_mass_kg"] == 241.0
+
+
+def test_plant_model_path_warns_for_every_command_that_runs_the_diagram(tmp_path, capsys):
+    """The bridge and table3 take --model FILE through the same check: the warning names the
+    command; a file without replay-only settings (the shipped model) gives none."""
+    from pals_cli.model import model_path, plant_model_path
+
+    path = tmp_path / "fitted.json"
+    path.write_text(json.dumps({"parameters": {}, "sensors": {"model.linkage_curvature": 0.5}}))
+    assert plant_model_path(str(path), "pals bridge") == str(path)
+    assert capsys.readouterr().err.splitlines() == [
+        f"warning: {path}: model.linkage_curvature = 0.5 is a setting of pals residual's "
+        "replay only; pals bridge runs the declared four-bar"
+    ]
+    assert plant_model_path("calibrated", "pals table3") == model_path("calibrated")
+    assert capsys.readouterr().err == ""
