@@ -7,6 +7,7 @@ import os
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,6 +19,9 @@ from drake_systems.drive import DRIVE_STATE_NAMES, drive_evaluate
 from drake_systems.dynamics import PLANT_STATE_NAMES, plant_model
 from drake_systems.rig import RigModel
 from drake_systems.shaft import shaft_evaluate
+
+sys.path.insert(0, str(Path(__file__).parent))
+from rk4_reference import rk4_replay  # noqa: E402
 
 pytest.importorskip("pydrake")
 
@@ -157,23 +161,6 @@ def test_fits_are_the_rig_models(kernel):
         assert np.all(np.abs(got - want) <= 1e-12 * size)
 
 
-def _python_rk4(f, dt, n_sub, z, iq, x0):
-    x, h, n = np.array(x0, float), dt / n_sub, len(z)
-    acc = np.empty(n)
-    for i in range(n):
-        j = min(i, n - 2)
-        zd, di = (z[j + 1] - z[j]) / dt, (iq[j + 1] - iq[j]) / dt
-        acc[i] = f(x, z[i], zd, iq[i])[2]
-        for s in range(n_sub if i < n - 1 else 0):
-            za, ia = z[i] + zd * (s * h), iq[i] + di * (s * h)
-            k1 = f(x, za, zd, ia)
-            k2 = f(x + 0.5 * h * k1, za + 0.5 * h * zd, zd, ia + 0.5 * h * di)
-            k3 = f(x + 0.5 * h * k2, za + 0.5 * h * zd, zd, ia + 0.5 * h * di)
-            k4 = f(x + h * k3, za + h * zd, zd, ia + h * di)
-            x = x + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-    return acc
-
-
 @pytest.mark.parametrize("n_sub", [1, 5])
 def test_generated_replay_is_rk4_on_its_derivative(kernel, n_sub, monkeypatch):
     """The Replayer on the generated kernel against RK4 in Python on the generated one-point
@@ -191,9 +178,10 @@ def test_generated_replay_is_rk4_on_its_derivative(kernel, n_sub, monkeypatch):
     rp = R.Replayer(p, R.ReplayInputs(0.005, z, iq, x0), n_sub)
     assert rp.generated is not None
     got = rp.run()
-    want = _python_rk4(
+    _, slopes = rk4_replay(
         lambda x, a, b, c: _generated(kernel, p, x, a, b, c), 0.005, n_sub, z, iq, x0
     )
+    want = slopes[:, 2]
     scale = np.abs(want).max()
     assert np.abs(got[:, 0] - want).max() <= 1e-12 * scale
     monkeypatch.setenv("PALS_REPLAY_KERNEL", "hand")

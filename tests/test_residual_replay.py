@@ -4,6 +4,8 @@ converged, it agrees with the Drake Diagram, and the residual diagnostics measur
 from __future__ import annotations
 
 import math
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,6 +16,9 @@ from drake_systems import replay as R
 from drake_systems.drive import DRIVE_STATE_NAMES, drive_evaluate
 from drake_systems.rig import RigModel
 from drake_systems.shaft import shaft_evaluate
+
+sys.path.insert(0, str(Path(__file__).parent))
+from rk4_reference import rk4_replay  # noqa: E402
 
 EFFECTS_ON = {
     "rail_friction_N": 40.0,
@@ -94,8 +99,8 @@ def test_compiled_derivatives_are_the_model_equations(overrides):
 
 
 def _python_rk4(p: Parameters, dt, n_sub, z, iq, x0):
-    """The replay's integration written out in Python on the one-point derivative kernel
-    ``rhs``: inputs linear in each interval, classic RK4, outputs at the sample instants."""
+    """The replay's integration written out in Python (``rk4_replay``) on the one-point
+    derivative kernel ``rhs``, outputs at the sample instants."""
     m = RigModel(p)
     k = R.Kinematics.of(m)
     vec = R.parameter_vector(p, m)
@@ -107,25 +112,15 @@ def _python_rk4(p: Parameters, dt, n_sub, z, iq, x0):
         rhs(x, zr, zdr, i, vec, *series, dx)
         return dx
 
-    x, h, n = np.array(x0, float), dt / n_sub, len(z)
-    out = np.empty((n, 4))
-    for i in range(n):
-        j = min(i, n - 2)
-        zd, di = (z[j + 1] - z[j]) / dt, (iq[j + 1] - iq[j]) / dt
-        out[i] = [
-            f(x, z[i], zd, iq[i])[2],
-            p.wishbone_length_m * math.sin(x[1]) - vec[R.ZW0],
-            p.gearbox_ratio * x[6],
-            x[5],
+    x, dx = rk4_replay(f, dt, n_sub, z, iq, x0)
+    return np.column_stack(
+        [
+            dx[:, 2],
+            p.wishbone_length_m * np.sin(x[:, 1]) - vec[R.ZW0],
+            p.gearbox_ratio * x[:, 6],
+            x[:, 5],
         ]
-        for s in range(n_sub if i < n - 1 else 0):
-            za, ia = z[i] + zd * (s * h), iq[i] + di * (s * h)
-            k1 = f(x, za, zd, ia)
-            k2 = f(x + 0.5 * h * k1, za + 0.5 * h * zd, zd, ia + 0.5 * h * di)
-            k3 = f(x + 0.5 * h * k2, za + 0.5 * h * zd, zd, ia + 0.5 * h * di)
-            k4 = f(x + h * k3, za + h * zd, zd, ia + h * di)
-            x = x + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-    return out
+    )
 
 
 @pytest.mark.parametrize("n_sub", [1, 5])
