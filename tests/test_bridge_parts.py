@@ -7,11 +7,7 @@ handed in by ``pals_cli.bridge_parts``, which builds it without pydrake.
 
 from __future__ import annotations
 
-import subprocess
-import sys
-import textwrap
-from pathlib import Path
-
+import no_pydrake
 import pytest
 
 from analysis.errors import ConfigError
@@ -19,8 +15,6 @@ from can_bridge.cia402 import MODE_POSITION, MODE_TORQUE
 from can_bridge.controller_node import DeflectionRateLaw, HinfLaw
 from can_bridge.drive_node import InertiaPlant
 from can_bridge.run import RunConfig, protocol_law, protocol_plant
-
-REPO = Path(__file__).resolve().parents[1]
 
 
 def test_can_bridge_builds_its_protocol_parts_only():
@@ -69,29 +63,16 @@ def test_hinf_law_feeds_the_scheme_the_two_measurements_in_order():
 
 
 def test_the_hinf_law_is_built_without_pydrake(tmp_path):
-    script = textwrap.dedent("""
-        import importlib.abc, sys
-        class Block(importlib.abc.MetaPathFinder):
-            def find_spec(self, name, path=None, target=None):
-                if name == "pydrake" or name.startswith("pydrake."):
-                    raise ImportError("pydrake blocked")
-        sys.meta_path.insert(0, Block())
+    script = """
         from pals_cli.bridge_parts import make_law, make_plant
         law = make_law("position", "hinf", 200.0)
         t, a = law.step({"suspension_deflection_m": 0.002, "sprung_acceleration_m_s2": 0.5})
         plant = make_plant("inertia")
         print(type(law).__name__, type(law.ctl).__module__, law.period_s, t == 0.0, a != 0.0,
               type(plant).__name__)
-    """)
+    """
     env = {"PALS_CACHE_DIR": str(tmp_path), "PATH": "/usr/bin:/bin"}
-    proc = subprocess.run(
-        [sys.executable, "-c", script],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=300,
-        env=env,
-    )
+    proc = no_pydrake.run(script, env=env, timeout=300)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.split() == [
         "HinfLaw",

@@ -16,8 +16,8 @@ chunks cut anywhere:
 from __future__ import annotations
 
 import io
-from pathlib import Path
 
+import no_pydrake
 import numpy as np
 import pytest
 from hypothesis import example, given, settings
@@ -248,32 +248,19 @@ def test_auto_takes_the_scanner_for_large_inputs_only(monkeypatch):
 def test_without_numba_the_numpy_parser_reads_the_same(tmp_path):
     """numba blocked at import (a gateway without it): the scanner is asked for and the numpy
     passes read the log, with the same frames."""
-    import subprocess
-    import sys
-    import textwrap
-
     text = b"(1797000000.000120) can0 181#2700AB53FFFFBE00\n(1797000000.000400) can0 123#R\n" * 5
     path = tmp_path / "x.log"
     path.write_bytes(text)
-    code = textwrap.dedent(f"""
-        import importlib.abc, sys
-        class Block(importlib.abc.MetaPathFinder):
-            def find_spec(self, name, path=None, target=None):
-                if name == "numba" or name.startswith("numba."):
-                    raise ImportError("numba blocked")
-        sys.meta_path.insert(0, Block())
+    code = f"""
+        import sys
         from can_bridge.logfiles import candump
         p = candump.read_candump({str(path)!r}, engine="numba")
         print(candump.candump_engine("numba"), len(p.frames), p.frames.flags.tolist(),
               "numba" in sys.modules)
-    """)
-    out = subprocess.run(
-        [sys.executable, "-c", code],
-        cwd=str(Path(__file__).resolve().parents[1]),
-        capture_output=True,
-        text=True,
-        check=True,
-    )
+    """
+    out = no_pydrake.run(code, modules=("numba",), check_attempts=False)
+    assert out.returncode == 0, out.stderr
+    assert "numba" in no_pydrake.attempts(out.stderr)  # the block was met
     ref = _parse(text, "numba").frames
     assert out.stdout.split(" ", 2)[:2] == ["numpy", str(len(ref))]
     assert out.stdout.strip().endswith(f"{ref.flags.tolist()} False")

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
 import sys
 from pathlib import Path
 
+import no_pydrake
 import numpy as np
 import pytest
 from click.testing import CliRunner
@@ -134,19 +134,14 @@ def test_cli_bad_input_is_one_line_and_exit_2(tmp_path, args, message):
 
 def test_convert_runs_with_pydrake_blocked(tmp_path):
     """`pals convert` never imports pydrake (gateway boards have no wheel for it)."""
-    code = (
-        "import sys; sys.modules['pydrake'] = None\n"
-        "from pals_cli.main import cli\n"
-        "cli(['convert', sys.argv[1], sys.argv[2]])\n"
-    )
+    code = """
+        import sys
+        from pals_cli.main import cli
+        cli(["convert", sys.argv[1], sys.argv[2]])
+    """
     out = tmp_path / "x.mcap"
-    proc = subprocess.run(
-        [sys.executable, "-c", code, str(FILES / "rig_small.log"), str(out)],
-        capture_output=True,
-        text=True,
-        cwd=REPO,
-        timeout=120,
-        env={**os.environ, "PYTHONPATH": str(REPO)},
+    proc = no_pydrake.run(
+        code, FILES / "rig_small.log", out, env={**os.environ, "PYTHONPATH": str(REPO)}
     )
     assert proc.returncode == 0, proc.stderr
     assert out.exists() and "wrote" in proc.stdout

@@ -237,23 +237,16 @@ def test_model_controller_cli_without_pydrake(tmp_path):
     """`pals model --controller` (and hinf/linear_model/backlash_df) run with pydrake blocked."""
     import json
     import os
-    import subprocess
-    import sys
 
-    code = (
-        "import sys; sys.modules['pydrake'] = None\n"
-        "from pals_cli.main import cli\n"
-        "cli(['model', '--controller', '--json', '--figures', sys.argv[1]])\n"
-    )
+    import no_pydrake
+
+    code = """
+        import sys
+        from pals_cli.main import cli
+        cli(["model", "--controller", "--json", "--figures", sys.argv[1]])
+    """
     env = {**os.environ, "PALS_CACHE_DIR": str(tmp_path / "cache"), "MPLBACKEND": "Agg"}
-    proc = subprocess.run(
-        [sys.executable, "-c", code, str(tmp_path / "figs")],
-        capture_output=True,
-        text=True,
-        env=env,
-        cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
-        timeout=120,
-    )
+    proc = no_pydrake.run(code, tmp_path / "figs", env=env)
     assert proc.returncode == 0, proc.stderr
     doc = json.loads(proc.stdout)
     g = doc["schemes"]["torque"]["gains"]

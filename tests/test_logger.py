@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 
 import can
+import no_pydrake
 import numpy as np
 import pytest
 from mcap_read import read_mcap_tables
@@ -141,13 +142,8 @@ def test_bad_outputs_are_config_errors(tmp_path):
 
 # -- the real command in a fresh interpreter (pydrake blocked) -----------------------------------
 
-FEEDER = textwrap.dedent("""
-    import importlib.abc, sys, threading, time
-    class BlockPydrake(importlib.abc.MetaPathFinder):
-        def find_spec(self, name, path=None, target=None):
-            if name == "pydrake" or name.startswith("pydrake."):
-                raise ImportError("pydrake blocked")
-    sys.meta_path.insert(0, BlockPydrake())
+FEEDER = no_pydrake.prologue() + textwrap.dedent("""
+    import sys, threading, time
     import can
     from can_bridge.logfiles import read_frames
     sample, progress, channel = sys.argv[1], sys.argv[2], sys.argv[3]
@@ -213,6 +209,7 @@ def test_sigint_finalises_every_file_and_exits_0(tmp_path):
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=30)
     assert proc.returncode == 0, err.decode()[-2000:]
+    no_pydrake.assert_none_attempted(err.decode())
     summary = json.loads(out)
     assert summary["frames"] >= n and summary["close_errors"] == []
     assert json.loads((tmp_path / "g.mcap.json").read_text())["frames"] == summary["frames"]

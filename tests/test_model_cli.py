@@ -8,6 +8,7 @@ import json
 import math
 from pathlib import Path
 
+import no_pydrake
 import pytest
 from click.testing import CliRunner
 
@@ -127,21 +128,11 @@ def test_bad_set_is_one_line_exit_2(item):
 
 def test_model_runs_without_pydrake():
     """`pals model` is numpy-only: it works on a gateway where pydrake cannot be imported."""
-    import subprocess
-    import sys
-
-    code = (
-        "import sys; sys.modules['pydrake'] = None\n"
-        "from pals_cli.main import cli\n"
-        "cli(['model', '--json'])\n"
-    )
-    proc = subprocess.run(
-        [sys.executable, "-c", code],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        cwd=Path(__file__).parent.parent,
-    )
+    code = """
+        from pals_cli.main import cli
+        cli(["model", "--json"])
+    """
+    proc = no_pydrake.run(code, timeout=60)
     assert proc.returncode == 0, proc.stderr
     assert json.loads(proc.stdout)["equivalent"]["k_lss_eq_N_per_m"] > 0
 

@@ -10,56 +10,27 @@ from __future__ import annotations
 
 import importlib.util
 import json
-import os
-import subprocess
-import sys
-import textwrap
 
+import no_pydrake
 import numpy as np
 import pytest
 
 from analysis.schema import BODY, DRIVE
 from can_bridge.logfiles import McapLogWriter
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-WRAPPER = textwrap.dedent("""
-    import atexit, importlib.abc, sys
-    attempts = []
-
-    class BlockPydrake(importlib.abc.MetaPathFinder):
-        def find_spec(self, name, path=None, target=None):
-            if name == "pydrake" or name.startswith("pydrake."):
-                attempts.append(name)
-                raise ImportError(f"pydrake is blocked in this test ({name})")
-            return None
-
-    sys.meta_path.insert(0, BlockPydrake())
-
-    @atexit.register
-    def _report():
-        sys.stderr.write("PYDRAKE_ATTEMPTS=" + ",".join(attempts) + "\\n")
-
+CLI = """
+    import sys
     from pals_cli.main import cli
     try:
         cli.main(args=sys.argv[1:], prog_name="pals")
     except SystemExit as exc:
         code = exc.code
         sys.exit(code)
-""")
+"""
 
 
 def _pals(*args, timeout=120):
-    proc = subprocess.run(
-        [sys.executable, "-c", WRAPPER, *map(str, args)],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-    )
-    attempts = [line for line in proc.stderr.splitlines() if line.startswith("PYDRAKE_ATTEMPTS=")]
-    assert attempts == ["PYDRAKE_ATTEMPTS="], f"pydrake import attempted: {attempts}\n{proc.stderr}"
-    return proc
+    return no_pydrake.run(CLI, *args, timeout=timeout)
 
 
 def _has(module):
@@ -67,18 +38,14 @@ def _has(module):
 
 
 def test_the_block_works():
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-c",
-            WRAPPER.replace("from pals_cli.main import cli", "import pydrake.systems.framework"),
-        ],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    proc = no_pydrake.run("import pydrake.systems.framework\n", check_attempts=False)
     assert proc.returncode != 0 and "pydrake is blocked" in proc.stderr
+    assert no_pydrake.attempts(proc.stderr) == ["pydrake"]
+    # caught and survived: still recorded
+    proc = no_pydrake.run(
+        "try:\n    import pydrake\nexcept ImportError:\n    pass\n", check_attempts=False
+    )
+    assert proc.returncode == 0 and no_pydrake.attempts(proc.stderr) == ["pydrake"]
 
 
 def _small_log(path):
