@@ -20,9 +20,18 @@ import time
 from pathlib import Path
 
 import pytest
+from bridge_nodes import (
+    BUS,
+    controller_args,
+    drive_args,
+    enabled_tpdos,
+    formats,
+    logger_args,
+    run_args,
+    wait_for,
+)
 
 from can_bridge.bus import RigCodec
-from can_bridge.cia402 import State, state_of_statusword
 from can_bridge.logfiles import read_frames
 from can_bridge.netns import NetworkNamespace, unavailable_reason
 
@@ -46,18 +55,6 @@ def ns():
         n.close()
 
 
-BUS = ("--interface", "udp_multicast")
-
-
-def wait_for(path: Path, timeout_s: float = 30.0) -> None:
-    t_end = time.monotonic() + timeout_s
-    while time.monotonic() < t_end:
-        if path.exists():
-            return
-        time.sleep(0.02)
-    raise AssertionError(f"{path} did not appear")
-
-
 RT = ("--rt-priority", "50")  # SCHED_FIFO: other load on the machine must not delay the nodes
 
 
@@ -67,54 +64,15 @@ def start_nodes(
     rate: int,
     duration: float,
     law: str = "test",
-    drive_args: tuple = (),
+    drive_extra: tuple = (),
 ):
     """Logger (candump capture), drive, controller, all real time; returns the processes."""
     cap = tmp / "cap.log"
-    logger = ns.pals(
-        "bridge",
-        "log",
-        *BUS,
-        "--out",
-        str(cap),
-        "--summary",
-        str(tmp / "log.json"),
-        "--ready-file",
-        str(tmp / "log.ready"),
-    )
+    logger = ns.pals(*logger_args(cap, tmp))
     wait_for(tmp / "log.ready")
-    drive = ns.pals(
-        "bridge",
-        "drive",
-        *BUS,
-        *RT,
-        *drive_args,
-        "--rate",
-        str(rate),
-        "--plant",
-        "inertia",
-        "--summary",
-        str(tmp / "drive.json"),
-        "--ready-file",
-        str(tmp / "drive.ready"),
-    )
+    drive = ns.pals(*drive_args(tmp, rate, *RT, *drive_extra))
     wait_for(tmp / "drive.ready")
-    ctl = ns.pals(
-        "bridge",
-        "controller",
-        *BUS,
-        *RT,
-        "--rate",
-        str(rate),
-        "--scheme",
-        "torque",
-        "--law",
-        law,
-        "--duration",
-        str(duration),
-        "--summary",
-        str(tmp / "ctl.json"),
-    )
+    ctl = ns.pals(*controller_args(tmp, rate, duration, *RT, law=law))
     return cap, logger, drive, ctl
 
 
@@ -125,18 +83,8 @@ def wait_enabled(cap: Path, frames: int = 40, timeout_s: float = 30.0, ctl=None)
         if ctl is not None and ctl.poll() is not None:
             out, _ = ctl.communicate()
             raise AssertionError(f"controller exited {ctl.returncode}: {out.decode()[-1500:]}")
-        if cap.exists():
-            n = sum(
-                1
-                for line in cap.read_text().splitlines()
-                if " 181#" in line
-                and state_of_statusword(
-                    int.from_bytes(bytes.fromhex(line.split("#")[1][:4]), "little")
-                )
-                == State.OPERATION_ENABLED
-            )
-            if n >= frames:
-                return
+        if enabled_tpdos(cap) >= frames:
+            return
         time.sleep(0.05)
     raise AssertionError("drive never reported operation enabled")
 
@@ -151,7 +99,7 @@ def start_enabled(
     tmp: Path,
     rate: int,
     duration: float,
-    drive_args: tuple = (),
+    drive_extra: tuple = (),
     attempts: int = 3,
 ):
     """start_nodes + wait_enabled, retried in a fresh directory when the start-up itself fails.
@@ -164,7 +112,7 @@ def start_enabled(
     for i in range(attempts):
         d = tmp / f"try{i}"
         d.mkdir()
-        cap, logger, drive, ctl = start_nodes(ns, d, rate, duration, drive_args=drive_args)
+        cap, logger, drive, ctl = start_nodes(ns, d, rate, duration, drive_extra=drive_extra)
         try:
             wait_enabled(cap, ctl=ctl)
             return d, cap, logger, drive, ctl
@@ -188,26 +136,7 @@ def stop_all(*procs):
 
 def test_bridge_run_lockstep_three_processes_then_report(ns, tmp_path):
     out = tmp_path / "run"
-    p = ns.pals(
-        "bridge",
-        "run",
-        "--scheme",
-        "torque",
-        "--plant",
-        "inertia",
-        "--law",
-        "test",
-        "--duration",
-        "1",
-        "--out",
-        str(out),
-        *BUS,
-        "--format",
-        ".mcap",
-        "--format",
-        ".blf",
-        stderr=subprocess.PIPE,
-    )
+    p = ns.pals(*run_args(out, 1, *BUS, *formats(".mcap", ".blf")), stderr=subprocess.PIPE)
     stdout, stderr = p.communicate(timeout=120)
     assert p.returncode == 0, stderr.decode()[-3000:]
     run = json.loads((out / "run.json").read_text())
@@ -293,7 +222,7 @@ def test_kill9_controller_drive_quick_stops_within_3_periods_and_says_so(ns, tmp
 def test_kill9_drive_controller_stops_within_heartbeat_timeout(ns, tmp_path, capsys):
     # the drive's own quick stop is not under test here: a generous SYNC timeout
     d, cap, logger, drive, ctl = start_enabled(
-        ns, tmp_path, 50, 60.0, drive_args=("--sync-timeout", "1")
+        ns, tmp_path, 50, 60.0, drive_extra=("--sync-timeout", "1")
     )
     t_kill = time.time()
     drive.kill()
@@ -367,60 +296,18 @@ ATTACKER = textwrap.dedent("""
 
 def test_hostile_traffic_during_realtime_run(ns, tmp_path, capsys):
     cap = tmp_path / "cap.log"
-    logger = ns.pals(
-        "bridge",
-        "log",
-        *BUS,
-        "--out",
-        str(cap),
-        "--summary",
-        str(tmp_path / "log.json"),
-        "--ready-file",
-        str(tmp_path / "log.ready"),
-    )
+    logger = ns.pals(*logger_args(cap, tmp_path))
     wait_for(tmp_path / "log.ready")
     # wall-clock watchdog 0.3 s (the SYNC-counted RPDO timeout of 3 periods still applies), and
     # the controller's TPDO timeout as long (15 periods): on 2 cores the flood's process starves
     # the nodes for tens of ms now and then (stalls of ~100 ms seen under other load), and what
     # this test measures is rejection and counting (the timeouts have their own tests)
-    drive = ns.pals(
-        "bridge",
-        "drive",
-        *BUS,
-        *RT,
-        "--rate",
-        "50",
-        "--plant",
-        "inertia",
-        "--sync-timeout",
-        "0.3",
-        "--summary",
-        str(tmp_path / "drive.json"),
-        "--ready-file",
-        str(tmp_path / "drive.ready"),
-    )
+    drive = ns.pals(*drive_args(tmp_path, 50, *RT, "--sync-timeout", "0.3"))
     wait_for(tmp_path / "drive.ready")
     # the attack runs through the whole controlled run, enabling sequence included
     attacker = ns.python(ATTACKER, "60", str(tmp_path / "attack.ready"))
     wait_for(tmp_path / "attack.ready")
-    ctl = ns.pals(
-        "bridge",
-        "controller",
-        *BUS,
-        *RT,
-        "--rate",
-        "50",
-        "--scheme",
-        "torque",
-        "--law",
-        "test",
-        "--duration",
-        "3",
-        "--tpdo-timeout-periods",
-        "15",
-        "--summary",
-        str(tmp_path / "ctl.json"),
-    )
+    ctl = ns.pals(*controller_args(tmp_path, 50, 3, *RT, "--tpdo-timeout-periods", "15"))
     ctl.communicate(timeout=60)
     attacker.send_signal(signal.SIGINT)
     out, err = attacker.communicate(timeout=30)

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import can
 import pytest
+from bridge_nodes import formats, run_args
 from click.testing import CliRunner
 
 from can_bridge.drive_node import RIG_TPDO1, TPDO1
@@ -28,6 +29,11 @@ PERIOD_S = 0.005
 
 def run_cli(args: list[str]):
     return CliRunner().invoke(cli, ["bridge", "run", *args])
+
+
+def run_protocol(out: Path, duration_s, *extra: str):
+    """`bridge run` with the protocol-test parts (tests/bridge_nodes.run_args)."""
+    return CliRunner().invoke(cli, run_args(out, duration_s, *extra))
 
 
 def frames(path: Path) -> list[can.Message]:
@@ -48,25 +54,7 @@ def heartbeat_counts(msgs, t0: float, t1: float) -> dict[int, int]:
 @pytest.mark.parametrize("timing", ["--lockstep", "--realtime"])
 def test_bus_log_starts_at_the_road_start_and_startup_keeps_the_rest(tmp_path, timing):
     out = tmp_path / "run"
-    r = run_cli(
-        [
-            "--scheme",
-            "torque",
-            "--plant",
-            "inertia",
-            "--law",
-            "test",
-            "--duration",
-            "1",
-            timing,
-            "--out",
-            str(out),
-            "--format",
-            ".log",
-            "--format",
-            ".mcap",
-        ]
-    )
+    r = run_protocol(out, 1, timing, *formats(".log", ".mcap"))
     assert r.exit_code == 0, r.output
     bus, startup = frames(out / "bus.log"), frames(out / "startup.log")
     # first frame: the SYNC that opened the first cycle with operation enabled, then its TPDO1
@@ -166,22 +154,7 @@ def test_lockstep_heartbeats_keep_their_declared_cycle_in_controlled_time(tmp_pa
     in the run's time, so the log holds 3 s / 0.1 s heartbeats per node over [0, 3) s."""
     out = tmp_path / "run"
     duration = 3.0
-    r = run_cli(
-        [
-            "--scheme",
-            "torque",
-            "--plant",
-            "inertia",
-            "--law",
-            "test",
-            "--duration",
-            str(duration),
-            "--out",
-            str(out),
-            "--format",
-            ".log",
-        ]
-    )
+    r = run_protocol(out, duration, *formats(".log"))
     assert r.exit_code == 0, r.output
     run = json.loads((out / "run.json").read_text())
     msgs = frames(out / "bus.log")
@@ -227,33 +200,19 @@ def test_run_clock_holds_the_controlled_time_across_a_stall_of_the_process():
 
 
 @pytest.mark.parametrize(
-    "formats, report",
+    "suffixes, report",
     [
         ([".mcap"], "bus.mcap"),
         ([".log", ".mcap"], "bus.mcap"),  # the MCAP has the decoded signals as well
         ([".asc", ".log"], "bus.asc"),
     ],
 )
-def test_off_a_terminal_the_output_is_the_one_summary_line(tmp_path, formats, report):
+def test_off_a_terminal_the_output_is_the_one_summary_line(tmp_path, suffixes, report):
     """The line names the files written, and a `pals report` of one that reads."""
     out = tmp_path / "run"
-    r = run_cli(
-        [
-            "--scheme",
-            "torque",
-            "--plant",
-            "inertia",
-            "--law",
-            "test",
-            "--duration",
-            "0.5",
-            "--out",
-            str(out),
-            *[a for f in formats for a in ("--format", f)],
-        ]
-    )
+    r = run_protocol(out, 0.5, *formats(*suffixes))
     assert r.exit_code == 0, r.output
-    names = ", ".join([f"bus{f}" for f in formats] + ["startup.log"])
+    names = ", ".join([f"bus{f}" for f in suffixes] + ["startup.log"])
     assert r.output == (
         f"bridge run: 100 controlled cycles, controller: duration reached; logs in "
         f"{out}: {names} (pals report {out / report})\n"
@@ -395,25 +354,8 @@ def test_model_option_gives_the_nodes_the_model_values_and_set_wins(tmp_path):
     from pals_cli.model import model_path
 
     out = tmp_path / "run"
-    r = run_cli(
-        [
-            "--scheme",
-            "torque",
-            "--plant",
-            "inertia",
-            "--law",
-            "test",
-            "--duration",
-            "0.2",
-            "--out",
-            str(out),
-            "--format",
-            ".mcap",
-            "--model",
-            "calibrated",
-            "--set",
-            "suspension_friction_N=123.5",
-        ]
+    r = run_protocol(
+        out, 0.2, *formats(".mcap"), "--model", "calibrated", "--set", "suspension_friction_N=123.5"
     )
     assert r.exit_code == 0, r.output
     model = load_parameter_file(model_path("calibrated"))

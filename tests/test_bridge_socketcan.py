@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from bridge_nodes import run_args
 
 from analysis.errors import ConfigError
 from can_bridge.bus import make_bus, socketcan_available
@@ -49,22 +50,7 @@ def test_bridge_run_on_vcan0_three_processes(tmp_path):
             sys.executable,
             "-m",
             "pals_cli.main",
-            "bridge",
-            "run",
-            "--scheme",
-            "torque",
-            "--plant",
-            "inertia",
-            "--law",
-            "test",
-            "--duration",
-            "1",
-            "--interface",
-            "socketcan",
-            "--channel",
-            "vcan0",
-            "--out",
-            str(out),
+            *run_args(out, 1, "--interface", "socketcan", "--channel", "vcan0"),
         ],
         cwd=REPO,
         capture_output=True,

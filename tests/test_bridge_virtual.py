@@ -13,6 +13,7 @@ import time
 
 import can
 import pytest
+from bridge_nodes import formats, run_args
 from click.testing import CliRunner
 
 from can_bridge.bus import FaultyBus, RigCodec, make_bus
@@ -435,27 +436,7 @@ def test_cli_run_virtual_threads_then_report(tmp_path):
     from pals_cli.main import cli
 
     out = tmp_path / "run"
-    r = CliRunner().invoke(
-        cli,
-        [
-            "bridge",
-            "run",
-            "--scheme",
-            "torque",
-            "--plant",
-            "inertia",
-            "--law",
-            "test",
-            "--duration",
-            "0.5",
-            "--out",
-            str(out),
-            "--format",
-            ".mcap",
-            "--format",
-            ".blf",
-        ],
-    )
+    r = CliRunner().invoke(cli, run_args(out, 0.5, *formats(".mcap", ".blf")))
     assert r.exit_code == 0, r.output
     assert "100 controlled cycles" in r.output
     from can_bridge.logfiles import load_log

@@ -13,6 +13,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+from bridge_nodes import formats, run_args
 from click.testing import CliRunner
 from repo_files import SAMPLE_LOG
 
@@ -56,25 +57,7 @@ def test_a_bridge_log_decodes_frame_by_frame_with_cantools(tmp_path):
     from pals_cli.main import cli
 
     out = tmp_path / "run"
-    r = CliRunner().invoke(
-        cli,
-        [
-            "bridge",
-            "run",
-            "--scheme",
-            "torque",
-            "--plant",
-            "inertia",
-            "--law",
-            "test",
-            "--duration",
-            "0.5",
-            "--out",
-            str(out),
-            "--format",
-            ".log",
-        ],
-    )
+    r = CliRunner().invoke(cli, run_args(out, 0.5, *formats(".log")))
     assert r.exit_code == 0, r.output
     log = out / "bus.log"
     assert b" 080#\n" in log.read_bytes()  # the bridge's SYNC: no counter byte

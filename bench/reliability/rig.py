@@ -11,10 +11,15 @@ from __future__ import annotations
 import json
 import signal
 import subprocess
+import sys
 import time
 from pathlib import Path
 
 from can_bridge.netns import NetworkNamespace, unavailable_reason
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "tests"))
+import bridge_nodes  # noqa: E402  (the node command lines the tests start too)
+from bridge_nodes import controller_args, drive_args, enabled_tpdos, logger_args  # noqa: E402
 
 
 class Netns(NetworkNamespace):
@@ -31,33 +36,11 @@ class Netns(NetworkNamespace):
 netns_reason = unavailable_reason
 
 
-BUS = ("--interface", "udp_multicast")
 LOGGER_RT_PRIORITY = 40
 
 
 def wait_for(path: Path, timeout_s: float = 60.0) -> None:
-    t_end = time.monotonic() + timeout_s
-    while time.monotonic() < t_end:
-        if path.exists():
-            return
-        time.sleep(0.02)
-    raise RuntimeError(f"{path} did not appear")
-
-
-def enabled_tpdos(cap: Path) -> int:
-    from can_bridge.cia402 import State, state_of_statusword
-
-    if not cap.exists():
-        return 0
-    n = 0
-    for line in cap.read_text(errors="replace").splitlines():
-        if " 181#" in line:
-            try:
-                sw = int.from_bytes(bytes.fromhex(line.split("#")[1][:4]), "little")
-            except ValueError:
-                continue
-            n += state_of_statusword(sw) == State.OPERATION_ENABLED
-    return n
+    bridge_nodes.wait_for(path, timeout_s, error=RuntimeError)
 
 
 class Rig:
@@ -83,54 +66,14 @@ class Rig:
         self.cap = tmp / "cap.log"
         # the gateway logger holds the only copy of the day's frames: SCHED_FIFO 40, below the
         # drive and controller (50), above the background load
-        self.logger = ns.pals(
-            "bridge",
-            "log",
-            *BUS,
-            "--rt-priority",
-            str(LOGGER_RT_PRIORITY),
-            "--out",
-            str(self.cap),
-            "--summary",
-            str(tmp / "log.json"),
-            "--ready-file",
-            str(tmp / "log.ready"),
-        )
+        self.logger = ns.pals(*logger_args(self.cap, tmp, "--rt-priority", str(LOGGER_RT_PRIORITY)))
         wait_for(tmp / "log.ready")
         self.start_drive()
-        self.ctl = ns.pals(
-            "bridge",
-            "controller",
-            *BUS,
-            "--rate",
-            str(rate),
-            "--scheme",
-            "torque",
-            "--law",
-            law,
-            "--duration",
-            str(duration_s),
-            "--summary",
-            str(tmp / "ctl.json"),
-            *extra_ctl,
-        )
+        self.ctl = ns.pals(*controller_args(tmp, rate, duration_s, *extra_ctl, law=law))
 
     def start_drive(self, tag: str = ""):
         ready = self.tmp / f"drive{tag}.ready"
-        self.drive = self.ns.pals(
-            "bridge",
-            "drive",
-            *BUS,
-            "--rate",
-            str(self.rate),
-            "--plant",
-            "inertia",
-            "--summary",
-            str(self.tmp / f"drive{tag}.json"),
-            "--ready-file",
-            str(ready),
-            *self.extra_drive,
-        )
+        self.drive = self.ns.pals(*drive_args(self.tmp, self.rate, *self.extra_drive, tag=tag))
         wait_for(ready)
 
     def wait_enabled(self, frames: int = 20, timeout_s: float = 60.0) -> None:
