@@ -251,6 +251,20 @@ class Parameters:
         "[-2, 2]",
         "a hard point within 2 m of the wishbone pivot",
     )
+    linkage_curvature: float = _p(
+        1.0,
+        "1",
+        "chosen",
+        "c, the linkage's curvature: strut length and rocker angle are their tangents in the "
+        "deflection at the static equilibrium plus c times the rest of the four-bar's (1: the "
+        "declared four-bar; 0: both linear in the deflection, as the paper's linear "
+        "equivalents), with a spring of (1 - c) times the strut preload's share of the linear "
+        "stiffness so that it stays; pals residual refines it",
+        "[-10, 10]",
+        "a factor on what the four-bar adds to its tangents: 10 times the declared four-bar's "
+        "either way is far beyond the hard points' tolerances (the refinement's band is "
+        "-0.5..2.5 about 1)",
+    )
 
     # --- Practical rig features (Section II.A); the paper gives no values -----------------
     rail_friction_N: float = _p(
@@ -819,24 +833,8 @@ def parse_overrides(items: list[str] | tuple[str, ...], source: str = "--set") -
 
 _NAMES = frozenset(f.name for f in dataclasses.fields(Parameters))
 DEFAULT = Parameters()
-
-
-def replay_only_settings(path: str | os.PathLike) -> dict[str, float]:
-    """The ``model.<name>`` entries under ``"sensors"`` of a ``pals residual --save-model`` file
-    (e.g. ``model.linkage_curvature``): plant settings only the residual's replay has, which the
-    Diagram does not take ({} for any other file; unreadable files are load_parameter_file's)."""
-    try:
-        doc = json.loads(Path(path).read_bytes().decode("utf-8"))
-    except (OSError, ValueError, RecursionError):
-        return {}
-    sensors = doc.get("sensors") if isinstance(doc, dict) else None
-    if not isinstance(sensors, dict):
-        return {}
-    return {
-        k: float(v)
-        for k, v in sensors.items()
-        if k.startswith("model.") and isinstance(v, (int, float)) and not isinstance(v, bool)
-    }
+#: Where ``pals residual --save-model`` files kept ``linkage_curvature`` before it was a parameter
+OLD_CURVATURE_KEY = "model.linkage_curvature"
 
 
 def load_parameter_file(path: str | os.PathLike) -> dict[str, float]:
@@ -847,7 +845,8 @@ def load_parameter_file(path: str | os.PathLike) -> dict[str, float]:
     finite number inside the parameter's range, consistent with the rest of the model), so a
     bad file fails before any work starts. Raises ConfigError (one line naming the file, and the
     parameter, its value and its range); OSError (missing file, permissions) propagates for the
-    CLI to report.
+    CLI to report. An older ``pals residual`` file's ``"sensors"`` entry
+    ``model.linkage_curvature`` is read as the parameter ``linkage_curvature``.
     """
     raw = Path(path).read_bytes()
     try:
@@ -861,6 +860,10 @@ def load_parameter_file(path: str | os.PathLike) -> dict[str, float]:
     values = {
         name: row.get("value") if isinstance(row, dict) else row for name, row in rows.items()
     }
+    # a pals residual file written before the curvature was a parameter: under "sensors"
+    sensors = doc.get("sensors") if rows is not doc else None
+    if isinstance(sensors, dict) and OLD_CURVATURE_KEY in sensors:
+        values.setdefault("linkage_curvature", sensors[OLD_CURVATURE_KEY])
     try:
         return check_values(values, source=str(path))
     except KeyError as exc:

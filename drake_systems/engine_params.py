@@ -69,6 +69,8 @@ MODEL_MODULES = (
     "symbolic_ops",
 )
 FIELD_NAMES = tuple(f.name for f in dataclasses.fields(Parameters))
+#: Fields only the kinematics' fits read (their matrices are run-time values): never structure
+FITTED_ONLY = ("field:linkage_curvature",)
 
 
 def entry_point(dispatcher):
@@ -182,7 +184,10 @@ def structure_key(params: Parameters) -> str:
     zero = sorted(
         n
         for n, v in base_values(params).items()
-        if v == 0.0 and ":" in n and n.split(":")[0] in ("field", "model", "rig")
+        if v == 0.0
+        and ":" in n
+        and n.split(":")[0] in ("field", "model", "rig")
+        and n not in FITTED_ONLY
     )
     h.update(repr(zero).encode())
     h.update(repr(model.rig.coefficient_names).encode())

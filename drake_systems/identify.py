@@ -238,10 +238,10 @@ def prepare(loaded, params: Parameters, max_duration_s: float | None = None) -> 
 #: the period (a fast current loop), so the sample-linear current lags the real one by up to
 #: half a period; the replay's current is advanced by this lead [s].
 IQ_LEAD = "input.iq_lead_s"
-#: The replay's linkage curvature (``replay.LINKAGE_CURVATURE``: 1 the declared four-bar),
-#: refined with the declared values (``effects.REFINEMENT``).
+#: The linkage's curvature (``Parameters.linkage_curvature``: 1 the declared four-bar), refined
+#: with the declared values (``effects.REFINEMENT``); a fit holds it here, a model file and the
+#: replay as the parameter.
 CURVATURE = "model.linkage_curvature"
-_DEFAULTS = {CURVATURE: 1.0}
 
 
 def _correction(name: str) -> bool:
@@ -268,8 +268,10 @@ class Model:
         )
 
     def value(self, name: str) -> float:
+        if name == CURVATURE:
+            return self.sensor(name, self.params.linkage_curvature)
         if _correction(name):
-            return self.sensor(name, _DEFAULTS.get(name, 1.0 if name.endswith(".gain") else 0.0))
+            return self.sensor(name, 1.0 if name.endswith(".gain") else 0.0)
         return float(getattr(self.params, name))
 
 
@@ -343,10 +345,10 @@ class Evaluator:
         params: Parameters,
         with_states: bool = False,
         lead_s: float = 0.0,
-        curvature: float = 1.0,
+        curvature: float | None = None,
     ):
         """Predicted outputs (and states) for ``params``, the current advanced by ``lead_s``,
-        the linkage's ``curvature``."""
+        the linkage's ``curvature`` (None: ``params``')."""
         key = (tuple(sorted(params.as_dict().items())), with_states, lead_s, curvature)
         hit = self._cache.get(key)  # (get/set only: the screening threads share the cache)
         if hit is None:
@@ -1169,7 +1171,7 @@ def load_model_file(path: str | os.PathLike) -> Model:
     """A ``--save-model`` file (or any ``pals simulate --model`` file): parameters + sensors."""
     from analysis.parameters import load_parameter_file
 
-    values = load_parameter_file(path)
+    values = load_parameter_file(path)  # an older file's curvature under "sensors" included
     doc = json.loads(Path(path).read_text())
     sensors = doc.get("sensors", {}) if isinstance(doc, dict) else {}
     if not isinstance(sensors, dict) or not all(
@@ -1178,22 +1180,23 @@ def load_model_file(path: str | os.PathLike) -> Model:
         raise ConfigError(f'{path}: "sensors" must be an object of numbers')
     return Model(
         Parameters().with_overrides(values),
-        tuple(sorted((k, float(v)) for k, v in sensors.items())),
+        tuple(sorted((k, float(v)) for k, v in sensors.items() if k != CURVATURE)),
     )
 
 
 def save_model_file(result: ResidualResult, path: str | os.PathLike) -> Path:
     """Write the found model: ``{"parameters": {name: value}}`` (read by ``pals simulate --model``;
-    only the values that differ from the declared defaults) and ``"sensors"``
-    (``pals residual --model``)."""
+    only the values that differ from the declared defaults, the linkage's curvature too) and
+    ``"sensors"`` (``pals residual --model``)."""
     default = Parameters().as_dict()
-    params = {k: v for k, v in result.final.params.as_dict().items() if v != default[k]}
+    final = result.final.params.with_overrides({"linkage_curvature": result.final.value(CURVATURE)})
+    params = {k: v for k, v in final.as_dict().items() if v != default[k]}
     doc = jsondoc.finite(
         {
             "source": "pals residual",
             "log": result.log_path,
             "parameters": params,
-            "sensors": dict(result.final.sensors),
+            "sensors": {k: v for k, v in result.final.sensors if k != CURVATURE},
             "findings": result.findings,
             "error_before": result.error_before,
             "error_after": result.error_after,

@@ -107,13 +107,6 @@ _DERIVED = (
     "linkage_curvature",
     "strut_preload_stiffness_N_per_m",
 )
-#: The linkage's curvature [1: the four-bar as declared]: the strut length and the rocker angle
-#: are their tangents in the deflection at the static equilibrium plus this factor times the rest
-#: of the four-bar's (0: both linear in the deflection, as the paper's linear equivalents). The
-#: strut's preload times the length's curvature is part of the linear stiffness along the
-#: deflection (2 k_SD (l_eq - l_0) l''/2, 4 % of it): a spring of (1 - curvature) times that
-#: keeps the linear stiffness, so the factor changes the curvature only.
-LINKAGE_CURVATURE = 1.0
 _IDX = {n: i for i, n in enumerate(_FIELDS + _DERIVED)}
 (
     MS,
@@ -205,11 +198,13 @@ def geometry_key(p: Parameters) -> tuple:
 
 
 def parameter_vector(
-    p: Parameters, model: RigModel | None = None, curvature: float = LINKAGE_CURVATURE
+    p: Parameters, model: RigModel | None = None, curvature: float | None = None
 ) -> np.ndarray:
-    """The kernel's parameter vector for ``p`` (derived constants as ``RigModel`` computes them)
-    and the linkage's ``curvature`` (:data:`LINKAGE_CURVATURE`)."""
-    model = model if model is not None and geometry_key(model.p) == geometry_key(p) else RigModel(p)
+    """The kernel's parameter vector for ``p`` (derived constants as ``RigModel`` computes them;
+    ``model``: the declared four-bar's) and the linkage's ``curvature`` (None: ``p``'s)."""
+    curvature = p.linkage_curvature if curvature is None else curvature
+    if model is None or geometry_key(model.p) != geometry_key(p) or model.curvature is not None:
+        model = RigModel(p.with_overrides({"linkage_curvature": 1.0}))
     g = Geometry(p)
     th0 = p.wishbone_angle_eq_rad
     kin = Kinematics.of(model)
@@ -547,14 +542,14 @@ _MODELS: dict[tuple, RigModel] = {}
 
 
 def rig_model(p: Parameters) -> RigModel:
-    """A RigModel with ``p``'s geometry (cached: its kinematics polynomials depend on nothing
-    else; the derived constants that depend on masses and stiffnesses come from
-    :func:`parameter_vector`)."""
+    """A RigModel of the declared four-bar with ``p``'s geometry (cached: its kinematics
+    polynomials depend on nothing else; the derived constants that depend on masses and
+    stiffnesses come from :func:`parameter_vector`)."""
     key = geometry_key(p)
     if key not in _MODELS:
         if len(_MODELS) > 16:
             _MODELS.clear()
-        _MODELS[key] = RigModel(p)
+        _MODELS[key] = RigModel(p.with_overrides({"linkage_curvature": 1.0}))
     return _MODELS[key]
 
 
@@ -593,12 +588,13 @@ class Replayer:
         *,
         with_states: bool = False,
         iq_A: np.ndarray | None = None,
-        curvature: float = LINKAGE_CURVATURE,
+        curvature: float | None = None,
     ):
         """Predicted ``OUTPUT_NAMES`` [N, 4] (and states [N, 7] with ``with_states``);
         ``iq_A``: a current [A] to use instead of the inputs' (same length); ``curvature``: the
-        linkage's (:data:`LINKAGE_CURVATURE`)."""
+        linkage's (``Parameters.linkage_curvature``; None: the parameters')."""
         p = self.params(overrides)
+        curvature = p.linkage_curvature if curvature is None else curvature
         n = self.inputs.road_position_m.size
         out = np.full((n, len(OUTPUT_NAMES)), np.nan)
         states = np.full((n, len(STATE_NAMES)), np.nan)
@@ -607,8 +603,12 @@ class Replayer:
         x0[4] = min(max(x0[4], -p.backlash_half_gap_rad), p.backlash_half_gap_rad)
         iq = self._iq if iq_A is None else np.ascontiguousarray(iq_A, float)
         dt = float(self.inputs.dt_s)
-        # the Diagram has no curvature factor: the generated kernel only at the four-bar's own
-        if self.generated is not None and curvature == 1.0 and self.generated.serves(p):
+        # the generated kernel at the declared four-bar only (its run-time fits are of it)
+        if (
+            self.generated is not None
+            and curvature == p.linkage_curvature == self.base.linkage_curvature == 1.0
+            and self.generated.serves(p)
+        ):
             self.generated.run(p, dt, self.substeps, self._road, iq, x0, out, states)
         else:
             vec = parameter_vector(p, self.model, curvature)

@@ -82,9 +82,13 @@ def _code_key() -> str:
 def structure_key(params: Parameters) -> str:
     """What the generated module depends on but the values: the model's code and which fields
     other than ``RUNTIME_FIELDS`` are exactly 0."""
-    from drake_systems.engine_params import FIELD_NAMES
+    from drake_systems.engine_params import FIELD_NAMES, FITTED_ONLY
 
-    zero = sorted(n for n in FIELD_NAMES if n not in RUNTIME_FIELDS and getattr(params, n) == 0)
+    zero = sorted(
+        n
+        for n in FIELD_NAMES
+        if n not in RUNTIME_FIELDS and f"field:{n}" not in FITTED_ONLY and getattr(params, n) == 0
+    )
     return hashlib.sha256((_code_key() + repr(zero)).encode()).hexdigest()[:24]
 
 

@@ -112,7 +112,8 @@ COEFFICIENT_POLY_DEGREE = 15
 #: beta2 = l_w cos(th) [m/rad], then with A = m_s beta2/det, B = m11/det, C = m_u beta2/det,
 #: D = (m22 - m_u beta2^2)/det, E = m22/det (det = m11 m22 - m12^2, the mass matrix's
 #: determinant) the products the two rows multiply the tyre force F, the shaft torque T_s, the
-#: strut stretch e = l_SD - l_SD0, the strut rate and thetadot^2 by (see ``RigModel.evaluate``).
+#: strut stretch e = l_SD - l_SD0, the strut rate and thetadot^2 by (see ``RigModel.evaluate``;
+#: a curved linkage's preload spring is with the strut's: B (beta3 e + r x beta2), CurvedLinkage).
 ACCELERATION_COEFFICIENTS = (
     "rocker_angle_rad",
     "beta1_rad_per_rad",
@@ -188,6 +189,51 @@ class Poly1D:
         return self.combine(coef, [x**k for k in range(1, len(coef))])
 
 
+@dataclass(frozen=True)
+class CurvedLinkage:
+    """The linkage at a curvature c != 1 (``Parameters.linkage_curvature``): the strut length
+    and the rocker angle are their tangents in the deflection x = L sin(theta) - L sin(theta0)
+    at the static equilibrium plus c times the rest of the four-bar's. The strut's preload times
+    the length's curvature is part of the linear stiffness along the deflection (k_SD (l_eq -
+    l_0) d2l/dx2, 4 % of it); a preload spring of (1 - c) times that, a generalized force
+    -k_SD r x dx/dtheta, keeps the linear stiffness, so c changes the curvature only."""
+
+    factor: float  #: c [1]
+    wishbone_length_m: float  #: L [m]
+    wheel_z0_m: float  #: L sin(theta0) [m]
+    rocker: tuple[float, float]  #: theta_RC at theta0 [rad] and d theta_RC / dx [rad/m]
+    strut: tuple[float, float]  #: l_SD at theta0 [m] and d l_SD / dx [1]
+    preload_ratio: float  #: r = (1 - c)(l_eq - l_0) d2l/dx2 [1]: the spring's stiffness / k_SD
+
+    @classmethod
+    def of(cls, p: Parameters, rocker_poly, strut_poly, strut_free_length_m: float):
+        """From the four-bar's polynomials (their tangents and the length's curvature at
+        theta0) and the strut's free length l_0 [m]."""
+        import math
+
+        th0, c = p.wishbone_angle_eq_rad, p.linkage_curvature
+        lw_c = p.wishbone_length_m * math.cos(th0)  # dx/dtheta at theta0 [m/rad]
+        lw_s = p.wishbone_length_m * math.sin(th0)
+        l_th = float(strut_poly.derivative(th0))  # dl/dtheta [m/rad]
+        l_thth = float(strut_poly.derivative(th0, 2))
+        l_xx = (l_thth + l_th * lw_s / lw_c) / lw_c**2  # d2l/dx2 [1/m]
+        l_eq = float(strut_poly.value(th0))
+        return cls(
+            factor=float(c),
+            wishbone_length_m=p.wishbone_length_m,
+            wheel_z0_m=lw_s,
+            rocker=(float(linkage(th0, p).rocker_angle), float(rocker_poly.derivative(th0)) / lw_c),
+            strut=(l_eq, l_th / lw_c),
+            preload_ratio=(1.0 - c) * (l_eq - strut_free_length_m) * l_xx,
+        )
+
+    def blend(self, theta, four_bar, value0: float, slope: float):
+        """The tangent value0 + slope x plus c times ``four_bar``'s rest (numpy)."""
+        x = self.wishbone_length_m * np.sin(theta) - self.wheel_z0_m
+        tangent = value0 + slope * x
+        return tangent + self.factor * (four_bar - tangent)
+
+
 class RigModel:
     """The rig equations, generic over ``ops`` (numpy floats or pydrake Expressions)."""
 
@@ -212,6 +258,24 @@ class RigModel:
         self.strut_poly = Poly1D(
             lambda t: linkage(t, p).strut_length, th0 + lo, th0 + hi, STRUT_POLY_DEGREE
         )
+        #: the linkage's curvature (None: the declared four-bar, c = 1, the polynomials above)
+        self.curvature = None
+        if p.linkage_curvature != 1.0:
+            self.curvature = curved = CurvedLinkage.of(
+                p, self.rocker_poly, self.strut_poly, self.strut_free_length_m
+            )
+            self.rocker_poly = Poly1D(
+                lambda t: curved.blend(t, linkage(t, p).rocker_angle, *curved.rocker),
+                th0 + lo,
+                th0 + hi,
+                ROCKER_POLY_DEGREE,
+            )
+            self.strut_poly = Poly1D(
+                lambda t: curved.blend(t, linkage(t, p).strut_length, *curved.strut),
+                th0 + lo,
+                th0 + hi,
+                STRUT_POLY_DEGREE,
+            )
         self.strut_length_eq_m = float(
             self.strut_poly.value(th0)
         )  #: l_SD,eq of the progressive term
@@ -269,6 +333,10 @@ class RigModel:
         stretch = lk.strut_length - self.strut_free_length_m
         h2 = j_l * lk.beta1 * lk.dbeta1  # h2 / thetadot^2
         h1 = m_u * lk.dbeta2  # h1 / thetadot^2
+        th_stretch, z_stretch = b * lk.beta3 * stretch, c * lk.beta3 * stretch
+        if self.curvature is not None:  # the preload spring's theta force / -k_SD, with the strut's
+            pc = self.curvature.preload_ratio * (lk.wheel_z - self.wheel_z0_m) * lk.beta2
+            th_stretch, z_stretch = th_stretch + b * pc, z_stretch + c * pc
         return {
             "rocker_angle_rad": lk.rocker_angle - self.rocker_angle0_rad,
             "beta1_rad_per_rad": lk.beta1,
@@ -276,12 +344,12 @@ class RigModel:
             "beta2_m_per_rad": lk.beta2,
             "th_tyre": a,
             "th_shaft": b * lk.beta1,
-            "th_strut_stretch": b * lk.beta3 * stretch,
+            "th_strut_stretch": th_stretch,
             "th_strut_rate": b * lk.beta3 * lk.beta3,
             "th_velocity": b * h2 - c * h1,
             "z_tyre": d,
             "z_shaft": c * lk.beta1,
-            "z_strut_stretch": c * lk.beta3 * stretch,
+            "z_strut_stretch": z_stretch,
             "z_strut_rate": c * lk.beta3 * lk.beta3,
             "z_velocity": c * h2 - e * h1,
             "inv_mass_b": b,
@@ -502,6 +570,9 @@ class RigModel:
         # Q_z = F + f_rail - m11 g,  Q_th = (F - m_u g) beta2 + w_th, with w_th every theta force
         # but the tyre's vertical one and gravity (the shaft, the strut, the plate friction).
         w_th = t_s * lk.beta1 - strut_tension * lk.beta3
+        if self.curvature is not None:  # the preload spring along the deflection (CurvedLinkage)
+            k_pc = p.strut_stiffness_N_per_m * self.curvature.preload_ratio
+            w_th = w_th - k_pc * (lk.wheel_z - self.wheel_z0_m) * lk.beta2
         if self.has_extra_forces:
             w_th = w_th + self._extra_theta_forces(f_tz, lk.scrub_rate, lk.beta2, thd, ops)
         # [zdd, thdd] = M^-1 (Q - h) by Cramer's rule, with r1 = Q_z - h1, r2 = Q_th - h2 multiplied
@@ -530,7 +601,8 @@ class RigModel:
             #   zdd  = D F - C beta1 T_s + k_SD C beta3 e + c_SD C beta3^2 thd
             #          + (C h2' - E h1') thd^2 - g + [E f_rail - C X]
             # (h1 = h1' thd^2, h2 = h2' thd^2), with X = w_th - beta1 T_s + beta3 S0 the frictions'
-            # and candidate effects' theta forces (S0 = the linear strut tension) when any is on.
+            # and candidate effects' theta forces (S0 = the linear strut tension) when any is on;
+            # a curved linkage's preload spring is in the strut stretch's coefficients.
             c = coef
             k_sd, c_sd = p.strut_stiffness_N_per_m, p.strut_damping_Ns_per_m
             thd2 = thd * thd

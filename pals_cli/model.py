@@ -47,19 +47,9 @@ def model_path(text: str, option: str = "--model") -> str:
 
 
 def plant_model_path(text: str, command: str, option: str = "--model") -> str:
-    """:func:`model_path` for a command that runs the Diagram's plant (``command``: its name),
-    with one warning line per plant setting of a ``pals residual --save-model`` file that only
-    the residual's replay has (``analysis.parameters.replay_only_settings``)."""
-    from analysis.parameters import replay_only_settings
-
-    path = model_path(text, option)
-    for name, value in replay_only_settings(path).items():
-        click.echo(
-            f"warning: {path}: {name} = {value:.6g} is a setting of pals residual's replay "
-            f"only; {command} runs the declared four-bar",
-            err=True,
-        )
-    return path
+    """:func:`model_path` for a command that runs the Diagram's plant (``command``: its name;
+    every parameter of a file is the Diagram's, the linkage's curvature too)."""
+    return model_path(text, option)
 
 
 def strict_json(doc) -> str:
@@ -115,6 +105,12 @@ def render_text(doc: dict) -> str:
         f"  k_LSS^eq (eq. 20)                 {eq['k_lss_eq_N_per_m']:10.1f} N/m   (paper 211200)",
         f"  strut preload                     {eq['strut_preload_N']:10.1f} N",
     ]
+    curvature = rows["linkage_curvature"]["value"]
+    if curvature != 1.0:  # the equivalents are at equilibrium, where the curvature keeps them
+        lines.append(
+            f"  linkage curvature c               {curvature:10.4f}       (1: the declared "
+            "four-bar, 0: linear in the deflection)"
+        )
     nf = doc["natural_frequencies_hz"]
     closed = ", ".join(f"{f:.3f}" for f in nf["backlash_closed_hz"])
     lines += [

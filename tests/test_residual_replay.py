@@ -59,14 +59,21 @@ ACTUATOR_LOSSES = {
 
 @pytest.mark.parametrize(
     "overrides",
-    [{}, EFFECTS_ON, ACTUATOR_LOSSES],
-    ids=["declared", "effects_on", "actuator_losses"],
+    [
+        {},
+        EFFECTS_ON,
+        ACTUATOR_LOSSES,
+        {"linkage_curvature": 0.5},
+        {**EFFECTS_ON, "linkage_curvature": 0.0},
+    ],
+    ids=["declared", "effects_on", "actuator_losses", "curvature_0.5", "effects_curvature_0"],
 )
 def test_compiled_derivatives_are_the_model_equations(overrides):
     """At random states (in the gap and in contact at either side) the kernel's dx/dt equals
-    RigModel.evaluate + shaft_evaluate + drive_evaluate to rounding."""
+    RigModel.evaluate + shaft_evaluate + drive_evaluate (the curved linkage's polynomials and
+    preload spring) to rounding and the fits' accuracy."""
     p = Parameters().with_overrides(overrides)
-    m = RigModel(p)
+    m = R.rig_model(p)  # the four-bar's series: the kernel scales them by the curvature
     k = R.Kinematics.of(m)
     vec = R.parameter_vector(p, m)
     rhs, _ = R.kernels()

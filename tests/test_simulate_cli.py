@@ -325,38 +325,41 @@ def test_model_takes_the_shipped_calibrated_model_by_name(tmp_path):
     assert missing.output.strip() == "error: --model calibratedd: no such file"
 
 
-def test_model_file_of_pals_residual_warns_of_the_replay_only_curvature(tmp_path):
-    """A `pals residual --save-model` file with the replay's linkage curvature: simulate runs
-    its parameters and says, in one warning line, that the curvature is not the Diagram's."""
-    path = tmp_path / "fitted.json"
-    doc = {
-        "parameters": {"sprung_mass_kg": 241.0},
-        "sensors": {"input.iq_lead_s": 0.0017, "model.linkage_curvature": 0.25},
-    }
-    path.write_text(json.dumps(doc))
-    out = tmp_path / "fitted.mcap"
-    args = ["simulate", "--model", str(path), "--duration", "0.1", "--out", str(out)]
-    result = CliRunner().invoke(cli, args)
-    assert result.exit_code == 0, result.output
-    warnings = [ln for ln in result.output.splitlines() if ln.startswith("warning:")]
-    assert warnings == [
-        f"warning: {path}: model.linkage_curvature = 0.25 is a setting of pals residual's "
-        "replay only; pals simulate runs the declared four-bar"
-    ]
-    assert json.loads(read_mcap(out).metadata["pals"]["parameters"])["sprung_mass_kg"] == 241.0
+def test_model_file_of_pals_residual_runs_its_linkage_curvature(tmp_path):
+    """A `pals residual --save-model` file of before the curvature was a parameter (it under
+    "sensors"): simulate runs its parameters and the curvature, without a warning, as the same
+    file with the curvature a parameter; the metadata records it."""
+    old, new = tmp_path / "old.json", tmp_path / "new.json"
+    old.write_text(
+        json.dumps(
+            {
+                "parameters": {"sprung_mass_kg": 241.0},
+                "sensors": {"input.iq_lead_s": 0.0017, "model.linkage_curvature": 0.25},
+            }
+        )
+    )
+    new.write_text(json.dumps({"parameters": {"sprung_mass_kg": 241.0, "linkage_curvature": 0.25}}))
+    body = {}
+    for path in (old, new):
+        out = tmp_path / f"{path.stem}.mcap"
+        args = ["simulate", "--model", str(path), "--duration", "0.3", "--out", str(out)]
+        result = CliRunner().invoke(cli, args)
+        assert result.exit_code == 0, result.output
+        assert "warning" not in result.output
+        mcap = read_mcap(out)
+        params = json.loads(mcap.metadata["pals"]["parameters"])
+        assert params["sprung_mass_kg"] == 241.0 and params["linkage_curvature"] == 0.25
+        body[path.stem] = mcap.topics["/rig/suspension"].to_numpy()
+    assert np.array_equal(body["old"], body["new"])
 
 
-def test_plant_model_path_warns_for_every_command_that_runs_the_diagram(tmp_path, capsys):
-    """The bridge and table3 take --model FILE through the same check: the warning names the
-    command; a file without replay-only settings (the shipped model) gives none."""
+def test_plant_model_path_is_the_model_path_without_a_warning(tmp_path, capsys):
+    """The bridge and table3 take --model FILE through the same function: the file's every
+    parameter is the Diagram's, so nothing is said."""
     from pals_cli.model import model_path, plant_model_path
 
     path = tmp_path / "fitted.json"
     path.write_text(json.dumps({"parameters": {}, "sensors": {"model.linkage_curvature": 0.5}}))
     assert plant_model_path(str(path), "pals bridge") == str(path)
-    assert capsys.readouterr().err.splitlines() == [
-        f"warning: {path}: model.linkage_curvature = 0.5 is a setting of pals residual's "
-        "replay only; pals bridge runs the declared four-bar"
-    ]
     assert plant_model_path("calibrated", "pals table3") == model_path("calibrated")
     assert capsys.readouterr().err == ""
