@@ -20,6 +20,7 @@ import click
 
 from analysis.errors import ConfigError
 from pals_cli.errors import clean_errors
+from pals_cli.options import encoding_option
 
 
 def _bus_options(fn):
@@ -120,6 +121,16 @@ def _set_rt_priority(priority: int | None, cpus: str | None = None, timing: str 
 def _check_rate(rate_hz: float) -> None:
     if not (1.0 <= rate_hz <= 1000.0):
         raise ConfigError(f"--rate must be 1..1000 Hz, got {rate_hz:g}")
+
+
+def _node_items(model_items, set_items, rate_hz: float, duration_s: float | None = None):
+    """What a node command checks first: ``--model``, ``--rate`` and (given) a positive
+    ``--duration``; returns ``--model``'s items then ``--set``'s (which win)."""
+    items = _model_items(model_items) + tuple(set_items)
+    _check_rate(rate_hz)
+    if duration_s is not None and not duration_s > 0:
+        raise ConfigError(f"--duration must be positive, got {duration_s:g}")
+    return items
 
 
 def _stop_event() -> threading.Event:
@@ -304,12 +315,11 @@ def drive(
     cpus,
 ):
     """Nodes 1 (CiA 402 drive) and 2 (rig I/O) around the rig model."""
-    set_items = _model_items(model_items) + tuple(set_items)
+    set_items = _node_items(model_items, set_items, rate_hz)
     from can_bridge.bus import make_bus
     from can_bridge.drive_node import DriveConfig, DriveNode
     from pals_cli.bridge_parts import make_plant
 
-    _check_rate(rate_hz)
     if rpdo_timeout_periods < 1:
         raise ConfigError("--rpdo-timeout-periods must be >= 1")
     if sync_timeout_s is None and timing == "lockstep":
@@ -423,14 +433,11 @@ def controller(
     cpus,
 ):
     """SYNC producer, NMT master and H-inf controller; exits 3 on a safety stop."""
-    set_items = _model_items(model_items) + tuple(set_items)
+    set_items = _node_items(model_items, set_items, rate_hz, duration_s)
     from can_bridge.bus import make_bus
     from can_bridge.controller_node import ControllerConfig, ControllerNode
     from pals_cli.bridge_parts import make_law
 
-    _check_rate(rate_hz)
-    if not duration_s > 0:
-        raise ConfigError(f"--duration must be positive, got {duration_s:g}")
     stop = _stop_event()
     the_law = make_law(scheme, law, rate_hz, _overrides(set_items))
     cfg = ControllerConfig(
@@ -513,14 +520,7 @@ def controller(
     help="With --start-at enabled: file(s) for the frames before the road's start.",
 )
 @click.option("--summary", "summary_path", default=None, metavar="FILE.json")
-@click.option(
-    "--encoding",
-    type=click.Choice(["protobuf", "json"]),
-    default="protobuf",
-    show_default=True,
-    help="MCAP message encoding: protobuf (binary, compact, fast) or json (text). Foxglove "
-    "and pals read both.",
-)
+@encoding_option
 @click.option("--ready-file", default=None, hidden=True)
 @click.option("--progress-file", default=None, hidden=True)
 @_log_rt_option
@@ -705,13 +705,10 @@ def run(
     model_items,
 ):
     """Drive, controller and logger on one bus; logs go straight into `pals report`."""
-    set_items = _model_items(model_items) + tuple(set_items)
+    set_items = _node_items(model_items, set_items, rate_hz, duration_s)
     from can_bridge.run import RunConfig, run_bridge
     from pals_cli.bridge_parts import law_for_run, plant_for_run
 
-    _check_rate(rate_hz)
-    if not duration_s > 0:
-        raise ConfigError(f"--duration must be positive, got {duration_s:g}")
     _overrides(set_items)  # validate before starting anything
     _check_log_room(duration_s, rate_hz, len(formats), out_dir)
     cfg = RunConfig(

@@ -21,6 +21,7 @@ from analysis.errors import ConfigError
 from analysis.sweep_cases import SCHEMES
 from pals_cli.errors import clean_errors
 from pals_cli.model import parse_set, plant_model_path
+from pals_cli.options import encoding_option
 
 DEFAULT_OUT_DIR = Path("out")
 
@@ -285,14 +286,7 @@ def complete_road(ctx, param, incomplete: str) -> list[str]:
     "reference); symbolic / numba: the Simulator with that plant (Drake's SymbolicVectorSystem, "
     "or its Expressions compiled with numba).",
 )
-@click.option(
-    "--encoding",
-    type=click.Choice(["protobuf", "json"]),
-    default="protobuf",
-    show_default=True,
-    help="MCAP message encoding: protobuf (binary, compact, fast) or json (text). Foxglove "
-    "and pals read both.",
-)
+@encoding_option
 @click.option(
     "--precision",
     type=click.Choice(["float64", "float32"]),

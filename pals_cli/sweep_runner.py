@@ -160,88 +160,59 @@ def run_sweep(
     ``distributed.Client`` to use (and leave open) instead. ``serial``: no Dask.
     ``retry_failed``: run again the cases recorded with status "error".
     """
+    cases = list(cases)
     with store.lock():
-        return _run_locked(
-            list(cases),
-            store,
-            runner,
-            scheduler,
-            client,
-            n_workers,
-            serial,
-            retry_failed,
-            csv,
-            on_start,
-            on_progress,
-            window,
-        )
+        done_before = store.finished()
+        skip = {k for k, s in done_before.items() if s == "ok" or not retry_failed}
+        todo = [c for c in cases if c.key not in skip]
+        skipped = len(cases) - len(todo)
+        progress = SweepProgress(total=len(cases), skipped=skipped)
+        summary = SweepSummary(total=len(cases), skipped=skipped, ok=0, failed=0, elapsed_s=0.0)
+        t0 = time.perf_counter()
 
+        def record(row: dict[str, Any]) -> None:
+            store.write(row)
+            progress.done += 1
+            if row["status"] == "ok":
+                summary.ok += 1
+            else:
+                progress.failed += 1
+                summary.failed += 1
+            if isinstance(row.get("runtime_s"), float) and math.isfinite(row["runtime_s"]):
+                summary.runtimes_s.append(row["runtime_s"])
+            progress.elapsed_s = time.perf_counter() - t0
+            progress.last = row
+            if on_progress:
+                on_progress(progress)
 
-def _run_locked(
-    cases,
-    store,
-    runner,
-    scheduler,
-    client,
-    n_workers,
-    serial,
-    retry_failed,
-    csv,
-    on_start,
-    on_progress,
-    window,
-) -> SweepSummary:
-    done_before = store.finished()
-    skip = {k for k, s in done_before.items() if s == "ok" or not retry_failed}
-    todo = [c for c in cases if c.key not in skip]
-    skipped = len(cases) - len(todo)
-    progress = SweepProgress(total=len(cases), skipped=skipped)
-    summary = SweepSummary(total=len(cases), skipped=skipped, ok=0, failed=0, elapsed_s=0.0)
-    t0 = time.perf_counter()
-
-    def record(row: dict[str, Any]) -> None:
-        store.write(row)
-        progress.done += 1
-        if row["status"] == "ok":
-            summary.ok += 1
-        else:
-            progress.failed += 1
-            summary.failed += 1
-        if isinstance(row.get("runtime_s"), float) and math.isfinite(row["runtime_s"]):
-            summary.runtimes_s.append(row["runtime_s"])
-        progress.elapsed_s = time.perf_counter() - t0
-        progress.last = row
-        if on_progress:
-            on_progress(progress)
-
-    try:
-        if serial or not todo:
-            info = SweepInfo(len(cases), skipped, len(todo), "serial", workers=1, threads=1)
-            summary.info = info
-            if on_start:
-                on_start(info)
-            for case in todo:
-                record(execute_case(runner, case))
-        else:
-            _run_dask(
-                todo,
-                runner,
-                record,
-                scheduler,
-                client,
-                n_workers,
-                window,
-                summary,
-                on_start,
-                len(cases),
-                skipped,
-            )
-    finally:
-        summary.elapsed_s = time.perf_counter() - t0
-        if progress.done or store.finished():
-            path = store.consolidate(csv=csv)
-            summary.results_path = str(path) if path else None
-    return summary
+        try:
+            if serial or not todo:
+                info = SweepInfo(len(cases), skipped, len(todo), "serial", workers=1, threads=1)
+                summary.info = info
+                if on_start:
+                    on_start(info)
+                for case in todo:
+                    record(execute_case(runner, case))
+            else:
+                _run_dask(
+                    todo,
+                    runner,
+                    record,
+                    scheduler,
+                    client,
+                    n_workers,
+                    window,
+                    summary,
+                    on_start,
+                    len(cases),
+                    skipped,
+                )
+        finally:
+            summary.elapsed_s = time.perf_counter() - t0
+            if progress.done or store.finished():
+                path = store.consolidate(csv=csv)
+                summary.results_path = str(path) if path else None
+        return summary
 
 
 @contextlib.contextmanager
