@@ -252,6 +252,24 @@ def signed_percent(x):
     return "-" if x is None else f"{100 * x:+.0f}%"
 
 
+def pct(x):
+    return "-" if x is None else f"{100 * x:.0f} %"
+
+
+def hidden_text(r: dict) -> str:
+    """The effect hidden in a judged log and its true values, or "clean"."""
+    if r["effect"] is None:
+        return "clean"
+    return f"{r['effect']} {', '.join(f'{v:.4g}' for v in r['true'].values())}"
+
+
+def first_finding(r: dict) -> str:
+    """The first finding's effect (and channel) of a judged log, or "none"."""
+    if not r["findings"]:
+        return "none"
+    return r["findings"][0]["effect"] + channel_suffix(r["findings"][0])
+
+
 def print_rows(rows: list[dict]) -> None:
     """One line per judged log (:func:`judge`'s rows): what was hidden, found, cut, right."""
     head = (
@@ -261,19 +279,11 @@ def print_rows(rows: list[dict]) -> None:
     print(head)
     print("-" * len(head))
     for r in rows:
-        hidden = (
-            "clean"
-            if r["effect"] is None
-            else f"{r['effect']} {', '.join(f'{v:.4g}' for v in r['true'].values())}"
-        )
+        hidden = hidden_text(r)
         if not r["ok"]:
             print(f"{r['name']:<27s} {hidden:<38s} FAILED: {r['error'][:90]}")
             continue
-        first = (
-            r["findings"][0]["effect"] + channel_suffix(r["findings"][0])
-            if r["findings"]
-            else "none"
-        )
+        first = first_finding(r)
         cut = "-" if r.get("cut") is None else f"{100 * r['cut']:.0f}%"
         print(
             f"{r['name']:<27s} {hidden:<38s} {first[:34]:<34s} {fmt(r.get('found'), '.4g'):>10s} "
@@ -287,9 +297,6 @@ def print_rows(rows: list[dict]) -> None:
 def print_table(rows: list[dict], summary: dict, elapsed_s: float) -> None:
     print_rows(rows)
     s = summary
-
-    def pct(x):
-        return "-" if x is None else f"{100 * x:.0f} %"
 
     print()
     print(
@@ -337,22 +344,14 @@ def print_markdown(rows: list[dict], summary: dict, elapsed_s: float) -> None:
     )
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        hidden = (
-            "clean"
-            if r["effect"] is None
-            else f"{r['effect']} {', '.join(f'{v:.4g}' for v in r['true'].values())}"
-        )
+        hidden = hidden_text(r)
         if not r["ok"]:
             print(
                 f"| {r['name']} | {hidden} | failed: {r['error'][:60]} | | | | | | "
                 f"{r['wall_s']:.0f} | | no |"
             )
             continue
-        first = (
-            r["findings"][0]["effect"] + channel_suffix(r["findings"][0])
-            if r["findings"]
-            else "none"
-        )
+        first = first_finding(r)
         cut = "-" if r.get("cut") is None else f"{100 * r['cut']:.0f} %"
         print(
             f"| {r['name']} | {hidden} | {first} | {fmt(r.get('found'), '.4g')} | "
@@ -362,9 +361,6 @@ def print_markdown(rows: list[dict], summary: dict, elapsed_s: float) -> None:
             f"| {'yes' if r['right'] else 'no'} |"
         )
     s = summary
-
-    def pct(x):
-        return "-" if x is None else f"{100 * x:.0f} %"
 
     print()
     print(

@@ -60,13 +60,31 @@ def rms(x: np.ndarray) -> float:
     return float(np.sqrt(np.mean((x - np.mean(x)) ** 2)))
 
 
+def timed_result(config: SimulationConfig, params, build_s: float, integrate):
+    """``integrate()`` -> (topics, extra), its wall and CPU time [s], as the SimulationResult
+    ``run_simulation`` makes of them (``build_s``: the build's wall time [s]); and extra."""
+    from drake_systems.simulate import SimulationResult, build_metadata
+
+    t1, c1 = time.perf_counter(), time.process_time()
+    topics, extra = integrate()
+    wall, cpu = time.perf_counter() - t1, time.process_time() - c1
+    result = SimulationResult(
+        topics=topics,
+        metadata=build_metadata(config, params),
+        config=config,
+        wall_time_s=wall,
+        build_time_s=build_s,
+        cpu_time_s=cpu,
+    )
+    return result, extra
+
+
 def run_drake(
     config: SimulationConfig, accuracy: float | None = None, max_step_s: float | None = None
 ):
     """What ``run_simulation`` does (build, simulate, collect the logs), plus integrator
     statistics."""
     from drake_systems import diagram as dg
-    from drake_systems.simulate import SimulationResult, build_metadata
 
     params = config.parameters()
     t0 = time.perf_counter()
@@ -79,19 +97,22 @@ def run_drake(
         plant_engine=config.plant_engine,
     )
     build = time.perf_counter() - t0
-    t1, c1 = time.perf_counter(), time.process_time()
-    sim = dg.make_simulator(
-        built,
-        accuracy=accuracy or dg.DEFAULT_ACCURACY,
-        max_step_s=max_step_s or dg.DEFAULT_MAX_STEP_S,
-    )
-    sim.AdvanceTo(config.duration_s)
-    context = sim.get_context()
-    topics = {}
-    for name, sink in built.loggers.items():
-        data = sink.FindLog(context)
-        topics[name] = (np.array(data.sample_times()), np.array(data.data()).T)
-    wall, cpu = time.perf_counter() - t1, time.process_time() - c1
+
+    def integrate():
+        sim = dg.make_simulator(
+            built,
+            accuracy=accuracy or dg.DEFAULT_ACCURACY,
+            max_step_s=max_step_s or dg.DEFAULT_MAX_STEP_S,
+        )
+        sim.AdvanceTo(config.duration_s)
+        context = sim.get_context()
+        topics = {}
+        for name, sink in built.loggers.items():
+            data = sink.FindLog(context)
+            topics[name] = (np.array(data.sample_times()), np.array(data.data()).T)
+        return topics, sim
+
+    result, sim = timed_result(config, params, build, integrate)
     integ = sim.get_integrator()
     stats = {
         "integrator": dg.DEFAULT_INTEGRATOR,
@@ -101,14 +122,6 @@ def run_drake(
         "rejected_steps": integ.get_num_step_shrinkages_from_error_control(),
         "smallest_step_s": integ.get_smallest_adapted_step_size_taken(),
     }
-    result = SimulationResult(
-        topics=topics,
-        metadata=build_metadata(config, params),
-        config=config,
-        wall_time_s=wall,
-        build_time_s=build,
-        cpu_time_s=cpu,
-    )
     return result, stats
 
 
@@ -329,31 +342,24 @@ def run_fast(config: SimulationConfig):
     """What ``run_simulation`` does on the fast engine, plus the integrator's statistics (the
     compiled module loaded before the clock starts, as the build is for Drake)."""
     from drake_systems import fast_engine
-    from drake_systems.simulate import SimulationResult, build_metadata
 
     params = config.parameters()
     t0 = time.perf_counter()
     prepared = fast_engine.prepare(params, config.scheme)
     build = time.perf_counter() - t0
-    t1, c1 = time.perf_counter(), time.process_time()
-    topics, stats = fast_engine.simulate_fast(
+    return timed_result(
+        config,
         params,
-        config.road,
-        config.scheme,
-        config.duration_s,
-        log_period_s=config.log_period_s,
-        prepared=prepared,
+        build,
+        lambda: fast_engine.simulate_fast(
+            params,
+            config.road,
+            config.scheme,
+            config.duration_s,
+            log_period_s=config.log_period_s,
+            prepared=prepared,
+        ),
     )
-    wall, cpu = time.perf_counter() - t1, time.process_time() - c1
-    result = SimulationResult(
-        topics=topics,
-        metadata=build_metadata(config, params),
-        config=config,
-        wall_time_s=wall,
-        build_time_s=build,
-        cpu_time_s=cpu,
-    )
-    return result, stats
 
 
 def error_norms_side_by_side(road_text: str, duration: float, schemes: list[str], repeats: int):
