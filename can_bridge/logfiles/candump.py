@@ -181,6 +181,20 @@ def _candump_kernel(engine: str | None, size_hint: int | None = None):
     return _KERNEL_MODULE or None
 
 
+def _merge_rows(n: int) -> tuple[np.ndarray, ...]:
+    """Zeroed rows for ``n`` lines, filled by several layout passes and the per-line parser:
+    (ts [s], ids, dlc, data [n, 8], flags, done, channel code)."""
+    return (
+        np.zeros(n),
+        np.zeros(n, np.uint32),
+        np.zeros(n, np.uint8),
+        np.zeros((n, MAX_DLC), np.uint8),
+        np.zeros(n, np.uint8),
+        np.zeros(n, bool),
+        np.zeros(n, np.uint8),
+    )
+
+
 class CandumpParser:
     """Incremental candump ``-L`` parser: feed byte chunks that end at line boundaries."""
 
@@ -461,7 +475,7 @@ class CandumpParser:
         n = len(starts)
         if n == 0:
             return
-        out = None  # (ts, ids, dlc, data, flags, done), allocated once a chunk needs merging
+        out = None  # _merge_rows(n), allocated once a chunk needs merging
         first_chan: tuple[int, bytes | str] | None = None  # (line, channel) of the first frame
         pending = np.arange(n)
         # numpy passes, one per line layout; a new layout is learned from the first pending line
@@ -496,15 +510,7 @@ class CandumpParser:
                 self._append(t, i, d, dd, f, np.full(t.size, self._code(lay.chan), np.uint8))
                 return
             if out is None:
-                out = (
-                    np.zeros(n),
-                    np.zeros(n, np.uint32),
-                    np.zeros(n, np.uint8),
-                    np.zeros((n, MAX_DLC), np.uint8),
-                    np.zeros(n, np.uint8),
-                    np.zeros(n, bool),
-                    np.zeros(n, np.uint8),
-                )
+                out = _merge_rows(n)
             sel = pending[ok]
             for dst, src in zip(out, (t, i, d, dd, f)):
                 dst[sel] = src[ok]
@@ -514,15 +520,7 @@ class CandumpParser:
                 first_chan = (int(sel[0]), lay.chan)
             pending = pending[~ok]
         if out is None:
-            out = (
-                np.zeros(n),
-                np.zeros(n, np.uint32),
-                np.zeros(n, np.uint8),
-                np.zeros((n, MAX_DLC), np.uint8),
-                np.zeros(n, np.uint8),
-                np.zeros(n, bool),
-                np.zeros(n, np.uint8),
-            )
+            out = _merge_rows(n)
         ts, ids, dlc, data, flags, done, chan = out
         for k in pending.tolist():
             s = int(starts[k])
