@@ -60,23 +60,13 @@ def rms(x: np.ndarray) -> float:
     return float(np.sqrt(np.mean((x - np.mean(x)) ** 2)))
 
 
-def timed_result(config: SimulationConfig, params, build_s: float, integrate):
-    """``integrate()`` -> (topics, extra), its wall and CPU time [s], as the SimulationResult
-    ``run_simulation`` makes of them (``build_s``: the build's wall time [s]); and extra."""
+def simulation_result(config: SimulationConfig, params, topics, build_s, wall_s, cpu_s):
+    """The SimulationResult ``run_simulation`` makes of a run's topics and its build, wall and
+    CPU times [s]."""
     from drake_systems.simulate import SimulationResult, build_metadata
 
-    t1, c1 = time.perf_counter(), time.process_time()
-    topics, extra = integrate()
-    wall, cpu = time.perf_counter() - t1, time.process_time() - c1
-    result = SimulationResult(
-        topics=topics,
-        metadata=build_metadata(config, params),
-        config=config,
-        wall_time_s=wall,
-        build_time_s=build_s,
-        cpu_time_s=cpu,
-    )
-    return result, extra
+    md = build_metadata(config, params)
+    return SimulationResult(topics, md, config, wall_s, build_s, cpu_s)  # the fields in order
 
 
 def run_drake(
@@ -97,22 +87,19 @@ def run_drake(
         plant_engine=config.plant_engine,
     )
     build = time.perf_counter() - t0
-
-    def integrate():
-        sim = dg.make_simulator(
-            built,
-            accuracy=accuracy or dg.DEFAULT_ACCURACY,
-            max_step_s=max_step_s or dg.DEFAULT_MAX_STEP_S,
-        )
-        sim.AdvanceTo(config.duration_s)
-        context = sim.get_context()
-        topics = {}
-        for name, sink in built.loggers.items():
-            data = sink.FindLog(context)
-            topics[name] = (np.array(data.sample_times()), np.array(data.data()).T)
-        return topics, sim
-
-    result, sim = timed_result(config, params, build, integrate)
+    t1, c1 = time.perf_counter(), time.process_time()
+    sim = dg.make_simulator(
+        built,
+        accuracy=accuracy or dg.DEFAULT_ACCURACY,
+        max_step_s=max_step_s or dg.DEFAULT_MAX_STEP_S,
+    )
+    sim.AdvanceTo(config.duration_s)
+    context = sim.get_context()
+    topics = {}
+    for name, sink in built.loggers.items():
+        data = sink.FindLog(context)
+        topics[name] = (np.array(data.sample_times()), np.array(data.data()).T)
+    wall, cpu = time.perf_counter() - t1, time.process_time() - c1
     integ = sim.get_integrator()
     stats = {
         "integrator": dg.DEFAULT_INTEGRATOR,
@@ -122,7 +109,7 @@ def run_drake(
         "rejected_steps": integ.get_num_step_shrinkages_from_error_control(),
         "smallest_step_s": integ.get_smallest_adapted_step_size_taken(),
     }
-    return result, stats
+    return simulation_result(config, params, topics, build, wall, cpu), stats
 
 
 def print_drake(label: str, result, stats) -> None:
@@ -347,19 +334,17 @@ def run_fast(config: SimulationConfig):
     t0 = time.perf_counter()
     prepared = fast_engine.prepare(params, config.scheme)
     build = time.perf_counter() - t0
-    return timed_result(
-        config,
+    t1, c1 = time.perf_counter(), time.process_time()
+    topics, stats = fast_engine.simulate_fast(
         params,
-        build,
-        lambda: fast_engine.simulate_fast(
-            params,
-            config.road,
-            config.scheme,
-            config.duration_s,
-            log_period_s=config.log_period_s,
-            prepared=prepared,
-        ),
+        config.road,
+        config.scheme,
+        config.duration_s,
+        log_period_s=config.log_period_s,
+        prepared=prepared,
     )
+    wall, cpu = time.perf_counter() - t1, time.process_time() - c1
+    return simulation_result(config, params, topics, build, wall, cpu), stats
 
 
 def error_norms_side_by_side(road_text: str, duration: float, schemes: list[str], repeats: int):
