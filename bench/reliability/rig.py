@@ -17,7 +17,7 @@ from pathlib import Path
 
 from can_bridge.netns import NetworkNamespace, unavailable_reason
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "tests"))
+sys.path.append(str(Path(__file__).resolve().parents[2] / "tests"))  # after the rest: no shadowing
 import bridge_nodes  # noqa: E402  (the node command lines the tests start too)
 from bridge_nodes import controller_args, drive_args, enabled_tpdos, logger_args  # noqa: E402
 
