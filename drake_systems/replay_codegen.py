@@ -1,14 +1,14 @@
-"""The replay's derivative generated from the Diagram's plant Expressions, parameters at run time.
+"""The replay's kernel: generated from the Diagram's plant Expressions, parameters at run time.
 
 :func:`replay_source` translates the plant's rows of z_s, theta_LW, their rates, the backlash key,
 theta_LSS and omega_LSS (``dynamics.PLANT_STATE_NAMES``), with the state i_q an input (T_em = K_e
-i_q: the electrical loop cut, as ``replay.py`` does), at a symbolic view of the parameters in
-which every candidate effect's coefficient is a Variable, at any value (zero too): one compiled
-module serves every parameter set and every effect combination. The Diagram's kinematics
-AffineSystem rows are Horner sums of a matrix filled at run time (:class:`ReplayVectors`); an
-effect's tanh is evaluated only when its coefficient is not 0. The module (derivative and the
-replay's RK4 loop) is written to the cache directory and indexed: a warm start needs no pydrake.
-Measurements: docs/residual-speed.md, "One replay kernel".
+i_q: the electrical loop cut), at a symbolic view of the parameters in which every candidate
+effect's coefficient is a Variable, at any value (zero too): one compiled module serves every
+parameter set, effect combination and linkage curvature. The Diagram's kinematics AffineSystem
+rows are Horner sums of a matrix filled at run time (:class:`ReplayVectors`: the curvature's
+kinematics and the coefficient fits); an effect's tanh is evaluated only when its coefficient
+is not 0. The module (derivative and RK4 loop) is written to the cache directory and indexed: a
+warm start needs no pydrake. Measurements: docs/residual-speed.md, "One replay kernel".
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from analysis.errors import ConfigError
 from analysis.parameters import Parameters
 from drake_systems.engine_params import cache_dir, import_module_file
 
@@ -280,9 +281,10 @@ def replay_source(params: Parameters) -> tuple[str, dict]:
     return src, layout
 
 
-# The RK4 loop of replay.replay_core on the generated deriv (state in scalars, q a tuple), its
+# Classic RK4 on the generated deriv, the state in scalars and q a tuple (held in registers), its
 # four stages one loop with one call (numba compiles an inlined call once per call site: five
-# sites took 20 s to compile, one 4 s); the same operations in the same order.
+# sites took 20 s to compile, one 4 s); inputs linear in each sample interval, outputs and states
+# at the samples, the rest NaN once the state leaves the model's range.
 _RK4 = """    n = z_r.shape[0]
     lw, zw0, gr = q[{lw}], q[{zw0}], q[{gr}]
     s0, s1, s2, s3, s4, s5, s6 = x0[0], x0[1], x0[2], x0[3], x0[4], x0[5], x0[6]
@@ -374,24 +376,27 @@ def rhs(x, z_r, zd_r, iq, qa, C, dx):
 class ReplayVectors:
     """The generated kernel's run-time numbers for parameter sets of one geometry: the vector
     ``q`` (``layout["q_names"]``, ``derive``'s values, the features' state terms) and the matrix
-    ``C`` of the kinematics AffineSystem's polynomial rows, numpy only. The rig model's fits of
-    the theta-only coefficients are redone only when what they depend on changes (masses,
-    rocker inertia, the strut's free length): the same numbers as ``RigModel(p)``'s."""
+    ``C`` of the kinematics AffineSystem's polynomial rows, numpy only. The rig model's
+    kinematics of a linkage curvature and its fits of the theta-only coefficients are redone
+    only when what they depend on changes (the curvature; masses, rocker inertia, the strut's
+    free length): the same numbers as ``RigModel(p)``'s."""
 
     def __init__(self, base: Parameters, layout: dict, derive):
         from drake_systems.rig import RigModel
 
         self.layout = layout
         self.derive = derive
-        # the geometry's polynomials; every effect on, so that every coefficient is fitted
-        self.rig = RigModel(_structure_params(base))
+        # the geometry's four-bar; every effect on, so that every coefficient is fitted
+        self.rig = RigModel(_structure_params(base).with_overrides({"linkage_curvature": 1.0}))
         self.geometry = _geometry_key(base)
         self._fits: dict[tuple, tuple] = {}
+        self._curved: dict[float, tuple] = {}  # curvature -> (rocker, strut) polynomials
         self.n_base = len(layout["q_names"])
 
     def rig_for(self, p: Parameters):
         """(rig, coefficient polynomials) of ``p`` (cached by what the fits depend on)."""
         from drake_systems.geometry import Geometry
+        from drake_systems.rig import CurvedLinkage
 
         rig = copy.copy(self.rig)
         rig.p = p
@@ -399,11 +404,24 @@ class ReplayVectors:
         rig.tyre_precompression_m = (
             (p.sprung_mass_kg + p.unsprung_mass_kg) * p.gravity_m_s2 / p.tyre_stiffness_N_per_m
         )
+        c = p.linkage_curvature
+        if c != 1.0:  # as RigModel.__init__: the curved linkage from the four-bar's polynomials
+            four_bar = self.rig
+            rig.curvature = CurvedLinkage.of(
+                p, four_bar.rocker_poly, four_bar.strut_poly, rig.strut_free_length_m
+            )
+            if c not in self._curved:
+                if len(self._curved) > 64:
+                    self._curved.clear()
+                self._curved[c] = rig.curvature.polynomials(p)
+            rig.rocker_poly, rig.strut_poly = self._curved[c]
+            rig.strut_length_eq_m = float(rig.strut_poly.value(p.wishbone_angle_eq_rad))
         key = (
             p.sprung_mass_kg,
             p.unsprung_mass_kg,
             p.rocker_inertia_kgm2,
             rig.strut_free_length_m,
+            c,
         )
         if key not in self._fits:
             if len(self._fits) > 64:
@@ -558,7 +576,7 @@ def available(params: Parameters) -> bool:
 
 
 class GeneratedKernel:
-    """The generated replay for one geometry: :meth:`run` as ``replay.replay_core``."""
+    """The generated replay for one geometry and structure (:meth:`run`)."""
 
     def __init__(self, base: Parameters):
         module, layout = replay_module(base)
@@ -580,14 +598,12 @@ class GeneratedKernel:
         return self.core(dt_s, n_sub, z_r, iq, x0, q, C, out, states)
 
 
-def kernel_for(base: Parameters) -> GeneratedKernel | None:
-    """The generated kernel for ``base``' structure, or None where it cannot be had (not indexed
-    and no pydrake to generate it, or the generation failed: the hand-written kernel serves)."""
+def kernel_for(base: Parameters) -> GeneratedKernel:
+    """The generated kernel for ``base``' structure; ConfigError (one line) where it cannot be
+    had: not indexed in the cache directory and no pydrake to generate it."""
     if not available(base):
-        log.info("replay: no generated kernel indexed and no pydrake: the hand-written kernel")
-        return None
-    try:
-        return GeneratedKernel(base)
-    except Exception as exc:  # the hand-written kernel computes the same model
-        log.warning("replay: the generated kernel is unavailable (%s): hand-written kernel", exc)
-        return None
+        raise ConfigError(
+            "the replay's kernel is generated once from the Drake model: none in "
+            f"{cache_dir()} for this model and no pydrake to generate it (pip install drake)"
+        )
+    return GeneratedKernel(base)

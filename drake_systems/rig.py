@@ -227,6 +227,24 @@ class CurvedLinkage:
             preload_ratio=(1.0 - c) * (l_eq - strut_free_length_m) * l_xx,
         )
 
+    def polynomials(self, p: Parameters) -> tuple["Poly1D", "Poly1D"]:
+        """(rocker angle, strut length) fitted as ``RigModel`` fits the four-bar's."""
+        th0 = p.wishbone_angle_eq_rad
+        lo, hi = th0 + KINEMATICS_RANGE_RAD[0], th0 + KINEMATICS_RANGE_RAD[1]
+        rocker = Poly1D(
+            lambda t: self.blend(t, linkage(t, p).rocker_angle, *self.rocker),
+            lo,
+            hi,
+            ROCKER_POLY_DEGREE,
+        )
+        strut = Poly1D(
+            lambda t: self.blend(t, linkage(t, p).strut_length, *self.strut),
+            lo,
+            hi,
+            STRUT_POLY_DEGREE,
+        )
+        return rocker, strut
+
     def blend(self, theta, four_bar, value0: float, slope: float):
         """The tangent value0 + slope x plus c times ``four_bar``'s rest (numpy)."""
         x = self.wishbone_length_m * np.sin(theta) - self.wheel_z0_m
@@ -261,21 +279,10 @@ class RigModel:
         #: the linkage's curvature (None: the declared four-bar, c = 1, the polynomials above)
         self.curvature = None
         if p.linkage_curvature != 1.0:
-            self.curvature = curved = CurvedLinkage.of(
+            self.curvature = CurvedLinkage.of(
                 p, self.rocker_poly, self.strut_poly, self.strut_free_length_m
             )
-            self.rocker_poly = Poly1D(
-                lambda t: curved.blend(t, linkage(t, p).rocker_angle, *curved.rocker),
-                th0 + lo,
-                th0 + hi,
-                ROCKER_POLY_DEGREE,
-            )
-            self.strut_poly = Poly1D(
-                lambda t: curved.blend(t, linkage(t, p).strut_length, *curved.strut),
-                th0 + lo,
-                th0 + hi,
-                STRUT_POLY_DEGREE,
-            )
+            self.rocker_poly, self.strut_poly = self.curvature.polynomials(p)
         self.strut_length_eq_m = float(
             self.strut_poly.value(th0)
         )  #: l_SD,eq of the progressive term

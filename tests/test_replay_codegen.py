@@ -1,5 +1,6 @@
 """The replay kernel generated from the Diagram's Expressions: the Diagram's equations at any
-parameter set and effect combination, on one compiled module, and RK4 in its loop."""
+parameter set, effect combination and linkage curvature, on one compiled module, and RK4 in its
+loop."""
 
 from __future__ import annotations
 
@@ -64,6 +65,8 @@ def _random_parameters(rng, base: Parameters) -> Parameters:
     }
     over.update({n: getattr(base, n) * float(1 + r * rng.uniform(-1, 1)) for n, r in MOVED.items()})
     over["backlash_half_gap_rad"] = float(rng.uniform(0.001, 0.03))
+    # the linkage's curvature: the declared four-bar or anywhere in the refinement's band
+    over["linkage_curvature"] = 1.0 if rng.random() < 0.3 else float(rng.uniform(-0.5, 2.5))
     return base.with_overrides(over)
 
 
@@ -111,9 +114,9 @@ def _generated(kernel, p, x, z_r, zd_r, iq):
 
 def test_generated_derivatives_are_the_diagram_equations(kernel):
     """At random states (in contact either side, in the gap, past a stop) and random parameter
-    sets, each effect on or exactly 0, one module's dx/dt equals the Diagram's numpy plant to
-    rounding, and the exact kinematics (rig.py without the fitted coefficients) to the fits'
-    accuracy."""
+    sets, each effect on or exactly 0, the linkage's curvature 1 or in -0.5..2.5, one module's
+    dx/dt equals the Diagram's numpy plant to rounding, and the exact kinematics (rig.py
+    without the fitted coefficients) to the fits' accuracy."""
     rng = np.random.default_rng(11)
     for _ in range(12):
         p = _random_parameters(rng, Parameters())
@@ -131,10 +134,10 @@ def test_one_module_for_every_effect_combination():
     """The generated source is the same text whichever effects are on (no value compiled in),
     and a zero field outside the run-time ones is structure."""
     on = Parameters().with_overrides({n: hi / 2 for n, (_, hi) in EFFECTS.items()})
+    curved = Parameters().with_overrides({"linkage_curvature": 0.0})
     src_off, _ = G.replay_source(Parameters())
-    src_on, _ = G.replay_source(on)
-    assert src_off == src_on
-    assert G.structure_key(on) == G.structure_key(Parameters())
+    assert G.replay_source(on)[0] == src_off and G.replay_source(curved)[0] == src_off
+    assert G.structure_key(on) == G.structure_key(Parameters()) == G.structure_key(curved)
     assert G.structure_key(Parameters().with_overrides({"tyre_damping_Ns_per_m": 0.0})) != (
         G.structure_key(Parameters())
     )
@@ -142,14 +145,19 @@ def test_one_module_for_every_effect_combination():
 
 def test_fits_are_the_rig_models(kernel):
     """The run-time fits of the theta-only coefficients are RigModel's (to rounding), and the
-    rig numbers the module reads are RigModel's exactly, after masses and the strut change."""
+    rig numbers the module reads and its kinematics (the linkage's curvature) are RigModel's
+    exactly, after masses, the strut and the curvature change."""
     vectors = G.ReplayVectors(Parameters(), G.replay_module(Parameters())[1], lambda q: None)
-    for over in ({}, {"sprung_mass_kg": 340.0, "strut_stiffness_N_per_m": 3.3e4}):
+    strut = {"sprung_mass_kg": 340.0, "strut_stiffness_N_per_m": 3.3e4}
+    for over in ({}, strut, {"linkage_curvature": 0.3}, {**strut, "linkage_curvature": -0.4}):
         p = Parameters().with_overrides({**over, "rail_friction_N": 1.0})  # every coefficient
         fast, ref = vectors.rig_for(p), RigModel(p)
         for name, value in vars(ref).items():
             if isinstance(value, float):
                 assert getattr(fast, name) == value, name
+        assert fast.curvature == ref.curvature
+        for a, b in ((fast.rocker_poly, ref.rocker_poly), (fast.strut_poly, ref.strut_poly)):
+            assert (a.coef, a.d1, a.d2) == (b.coef, b.d1, b.d2)
         d_ref, y_ref = ref.coefficient_matrix()
         d, y = fast.coefficient_matrix()
         # the polynomials' values over the fitted range (their power-basis coefficients differ
@@ -162,21 +170,25 @@ def test_fits_are_the_rig_models(kernel):
 
 
 @pytest.mark.parametrize("n_sub", [1, 5])
-def test_generated_replay_is_rk4_on_its_derivative(kernel, n_sub, monkeypatch):
-    """The Replayer on the generated kernel against RK4 in Python on the generated one-point
-    derivative, effects on, from a state in contact: the same sprung acceleration to 1e-12;
-    and the hand-written kernel's replay within 1e-7 of it (the fitted coefficients)."""
+def test_generated_replay_is_rk4_on_its_derivative(kernel, n_sub):
+    """The Replayer (the generated kernel) against RK4 in Python on the generated one-point
+    derivative, effects on and the linkage straightened, from a state in contact: the same
+    sprung acceleration to 1e-12; the curvature reaches the replay."""
     p = Parameters().with_overrides(
-        {"rail_friction_N": 40.0, "strut_damping_asymmetry": 0.4, "backlash_half_gap_rad": 0.02}
+        {
+            "rail_friction_N": 40.0,
+            "strut_damping_asymmetry": 0.4,
+            "backlash_half_gap_rad": 0.02,
+            "linkage_curvature": 0.5,
+        }
     )
     t = 0.005 * np.arange(60)
     z = 0.0137 * np.sin(2 * np.pi * 2 * t)
     iq = 2.0 * np.sin(2 * np.pi * 3.1 * t)
     x0 = R.equilibrium_state(p) + np.array([0.002, 0.01, 0.05, -0.1, 0.0, 0.03, 0.4])
     x0[4] = p.backlash_half_gap_rad
-    monkeypatch.setenv("PALS_REPLAY_KERNEL", "generated")
     rp = R.Replayer(p, R.ReplayInputs(0.005, z, iq, x0), n_sub)
-    assert rp.generated is not None
+    assert rp.kernel.structure == kernel.structure  # one module for every curvature
     got = rp.run()
     _, slopes = rk4_replay(
         lambda x, a, b, c: _generated(kernel, p, x, a, b, c), 0.005, n_sub, z, iq, x0
@@ -184,13 +196,8 @@ def test_generated_replay_is_rk4_on_its_derivative(kernel, n_sub, monkeypatch):
     want = slopes[:, 2]
     scale = np.abs(want).max()
     assert np.abs(got[:, 0] - want).max() <= 1e-12 * scale
-    monkeypatch.setenv("PALS_REPLAY_KERNEL", "hand")
-    hand = R.Replayer(p, R.ReplayInputs(0.005, z, iq, x0), n_sub)
-    assert hand.generated is None
-    ref = hand.run()
-    assert np.all(np.abs(got - ref) <= 1e-7 * np.abs(ref).max(axis=0))
-    # a linkage curvature the Diagram has not: the hand-written kernel's replay
-    assert np.array_equal(rp.run(curvature=0.5), hand.run(curvature=0.5))
+    four_bar = rp.run(curvature=1.0)
+    assert np.abs(four_bar[:, 0] - got[:, 0]).max() > 1e-4 * scale
 
 
 def test_a_warm_start_needs_no_pydrake(kernel):
@@ -205,11 +212,9 @@ def test_a_warm_start_needs_no_pydrake(kernel):
         import numpy as np
         from analysis.parameters import Parameters
         from drake_systems import replay as R
-        import os
-        os.environ["PALS_REPLAY_KERNEL"] = "generated"
-        rp = R.Replayer(Parameters(), R.ReplayInputs(0.005, np.zeros(50), np.zeros(50)))
-        assert rp.generated is not None
-        assert np.isfinite(rp.run()).all()
+        p = Parameters().with_overrides({"linkage_curvature": 0.2})
+        rp = R.Replayer(p, R.ReplayInputs(0.005, np.zeros(50), np.zeros(50)))
+        assert np.isfinite(rp.run()).all() and np.isfinite(rp.run(curvature=1.5)).all()
         assert not any(m.startswith("pydrake") for m in sys.modules)
         print("ok")
     """)
@@ -218,3 +223,25 @@ def test_a_warm_start_needs_no_pydrake(kernel):
         [sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True, text=True
     )
     assert proc.returncode == 0 and "ok" in proc.stdout, proc.stderr
+
+
+def test_without_pydrake_and_nothing_indexed_pals_residual_is_one_line(tmp_path):
+    """The only replay kernel is generated: a cold cache without pydrake is one error line and
+    exit 2, no traceback."""
+    code = textwrap.dedent("""
+        import importlib.abc, sys
+        class Block(importlib.abc.MetaPathFinder):
+            def find_spec(self, name, path=None, target=None):
+                if name == "pydrake" or name.startswith("pydrake."):
+                    raise ImportError("blocked")
+        sys.meta_path.insert(0, Block())
+        from pals_cli.main import cli
+        cli(["residual", "tests/files/rig-2hz-sample.log", "--json"])
+    """)
+    env = dict(os.environ, PYTHONPATH=REPO, PALS_CACHE_DIR=str(tmp_path))
+    proc = subprocess.run(
+        [sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True, text=True
+    )
+    assert proc.returncode == 2, proc.stderr
+    (line,) = proc.stderr.strip().splitlines()
+    assert line.startswith("error: the replay's kernel is generated once") and "pydrake" in line

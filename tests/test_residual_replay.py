@@ -13,6 +13,7 @@ import pytest
 from analysis import residual as rd
 from analysis.parameters import Parameters
 from drake_systems import replay as R
+from drake_systems import replay_codegen as G
 from drake_systems.drive import DRIVE_STATE_NAMES, drive_evaluate
 from drake_systems.rig import RigModel
 from drake_systems.shaft import shaft_evaluate
@@ -69,14 +70,13 @@ ACTUATOR_LOSSES = {
     ids=["declared", "effects_on", "actuator_losses", "curvature_0.5", "effects_curvature_0"],
 )
 def test_compiled_derivatives_are_the_model_equations(overrides):
-    """At random states (in the gap and in contact at either side) the kernel's dx/dt equals
-    RigModel.evaluate + shaft_evaluate + drive_evaluate (the curved linkage's polynomials and
-    preload spring) to rounding and the fits' accuracy."""
+    """At random states (in the gap and in contact at either side) the replay kernel's dx/dt
+    equals RigModel.evaluate + shaft_evaluate + drive_evaluate (the mass-matrix solve on the
+    curved linkage's polynomials with its preload spring) to the fitted coefficients' accuracy
+    (the kernel is the Diagram's coefficient form)."""
     p = Parameters().with_overrides(overrides)
-    m = R.rig_model(p)  # the four-bar's series: the kernel scales them by the curvature
-    k = R.Kinematics.of(m)
-    vec = R.parameter_vector(p, m)
-    rhs, _ = R.kernels()
+    kernel = G.kernel_for(p)
+    q, C = kernel.vectors(p)
     rng = np.random.default_rng(3)
     alpha = p.backlash_half_gap_rad
     for th_b in (-alpha, 0.3 * alpha, alpha):
@@ -85,45 +85,28 @@ def test_compiled_derivatives_are_the_model_equations(overrides):
             x[4] = th_b
             z_r, zd_r, iq = 0.01 * rng.normal(), 0.1 * rng.normal(), 2.0 * rng.normal()
             dx = np.empty(7)
-            acc = rhs(
-                x,
-                z_r,
-                zd_r,
-                iq,
-                vec,
-                k.centre,
-                k.inv_half_width,
-                k.rocker,
-                k.rocker_d1,
-                k.rocker_d2,
-                k.strut,
-                k.strut_d1,
-                dx,
-            )
+            kernel.rhs(x, z_r, zd_r, iq, q, C, dx)
             ref = _numpy_derivatives(p, x, z_r, zd_r, iq)
-            np.testing.assert_allclose(dx, ref, rtol=1e-9, atol=1e-9)
-            assert acc == pytest.approx(ref[2], rel=1e-12)
+            np.testing.assert_allclose(dx, ref, rtol=1e-7, atol=1e-9 * np.abs(ref).max())
 
 
 def _python_rk4(p: Parameters, dt, n_sub, z, iq, x0):
-    """The replay's integration written out in Python (``rk4_replay``) on the one-point
-    derivative kernel ``rhs``, outputs at the sample instants."""
-    m = RigModel(p)
-    k = R.Kinematics.of(m)
-    vec = R.parameter_vector(p, m)
-    rhs, _ = R.kernels()
-    series = (k.centre, k.inv_half_width, k.rocker, k.rocker_d1, k.rocker_d2, k.strut, k.strut_d1)
+    """The replay's integration written out in Python (``rk4_replay``) on the kernel's one-point
+    derivative ``rhs``, outputs at the sample instants."""
+    kernel = G.kernel_for(p)
+    q, C = kernel.vectors(p)
 
     def f(x, zr, zdr, i):
         dx = np.empty(7)
-        rhs(x, zr, zdr, i, vec, *series, dx)
+        kernel.rhs(np.asarray(x, float), zr, zdr, i, q, C, dx)
         return dx
 
     x, dx = rk4_replay(f, dt, n_sub, z, iq, x0)
+    z_w0 = RigModel(p).wheel_z0_m
     return np.column_stack(
         [
             dx[:, 2],
-            p.wishbone_length_m * np.sin(x[:, 1]) - vec[R.ZW0],
+            p.wishbone_length_m * np.sin(x[:, 1]) - z_w0,
             p.gearbox_ratio * x[:, 6],
             x[:, 5],
         ]
@@ -148,9 +131,15 @@ def test_replay_kernel_is_rk4_on_the_derivative_kernel(n_sub):
 
 
 def test_parameter_tuple_holds_the_whole_vector():
-    """The kernel's parameter tuple has every entry of the parameter vector, in order."""
-    n = len(R.parameter_vector(Parameters()))
-    assert R.param_tuple.py_func(np.arange(n, dtype=float)) == tuple(float(i) for i in range(n))
+    """The generated replay loop's parameter tuple has every entry of the run-time vector, in
+    order (the source's ``q = (qa[0], ...)``)."""
+    import re
+
+    kernel = G.kernel_for(Parameters())
+    q, _ = kernel.vectors(Parameters())
+    src = Path(sys.modules[kernel.core.__module__].__file__).read_text()
+    (body,) = re.findall(r"def replay_core\(.*?\n    q = \((.*?),\)\n", src, re.S)
+    assert [int(i) for i in re.findall(r"qa\[(\d+)\]", body)] == list(range(q.size))
 
 
 def test_effect_parameters_at_default_leave_the_model_unchanged():
@@ -169,13 +158,15 @@ def test_effect_parameters_at_default_leave_the_model_unchanged():
 
 
 def test_equilibrium_is_at_rest_with_every_effect_on():
-    """Friction, asymmetric damping and the progressive term vanish at the static equilibrium."""
-    p = Parameters().with_overrides(EFFECTS_ON)
+    """Friction, asymmetric damping and the progressive term vanish at the static equilibrium,
+    and the linkage's curvature leaves it."""
     n = 400
-    rp = R.Replayer(p, R.ReplayInputs(0.005, np.zeros(n), np.zeros(n)))
-    out = rp.run()
-    # (the strut free length comes from finite-difference betas: equilibrium to ~1e-10 m/s^2)
-    assert np.max(np.abs(out[:, 0])) < 1e-8 and np.max(np.abs(out[:, 1])) < 1e-10
+    for c in (1.0, 0.0):
+        p = Parameters().with_overrides({**EFFECTS_ON, "linkage_curvature": c})
+        rp = R.Replayer(p, R.ReplayInputs(0.005, np.zeros(n), np.zeros(n)))
+        out = rp.run()
+        # (the strut free length comes from finite-difference betas: equilibrium to ~1e-10 m/s^2)
+        assert np.max(np.abs(out[:, 0])) < 1e-8 and np.max(np.abs(out[:, 1])) < 1e-10, c
 
 
 def test_rk4_at_five_substeps_is_converged():
