@@ -245,6 +245,22 @@ print(time.process_time() - c0, int('numba' in sys.modules))
 """
 
 
+def simulate_args(scheme: str, road: str, duration_s: float, out: str, *extra: str) -> list:
+    """``pals simulate`` of ``scheme`` on ``road`` for ``duration_s`` [s] into ``out``."""
+    return [
+        "simulate",
+        "--scheme",
+        scheme,
+        "--road",
+        road,
+        "--duration",
+        str(duration_s),
+        *extra,
+        "--out",
+        out,
+    ]
+
+
 def run_process(args: list[str], env: dict | None = None) -> dict[str, float]:
     """One ``pals`` process: wall and CPU [s] (the child's user + system time), what its
     summary line says (in-process simulation and build [s]), and when its first step ran
@@ -299,18 +315,7 @@ def start_up(schemes: list[str], duration: float, road_text: str, repeats: int =
                     warm.append((float(out[0]), out[1] == "1"))
                 runs = [
                     run_process(
-                        [
-                            "simulate",
-                            "--scheme",
-                            scheme,
-                            "--road",
-                            road_text,
-                            "--duration",
-                            str(duration),
-                            "--out",
-                            os.path.join(tmp, "s.mcap"),
-                        ],
-                        env,
+                        simulate_args(scheme, road_text, duration, os.path.join(tmp, "s.mcap")), env
                     )
                     for _ in range(repeats)
                 ]
@@ -527,20 +532,9 @@ def engines_side_by_side(
             row = {"scheme": scheme}
             for engine in ("drake", "fast"):
                 if processes:
+                    out = os.path.join(tmp, f"{scheme}-{engine}.mcap")
                     row[f"{engine}_process"] = run_process(
-                        [
-                            "simulate",
-                            "--scheme",
-                            scheme,
-                            "--road",
-                            road_text,
-                            "--duration",
-                            str(duration),
-                            "--engine",
-                            engine,
-                            "--out",
-                            os.path.join(tmp, f"{scheme}-{engine}.mcap"),
-                        ]
+                        simulate_args(scheme, road_text, duration, out, "--engine", engine)
                     )
                 config = SimulationConfig(
                     scheme=scheme, road=road, duration_s=duration, engine=engine
