@@ -10,6 +10,7 @@ import json
 import click
 
 from pals_cli.errors import clean_errors, problems_printed_once
+from pals_cli.options import encoding_option
 
 
 @click.command("convert")
@@ -21,13 +22,9 @@ from pals_cli.errors import clean_errors, problems_printed_once
     help="DBC to decode with for MCAP output (default: the rig schema's pals_rig.dbc).",
 )
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON summary to stdout.")
-@click.option(
-    "--encoding",
-    type=click.Choice(["protobuf", "json"]),
-    default="protobuf",
-    show_default=True,
-    help="Message encoding of an MCAP OUT: protobuf (binary, compact, fast) or json "
-    "(text). Foxglove and pals read both.",
+@encoding_option(
+    help_text="Message encoding of an MCAP OUT: protobuf (binary, compact, fast) or json "
+    "(text). Foxglove and pals read both."
 )
 @click.option(
     "--channel",
