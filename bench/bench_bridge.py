@@ -17,6 +17,7 @@ Usage: ``python bench/bench_bridge.py [--seconds 20] [--rate 1000] [--skip-soak]
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import signal
@@ -31,6 +32,8 @@ from can_bridge.netns import NetworkNamespace
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+sys.path.append(str(REPO / "tests"))  # after the rest: no shadowing
+import bridge_nodes  # noqa: E402  (wait_for: the tests wait for the nodes' ready files too)
 
 BUS = ["--interface", "udp_multicast"]
 RT = ["--rt-priority", "50"]
@@ -65,12 +68,8 @@ def bridge(ns: NetworkNamespace, *args, **kw) -> subprocess.Popen:
     return ns.pals("bridge", *args, **kw)
 
 
-def wait_for(path: Path, timeout_s: float = 60.0) -> None:
-    t_end = time.monotonic() + timeout_s
-    while not path.exists():
-        if time.monotonic() > t_end:
-            raise SystemExit(f"timeout waiting for {path}")
-        time.sleep(0.02)
+# a ready file the bench waits for: the tests' wait, the bench's timeout, one error line
+wait_for = functools.partial(bridge_nodes.wait_for, timeout_s=60.0, error=SystemExit)
 
 
 def pct(xs, q):
