@@ -11,12 +11,10 @@ import json
 import os
 import signal
 import subprocess
-import sys
-import textwrap
-import time
 from pathlib import Path
 
 import can
+import log_feeder
 import no_pydrake
 import numpy as np
 import pytest
@@ -142,70 +140,16 @@ def test_bad_outputs_are_config_errors(tmp_path):
 
 # -- the real command in a fresh interpreter (pydrake blocked) -----------------------------------
 
-FEEDER = no_pydrake.prologue() + textwrap.dedent("""
-    import sys, threading, time
-    import can
-    from can_bridge.logfiles import read_frames
-    sample, progress, channel = sys.argv[1], sys.argv[2], sys.argv[3]
-    outs = sys.argv[4:]
-    msgs = list(read_frames(sample).frames.to_messages())
-    def feed():
-        bus = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
-        time.sleep(1.0)  # let the logger open its bus
-        t0, ts0 = time.time(), msgs[0].timestamp
-        for i, m in enumerate(msgs):
-            delay = t0 + (m.timestamp - ts0) - time.time()
-            if delay > 0:
-                time.sleep(delay)
-            bus.send(m)
-            if i % 20 == 0 or i == len(msgs) - 1:
-                with open(progress, "w") as fh:
-                    fh.write(f"{i} {m.timestamp!r}")
-    threading.Thread(target=feed, daemon=True).start()
-    from pals_cli.main import cli
-    args = ["bridge", "log", "--interface", "virtual", "--channel", channel]
-    for o in outs:
-        args += ["--out", o]
-    cli(args + ["--summary", outs[0] + ".json"])
-""")
-
 
 def start_logger(tmp_path: Path, outs: list[Path]) -> tuple[subprocess.Popen, Path]:
     progress = tmp_path / "progress"
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-c",
-            FEEDER,
-            str(SAMPLE),
-            str(progress),
-            f"feed-{os.getpid()}",
-            *map(str, outs),
-        ],
-        cwd=REPO,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-    )
-    return proc, progress
-
-
-def wait_progress(progress: Path, frames: int, timeout_s: float = 30.0) -> tuple[int, float]:
-    t_end = time.monotonic() + timeout_s
-    while time.monotonic() < t_end:
-        try:
-            i, ts = progress.read_text().split()
-            if int(i) >= frames:
-                return int(i), float(ts)
-        except (FileNotFoundError, ValueError):
-            pass
-        time.sleep(0.02)
-    raise AssertionError("feeder made no progress")
+    return log_feeder.start(SAMPLE, outs, progress, f"feed-{os.getpid()}"), progress
 
 
 def test_sigint_finalises_every_file_and_exits_0(tmp_path):
     outs = [tmp_path / f"g{s}" for s in (".mcap", ".blf", ".log", ".asc")]
     proc, progress = start_logger(tmp_path, outs)
-    n, _ = wait_progress(progress, 1500)
+    n, _ = log_feeder.wait_frames(progress, 1500, 30.0)
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=30)
     assert proc.returncode == 0, err.decode()[-2000:]
@@ -225,13 +169,10 @@ def test_sigkill_leaves_files_readable_up_to_the_last_chunk(tmp_path, capsys):
     """Measures what a SIGKILL loses per format (seconds of bus time); the target is < 1 s."""
     outs = [tmp_path / f"k{s}" for s in (".mcap", ".blf", ".log")]
     proc, progress = start_logger(tmp_path, outs)
-    wait_progress(progress, 2500)
-    i_sent, ts_sent = wait_progress(progress, 2500)
+    log_feeder.wait_frames(progress, 2500, 30.0)
     proc.kill()
     proc.communicate(timeout=30)
-    i_sent, ts_sent = (
-        int(x) if k == 0 else float(x) for k, x in enumerate(progress.read_text().split())
-    )
+    i_sent, ts_sent, _ = log_feeder.read_progress(progress)
     msgs = sample_messages()
 
     lost = {}

@@ -19,94 +19,27 @@ import random
 import shutil
 import signal
 import subprocess
+import sys
 import tempfile
-import textwrap
-import time
 from pathlib import Path
 
-from reliability.common import PY, REPO, SAMPLE, pct, row
+from reliability.common import REPO, SAMPLE, pct, row
 
-FEEDER = textwrap.dedent("""
-    import importlib.abc, sys, threading, time
-    class BlockPydrake(importlib.abc.MetaPathFinder):
-        def find_spec(self, name, path=None, target=None):
-            if name == "pydrake" or name.startswith("pydrake."):
-                raise ImportError("pydrake blocked")
-    sys.meta_path.insert(0, BlockPydrake())
-    import can
-    from can_bridge.logfiles import read_frames
-    sample, progress, channel, loops = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4])
-    outs = sys.argv[5:]
-    msgs = list(read_frames(sample).frames.to_messages())
-    span = msgs[-1].timestamp - msgs[0].timestamp + 0.005
-    def feed():
-        bus = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
-        time.sleep(1.0)  # let the logger open its bus
-        t0, ts0 = time.time(), msgs[0].timestamp
-        i = 0
-        for loop in range(loops):
-            for m in msgs:
-                ts = m.timestamp + loop * span
-                delay = t0 + (ts - ts0) - time.time()
-                if delay > 0:
-                    time.sleep(delay)
-                bus.send(can.Message(timestamp=ts, arbitration_id=m.arbitration_id,
-                                     data=m.data, is_extended_id=m.is_extended_id))
-                i += 1
-                if i % 10 == 0:
-                    with open(progress + ".tmp", "w") as fh:
-                        fh.write(f"{i} {ts!r}")
-                    import os; os.replace(progress + ".tmp", progress)
-        with open(progress + ".tmp", "w") as fh:
-            fh.write(f"{i} {ts!r} done")
-        import os; os.replace(progress + ".tmp", progress)
-    threading.Thread(target=feed, daemon=True).start()
-    from pals_cli.main import cli
-    args = ["bridge", "log", "--interface", "virtual", "--channel", channel]
-    for o in outs:
-        args += ["--out", o]
-    cli(args + ["--summary", outs[0] + ".json"])
-""")
+sys.path.append(str(REPO / "tests"))  # after the rest: no shadowing
+import log_feeder  # noqa: E402  (the logger fed the sample, as tests/test_logger.py runs it)
+from log_feeder import read_progress  # noqa: E402
 
 _feed_n = itertools.count()
 
 
 def start_logger(tmp: Path, outs: list[Path], loops: int = 1) -> tuple[subprocess.Popen, Path]:
     progress = tmp / "progress"
-    proc = subprocess.Popen(
-        [
-            PY,
-            "-c",
-            FEEDER,
-            str(SAMPLE),
-            str(progress),
-            f"rel-{os.getpid()}-{next(_feed_n)}",
-            str(loops),
-            *map(str, outs),
-        ],
-        cwd=REPO,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-    )
-    return proc, progress
-
-
-def read_progress(progress: Path) -> tuple[int, float, bool]:
-    try:
-        parts = progress.read_text().split()
-        return int(parts[0]), float(parts[1]), len(parts) > 2
-    except (FileNotFoundError, ValueError, IndexError):
-        return 0, float("nan"), False
+    channel = f"rel-{os.getpid()}-{next(_feed_n)}"
+    return log_feeder.start(SAMPLE, outs, progress, channel, loops), progress
 
 
 def wait_frames(progress: Path, frames: int, timeout_s: float = 60.0) -> tuple[int, float]:
-    t_end = time.monotonic() + timeout_s
-    while time.monotonic() < t_end:
-        i, ts, done = read_progress(progress)
-        if i >= frames or done:
-            return i, ts
-        time.sleep(0.005)
-    raise RuntimeError("feeder made no progress")
+    return log_feeder.wait_frames(progress, frames, timeout_s, error=RuntimeError)
 
 
 def last_readable(path: Path) -> tuple[float | None, str]:
