@@ -16,6 +16,7 @@ Usage: ``python bench/bench_simulate.py [--duration 50] [--road sweep] [--method
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -38,7 +39,12 @@ from drake_systems.fast_engine import (  # noqa: E402
     rtol_vector,
 )
 from drake_systems.reference import ReferenceModel, solve  # noqa: E402
-from drake_systems.simulate import SimulationConfig  # noqa: E402
+from drake_systems.simulate import (  # noqa: E402
+    SimulationConfig,
+    build_config_diagram,
+    run_simulation,
+    simulation_result,
+)
 
 COMPARED = (
     "sprung_acceleration_m_s2",
@@ -60,32 +66,16 @@ def rms(x: np.ndarray) -> float:
     return float(np.sqrt(np.mean((x - np.mean(x)) ** 2)))
 
 
-def simulation_result(config: SimulationConfig, params, topics, build_s, wall_s, cpu_s):
-    """The SimulationResult ``run_simulation`` makes of a run's topics and its build, wall and
-    CPU times [s]."""
-    from drake_systems.simulate import SimulationResult, build_metadata
-
-    md = build_metadata(config, params)
-    return SimulationResult(topics, md, config, wall_s, build_s, cpu_s)  # the fields in order
-
-
 def run_drake(
     config: SimulationConfig, accuracy: float | None = None, max_step_s: float | None = None
 ):
-    """What ``run_simulation`` does (build, simulate, collect the logs), plus integrator
-    statistics."""
+    """What ``run_simulation`` does on Drake's Simulator (its build, simulate, collect the logs,
+    its result), plus integrator statistics; ``accuracy`` and ``max_step_s`` [s] its own."""
     from drake_systems import diagram as dg
 
     params = config.parameters()
     t0 = time.perf_counter()
-    built = dg.build_diagram(
-        params,
-        config.road,
-        scheme=config.scheme,
-        duration_s=config.duration_s,
-        log_period_s=config.log_period_s,
-        plant_engine=config.plant_engine,
-    )
+    built = build_config_diagram(config, params)
     build = time.perf_counter() - t0
     t1, c1 = time.perf_counter(), time.process_time()
     sim = dg.make_simulator(
@@ -109,7 +99,10 @@ def run_drake(
         "rejected_steps": integ.get_num_step_shrinkages_from_error_control(),
         "smallest_step_s": integ.get_smallest_adapted_step_size_taken(),
     }
-    return simulation_result(config, params, topics, build, wall, cpu), stats
+    result = simulation_result(
+        config, params, topics, "drake", built.plant_engine, (build, wall, cpu)
+    )
+    return result, stats
 
 
 def print_drake(label: str, result, stats) -> None:
@@ -331,25 +324,12 @@ def start_up(schemes: list[str], duration: float, road_text: str, repeats: int =
 
 
 def run_fast(config: SimulationConfig):
-    """What ``run_simulation`` does on the fast engine, plus the integrator's statistics (the
-    compiled module loaded before the clock starts, as the build is for Drake)."""
-    from drake_systems import fast_engine
-
-    params = config.parameters()
-    t0 = time.perf_counter()
-    prepared = fast_engine.prepare(params, config.scheme)
-    build = time.perf_counter() - t0
-    t1, c1 = time.perf_counter(), time.process_time()
-    topics, stats = fast_engine.simulate_fast(
-        params,
-        config.road,
-        config.scheme,
-        config.duration_s,
-        log_period_s=config.log_period_s,
-        prepared=prepared,
-    )
-    wall, cpu = time.perf_counter() - t1, time.process_time() - c1
-    return simulation_result(config, params, topics, build, wall, cpu), stats
+    """``run_simulation`` on the fast engine (the compiled module loaded before the clock starts,
+    as the build is for Drake) and the integrator's statistics."""
+    result = run_simulation(dataclasses.replace(config, engine="fast"))
+    if result.metadata["engine"] != "fast":
+        raise RuntimeError("the fast engine is unavailable (see the warning above)")
+    return result, result.engine_stats
 
 
 def error_norms_side_by_side(road_text: str, duration: float, schemes: list[str], repeats: int):

@@ -7,7 +7,9 @@ period, parameter file, engine). :func:`run_simulation` runs it on the fast engi
 ``progress(t_s, duration_s)`` about 100 times, and returns a :class:`SimulationResult`: one
 ``(t_s, values[N, n])`` pair per schema topic and the metadata record :data:`METADATA_NAME`
 (scheme, road and its spec, duration, seed, package version, every parameter as JSON). Writing
-the MCAP file is the caller's (``pals_cli.simulate.write_result``).
+the MCAP file is the caller's (``pals_cli.simulate.write_result``). :func:`build_config_diagram`
+and :func:`simulation_result` are its Drake build and its result, for a caller that integrates
+on its own (bench/bench_simulate.py).
 """
 
 from __future__ import annotations
@@ -113,6 +115,9 @@ class SimulationResult:
     build_time_s: float = float("nan")
     #: process CPU time of the simulation (robust on a shared machine)
     cpu_time_s: float = float("nan")
+    #: the fast engine's integrator statistics (``fast_engine.simulate_fast``: steps, rejected
+    #: steps, derivative evaluations); empty for Drake's Simulator
+    engine_stats: dict[str, float] = field(default_factory=dict)
 
     @property
     def real_time_factor(self) -> float:
@@ -277,6 +282,54 @@ def check_output_path(path: str | os.PathLike) -> Path:
 ProgressFn = Callable[[float, float], None]
 
 
+def build_config_diagram(config: SimulationConfig, params: Parameters | None = None):
+    """The ``diagram.BuiltDiagram`` that :func:`run_simulation` simulates for ``config`` on
+    Drake's Simulator (``params``: ``config.parameters()`` unless given)."""
+    from drake_systems import diagram as diagram_module
+
+    return diagram_module.build_diagram(
+        config.parameters() if params is None else params,
+        config.road,
+        scheme=config.scheme,
+        duration_s=config.duration_s,
+        log_period_s=config.log_period_s,
+        plant_engine=config.plant_engine,
+    )
+
+
+def simulation_result(
+    config: SimulationConfig,
+    params: Parameters,
+    topics: Mapping[str, tuple[np.ndarray, np.ndarray]],
+    engine: str,
+    plant_engine: str,
+    times_s: tuple[float, float, float],
+    engine_stats: Mapping[str, float] | None = None,
+) -> SimulationResult:
+    """The :class:`SimulationResult` :func:`run_simulation` makes of a run's ``topics`` (checked
+    against the schema), with its metadata; ``times_s``: (build, wall, CPU) [s]."""
+    build_time, wall, cpu = times_s
+    topics = {name: (np.asarray(t, float), np.asarray(v, float)) for name, (t, v) in topics.items()}
+    for name, (t, v) in topics.items():
+        if name not in TOPICS_BY_NAME or v.shape != (t.size, len(TOPICS_BY_NAME[name].signals)):
+            raise RuntimeError(
+                f"{engine} engine logged {name} with shape {v.shape}: not the schema's"
+            )
+    factor = f"{config.duration_s / wall:.3f}" if wall > 0 else "nan"
+    md = build_metadata(
+        config, params, {"real_time_factor": factor, "engine": engine, "plant_engine": plant_engine}
+    )
+    return SimulationResult(
+        topics=topics,
+        metadata=md,
+        config=config,
+        wall_time_s=wall,
+        build_time_s=build_time,
+        cpu_time_s=cpu,
+        engine_stats=dict(engine_stats or {}),
+    )
+
+
 def run_simulation(
     config: SimulationConfig, progress: ProgressFn | None = None
 ) -> SimulationResult:
@@ -288,7 +341,7 @@ def run_simulation(
     from drake_systems import diagram as diagram_module
 
     params = config.parameters()
-    engine, prepared = config.engine, None
+    engine, prepared, stats = config.engine, None, {}
     if engine == "fast":
         from drake_systems import fast_engine
 
@@ -307,7 +360,7 @@ def run_simulation(
     if engine == "fast":
         build_time = time.perf_counter() - t0
         t1, c1 = time.perf_counter(), time.process_time()
-        topics, _ = fast_engine.simulate_fast(
+        topics, stats = fast_engine.simulate_fast(
             params,
             config.road,
             config.scheme,
@@ -319,14 +372,7 @@ def run_simulation(
         plant_engine = fast_engine.PLANT_ENGINE
     else:
         t0 = time.perf_counter()
-        built = diagram_module.build_diagram(
-            params,
-            config.road,
-            scheme=config.scheme,
-            duration_s=config.duration_s,
-            log_period_s=config.log_period_s,
-            plant_engine=config.plant_engine,
-        )
+        built = build_config_diagram(config, params)
         build_time = time.perf_counter() - t0
         t1, c1 = time.perf_counter(), time.process_time()
         topics = diagram_module.simulate(built, config.duration_s, progress=progress)
@@ -339,21 +385,6 @@ def run_simulation(
         engine,
         build_time,
     )
-    topics = {name: (np.asarray(t, float), np.asarray(v, float)) for name, (t, v) in topics.items()}
-    for name, (t, v) in topics.items():
-        if name not in TOPICS_BY_NAME or v.shape != (t.size, len(TOPICS_BY_NAME[name].signals)):
-            raise RuntimeError(
-                f"{engine} engine logged {name} with shape {v.shape}: not the schema's"
-            )
-    factor = f"{config.duration_s / wall:.3f}" if wall > 0 else "nan"
-    md = build_metadata(
-        config, params, {"real_time_factor": factor, "engine": engine, "plant_engine": plant_engine}
-    )
-    return SimulationResult(
-        topics=topics,
-        metadata=md,
-        config=config,
-        wall_time_s=wall,
-        build_time_s=build_time,
-        cpu_time_s=cpu,
+    return simulation_result(
+        config, params, topics, engine, plant_engine, (build_time, wall, cpu), stats
     )

@@ -363,3 +363,39 @@ def test_plant_model_path_is_the_model_path_without_a_warning(tmp_path, capsys):
     assert plant_model_path(str(path), "pals bridge") == str(path)
     assert plant_model_path("calibrated", "pals table3") == model_path("calibrated")
     assert capsys.readouterr().err == ""
+
+
+def test_run_simulation_is_its_build_and_result_functions_and_keeps_the_fast_stats():
+    """run_simulation on the fast engine exposes simulate_fast's statistics; on Drake's Simulator
+    its topics are diagram.simulate's of build_config_diagram, and simulation_result makes the
+    same record of them."""
+    from drake_systems import diagram, fast_engine
+
+    fast = sim.SimulationConfig(
+        scheme="torque", road=parse_road("bump"), duration_s=0.1, engine="fast"
+    )
+    result = sim.run_simulation(fast)
+    topics, stats = fast_engine.simulate_fast(
+        fast.parameters(), fast.road, "torque", 0.1, log_period_s=fast.log_period_s
+    )
+    assert result.engine_stats == stats and stats["steps"] > 0
+    assert result.topics.keys() == topics.keys()
+    for name, (t, v) in topics.items():
+        np.testing.assert_array_equal(result.topics[name][0], t)
+        np.testing.assert_array_equal(result.topics[name][1], v)
+
+    drake = sim.SimulationConfig(scheme="torque", road=parse_road("bump"), duration_s=0.05)
+    result = sim.run_simulation(drake)
+    assert result.engine_stats == {} and result.metadata["engine"] == "drake"
+    built = sim.build_config_diagram(drake)
+    topics = diagram.simulate(built, drake.duration_s)
+    assert result.topics.keys() == topics.keys()
+    for name, (t, v) in topics.items():
+        np.testing.assert_array_equal(result.topics[name][0], t)
+        np.testing.assert_array_equal(result.topics[name][1], v)
+    again = sim.simulation_result(
+        drake, drake.parameters(), topics, "drake", built.plant_engine, (0.0, 0.5, 0.5)
+    )
+    assert again.metadata["real_time_factor"] == "0.100"  # 0.05 s simulated in 0.5 s
+    del again.metadata["real_time_factor"], result.metadata["real_time_factor"]
+    assert again.metadata == result.metadata and again.cpu_time_s == 0.5
