@@ -426,9 +426,18 @@ def refinement_free(declared: Model, dt_s: float, exclude: Sequence[str] = ()) -
         if r.name in exclude:
             continue
         x = declared.value(r.name)
-        lo, hi = r.bounds(x)
-        out.append(Free(r.name, lo, hi, abs(x) * r.prior, x, abs(x) * r.prior))
+        (lo, hi), sd = _refined_band(r, x)
+        out.append(Free(r.name, lo, hi, sd, x, sd))
     return out
+
+
+def _refined_band(r, x: float) -> tuple[tuple[float, float], float]:
+    """([lower, upper], prior sd) of refined value ``r`` about ``x``: the curvature's are its
+    band and prior as widths about ``x`` (the same at the declared 1; a declared 0, a straight
+    linkage, keeps them), every other value's relative to ``x``."""
+    if r.name == CURVATURE:
+        return (x - r.band, x + r.band), r.prior
+    return r.bounds(x), abs(x) * r.prior
 
 
 def effect_free(effect: Effect, declared: Model | None = None) -> list[Free]:
@@ -837,7 +846,7 @@ def _saturated(model: Model, declared: Model) -> set[str]:
         x0 = declared.value(r.name)
         if not x0:
             continue
-        lo, hi = r.bounds(x0)
+        (lo, hi), _ = _refined_band(r, x0)
         x = model.value(r.name)
         if min(x - lo, hi - x) < SATURATION * abs(x0):
             out.add(r.name)

@@ -202,3 +202,16 @@ def test_pals_model_shows_the_curvature_when_not_1():
         CliRunner().invoke(cli, ["model", "--json", "--set", "linkage_curvature=0"]).output
     )
     assert doc["parameters"]["linkage_curvature"]["value"] == 0.0
+
+
+def test_a_declared_straight_linkage_is_refined_about_0():
+    """The refinement's curvature band and prior are widths about the declared value: the same
+    at the declared 1 (-0.5..2.5, sd 1) and kept at 0 (a --model file of a straight linkage),
+    which a relative band would make a zero width and a zero prior."""
+    from drake_systems import identify as I
+
+    for c, lo, hi in ((1.0, -0.5, 2.5), (0.0, -1.5, 1.5)):
+        declared = I.Model(Parameters().with_overrides({"linkage_curvature": c}))
+        (free,) = [f for f in I.refinement_free(declared, 0.005) if f.name == I.CURVATURE]
+        assert (free.lower, free.upper, free.prior_centre, free.prior_sd) == (lo, hi, c, 1.0)
+        assert free.unit == 1.0
