@@ -5,9 +5,7 @@ loop."""
 from __future__ import annotations
 
 import os
-import subprocess
 import sys
-import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -22,11 +20,12 @@ from drake_systems.rig import RigModel
 from drake_systems.shaft import shaft_evaluate
 
 sys.path.insert(0, str(Path(__file__).parent))
+import no_pydrake  # noqa: E402
+from repo_files import REPO  # noqa: E402
 from rk4_reference import rk4_replay  # noqa: E402
 
 pytest.importorskip("pydrake")
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 #: effect coefficients and their ranges (each on or at 0 in a random parameter set)
 EFFECTS = {
     "rail_friction_N": (0.0, 400.0),
@@ -201,47 +200,32 @@ def test_generated_replay_is_rk4_on_its_derivative(kernel, n_sub):
 
 
 def test_a_warm_start_needs_no_pydrake(kernel):
-    """With the module indexed, a process that cannot import pydrake replays on it."""
-    code = textwrap.dedent("""
-        import importlib.abc, sys
-        class Block(importlib.abc.MetaPathFinder):
-            def find_spec(self, name, path=None, target=None):
-                if name == "pydrake" or name.startswith("pydrake."):
-                    raise ImportError("blocked")
-        sys.meta_path.insert(0, Block())
+    """With the module indexed, a process that cannot import pydrake replays on it (and never
+    tries to import it)."""
+    code = """
         import numpy as np
         from analysis.parameters import Parameters
         from drake_systems import replay as R
         p = Parameters().with_overrides({"linkage_curvature": 0.2})
         rp = R.Replayer(p, R.ReplayInputs(0.005, np.zeros(50), np.zeros(50)))
         assert np.isfinite(rp.run()).all() and np.isfinite(rp.run(curvature=1.5)).all()
-        assert not any(m.startswith("pydrake") for m in sys.modules)
         print("ok")
-    """)
-    env = dict(os.environ, PYTHONPATH=REPO)
-    proc = subprocess.run(
-        [sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True, text=True
-    )
+    """
+    proc = no_pydrake.run(code, env=dict(os.environ, PYTHONPATH=str(REPO)))
     assert proc.returncode == 0 and "ok" in proc.stdout, proc.stderr
 
 
 def test_without_pydrake_and_nothing_indexed_pals_residual_is_one_line(tmp_path):
     """The only replay kernel is generated: a cold cache without pydrake is one error line and
     exit 2, no traceback."""
-    code = textwrap.dedent("""
-        import importlib.abc, sys
-        class Block(importlib.abc.MetaPathFinder):
-            def find_spec(self, name, path=None, target=None):
-                if name == "pydrake" or name.startswith("pydrake."):
-                    raise ImportError("blocked")
-        sys.meta_path.insert(0, Block())
+    code = """
         from pals_cli.main import cli
         cli(["residual", "tests/files/rig-2hz-sample.log", "--json"])
-    """)
-    env = dict(os.environ, PYTHONPATH=REPO, PALS_CACHE_DIR=str(tmp_path))
-    proc = subprocess.run(
-        [sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True, text=True
-    )
+    """
+    env = dict(os.environ, PYTHONPATH=str(REPO), PALS_CACHE_DIR=str(tmp_path))
+    proc = no_pydrake.run(code, env=env, check_attempts=False)
     assert proc.returncode == 2, proc.stderr
-    (line,) = proc.stderr.strip().splitlines()
+    assert no_pydrake.attempts(proc.stderr)  # it met the block
+    lines = [x for x in proc.stderr.strip().splitlines() if not x.startswith(no_pydrake.ATTEMPTS)]
+    (line,) = lines
     assert line.startswith("error: the replay's kernel is generated once") and "pydrake" in line
