@@ -305,9 +305,12 @@ def simulation_result(
     plant_engine: str,
     times_s: tuple[float, float, float],
     engine_stats: Mapping[str, float] | None = None,
+    metadata: Mapping[str, str | None] | None = None,
 ) -> SimulationResult:
     """The :class:`SimulationResult` :func:`run_simulation` makes of a run's ``topics`` (checked
-    against the schema), with its metadata; ``times_s``: (build, wall, CPU) [s]."""
+    against the schema), with its metadata; ``times_s``: (build, wall, CPU) [s]. ``metadata``:
+    entries that replace pals simulate's in the record (a None value drops one), e.g. the
+    ``source`` of another command."""
     build_time, wall, cpu = times_s
     topics = {name: (np.asarray(t, float), np.asarray(v, float)) for name, (t, v) in topics.items()}
     for name, (t, v) in topics.items():
@@ -319,6 +322,11 @@ def simulation_result(
     md = build_metadata(
         config, params, {"real_time_factor": factor, "engine": engine, "plant_engine": plant_engine}
     )
+    for key, value in (metadata or {}).items():
+        if value is None:
+            md.pop(key, None)
+        else:
+            md[str(key)] = str(value)
     return SimulationResult(
         topics=topics,
         metadata=md,
@@ -331,12 +339,15 @@ def simulation_result(
 
 
 def run_simulation(
-    config: SimulationConfig, progress: ProgressFn | None = None
+    config: SimulationConfig,
+    progress: ProgressFn | None = None,
+    metadata: Mapping[str, str | None] | None = None,
 ) -> SimulationResult:
     """Simulate ``config`` on its engine and collect every logged topic.
 
     ``progress(t_s, duration_s)`` is called about 100 times. ``build_time_s`` is the Diagram
     construction (drake) or the compiled module's load and the law's design (fast).
+    ``metadata``: as :func:`simulation_result`'s.
     """
     from drake_systems import diagram as diagram_module
 
@@ -386,5 +397,5 @@ def run_simulation(
         build_time,
     )
     return simulation_result(
-        config, params, topics, engine, plant_engine, (build_time, wall, cpu), stats
+        config, params, topics, engine, plant_engine, (build_time, wall, cpu), stats, metadata
     )

@@ -131,58 +131,43 @@ def _entry_for(config) -> _Entry:
     return entry
 
 
+#: pals sweep's metadata record: pals simulate's with its own source and no real-time factor
+#: (and, on Drake's Simulator, no plant engine)
+SWEEP_METADATA = {"source": "pals sweep", "real_time_factor": None}
+
+
 def simulate_case(case, engine: str = "fast"):
     """Simulate one case (:func:`config_of`): a :class:`SimulationResult`."""
-    from drake_systems.simulate import SimulationResult, build_metadata
+    from drake_systems.diagram import check_kinematics_range
+    from drake_systems.simulate import run_simulation, simulation_result
 
     config = config_of(case, engine)
     if config.engine == "fast":
-        from drake_systems import fast_engine
-
-        params = config.parameters()
-        t0 = time.perf_counter()
-        prepared = fast_engine.prepare(params, config.scheme)
-        t1 = time.perf_counter()
-        topics, _ = fast_engine.simulate_fast(
-            params,
-            config.road,
-            config.scheme,
-            config.duration_s,
-            log_period_s=config.log_period_s,
-            prepared=prepared,
-        )
-        wall = time.perf_counter() - t1
-        STATS["fast"] += 1
-        md = build_metadata(
-            config,
-            params,
-            {"source": "pals sweep", "engine": "fast", "plant_engine": fast_engine.PLANT_ENGINE},
-        )
-        return SimulationResult(
-            topics=topics, metadata=md, config=config, wall_time_s=wall, build_time_s=t1 - t0
-        )
+        result = run_simulation(config, metadata=SWEEP_METADATA)
+        STATS["fast"] += result.metadata["engine"] == "fast"
+        return result
     t0 = time.perf_counter()
     n_before = STATS["builds"]
     entry = _entry_for(config)
-    t1 = time.perf_counter()
+    t1, c1 = time.perf_counter(), time.process_time()
     sim = entry.simulator
     sim.AdvanceTo(config.duration_s)
-    wall = time.perf_counter() - t1
+    wall, cpu = time.perf_counter() - t1, time.process_time() - c1
     ctx = sim.get_context()
     topics = {}
     for name, sink in entry.built.loggers.items():
-        data = sink.FindLog(ctx)
-        topics[name] = (
-            np.array(data.sample_times(), dtype=float),
-            np.array(data.data(), dtype=float).T,
-        )
-    md = build_metadata(config, entry.built.params, {"source": "pals sweep", "engine": "drake"})
-    return SimulationResult(
-        topics=topics,
-        metadata=md,
-        config=config,
-        wall_time_s=wall,
-        build_time_s=(t1 - t0) if STATS["builds"] > n_before else 0.0,
+        data = sink.FindLog(ctx)  # copied: the next case of this Diagram clears the log
+        topics[name] = (np.array(data.sample_times()), np.array(data.data()).T)
+    check_kinematics_range(entry.built.params, topics)
+    build = (t1 - t0) if STATS["builds"] > n_before else 0.0
+    return simulation_result(
+        config,
+        entry.built.params,
+        topics,
+        "drake",
+        entry.built.plant_engine,
+        (build, wall, cpu),
+        metadata={**SWEEP_METADATA, "plant_engine": None},
     )
 
 
