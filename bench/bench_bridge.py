@@ -33,9 +33,10 @@ from can_bridge.netns import NetworkNamespace
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.append(str(REPO / "tests"))  # after the rest: no shadowing
-import bridge_nodes  # noqa: E402  (wait_for: the tests wait for the nodes' ready files too)
+import bridge_nodes  # noqa: E402  (the node command lines and ready-file wait the tests use)
+from bridge_nodes import controller_args, drive_args, logger_args  # noqa: E402
 
-BUS = ["--interface", "udp_multicast"]
+BUS = bridge_nodes.BUS
 RT = ["--rt-priority", "50"]
 
 BACKGROUND = textwrap.dedent("""
@@ -62,10 +63,11 @@ BACKGROUND = textwrap.dedent("""
 """)
 
 
-def bridge(ns: NetworkNamespace, *args, **kw) -> subprocess.Popen:
-    """``pals bridge ARGS`` in the namespace, its stdout discarded (summaries go to files)."""
+def bridge(ns: NetworkNamespace, args: list, **kw) -> subprocess.Popen:
+    """``pals ARGS`` (a ``bridge`` command line) in the namespace, its stdout discarded
+    (summaries go to files)."""
     kw.setdefault("stdout", subprocess.DEVNULL)
-    return ns.pals("bridge", *args, **kw)
+    return ns.pals(*args, **kw)
 
 
 # a ready file the bench waits for: the tests' wait, the bench's timeout, one error line
@@ -87,40 +89,13 @@ def soak(
     plant: str = "inertia",
 ) -> dict:
     cap = tmp / "soak.log"
-    logger = bridge(
-        ns,
-        "log",
-        *BUS,
-        "--rt-priority",
-        "40",
-        "--out",
-        str(cap),
-        "--out",
-        str(tmp / "soak.mcap"),
-        "--summary",
-        str(tmp / "log.json"),
-        "--ready-file",
-        str(tmp / "log.ready"),
-    )
+    also = ("--rt-priority", "40", "--out", str(tmp / "soak.mcap"))  # and the decoded MCAP
+    logger = bridge(ns, logger_args(cap, tmp, *also))
     wait_for(tmp / "log.ready")
     # SYNC timeout 50 ms: a stall of the Python loop must show up as overruns in the figures,
     # not end the soak with a quick stop (the default 2.5 periods = 2.5 ms at 1 kHz)
-    drive = bridge(
-        ns,
-        "drive",
-        *BUS,
-        *RT,
-        "--rate",
-        str(rate),
-        "--plant",
-        plant,
-        "--sync-timeout",
-        str(sync_timeout),
-        "--summary",
-        str(tmp / "drive.json"),
-        "--ready-file",
-        str(tmp / "drive.ready"),
-    )
+    timeout = ("--sync-timeout", str(sync_timeout))
+    drive = bridge(ns, drive_args(tmp, rate, *RT, *timeout, plant=plant))
     wait_for(tmp / "drive.ready")
     # the rig's bus load at this rate is ~5 frames per period (SYNC, 3 TPDOs, RPDO1): the
     # background sender adds as many 8-byte frames again -> 2x the rig's load
@@ -140,23 +115,9 @@ def soak(
     wait_for(tmp / "bg.ready")
     # TPDO timeout 20 cycles: likewise, a missed cycle is counted (missing_tpdo_cycles), the
     # soak goes on
+    law = "hinf" if plant == "rig" else "test"
     ctl = bridge(
-        ns,
-        "controller",
-        *BUS,
-        *RT,
-        "--rate",
-        str(rate),
-        "--scheme",
-        "torque",
-        "--law",
-        "hinf" if plant == "rig" else "test",
-        "--duration",
-        str(seconds),
-        "--tpdo-timeout-periods",
-        "20",
-        "--summary",
-        str(tmp / "ctl.json"),
+        ns, controller_args(tmp, rate, seconds, *RT, "--tpdo-timeout-periods", "20", law=law)
     )
     ctl.wait(seconds * 3 + 60)
     bg.send_signal(signal.SIGINT)

@@ -55,8 +55,10 @@ def logger_args(cap: Path, tmp: Path, *extra: str) -> list:
     ]
 
 
-def drive_args(tmp: Path, rate_hz: int, *extra: str, tag: str = "") -> list:
-    """``bridge drive`` (inertia plant); summary tmp/drive{tag}.json, ready tmp/drive{tag}.ready."""
+def drive_args(
+    tmp: Path, rate_hz: float, *extra: str, tag: str = "", plant: str = "inertia"
+) -> list:
+    """``bridge drive`` of ``plant``; summary tmp/drive{tag}.json, ready tmp/drive{tag}.ready."""
     return [
         "bridge",
         "drive",
@@ -65,7 +67,7 @@ def drive_args(tmp: Path, rate_hz: int, *extra: str, tag: str = "") -> list:
         "--rate",
         str(rate_hz),
         "--plant",
-        "inertia",
+        plant,
         "--summary",
         str(tmp / f"drive{tag}.json"),
         "--ready-file",
@@ -74,7 +76,7 @@ def drive_args(tmp: Path, rate_hz: int, *extra: str, tag: str = "") -> list:
 
 
 def controller_args(
-    tmp: Path, rate_hz: int, duration_s: float | str, *extra: str, law: str = "test"
+    tmp: Path, rate_hz: float, duration_s: float | str, *extra: str, law: str = "test"
 ) -> list:
     """``bridge controller`` of the torque scheme with ``law``; summary tmp/ctl.json."""
     return [
