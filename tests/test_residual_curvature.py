@@ -1,10 +1,13 @@
-"""The replay's linkage curvature (``model.linkage_curvature``), refined by ``pals residual``.
+"""The linkage curvature (``Parameters.linkage_curvature``; ``model.linkage_curvature`` in the
+fit) as the replay runs it and ``pals residual`` refines it: a model parameter, the same one the
+Diagram and ``pals simulate`` run (``tests/test_linkage_curvature.py``).
 
 1 is the declared four-bar; 0 keeps the strut length and the rocker angle on their tangents at the
 static wishbone angle, as straight as the paper's linear equivalents. Held here: the four-bar's
-mean shift under motion (the strut force's quadratic term) scales with it, the declared value
-replays as before, and the refinement moves it on a linear-equivalent log
-(``tests/residual_input_logs.py``) and keeps it on a four-bar one (``tests/residual_logs.py``).
+mean shift under motion (the strut force's quadratic term) scales with it, a replay at the
+parameters' value is the one without the argument, and the refinement moves it on a
+linear-equivalent log (``tests/residual_input_logs.py``) and keeps it on a four-bar one
+(``tests/residual_logs.py``).
 """
 
 from __future__ import annotations
@@ -42,8 +45,8 @@ def test_the_four_bars_mean_shift_scales_with_the_curvature():
     """Against the straight linkage (0) the four-bar (1) shifts the mean deflection by
     (k2/k1) <x^2> within 1 % (``identify.geometric_offset_band``: cubic fits of the declared
     geometry), half of it at 0.5: the quadratic term of the strut force along the deflection
-    is linear in the curvature. The declared value replays as the replay without the argument,
-    bit for bit."""
+    is linear in the curvature. The argument at the parameters' value (the declared 1) replays
+    as the replay without it, bit for bit."""
     x = {c: _passive_replay(c) for c in (0.0, 0.5, 1.0)}
     assert np.array_equal(x[1.0], _passive_replay(None))
     late = slice(800, None)  # the last 4 s: the body mode (zeta ~0.24, 1.3 Hz) has settled
@@ -99,9 +102,9 @@ def test_a_linear_equivalent_rig_refines_to_a_straight_linkage():
 
 
 def test_a_four_bar_rig_keeps_its_curvature():
-    """A log of the replay's own four-bar equations (``tests/residual_logs.py``: its strut
-    mismatch and noise) refines the curvature to within 0.1 of 1 (0.997 measured), the error
-    as without it."""
+    """A log the replay makes of the model at the declared four-bar (``tests/residual_logs.py``:
+    its strut mismatch and noise) refines the curvature to within 0.1 of 1 (0.997 measured), the
+    error as without it."""
     sig = RL.truth(8.0, {}, {}, seed=2)
     kappa, e_with, e_without = _refined_curvature(_data(sig))
     assert abs(kappa - 1.0) < 0.1
