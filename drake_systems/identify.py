@@ -78,10 +78,11 @@ MAX_EFFECTS = 2
 #: Candidates per round refitted nonlinearly with the refinement and judged (the best screened)
 JUDGED = 3
 #: ... of those in round 1, only the ones whose screening score reaches this (or that a band
-#: could not hold, ``SATURATION``): on the corpus no round-1 judged score exceeded its
-#: screening score by more than 0.06, so one screened under 0.1 does not reach ``MIN_SCORE``
-#: and its fit is not run. Round 2's screening, linearised about the first effect's fit, is
-#: a poorer guide (0.05 screened, 0.45 judged): there every top candidate is judged.
+#: could not hold, ``SATURATION``): on the corpus a round-1 judged score exceeded its
+#: screening score by up to 0.15 (the judged fit's optimiser noise), so one screened under 0.1
+#: stays under ``MIN_SCORE`` and its fit is not run. Round 2's screening, linearised about the
+#: first effect's fit, is a poorer guide (0.05 screened, 0.45 judged): there every top
+#: candidate is judged.
 JUDGE_MIN_SCREEN = 0.10
 #: Candidates screened in round 2: the best of round 1's screening (a second effect that
 #: explained little alone is not searched on top of the first one)

@@ -347,8 +347,8 @@ def test_the_bench_judges_the_value_against_the_true_value():
 
 
 def test_only_candidates_screened_high_enough_are_fitted_and_judged():
-    """In round 1 a candidate screened below JUDGE_MIN_SCREEN is not fitted (on the corpus no
-    judged score exceeded its screening score by more than 0.06, far from MIN_SCORE); one on a
+    """In round 1 a candidate screened below JUDGE_MIN_SCREEN is not fitted (on the corpus a
+    judged score exceeded its screening score by up to 0.15, still under MIN_SCORE); one on a
     value the refinement pinned to its band's edge is, with any positive screening score; in
     round 2 (min_screen 0) every positive one is."""
     from drake_systems.effects import PLANT_EFFECTS
