@@ -14,15 +14,13 @@ import pytest
 from analysis.parameters import Parameters
 from drake_systems import replay as R
 from drake_systems import replay_codegen as G
-from drake_systems.drive import DRIVE_STATE_NAMES, drive_evaluate
 from drake_systems.dynamics import PLANT_STATE_NAMES, plant_model
 from drake_systems.rig import RigModel
-from drake_systems.shaft import shaft_evaluate
 
 sys.path.insert(0, str(Path(__file__).parent))
 import no_pydrake  # noqa: E402
 from repo_files import REPO  # noqa: E402
-from rk4_reference import rk4_replay  # noqa: E402
+from rk4_reference import numpy_replay_derivatives, rk4_replay  # noqa: E402
 
 pytest.importorskip("pydrake")
 
@@ -88,22 +86,6 @@ def _diagram_derivatives(p: Parameters, x, z_r, zd_r, iq):
     return np.array([float(d[PLANT_STATE_NAMES.index(n)]) for n, _ in G.REPLAY_STATES])
 
 
-def _exact_derivatives(p: Parameters, x, z_r, zd_r, iq):
-    """rig.py's mass-matrix solve on the four-bar polynomials (no fitted coefficients), shaft.py
-    and the motor side of drive.py (numpy)."""
-    m = plant_model(p).rig  # RigModel(p)
-    lk = m.kinematics(x[1])
-    rc = lk.rocker_angle - m.rocker_angle0_rad
-    sh = shaft_evaluate(x[4], [x[5], x[6], rc, lk.beta1 * x[3]], p)
-    rg = m.evaluate(x[:4], [z_r, zd_r, sh["rocker_torque_Nm"]])
-    xd = np.zeros(len(DRIVE_STATE_NAMES))
-    xd[DRIVE_STATE_NAMES.index("iq")] = iq
-    xd[DRIVE_STATE_NAMES.index("theta_lss")] = x[5]
-    xd[DRIVE_STATE_NAMES.index("omega_lss")] = x[6]
-    dr = drive_evaluate(xd, [10.0, 0.0, 0.0, sh["rocker_torque_Nm"]], p)["derivatives"]
-    return np.array([*rg["derivatives"], *sh["derivatives"], dr[5], dr[6]], float)
-
-
 def _generated(kernel, p, x, z_r, zd_r, iq):
     q, C = kernel.vectors(p)
     dx = np.empty(7)
@@ -125,7 +107,7 @@ def test_generated_derivatives_are_the_diagram_equations(kernel):
             want = _diagram_derivatives(p, x, z_r, zd_r, iq)
             scale = np.abs(want).max()
             np.testing.assert_allclose(got, want, rtol=1e-11, atol=1e-12 * scale)
-            exact = _exact_derivatives(p, x, z_r, zd_r, iq)
+            exact = numpy_replay_derivatives(p, x, z_r, zd_r, iq)
             np.testing.assert_allclose(got, exact, rtol=1e-7, atol=1e-9 * scale)
 
 

@@ -14,12 +14,10 @@ from analysis import residual as rd
 from analysis.parameters import Parameters
 from drake_systems import replay as R
 from drake_systems import replay_codegen as G
-from drake_systems.drive import DRIVE_STATE_NAMES, drive_evaluate
 from drake_systems.rig import RigModel
-from drake_systems.shaft import shaft_evaluate
 
 sys.path.insert(0, str(Path(__file__).parent))
-from rk4_reference import rk4_replay  # noqa: E402
+from rk4_reference import numpy_replay_derivatives, rk4_replay  # noqa: E402
 
 EFFECTS_ON = {
     "rail_friction_N": 40.0,
@@ -30,21 +28,6 @@ EFFECTS_ON = {
     "backlash_half_gap_rad": 0.02,
     "gearbox_efficiency": 0.6,
 }
-
-
-def _numpy_derivatives(p: Parameters, x, z_r, zd_r, iq):
-    """rig.py + shaft.py + the motor side of drive.py (numpy), as the Diagram wires them."""
-    m = RigModel(p)
-    lk = m.kinematics(x[1])
-    rc = lk.rocker_angle - m.rocker_angle0_rad
-    sh = shaft_evaluate(x[4], [x[5], x[6], rc, lk.beta1 * x[3]], p)
-    rg = m.evaluate(x[:4], [z_r, zd_r, sh["rocker_torque_Nm"]])
-    xd = np.zeros(len(DRIVE_STATE_NAMES))
-    xd[DRIVE_STATE_NAMES.index("iq")] = iq
-    xd[DRIVE_STATE_NAMES.index("theta_lss")] = x[5]
-    xd[DRIVE_STATE_NAMES.index("omega_lss")] = x[6]
-    dr = drive_evaluate(xd, [10.0, 0.0, 0.0, sh["rocker_torque_Nm"]], p)["derivatives"]
-    return np.array([*rg["derivatives"], *sh["derivatives"], dr[5], dr[6]], float)
 
 
 #: the actuator's losses of the Table III calibration (the motor's K_e ratio, a gearbox with
@@ -86,7 +69,7 @@ def test_compiled_derivatives_are_the_model_equations(overrides):
             z_r, zd_r, iq = 0.01 * rng.normal(), 0.1 * rng.normal(), 2.0 * rng.normal()
             dx = np.empty(7)
             kernel.rhs(x, z_r, zd_r, iq, q, C, dx)
-            ref = _numpy_derivatives(p, x, z_r, zd_r, iq)
+            ref = numpy_replay_derivatives(p, x, z_r, zd_r, iq)
             np.testing.assert_allclose(dx, ref, rtol=1e-7, atol=1e-9 * np.abs(ref).max())
 
 
