@@ -165,9 +165,9 @@ def _model_items(value: str | None) -> tuple[str, ...]:
     if value is None:
         return ()
     from analysis.parameters import load_parameter_file
-    from pals_cli.model import plant_model_path
+    from pals_cli.model import model_path
 
-    values = load_parameter_file(plant_model_path(value, "pals bridge"))
+    values = load_parameter_file(model_path(value))
     return tuple(f"{name}={values[name]!r}" for name in sorted(values))
 
 

@@ -46,12 +46,6 @@ def model_path(text: str, option: str = "--model") -> str:
     return text
 
 
-def plant_model_path(text: str, command: str, option: str = "--model") -> str:
-    """:func:`model_path` for a command that runs the Diagram's plant (``command``: its name;
-    every parameter of a file is the Diagram's, the linkage's curvature too)."""
-    return model_path(text, option)
-
-
 def strict_json(doc) -> str:
     """``doc`` as standard JSON (an infinite A/alpha without a backlash gap is null)."""
     return jsondoc.dumps(doc, indent=2)

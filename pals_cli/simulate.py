@@ -20,7 +20,7 @@ import click
 from analysis.errors import ConfigError
 from analysis.sweep_cases import SCHEMES
 from pals_cli.errors import clean_errors
-from pals_cli.model import parse_set, plant_model_path
+from pals_cli.model import model_path, parse_set
 from pals_cli.options import encoding_option
 
 DEFAULT_OUT_DIR = Path("out")
@@ -51,7 +51,7 @@ def make_config(
     overrides = parse_set(set_items)
     if model_file is not None:
         # a named model -> its file; missing: ConfigError
-        model_file = plant_model_path(model_file, "pals simulate")
+        model_file = model_path(model_file)
     engine = engine or "auto"
     if engine == "auto":
         engine = _auto_engine(model_file, overrides)

@@ -241,7 +241,7 @@ def table3(
 ) -> None:
     """Simulate the 9 road x scheme cases and print Table III beside the paper's."""
     from analysis.errors import ConfigError
-    from pals_cli.model import model_path, parse_set, plant_model_path
+    from pals_cli.model import model_path, parse_set
 
     overrides = parse_set(set_items)
     only = parse_cases(case_list)
@@ -260,9 +260,9 @@ def table3(
     elif model_file == "auto" and not Path("auto").is_file():
         model_file = model_path("calibrated", "--calibrated")
     elif model_file is not None:
-        model_file = plant_model_path(model_file, "pals table3", "--calibrated")
+        model_file = model_path(model_file, "--calibrated")
     elif model_name is not None:
-        model_file = plant_model_path(model_name, "pals table3")
+        model_file = model_path(model_name)
     model_doc = None
     if model_file is not None:
         from analysis.parameters import load_parameter_file

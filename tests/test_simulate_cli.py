@@ -353,16 +353,14 @@ def test_model_file_of_pals_residual_runs_its_linkage_curvature(tmp_path):
     assert np.array_equal(body["old"], body["new"])
 
 
-def test_plant_model_path_is_the_model_path_without_a_warning(tmp_path, capsys):
-    """The bridge and table3 take --model FILE through the same function: the file's every
-    parameter is the Diagram's, so nothing is said."""
-    from pals_cli.model import model_path, plant_model_path
+def test_an_older_residual_file_gives_the_bridge_its_curvature(tmp_path):
+    """pals bridge --model FILE hands the nodes a file's parameters as --set items: an older
+    pals residual file's curvature (under "sensors") among them, as the parameter."""
+    from pals_cli.bridge import _model_items
 
     path = tmp_path / "fitted.json"
     path.write_text(json.dumps({"parameters": {}, "sensors": {"model.linkage_curvature": 0.5}}))
-    assert plant_model_path(str(path), "pals bridge") == str(path)
-    assert plant_model_path("calibrated", "pals table3") == model_path("calibrated")
-    assert capsys.readouterr().err == ""
+    assert _model_items(str(path)) == ("linkage_curvature=0.5",)
 
 
 def test_run_simulation_is_its_build_and_result_functions_and_keeps_the_fast_stats():
