@@ -54,8 +54,9 @@ MIN_BLOCK_S = 0.25
 #: Acceptance of a candidate (all must hold; calibrated on clean and effect logs, docs/residual.md):
 #: relative reduction of the held-out squared error ...
 MIN_SCORE = 0.25
-#: ... absolute reduction of the held-out RMS normalised residual [1] ...
-MIN_RMS_REDUCTION = 0.003
+#: ... absolute reduction of the held-out RMS normalised residual [1] (1.6x the largest a clean
+#: corpus log's candidate outside its band reached judged, 0.0015) ...
+MIN_RMS_REDUCTION = 0.0024
 #: ... the nested F-test of the added parameter with the effective sample count (p below this),
 #: and a lower BIC (n_eff ln(SSE ratio) + k ln n_eff < 0).
 MAX_P_VALUE = 0.01
@@ -74,9 +75,17 @@ GEOMETRY_OFFSET_MARGIN = 1.25
 #: refinement is one the band cannot hold: its own candidate needs only a better held-out error
 #: (and the BIC and F-test) when fitted outside the band. No clean corpus log came within 3 %.
 SATURATION = 0.01
+#: A finding's magnitude must be one the log pins down: the two folds' estimates (each fitted on
+#: one half of the blocks) may differ by at most this fraction of its departure from the
+#: declared value, i.e. each within +-25 % of their mean departure.
+FOLD_AGREEMENT = 0.5
 MAX_EFFECTS = 2
-#: Candidates per round refitted nonlinearly with the refinement and judged (the best screened)
-JUDGED = 3
+#: Candidates of round 1 refitted nonlinearly with the refinement and judged (the best screened;
+#: the screening ranks those above JUDGE_MIN_SCREEN poorly: a rotor loss screened 4th at 0.23
+#: was judged 0.28, the three before it 0.02-0.13) ...
+JUDGED = 6
+#: ... and of round 2
+JUDGED_ROUND2 = 2
 #: ... of those in round 1, only the ones whose screening score reaches this (or that a band
 #: could not hold, ``SATURATION``): on the corpus a round-1 judged score exceeded its
 #: screening score by up to 0.15 (the judged fit's optimiser noise), so one screened under 0.1
@@ -97,6 +106,10 @@ LM_DAMPING = (
     10.0,
 )  #: Levenberg-Marquardt damping tried in turn until a step lowers the cost
 JUDGE_ITERATIONS = 3  #: ... for each judged candidate (it starts from its screened solution)
+#: ... then its search again, the refinement linearised about the judged fit instead of the
+#: declared model, and a fit from there, at most this often (while the search predicts a gain,
+#: the value moves and the fit's cost drops)
+JUDGE_RESCREENS = 5
 JOINT_TOL = 1e-3
 JAC_STEP = 0.2  #: finite-difference step of the refinement's Jacobian [prior standard deviations]
 BRENT_ITER = 6  #: bounded scalar search per candidate, after the grid
@@ -831,10 +844,26 @@ class Judged:
     outside_band: bool
     #: the refinement had pushed this candidate's (refined) value to the edge of its band
     saturated: bool = False
+    #: |value - declared value| and the two folds' estimates of the value (the linear steps
+    #: about the fit, each fitted on one fold), in the parameter's unit
+    departure: float = 0.0
+    folds: tuple[float, float] = (0.0, 0.0)
+
+    @property
+    def reproducible(self) -> bool:
+        """Both folds give the value's departure from the declared one within
+        ``FOLD_AGREEMENT`` of it (a value of no departure is no effect)."""
+        spread = abs(self.folds[0] - self.folds[1])
+        return self.departure > 0 and spread <= FOLD_AGREEMENT * self.departure
 
     @property
     def accepted(self) -> bool:
-        tests = self.delta_bic < 0 and self.p_value < MAX_P_VALUE and self.outside_band
+        tests = (
+            self.delta_bic < 0
+            and self.p_value < MAX_P_VALUE
+            and self.outside_band
+            and self.reproducible
+        )
         if self.saturated:  # the band is already known too narrow: better held-out is enough
             return tests and self.score > 0 and self.rms_reduction > 0
         return tests and self.score >= MIN_SCORE and self.rms_reduction >= MIN_RMS_REDUCTION
@@ -926,7 +955,22 @@ def judge(
         alt = fit_joint(ev, base.model, cfree, iterations=JUDGE_ITERATIONS)
         if alt.cost < jf.cost:
             jf = alt
+    for _ in range(JUDGE_RESCREENS):
+        # a few iterations from a start far from the declared model stop short: the search
+        # again with the refinement linearised about the judged fit, then a fit from there
+        again = search(jf.lin, cand.effect, n_eff, declared)
+        moved = abs(again.value - jf.model.value(par.name)) > 1e-3 * par.scale
+        if again.score < JOINT_TOL or not moved:
+            break
+        alt = fit_joint(ev, again.model, cfree, iterations=JUDGE_ITERATIONS)
+        if not alt.cost < jf.cost:
+            break
+        jf = alt
     ho = jf.lin.cross_validated()
+    i = [f.name for f in jf.free].index(par.name)
+    folds = tuple(
+        jf.model.value(par.name) + jf.free[i].unit * float(d[i]) for d in jf.lin.fold_steps
+    )
     n_rows = jf.lin.J.shape[0]
     value = jf.model.value(par.name)
     score = 1.0 - ho / ho_base if ho_base > 0 else 0.0
@@ -946,6 +990,8 @@ def judge(
         p,
         _outside_band(cand.effect, value, declared, ev.offset_band),
         par.name in saturated,
+        abs(value - declared.value(par.name)),
+        folds,
     )
 
 
@@ -1035,7 +1081,7 @@ def find_effects(
         top = (
             to_judge(ranked, saturated, JUDGED)
             if round_no == 1
-            else to_judge(ranked, saturated, JUDGED - 1, min_screen=0.0)
+            else to_judge(ranked, saturated, JUDGED_ROUND2, min_screen=0.0)
         )
         # one candidate at a time, each Jacobian's columns on the threads (three fits on two
         # threads would leave one alone at the end)
@@ -1045,7 +1091,9 @@ def find_effects(
                 f"round {round_no}: {cand.effect.label:<45s} score {j.score:+.3f}  "
                 f"dRMS {j.rms_reduction:+.4f}  "
                 f"dBIC {j.delta_bic:+.1f}  p {j.p_value:.2g}  value {j.value:.6g}"
+                f"  folds {j.folds[0]:.4g} / {j.folds[1]:.4g}"
                 + ("" if j.outside_band else "  (within the nominal band)")
+                + ("" if j.reproducible else "  (the folds disagree)")
             )
         judged.sort(key=lambda j: j.score, reverse=True)
         for c in ranked:

@@ -199,6 +199,8 @@ def test_a_refined_value_at_its_band_edge_needs_only_a_better_held_out_error():
         1e-30,
         I._outside_band(PLANT_EFFECTS["unsprung_mass"], 42.0, declared),
         saturated=True,
+        departure=8.0,
+        folds=(41.8, 42.3),
     )
     assert j.accepted
     j.saturated = False
@@ -207,12 +209,52 @@ def test_a_refined_value_at_its_band_edge_needs_only_a_better_held_out_error():
     assert not j.accepted
 
 
+def test_a_finding_needs_both_folds_to_agree_on_its_magnitude():
+    """Each fold's estimate within +-25 % of the mean departure from the declared value
+    (FOLD_AGREEMENT 0.5 of it): 40 N of rail friction estimated 36 and 44 N by the two folds is
+    an effect, 28 and 52 N is not (the 4 s log of the declared model gave 3.3 N from folds of
+    4.8 and 2.3 N); a value at the declared one is no effect whatever the folds say."""
+    from drake_systems.effects import PLANT_EFFECTS
+
+    def j(value, folds):
+        return I.Judged(
+            PLANT_EFFECTS["rail_friction"],
+            None,
+            value,
+            0.9,
+            0.9,
+            1.0,
+            0.05,
+            -100.0,
+            1e-20,
+            True,
+            departure=abs(value),
+            folds=folds,
+        )
+
+    assert j(40.0, (36.0, 44.0)).reproducible and j(40.0, (36.0, 44.0)).accepted
+    assert j(40.0, (44.0, 36.0)).reproducible
+    assert not j(40.0, (28.0, 52.0)).reproducible and not j(40.0, (28.0, 52.0)).accepted
+    assert not j(3.3, (4.8, 2.3)).accepted
+    assert not j(0.0, (0.0, 0.0)).accepted
+    assert I.FOLD_AGREEMENT == 0.5  # the rule the docstring states
+
+
 def test_ambiguous_when_two_candidates_explain_the_residual_equally_well():
     from drake_systems.effects import PLANT_EFFECTS
 
     def j(name, score, held_out):
         return I.Judged(
-            PLANT_EFFECTS[name], None, 1.0, score, score, held_out, 0.01, -10.0, 1e-9, True
+            PLANT_EFFECTS[name],
+            None,
+            1.0,
+            score,
+            score,
+            held_out,
+            0.01,
+            -10.0,
+            1e-9,
+            True,
         )
 
     # base held-out 10: both leave 0.50 / 0.51 (gains 0.95 and 0.949)
