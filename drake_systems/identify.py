@@ -177,13 +177,21 @@ OPERATION_ENABLED = (0x6F, 0x27)
 
 
 def zero_where_disabled(current: np.ndarray, t: np.ndarray, statusword) -> np.ndarray:
-    """The current [A] with 0 where the drive's last statusword before ``t`` is not "operation
-    enabled": a drive with its power stage off carries no current, what it reports there is its
-    sensor's noise (which would drive the replay's motor)."""
+    """The current [A] with 0 at each sample of ``t`` [s] (a uniform grid) that ends an interval
+    the drive spent outside "operation enabled": a drive with its power stage off carries no
+    current, what it reports there is its sensor's noise (which would drive the replay's
+    motor). A sample is the state at its SYNC, the end of the period before, and the statusword
+    after a SYNC is the state the drive entered there (can_bridge/drive_node.py), so a sample
+    is judged by the SYNC before it: the last statusword at least half a sample step earlier
+    (a cycle's frames, in any order, come within half a period of its SYNC); a sample with
+    none so early by its own."""
     if statusword is None:
         return current
     ts, sw = statusword
-    k = np.searchsorted(ts, t, side="right") - 1
+    t = np.asarray(t, float)
+    half = 0.5 * float(np.median(np.diff(t))) if t.size > 1 else 0.0
+    k = np.searchsorted(ts, t - half, side="right") - 1
+    k = np.where(k >= 0, k, np.searchsorted(ts, t, side="right") - 1)
     known = k >= 0
     state = np.round(sw[np.clip(k, 0, None)]).astype(np.int64)
     off = known & ((state & OPERATION_ENABLED[0]) != OPERATION_ENABLED[1])
