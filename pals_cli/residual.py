@@ -299,7 +299,10 @@ def residual(
     significant ones are added greedily (up to two), each only if it lowers the whole-log
     error. Errors are the residual RMS normalised by the measured RMS, averaged over the
     measured signals. A log with a gap (signals missing for more than 4 sample periods and
-    25 ms) is replayed over its longest stretch without one; a warning names the gap.
+    25 ms) is replayed over its longest stretch without one; a warning names the gap. A log
+    whose drive ran its own speed loop (a CiA 402 position or velocity mode) for 10 % or more of
+    the judged window gets a warning: the logged current misses what that loop does between
+    the samples, and motor-side findings may come from that.
     """
     blas_threads_sleep()
     from analysis.errors import ConfigError
