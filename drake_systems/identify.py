@@ -500,7 +500,8 @@ def fit_joint(
     residual variance per effective sample at the current point (:func:`_lambda`, updated after
     each step). Each iteration one finite-difference Jacobian (one replay per plant parameter)
     and one step, damped until the cost drops (a few iterations: it starts from a linearised
-    solution). ``first``: the linearisation at ``start`` if the caller has it."""
+    solution). ``first``: a linearisation at or near ``start`` whose Jacobian the first
+    iteration takes (a search again about a judged fit starts near it)."""
     free = list(free)
     model = start.with_values(
         {f.name: float(np.clip(start.value(f.name), f.lower, f.upper)) for f in free}
@@ -951,26 +952,34 @@ def judge(
     n_eff: float,
     declared: Model,
     saturated: set[str] = frozenset(),
+    search_again: bool = True,
+    start: JointFit | None = None,
 ) -> Judged:
     """The nonlinear joint fit of a screened candidate (from its linearised solution; from the
-    base too when that one ends above the base) and its cross-validated score against the base."""
+    base too when that one ends above the base), searched again about itself if
+    ``search_again``, and its cross-validated score against the base. ``start``: that candidate's
+    fit already made (a judged candidate's ``fit``), continued from."""
     (par,) = cand.effect.parameters
     cfree = _free_with(free, [cand.effect], declared)
-    jf = fit_joint(ev, cand.model, cfree, iterations=JUDGE_ITERATIONS)
-    if jf.sse > base.sse:
-        # the candidate's model nests the base (its parameter free at the base's value): a fit
-        # ending above the base's SSE has not converged from the linearised start; from the base
-        alt = fit_joint(ev, base.model, cfree, iterations=JUDGE_ITERATIONS)
-        if alt.cost < jf.cost:
-            jf = alt
-    for _ in range(JUDGE_RESCREENS):
+    if start is not None:
+        jf = start
+    else:
+        jf = fit_joint(ev, cand.model, cfree, iterations=JUDGE_ITERATIONS)
+        if jf.sse > base.sse:
+            # the candidate's model nests the base (its parameter free at the base's value): a
+            # fit ending above the base's SSE has not converged from the linearised start; from
+            # the base
+            alt = fit_joint(ev, base.model, cfree, iterations=JUDGE_ITERATIONS)
+            if alt.cost < jf.cost:
+                jf = alt
+    for _ in range(JUDGE_RESCREENS if search_again else 0):
         # a few iterations from a start far from the declared model stop short: the search
         # again with the refinement linearised about the judged fit, then a fit from there
         again = search(jf.lin, cand.effect, n_eff, declared)
         moved = abs(again.value - jf.model.value(par.name)) > 1e-3 * par.scale
         if again.score < JOINT_TOL or not moved:
             break
-        alt = fit_joint(ev, again.model, cfree, iterations=JUDGE_ITERATIONS)
+        alt = fit_joint(ev, again.model, cfree, iterations=JUDGE_ITERATIONS, first=jf.lin)
         if not alt.cost < jf.cost:
             break
         jf = alt
@@ -1093,7 +1102,19 @@ def find_effects(
         )
         # one candidate at a time, each Jacobian's columns on the threads (three fits on two
         # threads would leave one alone at the end)
-        judged = [judge(ev, c, base, ho_base, free, n_eff, declared, saturated) for c in top]
+        judged = [
+            judge(ev, c, base, ho_base, free, n_eff, declared, saturated, search_again=False)
+            for c in top
+        ]
+        # the search again for the best judged and any within AMBIGUITY of its score: what is
+        # chosen, and what it could be ambiguous with, converged; the others rank behind
+        lead = max((j.score for j in judged), default=0.0)
+        judged = [
+            judge(ev, c, base, ho_base, free, n_eff, declared, saturated, start=j.fit)
+            if j.score >= lead - AMBIGUITY * abs(lead)
+            else j
+            for c, j in zip(top, judged)
+        ]
         for cand, j in zip(top, judged):
             say(
                 f"round {round_no}: {cand.effect.label:<45s} score {j.score:+.3f}  "

@@ -75,3 +75,35 @@ def test_every_candidate_screened_high_enough_is_judged_in_round_one():
     ]
     names = [c.effect.name for c in I.to_judge(ranked, set(), I.JUDGED)]
     assert names == ["torque_constant", "sprung_mass", "hss_friction", "hss_damping"]
+
+
+def test_only_the_best_judged_and_its_close_rivals_are_searched_again(tmp_path, monkeypatch):
+    """find_effects judges every top candidate of a round without the search again, then
+    searches again, from their fits, the best judged and those within AMBIGUITY of its score."""
+    calls = []
+    orig = I.judge
+
+    def spy(ev, cand, *a, search_again=True, start=None, **k):
+        j = orig(ev, cand, *a, search_again=search_again, start=start, **k)
+        calls.append((cand.effect.label, search_again, start is not None, j.score))
+        return j
+
+    monkeypatch.setattr(I, "judge", spy)
+    log = RL.effect_log("hss_damping", tmp_path, duration_s=4.0)
+    I.residual_of(
+        load_log(log), candidates=["hss_damping", "hss_friction", "torque_constant", "sprung_mass"]
+    )
+    assert all(searched == continued for _, searched, continued, _ in calls)
+    rounds, cur = [], []  # a round: its first fits, then its searches again
+    for c in calls:
+        if not c[2] and cur and cur[-1][2]:
+            rounds.append(cur)
+            cur = []
+        cur.append(c)
+    rounds.append(cur)
+    assert any(c[2] for c in calls)
+    for rnd in rounds:
+        fits = [c for c in rnd if not c[2]]
+        best = max(c[3] for c in fits)
+        wanted = {c[0] for c in fits if c[3] >= best - I.AMBIGUITY * abs(best)}
+        assert [c[0] for c in rnd if c[2]] and {c[0] for c in rnd if c[2]} == wanted
