@@ -106,9 +106,10 @@ LM_DAMPING = (
     10.0,
 )  #: Levenberg-Marquardt damping tried in turn until a step lowers the cost
 JUDGE_ITERATIONS = 3  #: ... for each judged candidate (it starts from its screened solution)
-#: ... then its search again, the refinement linearised about the judged fit instead of the
-#: declared model, and a fit from there, at most this often (while the search predicts a gain,
-#: the value moves and the fit's cost drops)
+#: ... then, for the best judged of a round and those within AMBIGUITY of its score, the search
+#: again: the refinement linearised about the judged fit instead of the declared model, and a
+#: fit from there, at most this often (while the search predicts a gain, the value moves and the
+#: fit's cost drops)
 JUDGE_RESCREENS = 5
 JOINT_TOL = 1e-3
 JAC_STEP = 0.2  #: finite-difference step of the refinement's Jacobian [prior standard deviations]
