@@ -161,6 +161,16 @@ class ReplayData:
     current_source: str  #: "measured" or "torque commands"
     measured: dict[str, np.ndarray]
     warnings: list[str] = field(default_factory=list)
+    #: the CiA 402 mode in force for each sample's period with the power stage on (NaN where
+    #: it is off or not known), from ``drive_mode_signal``; None when the log has no mode
+    drive_mode: np.ndarray | None = None
+    drive_mode_signal: str | None = None
+
+
+def warmup_samples(n: int, dt_s: float) -> int:
+    """Samples at the start of an ``n``-sample grid of step ``dt_s`` [s] the judgement skips:
+    min(WARMUP_S, WARMUP_FRACTION of the log)."""
+    return int(min(round(WARMUP_S / dt_s), round(WARMUP_FRACTION * n)))
 
 
 def _series(loaded, name):
@@ -175,28 +185,65 @@ def _series(loaded, name):
 #: CiA 402 statusword: (mask, value) of "operation enabled", the only state with the power stage
 #: on (bits 0-3, 5, 6)
 OPERATION_ENABLED = (0x6F, 0x27)
+#: CiA 402 modes (0x6060 commanded, 0x6061 displayed) in which the drive closes its own position
+#: or speed loop around the current (the DBC's value names of 8; the others per CiA 402): the
+#: current then follows the motor speed within a SYNC period, which the log's samples miss
+DRIVE_LOOP_MODES = {
+    1: "profile_position",
+    3: "profile_velocity",
+    7: "interpolated_position",
+    8: "cyclic_synchronous_position",
+    9: "cyclic_synchronous_velocity",
+}
 
 
-def zero_where_disabled(current: np.ndarray, t: np.ndarray, statusword) -> np.ndarray:
-    """The current [A] with 0 at each sample of ``t`` [s] (a uniform grid) that ends an interval
-    the drive spent outside "operation enabled": a drive with its power stage off carries no
-    current, what it reports there is its sensor's noise (which would drive the replay's
-    motor). A sample is the state at its SYNC, the end of the period before, and the statusword
-    after a SYNC is the state the drive entered there (can_bridge/drive_node.py), so a sample
-    is judged by the SYNC before it: the last statusword at least half a sample step earlier
-    (a cycle's frames, in any order, come within half a period of its SYNC); a sample with
-    none so early by its own."""
-    if statusword is None:
-        return current
-    ts, sw = statusword
+def state_before(series: tuple[np.ndarray, np.ndarray], t: np.ndarray) -> np.ndarray:
+    """The drive state ``series`` (t [s], values) in force for the period each sample of ``t``
+    [s] (a uniform grid) ends; NaN before its first value. A sample is the state at its SYNC,
+    the end of the period before, and what the drive reports after a SYNC is the state it
+    entered there (can_bridge/drive_node.py), so a sample is judged by the SYNC before it: the
+    last value at least half a sample step earlier (a cycle's frames, in any order, come within
+    half a period of its SYNC); a sample with none so early by its own."""
+    ts, v = series
     t = np.asarray(t, float)
     half = 0.5 * float(np.median(np.diff(t))) if t.size > 1 else 0.0
     k = np.searchsorted(ts, t - half, side="right") - 1
     k = np.where(k >= 0, k, np.searchsorted(ts, t, side="right") - 1)
-    known = k >= 0
-    state = np.round(sw[np.clip(k, 0, None)]).astype(np.int64)
-    off = known & ((state & OPERATION_ENABLED[0]) != OPERATION_ENABLED[1])
+    return np.where(k >= 0, v[np.clip(k, 0, None)], np.nan)
+
+
+def _disabled(words: np.ndarray) -> np.ndarray:
+    """Where statuswords (NaN: not known) say the power stage is off."""
+    known = np.isfinite(words)
+    state = np.round(np.where(known, words, 0.0)).astype(np.int64)
+    return known & ((state & OPERATION_ENABLED[0]) != OPERATION_ENABLED[1])
+
+
+def zero_where_disabled(current: np.ndarray, t: np.ndarray, statusword) -> np.ndarray:
+    """The current [A] with 0 at each sample of ``t`` [s] (a uniform grid) that ends a period
+    the drive spent outside "operation enabled" (:func:`state_before`): a drive with its power
+    stage off carries no current, what it reports there is its sensor's noise (which would
+    drive the replay's motor)."""
+    if statusword is None:
+        return current
+    off = _disabled(state_before(statusword, t))
     return np.where(off, 0.0, current) if off.any() else current
+
+
+def drive_mode_on_grid(loaded, t: np.ndarray) -> tuple[np.ndarray | None, str | None]:
+    """The CiA 402 mode in force for each sample's period of ``t`` [s] (:func:`state_before`),
+    NaN where the statusword says the power stage is off; from the drive's display (0x6061,
+    every SYNC on the bus), else the commanded mode (0x6060). (None, None) without either."""
+    for name in ("mode_of_operation_display", "mode_of_operation"):
+        series = _series(loaded, name)
+        if series is None:
+            continue
+        mode = np.round(state_before(series, t))
+        status = _series(loaded, "statusword")
+        if status is not None:
+            mode = np.where(_disabled(state_before(status, t)), np.nan, mode)
+        return mode, name
+    return None, None
 
 
 def prepare(loaded, params: Parameters, max_duration_s: float | None = None) -> ReplayData:
@@ -224,9 +271,11 @@ def prepare(loaded, params: Parameters, max_duration_s: float | None = None) -> 
         )
     t = t0 + dt * np.arange(n)
     z_r = np.interp(t, *road)
+    drive_mode = mode_signal = None
     if iq is not None:
         current, source = np.interp(t, *iq), "measured"
         current = zero_where_disabled(current, t, _series(loaded, "statusword"))
+        drive_mode, mode_signal = drive_mode_on_grid(loaded, t)
     elif cmd is not None:
         mode = _series(loaded, "mode_of_operation")
         if mode is not None and np.any(np.abs(mode[1] - 8.0) < 0.5):
@@ -251,7 +300,9 @@ def prepare(loaded, params: Parameters, max_duration_s: float | None = None) -> 
         raise LogFormatError(
             f"{loaded.path}: none of the measured signals {', '.join(OUTPUT_NAMES)} is in the log"
         )
-    return ReplayData(t - t[0], dt, z_r, current, source, measured, warnings)
+    return ReplayData(
+        t - t[0], dt, z_r, current, source, measured, warnings, drive_mode, mode_signal
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -348,7 +399,7 @@ class Evaluator:
             substeps or substeps_for(dt),
         )
         n = data.time_s.size
-        i0 = int(min(round(WARMUP_S / dt), round(WARMUP_FRACTION * n)))
+        i0 = warmup_samples(n, dt)
         self.eval_slice = slice(i0, n)
         self.n_eval = n - i0
         fold = block_folds(self.n_eval, dt)

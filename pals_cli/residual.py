@@ -115,88 +115,26 @@ def _cut(loaded, t0: float, t1: float) -> None:
         loaded.topics[name] = df.loc[keep].reset_index(drop=True)
 
 
-#: CiA 402 modes (0x6060 commanded, 0x6061 displayed) in which the drive closes its own position
-#: or speed loop around the current (the DBC's value names of 8; the others per CiA 402): the
-#: current then follows the motor speed within a SYNC period, which the log's samples miss.
-DRIVE_LOOP_MODES = {
-    1: "profile_position",
-    3: "profile_velocity",
-    7: "interpolated_position",
-    8: "cyclic_synchronous_position",
-    9: "cyclic_synchronous_velocity",
-}
-#: ``current_input`` is reported (and warned of) when the drive ran in one of those modes, power
-#: stage on, for at least this share of the judged window [1]
+#: ``current_input`` is reported (and warned of) when the drive ran in one of the modes of
+#: ``identify.DRIVE_LOOP_MODES``, power stage on, for at least this share of the judged window [1]
 LOOP_MODE_FRACTION = 0.1
 
 
-def _warmup_samples(d) -> int:
-    """Samples of the replay grid ``d`` (``ReplayData``) that the judgement skips (warm-up)."""
-    from drake_systems.identify import WARMUP_FRACTION, WARMUP_S
-
-    n = d.time_s.size
-    return int(min(round(WARMUP_S / d.dt_s), round(WARMUP_FRACTION * n)))
-
-
-def _finite(loaded, name: str):
-    """(t [s], values) of a logged signal's finite samples, or None when it has none."""
-    import numpy as np
-
-    from analysis.schema import TIME
-
-    df = loaded.signal(name)
-    if df is None:
-        return None
-    t, v = df[TIME].to_numpy(float), df[name].to_numpy(float)
-    ok = np.isfinite(t) & np.isfinite(v)
-    return (t[ok], v[ok]) if ok.any() else None
-
-
-def _held(series, t):
-    """The last value of ``series`` (t [s], values) at or before each ``t`` [s]; NaN before the
-    first."""
-    import numpy as np
-
-    ts, v = series
-    k = np.searchsorted(ts, t, side="right") - 1
-    return np.where(k >= 0, v[np.clip(k, 0, None)], np.nan)
-
-
-def current_input(loaded, result) -> dict | None:
+def current_input(result) -> dict | None:
     """``{"drive_mode", "drive_mode_name", "mode_signal", "fraction", "reason"}`` when the log's
-    drive ran, operation enabled, in a mode of ``DRIVE_LOOP_MODES`` for at least
-    ``LOOP_MODE_FRACTION`` of the judged window (the replay's grid after the warm-up); else None.
-    The mode is the drive's display (0x6061, every SYNC on the bus), else the commanded one
-    (0x6060), and the state the statusword's where logged, each held from its sample on; a
-    sample (the end of a period) is judged by those in force half a step before it, the
-    period's (as ``identify.zero_where_disabled`` judges the current)."""
+    drive ran, operation enabled, in a mode of ``identify.DRIVE_LOOP_MODES`` for at least
+    ``LOOP_MODE_FRACTION`` of the judged window (the replay's grid after the warm-up; the mode
+    of each sample's period, ``ReplayData.drive_mode``); else None."""
     import numpy as np
 
-    from drake_systems.identify import OPERATION_ENABLED
+    from drake_systems.identify import DRIVE_LOOP_MODES, warmup_samples
 
     d = result.data
-    if d.current_source != "measured":
-        return None  # prepare refuses position-mode torque commands
-    for name in ("mode_of_operation_display", "mode_of_operation"):
-        series = _finite(loaded, name)
-        if series is not None:
-            break
-    else:
+    if d.drive_mode is None:
         return None
-    # the replay grid's start in the log's time, as identify.prepare takes it
-    road, iq = _finite(loaded, "road_position_m"), _finite(loaded, "iq_A")
-    t0 = max(road[0][0], iq[0][0])
-    t = t0 + d.time_s[_warmup_samples(d) :] - 0.5 * d.dt_s
-    mode = np.round(_held(series, t))
-    status = _finite(loaded, "statusword")
-    on = np.ones(t.size, bool)
-    if status is not None:
-        sw = _held(status, t)
-        known = np.isfinite(sw)
-        state = np.round(np.where(known, sw, 0)).astype(np.int64)
-        on = ~known | ((state & OPERATION_ENABLED[0]) == OPERATION_ENABLED[1])
-    looped = on & np.isin(mode, list(DRIVE_LOOP_MODES))
-    fraction = float(np.count_nonzero(looped)) / max(t.size, 1)
+    mode = d.drive_mode[warmup_samples(d.time_s.size, d.dt_s) :]
+    looped = np.isin(mode, list(DRIVE_LOOP_MODES))
+    fraction = float(np.count_nonzero(looped)) / max(mode.size, 1)
     if fraction < LOOP_MODE_FRACTION:
         return None
     codes, counts = np.unique(mode[looped], return_counts=True)
@@ -205,7 +143,7 @@ def current_input(loaded, result) -> dict | None:
     return {
         "drive_mode": code,
         "drive_mode_name": label,
-        "mode_signal": name,
+        "mode_signal": d.drive_mode_signal,
         "fraction": fraction,
         "reason": f"the drive ran in {label.replace('_', ' ')} (mode {code}) for "
         f"{fraction * 100:.0f} % of the judged window: its own speed loop shapes the current "
@@ -220,10 +158,10 @@ def low_confidence(result) -> dict | None:
     than ``identify.MIN_BLOCKS`` cross-validation blocks of ``identify.MIN_BLOCK_S`` (2 s; a 1 s
     log judges 0.85 s): the folds then hold too little of the road's slow modes to judge by;
     else None."""
-    from drake_systems.identify import MIN_BLOCK_S, MIN_BLOCKS
+    from drake_systems.identify import MIN_BLOCK_S, MIN_BLOCKS, warmup_samples
 
     d = result.data
-    judged_s = (d.time_s.size - _warmup_samples(d)) * d.dt_s
+    judged_s = (d.time_s.size - warmup_samples(d.time_s.size, d.dt_s)) * d.dt_s
     needed_s = MIN_BLOCKS * MIN_BLOCK_S
     if judged_s >= needed_s:
         return None
@@ -350,7 +288,7 @@ def residual(
     except KeyError as exc:
         raise ConfigError(str(exc.args[0] if exc.args else exc)) from None
     low = low_confidence(result)
-    looped = current_input(loaded, result)
+    looped = current_input(result)
     for w in (
         result.data.warnings
         + ([f"low confidence: {low['reason']}"] if low else [])

@@ -62,7 +62,7 @@ def _log(mode_name: str | None, modes, status=None, iq_start_s: float = 0.0) -> 
 
 def _flag(loaded: LoadedLog):
     data = I.prepare(loaded, Parameters())
-    return R.current_input(loaded, SimpleNamespace(data=data))
+    return R.current_input(SimpleNamespace(data=data))
 
 
 def test_the_share_of_the_judged_window_in_position_mode_is_counted_by_hand():
