@@ -330,9 +330,9 @@ def write_candidate_figure(
         ax.set_title(f"round {rnd}")
         ax.invert_yaxis()
     fig.suptitle(
-        "Candidate effects: held-out score per greedy round (red: accepted, which also needs "
-        f"score >= {min_score:g}, dRMS >= {min_rms_reduction:g} and dBIC < 0; "
-        "scores below -0.5 drawn at -0.5)",
+        "Candidate effects: held-out score per greedy round (red: accepted, which also needs\n"
+        f"score >= {min_score:g}, dRMS >= {min_rms_reduction:g}, dBIC < 0, the F-test, a value "
+        "outside its nominal band and both folds agreeing on it; scores below -0.5 drawn at -0.5)",
         fontsize=9,
     )
     path = os.path.join(os.fspath(directory), "residual_candidates.png")
