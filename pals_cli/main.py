@@ -54,8 +54,10 @@ class LazyGroup(click.Group):
         if not names:
             return
         limit = formatter.width - 6 - max(len(n) for n in names)
+        # the short help a command of that help text shows (click's own truncation)
         rows = [
-            (n, click.utils.make_default_short_help(SUMMARIES.get(n, ""), limit)) for n in names
+            (n, click.Command(n, help=SUMMARIES.get(n, "")).get_short_help_str(limit))
+            for n in names
         ]
         with formatter.section("Commands"):
             formatter.write_dl(rows)

@@ -16,8 +16,8 @@ def test_each_summary_is_the_first_paragraph_of_the_commands_help(name):
     command = cli.get_command(click.Context(cli), name)
     assert command.help.split("\n\n")[0].replace("\n", " ").strip() == SUMMARIES[name]
     for limit in (20, 45, 70, 200):
-        assert click.utils.make_default_short_help(
-            SUMMARIES[name], limit
+        assert click.Command(name, help=SUMMARIES[name]).get_short_help_str(
+            limit
         ) == command.get_short_help_str(limit)
 
 

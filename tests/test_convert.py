@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import sys
@@ -95,7 +96,7 @@ def test_convert_to_mcap_and_back(tmp_path):
 
 def test_cli_golden_output(tmp_path):
     runner = CliRunner()
-    with runner.isolated_filesystem(temp_dir=tmp_path):
+    with contextlib.chdir(tmp_path):
         Path("in.log").write_bytes((FILES / "rig_small_bad.log").read_bytes())
         result = runner.invoke(cli, ["convert", "in.log", "out.mcap"])
         assert result.exit_code == 0, result.output
@@ -121,7 +122,7 @@ def test_cli_golden_output(tmp_path):
 )
 def test_cli_bad_input_is_one_line_and_exit_2(tmp_path, args, message):
     runner = CliRunner()
-    with runner.isolated_filesystem(temp_dir=tmp_path):
+    with contextlib.chdir(tmp_path):
         Path("in.log").write_bytes((FILES / "rig_small.log").read_bytes())
         Path("junk.log").write_bytes(b"not a log\n")
         Path("other.log").write_bytes(b"(1.000000) can0 123#01\n")
@@ -336,7 +337,7 @@ def test_can_log_to_can_log_of_one_channel_and_all(tmp_path):
 )
 def test_cli_channel_missing_or_not_chosen_is_one_line_and_exit_2(tmp_path, out, extra, message):
     runner = CliRunner()
-    with runner.isolated_filesystem(temp_dir=tmp_path):
+    with contextlib.chdir(tmp_path):
         src = _two_interface_log(Path("."))
         result = runner.invoke(cli, ["convert", str(src), out, *extra])
         assert result.exit_code == 2, result.output
@@ -347,7 +348,7 @@ def test_cli_channel_missing_or_not_chosen_is_one_line_and_exit_2(tmp_path, out,
 
 def test_cli_channel_option(tmp_path):
     runner = CliRunner()
-    with runner.isolated_filesystem(temp_dir=tmp_path):
+    with contextlib.chdir(tmp_path):
         src = _two_interface_log(Path("."))
         result = runner.invoke(
             cli, ["convert", str(src), "out.mcap", "--channel", "can1", "--json"]
