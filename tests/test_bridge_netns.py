@@ -134,11 +134,32 @@ def stop_all(*procs):
             p.communicate()
 
 
+def run_failure(stdout: bytes | None, stderr: bytes | None, out: Path) -> str:
+    """What a failed `pals bridge run` said: its summary line (the controller's reason), the
+    end of its stderr, the nodes' reasons, return codes and problems from run.json, and the end
+    of the nodes' startup.log, where each was written."""
+    parts = [(stdout or b"").decode()[-1000:], (stderr or b"").decode()[-2000:]]
+    summary = out / "run.json"
+    if summary.is_file():
+        run = json.loads(summary.read_text())
+        nodes = ("controller", "drive", "logger")
+        parts.append(json.dumps({k: (run.get(k) or {}).get("reason") for k in nodes}))
+        parts.append(json.dumps({k: run.get(k) for k in ("return_codes", "problems")}))
+    startup = out / "startup.log"
+    if startup.is_file():
+        parts.append(startup.read_text(errors="replace")[-2000:])
+    return "\n".join(parts)
+
+
 def test_bridge_run_lockstep_three_processes_then_report(ns, tmp_path):
     out = tmp_path / "run"
-    p = ns.pals(*run_args(out, 1, *BUS, *formats(".mcap", ".blf")), stderr=subprocess.PIPE)
+    p = ns.pals(
+        *run_args(out, 1, *BUS, *formats(".mcap", ".blf")),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
     stdout, stderr = p.communicate(timeout=120)
-    assert p.returncode == 0, stderr.decode()[-3000:]
+    assert p.returncode == 0, run_failure(stdout, stderr, out)
     run = json.loads((out / "run.json").read_text())
     # the logger and the drive were stopped by SIGINT and exited 0 with their files finalised
     assert run["return_codes"] == {"logger": 0, "drive": 0, "controller": 0}
@@ -171,10 +192,11 @@ def test_bridge_run_rig_plant_hinf_three_processes(ns, tmp_path, scheme):
         *BUS,
         "--format",
         ".mcap",
+        stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
     )
     stdout, stderr = p.communicate(timeout=180)
-    assert p.returncode == 0, stderr.decode()[-3000:]
+    assert p.returncode == 0, run_failure(stdout, stderr, out)
     run = json.loads((out / "run.json").read_text())
     assert run["drive"]["plant_engine"] == "compiled"
     assert run["controller"]["counts"]["enabled_cycles"] == 200
@@ -410,10 +432,11 @@ def bridge_and_simulate(ns, tmp_path: Path, scheme: str, duration: float) -> tup
         "--out",
         str(out),
         *BUS,
+        stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
     )
-    _, stderr = p.communicate(timeout=300)
-    assert p.returncode == 0, stderr.decode()[-3000:]
+    stdout, stderr = p.communicate(timeout=300)
+    assert p.returncode == 0, run_failure(stdout, stderr, out)
     sim = tmp_path / "sim.mcap"
     r = subprocess.run(
         [
