@@ -431,7 +431,7 @@ def stepper_source(params: Parameters, extra=None) -> tuple[str, dict]:
     )
     bus_lines += translate(signals, sig_vars, [f"out[{i}]" for i in range(len(names))], hoist)
     # what a scheme's law samples at every SYNC: the bus's deflection and sprung acceleration
-    # alone (the whole bus compiles ~3x longer; the bridge's stepper compiles it when it runs)
+    # alone (the whole bus compiles ~3x longer; the bridge's stepper compiles it when built)
     sampled = [names.index(n) for n in MEASURED]
     measure_lines = (
         out_lines
@@ -595,6 +595,17 @@ class CompiledRigStepper:
         self._out = np.zeros(layout["n_bus"])
         self._c = np.zeros(3)
         self.stats = np.zeros(3)
+        self._warm_up(module)
+
+    def _warm_up(self, module) -> None:
+        """One step and the signals, then back to the start: numba compiles (or loads from its
+        cache) ``advance`` and ``bus`` here rather than at the first SYNC of a run, where a cold
+        cache's seconds of compiling would stall the drive; then their compiled entry points."""
+        self.reset()
+        self.step(ROAD_DT_S, MODE_TORQUE, 0.0, 0.0)
+        self._advance = entry_point(module.advance)
+        self._bus_fn = entry_point(module.bus)
+        self.stats[:] = 0.0
         self.reset()
 
     @property

@@ -378,3 +378,30 @@ def test_model_option_bad_file_is_one_error_line(tmp_path):
         assert r.exit_code == 2, r.output
         lines = r.output.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("error: "), r.output
+
+
+def test_first_run_on_a_fresh_cache_controls_every_cycle(tmp_path):
+    """A new installation's first `pals bridge run` (nothing compiled yet): the drive's plant
+    compiles before the run, not at its first SYNC, where the controller would stop on
+    missing TPDOs."""
+    import os
+    import subprocess
+    import sys
+
+    pytest.importorskip("pydrake")
+    pytest.importorskip("numba")
+    out = tmp_path / "run"
+    env = {**os.environ, "PALS_CACHE_DIR": str(tmp_path / "cache")}
+    cmd = [sys.executable, "-m", "pals_cli.main", "bridge", "run", "--scheme", "torque"]
+    r = subprocess.run(
+        [*cmd, "--duration", "1", "--out", str(out), "--format", ".mcap"],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+    )
+    assert r.returncode == 0, r.stdout + r.stderr
+    run = json.loads((out / "run.json").read_text())
+    assert run["drive"]["plant_engine"] == "compiled"
+    assert run["controller"]["counts"]["enabled_cycles"] == 200
+    assert run["controller"]["counts"]["missing_tpdo_cycles"] == 0

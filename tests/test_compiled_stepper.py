@@ -15,7 +15,12 @@ pytest.importorskip("numba")
 from analysis.errors import PalsError  # noqa: E402
 from analysis.parameters import Parameters  # noqa: E402
 from analysis.roads import parse_road  # noqa: E402
-from drake_systems.compiled_stepper import ROAD_DT_S, CompiledRigStepper, compiled_stepper_module  # noqa: E402
+from drake_systems.compiled_stepper import (  # noqa: E402
+    ROAD_DT_S,
+    CompiledRigStepper,
+    compiled_stepper_module,
+    stepper_engine,
+)
 from drake_systems.dynamics import plant_model  # noqa: E402
 from drake_systems.stepper import RigStepper  # noqa: E402
 
@@ -123,6 +128,20 @@ def test_reset_and_signals_at_rest():
     assert s["iq_A"] == pytest.approx(1.0 / P.torque_constant_Nm_per_A, rel=0.05)
     compiled.reset()
     assert compiled.time_s == 0.0 and compiled.signals() == s0
+
+
+def test_a_new_stepper_is_compiled_and_at_rest():
+    """The constructor compiles (or loads) advance and bus with one step it then undoes: a run's
+    first SYNC does not wait for numba, and that step leaves no trace."""
+    compiled = CompiledRigStepper(P, None)
+    assert compiled.time_s == 0.0 and not compiled.stats.any()
+    assert np.array_equal(compiled.state, plant_model(P).equilibrium_state())
+    module, _, _ = stepper_engine(P)
+    assert module.advance.signatures and module.bus.signatures
+    first = [compiled.step(0.005, 10, 1.0, 0.0) for _ in range(5)]
+    compiled.reset()
+    compiled.stats[:] = 0.0
+    assert [compiled.step(0.005, 10, 1.0, 0.0) for _ in range(5)] == first
 
 
 def test_non_finite_command_is_a_clear_error():
