@@ -401,6 +401,16 @@ def drive(
     help="Consecutive cycles without the TPDOs before the controller stops.",
 )
 @click.option(
+    "--boot-timeout",
+    "boot_timeout_s",
+    type=click.FloatRange(min=0.0, min_open=True),
+    default=3.0,
+    show_default=True,
+    metavar="S",
+    help="Wait this long for both nodes' heartbeats before NMT start (a `pals bridge drive` "
+    "on a new installation compiles its model first, ~10 s).",
+)
+@click.option(
     "--max-recoveries",
     type=click.IntRange(0, 1000),
     default=3,
@@ -426,6 +436,7 @@ def controller(
     sync_counter,
     heartbeat_timeout_s,
     tpdo_timeout_periods,
+    boot_timeout_s,
     max_recoveries,
     summary_path,
     model_items,
@@ -447,6 +458,7 @@ def controller(
         sync_counter=sync_counter,
         heartbeat_timeout_s=heartbeat_timeout_s,
         tpdo_timeout_periods=tpdo_timeout_periods,
+        boot_timeout_s=boot_timeout_s,
         max_recoveries_per_min=max_recoveries,
     )
     rt = _set_rt_priority(rt_priority, cpus, timing)

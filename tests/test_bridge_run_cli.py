@@ -405,3 +405,37 @@ def test_first_run_on_a_fresh_cache_controls_every_cycle(tmp_path):
     assert run["drive"]["plant_engine"] == "compiled"
     assert run["controller"]["counts"]["enabled_cycles"] == 200
     assert run["controller"]["counts"]["missing_tpdo_cycles"] == 0
+
+
+def test_controller_without_nodes_waits_its_boot_timeout_then_one_line(tmp_path):
+    """`pals bridge controller` alone on a bus: after --boot-timeout it names the silent nodes
+    in one error line and exits 2, having started nothing."""
+    summary = tmp_path / "controller.json"
+    r = CliRunner().invoke(
+        cli,
+        [
+            "bridge",
+            "controller",
+            "--scheme",
+            "torque",
+            "--law",
+            "test",
+            "--lockstep",
+            "--interface",
+            "virtual",
+            "--channel",
+            "pals-boot-timeout-test",
+            "--boot-timeout",
+            "0.3",
+            "--summary",
+            str(summary),
+        ],
+    )
+    assert r.exit_code == 2, r.output
+    errors = [line for line in r.output.splitlines() if line.startswith("error:")]
+    assert errors == ["error: no heartbeat from node(s) [1, 2] within 0.3 s"]
+    assert json.loads(summary.read_text())["counts"]["cycles"] == 0
+    bad = CliRunner().invoke(
+        cli, ["bridge", "controller", "--scheme", "torque", "--boot-timeout", "0"]
+    )
+    assert bad.exit_code == 2 and "--boot-timeout" in bad.output
