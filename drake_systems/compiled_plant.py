@@ -60,11 +60,15 @@ class _Translator:
 
     ``hoist`` (a :class:`Hoisted`): sub-expressions of parameter Variables only are not computed
     in the function but once per parameter set, in the generated ``derive(q)``, and read as
-    ``q[k]``; a sum's or product's parameter-only terms or factors are gathered into one."""
+    ``q[k]``; a sum's or product's parameter-only terms or factors are gathered into one.
+    ``functions``: the Python names of some unary kinds instead of ``math``'s."""
 
-    def __init__(self, names: dict[int, str], hoist: "Hoisted | None" = None):
+    def __init__(
+        self, names: dict[int, str], hoist: "Hoisted | None" = None, functions=None
+    ) -> None:
         self.names = names  # Variable id -> Python expression (e.g. "x[3]")
         self.hoist = hoist
+        self.functions = {**_UNARY, **(functions or {})}
         self.lines: list[str] = []
         self._memo: dict[str, str] = {}
 
@@ -136,8 +140,8 @@ class _Translator:
                 code = f"{b} ** {int(n)}" if n.is_integer() and abs(n) <= 16 else f"{b} ** {n!r}"
             else:
                 code = f"{self.expr(base)} ** {self.expr(exponent)}"
-        elif kind in _UNARY:
-            code = f"{_UNARY[kind]}({self.expr(args[0])})"
+        elif kind in self.functions:
+            code = f"{self.functions[kind]}({self.expr(args[0])})"
         elif kind == _K.Atan2:
             code = f"math.atan2({self.expr(args[0])}, {self.expr(args[1])})"
         elif kind in (_K.Max, _K.Min):
@@ -224,10 +228,12 @@ def translate(
     variables: Sequence[tuple[object, str]],
     targets: Sequence[str],
     hoist: Hoisted | None = None,
+    functions: dict | None = None,
 ) -> list[str]:
     """Statements assigning ``targets[i] = exprs[i]``; ``variables``: (Variable, Python name);
-    ``hoist``: parameter Variables and where their parameter-only values go."""
-    tr = _Translator({v.get_id(): name for v, name in variables}, hoist)
+    ``hoist``: parameter Variables and where their parameter-only values go; ``functions``:
+    ExpressionKind -> the Python name of the function to call for it (default ``math``'s)."""
+    tr = _Translator({v.get_id(): name for v, name in variables}, hoist, functions)
     if hoist is not None:
         tr.names.update(hoist._tr.names)
     values = [tr.expr(e) for e in exprs]

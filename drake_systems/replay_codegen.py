@@ -95,6 +95,17 @@ def structure_key(params: Parameters) -> str:
 
 _NJIT = '\n\n@numba.njit(cache=True, fastmath={{"contract"}}, error_model="numpy"{extra})\n'
 
+# tanh from one exp: within 2.3e-16 of libm's tanh absolute (4.3e-16 relative for |x| > 0.5), odd
+# and 0 at 0 exactly, +-1 where tanh rounds to +-1 (|x| > 20). The smoothed frictions and the
+# power-flow switch are saturated most of the time, so the exp is mostly skipped: a replay
+# costs ~26 % less than with math.tanh (docs/residual-speed.md, "A tanh from one exp").
+_TANH = """def _tanh(x):
+    if abs(x) > 20.0:
+        return 1.0 if x > 0.0 else -1.0
+    t = 1.0 - 2.0 / (math.exp(2.0 * abs(x)) + 1.0)
+    return t if x >= 0.0 else -t
+"""
+
 
 def _renamed(lines: list[str], prefix: str, indent: str = "") -> list[str]:
     """Translator lines with their temporaries ``tN`` renamed ``<prefix>tN`` (one function
@@ -110,6 +121,8 @@ def replay_source(params: Parameters) -> tuple[str, dict]:
     import pydrake.symbolic as sym
 
     from drake_systems.compiled_plant import Hoisted, translate
+
+    fast = {sym.ExpressionKind.Tanh: "_tanh"}  # in the derivative (derive(q) keeps math's)
     from drake_systems.dynamics import (
         PLANT_FEATURES,
         PLANT_STATE_NAMES,
@@ -236,11 +249,11 @@ def replay_source(params: Parameters) -> tuple[str, dict]:
     for k, (g, arg, c) in enumerate(guards.values()):
         if g.get_id() not in used:  # a signal's (the wheel's exact trig), not a derivative's
             continue
-        lines = translate([sym.tanh(arg)], names, [f"g{k}"], hoist)
+        lines = translate([sym.tanh(arg)], names, [f"g{k}"], hoist, fast)
         body += [f"    if {hoist.expr(sym.Expression(c))} != 0.0:"]
         body += _renamed(lines, f"g{k}", "    ")
         body += ["    else:", f"        g{k} = 0.0"]
-    dyn_lines = translate(dynamics, names, [f"d{i}" for i in range(len(rows))], hoist)
+    dyn_lines = translate(dynamics, names, [f"d{i}" for i in range(len(rows))], hoist, fast)
     n_q = hoist.n_q
     feature_body = []
     for r, k, code in col_lines:
@@ -253,6 +266,8 @@ def replay_source(params: Parameters) -> tuple[str, dict]:
         'from the Diagram\'s plant Expressions and its RK4 loop, every parameter read from q."""\n'
         "import math\n\nimport numba\nimport numpy as np\n"
         + hoist.source()
+        + _NJIT.format(extra=', inline="always"')
+        + _TANH
         + _NJIT.format(extra=', inline="always"')
         + "def deriv(s0, s1, s2, s3, s4, s5, s6, z_r, zd_r, iq, q, C):\n"
         + "\n".join(body)
