@@ -4,6 +4,7 @@ loop."""
 
 from __future__ import annotations
 
+import math
 import os
 import sys
 from pathlib import Path
@@ -148,6 +149,24 @@ def test_fits_are_the_rig_models(kernel):
         want, got = d_ref @ powers + y_ref[:, None], d @ powers + y[:, None]
         size = np.abs(want).max(axis=1, keepdims=True)
         assert np.all(np.abs(got - want) <= 1e-12 * size)
+
+
+def test_the_derivatives_tanh_is_libms_to_rounding_and_odd():
+    """The generated derivative's tanh (one exp; the saturated frictions skip it) is within
+    2.3e-16 of math.tanh absolute and 4.5e-16 relative where |x| > 0.5, odd bit for bit, 0 at
+    0 and exactly +-1 where math.tanh is."""
+    module, _ = G.replay_module(Parameters())
+    assert "math.tanh" not in G.replay_source(Parameters())[0].split("def deriv")[1]
+    xs = np.concatenate([np.linspace(-30.0, 30.0, 60001), np.logspace(-12, 1.5, 2000)])
+    got = np.array([module._tanh(float(x)) for x in xs])
+    want = np.tanh(xs)
+    assert np.abs(got - want).max() <= 2.3e-16
+    big = np.abs(xs) > 0.5
+    assert (np.abs(got - want)[big] / np.abs(want[big])).max() <= 4.5e-16
+    assert all(module._tanh(-float(x)) == -g for x, g in zip(xs, got))
+    assert module._tanh(0.0) == 0.0
+    for x in (19.9, 20.0, 20.1, 25.0, 1e300):
+        assert module._tanh(x) == math.tanh(x) and module._tanh(-x) == math.tanh(-x)
 
 
 @pytest.mark.parametrize("n_sub", [1, 5])
