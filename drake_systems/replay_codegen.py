@@ -6,9 +6,10 @@ i_q: the electrical loop cut), at a symbolic view of the parameters in which eve
 effect's coefficient is a Variable, at any value (zero too): one compiled module serves every
 parameter set, effect combination and linkage curvature. The Diagram's kinematics AffineSystem
 rows are Horner sums of a matrix filled at run time (:class:`ReplayVectors`: the curvature's
-kinematics and the coefficient fits); an effect's tanh is evaluated only when its coefficient
-is not 0. The module (derivative and RK4 loop) is written to the cache directory and indexed: a
-warm start needs no pydrake. Measurements: docs/residual-speed.md, "One replay kernel".
+kinematics and the coefficient fits), 4 rows a vector (``horner``); an effect's tanh is
+evaluated only when its coefficient is not 0. The module (derivative and RK4 loop) is written to
+the cache directory and indexed: a warm start needs no pydrake. Measurements:
+docs/residual-speed.md, "One replay kernel".
 """
 
 from __future__ import annotations
@@ -50,9 +51,6 @@ GUARDED = {
     "plate_friction_speed_m_s": "plate_friction_coefficient",
     "strut_damping_asymmetry_speed_m_s": "strut_damping_asymmetry",
 }
-#: The effects' coefficients whose terms vanish at 0 (the polynomial rows only they read are
-#: skipped while all are 0)
-EFFECT_SWITCHES = tuple(GUARDED.values()) + ("strut_progressive_stiffness_N_per_m3",)
 #: The replay's states (``replay.STATE_NAMES``) as plant states, and their names in the code
 REPLAY_STATES = (
     ("z_s", "s0"),
@@ -73,10 +71,13 @@ def _structure_params(params: Parameters) -> Parameters:
 
 @functools.lru_cache(maxsize=1)
 def _code_key() -> str:
-    """The model's code (the fast engine's ``engine_params.code_key``) and this file."""
+    """The model's code (the fast engine's ``engine_params.code_key``), this file and the
+    polynomials' intrinsic (``horner.py``)."""
     from drake_systems.engine_params import code_key
 
-    return hashlib.sha256(code_key().encode() + Path(__file__).read_bytes()).hexdigest()
+    here = Path(__file__)
+    own = here.read_bytes() + (here.parent / "horner.py").read_bytes()
+    return hashlib.sha256(code_key().encode() + own).hexdigest()
 
 
 @functools.lru_cache(maxsize=256)
@@ -96,9 +97,9 @@ def structure_key(params: Parameters) -> str:
 _NJIT = '\n\n@numba.njit(cache=True, fastmath={{"contract"}}, error_model="numpy"{extra})\n'
 
 # tanh from one exp: within 2.3e-16 of libm's tanh absolute (4.3e-16 relative for |x| > 0.5), odd
-# and 0 at 0 exactly, +-1 where tanh rounds to +-1 (|x| > 20). The smoothed frictions and the
-# power-flow switch are saturated most of the time, so the exp is mostly skipped: a replay
-# costs ~26 % less than with math.tanh (docs/residual-speed.md, "A tanh from one exp").
+# and 0 at 0 exactly, +-1 where tanh rounds to +-1 (|x| > 20), where the smoothed frictions and
+# the power-flow switch are saturated (no exp then): a replay costs ~26 % less than with
+# math.tanh (docs/residual-speed.md, "A tanh from one exp").
 _TANH = """def _tanh(x):
     if abs(x) > 20.0:
         return 1.0 if x > 0.0 else -1.0
@@ -121,8 +122,6 @@ def replay_source(params: Parameters) -> tuple[str, dict]:
     import pydrake.symbolic as sym
 
     from drake_systems.compiled_plant import Hoisted, translate
-
-    fast = {sym.ExpressionKind.Tanh: "_tanh"}  # in the derivative (derive(q) keeps math's)
     from drake_systems.dynamics import (
         PLANT_FEATURES,
         PLANT_STATE_NAMES,
@@ -131,7 +130,10 @@ def replay_source(params: Parameters) -> tuple[str, dict]:
         plant_system_input_names,
     )
     from drake_systems.engine_params import symbolic_view
+    from drake_systems.horner import padded_columns
     from drake_systems.symbolic_ops import SYMBOLIC_OPS, expression_vector, fold_constants
+
+    fast = {sym.ExpressionKind.Tanh: "_tanh"}  # in the derivative (derive(q) keeps math's)
 
     p_struct = _structure_params(params)
     view, model = symbolic_view(p_struct)
@@ -177,24 +179,6 @@ def replay_source(params: Parameters) -> tuple[str, dict]:
     rig = model.rig
     coefficient_rows = [n for n in plant_coefficient_names(view) if v[n].get_id() in used]
     coefficient_rows = [n for n in coefficient_rows if n not in PLANT_FEATURES]
-    # rows only the effects read (gone with every effect's coefficient at 0): computed last,
-    # and only when an effect is on
-    switches = [view.variable(f"field:{n}") for n in EFFECT_SWITCHES]
-    left = set()
-    for e in dynamics:
-        for w in e.Substitute({c: sym.Expression(0.0) for c in switches}).GetVariables():
-            left.add(w.get_id())
-    effect_rows = [n for n in coefficient_rows if v[n].get_id() not in left]
-    # which effects read each of those rows: a row is needed when one of them is on
-    readers: dict[str, tuple] = {n: () for n in effect_rows}
-    for k, c in enumerate(switches):
-        others = {w: sym.Expression(0.0) for w in switches if w.get_id() != c.get_id()}
-        seen = {w.get_id() for e in dynamics for w in e.Substitute(others).GetVariables()}
-        for n in effect_rows:
-            if v[n].get_id() in seen:
-                readers[n] += (k,)
-    effect_rows.sort(key=lambda n: readers[n])
-    coefficient_rows = [n for n in coefficient_rows if n not in effect_rows] + effect_rows
     feature_rows = [n for n in PLANT_FEATURES if v[n].get_id() in used]
     assert not any(v[n].get_id() in used for n in head[:3]), "the command reaches the replay"
     f, _ = plant_model(p_struct).feature_matrix()  # numbers: the mask of its state terms
@@ -226,22 +210,11 @@ def replay_source(params: Parameters) -> tuple[str, dict]:
     acc = [f"c{k}" for k in range(len(coefficient_rows))] + [
         f"f{k}" for k in range(len(feature_rows))
     ]
-    # Horner over C (columns: the polynomials, rows: the coefficients of 1, x^1 .. x^n), one
-    # chain a polynomial; the effects' rows only when one is on (else 0: each use is a product
-    # with a coefficient that is 0)
-    n_always = len(coefficient_rows) - len(effect_rows)
-    always = [a for r, a in enumerate(acc) if not n_always <= r < len(coefficient_rows)]
-    body += [f"    {a} = C[{n_pw}, {acc.index(a)}]" for a in always]
-    body += [f"    for i in range({n_pw - 1}, -1, -1):"]
-    body += [f"        {a} = {a} * xx + C[i, {acc.index(a)}]" for a in always]
-    for group in sorted({readers[n] for n in effect_rows}):
-        extra = [acc[coefficient_rows.index(n)] for n in effect_rows if readers[n] == group]
-        on = " or ".join(f"{hoist.expr(sym.Expression(switches[k]))} != 0.0" for k in group)
-        body += [f"    if {on}:"]
-        body += [f"        {a} = C[{n_pw}, {acc.index(a)}]" for a in extra]
-        body += [f"        for i in range({n_pw - 1}, -1, -1):"]
-        body += [f"            {a} = {a} * xx + C[i, {acc.index(a)}]" for a in extra]
-        body += ["    else:"] + [f"        {a} = 0.0" for a in extra]
+    # every polynomial row at once, Horner over C (columns: the polynomials, rows: the
+    # coefficients of 1, x^1 .. x^n) 4 columns at a time (drake_systems.horner)
+    n_cols = padded_columns(n_poly)
+    body += ["    H = _horner(C, xx)"]
+    body += [f"    {a} = H[{k}]" for k, a in enumerate(acc)]
     n_q = None  # the feature columns' entries follow derive()'s values in q
     col_lines = []
     for k, (fi, j, code) in enumerate(columns):
@@ -264,7 +237,9 @@ def replay_source(params: Parameters) -> tuple[str, dict]:
     src = (
         '"""Generated by drake_systems.replay_codegen (do not edit): the replay\'s derivative\n'
         'from the Diagram\'s plant Expressions and its RK4 loop, every parameter read from q."""\n'
-        "import math\n\nimport numba\nimport numpy as np\n"
+        "import math\n\nimport numba\nimport numpy as np\n\n"
+        "from drake_systems.horner import horner\n\n"
+        f"_horner = horner({n_pw + 1}, {n_cols})\n"
         + hoist.source()
         + _NJIT.format(extra=', inline="always"')
         + _TANH
@@ -290,7 +265,7 @@ def replay_source(params: Parameters) -> tuple[str, dict]:
         "feature_columns": [[fi, j] for fi, j, _ in columns],
         "n_powers": n_pw,
         "n_poly": n_poly,
-        "effect_rows": effect_rows,
+        "n_columns": n_cols,
         "guards": sum(g.get_id() in used for g, _, _ in guards.values()),
     }
     return src, layout
@@ -507,7 +482,7 @@ class ReplayVectors:
         if np.any(f[rows][~kept[rows]]):
             raise ValueError("a feature term the generated kernel does not have")
         n_pw = lay["n_powers"]
-        C = np.zeros((lay["n_poly"], n_pw + 1))
+        C = np.zeros((lay["n_columns"], n_pw + 1))  # zero columns pad to the vectors' 4
         for r, name in enumerate(lay["coefficient_rows"]):
             c = rig.coefficient_polys[name].coef
             C[r, : len(c)] = c
@@ -571,7 +546,7 @@ def replay_module(params: Parameters):
 
     init_numba_target()
     n = layout["n_q"] + len(layout["feature_columns"])
-    C = np.zeros((layout["n_powers"] + 1, layout["n_poly"]))
+    C = np.zeros((layout["n_powers"] + 1, layout["n_columns"]))
     z = np.zeros(3)
     module.replay_core(
         0.005, 1, z, z, np.zeros(7), np.ones(n), C, np.zeros((3, 4)), np.zeros((3, 7))
