@@ -96,17 +96,6 @@ def structure_key(params: Parameters) -> str:
 
 _NJIT = '\n\n@numba.njit(cache=True, fastmath={{"contract"}}, error_model="numpy"{extra})\n'
 
-# tanh from one exp: within 2.3e-16 of libm's tanh absolute (4.3e-16 relative for |x| > 0.5), odd
-# and 0 at 0 exactly, +-1 where tanh rounds to +-1 (|x| > 20), where the smoothed frictions and
-# the power-flow switch are saturated (no exp then): a replay costs ~26 % less than with
-# math.tanh (docs/residual-speed.md, "A tanh from one exp").
-_TANH = """def _tanh(x):
-    if abs(x) > 20.0:
-        return 1.0 if x > 0.0 else -1.0
-    t = 1.0 - 2.0 / (math.exp(2.0 * abs(x)) + 1.0)
-    return t if x >= 0.0 else -t
-"""
-
 
 def _renamed(lines: list[str], prefix: str, indent: str = "") -> list[str]:
     """Translator lines with their temporaries ``tN`` renamed ``<prefix>tN`` (one function
@@ -121,7 +110,7 @@ def replay_source(params: Parameters) -> tuple[str, dict]:
     ``deriv(s0..s6, z_r, zd_r, iq, q, C)`` (the 7 derivatives), ``replay_core``."""
     import pydrake.symbolic as sym
 
-    from drake_systems.compiled_plant import Hoisted, translate
+    from drake_systems.compiled_plant import TANH_SOURCE, Hoisted, translate
     from drake_systems.dynamics import (
         PLANT_FEATURES,
         PLANT_STATE_NAMES,
@@ -242,7 +231,7 @@ def replay_source(params: Parameters) -> tuple[str, dict]:
         f"_horner = horner({n_pw + 1}, {n_cols})\n"
         + hoist.source()
         + _NJIT.format(extra=', inline="always"')
-        + _TANH
+        + TANH_SOURCE
         + _NJIT.format(extra=', inline="always"')
         + "def deriv(s0, s1, s2, s3, s4, s5, s6, z_r, zd_r, iq, q, C):\n"
         + "\n".join(body)
