@@ -4,9 +4,10 @@ The generated engine module (:func:`drake_systems.fast_engine.engine_source`) is
 by ``numba.pycc`` into a CPython extension exporting ``road_eval``, ``measure``,
 ``advance_logged`` and ``run_sync`` at the signatures the JIT-compiled module was called with,
 plus ``derive`` as a plain-Python file: loading both costs ~1 ms where numba's import and target
-initialisation cost ~0.45 s CPU. Same LLVM code, same results bit for bit
-(``tests/test_fast_engine.py``). The build (~12 s CPU, a C compiler) runs in a detached, niced
-process (``python -m drake_systems.engine_aot SPEC.json``) started after a run that had no
+initialisation cost ~0.45 s CPU. Same LLVM code for the same (host) CPU, same results bit for
+bit (``tests/test_fast_engine.py``); a build for another CPU (a cache directory shared between
+machines) is not loaded, this one's is built. The build (~12 s CPU, a C compiler) runs niced in a
+detached process (``python -m drake_systems.engine_aot SPEC.json``) started after a run with no
 build yet; until it is done, and wherever it cannot be done, the JIT module serves.
 ``PALS_ENGINE_AOT=0`` turns it off, ``=sync`` builds in the calling process. Figures:
 docs/fast-engine.md.
@@ -62,15 +63,49 @@ def signature_text(dispatcher) -> str:
     return f"{rtext}({', '.join(args)})"
 
 
+_HOST_CPU: list[str] = []
+
+
+def host_cpu() -> str:
+    """This machine's CPU as the extension depends on it (it is compiled for the host's model
+    and instruction set, as numba's JIT is): a hash of /proc/cpuinfo's model and feature lines
+    where there is one, else of ``platform``'s machine and processor. No numba imported."""
+    if not _HOST_CPU:
+        import platform
+
+        text = f"{platform.machine()} {platform.processor()}"
+        try:
+            with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as f:
+                lines = f.read(65536).splitlines()
+            keys = ("model name", "flags", "Features", "CPU implementer", "CPU part")
+            seen = [ln for ln in lines if ln.split(":")[0].strip() in keys]
+            text += "\n".join(dict.fromkeys(seen))  # the first processor's (all alike)
+        except OSError:
+            pass
+        _HOST_CPU.append(hashlib.sha256(text.encode()).hexdigest()[:16])
+    return _HOST_CPU[0]
+
+
+def usable(entry: dict | None) -> bool:
+    """Whether an index's "aot" entry is a build for this CPU whose file is there."""
+    return bool(
+        entry
+        and "path" in entry
+        and entry.get("cpu") == host_cpu()
+        and Path(entry["path"]).is_file()
+    )
+
+
 def build_name(module_name: str, signatures: dict[str, str]) -> str:
     """The extension's module name: a hash of what it is built from (the generated module,
     named by its source's hash; the signatures; this module's code; numba's version; the
-    Python ABI), so a structure key that changes with the same generated source reuses it."""
+    Python ABI; the host CPU), so a structure key that changes with the same generated source
+    reuses it."""
     from importlib.metadata import version
 
     h = hashlib.sha256(module_name.encode() + json.dumps(signatures, sort_keys=True).encode())
     h.update(Path(__file__).read_bytes() + version("numba").encode())
-    h.update(sys.implementation.cache_tag.encode())
+    h.update(sys.implementation.cache_tag.encode() + host_cpu().encode())
     return f"pals_aot_{h.hexdigest()[:20]}"
 
 
@@ -80,7 +115,7 @@ def existing(out_dir: Path, name: str) -> dict | None:
     derive = out_dir / f"{name}_derive.py"
     for so in (out_dir / f"{name}{suffix}" for suffix in suffixes):
         if so.is_file() and derive.is_file():
-            return {"path": str(so), "derive": str(derive), "name": name}
+            return {"path": str(so), "derive": str(derive), "name": name, "cpu": host_cpu()}
     return None
 
 
@@ -131,6 +166,7 @@ def _build(spec: dict) -> dict:
         namespace = {"__name__": f"_build_{name}", "__file__": str(script)}
         exec(compile(script.read_text(), str(script), "exec"), namespace)  # noqa: S102
         cc = namespace["cc"]
+        cc.target_cpu = "host"  # as the JIT module (generic code ran ~1.2x slower), see host_cpu
         cc.output_dir = tmp
         cc.compile()
         (built,) = [p for p in Path(tmp).iterdir() if p.name.startswith(name + ".")]
@@ -141,7 +177,7 @@ def _build(spec: dict) -> dict:
         os.replace(derive_tmp, derive_path)
         shutil.move(str(built), so_path.with_suffix(".tmp"))
         os.replace(so_path.with_suffix(".tmp"), so_path)
-    return {"path": str(so_path), "derive": str(derive_path), "name": name}
+    return {"path": str(so_path), "derive": str(derive_path), "name": name, "cpu": host_cpu()}
 
 
 def load(entry: dict) -> SimpleNamespace:

@@ -544,7 +544,7 @@ def run_kernels(params: Parameters):
     if engine_aot.mode() != "off":
         index = _read_index(params)
         entry, module_entry = index.get("aot") or {}, index.get("module")
-        if module_entry and "path" in entry and Path(entry["path"]).is_file():
+        if module_entry and engine_aot.usable(entry):  # built on this CPU
             try:
                 _KERNELS[key] = (engine_aot.load(entry), module_entry["layout"])
                 return _KERNELS[key]
@@ -565,7 +565,7 @@ def start_ahead_of_time_build(params: Parameters) -> bool:
         return False
     index = _read_index(params)
     entry = index.get("aot")
-    if (entry and "path" in entry and Path(entry["path"]).is_file()) or engine_aot.pending(entry):
+    if engine_aot.usable(entry) or engine_aot.pending(entry):
         return False
     module, _ = _MODULES[key]
     try:

@@ -516,6 +516,45 @@ def test_the_ahead_of_time_build_runs_bit_for_bit_and_without_numba(tmp_path, mo
     assert out and all(m.startswith("pals_aot_") for m in out), (out[:5], proc.stderr)
 
 
+def test_a_build_for_another_cpu_is_not_loaded_and_this_cpus_is_built(tmp_path, monkeypatch):
+    """The build is compiled for the host CPU: an index entry of another CPU (a cache directory
+    shared between machines), or of a build before the CPU was recorded, is not loaded (the JIT
+    module serves) and this CPU's build starts; the CPU's hash is in the build's name."""
+    from types import SimpleNamespace
+
+    from drake_systems import engine_aot, fast_engine
+
+    monkeypatch.setenv("PALS_CACHE_DIR", str(tmp_path))
+    monkeypatch.setenv("PALS_ENGINE_AOT", "sync")
+    fast_engine.forget_modules()
+    started = []
+    monkeypatch.setattr(engine_aot, "start", lambda spec, index, sync=False: started.append(spec))
+    try:
+        params = Parameters()
+        module = fast_engine.prepare(params, "position").module
+        assert not isinstance(module, SimpleNamespace)
+        fake = tmp_path / "pals_aot_elsewhere.so"
+        fake.write_bytes(b"not for this machine")
+        cpu = engine_aot.host_cpu()
+        assert len(cpu) == 16 and cpu == engine_aot.host_cpu()
+        for other in ({"cpu": "0" * 16}, {}):
+            entry = {"path": str(fake), "derive": str(fake), "name": "pals_aot_elsewhere", **other}
+            assert not engine_aot.usable(entry)
+            assert engine_aot.usable({**entry, "cpu": cpu})
+            fast_engine.update_json(fast_engine._index_path(params), {"aot": entry})
+            fast_engine.forget_modules()
+            prepared = fast_engine.prepare(params, "position")
+            assert not isinstance(prepared.module, SimpleNamespace)
+            simulate_fast(params, parse_road("bump"), "position", 0.05, prepared=prepared)
+            assert fast_engine.start_ahead_of_time_build(params)  # after a run, as the CLI
+        assert len(started) == 2 and started[0]["name"] == started[1]["name"]
+        signatures = started[0]["signatures"]
+        monkeypatch.setattr(engine_aot, "_HOST_CPU", ["f" * 16])  # another machine's name
+        assert engine_aot.build_name(module.__name__, signatures) != started[0]["name"]
+    finally:
+        fast_engine.forget_modules()
+
+
 def test_a_failed_ahead_of_time_build_leaves_the_jit_module_serving(tmp_path, monkeypatch):
     """A build that fails (no C compiler, no numba.pycc) is recorded once: no retry, and runs
     go on on the JIT module."""
