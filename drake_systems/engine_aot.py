@@ -68,12 +68,11 @@ _HOST_CPU: list[str] = []
 
 def host_cpu() -> str:
     """This machine's CPU as the extension depends on it (it is compiled for the host's model
-    and instruction set, as numba's JIT is): a hash of /proc/cpuinfo's model and feature lines
-    where there is one, else of ``platform``'s machine and processor. No numba imported."""
+    and instruction set, as numba's JIT is): a hash of the architecture (``os.uname``; not
+    ``platform.processor``, which starts a process) and /proc/cpuinfo's model and feature
+    lines where there is one. No numba imported."""
     if not _HOST_CPU:
-        import platform
-
-        text = f"{platform.machine()} {platform.processor()}"
+        text = os.uname().machine if hasattr(os, "uname") else sys.platform
         try:
             with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as f:
                 lines = f.read(65536).splitlines()
