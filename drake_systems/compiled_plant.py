@@ -51,14 +51,16 @@ _UNARY = {
 # tanh from one exp: within 2.3e-16 of libm's tanh absolute (4.3e-16 relative for |x| > 0.5), odd
 # and 0 at 0 exactly, +-1 where tanh rounds to +-1 (|x| > 20), where the smoothed frictions and
 # the power-flow switch are saturated (no exp then): a replay costs ~26 % less than with
-# math.tanh (docs/residual-speed.md, "A tanh from one exp"). A function named ``_tanh``
-# (its decorator the caller's): ``translate(..., functions={ExpressionKind.Tanh: "_tanh"})``.
+# math.tanh (docs/residual-speed.md, "A tanh from one exp"). A function named ``_tanh`` (its
+# decorator the caller's), called by ``translate(..., functions=FAST_FUNCTIONS)``.
 TANH_SOURCE = """def _tanh(x):
     if abs(x) > 20.0:
         return 1.0 if x > 0.0 else -1.0
     t = 1.0 - 2.0 / (math.exp(2.0 * abs(x)) + 1.0)
     return t if x >= 0.0 else -t
 """
+#: ``translate``'s ``functions`` for code that defines :data:`TANH_SOURCE`
+FAST_FUNCTIONS = {_K.Tanh: "_tanh"}
 
 _RELATIONS = {_F.Eq: "==", _F.Neq: "!=", _F.Gt: ">", _F.Geq: ">=", _F.Lt: "<", _F.Leq: "<="}
 

@@ -320,15 +320,12 @@ def stepper_source(params: Parameters, extra=None) -> tuple[str, dict]:
 
     layout: "n_state", "n_output", "n_work" (the size of ``y``: the output, then the loops'
     sums), "n_road", "n_command", "n_bus", "q_names" (the base values), "n_q"."""
-    import pydrake.symbolic as sym
-
-    from drake_systems.compiled_plant import TANH_SOURCE, Hoisted, translate
+    from drake_systems.compiled_plant import FAST_FUNCTIONS, TANH_SOURCE, Hoisted, translate
     from drake_systems.dynamics import DRIVE_COMMAND_NAMES, ROAD_NAMES, plant_system_input_names
     from drake_systems.engine_params import base_values, engine_matrices, symbolic_view
     from drake_systems.rig import KINEMATICS_OUTPUTS
     from drake_systems.symbolic_ops import SYMBOLIC_OPS, expression_vector, fold_constants
 
-    fast = {sym.ExpressionKind.Tanh: "_tanh"}  # (derive(q) keeps math's)
     view, model = symbolic_view(params)
     x, u, ev = symbolic_plant(view)
     dynamics = [fold_constants(e) for e in expression_vector(ev["derivatives"])]
@@ -413,7 +410,7 @@ def stepper_source(params: Parameters, extra=None) -> tuple[str, dict]:
     )
     unames = [f"u{i}" for i in range(d.shape[0])]
     knames = [f"kin{j}" for j in range(dk.shape[0])]
-    out_lines = translate(output, list(zip(x, xnames)), out_names, hoist, fast)
+    out_lines = translate(output, list(zip(x, xnames)), out_names, hoist, FAST_FUNCTIONS)
     kin_lines = affine("kin", d, y0, d_mask, kin_in, unames)
     plant_lines = (
         out_lines
@@ -423,7 +420,7 @@ def stepper_source(params: Parameters, extra=None) -> tuple[str, dict]:
             list(zip(x, xnames)) + list(zip(u, unames)),
             [f"xdot[{i}]" for i in range(n_x)],
             hoist,
-            fast,
+            FAST_FUNCTIONS,
         )
     )
     kout_lines = affine("kout", dk, yk, dk_mask, out_names[n_x:], knames)
@@ -433,7 +430,9 @@ def stepper_source(params: Parameters, extra=None) -> tuple[str, dict]:
     sig_vars = list(zip(x_b, xnames)) + list(
         zip(u_b, unames + [f"road[{i}]" for i in range(len(ROAD_NAMES))] + knames)
     )
-    bus_lines += translate(signals, sig_vars, [f"out[{i}]" for i in range(len(names))], hoist, fast)
+    bus_lines += translate(
+        signals, sig_vars, [f"out[{i}]" for i in range(len(names))], hoist, FAST_FUNCTIONS
+    )
     # what a scheme's law samples at every SYNC: the bus's deflection and sprung acceleration
     # alone (the whole bus compiles ~3x longer; the bridge's stepper compiles it when built)
     sampled = [names.index(n) for n in MEASURED]
@@ -441,7 +440,9 @@ def stepper_source(params: Parameters, extra=None) -> tuple[str, dict]:
         out_lines
         + kin_lines
         + kout_lines
-        + translate([signals[i] for i in sampled], sig_vars, ["out[0]", "out[1]"], hoist, fast)
+        + translate(
+            [signals[i] for i in sampled], sig_vars, ["out[0]", "out[1]"], hoist, FAST_FUNCTIONS
+        )
     )
     parts = [
         _NJIT + "def plant(x, road, command, q, xdot, y):\n" + "\n".join(plant_lines) + "\n",
@@ -454,7 +455,7 @@ def stepper_source(params: Parameters, extra=None) -> tuple[str, dict]:
             _NJIT
             + header
             + "\n"
-            + "\n".join(translate(exprs, variables, targets, hoist, fast))
+            + "\n".join(translate(exprs, variables, targets, hoist, FAST_FUNCTIONS))
             + "\n"
         )
     src = (

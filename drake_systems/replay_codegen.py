@@ -110,7 +110,7 @@ def replay_source(params: Parameters) -> tuple[str, dict]:
     ``deriv(s0..s6, z_r, zd_r, iq, q, C)`` (the 7 derivatives), ``replay_core``."""
     import pydrake.symbolic as sym
 
-    from drake_systems.compiled_plant import TANH_SOURCE, Hoisted, translate
+    from drake_systems.compiled_plant import FAST_FUNCTIONS, TANH_SOURCE, Hoisted, translate
     from drake_systems.dynamics import (
         PLANT_FEATURES,
         PLANT_STATE_NAMES,
@@ -121,8 +121,6 @@ def replay_source(params: Parameters) -> tuple[str, dict]:
     from drake_systems.engine_params import symbolic_view
     from drake_systems.horner import padded_columns
     from drake_systems.symbolic_ops import SYMBOLIC_OPS, expression_vector, fold_constants
-
-    fast = {sym.ExpressionKind.Tanh: "_tanh"}  # in the derivative (derive(q) keeps math's)
 
     p_struct = _structure_params(params)
     view, model = symbolic_view(p_struct)
@@ -211,11 +209,13 @@ def replay_source(params: Parameters) -> tuple[str, dict]:
     for k, (g, arg, c) in enumerate(guards.values()):
         if g.get_id() not in used:  # a signal's (the wheel's exact trig), not a derivative's
             continue
-        lines = translate([sym.tanh(arg)], names, [f"g{k}"], hoist, fast)
+        lines = translate([sym.tanh(arg)], names, [f"g{k}"], hoist, FAST_FUNCTIONS)
         body += [f"    if {hoist.expr(sym.Expression(c))} != 0.0:"]
         body += _renamed(lines, f"g{k}", "    ")
         body += ["    else:", f"        g{k} = 0.0"]
-    dyn_lines = translate(dynamics, names, [f"d{i}" for i in range(len(rows))], hoist, fast)
+    dyn_lines = translate(
+        dynamics, names, [f"d{i}" for i in range(len(rows))], hoist, FAST_FUNCTIONS
+    )
     n_q = hoist.n_q
     feature_body = []
     for r, k, code in col_lines:
