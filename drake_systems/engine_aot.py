@@ -15,6 +15,7 @@ docs/fast-engine.md.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import importlib.machinery
 import importlib.util
@@ -63,26 +64,22 @@ def signature_text(dispatcher) -> str:
     return f"{rtext}({', '.join(args)})"
 
 
-_HOST_CPU: list[str] = []
-
-
+@functools.lru_cache(maxsize=1)
 def host_cpu() -> str:
     """This machine's CPU as the extension depends on it (it is compiled for the host's model
     and instruction set, as numba's JIT is): a hash of the architecture (``os.uname``; not
     ``platform.processor``, which starts a process) and /proc/cpuinfo's model and feature
     lines where there is one. No numba imported."""
-    if not _HOST_CPU:
-        text = os.uname().machine if hasattr(os, "uname") else sys.platform
-        try:
-            with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as f:
-                lines = f.read(65536).splitlines()
-            keys = ("model name", "flags", "Features", "CPU implementer", "CPU part")
-            seen = [ln for ln in lines if ln.split(":")[0].strip() in keys]
-            text += "\n".join(dict.fromkeys(seen))  # the first processor's (all alike)
-        except OSError:
-            pass
-        _HOST_CPU.append(hashlib.sha256(text.encode()).hexdigest()[:16])
-    return _HOST_CPU[0]
+    text = os.uname().machine if hasattr(os, "uname") else sys.platform
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as f:
+            lines = f.read(65536).splitlines()
+        keys = ("model name", "flags", "Features", "CPU implementer", "CPU part")
+        seen = [ln for ln in lines if ln.split(":")[0].strip() in keys]
+        text += "\n".join(dict.fromkeys(seen))  # the first processor's (all alike)
+    except OSError:
+        pass
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 def usable(entry: dict | None) -> bool:

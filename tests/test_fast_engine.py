@@ -549,7 +549,7 @@ def test_a_build_for_another_cpu_is_not_loaded_and_this_cpus_is_built(tmp_path, 
             assert fast_engine.start_ahead_of_time_build(params)  # after a run, as the CLI
         assert len(started) == 2 and started[0]["name"] == started[1]["name"]
         signatures = started[0]["signatures"]
-        monkeypatch.setattr(engine_aot, "_HOST_CPU", ["f" * 16])  # another machine's name
+        monkeypatch.setattr(engine_aot, "host_cpu", lambda: "f" * 16)  # another machine's
         assert engine_aot.build_name(module.__name__, signatures) != started[0]["name"]
     finally:
         fast_engine.forget_modules()
