@@ -527,6 +527,11 @@ def engine_module(params: Parameters):
         np.zeros(3),
         np.zeros(3),
     )
+    # The two kernels a run calls from Python as well: loaded from numba's cache, a kernel has a
+    # signature only once called, and the ahead-of-time build needs every export's (a passive
+    # run never calls measure)
+    module.road_eval(0.0, ROAD_DT_S, z3, z3, np.zeros(2))
+    module.measure(np.zeros(n_x), np.zeros(2), z3, q, np.zeros(n_out), np.zeros(2))
     log.debug("compiled engine %s", module.__file__)
     _MODULES[key] = (module, layout)
     return module, layout

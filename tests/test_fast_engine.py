@@ -555,6 +555,42 @@ def test_a_build_for_another_cpu_is_not_loaded_and_this_cpus_is_built(tmp_path, 
         fast_engine.forget_modules()
 
 
+def test_a_passive_run_on_a_module_from_numbas_cache_starts_the_build(tmp_path):
+    """A process that loads the JIT module from numba's cache (compiled by an earlier one) and
+    runs only the passive scheme still knows every export's signature, so it starts the
+    ahead-of-time build (a loaded kernel has a signature only once called)."""
+    import os
+    import subprocess
+    import sys
+
+    # background mode, the default (the suite turns the build off); the start is recorded only
+    env = {**os.environ, "PALS_CACHE_DIR": str(tmp_path), "PALS_ENGINE_AOT": "background"}
+    compile_only = (
+        "from drake_systems import fast_engine\n"
+        "from analysis.parameters import Parameters\n"
+        "fast_engine.engine_module(Parameters())\n"
+    )
+    passive_run = (
+        "from drake_systems import engine_aot, fast_engine\n"
+        "from drake_systems.fast_engine import simulate_fast\n"
+        "from analysis.parameters import Parameters\n"
+        "from analysis.roads import parse_road\n"
+        "started = []\n"
+        "engine_aot.start = lambda spec, index, sync=False: started.append(spec)\n"
+        "params = Parameters()\n"
+        "simulate_fast(params, parse_road('bump'), 'passive', 0.05)\n"
+        "module, _ = fast_engine.engine_module(params)\n"
+        "print(sorted(len(getattr(module, f).signatures) for f in engine_aot.EXPORTS))\n"
+        "print(fast_engine.start_ahead_of_time_build(params), len(started))\n"
+    )
+    for code in (compile_only, passive_run):
+        proc = subprocess.run(
+            [sys.executable, "-c", code], capture_output=True, text=True, env=env, check=False
+        )
+        assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.split("\n")[:2] == ["[1, 1, 1, 1]", "True 1"], proc.stdout
+
+
 def test_a_failed_ahead_of_time_build_leaves_the_jit_module_serving(tmp_path, monkeypatch):
     """A build that fails (no C compiler, no numba.pycc) is recorded once: no retry, and runs
     go on on the JIT module."""
