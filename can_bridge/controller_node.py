@@ -185,6 +185,10 @@ class ControllerConfig:
     max_recoveries_per_min: int = 3
     #: a quick stop seen within this time [s] of our own late command counts as caused by it
     recovery_window_s: float = 0.5
+    #: lockstep: the gateway logger's progress file (``pals bridge log --progress-file``); SYNCs
+    #: wait while that logger is more than ``pace_lag_syncs`` behind (:class:`LoggerPace`)
+    pace_file: str | None = None
+    pace_lag_syncs: int = 1000
 
     def __post_init__(self):
         if not (math.isfinite(self.rate_hz) and 1.0 <= self.rate_hz <= 1000.0):
@@ -234,6 +238,93 @@ COMM_EMCY = (int(EmcyCode.HEARTBEAT_OR_LIFEGUARD), int(EmcyCode.RPDO_TIMEOUT))
 LATENCY_WINDOW = 1 << 16
 
 
+class LoggerPace:
+    """Lockstep: SYNC k+1 waits while the gateway logger is more than ``max_lag`` SYNCs behind.
+
+    A lockstep run goes as fast as the drive and the controller; the logger, a third process
+    with no real-time priority, can fall behind, and a datagram bus drops what a receive buffer
+    cannot hold, so the log of a long run lost its end (docs/bridge.md). The logger rewrites
+    its progress file about 4 times a second with every SYNC it has received (``syncs_seen``).
+    A wait lasts at most ``wait_max_s`` (below a lockstep drive's 1 s RPDO deadline) and then
+    the cycle goes on; a logger whose count has not moved for ``stale_s`` of waiting (gone, or
+    writing no progress) is not waited for again. The default lag, 1000 SYNCs (~5000 frames),
+    fits a receive buffer capped at 4 MiB.
+    """
+
+    def __init__(
+        self,
+        path: str,
+        max_lag: int = 1000,
+        wait_max_s: float = 0.5,
+        stale_s: float = 3.0,
+        clock: Callable[[], float] = time.monotonic,
+        sleep: Callable[[float], None] = time.sleep,
+    ):
+        self.path = path
+        self.max_lag = int(max_lag)
+        self.wait_max_s = float(wait_max_s)
+        self.stale_s = float(stale_s)
+        self.clock, self.sleep = clock, sleep
+        self.seen = 0  # the logger's SYNCs at the last read
+        self.waits = 0
+        self.waited_s = 0.0
+        self.timeouts = 0
+        self.gave_up: str | None = None
+        self._stale_waited = 0.0  # waiting time since the count last moved [s]
+        self._next_read = 0.0
+
+    def _read(self) -> None:
+        import json
+
+        try:
+            with open(self.path, encoding="utf-8") as f:
+                seen = int(json.load(f)["syncs_seen"])
+        except (OSError, ValueError, KeyError, TypeError):
+            return  # not written yet, or mid-replace: the last count stands
+        if seen != self.seen:
+            self._stale_waited = 0.0
+        self.seen = seen
+
+    def wait(self, sent: int) -> None:
+        """Before SYNC number ``sent + 1``: wait while the logger lags more than ``max_lag``."""
+        if self.gave_up is not None or sent - self.seen <= self.max_lag:
+            return
+        t0 = self.clock()
+        if t0 < self._next_read:  # behind by the last count: read again at most every 20 ms
+            return
+        self._next_read = t0 + 0.02
+        self._read()
+        now = t0
+        while sent - self.seen > self.max_lag:
+            if now - t0 >= self.wait_max_s:
+                self.timeouts += 1
+                break
+            self.sleep(0.005)
+            before = self.seen
+            self._read()
+            step = self.clock() - now
+            now += step
+            if self.seen == before:
+                self._stale_waited += step
+                if self._stale_waited >= self.stale_s:
+                    self.gave_up = f"logger progress unchanged for {self.stale_s:g} s of waiting"
+                    log.warning("controller: %s; not waiting for it any more", self.gave_up)
+                    break
+        if now > t0:
+            self.waits += 1
+            self.waited_s += now - t0
+
+    def as_dict(self) -> dict:
+        return {
+            "max_lag_syncs": self.max_lag,
+            "logger_syncs_seen": self.seen,
+            "waits": self.waits,
+            "waited_s": round(self.waited_s, 6),
+            "timeouts": self.timeouts,
+            "gave_up": self.gave_up,
+        }
+
+
 class SampleWindow:
     """The last ``maxlen`` samples [s] and the largest of all (``peak``).
 
@@ -278,6 +369,7 @@ class ControllerResult:
     implausible: dict[str, int] = field(default_factory=dict)  # rejected TPDOs by reason
     max_command_gap_s: float = 0.0  # longest time between two RPDO1 sent [s]
     gc: dict = field(default_factory=dict)
+    pace: dict | None = None  # lockstep with a logger to keep pace with: LoggerPace.as_dict
 
     def summary(self) -> dict:
         def pct(xs, q):
@@ -305,6 +397,7 @@ class ControllerResult:
             },
             "max_command_gap_s": self.max_command_gap_s,
             "gc": dict(self.gc),
+            "pace": self.pace,
         }
 
 
@@ -379,6 +472,9 @@ class ControllerNode:
         self.max_command_gap_s = 0.0
         self._last_hb_check_s: float | None = None
         self.gc = CycleGc(clock=clock)
+        self.pace: LoggerPace | None = None
+        if self.cfg.timing == "lockstep" and self.cfg.pace_file:
+            self.pace = LoggerPace(self.cfg.pace_file, self.cfg.pace_lag_syncs)
 
     # -- transmit --------------------------------------------------------------------------
     def _send(
@@ -684,6 +780,7 @@ class ControllerNode:
             dict(self.rejected),
             self.max_command_gap_s,
             self.gc.as_dict(),
+            self.pace.as_dict() if self.pace is not None else None,
         )
 
     def _shutdown_drive(self, clean: bool) -> None:
@@ -743,6 +840,8 @@ class ControllerNode:
                     late -= skipped * period
                 elif late > 0.5 * period:
                     self.counts["overruns"] += 1
+            elif self.pace is not None:
+                self.pace.wait(self.counts["syncs_sent"])
             self._cycle = {}
             self._copies = {}
             t_sync = self.clock()

@@ -140,6 +140,8 @@ class GatewayLogger:
         except BaseException:
             self._close_writers()
             raise
+        #: writers that store wall-dated times (all but candump's .log)
+        self._dated_writers = any(suffix != ".log" for suffix, _ in self._writers)
         self._last_flush = time.monotonic()
         self._t0_wall: float | None = None
         self._sync_index = -1
@@ -241,38 +243,10 @@ class GatewayLogger:
         st.last_s = t
         self._bus_load(t, msg)
         data = bytes(msg.data or b"")
-        # files: every frame, as received (timestamp in the chosen time base)
-        file_msg = msg
-        if self.time_base == "sync":
-            file_msg = can.Message(
-                timestamp=t,
-                arbitration_id=fid,
-                data=data,
-                is_extended_id=msg.is_extended_id,
-                is_remote_frame=msg.is_remote_frame,
-                is_error_frame=msg.is_error_frame,
-                dlc=msg.dlc,
-            )
-        if self._dated_shift_s is None:
-            # ASC, BLF and TRC date their header from the first frame and store times from
-            # it: on the sync time base (times from 0) they get the run's time on the wall
-            # clock of that frame, so the header gives the day of the run, not 1970-01-01
-            self._dated_shift_s = wall - t if self.time_base == "sync" else 0.0
-        dated_msg = file_msg
-        if self._dated_shift_s:
-            dated_msg = can.Message(
-                timestamp=t + self._dated_shift_s,
-                arbitration_id=fid,
-                data=data,
-                is_extended_id=msg.is_extended_id,
-                is_remote_frame=msg.is_remote_frame,
-                is_error_frame=msg.is_error_frame,
-                dlc=msg.dlc,
-            )
-        for suffix, w in self._writers:
-            w.on_message_received(file_msg if suffix == ".log" else dated_msg)
-            if suffix == ".blf" and st.frames == 1:
-                _rewrite_blf_header(w)
+        # files: every frame, as received (timestamp in the chosen time base); the copies are
+        # made only for the writers there are (an MCAP-only logger makes none)
+        if self._writers:
+            self._to_files(msg, fid, data, t, wall)
         if self.mcap is not None:
             if msg.is_error_frame or len(data) > 8:
                 self._flush_batches()  # keep /can/raw in time order
@@ -304,6 +278,39 @@ class GatewayLogger:
             if self.mcap is not None:
                 self._decode(fid, data, t)
         self._maybe_flush()
+
+    def _to_files(self, msg: can.Message, fid: int, data: bytes, t: float, wall: float) -> None:
+        file_msg = msg
+        if self.time_base == "sync":
+            file_msg = can.Message(
+                timestamp=t,
+                arbitration_id=fid,
+                data=data,
+                is_extended_id=msg.is_extended_id,
+                is_remote_frame=msg.is_remote_frame,
+                is_error_frame=msg.is_error_frame,
+                dlc=msg.dlc,
+            )
+        if self._dated_shift_s is None:
+            # ASC, BLF and TRC date their header from the first frame and store times from
+            # it: on the sync time base (times from 0) they get the run's time on the wall
+            # clock of that frame, so the header gives the day of the run, not 1970-01-01
+            self._dated_shift_s = wall - t if self.time_base == "sync" else 0.0
+        dated_msg = file_msg
+        if self._dated_shift_s and self._dated_writers:
+            dated_msg = can.Message(
+                timestamp=t + self._dated_shift_s,
+                arbitration_id=fid,
+                data=data,
+                is_extended_id=msg.is_extended_id,
+                is_remote_frame=msg.is_remote_frame,
+                is_error_frame=msg.is_error_frame,
+                dlc=msg.dlc,
+            )
+        for suffix, w in self._writers:
+            w.on_message_received(file_msg if suffix == ".log" else dated_msg)
+            if suffix == ".blf" and self.stats.frames == 1:
+                _rewrite_blf_header(w)
 
     def _decode(self, fid: int, data: bytes, t: float) -> None:
         if fid in CYCLE_IDS:
@@ -569,8 +576,9 @@ class RoadStartLogger:
     unsigned log times have none). The frames of the current SYNC cycle are held until its
     TPDO1 shows whether this cycle is the road's start (at most ``max_cycle_frames``).
 
-    ``progress_path``: a small JSON file (frames, controlled cycles, controlled time [s])
-    rewritten at each flush, for ``pals bridge run``'s progress line.
+    ``progress_path``: a small JSON file (frames, controlled cycles, controlled time [s], every
+    SYNC received) rewritten at each flush, for ``pals bridge run``'s progress line and for a
+    lockstep controller that keeps pace with this logger (``controller_node.LoggerPace``).
     """
 
     def __init__(
@@ -588,6 +596,7 @@ class RoadStartLogger:
         self.started = False
         self.frames = 0
         self.syncs = 0  # SYNCs since the road's start (controlled cycles)
+        self.syncs_seen = 0  # every SYNC received, the startup log's too
         self._pending: list[can.Message] = []  # this cycle's frames, SYNC first
         self._last_flush = time.monotonic()
         self.summary: dict | None = None
@@ -598,6 +607,10 @@ class RoadStartLogger:
 
     def on_message(self, msg: can.Message) -> None:
         self.frames += 1
+        if msg.arbitration_id == SYNC_COB_ID and not (
+            msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id
+        ):
+            self.syncs_seen += 1
         if self.started:
             self._to_main(msg)
             self._maybe_flush()
@@ -645,6 +658,7 @@ class RoadStartLogger:
             "started": self.started,
             "cycles": self.syncs,
             "controlled_s": round(self.syncs * (self.period_s or 0.0), 6),
+            "syncs_seen": self.syncs_seen,
         }
 
     def flush(self) -> None:

@@ -61,6 +61,8 @@ class RunConfig:
     #: SCHED_FIFO priority of the drive and controller processes (0: off; None: the nodes'
     #: default, can_bridge.realtime.DEFAULT_RT_PRIORITY with realtime timing)
     rt_priority: int | None = None
+    #: --lockstep on processes: SYNCs the logger may fall behind before the controller waits
+    pace_lag_syncs: int = 1000
     extra_env: dict = field(default_factory=dict)
 
 
@@ -267,6 +269,12 @@ def _combine(cfg: RunConfig, results: dict) -> dict:
     for node in ("drive", "logger"):
         if node not in results and not (node == "logger" and "logger_error" in results):
             problems.append(f"{node} did not report")
+    missing = _unlogged_syncs(ctl, results.get("logger"))
+    if missing:
+        problems.append(
+            f"the bus log misses {missing} of the {ctl['counts']['syncs_sent']} SYNC cycles "
+            "(the logger fell behind the bus)"
+        )
     return {
         "exit_code": code if code else (1 if problems else 0),
         "problems": problems,
@@ -274,6 +282,18 @@ def _combine(cfg: RunConfig, results: dict) -> dict:
         "drive": results.get("drive"),
         "logger": results.get("logger"),
     }
+
+
+def _unlogged_syncs(ctl: dict, logger: dict | None) -> int:
+    """SYNCs the controller sent that neither of the logger's logs holds (0 if unknown)."""
+    sent = (ctl.get("counts") or {}).get("syncs_sent")
+    if not sent or not logger:
+        return 0
+    logged = sum(
+        int((part.get("per_id") or {}).get("0x080", 0))
+        for part in (logger, logger.get("startup") or {})
+    )
+    return max(0, int(sent) - logged)
 
 
 def _spawn(args: list[str], cfg: RunConfig, name: str, out: Path) -> subprocess.Popen:
@@ -383,6 +403,12 @@ def _run_processes(cfg: RunConfig, progress=None) -> dict:
         + sets
         + ["--summary", str(out / "controller.json")]
         + (["--sync-counter"] if cfg.sync_counter else [])
+        # lockstep: as fast as the logger keeps up (a datagram bus drops what it cannot hold)
+        + (
+            ["--pace-file", str(out / PROGRESS_FILE), "--pace-lag", str(cfg.pace_lag_syncs)]
+            if cfg.timing == "lockstep"
+            else []
+        )
     )
     procs: dict[str, subprocess.Popen] = {}
     try:

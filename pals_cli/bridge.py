@@ -420,6 +420,15 @@ def drive(
     "often per minute; 0: stop (exit 3) instead.",
 )
 @click.option("--summary", "summary_path", default=None, metavar="FILE.json")
+@click.option("--pace-file", default=None, hidden=True)
+@click.option(
+    "--pace-lag",
+    "pace_lag_syncs",
+    type=click.IntRange(1, None),
+    default=1000,
+    show_default=True,
+    hidden=True,
+)
 @_model_option
 @_rt_option
 @clean_errors
@@ -439,6 +448,8 @@ def controller(
     boot_timeout_s,
     max_recoveries,
     summary_path,
+    pace_file,
+    pace_lag_syncs,
     model_items,
     rt_priority,
     cpus,
@@ -460,6 +471,8 @@ def controller(
         tpdo_timeout_periods=tpdo_timeout_periods,
         boot_timeout_s=boot_timeout_s,
         max_recoveries_per_min=max_recoveries,
+        pace_file=pace_file,
+        pace_lag_syncs=pace_lag_syncs,
     )
     rt = _set_rt_priority(rt_priority, cpus, timing)
     bus = make_bus(interface, channel, bitrate)
@@ -695,6 +708,16 @@ class _RunProgress:
     help="SCHED_FIFO priority of the drive and controller processes (0: normal "
     "scheduling; default: theirs, 50 with --realtime).",
 )
+@click.option(
+    "--pace-lag",
+    "pace_lag_syncs",
+    type=click.IntRange(1, None),
+    default=1000,
+    show_default=True,
+    metavar="N",
+    help="--lockstep with processes: the controller holds its SYNCs while the logger is more "
+    "than N SYNCs behind (a datagram bus drops what a receive buffer cannot hold).",
+)
 @_model_option
 @clean_errors
 def run(
@@ -714,6 +737,7 @@ def run(
     seed,
     formats,
     rt_priority,
+    pace_lag_syncs,
     model_items,
 ):
     """Drive, controller and logger on one bus; logs go straight into `pals report`."""
@@ -740,6 +764,7 @@ def run(
         seed=seed,
         formats=tuple(formats),
         rt_priority=rt_priority,
+        pace_lag_syncs=pace_lag_syncs,
     )
     with _RunProgress(duration_s, enabled=sys.stderr.isatty()) as progress:
         summary = run_bridge(
@@ -760,5 +785,7 @@ def run(
         f"controller: {ctl.get('reason', 'no report')}; {logs}"
         + (f" (pals report {report})" if report else "")
     )
+    for problem in summary.get("problems") or ():
+        click.echo(f"error: {problem}", err=True)
     if summary["exit_code"]:
         raise SystemExit(summary["exit_code"])

@@ -532,3 +532,26 @@ def test_bridge_log_and_simulate_on_one_time_axis_torque_scheme(ns, tmp_path, ca
             + ", ".join(f"{k} {v:.2f}" for k, v in diff.items())
         )
     assert all(v <= 2.0 for v in diff.values()), (diff, bus["metrics"], ref)
+
+
+def test_a_lockstep_run_keeps_pace_with_its_logger_and_logs_every_cycle(ns, tmp_path):
+    """A lockstep run goes as fast as its nodes, and the logger (no real-time priority) can fall
+    behind them: the controller holds its SYNCs while the logger is more than --pace-lag SYNCs
+    behind, so the run's logs hold every SYNC it sent. (Unpaced, a 200 s run at 18x real time
+    logged 144 s: the receive buffer overflowed.) A lag of 100 makes it wait at every progress
+    report the logger writes (4 per second)."""
+    out = tmp_path / "run"
+    p = ns.pals(
+        *run_args(out, 10, *BUS, *formats(".mcap", ".log", ".blf"), "--pace-lag", "100"),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+    stdout, stderr = p.communicate(timeout=600)
+    assert p.returncode == 0, run_failure(stdout, stderr, out)
+    run = json.loads((out / "run.json").read_text())
+    ctl, lg = run["controller"], run["logger"]
+    sent, pace = ctl["counts"]["syncs_sent"], ctl["pace"]
+    logged = lg["per_id"]["0x080"] + lg["startup"]["per_id"]["0x080"]
+    assert run["problems"] == [] and logged == sent and lg["sync_cycles"] == 2004, (logged, pace)
+    assert pace["waits"] >= 1 and pace["max_lag_syncs"] == 100 and pace["gave_up"] is None, pace
+    print(f"\n  lockstep 10 s, pace lag 100: {ctl['cycles_per_s'] / 200:.1f}x real time, {pace}")
