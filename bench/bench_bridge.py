@@ -9,7 +9,8 @@ Measures and prints (never asserts):
    sender sent vs what the logger received, by identifier).
 2. Lockstep throughput at 200 Hz: controlled cycles per second with the protocol-test plant and
    with the rig plant (its compiled engine in both schemes; Drake's Simulator with the symbolic
-   and the numba plant), as a multiple of real time, side by side in one run.
+   and the numba plant), as a multiple of real time, side by side in one run, with the SYNCs the
+   logs hold against those sent and the controller's waits for the logger.
 3. ``--equivalence``: ``pals bridge run --lockstep`` vs ``pals simulate``, Table III metrics.
 Usage: ``python bench/bench_bridge.py [--seconds 20] [--rate 1000] [--skip-soak] [--equivalence]``
 """
@@ -217,11 +218,18 @@ def lockstep(
     c = run["controller"]
     # controlled cycles per second of the controller's own loop (boot excluded: its wall time
     # starts at the first heartbeat); real time at 200 Hz = 200 cycles/s
+    lg = run.get("logger") or {}
     return {
         "plant": plant,
         "engine": (run.get("drive") or {}).get("plant_engine"),
         "scheme": scheme,
         "exit": run["exit_code"],
+        "syncs_sent": c["counts"]["syncs_sent"],
+        "logged_syncs": sum(
+            (part.get("per_id") or {}).get("0x080", 0) for part in (lg, lg.get("startup") or {})
+        ),
+        "pace": c.get("pace"),
+        "load_average": os.getloadavg()[0],
         "cycles": c["counts"]["cycles"],
         "cycles_per_s": c["cycles_per_s"],
         "x_real_time": c["cycles_per_s"] / 200.0,
@@ -268,9 +276,15 @@ def main() -> None:
     ap.add_argument(
         "--lockstep-seconds",
         type=float,
+        default=300.0,
+        help="controlled time of each compiled-engine lockstep run [s]: long enough that "
+        "the logger's pace shows (a run of 60 s fits its receive buffer unpaced)",
+    )
+    ap.add_argument(
+        "--reference-seconds",
+        type=float,
         default=60.0,
-        help="controlled time of each lockstep run [s] (~3 s of wall clock: long "
-        "enough that one of the VM's 6-270 ms pauses does not dominate)",
+        help="controlled time of the lockstep runs on Drake's Simulator [s]",
     )
     ap.add_argument("--skip-soak", action="store_true")
     ap.add_argument(
@@ -348,13 +362,17 @@ def main() -> None:
             ]
             base = None
             for plant, engine, scheme in cases:
-                r = lockstep(ns, tmp, plant, args.lockstep_seconds, engine, scheme)
+                seconds = args.reference_seconds if engine in ("symbolic", "numba") else None
+                r = lockstep(ns, tmp, plant, seconds or args.lockstep_seconds, engine, scheme)
                 base = base or r["cycles_per_s"]
+                pace = r["pace"] or {}
                 print(
                     f"lockstep 200 Hz, {plant} plant ({r['engine']}), {scheme} scheme: "
                     f"{r['cycles']} cycles, {r['cycles_per_s']:.0f} cycles/s = "
                     f"{r['x_real_time']:.1f}x real time, {r['cycles_per_s'] / base:.2f} of the "
-                    f"inertia plant's (exit {r['exit']})"
+                    f"inertia plant's; logged {r['logged_syncs']} of {r['syncs_sent']} SYNCs, "
+                    f"{pace.get('waits', 0)} waits for the logger ({pace.get('waited_s', 0):.1f} "
+                    f"s); load average {r['load_average']:.1f} (exit {r['exit']})"
                 )
             if args.equivalence:
                 for scheme in ("torque", "position"):

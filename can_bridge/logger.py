@@ -47,6 +47,8 @@ FLUSH_INTERVAL_S = 0.25
 DRAIN_S = 2.0
 #: raw frames buffered before one block write to MCAP (the per-message path costs ~4x more)
 BATCH_FRAMES = 512
+#: frames between two progress writes of a logger that is behind (~400 lockstep cycles)
+PROGRESS_FRAMES = 2048
 
 #: per-cycle PDOs and the event-driven frames that go to /can/network
 CYCLE_IDS = (TPDO1, TPDO2, RIG_TPDO1, RPDO1)
@@ -525,8 +527,13 @@ def log_bus(
     t0 = time.monotonic()
     last_frame = t0
     try:
+        caught_up = getattr(logger, "caught_up", None)
         while not stop.is_set():
-            msg = bus.recv(timeout=0.05)
+            msg = bus.recv(timeout=0.0)
+            if msg is None:
+                if caught_up is not None:
+                    caught_up()
+                msg = bus.recv(timeout=0.05)
             now = time.monotonic()
             if msg is not None:
                 logger.on_message(msg)
@@ -599,11 +606,19 @@ class RoadStartLogger:
         self.syncs_seen = 0  # every SYNC received, the startup log's too
         self._pending: list[can.Message] = []  # this cycle's frames, SYNC first
         self._last_flush = time.monotonic()
+        self._progress_frames = -1  # frames at the last progress write
+        self._progress_at = 0.0  # its time.monotonic()
         self.summary: dict | None = None
 
     @property
     def stats(self) -> LoggerStats:
         return self.main.stats
+
+    def caught_up(self) -> None:
+        """Nothing queued on the bus: the progress as it is now (at most every 10 ms), so that
+        a lockstep controller waiting for this logger goes on without waiting for a flush."""
+        if self.frames != self._progress_frames and time.monotonic() - self._progress_at >= 0.01:
+            self._write_progress()
 
     def on_message(self, msg: can.Message) -> None:
         self.frames += 1
@@ -611,6 +626,8 @@ class RoadStartLogger:
             msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id
         ):
             self.syncs_seen += 1
+        if self.frames - self._progress_frames >= PROGRESS_FRAMES:
+            self._write_progress()  # behind the bus: the count between flushes too
         if self.started:
             self._to_main(msg)
             self._maybe_flush()
@@ -668,6 +685,7 @@ class RoadStartLogger:
         self._write_progress()
 
     def _write_progress(self) -> None:
+        self._progress_frames, self._progress_at = self.frames, time.monotonic()
         if self.progress_path is None:
             return
         tmp = self.progress_path.with_name(self.progress_path.name + ".partial")

@@ -538,11 +538,11 @@ def test_a_lockstep_run_keeps_pace_with_its_logger_and_logs_every_cycle(ns, tmp_
     """A lockstep run goes as fast as its nodes, and the logger (no real-time priority) can fall
     behind them: the controller holds its SYNCs while the logger is more than --pace-lag SYNCs
     behind, so the run's logs hold every SYNC it sent. (Unpaced, a 200 s run at 18x real time
-    logged 144 s: the receive buffer overflowed.) A lag of 100 makes it wait at every progress
-    report the logger writes (4 per second)."""
+    logged 144 s: the receive buffer overflowed.) A lag of 10 makes it wait for the logger's
+    progress reports (at most every 10 ms, or 2048 frames, or a flush)."""
     out = tmp_path / "run"
     p = ns.pals(
-        *run_args(out, 10, *BUS, *formats(".mcap", ".log", ".blf"), "--pace-lag", "100"),
+        *run_args(out, 5, *BUS, *formats(".mcap", ".log", ".blf"), "--pace-lag", "10"),
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
     )
@@ -552,6 +552,6 @@ def test_a_lockstep_run_keeps_pace_with_its_logger_and_logs_every_cycle(ns, tmp_
     ctl, lg = run["controller"], run["logger"]
     sent, pace = ctl["counts"]["syncs_sent"], ctl["pace"]
     logged = lg["per_id"]["0x080"] + lg["startup"]["per_id"]["0x080"]
-    assert run["problems"] == [] and logged == sent and lg["sync_cycles"] == 2004, (logged, pace)
-    assert pace["waits"] >= 1 and pace["max_lag_syncs"] == 100 and pace["gave_up"] is None, pace
-    print(f"\n  lockstep 10 s, pace lag 100: {ctl['cycles_per_s'] / 200:.1f}x real time, {pace}")
+    assert run["problems"] == [] and logged == sent and lg["sync_cycles"] == 1004, (logged, pace)
+    assert pace["waits"] >= 1 and pace["max_lag_syncs"] == 10 and pace["gave_up"] is None, pace
+    print(f"\n  lockstep 5 s, pace lag 10: {ctl['cycles_per_s'] / 200:.1f}x real time, {pace}")

@@ -135,3 +135,43 @@ def test_a_run_whose_log_misses_sync_cycles_is_not_a_clean_run():
     ]
     # a spoofed extra SYNC on the bus is no missing one
     assert _combine(RunConfig(), summary(10, 9, 3))["problems"] == []
+
+
+def test_a_logger_behind_the_bus_reports_between_flushes_and_when_caught_up(tmp_path, monkeypatch):
+    """The count a waiting controller reads moves every 2048 frames while the logger works off
+    a backlog, and as soon as the bus has nothing queued (rate-limited to every 10 ms), not only
+    at the 4-per-second flushes."""
+    from can_bridge import logger as logger_mod
+
+    now = [100.0]
+    monkeypatch.setattr(logger_mod.time, "monotonic", lambda: now[0])
+    progress = tmp_path / "progress.json"
+    lg = make_logger(
+        [tmp_path / "bus.mcap"],
+        start_at="enabled",
+        startup_outputs=[tmp_path / "startup.log"],
+        progress_path=progress,
+        time_base="sync",
+        period_s=0.005,
+    )
+
+    def seen() -> int:
+        return json.loads(progress.read_text())["syncs_seen"]
+
+    for enabled in [False] + [True] * 1100:  # 2202 frames, no flush (the clock stands still)
+        lg.on_message(sync())
+        lg.on_message(tpdo1(enabled))
+    assert seen() == 1024  # written at frame 2048
+    lg.caught_up()  # within 10 ms of that write: not rewritten
+    assert seen() == 1024
+    now[0] += 0.011
+    lg.caught_up()
+    assert seen() == 1101
+    for _ in range(3):
+        lg.on_message(sync())
+    lg.caught_up()
+    assert seen() == 1101
+    now[0] += 0.011
+    lg.caught_up()
+    assert seen() == 1104
+    lg.close()
