@@ -163,6 +163,10 @@ class HinfLaw:
         return float(command[1]), float(command[2])
 
 
+#: SYNCs a lockstep controller lets the logger fall behind (:class:`LoggerPace`)
+PACE_LAG_SYNCS = 1000
+
+
 @dataclass
 class ControllerConfig:
     """Timing and safety settings of the controller node (times in s)."""
@@ -188,7 +192,7 @@ class ControllerConfig:
     #: lockstep: the gateway logger's progress file (``pals bridge log --progress-file``); SYNCs
     #: wait while that logger is more than ``pace_lag_syncs`` behind (:class:`LoggerPace`)
     pace_file: str | None = None
-    pace_lag_syncs: int = 1000
+    pace_lag_syncs: int = PACE_LAG_SYNCS
 
     def __post_init__(self):
         if not (math.isfinite(self.rate_hz) and 1.0 <= self.rate_hz <= 1000.0):
@@ -254,7 +258,7 @@ class LoggerPace:
     def __init__(
         self,
         path: str,
-        max_lag: int = 1000,
+        max_lag: int = PACE_LAG_SYNCS,
         wait_max_s: float = 0.5,
         stale_s: float = 3.0,
         clock: Callable[[], float] = time.monotonic,

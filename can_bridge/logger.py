@@ -282,10 +282,9 @@ class GatewayLogger:
         self._maybe_flush()
 
     def _to_files(self, msg: can.Message, fid: int, data: bytes, t: float, wall: float) -> None:
-        file_msg = msg
-        if self.time_base == "sync":
-            file_msg = can.Message(
-                timestamp=t,
+        def at(stamp: float) -> can.Message:
+            return can.Message(
+                timestamp=stamp,
                 arbitration_id=fid,
                 data=data,
                 is_extended_id=msg.is_extended_id,
@@ -293,6 +292,8 @@ class GatewayLogger:
                 is_error_frame=msg.is_error_frame,
                 dlc=msg.dlc,
             )
+
+        file_msg = at(t) if self.time_base == "sync" else msg
         if self._dated_shift_s is None:
             # ASC, BLF and TRC date their header from the first frame and store times from
             # it: on the sync time base (times from 0) they get the run's time on the wall
@@ -300,15 +301,7 @@ class GatewayLogger:
             self._dated_shift_s = wall - t if self.time_base == "sync" else 0.0
         dated_msg = file_msg
         if self._dated_shift_s and self._dated_writers:
-            dated_msg = can.Message(
-                timestamp=t + self._dated_shift_s,
-                arbitration_id=fid,
-                data=data,
-                is_extended_id=msg.is_extended_id,
-                is_remote_frame=msg.is_remote_frame,
-                is_error_frame=msg.is_error_frame,
-                dlc=msg.dlc,
-            )
+            dated_msg = at(t + self._dated_shift_s)
         for suffix, w in self._writers:
             w.on_message_received(file_msg if suffix == ".log" else dated_msg)
             if suffix == ".blf" and self.stats.frames == 1:

@@ -30,7 +30,7 @@ from typing import Callable
 from analysis.errors import ConfigError
 from analysis.parameters import parse_overrides
 from can_bridge.cia402 import MODE_POSITION, MODE_TORQUE
-from can_bridge.controller_node import ControlLaw, DeflectionRateLaw
+from can_bridge.controller_node import PACE_LAG_SYNCS, ControlLaw, DeflectionRateLaw
 from can_bridge.drive_node import InertiaPlant, Plant
 
 log = logging.getLogger(__name__)
@@ -62,7 +62,7 @@ class RunConfig:
     #: default, can_bridge.realtime.DEFAULT_RT_PRIORITY with realtime timing)
     rt_priority: int | None = None
     #: --lockstep on processes: SYNCs the logger may fall behind before the controller waits
-    pace_lag_syncs: int = 1000
+    pace_lag_syncs: int = PACE_LAG_SYNCS
     extra_env: dict = field(default_factory=dict)
 
 

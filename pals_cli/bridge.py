@@ -171,6 +171,25 @@ def _model_items(value: str | None) -> tuple[str, ...]:
     return tuple(f"{name}={values[name]!r}" for name in sorted(values))
 
 
+#: ``controller_node.ControllerConfig.pace_lag_syncs`` (not imported: the CLI starts without
+#: python-can; a test holds the two equal)
+PACE_LAG_SYNCS = 1000
+
+
+def _pace_lag_option(hidden: bool = False):
+    return click.option(
+        "--pace-lag",
+        "pace_lag_syncs",
+        type=click.IntRange(1, None),
+        default=PACE_LAG_SYNCS,
+        show_default=True,
+        metavar="N",
+        hidden=hidden,
+        help="--lockstep with processes: the controller holds its SYNCs while the logger is "
+        "more than N SYNCs behind (a datagram bus drops what a receive buffer cannot hold).",
+    )
+
+
 def _model_option(fn):
     return click.option(
         "--model",
@@ -421,14 +440,7 @@ def drive(
 )
 @click.option("--summary", "summary_path", default=None, metavar="FILE.json")
 @click.option("--pace-file", default=None, hidden=True)
-@click.option(
-    "--pace-lag",
-    "pace_lag_syncs",
-    type=click.IntRange(1, None),
-    default=1000,
-    show_default=True,
-    hidden=True,
-)
+@_pace_lag_option(hidden=True)
 @_model_option
 @_rt_option
 @clean_errors
@@ -708,16 +720,7 @@ class _RunProgress:
     help="SCHED_FIFO priority of the drive and controller processes (0: normal "
     "scheduling; default: theirs, 50 with --realtime).",
 )
-@click.option(
-    "--pace-lag",
-    "pace_lag_syncs",
-    type=click.IntRange(1, None),
-    default=1000,
-    show_default=True,
-    metavar="N",
-    help="--lockstep with processes: the controller holds its SYNCs while the logger is more "
-    "than N SYNCs behind (a datagram bus drops what a receive buffer cannot hold).",
-)
+@_pace_lag_option()
 @_model_option
 @clean_errors
 def run(

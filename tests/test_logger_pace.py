@@ -97,16 +97,21 @@ def tpdo1(enabled: bool) -> can.Message:
     return can.Message(arbitration_id=0x181, data=data, is_extended_id=False)
 
 
-def test_the_progress_file_counts_every_sync_the_startup_logs_too(tmp_path):
-    progress = tmp_path / "progress.json"
-    lg = make_logger(
-        [tmp_path / "bus.log"],
+def road_start_logger(out, progress):
+    """A lockstep run's logger: ``out`` from the road's start, startup.log beside it."""
+    return make_logger(
+        [out],
         start_at="enabled",
-        startup_outputs=[tmp_path / "startup.log"],
+        startup_outputs=[out.parent / "startup.log"],
         progress_path=progress,
         time_base="sync",
         period_s=0.005,
     )
+
+
+def test_the_progress_file_counts_every_sync_the_startup_logs_too(tmp_path):
+    progress = tmp_path / "progress.json"
+    lg = road_start_logger(tmp_path / "bus.log", progress)
     for enabled in (False, False, True, True, True):  # 2 cycles before the road's start
         lg.on_message(sync())
         lg.on_message(tpdo1(enabled))
@@ -146,14 +151,7 @@ def test_a_logger_behind_the_bus_reports_between_flushes_and_when_caught_up(tmp_
     now = [100.0]
     monkeypatch.setattr(logger_mod.time, "monotonic", lambda: now[0])
     progress = tmp_path / "progress.json"
-    lg = make_logger(
-        [tmp_path / "bus.mcap"],
-        start_at="enabled",
-        startup_outputs=[tmp_path / "startup.log"],
-        progress_path=progress,
-        time_base="sync",
-        period_s=0.005,
-    )
+    lg = road_start_logger(tmp_path / "bus.mcap", progress)
 
     def seen() -> int:
         return json.loads(progress.read_text())["syncs_seen"]
@@ -175,3 +173,12 @@ def test_a_logger_behind_the_bus_reports_between_flushes_and_when_caught_up(tmp_
     lg.caught_up()
     assert seen() == 1104
     lg.close()
+
+
+def test_one_default_lag_for_the_controller_the_run_and_the_cli():
+    from can_bridge.controller_node import PACE_LAG_SYNCS, ControllerConfig
+    from pals_cli import bridge
+
+    assert ControllerConfig().pace_lag_syncs == RunConfig().pace_lag_syncs == PACE_LAG_SYNCS
+    assert bridge.PACE_LAG_SYNCS == PACE_LAG_SYNCS
+    assert LoggerPace("unused").max_lag == PACE_LAG_SYNCS
