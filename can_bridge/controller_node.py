@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import array
 import collections
+import json
 import logging
 import math
 import threading
@@ -247,12 +248,13 @@ class LoggerPace:
 
     A lockstep run goes as fast as the drive and the controller; the logger, a third process
     with no real-time priority, can fall behind, and a datagram bus drops what a receive buffer
-    cannot hold, so the log of a long run lost its end (docs/bridge.md). The logger rewrites
-    its progress file about 4 times a second with every SYNC it has received (``syncs_seen``).
-    A wait lasts at most ``wait_max_s`` (below a lockstep drive's 1 s RPDO deadline) and then
-    the cycle goes on; a logger whose count has not moved for ``stale_s`` of waiting (gone, or
-    writing no progress) is not waited for again. The default lag, 1000 SYNCs (~5000 frames),
-    fits a receive buffer capped at 4 MiB.
+    cannot hold, so the log of a long run lost its end (docs/bridge.md). The logger's progress
+    file holds every SYNC it has received (``syncs_seen``), rewritten at its flushes, every 2048
+    frames while it is behind and once it has caught up. A wait lasts at most ``wait_max_s``
+    (below a lockstep drive's 1 s RPDO deadline) and then the cycle goes on; a logger whose
+    count has not moved for ``stale_s`` of waiting (gone, or writing no progress) is not waited
+    for again. The default lag, 1000 SYNCs (~5000 frames), fits a receive buffer capped at
+    4 MiB.
     """
 
     def __init__(
@@ -278,8 +280,6 @@ class LoggerPace:
         self._next_read = 0.0
 
     def _read(self) -> None:
-        import json
-
         try:
             with open(self.path, encoding="utf-8") as f:
                 seen = int(json.load(f)["syncs_seen"])
