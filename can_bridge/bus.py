@@ -14,10 +14,13 @@
 from __future__ import annotations
 
 import collections
+import ctypes
 import logging
+import struct
+import sys
 import threading
 import time
-from typing import Any, Mapping
+from typing import Any, Iterable, Mapping
 
 import can
 from can.interfaces.virtual import VirtualBus
@@ -66,12 +69,15 @@ def make_bus(
     channel: str | None = None,
     bitrate: int | None = None,
     fast_receive: bool = True,
+    own_ids: Iterable[int] = (),
     **kwargs: Any,
 ) -> can.BusABC:
     """Open a python-can bus; ConfigError (one line) if the interface/channel cannot be opened.
 
     ``fast_receive``: a ``udp_multicast`` bus comes wrapped in :class:`FastMulticastBus` (the
-    same frames, a leaner receive path).
+    same frames, a leaner receive path). ``own_ids``: the standard identifiers the node sends;
+    a ``udp_multicast`` bus does not hand their loopback copies to it (:func:`drop_own_frames`),
+    as SocketCAN does not.
 
     ``bitrate`` [bit/s] is passed to interfaces that set it at open time (e.g. ``pcan``,
     ``kvaser``); SocketCAN takes it from ``ip link`` and the virtual buses have none.
@@ -91,6 +97,8 @@ def make_bus(
         raise ConfigError(f"cannot open CAN bus {interface}/{channel}: {exc}") from None
     if interface == "udp_multicast":
         _enlarge_receive_buffer(bus)
+        if own_ids:
+            drop_own_frames(bus, own_ids)
         if fast_receive:
             fast = FastMulticastBus.wrap(bus)
             if fast is not None:
@@ -144,7 +152,6 @@ UDP_RCVBUF_BYTES = 32 * 1024 * 1024
 
 def _enlarge_receive_buffer(bus) -> None:
     import socket
-    import sys
 
     sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
     if sock is None:
@@ -251,6 +258,121 @@ class FastMulticastBus:
         return getattr(self._inner, name)
 
 
+def drop_own_frames(bus, standard_ids: Iterable[int]) -> bool:
+    """Have the kernel drop the data frames with these standard identifiers a datagram bus
+    receives; True if it will.
+
+    A node passes the identifiers it sends itself: SocketCAN does not hand a node its own
+    frames, python-can's ``udp_multicast`` loops every one back to every socket, and each costs
+    the node a wake-up and a receive. A classic BPF socket filter (:func:`own_frame_filter`)
+    reads the identifier from python-can's msgpack layout; a datagram of any other layout is
+    received. Other buses are left as they are (False).
+    """
+    import socket
+
+    inner = getattr(bus, "_inner", bus)
+    sock = getattr(getattr(inner, "_multicast", None), "_socket", None)
+    if sock is None or not sys.platform.startswith("linux"):
+        return False
+    prog = own_frame_filter(standard_ids)
+    code = b"".join(struct.pack("HBBI", *ins) for ins in prog)
+    buf = ctypes.create_string_buffer(code, len(code))
+    fprog = struct.pack("HP", len(prog), ctypes.addressof(buf))  # struct sock_fprog
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, SO_ATTACH_FILTER, fprog)  # the kernel copies it
+    except OSError as exc:
+        log.debug("bus: no socket filter (%s); own frames are received", exc)
+        return False
+    return True
+
+
+#: linux/asm-generic/socket.h (Python's socket module does not name it)
+SO_ATTACH_FILTER = 26
+#: offset of the UDP payload in what a UDP socket's filter reads (its 8-byte header first)
+_UDP_PAYLOAD = 8
+# python-can's udp_multicast datagram: a msgpack map of 11 entries whose first key is
+# "timestamp" (a float64), then "arbitration_id" (an unsigned int of 1, 2, 3 or 5 bytes),
+# "is_extended_id" and "is_remote_frame" (bools). Offsets in the payload:
+_MAP11, _KEY9, _F64, _KEY14 = 0x8B, 0xA9, 0xCB, 0xAE
+_ID_AT = 35  # the id's first byte: a positive fixint, or 0xCC (uint8) / 0xCD (uint16) tag
+
+
+def own_frame_filter(standard_ids: Iterable[int]) -> list[tuple[int, int, int, int]]:
+    """Classic BPF program (code, jt, jf, k) that drops python-can udp_multicast datagrams of
+    standard data frames with one of ``standard_ids`` and accepts every other datagram."""
+    ids = sorted({int(i) for i in standard_ids})
+    if any(not 0 <= i <= 0x7FF for i in ids):
+        raise ValueError("standard CAN identifiers are 0..0x7FF")
+    LDB, LDH, LDW, LDLEN = 0x30, 0x28, 0x20, 0x80  # BPF_LD | size | BPF_ABS, BPF_LD | BPF_LEN
+    JEQ, JGT, JGE, RET, TAX, TXA = 0x15, 0x25, 0x35, 0x06, 0x07, 0x87
+    P = _UDP_PAYLOAD
+    # (code, k, jump-if-true label, jump-if-false label); labels resolved below
+    # shorter than the last byte read (the uint16 id's is_remote_frame): received, as any
+    # datagram this program cannot read (a load past the end would drop it)
+    shortest = P + _ID_AT + 1 + 2 + 15 + 17 + 1
+    asm: list = [
+        (LDLEN, 0, None, None),
+        (JGE, shortest, None, "accept"),
+        (LDB, P, None, None),
+        (JEQ, _MAP11, None, "accept"),
+        (LDB, P + 1, None, None),
+        (JEQ, _KEY9, None, "accept"),
+        (LDB, P + 11, None, None),
+        (JEQ, _F64, None, "accept"),
+        (LDB, P + 20, None, None),
+        (JEQ, _KEY14, None, "accept"),
+        (LDW, P + 21, None, None),
+        (JEQ, int.from_bytes(b"arbi", "big"), None, "accept"),
+        (LDB, P + _ID_AT, None, None),
+        (JGT, 0x7F, "tagged", None),
+    ]
+    # the id into X, then accept unless is_extended_id (after the id, 0xAE and the 14 bytes of
+    # its key) and is_remote_frame (after that, 0xAF and 15 bytes) are false (0xC2); the id
+    # back into A for the comparisons
+    def id_then_check(load: int, value_at: int, width: int) -> list:
+        extended_at = value_at + width + 15
+        return [
+            (load, P + value_at, None, None),
+            (TAX, 0, None, None),
+            (LDB, P + extended_at, None, None),
+            (JEQ, 0xC2, None, "accept"),
+            (LDB, P + extended_at + 17, None, None),
+            (JEQ, 0xC2, None, "accept"),
+            (TXA, 0, None, None),
+            ("jump", "compare", None, None),
+        ]
+
+    asm += id_then_check(LDB, _ID_AT, 1)  # positive fixint: the tag is the id
+    asm += [("tagged", None, None, None), (JEQ, 0xCC, None, "uint16")]
+    asm += id_then_check(LDB, _ID_AT + 1, 1)
+    asm += [("uint16", None, None, None), (JEQ, 0xCD, None, "accept")]
+    asm += id_then_check(LDH, _ID_AT + 1, 2)  # BPF loads are big-endian, as msgpack is
+    asm.append(("compare", None, None, None))
+    for i in ids:
+        asm.append((JEQ, i, "drop", None))
+    asm += [("accept", None, None, None), (RET, 0xFFFFFFFF, None, None)]
+    asm += [("drop", None, None, None), (RET, 0, None, None)]
+    # resolve: labels are the entries with a str code; jumps are relative to the next instruction
+    where: dict[str, int] = {}
+    out: list = []
+    for ins in asm:
+        if isinstance(ins[0], str) and ins[0] != "jump":
+            where[ins[0]] = len(out)
+        else:
+            out.append(ins)
+    prog = []
+    for n, (code, k, jt, jf) in enumerate(out):
+        if code == "jump":
+            prog.append((0x05, 0, 0, where[k] - n - 1))  # BPF_JMP | BPF_JA
+            continue
+        t = where[jt] - n - 1 if jt else 0
+        f = where[jf] - n - 1 if jf else 0
+        if not (0 <= t <= 255 and 0 <= f <= 255):
+            raise ValueError("too many identifiers for one filter")
+        prog.append((code, t, f, k))
+    return prog
+
+
 def socketcan_available(channel: str = "vcan0") -> tuple[bool, str]:
     """(usable, reason): whether this kernel has SocketCAN and ``channel`` exists."""
     import os
@@ -268,13 +390,121 @@ def socketcan_available(channel: str = "vcan0") -> tuple[bool, str]:
     return True, ""
 
 
-class RigCodec:
-    """Encode/decode rig frames by COB-ID through the DBC (one cantools Message per identifier)."""
+class _StructLayout:
+    """A message's payload as one ``struct`` format: its signals byte-aligned little-endian
+    integers of 8, 16, 32 or 64 bits, encoded and decoded as cantools' ``Message.encode`` /
+    ``decode`` do (rounding, scaling, saturation to the field) at a tenth of the cost."""
 
-    def __init__(self, db=None):
+    _CODES = {8: "b", 16: "h", 32: "i", 64: "q"}
+
+    def __init__(self, msg):
+        from cantools.database.conversion import LinearConversion
+
+        fmt, at = "<", 0
+        # (name, lo, hi, scale, offset, raw lo, raw hi, to SI: None linear, True the raw value)
+        self.signals = []
+        for sig in sorted(msg.signals, key=lambda s: s.start):
+            fmt += "x" * (sig.start // 8 - at)
+            code = self._CODES[sig.length]
+            fmt += code if sig.is_signed else code.upper()
+            at = sig.start // 8 + sig.length // 8
+            raw_lo, raw_hi = (
+                (-(1 << (sig.length - 1)), (1 << (sig.length - 1)) - 1)
+                if sig.is_signed
+                else (0, (1 << sig.length) - 1)
+            )
+            conv = sig.conversion
+            linear = type(conv) is LinearConversion
+            # integer identity (a count, a state, a choice's number): the raw value itself
+            raw_itself = not linear and all(
+                type(conv.raw_to_scaled(r, False)) is int and conv.raw_to_scaled(r, False) == r
+                for r in (0, 1, raw_lo, raw_hi)
+            )
+            self.signals.append(
+                (
+                    sig.name,
+                    sig.minimum,
+                    sig.maximum,
+                    sig.scale,
+                    sig.offset,
+                    raw_lo,
+                    raw_hi,
+                    None
+                    if linear
+                    else True
+                    if raw_itself
+                    else (lambda raw, c=conv: c.raw_to_scaled(raw, False)),
+                )
+            )
+        fmt += "x" * (msg.length - at)
+        self.struct = struct.Struct(fmt)
+        self.length = msg.length
+
+    @classmethod
+    def of(cls, msg) -> "_StructLayout | None":
+        ends = []
+        for s in msg.signals:
+            if not (
+                s.byte_order == "little_endian"
+                and not s.is_float
+                and s.start % 8 == 0
+                and s.length in cls._CODES
+                and s.multiplexer_ids is None
+                and not s.is_multiplexer
+            ):
+                return None
+            ends.append((s.start // 8, s.start // 8 + s.length // 8))
+        ends.sort()
+        if any(a[1] > b[0] for a, b in zip(ends, ends[1:])) or (ends and ends[-1][1] > msg.length):
+            return None  # overlapping fields or a field past the length: cantools' business
+        return cls(msg)
+
+    def encode(self, values: Mapping[str, float]) -> bytes:
+        raws = []
+        for name, lo, hi, scale, offset, raw_lo, raw_hi, _ in self.signals:
+            v = float(values.get(name, 0.0))
+            if v != v:
+                v = 0.0
+            if lo is not None and v < lo:
+                v = lo
+            if hi is not None and v > hi:
+                v = hi
+            raw = round((v - offset) / scale)
+            raws.append(raw_lo if raw < raw_lo else raw_hi if raw > raw_hi else raw)
+        return self.struct.pack(*raws)
+
+    def decode(self, payload: bytes) -> dict[str, float]:
+        out = {}
+        for (name, _, _, scale, offset, _, _, to_si), raw in zip(
+            self.signals, self.struct.unpack_from(payload)
+        ):
+            if to_si is None:
+                out[name] = raw * scale + offset
+            elif to_si is True:
+                out[name] = raw
+            else:
+                out[name] = to_si(raw)
+        return out
+
+
+class RigCodec:
+    """Encode/decode rig frames by COB-ID through the DBC (one cantools Message per identifier).
+
+    Messages whose signals are all byte-aligned little-endian integers (every one of the rig's
+    but the EMCY, whose vendor field is 40 bits) go through a ``struct`` layout made from the
+    DBC, the same bytes and values as cantools gives (``fast=False``: cantools for every one).
+    """
+
+    def __init__(self, db=None, fast: bool = True):
         self.db = db if db is not None else load_dbc()
         self._by_id = {m.frame_id: m for m in self.db.messages}
         self._lengths = {fid: accepted_lengths(m) for fid, m in self._by_id.items()}
+        self._fast: dict[int, _StructLayout] = {}
+        if fast:
+            for fid, m in self._by_id.items():
+                layout = _StructLayout.of(m)
+                if layout is not None:
+                    self._fast[fid] = layout
 
     def knows(self, frame_id: int) -> bool:
         return frame_id in self._by_id
@@ -294,6 +524,9 @@ class RigCodec:
         Saturation is what the real node does: a sensor value beyond its field's range is sent
         as the field's extreme, never wrapped.
         """
+        fast = self._fast.get(frame_id)
+        if fast is not None:
+            return fast.encode(values)
         msg = self._by_id[frame_id]
         data = {}
         for sig in msg.signals:
@@ -316,8 +549,13 @@ class RigCodec:
     def decode(self, frame_id: int, data: bytes) -> dict[str, float]:
         """SI values of a frame whose length :meth:`length_ok` accepted (signals past a shorter
         frame's data are 0; bytes past the DBC's length, as a SYNC's counter, are not decoded)."""
-        msg = self._by_id[frame_id]
+        fast = self._fast.get(frame_id)
         payload = bytes(data)
+        if fast is not None:
+            if len(payload) < fast.length:
+                payload = payload + bytes(fast.length - len(payload))
+            return fast.decode(payload)
+        msg = self._by_id[frame_id]
         if len(payload) < msg.length:
             payload = payload + bytes(msg.length - len(payload))
         return msg.decode(payload, decode_choices=False, scaling=True)

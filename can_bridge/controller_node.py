@@ -66,6 +66,9 @@ LSS_SPEED_LIMIT_RAD_S = HSS_SPEED_LIMIT_RAD_S / 40.0
 MAX_LSS_ANGLE_RAD = 0.6
 
 CYCLE_TPDOS = (TPDO1, TPDO2, RIG_TPDO1)
+#: every identifier the controller sends: on a datagram bus their loopback copies are dropped
+#: in the kernel (bus.make_bus ``own_ids``)
+OWN_IDS = (NMT_COB_ID, SYNC_COB_ID, RPDO1, RPDO2)
 #: at a cycle's TPDO deadline, longest the controller drains frames already queued [s]
 DRAIN_BUDGET_S = 0.0003
 

@@ -58,6 +58,16 @@ TPDO1 = 0x180 + DRIVE_NODE_ID
 TPDO2 = 0x280 + DRIVE_NODE_ID
 RIG_TPDO1 = 0x180 + RIG_IO_NODE_ID
 DRIVE_EMCY = 0x080 + DRIVE_NODE_ID
+#: every identifier the drive node sends (the drive's and the rig I/O node's frames): on a
+#: datagram bus their loopback copies are dropped in the kernel (bus.make_bus ``own_ids``)
+OWN_IDS = (
+    TPDO1,
+    TPDO2,
+    RIG_TPDO1,
+    DRIVE_EMCY,
+    HEARTBEAT_BASE + DRIVE_NODE_ID,
+    HEARTBEAT_BASE + RIG_IO_NODE_ID,
+)
 
 #: an RPDO1 target beyond this multiple of the drive's limit is rejected, not clamped
 REJECT_FACTOR = 1.5

@@ -336,7 +336,7 @@ def drive(
     """Nodes 1 (CiA 402 drive) and 2 (rig I/O) around the rig model."""
     set_items = _node_items(model_items, set_items, rate_hz)
     from can_bridge.bus import make_bus
-    from can_bridge.drive_node import DriveConfig, DriveNode
+    from can_bridge.drive_node import OWN_IDS, DriveConfig, DriveNode
     from pals_cli.bridge_parts import make_plant
 
     if rpdo_timeout_periods < 1:
@@ -346,7 +346,7 @@ def drive(
     stop = _stop_event()
     the_plant = make_plant(plant, road, _overrides(set_items), seed, engine)
     rt = _set_rt_priority(rt_priority, cpus, timing)
-    bus = make_bus(interface, channel, bitrate)
+    bus = make_bus(interface, channel, bitrate, own_ids=OWN_IDS)
     try:
         import dataclasses
 
@@ -469,7 +469,7 @@ def controller(
     """SYNC producer, NMT master and H-inf controller; exits 3 on a safety stop."""
     set_items = _node_items(model_items, set_items, rate_hz, duration_s)
     from can_bridge.bus import make_bus
-    from can_bridge.controller_node import ControllerConfig, ControllerNode
+    from can_bridge.controller_node import OWN_IDS, ControllerConfig, ControllerNode
     from pals_cli.bridge_parts import make_law
 
     stop = _stop_event()
@@ -487,7 +487,7 @@ def controller(
         pace_lag_syncs=pace_lag_syncs,
     )
     rt = _set_rt_priority(rt_priority, cpus, timing)
-    bus = make_bus(interface, channel, bitrate)
+    bus = make_bus(interface, channel, bitrate, own_ids=OWN_IDS)
     try:
         result = ControllerNode(bus, the_law, cfg).run(stop)
     finally:

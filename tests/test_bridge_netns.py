@@ -392,6 +392,52 @@ for bus in (fast, slow, tx):
     assert p.returncode == 0 and out.decode().startswith("ok 4"), err.decode()[-2000:]
 
 
+def test_a_node_does_not_receive_its_own_frames_and_others_receive_them(ns):
+    code = r"""
+import can, socket, time
+from can_bridge.bus import drop_own_frames, make_bus
+own_ids = (0x000, 0x080, 0x181, 0x7FF)
+node = make_bus("udp_multicast", None, own_ids=own_ids)
+other = make_bus("udp_multicast", None)
+sent = []
+for fid in (0x000, 0x001, 0x07F, 0x080, 0x0FF, 0x181, 0x182, 0x7FF):
+    for ext in (False, True):
+        sent.append(can.Message(arbitration_id=fid, data=bytes(8), is_extended_id=ext))
+sent.append(can.Message(arbitration_id=0x181, is_remote_frame=True, dlc=8, is_extended_id=False))
+for m in sent:
+    node.send(m)
+    time.sleep(0.001)
+raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+raw.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)   # this host only
+raw.sendto(b"\x8b\xa9timestamp", ("239.74.163.2", node._multicast.port))   # no python-can layout
+time.sleep(0.2)
+def drain(bus):
+    got = []
+    while True:
+        try:
+            m = bus.recv(0.2)
+        except can.CanOperationError:
+            got.append("unpack error")
+            continue
+        if m is None:
+            return got
+        got.append((m.arbitration_id, m.is_extended_id, m.is_remote_frame))
+mine, theirs = drain(node), drain(other)
+expect = [(m.arbitration_id, m.is_extended_id, m.is_remote_frame) for m in sent]
+dropped = [e for e in expect if e[0] in own_ids and not e[1] and not e[2]]
+assert theirs == expect + ["unpack error"], theirs
+assert mine == [e for e in expect if e not in dropped] + ["unpack error"], mine
+assert len(dropped) == 4
+assert drop_own_frames(can.Bus(interface="virtual", channel="x"), own_ids) is False
+print("ok", len(mine), len(theirs))
+for bus in (node, other):
+    bus.shutdown()
+"""
+    p = ns.python(code)
+    out, err = p.communicate(timeout=60)
+    assert p.returncode == 0 and out.decode().startswith("ok 14 18"), err.decode()[-2000:]
+
+
 #: Table III's rows for the 2 Hz harmonic road (the paper gives the motoring peak for the bump
 #: and the sweep only): RMS of the sprung acceleration and of the deflection, mean PMSM power
 #: in motoring, generating and in total
