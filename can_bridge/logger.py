@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import operator
 import os
 import time
 from collections import Counter
@@ -183,6 +184,18 @@ class GatewayLogger:
                 sigs = topic.signal_names
             self.mcap.add_topic(topic, sigs)
             self._topics[topic.name] = sigs
+        # a cycle's rows: its frames' decoded values picked per topic (in the topic's order)
+        self._frame_nan = {
+            fid: {sig.name: math.nan for sig in self.codec.message(fid).signals} for fid in CYCLE_IDS
+        }
+        self._row_nan = {
+            s: math.nan for name, sigs in self._topics.items() if name != NETWORK_TOPIC for s in sigs
+        }
+        self._pickers = [
+            (name, operator.itemgetter(*sigs) if len(sigs) > 1 else (lambda v, s=sigs[0]: (v[s],)))
+            for name, sigs in self._topics.items()
+            if name != NETWORK_TOPIC
+        ]
         meta = {
             "source": "pals bridge log",
             "time_base": self.time_base,
@@ -238,13 +251,13 @@ class GatewayLogger:
                 self._first_sync_s = self._time(wall, False)
             self._sync_wall = wall
         t = self._time(wall, is_sync)
-        if not msg.is_error_frame:
-            self._cycle_bits += frame_bits(len(msg.data or b""), msg.is_extended_id)
+        data = bytes(msg.data or b"")
+        bits = 0 if msg.is_error_frame else frame_bits(len(data), msg.is_extended_id)
+        self._cycle_bits += bits
         if st.first_s is None:
             st.first_s = t
         st.last_s = t
-        self._bus_load(t, msg)
-        data = bytes(msg.data or b"")
+        self._bus_load(t, bits)
         # files: every frame, as received (timestamp in the chosen time base); the copies are
         # made only for the writers there are (an MCAP-only logger makes none)
         if self._writers:
@@ -342,22 +355,19 @@ class GatewayLogger:
             self._cycle = {}
             return
         c = self._cycle
-        vals: dict[str, float] = {}
-        for fid in CYCLE_IDS:
-            msg = self.codec.message(fid)
-            got = c.get(fid)
-            for s in msg.signals:
-                vals[s.name] = float(got[s.name]) if got is not None else math.nan
-        vals["mode_of_operation"] = self._mode
         rig = c.get(RIG_TPDO1)
         if rig is not None:
             self._net_last["rig_io_sample_counter"] = float(rig["rig_io_sample_counter"])
         if c:
+            vals = dict(self._row_nan)  # every per-cycle topic's signal, NaN until a frame has it
+            for fid in CYCLE_IDS:
+                got = c.get(fid)
+                vals.update(got if got is not None else self._frame_nan[fid])
+            vals["mode_of_operation"] = self._mode
             t = self._cycle_time
-            for topic, sigs in self._topics.items():
-                if topic == NETWORK_TOPIC:
-                    continue
-                self._rows.setdefault(topic, []).append((t, [vals.get(s, math.nan) for s in sigs]))
+            rows = self._rows
+            for topic, pick in self._pickers:
+                rows.setdefault(topic, []).append((t, pick(vals)))
             self.stats.cycles += 1
         self._cycle = {}
         self._cycle_time = None
@@ -370,31 +380,29 @@ class GatewayLogger:
 
         if self._raw:
             n = len(self._raw)
-            data = np.zeros((n, 8), dtype=np.uint8)
-            for i, (_, _, d, _) in enumerate(self._raw):
-                data[i, : len(d)] = np.frombuffer(d, dtype=np.uint8)
+            times, ids, payloads, extended = zip(*self._raw)  # payloads of at most 8 bytes
+            data = np.frombuffer(
+                b"".join(d if len(d) == 8 else d.ljust(8, b"\0") for d in payloads), np.uint8
+            ).reshape(n, 8)
             self.mcap.write_raw_can_block(
-                np.array([r[0] for r in self._raw]),
-                np.array([r[1] for r in self._raw]),
+                np.array(times),
+                np.array(ids),
                 data,
-                np.array([len(r[2]) for r in self._raw]),
-                is_extended=np.array([r[3] for r in self._raw]),
+                np.fromiter(map(len, payloads), dtype=np.int64, count=n),
+                is_extended=np.array(extended),
                 channel=self.channel,
             )
             self._raw = []
         for topic, rows in self._rows.items():
             if rows:
-                self.mcap.write_block(
-                    topic,
-                    np.array([r[0] for r in rows]),
-                    np.array([r[1] for r in rows], dtype=float),
-                )
+                times, values = zip(*rows)
+                self.mcap.write_block(topic, np.array(times), np.array(values, dtype=float))
         self._rows = {}
         # into the chunks (a full one goes to the file); the open cycle's row comes at its end,
         # stamped with the cycle's start: hold the frames since then (log-time order)
         self.mcap.write_held(before_s=self._cycle_time)
 
-    def _bus_load(self, t: float, msg: can.Message) -> None:
+    def _bus_load(self, t: float, bits: int) -> None:
         st = self.stats
         if st._window_start is None:
             st._window_start = t
@@ -402,8 +410,7 @@ class GatewayLogger:
             st.load_windows.append(st._window_bits / self.bitrate)
             st._window_bits = 0
             st._window_start += 1.0
-        if not msg.is_error_frame:
-            st._window_bits += frame_bits(len(msg.data or b""), msg.is_extended_id)
+        st._window_bits += bits
 
     def _maybe_flush(self) -> None:
         now = time.monotonic()
