@@ -241,7 +241,9 @@ class GatewayLogger:
         st = self.stats
         st.frames += 1
         fid = msg.arbitration_id
-        is_sync = not msg.is_error_frame and fid == SYNC_COB_ID and not msg.is_extended_id
+        is_sync = fid == SYNC_COB_ID and not (
+            msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id
+        )  # a data frame: an RTR on the SYNC's id is none (CiA 301)
         if is_sync:
             self._end_cycle()
             self._sync_index += 1
@@ -655,7 +657,9 @@ class RoadStartLogger:
         self._maybe_flush()
 
     def _to_main(self, msg: can.Message) -> None:
-        if msg.arbitration_id == SYNC_COB_ID and not msg.is_extended_id and not msg.is_error_frame:
+        if msg.arbitration_id == SYNC_COB_ID and not (
+            msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id
+        ):
             self.syncs += 1
         self.main.on_message(msg)
 

@@ -127,6 +127,39 @@ def test_sync_time_base_puts_sync_k_at_k_periods(tmp_path):
     assert all(b.timestamp >= a.timestamp for a, b in zip(back, back[1:]))
 
 
+def test_a_remote_frame_on_the_sync_id_is_no_sync(tmp_path):
+    """A SYNC is a data frame (CiA 301): an RTR on 0x080 neither starts a cycle nor moves the
+    sync time base; the road-start logger counts it in no SYNC count either."""
+    from can_bridge.logger import RoadStartLogger
+
+    t = 1000.0
+    msgs = []
+    for k in range(3):
+        msgs.append(can.Message(timestamp=t + 0.01 * k, arbitration_id=0x080, is_extended_id=False))
+        msgs.append(
+            can.Message(
+                timestamp=t + 0.01 * k + 0.004,
+                arbitration_id=0x080,
+                is_remote_frame=True,
+                is_extended_id=False,
+            )
+        )
+    lg = GatewayLogger([tmp_path / "r.mcap", tmp_path / "r.log"], time_base="sync", period_s=0.01)
+    for m in msgs:
+        lg.on_message(m)
+    s = lg.close()
+    assert s["rejects"]["non_data"] == 3 and s["per_id"] == {"0x080": 3}
+    back = list(read_frames(tmp_path / "r.log").frames.to_messages())
+    syncs = [m.timestamp for m in back if not m.is_remote_frame]
+    assert syncs == pytest.approx([0.0, 0.01, 0.02])
+    road = RoadStartLogger(GatewayLogger([tmp_path / "m.log"]), GatewayLogger([tmp_path / "s.log"]))
+    road.started = True
+    for m in msgs:
+        road.on_message(m)
+    assert road.syncs == 3 and road.syncs_seen == 3
+    road.close()
+
+
 def test_bad_outputs_are_config_errors(tmp_path):
     from analysis.errors import ConfigError
 
