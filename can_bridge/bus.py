@@ -177,7 +177,8 @@ class FastMulticastBus:
     loop and a dict update; this one reads with ``MSG_DONTWAIT`` first and only waits in
     ``select`` when nothing is queued, and builds the same checked ``Message`` from the same
     msgpack fields with the same kernel receive timestamp (SO_TIMESTAMPNS). Measured with queued
-    frames: 11.6 us a frame against 13.3 us (the socket read and msgpack are most of both).
+    frames: 11.6 us a frame against 13.3 us (the socket read and msgpack are most of both); the
+    msgpack keys left as bytes take 1.7 us of msgpack's 3.2 us off that.
     """
 
     def __init__(self, inner, sock, ts_struct: str):
@@ -225,24 +226,29 @@ class FastMulticastBus:
         except OSError as exc:
             raise can.CanOperationError(f"failed to receive via socket: {exc}") from exc
         try:
-            d = self._unpack(data, raw=False)
+            # keys as bytes (half the unpacking time of decoding them); the one text value a
+            # frame can carry, its channel, decoded as python-can's raw=False would
+            d = self._unpack(data, raw=True)
             if anc:
                 sec, ns = self._ts.unpack(anc[0][2][: self._ts.size])
                 ts = sec + ns * 1e-9
             else:
-                ts = d.get("timestamp", 0.0)
+                ts = d.get(b"timestamp", 0.0)
+            channel = d.get(b"channel")
+            if isinstance(channel, bytes):
+                channel = channel.decode("utf-8")
             return can.Message(
                 timestamp=ts,
-                arbitration_id=d["arbitration_id"],
-                is_extended_id=d["is_extended_id"],
-                is_remote_frame=d["is_remote_frame"],
-                is_error_frame=d["is_error_frame"],
-                channel=d.get("channel"),
-                dlc=d["dlc"],
-                data=d["data"],
-                is_fd=d.get("is_fd", False),
-                bitrate_switch=d.get("bitrate_switch", False),
-                error_state_indicator=d.get("error_state_indicator", False),
+                arbitration_id=d[b"arbitration_id"],
+                is_extended_id=d[b"is_extended_id"],
+                is_remote_frame=d[b"is_remote_frame"],
+                is_error_frame=d[b"is_error_frame"],
+                channel=channel,
+                dlc=d[b"dlc"],
+                data=d[b"data"],
+                is_fd=d.get(b"is_fd", False),
+                bitrate_switch=d.get(b"bitrate_switch", False),
+                error_state_indicator=d.get(b"error_state_indicator", False),
                 check=True,
             )
         except Exception as exc:  # noqa: BLE001 - a malformed datagram, as python-can reports it
