@@ -332,6 +332,7 @@ def own_frame_filter(standard_ids: Iterable[int]) -> list[tuple[int, int, int, i
         (LDB, P + _ID_AT, None, None),
         (JGT, 0x7F, "tagged", None),
     ]
+
     # the id into X, then accept unless is_extended_id (after the id, 0xAE and the 14 bytes of
     # its key) and is_remote_frame (after that, 0xAF and 15 bytes) are false (0xC2); the id
     # back into A for the comparisons

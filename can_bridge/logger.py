@@ -159,7 +159,8 @@ class GatewayLogger:
         self._net_last = {s: math.nan for s in schema.NETWORK.signal_names}
         self._closed = False
         self.summary: dict | None = None
-        self._raw: list[tuple[float, int, bytes, bool]] = []  # MCAP batches, written at least
+        # MCAP batches (time, id, payload, extended, remote, dlc), written at least
+        self._raw: list[tuple[float, int, bytes, bool, bool, int]] = []
         self._rows: dict[str, list] = {}  # every flush interval
 
     # -- setup -----------------------------------------------------------------------------
@@ -186,10 +187,14 @@ class GatewayLogger:
             self._topics[topic.name] = sigs
         # a cycle's rows: its frames' decoded values picked per topic (in the topic's order)
         self._frame_nan = {
-            fid: {sig.name: math.nan for sig in self.codec.message(fid).signals} for fid in CYCLE_IDS
+            fid: {sig.name: math.nan for sig in self.codec.message(fid).signals}
+            for fid in CYCLE_IDS
         }
         self._row_nan = {
-            s: math.nan for name, sigs in self._topics.items() if name != NETWORK_TOPIC for s in sigs
+            s: math.nan
+            for name, sigs in self._topics.items()
+            if name != NETWORK_TOPIC
+            for s in sigs
         }
         self._pickers = [
             (name, operator.itemgetter(*sigs) if len(sigs) > 1 else (lambda v, s=sigs[0]: (v[s],)))
@@ -276,7 +281,7 @@ class GatewayLogger:
                     channel=self.channel,
                 )
             else:
-                self._raw.append((t, fid, data, msg.is_extended_id))
+                self._raw.append((t, fid, data, msg.is_extended_id, msg.is_remote_frame, msg.dlc))
                 if len(self._raw) >= BATCH_FRAMES:
                     self._flush_batches()
         # decode and count
@@ -382,16 +387,19 @@ class GatewayLogger:
 
         if self._raw:
             n = len(self._raw)
-            times, ids, payloads, extended = zip(*self._raw)  # payloads of at most 8 bytes
+            # payloads of at most 8 bytes; a remote frame's dlc is the length it requests
+            times, ids, payloads, extended, remote, dlcs = zip(*self._raw)
             data = np.frombuffer(
                 b"".join(d if len(d) == 8 else d.ljust(8, b"\0") for d in payloads), np.uint8
             ).reshape(n, 8)
+            rtr = np.array(remote)
             self.mcap.write_raw_can_block(
                 np.array(times),
                 np.array(ids),
                 data,
-                np.fromiter(map(len, payloads), dtype=np.int64, count=n),
+                np.where(rtr, dlcs, np.fromiter(map(len, payloads), dtype=np.int64, count=n)),
                 is_extended=np.array(extended),
+                is_remote=rtr,
                 channel=self.channel,
             )
             self._raw = []

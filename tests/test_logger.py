@@ -160,6 +160,44 @@ def test_a_remote_frame_on_the_sync_id_is_no_sync(tmp_path):
     road.close()
 
 
+def test_a_remote_frame_keeps_its_flag_and_requested_length_in_every_format(tmp_path):
+    t = 1000.0
+    msgs = [
+        can.Message(timestamp=t, arbitration_id=0x080, is_extended_id=False),
+        can.Message(
+            timestamp=t + 0.001,
+            arbitration_id=0x181,
+            is_remote_frame=True,
+            dlc=8,
+            is_extended_id=False,
+        ),
+        can.Message(timestamp=t + 0.002, arbitration_id=0x181, data=bytes(8), is_extended_id=False),
+        can.Message(
+            timestamp=t + 0.003,
+            arbitration_id=0x1ABCDE,
+            is_remote_frame=True,
+            dlc=3,
+            is_extended_id=True,
+        ),
+    ]
+    outs = [tmp_path / f"r{s}" for s in (".mcap", ".log", ".asc", ".blf")]
+    lg = GatewayLogger(outs)
+    for m in msgs:
+        lg.on_message(m)
+    lg.close()
+    raw = read_mcap_tables(outs[0]).raw_can
+    assert raw["is_remote"].tolist() == [False, True, False, True]
+    assert raw["dlc"].tolist() == [0, 8, 8, 3] and raw["is_extended"].tolist()[3]
+    for p in outs[1:]:
+        back = list(read_frames(p).frames.to_messages())
+        assert [(m.is_remote_frame, m.dlc) for m in back] == [
+            (False, 0),
+            (True, 8),
+            (False, 8),
+            (True, 3),
+        ], p
+
+
 def test_bad_outputs_are_config_errors(tmp_path):
     from analysis.errors import ConfigError
 

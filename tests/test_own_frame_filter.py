@@ -76,9 +76,11 @@ def should_drop(msg: can.Message) -> bool:
 def test_the_filter_drops_exactly_the_own_standard_data_frames():
     prog = own_frame_filter(OWN)
     rng = random.Random(7)
-    ids = set(OWN) | {0x001, 0x07E, 0x081, 0x0FE, 0x101, 0x182, 0x7FE} | {
-        rng.randrange(0x800) for _ in range(300)
-    }
+    ids = (
+        set(OWN)
+        | {0x001, 0x07E, 0x081, 0x0FE, 0x101, 0x182, 0x7FE}
+        | {rng.randrange(0x800) for _ in range(300)}
+    )
     checked = 0
     for fid in sorted(ids):
         for extended in (False, True):

@@ -67,9 +67,9 @@ def test_decode_gives_cantools_values_and_types(fid):
     payloads += [p + b"\x01" for p in payloads[:50]] if n < 8 else []  # a byte past the length
     for p in payloads:
         got, ref = FAST.decode(fid, p), REFERENCE.decode(fid, p)
-        assert got == ref and [type(x) for x in got.values()] == [
-            type(ref[k]) for k in got
-        ], p.hex()
+        assert got == ref and [type(x) for x in got.values()] == [type(ref[k]) for k in got], (
+            p.hex()
+        )
 
 
 def test_emcy_still_goes_through_cantools():
