@@ -104,6 +104,8 @@ class GatewayLogger:
         self.period_s = period_s
         self.channel = channel
         self.flush_interval_s = flush_interval_s
+        #: flush every ``flush_interval_s`` from on_message (off where a RoadStartLogger does it)
+        self.auto_flush = True
         self.mcap_encoding = mcap_encoding  # message encoding of .mcap outputs: protobuf | json
         self.stats = LoggerStats()
         self.paths = [Path(p) for p in outputs]
@@ -299,7 +301,8 @@ class GatewayLogger:
             st.per_id[fid] += 1
             if self.mcap is not None:
                 self._decode(fid, data, t)
-        self._maybe_flush()
+        if self.auto_flush:
+            self._maybe_flush()
 
     def _to_files(self, msg: can.Message, fid: int, data: bytes, t: float, wall: float) -> None:
         def at(stamp: float) -> can.Message:
@@ -607,6 +610,7 @@ class RoadStartLogger:
     ):
         self.main = main
         self.startup = startup
+        main.auto_flush = startup.auto_flush = False  # flushed together, on this one's interval
         self.period_s = main.period_s
         self.progress_path = Path(progress_path) if progress_path else None
         self.max_cycle_frames = int(max_cycle_frames)
