@@ -312,10 +312,10 @@ def own_frame_filter(standard_ids: Iterable[int]) -> list[tuple[int, int, int, i
     LDB, LDH, LDW, LDLEN = 0x30, 0x28, 0x20, 0x80  # BPF_LD | size | BPF_ABS, BPF_LD | BPF_LEN
     JEQ, JGT, JGE, RET, TAX, TXA = 0x15, 0x25, 0x35, 0x06, 0x07, 0x87
     P = _UDP_PAYLOAD
-    # (code, k, jump-if-true label, jump-if-false label); labels resolved below
-    # shorter than the last byte read (the uint16 id's is_remote_frame): received, as any
-    # datagram this program cannot read (a load past the end would drop it)
+    # a datagram shorter than the last byte read (the uint16 id's is_remote_frame) is
+    # received, as any this program cannot read (a load past the end would drop it)
     shortest = P + _ID_AT + 1 + 2 + 15 + 17 + 1
+    # (code, k, jump-if-true label, jump-if-false label); labels resolved below
     asm: list = [
         (LDLEN, 0, None, None),
         (JGE, shortest, None, "accept"),

@@ -161,24 +161,20 @@ def test_a_remote_frame_on_the_sync_id_is_no_sync(tmp_path):
 
 
 def test_a_remote_frame_keeps_its_flag_and_requested_length_in_every_format(tmp_path):
-    t = 1000.0
+    def remote(dt: float, fid: int, dlc: int, extended: bool) -> can.Message:
+        return can.Message(
+            timestamp=1000.0 + dt,
+            arbitration_id=fid,
+            is_remote_frame=True,
+            dlc=dlc,
+            is_extended_id=extended,
+        )
+
     msgs = [
-        can.Message(timestamp=t, arbitration_id=0x080, is_extended_id=False),
-        can.Message(
-            timestamp=t + 0.001,
-            arbitration_id=0x181,
-            is_remote_frame=True,
-            dlc=8,
-            is_extended_id=False,
-        ),
-        can.Message(timestamp=t + 0.002, arbitration_id=0x181, data=bytes(8), is_extended_id=False),
-        can.Message(
-            timestamp=t + 0.003,
-            arbitration_id=0x1ABCDE,
-            is_remote_frame=True,
-            dlc=3,
-            is_extended_id=True,
-        ),
+        can.Message(timestamp=1000.0, arbitration_id=0x080, is_extended_id=False),
+        remote(0.001, 0x181, 8, False),
+        can.Message(timestamp=1000.002, arbitration_id=0x181, data=bytes(8), is_extended_id=False),
+        remote(0.003, 0x1ABCDE, 3, True),
     ]
     outs = [tmp_path / f"r{s}" for s in (".mcap", ".log", ".asc", ".blf")]
     lg = GatewayLogger(outs)
