@@ -99,6 +99,8 @@ class GatewayLogger:
         if time_base == "sync" and not (period_s and period_s > 0):
             raise ConfigError("time base 'sync' needs the SYNC period (--rate)")
         self.codec = codec or RigCodec()
+        #: the DBC's accepted payload lengths per identifier (an unknown one has none)
+        self._lengths = {m.frame_id: self.codec.lengths(m.frame_id) for m in self.codec.db.messages}
         self.bitrate = int(bitrate)
         self.time_base = time_base
         self.period_s = period_s
@@ -293,9 +295,9 @@ class GatewayLogger:
             st.rejects["non_data"] += 1
         elif msg.is_extended_id:
             st.rejects["extended_id"] += 1
-        elif not self.codec.knows(fid):
+        elif (lengths := self._lengths.get(fid)) is None:
             st.rejects["unknown_id"] += 1
-        elif not self.codec.length_ok(fid, len(data)):
+        elif len(data) not in lengths:
             st.rejects["bad_length"] += 1
         else:
             st.per_id[fid] += 1
@@ -636,18 +638,18 @@ class RoadStartLogger:
 
     def on_message(self, msg: can.Message) -> None:
         self.frames += 1
-        if msg.arbitration_id == SYNC_COB_ID and not (
-            msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id
-        ):
+        fid = msg.arbitration_id
+        plain = not (msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id)
+        if plain and fid == SYNC_COB_ID:
             self.syncs_seen += 1
         if self.frames - self._progress_frames >= PROGRESS_FRAMES:
             self._write_progress()  # behind the bus: the count between flushes too
         if self.started:
-            self._to_main(msg)
+            if plain and fid == SYNC_COB_ID:
+                self.syncs += 1
+            self.main.on_message(msg)
             self._maybe_flush()
             return
-        plain = not (msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id)
-        fid = msg.arbitration_id
         if plain and fid == SYNC_COB_ID:
             self._release()
             self._pending = [msg]
