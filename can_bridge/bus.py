@@ -519,6 +519,11 @@ class RigCodec:
     def lengths(self, frame_id: int) -> tuple[int, ...]:
         return self._lengths[frame_id]
 
+    @property
+    def lengths_by_id(self) -> Mapping[int, tuple[int, ...]]:
+        """The accepted payload lengths of every identifier the DBC knows (one lookup a frame)."""
+        return self._lengths
+
     def length_ok(self, frame_id: int, length: int) -> bool:
         return length in self._lengths.get(frame_id, ())
 

@@ -99,8 +99,7 @@ class GatewayLogger:
         if time_base == "sync" and not (period_s and period_s > 0):
             raise ConfigError("time base 'sync' needs the SYNC period (--rate)")
         self.codec = codec or RigCodec()
-        #: the DBC's accepted payload lengths per identifier (an unknown one has none)
-        self._lengths = {m.frame_id: self.codec.lengths(m.frame_id) for m in self.codec.db.messages}
+        self._lengths = self.codec.lengths_by_id  # an unknown identifier has none
         self.bitrate = int(bitrate)
         self.time_base = time_base
         self.period_s = period_s
