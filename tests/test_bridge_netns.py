@@ -151,16 +151,18 @@ def run_failure(stdout: bytes | None, stderr: bytes | None, out: Path) -> str:
     return "\n".join(parts)
 
 
+def bridge_run(ns, out: Path, *args: str, timeout: float) -> dict:
+    """`pals bridge run ARGS` in the namespace; asserts it exited 0 (saying why not) and returns
+    its run.json."""
+    p = ns.pals(*args, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    stdout, stderr = p.communicate(timeout=timeout)
+    assert p.returncode == 0, run_failure(stdout, stderr, out)
+    return json.loads((out / "run.json").read_text())
+
+
 def test_bridge_run_lockstep_three_processes_then_report(ns, tmp_path):
     out = tmp_path / "run"
-    p = ns.pals(
-        *run_args(out, 1, *BUS, *formats(".mcap", ".blf")),
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-    )
-    stdout, stderr = p.communicate(timeout=120)
-    assert p.returncode == 0, run_failure(stdout, stderr, out)
-    run = json.loads((out / "run.json").read_text())
+    run = bridge_run(ns, out, *run_args(out, 1, *BUS, *formats(".mcap", ".blf")), timeout=120)
     # the logger and the drive were stopped by SIGINT and exited 0 with their files finalised
     assert run["return_codes"] == {"logger": 0, "drive": 0, "controller": 0}
     assert run["controller"]["counts"]["enabled_cycles"] == 200
@@ -180,7 +182,9 @@ def test_bridge_run_rig_plant_hinf_three_processes(ns, tmp_path, scheme):
     lockstep: every cycle controlled, the drive says which engine ran, the log reports."""
     pytest.importorskip("pydrake")
     out = tmp_path / "run"
-    p = ns.pals(
+    run = bridge_run(
+        ns,
+        out,
         "bridge",
         "run",
         "--scheme",
@@ -192,12 +196,8 @@ def test_bridge_run_rig_plant_hinf_three_processes(ns, tmp_path, scheme):
         *BUS,
         "--format",
         ".mcap",
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
+        timeout=180,
     )
-    stdout, stderr = p.communicate(timeout=180)
-    assert p.returncode == 0, run_failure(stdout, stderr, out)
-    run = json.loads((out / "run.json").read_text())
     assert run["drive"]["plant_engine"] == "compiled"
     assert run["controller"]["counts"]["enabled_cycles"] == 200
     assert run["controller"]["counts"]["missing_tpdo_cycles"] == 0
@@ -465,7 +465,9 @@ def bridge_and_simulate(ns, tmp_path: Path, scheme: str, duration: float) -> tup
     """`pals bridge run --lockstep` (three processes on udp_multicast) and `pals simulate` of the
     same case; returns (the run's directory, the simulate MCAP)."""
     out = tmp_path / "run"
-    p = ns.pals(
+    bridge_run(
+        ns,
+        out,
         "bridge",
         "run",
         "--lockstep",
@@ -478,11 +480,8 @@ def bridge_and_simulate(ns, tmp_path: Path, scheme: str, duration: float) -> tup
         "--out",
         str(out),
         *BUS,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
+        timeout=300,
     )
-    stdout, stderr = p.communicate(timeout=300)
-    assert p.returncode == 0, run_failure(stdout, stderr, out)
     sim = tmp_path / "sim.mcap"
     r = subprocess.run(
         [
@@ -587,14 +586,8 @@ def test_a_lockstep_run_keeps_pace_with_its_logger_and_logs_every_cycle(ns, tmp_
     logged 144 s: the receive buffer overflowed.) A lag of 10 makes it wait for the logger's
     progress reports (at most every 10 ms, or 2048 frames, or a flush)."""
     out = tmp_path / "run"
-    p = ns.pals(
-        *run_args(out, 5, *BUS, *formats(".mcap", ".log", ".blf"), "--pace-lag", "10"),
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-    )
-    stdout, stderr = p.communicate(timeout=600)
-    assert p.returncode == 0, run_failure(stdout, stderr, out)
-    run = json.loads((out / "run.json").read_text())
+    args = run_args(out, 5, *BUS, *formats(".mcap", ".log", ".blf"), "--pace-lag", "10")
+    run = bridge_run(ns, out, *args, timeout=600)
     ctl, lg = run["controller"], run["logger"]
     sent, pace = ctl["counts"]["syncs_sent"], ctl["pace"]
     logged = lg["per_id"]["0x080"] + lg["startup"]["per_id"]["0x080"]
