@@ -143,14 +143,13 @@ def _write_channels(
     if codes is None or len(names) < 2:
         frames.channel = names[0] if names else frames.channel
         # a TRC header names the final file
-        write_frames(frames, out, name=dst, time_origin_s=origin_s)
-        return []
+        return write_frames(frames, out, name=dst, time_origin_s=origin_s)
     if out.suffix.lower() != ".log":
-        write_frames(frames, out, name=dst, time_origin_s=origin_s)
+        left_out = write_frames(frames, out, name=dst, time_origin_s=origin_s)
         return [
             f"{dst}: the {out.suffix.lower()} writer keeps one channel: the frames of "
             f"{', '.join(sorted(names))} are written on one"
-        ]
+        ] + left_out
     # each channel's lines by the vectorized writer, put back in the frames' order
     lines: list[bytes] = [b""] * len(frames)
     for k, name in enumerate(names):

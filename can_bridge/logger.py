@@ -70,6 +70,7 @@ class LoggerStats:
     first_s: float | None = None
     last_s: float | None = None
     load_windows: list[float] = field(default_factory=list)  # bus load per completed 1-s window
+    trc_left_out: int = 0  # remote and error frames a .trc output cannot store
     _window_start: float | None = None
     _window_bits: int = 0
 
@@ -327,6 +328,10 @@ class GatewayLogger:
         if self._dated_shift_s and self._dated_writers:
             dated_msg = at(t + self._dated_shift_s)
         for suffix, w in self._writers:
+            if suffix == ".trc" and (msg.is_remote_frame or msg.is_error_frame):
+                # python-can's TRC writer stores neither (it would warn at every one): counted
+                self.stats.trc_left_out += 1
+                continue
             w.on_message_received(file_msg if suffix == ".log" else dated_msg)
             if suffix == ".blf" and self.stats.frames == 1:
                 _rewrite_blf_header(w)
@@ -486,7 +491,7 @@ class GatewayLogger:
             span = st.last_s - st._window_start
             if span > 0.05:
                 windows.append(st._window_bits / self.bitrate / max(span, 1e-9) * 1.0)
-        return {
+        out = {
             "frames": st.frames,
             "duration_s": round(duration, 6),
             "sync_cycles": st.cycles,
@@ -510,6 +515,9 @@ class GatewayLogger:
                 "note": "without bit stuffing (lower bound)",
             },
         }
+        if any(p.suffix.lower() == ".trc" for p in self.paths):
+            out["trc_left_out"] = st.trc_left_out  # remote/error frames not in the .trc file
+        return out
 
 
 def _rewrite_blf_header(w) -> None:

@@ -291,6 +291,75 @@ def test_bad_inputs_raise_one_clear_error(tmp_path):
         read_can_log(tmp_path / "bad.asc")
 
 
+def test_python_can_reader_warnings_become_one_problem_line(tmp_path, caplog):
+    """A damaged TRC: python-can's reader logs a warning per line it cannot parse; they come
+    back as one problem (and unparsed lines), none reaches the root logger (stderr)."""
+    path = tmp_path / "rig.trc"
+    write_frames(rig_frames(20), path)
+    text = path.read_text()
+    cut = tmp_path / "cut.trc"
+    cut.write_text(text[: text.rindex("DT") + 4])  # the last line cut after its type
+    with caplog.at_level("DEBUG", logger="can"):
+        caplog.clear()
+        back = read_frames(cut)
+    assert not [r for r in caplog.records if r.name.startswith("can.")]  # only pals' own
+    assert len(back.frames) == len(rig_frames(20)) - 1
+    assert back.unparsed_lines == 1
+    assert len(back.problems) == 1 and "python-can's reader warned 1 time" in back.problems[0]
+    assert "Failed to parse message" in back.problems[0]
+    # a whole file of such lines: one error
+    (tmp_path / "empty.trc").write_text("")
+    with pytest.raises(LogFormatError, match="no CAN frames"):
+        read_can_log(tmp_path / "empty.trc")
+
+
+@pytest.mark.parametrize("cut", ["half", "flipped"])
+def test_a_damaged_mf4_gives_one_error_line_and_no_traceback(tmp_path, cut):
+    """asammdf's half-built MDF4 of a damaged file raises in its finaliser: that must not
+    reach stderr as an interpreter traceback beside the one error line (whole process)."""
+    import subprocess
+    import sys
+
+    pytest.importorskip("asammdf", reason="MF4 needs asammdf")
+    path = tmp_path / "rig.mf4"
+    write_frames(rig_frames(200), path)
+    data = bytearray(path.read_bytes())
+    if cut == "half":
+        data = data[: len(data) // 2]
+    else:
+        rng = np.random.default_rng(5)
+        for i in rng.integers(64, len(data), 20):
+            data[i] = int(rng.integers(256))
+    bad = tmp_path / f"{cut}.mf4"
+    bad.write_bytes(bytes(data))
+    r = subprocess.run(
+        [sys.executable, "-m", "pals_cli.main", "report", str(bad)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    lines = r.stderr.strip().splitlines()
+    assert "Traceback" not in r.stderr and "Exception ignored" not in r.stderr, r.stderr
+    if r.returncode != 0:
+        assert r.returncode == 2 and len(lines) == 1 and lines[0].startswith("error: "), r.stderr
+
+
+def test_trc_leaves_out_the_frames_it_cannot_store_in_one_problem_line(tmp_path, caplog):
+    """python-can's TRC writer has no remote or error frames (it warns once per frame): they
+    are left out, counted in the one problem line write_frames returns; the rest round-trip."""
+    rig = rig_frames(20)
+    path = tmp_path / "odd.trc"
+    with caplog.at_level("WARNING"):
+        problems = write_frames(Frames.concatenate([rig, odd_frames()]), path)
+    assert not [r for r in caplog.records if r.name.startswith("can.")]
+    assert problems == [
+        f"{path}: 3 frames python-can's TRC writer cannot store left out (2 remote, 1 error)"
+    ]
+    back = read_frames(path)
+    assert back.problems == [] and len(back.frames) == len(rig) + 1  # + the 29-bit data frame
+    assert write_frames(rig, tmp_path / "rig.trc") == []
+
+
 def test_registry_covers_the_issue_formats():
     assert {".log", ".asc", ".blf", ".trc"} <= set(FORMATS)
 

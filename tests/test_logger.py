@@ -57,6 +57,31 @@ def test_every_format_round_trips_every_frame(tmp_path):
     assert len(mlog.raw_can) == len(msgs) and not mlog.warnings
 
 
+def test_trc_output_counts_the_remote_and_error_frames_it_cannot_store(tmp_path, caplog):
+    """python-can's TRC writer has neither: the logger leaves them out of the .trc (no
+    warning per frame) and says how many in its summary; the other files keep them."""
+    t = 1000.0
+    msgs = [
+        can.Message(timestamp=t, arbitration_id=0x080, data=b"", is_extended_id=False),
+        can.Message(
+            timestamp=t + 0.1, arbitration_id=0x201, is_remote_frame=True, is_extended_id=False
+        ),
+        can.Message(timestamp=t + 0.2, arbitration_id=0x20000080, is_error_frame=True),
+        can.Message(timestamp=t + 0.3, arbitration_id=0x701, data=b"\x05", is_extended_id=False),
+    ]
+    with caplog.at_level("WARNING"):
+        s = write_all(tmp_path, msgs)
+    assert not [r for r in caplog.records if r.name.startswith("can.")]
+    assert s["trc_left_out"] == 2 and s["frames"] == 4
+    assert [m.arbitration_id for m in read_frames(tmp_path / "bus.trc").frames.to_messages()] == [
+        0x080,
+        0x701,
+    ]
+    assert len(read_frames(tmp_path / "bus.log").frames) == 4
+    lg = GatewayLogger([tmp_path / "only.mcap"])
+    assert "trc_left_out" not in lg.close()
+
+
 def test_mcap_decoded_signals_match_the_independent_figures(tmp_path):
     """The sample's README: accel RMS 1.9981 m/s^2, deflection RMS 10.7652 mm, i_q RMS 1.6004 A."""
     msgs = sample_messages()

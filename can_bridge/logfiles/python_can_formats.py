@@ -10,15 +10,19 @@ float64; the BLF and MF4 writers take them the same way.
 
 from __future__ import annotations
 
+import contextlib
+import gc
+import logging
 import math
 import re
+import sys
 from datetime import datetime, timedelta, timezone
 from pathlib import Path
 
 import numpy as np
 
 from analysis.errors import LogFormatError
-from can_bridge.decode import MAX_DLC, Frames, channel_name
+from can_bridge.decode import FLAG_ERROR, FLAG_REMOTE, MAX_DLC, Frames, channel_name
 from can_bridge.logfiles.blf import open_blf
 from can_bridge.logfiles.parsed import ParsedLog
 
@@ -31,7 +35,85 @@ def read_python_can(path: Path, *, exact_times: bool = False) -> ParsedLog:
 
     suffix = path.suffix.lower()
     problems: list[str] = []
+    with _ReaderWarnings() as warned:
+        parsed = _read(path, suffix, problems, exact_times, can)
+    if warned.lines:
+        parsed.problems.append(warned.summary(path))
+        parsed.unparsed_lines += warned.unparsed
+    return parsed
+
+
+log = logging.getLogger(__name__)
+
+
+class _ReaderWarnings(contextlib.AbstractContextManager):
+    """While python-can reads a file: its readers' warnings (TRC "Failed to parse message",
+    ASC "DLC vs Data Length mismatch", asammdf's errors on a damaged MF4, which asammdf's own
+    handler would print) collected for one problem line instead of going to stderr one by
+    one, and the errors of a half-built reader's finaliser (asammdf's ``MDF4`` of a truncated
+    file raises in ``__del__``) logged at debug level, not printed as a traceback by the
+    interpreter."""
+
+    #: python-can's log readers log under can.io (can.io.trc, can.io.asc, ...); asammdf under
+    #: its name, with a handler of its own
+    LOGGERS = ("can.io", "asammdf")
+
+    def __init__(self):
+        self.lines: list[str] = []
+        self.unparsed = 0
+
+    def __enter__(self):
+        handler = _Collect(self)
+        self._saved = []
+        for name in self.LOGGERS:
+            logger = logging.getLogger(name)
+            self._saved.append((logger, logger.handlers, logger.propagate))
+            logger.handlers, logger.propagate = [handler], False
+        self._hook = sys.unraisablehook
+        sys.unraisablehook = _debug_unraisable
+        return self
+
+    def __exit__(self, *exc):
+        try:
+            gc.collect()  # a reader left in a cycle by its exception is finalised here
+        finally:
+            sys.unraisablehook = self._hook
+            for logger, handlers, propagate in self._saved:
+                logger.handlers, logger.propagate = handlers, propagate
+        return False
+
+    def summary(self, path: Path) -> str:
+        n = len(self.lines)
+        return (
+            f"{path}: python-can's reader warned {n} time{'s' if n != 1 else ''} "
+            f"(first: {self.lines[0]})"
+        )
+
+
+class _Collect(logging.Handler):
+    def __init__(self, into: _ReaderWarnings):
+        super().__init__(logging.DEBUG)
+        self.into = into
+
+    def emit(self, record: logging.LogRecord) -> None:
+        if record.levelno < logging.WARNING:
+            log.debug("%s: %s", record.name, record.getMessage())
+            return
+        text = record.getMessage()
+        self.into.lines.append(text)
+        if "Failed to parse message" in text:
+            self.into.unparsed += 1
+
+
+def _debug_unraisable(unraisable) -> None:
+    log.debug(
+        "python-can reader finaliser: %s: %s", unraisable.exc_type.__name__, unraisable.exc_value
+    )
+
+
+def _read(path: Path, suffix: str, problems: list[str], exact_times: bool, can) -> ParsedLog:
     start_s = 0.0  # the start every frame's time is after (BLF, MF4: the header's)
+    error = None
     try:
         if suffix == ".blf":
             reader, problems = open_blf(path)
@@ -53,7 +135,11 @@ def read_python_can(path: Path, *, exact_times: bool = False) -> ParsedLog:
     except LogFormatError:
         raise
     except Exception as exc:  # python-can raises assorted errors on foreign files
-        raise LogFormatError(f"{path}: cannot open as {suffix} log: {exc}") from None
+        error = f"{path}: cannot open as {suffix} log: {exc}"
+    if error is not None:
+        # (raised here, not in the handler: the half-built reader the exception holds is freed
+        # first, inside _ReaderWarnings, which keeps its finaliser's errors off stderr)
+        raise LogFormatError(error)
     messages = []
     starts: list[float] = []  # ASC: the trigger block's start of each frame [s]
     skipped_fd = 0
@@ -238,12 +324,25 @@ def _after_block_asc_reader(path: Path):
 
 def write_python_can(
     frames: Frames, path: Path, name: Path | None = None, time_origin_s: float = 0.0
-) -> None:
+) -> list[str]:
     """Write ``frames`` (times [s] after ``time_origin_s``, whole seconds) as ASC, BLF, TRC or
-    MF4 by the suffix of ``path``; ``name``: the file name a TRC header gives."""
+    MF4 by the suffix of ``path``; ``name``: the file name a TRC header gives. Returns the
+    problem line of the frames the format's writer cannot store (left out), or none."""
     import can
 
     suffix = path.suffix.lower()
+    problems: list[str] = []
+    if suffix == ".trc":
+        # python-can's TRCWriter has no remote or error frames: it drops each with a warning;
+        # left out here instead, counted in one line
+        odd = (frames.flags & (FLAG_REMOTE | FLAG_ERROR)) != 0
+        if odd.any():
+            n_err = int(np.count_nonzero(frames.flags[odd] & FLAG_ERROR))
+            problems.append(
+                f"{Path(name or path)}: {int(odd.sum())} frames python-can's TRC writer cannot "
+                f"store left out ({int(odd.sum()) - n_err} remote, {n_err} error)"
+            )
+            frames = frames.take(~odd)
     after = frames.timestamp
     first = time_origin_s + float(after[0]) if len(frames) else 0.0
     epoch = frames
@@ -302,6 +401,7 @@ def write_python_can(
             writer.on_message_received(msg)
     finally:
         writer.stop()
+    return problems
 
 
 def _exact_blf_writer(path: Path, start_ms: int):

@@ -89,11 +89,12 @@ def write_frames(
     *,
     name: str | Path | None = None,
     time_origin_s: float = 0.0,
-) -> None:
+) -> list[str]:
     """Write ``frames`` to ``path`` in the format of its suffix. ``name``: the file name a
     header gives (TRC names its file), when ``path`` is a temporary file renamed to it.
     ``time_origin_s``: whole seconds the frames' times are after (:func:`read_frames`'s
-    ``exact_times``), so BLF and MF4 are written to their resolution."""
+    ``exact_times``), so BLF and MF4 are written to their resolution. Returns one problem line
+    per kind of frame the format cannot store (left out), none when every frame is written."""
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix not in FORMATS:
@@ -115,5 +116,5 @@ def write_frames(
                 frames.channel,
             )
         FORMATS[suffix][1](frames, path, name)
-    else:
-        write_python_can(frames, path, name, time_origin_s)
+        return []
+    return write_python_can(frames, path, name, time_origin_s)
