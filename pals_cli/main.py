@@ -92,7 +92,9 @@ class LazyGroup(click.Group):
                 if isinstance(exc, click.UsageError) and ctx
                 else ""
             )
-            click.echo(f"error: {exc.format_message()}{hint}", err=True)
+            # one line: click's "Choose from:" lists put each choice on a line of its own
+            message = " ".join(exc.format_message().split())
+            click.echo(f"error: {message}{hint}", err=True)
             sys.exit(exc.exit_code)
         except click.exceptions.Abort:
             click.echo("error: aborted", err=True)

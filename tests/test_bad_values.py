@@ -40,6 +40,8 @@ def _one_error_line(result):
     assert isinstance(result.exception, SystemExit), repr(result.exception)
     lines = result.output.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: "), result.output
+    lines = result.output.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), result.output
     return lines[0]
 
 
@@ -752,3 +754,16 @@ def test_a_log_recording_parameters_outside_their_ranges_still_reports(tmp_path)
 
     walk(json.loads(result.stdout))
     assert found and found[0] == pytest.approx(1 / math.sqrt(2), rel=1e-3)  # RMS of a unit sine
+
+
+def test_a_missing_choice_and_an_unknown_set_name_are_one_line_each():
+    """click lists a missing option's choices one per line: pals prints them on the error's
+    line; the parameter check's own "--set:" is not repeated."""
+    result = _invoke(["bridge", "run", "--interface", "virtual", "--out", "x"])
+    _one_error_line(result)
+    assert "Choose from: torque, position" in result.output
+    result = _invoke(["model", "--set", "warp_factor=1"])
+    _one_error_line(result)
+    assert result.output.strip() == (
+        "error: --set: unknown parameter 'warp_factor' (see `pals model` for the names)"
+    )
