@@ -60,6 +60,7 @@ BACKGROUND = textwrap.dedent("""
             bus.send(msg)
             n += 1
         time.sleep(0.001)
+    bus.shutdown()
     json.dump({"sent": n}, open(out, "w"))
 """)
 
