@@ -360,6 +360,57 @@ def test_trc_leaves_out_the_frames_it_cannot_store_in_one_problem_line(tmp_path,
     assert write_frames(rig, tmp_path / "rig.trc") == []
 
 
+def _asc_lines(frames: Frames, relative: bool) -> str:
+    """A CANalyzer-style ASC of ``frames`` (written here, not by python-can): Tx/Rx, an error
+    frame and a statistics line between the frames; ``relative``: each event's time since the
+    event before it ("timestamps relative"), else since the trigger block's start."""
+    head = [
+        "date Wed Dec 23 10:15:42.123 am 2026",
+        f"base hex  timestamps {'relative' if relative else 'absolute'}",
+        "internal events logged",
+        "// version 17.3.0",
+        "Begin Triggerblock Wed Dec 23 10:15:42.123 am 2026",
+    ]
+    events = [(0.0, "Start of measurement")]
+    t0 = float(frames.timestamp[0])
+    for k, m in enumerate(frames.to_messages()):
+        t = round(m.timestamp - t0 + 0.5, 6)
+        data = " ".join(f"{b:02X}" for b in m.data)
+        way = "Tx" if m.arbitration_id == 0x201 else "Rx"
+        events.append((t, f"1  {m.arbitration_id:X}             {way}   d {len(m.data)} {data}"))
+        if k % 97 == 3:
+            events.append((round(t + 2e-5, 6), "1  ErrorFrame"))
+            events.append((round(t + 3e-5, 6), "1  Statistic: D 0 R 0 XD 0 XR 0 E 0 O 0 B 0.00%"))
+    lines, last = [], 0.0
+    for t, text in sorted(events, key=lambda e: e[0]):
+        lines.append(f"   {(t - last if relative else t):.6f} {text}")
+        last = t
+    return "\n".join(head + lines + ["End TriggerBlock", ""])
+
+
+def test_an_asc_with_relative_time_stamps_reads_as_times_since_the_event_before(tmp_path):
+    """Vector's "timestamps relative": each event line's time is since the line before (frames,
+    error frames and statistics alike); the frames come back at the same times as from the
+    absolute file, with one problem line saying how the file was read."""
+    rig = rig_frames(60)
+    (tmp_path / "abs.asc").write_text(_asc_lines(rig, relative=False))
+    (tmp_path / "rel.asc").write_text(_asc_lines(rig, relative=True))
+    a, r = read_frames(tmp_path / "abs.asc"), read_frames(tmp_path / "rel.asc")
+    assert a.problems == []
+    assert len(r.problems) == 1 and "timestamps relative" in r.problems[0], r.problems
+    errors = sum(1 for k in range(len(rig)) if k % 97 == 3)  # error frames: flagged, kept
+    assert len(r.frames) == len(a.frames) == len(rig) + errors
+    np.testing.assert_allclose(r.frames.timestamp, a.frames.timestamp, rtol=0, atol=1e-6)
+    np.testing.assert_array_equal(r.frames.arbitration_id, a.frames.arbitration_id)
+    # a "relative" header over times that never go back is read as they stand
+    (tmp_path / "mono.asc").write_text(
+        _asc_lines(rig, relative=False).replace("timestamps absolute", "timestamps relative")
+    )
+    m = read_frames(tmp_path / "mono.asc")
+    assert m.problems == []
+    np.testing.assert_allclose(m.frames.timestamp, a.frames.timestamp, rtol=0, atol=1e-6)
+
+
 def test_registry_covers_the_issue_formats():
     assert {".log", ".asc", ".blf", ".trc"} <= set(FORMATS)
 

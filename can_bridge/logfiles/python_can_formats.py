@@ -37,6 +37,20 @@ def read_python_can(path: Path, *, exact_times: bool = False) -> ParsedLog:
     problems: list[str] = []
     with _ReaderWarnings() as warned:
         parsed = _read(path, suffix, problems, exact_times, can)
+        if suffix == ".asc" and _asc_relative(path):
+            t = parsed.frames.timestamp
+            back = int(np.count_nonzero(np.diff(t) < 0)) if t.size > 1 else 0
+            if back:
+                # python-can takes each time as after the trigger block's start; a log whose
+                # header says "relative" and whose times then go back holds the time since the
+                # event before (every event line's, frames or not): read again, summed
+                parsed = _read(path, suffix, [], exact_times, can, cumulative=True)
+                parsed.problems.insert(
+                    0,
+                    f"{path}: the header says 'timestamps relative' and {back} frame times go "
+                    "back when read as times after the trigger block's start: read as times "
+                    "since the event before",
+                )
     if warned.lines:
         parsed.problems.append(warned.summary(path))
         parsed.unparsed_lines += warned.unparsed
@@ -111,7 +125,9 @@ def _debug_unraisable(unraisable) -> None:
     )
 
 
-def _read(path: Path, suffix: str, problems: list[str], exact_times: bool, can) -> ParsedLog:
+def _read(
+    path: Path, suffix: str, problems: list[str], exact_times: bool, can, cumulative: bool = False
+) -> ParsedLog:
     start_s = 0.0  # the start every frame's time is after (BLF, MF4: the header's)
     error = None
     try:
@@ -121,7 +137,7 @@ def _read(path: Path, suffix: str, problems: list[str], exact_times: bool, can) 
             # steps at epoch times; the frames' times are kept after it instead
             start_s, reader.start_timestamp = reader.start_timestamp, 0.0
         elif suffix == ".asc":
-            reader = _after_block_asc_reader(path)
+            reader = _after_block_asc_reader(path, cumulative)
         elif suffix == ".trc":
             reader = can.TRCReader(str(path))
         elif suffix == ".mf4":
@@ -306,9 +322,53 @@ def _asc_decimals(path: Path, head_bytes: int = 1 << 20) -> int:
     return min(max(found), 9) if found else 6
 
 
-def _after_block_asc_reader(path: Path):
+#: an ASC header line "base hex|dec timestamps relative"
+_ASC_RELATIVE = re.compile(
+    rb"^[ \t]*base[ \t]+(?:hex|dec)[ \t]+timestamps[ \t]+relative", re.I | re.M
+)
+#: an event line's time: seconds and their decimals
+_ASC_EVENT_TIME = re.compile(r"^([ \t]*)(\d+)\.(\d{1,9})(?=[ \t])")
+_ASC_BLOCK = re.compile(r"^[ \t]*begin[ \t]+triggerblock", re.I)
+
+
+def _asc_relative(path: Path, head_bytes: int = 1 << 16) -> bool:
+    """Whether the ASC file's header declares relative time stamps."""
+    with open(path, "rb") as fh:
+        return _ASC_RELATIVE.search(fh.read(head_bytes)) is not None
+
+
+class _SummedTimes:
+    """The lines of an ASC file with each event's time (the time since the event before it)
+    replaced by the sum since its trigger block's start, exactly (integer nanoseconds), as
+    python-can's reader takes them; other lines as they are."""
+
+    def __init__(self, path: Path):
+        self._file = open(path, encoding="utf-8")
+        self._ns = 0
+
+    def __iter__(self):
+        return self
+
+    def __next__(self) -> str:
+        line = next(self._file)
+        if _ASC_BLOCK.match(line):
+            self._ns = 0
+            return line
+        m = _ASC_EVENT_TIME.match(line)
+        if m is None:
+            return line
+        self._ns += int(m.group(2)) * 10**9 + int(m.group(3).ljust(9, "0"))
+        sec, ns = divmod(self._ns, 10**9)
+        return f"{m.group(1)}{sec}.{ns:09d}{line[m.end() :]}"
+
+    def close(self) -> None:
+        self._file.close()
+
+
+def _after_block_asc_reader(path: Path, cumulative: bool = False):
     """python-can's ASCReader whose frame times are the time text after its trigger block's
-    start (``block_start_s`` [s, Unix time]: the block's date, as python-can reads it)."""
+    start (``block_start_s`` [s, Unix time]: the block's date, as python-can reads it);
+    ``cumulative``: each event's time text summed from the block's start (:class:`_SummedTimes`)."""
     import can
 
     class AfterBlockASCReader(can.ASCReader):
@@ -319,7 +379,8 @@ def _after_block_asc_reader(path: Path):
             self.block_start_s = can.ASCReader._datetime_to_timestamp(datetime_string)
             return 0.0
 
-    return AfterBlockASCReader(str(path), relative_timestamp=False)
+    source = _SummedTimes(path) if cumulative else str(path)
+    return AfterBlockASCReader(source, relative_timestamp=False)
 
 
 def write_python_can(
