@@ -409,6 +409,14 @@ def test_an_asc_with_relative_time_stamps_reads_as_times_since_the_event_before(
     m = read_frames(tmp_path / "mono.asc")
     assert m.problems == []
     np.testing.assert_allclose(m.frames.timestamp, a.frames.timestamp, rtol=0, atol=1e-6)
+    # ... and so is one whose times go back at a few frames only (an absolute log out of order)
+    lines = (tmp_path / "mono.asc").read_text().splitlines()
+    i = next(k for k, line in enumerate(lines) if " 181 " in line)
+    lines[i], lines[i + 1] = lines[i + 1], lines[i]
+    (tmp_path / "swap.asc").write_text("\n".join(lines) + "\n")
+    w = read_frames(tmp_path / "swap.asc")
+    assert not any("timestamps relative" in p for p in w.problems), w.problems
+    assert sorted(w.frames.timestamp.tolist()) == sorted(m.frames.timestamp.tolist())
 
 
 def test_registry_covers_the_issue_formats():

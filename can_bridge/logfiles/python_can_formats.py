@@ -40,10 +40,11 @@ def read_python_can(path: Path, *, exact_times: bool = False) -> ParsedLog:
         if suffix == ".asc" and _asc_relative(path):
             t = parsed.frames.timestamp
             back = int(np.count_nonzero(np.diff(t) < 0)) if t.size > 1 else 0
-            if back:
+            if back and back >= RELATIVE_BACK_FRACTION * (t.size - 1):
                 # python-can takes each time as after the trigger block's start; a log whose
-                # header says "relative" and whose times then go back holds the time since the
-                # event before (every event line's, frames or not): read again, summed
+                # header says "relative" and whose times then go back at many frames holds the
+                # time since the event before (every event line's, frames or not): read again,
+                # summed (a few frames out of order are a disordered absolute log: kept)
                 parsed = _read(path, suffix, [], exact_times, can, cumulative=True)
                 parsed.problems.insert(
                     0,
@@ -322,6 +323,9 @@ def _asc_decimals(path: Path, head_bytes: int = 1 << 20) -> int:
     return min(max(found), 9) if found else 6
 
 
+#: share of frames whose time goes back that makes a "timestamps relative" ASC read as times
+#: since the event before (a log of deltas goes back at about every other frame)
+RELATIVE_BACK_FRACTION = 0.1
 #: an ASC header line "base hex|dec timestamps relative"
 _ASC_RELATIVE = re.compile(
     rb"^[ \t]*base[ \t]+(?:hex|dec)[ \t]+timestamps[ \t]+relative", re.I | re.M
