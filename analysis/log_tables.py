@@ -215,15 +215,42 @@ def tables_of_mcap(path: str, mlog: Any) -> LoadedLog:
             f"{path}: MCAP has no signal channels"
             + (f" ({mlog.warnings[-1]})" if mlog.warnings else "")
         )
+    warnings = list(mlog.warnings)
+    warnings += rehome_signals(path, topics)
     return LoadedLog(
         path=path,
         source="mcap",
         topics=topics,
         frames=None,
-        warnings=list(mlog.warnings),
+        warnings=warnings,
         metadata=mlog.metadata,
         start_time_s=t0,
     )
+
+
+def rehome_signals(path: str, topics: dict[str, pd.DataFrame]) -> list[str]:
+    """Schema signals another tool logged on a channel other than their schema topic, moved to
+    that topic (in place) when the file lacks it: the signals of each missing schema topic from
+    the one channel that carries most of them, on that channel's samples. Returns one warning
+    line per topic so made; a schema topic the file has is left as it is."""
+    out = []
+    for topic in schema.TOPICS:
+        if topic.name in topics:
+            continue
+        best, best_cols = None, []
+        for name, df in topics.items():
+            cols = [s for s in topic.signal_names if s in df.columns]
+            if len(cols) > len(best_cols):
+                best, best_cols = name, cols
+        if best is None:
+            continue
+        df = topics[best]
+        topics[topic.name] = df[[TIME, *best_cols]]
+        out.append(
+            f"{path}: {', '.join(best_cols)} read from channel {best} "
+            f"(pals logs {'it' if len(best_cols) == 1 else 'them'} on {topic.name})"
+        )
+    return out
 
 
 def tables_of_can(path: str, decoded: Any, wanted: set[str] | None = None) -> LoadedLog:

@@ -360,6 +360,49 @@ def test_foreign_json_mcap_with_newlines_and_key_order_changes(tmp_path):
     assert df["sprung_acceleration_m_s2"].tolist() == [i * 0.25 for i in range(200)]
 
 
+def test_schema_signals_on_another_tool_s_channel_are_read_from_it(tmp_path):
+    """A foreign MCAP with the schema's signal names on one channel of its own ("/rig/state"):
+    the schema topics the file lacks are made from it, one warning each, and the metrics and
+    the replay's inputs see the signals; a schema topic the file has is left alone."""
+    import json as _json
+
+    from mcap.writer import Writer
+
+    from can_bridge.logfiles import load_log
+
+    t = np.arange(3000) * 1e-3
+    acc = 2.0 * np.sin(2 * np.pi * 2 * t)
+    road = 0.01375 * np.sin(2 * np.pi * 2 * t)
+    path = tmp_path / "state.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start(profile="", library="other")
+        sid = w.register_schema("state", "jsonschema", b"{}")
+        cid = w.register_channel("/rig/state", "json", sid)
+        bid = w.register_channel("/rig/body", "json", sid)
+        for i in range(t.size):
+            ns = int(round(t[i] * 1e9))
+            msg = {
+                "time_s": t[i],
+                "sprung_acceleration_m_s2": 9.0,
+                "road_position_m": road[i],
+                "suspension_deflection_m": 0.5 * road[i],
+            }
+            w.add_message(cid, ns, _json.dumps(msg).encode(), ns)
+            body = {"time_s": t[i], "sprung_acceleration_m_s2": acc[i]}
+            w.add_message(bid, ns, _json.dumps(body).encode(), ns)
+        w.finish()
+    loaded = load_log(path)
+    assert loaded.topics["/rig/road"]["road_position_m"].to_numpy() == pytest.approx(road)
+    assert loaded.topics["/rig/suspension"]["suspension_deflection_m"].to_numpy() == (
+        pytest.approx(0.5 * road)
+    )
+    # /rig/body is in the file: its own acceleration, not the state channel's 9.0
+    assert loaded.topics["/rig/body"]["sprung_acceleration_m_s2"].to_numpy() == pytest.approx(acc)
+    moved = [w for w in loaded.warnings if "read from channel /rig/state" in w]
+    assert len(moved) == 2 and any("on /rig/road" in w for w in moved), loaded.warnings
+
+
 def test_json_non_finite_values_are_left_out_of_the_message_and_read_back_as_nan(tmp_path):
     from mcap.reader import make_reader
 
