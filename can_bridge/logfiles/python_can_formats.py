@@ -26,6 +26,8 @@ from can_bridge.decode import FLAG_ERROR, FLAG_REMOTE, MAX_DLC, Frames, channel_
 from can_bridge.logfiles.blf import open_blf
 from can_bridge.logfiles.parsed import ParsedLog
 
+log = logging.getLogger(__name__)
+
 
 def read_python_can(path: Path, *, exact_times: bool = False) -> ParsedLog:
     """The frames of an ASC, BLF, TRC or MF4 log; ``exact_times``: their times after
@@ -45,6 +47,8 @@ def read_python_can(path: Path, *, exact_times: bool = False) -> ParsedLog:
                 # header says "relative" and whose times then go back at many frames holds the
                 # time since the event before (every event line's, frames or not): read again,
                 # summed (a few frames out of order are a disordered absolute log: kept)
+                warned.lines.clear()  # the second read's warnings only
+                warned.unparsed = 0
                 parsed = _read(path, suffix, [], exact_times, can, cumulative=True)
                 parsed.problems.insert(
                     0,
@@ -56,9 +60,6 @@ def read_python_can(path: Path, *, exact_times: bool = False) -> ParsedLog:
         parsed.problems.append(warned.summary(path))
         parsed.unparsed_lines += warned.unparsed
     return parsed
-
-
-log = logging.getLogger(__name__)
 
 
 class _ReaderWarnings(contextlib.AbstractContextManager):
