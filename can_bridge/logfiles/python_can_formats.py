@@ -89,9 +89,12 @@ class _ReaderWarnings(contextlib.AbstractContextManager):
         sys.unraisablehook = _debug_unraisable
         return self
 
-    def __exit__(self, *exc):
+    def __exit__(self, exc_type, *exc):
         try:
-            gc.collect()  # a reader left in a cycle by its exception is finalised here
+            if exc_type is not None:
+                # a reader that failed to open, left in a cycle by its exception, is finalised
+                # here (only then: a full collection costs ~0.1 s in a process with pydrake)
+                gc.collect()
         finally:
             sys.unraisablehook = self._hook
             for logger, handlers, propagate in self._saved:
