@@ -58,9 +58,8 @@ def parse_set(items) -> dict[str, float]:
     try:
         return parse_overrides(list(items))
     except KeyError as exc:
-        why = str(exc.args[0])  # (the parameter check names its source, --set, already)
-        why = why if why.startswith("--set") else f"--set: {why}"
-        raise ConfigError(f"{why} (see `pals model` for the names)") from None
+        # (the parameter check names its source, "--set: ...", itself)
+        raise ConfigError(f"{exc.args[0]} (see `pals model` for the names)") from None
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
 
